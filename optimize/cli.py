@@ -1,0 +1,147 @@
+"""``hmps-topopt``: the command line.
+
+Subcommands (later issues add ``run``, ``resume``, ``analyze``):
+
+* ``show [CONFIG] [--design D.npz]``: the model summary;
+* ``export [CONFIG] -o FILE.vtu|FILE.stl [--design D.npz] [--solid-only] [--stl-unit m|mm]``.
+
+Without CONFIG the built-in demo is used.  A user mistake (missing file, bad config, bad
+design file) prints one line ``error: ...`` on stderr and exits 2; ``--traceback`` shows
+the full trace instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from voxel import io
+from voxel.config import Config, ConfigError, load, load_demo
+from voxel.model import KIND_NAMES, VoxelModel
+
+from .registry import BackendError
+
+EXIT_USER_ERROR = 2
+
+
+def _n(k: int) -> str:
+    """Integer with a space as the thousands separator: 22 080."""
+    return f"{k:,}".replace(",", " ")
+
+
+def _g(x: float) -> str:
+    return f"{x + 0.0:.6g}"
+
+
+def _load_config(path: str | None) -> Config:
+    return load_demo() if path is None else load(path)
+
+
+def _model(cfg: Config, design: str | None) -> VoxelModel:
+    model = cfg.build_model()
+    if design is not None:
+        d = io.load_design(design, model)
+        model = model.with_solid(d.solid)
+    return model
+
+
+def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
+    """The text that ``hmps-topopt show`` prints."""
+    s = model.summary()
+    nx, ny, nz = s["shape"]
+    cx, cy, cz = s["clamped_components"]
+    rx, ry, rz = s["load_resultant"]
+    m = s["material"]
+    rows = [
+        ("model", s["name"] + (f"   ({cfg.source})" if cfg is not None else "")),
+        ("voxels", f"{nx} x {ny} x {nz} = {_n(s['voxels'])}, l0 = {_g(model.l0 * 1e3)} mm"),
+        ("solid", f"{_n(s['solid'])} ({100.0 * s['solid'] / s['voxels']:.1f} %)"),
+        ("design", f"{_n(s['design'])} voxels, {_n(s['design_solid'])} solid"),
+    ]
+    rows += [(name, _n(s["kinds"][name])) for name in (KIND_NAMES[1], KIND_NAMES[2])]
+    rows += [
+        ("active nodes", _n(s["active_nodes"])),
+        ("clamped components", f"x {_n(cx)}, y {_n(cy)}, z {_n(cz)} ({_n(cx + cy + cz)} in all)"),
+        ("loaded nodes", _n(s["loaded_nodes"])),
+        ("load resultant", f"({_g(rx)}, {_g(ry)}, {_g(rz)}) N"),
+        ("symmetry", ", ".join(s["symmetry"]) or "none"),
+        ("material", f"E = {_g(m['E'] / 1e9)} GPa, nu = {_g(m['nu'])}, rho = {_g(m['rho'])} kg/m^3"),
+    ]
+    if cfg is not None:
+        rows.append(("solver", f"{cfg.solver.backend} at load factor {_g(cfg.solver.load_factor)}"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    cfg = _load_config(args.config)
+    print(format_summary(_model(cfg, args.design), cfg))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    out = Path(args.output)
+    suffix = out.suffix.lower()
+    if suffix not in (".vtu", ".stl"):
+        raise ConfigError(f"{out}: the output must end in .vtu or .stl")
+    cfg = _load_config(args.config)
+    model = _model(cfg, args.design)
+    if suffix == ".vtu":
+        io.write_vtu(out, model, solid_only=args.solid_only)
+    else:
+        io.write_stl(out, model, unit=1e-3 if args.stl_unit == "mm" else 1.0)
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``hmps-topopt``."""
+    try:
+        ver = version("hmps-topopt")
+    except PackageNotFoundError:  # running from a checkout that is not installed
+        ver = "unknown"
+    p = argparse.ArgumentParser(
+        prog="hmps-topopt",
+        description="Topology optimisation under finite deformation: HMPS particles, CA-IESO, voxel FEM reference.",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+    p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    show = sub.add_parser("show", help="print the model summary of a configuration")
+    show.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
+    show.add_argument("--design", help="a saved design (.npz) to apply to the model")
+    show.set_defaults(func=cmd_show)
+
+    exp = sub.add_parser("export", help="write the model as VTU (ParaView) or its solid surface as STL")
+    exp.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
+    exp.add_argument("-o", "--output", required=True, help="output file, .vtu or .stl")
+    exp.add_argument("--design", help="a saved design (.npz) to apply to the model")
+    exp.add_argument("--solid-only", action="store_true", help="VTU: write only the solid voxels")
+    exp.add_argument("--stl-unit", choices=("m", "mm"), default="m", help="STL length unit (default m)")
+    exp.set_defaults(func=cmd_export)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 success, 2 user error)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ConfigError, BackendError, ValueError, OSError) as exc:
+        if args.traceback:
+            raise
+        msg = " ".join(str(exc).split())  # one line, whatever the exception text holds
+        print(f"error: {msg}", file=sys.stderr)
+        return EXIT_USER_ERROR
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

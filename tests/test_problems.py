@@ -1,0 +1,131 @@
+"""The paper's problems: sizes, supports, loads (direction, place, resultant), pads, symmetry."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+
+import numpy as np
+import pytest
+
+from voxel import DESIGN, FIXED_SOLID, STEEL
+from voxel.model import AXES, mirror_field
+from voxel.problems import PROBLEMS, build_model, cantilever, clamped_beam, corner_block
+
+
+def _loaded(m):
+    return [tuple(int(i) for i in idx) for idx in np.argwhere(m.loaded_nodes)]
+
+
+def test_clamped_beam_full_scale() -> None:
+    m = clamped_beam()
+    assert m.shape == (184, 60, 2) and m.n_voxels == 22080
+    assert m.l0 == 1e-3 and m.material == STEEL and m.symmetry == ("x",)
+    # force direction: only -y, total 15 N, at node column 92 of the bottom edge,
+    # spread 1/4, 1/2, 1/4 through the thickness
+    np.testing.assert_array_equal(m.loads[..., 0], 0.0)
+    np.testing.assert_array_equal(m.loads[..., 2], 0.0)
+    np.testing.assert_allclose(m.load_resultant, [0.0, -15.0, 0.0], rtol=0, atol=1e-14)
+    assert _loaded(m) == [(92, 0, 0), (92, 0, 1), (92, 0, 2)]
+    np.testing.assert_allclose(m.loads[92, 0, :, 1], [-3.75, -7.5, -3.75], rtol=1e-15)
+    # clamps: node columns 0..2 and 182..184, all components: 6 x 61 x 3 nodes
+    assert m.clamped_counts() == (6 * 61 * 3, 6 * 61 * 3, 185 * 61 * 3)
+    assert m.fixed[:3, :, :, :2].all() and m.fixed[182:, :, :, :2].all()
+    assert not m.fixed[3:182, :, :, :2].any()
+    # fixed solid: the two 2 x 60 x 2 blocks + the 2 x 1 x 2 load pad
+    fs = m.kind == FIXED_SOLID
+    assert fs.sum() == 2 * 2 * 60 * 2 + 4
+    assert fs[:2].all() and fs[-2:].all() and fs[91:93, 0, :].all()
+    assert m.solid.all()
+
+
+def test_clamped_beam_top_edge_and_scaling() -> None:
+    m = clamped_beam(load_edge="top")
+    assert _loaded(m) == [(92, 60, 0), (92, 60, 1), (92, 60, 2)]
+    assert (m.kind[91:93, 59, :] == FIXED_SOLID).all()
+    q = clamped_beam(scale=0.25)
+    assert q.shape == (46, 15, 2)  # 2 round(92/4) = 46, round(60/4) = 15, thickness kept
+    assert (q.kind[:2] == FIXED_SOLID).all() and (q.kind[2, :, :] == DESIGN).all()  # 2-voxel blocks kept
+    assert _loaded(q) == [(23, 0, 0), (23, 0, 1), (23, 0, 2)]
+    np.testing.assert_allclose(q.load_resultant, [0.0, -15.0, 0.0], atol=1e-14)
+
+
+def test_corner_block_full_scale() -> None:
+    m = corner_block()
+    assert m.shape == (94, 30, 94) and m.n_voxels == 265080
+    assert m.symmetry == ("x", "z")
+    np.testing.assert_allclose(m.load_resultant, [0.0, -25.0, 0.0], atol=1e-13)
+    assert np.all(m.loads[..., [0, 2]] == 0.0) and np.all(m.loads[..., 1] <= 0.0)
+    # 3 x 3 top nodes around the centre (47, 30, 47), weights (1/4,1/2,1/4)^2
+    assert sorted(_loaded(m)) == [(x, 30, z) for x in (46, 47, 48) for z in (46, 47, 48)]
+    assert m.loads[47, 30, 47, 1] == pytest.approx(-25.0 / 4)
+    assert m.loads[46, 30, 46, 1] == pytest.approx(-25.0 / 16)
+    # four 2 x 30 x 2 clamped columns: 4 x (3 x 31 x 3) nodes, every component
+    assert m.clamped_counts() == (4 * 3 * 31 * 3,) * 3
+    for xs in (slice(0, 2), slice(92, 94)):
+        for zs in (slice(0, 2), slice(92, 94)):
+            assert (m.kind[xs, :, zs] == FIXED_SOLID).all()
+    # fixed solid = columns + the 4 x 1 x 4 pad under the 3 x 3 loaded nodes
+    assert np.count_nonzero(m.kind == FIXED_SOLID) == 4 * 2 * 30 * 2 + 16
+
+
+def test_corner_block_single_node_load() -> None:
+    m = corner_block(scale=0.5, load_spread="node")
+    assert m.shape == (48, 15, 48)
+    assert _loaded(m) == [(24, 15, 24)]
+    assert m.loads[24, 15, 24, 1] == -25.0
+    assert np.count_nonzero(m.kind == FIXED_SOLID) == 4 * 2 * 15 * 2 + 4
+
+
+def test_cantilever() -> None:
+    m = cantilever(20, 4, 4, P=2.0)
+    assert m.shape == (22, 4, 4)
+    assert m.clamped_counts() == (3 * 5 * 5,) * 3  # node columns 0..2 of the 2-voxel block
+    tip = m.loads[22, :, :, 1]
+    np.testing.assert_allclose(tip, -2.0 / 25)  # evenly over the 5 x 5 tip-face nodes
+    np.testing.assert_allclose(m.load_resultant, [0.0, -2.0, 0.0], atol=1e-15)
+    assert _loaded(m) == [(22, b, c) for b in range(5) for c in range(5)]
+    assert (m.kind[:2] == FIXED_SOLID).all() and (m.kind[21] == FIXED_SOLID).all()
+    assert (m.kind[2:21] == DESIGN).all()
+
+
+@pytest.mark.parametrize("make", [clamped_beam, corner_block, cantilever, lambda: clamped_beam(0.5, "top"), lambda: corner_block(0.3)])
+def test_every_problem_is_symmetric_about_its_planes(make) -> None:
+    m = make()
+    for name in m.symmetry:
+        ax = AXES.index(name)
+        np.testing.assert_array_equal(mirror_field(m.kind, ax, False), m.kind)
+        np.testing.assert_array_equal(mirror_field(m.fixed, ax, False), m.fixed)
+        np.testing.assert_allclose(mirror_field(m.loads, ax, True), m.loads, atol=1e-15)
+
+
+def test_asymmetric_load_is_detected() -> None:
+    m = clamped_beam(scale=0.25)
+    loads = m.loads.copy()
+    loads[23, 0, :, 1] = 0.0
+    loads[22, 0, :, 1] = -5.0  # off the symmetry plane
+    with pytest.raises(ValueError, match="^loads are not symmetric about the x mid-plane"):
+        m.replace(loads=loads)
+    fixed = m.fixed.copy()
+    fixed[10, 5, 1, 0] = True
+    with pytest.raises(ValueError, match="^fixed is not symmetric"):
+        m.replace(fixed=fixed)
+
+
+def test_scale_too_small_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="scale=0.01 gives nx=2"):
+        clamped_beam(scale=0.01)
+    with pytest.raises(ValueError, match="scale must be > 0"):
+        corner_block(scale=-1.0)
+    with pytest.raises(ValueError, match="load_edge"):
+        clamped_beam(load_edge="left")
+
+
+@pytest.mark.parametrize("name", list(PROBLEMS))
+def test_param_classes_match_factory_signatures(name: str) -> None:
+    entry = PROBLEMS[name]
+    sig = inspect.signature(entry.factory)
+    fields = {f.name: f.default for f in dataclasses.fields(entry.params)}
+    factory = {k: p.default for k, p in sig.parameters.items() if k != "material"}
+    assert fields == factory
+    assert build_model(name).n_voxels == entry.factory().n_voxels

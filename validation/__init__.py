@@ -1,0 +1,1 @@
+"""Validation studies and the report (HMPS against FEM, theory and the paper): not built yet."""

@@ -1,0 +1,297 @@
+"""TOML configuration: a model (problem + parameters), solver settings, optimiser settings.
+
+:func:`load` returns a typed, validated :class:`Config`; every mistake raises
+:class:`ConfigError` whose message names the file, the table and key, and what is allowed.
+:func:`dumps` writes a :class:`Config` back as TOML (``config.resolved.toml`` of a run), so
+``load_text(dumps(cfg))`` round-trips.
+
+Layout (every table and key optional except ``[model] problem``)::
+
+    [model]            problem = "clamped_beam" | "corner_block" | "cantilever", + its parameters
+    [material]         E, nu, rho
+    [solver]           backend, load_factor
+    [solver.hmps]      particle-solver settings (absent = the preset's value)
+    [solver.fem]       FEM settings (absent = the backend's default)
+    [optimizer]        CA-IESO settings
+
+``python -m voxel.config`` prints the reference of every key (``docs/config.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .model import Material, VoxelModel
+from .problems import PROBLEMS, build_model
+from .spec import allowed, build, param, spec_of
+
+
+class ConfigError(ValueError):
+    """A configuration mistake; the message names the file, the key and what is allowed."""
+
+
+@dataclass(frozen=True)
+class MaterialConfig:
+    """Table ``[material]``: elastic constants (defaults: the paper's steel)."""
+
+    E: float = param(210e9, float, "Young's modulus", "Pa", gt=0.0)
+    nu: float = param(0.3, float, "Poisson's ratio", gt=-1.0, lt=0.5)
+    rho: float = param(7850.0, float, "mass density (HMPS particle masses)", "kg/m^3", gt=0.0)
+
+    def to_material(self) -> Material:
+        """The :class:`~voxel.model.Material` these constants describe."""
+        return Material(E=self.E, nu=self.nu, rho=self.rho)
+
+
+@dataclass(frozen=True)
+class HMPSConfig:
+    """Table ``[solver.hmps]``: HMPS particle-solver settings (FORMULATION.md §2).
+
+    An absent key takes the value of the chosen ``preset``: ``"default"`` (FIRE, no
+    viscosity, residual test 1e-4) or ``"paper"`` (kinetic damping, nu_MPS = 0.02 m^2/s,
+    the paper's convergence rule).
+    """
+
+    preset: str = param("default", str, "base settings the other keys override", choices=("default", "paper"))
+    r_e: float | None = param(None, float, "influence radius r_e in units of l0 (paper 2.1)", ge=1.5)
+    weight: str | None = param(None, str, "weight w(r): MPS r_e/r - 1, or (r_e/r)^2 - 1", choices=("mps", "quadratic"))
+    E_art_ratio: float | None = param(None, float, "oscillation-suppression stiffness E_art / E", ge=0.0)
+    relaxation: str | None = param(None, str, "static relaxation: FIRE or the paper's kinetic damping", choices=("fire", "kinetic"))
+    nu_mps: float | None = param(None, float, "MPS viscosity nu_MPS", "m^2/s", ge=0.0)
+    courant: float | None = param(None, float, "time step dt = courant l0 / c_p (paper 0.5)", gt=0.0, le=2.0)
+    volume: str | None = param(None, str, "particle volume: nodal share of solid voxels, or uniform l0^3 (paper)", choices=("nodal", "uniform"))
+    convergence: str | None = param(None, str, "stopping rule: relative residual, or the paper's compliance rule", choices=("residual", "paper"))
+    tol: float | None = param(None, float, "relative residual tolerance", gt=0.0, lt=1.0)
+    check_every: int | None = param(None, int, "steps between convergence checks (paper 100)", ge=1)
+    max_steps: int | None = param(None, int, "step cap (paper 10 000)", ge=1)
+
+
+@dataclass(frozen=True)
+class FEMConfig:
+    """Table ``[solver.fem]``: voxel FEM reference settings (FORMULATION.md §3); absent = backend default."""
+
+    linear_solver: str | None = param(None, str, "sparse direct, AMG-preconditioned CG, or by size", choices=("auto", "direct", "amg"))
+    direct_max_dofs: int | None = param(None, int, "largest system solved directly when linear_solver = 'auto'", ge=1)
+    cg_rtol: float | None = param(None, float, "relative residual of the AMG-CG solve", gt=0.0, lt=1.0)
+    newton_tol: float | None = param(None, float, "relative residual of Newton-Raphson (Total Lagrangian)", gt=0.0, lt=1.0)
+    max_newton_iterations: int | None = param(None, int, "Newton iterations per increment before it is cut", ge=1)
+    increments: int | None = param(None, int, "initial number of load increments", ge=1)
+    max_cuts: int | None = param(None, int, "increment halvings before giving up", ge=0)
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Table ``[solver]``: which backend analyses the designs, and at what load."""
+
+    backend: str = param("hmps", str, "analysis backend", choices=("hmps", "fem-linear", "fem-tl"))
+    load_factor: float = param(1.0, float, "multiplier alpha of the model's loads", gt=0.0)
+    hmps: HMPSConfig = field(default_factory=HMPSConfig)
+    fem: FEMConfig = field(default_factory=FEMConfig)
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """Table ``[optimizer]``: CA-IESO settings (FORMULATION.md §4)."""
+
+    volume_ratio: float = param(0.2, float, "target volume V_r as a fraction of the design voxels", gt=0.0, le=1.0)
+    removal_rate: float = param(0.05, float, "IESO removal ratio lambda per step", gt=0.0, lt=1.0)
+    removal_mode: str = param("relative", str, "lambda times the current solid count, or times the initial design count", choices=("relative", "absolute"))
+    ca_rate: float = param(0.01, float, "CA addition ratio lambda_CA (times the target count N_L)", ge=0.0, lt=1.0)
+    filter_radius: float = param(3.0, float, "sensitivity filter radius r_b in units of l0", ge=1.0)
+    history_average: bool = param(False, bool, "average each sensitivity with the previous step's (BESO)")
+    steps: int = param(0, int, "CA-IESO steps after the target is first reached (0: IESO only)", ge=0)
+    stop_on_repeat: bool = param(True, bool, "stop when a design at the target repeats")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Table ``[model]``: a registered problem and its parameters."""
+
+    problem: str
+    params: Any
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole configuration file, validated."""
+
+    model: ModelConfig
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    source: str = "<string>"
+
+    def build_model(self) -> VoxelModel:
+        """The :class:`~voxel.model.VoxelModel` this configuration describes.
+
+        Raises
+        ------
+        ConfigError
+            If the parameters are valid one by one but not together (e.g. a scale too small).
+        """
+        try:
+            return build_model(self.model.problem, self.model.params, self.material.to_material())
+        except ValueError as exc:
+            raise ConfigError(f"{self.source}: [model] {exc}") from None
+
+
+def _table(source: str, name: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{source}: [{name}] must be a table, got {value!r}")
+    return value
+
+
+def _build_section(source: str, section: str, cls: type, table: dict[str, Any], nested: tuple[str, ...] = ()) -> Any:
+    values = {k: v for k, v in table.items() if k not in nested}
+    try:
+        return build(cls, values)
+    except KeyError as exc:
+        known = [f.name for f in dataclasses.fields(cls) if "spec" in f.metadata] + [f"[{section}.{n}]" for n in nested]
+        raise ConfigError(f"{source}: [{section}] unknown key {exc.args[0]!r}; known keys: {', '.join(known)}") from None
+    except ValueError as exc:
+        raise ConfigError(f"{source}: [{section}] {exc}") from None
+
+
+def _parse(data: dict[str, Any], source: str) -> Config:
+    known_tables = ("model", "material", "solver", "optimizer")
+    for key in data:
+        if key not in known_tables:
+            raise ConfigError(f"{source}: unknown table or key {key!r}; known tables: {', '.join(f'[{t}]' for t in known_tables)}")
+    if "model" not in data:
+        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, PROBLEMS))})")
+    model_t = dict(_table(source, "model", data["model"]))
+    problem = model_t.pop("problem", None)
+    if problem is None:
+        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, PROBLEMS))}")
+    if problem not in PROBLEMS:
+        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, PROBLEMS))}, got {problem!r}")
+    params = _build_section(source, "model", PROBLEMS[problem].params, model_t)
+    material = _build_section(source, "material", MaterialConfig, _table(source, "material", data.get("material", {})))
+    solver_t = _table(source, "solver", data.get("solver", {}))
+    hmps = _build_section(source, "solver.hmps", HMPSConfig, _table(source, "solver.hmps", solver_t.get("hmps", {})))
+    fem = _build_section(source, "solver.fem", FEMConfig, _table(source, "solver.fem", solver_t.get("fem", {})))
+    solver = _build_section(source, "solver", SolverConfig, solver_t, nested=("hmps", "fem"))
+    solver = dataclasses.replace(solver, hmps=hmps, fem=fem)
+    optimizer = _build_section(source, "optimizer", OptimizerConfig, _table(source, "optimizer", data.get("optimizer", {})))
+    return Config(ModelConfig(problem, params), material, solver, optimizer, source)
+
+
+def load_text(text: str, source: str = "<string>") -> Config:
+    """Parse configuration text; ``source`` names it in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    return _parse(data, source)
+
+
+def load(path: str | Path) -> Config:
+    """Load and validate a TOML configuration file.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing or unreadable, not TOML, or any table or key is unknown,
+        of the wrong type or out of range.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    return load_text(text, str(path))
+
+
+def demo_config_text() -> str:
+    """The built-in demo configuration (a scaled clamped beam), shipped as package data."""
+    return resources.files("voxel").joinpath("demo.toml").read_text(encoding="utf-8")
+
+
+def load_demo() -> Config:
+    """Load the built-in demo configuration."""
+    return load_text(demo_config_text(), "<built-in demo>")
+
+
+# -- writing ----------------------------------------------------------------------------
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _section_lines(name: str, obj: Any, extra: dict[str, Any] | None = None) -> list[str]:
+    lines = [f"[{name}]"]
+    for k, v in (extra or {}).items():
+        lines.append(f"{k} = {_toml_value(v)}")
+    for f in dataclasses.fields(obj):
+        if "spec" not in f.metadata:
+            continue
+        v = getattr(obj, f.name)
+        if v is None:
+            continue
+        lines.append(f"{f.name} = {_toml_value(v)}")
+    return lines + [""]
+
+
+def dumps(cfg: Config) -> str:
+    """Write a configuration as TOML text (absent optional keys stay absent)."""
+    out = [f"# resolved from {cfg.source}", ""]
+    out += _section_lines("model", cfg.model.params, {"problem": cfg.model.problem})
+    out += _section_lines("material", cfg.material)
+    out += _section_lines("solver", cfg.solver)
+    out += _section_lines("solver.hmps", cfg.solver.hmps)
+    out += _section_lines("solver.fem", cfg.solver.fem)
+    out += _section_lines("optimizer", cfg.optimizer)
+    return "\n".join(out)
+
+
+def reference_markdown() -> str:
+    """The reference of every table and key, as Markdown (the source of ``docs/config.md``)."""
+    out = [
+        "# Configuration reference",
+        "",
+        "Generated by `python -m voxel.config` from the declarations in `voxel/config.py` and",
+        "`voxel/problems.py`; `tests/test_config.py` fails when this file is out of date.",
+        "Every table is optional except `[model]`, which needs `problem`. Unknown tables or",
+        "keys, wrong types and out-of-range values are errors that name the file and key.",
+        "",
+    ]
+
+    def table(title: str, cls: type, note: str = "") -> None:
+        out.extend([f"## `{title}`", ""])
+        if note:
+            out.extend([note, ""])
+        out.extend(["| key | default | allowed | unit | meaning |", "|---|---|---|---|---|"])
+        for f in dataclasses.fields(cls):
+            if "spec" not in f.metadata:
+                continue
+            s = spec_of(f)
+            default = "(preset / backend)" if f.default is None else f"`{_toml_value(f.default)}`"
+            out.append(f"| `{f.name}` | {default} | {allowed(s)} | {s.unit or '-'} | {s.doc} |")
+        out.append("")
+
+    for name, prob in PROBLEMS.items():
+        table(f"[model] problem = \"{name}\"", prob.params, (prob.factory.__doc__ or "").strip().splitlines()[0])
+    table("[material]", MaterialConfig)
+    table("[solver]", SolverConfig)
+    table("[solver.hmps]", HMPSConfig, "Absent keys take the value of `preset`.")
+    table("[solver.fem]", FEMConfig, "Absent keys take the backend's default.")
+    table("[optimizer]", OptimizerConfig)
+    return "\n".join(out)
+
+
+if __name__ == "__main__":  # pragma: no cover - documentation generator
+    sys.stdout.write(reference_markdown())
