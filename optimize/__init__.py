@@ -1,5 +1,5 @@
 """CA-IESO topology optimisation over any backend, the backend registry and the CLI."""
 
-from .registry import BACKENDS, BackendError, get_backend
+from .registry import BACKENDS, BackendError, backend_from_config, get_backend
 
-__all__ = ["BACKENDS", "BackendError", "get_backend"]
+__all__ = ["BACKENDS", "BackendError", "backend_from_config", "get_backend"]

@@ -1,9 +1,11 @@
 """``hmps-topopt``: the command line.
 
-Subcommands (later issues add ``run``, ``resume``, ``analyze``):
+Subcommands (later issues add ``run`` and ``resume``):
 
 * ``show [CONFIG] [--design D.npz]``: the model summary;
-* ``export [CONFIG] -o FILE.vtu|FILE.stl [--design D.npz] [--solid-only] [--stl-unit m|mm]``.
+* ``export [CONFIG] -o FILE.vtu|FILE.stl [--design D.npz] [--solid-only] [--stl-unit m|mm]``;
+* ``analyze [CONFIG] [--load-factor A] [--backend NAME] [--design D.npz] [-o OUT.vtu]``: one
+  static solve; prints C, U, the largest displacement, steps, convergence and seconds.
 
 Without CONFIG the built-in demo is used.  A user mistake (missing file, bad config, bad
 design file) prints one line ``error: ...`` on stderr and exits 2; ``--traceback`` shows
@@ -22,7 +24,7 @@ from voxel import io
 from voxel.config import Config, ConfigError, load, load_demo
 from voxel.model import KIND_NAMES, VoxelModel
 
-from .registry import BackendError
+from .registry import BackendError, backend_from_config
 
 EXIT_USER_ERROR = 2
 
@@ -97,6 +99,37 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_analyze(args: argparse.Namespace) -> int:
+    if args.output is not None and Path(args.output).suffix.lower() != ".vtu":
+        raise ConfigError(f"{args.output}: the output must end in .vtu")
+    cfg = _load_config(args.config)
+    model = _model(cfg, args.design)
+    name = args.backend or cfg.solver.backend
+    overrides = {"progress": True} if name == "hmps" else {}
+    backend = backend_from_config(cfg, name, **overrides)
+    alpha = args.load_factor if args.load_factor is not None else cfg.solver.load_factor
+    if not alpha > 0:
+        raise ConfigError(f"--load-factor must be > 0, got {alpha:g}")
+    print(f"analysing {model.name} with {name} at load factor {_g(alpha)} ...", flush=True)
+    r = backend.solve(model, load_factor=alpha)
+    info = r.info
+    steps = info.get("steps", info.get("newton_iterations", "-"))
+    rows = [
+        ("compliance C", f"{r.compliance:.6e} J"),
+        ("strain energy U", f"{r.strain_energy:.6e} J"),
+        ("max displacement", f"{r.max_displacement * 1e3:.6g} mm"),
+        ("steps", str(steps)),
+        ("converged", f"{r.converged} ({info.get('criterion', '-')}, residual {info.get('residual', float('nan')):.2e})"),
+        ("seconds", f"{info.get('wall_s', float('nan')):.2f}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
+    if args.output is not None:
+        io.write_vtu(args.output, model, r)
+        print(f"wrote {args.output}")
+    return 0 if r.converged else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-topopt``."""
     try:
@@ -124,11 +157,19 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--solid-only", action="store_true", help="VTU: write only the solid voxels")
     exp.add_argument("--stl-unit", choices=("m", "mm"), default="m", help="STL length unit (default m)")
     exp.set_defaults(func=cmd_export)
+
+    ana = sub.add_parser("analyze", help="solve the model once and print compliance, displacement, steps")
+    ana.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
+    ana.add_argument("--load-factor", type=float, help="multiplier of the loads (default: [solver] load_factor)")
+    ana.add_argument("--backend", help="hmps, fem-linear or fem-tl (default: [solver] backend)")
+    ana.add_argument("--design", help="a saved design (.npz) to apply to the model")
+    ana.add_argument("-o", "--output", help="write the solved fields as VTU")
+    ana.set_defaults(func=cmd_analyze)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 success, 2 user error)."""
+    """Entry point; returns the exit status (0 success, 1 a solve that did not converge, 2 user error)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

@@ -10,6 +10,7 @@ import importlib
 from typing import Any
 
 from voxel.backend import Backend
+from voxel.config import Config
 
 #: name -> (module, class).  The class is constructed with the caller's keyword parameters.
 BACKENDS: dict[str, tuple[str, str]] = {
@@ -53,3 +54,20 @@ def get_backend(name: str, **params: Any) -> Backend:
     if not isinstance(backend, Backend):
         raise BackendError(f"{module_name}.{class_name} does not implement the Backend protocol")
     return backend
+
+
+def backend_from_config(cfg: Config, name: str | None = None, **overrides: Any) -> Backend:
+    """The backend a configuration asks for (``[solver] backend`` unless ``name`` is given).
+
+    ``[solver.hmps]`` configures ``hmps`` (absent keys take the preset's value) and
+    ``[solver.fem]`` the FEM backends (absent keys take the backend's default).
+    """
+    name = name or cfg.solver.backend
+    if name == "hmps":
+        from hmps import HMPSParams
+
+        return get_backend("hmps", params=HMPSParams.from_config(cfg.solver.hmps, **overrides))
+    if name in BACKENDS:
+        fem = {k: v for k, v in vars(cfg.solver.fem).items() if v is not None}
+        return get_backend(name, **(fem | overrides))
+    return get_backend(name)  # raises the unknown-backend error

@@ -30,6 +30,9 @@ class Response:
         the backend also logs why.
     info : dict
         Backend specifics: steps, resets, residual, Newton iterations, wall seconds...
+    active : ndarray of bool, shape (nx+1, ny+1, nz+1), optional
+        The nodes that carried unknowns in this solve (the design's active nodes).  A warm
+        start uses it to tell particles present in both designs from new ones.
 
     Raises
     ------
@@ -44,6 +47,7 @@ class Response:
     load_factor: float
     converged: bool
     info: dict[str, Any] = field(default_factory=dict)
+    active: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         u = np.asarray(self.u, dtype=np.float64)
@@ -68,6 +72,12 @@ class Response:
         object.__setattr__(self, "u", u)
         object.__setattr__(self, "element_energy", e)
         object.__setattr__(self, "converged", bool(self.converged))
+        if self.active is not None:
+            active = np.array(self.active, dtype=bool)
+            if active.shape != u.shape[:3]:
+                raise ValueError(f"active must have shape {u.shape[:3]}, got {active.shape}")
+            active.setflags(write=False)
+            object.__setattr__(self, "active", active)
 
     @property
     def max_displacement(self) -> float:

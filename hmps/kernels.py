@@ -1,0 +1,462 @@
+"""numba kernels of HMPS (FORMULATION.md §2), on the padded node grid of :mod:`hmps.lattice`.
+
+Physics
+-------
+State is the displacement ``u = x - X`` (not the position), so the displacement gradient
+``H_i = (sum_j w_ij (u_j - u_i) (x) r0_ij) A_i^{-1}`` keeps full precision at small strains
+and ``F_i = I + H_i`` is the least-squares deformation gradient (eq. 6-11, exact for affine
+motion).  St Venant-Kirchhoff *[paper]*: ``E = (H + H^T + H^T H)/2``,
+``S = 2 mu E + lam tr(E) I``, ``Pi = F S``, ``W = mu E:E + lam/2 (tr E)^2``.
+
+The elastic force (eq. 20, the exact gradient of ``U = sum V_i W_i``) and Kondo's
+oscillation suppression (``U_art = sum_i V_i c/2 sum_j w_ij |r_ij - F_i r0_ij|^2``,
+``c = d E_art / S``; its force needs no derivative of ``F`` because ``F_i`` minimises that
+sum) combine into one gather: with ``Q_i = V_i Pi_i A_i^{-1} - c V_i H_i``,
+
+    f_i = sum_j w_ij [ (Q_i + Q_j) r0_ij + c (V_i + V_j) (u_j - u_i) ],
+
+antisymmetric per bond (linear and angular momentum are conserved) and exactly zero at
+rest.  The kernels evaluate it regrouped as ``Q_i M_i + sum_j w_ij Q_j r0_ij + c (V_i D_i +
+E_i)`` with the constant ``M_i = sum_j w_ij r0_ij`` and ``D_i = sum_j w_ij (u_j - u_i)``,
+``E_i = sum_j w_ij V_j (u_j - u_i)`` from pass 1, which already streams ``u_j - u_i``: pass 2
+then reads only ``Q_j`` (measured: half the load streams, 2x faster).
+
+Layout (why it is fast)
+-----------------------
+Particles are ordered by padded-grid index, whose fastest axis is the model's longest one,
+and cut into *chunks* of at most :data:`CHUNK` consecutive grid nodes.  The hot loops run
+over groups of :data:`GROUP` stencil offsets outside and the particles of a chunk inside;
+the group's bonds are unrolled (an ``inline="always"`` helper per bond), so the
+accumulators stay in registers for 8 bonds and, for a fixed offset, the neighbours
+``u[g + off_k]`` of consecutive particles form one contiguous stream: the particle loop
+vectorises without gathers.  Measured on the full clamped beam, one thread: the pass-1
+accumulation took 2.9 ms with one offset per loop, 1.7 ms with 4 and 1.5 ms with 8 (a
+loop over the group instead of unrolled calls was vectorised *across offsets*, with
+gathers, and ran at 3.8 ms).  Arrays are structure-of-arrays (``u`` is (3, G), ``Q``
+(9, G)); indices are unsigned (numba adds no negative-index wrap-around; negative offsets
+wrap in two's complement) and written ``(g0 + off) + t`` so LLVM sees consecutive
+addresses; each chunk's accumulators are allocated inside the loop body so LLVM knows they
+alias nothing (a shared scratch array was 1.5x slower and did not scale to 2 threads).
+Reductions are per-chunk partial sums added in a fixed order: results are bit-identical
+for any number of threads.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+#: fast-math flags without 'nnan'/'ninf': a NaN must survive to be detected.
+FASTMATH = {"contract", "reassoc", "nsz", "arcp"}
+#: Most particles per chunk (consecutive grid nodes); accumulators are (9, CHUNK) float64
+#: = 4.6 kB, well inside L1.
+CHUNK = 64
+
+#: Stencil offsets per unrolled group; the lattice pads its stencil to a multiple of it with
+#: zero-weight dummies (8 divides 64, so a group's bits sit in one mask word; 32 = 4 groups
+#: for r_e = 2.1).
+GROUP = 8
+
+#: Columns of the per-chunk reductions written by :func:`force_pass`.
+N_RED = 5
+
+
+@njit(inline="always", fastmath=FASTMATH)
+def _bond_stress(a, k, o, tt, mk, wk, r0, u, vol_g, u0, u1, u2):  # noqa: ANN001, ANN202
+    """One bond's share of B = sum w du (x) r0, D = sum w du, E = sum w V_j du (15-tuple)."""
+    j = o + tt
+    w = wk[k] * np.float64((mk >> np.uint64(k & 63)) & np.uint64(1))
+    d0 = w * (u[0, j] - u0)
+    d1 = w * (u[1, j] - u1)
+    d2 = w * (u[2, j] - u2)
+    x0 = r0[k, 0]
+    x1 = r0[k, 1]
+    x2 = r0[k, 2]
+    vj = vol_g[j]
+    return (
+        a[0] + d0 * x0, a[1] + d0 * x1, a[2] + d0 * x2,
+        a[3] + d1 * x0, a[4] + d1 * x1, a[5] + d1 * x2,
+        a[6] + d2 * x0, a[7] + d2 * x1, a[8] + d2 * x2,
+        a[9] + d0, a[10] + d1, a[11] + d2,
+        a[12] + vj * d0, a[13] + vj * d1, a[14] + vj * d2,
+    )
+
+
+@njit(inline="always", fastmath=FASTMATH)
+def _bond_force(a, k, o, tt, mk, wk, r0, Q):  # noqa: ANN001, ANN202
+    """One bond's share of sum w Q_j r0 (3-tuple)."""
+    j = o + tt
+    w = wk[k] * np.float64((mk >> np.uint64(k & 63)) & np.uint64(1))
+    x0 = r0[k, 0]
+    x1 = r0[k, 1]
+    x2 = r0[k, 2]
+    return (
+        a[0] + w * (Q[0, j] * x0 + Q[1, j] * x1 + Q[2, j] * x2),
+        a[1] + w * (Q[3, j] * x0 + Q[4, j] * x1 + Q[5, j] * x2),
+        a[2] + w * (Q[6, j] * x0 + Q[7, j] * x1 + Q[8, j] * x2),
+    )
+
+
+@njit(parallel=True, cache=True, fastmath=FASTMATH)
+def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_art, Q, W, DE, Uart, want_art):  # noqa: ANN001
+    """Pass 1: ``Q`` on the grid, the SVK energy density ``W`` (and ``U_art``) per particle.
+
+    Parameters
+    ----------
+    ci, cl, cg : uint64 / int64 / uint64 (C,)
+        First particle, length and first grid index of each chunk.
+    mask : uint64 (N, nw)
+        Bond bits over the stencil.
+    off : uint64 (K,)
+        Flat stencil offsets (two's complement for negative ones).
+    r0 : float64 (K, 3)
+        Reference bond vectors [m].
+    wk : float64 (K,)
+        Weight of each offset.
+    Ainv : float64 (9, N)
+        ``A_i^{-1}`` row-major [1/m^2].
+    vol : float64 (N,)
+        ``V_i`` [m^3].
+    vol_g : float64 (G,)
+        ``V`` on the padded grid (0 off the particles) [m^3].
+    u : float64 (3, G)
+        Displacements on the padded grid [m].
+    lam, mu : float
+        Lamé constants [Pa].
+    c_art : float
+        ``d E_art / S`` [Pa/m^2].
+    Q : float64 (9, G)
+        Out: ``V Pi A^{-1} - c V H`` [N/m] at the particles.
+    W : float64 (N,)
+        Out: energy density [J/m^3].
+    DE : float64 (3, N)
+        Out: ``c (V_i D_i + E_i)``, the artificial force's part not in ``Q`` [N].
+    Uart : float64 (N,)
+        Out when ``want_art``: ``V_i c/2 sum_j w |u_j - u_i - H_i r0|^2`` [J].
+    want_art : bool
+        Also compute ``Uart`` (a second bond loop: energy reports only).
+    """
+    nc = ci.shape[0]
+    K = off.shape[0]
+    for c in prange(nc):
+        i0 = ci[c]
+        L = cl[c]
+        g0 = cg[c]
+        acc = np.zeros((15, L))
+        for kb in range(0, K, GROUP):
+            o0 = g0 + off[kb]
+            o1 = g0 + off[kb + 1]
+            o2 = g0 + off[kb + 2]
+            o3 = g0 + off[kb + 3]
+            o4 = g0 + off[kb + 4]
+            o5 = g0 + off[kb + 5]
+            o6 = g0 + off[kb + 6]
+            o7 = g0 + off[kb + 7]
+            kw = kb >> 6
+            for t in range(L):
+                tt = np.uint64(t)
+                g = g0 + tt
+                mk = mask[i0 + tt, kw]
+                u0 = u[0, g]
+                u1 = u[1, g]
+                u2 = u[2, g]
+                a = (
+                    acc[0, tt], acc[1, tt], acc[2, tt], acc[3, tt], acc[4, tt], acc[5, tt], acc[6, tt], acc[7, tt],
+                    acc[8, tt], acc[9, tt], acc[10, tt], acc[11, tt], acc[12, tt], acc[13, tt], acc[14, tt],
+                )
+                a = _bond_stress(a, kb, o0, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 1, o1, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 2, o2, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 3, o3, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 4, o4, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 5, o5, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 6, o6, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                a = _bond_stress(a, kb + 7, o7, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+                # explicit stores: a loop here would make this loop non-innermost and scalar
+                acc[0, tt] = a[0]
+                acc[1, tt] = a[1]
+                acc[2, tt] = a[2]
+                acc[3, tt] = a[3]
+                acc[4, tt] = a[4]
+                acc[5, tt] = a[5]
+                acc[6, tt] = a[6]
+                acc[7, tt] = a[7]
+                acc[8, tt] = a[8]
+                acc[9, tt] = a[9]
+                acc[10, tt] = a[10]
+                acc[11, tt] = a[11]
+                acc[12, tt] = a[12]
+                acc[13, tt] = a[13]
+                acc[14, tt] = a[14]
+        for t in range(L):
+            tt = np.uint64(t)
+            i = i0 + tt
+            g = g0 + tt
+            b00 = acc[0, tt]
+            b01 = acc[1, tt]
+            b02 = acc[2, tt]
+            b10 = acc[3, tt]
+            b11 = acc[4, tt]
+            b12 = acc[5, tt]
+            b20 = acc[6, tt]
+            b21 = acc[7, tt]
+            b22 = acc[8, tt]
+            a0 = Ainv[0, i]
+            a1 = Ainv[1, i]
+            a2 = Ainv[2, i]
+            a3 = Ainv[3, i]
+            a4 = Ainv[4, i]
+            a5 = Ainv[5, i]
+            a6 = Ainv[6, i]
+            a7 = Ainv[7, i]
+            a8 = Ainv[8, i]
+            # H = B A^{-1}
+            h00 = b00 * a0 + b01 * a3 + b02 * a6
+            h01 = b00 * a1 + b01 * a4 + b02 * a7
+            h02 = b00 * a2 + b01 * a5 + b02 * a8
+            h10 = b10 * a0 + b11 * a3 + b12 * a6
+            h11 = b10 * a1 + b11 * a4 + b12 * a7
+            h12 = b10 * a2 + b11 * a5 + b12 * a8
+            h20 = b20 * a0 + b21 * a3 + b22 * a6
+            h21 = b20 * a1 + b21 * a4 + b22 * a7
+            h22 = b20 * a2 + b21 * a5 + b22 * a8
+            # E = (H + H^T + H^T H) / 2
+            e00 = h00 + 0.5 * (h00 * h00 + h10 * h10 + h20 * h20)
+            e11 = h11 + 0.5 * (h01 * h01 + h11 * h11 + h21 * h21)
+            e22 = h22 + 0.5 * (h02 * h02 + h12 * h12 + h22 * h22)
+            e01 = 0.5 * (h01 + h10 + h00 * h01 + h10 * h11 + h20 * h21)
+            e02 = 0.5 * (h02 + h20 + h00 * h02 + h10 * h12 + h20 * h22)
+            e12 = 0.5 * (h12 + h21 + h01 * h02 + h11 * h12 + h21 * h22)
+            tr = e00 + e11 + e22
+            # S = 2 mu E + lam tr(E) I
+            s00 = 2.0 * mu * e00 + lam * tr
+            s11 = 2.0 * mu * e11 + lam * tr
+            s22 = 2.0 * mu * e22 + lam * tr
+            s01 = 2.0 * mu * e01
+            s02 = 2.0 * mu * e02
+            s12 = 2.0 * mu * e12
+            W[i] = mu * (e00 * e00 + e11 * e11 + e22 * e22 + 2.0 * (e01 * e01 + e02 * e02 + e12 * e12)) + 0.5 * lam * tr * tr
+            # Pi = F S, F = I + H
+            p00 = (1.0 + h00) * s00 + h01 * s01 + h02 * s02
+            p01 = (1.0 + h00) * s01 + h01 * s11 + h02 * s12
+            p02 = (1.0 + h00) * s02 + h01 * s12 + h02 * s22
+            p10 = h10 * s00 + (1.0 + h11) * s01 + h12 * s02
+            p11 = h10 * s01 + (1.0 + h11) * s11 + h12 * s12
+            p12 = h10 * s02 + (1.0 + h11) * s12 + h12 * s22
+            p20 = h20 * s00 + h21 * s01 + (1.0 + h22) * s02
+            p21 = h20 * s01 + h21 * s11 + (1.0 + h22) * s12
+            p22 = h20 * s02 + h21 * s12 + (1.0 + h22) * s22
+            v = vol[i]
+            cv = c_art * v
+            DE[0, i] = cv * acc[9, tt] + c_art * acc[12, tt]
+            DE[1, i] = cv * acc[10, tt] + c_art * acc[13, tt]
+            DE[2, i] = cv * acc[11, tt] + c_art * acc[14, tt]
+            # Q = V Pi A^{-1} - c V H
+            Q[0, g] = v * (p00 * a0 + p01 * a3 + p02 * a6) - cv * h00
+            Q[1, g] = v * (p00 * a1 + p01 * a4 + p02 * a7) - cv * h01
+            Q[2, g] = v * (p00 * a2 + p01 * a5 + p02 * a8) - cv * h02
+            Q[3, g] = v * (p10 * a0 + p11 * a3 + p12 * a6) - cv * h10
+            Q[4, g] = v * (p10 * a1 + p11 * a4 + p12 * a7) - cv * h11
+            Q[5, g] = v * (p10 * a2 + p11 * a5 + p12 * a8) - cv * h12
+            Q[6, g] = v * (p20 * a0 + p21 * a3 + p22 * a6) - cv * h20
+            Q[7, g] = v * (p20 * a1 + p21 * a4 + p22 * a7) - cv * h21
+            Q[8, g] = v * (p20 * a2 + p21 * a5 + p22 * a8) - cv * h22
+            # keep H for the U_art loop
+            acc[0, tt] = h00
+            acc[1, tt] = h01
+            acc[2, tt] = h02
+            acc[3, tt] = h10
+            acc[4, tt] = h11
+            acc[5, tt] = h12
+            acc[6, tt] = h20
+            acc[7, tt] = h21
+            acc[8, tt] = h22
+        if want_art:
+            res = np.zeros(L)
+            for k in range(K):
+                o = g0 + off[k]
+                kw = k >> 6
+                sh = np.uint64(k & 63)
+                wkk = wk[k]
+                x0 = r0[k, 0]
+                x1 = r0[k, 1]
+                x2 = r0[k, 2]
+                for t in range(L):
+                    tt = np.uint64(t)
+                    w = wkk * np.float64((mask[i0 + tt, kw] >> sh) & np.uint64(1))
+                    q0 = u[0, o + tt] - u[0, g0 + tt] - (acc[0, tt] * x0 + acc[1, tt] * x1 + acc[2, tt] * x2)
+                    q1 = u[1, o + tt] - u[1, g0 + tt] - (acc[3, tt] * x0 + acc[4, tt] * x1 + acc[5, tt] * x2)
+                    q2 = u[2, o + tt] - u[2, g0 + tt] - (acc[6, tt] * x0 + acc[7, tt] * x1 + acc[8, tt] * x2)
+                    res[tt] += w * (q0 * q0 + q1 * q1 + q2 * q2)
+            for t in range(L):
+                tt = np.uint64(t)
+                Uart[i0 + tt] = 0.5 * c_art * vol[i0 + tt] * res[tt]
+
+
+@njit(parallel=True, cache=True, fastmath=FASTMATH)
+def force_pass(ci, cl, cg, mask, off, r0, wk, M, Q, DE, v, fext, free, minv, f, red):  # noqa: ANN001
+    """Pass 2: the force on every particle and the step's reductions.
+
+    Parameters
+    ----------
+    M : float64 (3, N)
+        ``sum_j w_ij r0_ij`` per particle [m].
+    Q : float64 (9, G)
+        From :func:`stress_pass`.
+    DE : float64 (3, N)
+        From :func:`stress_pass`.
+    v : float64 (3, G)
+        Velocity on the padded grid [m/s].
+    fext : float64 (3, N)
+        External force on free components at the solved load [N].
+    free : float64 (3, N)
+        1 for free components, 0 for supported ones.
+    minv : float64 (N,)
+        ``1 / m_i`` [1/kg].
+    f : float64 (3, N)
+        Out: elastic + artificial + external force on free components [N].
+    red : float64 (C, N_RED)
+        Out per chunk, columns 0-3: ``f.v``, ``sum m |v|^2``, ``sum |f|^2 / m``, ``sum |f|^2``.
+    """
+    nc = ci.shape[0]
+    K = off.shape[0]
+    for c in prange(nc):
+        i0 = ci[c]
+        L = cl[c]
+        g0 = cg[c]
+        acc = np.zeros((3, L))
+        for kb in range(0, K, 4):  # groups of 4 here: with 8 the 72 load streams ran 2x slower
+            o0 = g0 + off[kb]
+            o1 = g0 + off[kb + 1]
+            o2 = g0 + off[kb + 2]
+            o3 = g0 + off[kb + 3]
+            kw = kb >> 6
+            for t in range(L):
+                tt = np.uint64(t)
+                mk = mask[i0 + tt, kw]
+                a = (acc[0, tt], acc[1, tt], acc[2, tt])
+                a = _bond_force(a, kb, o0, tt, mk, wk, r0, Q)
+                a = _bond_force(a, kb + 1, o1, tt, mk, wk, r0, Q)
+                a = _bond_force(a, kb + 2, o2, tt, mk, wk, r0, Q)
+                a = _bond_force(a, kb + 3, o3, tt, mk, wk, r0, Q)
+                acc[0, tt] = a[0]
+                acc[1, tt] = a[1]
+                acc[2, tt] = a[2]
+        r_fv = 0.0
+        r_mvv = 0.0
+        r_ffm = 0.0
+        r_res = 0.0
+        for t in range(L):
+            tt = np.uint64(t)
+            i = i0 + tt
+            g = g0 + tt
+            m0 = M[0, i]
+            m1 = M[1, i]
+            m2 = M[2, i]
+            f0 = (acc[0, tt] + Q[0, g] * m0 + Q[1, g] * m1 + Q[2, g] * m2 + DE[0, i] + fext[0, i]) * free[0, i]
+            f1 = (acc[1, tt] + Q[3, g] * m0 + Q[4, g] * m1 + Q[5, g] * m2 + DE[1, i] + fext[1, i]) * free[1, i]
+            f2 = (acc[2, tt] + Q[6, g] * m0 + Q[7, g] * m1 + Q[8, g] * m2 + DE[2, i] + fext[2, i]) * free[2, i]
+            f[0, i] = f0
+            f[1, i] = f1
+            f[2, i] = f2
+            v0 = v[0, g]
+            v1 = v[1, g]
+            v2 = v[2, g]
+            mi = minv[i]
+            ff = f0 * f0 + f1 * f1 + f2 * f2
+            r_fv += f0 * v0 + f1 * v1 + f2 * v2
+            r_mvv += (v0 * v0 + v1 * v1 + v2 * v2) / mi
+            r_ffm += ff * mi
+            r_res += ff
+        red[c, 0] = r_fv
+        red[c, 1] = r_mvv
+        red[c, 2] = r_ffm
+        red[c, 3] = r_res
+
+
+@njit(parallel=True, cache=True, fastmath=FASTMATH)
+def viscous_pass(ci, cl, cg, mask, off, wk, v, visc, free, minv, f, red):  # noqa: ANN001
+    """Add the MPS viscous force ``m_i visc sum_j w_ij (v_j - v_i)`` (eq. 21) to ``f``.
+
+    Kept out of :func:`force_pass` (measured: the branch there, even when not taken, cost
+    the main loop its vectorisation, 3.2 ms against 1.4 ms).  ``red[:, 4]`` receives
+    ``f_visc . v`` per chunk.
+    """
+    nc = ci.shape[0]
+    K = off.shape[0]
+    for c in prange(nc):
+        i0 = ci[c]
+        L = cl[c]
+        g0 = cg[c]
+        acc = np.zeros((3, L))
+        for k in range(K):
+            o = g0 + off[k]
+            kw = k >> 6
+            sh = np.uint64(k & 63)
+            wkk = wk[k]
+            for t in range(L):
+                tt = np.uint64(t)
+                w = wkk * np.float64((mask[i0 + tt, kw] >> sh) & np.uint64(1))
+                acc[0, tt] += w * (v[0, o + tt] - v[0, g0 + tt])
+                acc[1, tt] += w * (v[1, o + tt] - v[1, g0 + tt])
+                acc[2, tt] += w * (v[2, o + tt] - v[2, g0 + tt])
+        r_vis = 0.0
+        for t in range(L):
+            tt = np.uint64(t)
+            i = i0 + tt
+            g = g0 + tt
+            s = visc / minv[i]
+            for a in range(3):
+                fv = s * acc[a, tt] * free[a, i]
+                f[a, i] += fv
+                r_vis += fv * v[a, g]
+        red[c, 4] = r_vis
+
+
+@njit(parallel=True, cache=True, fastmath=FASTMATH)
+def integrate(ci, cl, cg, f, minv, u, v, dt, keep, mix):  # noqa: ANN001
+    """Symplectic Euler with FIRE mixing: ``v <- keep v + mix f/m + dt f/m``, then ``u += dt v``.
+
+    ``keep = 1, mix = 0`` is the plain step (kinetic damping); ``keep = 0`` starts from rest
+    (a FIRE reset).  Supported components have ``f = 0`` and stay at rest.
+
+    Returns
+    -------
+    float
+        The kinetic energy ``sum m |v|^2 / 2`` after the step [J].
+    """
+    nc = ci.shape[0]
+    ke = np.zeros(nc)
+    for c in prange(nc):
+        i0 = ci[c]
+        L = cl[c]
+        g0 = cg[c]
+        acc = 0.0
+        for t in range(L):
+            tt = np.uint64(t)
+            i = i0 + tt
+            g = g0 + tt
+            mi = minv[i]
+            s = 0.0
+            for a in range(3):
+                acc_a = f[a, i] * mi
+                va = keep * v[a, g] + (mix + dt) * acc_a
+                v[a, g] = va
+                u[a, g] += dt * va
+                s += va * va
+            acc += s / mi
+        ke[c] = 0.5 * acc
+    return ke.sum()
+
+
+@njit(parallel=True, cache=True)
+def undo_and_stop(ci, cl, cg, u, v, dt):  # noqa: ANN001
+    """Kinetic-damping reset: undo the last position update (``u -= dt v``) and stop every particle."""
+    nc = ci.shape[0]
+    for c in prange(nc):
+        g0 = cg[c]
+        for t in range(cl[c]):
+            g = g0 + np.uint64(t)
+            for a in range(3):
+                u[a, g] -= dt * v[a, g]
+                v[a, g] = 0.0

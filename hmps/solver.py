@@ -1,0 +1,568 @@
+"""Static equilibrium by explicit HMPS dynamics relaxed with FIRE or kinetic damping.
+
+``HMPSBackend(params).solve(model, load_factor, initial)`` implements the ``Backend``
+protocol (FORMULATION.md §2):
+
+* symplectic Euler (eq. 25-27), ``dt = courant l0 / sqrt((lam + 2 mu)/rho)``;
+* relaxation *[decision: FIRE default]*: FIRE (Bitzek et al. 2006, PRL 97, 170201) on the
+  same forces, or *[paper]* kinetic damping: when the kinetic energy passes a peak (the total
+  potential turns to increase), undo the last position update and stop every particle;
+* stopping *[decision: residual default]*: ``||f + f_ext|| / ||f_ext|| <= tol`` over free
+  components (evaluated every step: it is a by-product of the force pass), or *[paper]*
+  every ``check_every`` steps the compliance changed by <= 0.1 % and ``|C - 2V|/C <= 10 %``
+  (``V = U + U_art``), only the change test after 2000 steps, a cap at 10 000 steps;
+* failure is never silent: NaN/inf or a runaway residual raise :class:`HMPSDivergence`
+  at once; hitting ``max_steps`` returns ``converged=False`` and logs a warning.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator
+
+import numba
+import numpy as np
+
+from voxel.model import CORNERS, VoxelModel
+from voxel.response import Response
+
+from . import kernels as K
+from .lattice import Lattice, build_lattice
+
+log = logging.getLogger(__name__)
+
+#: Space dimension d in c = d E_art / S and in the MPS viscosity 2d/(lam n0).
+DIM = 3
+
+
+class HMPSDivergence(RuntimeError):
+    """The explicit dynamics blew up (NaN/inf or a runaway residual)."""
+
+
+@dataclass(frozen=True)
+class HMPSParams:
+    """Settings of the HMPS backend.
+
+    The defaults are the fast *[decision]* variant (FIRE, no viscosity, residual 1e-4);
+    :meth:`paper` gives the paper's (kinetic damping, nu_MPS = 0.02 m^2/s, its stopping rule).
+
+    Attributes
+    ----------
+    r_e : float
+        Influence radius in units of l0 (paper 2.1; >= 1.5).
+    weight : {"mps", "quadratic"}
+        ``r_e/r - 1`` (default) or ``(r_e/r)^2 - 1``.
+    E_art_ratio : float
+        Oscillation-suppression stiffness ``E_art / E`` (Kondo et al. 2010); 0.1 by the
+        cantilever calibration in ``docs/hmps.md``.
+    relaxation : {"fire", "kinetic"}
+    nu_mps : float
+        MPS viscosity [m^2/s] (paper 0.02; 0 = off).
+    courant : float
+        ``dt = courant l0 / c_p`` (paper 0.5).
+    volume : {"nodal", "uniform"}
+        Particle volumes: nodal share of solid voxels (default) or ``l0^3`` (paper).
+    convergence : {"residual", "paper"}
+    tol : float
+        Relative residual tolerance of the residual criterion.
+    check_every : int
+        Steps between checks of the paper criterion and progress reports (paper 100).
+    max_steps : int
+        Step cap; reaching it returns ``converged=False``.
+    fire_* : float / int
+        FIRE constants; the standard ones (N_min 5, f_inc 1.1, f_dec 0.5, alpha_start 0.1,
+        f_alpha 0.99).  ``fire_dt_max``: FIRE's largest step in units of ``dt``; None
+        *[decision]*: ``fire_stability_fraction x 2 / omega_max`` with ``omega_max`` (the
+        highest frequency of ``M^-1 K``) from ``power_iterations`` steps of power iteration
+        on the design (measured on the full clamped beam: 2/omega_max = 2.81 dt; FIRE needs
+        691 / 787 steps at 1.0 dt (1x / 18 000x), 509 / 571 at 1.5 dt, stalls at 2.0 dt at
+        18 000x; a 4 x 4 cantilever has 2/omega_max = 2.43 dt, so no fixed multiple of dt
+        is safe for every model).
+    paper_change_tol, paper_balance_tol, paper_switch_step : float, float, int
+        The paper's 0.1 % compliance change, 10 % ``|C - 2V|/C`` and 2000-step switch.
+    divergence_ratio : float
+        A residual this many times above ``max(1, initial residual)`` is a divergence.
+    threads : int or None
+        numba threads for this solve (None: numba's default); restored afterwards.
+    progress : bool
+        Show a tqdm bar (the CLI turns it on; off in library use).
+    """
+
+    r_e: float = 2.1
+    weight: str = "mps"
+    E_art_ratio: float = 0.1
+    relaxation: str = "fire"
+    nu_mps: float = 0.0
+    courant: float = 0.5
+    volume: str = "nodal"
+    convergence: str = "residual"
+    tol: float = 1e-4
+    check_every: int = 100
+    max_steps: int = 50_000
+    fire_n_min: int = 5
+    fire_f_inc: float = 1.1
+    fire_f_dec: float = 0.5
+    fire_alpha_start: float = 0.1
+    fire_f_alpha: float = 0.99
+    fire_dt_max: float | None = None
+    fire_stability_fraction: float = 0.55
+    power_iterations: int = 20
+    paper_change_tol: float = 1e-3
+    paper_balance_tol: float = 0.1
+    paper_switch_step: int = 2000
+    divergence_ratio: float = 1e6
+    threads: int | None = None
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"HMPSParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        positive = ("courant", "tol", "fire_f_inc", "fire_stability_fraction", "divergence_ratio", "paper_change_tol", "paper_balance_tol")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"HMPSParams.{name} must be a finite number > 0, got {v!r}")
+        for name in ("E_art_ratio", "nu_mps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"HMPSParams.{name} must be a finite number >= 0, got {v!r}")
+        if self.fire_dt_max is not None and not (isinstance(self.fire_dt_max, (int, float)) and 0 < self.fire_dt_max < 10):
+            raise ValueError(f"HMPSParams.fire_dt_max must be None or a number in (0, 10) (units of dt), got {self.fire_dt_max!r}")
+        if self.fire_stability_fraction >= 1.0:
+            raise ValueError(f"HMPSParams.fire_stability_fraction must be < 1, got {self.fire_stability_fraction!r}")
+        for name in ("check_every", "max_steps", "fire_n_min", "paper_switch_step", "power_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"HMPSParams.{name} must be an integer >= 1, got {v!r}")
+        if not 0 < self.fire_f_dec < 1 or not 0 < self.fire_f_alpha <= 1 or not 0 <= self.fire_alpha_start < 1:
+            raise ValueError("HMPSParams FIRE constants need 0 < f_dec < 1, 0 < f_alpha <= 1, 0 <= alpha_start < 1")
+        if self.r_e < 1.5:
+            raise ValueError(f"HMPSParams.r_e must be >= 1.5 (units of l0), got {self.r_e!r}")
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise ValueError(f"HMPSParams.threads must be None or an integer >= 1, got {self.threads!r}")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> "HMPSParams":
+        """The paper's settings: kinetic damping, nu_MPS = 0.02 m^2/s, its stopping rule, 10 000-step cap."""
+        base = dict(relaxation="kinetic", nu_mps=0.02, convergence="paper", max_steps=10_000)
+        return cls(**(base | overrides))
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "HMPSParams":
+        """``"default"`` or ``"paper"``, with overrides."""
+        if name == "default":
+            return cls(**overrides)
+        if name == "paper":
+            return cls.paper(**overrides)
+        raise ValueError(f"unknown HMPS preset {name!r}; known: 'default', 'paper'")
+
+    @classmethod
+    def from_config(cls, cfg: Any, **overrides: Any) -> "HMPSParams":
+        """From a :class:`voxel.config.HMPSConfig` (absent keys take the preset's values)."""
+        given = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "preset" and getattr(cfg, f.name) is not None}
+        return cls.preset(cfg.preset, **(given | overrides))
+
+
+@contextlib.contextmanager
+def _numba_threads(n: int | None) -> Iterator[None]:
+    if n is None:
+        yield
+        return
+    old = numba.get_num_threads()
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
+@dataclass
+class _Arrays:
+    """Work arrays of one solve (padded grid G, particles N, chunks C), structure of arrays."""
+
+    u: np.ndarray  # (3, G)
+    v: np.ndarray  # (3, G)
+    Q: np.ndarray  # (9, G)
+    vol_g: np.ndarray  # (G,)
+    W: np.ndarray  # (N,)
+    DE: np.ndarray  # (3, N)
+    Uart: np.ndarray  # (N,)
+    f: np.ndarray  # (3, N)
+    red: np.ndarray  # (C, N_RED)
+    fext: np.ndarray  # (3, N)
+    free: np.ndarray  # (3, N)
+    minv: np.ndarray  # (N,)
+
+    def particle_u(self, lat: Lattice) -> np.ndarray:
+        """Displacements of the particles, (N, 3)."""
+        return lat.from_grid(self.u)
+
+    def set_particle_u(self, lat: Lattice, up: np.ndarray) -> None:
+        """Set the particles' displacements from an (N, 3) array."""
+        self.u[:, lat.gidx.astype(np.int64)] = up.T
+
+
+class HMPSBackend:
+    """The HMPS particle solver as a :class:`voxel.backend.Backend` (registry name ``"hmps"``).
+
+    Parameters
+    ----------
+    params : HMPSParams, optional
+    **overrides
+        Field overrides of ``params`` (so ``get_backend("hmps", tol=1e-6)`` works).
+    """
+
+    name = "hmps"
+
+    def __init__(self, params: HMPSParams | None = None, **overrides: Any) -> None:
+        params = params or HMPSParams()
+        self.params = dataclasses.replace(params, **overrides) if overrides else params
+        self._last: tuple[VoxelModel, Lattice] | None = None
+        self._omega: dict[int, float] = {}  # id(lattice) -> omega_max, for the cached lattice
+
+    # -- lattice ------------------------------------------------------------------------
+    def lattice(self, model: VoxelModel) -> Lattice:
+        """The lattice of ``model`` (cached for the last model seen)."""
+        if self._last is not None and self._last[0] is model:
+            return self._last[1]
+        p = self.params
+        lat = build_lattice(model, r_e=p.r_e, weight_kind=p.weight, volume=p.volume)
+        self._last = (model, lat)
+        self._omega.clear()
+        return lat
+
+    def omega_max(self, lat: Lattice) -> float:
+        """Highest angular frequency of ``M^-1 K`` at the reference state [rad/s] (power iteration).
+
+        The stiffness acts through the internal force, ``K x = -(f(eps x) - f(0)) / eps``
+        (exact: the force is linear in ``u`` to first order and ``f(0) = 0``), iterated on
+        ``M^-1/2 K M^-1/2`` from a seeded random start.  Cached for the lattice.
+        """
+        key = id(lat)
+        if key in self._omega:
+            return self._omega[key]
+        arr = self._arrays(lat, 0.0)
+        msq = np.sqrt(1.0 / arr.minv)
+        y = np.random.default_rng(0).standard_normal((3, lat.n_particles)) * arr.free
+        scale = lat.model.l0 * 1e-6  # probe amplitude: strains ~1e-6 keep the SVK force linear to 1e-6
+        lam = 0.0
+        for _ in range(self.params.power_iterations):
+            norm = np.linalg.norm(y)
+            if norm == 0.0:
+                break
+            y /= norm
+            arr.set_particle_u(lat, (scale * y / msq).T)
+            self.forces(lat, arr)
+            Ky = -(arr.f / scale) / msq * arr.free
+            lam = float((y * Ky).sum())  # Rayleigh quotient, rises towards lambda_max
+            y = Ky
+        omega = math.sqrt(max(lam, 0.0))
+        if not omega > 0.0:
+            raise HMPSDivergence("the stiffness estimate of the lattice is not positive; the model is a mechanism")
+        self._omega[key] = omega
+        return omega
+
+    def time_step(self, model: VoxelModel) -> float:
+        """``dt = courant l0 / c_p`` [s] (eq. 27)."""
+        return self.params.courant * model.l0 / model.material.wave_speed
+
+    def _arrays(self, lat: Lattice, load_factor: float) -> _Arrays:
+        m = lat.model
+        G, N = lat.n_grid, lat.n_particles
+        fext = lat.node_field_to_particles(m.loads) * load_factor
+        free = (~lat.node_field_to_particles(m.effective_fixed)).astype(np.float64)
+        return _Arrays(
+            u=np.zeros((3, G)),
+            v=np.zeros((3, G)),
+            Q=np.zeros((9, G)),
+            vol_g=lat.to_grid(lat.volume),
+            W=np.zeros(N),
+            DE=np.zeros((3, N)),
+            Uart=np.zeros(N),
+            f=np.zeros((3, N)),
+            red=np.zeros((len(lat.chunk_i), K.N_RED)),
+            fext=np.ascontiguousarray((fext * free).T),
+            free=np.ascontiguousarray(free.T),
+            minv=1.0 / (m.material.rho * lat.volume),
+        )
+
+    def _c_art(self, lat: Lattice) -> float:
+        return DIM * self.params.E_art_ratio * lat.model.material.E / lat.S
+
+    def stress(self, lat: Lattice, arr: _Arrays, want_art: bool) -> None:
+        """Pass 1 on the current ``arr.u``."""
+        mat = lat.model.material
+        K.stress_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, arr.u, mat.lam, mat.mu, self._c_art(lat), arr.Q, arr.W, arr.DE, arr.Uart, want_art)
+
+    def forces(self, lat: Lattice, arr: _Arrays, visc: float = 0.0) -> np.ndarray:
+        """Passes 1 and 2 on the current ``arr.u``; returns the per-block reductions."""
+        self.stress(lat, arr, False)
+        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, arr.Q, arr.DE, arr.v, arr.fext, arr.free, arr.minv, arr.f, arr.red)
+        if visc > 0.0:
+            K.viscous_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.wk, arr.v, visc, arr.free, arr.minv, arr.f, arr.red)
+        return arr.red.sum(axis=0)
+
+    # -- public helpers for tests and tools ---------------------------------------------
+    def internal_force(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
+        """Internal (elastic + artificial) force on every node for a displacement field [N].
+
+        Parameters
+        ----------
+        model : VoxelModel
+        u_nodes : ndarray, shape (nx+1, ny+1, nz+1, 3)
+            Displacement [m] (values at inactive nodes are ignored).
+
+        Returns
+        -------
+        ndarray, shape (nx+1, ny+1, nz+1, 3)
+            ``-dU/du - dU_art/du`` at the particles, all components (supports not applied).
+        """
+        lat = self.lattice(model)
+        arr = self._arrays(lat, 0.0)
+        arr.free[:] = 1.0
+        arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes))
+        self.forces(lat, arr)
+        return lat.particles_to_node_field(arr.f.T)
+
+    def energies(self, model: VoxelModel, u_nodes: np.ndarray) -> dict[str, Any]:
+        """``U``, ``U_art`` [J] and the per-particle energy density ``W`` (node grid) of a displacement field."""
+        lat = self.lattice(model)
+        arr = self._arrays(lat, 0.0)
+        arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes))
+        self.stress(lat, arr, True)
+        return {"U": float(lat.volume @ arr.W), "U_art": float(arr.Uart.sum()), "W": lat.particles_to_node_field(arr.W)}
+
+    def deformation_gradient(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
+        """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a reference)."""
+        lat = self.lattice(model)
+        up = lat.node_field_to_particles(u_nodes)
+        ug = lat.to_grid(up).T  # (G, 3)
+        bonded = lat.bonded().astype(np.float64)
+        g = lat.gidx.astype(np.int64)
+        offs = lat.off.astype(np.int64)
+        du = ug[(g[:, None] + offs[None, :]) % lat.n_grid] - up[:, None, :]  # (N, K, 3)
+        B = np.einsum("ik,k,ika,kb->iab", bonded, lat.wk, du, lat.r0)
+        H = B @ lat.Ainv.T.reshape(-1, 3, 3)
+        return lat.particles_to_node_field(np.eye(3) + H)
+
+    # -- the solve ----------------------------------------------------------------------
+    def solve(
+        self,
+        model: VoxelModel,
+        load_factor: float = 1.0,
+        initial: Response | None = None,
+        callback: Callable[[int, float, float], None] | None = None,
+    ) -> Response:
+        """Relax ``model`` under ``load_factor`` times its loads to static equilibrium.
+
+        Parameters
+        ----------
+        model : VoxelModel
+        load_factor : float
+            Multiplier of ``model.loads``.
+        initial : Response, optional
+            Warm start: particles present in both designs start from its displacement;
+            new particles from the mean of their bonded neighbours that were present.
+        callback : callable, optional
+            ``callback(step, residual, compliance)`` every ``check_every`` steps.
+
+        Returns
+        -------
+        Response
+            ``info``: steps, resets, residual, criterion, converged, U, U_art, wall_s,
+            particles, bonds, dt, relaxation.
+
+        Raises
+        ------
+        HMPSDivergence
+            NaN/inf, or a residual ``divergence_ratio`` times above its start.
+        """
+        p = self.params
+        if not (isinstance(load_factor, (int, float)) and math.isfinite(load_factor)):
+            raise ValueError(f"load_factor must be a finite number, got {load_factor!r}")
+        t0 = time.perf_counter()
+        with _numba_threads(p.threads):
+            lat = self.lattice(model)
+            arr = self._arrays(lat, float(load_factor))
+            if initial is not None:
+                self._warm_start(lat, arr, initial)
+            result = self._relax(lat, arr, callback)
+            self.stress(lat, arr, True)
+        return self._response(lat, arr, float(load_factor), result, time.perf_counter() - t0)
+
+    def _warm_start(self, lat: Lattice, arr: _Arrays, initial: Response) -> None:
+        if initial.u.shape != lat.model.node_shape + (3,):
+            raise ValueError(f"initial response is on node grid {initial.u.shape[:3]}, the model's is {lat.model.node_shape}")
+        free = arr.free.T
+        up = lat.node_field_to_particles(initial.u) * free
+        if initial.active is not None:
+            known = lat.node_field_to_particles(initial.active)
+        else:  # backends always set it; without it, a free particle at exactly zero is new
+            known = np.any(up != 0.0, axis=1) | np.all(free == 0.0, axis=1)
+        if not known.all():
+            up = _fill_new_particles(lat, up, known) * free
+        arr.set_particle_u(lat, up)
+
+    def _relax(self, lat: Lattice, arr: _Arrays, callback: Callable | None) -> dict[str, Any]:
+        p = self.params
+        dt_md = self.time_step(lat.model)
+        visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
+        fnorm = float(np.linalg.norm(arr.fext))
+        if fnorm == 0.0:
+            raise ValueError("the model has no load on a free component at this load factor")
+        if p.relaxation == "fire":
+            dt_max = p.fire_dt_max * dt_md if p.fire_dt_max is not None else p.fire_stability_fraction * 2.0 / self.omega_max(lat)
+        else:
+            dt_max = dt_md
+        dt = dt_max
+        alpha = p.fire_alpha_start
+        n_pos = 0
+        resets = 0
+        ke_prev = 0.0
+        res0 = None
+        c_hist: list[float] = []
+        criterion = "max_steps"
+        converged = False
+        residual = math.nan
+        bar = _progress_bar(p)
+        step = 0
+        try:
+            while True:
+                fv, mvv, ffm, res2, _ = self.forces(lat, arr, visc)
+                residual = math.sqrt(res2) / fnorm
+                if not math.isfinite(residual) or not math.isfinite(mvv):
+                    raise HMPSDivergence(f"HMPS diverged at step {step}: the forces are not finite; lower courant (now {p.courant:g})")
+                if res0 is None:
+                    res0 = max(1.0, residual)
+                elif residual > p.divergence_ratio * res0:
+                    raise HMPSDivergence(
+                        f"HMPS diverged at step {step}: residual {residual:.3g} exceeds {p.divergence_ratio:g} x its start; "
+                        f"lower courant (now {p.courant:g}) or E_art_ratio"
+                    )
+                if p.convergence == "residual" and residual <= p.tol:
+                    criterion, converged = "residual", True
+                    break
+                if step % p.check_every == 0:
+                    C = float((arr.fext.T * arr.particle_u(lat)).sum())
+                    if callback is not None:
+                        callback(step, residual, C)
+                    if bar is not None:
+                        bar.update(step - bar.n)
+                        bar.set_postfix(residual=f"{residual:.2e}")
+                    if p.convergence == "paper" and step > 0:
+                        done, why = self._paper_check(lat, arr, c_hist, C, step)
+                        if done:
+                            criterion, converged = why, True
+                            break
+                if step >= p.max_steps:
+                    break
+                if p.relaxation == "fire":
+                    if step == 0:
+                        keep, mix = 1.0, 0.0
+                    elif fv > 0.0:
+                        keep, mix = 1.0 - alpha, alpha * math.sqrt(mvv / ffm) if ffm > 0 else 0.0
+                        n_pos += 1
+                        if n_pos > p.fire_n_min:
+                            dt = min(dt * p.fire_f_inc, dt_max)
+                            alpha *= p.fire_f_alpha
+                    else:
+                        keep, mix = 0.0, 0.0
+                        dt *= p.fire_f_dec
+                        alpha = p.fire_alpha_start
+                        n_pos = 0
+                        resets += 1
+                    K.integrate(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.f, arr.minv, arr.u, arr.v, dt, keep, mix)
+                else:
+                    ke = K.integrate(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.f, arr.minv, arr.u, arr.v, dt, 1.0, 0.0)
+                    if ke < ke_prev:
+                        K.undo_and_stop(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.u, arr.v, dt)
+                        resets += 1
+                        ke_prev = 0.0
+                    else:
+                        ke_prev = ke
+                step += 1
+        finally:
+            if bar is not None:
+                bar.close()
+        if not converged:
+            log.warning(
+                "HMPS did not converge in %d steps (residual %.3g, criterion %s); the result is flagged converged=False",
+                step, residual, p.convergence,
+            )
+        return {"steps": step, "resets": resets, "residual": residual, "criterion": criterion, "converged": converged, "dt": dt_md, "dt_max": dt_max}
+
+    def _paper_check(self, lat: Lattice, arr: _Arrays, c_hist: list[float], C: float, step: int) -> tuple[bool, str]:
+        """The paper's rule at a check step: compliance change <= 0.1 % and |C - 2V|/C <= 10 %; change only after 2000 steps."""
+        p = self.params
+        c_hist.append(C)
+        if len(c_hist) < 2 or C == 0.0:
+            return False, ""
+        change = abs(C - c_hist[-2]) / abs(C)
+        if change > p.paper_change_tol:
+            return False, ""
+        if step >= p.paper_switch_step:
+            return True, "paper-change"
+        self.stress(lat, arr, True)
+        V = float(lat.volume @ arr.W) + float(arr.Uart.sum())
+        return abs(C - 2.0 * V) / abs(C) <= p.paper_balance_tol, "paper"
+
+    def _response(self, lat: Lattice, arr: _Arrays, load_factor: float, result: dict[str, Any], wall: float) -> Response:
+        m = lat.model
+        up = arr.particle_u(lat)
+        u_nodes = lat.particles_to_node_field(up)
+        U = float(lat.volume @ arr.W)
+        U_art = float(arr.Uart.sum())
+        C = float((arr.fext.T * up).sum())
+        share = lat.volume * arr.W / lat.node_field_to_particles(m.solid_per_node).astype(np.float64)
+        share_nodes = lat.particles_to_node_field(share)
+        nx, ny, nz = m.shape
+        Ue = np.zeros(m.shape)
+        for dx, dy, dz in CORNERS:
+            Ue += share_nodes[dx : dx + nx, dy : dy + ny, dz : dz + nz]
+        Ue *= m.solid
+        info = result | {"U": U, "U_art": U_art, "wall_s": wall, "particles": lat.n_particles, "bonds": lat.n_bonds, "relaxation": self.params.relaxation}
+        return Response(u=u_nodes, element_energy=Ue, compliance=C, strain_energy=U, load_factor=load_factor, converged=result["converged"], info=info, active=m.active_nodes)
+
+
+def _fill_new_particles(lat: Lattice, up: np.ndarray, known: np.ndarray, sweeps: int = 4) -> np.ndarray:
+    """Give particles absent from the previous design the mean displacement of their known bonded neighbours."""
+    up = up.copy()
+    known = known.copy()
+    bonded = lat.bonded()
+    nbr = _neighbour_table(lat)  # (N, K) particle index or -1
+    for _ in range(sweeps):
+        new = np.flatnonzero(~known)
+        if new.size == 0:
+            break
+        idx = nbr[new]
+        ok = bonded[new] & (idx >= 0)
+        ok &= known[np.where(idx >= 0, idx, 0)]
+        cnt = ok.sum(axis=1)
+        has = cnt > 0
+        s = np.einsum("nk,nkc->nc", ok, up[np.where(idx >= 0, idx, 0)])
+        up[new[has]] = s[has] / cnt[has, None]
+        known[new[has]] = True
+    return up
+
+
+def _neighbour_table(lat: Lattice) -> np.ndarray:
+    """Particle index of each stencil neighbour, int64 (N, K), -1 where no particle."""
+    where = np.full(lat.n_grid, -1, dtype=np.int64)
+    g = lat.gidx.astype(np.int64)
+    where[g] = np.arange(lat.n_particles)
+    return where[(g[:, None] + lat.off.astype(np.int64)[None, :]) % lat.n_grid]
+
+
+def _progress_bar(p: HMPSParams):  # noqa: ANN202
+    if not p.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(unit="step", desc="HMPS", leave=False)  # no total: the step count is not known ahead
