@@ -94,3 +94,27 @@ def test_console_scripts_are_declared() -> None:
 def test_version_and_help(flag: str) -> None:
     p = run(flag)
     assert p.returncode == 0 and "hmps-topopt" in p.stdout
+
+
+def test_analyze_prints_results_and_writes_vtu(tmp_path: Path) -> None:
+    out = tmp_path / "demo.vtu"
+    p = run("analyze", "--load-factor", "2", "-o", str(out))
+    assert p.returncode == 0, p.stderr
+    for label in ("compliance C", "strain energy U", "max displacement", "steps", "converged", "seconds"):
+        assert label in p.stdout
+    assert "converged         True" in p.stdout
+    mesh = meshio.read(out)
+    assert mesh.point_data["displacement"][:, 1].min() < 0.0  # the beam sags under the -y load
+
+
+def test_analyze_user_errors(tmp_path: Path) -> None:
+    assert "--load-factor must be > 0" in _one_line_error(run("analyze", "--load-factor", "-1"))
+    assert "must end in .vtu" in _one_line_error(run("analyze", "-o", str(tmp_path / "x.txt")))
+    assert "unknown backend 'ansys'" in _one_line_error(run("analyze", "--backend", "ansys"))
+
+
+def test_analyze_flags_a_non_converged_solve(tmp_path: Path) -> None:
+    cfg = tmp_path / "cap.toml"
+    cfg.write_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n[solver.hmps]\nmax_steps = 20\n')
+    p = run("analyze", str(cfg))
+    assert p.returncode == 1 and "converged         False" in p.stdout
