@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import datetime
+import json
 import os
+import sys
 import platform
 import time
 from typing import Callable
@@ -40,3 +42,12 @@ def timed(fn: Callable[[], object], repeats: int, inner: int = 1) -> dict:
         times.append((time.perf_counter() - t) / inner)
     p10, p50, p90 = np.percentile(times, [10, 50, 90])
     return {"p10": float(p10), "p50": float(p50), "p90": float(p90)}
+
+
+def emit(rows: list[dict], as_json: bool) -> None:
+    """Finish a benchmark: the records as JSON (with the machine), or the machine line after a table."""
+    if as_json:
+        json.dump({"machine": machine(), "results": rows}, sys.stdout, indent=1)
+        print()
+    else:
+        print(machine())

@@ -11,13 +11,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
 import numpy as np
 
-from _common import machine
+from _common import emit
 from hmps import HMPSBackend
 from voxel import DESIGN
 from voxel.model import AXES, mirror_field
@@ -42,14 +41,12 @@ def remove_lowest(model, energy: np.ndarray, fraction: float):  # noqa: ANN001, 
         if not solid[v]:
             continue
         orbit = {v}
-        for name in model.symmetry:
+        for name in model.symmetry:  # close the orbit under every mirror
             ax = AXES.index(name)
-            idx = np.array(np.unravel_index(v, model.shape))
             for o in list(orbit):
-                oi = np.array(np.unravel_index(o, model.shape))
-                oi[ax] = model.shape[ax] - 1 - oi[ax]
-                orbit.add(int(np.ravel_multi_index(tuple(oi), model.shape)))
-            del idx
+                idx = list(np.unravel_index(o, model.shape))
+                idx[ax] = model.shape[ax] - 1 - idx[ax]
+                orbit.add(int(np.ravel_multi_index(tuple(idx), model.shape)))
         for o in orbit:
             solid[o] = False
         removed += len(orbit)
@@ -112,11 +109,7 @@ def main() -> int:
             print(f"corner block x1: {res['steps']} steps, {res['seconds']:.1f} s, C = {res['compliance']:.6g} J, converged {res['converged']}")
     for r in rows:
         r.pop("response", None)
-    if args.json:
-        json.dump({"machine": machine(), "results": rows}, sys.stdout, indent=1)
-        print()
-    else:
-        print(machine())
+    emit(rows, args.json)
     return 0
 
 

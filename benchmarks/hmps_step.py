@@ -10,13 +10,12 @@ and the symplectic update; ``--viscosity`` adds the paper's MPS viscous force.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numba
 import numpy as np
 
-from _common import machine, timed
+from _common import emit, timed
 from hmps import HMPSBackend
 from hmps import kernels as K
 from voxel.problems import clamped_beam, corner_block
@@ -72,11 +71,7 @@ def main() -> int:
                         f"{r['particle_steps_per_s'] / 1e6:6.1f} M/s (p10)  {r['particle_steps_per_s_median'] / 1e6:6.1f} M/s (median)",
                         flush=True,
                     )
-    if args.json:
-        json.dump({"machine": machine(), "results": rows}, sys.stdout, indent=1)
-        print()
-    else:
-        print(machine())
+    emit(rows, args.json)
     return 0
 
 
