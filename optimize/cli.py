@@ -113,13 +113,21 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     print(f"analysing {model.name} with {name} at load factor {_g(alpha)} ...", flush=True)
     r = backend.solve(model, load_factor=alpha)
     info = r.info
-    steps = info.get("steps", info.get("newton_iterations", "-"))
+    if "steps" in info:  # hmps
+        work = f"{info['steps']} steps ({info.get('resets', 0)} resets)"
+        how = f"{info.get('criterion')}, residual {info.get('residual', float('nan')):.2e}"
+    elif "newton_iterations" in info:  # fem-tl
+        work = f"{info['newton_iterations']} Newton iterations in {info['increments']} increment(s)"
+        how = f"residual {info.get('residual', float('nan')):.2e}"
+    else:  # fem-linear
+        work = f"{info.get('solver', '-')} solve of {info.get('dofs', '-')} DOFs" + (f", {info['cg_iterations']} CG iterations" if "cg_iterations" in info else "")
+        how = info.get("solver", "-")
     rows = [
         ("compliance C", f"{r.compliance:.6e} J"),
         ("strain energy U", f"{r.strain_energy:.6e} J"),
         ("max displacement", f"{r.max_displacement * 1e3:.6g} mm"),
-        ("steps", str(steps)),
-        ("converged", f"{r.converged} ({info.get('criterion', '-')}, residual {info.get('residual', float('nan')):.2e})"),
+        ("steps", work),
+        ("converged", f"{r.converged} ({how})"),
         ("seconds", f"{info.get('wall_s', float('nan')):.2f}"),
     ]
     width = max(len(k) for k, _ in rows)

@@ -107,6 +107,12 @@ def test_analyze_prints_results_and_writes_vtu(tmp_path: Path) -> None:
     assert mesh.point_data["displacement"][:, 1].min() < 0.0  # the beam sags under the -y load
 
 
+def test_analyze_with_the_fem_backend() -> None:
+    p = run("analyze", "examples/cantilever.toml")  # [solver] backend = "fem-linear"
+    assert p.returncode == 0, p.stderr
+    assert "direct solve of" in p.stdout and "converged         True" in p.stdout
+
+
 def test_analyze_user_errors(tmp_path: Path) -> None:
     assert "--load-factor must be > 0" in _one_line_error(run("analyze", "--load-factor", "-1"))
     assert "must end in .vtu" in _one_line_error(run("analyze", "-o", str(tmp_path / "x.txt")))

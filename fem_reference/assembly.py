@@ -1,0 +1,345 @@
+"""Degrees of freedom, the supports check, replicated assembly and linear solvers of the voxel FEM.
+
+Every voxel is the same cube, so the 24 x 24 element stiffness is computed once (by
+scikit-fem, :func:`element_stiffness`) and *replicated*.  The global matrix is built on the
+node grid as blocks: node ``i`` couples with node ``i + d`` for the 27 offsets
+``d in {-1, 0, 1}^3``, and block ``(i, d)`` is the sum over the (up to 8) solid voxels that
+hold both nodes of the matching 3 x 3 block of the element matrix.  That is 64 vectorised
+slice additions, after which the CSR matrix is written directly in sorted order with only
+the free degrees of freedom (supports by condensation): no 24 x 24 x n_elements COO list
+(153 M entries for the 265k-voxel corner block).
+
+DOF numbering: mesh point ``p`` (the active nodes in node-grid C order, as in
+:mod:`fem_reference.mesh`) has DOFs ``3 p + c``.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.linalg
+from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
+from skfem.models.elasticity import linear_elasticity
+
+from voxel.model import CORNERS, Material, VoxelModel
+
+log = logging.getLogger(__name__)
+
+#: scikit-fem's quadrature order giving the full 2 x 2 x 2 Gauss rule on hexahedra (its
+#: default for ElementHex1 uses 64 points per element).
+INTORDER = 3
+#: The 27 node offsets of the block stencil, ordered so that their flat node-grid offsets
+#: increase (which keeps CSR columns sorted).
+OFFSETS = np.array(list(itertools.product((-1, 0, 1), repeat=3)), dtype=np.int64)
+
+
+class FEMError(ValueError):
+    """A model the FEM reference cannot solve as posed (a mechanism, a floating part)."""
+
+
+@functools.lru_cache(maxsize=16)
+def element_stiffness(E: float, nu: float, l0: float) -> np.ndarray:
+    """Small-strain stiffness of one cubic voxel [N/m], shape (24, 24).
+
+    Rows and columns ``3 k + c``: corner ``k`` in :data:`voxel.CORNERS` (VTK) order,
+    component ``c``.  Computed by scikit-fem (``ElementVector(ElementHex1)``, 2 x 2 x 2 Gauss)
+    on a one-element mesh and mapped to that order by node coordinates.
+    """
+    cube = MeshHex.init_tensor(np.array([0.0, l0]), np.array([0.0, l0]), np.array([0.0, l0]))
+    basis = Basis(cube, ElementVector(ElementHex1()), intorder=INTORDER)
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = E / (2 * (1 + nu))
+    K = asm(linear_elasticity(lam, mu), basis).toarray()
+    pts = np.rint(cube.p.T / l0).astype(np.int64)  # (8, 3) corner offsets of the mesh points
+    dof = np.empty(24, dtype=np.int64)
+    for k, c in enumerate(CORNERS):
+        p = int(np.flatnonzero((pts == c).all(axis=1))[0])
+        dof[3 * k : 3 * k + 3] = basis.nodal_dofs[:, p]
+    Ke = K[np.ix_(dof, dof)]
+    Ke = 0.5 * (Ke + Ke.T)  # symmetric to round-off already; make it exact
+    Ke.setflags(write=False)
+    return Ke
+
+
+@dataclass(frozen=True, eq=False)
+class Dofs:
+    """DOF numbering of a model.
+
+    Attributes
+    ----------
+    grid_nodes : ndarray of int64, shape (Np,)
+        Flat node-grid index of each mesh point (active nodes, C order).
+    point_of : ndarray of int64, shape (n_nodes,)
+        Mesh point of each grid node, -1 for inactive ones.
+    free : ndarray of bool, shape (3 Np,)
+        Unsupported DOFs.
+    free_index : ndarray of int64, shape (3 Np,)
+        Position of each DOF among the free ones, -1 for supported ones.
+    """
+
+    grid_nodes: np.ndarray
+    point_of: np.ndarray
+    free: np.ndarray
+    free_index: np.ndarray
+
+    @property
+    def n_dofs(self) -> int:
+        """All DOFs, 3 per mesh point."""
+        return 3 * int(self.grid_nodes.size)
+
+    @property
+    def n_free(self) -> int:
+        """Free DOFs."""
+        return int(self.free.sum())
+
+    def to_grid(self, model: VoxelModel, x_free: np.ndarray) -> np.ndarray:
+        """A free-DOF vector as a node-grid field (nx+1, ny+1, nz+1, 3), zeros elsewhere."""
+        full = np.zeros(self.n_dofs)
+        full[self.free] = x_free
+        out = np.zeros((model.n_nodes, 3))
+        out[self.grid_nodes] = full.reshape(-1, 3)
+        return out.reshape(model.node_shape + (3,))
+
+    def from_grid(self, field: np.ndarray) -> np.ndarray:
+        """The free-DOF vector of a node-grid field (nx+1, ny+1, nz+1, 3)."""
+        return field.reshape(-1, 3)[self.grid_nodes].ravel()[self.free]
+
+
+def dofs_of(model: VoxelModel) -> Dofs:
+    """The DOF numbering of ``model``'s active nodes, with its effective supports."""
+    grid_nodes = np.flatnonzero(model.active_nodes.ravel())
+    point_of = np.full(model.n_nodes, -1, dtype=np.int64)
+    point_of[grid_nodes] = np.arange(grid_nodes.size)
+    free = ~model.effective_fixed.reshape(-1, 3)[grid_nodes].ravel()
+    free_index = np.full(free.size, -1, dtype=np.int64)
+    free_index[free] = np.arange(int(free.sum()))
+    return Dofs(grid_nodes=grid_nodes, point_of=point_of, free=free, free_index=free_index)
+
+
+def check_supported(model: VoxelModel) -> None:
+    """Raise :class:`FEMError` if some face-connected part of the solid is not held by supports.
+
+    Hexahedra that share only an edge or a node are hinged, so each face-connected part of
+    the solid must be held on its own: the rigid-body motions of the part, evaluated at its
+    supported DOFs, must have rank 6 (a free part, or one held at a single node or along
+    one line, is a mechanism and makes the stiffness singular).
+    """
+    face = scipy.ndimage.generate_binary_structure(3, 1)
+    labels, n_parts = scipy.ndimage.label(model.solid, structure=face)
+    if n_parts == 0:
+        raise FEMError("the model has no solid voxel")
+    # accumulate R^T R of the rigid-body modes at each part's supported DOFs, visiting every
+    # voxel's corners (a node counts once per voxel: the weights change, the rank does not)
+    nx, ny, nz = model.shape
+    X = model.node_coordinates()
+    eff = model.effective_fixed
+    G = np.zeros((n_parts + 1, 6, 6))
+    centre = 0.5 * np.array(model.shape, dtype=np.float64) * model.l0
+    lab = labels
+    for dx, dy, dz in CORNERS:
+        sl = (slice(dx, dx + nx), slice(dy, dy + ny), slice(dz, dz + nz))  # corner (dx, dy, dz) of each voxel
+        node_fixed = eff[sl]  # (nx, ny, nz, 3)
+        pos = (X[sl] - centre) / model.l0  # rotation arms in units of l0
+        for comp in range(3):
+            mask = node_fixed[..., comp] & (lab > 0)
+            if not mask.any():
+                continue
+            p = pos[mask]
+            rows = np.zeros((len(p), 6))
+            rows[:, comp] = 1.0  # translation along comp
+            # rotations w x r: about x -> (0, -z, y), about y -> (z, 0, -x), about z -> (-y, x, 0)
+            if comp == 0:
+                rows[:, 4], rows[:, 5] = p[:, 2], -p[:, 1]
+            elif comp == 1:
+                rows[:, 3], rows[:, 5] = -p[:, 2], p[:, 0]
+            else:
+                rows[:, 3], rows[:, 4] = p[:, 1], -p[:, 0]
+            np.add.at(G, lab[mask], rows[:, :, None] * rows[:, None, :])
+    for part in range(1, n_parts + 1):
+        ev = np.linalg.eigvalsh(G[part])
+        scale = max(ev[-1], 1.0)
+        free_modes = int(np.sum(ev <= 1e-9 * scale))
+        if free_modes:
+            vox = tuple(int(i) for i in np.argwhere(labels == part)[0])
+            size = int(np.count_nonzero(labels == part))
+            raise FEMError(
+                f"the solid has a part the supports do not hold ({free_modes} rigid-body motion(s) free): "
+                f"the face-connected part with voxel {vox} ({size} voxels); a mechanism or a floating part "
+                f"makes the stiffness singular (parts joined only along an edge or at a node are hinges)"
+            )
+
+
+def block_stiffness(model: VoxelModel, Ke: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Node-grid blocks of the assembled stiffness.
+
+    Returns
+    -------
+    blocks : ndarray, shape (27, nx+1, ny+1, nz+1, 3, 3)
+        ``blocks[d, i]`` couples node ``i`` with node ``i + OFFSETS[d]``.
+    linked : ndarray of bool, shape (27, nx+1, ny+1, nz+1)
+        Whether a solid voxel holds both nodes (the sparsity pattern).
+    """
+    nx, ny, nz = model.shape
+    nshape = model.node_shape
+    blocks = np.zeros((27,) + nshape + (3, 3))
+    linked = np.zeros((27,) + nshape, dtype=bool)
+    s = model.solid
+    sf = s.astype(np.float64)[..., None, None]
+    for k, ck in enumerate(CORNERS):
+        sl = (slice(ck[0], ck[0] + nx), slice(ck[1], ck[1] + ny), slice(ck[2], ck[2] + nz))
+        for l, cl in enumerate(CORNERS):
+            d = int(np.flatnonzero((OFFSETS == cl - ck).all(axis=1))[0])
+            blocks[(d,) + sl] += sf * Ke[3 * k : 3 * k + 3, 3 * l : 3 * l + 3]
+            linked[(d,) + sl] |= s
+    return blocks, linked
+
+
+def assemble_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray) -> scipy.sparse.csr_matrix:
+    """The stiffness restricted to the free DOFs, CSR with sorted indices [N/m]."""
+    from .kernels import csr_from_blocks
+
+    blocks, linked = block_stiffness(model, Ke)
+    nshape = model.node_shape
+    strides = np.array([nshape[1] * nshape[2], nshape[2], 1], dtype=np.int64)
+    flat_off = OFFSETS @ strides
+    order = np.argsort(flat_off, kind="stable")  # increasing column order
+    indptr, indices, data = csr_from_blocks(
+        blocks.reshape(27, -1, 3, 3), linked.reshape(27, -1), order, flat_off, dofs.grid_nodes, dofs.point_of, dofs.free_index, dofs.n_free
+    )
+    K = scipy.sparse.csr_matrix((data, indices, indptr), shape=(dofs.n_free, dofs.n_free))
+    K.has_sorted_indices = True
+    return K
+
+
+def pattern_free(model: VoxelModel, dofs: Dofs) -> scipy.sparse.csr_matrix:
+    """The sparsity pattern of the condensed stiffness (data = 0), for assembling other matrices into."""
+    K = assemble_free(model, dofs, np.ones((24, 24)))
+    K.data[:] = 0.0
+    return K
+
+
+def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
+    """The six rigid-body modes at the free DOFs (columns that vanish are dropped), (n_free, <=6)."""
+    X = model.node_coordinates().reshape(-1, 3)[dofs.grid_nodes]
+    X = (X - X.mean(axis=0)) / model.l0
+    Np = len(X)
+    B = np.zeros((Np, 3, 6))
+    for c in range(3):
+        B[:, c, c] = 1.0
+    B[:, 1, 3], B[:, 2, 3] = -X[:, 2], X[:, 1]
+    B[:, 0, 4], B[:, 2, 4] = X[:, 2], -X[:, 0]
+    B[:, 0, 5], B[:, 1, 5] = -X[:, 1], X[:, 0]
+    B = B.reshape(3 * Np, 6)[dofs.free]
+    keep = np.linalg.norm(B, axis=0) > 0
+    return np.ascontiguousarray(B[:, keep])
+
+
+def solve_linear(
+    K: scipy.sparse.csr_matrix,
+    f: np.ndarray,
+    method: str,
+    modes: np.ndarray | None = None,
+    direct_max_dofs: int = 300_000,
+    cg_rtol: float = 1e-8,
+) -> tuple[np.ndarray, dict]:
+    """Solve ``K x = f`` for an SPD ``K``: sparse direct, or pyamg smoothed aggregation + CG.
+
+    Parameters
+    ----------
+    method : {"auto", "direct", "amg"}
+        ``auto`` is direct up to ``direct_max_dofs`` unknowns.
+    modes : ndarray, optional
+        Near-null space for AMG (the rigid-body modes; without them CG needed 1239
+        iterations instead of 35 on the corner block, per the prototype).
+
+    Raises
+    ------
+    FEMError
+        If the factorisation finds the matrix singular.
+    """
+    n = K.shape[0]
+    use_direct = method == "direct" or (method == "auto" and n <= direct_max_dofs)
+    t = time.perf_counter()
+    if use_direct:
+        lu = lu_factor(K)
+        x = lu.solve(f)
+        info = {"solver": "direct", "solve_s": time.perf_counter() - t}
+    else:
+        import pyamg
+
+        ml = pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+        res: list[float] = []
+        x = ml.solve(f, tol=cg_rtol, accel="cg", maxiter=2000, residuals=res)
+        rel = float(np.linalg.norm(f - K @ x) / np.linalg.norm(f))
+        info = {"solver": "amg-cg", "cg_iterations": len(res) - 1, "cg_residual": rel, "solve_s": time.perf_counter() - t}
+        if not rel <= 10 * cg_rtol:
+            log.warning("AMG-CG stopped at relative residual %.2e (asked %.1e) after %d iterations", rel, cg_rtol, len(res) - 1)
+    if not np.isfinite(x).all():
+        raise FEMError("the linear solve produced NaN or inf: the stiffness matrix is singular")
+    return x, info
+
+
+def lu_factor(K: scipy.sparse.csr_matrix):  # noqa: ANN201
+    """SuperLU factors of a symmetric ``K``: symmetric mode first, partial pivoting as the fallback.
+
+    Symmetric mode (diagonal pivots, the minimum-degree ordering of ``K^T + K`` applied to rows
+    and columns alike) factors ``P K P^T = L U`` with ``U = D L^T``: measured 2.9 s against
+    3.6 s with partial pivoting for the 65 514-DOF clamped beam, and it gives the inertia
+    (:func:`negative_pivots`).  An indefinite tangent whose diagonal pivot vanishes falls back
+    to partial pivoting.
+
+    Raises
+    ------
+    FEMError
+        If SuperLU finds the matrix exactly singular.
+    """
+    A = K.tocsc()
+    try:
+        return scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError:
+        pass
+    try:
+        return scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A")
+    except RuntimeError as exc:
+        raise FEMError(f"the stiffness matrix is singular ({exc}): a mechanism or an unsupported part") from None
+
+
+def negative_pivots(lu) -> int | None:  # noqa: ANN001
+    """Number of negative eigenvalues of ``K`` (Sylvester) when SuperLU kept a symmetric permutation, else None."""
+    if np.array_equal(lu.perm_r, lu.perm_c):
+        return int(np.count_nonzero(lu.U.diagonal() < 0))
+    return None
+
+
+def det_sign(lu) -> int:  # noqa: ANN001
+    """Sign of ``det K`` from SuperLU factors ``P_r K P_c = L U`` (L has a unit diagonal)."""
+    neg = negative_pivots(lu)
+    if neg is not None:
+        return -1 if neg % 2 else 1
+    sign = int(np.prod(np.sign(lu.U.diagonal())))
+    for perm in (lu.perm_r, lu.perm_c):
+        sign *= _perm_sign(perm)
+    return sign
+
+
+def _perm_sign(perm: np.ndarray) -> int:
+    """Parity of a permutation: (-1)^(n - number of cycles)."""
+    perm = np.asarray(perm)
+    n = len(perm)
+    seen = np.zeros(n, dtype=bool)
+    cycles = 0
+    for i in range(n):
+        if not seen[i]:
+            cycles += 1
+            j = i
+            while not seen[j]:
+                seen[j] = True
+                j = perm[j]
+    return -1 if (n - cycles) % 2 else 1

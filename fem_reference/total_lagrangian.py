@@ -1,0 +1,338 @@
+"""Total-Lagrangian voxel FEM with St Venant-Kirchhoff, the ``fem-tl`` backend (FORMULATION.md §3).
+
+Newton-Raphson with load increments: start with ``increments`` equal steps, halve an
+increment that diverges (up to ``max_cuts`` times), grow the next one by 1.5x after one
+that converged in at most 4 iterations; each increment converges to a relative residual
+``||f_int - lambda f|| / ||lambda f|| <= newton_tol`` (1e-8).  Element residuals and
+consistent tangents come from the numba kernel of :mod:`fem_reference.kernels`; the same
+residual and tangent written as scikit-fem weak forms (:func:`weak_form_residual`,
+:func:`weak_form_tangent`) are the executable specification the kernel is tested against.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+
+from voxel.model import VoxelModel
+from voxel.response import Response
+
+from . import kernels as KN
+from .assembly import FEMError, Dofs, check_supported, dofs_of, lu_factor, pattern_free, rigid_body_modes, solve_linear
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(eq=False)
+class TLSystem:
+    """Everything about a design that does not change during the Newton iterations.
+
+    Attributes
+    ----------
+    model : VoxelModel
+    dofs : Dofs
+    corner_points : ndarray of int64, shape (Ne, 8)
+        Mesh point of each element corner (VTK order).
+    voxels : ndarray of int64, shape (Ne,)
+        Flat voxel index of each element.
+    pattern : scipy.sparse.csr_matrix
+        The condensed sparsity pattern.
+    pos : ndarray of int64, shape (Ne, 24, 24)
+        Position of each element-matrix entry in ``pattern.data`` (-1: supported DOF).
+    dN : ndarray, shape (8, 8, 3)
+        Reference gradients at the Gauss points [1/m].
+    w : float
+        Gauss weight x Jacobian [m^3].
+    f_ref : ndarray, shape (n_free,)
+        External force at load factor 1 on the free DOFs [N].
+    """
+
+    model: VoxelModel
+    dofs: Dofs
+    corner_points: np.ndarray
+    voxels: np.ndarray
+    pattern: scipy.sparse.csr_matrix
+    pos: np.ndarray
+    dN: np.ndarray
+    w: float
+    f_ref: np.ndarray
+
+    @classmethod
+    def build(cls, model: VoxelModel) -> "TLSystem":
+        """Precompute the system of ``model`` (checks that the supports hold every part)."""
+        check_supported(model)
+        dofs = dofs_of(model)
+        voxels = np.flatnonzero(model.solid.ravel())
+        corner_points = dofs.point_of[model.voxel_nodes()[voxels]]
+        pattern = pattern_free(model, dofs)
+        pos = KN.csr_positions(corner_points, dofs.free_index, pattern.indptr.astype(np.int64), pattern.indices)
+        dN, w = KN.reference_gradients(model.l0)
+        f_ref = dofs.from_grid(model.loads)
+        if not np.any(f_ref):
+            raise FEMError("the loads act only on supported components: nothing to solve")
+        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref)
+
+    def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
+        """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
+        full = np.zeros(self.dofs.n_dofs)
+        full[self.dofs.free] = u_free
+        return full.reshape(-1, 3)[self.corner_points]
+
+    def evaluate(self, u_free: np.ndarray, want_K: bool = True) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:
+        """Internal force (free DOFs) [N], the tangent (CSR, free DOFs) and element energies [J]."""
+        mat = self.model.material
+        ue = self.element_displacements(u_free)
+        Ne = ue.shape[0]
+        fe = np.empty((Ne, 8, 3))
+        Ke = np.empty((Ne, 24, 24)) if want_K else np.empty((0, 24, 24))
+        We = np.empty(Ne)
+        KN.tl_elements(ue, self.dN, self.w, mat.lam, mat.mu, fe, Ke, We, want_K)
+        fint = np.empty(self.dofs.n_free)
+        KN.scatter_vector(self.corner_points, self.dofs.free_index, fe, fint)
+        K = None
+        if want_K:
+            data = np.empty_like(self.pattern.data)
+            KN.scatter_matrix(self.pos, Ke, data)
+            K = scipy.sparse.csr_matrix((data, self.pattern.indices, self.pattern.indptr), shape=self.pattern.shape)
+            K.has_sorted_indices = True
+        return fint, K, We
+
+
+class TotalLagrangianBackend:
+    """Finite-deformation voxel FEM as a :class:`voxel.backend.Backend` (registry name ``"fem-tl"``).
+
+    Parameters
+    ----------
+    newton_tol : float
+        Relative residual of each increment (1e-8).
+    max_newton_iterations : int
+        Iterations before an increment counts as diverged and is cut.
+    increments : int
+        Initial number of equal load increments (1: the reference beam converges from zero
+        to 18 000x in one increment of 5 iterations).
+    max_cuts : int
+        Halvings of an increment before giving up (``converged=False``).
+    linear_solver, direct_max_dofs, cg_rtol
+        As :class:`fem_reference.linear.LinearFEMBackend`; AMG-CG needs a positive definite
+        tangent and is only used below limit points.
+    """
+
+    name = "fem-tl"
+
+    def __init__(
+        self,
+        newton_tol: float = 1e-8,
+        max_newton_iterations: int = 25,
+        increments: int = 1,
+        max_cuts: int = 10,
+        linear_solver: str = "direct",
+        direct_max_dofs: int = 300_000,
+        cg_rtol: float = 1e-10,
+    ) -> None:
+        if not 0 < newton_tol < 1:
+            raise ValueError(f"newton_tol must lie in (0, 1), got {newton_tol!r}")
+        if linear_solver not in ("auto", "direct", "amg"):
+            raise ValueError(f"linear_solver must be 'auto', 'direct' or 'amg', got {linear_solver!r}")
+        self.newton_tol = float(newton_tol)
+        self.max_newton_iterations = int(max_newton_iterations)
+        self.increments = int(increments)
+        self.max_cuts = int(max_cuts)
+        self.linear_solver = linear_solver
+        self.direct_max_dofs = int(direct_max_dofs)
+        self.cg_rtol = float(cg_rtol)
+        self._last: tuple[VoxelModel, TLSystem] | None = None
+
+    def system(self, model: VoxelModel) -> TLSystem:
+        """The precomputed system of ``model`` (cached for the last model)."""
+        if self._last is None or self._last[0] is not model:
+            self._last = (model, TLSystem.build(model))
+        return self._last[1]
+
+    def _linear_solve(self, sys_: TLSystem, K: scipy.sparse.csr_matrix, rhs: np.ndarray) -> tuple[np.ndarray, float]:
+        t = time.perf_counter()
+        if self.linear_solver == "direct" or (self.linear_solver == "auto" and K.shape[0] <= self.direct_max_dofs):
+            x = lu_factor(K).solve(rhs)
+        else:
+            x, _ = solve_linear(K, rhs, "amg", rigid_body_modes(sys_.model, sys_.dofs), cg_rtol=self.cg_rtol)
+        return x, time.perf_counter() - t
+
+    def newton(self, sys_: TLSystem, u: np.ndarray, lam: float) -> tuple[np.ndarray, bool, list[float], dict]:
+        """Newton-Raphson at load factor ``lam`` from ``u`` (free DOFs).
+
+        Returns
+        -------
+        u, converged, residuals, timing
+            ``residuals`` are the relative residuals before each iteration and after the last.
+        """
+        f = lam * sys_.f_ref
+        fnorm = float(np.linalg.norm(f))
+        res: list[float] = []
+        t_asm = t_sol = 0.0
+        for it in range(self.max_newton_iterations + 1):
+            t = time.perf_counter()
+            fint, K, _ = sys_.evaluate(u, want_K=True)
+            t_asm += time.perf_counter() - t
+            R = fint - f
+            r = float(np.linalg.norm(R)) / fnorm
+            res.append(r)
+            if not math.isfinite(r):
+                return u, False, res, {"assemble_s": t_asm, "solve_s": t_sol}
+            if r <= self.newton_tol:
+                return u, True, res, {"assemble_s": t_asm, "solve_s": t_sol}
+            if it == self.max_newton_iterations or (it >= 3 and r > 1e3):
+                break
+            try:
+                du, ts = self._linear_solve(sys_, K, -R)
+            except FEMError:
+                break  # a singular tangent: cut the increment
+            t_sol += ts
+            u = u + du
+        return u, False, res, {"assemble_s": t_asm, "solve_s": t_sol}
+
+    def solve(self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None) -> Response:
+        """Equilibrium at ``load_factor`` by incremental Newton-Raphson.
+
+        ``initial`` warm-starts from a previous equilibrium: its displacement (nodes present
+        in both designs; new nodes take the mean of their element neighbours) at its load
+        factor, from which the increments continue to ``load_factor``.
+        """
+        t0 = time.perf_counter()
+        if not (isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0):
+            raise ValueError(f"load_factor must be a finite number > 0, got {load_factor!r}")
+        sys_ = self.system(model)
+        u = np.zeros(sys_.dofs.n_free)
+        lam = 0.0
+        if initial is not None:
+            u = _warm_start(sys_, initial)
+            lam = min(float(initial.load_factor), float(load_factor))
+        step = (load_factor - lam) / self.increments
+        increments = newton_total = cuts = 0
+        history: list[list[float]] = []
+        t_asm = t_sol = 0.0
+        converged = True
+        reason = ""
+        while lam < load_factor * (1 - 1e-14) or (increments == 0 and initial is not None):
+            target = min(load_factor, lam + step) if step > 0 else load_factor
+            u_try, ok, res, tm = self.newton(sys_, u, target)
+            t_asm += tm["assemble_s"]
+            t_sol += tm["solve_s"]
+            newton_total += len(res) - 1
+            history.append(res)
+            if ok:
+                u, lam = u_try, target
+                increments += 1
+                if len(res) - 1 <= 4:
+                    step *= 1.5
+                if step == 0:
+                    break
+            else:
+                cuts += 1
+                if step == 0:  # a warm start at the same load failed: start again from zero load
+                    u, lam, step = np.zeros_like(u), 0.0, load_factor / self.increments
+                    continue
+                step *= 0.5
+                log.info("fem-tl: increment to %.6g diverged (residuals %s); cut to %.6g", target, ", ".join(f"{r:.2e}" for r in res), step)
+                if cuts > self.max_cuts or step <= 0:
+                    converged = False
+                    reason = f"increment to load factor {target:.6g} did not converge after {self.max_cuts} cuts"
+                    break
+        if not converged:
+            log.warning("fem-tl did not converge: %s; the result at load factor %.6g is flagged converged=False", reason, lam)
+        fint, _, We = sys_.evaluate(u, want_K=False)
+        Ue = np.zeros(model.n_voxels)
+        Ue[sys_.voxels] = We
+        u_grid = sys_.dofs.to_grid(model, u)
+        C = float(load_factor * sys_.f_ref @ u)
+        info: dict[str, Any] = {
+            "increments": increments,
+            "newton_iterations": newton_total,
+            "cuts": cuts,
+            "residuals": history[-1] if history else [],
+            "residual": history[-1][-1] if history else 0.0,
+            "reached_load_factor": lam,
+            "dofs": sys_.dofs.n_free,
+            "elements": int(len(sys_.voxels)),
+            "assemble_s": t_asm,
+            "solve_s": t_sol,
+            "wall_s": time.perf_counter() - t0,
+        }
+        if reason:
+            info["reason"] = reason
+        return Response(
+            u=u_grid,
+            element_energy=Ue.reshape(model.shape),
+            compliance=C,
+            strain_energy=float(We.sum()),
+            load_factor=float(load_factor),
+            converged=converged,
+            info=info,
+            active=model.active_nodes,
+        )
+
+
+def _warm_start(sys_: TLSystem, initial: Response) -> np.ndarray:
+    model = sys_.model
+    if initial.u.shape != model.node_shape + (3,):
+        raise ValueError(f"initial response is on node grid {initial.u.shape[:3]}, the model's is {model.node_shape}")
+    u = initial.u.reshape(-1, 3)[sys_.dofs.grid_nodes].copy()
+    known = initial.active.reshape(-1)[sys_.dofs.grid_nodes] if initial.active is not None else np.ones(len(u), bool)
+    if not known.all():  # new nodes: mean of the known corners of their elements
+        cp = sys_.corner_points
+        k = known[cp]  # (Ne, 8)
+        s = np.zeros_like(u)
+        n = np.zeros(len(u))
+        ksum = (u[cp] * k[..., None]).sum(axis=1)
+        kcnt = k.sum(axis=1)
+        np.add.at(s, cp, np.repeat(ksum[:, None, :], 8, axis=1))
+        np.add.at(n, cp, np.repeat(kcnt[:, None], 8, axis=1))
+        fill = ~known & (n > 0)
+        u[fill] = s[fill] / n[fill, None]
+        u[~known & (n == 0)] = 0.0
+    return u.ravel()[sys_.dofs.free]
+
+
+# -- the executable specification ---------------------------------------------------------
+def _svk_fields(w: Any, lam: float, mu: float):  # noqa: ANN202
+    """F and S of SVK at the quadrature points (written like the textbook, not like the kernel)."""
+    from skfem.helpers import eye, grad, mul, trace, transpose
+
+    G = grad(w["disp"])
+    Id = eye(np.ones_like(G[0, 0]), 3)
+    F = Id + G
+    E = 0.5 * (mul(transpose(F), F) - Id)
+    S = lam * trace(E) * Id + 2.0 * mu * E
+    return F, S
+
+
+def weak_form_residual(lam: float, mu: float):  # noqa: ANN201
+    """scikit-fem ``LinearForm`` of the SVK internal virtual work ``int P : grad v dV``."""
+    from skfem import LinearForm
+    from skfem.helpers import ddot, grad, mul
+
+    @LinearForm
+    def residual(v, w):  # noqa: ANN001, ANN202
+        F, S = _svk_fields(w, lam, mu)
+        return ddot(mul(F, S), grad(v))
+
+    return residual
+
+
+def weak_form_tangent(lam: float, mu: float):  # noqa: ANN201
+    """scikit-fem ``BilinearForm`` of the consistent SVK tangent: ``int (grad du S + F dS) : grad v dV``."""
+    from skfem import BilinearForm
+    from skfem.helpers import ddot, eye, grad, mul, trace, transpose
+
+    @BilinearForm
+    def tangent(du, v, w):  # noqa: ANN001, ANN202
+        F, S = _svk_fields(w, lam, mu)
+        dE = 0.5 * (mul(transpose(grad(du)), F) + mul(transpose(F), grad(du)))
+        dS = lam * trace(dE) * eye(np.ones_like(F[0, 0]), 3) + 2.0 * mu * dE
+        return ddot(mul(grad(du), S) + mul(F, dS), grad(v))
+
+    return tangent
