@@ -22,13 +22,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.linalg
 from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
 from skfem.models.elasticity import linear_elasticity
 
-from voxel.model import CORNERS, Material, VoxelModel
+from voxel.model import CORNERS, VoxelModel
+from voxel.topology import parts
 
 log = logging.getLogger(__name__)
 
@@ -127,48 +127,17 @@ def check_supported(model: VoxelModel) -> None:
     """Raise :class:`FEMError` if some face-connected part of the solid is not held by supports.
 
     Hexahedra that share only an edge or a node are hinged, so each face-connected part of
-    the solid must be held on its own: the rigid-body motions of the part, evaluated at its
-    supported DOFs, must have rank 6 (a free part, or one held at a single node or along
-    one line, is a mechanism and makes the stiffness singular).
+    the solid must be held on its own (:func:`voxel.topology.parts`): a free part, or one held
+    at a single node or along one line, is a mechanism and makes the stiffness singular.
     """
-    face = scipy.ndimage.generate_binary_structure(3, 1)
-    labels, n_parts = scipy.ndimage.label(model.solid, structure=face)
-    if n_parts == 0:
+    found = parts(model)
+    if found.n_parts == 0:
         raise FEMError("the model has no solid voxel")
-    # accumulate R^T R of the rigid-body modes at each part's supported DOFs, visiting every
-    # voxel's corners (a node counts once per voxel: the weights change, the rank does not)
-    nx, ny, nz = model.shape
-    X = model.node_coordinates()
-    eff = model.effective_fixed
-    G = np.zeros((n_parts + 1, 6, 6))
-    centre = 0.5 * np.array(model.shape, dtype=np.float64) * model.l0
-    lab = labels
-    for dx, dy, dz in CORNERS:
-        sl = (slice(dx, dx + nx), slice(dy, dy + ny), slice(dz, dz + nz))  # corner (dx, dy, dz) of each voxel
-        node_fixed = eff[sl]  # (nx, ny, nz, 3)
-        pos = (X[sl] - centre) / model.l0  # rotation arms in units of l0
-        for comp in range(3):
-            mask = node_fixed[..., comp] & (lab > 0)
-            if not mask.any():
-                continue
-            p = pos[mask]
-            rows = np.zeros((len(p), 6))
-            rows[:, comp] = 1.0  # translation along comp
-            # rotations w x r: about x -> (0, -z, y), about y -> (z, 0, -x), about z -> (-y, x, 0)
-            if comp == 0:
-                rows[:, 4], rows[:, 5] = p[:, 2], -p[:, 1]
-            elif comp == 1:
-                rows[:, 3], rows[:, 5] = -p[:, 2], p[:, 0]
-            else:
-                rows[:, 3], rows[:, 4] = p[:, 1], -p[:, 0]
-            np.add.at(G, lab[mask], rows[:, :, None] * rows[:, None, :])
-    for part in range(1, n_parts + 1):
-        ev = np.linalg.eigvalsh(G[part])
-        scale = max(ev[-1], 1.0)
-        free_modes = int(np.sum(ev <= 1e-9 * scale))
+    for part in range(1, found.n_parts + 1):
+        free_modes = int(found.free_modes[part])
         if free_modes:
-            vox = tuple(int(i) for i in np.argwhere(labels == part)[0])
-            size = int(np.count_nonzero(labels == part))
+            vox = tuple(int(i) for i in np.argwhere(found.labels == part)[0])
+            size = int(np.count_nonzero(found.labels == part))
             raise FEMError(
                 f"the solid has a part the supports do not hold ({free_modes} rigid-body motion(s) free): "
                 f"the face-connected part with voxel {vox} ({size} voxels); a mechanism or a floating part "

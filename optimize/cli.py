@@ -1,7 +1,10 @@
 """``hmps-topopt``: the command line.
 
-Subcommands (later issues add ``run`` and ``resume``):
+Subcommands:
 
+* ``run [CONFIG] [-o DIR] [--backend NAME] [--load-factor A] [--steps N] [--from D.npz] [--force]``:
+  a CA-IESO run into a run folder, one line per step and a progress bar;
+* ``resume DIR``: continue a run from its checkpoint;
 * ``show [CONFIG] [--design D.npz]``: the model summary;
 * ``export [CONFIG] -o FILE.vtu|FILE.stl [--design D.npz] [--solid-only] [--stl-unit m|mm]``;
 * ``analyze [CONFIG] [--load-factor A] [--backend NAME] [--design D.npz] [-o OUT.vtu]``: one
@@ -15,7 +18,9 @@ the full trace instead.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
+import math
 import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -25,6 +30,7 @@ from voxel.config import Config, ConfigError, load, load_demo
 from voxel.model import KIND_NAMES, VoxelModel
 
 from .registry import BackendError, backend_from_config
+from .runfolder import RunFolderError
 
 EXIT_USER_ERROR = 2
 
@@ -138,6 +144,78 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0 if r.converged else 1
 
 
+def _step_line(rec) -> str:  # noqa: ANN001
+    state = "ok" if rec.converged else "NOT CONVERGED"
+    return (
+        f"step {rec.step:4d}  {rec.phase:<7}  vol {100 * rec.volume_ratio:5.1f} %  C {rec.compliance:.5e} J  {state:<13} "
+        f"{rec.solver_work:>12}  {rec.analysis_s:6.1f} s  {rec.note}"
+    )
+
+
+def _run(opt, estimate: int) -> int:  # noqa: ANN001
+    from tqdm import tqdm
+
+    with tqdm(total=estimate, initial=opt.step, unit="step", desc="CA-IESO", leave=False, disable=not sys.stderr.isatty()) as bar:
+        opt.on_step = lambda rec: (tqdm.write(_step_line(rec)), bar.update(1))
+        opt.run_to_end()
+    if opt.best is None:
+        print(f"no converged design reached the target; see {opt.run / 'report.md'}")
+        return 1
+    print(f"stopped: {opt.stop_reason}; best design: step {opt.best['step']}, C = {opt.best['compliance']:.6e} J")
+    print(f"run folder: {opt.run}  (report.md, best.npz, best.stl, fields/series.pvd)")
+    return 0
+
+
+def _estimate_steps(cfg: Config) -> int:
+    o = cfg.optimizer
+    ieso = math.ceil(math.log(o.volume_ratio) / math.log(1.0 - o.removal_rate)) if o.volume_ratio < 1 else 0
+    return ieso + o.steps + 1
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .driver import CAIESO
+
+    cfg = _load_config(args.config)
+    solver = cfg.solver
+    if args.backend is not None:
+        solver = dataclasses.replace(solver, backend=args.backend)
+    if args.load_factor is not None:
+        if not args.load_factor > 0:
+            raise ConfigError(f"--load-factor must be > 0, got {args.load_factor:g}")
+        solver = dataclasses.replace(solver, load_factor=args.load_factor)
+    optimizer = cfg.optimizer if args.steps is None else dataclasses.replace(cfg.optimizer, steps=args.steps)
+    if args.steps is not None and args.steps < 0:
+        raise ConfigError(f"--steps must be >= 0, got {args.steps}")
+    cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
+    model = cfg.build_model()
+    initial = io.load_design(args.from_design, model).solid if args.from_design else None
+    backend = backend_from_config(cfg)
+    out = Path(args.output) if args.output else Path("runs") / (Path(args.config).stem if args.config else "demo")
+    from . import runfolder
+
+    runfolder.prepare(out, args.force)
+    opt = CAIESO(cfg, backend, out, initial_solid=initial)
+    opt.start(sys.argv)
+    print(f"CA-IESO on {model.name} with {backend.name} at load factor {_g(cfg.solver.load_factor)}: "
+          f"target {opt.n_target} of {opt.n_design} design voxels; run folder {out}", flush=True)
+    return _run(opt, _estimate_steps(cfg))
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from .driver import CAIESO
+
+    run = Path(args.run_dir)
+    cfg = load(run / "config.resolved.toml")
+    opt = CAIESO(cfg, backend_from_config(cfg), run)
+    opt.restore()
+    if opt.finished:
+        print(f"{run}: the run had finished ({opt.stop_reason}); writing its report again")
+        opt.finish()
+        return 0
+    print(f"resuming {run} at step {opt.step}", flush=True)
+    return _run(opt, _estimate_steps(cfg))
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-topopt``."""
     try:
@@ -152,6 +230,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
     p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run CA-IESO topology optimisation into a run folder")
+    run.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
+    run.add_argument("-o", "--output", help="run folder (default: runs/<config name>)")
+    run.add_argument("--backend", help="hmps, fem-linear or fem-tl (default: [solver] backend)")
+    run.add_argument("--load-factor", type=float, help="multiplier of the loads (default: [solver] load_factor)")
+    run.add_argument("--steps", type=int, help="CA-IESO steps after the target (default: [optimizer] steps)")
+    run.add_argument("--from", dest="from_design", help="start from a saved design (.npz), e.g. a small-deformation solution")
+    run.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
+    run.set_defaults(func=cmd_run)
+
+    res = sub.add_parser("resume", help="continue a run from its checkpoint")
+    res.add_argument("run_dir", help="the run folder")
+    res.set_defaults(func=cmd_resume)
 
     show = sub.add_parser("show", help="print the model summary of a configuration")
     show.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
@@ -184,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
-    except (ConfigError, BackendError, ValueError, OSError) as exc:
+    except (ConfigError, BackendError, RunFolderError, ValueError, OSError) as exc:
         if args.traceback:
             raise
         msg = " ".join(str(exc).split())  # one line, whatever the exception text holds

@@ -18,7 +18,7 @@ def _quick_start_commands() -> list[str]:
 def test_quick_start_is_exactly_two_commands() -> None:
     cmds = _quick_start_commands()
     assert len(cmds) == 2, cmds
-    assert cmds[0].startswith("python3 -m pip install . && hmps-topopt ")
+    assert cmds[0] == "python3 -m pip install . && hmps-topopt run"
     assert cmds[1] == 'python3 -m pip install ".[test]" && python3 -m pytest -m "not slow"'
 
 

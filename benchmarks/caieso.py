@@ -1,0 +1,64 @@
+"""The paper's clamped-beam CA-IESO runs, timed with the split analysis / update / output.
+
+1. small deformation (V_r 0.2, lambda 0.05, r_b 3), IESO to the target, with ``fem-linear``
+   and with ``hmps``;
+2. ``--finite``: CA-IESO from the hmps small-deformation design at 18 000x, lambda =
+   lambda_CA = 0.01, 112 steps, with ``hmps``.
+
+    python benchmarks/caieso.py [--finite] [--out runs/bench] [--backends fem-linear,hmps]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from _common import machine
+from optimize import backend_from_config, runfolder
+from optimize.driver import CAIESO
+from voxel import io
+from voxel.config import load
+
+
+def run(cfg, out: Path, initial=None) -> dict:  # noqa: ANN001
+    runfolder.prepare(out, force=True)
+    opt = CAIESO(cfg, backend_from_config(cfg), out, initial_solid=initial)
+    opt.start(sys.argv)
+    t = time.perf_counter()
+    opt.on_step = lambda rec: print(f"  step {rec.step:3d} {rec.phase:<7} vol {100 * rec.volume_ratio:5.1f} % C {rec.compliance:.5e} {rec.solver_work:>12} {rec.analysis_s:5.1f} s", flush=True)
+    opt.run_to_end()
+    wall = time.perf_counter() - t
+    return {"run": str(out), "backend": cfg.solver.backend, "load_factor": cfg.solver.load_factor, "steps": opt.step, "wall_s": wall, "times": opt.times, "best": opt.best, "stop": opt.stop_reason}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--finite", action="store_true")
+    p.add_argument("--out", default="runs/bench")
+    p.add_argument("--backends", default="fem-linear,hmps")
+    args = p.parse_args()
+    base = load(Path(__file__).resolve().parents[1] / "examples" / "clamped_beam.toml")
+    results = []
+    for backend in args.backends.split(","):
+        cfg = dataclasses.replace(base, solver=dataclasses.replace(base.solver, backend=backend))
+        print(f"small deformation, {backend}", flush=True)
+        results.append(run(cfg, Path(args.out) / f"small-{backend}"))
+        print(json.dumps(results[-1]), flush=True)
+    if args.finite:
+        start = io.load_design(Path(args.out) / "small-hmps" / "best.npz").solid
+        # the paper ran 112 steps whatever repeated: stop_on_repeat off
+        opt = dataclasses.replace(base.optimizer, removal_rate=0.01, ca_rate=0.01, steps=112, stop_on_repeat=False)
+        cfg = dataclasses.replace(base, solver=dataclasses.replace(base.solver, backend="hmps", load_factor=18000.0), optimizer=opt)
+        print("finite deformation 18 000x, hmps, 112 CA-IESO steps", flush=True)
+        results.append(run(cfg, Path(args.out) / "finite-hmps", initial=start))
+        print(json.dumps(results[-1]), flush=True)
+    print(json.dumps({"machine": machine(), "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""The CA-IESO update rules as pure functions over voxel arrays (FORMULATION.md §4).
+
+Each rule takes and returns plain arrays; the driver (:mod:`optimize.driver`) strings them
+together.  Ties are broken deterministically: a stable sort by value, then by voxel index.
+Every rule acts on whole *mirror orbits* when the model is symmetric, so a symmetric design
+stays exactly symmetric.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.ndimage
+
+from voxel.model import AXES, DESIGN, FIXED_SOLID, mirror_field
+from voxel.topology import FACE
+
+
+# -- sensitivity filter --------------------------------------------------------------------
+def cone_kernel(r_b: float) -> np.ndarray:
+    """Filter weights ``w = r_b - dist`` for voxel-centre distances ``dist < r_b`` (units of l0).
+
+    Returns
+    -------
+    ndarray, shape (2R+1, 2R+1, 2R+1), R = ceil(r_b) - 1
+    """
+    R = max(0, math.ceil(r_b) - 1)
+    d = np.arange(-R, R + 1, dtype=np.float64)
+    dist = np.sqrt(d[:, None, None] ** 2 + d[None, :, None] ** 2 + d[None, None, :] ** 2)
+    return np.where(dist < r_b, r_b - dist, 0.0)
+
+
+def filter_sensitivity(alpha: np.ndarray, r_b: float) -> np.ndarray:
+    """The r_b filter: ``sum_k w_ek alpha_k / sum_k w_ek`` over the voxels of the domain.
+
+    Parameters
+    ----------
+    alpha : ndarray, shape (nx, ny, nz)
+        Element sensitivities (strain energies, 0 for voids) [J].
+    r_b : float
+        Filter radius in units of l0 (paper 3).
+
+    Returns
+    -------
+    ndarray, shape (nx, ny, nz)
+        Filtered sensitivities; void voxels near the structure get a value (what CA uses).
+    """
+    w = cone_kernel(r_b)
+    num = scipy.ndimage.correlate(alpha, w, mode="constant", cval=0.0)
+    den = scipy.ndimage.correlate(np.ones_like(alpha), w, mode="constant", cval=0.0)  # kernel sum inside the domain
+    return num / den
+
+
+# -- symmetry --------------------------------------------------------------------------------
+def symmetrize(values: np.ndarray, axes: tuple[str, ...]) -> np.ndarray:
+    """Average a voxel field over its mirror orbits (the mean of all mirror images)."""
+    out = values.astype(np.float64)
+    for name in axes:
+        out = 0.5 * (out + mirror_field(out, AXES.index(name), vector=False))
+    return out
+
+
+def orbit_labels(shape: tuple[int, int, int], axes: tuple[str, ...]) -> np.ndarray:
+    """Each voxel's orbit, named by the smallest flat voxel index in it, int64 (nx, ny, nz)."""
+    idx = np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape)
+    out = idx.copy()
+    for name in axes:
+        out = np.minimum(out, mirror_field(out, AXES.index(name), vector=False))
+    return out
+
+
+def orbits_in_order(values: np.ndarray, mask: np.ndarray, orbits: np.ndarray, descending: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Orbits wholly inside ``mask``, sorted by value (then orbit name), and their sizes.
+
+    Returns
+    -------
+    names, sizes : ndarray of int64
+        Orbit names (smallest flat voxel index, see :func:`orbit_labels`) and member counts.
+    """
+    o = orbits.ravel()
+    m = mask.ravel()
+    names, inverse, sizes = np.unique(o, return_inverse=True, return_counts=True)
+    inside = np.bincount(inverse, weights=m.astype(np.float64), minlength=len(names)) == sizes
+    val = np.zeros(len(names))
+    val[inverse] = values.ravel()  # symmetric input: every member carries the same value
+    keep = np.flatnonzero(inside)
+    key = -val[keep] if descending else val[keep]
+    order = keep[np.lexsort((names[keep], key))]
+    return names[order], sizes[order]
+
+
+def _select(names: np.ndarray, sizes: np.ndarray, count: int) -> tuple[np.ndarray, int]:
+    """Take orbits in order while they fit in ``count`` voxels (skipping one that would overshoot)."""
+    taken = []
+    total = 0
+    for name, size in zip(names, sizes):
+        if total + size <= count:
+            taken.append(name)
+            total += int(size)
+            if total == count:
+                break
+    return np.array(taken, dtype=np.int64), total
+
+
+# -- IESO removal ------------------------------------------------------------------------------
+def removal_count(n_current: int, n_target: int, rate: float, mode: str, n_design: int) -> int:
+    """How many design voxels to remove this step: ``ceil(rate N)``, never below the target.
+
+    ``mode = "relative"``: N is the current solid design count (the paper's IESO);
+    ``"absolute"``: N is the design domain size (a fixed number per step).
+    """
+    base = n_current if mode == "relative" else n_design
+    return max(0, min(math.ceil(rate * base), n_current - n_target))
+
+
+def remove_lowest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray) -> tuple[np.ndarray, int]:
+    """Remove up to ``count`` solid design voxels of lowest ``values``, whole orbits at a time.
+
+    Returns
+    -------
+    solid : ndarray of bool
+        The new design (a copy).
+    removed : int
+        Voxels removed (``count`` unless no fitting orbit was left).
+    """
+    names, sizes = orbits_in_order(values, solid & (kind == DESIGN), orbits, descending=False)
+    take, total = _select(names, sizes, count)
+    out = solid.copy()
+    out[np.isin(orbits, take)] = False
+    return out, total
+
+
+def smallest_removable_orbit(solid: np.ndarray, kind: np.ndarray, orbits: np.ndarray) -> int:
+    """Size of the smallest orbit of solid design voxels (0 if none): the design is at the
+    target once fewer than this many voxels are left above it."""
+    _, sizes = orbits_in_order(np.zeros(solid.shape), solid & (kind == DESIGN), orbits, descending=False)
+    return int(sizes.min()) if len(sizes) else 0
+
+
+# -- CA addition -----------------------------------------------------------------------------
+def ca_candidates(solid: np.ndarray, kind: np.ndarray) -> np.ndarray:
+    """Void design voxels with at least one solid face neighbour, bool (nx, ny, nz)."""
+    grown = scipy.ndimage.binary_dilation(solid, structure=FACE)
+    return grown & ~solid & (kind == DESIGN)
+
+
+def add_highest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray) -> tuple[np.ndarray, int]:
+    """Add up to ``count`` CA candidates of highest ``values``, whole orbits at a time."""
+    names, sizes = orbits_in_order(values, ca_candidates(solid, kind), orbits, descending=True)
+    take, total = _select(names, sizes, count)
+    out = solid.copy()
+    out[np.isin(orbits, take)] = True
+    return out, total
+
+
+# -- connectivity -----------------------------------------------------------------------------
+def loads_held(held: np.ndarray, kind: np.ndarray, loaded_voxels: np.ndarray) -> bool:
+    """Whether every load pad voxel belongs to a held part."""
+    pads = loaded_voxels & (kind == FIXED_SOLID)
+    return bool(np.all(held[pads]))
+
+
+def loaded_voxels(loads: np.ndarray) -> np.ndarray:
+    """Voxels touching a loaded node, bool (nx, ny, nz)."""
+    loaded = np.any(loads != 0.0, axis=-1)
+    nx, ny, nz = (n - 1 for n in loaded.shape)
+    out = np.zeros((nx, ny, nz), dtype=bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                out |= loaded[dx : dx + nx, dy : dy + ny, dz : dz + nz]
+    return out

@@ -1,0 +1,183 @@
+"""The CA-IESO driver: runs, determinism, kill-and-resume, backends, guard rails."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optimize import backend_from_config, rules
+from optimize import runfolder as rf
+from optimize.driver import CAIESO
+from voxel import io
+from voxel.config import load_text
+from voxel.topology import parts
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The demo beam with CA-IESO steps after the target, so runs go through every phase.
+CFG = """
+[model]
+problem = "clamped_beam"
+scale = 0.25
+
+[solver]
+backend = "{backend}"
+load_factor = {alpha}
+
+[optimizer]
+volume_ratio = 0.3
+removal_rate = 0.08
+ca_rate = 0.04
+filter_radius = 3.0
+steps = {steps}
+"""
+
+
+def config(backend: str = "fem-linear", alpha: float = 1.0, steps: int = 4):  # noqa: ANN201
+    return load_text(CFG.format(backend=backend, alpha=alpha, steps=steps), "test.toml")
+
+
+def run_in_process(tmp: Path, cfg, initial=None) -> CAIESO:  # noqa: ANN001
+    out = rf.prepare(tmp, force=False)
+    opt = CAIESO(cfg, backend_from_config(cfg), out, initial_solid=initial)
+    opt.start(["test"])
+    opt.run_to_end()
+    return opt
+
+
+def designs(run: Path) -> dict[str, np.ndarray]:
+    return {p.name: io.load_design(p).solid for p in sorted((run / "designs").glob("*.npz"))}
+
+
+def test_a_run_goes_through_every_phase_and_writes_its_folder(tmp_path: Path) -> None:
+    opt = run_in_process(tmp_path / "run", config())
+    rows = rf.read_history(tmp_path / "run" / "history.csv")
+    phases = [r["phase"] for r in rows]
+    assert phases[0] == "ieso" and "target" in phases and "ca-ieso" in phases
+    first = phases.index("target")
+    # after the target: CA addition, then IESO back to the target, steps = 4 analyses later
+    assert phases[first + 1] == "ca-ieso" and phases[-1] == "target"
+    assert int(rows[-1]["step"]) - int(rows[first]["step"]) >= 4
+    tgt = [r for r in rows if r["phase"] == "target"]
+    n_target = opt.n_target
+    assert all(int(r["design_solid"]) - n_target in (0, 1) for r in tgt)  # x-mirror orbits of 2
+    assert opt.best["compliance"] == min(float(r["compliance_J"]) for r in tgt if r["converged"] == "True")
+    run = tmp_path / "run"
+    for name in ("config.resolved.toml", "meta.json", "checkpoint.npz", "best.npz", "best.stl", "best.png", "history.png", "report.md", "fields/series.pvd"):
+        assert (run / name).exists(), name
+    assert len(io.read_pvd(run / "fields" / "series.pvd")) == len(rows)
+    assert len(designs(run)) == len(tgt)
+    assert load_text((run / "config.resolved.toml").read_text()).optimizer.steps == 4
+
+
+def test_two_runs_are_identical(tmp_path: Path) -> None:
+    a = run_in_process(tmp_path / "a", config())
+    b = run_in_process(tmp_path / "b", config())
+    ra, rb = (rf.read_history(p / "history.csv") for p in (a.run, b.run))
+    assert [r["compliance_J"] for r in ra] == [r["compliance_J"] for r in rb]
+    da, db = designs(a.run), designs(b.run)
+    assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONPATH": str(ROOT)})
+
+
+@pytest.mark.parametrize("kill_after", [3, 9])
+def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, kill_after: int) -> None:
+    cfg = tmp_path / "beam.toml"
+    cfg.write_text(CFG.format(backend="fem-linear", alpha=1.0, steps=4))
+    full = _cli("run", str(cfg), "-o", "full", cwd=tmp_path)
+    assert full.wait(timeout=300) == 0, full.stderr.read()
+    victim = _cli("run", str(cfg), "-o", "killed", cwd=tmp_path)
+    hist = tmp_path / "killed" / "history.csv"
+    deadline = time.time() + 240
+    while time.time() < deadline:  # SIGKILL once k steps are in the history
+        if hist.exists() and len(hist.read_text().splitlines()) - 1 >= kill_after:
+            break
+        time.sleep(0.01)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait(timeout=30)
+    resumed = _cli("resume", "killed", cwd=tmp_path)
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    a = rf.read_history(tmp_path / "full" / "history.csv")
+    b = rf.read_history(tmp_path / "killed" / "history.csv")
+    assert [r["step"] for r in a] == [r["step"] for r in b]
+    for ra, rb in zip(a, b):
+        assert float(rb["compliance_J"]) == pytest.approx(float(ra["compliance_J"]), rel=1e-12)
+        assert ra["design_solid"] == rb["design_solid"] and ra["phase"] == rb["phase"]
+    da, db = designs(tmp_path / "full"), designs(tmp_path / "killed")
+    assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)  # bit-identical designs
+    assert len(io.read_pvd(tmp_path / "killed" / "fields" / "series.pvd")) == len(a)
+
+
+def test_hmps_and_fem_find_the_same_coarse_beam(tmp_path: Path) -> None:
+    runs = {}
+    for backend in ("fem-linear", "hmps"):
+        cfg = config(backend, steps=0)
+        cfg = dataclasses.replace(cfg, optimizer=dataclasses.replace(cfg.optimizer, volume_ratio=0.2, removal_rate=0.05))
+        runs[backend] = run_in_process(tmp_path / backend, cfg)
+    best = {k: io.load_design(v.run / "best.npz").solid for k, v in runs.items()}
+    a, b = best["fem-linear"], best["hmps"]
+    iou = (a & b).sum() / (a | b).sum()
+    # the paper's Fig. 3 claim, "almost the same form", at quarter scale: IoU >= 0.7
+    assert iou >= 0.7, iou
+
+
+def test_a_removal_that_cuts_the_load_off_is_refused(tmp_path: Path) -> None:
+    opt = CAIESO(config(), backend_from_config(config()), rf.prepare(tmp_path / "r", False))
+    m = opt.model
+    proposed = m.solid.copy()
+    nx = m.shape[0]
+    proposed[8:10, :, :] = False  # two cuts through the whole depth: the middle floats
+    proposed[nx - 10 : nx - 8, :, :] = False
+    alpha = np.ones(m.shape)
+    alpha[8:10, 3, :] = alpha[nx - 10 : nx - 8, 3, :] = 2.0  # these go back first
+    solid, note = opt._clean(proposed, alpha, int(m.solid.sum() - proposed.sum()))
+    assert "refused" in note and "disconnect a load" in note
+    assert rules.loads_held(parts(m, solid).held_voxels(), m.kind, opt.loaded)
+    restored = solid & ~proposed
+    # only bridges come back: removing orbits in ascending sensitivity, the first orbit that
+    # would cut the load path through each cut is kept; here that is 1 orbit (2 voxels) per
+    # cut row... the two cuts are mirror images, so one orbit bridges both
+    assert restored.any() and int(restored.sum()) <= 8
+    assert (alpha[restored] == 2.0).all()  # the low-valued voxels, removed first, stay removed
+
+
+def test_non_converged_analyses_are_flagged_and_never_best(tmp_path: Path) -> None:
+    cfg = config("hmps", steps=0)
+    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, hmps=dataclasses.replace(cfg.solver.hmps, max_steps=5)))
+    opt = run_in_process(tmp_path / "nc", cfg)
+    rows = rf.read_history(tmp_path / "nc" / "history.csv")
+    assert all(r["converged"] == "False" for r in rows) and "did not converge" in rows[0]["note"]
+    assert opt.best is None and "No converged design" in (tmp_path / "nc" / "report.md").read_text()
+    assert all(np.isfinite(float(r["compliance_J"])) for r in rows)
+
+
+def test_two_stage_run_from_a_saved_design(tmp_path: Path) -> None:
+    first = run_in_process(tmp_path / "small", config(steps=0))
+    start = io.load_design(first.run / "best.npz").solid
+    second = run_in_process(tmp_path / "large", config(alpha=2000.0, steps=2), initial=start)
+    rows = rf.read_history(second.run / "history.csv")
+    assert rows[0]["phase"] == "target" and int(rows[0]["design_solid"]) == int(start.sum() - (second.model.kind != 0)[start].sum())
+    assert rows[1]["phase"] == "ca-ieso" and "CA added" in rows[0]["note"]
+
+
+def test_cli_refuses_a_non_empty_run_folder(tmp_path: Path) -> None:
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    p = _cli("run", "-o", "busy", cwd=tmp_path)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 2 and "not empty; use --force" in err and len(err.strip().splitlines()) == 1
+    p = _cli("resume", "nowhere", cwd=tmp_path)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 2 and "error:" in err
