@@ -91,10 +91,10 @@ def _cli(*args: str, cwd: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONPATH": str(ROOT)})
 
 
-@pytest.mark.parametrize("kill_after", [3, 9])
-def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, kill_after: int) -> None:
+@pytest.mark.parametrize("backend, kill_after", [("fem-linear", 3), ("fem-linear", 9), ("hmps", 7)])
+def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, backend: str, kill_after: int) -> None:
     cfg = tmp_path / "beam.toml"
-    cfg.write_text(CFG.format(backend="fem-linear", alpha=1.0, steps=4))
+    cfg.write_text(CFG.format(backend=backend, alpha=1.0, steps=4))
     full = _cli("run", str(cfg), "-o", "full", cwd=tmp_path)
     assert full.wait(timeout=300) == 0, full.stderr.read()
     victim = _cli("run", str(cfg), "-o", "killed", cwd=tmp_path)
