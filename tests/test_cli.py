@@ -78,11 +78,6 @@ def test_usage_errors_exit_2() -> None:
     assert run("frobnicate").returncode == 2
 
 
-def test_validate_entry_point_says_not_built() -> None:
-    p = subprocess.run([sys.executable, "-m", "validation.cli"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert p.returncode == 2 and "not built yet" in p.stderr
-
-
 def test_console_scripts_are_declared() -> None:
     import tomllib
 

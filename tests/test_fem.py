@@ -289,27 +289,11 @@ def test_euler_column_reaches_its_plateau(tmp_path) -> None:  # noqa: ANN001
     assert text[1].startswith("step,load_factor,load_point_displacement_m") and len(text) == len(res.path) + 2
 
 
-def _arch(rise: int, span: int = 40, thick: int = 2) -> VoxelModel:
-    """A clamped parabolic voxel arch (plane: z fixed), 2 voxels thick, point load at the crown."""
-    nx, ny = span + 4, rise + thick
-    solid = np.zeros((nx, ny, 1), bool)
-    for a in range(nx):
-        xc = a + 0.5 - nx / 2
-        h = rise * (1 - (xc / (span / 2)) ** 2) if abs(xc) < span / 2 else 0.0
-        solid[a, int(np.floor(h)) : int(np.floor(h)) + thick, :] = True
-    kind = np.full(solid.shape, DESIGN, np.int8)
-    kind[:2][solid[:2]] = FIXED_SOLID
-    kind[-2:][solid[-2:]] = FIXED_SOLID
-    fixed = np.zeros((nx + 1, ny + 1, 2, 3), bool)
-    fixed[:3] = True
-    fixed[nx - 2 :] = True
-    fixed[..., 2] = True
-    c = nx // 2
-    ytop = int(np.flatnonzero(solid[c - 1, :, 0] | solid[c, :, 0]).max()) + 1
-    loads = np.zeros((nx + 1, ny + 1, 2, 3))
-    loads[c, ytop, :, 1] = -0.5
-    kind[c - 1 : c + 1, ytop - 1, :] = FIXED_SOLID
-    return VoxelModel(solid=solid, kind=kind, l0=L0, material=STEEL, fixed=fixed, loads=loads, symmetry=("x",))
+def _arch(rise: int) -> VoxelModel:
+    """The registered clamped parabolic arch, 40 voxels span, 2 thick, crown load."""
+    from voxel.problems import arch
+
+    return arch(span=40, rise=rise, thickness=2)
 
 
 def test_shallow_arch_snaps_through_a_limit_point() -> None:

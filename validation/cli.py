@@ -1,12 +1,16 @@
-"""``hmps-validate``: runs the validation studies and writes the report.
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full] -o DIR``.
 
-The studies arrive with the validation issue; until then the command says so and exits 2.
+Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
+``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  The smoke scale
+runs in minutes; the full scale is the paper's models and takes hours on 2 cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from pathlib import Path
 
 STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper")
 
@@ -14,17 +18,26 @@ STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper")
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-validate``."""
     p = argparse.ArgumentParser(prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper.")
-    p.add_argument("study", nargs="?", default="all", choices=STUDIES)
-    p.add_argument("--scale", choices=("smoke", "full"), default="smoke")
-    p.add_argument("-o", "--output", default="validation-report")
+    p.add_argument("studies", nargs="*", default=["all"], help=f"one or more of {', '.join(STUDIES)} (default: all)")
+    p.add_argument("--scale", choices=("smoke", "full", "full-2d"), default="smoke",
+                   help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block)")
+    p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
+    p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    print(f"error: the validation study {args.study!r} is not built yet in this version", file=sys.stderr)
-    return 2
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    bad = [s for s in args.studies if s not in STUDIES]
+    if bad:
+        print(f"error: unknown study {bad[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
+    from .report import main_report
+
+    return main_report(args.studies, args.scale, Path(args.output), progress=lambda s: print(s, flush=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

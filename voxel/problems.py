@@ -256,6 +256,70 @@ def cantilever(
 
 
 @dataclass(frozen=True)
+class ArchParams:
+    """Parameters of :func:`arch` (config table ``[model]``, problem ``"arch"``)."""
+
+    span: int = param(40, int, "clear span in voxels (between the 2-voxel clamped blocks)", ge=4)
+    rise: int = param(6, int, "rise of the parabolic centreline in voxels", ge=1)
+    thickness: int = param(2, int, "thickness of the arch in voxels", ge=1)
+    l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
+    P: float = param(1.0, float, "total downward (-y) load at the crown at load factor 1", "N", gt=0.0)
+
+
+def arch(span: int = 40, rise: int = 6, thickness: int = 2, l0: float = 1e-3, P: float = 1.0, material: Material = STEEL) -> VoxelModel:
+    """A shallow parabolic arch clamped at both ends, a plane model (one voxel deep, z fixed).
+
+    A snap-through benchmark: with rise 6 and thickness 2 voxels over a span of 40 the crown
+    load passes a symmetric limit point (FEM-TL: 1853 N); a deeper arch (rise 8) bifurcates
+    antisymmetrically first.
+
+    Parameters
+    ----------
+    span, rise, thickness : int
+        In voxels.  The voxel column ``a`` of the span holds ``thickness`` voxels from
+        ``floor(rise (1 - (2 xc / span)^2))``, ``xc`` its centre from mid-span.
+    l0 : float
+        Voxel edge [m].
+    P : float
+        Load [N] on the crown's top node column (z = 0 and 1: P/2 each).
+    material : Material
+
+    Returns
+    -------
+    VoxelModel
+        ``(span + 4) x (rise + thickness) x 1`` voxels; the 2-voxel end blocks are clamped on
+        every node; the crown's two top voxels are the load pad; symmetry ``("x",)``.
+    """
+    for name, v in (("span", span), ("rise", rise), ("thickness", thickness)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    if span % 2:
+        raise ValueError(f"span must be even (a crown node on the mirror plane), got {span}")
+    nx, ny = span + 2 * SUPPORT_VOXELS, rise + thickness
+    shape = (nx, ny, 1)
+    solid = np.zeros(shape, dtype=bool)
+    for a in range(nx):
+        xc = a + 0.5 - nx / 2
+        h = rise * (1.0 - (xc / (span / 2)) ** 2) if abs(xc) < span / 2 else 0.0
+        b0 = int(np.floor(h))
+        solid[a, b0 : b0 + thickness, :] = True
+    fixed_solid = np.zeros(shape, dtype=bool)
+    fixed_solid[:SUPPORT_VOXELS] = solid[:SUPPORT_VOXELS]
+    fixed_solid[-SUPPORT_VOXELS:] = solid[-SUPPORT_VOXELS:]
+    fixed = np.zeros((nx + 1, ny + 1, 2, 3), dtype=bool)
+    fixed[: SUPPORT_VOXELS + 1] = True
+    fixed[nx - SUPPORT_VOXELS :] = True
+    fixed[..., 2] = True  # plane model
+    c = nx // 2
+    ytop = int(np.flatnonzero(solid[c - 1, :, 0] | solid[c, :, 0]).max()) + 1
+    loads = np.zeros((nx + 1, ny + 1, 2, 3))
+    loads[c, ytop, :, 1] = -0.5 * P
+    kind = np.full(shape, DESIGN, dtype=np.int8)
+    kind[fixed_solid | (_pad_voxels(np.any(loads != 0.0, axis=-1)) & solid)] = FIXED_SOLID
+    return VoxelModel(solid=solid, kind=kind, l0=l0, material=material, fixed=fixed, loads=loads, symmetry=("x",), name=f"arch({span}, rise {rise}, t {thickness})")
+
+
+@dataclass(frozen=True)
 class Problem:
     """A named model factory and the dataclass of its parameters."""
 
@@ -268,6 +332,7 @@ PROBLEMS: dict[str, Problem] = {
     "clamped_beam": Problem("clamped_beam", clamped_beam, ClampedBeamParams),
     "corner_block": Problem("corner_block", corner_block, CornerBlockParams),
     "cantilever": Problem("cantilever", cantilever, CantileverParams),
+    "arch": Problem("arch", arch, ArchParams),
 }
 
 

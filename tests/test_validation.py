@@ -1,0 +1,79 @@
+"""The validation studies at smoke scale: each runs, and its numbers meet their truths."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from validation.cantilever import large_deflection_study, linear_study
+from validation.elastica import MATTIASSON, elastica
+from validation.paper import paper_study
+from validation.snapthrough import snapthrough_study
+from validation.topology import topology_study
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("alpha", sorted(MATTIASSON))
+def test_elastica_by_shooting_matches_mattiasson(alpha: float) -> None:
+    w, u = MATTIASSON[alpha]
+    e = elastica(alpha)
+    # the published values have 5 significant digits: half a unit in the last is <= 3.2e-4 relative
+    assert e.w == pytest.approx(w, rel=3.2e-4) and e.u == pytest.approx(u, rel=3.2e-4)
+
+
+def _check(result, fragment: str):  # noqa: ANN001, ANN202
+    return next(c for c in result.checks if fragment in c.quantity)
+
+
+def test_cantilever_studies() -> None:
+    lin = linear_study("smoke")
+    assert _check(lin, "HMPS tip / Timoshenko").passed
+    assert lin.data["fem_extrapolated_ratio"] == pytest.approx(0.987, abs=0.003)  # the prototype's converged FEM
+    # a finding, reported as a failing check: at E_art = 0.1 E, HMPS is 5 % softer than the converged FEM
+    assert _check(lin, "converged FEM").rel_diff == pytest.approx(0.052, abs=0.005)
+    large = large_deflection_study("smoke")
+    assert not large.failed
+
+
+def test_topology_study(tmp_path: Path) -> None:
+    res = topology_study("smoke", tmp_path)
+    assert not res.failed, [c.record() for c in res.failed]
+    assert res.data["clamped_beam"]["iou"] >= 0.85  # the quarter beam: measured 0.92
+    assert (tmp_path / "topology_clamped_beam.png").exists()
+
+
+def test_snapthrough_study(tmp_path: Path) -> None:
+    res = snapthrough_study("smoke", tmp_path)
+    c = _check(res, "arch")
+    assert c.passed and res.data["arch"]["fem_bifurcation_before_limit"] is False
+    lo, hi = res.data["arch"]["hmps_bracket"]
+    assert (hi - lo) / lo <= 0.01  # bisected to 1 %
+
+
+def test_paper_study(tmp_path: Path) -> None:
+    res = paper_study("smoke", tmp_path)
+    # HMPS against FEM on the top-loaded design: a verdict
+    assert _check(res, "top_load: HMPS snap-through / FEM limit").passed
+    # the bottom-loaded design is a tension V: neither method finds a snap
+    assert res.data["beam_small_bottom"]["hmps_snap"] is None and res.data["beam_small_bottom"]["fem_limit"] is None
+    overload = _check(res, "CA-IESO design at")
+    assert overload.kind == "min" and overload.ours > 0  # a number, whatever its verdict (a finding at smoke scale)
+
+
+def test_hmps_validate_writes_report_and_json(tmp_path: Path) -> None:
+    out = tmp_path / "rep"
+    p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "-o", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1  # the HMPS-vs-converged-FEM goal fails (a finding): exit 1
+    data = json.loads((out / "results.json").read_text())
+    checks = [c for s in data["studies"] for c in s["checks"]]
+    report = (out / "report.md").read_text()
+    assert "**FAIL**" in report and "cantilever_large.png" in report and (out / "cantilever_large.png").exists()
+    for c in checks:  # every check of the JSON is a row of the report, with the same number
+        assert c["quantity"] in report and f"{c['ours']:.6g}" in report
+    bad = subprocess.run([sys.executable, "-m", "validation.cli", "nonsense"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: unknown study")

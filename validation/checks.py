@@ -1,0 +1,85 @@
+"""What a validation study returns: checks with their tolerances, figures and raw numbers."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Check:
+    """One comparison.
+
+    Attributes
+    ----------
+    study, quantity : str
+        Where it comes from and what is compared.
+    ours, reference : float
+        Our number and the independent truth (closed form, the other backend, the paper).
+    tolerance : float or None
+        Allowed relative difference (``kind = "rel"``), or the minimum (``kind = "min"``);
+        None for an informative comparison without a verdict (``kind = "info"``).
+    kind : {"rel", "min", "max", "info"}
+    why : str
+        The justification of the tolerance, or what the comparison means.
+    """
+
+    study: str
+    quantity: str
+    ours: float
+    reference: float
+    tolerance: float | None
+    kind: str
+    why: str
+
+    @property
+    def rel_diff(self) -> float:
+        """``ours / reference - 1`` (nan for a zero reference)."""
+        return self.ours / self.reference - 1.0 if self.reference else math.nan
+
+    @property
+    def passed(self) -> bool | None:
+        """The verdict (None for ``info``)."""
+        if self.kind == "rel":
+            return bool(abs(self.rel_diff) <= self.tolerance)
+        if self.kind == "min":
+            return bool(self.ours >= self.tolerance)
+        if self.kind == "max":
+            return bool(self.ours <= self.tolerance)
+        return None
+
+    def record(self) -> dict[str, Any]:
+        """As a JSON-ready dict (with the verdict)."""
+        return asdict(self) | {"rel_diff": self.rel_diff, "passed": self.passed}
+
+
+def rel(study: str, quantity: str, ours: float, reference: float, tol: float, why: str) -> Check:
+    """A relative-difference check."""
+    return Check(study, quantity, float(ours), float(reference), tol, "rel", why)
+
+
+def at_least(study: str, quantity: str, ours: float, minimum: float, why: str) -> Check:
+    """``ours >= minimum``."""
+    return Check(study, quantity, float(ours), float(minimum), minimum, "min", why)
+
+
+def info(study: str, quantity: str, ours: float, reference: float, why: str) -> Check:
+    """A comparison reported without a verdict (e.g. against the paper's own numbers)."""
+    return Check(study, quantity, float(ours), float(reference), None, "info", why)
+
+
+@dataclass
+class StudyResult:
+    """A study's checks, figures (paths relative to the report folder) and data."""
+
+    name: str
+    checks: list[Check] = field(default_factory=list)
+    figures: list[str] = field(default_factory=list)
+    data: dict[str, Any] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def failed(self) -> list[Check]:
+        """Checks that did not pass."""
+        return [c for c in self.checks if c.passed is False]

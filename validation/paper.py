@@ -1,0 +1,96 @@
+"""The paper's table, side by side with ours.
+
+1. The small-deformation clamped-beam design (HMPS IESO, V_r 0.2): its HMPS snap-through
+   factor (paper: 12 910 x 15 N) and, as the independent check, its FEM limit load.
+2. CA-IESO from that design at 18 000x (lambda = lambda_CA = 0.01): the paper's design does
+   not snap at 18 000x but does at 30 000x.
+3. (full scale only) The corner block designed at 10 000x: its snap factor (paper 36 700x).
+
+At smoke scale the models are quarter-size, so the paper's numbers are not a reference:
+they are listed for orientation (``info``), and only HMPS against FEM is a verdict.
+
+Load edge.  FORMULATION §6 puts the mid-span load on the bottom edge.  The small-deformation
+design is then a V hanging from the top corners, its members in tension, and it does not
+snap at all (measured at quarter scale: no HMPS snap up to 2e5 x, no FEM limit point).  The
+paper's design snaps at 12 910x, so its members are in compression: loaded on the top edge,
+IESO makes the inverted V (an arch) and that snaps (quarter scale: HMPS 1725x, FEM 1706x).
+The study therefore runs the paper's snap statements on the top-loaded beam and reports the
+bottom-loaded design alongside.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from optimize import backend_from_config, runfolder
+from optimize.driver import CAIESO
+from voxel import io
+from voxel.config import load_text
+
+from .checks import StudyResult, at_least, info
+from .snapthrough import compare, hmps_snap_factor
+
+PAPER = {"beam_small_snap": 12910.0, "beam_18000_stable_at": 18000.0, "beam_18000_snaps_at": 30000.0, "block_10000_snap": 36700.0}
+SCALES = {
+    "smoke": {"beam": 0.25, "ca_steps": 6, "block": None},
+    "full": {"beam": 1.0, "ca_steps": 112, "block": 1.0},
+    "full-2d": {"beam": 1.0, "ca_steps": 112, "block": None},  # the 3D block takes hours on 2 cores
+}
+#: The paper designs at 18 000x a beam whose small-deformation design snaps at 12 910x: 1.394
+#: times its snap factor.  At smoke scale the second stage uses that ratio (18 000x means
+#: nothing for a quarter-size beam that snaps at ~1 700x).
+OVERLOAD = PAPER["beam_18000_stable_at"] / PAPER["beam_small_snap"]
+
+
+def _run(text: str, folder: Path, initial=None) -> CAIESO:  # noqa: ANN001
+    cfg = load_text(text, f"<paper {folder.name}>")
+    runfolder.prepare(folder, force=True)
+    opt = CAIESO(cfg, backend_from_config(cfg), folder, initial_solid=initial)
+    opt.start(["hmps-validate", "paper"])
+    opt.run_to_end()
+    return opt
+
+
+def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
+    """Reproduce the paper's snap-through statements at ``scale``."""
+    t0 = time.perf_counter()
+    res = StudyResult("paper")
+    cfg = SCALES[scale]
+    base = Path(out) / "paper" if out is not None else Path(tempfile.mkdtemp(prefix="paper-"))
+    s = cfg["beam"]
+    beam = f'[model]\nproblem = "clamped_beam"\nscale = {s}\nload_edge = "{{edge}}"\n[solver]\nbackend = "hmps"\nload_factor = {{alpha}}\n[optimizer]\nvolume_ratio = 0.2\nremoval_rate = {{rate}}\nca_rate = {{rate}}\nfilter_radius = 3.0\nsteps = {{steps}}\nstop_on_repeat = false\n'
+    # 0. the bottom-loaded design (FORMULATION's default): a tension structure
+    bottom = _run(beam.format(edge="bottom", alpha=1.0, rate=0.05, steps=0), base / "beam-small-bottom")
+    mb = bottom.model.with_solid(io.load_design(bottom.run / "best.npz").solid)
+    res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0, max_factor=2e5)
+    # 1. the top-loaded small-deformation design: HMPS snap factor, FEM limit load
+    small = _run(beam.format(edge="top", alpha=1.0, rate=0.05, steps=0), base / "beam-small")
+    design = io.load_design(small.run / "best.npz").solid
+    model = small.model.with_solid(design)
+    res.data["beam_small"] = compare(model, "beam_small_design_top_load", res, out, start=1000.0, max_factor=2e5)
+    ours = res.data["beam_small"]["hmps_snap"] or float("nan")
+    res.checks.append(info(res.name, f"beam (scale {s:g}, top load) small-deformation design: HMPS snap factor vs the paper's", ours, PAPER["beam_small_snap"], "the paper's design and load details differ; at smoke scale the model is quarter-size"))
+    # 2. CA-IESO above that snap factor (the paper: 18 000x); the evolved design must not snap there
+    alpha = 18000.0 if scale.startswith("full") else OVERLOAD * ours
+    large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / "beam-large", initial=design)
+    if large.best is not None:
+        d18 = large.model.with_solid(io.load_design(large.run / "best.npz").solid)
+        snap = hmps_snap_factor(d18, start=0.5 * alpha, max_factor=20 * alpha)
+        found = snap.factor if snap.factor is not None else 20 * alpha
+        res.data["beam_large"] = {"load_factor": alpha, "best_step": large.best["step"], "compliance": large.best["compliance"], "hmps_snap": snap.factor, "bracket": snap.bracket}
+        res.checks.append(at_least(res.name, f"beam (scale {s:g}, top load) CA-IESO design at {alpha:.0f}x: HMPS snap factor / design load", found / alpha, 1.0,
+                                   "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
+        res.checks.append(info(res.name, f"the same, snap factor / small design's (paper: between 18 000/12 910 and 30 000/12 910)", found / ours, PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
+    # 3. the 3D block at 10 000x (full scale only: hours on 2 cores)
+    if cfg["block"] is not None:
+        block = f'[model]\nproblem = "corner_block"\nscale = {cfg["block"]}\n[solver]\nbackend = "hmps"\nload_factor = 10000.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 50\nstop_on_repeat = false\n'
+        run = _run(block, base / "block-10000")
+        if run.best is not None:
+            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+            snap = hmps_snap_factor(d, start=10000.0, max_factor=2e5)
+            res.data["block_10000"] = {"best_step": run.best["step"], "hmps_snap": snap.factor, "bracket": snap.bracket}
+            res.checks.append(info(res.name, "corner block 10 000x design: HMPS snap factor", snap.factor or float("nan"), PAPER["block_10000_snap"], "the paper's Fig. 12"))
+    res.seconds = time.perf_counter() - t0
+    return res

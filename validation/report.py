@@ -1,0 +1,87 @@
+"""Run the validation studies and write ``report.md`` and ``results.json``."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Callable
+
+from voxel import io
+
+from .cantilever import large_deflection_study, linear_study
+from .checks import StudyResult
+from .paper import paper_study
+from .snapthrough import snapthrough_study
+from .topology import topology_study
+
+STUDIES: dict[str, list[Callable[..., StudyResult]]] = {
+    "cantilever": [lambda scale, out: linear_study(scale), large_deflection_study],
+    "topology": [topology_study],
+    "snapthrough": [snapthrough_study],
+    "paper": [paper_study],
+}
+
+
+def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = lambda s: None) -> list[StudyResult]:
+    """Run the named studies (``all`` = every one) at ``scale``, figures into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    chosen = list(STUDIES) if "all" in names else names
+    results = []
+    for name in chosen:
+        for study in STUDIES[name]:
+            progress(f"running {name} ...")
+            r = study(scale, out)
+            results.append(r)
+            progress(f"  {r.name}: {len(r.checks)} checks, {len(r.failed)} failed, {r.seconds:.0f} s")
+    return results
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def write_report(results: list[StudyResult], scale: str, out: Path, wall: float) -> tuple[Path, Path]:
+    """``report.md`` (a table per study, the figures) and ``results.json`` with the same numbers."""
+    when = datetime.datetime.now().isoformat(timespec="seconds")
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    n_fail = sum(len(r.failed) for r in results)
+    n_checks = sum(1 for r in results for c in r.checks if c.passed is not None)
+    lines = [
+        f"# hmps-topopt validation report ({scale} scale)",
+        "",
+        f"{when}; {machine}; wall time {wall:.0f} s.",
+        f"**{n_checks - n_fail} of {n_checks} checks pass**" + (f"; {n_fail} fail (findings, listed as such)." if n_fail else "."),
+        "Rows marked *info* compare with the paper's own numbers, which depend on details the paper does not give.",
+        "",
+    ]
+    for r in results:
+        lines += [f"## {r.name} ({r.seconds:.0f} s)", "", "| quantity | ours | reference | rel. diff | tolerance | result | why |", "|---|---|---|---|---|---|---|"]
+        for c in r.checks:
+            tol = "-" if c.tolerance is None else (f"{c.tolerance:g}" if c.kind == "rel" else f">= {c.tolerance:g}")
+            verdict = "info" if c.passed is None else ("pass" if c.passed else "**FAIL**")
+            lines.append(f"| {c.quantity} | {_fmt(c.ours)} | {_fmt(c.reference)} | {c.rel_diff:+.2%} | {tol} | {verdict} | {c.why} |")
+        lines.append("")
+        for f in r.figures:
+            lines += [f"![{f}]({f})", ""]
+    md = out / "report.md"
+    io.atomic_write_text(md, "\n".join(lines))
+    payload = {"scale": scale, "date": when, "machine": machine, "wall_s": wall, "studies": [{"name": r.name, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data} for r in results]}
+    js = out / "results.json"
+    io.atomic_write_text(js, json.dumps(payload, indent=1, default=lambda o: o if not hasattr(o, "tolist") else o.tolist()))
+    return md, js
+
+
+def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print) -> int:
+    """Run, write, and return the exit status (1 if a check failed)."""
+    t = time.perf_counter()
+    results = run_studies(names, scale, out, progress)
+    md, js = write_report(results, scale, out, time.perf_counter() - t)
+    failed = [c for r in results for c in r.failed]
+    progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")
+    for c in failed:
+        progress(f"  FAIL {c.study}: {c.quantity}: ours {c.ours:.6g}, reference {c.reference:.6g} ({c.rel_diff:+.2%})")
+    return 1 if failed else 0

@@ -1,0 +1,168 @@
+"""Snap-through loads: HMPS load ramping (FORMULATION §5) against the FEM arc-length limit point.
+
+HMPS has no arc-length control: the load factor is ramped, each solve warm-started from the
+previous equilibrium.  Beyond the limit point no nearby equilibrium exists and the
+relaxation falls onto a remote branch: the load-point displacement jumps far beyond the
+increment extrapolated from the last two equilibria (:data:`JUMP` times it), or the solve
+does not settle.  The snap factor is bisected between the last stable and the first snapped
+load to 1 %.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fem_reference import limit_load
+from hmps import HMPSBackend
+from voxel.model import VoxelModel
+from voxel.problems import arch
+from voxel.response import Response
+
+from .checks import StudyResult, info, rel
+
+#: A load-point displacement increment this many times the extrapolated one is a snap: the
+#: stable branch near a limit softens by a factor of a few at most within one ramp step of
+#: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
+JUMP = 5.0
+
+
+def load_point(model: VoxelModel, r: Response) -> float:
+    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m]."""
+    return float((model.loads * r.u).sum() / np.abs(model.loads).sum())
+
+
+@dataclass
+class SnapResult:
+    """HMPS snap-through factor and the ramp that found it."""
+
+    factor: float | None  # midpoint of the final bracket, None if no snap up to max_factor
+    bracket: tuple[float, float] | None
+    curve: list[tuple[float, float]] = field(default_factory=list)  # (load factor, load-point displacement) of stable states
+    solves: int = 0
+
+
+def hmps_snap_factor(
+    model: VoxelModel,
+    start: float,
+    max_factor: float,
+    growth: float = 1.1,
+    rel_tol: float = 0.01,
+    backend: HMPSBackend | None = None,
+) -> SnapResult:
+    """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    start, max_factor : float
+        First and largest load factors of the ramp.
+    growth : float
+        Ratio between ramp steps (10 %).
+    rel_tol : float
+        Relative width of the final bracket (1 %).
+    backend : HMPSBackend, optional
+        Default: residual tolerance 1e-6 (a load-point displacement to ~1e-5).
+    """
+    hb = backend or HMPSBackend(tol=1e-6, max_steps=200_000)
+    curve: list[tuple[float, float]] = [(0.0, 0.0)]
+    states: list[Response | None] = [None]
+    solves = 0
+
+    def snapped(a: float, r: Response) -> bool:
+        if not r.converged:
+            return True
+        d = load_point(model, r)
+        (a1, d1), (a0, d0) = curve[-1], curve[-2]
+        predicted = (d1 - d0) / (a1 - a0) * (a - a1)
+        return d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
+
+    # a probe in the linear range gives the first slope, so even the first ramp load is judged
+    probe = hb.solve(model, load_factor=0.01 * start)
+    solves += 1
+    curve.append((0.01 * start, load_point(model, probe)))
+    states.append(probe)
+    a = start
+    hi = None
+    while a <= max_factor:
+        r = hb.solve(model, load_factor=a, initial=states[-1])
+        solves += 1
+        if snapped(a, r):
+            hi = a
+            break
+        curve.append((a, load_point(model, r)))
+        states.append(r)
+        a *= growth
+    if hi is None:
+        return SnapResult(None, None, curve[1:], solves)
+    lo = curve[-1][0]
+    while (hi - lo) / lo > rel_tol:
+        mid = math.sqrt(lo * hi)
+        r = hb.solve(model, load_factor=mid, initial=states[-1])
+        solves += 1
+        if snapped(mid, r):
+            hi = mid
+        else:
+            lo = mid
+            curve.append((mid, load_point(model, r)))
+            states.append(r)
+    return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves)
+
+
+def compare(model: VoxelModel, name: str, res: StudyResult, out: Path | None, start: float, max_factor: float) -> dict:
+    """HMPS snap factor and FEM limit load of one model, a check, and a plot."""
+    fem = limit_load(model, max_steps=120, steps_after_limit=4)
+    snap = hmps_snap_factor(model, start=start, max_factor=max_factor)
+    data = {"fem_limit": fem.limit_load_factor, "fem_bifurcation_before_limit": fem.bifurcation_before_limit, "hmps_snap": snap.factor, "hmps_bracket": snap.bracket, "hmps_solves": snap.solves}
+    if fem.limit_load_factor is None and snap.factor is None:  # agreement: nothing snaps
+        res.checks.append(info(res.name, f"{name}: no HMPS snap and no FEM limit point up to {max_factor:g}x", max_factor, max_factor, "both methods agree the design does not snap in the range"))
+    elif fem.limit_load_factor is None or snap.factor is None:
+        found = "HMPS snaps" if snap.factor is not None else "FEM has a limit point"
+        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load ({found}, the other not)", snap.factor or 0.0, fem.limit_load_factor or max_factor, 0.05, "one method finds a snap the other does not"))
+    else:
+        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load", snap.factor, fem.limit_load_factor, 0.05, "the issue's 5 %: HMPS bisected to 1 % against Crisfield arc-length"))
+    if out is not None:
+        res.figures.append(_plot(name, fem, snap, model, Path(out) / f"snap_{name}.png"))
+    return data
+
+
+def snapthrough_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
+    """The shallow clamped arch (both scales); at full scale also a finer arch (span 80, rise 12, 4 thick)."""
+    t0 = time.perf_counter()
+    res = StudyResult("snapthrough")
+    res.data["arch"] = compare(arch(span=40, rise=6, thickness=2), "arch", res, out, start=200.0, max_factor=1e5)
+    if scale.startswith("full"):
+        res.data["arch_fine"] = compare(arch(span=80, rise=12, thickness=4, l0=0.5e-3), "arch_fine", res, out, start=200.0, max_factor=1e5)
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _plot(name: str, fem, snap: SnapResult, model: VoxelModel, path: Path) -> str:  # noqa: ANN001
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    arr = fem.arrays()
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    ax.plot(1e3 * arr["load_point_displacement"], arr["load_factor"], "-", label="FEM-TL, arc-length")
+    if snap.curve:
+        c = np.array(snap.curve)
+        ax.plot(1e3 * c[:, 1], c[:, 0], "o", ms=4, label="HMPS, load ramp")
+    if snap.factor is not None:
+        ax.axhline(snap.factor, color="tab:orange", ls="--", lw=1, label=f"HMPS snap {snap.factor:.4g}")
+    if fem.limit_load_factor is not None:
+        ax.axhline(fem.limit_load_factor, color="tab:blue", ls=":", lw=1, label=f"FEM limit {fem.limit_load_factor:.4g}")
+    ax.set_xlabel("load-point displacement [mm]")
+    ax.set_ylabel("load factor")
+    ax.set_title(model.name, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name

@@ -1,0 +1,109 @@
+"""Small-deformation topology: the same IESO run with ``hmps`` and with ``fem-linear``.
+
+The paper's Fig. 3 (clamped beam) and Fig. 9 (corner block) claim HMPS and voxel FEM give
+"almost the same form".  Here: the intersection over union of the two final designs (over
+design voxels), each design's compliance evaluated by ``fem-linear`` (the common yardstick),
+and the two designs side by side.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fem_reference import LinearFEMBackend
+from optimize import backend_from_config, runfolder
+from optimize.driver import CAIESO
+from voxel import DESIGN, io
+from voxel.config import load_text
+
+from .checks import StudyResult, at_least, rel
+
+#: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings.
+CASES = {
+    # at scale 0.2 (18 x 6 x 18 voxels) the thinnest frame from the load pad to the four columns
+    # needs ~6 % of the domain (measured: every removal below 6.1 % would cut the load off), so
+    # the smoke block aims at 10 %
+    "smoke": [("clamped_beam", 0.25, 0.2, 0.05, 0), ("corner_block", 0.2, 0.1, 0.05, 0)],
+    "full": [("clamped_beam", 1.0, 0.2, 0.05, 0), ("corner_block", 1.0, 0.05, 0.05, 20)],
+}
+CASES["full-2d"] = CASES["full"][:1]  # the full-size beam only: the 3D block takes hours on 2 cores
+#: IoU the paper's "almost the same form" must reach (the issue's tolerances): 0.85 at full
+#: scale; at smoke scale a design has a few hundred voxels, so one member shifted by a voxel
+#: moves the IoU by several per cent: 0.7.
+IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85}
+
+
+def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path) -> Path:
+    """One run of the paper's settings; returns its run folder."""
+    cfg = load_text(
+        f'[model]\nproblem = "{problem}"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n'
+        f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n",
+        f"<topology {problem} {backend}>",
+    )
+    runfolder.prepare(folder, force=True)
+    opt = CAIESO(cfg, backend_from_config(cfg), folder)
+    opt.start(["hmps-validate", "topology"])
+    opt.run_to_end()
+    return folder
+
+
+def topology_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
+    """Run the cases of ``scale`` with both backends and compare the designs."""
+    t0 = time.perf_counter()
+    res = StudyResult("topology")
+    base = Path(out) / "topology" if out is not None else Path(tempfile.mkdtemp(prefix="topology-"))
+    for problem, s, vol, rate, steps in CASES[scale]:
+        runs = {b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}") for b in ("hmps", "fem-linear")}
+        missing = [b for b, r in runs.items() if not (r / "best.npz").exists()]
+        if missing:
+            res.checks.append(at_least(res.name, f"{problem} (scale {s:g}): runs that reached the target", 2 - len(missing), 2, f"no converged design at the target with {', '.join(missing)}"))
+            continue
+        designs = {b: io.load_design(r / "best.npz") for b, r in runs.items()}
+        cfg = load_text(f'[model]\nproblem = "{problem}"\nscale = {s}\n')
+        model = cfg.build_model()
+        design = model.kind == DESIGN
+        a, b = designs["hmps"].solid & design, designs["fem-linear"].solid & design
+        iou = float((a & b).sum() / (a | b).sum())
+        fem = LinearFEMBackend()
+        c = {k: fem.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
+        res.data[problem] = {"scale": s, "iou": iou, "fem_compliance": c, "runs": {k: str(v) for k, v in runs.items()}}
+        res.checks += [
+            at_least(res.name, f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs", iou, IOU_MIN[scale], "the paper: 'almost the same form'; see IOU_MIN"),
+            rel(res.name, f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design", c["hmps"], c["fem-linear"], 0.05,
+                "the issue's 5 %: a design HMPS chose should be as stiff, by the common yardstick"),
+        ]
+        if out is not None:
+            res.figures.append(_side_by_side(designs, model, Path(out) / f"topology_{problem}.png", iou))
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _side_by_side(designs: dict, model, path: Path, iou: float) -> str:  # noqa: ANN001
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    thin = min(model.shape) <= 3
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, (name, d) in zip(axes, designs.items()):
+        if thin:
+            img = d.solid.any(axis=int(np.argmin(model.shape)))
+        else:  # seen from above (y): depth to the first solid voxel
+            s = d.solid
+            first = np.argmax(np.flip(s, axis=1), axis=1).astype(float)
+            img = np.where(s.any(axis=1), 1.0 - 0.7 * first / max(s.shape[1] - 1, 1), 0.0)
+        ax.imshow(img.T, origin="lower", cmap="Greys", vmin=0, vmax=1, interpolation="nearest")
+        ax.set_title(name, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(f"{model.name}: IoU {iou:.3f}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
