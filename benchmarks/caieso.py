@@ -18,19 +18,14 @@ import time
 from pathlib import Path
 
 from _common import machine
-from optimize import backend_from_config, runfolder
-from optimize.driver import CAIESO
+from optimize.driver import run_in_folder
 from voxel import io
 from voxel.config import load
 
 
 def run(cfg, out: Path, initial=None) -> dict:  # noqa: ANN001
-    runfolder.prepare(out, force=True)
-    opt = CAIESO(cfg, backend_from_config(cfg), out, initial_solid=initial)
-    opt.start(sys.argv)
     t = time.perf_counter()
-    opt.on_step = lambda rec: print(f"  step {rec.step:3d} {rec.phase:<7} vol {100 * rec.volume_ratio:5.1f} % C {rec.compliance:.5e} {rec.solver_work:>12} {rec.analysis_s:5.1f} s", flush=True)
-    opt.run_to_end()
+    opt = run_in_folder(cfg, out, initial, sys.argv)
     wall = time.perf_counter() - t
     return {"run": str(out), "backend": cfg.solver.backend, "load_factor": cfg.solver.load_factor, "steps": opt.step, "wall_s": wall, "times": opt.times, "best": opt.best, "stop": opt.stop_reason}
 

@@ -323,6 +323,20 @@ class CAIESO:
         write_report(self, rows)
 
 
+def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True) -> CAIESO:
+    """Run CA-IESO to the end in a fresh run folder with the backend ``config`` asks for.
+
+    ``force`` clears a non-empty folder (studies and benchmarks rerun into the same place).
+    """
+    from .registry import backend_from_config
+
+    rf.prepare(Path(folder), force)
+    opt = CAIESO(config, backend_from_config(config), Path(folder), initial_solid=initial_solid)
+    opt.start(command or ["optimize.driver.run_in_folder"])
+    opt.run_to_end()
+    return opt
+
+
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
     """report.md: the run, its designs at the target, the best one, the time split."""
     cfg = run.config

@@ -15,7 +15,7 @@ import pytest
 
 from optimize import backend_from_config, rules
 from optimize import runfolder as rf
-from optimize.driver import CAIESO
+from optimize.driver import CAIESO, run_in_folder
 from voxel import io
 from voxel.config import load_text
 from voxel.topology import parts
@@ -46,11 +46,7 @@ def config(backend: str = "fem-linear", alpha: float = 1.0, steps: int = 4):  # 
 
 
 def run_in_process(tmp: Path, cfg, initial=None) -> CAIESO:  # noqa: ANN001
-    out = rf.prepare(tmp, force=False)
-    opt = CAIESO(cfg, backend_from_config(cfg), out, initial_solid=initial)
-    opt.start(["test"])
-    opt.run_to_end()
-    return opt
+    return run_in_folder(cfg, tmp, initial, ["test"], force=False)
 
 
 def designs(run: Path) -> dict[str, np.ndarray]:

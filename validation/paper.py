@@ -24,8 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from optimize import backend_from_config, runfolder
-from optimize.driver import CAIESO
+from optimize.driver import CAIESO, run_in_folder
 from voxel import io
 from voxel.config import load_text
 
@@ -45,12 +44,7 @@ OVERLOAD = PAPER["beam_18000_stable_at"] / PAPER["beam_small_snap"]
 
 
 def _run(text: str, folder: Path, initial=None) -> CAIESO:  # noqa: ANN001
-    cfg = load_text(text, f"<paper {folder.name}>")
-    runfolder.prepare(folder, force=True)
-    opt = CAIESO(cfg, backend_from_config(cfg), folder, initial_solid=initial)
-    opt.start(["hmps-validate", "paper"])
-    opt.run_to_end()
-    return opt
+    return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"])
 
 
 def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
@@ -64,7 +58,8 @@ def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
     # 0. the bottom-loaded design (FORMULATION's default): a tension structure
     bottom = _run(beam.format(edge="bottom", alpha=1.0, rate=0.05, steps=0), base / "beam-small-bottom")
     mb = bottom.model.with_solid(io.load_design(bottom.run / "best.npz").solid)
-    res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0, max_factor=2e5)
+    # up to the paper's largest load, 30 000x: whether it snaps in the paper's range
+    res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0, max_factor=PAPER["beam_18000_snaps_at"])
     # 1. the top-loaded small-deformation design: HMPS snap factor, FEM limit load
     small = _run(beam.format(edge="top", alpha=1.0, rate=0.05, steps=0), base / "beam-small")
     design = io.load_design(small.run / "best.npz").solid

@@ -66,9 +66,11 @@ def hmps_snap_factor(
     rel_tol : float
         Relative width of the final bracket (1 %).
     backend : HMPSBackend, optional
-        Default: residual tolerance 1e-6 (a load-point displacement to ~1e-5).
+        Default: residual tolerance 1e-5, which fixes the load-point displacement to ~1e-4
+        of itself: ample to tell a snap (a jump of JUMP = 5x the extrapolated increment) from
+        the stable branch; 1e-6 made the full-size beam's ramp to 2e5x take over 30 min.
     """
-    hb = backend or HMPSBackend(tol=1e-6, max_steps=200_000)
+    hb = backend or HMPSBackend(tol=1e-5, max_steps=200_000)
     curve: list[tuple[float, float]] = [(0.0, 0.0)]
     states: list[Response | None] = [None]
     solves = 0

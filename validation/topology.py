@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fem_reference import LinearFEMBackend
-from optimize import backend_from_config, runfolder
-from optimize.driver import CAIESO
+from optimize.driver import run_in_folder
 from voxel import DESIGN, io
 from voxel.config import load_text
 
@@ -45,10 +44,7 @@ def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int,
         f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n",
         f"<topology {problem} {backend}>",
     )
-    runfolder.prepare(folder, force=True)
-    opt = CAIESO(cfg, backend_from_config(cfg), folder)
-    opt.start(["hmps-validate", "topology"])
-    opt.run_to_end()
+    run_in_folder(cfg, folder, command=["hmps-validate", "topology"])
     return folder
 
 
