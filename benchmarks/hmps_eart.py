@@ -15,23 +15,15 @@ import sys
 from _common import machine
 from hmps import HMPSBackend
 from voxel import STEEL
+from validation.cantilever import timoshenko_tip, tip
 from voxel.problems import cantilever
-
-
-def timoshenko_tip(L: float, b: float, h: float, P: float, E: float, nu: float) -> float:
-    """P L^3 / (3 E I) + P L / (kappa G A), kappa = 10 (1 + nu) / (12 + 11 nu) (Cowper 1966)."""
-    I = b * h**3 / 12.0
-    G = E / (2.0 * (1.0 + nu))
-    kappa = 10.0 * (1.0 + nu) / (12.0 + 11.0 * nu)
-    return P * L**3 / (3.0 * E * I) + P * L / (kappa * G * b * h)
 
 
 def ratio(depth: int, e_art: float, aspect: int = 5) -> float:
     m = cantilever(aspect * depth, depth, depth)
     r = HMPSBackend(E_art_ratio=e_art, tol=1e-7).solve(m)
-    tip = -r.u[m.shape[0], :, :, 1].mean()
     l0 = m.l0
-    return tip / timoshenko_tip(aspect * depth * l0, depth * l0, depth * l0, 1.0, STEEL.E, STEEL.nu)
+    return tip(m, r.u) / timoshenko_tip(aspect * depth * l0, depth * l0, depth * l0, 1.0, STEEL.E, STEEL.nu)
 
 
 def main() -> int:

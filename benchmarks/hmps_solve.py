@@ -18,39 +18,19 @@ import numpy as np
 
 from _common import emit
 from hmps import HMPSBackend
-from voxel import DESIGN
-from voxel.model import AXES, mirror_field
+from optimize import rules
 from voxel.problems import clamped_beam, corner_block
 
 REFERENCE = {1.0: 3.38358e-6, 18000.0: 979.359}  # FORMULATION §7, HMPS at residual 1e-8
 
 
 def remove_lowest(model, energy: np.ndarray, fraction: float):  # noqa: ANN001, ANN201
-    """Remove ``fraction`` of the design voxels with the lowest mirror-averaged energy (whole orbits)."""
-    e = energy.copy()
-    for name in model.symmetry:
-        e = 0.5 * (e + mirror_field(e, AXES.index(name), False))
-    cand = np.flatnonzero(((model.kind == DESIGN) & model.solid).ravel())
-    order = cand[np.lexsort((cand, e.ravel()[cand]))]
-    n = int(round(fraction * model.design_count))
-    solid = model.solid.copy().ravel()
-    removed = 0
-    for v in order:
-        if removed >= n:
-            break
-        if not solid[v]:
-            continue
-        orbit = {v}
-        for name in model.symmetry:  # close the orbit under every mirror
-            ax = AXES.index(name)
-            for o in list(orbit):
-                idx = list(np.unravel_index(o, model.shape))
-                idx[ax] = model.shape[ax] - 1 - idx[ax]
-                orbit.add(int(np.ravel_multi_index(tuple(idx), model.shape)))
-        for o in orbit:
-            solid[o] = False
-        removed += len(orbit)
-    return model.with_solid(solid.reshape(model.shape))
+    """Remove ``fraction`` of the design voxels with the lowest mirror-averaged energy: one IESO
+    removal by the optimiser's own rules (whole orbits, ties by voxel index)."""
+    orbits = rules.orbit_labels(model.shape, model.symmetry)
+    values = rules.symmetrize(energy, model.symmetry)
+    solid, _ = rules.remove_lowest(values, model.solid, model.kind, int(round(fraction * model.design_count)), orbits)
+    return model.with_solid(solid)
 
 
 def solve(backend, model, alpha, initial=None) -> dict:  # noqa: ANN001

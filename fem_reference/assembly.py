@@ -28,6 +28,7 @@ from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
 from skfem.models.elasticity import linear_elasticity
 
 from voxel.model import CORNERS, VoxelModel
+from voxel import topology
 from voxel.topology import parts
 
 log = logging.getLogger(__name__)
@@ -197,15 +198,7 @@ def pattern_free(model: VoxelModel, dofs: Dofs) -> scipy.sparse.csr_matrix:
 def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     """The six rigid-body modes at the free DOFs (columns that vanish are dropped), (n_free, <=6)."""
     X = model.node_coordinates().reshape(-1, 3)[dofs.grid_nodes]
-    X = (X - X.mean(axis=0)) / model.l0
-    Np = len(X)
-    B = np.zeros((Np, 3, 6))
-    for c in range(3):
-        B[:, c, c] = 1.0
-    B[:, 1, 3], B[:, 2, 3] = -X[:, 2], X[:, 1]
-    B[:, 0, 4], B[:, 2, 4] = X[:, 2], -X[:, 0]
-    B[:, 0, 5], B[:, 1, 5] = -X[:, 1], X[:, 0]
-    B = B.reshape(3 * Np, 6)[dofs.free]
+    B = topology.rigid_body_modes((X - X.mean(axis=0)) / model.l0).reshape(-1, 6)[dofs.free]
     keep = np.linalg.norm(B, axis=0) > 0
     return np.ascontiguousarray(B[:, keep])
 

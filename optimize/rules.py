@@ -13,7 +13,7 @@ import math
 import numpy as np
 import scipy.ndimage
 
-from voxel.model import AXES, DESIGN, FIXED_SOLID, mirror_field
+from voxel.model import AXES, DESIGN, FIXED_SOLID, mirror_field, voxels_touching
 from voxel.topology import FACE
 
 
@@ -163,11 +163,4 @@ def loads_held(held: np.ndarray, kind: np.ndarray, loaded_voxels: np.ndarray) ->
 
 def loaded_voxels(loads: np.ndarray) -> np.ndarray:
     """Voxels touching a loaded node, bool (nx, ny, nz)."""
-    loaded = np.any(loads != 0.0, axis=-1)
-    nx, ny, nz = (n - 1 for n in loaded.shape)
-    out = np.zeros((nx, ny, nz), dtype=bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                out |= loaded[dx : dx + nx, dy : dy + ny, dz : dz + nz]
-    return out
+    return voxels_touching(np.any(loads != 0.0, axis=-1))

@@ -16,11 +16,11 @@ from fem_reference.kernels import reference_gradients, tl_elements
 from fem_reference.mesh import voxel_mesh
 from fem_reference.total_lagrangian import TLSystem, weak_form_residual, weak_form_tangent
 from optimize import get_backend
-from voxel import DESIGN, FIXED_SOLID, STEEL, VoxelModel
+from voxel import STEEL, VoxelModel
 from voxel.problems import cantilever, clamped_beam
 
 from .conftest import model_from_solid
-from .test_hmps import timoshenko_tip, tip_deflection
+from validation.cantilever import timoshenko_tip, tip
 
 L0 = 1e-3
 
@@ -111,7 +111,7 @@ def test_linear_cantilever_is_slightly_stiff_and_converges_at_second_order() -> 
     for k in (1, 2, 4):
         h = 2e-3 / k
         m = cantilever(10 * k, 2 * k, 2 * k, l0=h, clamp_voxels=k)
-        ratios.append(tip_deflection(m, LinearFEMBackend().solve(m).u) / tim)
+        ratios.append(tip(m, LinearFEMBackend().solve(m).u) / tim)
     # full-integration hex8 locks mildly in bending: 0.948 of Timoshenko at 1 mm (prototype)
     assert 0.93 <= ratios[1] <= 0.97 and ratios[1] == pytest.approx(0.948, abs=0.002)
     assert ratios[2] == pytest.approx(0.976, abs=0.002)  # prototype at 2 elements per mm
@@ -258,7 +258,7 @@ def test_tl_slender_cantilever_matches_the_elastica_after_refinement() -> None:
     L = 40e-3
     EI = STEEL.E * (4e-3) ** 4 / 12
     r = TotalLagrangianBackend(increments=2).solve(m, load_factor=EI / L**2)
-    w = tip_deflection(m, r.u) / L
+    w = tip(m, r.u) / L
     assert r.converged and w == pytest.approx(0.30172, rel=0.03), w  # Mattiasson's elastica
 
 

@@ -9,25 +9,13 @@ import pytest
 
 from hmps import HMPSBackend, HMPSDivergence, HMPSParams, LatticeError, build_lattice, stencil
 from optimize import get_backend
+from validation.cantilever import timoshenko_tip, tip
 from voxel import DESIGN, FIXED_SOLID, STEEL, VoxelModel
 from voxel.problems import cantilever, clamped_beam
 
 from .conftest import model_from_solid
 
 L0 = 1e-3
-
-
-def timoshenko_tip(L: float, b: float, h: float, P: float, E: float, nu: float) -> float:
-    """Tip deflection of a cantilever with shear: P L^3/(3EI) + P L/(kappa G A), Cowper's kappa."""
-    I = b * h**3 / 12.0
-    G = E / (2.0 * (1.0 + nu))
-    kappa = 10.0 * (1.0 + nu) / (12.0 + 11.0 * nu)
-    return P * L**3 / (3.0 * E * I) + P * L / (kappa * G * b * h)
-
-
-def tip_deflection(m: VoxelModel, u: np.ndarray) -> float:
-    """Mean -y displacement of the tip-face nodes (where the load is spread evenly)."""
-    return float(-u[m.shape[0], :, :, 1].mean())
 
 
 def irregular_model(rng: np.random.Generator) -> VoxelModel:
@@ -211,7 +199,7 @@ def test_uniform_stretch_matches_svk_closed_form() -> None:
 def test_linear_cantilever_within_5_percent_of_timoshenko() -> None:
     m = cantilever(20, 4, 4)
     r = HMPSBackend(tol=1e-7).solve(m)
-    ratio = tip_deflection(m, r.u) / timoshenko_tip(20 * L0, 4 * L0, 4 * L0, 1.0, STEEL.E, STEEL.nu)
+    ratio = tip(m, r.u) / timoshenko_tip(20 * L0, 4 * L0, 4 * L0, 1.0, STEEL.E, STEEL.nu)
     # prototype of this formulation: 1.039 at E_art = 0.1 E; hex8 FEM of the same clamped
     # geometry converges to 0.987.  5 % is the issue's acceptance band.
     assert r.converged and abs(ratio - 1.0) < 0.05, ratio
@@ -223,7 +211,7 @@ def test_large_deflection_cantilever_within_5_percent_of_elastica() -> None:
     L = 40 * L0
     EI = STEEL.E * (4 * L0) ** 4 / 12
     r = HMPSBackend(tol=1e-6).solve(m, load_factor=EI / L**2)  # P L^2 / EI = 1
-    w = tip_deflection(m, r.u) / L
+    w = tip(m, r.u) / L
     # elastica (Mattiasson 1981) w/L = 0.30172; the prototype gave 0.31193 (+3.4 %)
     assert r.converged and abs(w / 0.30172 - 1.0) < 0.05, w
 

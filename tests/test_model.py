@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from voxel import CORNERS, DESIGN, FIXED_SOLID, FIXED_VOID, STEEL, Material, VoxelModel
+from voxel import CORNERS, DESIGN, FIXED_VOID, STEEL, Material, VoxelModel
 from voxel.model import mirror_field
 from voxel.problems import cantilever, clamped_beam
 

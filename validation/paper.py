@@ -77,7 +77,7 @@ def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
         res.data["beam_large"] = {"load_factor": alpha, "best_step": large.best["step"], "compliance": large.best["compliance"], "hmps_snap": snap.factor, "bracket": snap.bracket}
         res.checks.append(at_least(res.name, f"beam (scale {s:g}, top load) CA-IESO design at {alpha:.0f}x: HMPS snap factor / design load", found / alpha, 1.0,
                                    "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
-        res.checks.append(info(res.name, f"the same, snap factor / small design's (paper: between 18 000/12 910 and 30 000/12 910)", found / ours, PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
+        res.checks.append(info(res.name, "the same, snap factor / small design's (paper: between 18 000/12 910 and 30 000/12 910)", found / ours, PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
     # 3. the 3D block at 10 000x (full scale only: hours on 2 cores)
     if cfg["block"] is not None:
         block = f'[model]\nproblem = "corner_block"\nscale = {cfg["block"]}\n[solver]\nbackend = "hmps"\nload_factor = 10000.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 50\nstop_on_repeat = false\n'

@@ -8,7 +8,6 @@ and the two designs side by side.
 
 from __future__ import annotations
 
-import dataclasses
 import tempfile
 import time
 from pathlib import Path

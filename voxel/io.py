@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from .model import CORNERS, VoxelModel
+from .model import VoxelModel
 from .response import Response
 
 log = logging.getLogger(__name__)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -143,6 +142,24 @@ def mirror_field(values: np.ndarray, axis: int, vector: bool) -> np.ndarray:
     if vector:
         out = out.copy()
         out[..., axis] *= -1.0
+    return out
+
+
+def voxels_touching(node_mask: np.ndarray) -> np.ndarray:
+    """Voxels with at least one corner in ``node_mask``.
+
+    Parameters
+    ----------
+    node_mask : ndarray of bool, shape (nx+1, ny+1, nz+1)
+
+    Returns
+    -------
+    ndarray of bool, shape (nx, ny, nz)
+    """
+    nx, ny, nz = (n - 1 for n in node_mask.shape)
+    out = np.zeros((nx, ny, nz), dtype=bool)
+    for dx, dy, dz in CORNERS:
+        out |= node_mask[dx : dx + nx, dy : dy + ny, dz : dz + nz]
     return out
 
 

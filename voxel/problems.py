@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .model import DESIGN, FIXED_SOLID, STEEL, Material, VoxelModel
+from .model import DESIGN, FIXED_SOLID, STEEL, Material, VoxelModel, voxels_touching
 from .spec import param
 
 #: Width of the clamped support blocks and columns in voxels, as in the paper (2 x 60 x 2
@@ -79,16 +79,6 @@ def _scaled(n_full: int, scale: float, name: str, minimum: int, even: bool) -> i
     return int(n)
 
 
-def _pad_voxels(loaded: np.ndarray) -> np.ndarray:
-    """Voxels touching a loaded node, bool, shape (nx, ny, nz)."""
-    pad = np.zeros(tuple(n - 1 for n in loaded.shape), dtype=bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                pad |= loaded[dx : dx + pad.shape[0], dy : dy + pad.shape[1], dz : dz + pad.shape[2]]
-    return pad
-
-
 def _assemble(
     shape: tuple[int, int, int],
     fixed_solid: np.ndarray,
@@ -100,7 +90,7 @@ def _assemble(
     name: str,
 ) -> VoxelModel:
     kind = np.full(shape, DESIGN, dtype=np.int8)
-    kind[fixed_solid | _pad_voxels(np.any(loads != 0.0, axis=-1))] = FIXED_SOLID
+    kind[fixed_solid | voxels_touching(np.any(loads != 0.0, axis=-1))] = FIXED_SOLID
     return VoxelModel(
         solid=np.ones(shape, dtype=bool),
         kind=kind,
@@ -315,7 +305,7 @@ def arch(span: int = 40, rise: int = 6, thickness: int = 2, l0: float = 1e-3, P:
     loads = np.zeros((nx + 1, ny + 1, 2, 3))
     loads[c, ytop, :, 1] = -0.5 * P
     kind = np.full(shape, DESIGN, dtype=np.int8)
-    kind[fixed_solid | (_pad_voxels(np.any(loads != 0.0, axis=-1)) & solid)] = FIXED_SOLID
+    kind[fixed_solid | (voxels_touching(np.any(loads != 0.0, axis=-1)) & solid)] = FIXED_SOLID
     return VoxelModel(solid=solid, kind=kind, l0=l0, material=material, fixed=fixed, loads=loads, symmetry=("x",), name=f"arch({span}, rise {rise}, t {thickness})")
 
 

@@ -53,6 +53,30 @@ class Parts:
         return self.held[self.labels] & (self.labels > 0)
 
 
+def rigid_body_modes(points: np.ndarray) -> np.ndarray:
+    """The six rigid-body motions evaluated at ``points``.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3)
+        Positions relative to a centre, in any length unit (the rotation columns scale with it).
+
+    Returns
+    -------
+    ndarray, shape (N, 3, 6)
+        ``[:, c, m]``: component ``c`` of mode ``m``; modes 0-2 translate along x, y, z, modes
+        3-5 rotate about x, y, z (``w x r``: (0, -z, y), (z, 0, -x), (-y, x, 0)).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    B = np.zeros((len(p), 3, 6))
+    for c in range(3):
+        B[:, c, c] = 1.0
+    B[:, 1, 3], B[:, 2, 3] = -p[:, 2], p[:, 1]
+    B[:, 0, 4], B[:, 2, 4] = p[:, 2], -p[:, 0]
+    B[:, 0, 5], B[:, 1, 5] = -p[:, 1], p[:, 0]
+    return B
+
+
 def parts(model: VoxelModel, solid: np.ndarray | None = None) -> Parts:
     """The face-connected parts of ``solid`` (default: the model's) and their rigid-body freedom.
 
@@ -77,16 +101,7 @@ def parts(model: VoxelModel, solid: np.ndarray | None = None) -> Parts:
             mask = node_fixed[..., comp] & (labels > 0)
             if not mask.any():
                 continue
-            p = pos[mask]
-            rows = np.zeros((len(p), 6))
-            rows[:, comp] = 1.0  # translation
-            # rotations w x r: about x (0, -z, y), about y (z, 0, -x), about z (-y, x, 0)
-            if comp == 0:
-                rows[:, 4], rows[:, 5] = p[:, 2], -p[:, 1]
-            elif comp == 1:
-                rows[:, 3], rows[:, 5] = -p[:, 2], p[:, 0]
-            else:
-                rows[:, 3], rows[:, 4] = p[:, 1], -p[:, 0]
+            rows = rigid_body_modes(pos[mask])[:, comp, :]  # the modes' component at each support
             np.add.at(G, labels[mask], rows[:, :, None] * rows[:, None, :])
     free = np.zeros(n + 1, dtype=np.int64)
     for part in range(1, n + 1):
