@@ -10,7 +10,7 @@ import scipy.sparse.linalg
 from skfem import Basis, ElementHex1, ElementVector, asm
 from skfem.models.elasticity import linear_elasticity
 
-from fem_reference import FEMError, LinearFEMBackend, TotalLagrangianBackend, limit_load
+from fem_reference import FEMError, LinearFEMBackend, TotalLagrangianBackend, buckled_limit_load, limit_load
 from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from fem_reference.kernels import reference_gradients, tl_elements
 from fem_reference.mesh import voxel_mesh
@@ -321,3 +321,31 @@ def test_deeper_arch_bifurcates_antisymmetrically_before_its_limit() -> None:
     mirror[..., 0] *= -1.0
     anti = np.linalg.norm(mode + mirror) / np.linalg.norm(mode)
     assert vals[0] < 0 and anti < 1e-6
+
+
+def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None:
+    m = _arch(rise=8)
+    perfect = limit_load(m, max_steps=60, stop_at_bifurcation=True)
+    # the path stops at the point after the crossing that shows the load still rising
+    lo, hi = perfect.path[-3].load_factor, perfect.path[-2].load_factor
+    assert perfect.path[-3].negative_eigenvalues == 0 and perfect.path[-2].negative_eigenvalues == 1
+    assert perfect.path[-1].load_factor > hi
+    # the interpolated crossing lies between the last definite and the first indefinite point
+    assert perfect.bifurcation_load_factor is not None and lo <= perfect.bifurcation_load_factor <= hi
+    # the mode the Lanczos solve returns is the antisymmetric one (mirror symmetry of the arch)
+    mode = TLSystem.build(m).dofs.to_grid(m, perfect.mode)
+    mirror = mode[::-1].copy()
+    mirror[..., 0] *= -1.0
+    assert np.linalg.norm(mode + mirror) / np.linalg.norm(mode) < 1e-6
+    buckled = buckled_limit_load(m, max_steps=40, steps_after_limit=2, keep_states=True)
+    ratio = buckled.limit_load_factor / perfect.bifurcation_load_factor
+    # the antisymmetric branch of a shallow clamped arch under a crown load is flat, then falls
+    # (measured: 2492 at 2486.5): its first maximum is within 1 % of the bifurcation load,
+    # the tolerance covering the linear interpolation of the crossing and the parabola fit
+    assert ratio == pytest.approx(1.0, abs=0.01), ratio
+    assert buckled.limit_load_factor < 0.99 * limit_load(m, max_steps=60, steps_after_limit=2).limit_load_factor  # below the symmetric limit (2576)
+    # on the branch the displacement has an antisymmetric part: the path left the symmetric one
+    u = TLSystem.build(m).dofs.to_grid(m, buckled.path[-1].u)
+    mirror = u[::-1].copy()
+    mirror[..., 0] *= -1.0
+    assert np.linalg.norm(u + mirror) / np.linalg.norm(u) > 0.1  # 0 on the fundamental path

@@ -77,3 +77,28 @@ def test_hmps_validate_writes_report_and_json(tmp_path: Path) -> None:
         assert c["quantity"] in report and f"{c['ours']:.6g}" in report
     bad = subprocess.run([sys.executable, "-m", "validation.cli", "nonsense"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.startswith("error: unknown study")
+
+
+def test_report_round_trip_and_keep_merge(tmp_path: Path) -> None:
+    from validation.checks import StudyResult, info, rel
+    from validation.report import load_results, merge, write_report
+
+    a = StudyResult("topology", [rel("topology", "IoU", 0.9, 1.0, 0.2, "x")], ["a.png"], {"k": 1.5}, 3.0, "full-2d", "2026-12-14T00:00:00")
+    b = StudyResult("topology", [info("topology", "C", 2.0, 1.0, "y")], [], {}, 4.0, "full-3d", "2026-12-14T01:00:00")
+    write_report([a], "full-2d", tmp_path, 3.0)
+    old = load_results(tmp_path / "results.json")
+    assert old[0].checks == a.checks and old[0].data == a.data and (old[0].scale, old[0].date) == (a.scale, a.date)
+    # the 3D study is added (another scale), a rerun of the 2D one replaces it in place
+    a2 = StudyResult("topology", [rel("topology", "IoU", 0.95, 1.0, 0.2, "x")], [], {}, 5.0, "full-2d", "later")
+    merged = merge(old, [b, a2])
+    assert [(r.scale, r.date) for r in merged] == [("full-2d", "later"), ("full-3d", b.date)]
+    md, _ = write_report(merged, "full", tmp_path, 9.0)
+    text = md.read_text()
+    assert "## topology (full-2d scale, later, 5 s)" in text and "## topology (full-3d scale" in text
+    assert "**1 of 1 checks pass**" in text  # the info row has no verdict
+
+
+def test_hmps_validate_keep_refuses_a_foreign_results_file(tmp_path: Path) -> None:
+    (tmp_path / "results.json").write_text('{"studies": [{"checks": []}]}')
+    p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "--keep", "-o", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "not a results file" in p.stderr and "Traceback" not in p.stderr

@@ -78,6 +78,15 @@ class StudyResult:
     figures: list[str] = field(default_factory=list)
     data: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
+    scale: str = ""  # the scale it ran at (set by the report runner)
+    date: str = ""  # when it finished, ISO format (set by the report runner)
+
+    @classmethod
+    def from_record(cls, rec: dict[str, Any]) -> "StudyResult":
+        """Rebuild a study from its ``results.json`` entry."""
+        keys = ("study", "quantity", "ours", "reference", "tolerance", "kind", "why")
+        checks = [Check(**{k: c[k] for k in keys}) for c in rec["checks"]]
+        return cls(rec["name"], checks, list(rec.get("figures", [])), dict(rec.get("data", {})), float(rec.get("seconds", 0.0)), rec.get("scale", ""), rec.get("date", ""))
 
     @property
     def failed(self) -> list[Check]:

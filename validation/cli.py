@@ -1,4 +1,4 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full] -o DIR``.
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d] [--keep] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
 ``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  The smoke scale
@@ -19,9 +19,11 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-validate``."""
     p = argparse.ArgumentParser(prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper.")
     p.add_argument("studies", nargs="*", default=["all"], help=f"one or more of {', '.join(STUDIES)} (default: all)")
-    p.add_argument("--scale", choices=("smoke", "full", "full-2d"), default="smoke",
-                   help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block)")
+    p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d"), default="smoke",
+                   help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block), full-3d (the 3D corner block only)")
     p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
+    p.add_argument("--keep", action="store_true",
+                   help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
@@ -37,7 +39,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
     from .report import main_report
 
-    return main_report(args.studies, args.scale, Path(args.output), progress=lambda s: print(s, flush=True))
+    out = Path(args.output)
+    if args.keep and (out / "results.json").exists():
+        from .report import load_results
+
+        try:
+            load_results(out / "results.json")
+        except (ValueError, KeyError, TypeError) as exc:
+            print(f"error: --keep: {out / 'results.json'} is not a results file of hmps-validate ({exc})", file=sys.stderr)
+            return 2
+    return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), keep=args.keep)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -4,7 +4,8 @@
    factor (paper: 12 910 x 15 N) and, as the independent check, its FEM limit load.
 2. CA-IESO from that design at 18 000x (lambda = lambda_CA = 0.01): the paper's design does
    not snap at 18 000x but does at 30 000x.
-3. (full scale only) The corner block designed at 10 000x: its snap factor (paper 36 700x).
+3. (full scale only) The corner block designed at 10 000x: its HMPS snap factor (paper
+   36 700x) and its FEM limit load.
 
 At smoke scale the models are quarter-size, so the paper's numbers are not a reference:
 they are listed for orientation (``info``), and only HMPS against FEM is a verdict.
@@ -24,6 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from fem_reference import imperfect_model
 from optimize.driver import CAIESO, run_in_folder
 from voxel import io
 from voxel.config import load_text
@@ -36,6 +38,7 @@ SCALES = {
     "smoke": {"beam": 0.25, "ca_steps": 6, "block": None},
     "full": {"beam": 1.0, "ca_steps": 112, "block": 1.0},
     "full-2d": {"beam": 1.0, "ca_steps": 112, "block": None},  # the 3D block takes hours on 2 cores
+    "full-3d": {"beam": None, "ca_steps": 112, "block": 1.0},  # the 3D block only (full = full-2d + full-3d)
 }
 #: The paper designs at 18 000x a beam whose small-deformation design snaps at 12 910x: 1.394
 #: times its snap factor.  At smoke scale the second stage uses that ratio (18 000x means
@@ -53,6 +56,25 @@ def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
     res = StudyResult("paper")
     cfg = SCALES[scale]
     base = Path(out) / "paper" if out is not None else Path(tempfile.mkdtemp(prefix="paper-"))
+    if cfg["beam"] is not None:
+        _beam(cfg, scale, base, res, out)
+    # 3. the 3D block at 10 000x (full scale only: hours on 2 cores)
+    if cfg["block"] is not None:
+        block = f'[model]\nproblem = "corner_block"\nscale = {cfg["block"]}\n[solver]\nbackend = "hmps"\nload_factor = 10000.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 50\nstop_on_repeat = false\n'
+        run = _run(block, base / "block-10000")
+        if run.best is not None:
+            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+            data = compare(d, "block_10000_design", res, out, start=1000.0, max_factor=2e5)
+            res.data["block_10000"] = {"best_step": run.best["step"], "compliance": run.best["compliance"], **data}
+            res.checks.append(info(res.name, "corner block 10 000x design: HMPS snap factor vs the paper's", data["hmps_snap"] or float("nan"), PAPER["block_10000_snap"], "the paper's Fig. 12"))
+        else:
+            res.checks.append(at_least(res.name, "corner block 10 000x: a converged design at the target", 0.0, 1.0, "CA-IESO found no converged design at V_r = 0.05"))
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _beam(cfg: dict, scale: str, base: Path, res: StudyResult, out: Path | None) -> None:
+    """Statements 1 and 2: the clamped beam's small-deformation design and its 18 000x evolution."""
     s = cfg["beam"]
     beam = f'[model]\nproblem = "clamped_beam"\nscale = {s}\nload_edge = "{{edge}}"\n[solver]\nbackend = "hmps"\nload_factor = {{alpha}}\n[optimizer]\nvolume_ratio = 0.2\nremoval_rate = {{rate}}\nca_rate = {{rate}}\nfilter_radius = 3.0\nsteps = {{steps}}\nstop_on_repeat = false\n'
     # 0. the bottom-loaded design (FORMULATION's default): a tension structure
@@ -72,20 +94,13 @@ def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
     large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / "beam-large", initial=design)
     if large.best is not None:
         d18 = large.model.with_solid(io.load_design(large.run / "best.npz").solid)
-        snap = hmps_snap_factor(d18, start=0.5 * alpha, max_factor=20 * alpha)
+        # the ramp starts well below the design load: a design CA-IESO evolved at alpha may
+        # sit on a post-snap branch there (the 0.3-scale block's 10 000x design did)
+        imp = imperfect_model(d18, max_steps=120, steps_after_limit=4)
+        snap = hmps_snap_factor(imp.model, start=0.25 * alpha, max_factor=20 * alpha, reference=d18)
         found = snap.factor if snap.factor is not None else 20 * alpha
-        res.data["beam_large"] = {"load_factor": alpha, "best_step": large.best["step"], "compliance": large.best["compliance"], "hmps_snap": snap.factor, "bracket": snap.bracket}
+        res.data["beam_large"] = {"load_factor": alpha, "best_step": large.best["step"], "compliance": large.best["compliance"], "hmps_snap": snap.factor, "bracket": snap.bracket,
+                                  "imperfection": imp.amplitude, "fem_bifurcation": imp.perfect.bifurcation_load_factor}
         res.checks.append(at_least(res.name, f"beam (scale {s:g}, top load) CA-IESO design at {alpha:.0f}x: HMPS snap factor / design load", found / alpha, 1.0,
                                    "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
         res.checks.append(info(res.name, "the same, snap factor / small design's (paper: between 18 000/12 910 and 30 000/12 910)", found / ours, PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
-    # 3. the 3D block at 10 000x (full scale only: hours on 2 cores)
-    if cfg["block"] is not None:
-        block = f'[model]\nproblem = "corner_block"\nscale = {cfg["block"]}\n[solver]\nbackend = "hmps"\nload_factor = 10000.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 50\nstop_on_repeat = false\n'
-        run = _run(block, base / "block-10000")
-        if run.best is not None:
-            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
-            snap = hmps_snap_factor(d, start=10000.0, max_factor=2e5)
-            res.data["block_10000"] = {"best_step": run.best["step"], "hmps_snap": snap.factor, "bracket": snap.bracket}
-            res.checks.append(info(res.name, "corner block 10 000x design: HMPS snap factor", snap.factor or float("nan"), PAPER["block_10000_snap"], "the paper's Fig. 12"))
-    res.seconds = time.perf_counter() - t0
-    return res

@@ -18,6 +18,9 @@ from .paper import paper_study
 from .snapthrough import snapthrough_study
 from .topology import topology_study
 
+#: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
+#: the same at ``full-2d`` and ``full``).
+THREE_D = ("topology", "paper")
 STUDIES: dict[str, list[Callable[..., StudyResult]]] = {
     "cantilever": [lambda scale, out: linear_study(scale), large_deflection_study],
     "topology": [topology_study],
@@ -30,36 +33,69 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     """Run the named studies (``all`` = every one) at ``scale``, figures into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(STUDIES) if "all" in names else names
+    if scale == "full-3d":
+        skipped = [n for n in chosen if n not in THREE_D]
+        if skipped:
+            progress(f"scale full-3d: skipping {', '.join(skipped)} (no 3D case; run them at full-2d)")
+        chosen = [n for n in chosen if n in THREE_D]
     results = []
     for name in chosen:
         for study in STUDIES[name]:
             progress(f"running {name} ...")
             r = study(scale, out)
+            r.scale, r.date = scale, _now()
             results.append(r)
             progress(f"  {r.name}: {len(r.checks)} checks, {len(r.failed)} failed, {r.seconds:.0f} s")
     return results
+
+
+def _now() -> str:
+    return datetime.datetime.now().isoformat(timespec="seconds")
 
 
 def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
 
+def load_results(path: Path) -> list[StudyResult]:
+    """The studies of a ``results.json`` (empty if there is none)."""
+    if not Path(path).exists():
+        return []
+    payload = json.loads(Path(path).read_text())
+    studies = [StudyResult.from_record(r) for r in payload.get("studies", [])]
+    for r in studies:  # reports written before studies carried their own scale and date
+        r.scale = r.scale or payload.get("scale", "")
+        r.date = r.date or payload.get("date", "")
+    return studies
+
+
+def merge(old: list[StudyResult], new: list[StudyResult]) -> list[StudyResult]:
+    """``old`` with each study that ``new`` reran (same name and scale) replaced, then the rest of ``new``."""
+    fresh = {(r.name, r.scale): r for r in new}
+    kept = [fresh.pop((r.name, r.scale), r) for r in old]
+    return kept + [r for r in new if (r.name, r.scale) in fresh]
+
+
 def write_report(results: list[StudyResult], scale: str, out: Path, wall: float) -> tuple[Path, Path]:
-    """``report.md`` (a table per study, the figures) and ``results.json`` with the same numbers."""
-    when = datetime.datetime.now().isoformat(timespec="seconds")
+    """``report.md`` (a table per study, the figures) and ``results.json`` with the same numbers.
+
+    ``scale`` labels the whole report; each study's heading gives its own scale, date and time.
+    """
+    when = _now()
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     n_fail = sum(len(r.failed) for r in results)
     n_checks = sum(1 for r in results for c in r.checks if c.passed is not None)
+    total = sum(r.seconds for r in results)
     lines = [
         f"# hmps-topopt validation report ({scale} scale)",
         "",
-        f"{when}; {machine}; wall time {wall:.0f} s.",
+        f"{when}; {machine}; wall time of the last run {wall:.0f} s, of all the studies below {total:.0f} s.",
         f"**{n_checks - n_fail} of {n_checks} checks pass**" + (f"; {n_fail} fail (findings, listed as such)." if n_fail else "."),
         "Rows marked *info* compare with the paper's own numbers, which depend on details the paper does not give.",
         "",
     ]
     for r in results:
-        lines += [f"## {r.name} ({r.seconds:.0f} s)", "", "| quantity | ours | reference | rel. diff | tolerance | result | why |", "|---|---|---|---|---|---|---|"]
+        lines += [f"## {r.name} ({r.scale or scale} scale, {r.date or when}, {r.seconds:.0f} s)", "", "| quantity | ours | reference | rel. diff | tolerance | result | why |", "|---|---|---|---|---|---|---|"]
         for c in r.checks:
             tol = "-" if c.tolerance is None else (f"{c.tolerance:g}" if c.kind == "rel" else f">= {c.tolerance:g}")
             verdict = "info" if c.passed is None else ("pass" if c.passed else "**FAIL**")
@@ -69,17 +105,31 @@ def write_report(results: list[StudyResult], scale: str, out: Path, wall: float)
             lines += [f"![{f}]({f})", ""]
     md = out / "report.md"
     io.atomic_write_text(md, "\n".join(lines))
-    payload = {"scale": scale, "date": when, "machine": machine, "wall_s": wall, "studies": [{"name": r.name, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data} for r in results]}
+    payload = {"scale": scale, "date": when, "machine": machine, "wall_s": wall,
+               "studies": [{"name": r.name, "scale": r.scale, "date": r.date, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data} for r in results]}
     js = out / "results.json"
     io.atomic_write_text(js, json.dumps(payload, indent=1, default=lambda o: o if not hasattr(o, "tolist") else o.tolist()))
     return md, js
 
 
-def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print) -> int:
-    """Run, write, and return the exit status (1 if a check failed)."""
+def _label(results: list[StudyResult], scale: str) -> str:
+    scales = {r.scale for r in results if r.scale}
+    if scales == {"full-2d", "full-3d"} or scales == {"full", "full-2d", "full-3d"}:
+        return "full"  # full-2d and full-3d together are the full scale
+    return " + ".join(sorted(scales)) if len(scales) > 1 else scale
+
+
+def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, keep: bool = False) -> int:
+    """Run, write, and return the exit status (1 if a check failed).
+
+    ``keep``: merge into the studies already in ``out/results.json`` (those rerun are
+    replaced), so one study can be redone, or the 3D studies added to a full-2d report.
+    """
     t = time.perf_counter()
     results = run_studies(names, scale, out, progress)
-    md, js = write_report(results, scale, out, time.perf_counter() - t)
+    if keep:
+        results = merge(load_results(out / "results.json"), results)
+    md, js = write_report(results, _label(results, scale), out, time.perf_counter() - t)
     failed = [c for r in results for c in r.failed]
     progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")
     for c in failed:

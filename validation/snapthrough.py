@@ -3,9 +3,15 @@
 HMPS has no arc-length control: the load factor is ramped, each solve warm-started from the
 previous equilibrium.  Beyond the limit point no nearby equilibrium exists and the
 relaxation falls onto a remote branch: the load-point displacement jumps far beyond the
-increment extrapolated from the last two equilibria (:data:`JUMP` times it), or the solve
-does not settle.  The snap factor is bisected between the last stable and the first snapped
-load to 1 %.
+increment extrapolated from the last two equilibria (:data:`JUMP` times it, and by more than
+:data:`REMOTE` of itself), or the solve does not settle.  The snap factor is bisected
+between the last stable and the first snapped load to 1 %, and the snap confirmed by a solve
+from the state 1 % below.
+
+A perfectly symmetric model stays symmetric under explicit relaxation, past a bifurcation
+onto the unstable symmetric branch, so :func:`compare` gives both backends the model with a
+small load in the FEM buckling mode (:func:`fem_reference.imperfect_model`), and the FEM
+side follows the bifurcated branch (:func:`fem_reference.buckled_limit_load`).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_reference import limit_load
+from fem_reference import buckled_limit_load, imperfect_model
 from hmps import HMPSBackend
 from voxel.model import VoxelModel
 from voxel.problems import arch
@@ -29,6 +35,11 @@ from .checks import StudyResult, info, rel
 #: stable branch near a limit softens by a factor of a few at most within one ramp step of
 #: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
 JUMP = 5.0
+#: ... and a snap lands on a remote branch: the jump must also exceed this fraction of the
+#: load-point displacement.  A kink of the path (a stable bifurcation: the quarter-size
+#: clamped-beam design's branch is ~5x softer) moves it ~5 % in a 1 % load step; a snap
+#: moves it by a multiple of itself (``SnapResult.jump`` reports each).
+REMOTE = 0.1
 
 
 def load_point(model: VoxelModel, r: Response) -> float:
@@ -44,6 +55,7 @@ class SnapResult:
     bracket: tuple[float, float] | None
     curve: list[tuple[float, float]] = field(default_factory=list)  # (load factor, load-point displacement) of stable states
     solves: int = 0
+    jump: float | None = None  # load-point displacement jump of the confirming solve / that of the last stable state (inf: no convergence)
 
 
 def hmps_snap_factor(
@@ -53,6 +65,7 @@ def hmps_snap_factor(
     growth: float = 1.1,
     rel_tol: float = 0.01,
     backend: HMPSBackend | None = None,
+    reference: VoxelModel | None = None,
 ) -> SnapResult:
     """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
 
@@ -69,64 +82,98 @@ def hmps_snap_factor(
         Default: residual tolerance 1e-5, which fixes the load-point displacement to ~1e-4
         of itself: ample to tell a snap (a jump of JUMP = 5x the extrapolated increment) from
         the stable branch; 1e-6 made the full-size beam's ramp to 2e5x take over 30 min.
+    reference : VoxelModel, optional
+        The model whose loads define the load-point displacement (default ``model``): the
+        perfect model when ``model`` is its imperfect version.
     """
+    ref = model if reference is None else reference
     hb = backend or HMPSBackend(tol=1e-5, max_steps=200_000)
     curve: list[tuple[float, float]] = [(0.0, 0.0)]
     states: list[Response | None] = [None]
     solves = 0
+    jump = 0.0
 
     def snapped(a: float, r: Response) -> bool:
+        nonlocal jump
         if not r.converged:
+            jump = float("inf")
             return True
-        d = load_point(model, r)
+        d = load_point(ref, r)
         (a1, d1), (a0, d0) = curve[-1], curve[-2]
         predicted = (d1 - d0) / (a1 - a0) * (a - a1)
-        return d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
+        jump = (d - d1) / max(abs(d1), 1e-30)
+        return d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30) and d - d1 > REMOTE * abs(d1)
+
+    def solve(a: float) -> Response:
+        nonlocal solves
+        solves += 1
+        return hb.solve(model, load_factor=a, initial=states[-1])
+
+    def stable(a: float, r: Response) -> None:
+        curve.append((a, load_point(ref, r)))
+        states.append(r)
 
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
-    probe = hb.solve(model, load_factor=0.01 * start)
-    solves += 1
-    curve.append((0.01 * start, load_point(model, probe)))
-    states.append(probe)
+    stable(0.01 * start, solve(0.01 * start))
     a = start
-    hi = None
     while a <= max_factor:
-        r = hb.solve(model, load_factor=a, initial=states[-1])
-        solves += 1
-        if snapped(a, r):
-            hi = a
-            break
-        curve.append((a, load_point(model, r)))
-        states.append(r)
-        a *= growth
-    if hi is None:
-        return SnapResult(None, None, curve[1:], solves)
-    lo = curve[-1][0]
-    while (hi - lo) / lo > rel_tol:
-        mid = math.sqrt(lo * hi)
-        r = hb.solve(model, load_factor=mid, initial=states[-1])
-        solves += 1
-        if snapped(mid, r):
-            hi = mid
-        else:
-            lo = mid
-            curve.append((mid, load_point(model, r)))
-            states.append(r)
-    return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves)
+        r = solve(a)
+        if not snapped(a, r):
+            stable(a, r)
+            a *= growth
+            continue
+        lo, hi = curve[-1][0], a
+        while (hi - lo) / lo > rel_tol:
+            mid = math.sqrt(lo * hi)
+            r = solve(mid)
+            if snapped(mid, r):
+                hi = mid
+            else:
+                lo = mid
+                stable(mid, r)
+        # confirm from the state 1 % below: a ramp step across a kink of the path (a stable
+        # bifurcation) can look like a jump that a small step does not repeat
+        r = solve(hi)
+        if snapped(hi, r):
+            return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
+        stable(hi, r)
+        a = hi * growth
+    return SnapResult(None, None, curve[1:], solves)
 
 
 def compare(model: VoxelModel, name: str, res: StudyResult, out: Path | None, start: float, max_factor: float) -> dict:
-    """HMPS snap factor and FEM limit load of one model, a check, and a plot."""
-    fem = limit_load(model, max_steps=120, steps_after_limit=4)
-    snap = hmps_snap_factor(model, start=start, max_factor=max_factor)
-    data = {"fem_limit": fem.limit_load_factor, "fem_bifurcation_before_limit": fem.bifurcation_before_limit, "hmps_snap": snap.factor, "hmps_bracket": snap.bracket, "hmps_solves": snap.solves}
+    """HMPS snap factor and FEM limit load of one model, a check, and a plot.
+
+    If the perfect FEM path bifurcates before its first limit point, HMPS solves the model
+    with a small load in the buckling mode (:func:`fem_reference.imperfect_model`) and FEM
+    follows the bifurcated branch (:func:`fem_reference.buckled_limit_load`): a perfectly
+    symmetric model stays on its unstable symmetric branch under HMPS relaxation as under
+    Newton (measured on the 0.3-scale corner-block design: HMPS "snapped" at 4886x, past the
+    FEM bifurcation at 1469x; the buckled FEM limit is 1631x), so neither number would say
+    what a real structure does.
+    """
+    imp = imperfect_model(model, max_steps=120, steps_after_limit=4)
+    fem = buckled_limit_load(model, perfect=imp.perfect, max_steps=120, steps_after_limit=4)
+    snap = hmps_snap_factor(imp.model, start=start, max_factor=max_factor, reference=model)
+    data = {
+        "fem_limit": fem.limit_load_factor,
+        "fem_bifurcation_before_limit": imp.perfect.bifurcation_before_limit,
+        "fem_bifurcation": imp.perfect.bifurcation_load_factor,
+        "imperfection": imp.amplitude,
+        "hmps_snap": snap.factor,
+        "hmps_bracket": snap.bracket,
+        "hmps_solves": snap.solves,
+        "hmps_jump": snap.jump if snap.jump is None or math.isfinite(snap.jump) else None,  # None: the snapped solve did not settle
+        "fem_branch_alignment": fem.branch_alignment,
+    }
+    what = "" if imp.amplitude == 0.0 else f" (bifurcation at {imp.perfect.bifurcation_load_factor:.4g}x: FEM on the buckled branch, HMPS with {imp.amplitude:.0e} of the load in the mode)"
     if fem.limit_load_factor is None and snap.factor is None:  # agreement: nothing snaps
-        res.checks.append(info(res.name, f"{name}: no HMPS snap and no FEM limit point up to {max_factor:g}x", max_factor, max_factor, "both methods agree the design does not snap in the range"))
+        res.checks.append(info(res.name, f"{name}: no HMPS snap and no FEM limit point up to {max_factor:g}x{what}", max_factor, max_factor, "both methods agree the design does not snap in the range"))
     elif fem.limit_load_factor is None or snap.factor is None:
         found = "HMPS snaps" if snap.factor is not None else "FEM has a limit point"
-        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load ({found}, the other not)", snap.factor or 0.0, fem.limit_load_factor or max_factor, 0.05, "one method finds a snap the other does not"))
+        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load ({found}, the other not){what}", snap.factor or 0.0, fem.limit_load_factor or max_factor, 0.05, "one method finds a snap the other does not"))
     else:
-        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load", snap.factor, fem.limit_load_factor, 0.05, "the issue's 5 %: HMPS bisected to 1 % against Crisfield arc-length"))
+        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load{what}", snap.factor, fem.limit_load_factor, 0.05, "the issue's 5 %: HMPS bisected to 1 % against Crisfield arc-length"))
     if out is not None:
         res.figures.append(_plot(name, fem, snap, model, Path(out) / f"snap_{name}.png"))
     return data

@@ -30,10 +30,11 @@ CASES = {
     "full": [("clamped_beam", 1.0, 0.2, 0.05, 0), ("corner_block", 1.0, 0.05, 0.05, 20)],
 }
 CASES["full-2d"] = CASES["full"][:1]  # the full-size beam only: the 3D block takes hours on 2 cores
+CASES["full-3d"] = CASES["full"][1:]  # the full-size 3D block only (full = full-2d + full-3d)
 #: IoU the paper's "almost the same form" must reach (the issue's tolerances): 0.85 at full
 #: scale; at smoke scale a design has a few hundred voxels, so one member shifted by a voxel
 #: moves the IoU by several per cent: 0.7.
-IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85}
+IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85}
 
 
 def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path) -> Path:
