@@ -30,6 +30,15 @@ def element_energies(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.nda
     return out.reshape(model.shape)
 
 
+#: A box this thin (in voxels, its smallest side) factors like a plate: the clamped beam is 2.
+THIN_VOXELS = 4
+#: ``auto`` threshold for thicker (3D) boxes.  Measured on the corner block's IESO (2 cores,
+#: shared): at 31 % volume (81 832 voxels, just above 300 000 DOFs) AMG-CG took 74 s; the next
+#: step, below 300 000 DOFs, went to SuperLU and was still factoring after 6 min at 6.5 GB.
+#: A 50 000-DOF 3D system factors in seconds.
+DIRECT_MAX_DOFS_3D = 50_000
+
+
 class LinearFEMBackend:
     """Small-strain voxel FEM as a :class:`voxel.backend.Backend` (registry name ``"fem-linear"``).
 
@@ -38,8 +47,9 @@ class LinearFEMBackend:
     linear_solver : {"auto", "direct", "amg"}
         ``auto``: sparse direct up to ``direct_max_dofs`` free DOFs, AMG-CG above.
     direct_max_dofs : int
-        Threshold of ``auto`` (300 000: the direct solve of the 66k-DOF beam takes ~1 s and its
-        fill grows fast in 3D, while AMG-CG solves the 0.84 M-DOF corner block in ~35 iterations).
+        Threshold of ``auto`` (300 000: the direct solve of the 66k-DOF beam takes ~1 s, while
+        AMG-CG solves the 0.84 M-DOF corner block in ~35 iterations); for a box thicker than
+        :data:`THIN_VOXELS` at most :data:`DIRECT_MAX_DOFS_3D`.
     cg_rtol : float
         Relative residual of AMG-CG.
     **ignored
@@ -74,7 +84,10 @@ class LinearFEMBackend:
         if not np.any(f):
             raise FEMError("the loads act only on supported components: nothing to solve")
         modes = rigid_body_modes(model, dofs) if self.linear_solver != "direct" else None
-        x, info = solve_linear(K, f, self.linear_solver, modes, self.direct_max_dofs, self.cg_rtol)
+        # sparse direct fill grows like n^(4/3) on a solid 3D grid, n log n on a plate: a 3D box
+        # gets a lower threshold
+        limit = self.direct_max_dofs if min(model.shape) <= THIN_VOXELS else min(self.direct_max_dofs, DIRECT_MAX_DOFS_3D)
+        x, info = solve_linear(K, f, self.linear_solver, modes, limit, self.cg_rtol)
         u = dofs.to_grid(model, x)
         Ue = element_energies(model, u, Ke)
         C = float(f @ x)

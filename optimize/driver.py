@@ -323,18 +323,42 @@ class CAIESO:
         write_report(self, rows)
 
 
-def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True) -> CAIESO:
+def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True, resume: bool = False) -> CAIESO:
     """Run CA-IESO to the end in a fresh run folder with the backend ``config`` asks for.
 
     ``force`` clears a non-empty folder (studies and benchmarks rerun into the same place).
+    ``resume``: a folder holding a checkpoint of the same resolved configuration (and, for a
+    two-stage run, the same initial design) continues from it instead (a finished run is
+    only reloaded); anything else is rerun as without it.
     """
     from .registry import backend_from_config
 
-    rf.prepare(Path(folder), force)
-    opt = CAIESO(config, backend_from_config(config), Path(folder), initial_solid=initial_solid)
+    folder = Path(folder)
+    if resume and _same_run(config, folder, initial_solid):
+        opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
+        opt.restore()
+        opt.run_to_end()
+        return opt
+    rf.prepare(folder, force)
+    opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
     opt.start(command or ["optimize.driver.run_in_folder"])
+    if initial_solid is not None:
+        np.save(folder / "initial_solid.npy", np.asarray(initial_solid, dtype=bool))
     opt.run_to_end()
     return opt
+
+
+def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:
+    """The folder holds a checkpoint of this configuration and initial design."""
+    try:
+        if not (folder / "checkpoint.npz").exists() or (folder / "config.resolved.toml").read_text() != dumps(config):
+            return False
+        saved = folder / "initial_solid.npy"
+        if initial_solid is None:
+            return not saved.exists()
+        return saved.exists() and np.array_equal(np.load(saved), np.asarray(initial_solid, dtype=bool))
+    except OSError:
+        return False
 
 
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:

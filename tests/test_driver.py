@@ -177,3 +177,19 @@ def test_cli_refuses_a_non_empty_run_folder(tmp_path: Path) -> None:
     p = _cli("resume", "nowhere", cwd=tmp_path)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 2 and "error:" in err
+
+
+def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
+    first = run_in_process(tmp_path / "small", config(steps=0))
+    start = io.load_design(first.run / "best.npz").solid
+    large = run_in_process(tmp_path / "large", config(alpha=2000.0, steps=2), initial=start)
+    history = (large.run / "history.csv").read_text()
+    # the same configuration and initial design: reloaded from the checkpoint, nothing recomputed
+    again = run_in_folder(config(alpha=2000.0, steps=2), tmp_path / "large", start, ["test"], resume=True)
+    assert again.best == large.best and (large.run / "history.csv").read_text() == history
+    assert again.times == large.times  # no analysis ran
+    # another initial design, or another configuration: a fresh run
+    other = run_in_folder(config(alpha=2000.0, steps=2), tmp_path / "large", None, ["test"], resume=True)
+    assert other.times["analysis"] > 0 and not (tmp_path / "large" / "initial_solid.npy").exists()
+    changed = run_in_folder(config(alpha=1000.0, steps=2), tmp_path / "large", None, ["test"], resume=True)
+    assert changed.config.solver.load_factor == 1000.0 and changed.best is not None

@@ -1,4 +1,4 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d] [--keep] -o DIR``.
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d] [--keep] [--resume] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
 ``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  The smoke scale
@@ -24,6 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
     p.add_argument("--keep", action="store_true",
                    help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the CA-IESO runs of an interrupted report from their checkpoints in DIR (same configurations only)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, KeyError, TypeError) as exc:
             print(f"error: --keep: {out / 'results.json'} is not a results file of hmps-validate ({exc})", file=sys.stderr)
             return 2
-    return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), keep=args.keep)
+    return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), keep=args.keep, resume=args.resume)
 
 
 if __name__ == "__main__":  # pragma: no cover

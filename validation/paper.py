@@ -46,22 +46,22 @@ SCALES = {
 OVERLOAD = PAPER["beam_18000_stable_at"] / PAPER["beam_small_snap"]
 
 
-def _run(text: str, folder: Path, initial=None) -> CAIESO:  # noqa: ANN001
-    return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"])
+def _run(text: str, folder: Path, initial=None, resume: bool = False) -> CAIESO:  # noqa: ANN001
+    return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"], resume=resume)
 
 
-def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
-    """Reproduce the paper's snap-through statements at ``scale``."""
+def paper_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
+    """Reproduce the paper's snap-through statements at ``scale`` (``resume``: reuse run folders of the same runs)."""
     t0 = time.perf_counter()
     res = StudyResult("paper")
     cfg = SCALES[scale]
     base = Path(out) / "paper" if out is not None else Path(tempfile.mkdtemp(prefix="paper-"))
     if cfg["beam"] is not None:
-        _beam(cfg, scale, base, res, out)
+        _beam(cfg, scale, base, res, out, resume)
     # 3. the 3D block at 10 000x (full scale only: hours on 2 cores)
     if cfg["block"] is not None:
         block = f'[model]\nproblem = "corner_block"\nscale = {cfg["block"]}\n[solver]\nbackend = "hmps"\nload_factor = 10000.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 50\nstop_on_repeat = false\n'
-        run = _run(block, base / "block-10000")
+        run = _run(block, base / "block-10000", resume=resume)
         if run.best is not None:
             d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
             data = compare(d, "block_10000_design", res, out, start=1000.0, max_factor=2e5)
@@ -73,17 +73,17 @@ def paper_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
     return res
 
 
-def _beam(cfg: dict, scale: str, base: Path, res: StudyResult, out: Path | None) -> None:
+def _beam(cfg: dict, scale: str, base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
     """Statements 1 and 2: the clamped beam's small-deformation design and its 18 000x evolution."""
     s = cfg["beam"]
     beam = f'[model]\nproblem = "clamped_beam"\nscale = {s}\nload_edge = "{{edge}}"\n[solver]\nbackend = "hmps"\nload_factor = {{alpha}}\n[optimizer]\nvolume_ratio = 0.2\nremoval_rate = {{rate}}\nca_rate = {{rate}}\nfilter_radius = 3.0\nsteps = {{steps}}\nstop_on_repeat = false\n'
     # 0. the bottom-loaded design (FORMULATION's default): a tension structure
-    bottom = _run(beam.format(edge="bottom", alpha=1.0, rate=0.05, steps=0), base / "beam-small-bottom")
+    bottom = _run(beam.format(edge="bottom", alpha=1.0, rate=0.05, steps=0), base / "beam-small-bottom", resume=resume)
     mb = bottom.model.with_solid(io.load_design(bottom.run / "best.npz").solid)
     # up to the paper's largest load, 30 000x: whether it snaps in the paper's range
     res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0, max_factor=PAPER["beam_18000_snaps_at"])
     # 1. the top-loaded small-deformation design: HMPS snap factor, FEM limit load
-    small = _run(beam.format(edge="top", alpha=1.0, rate=0.05, steps=0), base / "beam-small")
+    small = _run(beam.format(edge="top", alpha=1.0, rate=0.05, steps=0), base / "beam-small", resume=resume)
     design = io.load_design(small.run / "best.npz").solid
     model = small.model.with_solid(design)
     res.data["beam_small"] = compare(model, "beam_small_design_top_load", res, out, start=1000.0, max_factor=2e5)
@@ -91,7 +91,7 @@ def _beam(cfg: dict, scale: str, base: Path, res: StudyResult, out: Path | None)
     res.checks.append(info(res.name, f"beam (scale {s:g}, top load) small-deformation design: HMPS snap factor vs the paper's", ours, PAPER["beam_small_snap"], "the paper's design and load details differ; at smoke scale the model is quarter-size"))
     # 2. CA-IESO above that snap factor (the paper: 18 000x); the evolved design must not snap there
     alpha = 18000.0 if scale.startswith("full") else OVERLOAD * ours
-    large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / "beam-large", initial=design)
+    large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / "beam-large", initial=design, resume=resume)
     if large.best is not None:
         d18 = large.model.with_solid(io.load_design(large.run / "best.npz").solid)
         # the ramp starts well below the design load: a design CA-IESO evolved at alpha may

@@ -21,16 +21,17 @@ from .topology import topology_study
 #: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
 #: the same at ``full-2d`` and ``full``).
 THREE_D = ("topology", "paper")
-STUDIES: dict[str, list[Callable[..., StudyResult]]] = {
-    "cantilever": [lambda scale, out: linear_study(scale), large_deflection_study],
+#: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
+STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
+    "cantilever": [lambda scale, out, resume: linear_study(scale), lambda scale, out, resume: large_deflection_study(scale, out)],
     "topology": [topology_study],
-    "snapthrough": [snapthrough_study],
+    "snapthrough": [lambda scale, out, resume: snapthrough_study(scale, out)],
     "paper": [paper_study],
 }
 
 
-def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = lambda s: None) -> list[StudyResult]:
-    """Run the named studies (``all`` = every one) at ``scale``, figures into ``out``."""
+def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = lambda s: None, resume: bool = False) -> list[StudyResult]:
+    """Run the named studies (``all`` = every one) at ``scale``, figures into ``out`` (``resume``: reuse their CA-IESO run folders)."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(STUDIES) if "all" in names else names
     if scale == "full-3d":
@@ -42,7 +43,7 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     for name in chosen:
         for study in STUDIES[name]:
             progress(f"running {name} ...")
-            r = study(scale, out)
+            r = study(scale, out, resume)
             r.scale, r.date = scale, _now()
             results.append(r)
             progress(f"  {r.name}: {len(r.checks)} checks, {len(r.failed)} failed, {r.seconds:.0f} s")
@@ -119,14 +120,15 @@ def _label(results: list[StudyResult], scale: str) -> str:
     return " + ".join(sorted(scales)) if len(scales) > 1 else scale
 
 
-def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, keep: bool = False) -> int:
+def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, keep: bool = False, resume: bool = False) -> int:
     """Run, write, and return the exit status (1 if a check failed).
 
     ``keep``: merge into the studies already in ``out/results.json`` (those rerun are
     replaced), so one study can be redone, or the 3D studies added to a full-2d report.
+    ``resume``: CA-IESO runs continue from (or reuse) checkpoints of the same runs in ``out``.
     """
     t = time.perf_counter()
-    results = run_studies(names, scale, out, progress)
+    results = run_studies(names, scale, out, progress, resume)
     if keep:
         results = merge(load_results(out / "results.json"), results)
     md, js = write_report(results, _label(results, scale), out, time.perf_counter() - t)

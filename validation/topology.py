@@ -37,24 +37,24 @@ CASES["full-3d"] = CASES["full"][1:]  # the full-size 3D block only (full = full
 IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85}
 
 
-def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path) -> Path:
-    """One run of the paper's settings; returns its run folder."""
+def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path, resume: bool = False) -> Path:
+    """One run of the paper's settings; returns its run folder (``resume``: continue a checkpoint of the same run)."""
     cfg = load_text(
         f'[model]\nproblem = "{problem}"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n'
         f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n",
         f"<topology {problem} {backend}>",
     )
-    run_in_folder(cfg, folder, command=["hmps-validate", "topology"])
+    run_in_folder(cfg, folder, command=["hmps-validate", "topology"], resume=resume)
     return folder
 
 
-def topology_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
-    """Run the cases of ``scale`` with both backends and compare the designs."""
+def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
+    """Run the cases of ``scale`` with both backends and compare the designs (``resume``: reuse run folders of the same runs)."""
     t0 = time.perf_counter()
     res = StudyResult("topology")
     base = Path(out) / "topology" if out is not None else Path(tempfile.mkdtemp(prefix="topology-"))
     for problem, s, vol, rate, steps in CASES[scale]:
-        runs = {b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}") for b in ("hmps", "fem-linear")}
+        runs = {b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}", resume) for b in ("hmps", "fem-linear")}
         missing = [b for b, r in runs.items() if not (r / "best.npz").exists()]
         if missing:
             res.checks.append(at_least(res.name, f"{problem} (scale {s:g}): runs that reached the target", 2 - len(missing), 2, f"no converged design at the target with {', '.join(missing)}"))
