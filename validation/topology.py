@@ -19,7 +19,7 @@ from optimize.driver import run_in_folder
 from voxel import DESIGN, io
 from voxel.config import load_text
 
-from .checks import StudyResult, at_least, rel
+from .checks import StudyResult, at_least, info, rel
 
 #: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings.
 CASES = {
@@ -65,14 +65,21 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
         design = model.kind == DESIGN
         a, b = designs["hmps"].solid & design, designs["fem-linear"].solid & design
         iou = float((a & b).sum() / (a | b).sum())
+        # the same seen along the thinnest-looking axis of a 3D design (y: from above): thin 3D
+        # members shifted by a voxel leave little voxel overlap while the form agrees
+        pa, pb = a.any(axis=1), b.any(axis=1)
+        iou_top = float((pa & pb).sum() / (pa | pb).sum())
         fem = LinearFEMBackend()
         c = {k: fem.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
-        res.data[problem] = {"scale": s, "iou": iou, "fem_compliance": c, "runs": {k: str(v) for k, v in runs.items()}}
+        res.data[problem] = {"scale": s, "iou": iou, "iou_top_view": iou_top, "fem_compliance": c, "runs": {k: str(v) for k, v in runs.items()}}
         res.checks += [
             at_least(res.name, f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs", iou, IOU_MIN[scale], "the paper: 'almost the same form'; see IOU_MIN"),
             rel(res.name, f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design", c["hmps"], c["fem-linear"], 0.05,
                 "the issue's 5 %: a design HMPS chose should be as stiff, by the common yardstick"),
         ]
+        if min(model.shape) > 3:
+            res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid along y)", iou_top, 1.0,
+                                   "how far the form agrees where thin members are shifted by a voxel or two"))
         if out is not None:
             res.figures.append(_side_by_side(designs, model, Path(out) / f"topology_{problem}.png", iou))
     res.seconds = time.perf_counter() - t0
