@@ -85,7 +85,8 @@ class StudyResult:
     def from_record(cls, rec: dict[str, Any]) -> "StudyResult":
         """Rebuild a study from its ``results.json`` entry."""
         keys = ("study", "quantity", "ours", "reference", "tolerance", "kind", "why")
-        checks = [Check(**{k: c[k] for k in keys}) for c in rec["checks"]]
+        nan = lambda v: math.nan if v is None else v  # noqa: E731 (results.json writes NaN as null)
+        checks = [Check(**{k: (nan(c[k]) if k in ("ours", "reference") else c[k]) for k in keys}) for c in rec["checks"]]
         return cls(rec["name"], checks, list(rec.get("figures", [])), dict(rec.get("data", {})), float(rec.get("seconds", 0.0)), rec.get("scale", ""), rec.get("date", ""))
 
     @property

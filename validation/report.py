@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import os
 import platform
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from voxel import io
 
@@ -109,8 +110,21 @@ def write_report(results: list[StudyResult], scale: str, out: Path, wall: float)
     payload = {"scale": scale, "date": when, "machine": machine, "wall_s": wall,
                "studies": [{"name": r.name, "scale": r.scale, "date": r.date, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data} for r in results]}
     js = out / "results.json"
-    io.atomic_write_text(js, json.dumps(payload, indent=1, default=lambda o: o if not hasattr(o, "tolist") else o.tolist()))
+    io.atomic_write_text(js, json.dumps(_strict(payload), indent=1, allow_nan=False))
     return md, js
+
+
+def _strict(o: Any) -> Any:  # noqa: ANN401
+    """JSON-ready: arrays as lists, NaN and infinity as null (strict JSON has neither)."""
+    if hasattr(o, "tolist"):
+        o = o.tolist()
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _strict(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_strict(v) for v in o]
+    return o
 
 
 def _label(results: list[StudyResult], scale: str) -> str:
