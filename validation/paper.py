@@ -14,7 +14,8 @@ Load edge.  FORMULATION §6 puts the mid-span load on the bottom edge.  The smal
 design is then a V hanging from the top corners, its members in tension, and it does not
 snap at all (measured at quarter scale: no HMPS snap up to 2e5 x, no FEM limit point).  The
 paper's design snaps at 12 910x, so its members are in compression: loaded on the top edge,
-IESO makes the inverted V (an arch) and that snaps (quarter scale: HMPS 1725x, FEM 1706x).
+IESO makes the inverted V (an arch) and that snaps (quarter scale: it bifurcates at 986x,
+FEM branch maximum 991x, HMPS 956x; full scale: 4404x, 4408x, 4215x).
 The study therefore runs the paper's snap statements on the top-loaded beam and reports the
 bottom-loaded design alongside.
 """
