@@ -21,8 +21,9 @@ is a bifurcation before the limit point; at a limit point it coincides with the 
 maximum.  At the first new negative eigenvalue on a rising path the lowest eigenpair of the
 tangent gives the bifurcation load (the eigenvalue interpolated linearly to zero between the
 two points) and the buckling mode, once the next point shows the load still rising (at a
-limit point it falls); :func:`imperfect_limit_load` retraces the path with a
-small load in that mode, so FEM follows the branch a real (imperfect) structure takes.
+limit point it falls); :func:`buckled_limit_load` switches onto the bifurcated branch there
+(or retraces the structure made imperfect by a small load in that mode), so FEM follows the
+branch a real structure takes.
 """
 
 from __future__ import annotations

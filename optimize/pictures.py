@@ -16,6 +16,14 @@ from voxel import io  # noqa: E402
 THIN = 3
 
 
+def save_png(fig: "plt.Figure", path: Path) -> Path:
+    """Write ``fig`` to ``path`` as a 110-dpi PNG, atomically (folders created), and close it."""
+    with io.atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
 def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: str) -> Path:
     """A design as an image: one view for a thin (plane) model, three views for 3D.
 
@@ -52,10 +60,7 @@ def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: 
         ax.set_aspect("equal")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    with io.atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path)
 
 
 def history_png(path: Path, rows: list[dict[str, str]], best_step: int | None) -> Path:
@@ -81,7 +86,4 @@ def history_png(path: Path, rows: list[dict[str, str]], best_step: int | None) -
     ax2.set_ylabel("volume ratio (design voxels)", color="tab:green")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    with io.atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path)

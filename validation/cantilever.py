@@ -110,10 +110,7 @@ def large_deflection_study(scale: str = "smoke", out: Path | None = None) -> Stu
 
 
 def _plot(rows: list[dict], path: Path) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from optimize.pictures import plt, save_png  # matplotlib (Agg) only when a figure is drawn
 
     a = np.linspace(0.05, max(5.0, max(r["alpha"] for r in rows)), 60)
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -124,7 +121,4 @@ def _plot(rows: list[dict], path: Path) -> str:
     ax.set_ylabel("tip deflection w / L")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path.name
+    return save_png(fig, path).name

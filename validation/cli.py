@@ -39,18 +39,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown study {bad[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
-    from .report import main_report
+    from .report import load_results, main_report
 
     out = Path(args.output)
-    if args.keep and (out / "results.json").exists():
-        from .report import load_results
-
+    previous = None
+    if args.keep:  # read before hours of studies, so a bad file is a one-line error now
         try:
-            load_results(out / "results.json")
+            previous = load_results(out / "results.json")
         except (ValueError, KeyError, TypeError) as exc:
             print(f"error: --keep: {out / 'results.json'} is not a results file of hmps-validate ({exc})", file=sys.stderr)
             return 2
-    return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), keep=args.keep, resume=args.resume)
+    return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume)
 
 
 if __name__ == "__main__":  # pragma: no cover

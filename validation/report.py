@@ -134,17 +134,18 @@ def _label(results: list[StudyResult], scale: str) -> str:
     return " + ".join(sorted(scales)) if len(scales) > 1 else scale
 
 
-def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, keep: bool = False, resume: bool = False) -> int:
+def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, previous: list[StudyResult] | None = None, resume: bool = False) -> int:
     """Run, write, and return the exit status (1 if a check failed).
 
-    ``keep``: merge into the studies already in ``out/results.json`` (those rerun are
-    replaced), so one study can be redone, or the 3D studies added to a full-2d report.
+    ``previous``: studies to merge into (those rerun are replaced; :func:`load_results` of
+    ``out/results.json`` for ``--keep``), so one study can be redone, or the 3D studies
+    added to a full-2d report.
     ``resume``: CA-IESO runs continue from (or reuse) checkpoints of the same runs in ``out``.
     """
     t = time.perf_counter()
     results = run_studies(names, scale, out, progress, resume)
-    if keep:
-        results = merge(load_results(out / "results.json"), results)
+    if previous is not None:
+        results = merge(previous, results)
     md, js = write_report(results, _label(results, scale), out, time.perf_counter() - t)
     failed = [c for r in results for c in r.failed]
     progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")

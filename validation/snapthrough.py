@@ -191,10 +191,7 @@ def snapthrough_study(scale: str = "smoke", out: Path | None = None) -> StudyRes
 
 
 def _plot(name: str, fem, snap: SnapResult, model: VoxelModel, path: Path) -> str:  # noqa: ANN001
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from optimize.pictures import plt, save_png  # matplotlib (Agg) only when a figure is drawn
 
     arr = fem.arrays()
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -211,7 +208,4 @@ def _plot(name: str, fem, snap: SnapResult, model: VoxelModel, path: Path) -> st
     ax.set_title(model.name, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path.name
+    return save_png(fig, path).name

@@ -16,6 +16,7 @@ import numpy as np
 
 from fem_reference import LinearFEMBackend
 from optimize.driver import run_in_folder
+from optimize.pictures import THIN
 from voxel import DESIGN, io
 from voxel.config import load_text
 
@@ -77,7 +78,7 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
             rel(res.name, f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design", c["hmps"], c["fem-linear"], 0.05,
                 "the issue's 5 %: a design HMPS chose should be as stiff, by the common yardstick"),
         ]
-        if min(model.shape) > 3:
+        if min(model.shape) > THIN:  # a 3D design: the top view says more than the voxels
             res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid along y)", iou_top, 1.0,
                                    "how far the form agrees where thin members are shifted by a voxel or two"))
         if out is not None:
@@ -87,12 +88,9 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
 
 
 def _side_by_side(designs: dict, model, path: Path, iou: float) -> str:  # noqa: ANN001
-    import matplotlib
+    from optimize.pictures import plt, save_png  # matplotlib (Agg) only when a figure is drawn
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    thin = min(model.shape) <= 3
+    thin = min(model.shape) <= THIN
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     for ax, (name, d) in zip(axes, designs.items()):
         if thin:
@@ -107,6 +105,4 @@ def _side_by_side(designs: dict, model, path: Path, iou: float) -> str:  # noqa:
         ax.set_yticks([])
     fig.suptitle(f"{model.name}: IoU {iou:.3f}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path.name
+    return save_png(fig, path).name
