@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from validation.cantilever import large_deflection_study, linear_study
 from validation.elastica import MATTIASSON, elastica
 from validation.paper import paper_study
-from validation.snapthrough import snapthrough_study
+from validation.snapthrough import hmps_snap_factor, snapthrough_study
 from validation.topology import topology_study
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,6 +56,30 @@ def test_snapthrough_study(tmp_path: Path) -> None:
     assert c.passed and res.data["arch"]["fem_bifurcation_before_limit"] is False
     lo, hi = res.data["arch"]["hmps_bracket"]
     assert (hi - lo) / lo <= 0.01  # bisected to 1 %
+
+
+class _GradualLimit:
+    """A stand-in for the HMPS backend: the equilibrium a load-controlled solve lands on.
+
+    The fundamental branch is lambda = 1 - (1 - d)^2 (initial stiffness 2, a limit point at
+    d = 1, lambda = 1, reached by gradual softening); past the limit the solve falls onto a
+    remote branch d = 1.3 + 8 (lambda - 1).  The 10 % ramp step across the limit (0.985 to
+    1.083) moves the displacement 4.94x the extrapolated increment, under JUMP = 5 (the 3D
+    corner-block design's case: the branch had softened before the limit), but its secant
+    stiffness is 4.5 % of the initial one, under SOFT = 5 %.
+    """
+
+    def solve(self, model, load_factor: float, initial=None):  # noqa: ANN001, ANN201
+        a = load_factor
+        d = 1.0 - math.sqrt(1.0 - a) if a <= 1.0 else 1.3 + 8.0 * (a - 1.0)
+        return SimpleNamespace(u=np.array([[0.0, -d, 0.0]]), converged=True)
+
+
+def test_snap_factor_finds_a_gradually_approached_limit() -> None:
+    model = SimpleNamespace(loads=np.array([[0.0, -1.0, 0.0]]))  # one node, unit load: load-point displacement = d
+    r = hmps_snap_factor(model, start=0.1, max_factor=10.0, backend=_GradualLimit())
+    assert r.bracket is not None and r.bracket[0] <= 1.0 <= r.bracket[1]  # the closed-form limit lambda = 1 is bracketed
+    assert (r.bracket[1] - r.bracket[0]) / r.bracket[0] <= 0.01 and r.factor == pytest.approx(1.0, rel=0.01)  # bisected to 1 %
 
 
 def test_paper_study(tmp_path: Path) -> None:

@@ -3,8 +3,11 @@
 HMPS has no arc-length control: the load factor is ramped, each solve warm-started from the
 previous equilibrium.  Beyond the limit point no nearby equilibrium exists and the
 relaxation falls onto a remote branch: the load-point displacement jumps far beyond the
-increment extrapolated from the last two equilibria (:data:`JUMP` times it, and by more than
-:data:`REMOTE` of itself), or the solve does not settle.  The snap factor is bisected
+increment extrapolated from the last two equilibria (:data:`JUMP` times it), or the step's
+secant stiffness falls below :data:`SOFT` of the initial stiffness (a limit crossed after a
+gradual softening, where the extrapolation already predicts a large increment), in both
+cases by more than :data:`REMOTE` of the displacement; or the solve does not settle.  The
+snap factor is bisected
 between the last stable and the first snapped load to 1 %, and the snap confirmed by a solve
 from the state 1 % below.
 
@@ -16,6 +19,7 @@ side follows the bifurcated branch (:func:`fem_reference.buckled_limit_load`).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -31,6 +35,8 @@ from voxel.response import Response
 
 from .checks import StudyResult, info, rel
 
+logger = logging.getLogger(__name__)
+
 #: A load-point displacement increment this many times the extrapolated one is a snap: the
 #: stable branch near a limit softens by a factor of a few at most within one ramp step of
 #: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
@@ -38,8 +44,18 @@ JUMP = 5.0
 #: ... and a snap lands on a remote branch: the jump must also exceed this fraction of the
 #: load-point displacement.  A kink of the path (a stable bifurcation: the quarter-size
 #: clamped-beam design's branch is ~5x softer) moves it ~5 % in a 1 % load step; a snap
-#: moves it by a multiple of itself (``SnapResult.jump`` reports each).
+#: moves it further (measured: arches 2.2x and 3.1x itself, the top-loaded beam design 27x,
+#: the 3D block design 0.12 onto a plateau; ``SnapResult.jump`` reports each).
 REMOTE = 0.1
+#: ... or a step whose secant stiffness (load factor over load-point displacement) is below
+#: this fraction of the initial one (the linear probe's) is a snap: the structure has lost its
+#: stiffness, at a limit point or onto a plateau.  Measured (secant / initial): the 3D 10 000x
+#: corner-block design softens gradually (0.18 and 0.17 on the ramp steps to 14 421x and
+#: 15 863x), so the steps across its limit never reached 5x the extrapolated increment (the
+#: ramp of the jump test alone crept on to 42 mm at 19 700x); the stable states below 0.05
+#: (arches 0.026-0.047, block 0.028-0.041) all lie within 1 % of the snap load and move under
+#: REMOTE; the quarter-size clamped-beam design's stable post-bifurcation branch is 0.18.
+SOFT = 0.05
 
 
 def load_point(model: VoxelModel, r: Response) -> float:
@@ -102,7 +118,12 @@ def hmps_snap_factor(
         (a1, d1), (a0, d0) = curve[-1], curve[-2]
         predicted = (d1 - d0) / (a1 - a0) * (a - a1)
         jump = (d - d1) / max(abs(d1), 1e-30)
-        return d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30) and d - d1 > REMOTE * abs(d1)
+        initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else math.inf  # the linear probe's stiffness
+        jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
+        soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
+        logger.debug("load %.6g: displacement %.6g (jump %.3g, %.3g x extrapolated, secant %.3g of initial)", a, d, jump,
+                     (d - d1) / predicted if predicted > 0 else math.inf, (a - a1) / (d - d1) / initial if d > d1 else math.inf)
+        return (jumped or soft) and d - d1 > REMOTE * abs(d1)
 
     def solve(a: float) -> Response:
         nonlocal solves
@@ -165,6 +186,9 @@ def compare(model: VoxelModel, name: str, res: StudyResult, out: Path | None, st
         "hmps_solves": snap.solves,
         "hmps_jump": snap.jump if snap.jump is None or math.isfinite(snap.jump) else None,  # None: the snapped solve did not settle
         "fem_branch_alignment": fem.branch_alignment,
+        # the two load-displacement curves (load factor, load-point displacement [m]), for re-analysis
+        "hmps_curve": [list(p) for p in snap.curve],
+        "fem_curve": [[p.load_factor, p.load_point_displacement] for p in fem.path],
     }
     what = "" if imp.amplitude == 0.0 else f" (bifurcation at {imp.perfect.bifurcation_load_factor:.4g}x: FEM on the buckled branch, HMPS with {imp.amplitude:.0e} of the load in the mode)"
     if fem.limit_load_factor is None and snap.factor is None:  # agreement: nothing snaps
