@@ -7,9 +7,8 @@ increment extrapolated from the last two equilibria (:data:`JUMP` times it), or 
 secant stiffness falls below :data:`SOFT` of the initial stiffness (a limit crossed after a
 gradual softening, where the extrapolation already predicts a large increment), in both
 cases by more than :data:`REMOTE` of the displacement; or the solve does not settle.  The
-snap factor is bisected
-between the last stable and the first snapped load to 1 %, and the snap confirmed by a solve
-from the state 1 % below.
+snap factor is bisected between the last stable and the first snapped load to 1 %, and the
+snap confirmed by a solve from the state 1 % below.
 
 A perfectly symmetric model stays symmetric under explicit relaxation, past a bifurcation
 onto the unstable symmetric branch, so :func:`compare` gives both backends the model with a
