@@ -38,10 +38,12 @@ OPTIMIZER = "[optimizer]\nvolume_ratio = {volume}\nremoval_rate = 0.05\nca_rate 
 
 
 def _config(problem: str, scale: float, solver: str = "", volume: float = 0.05) -> Config:
+    """The topology study's optimiser settings for ``problem`` (``solver``: extra TOML tables)."""
     return load_text(f'[model]\nproblem = "{problem}"\nscale = {scale}\n{solver}' + OPTIMIZER.format(volume=volume), "<topology_agreement>")
 
 
 def sensitivity(problem: str, scale: float, design: str | None) -> None:
+    """Print how the two backends' IESO sensitivities of one design (npz; None: the full domain) agree."""
     cfg = _config(problem, scale)
     m = cfg.build_model()
     if design:
@@ -92,6 +94,7 @@ class NoisyEnergies:
 
 
 def ieso(scale: float, out: Path, noise: float, seeds: list[int], earts: list[float], volume: float) -> None:
+    """Run the corner block's CA-IESO at ``scale`` into ``out/run*`` and print each design's FEM compliance [J] and IoU with fem-linear's."""
     runs = {"fem-linear": (_config("corner_block", scale, '[solver]\nbackend = "fem-linear"\n', volume), None)}
     for s in seeds:
         runs[f"fem-linear, noise {noise:g} seed {s}"] = (runs["fem-linear"][0], s)
