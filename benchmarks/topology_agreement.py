@@ -30,16 +30,18 @@ from optimize import driver, rules
 from optimize import runfolder as rf
 from optimize.registry import backend_from_config
 from voxel import io
-from voxel.config import Config, load_text
+from validation.topology import CASES, design_iou, ieso_config
+from voxel.config import Config
 from voxel.model import DESIGN
 from voxel.response import Response
 
-OPTIMIZER = "[optimizer]\nvolume_ratio = {volume}\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 20\n"
+#: The full-scale corner-block case of the topology study: (V_r, rate, CA-IESO steps).
+_, _, VOLUME, RATE, STEPS = CASES["full-3d"][0]
 
 
-def _config(problem: str, scale: float, solver: str = "", volume: float = 0.05) -> Config:
-    """The topology study's optimiser settings for ``problem`` (``solver``: extra TOML tables)."""
-    return load_text(f'[model]\nproblem = "{problem}"\nscale = {scale}\n{solver}' + OPTIMIZER.format(volume=volume), "<topology_agreement>")
+def _config(problem: str, scale: float, backend: str = "hmps", solver_tables: str = "", volume: float = VOLUME) -> Config:
+    """The topology study's settings for ``problem`` at ``scale``."""
+    return ieso_config(problem, scale, volume, RATE, STEPS, backend, solver_tables)
 
 
 def sensitivity(problem: str, scale: float, design: str | None) -> None:
@@ -53,7 +55,7 @@ def sensitivity(problem: str, scale: float, design: str | None) -> None:
     for name in ("hmps", "fem-linear"):
         t = time.perf_counter()
         r = backend_from_config(cfg, name).solve(m, load_factor=1.0)
-        alpha[name] = rules.symmetrize(rules.filter_sensitivity(r.element_energy, cfg.optimizer.filter_radius), m.symmetry)
+        alpha[name] = rules.sensitivity(r.element_energy, cfg.optimizer.filter_radius, m.symmetry)
         print(f"{name}: C = {r.compliance:.6g} J, converged {r.converged}, {time.perf_counter() - t:.0f} s")
     live = m.solid & (m.kind == DESIGN)
     h, f = alpha["hmps"], alpha["fem-linear"]
@@ -64,12 +66,13 @@ def sensitivity(problem: str, scale: float, design: str | None) -> None:
         if layer.any():
             print(f"  layer y = {y}: hmps/fem median {np.median(h[:, y, :][layer] / f[:, y, :][layer]):.4f}")
     n_design = m.design_count
-    n_rm = rules.removal_count(int(live.sum()), int(np.ceil(cfg.optimizer.volume_ratio * n_design)), cfg.optimizer.removal_rate, cfg.optimizer.removal_mode, n_design)
+    n_target = int(np.ceil(cfg.optimizer.volume_ratio * n_design - 1e-9))  # as CAIESO.n_target
+    n_rm = rules.removal_count(int(live.sum()), n_target, cfg.optimizer.removal_rate, cfg.optimizer.removal_mode, n_design)
     if n_rm > 0:
         gone = {k: m.solid & ~rules.remove_lowest(a, m.solid, m.kind, n_rm, orbits)[0] for k, a in alpha.items()}
         a, b = gone["hmps"], gone["fem-linear"]
         print(f"removal of {n_rm}: Jaccard {np.count_nonzero(a & b) / np.count_nonzero(a | b):.4f}; hmps/fem at the removed voxels {np.median(h[b] / f[b]):.4f}")
-    n_add = int(np.ceil(cfg.optimizer.ca_rate * np.ceil(cfg.optimizer.volume_ratio * n_design)))
+    n_add = int(np.ceil(cfg.optimizer.ca_rate * n_target))  # as CAIESO._update
     added = {k: rules.add_highest(a, m.solid, m.kind, n_add, orbits)[0] & ~m.solid for k, a in alpha.items()}
     a, b = added["hmps"], added["fem-linear"]
     if (a | b).any():
@@ -95,11 +98,11 @@ class NoisyEnergies:
 
 def ieso(scale: float, out: Path, noise: float, seeds: list[int], earts: list[float], volume: float) -> None:
     """Run the corner block's CA-IESO at ``scale`` into ``out/run*`` and print each design's FEM compliance [J] and IoU with fem-linear's."""
-    runs = {"fem-linear": (_config("corner_block", scale, '[solver]\nbackend = "fem-linear"\n', volume), None)}
+    runs = {"fem-linear": (_config("corner_block", scale, "fem-linear", volume=volume), None)}
     for s in seeds:
         runs[f"fem-linear, noise {noise:g} seed {s}"] = (runs["fem-linear"][0], s)
     for e in earts:
-        runs[f"hmps, E_art {e:g} E"] = (_config("corner_block", scale, f'[solver]\nbackend = "hmps"\n[solver.hmps]\nE_art_ratio = {e}\n', volume), None)
+        runs[f"hmps, E_art {e:g} E"] = (_config("corner_block", scale, "hmps", f"[solver.hmps]\nE_art_ratio = {e}\n", volume), None)
     designs = {}
     for i, (label, (cfg, seed)) in enumerate(runs.items()):
         backend = backend_from_config(cfg)
@@ -124,9 +127,8 @@ def ieso(scale: float, out: Path, noise: float, seeds: list[int], earts: list[fl
         if s is None:
             print(f"{label}: no design at the target")
             continue
-        a = s & design
-        top = (a.any(axis=1) & ref.any(axis=1)).sum() / (a.any(axis=1) | ref.any(axis=1)).sum()
-        print(f"{label}: FEM compliance {fem.solve(m.with_solid(s)).compliance:.6g} J, IoU with fem-linear {(a & ref).sum() / (a | ref).sum():.3f} (top view {top:.3f})")
+        iou, top = design_iou(s & design, ref)
+        print(f"{label}: FEM compliance {fem.solve(m.with_solid(s)).compliance:.6g} J, IoU with fem-linear {iou:.3f} (top view {top:.3f})")
 
 
 def main() -> None:
@@ -142,7 +144,7 @@ def main() -> None:
     r.add_argument("--noise", type=float, default=0.05)
     r.add_argument("--seeds", type=int, nargs="*", default=[1, 2])
     r.add_argument("--eart", type=float, nargs="*", default=[0.1])
-    r.add_argument("--volume", type=float, default=0.05, help="target volume ratio (0.05 as in the topology study; 0.1 below half scale)")
+    r.add_argument("--volume", type=float, default=VOLUME, help=f"target volume ratio ({VOLUME:g} as in the topology study; 0.1 below half scale)")
     a = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if a.cmd == "sensitivity":

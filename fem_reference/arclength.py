@@ -360,6 +360,11 @@ def _lowest_eigenpair(K, lu) -> tuple[float, np.ndarray]:  # noqa: ANN001
     return float(vals[0]), vecs[:, 0] / np.linalg.norm(vecs[:, 0])
 
 
+def _signed(mode: np.ndarray) -> np.ndarray:
+    """``mode`` with the sign that makes its largest component positive (an eigenvector's sign is arbitrary)."""
+    return mode * math.copysign(1.0, float(mode[np.argmax(np.abs(mode))]))
+
+
 #: Imperfection load as a fraction of the reference load's norm.  Small enough that the
 #: imperfect limit load stays within ~1 % of the perfect bifurcation load (asymmetric
 #: bifurcation: reduction ~ sqrt(1e-4) = 1 %; unstable symmetric ~ (1e-4)^(2/3) = 0.2 %),
@@ -391,7 +396,7 @@ def imperfect_model(model: VoxelModel, amplitude: float = IMPERFECTION, perfect:
         perfect = limit_load(model, stop_at_bifurcation=True, keep_states=True, **kwargs)
     if perfect.bifurcation_load_factor is None or perfect.mode is None:
         return Imperfection(model, perfect, 0.0)
-    phi = perfect.mode * math.copysign(1.0, float(perfect.mode[np.argmax(np.abs(perfect.mode))]))
+    phi = _signed(perfect.mode)
     sys_ = TLSystem.build(model)
     p = amplitude * float(np.linalg.norm(sys_.f_ref)) * phi
     log.info("a %.1e imperfection in the buckling mode (bifurcation at %.6g)", amplitude, perfect.bifurcation_load_factor)
@@ -432,7 +437,7 @@ def switch_branch(perfect: ArcLengthResult) -> BranchStart:
         raise ValueError("switch_branch needs the path's states: trace it with keep_states=True")
     t = (perfect.bifurcation_load_factor - a.load_factor) / (b.load_factor - a.load_factor)
     u = a.u + t * (b.u - a.u)
-    phi = perfect.mode * math.copysign(1.0, float(perfect.mode[np.argmax(np.abs(perfect.mode))]))
+    phi = _signed(perfect.mode)
     return BranchStart(u, perfect.bifurcation_load_factor, phi, 0.25 * float(np.linalg.norm(b.u - a.u)), perfect.path[: k + 1])
 
 

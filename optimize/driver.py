@@ -249,7 +249,7 @@ class CAIESO:
     def _update(self, r: Response, at_target: bool) -> tuple[np.ndarray, str]:
         m = self.model
         kind = m.kind
-        alpha = rules.symmetrize(rules.filter_sensitivity(r.element_energy, self.opt.filter_radius), m.symmetry)
+        alpha = rules.sensitivity(r.element_energy, self.opt.filter_radius, m.symmetry)
         if self.opt.history_average and self.prev_filtered is not None:
             alpha = 0.5 * (alpha + self.prev_filtered)
         self.prev_filtered = alpha

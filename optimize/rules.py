@@ -61,6 +61,12 @@ def symmetrize(values: np.ndarray, axes: tuple[str, ...]) -> np.ndarray:
     return out
 
 
+def sensitivity(energy: np.ndarray, filter_radius: float, axes: tuple[str, ...]) -> np.ndarray:
+    """The IESO sensitivity of each voxel: its element energy [J] filtered with radius ``r_b``
+    (:func:`filter_sensitivity`) and averaged over the mirror orbits (:func:`symmetrize`), (nx, ny, nz)."""
+    return symmetrize(filter_sensitivity(energy, filter_radius), axes)
+
+
 def orbit_labels(shape: tuple[int, int, int], axes: tuple[str, ...]) -> np.ndarray:
     """Each voxel's orbit, named by the smallest flat voxel index in it, int64 (nx, ny, nz)."""
     idx = np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape)

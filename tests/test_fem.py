@@ -17,6 +17,7 @@ from fem_reference.mesh import voxel_mesh
 from fem_reference.total_lagrangian import TLSystem, weak_form_residual, weak_form_tangent
 from optimize import get_backend
 from voxel import STEEL, VoxelModel
+from voxel.model import mirror_field
 from voxel.problems import cantilever, clamped_beam
 
 from .conftest import model_from_solid
@@ -296,6 +297,13 @@ def _arch(rise: int) -> VoxelModel:
     return arch(span=40, rise=rise, thickness=2)
 
 
+def _mirror_norm(u: np.ndarray, sign: float) -> float:
+    """``||u + sign M u|| / ||u||``, ``M u`` the node displacement field mirrored about the
+    arch's mid-span (x) plane: with ``sign = 1`` zero for an antisymmetric field, with
+    ``sign = -1`` zero for a symmetric one."""
+    return float(np.linalg.norm(u + sign * mirror_field(u, 0, vector=True)) / np.linalg.norm(u))
+
+
 def test_shallow_arch_snaps_through_a_limit_point() -> None:
     res = limit_load(_arch(rise=6), max_steps=60, steps_after_limit=6)
     lf = res.arrays()["load_factor"]
@@ -317,10 +325,7 @@ def test_deeper_arch_bifurcates_antisymmetrically_before_its_limit() -> None:
     _, K, _ = sys_.evaluate(p.u)
     vals, vecs = scipy.sparse.linalg.eigsh(K.tocsc(), k=1, sigma=0.0, which="LM")
     mode = sys_.dofs.to_grid(m, vecs[:, 0])
-    mirror = mode[::-1].copy()
-    mirror[..., 0] *= -1.0
-    anti = np.linalg.norm(mode + mirror) / np.linalg.norm(mode)
-    assert vals[0] < 0 and anti < 1e-6
+    assert vals[0] < 0 and _mirror_norm(mode, 1.0) < 1e-6
 
 
 def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None:
@@ -334,9 +339,7 @@ def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None
     assert perfect.bifurcation_load_factor is not None and lo <= perfect.bifurcation_load_factor <= hi
     # the mode the Lanczos solve returns is the antisymmetric one (mirror symmetry of the arch)
     mode = TLSystem.build(m).dofs.to_grid(m, perfect.mode)
-    mirror = mode[::-1].copy()
-    mirror[..., 0] *= -1.0
-    assert np.linalg.norm(mode + mirror) / np.linalg.norm(mode) < 1e-6
+    assert _mirror_norm(mode, 1.0) < 1e-6
     buckled = buckled_limit_load(m, max_steps=40, steps_after_limit=2, keep_states=True)
     ratio = buckled.limit_load_factor / perfect.bifurcation_load_factor
     # the antisymmetric branch of a shallow clamped arch under a crown load is flat, then falls
@@ -346,6 +349,4 @@ def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None
     assert buckled.limit_load_factor < 0.99 * limit_load(m, max_steps=60, steps_after_limit=2).limit_load_factor  # below the symmetric limit (2576)
     # on the branch the displacement has an antisymmetric part: the path left the symmetric one
     u = TLSystem.build(m).dofs.to_grid(m, buckled.path[-1].u)
-    mirror = u[::-1].copy()
-    mirror[..., 0] *= -1.0
-    assert np.linalg.norm(u + mirror) / np.linalg.norm(u) > 0.1  # 0 on the fundamental path
+    assert _mirror_norm(u, 1.0) > 0.1  # 0 on the fundamental path

@@ -18,7 +18,7 @@ from fem_reference import LinearFEMBackend
 from optimize.driver import run_in_folder
 from optimize.pictures import THIN
 from voxel import DESIGN, io
-from voxel.config import load_text
+from voxel.config import Config, load_text
 
 from .checks import StudyResult, at_least, info, rel
 
@@ -38,15 +38,30 @@ CASES["full-3d"] = CASES["full"][1:]  # the full-size 3D block only (full = full
 IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85}
 
 
-def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path, resume: bool = False) -> Path:
-    """One run of the paper's settings; returns its run folder (``resume``: continue a checkpoint of the same run)."""
-    cfg = load_text(
-        f'[model]\nproblem = "{problem}"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n'
+def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "") -> Config:
+    """The paper's IESO settings for one case (``solver_tables``: more TOML after ``[solver]``, e.g. ``[solver.hmps]``)."""
+    return load_text(
+        f'[model]\nproblem = "{problem}"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n{solver_tables}'
         f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n",
         f"<topology {problem} {backend}>",
     )
-    run_in_folder(cfg, folder, command=["hmps-validate", "topology"], resume=resume)
+
+
+def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path, resume: bool = False) -> Path:
+    """One run of the paper's settings; returns its run folder (``resume``: continue a checkpoint of the same run)."""
+    run_in_folder(ieso_config(problem, scale, volume, rate, steps, backend), folder, command=["hmps-validate", "topology"], resume=resume)
     return folder
+
+
+def design_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Intersection over union of two voxel masks (nx, ny, nz), and of their views from above.
+
+    The view from above (any solid along y, the thinnest-looking axis of a 3D design) is
+    reported because thin 3D members shifted by a voxel leave little voxel overlap while the
+    form agrees.
+    """
+    pa, pb = a.any(axis=1), b.any(axis=1)
+    return float((a & b).sum() / (a | b).sum()), float((pa & pb).sum() / (pa | pb).sum())
 
 
 def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
@@ -64,12 +79,7 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
         cfg = load_text(f'[model]\nproblem = "{problem}"\nscale = {s}\n')
         model = cfg.build_model()
         design = model.kind == DESIGN
-        a, b = designs["hmps"].solid & design, designs["fem-linear"].solid & design
-        iou = float((a & b).sum() / (a | b).sum())
-        # the same seen along the thinnest-looking axis of a 3D design (y: from above): thin 3D
-        # members shifted by a voxel leave little voxel overlap while the form agrees
-        pa, pb = a.any(axis=1), b.any(axis=1)
-        iou_top = float((pa & pb).sum() / (pa | pb).sum())
+        iou, iou_top = design_iou(designs["hmps"].solid & design, designs["fem-linear"].solid & design)
         fem = LinearFEMBackend()
         c = {k: fem.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
         res.data[problem] = {"scale": s, "iou": iou, "iou_top_view": iou_top, "fem_compliance": c, "runs": {k: str(v) for k, v in runs.items()}}
