@@ -349,4 +349,6 @@ def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None
     assert buckled.limit_load_factor < 0.99 * limit_load(m, max_steps=60, steps_after_limit=2).limit_load_factor  # below the symmetric limit (2576)
     # on the branch the displacement has an antisymmetric part: the path left the symmetric one
     u = TLSystem.build(m).dofs.to_grid(m, buckled.path[-1].u)
-    assert _mirror_norm(u, 1.0) > 0.1  # 0 on the fundamental path
+    # (measured: 0.333 on the branch, 4.6e-15 at the last fundamental point; the symmetric
+    # part, sign +1, is ~2 on either and could not tell them apart)
+    assert _mirror_norm(u, -1.0) > 0.1  # 0 on the symmetric fundamental path
