@@ -339,6 +339,71 @@ class HMPSBackend:
         self.stress(lat, arr, True)
         return {"U": float(lat.volume @ arr.W), "U_art": float(arr.Uart.sum()), "W": lat.particles_to_node_field(arr.W)}
 
+    def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray | None = None) -> Callable[[np.ndarray], np.ndarray]:
+        """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
+
+        ``K v = -(f(u + h v) - f(u)) / h`` with the internal force ``f`` of the force pass,
+        ``h`` scaled so that ``max |h v| = 1e-7 l0``: the SVK force is a cubic polynomial
+        in ``u``, so the one-sided difference errs by ``~ h |v| / l0 = 1e-7`` relative, and
+        round-off (``1e-16 |f| / (h |K v|)``, ``|f| / (E l0^2)`` = the strain, <= 0.1) stays
+        below 1e-9: ample for the sign and size of the lowest eigenvalues.
+
+        Parameters
+        ----------
+        model : VoxelModel
+        u_nodes : ndarray, shape (nx+1, ny+1, nz+1, 3)
+            The state [m] (an equilibrium, usually).
+        entries : ndarray of int64, shape (n,), optional
+            Flat indices into the node-grid field ``(nx+1, ny+1, nz+1, 3)`` of the vector's
+            entries, all free components of active nodes (a FEM free-DOF numbering).  Without
+            it the vector is a whole node-grid field.
+
+        Returns
+        -------
+        callable
+            ``matvec(v)``: ``v`` of shape (n,) (or the node-grid field) [m], the result
+            ``K v`` [N] in the same layout, zero on supported components and inactive nodes.
+        """
+        lat = self.lattice(model)
+        arr = self._arrays(lat, 0.0)  # no external force: f is the internal force alone
+        free = arr.free.T
+        up0 = lat.node_field_to_particles(u_nodes) * free
+        arr.set_particle_u(lat, up0)
+        with _numba_threads(self.params.threads):
+            self.forces(lat, arr)
+        f0 = arr.f.copy()
+        scale = 1e-7 * model.l0
+        pidx = None
+        if entries is not None:  # entry -> (component, particle) of the (3, N) particle arrays
+            node_particle = np.full(model.n_nodes, -1, dtype=np.int64)
+            node_particle[np.ravel_multi_index(lat.node.T, model.node_shape)] = np.arange(lat.n_particles)
+            part = node_particle[entries // 3]
+            comp = entries % 3
+            if (part < 0).any() or (free[part, comp] == 0).any():
+                raise ValueError("tangent_operator: an entry is not a free component of an active node")
+            pidx = comp * lat.n_particles + part
+
+        def matvec(v: np.ndarray) -> np.ndarray:
+            if pidx is None:
+                vp = (lat.node_field_to_particles(v) * free).T.copy()
+            else:
+                vp = np.zeros(3 * lat.n_particles)
+                vp[pidx] = v
+                vp = vp.reshape(3, -1)
+            vmax = float(np.abs(vp).max())
+            if vmax == 0.0:
+                return np.zeros(v.shape)
+            h = scale / vmax
+            arr.set_particle_u(lat, up0 + h * vp.T)
+            with _numba_threads(self.params.threads):
+                self.forces(lat, arr)
+            kv = -(arr.f - f0) / h
+            if pidx is None:
+                return lat.particles_to_node_field(kv.T * free)
+            return kv.reshape(-1)[pidx]
+
+        return matvec
+
     def deformation_gradient(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
         """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a reference)."""
         lat = self.lattice(model)

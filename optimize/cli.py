@@ -5,6 +5,8 @@ Subcommands:
 * ``run [CONFIG] [-o DIR] [--backend NAME] [--load-factor A] [--steps N] [--from D.npz] [--force]``:
   a CA-IESO run into a run folder, one line per step and a progress bar;
 * ``resume DIR``: continue a run from its checkpoint;
+* ``certify RUN_DIR|DESIGN.npz [CONFIG] [--load-factor A] [-o DIR]``: the certificate of a
+  design (:mod:`optimize.certify`);
 * ``show [CONFIG] [--design D.npz]``: the model summary;
 * ``export [CONFIG] -o FILE.vtu|FILE.stl [--design D.npz] [--solid-only] [--stl-unit m|mm]``;
 * ``analyze [CONFIG] [--load-factor A] [--backend NAME] [--design D.npz] [-o OUT.vtu]``: one
@@ -33,6 +35,10 @@ from .registry import BackendError, backend_from_config
 from .runfolder import RunFolderError
 
 EXIT_USER_ERROR = 2
+#: ``run``/``resume``: the run judged every design and none at the target carries the design load.
+EXIT_NO_STABLE_DESIGN = 3
+#: ``run``/``resume``/``certify``: the certificate says the design fails before its design load.
+EXIT_NOT_CERTIFIED = 4
 
 
 def _n(k: int) -> str:
@@ -159,11 +165,18 @@ def _run(opt, estimate: int) -> int:  # noqa: ANN001
         opt.on_step = lambda rec: (tqdm.write(_step_line(rec)), bar.update(1))
         opt.run_to_end()
     if opt.best is None:
+        if opt.judging and opt.targets:
+            print(f"stopped: {opt.stop_reason}; NO design at the target carries the design load {opt.load_factor:g}x "
+                  f"({len(opt.targets)} judged, all fail before it); see {opt.run / 'report.md'}")
+            return EXIT_NO_STABLE_DESIGN
         print(f"no converged design reached the target; see {opt.run / 'report.md'}")
         return 1
     print(f"stopped: {opt.stop_reason}; best design: step {opt.best['step']}, C = {opt.best['compliance']:.6e} J")
-    print(f"run folder: {opt.run}  (report.md, best.npz, best.stl, fields/series.pvd)")
-    return 0
+    cert = getattr(opt, "certificate", None)
+    if cert is not None:
+        print(f"certificate: {cert.verdict}")
+    print(f"run folder: {opt.run}  (report.md, best.npz, best.stl, fields/series.pvd" + (", certificate.json)" if cert is not None else ")"))
+    return 0 if cert is None or cert.carries else EXIT_NOT_CERTIFIED
 
 
 def _estimate_steps(cfg: Config) -> int:
@@ -216,6 +229,38 @@ def cmd_resume(args: argparse.Namespace) -> int:
     return _run(opt, _estimate_steps(cfg))
 
 
+def cmd_certify(args: argparse.Namespace) -> int:
+    from .certify import certify
+
+    target = Path(args.target)
+    if target.is_dir():
+        cfg_path = Path(args.config) if args.config else target / "config.resolved.toml"
+        design_path = target / "best.npz"
+        if not design_path.exists():
+            raise ConfigError(f"{target}: no best.npz (the run found no design to certify; see its report.md)")
+        out = Path(args.output) if args.output else target
+    else:
+        if target.suffix.lower() != ".npz":
+            raise ConfigError(f"{target}: give a run folder or a design .npz")
+        cfg_path = Path(args.config) if args.config else None
+        design_path = target
+        out = Path(args.output) if args.output else target.with_suffix("")
+        if out == target.with_suffix("") and out.exists() and not out.is_dir():
+            raise ConfigError(f"{out} exists and is not a folder; use -o")
+    cfg = _load_config(str(cfg_path) if cfg_path is not None else None)
+    model = cfg.build_model()
+    d = io.load_design(design_path, model)
+    model = model.with_solid(d.solid)
+    alpha = args.load_factor if args.load_factor is not None else float(d.meta.get("load_factor", cfg.solver.load_factor))
+    if not alpha > 0:
+        raise ConfigError(f"--load-factor must be > 0, got {alpha:g}")
+    print(f"certifying {design_path} ({model.name}, {model.design_solid_count} design voxels) at load factor {_g(alpha)} ...", flush=True)
+    cert = certify(model, alpha, name=design_path.name, out=out)
+    print("\n".join(line for line in cert.lines() if not line.startswith("!")))
+    print(f"wrote {out / 'certificate.json'} and {out / 'certificate.png'}")
+    return 0 if cert.carries else EXIT_NOT_CERTIFIED
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-topopt``."""
     try:
@@ -245,6 +290,13 @@ def build_parser() -> argparse.ArgumentParser:
     res.add_argument("run_dir", help="the run folder")
     res.set_defaults(func=cmd_resume)
 
+    cer = sub.add_parser("certify", help="certify a design at its design load: HMPS snap, FEM bifurcation and limit, margin (exit 4 if it fails)")
+    cer.add_argument("target", help="a run folder (its best.npz and config) or a design .npz")
+    cer.add_argument("config", nargs="?", help="TOML configuration of the design's model (default: the run's, or the built-in demo)")
+    cer.add_argument("--load-factor", type=float, help="design load factor (default: the design's, else [solver] load_factor)")
+    cer.add_argument("-o", "--output", help="folder for certificate.json and certificate.png (default: the run folder, or next to the design)")
+    cer.set_defaults(func=cmd_certify)
+
     show = sub.add_parser("show", help="print the model summary of a configuration")
     show.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
     show.add_argument("--design", help="a saved design (.npz) to apply to the model")
@@ -269,7 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 success, 1 a solve that did not converge, 2 user error)."""
+    """Entry point; returns the exit status.
+
+    0 success; 1 a solve that did not converge (``analyze``) or a run with no converged design
+    at the target; 2 a user error; 3 a judged run none of whose designs at the target carries
+    the design load; 4 a certificate that says the design fails before its design load.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

@@ -20,6 +20,7 @@ among those at the target (a snapped design shows a large C).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -39,12 +40,41 @@ from voxel.topology import parts
 
 from . import pictures, rules
 from . import runfolder as rf
+from .stability import judge_path
 
 log = logging.getLogger(__name__)
 
 #: A run that has not come back to the target this many steps after its CA-IESO budget stops
 #: (with lambda >= lambda_CA one removal step returns to the target; this only guards a loop).
 MAX_EXTRA_STEPS = 100
+#: A run that has not reached the target in this many steps stops (IESO at lambda = 0.01 from
+#: the full domain to V_r = 0.05 takes 299; the stability rule's growth may add some).
+MAX_IESO_STEPS = 2000
+
+
+def judged_run(config: Config) -> bool:
+    """Whether a run judges each design on its loading path (``[optimizer] stability``)."""
+    mode = config.optimizer.stability
+    if mode == "auto":
+        return config.solver.backend in FINITE_DEFORMATION and config.optimizer.steps > 0
+    return mode == "on"
+
+
+#: A stable design whose lowest tangent eigenvalue at the design load is below this fraction of
+#: the zero-load one is near-critical: its lowest mode is a buckling mode, and the stability
+#: rule keeps its weight (measured on the quarter beam at 1329x: the stable designs that one
+#: removal made unstable had 5.6e-5 to 0.011 against the zero-load 0.089).
+NEAR_CRITICAL = 0.5
+
+#: ... and such a design's buckling-mode weight decays by this factor per stable analysis
+#: (0.5 when it is far from critical), so compliance regains the lead slowly.
+NEAR_CRITICAL_DECAY = 0.9
+#: Removal trials from one stable design that may fail (each one's voxels become tabu) before
+#: the rule moves material instead: CA adds to the stable design and removal starts afresh.
+MAX_FAILED_REMOVALS = 3
+
+#: The backends that solve finite deformation (and have a tangent stiffness).
+FINITE_DEFORMATION = ("hmps", "fem-tl")
 
 
 @dataclass(frozen=True)
@@ -65,14 +95,27 @@ class StepRecord:
     update_s: float
     output_s: float
     note: str
+    stable: bool | None = None  # None: not judged (small deformation, or stability = "off")
+    failure_load_factor: float | None = None
+    state_load_factor: float | None = None  # the load factor of the analysed state (the last stable one if the design fails)
+    lowest_eigenvalue: float | None = None
+    judge_solves: int = 0
+    judge_s: float = 0.0
 
     def row(self) -> dict[str, Any]:
         """The history.csv row."""
+        def num(x: float | None, fmt: str) -> str:
+            return "" if x is None else format(x, fmt)
+
         return {
             "step": self.step, "phase": self.phase, "at_target": self.at_target, "solid": self.solid,
             "design_solid": self.design_solid, "volume_ratio": f"{self.volume_ratio:.6f}", "compliance_J": f"{self.compliance:.17g}",
             "strain_energy_J": f"{self.strain_energy:.17g}", "converged": self.converged, "solver_work": self.solver_work,
-            "analysis_s": f"{self.analysis_s:.3f}", "update_s": f"{self.update_s:.3f}", "output_s": f"{self.output_s:.3f}", "note": self.note,
+            "analysis_s": f"{self.analysis_s:.3f}", "update_s": f"{self.update_s:.3f}", "output_s": f"{self.output_s:.3f}",
+            "stable": "" if self.stable is None else self.stable, "failure_load_factor": num(self.failure_load_factor, ".6g"),
+            "state_load_factor": num(self.state_load_factor, ".6g"), "lowest_eigenvalue": num(self.lowest_eigenvalue, ".4g"),
+            "judge_solves": self.judge_solves if self.stable is not None else "", "judge_s": f"{self.judge_s:.3f}" if self.stable is not None else "",
+            "note": self.note,
         }
 
 
@@ -122,6 +165,8 @@ class CAIESO:
         self.orbits = rules.orbit_labels(m.shape, m.symmetry)
         self.loaded = rules.loaded_voxels(m.loads)
         self.load_factor = config.solver.load_factor
+        self.judging = judged_run(config)
+        self.stability_rule = self.judging and self.opt.update_rule == "stability"
         self.series = io.PVDSeries(self.run / "fields" / "series.pvd")
         # the state (checkpointed)
         self.step = 0
@@ -134,19 +179,32 @@ class CAIESO:
         self.best: dict[str, Any] | None = None
         self.finished = False
         self.stop_reason = ""
-        self.times = {"analysis": 0.0, "update": 0.0, "output": 0.0}
+        self.times = {"analysis": 0.0, "update": 0.0, "output": 0.0, "judgement": 0.0}
+        self.eta = 0.0  # weight of the buckling mode's energy in the sensitivity (stability rule)
+        self.protected: np.ndarray | None = None  # voxels the last CA step added (kept through the next removal)
+        self.prev_mode: np.ndarray | None = None  # the last judged lowest tangent mode (node grid), the next eigensolve's start
+        self.verdict = None  # the last PathVerdict (not checkpointed: only its mode is reused)
+        self._mu_floor: float | None = None
+        self.tabu: np.ndarray | None = None  # voxels whose removal made a stable design unstable (stability rule)
+        self.stable_solid: np.ndarray | None = None  # the last stable design analysed, and its sensitivity
+        self.stable_alpha: np.ndarray | None = None
+        self.failed_removals = 0  # consecutive removal trials from the last stable design that failed
+        self.trial = False  # the current design is a trial change of the last stable design
+        self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
 
     # -- state ------------------------------------------------------------------------------
     def _state(self) -> dict[str, Any]:
         return {
             "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
             "targets": self.targets, "best": self.best, "finished": self.finished, "stop_reason": self.stop_reason,
-            "history_rows": self.step, "pvd": self.series.entries, "times": self.times,
+            "history_rows": self.step, "pvd": self.series.entries, "times": self.times, "eta": self.eta, "mu_floor": self._mu_floor, "failed_removals": self.failed_removals, "trial": self.trial,
         }
 
     def checkpoint(self) -> None:
         """Save everything needed to continue (atomically)."""
-        rf.save_checkpoint(self.run / "checkpoint.npz", self._state(), self.response, {"solid": self.solid, "prev_filtered": self.prev_filtered})
+        rf.save_checkpoint(self.run / "checkpoint.npz", self._state(), self.response,
+                           {"solid": self.solid, "prev_filtered": self.prev_filtered, "protected": self.protected, "prev_mode": self.prev_mode,
+                            "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds})
 
     def restore(self) -> None:
         """Continue from the run folder's checkpoint (history rows after it are dropped)."""
@@ -158,7 +216,17 @@ class CAIESO:
         self.best = state["best"]
         self.finished = bool(state["finished"])
         self.stop_reason = state["stop_reason"]
-        self.times = state["times"]
+        self.times = {"judgement": 0.0} | state["times"]
+        self.eta = float(state.get("eta", 0.0))
+        self._mu_floor = state.get("mu_floor")
+        self.failed_removals = int(state.get("failed_removals", 0))
+        self.trial = bool(state.get("trial", False))
+        self.protected = arrays["protected"].astype(bool) if "protected" in arrays else None
+        self.prev_mode = arrays.get("prev_mode")
+        self.tabu = arrays["tabu"].astype(bool) if "tabu" in arrays else None
+        self.stable_solid = arrays["stable_solid"].astype(bool) if "stable_solid" in arrays else None
+        self.stable_alpha = arrays.get("stable_alpha")
+        self.tried_adds = arrays["tried_adds"].astype(bool) if "tried_adds" in arrays else None
         self.series.entries = [tuple(e) for e in state["pvd"]]
         self.solid = arrays["solid"].astype(bool)
         self.prev_filtered = arrays.get("prev_filtered")
@@ -185,29 +253,44 @@ class CAIESO:
             self.advance()
         self.finish()
 
+    def analyse(self, m: VoxelModel):  # noqa: ANN201
+        """The analysis of one design: the equilibrium whose energies drive the update, and
+        the path verdict (None when the run is not judged)."""
+        if not self.judging:
+            return self.backend.solve(m, load_factor=self.load_factor, initial=self.response), None
+        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode)
+        if v.mode is not None:
+            self.prev_mode = v.mode_grid
+        return v.response, v
+
     def advance(self) -> StepRecord:
         """One step: analyse, record, update, checkpoint."""
         m = self.model.with_solid(self.solid)
         t0 = time.perf_counter()
-        r = self.backend.solve(m, load_factor=self.load_factor, initial=self.response)
+        r, v = self.analyse(m)
+        self.verdict = v
         t_analysis = time.perf_counter() - t0
         at_target = self.at_target(self.solid)
         phase = "target" if at_target else ("ieso" if not self.reached_target else "ca-ieso")
         note = [] if r.converged else ["analysis did not converge"]
+        if v is not None:
+            note.append(v.summary())
         t_output = 0.0
         if at_target:
             t = time.perf_counter()
-            self._store_target(m, r, note)
+            self._store_target(m, r, note, v)
             t_output += time.perf_counter() - t
         t = time.perf_counter()
         if not self.finished:
             before = self.solid
-            self.solid, change = self._update(r, at_target)
+            self.solid, change = self._update(r, at_target, v)
             note.append(change)
             if np.array_equal(before, self.solid):
                 self.finished, self.stop_reason = True, "no design change is possible (every removal would cut a load off)"
             if self.reached_target and self.steps_after_target > self.opt.steps + MAX_EXTRA_STEPS:
                 self.finished, self.stop_reason = True, f"no return to the target within {MAX_EXTRA_STEPS} steps"
+            if not self.reached_target and self.step >= MAX_IESO_STEPS:
+                self.finished, self.stop_reason = True, f"the target was not reached in {MAX_IESO_STEPS} steps"
         t_update = time.perf_counter() - t
         t = time.perf_counter()
         rf.save_fields(self.run, self.step, m, r, self.series)
@@ -215,9 +298,13 @@ class CAIESO:
         rec = StepRecord(
             step=self.step, phase=phase, at_target=at_target, solid=m.solid_count, design_solid=m.design_solid_count,
             volume_ratio=m.design_solid_count / self.n_design, compliance=r.compliance, strain_energy=r.strain_energy,
-            converged=r.converged, solver_work=solver_work(r), analysis_s=t_analysis, update_s=t_update, output_s=t_output,
+            converged=r.converged, solver_work=solver_work(r) if v is None else f"{v.solves} solves", analysis_s=t_analysis, update_s=t_update, output_s=t_output,
             note="; ".join(note),
         )
+        if v is not None:
+            rec = dataclasses.replace(rec, stable=v.stable, failure_load_factor=v.failure_factor, state_load_factor=r.load_factor,
+                                      lowest_eigenvalue=v.lowest_eigenvalue, judge_solves=v.solves, judge_s=v.seconds)
+            self.times["judgement"] += v.seconds
         rf.append_history(self.run / "history.csv", rec.row())
         self.times["analysis"] += t_analysis
         self.times["update"] += t_update
@@ -229,13 +316,20 @@ class CAIESO:
             self.on_step(rec)
         return rec
 
-    def _store_target(self, m: VoxelModel, r: Response, note: list[str]) -> None:
+    def _store_target(self, m: VoxelModel, r: Response, note: list[str], v=None) -> None:  # noqa: ANN001
         h = design_hash(self.solid)
         repeat = any(t["hash"] == h for t in self.targets)
-        path = io.save_design(self.run / "designs" / f"step_{self.step:04d}.npz", m, step=self.step, compliance=r.compliance, converged=r.converged, load_factor=self.load_factor, volume_ratio=m.design_solid_count / self.n_design)
-        pictures.design_png(self.run / "snapshots" / f"step_{self.step:04d}.png", m.solid, r.element_energy, f"step {self.step}: C = {r.compliance:.4g} J")
-        self.targets.append({"step": self.step, "hash": h, "compliance": r.compliance, "converged": r.converged, "file": str(path.relative_to(self.run))})
-        if r.converged and (self.best is None or r.compliance < self.best["compliance"]):
+        judged = {} if v is None else {"stable": v.stable, "failure_load_factor": v.failure_factor}
+        path = io.save_design(self.run / "designs" / f"step_{self.step:04d}.npz", m, step=self.step, compliance=r.compliance, converged=r.converged,
+                              load_factor=self.load_factor, volume_ratio=m.design_solid_count / self.n_design, **judged)
+        title = f"step {self.step}: C = {r.compliance:.4g} J" + ("" if v is None else (" (stable)" if v.stable else f" (fails at {v.failure_factor:.4g}x)"))
+        pictures.design_png(self.run / "snapshots" / f"step_{self.step:04d}.png", m.solid, r.element_energy, title)
+        entry = {"step": self.step, "hash": h, "compliance": r.compliance, "converged": r.converged, "file": str(path.relative_to(self.run))}
+        if v is not None:
+            entry |= {"stable": v.stable, "failure_load_factor": v.failure_factor}
+        self.targets.append(entry)
+        eligible = r.converged and (v is None or v.stable)
+        if eligible and (self.best is None or r.compliance < self.best["compliance"]):
             self.best = {"step": self.step, "compliance": r.compliance}
         first = not self.reached_target
         self.reached_target = True
@@ -243,34 +337,133 @@ class CAIESO:
             self.finished, self.stop_reason = True, f"the design of step {self.step} repeats an earlier one"
         elif self.steps_after_target >= self.opt.steps and not (first and self.opt.steps > 0):
             self.finished, self.stop_reason = True, f"{self.opt.steps} CA-IESO steps done" if self.opt.steps else "IESO reached the target"
-        if not r.converged:
-            note.append("not eligible as best")
+        if not eligible:
+            note.append("not eligible as best" if r.converged else "not eligible as best (not converged)")
 
-    def _update(self, r: Response, at_target: bool) -> tuple[np.ndarray, str]:
+    def _energy(self, r: Response, v) -> np.ndarray:  # noqa: ANN001
+        """The element values the filter smooths: strain energies, plus (stability rule)
+        ``eta`` times the buckling mode's strain energy, each scaled to mean 1 over the solid."""
+        if not self.stability_rule or v is None:
+            return r.element_energy
+        n = max(int(np.count_nonzero(self.solid)), 1)
+        e = r.element_energy * (n / max(float(r.element_energy.sum()), 1e-300))
+        if not v.stable:
+            self.eta += self.opt.stability_weight
+        elif v.lowest_eigenvalue is None or v.lowest_eigenvalue >= NEAR_CRITICAL * self.mu_floor(v):
+            self.eta *= 0.5  # far from critical: the lowest mode is no buckling mode, let compliance lead again
+        else:
+            self.eta *= NEAR_CRITICAL_DECAY
+        phi = v.mode_energy()
+        if phi is None or self.eta == 0.0:
+            return e
+        return e + self.eta * phi * n
+
+    def mu_floor(self, v) -> float:  # noqa: ANN001
+        """The lowest tangent eigenvalue at zero load of the first judged design (computed once):
+        HMPS ~0.09 (its E_art-stiffened particle modes), FEM 1."""
+        if self._mu_floor is None:
+            vals, _ = v.modes.lowest(np.zeros(v.modes.model.node_shape + (3,)))
+            self._mu_floor = float(vals[0])
+            log.info("lowest tangent eigenvalue at zero load: %.4g", self._mu_floor)
+        return self._mu_floor
+
+    def _update(self, r: Response, at_target: bool, v=None) -> tuple[np.ndarray, str]:  # noqa: ANN001
         m = self.model
         kind = m.kind
-        alpha = rules.sensitivity(r.element_energy, self.opt.filter_radius, m.symmetry)
+        alpha = rules.sensitivity(self._energy(r, v), self.opt.filter_radius, m.symmetry)
         if self.opt.history_average and self.prev_filtered is not None:
             alpha = 0.5 * (alpha + self.prev_filtered)
         self.prev_filtered = alpha
         if self.reached_target:
             self.steps_after_target += 1
+        n_add = int(np.ceil(self.opt.ca_rate * self.n_target))
+        if self.stability_rule and v is not None:
+            return self._stability_update(alpha, at_target, v.stable, n_add)
         if at_target:
-            n_add = int(np.ceil(self.opt.ca_rate * self.n_target))
             solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
             return solid, f"CA added {added}"
-        n_now = int(np.count_nonzero(self.solid & (kind == DESIGN)))
-        n_rm = rules.removal_count(n_now, self.n_target, self.opt.removal_rate, self.opt.removal_mode, self.n_design)
-        solid, removed = rules.remove_lowest(alpha, self.solid, kind, n_rm, self.orbits)
-        return self._clean(solid, alpha, removed)
+        return self._remove(self.solid, alpha)
 
-    def _clean(self, solid: np.ndarray, alpha: np.ndarray, removed: int) -> tuple[np.ndarray, str]:
-        """Remove unheld parts; refuse removals that would cut a load off (keep those voxels)."""
+    def _remove(self, base: np.ndarray, alpha: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+        """IESO removal from ``base`` (never below the target, ``keep`` excepted), then the clean-up."""
+        kind = self.model.kind
+        n_now = int(np.count_nonzero(base & (kind == DESIGN)))
+        n_rm = rules.removal_count(n_now, self.n_target, self.opt.removal_rate, self.opt.removal_mode, self.n_design)
+        solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=keep)
+        return self._clean(solid, alpha, removed, base)
+
+    def _stability_update(self, alpha: np.ndarray, at_target: bool, stable: bool, n_add: int) -> tuple[np.ndarray, str]:
+        """The stability rule's update (docs/optimize.md, "Finite deformation").
+
+        * stable: this is now *the* stable design ``S`` (its sensitivity kept); at the target
+          CA adds, above it IESO removes (sparing the voxels the last CA step added); either
+          change is a *trial* of ``S``;
+        * unstable, a trial of ``S``: the change broke it: back to ``S``, the voxels the trial
+          removed become tabu (until the next stable design), and the next-lowest ones are
+          removed instead; after :data:`MAX_FAILED_REMOVALS` failed trials in a row, an
+          exchange (CA adds to ``S``, as many of the lowest are removed) moves material;
+        * unstable before any stable design (the start design, or one CA growth has not yet
+          made stable): CA adds, nothing is removed: the design grows until it is stable.
+
+        After the first stable design the volume never rises above it: every trial is
+        checked, and only a stable one is built on.
+        """
+        kind = self.model.kind
+        if stable:
+            if self.stable_solid is None or not np.array_equal(self.stable_solid, self.solid):
+                self.tabu, self.tried_adds = None, None
+            self.stable_solid, self.stable_alpha = self.solid.copy(), alpha
+            self.failed_removals = 0
+            self.trial = True
+            if at_target:
+                solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
+                self.protected = solid & ~self.solid
+                return solid, f"CA added {added}"
+            solid, note = self._remove(self.solid, alpha, self._keep())
+            self.protected = None
+            return solid, note
+        base = self.stable_solid
+        if self.trial and base is not None:
+            culprit = base & ~self.solid
+            if culprit.any():
+                self.tabu = culprit if self.tabu is None else self.tabu | culprit
+            self.failed_removals += 1
+            if self.failed_removals < MAX_FAILED_REMOVALS:
+                solid, note = self._remove(base, self.stable_alpha, self._keep())
+                if np.any(base & ~solid):
+                    return solid, f"back to the last stable design, {int(culprit.sum())} voxels tabu; {note}"
+            # removals from the stable design keep failing: exchange material instead
+            self.failed_removals = 0
+            tried = self.tried_adds if self.tried_adds is not None else np.zeros_like(base)
+            grown, added = rules.add_highest(np.where(tried, -np.inf, self.stable_alpha), base, kind, n_add, self.orbits)
+            new = grown & ~base
+            self.tried_adds = tried | new
+            keep = new | (self.tabu if self.tabu is not None else False)
+            solid, removed = rules.remove_lowest(self.stable_alpha, grown, kind, added, self.orbits, keep=keep)
+            solid, note = self._clean(solid, self.stable_alpha, removed, grown)
+            if added == 0 or np.array_equal(solid, base):
+                return base.copy(), "back to the last stable design: no untried change is left"
+            return solid, f"back to the last stable design, whose removals keep failing: exchange, CA added {added}, {note}"
+        solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
+        self.protected = solid & ~self.solid
+        self.trial = False
+        return solid, f"CA added {added} (the design fails: it grows until it is stable)"
+
+    def _keep(self) -> np.ndarray | None:
+        """Voxels a removal must spare: the last CA step's and the tabu ones."""
+        if self.tabu is None:
+            return self.protected
+        return self.tabu if self.protected is None else self.tabu | self.protected
+
+    def _clean(self, solid: np.ndarray, alpha: np.ndarray, removed: int, base: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+        """Remove unheld parts; refuse removals from ``base`` (default: the current design) that
+        would cut a load off (keep those voxels)."""
         m = self.model
+        base = self.solid if base is None else base
         held = parts(m, solid).held_voxels()
         note = f"IESO removed {removed}"
         if not rules.loads_held(held, m.kind, self.loaded):
-            solid, kept = self._keep_bridges(solid, alpha)
+            solid, kept = self._keep_bridges(solid, alpha, base)
             held = parts(m, solid).held_voxels()
             note = f"IESO removed {removed - kept}; refused {kept} removals that would disconnect a load from the supports (kept)"
             log.warning("step %d: %d voxel removals would disconnect a load from the supports; they are kept", self.step, kept)
@@ -280,13 +473,13 @@ class CAIESO:
             note += f"; removed {int(islands.sum())} voxels no support holds"
         return solid, note
 
-    def _keep_bridges(self, proposed: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, int]:
+    def _keep_bridges(self, proposed: np.ndarray, alpha: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, int]:
         """Redo a removal orbit by orbit (lowest sensitivity first), keeping each orbit whose
         removal would cut a load off.  The longest harmless prefix is found by bisection
         (removing more can only cut more), so a step costs O(bridges x log n) checks."""
         m = self.model
-        todo, _ = rules.orbits_in_order(alpha, self.solid & ~proposed, self.orbits, descending=False)
-        current = self.solid.copy()
+        todo, _ = rules.orbits_in_order(alpha, base & ~proposed, self.orbits, descending=False)
+        current = base.copy()
         kept = 0
 
         def ok(k: int) -> bool:
@@ -309,10 +502,12 @@ class CAIESO:
         return current, kept
 
     # -- the end ----------------------------------------------------------------------------
-    def finish(self) -> None:
-        """best.npz, best.stl, the pictures and report.md."""
+    def finish(self, certify: bool | None = None) -> None:
+        """best.npz, best.stl, the pictures, the certificate of the best design (a judged run,
+        ``[optimizer] certify``) and report.md."""
         rows = rf.read_history(self.run / "history.csv")
         pictures.history_png(self.run / "history.png", rows, self.best["step"] if self.best else None)
+        self.certificate = None
         if self.best is not None:
             step = self.best["step"]
             d = io.load_design(self.run / "designs" / f"step_{step:04d}.npz", self.model)
@@ -320,6 +515,11 @@ class CAIESO:
             io.save_design(self.run / "best.npz", best, **d.meta)
             io.write_stl(self.run / "best.stl", best)
             pictures.design_png(self.run / "best.png", best.solid, None, f"best: step {step}, C = {self.best['compliance']:.5g} J")
+            if (self.judging and self.opt.certify) if certify is None else certify:
+                from .certify import certify as make_certificate
+
+                hb = self.backend if self.backend.name == "hmps" else None
+                self.certificate = make_certificate(best, self.load_factor, name=f"best design (step {step})", out=self.run, hmps=hb)
         write_report(self, rows)
 
 
@@ -364,7 +564,7 @@ def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) ->
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
     """report.md: the run, its designs at the target, the best one, the time split."""
     cfg = run.config
-    tot = sum(run.times.values()) or 1.0
+    tot = (run.times['analysis'] + run.times['update'] + run.times['output']) or 1.0  # the judgement is part of the analysis
     lines = [
         f"# CA-IESO run: {run.model.name}",
         "",
@@ -378,11 +578,30 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         "![compliance history](history.png)",
         "",
     ]
+    if run.judging:
+        n_stable = sum(1 for t in run.targets if t.get("stable"))
+        lines += [f"- stability: every design was loaded from zero to {cfg.solver.load_factor:g}x and judged (update rule `{cfg.optimizer.update_rule}`); "
+                  f"{n_stable} of {len(run.targets)} designs at the target carry it; the judgement took {run.times.get('judgement', 0.0):.1f} s "
+                  f"({100 * run.times.get('judgement', 0.0) / tot:.0f} % of the run)", ""]
     if run.best is not None:
-        lines += [f"## Best design: step {run.best['step']}, C = {run.best['compliance']:.6g} J", "", "![best design](best.png)", "", "Files: `best.npz`, `best.stl`.", ""]
+        what = " (the lowest C among the designs at the target that carry the design load)" if run.judging else ""
+        lines += [f"## Best design: step {run.best['step']}, C = {run.best['compliance']:.6g} J{what}", "", "![best design](best.png)", "", "Files: `best.npz`, `best.stl`.", ""]
+        cert = getattr(run, "certificate", None)
+        if cert is not None:
+            lines += ["## Certificate of the best design", ""] + cert.lines() + ["File: `certificate.json`.", ""]
+    elif run.judging and run.targets:
+        lines += ["## No design at the target carries the design load", "",
+                  f"Every design at the target failed before {cfg.solver.load_factor:g}x when loaded from zero (see the table); "
+                  "none is called best.  More CA-IESO steps, a lower load or a larger volume may find one.", ""]
     else:
         lines += ["## No converged design at the target yet", ""]
-    lines += ["## Designs at the target", "", "| step | C [J] | converged | file |", "|---|---|---|---|"]
-    for t in run.targets:
-        lines.append(f"| {t['step']} | {t['compliance']:.6g} | {t['converged']} | `{t['file']}` |")
+    if run.judging:
+        lines += ["## Designs at the target", "", "| step | C [J] | converged | carries the load | fails at | file |", "|---|---|---|---|---|---|"]
+        for t in run.targets:
+            fails = "" if t.get("failure_load_factor") is None else f"{t['failure_load_factor']:.5g}x"
+            lines.append(f"| {t['step']} | {t['compliance']:.6g} | {t['converged']} | {t.get('stable')} | {fails} | `{t['file']}` |")
+    else:
+        lines += ["## Designs at the target", "", "| step | C [J] | converged | file |", "|---|---|---|---|"]
+        for t in run.targets:
+            lines.append(f"| {t['step']} | {t['compliance']:.6g} | {t['converged']} | `{t['file']}` |")
     io.atomic_write_text(run.run / "report.md", "\n".join(lines) + "\n")

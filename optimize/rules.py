@@ -120,8 +120,11 @@ def removal_count(n_current: int, n_target: int, rate: float, mode: str, n_desig
     return max(0, min(math.ceil(rate * base), n_current - n_target))
 
 
-def remove_lowest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray) -> tuple[np.ndarray, int]:
+def remove_lowest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Remove up to ``count`` solid design voxels of lowest ``values``, whole orbits at a time.
+
+    ``keep`` (bool, (nx, ny, nz)): voxels that may not be removed this time (the ones the
+    last CA step added, under the stability rule).
 
     Returns
     -------
@@ -130,7 +133,8 @@ def remove_lowest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count
     removed : int
         Voxels removed (``count`` unless no fitting orbit was left).
     """
-    names, sizes = orbits_in_order(values, solid & (kind == DESIGN), orbits, descending=False)
+    mask = solid & (kind == DESIGN) if keep is None else solid & (kind == DESIGN) & ~keep
+    names, sizes = orbits_in_order(values, mask, orbits, descending=False)
     take, total = _select(names, sizes, count)
     out = solid.copy()
     out[np.isin(orbits, take)] = False

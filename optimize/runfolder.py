@@ -37,7 +37,8 @@ from voxel.response import Response
 
 HISTORY_FIELDS = [
     "step", "phase", "at_target", "solid", "design_solid", "volume_ratio", "compliance_J", "strain_energy_J",
-    "converged", "solver_work", "analysis_s", "update_s", "output_s", "note",
+    "converged", "solver_work", "analysis_s", "update_s", "output_s",
+    "stable", "failure_load_factor", "state_load_factor", "lowest_eigenvalue", "judge_solves", "judge_s", "note",
 ]
 
 

@@ -88,8 +88,12 @@ def test_paper_study(tmp_path: Path) -> None:
     assert _check(res, "top_load: HMPS snap-through / FEM limit").passed
     # the bottom-loaded design is a tension V: neither method finds a snap
     assert res.data["beam_small_bottom"]["hmps_snap"] is None and res.data["beam_small_bottom"]["fem_limit"] is None
-    overload = _check(res, "CA-IESO design at")
-    assert overload.kind == "min" and overload.ours > 0  # a number, whatever its verdict (a finding at smoke scale)
+    # the finite-deformation stage (issue 11): CA-IESO at 1.39x the small design's snap load
+    # ends with a design that carries it, certified by HMPS and by the FEM-TL arc-length
+    for what in ("certified margin by HMPS", "certified margin by FEM-TL"):
+        c = _check(res, what)
+        assert c.kind == "min" and c.passed, c.record()
+    assert res.data["beam_case1"]["stable_at_target"] >= 1
 
 
 def test_hmps_validate_writes_report_and_json(tmp_path: Path) -> None:

@@ -2,8 +2,11 @@
 
 1. The small-deformation clamped-beam design (HMPS IESO, V_r 0.2): its HMPS snap-through
    factor (paper: 12 910 x 15 N) and, as the independent check, its FEM limit load.
-2. CA-IESO from that design at 18 000x (lambda = lambda_CA = 0.01): the paper's design does
-   not snap at 18 000x but does at 30 000x.
+2. CA-IESO from that design at 18 000x (Case 1) and 30 000x (Case 2), lambda = lambda_CA =
+   0.01, every design judged on its loading path (:mod:`optimize.stability`), the best one
+   certified (:mod:`optimize.certify`): the paper's designs carry their loads, and the Case 1
+   design snaps at 30 000x.  At smoke scale one case, at the paper's ratio 18 000 / 12 910 of
+   the small design's snap factor.
 3. (full scale only) The corner block designed at 10 000x: its HMPS snap factor (paper
    36 700x) and its FEM limit load.
 
@@ -26,17 +29,16 @@ import tempfile
 import time
 from pathlib import Path
 
-from fem_reference import imperfect_model
 from optimize.driver import CAIESO, run_in_folder
 from voxel import io
 from voxel.config import load_text
 
 from .checks import StudyResult, at_least, info
-from .snapthrough import compare, hmps_snap_factor
+from .snapthrough import compare
 
 PAPER = {"beam_small_snap": 12910.0, "beam_18000_stable_at": 18000.0, "beam_18000_snaps_at": 30000.0, "block_10000_snap": 36700.0}
 SCALES = {
-    "smoke": {"beam": 0.25, "ca_steps": 6, "block": None},
+    "smoke": {"beam": 0.25, "ca_steps": 30, "block": None},  # the stability rule finds a stable design at the target by step 16 (1.39x)
     "full": {"beam": 1.0, "ca_steps": 112, "block": 1.0},
     "full-2d": {"beam": 1.0, "ca_steps": 112, "block": None},  # the 3D block takes hours on 2 cores
     "full-3d": {"beam": None, "ca_steps": 112, "block": 1.0},  # the 3D block only (full = full-2d + full-3d)
@@ -90,18 +92,39 @@ def _beam(cfg: dict, scale: str, base: Path, res: StudyResult, out: Path | None,
     res.data["beam_small"] = compare(model, "beam_small_design_top_load", res, out, start=1000.0, max_factor=2e5)
     ours = res.data["beam_small"]["hmps_snap"] or float("nan")
     res.checks.append(info(res.name, f"beam (scale {s:g}, top load) small-deformation design: HMPS snap factor vs the paper's", ours, PAPER["beam_small_snap"], "the paper's design and load details differ; at smoke scale the model is quarter-size"))
-    # 2. CA-IESO above that snap factor (the paper: 18 000x); the evolved design must not snap there
-    alpha = 18000.0 if scale.startswith("full") else OVERLOAD * ours
-    large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / "beam-large", initial=design, resume=resume)
-    if large.best is not None:
-        d18 = large.model.with_solid(io.load_design(large.run / "best.npz").solid)
-        # the ramp starts well below the design load: a design CA-IESO evolved at alpha may
-        # sit on a post-snap branch there (the 0.3-scale block's 10 000x design did)
-        imp = imperfect_model(d18, max_steps=120, steps_after_limit=4)
-        snap = hmps_snap_factor(imp.model, start=0.25 * alpha, max_factor=20 * alpha, reference=d18)
-        found = snap.factor if snap.factor is not None else 20 * alpha
-        res.data["beam_large"] = {"load_factor": alpha, "best_step": large.best["step"], "compliance": large.best["compliance"], "hmps_snap": snap.factor, "bracket": snap.bracket,
-                                  "imperfection": imp.amplitude, "fem_bifurcation": imp.perfect.bifurcation_load_factor}
-        res.checks.append(at_least(res.name, f"beam (scale {s:g}, top load) CA-IESO design at {alpha:.0f}x: HMPS snap factor / design load", found / alpha, 1.0,
-                                   "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
-        res.checks.append(info(res.name, "the same, snap factor / small design's (paper: between 18 000/12 910 and 30 000/12 910)", found / ours, PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
+    # 2. CA-IESO above that snap factor, judged on the loading path (the paper: Case 1 at
+    # 18 000x, Case 2 at 30 000x); the run certifies its best design at its load
+    cases = {"case1": 18000.0, "case2": 30000.0} if scale.startswith("full") else {"case1": OVERLOAD * ours}
+    for case, alpha in cases.items():
+        large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / f"beam-{case}", initial=design, resume=resume)
+        _certified(res, f"beam (scale {s:g}, top load) {case}, CA-IESO at {alpha:.0f}x", large, alpha, f"beam_{case}")
+        cert = large.certificate
+        if cert is not None and case == "case1":
+            found = cert.margin * alpha
+            res.checks.append(info(res.name, f"{case} design: lowest failure factor / small design's snap (paper: between 18 000/12 910 and 30 000/12 910)", found / ours,
+                                   PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
+            if scale.startswith("full"):  # Fig. 7: the Case 1 design under the Case 2 load snaps
+                from optimize.certify import certify
+
+                d = large.model.with_solid(io.load_design(large.run / "best.npz").solid)
+                c2 = certify(d, PAPER["beam_18000_snaps_at"], name="case 1 design at 30 000x", out=base / "beam-case1-at-30000", max_ratio=1.0)
+                res.checks.append(info(res.name, "case 1 design under 30 000x: margin (paper: snaps, < 1)", c2.margin, 1.0, "the paper's Fig. 7"))
+
+
+def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str) -> None:
+    """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS and by FEM."""
+    cert = run.certificate
+    if cert is None:
+        res.checks.append(at_least(res.name, f"{what}: a design at the target that carries the load", 0.0, 1.0,
+                                   "the run judged every design on its loading path; none at the target carried the load"))
+        res.data[key] = {"load_factor": alpha, "best_step": None, "designs_at_target": len(run.targets), "stable_at_target": 0}
+        return
+    res.data[key] = {"load_factor": alpha, "best_step": run.best["step"], "compliance": run.best["compliance"], "designs_at_target": len(run.targets),
+                     "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
+                     "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor,
+                     "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "judgement_s": run.times.get("judgement"),
+                     "run_s": run.times["analysis"] + run.times["update"] + run.times["output"]}
+    res.checks.append(at_least(res.name, f"{what}: certified margin by HMPS (snap, imperfect model; bifurcation, perfect model)", cert.margin_hmps, 1.0,
+                               "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
+    res.checks.append(at_least(res.name, f"{what}: certified margin by FEM-TL (bifurcation, limit of the branch taken)", cert.margin_fem, 1.0,
+                               "the independent check of the same design"))

@@ -1,6 +1,7 @@
 """Snap-through loads: HMPS load ramping (FORMULATION §5) against the FEM arc-length limit point.
 
-HMPS has no arc-length control: the load factor is ramped, each solve warm-started from the
+The ramp itself (:func:`optimize.stability.hmps_snap_factor`) lives in :mod:`optimize.stability`,
+where the optimiser's certificates use it too.  HMPS has no arc-length control: the load factor is ramped, each solve warm-started from the
 previous equilibrium.  Beyond the limit point no nearby equilibrium exists and the
 relaxation falls onto a remote branch: the load-point displacement jumps far beyond the
 increment extrapolated from the last two equilibria (:data:`JUMP` times it), or the step's
@@ -27,139 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from fem_reference import buckled_limit_load, imperfect_model
-from hmps import HMPSBackend
+from optimize.stability import JUMP, REMOTE, SOFT, SnapResult, hmps_snap_factor, load_point  # noqa: F401 (re-exported)
 from voxel.model import VoxelModel
 from voxel.problems import arch
-from voxel.response import Response
 
 from .checks import StudyResult, info, rel
 
 logger = logging.getLogger(__name__)
-
-#: A load-point displacement increment this many times the extrapolated one is a snap: the
-#: stable branch near a limit softens by a factor of a few at most within one ramp step of
-#: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
-JUMP = 5.0
-#: ... and a snap lands on a remote branch: the jump must also exceed this fraction of the
-#: load-point displacement.  A kink of the path (a stable bifurcation: the quarter-size
-#: clamped-beam design's branch is ~5x softer) moves it ~5 % in a 1 % load step; a snap
-#: moves it further (measured: arches 2.2x and 3.1x itself, the top-loaded beam design 27x,
-#: the 3D block design 0.12 onto a plateau; ``SnapResult.jump`` reports each).
-REMOTE = 0.1
-#: ... or a step whose secant stiffness (load factor over load-point displacement) is below
-#: this fraction of the initial one (the linear probe's) is a snap: the structure has lost its
-#: stiffness, at a limit point or onto a plateau.  Measured (secant / initial): the 3D 10 000x
-#: corner-block design softens gradually (0.18 and 0.17 on the ramp steps to 14 421x and
-#: 15 863x), so the steps across its limit never reached 5x the extrapolated increment (the
-#: ramp of the jump test alone crept on to 42 mm at 19 700x); the stable states below 0.05
-#: (arches 0.026-0.047, block 0.028-0.041) all lie within 1 % of the snap load and move under
-#: REMOTE; the quarter-size clamped-beam design's stable post-bifurcation branch is 0.18.
-SOFT = 0.05
-
-
-def load_point(model: VoxelModel, r: Response) -> float:
-    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m]."""
-    return float((model.loads * r.u).sum() / np.abs(model.loads).sum())
-
-
-@dataclass
-class SnapResult:
-    """HMPS snap-through factor and the ramp that found it."""
-
-    factor: float | None  # midpoint of the final bracket, None if no snap up to max_factor
-    bracket: tuple[float, float] | None
-    curve: list[tuple[float, float]] = field(default_factory=list)  # (load factor, load-point displacement) of stable states
-    solves: int = 0
-    jump: float | None = None  # load-point displacement jump of the confirming solve / that of the last stable state (inf: no convergence)
-
-
-def hmps_snap_factor(
-    model: VoxelModel,
-    start: float,
-    max_factor: float,
-    growth: float = 1.1,
-    rel_tol: float = 0.01,
-    backend: HMPSBackend | None = None,
-    reference: VoxelModel | None = None,
-) -> SnapResult:
-    """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
-
-    Parameters
-    ----------
-    model : VoxelModel
-    start, max_factor : float
-        First and largest load factors of the ramp.
-    growth : float
-        Ratio between ramp steps (10 %).
-    rel_tol : float
-        Relative width of the final bracket (1 %).
-    backend : HMPSBackend, optional
-        Default: residual tolerance 1e-5, which fixes the load-point displacement to ~1e-4
-        of itself: ample to tell a snap (a jump of JUMP = 5x the extrapolated increment) from
-        the stable branch; 1e-6 made the full-size beam's ramp to 2e5x take over 30 min.
-    reference : VoxelModel, optional
-        The model whose loads define the load-point displacement (default ``model``): the
-        perfect model when ``model`` is its imperfect version.
-    """
-    ref = model if reference is None else reference
-    hb = backend or HMPSBackend(tol=1e-5, max_steps=200_000)
-    curve: list[tuple[float, float]] = [(0.0, 0.0)]
-    states: list[Response | None] = [None]
-    solves = 0
-    jump = 0.0
-
-    def snapped(a: float, r: Response) -> bool:
-        nonlocal jump
-        if not r.converged:
-            jump = float("inf")
-            return True
-        d = load_point(ref, r)
-        (a1, d1), (a0, d0) = curve[-1], curve[-2]
-        predicted = (d1 - d0) / (a1 - a0) * (a - a1)
-        jump = (d - d1) / max(abs(d1), 1e-30)
-        initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else math.inf  # the linear probe's stiffness
-        jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
-        soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
-        logger.debug("load %.6g: displacement %.6g (jump %.3g, %.3g x extrapolated, secant %.3g of initial)", a, d, jump,
-                     (d - d1) / predicted if predicted > 0 else math.inf, (a - a1) / (d - d1) / initial if d > d1 else math.inf)
-        return (jumped or soft) and d - d1 > REMOTE * abs(d1)
-
-    def solve(a: float) -> Response:
-        nonlocal solves
-        solves += 1
-        return hb.solve(model, load_factor=a, initial=states[-1])
-
-    def stable(a: float, r: Response) -> None:
-        curve.append((a, load_point(ref, r)))
-        states.append(r)
-
-    # a probe in the linear range gives the first slope, so even the first ramp load is judged
-    stable(0.01 * start, solve(0.01 * start))
-    a = start
-    while a <= max_factor:
-        r = solve(a)
-        if not snapped(a, r):
-            stable(a, r)
-            a *= growth
-            continue
-        lo, hi = curve[-1][0], a
-        while (hi - lo) / lo > rel_tol:
-            mid = math.sqrt(lo * hi)
-            r = solve(mid)
-            if snapped(mid, r):
-                hi = mid
-            else:
-                lo = mid
-                stable(mid, r)
-        # confirm from the state 1 % below: a ramp step across a kink of the path (a stable
-        # bifurcation) can look like a jump that a small step does not repeat
-        r = solve(hi)
-        if snapped(hi, r):
-            return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
-        stable(hi, r)
-        a = hi * growth
-    return SnapResult(None, None, curve[1:], solves)
-
 
 def compare(model: VoxelModel, name: str, res: StudyResult, out: Path | None, start: float, max_factor: float) -> dict:
     """HMPS snap factor and FEM limit load of one model, a check, and a plot.

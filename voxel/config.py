@@ -108,6 +108,14 @@ class OptimizerConfig:
     history_average: bool = param(False, bool, "average each sensitivity with the previous step's (BESO)")
     steps: int = param(0, int, "CA-IESO steps after the target is first reached (0: IESO only)", ge=0)
     stop_on_repeat: bool = param(True, bool, "stop when a design at the target repeats")
+    stability: str = param(
+        "auto", str, "judge every analysis on its loading path from zero (a snap or a bifurcation before the design load fails the design); "
+        "auto: on with a finite-deformation backend (hmps, fem-tl) and steps > 0", choices=("auto", "on", "off"))
+    update_rule: str = param(
+        "stability", str, "update of a judged run: 'stability' (energies at the last stable state plus eta x the buckling mode's strain energy, "
+        "growth while unstable, added voxels kept through one removal) or 'paper' (FORMULATION §4 on the judged states)", choices=("stability", "paper"))
+    stability_weight: float = param(1.0, float, "rise of the buckling-mode weight eta per unstable analysis (it decays on stable ones)", ge=0.0)
+    certify: bool = param(True, bool, "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and limit: certificate.json)")
 
 
 @dataclass(frozen=True)

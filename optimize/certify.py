@@ -1,0 +1,206 @@
+"""Certificates: how far a design is from failing under its design load, by both backends.
+
+A certificate of a design at load factor ``alpha`` holds
+
+* the HMPS path judgement at ``alpha`` (:func:`optimize.stability.judge_path`, the optimiser's
+  own check: a perfect model, the tangent's lowest eigenvalue), and the same judgement at
+  ``max_ratio x alpha``, which finds where the perfect model fails above ``alpha``;
+* the HMPS snap-through factor of the model made imperfect by a small load in the FEM
+  buckling mode (:func:`fem_reference.imperfect_model`), ramped in 10 % steps from
+  ``alpha / 4`` and bisected to 1 % (:func:`optimize.stability.hmps_snap_factor`);
+* the FEM-TL perfect path's first bifurcation load and the limit load of the branch a real
+  structure takes (:func:`fem_reference.buckled_limit_load`), by arc-length;
+* the FEM-linear compliance at ``alpha`` (what a small-deformation design would be rated by);
+* ``margin = lowest failure factor / alpha`` over HMPS snap, FEM bifurcation and FEM limit,
+  and a verdict: the design *carries* its load when HMPS and FEM both put every failure at or
+  above ``alpha``.
+
+Each search stops at ``max_ratio x alpha`` (2 by default): a failure beyond it is reported
+as "none up to" that load, and the margin as at least ``max_ratio``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from voxel import io
+from voxel.model import VoxelModel
+
+from .stability import hmps_snap_factor, judge_path
+
+log = logging.getLogger(__name__)
+
+#: The searches go up to this multiple of the design load (a margin of 2 is ample for a
+#: design question; the full ramp to 20x took the validation's beam study 10 minutes).
+MAX_RATIO = 2.0
+#: The HMPS ramp starts at this fraction of the design load (a design loaded beyond a limit
+#: would otherwise start on a post-snap branch).
+START_FRACTION = 0.25
+
+
+@dataclass
+class Certificate:
+    """The numbers of one certificate (also ``certificate.json``)."""
+
+    design: str
+    load_factor: float
+    max_ratio: float
+    hmps_judgement: str
+    hmps_stable: bool
+    hmps_failure_factor: float | None  # the perfect model's (tangent eigenvalues), up to max_ratio x alpha
+    hmps_snap_factor: float | None
+    hmps_snap_bracket: list[float] | None
+    imperfection: float
+    fem_bifurcation_factor: float | None
+    fem_limit_factor: float | None
+    fem_linear_compliance_J: float
+    hmps_compliance_J: float | None
+    margin_hmps: float
+    margin_fem: float
+    margin: float
+    carries: bool
+    verdict: str
+    seconds: dict[str, float] = field(default_factory=dict)
+    curves: dict[str, list[list[float]]] = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        """The certificate as markdown lines (the run report's section)."""
+        a = self.load_factor
+
+        def f(x: float | None) -> str:
+            return f"none up to {self.max_ratio * a:.6g}x" if x is None else f"{x:.6g}x ({x / a:.3f} of the design load)"
+
+        return [
+            f"**{self.verdict}**", "",
+            "| quantity | value |", "|---|---|",
+            f"| design load factor | {a:g} |",
+            f"| HMPS path judgement at the design load (perfect model, tangent eigenvalues) | {self.hmps_judgement} |",
+            f"| HMPS perfect model's failure (the same judgement up to {self.max_ratio:g}x the load) | {f(self.hmps_failure_factor)} |",
+            f"| HMPS snap-through (imperfect model, {self.imperfection:.0e} of the load in the FEM mode, 1 %) | {f(self.hmps_snap_factor)} |",
+            f"| FEM-TL bifurcation on the perfect path | {f(self.fem_bifurcation_factor)} |",
+            f"| FEM-TL limit load of the branch taken | {f(self.fem_limit_factor)} |",
+            f"| FEM-linear compliance at the design load | {self.fem_linear_compliance_J:.6g} J |",
+            "| HMPS compliance at the design load | " + ("-" if self.hmps_compliance_J is None else f"{self.hmps_compliance_J:.6g} J") + " |",
+            f"| margin (lowest failure / design load; HMPS, FEM) | {self.margin:.3f} ({self.margin_hmps:.3f}, {self.margin_fem:.3f}) |",
+            f"| seconds (HMPS judgement, HMPS ramp, FEM) | {self.seconds.get('judgement', 0):.1f}, {self.seconds.get('hmps_ramp', 0):.1f}, {self.seconds.get('fem', 0):.1f} |",
+            "", "![load-displacement](certificate.png)", "",
+        ]
+
+
+def certify(model: VoxelModel, load_factor: float, name: str = "design", out: Path | None = None, max_ratio: float = MAX_RATIO, hmps: Any = None) -> Certificate:
+    """Certify ``model`` (a design) at ``load_factor``; write ``certificate.json`` and ``.png`` into ``out``.
+
+    Parameters
+    ----------
+    model : VoxelModel
+        The design (its solid mask applied).
+    load_factor : float
+        The design load factor ``alpha`` (> 0).
+    name : str
+        What the certificate calls the design (a file name).
+    out : path, optional
+        Folder for ``certificate.json`` and ``certificate.png``.
+    max_ratio : float
+        Searches stop at ``max_ratio x alpha``.
+    hmps : HMPSBackend, optional
+        The HMPS backend of the path judgement (the run's; default settings otherwise).
+
+    Returns
+    -------
+    Certificate
+    """
+    from fem_reference import LinearFEMBackend, buckled_limit_load, imperfect_model
+    from hmps import HMPSBackend
+
+    if not (isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0):
+        raise ValueError(f"the load factor must be a finite number > 0, got {load_factor!r}")
+    a = float(load_factor)
+    top = max_ratio * a
+    secs: dict[str, float] = {}
+    t = time.perf_counter()
+    hb = hmps or HMPSBackend()
+    verdict = judge_path(hb, model, a)
+    # where the HMPS perfect model fails above the design load: the same judgement at the top
+    beyond = judge_path(hb, model, top, start_mode=verdict.mode_grid) if verdict.stable else verdict
+    secs["judgement"] = time.perf_counter() - t
+    t = time.perf_counter()
+    # the FEM perfect path to its first bifurcation (or past its limit), stopped past the top
+    # load (a crossing is confirmed by the next point, so the trace goes a little beyond)
+    stop = {"max_steps": 120, "steps_after_limit": 4, "stop_load_factor": 1.5 * top}
+    imp = imperfect_model(model, **stop)
+    fem = buckled_limit_load(model, perfect=imp.perfect, **stop)
+    lin = LinearFEMBackend().solve(model, a)
+    secs["fem"] = time.perf_counter() - t
+    t = time.perf_counter()
+    snap = hmps_snap_factor(imp.model, start=START_FRACTION * a, max_factor=top, reference=model)
+    secs["hmps_ramp"] = time.perf_counter() - t
+    bif = imp.perfect.bifurcation_load_factor if imp.perfect.bifurcation_before_limit else None
+    if bif is not None and bif > top:
+        bif = None
+    lim = fem.limit_load_factor if fem.limit_load_factor is not None and fem.limit_load_factor <= top else None
+    hmps_fail = [x for x in (snap.factor, verdict.failure_factor, beyond.failure_factor) if x is not None and x <= top]
+    m_h = min(hmps_fail + [top]) / a
+    m_f = min(x for x in (bif, lim, top) if x is not None) / a
+    margin = min(m_h, m_f)
+    carries = margin >= 1.0
+    if carries:
+        text = f"{name} carries its design load {a:g}x: lowest failure at {margin:.3f} of it" + (" (none found up to the search's top)" if margin >= max_ratio else "")
+    else:
+        text = f"{name} FAILS before its design load {a:g}x: at {margin:.3f} of it (HMPS {m_h:.3f}, FEM {m_f:.3f})"
+    cert = Certificate(
+        design=name, load_factor=a, max_ratio=max_ratio, hmps_judgement=verdict.summary(), hmps_stable=verdict.stable,
+        hmps_failure_factor=beyond.failure_factor, hmps_snap_factor=snap.factor, hmps_snap_bracket=list(snap.bracket) if snap.bracket else None,
+        imperfection=imp.amplitude, fem_bifurcation_factor=bif, fem_limit_factor=lim, fem_linear_compliance_J=lin.compliance,
+        hmps_compliance_J=verdict.response.compliance if verdict.stable else None, margin_hmps=m_h, margin_fem=m_f, margin=margin,
+        carries=carries, verdict=text, seconds=secs,
+        curves={"hmps": [list(p) for p in snap.curve], "fem": [[p.load_factor, p.load_point_displacement] for p in fem.path]},
+    )
+    log.info("%s", text)
+    if out is not None:
+        out = Path(out)
+        io.atomic_write_text(out / "certificate.json", json.dumps(_jsonable(asdict(cert)), indent=1, allow_nan=False))
+        _plot(cert, out / "certificate.png")
+    return cert
+
+
+def _jsonable(x: Any) -> Any:
+    """Strict JSON: non-finite floats as null."""
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _plot(cert: Certificate, path: Path) -> Path:
+    from .pictures import plt, save_png
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fem = np.array(cert.curves["fem"]) if cert.curves["fem"] else np.zeros((0, 2))
+    hm = np.array(cert.curves["hmps"]) if cert.curves["hmps"] else np.zeros((0, 2))
+    if len(fem):
+        ax.plot(1e3 * fem[:, 1], fem[:, 0], "-", label="FEM-TL, arc-length (branch taken)")
+    if len(hm):
+        ax.plot(1e3 * hm[:, 1], hm[:, 0], "o", ms=4, label="HMPS, load ramp (imperfect model)")
+    ax.axhline(cert.load_factor, color="k", lw=1, label=f"design load {cert.load_factor:.4g}")
+    for val, style, what in ((cert.hmps_snap_factor, "--", "HMPS snap"), (cert.fem_bifurcation_factor, ":", "FEM bifurcation"), (cert.fem_limit_factor, "-.", "FEM limit")):
+        if val is not None:
+            ax.axhline(val, ls=style, lw=1, color="tab:red", label=f"{what} {val:.4g}")
+    ax.set_xlabel("load-point displacement [mm]")
+    ax.set_ylabel("load factor")
+    ax.set_title(f"{cert.design}: margin {cert.margin:.3f}", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_png(fig, path)

@@ -1,0 +1,508 @@
+"""Is a design stable on its loading path?  Load ramps, tangent eigenvalues, snap-through factors.
+
+Two questions, two tools:
+
+* :func:`judge_path` (in every finite-deformation CA-IESO analysis): load the design from
+  its undeformed state to the design load ``alpha`` along a coarse ramp, each solve
+  warm-started from the previous *on the same design*, and ask at the design load whether
+  the equilibrium reached is stable.  A limit point crossed on the way shows as a jump of
+  the load point onto a remote branch (:func:`snapped`); a bifurcation shows as a negative
+  eigenvalue of the tangent stiffness at the state reached (a perfectly symmetric model
+  relaxed symmetrically stays on its symmetric branch past a bifurcation, under HMPS
+  relaxation as under Newton, so that state is an unstable equilibrium: the tangent tells).
+  A failure is bracketed between the last stable and the first failed load and narrowed to
+  ``rel_tol`` (2 %), by linear interpolation of the lowest eigenvalue where both ends have
+  one (it is nearly linear in the load through a bifurcation), by bisection otherwise.
+* :func:`hmps_snap_factor` (certificates and validation): ramp an (imperfect) model in
+  10 % steps until it snaps and bisect to 1 % (FORMULATION §5).
+
+The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's tangent at the
+state (HMPS: the Hessian of its energy by differences of the force pass; fem-tl: its
+assembled tangent), ``K_0`` the linear hex8 stiffness of the same voxels, which is also the
+LOBPCG preconditioner (``K_0^-1``, one sparse LU per design).  ``mu = 1`` is the linear FEM
+stiffness, ``mu = 0`` a singular tangent.  For HMPS the lowest values at small loads are
+~0.09 (E_art = 0.1 E): the particle modes that only the oscillation-suppression term
+stiffens, which do not change with the load; a buckling mode falls through them towards
+zero (measured on the quarter-size beam design: 0.089 from 200x to 800x, then 0.045 at
+900x, 0.0076 at 950x, -0.016 at 980x).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse.linalg as sla
+
+from voxel.model import VoxelModel
+from voxel.response import Response
+
+log = logging.getLogger(__name__)
+
+#: A load-point displacement increment this many times the extrapolated one is a snap: the
+#: stable branch near a limit softens by a factor of a few at most within one ramp step of
+#: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
+JUMP = 5.0
+#: ... and a snap lands on a remote branch: the jump must also exceed this fraction of the
+#: load-point displacement.  A kink of the path (a stable bifurcation: the quarter-size
+#: clamped-beam design's branch is ~5x softer) moves it ~5 % in a 1 % load step; a snap
+#: moves it further (measured: arches 2.2x and 3.1x itself, the top-loaded beam design 27x,
+#: the 3D block design 0.12 onto a plateau; ``SnapResult.jump`` reports each).
+REMOTE = 0.1
+#: ... or a step whose secant stiffness (load factor over load-point displacement) is below
+#: this fraction of the initial one (the linear probe's) is a snap: the structure has lost its
+#: stiffness, at a limit point or onto a plateau.  Measured (secant / initial): the 3D 10 000x
+#: corner-block design softens gradually (0.18 and 0.17 on the ramp steps to 14 421x and
+#: 15 863x), so the steps across its limit never reached 5x the extrapolated increment (the
+#: ramp of the jump test alone crept on to 42 mm at 19 700x); the stable states below 0.05
+#: (arches 0.026-0.047, block 0.028-0.041) all lie within 1 % of the snap load and move under
+#: REMOTE; the quarter-size clamped-beam design's stable post-bifurcation branch is 0.18.
+SOFT = 0.05
+#: The path judgement's ramp, as fractions of the design load: two static solves.  A coarse
+#: ramp is enough because a failure is narrowed afterwards; each point costs one static solve,
+#: the eigenvalues are computed at the design load only.
+RAMP = (0.5, 1.0)
+#: Load fraction of the linear probe (the reference stiffness of :data:`SOFT` and the
+#: extrapolation of the first ramp step): a linear solve, so any small value gives the same.
+PROBE = 0.02
+#: Relative width to which a failure load factor is narrowed (the issue's ~2 %).
+FAILURE_TOL = 0.02
+#: Eigenpairs computed together.  One: measured on the full beam's small design at 4000x
+#: (14 628 DOFs), a block of 1 met EIG_TOL in 59 LOBPCG iterations (0.86 s, lowest eigenvalue
+#: 0.054001 against 0.053995 converged), blocks of 2 and 3 in 98 and 91 (1.8 s, 2.2 s).
+MODES = 1
+#: LOBPCG relative residual tolerance (the sign and the first three digits of the lowest
+#: eigenvalue are what is used: 1e-3 gives it to ~1e-5 absolute, above) and the iteration cap.
+EIG_TOL = 1e-3
+EIG_MAXITER = 200
+
+
+def load_point(model: VoxelModel, r: Response) -> float:
+    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m]."""
+    return float((model.loads * r.u).sum() / np.abs(model.loads).sum())
+
+
+# -- the tangent and its lowest eigenvalues ---------------------------------------------------
+class TangentModes:
+    """Lowest eigenpairs of ``(K_t, K_0)`` of one design, for any backend with a tangent.
+
+    Parameters
+    ----------
+    model : VoxelModel
+        The design.
+    backend : Backend
+        ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
+    """
+
+    def __init__(self, model: VoxelModel, backend: Any) -> None:
+        from fem_reference.assembly import assemble_free, dofs_of, element_stiffness, lu_factor
+
+        self.model = model
+        self.backend = backend
+        self.dofs = dofs_of(model)
+        self.Ke = element_stiffness(model.material.E, model.material.nu, model.l0)
+        self.K0 = assemble_free(model, self.dofs, self.Ke)
+        self._lu = lu_factor(self.K0)
+        self.n = self.dofs.n_free
+        # LOBPCG's tolerance is absolute: the pencil is divided by the mean diagonal of K_0 so
+        # that EIG_TOL is relative (unscaled, the residuals of ~1e2 N/m never met it)
+        self.scale = float(self.K0.diagonal().mean())
+        # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
+        self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
+        self.K0s = self.K0 / self.scale
+
+    def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
+        """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`."""
+        m, dofs, sc = self.model, self.dofs, self.scale
+        if hasattr(self.backend, "tangent_operator"):
+            mv = self.backend.tangent_operator(m, u_grid, self.entries)
+            return sla.LinearOperator((self.n, self.n), matvec=lambda x: mv(np.ravel(x)) / sc, dtype=np.float64)
+        if hasattr(self.backend, "system"):
+            sys_ = self.backend.system(m)
+            _, K, _ = sys_.evaluate(dofs.from_grid(np.asarray(u_grid)))
+            return sla.aslinearoperator(K / sc)
+        raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
+
+    def _precondition(self) -> sla.LinearOperator:
+        return sla.LinearOperator((self.n, self.n), matvec=lambda x: self.scale * self._lu.solve(np.ravel(x)), dtype=np.float64)
+
+    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` lowest eigenvalues of ``(K_t(u), K_0)`` at a state and their modes.
+
+        Parameters
+        ----------
+        u_grid : ndarray, shape (nx+1, ny+1, nz+1, 3)
+            The state [m].
+        start : ndarray, shape (n_free,) or (n_free, j), optional
+            Starting vectors (earlier modes).  Each is mixed with a seeded random vector of
+            half its norm: a start that is exactly symmetric would keep the iteration out
+            of the antisymmetric modes a symmetric structure buckles in.
+
+        Returns
+        -------
+        values : ndarray, shape (k,)
+            Ascending, dimensionless (1 = the linear FEM stiffness).
+        vectors : ndarray, shape (n_free, k)
+            ``K_0``-orthonormal modes on the free DOFs of :attr:`dofs`.
+        """
+        A = self._operator(u_grid)
+        k = min(k, max(1, self.n // 4))
+        rng = np.random.default_rng(0)  # seeded: deterministic results
+        X = rng.standard_normal((self.n, k))
+        X /= np.linalg.norm(X, axis=0)
+        if start is not None and start.shape[0] == self.n:
+            S = start.reshape(self.n, -1)
+            for j in range(min(k, S.shape[1])):
+                norm = float(np.linalg.norm(S[:, j]))
+                if norm > 0:
+                    X[:, j] = S[:, j] / norm + 0.5 * X[:, j]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # lobpcg warns when it stops at maxiter; the result is still the best found
+            vals, vecs = sla.lobpcg(A, X, B=self.K0s, M=self._precondition(), largest=False, tol=EIG_TOL, maxiter=EIG_MAXITER)
+        order = np.argsort(vals)
+        return np.asarray(vals)[order], np.asarray(vecs)[:, order]
+
+    def linear_response(self, load_factor: float) -> np.ndarray:
+        """The backend's linear response to ``load_factor`` x the loads, a node-grid field [m].
+
+        Conjugate gradients on the tangent at zero displacement, preconditioned by ``K_0^-1``
+        (HMPS: ~20 iterations, each one force pass and one triangular solve; fem-tl: 1).
+        """
+        A = self._operator(np.zeros(self.model.node_shape + (3,)))
+        b = self.dofs.from_grid(self.model.loads) * (load_factor / self.scale)
+        x, info = sla.cg(A, b, M=self._precondition(), rtol=1e-8, maxiter=500)
+        if info != 0:
+            log.warning("the linear probe's CG stopped after %d iterations without reaching 1e-8", info)
+        return self.dofs.to_grid(self.model, x)
+
+    def mode_field(self, vector: np.ndarray) -> np.ndarray:
+        """A free-DOF mode as a node-grid field (nx+1, ny+1, nz+1, 3), unit largest component."""
+        g = self.dofs.to_grid(self.model, vector)
+        peak = float(np.abs(g).max())
+        return g / peak if peak > 0 else g
+
+    def mode_energy(self, vector: np.ndarray) -> np.ndarray:
+        """Linear strain energy ``1/2 phi_e^T K_e phi_e`` of a mode per voxel, (nx, ny, nz),
+        normalised to sum 1 over the design: where the mode bends the structure."""
+        from fem_reference.linear import element_energies
+
+        e = element_energies(self.model, self.dofs.to_grid(self.model, vector), self.Ke)
+        total = float(e.sum())
+        return e / total if total > 0 else e
+
+
+# -- the path judgement ------------------------------------------------------------------------
+@dataclass
+class PathVerdict:
+    """What loading a design from zero to its design load showed.
+
+    Attributes
+    ----------
+    stable : bool
+        The design reached the design load on a stable equilibrium path.
+    design_load : float
+        The design load factor ``alpha``.
+    failure_factor : float or None
+        Load factor at which it fails (limit point or bifurcation), to ``rel_tol``; None if stable.
+    bracket : (float, float) or None
+        Last stable and first failed load factors.
+    kind : str
+        ``"stable"``, ``"bifurcation"`` (a negative tangent eigenvalue on the path reached),
+        ``"limit"`` (a snap onto a remote branch) or ``"no-convergence"``.
+    lowest_eigenvalue : float or None
+        Lowest eigenvalue of ``(K_t, K_0)`` at the design load (stable) or at the last stable
+        state of the bracket where it was computed.
+    response : Response
+        The equilibrium at the design load if stable, else the last stable state (the state
+        whose sensitivities an optimiser should use).
+    mode : ndarray or None
+        (n_free,) the lowest tangent mode at that state (``TangentModes`` numbering).
+    curve : list of (float, float)
+        (load factor, load-point displacement [m]) of the stable states, increasing load.
+    solves, eigensolves : int
+        Static solves and eigenvalue computations spent.
+    seconds : float
+    """
+
+    stable: bool
+    design_load: float
+    failure_factor: float | None
+    bracket: tuple[float, float] | None
+    kind: str
+    lowest_eigenvalue: float | None
+    response: Response
+    mode: np.ndarray | None = field(default=None, repr=False)
+    modes: TangentModes | None = field(default=None, repr=False)
+    curve: list[tuple[float, float]] = field(default_factory=list)
+    solves: int = 0
+    eigensolves: int = 0
+    seconds: float = 0.0
+
+    @property
+    def mode_grid(self) -> np.ndarray | None:
+        """:attr:`mode` as a node-grid field (nx+1, ny+1, nz+1, 3), largest component 1."""
+        if self.mode is None or self.modes is None:
+            return None
+        return self.modes.mode_field(self.mode)
+
+    def mode_energy(self) -> np.ndarray | None:
+        """The strain energy of :attr:`mode` per voxel, (nx, ny, nz), sum 1 (see :meth:`TangentModes.mode_energy`)."""
+        if self.mode is None or self.modes is None:
+            return None
+        return self.modes.mode_energy(self.mode)
+
+    @property
+    def margin(self) -> float | None:
+        """``failure_factor / design_load`` (below 1: fails before the design load); None if stable."""
+        return None if self.failure_factor is None else self.failure_factor / self.design_load
+
+    def summary(self) -> str:
+        """One line for logs and history notes."""
+        if self.stable:
+            mu = "" if self.lowest_eigenvalue is None else f", lowest tangent eigenvalue {self.lowest_eigenvalue:.3g}"
+            return f"stable at {self.design_load:g}x{mu}"
+        return f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design load)"
+
+
+def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
+    """Whether the load-point displacement ``d`` at load factor ``a`` left the path ``curve``.
+
+    ``curve`` holds (load factor, displacement) of stable states, ``(0, 0)`` first, then the
+    linear probe: a jump beyond :data:`JUMP` times the extrapolated increment, or a secant
+    stiffness below :data:`SOFT` of the probe's, by more than :data:`REMOTE` of the
+    displacement, is a snap.
+    """
+    (a1, d1), (a0, d0) = curve[-1], curve[-2]
+    predicted = (d1 - d0) / (a1 - a0) * (a - a1)
+    initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else math.inf
+    jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
+    soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
+    return bool((jumped or soft) and d - d1 > REMOTE * abs(d1))
+
+
+def judge_path(
+    backend: Any,
+    model: VoxelModel,
+    alpha: float,
+    rel_tol: float = FAILURE_TOL,
+    ramp: tuple[float, ...] = RAMP,
+    start_mode: np.ndarray | None = None,
+) -> PathVerdict:
+    """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
+
+    The ramp: the linear response (:meth:`TangentModes.linear_response`, the reference
+    stiffness of the snap test), then one static solve at each ``ramp`` fraction of ``alpha``,
+    the first started from the linear response, each next one from the last; the lowest
+    tangent eigenvalue at the design load.
+
+    Parameters
+    ----------
+    backend : Backend
+        A finite-deformation backend with a tangent (``hmps``, ``fem-tl``).
+    model : VoxelModel
+    alpha : float
+        The design load factor.
+    rel_tol : float
+        Relative width to which a failure load factor is narrowed.
+    ramp : tuple of float
+        Load fractions of the ramp, increasing, the last 1.
+    start_mode : ndarray, shape (nx+1, ny+1, nz+1, 3), optional
+        A starting vector for the eigenvalues, as a node-grid field (e.g. the previous
+        design's :attr:`PathVerdict.mode_grid`).
+
+    Returns
+    -------
+    PathVerdict
+    """
+    if not (len(ramp) >= 1 and ramp[-1] == 1.0 and all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))):
+        raise ValueError(f"the stability ramp must be increasing fractions in (0, 1] ending with 1, got {ramp!r}")
+    t0 = time.perf_counter()
+    modes = TangentModes(model, backend)
+    probe = PROBE * alpha
+    u_lin = modes.linear_response(probe)
+    curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, float((model.loads * u_lin).sum() / np.abs(model.loads).sum()))]
+    first = Response(u=u_lin * (ramp[0] / PROBE), element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0,
+                     load_factor=ramp[0] * alpha, converged=True, active=model.active_nodes)
+    states: list[Response] = []
+    n_solves = n_eig = 0
+    eig: dict[float, tuple[float, np.ndarray]] = {}  # load factor -> (lowest eigenvalue, its vectors)
+    hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
+
+    def solve(a: float, initial: Response) -> Response:
+        nonlocal n_solves
+        n_solves += 1
+        return backend.solve(model, load_factor=a, initial=initial)
+
+    def lowest(a: float, r: Response) -> float:
+        nonlocal n_eig, hint
+        n_eig += 1
+        vals, vecs = modes.lowest(r.u, hint)
+        hint = vecs
+        eig[a] = (float(vals[0]), vecs)
+        return float(vals[0])
+
+    def verdict(stable: bool, kind: str, failure: float | None, bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
+        mu, vecs = eig.get(a, (None, None))
+        mode = None if vecs is None else vecs[:, 0]
+        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0)
+        log.info("path judgement of %s at %gx: %s (%d solves, %d eigensolves, %.1f s)", model.name, alpha, v.summary(), n_solves, n_eig, v.seconds)
+        return v
+
+    def judged(a: float, r: Response, at_end: bool) -> str:
+        """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed."""
+        if not r.converged:
+            return "no-convergence"
+        if snapped(curve, a, load_point(model, r)):
+            return "limit"
+        if at_end and lowest(a, r) < 0.0:
+            return "bifurcation"
+        return ""
+
+    # the ramp: a failure is a snap between two ramp points or a negative eigenvalue at the end
+    kind = ""
+    failed_at = 0.0
+    for frac in ramp:
+        a = frac * alpha
+        r = solve(a, states[-1] if states else first)
+        kind = judged(a, r, a == alpha)
+        if kind:
+            failed_at = a
+            break
+        curve.append((a, load_point(model, r)))
+        states.append(r)
+    if not kind:
+        return verdict(True, "stable", None, None, states[-1], alpha)
+    if not states:  # failed before the first ramp point: narrow down from the linear probe's state
+        lo_r = Response(u=u_lin, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=probe, converged=True, active=model.active_nodes)
+        states.append(solve(probe, lo_r))
+
+    # narrow the bracket [lo, hi]: lo stable (its state warm-starts every trial), hi failed
+    lo, hi = curve[-1][0], failed_at
+    while (hi - lo) / lo > rel_tol:
+        mu_hi = eig.get(hi, (None,))[0]
+        mu_lo = eig[lo][0] if lo in eig else (lowest(lo, states[-1]) if mu_hi is not None else None)
+        if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
+            t = mu_lo / (mu_lo - mu_hi)
+            trial = lo + min(0.9, max(0.1, t)) * (hi - lo)  # regula falsi, kept inside the bracket
+        else:
+            trial = math.sqrt(lo * hi)
+        r = solve(trial, states[-1])
+        how = judged(trial, r, True)
+        if how:
+            hi, kind = trial, how
+        else:
+            lo = trial
+            curve.append((trial, load_point(model, r)))
+            states.append(r)
+    mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
+    if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
+        failure = lo + mu_lo / (mu_lo - mu_hi) * (hi - lo)  # the eigenvalue's zero, linear between the ends
+    else:
+        failure = 0.5 * (lo + hi)
+    if lo not in eig:
+        lowest(lo, states[-1])
+    return verdict(False, kind, failure, (lo, hi), states[-1], lo)
+
+
+# -- snap-through factor by a fine ramp (certificates, validation) -------------------------------
+@dataclass
+class SnapResult:
+    """HMPS snap-through factor and the ramp that found it."""
+
+    factor: float | None  # midpoint of the final bracket, None if no snap up to max_factor
+    bracket: tuple[float, float] | None
+    curve: list[tuple[float, float]] = field(default_factory=list)  # (load factor, load-point displacement) of stable states
+    solves: int = 0
+    jump: float | None = None  # load-point displacement jump of the confirming solve / that of the last stable state (inf: no convergence)
+
+
+def hmps_snap_factor(
+    model: VoxelModel,
+    start: float,
+    max_factor: float,
+    growth: float = 1.1,
+    rel_tol: float = 0.01,
+    backend: Any = None,
+    reference: VoxelModel | None = None,
+) -> SnapResult:
+    """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    start, max_factor : float
+        First and largest load factors of the ramp.
+    growth : float
+        Ratio between ramp steps (10 %).
+    rel_tol : float
+        Relative width of the final bracket (1 %).
+    backend : HMPSBackend, optional
+        Default: residual tolerance 1e-5, which fixes the load-point displacement to ~1e-4
+        of itself: ample to tell a snap (a jump of JUMP = 5x the extrapolated increment) from
+        the stable branch; 1e-6 made the full-size beam's ramp to 2e5x take over 30 min.
+    reference : VoxelModel, optional
+        The model whose loads define the load-point displacement (default ``model``): the
+        perfect model when ``model`` is its imperfect version.
+    """
+    if backend is None:
+        from hmps import HMPSBackend
+
+        backend = HMPSBackend(tol=1e-5, max_steps=200_000)
+    ref = model if reference is None else reference
+    hb = backend
+    curve: list[tuple[float, float]] = [(0.0, 0.0)]
+    states: list[Response | None] = [None]
+    solves = 0
+    jump = 0.0
+
+    def is_snap(a: float, r: Response) -> bool:
+        nonlocal jump
+        if not r.converged:
+            jump = float("inf")
+            return True
+        d = load_point(ref, r)
+        d1 = curve[-1][1]
+        jump = (d - d1) / max(abs(d1), 1e-30)
+        log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
+        return snapped(curve, a, d)
+
+    def solve(a: float) -> Response:
+        nonlocal solves
+        solves += 1
+        return hb.solve(model, load_factor=a, initial=states[-1])
+
+    def stable(a: float, r: Response) -> None:
+        curve.append((a, load_point(ref, r)))
+        states.append(r)
+
+    # a probe in the linear range gives the first slope, so even the first ramp load is judged
+    stable(0.01 * start, solve(0.01 * start))
+    a = start
+    while a <= max_factor:
+        r = solve(a)
+        if not is_snap(a, r):
+            stable(a, r)
+            a *= growth
+            continue
+        lo, hi = curve[-1][0], a
+        while (hi - lo) / lo > rel_tol:
+            mid = math.sqrt(lo * hi)
+            r = solve(mid)
+            if is_snap(mid, r):
+                hi = mid
+            else:
+                lo = mid
+                stable(mid, r)
+        # confirm from the state 1 % below: a ramp step across a kink of the path (a stable
+        # bifurcation) can look like a jump that a small step does not repeat
+        r = solve(hi)
+        if is_snap(hi, r):
+            return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
+        stable(hi, r)
+        a = hi * growth
+    return SnapResult(None, None, curve[1:], solves)

@@ -1,0 +1,154 @@
+"""The path judgement (optimize.stability) and the certificates, against the FEM arc-length."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fem_reference import TotalLagrangianBackend, imperfect_model, limit_load
+from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
+from hmps import HMPSBackend
+from optimize.driver import run_in_folder
+from optimize.stability import TangentModes, judge_path
+from voxel import io
+from voxel.config import load_text
+from voxel.model import mirror_field
+from voxel.problems import arch
+
+#: The quarter-size clamped beam, top load: its small-deformation IESO design is an arch
+#: that bifurcates (FEM 986x, HMPS 960x).
+SMALL = """
+[model]
+problem = "clamped_beam"
+scale = 0.25
+load_edge = "top"
+[solver]
+backend = "hmps"
+load_factor = 1.0
+[optimizer]
+volume_ratio = 0.2
+removal_rate = 0.05
+filter_radius = 3.0
+steps = 0
+"""
+
+
+@pytest.fixture(scope="module")
+def small_design(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """The quarter beam's small-deformation design (IESO, HMPS, 2.7 s) and the FEM bifurcation of its perfect path."""
+    folder = tmp_path_factory.mktemp("small")
+    run = run_in_folder(load_text(SMALL, "small.toml"), folder / "run")
+    model = run.model.with_solid(io.load_design(folder / "run" / "best.npz").solid)
+    perfect = limit_load(model, stop_at_bifurcation=True, keep_states=True, max_steps=120, steps_after_limit=4)
+    return model, perfect
+
+
+@pytest.fixture(scope="module")
+def arch_limit():  # noqa: ANN201
+    """The shallow clamped arch (no bifurcation before its limit) and its FEM limit load (1853x)."""
+    m = arch(span=40, rise=6, thickness=2)
+    fem = limit_load(m, max_steps=120, steps_after_limit=4)
+    assert not fem.bifurcation_before_limit
+    return m, fem.limit_load_factor
+
+
+def test_the_hmps_tangent_is_symmetric_and_close_to_the_fem_stiffness(small_design) -> None:  # noqa: ANN001
+    model, _ = small_design
+    modes = TangentModes(model, HMPSBackend())
+    A = modes._operator(np.zeros(model.node_shape + (3,)))
+    rng = np.random.default_rng(7)
+    v, w = rng.standard_normal((2, modes.n))
+    # the Hessian of an energy is symmetric: the one-sided difference errs by ~1e-7 (h |v| / l0)
+    assert float(w @ A.matvec(v)) == pytest.approx(float(v @ A.matvec(w)), rel=1e-5)
+    # the tangent at rest is the HMPS linear stiffness: CG on it gives the displacement the
+    # explicit relaxation reaches at a load in the linear range (strains ~1e-7), to the
+    # relaxation's residual 1e-6 (the displacement error is the residual times the condition, ~1e-4)
+    u = modes.linear_response(1.0)
+    r = HMPSBackend(tol=1e-6).solve(model, load_factor=1.0)
+    assert np.linalg.norm(u - r.u) < 1e-3 * np.linalg.norm(r.u)
+    # and softer than the hex8 stiffness of the same voxels, as calibrated (docs/hmps.md: E_art
+    # 0.1 E, the cantilever 5 % softer); on this design's response the energy ratio is 0.88
+    x = modes.dofs.from_grid(u)
+    K0 = assemble_free(model, dofs_of(model), element_stiffness(model.material.E, model.material.nu, model.l0)) / modes.scale
+    assert 0.8 < float(x @ A.matvec(x)) / float(x @ (K0 @ x)) < 1.0
+
+
+def test_judgement_finds_the_arch_limit(arch_limit) -> None:  # noqa: ANN001
+    m, fem_limit = arch_limit
+    tl = judge_path(TotalLagrangianBackend(), m, 1.5 * fem_limit)
+    # the same discretisation under load control: the bracket (2 %) holds the arc-length limit
+    assert tl.kind == "limit" and tl.bracket[0] <= fem_limit <= tl.bracket[1] * 1.001
+    assert tl.failure_factor == pytest.approx(fem_limit, rel=0.02)
+    hm = judge_path(HMPSBackend(), m, 1.5 * fem_limit)
+    # HMPS against FEM: the validation's arch snap differs by -1.9 % (docs/validation), the
+    # judgement (measured -2.2 %) is that difference plus half its 2 % bracket: 3 %
+    assert not hm.stable and hm.kind == "limit"
+    assert hm.failure_factor == pytest.approx(fem_limit, rel=0.03)
+    assert (hm.bracket[1] - hm.bracket[0]) / hm.bracket[0] <= 0.02
+    assert hm.margin == pytest.approx(hm.failure_factor / (1.5 * fem_limit))
+
+
+def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design) -> None:  # noqa: ANN001
+    model, perfect = small_design
+    fem_bif = perfect.bifurcation_load_factor
+    assert perfect.bifurcation_before_limit and fem_bif == pytest.approx(986.0, rel=0.01)  # docs/validation: 986x
+    alpha = 1.4 * fem_bif
+    tl = judge_path(TotalLagrangianBackend(), model, alpha)
+    # a symmetric model under Newton stays on its symmetric branch: the tangent's lowest
+    # eigenvalue crosses zero where the arc-length's det K changed sign (interpolated: 1 %)
+    assert tl.kind == "bifurcation" and tl.failure_factor == pytest.approx(fem_bif, rel=0.01)
+    hm = judge_path(HMPSBackend(), model, alpha)
+    # HMPS: the same bifurcation, 2.7 % lower (the softer particle model: the snap study's
+    # mode-imperfect HMPS snap is 956x, -3.0 %); 5 % is the HMPS-vs-FEM goal of the validation
+    assert hm.kind == "bifurcation" and hm.failure_factor == pytest.approx(fem_bif, rel=0.05)
+    assert hm.lowest_eigenvalue is not None and hm.lowest_eigenvalue > 0  # the state it returns (the last stable one) is stable
+    assert hm.response.load_factor < hm.failure_factor
+    # the mode is antisymmetric about the mid-span plane (a sway), as the FEM buckling mode
+    phi = hm.mode_grid
+    mirrored = mirror_field(phi, 0, vector=True)
+    assert np.linalg.norm(phi + mirrored) < 0.05 * np.linalg.norm(phi - mirrored)
+
+
+def test_a_stable_design_is_reported_stable(small_design) -> None:  # noqa: ANN001
+    model, perfect = small_design
+    alpha = 0.8 * perfect.bifurcation_load_factor
+    v = judge_path(HMPSBackend(), model, alpha)
+    assert v.stable and v.failure_factor is None and v.margin is None and v.kind == "stable"
+    assert v.response.load_factor == alpha and v.solves == 2 and v.eigensolves == 1  # the coarse ramp, one eigensolve
+    # the lowest eigenvalue at 0.8 of the bifurcation: positive, below the zero-load HMPS floor (~0.09)
+    assert 0.0 < v.lowest_eigenvalue < 0.09
+    assert "stable at" in v.summary()
+
+
+def test_certificate_of_a_failing_and_of_a_carrying_design(small_design, tmp_path: Path) -> None:  # noqa: ANN001
+    import json
+
+    from optimize.certify import certify
+
+    model, perfect = small_design
+    fem_bif = perfect.bifurcation_load_factor
+    bad = certify(model, 1.4 * fem_bif, name="small", out=tmp_path / "bad", max_ratio=1.5)
+    # every failure number lies near the bifurcation, 1/1.4 = 0.714 of the load (HMPS 2-3 % lower)
+    assert not bad.carries and bad.margin == pytest.approx(1 / 1.4, rel=0.05)
+    assert bad.fem_bifurcation_factor == pytest.approx(fem_bif, rel=1e-6)
+    assert bad.hmps_snap_factor is not None and bad.hmps_snap_factor == pytest.approx(fem_bif, rel=0.05)
+    data = json.loads((tmp_path / "bad" / "certificate.json").read_text())
+    assert data["carries"] is False and data["margin"] == pytest.approx(bad.margin) and (tmp_path / "bad" / "certificate.png").exists()
+    good = certify(model, 0.8 * fem_bif, name="small", out=tmp_path / "good", max_ratio=1.5)
+    # loaded at 0.8 of its bifurcation the same design carries it with the margin 1/0.8 = 1.25 (HMPS lower)
+    assert good.carries and good.margin == pytest.approx(1.25, rel=0.05)
+    assert "carries" in good.verdict
+
+
+def test_the_fem_mode_imperfection_and_the_hmps_mode_agree(small_design) -> None:  # noqa: ANN001
+    model, perfect = small_design
+    hm = judge_path(HMPSBackend(), model, 1.4 * perfect.bifurcation_load_factor)
+    imp = imperfect_model(model, perfect=perfect)
+    fem_mode = imp.model.loads - model.loads  # the FEM buckling mode, as a load
+    phi = hm.mode_grid
+    # the HMPS tangent's mode at its last stable state and the FEM buckling mode are the same
+    # sway: |cos| of the angle between them (over all nodes) near 1 (measured 0.9+)
+    c = abs(float((fem_mode * phi).sum())) / (np.linalg.norm(fem_mode) * np.linalg.norm(phi))
+    assert c > 0.8, c
