@@ -287,6 +287,10 @@ class CAIESO:
             note.append(change)
             if np.array_equal(before, self.solid):
                 self.finished, self.stop_reason = True, "no design change is possible (every removal would cut a load off)"
+            if self.stability_rule and self.reached_target and self.steps_after_target > self.opt.steps and not self.finished:
+                # the stability rule may be above the target when the budget ends (growing, or
+                # trying removals): the budget holds, the designs at the target were judged
+                self.finished, self.stop_reason = True, f"{self.opt.steps} CA-IESO steps done (the last design above the target)"
             if self.reached_target and self.steps_after_target > self.opt.steps + MAX_EXTRA_STEPS:
                 self.finished, self.stop_reason = True, f"no return to the target within {MAX_EXTRA_STEPS} steps"
             if not self.reached_target and self.step >= MAX_IESO_STEPS:
@@ -384,11 +388,16 @@ class CAIESO:
             return solid, f"CA added {added}"
         return self._remove(self.solid, alpha)
 
-    def _remove(self, base: np.ndarray, alpha: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, str]:
-        """IESO removal from ``base`` (never below the target, ``keep`` excepted), then the clean-up."""
+    def _remove(self, base: np.ndarray, alpha: np.ndarray, keep: np.ndarray | None = None, halvings: int = 0) -> tuple[np.ndarray, str]:
+        """IESO removal from ``base`` (never below the target, ``keep`` excepted), then the clean-up.
+
+        ``halvings``: remove ``2^-halvings`` of the usual count (at least one orbit): a retry
+        after failed trials takes smaller steps."""
         kind = self.model.kind
         n_now = int(np.count_nonzero(base & (kind == DESIGN)))
         n_rm = rules.removal_count(n_now, self.n_target, self.opt.removal_rate, self.opt.removal_mode, self.n_design)
+        if halvings and n_rm > 0:
+            n_rm = max(n_rm >> halvings, int(rules.smallest_removable_orbit(base, kind, self.orbits)) or 1)
         solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=keep)
         return self._clean(solid, alpha, removed, base)
 
@@ -400,7 +409,7 @@ class CAIESO:
           change is a *trial* of ``S``;
         * unstable, a trial of ``S``: the change broke it: back to ``S``, the voxels the trial
           removed become tabu (until the next stable design), and the next-lowest ones are
-          removed instead; after :data:`MAX_FAILED_REMOVALS` failed trials in a row, an
+          removed instead, half as many each retry; after :data:`MAX_FAILED_REMOVALS` failed trials in a row, an
           exchange (CA adds to ``S``, as many of the lowest are removed) moves material;
         * unstable before any stable design (the start design, or one CA growth has not yet
           made stable): CA adds, nothing is removed: the design grows until it is stable.
@@ -429,7 +438,7 @@ class CAIESO:
                 self.tabu = culprit if self.tabu is None else self.tabu | culprit
             self.failed_removals += 1
             if self.failed_removals < MAX_FAILED_REMOVALS:
-                solid, note = self._remove(base, self.stable_alpha, self._keep())
+                solid, note = self._remove(base, self.stable_alpha, self._keep(), halvings=self.failed_removals)
                 if np.any(base & ~solid):
                     return solid, f"back to the last stable design, {int(culprit.sum())} voxels tabu; {note}"
             # removals from the stable design keep failing: exchange material instead

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -10,11 +15,14 @@ import pytest
 from fem_reference import TotalLagrangianBackend, imperfect_model, limit_load
 from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
-from optimize.driver import run_in_folder
+from optimize import runfolder as rf
+from optimize.driver import design_hash, run_in_folder
 from optimize.stability import TangentModes, judge_path
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
+
+ROOT = Path(__file__).resolve().parents[1]
 from voxel.problems import arch
 
 #: The quarter-size clamped beam, top load: its small-deformation IESO design is an arch
@@ -152,3 +160,88 @@ def test_the_fem_mode_imperfection_and_the_hmps_mode_agree(small_design) -> None
     # sway: |cos| of the angle between them (over all nodes) near 1 (measured 0.9+)
     c = abs(float((fem_mode * phi).sum())) / (np.linalg.norm(fem_mode) * np.linalg.norm(phi))
     assert c > 0.8, c
+
+
+#: The quarter beam's finite-deformation stage, as a config file for the CLI.
+LARGE = SMALL.replace("load_factor = 1.0", "load_factor = {alpha}").replace("removal_rate = 0.05", "removal_rate = 0.01\nca_rate = 0.01").replace(
+    "steps = 0", "steps = {steps}\nstop_on_repeat = false\ncertify = {certify}")
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ | {"PYTHONPATH": str(ROOT)})
+
+
+@pytest.fixture(scope="module")
+def small_failure(small_design) -> float:  # noqa: ANN001
+    """The small design's failure load by the HMPS path judgement (960x)."""
+    model, perfect = small_design
+    return judge_path(HMPSBackend(), model, 1.5 * perfect.bifurcation_load_factor).failure_factor
+
+
+def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
+    """CA-IESO at 1.39x the small design's failure load (the paper's 18 000 / 12 910): stable
+    designs at the target, no period-2 trap, and a SIGKILL mid-run changes nothing."""
+    model, _ = small_design
+    io.save_design(tmp_path / "small.npz", model)
+    cfg = tmp_path / "large.toml"
+    cfg.write_text(LARGE.format(alpha=1.394 * small_failure, steps=24, certify="false"))
+    full = _cli("run", str(cfg), "--from", "small.npz", "-o", "full", cwd=tmp_path)
+    out, err = full.communicate(timeout=600)
+    assert full.returncode == 0, err
+    rows = rf.read_history(tmp_path / "full" / "history.csv")
+    # the start design fails where the judgement at another load put it (both narrowed to 2 %, measured 0.01 % apart)
+    assert rows[0]["stable"] == "False" and float(rows[0]["failure_load_factor"]) == pytest.approx(small_failure, rel=0.02)
+    target = [r for r in rows if r["phase"] == "target"]
+    stable = [r for r in target if r["stable"] == "True"]
+    assert len(stable) >= 2  # measured: stable designs at the target from step 16
+    # every stable design reached its design load; every failed one says where it failed, below it
+    alpha = 1.394 * small_failure
+    assert all(float(r["state_load_factor"]) == pytest.approx(alpha, rel=1e-5) for r in stable)  # written to 6 digits
+    assert all(float(r["failure_load_factor"]) < alpha for r in rows if r["stable"] == "False")
+    # the best is the lowest C among the stable designs at the target, never a failed one
+    best = io.load_design(tmp_path / "full" / "best.npz")
+    assert best.meta["stable"] is True and best.meta["compliance"] == min(float(r["compliance_J"]) for r in stable)
+    # no period-2 trap: the designs at the target keep changing (the paper's rule alternated two)
+    hashes = [design_hash(io.load_design(p).solid) for p in sorted((tmp_path / "full" / "designs").glob("*.npz"))]
+    assert len(set(hashes)) >= 4 and len(set(hashes[-6:])) >= 3, hashes
+    assert "carry" in (tmp_path / "full" / "report.md").read_text()
+    # kill mid-run (in the trial-and-undo part) and resume: identical history and designs
+    victim = _cli("run", str(cfg), "--from", "small.npz", "-o", "killed", cwd=tmp_path)
+    hist = tmp_path / "killed" / "history.csv"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (hist.exists() and len(hist.read_text().splitlines()) - 1 >= 13):
+        time.sleep(0.01)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait(timeout=30)
+    resumed = _cli("resume", "killed", cwd=tmp_path)
+    _, err = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, err
+    b = rf.read_history(hist)
+    assert [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in rows] == [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in b]
+    for ra, rb in zip(rows, b):
+        assert float(rb["compliance_J"]) == pytest.approx(float(ra["compliance_J"]), rel=1e-12)
+    assert hashes == [design_hash(io.load_design(p).solid) for p in sorted((tmp_path / "killed" / "designs").glob("*.npz"))]
+
+
+def test_a_run_with_no_stable_design_says_so(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
+    from optimize.cli import EXIT_NO_STABLE_DESIGN, EXIT_NOT_CERTIFIED, main
+
+    model, _ = small_design
+    io.save_design(tmp_path / "small.npz", model, load_factor=1.4 * small_failure)
+    cfg = tmp_path / "hopeless.toml"
+    cfg.write_text(LARGE.format(alpha=4.0 * small_failure, steps=2, certify="true"))
+    # at 4x its failure load three analyses cannot make the design stable: exit 3, no best,
+    # and the budget of 2 CA-IESO steps holds although the growing design is above the target
+    assert main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")]) == EXIT_NO_STABLE_DESIGN
+    assert not (tmp_path / "run" / "best.npz").exists()
+    assert len(rf.read_history(tmp_path / "run" / "history.csv")) == 3
+    assert "No design at the target carries the design load" in (tmp_path / "run" / "report.md").read_text()
+    # certifying the small design at 1.4x its failure load (the load in its file): exit 4
+    assert main(["certify", str(tmp_path / "small.npz"), str(cfg), "-o", str(tmp_path / "cert")]) == EXIT_NOT_CERTIFIED
+    import json
+
+    data = json.loads((tmp_path / "cert" / "certificate.json").read_text())
+    assert data["load_factor"] == pytest.approx(1.4 * small_failure) and data["margin"] == pytest.approx(1 / 1.4, rel=0.05)
+    # a user mistake: one line, exit 2
+    assert main(["certify", str(tmp_path / "run")]) == 2
