@@ -21,6 +21,7 @@ as "none up to" that load, and the margin as at least ``max_ratio``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -71,6 +72,12 @@ class Certificate:
     seconds: dict[str, float] = field(default_factory=dict)
     curves: dict[str, list[list[float]]] = field(default_factory=dict)
 
+    @classmethod
+    def load(cls, path: Path) -> "Certificate":
+        """Read a ``certificate.json`` written by :func:`certify`."""
+        data = json.loads(Path(path).read_text())
+        return cls(**data)
+
     def lines(self) -> list[str]:
         """The certificate as markdown lines (the run report's section)."""
         a = self.load_factor
@@ -111,7 +118,8 @@ def certify(model: VoxelModel, load_factor: float, name: str = "design", out: Pa
     max_ratio : float
         Searches stop at ``max_ratio x alpha``.
     hmps : HMPSBackend, optional
-        The HMPS backend of the path judgement (the run's; default settings otherwise).
+        The HMPS backend (the run's; default settings otherwise); the snap ramp uses its
+        settings with the residual tolerance 1e-5 (see :func:`optimize.stability.hmps_snap_factor`).
 
     Returns
     -------
@@ -124,6 +132,8 @@ def certify(model: VoxelModel, load_factor: float, name: str = "design", out: Pa
         raise ValueError(f"the load factor must be a finite number > 0, got {load_factor!r}")
     a = float(load_factor)
     top = max_ratio * a
+    if out is not None:  # fail on an unusable folder now, not after the work
+        Path(out).mkdir(parents=True, exist_ok=True)
     secs: dict[str, float] = {}
     t = time.perf_counter()
     hb = hmps or HMPSBackend()
@@ -140,7 +150,8 @@ def certify(model: VoxelModel, load_factor: float, name: str = "design", out: Pa
     lin = LinearFEMBackend().solve(model, a)
     secs["fem"] = time.perf_counter() - t
     t = time.perf_counter()
-    snap = hmps_snap_factor(imp.model, start=START_FRACTION * a, max_factor=top, reference=model)
+    ramp_backend = HMPSBackend(dataclasses.replace(hb.params, tol=min(hb.params.tol, 1e-5), max_steps=max(hb.params.max_steps, 200_000), progress=False))
+    snap = hmps_snap_factor(imp.model, start=START_FRACTION * a, max_factor=top, reference=model, backend=ramp_backend)
     secs["hmps_ramp"] = time.perf_counter() - t
     bif = imp.perfect.bifurcation_load_factor if imp.perfect.bifurcation_before_limit else None
     if bif is not None and bif > top:
@@ -148,7 +159,11 @@ def certify(model: VoxelModel, load_factor: float, name: str = "design", out: Pa
     lim = fem.limit_load_factor if fem.limit_load_factor is not None and fem.limit_load_factor <= top else None
     hmps_fail = [x for x in (snap.factor, verdict.failure_factor, beyond.failure_factor) if x is not None and x <= top]
     m_h = min(hmps_fail + [top]) / a
-    m_f = min(x for x in (bif, lim, top) if x is not None) / a
+    # an FEM trace that ended (step cap, no convergence) before the top certifies only what it reached
+    reach = max([p.load_factor for p in imp.perfect.path] + [p.load_factor for p in fem.path])
+    m_f = min(x for x in (bif, lim, min(top, reach)) if x is not None) / a
+    if reach < top and bif is None and lim is None:
+        log.warning("the FEM path ended at %.6g x, below the search's top %.6g x: its margin is what it reached", reach, top)
     margin = min(m_h, m_f)
     carries = margin >= 1.0
     if carries:

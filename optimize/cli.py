@@ -164,6 +164,11 @@ def _run(opt, estimate: int) -> int:  # noqa: ANN001
     with tqdm(total=estimate, initial=opt.step, unit="step", desc="CA-IESO", leave=False, disable=not sys.stderr.isatty()) as bar:
         opt.on_step = lambda rec: (tqdm.write(_step_line(rec)), bar.update(1))
         opt.run_to_end()
+    return _outcome(opt)
+
+
+def _outcome(opt) -> int:  # noqa: ANN001
+    """The closing lines of a run and its exit status."""
     if opt.best is None:
         if opt.judging and opt.targets:
             print(f"stopped: {opt.stop_reason}; NO design at the target carries the design load {opt.load_factor:g}x "
@@ -224,7 +229,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     if opt.finished:
         print(f"{run}: the run had finished ({opt.stop_reason}); writing its report again")
         opt.finish()
-        return 0
+        return _outcome(opt)
     print(f"resuming {run} at step {opt.step}", flush=True)
     return _run(opt, _estimate_steps(cfg))
 
@@ -251,11 +256,14 @@ def cmd_certify(args: argparse.Namespace) -> int:
     model = cfg.build_model()
     d = io.load_design(design_path, model)
     model = model.with_solid(d.solid)
-    alpha = args.load_factor if args.load_factor is not None else float(d.meta.get("load_factor", cfg.solver.load_factor))
+    saved = d.meta.get("load_factor")
+    alpha = args.load_factor if args.load_factor is not None else float(saved if isinstance(saved, (int, float)) else cfg.solver.load_factor)
     if not alpha > 0:
         raise ConfigError(f"--load-factor must be > 0, got {alpha:g}")
     print(f"certifying {design_path} ({model.name}, {model.design_solid_count} design voxels) at load factor {_g(alpha)} ...", flush=True)
-    cert = certify(model, alpha, name=design_path.name, out=out)
+    hb = backend_from_config(cfg, "hmps")  # the configuration's HMPS settings (a run's own)
+    name = f"best design (step {d.meta['step']})" if target.is_dir() and "step" in d.meta else design_path.name
+    cert = certify(model, alpha, name=name, out=out, hmps=hb)
     print("\n".join(line for line in cert.lines() if not line.startswith("!")))
     print(f"wrote {out / 'certificate.json'} and {out / 'certificate.png'}")
     return 0 if cert.carries else EXIT_NOT_CERTIFIED

@@ -191,6 +191,9 @@ class CAIESO:
         self.failed_removals = 0  # consecutive removal trials from the last stable design that failed
         self.trial = False  # the current design is a trial change of the last stable design
         self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
+        self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
+        self.certificate = None  # the best design's certificate (finish)
+        self.certificate_error = ""
 
     # -- state ------------------------------------------------------------------------------
     def _state(self) -> dict[str, Any]:
@@ -217,6 +220,10 @@ class CAIESO:
         self.finished = bool(state["finished"])
         self.stop_reason = state["stop_reason"]
         self.times = {"judgement": 0.0} | state["times"]
+        if "eta" not in state and self.judging and self.opt.stability == "auto":
+            # a checkpoint written before runs were judged: finish it as it was started
+            log.warning("%s: the checkpoint predates the stability judgement; the run goes on unjudged", self.run)
+            self.judging = self.stability_rule = False
         self.eta = float(state.get("eta", 0.0))
         self._mu_floor = state.get("mu_floor")
         self.failed_removals = int(state.get("failed_removals", 0))
@@ -283,9 +290,12 @@ class CAIESO:
         t = time.perf_counter()
         if not self.finished:
             before = self.solid
+            self.exhausted = ""
             self.solid, change = self._update(r, at_target, v)
             note.append(change)
-            if np.array_equal(before, self.solid):
+            if self.exhausted:
+                self.finished, self.stop_reason = True, self.exhausted
+            elif np.array_equal(before, self.solid):
                 self.finished, self.stop_reason = True, "no design change is possible (every removal would cut a load off)"
             if self.stability_rule and self.reached_target and self.steps_after_target > self.opt.steps and not self.finished:
                 # the stability rule may be above the target when the budget ends (growing, or
@@ -397,7 +407,7 @@ class CAIESO:
         n_now = int(np.count_nonzero(base & (kind == DESIGN)))
         n_rm = rules.removal_count(n_now, self.n_target, self.opt.removal_rate, self.opt.removal_mode, self.n_design)
         if halvings and n_rm > 0:
-            n_rm = max(n_rm >> halvings, int(rules.smallest_removable_orbit(base, kind, self.orbits)) or 1)
+            n_rm = min(max(n_rm >> halvings, int(rules.smallest_removable_orbit(base, kind, self.orbits)) or 1), n_now - self.n_target)
         solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=keep)
         return self._clean(solid, alpha, removed, base)
 
@@ -430,6 +440,8 @@ class CAIESO:
                 return solid, f"CA added {added}"
             solid, note = self._remove(self.solid, alpha, self._keep())
             self.protected = None
+            if np.array_equal(solid, self.solid):  # every removal is tabu or just added
+                return self._exchange(self.solid, n_add)
             return solid, note
         base = self.stable_solid
         if self.trial and base is not None:
@@ -441,22 +453,30 @@ class CAIESO:
                 solid, note = self._remove(base, self.stable_alpha, self._keep(), halvings=self.failed_removals)
                 if np.any(base & ~solid):
                     return solid, f"back to the last stable design, {int(culprit.sum())} voxels tabu; {note}"
-            # removals from the stable design keep failing: exchange material instead
-            self.failed_removals = 0
-            tried = self.tried_adds if self.tried_adds is not None else np.zeros_like(base)
-            grown, added = rules.add_highest(np.where(tried, -np.inf, self.stable_alpha), base, kind, n_add, self.orbits)
-            new = grown & ~base
-            self.tried_adds = tried | new
-            keep = new | (self.tabu if self.tabu is not None else False)
-            solid, removed = rules.remove_lowest(self.stable_alpha, grown, kind, added, self.orbits, keep=keep)
-            solid, note = self._clean(solid, self.stable_alpha, removed, grown)
-            if added == 0 or np.array_equal(solid, base):
-                return base.copy(), "back to the last stable design: no untried change is left"
-            return solid, f"back to the last stable design, whose removals keep failing: exchange, CA added {added}, {note}"
+            return self._exchange(base, n_add)
         solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
+        if added == 0:
+            self.exhausted = f"the design fails before the design load {self.load_factor:g}x and no void design voxel next to it is left to add"
         self.protected = solid & ~self.solid
         self.trial = False
         return solid, f"CA added {added} (the design fails: it grows until it is stable)"
+
+    def _exchange(self, base: np.ndarray, n_add: int) -> tuple[np.ndarray, str]:
+        """Removals from the stable design ``base`` keep failing (or none is left): move
+        material instead, CA adding voxels not tried before and removing as many."""
+        kind = self.model.kind
+        self.failed_removals = 0
+        tried = self.tried_adds if self.tried_adds is not None else np.zeros_like(base)
+        grown, added = rules.add_highest(self.stable_alpha, base, kind, n_add, self.orbits, exclude=tried)
+        new = grown & ~base
+        self.tried_adds = tried | new
+        keep = new if self.tabu is None else new | self.tabu
+        solid, removed = rules.remove_lowest(self.stable_alpha, grown, kind, added, self.orbits, keep=keep)
+        solid, note = self._clean(solid, self.stable_alpha, removed, grown)
+        if added == 0 or removed < added or np.array_equal(solid, base):
+            self.exhausted = "every change of the last stable design that the rule tries fails (no untried exchange is left)"
+            return base.copy(), "back to the last stable design: no untried change is left"
+        return solid, f"back to the last stable design, whose removals keep failing: exchange, CA added {added}, {note}"
 
     def _keep(self) -> np.ndarray | None:
         """Voxels a removal must spare: the last CA step's and the tabu ones."""
@@ -525,11 +545,31 @@ class CAIESO:
             io.write_stl(self.run / "best.stl", best)
             pictures.design_png(self.run / "best.png", best.solid, None, f"best: step {step}, C = {self.best['compliance']:.5g} J")
             if (self.judging and self.opt.certify) if certify is None else certify:
-                from .certify import certify as make_certificate
-
-                hb = self.backend if self.backend.name == "hmps" else None
-                self.certificate = make_certificate(best, self.load_factor, name=f"best design (step {step})", out=self.run, hmps=hb)
+                self.certificate = self._certify(best, step)
         write_report(self, rows)
+
+    def _certify(self, best: VoxelModel, step: int):  # noqa: ANN202
+        """The best design's certificate: reused from ``certificate.json`` when it is this
+        design's (a resumed finished run), else computed; a failure is logged and reported,
+        never lost with the report."""
+        from .certify import Certificate, certify
+
+        name = f"best design (step {step})"
+        saved = self.run / "certificate.json"
+        try:
+            old = Certificate.load(saved) if saved.exists() else None
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            log.warning("%s is unreadable (%s); certifying again", saved, exc)
+            old = None
+        if old is not None and old.design == name and old.load_factor == self.load_factor:
+            return old
+        hb = self.backend if self.backend.name == "hmps" else None
+        try:
+            return certify(best, self.load_factor, name=name, out=self.run, hmps=hb)
+        except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            log.error("the certificate of the best design failed: %s", exc)
+            self.certificate_error = str(exc)
+            return None
 
 
 def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True, resume: bool = False) -> CAIESO:
@@ -598,6 +638,9 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         cert = getattr(run, "certificate", None)
         if cert is not None:
             lines += ["## Certificate of the best design", ""] + cert.lines() + ["File: `certificate.json`.", ""]
+        elif getattr(run, "certificate_error", ""):
+            lines += ["## Certificate of the best design", "", f"**The certificate could not be made**: {run.certificate_error}. "
+                      f"Try `hmps-topopt certify {run.run}` (with `-v`).", ""]
     elif run.judging and run.targets:
         lines += ["## No design at the target carries the design load", "",
                   f"Every design at the target failed before {cfg.solver.load_factor:g}x when loaded from zero (see the table); "

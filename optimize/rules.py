@@ -155,9 +155,11 @@ def ca_candidates(solid: np.ndarray, kind: np.ndarray) -> np.ndarray:
     return grown & ~solid & (kind == DESIGN)
 
 
-def add_highest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray) -> tuple[np.ndarray, int]:
-    """Add up to ``count`` CA candidates of highest ``values``, whole orbits at a time."""
-    names, sizes = orbits_in_order(values, ca_candidates(solid, kind), orbits, descending=True)
+def add_highest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray, exclude: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Add up to ``count`` CA candidates of highest ``values``, whole orbits at a time
+    (``exclude``: voxels that may not be added this time)."""
+    cand = ca_candidates(solid, kind) if exclude is None else ca_candidates(solid, kind) & ~exclude
+    names, sizes = orbits_in_order(values, cand, orbits, descending=True)
     take, total = _select(names, sizes, count)
     out = solid.copy()
     out[np.isin(orbits, take)] = True

@@ -82,6 +82,11 @@ EIG_TOL = 1e-3
 EIG_MAXITER = 200
 
 
+class StabilityError(ValueError):
+    """A judgement that cannot be made: the design is a mechanism, or a solve at a load in the
+    linear range failed."""
+
+
 def load_point(model: VoxelModel, r: Response) -> float:
     """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m]."""
     return float((model.loads * r.u).sum() / np.abs(model.loads).sum())
@@ -277,9 +282,11 @@ def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
     stiffness below :data:`SOFT` of the probe's, by more than :data:`REMOTE` of the
     displacement, is a snap.
     """
+    if not math.isfinite(d):
+        return True
     (a1, d1), (a0, d0) = curve[-1], curve[-2]
     predicted = (d1 - d0) / (a1 - a0) * (a - a1)
-    initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else math.inf
+    initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else 0.0  # no reference stiffness: the soft test is off
     jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
     soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
     return bool((jumped or soft) and d - d1 > REMOTE * abs(d1))
@@ -298,7 +305,10 @@ def judge_path(
     The ramp: the linear response (:meth:`TangentModes.linear_response`, the reference
     stiffness of the snap test), then one static solve at each ``ramp`` fraction of ``alpha``,
     the first started from the linear response, each next one from the last; the lowest
-    tangent eigenvalue at the design load.
+    tangent eigenvalue at the design load.  A ramp point below the design load is judged by
+    the snap test alone; when the narrowing finds its eigenvalue negative (the design
+    bifurcated below it) it becomes the failed end and the rung below it (down to a solve at
+    the probe load) the stable one.  A solve that diverges counts as not converged.
 
     Parameters
     ----------
@@ -333,15 +343,22 @@ def judge_path(
     eig: dict[float, tuple[float, np.ndarray]] = {}  # load factor -> (lowest eigenvalue, its vectors)
     hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
 
-    def solve(a: float, initial: Response) -> Response:
+    def solve(a: float, initial: Response) -> Response | None:
+        """A static solve; None if the backend blew up (a divergence is a failure to converge)."""
         nonlocal n_solves
         n_solves += 1
-        return backend.solve(model, load_factor=a, initial=initial)
+        try:
+            return backend.solve(model, load_factor=a, initial=initial)
+        except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
+            log.info("the solve at %.6g x diverged: %s", a, exc)
+            return None
 
     def lowest(a: float, r: Response) -> float:
         nonlocal n_eig, hint
         n_eig += 1
         vals, vecs = modes.lowest(r.u, hint)
+        if not np.all(np.isfinite(vals)):
+            raise StabilityError(f"{model.name}: the tangent's eigenvalues at {a:g}x are not finite")
         hint = vecs
         eig[a] = (float(vals[0]), vecs)
         return float(vals[0])
@@ -355,7 +372,7 @@ def judge_path(
 
     def judged(a: float, r: Response, at_end: bool) -> str:
         """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed."""
-        if not r.converged:
+        if r is None or not r.converged:
             return "no-convergence"
         if snapped(curve, a, load_point(model, r)):
             return "limit"
@@ -377,15 +394,35 @@ def judge_path(
         states.append(r)
     if not kind:
         return verdict(True, "stable", None, None, states[-1], alpha)
-    if not states:  # failed before the first ramp point: narrow down from the linear probe's state
-        lo_r = Response(u=u_lin, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=probe, converged=True, active=model.active_nodes)
-        states.append(solve(probe, lo_r))
+    def probe_state() -> Response:
+        """The static solve at the probe load (from the linear response): the lowest rung."""
+        lin = Response(u=u_lin, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=probe, converged=True, active=model.active_nodes)
+        r = solve(probe, lin)
+        if r is None or not r.converged:
+            raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) did not converge")
+        curve[-1] = (probe, load_point(model, r))
+        return r
+
+    if not states:  # failed before the first ramp point: narrow down from the probe
+        states.append(probe_state())
 
     # narrow the bracket [lo, hi]: lo stable (its state warm-starts every trial), hi failed
     lo, hi = curve[-1][0], failed_at
     while (hi - lo) / lo > rel_tol:
         mu_hi = eig.get(hi, (None,))[0]
         mu_lo = eig[lo][0] if lo in eig else (lowest(lo, states[-1]) if mu_hi is not None else None)
+        if mu_lo is not None and mu_lo < 0.0:
+            # the ramp point below was judged by the snap test alone and is past a bifurcation
+            # too: it becomes the failed end, the rung below it the stable one
+            hi, kind = lo, "bifurcation"
+            curve.pop()
+            states.pop()
+            if not states:
+                if lo == probe:
+                    raise StabilityError(f"{model.name}: the tangent is not positive definite at {probe:g}x (the linear range): a mechanism")
+                states.append(probe_state())
+            lo = curve[-1][0]
+            continue
         if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
             t = mu_lo / (mu_lo - mu_hi)
             trial = lo + min(0.9, max(0.1, t)) * (hi - lo)  # regula falsi, kept inside the bracket
@@ -460,9 +497,9 @@ def hmps_snap_factor(
     solves = 0
     jump = 0.0
 
-    def is_snap(a: float, r: Response) -> bool:
+    def is_snap(a: float, r: Response | None) -> bool:
         nonlocal jump
-        if not r.converged:
+        if r is None or not r.converged:
             jump = float("inf")
             return True
         d = load_point(ref, r)
@@ -471,23 +508,32 @@ def hmps_snap_factor(
         log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
         return snapped(curve, a, d)
 
-    def solve(a: float) -> Response:
+    def solve(a: float) -> Response | None:
         nonlocal solves
         solves += 1
-        return hb.solve(model, load_factor=a, initial=states[-1])
+        try:
+            return hb.solve(model, load_factor=a, initial=states[-1])
+        except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
+            log.info("the solve at %.6g x diverged: %s", a, exc)
+            return None
 
     def stable(a: float, r: Response) -> None:
         curve.append((a, load_point(ref, r)))
         states.append(r)
 
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
-    stable(0.01 * start, solve(0.01 * start))
+    r = solve(0.01 * start)
+    if r is None or not r.converged:
+        raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) did not converge")
+    stable(0.01 * start, r)
     a = start
     while a <= max_factor:
         r = solve(a)
         if not is_snap(a, r):
             stable(a, r)
-            a *= growth
+            if a >= max_factor:
+                break
+            a = min(a * growth, max_factor)  # the last step lands on max_factor: "no snap up to" it holds
             continue
         lo, hi = curve[-1][0], a
         while (hi - lo) / lo > rel_tol:
@@ -504,5 +550,7 @@ def hmps_snap_factor(
         if is_snap(hi, r):
             return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
         stable(hi, r)
-        a = hi * growth
+        if hi >= max_factor:
+            break
+        a = min(hi * growth, max_factor)
     return SnapResult(None, None, curve[1:], solves)

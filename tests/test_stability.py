@@ -113,6 +113,11 @@ def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design
     assert hm.kind == "bifurcation" and hm.failure_factor == pytest.approx(fem_bif, rel=0.05)
     assert hm.lowest_eigenvalue is not None and hm.lowest_eigenvalue > 0  # the state it returns (the last stable one) is stable
     assert hm.response.load_factor < hm.failure_factor
+    # at 3x its failure load the ramp point 0.5x is itself past the bifurcation (the snap test
+    # alone passes it): the judgement steps back below it and finds the same failure
+    far = judge_path(HMPSBackend(), model, 3.0 * fem_bif)
+    assert far.kind == "bifurcation" and far.failure_factor == pytest.approx(hm.failure_factor, rel=0.02)
+    assert far.lowest_eigenvalue > 0 and far.response.load_factor < far.failure_factor
     # the mode is antisymmetric about the mid-span plane (a sway), as the FEM buckling mode
     phi = hm.mode_grid
     mirrored = mirror_field(phi, 0, vector=True)
