@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -31,3 +38,29 @@ def model_from_solid(solid: np.ndarray, l0: float = 1e-3) -> VoxelModel:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261213)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli(*args: str, cwd: Path) -> subprocess.Popen:
+    """``hmps-topopt ARGS`` in a subprocess (the checkout's code), output captured."""
+    return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ | {"PYTHONPATH": str(ROOT)})
+
+
+def kill_and_resume(run_args: list[str], folder: str, after: int, cwd: Path, timeout: float = 300) -> subprocess.Popen:
+    """Start ``hmps-topopt run ARGS -o folder``, SIGKILL it once ``after`` history rows are
+    written, then ``resume`` it to the end; returns the finished resume process."""
+    victim = cli("run", *run_args, "-o", folder, cwd=cwd)
+    hist = cwd / folder / "history.csv"
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if hist.exists() and len(hist.read_text().splitlines()) - 1 >= after:
+            break
+        time.sleep(0.01)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait(timeout=30)
+    resumed = cli("resume", folder, cwd=cwd)
+    resumed.communicate(timeout=2 * timeout)
+    return resumed

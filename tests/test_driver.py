@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +14,8 @@ from optimize.driver import CAIESO, run_in_folder
 from voxel import io
 from voxel.config import load_text
 from voxel.topology import parts
+
+from .conftest import cli, kill_and_resume
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,8 +80,7 @@ def test_two_runs_are_identical(tmp_path: Path) -> None:
     assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
 
 
-def _cli(*args: str, cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONPATH": str(ROOT)})
+_cli = cli
 
 
 @pytest.mark.parametrize("backend, kill_after", [("fem-linear", 3), ("fem-linear", 9), ("hmps", 7)])
@@ -93,18 +89,8 @@ def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, backend: st
     cfg.write_text(CFG.format(backend=backend, alpha=1.0, steps=4))
     full = _cli("run", str(cfg), "-o", "full", cwd=tmp_path)
     assert full.wait(timeout=300) == 0, full.stderr.read()
-    victim = _cli("run", str(cfg), "-o", "killed", cwd=tmp_path)
-    hist = tmp_path / "killed" / "history.csv"
-    deadline = time.time() + 240
-    while time.time() < deadline:  # SIGKILL once k steps are in the history
-        if hist.exists() and len(hist.read_text().splitlines()) - 1 >= kill_after:
-            break
-        time.sleep(0.01)
-    victim.send_signal(signal.SIGKILL)
-    victim.wait(timeout=30)
-    resumed = _cli("resume", "killed", cwd=tmp_path)
-    out, err = resumed.communicate(timeout=300)
-    assert resumed.returncode == 0, err
+    resumed = kill_and_resume([str(cfg)], "killed", kill_after, tmp_path)  # SIGKILL once k steps are in the history
+    assert resumed.returncode == 0, resumed.stderr.read()
     a = rf.read_history(tmp_path / "full" / "history.csv")
     b = rf.read_history(tmp_path / "killed" / "history.csv")
     assert [r["step"] for r in a] == [r["step"] for r in b]

@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +16,9 @@ from optimize.stability import TangentModes, judge_path
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
-
-ROOT = Path(__file__).resolve().parents[1]
 from voxel.problems import arch
+
+from .conftest import cli, kill_and_resume
 
 #: The quarter-size clamped beam, top load: its small-deformation IESO design is an arch
 #: that bifurcates (FEM 986x, HMPS 960x).
@@ -172,9 +167,7 @@ LARGE = SMALL.replace("load_factor = 1.0", "load_factor = {alpha}").replace("rem
     "steps = 0", "steps = {steps}\nstop_on_repeat = false\ncertify = {certify}")
 
 
-def _cli(*args: str, cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=os.environ | {"PYTHONPATH": str(ROOT)})
+_cli = cli
 
 
 @pytest.fixture(scope="module")
@@ -212,16 +205,9 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     assert len(set(hashes)) >= 4 and len(set(hashes[-6:])) >= 3, hashes
     assert "carry" in (tmp_path / "full" / "report.md").read_text()
     # kill mid-run (in the trial-and-undo part) and resume: identical history and designs
-    victim = _cli("run", str(cfg), "--from", "small.npz", "-o", "killed", cwd=tmp_path)
+    resumed = kill_and_resume([str(cfg), "--from", "small.npz"], "killed", 13, tmp_path)
+    assert resumed.returncode == 0, resumed.stderr.read()
     hist = tmp_path / "killed" / "history.csv"
-    deadline = time.time() + 300
-    while time.time() < deadline and not (hist.exists() and len(hist.read_text().splitlines()) - 1 >= 13):
-        time.sleep(0.01)
-    victim.send_signal(signal.SIGKILL)
-    victim.wait(timeout=30)
-    resumed = _cli("resume", "killed", cwd=tmp_path)
-    _, err = resumed.communicate(timeout=600)
-    assert resumed.returncode == 0, err
     b = rf.read_history(hist)
     assert [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in rows] == [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in b]
     for ra, rb in zip(rows, b):
