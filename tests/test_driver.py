@@ -17,7 +17,6 @@ from voxel.topology import parts
 
 from .conftest import cli, kill_and_resume
 
-ROOT = Path(__file__).resolve().parents[1]
 
 #: The demo beam with CA-IESO steps after the target, so runs go through every phase.
 CFG = """
