@@ -63,7 +63,7 @@ def main() -> int:
     m = model.with_solid(design)
     hb = HMPSBackend()
     t = time.perf_counter()
-    v = judge_path(hb, m, 1e5 if args.scale >= 0.5 else 3e4)
+    v = judge_path(hb, m, 4500.0 * args.scale ** 1.1 * 1.5)  # ~1.5x the failure (full 4 289x, quarter 960x): a short bracket
     base = v.failure_factor
     result: dict = {"machine": machine(), "scale": args.scale, "small_design_failure": base, "kind": v.kind, "judge_s": time.perf_counter() - t}
     print(f"small design fails at {base:.6g}x ({v.kind})", flush=True)

@@ -265,7 +265,7 @@ class CAIESO:
         the path verdict (None when the run is not judged)."""
         if not self.judging:
             return self.backend.solve(m, load_factor=self.load_factor, initial=self.response), None
-        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode)
+        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin)
         if v.mode is not None:
             self.prev_mode = v.mode_grid
         return v.response, v

@@ -209,7 +209,7 @@ class PathVerdict:
     Attributes
     ----------
     stable : bool
-        The design reached the design load on a stable equilibrium path.
+        The design reached ``required_margin x`` the design load on a stable equilibrium path.
     design_load : float
         The design load factor ``alpha``.
     failure_factor : float or None
@@ -232,6 +232,8 @@ class PathVerdict:
     solves, eigensolves : int
         Static solves and eigenvalue computations spent.
     seconds : float
+    required_margin : float
+        The margin the judgement asked for (1: the design load itself).
     """
 
     stable: bool
@@ -247,6 +249,7 @@ class PathVerdict:
     solves: int = 0
     eigensolves: int = 0
     seconds: float = 0.0
+    required_margin: float = 1.0
 
     @property
     def mode_grid(self) -> np.ndarray | None:
@@ -268,10 +271,13 @@ class PathVerdict:
 
     def summary(self) -> str:
         """One line for logs and history notes."""
+        m = self.required_margin
         if self.stable:
             mu = "" if self.lowest_eigenvalue is None else f", lowest tangent eigenvalue {self.lowest_eigenvalue:.3g}"
-            return f"stable at {self.design_load:g}x{mu}"
-        return f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design load)"
+            upto = f" and up to {m:g}x it" if m > 1.0 else ""
+            return f"stable at {self.design_load:g}x{upto}{mu}"
+        short = f": carries the load, short of the required margin {m:g}" if self.margin >= 1.0 else ""
+        return f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design load{short})"
 
 
 def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
@@ -299,6 +305,7 @@ def judge_path(
     rel_tol: float = FAILURE_TOL,
     ramp: tuple[float, ...] = RAMP,
     start_mode: np.ndarray | None = None,
+    margin: float = 1.0,
 ) -> PathVerdict:
     """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
 
@@ -324,6 +331,11 @@ def judge_path(
     start_mode : ndarray, shape (nx+1, ny+1, nz+1, 3), optional
         A starting vector for the eigenvalues, as a node-grid field (e.g. the previous
         design's :attr:`PathVerdict.mode_grid`).
+    margin : float
+        Required margin (>= 1): the design is *stable* only if it is stable up to
+        ``margin x alpha`` (one more ramp point, where the eigenvalue test is made); the
+        state returned is still the one at ``alpha``.  A design that fails between ``alpha``
+        and ``margin x alpha`` is reported failed, with its failure factor above ``alpha``.
 
     Returns
     -------
@@ -331,6 +343,10 @@ def judge_path(
     """
     if not (len(ramp) >= 1 and ramp[-1] == 1.0 and all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))):
         raise ValueError(f"the stability ramp must be increasing fractions in (0, 1] ending with 1, got {ramp!r}")
+    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 1.0):
+        raise ValueError(f"the required stability margin must be a number >= 1, got {margin!r}")
+    loads = [f * alpha for f in ramp] + ([margin * alpha] if margin > 1.0 else [])
+    top = loads[-1]  # where the eigenvalue test is made
     t0 = time.perf_counter()
     modes = TangentModes(model, backend)
     probe = PROBE * alpha
@@ -366,7 +382,7 @@ def judge_path(
     def verdict(stable: bool, kind: str, failure: float | None, bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
         mu, vecs = eig.get(a, (None, None))
         mode = None if vecs is None else vecs[:, 0]
-        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0)
+        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin)
         log.info("path judgement of %s at %gx: %s (%d solves, %d eigensolves, %.1f s)", model.name, alpha, v.summary(), n_solves, n_eig, v.seconds)
         return v
 
@@ -383,17 +399,17 @@ def judge_path(
     # the ramp: a failure is a snap between two ramp points or a negative eigenvalue at the end
     kind = ""
     failed_at = 0.0
-    for frac in ramp:
-        a = frac * alpha
+    for a in loads:
         r = solve(a, states[-1] if states else first)
-        kind = judged(a, r, a == alpha)
+        kind = judged(a, r, a == top)
         if kind:
             failed_at = a
             break
         curve.append((a, load_point(model, r)))
         states.append(r)
     if not kind:
-        return verdict(True, "stable", None, None, states[-1], alpha)
+        at_design = states[len(ramp) - 1]  # the state at alpha (the last is at margin x alpha)
+        return verdict(True, "stable", None, None, at_design, top)
     def probe_state() -> Response:
         """The static solve at the probe load (from the linear response): the lowest rung."""
         lin = Response(u=u_lin, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=probe, converged=True, active=model.active_nodes)

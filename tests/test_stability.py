@@ -183,7 +183,7 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     model, _ = small_design
     io.save_design(tmp_path / "small.npz", model)
     cfg = tmp_path / "large.toml"
-    cfg.write_text(LARGE.format(alpha=1.394 * small_failure, steps=24, certify="false"))
+    cfg.write_text(LARGE.format(alpha=1.394 * small_failure, steps=30, certify="false"))
     full = _cli("run", str(cfg), "--from", "small.npz", "-o", "full", cwd=tmp_path)
     out, err = full.communicate(timeout=600)
     assert full.returncode == 0, err
@@ -192,11 +192,11 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     assert rows[0]["stable"] == "False" and float(rows[0]["failure_load_factor"]) == pytest.approx(small_failure, rel=0.02)
     target = [r for r in rows if r["phase"] == "target"]
     stable = [r for r in target if r["stable"] == "True"]
-    assert len(stable) >= 2  # measured: stable designs at the target from step 16
+    assert len(stable) >= 2  # measured: stable designs at the target from step 20 (margin 1.02)
     # every stable design reached its design load; every failed one says where it failed, below it
     alpha = 1.394 * small_failure
     assert all(float(r["state_load_factor"]) == pytest.approx(alpha, rel=1e-5) for r in stable)  # written to 6 digits
-    assert all(float(r["failure_load_factor"]) < alpha for r in rows if r["stable"] == "False")
+    assert all(float(r["failure_load_factor"]) < 1.02 * alpha for r in rows if r["stable"] == "False")  # the required margin 1.02
     # the best is the lowest C among the stable designs at the target, never a failed one
     best = io.load_design(tmp_path / "full" / "best.npz")
     assert best.meta["stable"] is True and best.meta["compliance"] == min(float(r["compliance_J"]) for r in stable)
@@ -205,7 +205,7 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     assert len(set(hashes)) >= 4 and len(set(hashes[-6:])) >= 3, hashes
     assert "carry" in (tmp_path / "full" / "report.md").read_text()
     # kill mid-run (in the trial-and-undo part) and resume: identical history and designs
-    resumed = kill_and_resume([str(cfg), "--from", "small.npz"], "killed", 13, tmp_path)
+    resumed = kill_and_resume([str(cfg), "--from", "small.npz"], "killed", 17, tmp_path)
     assert resumed.returncode == 0, resumed.stderr.read()
     hist = tmp_path / "killed" / "history.csv"
     b = rf.read_history(hist)

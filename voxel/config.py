@@ -114,6 +114,9 @@ class OptimizerConfig:
     update_rule: str = param(
         "stability", str, "update of a judged run: 'stability' (energies at the last stable state plus eta x the buckling mode's strain energy, "
         "growth while unstable, added voxels kept through one removal) or 'paper' (FORMULATION §4 on the judged states)", choices=("stability", "paper"))
+    stability_margin: float = param(
+        1.02, float, "a judged design is stable only if it is stable up to this multiple of the design load "
+        "(1.02 covers the 0.6-0.9 % that a 1e-4 imperfection takes off the certified designs' failure loads)", ge=1.0, le=10.0)
     stability_weight: float = param(1.0, float, "rise of the buckling-mode weight eta per unstable analysis (it decays on stable ones)", ge=0.0)
     certify: bool = param(True, bool, "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and limit: certificate.json)")
 
