@@ -16,6 +16,12 @@ Two questions, two tools:
 * :func:`hmps_snap_factor` (certificates and validation): ramp an (imperfect) model in
   10 % steps until it snaps and bisect to 1 % (FORMULATION §5).
 
+Known limitation (measured, docs/optimize.md): a limit point followed closely by a stable
+branch (a *mild* snap: the full beam's 1.6x design, limit at 0.90 of its load, a stable
+branch 1.6 mm further) passes the coarse ramp: the step lands on the upper branch, whose
+tangent is positive definite, and its jump is under :data:`JUMP`.  The certificate's
+arc-length catches it; path following to limit points would close the gap.
+
 The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's tangent at the
 state (HMPS: the Hessian of its energy by differences of the force pass; fem-tl: its
 assembled tangent), ``K_0`` the linear hex8 stiffness of the same voxels, which is also the
