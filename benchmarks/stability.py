@@ -89,7 +89,7 @@ def main() -> int:
         wall = time.perf_counter() - t
         cert = opt.certificate
         rec = {"ratio": ratio, "load_factor": alpha, "analyses": opt.step, "wall_s": wall, "times": opt.times,
-               "judgement_share": opt.times["judgement"] / wall, "best": opt.best, "stable_at_target": sum(1 for x in opt.targets if x.get("stable")),
+               "judgement_share": opt.times["analysis"] / wall, "best": opt.best, "stable_at_target": sum(1 for x in opt.targets if x.get("stable")),
                "designs_at_target": len(opt.targets), "certificate": None if cert is None else {"margin": cert.margin, "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "verdict": cert.verdict, "seconds": cert.seconds}}
         runs.append(rec)
         print(json.dumps(rec), flush=True)

@@ -339,7 +339,7 @@ class HMPSBackend:
         self.stress(lat, arr, True)
         return {"U": float(lat.volume @ arr.W), "U_art": float(arr.Uart.sum()), "W": lat.particles_to_node_field(arr.W)}
 
-    def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
 
         ``K v = -(f(u + h v) - f(u)) / h`` with the internal force ``f`` of the force pass,
@@ -353,16 +353,14 @@ class HMPSBackend:
         model : VoxelModel
         u_nodes : ndarray, shape (nx+1, ny+1, nz+1, 3)
             The state [m] (an equilibrium, usually).
-        entries : ndarray of int64, shape (n,), optional
+        entries : ndarray of int64, shape (n,)
             Flat indices into the node-grid field ``(nx+1, ny+1, nz+1, 3)`` of the vector's
-            entries, all free components of active nodes (a FEM free-DOF numbering).  Without
-            it the vector is a whole node-grid field.
+            entries, all free components of active nodes (a FEM free-DOF numbering).
 
         Returns
         -------
         callable
-            ``matvec(v)``: ``v`` of shape (n,) (or the node-grid field) [m], the result
-            ``K v`` [N] in the same layout, zero on supported components and inactive nodes.
+            ``matvec(v)``: ``v`` of shape (n,) [m], the result ``K v`` [N] on the same entries.
         """
         lat = self.lattice(model)
         arr = self._arrays(lat, 0.0)  # no external force: f is the internal force alone
@@ -373,23 +371,19 @@ class HMPSBackend:
             self.forces(lat, arr)
         f0 = arr.f.copy()
         scale = 1e-7 * model.l0
-        pidx = None
-        if entries is not None:  # entry -> (component, particle) of the (3, N) particle arrays
-            node_particle = np.full(model.n_nodes, -1, dtype=np.int64)
-            node_particle[np.ravel_multi_index(lat.node.T, model.node_shape)] = np.arange(lat.n_particles)
-            part = node_particle[entries // 3]
-            comp = entries % 3
-            if (part < 0).any() or (free[part, comp] == 0).any():
-                raise ValueError("tangent_operator: an entry is not a free component of an active node")
-            pidx = comp * lat.n_particles + part
+        # entry -> (component, particle) of the (3, N) particle arrays
+        node_particle = np.full(model.n_nodes, -1, dtype=np.int64)
+        node_particle[np.ravel_multi_index(lat.node.T, model.node_shape)] = np.arange(lat.n_particles)
+        part = node_particle[entries // 3]
+        comp = entries % 3
+        if (part < 0).any() or (free[part, comp] == 0).any():
+            raise ValueError("tangent_operator: an entry is not a free component of an active node")
+        pidx = comp * lat.n_particles + part
 
         def matvec(v: np.ndarray) -> np.ndarray:
-            if pidx is None:
-                vp = (lat.node_field_to_particles(v) * free).T.copy()
-            else:
-                vp = np.zeros(3 * lat.n_particles)
-                vp[pidx] = v
-                vp = vp.reshape(3, -1)
+            vp = np.zeros(3 * lat.n_particles)
+            vp[pidx] = v
+            vp = vp.reshape(3, -1)
             vmax = float(np.abs(vp).max())
             if vmax == 0.0:
                 return np.zeros(v.shape)
@@ -397,10 +391,7 @@ class HMPSBackend:
             arr.set_particle_u(lat, up0 + h * vp.T)
             with _numba_threads(self.params.threads):
                 self.forces(lat, arr)
-            kv = -(arr.f - f0) / h
-            if pidx is None:
-                return lat.particles_to_node_field(kv.T * free)
-            return kv.reshape(-1)[pidx]
+            return (-(arr.f - f0) / h).reshape(-1)[pidx]
 
         return matvec
 

@@ -177,7 +177,7 @@ def _outcome(opt) -> int:  # noqa: ANN001
         print(f"no converged design reached the target; see {opt.run / 'report.md'}")
         return 1
     print(f"stopped: {opt.stop_reason}; best design: step {opt.best['step']}, C = {opt.best['compliance']:.6e} J")
-    cert = getattr(opt, "certificate", None)
+    cert = opt.certificate
     if cert is not None:
         print(f"certificate: {cert.verdict}")
     print(f"run folder: {opt.run}  (report.md, best.npz, best.stl, fields/series.pvd" + (", certificate.json)" if cert is not None else ")"))

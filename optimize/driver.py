@@ -2,7 +2,9 @@
 
 One *step* is one analysis followed by one design update:
 
-1. analyse the current design (warm-started from the previous equilibrium);
+1. analyse the current design (warm-started from the previous equilibrium); in a judged
+   (finite-deformation) run, load it from zero and judge its stability instead
+   (:func:`optimize.stability.judge_path`);
 2. record it; a design at the target volume is stored with its compliance;
 3. sensitivities: element energies, the r_b filter, mirror-orbit averages (and the optional
    history average);
@@ -15,7 +17,9 @@ One *step* is one analysis followed by one design update:
 
 The run stops ``steps`` analyses after the target is first reached (0: IESO alone), or when
 a design at the target repeats.  The best design is the converged one of lowest compliance
-among those at the target (a snapped design shows a large C).
+among those at the target; in a judged run, among those stable at the design load (a design
+analysed beyond its limit sits on a post-snap branch and its C gives no warning).  A judged
+run updates by the stability rule (:meth:`CAIESO._stability_update`, docs/optimize.md).
 """
 
 from __future__ import annotations
@@ -50,6 +54,12 @@ MAX_EXTRA_STEPS = 100
 #: A run that has not reached the target in this many steps stops (IESO at lambda = 0.01 from
 #: the full domain to V_r = 0.05 takes 299; the stability rule's growth may add some).
 MAX_IESO_STEPS = 2000
+
+
+def _union(*masks: np.ndarray | None) -> np.ndarray | None:
+    """The union of the masks that are not None (None if all are)."""
+    present = [x for x in masks if x is not None]
+    return np.logical_or.reduce(present) if present else None
 
 
 def judged_run(config: Config) -> bool:
@@ -179,11 +189,10 @@ class CAIESO:
         self.best: dict[str, Any] | None = None
         self.finished = False
         self.stop_reason = ""
-        self.times = {"analysis": 0.0, "update": 0.0, "output": 0.0, "judgement": 0.0}
+        self.times = {"analysis": 0.0, "update": 0.0, "output": 0.0}  # a judged run's analysis is its judgement
         self.eta = 0.0  # weight of the buckling mode's energy in the sensitivity (stability rule)
         self.protected: np.ndarray | None = None  # voxels the last CA step added (kept through the next removal)
         self.prev_mode: np.ndarray | None = None  # the last judged lowest tangent mode (node grid), the next eigensolve's start
-        self.verdict = None  # the last PathVerdict (not checkpointed: only its mode is reused)
         self._mu_floor: float | None = None
         self.tabu: np.ndarray | None = None  # voxels whose removal made a stable design unstable (stability rule)
         self.stable_solid: np.ndarray | None = None  # the last stable design analysed, and its sensitivity
@@ -219,7 +228,7 @@ class CAIESO:
         self.best = state["best"]
         self.finished = bool(state["finished"])
         self.stop_reason = state["stop_reason"]
-        self.times = {"judgement": 0.0} | state["times"]
+        self.times = state["times"]
         if "eta" not in state and self.judging and self.opt.stability == "auto":
             # a checkpoint written before runs were judged: finish it as it was started
             log.warning("%s: the checkpoint predates the stability judgement; the run goes on unjudged", self.run)
@@ -275,7 +284,6 @@ class CAIESO:
         m = self.model.with_solid(self.solid)
         t0 = time.perf_counter()
         r, v = self.analyse(m)
-        self.verdict = v
         t_analysis = time.perf_counter() - t0
         at_target = self.at_target(self.solid)
         phase = "target" if at_target else ("ieso" if not self.reached_target else "ca-ieso")
@@ -318,7 +326,6 @@ class CAIESO:
         if v is not None:
             rec = dataclasses.replace(rec, stable=v.stable, failure_load_factor=v.failure_factor, state_load_factor=r.load_factor,
                                       lowest_eigenvalue=v.lowest_eigenvalue, judge_solves=v.solves, judge_s=v.seconds)
-            self.times["judgement"] += v.seconds
         rf.append_history(self.run / "history.csv", rec.row())
         self.times["analysis"] += t_analysis
         self.times["update"] += t_update
@@ -338,10 +345,7 @@ class CAIESO:
                               load_factor=self.load_factor, volume_ratio=m.design_solid_count / self.n_design, **judged)
         title = f"step {self.step}: C = {r.compliance:.4g} J" + ("" if v is None else (" (stable)" if v.stable else f" (fails at {v.failure_factor:.4g}x)"))
         pictures.design_png(self.run / "snapshots" / f"step_{self.step:04d}.png", m.solid, r.element_energy, title)
-        entry = {"step": self.step, "hash": h, "compliance": r.compliance, "converged": r.converged, "file": str(path.relative_to(self.run))}
-        if v is not None:
-            entry |= {"stable": v.stable, "failure_load_factor": v.failure_factor}
-        self.targets.append(entry)
+        self.targets.append({"step": self.step, "hash": h, "compliance": r.compliance, "converged": r.converged, "file": str(path.relative_to(self.run))} | judged)
         eligible = r.converged and (v is None or v.stable)
         if eligible and (self.best is None or r.compliance < self.best["compliance"]):
             self.best = {"step": self.step, "compliance": r.compliance}
@@ -470,7 +474,7 @@ class CAIESO:
         grown, added = rules.add_highest(self.stable_alpha, base, kind, n_add, self.orbits, exclude=tried)
         new = grown & ~base
         self.tried_adds = tried | new
-        keep = new if self.tabu is None else new | self.tabu
+        keep = _union(new, self.tabu)
         solid, removed = rules.remove_lowest(self.stable_alpha, grown, kind, added, self.orbits, keep=keep)
         solid, note = self._clean(solid, self.stable_alpha, removed, grown)
         if added == 0 or removed < added or np.array_equal(solid, base):
@@ -480,9 +484,7 @@ class CAIESO:
 
     def _keep(self) -> np.ndarray | None:
         """Voxels a removal must spare: the last CA step's and the tabu ones."""
-        if self.tabu is None:
-            return self.protected
-        return self.tabu if self.protected is None else self.tabu | self.protected
+        return _union(self.tabu, self.protected)
 
     def _clean(self, solid: np.ndarray, alpha: np.ndarray, removed: int, base: np.ndarray | None = None) -> tuple[np.ndarray, str]:
         """Remove unheld parts; refuse removals from ``base`` (default: the current design) that
@@ -613,7 +615,7 @@ def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) ->
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
     """report.md: the run, its designs at the target, the best one, the time split."""
     cfg = run.config
-    tot = (run.times['analysis'] + run.times['update'] + run.times['output']) or 1.0  # the judgement is part of the analysis
+    tot = sum(run.times.values()) or 1.0
     lines = [
         f"# CA-IESO run: {run.model.name}",
         "",
@@ -630,15 +632,15 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
     if run.judging:
         n_stable = sum(1 for t in run.targets if t.get("stable"))
         lines += [f"- stability: every design was loaded from zero to {cfg.solver.load_factor:g}x and judged (update rule `{cfg.optimizer.update_rule}`); "
-                  f"{n_stable} of {len(run.targets)} designs at the target carry it; the judgement took {run.times.get('judgement', 0.0):.1f} s "
-                  f"({100 * run.times.get('judgement', 0.0) / tot:.0f} % of the run)", ""]
+                  f"{n_stable} of {len(run.targets)} designs at the target carry it; the judgement (the analyses) took {run.times['analysis']:.1f} s "
+                  f"({100 * run.times['analysis'] / tot:.0f} % of the run)", ""]
     if run.best is not None:
         what = " (the lowest C among the designs at the target that carry the design load)" if run.judging else ""
         lines += [f"## Best design: step {run.best['step']}, C = {run.best['compliance']:.6g} J{what}", "", "![best design](best.png)", "", "Files: `best.npz`, `best.stl`.", ""]
-        cert = getattr(run, "certificate", None)
+        cert = run.certificate
         if cert is not None:
             lines += ["## Certificate of the best design", ""] + cert.lines() + ["File: `certificate.json`.", ""]
-        elif getattr(run, "certificate_error", ""):
+        elif run.certificate_error:
             lines += ["## Certificate of the best design", "", f"**The certificate could not be made**: {run.certificate_error}. "
                       f"Try `hmps-topopt certify {run.run}` (with `-v`).", ""]
     elif run.judging and run.targets:

@@ -93,9 +93,16 @@ class StabilityError(ValueError):
     linear range failed."""
 
 
-def load_point(model: VoxelModel, r: Response) -> float:
-    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m]."""
-    return float((model.loads * r.u).sum() / np.abs(model.loads).sum())
+def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
+    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m] (``r``: a response
+    or a node-grid displacement field)."""
+    u = getattr(r, "u", r)  # a response (or any object with .u), or the field itself
+    return float((model.loads * u).sum() / np.abs(model.loads).sum())
+
+
+def _start(model: VoxelModel, u: np.ndarray, load_factor: float) -> Response:
+    """A displacement field as a warm start for a backend's solve at ``load_factor``."""
+    return Response(u=u, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=load_factor, converged=True, active=model.active_nodes)
 
 
 # -- the tangent and its lowest eigenvalues ---------------------------------------------------
@@ -357,9 +364,8 @@ def judge_path(
     modes = TangentModes(model, backend)
     probe = PROBE * alpha
     u_lin = modes.linear_response(probe)
-    curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, float((model.loads * u_lin).sum() / np.abs(model.loads).sum()))]
-    first = Response(u=u_lin * (ramp[0] / PROBE), element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0,
-                     load_factor=ramp[0] * alpha, converged=True, active=model.active_nodes)
+    curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, load_point(model, u_lin))]
+    first = _start(model, u_lin * (ramp[0] / PROBE), ramp[0] * alpha)
     states: list[Response] = []
     n_solves = n_eig = 0
     eig: dict[float, tuple[float, np.ndarray]] = {}  # load factor -> (lowest eigenvalue, its vectors)
@@ -416,10 +422,10 @@ def judge_path(
     if not kind:
         at_design = states[len(ramp) - 1]  # the state at alpha (the last is at margin x alpha)
         return verdict(True, "stable", None, None, at_design, top)
+
     def probe_state() -> Response:
         """The static solve at the probe load (from the linear response): the lowest rung."""
-        lin = Response(u=u_lin, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=probe, converged=True, active=model.active_nodes)
-        r = solve(probe, lin)
+        r = solve(probe, _start(model, u_lin, probe))
         if r is None or not r.converged:
             raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) did not converge")
         curve[-1] = (probe, load_point(model, r))

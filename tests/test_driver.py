@@ -79,14 +79,11 @@ def test_two_runs_are_identical(tmp_path: Path) -> None:
     assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
 
 
-_cli = cli
-
-
 @pytest.mark.parametrize("backend, kill_after", [("fem-linear", 3), ("fem-linear", 9), ("hmps", 7)])
 def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, backend: str, kill_after: int) -> None:
     cfg = tmp_path / "beam.toml"
     cfg.write_text(CFG.format(backend=backend, alpha=1.0, steps=4))
-    full = _cli("run", str(cfg), "-o", "full", cwd=tmp_path)
+    full = cli("run", str(cfg), "-o", "full", cwd=tmp_path)
     assert full.wait(timeout=300) == 0, full.stderr.read()
     resumed = kill_and_resume([str(cfg)], "killed", kill_after, tmp_path)  # SIGKILL once k steps are in the history
     assert resumed.returncode == 0, resumed.stderr.read()
@@ -156,10 +153,10 @@ def test_two_stage_run_from_a_saved_design(tmp_path: Path) -> None:
 def test_cli_refuses_a_non_empty_run_folder(tmp_path: Path) -> None:
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "x").write_text("x")
-    p = _cli("run", "-o", "busy", cwd=tmp_path)
+    p = cli("run", "-o", "busy", cwd=tmp_path)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 2 and "not empty; use --force" in err and len(err.strip().splitlines()) == 1
-    p = _cli("resume", "nowhere", cwd=tmp_path)
+    p = cli("resume", "nowhere", cwd=tmp_path)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 2 and "error:" in err
 

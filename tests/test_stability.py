@@ -167,9 +167,6 @@ LARGE = SMALL.replace("load_factor = 1.0", "load_factor = {alpha}").replace("rem
     "steps = 0", "steps = {steps}\nstop_on_repeat = false\ncertify = {certify}")
 
 
-_cli = cli
-
-
 @pytest.fixture(scope="module")
 def small_failure(small_design) -> float:  # noqa: ANN001
     """The small design's failure load by the HMPS path judgement (960x)."""
@@ -184,7 +181,7 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     io.save_design(tmp_path / "small.npz", model)
     cfg = tmp_path / "large.toml"
     cfg.write_text(LARGE.format(alpha=1.394 * small_failure, steps=30, certify="false"))
-    full = _cli("run", str(cfg), "--from", "small.npz", "-o", "full", cwd=tmp_path)
+    full = cli("run", str(cfg), "--from", "small.npz", "-o", "full", cwd=tmp_path)
     out, err = full.communicate(timeout=600)
     assert full.returncode == 0, err
     rows = rf.read_history(tmp_path / "full" / "history.csv")

@@ -122,7 +122,7 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
     res.data[key] = {"load_factor": alpha, "best_step": run.best["step"], "compliance": run.best["compliance"], "designs_at_target": len(run.targets),
                      "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
                      "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor,
-                     "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "judgement_s": run.times.get("judgement"),
+                     "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "judgement_s": run.times["analysis"],
                      "run_s": run.times["analysis"] + run.times["update"] + run.times["output"]}
     res.checks.append(at_least(res.name, f"{what}: certified margin by HMPS (snap, imperfect model; bifurcation, perfect model)", cert.margin_hmps, 1.0,
                                "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
