@@ -16,11 +16,14 @@ Two questions, two tools:
 * :func:`hmps_snap_factor` (certificates and validation): ramp an (imperfect) model in
   10 % steps until it snaps and bisect to 1 % (FORMULATION §5).
 
-Known limitation (measured, docs/optimize.md): a limit point followed closely by a stable
-branch (a *mild* snap: the full beam's 1.6x design, limit at 0.90 of its load, a stable
-branch 1.6 mm further) passes the coarse ramp: the step lands on the upper branch, whose
-tangent is positive definite, and its jump is under :data:`JUMP`.  The certificate's
-arc-length catches it; path following to limit points would close the gap.
+A limit point followed closely by a stable branch (a *mild* snap: the full beam's 1.6x
+design, limit at 0.98 of its load, a stable branch 1.0 mm further) is what a coarse ramp
+steps over: the step lands on the upper branch, whose tangent is positive definite, and its
+jump is under :data:`JUMP`.  Every ramp step is therefore also checked against the tangent
+rates of the load-point displacement at its ends (:func:`hidden_snap`: on a smooth path the
+secant lies between them, near enough); a step whose secant exceeds both is halved until it
+is smooth or narrower than the failure tolerance.  Path following to limit points (arc
+length on the HMPS energy) would make this exact; it is the next issue's.
 
 The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's tangent at the
 state (HMPS: the Hessian of its energy by differences of the force pass; fem-tl: its
@@ -69,10 +72,31 @@ REMOTE = 0.1
 #: (arches 0.026-0.047, block 0.028-0.041) all lie within 1 % of the snap load and move under
 #: REMOTE; the quarter-size clamped-beam design's stable post-bifurcation branch is 0.18.
 SOFT = 0.05
-#: The path judgement's ramp, as fractions of the design load: two static solves.  A coarse
-#: ramp is enough because a failure is narrowed afterwards; each point costs one static solve,
-#: the eigenvalues are computed at the design load only.
-RAMP = (0.5, 1.0)
+#: A ramp step whose secant (load-point displacement over load factor) exceeds this many times
+#: the tangent rate at both of its ends hides something (see :func:`hidden_snap`): it is halved.
+#: On a smooth path the secant equals the rate somewhere inside (the mean-value theorem), so a
+#: secant above the rate at both ends needs a rate that peaks inside the step: a near-limit or a
+#: limit stepped over.  Measured (HMPS, full beam): smooth steps 0.90-0.99 (the small design to
+#: 4 080x; the 1.6x design up to 0.9 of its load, one step spanning a near-limit included);
+#: steps across the 1.6x design's limit at 0.98 of its load, landing on a stable branch 1.0 mm
+#: further: 1.23 (0.5-1.0 of the load), 1.83 (0.8-1.0), 2.02, 3.21 as they are halved.
+HUMP = 1.1
+#: ... and a step no wider than the failure tolerance whose secant still exceeds this many
+#: times the larger end rate is a snap: a jump of the path, not a steep stretch.  Measured on
+#: the same design in 1 % steps: across its limit (6 725x, a 1.04 mm jump) 7x, so >= 3.5 for
+#: any 2 % step across it; across its near-limit at 6 040x (the lowest tangent eigenvalue down
+#: to 0.003 and back up, the path continuous) 1.6 at most (1 % and 0.15 % steps).
+SNAP = 2.5
+#: The path judgement's ramp, as fractions of the design load: three static solves.  A failure
+#: is narrowed afterwards and a step that hides one is halved (HUMP), so the ramp is coarse; its
+#: 0.8 point keeps the last step short, where a limit close under the design load hides best
+#: (1.23 against HUMP in one step from 0.5, 1.83 from 0.8).  It costs one warm solve and one
+#: rate: measured on the full beam's small design, a stable judgement at 4 000x 8.1 s against
+#: 6.8 s with the ramp (0.5, 1.0).  The eigenvalues are computed at the top only.
+RAMP = (0.5, 0.8, 1.0)
+#: Relative residual of the conjugate-gradient solve for a tangent rate (:meth:`TangentModes.rate`):
+#: the HUMP and SNAP tests need the rate to a few per cent; 1e-5 gives it to ~1e-5.
+RATE_TOL = 1e-5
 #: Load fraction of the linear probe (the reference stiffness of :data:`SOFT` and the
 #: extrapolation of the first ramp step): a linear solve, so any small value gives the same.
 PROBE = 0.02
@@ -198,6 +222,23 @@ class TangentModes:
             log.warning("the linear probe's CG stopped after %d iterations without reaching 1e-8", info)
         return self.dofs.to_grid(self.model, x)
 
+    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None) -> float:
+        """Tangent rate of the load-point displacement at a state, ``d(load point)/d(load factor)`` [m].
+
+        ``q_ref . K_t^-1 q / sum |q_ref|`` with ``q`` the model's loads and ``q_ref`` those of
+        ``reference`` (default: the model; the perfect model when this one is imperfect): one
+        conjugate-gradient solve on the tangent, preconditioned by ``K_0^-1`` (full beam:
+        0.4-0.7 s, a third of a warm static solve).  NaN if CG does not converge (a tangent
+        nearly singular or indefinite): the callers treat that as a suspect step.
+        """
+        A = self._operator(u_grid)
+        b = self.dofs.from_grid(self.model.loads) / self.scale
+        x, info = sla.cg(A, b, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
+        if info != 0 or not np.all(np.isfinite(x)):
+            log.info("the tangent rate's CG did not converge (info %d)", info)
+            return math.nan
+        return load_point(reference or self.model, self.dofs.to_grid(self.model, x))
+
     def mode_field(self, vector: np.ndarray) -> np.ndarray:
         """A free-DOF mode as a node-grid field (nx+1, ny+1, nz+1, 3), unit largest component."""
         g = self.dofs.to_grid(self.model, vector)
@@ -242,8 +283,8 @@ class PathVerdict:
         (n_free,) the lowest tangent mode at that state (``TangentModes`` numbering).
     curve : list of (float, float)
         (load factor, load-point displacement [m]) of the stable states, increasing load.
-    solves, eigensolves : int
-        Static solves and eigenvalue computations spent.
+    solves, eigensolves, rate_solves : int
+        Static solves, eigenvalue computations and tangent-rate solves spent.
     seconds : float
     required_margin : float
         The margin the judgement asked for (1: the design load itself).
@@ -263,6 +304,7 @@ class PathVerdict:
     eigensolves: int = 0
     seconds: float = 0.0
     required_margin: float = 1.0
+    rate_solves: int = 0
 
     @property
     def mode_grid(self) -> np.ndarray | None:
@@ -309,6 +351,29 @@ def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
     jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
     soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
     return bool((jumped or soft) and d - d1 > REMOTE * abs(d1))
+
+
+def hidden_snap(a1: float, d1: float, s1: float, a2: float, d2: float, s2: float, rel_tol: float) -> str:
+    """Whether the path between two stable states may cross a limit that load control stepped over.
+
+    ``(a, d, s)``: load factor, load-point displacement [m] and tangent rate
+    (:meth:`TangentModes.rate`) at each end.  A snap onto a stable branch close beyond it leaves
+    both end states stable and a jump too small for :func:`snapped`; but the secant of the step
+    then exceeds the tangent rate at both ends, which on a smooth path it cannot by much.
+
+    Returns
+    -------
+    str
+        ``""``: the step is smooth; ``"refine"``: its secant exceeds :data:`HUMP` x both end
+        rates (or a rate is not known) and the step is wider than ``rel_tol``: halve it;
+        ``"limit"``: a step no wider than ``rel_tol`` whose secant exceeds :data:`SNAP` x both.
+    """
+    secant = (d2 - d1) / (a2 - a1)
+    if math.isfinite(s1) and math.isfinite(s2) and secant <= HUMP * max(s1, s2):
+        return ""
+    if (a2 - a1) / a1 > rel_tol:
+        return "refine"
+    return "limit" if not (math.isfinite(s1) and math.isfinite(s2)) or secant > SNAP * max(s1, s2) else ""
 
 
 def judge_path(
@@ -365,6 +430,8 @@ def judge_path(
     probe = PROBE * alpha
     u_lin = modes.linear_response(probe)
     curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, load_point(model, u_lin))]
+    rates = [curve[1][1] / probe] * 2  # tangent rate of each curve point (linear below the probe)
+    n_rates = 0
     first = _start(model, u_lin * (ramp[0] / PROBE), ramp[0] * alpha)
     states: list[Response] = []
     n_solves = n_eig = 0
@@ -394,8 +461,8 @@ def judge_path(
     def verdict(stable: bool, kind: str, failure: float | None, bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
         mu, vecs = eig.get(a, (None, None))
         mode = None if vecs is None else vecs[:, 0]
-        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin)
-        log.info("path judgement of %s at %gx: %s (%d solves, %d eigensolves, %.1f s)", model.name, alpha, v.summary(), n_solves, n_eig, v.seconds)
+        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin, n_rates)
+        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %.1f s)", model.name, alpha, v.summary(), n_solves, n_rates, n_eig, v.seconds)
         return v
 
     def judged(a: float, r: Response, at_end: bool) -> str:
@@ -408,19 +475,43 @@ def judge_path(
             return "bifurcation"
         return ""
 
-    # the ramp: a failure is a snap between two ramp points or a negative eigenvalue at the end
+    def step_test(a: float, r: Response) -> tuple[str, float]:
+        """:func:`hidden_snap` of the step from the last stable state to ``r``; and ``r``'s rate."""
+        nonlocal n_rates
+        n_rates += 1
+        rate = modes.rate(r.u)
+        (a1, d1), s1 = curve[-1], rates[-1]
+        d = load_point(model, r)
+        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, (d - d1) / (a - a1) / max(s1, rate))
+        return hidden_snap(a1, d1, s1, a, d, rate, rel_tol), rate
+
+    # the ramp: a failure is a snap between two ramp points (a jump, or a step that hides a
+    # limit however it is halved) or a negative eigenvalue at the end
     kind = ""
     failed_at = 0.0
-    for a in loads:
+    pending = list(loads)
+    rate = math.nan
+    while pending:
+        a = pending[0]
         r = solve(a, states[-1] if states else first)
-        kind = judged(a, r, a == top)
+        kind = judged(a, r, False)
+        if not kind:
+            how, rate = step_test(a, r)
+            if how == "refine":  # halve the step; the state at a is solved again from the midpoint
+                pending.insert(0, 0.5 * (curve[-1][0] + a))
+                continue
+            kind = how
+        if not kind and a == top and lowest(a, r) < 0.0:
+            kind = "bifurcation"
         if kind:
             failed_at = a
             break
         curve.append((a, load_point(model, r)))
+        rates.append(rate)
         states.append(r)
+        pending.pop(0)
     if not kind:
-        at_design = states[len(ramp) - 1]  # the state at alpha (the last is at margin x alpha)
+        at_design = states[[c[0] for c in curve[2:]].index(alpha)]  # the state at alpha (the last is at margin x alpha)
         return verdict(True, "stable", None, None, at_design, top)
 
     def probe_state() -> Response:
@@ -444,6 +535,7 @@ def judge_path(
             # too: it becomes the failed end, the rung below it the stable one
             hi, kind = lo, "bifurcation"
             curve.pop()
+            rates.pop()
             states.pop()
             if not states:
                 if lo == probe:
@@ -458,11 +550,15 @@ def judge_path(
             trial = math.sqrt(lo * hi)
         r = solve(trial, states[-1])
         how = judged(trial, r, True)
+        if not how:
+            hidden, rate = step_test(trial, r)
+            how = "limit" if hidden else ""  # a step that may hide a limit counts as failed (the bracket only narrows)
         if how:
             hi, kind = trial, how
         else:
             lo = trial
             curve.append((trial, load_point(model, r)))
+            rates.append(rate)
             states.append(r)
     mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
     if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
@@ -497,6 +593,10 @@ def hmps_snap_factor(
 ) -> SnapResult:
     """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
 
+    A snap is a jump (:func:`snapped`) or, where the backend has a tangent, a step that may hide
+    a limit (:func:`hidden_snap`): it is bracketed and bisected like one, and the confirming
+    step (no wider than ``rel_tol``, from the last stable state) decides.
+
     Parameters
     ----------
     model : VoxelModel
@@ -521,12 +621,16 @@ def hmps_snap_factor(
     ref = model if reference is None else reference
     hb = backend
     curve: list[tuple[float, float]] = [(0.0, 0.0)]
+    rates: list[float] = [math.nan]
     states: list[Response | None] = [None]
     solves = 0
     jump = 0.0
+    # the tangent rates of the hidden-snap test, where the backend has a tangent
+    tangent = TangentModes(model, hb) if hasattr(hb, "tangent_operator") or hasattr(hb, "system") else None
+    rate = math.nan
 
     def is_snap(a: float, r: Response | None) -> bool:
-        nonlocal jump
+        nonlocal jump, rate
         if r is None or not r.converged:
             jump = float("inf")
             return True
@@ -534,7 +638,14 @@ def hmps_snap_factor(
         d1 = curve[-1][1]
         jump = (d - d1) / max(abs(d1), 1e-30)
         log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
-        return snapped(curve, a, d)
+        if snapped(curve, a, d):
+            return True
+        if tangent is None or len(curve) < 2:
+            return False
+        rate = tangent.rate(r.u, reference=ref)
+        # a step that may hide a limit is bracketed like a snap; the confirming step, no wider
+        # than rel_tol, is a snap only if it still jumps (SNAP)
+        return bool(hidden_snap(curve[-1][0], d1, rates[-1], a, d, rate, rel_tol))
 
     def solve(a: float) -> Response | None:
         nonlocal solves
@@ -545,20 +656,21 @@ def hmps_snap_factor(
             log.info("the solve at %.6g x diverged: %s", a, exc)
             return None
 
-    def stable(a: float, r: Response) -> None:
+    def stable(a: float, r: Response, rate: float) -> None:
         curve.append((a, load_point(ref, r)))
+        rates.append(rate)
         states.append(r)
 
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
     r = solve(0.01 * start)
     if r is None or not r.converged:
         raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) did not converge")
-    stable(0.01 * start, r)
+    stable(0.01 * start, r, load_point(ref, r) / (0.01 * start))  # linear: the rate is the secant
     a = start
     while a <= max_factor:
         r = solve(a)
         if not is_snap(a, r):
-            stable(a, r)
+            stable(a, r, rate)
             if a >= max_factor:
                 break
             a = min(a * growth, max_factor)  # the last step lands on max_factor: "no snap up to" it holds
@@ -571,13 +683,13 @@ def hmps_snap_factor(
                 hi = mid
             else:
                 lo = mid
-                stable(mid, r)
+                stable(mid, r, rate)
         # confirm from the state 1 % below: a ramp step across a kink of the path (a stable
         # bifurcation) can look like a jump that a small step does not repeat
         r = solve(hi)
         if is_snap(hi, r):
             return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
-        stable(hi, r)
+        stable(hi, r, rate)
         if hi >= max_factor:
             break
         a = min(hi * growth, max_factor)

@@ -12,7 +12,7 @@ from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
 from optimize import runfolder as rf
 from optimize.driver import design_hash, run_in_folder
-from optimize.stability import TangentModes, judge_path
+from optimize.stability import RAMP, TangentModes, hidden_snap, judge_path
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
@@ -124,7 +124,7 @@ def test_a_stable_design_is_reported_stable(small_design) -> None:  # noqa: ANN0
     alpha = 0.8 * perfect.bifurcation_load_factor
     v = judge_path(HMPSBackend(), model, alpha)
     assert v.stable and v.failure_factor is None and v.margin is None and v.kind == "stable"
-    assert v.response.load_factor == alpha and v.solves == 2 and v.eigensolves == 1  # the coarse ramp, one eigensolve
+    assert v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1  # the coarse ramp (no step halved), one eigensolve
     # the lowest eigenvalue at 0.8 of the bifurcation: positive, below the zero-load HMPS floor (~0.09)
     assert 0.0 < v.lowest_eigenvalue < 0.09
     assert "stable at" in v.summary()
@@ -233,3 +233,63 @@ def test_a_run_with_no_stable_design_says_so(small_design, small_failure, tmp_pa
     assert data["load_factor"] == pytest.approx(1.4 * small_failure) and data["margin"] == pytest.approx(1 / 1.4, rel=0.05)
     # a user mistake: one line, exit 2
     assert main(["certify", str(tmp_path / "run")]) == 2
+
+
+def test_hidden_snap_on_closed_form_paths() -> None:
+    """The mean-value test of a ramp step, on paths whose every value is known."""
+    # a smooth softening path d = -ln(1 - a) (rate 1 / (1 - a), convex): the secant lies
+    # between the end rates, whatever the step
+    d, s = (lambda a: -np.log1p(-a)), (lambda a: 1.0 / (1.0 - a))
+    for a1, a2 in ((0.1, 0.5), (0.5, 0.9), (0.9, 0.99), (0.98, 0.99)):
+        assert hidden_snap(a1, d(a1), s(a1), a2, d(a2), s(a2), 0.02) == ""
+    # a stiffening path d = sqrt(a) (concave): the same
+    for a1, a2 in ((0.1, 0.5), (0.5, 1.0)):
+        assert hidden_snap(a1, a1**0.5, 0.5 * a1**-0.5, a2, a2**0.5, 0.5 * a2**-0.5, 0.02) == ""
+    # a linear path (rate 1) with a jump of 0.3 at a = 0.9 onto a parallel branch: a wide step
+    # across it is halved, a 1 % one is a snap (secant 31 x the rate), one beside it is smooth
+    jump = lambda a: a + 0.3 * (a > 0.9)  # noqa: E731
+    assert hidden_snap(0.5, jump(0.5), 1.0, 1.0, jump(1.0), 1.0, 0.02) == "refine"  # secant 1.6
+    assert hidden_snap(0.895, jump(0.895), 1.0, 0.904, jump(0.904), 1.0, 0.02) == "limit"
+    assert hidden_snap(0.91, jump(0.91), 1.0, 0.918, jump(0.918), 1.0, 0.02) == ""
+    # a continuous hump whose rate peaks at 2 between the ends of a 1 % step: under SNAP, smooth
+    assert hidden_snap(1.0, 0.0, 1.0, 1.01, 0.018, 1.0, 0.02) == ""
+    # an unknown end rate (the tangent's CG failed): suspect, halved, a failure once narrow
+    assert hidden_snap(0.5, 0.5, 1.0, 1.0, 1.0, float("nan"), 0.02) == "refine"
+    assert hidden_snap(0.99, 0.99, 1.0, 1.0, 1.0, float("nan"), 0.02) == "limit"
+
+
+def test_judgement_catches_a_limit_that_the_coarse_ramp_steps_over() -> None:
+    """The full beam's 1.6x design of the previous rule (history step 55 of the full-scale run
+    at 6 863x, docs/optimize.md): a limit at 0.98 of its load with a stable branch 1.0 mm
+    beyond it.  A one-step ramp lands on that branch and calls the design stable; the judgement
+    must find the limit, as a fine ramp (1 % steps, each from the last) does."""
+    cfg = load_text('[model]\nproblem = "clamped_beam"\nscale = 1.0\nload_edge = "top"\n', "full.toml")
+    model = cfg.build_model()
+    model = model.with_solid(io.load_design(Path(__file__).parent / "data" / "full_beam_1.6x_step55.npz", model).solid)
+    alpha = 6862.936972259757  # 1.6 x the small design's HMPS bifurcation (4 289.3x)
+    hb = HMPSBackend()
+    v = judge_path(hb, model, alpha, margin=1.02)
+    assert not v.stable and v.kind == "limit"
+    # the truth: load control from zero (0.5 and 0.8 of the load, then 1 % steps from 0.9, each
+    # from the last); the snap is the step whose load-point displacement jumps (measured:
+    # +1.1 mm from 6.43 mm, ten times a step below)
+    from optimize.stability import load_point
+
+    prev, last = None, None
+    for a in alpha * np.concatenate(([0.5, 0.8], np.arange(0.9, 1.0051, 0.01))):
+        prev = hb.solve(model, load_factor=float(a), initial=prev)
+        d = load_point(model, prev)
+        if a > 0.905 * alpha and d - last[1] > 0.05 * last[1]:  # a 1 % step moving it over 5 %
+            bracket = (last[0], float(a))
+            break
+        last = (float(a), d)
+    else:
+        pytest.fail("the fine ramp found no snap")
+    # the judgement's 2 % bracket overlaps the fine ramp's 1 % one, and its failure factor lies
+    # within 2 % of it (the failure tolerance)
+    assert v.bracket[0] <= bracket[1] and bracket[0] <= v.bracket[1]
+    assert v.failure_factor == pytest.approx(0.5 * sum(bracket), rel=0.02)
+    # the one-step ramp (0.5, 1.0) called it stable before the rate test (measured: stable up
+    # to 1.02x, lowest eigenvalue 0.0094); with it, its step is halved onto the same limit
+    coarse = judge_path(hb, model, alpha, ramp=(0.5, 1.0), margin=1.02)
+    assert not coarse.stable and coarse.failure_factor == pytest.approx(v.failure_factor, rel=0.02)
