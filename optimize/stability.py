@@ -494,15 +494,15 @@ def judge_path(
     while pending:
         a = pending[0]
         r = solve(a, states[-1] if states else first)
-        kind = judged(a, r, False)
+        # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
+        # humps of its own, and refining them would be wasted
+        kind = judged(a, r, a == top)
         if not kind:
             how, rate = step_test(a, r)
             if how == "refine":  # halve the step; the state at a is solved again from the midpoint
                 pending.insert(0, 0.5 * (curve[-1][0] + a))
                 continue
             kind = how
-        if not kind and a == top and lowest(a, r) < 0.0:
-            kind = "bifurcation"
         if kind:
             failed_at = a
             break
@@ -527,9 +527,12 @@ def judge_path(
 
     # narrow the bracket [lo, hi]: lo stable (its state warm-starts every trial), hi failed
     lo, hi = curve[-1][0], failed_at
-    while (hi - lo) / lo > rel_tol:
+    while True:
+        narrow = (hi - lo) / lo <= rel_tol
         mu_hi = eig.get(hi, (None,))[0]
-        mu_lo = eig[lo][0] if lo in eig else (lowest(lo, states[-1]) if mu_hi is not None else None)
+        # the stable end's eigenvalue where it steers the narrowing, and always at the end: a
+        # rung judged by the snap and rate tests alone may lie past a bifurcation
+        mu_lo = eig[lo][0] if lo in eig else (lowest(lo, states[-1]) if mu_hi is not None or narrow else None)
         if mu_lo is not None and mu_lo < 0.0:
             # the ramp point below was judged by the snap test alone and is past a bifurcation
             # too: it becomes the failed end, the rung below it the stable one
@@ -543,6 +546,8 @@ def judge_path(
                 states.append(probe_state())
             lo = curve[-1][0]
             continue
+        if narrow:
+            break
         if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
             t = mu_lo / (mu_lo - mu_hi)
             trial = lo + min(0.9, max(0.1, t)) * (hi - lo)  # regula falsi, kept inside the bracket
@@ -565,8 +570,6 @@ def judge_path(
         failure = lo + mu_lo / (mu_lo - mu_hi) * (hi - lo)  # the eigenvalue's zero, linear between the ends
     else:
         failure = 0.5 * (lo + hi)
-    if lo not in eig:
-        lowest(lo, states[-1])
     return verdict(False, kind, failure, (lo, hi), states[-1], lo)
 
 
