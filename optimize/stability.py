@@ -112,6 +112,19 @@ EIG_TOL = 1e-3
 EIG_MAXITER = 200
 
 
+#: The preconditioner of the eigenvalue and rate solves (``K_0^-1``): a sparse LU for models at
+#: most this many voxels thick in some direction (plate-like: little fill), else one smoothed-
+#: aggregation AMG V-cycle (pyamg, rigid-body modes) when the model has more than
+#: :data:`AMG_MIN_DOFS` free DOFs.  Measured (one thread, 2026-12-15): full beam small design
+#: (184 x 60 x 2, 14 628 DOFs) at 4 000x, LU 0.2 s + LOBPCG 59 iterations 2.4 s, AMG 197
+#: iterations 10.3 s; solid corner block at scale 0.3 (28 x 9 x 28, 24 150 DOFs) at 10 000x,
+#: LU 7.6 s + LOBPCG 111 iterations 21.6 s, AMG setup 2.8 s + 113 iterations 10.0 s (3D fill
+#: makes each LU solve dearer than a V-cycle; the iteration counts are the same), and SuperLU
+#: did not finish the half block (113 520 DOFs) in 220 s (issue 13).
+THIN = 4
+AMG_MIN_DOFS = 5_000
+
+
 class StabilityError(ValueError):
     """A judgement that cannot be made: the design is a mechanism, or a solve at a load in the
     linear range failed."""
@@ -141,15 +154,14 @@ class TangentModes:
         ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
     """
 
-    def __init__(self, model: VoxelModel, backend: Any) -> None:
-        from fem_reference.assembly import assemble_free, dofs_of, element_stiffness, lu_factor
+    def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
+        from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 
         self.model = model
         self.backend = backend
         self.dofs = dofs_of(model)
         self.Ke = element_stiffness(model.material.E, model.material.nu, model.l0)
         self.K0 = assemble_free(model, self.dofs, self.Ke)
-        self._lu = lu_factor(self.K0)
         self.n = self.dofs.n_free
         # LOBPCG's tolerance is absolute: the pencil is divided by the mean diagonal of K_0 so
         # that EIG_TOL is relative (unscaled, the residuals of ~1e2 N/m never met it)
@@ -157,6 +169,27 @@ class TangentModes:
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
         self.K0s = self.K0 / self.scale
+        if precondition not in ("auto", "lu", "amg"):
+            raise ValueError(f"precondition must be 'auto', 'lu' or 'amg', got {precondition!r}")
+        if precondition == "auto":
+            precondition = "amg" if min(model.shape) > THIN and self.n > AMG_MIN_DOFS else "lu"
+        self.precondition = precondition
+        self._M = self._lu_inverse() if precondition == "lu" else self._amg_inverse()
+
+    def _lu_inverse(self) -> sla.LinearOperator:
+        from fem_reference.assembly import lu_factor
+
+        lu = lu_factor(self.K0)
+        return sla.LinearOperator((self.n, self.n), matvec=lambda x: self.scale * lu.solve(np.ravel(x)), dtype=np.float64)
+
+    def _amg_inverse(self) -> sla.LinearOperator:
+        import pyamg
+
+        from fem_reference.assembly import rigid_body_modes
+
+        ml = pyamg.smoothed_aggregation_solver(self.K0s, B=rigid_body_modes(self.model, self.dofs), symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+        cycle = ml.aspreconditioner(cycle="V")  # approximates K0s^-1
+        return sla.LinearOperator((self.n, self.n), matvec=lambda x: cycle @ np.ravel(x), dtype=np.float64)
 
     def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
         """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`."""
@@ -171,7 +204,8 @@ class TangentModes:
         raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
 
     def _precondition(self) -> sla.LinearOperator:
-        return sla.LinearOperator((self.n, self.n), matvec=lambda x: self.scale * self._lu.solve(np.ravel(x)), dtype=np.float64)
+        """``K_0^-1`` (scaled as the pencil): a sparse LU, or one AMG V-cycle (:data:`THIN`)."""
+        return self._M
 
     def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` lowest eigenvalues of ``(K_t(u), K_0)`` at a state and their modes.

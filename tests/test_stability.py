@@ -293,3 +293,23 @@ def test_judgement_catches_a_limit_that_the_coarse_ramp_steps_over() -> None:
     # to 1.02x, lowest eigenvalue 0.0094); with it, its step is halved onto the same limit
     coarse = judge_path(hb, model, alpha, ramp=(0.5, 1.0), margin=1.02)
     assert not coarse.stable and coarse.failure_factor == pytest.approx(v.failure_factor, rel=0.02)
+
+
+def test_the_amg_preconditioner_gives_the_lu_answers_in_3d() -> None:
+    """A 3D model's eigenvalue and rate solves run on an AMG V-cycle (SuperLU's 3D fill does not
+    scale): the preconditioner changes the iterations, never the answer."""
+    from voxel.problems import corner_block
+
+    model = corner_block(scale=0.2)  # 18 x 6 x 18 voxels, 7 000+ free DOFs: AMG by default
+    hb = HMPSBackend()
+    r = hb.solve(model, load_factor=5000.0)
+    amg, lu = TangentModes(model, hb), TangentModes(model, hb, precondition="lu")
+    assert amg.precondition == "amg" and lu.precondition == "lu"
+    mu_amg, mu_lu = amg.lowest(r.u)[0][0], lu.lowest(r.u)[0][0]
+    # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes the eigenvalue to
+    # ~EIG_TOL^2 relative (Rayleigh quotient); 1e-4 leaves room for the iteration paths
+    assert mu_amg > 0 and mu_amg == pytest.approx(mu_lu, rel=1e-4)
+    # CG to RATE_TOL = 1e-5 on either: the rates agree to that
+    assert amg.rate(r.u) == pytest.approx(lu.rate(r.u), rel=1e-4)
+    with pytest.raises(ValueError, match="precondition"):
+        TangentModes(model, hb, precondition="ilu")
