@@ -533,6 +533,10 @@ def judge_path(
         kind = judged(a, r, a == top)
         if not kind:
             how, rate = step_test(a, r)
+            if how and a not in eig and lowest(a, r) < 0.0:
+                # a suspect step that ends past a bifurcation: no refinement, the bracket is
+                # narrowed by the eigenvalue
+                how = "bifurcation"
             if how == "refine":  # halve the step; the state at a is solved again from the midpoint
                 pending.insert(0, 0.5 * (curve[-1][0] + a))
                 continue
