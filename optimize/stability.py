@@ -539,6 +539,7 @@ def judge_path(
                 how = "bifurcation"
             if how == "refine":  # halve the step; the state at a is solved again from the midpoint
                 pending.insert(0, 0.5 * (curve[-1][0] + a))
+                eig.pop(a, None)  # that state is another one
                 continue
             kind = how
         if kind:
