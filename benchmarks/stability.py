@@ -32,6 +32,7 @@ BEAM = """
 problem = "clamped_beam"
 scale = {scale}
 load_edge = "top"
+load_width = {width}
 [solver]
 backend = "hmps"
 load_factor = {alpha}
@@ -50,12 +51,13 @@ def main() -> int:
     p.add_argument("--scale", type=float, default=0.25)
     p.add_argument("--ratios", default="1.4,1.6")
     p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--load-width", type=int, default=0, help="mid-span load pad width in voxels (0: the point load)")
     p.add_argument("--cost", action="store_true")
     p.add_argument("--out", default="runs/bench-stability")
     args = p.parse_args()
     out = Path(args.out)
-    small_dir = out / f"small-{args.scale:g}"
-    cfg = load_text(BEAM.format(scale=args.scale, alpha=1.0, rate=0.05, steps=0), "small")
+    small_dir = out / (f"small-{args.scale:g}" + (f"-pad{args.load_width}" if args.load_width else ""))
+    cfg = load_text(BEAM.format(scale=args.scale, width=args.load_width, alpha=1.0, rate=0.05, steps=0), "small")
     if not (small_dir / "best.npz").exists():
         run_in_folder(cfg, small_dir)
     model = cfg.build_model()
@@ -83,9 +85,9 @@ def main() -> int:
     runs = []
     for ratio in (float(x) for x in args.ratios.split(",") if x):
         alpha = ratio * base
-        c = load_text(BEAM.format(scale=args.scale, alpha=alpha, rate=0.01, steps=args.steps), f"ratio {ratio}")
+        c = load_text(BEAM.format(scale=args.scale, width=args.load_width, alpha=alpha, rate=0.01, steps=args.steps), f"ratio {ratio}")
         t = time.perf_counter()
-        opt = run_in_folder(c, out / f"ca-{args.scale:g}-{ratio:g}", design, sys.argv)
+        opt = run_in_folder(c, out / (f"ca-{args.scale:g}-{ratio:g}" + (f"-pad{args.load_width}" if args.load_width else "")), design, sys.argv)
         wall = time.perf_counter() - t
         cert = opt.certificate
         rec = {"ratio": ratio, "load_factor": alpha, "analyses": opt.step, "wall_s": wall, "times": opt.times,

@@ -137,6 +137,47 @@ def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
     return float((model.loads * u).sum() / np.abs(model.loads).sum())
 
 
+def min_jacobian(model: VoxelModel, u: np.ndarray) -> float:
+    """Smallest ``det F`` at the corners of the solid voxels for a node-grid displacement ``u``.
+
+    ``F`` is the exact Jacobian of each voxel's trilinear map at its 8 corners: its columns are
+    the unit vectors plus the displacement differences along the voxel's edges from that
+    corner over ``l0``.  ``<= 0``: a voxel is inverted, and the state is no admissible
+    equilibrium however small its residual (St Venant-Kirchhoff loses stability in compression
+    at a stretch of 1/sqrt(3) and, inverted, stiffens again: a point load drives it there).
+
+    Parameters
+    ----------
+    model : VoxelModel
+    u : ndarray, shape (nx+1, ny+1, nz+1, 3)
+        [m]
+
+    Returns
+    -------
+    float
+        1 for no deformation; +inf for a model with no solid voxel.
+    """
+    solid = model.solid
+    if not solid.any():
+        return math.inf
+    nx, ny, nz = model.shape
+    g = u / model.l0
+    dx = g[1:, :, :] - g[:-1, :, :]  # (nx, ny+1, nz+1, 3): along the x edges
+    dy = g[:, 1:, :] - g[:, :-1, :]
+    dz = g[:, :, 1:] - g[:, :, :-1]
+    eye = np.eye(3)
+    worst = math.inf
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                F = np.empty((nx, ny, nz, 3, 3))
+                F[..., :, 0] = eye[0] + dx[:, cy : cy + ny, cz : cz + nz]
+                F[..., :, 1] = eye[1] + dy[cx : cx + nx, :, cz : cz + nz]
+                F[..., :, 2] = eye[2] + dz[cx : cx + nx, cy : cy + ny, :]
+                worst = min(worst, float(np.linalg.det(F[solid]).min()))
+    return worst
+
+
 def _start(model: VoxelModel, u: np.ndarray, load_factor: float) -> Response:
     """A displacement field as a warm start for a backend's solve at ``load_factor``."""
     return Response(u=u, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=load_factor, converged=True, active=model.active_nodes)
@@ -306,7 +347,9 @@ class PathVerdict:
         Last stable and first failed load factors.
     kind : str
         ``"stable"``, ``"bifurcation"`` (a negative tangent eigenvalue on the path reached),
-        ``"limit"`` (a snap onto a remote branch) or ``"no-convergence"``.
+        ``"limit"`` (a snap onto a remote branch), ``"inversion"`` (a voxel turned inside out:
+        :func:`min_jacobian`, the material's own collapse, e.g. under a point load) or
+        ``"no-convergence"``.
     lowest_eigenvalue : float or None
         Lowest eigenvalue of ``(K_t, K_0)`` at the design load (stable) or at the last stable
         state of the bracket where it was computed.
@@ -503,6 +546,8 @@ def judge_path(
         """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed."""
         if r is None or not r.converged:
             return "no-convergence"
+        if min_jacobian(model, r.u) <= 0.0:
+            return "inversion"
         if snapped(curve, a, load_point(model, r)):
             return "limit"
         if at_end and lowest(a, r) < 0.0:

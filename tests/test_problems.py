@@ -50,6 +50,29 @@ def test_clamped_beam_top_edge_and_scaling() -> None:
     np.testing.assert_allclose(q.load_resultant, [0.0, -15.0, 0.0], atol=1e-14)
 
 
+def test_clamped_beam_load_pad() -> None:
+    """``load_width``: P as a uniform pressure over w voxels about mid-span, on solid voxels."""
+    point, pad = clamped_beam(load_edge="top"), clamped_beam(load_edge="top", load_width=8)
+    assert pad.shape == point.shape and "pad 8" in pad.name and "pad" not in point.name
+    np.testing.assert_allclose(pad.load_resultant, [0.0, -15.0, 0.0], rtol=0, atol=1e-13)
+    # node lines 88..96 of the top edge, weights (1/2, 1, ..., 1, 1/2) / 8 along x, the
+    # through-thickness tent (1/4, 1/2, 1/4): an end line carries 15 / 16 N, an inner one 15 / 8
+    lines = sorted({i for i, _, _ in _loaded(pad)})
+    assert lines == list(range(88, 97)) and {j for _, j, _ in _loaded(pad)} == {60}
+    np.testing.assert_allclose(pad.loads[88, 60, :, 1].sum(), -15.0 / 16, rtol=1e-14)
+    np.testing.assert_allclose(pad.loads[92, 60, :, 1], -15.0 / 8 * np.array([0.25, 0.5, 0.25]), rtol=1e-14)
+    # the voxels touching a loaded node are fixed solid: 87..96 of the top row (the point load: 91, 92)
+    assert np.all(pad.kind[87:97, 59] == FIXED_SOLID) and pad.kind[86, 59, 0] == DESIGN and pad.kind[97, 59, 0] == DESIGN
+    assert np.all(pad.kind[91:93, 59] == FIXED_SOLID) and point.kind[90, 59, 0] == DESIGN
+    # mirror-symmetric, like every problem
+    np.testing.assert_allclose(mirror_field(pad.loads, 0, vector=True), pad.loads, atol=1e-15)
+    # width 0 is the point load itself, and an odd or over-wide pad is refused
+    np.testing.assert_array_equal(clamped_beam(load_edge="top", load_width=0).loads, point.loads)
+    for bad in (3, 200):
+        with pytest.raises(ValueError, match="load_width"):
+            clamped_beam(load_width=bad)
+
+
 def test_corner_block_full_scale() -> None:
     m = corner_block()
     assert m.shape == (94, 30, 94) and m.n_voxels == 265080

@@ -12,11 +12,11 @@ from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
 from optimize import runfolder as rf
 from optimize.driver import design_hash, run_in_folder
-from optimize.stability import RAMP, TangentModes, hidden_snap, judge_path
+from optimize.stability import RAMP, TangentModes, hidden_snap, judge_path, min_jacobian
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
-from voxel.problems import arch
+from voxel.problems import arch, cantilever
 
 from .conftest import cli, kill_and_resume
 
@@ -258,41 +258,41 @@ def test_hidden_snap_on_closed_form_paths() -> None:
     assert hidden_snap(0.99, 0.99, 1.0, 1.0, 1.0, float("nan"), 0.02) == "limit"
 
 
-def test_judgement_catches_a_limit_that_the_coarse_ramp_steps_over() -> None:
-    """The full beam's 1.6x design of the previous rule (history step 55 of the full-scale run
-    at 6 863x, docs/optimize.md): a limit at 0.98 of its load with a stable branch 1.0 mm
-    beyond it.  A one-step ramp lands on that branch and calls the design stable; the judgement
-    must find the limit, as a fine ramp (1 % steps, each from the last) does."""
+def test_judgement_finds_the_point_load_collapse_where_fem_does() -> None:
+    """The full beam's 1.6x design of the previous judgement (history step 55 of the full-scale
+    run at 6 863x, docs/optimize.md), which that judgement called stable and whose certificate
+    failed: the FEM-TL arc-length has a limit at 6 181.4x, where the hex8 voxels under the
+    point load collapse.  HMPS particles pass through that collapse (they invert and stiffen
+    again; the path then snaps at 6 725x, 1.0 mm onto a stable branch, which a coarse ramp
+    steps over); the judgement must find the failure where FEM does."""
     cfg = load_text('[model]\nproblem = "clamped_beam"\nscale = 1.0\nload_edge = "top"\n', "full.toml")
     model = cfg.build_model()
     model = model.with_solid(io.load_design(Path(__file__).parent / "data" / "full_beam_1.6x_step55.npz", model).solid)
     alpha = 6862.936972259757  # 1.6 x the small design's HMPS bifurcation (4 289.3x)
-    hb = HMPSBackend()
-    v = judge_path(hb, model, alpha, margin=1.02)
-    assert not v.stable and v.kind == "limit"
-    # the truth: load control from zero (0.5 and 0.8 of the load, then 1 % steps from 0.9, each
-    # from the last); the snap is the step whose load-point displacement jumps (measured:
-    # +1.1 mm from 6.43 mm, ten times a step below)
-    from optimize.stability import load_point
+    fem_limit = 6181.384137139423  # certificate.json of that run: FEM-TL arc-length limit
+    v = judge_path(HMPSBackend(), model, alpha, margin=1.02)
+    assert not v.stable and v.kind == "inversion"
+    # measured 6 181.5x: the same collapse; 2 % is the judgement's failure tolerance
+    assert v.failure_factor == pytest.approx(fem_limit, rel=0.02)
+    assert v.bracket[0] <= fem_limit * 1.02 and fem_limit <= v.bracket[1] * 1.02
+    # the state returned (the last one before it) is admissible
+    assert min_jacobian(model, v.response.u) > 0.0
 
-    prev, last = None, None
-    for a in alpha * np.concatenate(([0.5, 0.8], np.arange(0.9, 1.0051, 0.01))):
-        prev = hb.solve(model, load_factor=float(a), initial=prev)
-        d = load_point(model, prev)
-        if a > 0.905 * alpha and d - last[1] > 0.05 * last[1]:  # a 1 % step moving it over 5 %
-            bracket = (last[0], float(a))
-            break
-        last = (float(a), d)
-    else:
-        pytest.fail("the fine ramp found no snap")
-    # the judgement's 2 % bracket overlaps the fine ramp's 1 % one, and its failure factor lies
-    # within 2 % of it (the failure tolerance)
-    assert v.bracket[0] <= bracket[1] and bracket[0] <= v.bracket[1]
-    assert v.failure_factor == pytest.approx(0.5 * sum(bracket), rel=0.02)
-    # the one-step ramp (0.5, 1.0) called it stable before the rate test (measured: stable up
-    # to 1.02x, lowest eigenvalue 0.0094); with it, its step is halved onto the same limit
-    coarse = judge_path(hb, model, alpha, ramp=(0.5, 1.0), margin=1.02)
-    assert not coarse.stable and coarse.failure_factor == pytest.approx(v.failure_factor, rel=0.02)
+
+def test_min_jacobian_of_known_fields() -> None:
+    """``det F`` of the voxels' trilinear maps, against fields whose F is known."""
+    m = cantilever(nx=3, ny=2, nz=2)
+    X = m.node_coordinates()
+    assert min_jacobian(m, np.zeros(m.node_shape + (3,))) == pytest.approx(1.0, abs=1e-14)
+    # a homogeneous F: u = (F - I) X, det F exactly
+    F = np.array([[0.9, 0.2, 0.0], [0.0, 0.7, 0.1], [0.05, 0.0, 1.1]])
+    u = X @ (F - np.eye(3)).T
+    assert min_jacobian(m, u) == pytest.approx(np.linalg.det(F), rel=1e-12)
+    # a uniaxial compression to stretch 0.4 in one voxel column, and then through zero
+    for s, sign in ((0.4, 1), (-0.2, -1)):
+        u = np.zeros(m.node_shape + (3,))
+        u[2, ..., 0] = (s - 1.0) * m.l0  # node plane 2 moved: voxel column 1 at stretch s, column 2 at 2 - s
+        assert np.sign(min_jacobian(m, u)) == sign and min_jacobian(m, u) == pytest.approx(s, rel=1e-12)
 
 
 def test_the_amg_preconditioner_gives_the_lu_answers_in_3d() -> None:

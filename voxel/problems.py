@@ -46,6 +46,7 @@ class ClampedBeamParams:
     load_edge: str = param("bottom", str, "edge of the mid-span load", choices=("bottom", "top"))
     P: float = param(15.0, float, "total downward (-y) point load at load factor 1", "N", gt=0.0)
     l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
+    load_width: int = param(0, int, "width of the mid-span load pad (even; 0 = the paper's point load on one node line)", "voxels", ge=0)
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,7 @@ def clamped_beam(
     P: float = 15.0,
     l0: float = 1e-3,
     material: Material = STEEL,
+    load_width: int = 0,
 ) -> VoxelModel:
     """The paper's beam clamped at both ends (Fig. 2), all voxels solid.
 
@@ -125,6 +127,15 @@ def clamped_beam(
         Voxel edge [m].
     material : Material
         Defaults to the paper's steel.
+    load_width : int
+        0 (the paper's): ``P`` on the one node line at mid-span.  An even ``w > 0``: ``P`` as a
+        uniform pressure over the ``w`` voxels about mid-span (its ``w + 1`` node lines weighted
+        1/2, 1, ..., 1, 1/2, over ``w``); the voxels it touches are fixed solid, as under
+        every load (a pad one voxel deep, ``w + 2`` wide).  A point load
+        on a hyperelastic voxel model has a ceiling of its own: at ~6 700x (HMPS; FEM ~6 150x)
+        the St Venant-Kirchhoff material under the top-loaded full beam's load line collapses
+        in compression (principal stretch 0.51, below SVK's limit 1/sqrt(3), then inverts),
+        whatever the topology (docs/optimize.md); a pad is what an engineer would model.
 
     Returns
     -------
@@ -147,8 +158,17 @@ def clamped_beam(
     fixed[..., 2] = True  # plane model: z fixed everywhere
     loads = np.zeros((nx + 1, ny + 1, nz + 1, 3))
     iy = 0 if load_edge == "bottom" else ny
-    loads[nx // 2, iy, :, 1] = -P * TENT_WEIGHTS
-    return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("x",), f"clamped_beam(scale={scale:g}, {load_edge})")
+    if load_width == 0:
+        loads[nx // 2, iy, :, 1] = -P * TENT_WEIGHTS
+    else:
+        free_span = nx - 2 * SUPPORT_VOXELS
+        if load_width % 2 or load_width > free_span:
+            raise ValueError(f"load_width must be even and at most the free span ({free_span} voxels), got {load_width}")
+        h = load_width // 2
+        along = np.ones(load_width + 1)
+        along[[0, -1]] = 0.5
+        loads[nx // 2 - h : nx // 2 + h + 1, iy, :, 1] = -P * np.outer(along / load_width, TENT_WEIGHTS)
+    return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("x",), f"clamped_beam(scale={scale:g}, {load_edge}" + (f", pad {load_width})" if load_width else ")"))
 
 
 def corner_block(
