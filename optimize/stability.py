@@ -10,6 +10,7 @@ Two questions, two tools:
   eigenvalue of the tangent stiffness at the state reached (a perfectly symmetric model
   relaxed symmetrically stays on its symmetric branch past a bifurcation, under HMPS
   relaxation as under Newton, so that state is an unstable equilibrium: the tangent tells).
+  A state with an inverted voxel (:func:`min_jacobian`) is no equilibrium at all: a failure.
   A failure is bracketed between the last stable and the first failed load and narrowed to
   ``rel_tol`` (2 %), by linear interpolation of the lowest eigenvalue where both ends have
   one (it is nearly linear in the load through a bifurcation), by bisection otherwise.
@@ -193,6 +194,8 @@ class TangentModes:
         The design.
     backend : Backend
         ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
+    precondition : {"auto", "lu", "amg"}
+        How ``K_0^-1`` is applied (see :data:`THIN`): ``auto`` takes AMG for 3D models.
     """
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
@@ -680,7 +683,8 @@ def hmps_snap_factor(
 ) -> SnapResult:
     """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
 
-    A snap is a jump (:func:`snapped`) or, where the backend has a tangent, a step that may hide
+    A snap is a jump (:func:`snapped`), an inverted voxel (:func:`min_jacobian`) or, where the
+    backend has a tangent, a step that may hide
     a limit (:func:`hidden_snap`): it is bracketed and bisected like one, and the confirming
     step (no wider than ``rel_tol``, from the last stable state) decides.
 
@@ -725,7 +729,7 @@ def hmps_snap_factor(
         d1 = curve[-1][1]
         jump = (d - d1) / max(abs(d1), 1e-30)
         log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
-        if snapped(curve, a, d):
+        if snapped(curve, a, d) or min_jacobian(model, r.u) <= 0.0:  # a jump, or a voxel turned inside out
             return True
         if tangent is None or len(curve) < 2:
             return False
