@@ -684,9 +684,9 @@ def hmps_snap_factor(
     """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
 
     A snap is a jump (:func:`snapped`), an inverted voxel (:func:`min_jacobian`) or, where the
-    backend has a tangent, a step that may hide
-    a limit (:func:`hidden_snap`): it is bracketed and bisected like one, and the confirming
-    step (no wider than ``rel_tol``, from the last stable state) decides.
+    backend has a tangent, a step that may hide a limit (:func:`hidden_snap`): it is bracketed
+    and bisected like one, and the confirming step (no wider than ``rel_tol``, from the last
+    stable state) decides.
 
     Parameters
     ----------
