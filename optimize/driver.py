@@ -200,6 +200,7 @@ class CAIESO:
         self.failed_removals = 0  # consecutive removal trials from the last stable design that failed
         self.trial = False  # the current design is a trial change of the last stable design
         self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
+        self.min_stable: int | None = None  # fewest solid voxels of a stable design so far (above the target, tabu lasts until it falls)
         self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
         self.certificate = None  # the best design's certificate (finish)
         self.certificate_error = ""
@@ -210,6 +211,7 @@ class CAIESO:
             "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
             "targets": self.targets, "best": self.best, "finished": self.finished, "stop_reason": self.stop_reason,
             "history_rows": self.step, "pvd": self.series.entries, "times": self.times, "eta": self.eta, "mu_floor": self._mu_floor, "failed_removals": self.failed_removals, "trial": self.trial,
+            "min_stable": self.min_stable,
         }
 
     def checkpoint(self) -> None:
@@ -237,6 +239,7 @@ class CAIESO:
         self._mu_floor = state.get("mu_floor")
         self.failed_removals = int(state.get("failed_removals", 0))
         self.trial = bool(state.get("trial", False))
+        self.min_stable = state.get("min_stable")
         self.protected = arrays["protected"].astype(bool) if "protected" in arrays else None
         self.prev_mode = arrays.get("prev_mode")
         self.tabu = arrays["tabu"].astype(bool) if "tabu" in arrays else None
@@ -422,7 +425,8 @@ class CAIESO:
           CA adds, above it IESO removes (sparing the voxels the last CA step added); either
           change is a *trial* of ``S``;
         * unstable, a trial of ``S``: the change broke it: back to ``S``, the voxels the trial
-          removed become tabu (until the next stable design), and the next-lowest ones are
+          removed become tabu (until a stable design at the target, or one smaller than any
+          before), and the next-lowest ones are
           removed instead, half as many each retry; after :data:`MAX_FAILED_REMOVALS` failed trials in a row, an
           exchange (CA adds to ``S``, as many of the lowest are removed) moves material;
         * unstable before any stable design (the start design, or one CA growth has not yet
@@ -433,8 +437,16 @@ class CAIESO:
         """
         kind = self.model.kind
         if stable:
-            if self.stable_solid is None or not np.array_equal(self.stable_solid, self.solid):
+            # the tabu and tried exchanges are forgotten when the rule has made progress: at the
+            # target, any new stable design; above it, only a stable design smaller than every
+            # one before (measured, full beam with a pad at 1.6x: forgetting them at every new
+            # stable design above the target cycled with period ~10 at 0.2016-0.2036 volume for
+            # 50 steps, the same 44-voxel removal failing at 1.010x each time)
+            n_solid = int(np.count_nonzero(self.solid))
+            changed = self.stable_solid is None or not np.array_equal(self.stable_solid, self.solid)
+            if changed and (at_target or self.min_stable is None or n_solid < self.min_stable):
                 self.tabu, self.tried_adds = None, None
+            self.min_stable = n_solid if self.min_stable is None else min(self.min_stable, n_solid)
             self.stable_solid, self.stable_alpha = self.solid.copy(), alpha
             self.failed_removals = 0
             self.trial = True
