@@ -718,6 +718,7 @@ def hmps_snap_factor(
     jump = 0.0
     # the tangent rates of the hidden-snap test, where the backend has a tangent
     tangent = TangentModes(model, hb) if hasattr(hb, "tangent_operator") or hasattr(hb, "system") else None
+    voxels = hasattr(model, "solid")  # a stand-in model (tests) has no voxels to invert
     rate = math.nan
 
     def is_snap(a: float, r: Response | None) -> bool:
@@ -729,7 +730,7 @@ def hmps_snap_factor(
         d1 = curve[-1][1]
         jump = (d - d1) / max(abs(d1), 1e-30)
         log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
-        if snapped(curve, a, d) or min_jacobian(model, r.u) <= 0.0:  # a jump, or a voxel turned inside out
+        if snapped(curve, a, d) or (voxels and min_jacobian(model, r.u) <= 0.0):  # a jump, or a voxel turned inside out
             return True
         if tangent is None or len(curve) < 2:
             return False
