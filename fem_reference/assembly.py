@@ -203,6 +203,15 @@ def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     return np.ascontiguousarray(B[:, keep])
 
 
+def amg_hierarchy(K: scipy.sparse.csr_matrix, modes: np.ndarray | None):  # noqa: ANN201
+    """pyamg smoothed aggregation for an SPD elasticity matrix ``K`` with near-null space ``modes``
+    (the rigid-body modes): the hierarchy behind :func:`solve_linear`'s AMG-CG and the
+    stability judgement's preconditioner."""
+    import pyamg
+
+    return pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+
+
 def solve_linear(
     K: scipy.sparse.csr_matrix,
     f: np.ndarray,
@@ -234,9 +243,7 @@ def solve_linear(
         x = lu.solve(f)
         info = {"solver": "direct", "solve_s": time.perf_counter() - t}
     else:
-        import pyamg
-
-        ml = pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+        ml = amg_hierarchy(K, modes)
         res: list[float] = []
         x = ml.solve(f, tol=cg_rtol, accel="cg", maxiter=2000, residuals=res)
         rel = float(np.linalg.norm(f - K @ x) / np.linalg.norm(f))

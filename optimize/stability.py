@@ -227,12 +227,9 @@ class TangentModes:
         return sla.LinearOperator((self.n, self.n), matvec=lambda x: self.scale * lu.solve(np.ravel(x)), dtype=np.float64)
 
     def _amg_inverse(self) -> sla.LinearOperator:
-        import pyamg
+        from fem_reference.assembly import amg_hierarchy, rigid_body_modes
 
-        from fem_reference.assembly import rigid_body_modes
-
-        ml = pyamg.smoothed_aggregation_solver(self.K0s, B=rigid_body_modes(self.model, self.dofs), symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
-        cycle = ml.aspreconditioner(cycle="V")  # approximates K0s^-1
+        cycle = amg_hierarchy(self.K0s, rigid_body_modes(self.model, self.dofs)).aspreconditioner(cycle="V")  # approximates K0s^-1
         return sla.LinearOperator((self.n, self.n), matvec=lambda x: cycle @ np.ravel(x), dtype=np.float64)
 
     def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
@@ -470,10 +467,13 @@ def judge_path(
     The ramp: the linear response (:meth:`TangentModes.linear_response`, the reference
     stiffness of the snap test), then one static solve at each ``ramp`` fraction of ``alpha``,
     the first started from the linear response, each next one from the last; the lowest
-    tangent eigenvalue at the design load.  A ramp point below the design load is judged by
-    the snap test alone; when the narrowing finds its eigenvalue negative (the design
-    bifurcated below it) it becomes the failed end and the rung below it (down to a solve at
-    the probe load) the stable one.  A solve that diverges counts as not converged.
+    tangent eigenvalue at the design load.  Every state is checked for inverted voxels
+    (:func:`min_jacobian`) and a snap (:func:`snapped`), every step for a snap it may hide
+    (:func:`hidden_snap`: a suspect step has its end's eigenvalue computed, then is halved).
+    A ramp point below the design load gets no eigenvalue otherwise; when the narrowing finds
+    it negative (the design bifurcated below it) it becomes the failed end and the rung below
+    it (down to a solve at the probe load) the stable one.  A solve that diverges counts as
+    not converged.
 
     Parameters
     ----------

@@ -131,10 +131,10 @@ def clamped_beam(
         0 (the paper's): ``P`` on the one node line at mid-span.  An even ``w > 0``: ``P`` as a
         uniform pressure over the ``w`` voxels about mid-span (its ``w + 1`` node lines weighted
         1/2, 1, ..., 1, 1/2, over ``w``); the voxels it touches are fixed solid, as under
-        every load (a pad one voxel deep, ``w + 2`` wide).  A point load
-        on a hyperelastic voxel model has a ceiling of its own: at ~6 700x (HMPS; FEM ~6 150x)
-        the St Venant-Kirchhoff material under the top-loaded full beam's load line collapses
-        in compression (principal stretch 0.51, below SVK's limit 1/sqrt(3), then inverts),
+        every load (a pad one voxel deep, ``w + 2`` wide).  A point load on a hyperelastic
+        voxel model has a ceiling of its own: at ~6 000-6 200x the St Venant-Kirchhoff voxels
+        under the top-loaded full beam's load line collapse in compression (a principal
+        stretch below SVK's limit 1/sqrt(3), then inversion; FEM's arc-length stops there),
         whatever the topology (docs/optimize.md); a pad is what an engineer would model.
 
     Returns
