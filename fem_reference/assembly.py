@@ -19,7 +19,6 @@ import functools
 import itertools
 import logging
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
@@ -28,7 +27,7 @@ from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
 from skfem.models.elasticity import linear_elasticity
 
 from voxel.model import CORNERS, VoxelModel
-from voxel import topology
+from voxel.stiffness import Dofs, amg_hierarchy, dofs_of, rigid_body_modes  # noqa: F401  (re-exported: the FEM's numbering is the shared one)
 from voxel.topology import parts
 
 log = logging.getLogger(__name__)
@@ -67,61 +66,6 @@ def element_stiffness(E: float, nu: float, l0: float) -> np.ndarray:
     Ke = 0.5 * (Ke + Ke.T)  # symmetric to round-off already; make it exact
     Ke.setflags(write=False)
     return Ke
-
-
-@dataclass(frozen=True, eq=False)
-class Dofs:
-    """DOF numbering of a model.
-
-    Attributes
-    ----------
-    grid_nodes : ndarray of int64, shape (Np,)
-        Flat node-grid index of each mesh point (active nodes, C order).
-    point_of : ndarray of int64, shape (n_nodes,)
-        Mesh point of each grid node, -1 for inactive ones.
-    free : ndarray of bool, shape (3 Np,)
-        Unsupported DOFs.
-    free_index : ndarray of int64, shape (3 Np,)
-        Position of each DOF among the free ones, -1 for supported ones.
-    """
-
-    grid_nodes: np.ndarray
-    point_of: np.ndarray
-    free: np.ndarray
-    free_index: np.ndarray
-
-    @property
-    def n_dofs(self) -> int:
-        """All DOFs, 3 per mesh point."""
-        return 3 * int(self.grid_nodes.size)
-
-    @property
-    def n_free(self) -> int:
-        """Free DOFs."""
-        return int(self.free.sum())
-
-    def to_grid(self, model: VoxelModel, x_free: np.ndarray) -> np.ndarray:
-        """A free-DOF vector as a node-grid field (nx+1, ny+1, nz+1, 3), zeros elsewhere."""
-        full = np.zeros(self.n_dofs)
-        full[self.free] = x_free
-        out = np.zeros((model.n_nodes, 3))
-        out[self.grid_nodes] = full.reshape(-1, 3)
-        return out.reshape(model.node_shape + (3,))
-
-    def from_grid(self, field: np.ndarray) -> np.ndarray:
-        """The free-DOF vector of a node-grid field (nx+1, ny+1, nz+1, 3)."""
-        return field.reshape(-1, 3)[self.grid_nodes].ravel()[self.free]
-
-
-def dofs_of(model: VoxelModel) -> Dofs:
-    """The DOF numbering of ``model``'s active nodes, with its effective supports."""
-    grid_nodes = np.flatnonzero(model.active_nodes.ravel())
-    point_of = np.full(model.n_nodes, -1, dtype=np.int64)
-    point_of[grid_nodes] = np.arange(grid_nodes.size)
-    free = ~model.effective_fixed.reshape(-1, 3)[grid_nodes].ravel()
-    free_index = np.full(free.size, -1, dtype=np.int64)
-    free_index[free] = np.arange(int(free.sum()))
-    return Dofs(grid_nodes=grid_nodes, point_of=point_of, free=free, free_index=free_index)
 
 
 def check_supported(model: VoxelModel) -> None:
@@ -193,23 +137,6 @@ def pattern_free(model: VoxelModel, dofs: Dofs) -> scipy.sparse.csr_matrix:
     K = assemble_free(model, dofs, np.ones((24, 24)))
     K.data[:] = 0.0
     return K
-
-
-def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
-    """The six rigid-body modes at the free DOFs (columns that vanish are dropped), (n_free, <=6)."""
-    X = model.node_coordinates().reshape(-1, 3)[dofs.grid_nodes]
-    B = topology.rigid_body_modes((X - X.mean(axis=0)) / model.l0).reshape(-1, 6)[dofs.free]
-    keep = np.linalg.norm(B, axis=0) > 0
-    return np.ascontiguousarray(B[:, keep])
-
-
-def amg_hierarchy(K: scipy.sparse.csr_matrix, modes: np.ndarray | None):  # noqa: ANN201
-    """pyamg smoothed aggregation for an SPD elasticity matrix ``K`` with near-null space ``modes``
-    (the rigid-body modes): the hierarchy behind :func:`solve_linear`'s AMG-CG and the
-    stability judgement's preconditioner."""
-    import pyamg
-
-    return pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
 
 
 def solve_linear(

@@ -97,8 +97,64 @@ def _bond_force(a, k, o, tt, mk, wk, r0, Q):  # noqa: ANN001, ANN202
     )
 
 
+@njit(inline="always", fastmath=FASTMATH)
+def _accumulate(i0, L, g0, mask, off, r0, wk, u, vol_g):  # noqa: ANN001, ANN202
+    """The bond sums of one chunk: ``B``, ``D``, ``E`` of :func:`_bond_stress` per particle, (15, L).
+
+    Allocated here, inside the caller's chunk loop, so that LLVM knows it aliases nothing.
+    """
+    K = off.shape[0]
+    acc = np.zeros((15, L))
+    for kb in range(0, K, GROUP):
+        o0 = g0 + off[kb]
+        o1 = g0 + off[kb + 1]
+        o2 = g0 + off[kb + 2]
+        o3 = g0 + off[kb + 3]
+        o4 = g0 + off[kb + 4]
+        o5 = g0 + off[kb + 5]
+        o6 = g0 + off[kb + 6]
+        o7 = g0 + off[kb + 7]
+        kw = kb >> 6
+        for t in range(L):
+            tt = np.uint64(t)
+            g = g0 + tt
+            mk = mask[i0 + tt, kw]
+            u0 = u[0, g]
+            u1 = u[1, g]
+            u2 = u[2, g]
+            a = (
+                acc[0, tt], acc[1, tt], acc[2, tt], acc[3, tt], acc[4, tt], acc[5, tt], acc[6, tt], acc[7, tt],
+                acc[8, tt], acc[9, tt], acc[10, tt], acc[11, tt], acc[12, tt], acc[13, tt], acc[14, tt],
+            )
+            a = _bond_stress(a, kb, o0, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 1, o1, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 2, o2, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 3, o3, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 4, o4, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 5, o5, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 6, o6, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            a = _bond_stress(a, kb + 7, o7, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
+            # explicit stores: a loop here would make this loop non-innermost and scalar
+            acc[0, tt] = a[0]
+            acc[1, tt] = a[1]
+            acc[2, tt] = a[2]
+            acc[3, tt] = a[3]
+            acc[4, tt] = a[4]
+            acc[5, tt] = a[5]
+            acc[6, tt] = a[6]
+            acc[7, tt] = a[7]
+            acc[8, tt] = a[8]
+            acc[9, tt] = a[9]
+            acc[10, tt] = a[10]
+            acc[11, tt] = a[11]
+            acc[12, tt] = a[12]
+            acc[13, tt] = a[13]
+            acc[14, tt] = a[14]
+    return acc
+
+
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
-def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_art, Q, W, DE, Uart, want_art):  # noqa: ANN001
+def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_art, Q, W, DE, Uart, want_art, Hout):  # noqa: ANN001
     """Pass 1: ``Q`` on the grid, the SVK energy density ``W`` (and ``U_art``) per particle.
 
     Parameters
@@ -135,6 +191,8 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
         Out when ``want_art``: ``V_i c/2 sum_j w |u_j - u_i - H_i r0|^2`` [J].
     want_art : bool
         Also compute ``Uart`` (a second bond loop: energy reports only).
+    Hout : float64 (9, N)
+        Out: the displacement gradient ``H`` row-major (what :func:`tangent_pass` linearises about).
     """
     nc = ci.shape[0]
     K = off.shape[0]
@@ -142,52 +200,7 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
         i0 = ci[c]
         L = cl[c]
         g0 = cg[c]
-        acc = np.zeros((15, L))
-        for kb in range(0, K, GROUP):
-            o0 = g0 + off[kb]
-            o1 = g0 + off[kb + 1]
-            o2 = g0 + off[kb + 2]
-            o3 = g0 + off[kb + 3]
-            o4 = g0 + off[kb + 4]
-            o5 = g0 + off[kb + 5]
-            o6 = g0 + off[kb + 6]
-            o7 = g0 + off[kb + 7]
-            kw = kb >> 6
-            for t in range(L):
-                tt = np.uint64(t)
-                g = g0 + tt
-                mk = mask[i0 + tt, kw]
-                u0 = u[0, g]
-                u1 = u[1, g]
-                u2 = u[2, g]
-                a = (
-                    acc[0, tt], acc[1, tt], acc[2, tt], acc[3, tt], acc[4, tt], acc[5, tt], acc[6, tt], acc[7, tt],
-                    acc[8, tt], acc[9, tt], acc[10, tt], acc[11, tt], acc[12, tt], acc[13, tt], acc[14, tt],
-                )
-                a = _bond_stress(a, kb, o0, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 1, o1, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 2, o2, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 3, o3, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 4, o4, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 5, o5, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 6, o6, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                a = _bond_stress(a, kb + 7, o7, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
-                # explicit stores: a loop here would make this loop non-innermost and scalar
-                acc[0, tt] = a[0]
-                acc[1, tt] = a[1]
-                acc[2, tt] = a[2]
-                acc[3, tt] = a[3]
-                acc[4, tt] = a[4]
-                acc[5, tt] = a[5]
-                acc[6, tt] = a[6]
-                acc[7, tt] = a[7]
-                acc[8, tt] = a[8]
-                acc[9, tt] = a[9]
-                acc[10, tt] = a[10]
-                acc[11, tt] = a[11]
-                acc[12, tt] = a[12]
-                acc[13, tt] = a[13]
-                acc[14, tt] = a[14]
+        acc = _accumulate(i0, L, g0, mask, off, r0, wk, u, vol_g)
         for t in range(L):
             tt = np.uint64(t)
             i = i0 + tt
@@ -261,6 +274,15 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
             Q[6, g] = v * (p20 * a0 + p21 * a3 + p22 * a6) - cv * h20
             Q[7, g] = v * (p20 * a1 + p21 * a4 + p22 * a7) - cv * h21
             Q[8, g] = v * (p20 * a2 + p21 * a5 + p22 * a8) - cv * h22
+            Hout[0, i] = h00
+            Hout[1, i] = h01
+            Hout[2, i] = h02
+            Hout[3, i] = h10
+            Hout[4, i] = h11
+            Hout[5, i] = h12
+            Hout[6, i] = h20
+            Hout[7, i] = h21
+            Hout[8, i] = h22
             # keep H for the U_art loop
             acc[0, tt] = h00
             acc[1, tt] = h01
@@ -291,6 +313,121 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
             for t in range(L):
                 tt = np.uint64(t)
                 Uart[i0 + tt] = 0.5 * c_art * vol[i0 + tt] * res[tt]
+
+
+@njit(parallel=True, cache=True, fastmath=FASTMATH)
+def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu, c_art, dQ, dDE):  # noqa: ANN001
+    """Pass 1 linearised: ``dQ = dQ/du . v`` and ``dDE`` for a direction ``v``, about the state whose ``H`` is ``Hu``.
+
+    ``H`` is linear in ``u``, so ``dH = H(v)`` (the same bond sums on ``v``); with ``F = I + H``,
+    ``dE = (dF^T F + F^T dF)/2``, ``dS = 2 mu dE + lam tr(dE) I``, ``dPi = dF S + F dS`` and
+    ``dQ = V dPi A^{-1} - c V dH``; ``DE`` is linear in ``u``.  :func:`force_pass` on ``(dQ, dDE)``
+    with no external force then gives the derivative of the internal force along ``v``:
+    ``-K_t v``, exactly (the Hessian of ``U + U_art``).
+
+    Parameters
+    ----------
+    v : float64 (3, G)
+        The direction on the padded grid [m].
+    Hu : float64 (9, N)
+        ``H`` of the state (written by :func:`stress_pass`).
+    dQ : float64 (9, G)
+        Out [N/m].
+    dDE : float64 (3, N)
+        Out [N].
+
+    Other parameters are :func:`stress_pass`'s.
+    """
+    nc = ci.shape[0]
+    for c in prange(nc):
+        i0 = ci[c]
+        L = cl[c]
+        g0 = cg[c]
+        acc = _accumulate(i0, L, g0, mask, off, r0, wk, v, vol_g)
+        for t in range(L):
+            tt = np.uint64(t)
+            i = i0 + tt
+            g = g0 + tt
+            a0 = Ainv[0, i]
+            a1 = Ainv[1, i]
+            a2 = Ainv[2, i]
+            a3 = Ainv[3, i]
+            a4 = Ainv[4, i]
+            a5 = Ainv[5, i]
+            a6 = Ainv[6, i]
+            a7 = Ainv[7, i]
+            a8 = Ainv[8, i]
+            # dH = B(v) A^{-1}
+            d00 = acc[0, tt] * a0 + acc[1, tt] * a3 + acc[2, tt] * a6
+            d01 = acc[0, tt] * a1 + acc[1, tt] * a4 + acc[2, tt] * a7
+            d02 = acc[0, tt] * a2 + acc[1, tt] * a5 + acc[2, tt] * a8
+            d10 = acc[3, tt] * a0 + acc[4, tt] * a3 + acc[5, tt] * a6
+            d11 = acc[3, tt] * a1 + acc[4, tt] * a4 + acc[5, tt] * a7
+            d12 = acc[3, tt] * a2 + acc[4, tt] * a5 + acc[5, tt] * a8
+            d20 = acc[6, tt] * a0 + acc[7, tt] * a3 + acc[8, tt] * a6
+            d21 = acc[6, tt] * a1 + acc[7, tt] * a4 + acc[8, tt] * a7
+            d22 = acc[6, tt] * a2 + acc[7, tt] * a5 + acc[8, tt] * a8
+            h00 = Hu[0, i]
+            h01 = Hu[1, i]
+            h02 = Hu[2, i]
+            h10 = Hu[3, i]
+            h11 = Hu[4, i]
+            h12 = Hu[5, i]
+            h20 = Hu[6, i]
+            h21 = Hu[7, i]
+            h22 = Hu[8, i]
+            # S at the state
+            e00 = h00 + 0.5 * (h00 * h00 + h10 * h10 + h20 * h20)
+            e11 = h11 + 0.5 * (h01 * h01 + h11 * h11 + h21 * h21)
+            e22 = h22 + 0.5 * (h02 * h02 + h12 * h12 + h22 * h22)
+            e01 = 0.5 * (h01 + h10 + h00 * h01 + h10 * h11 + h20 * h21)
+            e02 = 0.5 * (h02 + h20 + h00 * h02 + h10 * h12 + h20 * h22)
+            e12 = 0.5 * (h12 + h21 + h01 * h02 + h11 * h12 + h21 * h22)
+            tr = e00 + e11 + e22
+            s00 = 2.0 * mu * e00 + lam * tr
+            s11 = 2.0 * mu * e11 + lam * tr
+            s22 = 2.0 * mu * e22 + lam * tr
+            s01 = 2.0 * mu * e01
+            s02 = 2.0 * mu * e02
+            s12 = 2.0 * mu * e12
+            # dE = (dH + dH^T + dH^T H + H^T dH) / 2
+            f00 = d00 + (h00 * d00 + h10 * d10 + h20 * d20)
+            f11 = d11 + (h01 * d01 + h11 * d11 + h21 * d21)
+            f22 = d22 + (h02 * d02 + h12 * d12 + h22 * d22)
+            f01 = 0.5 * (d01 + d10 + d00 * h01 + d10 * h11 + d20 * h21 + h00 * d01 + h10 * d11 + h20 * d21)
+            f02 = 0.5 * (d02 + d20 + d00 * h02 + d10 * h12 + d20 * h22 + h00 * d02 + h10 * d12 + h20 * d22)
+            f12 = 0.5 * (d12 + d21 + d01 * h02 + d11 * h12 + d21 * h22 + h01 * d02 + h11 * d12 + h21 * d22)
+            dtr = f00 + f11 + f22
+            t00 = 2.0 * mu * f00 + lam * dtr
+            t11 = 2.0 * mu * f11 + lam * dtr
+            t22 = 2.0 * mu * f22 + lam * dtr
+            t01 = 2.0 * mu * f01
+            t02 = 2.0 * mu * f02
+            t12 = 2.0 * mu * f12
+            # dPi = dH S + F dS
+            p00 = d00 * s00 + d01 * s01 + d02 * s02 + (1.0 + h00) * t00 + h01 * t01 + h02 * t02
+            p01 = d00 * s01 + d01 * s11 + d02 * s12 + (1.0 + h00) * t01 + h01 * t11 + h02 * t12
+            p02 = d00 * s02 + d01 * s12 + d02 * s22 + (1.0 + h00) * t02 + h01 * t12 + h02 * t22
+            p10 = d10 * s00 + d11 * s01 + d12 * s02 + h10 * t00 + (1.0 + h11) * t01 + h12 * t02
+            p11 = d10 * s01 + d11 * s11 + d12 * s12 + h10 * t01 + (1.0 + h11) * t11 + h12 * t12
+            p12 = d10 * s02 + d11 * s12 + d12 * s22 + h10 * t02 + (1.0 + h11) * t12 + h12 * t22
+            p20 = d20 * s00 + d21 * s01 + d22 * s02 + h20 * t00 + h21 * t01 + (1.0 + h22) * t02
+            p21 = d20 * s01 + d21 * s11 + d22 * s12 + h20 * t01 + h21 * t11 + (1.0 + h22) * t12
+            p22 = d20 * s02 + d21 * s12 + d22 * s22 + h20 * t02 + h21 * t12 + (1.0 + h22) * t22
+            vi = vol[i]
+            cv = c_art * vi
+            dDE[0, i] = cv * acc[9, tt] + c_art * acc[12, tt]
+            dDE[1, i] = cv * acc[10, tt] + c_art * acc[13, tt]
+            dDE[2, i] = cv * acc[11, tt] + c_art * acc[14, tt]
+            dQ[0, g] = vi * (p00 * a0 + p01 * a3 + p02 * a6) - cv * d00
+            dQ[1, g] = vi * (p00 * a1 + p01 * a4 + p02 * a7) - cv * d01
+            dQ[2, g] = vi * (p00 * a2 + p01 * a5 + p02 * a8) - cv * d02
+            dQ[3, g] = vi * (p10 * a0 + p11 * a3 + p12 * a6) - cv * d10
+            dQ[4, g] = vi * (p10 * a1 + p11 * a4 + p12 * a7) - cv * d11
+            dQ[5, g] = vi * (p10 * a2 + p11 * a5 + p12 * a8) - cv * d12
+            dQ[6, g] = vi * (p20 * a0 + p21 * a3 + p22 * a6) - cv * d20
+            dQ[7, g] = vi * (p20 * a1 + p21 * a4 + p22 * a7) - cv * d21
+            dQ[8, g] = vi * (p20 * a2 + p21 * a5 + p22 * a8) - cv * d22
 
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)

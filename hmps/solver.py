@@ -30,9 +30,11 @@ import numpy as np
 
 from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
+from voxel.stiffness import Preconditioner
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
+from .newton import newton_krylov
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +62,10 @@ class HMPSParams:
     E_art_ratio : float
         Oscillation-suppression stiffness ``E_art / E`` (Kondo et al. 2010); 0.1 by the
         cantilever calibration in ``docs/hmps.md``.
-    relaxation : {"fire", "kinetic"}
+    relaxation : {"fire", "kinetic", "newton"}
+        Explicit FIRE, the paper's kinetic damping, or Newton-Krylov on the HMPS energy
+        (:mod:`hmps.newton`, preconditioned by ``K_0^-1``; ``check_every``, ``max_steps`` and
+        the FIRE constants do not apply to it, ``convergence`` must be ``residual``).
     nu_mps : float
         MPS viscosity [m^2/s] (paper 0.02; 0 = off).
     courant : float
@@ -120,7 +125,7 @@ class HMPSParams:
     progress: bool = False
 
     def __post_init__(self) -> None:
-        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper")}
+        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic", "newton"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"HMPSParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -143,6 +148,8 @@ class HMPSParams:
                 raise ValueError(f"HMPSParams.{name} must be an integer >= 1, got {v!r}")
         if not 0 < self.fire_f_dec < 1 or not 0 < self.fire_f_alpha <= 1 or not 0 <= self.fire_alpha_start < 1:
             raise ValueError("HMPSParams FIRE constants need 0 < f_dec < 1, 0 < f_alpha <= 1, 0 <= alpha_start < 1")
+        if self.relaxation == "newton" and self.convergence != "residual":
+            raise ValueError("HMPSParams: the Newton-Krylov relaxation stops on the residual; convergence must be 'residual'")
         if self.r_e < 1.5:
             raise ValueError(f"HMPSParams.r_e must be >= 1.5 (units of l0), got {self.r_e!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
@@ -190,6 +197,7 @@ class _Arrays:
     u: np.ndarray  # (3, G)
     v: np.ndarray  # (3, G)
     Q: np.ndarray  # (9, G)
+    H: np.ndarray  # (9, N) displacement gradient of the last pass 1
     vol_g: np.ndarray  # (G,)
     W: np.ndarray  # (N,)
     DE: np.ndarray  # (3, N)
@@ -209,6 +217,21 @@ class _Arrays:
         self.u[:, lat.gidx.astype(np.int64)] = up.T
 
 
+class _TangentWork:
+    """Work arrays of Hessian products (:meth:`HMPSBackend.hessian_product`)."""
+
+    def __init__(self, lat: Lattice, arr: _Arrays) -> None:
+        G, N = lat.n_grid, lat.n_particles
+        self.v = np.zeros((3, G))  # the direction on the padded grid
+        self.dQ = np.zeros((9, G))
+        self.dDE = np.zeros((3, N))
+        self.still = np.zeros((3, G))  # no velocity: the force pass's power reductions are unused
+        self.no_load = np.zeros((3, N))
+        self.f = np.zeros((3, N))
+        self.red = np.zeros_like(arr.red)
+        self.gidx = lat.gidx.astype(np.int64)
+
+
 class HMPSBackend:
     """The HMPS particle solver as a :class:`voxel.backend.Backend` (registry name ``"hmps"``).
 
@@ -226,6 +249,7 @@ class HMPSBackend:
         self.params = dataclasses.replace(params, **overrides) if overrides else params
         self._last: tuple[VoxelModel, Lattice] | None = None
         self._omega: dict[int, float] = {}  # id(lattice) -> omega_max, for the cached lattice
+        self._precond: tuple[VoxelModel, Preconditioner] | None = None
 
     # -- lattice ------------------------------------------------------------------------
     def lattice(self, model: VoxelModel) -> Lattice:
@@ -237,6 +261,15 @@ class HMPSBackend:
         self._last = (model, lat)
         self._omega.clear()
         return lat
+
+    def preconditioner(self, model: VoxelModel) -> Preconditioner:
+        """``K_0^-1`` of ``model`` for the Newton-Krylov solve (cached for the last model seen;
+        the stability judgement shares it)."""
+        if self._precond is not None and self._precond[0] is model:
+            return self._precond[1]
+        pc = Preconditioner(model)
+        self._precond = (model, pc)
+        return pc
 
     def omega_max(self, lat: Lattice) -> float:
         """Highest angular frequency of ``M^-1 K`` at the reference state [rad/s] (power iteration).
@@ -282,6 +315,7 @@ class HMPSBackend:
             u=np.zeros((3, G)),
             v=np.zeros((3, G)),
             Q=np.zeros((9, G)),
+            H=np.zeros((9, N)),
             vol_g=lat.to_grid(lat.volume),
             W=np.zeros(N),
             DE=np.zeros((3, N)),
@@ -299,7 +333,7 @@ class HMPSBackend:
     def stress(self, lat: Lattice, arr: _Arrays, want_art: bool) -> None:
         """Pass 1 on the current ``arr.u``."""
         mat = lat.model.material
-        K.stress_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, arr.u, mat.lam, mat.mu, self._c_art(lat), arr.Q, arr.W, arr.DE, arr.Uart, want_art)
+        K.stress_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, arr.u, mat.lam, mat.mu, self._c_art(lat), arr.Q, arr.W, arr.DE, arr.Uart, want_art, arr.H)
 
     def forces(self, lat: Lattice, arr: _Arrays, visc: float = 0.0) -> np.ndarray:
         """Passes 1 and 2 on the current ``arr.u``; returns the per-block reductions."""
@@ -342,11 +376,9 @@ class HMPSBackend:
     def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
 
-        ``K v = -(f(u + h v) - f(u)) / h`` with the internal force ``f`` of the force pass,
-        ``h`` scaled so that ``max |h v| = 1e-7 l0``: the SVK force is a cubic polynomial
-        in ``u``, so the one-sided difference errs by ``~ h |v| / l0 = 1e-7`` relative, and
-        round-off (``1e-16 |f| / (h |K v|)``, ``|f| / (E l0^2)`` = the strain, <= 0.1) stays
-        below 1e-9: ample for the sign and size of the lowest eigenvalues.
+        Exact (:meth:`hessian_product`: the linearised pass 1 and the force pass, ~1.3 force
+        passes each); equal to differences of the force to ~1e-9 and symmetric to round-off
+        (tested).
 
         Parameters
         ----------
@@ -363,14 +395,12 @@ class HMPSBackend:
             ``matvec(v)``: ``v`` of shape (n,) [m], the result ``K v`` [N] on the same entries.
         """
         lat = self.lattice(model)
-        arr = self._arrays(lat, 0.0)  # no external force: f is the internal force alone
+        arr = self._arrays(lat, 0.0)
         free = arr.free.T
-        up0 = lat.node_field_to_particles(u_nodes) * free
-        arr.set_particle_u(lat, up0)
+        arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes) * free)
         with _numba_threads(self.params.threads):
-            self.forces(lat, arr)
-        f0 = arr.f.copy()
-        scale = 1e-7 * model.l0
+            self.stress(lat, arr, False)  # H of the state
+        work = _TangentWork(lat, arr)
         # entry -> (component, particle) of the (3, N) particle arrays
         node_particle = np.full(model.n_nodes, -1, dtype=np.int64)
         node_particle[np.ravel_multi_index(lat.node.T, model.node_shape)] = np.arange(lat.n_particles)
@@ -383,17 +413,20 @@ class HMPSBackend:
         def matvec(v: np.ndarray) -> np.ndarray:
             vp = np.zeros(3 * lat.n_particles)
             vp[pidx] = v
-            vp = vp.reshape(3, -1)
-            vmax = float(np.abs(vp).max())
-            if vmax == 0.0:
-                return np.zeros(v.shape)
-            h = scale / vmax
-            arr.set_particle_u(lat, up0 + h * vp.T)
             with _numba_threads(self.params.threads):
-                self.forces(lat, arr)
-            return (-(arr.f - f0) / h).reshape(-1)[pidx]
+                return self.hessian_product(lat, arr, work, vp.reshape(3, -1)).reshape(-1)[pidx]
 
         return matvec
+
+    def hessian_product(self, lat: Lattice, arr: _Arrays, work: _TangentWork, vp: np.ndarray) -> np.ndarray:
+        """``K_t v`` [N] on the particles, (3, N): the Hessian of ``U + U_art`` at the state of the
+        last pass 1 on ``arr`` (its ``H``), exactly (:func:`hmps.kernels.tangent_pass`), along
+        ``vp`` (3, N) [m]; supported components are zero."""
+        mat = lat.model.material
+        work.v[:, work.gidx] = vp
+        K.tangent_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, work.v, arr.H, mat.lam, mat.mu, self._c_art(lat), work.dQ, work.dDE)
+        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, work.dQ, work.dDE, work.still, work.no_load, arr.free, arr.minv, work.f, work.red)
+        return -work.f
 
     def deformation_gradient(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
         """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a reference)."""
@@ -415,6 +448,8 @@ class HMPSBackend:
         load_factor: float = 1.0,
         initial: Response | None = None,
         callback: Callable[[int, float, float], None] | None = None,
+        fallback: bool = True,
+        relaxation: str | None = None,
     ) -> Response:
         """Relax ``model`` under ``load_factor`` times its loads to static equilibrium.
 
@@ -427,7 +462,16 @@ class HMPSBackend:
             Warm start: particles present in both designs start from its displacement;
             new particles from the mean of their bonded neighbours that were present.
         callback : callable, optional
-            ``callback(step, residual, compliance)`` every ``check_every`` steps.
+            ``callback(step, residual, compliance)`` every ``check_every`` steps (every
+            iteration of the Newton-Krylov solve).
+        fallback : bool
+            Newton-Krylov only: relax with FIRE from the same start when Newton gives up at
+            negative curvature (:data:`hmps.newton.MAX_NEGATIVE`) or does not converge.  Without
+            it such a solve returns unconverged, ``info["criterion"] = "negative-curvature"``
+            (the stability judgement reads that as a state off the stable path).
+        relaxation : {"fire", "kinetic", "newton"}, optional
+            This solve's relaxation instead of ``params.relaxation`` (the stability
+            judgement's ramps use Newton-Krylov whatever a run analyses with).
 
         Returns
         -------
@@ -449,7 +493,8 @@ class HMPSBackend:
             arr = self._arrays(lat, float(load_factor))
             if initial is not None:
                 self._warm_start(lat, arr, initial)
-            result = self._relax(lat, arr, callback)
+            result = self._relax(lat, arr, callback, fallback, relaxation or p.relaxation)
+            result["relaxation"] = relaxation or p.relaxation
             self.stress(lat, arr, True)
         return self._response(lat, arr, float(load_factor), result, time.perf_counter() - t0)
 
@@ -466,14 +511,24 @@ class HMPSBackend:
             up = _fill_new_particles(lat, up, known) * free
         arr.set_particle_u(lat, up)
 
-    def _relax(self, lat: Lattice, arr: _Arrays, callback: Callable | None) -> dict[str, Any]:
+    def _relax(self, lat: Lattice, arr: _Arrays, callback: Callable | None, fallback: bool, relaxation: str) -> dict[str, Any]:
+        if relaxation == "newton":
+            if self.params.convergence != "residual":
+                raise ValueError("HMPS: the Newton-Krylov relaxation stops on the residual; convergence must be 'residual'")
+            return self._newton(lat, arr, callback, fallback)
+        if relaxation not in ("fire", "kinetic"):
+            raise ValueError(f"HMPS relaxation must be 'fire', 'kinetic' or 'newton', got {relaxation!r}")
+        return self._explicit(lat, arr, callback, relaxation)
+
+    def _explicit(self, lat: Lattice, arr: _Arrays, callback: Callable | None, relaxation: str) -> dict[str, Any]:
+        """FIRE or kinetic damping from ``arr.u`` (at rest)."""
         p = self.params
         dt_md = self.time_step(lat.model)
         visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
         fnorm = float(np.linalg.norm(arr.fext))
         if fnorm == 0.0:
             raise ValueError("the model has no load on a free component at this load factor")
-        if p.relaxation == "fire":
+        if relaxation == "fire":
             dt_max = p.fire_dt_max * dt_md if p.fire_dt_max is not None else p.fire_stability_fraction * 2.0 / self.omega_max(lat)
         else:
             dt_max = dt_md
@@ -519,7 +574,7 @@ class HMPSBackend:
                             break
                 if step >= p.max_steps:
                     break
-                if p.relaxation == "fire":
+                if relaxation == "fire":
                     if step == 0:
                         keep, mix = 1.0, 0.0
                     elif fv > 0.0:
@@ -554,6 +609,80 @@ class HMPSBackend:
             )
         return {"steps": step, "resets": resets, "residual": residual, "criterion": criterion, "converged": converged, "dt": dt_md, "dt_max": dt_max}
 
+    def _newton(self, lat: Lattice, arr: _Arrays, callback: Callable | None, fallback: bool = True) -> dict[str, Any]:
+        """Newton-Krylov to the residual ``tol`` (:func:`hmps.newton.newton_krylov`) from ``arr.u``."""
+        m = lat.model
+        fnorm = float(np.linalg.norm(arr.fext))
+        if fnorm == 0.0:
+            raise ValueError("the model has no load on a free component at this load factor")
+        pc = self.preconditioner(m)
+        pidx = self.free_entries(lat, pc)
+        fext = arr.fext.reshape(-1)[pidx]
+        up = np.zeros((3, lat.n_particles))
+        gidx = lat.gidx.astype(np.int64)
+        vol = lat.volume
+
+        def force(x: np.ndarray, want_energy: bool) -> tuple[np.ndarray, float]:
+            up.reshape(-1)[pidx] = x
+            arr.u[:, gidx] = up
+            self.stress(lat, arr, want_energy)
+            K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, arr.Q, arr.DE, arr.v, arr.fext, arr.free, arr.minv, arr.f, arr.red)
+            energy = float(vol @ arr.W) + float(arr.Uart.sum()) - float(fext @ x) if want_energy else 0.0
+            return arr.f.reshape(-1)[pidx].copy(), energy
+
+        def report(it: int, res: float, x: np.ndarray) -> None:
+            if callback is not None:
+                callback(it, res, float(fext @ x))
+
+        work = _TangentWork(lat, arr)
+        vp = np.zeros(3 * lat.n_particles)
+
+        def hessian(v: np.ndarray) -> np.ndarray:  # about the last force evaluation's state
+            vp[pidx] = v
+            return self.hessian_product(lat, arr, work, vp.reshape(3, -1)).reshape(-1)[pidx]
+
+        x0 = arr.particle_u(lat).T.reshape(-1)[pidx]
+        try:
+            out = newton_krylov(force, pc.solve, x0, fnorm, self.params.tol, m.l0, report, hessian)
+        except FloatingPointError as exc:
+            raise HMPSDivergence(f"HMPS Newton-Krylov diverged: {exc}") from None
+        up.reshape(-1)[pidx] = out.x
+        arr.u[:, gidx] = up
+        info = {
+            "steps": out.force_evaluations, "resets": 0, "residual": out.residual, "criterion": "residual" if out.converged else "max_iterations",
+            "converged": out.converged, "dt": None, "dt_max": None, "newton_iterations": out.iterations, "krylov_iterations": out.krylov,
+            "force_evaluations": out.force_evaluations, "negative_curvature": out.negative_curvature, "unstable": out.unstable,
+            "precondition": pc.kind, "precondition_s": pc.setup_s, "fallback": "",
+        }
+        if out.converged:
+            if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
+                log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
+            return info
+        if not fallback:
+            if out.gave_up:
+                info["criterion"] = "negative-curvature"
+            return info
+        # not convex here (or no convergence): FIRE from the same start, as the explicit solve would
+        log.info("HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start", "met negative curvature" if out.gave_up else "did not converge", out.iterations, out.residual)
+        up.reshape(-1)[pidx] = x0
+        arr.u[:, gidx] = up
+        arr.v[:] = 0.0
+        fire = self._explicit(lat, arr, callback, "fire")
+        return info | {"steps": out.force_evaluations + fire["steps"], "resets": fire["resets"], "residual": fire["residual"], "criterion": fire["criterion"],
+                       "converged": fire["converged"], "dt": fire["dt"], "dt_max": fire["dt_max"], "force_evaluations": out.force_evaluations + fire["steps"],
+                       "unstable": False, "fallback": "fire"}
+
+    def free_entries(self, lat: Lattice, pc: Preconditioner) -> np.ndarray:
+        """Flat index into a (3, N) particle array of each free DOF of ``pc.dofs``, int64 (n,)."""
+        m = lat.model
+        node_particle = np.full(m.n_nodes, -1, dtype=np.int64)
+        node_particle[np.ravel_multi_index(lat.node.T, m.node_shape)] = np.arange(lat.n_particles)
+        entries = pc.dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
+        part = node_particle[entries // 3]
+        if (part < 0).any():
+            raise ValueError("a free DOF of the stiffness numbering has no particle")
+        return (entries % 3) * lat.n_particles + part
+
     def _paper_check(self, lat: Lattice, arr: _Arrays, c_hist: list[float], C: float, step: int) -> tuple[bool, str]:
         """The paper's rule at a check step: compliance change <= 0.1 % and |C - 2V|/C <= 10 %; change only after 2000 steps."""
         p = self.params
@@ -583,7 +712,7 @@ class HMPSBackend:
         for dx, dy, dz in CORNERS:
             Ue += share_nodes[dx : dx + nx, dy : dy + ny, dz : dz + nz]
         Ue *= m.solid
-        info = result | {"U": U, "U_art": U_art, "wall_s": wall, "particles": lat.n_particles, "bonds": lat.n_bonds, "relaxation": self.params.relaxation}
+        info = result | {"U": U, "U_art": U_art, "wall_s": wall, "particles": lat.n_particles, "bonds": lat.n_bonds}
         return Response(u=u_nodes, element_energy=Ue, compliance=C, strain_energy=U, load_factor=load_factor, converged=result["converged"], info=info, active=m.active_nodes)
 
 

@@ -125,7 +125,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     print(f"analysing {model.name} with {name} at load factor {_g(alpha)} ...", flush=True)
     r = backend.solve(model, load_factor=alpha)
     info = r.info
-    if "steps" in info:  # hmps
+    if "krylov_iterations" in info:  # hmps, Newton-Krylov
+        work = f"{info['newton_iterations']} Newton iterations, {info['krylov_iterations']} CG, {info['force_evaluations']} force passes" + (" (then FIRE)" if info.get("fallback") else "")
+        how = f"{info.get('criterion')}, residual {info.get('residual', float('nan')):.2e}" + (", UNSTABLE equilibrium" if info.get("unstable") else "")
+    elif "steps" in info:  # hmps
         work = f"{info['steps']} steps ({info.get('resets', 0)} resets)"
         how = f"{info.get('criterion')}, residual {info.get('residual', float('nan')):.2e}"
     elif "newton_iterations" in info:  # fem-tl

@@ -135,7 +135,9 @@ def design_hash(solid: np.ndarray) -> str:
 
 
 def solver_work(r: Response) -> str:
-    """A backend's effort in one word: HMPS steps, Newton iterations, or the linear solver."""
+    """A backend's effort in one word: HMPS steps or force passes, Newton iterations, or the linear solver."""
+    if "krylov_iterations" in r.info:
+        return f"{r.info['force_evaluations']} force passes"
     if "steps" in r.info:
         return f"{r.info['steps']} steps"
     if "newton_iterations" in r.info:

@@ -11,6 +11,10 @@ Two questions, two tools:
   relaxed symmetrically stays on its symmetric branch past a bifurcation, under HMPS
   relaxation as under Newton, so that state is an unstable equilibrium: the tangent tells).
   A state with an inverted voxel (:func:`min_jacobian`) is no equilibrium at all: a failure.
+  With HMPS's Newton-Krylov solve, a solve from the last stable state that keeps meeting
+  negative curvature (:data:`hmps.newton.MAX_NEGATIVE`) is *non-convex*: the step is halved,
+  and one no wider than the failure tolerance that is still non-convex is a limit (no stable
+  state within 2 % ahead on the path; where FIRE relaxes on to an inverted or remote state).
   A failure is bracketed between the last stable and the first failed load and narrowed to
   ``rel_tol`` (2 %), by linear interpolation of the lowest eigenvalue where both ends have
   one (it is nearly linear in the load through a bifurcation), by bisection otherwise.
@@ -27,9 +31,10 @@ is smooth or narrower than the failure tolerance.  Path following to limit point
 length on the HMPS energy) would make this exact; it is the next issue's.
 
 The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's tangent at the
-state (HMPS: the Hessian of its energy by differences of the force pass; fem-tl: its
+state (HMPS: the exact Hessian of its energy, the linearised force pass; fem-tl: its
 assembled tangent), ``K_0`` the linear hex8 stiffness of the same voxels, which is also the
-LOBPCG preconditioner (``K_0^-1``, one sparse LU per design).  ``mu = 1`` is the linear FEM
+LOBPCG preconditioner (``K_0^-1``, one sparse LU or AMG hierarchy per design, shared with
+HMPS's Newton-Krylov solves: :class:`voxel.stiffness.Preconditioner`).  ``mu = 1`` is the linear FEM
 stiffness, ``mu = 0`` a singular tangent.  For HMPS the lowest values at small loads are
 ~0.09 (E_art = 0.1 E): the particle modes that only the oscillation-suppression term
 stiffens, which do not change with the load; a buckling mode falls through them towards
@@ -51,6 +56,7 @@ import scipy.sparse.linalg as sla
 
 from voxel.model import VoxelModel
 from voxel.response import Response
+from voxel.stiffness import Preconditioner, hex8_stiffness
 
 log = logging.getLogger(__name__)
 
@@ -113,17 +119,8 @@ EIG_TOL = 1e-3
 EIG_MAXITER = 200
 
 
-#: The preconditioner of the eigenvalue and rate solves (``K_0^-1``): a sparse LU for models at
-#: most this many voxels thick in some direction (plate-like: little fill), else one smoothed-
-#: aggregation AMG V-cycle (pyamg, rigid-body modes) when the model has more than
-#: :data:`AMG_MIN_DOFS` free DOFs.  Measured (one thread, 2026-12-15): full beam small design
-#: (184 x 60 x 2, 14 628 DOFs) at 4 000x, LU 0.2 s + LOBPCG 59 iterations 2.4 s, AMG 197
-#: iterations 10.3 s; solid corner block at scale 0.3 (28 x 9 x 28, 24 150 DOFs) at 10 000x,
-#: LU 7.6 s + LOBPCG 111 iterations 21.6 s, AMG setup 2.8 s + 113 iterations 10.0 s (3D fill
-#: makes each LU solve dearer than a V-cycle; the iteration counts are the same), and SuperLU
-#: did not finish the half block (113 520 DOFs) in 220 s (issue 13).
-THIN = 4
-AMG_MIN_DOFS = 5_000
+#: The preconditioner of the eigenvalue and rate solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
+#: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why).
 
 
 class StabilityError(ValueError):
@@ -195,17 +192,25 @@ class TangentModes:
     backend : Backend
         ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
     precondition : {"auto", "lu", "amg"}
-        How ``K_0^-1`` is applied (see :data:`THIN`): ``auto`` takes AMG for 3D models.
+        How ``K_0^-1`` is applied (:class:`voxel.stiffness.Preconditioner`): ``auto`` takes the
+        backend's own (``backend.preconditioner(model)``) where it has one, else AMG for 3D models.
     """
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
-        from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
-
+        if precondition not in ("auto", "lu", "amg"):
+            raise ValueError(f"precondition must be 'auto', 'lu' or 'amg', got {precondition!r}")
         self.model = model
         self.backend = backend
-        self.dofs = dofs_of(model)
-        self.Ke = element_stiffness(model.material.E, model.material.nu, model.l0)
-        self.K0 = assemble_free(model, self.dofs, self.Ke)
+        # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
+        # Newton-Krylov: one factorisation per design serves both)
+        if precondition == "auto" and hasattr(backend, "preconditioner"):
+            self.pc = backend.preconditioner(model)
+        else:
+            self.pc = Preconditioner(model, precondition)
+        self.precondition = self.pc.kind
+        self.dofs = self.pc.dofs
+        self.Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
+        self.K0 = self.pc.K0
         self.n = self.dofs.n_free
         # LOBPCG's tolerance is absolute: the pencil is divided by the mean diagonal of K_0 so
         # that EIG_TOL is relative (unscaled, the residuals of ~1e2 N/m never met it)
@@ -213,24 +218,8 @@ class TangentModes:
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
         self.K0s = self.K0 / self.scale
-        if precondition not in ("auto", "lu", "amg"):
-            raise ValueError(f"precondition must be 'auto', 'lu' or 'amg', got {precondition!r}")
-        if precondition == "auto":
-            precondition = "amg" if min(model.shape) > THIN and self.n > AMG_MIN_DOFS else "lu"
-        self.precondition = precondition
-        self._M = self._lu_inverse() if precondition == "lu" else self._amg_inverse()
-
-    def _lu_inverse(self) -> sla.LinearOperator:
-        from fem_reference.assembly import lu_factor
-
-        lu = lu_factor(self.K0)
-        return sla.LinearOperator((self.n, self.n), matvec=lambda x: self.scale * lu.solve(np.ravel(x)), dtype=np.float64)
-
-    def _amg_inverse(self) -> sla.LinearOperator:
-        from fem_reference.assembly import amg_hierarchy, rigid_body_modes
-
-        cycle = amg_hierarchy(self.K0s, rigid_body_modes(self.model, self.dofs)).aspreconditioner(cycle="V")  # approximates K0s^-1
-        return sla.LinearOperator((self.n, self.n), matvec=lambda x: cycle @ np.ravel(x), dtype=np.float64)
+        sc, pc = self.scale, self.pc
+        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * pc.solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1
 
     def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
         """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`."""
@@ -245,7 +234,7 @@ class TangentModes:
         raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
 
     def _precondition(self) -> sla.LinearOperator:
-        """``K_0^-1`` (scaled as the pencil): a sparse LU, or one AMG V-cycle (:data:`THIN`)."""
+        """``K_0^-1`` (scaled as the pencil): a sparse LU, or one AMG V-cycle (:data:`voxel.stiffness.THIN`)."""
         return self._M
 
     def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES) -> tuple[np.ndarray, np.ndarray]:
@@ -331,6 +320,21 @@ class TangentModes:
 
 
 # -- the path judgement ------------------------------------------------------------------------
+def ramp_solver(backend: Any) -> dict[str, Any]:
+    """Keyword arguments of the judgement's and the snap ramp's static solves.
+
+    HMPS (a backend with a ``preconditioner``, stopping on the residual): Newton-Krylov,
+    whatever relaxation the run analyses with.  The equilibria are the backend's own, so the
+    verdicts are those of its FIRE (the arch's bracket identical, tests/test_newton.py), at a
+    fraction of the cost (the padded full beam's 112-step 1.6x run: 16.1 min against 43.5 min,
+    benchmarks/RESULTS.md).  Other backends: nothing.
+    """
+    p = getattr(backend, "params", None)
+    if hasattr(backend, "preconditioner") and getattr(p, "convergence", None) == "residual":
+        return {"relaxation": "newton"}
+    return {}
+
+
 @dataclass
 class PathVerdict:
     """What loading a design from zero to its design load showed.
@@ -461,6 +465,7 @@ def judge_path(
     ramp: tuple[float, ...] = RAMP,
     start_mode: np.ndarray | None = None,
     margin: float = 1.0,
+    newton: bool = True,
 ) -> PathVerdict:
     """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
 
@@ -494,6 +499,9 @@ def judge_path(
         ``margin x alpha`` (one more ramp point, where the eigenvalue test is made); the
         state returned is still the one at ``alpha``.  A design that fails between ``alpha``
         and ``margin x alpha`` is reported failed, with its failure factor above ``alpha``.
+    newton : bool
+        HMPS: ramp with Newton-Krylov (:func:`ramp_solver`; default) or, False, with the
+        backend's own relaxation (FIRE: the judgement of the first sessions, for comparison).
 
     Returns
     -------
@@ -518,12 +526,19 @@ def judge_path(
     eig: dict[float, tuple[float, np.ndarray]] = {}  # load factor -> (lowest eigenvalue, its vectors)
     hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
 
+    # HMPS: Newton-Krylov without its FIRE fallback: a solve that meets negative curvature
+    # repeatedly has left the stable path (see "non-convex" below), and FIRE's relaxation to a
+    # remote or inverted state costs 10-40x a Newton solve only to be judged failed
+    extra = ramp_solver(backend) if newton else {}
+    if extra:
+        extra["fallback"] = False
+
     def solve(a: float, initial: Response) -> Response | None:
         """A static solve; None if the backend blew up (a divergence is a failure to converge)."""
         nonlocal n_solves
         n_solves += 1
         try:
-            return backend.solve(model, load_factor=a, initial=initial)
+            return backend.solve(model, load_factor=a, initial=initial, **extra)
         except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
             log.info("the solve at %.6g x diverged: %s", a, exc)
             return None
@@ -547,13 +562,17 @@ def judge_path(
 
     def judged(a: float, r: Response, at_end: bool) -> str:
         """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed."""
+        if r is not None and not r.converged and r.info.get("criterion") == "negative-curvature":
+            return "non-convex"
         if r is None or not r.converged:
             return "no-convergence"
         if min_jacobian(model, r.u) <= 0.0:
             return "inversion"
         if snapped(curve, a, load_point(model, r)):
             return "limit"
-        if at_end and lowest(a, r) < 0.0:
+        # Newton's last CG met negative curvature: the state is unstable; the eigenvalue says
+        # by how much (and steers the narrowing), wherever on the ramp it is
+        if (at_end or r.info.get("unstable")) and lowest(a, r) < 0.0:
             return "bifurcation"
         return ""
 
@@ -579,6 +598,14 @@ def judge_path(
         # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
         # humps of its own, and refining them would be wasted
         kind = judged(a, r, a == top)
+        if kind == "non-convex":
+            # Newton from the last stable state met negative curvature: a step too long, or no
+            # stable state ahead; halved down to the failure tolerance, then a limit
+            if (a - curve[-1][0]) / curve[-1][0] > rel_tol:
+                pending.insert(0, 0.5 * (curve[-1][0] + a))
+                eig.pop(a, None)
+                continue
+            kind = "limit"
         if not kind:
             how, rate = step_test(a, r)
             if how and a not in eig and lowest(a, r) < 0.0:
@@ -642,6 +669,8 @@ def judge_path(
             trial = math.sqrt(lo * hi)
         r = solve(trial, states[-1])
         how = judged(trial, r, True)
+        if how == "non-convex":
+            how = "limit"  # the bracket only narrows: a trial off the stable path is a failed end
         if not how:
             hidden, rate = step_test(trial, r)
             how = "limit" if hidden else ""  # a step that may hide a limit counts as failed (the bracket only narrows)
@@ -739,11 +768,13 @@ def hmps_snap_factor(
         # than rel_tol, is a snap only if it still jumps (SNAP)
         return bool(hidden_snap(curve[-1][0], d1, rates[-1], a, d, rate, rel_tol))
 
+    extra = ramp_solver(hb)  # HMPS: Newton-Krylov, FIRE where it meets negative curvature
+
     def solve(a: float) -> Response | None:
         nonlocal solves
         solves += 1
         try:
-            return hb.solve(model, load_factor=a, initial=states[-1])
+            return hb.solve(model, load_factor=a, initial=states[-1], **extra)
         except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
             log.info("the solve at %.6g x diverged: %s", a, exc)
             return None

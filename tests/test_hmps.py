@@ -117,6 +117,30 @@ def test_force_is_the_gradient_of_the_energy(rng: np.random.Generator, E_art_rat
             assert abs(fd - f[a, bb, c, comp]) <= 1e-6 * fscale, (a, bb, c, comp, fd, f[a, bb, c, comp])
 
 
+@pytest.mark.parametrize("E_art_ratio", [0.0, 0.1])
+def test_exact_tangent_is_the_derivative_of_the_force(rng: np.random.Generator, E_art_ratio: float) -> None:
+    from voxel.stiffness import dofs_of
+
+    m = irregular_model(rng)
+    b = HMPSBackend(E_art_ratio=E_art_ratio)
+    # strains ~ 5e-2: the geometric and the material nonlinearity both matter
+    u = rng.normal(size=m.node_shape + (3,)) * 5e-2 * L0 * m.active_nodes[..., None] * ~m.effective_fixed  # an admissible state
+    dofs = dofs_of(m)
+    entries = dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
+    Kt = b.tangent_operator(m, u, entries)
+    v, w = rng.normal(size=(2, dofs.n_free)) * L0
+    Kv = Kt(v)
+    # central differences of the force: the force is a cubic polynomial in u, so the error is
+    # h^2/6 times its third derivative, ~ (h |v| / (strain l0))^2 ~ 1e-10 relative at
+    # h |v| = 1e-6 l0; round-off ~ 1e-16 |f| / (h |K v|) ~ 1e-9: 1e-6 is the bound
+    h = 1e-6
+    vg = dofs.to_grid(m, v)
+    fd = -(dofs.from_grid(b.internal_force(m, u + h * vg)) - dofs.from_grid(b.internal_force(m, u - h * vg))) / (2 * h)
+    assert np.linalg.norm(Kv - fd) <= 1e-6 * np.linalg.norm(fd)
+    # the Hessian of an energy is symmetric: exact products are, to round-off
+    assert float(w @ Kv) == pytest.approx(float(v @ Kt(w)), rel=1e-12)
+
+
 def test_internal_forces_conserve_linear_and_angular_momentum(rng: np.random.Generator) -> None:
     m = irregular_model(rng)
     u = rng.normal(size=m.node_shape + (3,)) * 0.05 * L0 * m.active_nodes[..., None]  # large, 5 % strains

@@ -93,7 +93,8 @@ def test_judgement_finds_the_arch_limit(arch_limit) -> None:  # noqa: ANN001
     assert hm.margin == pytest.approx(hm.failure_factor / (1.5 * fem_limit))
 
 
-def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("newton", [False, True])
+def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design, newton: bool) -> None:  # noqa: ANN001
     model, perfect = small_design
     fem_bif = perfect.bifurcation_load_factor
     assert perfect.bifurcation_before_limit and fem_bif == pytest.approx(986.0, rel=0.01)  # docs/validation: 986x
@@ -102,7 +103,7 @@ def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design
     # a symmetric model under Newton stays on its symmetric branch: the tangent's lowest
     # eigenvalue crosses zero where the arc-length's det K changed sign (interpolated: 1 %)
     assert tl.kind == "bifurcation" and tl.failure_factor == pytest.approx(fem_bif, rel=0.01)
-    hm = judge_path(HMPSBackend(), model, alpha)
+    hm = judge_path(HMPSBackend(), model, alpha, newton=newton)
     # HMPS: the same bifurcation, 2.7 % lower (the softer particle model: the snap study's
     # mode-imperfect HMPS snap is 956x, -3.0 %); 5 % is the HMPS-vs-FEM goal of the validation
     assert hm.kind == "bifurcation" and hm.failure_factor == pytest.approx(fem_bif, rel=0.05)
@@ -110,7 +111,7 @@ def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design
     assert hm.response.load_factor < hm.failure_factor
     # at 3x its failure load the ramp point 0.5x is itself past the bifurcation (the snap test
     # alone passes it): the judgement steps back below it and finds the same failure
-    far = judge_path(HMPSBackend(), model, 3.0 * fem_bif)
+    far = judge_path(HMPSBackend(), model, 3.0 * fem_bif, newton=newton)
     assert far.kind == "bifurcation" and far.failure_factor == pytest.approx(hm.failure_factor, rel=0.02)
     assert far.lowest_eigenvalue > 0 and far.response.load_factor < far.failure_factor
     # the mode is antisymmetric about the mid-span plane (a sway), as the FEM buckling mode

@@ -1,0 +1,222 @@
+"""Newton-Krylov static equilibrium of the HMPS energy (``relaxation = "newton"``).
+
+The HMPS discretisation is an energy, ``Pi(u) = U(u) + U_art(u) - f_ext . u`` (elastic St
+Venant-Kirchhoff plus Kondo's oscillation suppression; the force pass is its exact negative
+gradient), so its static equilibrium is a stationary point of ``Pi`` and Newton's method
+finds it in a number of iterations that does not grow with the model:
+
+* **Newton step**: ``K_t d = f`` with ``K_t`` the Hessian of ``Pi``, applied matrix-free:
+  exactly by the linearised pass 1 (:func:`hmps.kernels.tangent_pass`) and the force pass,
+  or, for a generic ``force``, by a forward difference (``K_t v = -(f(u + h v) - f(u)) / h``;
+  the SVK force is a cubic polynomial in ``u``, so with ``h |v| = 1e-7 l0`` the product errs
+  by ~1e-7 relative, far below the inexact Newton tolerance).
+* **Krylov solve**: preconditioned conjugate gradients, preconditioner ``K_0^-1`` of the
+  small-strain hexahedral stiffness of the same solid voxels (:class:`voxel.stiffness.Preconditioner`:
+  a sparse LU for plate-like models, an AMG V-cycle for 3D ones).  ``K_0`` is spectrally
+  equivalent to the HMPS tangent at small strain (the pencil's lowest eigenvalue is the
+  oscillation-suppression modes' ~0.09, its highest a few), so the CG count does not grow
+  with refinement.  The preconditioner changes the iteration count, never the equilibrium:
+  convergence is tested on HMPS's own residual.  The inner tolerance is Eisenstat-Walker's
+  (choice 2), so early Newton steps are cheap.
+* **Negative curvature**: CG stops when ``p . K_t p <= 0`` (the tangent is indefinite: the
+  state is past a limit or bifurcation) and the step goes along the direction found (Steihaug's
+  rule): the energy then decreases, as FIRE's dissipative dynamics would.  Every such step is
+  counted in ``info["negative_curvature"]``; if the CG of the last step met it, the
+  equilibrium returned is flagged ``info["unstable"] = True`` (and the backend logs a
+  warning): an unstable state is reported, never relaxed through silently.
+* **Line search**: backtracking (Armijo) on ``Pi``, halving from the full step.
+
+Measured on the full clamped beam's 1.6x padded design (14 628 DOFs) at 6 965x from the linear
+response, 2 threads: 5 Newton iterations, 32 CG iterations, 38 force passes, 0.65 s with the
+set-up, against FIRE's 2 316 steps and 3.0 s (``benchmarks/hmps_solvers.py``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+#: Largest inner (CG) relative tolerance, Eisenstat-Walker's eta_max (their 0.9 wastes Newton
+#: steps; 0.5 gives one or two CG iterations when the residual is far from the quadratic range).
+ETA_MAX = 0.5
+#: Eisenstat-Walker choice 2: ``eta_k = GAMMA (|f_k| / |f_{k-1}|)^2`` (gamma 0.9, exponent 2).
+GAMMA = 0.9
+#: Armijo constant of the line search on the energy (the usual 1e-4).
+ARMIJO = 1e-4
+#: Smallest step of the line search: a step halved 10 times (1/1024) is taken as it is, and the
+#: Newton loop goes on (a stalling solve ends at the iteration cap, unconverged).
+MIN_STEP = 1.0 / 1024.0
+#: Relative round-off slack of the energy test: ``Pi`` (~1e2-1e3 J) is a sum of ~1e5 terms, so
+#: its value is known to ~1e-12 relative; near convergence the Armijo decrease is below that
+#: and a step that lowers the residual must not be rejected for noise.
+ENERGY_NOISE = 1e-11
+#: Newton iterations before a solve is reported unconverged (measured: 3-12 on the full beam
+#: from the linear response up to 0.99 of a design's limit load).
+MAX_NEWTON = 60
+#: CG iterations per Newton step (measured: 1-22 at Eisenstat-Walker tolerances).
+MAX_KRYLOV = 1000
+#: Newton steps with negative curvature before the solve gives up: the iterates are in a region
+#: where the energy is not convex (past a limit point, or the SVK material softening under a
+#: point load, stretch < 1/sqrt 3), where Newton with a line search wanders (measured on the
+#: full beam's 1.6x design at 0.8-0.9 of its crush load: 40-60 iterations, residual rising
+#: and falling, 5-10x a converged solve's cost).  The caller then relaxes dynamically (FIRE).
+MAX_NEGATIVE = 3
+#: Forward-difference step of the Hessian product: ``max |h v| = FD_STEP l0``.
+FD_STEP = 1e-7
+
+
+@dataclass
+class NewtonResult:
+    """What :func:`newton_krylov` returns."""
+
+    x: np.ndarray  # (n,) the free DOFs at the end [m]
+    residual: float  # |f| / |f_ext| at the end
+    converged: bool
+    iterations: int  # Newton iterations
+    krylov: int  # CG iterations (Hessian products) in all
+    force_evaluations: int  # force passes in all (products, line search, residuals)
+    negative_curvature: int  # Newton steps whose CG met p.K p <= 0
+    unstable: bool  # the last step's CG met negative curvature
+    gave_up: bool = False  # stopped at MAX_NEGATIVE negative-curvature steps
+
+
+def newton_krylov(
+    force: Callable[[np.ndarray, bool], tuple[np.ndarray, float]],
+    precondition: Callable[[np.ndarray], np.ndarray],
+    x0: np.ndarray,
+    fnorm: float,
+    tol: float,
+    l0: float,
+    callback: Callable[[int, float, np.ndarray], None] | None = None,
+    hessian: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> NewtonResult:
+    """Newton-Krylov minimisation of an energy to a relative residual ``tol``.
+
+    Parameters
+    ----------
+    force : callable
+        ``force(x, want_energy) -> (f, Pi)``: the residual force ``-dPi/dx`` [N] on the free
+        DOFs, shape (n,), and the energy ``Pi`` [J] at ``x`` (any finite value when not
+        ``want_energy``: the Hessian products need the force alone).
+    precondition : callable
+        ``precondition(r) -> z ~ K^-1 r``, symmetric positive definite.
+    x0 : ndarray, shape (n,)
+        Start [m].
+    fnorm : float
+        ``|f_ext|`` [N], the residual's scale.
+    tol : float
+        Relative residual ``|f| / fnorm`` to reach.
+    l0 : float
+        Length scale [m] of the difference step.
+    callback : callable, optional
+        ``callback(iteration, residual, x)`` after every Newton iteration.
+    hessian : callable, optional
+        ``hessian(v) -> K v``: the exact Hessian product about the state of the last ``force``
+        call (every Newton step's CG runs right after ``force`` at its iterate).  Default: a
+        forward difference of ``force`` (one more force pass per product, ~1e-7 relative).
+
+    Returns
+    -------
+    NewtonResult
+
+    Raises
+    ------
+    FloatingPointError
+        If the force or the energy is not finite.
+    """
+    n_force = 0
+
+    def evaluate(x: np.ndarray, want_energy: bool = True) -> tuple[np.ndarray, float]:
+        nonlocal n_force
+        n_force += 1
+        f, energy = force(x, want_energy)
+        if not (math.isfinite(energy) and np.all(np.isfinite(f))):
+            raise FloatingPointError("the HMPS force or energy is not finite")
+        return f, energy
+
+    x = np.array(x0, dtype=np.float64)
+    f, energy = evaluate(x)
+    res = float(np.linalg.norm(f)) / fnorm
+    res_prev = math.nan
+    eta = ETA_MAX
+    it = krylov = n_neg = 0
+    unstable = False
+    while res > tol and it < MAX_NEWTON:
+        if it > 0:  # Eisenstat-Walker choice 2, safeguarded, and never tighter than needed
+            eta_new = GAMMA * (res / res_prev) ** 2
+            if GAMMA * eta**2 > 0.1:
+                eta_new = max(eta_new, GAMMA * eta**2)
+            eta = min(ETA_MAX, max(eta_new, 0.5 * tol / res))
+        f0 = f
+
+        def hess_fd(v: np.ndarray) -> np.ndarray:
+            vmax = float(np.abs(v).max())
+            if vmax == 0.0:
+                return np.zeros_like(v)
+            h = FD_STEP * l0 / vmax
+            fv, _ = evaluate(x + h * v, False)
+            return -(fv - f0) / h
+
+        d, k, neg = _pcg(hessian or hess_fd, precondition, f, eta)
+        krylov += k
+        unstable = neg
+        n_neg += int(neg)
+        slope = -float(f @ d)  # dPi/dt along d at t = 0
+        if not slope < 0.0:  # not a descent direction (round-off of the products): steepest descent
+            d = precondition(f)
+            slope = -float(f @ d)
+        t = 1.0
+        while True:
+            f_new, e_new = evaluate(x + t * d)
+            if e_new <= energy + ARMIJO * t * slope + ENERGY_NOISE * abs(energy) or t <= MIN_STEP:
+                break
+            t *= 0.5
+        x = x + t * d
+        f, energy = f_new, e_new
+        res_prev, res = res, float(np.linalg.norm(f)) / fnorm
+        it += 1
+        log.debug("Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e", it, k, eta, ", negative curvature" if neg else "", t, res)
+        if callback is not None:
+            callback(it, res, x)
+        if n_neg >= MAX_NEGATIVE and res > tol:
+            log.debug("Newton gives up after %d negative-curvature steps (residual %.3e)", n_neg, res)
+            return NewtonResult(x, res, False, it, krylov, n_force, n_neg, False, True)
+    converged = res <= tol
+    if unstable and converged:
+        log.info("the Newton solve met negative curvature in its last step: the equilibrium is unstable (past a limit or bifurcation)")
+    return NewtonResult(x, res, converged, it, krylov, n_force, n_neg, unstable and converged)
+
+
+def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float) -> tuple[np.ndarray, int, bool]:
+    """Preconditioned CG on ``K d = b`` to ``|r| <= rtol |b|``, stopped at negative curvature.
+
+    Returns the step (the iterate so far; the first direction when curvature is negative at
+    once), the number of products, and whether negative curvature was met.
+    """
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = precondition(r)
+    p = z.copy()
+    rz = float(r @ z)
+    bnorm = float(np.linalg.norm(b))
+    for k in range(1, MAX_KRYLOV + 1):
+        Kp = hess(p)
+        pKp = float(p @ Kp)
+        if not pKp > 0.0:
+            return (p if k == 1 else x), k, True
+        a = rz / pKp
+        x += a * p
+        r -= a * Kp
+        if float(np.linalg.norm(r)) <= rtol * bnorm:
+            return x, k, False
+        z = precondition(r)
+        rz_new = float(r @ z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, MAX_KRYLOV, False

@@ -1,0 +1,122 @@
+"""HMPS Newton-Krylov (``relaxation = "newton"``) and the shared small-strain stiffness it is preconditioned by."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fem_reference.assembly import assemble_free, element_stiffness
+from hmps import HMPSBackend
+from optimize.stability import judge_path, load_point
+from voxel import STEEL
+from voxel.problems import arch, cantilever, clamped_beam
+from voxel.stiffness import Preconditioner, dofs_of, hex8_stiffness, stiffness_free
+
+from .conftest import model_from_solid
+
+L0 = 1e-3
+
+
+def test_the_closed_form_voxel_stiffness_is_scikit_fems() -> None:
+    # two independent computations of the same 2 x 2 x 2 Gauss integral: round-off apart
+    K = hex8_stiffness(STEEL.E, STEEL.nu, L0)
+    ref = element_stiffness(STEEL.E, STEEL.nu, L0)
+    assert np.abs(K - ref).max() < 1e-12 * np.abs(ref).max()
+    # rigid-body motions are its null space: 6 zero eigenvalues, 18 positive
+    w = np.linalg.eigvalsh(K)
+    assert np.all(np.abs(w[:6]) < 1e-9 * w[-1]) and w[6] > 1e-3 * w[-1]
+
+
+def test_the_numpy_assembly_is_the_fem_references(rng: np.random.Generator) -> None:
+    solid = rng.random((6, 5, 4)) < 0.7
+    solid[:, 0, 0] = True
+    m = model_from_solid(solid, L0)
+    d = dofs_of(m)
+    K = stiffness_free(m, d)
+    ref = assemble_free(m, d, element_stiffness(STEEL.E, STEEL.nu, L0))
+    assert K.shape == ref.shape and K.nnz == ref.nnz
+    assert abs(K - ref).max() < 1e-12 * abs(ref).max()
+
+
+@pytest.mark.parametrize("kind", ["lu", "amg"])
+def test_the_preconditioner_inverts_the_small_strain_stiffness(kind: str) -> None:
+    m = cantilever(12, 6, 6)
+    pc = Preconditioner(m, kind)
+    x = np.random.default_rng(3).standard_normal(pc.n)
+    b = pc.K0 @ x
+    err = np.linalg.norm(pc.solve(b) - x) / np.linalg.norm(x)
+    # LU: exact to round-off (condition ~1e4); one AMG V-cycle: an approximation that
+    # contracts the error (measured 0.3-0.6 on this model), not a solve
+    assert err < (1e-8 if kind == "lu" else 0.9), err
+
+
+def test_newton_reaches_fires_equilibrium_on_the_large_deflection_cantilever() -> None:
+    m = cantilever(40, 4, 4)
+    L = 40 * L0
+    EI = STEEL.E * (4 * L0) ** 4 / 12
+    a = EI / L**2  # P L^2 / EI = 1: tip rotation ~ 0.5 rad
+    newton = HMPSBackend(relaxation="newton", tol=1e-10).solve(m, load_factor=a)
+    fire = HMPSBackend(tol=1e-9).solve(m, load_factor=a)
+    assert newton.converged and fire.converged
+    # the same discrete equilibrium: compliance to 1e-6 (both residuals <= 1e-9, the
+    # displacement error is that times the condition number, ~1e4 here)
+    assert newton.compliance == pytest.approx(fire.compliance, rel=1e-6)
+    assert np.abs(newton.u - fire.u).max() < 1e-5 * np.abs(fire.u).max()
+    # a cold solve to a 0.5 rad tip rotation in one load step is Newton's hardest case (the
+    # energy line search cuts the first steps): measured 20 Newton iterations and 583 force
+    # passes against FIRE's 4 065 steps (0.14); 0.2 leaves room for round-off in the CG counts
+    assert newton.info["newton_iterations"] <= 25 and newton.info["force_evaluations"] < 0.2 * fire.info["steps"]
+    assert newton.info["negative_curvature"] == 0 and not newton.info["unstable"] and newton.info["fallback"] == ""
+
+
+def test_newton_on_the_quarter_beam_equals_fire_and_ignores_the_thread_count() -> None:
+    m = clamped_beam(scale=0.25)
+    r1 = HMPSBackend(relaxation="newton", tol=1e-9, threads=1).solve(m, load_factor=900.0)
+    r2 = HMPSBackend(relaxation="newton", tol=1e-9, threads=2).solve(m, load_factor=900.0)
+    np.testing.assert_array_equal(r1.u, r2.u)  # fixed summation orders in the kernels, serial LU
+    fire = HMPSBackend(tol=1e-9).solve(m, load_factor=900.0)
+    assert r1.compliance == pytest.approx(fire.compliance, rel=1e-6)  # as on the cantilever
+
+
+def test_warm_newton_after_a_design_change_reaches_the_cold_equilibrium() -> None:
+    m = clamped_beam(scale=0.25)
+    b = HMPSBackend(relaxation="newton")
+    base = b.solve(m, load_factor=900.0)
+    solid = m.solid.copy()
+    solid[10:12, 7:9, :] = False
+    solid[m.shape[0] - 12 : m.shape[0] - 10, 7:9, :] = False  # the model is mirror-symmetric in x
+    changed = m.with_solid(solid)
+    warm = b.solve(changed, load_factor=900.0, initial=base)
+    cold = b.solve(changed, load_factor=900.0)
+    assert warm.converged and cold.converged
+    # the new particles' fill and the restricted start give the same equilibrium, to the
+    # residual 1e-4 of both (measured 3e-6 apart; 20 force passes warm, 24 cold: at 900x the
+    # quarter beam is nearly linear and a cold Newton solve is cheap already)
+    assert warm.compliance == pytest.approx(cold.compliance, rel=1e-4)
+
+
+def test_negative_curvature_beyond_the_arch_limit_is_reported() -> None:
+    m = arch(span=40, rise=6, thickness=2)
+    b = HMPSBackend(relaxation="newton")
+    pre = b.solve(m, load_factor=1700.0)  # below the HMPS limit (1 824x)
+    assert pre.converged and pre.info["negative_curvature"] == 0
+    # just above the limit no equilibrium is near: Newton meets negative curvature and,
+    # without the fallback, says so instead of relaxing through
+    past = b.solve(m, load_factor=1900.0, initial=pre, fallback=False)
+    assert not past.converged and past.info["criterion"] == "negative-curvature"
+    assert past.info["negative_curvature"] >= 3
+    # with it, FIRE relaxes onto the snapped branch: the crown moves 4.6x further
+    snapped = b.solve(m, load_factor=1900.0, initial=pre)
+    assert snapped.converged and snapped.info["fallback"] == "fire"
+    assert load_point(m, snapped) > 3.0 * load_point(m, pre)
+
+
+def test_the_judgement_with_newton_finds_the_same_arch_limit_as_with_fire() -> None:
+    m = arch(span=40, rise=6, thickness=2)
+    newton = judge_path(HMPSBackend(), m, 2780.0)  # the default: Newton-Krylov ramps
+    fire = judge_path(HMPSBackend(), m, 2780.0, newton=False)
+    assert newton.kind == fire.kind == "limit"
+    # the same limit of the same discrete model, each bracketed to 2 %: the brackets overlap
+    # (measured: identical, 1 810-1 837x)
+    assert newton.bracket[0] <= fire.bracket[1] and fire.bracket[0] <= newton.bracket[1]
+    assert newton.failure_factor == pytest.approx(fire.failure_factor, rel=0.02)

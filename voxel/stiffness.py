@@ -1,0 +1,255 @@
+"""The small-strain stiffness of a voxel model's solid: the piece both backends share.
+
+The DOF numbering of a model's active nodes (:class:`Dofs`, the FEM reference's), the linear
+hexahedron stiffness of a cubic voxel in closed form (:func:`hex8_stiffness`, 2 x 2 x 2 Gauss;
+the FEM reference computes the same matrix with scikit-fem and a test holds them equal), its
+assembly on the free DOFs (:func:`stiffness_free`, numpy) and its inverse as a preconditioner
+(:class:`Preconditioner`: a sparse LU, or one smoothed-aggregation AMG V-cycle with the
+rigid-body modes).  HMPS's Newton-Krylov solve (:mod:`hmps.newton`) and the stability
+judgement's eigenvalue and rate solves precondition with it: ``hmps`` and ``fem_reference``
+never import each other, so the piece lives here.  pyamg is imported only where AMG is used.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+
+from . import topology
+from .model import CORNERS, VoxelModel
+
+log = logging.getLogger(__name__)
+
+#: The 27 node offsets of the block stencil.
+OFFSETS = np.array(list(itertools.product((-1, 0, 1), repeat=3)), dtype=np.int64)
+#: Gauss abscissae of the 2-point rule on [0, 1]: 1/2 -+ 1/(2 sqrt 3) (exact for the
+#: bilinear-in-each-direction integrands of a trilinear hexahedron's stiffness).
+GAUSS_01 = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
+#: A sparse LU for models at most this many voxels thick in some direction (plate-like: little
+#: fill), else one AMG V-cycle when the model has more than :data:`AMG_MIN_DOFS` free DOFs.
+#: Measured (one thread, 2026-12-15): full beam small design (184 x 60 x 2, 14 628 DOFs) at
+#: 4 000x, LU 0.2 s + LOBPCG 59 iterations 2.4 s, AMG 197 iterations 10.3 s; solid corner
+#: block at scale 0.3 (28 x 9 x 28, 24 150 DOFs) at 10 000x, LU 7.6 s + LOBPCG 111 iterations
+#: 21.6 s, AMG setup 2.8 s + 113 iterations 10.0 s (3D fill makes each LU solve dearer than a
+#: V-cycle; the iteration counts are the same), and SuperLU did not finish the half block
+#: (113 520 DOFs) in 220 s.
+THIN = 4
+AMG_MIN_DOFS = 5_000
+
+
+@dataclass(frozen=True, eq=False)
+class Dofs:
+    """DOF numbering of a model.
+
+    Attributes
+    ----------
+    grid_nodes : ndarray of int64, shape (Np,)
+        Flat node-grid index of each mesh point (active nodes, C order).
+    point_of : ndarray of int64, shape (n_nodes,)
+        Mesh point of each grid node, -1 for inactive ones.
+    free : ndarray of bool, shape (3 Np,)
+        Unsupported DOFs.
+    free_index : ndarray of int64, shape (3 Np,)
+        Position of each DOF among the free ones, -1 for supported ones.
+    """
+
+    grid_nodes: np.ndarray
+    point_of: np.ndarray
+    free: np.ndarray
+    free_index: np.ndarray
+
+    @property
+    def n_dofs(self) -> int:
+        """All DOFs, 3 per mesh point."""
+        return 3 * int(self.grid_nodes.size)
+
+    @property
+    def n_free(self) -> int:
+        """Free DOFs."""
+        return int(self.free.sum())
+
+    def to_grid(self, model: VoxelModel, x_free: np.ndarray) -> np.ndarray:
+        """A free-DOF vector as a node-grid field (nx+1, ny+1, nz+1, 3), zeros elsewhere."""
+        full = np.zeros(self.n_dofs)
+        full[self.free] = x_free
+        out = np.zeros((model.n_nodes, 3))
+        out[self.grid_nodes] = full.reshape(-1, 3)
+        return out.reshape(model.node_shape + (3,))
+
+    def from_grid(self, field: np.ndarray) -> np.ndarray:
+        """The free-DOF vector of a node-grid field (nx+1, ny+1, nz+1, 3)."""
+        return field.reshape(-1, 3)[self.grid_nodes].ravel()[self.free]
+
+
+def dofs_of(model: VoxelModel) -> Dofs:
+    """The DOF numbering of ``model``'s active nodes, with its effective supports."""
+    grid_nodes = np.flatnonzero(model.active_nodes.ravel())
+    point_of = np.full(model.n_nodes, -1, dtype=np.int64)
+    point_of[grid_nodes] = np.arange(grid_nodes.size)
+    free = ~model.effective_fixed.reshape(-1, 3)[grid_nodes].ravel()
+    free_index = np.full(free.size, -1, dtype=np.int64)
+    free_index[free] = np.arange(int(free.sum()))
+    return Dofs(grid_nodes=grid_nodes, point_of=point_of, free=free, free_index=free_index)
+
+
+
+def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
+    """The six rigid-body modes at the free DOFs (columns that vanish are dropped), (n_free, <=6)."""
+    X = model.node_coordinates().reshape(-1, 3)[dofs.grid_nodes]
+    B = topology.rigid_body_modes((X - X.mean(axis=0)) / model.l0).reshape(-1, 6)[dofs.free]
+    keep = np.linalg.norm(B, axis=0) > 0
+    return np.ascontiguousarray(B[:, keep])
+
+
+def amg_hierarchy(K: scipy.sparse.csr_matrix, modes: np.ndarray | None):  # noqa: ANN201
+    """pyamg smoothed aggregation for an SPD elasticity matrix ``K`` with near-null space ``modes``
+    (the rigid-body modes): the hierarchy behind :func:`solve_linear`'s AMG-CG and the
+    stability judgement's preconditioner."""
+    import pyamg
+
+    return pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+
+
+
+
+@functools.lru_cache(maxsize=16)
+def hex8_stiffness(E: float, nu: float, l0: float) -> np.ndarray:
+    """Small-strain stiffness of one cubic voxel (trilinear hexahedron) [N/m], shape (24, 24).
+
+    Rows and columns ``3 k + c``: corner ``k`` in :data:`voxel.CORNERS` (VTK) order,
+    component ``c``.  ``K = sum_g w B_g^T D B_g`` over the 2 x 2 x 2 Gauss points, ``w = l0^3/8``.
+    """
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = E / (2 * (1 + nu))
+    K = np.zeros((24, 24))
+    for s in itertools.product(GAUSS_01, repeat=3):
+        s = np.array(s)
+        dN = np.zeros((8, 3))  # gradient of each corner's shape function [1/m]
+        for a, c in enumerate(CORNERS):
+            f = np.where(c == 1, s, 1.0 - s)
+            df = np.where(c == 1, 1.0, -1.0)
+            dN[a] = [df[0] * f[1] * f[2], f[0] * df[1] * f[2], f[0] * f[1] * df[2]]
+        dN /= l0
+        # K_ab,ik = lam dN_a,i dN_b,k + mu (dN_a,k dN_b,i + delta_ik dN_a . dN_b)
+        block = lam * np.einsum("ai,bk->aibk", dN, dN) + mu * np.einsum("ak,bi->aibk", dN, dN)
+        block += mu * np.einsum("ab,ik->aibk", dN @ dN.T, np.eye(3))
+        K += block.reshape(24, 24) * (l0**3 / 8.0)
+    K = 0.5 * (K + K.T)
+    K.setflags(write=False)
+    return K
+
+
+def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) -> scipy.sparse.csr_matrix:
+    """The assembled small-strain stiffness of the solid voxels on the free DOFs, CSR [N/m].
+
+    Assembled offset by offset (the 27 node-pair offsets; one (n_nodes, 3, 3) block array at a
+    time, so memory stays ~ 9 doubles per node beside the CSR).
+
+    Parameters
+    ----------
+    model : VoxelModel
+    dofs : Dofs
+        Its numbering (:func:`dofs_of`).
+    Ke : ndarray, shape (24, 24), optional
+        Element matrix (default :func:`hex8_stiffness` of the model's material).
+    """
+    if Ke is None:
+        Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
+    nx, ny, nz = model.shape
+    nshape = model.node_shape
+    strides = np.array([nshape[1] * nshape[2], nshape[2], 1], dtype=np.int64)
+    s = model.solid
+    sf = s.astype(np.float64)[..., None, None]
+    rows, cols, vals = [], [], []
+    comp = np.arange(3)
+    for off in OFFSETS:
+        block = np.zeros(nshape + (3, 3))
+        linked = np.zeros(nshape, dtype=bool)
+        for k, ck in enumerate(CORNERS):
+            cl = ck + off
+            if np.any(cl < 0) or np.any(cl > 1):
+                continue
+            l = int(np.flatnonzero((CORNERS == cl).all(axis=1))[0])
+            sl = (slice(ck[0], ck[0] + nx), slice(ck[1], ck[1] + ny), slice(ck[2], ck[2] + nz))
+            block[sl] += sf * Ke[3 * k : 3 * k + 3, 3 * l : 3 * l + 3]
+            linked[sl] |= s
+        i = np.flatnonzero(linked.ravel())
+        if i.size == 0:
+            continue
+        j = i + int(off @ strides)
+        r = dofs.free_index[3 * dofs.point_of[i][:, None] + comp]  # (m, 3)
+        c = dofs.free_index[3 * dofs.point_of[j][:, None] + comp]
+        keep = (r[:, :, None] >= 0) & (c[:, None, :] >= 0)  # (m, 3, 3)
+        rows.append(np.broadcast_to(r[:, :, None], keep.shape)[keep])
+        cols.append(np.broadcast_to(c[:, None, :], keep.shape)[keep])
+        vals.append(block.reshape(-1, 3, 3)[i][keep])
+    n = dofs.n_free
+    K = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    K.sum_duplicates()
+    return K
+
+
+class Preconditioner:
+    """``K_0^-1`` of a design: the inverse of its small-strain stiffness on the free DOFs.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    kind : {"auto", "lu", "amg"}
+        ``auto``: AMG for models thicker than :data:`THIN` voxels in every direction with more
+        than :data:`AMG_MIN_DOFS` free DOFs, a sparse LU otherwise.
+
+    Attributes
+    ----------
+    dofs : Dofs
+    K0 : scipy.sparse.csr_matrix, shape (n, n)
+        The stiffness [N/m].
+    kind : str
+        ``"lu"`` or ``"amg"`` (resolved).
+    setup_s : float
+        Assembly and factorisation / hierarchy time [s].
+
+    Raises
+    ------
+    ValueError
+        If the stiffness is singular (a mechanism: a part the supports do not hold).
+    """
+
+    def __init__(self, model: VoxelModel, kind: str = "auto") -> None:
+        if kind not in ("auto", "lu", "amg"):
+            raise ValueError(f"the preconditioner must be 'auto', 'lu' or 'amg', got {kind!r}")
+        t0 = time.perf_counter()
+        self.model = model
+        self.dofs = dofs_of(model)
+        self.n = self.dofs.n_free
+        self.K0 = stiffness_free(model, self.dofs)
+        if kind == "auto":
+            kind = "amg" if min(model.shape) > THIN and self.n > AMG_MIN_DOFS else "lu"
+        self.kind = kind
+        if kind == "lu":
+            try:
+                self._lu = scipy.sparse.linalg.splu(self.K0.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            except RuntimeError as exc:
+                raise ValueError(f"{model.name}: the small-strain stiffness is singular ({exc}): a part the supports do not hold") from None
+            self._apply = self._lu.solve
+        else:
+            scale = float(self.K0.diagonal().mean())  # pyamg's tolerances are absolute: work on K0 / scale
+            cycle = amg_hierarchy(self.K0 / scale, rigid_body_modes(model, self.dofs)).aspreconditioner(cycle="V")
+            self._apply = lambda x: (cycle @ x) / scale
+        self.setup_s = time.perf_counter() - t0
+        log.debug("%s: K0^-1 by %s, %d DOFs, %.2f s", model.name, kind, self.n, self.setup_s)
+
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """``K_0^-1 r`` (exact for ``lu``, one V-cycle for ``amg``), ``r`` of shape (n,) [N] -> [m]."""
+        return self._apply(np.ascontiguousarray(r, dtype=np.float64))
+
+    def operator(self) -> scipy.sparse.linalg.LinearOperator:
+        """:meth:`solve` as a scipy LinearOperator."""
+        return scipy.sparse.linalg.LinearOperator((self.n, self.n), matvec=lambda x: self.solve(np.ravel(x)), dtype=np.float64)
