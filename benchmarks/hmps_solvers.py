@@ -11,9 +11,13 @@ assembly and factorisation or AMG hierarchy), numba compiled beforehand on a sma
 * ``--sizes``: the clamped beam at scale 0.5, 1 and 2 at 1x (Newton's Hessian products per
   solve against FIRE's steps);
 * ``--reference``: each beam case again with both solvers at the residual 1e-8 (the
-  compliance each converges to).
+  compliance each converges to);
+* ``--warm``: on the full beam at 1x and 18 000x, the design after removing the 5 % of design
+  voxels with the lowest energy, cold and warm-started from the full design's equilibrium
+  with the same backend (Newton reuses the full design's ``K_0^-1``), and the load path
+  0 -> 18 000x in 10 increments (``HMPSBackend.solve_path``) against two cold FIRE solves.
 
-    python benchmarks/hmps_solvers.py [--block] [--sizes] [--reference] [--threads 2] [--json]
+    python benchmarks/hmps_solvers.py [--block] [--sizes] [--reference] [--warm] [--threads 2] [--json]
 """
 
 from __future__ import annotations
@@ -41,11 +45,46 @@ def run(case: str, model, alpha: float, solver: str, tol: float, threads: int) -
     }
 
 
+def warm_cases(threads: int, quiet: bool) -> list[dict]:
+    """Warm re-solves after a 5 % removal, and the load path, per solver."""
+    from hmps_solve import remove_lowest
+
+    beam = clamped_beam()
+    rows = []
+    for alpha in (1.0, 18000.0):
+        for solver in ("fire", "newton"):
+            b = HMPSBackend(relaxation=solver, threads=threads)
+            full = b.solve(beam, load_factor=alpha)
+            reduced = remove_lowest(beam, full.element_energy, 0.05)
+            t = time.perf_counter()
+            warm = b.solve(reduced, load_factor=alpha, initial=full)
+            tw = time.perf_counter() - t
+            cold = run("reduced clamped_beam()", reduced, alpha, solver, 1e-4, threads)
+            rec = cold | {"case": "clamped_beam() - 5 %", "warm_seconds": tw, "warm_over_cold": tw / cold["seconds"],
+                          "warm_compliance": warm.compliance, "warm_force_evaluations": warm.info.get("force_evaluations", warm.info["steps"])}
+            rows.append(rec)
+            if not quiet:
+                print(f"5 % removed x{alpha:g} {solver}: cold {cold['seconds']:.2f} s, warm {tw:.2f} s = {tw / cold['seconds']:.2f} of cold (C {warm.compliance / cold['compliance'] - 1:+.1e})", flush=True)
+    loads = [1800.0 * k for k in range(1, 11)]
+    fire_cold = run("clamped_beam()", beam, 18000.0, "fire", 1e-4, threads)["seconds"]
+    for solver in ("fire", "newton"):
+        b = HMPSBackend(relaxation=solver, threads=threads)
+        t = time.perf_counter()
+        path = b.solve_path(beam, loads)
+        tp = time.perf_counter() - t
+        rows.append({"case": "clamped_beam() path 0-18000x, 10 increments", "load_factor": 18000.0, "solver": solver, "seconds": tp,
+                     "over_two_cold_fire": tp / (2 * fire_cold), "compliance": path[-1].compliance, "converged": all(r.converged for r in path)})
+        if not quiet:
+            print(f"load path, 10 increments, {solver}: {tp:.2f} s = {tp / (2 * fire_cold):.2f} x two cold FIRE solves ({fire_cold:.2f} s each)", flush=True)
+    return rows
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--block", action="store_true", help="also the full corner block (280k particles)")
     p.add_argument("--sizes", action="store_true", help="the clamped beam at scale 0.5, 1, 2 (1x)")
     p.add_argument("--reference", action="store_true", help="the beam cases at residual 1e-8 too")
+    p.add_argument("--warm", action="store_true", help="warm re-solves after a 5 % removal and the 10-increment load path")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
@@ -74,6 +113,8 @@ def main() -> int:
                 rows.append(rec)
                 if not args.json:
                     print(f"  {solver} at 1e-8: C = {rec['compliance']:.10g} J ({rec['seconds']:.1f} s)", flush=True)
+    if args.warm:
+        rows += warm_cases(args.threads, args.json)
     emit(rows, args.json)
     return 0
 

@@ -23,20 +23,27 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import numba
 import numpy as np
 
 from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
-from voxel.stiffness import Preconditioner
+from voxel.stiffness import AdaptedPreconditioner, Preconditioner
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
 from .newton import newton_krylov
 
 log = logging.getLogger(__name__)
+
+#: A Newton-Krylov solve of a design that differs from the one whose ``K_0^-1`` the backend
+#: holds in at most this fraction of its solid voxels reuses that preconditioner
+#: (:class:`voxel.stiffness.AdaptedPreconditioner`) instead of factorising its own: the
+#: optimiser's steps change 1-5 % of the voxels, and a fresh LU of the full beam costs 2.7 s,
+#: ~70 of its CG iterations (benchmarks/RESULTS.md).
+REUSE_FRACTION = 0.1
 
 #: Space dimension d in c = d E_art / S and in the MPS viscosity 2d/(lam n0).
 DIM = 3
@@ -271,6 +278,19 @@ class HMPSBackend:
         self._precond = (model, pc)
         return pc
 
+    def _solve_preconditioner(self, model: VoxelModel) -> Preconditioner | AdaptedPreconditioner:
+        """The Newton-Krylov solve's ``K_0^-1``: this design's own if the backend has it, else
+        the held one adapted when the designs differ in at most :data:`REUSE_FRACTION` of the
+        solid voxels, else a fresh one (which the backend then holds)."""
+        held = self._precond
+        if held is not None and held[0] is model:
+            return held[1]
+        if held is not None and held[0].shape == model.shape:
+            changed = int(np.count_nonzero(held[0].solid != model.solid))
+            if changed <= REUSE_FRACTION * max(model.solid_count, 1):
+                return AdaptedPreconditioner(held[1], model)
+        return self.preconditioner(model)
+
     def omega_max(self, lat: Lattice) -> float:
         """Highest angular frequency of ``M^-1 K`` at the reference state [rad/s] (power iteration).
 
@@ -498,6 +518,64 @@ class HMPSBackend:
             self.stress(lat, arr, True)
         return self._response(lat, arr, float(load_factor), result, time.perf_counter() - t0)
 
+    def solve_path(
+        self,
+        model: VoxelModel,
+        load_factors: Sequence[float],
+        initial: Response | None = None,
+        relaxation: str | None = None,
+        stop_on_failure: bool = True,
+    ) -> list[Response]:
+        """Equilibria along a load path, each solve started from the last.
+
+        The start of each solve after the first two is the secant extrapolation of the last
+        two equilibria to its load (a predictor; measured on the full beam, 0 -> 18 000x in 10
+        increments: 3 Newton iterations and 10-13 CG per increment against 5 and ~23 cold, and
+        FIRE 77-160 steps against ~560); the first starts from ``initial`` (or rest), the
+        second from the first scaled by the load ratio.  With Newton-Krylov the design's
+        ``K_0^-1`` is set up once for the whole path.
+
+        Parameters
+        ----------
+        model : VoxelModel
+        load_factors : sequence of float
+            Load factors in the order to visit them (any order; monotonic paths converge fastest).
+        initial : Response, optional
+            The start of the first solve.
+        relaxation : {"fire", "kinetic", "newton"}, optional
+            Instead of ``params.relaxation``.
+        stop_on_failure : bool
+            Stop after the first solve that does not converge (the states after it would
+            start from a non-equilibrium); its response is the last in the list.
+
+        Returns
+        -------
+        list of Response
+            One per load factor visited, in order.
+        """
+        factors = [float(a) for a in load_factors]
+        if not factors or not all(math.isfinite(a) for a in factors):
+            raise ValueError(f"a load path needs one or more finite load factors, got {load_factors!r}")
+        out: list[Response] = []
+        start = initial
+        for k, a in enumerate(factors):
+            r = self.solve(model, load_factor=a, initial=start, relaxation=relaxation)
+            out.append(r)
+            if not r.converged and stop_on_failure:
+                log.warning("load path of %s: the solve at %gx did not converge; the path stops there", model.name, a)
+                break
+            if k + 1 < len(factors):
+                nxt = factors[k + 1]
+                if len(out) >= 2 and out[-2].load_factor != a:
+                    t = (nxt - a) / (a - out[-2].load_factor)
+                    u = r.u + t * (r.u - out[-2].u)  # secant predictor
+                elif a != 0.0:
+                    u = r.u * (nxt / a)  # the first increment: proportional
+                else:
+                    u = r.u
+                start = Response(u=u, element_energy=r.element_energy, compliance=r.compliance, strain_energy=r.strain_energy, load_factor=nxt, converged=True, active=r.active)
+        return out
+
     def _warm_start(self, lat: Lattice, arr: _Arrays, initial: Response) -> None:
         if initial.u.shape != lat.model.node_shape + (3,):
             raise ValueError(f"initial response is on node grid {initial.u.shape[:3]}, the model's is {lat.model.node_shape}")
@@ -615,7 +693,7 @@ class HMPSBackend:
         fnorm = float(np.linalg.norm(arr.fext))
         if fnorm == 0.0:
             raise ValueError("the model has no load on a free component at this load factor")
-        pc = self.preconditioner(m)
+        pc = self._solve_preconditioner(m)
         pidx = self.free_entries(lat, pc)
         fext = arr.fext.reshape(-1)[pidx]
         up = np.zeros((3, lat.n_particles))
@@ -672,7 +750,7 @@ class HMPSBackend:
                        "converged": fire["converged"], "dt": fire["dt"], "dt_max": fire["dt_max"], "force_evaluations": out.force_evaluations + fire["steps"],
                        "unstable": False, "fallback": "fire"}
 
-    def free_entries(self, lat: Lattice, pc: Preconditioner) -> np.ndarray:
+    def free_entries(self, lat: Lattice, pc: Preconditioner | AdaptedPreconditioner) -> np.ndarray:
         """Flat index into a (3, N) particle array of each free DOF of ``pc.dofs``, int64 (n,)."""
         m = lat.model
         node_particle = np.full(m.n_nodes, -1, dtype=np.int64)

@@ -120,3 +120,37 @@ def test_the_judgement_with_newton_finds_the_same_arch_limit_as_with_fire() -> N
     # (measured: identical, 1 810-1 837x)
     assert newton.bracket[0] <= fire.bracket[1] and fire.bracket[0] <= newton.bracket[1]
     assert newton.failure_factor == pytest.approx(fire.failure_factor, rel=0.02)
+
+
+def test_the_load_path_reproduces_cold_solves() -> None:
+    m = clamped_beam(scale=0.25)
+    loads = [300.0, 600.0, 900.0, 1200.0]
+    b = HMPSBackend(relaxation="newton", tol=1e-8)
+    path = b.solve_path(m, loads)
+    assert [r.load_factor for r in path] == loads and all(r.converged for r in path)
+    cold_iterations = []
+    for r, a in zip(path, loads):
+        cold = HMPSBackend(relaxation="newton", tol=1e-8).solve(m, load_factor=a)
+        cold_iterations.append(cold.info["newton_iterations"])
+        # the same equilibrium from another start: both at the residual 1e-8 (C to ~1e-8)
+        assert r.compliance == pytest.approx(cold.compliance, rel=1e-7)
+    # the predictor pays: each increment after the first needs fewer Newton iterations than a
+    # cold solve at its load
+    assert all(r.info["newton_iterations"] < n for r, n in zip(path[1:], cold_iterations[1:])), ([r.info["newton_iterations"] for r in path], cold_iterations)
+    with pytest.raises(ValueError, match="load path"):
+        b.solve_path(m, [])
+
+
+def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium() -> None:
+    m = clamped_beam(scale=0.25)
+    b = HMPSBackend(relaxation="newton", tol=1e-8)
+    base = b.solve(m, load_factor=900.0)
+    solid = m.solid.copy()
+    solid[10:12, 7:9, :] = False
+    solid[m.shape[0] - 12 : m.shape[0] - 10, 7:9, :] = False
+    changed = m.with_solid(solid)
+    warm = b.solve(changed, load_factor=900.0, initial=base)  # 16 of 1 300 voxels changed: reused
+    assert "reused" in warm.info["precondition"]
+    fresh = HMPSBackend(relaxation="newton", tol=1e-8).solve(changed, load_factor=900.0)
+    assert "reused" not in fresh.info["precondition"]
+    assert warm.converged and warm.compliance == pytest.approx(fresh.compliance, rel=1e-7)

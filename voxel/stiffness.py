@@ -167,8 +167,14 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
     strides = np.array([nshape[1] * nshape[2], nshape[2], 1], dtype=np.int64)
     s = model.solid
     sf = s.astype(np.float64)[..., None, None]
-    rows, cols, vals = [], [], []
     comp = np.arange(3)
+    n = dofs.n_free
+    if n >= 2**31:
+        raise ValueError(f"{model.name}: {n} free DOFs exceed the 32-bit index range of the assembly")
+    free_index = dofs.free_index.astype(np.int32)
+    point_of = dofs.point_of
+    parts = []  # per offset: (rows, cols, values), int32 / int32 / float64, filled in place below
+    total = 0
     for off in OFFSETS:
         block = np.zeros(nshape + (3, 3))
         linked = np.zeros(nshape, dtype=bool)
@@ -184,15 +190,22 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
         if i.size == 0:
             continue
         j = i + int(off @ strides)
-        r = dofs.free_index[3 * dofs.point_of[i][:, None] + comp]  # (m, 3)
-        c = dofs.free_index[3 * dofs.point_of[j][:, None] + comp]
+        r = free_index[3 * point_of[i][:, None] + comp]  # (m, 3)
+        c = free_index[3 * point_of[j][:, None] + comp]
         keep = (r[:, :, None] >= 0) & (c[:, None, :] >= 0)  # (m, 3, 3)
-        rows.append(np.broadcast_to(r[:, :, None], keep.shape)[keep])
-        cols.append(np.broadcast_to(c[:, None, :], keep.shape)[keep])
-        vals.append(block.reshape(-1, 3, 3)[i][keep])
-    n = dofs.n_free
-    K = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    K.sum_duplicates()
+        parts.append((np.broadcast_to(r[:, :, None], keep.shape)[keep], np.broadcast_to(c[:, None, :], keep.shape)[keep], block.reshape(-1, 3, 3)[i][keep]))
+        total += parts[-1][0].size
+    rows = np.empty(total, dtype=np.int32)
+    cols = np.empty(total, dtype=np.int32)
+    vals = np.empty(total)
+    at = 0
+    while parts:  # move each part into the final arrays and drop it: peak ~ one copy of the entries
+        pr, pc, pv = parts.pop(0)
+        rows[at : at + pr.size], cols[at : at + pr.size], vals[at : at + pr.size] = pr, pc, pv
+        at += pr.size
+    K = scipy.sparse.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()  # entries are unique: no sums
+    del rows, cols, vals
+    K.sort_indices()
     return K
 
 
@@ -253,3 +266,48 @@ class Preconditioner:
     def operator(self) -> scipy.sparse.linalg.LinearOperator:
         """:meth:`solve` as a scipy LinearOperator."""
         return scipy.sparse.linalg.LinearOperator((self.n, self.n), matvec=lambda x: self.solve(np.ravel(x)), dtype=np.float64)
+
+
+class AdaptedPreconditioner:
+    """Another design's ``K_0^-1`` applied to this one: a preconditioner reused across designs.
+
+    A design change of a few per cent of the voxels changes ``K_0`` little, so the factorisation
+    (or AMG hierarchy) of the design before it is a good preconditioner still, and costs
+    nothing to set up.  Free DOFs of both designs are mapped onto ``base``'s numbering; DOFs
+    only this design has are scaled by the inverse diagonal of its ``K_0`` (the hex8 diagonal
+    entry times the solid voxels at the node); DOFs only ``base`` has get zero.
+
+    Parameters
+    ----------
+    base : Preconditioner
+    model : VoxelModel
+        This design (same voxel grid as ``base.model``).
+    """
+
+    def __init__(self, base: Preconditioner, model: VoxelModel) -> None:
+        if base.model.shape != model.shape:
+            raise ValueError(f"a preconditioner of grid {base.model.shape} cannot serve a model of grid {model.shape}")
+        t0 = time.perf_counter()
+        self.base = base
+        self.model = model
+        self.dofs = dofs_of(model)
+        self.n = self.dofs.n_free
+        self.kind = base.kind + " (reused)"
+        flat = np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,))
+        in_base = np.full(model.n_nodes * 3, -1, dtype=np.int64)
+        in_base[base.dofs.from_grid(flat)] = np.arange(base.n)
+        self._to_base = in_base[self.dofs.from_grid(flat)]  # (n,) index in base, -1 if absent there
+        self._mapped = self._to_base >= 0
+        Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
+        per_node = np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).reshape(model.node_shape + (3,)).astype(np.float64)
+        self._inv_diag = 1.0 / (Ke[0, 0] * self.dofs.from_grid(per_node))
+        self.setup_s = time.perf_counter() - t0
+
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """Approximately ``K_0^-1 r`` for this design, ``r`` of shape (n,) [N] -> [m]."""
+        y = np.zeros(self.base.n)
+        y[self._to_base[self._mapped]] = r[self._mapped]
+        z = self.base.solve(y)
+        out = r * self._inv_diag
+        out[self._mapped] = z[self._to_base[self._mapped]]
+        return out
