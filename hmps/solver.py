@@ -22,11 +22,13 @@ import dataclasses
 import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 import numba
 import numpy as np
+import scipy.sparse.linalg as sla
 
 from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
@@ -34,6 +36,7 @@ from voxel.stiffness import AdaptedPreconditioner, Preconditioner
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
+from .arclength import LimitPointResult, follow_path
 from .newton import newton_krylov
 
 log = logging.getLogger(__name__)
@@ -575,6 +578,81 @@ class HMPSBackend:
                     u = r.u
                 start = Response(u=u, element_energy=r.element_energy, compliance=r.compliance, strain_energy=r.strain_energy, load_factor=nxt, converged=True, active=r.active)
         return out
+
+    def limit_point(self, model: VoxelModel, start: float, max_factor: float, bifurcations: bool = True, step: float = 0.1) -> LimitPointResult:
+        """The first limit point (or, with ``bifurcations``, bifurcation) on the equilibrium path.
+
+        Arc-length path following on the HMPS energy (:func:`hmps.arclength.follow_path`) from
+        the Newton-Krylov equilibrium at ``start`` x the loads: exact Hessian products,
+        ``K_0^-1`` preconditioning, MINRES on the bordered system.
+
+        Parameters
+        ----------
+        model : VoxelModel
+        start : float
+            Load factor of the first point (in the stable range, e.g. half the expected limit).
+        max_factor : float
+            Give up (kind "none") above this load factor.
+        bifurcations : bool
+            Track the lowest eigenvalue of ``(K_t, K_0)`` at every point (one LOBPCG each) and
+            report where it turns negative while the load still rises: the bifurcation a
+            perfectly symmetric model passes on its symmetric branch.
+        step : float
+            First arc length as the displacement of a ``step`` x ``start`` load increment.
+
+        Returns
+        -------
+        LimitPointResult
+            ``points[k].x`` are free-DOF vectors of :meth:`preconditioner`'s numbering.
+        """
+        if not (0.0 < start < max_factor and math.isfinite(max_factor)):
+            raise ValueError(f"limit_point needs 0 < start < max_factor, got {start!r}, {max_factor!r}")
+        first = self.solve(model, load_factor=start, relaxation="newton")
+        if not first.converged:
+            raise HMPSDivergence(f"{model.name}: the static solve at {start:g}x (the start of the path) did not converge")
+        with _numba_threads(self.params.threads):
+            lat = self.lattice(model)
+            arr = self._arrays(lat, 0.0)  # no external force in the kernels: R = f_int + lambda q below
+            pc = self.preconditioner(model)
+            pidx = self.free_entries(lat, pc)
+            q = lat.node_field_to_particles(model.loads).T.reshape(-1)[pidx] * arr.free.reshape(-1)[pidx]
+            up = np.zeros((3, lat.n_particles))
+            gidx = lat.gidx.astype(np.int64)
+            work = _TangentWork(lat, arr)
+            vp = np.zeros(3 * lat.n_particles)
+
+            def residual(x: np.ndarray, lam: float) -> np.ndarray:
+                up.reshape(-1)[pidx] = x
+                arr.u[:, gidx] = up
+                self.forces(lat, arr)
+                return arr.f.reshape(-1)[pidx] + lam * q
+
+            def hessian(v: np.ndarray) -> np.ndarray:
+                vp[pidx] = v
+                return self.hessian_product(lat, arr, work, vp.reshape(3, -1)).reshape(-1)[pidx]
+
+            lowest = None
+            if bifurcations:
+                scale = float(pc.K0.diagonal().mean())  # LOBPCG's tolerance is absolute: a pencil of order 1
+                B = pc.K0 / scale
+                n = pc.n
+                rng = np.random.default_rng(0)
+                start_vec = [rng.standard_normal((n, 1))]
+
+                def lowest() -> tuple[float, np.ndarray]:
+                    A = sla.LinearOperator((n, n), matvec=lambda v: hessian(np.ravel(v)) / scale, dtype=np.float64)
+                    M = sla.LinearOperator((n, n), matvec=lambda r: scale * pc.solve(np.ravel(r)), dtype=np.float64)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        vals, vecs = sla.lobpcg(A, start_vec[0], B=B, M=M, largest=False, tol=1e-4, maxiter=300)
+                    start_vec[0] = vecs + 0.1 * rng.standard_normal(vecs.shape) * float(np.abs(vecs).max())  # keep antisymmetric modes reachable
+                    return float(vals[0]), vecs[:, 0]
+
+            x0 = lat.node_field_to_particles(first.u).T.reshape(-1)[pidx]
+            residual(x0, start)
+            t0 = pc.solve(q)
+            dl = step * start * float(np.linalg.norm(t0))
+            return follow_path(residual, hessian, pc.solve, q, x0, start, dl, max_factor, lowest)
 
     def _warm_start(self, lat: Lattice, arr: _Arrays, initial: Response) -> None:
         if initial.u.shape != lat.model.node_shape + (3,):

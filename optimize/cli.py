@@ -5,7 +5,7 @@ Subcommands:
 * ``run [CONFIG] [-o DIR] [--backend NAME] [--load-factor A] [--steps N] [--from D.npz] [--force]``:
   a CA-IESO run into a run folder, one line per step and a progress bar;
 * ``resume DIR``: continue a run from its checkpoint;
-* ``certify RUN_DIR|DESIGN.npz [CONFIG] [--load-factor A] [-o DIR]``: the certificate of a
+* ``certify RUN_DIR|DESIGN.npz [CONFIG] [--load-factor A] [-o DIR] [--arc-length]``: the certificate of a
   design (:mod:`optimize.certify`);
 * ``show [CONFIG] [--design D.npz]``: the model summary;
 * ``export [CONFIG] -o FILE.vtu|FILE.stl [--design D.npz] [--solid-only] [--stl-unit m|mm]``;
@@ -266,7 +266,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
     print(f"certifying {design_path} ({model.name}, {model.design_solid_count} design voxels) at load factor {_g(alpha)} ...", flush=True)
     hb = backend_from_config(cfg, "hmps")  # the configuration's HMPS settings (a run's own)
     name = f"best design (step {d.meta['step']})" if target.is_dir() and "step" in d.meta else design_path.name
-    cert = certify(model, alpha, name=name, out=out, hmps=hb)
+    cert = certify(model, alpha, name=name, out=out, hmps=hb, arc_length=args.arc_length)
     print("\n".join(line for line in cert.lines() if not line.startswith("!")))
     print(f"wrote {out / 'certificate.json'} and {out / 'certificate.png'}")
     return 0 if cert.carries else EXIT_NOT_CERTIFIED
@@ -306,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     cer.add_argument("config", nargs="?", help="TOML configuration of the design's model (default: the run's, or the built-in demo)")
     cer.add_argument("--load-factor", type=float, help="design load factor (default: the design's, else [solver] load_factor)")
     cer.add_argument("-o", "--output", help="folder for certificate.json and certificate.png (default: the run folder, or next to the design)")
+    cer.add_argument("--arc-length", action="store_true", help="also follow the HMPS perfect path by arc length to its first limit point or bifurcation")
     cer.set_defaults(func=cmd_certify)
 
     show = sub.add_parser("show", help="print the model summary of a configuration")

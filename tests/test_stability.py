@@ -12,7 +12,7 @@ from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
 from optimize import runfolder as rf
 from optimize.driver import design_hash, run_in_folder
-from optimize.stability import RAMP, TangentModes, hidden_snap, judge_path, min_jacobian
+from optimize.stability import RAMP, TangentModes, hidden_snap, hmps_snap_factor, judge_path, min_jacobian
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
@@ -76,6 +76,23 @@ def test_the_hmps_tangent_is_symmetric_and_close_to_the_fem_stiffness(small_desi
     x = modes.dofs.from_grid(u)
     K0 = assemble_free(model, dofs_of(model), element_stiffness(model.material.E, model.material.nu, model.l0)) / modes.scale
     assert 0.8 < float(x @ A.matvec(x)) / float(x @ (K0 @ x)) < 1.0
+
+
+def test_hmps_arc_length_finds_the_arch_limit_and_the_quarter_design_bifurcation(arch_limit, small_design) -> None:  # noqa: ANN001
+    m, fem_limit = arch_limit
+    b = HMPSBackend()
+    lp = b.limit_point(m, 900.0, 4000.0)
+    ramp = hmps_snap_factor(m, 900.0, 4000.0)
+    # the same discrete model by two methods: the ramp bisects to 1 % (its midpoint errs by
+    # up to 0.5 %), the arc length reads the peak to 0.1 % (measured 1 812.96x against 1 812.27x)
+    assert lp.kind == "limit" and lp.load_factor == pytest.approx(ramp.factor, rel=0.005)
+    # HMPS against FEM: -2.2 % measured, the validation's 3 % band (docs/validation)
+    assert lp.load_factor == pytest.approx(fem_limit, rel=0.03)
+    model, perfect = small_design
+    bif = b.limit_point(model, 500.0, 3000.0)
+    # the perfect symmetric model passes its bifurcation on the symmetric branch: flagged, at
+    # the FEM's within 5 % (measured 958.5x against 986x, the judgement's 959.7x)
+    assert bif.kind == "bifurcation" and bif.load_factor == pytest.approx(perfect.bifurcation_load_factor, rel=0.05)
 
 
 def test_judgement_finds_the_arch_limit(arch_limit) -> None:  # noqa: ANN001
@@ -145,10 +162,13 @@ def test_certificate_of_a_failing_and_of_a_carrying_design(small_design, tmp_pat
     assert bad.hmps_snap_factor is not None and bad.hmps_snap_factor == pytest.approx(fem_bif, rel=0.05)
     data = json.loads((tmp_path / "bad" / "certificate.json").read_text())
     assert data["carries"] is False and data["margin"] == pytest.approx(bad.margin) and (tmp_path / "bad" / "certificate.png").exists()
-    good = certify(model, 0.8 * fem_bif, name="small", out=tmp_path / "good", max_ratio=1.5)
+    good = certify(model, 0.8 * fem_bif, name="small", out=tmp_path / "good", max_ratio=1.5, arc_length=True)
     # loaded at 0.8 of its bifurcation the same design carries it with the margin 1/0.8 = 1.25 (HMPS lower)
     assert good.carries and good.margin == pytest.approx(1.25, rel=0.05)
     assert "carries" in good.verdict
+    # the arc length flags the perfect model's bifurcation, at the FEM's within 5 %
+    assert good.hmps_arc_length == "bifurcation" and good.hmps_arc_length_factor == pytest.approx(fem_bif, rel=0.05)
+    assert "HMPS arc length" in "\n".join(good.lines())
 
 
 def test_the_fem_mode_imperfection_and_the_hmps_mode_agree(small_design) -> None:  # noqa: ANN001
