@@ -253,9 +253,10 @@ class Preconditioner:
                 raise ValueError(f"{model.name}: the small-strain stiffness is singular ({exc}): a part the supports do not hold") from None
             self._apply = self._lu.solve
         else:
-            scale = float(self.K0.diagonal().mean())  # pyamg's tolerances are absolute: work on K0 / scale
-            cycle = amg_hierarchy(self.K0 / scale, rigid_body_modes(model, self.dofs)).aspreconditioner(cycle="V")
-            self._apply = lambda x: (cycle @ x) / scale
+            # on K0 itself, not a scaled copy: a V-cycle is scale-invariant (its smoothers and the
+            # theta = 0 strength), and the copy was 0.8 GB of the full block's 4.3 GB peak
+            cycle = amg_hierarchy(self.K0, rigid_body_modes(model, self.dofs)).aspreconditioner(cycle="V")
+            self._apply = lambda x: cycle @ x
         self.setup_s = time.perf_counter() - t0
         log.debug("%s: K0^-1 by %s, %d DOFs, %.2f s", model.name, kind, self.n, self.setup_s)
 
