@@ -605,8 +605,10 @@ class HMPSBackend:
         LimitPointResult
             ``points[k].x`` are free-DOF vectors of :meth:`preconditioner`'s numbering.
         """
-        if not (0.0 < start < max_factor and math.isfinite(max_factor)):
-            raise ValueError(f"limit_point needs 0 < start < max_factor, got {start!r}, {max_factor!r}")
+        if not (isinstance(start, (int, float)) and isinstance(max_factor, (int, float)) and 0.0 < start < max_factor and math.isfinite(max_factor)):
+            raise ValueError(f"limit_point needs 0 < start < max_factor (finite load factors), got {start!r}, {max_factor!r}")
+        if not np.any(model.loads[~model.effective_fixed] != 0.0):
+            raise ValueError(f"{model.name}: no load on a free component: there is no path to follow")
         first = self.solve(model, load_factor=start, relaxation="newton")
         if not first.converged:
             raise HMPSDivergence(f"{model.name}: the static solve at {start:g}x (the start of the path) did not converge")

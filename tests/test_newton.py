@@ -178,3 +178,11 @@ def test_arc_length_finds_the_closed_form_limit_of_a_softening_spring() -> None:
     assert r.bracket[0] <= r.load_factor <= r.bracket[1] * (1 + 1e-12)
     # a fold is no bifurcation: its mode is the load's
     assert all(p.overlap == pytest.approx(1.0) for p in r.points if p.overlap is not None)
+
+
+def test_limit_point_refuses_a_bad_range() -> None:
+    b = HMPSBackend()
+    m = arch(span=40, rise=6, thickness=2)
+    for start, top in ((0.0, 10.0), (5.0, 5.0), (1.0, float("inf"))):
+        with pytest.raises(ValueError, match="0 < start < max_factor"):
+            b.limit_point(m, start, top)
