@@ -5,7 +5,9 @@
 2. ``--finite``: CA-IESO from the hmps small-deformation design at 18 000x, lambda =
    lambda_CA = 0.01, 112 steps, with ``hmps``.
 
-    python benchmarks/caieso.py [--finite] [--out runs/bench] [--backends fem-linear,hmps]
+    python benchmarks/caieso.py [--finite] [--out runs/bench] [--backends fem-linear,hmps,hmps:newton]
+
+``hmps:RELAXATION`` runs the HMPS backend with that ``[solver.hmps] relaxation``.
 """
 
 from __future__ import annotations
@@ -38,10 +40,14 @@ def main() -> int:
     args = p.parse_args()
     base = load(Path(__file__).resolve().parents[1] / "examples" / "clamped_beam.toml")
     results = []
-    for backend in args.backends.split(","):
-        cfg = dataclasses.replace(base, solver=dataclasses.replace(base.solver, backend=backend))
-        print(f"small deformation, {backend}", flush=True)
-        results.append(run(cfg, Path(args.out) / f"small-{backend}"))
+    for spec in args.backends.split(","):
+        backend, _, relax = spec.partition(":")
+        solver = dataclasses.replace(base.solver, backend=backend)
+        if relax:
+            solver = dataclasses.replace(solver, hmps=dataclasses.replace(solver.hmps, relaxation=relax))
+        cfg = dataclasses.replace(base, solver=solver)
+        print(f"small deformation, {spec}", flush=True)
+        results.append(run(cfg, Path(args.out) / f"small-{spec.replace(':', '-')}") | {"spec": spec})
         print(json.dumps(results[-1]), flush=True)
     if args.finite:
         start = io.load_design(Path(args.out) / "small-hmps" / "best.npz").solid
