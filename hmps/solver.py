@@ -489,9 +489,10 @@ class HMPSBackend:
             iteration of the Newton-Krylov solve).
         fallback : bool
             Newton-Krylov only: relax with FIRE from the same start when Newton gives up at
-            negative curvature (:data:`hmps.newton.MAX_NEGATIVE`) or does not converge.  Without
-            it such a solve returns unconverged, ``info["criterion"] = "negative-curvature"``
-            (the stability judgement reads that as a state off the stable path).
+            negative curvature (:data:`hmps.newton.MAX_NEGATIVE`).  Without it such a solve
+            returns unconverged, ``info["criterion"] = "negative-curvature"`` (the stability
+            judgement reads that as a state off the stable path).  A Newton solve that ends
+            at its iteration cap without negative curvature always continues with FIRE.
         relaxation : {"fire", "kinetic", "newton"}, optional
             This solve's relaxation instead of ``params.relaxation`` (the stability
             judgement's ramps use Newton-Krylov whatever a run analyses with).
@@ -816,9 +817,8 @@ class HMPSBackend:
             if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
                 log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
             return info
-        if not fallback:
-            if out.gave_up:
-                info["criterion"] = "negative-curvature"
+        if out.gave_up and not fallback:
+            info["criterion"] = "negative-curvature"
             return info
         # not convex here (or no convergence): FIRE from the same start, as the explicit solve would
         log.info("HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start", "met negative curvature" if out.gave_up else "did not converge", out.iterations, out.residual)
