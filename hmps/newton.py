@@ -15,7 +15,8 @@ finds it in a number of iterations that does not grow with the model:
   a sparse LU for plate-like models, an AMG V-cycle for 3D ones).  ``K_0`` is spectrally
   equivalent to the HMPS tangent at small strain (the pencil's lowest eigenvalue is the
   oscillation-suppression modes' ~0.09, its highest a few), so the CG count does not grow
-  with refinement.  The preconditioner changes the iteration count, never the equilibrium:
+  with refinement (measured: 18 Hessian products per solve on the clamped beam at scale 0.5,
+  1 and 2).  The preconditioner changes the iteration count, never the equilibrium:
   convergence is tested on HMPS's own residual.  The inner tolerance is Eisenstat-Walker's
   (choice 2), so early Newton steps are cheap.
 * **Negative curvature**: CG stops when ``p . K_t p <= 0`` (the tangent is indefinite: the
@@ -27,8 +28,9 @@ finds it in a number of iterations that does not grow with the model:
 * **Line search**: backtracking (Armijo) on ``Pi``, halving from the full step.
 
 Measured on the full clamped beam's 1.6x padded design (14 628 DOFs) at 6 965x from the linear
-response, 2 threads: 5 Newton iterations, 32 CG iterations, 38 force passes, 0.65 s with the
-set-up, against FIRE's 2 316 steps and 3.0 s (``benchmarks/hmps_solvers.py``).
+response, 2 threads: 5-6 Newton iterations, ~30 CG iterations (exact Hessian products, 0.84 of
+a force pass each), 7 force passes, 0.65-0.77 s with the set-up, against FIRE's 2 316 steps
+and 3.0 s (benchmarks/RESULTS.md, "third session").
 """
 
 from __future__ import annotations
@@ -53,8 +55,8 @@ ARMIJO = 1e-4
 #: Newton loop goes on (a stalling solve ends at the iteration cap, unconverged).
 MIN_STEP = 1.0 / 1024.0
 #: Relative round-off slack of the energy test: ``Pi`` (~1e2-1e3 J) is a sum of ~1e5 terms, so
-#: its value is known to ~1e-12 relative; near convergence the Armijo decrease is below that
-#: and a step that lowers the residual must not be rejected for noise.
+#: its value is known to ~1e-12 relative; near convergence the Armijo decrease is below that,
+#: and a good step must not be rejected for the noise of the energy.
 ENERGY_NOISE = 1e-11
 #: Newton iterations before a solve is reported unconverged (measured: 3-12 on the full beam
 #: from the linear response up to 0.99 of a design's limit load).
