@@ -98,6 +98,49 @@ def _bond_force(a, k, o, tt, mk, wk, r0, Q):  # noqa: ANN001, ANN202
 
 
 @njit(inline="always", fastmath=FASTMATH)
+def _green_svk(h00, h01, h02, h10, h11, h12, h20, h21, h22, lam, mu):  # noqa: ANN001, ANN202
+    """Green strain ``E = (H + H^T + H^T H)/2`` (6 components), ``tr E`` and SVK ``S = 2 mu E + lam tr(E) I``."""
+    e00 = h00 + 0.5 * (h00 * h00 + h10 * h10 + h20 * h20)
+    e11 = h11 + 0.5 * (h01 * h01 + h11 * h11 + h21 * h21)
+    e22 = h22 + 0.5 * (h02 * h02 + h12 * h12 + h22 * h22)
+    e01 = 0.5 * (h01 + h10 + h00 * h01 + h10 * h11 + h20 * h21)
+    e02 = 0.5 * (h02 + h20 + h00 * h02 + h10 * h12 + h20 * h22)
+    e12 = 0.5 * (h12 + h21 + h01 * h02 + h11 * h12 + h21 * h22)
+    tr = e00 + e11 + e22
+    s00 = 2.0 * mu * e00 + lam * tr
+    s11 = 2.0 * mu * e11 + lam * tr
+    s22 = 2.0 * mu * e22 + lam * tr
+    s01 = 2.0 * mu * e01
+    s02 = 2.0 * mu * e02
+    s12 = 2.0 * mu * e12
+    return e00, e11, e22, e01, e02, e12, tr, s00, s11, s22, s01, s02, s12
+
+
+@njit(inline="always", fastmath=FASTMATH)
+def _store_q(Q, DE, g, i, acc, tt, v, c_art, P, A, H):  # noqa: ANN001, ANN202
+    """Write ``Q = V Pi A^{-1} - c V H`` (row-major 9-tuples) and ``DE = c (V D + E)`` of one particle."""
+    cv = c_art * v
+    DE[0, i] = cv * acc[9, tt] + c_art * acc[12, tt]
+    DE[1, i] = cv * acc[10, tt] + c_art * acc[13, tt]
+    DE[2, i] = cv * acc[11, tt] + c_art * acc[14, tt]
+    Q[0, g] = v * (P[0] * A[0] + P[1] * A[3] + P[2] * A[6]) - cv * H[0]
+    Q[1, g] = v * (P[0] * A[1] + P[1] * A[4] + P[2] * A[7]) - cv * H[1]
+    Q[2, g] = v * (P[0] * A[2] + P[1] * A[5] + P[2] * A[8]) - cv * H[2]
+    Q[3, g] = v * (P[3] * A[0] + P[4] * A[3] + P[5] * A[6]) - cv * H[3]
+    Q[4, g] = v * (P[3] * A[1] + P[4] * A[4] + P[5] * A[7]) - cv * H[4]
+    Q[5, g] = v * (P[3] * A[2] + P[4] * A[5] + P[5] * A[8]) - cv * H[5]
+    Q[6, g] = v * (P[6] * A[0] + P[7] * A[3] + P[8] * A[6]) - cv * H[6]
+    Q[7, g] = v * (P[6] * A[1] + P[7] * A[4] + P[8] * A[7]) - cv * H[7]
+    Q[8, g] = v * (P[6] * A[2] + P[7] * A[5] + P[8] * A[8]) - cv * H[8]
+
+
+@njit(inline="always")
+def _load9(A, i):  # noqa: ANN001, ANN202
+    """The 9 rows of column ``i`` of a (9, N) array (a row-major 3 x 3 matrix per particle)."""
+    return A[0, i], A[1, i], A[2, i], A[3, i], A[4, i], A[5, i], A[6, i], A[7, i], A[8, i]
+
+
+@njit(inline="always", fastmath=FASTMATH)
 def _accumulate(i0, L, g0, mask, off, r0, wk, u, vol_g):  # noqa: ANN001, ANN202
     """The bond sums of one chunk: ``B``, ``D``, ``E`` of :func:`_bond_stress` per particle, (15, L).
 
@@ -214,15 +257,7 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
             b20 = acc[6, tt]
             b21 = acc[7, tt]
             b22 = acc[8, tt]
-            a0 = Ainv[0, i]
-            a1 = Ainv[1, i]
-            a2 = Ainv[2, i]
-            a3 = Ainv[3, i]
-            a4 = Ainv[4, i]
-            a5 = Ainv[5, i]
-            a6 = Ainv[6, i]
-            a7 = Ainv[7, i]
-            a8 = Ainv[8, i]
+            a0, a1, a2, a3, a4, a5, a6, a7, a8 = _load9(Ainv, i)
             # H = B A^{-1}
             h00 = b00 * a0 + b01 * a3 + b02 * a6
             h01 = b00 * a1 + b01 * a4 + b02 * a7
@@ -233,21 +268,8 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
             h20 = b20 * a0 + b21 * a3 + b22 * a6
             h21 = b20 * a1 + b21 * a4 + b22 * a7
             h22 = b20 * a2 + b21 * a5 + b22 * a8
-            # E = (H + H^T + H^T H) / 2
-            e00 = h00 + 0.5 * (h00 * h00 + h10 * h10 + h20 * h20)
-            e11 = h11 + 0.5 * (h01 * h01 + h11 * h11 + h21 * h21)
-            e22 = h22 + 0.5 * (h02 * h02 + h12 * h12 + h22 * h22)
-            e01 = 0.5 * (h01 + h10 + h00 * h01 + h10 * h11 + h20 * h21)
-            e02 = 0.5 * (h02 + h20 + h00 * h02 + h10 * h12 + h20 * h22)
-            e12 = 0.5 * (h12 + h21 + h01 * h02 + h11 * h12 + h21 * h22)
-            tr = e00 + e11 + e22
-            # S = 2 mu E + lam tr(E) I
-            s00 = 2.0 * mu * e00 + lam * tr
-            s11 = 2.0 * mu * e11 + lam * tr
-            s22 = 2.0 * mu * e22 + lam * tr
-            s01 = 2.0 * mu * e01
-            s02 = 2.0 * mu * e02
-            s12 = 2.0 * mu * e12
+            # E = (H + H^T + H^T H) / 2, S = 2 mu E + lam tr(E) I
+            e00, e11, e22, e01, e02, e12, tr, s00, s11, s22, s01, s02, s12 = _green_svk(h00, h01, h02, h10, h11, h12, h20, h21, h22, lam, mu)
             W[i] = mu * (e00 * e00 + e11 * e11 + e22 * e22 + 2.0 * (e01 * e01 + e02 * e02 + e12 * e12)) + 0.5 * lam * tr * tr
             # Pi = F S, F = I + H
             p00 = (1.0 + h00) * s00 + h01 * s01 + h02 * s02
@@ -259,21 +281,8 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
             p20 = h20 * s00 + h21 * s01 + (1.0 + h22) * s02
             p21 = h20 * s01 + h21 * s11 + (1.0 + h22) * s12
             p22 = h20 * s02 + h21 * s12 + (1.0 + h22) * s22
-            v = vol[i]
-            cv = c_art * v
-            DE[0, i] = cv * acc[9, tt] + c_art * acc[12, tt]
-            DE[1, i] = cv * acc[10, tt] + c_art * acc[13, tt]
-            DE[2, i] = cv * acc[11, tt] + c_art * acc[14, tt]
             # Q = V Pi A^{-1} - c V H
-            Q[0, g] = v * (p00 * a0 + p01 * a3 + p02 * a6) - cv * h00
-            Q[1, g] = v * (p00 * a1 + p01 * a4 + p02 * a7) - cv * h01
-            Q[2, g] = v * (p00 * a2 + p01 * a5 + p02 * a8) - cv * h02
-            Q[3, g] = v * (p10 * a0 + p11 * a3 + p12 * a6) - cv * h10
-            Q[4, g] = v * (p10 * a1 + p11 * a4 + p12 * a7) - cv * h11
-            Q[5, g] = v * (p10 * a2 + p11 * a5 + p12 * a8) - cv * h12
-            Q[6, g] = v * (p20 * a0 + p21 * a3 + p22 * a6) - cv * h20
-            Q[7, g] = v * (p20 * a1 + p21 * a4 + p22 * a7) - cv * h21
-            Q[8, g] = v * (p20 * a2 + p21 * a5 + p22 * a8) - cv * h22
+            _store_q(Q, DE, g, i, acc, tt, vol[i], c_art, (p00, p01, p02, p10, p11, p12, p20, p21, p22), (a0, a1, a2, a3, a4, a5, a6, a7, a8), (h00, h01, h02, h10, h11, h12, h20, h21, h22))
             Hout[0, i] = h00
             Hout[1, i] = h01
             Hout[2, i] = h02
@@ -348,15 +357,7 @@ def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu
             tt = np.uint64(t)
             i = i0 + tt
             g = g0 + tt
-            a0 = Ainv[0, i]
-            a1 = Ainv[1, i]
-            a2 = Ainv[2, i]
-            a3 = Ainv[3, i]
-            a4 = Ainv[4, i]
-            a5 = Ainv[5, i]
-            a6 = Ainv[6, i]
-            a7 = Ainv[7, i]
-            a8 = Ainv[8, i]
+            a0, a1, a2, a3, a4, a5, a6, a7, a8 = _load9(Ainv, i)
             # dH = B(v) A^{-1}
             d00 = acc[0, tt] * a0 + acc[1, tt] * a3 + acc[2, tt] * a6
             d01 = acc[0, tt] * a1 + acc[1, tt] * a4 + acc[2, tt] * a7
@@ -367,29 +368,9 @@ def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu
             d20 = acc[6, tt] * a0 + acc[7, tt] * a3 + acc[8, tt] * a6
             d21 = acc[6, tt] * a1 + acc[7, tt] * a4 + acc[8, tt] * a7
             d22 = acc[6, tt] * a2 + acc[7, tt] * a5 + acc[8, tt] * a8
-            h00 = Hu[0, i]
-            h01 = Hu[1, i]
-            h02 = Hu[2, i]
-            h10 = Hu[3, i]
-            h11 = Hu[4, i]
-            h12 = Hu[5, i]
-            h20 = Hu[6, i]
-            h21 = Hu[7, i]
-            h22 = Hu[8, i]
+            h00, h01, h02, h10, h11, h12, h20, h21, h22 = _load9(Hu, i)
             # S at the state
-            e00 = h00 + 0.5 * (h00 * h00 + h10 * h10 + h20 * h20)
-            e11 = h11 + 0.5 * (h01 * h01 + h11 * h11 + h21 * h21)
-            e22 = h22 + 0.5 * (h02 * h02 + h12 * h12 + h22 * h22)
-            e01 = 0.5 * (h01 + h10 + h00 * h01 + h10 * h11 + h20 * h21)
-            e02 = 0.5 * (h02 + h20 + h00 * h02 + h10 * h12 + h20 * h22)
-            e12 = 0.5 * (h12 + h21 + h01 * h02 + h11 * h12 + h21 * h22)
-            tr = e00 + e11 + e22
-            s00 = 2.0 * mu * e00 + lam * tr
-            s11 = 2.0 * mu * e11 + lam * tr
-            s22 = 2.0 * mu * e22 + lam * tr
-            s01 = 2.0 * mu * e01
-            s02 = 2.0 * mu * e02
-            s12 = 2.0 * mu * e12
+            e00, e11, e22, e01, e02, e12, tr, s00, s11, s22, s01, s02, s12 = _green_svk(h00, h01, h02, h10, h11, h12, h20, h21, h22, lam, mu)
             # dE = (dH + dH^T + dH^T H + H^T dH) / 2
             f00 = d00 + (h00 * d00 + h10 * d10 + h20 * d20)
             f11 = d11 + (h01 * d01 + h11 * d11 + h21 * d21)
@@ -414,20 +395,7 @@ def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu
             p20 = d20 * s00 + d21 * s01 + d22 * s02 + h20 * t00 + h21 * t01 + (1.0 + h22) * t02
             p21 = d20 * s01 + d21 * s11 + d22 * s12 + h20 * t01 + h21 * t11 + (1.0 + h22) * t12
             p22 = d20 * s02 + d21 * s12 + d22 * s22 + h20 * t02 + h21 * t12 + (1.0 + h22) * t22
-            vi = vol[i]
-            cv = c_art * vi
-            dDE[0, i] = cv * acc[9, tt] + c_art * acc[12, tt]
-            dDE[1, i] = cv * acc[10, tt] + c_art * acc[13, tt]
-            dDE[2, i] = cv * acc[11, tt] + c_art * acc[14, tt]
-            dQ[0, g] = vi * (p00 * a0 + p01 * a3 + p02 * a6) - cv * d00
-            dQ[1, g] = vi * (p00 * a1 + p01 * a4 + p02 * a7) - cv * d01
-            dQ[2, g] = vi * (p00 * a2 + p01 * a5 + p02 * a8) - cv * d02
-            dQ[3, g] = vi * (p10 * a0 + p11 * a3 + p12 * a6) - cv * d10
-            dQ[4, g] = vi * (p10 * a1 + p11 * a4 + p12 * a7) - cv * d11
-            dQ[5, g] = vi * (p10 * a2 + p11 * a5 + p12 * a8) - cv * d12
-            dQ[6, g] = vi * (p20 * a0 + p21 * a3 + p22 * a6) - cv * d20
-            dQ[7, g] = vi * (p20 * a1 + p21 * a4 + p22 * a7) - cv * d21
-            dQ[8, g] = vi * (p20 * a2 + p21 * a5 + p22 * a8) - cv * d22
+            _store_q(dQ, dDE, g, i, acc, tt, vol[i], c_art, (p00, p01, p02, p10, p11, p12, p20, p21, p22), (a0, a1, a2, a3, a4, a5, a6, a7, a8), (d00, d01, d02, d10, d11, d12, d20, d21, d22))
 
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
