@@ -5,11 +5,8 @@ Venant-Kirchhoff plus Kondo's oscillation suppression; the force pass is its exa
 gradient), so its static equilibrium is a stationary point of ``Pi`` and Newton's method
 finds it in a number of iterations that does not grow with the model:
 
-* **Newton step**: ``K_t d = f`` with ``K_t`` the Hessian of ``Pi``, applied matrix-free:
-  exactly by the linearised pass 1 (:func:`hmps.kernels.tangent_pass`) and the force pass,
-  or, for a generic ``force``, by a forward difference (``K_t v = -(f(u + h v) - f(u)) / h``;
-  the SVK force is a cubic polynomial in ``u``, so with ``h |v| = 1e-7 l0`` the product errs
-  by ~1e-7 relative, far below the inexact Newton tolerance).
+* **Newton step**: ``K_t d = f`` with ``K_t`` the Hessian of ``Pi``, applied matrix-free and
+  exactly by the linearised pass 1 (:func:`hmps.kernels.tangent_pass`) and the force pass.
 * **Krylov solve**: preconditioned conjugate gradients, preconditioner ``K_0^-1`` of the
   small-strain hexahedral stiffness of the same solid voxels (:class:`voxel.stiffness.Preconditioner`:
   a sparse LU for plate-like models, an AMG V-cycle for 3D ones).  ``K_0`` is spectrally
@@ -69,8 +66,6 @@ MAX_KRYLOV = 1000
 #: full beam's 1.6x design at 0.8-0.9 of its crush load: 40-60 iterations, residual rising
 #: and falling, 5-10x a converged solve's cost).  The caller then relaxes dynamically (FIRE).
 MAX_NEGATIVE = 3
-#: Forward-difference step of the Hessian product: ``max |h v| = FD_STEP l0``.
-FD_STEP = 1e-7
 
 
 @dataclass
@@ -89,23 +84,24 @@ class NewtonResult:
 
 
 def newton_krylov(
-    force: Callable[[np.ndarray, bool], tuple[np.ndarray, float]],
+    force: Callable[[np.ndarray], tuple[np.ndarray, float]],
+    hessian: Callable[[np.ndarray], np.ndarray],
     precondition: Callable[[np.ndarray], np.ndarray],
     x0: np.ndarray,
     fnorm: float,
     tol: float,
-    l0: float,
     callback: Callable[[int, float, np.ndarray], None] | None = None,
-    hessian: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> NewtonResult:
     """Newton-Krylov minimisation of an energy to a relative residual ``tol``.
 
     Parameters
     ----------
     force : callable
-        ``force(x, want_energy) -> (f, Pi)``: the residual force ``-dPi/dx`` [N] on the free
-        DOFs, shape (n,), and the energy ``Pi`` [J] at ``x`` (any finite value when not
-        ``want_energy``: the Hessian products need the force alone).
+        ``force(x) -> (f, Pi)``: the residual force ``-dPi/dx`` [N] on the free DOFs, shape
+        (n,), and the energy ``Pi`` [J] at ``x``.
+    hessian : callable
+        ``hessian(v) -> K v``: the Hessian product about the state of the last ``force`` call
+        (every Newton step's CG runs right after ``force`` at its iterate).
     precondition : callable
         ``precondition(r) -> z ~ K^-1 r``, symmetric positive definite.
     x0 : ndarray, shape (n,)
@@ -114,14 +110,8 @@ def newton_krylov(
         ``|f_ext|`` [N], the residual's scale.
     tol : float
         Relative residual ``|f| / fnorm`` to reach.
-    l0 : float
-        Length scale [m] of the difference step.
     callback : callable, optional
         ``callback(iteration, residual, x)`` after every Newton iteration.
-    hessian : callable, optional
-        ``hessian(v) -> K v``: the exact Hessian product about the state of the last ``force``
-        call (every Newton step's CG runs right after ``force`` at its iterate).  Default: a
-        forward difference of ``force`` (one more force pass per product, ~1e-7 relative).
 
     Returns
     -------
@@ -134,10 +124,10 @@ def newton_krylov(
     """
     n_force = 0
 
-    def evaluate(x: np.ndarray, want_energy: bool = True) -> tuple[np.ndarray, float]:
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, float]:
         nonlocal n_force
         n_force += 1
-        f, energy = force(x, want_energy)
+        f, energy = force(x)
         if not (math.isfinite(energy) and np.all(np.isfinite(f))):
             raise FloatingPointError("the HMPS force or energy is not finite")
         return f, energy
@@ -155,17 +145,7 @@ def newton_krylov(
             if GAMMA * eta**2 > 0.1:
                 eta_new = max(eta_new, GAMMA * eta**2)
             eta = min(ETA_MAX, max(eta_new, 0.5 * tol / res))
-        f0 = f
-
-        def hess_fd(v: np.ndarray) -> np.ndarray:
-            vmax = float(np.abs(v).max())
-            if vmax == 0.0:
-                return np.zeros_like(v)
-            h = FD_STEP * l0 / vmax
-            fv, _ = evaluate(x + h * v, False)
-            return -(fv - f0) / h
-
-        d, k, neg = _pcg(hessian or hess_fd, precondition, f, eta)
+        d, k, neg = _pcg(hessian, precondition, f, eta)
         krylov += k
         unstable = neg
         n_neg += int(neg)

@@ -227,11 +227,28 @@ class _Arrays:
         self.u[:, lat.gidx.astype(np.int64)] = up.T
 
 
-class _TangentWork:
-    """Work arrays of Hessian products (:meth:`HMPSBackend.hessian_product`)."""
+def _particle_index(lat: Lattice, entries: np.ndarray) -> np.ndarray:
+    """Flat index into a (3, N) particle array of each flat node-grid-field index in ``entries``."""
+    m = lat.model
+    node_particle = np.full(m.n_nodes, -1, dtype=np.int64)
+    node_particle[np.ravel_multi_index(lat.node.T, m.node_shape)] = np.arange(lat.n_particles)
+    part = node_particle[entries // 3]
+    if (part < 0).any():
+        raise ValueError("a DOF of the numbering is on a node with no particle")
+    return (entries % 3) * lat.n_particles + part
 
-    def __init__(self, lat: Lattice, arr: _Arrays) -> None:
+
+class _FreeView:
+    """Chosen DOFs of a solve's particle arrays as one flat vector, and Hessian products on it.
+
+    ``pidx`` indexes the (3, N) particle arrays (:func:`_particle_index`); the other arrays are
+    the work arrays of :meth:`HMPSBackend.hessian_product`.
+    """
+
+    def __init__(self, backend: "HMPSBackend", lat: Lattice, arr: _Arrays, pidx: np.ndarray) -> None:
         G, N = lat.n_grid, lat.n_particles
+        self.backend, self.lat, self.arr, self.pidx = backend, lat, arr, pidx
+        self.gidx = lat.gidx.astype(np.int64)
         self.v = np.zeros((3, G))  # the direction on the padded grid
         self.dQ = np.zeros((9, G))
         self.dDE = np.zeros((3, N))
@@ -239,7 +256,23 @@ class _TangentWork:
         self.no_load = np.zeros((3, N))
         self.f = np.zeros((3, N))
         self.red = np.zeros_like(arr.red)
-        self.gidx = lat.gidx.astype(np.int64)
+        self._full = np.zeros(3 * N)  # a vector on all particle components, zero off ``pidx``
+
+    def gather(self, a: np.ndarray) -> np.ndarray:
+        """The chosen entries of a (3, N) particle array, (n,) (a copy)."""
+        return a.reshape(-1)[self.pidx]
+
+    def _spread(self, x: np.ndarray) -> np.ndarray:
+        self._full[self.pidx] = x
+        return self._full.reshape(3, -1)
+
+    def set_u(self, x: np.ndarray) -> None:
+        """Put the displacements ``x`` (n,) [m] into ``arr.u`` (the other components zero)."""
+        self.arr.u[:, self.gidx] = self._spread(x)
+
+    def hessian(self, v: np.ndarray) -> np.ndarray:
+        """``K_t v`` on the chosen entries, about the state of the last pass 1 on ``arr``."""
+        return self.gather(self.backend.hessian_product(self.lat, self.arr, self, self._spread(v)))
 
 
 class HMPSBackend:
@@ -358,9 +391,9 @@ class HMPSBackend:
         mat = lat.model.material
         K.stress_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, arr.u, mat.lam, mat.mu, self._c_art(lat), arr.Q, arr.W, arr.DE, arr.Uart, want_art, arr.H)
 
-    def forces(self, lat: Lattice, arr: _Arrays, visc: float = 0.0) -> np.ndarray:
+    def forces(self, lat: Lattice, arr: _Arrays, visc: float = 0.0, want_art: bool = False) -> np.ndarray:
         """Passes 1 and 2 on the current ``arr.u``; returns the per-block reductions."""
-        self.stress(lat, arr, False)
+        self.stress(lat, arr, want_art)
         K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, arr.Q, arr.DE, arr.v, arr.fext, arr.free, arr.minv, arr.f, arr.red)
         if visc > 0.0:
             K.viscous_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.wk, arr.v, visc, arr.free, arr.minv, arr.f, arr.red)
@@ -399,9 +432,9 @@ class HMPSBackend:
     def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
 
-        Exact (:meth:`hessian_product`: the linearised pass 1 and the force pass, ~1.3 force
-        passes each); equal to differences of the force to ~1e-9 and symmetric to round-off
-        (tested).
+        Exact (:meth:`hessian_product`: the linearised pass 1 and the force pass, 0.84 of a
+        force pass each); 1e-10 from central differences of the force and symmetric to
+        round-off (tested).
 
         Parameters
         ----------
@@ -423,25 +456,21 @@ class HMPSBackend:
         arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes) * free)
         with _numba_threads(self.params.threads):
             self.stress(lat, arr, False)  # H of the state
-        work = _TangentWork(lat, arr)
-        # entry -> (component, particle) of the (3, N) particle arrays
-        node_particle = np.full(model.n_nodes, -1, dtype=np.int64)
-        node_particle[np.ravel_multi_index(lat.node.T, model.node_shape)] = np.arange(lat.n_particles)
-        part = node_particle[entries // 3]
-        comp = entries % 3
-        if (part < 0).any() or (free[part, comp] == 0).any():
+        try:
+            pidx = _particle_index(lat, entries)
+        except ValueError:
+            pidx = None
+        if pidx is None or (arr.free.reshape(-1)[pidx] == 0).any():
             raise ValueError("tangent_operator: an entry is not a free component of an active node")
-        pidx = comp * lat.n_particles + part
+        view = _FreeView(self, lat, arr, pidx)
 
         def matvec(v: np.ndarray) -> np.ndarray:
-            vp = np.zeros(3 * lat.n_particles)
-            vp[pidx] = v
             with _numba_threads(self.params.threads):
-                return self.hessian_product(lat, arr, work, vp.reshape(3, -1)).reshape(-1)[pidx]
+                return view.hessian(v)
 
         return matvec
 
-    def hessian_product(self, lat: Lattice, arr: _Arrays, work: _TangentWork, vp: np.ndarray) -> np.ndarray:
+    def hessian_product(self, lat: Lattice, arr: _Arrays, work: _FreeView, vp: np.ndarray) -> np.ndarray:
         """``K_t v`` [N] on the particles, (3, N): the Hessian of ``U + U_art`` at the state of the
         last pass 1 on ``arr`` (its ``H``), exactly (:func:`hmps.kernels.tangent_pass`), along
         ``vp`` (3, N) [m]; supported components are zero."""
@@ -517,8 +546,8 @@ class HMPSBackend:
             arr = self._arrays(lat, float(load_factor))
             if initial is not None:
                 self._warm_start(lat, arr, initial)
-            result = self._relax(lat, arr, callback, fallback, relaxation or p.relaxation)
-            result["relaxation"] = relaxation or p.relaxation
+            how = relaxation or p.relaxation
+            result = self._relax(lat, arr, callback, fallback, how) | {"relaxation": how}
             self.stress(lat, arr, True)
         return self._response(lat, arr, float(load_factor), result, time.perf_counter() - t0)
 
@@ -617,22 +646,14 @@ class HMPSBackend:
             lat = self.lattice(model)
             arr = self._arrays(lat, 0.0)  # no external force in the kernels: R = f_int + lambda q below
             pc = self.preconditioner(model)
-            pidx = self.free_entries(lat, pc)
-            q = lat.node_field_to_particles(model.loads).T.reshape(-1)[pidx] * arr.free.reshape(-1)[pidx]
-            up = np.zeros((3, lat.n_particles))
-            gidx = lat.gidx.astype(np.int64)
-            work = _TangentWork(lat, arr)
-            vp = np.zeros(3 * lat.n_particles)
+            view = self._free_view(lat, arr, pc)
+            q = view.gather(np.ascontiguousarray(lat.node_field_to_particles(model.loads).T) * arr.free)
+            hessian = view.hessian
 
             def residual(x: np.ndarray, lam: float) -> np.ndarray:
-                up.reshape(-1)[pidx] = x
-                arr.u[:, gidx] = up
+                view.set_u(x)
                 self.forces(lat, arr)
-                return arr.f.reshape(-1)[pidx] + lam * q
-
-            def hessian(v: np.ndarray) -> np.ndarray:
-                vp[pidx] = v
-                return self.hessian_product(lat, arr, work, vp.reshape(3, -1)).reshape(-1)[pidx]
+                return view.gather(arr.f) + lam * q
 
             lowest = None
             if bifurcations:
@@ -651,7 +672,7 @@ class HMPSBackend:
                     start_vec[0] = vecs + 0.1 * rng.standard_normal(vecs.shape) * float(np.abs(vecs).max())  # keep antisymmetric modes reachable
                     return float(vals[0]), vecs[:, 0]
 
-            x0 = lat.node_field_to_particles(first.u).T.reshape(-1)[pidx]
+            x0 = view.gather(np.ascontiguousarray(lat.node_field_to_particles(first.u).T))
             residual(x0, start)
             t0 = pc.solve(q)
             dl = step * start * float(np.linalg.norm(t0))
@@ -671,6 +692,8 @@ class HMPSBackend:
         arr.set_particle_u(lat, up)
 
     def _relax(self, lat: Lattice, arr: _Arrays, callback: Callable | None, fallback: bool, relaxation: str) -> dict[str, Any]:
+        if not np.any(arr.fext):
+            raise ValueError("the model has no load on a free component at this load factor")
         if relaxation == "newton":
             if self.params.convergence != "residual":
                 raise ValueError("HMPS: the Newton-Krylov relaxation stops on the residual; convergence must be 'residual'")
@@ -685,8 +708,6 @@ class HMPSBackend:
         dt_md = self.time_step(lat.model)
         visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
         fnorm = float(np.linalg.norm(arr.fext))
-        if fnorm == 0.0:
-            raise ValueError("the model has no load on a free component at this load factor")
         if relaxation == "fire":
             dt_max = p.fire_dt_max * dt_md if p.fire_dt_max is not None else p.fire_stability_fraction * 2.0 / self.omega_max(lat)
         else:
@@ -772,41 +793,27 @@ class HMPSBackend:
         """Newton-Krylov to the residual ``tol`` (:func:`hmps.newton.newton_krylov`) from ``arr.u``."""
         m = lat.model
         fnorm = float(np.linalg.norm(arr.fext))
-        if fnorm == 0.0:
-            raise ValueError("the model has no load on a free component at this load factor")
         pc = self._solve_preconditioner(m)
-        pidx = self.free_entries(lat, pc)
-        fext = arr.fext.reshape(-1)[pidx]
-        up = np.zeros((3, lat.n_particles))
-        gidx = lat.gidx.astype(np.int64)
+        view = self._free_view(lat, arr, pc)
+        fext = view.gather(arr.fext)
         vol = lat.volume
 
-        def force(x: np.ndarray, want_energy: bool) -> tuple[np.ndarray, float]:
-            up.reshape(-1)[pidx] = x
-            arr.u[:, gidx] = up
-            self.stress(lat, arr, want_energy)
-            K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, arr.Q, arr.DE, arr.v, arr.fext, arr.free, arr.minv, arr.f, arr.red)
-            energy = float(vol @ arr.W) + float(arr.Uart.sum()) - float(fext @ x) if want_energy else 0.0
-            return arr.f.reshape(-1)[pidx].copy(), energy
+        def force(x: np.ndarray) -> tuple[np.ndarray, float]:
+            view.set_u(x)
+            self.forces(lat, arr, want_art=True)  # the energy of the line search needs U_art
+            return view.gather(arr.f), float(vol @ arr.W) + float(arr.Uart.sum()) - float(fext @ x)
 
         def report(it: int, res: float, x: np.ndarray) -> None:
             if callback is not None:
                 callback(it, res, float(fext @ x))
 
-        work = _TangentWork(lat, arr)
-        vp = np.zeros(3 * lat.n_particles)
-
-        def hessian(v: np.ndarray) -> np.ndarray:  # about the last force evaluation's state
-            vp[pidx] = v
-            return self.hessian_product(lat, arr, work, vp.reshape(3, -1)).reshape(-1)[pidx]
-
-        x0 = arr.particle_u(lat).T.reshape(-1)[pidx]
+        x0 = view.gather(np.ascontiguousarray(arr.particle_u(lat).T))
         try:
-            out = newton_krylov(force, pc.solve, x0, fnorm, self.params.tol, m.l0, report, hessian)
+            # the Hessian products are about the state of the last force evaluation
+            out = newton_krylov(force, view.hessian, pc.solve, x0, fnorm, self.params.tol, report)
         except FloatingPointError as exc:
             raise HMPSDivergence(f"HMPS Newton-Krylov diverged: {exc}") from None
-        up.reshape(-1)[pidx] = out.x
-        arr.u[:, gidx] = up
+        view.set_u(out.x)
         info = {
             "steps": out.force_evaluations, "resets": 0, "residual": out.residual, "criterion": "residual" if out.converged else "max_iterations",
             "converged": out.converged, "dt": None, "dt_max": None, "newton_iterations": out.iterations, "krylov_iterations": out.krylov,
@@ -822,24 +829,17 @@ class HMPSBackend:
             return info
         # not convex here (or no convergence): FIRE from the same start, as the explicit solve would
         log.info("HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start", "met negative curvature" if out.gave_up else "did not converge", out.iterations, out.residual)
-        up.reshape(-1)[pidx] = x0
-        arr.u[:, gidx] = up
+        view.set_u(x0)
         arr.v[:] = 0.0
         fire = self._explicit(lat, arr, callback, "fire")
         return info | {"steps": out.force_evaluations + fire["steps"], "resets": fire["resets"], "residual": fire["residual"], "criterion": fire["criterion"],
                        "converged": fire["converged"], "dt": fire["dt"], "dt_max": fire["dt_max"], "force_evaluations": out.force_evaluations + fire["steps"],
                        "unstable": False, "fallback": "fire"}
 
-    def free_entries(self, lat: Lattice, pc: Preconditioner | AdaptedPreconditioner) -> np.ndarray:
-        """Flat index into a (3, N) particle array of each free DOF of ``pc.dofs``, int64 (n,)."""
+    def _free_view(self, lat: Lattice, arr: _Arrays, pc: Preconditioner | AdaptedPreconditioner) -> _FreeView:
+        """The free DOFs of ``pc.dofs`` (the K_0 numbering) as a view of a solve's particle arrays."""
         m = lat.model
-        node_particle = np.full(m.n_nodes, -1, dtype=np.int64)
-        node_particle[np.ravel_multi_index(lat.node.T, m.node_shape)] = np.arange(lat.n_particles)
-        entries = pc.dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
-        part = node_particle[entries // 3]
-        if (part < 0).any():
-            raise ValueError("a free DOF of the stiffness numbering has no particle")
-        return (entries % 3) * lat.n_particles + part
+        return _FreeView(self, lat, arr, _particle_index(lat, pc.dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))))
 
     def _paper_check(self, lat: Lattice, arr: _Arrays, c_hist: list[float], C: float, step: int) -> tuple[bool, str]:
         """The paper's rule at a check step: compliance change <= 0.1 % and |C - 2V|/C <= 10 %; change only after 2000 steps."""

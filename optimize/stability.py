@@ -598,25 +598,23 @@ def judge_path(
         # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
         # humps of its own, and refining them would be wasted
         kind = judged(a, r, a == top)
+        how = ""
         if kind == "non-convex":
             # Newton from the last stable state met negative curvature: a step too long, or no
             # stable state ahead; halved down to the failure tolerance, then a limit
-            if (a - curve[-1][0]) / curve[-1][0] > rel_tol:
-                pending.insert(0, 0.5 * (curve[-1][0] + a))
-                eig.pop(a, None)
-                continue
-            kind = "limit"
-        if not kind:
+            kind, how = ("", "refine") if (a - curve[-1][0]) / curve[-1][0] > rel_tol else ("limit", "")
+        elif not kind:
             how, rate = step_test(a, r)
             if how and a not in eig and lowest(a, r) < 0.0:
                 # a suspect step that ends past a bifurcation: no refinement, the bracket is
                 # narrowed by the eigenvalue
                 how = "bifurcation"
-            if how == "refine":  # halve the step; the state at a is solved again from the midpoint
-                pending.insert(0, 0.5 * (curve[-1][0] + a))
-                eig.pop(a, None)  # that state is another one
-                continue
-            kind = how
+            if how != "refine":
+                kind = how
+        if how == "refine":  # halve the step; the state at a is solved again from the midpoint
+            pending.insert(0, 0.5 * (curve[-1][0] + a))
+            eig.pop(a, None)  # that state is another one
+            continue
         if kind:
             failed_at = a
             break
