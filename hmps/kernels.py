@@ -565,3 +565,17 @@ def undo_and_stop(ci, cl, cg, u, v, dt):  # noqa: ANN001
             for a in range(3):
                 u[a, g] -= dt * v[a, g]
                 v[a, g] = 0.0
+
+
+@njit(parallel=True, cache=True)
+def put(dst, index, src):  # noqa: ANN001
+    """``dst[index] = src`` on flat arrays (the Newton-Krylov vectors into the padded grid)."""
+    for j in prange(index.shape[0]):
+        dst[index[j]] = src[j]
+
+
+@njit(parallel=True, cache=True)
+def take_negated(src, index, out):  # noqa: ANN001
+    """``out = -src[index]`` on flat arrays (the Hessian product back from the particle forces)."""
+    for j in prange(index.shape[0]):
+        out[j] = -src[index[j]]

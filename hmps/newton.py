@@ -44,8 +44,22 @@ log = logging.getLogger(__name__)
 #: Largest inner (CG) relative tolerance, Eisenstat-Walker's eta_max (their 0.9 wastes Newton
 #: steps; 0.5 gives one or two CG iterations when the residual is far from the quadratic range).
 ETA_MAX = 0.5
-#: Eisenstat-Walker choice 2: ``eta_k = GAMMA (|f_k| / |f_{k-1}|)^2`` (gamma 0.9, exponent 2).
+#: Eisenstat-Walker choice 2, used after a cut or negative-curvature step:
+#: ``eta_k = GAMMA (|f_k| / |f_{k-1}|)^2`` (gamma 0.9, exponent 2).
 GAMMA = 0.9
+#: Eisenstat-Walker choice 1, ``eta_k = ||f_k| - |f_{k-1} + K d_{k-1}|| / |f_{k-1}|``, is
+#: safeguarded by ``eta_{k-1}^PHI`` (their golden-ratio exponent).  Choice 1 sees when the
+#: linear model is exact (a small load): the next solve then goes straight to the tolerance.
+#: Measured with the multigrid preconditioner (2026-12-15): the full block at 1x, 13 CG
+#: iterations in 4 Newton steps with choice 2, 9 in 2 with choice 1.
+PHI = 0.5 * (1.0 + math.sqrt(5.0))
+#: ... except where the linear model predicted the residual to this fraction of the last one:
+#: the problem is linear there (a small load; measured ~1e-6 at 1x, 0.26 at the full beam's
+#: 18 000x), and the safeguard would only hold back the step that goes to the tolerance.
+LINEAR = 1e-2
+#: The inner tolerance is never tighter than ``FLOOR tol / |f_k|``: the step that reaches the
+#: outer tolerance need not overshoot it (0.5: a factor 2 margin for the nonlinear remainder).
+FLOOR = 0.5
 #: Armijo constant of the line search on the energy (the usual 1e-4).
 ARMIJO = 1e-4
 #: Smallest step of the line search: a step halved 10 times (1/1024) is taken as it is, and the
@@ -137,15 +151,21 @@ def newton_krylov(
     res = float(np.linalg.norm(f)) / fnorm
     res_prev = math.nan
     eta = ETA_MAX
+    lin: float | None = None  # the last step's linear-model residual |f + K d| / fnorm
     it = krylov = n_neg = 0
     unstable = False
     while res > tol and it < MAX_NEWTON:
-        if it > 0:  # Eisenstat-Walker choice 2, safeguarded, and never tighter than needed
-            eta_new = GAMMA * (res / res_prev) ** 2
-            if GAMMA * eta**2 > 0.1:
-                eta_new = max(eta_new, GAMMA * eta**2)
-            eta = min(ETA_MAX, max(eta_new, 0.5 * tol / res))
-        d, k, neg = _pcg(hessian, precondition, f, eta)
+        if it > 0:  # Eisenstat-Walker, safeguarded, and never tighter than needed
+            if lin is not None:  # choice 1: how well the last linear model predicted the residual
+                eta_new = abs(res - lin) / res_prev
+                if eta_new > LINEAR and eta**PHI > 0.1:
+                    eta_new = max(eta_new, eta**PHI)
+            else:  # choice 2 (the last step was cut or met negative curvature)
+                eta_new = GAMMA * (res / res_prev) ** 2
+                if GAMMA * eta**2 > 0.1:
+                    eta_new = max(eta_new, GAMMA * eta**2)
+            eta = min(ETA_MAX, max(eta_new, FLOOR * tol / res))
+        d, k, neg, lin_res = _pcg(hessian, precondition, f, eta)
         krylov += k
         unstable = neg
         n_neg += int(neg)
@@ -161,6 +181,7 @@ def newton_krylov(
             t *= 0.5
         x = x + t * d
         f, energy = f_new, e_new
+        lin = lin_res / fnorm if (t == 1.0 and not neg) else None
         res_prev, res = res, float(np.linalg.norm(f)) / fnorm
         it += 1
         log.debug("Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e", it, k, eta, ", negative curvature" if neg else "", t, res)
@@ -175,11 +196,12 @@ def newton_krylov(
     return NewtonResult(x, res, converged, it, krylov, n_force, n_neg, unstable and converged)
 
 
-def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float) -> tuple[np.ndarray, int, bool]:
+def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float) -> tuple[np.ndarray, int, bool, float]:
     """Preconditioned CG on ``K d = b`` to ``|r| <= rtol |b|``, stopped at negative curvature.
 
     Returns the step (the iterate so far; the first direction when curvature is negative at
-    once), the number of products, and whether negative curvature was met.
+    once), the number of products, whether negative curvature was met, and ``|r|`` at the
+    end (NaN after negative curvature).
     """
     x = np.zeros_like(b)
     r = b.copy()
@@ -191,14 +213,15 @@ def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.nd
         Kp = hess(p)
         pKp = float(p @ Kp)
         if not pKp > 0.0:
-            return (p if k == 1 else x), k, True
+            return (p if k == 1 else x), k, True, math.nan
         a = rz / pKp
         x += a * p
         r -= a * Kp
-        if float(np.linalg.norm(r)) <= rtol * bnorm:
-            return x, k, False
+        rnorm = float(np.linalg.norm(r))
+        if rnorm <= rtol * bnorm:
+            return x, k, False, rnorm
         z = precondition(r)
         rz_new = float(r @ z)
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return x, MAX_KRYLOV, False
+    return x, MAX_KRYLOV, False, rnorm

@@ -27,12 +27,14 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 import numba
+import threadpoolctl
 import numpy as np
 import scipy.sparse.linalg as sla
 
 from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
-from voxel.stiffness import AdaptedPreconditioner, Preconditioner
+from voxel.multigrid import COARSEST_DOFS, VoxelMultigrid
+from voxel.stiffness import AdaptedPreconditioner, Preconditioner, dofs_of
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
@@ -74,8 +76,16 @@ class HMPSParams:
         cantilever calibration in ``docs/hmps.md``.
     relaxation : {"fire", "kinetic", "newton"}
         Explicit FIRE, the paper's kinetic damping, or Newton-Krylov on the HMPS energy
-        (:mod:`hmps.newton`, preconditioned by ``K_0^-1``; ``check_every``, ``max_steps`` and
-        the FIRE constants do not apply to it, ``convergence`` must be ``residual``).
+        (:mod:`hmps.newton`; ``check_every``, ``max_steps`` and the FIRE constants do not
+        apply to it, ``convergence`` must be ``residual``).
+    precondition : {"auto", "gmg", "lu", "amg"}
+        The Newton-Krylov solve's preconditioner: a geometric multigrid V-cycle on the voxel
+        grid around HMPS's own Hessian (:class:`voxel.multigrid.VoxelMultigrid`), or ``K_0^-1``
+        of the small-strain hex8 stiffness by sparse LU or AMG
+        (:class:`voxel.stiffness.Preconditioner`).  ``auto`` *[decision]*: the multigrid for
+        models with more than :data:`voxel.multigrid.COARSEST_DOFS` free DOFs, the LU below
+        (measured 2026-12-15, 2 threads: the multigrid solve is 3-6x faster than the LU / AMG
+        one on the solid beam and block, ``benchmarks/RESULTS.md``).
     nu_mps : float
         MPS viscosity [m^2/s] (paper 0.02; 0 = off).
     courant : float
@@ -112,6 +122,7 @@ class HMPSParams:
     weight: str = "mps"
     E_art_ratio: float = 0.1
     relaxation: str = "fire"
+    precondition: str = "auto"
     nu_mps: float = 0.0
     courant: float = 0.5
     volume: str = "nodal"
@@ -135,7 +146,7 @@ class HMPSParams:
     progress: bool = False
 
     def __post_init__(self) -> None:
-        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic", "newton"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper")}
+        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic", "newton"), "precondition": ("auto", "gmg", "lu", "amg"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"HMPSParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -189,15 +200,23 @@ class HMPSParams:
 
 @contextlib.contextmanager
 def _numba_threads(n: int | None) -> Iterator[None]:
-    if n is None:
-        yield
-        return
-    old = numba.get_num_threads()
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
+    """``n`` numba threads (all if None) and one BLAS thread for the block.
+
+    The solvers alternate numba's parallel kernels with numpy vector products (CG's dots and
+    norms); OpenBLAS's own threads then spin against numba's on the same cores.  Measured on
+    the 2-core VM (2026-12-15), the full beam's multigrid Newton solve at 1x: 1.60 s with
+    OpenBLAS's 2 threads, 0.74 s with one (a 65 k-entry dot 1 ms against 30 us).
+    """
+    with threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+        if n is None:
+            yield
+            return
+        old = numba.get_num_threads()
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+        try:
+            yield
+        finally:
+            numba.set_num_threads(old)
 
 
 @dataclass
@@ -225,6 +244,13 @@ class _Arrays:
     def set_particle_u(self, lat: Lattice, up: np.ndarray) -> None:
         """Set the particles' displacements from an (N, 3) array."""
         self.u[:, lat.gidx.astype(np.int64)] = up.T
+
+
+def _close_designs(a: VoxelModel, b: VoxelModel) -> bool:
+    """Same grid, and at most :data:`REUSE_FRACTION` of ``b``'s solid voxels differ."""
+    if a.shape != b.shape:
+        return False
+    return int(np.count_nonzero(a.solid != b.solid)) <= REUSE_FRACTION * max(b.solid_count, 1)
 
 
 def _particle_index(lat: Lattice, entries: np.ndarray) -> np.ndarray:
@@ -257,6 +283,8 @@ class _FreeView:
         self.f = np.zeros((3, N))
         self.red = np.zeros_like(arr.red)
         self._full = np.zeros(3 * N)  # a vector on all particle components, zero off ``pidx``
+        comp, part = np.divmod(pidx, N)
+        self._gpos = comp * G + self.gidx[part]  # where each chosen entry sits in the padded (3, G) grid
 
     def gather(self, a: np.ndarray) -> np.ndarray:
         """The chosen entries of a (3, N) particle array, (n,) (a copy)."""
@@ -271,8 +299,20 @@ class _FreeView:
         self.arr.u[:, self.gidx] = self._spread(x)
 
     def hessian(self, v: np.ndarray) -> np.ndarray:
-        """``K_t v`` on the chosen entries, about the state of the last pass 1 on ``arr``."""
-        return self.gather(self.backend.hessian_product(self.lat, self.arr, self, self._spread(v)))
+        """``K_t v`` on the chosen entries, about the state of the last pass 1 on ``arr``.
+
+        The same products as :meth:`HMPSBackend.hessian_product`, with the direction put
+        straight into the padded grid and the result taken from the forces by two numba loops
+        (the numpy scatter and gather cost 10 of the 33 ms of a product on the full block).
+        ``v`` off the chosen entries is zero: nothing else is ever written there.
+        """
+        lat, arr, mat = self.lat, self.arr, self.lat.model.material
+        K.put(self.v.reshape(-1), self._gpos, np.ascontiguousarray(v, dtype=np.float64))
+        K.tangent_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, self.v, arr.H, mat.lam, mat.mu, self.backend._c_art(lat), self.dQ, self.dDE)
+        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, self.dQ, self.dDE, self.still, self.no_load, arr.free, arr.minv, self.f, self.red)
+        out = np.empty(self.pidx.size)
+        K.take_negated(self.f.reshape(-1), self.pidx, out)
+        return out
 
 
 class HMPSBackend:
@@ -293,6 +333,7 @@ class HMPSBackend:
         self._last: tuple[VoxelModel, Lattice] | None = None
         self._omega: dict[int, float] = {}  # id(lattice) -> omega_max, for the cached lattice
         self._precond: tuple[VoxelModel, Preconditioner] | None = None
+        self._multigrid: tuple[VoxelModel, VoxelMultigrid] | None = None
 
     # -- lattice ------------------------------------------------------------------------
     def lattice(self, model: VoxelModel) -> Lattice:
@@ -306,26 +347,48 @@ class HMPSBackend:
         return lat
 
     def preconditioner(self, model: VoxelModel) -> Preconditioner:
-        """``K_0^-1`` of ``model`` for the Newton-Krylov solve (cached for the last model seen;
-        the stability judgement shares it)."""
+        """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`voxel.stiffness.Preconditioner`;
+        cached for the last model seen): what the stability judgement's eigenvalue and rate
+        solves and the arc length precondition with."""
         if self._precond is not None and self._precond[0] is model:
             return self._precond[1]
         pc = Preconditioner(model)
         self._precond = (model, pc)
         return pc
 
-    def _solve_preconditioner(self, model: VoxelModel) -> Preconditioner | AdaptedPreconditioner:
-        """The Newton-Krylov solve's ``K_0^-1``: this design's own if the backend has it, else
-        the held one adapted when the designs differ in at most :data:`REUSE_FRACTION` of the
-        solid voxels, else a fresh one (which the backend then holds)."""
+    def _solve_preconditioner(self, model: VoxelModel) -> Preconditioner | AdaptedPreconditioner | VoxelMultigrid:
+        """The Newton-Krylov solve's preconditioner (``params.precondition``).
+
+        The multigrid is this design's own (its set-up is 0.05 s on the full beam, 0.3 s on the
+        full block), held for the last model seen; a design within :data:`REUSE_FRACTION` of
+        the held one takes over its ``lambda_max`` estimate (8 Hessian products saved).
+        ``K_0^-1`` (LU / AMG): this design's own if the backend has it, else the held one
+        adapted when the designs differ in at most :data:`REUSE_FRACTION` of the solid
+        voxels, else a fresh one (which the backend then holds).
+        """
+        kind = self.params.precondition
+        if kind == "auto":
+            n_free = 3 * model.n_active_nodes - int(np.count_nonzero(model.effective_fixed))
+            kind = "gmg" if n_free > COARSEST_DOFS else "lu"
+        if kind == "gmg":
+            held_mg = self._multigrid
+            if held_mg is not None and held_mg[0] is model:
+                return held_mg[1]
+            lmax = None
+            if held_mg is not None and _close_designs(held_mg[0], model):
+                lmax = held_mg[1].fine_lmax
+            mg = VoxelMultigrid(model, dofs_of(model), lmax=lmax)
+            self._multigrid = (model, mg)
+            return mg
         held = self._precond
-        if held is not None and held[0] is model:
-            return held[1]
-        if held is not None and held[0].shape == model.shape:
-            changed = int(np.count_nonzero(held[0].solid != model.solid))
-            if changed <= REUSE_FRACTION * max(model.solid_count, 1):
+        if held is not None and held[1].kind == kind:
+            if held[0] is model:
+                return held[1]
+            if _close_designs(held[0], model):
                 return AdaptedPreconditioner(held[1], model)
-        return self.preconditioner(model)
+        pc = Preconditioner(model, kind)
+        self._precond = (model, pc)
+        return pc
 
     def omega_max(self, lat: Lattice) -> float:
         """Highest angular frequency of ``M^-1 K`` at the reference state [rad/s] (power iteration).
@@ -795,6 +858,8 @@ class HMPSBackend:
         fnorm = float(np.linalg.norm(arr.fext))
         pc = self._solve_preconditioner(m)
         view = self._free_view(lat, arr, pc)
+        if isinstance(pc, VoxelMultigrid):
+            pc.bind(view.hessian)  # the fine level smooths HMPS's own tangent
         fext = view.gather(arr.fext)
         vol = lat.volume
 

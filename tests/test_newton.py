@@ -141,9 +141,11 @@ def test_the_load_path_reproduces_cold_solves() -> None:
         b.solve_path(m, [])
 
 
-def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium() -> None:
+@pytest.mark.parametrize("precondition", ["lu", "gmg"])
+def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium(precondition: str) -> None:
+    # lu: the design before's K_0 factors; gmg: its lambda_max estimate
     m = clamped_beam(scale=0.25)
-    b = HMPSBackend(relaxation="newton", tol=1e-8)
+    b = HMPSBackend(relaxation="newton", tol=1e-8, precondition=precondition)
     base = b.solve(m, load_factor=900.0)
     solid = m.solid.copy()
     solid[10:12, 7:9, :] = False
@@ -151,7 +153,7 @@ def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium() ->
     changed = m.with_solid(solid)
     warm = b.solve(changed, load_factor=900.0, initial=base)  # 16 of 1 300 voxels changed: reused
     assert "reused" in warm.info["precondition"]
-    fresh = HMPSBackend(relaxation="newton", tol=1e-8).solve(changed, load_factor=900.0)
+    fresh = HMPSBackend(relaxation="newton", tol=1e-8, precondition=precondition).solve(changed, load_factor=900.0)
     assert "reused" not in fresh.info["precondition"]
     assert warm.converged and warm.compliance == pytest.approx(fresh.compliance, rel=1e-7)
 

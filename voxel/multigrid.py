@@ -1,0 +1,484 @@
+"""Geometric multigrid on the voxel grid: a preconditioner that costs a few force passes.
+
+The voxel grid is structured, so a multigrid hierarchy needs no matrix on the fine level and
+no aggregation: coarse voxels of 2 x 2 x 2 fine ones (2 x 2 x 1 along an axis too thin to
+coarsen), trilinear interpolation between the node grids, and on every coarse level the
+Galerkin operator ``P^T K_0 P`` of the fine small-strain hexahedral stiffness, which on
+nested trilinear grids is *element-local*: a coarse voxel's 24 x 24 matrix is the sum over
+the fine voxels it holds of ``rho_f W_f^T K_e W_f`` (``W_f`` the trilinear weights of the
+coarse corners at the fine voxel's corners).  So each coarse level costs one dense product
+``(coarse voxels, fine voxels per coarse voxel) @ (fine voxels per coarse voxel, 576)``,
+whatever the design's holes, and stores a 27-point node stencil (27 x 3 x 3 per node).
+
+The fine level's operator is the caller's (:class:`VoxelMultigrid` ``operator``): HMPS's
+exact Hessian product (0.84 of a force pass), cheaper than any assembled ``K_0`` product.
+Smoothing is Chebyshev on ``D^-1 A`` (``D`` the hex8 ``K_0`` diagonal) over
+``[lambda_max / CHEB_RATIO, lambda_max]``, with ``lambda_max`` from a few power iterations;
+the coarsest level is a sparse Cholesky-like LU.  The V-cycle is symmetric positive definite
+(same polynomial before and after the coarse correction), so it preconditions CG.
+
+Supports on the coarse grids: a coarse node's component is held where any held node of the
+finer grid lies in its interpolation support, so a coarse correction never moves a support.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numba
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+
+from .model import CORNERS, VoxelModel
+from .stiffness import OFFSETS, Dofs, hex8_stiffness
+
+log = logging.getLogger(__name__)
+
+#: Chebyshev smoothing interval ``[lambda_max / CHEB_RATIO, lambda_max]`` (the usual choice
+#: for elasticity: the upper part of the spectrum is what the coarse grid cannot represent).
+CHEB_RATIO = 30.0
+#: Safety factor on the power-iteration estimate of ``lambda_max`` (the estimate is from below;
+#: Chebyshev amplifies what lies above its interval).
+LMAX_SAFETY = 1.1
+#: Power iterations for ``lambda_max``: 8 give HMPS's ``D^-1 K_t`` to 2-4 % from below on the
+#: beam (1.41 of 1.44 after 40) and the block at scale 0.3 (1.63 of 1.69), within LMAX_SAFETY.
+POWER_ITERATIONS = 8
+#: Coarsen until a level has at most this many free DOFs; it is then solved directly.
+COARSEST_DOFS = 3_000
+#: An axis is coarsened while its voxel count is at least this.
+MIN_AXIS = 4
+
+
+@dataclass
+class _Level:
+    vshape: tuple[int, int, int]  # voxels
+    nshape: tuple[int, int, int]  # nodes
+    factors: tuple[int, int, int]  # coarsening from the level above (1 or 2 per axis)
+    mask: np.ndarray  # (n_nodes, 3) 1.0 on free active DOFs, 0.0 elsewhere
+    stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m]; None on the fine level
+    dinv: np.ndarray  # inverse diagonal, (n_nodes, 3) (fine level: (n_free,))
+    lmax: float = math.nan
+
+
+def _trilinear_weights(F: tuple[int, int, int]) -> np.ndarray:
+    """Weights of a coarse voxel's 8 corners at the corners of each fine voxel it holds.
+
+    Returns shape (F0 F1 F2, 8 fine corners, 8 coarse corners), fine voxels in C order.
+    """
+    f = np.array(list(np.ndindex(*F)), dtype=np.float64)  # (nloc, 3)
+    xi = (f[:, None, :] + CORNERS[None, :, :]) / np.asarray(F, dtype=np.float64)  # (nloc, 8, 3)
+    w = np.where(CORNERS[None, None, :, :] == 1, xi[:, :, None, :], 1.0 - xi[:, :, None, :])  # (nloc, 8, 8, 3)
+    return w.prod(axis=-1)
+
+
+@functools.lru_cache(maxsize=8)
+def _galerkin_basis(F: tuple[int, int, int], E: float, nu: float, l0: float) -> np.ndarray:
+    """``W_f^T K_e W_f`` for each fine voxel position ``f`` in a coarse voxel, (nloc, 576) [N/m]."""
+    W = _trilinear_weights(F)
+    K4 = hex8_stiffness(E, nu, l0).reshape(8, 3, 8, 3)
+    B = np.einsum("nak,aibj->nkibj", W, K4, optimize=True)
+    B = np.einsum("nkibj,nbl->nkilj", B, W, optimize=True)  # (nloc, 8, 3, 8, 3)
+    out = np.ascontiguousarray(B.reshape(W.shape[0], 576))
+    out.setflags(write=False)
+    return out
+
+
+def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, nu: float, l0: float) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
+    """Galerkin matrices of the coarse voxels of ``F`` fine voxels per axis.
+
+    Parameters
+    ----------
+    rho : ndarray, shape (nx, ny, nz)
+        Fine voxel stiffness factors (1 solid, 0 void).
+    F : tuple of int
+        Fine voxels per coarse voxel along each axis.
+    E, nu : float
+        Young's modulus [Pa] and Poisson's ratio.
+    l0 : float
+        Fine voxel edge [m].
+
+    Returns
+    -------
+    Kc : ndarray, shape (m, 24, 24)
+        Matrices of the coarse voxels that hold material [N/m].
+    which : ndarray of int64, shape (m,)
+        Their flat indices in the coarse voxel grid.
+    cshape : tuple of int
+        The coarse voxel grid.
+    """
+    cshape = tuple(-(-s // f) for s, f in zip(rho.shape, F))
+    padded = np.zeros(tuple(c * f for c, f in zip(cshape, F)))
+    padded[: rho.shape[0], : rho.shape[1], : rho.shape[2]] = rho
+    R = padded.reshape(cshape[0], F[0], cshape[1], F[1], cshape[2], F[2]).transpose(0, 2, 4, 1, 3, 5).reshape(-1, F[0] * F[1] * F[2])
+    which = np.flatnonzero(R.sum(axis=1) > 0.0)
+    Kc = (R[which] @ _galerkin_basis(tuple(F), E, nu, l0)).reshape(-1, 24, 24)
+    return Kc, which, cshape  # type: ignore[return-value]
+
+
+@numba.njit(cache=True)
+def _assemble_stencil(Kc: np.ndarray, which: np.ndarray, vshape: tuple, nshape: tuple, corners: np.ndarray, S: np.ndarray) -> None:  # pragma: no cover - numba
+    """Add element matrices into the node stencil ``S`` (n_nodes, 27, 3, 3)."""
+    ny, nz = vshape[1], vshape[2]
+    NY, NZ = nshape[1], nshape[2]
+    for e in range(which.size):
+        v = which[e]
+        i, j, k = v // (ny * nz), (v // nz) % ny, v % nz
+        for a in range(8):
+            na = ((i + corners[a, 0]) * NY + (j + corners[a, 1])) * NZ + (k + corners[a, 2])
+            for b in range(8):
+                off = (corners[b, 0] - corners[a, 0] + 1) * 9 + (corners[b, 1] - corners[a, 1] + 1) * 3 + (corners[b, 2] - corners[a, 2] + 1)
+                for p in range(3):
+                    for q in range(3):
+                        S[na, off, p, q] += Kc[e, 3 * a + p, 3 * b + q]
+
+
+@numba.njit(cache=True, parallel=True)
+def _stencil_apply(S: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple, y: np.ndarray) -> None:  # pragma: no cover - numba
+    """``y = mask * (S x)`` on a node grid; ``x``, ``y`` and ``mask`` of shape (n_nodes, 3)."""
+    NX, NY, NZ = nshape
+    for i in numba.prange(NX):
+        for j in range(NY):
+            for k in range(NZ):
+                n = (i * NY + j) * NZ + k
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                for di in range(-1, 2):
+                    ii = i + di
+                    if ii < 0 or ii >= NX:
+                        continue
+                    for dj in range(-1, 2):
+                        jj = j + dj
+                        if jj < 0 or jj >= NY:
+                            continue
+                        for dk in range(-1, 2):
+                            kk = k + dk
+                            if kk < 0 or kk >= NZ:
+                                continue
+                            m = (ii * NY + jj) * NZ + kk
+                            o = (di + 1) * 9 + (dj + 1) * 3 + (dk + 1)
+                            x0, x1, x2 = x[m, 0], x[m, 1], x[m, 2]
+                            s0 += S[n, o, 0, 0] * x0 + S[n, o, 0, 1] * x1 + S[n, o, 0, 2] * x2
+                            s1 += S[n, o, 1, 0] * x0 + S[n, o, 1, 1] * x1 + S[n, o, 1, 2] * x2
+                            s2 += S[n, o, 2, 0] * x0 + S[n, o, 2, 1] * x1 + S[n, o, 2, 2] * x2
+                y[n, 0] = mask[n, 0] * s0
+                y[n, 1] = mask[n, 1] * s1
+                y[n, 2] = mask[n, 2] * s2
+
+
+@numba.njit(cache=True, parallel=True)
+def _prolong(xc: np.ndarray, cshape: tuple, F: tuple, fshape: tuple, mask: np.ndarray, xf: np.ndarray) -> None:  # pragma: no cover - numba
+    """Trilinear interpolation of the coarse node field ``xc`` onto the fine node grid, masked."""
+    CY, CZ = cshape[1], cshape[2]
+    FX, FY, FZ = fshape
+    for i in numba.prange(FX):
+        i0 = i // F[0]
+        wi1 = 0.5 if (F[0] == 2 and i % 2 == 1) else 0.0
+        for j in range(FY):
+            j0 = j // F[1]
+            wj1 = 0.5 if (F[1] == 2 and j % 2 == 1) else 0.0
+            for k in range(FZ):
+                k0 = k // F[2]
+                wk1 = 0.5 if (F[2] == 2 and k % 2 == 1) else 0.0
+                n = (i * FY + j) * FZ + k
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                for a in range(2):
+                    wa = (1.0 - wi1) if a == 0 else wi1
+                    if wa == 0.0:
+                        continue
+                    for b in range(2):
+                        wb = (1.0 - wj1) if b == 0 else wj1
+                        if wb == 0.0:
+                            continue
+                        for c in range(2):
+                            wc = (1.0 - wk1) if c == 0 else wk1
+                            if wc == 0.0:
+                                continue
+                            m = ((i0 + a) * CY + (j0 + b)) * CZ + (k0 + c)
+                            w = wa * wb * wc
+                            s0 += w * xc[m, 0]
+                            s1 += w * xc[m, 1]
+                            s2 += w * xc[m, 2]
+                xf[n, 0] = mask[n, 0] * s0
+                xf[n, 1] = mask[n, 1] * s1
+                xf[n, 2] = mask[n, 2] * s2
+
+
+@numba.njit(cache=True, parallel=True)
+def _restrict(rf: np.ndarray, fshape: tuple, F: tuple, cshape: tuple, mask: np.ndarray, rc: np.ndarray) -> None:  # pragma: no cover - numba
+    """The transpose of :func:`_prolong` (fine residual ``rf`` -> coarse ``rc``), masked."""
+    CX, CY, CZ = cshape
+    FX, FY, FZ = fshape
+    for I in numba.prange(CX):
+        for J in range(CY):
+            for K in range(CZ):
+                n = (I * CY + J) * CZ + K
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                for di in range(-1, 2):
+                    if F[0] == 1 and di != 0:
+                        continue
+                    i = F[0] * I + di
+                    if i < 0 or i >= FX:
+                        continue
+                    wa = 1.0 if di == 0 else 0.5
+                    for dj in range(-1, 2):
+                        if F[1] == 1 and dj != 0:
+                            continue
+                        j = F[1] * J + dj
+                        if j < 0 or j >= FY:
+                            continue
+                        wb = 1.0 if dj == 0 else 0.5
+                        for dk in range(-1, 2):
+                            if F[2] == 1 and dk != 0:
+                                continue
+                            k = F[2] * K + dk
+                            if k < 0 or k >= FZ:
+                                continue
+                            w = wa * wb * (1.0 if dk == 0 else 0.5)
+                            m = (i * FY + j) * FZ + k
+                            s0 += w * rf[m, 0]
+                            s1 += w * rf[m, 1]
+                            s2 += w * rf[m, 2]
+                rc[n, 0] = mask[n, 0] * s0
+                rc[n, 1] = mask[n, 1] * s1
+                rc[n, 2] = mask[n, 2] * s2
+
+
+def _coarse_fixed(fixed: np.ndarray, F: tuple[int, int, int], cn: tuple[int, int, int]) -> np.ndarray:
+    """Coarse node components held where a held fine node lies in their support.
+
+    ``fixed`` (fine nodes..., 3) bool; along an axis coarsened by 2, coarse node ``I`` holds
+    what any of the fine nodes ``2I - 1, 2I, 2I + 1`` holds.  Returns (cn..., 3) bool.
+    """
+    out = fixed
+    for a in range(3):
+        if F[a] == 1:
+            continue
+        n = cn[a]
+        f = np.moveaxis(out, a, 0)
+        pad = np.zeros((2 * n + 1,) + f.shape[1:], dtype=bool)  # fine nodes -1 .. 2n - 1
+        pad[1 : f.shape[0] + 1] = f
+        pooled = pad[0 : 2 * n : 2] | pad[1 : 2 * n + 1 : 2] | pad[2 : 2 * n + 1 : 2]
+        out = np.moveaxis(pooled, 0, a)
+    return np.ascontiguousarray(out[: cn[0], : cn[1], : cn[2]])
+
+
+class VoxelMultigrid:
+    """A geometric multigrid V-cycle approximating ``K^-1`` on a model's free DOFs.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    dofs : Dofs
+        The free-DOF numbering of the vectors :meth:`solve` takes (:func:`voxel.stiffness.dofs_of`).
+    operator : callable, optional
+        The fine level's ``v -> K v`` on the free DOFs, shape (n,) -> (n,) [N/m]; it may be set
+        or replaced later (:meth:`bind`).  Without one, the fine level is ``K_0``'s stencil.
+    degree : int
+        Chebyshev degree of each smoothing (before and after the coarse correction).
+    lmax : float, optional
+        ``lambda_max`` of the fine ``D^-1 K`` (with its safety factor), e.g. another design's
+        :attr:`fine_lmax`; estimated at the first :meth:`solve` when not given.
+
+    Attributes
+    ----------
+    kind : str
+        ``"gmg"``.
+    setup_s : float
+        Hierarchy set-up time [s] (the fine ``lambda_max`` is estimated at the first
+        :meth:`solve` and added then).
+    sizes : list of int
+        Free DOFs per level, fine first.
+    """
+
+    kind = "gmg"
+
+    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int = 2, lmax: float | None = None) -> None:
+        t0 = time.perf_counter()
+        self.model = model
+        self.dofs = dofs
+        self.n = dofs.n_free
+        self.degree = int(degree)
+        E, nu = model.material.E, model.material.nu
+        Ke = hex8_stiffness(E, nu, model.l0)
+        self._free_flat = (3 * dofs.grid_nodes[:, None] + np.arange(3)).ravel()[dofs.free]
+        self._n_nodes = model.n_nodes
+        rho = model.solid.astype(np.float64)
+        # the fine level: the hex8 diagonal (Ke[0,0] per solid voxel at the node)
+        diag0 = Ke[0, 0] * np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).astype(np.float64).ravel()[self._free_flat]
+        mask0 = np.zeros((model.n_nodes, 3))
+        mask0.reshape(-1)[self._free_flat] = 1.0
+        fine = _Level(model.shape, model.node_shape, (1, 1, 1), mask0, None, 1.0 / diag0, math.nan if lmax is None else float(lmax))
+        self.levels: list[_Level] = [fine]
+        fixed = model.effective_fixed | ~model.active_nodes[..., None]
+        F = [1, 1, 1]
+        n_free = self.n
+        vshape = model.shape
+        while n_free > COARSEST_DOFS:
+            step = tuple(2 if s >= MIN_AXIS else 1 for s in vshape)
+            if step == (1, 1, 1):
+                break
+            F = [f * s for f, s in zip(F, step)]
+            Kc, which, cshape = coarse_element_matrices(rho, tuple(F), E, nu, model.l0)
+            nshape = tuple(c + 1 for c in cshape)
+            nn = int(np.prod(nshape))
+            S = np.zeros((nn, 27, 3, 3))
+            _assemble_stencil(Kc, which, cshape, nshape, CORNERS, S)
+            del Kc
+            diag = np.einsum("nii->ni", S[:, 13])
+            fixed = _coarse_fixed(fixed, step, nshape) | (diag.reshape(nshape + (3,)) <= 0.0)  # type: ignore[arg-type]
+            mask = (~fixed).reshape(-1, 3).astype(np.float64)
+            dinv = np.where(mask > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
+            self.levels.append(_Level(cshape, nshape, step, mask, S, dinv))  # type: ignore[arg-type]
+            n_free = int(mask.sum())
+            vshape = cshape  # type: ignore[assignment]
+        self._operator = operator
+        self.kind = "gmg" if lmax is None else "gmg (reused lambda_max)"
+        for lev in self.levels[1:-1]:
+            lev.lmax = LMAX_SAFETY * self._power(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask)
+        self._coarse_solver(self.levels[-1])
+        self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
+        self.setup_s = time.perf_counter() - t0
+        log.debug("%s: geometric multigrid, levels %s free DOFs, set-up %.2f s", model.name, self.sizes, self.setup_s)
+
+    # -- set-up -------------------------------------------------------------------------------
+    def bind(self, operator: Callable[[np.ndarray], np.ndarray]) -> None:
+        """Set the fine level's operator (the ``lambda_max`` estimate is kept: the tangent of
+        another state of the same design has nearly the same one, within LMAX_SAFETY)."""
+        self._operator = operator
+
+    @property
+    def fine_lmax(self) -> float | None:
+        """The fine level's ``lambda_max`` of ``D^-1 K`` in use (safety factor included), or None before the first solve."""
+        v = self.levels[0].lmax
+        return v if math.isfinite(v) else None
+
+    def _coarse_solver(self, lev: _Level) -> None:
+        free = np.flatnonzero(lev.mask.reshape(-1) > 0)
+        if lev.stencil is None:  # the fine level is the coarsest: no hierarchy (tiny model)
+            from .stiffness import stiffness_free
+
+            K = stiffness_free(self.model, self.dofs)
+            free_map = None
+        else:
+            K = _stencil_matrix(lev.stencil, lev.nshape)[free][:, free]
+            free_map = free
+        self._lu = scipy.sparse.linalg.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self._lu_free = free_map
+
+    def _power(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, mask: np.ndarray | None) -> float:
+        rng = np.random.default_rng(7)  # fixed seed: the estimate (and so the solve) is reproducible
+        x = rng.standard_normal(dinv.shape)
+        if mask is not None:
+            x *= mask
+        lam = 0.0
+        for _ in range(POWER_ITERATIONS):
+            x /= np.linalg.norm(x)
+            y = dinv * op(x)
+            lam = float(np.linalg.norm(y))
+            x = y
+        return lam
+
+    # -- the cycle ----------------------------------------------------------------------------
+    def _apply(self, lev: _Level, x: np.ndarray) -> np.ndarray:
+        y = np.empty_like(x)
+        _stencil_apply(lev.stencil, x, lev.mask, lev.nshape, y)
+        return y
+
+    def _op(self, k: int) -> Callable[[np.ndarray], np.ndarray]:
+        if k == 0:
+            if self._operator is None:
+                raise RuntimeError("VoxelMultigrid: no fine operator bound")
+            return self._operator
+        lev = self.levels[k]
+        return lambda v: self._apply(lev, v)
+
+    def _chebyshev(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, b: np.ndarray, x: np.ndarray | None, lmax: float) -> np.ndarray:
+        lmin = lmax / CHEB_RATIO
+        theta, delta = 0.5 * (lmax + lmin), 0.5 * (lmax - lmin)
+        sigma = theta / delta
+        rho = 1.0 / sigma
+        if x is None:
+            r = b.copy()
+            x = np.zeros_like(b)
+        else:
+            r = b - op(x)
+        d = dinv * r / theta
+        for k in range(self.degree):
+            x = x + d
+            if k + 1 == self.degree:
+                break
+            r = r - op(d)
+            rho_new = 1.0 / (2.0 * sigma - rho)
+            d = (rho_new * rho) * d + (2.0 * rho_new / delta) * (dinv * r)
+            rho = rho_new
+        return x
+
+    def _cycle(self, k: int, b: np.ndarray) -> np.ndarray:
+        lev = self.levels[k]
+        if k == len(self.levels) - 1:
+            if self._lu_free is None:
+                return self._lu.solve(b)
+            x = np.zeros(b.size)
+            x[self._lu_free] = self._lu.solve(np.ascontiguousarray(b.reshape(-1)[self._lu_free]))
+            return x.reshape(b.shape)
+        op = self._op(k)
+        x = self._chebyshev(op, lev.dinv, b, None, lev.lmax)
+        r = b - op(x)
+        nxt = self.levels[k + 1]
+        rg = self._to_grid(r) if k == 0 else r
+        rc = np.empty((int(np.prod(nxt.nshape)), 3))
+        _restrict(rg, lev.nshape, nxt.factors, nxt.nshape, nxt.mask, rc)
+        ec = self._cycle(k + 1, rc)
+        eg = np.empty((int(np.prod(lev.nshape)), 3))
+        _prolong(ec, nxt.nshape, nxt.factors, lev.nshape, lev.mask, eg)
+        x = x + (self._from_grid(eg) if k == 0 else eg)
+        return self._chebyshev(op, lev.dinv, b, x, lev.lmax)
+
+    def _to_grid(self, x: np.ndarray) -> np.ndarray:
+        g = np.zeros(3 * self._n_nodes)
+        g[self._free_flat] = x
+        return g.reshape(-1, 3)
+
+    def _from_grid(self, g: np.ndarray) -> np.ndarray:
+        return g.reshape(-1)[self._free_flat]
+
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """One V-cycle: ``z ~ K^-1 r``, ``r`` of shape (n,) [N] -> [m]."""
+        r = np.ascontiguousarray(r, dtype=np.float64)
+        if len(self.levels) == 1:
+            return self._lu.solve(r)
+        fine = self.levels[0]
+        if not math.isfinite(fine.lmax):
+            t0 = time.perf_counter()
+            fine.lmax = LMAX_SAFETY * self._power(self._op(0), fine.dinv, None)
+            self.setup_s += time.perf_counter() - t0
+        return self._cycle(0, r)
+
+
+def _stencil_matrix(S: np.ndarray, nshape: tuple[int, int, int]) -> scipy.sparse.csr_matrix:
+    """The node stencil as a sparse matrix on all 3 n_nodes DOFs."""
+    nn = int(np.prod(nshape))
+    idx = np.arange(nn).reshape(nshape)
+    rows, cols, vals = [], [], []
+    for o, off in enumerate(OFFSETS):
+        src = tuple(slice(max(0, -d), s - max(0, d)) for d, s in zip(off, nshape))
+        dst = tuple(slice(max(0, d), s - max(0, -d)) for d, s in zip(off, nshape))
+        i = idx[src].ravel()
+        j = idx[dst].ravel()
+        blk = S[i, o]  # (m, 3, 3)
+        r = (3 * i[:, None, None] + np.arange(3)[None, :, None]) + 0 * np.arange(3)[None, None, :]
+        c = (3 * j[:, None, None] + np.arange(3)[None, None, :]) + 0 * np.arange(3)[None, :, None]
+        keep = blk != 0.0
+        rows.append(r[keep]), cols.append(c[keep]), vals.append(blk[keep])
+    return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nn, 3 * nn))
