@@ -1,10 +1,13 @@
 """HMPS static solvers side by side: FIRE against Newton-Krylov, same models, same residual.
 
 One record per case, load factor and solver (keys ``case``, ``load_factor``, ``solver`` (the
-``relaxation`` value), ``seconds``, ``iterations``, ``force_evaluations``, ``compliance``,
+``relaxation`` value), ``precondition`` (Newton's: ``gmg``, and with ``--lu`` ``lu`` / ``amg``,
+the ``K_0^-1`` of before), ``seconds``, ``iterations``, ``force_evaluations``, ``compliance``,
 plus ``converged``, ``residual``, ``setup_s``): cold solves to the residual 1e-4 from rest,
-every cost counted (the lattice, the power iteration of FIRE's step, Newton's stiffness
-assembly and factorisation or AMG hierarchy), numba compiled beforehand on a small model.
+every cost counted (the lattice, the power iteration of FIRE's step, Newton's multigrid
+hierarchy or stiffness assembly and factorisation), numba compiled beforehand on a small
+model.  ``--repeat k`` runs the solvers of a case in turn k times and keeps each one's
+fastest (the VM's noise is +-20 % run to run; the ratios are of the same round's minima).
 
 * the full clamped beam (184 x 60 x 2) at 1x and 18 000x;
 * ``--block``: the full corner block (94 x 30 x 94) at 1x and 10 000x;
@@ -31,14 +34,14 @@ from hmps import HMPSBackend
 from voxel.problems import clamped_beam, corner_block
 
 
-def run(case: str, model, alpha: float, solver: str, tol: float, threads: int) -> dict:  # noqa: ANN001
-    b = HMPSBackend(relaxation=solver, tol=tol, threads=threads)  # a fresh backend: nothing cached
+def run(case: str, model, alpha: float, solver: str, tol: float, threads: int, precondition: str = "gmg") -> dict:  # noqa: ANN001
+    b = HMPSBackend(relaxation=solver, tol=tol, threads=threads, precondition=precondition)  # a fresh backend: nothing cached
     t = time.perf_counter()
     r = b.solve(model, load_factor=alpha)
     s = time.perf_counter() - t
     i = r.info
     return {
-        "case": case, "load_factor": alpha, "solver": solver, "tol": tol, "seconds": s,
+        "case": case, "load_factor": alpha, "solver": solver, "precondition": i.get("precondition", "") if solver == "newton" else "", "tol": tol, "seconds": s,
         "iterations": i.get("newton_iterations", i["steps"]), "force_evaluations": i.get("force_evaluations", i["steps"]),
         "krylov_iterations": i.get("krylov_iterations"), "compliance": r.compliance, "converged": r.converged,
         "residual": i["residual"], "setup_s": i.get("precondition_s"), "fallback": i.get("fallback", ""), "threads": threads,
@@ -53,7 +56,7 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
     rows = []
     for alpha in (1.0, 18000.0):
         for solver in ("fire", "newton"):
-            b = HMPSBackend(relaxation=solver, threads=threads)
+            b = HMPSBackend(relaxation=solver, threads=threads, precondition="gmg")
             full = b.solve(beam, load_factor=alpha)
             reduced = remove_lowest(beam, full.element_energy, 0.05)
             t = time.perf_counter()
@@ -68,7 +71,7 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
     loads = [1800.0 * k for k in range(1, 11)]
     fire_cold = run("clamped_beam()", beam, 18000.0, "fire", 1e-4, threads)["seconds"]
     for solver in ("fire", "newton"):
-        b = HMPSBackend(relaxation=solver, threads=threads)
+        b = HMPSBackend(relaxation=solver, threads=threads, precondition="gmg")
         t = time.perf_counter()
         path = b.solve_path(beam, loads)
         tp = time.perf_counter() - t
@@ -85,28 +88,37 @@ def main() -> int:
     p.add_argument("--sizes", action="store_true", help="the clamped beam at scale 0.5, 1, 2 (1x)")
     p.add_argument("--reference", action="store_true", help="the beam cases at residual 1e-8 too")
     p.add_argument("--warm", action="store_true", help="warm re-solves after a 5 % removal and the 10-increment load path")
+    p.add_argument("--lu", action="store_true", help="also Newton with K_0^-1 by sparse LU / AMG (the preconditioner before the multigrid)")
+    p.add_argument("--repeat", type=int, default=1, help="rounds per case; each solver's fastest is kept")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     for solver in ("fire", "newton"):  # compile outside the timings
         HMPSBackend(relaxation=solver, threads=args.threads).solve(clamped_beam(scale=0.25))
+    HMPSBackend(relaxation="newton", threads=args.threads, precondition="gmg").solve(clamped_beam(scale=0.5))
     cases = [("clamped_beam()", clamped_beam(), a) for a in (1.0, 18000.0)]
     if args.block:
         block = corner_block()
         cases += [("corner_block()", block, a) for a in (1.0, 10000.0)]
     if args.sizes:
         cases += [(f"clamped_beam(scale={s:g})", clamped_beam(scale=s), 1.0) for s in (0.5, 2.0)]
+    solvers = [("fire", "gmg"), ("newton", "gmg")] + ([("newton", "auto-k0")] if args.lu else [])
     rows = []
     for case, model, alpha in cases:
-        pair = {}
-        for solver in ("fire", "newton"):
-            rec = run(case, model, alpha, solver, 1e-4, args.threads)
-            pair[solver] = rec
+        best: dict[tuple[str, str], dict] = {}
+        for _ in range(max(1, args.repeat)):
+            for solver, pc in solvers:
+                kind = pc if pc != "auto-k0" else ("lu" if min(model.shape) <= 4 else "amg")  # Preconditioner's own rule
+                rec = run(case, model, alpha, solver, 1e-4, args.threads, kind)
+                if (solver, pc) not in best or rec["seconds"] < best[(solver, pc)]["seconds"]:
+                    best[(solver, pc)] = rec
+        fire = best[("fire", "gmg")]
+        for key in solvers:
+            rec = best[key] | {"fire_over_this": fire["seconds"] / best[key]["seconds"]}
             rows.append(rec)
             if not args.json:
-                print(f"{case} x{alpha:g} {solver}: {rec['seconds']:.2f} s, {rec['iterations']} iterations, {rec['force_evaluations']} force passes, C = {rec['compliance']:.8g} J", flush=True)
-        if not args.json:
-            print(f"  FIRE / Newton wall time: {pair['fire']['seconds'] / pair['newton']['seconds']:.2f}", flush=True)
+                print(f"{case} x{alpha:g} {rec['solver']} {rec['precondition']}: {rec['seconds']:.2f} s (FIRE / this {rec['fire_over_this']:.2f}), {rec['iterations']} iterations, "
+                      f"{rec['krylov_iterations']} CG, {rec['force_evaluations']} force passes, C = {rec['compliance']:.8g} J", flush=True)
         if args.reference and case.startswith("clamped_beam()"):
             for solver in ("fire", "newton"):
                 rec = run(case, model, alpha, solver, 1e-8, args.threads)

@@ -34,7 +34,7 @@ import scipy.sparse.linalg as sla
 from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
 from voxel.multigrid import COARSEST_DOFS, VoxelMultigrid
-from voxel.stiffness import AdaptedPreconditioner, Preconditioner, dofs_of
+from voxel.stiffness import THIN, AdaptedPreconditioner, Preconditioner, dofs_of
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
@@ -49,6 +49,10 @@ log = logging.getLogger(__name__)
 #: optimiser's steps change 1-5 % of the voxels, and a fresh LU of the full beam costs 2.7 s,
 #: ~70 of its CG iterations (benchmarks/RESULTS.md).
 REUSE_FRACTION = 0.1
+#: ``precondition = "auto"`` on a plate-like model: the multigrid while at least this fraction of
+#: the voxel grid is solid (:func:`auto_precondition`; crossover measured at 0.69-0.77 on the
+#: full beam).
+GMG_MIN_FILL = 0.75
 
 #: Space dimension d in c = d E_art / S and in the MPS viscosity 2d/(lam n0).
 DIM = 3
@@ -82,10 +86,9 @@ class HMPSParams:
         The Newton-Krylov solve's preconditioner: a geometric multigrid V-cycle on the voxel
         grid around HMPS's own Hessian (:class:`voxel.multigrid.VoxelMultigrid`), or ``K_0^-1``
         of the small-strain hex8 stiffness by sparse LU or AMG
-        (:class:`voxel.stiffness.Preconditioner`).  ``auto`` *[decision]*: the multigrid for
-        models with more than :data:`voxel.multigrid.COARSEST_DOFS` free DOFs, the LU below
-        (measured 2026-12-15, 2 threads: the multigrid solve is 3-6x faster than the LU / AMG
-        one on the solid beam and block, ``benchmarks/RESULTS.md``).
+        (:class:`voxel.stiffness.Preconditioner`).  ``auto``: :func:`auto_precondition` (the
+        multigrid in 3D and on plate-like models at least :data:`GMG_MIN_FILL` solid, the LU
+        on thinner plate-like designs and small models).
     nu_mps : float
         MPS viscosity [m^2/s] (paper 0.02; 0 = off).
     courant : float
@@ -246,6 +249,27 @@ class _Arrays:
         self.u[:, lat.gidx.astype(np.int64)] = up.T
 
 
+def auto_precondition(model: VoxelModel) -> str:
+    """The Newton-Krylov preconditioner ``precondition = "auto"`` picks for ``model``.
+
+    *[decision]*, by measurement (2026-12-15, 2 threads, Newton to 1e-4 at 1x along an IESO
+    sequence of 8 % removals, ``benchmarks/RESULTS.md``): the multigrid for 3D models (it beat
+    AMG 1.5-11x at every fill of the half corner block, 1.00 to 0.37); on plate-like models
+    (at most :data:`voxel.stiffness.THIN` voxels thick) the multigrid down to
+    :data:`GMG_MIN_FILL` of the grid solid and ``K_0``'s sparse LU below (on the full beam
+    the multigrid's CG count grows from 8 on the solid beam to 77 at fill 0.77 and ~200 at
+    0.5-0.7, the LU's stays 17-80 with a cheaper factorisation as voxels go: multigrid
+    0.49 / 1.84 / 2.30 / 3.97 s at fill 1.00 / 0.84 / 0.77 / 0.69, LU 3.48 / 2.27 / 2.93 /
+    2.90 s); the LU for models of at most :data:`voxel.multigrid.COARSEST_DOFS` free DOFs.
+    """
+    n_free = 3 * model.n_active_nodes - int(np.count_nonzero(model.effective_fixed))
+    if n_free <= COARSEST_DOFS:
+        return "lu"
+    if min(model.shape) > THIN:
+        return "gmg"
+    return "gmg" if model.solid_count >= GMG_MIN_FILL * model.n_voxels else "lu"
+
+
 def _close_designs(a: VoxelModel, b: VoxelModel) -> bool:
     """Same grid, and at most :data:`REUSE_FRACTION` of ``b``'s solid voxels differ."""
     if a.shape != b.shape:
@@ -368,8 +392,7 @@ class HMPSBackend:
         """
         kind = self.params.precondition
         if kind == "auto":
-            n_free = 3 * model.n_active_nodes - int(np.count_nonzero(model.effective_fixed))
-            kind = "gmg" if n_free > COARSEST_DOFS else "lu"
+            kind = auto_precondition(model)
         if kind == "gmg":
             held_mg = self._multigrid
             if held_mg is not None and held_mg[0] is model:

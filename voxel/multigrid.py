@@ -49,6 +49,18 @@ LMAX_SAFETY = 1.1
 #: Power iterations for ``lambda_max``: 8 give HMPS's ``D^-1 K_t`` to 2-4 % from below on the
 #: beam (1.41 of 1.44 after 40) and the block at scale 0.3 (1.63 of 1.69), within LMAX_SAFETY.
 POWER_ITERATIONS = 8
+#: Chebyshev degree of each smoothing.  Each degree costs two fine operator products per
+#: V-cycle; measured on the full beam at 18 000x (2026-12-15, 2 threads, 3 runs each): degree 1,
+#: 32 CG iterations, 0.59-0.62 s; degree 2, 26 iterations, 0.63-0.87 s; the full block at 1x:
+#: 19 iterations, 3.3 s against 12, 3.6-4.1 s.
+DEGREE = 1
+#: Chebyshev degree on the coarse levels: their stencil products are cheap (the full block's
+#: first coarse level, 110 k DOFs: 6 ms against 30 ms for a fine Hessian product), and strong
+#: coarse smoothing is what keeps the V-cycle's quality on the plate-like beam, whose coarse
+#: voxels grow flat (2^L x 2^L x 1).  Measured at 1x (2026-12-15), CG iterations per solve for
+#: the clamped beam at scale 0.5 / 1 / 2: degree 1, 10 / 16 / 28; 2, 8 / 10 / 17; 4, 7 / 8 / 11;
+#: 6, 7 / 8 / 9; 8, 7 / 8 / 9; the full block, 19 / 11 / 9 CG at 1 / 3 / 6 (3.2 s at 6).
+COARSE_DEGREE = 6
 #: Coarsen until a level has at most this many free DOFs; it is then solved directly.
 COARSEST_DOFS = 3_000
 #: An axis is coarsened while its voxel count is at least this.
@@ -143,26 +155,22 @@ def _stencil_apply(S: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple
     """``y = mask * (S x)`` on a node grid; ``x``, ``y`` and ``mask`` of shape (n_nodes, 3)."""
     NX, NY, NZ = nshape
     for i in numba.prange(NX):
+        i_lo, i_hi = max(i - 1, 0), min(i + 1, NX - 1)
         for j in range(NY):
+            j_lo, j_hi = max(j - 1, 0), min(j + 1, NY - 1)
             for k in range(NZ):
+                k_lo, k_hi = max(k - 1, 0), min(k + 1, NZ - 1)
                 n = (i * NY + j) * NZ + k
                 s0 = 0.0
                 s1 = 0.0
                 s2 = 0.0
-                for di in range(-1, 2):
-                    ii = i + di
-                    if ii < 0 or ii >= NX:
-                        continue
-                    for dj in range(-1, 2):
-                        jj = j + dj
-                        if jj < 0 or jj >= NY:
-                            continue
-                        for dk in range(-1, 2):
-                            kk = k + dk
-                            if kk < 0 or kk >= NZ:
-                                continue
-                            m = (ii * NY + jj) * NZ + kk
-                            o = (di + 1) * 9 + (dj + 1) * 3 + (dk + 1)
+                for ii in range(i_lo, i_hi + 1):
+                    for jj in range(j_lo, j_hi + 1):
+                        o0 = (ii - i + 1) * 9 + (jj - j + 1) * 3 - k + 1
+                        m0 = (ii * NY + jj) * NZ
+                        for kk in range(k_lo, k_hi + 1):
+                            m = m0 + kk
+                            o = o0 + kk
                             x0, x1, x2 = x[m, 0], x[m, 1], x[m, 2]
                             s0 += S[n, o, 0, 0] * x0 + S[n, o, 0, 1] * x1 + S[n, o, 0, 2] * x2
                             s1 += S[n, o, 1, 0] * x0 + S[n, o, 1, 1] * x1 + S[n, o, 1, 2] * x2
@@ -289,6 +297,8 @@ class VoxelMultigrid:
     lmax : float, optional
         ``lambda_max`` of the fine ``D^-1 K`` (with its safety factor), e.g. another design's
         :attr:`fine_lmax`; estimated at the first :meth:`solve` when not given.
+    coarsest : int
+        Coarsen until a level has at most this many free DOFs (that level is solved directly).
 
     Attributes
     ----------
@@ -303,12 +313,13 @@ class VoxelMultigrid:
 
     kind = "gmg"
 
-    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int = 2, lmax: float | None = None) -> None:
+    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int = DEGREE, lmax: float | None = None, coarsest: int = COARSEST_DOFS) -> None:
         t0 = time.perf_counter()
         self.model = model
         self.dofs = dofs
         self.n = dofs.n_free
         self.degree = int(degree)
+        self.coarse_degree = COARSE_DEGREE
         E, nu = model.material.E, model.material.nu
         Ke = hex8_stiffness(E, nu, model.l0)
         self._free_flat = (3 * dofs.grid_nodes[:, None] + np.arange(3)).ravel()[dofs.free]
@@ -324,7 +335,7 @@ class VoxelMultigrid:
         F = [1, 1, 1]
         n_free = self.n
         vshape = model.shape
-        while n_free > COARSEST_DOFS:
+        while n_free > coarsest:
             step = tuple(2 if s >= MIN_AXIS else 1 for s in vshape)
             if step == (1, 1, 1):
                 break
@@ -403,7 +414,7 @@ class VoxelMultigrid:
         lev = self.levels[k]
         return lambda v: self._apply(lev, v)
 
-    def _chebyshev(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, b: np.ndarray, x: np.ndarray | None, lmax: float) -> np.ndarray:
+    def _chebyshev(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, b: np.ndarray, x: np.ndarray | None, lmax: float, degree: int) -> np.ndarray:
         lmin = lmax / CHEB_RATIO
         theta, delta = 0.5 * (lmax + lmin), 0.5 * (lmax - lmin)
         sigma = theta / delta
@@ -414,9 +425,9 @@ class VoxelMultigrid:
         else:
             r = b - op(x)
         d = dinv * r / theta
-        for k in range(self.degree):
+        for k in range(degree):
             x = x + d
-            if k + 1 == self.degree:
+            if k + 1 == degree:
                 break
             r = r - op(d)
             rho_new = 1.0 / (2.0 * sigma - rho)
@@ -433,7 +444,8 @@ class VoxelMultigrid:
             x[self._lu_free] = self._lu.solve(np.ascontiguousarray(b.reshape(-1)[self._lu_free]))
             return x.reshape(b.shape)
         op = self._op(k)
-        x = self._chebyshev(op, lev.dinv, b, None, lev.lmax)
+        deg = self.degree if k == 0 else self.coarse_degree
+        x = self._chebyshev(op, lev.dinv, b, None, lev.lmax, deg)
         r = b - op(x)
         nxt = self.levels[k + 1]
         rg = self._to_grid(r) if k == 0 else r
@@ -443,7 +455,7 @@ class VoxelMultigrid:
         eg = np.empty((int(np.prod(lev.nshape)), 3))
         _prolong(ec, nxt.nshape, nxt.factors, lev.nshape, lev.mask, eg)
         x = x + (self._from_grid(eg) if k == 0 else eg)
-        return self._chebyshev(op, lev.dinv, b, x, lev.lmax)
+        return self._chebyshev(op, lev.dinv, b, x, lev.lmax, deg)
 
     def _to_grid(self, x: np.ndarray) -> np.ndarray:
         g = np.zeros(3 * self._n_nodes)

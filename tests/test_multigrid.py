@@ -1,0 +1,98 @@
+"""The geometric multigrid on the voxel grid (:mod:`voxel.multigrid`) and the HMPS Newton-Krylov solve it preconditions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse
+import scipy.sparse.linalg
+
+from hmps import HMPSBackend
+from voxel.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix
+from voxel.problems import clamped_beam, corner_block
+from voxel.stiffness import dofs_of, stiffness_free
+
+from .conftest import model_from_solid
+
+L0 = 1e-3
+
+
+def _interpolation_1d(n_fine_voxels: int, factor: int) -> scipy.sparse.csr_matrix:
+    """Node interpolation coarse -> fine along one axis, built from its definition."""
+    nf = n_fine_voxels + 1
+    if factor == 1:
+        return scipy.sparse.identity(nf, format="csr")
+    nc = -(-n_fine_voxels // 2) + 1
+    P = scipy.sparse.lil_matrix((nf, nc))
+    for i in range(nf):
+        if i % 2 == 0:
+            P[i, i // 2] = 1.0
+        else:
+            P[i, i // 2] = P[i, i // 2 + 1] = 0.5
+    return P.tocsr()
+
+
+def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.random.Generator) -> None:
+    # a design with holes, odd and thin axes: the element-local Galerkin product must equal the
+    # assembled P^T K_0 P on the coarse level's free DOFs (round-off apart)
+    solid = rng.random((9, 7, 3)) < 0.75
+    solid[0, :, :] = True
+    m = model_from_solid(solid, L0)
+    d = dofs_of(m)
+    mg = VoxelMultigrid(m, d, coarsest=10)
+    lev = mg.levels[1]
+    assert lev.factors == (2, 2, 1)  # the 3-voxel axis is not coarsened
+    K = stiffness_free(m, d)
+    Pn = scipy.sparse.kron(scipy.sparse.kron(_interpolation_1d(9, 2), _interpolation_1d(7, 2)), _interpolation_1d(3, 1), format="csr")
+    P = scipy.sparse.kron(Pn, scipy.sparse.identity(3), format="csr")
+    fine_free = (3 * d.grid_nodes[:, None] + np.arange(3)).ravel()[d.free]
+    coarse_free = np.flatnonzero(lev.mask.reshape(-1) > 0)
+    Pf = P[fine_free][:, coarse_free]
+    ref = (Pf.T @ K @ Pf).toarray()
+    got = _stencil_matrix(lev.stencil, lev.nshape)[coarse_free][:, coarse_free].toarray()
+    assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
+
+
+def test_coarse_supports_hold_every_node_whose_support_holds_a_fine_one(rng: np.random.Generator) -> None:
+    for shape, F in (((9, 7, 3), (2, 2, 1)), ((8, 5, 6), (2, 2, 2))):
+        fixed = rng.random(shape + (3,)) < 0.05
+        cn = tuple((s - 1 + f - 1) // f + 1 for s, f in zip(shape, F))
+        ref = np.zeros(cn + (3,), dtype=bool)
+        for p in np.argwhere(fixed.any(axis=-1)):  # coarse I with |p - 2 I| <= 1 per coarsened axis
+            near = [sorted({p[a] // F[a], -(-p[a] // F[a])}) for a in range(3)]
+            for I in near[0]:
+                for J in near[1]:
+                    for K in near[2]:
+                        ref[I, J, K] |= fixed[tuple(p)]
+        np.testing.assert_array_equal(_coarse_fixed(fixed, F, cn), ref)
+
+
+@pytest.mark.parametrize("model", [clamped_beam(scale=0.5), corner_block(scale=0.3)], ids=["beam", "block"])
+def test_the_v_cycle_is_a_symmetric_positive_preconditioner_that_cg_needs_few_steps_with(model, rng: np.random.Generator) -> None:  # noqa: ANN001
+    d = dofs_of(model)
+    K = stiffness_free(model, d)
+    mg = VoxelMultigrid(model, d, operator=lambda v: K @ v)
+    x, y = rng.standard_normal(d.n_free), rng.standard_normal(d.n_free)
+    # symmetric: the same Chebyshev polynomial before and after the coarse correction (round-off)
+    assert abs(x @ mg.solve(y) - mg.solve(x) @ y) < 1e-10 * abs(x @ mg.solve(y))
+    assert x @ mg.solve(x) > 0.0
+    its = []
+    M = scipy.sparse.linalg.LinearOperator(K.shape, matvec=mg.solve)
+    u, info = scipy.sparse.linalg.cg(K, y, M=M, rtol=1e-8, maxiter=200, callback=lambda _: its.append(1))
+    ref = scipy.sparse.linalg.spsolve(K.tocsc(), y)
+    assert info == 0 and np.linalg.norm(u - ref) < 1e-6 * np.linalg.norm(ref)
+    # measured 2026-12-15: 19 (beam, 16 k DOFs) and 23 (block, 24 k DOFs) iterations to 1e-8
+    # (18 and 25 on the beam and block twice as fine), against 478 and 349 without a
+    # preconditioner; 30 flags a V-cycle that lost its quality
+    assert len(its) <= 30
+
+
+def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_any_thread_count() -> None:
+    # the preconditioner changes the iteration count, never the equilibrium
+    m = clamped_beam(scale=0.25)
+    g1 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=1).solve(m, load_factor=900.0)
+    g2 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=2).solve(m, load_factor=900.0)
+    lu = HMPSBackend(relaxation="newton", precondition="lu", tol=1e-9).solve(m, load_factor=900.0)
+    assert g1.info["precondition"] == "gmg" and lu.info["precondition"] == "lu"
+    np.testing.assert_array_equal(g1.u, g2.u)  # per-node sums, a seeded power iteration, one BLAS thread
+    assert g1.converged and g1.compliance == pytest.approx(lu.compliance, rel=1e-7)  # both at 1e-9
