@@ -18,9 +18,12 @@ fastest (the VM's noise is +-20 % run to run; the ratios are of the same round's
 * ``--warm``: on the full beam at 1x and 18 000x, the design after removing the 5 % of design
   voxels with the lowest energy, cold and warm-started from the full design's equilibrium
   with the same backend (Newton reuses the full design's ``K_0^-1``), and the load path
-  0 -> 18 000x in 10 increments (``HMPSBackend.solve_path``) against two cold FIRE solves.
+  0 -> 18 000x in 10 increments (``HMPSBackend.solve_path``) against two cold FIRE solves;
+* ``--sequence``: Newton with the multigrid against the ``K_0^-1`` preconditioners, and FIRE,
+  along an IESO sequence (8 % removals by energy, 1x): the full beam (LU) and the half block
+  (AMG), the measurement behind ``precondition = "auto"``.
 
-    python benchmarks/hmps_solvers.py [--block] [--sizes] [--reference] [--warm] [--threads 2] [--json]
+    python benchmarks/hmps_solvers.py [--block] [--sizes] [--reference] [--warm] [--sequence] [--lu] [--repeat k] [--threads 2] [--json]
 """
 
 from __future__ import annotations
@@ -82,12 +85,35 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
     return rows
 
 
+def sequence_cases(threads: int, quiet: bool, steps: int = 10) -> list[dict]:
+    """Newton's preconditioners along an IESO sequence (8 % removals by energy) at 1x: the
+    full beam (multigrid against the LU) and the half corner block (against AMG), and FIRE."""
+    from hmps_solve import remove_lowest
+
+    rows = []
+    for name, model, other in (("clamped_beam()", clamped_beam(), "lu"), ("corner_block(scale=0.5)", corner_block(scale=0.5), "amg")):
+        m = model
+        for _ in range(steps):
+            fill = float(m.solid.mean())
+            recs = {pc: run(f"{name} fill {fill:.3f}", m, 1.0, "newton", 1e-4, threads, pc) for pc in ("gmg", other)}
+            recs["fire"] = run(f"{name} fill {fill:.3f}", m, 1.0, "fire", 1e-4, threads)
+            for pc, rec in recs.items():
+                rows.append(rec | {"fill": fill})
+            if not quiet:
+                print(f"{name} fill {fill:.3f}: gmg {recs['gmg']['seconds']:.2f} s ({recs['gmg']['krylov_iterations']} CG), "
+                      f"{other} {recs[other]['seconds']:.2f} s ({recs[other]['krylov_iterations']} CG), FIRE {recs['fire']['seconds']:.2f} s ({recs['fire']['iterations']} steps)", flush=True)
+            energy = HMPSBackend(relaxation="newton", threads=threads).solve(m, load_factor=1.0).element_energy
+            m = remove_lowest(m, energy, 0.08)
+    return rows
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--block", action="store_true", help="also the full corner block (280k particles)")
     p.add_argument("--sizes", action="store_true", help="the clamped beam at scale 0.5, 1, 2 (1x)")
     p.add_argument("--reference", action="store_true", help="the beam cases at residual 1e-8 too")
     p.add_argument("--warm", action="store_true", help="warm re-solves after a 5 % removal and the 10-increment load path")
+    p.add_argument("--sequence", action="store_true", help="Newton's preconditioners along an IESO sequence of 8 %% removals (beam: gmg / lu, half block: gmg / amg)")
     p.add_argument("--lu", action="store_true", help="also Newton with K_0^-1 by sparse LU / AMG (the preconditioner before the multigrid)")
     p.add_argument("--repeat", type=int, default=1, help="rounds per case; each solver's fastest is kept")
     p.add_argument("--threads", type=int, default=2)
@@ -127,6 +153,8 @@ def main() -> int:
                     print(f"  {solver} at 1e-8: C = {rec['compliance']:.10g} J ({rec['seconds']:.1f} s)", flush=True)
     if args.warm:
         rows += warm_cases(args.threads, args.json)
+    if args.sequence:
+        rows += sequence_cases(args.threads, args.json)
     emit(rows, args.json)
     return 0
 

@@ -7,15 +7,18 @@ finds it in a number of iterations that does not grow with the model:
 
 * **Newton step**: ``K_t d = f`` with ``K_t`` the Hessian of ``Pi``, applied matrix-free and
   exactly by the linearised pass 1 (:func:`hmps.kernels.tangent_pass`) and the force pass.
-* **Krylov solve**: preconditioned conjugate gradients, preconditioner ``K_0^-1`` of the
-  small-strain hexahedral stiffness of the same solid voxels (:class:`voxel.stiffness.Preconditioner`:
-  a sparse LU for plate-like models, an AMG V-cycle for 3D ones).  ``K_0`` is spectrally
+* **Krylov solve**: preconditioned conjugate gradients.  The preconditioner is the caller's
+  (:meth:`hmps.HMPSBackend` picks it, ``precondition``): a geometric multigrid V-cycle on the
+  voxel grid whose fine level smooths this very Hessian (:class:`voxel.multigrid.VoxelMultigrid`,
+  7-9 CG products per solve on the solid clamped beam at scale 0.5, 1 and 2), or ``K_0^-1``
+  of the small-strain hexahedral stiffness of the same solid voxels
+  (:class:`voxel.stiffness.Preconditioner`: a sparse LU, or an AMG V-cycle), spectrally
   equivalent to the HMPS tangent at small strain (the pencil's lowest eigenvalue is the
-  oscillation-suppression modes' ~0.09, its highest a few), so the CG count does not grow
-  with refinement (measured: 18 Hessian products per solve on the clamped beam at scale 0.5,
-  1 and 2).  The preconditioner changes the iteration count, never the equilibrium:
+  oscillation-suppression modes' ~0.09, its highest a few; 17-18 products per solve at every
+  beam scale).  The preconditioner changes the iteration count, never the equilibrium:
   convergence is tested on HMPS's own residual.  The inner tolerance is Eisenstat-Walker's
-  (choice 2), so early Newton steps are cheap.
+  (choice 1, which sees a linear problem and then solves it in one step; choice 2 after a
+  cut step), so early Newton steps are cheap.
 * **Negative curvature**: CG stops when ``p . K_t p <= 0`` (the tangent is indefinite: the
   state is past a limit or bifurcation) and the step goes along the direction found (Steihaug's
   rule): the energy then decreases, as FIRE's dissipative dynamics would.  Every such step is

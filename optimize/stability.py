@@ -529,8 +529,10 @@ def judge_path(
     # HMPS: Newton-Krylov without its FIRE fallback: a solve that meets negative curvature
     # repeatedly has left the stable path (see "non-convex" below), and FIRE's relaxation to a
     # remote or inverted state costs 10-40x a Newton solve only to be judged failed
-    extra = ramp_solver(backend) if newton else {}
-    if extra:
+    extra = ramp_solver(backend)
+    if extra and not newton:  # the FIRE judgement, whatever the backend's own relaxation
+        extra = {"relaxation": "fire"}
+    elif extra:
         extra["fallback"] = False
 
     def solve(a: float, initial: Response) -> Response | None:

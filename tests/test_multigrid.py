@@ -96,3 +96,19 @@ def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_
     assert g1.info["precondition"] == "gmg" and lu.info["precondition"] == "lu"
     np.testing.assert_array_equal(g1.u, g2.u)  # per-node sums, a seeded power iteration, one BLAS thread
     assert g1.converged and g1.compliance == pytest.approx(lu.compliance, rel=1e-7)  # both at 1e-9
+
+
+def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.random.Generator) -> None:
+    from hmps.solver import GMG_MIN_FILL, auto_precondition
+    from voxel.problems import cantilever
+
+    beam = clamped_beam(scale=0.5)
+    assert auto_precondition(beam) == "gmg"  # solid plate-like: 0.27 s against the LU's 2.19 s (full beam)
+    from voxel.model import DESIGN
+
+    i = np.arange(beam.shape[0])
+    even = (np.minimum(i, i[::-1]) % 2 == 0)[:, None, None]  # mirror-symmetric in x, as the model is
+    thin = beam.with_solid(beam.solid & ~(even & (beam.kind == DESIGN)))  # every other design slab gone
+    assert thin.solid_count < GMG_MIN_FILL * thin.n_voxels and auto_precondition(thin) == "lu"
+    assert auto_precondition(corner_block(scale=0.3)) == "gmg"  # 3D: it beat AMG at every fill
+    assert auto_precondition(cantilever()) == "lu"  # <= 3 000 free DOFs: no hierarchy to build

@@ -54,13 +54,16 @@ POWER_ITERATIONS = 8
 #: 32 CG iterations, 0.59-0.62 s; degree 2, 26 iterations, 0.63-0.87 s; the full block at 1x:
 #: 19 iterations, 3.3 s against 12, 3.6-4.1 s.
 DEGREE = 1
-#: Chebyshev degree on the coarse levels: their stencil products are cheap (the full block's
-#: first coarse level, 110 k DOFs: 6 ms against 30 ms for a fine Hessian product), and strong
-#: coarse smoothing is what keeps the V-cycle's quality on the plate-like beam, whose coarse
-#: voxels grow flat (2^L x 2^L x 1).  Measured at 1x (2026-12-15), CG iterations per solve for
-#: the clamped beam at scale 0.5 / 1 / 2: degree 1, 10 / 16 / 28; 2, 8 / 10 / 17; 4, 7 / 8 / 11;
-#: 6, 7 / 8 / 9; 8, 7 / 8 / 9; the full block, 19 / 11 / 9 CG at 1 / 3 / 6 (3.2 s at 6).
-COARSE_DEGREE = 6
+#: Chebyshev degree on the first coarse level and on the deeper ones.  Their stencil products
+#: are cheap (the full block's first coarse level, 110 k DOFs: 6-8 ms against 30 ms for a fine
+#: Hessian product; the deeper levels 8x less each), and strong coarse smoothing is what keeps
+#: the V-cycle's quality on the plate-like beam, whose coarse voxels grow flat (2^L x 2^L x 1).
+#: Measured at 1x (2026-12-15, 2 threads), CG iterations per solve for the clamped beam at scale
+#: 0.5 / 1 / 2 with one degree on every coarse level: 1, 10 / 16 / 28; 2, 8 / 10 / 17; 4,
+#: 7 / 8 / 11; 6, 7 / 8 / 9; with (3, 6): 7 / 8 / 10.  Wall time, fastest of 2-4 runs: full
+#: beam at 18 000x, 6: 0.51 s (16 CG), (3, 6): 0.51 s (20), 1: 0.57 s (32); full block at 1x
+#: and 10 000x, 6: 3.31 / 4.80 s, (2, 6): 3.09 / 4.31 s, (3, 6): 2.98 / 4.49 s.
+COARSE_DEGREE = (3, 6)
 #: Coarsen until a level has at most this many free DOFs; it is then solved directly.
 COARSEST_DOFS = 3_000
 #: An axis is coarsened while its voxel count is at least this.
@@ -133,21 +136,30 @@ def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, 
     return Kc, which, cshape  # type: ignore[return-value]
 
 
-@numba.njit(cache=True)
-def _assemble_stencil(Kc: np.ndarray, which: np.ndarray, vshape: tuple, nshape: tuple, corners: np.ndarray, S: np.ndarray) -> None:  # pragma: no cover - numba
-    """Add element matrices into the node stencil ``S`` (n_nodes, 27, 3, 3)."""
+@numba.njit(cache=True, parallel=True)
+def _assemble_stencil(Kc: np.ndarray, which: np.ndarray, slab_start: np.ndarray, vshape: tuple, nshape: tuple, corners: np.ndarray, S: np.ndarray) -> None:  # pragma: no cover - numba
+    """Add element matrices into the node stencil ``S`` (n_nodes, 27, 3, 3).
+
+    ``which`` is sorted, so the elements of voxel slab ``i`` (first index) are
+    ``slab_start[i]:slab_start[i + 1]``; slabs of one parity share no node, so each parity is
+    one parallel loop (the sums per node keep a fixed order: any thread count, the same S).
+    """
     ny, nz = vshape[1], vshape[2]
     NY, NZ = nshape[1], nshape[2]
-    for e in range(which.size):
-        v = which[e]
-        i, j, k = v // (ny * nz), (v // nz) % ny, v % nz
-        for a in range(8):
-            na = ((i + corners[a, 0]) * NY + (j + corners[a, 1])) * NZ + (k + corners[a, 2])
-            for b in range(8):
-                off = (corners[b, 0] - corners[a, 0] + 1) * 9 + (corners[b, 1] - corners[a, 1] + 1) * 3 + (corners[b, 2] - corners[a, 2] + 1)
-                for p in range(3):
-                    for q in range(3):
-                        S[na, off, p, q] += Kc[e, 3 * a + p, 3 * b + q]
+    n_slabs = slab_start.size - 1
+    for parity in range(2):
+        for h in numba.prange((n_slabs - parity + 1) // 2):
+            i = 2 * h + parity
+            for e in range(slab_start[i], slab_start[i + 1]):
+                v = which[e]
+                j, k = (v // nz) % ny, v % nz
+                for a in range(8):
+                    na = ((i + corners[a, 0]) * NY + (j + corners[a, 1])) * NZ + (k + corners[a, 2])
+                    for b in range(8):
+                        off = (corners[b, 0] - corners[a, 0] + 1) * 9 + (corners[b, 1] - corners[a, 1] + 1) * 3 + (corners[b, 2] - corners[a, 2] + 1)
+                        for p in range(3):
+                            for q in range(3):
+                                S[na, off, p, q] += Kc[e, 3 * a + p, 3 * b + q]
 
 
 @numba.njit(cache=True, parallel=True)
@@ -344,7 +356,8 @@ class VoxelMultigrid:
             nshape = tuple(c + 1 for c in cshape)
             nn = int(np.prod(nshape))
             S = np.zeros((nn, 27, 3, 3))
-            _assemble_stencil(Kc, which, cshape, nshape, CORNERS, S)
+            slab_start = np.searchsorted(which // (cshape[1] * cshape[2]), np.arange(cshape[0] + 1))
+            _assemble_stencil(Kc, which, slab_start, cshape, nshape, CORNERS, S)
             del Kc
             diag = np.einsum("nii->ni", S[:, 13])
             fixed = _coarse_fixed(fixed, step, nshape) | (diag.reshape(nshape + (3,)) <= 0.0)  # type: ignore[arg-type]
@@ -444,7 +457,7 @@ class VoxelMultigrid:
             x[self._lu_free] = self._lu.solve(np.ascontiguousarray(b.reshape(-1)[self._lu_free]))
             return x.reshape(b.shape)
         op = self._op(k)
-        deg = self.degree if k == 0 else self.coarse_degree
+        deg = self.degree if k == 0 else self.coarse_degree[min(k, 2) - 1]
         x = self._chebyshev(op, lev.dinv, b, None, lev.lmax, deg)
         r = b - op(x)
         nxt = self.levels[k + 1]
