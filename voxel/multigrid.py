@@ -79,6 +79,8 @@ class _Level:
     stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m]; None on the fine level
     dinv: np.ndarray  # inverse diagonal, (n_nodes, 3) (fine level: (n_free,))
     lmax: float = math.nan
+    prolong: tuple = ()  # _transfer tables: this level's field onto the next finer level's grid
+    restrict: tuple = ()  # _transfer tables: the next finer level's field onto this level's grid
 
 
 def _trilinear_weights(F: tuple[int, int, int]) -> np.ndarray:
@@ -193,85 +195,65 @@ def _stencil_apply(S: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple
 
 
 @numba.njit(cache=True, parallel=True)
-def _prolong(xc: np.ndarray, cshape: tuple, F: tuple, fshape: tuple, mask: np.ndarray, xf: np.ndarray) -> None:  # pragma: no cover - numba
-    """Trilinear interpolation of the coarse node field ``xc`` onto the fine node grid, masked."""
-    CY, CZ = cshape[1], cshape[2]
-    FX, FY, FZ = fshape
-    for i in numba.prange(FX):
-        i0 = i // F[0]
-        wi1 = 0.5 if (F[0] == 2 and i % 2 == 1) else 0.0
-        for j in range(FY):
-            j0 = j // F[1]
-            wj1 = 0.5 if (F[1] == 2 and j % 2 == 1) else 0.0
-            for k in range(FZ):
-                k0 = k // F[2]
-                wk1 = 0.5 if (F[2] == 2 and k % 2 == 1) else 0.0
-                n = (i * FY + j) * FZ + k
+def _transfer(src: np.ndarray, src_shape: tuple, ix: np.ndarray, wx: np.ndarray, iy: np.ndarray, wy: np.ndarray, iz: np.ndarray, wz: np.ndarray, mask: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - numba
+    """A separable grid transfer: ``out[I, J, K] = mask * sum w_x w_y w_z src[ix, iy, iz]``.
+
+    ``ix[I]`` / ``wx[I]`` (one row per output index along x, shape (n_out, width)) are the
+    source indices and weights along x (:func:`_axis_tables`), likewise y and z; ``src`` and
+    ``out`` are node fields of shape (n_nodes, 3).
+    """
+    SY, SZ = src_shape[1], src_shape[2]
+    NX, NY, NZ = ix.shape[0], iy.shape[0], iz.shape[0]
+    for I in numba.prange(NX):
+        for J in range(NY):
+            for K in range(NZ):
                 s0 = 0.0
                 s1 = 0.0
                 s2 = 0.0
-                for a in range(2):
-                    wa = (1.0 - wi1) if a == 0 else wi1
-                    if wa == 0.0:
-                        continue
-                    for b in range(2):
-                        wb = (1.0 - wj1) if b == 0 else wj1
-                        if wb == 0.0:
+                for a in range(ix.shape[1]):
+                    for b in range(iy.shape[1]):
+                        wab = wx[I, a] * wy[J, b]
+                        if wab == 0.0:
                             continue
-                        for c in range(2):
-                            wc = (1.0 - wk1) if c == 0 else wk1
-                            if wc == 0.0:
-                                continue
-                            m = ((i0 + a) * CY + (j0 + b)) * CZ + (k0 + c)
-                            w = wa * wb * wc
-                            s0 += w * xc[m, 0]
-                            s1 += w * xc[m, 1]
-                            s2 += w * xc[m, 2]
-                xf[n, 0] = mask[n, 0] * s0
-                xf[n, 1] = mask[n, 1] * s1
-                xf[n, 2] = mask[n, 2] * s2
+                        m0 = (ix[I, a] * SY + iy[J, b]) * SZ
+                        for c in range(iz.shape[1]):
+                            w = wab * wz[K, c]
+                            m = m0 + iz[K, c]
+                            s0 += w * src[m, 0]
+                            s1 += w * src[m, 1]
+                            s2 += w * src[m, 2]
+                n = (I * NY + J) * NZ + K
+                out[n, 0] = mask[n, 0] * s0
+                out[n, 1] = mask[n, 1] * s1
+                out[n, 2] = mask[n, 2] * s2
 
 
-@numba.njit(cache=True, parallel=True)
-def _restrict(rf: np.ndarray, fshape: tuple, F: tuple, cshape: tuple, mask: np.ndarray, rc: np.ndarray) -> None:  # pragma: no cover - numba
-    """The transpose of :func:`_prolong` (fine residual ``rf`` -> coarse ``rc``), masked."""
-    CX, CY, CZ = cshape
-    FX, FY, FZ = fshape
-    for I in numba.prange(CX):
-        for J in range(CY):
-            for K in range(CZ):
-                n = (I * CY + J) * CZ + K
-                s0 = 0.0
-                s1 = 0.0
-                s2 = 0.0
-                for di in range(-1, 2):
-                    if F[0] == 1 and di != 0:
-                        continue
-                    i = F[0] * I + di
-                    if i < 0 or i >= FX:
-                        continue
-                    wa = 1.0 if di == 0 else 0.5
-                    for dj in range(-1, 2):
-                        if F[1] == 1 and dj != 0:
-                            continue
-                        j = F[1] * J + dj
-                        if j < 0 or j >= FY:
-                            continue
-                        wb = 1.0 if dj == 0 else 0.5
-                        for dk in range(-1, 2):
-                            if F[2] == 1 and dk != 0:
-                                continue
-                            k = F[2] * K + dk
-                            if k < 0 or k >= FZ:
-                                continue
-                            w = wa * wb * (1.0 if dk == 0 else 0.5)
-                            m = (i * FY + j) * FZ + k
-                            s0 += w * rf[m, 0]
-                            s1 += w * rf[m, 1]
-                            s2 += w * rf[m, 2]
-                rc[n, 0] = mask[n, 0] * s0
-                rc[n, 1] = mask[n, 1] * s1
-                rc[n, 2] = mask[n, 2] * s2
+def _axis_tables(n_fine: int, n_coarse: int, factor: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Trilinear interpolation along one axis of node grids, as :func:`_transfer` tables.
+
+    Returns ``(prolong, restrict)``: ``prolong`` (index, weight) arrays of shape (n_fine, 2),
+    the coarse nodes each fine node interpolates (fine ``2I`` is coarse ``I``; ``2I + 1`` is
+    half ``I`` and half ``I + 1``); ``restrict`` of shape (n_coarse, 3), their transpose.
+    Unused slots have weight 0 and index 0.
+    """
+    if factor == 1:
+        one = (np.arange(n_fine)[:, None], np.ones((n_fine, 1)))
+        return one, one
+    P = np.zeros((n_fine, n_coarse))
+    for i in range(n_fine):
+        P[i, i // 2] += 1.0 if i % 2 == 0 else 0.5
+        if i % 2 == 1:
+            P[i, i // 2 + 1] += 0.5
+
+    def table(A: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.zeros((A.shape[0], width), dtype=np.int64)
+        w = np.zeros((A.shape[0], width))
+        for r in range(A.shape[0]):
+            nz = np.flatnonzero(A[r])
+            idx[r, : nz.size], w[r, : nz.size] = nz, A[r, nz]
+        return idx, w
+
+    return table(P, 2), table(P.T, 3)
 
 
 def _coarse_fixed(fixed: np.ndarray, F: tuple[int, int, int], cn: tuple[int, int, int]) -> np.ndarray:
@@ -363,7 +345,11 @@ class VoxelMultigrid:
             fixed = _coarse_fixed(fixed, step, nshape) | (diag.reshape(nshape + (3,)) <= 0.0)  # type: ignore[arg-type]
             mask = (~fixed).reshape(-1, 3).astype(np.float64)
             dinv = np.where(mask > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
-            self.levels.append(_Level(cshape, nshape, step, mask, S, dinv))  # type: ignore[arg-type]
+            lev = _Level(cshape, nshape, step, mask, S, dinv)  # type: ignore[arg-type]
+            tables = [_axis_tables(self.levels[-1].nshape[a], nshape[a], step[a]) for a in range(3)]
+            lev.prolong = tuple(x for t in tables for x in t[0])
+            lev.restrict = tuple(x for t in tables for x in t[1])
+            self.levels.append(lev)
             n_free = int(mask.sum())
             vshape = cshape  # type: ignore[assignment]
         self._operator = operator
@@ -463,10 +449,10 @@ class VoxelMultigrid:
         nxt = self.levels[k + 1]
         rg = self._to_grid(r) if k == 0 else r
         rc = np.empty((int(np.prod(nxt.nshape)), 3))
-        _restrict(rg, lev.nshape, nxt.factors, nxt.nshape, nxt.mask, rc)
+        _transfer(rg, lev.nshape, *nxt.restrict, nxt.mask, rc)
         ec = self._cycle(k + 1, rc)
         eg = np.empty((int(np.prod(lev.nshape)), 3))
-        _prolong(ec, nxt.nshape, nxt.factors, lev.nshape, lev.mask, eg)
+        _transfer(ec, nxt.nshape, *nxt.prolong, lev.mask, eg)
         x = x + (self._from_grid(eg) if k == 0 else eg)
         return self._chebyshev(op, lev.dinv, b, x, lev.lmax, deg)
 
