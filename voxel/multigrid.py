@@ -286,8 +286,9 @@ class VoxelMultigrid:
     operator : callable, optional
         The fine level's ``v -> K v`` on the free DOFs, shape (n,) -> (n,) [N/m]; it may be set
         or replaced later (:meth:`bind`).  Without one, the fine level is ``K_0``'s stencil.
-    degree : int
-        Chebyshev degree of each smoothing (before and after the coarse correction).
+    degree : int, optional
+        Chebyshev degree of each fine-level smoothing (before and after the coarse correction;
+        :data:`DEGREE` if not given).
     lmax : float, optional
         ``lambda_max`` of the fine ``D^-1 K`` (with its safety factor), e.g. another design's
         :attr:`fine_lmax`; estimated at the first :meth:`solve` when not given.
@@ -307,12 +308,12 @@ class VoxelMultigrid:
 
     kind = "gmg"
 
-    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int = DEGREE, lmax: float | None = None, coarsest: int = COARSEST_DOFS) -> None:
+    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int | None = None, lmax: float | None = None, coarsest: int = COARSEST_DOFS) -> None:
         t0 = time.perf_counter()
         self.model = model
         self.dofs = dofs
         self.n = dofs.n_free
-        self.degree = int(degree)
+        self.degree = DEGREE if degree is None else int(degree)
         self.coarse_degree = COARSE_DEGREE
         E, nu = model.material.E, model.material.nu
         Ke = hex8_stiffness(E, nu, model.l0)
