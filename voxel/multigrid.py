@@ -13,7 +13,7 @@ whatever the design's holes, and stores a 27-point node stencil (27 x 3 x 3 per 
 The fine level's operator is the caller's (:class:`VoxelMultigrid` ``operator``): HMPS's
 exact Hessian product (0.84 of a force pass), cheaper than any assembled ``K_0`` product.
 Smoothing is Chebyshev on ``D^-1 A`` (``D`` the hex8 ``K_0`` diagonal) over
-``[lambda_max / CHEB_RATIO, lambda_max]``, with ``lambda_max`` from a few power iterations;
+``[lambda_max / CHEB_RATIO, lambda_max]``, with ``lambda_max`` from a few Lanczos steps;
 the coarsest level is a sparse Cholesky-like LU.  The V-cycle is symmetric positive definite
 (same polynomial before and after the coarse correction), so it preconditions CG.
 
@@ -43,12 +43,17 @@ log = logging.getLogger(__name__)
 #: Chebyshev smoothing interval ``[lambda_max / CHEB_RATIO, lambda_max]`` (the usual choice
 #: for elasticity: the upper part of the spectrum is what the coarse grid cannot represent).
 CHEB_RATIO = 30.0
-#: Safety factor on the power-iteration estimate of ``lambda_max`` (the estimate is from below;
+#: Safety factor on the Lanczos estimate of ``lambda_max`` (the estimate is from below;
 #: Chebyshev amplifies what lies above its interval).
 LMAX_SAFETY = 1.1
-#: Power iterations for ``lambda_max``: 8 give HMPS's ``D^-1 K_t`` to 2-4 % from below on the
-#: beam (1.41 of 1.44 after 40) and the block at scale 0.3 (1.63 of 1.69), within LMAX_SAFETY.
-POWER_ITERATIONS = 8
+#: Lanczos steps for the fine level's ``lambda_max`` (each one a Hessian product).  Measured on
+#: ``K_0`` of the full beam (2026-12-15), 8 steps against 80: 2.81 / 2.86 solid, 3.16 / 3.27 and
+#: 3.47 / 3.63 at fill 0.84 and 0.69, within LMAX_SAFETY; 8 power iterations had given 2.75
+#: and 2.86 at those fills, below the spectrum by more than the safety factor, and the CG took
+#: 119 and 500+ iterations there instead of 92 and 323.
+LANCZOS_STEPS = 8
+#: ... and for a coarse level's (stencil products: cheap).
+COARSE_LANCZOS = 20
 #: Chebyshev degree of each smoothing.  Each degree costs two fine operator products per
 #: V-cycle; measured on the full beam at 18 000x (2026-12-15, 2 threads, 3 runs each): degree 1,
 #: 32 CG iterations, 0.59-0.62 s; degree 2, 26 iterations, 0.63-0.87 s; the full block at 1x:
@@ -356,7 +361,7 @@ class VoxelMultigrid:
         self._operator = operator
         self.kind = "gmg" if lmax is None else "gmg (reused lambda_max)"
         for lev in self.levels[1:-1]:
-            lev.lmax = LMAX_SAFETY * self._power(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask)
+            lev.lmax = LMAX_SAFETY * self._lambda_max(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS)
         self._coarse_solver(self.levels[-1])
         self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
         self.setup_s = time.perf_counter() - t0
@@ -387,18 +392,31 @@ class VoxelMultigrid:
         self._lu = scipy.sparse.linalg.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         self._lu_free = free_map
 
-    def _power(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, mask: np.ndarray | None) -> float:
+    def _lambda_max(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, mask: np.ndarray | None, steps: int) -> float:
+        """The largest eigenvalue of ``D^-1 A`` by ``steps`` Lanczos steps on the similar
+        ``D^-1/2 A D^-1/2`` (the largest Ritz value: from below, and far closer than as many
+        power iterations on designs with holes, whose spectrum's top is crowded)."""
         rng = np.random.default_rng(7)  # fixed seed: the estimate (and so the solve) is reproducible
-        x = rng.standard_normal(dinv.shape)
-        if mask is not None:
-            x *= mask
-        lam = 0.0
-        for _ in range(POWER_ITERATIONS):
-            x /= np.linalg.norm(x)
-            y = dinv * op(x)
-            lam = float(np.linalg.norm(y))
-            x = y
-        return lam
+        s = np.sqrt(dinv)
+        q = rng.standard_normal(dinv.shape) * (1.0 if mask is None else mask)
+        q /= np.linalg.norm(q)
+        q_prev = np.zeros_like(q)
+        alpha: list[float] = []
+        beta: list[float] = []
+        b = 0.0
+        for _ in range(steps):
+            w = s * op(s * q)
+            a = float(np.vdot(q, w))
+            w -= a * q + b * q_prev
+            alpha.append(a)
+            b = float(np.linalg.norm(w))
+            if not b > 1e-14 * abs(a):  # an invariant subspace: the Ritz values are exact
+                break
+            beta.append(b)
+            q_prev, q = q, w / b
+        k = len(alpha)
+        T = np.diag(alpha) + np.diag(beta[: k - 1], 1) + np.diag(beta[: k - 1], -1)
+        return float(np.linalg.eigvalsh(T)[-1])
 
     # -- the cycle ----------------------------------------------------------------------------
     def _apply(self, lev: _Level, x: np.ndarray) -> np.ndarray:
@@ -473,7 +491,7 @@ class VoxelMultigrid:
         fine = self.levels[0]
         if not math.isfinite(fine.lmax):
             t0 = time.perf_counter()
-            fine.lmax = LMAX_SAFETY * self._power(self._op(0), fine.dinv, None)
+            fine.lmax = LMAX_SAFETY * self._lambda_max(self._op(0), fine.dinv, None, LANCZOS_STEPS)
             self.setup_s += time.perf_counter() - t0
         return self._cycle(0, r)
 
