@@ -397,10 +397,12 @@ class HMPSBackend:
             held_mg = self._multigrid
             if held_mg is not None and held_mg[0] is model:
                 return held_mg[1]
-            lmax = None
-            if held_mg is not None and _close_designs(held_mg[0], model):
-                lmax = held_mg[1].fine_lmax
-            mg = VoxelMultigrid(model, dofs_of(model), lmax=lmax)
+            # the held estimate serves a design close to the one it was *estimated* on, not to
+            # the last one: along a run each step is close to the one before, but lambda_max
+            # grows as holes appear (full beam K_0: 2.86 solid, 3.27 at fill 0.84, 3.63 at 0.69)
+            src = None if held_mg is None else held_mg[1].lmax_source
+            reuse = src is not None and _close_designs(src, model)
+            mg = VoxelMultigrid(model, dofs_of(model), lmax=held_mg[1].fine_lmax if reuse else None, lmax_source=src if reuse else None)
             self._multigrid = (model, mg)
             return mg
         held = self._precond

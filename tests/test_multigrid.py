@@ -112,3 +112,26 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.
     assert thin.solid_count < GMG_MIN_FILL * thin.n_voxels and auto_precondition(thin) == "lu"
     assert auto_precondition(corner_block(scale=0.3)) == "gmg"  # 3D: it beat AMG at every fill
     assert auto_precondition(cantilever()) == "lu"  # <= 3 000 free DOFs: no hierarchy to build
+
+
+def test_a_reused_lambda_max_is_estimated_again_once_the_designs_drift_from_its_source() -> None:
+    # each design is within REUSE_FRACTION of the one before, but lambda_max grows as holes
+    # appear: the estimate may only serve designs close to the one it was made on
+    from voxel.model import DESIGN
+
+    m = clamped_beam(scale=0.25)
+    b = HMPSBackend(relaxation="newton", precondition="gmg")
+    nx = m.shape[0]
+    left = np.argwhere((m.kind == DESIGN) & m.solid & (np.arange(nx)[:, None, None] < nx // 2))
+    centre = np.array([nx / 4.0, m.shape[1] / 2.0, 0.0])
+    left = left[np.argsort(np.linalg.norm((left - centre)[:, :2], axis=1), kind="stable")]  # a hole growing at quarter span
+    step = int(0.03 * m.solid_count)  # 3 % per side, 6 % a step
+    kinds, solid = [], m.solid.copy()
+    for k in range(4):
+        if k:
+            for i, j, z in left[(k - 1) * step : k * step]:
+                solid[i, j, z] = solid[nx - 1 - i, j, z] = False
+        r = b.solve(m.with_solid(solid), load_factor=1.0)
+        assert r.converged
+        kinds.append(r.info["precondition"])
+    assert kinds == ["gmg", "gmg (reused lambda_max)", "gmg", "gmg (reused lambda_max)"], kinds

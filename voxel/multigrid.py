@@ -297,6 +297,9 @@ class VoxelMultigrid:
     lmax : float, optional
         ``lambda_max`` of the fine ``D^-1 K`` (with its safety factor), e.g. another design's
         :attr:`fine_lmax`; estimated at the first :meth:`solve` when not given.
+    lmax_source : VoxelModel, optional
+        The design ``lmax`` was estimated on (kept as :attr:`lmax_source`, so that a chain of
+        designs can tell how far it has drifted from it).
     coarsest : int
         Coarsen until a level has at most this many free DOFs (that level is solved directly).
 
@@ -313,7 +316,7 @@ class VoxelMultigrid:
 
     kind = "gmg"
 
-    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int | None = None, lmax: float | None = None, coarsest: int = COARSEST_DOFS) -> None:
+    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int | None = None, lmax: float | None = None, lmax_source: VoxelModel | None = None, coarsest: int = COARSEST_DOFS) -> None:
         t0 = time.perf_counter()
         self.model = model
         self.dofs = dofs
@@ -360,6 +363,8 @@ class VoxelMultigrid:
             vshape = cshape  # type: ignore[assignment]
         self._operator = operator
         self.kind = "gmg" if lmax is None else "gmg (reused lambda_max)"
+        #: The design the fine ``lambda_max`` was estimated on (this one once estimated here).
+        self.lmax_source: VoxelModel | None = lmax_source if lmax is not None else None
         for lev in self.levels[1:-1]:
             lev.lmax = LMAX_SAFETY * self._lambda_max(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS)
         self._coarse_solver(self.levels[-1])
@@ -492,6 +497,7 @@ class VoxelMultigrid:
         if not math.isfinite(fine.lmax):
             t0 = time.perf_counter()
             fine.lmax = LMAX_SAFETY * self._lambda_max(self._op(0), fine.dinv, None, LANCZOS_STEPS)
+            self.lmax_source = self.model
             self.setup_s += time.perf_counter() - t0
         return self._cycle(0, r)
 
