@@ -176,6 +176,7 @@ def newton_krylov(
         if not slope < 0.0:  # not a descent direction (round-off of the products): steepest descent
             d = precondition(f)
             slope = -float(f @ d)
+            lin_res = math.nan  # the CG's linear residual is not this step's
         t = 1.0
         while True:
             f_new, e_new = evaluate(x + t * d)
@@ -184,7 +185,7 @@ def newton_krylov(
             t *= 0.5
         x = x + t * d
         f, energy = f_new, e_new
-        lin = lin_res / fnorm if (t == 1.0 and not neg) else None
+        lin = lin_res / fnorm if (t == 1.0 and not neg and math.isfinite(lin_res)) else None
         res_prev, res = res, float(np.linalg.norm(f)) / fnorm
         it += 1
         log.debug("Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e", it, k, eta, ", negative curvature" if neg else "", t, res)

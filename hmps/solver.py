@@ -50,9 +50,9 @@ log = logging.getLogger(__name__)
 #: ~70 of its CG iterations (benchmarks/RESULTS.md).
 REUSE_FRACTION = 0.1
 #: ``precondition = "auto"`` on a plate-like model: the multigrid while at least this fraction of
-#: the voxel grid is solid (:func:`auto_precondition`; crossover measured at 0.69-0.77 on the
-#: full beam).
-GMG_MIN_FILL = 0.75
+#: the voxel grid is solid (:func:`auto_precondition`; on the full beam the LU won at fill 0.30
+#: and 0.45, the multigrid at 0.37 and everywhere above 0.5).
+GMG_MIN_FILL = 0.35
 
 #: Space dimension d in c = d E_art / S and in the MPS viscosity 2d/(lam n0).
 DIM = 3
@@ -87,8 +87,8 @@ class HMPSParams:
         grid around HMPS's own Hessian (:class:`voxel.multigrid.VoxelMultigrid`), or ``K_0^-1``
         of the small-strain hex8 stiffness by sparse LU or AMG
         (:class:`voxel.stiffness.Preconditioner`).  ``auto``: :func:`auto_precondition` (the
-        multigrid in 3D and on plate-like models at least :data:`GMG_MIN_FILL` solid, the LU
-        on thinner plate-like designs and small models).
+        multigrid, except the LU on plate-like designs under :data:`GMG_MIN_FILL` solid and on
+        small models).
     nu_mps : float
         MPS viscosity [m^2/s] (paper 0.02; 0 = off).
     courant : float
@@ -253,14 +253,13 @@ def auto_precondition(model: VoxelModel) -> str:
     """The Newton-Krylov preconditioner ``precondition = "auto"`` picks for ``model``.
 
     *[decision]*, by measurement (2026-12-15, 2 threads, Newton to 1e-4 at 1x along an IESO
-    sequence of 8 % removals, ``benchmarks/RESULTS.md``): the multigrid for 3D models (it beat
-    AMG 1.5-11x at every fill of the half corner block, 1.00 to 0.37); on plate-like models
-    (at most :data:`voxel.stiffness.THIN` voxels thick) the multigrid down to
-    :data:`GMG_MIN_FILL` of the grid solid and ``K_0``'s sparse LU below (on the full beam
-    the multigrid's CG count grows from 8 on the solid beam to 77 at fill 0.77 and ~200 at
-    0.5-0.7, the LU's stays 17-80 with a cheaper factorisation as voxels go: multigrid
-    0.49 / 1.84 / 2.30 / 3.97 s at fill 1.00 / 0.84 / 0.77 / 0.69, LU 3.48 / 2.27 / 2.93 /
-    2.90 s); the LU for models of at most :data:`voxel.multigrid.COARSEST_DOFS` free DOFs.
+    sequence of 8 % removals, ``benchmarks/hmps_solvers.py --sequence``, RESULTS.md): the
+    multigrid, except on plate-like models (at most :data:`voxel.stiffness.THIN` voxels thick)
+    less than :data:`GMG_MIN_FILL` solid and on models of at most
+    :data:`voxel.multigrid.COARSEST_DOFS` free DOFs, where ``K_0``'s sparse LU is cheaper.
+    Full beam, multigrid / LU: 0.55 / 3.05 s solid, 0.92 / 1.49 s at fill 0.69, 1.73 / 2.61 s
+    at 0.53, 1.55 / 1.01 s at 0.45, 0.81 / 1.78 s at 0.37, 1.18 / 0.57 s at 0.30; half corner
+    block, multigrid / AMG: 0.40 / 6.36 s solid, 0.76 / 2.54 s at 0.29.
     """
     n_free = 3 * model.n_active_nodes - int(np.count_nonzero(model.effective_fixed))
     if n_free <= COARSEST_DOFS:

@@ -94,7 +94,7 @@ def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_
     g2 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=2).solve(m, load_factor=900.0)
     lu = HMPSBackend(relaxation="newton", precondition="lu", tol=1e-9).solve(m, load_factor=900.0)
     assert g1.info["precondition"] == "gmg" and lu.info["precondition"] == "lu"
-    np.testing.assert_array_equal(g1.u, g2.u)  # per-node sums, a seeded power iteration, one BLAS thread
+    np.testing.assert_array_equal(g1.u, g2.u)  # per-node sums, a seeded Lanczos estimate, one BLAS thread
     assert g1.converged and g1.compliance == pytest.approx(lu.compliance, rel=1e-7)  # both at 1e-9
 
 
@@ -103,14 +103,15 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.
     from voxel.problems import cantilever
 
     beam = clamped_beam(scale=0.5)
-    assert auto_precondition(beam) == "gmg"  # solid plate-like: 0.27 s against the LU's 2.19 s (full beam)
+    assert auto_precondition(beam) == "gmg"  # solid plate-like: 0.55 s against the LU's 3.05 s (full beam)
     from voxel.model import DESIGN
 
     i = np.arange(beam.shape[0])
-    even = (np.minimum(i, i[::-1]) % 2 == 0)[:, None, None]  # mirror-symmetric in x, as the model is
-    thin = beam.with_solid(beam.solid & ~(even & (beam.kind == DESIGN)))  # every other design slab gone
+    gone = (np.minimum(i, i[::-1]) % 4 != 0)[:, None, None]  # mirror-symmetric in x, as the model is
+    thin = beam.with_solid(beam.solid & ~(gone & (beam.kind == DESIGN)))  # 3 of 4 design slabs gone
     assert thin.solid_count < GMG_MIN_FILL * thin.n_voxels and auto_precondition(thin) == "lu"
     assert auto_precondition(corner_block(scale=0.3)) == "gmg"  # 3D: it beat AMG at every fill
+    assert auto_precondition(beam.with_solid(beam.solid & ~((np.minimum(i, i[::-1]) % 2 == 0)[:, None, None] & (beam.kind == DESIGN)))) == "gmg"  # half gone
     assert auto_precondition(cantilever()) == "lu"  # <= 3 000 free DOFs: no hierarchy to build
 
 

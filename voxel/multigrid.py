@@ -12,13 +12,15 @@ whatever the design's holes, and stores a 27-point node stencil (27 x 3 x 3 per 
 
 The fine level's operator is the caller's (:class:`VoxelMultigrid` ``operator``): HMPS's
 exact Hessian product (0.84 of a force pass), cheaper than any assembled ``K_0`` product.
-Smoothing is Chebyshev on ``D^-1 A`` (``D`` the hex8 ``K_0`` diagonal) over
+Smoothing is Chebyshev on ``D^-1 A`` (``D``: the hex8 ``K_0`` diagonal on the fine level,
+the stencil's own diagonal on the coarse ones) over
 ``[lambda_max / CHEB_RATIO, lambda_max]``, with ``lambda_max`` from a few Lanczos steps;
 the coarsest level is a sparse Cholesky-like LU.  The V-cycle is symmetric positive definite
 (same polynomial before and after the coarse correction), so it preconditions CG.
 
 Supports on the coarse grids: a coarse node's component is held where any held node of the
-finer grid lies in its interpolation support, so a coarse correction never moves a support.
+finer grid lies in its interpolation support, so a coarse correction never moves a support;
+a coarse node that carries no material (zero diagonal) is dropped.
 """
 
 from __future__ import annotations
@@ -236,7 +238,8 @@ def _transfer(src: np.ndarray, src_shape: tuple, ix: np.ndarray, wx: np.ndarray,
 def _axis_tables(n_fine: int, n_coarse: int, factor: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """Trilinear interpolation along one axis of node grids, as :func:`_transfer` tables.
 
-    Returns ``(prolong, restrict)``: ``prolong`` (index, weight) arrays of shape (n_fine, 2),
+    Returns ``(prolong, restrict)``: ``prolong`` (index, weight) arrays of shape (n_fine, 2)
+    ((n_fine, 1) for an axis not coarsened, whose tables are the identity),
     the coarse nodes each fine node interpolates (fine ``2I`` is coarse ``I``; ``2I + 1`` is
     half ``I`` and half ``I + 1``); ``restrict`` of shape (n_coarse, 3), their transpose.
     Unused slots have weight 0 and index 0.
@@ -290,7 +293,7 @@ class VoxelMultigrid:
         The free-DOF numbering of the vectors :meth:`solve` takes (:func:`voxel.stiffness.dofs_of`).
     operator : callable, optional
         The fine level's ``v -> K v`` on the free DOFs, shape (n,) -> (n,) [N/m]; it may be set
-        or replaced later (:meth:`bind`).  Without one, the fine level is ``K_0``'s stencil.
+        or replaced later (:meth:`bind`); :meth:`solve` needs one.
     degree : int, optional
         Chebyshev degree of each fine-level smoothing (before and after the coarse correction;
         :data:`DEGREE` if not given).
@@ -334,7 +337,10 @@ class VoxelMultigrid:
         mask0.reshape(-1)[self._free_flat] = 1.0
         fine = _Level(model.shape, model.node_shape, (1, 1, 1), mask0, None, 1.0 / diag0, math.nan if lmax is None else float(lmax))
         self.levels: list[_Level] = [fine]
-        fixed = model.effective_fixed | ~model.active_nodes[..., None]
+        # only the supports: void nodes carry nothing into the element-local Galerkin product,
+        # and holding them (as a first version did) spread holds over every coarse node near a
+        # hole and emptied the coarse space (full beam at fill 0.73: CG 369 -> 84 without them)
+        fixed = model.effective_fixed.copy()
         F = [1, 1, 1]
         n_free = self.n
         vshape = model.shape
