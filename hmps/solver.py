@@ -291,7 +291,7 @@ class _FreeView:
     """Chosen DOFs of a solve's particle arrays as one flat vector, and Hessian products on it.
 
     ``pidx`` indexes the (3, N) particle arrays (:func:`_particle_index`); the other arrays are
-    the work arrays of :meth:`HMPSBackend.hessian_product`.
+    the work arrays of :meth:`hessian`.
     """
 
     def __init__(self, backend: "HMPSBackend", lat: Lattice, arr: _Arrays, pidx: np.ndarray) -> None:
@@ -322,12 +322,14 @@ class _FreeView:
         self.arr.u[:, self.gidx] = self._spread(x)
 
     def hessian(self, v: np.ndarray) -> np.ndarray:
-        """``K_t v`` on the chosen entries, about the state of the last pass 1 on ``arr``.
+        """``K_t v`` [N] on the chosen entries, ``v`` (n,) [m]: the Hessian of ``U + U_art`` at the
+        state of the last pass 1 on ``arr`` (its ``H``), exactly: the linearised pass 1
+        (:func:`hmps.kernels.tangent_pass`) and the force pass with no load.
 
-        The same products as :meth:`HMPSBackend.hessian_product`, with the direction put
-        straight into the padded grid and the result taken from the forces by two numba loops
-        (the numpy scatter and gather cost 10 of the 33 ms of a product on the full block).
-        ``v`` off the chosen entries is zero: nothing else is ever written there.
+        The direction is put straight into the padded grid and the result taken from the forces
+        by two numba loops (the numpy scatter and gather cost 10 of the 33 ms of a product on
+        the full block).  ``v`` off the chosen entries is zero: nothing else is ever written
+        there.
         """
         lat, arr, mat = self.lat, self.arr, self.lat.model.material
         K.put(self.v.reshape(-1), self._gpos, np.ascontiguousarray(v, dtype=np.float64))
@@ -519,7 +521,7 @@ class HMPSBackend:
     def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
 
-        Exact (:meth:`hessian_product`: the linearised pass 1 and the force pass, 0.84 of a
+        Exact (:meth:`_FreeView.hessian`: the linearised pass 1 and the force pass, 0.84 of a
         force pass each); 1e-10 from central differences of the force and symmetric to
         round-off (tested).
 
@@ -556,16 +558,6 @@ class HMPSBackend:
                 return view.hessian(v)
 
         return matvec
-
-    def hessian_product(self, lat: Lattice, arr: _Arrays, work: _FreeView, vp: np.ndarray) -> np.ndarray:
-        """``K_t v`` [N] on the particles, (3, N): the Hessian of ``U + U_art`` at the state of the
-        last pass 1 on ``arr`` (its ``H``), exactly (:func:`hmps.kernels.tangent_pass`), along
-        ``vp`` (3, N) [m]; supported components are zero."""
-        mat = lat.model.material
-        work.v[:, work.gidx] = vp
-        K.tangent_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, work.v, arr.H, mat.lam, mat.mu, self._c_art(lat), work.dQ, work.dDE)
-        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, work.dQ, work.dDE, work.still, work.no_load, arr.free, arr.minv, work.f, work.red)
-        return -work.f
 
     def deformation_gradient(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
         """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a reference)."""
