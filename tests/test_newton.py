@@ -10,7 +10,7 @@ from hmps import HMPSBackend
 from optimize.stability import judge_path, load_point
 from voxel import STEEL
 from voxel.problems import arch, cantilever, clamped_beam
-from voxel.stiffness import Preconditioner, dofs_of, hex8_stiffness, stiffness_free
+from voxel.stiffness import Preconditioner, dofs_of, hex8_diagonal, hex8_stiffness, stiffness_free
 
 from .conftest import model_from_solid
 
@@ -36,6 +36,8 @@ def test_the_numpy_assembly_is_the_fem_references(rng: np.random.Generator) -> N
     ref = assemble_free(m, d, element_stiffness(STEEL.E, STEEL.nu, L0))
     assert K.shape == ref.shape and K.nnz == ref.nnz
     assert abs(K - ref).max() < 1e-12 * abs(ref).max()
+    # the closed-form diagonal the Jacobi scalings use: the assembled one, to round-off
+    assert np.abs(hex8_diagonal(m, d) - ref.diagonal()).max() < 1e-14 * ref.diagonal().max()
 
 
 @pytest.mark.parametrize("kind", ["lu", "amg"])

@@ -38,7 +38,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from .model import CORNERS, VoxelModel
-from .stiffness import OFFSETS, Dofs, hex8_stiffness
+from .stiffness import OFFSETS, Dofs, hex8_diagonal, hex8_stiffness, stiffness_free
 
 log = logging.getLogger(__name__)
 
@@ -327,12 +327,10 @@ class VoxelMultigrid:
         self.degree = DEGREE if degree is None else int(degree)
         self.coarse_degree = COARSE_DEGREE
         E, nu = model.material.E, model.material.nu
-        Ke = hex8_stiffness(E, nu, model.l0)
         self._free_flat = (3 * dofs.grid_nodes[:, None] + np.arange(3)).ravel()[dofs.free]
         self._n_nodes = model.n_nodes
         rho = model.solid.astype(np.float64)
-        # the fine level: the hex8 diagonal (Ke[0,0] per solid voxel at the node)
-        diag0 = Ke[0, 0] * np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).astype(np.float64).ravel()[self._free_flat]
+        diag0 = hex8_diagonal(model, dofs)  # the fine level's Jacobi scaling
         mask0 = np.zeros((model.n_nodes, 3))
         mask0.reshape(-1)[self._free_flat] = 1.0
         fine = _Level(model.shape, model.node_shape, (1, 1, 1), mask0, None, 1.0 / diag0, math.nan if lmax is None else float(lmax))
@@ -393,8 +391,6 @@ class VoxelMultigrid:
     def _coarse_solver(self, lev: _Level) -> None:
         free = np.flatnonzero(lev.mask.reshape(-1) > 0)
         if lev.stencil is None:  # the fine level is the coarsest: no hierarchy (tiny model)
-            from .stiffness import stiffness_free
-
             K = stiffness_free(self.model, self.dofs)
             free_map = None
         else:

@@ -209,6 +209,15 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
     return K
 
 
+def hex8_diagonal(model: VoxelModel, dofs: Dofs) -> np.ndarray:
+    """The diagonal of the assembled small-strain stiffness on the free DOFs, (n,) [N/m]: the hex8
+    diagonal entry (the same for every corner and component of a cubic voxel) times the solid
+    voxels at the node."""
+    Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
+    per_node = np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).reshape(model.node_shape + (3,)).astype(np.float64)
+    return Ke[0, 0] * dofs.from_grid(per_node)
+
+
 class Preconditioner:
     """``K_0^-1`` of a design: the inverse of its small-strain stiffness on the free DOFs.
 
@@ -299,9 +308,7 @@ class AdaptedPreconditioner:
         in_base[base.dofs.from_grid(flat)] = np.arange(base.n)
         self._to_base = in_base[self.dofs.from_grid(flat)]  # (n,) index in base, -1 if absent there
         self._mapped = self._to_base >= 0
-        Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
-        per_node = np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).reshape(model.node_shape + (3,)).astype(np.float64)
-        self._inv_diag = 1.0 / (Ke[0, 0] * self.dofs.from_grid(per_node))
+        self._inv_diag = 1.0 / hex8_diagonal(model, self.dofs)
         self.setup_s = time.perf_counter() - t0
 
     def solve(self, r: np.ndarray) -> np.ndarray:
