@@ -79,7 +79,6 @@ MIN_AXIS = 4
 
 @dataclass
 class _Level:
-    vshape: tuple[int, int, int]  # voxels
     nshape: tuple[int, int, int]  # nodes
     factors: tuple[int, int, int]  # coarsening from the level above (1 or 2 per axis)
     mask: np.ndarray  # (n_nodes, 3) 1.0 on free active DOFs, 0.0 elsewhere
@@ -309,15 +308,13 @@ class VoxelMultigrid:
     Attributes
     ----------
     kind : str
-        ``"gmg"``.
+        ``"gmg"``, or ``"gmg (reused lambda_max)"`` when ``lmax`` was given.
     setup_s : float
         Hierarchy set-up time [s] (the fine ``lambda_max`` is estimated at the first
         :meth:`solve` and added then).
     sizes : list of int
         Free DOFs per level, fine first.
     """
-
-    kind = "gmg"
 
     def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int | None = None, lmax: float | None = None, lmax_source: VoxelModel | None = None, coarsest: int = COARSEST_DOFS) -> None:
         t0 = time.perf_counter()
@@ -333,7 +330,7 @@ class VoxelMultigrid:
         diag0 = hex8_diagonal(model, dofs)  # the fine level's Jacobi scaling
         mask0 = np.zeros((model.n_nodes, 3))
         mask0.reshape(-1)[self._free_flat] = 1.0
-        fine = _Level(model.shape, model.node_shape, (1, 1, 1), mask0, None, 1.0 / diag0, math.nan if lmax is None else float(lmax))
+        fine = _Level(model.node_shape, (1, 1, 1), mask0, None, 1.0 / diag0, math.nan if lmax is None else float(lmax))
         self.levels: list[_Level] = [fine]
         # only the supports: void nodes carry nothing into the element-local Galerkin product,
         # and holding them (as a first version did) spread holds over every coarse node near a
@@ -358,7 +355,7 @@ class VoxelMultigrid:
             fixed = _coarse_fixed(fixed, step, nshape) | (diag.reshape(nshape + (3,)) <= 0.0)  # type: ignore[arg-type]
             mask = (~fixed).reshape(-1, 3).astype(np.float64)
             dinv = np.where(mask > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
-            lev = _Level(cshape, nshape, step, mask, S, dinv)  # type: ignore[arg-type]
+            lev = _Level(nshape, step, mask, S, dinv)  # type: ignore[arg-type]
             tables = [_axis_tables(self.levels[-1].nshape[a], nshape[a], step[a]) for a in range(3)]
             lev.prolong = tuple(x for t in tables for x in t[0])
             lev.restrict = tuple(x for t in tables for x in t[1])
@@ -515,8 +512,10 @@ def _stencil_matrix(S: np.ndarray, nshape: tuple[int, int, int]) -> scipy.sparse
         i = idx[src].ravel()
         j = idx[dst].ravel()
         blk = S[i, o]  # (m, 3, 3)
-        r = (3 * i[:, None, None] + np.arange(3)[None, :, None]) + 0 * np.arange(3)[None, None, :]
-        c = (3 * j[:, None, None] + np.arange(3)[None, None, :]) + 0 * np.arange(3)[None, :, None]
+        r = np.broadcast_to(3 * i[:, None, None] + np.arange(3)[None, :, None], blk.shape)  # row component p
+        c = np.broadcast_to(3 * j[:, None, None] + np.arange(3)[None, None, :], blk.shape)  # column component q
         keep = blk != 0.0
-        rows.append(r[keep]), cols.append(c[keep]), vals.append(blk[keep])
+        rows.append(r[keep])
+        cols.append(c[keep])
+        vals.append(blk[keep])
     return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nn, 3 * nn))
