@@ -38,6 +38,11 @@ MIN_RE = 1.5
 A_CONDITION_LIMIT = 1e-8
 #: Sample points of the bonds-through-material rule, as fractions of the bond.
 BOND_SAMPLES = (0.25, 0.5, 0.75)
+#: Particles whose bound ``det A / (tr A)^3 <= lambda_min / lambda_max`` is at most this get
+#: their exact eigenvalues checked against A_CONDITION_LIMIT (the bound is 0.02-0.04 on regular
+#: particles and ~0.02 at a single-voxel corner; 1e-6 is far above both the limit and det's
+#: round-off, ~1e-15 of tr^3).
+SCREEN = 1e-6
 
 
 class LatticeError(ValueError):
@@ -250,7 +255,7 @@ def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps",
         raise LatticeError(f"r_e must be >= {MIN_RE} l0 (fewer neighbours make HMPS unstable), got {r_e!r}")
     if volume not in ("nodal", "uniform"):
         raise LatticeError(f"volume must be 'nodal' or 'uniform', got {volume!r}")
-    from .kernels import GROUP
+    from .kernels import GROUP, lattice_moments
 
     l0 = model.l0
     true_offsets = stencil(r_e)
@@ -294,28 +299,33 @@ def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps",
     off = (offsets * strides).sum(axis=1).astype(np.int64).astype(np.uint64)  # wraps negatives
     nwords = (K + 63) // 64
     mask = np.zeros((len(node), nwords), dtype=np.uint64)
-    for k in range(K):
-        mask[:, k >> 6] |= bonded[:, k].astype(np.uint64) << np.uint64(k & 63)
-
     r0 = offsets.astype(np.float64) * l0
-    outer = r0[:, :, None] * r0[:, None, :]  # (K, 3, 3)
-    A = np.einsum("ik,k,kab->iab", bonded.astype(np.float64), wk, outer)
-    eig = np.linalg.eigvalsh(A)
-    bad = eig[:, 0] <= A_CONDITION_LIMIT * eig[:, 2]
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise LatticeError(
-            f"particle at node {tuple(int(v) for v in node[i])} has an ill-conditioned moment matrix A_i "
-            f"(eigenvalue ratio {eig[i, 0] / eig[i, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its neighbours are (nearly) coplanar"
-        )
+    A9 = np.empty((len(node), 9))
+    screen = np.empty(len(node))
+    lattice_moments(np.ascontiguousarray(bonded), wk, r0, A9, mask, screen)
+    A = A9.reshape(-1, 3, 3)
+    # exact eigenvalues only where the bound det/tr^3 <= ratio does not already clear the limit
+    # (SCREEN: regular particles sit at 0.02-0.04, and det's round-off is ~1e-15 of tr^3)
+    doubt = np.flatnonzero(screen <= SCREEN)
+    if doubt.size:
+        eig = np.linalg.eigvalsh(A[doubt])
+        bad = eig[:, 0] <= A_CONDITION_LIMIT * eig[:, 2]
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            i = int(doubt[j])
+            raise LatticeError(
+                f"particle at node {tuple(int(v) for v in node[i])} has an ill-conditioned moment matrix A_i "
+                f"(eigenvalue ratio {eig[j, 0] / eig[j, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its neighbours are (nearly) coplanar"
+            )
     Ainv = np.ascontiguousarray(np.linalg.inv(A).reshape(-1, 9).T)
-    M = np.ascontiguousarray((bonded.astype(np.float64) * wk) @ r0).T.copy()
+    bf = bonded.astype(np.float64)
+    M = np.ascontiguousarray((bf * wk) @ r0).T.copy()
 
     if volume == "nodal":
         vol = model.solid_per_node[node[:, 0], node[:, 1], node[:, 2]].astype(np.float64) / 8.0 * l0**3
     else:
         vol = np.full(len(node), l0**3)
-    n_i = bonded.astype(np.float64) @ wk
+    n_i = bf @ wk
     S = float((wk * (r0**2).sum(axis=1)).sum())  # dummies have w = 0
     lam_mps = S / float(wk.sum())
     n_bonds = int(bonded.sum()) // 2

@@ -76,6 +76,19 @@ def test_bonds_do_not_cross_a_one_voxel_gap() -> None:
     assert np.abs(r.u[:, 0:3]).max() > 0.0
 
 
+def test_moment_matrices_are_the_sums_of_their_bonds(rng: np.random.Generator) -> None:
+    """The numba moments are numpy's einsum bit for bit, and the screen bounds the conditioning."""
+    lat = build_lattice(irregular_model(rng))
+    bonded = lat.bonded().astype(np.float64)
+    A = np.einsum("ik,k,kab->iab", bonded, lat.wk, lat.r0[:, :, None] * lat.r0[:, None, :])
+    # the lattice keeps A^-1: the same LAPACK inverse of the same sums must match exactly
+    np.testing.assert_array_equal(lat.Ainv, np.linalg.inv(A).reshape(-1, 9).T)
+    eig = np.linalg.eigvalsh(A)
+    ratio = eig[:, 0] / eig[:, 2]
+    bound = np.linalg.det(A) / np.trace(A, axis1=1, axis2=2) ** 3
+    assert np.all(bound <= ratio * (1 + 1e-12)) and ratio.min() > 0.05  # a corner particle: ~0.2
+
+
 def test_small_influence_radius_is_rejected() -> None:
     with pytest.raises(LatticeError, match="r_e must be >= 1.5"):
         build_lattice(cantilever(2, 1, 1), r_e=1.2)
