@@ -98,6 +98,8 @@ class NewtonResult:
     negative_curvature: int  # Newton steps whose CG met p.K p <= 0
     unstable: bool  # the last step's CG met negative curvature
     gave_up: bool = False  # stopped at MAX_NEGATIVE negative-curvature steps
+    capped: bool = False  # stopped at the work cap ``max_passes``
+    initial_residual: float = math.nan  # |f| / |f_ext| at the start
 
 
 def newton_krylov(
@@ -108,6 +110,7 @@ def newton_krylov(
     fnorm: float,
     tol: float,
     callback: Callable[[int, float, np.ndarray], None] | None = None,
+    max_passes: int | None = None,
 ) -> NewtonResult:
     """Newton-Krylov minimisation of an energy to a relative residual ``tol``.
 
@@ -129,6 +132,10 @@ def newton_krylov(
         Relative residual ``|f| / fnorm`` to reach.
     callback : callable, optional
         ``callback(iteration, residual, x)`` after every Newton iteration.
+    max_passes : int, optional
+        Work cap: force passes plus Hessian products (each one sweep over the particles, as
+        a step of the explicit relaxations is).  Reaching it ends the solve unconverged,
+        ``capped=True`` (a CG cut short by it still yields its step).
 
     Returns
     -------
@@ -157,7 +164,14 @@ def newton_krylov(
     lin: float | None = None  # the last step's linear-model residual |f + K d| / fnorm
     it = krylov = n_neg = 0
     unstable = False
+    res0 = res
+    budget = math.inf if max_passes is None else int(max_passes)
+    capped = False
     while res > tol and it < MAX_NEWTON:
+        # a step costs its CG products and at least one force pass: stop before the budget is gone
+        if krylov + n_force + 1 >= budget:
+            capped = True
+            break
         if it > 0:  # Eisenstat-Walker, safeguarded, and never tighter than needed
             if lin is not None:  # choice 1: how well the last linear model predicted the residual
                 eta_new = abs(res - lin) / res_prev
@@ -168,7 +182,7 @@ def newton_krylov(
                 if GAMMA * eta**2 > 0.1:
                     eta_new = max(eta_new, GAMMA * eta**2)
             eta = min(ETA_MAX, max(eta_new, FLOOR * tol / res))
-        d, k, neg, lin_res = _pcg(hessian, precondition, f, eta)
+        d, k, neg, lin_res = _pcg(hessian, precondition, f, eta, int(min(MAX_KRYLOV, budget - krylov - n_force - 1)))
         krylov += k
         unstable = neg
         n_neg += int(neg)
@@ -193,15 +207,16 @@ def newton_krylov(
             callback(it, res, x)
         if n_neg >= MAX_NEGATIVE and res > tol:
             log.debug("Newton gives up after %d negative-curvature steps (residual %.3e)", n_neg, res)
-            return NewtonResult(x, res, False, it, krylov, n_force, n_neg, False, True)
+            return NewtonResult(x, res, False, it, krylov, n_force, n_neg, False, True, initial_residual=res0)
     converged = res <= tol
     if unstable and converged:
         log.info("the Newton solve met negative curvature in its last step: the equilibrium is unstable (past a limit or bifurcation)")
-    return NewtonResult(x, res, converged, it, krylov, n_force, n_neg, unstable and converged)
+    return NewtonResult(x, res, converged, it, krylov, n_force, n_neg, unstable and converged, capped=capped and not converged, initial_residual=res0)
 
 
-def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float) -> tuple[np.ndarray, int, bool, float]:
-    """Preconditioned CG on ``K d = b`` to ``|r| <= rtol |b|``, stopped at negative curvature.
+def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float, max_iter: int = MAX_KRYLOV) -> tuple[np.ndarray, int, bool, float]:
+    """Preconditioned CG on ``K d = b`` to ``|r| <= rtol |b|`` in at most ``max_iter`` (>= 1)
+    products, stopped at negative curvature.
 
     Returns the step (the iterate so far; the first direction when curvature is negative at
     once), the number of products, whether negative curvature was met, and ``|r|`` at the
@@ -213,7 +228,8 @@ def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.nd
     p = z.copy()
     rz = float(r @ z)
     bnorm = float(np.linalg.norm(b))
-    for k in range(1, MAX_KRYLOV + 1):
+    max_iter = max(1, max_iter)
+    for k in range(1, max_iter + 1):
         Kp = hess(p)
         pKp = float(p @ Kp)
         if not pKp > 0.0:
@@ -228,4 +244,4 @@ def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.nd
         rz_new = float(r @ z)
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return x, MAX_KRYLOV, False, rnorm
+    return x, max_iter, False, rnorm

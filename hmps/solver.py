@@ -80,8 +80,9 @@ class HMPSParams:
         cantilever calibration in ``docs/hmps.md``.
     relaxation : {"fire", "kinetic", "newton"}
         Explicit FIRE, the paper's kinetic damping, or Newton-Krylov on the HMPS energy
-        (:mod:`hmps.newton`; ``check_every``, ``max_steps`` and the FIRE constants do not
-        apply to it, ``convergence`` must be ``residual``).
+        (:mod:`hmps.newton`; ``check_every`` and the FIRE constants do not apply to it,
+        ``max_steps`` caps its force passes plus Hessian products, ``convergence`` must be
+        ``residual``).
     precondition : {"auto", "gmg", "lu", "amg"}
         The Newton-Krylov solve's preconditioner: a geometric multigrid V-cycle on the voxel
         grid around HMPS's own Hessian (:class:`voxel.multigrid.VoxelMultigrid`), or ``K_0^-1``
@@ -101,7 +102,9 @@ class HMPSParams:
     check_every : int
         Steps between checks of the paper criterion and progress reports (paper 100).
     max_steps : int
-        Step cap; reaching it returns ``converged=False``.
+        Step cap; reaching it returns ``converged=False``.  Newton-Krylov counts its force
+        passes and Hessian products against it (each one sweep over the particles, as a step
+        is), checked before each Newton step, whose line search may run up to 11 passes over.
     fire_* : float / int
         FIRE constants; the standard ones (N_min 5, f_inc 1.1, f_dec 0.5, alpha_start 0.1,
         f_alpha 0.99).  ``fire_dt_max``: FIRE's largest step in units of ``dt``; None
@@ -781,9 +784,10 @@ class HMPSBackend:
             raise ValueError(f"HMPS relaxation must be 'fire', 'kinetic' or 'newton', got {relaxation!r}")
         return self._explicit(lat, arr, callback, relaxation)
 
-    def _explicit(self, lat: Lattice, arr: _Arrays, callback: Callable | None, relaxation: str) -> dict[str, Any]:
-        """FIRE or kinetic damping from ``arr.u`` (at rest)."""
+    def _explicit(self, lat: Lattice, arr: _Arrays, callback: Callable | None, relaxation: str, max_steps: int | None = None) -> dict[str, Any]:
+        """FIRE or kinetic damping from ``arr.u`` (at rest), at most ``max_steps`` (``params.max_steps``) steps."""
         p = self.params
+        cap = p.max_steps if max_steps is None else max(1, int(max_steps))
         dt_md = self.time_step(lat.model)
         visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
         fnorm = float(np.linalg.norm(arr.fext))
@@ -831,7 +835,7 @@ class HMPSBackend:
                         if done:
                             criterion, converged = why, True
                             break
-                if step >= p.max_steps:
+                if step >= cap:
                     break
                 if relaxation == "fire":
                     if step == 0:
@@ -891,7 +895,7 @@ class HMPSBackend:
         x0 = view.gather(np.ascontiguousarray(arr.particle_u(lat).T))
         try:
             # the Hessian products are about the state of the last force evaluation
-            out = newton_krylov(force, view.hessian, pc.solve, x0, fnorm, self.params.tol, report)
+            out = newton_krylov(force, view.hessian, pc.solve, x0, fnorm, self.params.tol, report, max_passes=self.params.max_steps)
         except FloatingPointError as exc:
             raise HMPSDivergence(f"HMPS Newton-Krylov diverged: {exc}") from None
         view.set_u(out.x)
@@ -899,8 +903,12 @@ class HMPSBackend:
             "steps": out.force_evaluations, "resets": 0, "residual": out.residual, "criterion": "residual" if out.converged else "max_iterations",
             "converged": out.converged, "dt": None, "dt_max": None, "newton_iterations": out.iterations, "krylov_iterations": out.krylov,
             "force_evaluations": out.force_evaluations, "negative_curvature": out.negative_curvature, "unstable": out.unstable,
-            "precondition": pc.kind, "precondition_s": pc.setup_s, "fallback": "",
+            "precondition": pc.kind, "precondition_s": pc.setup_s, "fallback": "", "initial_residual": out.initial_residual,
         }
+        if out.capped:  # the user's work cap: no FIRE after it
+            info["criterion"] = "max_steps"
+            log.warning("HMPS Newton-Krylov stopped at max_steps = %d force passes and Hessian products (residual %.3g); the result is flagged converged=False", self.params.max_steps, out.residual)
+            return info
         if out.converged:
             if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
                 log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
@@ -912,7 +920,8 @@ class HMPSBackend:
         log.info("HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start", "met negative curvature" if out.gave_up else "did not converge", out.iterations, out.residual)
         view.set_u(x0)
         arr.v[:] = 0.0
-        fire = self._explicit(lat, arr, callback, "fire")
+        used = out.force_evaluations + out.krylov
+        fire = self._explicit(lat, arr, callback, "fire", self.params.max_steps - used)  # what is left of the cap
         return info | {"steps": out.force_evaluations + fire["steps"], "resets": fire["resets"], "residual": fire["residual"], "criterion": fire["criterion"],
                        "converged": fire["converged"], "dt": fire["dt"], "dt_max": fire["dt_max"], "force_evaluations": out.force_evaluations + fire["steps"],
                        "unstable": False, "fallback": "fire"}

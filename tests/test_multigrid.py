@@ -8,6 +8,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from hmps import HMPSBackend
+from voxel import multigrid
 from voxel.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix
 from voxel.problems import clamped_beam, corner_block
 from voxel.stiffness import dofs_of, stiffness_free
@@ -32,13 +33,15 @@ def _interpolation_1d(n_fine_voxels: int, factor: int) -> scipy.sparse.csr_matri
     return P.tocsr()
 
 
-def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.random.Generator) -> None:
+def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:
     # a design with holes, odd and thin axes: the element-local Galerkin product must equal the
     # assembled P^T K_0 P on the coarse level's free DOFs (round-off apart)
     solid = rng.random((9, 7, 3)) < 0.75
     solid[0, :, :] = True
     m = model_from_solid(solid, L0)
     d = dofs_of(m)
+    stored = VoxelMultigrid(m, d, coarsest=10).levels[1].stencil  # as the cycle keeps it
+    monkeypatch.setattr(multigrid, "STENCIL_DTYPE", np.float64)
     mg = VoxelMultigrid(m, d, coarsest=10)
     lev = mg.levels[1]
     assert lev.factors == (2, 2, 1)  # the 3-voxel axis is not coarsened
@@ -51,6 +54,9 @@ def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.
     ref = (Pf.T @ K @ Pf).toarray()
     got = _stencil_matrix(lev.stencil, lev.nshape)[coarse_free][:, coarse_free].toarray()
     assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
+    # the float32 copy the smoother streams: each coefficient rounded once (2^-24 relative)
+    assert stored.dtype == np.float32
+    assert np.all(np.abs(stored - lev.stencil) <= 2.0**-24 * np.abs(lev.stencil))
 
 
 def test_coarse_supports_hold_every_node_whose_support_holds_a_fine_one(rng: np.random.Generator) -> None:

@@ -71,6 +71,13 @@ DEGREE = 1
 #: beam at 18 000x, 6: 0.51 s (16 CG), (3, 6): 0.51 s (20), 1: 0.57 s (32); full block at 1x
 #: and 10 000x, 6: 3.31 / 4.80 s, (2, 6): 3.09 / 4.31 s, (3, 6): 2.98 / 4.49 s.
 COARSE_DEGREE = (3, 6)
+#: Storage of the smoothed coarse levels' stencils (products accumulate in float64).  Their
+#: apply streams 243 coefficients per node and is memory-bound on these machines (~4 GB/s a
+#: core): the full block's first coarse level took 5.6 ms in float32 against 8.7 ms in
+#: float64 (best of 7; medians 9.0 / 15.5 ms).  Rounding a preconditioner's coefficients to
+#: 6e-8 changes neither the equilibrium (HMPS's own residual is tested) nor, measurably, the
+#: CG count; the directly solved coarsest level keeps float64.
+STENCIL_DTYPE = np.float32
 #: Coarsen until a level has at most this many free DOFs; it is then solved directly.
 COARSEST_DOFS = 3_000
 #: An axis is coarsened while its voxel count is at least this.
@@ -82,7 +89,7 @@ class _Level:
     nshape: tuple[int, int, int]  # nodes
     factors: tuple[int, int, int]  # coarsening from the level above (1 or 2 per axis)
     mask: np.ndarray  # (n_nodes, 3) 1.0 on free active DOFs, 0.0 elsewhere
-    stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m]; None on the fine level
+    stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m], STENCIL_DTYPE once smoothed with; None on the fine level
     dinv: np.ndarray  # inverse diagonal, (n_nodes, 3) (fine level: (n_free,))
     lmax: float = math.nan
     prolong: tuple = ()  # _transfer tables: this level's field onto the next finer level's grid
@@ -112,8 +119,9 @@ def _galerkin_basis(F: tuple[int, int, int], E: float, nu: float, l0: float) -> 
     return out
 
 
-def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, nu: float, l0: float) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
-    """Galerkin matrices of the coarse voxels of ``F`` fine voxels per axis.
+def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, nu: float, l0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]:
+    """Galerkin matrices of the coarse voxels of ``F`` fine voxels per axis: one shared by
+    every fully solid coarse voxel, one for each of the others.
 
     Parameters
     ----------
@@ -128,8 +136,10 @@ def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, 
 
     Returns
     -------
-    Kc : ndarray, shape (m, 24, 24)
-        Matrices of the coarse voxels that hold material [N/m].
+    Kc : ndarray, shape (p, 24, 24)
+        The matrices [N/m]: ``Kc[0]`` the solid coarse voxel's, then one per partly solid one.
+    pattern : ndarray of int64, shape (m,)
+        Each coarse voxel's row of ``Kc``.
     which : ndarray of int64, shape (m,)
         Their flat indices in the coarse voxel grid.
     cshape : tuple of int
@@ -140,13 +150,18 @@ def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, 
     padded[: rho.shape[0], : rho.shape[1], : rho.shape[2]] = rho
     R = padded.reshape(cshape[0], F[0], cshape[1], F[1], cshape[2], F[2]).transpose(0, 2, 4, 1, 3, 5).reshape(-1, F[0] * F[1] * F[2])
     which = np.flatnonzero(R.sum(axis=1) > 0.0)
-    Kc = (R[which] @ _galerkin_basis(tuple(F), E, nu, l0)).reshape(-1, 24, 24)
-    return Kc, which, cshape  # type: ignore[return-value]
+    rows = R[which]
+    partial = np.flatnonzero(rows.min(axis=1) < 1.0)
+    pattern = np.zeros(len(which), dtype=np.int64)
+    pattern[partial] = 1 + np.arange(len(partial))
+    patterns = np.vstack([np.ones((1, rows.shape[1])), rows[partial]])
+    Kc = (patterns @ _galerkin_basis(tuple(F), E, nu, l0)).reshape(-1, 24, 24)
+    return Kc, pattern, which, cshape  # type: ignore[return-value]
 
 
 @numba.njit(cache=True, parallel=True)
-def _assemble_stencil(Kc: np.ndarray, which: np.ndarray, slab_start: np.ndarray, vshape: tuple, nshape: tuple, corners: np.ndarray, S: np.ndarray) -> None:  # pragma: no cover - numba
-    """Add element matrices into the node stencil ``S`` (n_nodes, 27, 3, 3).
+def _assemble_stencil(Kc: np.ndarray, pattern: np.ndarray, which: np.ndarray, slab_start: np.ndarray, vshape: tuple, nshape: tuple, corners: np.ndarray, S: np.ndarray) -> None:  # pragma: no cover - numba
+    """Add element matrices ``Kc[pattern[e]]`` into the node stencil ``S`` (n_nodes, 27, 3, 3).
 
     ``which`` is sorted, so the elements of voxel slab ``i`` (first index) are
     ``slab_start[i]:slab_start[i + 1]``; slabs of one parity share no node, so each parity is
@@ -160,6 +175,7 @@ def _assemble_stencil(Kc: np.ndarray, which: np.ndarray, slab_start: np.ndarray,
             i = 2 * h + parity
             for e in range(slab_start[i], slab_start[i + 1]):
                 v = which[e]
+                ke = pattern[e]
                 j, k = (v // nz) % ny, v % nz
                 for a in range(8):
                     na = ((i + corners[a, 0]) * NY + (j + corners[a, 1])) * NZ + (k + corners[a, 2])
@@ -167,7 +183,7 @@ def _assemble_stencil(Kc: np.ndarray, which: np.ndarray, slab_start: np.ndarray,
                         off = (corners[b, 0] - corners[a, 0] + 1) * 9 + (corners[b, 1] - corners[a, 1] + 1) * 3 + (corners[b, 2] - corners[a, 2] + 1)
                         for p in range(3):
                             for q in range(3):
-                                S[na, off, p, q] += Kc[e, 3 * a + p, 3 * b + q]
+                                S[na, off, p, q] += Kc[ke, 3 * a + p, 3 * b + q]
 
 
 @numba.njit(cache=True, parallel=True)
@@ -344,12 +360,12 @@ class VoxelMultigrid:
             if step == (1, 1, 1):
                 break
             F = [f * s for f, s in zip(F, step)]
-            Kc, which, cshape = coarse_element_matrices(rho, tuple(F), E, nu, model.l0)
+            Kc, pattern, which, cshape = coarse_element_matrices(rho, tuple(F), E, nu, model.l0)
             nshape = tuple(c + 1 for c in cshape)
             nn = int(np.prod(nshape))
             S = np.zeros((nn, 27, 3, 3))
             slab_start = np.searchsorted(which // (cshape[1] * cshape[2]), np.arange(cshape[0] + 1))
-            _assemble_stencil(Kc, which, slab_start, cshape, nshape, CORNERS, S)
+            _assemble_stencil(Kc, pattern, which, slab_start, cshape, nshape, CORNERS, S)
             del Kc
             diag = np.einsum("nii->ni", S[:, 13])
             fixed = _coarse_fixed(fixed, step, nshape) | (diag.reshape(nshape + (3,)) <= 0.0)  # type: ignore[arg-type]
@@ -366,9 +382,10 @@ class VoxelMultigrid:
         self.kind = "gmg" if lmax is None else "gmg (reused lambda_max)"
         #: The design the fine ``lambda_max`` was estimated on (this one once estimated here).
         self.lmax_source: VoxelModel | None = lmax_source if lmax is not None else None
+        self._coarse_solver(self.levels[-1])  # from the float64 stencil
         for lev in self.levels[1:-1]:
+            lev.stencil = lev.stencil.astype(STENCIL_DTYPE)
             lev.lmax = LMAX_SAFETY * self._lambda_max(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS)
-        self._coarse_solver(self.levels[-1])
         self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
         self.setup_s = time.perf_counter() - t0
         log.debug("%s: geometric multigrid, levels %s free DOFs, set-up %.2f s", model.name, self.sizes, self.setup_s)
