@@ -29,6 +29,7 @@ fastest (the VM's noise is +-20 % run to run; the ratios are of the same round's
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -58,6 +59,7 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
     beam = clamped_beam()
     rows = []
     for alpha in (1.0, 18000.0):
+        fire_cold = None
         for solver in ("fire", "newton"):
             b = HMPSBackend(relaxation=solver, threads=threads, precondition="gmg")
             full = b.solve(beam, load_factor=alpha)
@@ -66,11 +68,22 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
             warm = b.solve(reduced, load_factor=alpha, initial=full)
             tw = time.perf_counter() - t
             cold = run("reduced clamped_beam()", reduced, alpha, solver, 1e-4, threads)
+            r0 = warm.info.get("initial_residual", math.nan)
+            # a solve whose residual falls geometrically needs ln(tol/r0)/ln(tol) of a cold
+            # solve's iterations from a start at residual r0 (cold starts at 1): the floor of
+            # warm/cold without any set-up
             rec = cold | {"case": "clamped_beam() - 5 %", "warm_seconds": tw, "warm_over_cold": tw / cold["seconds"],
-                          "warm_compliance": warm.compliance, "warm_force_evaluations": warm.info.get("force_evaluations", warm.info["steps"])}
+                          "warm_compliance": warm.compliance, "warm_force_evaluations": warm.info.get("force_evaluations", warm.info["steps"]),
+                          "warm_krylov_iterations": warm.info.get("krylov_iterations"), "warm_initial_residual": r0,
+                          "iteration_floor": math.log(1e-4 / r0) / math.log(1e-4) if r0 > 0 else math.nan}
+            if solver == "fire":
+                fire_cold = cold["seconds"]
+            else:
+                rec["warm_over_cold_fire"] = tw / fire_cold
             rows.append(rec)
             if not quiet:
-                print(f"5 % removed x{alpha:g} {solver}: cold {cold['seconds']:.2f} s, warm {tw:.2f} s = {tw / cold['seconds']:.2f} of cold (C {warm.compliance / cold['compliance'] - 1:+.1e})", flush=True)
+                extra = f", initial residual {r0:.2e} (iteration floor {rec['iteration_floor']:.2f}), {tw / fire_cold:.2f} of a cold FIRE solve" if solver == "newton" else ""
+                print(f"5 % removed x{alpha:g} {solver}: cold {cold['seconds']:.2f} s, warm {tw:.2f} s = {tw / cold['seconds']:.2f} of cold (C {warm.compliance / cold['compliance'] - 1:+.1e}){extra}", flush=True)
     loads = [1800.0 * k for k in range(1, 11)]
     fire_cold = run("clamped_beam()", beam, 18000.0, "fire", 1e-4, threads)["seconds"]
     for solver in ("fire", "newton"):

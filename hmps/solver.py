@@ -1,12 +1,14 @@
-"""Static equilibrium by explicit HMPS dynamics relaxed with FIRE or kinetic damping.
+"""Static equilibrium of HMPS: Newton-Krylov on its energy, or explicit dynamics relaxed with FIRE or kinetic damping.
 
 ``HMPSBackend(params).solve(model, load_factor, initial)`` implements the ``Backend``
 protocol (FORMULATION.md §2):
 
 * symplectic Euler (eq. 25-27), ``dt = courant l0 / sqrt((lam + 2 mu)/rho)``;
-* relaxation *[decision: FIRE default]*: FIRE (Bitzek et al. 2006, PRL 97, 170201) on the
-  same forces, or *[paper]* kinetic damping: when the kinetic energy passes a peak (the total
-  potential turns to increase), undo the last position update and stop every particle;
+* relaxation *[decision: Newton-Krylov default, since 2026-12-15]*: Newton-Krylov on the
+  HMPS energy (:mod:`hmps.newton`, 2.5-6x faster than FIRE on the benchmark cases, see
+  ``docs/hmps.md``), FIRE (Bitzek et al. 2006, PRL 97, 170201) on the same forces, or
+  *[paper]* kinetic damping: when the kinetic energy passes a peak (the total potential turns
+  to increase), undo the last position update and stop every particle;
 * stopping *[decision: residual default]*: ``||f + f_ext|| / ||f_ext|| <= tol`` over free
   components (evaluated every step: it is a by-product of the force pass), or *[paper]*
   every ``check_every`` steps the compliance changed by <= 0.1 % and ``|C - 2V|/C <= 10 %``
@@ -66,7 +68,8 @@ class HMPSDivergence(RuntimeError):
 class HMPSParams:
     """Settings of the HMPS backend.
 
-    The defaults are the fast *[decision]* variant (FIRE, no viscosity, residual 1e-4);
+    The defaults are the fast *[decision]* variant (Newton-Krylov with the multigrid, no
+    viscosity, residual 1e-4);
     :meth:`paper` gives the paper's (kinetic damping, nu_MPS = 0.02 m^2/s, its stopping rule).
 
     Attributes
@@ -127,7 +130,7 @@ class HMPSParams:
     r_e: float = 2.1
     weight: str = "mps"
     E_art_ratio: float = 0.1
-    relaxation: str = "fire"
+    relaxation: str = "newton"
     precondition: str = "auto"
     nu_mps: float = 0.0
     courant: float = 0.5

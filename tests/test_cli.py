@@ -114,8 +114,9 @@ def test_analyze_user_errors(tmp_path: Path) -> None:
     assert "unknown backend 'ansys'" in _one_line_error(run("analyze", "--backend", "ansys"))
 
 
-def test_analyze_flags_a_non_converged_solve(tmp_path: Path) -> None:
+@pytest.mark.parametrize("cap", ['max_steps = 3', 'relaxation = "fire"\nmax_steps = 20'])
+def test_analyze_flags_a_non_converged_solve(tmp_path: Path, cap: str) -> None:
     cfg = tmp_path / "cap.toml"
-    cfg.write_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n[solver.hmps]\nmax_steps = 20\n')
+    cfg.write_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n[solver.hmps]\n' + cap + '\n')
     p = run("analyze", str(cfg))
     assert p.returncode == 1 and "converged         False" in p.stdout

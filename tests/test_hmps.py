@@ -280,18 +280,22 @@ def test_results_do_not_depend_on_the_thread_count() -> None:
     assert r1.info["steps"] == r2.info["steps"]
 
 
-def test_warm_start_from_the_converged_state() -> None:
+@pytest.mark.parametrize("relaxation", ["fire", "newton"])
+def test_warm_start_from_the_converged_state(relaxation: str) -> None:
     m = clamped_beam(scale=0.25)
-    b = HMPSBackend(tol=1e-6)
+    b = HMPSBackend(tol=1e-6, relaxation=relaxation)
     cold = b.solve(m, load_factor=1000.0)
     warm = b.solve(m, load_factor=1000.0, initial=cold)
-    assert warm.converged and warm.info["steps"] < 0.05 * cold.info["steps"]
-    assert warm.compliance == pytest.approx(cold.compliance, rel=1e-5)
+    assert warm.converged and warm.compliance == pytest.approx(cold.compliance, rel=1e-5)
+    if relaxation == "fire":  # a few steps to re-damp the start
+        assert warm.info["steps"] < 0.05 * cold.info["steps"]
+    else:  # already at the tolerance: the first residual ends it, no Newton step
+        assert warm.info["newton_iterations"] == 0 and warm.info["force_evaluations"] == 1
 
 
 def test_warm_start_after_removing_voxels_fills_new_particles() -> None:
     m = clamped_beam(scale=0.25)
-    b = HMPSBackend()
+    b = HMPSBackend(relaxation="fire")  # the step count tells what the filled start saved
     base = b.solve(m)
     solid = m.solid.copy()
     solid[10, 7, :] = False
@@ -318,9 +322,15 @@ def test_paper_convergence_rule() -> None:
 def test_hard_cap_is_never_a_silent_success(caplog: pytest.LogCaptureFixture) -> None:
     m = clamped_beam(scale=0.25)
     with caplog.at_level(logging.WARNING, logger="hmps.solver"):
-        r = HMPSBackend(max_steps=50).solve(m)
+        r = HMPSBackend(max_steps=50, relaxation="fire").solve(m)
     assert not r.converged and r.info["steps"] == 50 and r.info["criterion"] == "max_steps"
     assert "did not converge in 50 steps" in caplog.text
+    # Newton-Krylov counts force passes and Hessian products: 3 leave room for one step of
+    # one CG product (a converged solve needs 3 force passes and ~8 products here)
+    with caplog.at_level(logging.WARNING, logger="hmps.solver"):
+        r = HMPSBackend(max_steps=3).solve(m)
+    assert r.info["relaxation"] == "newton" and not r.converged and r.info["criterion"] == "max_steps"
+    assert r.info["krylov_iterations"] == 1 and r.info["fallback"] == "" and "stopped at max_steps = 3" in caplog.text
     with caplog.at_level(logging.WARNING, logger="hmps.solver"):
         r = HMPSBackend(HMPSParams.paper(max_steps=300, paper_change_tol=1e-12)).solve(m)
     assert not r.converged and r.info["steps"] == 300

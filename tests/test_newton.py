@@ -58,7 +58,7 @@ def test_newton_reaches_fires_equilibrium_on_the_large_deflection_cantilever() -
     EI = STEEL.E * (4 * L0) ** 4 / 12
     a = EI / L**2  # P L^2 / EI = 1: tip rotation ~ 0.5 rad
     newton = HMPSBackend(relaxation="newton", tol=1e-10).solve(m, load_factor=a)
-    fire = HMPSBackend(tol=1e-9).solve(m, load_factor=a)
+    fire = HMPSBackend(relaxation="fire", tol=1e-9).solve(m, load_factor=a)
     assert newton.converged and fire.converged
     # the same discrete equilibrium: compliance to 1e-6 (both residuals <= 1e-9, the
     # displacement error is that times the condition number, ~1e4 here)
@@ -76,7 +76,7 @@ def test_newton_on_the_quarter_beam_equals_fire_and_ignores_the_thread_count() -
     r1 = HMPSBackend(relaxation="newton", tol=1e-9, threads=1).solve(m, load_factor=900.0)
     r2 = HMPSBackend(relaxation="newton", tol=1e-9, threads=2).solve(m, load_factor=900.0)
     np.testing.assert_array_equal(r1.u, r2.u)  # fixed summation orders in the kernels, serial LU
-    fire = HMPSBackend(tol=1e-9).solve(m, load_factor=900.0)
+    fire = HMPSBackend(relaxation="fire", tol=1e-9).solve(m, load_factor=900.0)
     assert r1.compliance == pytest.approx(fire.compliance, rel=1e-6)  # as on the cantilever
 
 

@@ -63,7 +63,7 @@ class HMPSConfig:
     r_e: float | None = param(None, float, "influence radius r_e in units of l0 (paper 2.1)", ge=1.5)
     weight: str | None = param(None, str, "weight w(r): MPS r_e/r - 1, or (r_e/r)^2 - 1", choices=("mps", "quadratic"))
     E_art_ratio: float | None = param(None, float, "oscillation-suppression stiffness E_art / E", ge=0.0)
-    relaxation: str | None = param(None, str, "static relaxation: FIRE, the paper's kinetic damping, or Newton-Krylov on the HMPS energy", choices=("fire", "kinetic", "newton"))
+    relaxation: str | None = param(None, str, "static relaxation: Newton-Krylov on the HMPS energy (the default preset), FIRE, or the paper's kinetic damping (the paper preset)", choices=("fire", "kinetic", "newton"))
     precondition: str | None = param(None, str, "Newton-Krylov preconditioner: geometric multigrid on the voxel grid, K_0's sparse LU or AMG, or by size", choices=("auto", "gmg", "lu", "amg"))
     nu_mps: float | None = param(None, float, "MPS viscosity nu_MPS", "m^2/s", ge=0.0)
     courant: float | None = param(None, float, "time step dt = courant l0 / c_p (paper 0.5)", gt=0.0, le=2.0)
