@@ -24,7 +24,12 @@ finds it in a number of iterations that does not grow with the model:
   rule): the energy then decreases, as FIRE's dissipative dynamics would.  Every such step is
   counted in ``info["negative_curvature"]``; if the CG of the last step met it, the
   equilibrium returned is flagged ``info["unstable"] = True`` (and the backend logs a
-  warning): an unstable state is reported, never relaxed through silently.
+  warning): an unstable state is reported, never relaxed through silently.  A solve that met
+  it on the way and then converged went on down the energy, as FIRE does, to an equilibrium
+  that may lie on another branch (the arch past its limit: the snapped one); the backend warns
+  so.  CG sees negative curvature only in the directions it explores: whether a path snapped
+  is the stability judgement's question (:func:`optimize.stability.judge_path`, which tests
+  for jumps and eigenvalues), not a single solve's.
 * **Line search**: backtracking (Armijo) on ``Pi``, halving from the full step.
 
 Measured on the full clamped beam's 1.6x padded design (14 628 DOFs) at 6 965x from the linear
@@ -44,9 +49,24 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-#: Largest inner (CG) relative tolerance, Eisenstat-Walker's eta_max (their 0.9 wastes Newton
-#: steps; 0.5 gives one or two CG iterations when the residual is far from the quadratic range).
-ETA_MAX = 0.5
+#: Largest inner (CG) relative tolerance, Eisenstat-Walker's eta_max.  Their 0.9 wastes Newton
+#: steps; loose early steps also throw the iterates where the energy is not convex (SVK under
+#: the block's load pad), and Newton then gives up to FIRE.  Measured with the multigrid
+#: (2026-12-15, CG products / force passes; "FIRE": gave up at negative curvature):
+#:
+#: ====================  =========  =========  =========  =========
+#: case                  0.5        0.2        0.1        0.05
+#: ====================  =========  =========  =========  =========
+#: full beam 18 000x     22 / 6     24 / 6     20 / 5     21 / 5
+#: full beam 9 000x      15 / 5     16 / 5     17 / 5     17 / 5
+#: full block 10 000x    15 / 14    18 / 8     16 / 10    FIRE
+#: half block 10 000x    FIRE       16 / 10    17 / 10    19 / 10
+#: half block 5 000x     10 / 4     11 / 5     11 / 5     13 / 5
+#: cantilever PL^2/EI=1  351 / 23   319 / 19   288 / 19   289 / 18
+#: ====================  =========  =========  =========  =========
+#:
+#: (1x: the same at every value.)  0.1 is never the worst and the only one without a fallback.
+ETA_MAX = 0.1
 #: Eisenstat-Walker choice 2, used after a cut or negative-curvature step:
 #: ``eta_k = GAMMA (|f_k| / |f_{k-1}|)^2`` (gamma 0.9, exponent 2).
 GAMMA = 0.9

@@ -913,6 +913,9 @@ class HMPSBackend:
             log.warning("HMPS Newton-Krylov stopped at max_steps = %d force passes and Hessian products (residual %.3g); the result is flagged converged=False", self.params.max_steps, out.residual)
             return info
         if out.converged:
+            if out.negative_curvature and not out.unstable:
+                log.warning("HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down the energy to this equilibrium: "
+                            "it may lie on another branch than the one the start was on (a snap-through); judge the load path to know", out.negative_curvature)
             if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
                 log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
             return info

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
 from fem_reference.assembly import assemble_free, element_stiffness
 from hmps import HMPSBackend
+from hmps.newton import MAX_NEGATIVE, newton_krylov
 from optimize.stability import judge_path, load_point
 from voxel import STEEL
 from voxel.problems import arch, cantilever, clamped_beam
@@ -97,20 +100,34 @@ def test_warm_newton_after_a_design_change_reaches_the_cold_equilibrium() -> Non
     assert warm.compliance == pytest.approx(cold.compliance, rel=1e-4)
 
 
-def test_negative_curvature_beyond_the_arch_limit_is_reported() -> None:
+def test_negative_curvature_beyond_the_arch_limit_is_reported(caplog: pytest.LogCaptureFixture) -> None:
     m = arch(span=40, rise=6, thickness=2)
     b = HMPSBackend(relaxation="newton")
     pre = b.solve(m, load_factor=1700.0)  # below the HMPS limit (1 824x)
     assert pre.converged and pre.info["negative_curvature"] == 0
-    # just above the limit no equilibrium is near: Newton meets negative curvature and,
-    # without the fallback, says so instead of relaxing through
-    past = b.solve(m, load_factor=1900.0, initial=pre, fallback=False)
-    assert not past.converged and past.info["criterion"] == "negative-curvature"
-    assert past.info["negative_curvature"] >= 3
-    # with it, FIRE relaxes onto the snapped branch: the crown moves 4.6x further
-    snapped = b.solve(m, load_factor=1900.0, initial=pre)
-    assert snapped.converged and snapped.info["fallback"] == "fire"
+    # just above the limit no equilibrium is near: Newton's CG meets negative curvature on the
+    # way, the descent goes on to the snapped branch, and the solve says it passed there
+    with caplog.at_level(logging.WARNING, logger="hmps.solver"):
+        past = b.solve(m, load_factor=1900.0, initial=pre, fallback=False)
+    assert past.info["negative_curvature"] >= 1 and "met negative curvature on its way" in caplog.text
+    # the state it ends in is FIRE's snapped one: the crown 4.6x further, the same equilibrium
+    # to the residual 1e-4 of both (measured 1.3e-4 apart in compliance)
+    snapped = HMPSBackend(relaxation="fire").solve(m, load_factor=1900.0, initial=pre)
+    assert past.converged and snapped.converged and not past.info["unstable"]
     assert load_point(m, snapped) > 3.0 * load_point(m, pre)
+    assert past.compliance == pytest.approx(snapped.compliance, rel=1e-3)
+
+
+def test_newton_gives_up_where_the_energy_is_nowhere_convex() -> None:
+    # Pi = -|x|^2 / 2 - f.x: every direction has negative curvature; the Newton solve must stop
+    # after MAX_NEGATIVE such steps, unconverged, and say so (the caller then relaxes with FIRE)
+    f_ext = np.array([1.0, -2.0, 0.5])
+
+    def force(x: np.ndarray) -> tuple[np.ndarray, float]:
+        return x + f_ext, float(-0.5 * x @ x - f_ext @ x)
+
+    out = newton_krylov(force, lambda v: -v, lambda r: r, np.zeros(3), float(np.linalg.norm(f_ext)), 1e-8)
+    assert out.gave_up and not out.converged and out.negative_curvature == MAX_NEGATIVE == out.iterations
 
 
 def test_the_judgement_with_newton_finds_the_same_arch_limit_as_with_fire() -> None:
