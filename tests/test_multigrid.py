@@ -9,7 +9,7 @@ import scipy.sparse.linalg
 
 from hmps import HMPSBackend
 from voxel import multigrid
-from voxel.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix
+from voxel.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix, _stored_stencil
 from voxel.problems import clamped_beam, corner_block
 from voxel.stiffness import dofs_of, stiffness_free
 
@@ -40,7 +40,7 @@ def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.
     solid[0, :, :] = True
     m = model_from_solid(solid, L0)
     d = dofs_of(m)
-    stored = VoxelMultigrid(m, d, coarsest=10).levels[1].stencil  # as the cycle keeps it
+    stored = _stored_stencil(VoxelMultigrid(m, d, coarsest=10).levels[1])  # as the cycle applies it
     monkeypatch.setattr(multigrid, "STENCIL_DTYPE", np.float64)
     mg = VoxelMultigrid(m, d, coarsest=10)
     lev = mg.levels[1]
@@ -52,11 +52,29 @@ def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.
     coarse_free = np.flatnonzero(lev.mask.reshape(-1) > 0)
     Pf = P[fine_free][:, coarse_free]
     ref = (Pf.T @ K @ Pf).toarray()
-    got = _stencil_matrix(lev.stencil, lev.nshape)[coarse_free][:, coarse_free].toarray()
+    full = _stored_stencil(lev)
+    got = _stencil_matrix(full, lev.nshape)[coarse_free][:, coarse_free].toarray()
     assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
     # the float32 copy the smoother streams: each coefficient rounded once (2^-24 relative)
     assert stored.dtype == np.float32
-    assert np.all(np.abs(stored - lev.stencil) <= 2.0**-24 * np.abs(lev.stencil))
+    assert np.all(np.abs(stored - full) <= 2.0**-24 * np.abs(full) + 1e-14 * np.abs(full).max())
+
+
+def test_nodes_of_one_type_share_the_stencil_they_would_assemble(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a solid block with a one-voxel hole: on the first coarse level the nodes away from the
+    # hole's coarse voxel share a handful of stencils, each equal to what they assemble
+    solid = np.ones((12, 10, 8), bool)
+    solid[5, 4, 3] = False
+    m = model_from_solid(solid, L0)
+    d = dofs_of(m)
+    monkeypatch.setattr(multigrid, "STENCIL_DTYPE", np.float64)
+    typed = VoxelMultigrid(m, d, coarsest=10).levels[1]
+    monkeypatch.setattr(multigrid, "_typed_stencil", lambda S, types: (S, np.arange(len(types))))
+    assembled = _stored_stencil(VoxelMultigrid(m, d, coarsest=10).levels[1])
+    own = int((typed.types < 0).sum())
+    assert own == 8 and len(typed.table) - own <= 27  # the hole's coarse voxel's 8 nodes; 27 boundary classes at most
+    # the same sums of the same solid voxel matrix, in another order: round-off apart
+    assert np.abs(_stored_stencil(typed) - assembled).max() < 1e-13 * np.abs(assembled).max()
 
 
 def test_coarse_supports_hold_every_node_whose_support_holds_a_fine_one(rng: np.random.Generator) -> None:

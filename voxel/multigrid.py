@@ -89,11 +89,19 @@ class _Level:
     nshape: tuple[int, int, int]  # nodes
     factors: tuple[int, int, int]  # coarsening from the level above (1 or 2 per axis)
     mask: np.ndarray  # (n_nodes, 3) 1.0 on free active DOFs, 0.0 elsewhere
-    stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m], STENCIL_DTYPE once smoothed with; None on the fine level
+    stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m] as assembled; None on the fine level and once typed
     dinv: np.ndarray  # inverse diagonal, (n_nodes, 3) (fine level: (n_free,))
     lmax: float = math.nan
     prolong: tuple = ()  # _transfer tables: this level's field onto the next finer level's grid
     restrict: tuple = ()  # _transfer tables: the next finer level's field onto this level's grid
+    table: np.ndarray | None = None  # (n_types, 27, 3, 3) STENCIL_DTYPE: the distinct stencils the cycle applies
+    index: np.ndarray | None = None  # (n_nodes,) int64: each node's row of ``table``
+    types: np.ndarray | None = None  # (n_nodes,) int64: the node's solid-neighbour bits (0-255), -1 next to a partly solid coarse voxel
+
+
+def _stored_stencil(lev: "_Level") -> np.ndarray:
+    """The (n_nodes, 27, 3, 3) stencil a coarse level applies (its typed table expanded)."""
+    return lev.table[lev.index] if lev.table is not None else lev.stencil  # type: ignore[index, return-value]
 
 
 def _trilinear_weights(F: tuple[int, int, int]) -> np.ndarray:
@@ -187,8 +195,8 @@ def _assemble_stencil(Kc: np.ndarray, pattern: np.ndarray, which: np.ndarray, sl
 
 
 @numba.njit(cache=True, parallel=True)
-def _stencil_apply(S: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple, y: np.ndarray) -> None:  # pragma: no cover - numba
-    """``y = mask * (S x)`` on a node grid; ``x``, ``y`` and ``mask`` of shape (n_nodes, 3)."""
+def _stencil_apply(T: np.ndarray, index: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple, y: np.ndarray) -> None:  # pragma: no cover - numba
+    """``y = mask * (S x)`` on a node grid, node ``n``'s stencil ``T[index[n]]``; ``x``, ``y`` and ``mask`` of shape (n_nodes, 3)."""
     NX, NY, NZ = nshape
     for i in numba.prange(NX):
         i_lo, i_hi = max(i - 1, 0), min(i + 1, NX - 1)
@@ -197,6 +205,7 @@ def _stencil_apply(S: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple
             for k in range(NZ):
                 k_lo, k_hi = max(k - 1, 0), min(k + 1, NZ - 1)
                 n = (i * NY + j) * NZ + k
+                t = index[n]
                 s0 = 0.0
                 s1 = 0.0
                 s2 = 0.0
@@ -208,9 +217,9 @@ def _stencil_apply(S: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple
                             m = m0 + kk
                             o = o0 + kk
                             x0, x1, x2 = x[m, 0], x[m, 1], x[m, 2]
-                            s0 += S[n, o, 0, 0] * x0 + S[n, o, 0, 1] * x1 + S[n, o, 0, 2] * x2
-                            s1 += S[n, o, 1, 0] * x0 + S[n, o, 1, 1] * x1 + S[n, o, 1, 2] * x2
-                            s2 += S[n, o, 2, 0] * x0 + S[n, o, 2, 1] * x1 + S[n, o, 2, 2] * x2
+                            s0 += T[t, o, 0, 0] * x0 + T[t, o, 0, 1] * x1 + T[t, o, 0, 2] * x2
+                            s1 += T[t, o, 1, 0] * x0 + T[t, o, 1, 1] * x1 + T[t, o, 1, 2] * x2
+                            s2 += T[t, o, 2, 0] * x0 + T[t, o, 2, 1] * x1 + T[t, o, 2, 2] * x2
                 y[n, 0] = mask[n, 0] * s0
                 y[n, 1] = mask[n, 1] * s1
                 y[n, 2] = mask[n, 2] * s2
@@ -372,6 +381,7 @@ class VoxelMultigrid:
             mask = (~fixed).reshape(-1, 3).astype(np.float64)
             dinv = np.where(mask > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
             lev = _Level(nshape, step, mask, S, dinv)  # type: ignore[arg-type]
+            lev.types = _node_types(pattern, which, cshape, nshape)  # type: ignore[arg-type]
             tables = [_axis_tables(self.levels[-1].nshape[a], nshape[a], step[a]) for a in range(3)]
             lev.prolong = tuple(x for t in tables for x in t[0])
             lev.restrict = tuple(x for t in tables for x in t[1])
@@ -384,7 +394,8 @@ class VoxelMultigrid:
         self.lmax_source: VoxelModel | None = lmax_source if lmax is not None else None
         self._coarse_solver(self.levels[-1])  # from the float64 stencil
         for lev in self.levels[1:-1]:
-            lev.stencil = lev.stencil.astype(STENCIL_DTYPE)
+            lev.table, lev.index = _typed_stencil(lev.stencil, lev.types)
+            lev.stencil = None
             lev.lmax = LMAX_SAFETY * self._lambda_max(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS)
         self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
         self.setup_s = time.perf_counter() - t0
@@ -442,7 +453,7 @@ class VoxelMultigrid:
     # -- the cycle ----------------------------------------------------------------------------
     def _apply(self, lev: _Level, x: np.ndarray) -> np.ndarray:
         y = np.empty_like(x)
-        _stencil_apply(lev.stencil, x, lev.mask, lev.nshape, y)
+        _stencil_apply(lev.table, lev.index, x, lev.mask, lev.nshape, y)
         return y
 
     def _op(self, k: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -516,6 +527,42 @@ class VoxelMultigrid:
             self.lmax_source = self.model
             self.setup_s += time.perf_counter() - t0
         return self._cycle(0, r)
+
+
+def _node_types(pattern: np.ndarray, which: np.ndarray, cshape: tuple[int, int, int], nshape: tuple[int, int, int]) -> np.ndarray:
+    """Each coarse node's stencil type: which of its 8 coarse voxels are fully solid (bit ``k``
+    for the voxel at corner offset ``CORNERS[k]`` below the node), or -1 next to a partly solid
+    one.  Nodes of one type share their stencil: it is the sum of the same solid voxel
+    matrix over the same corners.
+    """
+    inner = np.full(cshape, -1, dtype=np.int64)
+    inner.reshape(-1)[which] = pattern
+    P = np.full(tuple(c + 2 for c in cshape), -1, dtype=np.int64)
+    P[1:-1, 1:-1, 1:-1] = inner
+    bits = np.zeros(nshape, dtype=np.int64)
+    partial = np.zeros(nshape, dtype=bool)
+    for k, (a, b, c) in enumerate(CORNERS):
+        nb = P[a : a + nshape[0], b : b + nshape[1], c : c + nshape[2]]
+        bits |= (nb == 0).astype(np.int64) << k
+        partial |= nb >= 1
+    return np.where(partial, -1, bits).reshape(-1)
+
+
+def _typed_stencil(S: np.ndarray, types: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct stencils of a level (``STENCIL_DTYPE``) and each node's row among them.
+
+    A node of solid type (``types >= 0``) shares the stencil of the first node of its type;
+    a node next to a partly solid coarse voxel keeps its own.  On solid regions the cycle
+    then streams a few rows from cache instead of 243 coefficients a node from memory.
+    """
+    shared = np.flatnonzero(types >= 0)
+    keys, first, inverse = np.unique(types[shared], return_index=True, return_inverse=True)
+    own = np.flatnonzero(types < 0)
+    table = np.concatenate([S[shared[first]], S[own]]).astype(STENCIL_DTYPE)
+    index = np.empty(len(types), dtype=np.int64)
+    index[shared] = inverse.reshape(-1)
+    index[own] = len(keys) + np.arange(len(own))
+    return table, index
 
 
 def _stencil_matrix(S: np.ndarray, nshape: tuple[int, int, int]) -> scipy.sparse.csr_matrix:
