@@ -226,6 +226,18 @@ def _stencil_apply(T: np.ndarray, index: np.ndarray, x: np.ndarray, mask: np.nda
 
 
 @numba.njit(cache=True, parallel=True)
+def _chebyshev_step(x: np.ndarray, r: np.ndarray, d: np.ndarray, Ad: np.ndarray, dinv: np.ndarray, c1: float, c2: float) -> None:  # pragma: no cover - numba
+    """One Chebyshev step in place, on flat arrays: ``x += d; r -= A d; d = c1 d + c2 D^-1 r``
+    (five numpy passes and their temporaries in one: 0.21 of 1.46 s in 50 V-cycles on the full
+    beam was numpy's vector arithmetic)."""
+    for i in numba.prange(x.shape[0]):
+        x[i] += d[i]
+        ri = r[i] - Ad[i]
+        r[i] = ri
+        d[i] = c1 * d[i] + c2 * (dinv[i] * ri)
+
+
+@numba.njit(cache=True, parallel=True)
 def _transfer(src: np.ndarray, src_shape: tuple, ix: np.ndarray, wx: np.ndarray, iy: np.ndarray, wy: np.ndarray, iz: np.ndarray, wz: np.ndarray, mask: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - numba
     """A separable grid transfer: ``out[I, J, K] = mask * sum w_x w_y w_z src[ix, iy, iz]``.
 
@@ -465,6 +477,8 @@ class VoxelMultigrid:
         return lambda v: self._apply(lev, v)
 
     def _chebyshev(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, b: np.ndarray, x: np.ndarray | None, lmax: float, degree: int) -> np.ndarray:
+        """Chebyshev smoothing of ``A x = b`` on ``[lmax / CHEB_RATIO, lmax]`` of ``D^-1 A``,
+        from ``x`` (updated in place) or from zero; the vector updates in one fused kernel."""
         lmin = lmax / CHEB_RATIO
         theta, delta = 0.5 * (lmax + lmin), 0.5 * (lmax - lmin)
         sigma = theta / delta
@@ -475,13 +489,14 @@ class VoxelMultigrid:
         else:
             r = b - op(x)
         d = dinv * r / theta
+        xf, rf, df, dv = x.reshape(-1), r.reshape(-1), d.reshape(-1), dinv.reshape(-1)
         for k in range(degree):
-            x = x + d
             if k + 1 == degree:
+                xf += df
                 break
-            r = r - op(d)
+            Ad = op(d)
             rho_new = 1.0 / (2.0 * sigma - rho)
-            d = (rho_new * rho) * d + (2.0 * rho_new / delta) * (dinv * r)
+            _chebyshev_step(xf, rf, df, Ad.reshape(-1), dv, rho_new * rho, 2.0 * rho_new / delta)
             rho = rho_new
         return x
 
