@@ -198,7 +198,7 @@ def limit_load(
         return grid[loaded[:, 0], loaded[:, 1], loaded[:, 2]].copy()
 
     _, K, _ = sys_.evaluate(u)
-    lu = lu_factor(K)
+    lu = lu_factor(K, sys_.order)
     ut = lu.solve(q)
     bif_lf: float | None = None
     mode: np.ndarray | None = None
@@ -242,7 +242,7 @@ def limit_load(
                 ok = True
                 break
             try:
-                luc, Kluc = lu_factor(Kc), Kc
+                luc, Kluc = lu_factor(Kc, sys_.order), Kc
             except FEMError:
                 break
             dur = luc.solve(-R)
@@ -279,7 +279,7 @@ def limit_load(
         step += 1
         if luc is None:  # converged before any correction: factor the tangent here
             _, Kluc, _ = sys_.evaluate(u)
-            luc = lu_factor(Kluc)
+            luc = lu_factor(Kluc, sys_.order)
         # the last corrector's tangent, one update (residual < tol) before this point, serves
         # the next predictor and the stability check
         lu_prev, K_prev, K = lu, K, Kluc  # K: the matrix lu factors

@@ -24,7 +24,8 @@ from voxel.model import VoxelModel
 from voxel.response import Response
 
 from . import kernels as KN
-from .assembly import FEMError, Dofs, check_supported, dofs_of, lu_factor, pattern_free, rigid_body_modes, solve_linear
+from .assembly import FEMError, Dofs, check_supported, dofs_of, lu_factor, nested_dissection, pattern_free, rigid_body_modes, solve_linear
+from .linear import THIN_VOXELS
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,9 @@ class TLSystem:
     dN: np.ndarray
     w: float
     f_ref: np.ndarray
+    #: The free DOFs' nested-dissection order for the sparse LU on 3D models (None: SuperLU's
+    #: own ordering, kept on plate-like models, where nothing is to change).
+    order: np.ndarray | None = None
 
     @classmethod
     def build(cls, model: VoxelModel) -> "TLSystem":
@@ -76,7 +80,8 @@ class TLSystem:
         f_ref = dofs.from_grid(model.loads)
         if not np.any(f_ref):
             raise FEMError("the loads act only on supported components: nothing to solve")
-        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref)
+        order = nested_dissection(model, dofs) if min(model.shape) > THIN_VOXELS else None
+        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, order)
 
     def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
         """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
@@ -157,7 +162,7 @@ class TotalLagrangianBackend:
     def _linear_solve(self, sys_: TLSystem, K: scipy.sparse.csr_matrix, rhs: np.ndarray) -> tuple[np.ndarray, float]:
         t = time.perf_counter()
         if self.linear_solver == "direct" or (self.linear_solver == "auto" and K.shape[0] <= self.direct_max_dofs):
-            x = lu_factor(K).solve(rhs)
+            x = lu_factor(K, sys_.order).solve(rhs)
         else:
             x, _ = solve_linear(K, rhs, "amg", rigid_body_modes(sys_.model, sys_.dofs), cg_rtol=self.cg_rtol)
         return x, time.perf_counter() - t

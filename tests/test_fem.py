@@ -11,12 +11,12 @@ from skfem import Basis, ElementHex1, ElementVector, asm
 from skfem.models.elasticity import linear_elasticity
 
 from fem_reference import FEMError, LinearFEMBackend, TotalLagrangianBackend, buckled_limit_load, limit_load
-from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
+from fem_reference.assembly import assemble_free, dofs_of, element_stiffness, lu_factor, negative_pivots, nested_dissection
 from fem_reference.kernels import reference_gradients, tl_elements
 from fem_reference.mesh import voxel_mesh
 from fem_reference.total_lagrangian import TLSystem, weak_form_residual, weak_form_tangent
 from optimize import get_backend
-from voxel import STEEL, VoxelModel
+from voxel import DESIGN, STEEL, VoxelModel
 from voxel.model import mirror_field
 from voxel.problems import cantilever, clamped_beam
 
@@ -102,6 +102,33 @@ def test_amg_cg_matches_the_direct_solve() -> None:
     a = LinearFEMBackend(linear_solver="amg", cg_rtol=1e-10).solve(m)
     assert a.info["solver"] == "amg-cg" and a.info["cg_iterations"] < 100
     np.testing.assert_allclose(a.u, d.u, atol=1e-8 * np.abs(d.u).max())
+
+
+def test_nested_dissection_factors_solve_and_count_like_superlus_own_ordering(rng: np.random.Generator) -> None:
+    # a 3D model with holes, supported at x = 0 (model_from_solid): the geometric order is a
+    # permutation of the free DOFs, its factors solve K x = f as SuperLU's MMD ones do (to
+    # round-off: 1e-10 leaves the conditioning of a 1 000-DOF stiffness, ~1e5, a wide margin)
+    # and keep the inertia of a shifted, indefinite K (Sylvester: the count of eigenvalues below
+    # the shift, which the arc length and bifurcation tests read)
+    solid = np.ones((8, 6, 6), bool)
+    solid[rng.integers(2, 7, 4), rng.integers(1, 5, 4), rng.integers(1, 5, 4)] = False  # interior holes: no mechanism
+    fixed = np.zeros((9, 7, 7, 3), bool)
+    fixed[0] = True  # clamped at x = 0
+    loads = np.zeros((9, 7, 7, 3))
+    loads[8, :, :, 1] = -1.0
+    m = VoxelModel(solid=solid, kind=np.full(solid.shape, DESIGN, np.int8), l0=L0, material=STEEL, fixed=fixed, loads=loads)
+    d = dofs_of(m)
+    K = assemble_free(m, d, element_stiffness(m.material.E, m.material.nu, m.l0))
+    order = nested_dissection(m, d)
+    assert np.array_equal(np.sort(order), np.arange(d.n_free))
+    f = rng.standard_normal(d.n_free)
+    x0 = lu_factor(K).solve(f)
+    x1 = lu_factor(K, order).solve(f)
+    assert np.abs(x1 - x0).max() < 1e-10 * np.abs(x0).max()
+    eig = np.linalg.eigvalsh(K.toarray())
+    shift = 0.5 * (eig[6] + eig[7])  # 7 eigenvalues below it
+    Ks = (K - shift * scipy.sparse.identity(d.n_free)).tocsr()
+    assert negative_pivots(lu_factor(Ks)) == negative_pivots(lu_factor(Ks, order)) == 7
 
 
 def test_linear_cantilever_is_slightly_stiff_and_converges_at_second_order() -> None:
