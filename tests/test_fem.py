@@ -207,6 +207,24 @@ def test_kernel_equals_the_scikit_fem_weak_form(rng: np.random.Generator) -> Non
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()  # SVK: a potential, a symmetric tangent
 
 
+def test_tl_tangent_is_the_derivative_of_the_force_on_the_3d_block(rng: np.random.Generator) -> None:
+    # the consistent tangent against central differences of the internal force, on the 3D
+    # corner block (scale 0.2) at a state of ~5 % strains: the FD error is O(h^2) ~ 1e-9 of
+    # K v at h = 1e-5 of the state, far under the 1e-6 asked
+    from voxel.problems import corner_block
+
+    sys_ = TLSystem.build(corner_block(scale=0.2))
+    l0 = sys_.model.l0
+    u = rng.normal(size=sys_.dofs.n_free) * 0.05 * l0
+    v = rng.normal(size=sys_.dofs.n_free) * l0
+    _, K, _ = sys_.evaluate(u)
+    h = 1e-5
+    fp, _, _ = sys_.evaluate(u + h * v, want_K=False)
+    fm, _, _ = sys_.evaluate(u - h * v, want_K=False)
+    Kv = K @ v
+    assert np.abs((fp - fm) / (2 * h) - Kv).max() <= 1e-6 * np.abs(Kv).max()
+
+
 def test_tl_uniaxial_stretch_matches_svk_at_20_percent() -> None:
     lam_x = 1.2
     Exx = 0.5 * (lam_x**2 - 1.0)
