@@ -25,13 +25,13 @@ from .checks import StudyResult, at_least, info, rel
 #: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings.
 CASES = {
     # at scale 0.2 (18 x 6 x 18 voxels) the thinnest frame from the load pad to the four columns
-    # needs ~6 % of the domain (measured: every removal below 6.1 % would cut the load off).  At
-    # 10 % its members are one voxel thick, where particles and hexahedra differ most: the
-    # converged HMPS design (Newton at 1e-4, FIRE at 1e-6: the same design) is 10.2 % less stiff
-    # by FEM than the FEM design, and FIRE at 1e-4 passed (-2.5 %) only by its residual's
-    # error in the low sensitivities (2026-12-15).  At 15 % both relaxations give the same
-    # design, -1.1 % and IoU 0.94: the smoke block aims at 15 %
-    "smoke": [("clamped_beam", 0.25, 0.2, 0.05, 0), ("corner_block", 0.2, 0.15, 0.05, 0)],
+    # needs ~6 % of the domain (measured: every removal below 6.1 % would cut the load off), so
+    # the smoke block aims at 10 %.  There its members are one voxel thick, where particles and
+    # hexahedra differ most: the converged HMPS design (Newton at 1e-4, FIRE at 1e-6: the same
+    # design) is 10.2 % less stiff by FEM than the FEM design, a finding that fails the 5 %
+    # check (docs/validation/README.md); FIRE at 1e-4 had passed (-2.5 %) only by its residual's
+    # error in the low sensitivities.  At 15 % both relaxations agree with FEM to 1.1 %.
+    "smoke": [("clamped_beam", 0.25, 0.2, 0.05, 0), ("corner_block", 0.2, 0.1, 0.05, 0)],
     "full": [("clamped_beam", 1.0, 0.2, 0.05, 0), ("corner_block", 1.0, 0.05, 0.05, 20)],
 }
 CASES["full-2d"] = CASES["full"][:1]  # the full-size beam only: the 3D block takes hours on 2 cores
