@@ -203,10 +203,9 @@ def nested_dissection(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     """
     ijk = np.array(np.unravel_index(dofs.grid_nodes, model.node_shape), dtype=np.int64).T  # (points, 3)
     out: list[np.ndarray] = []
-    stack = [np.arange(len(ijk))]
-    # iterative: a box goes in as a whole and comes out as [left..., right..., separator];
-    # the stack holds boxes to split and, as ("sep", idx), separators to emit after them
-    work: list = [("box", stack[0])]
+    # iterative: a box comes out as [left..., right..., separator]; the work stack holds boxes
+    # to split and, as ("sep", idx), separators to emit once both halves are out
+    work: list = [("box", np.arange(len(ijk)))]
     while work:
         kind, idx = work.pop()
         if kind == "sep" or len(idx) <= ND_LEAF_NODES:
@@ -259,21 +258,16 @@ def lu_factor(K: scipy.sparse.csr_matrix, order: np.ndarray | None = None):  # n
     FEMError
         If SuperLU finds the matrix exactly singular.
     """
-    if order is not None:
-        A = K.tocsr()[order][:, order].tocsc()
-        spec = "NATURAL"
-    else:
-        A = K.tocsc()
-        spec = "MMD_AT_PLUS_A"
-    wrap = (lambda lu: PermutedLU(lu, order)) if order is not None else (lambda lu: lu)
+    A = K.tocsr()[order][:, order].tocsc() if order is not None else K.tocsc()
+    spec = "NATURAL" if order is not None else "MMD_AT_PLUS_A"
     try:
-        return wrap(scipy.sparse.linalg.splu(A, permc_spec=spec, diag_pivot_thresh=0.0, options={"SymmetricMode": True}))
+        lu = scipy.sparse.linalg.splu(A, permc_spec=spec, diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     except RuntimeError:
-        pass
-    try:
-        return wrap(scipy.sparse.linalg.splu(A, permc_spec=spec))
-    except RuntimeError as exc:
-        raise FEMError(f"the stiffness matrix is singular ({exc}): a mechanism or an unsupported part") from None
+        try:
+            lu = scipy.sparse.linalg.splu(A, permc_spec=spec)
+        except RuntimeError as exc:
+            raise FEMError(f"the stiffness matrix is singular ({exc}): a mechanism or an unsupported part") from None
+    return PermutedLU(lu, order) if order is not None else lu
 
 
 def negative_pivots(lu) -> int | None:  # noqa: ANN001

@@ -5,7 +5,7 @@ protocol (FORMULATION.md §2):
 
 * symplectic Euler (eq. 25-27), ``dt = courant l0 / sqrt((lam + 2 mu)/rho)``;
 * relaxation *[decision: Newton-Krylov default, since 2026-12-15]*: Newton-Krylov on the
-  HMPS energy (:mod:`hmps.newton`, 2.5-6x faster than FIRE on the benchmark cases, see
+  HMPS energy (:mod:`hmps.newton`, 2.2-14x faster than FIRE on the benchmark cases, see
   ``docs/hmps.md``), FIRE (Bitzek et al. 2006, PRL 97, 170201) on the same forces, or
   *[paper]* kinetic damping: when the kinetic energy passes a peak (the total potential turns
   to increase), undo the last position update and stop every particle;
