@@ -146,16 +146,23 @@ def solve_linear(
     modes: np.ndarray | None = None,
     direct_max_dofs: int = 300_000,
     cg_rtol: float = 1e-8,
+    model: VoxelModel | None = None,
+    dofs: Dofs | None = None,
+    order: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """Solve ``K x = f`` for an SPD ``K``: sparse direct, or pyamg smoothed aggregation + CG.
+    """Solve ``K x = f`` for an SPD ``K``: sparse direct, pyamg smoothed aggregation + CG, or
+    geometric multigrid + CG.
 
     Parameters
     ----------
-    method : {"auto", "direct", "amg"}
-        ``auto`` is direct up to ``direct_max_dofs`` unknowns.
+    method : {"auto", "direct", "amg", "gmg"}
+        ``auto`` is direct up to ``direct_max_dofs`` unknowns, AMG above.  ``gmg`` needs
+        ``model`` and ``dofs`` and falls back to AMG-CG (with a warning) if its CG fails.
     modes : ndarray, optional
         Near-null space for AMG (the rigid-body modes; without them CG needed 1239
         iterations instead of 35 on the corner block, per the prototype).
+    order : ndarray, optional
+        The direct solve's fill-reducing order (:func:`nested_dissection`).
 
     Raises
     ------
@@ -165,11 +172,24 @@ def solve_linear(
     n = K.shape[0]
     use_direct = method == "direct" or (method == "auto" and n <= direct_max_dofs)
     t = time.perf_counter()
+    info: dict = {}
+    if method == "gmg":
+        from .solvers import MultigridSolver  # noqa: PLC0415  (voxel.multigrid is heavy to import)
+
+        if model is None or dofs is None:
+            raise ValueError("solve_linear(method='gmg') needs the model and its dofs")
+        x, info = MultigridSolver(model, dofs).solve(K, f, cg_rtol)
+        if info["cg_status"] == "converged":
+            info["solve_s"] = time.perf_counter() - t
+        else:
+            log.warning("GMG-CG stopped (%s, relative residual %.2e after %d iterations); solving by AMG-CG", info["cg_status"], info["cg_residual"], info["cg_iterations"])
+            use_direct = False
+            method = "amg"
     if use_direct:
-        lu = lu_factor(K)
+        lu = lu_factor(K, order)
         x = lu.solve(f)
         info = {"solver": "direct", "solve_s": time.perf_counter() - t}
-    else:
+    elif method != "gmg":
         ml = amg_hierarchy(K, modes)
         res: list[float] = []
         x = ml.solve(f, tol=cg_rtol, accel="cg", maxiter=2000, residuals=res)

@@ -147,6 +147,63 @@ def csr_positions(corner_points, free_index, indptr, indices):  # noqa: ANN001
     return pos
 
 
+def corner_gradients(l0: float) -> np.ndarray:
+    """Trilinear shape-function gradients of a cube of edge ``l0`` at its 8 corners.
+
+    Returns
+    -------
+    dN : ndarray, shape (8, 8, 3)
+        ``dN[c, a]`` = gradient [1/m] of the shape function of corner ``a`` at corner ``c``
+        (both VTK order): ``I + sum_a u_a (x) dN[c, a]`` is the exact Jacobian of the voxel's
+        trilinear map there, the one :func:`optimize.stability.min_jacobian` tests.
+    """
+    dN = np.zeros((8, 8, 3))
+    for g, s in enumerate(CORNERS.astype(np.float64)):
+        for a, c in enumerate(CORNERS):
+            f = np.where(c == 1, s, 1.0 - s)
+            df = np.where(c == 1, 1.0, -1.0)
+            for d in range(3):
+                prod = df[d]
+                for e in range(3):
+                    if e != d:
+                        prod *= f[e]
+                dN[g, a, d] = prod / l0
+    return dN
+
+
+@njit(parallel=True, cache=True)
+def min_jacobians(ue, dNc):  # noqa: ANN001, ANN201
+    """Smallest ``det F`` over each element's 8 corners.
+
+    Parameters
+    ----------
+    ue : float64 (Ne, 8, 3)
+        Corner displacements [m].
+    dNc : float64 (8, 8, 3)
+        :func:`corner_gradients`.
+
+    Returns
+    -------
+    float64 (Ne,)
+        1 undeformed; ``<= 0``: the element is inverted at a corner.
+    """
+    Ne = ue.shape[0]
+    out = np.empty(Ne)
+    for e in prange(Ne):
+        worst = np.inf
+        for g in range(8):
+            F = np.eye(3)
+            for a in range(8):
+                for i in range(3):
+                    for J in range(3):
+                        F[i, J] += ue[e, a, i] * dNc[g, a, J]
+            d = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]) - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
+                 + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+            worst = min(worst, d)
+        out[e] = worst
+    return out
+
+
 @njit(parallel=True, cache=True, fastmath={"contract", "reassoc", "nsz", "arcp"})
 def tl_elements(ue, dN, w, lam, mu, fe, Ke, We, want_K):  # noqa: ANN001
     """Total-Lagrangian SVK element loop.

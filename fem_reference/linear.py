@@ -2,7 +2,8 @@
 
 Trilinear hexahedra (scikit-fem ``ElementVector(ElementHex1)``, full 2 x 2 x 2 Gauss), one
 per solid voxel, the element matrix computed once and replicated
-(:mod:`fem_reference.assembly`), supports by condensation, sparse direct or AMG-CG.
+(:mod:`fem_reference.assembly`), supports by condensation, sparse direct, AMG-CG or
+geometric-multigrid CG (:mod:`fem_reference.solvers`).
 """
 
 from __future__ import annotations
@@ -16,9 +17,12 @@ import numpy as np
 from voxel.model import VoxelModel
 from voxel.response import Response
 
-from .assembly import FEMError, assemble_free, check_supported, dofs_of, element_stiffness, rigid_body_modes, solve_linear
+from .assembly import FEMError, assemble_free, check_supported, dofs_of, element_stiffness, nested_dissection, rigid_body_modes, solve_linear
 
 log = logging.getLogger(__name__)
+
+#: The ``linear_solver`` choices of both FEM backends.
+SOLVERS = ("auto", "direct", "amg", "gmg")
 
 
 def element_energies(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.ndarray:
@@ -32,11 +36,25 @@ def element_energies(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.nda
 
 #: A box this thin (in voxels, its smallest side) factors like a plate: the clamped beam is 2.
 THIN_VOXELS = 4
-#: ``auto`` threshold for thicker (3D) boxes.  Measured on the corner block's IESO (2 cores,
-#: shared): at 31 % volume (81 832 voxels, just above 300 000 DOFs) AMG-CG took 74 s; the next
-#: step, below 300 000 DOFs, went to SuperLU and was still factoring after 6 min at 6.5 GB.
-#: A 50 000-DOF 3D system factors in seconds.
+#: Historical ``auto`` threshold for thicker (3D) boxes, kept for ``linear_solver = "amg"``
+#: users' ``direct_max_dofs``: at 31 % volume of the corner block (just above 300 000 DOFs)
+#: AMG-CG took 74 s, and SuperLU just below it was still factoring after 6 min at 6.5 GB.
+#: Since issue 13 ``auto`` solves every 3D box by geometric-multigrid CG (docs/fem.md).
 DIRECT_MAX_DOFS_3D = 50_000
+
+
+def auto_solver(model: VoxelModel, n_free: int, direct_max_dofs: int) -> str:
+    """What ``linear_solver = "auto"`` resolves to: ``"direct"``, ``"amg"`` or ``"gmg"``.
+
+    A plate-like box (at most :data:`THIN_VOXELS` thick) is solved as before issue 13: sparse
+    direct up to ``direct_max_dofs`` free DOFs (its fill grows like ``n log n``; the full
+    clamped beam's 66 k DOFs factor in ~1 s), AMG-CG above.  A 3D box by geometric-multigrid
+    CG at every size: on the solid corner block it beat the nested-dissection LU 4x at 24 k
+    DOFs and AMG-CG 7x on the full 836 k (table in docs/fem.md).
+    """
+    if min(model.shape) <= THIN_VOXELS:
+        return "direct" if n_free <= direct_max_dofs else "amg"
+    return "gmg"
 
 
 class LinearFEMBackend:
@@ -44,12 +62,12 @@ class LinearFEMBackend:
 
     Parameters
     ----------
-    linear_solver : {"auto", "direct", "amg"}
-        ``auto``: sparse direct up to ``direct_max_dofs`` free DOFs, AMG-CG above.
+    linear_solver : {"auto", "direct", "amg", "gmg"}
+        ``auto``: :func:`auto_solver` (sparse direct on plate-like boxes up to
+        ``direct_max_dofs`` free DOFs, AMG-CG above; geometric-multigrid CG in 3D).
     direct_max_dofs : int
-        Threshold of ``auto`` (300 000: the direct solve of the 66k-DOF beam takes ~1 s, while
-        AMG-CG solves the 0.84 M-DOF corner block in ~35 iterations); for a box thicker than
-        :data:`THIN_VOXELS` at most :data:`DIRECT_MAX_DOFS_3D`.
+        Threshold of ``auto`` on plate-like boxes (300 000: the direct solve of the 66k-DOF
+        beam takes ~1 s).
     cg_rtol : float
         Relative residual of AMG-CG.
     **ignored
@@ -59,8 +77,8 @@ class LinearFEMBackend:
     name = "fem-linear"
 
     def __init__(self, linear_solver: str = "auto", direct_max_dofs: int = 300_000, cg_rtol: float = 1e-8, **ignored: Any) -> None:
-        if linear_solver not in ("auto", "direct", "amg"):
-            raise ValueError(f"linear_solver must be 'auto', 'direct' or 'amg', got {linear_solver!r}")
+        if linear_solver not in SOLVERS:
+            raise ValueError(f"linear_solver must be one of {', '.join(map(repr, SOLVERS))}, got {linear_solver!r}")
         self.linear_solver = linear_solver
         self.direct_max_dofs = int(direct_max_dofs)
         self.cg_rtol = float(cg_rtol)
@@ -83,11 +101,10 @@ class LinearFEMBackend:
         f = dofs.from_grid(model.external_force(load_factor))
         if not np.any(f):
             raise FEMError("the loads act only on supported components: nothing to solve")
-        modes = rigid_body_modes(model, dofs) if self.linear_solver != "direct" else None
-        # sparse direct fill grows like n^(4/3) on a solid 3D grid, n log n on a plate: a 3D box
-        # gets a lower threshold
-        limit = self.direct_max_dofs if min(model.shape) <= THIN_VOXELS else min(self.direct_max_dofs, DIRECT_MAX_DOFS_3D)
-        x, info = solve_linear(K, f, self.linear_solver, modes, limit, self.cg_rtol)
+        method = auto_solver(model, dofs.n_free, self.direct_max_dofs) if self.linear_solver == "auto" else self.linear_solver
+        modes = rigid_body_modes(model, dofs) if method in ("amg", "gmg") else None  # gmg's fallback is AMG
+        order = nested_dissection(model, dofs) if method == "direct" and min(model.shape) > THIN_VOXELS else None
+        x, info = solve_linear(K, f, method, modes, self.direct_max_dofs, self.cg_rtol, model=model, dofs=dofs, order=order)
         u = dofs.to_grid(model, x)
         Ue = element_energies(model, u, Ke)
         C = float(f @ x)
@@ -107,4 +124,4 @@ class LinearFEMBackend:
         )
 
 
-__all__ = ["FEMError", "LinearFEMBackend", "element_energies"]
+__all__ = ["FEMError", "LinearFEMBackend", "SOLVERS", "auto_solver", "element_energies"]

@@ -3,10 +3,26 @@
 Newton-Raphson with load increments: start with ``increments`` equal steps, halve an
 increment that diverges (up to ``max_cuts`` times), grow the next one by 1.5x after one
 that converged in at most 4 iterations; each increment converges to a relative residual
-``||f_int - lambda f|| / ||lambda f|| <= newton_tol`` (1e-8).  Element residuals and
-consistent tangents come from the numba kernel of :mod:`fem_reference.kernels`; the same
-residual and tangent written as scikit-fem weak forms (:func:`weak_form_residual`,
-:func:`weak_form_tangent`) are the executable specification the kernel is tested against.
+``||f_int - lambda f|| / ||lambda f|| <= newton_tol`` (1e-8).
+
+A guard keeps the Newton among admissible states (issue 13): a Newton step that would
+invert a voxel (``det F <= 0`` at a corner, :func:`fem_reference.kernels.min_jacobians`) is
+halved, up to :data:`INVERSION_HALVINGS` times, and the increment is given up (cut) if it
+still does.  St Venant-Kirchhoff is no material there (it softens in compression down to a
+stretch of 1/sqrt(3) and stiffens again inverted), so an "equilibrium" reached through such
+states is none.  Without the guard the corner block's tent pad at 10 000x had Newton wander
+for 25 iterations per try (164 in all at scale 0.3), and at scale 0.2 "converge" onto a state
+with ``det F = -1.47``; with it the solve stops at 8 193x (scale 0.3), short of the load,
+and says why.  A rule giving up an increment whose residual made no new minimum in 4
+iterations was tried and dropped: it also gave up the clamped arch's snap onto its remote
+branch under load control (Newton passes residuals of 1-100 on its way there), which the
+stability judgement must see, and it saved nothing on the block.
+
+Element residuals and consistent tangents come from the numba kernel of
+:mod:`fem_reference.kernels`; the same residual and tangent written as scikit-fem weak forms
+(:func:`weak_form_residual`, :func:`weak_form_tangent`) are the executable specification the
+kernel is tested against.  The Newton steps are solved as :class:`TotalLagrangianBackend`'s
+``linear_solver`` says (3D: geometric-multigrid CG, with the LU for indefinite tangents).
 """
 
 from __future__ import annotations
@@ -25,9 +41,18 @@ from voxel.response import Response
 
 from . import kernels as KN
 from .assembly import FEMError, Dofs, check_supported, dofs_of, lu_factor, nested_dissection, pattern_free, rigid_body_modes, solve_linear
-from .linear import THIN_VOXELS
+from .linear import SOLVERS, THIN_VOXELS, auto_solver
+from .solvers import MultigridSolver
 
 log = logging.getLogger(__name__)
+
+#: Halvings of a Newton step that would invert a voxel before the increment is given up
+#: (1/16 of the step: a step that must shrink further is no Newton step any more).
+INVERSION_HALVINGS = 4
+#: Largest relative residual of an iterative Newton-step solve.  1e-2: the corner block at
+#: scale 0.3 on a 4 x 4 pad at 10 000x converges in the 4 Newton iterations of the exact
+#: (LU) steps.
+FORCING_MAX = 1e-2
 
 
 @dataclass(eq=False)
@@ -66,6 +91,9 @@ class TLSystem:
     #: The free DOFs' nested-dissection order for the sparse LU on 3D models (None: SuperLU's
     #: own ordering, kept on plate-like models, where nothing is to change).
     order: np.ndarray | None = None
+    #: Shape-function gradients at the corners (:func:`fem_reference.kernels.corner_gradients`).
+    dN_corner: np.ndarray | None = None
+    _mg: MultigridSolver | None = None
 
     @classmethod
     def build(cls, model: VoxelModel) -> "TLSystem":
@@ -81,13 +109,25 @@ class TLSystem:
         if not np.any(f_ref):
             raise FEMError("the loads act only on supported components: nothing to solve")
         order = nested_dissection(model, dofs) if min(model.shape) > THIN_VOXELS else None
-        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, order)
+        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, order, KN.corner_gradients(model.l0))
 
     def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
         """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
         full = np.zeros(self.dofs.n_dofs)
         full[self.dofs.free] = u_free
         return full.reshape(-1, 3)[self.corner_points]
+
+    def multigrid(self) -> MultigridSolver:
+        """The design's geometric-multigrid CG (built at the first call, then kept)."""
+        if self._mg is None:
+            self._mg = MultigridSolver(self.model, self.dofs)
+        return self._mg
+
+    def min_jacobian(self, u_free: np.ndarray) -> float:
+        """Smallest ``det F`` at the corners of the elements (``<= 0``: a voxel is inverted)."""
+        if self.dN_corner is None:
+            self.dN_corner = KN.corner_gradients(self.model.l0)
+        return float(KN.min_jacobians(self.element_displacements(u_free), self.dN_corner).min())
 
     def evaluate(self, u_free: np.ndarray, want_K: bool = True) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:
         """Internal force (free DOFs) [N], the tangent (CSR, free DOFs) and element energies [J]."""
@@ -124,8 +164,11 @@ class TotalLagrangianBackend:
     max_cuts : int
         Halvings of an increment before giving up (``converged=False``).
     linear_solver, direct_max_dofs, cg_rtol
-        As :class:`fem_reference.linear.LinearFEMBackend`; AMG-CG needs a positive definite
-        tangent and is only used below limit points.
+        As :class:`fem_reference.linear.LinearFEMBackend` (``auto``: the sparse LU on
+        plate-like boxes, as before issue 13; GMG-CG in 3D).  An iterative solve (``gmg``,
+        ``amg``) runs to ``max(cg_rtol, min(FORCING_MAX, r))`` for a Newton residual ``r`` and
+        falls back to the LU for a tangent on which CG meets negative curvature or stalls
+        (past a limit or bifurcation point).
     """
 
     name = "fem-tl"
@@ -136,14 +179,14 @@ class TotalLagrangianBackend:
         max_newton_iterations: int = 25,
         increments: int = 1,
         max_cuts: int = 10,
-        linear_solver: str = "direct",
+        linear_solver: str = "auto",
         direct_max_dofs: int = 300_000,
         cg_rtol: float = 1e-10,
     ) -> None:
         if not 0 < newton_tol < 1:
             raise ValueError(f"newton_tol must lie in (0, 1), got {newton_tol!r}")
-        if linear_solver not in ("auto", "direct", "amg"):
-            raise ValueError(f"linear_solver must be 'auto', 'direct' or 'amg', got {linear_solver!r}")
+        if linear_solver not in SOLVERS:
+            raise ValueError(f"linear_solver must be one of {', '.join(map(repr, SOLVERS))}, got {linear_solver!r}")
         self.newton_tol = float(newton_tol)
         self.max_newton_iterations = int(max_newton_iterations)
         self.increments = int(increments)
@@ -159,13 +202,28 @@ class TotalLagrangianBackend:
             self._last = (model, TLSystem.build(model))
         return self._last[1]
 
-    def _linear_solve(self, sys_: TLSystem, K: scipy.sparse.csr_matrix, rhs: np.ndarray) -> tuple[np.ndarray, float]:
+    def _linear_solve(self, sys_: TLSystem, K: scipy.sparse.csr_matrix, rhs: np.ndarray, rtol: float, tm: dict[str, Any]) -> np.ndarray:
+        """One Newton step's ``K x = rhs``; an iterative solve to ``rtol`` falls back to the LU
+        where CG meets negative curvature or does not converge.  Counts go into ``tm``."""
         t = time.perf_counter()
-        if self.linear_solver == "direct" or (self.linear_solver == "auto" and K.shape[0] <= self.direct_max_dofs):
+        method = auto_solver(sys_.model, sys_.dofs.n_free, self.direct_max_dofs) if self.linear_solver == "auto" else self.linear_solver
+        x = None
+        if method == "gmg":
+            x, info = sys_.multigrid().solve(K, rhs, rtol)
+            tm["cg_iterations"] += info["cg_iterations"]
+            if info["cg_status"] != "converged":
+                log.debug("fem-tl: GMG-CG %s after %d iterations; solving by LU", info["cg_status"], info["cg_iterations"])
+                x = None
+        elif method == "amg":
+            x, info = solve_linear(K, rhs, "amg", rigid_body_modes(sys_.model, sys_.dofs), cg_rtol=rtol)
+            tm["cg_iterations"] += info["cg_iterations"]
+            if not info["cg_residual"] <= 10 * rtol:
+                x = None
+        if x is None:
             x = lu_factor(K, sys_.order).solve(rhs)
-        else:
-            x, _ = solve_linear(K, rhs, "amg", rigid_body_modes(sys_.model, sys_.dofs), cg_rtol=self.cg_rtol)
-        return x, time.perf_counter() - t
+            tm["lu_solves"] += 1
+        tm["solve_s"] += time.perf_counter() - t
+        return x
 
     def newton(self, sys_: TLSystem, u: np.ndarray, lam: float) -> tuple[np.ndarray, bool, list[float], dict]:
         """Newton-Raphson at load factor ``lam`` from ``u`` (free DOFs).
@@ -178,27 +236,39 @@ class TotalLagrangianBackend:
         f = lam * sys_.f_ref
         fnorm = float(np.linalg.norm(f))
         res: list[float] = []
-        t_asm = t_sol = 0.0
+        tm: dict[str, Any] = {"assemble_s": 0.0, "solve_s": 0.0, "inverted": False, "cg_iterations": 0, "lu_solves": 0}
+        if sys_.min_jacobian(u) <= 0.0:
+            tm["inverted"] = True  # a warm start from an inverted state
+            return u, False, res, tm
         for it in range(self.max_newton_iterations + 1):
             t = time.perf_counter()
             fint, K, _ = sys_.evaluate(u, want_K=True)
-            t_asm += time.perf_counter() - t
+            tm["assemble_s"] += time.perf_counter() - t
             R = fint - f
             r = float(np.linalg.norm(R)) / fnorm
             res.append(r)
             if not math.isfinite(r):
-                return u, False, res, {"assemble_s": t_asm, "solve_s": t_sol}
+                return u, False, res, tm
             if r <= self.newton_tol:
-                return u, True, res, {"assemble_s": t_asm, "solve_s": t_sol}
+                return u, True, res, tm
             if it == self.max_newton_iterations or (it >= 3 and r > 1e3):
                 break
             try:
-                du, ts = self._linear_solve(sys_, K, -R)
+                # inexact Newton: the linear residual within min(FORCING_MAX, r) of |R| keeps the
+                # outer convergence quadratic (Eisenstat-Walker's choice 2 with exponent 2)
+                du = self._linear_solve(sys_, K, -R, max(self.cg_rtol, min(FORCING_MAX, r)), tm)
             except FEMError:
                 break  # a singular tangent: cut the increment
-            t_sol += ts
+            for _ in range(INVERSION_HALVINGS + 1):
+                if sys_.min_jacobian(u + du) > 0.0:
+                    break
+                du *= 0.5
+            else:
+                tm["inverted"] = True
+                log.debug("fem-tl: every Newton step to load factor %.6g down to 1/%d inverts a voxel", lam, 2**INVERSION_HALVINGS)
+                break
             u = u + du
-        return u, False, res, {"assemble_s": t_asm, "solve_s": t_sol}
+        return u, False, res, tm
 
     def solve(self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None) -> Response:
         """Equilibrium at ``load_factor`` by incremental Newton-Raphson.
@@ -220,15 +290,25 @@ class TotalLagrangianBackend:
         increments = newton_total = cuts = 0
         history: list[list[float]] = []
         t_asm = t_sol = 0.0
+        cg_total = lu_total = 0
         converged = True
         reason = ""
+        inverted_last = False
         while lam < load_factor * (1 - 1e-14) or (increments == 0 and initial is not None):
             target = min(load_factor, lam + step) if step > 0 else load_factor
             u_try, ok, res, tm = self.newton(sys_, u, target)
             t_asm += tm["assemble_s"]
             t_sol += tm["solve_s"]
-            newton_total += len(res) - 1
+            cg_total += tm["cg_iterations"]
+            lu_total += tm["lu_solves"]
+            newton_total += max(len(res) - 1, 0)
+            if not res:  # a warm start from an inverted state: start again from zero load
+                log.info("fem-tl: the warm start has an inverted voxel; starting from zero load")
+                cuts += 1
+                u, lam, step = np.zeros_like(u), 0.0, load_factor / self.increments
+                continue
             history.append(res)
+            inverted_last = tm["inverted"]
             if ok:
                 u, lam = u_try, target
                 increments += 1
@@ -242,10 +322,16 @@ class TotalLagrangianBackend:
                     u, lam, step = np.zeros_like(u), 0.0, load_factor / self.increments
                     continue
                 step *= 0.5
-                log.info("fem-tl: increment to %.6g diverged (residuals %s); cut to %.6g", target, ", ".join(f"{r:.2e}" for r in res), step)
+                why = "inverts a voxel" if inverted_last else "diverged"
+                log.info("fem-tl: increment to %.6g %s (residuals %s); cut to %.6g", target, why, ", ".join(f"{r:.2e}" for r in res), step)
                 if cuts > self.max_cuts or step <= 0:
                     converged = False
                     reason = f"increment to load factor {target:.6g} did not converge after {self.max_cuts} cuts"
+                    if inverted_last:
+                        reason += (
+                            f" (its Newton steps invert voxels: at load factor {target:.6g} the load is too concentrated for the voxel model, "
+                            "whose St Venant-Kirchhoff voxels collapse in compression; spread it over a larger pad, e.g. the model's load_width)"
+                        )
                     break
         if not converged:
             log.warning("fem-tl did not converge: %s; the result at load factor %.6g is flagged converged=False", reason, lam)
@@ -261,10 +347,13 @@ class TotalLagrangianBackend:
             "residuals": history[-1] if history else [],
             "residual": history[-1][-1] if history else 0.0,
             "reached_load_factor": lam,
+            "min_jacobian": sys_.min_jacobian(u),
             "dofs": sys_.dofs.n_free,
             "elements": int(len(sys_.voxels)),
             "assemble_s": t_asm,
             "solve_s": t_sol,
+            "cg_iterations": cg_total,
+            "lu_solves": lu_total,
             "wall_s": time.perf_counter() - t0,
         }
         if reason:

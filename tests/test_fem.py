@@ -12,13 +12,15 @@ from skfem.models.elasticity import linear_elasticity
 
 from fem_reference import FEMError, LinearFEMBackend, TotalLagrangianBackend, buckled_limit_load, limit_load
 from fem_reference.assembly import assemble_free, dofs_of, element_stiffness, lu_factor, negative_pivots, nested_dissection
+from fem_reference.linear import auto_solver
 from fem_reference.kernels import reference_gradients, tl_elements
 from fem_reference.mesh import voxel_mesh
 from fem_reference.total_lagrangian import TLSystem, weak_form_residual, weak_form_tangent
 from optimize import get_backend
+from optimize.stability import min_jacobian
 from voxel import DESIGN, STEEL, VoxelModel
 from voxel.model import mirror_field
-from voxel.problems import cantilever, clamped_beam
+from voxel.problems import cantilever, clamped_beam, corner_block
 
 from .conftest import model_from_solid
 from validation.cantilever import timoshenko_tip, tip
@@ -129,6 +131,64 @@ def test_nested_dissection_factors_solve_and_count_like_superlus_own_ordering(rn
     shift = 0.5 * (eig[6] + eig[7])  # 7 eigenvalues below it
     Ks = (K - shift * scipy.sparse.identity(d.n_free)).tocsr()
     assert negative_pivots(lu_factor(Ks)) == negative_pivots(lu_factor(Ks, order)) == 7
+
+
+def test_gmg_cg_agrees_with_superlu_on_small_3d_models(rng: np.random.Generator) -> None:
+    # the solid corner block at scale 0.2 (6 825 DOFs: a two-level multigrid) and the same
+    # block with 15 % of its design voxels removed at random; CG to 1e-13 leaves an error of
+    # at most cond(K) x 1e-13 ~ 1e-9 and in practice (measured 5e-15 solid) far less: 1e-10
+    # of the largest displacement is the bar
+    solid = corner_block(scale=0.2)
+    holed = solid.replace(symmetry=()).with_solid(solid.solid & ~((rng.random(solid.shape) < 0.15) & (solid.kind == DESIGN)))
+    for m in (solid, holed):
+        assert auto_solver(m, dofs_of(m).n_free, 300_000) == "gmg"
+        d = LinearFEMBackend(linear_solver="direct").solve(m)
+        g = LinearFEMBackend(cg_rtol=1e-13).solve(m)
+        assert g.info["solver"] == "gmg-cg" and g.info["cg_iterations"] < 60, g.info
+        assert np.abs(g.u - d.u).max() < 1e-10 * np.abs(d.u).max()
+        assert g.compliance == pytest.approx(d.compliance, rel=1e-10)
+    # finite deformation: every Newton step by GMG-CG against every step by the LU, on the
+    # block with a 4 x 4 load pad at 10 000x (4-5 Newton iterations, 6 % strains)
+    m = corner_block(scale=0.2, load_width=4)
+    d = TotalLagrangianBackend(linear_solver="direct", newton_tol=1e-12).solve(m, 10000.0)
+    g = TotalLagrangianBackend(newton_tol=1e-12, cg_rtol=1e-13).solve(m, 10000.0)
+    assert d.converged and g.converged and g.info["lu_solves"] == 0 and g.info["cg_iterations"] > 0
+    assert g.info["newton_iterations"] <= d.info["newton_iterations"] + 1  # the forcing keeps Newton's rate
+    assert np.abs(g.u - d.u).max() < 1e-10 * np.abs(d.u).max()
+
+
+def test_tl_refuses_inverted_states_under_a_crushing_load_pad() -> None:
+    # the tent pad at 10 000x: 250 kN on 4 mm^2 is 0.30 E, beyond what St Venant-Kirchhoff
+    # carries in compression (0.19 E uniaxially, at a stretch of 1/sqrt(3)); without the
+    # inversion guard the Newton "converged" here onto a state with det F = -1.47.  Now the
+    # solve stops short, says why, and keeps an admissible state (checked by the stability
+    # judgement's own Jacobian test); HMPS's judgement puts the same crush at 0.806 of the load
+    # on the full and the 0.3-scale block, hence the bracket
+    m = corner_block(scale=0.2)
+    r = TotalLagrangianBackend().solve(m, 10000.0)
+    assert not r.converged and "load_width" in r.info["reason"] and "invert" in r.info["reason"]
+    assert 0.75 < r.info["reached_load_factor"] / 10000.0 < 0.9
+    assert min_jacobian(m, r.u) > 0.0
+    # the same load on a 4 x 4 pad (0.074 E) is carried at once, every voxel far from inverting
+    p = TotalLagrangianBackend().solve(corner_block(scale=0.2, load_width=4), 10000.0)
+    assert p.converged and p.info["increments"] == 1 and p.info["newton_iterations"] <= 6 and p.info["min_jacobian"] > 0.85
+
+
+def test_inertia_counts_the_negative_eigenvalues_of_the_arch_past_its_limit() -> None:
+    # the shallow arch's path to just past its limit point: at every state the negative
+    # pivots of the tangent's LU (SuperLU's order, and the nested-dissection order used in 3D)
+    # equal the dense eigenvalue count, which is 0 before the limit and 1 after it
+    m = _arch(rise=6)
+    res = limit_load(m, max_steps=60, steps_after_limit=2, keep_states=True)
+    sys_ = TLSystem.build(m)
+    order = nested_dissection(m, sys_.dofs)
+    counts = []
+    for p in res.path[res.limit_step - 2 :]:
+        _, K, _ = sys_.evaluate(p.u)
+        n_neg = int((np.linalg.eigvalsh(K.toarray()) < 0).sum())
+        assert negative_pivots(lu_factor(K)) == negative_pivots(lu_factor(K, order)) == n_neg
+        counts.append(n_neg)
+    assert counts[0] == 0 and counts[-1] == 1
 
 
 def test_linear_cantilever_is_slightly_stiff_and_converges_at_second_order() -> None:

@@ -73,6 +73,29 @@ def test_clamped_beam_load_pad() -> None:
             clamped_beam(load_width=bad)
 
 
+def test_corner_block_load_pad() -> None:
+    """``load_width``: P as a uniform pressure over w x w top voxels; w = 2 is the tent."""
+    tent = corner_block(scale=0.3)
+    np.testing.assert_array_equal(corner_block(scale=0.3, load_width=2).loads, tent.loads)
+    pad = corner_block(scale=0.3, load_width=6)  # 28 x 9 x 28, centre node 14
+    assert "pad 6" in pad.name and "pad" not in tent.name
+    np.testing.assert_allclose(pad.load_resultant, [0.0, -25.0, 0.0], rtol=0, atol=1e-13)
+    # nodes 11..17 in x and z on the top face; the consistent nodal loads of a uniform
+    # pressure 25 N / 36 voxel faces: an inner node carries a full face (25/36 N), an edge
+    # node half, a corner node a quarter
+    assert {(i, j, k) for i, j, k in _loaded(pad)} == {(i, 9, k) for i in range(11, 18) for k in range(11, 18)}
+    np.testing.assert_allclose(-pad.loads[14, 9, 14, 1], 25.0 / 36, rtol=1e-14)
+    np.testing.assert_allclose(-pad.loads[11, 9, 14, 1], 25.0 / 72, rtol=1e-14)
+    np.testing.assert_allclose(-pad.loads[17, 9, 17, 1], 25.0 / 144, rtol=1e-14)
+    # the voxels touching a loaded node are fixed solid: 10..17 in x and z of the top layer
+    assert np.all(pad.kind[10:18, 8, 10:18] == FIXED_SOLID) and pad.kind[9, 8, 14] == DESIGN and pad.kind[14, 7, 14] == DESIGN
+    for ax in (0, 2):
+        np.testing.assert_allclose(mirror_field(pad.loads, ax, vector=True), pad.loads, atol=1e-15)
+    for bad in (3, 26):  # odd; wider than the 24 voxels between the columns
+        with pytest.raises(ValueError, match="load_width"):
+            corner_block(scale=0.3, load_width=bad)
+
+
 def test_corner_block_full_scale() -> None:
     m = corner_block()
     assert m.shape == (94, 30, 94) and m.n_voxels == 265080

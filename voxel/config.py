@@ -78,9 +78,9 @@ class HMPSConfig:
 class FEMConfig:
     """Table ``[solver.fem]``: voxel FEM reference settings (FORMULATION.md §3); absent = backend default."""
 
-    linear_solver: str | None = param(None, str, "sparse direct, AMG-preconditioned CG, or by size", choices=("auto", "direct", "amg"))
-    direct_max_dofs: int | None = param(None, int, "largest system solved directly when linear_solver = 'auto'", ge=1)
-    cg_rtol: float | None = param(None, float, "relative residual of the AMG-CG solve", gt=0.0, lt=1.0)
+    linear_solver: str | None = param(None, str, "sparse direct, AMG- or geometric-multigrid-preconditioned CG, or by size and dimension (docs/fem.md)", choices=("auto", "direct", "amg", "gmg"))
+    direct_max_dofs: int | None = param(None, int, "largest plate-like system solved directly when linear_solver = 'auto'", ge=1)
+    cg_rtol: float | None = param(None, float, "relative residual of the CG solves (fem-tl: the floor of its Newton forcing)", gt=0.0, lt=1.0)
     newton_tol: float | None = param(None, float, "relative residual of Newton-Raphson (Total Lagrangian)", gt=0.0, lt=1.0)
     max_newton_iterations: int | None = param(None, int, "Newton iterations per increment before it is cut", ge=1)
     increments: int | None = param(None, int, "initial number of load increments", ge=1)

@@ -57,6 +57,7 @@ class CornerBlockParams:
     P: float = param(25.0, float, "total downward (-y) load at the top-face centre at load factor 1", "N", gt=0.0)
     l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
     load_spread: str = param("tent", str, "3 x 3 nodes with (1/4,1/2,1/4)^2 weights, or the single centre node", choices=("tent", "node"))
+    load_width: int = param(0, int, "side of a square load pad at the top-face centre (even; 0 = load_spread)", "voxels", ge=0)
 
 
 @dataclass(frozen=True)
@@ -177,6 +178,7 @@ def corner_block(
     l0: float = 1e-3,
     load_spread: str = "tent",
     material: Material = STEEL,
+    load_width: int = 0,
 ) -> VoxelModel:
     """The paper's block on four corner columns (Fig. 8), all voxels solid, y up.
 
@@ -193,6 +195,13 @@ def corner_block(
         (1/4, 1/2, 1/4) in z; ``"node"``: the single centre node.
     material : Material
         Defaults to the paper's steel.
+    load_width : int
+        0: ``load_spread``.  An even ``w > 0``: ``P`` as a uniform pressure over the ``w x w``
+        top-face voxels about the centre (node lines weighted 1/2, 1, ..., 1, 1/2 over ``w`` in
+        x and in z; ``w = 2`` is ``"tent"``).  The tent's pressure at 10 000x, 250 kN on
+        4 mm^2, is 0.30 E: the St Venant-Kirchhoff voxels beside it collapse and invert from
+        ~8 060x whatever the design (docs/fem.md, "The load pad at 10 000x"), so the paper's
+        3D finite-deformation load needs a pad an engineer would model.
 
     Returns
     -------
@@ -214,11 +223,21 @@ def corner_block(
             fixed[xn, :, zn] = True
     loads = np.zeros((n + 1, ny + 1, n + 1, 3))
     c = n // 2
-    if load_spread == "tent":
+    if load_width:
+        span = n - 2 * SUPPORT_VOXELS
+        if load_width % 2 or load_width > span:
+            raise ValueError(f"load_width must be even and at most the span between the columns ({span} voxels), got {load_width}")
+        h = load_width // 2
+        along = np.ones(load_width + 1)
+        along[[0, -1]] = 0.5
+        along /= load_width
+        loads[c - h : c + h + 1, ny, c - h : c + h + 1, 1] = -P * np.outer(along, along)
+    elif load_spread == "tent":
         loads[c - 1 : c + 2, ny, c - 1 : c + 2, 1] = -P * np.outer(TENT_WEIGHTS, TENT_WEIGHTS)
     else:
         loads[c, ny, c, 1] = -P
-    return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("x", "z"), f"corner_block(scale={scale:g})")
+    name = f"corner_block(scale={scale:g}" + (f", pad {load_width})" if load_width else ")")
+    return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("x", "z"), name)
 
 
 def cantilever(
