@@ -78,7 +78,7 @@ def solvers(scales: tuple[float, ...]) -> list[dict]:
             t = time.perf_counter()
             r = LinearFEMBackend(linear_solver=method).solve(m)
             rows.append({"case": f"corner_block({s:g}) linear", "method": method, "dofs": r.info["dofs"], "seconds": time.perf_counter() - t, "assemble_s": r.info["assemble_s"], "solve_s": r.info["solve_s"], "cg_iterations": r.info.get("cg_iterations"), "compliance": r.compliance})
-            print(rows[-1], flush=True)
+            print(rows[-1], file=sys.stderr, flush=True)
     return rows
 
 
@@ -107,7 +107,7 @@ def tl3d(half_direct: bool) -> list[dict]:
             t = time.perf_counter()
             h = HMPSBackend().solve(m, 10000.0)
             rows.append({"case": rows[-1]["case"].replace("fem-tl", "hmps"), "method": "newton", "seconds": time.perf_counter() - t, "converged": h.converged, "compliance": h.compliance})
-            print(rows[-1], flush=True)
+            print(rows[-1], file=sys.stderr, flush=True)
     return rows
 
 
@@ -133,7 +133,7 @@ def main() -> int:
         for solver in ("amg", "auto") if args.block_solver == "both" else (args.block_solver,):
             out = subprocess.run([sys.executable, __file__, "--block-child", "--block-solver", solver], capture_output=True, text=True, check=True)
             rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-            print(rows[-1], flush=True)
+            print(rows[-1], file=sys.stderr, flush=True)
     if not args.json:
         for r in rows:
             print({k: (float(f"{v:.6g}") if isinstance(v, float) else v) for k, v in r.items()}, flush=True)

@@ -134,6 +134,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     elif "newton_iterations" in info:  # fem-tl
         work = f"{info['newton_iterations']} Newton iterations in {info['increments']} increment(s)"
         how = f"residual {info.get('residual', float('nan')):.2e}"
+        if not r.converged and "reached_load_factor" in info:
+            how += f"; equilibrium only up to load factor {_g(info['reached_load_factor'])}: {info.get('reason', '')}"
     else:  # fem-linear
         work = f"{info.get('solver', '-')} solve of {info.get('dofs', '-')} DOFs" + (f", {info['cg_iterations']} CG iterations" if "cg_iterations" in info else "")
         how = info.get("solver", "-")
