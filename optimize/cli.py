@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import signal
 import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -31,8 +32,12 @@ from voxel import io
 from voxel.config import Config, ConfigError, load, load_demo
 from voxel.model import KIND_NAMES, VoxelModel
 
+from . import runfolder
+from .faults import EXIT_IO_ERROR, EXIT_SOLVER_FAILURE, RunFailure, StopOnSignal, remedy, solver_failure_types
 from .registry import BackendError, backend_from_config
 from .runfolder import RunFolderError
+
+log = logging.getLogger(__name__)
 
 EXIT_USER_ERROR = 2
 #: ``run``/``resume``: the run judged every design and none at the target carries the design load.
@@ -52,6 +57,28 @@ def _g(x: float) -> str:
 
 def _load_config(path: str | None) -> Config:
     return load_demo() if path is None else load(path)
+
+
+def _size(cfg: Config, backend: str, judged: bool = False):  # noqa: ANN202
+    """The memory and time estimate of ``cfg``'s model (before building it)."""
+    from voxel.problems import PROBLEMS
+    from voxel.sizing import estimate
+
+    try:
+        shape = PROBLEMS[cfg.model.problem].shape(cfg.model.params)
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.source}: [model] {exc}") from None
+    return estimate(shape, backend, judged=judged)
+
+
+def _guard(cfg: Config, backend: str, ignore: bool, judged: bool = False) -> None:
+    """Refuse a model that will not fit in the available memory (unless ``ignore``)."""
+    est = _size(cfg, backend, judged)
+    if not est.fits:
+        if ignore:
+            log.warning("the model may not fit: %s (--ignore-size)", est.line())
+            return
+        raise ConfigError(f"{cfg.source}: the model is too large for this machine: {est.line()}; lower [model] scale, or pass --ignore-size to try anyway")
 
 
 def _model(cfg: Config, design: str | None) -> VoxelModel:
@@ -92,7 +119,14 @@ def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
 
 def cmd_show(args: argparse.Namespace) -> int:
     cfg = _load_config(args.config)
+    from .driver import judged_run
+
+    est = _size(cfg, cfg.solver.backend, judged=judged_run(cfg))
+    if not est.fits and not args.ignore_size:
+        print(f"size: {est.line()}: too large for this machine, so the model is not built (--ignore-size builds it)")
+        return 0
     print(format_summary(_model(cfg, args.design), cfg))
+    print(f"size: {est.line()}" + (" (a judged run)" if judged_run(cfg) else ""))
     return 0
 
 
@@ -115,8 +149,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if args.output is not None and Path(args.output).suffix.lower() != ".vtu":
         raise ConfigError(f"{args.output}: the output must end in .vtu")
     cfg = _load_config(args.config)
-    model = _model(cfg, args.design)
     name = args.backend or cfg.solver.backend
+    if name in ("hmps", "fem-linear", "fem-tl"):
+        _guard(cfg, name, args.ignore_size)
+    model = _model(cfg, args.design)
     overrides = {"progress": True} if name == "hmps" else {}
     backend = backend_from_config(cfg, name, **overrides)
     alpha = args.load_factor if args.load_factor is not None else cfg.solver.load_factor
@@ -152,7 +188,22 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if args.output is not None:
         io.write_vtu(args.output, model, r)
         print(f"wrote {args.output}")
+    if not r.converged:
+        print(f"error: {name} did not converge ({how}); {_unconverged_hint(name, info)}", file=sys.stderr)
     return 0 if r.converged else 1
+
+
+def _unconverged_hint(name: str, info: dict) -> str:
+    """The remedy for an analysis that returned unconverged."""
+    if name == "hmps":
+        if info.get("criterion") == "max_steps" or info.get("criterion") == "max_iterations":
+            return "raise [solver.hmps] max_steps, or loosen tol"
+        return "the state may be unstable at this load (try a smaller --load-factor, or certify the design)"
+    if name == "fem-tl":
+        if "invert" in info.get("reason", ""):
+            return "the load crushes the voxels under it: spread it over a larger pad ([model] load_width) or lower --load-factor"
+        return "raise [solver.fem] increments or max_cuts, or lower --load-factor (past a limit point load control has no equilibrium)"
+    return "loosen [solver.fem] cg_rtol, or use linear_solver = \"direct\""
 
 
 def _step_line(rec) -> str:  # noqa: ANN001
@@ -163,12 +214,35 @@ def _step_line(rec) -> str:  # noqa: ANN001
     )
 
 
+class RunIOError(RuntimeError):
+    """A file of a run could not be written or read (a full disk, a permission)."""
+
+
 def _run(opt, estimate: int) -> int:  # noqa: ANN001
+    """Step ``opt`` to its end under the signal handlers; the exit status."""
     from tqdm import tqdm
 
-    with tqdm(total=estimate, initial=opt.step, unit="step", desc="CA-IESO", leave=False, disable=not sys.stderr.isatty()) as bar:
-        opt.on_step = lambda rec: (tqdm.write(_step_line(rec)), bar.update(1))
-        opt.run_to_end()
+    resume = f"hmps-topopt resume {opt.run}"
+    with StopOnSignal(opt) as sig:
+        try:
+            with tqdm(total=estimate, initial=opt.step, unit="step", desc="CA-IESO", leave=False, disable=not sys.stderr.isatty()) as bar:
+                opt.on_step = lambda rec: (tqdm.write(_step_line(rec)), bar.update(1))
+                opt.run_to_end()
+        except KeyboardInterrupt:
+            # a second signal (or Ctrl-C without handlers): every file is written atomically, so
+            # the folder holds the last finished step's checkpoint
+            name = signal.Signals(sig.signum).name if sig.signum else "SIGINT"
+            print(f"stopped at once by {name} during step {opt.step}; the checkpoint of the steps before it is intact; continue with: {resume}", file=sys.stderr)
+            return 128 + (sig.signum or signal.SIGINT)
+        except OSError as exc:
+            what = exc.filename or "a file"
+            raise RunIOError(
+                f"{opt.run}: step {opt.step}: could not write {what}: {exc.strerror or exc}; the files of the steps before are intact; "
+                f"free the space (or fix the permission) and continue with: {resume}"
+            ) from exc
+    if opt.stop_requested and not opt.finished:
+        print(f"stopped by {opt.stop_requested} after step {opt.step - 1}; the run folder holds its checkpoint; continue with: {resume}", file=sys.stderr)
+        return 128 + int(getattr(signal, opt.stop_requested))
     return _outcome(opt)
 
 
@@ -210,33 +284,44 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 0:
         raise ConfigError(f"--steps must be >= 0, got {args.steps}")
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
+    from .driver import judged_run
+
+    if cfg.solver.backend in ("hmps", "fem-linear", "fem-tl"):
+        _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     model = cfg.build_model()
     initial = io.load_design(args.from_design, model).solid if args.from_design else None
     backend = backend_from_config(cfg)
     out = Path(args.output) if args.output else Path("runs") / (Path(args.config).stem if args.config else "demo")
-    from . import runfolder
-
-    runfolder.prepare(out, args.force)
-    opt = CAIESO(cfg, backend, out, initial_solid=initial)
-    opt.start(sys.argv)
-    print(f"CA-IESO on {model.name} with {backend.name} at load factor {_g(cfg.solver.load_factor)}: "
-          f"target {opt.n_target} of {opt.n_design} design voxels; run folder {out}", flush=True)
-    return _run(opt, _estimate_steps(cfg))
+    with runfolder.locked(out):
+        runfolder.prepare(out, args.force)
+        opt = CAIESO(cfg, backend, out, initial_solid=initial)
+        opt.start(sys.argv)
+        print(f"CA-IESO on {model.name} with {backend.name} at load factor {_g(cfg.solver.load_factor)}: "
+              f"target {opt.n_target} of {opt.n_design} design voxels; run folder {out}", flush=True)
+        return _run(opt, _estimate_steps(cfg))
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
     from .driver import CAIESO
 
     run = Path(args.run_dir)
+    if not (run / "config.resolved.toml").exists():
+        raise RunFolderError(f"{run}: not a run folder (no config.resolved.toml)")
     cfg = load(run / "config.resolved.toml")
-    opt = CAIESO(cfg, backend_from_config(cfg), run)
-    opt.restore()
-    if opt.finished:
-        print(f"{run}: the run had finished ({opt.stop_reason}); writing its report again")
-        opt.finish()
-        return _outcome(opt)
-    print(f"resuming {run} at step {opt.step}", flush=True)
-    return _run(opt, _estimate_steps(cfg))
+    from .driver import judged_run
+
+    _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
+    with runfolder.locked(run):
+        opt = CAIESO(cfg, backend_from_config(cfg), run)
+        opt.restore()
+        if opt.restored_from != runfolder.CHECKPOINT:
+            print(f"{run}: {runfolder.CHECKPOINT} is damaged or missing; resuming from {opt.restored_from} (step {opt.step})", file=sys.stderr)
+        if opt.finished:
+            print(f"{run}: the run had finished ({opt.stop_reason}); writing its report again")
+            opt.finish()
+            return _outcome(opt)
+        print(f"resuming {run} at step {opt.step}", flush=True)
+        return _run(opt, _estimate_steps(cfg))
 
 
 def cmd_certify(args: argparse.Namespace) -> int:
@@ -258,6 +343,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
         if out == target.with_suffix("") and out.exists() and not out.is_dir():
             raise ConfigError(f"{out} exists and is not a folder; use -o")
     cfg = _load_config(str(cfg_path) if cfg_path is not None else None)
+    _guard(cfg, "fem-tl", args.ignore_size)  # the certificate's largest piece: the FEM path on the design's box
     model = cfg.build_model()
     d = io.load_design(design_path, model)
     model = model.with_solid(d.solid)
@@ -297,10 +383,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, help="CA-IESO steps after the target (default: [optimizer] steps)")
     run.add_argument("--from", dest="from_design", help="start from a saved design (.npz), e.g. a small-deformation solution")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
+    run.add_argument("--ignore-size", action="store_true", help="run even if the memory estimate exceeds what is available")
     run.set_defaults(func=cmd_run)
 
     res = sub.add_parser("resume", help="continue a run from its checkpoint")
     res.add_argument("run_dir", help="the run folder")
+    res.add_argument("--ignore-size", action="store_true", help="resume even if the memory estimate exceeds what is available")
     res.set_defaults(func=cmd_resume)
 
     cer = sub.add_parser("certify", help="certify a design at its design load: HMPS snap, FEM bifurcation and limit, margin (exit 4 if it fails)")
@@ -309,11 +397,13 @@ def build_parser() -> argparse.ArgumentParser:
     cer.add_argument("--load-factor", type=float, help="design load factor (default: the design's, else [solver] load_factor)")
     cer.add_argument("-o", "--output", help="folder for certificate.json and certificate.png (default: the run folder, or next to the design)")
     cer.add_argument("--arc-length", action="store_true", help="also follow the HMPS perfect path by arc length to its first limit point or bifurcation")
+    cer.add_argument("--ignore-size", action="store_true", help="certify even if the memory estimate exceeds what is available")
     cer.set_defaults(func=cmd_certify)
 
     show = sub.add_parser("show", help="print the model summary of a configuration")
     show.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
     show.add_argument("--design", help="a saved design (.npz) to apply to the model")
+    show.add_argument("--ignore-size", action="store_true", help="build the model even if it will not fit in memory")
     show.set_defaults(func=cmd_show)
 
     exp = sub.add_parser("export", help="write the model as VTU (ParaView) or its solid surface as STL")
@@ -330,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     ana.add_argument("--backend", help="hmps, fem-linear or fem-tl (default: [solver] backend)")
     ana.add_argument("--design", help="a saved design (.npz) to apply to the model")
     ana.add_argument("-o", "--output", help="write the solved fields as VTU")
+    ana.add_argument("--ignore-size", action="store_true", help="analyse even if the memory estimate exceeds what is available")
     ana.set_defaults(func=cmd_analyze)
     return p
 
@@ -338,21 +429,39 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status.
 
     0 success; 1 a solve that did not converge (``analyze``) or a run with no converged design
-    at the target; 2 a user error; 3 a judged run none of whose designs at the target carries
-    the design load; 4 a certificate that says the design fails before its design load.
+    at the target; 2 a usage or input error; 3 a judged run none of whose designs at the target
+    carries the design load; 4 a certificate that says the design fails before its design
+    load; 5 a solver failure (an analysis without a result: a divergence, a singular system);
+    6 a file of a run that could not be written (a full disk, a permission); 128 + N a run
+    stopped by signal N (130 SIGINT, 143 SIGTERM) or an interrupted command.
     """
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+    def fail(exc: BaseException, status: int, text: str | None = None) -> int:
+        if args.traceback:
+            raise exc
+        msg = " ".join((text if text is not None else str(exc)).split())  # one line, whatever the exception text holds
+        print(f"error: {msg}", file=sys.stderr)
+        return status
+
     try:
         return args.func(args)
+    except RunFailure as exc:
+        return fail(exc, EXIT_SOLVER_FAILURE)
+    except RunIOError as exc:
+        return fail(exc, EXIT_IO_ERROR)
+    except solver_failure_types() as exc:  # analyze, certify: before ValueError (FEMError is one)
+        return fail(exc, EXIT_SOLVER_FAILURE, f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}")
+    except MemoryError as exc:
+        return fail(exc, EXIT_SOLVER_FAILURE, f"out of memory; {remedy(exc)}")
     except (ConfigError, BackendError, RunFolderError, ValueError, OSError) as exc:
-        if args.traceback:
-            raise
-        msg = " ".join(str(exc).split())  # one line, whatever the exception text holds
-        print(f"error: {msg}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return fail(exc, EXIT_USER_ERROR)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
 
 
 if __name__ == "__main__":  # pragma: no cover

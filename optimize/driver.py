@@ -44,6 +44,7 @@ from voxel.topology import parts
 
 from . import pictures, rules
 from . import runfolder as rf
+from .faults import RunFailure, solver_failure_types
 from .stability import judge_path
 
 log = logging.getLogger(__name__)
@@ -129,6 +130,25 @@ class StepRecord:
         }
 
 
+#: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
+#: long the run goes on.  Everything else (the model, the material, the backend, the load
+#: factor, the optimiser's targets, rates and filter) defines the run and is checked.
+RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat and certify"
+
+
+def fixed_settings(config: Config) -> dict[str, str]:
+    """The settings a resume may not change, per table, as text (see :data:`RESUMABLE`)."""
+    opt = dataclasses.asdict(config.optimizer)
+    for k in ("steps", "stop_on_repeat", "certify"):
+        opt.pop(k, None)
+    return {
+        "[model]": repr((config.model.problem, config.model.params)),
+        "[material]": repr(config.material),
+        "[solver] backend / load_factor": repr((config.solver.backend, config.solver.load_factor)),
+        "[optimizer]": repr(sorted(opt.items())),
+    }
+
+
 def design_hash(solid: np.ndarray) -> str:
     """A short fingerprint of a solid mask (repeat detection)."""
     return hashlib.sha1(np.packbits(solid.ravel()).tobytes()).hexdigest()[:16]
@@ -206,6 +226,8 @@ class CAIESO:
         self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
         self.certificate = None  # the best design's certificate (finish)
         self.certificate_error = ""
+        self.stop_requested: str | None = None  # set by a signal handler: stop after this step
+        self.restored_from = ""  # the checkpoint file restore() read
 
     # -- state ------------------------------------------------------------------------------
     def _state(self) -> dict[str, Any]:
@@ -213,7 +235,7 @@ class CAIESO:
             "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
             "targets": self.targets, "best": self.best, "finished": self.finished, "stop_reason": self.stop_reason,
             "history_rows": self.step, "pvd": self.series.entries, "times": self.times, "eta": self.eta, "mu_floor": self._mu_floor, "failed_removals": self.failed_removals, "trial": self.trial,
-            "min_stable": self.min_stable,
+            "min_stable": self.min_stable, "fixed_config": fixed_settings(self.config),
         }
 
     def checkpoint(self) -> None:
@@ -224,7 +246,19 @@ class CAIESO:
 
     def restore(self) -> None:
         """Continue from the run folder's checkpoint (history rows after it are dropped)."""
-        state, response, arrays = rf.load_checkpoint(self.run / "checkpoint.npz")
+        state, response, arrays = rf.load_checkpoint(self.run / rf.CHECKPOINT)
+        self.restored_from = state.get("_source", rf.CHECKPOINT)
+        if arrays["solid"].shape != self.model.shape:
+            raise rf.RunFolderError(f"{self.run}: the checkpoint's design grid {arrays['solid'].shape} is not the configuration's {self.model.shape}")
+        fixed = state.get("fixed_config")
+        if fixed is not None:
+            now = fixed_settings(self.config)
+            changed = [k for k in now if fixed.get(k) != now[k]]
+            if changed:
+                raise rf.RunFolderError(
+                    f"{self.run}: config.resolved.toml changed {', '.join(changed)} since the run started; a resume may change only "
+                    f"{RESUMABLE}: put the rest back, or start a new run"
+                )
         self.step = int(state["step"])
         self.reached_target = bool(state["reached_target"])
         self.steps_after_target = int(state["steps_after_target"])
@@ -260,6 +294,7 @@ class CAIESO:
         io.atomic_write_text(self.run / "config.resolved.toml", dumps(self.config))
         info = rf.meta(command) | {"target_design_voxels": self.n_target, "design_voxels": self.n_design, "backend": self.backend.name}
         io.atomic_write_text(self.run / "meta.json", json.dumps(info, indent=1))
+        self.checkpoint()  # step 0: a run whose first analysis fails can be resumed too
 
     # -- the loop ---------------------------------------------------------------------------
     def at_target(self, solid: np.ndarray) -> bool:
@@ -269,9 +304,13 @@ class CAIESO:
         return above < max(smallest, 1)
 
     def run_to_end(self) -> None:
-        """Step until the run stops."""
+        """Step until the run stops (or, after the step in progress, a signal asks it to:
+        :attr:`stop_requested`; then the folder holds that step's checkpoint and no report)."""
         while not self.finished:
             self.advance()
+            if self.stop_requested:
+                log.info("%s: stopped after step %d (%s)", self.run, self.step - 1, self.stop_requested)
+                return
         self.finish()
 
     def analyse(self, m: VoxelModel):  # noqa: ANN201
@@ -288,7 +327,14 @@ class CAIESO:
         """One step: analyse, record, update, checkpoint."""
         m = self.model.with_solid(self.solid)
         t0 = time.perf_counter()
-        r, v = self.analyse(m)
+        try:
+            r, v = self.analyse(m)
+        except solver_failure_types() as exc:
+            # the checkpoint on disk is the one before this step; the history says what happened
+            rf.append_history(self.run / "history.csv", {"step": self.step, "phase": "failed", "solid": m.solid_count, "design_solid": m.design_solid_count,
+                                                         "volume_ratio": f"{m.design_solid_count / self.n_design:.6g}", "converged": False,
+                                                         "analysis_s": f"{time.perf_counter() - t0:.3f}", "note": f"analysis FAILED: {type(exc).__name__}: {' '.join(str(exc).split())}"})
+            raise RunFailure(self.step, exc, self.run) from exc
         t_analysis = time.perf_counter() - t0
         at_target = self.at_target(self.solid)
         phase = "target" if at_target else ("ieso" if not self.reached_target else "ca-ieso")

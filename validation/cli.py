@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.keep:  # read before hours of studies, so a bad file is a one-line error now
         try:
             previous = load_results(out / "results.json")
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             print(f"error: --keep: {out / 'results.json'} is not a results file of hmps-validate ({exc})", file=sys.stderr)
             return 2
     return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume)

@@ -11,6 +11,8 @@ import json
 import logging
 import os
 import tempfile
+import zipfile
+import zlib
 import xml.sax.saxutils as saxutils
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -419,8 +421,10 @@ def load_design(path: str | Path, model: VoxelModel | None = None) -> Design:
             meta = json.loads(str(data["meta"]))
     except FileNotFoundError:
         raise ValueError(f"{path}: no such design file") from None
-    except (KeyError, OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a design file ({exc})") from None
+    except (KeyError, OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated or damaged too
+        raise ValueError(f"{path}: not a design file, or a damaged one ({type(exc).__name__}: {exc})") from None
+    if solid.ndim != 3 or not isinstance(meta, dict):
+        raise ValueError(f"{path}: not a design file (solid of shape {solid.shape})")
     if model is not None:
         if solid.shape != model.shape:
             raise ValueError(f"{path}: design grid {solid.shape} does not match the model's {model.shape}")

@@ -348,20 +348,32 @@ def arch(span: int = 40, rise: int = 6, thickness: int = 2, l0: float = 1e-3, P:
     return VoxelModel(solid=solid, kind=kind, l0=l0, material=material, fixed=fixed, loads=loads, symmetry=("x",), name=f"arch({span}, rise {rise}, t {thickness})")
 
 
+def _beam_shape(p: ClampedBeamParams) -> tuple[int, int, int]:
+    return (_scaled(184, p.scale, "nx", 2 * SUPPORT_VOXELS + 4, even=True), _scaled(60, p.scale, "ny", 2, even=False), BEAM_THICKNESS)
+
+
+def _block_shape(p: CornerBlockParams) -> tuple[int, int, int]:
+    n = _scaled(94, p.scale, "nx", 2 * SUPPORT_VOXELS + 4, even=True)
+    return (n, _scaled(30, p.scale, "ny", 2, even=False), n)
+
+
 @dataclass(frozen=True)
 class Problem:
-    """A named model factory and the dataclass of its parameters."""
+    """A named model factory, the dataclass of its parameters, and the voxel box they give
+    (``shape(params)``, computed without building the model: the size guard needs it for
+    models too large to build)."""
 
     name: str
     factory: Callable[..., VoxelModel]
     params: type
+    shape: Callable[[Any], tuple[int, int, int]]
 
 
 PROBLEMS: dict[str, Problem] = {
-    "clamped_beam": Problem("clamped_beam", clamped_beam, ClampedBeamParams),
-    "corner_block": Problem("corner_block", corner_block, CornerBlockParams),
-    "cantilever": Problem("cantilever", cantilever, CantileverParams),
-    "arch": Problem("arch", arch, ArchParams),
+    "clamped_beam": Problem("clamped_beam", clamped_beam, ClampedBeamParams, _beam_shape),
+    "corner_block": Problem("corner_block", corner_block, CornerBlockParams, _block_shape),
+    "cantilever": Problem("cantilever", cantilever, CantileverParams, lambda p: (2 + p.nx, p.ny, p.nz)),
+    "arch": Problem("arch", arch, ArchParams, lambda p: (p.span + 2 * SUPPORT_VOXELS, p.rise + p.thickness, 1)),
 }
 
 

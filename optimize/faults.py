@@ -1,0 +1,108 @@
+"""Faults during an analysis or a run: what counts as a solver failure, its remedy, and signals.
+
+A *solver failure* is an analysis that ends without a result: HMPS's explicit dynamics blew
+up (:class:`hmps.HMPSDivergence`), the FEM system is singular (:class:`fem_reference.FEMError`),
+a factorisation or an eigen-solve broke down (``LinAlgError``, ``ArithmeticError``).  A solve
+that *returns* unconverged (a step cap, a Newton that gave up) is a result, flagged
+``converged=False``; ``analyze`` exits 1 on it with an ``error:`` line, and a run carries it
+in its history.
+
+Exit statuses of the CLI (``hmps-topopt``): 0 success; 1 a result that did not converge;
+2 a usage or input error; 3 a judged run none of whose designs carries the design load;
+4 a certificate that fails; :data:`EXIT_SOLVER_FAILURE` (5) a solver failure;
+:data:`EXIT_IO_ERROR` (6) a file that could not be written or read during a run (a full
+disk, a permission); 128 + the signal number (130 for SIGINT, 143 for SIGTERM) a run stopped
+by a signal.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import types
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+EXIT_SOLVER_FAILURE = 5
+EXIT_IO_ERROR = 6
+
+
+def solver_failure_types() -> tuple[type[BaseException], ...]:
+    """The exception classes that mean "this analysis has no result" (imported lazily)."""
+    from fem_reference import FEMError
+    from hmps import HMPSDivergence
+
+    return (HMPSDivergence, FEMError, np.linalg.LinAlgError, ArithmeticError)
+
+
+def remedy(exc: BaseException) -> str:
+    """What a user can change after the solver failure ``exc``, one sentence."""
+    from fem_reference import FEMError
+    from hmps import HMPSDivergence
+
+    if isinstance(exc, HMPSDivergence):
+        text = str(exc)
+        if "mechanism" in text:
+            return "the design is a mechanism: check the supports and loads of the model"
+        return "lower [solver.hmps] courant, or use relaxation = \"newton\" (the default) or \"fire\""
+    if isinstance(exc, FEMError):
+        return "the FEM system is singular: a part the supports do not hold, or a load on supported nodes only; check [model]"
+    if isinstance(exc, MemoryError):
+        return "the analysis ran out of memory: lower [model] scale or use the hmps backend"
+    return "try the other backend (--backend hmps / fem-tl) or a smaller load factor"
+
+
+class RunFailure(RuntimeError):
+    """A run stopped by a solver failure at ``step``; its folder keeps the checkpoint before it."""
+
+    def __init__(self, step: int, cause: BaseException, run: Any) -> None:
+        self.step = step
+        self.cause = cause
+        self.run = run
+        text = " ".join(str(cause).split())
+        super().__init__(
+            f"step {step}: the analysis failed ({type(cause).__name__}: {text}); {remedy(cause)}. "
+            f"The run folder keeps its checkpoint before step {step}: change the setting in {run}/config.resolved.toml "
+            f"(docs/optimize.md, 'Resuming a run', says which may change) and continue with 'hmps-topopt resume {run}'"
+        )
+
+
+class StopOnSignal:
+    """While active, SIGINT and SIGTERM ask ``target.stop_requested`` to stop after the current
+    analysis; a second one raises :class:`KeyboardInterrupt` at once.
+
+    ``target`` is any object with a ``stop_requested`` attribute (the CA-IESO driver).  The
+    previous handlers are restored on exit; :attr:`signum` is the first signal received.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, target: Any) -> None:
+        self.target = target
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # noqa: ARG002
+        if self.signum is not None:
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+        self.signum = signum
+        self.target.stop_requested = signal.Signals(signum).name
+        log.warning("%s received: the run stops after the current analysis (send it again to stop at once)", signal.Signals(signum).name)
+
+    def __enter__(self) -> "StopOnSignal":
+        for s in self.SIGNALS:
+            try:
+                self._old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+__all__ = ["EXIT_IO_ERROR", "EXIT_SOLVER_FAILURE", "RunFailure", "StopOnSignal", "remedy", "solver_failure_types"]

@@ -1,0 +1,312 @@
+"""Faults during runs (issue 14): solver failures, damaged files, signals, full disks, locks, size.
+
+Every test injects the fault into a real run of a small configuration (the clamped beam at
+scale 0.15, 28 x 9 x 2 voxels, IESO to 50 % and 6 CA steps: 21 analyses, ~5 s) and checks
+what the user sees (one ``error:`` line, the exit status) and what the folder keeps.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optimize import runfolder
+from optimize.cli import main
+from voxel import io
+from voxel.model import FIXED_SOLID
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = """[model]
+problem = "clamped_beam"
+scale = 0.15
+[solver]
+backend = "hmps"
+[optimizer]
+volume_ratio = 0.5
+removal_rate = 0.05
+ca_rate = 0.02
+steps = 6
+stop_on_repeat = false
+stability = "off"
+"""
+#: HMPS's kinetic damping with a Courant number of 2 (the documented range allows it) blows up
+#: at its 8th step: the issue's reproduction of a divergence
+DIVERGING = SMALL + '[solver.hmps]\nrelaxation = "kinetic"\ncourant = 2.0\n'
+
+
+def _config(tmp_path: Path, text: str = SMALL, name: str = "small.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _one_error_line(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("error: ")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def _designs(run: Path) -> dict[str, np.ndarray]:
+    return {p.name: io.load_design(p).solid for p in sorted((run / "designs").glob("*.npz"))}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted run of :data:`SMALL`."""
+    tmp = tmp_path_factory.mktemp("reference")
+    assert main(["run", str(_config(tmp)), "-o", str(tmp / "run")]) == 0
+    return tmp / "run"
+
+
+def _same_run(a: Path, b: Path) -> None:
+    """Two runs made the same designs with the same compliances."""
+    da, db = _designs(a), _designs(b)
+    assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
+    ra, rb = runfolder.read_history(a / "history.csv"), runfolder.read_history(b / "history.csv")
+    assert [r["step"] for r in ra] == [r["step"] for r in rb]
+    # the same designs solved to the same residual (1e-4): a resumed backend starts without the
+    # multigrid's lambda_max estimate it held, so its Newton takes another path to that
+    # residual (measured 7.6e-7 on the first step after a resume); 1e-5 leaves 10x
+    np.testing.assert_allclose([float(r["compliance_J"]) for r in ra], [float(r["compliance_J"]) for r in rb], rtol=1e-5)
+
+
+# -- 1. solver failures ------------------------------------------------------------------------
+def test_a_divergence_is_one_error_line_and_the_run_resumes_after_a_change(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    cfg = _config(tmp_path, DIVERGING)
+    assert main(["analyze", str(cfg)]) == 5
+    line = _one_error_line(capsys.readouterr().err)
+    assert "HMPSDivergence" in line and "courant" in line
+    run = tmp_path / "run"
+    assert main(["run", str(cfg), "-o", str(run)]) == 5
+    line = _one_error_line(capsys.readouterr().err)
+    assert "step 0" in line and f"hmps-topopt resume {run}" in line
+    # the folder keeps a checkpoint (of step 0, written at the start) and says what happened
+    rows = runfolder.read_history(run / "history.csv")
+    assert rows[-1]["phase"] == "failed" and "HMPSDivergence" in rows[-1]["note"]
+    state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
+    assert state["step"] == 0
+    # a setting a resume may not change is refused; the one the error named is accepted
+    text = (run / "config.resolved.toml").read_text()
+    (run / "config.resolved.toml").write_text(text.replace("volume_ratio = 0.5", "volume_ratio = 0.4"))
+    assert main(["resume", str(run)]) == 2
+    assert "[optimizer]" in _one_error_line(capsys.readouterr().err)
+    (run / "config.resolved.toml").write_text(text.replace("courant = 2.0", "courant = 0.5"))
+    assert main(["resume", str(run)]) == 0
+    assert (run / "best.npz").exists() and runfolder.read_history(run / "history.csv")[0]["phase"] == "ieso"
+
+
+def test_a_singular_fem_system_is_a_solver_failure(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # a design that is one floating voxel away from its supports: FEM refuses it by name
+    cfg = _config(tmp_path, SMALL.replace('backend = "hmps"', 'backend = "fem-linear"'))
+    model_solid = np.zeros((28, 9, 2), bool)
+    model_solid[:2] = model_solid[-2:] = True  # the fixed end blocks only: the load pad floats
+    from voxel.config import load
+
+    m = load(cfg).build_model()
+    design = m.with_solid(model_solid | (m.kind == FIXED_SOLID))
+    io.save_design(tmp_path / "floating.npz", design)
+    assert main(["analyze", str(cfg), "--design", str(tmp_path / "floating.npz")]) == 5
+    assert "FEMError" in _one_error_line(capsys.readouterr().err)
+
+
+# -- 2. damaged files --------------------------------------------------------------------------
+def _damage(path: Path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "truncated":
+        path.write_bytes(bytes(data[: min(1000, len(data) // 2)]))  # the issue kept 1000 bytes
+    else:  # one bit flipped in the middle of the members
+        data[len(data) // 2] ^= 0x10
+        path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["truncated", "bit-flipped"])
+def test_a_damaged_checkpoint_falls_back_one_generation(tmp_path: Path, reference: Path, how: str, capsys: pytest.CaptureFixture) -> None:
+    run = tmp_path / "run"
+    assert main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0  # IESO only: 21 -> 14 analyses
+    capsys.readouterr()
+    last, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
+    prev, _, _ = runfolder._read_checkpoint(run / runfolder.PREVIOUS)
+    assert prev["step"] == last["step"] - 1
+    _damage(run / runfolder.CHECKPOINT, how)
+    state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
+    assert state["step"] == prev["step"] and state["_source"] == runfolder.PREVIOUS
+    # both damaged: one line that says so, no traceback
+    _damage(run / runfolder.PREVIOUS, how)
+    assert main(["resume", str(run)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "damaged" in line and "no good checkpoint" in line
+
+
+def test_resuming_from_the_previous_checkpoint_ends_like_an_uninterrupted_run(tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture) -> None:
+    run = tmp_path / "run"
+    assert main(["run", str(_config(tmp_path)), "-o", str(run)]) == 0
+    # as if killed while writing the last checkpoint: the current one damaged, the run not finished
+    state, response, arrays = runfolder._read_checkpoint(run / runfolder.PREVIOUS)
+    assert not state["finished"]
+    _damage(run / runfolder.CHECKPOINT, "truncated")
+    for f in ("best.npz", "report.md"):
+        (run / f).unlink()
+    assert main(["resume", str(run)]) == 0
+    assert "resuming from checkpoint.prev.npz" in capsys.readouterr().err
+    _same_run(run, reference)
+
+
+def test_damaged_designs_and_configs_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    cfg = _config(tmp_path)
+    good = tmp_path / "d.npz"
+    from voxel.config import load
+
+    io.save_design(good, load(cfg).build_model())
+    for how in ("truncated", "bit-flipped"):
+        bad = tmp_path / f"{how}.npz"
+        bad.write_bytes(good.read_bytes())
+        _damage(bad, how)
+        assert main(["analyze", str(cfg), "--design", str(bad)]) == 2
+        assert "design" in _one_error_line(capsys.readouterr().err)
+    garbage = tmp_path / "garbage.toml"
+    garbage.write_bytes(b"\x00\xff\xfe[model]\n\x00")
+    assert main(["analyze", str(garbage)]) == 2
+    _one_error_line(capsys.readouterr().err)
+
+
+# -- 3. signals --------------------------------------------------------------------------------
+def _start(cfg: Path, run: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "optimize.cli", "run", str(cfg), "-o", str(run)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_rows(run: Path, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    t0 = time.monotonic()
+    while len(runfolder.read_history(run / "history.csv")) < n:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.02)
+
+
+def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run(tmp_path: Path, reference: Path) -> None:
+    run = tmp_path / "run"
+    proc = _start(_config(tmp_path), run)
+    _wait_rows(run, 3, proc)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "stopped by SIGTERM" in err and f"hmps-topopt resume {run}" in err and "Traceback" not in err
+    state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
+    assert state["_source"] == runfolder.CHECKPOINT and not state["finished"] and not (run / "best.npz").exists()
+    assert main(["resume", str(run)]) == 0
+    _same_run(run, reference)
+
+
+def test_a_second_signal_stops_at_once_without_a_damaged_file(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    proc = _start(_config(tmp_path), run)
+    _wait_rows(run, 3, proc)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.3)  # two signals sent at once may arrive as one
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "Traceback" not in err and "hmps-topopt resume" in err
+    state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)  # reads back, checksum and all
+    assert state["_source"] == runfolder.CHECKPOINT
+    assert not list(run.glob(".*.tmp")) and not list(run.glob("*/.*.tmp"))  # no half-written file left
+    assert main(["resume", str(run)]) == 0
+
+
+# -- 4. full disk ------------------------------------------------------------------------------
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES])
+def test_a_failed_write_is_one_error_line_and_leaves_the_files_before_it(tmp_path: Path, reference: Path, code: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    run = tmp_path / "run"
+    real = np.savez
+    calls = {"n": 0}
+
+    def failing_savez(fh, **arrays):  # noqa: ANN001, ANN003, ANN202
+        calls["n"] += 1
+        if calls["n"] == 6:  # the 6th checkpoint: half of it written, then the disk is full
+            fh.write(b"PK\x03\x04 half a file")
+            raise OSError(code, os.strerror(code), str(run / runfolder.CHECKPOINT))
+        return real(fh, **arrays)
+
+    monkeypatch.setattr(runfolder.np, "savez", failing_savez)
+    before = {}
+
+    def snapshot(rec) -> None:  # noqa: ANN001
+        before.update({p.name: p.read_bytes() for p in run.glob("checkpoint*.npz")})
+
+    from optimize import driver
+
+    real_advance = driver.CAIESO.advance
+
+    def advance(self):  # noqa: ANN001, ANN202
+        snapshot(None)
+        return real_advance(self)
+
+    monkeypatch.setattr(driver.CAIESO, "advance", advance)
+    assert main(["run", str(_config(tmp_path)), "-o", str(run)]) == 6
+    line = _one_error_line(capsys.readouterr().err)
+    assert os.strerror(code) in line and f"hmps-topopt resume {run}" in line
+    # the checkpoints from before the failed write are untouched, and no temporary file is left
+    assert {p.name: p.read_bytes() for p in run.glob("checkpoint*.npz")} == before
+    assert not list(run.glob(".*.tmp"))
+    monkeypatch.undo()
+    assert main(["resume", str(run)]) == 0
+    _same_run(run, reference)
+
+
+# -- 5. one run per folder ---------------------------------------------------------------------
+def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    run = tmp_path / "run"
+    assert main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0
+    capsys.readouterr()
+    files = sorted(p.name for p in run.iterdir())
+    with runfolder.locked(run):
+        assert main(["resume", str(run)]) == 2
+        assert "in use" in _one_error_line(capsys.readouterr().err)
+        assert main(["run", str(_config(tmp_path)), "-o", str(run), "--force"]) == 2  # refused before clearing it
+        assert "in use" in _one_error_line(capsys.readouterr().err)
+        assert sorted(p.name for p in run.iterdir()) == files
+    # a process that takes the lock and dies without releasing it
+    code = f"import os; from optimize import runfolder\nwith runfolder.locked({str(run)!r}):\n    os.kill(os.getpid(), 9)"
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=60)
+    with runfolder.locked(run):
+        pass
+
+
+# -- 6. size guard -----------------------------------------------------------------------------
+def test_an_oversized_model_is_refused_with_an_estimate(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    huge = _config(tmp_path, '[model]\nproblem = "corner_block"\nscale = 40\n', "huge.toml")  # 1.7e10 voxels
+    t0 = time.perf_counter()
+    assert main(["analyze", str(huge)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "too large" in line and "TiB" in line and "--ignore-size" in line
+    assert main(["run", str(huge), "-o", str(tmp_path / "r")]) == 2
+    _one_error_line(capsys.readouterr().err)
+    assert main(["show", str(huge)]) == 0
+    assert "size: hmps on 16 965 120 000 voxels" in capsys.readouterr().out
+    assert time.perf_counter() - t0 < 10  # nothing was built
+    # a machine with 50 MiB: the demo is refused, and --ignore-size runs it
+    from voxel import sizing
+
+    monkeypatch.setattr(sizing, "available_memory", lambda: 50.0 * 2**20)
+    assert main(["analyze"]) == 2
+    capsys.readouterr()
+    assert main(["analyze", "--ignore-size"]) == 0
+
+
+def test_the_estimate_brackets_a_measured_peak() -> None:
+    # the sizing constants came from the corner block at 10 000x; the demo beam (1 380 voxels) is
+    # far from them, so only the order holds: the fixed part dominates, within 2x of 210 MiB
+    from voxel.sizing import BASE_BYTES, estimate
+
+    small = estimate((46, 15, 2), "hmps", available=None)
+    assert BASE_BYTES < small.memory < 2 * BASE_BYTES and small.fits
+    big = estimate((94, 30, 94), "fem-tl", available=4 * 2**30)
+    assert not big.fits and 4.0 * 2**30 < big.memory < 5.0 * 2**30  # measured peak 4.46 GiB

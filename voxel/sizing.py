@@ -1,0 +1,115 @@
+"""How much memory and time an analysis of a voxel box needs, before the model is built.
+
+The estimate is linear in the voxels of the box (every voxel solid: the first analysis of a
+run is the full domain) with a fixed part for the interpreter, numpy, scipy and numba.  The
+constants were measured as the peak resident memory and the wall time of ``hmps-topopt
+analyze`` on the corner block with a 4 x 4 load pad at 10 000x (2026-12-15, 2-core VM, a
+CA-IESO run beside it), at half scale (34 560 voxels) and full scale (265 080 voxels):
+
+=============  =================  =================  ====================
+backend        half block         full block         per voxel (slope)
+=============  =================  =================  ====================
+hmps           247 MiB, 4.8 s     547 MiB, 11.1 s    1.33 KiB, 42 us
+fem-linear     355 MiB, 5.3 s     1 497 MiB, 20.3 s  5.07 KiB, 77 us
+fem-tl         766 MiB, 13.2 s    4 572 MiB, 68.4 s  16.9 KiB, 260 us
+=============  =================  =================  ====================
+
+A judged CA-IESO analysis (a load path from zero, rates and a tangent eigen-solve) holds
+about half as much again and takes several solves: :func:`estimate` scales by
+:data:`JUDGED_MEMORY` and :data:`JUDGED_TIME`.  The times are rough (x2 either way on this
+shared machine); the memory is what the guard acts on.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+#: bytes per voxel and the fixed part [bytes], seconds per voxel, per backend (table above).
+PER_VOXEL = {"hmps": 1.33 * 1024, "fem-linear": 5.07 * 1024, "fem-tl": 16.9 * 1024}
+BASE_BYTES = 210 * 2**20
+SECONDS_PER_VOXEL = {"hmps": 42e-6, "fem-linear": 77e-6, "fem-tl": 260e-6}
+#: A judged analysis: memory x1.5 (the judgement's eigenvectors and warm starts beside the
+#: solve), time x5 (measured 4-6 solves per judged design on the half block's 10 000x run).
+JUDGED_MEMORY = 1.5
+JUDGED_TIME = 5.0
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Memory [bytes] and time [s] of one analysis of a voxel box, and what the machine has."""
+
+    voxels: int
+    backend: str
+    memory: float
+    seconds: float
+    available: float | None  # bytes the machine can give now (None: unknown)
+
+    @property
+    def fits(self) -> bool:
+        """Whether the memory estimate is within what is available (True when unknown)."""
+        return self.available is None or self.memory <= self.available
+
+    def line(self) -> str:
+        """One line for ``show`` and the refusal."""
+        have = f", {_bytes(self.available)} available" if self.available is not None else ""
+        n = f"{self.voxels:,}".replace(",", " ")
+        return f"{self.backend} on {n} voxels needs about {_bytes(self.memory)} of memory{have}; roughly {_seconds(self.seconds)} per analysis"
+
+
+def available_memory() -> float | None:
+    """``MemAvailable`` of ``/proc/meminfo`` [bytes], else the free physical pages, else None."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def estimate(shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0) -> Estimate:
+    """The estimate for a box of ``shape`` voxels analysed by ``backend``.
+
+    Parameters
+    ----------
+    shape : (nx, ny, nz)
+    backend : {"hmps", "fem-linear", "fem-tl"}
+    judged : bool
+        A CA-IESO run that judges every design on its load path.
+    available : float or None, optional
+        Bytes available (default: :func:`available_memory`).
+    """
+    if backend not in PER_VOXEL:
+        raise ValueError(f"no size estimate for backend {backend!r}; known: {', '.join(PER_VOXEL)}")
+    n = int(math.prod(int(s) for s in shape))
+    mem = BASE_BYTES + PER_VOXEL[backend] * n
+    sec = SECONDS_PER_VOXEL[backend] * n
+    if judged:
+        mem, sec = BASE_BYTES + (mem - BASE_BYTES) * JUDGED_MEMORY, sec * JUDGED_TIME
+    return Estimate(n, backend, mem, sec, available_memory() if available == -1.0 else available)
+
+
+def _bytes(b: float) -> str:
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
+        if b >= size:
+            return f"{b / size:.3g} {unit}"
+    return f"{b / 1024:.3g} KiB"
+
+
+def _seconds(s: float) -> str:
+    if s < 1:
+        return "under a second"
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 7200:
+        return f"{s / 60:.0f} min"
+    return f"{s / 3600:.1f} h"
+
+
+__all__ = ["Estimate", "available_memory", "estimate"]
