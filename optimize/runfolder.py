@@ -129,11 +129,19 @@ def append_history(path: Path, row: dict[str, Any]) -> None:
 
 
 def read_history(path: Path) -> list[dict[str, str]]:
-    """The rows of ``history.csv``."""
+    """The rows of ``history.csv``; a damaged file gives the rows before the damage (logged)."""
     if not path.exists():
         return []
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+    rows: list[dict[str, str]] = []
+    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
+        try:
+            for row in csv.DictReader(fh):
+                if None in row or any(v is None for v in row.values()):  # a cut or garbled line
+                    raise csv.Error(f"row {len(rows) + 1} is incomplete or has extra fields")
+                rows.append(row)
+        except csv.Error as exc:
+            log.warning("%s is damaged after row %d (%s); the rows after it are dropped", path, len(rows), exc)
+    return rows
 
 
 def truncate_history(path: Path, n_rows: int) -> None:

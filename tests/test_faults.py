@@ -171,6 +171,15 @@ def test_damaged_designs_and_configs_are_one_line(tmp_path: Path, capsys: pytest
         _damage(bad, how)
         assert main(["analyze", str(cfg), "--design", str(bad)]) == 2
         assert "design" in _one_error_line(capsys.readouterr().err)
+    # a history cut in the middle of a row (a kill during the append): the rows before it
+    run = tmp_path / "run"
+    assert main(["run", str(cfg), "-o", str(run), "--steps", "0"]) == 0
+    capsys.readouterr()
+    hist = run / "history.csv"
+    n = len(runfolder.read_history(hist))
+    text = hist.read_bytes()
+    hist.write_bytes(text[: len(text) - 40])
+    assert len(runfolder.read_history(hist)) == n - 1
     garbage = tmp_path / "garbage.toml"
     garbage.write_bytes(b"\x00\xff\xfe[model]\n\x00")
     assert main(["analyze", str(garbage)]) == 2
@@ -205,20 +214,43 @@ def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run
     _same_run(run, reference)
 
 
+def test_the_second_signal_raises_at_once_and_the_handlers_are_restored() -> None:
+    from types import SimpleNamespace
+
+    from optimize.faults import StopOnSignal
+
+    before = signal.getsignal(signal.SIGTERM)
+    target = SimpleNamespace(stop_requested=None)
+    with StopOnSignal(target) as sig:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)  # the handler runs between bytecodes
+        assert target.stop_requested == "SIGTERM" and sig.signum == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+#: The same run with analyses of ~1 s (kinetic damping to 1e-8 on the 92 x 30 x 2 beam): long
+#: enough that a second signal 0.2 s after the first lands inside an analysis
+SLOW = SMALL.replace("scale = 0.15", "scale = 0.5") + '[solver.hmps]\nrelaxation = "kinetic"\ntol = 1e-8\nmax_steps = 200000\n'
+
+
 def test_a_second_signal_stops_at_once_without_a_damaged_file(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    proc = _start(_config(tmp_path), run)
-    _wait_rows(run, 3, proc)
+    proc = _start(_config(tmp_path, SLOW), run)
+    _wait_rows(run, 2, proc)
+    time.sleep(0.3)  # into the next analysis (~0.9 s)
     proc.send_signal(signal.SIGINT)
-    time.sleep(0.3)  # two signals sent at once may arrive as one
+    time.sleep(0.2)  # two signals sent at once may arrive as one
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGINT, err
-    assert "Traceback" not in err and "hmps-topopt resume" in err
+    assert "stopped at once by SIGINT" in err and "Traceback" not in err and "hmps-topopt resume" in err
     state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)  # reads back, checksum and all
     assert state["_source"] == runfolder.CHECKPOINT
     assert not list(run.glob(".*.tmp")) and not list(run.glob("*/.*.tmp"))  # no half-written file left
-    assert main(["resume", str(run)]) == 0
+    # (resuming is the SIGTERM test's; this run's slow analyses would take a minute)
 
 
 # -- 4. full disk ------------------------------------------------------------------------------
