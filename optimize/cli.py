@@ -61,14 +61,9 @@ def _load_config(path: str | None) -> Config:
 
 def _size(cfg: Config, backend: str, judged: bool = False):  # noqa: ANN202
     """The memory and time estimate of ``cfg``'s model (before building it)."""
-    from voxel.problems import PROBLEMS
     from voxel.sizing import estimate
 
-    try:
-        shape = PROBLEMS[cfg.model.problem].shape(cfg.model.params)
-    except ValueError as exc:
-        raise ConfigError(f"{cfg.source}: [model] {exc}") from None
-    return estimate(shape, backend, judged=judged)
+    return estimate(cfg.model_shape(), backend, judged=judged)
 
 
 def _guard(cfg: Config, backend: str, ignore: bool, judged: bool = False) -> None:
@@ -113,6 +108,10 @@ def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
     ]
     if cfg is not None:
         rows.append(("solver", f"{cfg.solver.backend} at load factor {_g(cfg.solver.load_factor)}"))
+        if cfg.model.problem == "box":
+            from voxel import box
+
+            rows += box.describe(cfg.model.params, model)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from .model import Material, VoxelModel
+from . import box
 from .problems import PROBLEMS, build_model
 from .spec import allowed, build, param, spec_of
 
@@ -148,8 +149,22 @@ class Config:
         ConfigError
             If the parameters are valid one by one but not together (e.g. a scale too small).
         """
+        if self.model.problem == "box":
+            try:
+                return box.build(self.model.params, self.material.to_material())
+            except ValueError as exc:  # BoxError, and an unreadable STL
+                raise ConfigError(f"{self.source}: {exc}") from None
         try:
             return build_model(self.model.problem, self.model.params, self.material.to_material())
+        except ValueError as exc:
+            raise ConfigError(f"{self.source}: [model] {exc}") from None
+
+    def model_shape(self) -> tuple[int, int, int]:
+        """The voxel box of the model, without building it (for the size guard)."""
+        try:
+            if self.model.problem == "box":
+                return box.domain_shape(self.model.params)
+            return PROBLEMS[self.model.problem].shape(self.model.params)
         except ValueError as exc:
             raise ConfigError(f"{self.source}: [model] {exc}") from None
 
@@ -177,14 +192,20 @@ def _parse(data: dict[str, Any], source: str) -> Config:
         if key not in known_tables:
             raise ConfigError(f"{source}: unknown table or key {key!r}; known tables: {', '.join(f'[{t}]' for t in known_tables)}")
     if "model" not in data:
-        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, PROBLEMS))})")
+        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, [*PROBLEMS, 'box']))})")
     model_t = dict(_table(source, "model", data["model"]))
     problem = model_t.pop("problem", None)
     if problem is None:
-        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, PROBLEMS))}")
-    if problem not in PROBLEMS:
-        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, PROBLEMS))}, got {problem!r}")
-    params = _build_section(source, "model", PROBLEMS[problem].params, model_t)
+        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, [*PROBLEMS, 'box']))}")
+    if problem not in PROBLEMS and problem != "box":
+        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, [*PROBLEMS, 'box']))}, got {problem!r}")
+    if problem == "box":
+        try:
+            params = box.parse(model_t, base=str(Path(source).parent) if source != "<string>" else ".")
+        except box.BoxError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+    else:
+        params = _build_section(source, "model", PROBLEMS[problem].params, model_t)
     material = _build_section(source, "material", MaterialConfig, _table(source, "material", data.get("material", {})))
     solver_t = _table(source, "solver", data.get("solver", {}))
     hmps = _build_section(source, "solver.hmps", HMPSConfig, _table(source, "solver.hmps", solver_t.get("hmps", {})))
@@ -261,7 +282,10 @@ def _section_lines(name: str, obj: Any, extra: dict[str, Any] | None = None) -> 
 def dumps(cfg: Config) -> str:
     """Write a configuration as TOML text (absent optional keys stay absent)."""
     out = [f"# resolved from {cfg.source}", ""]
-    out += _section_lines("model", cfg.model.params, {"problem": cfg.model.problem})
+    if cfg.model.problem == "box":
+        out += box.dumps(cfg.model.params) + [""]
+    else:
+        out += _section_lines("model", cfg.model.params, {"problem": cfg.model.problem})
     out += _section_lines("material", cfg.material)
     out += _section_lines("solver", cfg.solver)
     out += _section_lines("solver.hmps", cfg.solver.hmps)
@@ -297,6 +321,12 @@ def reference_markdown() -> str:
 
     for name, prob in PROBLEMS.items():
         table(f"[model] problem = \"{name}\"", prob.params, (prob.factory.__doc__ or "").strip().splitlines()[0])
+    out.extend([
+        '## `[model] problem = "box"`', "",
+        "A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,",
+        "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys",
+        "and checks are in [problems.md](problems.md).", "",
+    ])
     table("[material]", MaterialConfig)
     table("[solver]", SolverConfig)
     table("[solver.hmps]", HMPSConfig, "Absent keys take the value of `preset`.")
