@@ -141,8 +141,14 @@ def fixed_settings(config: Config) -> dict[str, str]:
     opt = dataclasses.asdict(config.optimizer)
     for k in ("steps", "stop_on_repeat", "certify"):
         opt.pop(k, None)
+    if config.model.problem == "box":  # its canonical text: the STL path absolute, whatever folder the config sits in
+        from voxel import box
+
+        model = "\n".join(box.dumps(config.model.params))
+    else:
+        model = repr((config.model.problem, config.model.params))
     return {
-        "[model]": repr((config.model.problem, config.model.params)),
+        "[model]": model,
         "[material]": repr(config.material),
         "[solver] backend / load_factor": repr((config.solver.backend, config.solver.load_factor)),
         "[optimizer]": repr(sorted(opt.items())),

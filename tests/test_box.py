@@ -185,3 +185,14 @@ def test_every_small_example_runs_with_both_backends(tmp_path: Path, name: str, 
     # IESO to the example's target (--steps 0: with hmps, CA steps would make it a judged run, minutes)
     assert main(["run", str(EXAMPLES / f"{name}.toml"), "-o", str(out), "--backend", backend, "--steps", "0"]) == 0
     assert (out / "best.npz").exists()
+
+
+def test_an_stl_run_started_from_a_relative_path_resumes_from_anywhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the resolved configuration names the STL by its absolute path, and a resume compares the
+    # model in that canonical form (it would otherwise see a "changed" [model] and refuse)
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "run"
+    assert main(["run", "examples/box/stl_column.toml", "-o", str(out), "--steps", "0"]) == 0
+    monkeypatch.chdir(tmp_path)
+    (out / "best.npz").unlink()
+    assert main(["resume", str(out)]) == 0 and (out / "best.npz").exists()

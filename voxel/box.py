@@ -275,7 +275,7 @@ def dumps(p: BoxParams) -> list[str]:
     if p.shape is not None:
         lines.append(f"shape = {_toml(list(p.shape))}")
     else:
-        lines.append(f"domain = {_toml(str(Path(p.base) / p.domain) if not Path(p.domain).is_absolute() else p.domain)}")  # type: ignore[arg-type]
+        lines.append(f"domain = {_toml(str(_stl_path(p).resolve()))}")  # absolute: the resolved copy lives in the run folder
         if p.origin is not None:
             lines.append(f"origin = {_toml(list(p.origin))}")
     lines += [f"l0 = {p.l0!r}", f"symmetry = {_toml(list(p.symmetry))}", f"initial = {_toml(p.initial)}", f"name = {_toml(p.name)}", ""]
