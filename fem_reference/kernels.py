@@ -35,7 +35,13 @@ def reference_gradients(l0: float) -> tuple[np.ndarray, float]:
         Quadrature weight times Jacobian, ``l0^3 / 8`` [m^3] for every point.
     """
     pts = np.array([(x, y, z) for x in GAUSS_01 for y in GAUSS_01 for z in GAUSS_01])
-    dN = np.zeros((8, 8, 3))
+    return _shape_gradients(pts, l0), l0**3 / 8.0
+
+
+def _shape_gradients(pts: np.ndarray, l0: float) -> np.ndarray:
+    """Gradients [1/m] of the 8 trilinear shape functions (VTK corner order) at the points
+    ``pts`` of the unit cube (shape (m, 3)), for a cube of edge ``l0``: shape (m, 8, 3)."""
+    dN = np.zeros((len(pts), 8, 3))
     for g, s in enumerate(pts):
         for a, c in enumerate(CORNERS):
             f = np.where(c == 1, s, 1.0 - s)  # 1D factors
@@ -46,7 +52,7 @@ def reference_gradients(l0: float) -> tuple[np.ndarray, float]:
                     if e != d:
                         prod *= f[e]
                 dN[g, a, d] = prod / l0
-    return dN, l0**3 / 8.0
+    return dN
 
 
 @njit(cache=True)
@@ -157,18 +163,7 @@ def corner_gradients(l0: float) -> np.ndarray:
         (both VTK order): ``I + sum_a u_a (x) dN[c, a]`` is the exact Jacobian of the voxel's
         trilinear map there, the one :func:`optimize.stability.min_jacobian` tests.
     """
-    dN = np.zeros((8, 8, 3))
-    for g, s in enumerate(CORNERS.astype(np.float64)):
-        for a, c in enumerate(CORNERS):
-            f = np.where(c == 1, s, 1.0 - s)
-            df = np.where(c == 1, 1.0, -1.0)
-            for d in range(3):
-                prod = df[d]
-                for e in range(3):
-                    if e != d:
-                        prod *= f[e]
-                dN[g, a, d] = prod / l0
-    return dN
+    return _shape_gradients(CORNERS.astype(np.float64), l0)
 
 
 @njit(parallel=True, cache=True)
