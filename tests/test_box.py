@@ -196,3 +196,12 @@ def test_an_stl_run_started_from_a_relative_path_resumes_from_anywhere(tmp_path:
     monkeypatch.chdir(tmp_path)
     (out / "best.npz").unlink()
     assert main(["resume", str(out)]) == 0 and (out / "best.npz").exists()
+
+
+@pytest.mark.parametrize("backend", ["hmps", "fem-linear"])
+def test_the_full_scale_beam_twin_analyses_with_both_backends(backend: str, capsys: pytest.CaptureFixture) -> None:
+    # the full-scale twins are the built-ins' models (tested equal above), whose CA-IESO runs are
+    # tested at smaller scales; one analysis of the beam twin with each backend checks the box
+    # path end to end at full size (the block twin's would take ~30 s, so it is only built)
+    assert main(["analyze", str(EXAMPLES / "clamped_beam.toml"), "--backend", backend]) == 0
+    assert "converged         True" in capsys.readouterr().out
