@@ -152,6 +152,8 @@ def fixed_settings(config: Config) -> dict[str, str]:
         "[material]": repr(config.material),
         "[solver] backend / load_factor": repr((config.solver.backend, config.solver.load_factor)),
         "[optimizer]": repr(sorted(opt.items())),
+        # steps may change, but not across 0 when stability = "auto": that would switch judging
+        "whether designs are judged (stability, steps > 0)": repr(judged_run(config)),
     }
 
 
@@ -254,6 +256,10 @@ class CAIESO:
         """Continue from the run folder's checkpoint (history rows after it are dropped)."""
         state, response, arrays = rf.load_checkpoint(self.run / rf.CHECKPOINT)
         self.restored_from = state.get("_source", rf.CHECKPOINT)
+        damaged = self.run / rf.CHECKPOINT
+        if self.restored_from != rf.CHECKPOINT and damaged.exists():
+            # set aside, or the next checkpoint would keep it as the previous generation
+            damaged.replace(self.run / rf.DAMAGED_NAME)
         if arrays["solid"].shape != self.model.shape:
             raise rf.RunFolderError(f"{self.run}: the checkpoint's design grid {arrays['solid'].shape} is not the configuration's {self.model.shape}")
         fixed = state.get("fixed_config")
@@ -314,7 +320,7 @@ class CAIESO:
         :attr:`stop_requested`; then the folder holds that step's checkpoint and no report)."""
         while not self.finished:
             self.advance()
-            if self.stop_requested:
+            if self.stop_requested and not self.finished:  # a step that ended the run still gets its report
                 log.info("%s: stopped after step %d (%s)", self.run, self.step - 1, self.stop_requested)
                 return
         self.finish()

@@ -38,6 +38,14 @@ def solver_failure_types() -> tuple[type[BaseException], ...]:
     return (HMPSDivergence, FEMError, np.linalg.LinAlgError, ArithmeticError)
 
 
+def resumable(exc: BaseException) -> bool:
+    """Whether the remedy of ``exc`` is a setting a resume may change (docs/optimize.md,
+    "Resuming a run"): HMPS's relaxation settings, for a divergence that is no mechanism."""
+    from hmps import HMPSDivergence
+
+    return isinstance(exc, HMPSDivergence) and "mechanism" not in str(exc)
+
+
 def remedy(exc: BaseException) -> str:
     """What a user can change after the solver failure ``exc``, one sentence."""
     from fem_reference import FEMError
@@ -63,11 +71,13 @@ class RunFailure(RuntimeError):
         self.cause = cause
         self.run = run
         text = " ".join(str(cause).split())
-        super().__init__(
-            f"step {step}: the analysis failed ({type(cause).__name__}: {text}); {remedy(cause)}. "
-            f"The run folder keeps its checkpoint before step {step}: change the setting in {run}/config.resolved.toml "
-            f"(docs/optimize.md, 'Resuming a run', says which may change) and continue with 'hmps-topopt resume {run}'"
-        )
+        if resumable(cause):
+            then = (f"The run folder keeps its checkpoint before step {step}: change the setting in {run}/config.resolved.toml "
+                    f"and continue with 'hmps-topopt resume {run}'")
+        else:
+            then = (f"That is no setting a resume may change (docs/optimize.md, 'Faults during a run'): fix the configuration and "
+                    f"start a new run (hmps-topopt run CONFIG -o {run} --force)")
+        super().__init__(f"step {step}: the analysis failed ({type(cause).__name__}: {text}); {remedy(cause)}. {then}")
 
 
 class StopOnSignal:
@@ -105,4 +115,4 @@ class StopOnSignal:
             signal.signal(s, h)
 
 
-__all__ = ["EXIT_IO_ERROR", "EXIT_SOLVER_FAILURE", "RunFailure", "StopOnSignal", "remedy", "solver_failure_types"]
+__all__ = ["EXIT_IO_ERROR", "EXIT_SOLVER_FAILURE", "RunFailure", "StopOnSignal", "remedy", "resumable", "solver_failure_types"]

@@ -67,6 +67,8 @@ CHECKPOINT = "checkpoint.npz"
 #: The checkpoint one generation back, the fallback for a damaged :data:`CHECKPOINT`.
 PREVIOUS = "checkpoint.prev.npz"
 LOCK = ".lock"
+#: Where a damaged checkpoint is set aside when a resume falls back to :data:`PREVIOUS`.
+DAMAGED_NAME = "checkpoint.damaged.npz"
 #: What reading a damaged ``.npz`` raises: a truncated zip (BadZipFile, EOFError), a flipped
 #: bit (BadZipFile "Bad CRC-32", zlib.error, or our checksum's ValueError), a member or key
 #: gone (KeyError), garbage JSON (ValueError), an unreadable file (OSError).

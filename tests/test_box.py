@@ -205,3 +205,24 @@ def test_the_full_scale_beam_twin_analyses_with_both_backends(backend: str, caps
     # path end to end at full size (the block twin's would take ~30 s, so it is only built)
     assert main(["analyze", str(EXAMPLES / "clamped_beam.toml"), "--backend", backend]) == 0
     assert "converged         True" in capsys.readouterr().out
+
+
+def test_review_findings_overlapping_loads_stl_rounding_and_bad_meshes(tmp_path: Path) -> None:
+    # symmetric loads whose sum differs from its mirror image in the last bits are accepted
+    text = ('[model]\nproblem = "box"\nshape = [10, 3, 1]\nsymmetry = ["x"]\n[[model.support]]\nvoxels = [[0, 1], [0, 3], [0, 1]]\n'
+            '[[model.support]]\nvoxels = [[9, 10], [0, 3], [0, 1]]\n[[model.load]]\nface = "+y"\nforce = [0, -0.1, 0]\nspread = "even"\n'
+            '[[model.load]]\nnodes = [[0, 6], [3, 3], [0, 1]]\nforce = [0, -0.7, 0]\n[[model.load]]\nnodes = [[4, 10], [3, 3], [0, 1]]\nforce = [0, -0.7, 0]\n')
+    assert load_text(text).build_model().symmetry == ("x",)
+    # a region at the STL's own coordinates finds its nodes although the STL stores float32
+    write_stl(tmp_path / "cube.stl", _box_mesh(np.full(3, 0.1), np.full(3, 0.11)))
+    cfg = ('[model]\nproblem = "box"\ndomain = "cube.stl"\nl0 = 1e-3\n[[model.support]]\nbox = [[0.1, 0.11], [0.1, 0.101], [0.1, 0.11]]\n'
+           '[[model.load]]\nbox = [[0.1, 0.11], [0.11, 0.11], [0.1, 0.11]]\nforce = [0, -1, 0]\n')
+    m = load_text(cfg, str(tmp_path / "c.toml")).build_model()
+    assert m.shape == (10, 10, 10) and np.count_nonzero(m.loads[..., 1]) == 121
+    # a malformed ASCII STL (meshio exits on it) and an open mesh are one-line errors
+    (tmp_path / "two.stl").write_text("solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nendloop\nendfacet\nendsolid s\n")
+    write_stl(tmp_path / "open.stl", _box_mesh(np.zeros(3), np.full(3, 4e-3))[2:])  # the bottom face missing
+    for name, what in (("two.stl", "not a readable STL"), ("open.stl", "not closed")):
+        bad = cfg.replace("cube.stl", name).replace("0.1, 0.11", "0, 0.004").replace("0.1, 0.101", "0, 0.001").replace("0.11, 0.11", "0.004, 0.004")
+        with pytest.raises(ConfigError, match=what):
+            load_text(bad, str(tmp_path / "c.toml")).build_model()

@@ -342,3 +342,36 @@ def test_the_estimate_brackets_a_measured_peak() -> None:
     assert BASE_BYTES < small.memory < 2 * BASE_BYTES and small.fits
     big = estimate((94, 30, 94), "fem-tl", available=4 * 2**30)
     assert not big.fits and 4.0 * 2**30 < big.memory < 5.0 * 2**30  # measured peak 4.46 GiB
+
+
+def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(tmp_path: Path, reference: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    from optimize import driver
+
+    # a signal during the step that ends the run: the run still writes its report and exits 0
+    real = driver.CAIESO.advance
+
+    def advance(self):  # noqa: ANN001, ANN202
+        rec = real(self)
+        if self.finished:
+            self.stop_requested = "SIGTERM"
+        return rec
+
+    monkeypatch.setattr(driver.CAIESO, "advance", advance)
+    run = tmp_path / "run"
+    assert main(["run", str(_config(tmp_path)), "-o", str(run)]) == 0
+    assert (run / "report.md").exists() and (run / "best.npz").exists()
+    monkeypatch.undo()
+    # steps across 0 under stability = "auto" would switch judging on: refused
+    hm = tmp_path / "hm"
+    assert main(["run", str(_config(tmp_path, SMALL.replace('stability = "off"\n', ""), "auto.toml")), "-o", str(hm), "--steps", "0"]) == 0
+    capsys.readouterr()
+    text = (hm / "config.resolved.toml").read_text()
+    (hm / "config.resolved.toml").write_text(text.replace("steps = 0", "steps = 3"))
+    assert main(["resume", str(hm)]) == 2
+    assert "judged" in _one_error_line(capsys.readouterr().err)
+    # a resume from the previous checkpoint sets the damaged one aside: the next save keeps a good previous one
+    _damage(run / runfolder.CHECKPOINT, "bit-flipped")
+    (run / "best.npz").unlink()
+    assert main(["resume", str(run)]) == 0
+    assert (run / runfolder.DAMAGED_NAME).exists()
+    runfolder._read_checkpoint(run / runfolder.PREVIOUS)  # reads back

@@ -319,7 +319,9 @@ def _stl_path(p: BoxParams) -> Path:
 def _axis_index(lo: float, hi: float, n: int, l0: float, origin: float) -> np.ndarray:
     """Indices ``i`` in 0..n-1 whose coordinate ``origin + l0 i`` (nodes) lies in [lo, hi]."""
     x = origin + l0 * np.arange(n)
-    tol = 1e-9 * l0
+    # an STL domain's origin (its lowest corner) carries float32 rounding, 6e-8 of the
+    # coordinate: 2e-7 of it plus 1e-6 voxel for the arithmetic
+    tol = 1e-6 * l0 + 2e-7 * max(abs(origin), abs(origin + l0 * n))
     return np.flatnonzero((x >= lo - tol) & (x <= hi + tol))
 
 
@@ -368,7 +370,8 @@ def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float,
     else:  # point
         idx = []
         for a in range(3):
-            i = int(round((r.value[a] - origin[a]) / l0))
+            v = (r.value[a] - origin[a]) / l0
+            i = int(round(v)) if math.isfinite(v) and abs(v) < 10 * MAX_SIDE else -1
             if not 0 <= i <= shape[a]:
                 raise BoxError(f"{where}: point {AXES[a]} = {r.value[a]:g} m is outside the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
             idx.append(np.array([i]))
@@ -396,18 +399,26 @@ def _nodes_of(voxels: np.ndarray) -> np.ndarray:
     return out
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal up to rounding (sums of overlapping loads differ in the last bits when mirrored)."""
+    scale = max(float(np.abs(a).max(initial=0.0)), float(np.abs(b).max(initial=0.0)), 1e-300)
+    return bool(np.allclose(a, b, rtol=0.0, atol=1e-12 * scale))
+
+
 def _first_asymmetric(fields: list[np.ndarray], axes: tuple[str, ...], vector: bool) -> tuple[int, str] | None:
-    """The first entry whose mirror image no entry (itself included) reproduces, and the axis."""
+    """The first entry whose mirror image no entry (itself included) reproduces, and the axis
+    (None: the entries are symmetric as a whole)."""
+    if not fields:
+        return None
     for ax_name in axes:
         ax = AXES.index(ax_name)
-        total = sum(fields) if fields else None
-        if total is None or np.array_equal(mirror_field(total, ax, vector) if vector else mirror_field(total, ax, False), total):
+        total = sum(fields)
+        if _same(mirror_field(total, ax, vector), total):
             continue
         for i, f in enumerate(fields):
             m = mirror_field(f, ax, vector)
-            if not any(np.array_equal(m, g) for g in fields):
+            if not any(_same(m, g) for g in fields):
                 return i, ax_name
-        return 0, ax_name
     return None
 
 
@@ -433,7 +444,10 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
 
         tri = read_stl(_stl_path(p))
         origin = np.array(p.origin) if p.origin is not None else tri.reshape(-1, 3).min(axis=0)
-        inside, vol_mesh = voxelize(tri, shape, l0, origin)
+        try:
+            inside, vol_mesh = voxelize(tri, shape, l0, origin)
+        except ValueError as exc:
+            raise BoxError(f"[model]: domain {p.domain}: {exc}") from None
         if not inside.any():
             raise BoxError(f"[model]: domain {p.domain} has no voxel centre inside it at l0 = {l0} m")
         vol_vox = float(inside.sum()) * l0**3
@@ -499,7 +513,8 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
     for ax_name in p.symmetry:
         ax = AXES.index(ax_name)
         if not np.array_equal(mirror_field(inside, ax, False), inside):
-            raise BoxError(f"[model]: the domain {p.domain or ''} is not mirror-symmetric about the {ax_name} mid-plane, but symmetry lists {ax_name!r}")
+            hint = " (its voxel box is rounded up from the mesh's lowest corner: an origin that centres the part may restore it)" if p.domain else ""
+            raise BoxError(f"[model]: the domain {p.domain or ''} is not mirror-symmetric about the {ax_name} mid-plane, but symmetry lists {ax_name!r}{hint}")
     try:
         model = VoxelModel(solid=solid, kind=kind, l0=l0, material=material, fixed=fixed, loads=loads, symmetry=p.symmetry, name=p.name)
     except ValueError as exc:

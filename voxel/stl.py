@@ -12,6 +12,10 @@ and each crossing would count twice).  trimesh was considered and not added: its
 inside test needs rtree or embree (compiled extras) for the same answer, and this file is
 the whole of what the project needs (docs/problems.md).
 
+A mesh that is not closed is refused where a voxel-centre column crosses its surface an odd
+number of times; a hole in a face parallel to z is not seen by this test (no column crosses
+that face), and such a mesh voxelises as if the hole were closed.
+
 Voxelisation error: a voxel is counted by its centre, so the error in volume is a surface
 effect, about +-1/2 voxel layer over the surface with cancelling signs; for a sphere of
 radius R = k l0 the measured relative error stays within 3 / (2 k) (the surface layer
@@ -43,7 +47,7 @@ def read_stl(path: str | Path) -> np.ndarray:
         raise ValueError(f"{path}: no such STL file")
     try:
         mesh = meshio.read(path, file_format="stl")
-    except Exception as exc:  # meshio raises many types for a bad file  # noqa: BLE001
+    except (Exception, SystemExit) as exc:  # meshio raises many types for a bad file, and exits on some ASCII ones  # noqa: BLE001
         raise ValueError(f"{path}: not a readable STL file ({type(exc).__name__}: {exc})") from None
     cells = [c.data for c in mesh.cells if c.type == "triangle"]
     if not cells or not sum(len(c) for c in cells):
@@ -94,6 +98,9 @@ def voxelize(tri: np.ndarray, shape: tuple[int, int, int], l0: float, origin: np
         z = l1 * z1 + l2 * z2 + l3 * z3
         for i, j, zz in zip(*np.nonzero(hit), z[hit]):
             crossings[(ix0[t] + i) * ny + iy0[t] + j].append(float(zz))
+    odd = sum(len(zs) % 2 for zs in crossings)
+    if odd:
+        raise ValueError(f"the mesh is not closed: {odd} of the {nx * ny} voxel-centre columns cross its surface an odd number of times (a hole, or a face missing)")
     inside = np.zeros(shape, dtype=bool)
     for k, zs in enumerate(crossings):
         if zs:
