@@ -226,3 +226,10 @@ def test_review_findings_overlapping_loads_stl_rounding_and_bad_meshes(tmp_path:
         bad = cfg.replace("cube.stl", name).replace("0.1, 0.11", "0, 0.004").replace("0.1, 0.101", "0, 0.001").replace("0.11, 0.11", "0.004, 0.004")
         with pytest.raises(ConfigError, match=what):
             load_text(bad, str(tmp_path / "c.toml")).build_model()
+
+
+def test_a_point_far_outside_is_a_one_line_error() -> None:
+    # 1e308 m over l0 overflows to inf: refused as outside the domain, not an OverflowError
+    text = BASE.format(sym="[]", extra="", sup="[[0, 1], [0, 4], [0, 2]]", load="[[10, 10], [0, 4], [0, 2]]").replace("nodes = [[10, 10], [0, 4], [0, 2]]", "point = [1e308, 0, 0]")
+    with pytest.raises(ConfigError, match=r"\[\[model.load\]\] #1: point x = 1e\+308 m is outside the domain"):
+        load_text(text).build_model()
