@@ -370,8 +370,8 @@ def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float,
     else:  # point
         idx = []
         for a in range(3):
-            v = (r.value[a] - origin[a]) / l0
-            i = int(round(v)) if math.isfinite(v) and abs(v) < 10 * MAX_SIDE else -1
+            d = float(r.value[a]) - float(origin[a])
+            i = int(round(d / l0)) if abs(d) < 10 * MAX_SIDE * l0 else -1  # far outside: no overflow
             if not 0 <= i <= shape[a]:
                 raise BoxError(f"{where}: point {AXES[a]} = {r.value[a]:g} m is outside the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
             idx.append(np.array([i]))
