@@ -46,7 +46,9 @@ from typing import Any
 
 import numpy as np
 
-from .model import AXES, DESIGN, FIXED_SOLID, FIXED_VOID, Material, VoxelModel, mirror_field, voxels_touching
+from .model import AXES, DESIGN, FIXED_SOLID, FIXED_VOID, Material, VoxelModel, mirror_field, node_counts, voxels_touching
+from .problems import pad_weights
+from .spec import toml_value
 
 log = logging.getLogger(__name__)
 
@@ -257,40 +259,28 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
 
 
 # -- to TOML (config.resolved.toml) ------------------------------------------------------------
-def _toml(v: Any) -> str:
-    import json
-
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    return "[" + ", ".join(_toml(x) for x in v) + "]"
-
-
 def dumps(p: BoxParams) -> list[str]:
     """The ``[model]`` table and its arrays of tables, as TOML lines (read back by :func:`parse`)."""
     lines = ["[model]", 'problem = "box"']
     if p.shape is not None:
-        lines.append(f"shape = {_toml(list(p.shape))}")
+        lines.append(f"shape = {toml_value(list(p.shape))}")
     else:
-        lines.append(f"domain = {_toml(str(_stl_path(p).resolve()))}")  # absolute: the resolved copy lives in the run folder
+        lines.append(f"domain = {toml_value(str(_stl_path(p).resolve()))}")  # absolute: the resolved copy lives in the run folder
         if p.origin is not None:
-            lines.append(f"origin = {_toml(list(p.origin))}")
-    lines += [f"l0 = {p.l0!r}", f"symmetry = {_toml(list(p.symmetry))}", f"initial = {_toml(p.initial)}", f"name = {_toml(p.name)}", ""]
+            lines.append(f"origin = {toml_value(list(p.origin))}")
+    lines += [f"l0 = {p.l0!r}", f"symmetry = {toml_value(list(p.symmetry))}", f"initial = {toml_value(p.initial)}", f"name = {toml_value(p.name)}", ""]
 
     def region(r: Region) -> str:
         v = [list(x) for x in r.value] if r.kind in ("voxels", "box", "nodes") else r.value
-        return f"{r.kind} = {_toml(v)}"
+        return f"{r.kind} = {toml_value(v)}"
 
     for s in p.supports:
-        lines += ["[[model.support]]", region(s.region), f"fix = {_toml(s.fix)}", f"fixed_solid = {_toml(s.fixed_solid)}", ""]
+        lines += ["[[model.support]]", region(s.region), f"fix = {toml_value(s.fix)}", f"fixed_solid = {toml_value(s.fixed_solid)}", ""]
     for ld in p.loads:
-        lines += ["[[model.load]]", region(ld.region), f"force = {_toml(list(ld.force))}", f"spread = {_toml(ld.spread)}", f"pad = {_toml(ld.pad)}", ""]
+        lines += ["[[model.load]]", region(ld.region), f"force = {toml_value(list(ld.force))}", f"spread = {toml_value(ld.spread)}", f"pad = {toml_value(ld.pad)}", ""]
     for key, entries in (("void", p.voids), ("solid", p.solids)):
         for e in entries:
-            lines += [f"[[model.{key}]]", region(e.region), f"passive = {_toml(e.passive)}", ""]
+            lines += [f"[[model.{key}]]", region(e.region), f"passive = {toml_value(e.passive)}", ""]
     return lines
 
 
@@ -325,32 +315,40 @@ def _axis_index(lo: float, hi: float, n: int, l0: float, origin: float) -> np.nd
     return np.flatnonzero((x >= lo - tol) & (x <= hi + tol))
 
 
-def _voxel_mask(where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray) -> np.ndarray:
-    mask = np.zeros(shape, dtype=bool)
-    if r.kind == "voxels":
-        for a, (lo, hi) in enumerate(r.value):
-            if lo < 0 or hi > shape[a] or lo == hi:
-                raise BoxError(f"{where}: voxels[{AXES[a]}] = [{lo}, {hi}] is {'empty' if lo == hi else 'outside'} the domain's 0..{shape[a]} (half-open voxel ranges)")
-        (x0, x1), (y0, y1), (z0, z1) = r.value
-        mask[x0:x1, y0:y1, z0:z1] = True
-        return mask
-    # box: voxel centres inside
-    idx = [_axis_index(lo, hi, shape[a], l0, origin[a] + 0.5 * l0) for a, (lo, hi) in enumerate(r.value)]
+def _check_voxel_ranges(where: str, r: Region, shape: tuple[int, int, int]) -> None:
+    """A ``voxels`` region: half-open ranges inside the domain, none empty."""
+    for a, (lo, hi) in enumerate(r.value):
+        if lo < 0 or hi > shape[a] or lo == hi:
+            raise BoxError(f"{where}: voxels[{AXES[a]}] = [{lo}, {hi}] is {'empty' if lo == hi else 'outside'} the domain's 0..{shape[a]} (half-open voxel ranges)")
+
+
+def _box_index(where: str, r: Region, counts: tuple[int, ...], l0: float, start: np.ndarray, what: str, origin: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarray]:
+    """A ``box`` region: per axis, the indices of the points ``start + l0 i`` (voxel centres or
+    nodes, ``counts`` of them) inside it; an axis with none is an error."""
+    idx = [_axis_index(lo, hi, counts[a], l0, start[a]) for a, (lo, hi) in enumerate(r.value)]
     for a, ix in enumerate(idx):
         if not len(ix):
             lo, hi = r.value[a]
-            raise BoxError(f"{where}: box[{AXES[a]}] = [{lo:g}, {hi:g}] m holds no voxel centre of the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
-    mask[np.ix_(*idx)] = True
+            raise BoxError(f"{where}: box[{AXES[a]}] = [{lo:g}, {hi:g}] m holds no {what} of the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
+    return idx
+
+
+def _voxel_mask(where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray) -> np.ndarray:
+    mask = np.zeros(shape, dtype=bool)
+    if r.kind == "voxels":
+        _check_voxel_ranges(where, r, shape)
+        (x0, x1), (y0, y1), (z0, z1) = r.value
+        mask[x0:x1, y0:y1, z0:z1] = True
+        return mask
+    mask[np.ix_(*_box_index(where, r, shape, l0, origin + 0.5 * l0, "voxel centre", origin, shape))] = True
     return mask
 
 
 def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray, spread: str) -> np.ndarray:
     """Per-node weights (sum 1) of a load region, shape (nx+1, ny+1, nz+1)."""
     nshape = tuple(s + 1 for s in shape)
-    if r.kind == "voxels":
-        for a, (lo, hi) in enumerate(r.value):
-            if lo < 0 or hi > shape[a] or lo == hi:
-                raise BoxError(f"{where}: voxels[{AXES[a]}] = [{lo}, {hi}] is {'empty' if lo == hi else 'outside'} the domain's 0..{shape[a]}")
+    if r.kind == "voxels":  # the nodes of those voxels
+        _check_voxel_ranges(where, r, shape)
         idx = [np.arange(lo, hi + 1) for lo, hi in r.value]
     elif r.kind == "nodes":
         for a, (lo, hi) in enumerate(r.value):
@@ -358,11 +356,7 @@ def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float,
                 raise BoxError(f"{where}: nodes[{AXES[a]}] = [{lo}, {hi}] is outside the domain's nodes 0..{shape[a]} (inclusive node ranges)")
         idx = [np.arange(lo, hi + 1) for lo, hi in r.value]
     elif r.kind == "box":
-        idx = [_axis_index(lo, hi, nshape[a], l0, origin[a]) for a, (lo, hi) in enumerate(r.value)]
-        for a, ix in enumerate(idx):
-            if not len(ix):
-                lo, hi = r.value[a]
-                raise BoxError(f"{where}: box[{AXES[a]}] = [{lo:g}, {hi:g}] m holds no node of the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
+        idx = _box_index(where, r, nshape, l0, origin, "node", origin, shape)
     elif r.kind == "face":
         a = AXES.index(r.value[1])
         idx = [np.arange(n) for n in nshape]
@@ -379,23 +373,8 @@ def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float,
     if spread == "even":
         out[np.ix_(*idx)] = 1.0 / math.prod(len(ix) for ix in idx)
         return out
-    per_axis = []
-    for ix in idx:
-        w = np.ones(len(ix))
-        if len(ix) > 1:
-            w[[0, -1]] = 0.5
-        per_axis.append(w / w.sum())
+    per_axis = [pad_weights(len(ix) - 1) if len(ix) > 1 else np.ones(1) for ix in idx]  # the built-ins' pad weights
     out[np.ix_(*idx)] = np.einsum("i,j,k->ijk", *per_axis)
-    return out
-
-
-def _nodes_of(voxels: np.ndarray) -> np.ndarray:
-    """The corner nodes of the voxels in ``voxels``, bool (nx+1, ny+1, nz+1)."""
-    out = np.zeros(tuple(s + 1 for s in voxels.shape), dtype=bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                out[dx : dx + voxels.shape[0], dy : dy + voxels.shape[1], dz : dz + voxels.shape[2]] |= voxels
     return out
 
 
@@ -479,7 +458,7 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
         m = _voxel_mask(where, s.region, shape, l0, origin)
         if not (m & solid).any():
             raise BoxError(f"{where}: its region touches no solid voxel")
-        nodes = _nodes_of(m)  # every node of the region's voxels
+        nodes = node_counts(m) > 0  # every node of the region's voxels
         f = np.zeros(nshape + (3,), dtype=bool)
         for comp in s.fix:
             f[..., AXES.index(comp)] = nodes
@@ -490,7 +469,7 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
     kind[fixed_solid] = FIXED_SOLID
     loads = np.zeros(nshape + (3,))
     load_fields = []
-    solid_nodes = _nodes_of(solid)
+    solid_nodes = node_counts(solid) > 0
     for i, ld in enumerate(p.loads, 1):
         where = f"[[model.load]] #{i}"
         w = _node_weights(where, ld.region, shape, l0, origin, ld.spread)
@@ -543,7 +522,7 @@ def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
         rows.append(("domain", rep))
     for i, s in enumerate(p.supports, 1):
         m = _voxel_mask("", s.region, shape, p.l0, origin)
-        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {int(_nodes_of(m).sum())} nodes" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
+        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {int((node_counts(m) > 0).sum())} nodes" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
     for i, ld in enumerate(p.loads, 1):
         w = _node_weights("", ld.region, shape, p.l0, origin, ld.spread)
         f = ", ".join(f"{v:g}" for v in ld.force)

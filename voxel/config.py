@@ -20,7 +20,6 @@ Layout (every table and key optional except ``[model] problem``)::
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import tomllib
 from dataclasses import dataclass, field
@@ -31,7 +30,7 @@ from typing import Any
 from .model import Material, VoxelModel
 from . import box
 from .problems import PROBLEMS, build_model
-from .spec import allowed, build, param, spec_of
+from .spec import allowed, build, param, spec_of, toml_value
 
 
 class ConfigError(ValueError):
@@ -186,19 +185,23 @@ def _build_section(source: str, section: str, cls: type, table: dict[str, Any], 
         raise ConfigError(f"{source}: [{section}] {exc}") from None
 
 
+#: Every value of ``[model] problem``: the registered problems and the user's own box.
+PROBLEM_NAMES = (*PROBLEMS, "box")
+
+
 def _parse(data: dict[str, Any], source: str) -> Config:
     known_tables = ("model", "material", "solver", "optimizer")
     for key in data:
         if key not in known_tables:
             raise ConfigError(f"{source}: unknown table or key {key!r}; known tables: {', '.join(f'[{t}]' for t in known_tables)}")
     if "model" not in data:
-        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, [*PROBLEMS, 'box']))})")
+        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, PROBLEM_NAMES))})")
     model_t = dict(_table(source, "model", data["model"]))
     problem = model_t.pop("problem", None)
     if problem is None:
-        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, [*PROBLEMS, 'box']))}")
-    if problem not in PROBLEMS and problem != "box":
-        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, [*PROBLEMS, 'box']))}, got {problem!r}")
+        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, PROBLEM_NAMES))}")
+    if problem not in PROBLEM_NAMES:
+        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, PROBLEM_NAMES))}, got {problem!r}")
     if problem == "box":
         try:
             params = box.parse(model_t, base=str(Path(source).parent) if source != "<string>" else ".")
@@ -255,27 +258,17 @@ def load_demo() -> Config:
 
 
 # -- writing ----------------------------------------------------------------------------
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
 def _section_lines(name: str, obj: Any, extra: dict[str, Any] | None = None) -> list[str]:
     lines = [f"[{name}]"]
     for k, v in (extra or {}).items():
-        lines.append(f"{k} = {_toml_value(v)}")
+        lines.append(f"{k} = {toml_value(v)}")
     for f in dataclasses.fields(obj):
         if "spec" not in f.metadata:
             continue
         v = getattr(obj, f.name)
         if v is None:
             continue
-        lines.append(f"{f.name} = {_toml_value(v)}")
+        lines.append(f"{f.name} = {toml_value(v)}")
     return lines + [""]
 
 
@@ -315,7 +308,7 @@ def reference_markdown() -> str:
             if "spec" not in f.metadata:
                 continue
             s = spec_of(f)
-            default = "(preset / backend)" if f.default is None else f"`{_toml_value(f.default)}`"
+            default = "(preset / backend)" if f.default is None else f"`{toml_value(f.default)}`"
             out.append(f"| `{f.name}` | {default} | {allowed(s)} | {s.unit or '-'} | {s.doc} |")
         out.append("")
 

@@ -145,6 +145,17 @@ def mirror_field(values: np.ndarray, axis: int, vector: bool) -> np.ndarray:
     return out
 
 
+def node_counts(voxel_mask: np.ndarray) -> np.ndarray:
+    """How many voxels of ``voxel_mask`` share each node, int8, shape (nx+1, ny+1, nz+1), 0..8
+    (``> 0``: the nodes of those voxels; the adjoint of :func:`voxels_touching`)."""
+    nx, ny, nz = voxel_mask.shape
+    count = np.zeros((nx + 1, ny + 1, nz + 1), dtype=np.int8)
+    s = voxel_mask.astype(np.int8)
+    for dx, dy, dz in CORNERS:
+        count[dx : dx + nx, dy : dy + ny, dz : dz + nz] += s
+    return count
+
+
 def voxels_touching(node_mask: np.ndarray) -> np.ndarray:
     """Voxels with at least one corner in ``node_mask``.
 
@@ -345,15 +356,7 @@ class VoxelModel:
     def solid_per_node(self) -> np.ndarray:
         """Number of solid voxels sharing each node, int8, shape (nx+1, ny+1, nz+1), 0..8."""
 
-        def build() -> np.ndarray:
-            count = np.zeros(self.node_shape, dtype=np.int8)
-            s = self.solid.astype(np.int8)
-            for dx, dy, dz in CORNERS:
-                nx, ny, nz = self.shape
-                count[dx : dx + nx, dy : dy + ny, dz : dz + nz] += s
-            return count
-
-        return self._cached("solid_per_node", build)
+        return self._cached("solid_per_node", lambda: node_counts(self.solid))
 
     @property
     def active_nodes(self) -> np.ndarray:

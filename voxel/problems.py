@@ -81,7 +81,7 @@ def _scaled(n_full: int, scale: float, name: str, minimum: int, even: bool) -> i
     return int(n)
 
 
-def _pad_weights(width: int) -> np.ndarray:
+def pad_weights(width: int) -> np.ndarray:
     """The ``width + 1`` node-line weights (1/2, 1, ..., 1, 1/2) / width of a pressure spread
     evenly over ``width`` voxels (sum 1)."""
     along = np.ones(width + 1)
@@ -174,7 +174,7 @@ def clamped_beam(
         if load_width % 2 or load_width > free_span:
             raise ValueError(f"load_width must be even and at most the free span ({free_span} voxels), got {load_width}")
         h = load_width // 2
-        loads[nx // 2 - h : nx // 2 + h + 1, iy, :, 1] = -P * np.outer(_pad_weights(load_width), TENT_WEIGHTS)
+        loads[nx // 2 - h : nx // 2 + h + 1, iy, :, 1] = -P * np.outer(pad_weights(load_width), TENT_WEIGHTS)
     return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("x",), f"clamped_beam(scale={scale:g}, {load_edge}" + (f", pad {load_width})" if load_width else ")"))
 
 
@@ -234,7 +234,7 @@ def corner_block(
         if load_width % 2 or load_width > span:
             raise ValueError(f"load_width must be even and at most the span between the columns ({span} voxels), got {load_width}")
         h = load_width // 2
-        along = _pad_weights(load_width)
+        along = pad_weights(load_width)
         loads[c - h : c + h + 1, ny, c - h : c + h + 1, 1] = -P * np.outer(along, along)
     elif load_spread == "tent":
         loads[c - 1 : c + 2, ny, c - 1 : c + 2, 1] = -P * np.outer(TENT_WEIGHTS, TENT_WEIGHTS)

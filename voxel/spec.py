@@ -8,6 +8,7 @@ the generated configuration reference (``docs/config.md``).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -139,3 +140,16 @@ def build(cls: type, values: dict[str, Any]) -> Any:
         except ValueError as exc:
             raise ValueError(f"{key}: {exc}") from None
     return cls(**kwargs)
+
+
+def toml_value(v: Any) -> str:
+    """A value as TOML text: booleans, numbers, strings, and (nested) lists of them."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
