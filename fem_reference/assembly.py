@@ -157,7 +157,8 @@ def solve_linear(
     ----------
     method : {"auto", "direct", "amg", "gmg"}
         ``auto`` is direct up to ``direct_max_dofs`` unknowns, AMG above.  ``gmg`` needs
-        ``model`` and ``dofs`` and falls back to AMG-CG (with a warning) if its CG fails.
+        ``model`` and ``dofs`` and falls back to AMG-CG (with a warning, and the rigid-body
+        modes computed then if ``modes`` is not given) if its CG fails.
     modes : ndarray, optional
         Near-null space for AMG (the rigid-body modes; without them CG needed 1239
         iterations instead of 35 on the corner block, per the prototype).
@@ -185,6 +186,8 @@ def solve_linear(
             log.warning("GMG-CG stopped (%s, relative residual %.2e after %d iterations); solving by AMG-CG", info["cg_status"], info["cg_residual"], info["cg_iterations"])
             use_direct = False
             method = "amg"
+            if modes is None:
+                modes = rigid_body_modes(model, dofs)
     if use_direct:
         lu = lu_factor(K, order)
         x = lu.solve(f)

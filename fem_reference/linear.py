@@ -102,7 +102,7 @@ class LinearFEMBackend:
         if not np.any(f):
             raise FEMError("the loads act only on supported components: nothing to solve")
         method = auto_solver(model, dofs.n_free, self.direct_max_dofs) if self.linear_solver == "auto" else self.linear_solver
-        modes = rigid_body_modes(model, dofs) if method in ("amg", "gmg") else None  # gmg's fallback is AMG
+        modes = rigid_body_modes(model, dofs) if method == "amg" else None  # (GMG computes them only if it falls back to AMG)
         order = nested_dissection(model, dofs) if method == "direct" and min(model.shape) > THIN_VOXELS else None
         x, info = solve_linear(K, f, method, modes, self.direct_max_dofs, self.cg_rtol, model=model, dofs=dofs, order=order)
         u = dofs.to_grid(model, x)

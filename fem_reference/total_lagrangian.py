@@ -88,11 +88,11 @@ class TLSystem:
     dN: np.ndarray
     w: float
     f_ref: np.ndarray
+    #: Shape-function gradients at the corners (:func:`fem_reference.kernels.corner_gradients`).
+    dN_corner: np.ndarray
     #: The free DOFs' nested-dissection order for the sparse LU on 3D models (None: SuperLU's
     #: own ordering, kept on plate-like models, where nothing is to change).
     order: np.ndarray | None = None
-    #: Shape-function gradients at the corners (:func:`fem_reference.kernels.corner_gradients`).
-    dN_corner: np.ndarray | None = None
     _mg: MultigridSolver | None = None
 
     @classmethod
@@ -109,7 +109,7 @@ class TLSystem:
         if not np.any(f_ref):
             raise FEMError("the loads act only on supported components: nothing to solve")
         order = nested_dissection(model, dofs) if min(model.shape) > THIN_VOXELS else None
-        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, order, KN.corner_gradients(model.l0))
+        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, KN.corner_gradients(model.l0), order)
 
     def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
         """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
@@ -125,8 +125,6 @@ class TLSystem:
 
     def min_jacobian(self, u_free: np.ndarray) -> float:
         """Smallest ``det F`` at the corners of the elements (``<= 0``: a voxel is inverted)."""
-        if self.dN_corner is None:
-            self.dN_corner = KN.corner_gradients(self.model.l0)
         return float(KN.min_jacobians(self.element_displacements(u_free), self.dN_corner).min())
 
     def evaluate(self, u_free: np.ndarray, want_K: bool = True) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:

@@ -60,16 +60,17 @@ def _load_config(path: str | None) -> Config:
 
 
 def _size(cfg: Config, backend: str, judged: bool = False):  # noqa: ANN202
-    """The memory and time estimate of ``cfg``'s model (before building it)."""
-    from voxel.sizing import estimate
+    """The memory and time estimate of ``cfg``'s model (before building it); None for a
+    backend without one (a registered third-party backend)."""
+    from voxel.sizing import PER_VOXEL, estimate
 
-    return estimate(cfg.model_shape(), backend, judged=judged)
+    return estimate(cfg.model_shape(), backend, judged=judged) if backend in PER_VOXEL else None
 
 
 def _guard(cfg: Config, backend: str, ignore: bool, judged: bool = False) -> None:
     """Refuse a model that will not fit in the available memory (unless ``ignore``)."""
     est = _size(cfg, backend, judged)
-    if not est.fits:
+    if est is not None and not est.fits:
         if ignore:
             log.warning("the model may not fit: %s (--ignore-size)", est.line())
             return
@@ -117,15 +118,17 @@ def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    cfg = _load_config(args.config)
     from .driver import judged_run
 
-    est = _size(cfg, cfg.solver.backend, judged=judged_run(cfg))
-    if not est.fits and not args.ignore_size:
+    cfg = _load_config(args.config)
+    judged = judged_run(cfg)
+    est = _size(cfg, cfg.solver.backend, judged)
+    if est is not None and not est.fits and not args.ignore_size:
         print(f"size: {est.line()}: too large for this machine, so the model is not built (--ignore-size builds it)")
         return 0
     print(format_summary(_model(cfg, args.design), cfg))
-    print(f"size: {est.line()}" + (" (a judged run)" if judged_run(cfg) else ""))
+    if est is not None:
+        print(f"size: {est.line()}" + (" (a judged run)" if judged else ""))
     return 0
 
 
@@ -149,8 +152,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.output}: the output must end in .vtu")
     cfg = _load_config(args.config)
     name = args.backend or cfg.solver.backend
-    if name in ("hmps", "fem-linear", "fem-tl"):
-        _guard(cfg, name, args.ignore_size)
+    _guard(cfg, name, args.ignore_size)
     model = _model(cfg, args.design)
     overrides = {"progress": True} if name == "hmps" else {}
     backend = backend_from_config(cfg, name, **overrides)
@@ -195,7 +197,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 def _unconverged_hint(name: str, info: dict) -> str:
     """The remedy for an analysis that returned unconverged."""
     if name == "hmps":
-        if info.get("criterion") == "max_steps" or info.get("criterion") == "max_iterations":
+        if info.get("criterion") in ("max_steps", "max_iterations"):
             return "raise [solver.hmps] max_steps, or loosen tol"
         return "the state may be unstable at this load (try a smaller --load-factor, or certify the design)"
     if name == "fem-tl":
@@ -269,7 +271,7 @@ def _estimate_steps(cfg: Config) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .driver import CAIESO
+    from .driver import CAIESO, judged_run
 
     cfg = _load_config(args.config)
     solver = cfg.solver
@@ -283,10 +285,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 0:
         raise ConfigError(f"--steps must be >= 0, got {args.steps}")
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
-    from .driver import judged_run
-
-    if cfg.solver.backend in ("hmps", "fem-linear", "fem-tl"):
-        _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
+    _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     model = cfg.build_model()
     initial = io.load_design(args.from_design, model).solid if args.from_design else None
     backend = backend_from_config(cfg)
@@ -301,14 +300,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from .driver import CAIESO
+    from .driver import CAIESO, judged_run
 
     run = Path(args.run_dir)
     if not (run / "config.resolved.toml").exists():
         raise RunFolderError(f"{run}: not a run folder (no config.resolved.toml)")
     cfg = load(run / "config.resolved.toml")
-    from .driver import judged_run
-
     _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     with runfolder.locked(run):
         opt = CAIESO(cfg, backend_from_config(cfg), run)

@@ -234,6 +234,7 @@ class CAIESO:
         self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
         self.certificate = None  # the best design's certificate (finish)
         self.certificate_error = ""
+        self.fixed = fixed_settings(config)  # what a resume must find unchanged (checkpointed)
         self.stop_requested: str | None = None  # set by a signal handler: stop after this step
         self.restored_from = ""  # the checkpoint file restore() read
 
@@ -243,12 +244,12 @@ class CAIESO:
             "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
             "targets": self.targets, "best": self.best, "finished": self.finished, "stop_reason": self.stop_reason,
             "history_rows": self.step, "pvd": self.series.entries, "times": self.times, "eta": self.eta, "mu_floor": self._mu_floor, "failed_removals": self.failed_removals, "trial": self.trial,
-            "min_stable": self.min_stable, "fixed_config": fixed_settings(self.config),
+            "min_stable": self.min_stable, "fixed_config": self.fixed,
         }
 
     def checkpoint(self) -> None:
         """Save everything needed to continue (atomically)."""
-        rf.save_checkpoint(self.run / "checkpoint.npz", self._state(), self.response,
+        rf.save_checkpoint(self.run / rf.CHECKPOINT, self._state(), self.response,
                            {"solid": self.solid, "prev_filtered": self.prev_filtered, "protected": self.protected, "prev_mode": self.prev_mode,
                             "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds})
 
@@ -264,8 +265,7 @@ class CAIESO:
             raise rf.RunFolderError(f"{self.run}: the checkpoint's design grid {arrays['solid'].shape} is not the configuration's {self.model.shape}")
         fixed = state.get("fixed_config")
         if fixed is not None:
-            now = fixed_settings(self.config)
-            changed = [k for k in now if fixed.get(k) != now[k]]
+            changed = [k for k in self.fixed if fixed.get(k) != self.fixed[k]]
             if changed:
                 raise rf.RunFolderError(
                     f"{self.run}: config.resolved.toml changed {', '.join(changed)} since the run started; a resume may change only "
@@ -674,7 +674,7 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
 def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:
     """The folder holds a checkpoint of this configuration and initial design."""
     try:
-        if not (folder / "checkpoint.npz").exists() or (folder / "config.resolved.toml").read_text() != dumps(config):
+        if not (folder / rf.CHECKPOINT).exists() or (folder / "config.resolved.toml").read_text() != dumps(config):
             return False
         saved = folder / "initial_solid.npy"
         if initial_solid is None:
