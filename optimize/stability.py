@@ -49,6 +49,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -135,8 +136,28 @@ def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
     return float((model.loads * u).sum() / np.abs(model.loads).sum())
 
 
-def min_jacobian(model: VoxelModel, u: np.ndarray) -> float:
-    """Smallest ``det F`` at the corners of the solid voxels for a node-grid displacement ``u``.
+def _corner_gradients(model: VoxelModel, u: np.ndarray, voxels: np.ndarray) -> Iterator[np.ndarray]:
+    """The exact Jacobian ``F`` of each voxel's trilinear map at each of its 8 corners, one
+    corner at a time: arrays of shape (n, 3, 3) over the voxels of the mask ``voxels``."""
+    nx, ny, nz = model.shape
+    g = u / model.l0
+    dx = g[1:, :, :] - g[:-1, :, :]  # (nx, ny+1, nz+1, 3): along the x edges
+    dy = g[:, 1:, :] - g[:, :-1, :]
+    dz = g[:, :, 1:] - g[:, :, :-1]
+    eye = np.eye(3)
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                F = np.empty((nx, ny, nz, 3, 3))
+                F[..., :, 0] = eye[0] + dx[:, cy : cy + ny, cz : cz + nz]
+                F[..., :, 1] = eye[1] + dy[cx : cx + nx, :, cz : cz + nz]
+                F[..., :, 2] = eye[2] + dz[cx : cx + nx, cy : cy + ny, :]
+                yield F[voxels]
+
+
+def min_jacobian(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = None) -> float:
+    """Smallest ``det F`` at the corners of the solid voxels (of ``voxels``, default all) for a
+    node-grid displacement ``u``.
 
     ``F`` is the exact Jacobian of each voxel's trilinear map at its 8 corners: its columns are
     the unit vectors plus the displacement differences along the voxel's edges from that
@@ -149,31 +170,47 @@ def min_jacobian(model: VoxelModel, u: np.ndarray) -> float:
     model : VoxelModel
     u : ndarray, shape (nx+1, ny+1, nz+1, 3)
         [m]
+    voxels : ndarray of bool, shape (nx, ny, nz), optional
+        Where to look (intersected with the solid voxels).
 
     Returns
     -------
     float
-        1 for no deformation; +inf for a model with no solid voxel.
+        1 for no deformation; +inf for a model with no solid voxel (looked at).
     """
-    solid = model.solid
-    if not solid.any():
+    mask = model.solid if voxels is None else model.solid & voxels
+    if not mask.any():
         return math.inf
-    nx, ny, nz = model.shape
-    g = u / model.l0
-    dx = g[1:, :, :] - g[:-1, :, :]  # (nx, ny+1, nz+1, 3): along the x edges
-    dy = g[:, 1:, :] - g[:, :-1, :]
-    dz = g[:, :, 1:] - g[:, :, :-1]
-    eye = np.eye(3)
-    worst = math.inf
-    for cx in (0, 1):
-        for cy in (0, 1):
-            for cz in (0, 1):
-                F = np.empty((nx, ny, nz, 3, 3))
-                F[..., :, 0] = eye[0] + dx[:, cy : cy + ny, cz : cz + nz]
-                F[..., :, 1] = eye[1] + dy[cx : cx + nx, :, cz : cz + nz]
-                F[..., :, 2] = eye[2] + dz[cx : cx + nx, cy : cy + ny, :]
-                worst = min(worst, float(np.linalg.det(F[solid]).min()))
-    return worst
+    return min(float(np.linalg.det(F).min()) for F in _corner_gradients(model, u, mask))
+
+
+def min_stretch(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = None) -> float:
+    """Smallest principal stretch (``sqrt`` of the smallest eigenvalue of ``C = F^T F``) at the
+    corners of the solid voxels of ``voxels`` (default: every solid voxel) for a node-grid
+    displacement ``u``, with ``F`` the corner Jacobians of :func:`min_jacobian`.
+
+    St Venant-Kirchhoff's uniaxial compressive stress peaks at a stretch of 1/sqrt(3) = 0.577
+    and falls beyond it (the material softens, then inverts): a stretch well above it (the
+    load-pad rule asks 0.8, docs/conventions.md) is material still on its stiffening side.
+    An inverted corner has a positive stretch too; read it with :func:`min_jacobian`.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    u : ndarray, shape (nx+1, ny+1, nz+1, 3)
+        [m]
+    voxels : ndarray of bool, shape (nx, ny, nz), optional
+        Where to look (intersected with the solid voxels).
+
+    Returns
+    -------
+    float
+        1 for no deformation or a rigid motion; +inf if no solid voxel is looked at.
+    """
+    mask = model.solid if voxels is None else model.solid & voxels
+    if not mask.any():
+        return math.inf
+    return min(float(np.sqrt(max(np.linalg.eigvalsh(np.einsum("nki,nkj->nij", F, F)).min(), 0.0))) for F in _corner_gradients(model, u, mask))
 
 
 def _start(model: VoxelModel, u: np.ndarray, load_factor: float) -> Response:

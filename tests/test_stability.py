@@ -12,7 +12,7 @@ from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
 from optimize import runfolder as rf
 from optimize.driver import design_hash, run_in_folder
-from optimize.stability import RAMP, TangentModes, hidden_snap, hmps_snap_factor, judge_path, min_jacobian
+from optimize.stability import RAMP, TangentModes, hidden_snap, hmps_snap_factor, judge_path, min_jacobian, min_stretch
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
@@ -314,6 +314,25 @@ def test_min_jacobian_of_known_fields() -> None:
         u = np.zeros(m.node_shape + (3,))
         u[2, ..., 0] = (s - 1.0) * m.l0  # node plane 2 moved: voxel column 1 at stretch s, column 2 at 2 - s
         assert np.sign(min_jacobian(m, u)) == sign and min_jacobian(m, u) == pytest.approx(s, rel=1e-12)
+
+
+def test_min_stretch_of_known_fields() -> None:
+    """The smallest principal stretch, against homogeneous fields whose stretches are known."""
+    m = cantilever(nx=3, ny=2, nz=2)
+    X = m.node_coordinates()
+    assert min_stretch(m, np.zeros(m.node_shape + (3,))) == pytest.approx(1.0, abs=1e-14)
+    # F = R U with U = diag(1.1, 0.75, 0.9) and a rotation R: the stretches are U's, whatever R
+    c, s = np.cos(0.7), np.sin(0.7)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    u = X @ (R @ np.diag([1.1, 0.75, 0.9]) - np.eye(3)).T
+    assert min_stretch(m, u) == pytest.approx(0.75, rel=1e-12)
+    # a compressed column (stretch 0.4 in voxel column 1), looked at elsewhere or there
+    u = np.zeros(m.node_shape + (3,))
+    u[2, ..., 0] = -0.6 * m.l0
+    far = np.zeros(m.shape, dtype=bool)
+    far[0] = True
+    assert min_stretch(m, u) == pytest.approx(0.4, rel=1e-12) and min_stretch(m, u, far) == pytest.approx(1.0, abs=1e-12)
+    assert min_jacobian(m, u, far) == pytest.approx(1.0, abs=1e-12)
 
 
 def test_the_amg_preconditioner_gives_the_lu_answers_in_3d() -> None:

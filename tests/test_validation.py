@@ -88,17 +88,40 @@ def test_snap_factor_finds_a_gradually_approached_limit() -> None:
 
 
 def test_paper_study(tmp_path: Path) -> None:
+    """The paper's story at quarter scale (issue 23): the pad rule, Case 1 and Case 2 certified,
+    Fig. 7, and the protocol section (a)-(d) on the small design."""
     res = paper_study("smoke", tmp_path)
-    # HMPS against FEM on the top-loaded design: a verdict
+    # the pad rule: the material under the load stays sound at Case 2's load (measured 0.866)
+    pad = _check(res, "pad rule: smallest principal stretch")
+    assert pad.kind == "min" and pad.passed and res.data["pad"]["width"] == 0
+    # HMPS against FEM on the top-loaded small design: a verdict
     assert _check(res, "top_load: HMPS snap-through / FEM limit").passed
     # the bottom-loaded design is a tension V: neither method finds a snap
     assert res.data["beam_small_bottom"]["hmps_snap"] is None and res.data["beam_small_bottom"]["fem_limit"] is None
-    # the finite-deformation stage (issue 11): CA-IESO at 1.39x the small design's snap load
-    # ends with a design that carries it, certified by HMPS and by the FEM-TL arc-length
+    # Case 1 (1.394x): a design at the target that carries the load, by HMPS and by the FEM-TL
+    # arc-length (measured: margins 1.035 / 1.049 by step 45 of 112; 40 steps here)
     for what in ("certified margin by HMPS", "certified margin by FEM-TL"):
-        c = _check(res, what)
+        c = next(c for c in res.checks if "case1" in c.quantity and what in c.quantity)
         assert c.kind == "min" and c.passed, c.record()
     assert res.data["beam_case1"]["stable_at_target"] >= 1
+    # Case 2 (2.324x) within CI's 40 steps: a finding, pinned.  The rule grows the design until it
+    # carries 2.324x (first stable at step 29, 23 % above the target's volume), then descends by
+    # trials at ~1 voxel in 8 steps (benchmarks/RESULTS.md, issue 23): no design at the target
+    c2 = res.data["beam_case2"]
+    assert c2["best_step"] is None and c2["stable_designs"] >= 1 and c2["smallest_stable_volume"] > c2["target_volume"]
+    assert not _check(res, "case2 (2.324x").passed
+    # Fig. 7: the Case 1 design fails before Case 2's load
+    fig7 = _check(res, "Fig. 7")
+    assert fig7.kind == "max" and fig7.passed, fig7.record()
+    # the protocol section: the HMPS and FEM-TL numbers of each way agree (HMPS is 2-5 % below
+    # FEM throughout the validation: the particle model is softer), and the paper's protocol,
+    # the load at once from rest, lands on the symmetric branch's limit, not on the bifurcation
+    acc = res.data["protocol"]
+    sym, judged, paper = acc["b_symmetric"]["load_factor"], acc["c_judged"]["failure"], acc["a_paper"]["snap"]
+    assert sym == pytest.approx(acc["d_fem"]["symmetric_limit"], rel=0.05)  # measured -4.0 %
+    assert judged == pytest.approx(acc["d_fem"]["bifurcation"], rel=0.05)  # measured -2.3 %
+    assert paper == pytest.approx(sym, rel=0.05) and paper > 1.5 * judged
+    assert "(a) paper protocol" in "\n".join(res.text)
 
 
 def test_hmps_validate_writes_report_and_json(tmp_path: Path) -> None:

@@ -64,6 +64,11 @@ def at_least(study: str, quantity: str, ours: float, minimum: float, why: str) -
     return Check(study, quantity, float(ours), float(minimum), minimum, "min", why)
 
 
+def at_most(study: str, quantity: str, ours: float, maximum: float, why: str) -> Check:
+    """``ours <= maximum``."""
+    return Check(study, quantity, float(ours), float(maximum), maximum, "max", why)
+
+
 def info(study: str, quantity: str, ours: float, reference: float, why: str) -> Check:
     """A comparison reported without a verdict (e.g. against the paper's own numbers)."""
     return Check(study, quantity, float(ours), float(reference), None, "info", why)
@@ -80,6 +85,7 @@ class StudyResult:
     seconds: float = 0.0
     scale: str = ""  # the scale it ran at (set by the report runner)
     date: str = ""  # when it finished, ISO format (set by the report runner)
+    text: list[str] = field(default_factory=list)  # markdown lines the report prints after the checks (tables)
 
     @classmethod
     def from_record(cls, rec: dict[str, Any]) -> "StudyResult":
@@ -87,7 +93,8 @@ class StudyResult:
         keys = ("study", "quantity", "ours", "reference", "tolerance", "kind", "why")
         nan = lambda v: math.nan if v is None else v  # noqa: E731 (results.json writes NaN as null)
         checks = [Check(**{k: (nan(c[k]) if k in ("ours", "reference") else c[k]) for k in keys}) for c in rec["checks"]]
-        return cls(rec["name"], checks, list(rec.get("figures", [])), dict(rec.get("data", {})), float(rec.get("seconds", 0.0)), rec.get("scale", ""), rec.get("date", ""))
+        return cls(rec["name"], checks, list(rec.get("figures", [])), dict(rec.get("data", {})), float(rec.get("seconds", 0.0)), rec.get("scale", ""), rec.get("date", ""),
+                   list(rec.get("text", [])))
 
     @property
     def failed(self) -> list[Check]:

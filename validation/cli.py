@@ -1,4 +1,4 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d] [--keep] [--resume] -o DIR``.
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d|half-3d] [--keep] [--resume] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
 ``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  The smoke scale
@@ -19,8 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-validate``."""
     p = argparse.ArgumentParser(prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper.")
     p.add_argument("studies", nargs="*", default=["all"], help=f"one or more of {', '.join(STUDIES)} (default: all)")
-    p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d"), default="smoke",
-                   help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block), full-3d (the 3D corner block only)")
+    p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d", "half-3d"), default="smoke",
+                   help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block), full-3d (the 3D corner block only), half-3d (the 3D block at half scale)")
     p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
     p.add_argument("--keep", action="store_true",
                    help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")

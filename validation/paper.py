@@ -1,130 +1,297 @@
-"""The paper's table, side by side with ours.
+"""The paper's finite-deformation story, side by side with ours (issue 23).
 
-1. The small-deformation clamped-beam design (HMPS IESO, V_r 0.2): its HMPS snap-through
-   factor (paper: 12 910 x 15 N) and, as the independent check, its FEM limit load.
-2. CA-IESO from that design at 18 000x (Case 1) and 30 000x (Case 2), lambda = lambda_CA =
-   0.01, every design judged on its loading path (:mod:`optimize.stability`), the best one
-   certified (:mod:`optimize.certify`): the paper's designs carry their loads, and the Case 1
-   design snaps at 30 000x.  At smoke scale one case, at the paper's ratio 18 000 / 12 910 of
-   the small design's snap factor.
-3. (full scale only) The corner block designed at 10 000x: its HMPS snap factor (paper
-   36 700x) and its FEM limit load.
+1. **The load pad** (:func:`validation.cases.choose_pad`): the narrowest pad whose material
+   stays sound (smallest principal stretch >= 0.8) at Case 2's load; every beam model below
+   carries its load through it, the small design included.
+2. **The small design** (HMPS IESO, V_r 0.2, lambda 0.05, top load): its judged failure load,
+   its HMPS snap and FEM limit (the paper's Fig. 5: 12 910x), and **where the paper's factor
+   comes from** (:mod:`validation.protocol`): the design analysed (a) with the paper's protocol,
+   (b) on its symmetric branch, (c) judged, (d) by FEM-TL, (e) with the paper's particle volumes.
+3. **Case 1 / Case 2** (the paper's Fig. 4, 6): CA-IESO from the small design at 1.394x and
+   2.324x its failure load (the paper's 18 000 / 12 910 and 30 000 / 12 910), lambda =
+   lambda_CA = 0.01, every design judged, the best certified by HMPS and FEM-TL; the literal
+   18 000x / 30 000x as info rows.
+4. **Fig. 7**: the Case 1 design under Case 2's load (the paper: it snaps).
+5. **3D** (``full-3d``, ``half-3d``): the corner block designed from the full domain at the paper's
+   10 000x (Case 1) and 30 000x (Case 2) through the pad the same rule picks for 30 000x; the
+   small-deformation design's failure load; the Case 1 design's failure load against the
+   paper's 36 700x (Fig. 12).
 
-At smoke scale the models are quarter-size, so the paper's numbers are not a reference:
-they are listed for orientation (``info``), and only HMPS against FEM is a verdict.
-
-Load edge.  FORMULATION §6 puts the mid-span load on the bottom edge.  The small-deformation
-design is then a V hanging from the top corners, its members in tension, and it does not
-snap at all (measured at quarter scale: no HMPS snap up to 2e5 x, no FEM limit point).  The
-paper's design snaps at 12 910x, so its members are in compression: loaded on the top edge,
-IESO makes the inverted V (an arch) and that snaps (quarter scale: it bifurcates at 986x,
-FEM branch maximum 991x, HMPS 956x; full scale: 4404x, 4408x, 4215x).
-The study therefore runs the paper's snap statements on the top-loaded beam and reports the
-bottom-loaded design alongside.
+The bottom-loaded small design (FORMULATION §6's default edge) is a tension V that does not snap
+(measured: no HMPS snap up to 30 000x, no FEM limit point) and is reported alongside: the paper's
+design snaps, so its members are in compression, as the top-loaded arch's are.
 """
 
 from __future__ import annotations
 
+import logging
+import shutil
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+
+from optimize import runfolder as rf
 from optimize.driver import CAIESO, run_in_folder
 from voxel import io
 from voxel.config import load_text
+from voxel.model import VoxelModel
 
-from .checks import StudyResult, at_least, info
+from . import protocol
+from .cases import CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_of
+from .checks import StudyResult, at_least, at_most, info
 from .snapthrough import compare
 
-PAPER = {"beam_small_snap": 12910.0, "beam_18000_stable_at": 18000.0, "beam_18000_snaps_at": 30000.0, "block_10000_snap": 36700.0}
-SCALES = {
-    "smoke": {"beam": 0.25, "ca_steps": 30, "block": None},  # the stability rule finds a stable design at the target by step 16 (1.39x)
-    "full": {"beam": 1.0, "ca_steps": 112, "block": 1.0},
-    "full-2d": {"beam": 1.0, "ca_steps": 112, "block": None},  # the 3D block takes hours on 2 cores
-    "full-3d": {"beam": None, "ca_steps": 112, "block": 1.0},  # the 3D block only (full = full-2d + full-3d)
+log = logging.getLogger(__name__)
+
+#: The paper's numbers: the small beam design's snap (Fig. 5), the beam's cases, and the 3D
+#: Case 1 design's snap (Fig. 12) at 10 000x / 30 000x of 25 N.
+PAPER = {"beam_small_snap": PAPER_SMALL_SNAP, "beam_case1": PAPER_CASE1, "beam_case2": PAPER_CASE2,
+         "block_case1": 10000.0, "block_case2": 30000.0, "block_case1_snap": 36700.0}
+#: Per scale: the beam's scale and CA-IESO budget per case, the protocol's ladder (fractions of
+#: the paper's 12 910x, see :data:`validation.protocol.LADDER`) and whether (e) runs; the
+#: block's scale and CA-IESO budget.
+SCALES: dict[str, dict[str, Any]] = {
+    # smoke: the CI budget.  Case 1's first stable design at the target comes at step ~20 and
+    # its best by step 38 (docs/optimize.md); Case 2's: see benchmarks/RESULTS.md
+    "smoke": {"beam": 0.25, "steps": {"case1": 40, "case2": 40}, "ladder": (0.25, 0.35, 0.5, 0.75), "uniform": False, "block": None},
+    "full": {"beam": 1.0, "steps": {"case1": 112, "case2": 224}, "ladder": protocol.LADDER, "uniform": True, "block": 1.0, "block_steps": 50},
+    "full-2d": {"beam": 1.0, "steps": {"case1": 112, "case2": 224}, "ladder": protocol.LADDER, "uniform": True, "block": None},
+    "full-3d": {"beam": None, "block": 1.0, "block_steps": 50},
+    # the 3D block at half scale (47 x 15 x 47): what one session's 2 cores can run
+    "half-3d": {"beam": None, "block": 0.5, "block_steps": 50},
 }
-#: The paper designs at 18 000x a beam whose small-deformation design snaps at 12 910x: 1.394
-#: times its snap factor.  At smoke scale the second stage uses that ratio (18 000x means
-#: nothing for a quarter-size beam that snaps at ~1 700x).
-OVERLOAD = PAPER["beam_18000_stable_at"] / PAPER["beam_small_snap"]
 
 
-def _run(text: str, folder: Path, initial=None, resume: bool = False) -> CAIESO:  # noqa: ANN001
+def _run(text: str, folder: Path, initial: np.ndarray | None = None, resume: bool = False) -> CAIESO:
     return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"], resume=resume)
 
 
 def paper_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
-    """Reproduce the paper's snap-through statements at ``scale`` (``resume``: reuse run folders of the same runs)."""
+    """Reproduce the paper's finite-deformation statements at ``scale`` (``resume``: reuse the
+    run folders and pad choices of the same runs under ``out/paper``)."""
     t0 = time.perf_counter()
     res = StudyResult("paper")
     cfg = SCALES[scale]
     base = Path(out) / "paper" if out is not None else Path(tempfile.mkdtemp(prefix="paper-"))
-    if cfg["beam"] is not None:
-        _beam(cfg, scale, base, res, out, resume)
-    # 3. the 3D block at 10 000x (full scale only: hours on 2 cores)
-    if cfg["block"] is not None:
-        block = f'[model]\nproblem = "corner_block"\nscale = {cfg["block"]}\n[solver]\nbackend = "hmps"\nload_factor = 10000.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = 3.0\nsteps = 50\nstop_on_repeat = false\n'
-        run = _run(block, base / "block-10000", resume=resume)
-        if run.best is not None:
-            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
-            data = compare(d, "block_10000_design", res, out, start=1000.0, max_factor=2e5)
-            res.data["block_10000"] = {"best_step": run.best["step"], "compliance": run.best["compliance"], **data}
-            res.checks.append(info(res.name, "corner block 10 000x design: HMPS snap factor vs the paper's", data["hmps_snap"] or float("nan"), PAPER["block_10000_snap"], "the paper's Fig. 12"))
-        else:
-            res.checks.append(at_least(res.name, "corner block 10 000x: a converged design at the target", 0.0, 1.0, "CA-IESO found no converged design at V_r = 0.05"))
+    if cfg.get("beam") is not None:
+        _beam(cfg, base, res, out, resume)
+    if cfg.get("block") is not None:
+        _block(cfg, base, res, out, resume)
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _beam(cfg: dict, scale: str, base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
-    """Statements 1 and 2: the clamped beam's small-deformation design and its 18 000x evolution."""
+# -- the beam ---------------------------------------------------------------------------------
+def _beam(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
     s = cfg["beam"]
-    beam = f'[model]\nproblem = "clamped_beam"\nscale = {s}\nload_edge = "{{edge}}"\n[solver]\nbackend = "hmps"\nload_factor = {{alpha}}\n[optimizer]\nvolume_ratio = 0.2\nremoval_rate = {{rate}}\nca_rate = {{rate}}\nfilter_radius = 3.0\nsteps = {{steps}}\nstop_on_repeat = false\n'
-    # 0. the bottom-loaded design (FORMULATION's default): a tension structure
-    bottom = _run(beam.format(edge="bottom", alpha=1.0, rate=0.05, steps=0), base / "beam-small-bottom", resume=resume)
+    t = time.perf_counter()
+    pad = choose_pad("clamped_beam", s, base / "pad", ratio=CASE2, resume=resume)
+    res.data["pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t}
+    where = f"beam (scale {s:g}, top load, pad {pad.width})"
+    res.checks.append(at_least(res.name, f"pad rule: smallest principal stretch around the load pad ({pad.width} voxels) of the solid beam at Case 2's {pad.load:.5g}x",
+                               pad.stretch, MIN_STRETCH, "the material under the load stays on its stiffening side (SVK peaks at 1/sqrt 3 = 0.577); docs/conventions.md"))
+    for tr in pad.tried[:-1]:
+        res.checks.append(info(res.name, f"pad rule: pad {tr['width']} refused: smallest stretch at {tr['load']:.5g}x (det F {tr['jacobian']:.3f})", tr["stretch"], MIN_STRETCH, "below the rule's floor"))
+    small = small_design_of(pad, base / "pad")
+    F = pad.small_failure
+    res.checks.append(info(res.name, f"{where} small design: judged failure load factor ({pad.small_failure_kind}) vs the paper's snap", F, PAPER["beam_small_snap"], "the paper's Fig. 5; where the factor of 3 comes from: the protocol rows below"))
+    # the bottom-loaded design, a tension V: does it snap in the paper's range?
+    bottom = _run(model_text("clamped_beam", s, 0, edge="bottom") + _small_run(), base / "beam-small-bottom", resume=resume)
     mb = bottom.model.with_solid(io.load_design(bottom.run / "best.npz").solid)
-    # up to the paper's largest load, 30 000x: whether it snaps in the paper's range
-    res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0, max_factor=PAPER["beam_18000_snaps_at"])
-    # 1. the top-loaded small-deformation design: HMPS snap factor, FEM limit load
-    small = _run(beam.format(edge="top", alpha=1.0, rate=0.05, steps=0), base / "beam-small", resume=resume)
-    design = io.load_design(small.run / "best.npz").solid
-    model = small.model.with_solid(design)
-    res.data["beam_small"] = compare(model, "beam_small_design_top_load", res, out, start=1000.0, max_factor=2e5)
-    ours = res.data["beam_small"]["hmps_snap"] or float("nan")
-    res.checks.append(info(res.name, f"beam (scale {s:g}, top load) small-deformation design: HMPS snap factor vs the paper's", ours, PAPER["beam_small_snap"], "the paper's design and load details differ; at smoke scale the model is quarter-size"))
-    # 2. CA-IESO above that snap factor, judged on the loading path (the paper: Case 1 at
-    # 18 000x, Case 2 at 30 000x); the run certifies its best design at its load
-    cases = {"case1": 18000.0, "case2": 30000.0} if scale.startswith("full") else {"case1": OVERLOAD * ours}
-    for case, alpha in cases.items():
-        large = _run(beam.format(edge="top", alpha=alpha, rate=0.01, steps=cfg["ca_steps"]), base / f"beam-{case}", initial=design, resume=resume)
-        _certified(res, f"beam (scale {s:g}, top load) {case}, CA-IESO at {alpha:.0f}x", large, alpha, f"beam_{case}")
-        cert = large.certificate
-        if cert is not None and case == "case1":
-            found = cert.margin * alpha
-            res.checks.append(info(res.name, f"{case} design: lowest failure factor / small design's snap (paper: between 18 000/12 910 and 30 000/12 910)", found / ours,
-                                   PAPER["beam_18000_snaps_at"] / PAPER["beam_small_snap"], "the paper: stable at 18 000x, snaps at 30 000x"))
-            if scale.startswith("full"):  # Fig. 7: the Case 1 design under the Case 2 load snaps
-                from optimize.certify import certify
+    res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0 * s, max_factor=PAPER["beam_case2"])
+    # the top-loaded small design: HMPS snap (imperfect) against the FEM limit of the branch taken
+    res.data["beam_small"] = compare(small, "beam_small_design_top_load", res, out, start=0.25 * F, max_factor=3.0 * F)
+    # where the paper's 12 910x comes from
+    acc = _protocol(small, s, cfg, F, base / "protocol.json", resume)
+    res.data["protocol"] = acc
+    res.text += [f"### Where the paper's 12 910x comes from ({where}, the small design)", ""] + protocol.table(acc) + [""]
+    for k, v in acc["summary"].items():
+        if v["failure"] is not None:
+            res.checks.append(info(res.name, f"protocol {k}: failure load factor vs the paper's 12 910x" + ("" if s == 1.0 else f" x {s:g}^1.1"), v["failure"], acc["paper_scaled"],
+                                   "near: within 10 %" if v["near"] else "the paper's own protocol and volumes land nearest; docs/validation/README.md"))
+    # the literal factors: what the pad's material does at the paper's own loads
+    for key, lit in (("case1", PAPER["beam_case1"]), ("case2", PAPER["beam_case2"])):
+        if s == 1.0:
+            st, det, _ = pad_stretch(load_text(model_text("clamped_beam", s, pad.width), "<pad>").build_model(), lit)
+            res.checks.append(info(res.name, f"literal {key} {lit:.0f}x = {lit / F:.3f}x our small design's failure (the paper's {lit / PAPER_SMALL_SNAP:.3f}x): smallest stretch around the pad of the solid beam (det F {det:.3f})",
+                                   st, MIN_STRETCH, "the literal factor on our model: the ratio is what carries over"))
+    # Case 1 and Case 2: CA-IESO from the small design, judged, certified
+    runs = {}
+    for case, ratio in (("case1", CASE1), ("case2", CASE2)):
+        alpha = ratio * F
+        run = _run(case_text("clamped_beam", s, pad.width, alpha, cfg["steps"][case]), base / f"beam-{case}", initial=small.solid, resume=resume)
+        runs[case] = (run, alpha)
+        _certified(res, f"{where} {case} ({ratio:.3f}x = {alpha:.5g}x), CA-IESO {cfg['steps'][case]} steps", run, alpha, f"beam_{case}")
+        if run.best is not None:
+            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+            st, det, _ = pad_stretch(d, alpha)
+            res.data[f"beam_{case}"] |= {"pad_stretch": st, "pad_det_F": det}
+            res.checks.append(info(res.name, f"{case} best design at its load: smallest stretch around the pad (det F {det:.3f})", st, MIN_STRETCH, "the pad rule measured on the solid beam; here on the design"))
+    # Fig. 7: the Case 1 design under Case 2's load (the paper: it snaps)
+    r1, a1 = runs["case1"]
+    a2 = runs["case2"][1]
+    if r1.best is not None:
+        from optimize.certify import certify
 
-                d = large.model.with_solid(io.load_design(large.run / "best.npz").solid)
-                c2 = certify(d, PAPER["beam_18000_snaps_at"], name="case 1 design at 30 000x", out=base / "beam-case1-at-30000", max_ratio=1.0)
-                res.checks.append(info(res.name, "case 1 design under 30 000x: margin (paper: snaps, < 1)", c2.margin, 1.0, "the paper's Fig. 7"))
+        d1 = r1.model.with_solid(io.load_design(r1.run / "best.npz").solid)
+        c = certify(d1, a2, name="case 1 design at case 2's load", out=base / "beam-case1-at-case2", max_ratio=1.0)
+        res.data["fig7"] = {"load_factor": a2, "margin": c.margin, "margin_hmps": c.margin_hmps, "margin_fem": c.margin_fem, "case1_margin_x_alpha": (r1.certificate.margin * a1) if r1.certificate else None}
+        res.checks.append(at_most(res.name, f"Fig. 7: the case 1 design under case 2's {a2:.5g}x: certified failure / that load (the paper: it snaps)", c.margin, 1.0,
+                                  "a design evolved at 1.394x fails before 2.324x: the two loads need two designs"))
+        if out is not None:
+            shutil.copyfile(base / "beam-case1-at-case2" / "certificate.png", Path(out) / "paper_fig7_case1_at_case2.png")
+            res.figures.append("paper_fig7_case1_at_case2.png")
+    if out is not None:
+        if r1.targets:
+            res.figures.append(_strip(r1, Path(out) / "paper_fig4_evolution_case1.png", f"Fig. 4: evolution along case 1 ({a1:.5g}x)").name)
+        done = {k: v for k, v in runs.items() if v[0].best is not None}
+        if done:
+            res.figures.append(_deformed(done, Path(out) / "paper_fig6_designs_deformed.png").name)
+
+
+def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path, resume: bool) -> dict[str, Any]:
+    """:func:`validation.protocol.account` of the small design, kept in ``path`` (with ``resume`` a
+    record there of the same design, ladder and (e) is reused: the paper protocol's 10 000-step
+    solves are the study's longest part after the CA-IESO runs)."""
+    import json
+
+    from optimize.driver import design_hash
+
+    key = {"design": design_hash(small.solid), "scale": s, "ladder": list(cfg["ladder"]), "uniform": cfg["uniform"], "judged": F}
+    if resume and path.exists():
+        try:
+            saved = json.loads(path.read_text())
+            if saved.get("key") == key:
+                return saved["account"]
+        except (OSError, ValueError):
+            log.warning("%s: unreadable; the protocol section runs again", path)
+    t = time.perf_counter()
+    acc = protocol.account(small, s, fractions=cfg["ladder"], uniform=cfg["uniform"], judged=F)
+    acc["seconds"] = time.perf_counter() - t
+    from .report import _strict
+
+    io.atomic_write_text(path, json.dumps({"key": key, "account": _strict(acc)}, indent=1))
+    return acc
+
+
+def _small_run() -> str:
+    """The small-deformation stage's run tables (HMPS IESO at 1x, the paper's V_r 0.2, lambda 0.05)."""
+    from .cases import SMALL, VOLUME
+
+    return SMALL.format(volume=VOLUME["clamped_beam"])
 
 
 def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str) -> None:
     """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS and by FEM."""
     cert = run.certificate
+    times = {"run_s": sum(run.times.values()), "judgement_s": run.times["analysis"], "steps": run.step}
     if cert is None:
         res.checks.append(at_least(res.name, f"{what}: a design at the target that carries the load", 0.0, 1.0,
                                    "the run judged every design on its loading path; none at the target carried the load"))
-        res.data[key] = {"load_factor": alpha, "best_step": None, "designs_at_target": len(run.targets), "stable_at_target": 0}
+        fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
+        stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
+        smallest = min((int(r["design_solid"]) for r in stable), default=None)
+        res.data[key] = {"load_factor": alpha, "best_step": None, "designs_at_target": len(run.targets), "stable_at_target": 0,
+                         "best_failure_ratio": max(fails) / alpha if fails else None, "stable_designs": len(stable),
+                         "first_stable_step": int(stable[0]["step"]) if stable else None,
+                         "smallest_stable_volume": None if smallest is None else smallest / run.n_design, "target_volume": run.n_target / run.n_design} | times
+        if stable:
+            res.checks.append(info(res.name, f"{what}: smallest stable design's volume (first stable at step {stable[0]['step']}; the target {run.n_target / run.n_design:.3f})",
+                                   smallest / run.n_design, run.n_target / run.n_design, "the rule grows a failing design until it carries the load, then removes; the budget ended above the target"))
         return
     res.data[key] = {"load_factor": alpha, "best_step": run.best["step"], "compliance": run.best["compliance"], "designs_at_target": len(run.targets),
                      "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
-                     "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor,
-                     "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "judgement_s": run.times["analysis"],
-                     "run_s": run.times["analysis"] + run.times["update"] + run.times["output"]}
+                     "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor, "hmps_failure": cert.hmps_failure_factor,
+                     "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "certificate_s": sum(cert.seconds.values())} | times
     res.checks.append(at_least(res.name, f"{what}: certified margin by HMPS (snap, imperfect model; bifurcation, perfect model)", cert.margin_hmps, 1.0,
-                               "the paper: a design evolved at a load does not snap at it (Fig. 6)"))
+                               "the paper: a design evolved at a load does not snap at it (Fig. 6, 11)"))
     res.checks.append(at_least(res.name, f"{what}: certified margin by FEM-TL (bifurcation, limit of the branch taken)", cert.margin_fem, 1.0,
                                "the independent check of the same design"))
+    res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(times['run_s'], 1e-9):.2f}), {run.step} analyses", times["run_s"], times["run_s"], "benchmarks/RESULTS.md"))
+
+
+# -- the block ---------------------------------------------------------------------------------
+def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
+    s = cfg["block"]
+    t = time.perf_counter()
+    # the pad for Case 2's literal 30 000x (the 3D cases are the paper's own factors: the solid
+    # block with a 4 x 4 pad carries 10 000x at a stretch of 0.94, docs/fem.md)
+    pad = choose_pad("corner_block", s, base / "block-pad", load=PAPER["block_case2"], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
+    res.data["block_pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t}
+    where = f"corner block (scale {s:g}, pad {pad.width})"
+    res.checks.append(at_least(res.name, f"3D pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of the solid block at 30 000x", pad.stretch, MIN_STRETCH,
+                               "the same rule as the beam's, at the paper's largest 3D load"))
+    small = small_design_of(pad, base / "block-pad")
+    t = time.perf_counter()
+    v = failure_load(small, PAPER["block_case1"])
+    res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
+    res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
+    for case in ("case1", "case2"):
+        alpha = PAPER[f"block_{case}"]
+        run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume)
+        _certified(res, f"{where} {case} at {alpha:.0f}x (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
+        if out is not None and run.best is not None:
+            from optimize.pictures import design_png
+
+            d = io.load_design(run.run / "best.npz")
+            res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}.png", d.solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, C = {run.best['compliance']:.4g} J").name)
+        if case == "case1" and run.best is not None:  # Fig. 12: where the Case 1 design fails
+            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+            t = time.perf_counter()
+            f1 = failure_load(d, 2.0 * alpha)
+            res.data["block_case1"] |= {"failure": f1.failure_factor, "failure_kind": f1.kind, "failure_s": time.perf_counter() - t}
+            res.checks.append(info(res.name, f"{where} case 1 design: judged failure / 10 000x (the paper's Fig. 12: 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / alpha,
+                                   "the paper: 3D designs carry far more than their design load"))
+
+
+# -- figures ------------------------------------------------------------------------------------
+def _strip(run: CAIESO, path: Path, title: str, n: int = 5) -> Path:
+    """A few designs at the target along ``run`` (the first, evenly spaced ones, the best)."""
+    from optimize.pictures import plt, save_png
+
+    targets = run.targets
+    pick = sorted({targets[round(k * (len(targets) - 1) / max(n - 2, 1))]["step"] for k in range(n - 1)} | ({run.best["step"]} if run.best else set()))
+    by_step = {t["step"]: t for t in targets}
+    fig, axes = plt.subplots(1, len(pick), figsize=(2.6 * len(pick), 1.4), squeeze=False)
+    for ax, step in zip(axes[0], pick):
+        t = by_step[step]
+        solid = io.load_design(run.run / t["file"]).solid
+        ax.imshow(np.where(solid.any(axis=2), 1.0, np.nan).T, origin="lower", cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest")
+        mark = " best" if run.best and step == run.best["step"] else ""
+        ax.set_title(f"step {step}{mark}, " + ("stable" if t.get("stable") else f"fails {t.get('failure_load_factor') or 0:.4g}x"), fontsize=7)
+        ax.set_axis_off()
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def _deformed(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
+    """Each best design and its HMPS equilibrium at its load, drawn at true scale (Fig. 6)."""
+    from matplotlib.collections import PolyCollection
+
+    from hmps import HMPSBackend
+    from optimize.pictures import plt, save_png
+
+    fig, axes = plt.subplots(len(runs), 2, figsize=(10, 2.2 * len(runs)), squeeze=False)
+    for row, (case, (run, alpha)) in zip(axes, runs.items()):
+        m = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+        r = HMPSBackend().solve(m, load_factor=alpha)
+        for ax, scale_u, label in ((row[0], 0.0, "design"), (row[1], 1.0, f"deformed at {alpha:.5g}x (true scale)")):
+            ax.add_collection(PolyCollection(_quads(m, r.u * scale_u), facecolor="0.35", edgecolor="none"))
+            ax.autoscale_view()
+            ax.set_aspect("equal")
+            ax.set_axis_off()
+            ax.set_title(f"{case}: {label}", fontsize=8)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def _quads(model: VoxelModel, u: np.ndarray) -> np.ndarray:
+    """The solid voxels of a plane model's front face (z = 0) as quads of displaced nodes [mm], (n, 4, 2)."""
+    ix, iy = np.nonzero(model.solid[:, :, 0])
+    x = np.stack(np.meshgrid(np.arange(model.shape[0] + 1), np.arange(model.shape[1] + 1), indexing="ij"), axis=-1) * model.l0 + u[:, :, 0, :2]
+    corners = [(0, 0), (1, 0), (1, 1), (0, 1)]
+    return 1e3 * np.stack([x[ix + a, iy + b] for a, b in corners], axis=1)

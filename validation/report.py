@@ -22,6 +22,8 @@ from .topology import topology_study
 #: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
 #: the same at ``full-2d`` and ``full``).
 THREE_D = ("topology", "paper")
+#: ... and the only one ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) has.
+HALF_3D = ("paper",)
 #: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
 STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
     "cantilever": [lambda scale, out, resume: linear_study(scale), lambda scale, out, resume: large_deflection_study(scale, out)],
@@ -35,11 +37,12 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     """Run the named studies (``all`` = every one) at ``scale``, figures into ``out`` (``resume``: reuse their CA-IESO run folders)."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(STUDIES) if "all" in names else names
-    if scale == "full-3d":
-        skipped = [n for n in chosen if n not in THREE_D]
+    if scale in ("full-3d", "half-3d"):
+        has = THREE_D if scale == "full-3d" else HALF_3D
+        skipped = [n for n in chosen if n not in has]
         if skipped:
-            progress(f"scale full-3d: skipping {', '.join(skipped)} (no 3D case; run them at full-2d)")
-        chosen = [n for n in chosen if n in THREE_D]
+            progress(f"scale {scale}: skipping {', '.join(skipped)} (no case at this scale; run them at full-2d or full-3d)")
+        chosen = [n for n in chosen if n in has]
     results = []
     for name in chosen:
         for study in STUDIES[name]:
@@ -103,12 +106,14 @@ def write_report(results: list[StudyResult], scale: str, out: Path, wall: float)
             verdict = "info" if c.passed is None else ("pass" if c.passed else "**FAIL**")
             lines.append(f"| {c.quantity} | {_fmt(c.ours)} | {_fmt(c.reference)} | {c.rel_diff:+.2%} | {tol} | {verdict} | {c.why} |")
         lines.append("")
+        if r.text:
+            lines += r.text + [""]
         for f in r.figures:
             lines += [f"![{f}]({f})", ""]
     md = out / "report.md"
     io.atomic_write_text(md, "\n".join(lines))
     payload = {"scale": scale, "date": when, "machine": machine, "wall_s": wall,
-               "studies": [{"name": r.name, "scale": r.scale, "date": r.date, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data} for r in results]}
+               "studies": [{"name": r.name, "scale": r.scale, "date": r.date, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data, "text": r.text} for r in results]}
     js = out / "results.json"
     io.atomic_write_text(js, json.dumps(_strict(payload), indent=1, allow_nan=False))
     return md, js

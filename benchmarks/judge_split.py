@@ -1,0 +1,90 @@
+"""One path judgement of a design, timed by its parts (issue 23: a full-block design at 10 000x <= 30 s).
+
+The design: a design file (``--design``, a ``best.npz`` of any scale of the same problem: a
+coarser one is refined voxel by voxel, each voxel becoming 2 x 2 x 2 at half scale), or the
+problem's small-deformation design made here at ``--from-scale`` and refined.  The parts:
+the tangent set-up (``TangentModes``: the lattice and the K_0 preconditioner), the linear
+response, the static solves, the tangent rates, the eigenvalue solves.
+
+    python benchmarks/judge_split.py [--problem corner_block] [--scale 1.0] [--load-width 4]
+        [--load-factor 10000] [--design runs/.../best.npz] [--from-scale 0.5] [--out runs/bench-judge]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from _common import machine
+from hmps import HMPSBackend
+from optimize import stability
+from validation.cases import model_text, small_design
+from voxel import io
+from voxel.config import load_text
+
+
+def refine(solid: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """A coarse design on a finer grid of ``shape``: each fine voxel takes the coarse voxel
+    its centre falls in (nearest, mirror-symmetric when both grids are)."""
+    idx = [np.minimum(((np.arange(n) + 0.5) * c / n).astype(int), c - 1) for n, c in zip(shape, solid.shape)]
+    return solid[np.ix_(*idx)]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--problem", default="corner_block")
+    p.add_argument("--scale", type=float, default=1.0)
+    p.add_argument("--load-width", type=int, default=4)
+    p.add_argument("--load-factor", type=float, default=10000.0)
+    p.add_argument("--design", default=None)
+    p.add_argument("--from-scale", type=float, default=0.5)
+    p.add_argument("--out", default="runs/bench-judge")
+    args = p.parse_args()
+    model = load_text(model_text(args.problem, args.scale, args.load_width), "<judge>").build_model()
+    if args.design:
+        solid = io.load_design(Path(args.design)).solid
+    else:
+        solid = small_design(args.problem, args.from_scale, args.load_width, Path(args.out) / f"small-{args.from_scale:g}").solid
+    if solid.shape != model.shape:
+        solid = refine(solid, model.shape)
+    solid = (solid | (model.kind == 1)) & (model.kind != 2)  # fixed solid kept, fixed void cleared
+    m = model.with_solid(solid)
+    spent: dict[str, float] = defaultdict(float)
+    counts: dict[str, int] = defaultdict(int)
+
+    def timer(name, fn):  # noqa: ANN001, ANN202
+        def wrapped(*a, **k):  # noqa: ANN002, ANN003, ANN202
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[name] += time.perf_counter() - t
+                counts[name] += 1
+        return wrapped
+
+    TM = stability.TangentModes
+    init, lin, rate, low = TM.__init__, TM.linear_response, TM.rate, TM.lowest
+    TM.__init__ = timer("set-up (lattice, K_0 preconditioner)", init)
+    TM.linear_response = timer("linear response", lin)
+    TM.rate = timer("tangent rates", rate)
+    TM.lowest = timer("eigenvalues (LOBPCG)", low)
+    b = HMPSBackend()
+    b.solve = timer("static solves (Newton-Krylov)", b.solve)
+    t = time.perf_counter()
+    v = stability.judge_path(b, m, args.load_factor)
+    total = time.perf_counter() - t
+    rec = {"machine": machine(), "model": m.name, "voxels": int(m.solid_count), "volume": float(m.design_solid_count / max(int(np.count_nonzero(m.kind == 0)), 1)),
+           "load_factor": args.load_factor, "verdict": v.summary(), "total_s": total, "parts_s": dict(spent), "calls": dict(counts),
+           "other_s": total - sum(spent.values())}
+    print(json.dumps(rec, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""The stability rule across scales and loads: does finite-deformation CA-IESO find a certified design?
+
+For each scale of the top-loaded clamped beam: the load pad by the pad rule
+(:func:`validation.cases.choose_pad`, stretch >= 0.8 at Case 2's 2.324x), its small design and
+that design's judged failure load ``F``.  For each ratio ``r``: CA-IESO from the small design
+at ``r F`` (lambda = lambda_CA = 0.01, the stability rule) with the ``--long`` budget, read off
+at each shorter budget of ``--budgets`` (a run of budget ``B`` analyses exactly steps 0..B of
+it: the budget only ends a run); the run stops after the first budget if a stable design at the
+target exists by then (the longer budget is not needed).  Each budget's best stable design at
+the target is certified (HMPS and FEM-TL); a case *holds* when both margins are >= 1 with the
+volume at the target.
+
+    python benchmarks/stability_sweep.py [--scales 0.25,0.3,0.35,0.4] [--ratios 1.2,1.394,1.6,2.0]
+        [--budgets 112] [--long 224] [--out runs/bench-sweep] [--rule stability]
+
+Resumable: the records already in ``OUT/sweep.jsonl`` are skipped, a run folder with a
+checkpoint of the same run is resumed.  ``OUT/sweep.md`` is the table (rewritten after each case).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from _common import machine
+from optimize.certify import certify
+from validation.cases import CASE2, case_text, choose_pad, small_design_of
+from voxel import io
+from voxel.config import load_text
+
+
+
+def judged_run(text: str, folder: Path, initial: np.ndarray, short: int):  # noqa: ANN201
+    """CA-IESO with the configuration's (long) budget, stopped after ``short`` steps when a stable
+    design at the target exists by then (a run of budget ``short`` would have ended there with
+    that design as its best); resumed from a checkpoint of the same run in ``folder``."""
+    from optimize.driver import CAIESO, _same_run
+    from optimize.registry import backend_from_config
+    from optimize import runfolder as rf
+
+    cfg = load_text(text, f"<sweep {folder.name}>")
+    opt = CAIESO(cfg, backend_from_config(cfg), folder, initial_solid=initial)
+    if _same_run(cfg, folder, initial):
+        opt.restore()
+    else:
+        rf.prepare(folder, True)
+        opt.start(sys.argv)
+        np.save(folder / "initial_solid.npy", initial)
+    while not opt.finished:
+        opt.advance()
+        if opt.step > short and not opt.finished and any(t["step"] <= short and t.get("stable") for t in opt.targets):
+            opt.finished, opt.stop_reason = True, f"stopped after {short} steps: a stable design at the target by then"
+    opt.finish()
+    return opt
+
+
+def outcome(run, budget: int, alpha: float, out: Path) -> dict:  # noqa: ANN001
+    """The best stable design at the target among steps 0..budget of ``run``, certified."""
+    pool = [t for t in run.targets if t["step"] <= budget and t.get("stable") and t["converged"]]
+    rec = {"budget": budget, "designs_at_target": sum(1 for t in run.targets if t["step"] <= budget),
+           "stable_at_target": len(pool), "best_step": None, "best_C": None, "margin_hmps": None, "margin_fem": None, "holds": False}
+    if not pool:  # the misses: the best margin any judged design at the target reached
+        fails = [t["failure_load_factor"] for t in run.targets if t["step"] <= budget and t.get("failure_load_factor")]
+        rec["best_failure_ratio"] = max(fails) / alpha if fails else None
+        return rec
+    best = min(pool, key=lambda t: t["compliance"])
+    d = run.model.with_solid(io.load_design(run.run / best["file"]).solid)
+    cert = run.certificate if run.best is not None and run.best["step"] == best["step"] and run.certificate is not None else certify(d, alpha, name=f"step {best['step']}", out=out / f"cert-{budget}")
+    rec.update(best_step=best["step"], best_C=best["compliance"], volume=d.design_solid_count / int(np.count_nonzero(d.kind == 0)),
+               margin_hmps=cert.margin_hmps, margin_fem=cert.margin_fem, holds=bool(cert.margin_hmps >= 1.0 and cert.margin_fem >= 1.0), cert_s=sum(cert.seconds.values()))
+    return rec
+
+
+def table(records: list[dict], budgets: list[int]) -> str:
+    """The markdown table of the sweep."""
+    lines = ["| scale | pad | small design fails at | ratio | load | " + " | ".join(f"{b} steps: best C [J] (step), margins HMPS / FEM" for b in budgets) + " | run [s] | judging share |",
+             "|---|---|---|---|---|" + "---|" * len(budgets) + "---|---|"]
+    for r in records:
+        cells = []
+        for o in r["outcomes"]:
+            if o["best_step"] is None:
+                br = o.get("best_failure_ratio")
+                cells.append("**miss**: no stable design at the target" + (f" (best fails at {br:.3f} of the load)" if br else ""))
+            else:
+                mark = "" if o["holds"] else "**miss** "
+                cells.append(f"{mark}{o['best_C']:.4g} ({o['best_step']}), {o['margin_hmps']:.3f} / {o['margin_fem']:.3f}")
+        lines.append(f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | " + " | ".join(cells) + f" | {r['wall_s']:.0f} | {r['judging_share']:.2f} |")
+    held = {b: sum(1 for r in records for o in r["outcomes"] if o["budget"] == b and o["holds"]) for b in budgets}
+    lines += ["", "Certified (margin >= 1 by HMPS and FEM-TL, volume at the target): " + ", ".join(f"{held[b]} of {len(records)} within {b} steps" for b in budgets)]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scales", default="0.25,0.3,0.35,0.4")
+    p.add_argument("--ratios", default="1.2,1.394,1.6,2.0")
+    p.add_argument("--budgets", default="112", help="shorter budgets read off each long run")
+    p.add_argument("--long", type=int, default=224, help="the runs' step budget")
+    p.add_argument("--rule", default="stability", choices=("stability", "paper"))
+    p.add_argument("--out", default="runs/bench-sweep")
+    p.add_argument("-v", "--verbose", action="store_true")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    budgets = sorted({int(b) for b in args.budgets.split(",") if b} | {args.long})
+    jl = out / "sweep.jsonl"
+    records = [json.loads(x) for x in jl.read_text().splitlines() if x.strip()] if jl.exists() else []
+    done = {(r["scale"], r["ratio"], r["rule"], r["long"]) for r in records}
+    for scale in (float(x) for x in args.scales.split(",")):
+        pad = None
+        for ratio in (float(x) for x in args.ratios.split(",")):
+            if (scale, ratio, args.rule, args.long) in done:
+                continue
+            if pad is None:
+                pad = choose_pad("clamped_beam", scale, out / f"pad-{scale:g}", ratio=CASE2)
+                print(f"scale {scale:g}: pad {pad.width}, small design fails at {pad.small_failure:.6g}x ({pad.small_failure_kind}), stretch {pad.stretch:.3f} at {pad.load:.6g}x", flush=True)
+                small = small_design_of(pad, out / f"pad-{scale:g}")
+            alpha = ratio * pad.small_failure
+            t = time.perf_counter()
+            run = judged_run(case_text("clamped_beam", scale, pad.width, alpha, args.long, args.rule), out / f"ca-{scale:g}-{ratio:g}-{args.rule}-{args.long}", small.solid, budgets[0])
+            wall = time.perf_counter() - t
+            outcomes = []
+            for b in budgets:
+                if outcomes and outcomes[-1]["holds"]:  # the run stopped at the first budget that holds
+                    outcomes.append(dict(outcomes[-1], budget=b, not_needed=True))
+                else:
+                    outcomes.append(outcome(run, b, alpha, run.run))
+            rec = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "scale": scale, "ratio": ratio, "rule": args.rule, "long": args.long, "pad": pad.width,
+                   "small_failure": pad.small_failure, "stretch": pad.stretch, "load": alpha, "steps_run": run.step, "stop": run.stop_reason, "wall_s": wall,
+                   "judging_share": run.times["analysis"] / max(wall, 1e-9), "outcomes": outcomes}
+            records.append(rec)
+            with jl.open("a") as f:
+                f.write(json.dumps(rec) + "\n")
+            print(json.dumps(rec), flush=True)
+            (out / "sweep.md").write_text(table(records, budgets) + "\n")
+    print(table(records, budgets))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

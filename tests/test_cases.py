@@ -1,0 +1,50 @@
+"""The paper's cases (validation.cases): the load-pad rule, measured."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from optimize.stability import min_stretch
+from validation.cases import CASE1, CASE2, MIN_STRETCH, choose_pad, model_text, pad_region, pad_stretch
+from voxel.config import load_text
+
+
+def test_the_cases_are_the_papers_ratios() -> None:
+    assert CASE1 == pytest.approx(18000 / 12910, rel=1e-15) and CASE2 == pytest.approx(30000 / 12910, rel=1e-15)
+    assert round(CASE1, 3) == 1.394 and round(CASE2, 3) == 2.324
+
+
+def test_pad_rule_on_the_quarter_beam(tmp_path: Path) -> None:
+    """The rule as the study runs it: the quarter beam's small design fails at ~960x (HMPS,
+    a bifurcation: tests/test_stability.py), and at Case 2's 2.324x of that the point load's
+    voxels keep a smallest stretch of 0.866 (measured): the paper's point load is kept."""
+    c = choose_pad("clamped_beam", 0.25, tmp_path / "pad")
+    assert c.width == 0 and c.small_failure == pytest.approx(960.0, rel=0.02)  # the judgement's 2 % bracket
+    assert c.load == pytest.approx(CASE2 * c.small_failure, rel=1e-12)
+    # the number the rule rests on, measured again independently of the rule's bookkeeping
+    model = load_text(model_text("clamped_beam", 0.25, c.width), "<pad>").build_model()
+    st, det, conv = pad_stretch(model, c.load)
+    assert conv and det > 0 and st >= MIN_STRETCH and st == pytest.approx(c.stretch, rel=1e-9)
+    # the choice is kept: a resumed study reuses it without designing again
+    again = choose_pad("clamped_beam", 0.25, tmp_path / "pad")
+    assert again == c
+
+
+def test_pad_rule_widens_the_pad_where_the_point_load_crushes(tmp_path: Path) -> None:
+    """At 5 000x the quarter beam's point load is near its crush (~6 000x at any scale: the
+    voxels and the thickness do not scale): the rule refuses it, each refused width measured
+    below the floor, and picks the narrowest pad that holds."""
+    c = choose_pad("clamped_beam", 0.25, tmp_path / "pad", load=5000.0, judge=False)
+    assert c.width > 0 and c.small_failure is None
+    refused, chosen = c.tried[:-1], c.tried[-1]
+    assert refused and all(t["stretch"] < MIN_STRETCH or t["jacobian"] <= 0 for t in refused)
+    assert chosen["width"] == c.width and chosen["stretch"] >= MIN_STRETCH
+    m = load_text(model_text("clamped_beam", 0.25, c.width), "<pad>").build_model()
+    region = pad_region(m)
+    assert region.sum() > 0 and not region[0].any()  # around the mid-span pad, away from the supports
+    from hmps import HMPSBackend
+
+    r = HMPSBackend().solve(m, load_factor=5000.0)
+    assert min_stretch(m, r.u, region) >= MIN_STRETCH
