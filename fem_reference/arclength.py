@@ -333,6 +333,11 @@ def _parabolic_max(path: list[PathPoint], k: int) -> float:
     s = np.cumsum([0.0] + [p.arc_length for p in path[1:]])
     x = s[k - 1 : k + 2]
     y = np.array([path[i].load_factor for i in range(k - 1, k + 2)])
+    if not np.all(np.diff(x) > 0.0):
+        # two points at the same path length (a zero-length step, e.g. where a bifurcated
+        # branch's prefix meets its first step): no parabola through them; the sampled peak
+        # (a certificate crashed on this, stability sweep 2026-12-16, beam 0.35 at 1.394x)
+        return float(y.max())
     A = np.vstack([x**2, x, np.ones(3)]).T
     a, b, c = np.linalg.solve(A, y)
     if a >= 0:
