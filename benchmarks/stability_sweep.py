@@ -60,14 +60,26 @@ def judged_run(text: str, folder: Path, initial: np.ndarray, short: int):  # noq
     return opt
 
 
+def smallest_stable(folder: Path, budget: int, n_design: int) -> dict:
+    """The smallest stable design among steps 0..budget of a run (its volume ratio and step)."""
+    from optimize import runfolder as rf
+
+    rows = [r for r in rf.read_history(folder / "history.csv") if r.get("stable") == "True" and int(r["step"]) <= budget]
+    if not rows:
+        return {"smallest_stable_volume": None, "smallest_stable_step": None}
+    r = min(rows, key=lambda r: (int(r["design_solid"]), int(r["step"])))
+    return {"smallest_stable_volume": int(r["design_solid"]) / n_design, "smallest_stable_step": int(r["step"])}
+
+
 def outcome(run, budget: int, alpha: float, out: Path) -> dict:  # noqa: ANN001
     """The best stable design at the target among steps 0..budget of ``run``, certified."""
     pool = [t for t in run.targets if t["step"] <= budget and t.get("stable") and t["converged"]]
     rec = {"budget": budget, "designs_at_target": sum(1 for t in run.targets if t["step"] <= budget),
            "stable_at_target": len(pool), "best_step": None, "best_C": None, "margin_hmps": None, "margin_fem": None, "holds": False}
-    if not pool:  # the misses: the best margin any judged design at the target reached
+    if not pool:  # the misses: how near the target the stable designs came
         fails = [t["failure_load_factor"] for t in run.targets if t["step"] <= budget and t.get("failure_load_factor")]
         rec["best_failure_ratio"] = max(fails) / alpha if fails else None
+        rec.update(smallest_stable(run.run, budget, run.n_design))
         return rec
     best = min(pool, key=lambda t: t["compliance"])
     d = run.model.with_solid(io.load_design(run.run / best["file"]).solid)
@@ -85,12 +97,13 @@ def table(records: list[dict], budgets: list[int]) -> str:
         cells = []
         for o in r["outcomes"]:
             if o["best_step"] is None:
-                br = o.get("best_failure_ratio")
-                cells.append("**miss**: no stable design at the target" + (f" (best fails at {br:.3f} of the load)" if br else ""))
+                v = o.get("smallest_stable_volume")
+                cells.append("**miss**: no stable design at the target" + (f"; the smallest stable one {v:.3f} (step {o['smallest_stable_step']})" if v else ""))
             else:
                 mark = "" if o["holds"] else "**miss** "
                 cells.append(f"{mark}{o['best_C']:.4g} ({o['best_step']}), {o['margin_hmps']:.3f} / {o['margin_fem']:.3f}")
-        lines.append(f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | " + " | ".join(cells) + f" | {r['wall_s']:.0f} | {r['judging_share']:.2f} |")
+        timing = f" | {r['wall_s']:.0f} | {r['judging_share']:.2f} |" if r["judging_share"] <= 1 else " | - (resumed) | - |"
+        lines.append(f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | " + " | ".join(cells) + timing)
     held = {b: sum(1 for r in records for o in r["outcomes"] if o["budget"] == b and o["holds"]) for b in budgets}
     lines += ["", "Certified (margin >= 1 by HMPS and FEM-TL, volume at the target): " + ", ".join(f"{held[b]} of {len(records)} within {b} steps" for b in budgets)]
     return "\n".join(lines)

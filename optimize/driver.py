@@ -674,7 +674,7 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
 def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:
     """The folder holds a checkpoint of this configuration and initial design."""
     try:
-        if not (folder / rf.CHECKPOINT).exists() or (folder / "config.resolved.toml").read_text() != dumps(config):
+        if not (folder / rf.CHECKPOINT).exists() or _settings(folder / "config.resolved.toml") != _settings(dumps(config)):
             return False
         saved = folder / "initial_solid.npy"
         if initial_solid is None:
@@ -682,6 +682,15 @@ def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) ->
         return saved.exists() and np.array_equal(np.load(saved), np.asarray(initial_solid, dtype=bool))
     except OSError:
         return False
+
+
+def _settings(text: str | Path) -> list[str]:
+    """A resolved configuration's lines without its comments: what defines the run, not where
+    it was read from (``# resolved from SOURCE``; a study that resumed a run started by another
+    script under another source name wiped it, 2026-12-16)."""
+    if isinstance(text, Path):
+        text = text.read_text()
+    return [line for line in text.splitlines() if not line.lstrip().startswith("#")]
 
 
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:

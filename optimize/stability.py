@@ -193,19 +193,8 @@ def min_stretch(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = No
     and falls beyond it (the material softens, then inverts): a stretch well above it (the
     load-pad rule asks 0.8, docs/conventions.md) is material still on its stiffening side.
     An inverted corner has a positive stretch too; read it with :func:`min_jacobian`.
-
-    Parameters
-    ----------
-    model : VoxelModel
-    u : ndarray, shape (nx+1, ny+1, nz+1, 3)
-        [m]
-    voxels : ndarray of bool, shape (nx, ny, nz), optional
-        Where to look (intersected with the solid voxels).
-
-    Returns
-    -------
-    float
-        1 for no deformation or a rigid motion; +inf if no solid voxel is looked at.
+    Parameters as :func:`min_jacobian`'s; returns 1 for no deformation or a rigid motion, +inf
+    if no solid voxel is looked at.
     """
     mask = model.solid if voxels is None else model.solid & voxels
     if not mask.any():

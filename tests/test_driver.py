@@ -170,6 +170,11 @@ def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
     again = run_in_folder(config(alpha=2000.0, steps=2), tmp_path / "large", start, ["test"], resume=True)
     assert again.best == large.best and (large.run / "history.csv").read_text() == history
     assert again.times == large.times  # no analysis ran
+    # the same configuration read from another source (another file name, a study's text): the
+    # same run, reloaded (the provenance comment of config.resolved.toml is not a setting)
+    renamed = load_text(CFG.format(backend="fem-linear", alpha=2000.0, steps=2), "<a study>")
+    same = run_in_folder(renamed, tmp_path / "large", start, ["test"], resume=True)
+    assert same.times == large.times and (large.run / "history.csv").read_text() == history
     # another initial design, or another configuration: a fresh run
     other = run_in_folder(config(alpha=2000.0, steps=2), tmp_path / "large", None, ["test"], resume=True)
     assert other.times["analysis"] > 0 and not (tmp_path / "large" / "initial_solid.npy").exists()
