@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -239,7 +238,3 @@ def small_design_of(choice: PadChoice, folder: Path) -> VoxelModel:
     """The small design the rule chose (reloaded from ``folder/small-pad{w}``)."""
     return small_design(choice.problem, choice.scale, choice.width, Path(folder) / f"small-pad{choice.width}", resume=True)
 
-
-def finite(x: float | None) -> float:
-    """``x`` or NaN (for tables)."""
-    return float("nan") if x is None or not math.isfinite(x) else float(x)
