@@ -53,6 +53,8 @@ def main() -> int:
         solid = small_design(args.problem, args.from_scale, args.load_width, Path(args.out) / f"small-{args.from_scale:g}").solid
     if solid.shape != model.shape:
         solid = refine(solid, model.shape)
+        for axis in model.symmetry:  # a centre that falls on a coarse voxel boundary rounds one way: mirror it
+            solid = solid | np.flip(solid, axis="xyz".index(axis))
     solid = (solid | (model.kind == 1)) & (model.kind != 2)  # fixed solid kept, fixed void cleared
     m = model.with_solid(solid)
     spent: dict[str, float] = defaultdict(float)

@@ -57,10 +57,10 @@ SCALES: dict[str, dict[str, Any]] = {
     # smoke: the CI budget.  Case 1's first stable design at the target comes at step ~20 and
     # its best by step 38 (docs/optimize.md); Case 2's: see benchmarks/RESULTS.md
     "smoke": {"beam": 0.25, "steps": {"case1": 40, "case2": 40}, "ladder": (0.25, 0.35, 0.5, 0.75), "uniform": False, "block": None},
-    "full": {"beam": 1.0, "steps": {"case1": 112, "case2": 224}, "ladder": protocol.LADDER, "uniform": True, "block": 1.0, "block_steps": 50},
-    "full-2d": {"beam": 1.0, "steps": {"case1": 112, "case2": 224}, "ladder": protocol.LADDER, "uniform": True, "block": None},
+    "full": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": 1.0, "block_steps": 50},
+    "full-2d": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": None},
     "full-3d": {"beam": None, "block": 1.0, "block_steps": 50},
-    # the 3D block at half scale (47 x 15 x 47): what one session's 2 cores can run
+    # the 3D block at half scale (48 x 15 x 48): what one session's 2 cores may run
     "half-3d": {"beam": None, "block": 0.5, "block_steps": 50},
 }
 
