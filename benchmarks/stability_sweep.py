@@ -30,34 +30,21 @@ import numpy as np
 
 from _common import machine
 from optimize.certify import certify
+from optimize.driver import run_in_folder
 from validation.cases import CASE2, case_text, choose_pad, small_design_of
 from voxel import io
 from voxel.config import load_text
 
 
-
-def judged_run(text: str, folder: Path, initial: np.ndarray, short: int):  # noqa: ANN201
-    """CA-IESO with the configuration's (long) budget, stopped after ``short`` steps when a stable
-    design at the target exists by then (a run of budget ``short`` would have ended there with
-    that design as its best); resumed from a checkpoint of the same run in ``folder``."""
-    from optimize.driver import CAIESO, _same_run
-    from optimize.registry import backend_from_config
-    from optimize import runfolder as rf
-
-    cfg = load_text(text, f"<sweep {folder.name}>")
-    opt = CAIESO(cfg, backend_from_config(cfg), folder, initial_solid=initial)
-    if _same_run(cfg, folder, initial):
-        opt.restore()
-    else:
-        rf.prepare(folder, True)
-        opt.start(sys.argv)
-        np.save(folder / "initial_solid.npy", initial)
-    while not opt.finished:
-        opt.advance()
-        if opt.step > short and not opt.finished and any(t["step"] <= short and t.get("stable") for t in opt.targets):
-            opt.finished, opt.stop_reason = True, f"stopped after {short} steps: a stable design at the target by then"
-    opt.finish()
-    return opt
+def stop_after(short: int):  # noqa: ANN201
+    """A ``stop_when`` for :func:`optimize.driver.run_in_folder`: end the run after ``short``
+    steps when a stable design at the target exists by then (a run of budget ``short`` would
+    have ended there with that design as its best)."""
+    def stop(opt) -> str:  # noqa: ANN001
+        if opt.step > short and any(t["step"] <= short and t.get("stable") for t in opt.targets):
+            return f"stopped after {short} steps: a stable design at the target by then"
+        return ""
+    return stop
 
 
 def smallest_stable(folder: Path, budget: int, n_design: int) -> dict:
@@ -137,7 +124,8 @@ def main() -> int:
                 small = small_design_of(pad, out / f"pad-{scale:g}")
             alpha = ratio * pad.small_failure
             t = time.perf_counter()
-            run = judged_run(case_text("clamped_beam", scale, pad.width, alpha, args.long, args.rule), out / f"ca-{scale:g}-{ratio:g}-{args.rule}-{args.long}", small.solid, budgets[0])
+            cfg = load_text(case_text("clamped_beam", scale, pad.width, alpha, args.long, args.rule), f"<sweep {scale:g} {ratio:g}>")
+            run = run_in_folder(cfg, out / f"ca-{scale:g}-{ratio:g}-{args.rule}-{args.long}", small.solid, sys.argv, resume=True, stop_when=stop_after(budgets[0]))
             wall = time.perf_counter() - t
             outcomes = []
             for b in budgets:

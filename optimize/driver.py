@@ -315,11 +315,18 @@ class CAIESO:
         smallest = rules.smallest_removable_orbit(solid, self.model.kind, self.orbits)
         return above < max(smallest, 1)
 
-    def run_to_end(self) -> None:
+    def run_to_end(self, stop_when: Callable[["CAIESO"], str] | None = None) -> None:
         """Step until the run stops (or, after the step in progress, a signal asks it to:
-        :attr:`stop_requested`; then the folder holds that step's checkpoint and no report)."""
+        :attr:`stop_requested`; then the folder holds that step's checkpoint and no report).
+
+        ``stop_when(run)``: asked after each step; a non-empty answer ends the run there, as
+        its stop reason (e.g. a benchmark's shorter budget that a stable design already met)."""
         while not self.finished:
             self.advance()
+            reason = stop_when(self) if stop_when is not None and not self.finished else ""
+            if reason:
+                self.finished, self.stop_reason = True, reason
+                self.checkpoint()
             if self.stop_requested and not self.finished:  # a step that ended the run still gets its report
                 log.info("%s: stopped after step %d (%s)", self.run, self.step - 1, self.stop_requested)
                 return
@@ -646,13 +653,15 @@ class CAIESO:
             return None
 
 
-def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True, resume: bool = False) -> CAIESO:
+def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True, resume: bool = False,
+                  stop_when: Callable[[CAIESO], str] | None = None) -> CAIESO:
     """Run CA-IESO to the end in a fresh run folder with the backend ``config`` asks for.
 
     ``force`` clears a non-empty folder (studies and benchmarks rerun into the same place).
     ``resume``: a folder holding a checkpoint of the same resolved configuration (and, for a
     two-stage run, the same initial design) continues from it instead (a finished run is
-    only reloaded); anything else is rerun as without it.
+    only reloaded); anything else is rerun as without it.  ``stop_when``: see
+    :meth:`CAIESO.run_to_end`.
     """
     from .registry import backend_from_config
 
@@ -660,14 +669,14 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
     if resume and _same_run(config, folder, initial_solid):
         opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
         opt.restore()
-        opt.run_to_end()
+        opt.run_to_end(stop_when)
         return opt
     rf.prepare(folder, force)
     opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
     opt.start(command or ["optimize.driver.run_in_folder"])
     if initial_solid is not None:
         np.save(folder / "initial_solid.npy", np.asarray(initial_solid, dtype=bool))
-    opt.run_to_end()
+    opt.run_to_end(stop_when)
     return opt
 
 

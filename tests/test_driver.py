@@ -161,6 +161,14 @@ def test_cli_refuses_a_non_empty_run_folder(tmp_path: Path) -> None:
     assert p.returncode == 2 and "error:" in err
 
 
+def test_stop_when_ends_a_run_with_its_reason(tmp_path: Path) -> None:
+    run = run_in_folder(config(steps=50), tmp_path / "r", None, ["test"], stop_when=lambda opt: "enough" if opt.step >= 3 else "")
+    assert run.finished and run.stop_reason == "enough" and run.step == 3
+    assert len((tmp_path / "r" / "history.csv").read_text().splitlines()) == 1 + 3 and (tmp_path / "r" / "report.md").exists()
+    again = run_in_folder(config(steps=50), tmp_path / "r", None, ["test"], resume=True)  # the checkpoint says finished
+    assert again.step == 3 and again.stop_reason == "enough"
+
+
 def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
     first = run_in_process(tmp_path / "small", config(steps=0))
     start = io.load_design(first.run / "best.npz").solid

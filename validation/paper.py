@@ -40,7 +40,7 @@ from voxel.config import load_text
 from voxel.model import VoxelModel
 
 from . import protocol
-from .cases import CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_of
+from .cases import CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, SMALL, VOLUME, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_of
 from .checks import StudyResult, at_least, at_most, info
 from .snapthrough import compare
 
@@ -179,8 +179,6 @@ def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: 
 
 def _small_run() -> str:
     """The small-deformation stage's run tables (HMPS IESO at 1x, the paper's V_r 0.2, lambda 0.05)."""
-    from .cases import SMALL, VOLUME
-
     return SMALL.format(volume=VOLUME["clamped_beam"])
 
 
