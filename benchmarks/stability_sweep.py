@@ -127,6 +127,7 @@ def main() -> int:
             cfg = load_text(case_text("clamped_beam", scale, pad.width, alpha, args.long, args.rule), f"<sweep {scale:g} {ratio:g}>")
             run = run_in_folder(cfg, out / f"ca-{scale:g}-{ratio:g}-{args.rule}-{args.long}", small.solid, sys.argv, resume=True, stop_when=stop_after(budgets[0]))
             wall = time.perf_counter() - t
+            run_s = sum(run.times.values())
             outcomes = []
             for b in budgets:
                 if outcomes and outcomes[-1]["holds"]:  # the run stopped at the first budget that holds
@@ -134,8 +135,9 @@ def main() -> int:
                 else:
                     outcomes.append(outcome(run, b, alpha, run.run))
             rec = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "scale": scale, "ratio": ratio, "rule": args.rule, "long": args.long, "pad": pad.width,
-                   "small_failure": pad.small_failure, "stretch": pad.stretch, "load": alpha, "steps_run": run.step, "stop": run.stop_reason, "wall_s": wall,
-                   "judging_share": run.times["analysis"] / max(wall, 1e-9), "outcomes": outcomes}
+                   "small_failure": pad.small_failure, "stretch": pad.stretch, "load": alpha, "steps_run": run.step, "stop": run.stop_reason,
+                   # the run's own time, summed over its resumes (checkpointed), and this process's
+                   "wall_s": run_s, "process_s": wall, "judging_share": run.times["analysis"] / max(run_s, 1e-9), "outcomes": outcomes}
             records.append(rec)
             with jl.open("a") as f:
                 f.write(json.dumps(rec) + "\n")

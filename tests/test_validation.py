@@ -161,3 +161,27 @@ def test_hmps_validate_keep_refuses_a_foreign_results_file(tmp_path: Path) -> No
     (tmp_path / "results.json").write_text('{"studies": [{"checks": []}]}')
     p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "--keep", "-o", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "not a results file" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_hmps_validate_merge_joins_a_report_made_elsewhere(tmp_path: Path) -> None:
+    """``--merge SRC -o DIR``: SRC's studies replace DIR's of the same name and scale, the others
+    stay, SRC's figures are copied; a source without a report is a one-line error."""
+    from validation.checks import StudyResult, at_least, info
+    from validation.report import load_results, write_report
+
+    committed, scratch = tmp_path / "docs", tmp_path / "scratch"
+    old2d = StudyResult("paper", [info("paper", "C", 1.0, 1.0, "x")], [], {}, 3.0, "full-2d", "d1")
+    old3d = StudyResult("paper", [info("paper", "C3", 1.0, 1.0, "x")], [], {}, 3.0, "half-3d", "d1")
+    write_report([old2d, old3d], "full-2d", committed, 0.0)
+    new3d = StudyResult("paper", [at_least("paper", "margin", 0.9, 1.0, "y")], ["fig.png"], {}, 7.0, "half-3d", "d2")
+    write_report([new3d], "half-3d", scratch, 7.0)
+    (scratch / "fig.png").write_bytes(b"png")
+    p = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1, p.stderr  # the merged report has a failing check (0.9 < 1): exit 1, as a run
+    merged = load_results(committed / "results.json")
+    assert [(r.scale, r.date) for r in merged] == [("full-2d", "d1"), ("half-3d", "d2")]
+    assert (committed / "fig.png").read_bytes() == b"png"
+    bad = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(tmp_path / "none"), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: --merge:") and "Traceback" not in bad.stderr
+    both = subprocess.run([sys.executable, "-m", "validation.cli", "paper", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert both.returncode == 2 and "runs no study" in both.stderr

@@ -1,7 +1,9 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d|half-3d] [--keep] [--resume] -o DIR``.
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d|half-3d] [--keep] [--resume] -o DIR``,
+``hmps-validate --merge SRC [SRC ...] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
-``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  The smoke scale
+``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  ``--merge`` runs
+nothing: it merges the studies of reports written elsewhere into ``DIR``'s.  The smoke scale
 runs in minutes; the full scale is the paper's models and takes hours on 2 cores.
 """
 
@@ -26,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")
     p.add_argument("--resume", action="store_true",
                    help="continue the CA-IESO runs of an interrupted report from their checkpoints in DIR (same configurations only)")
+    p.add_argument("--merge", nargs="+", metavar="SRC", default=None,
+                   help="run nothing: merge the studies of SRC/results.json (and their figures) into DIR's report, replacing those of the same name and scale")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
@@ -39,9 +43,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown study {bad[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
-    from .report import load_results, main_report
+    from .report import load_results, main_report, merge_folders
 
     out = Path(args.output)
+    if args.merge is not None:
+        if args.studies != ["all"] or args.keep or args.resume:
+            print("error: --merge runs no study: give it only source folders and -o DIR", file=sys.stderr)
+            return 2
+        try:
+            load_results(out / "results.json")
+            return merge_folders([Path(x) for x in args.merge], out, progress=lambda s: print(s, flush=True))
+        except (ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
+            print(f"error: --merge: {exc}", file=sys.stderr)
+            return 2
     previous = None
     if args.keep:  # read before hours of studies, so a bad file is a one-line error now
         try:

@@ -81,6 +81,45 @@ def merge(old: list[StudyResult], new: list[StudyResult]) -> list[StudyResult]:
     return kept + [r for r in new if (r.name, r.scale) in fresh]
 
 
+def merge_folders(sources: list[Path], out: Path, progress: Callable[[str], None] = print) -> int:
+    """Merge the studies of each ``source/results.json`` into ``out``'s report, running nothing.
+
+    A study of a source replaces the one of the same name and scale in ``out/results.json``
+    (later sources win); its figures are copied from the source folder into ``out``.  This is
+    how a report made elsewhere (a long 3D run in a scratch folder beside its run folders) joins
+    the committed one without its run folders.  Returns the exit status of a run (1 if a check
+    of the merged report fails).
+
+    Raises
+    ------
+    ValueError
+        A source without a ``results.json``, or a figure it names that is not there.
+    """
+    import shutil
+
+    out = Path(out)
+    results = load_results(out / "results.json")
+    for src in (Path(x) for x in sources):
+        if not (src / "results.json").exists():
+            raise ValueError(f"{src}: no results.json to merge (run hmps-validate -o {src} first)")
+        new = load_results(src / "results.json")
+        for r in new:
+            for name in r.figures:
+                if not (src / name).exists():
+                    raise ValueError(f"{src}: the figure {name} of study {r.name} ({r.scale}) is missing")
+        out.mkdir(parents=True, exist_ok=True)
+        for r in new:
+            for name in r.figures:
+                if (src / name).resolve() != (out / name).resolve():
+                    shutil.copyfile(src / name, out / name)
+            progress(f"merged {r.name} ({r.scale} scale, {r.date}) from {src}")
+        results = merge(results, new)
+    md, js = write_report(results, _label(results, results[0].scale if results else ""), out, 0.0)
+    failed = [c for r in results for c in r.failed]
+    progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")
+    return 1 if failed else 0
+
+
 def write_report(results: list[StudyResult], scale: str, out: Path, wall: float) -> tuple[Path, Path]:
     """``report.md`` (a table per study, the figures) and ``results.json`` with the same numbers.
 
