@@ -48,3 +48,24 @@ def test_pad_rule_widens_the_pad_where_the_point_load_crushes(tmp_path: Path) ->
 
     r = HMPSBackend().solve(m, load_factor=5000.0)
     assert min_stretch(m, r.u, region) >= MIN_STRETCH
+
+
+def test_from_full_budget_stops_a_run_that_never_reaches_the_target() -> None:
+    """A run from the full domain gets plain IESO's step count to the target plus its CA budget;
+    the count is the geometric one, ln(V_r) / ln(1 - lambda) = 58.4 for V_r 0.05 at lambda 0.05
+    (the integer ceilings of each step's removal make it 59 at most)."""
+    import math
+    from types import SimpleNamespace
+
+    from validation.paper import from_full_budget
+
+    n = 33560
+    run = SimpleNamespace(reached_target=False, n_design=n, n_target=math.ceil(0.05 * n), opt=SimpleNamespace(removal_rate=0.05, removal_mode="relative"), step=0)
+    stop = from_full_budget(50)
+    k = math.ceil(math.log(0.05) / math.log(0.95))  # 59
+    run.step = k + 49
+    assert stop(run) == ""
+    run.step = k + 50
+    assert "not reached" in stop(run) and f"in {k}," in stop(run)
+    run.reached_target = True  # once at the target, the run's own budget counts
+    assert stop(run) == ""

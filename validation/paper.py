@@ -35,6 +35,7 @@ import numpy as np
 
 from optimize import runfolder as rf
 from optimize.driver import CAIESO, run_in_folder
+from optimize.rules import removal_count
 from voxel import io
 from voxel.config import load_text
 from voxel.model import VoxelModel
@@ -65,8 +66,31 @@ SCALES: dict[str, dict[str, Any]] = {
 }
 
 
-def _run(text: str, folder: Path, initial: np.ndarray | None = None, resume: bool = False) -> CAIESO:
-    return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"], resume=resume)
+def _run(text: str, folder: Path, initial: np.ndarray | None = None, resume: bool = False, stop_when: Any = None) -> CAIESO:
+    return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"], resume=resume, stop_when=stop_when)
+
+
+def from_full_budget(steps: int) -> Any:
+    """A ``stop_when`` for a run from the full domain: end it if the target is not reached by the
+    step at which plain IESO reaches it plus the CA-IESO budget ``steps`` (the stability rule
+    grows designs that fail, and at a load no design at the target carries it would otherwise
+    go on to the driver's 2 000-step guard).  Once the target is reached the budget counts as
+    usual."""
+    plain: dict[str, int] = {}
+
+    def stop(opt: CAIESO) -> str:
+        if opt.reached_target:
+            return ""
+        if "k" not in plain:
+            n, k = opt.n_design, 0
+            while n > opt.n_target:
+                n -= max(1, removal_count(n, opt.n_target, opt.opt.removal_rate, opt.opt.removal_mode, opt.n_design))
+                k += 1
+            plain["k"] = k
+        if opt.step >= plain["k"] + steps:
+            return f"the target not reached in {opt.step} steps (plain IESO reaches it in {plain['k']}, then the {steps}-step CA-IESO budget)"
+        return ""
+    return stop
 
 
 def paper_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
@@ -229,7 +253,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
     for case in ("case1", "case2"):
         alpha = PAPER[f"block_{case}"]
-        run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume)
+        run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume, stop_when=from_full_budget(cfg["block_steps"]))
         _certified(res, f"{where} {case} at {alpha:.0f}x (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
         if out is not None and run.best is not None:
             from optimize.pictures import design_png
