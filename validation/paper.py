@@ -13,9 +13,10 @@
    18 000x / 30 000x as info rows.
 4. **Fig. 7**: the Case 1 design under Case 2's load (the paper: it snaps).
 5. **3D** (``full-3d``, ``half-3d``): the corner block designed from the full domain at the paper's
-   10 000x (Case 1) and 30 000x (Case 2) through the pad the same rule picks for 30 000x; the
-   small-deformation design's failure load; the Case 1 design's failure load against the
-   paper's 36 700x (Fig. 12).
+   10 000x (Case 1) and 30 000x (Case 2), times ``scale^2`` on a smaller block
+   (:func:`block_load_scale`: the same stress), through the pad the same rule picks for Case 2;
+   the small-deformation design's failure load; the Case 1 design's failure load against the
+   paper's 36 700x / 10 000x = 3.67 (Fig. 12).
 
 The bottom-loaded small design (FORMULATION §6's default edge) is a tension V that does not snap
 (measured: no HMPS snap up to 30 000x, no FEM limit point) and is reported alongside: the paper's
@@ -236,25 +237,40 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
 
 
 # -- the block ---------------------------------------------------------------------------------
+def block_load_scale(scale: float) -> float:
+    """The factor on the paper's 3D load factors at model ``scale``: ``scale^2``.
+
+    ``scale`` shrinks the block at a fixed voxel size l0 and the same 25 N, so the paper's
+    10 000x on a half-size block would be 4x its nominal stress (load over area, ~ L^2) and 4x
+    its buckling load (P_cr ~ E I / L^2 ~ L^2): the cases keep the paper's stress and its ratio
+    to buckling at ``scale^2`` times its factors (half scale: 2 500x and 7 500x).  Measured
+    at half scale with the literal factors (benchmarks/RESULTS.md): the small design fails at
+    2 253x, so 10 000x there is 4.4x its failure and 30 000x 13x.
+    """
+    return float(scale) ** 2
+
+
 def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
     s = cfg["block"]
+    f = block_load_scale(s)
     t = time.perf_counter()
-    # the pad for Case 2's literal 30 000x (the 3D cases are the paper's own factors: the solid
-    # block with a 4 x 4 pad carries 10 000x at a stretch of 0.94, docs/fem.md)
-    pad = choose_pad("corner_block", s, base / "block-pad", load=PAPER["block_case2"], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
-    res.data["block_pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t}
+    # the pad for Case 2's load (the 3D cases are the paper's own factors at full scale: the
+    # solid block with a 4 x 4 pad carries 10 000x at a stretch of 0.94, docs/fem.md)
+    pad = choose_pad("corner_block", s, base / "block-pad", load=f * PAPER["block_case2"], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
+    res.data["block_pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t, "load_scale": f}
     where = f"corner block (scale {s:g}, pad {pad.width})"
-    res.checks.append(at_least(res.name, f"3D pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of the solid block at 30 000x", pad.stretch, MIN_STRETCH,
+    res.checks.append(at_least(res.name, f"3D pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of the solid block at Case 2's {f * PAPER['block_case2']:.0f}x", pad.stretch, MIN_STRETCH,
                                "the same rule as the beam's, at the paper's largest 3D load"))
     small = small_design_of(pad, base / "block-pad")
     t = time.perf_counter()
-    v = failure_load(small, PAPER["block_case1"])
+    v = failure_load(small, f * PAPER["block_case1"])
     res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
-    res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
+    res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, f * PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
     for case in ("case1", "case2"):
-        alpha = PAPER[f"block_{case}"]
+        alpha = f * PAPER[f"block_{case}"]
         run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume, stop_when=from_full_budget(cfg["block_steps"]))
-        _certified(res, f"{where} {case} at {alpha:.0f}x (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
+        label = f"{alpha:.0f}x" + (f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else "")
+        _certified(res, f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
         if out is not None and run.best is not None:
             from optimize.pictures import design_png
 
@@ -265,7 +281,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
             t = time.perf_counter()
             f1 = failure_load(d, 2.0 * alpha)
             res.data["block_case1"] |= {"failure": f1.failure_factor, "failure_kind": f1.kind, "failure_s": time.perf_counter() - t}
-            res.checks.append(info(res.name, f"{where} case 1 design: judged failure / 10 000x (the paper's Fig. 12: 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / alpha,
+            res.checks.append(info(res.name, f"{where} case 1 design: judged failure / its design load (the paper's Fig. 12: 36 700x / 10 000x = 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / PAPER["block_case1"],
                                    "the paper: 3D designs carry far more than their design load"))
 
 
