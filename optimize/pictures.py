@@ -24,6 +24,16 @@ def save_png(fig: "plt.Figure", path: Path) -> Path:
     return Path(path)
 
 
+def depth_image(solid: np.ndarray, along: int) -> np.ndarray:
+    """A 3D design seen from the high end of axis ``along``: per pixel 0.25 (the nearest layer)
+    to 1 (the farthest), NaN where no voxel is; shape: ``solid``'s without that axis."""
+    occ = solid.any(axis=along)
+    img = np.full(occ.shape, np.nan)
+    first = np.argmax(np.flip(solid, axis=along), axis=along)
+    img[occ] = 0.25 + 0.75 * first[occ] / max(solid.shape[along] - 1, 1)
+    return img
+
+
 def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: str) -> Path:
     """A design as an image: one view for a thin (plane) model, three views for 3D.
 
@@ -40,10 +50,7 @@ def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: 
         occ = solid.any(axis=along)
         img = np.full(occ.shape, np.nan)
         if not thin:  # depth from the high end of the axis
-            n = shape[along]
-            first = np.argmax(np.flip(solid, axis=along), axis=along)
-            img[occ] = 0.25 + 0.75 * first[occ] / max(n - 1, 1)
-            ax.imshow(img.T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
         elif energy is not None:
             e = np.where(solid, energy, 0.0).sum(axis=along) / np.maximum(solid.sum(axis=along), 1)
             pos = e[occ]

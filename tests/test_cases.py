@@ -69,3 +69,23 @@ def test_from_full_budget_stops_a_run_that_never_reaches_the_target() -> None:
     assert "not reached" in stop(run) and f"in {k}," in stop(run)
     run.reached_target = True  # once at the target, the run's own budget counts
     assert stop(run) == ""
+
+
+def test_a_3d_runs_designs_read_back_from_its_vtu_fields(tmp_path: Path) -> None:
+    """The 3D figures (Fig. 10) read each step's design from the run's VTU field: the solid
+    cells found by their centres must be the step's design file voxel for voxel (the design
+    files are written at the target; the field of every step)."""
+    import numpy as np
+
+    from optimize.driver import run_in_folder
+    from validation.paper import _solid_of_step
+    from voxel import io
+
+    text = model_text("corner_block", 0.2, 4) + '[solver]\nbackend = "fem-linear"\nload_factor = 1.0\n[optimizer]\nvolume_ratio = 0.3\nremoval_rate = 0.2\nca_rate = 0.05\nsteps = 2\nstop_on_repeat = false\n'
+    run = run_in_folder(load_text(text, "<t>"), tmp_path / "run", None, ["test"])
+    at_target = [t["step"] for t in run.targets]
+    assert at_target, "the run reaches the target (0.3 at 20 % per step: step 6)"
+    for step in at_target:
+        design = io.load_design(run.run / "designs" / f"step_{step:04d}.npz").solid
+        (run.run / "designs" / f"step_{step:04d}.npz").rename(tmp_path / "moved.npz")  # force the VTU path
+        assert np.array_equal(_solid_of_step(run, step), design)

@@ -266,6 +266,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     v = failure_load(small, f * PAPER["block_case1"])
     res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
     res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, f * PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
+    done: dict[str, tuple[CAIESO, float]] = {}
     for case in ("case1", "case2"):
         alpha = f * PAPER[f"block_{case}"]
         run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume, stop_when=from_full_budget(cfg["block_steps"]))
@@ -276,6 +277,9 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
 
             d = io.load_design(run.run / "best.npz")
             res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}.png", d.solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, C = {run.best['compliance']:.4g} J").name)
+            done[case] = (run, alpha)
+        if out is not None and case == "case1":
+            res.figures.append(_strip3d(run, Path(out) / "paper_fig10_block_evolution_case1.png", f"Fig. 10: {where}, case 1 at {alpha:.0f}x").name)
         if case == "case1" and run.best is not None:  # Fig. 12: where the Case 1 design fails
             d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
             t = time.perf_counter()
@@ -283,6 +287,8 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
             res.data["block_case1"] |= {"failure": f1.failure_factor, "failure_kind": f1.kind, "failure_s": time.perf_counter() - t}
             res.checks.append(info(res.name, f"{where} case 1 design: judged failure / its design load (the paper's Fig. 12: 36 700x / 10 000x = 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / PAPER["block_case1"],
                                    "the paper: 3D designs carry far more than their design load"))
+    if out is not None and done:
+        res.figures.append(_deformed3d(done, Path(out) / "paper_fig11_block_deformed.png").name)
 
 
 # -- figures ------------------------------------------------------------------------------------
@@ -322,6 +328,77 @@ def _deformed(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
             ax.autoscale_view()
             ax.set_aspect("equal")
             ax.set_axis_off()
+            ax.set_title(f"{case}: {label}", fontsize=8)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def _solid_of_step(run: CAIESO, step: int) -> np.ndarray:
+    """The design of ``step`` of a run, bool (nx, ny, nz): its design file where it has one
+    (designs at the target), else the solid cells of its VTU field (every step has one)."""
+    f = run.run / "designs" / f"step_{step:04d}.npz"
+    if f.exists():
+        return io.load_design(f).solid
+    import meshio
+
+    mesh = meshio.read(run.run / "fields" / f"step_{step:04d}.vtu")
+    hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
+    idx = np.floor(mesh.points[hexes].mean(axis=1) / run.model.l0 + 1e-9).astype(int)  # cell centres in voxel units
+    solid = np.zeros(run.model.shape, dtype=bool)
+    solid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return solid
+
+
+def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:
+    """The 3D run's removal process (the paper's Fig. 10): designs evenly spaced from the full
+    domain to the first at the target, and the best, each seen from the front (along z) and
+    from above (along y), nearer voxels darker."""
+    from optimize.pictures import depth_image, plt, save_png
+
+    rows = rf.read_history(run.run / "history.csv")
+    first = next((int(r["step"]) for r in rows if r["at_target"] == "True"), int(rows[-1]["step"]))
+    pick = sorted({round(k * first / max(n - 2, 1)) for k in range(n - 1)} | ({int(run.best["step"])} if run.best else set()))
+    by = {int(r["step"]): r for r in rows}
+    fig, axes = plt.subplots(2, len(pick), figsize=(2.3 * len(pick), 4.4), squeeze=False)
+    for k, step in enumerate(pick):
+        solid = _solid_of_step(run, step)
+        r = by[step]
+        for row, along in ((0, 2), (1, 1)):
+            ax = axes[row][k]
+            ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.set_axis_off()
+        mark = " best" if run.best and step == run.best["step"] else ""
+        state = "stable" if r.get("stable") == "True" else f"fails {float(r.get('failure_load_factor') or 0):.5g}x"
+        axes[0][k].set_title(f"step {step}{mark}, V {float(r['volume_ratio']):.3f}\n{state}", fontsize=7)
+    fig.suptitle(title + " (top row: front view; bottom: from above)", fontsize=9)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def _deformed3d(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
+    """Each 3D best design and its HMPS equilibrium at its load (the paper's Fig. 11): the
+    voxel centres seen from the front, undeformed and displaced at true scale, coloured by depth."""
+    from hmps import HMPSBackend
+    from optimize.pictures import plt, save_png
+
+    fig, axes = plt.subplots(len(runs), 2, figsize=(9, 3.6 * len(runs)), squeeze=False)
+    for row, (case, (run, alpha)) in zip(axes, runs.items()):
+        m = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+        r = HMPSBackend().solve(m, load_factor=alpha)
+        ix, iy, iz = np.nonzero(m.solid)
+        corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+        u = np.mean([r.u[ix + a, iy + b, iz + c] for a, b, c in corners], axis=0)  # each voxel's mean corner displacement [m]
+        centre = (np.stack([ix, iy, iz], axis=1) + 0.5) * m.l0
+        sag = -float(u[:, 1].min()) * 1e3
+        for ax, scale_u, label in ((row[0], 0.0, "design"), (row[1], 1.0, f"deformed at {alpha:.5g}x (true scale; largest sag {sag:.2f} mm)")):
+            x = 1e3 * (centre + scale_u * u)
+            order = np.argsort(-x[:, 2])  # far voxels first, near ones drawn over them
+            # a marker of about one voxel (1 mm is ~7 points on these axes)
+            pts = ax.scatter(x[order, 0], x[order, 1], c=x[order, 2], cmap="viridis", s=14.0, marker="s", linewidths=0)
+            fig.colorbar(pts, ax=ax, shrink=0.7, label="z [mm] (depth)")
+            ax.set_aspect("equal")
+            ax.set_xlabel("x [mm]")
+            ax.set_ylabel("y [mm]")
             ax.set_title(f"{case}: {label}", fontsize=8)
     fig.tight_layout()
     return save_png(fig, path)
