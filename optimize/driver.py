@@ -662,22 +662,34 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
     two-stage run, the same initial design) continues from it instead (a finished run is
     only reloaded); anything else is rerun as without it.  ``stop_when``: see
     :meth:`CAIESO.run_to_end`.
+
+    The folder's lock (:func:`optimize.runfolder.locked`) is held throughout, as by
+    ``hmps-topopt run`` / ``resume``: a second process on the same folder gets
+    :class:`~optimize.runfolder.RunFolderError` instead of writing over the first one's
+    checkpoints (measured without it, 2026-12-17: a study resumed a run that a prefill script
+    was still running, and both appended steps 91-99 to one history).
+
+    Raises
+    ------
+    RunFolderError
+        Another process holds the folder.
     """
     from .registry import backend_from_config
 
     folder = Path(folder)
-    if resume and _same_run(config, folder, initial_solid):
+    with rf.locked(folder):
+        if resume and _same_run(config, folder, initial_solid):
+            opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
+            opt.restore()
+            opt.run_to_end(stop_when)
+            return opt
+        rf.prepare(folder, force)
         opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
-        opt.restore()
+        opt.start(command or ["optimize.driver.run_in_folder"])
+        if initial_solid is not None:
+            np.save(folder / "initial_solid.npy", np.asarray(initial_solid, dtype=bool))
         opt.run_to_end(stop_when)
         return opt
-    rf.prepare(folder, force)
-    opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
-    opt.start(command or ["optimize.driver.run_in_folder"])
-    if initial_solid is not None:
-        np.save(folder / "initial_solid.npy", np.asarray(initial_solid, dtype=bool))
-    opt.run_to_end(stop_when)
-    return opt
 
 
 def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:

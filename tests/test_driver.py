@@ -188,3 +188,34 @@ def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
     assert other.times["analysis"] > 0 and not (tmp_path / "large" / "initial_solid.npy").exists()
     changed = run_in_folder(config(alpha=1000.0, steps=2), tmp_path / "large", None, ["test"], resume=True)
     assert changed.config.solver.load_factor == 1000.0 and changed.best is not None
+
+
+def test_run_in_folder_refuses_a_folder_another_process_runs(tmp_path: Path) -> None:
+    """A study or script running a folder holds its lock: a second process trying the same
+    folder gets a RunFolderError (nothing written), and gets the folder once the first is done."""
+    import subprocess
+    import sys
+    import textwrap
+
+    from optimize.runfolder import RunFolderError
+
+    root = Path(__file__).resolve().parents[1]
+
+    folder = tmp_path / "r"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from optimize.runfolder import locked
+        with locked({str(folder)!r}):
+            print("held", flush=True)
+            time.sleep(60)
+        """)], cwd=root, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunFolderError, match="in use"):
+            run_in_folder(config(steps=1), folder, None, ["test"], resume=True)
+        assert not (folder / "history.csv").exists()
+    finally:
+        holder.kill()
+        holder.wait(timeout=30)
+    run = run_in_folder(config(steps=1), folder, None, ["test"], resume=True)
+    assert run.finished and (folder / "history.csv").exists()
