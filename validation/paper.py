@@ -216,22 +216,28 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
                                    "the run judged every design on its loading path; none at the target carried the load"))
         fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
         stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
-        smallest = min((int(r["design_solid"]) for r in stable), default=None)
+        small_row = min(stable, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
+        smallest = None if small_row is None else int(small_row["design_solid"])
         res.data[key] = {"load_factor": alpha, "best_step": None, "designs_at_target": len(run.targets), "stable_at_target": 0,
                          "best_failure_ratio": max(fails) / alpha if fails else None, "stable_designs": len(stable),
                          "first_stable_step": int(stable[0]["step"]) if stable else None,
-                         "smallest_stable_volume": None if smallest is None else smallest / run.n_design, "target_volume": run.n_target / run.n_design} | times
+                         "smallest_stable_volume": None if smallest is None else smallest / run.n_design, "smallest_stable_step": None if small_row is None else int(small_row["step"]),
+                         "target_volume": run.n_target / run.n_design} | times
         if stable:
-            res.checks.append(info(res.name, f"{what}: smallest stable design's volume (first stable at step {stable[0]['step']}; the target {run.n_target / run.n_design:.3f})",
+            res.checks.append(info(res.name, f"{what}: smallest stable design's volume (step {res.data[key]['smallest_stable_step']}; the target {run.n_target / run.n_design:.3f})",
                                    smallest / run.n_design, run.n_target / run.n_design, "the rule grows a failing design until it carries the load, then removes; the budget ended above the target"))
+        res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(times['run_s'], 1e-9):.2f}), {run.step} analyses", times["run_s"], times["run_s"], "benchmarks/RESULTS.md"))
         return
     res.data[key] = {"load_factor": alpha, "best_step": run.best["step"], "compliance": run.best["compliance"], "designs_at_target": len(run.targets),
                      "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
                      "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor, "hmps_failure": cert.hmps_failure_factor,
                      "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "certificate_s": sum(cert.seconds.values())} | times
-    res.checks.append(at_least(res.name, f"{what}: certified margin by HMPS (snap, imperfect model; bifurcation, perfect model)", cert.margin_hmps, 1.0,
+    # a margin equal to the search's top is a lower bound: no failure was found below it
+    def bound(m: float) -> str:
+        return f"; none up to {cert.max_ratio:g}x the load: a lower bound" if abs(m - cert.max_ratio) < 1e-9 else ""
+    res.checks.append(at_least(res.name, f"{what}: certified margin by HMPS (snap, imperfect model; bifurcation, perfect model{bound(cert.margin_hmps)})", cert.margin_hmps, 1.0,
                                "the paper: a design evolved at a load does not snap at it (Fig. 6, 11)"))
-    res.checks.append(at_least(res.name, f"{what}: certified margin by FEM-TL (bifurcation, limit of the branch taken)", cert.margin_fem, 1.0,
+    res.checks.append(at_least(res.name, f"{what}: certified margin by FEM-TL (bifurcation, limit of the branch taken{bound(cert.margin_fem)})", cert.margin_fem, 1.0,
                                "the independent check of the same design"))
     res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(times['run_s'], 1e-9):.2f}), {run.step} analyses", times["run_s"], times["run_s"], "benchmarks/RESULTS.md"))
 
@@ -266,18 +272,25 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     v = failure_load(small, f * PAPER["block_case1"])
     res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
     res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, f * PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
-    done: dict[str, tuple[CAIESO, float]] = {}
+    done: dict[str, tuple[VoxelModel, float]] = {}
     for case in ("case1", "case2"):
         alpha = f * PAPER[f"block_{case}"]
         run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume, stop_when=from_full_budget(cfg["block_steps"]))
         label = f"{alpha:.0f}x" + (f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else "")
         _certified(res, f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
-        if out is not None and run.best is not None:
+        if out is not None:
             from optimize.pictures import design_png
 
-            d = io.load_design(run.run / "best.npz")
-            res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}.png", d.solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, C = {run.best['compliance']:.4g} J").name)
-            done[case] = (run, alpha)
+            if run.best is not None:
+                solid, what_ = io.load_design(run.run / "best.npz").solid, f"C = {run.best['compliance']:.4g} J"
+            elif res.data[f"block_{case}"].get("smallest_stable_step") is not None:  # no design at the target carries it: the smallest that does
+                k = res.data[f"block_{case}"]["smallest_stable_step"]
+                solid, what_ = _solid_of_step(run, k), f"no design at the target carries it; the smallest that does (step {k}, V {res.data[f'block_{case}']['smallest_stable_volume']:.4f})"
+            else:
+                solid = None
+            if solid is not None:
+                res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}.png", solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}").name)
+                done[f"{case}" + ("" if run.best is not None else " (smallest stable)")] = (run.model.with_solid(solid), alpha)
         if out is not None and case == "case1":
             res.figures.append(_strip3d(run, Path(out) / "paper_fig10_block_evolution_case1.png", f"Fig. 10: {where}, case 1 at {alpha:.0f}x").name)
         if case == "case1" and run.best is not None:  # Fig. 12: where the Case 1 design fails
@@ -375,15 +388,14 @@ def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:
     return save_png(fig, path)
 
 
-def _deformed3d(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
-    """Each 3D best design and its HMPS equilibrium at its load (the paper's Fig. 11): the
-    voxel centres seen from the front, undeformed and displaced at true scale, coloured by depth."""
+def _deformed3d(designs: dict[str, tuple[VoxelModel, float]], path: Path) -> Path:
+    """Each 3D design and its HMPS equilibrium at its load (the paper's Fig. 11): the voxel
+    centres seen from the front, undeformed and displaced at true scale, coloured by depth."""
     from hmps import HMPSBackend
     from optimize.pictures import plt, save_png
 
-    fig, axes = plt.subplots(len(runs), 2, figsize=(9, 3.6 * len(runs)), squeeze=False)
-    for row, (case, (run, alpha)) in zip(axes, runs.items()):
-        m = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+    fig, axes = plt.subplots(len(designs), 2, figsize=(9, 3.6 * len(designs)), squeeze=False)
+    for row, (case, (m, alpha)) in zip(axes, designs.items()):
         r = HMPSBackend().solve(m, load_factor=alpha)
         ix, iy, iz = np.nonzero(m.solid)
         corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]

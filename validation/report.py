@@ -114,13 +114,13 @@ def merge_folders(sources: list[Path], out: Path, progress: Callable[[str], None
                     shutil.copyfile(src / name, out / name)
             progress(f"merged {r.name} ({r.scale} scale, {r.date}) from {src}")
         results = merge(results, new)
-    md, js = write_report(results, _label(results, results[0].scale if results else ""), out, 0.0)
+    md, js = write_report(results, _label(results, results[0].scale if results else ""), out, None)
     failed = [c for r in results for c in r.failed]
     progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")
     return 1 if failed else 0
 
 
-def write_report(results: list[StudyResult], scale: str, out: Path, wall: float) -> tuple[Path, Path]:
+def write_report(results: list[StudyResult], scale: str, out: Path, wall: float | None) -> tuple[Path, Path]:
     """``report.md`` (a table per study, the figures) and ``results.json`` with the same numbers.
 
     ``scale`` labels the whole report; each study's heading gives its own scale, date and time.
@@ -133,7 +133,7 @@ def write_report(results: list[StudyResult], scale: str, out: Path, wall: float)
     lines = [
         f"# hmps-topopt validation report ({scale} scale)",
         "",
-        f"{when}; {machine}; wall time of the last run {wall:.0f} s, of all the studies below {total:.0f} s.",
+        f"{when}; {machine}; " + (f"wall time of the last run {wall:.0f} s" if wall is not None else "merged from reports written elsewhere (`--merge`)") + f", of all the studies below {total:.0f} s.",
         f"**{n_checks - n_fail} of {n_checks} checks pass**" + (f"; {n_fail} fail (findings, listed as such)." if n_fail else "."),
         "Rows marked *info* compare with the paper's own numbers, which depend on details the paper does not give.",
         "",
