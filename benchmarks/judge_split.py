@@ -8,6 +8,7 @@ response, the static solves, the tangent rates, the eigenvalue solves.
 
     python benchmarks/judge_split.py [--problem corner_block] [--scale 1.0] [--load-width 4]
         [--load-factor 10000] [--design runs/.../best.npz] [--from-scale 0.5] [--out runs/bench-judge]
+        [--newton-pc auto|gmg|amg|lu] [--one-blas on|off]
 """
 
 from __future__ import annotations
@@ -45,7 +46,10 @@ def main() -> int:
     p.add_argument("--design", default=None)
     p.add_argument("--from-scale", type=float, default=0.5)
     p.add_argument("--out", default="runs/bench-judge")
+    p.add_argument("--newton-pc", choices=("auto", "gmg", "amg", "lu"), default="auto", help="the static solves' preconditioner (HMPSBackend precondition)")
+    p.add_argument("--one-blas", choices=("on", "off"), default="on", help="one BLAS thread in the linear solves and eigensolves (stability.ONE_BLAS_THREAD)")
     args = p.parse_args()
+    stability.ONE_BLAS_THREAD = args.one_blas == "on"
     model = load_text(model_text(args.problem, args.scale, args.load_width), "<judge>").build_model()
     if args.design:
         solid = io.load_design(Path(args.design)).solid
@@ -76,13 +80,13 @@ def main() -> int:
     TM.linear_response = timer("linear response", lin)
     TM.rate = timer("tangent rates", rate)
     TM.lowest = timer("eigenvalues (LOBPCG)", low)
-    b = HMPSBackend()
+    b = HMPSBackend(precondition=args.newton_pc)
     b.solve = timer("static solves (Newton-Krylov)", b.solve)
     t = time.perf_counter()
     v = stability.judge_path(b, m, args.load_factor)
     total = time.perf_counter() - t
     rec = {"machine": machine(), "model": m.name, "voxels": int(m.solid_count), "volume": float(m.design_solid_count / max(int(np.count_nonzero(m.kind == 0)), 1)),
-           "load_factor": args.load_factor, "verdict": v.summary(), "total_s": total, "parts_s": dict(spent), "calls": dict(counts),
+           "load_factor": args.load_factor, "newton_pc": args.newton_pc, "one_blas": args.one_blas, "verdict": v.summary(), "lowest_eigenvalue": v.lowest_eigenvalue, "total_s": total, "parts_s": dict(spent), "calls": dict(counts),
            "other_s": total - sum(spent.values())}
     print(json.dumps(rec, indent=1))
     return 0

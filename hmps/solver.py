@@ -55,6 +55,13 @@ REUSE_FRACTION = 0.1
 #: the voxel grid is solid (:func:`auto_precondition`; on the full beam the LU won at fill 0.30
 #: and 0.45, the multigrid at 0.37 and everywhere above 0.5).
 GMG_MIN_FILL = 0.35
+#: ... and on a 3D model: the multigrid while at least this fraction is solid, ``K_0``'s AMG
+#: below.  Measured in the stability judgement (2026-12-17, quiet, 2 threads, the static solves
+#: of one judgement, multigrid / AMG; the AMG of ``K_0`` is built for the judgement's eigenvalue
+#: and rate solves anyway): half block along the 2 500x Case 1 run, 1.41 / 2.96 s at fill 0.60,
+#: 0.97 / 1.81 s at 0.31, 1.28 / 0.96 s at 0.15, 1.10 / 0.74 s at 0.08; full block at 0.057,
+#: 23.3 / 5.0 s (the judgement 42.4 / 23.6 s): the multigrid's coarse grids lose thin members.
+GMG_MIN_FILL_3D = 0.2
 
 #: Space dimension d in c = d E_art / S and in the MPS viscosity 2d/(lam n0).
 DIM = 3
@@ -265,13 +272,15 @@ def auto_precondition(model: VoxelModel) -> str:
     :data:`voxel.multigrid.COARSEST_DOFS` free DOFs, where ``K_0``'s sparse LU is cheaper.
     Full beam, multigrid / LU: 0.55 / 3.05 s solid, 0.92 / 1.49 s at fill 0.69, 1.73 / 2.61 s
     at 0.53, 1.55 / 1.01 s at 0.45, 0.81 / 1.78 s at 0.37, 1.18 / 0.57 s at 0.30; half corner
-    block, multigrid / AMG: 0.40 / 6.36 s solid, 0.76 / 2.54 s at 0.29.
+    block, multigrid / AMG: 0.40 / 6.36 s solid, 0.76 / 2.54 s at 0.29.  A 3D model less than
+    :data:`GMG_MIN_FILL_3D` solid takes ``K_0``'s AMG (2026-12-17: the full block's 5.7 %
+    design, its static solves 4.5x faster, measured there).
     """
     n_free = 3 * model.n_active_nodes - int(np.count_nonzero(model.effective_fixed))
     if n_free <= COARSEST_DOFS:
         return "lu"
     if min(model.shape) > THIN:
-        return "gmg"
+        return "gmg" if model.solid_count >= GMG_MIN_FILL_3D * model.n_voxels else "amg"
     return "gmg" if model.solid_count >= GMG_MIN_FILL * model.n_voxels else "lu"
 
 

@@ -120,7 +120,23 @@ EIG_TOL = 1e-3
 EIG_MAXITER = 200
 
 
-#: The preconditioner of the eigenvalue and rate solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
+#: The linear solves with the tangent (the linear response, the rates) and the eigensolves run
+#: with one BLAS thread: their numpy dots and norms otherwise spin OpenBLAS threads against
+#: numba's kernels on the same cores (docs/hmps.md: a 65 k-entry dot 1 ms against 30 us on the
+#: 2-core VM).  Measured on the full block's 5.7 % design at 10 000x, quiet, 2 threads
+#: (benchmarks/RESULTS.md, eighth session): the judgement 37.3 s against 45.1 s (rates 5.9 /
+#: 8.1 s, eigensolve 5.6 / 8.0 s, linear response 3.3 / 4.6 s).
+ONE_BLAS_THREAD = True
+
+
+def _blas_limit() -> Any:
+    """One BLAS thread for the block (:data:`ONE_BLAS_THREAD`), or no limit."""
+    import contextlib
+
+    import threadpoolctl
+
+    return threadpoolctl.threadpool_limits(limits=1, user_api="blas") if ONE_BLAS_THREAD else contextlib.nullcontext()
+#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
 #: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why).
 
 
@@ -293,7 +309,7 @@ class TangentModes:
                 norm = float(np.linalg.norm(S[:, j]))
                 if norm > 0:
                     X[:, j] = S[:, j] / norm + 0.5 * X[:, j]
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _blas_limit():
             warnings.simplefilter("ignore")  # lobpcg warns when it stops at maxiter; the result is still the best found
             vals, vecs = sla.lobpcg(A, X, B=self.K0s, M=self._precondition(), largest=False, tol=EIG_TOL, maxiter=EIG_MAXITER)
         order = np.argsort(vals)
@@ -307,7 +323,8 @@ class TangentModes:
         """
         A = self._operator(np.zeros(self.model.node_shape + (3,)))
         b = self.dofs.from_grid(self.model.loads) * (load_factor / self.scale)
-        x, info = sla.cg(A, b, M=self._precondition(), rtol=1e-8, maxiter=500)
+        with _blas_limit():
+            x, info = sla.cg(A, b, M=self._precondition(), rtol=1e-8, maxiter=500)
         if info != 0:
             log.warning("the linear probe's CG stopped after %d iterations without reaching 1e-8", info)
         return self.dofs.to_grid(self.model, x)
@@ -323,7 +340,8 @@ class TangentModes:
         """
         A = self._operator(u_grid)
         b = self.dofs.from_grid(self.model.loads) / self.scale
-        x, info = sla.cg(A, b, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
+        with _blas_limit():
+            x, info = sla.cg(A, b, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
         if info != 0 or not np.all(np.isfinite(x)):
             log.info("the tangent rate's CG did not converge (info %d)", info)
             return math.nan

@@ -123,7 +123,7 @@ def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_
 
 
 def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.random.Generator) -> None:
-    from hmps.solver import GMG_MIN_FILL, auto_precondition
+    from hmps.solver import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
     from voxel.problems import cantilever
 
     beam = clamped_beam(scale=0.5)
@@ -134,7 +134,15 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.
     gone = (np.minimum(i, i[::-1]) % 4 != 0)[:, None, None]  # mirror-symmetric in x, as the model is
     thin = beam.with_solid(beam.solid & ~(gone & (beam.kind == DESIGN)))  # 3 of 4 design slabs gone
     assert thin.solid_count < GMG_MIN_FILL * thin.n_voxels and auto_precondition(thin) == "lu"
-    assert auto_precondition(corner_block(scale=0.3)) == "gmg"  # 3D: it beat AMG at every fill
+    block = corner_block(scale=0.3)
+    assert auto_precondition(block) == "gmg"  # 3D solid: 0.40 s against AMG's 6.36 s (half block)
+    # a thin 3D design (vertical rods on a 5-voxel grid, the corner columns) takes K_0's AMG:
+    # measured in the judgement, full block at 5.7 %: static solves 5.0 s against the
+    # multigrid's 23.3 s
+    j = np.minimum(np.arange(block.shape[0]), np.arange(block.shape[0])[::-1]) % 5 == 0  # mirror-symmetric, as the model is
+    rods = j[:, None, None] & j[None, None, :]
+    sparse3d = block.with_solid(block.solid & (rods | (block.kind != DESIGN)))
+    assert sparse3d.solid_count < GMG_MIN_FILL_3D * sparse3d.n_voxels and auto_precondition(sparse3d) == "amg"
     assert auto_precondition(beam.with_solid(beam.solid & ~((np.minimum(i, i[::-1]) % 2 == 0)[:, None, None] & (beam.kind == DESIGN)))) == "gmg"  # half gone
     assert auto_precondition(cantilever()) == "lu"  # <= 3 000 free DOFs: no hierarchy to build
 

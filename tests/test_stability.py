@@ -351,5 +351,7 @@ def test_the_amg_preconditioner_gives_the_lu_answers_in_3d() -> None:
     assert mu_amg > 0 and mu_amg == pytest.approx(mu_lu, rel=1e-4)
     # CG to RATE_TOL = 1e-5 on either: the rates agree to that
     assert amg.rate(r.u) == pytest.approx(lu.rate(r.u), rel=1e-4)
+    # the linear response, CG to 1e-8 on either preconditioner
+    assert np.allclose(amg.linear_response(100.0), lu.linear_response(100.0), rtol=0.0, atol=1e-7 * float(np.abs(lu.linear_response(100.0)).max()))
     with pytest.raises(ValueError, match="precondition"):
         TangentModes(model, hb, precondition="ilu")
