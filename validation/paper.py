@@ -226,7 +226,7 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
         if stable:
             res.checks.append(info(res.name, f"{what}: smallest stable design's volume (step {res.data[key]['smallest_stable_step']}; the target {run.n_target / run.n_design:.3f})",
                                    smallest / run.n_design, run.n_target / run.n_design, "the rule grows a failing design until it carries the load, then removes; the budget ended above the target"))
-        res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(times['run_s'], 1e-9):.2f}), {run.step} analyses", times["run_s"], times["run_s"], "benchmarks/RESULTS.md"))
+        _run_time(res, what, run)
         return
     res.data[key] = {"load_factor": alpha, "best_step": run.best["step"], "compliance": run.best["compliance"], "designs_at_target": len(run.targets),
                      "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
@@ -239,7 +239,13 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
                                "the paper: a design evolved at a load does not snap at it (Fig. 6, 11)"))
     res.checks.append(at_least(res.name, f"{what}: certified margin by FEM-TL (bifurcation, limit of the branch taken{bound(cert.margin_fem)})", cert.margin_fem, 1.0,
                                "the independent check of the same design"))
-    res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(times['run_s'], 1e-9):.2f}), {run.step} analyses", times["run_s"], times["run_s"], "benchmarks/RESULTS.md"))
+    _run_time(res, what, run)
+
+
+def _run_time(res: StudyResult, what: str, run: CAIESO) -> None:
+    """The info row of a run's time and its judging share (issue 23: each committed run's)."""
+    total = sum(run.times.values())
+    res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(total, 1e-9):.2f}), {run.step} analyses", total, total, "benchmarks/RESULTS.md"))
 
 
 # -- the block ---------------------------------------------------------------------------------
