@@ -44,6 +44,7 @@ zero (measured on the quarter-size beam design: 0.089 from 200x to 800x, then 0.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -54,6 +55,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse.linalg as sla
+import threadpoolctl
 
 from voxel.model import VoxelModel
 from voxel.response import Response
@@ -131,11 +133,9 @@ ONE_BLAS_THREAD = True
 
 def _blas_limit() -> Any:
     """One BLAS thread for the block (:data:`ONE_BLAS_THREAD`), or no limit."""
-    import contextlib
-
-    import threadpoolctl
-
     return threadpoolctl.threadpool_limits(limits=1, user_api="blas") if ONE_BLAS_THREAD else contextlib.nullcontext()
+
+
 #: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
 #: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why).
 

@@ -51,7 +51,6 @@ def main(argv: list[str] | None = None) -> int:
             print("error: --merge runs no study: give it only source folders and -o DIR", file=sys.stderr)
             return 2
         try:
-            load_results(out / "results.json")
             return merge_folders([Path(x) for x in args.merge], out, progress=lambda s: print(s, flush=True))
         except (ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
             print(f"error: --merge: {exc}", file=sys.stderr)

@@ -114,10 +114,7 @@ def merge_folders(sources: list[Path], out: Path, progress: Callable[[str], None
                     shutil.copyfile(src / name, out / name)
             progress(f"merged {r.name} ({r.scale} scale, {r.date}) from {src}")
         results = merge(results, new)
-    md, js = write_report(results, _label(results, results[0].scale if results else ""), out, None)
-    failed = [c for r in results for c in r.failed]
-    progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")
-    return 1 if failed else 0
+    return _write_and_status(results, _label(results, results[0].scale if results else ""), out, None, progress)
 
 
 def write_report(results: list[StudyResult], scale: str, out: Path, wall: float | None) -> tuple[Path, Path]:
@@ -190,7 +187,12 @@ def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str
     results = run_studies(names, scale, out, progress, resume)
     if previous is not None:
         results = merge(previous, results)
-    md, js = write_report(results, _label(results, scale), out, time.perf_counter() - t)
+    return _write_and_status(results, _label(results, scale), out, time.perf_counter() - t, progress)
+
+
+def _write_and_status(results: list[StudyResult], label: str, out: Path, wall: float | None, progress: Callable[[str], None]) -> int:
+    """:func:`write_report`, then each failing check as a progress line; the exit status (1 if one failed)."""
+    md, js = write_report(results, label, out, wall)
     failed = [c for r in results for c in r.failed]
     progress(f"wrote {md} and {js}: {len(failed)} failed check(s)")
     for c in failed:
