@@ -10,8 +10,17 @@ target exists by then (the longer budget is not needed).  Each budget's best sta
 the target is certified (HMPS and FEM-TL); a case *holds* when both margins are >= 1 with the
 volume at the target.
 
+With ``[optimizer] second_start = "corridor"`` (the default) a run that ends with no design at
+the target carrying the load goes on from the load-to-support corridors for the same budget
+(docs/optimize.md): a budget of ``B`` is then ``B`` steps per start, and only the whole run's
+budget (``--long``) can be read off it (``--budgets`` shorter than it read the first start only).
+
     python benchmarks/stability_sweep.py [--scales 0.25,0.3,0.35,0.4] [--ratios 1.2,1.394,1.6,2.0]
-        [--budgets 112] [--long 224] [--out runs/bench-sweep] [--rule stability]
+        [--budgets 112] [--long 224] [--out runs/bench-sweep] [--rule stability] [--start small|corridor]
+
+``--combine FIRST SECOND`` prints the two-start rule's table from the two. ``--start corridor`` runs each case from :func:`optimize.rules.corridor_start` instead, with no
+second start: exactly the second start of a run whose first start missed (the driver resets the
+rule's whole state there), to be read beside a first-start sweep.
 
 Resumable: the records already in ``OUT/sweep.jsonl`` are skipped, a run folder with a
 checkpoint of the same run is resumed.  ``OUT/sweep.md`` is the table (rewritten after each case).
@@ -30,6 +39,7 @@ import numpy as np
 
 from _common import machine
 from optimize.certify import certify
+from optimize import rules
 from optimize.driver import run_in_folder
 from validation.cases import CASE2, case_text, choose_pad, small_design_of
 from voxel import io
@@ -60,13 +70,15 @@ def smallest_stable(folder: Path, budget: int, n_design: int) -> dict:
 
 def outcome(run, budget: int, alpha: float, out: Path) -> dict:  # noqa: ANN001
     """The best stable design at the target among steps 0..budget of ``run``, certified."""
-    pool = [t for t in run.targets if t["step"] <= budget and t.get("stable") and t["converged"]]
-    rec = {"budget": budget, "designs_at_target": sum(1 for t in run.targets if t["step"] <= budget),
+    whole = budget >= run.opt.steps  # the whole run: both starts
+    within = [t for t in run.targets if whole or t["step"] <= budget]
+    pool = [t for t in within if t.get("stable") and t["converged"]]
+    rec = {"budget": budget, "designs_at_target": len(within), "second_from": run.second_from if whole else None,
            "stable_at_target": len(pool), "best_step": None, "best_C": None, "margin_hmps": None, "margin_fem": None, "holds": False}
     if not pool:  # the misses: how near the target the stable designs came
-        fails = [t["failure_load_factor"] for t in run.targets if t["step"] <= budget and t.get("failure_load_factor")]
+        fails = [t["failure_load_factor"] for t in within if t.get("failure_load_factor")]
         rec["best_failure_ratio"] = max(fails) / alpha if fails else None
-        rec.update(smallest_stable(run.run, budget, run.n_design))
+        rec.update(smallest_stable(run.run, run.step if whole else budget, run.n_design))
         return rec
     best = min(pool, key=lambda t: t["compliance"])
     d = run.model.with_solid(io.load_design(run.run / best["file"]).solid)
@@ -88,11 +100,70 @@ def table(records: list[dict], budgets: list[int]) -> str:
                 cells.append("**miss**: no stable design at the target" + (f"; the smallest stable one {v:.3f} (step {o['smallest_stable_step']})" if v else ""))
             else:
                 mark = "" if o["holds"] else "**miss** "
-                cells.append(f"{mark}{o['best_C']:.4g} ({o['best_step']}), {o['margin_hmps']:.3f} / {o['margin_fem']:.3f}")
+                second = o.get("second_from")
+                where = "" if second is None else (f", second start (step {second})" if o["best_step"] >= second else f", first start (second from {second})")
+                cells.append(f"{mark}{o['best_C']:.4g} ({o['best_step']}{where}), {o['margin_hmps']:.3f} / {o['margin_fem']:.3f}")
         timing = f" | {r['wall_s']:.0f} | {r['judging_share']:.2f} |" if r["judging_share"] <= 1 else " | - (resumed) | - |"
         lines.append(f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | " + " | ".join(cells) + timing)
     held = {b: sum(1 for r in records for o in r["outcomes"] if o["budget"] == b and o["holds"]) for b in budgets}
     lines += ["", "Certified (margin >= 1 by HMPS and FEM-TL, volume at the target): " + ", ".join(f"{held[b]} of {len(records)} within {b} steps" for b in budgets)]
+    return "\n".join(lines)
+
+
+def first_start_time(folder: Path, budget: int) -> tuple[float, float]:
+    """A run's time over steps 0..budget from its history (total and judging, s)."""
+    from optimize import runfolder as rf
+
+    rows = [r for r in rf.read_history(folder / "history.csv") if int(r["step"]) <= budget]
+    judging = sum(float(r["analysis_s"] or 0.0) for r in rows)
+    return judging + sum(float(r["update_s"] or 0.0) + float(r["output_s"] or 0.0) for r in rows), judging
+
+
+def combine(first: list[Path], second: list[Path], budget: int) -> str:
+    """The two-start rule's table from a first-start sweep (read at ``budget``) and a
+    ``--start corridor`` sweep (the second start alone, which the driver's second start equals
+    design for design: docs/optimize.md): a case holds at the first start's ``budget`` or, where
+    it missed, by the second start's run."""
+    def records(dirs: list[Path]) -> dict:
+        out = {}
+        for d in dirs:
+            for line in (d / "sweep.jsonl").read_text().splitlines():
+                if line.strip():
+                    r = json.loads(line)
+                    out[(r["scale"], r["ratio"])] = r | {"dir": d}
+        return out
+
+    a, b = records(first), records(second)
+    lines = ["| scale | pad | small design fails at | ratio | load | first start, " + f"{budget} steps | second start (corridors), {budget} steps | "
+             "the rule: best C [J] (step), margins HMPS / FEM | run [s] (judging share) |", "|---|---|---|---|---|---|---|---|---|"]
+    held = 0
+    for key in sorted(a):
+        r = a[key]
+        o = next(o for o in r["outcomes"] if o["budget"] == budget)
+        folder = r["dir"] / f"ca-{r['scale']:g}-{r['ratio']:g}-{r['rule']}-{r['long']}"
+        t1, j1 = first_start_time(folder, budget)
+        if o["holds"]:
+            first, second, best, t, j = f"{o['best_C']:.4g} ({o['best_step']}), {o['margin_hmps']:.3f} / {o['margin_fem']:.3f}", "not needed", o, t1, j1
+        else:
+            n_design = json.loads((folder / "meta.json").read_text())["design_voxels"]
+            near = smallest_stable(folder, budget, n_design)  # from the history: older records lack it
+            v = near["smallest_stable_volume"]
+            first = "miss" + (f": smallest stable {v:.3f} (step {near['smallest_stable_step']})" if v else "")
+            c = b.get(key)
+            if c is None:
+                second, best, t, j = "not run", None, t1, j1
+            else:
+                best = dict(c["outcomes"][-1])
+                best["best_step"] = None if best["best_step"] is None else best["best_step"] + budget + 1
+                second = "holds" if best["holds"] else "miss"
+                t, j = t1 + c["wall_s"], j1 + c["judging_share"] * c["wall_s"]
+        if best is None or best["best_step"] is None:
+            cell = "**miss**"
+        else:
+            held += bool(best["holds"])
+            cell = ("" if best["holds"] else "**miss** ") + f"{best['best_C']:.4g} ({best['best_step']}), {best['margin_hmps']:.3f} / {best['margin_fem']:.3f}"
+        lines.append(f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | {first} | {second} | {cell} | {t:.0f} ({j / max(t, 1e-9):.2f}) |")
+    lines += ["", f"Certified (margin >= 1 by HMPS and FEM-TL, volume at the target): {held} of {len(a)} within {budget} steps per start"]
     return "\n".join(lines)
 
 
@@ -104,19 +175,25 @@ def main() -> int:
     p.add_argument("--long", type=int, default=224, help="the runs' step budget")
     p.add_argument("--rule", default="stability", choices=("stability", "paper"))
     p.add_argument("--out", default="runs/bench-sweep")
+    p.add_argument("--start", default="small", choices=("small", "corridor"), help="the start of each run (corridor: the second start alone)")
+    p.add_argument("--combine", nargs=2, metavar=("FIRST", "SECOND"), help="print the two-start table from first-start sweep folders and "
+                   "--start corridor sweep folders (comma-separated lists) at the first budget, and exit")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args()
+    if args.combine:
+        print(combine([Path(x) for x in args.combine[0].split(",")], [Path(x) for x in args.combine[1].split(",")], int(args.budgets.split(",")[0])))
+        return 0
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     budgets = sorted({int(b) for b in args.budgets.split(",") if b} | {args.long})
     jl = out / "sweep.jsonl"
     records = [json.loads(x) for x in jl.read_text().splitlines() if x.strip()] if jl.exists() else []
-    done = {(r["scale"], r["ratio"], r["rule"], r["long"]) for r in records}
+    done = {(r["scale"], r["ratio"], r["rule"], r["long"], r.get("start", "small")) for r in records}
     for scale in (float(x) for x in args.scales.split(",")):
         pad = None
         for ratio in (float(x) for x in args.ratios.split(",")):
-            if (scale, ratio, args.rule, args.long) in done:
+            if (scale, ratio, args.rule, args.long, args.start) in done:
                 continue
             if pad is None:
                 pad = choose_pad("clamped_beam", scale, out / f"pad-{scale:g}", ratio=CASE2)
@@ -124,8 +201,14 @@ def main() -> int:
                 small = small_design_of(pad, out / f"pad-{scale:g}")
             alpha = ratio * pad.small_failure
             t = time.perf_counter()
-            cfg = load_text(case_text("clamped_beam", scale, pad.width, alpha, args.long, args.rule), f"<sweep {scale:g} {ratio:g}>")
-            run = run_in_folder(cfg, out / f"ca-{scale:g}-{ratio:g}-{args.rule}-{args.long}", small.solid, sys.argv, resume=True, stop_when=stop_after(budgets[0]))
+            text = case_text("clamped_beam", scale, pad.width, alpha, args.long, args.rule)
+            start, tail = small.solid, ""
+            if args.start == "corridor":
+                text, tail = text + 'second_start = "none"\n', "-corridor"
+                n_target = int(np.ceil(load_text(text).optimizer.volume_ratio * small.design_count - 1e-9))  # the driver's
+                start = rules.corridor_start(small.kind, small.loads, small.fixed, n_target, rules.orbit_labels(small.shape, small.symmetry))
+            cfg = load_text(text, f"<sweep {scale:g} {ratio:g}>")
+            run = run_in_folder(cfg, out / f"ca-{scale:g}-{ratio:g}-{args.rule}-{args.long}{tail}", start, sys.argv, resume=True, stop_when=stop_after(budgets[0]))
             wall = time.perf_counter() - t
             run_s = sum(run.times.values())
             outcomes = []
@@ -134,7 +217,7 @@ def main() -> int:
                     outcomes.append(dict(outcomes[-1], budget=b, not_needed=True))
                 else:
                     outcomes.append(outcome(run, b, alpha, run.run))
-            rec = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "scale": scale, "ratio": ratio, "rule": args.rule, "long": args.long, "pad": pad.width,
+            rec = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "scale": scale, "ratio": ratio, "rule": args.rule, "long": args.long, "start": args.start, "pad": pad.width,
                    "small_failure": pad.small_failure, "stretch": pad.stretch, "load": alpha, "steps_run": run.step, "stop": run.stop_reason,
                    # the run's own time, summed over its resumes (checkpointed), and this process's
                    "wall_s": run_s, "process_s": wall, "judging_share": run.times["analysis"] / max(run_s, 1e-9), "outcomes": outcomes}

@@ -133,13 +133,13 @@ class StepRecord:
 #: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
 #: long the run goes on.  Everything else (the model, the material, the backend, the load
 #: factor, the optimiser's targets, rates and filter) defines the run and is checked.
-RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat and certify"
+RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start and certify"
 
 
 def fixed_settings(config: Config) -> dict[str, str]:
     """The settings a resume may not change, per table, as text (see :data:`RESUMABLE`)."""
     opt = dataclasses.asdict(config.optimizer)
-    for k in ("steps", "stop_on_repeat", "certify"):
+    for k in ("steps", "stop_on_repeat", "certify", "second_start"):
         opt.pop(k, None)
     if config.model.problem == "box":  # its canonical text: the STL path absolute, whatever folder the config sits in
         from voxel import box
@@ -232,6 +232,8 @@ class CAIESO:
         self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
         self.min_stable: int | None = None  # fewest solid voxels of a stable design so far (above the target, tabu lasts until it falls)
         self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
+        self.second_from: int | None = None  # the step at which the second start began (stability rule), None before
+        self.first_stop = ""  # why the first start's search ended (the second start's reason)
         self.certificate = None  # the best design's certificate (finish)
         self.certificate_error = ""
         self.fixed = fixed_settings(config)  # what a resume must find unchanged (checkpointed)
@@ -244,7 +246,7 @@ class CAIESO:
             "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
             "targets": self.targets, "best": self.best, "finished": self.finished, "stop_reason": self.stop_reason,
             "history_rows": self.step, "pvd": self.series.entries, "times": self.times, "eta": self.eta, "mu_floor": self._mu_floor, "failed_removals": self.failed_removals, "trial": self.trial,
-            "min_stable": self.min_stable, "fixed_config": self.fixed,
+            "min_stable": self.min_stable, "fixed_config": self.fixed, "second_from": self.second_from, "first_stop": self.first_stop,
         }
 
     def checkpoint(self) -> None:
@@ -288,6 +290,8 @@ class CAIESO:
         self.failed_removals = int(state.get("failed_removals", 0))
         self.trial = bool(state.get("trial", False))
         self.min_stable = state.get("min_stable")
+        self.second_from = state.get("second_from")
+        self.first_stop = state.get("first_stop", "")
         self.protected = arrays["protected"].astype(bool) if "protected" in arrays else None
         self.prev_mode = arrays.get("prev_mode")
         self.tabu = arrays["tabu"].astype(bool) if "tabu" in arrays else None
@@ -321,16 +325,46 @@ class CAIESO:
 
         ``stop_when(run)``: asked after each step; a non-empty answer ends the run there, as
         its stop reason (e.g. a benchmark's shorter budget that a stable design already met)."""
-        while not self.finished:
-            self.advance()
-            reason = stop_when(self) if stop_when is not None and not self.finished else ""
-            if reason:
-                self.finished, self.stop_reason = True, reason
-                self.checkpoint()
-            if self.stop_requested and not self.finished:  # a step that ended the run still gets its report
-                log.info("%s: stopped after step %d (%s)", self.run, self.step - 1, self.stop_requested)
-                return
+        while True:
+            while not self.finished:
+                self.advance()
+                reason = stop_when(self) if stop_when is not None and not self.finished and self.second_from is None else ""
+                if reason:
+                    self.finished, self.stop_reason = True, reason
+                    self.checkpoint()
+                if self.stop_requested and not self.finished:  # a step that ended the run still gets its report
+                    log.info("%s: stopped after step %d (%s)", self.run, self.step - 1, self.stop_requested)
+                    return
+            if not self.begin_second_start():
+                break
         self.finish()
+
+    def begin_second_start(self) -> bool:
+        """The stability rule's second start (``[optimizer] second_start``): a run that ended
+        with no design at the target carrying the load goes on from
+        :func:`optimize.rules.corridor_start`, with the rule's state reset and the same
+        CA-IESO budget (``steps``); the step count, the designs at the target and the best
+        go on.  Returns whether it began (not for the paper's rule, a second time, a run
+        that has a best design, or a start that would not hold the load)."""
+        if not (self.stability_rule and self.opt.second_start == "corridor" and self.second_from is None and self.best is None):
+            return False
+        m = self.model
+        start = rules.corridor_start(m.kind, m.loads, m.fixed, self.n_target, self.orbits)
+        if not rules.loads_held(parts(m, start).held_voxels(), m.kind, self.loaded):
+            log.warning("%s: the corridor start does not join the load to the supports; no second start", self.run)
+            return False
+        log.info("%s: no design at the target carries %gx (%s); second start from the load-to-support corridors at step %d",
+                 self.run, self.load_factor, self.stop_reason, self.step)
+        self.first_stop, self.second_from = self.stop_reason, self.step
+        self.solid = start
+        self.finished, self.stop_reason, self.exhausted = False, "", ""
+        self.reached_target, self.steps_after_target = False, 0
+        self.prev_filtered = self.response = self.protected = self.prev_mode = None
+        self.tabu = self.stable_solid = self.stable_alpha = self.tried_adds = None
+        self.eta, self.failed_removals, self.trial, self.min_stable = 0.0, 0, False, None
+        self._mu_floor = None  # measured again on the second start's first design: its run is a fresh run from that start
+        self.checkpoint()
+        return True
 
     def analyse(self, m: VoxelModel):  # noqa: ANN201
         """The analysis of one design: the equilibrium whose energies drive the update, and
@@ -711,7 +745,10 @@ def _settings(text: str | Path) -> list[str]:
     script under another source name wiped it, 2026-12-16)."""
     if isinstance(text, Path):
         text = text.read_text()
-    return [line for line in text.splitlines() if not line.lstrip().startswith("#")]
+    # ... and a configuration written before [optimizer] second_start existed reads as its
+    # default: the runs differ only after the first start ends with no best, which a resume
+    # then goes on from (docs/optimize.md)
+    return [line for line in text.splitlines() if not line.lstrip().startswith("#") and line.replace(" ", "") != 'second_start="corridor"']
 
 
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
@@ -731,6 +768,10 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         "![compliance history](history.png)",
         "",
     ]
+    if run.second_from is not None:
+        lines += [f"- second start: the search from the first start ended at step {run.second_from} ({run.first_stop}) with no design at the target "
+                  "carrying the load; the run went on from the load-to-support corridors (`[optimizer] second_start`, docs/optimize.md), "
+                  f"the same {cfg.optimizer.steps}-step budget", ""]
     if run.judging:
         n_stable = sum(1 for t in run.targets if t.get("stable"))
         lines += [f"- stability: every design was loaded from zero to {cfg.solver.load_factor:g}x and judged (update rule `{cfg.optimizer.update_rule}`); "

@@ -176,3 +176,61 @@ def loads_held(held: np.ndarray, kind: np.ndarray, loaded_voxels: np.ndarray) ->
 def loaded_voxels(loads: np.ndarray) -> np.ndarray:
     """Voxels touching a loaded node, bool (nx, ny, nz)."""
     return voxels_touching(np.any(loads != 0.0, axis=-1))
+
+
+# -- the corridor start (the stability rule's second start) ---------------------------------------
+def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of each of ``points`` (N, 3) to the segment from ``a`` to ``b`` (3,), the same units."""
+    ab = b - a
+    t = np.clip((points - a) @ ab / max(float(ab @ ab), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+
+
+def corridor_start(kind: np.ndarray, loads: np.ndarray, fixed: np.ndarray, n_target: int, orbits: np.ndarray) -> np.ndarray:
+    """The design of ``n_target`` design voxels nearest the straight corridors from the load to the supports.
+
+    The corridors are the segments from the centre of the loaded voxels to the nearest voxel
+    of each *anchor*: each fixed-solid part that touches a supported node (the clamps of the
+    beam, the columns of the block), or, where no fixed-solid part does, each face-connected
+    group of voxels touching a supported node.  Design voxels are taken by their centre's
+    distance to the nearest corridor, whole mirror orbits at a time, nearest first, until the
+    target: bands of even width from the load to the anchors (the clamped beam's top girder,
+    the block's top grillage from the pad to the column tops).  Such a design carries the load
+    in bending and, once it sags, in tension: it has no arch to snap (measured,
+    benchmarks/RESULTS.md: the quarter beam's 3-row girder at 0.197 volume is stable at 2.324x
+    the small design's failure load, where the arches the rule had made from the small design
+    failed at 2.0x down to 0.213 volume).
+
+    Parameters
+    ----------
+    kind : ndarray of int8, shape (nx, ny, nz)
+    loads, fixed : ndarrays, shape (nx+1, ny+1, nz+1, 3)
+        The model's nodal loads [N] and supported components.
+    n_target : int
+        Design voxels to take (whole orbits: at most this many).
+    orbits : ndarray of int64, shape (nx, ny, nz)
+        :func:`orbit_labels` of the model (the corridors of a symmetric model are symmetric,
+        so taking whole orbits keeps the start symmetric).
+
+    Returns
+    -------
+    ndarray of bool, shape (nx, ny, nz)
+        The fixed-solid voxels and the chosen design voxels.
+    """
+    fixed_solid = kind == FIXED_SOLID
+    centres = np.indices(kind.shape).reshape(3, -1).T + 0.5  # voxel centres in units of l0
+    supported = voxels_touching(np.any(fixed, axis=-1))
+    labels, _ = scipy.ndimage.label(fixed_solid, structure=FACE)
+    anchors = [labels == k for k in np.unique(labels[supported & fixed_solid]) if k > 0]
+    if not anchors:
+        groups, n = scipy.ndimage.label(supported, structure=FACE)
+        anchors = [groups == k for k in range(1, n + 1)]
+    load_centre = centres[loaded_voxels(loads).ravel()].mean(axis=0)
+    dist = np.full(len(centres), np.inf)
+    for part in anchors:
+        pts = centres[part.ravel()]
+        near = pts[np.argmin(np.linalg.norm(pts - load_centre, axis=1))]
+        dist = np.minimum(dist, _segment_distance(centres, load_centre, near))
+    names, sizes = orbits_in_order(dist.reshape(kind.shape), kind == DESIGN, orbits, descending=False)
+    take, _ = _select(names, sizes, n_target)
+    return fixed_solid | np.isin(orbits, take)

@@ -140,3 +140,28 @@ def test_removal_and_addition_never_touch_fixed_voxels(seed: int) -> None:
     assert solid[m.kind == FIXED_SOLID].all()
     grown, _ = rules.add_highest(alpha, solid, m.kind, int(rng.integers(1, 100)), orbits)
     assert (grown >= solid).all() and (grown[m.kind != DESIGN] == solid[m.kind != DESIGN]).all()
+
+
+def test_the_corridor_start_joins_the_load_to_the_supports() -> None:
+    """The second start (:func:`optimize.rules.corridor_start`): on the clamped beam the voxels
+    nearest the segments from the top pad to the clamps are the top rows (a girder); on the
+    corner block, bands in the top layers from the pad to the four columns; each symmetric, at
+    most the target, and holding the load."""
+    beam = clamped_beam(scale=0.25, load_edge="top")
+    n = int(np.ceil(0.2 * beam.design_count))
+    s = rules.corridor_start(beam.kind, beam.loads, beam.fixed, n, rules.orbit_labels(beam.shape, beam.symmetry))
+    design = s & (beam.kind == DESIGN)
+    assert n - 4 < design.sum() <= n  # whole orbits of 4 (x and z mirrors)
+    # the top three rows of the design domain are full, nothing below the fourth row
+    assert design[:, -3:, :][beam.kind[:, -3:, :] == DESIGN].all() and not design[:, :-4, :].any()
+    assert rules.loads_held(parts(beam, s).held_voxels(), beam.kind, rules.loaded_voxels(beam.loads))
+    block = corner_block(scale=0.25)
+    n = int(np.ceil(0.05 * block.design_count))
+    s = rules.corridor_start(block.kind, block.loads, block.fixed, n, rules.orbit_labels(block.shape, block.symmetry))
+    assert n - 4 < (s & (block.kind == DESIGN)).sum() <= n
+    for axis in (0, 2):  # the block's mirror planes
+        assert np.array_equal(s, mirror_field(s, axis, vector=False))
+    assert rules.loads_held(parts(block, s).held_voxels(), block.kind, rules.loaded_voxels(block.loads))
+    # bands, not a blob: the voxels sit near the top (the pad and the column tops are at the top)
+    ys = np.nonzero(s & (block.kind == DESIGN))[1]
+    assert ys.min() >= block.shape[1] - 4

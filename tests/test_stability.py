@@ -239,9 +239,10 @@ def test_a_run_with_no_stable_design_says_so(small_design, small_failure, tmp_pa
     model, _ = small_design
     io.save_design(tmp_path / "small.npz", model, load_factor=1.4 * small_failure)
     cfg = tmp_path / "hopeless.toml"
-    cfg.write_text(LARGE.format(alpha=4.0 * small_failure, steps=2, certify="true"))
+    cfg.write_text(LARGE.format(alpha=4.0 * small_failure, steps=2, certify="true").replace("certify = true", 'certify = true\nsecond_start = "none"'))
     # at 4x its failure load three analyses cannot make the design stable: exit 3, no best,
     # and the budget of 2 CA-IESO steps holds although the growing design is above the target
+    # (no second start: test_the_second_start_carries_what_the_first_could_not has it)
     assert main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")]) == EXIT_NO_STABLE_DESIGN
     assert not (tmp_path / "run" / "best.npz").exists()
     assert len(rf.read_history(tmp_path / "run" / "history.csv")) == 3
@@ -335,23 +336,54 @@ def test_min_stretch_of_known_fields() -> None:
     assert min_jacobian(m, u, far) == pytest.approx(1.0, abs=1e-12)
 
 
-def test_the_amg_preconditioner_gives_the_lu_answers_in_3d() -> None:
-    """A 3D model's eigenvalue and rate solves run on an AMG V-cycle (SuperLU's 3D fill does not
-    scale): the preconditioner changes the iterations, never the answer."""
+def test_the_amg_and_multigrid_preconditioners_give_the_lu_answers_in_3d() -> None:
+    """A 3D model's eigenvalue and rate solves run on an AMG or multigrid V-cycle (SuperLU's 3D
+    fill does not scale): the preconditioner changes the iterations, never the answer."""
     from voxel.problems import corner_block
 
-    model = corner_block(scale=0.2)  # 18 x 6 x 18 voxels, 7 000+ free DOFs: AMG by default
+    model = corner_block(scale=0.2)  # 18 x 6 x 18 voxels, 7 000+ free DOFs, solid: the multigrid by default
     hb = HMPSBackend()
     r = hb.solve(model, load_factor=5000.0)
-    amg, lu = TangentModes(model, hb), TangentModes(model, hb, precondition="lu")
-    assert amg.precondition == "amg" and lu.precondition == "lu"
-    mu_amg, mu_lu = amg.lowest(r.u)[0][0], lu.lowest(r.u)[0][0]
-    # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes the eigenvalue to
-    # ~EIG_TOL^2 relative (Rayleigh quotient); 1e-4 leaves room for the iteration paths
-    assert mu_amg > 0 and mu_amg == pytest.approx(mu_lu, rel=1e-4)
-    # CG to RATE_TOL = 1e-5 on either: the rates agree to that
-    assert amg.rate(r.u) == pytest.approx(lu.rate(r.u), rel=1e-4)
-    # the linear response, CG to 1e-8 on either preconditioner
-    assert np.allclose(amg.linear_response(100.0), lu.linear_response(100.0), rtol=0.0, atol=1e-7 * float(np.abs(lu.linear_response(100.0)).max()))
+    lu = TangentModes(model, hb, precondition="lu")
+    mu_lu, rate_lu, lin_lu = lu.lowest(r.u)[0][0], lu.rate(r.u), lu.linear_response(100.0)
+    for tm, kind in ((TangentModes(model, hb), "gmg"), (TangentModes(model, hb, precondition="amg"), "amg")):
+        assert tm.precondition == kind and lu.precondition == "lu"
+        mu = tm.lowest(r.u)[0][0]
+        # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes the eigenvalue to
+        # ~EIG_TOL^2 relative (Rayleigh quotient); 1e-4 leaves room for the iteration paths
+        assert mu > 0 and mu == pytest.approx(mu_lu, rel=1e-4), kind
+        # CG to RATE_TOL = 1e-5 on either: the rates agree to that
+        assert tm.rate(r.u) == pytest.approx(rate_lu, rel=1e-4), kind
+        # the linear response, CG to 1e-8 on either preconditioner
+        assert np.allclose(tm.linear_response(100.0), lin_lu, rtol=0.0, atol=1e-7 * float(np.abs(lin_lu).max())), kind
     with pytest.raises(ValueError, match="precondition"):
         TangentModes(model, hb, precondition="ilu")
+
+
+def test_the_second_start_carries_what_the_first_could_not(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
+    """At 2x the small design's failure load the rule's arches do not come down to the target
+    (benchmarks/RESULTS.md: 0.213 volume after 224 steps); a run whose first start ends with no
+    design at the target carrying the load goes on from the load-to-support corridors, and its
+    best design there is certified by HMPS and by the independent FEM-TL arc length."""
+    from optimize.cli import main
+
+    model, _ = small_design
+    alpha = 2.0 * small_failure
+    io.save_design(tmp_path / "small.npz", model)
+    cfg = tmp_path / "second.toml"
+    cfg.write_text(LARGE.format(alpha=alpha, steps=2, certify="true"))
+    assert main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")]) == 0
+    rows = rf.read_history(tmp_path / "run" / "history.csv")
+    # the first start: three analyses, all failing (2x is past what two growth steps reach);
+    # the second: the corridor design at the target (252 of 1 256 design voxels: 0.2006 <= V_r)
+    # and its two CA-IESO steps
+    assert [r["stable"] for r in rows[:3]] == ["False"] * 3 and len(rows) == 6
+    assert rows[3]["phase"] == "target" and rows[3]["stable"] == "True" and int(rows[3]["design_solid"]) == 252
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "second start" in report and "step 3" in report
+    import json
+
+    cert = json.loads((tmp_path / "run" / "certificate.json").read_text())
+    # margins >= 1 by both methods (measured: the corridor at 0.2 volume carries 2.324x the small
+    # design's failure, 1.16x this load, by HMPS; the certificate's own search is the truth here)
+    assert cert["margin_hmps"] >= 1.0 and cert["margin_fem"] >= 1.0, cert

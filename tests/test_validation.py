@@ -104,12 +104,16 @@ def test_paper_study(tmp_path: Path) -> None:
         c = next(c for c in res.checks if "case1" in c.quantity and what in c.quantity)
         assert c.kind == "min" and c.passed, c.record()
     assert res.data["beam_case1"]["stable_at_target"] >= 1
-    # Case 2 (2.324x) within CI's 40 steps: a finding, pinned.  The rule grows the design until it
-    # carries 2.324x (first stable at step 29, 23 % above the target's volume), then descends by
-    # trials at ~1 voxel in 8 steps (benchmarks/RESULTS.md, issue 23): no design at the target
+    # Case 2 (2.324x): the first start's 40 steps grow the design until it carries 2.324x (first
+    # stable at step 29, 23 % above the target's volume) and do not come down to the target
+    # (benchmarks/RESULTS.md, issue 23); the second start, from the load-to-support corridors,
+    # carries it at the target: certified by HMPS and by FEM-TL
     c2 = res.data["beam_case2"]
-    assert c2["best_step"] is None and c2["stable_designs"] >= 1 and c2["smallest_stable_volume"] > c2["target_volume"]
-    assert not _check(res, "case2 (2.324x").passed
+    assert c2["second_from"] is not None and c2["best_step"] >= c2["second_from"]
+    assert c2["first_smallest_stable_volume"] > c2["target_volume"]
+    for what in ("certified margin by HMPS", "certified margin by FEM-TL"):
+        c = next(c for c in res.checks if "case2" in c.quantity and what in c.quantity)
+        assert c.kind == "min" and c.passed, c.record()
     # Fig. 7: the Case 1 design fails before Case 2's load
     fig7 = _check(res, "Fig. 7")
     assert fig7.kind == "max" and fig7.passed, fig7.record()

@@ -232,6 +232,16 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
                      "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
                      "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor, "hmps_failure": cert.hmps_failure_factor,
                      "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "certificate_s": sum(cert.seconds.values())} | times
+    if run.second_from is not None:  # the first start missed: say how near it came
+        first = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True" and int(r["step"]) < run.second_from]
+        row = min(first, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
+        res.data[key] |= {"second_from": run.second_from, "first_stop": run.first_stop, "target_volume": run.n_target / run.n_design,
+                          "first_smallest_stable_volume": None if row is None else int(row["design_solid"]) / run.n_design,
+                          "first_smallest_stable_step": None if row is None else int(row["step"])}
+        if row is not None:
+            res.checks.append(info(res.name, f"{what}: first start (steps 0-{run.second_from - 1}), no design at the target carried it; its smallest stable design's volume (step {row['step']}); "
+                                   f"the best is the second start's (load-to-support corridors, from step {run.second_from})",
+                                   int(row["design_solid"]) / run.n_design, run.n_target / run.n_design, "docs/optimize.md, the second start"))
     # a margin equal to the search's top is a lower bound: no failure was found below it
     def bound(m: float) -> str:
         return f"; none up to {cert.max_ratio:g}x the load: a lower bound" if abs(m - cert.max_ratio) < 1e-9 else ""
@@ -353,19 +363,8 @@ def _deformed(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
 
 
 def _solid_of_step(run: CAIESO, step: int) -> np.ndarray:
-    """The design of ``step`` of a run, bool (nx, ny, nz): its design file where it has one
-    (designs at the target), else the solid cells of its VTU field (every step has one)."""
-    f = run.run / "designs" / f"step_{step:04d}.npz"
-    if f.exists():
-        return io.load_design(f).solid
-    import meshio
-
-    mesh = meshio.read(run.run / "fields" / f"step_{step:04d}.vtu")
-    hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
-    idx = np.floor(mesh.points[hexes].mean(axis=1) / run.model.l0 + 1e-9).astype(int)  # cell centres in voxel units
-    solid = np.zeros(run.model.shape, dtype=bool)
-    solid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return solid
+    """The design of ``step`` of a run (:func:`optimize.runfolder.design_of_step`)."""
+    return rf.design_of_step(run.run, step, run.model)
 
 
 def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:

@@ -119,6 +119,10 @@ class OptimizerConfig:
         1.02, float, "a judged design is stable only if it is stable up to this multiple of the design load "
         "(1.02 covers the 0.6-0.9 % that a 1e-4 imperfection takes off the certified designs' failure loads)", ge=1.0, le=10.0)
     stability_weight: float = param(1.0, float, "rise of the buckling-mode weight eta per unstable analysis (it decays on stable ones)", ge=0.0)
+    second_start: str = param(
+        "corridor", str, "stability rule: when the run ends with no design at the target that carries the load, run the same budget again "
+        "from a second start: 'corridor' (the target volume in straight bands from the load to the supports, optimize.rules.corridor_start) or 'none'",
+        choices=("corridor", "none"))
     certify: bool = param(True, bool, "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and limit: certificate.json)")
 
 
