@@ -8,7 +8,11 @@ response, the static solves, the tangent rates, the eigenvalue solves.
 
     python benchmarks/judge_split.py [--problem corner_block] [--scale 1.0] [--load-width 4]
         [--load-factor 10000] [--design runs/.../best.npz] [--from-scale 0.5] [--out runs/bench-judge]
-        [--newton-pc auto|gmg|amg|lu] [--one-blas on|off]
+        [--newton-pc auto|gmg|amg|lu] [--one-blas on|off] [--run DIR --steps 0,20,59]
+
+``--run DIR --steps ...``: the designs of those steps of a run folder instead (refined as
+above), one judgement each, a JSON line each: the per-step cost profile of a run at another
+scale (the full-block Case 1 run, from its half-scale run's designs).
 """
 
 from __future__ import annotations
@@ -48,13 +52,30 @@ def main() -> int:
     p.add_argument("--out", default="runs/bench-judge")
     p.add_argument("--newton-pc", choices=("auto", "gmg", "amg", "lu"), default="auto", help="the static solves' preconditioner (HMPSBackend precondition)")
     p.add_argument("--one-blas", choices=("on", "off"), default="on", help="one BLAS thread in the linear solves and eigensolves (stability.ONE_BLAS_THREAD)")
+    p.add_argument("--run", default=None, help="a run folder: judge the designs of --steps of it")
+    p.add_argument("--steps", default="0")
     args = p.parse_args()
     stability.ONE_BLAS_THREAD = args.one_blas == "on"
     model = load_text(model_text(args.problem, args.scale, args.load_width), "<judge>").build_model()
+    if args.run:
+        from optimize import runfolder as rf
+        from voxel.config import load as load_config
+
+        run_model = load_config(Path(args.run) / "config.resolved.toml").build_model()
+        for step in (int(k) for k in args.steps.split(",")):
+            rec = judge_one(args, model, rf.design_of_step(Path(args.run), step, run_model))
+            print(json.dumps(rec | {"run": args.run, "step": step}), flush=True)
+        return 0
     if args.design:
         solid = io.load_design(Path(args.design)).solid
     else:
         solid = small_design(args.problem, args.from_scale, args.load_width, Path(args.out) / f"small-{args.from_scale:g}").solid
+    print(json.dumps(judge_one(args, model, solid), indent=1))
+    return 0
+
+
+def judge_one(args: argparse.Namespace, model, solid: np.ndarray) -> dict:  # noqa: ANN001
+    """One timed judgement of ``solid`` (refined to ``model``'s grid if coarser)."""
     if solid.shape != model.shape:
         solid = refine(solid, model.shape)
         for axis in model.symmetry:  # a centre that falls on a coarse voxel boundary rounds one way: mirror it
@@ -88,8 +109,8 @@ def main() -> int:
     rec = {"machine": machine(), "model": m.name, "voxels": int(m.solid_count), "volume": float(m.design_solid_count / max(int(np.count_nonzero(m.kind == 0)), 1)),
            "load_factor": args.load_factor, "newton_pc": args.newton_pc, "one_blas": args.one_blas, "verdict": v.summary(), "lowest_eigenvalue": v.lowest_eigenvalue, "total_s": total, "parts_s": dict(spent), "calls": dict(counts),
            "other_s": total - sum(spent.values())}
-    print(json.dumps(rec, indent=1))
-    return 0
+    stability.TangentModes.__init__, stability.TangentModes.linear_response, stability.TangentModes.rate, stability.TangentModes.lowest = init, lin, rate, low
+    return rec
 
 
 if __name__ == "__main__":

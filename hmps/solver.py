@@ -284,6 +284,27 @@ def auto_precondition(model: VoxelModel) -> str:
     return "gmg" if model.solid_count >= GMG_MIN_FILL * model.n_voxels else "lu"
 
 
+#: A 3D design at least this fraction solid takes the voxel multigrid of ``K_0`` for the
+#: judgement's rate, linear and eigenvalue solves (:func:`judge_precondition`); below it the
+#: AMG.  Measured, one judgement at 10 000x of the half-block Case 1 run's designs refined to
+#: the full block, 2 threads beside one 1-thread job, multigrid / AMG: 134 / 318 s solid,
+#: 119 / 194 s at fill 0.60, 126 / 125 s at 0.37, 137 / 112 s at 0.22 (at half scale the
+#: multigrid still wins at 0.22: 7.1 / 10.5 s; benchmarks/RESULTS.md, ninth session).
+JUDGE_GMG_MIN_FILL_3D = 0.5
+
+
+def judge_precondition(model: VoxelModel) -> str:
+    """The ``K_0^-1`` of the stability judgement's rate, linear and eigenvalue solves (and
+    the arc length's): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
+    solid, else :class:`voxel.stiffness.Preconditioner`'s ``auto`` (LU on plate-like models,
+    AMG in 3D).  The multigrid keeps the coarse grids' stiffness where the design is dense and
+    loses thin members where it is not (as in :func:`auto_precondition`, at another crossover:
+    these solves are on ``K_0``, preconditioned CG and LOBPCG, not Newton's)."""
+    if min(model.shape) > THIN and model.solid_count >= JUDGE_GMG_MIN_FILL_3D * model.n_voxels:
+        return "gmg"
+    return "auto"
+
+
 def _close_designs(a: VoxelModel, b: VoxelModel) -> bool:
     """Same grid, and at most :data:`REUSE_FRACTION` of ``b``'s solid voxels differ."""
     if a.shape != b.shape:
@@ -392,7 +413,7 @@ class HMPSBackend:
         solves and the arc length precondition with."""
         if self._precond is not None and self._precond[0] is model:
             return self._precond[1]
-        pc = Preconditioner(model)
+        pc = Preconditioner(model, judge_precondition(model))
         self._precond = (model, pc)
         return pc
 

@@ -130,6 +130,25 @@ def append_history(path: Path, row: dict[str, Any]) -> None:
         os.fsync(fh.fileno())
 
 
+def design_of_step(folder: Path, step: int, model: VoxelModel) -> np.ndarray:
+    """The design of ``step`` of the run in ``folder``, bool (nx, ny, nz): its design file where it
+    has one (designs at the target), else the solid cells of its VTU field (every step has one).
+
+    ``model``: the run's model (its grid and voxel size l0 [m]).
+    """
+    f = Path(folder) / "designs" / f"step_{step:04d}.npz"
+    if f.exists():
+        return io.load_design(f).solid
+    import meshio
+
+    mesh = meshio.read(Path(folder) / "fields" / f"step_{step:04d}.vtu")
+    hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
+    idx = np.floor(mesh.points[hexes].mean(axis=1) / model.l0 + 1e-9).astype(int)  # cell centres in voxel units
+    solid = np.zeros(model.shape, dtype=bool)
+    solid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return solid
+
+
 def read_history(path: Path) -> list[dict[str, str]]:
     """The rows of ``history.csv``; a damaged file gives the rows before the damage (logged)."""
     if not path.exists():

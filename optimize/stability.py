@@ -233,14 +233,16 @@ class TangentModes:
         The design.
     backend : Backend
         ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
-    precondition : {"auto", "lu", "amg"}
+    precondition : {"auto", "lu", "amg", "gmg"}
         How ``K_0^-1`` is applied (:class:`voxel.stiffness.Preconditioner`): ``auto`` takes the
-        backend's own (``backend.preconditioner(model)``) where it has one, else AMG for 3D models.
+        backend's own (``backend.preconditioner(model)``: HMPS's is the voxel multigrid on 3D
+        models at least 20 % solid, :func:`hmps.solver.judge_precondition`) where it has one,
+        else AMG for 3D models.
     """
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
-        if precondition not in ("auto", "lu", "amg"):
-            raise ValueError(f"precondition must be 'auto', 'lu' or 'amg', got {precondition!r}")
+        if precondition not in ("auto", "lu", "amg", "gmg"):
+            raise ValueError(f"precondition must be 'auto', 'lu', 'amg' or 'gmg', got {precondition!r}")
         self.model = model
         self.backend = backend
         # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's

@@ -224,9 +224,10 @@ class Preconditioner:
     Parameters
     ----------
     model : VoxelModel
-    kind : {"auto", "lu", "amg"}
+    kind : {"auto", "lu", "amg", "gmg"}
         ``auto``: AMG for models thicker than :data:`THIN` voxels in every direction with more
-        than :data:`AMG_MIN_DOFS` free DOFs, a sparse LU otherwise.
+        than :data:`AMG_MIN_DOFS` free DOFs, a sparse LU otherwise; ``gmg``: one V-cycle of the
+        voxel multigrid (:class:`voxel.multigrid.VoxelMultigrid`) on ``K_0``.
 
     Attributes
     ----------
@@ -234,7 +235,7 @@ class Preconditioner:
     K0 : scipy.sparse.csr_matrix, shape (n, n)
         The stiffness [N/m].
     kind : str
-        ``"lu"`` or ``"amg"`` (resolved).
+        ``"lu"``, ``"amg"`` or ``"gmg"`` (resolved).
     setup_s : float
         Assembly and factorisation / hierarchy time [s].
 
@@ -245,8 +246,8 @@ class Preconditioner:
     """
 
     def __init__(self, model: VoxelModel, kind: str = "auto") -> None:
-        if kind not in ("auto", "lu", "amg"):
-            raise ValueError(f"the preconditioner must be 'auto', 'lu' or 'amg', got {kind!r}")
+        if kind not in ("auto", "lu", "amg", "gmg"):
+            raise ValueError(f"the preconditioner must be 'auto', 'lu', 'amg' or 'gmg', got {kind!r}")
         t0 = time.perf_counter()
         self.model = model
         self.dofs = dofs_of(model)
@@ -261,6 +262,12 @@ class Preconditioner:
             except RuntimeError as exc:
                 raise ValueError(f"{model.name}: the small-strain stiffness is singular ({exc}): a part the supports do not hold") from None
             self._apply = self._lu.solve
+        elif kind == "gmg":
+            from .multigrid import VoxelMultigrid  # it builds on this module
+
+            K0 = self.K0
+            self._mg = VoxelMultigrid(model, self.dofs, operator=lambda v: K0 @ v)
+            self._apply = self._mg.solve
         else:
             # on K0 itself, not a scaled copy: a V-cycle is scale-invariant (its smoothers and the
             # theta = 0 strength), and the copy was 0.8 GB of the full block's 4.3 GB peak
