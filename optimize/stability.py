@@ -594,7 +594,14 @@ def judge_path(
     def lowest(a: float, r: Response) -> float:
         nonlocal n_eig, hint
         n_eig += 1
-        vals, vecs = modes.lowest(r.u, hint)
+        # start from the most critical mode met so far in this judgement, not the last one: a
+        # state below the bifurcation has the E_art particle modes (~0.08) lowest, and LOBPCG
+        # started from one of them stays in that cluster while the buckling mode has fallen
+        # below it.  Measured on the half block's small design (benchmarks/RESULTS.md, ninth
+        # session): started from the 1 250x state's particle mode, the 1 905x state gave 0.0793
+        # where its lowest is -0.0178, and the judgement put the bifurcation at 1 928x, not 1 848x
+        start = min(eig.values(), key=lambda e: e[0])[1] if eig else hint
+        vals, vecs = modes.lowest(r.u, start)
         if not np.all(np.isfinite(vals)):
             raise StabilityError(f"{model.name}: the tangent's eigenvalues at {a:g}x are not finite")
         hint = vecs

@@ -387,3 +387,27 @@ def test_the_second_start_carries_what_the_first_could_not(small_design, small_f
     # margins >= 1 by both methods (measured: the corridor at 0.2 volume carries 2.324x the small
     # design's failure, 1.16x this load, by HMPS; the certificate's own search is the truth here)
     assert cert["margin_hmps"] >= 1.0 and cert["margin_fem"] >= 1.0, cert
+
+
+def test_each_eigensolve_of_a_judgement_starts_from_its_most_critical_mode(small_design, small_failure, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    """A narrowing's eigensolves start from the lowest mode met so far, not the last: started
+    from an E_art particle mode of a state below the bifurcation, LOBPCG stays in that cluster
+    (measured on the half block's small design: 0.0793 where the lowest is -0.0178, and a
+    bifurcation judged 4.5 % high; benchmarks/RESULTS.md, ninth session)."""
+    model, _ = small_design
+    seen: list[tuple[np.ndarray | None, float, np.ndarray]] = []
+    orig = TangentModes.lowest
+
+    def lowest(self, u, start=None, k=1):  # noqa: ANN001, ANN202
+        vals, vecs = orig(self, u, start, k)
+        seen.append((None if start is None else np.array(start, copy=True), float(vals[0]), vecs[:, 0].copy()))
+        return vals, vecs
+
+    monkeypatch.setattr(TangentModes, "lowest", lowest)
+    v = judge_path(HMPSBackend(), model, 1.5 * small_failure)
+    assert not v.stable and len(seen) >= 3  # the top, the narrowing's ends and trials
+    for i in range(1, len(seen)):
+        critical = min(seen[:i], key=lambda s: s[1])[2]
+        assert seen[i][0] is not None and np.array_equal(np.ravel(seen[i][0]), critical)
+    # and the failure is where the judgement at another load put it (both narrowed to 2 %)
+    assert v.failure_factor == pytest.approx(small_failure, rel=0.02)
