@@ -9,8 +9,10 @@
    (b) on its symmetric branch, (c) judged, (d) by FEM-TL, (e) with the paper's particle volumes.
 3. **Case 1 / Case 2** (the paper's Fig. 4, 6): CA-IESO from the small design at 1.394x and
    2.324x its failure load (the paper's 18 000 / 12 910 and 30 000 / 12 910), lambda =
-   lambda_CA = 0.01, every design judged, the best certified by HMPS and FEM-TL; the literal
-   18 000x / 30 000x as info rows.
+   lambda_CA = 0.01, every design judged, the best certified by HMPS and FEM-TL (a run whose
+   first start ends with no carrying design at the target goes on from its second start, the
+   load-to-support corridors: the first start's smallest carrying design is an info row); the
+   literal 18 000x / 30 000x as info rows.
 4. **Fig. 7**: the Case 1 design under Case 2's load (the paper: it snaps).
 5. **3D** (``full-3d``, ``half-3d``): the corner block designed from the full domain at the paper's
    10 000x (Case 1) and 30 000x (Case 2), times ``scale^2`` on a smaller block
