@@ -61,10 +61,9 @@ def smallest_stable(folder: Path, budget: int, n_design: int) -> dict:
     """The smallest stable design among steps 0..budget of a run (its volume ratio and step)."""
     from optimize import runfolder as rf
 
-    rows = [r for r in rf.read_history(folder / "history.csv") if r.get("stable") == "True" and int(r["step"]) <= budget]
-    if not rows:
+    r = rf.smallest_stable(rf.read_history(folder / "history.csv"), budget)
+    if r is None:
         return {"smallest_stable_volume": None, "smallest_stable_step": None}
-    r = min(rows, key=lambda r: (int(r["design_solid"]), int(r["step"])))
     return {"smallest_stable_volume": int(r["design_solid"]) / n_design, "smallest_stable_step": int(r["step"])}
 
 

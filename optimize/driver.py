@@ -210,28 +210,10 @@ class CAIESO:
         self.series = io.PVDSeries(self.run / "fields" / "series.pvd")
         # the state (checkpointed)
         self.step = 0
-        self.solid = m.solid.copy()
-        self.reached_target = False
-        self.steps_after_target = 0
-        self.prev_filtered: np.ndarray | None = None
-        self.response: Response | None = None
         self.targets: list[dict[str, Any]] = []
         self.best: dict[str, Any] | None = None
-        self.finished = False
-        self.stop_reason = ""
         self.times = {"analysis": 0.0, "update": 0.0, "output": 0.0}  # a judged run's analysis is its judgement
-        self.eta = 0.0  # weight of the buckling mode's energy in the sensitivity (stability rule)
-        self.protected: np.ndarray | None = None  # voxels the last CA step added (kept through the next removal)
-        self.prev_mode: np.ndarray | None = None  # the last judged lowest tangent mode (node grid), the next eigensolve's start
-        self._mu_floor: float | None = None
-        self.tabu: np.ndarray | None = None  # voxels whose removal made a stable design unstable (stability rule)
-        self.stable_solid: np.ndarray | None = None  # the last stable design analysed, and its sensitivity
-        self.stable_alpha: np.ndarray | None = None
-        self.failed_removals = 0  # consecutive removal trials from the last stable design that failed
-        self.trial = False  # the current design is a trial change of the last stable design
-        self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
-        self.min_stable: int | None = None  # fewest solid voxels of a stable design so far (above the target, tabu lasts until it falls)
-        self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
+        self._start_search(m.solid.copy())
         self.second_from: int | None = None  # the step at which the second start began (stability rule), None before
         self.first_stop = ""  # why the first start's search ended (the second start's reason)
         self.certificate = None  # the best design's certificate (finish)
@@ -241,6 +223,29 @@ class CAIESO:
         self.restored_from = ""  # the checkpoint file restore() read
 
     # -- state ------------------------------------------------------------------------------
+    def _start_search(self, solid: np.ndarray) -> None:
+        """The search's state at its start from ``solid`` (a new run, or the second start):
+        everything but the step count, the designs at the target, the best and the times."""
+        self.solid = solid
+        self.reached_target = False
+        self.steps_after_target = 0
+        self.prev_filtered: np.ndarray | None = None
+        self.response: Response | None = None
+        self.finished = False
+        self.stop_reason = ""
+        self.eta = 0.0  # weight of the buckling mode's energy in the sensitivity (stability rule)
+        self.protected: np.ndarray | None = None  # voxels the last CA step added (kept through the next removal)
+        self.prev_mode: np.ndarray | None = None  # the last judged lowest tangent mode (node grid), the next eigensolve's start
+        self._mu_floor: float | None = None  # measured on the start's first judged design
+        self.tabu: np.ndarray | None = None  # voxels whose removal made a stable design unstable (stability rule)
+        self.stable_solid: np.ndarray | None = None  # the last stable design analysed, and its sensitivity
+        self.stable_alpha: np.ndarray | None = None
+        self.failed_removals = 0  # consecutive removal trials from the last stable design that failed
+        self.trial = False  # the current design is a trial change of the last stable design
+        self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
+        self.min_stable: int | None = None  # fewest solid voxels of a stable design so far (above the target, tabu lasts until it falls)
+        self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
+
     def _state(self) -> dict[str, Any]:
         return {
             "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
@@ -356,13 +361,7 @@ class CAIESO:
         log.info("%s: no design at the target carries %gx (%s); second start from the load-to-support corridors at step %d",
                  self.run, self.load_factor, self.stop_reason, self.step)
         self.first_stop, self.second_from = self.stop_reason, self.step
-        self.solid = start
-        self.finished, self.stop_reason, self.exhausted = False, "", ""
-        self.reached_target, self.steps_after_target = False, 0
-        self.prev_filtered = self.response = self.protected = self.prev_mode = None
-        self.tabu = self.stable_solid = self.stable_alpha = self.tried_adds = None
-        self.eta, self.failed_removals, self.trial, self.min_stable = 0.0, 0, False, None
-        self._mu_floor = None  # measured again on the second start's first design: its run is a fresh run from that start
+        self._start_search(start)  # a fresh run from the corridors: the step count and the designs go on
         self.checkpoint()
         return True
 

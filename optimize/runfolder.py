@@ -149,6 +149,13 @@ def design_of_step(folder: Path, step: int, model: VoxelModel) -> np.ndarray:
     return solid
 
 
+def smallest_stable(rows: list[dict[str, str]], last_step: int | None = None) -> dict[str, str] | None:
+    """The history row of the smallest design judged stable (fewest design voxels, then the
+    earliest step) among steps ``0..last_step`` (all if None), or None if none is stable."""
+    stable = [r for r in rows if r.get("stable") == "True" and (last_step is None or int(r["step"]) <= last_step)]
+    return min(stable, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
+
+
 def read_history(path: Path) -> list[dict[str, str]]:
     """The rows of ``history.csv``; a damaged file gives the rows before the damage (logged)."""
     if not path.exists():

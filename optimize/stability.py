@@ -137,7 +137,8 @@ def _blas_limit() -> Any:
 
 
 #: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
-#: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why).
+#: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why;
+#: with HMPS the voxel multigrid on 3D designs at least half solid, :func:`hmps.solver.judge_precondition`).
 
 
 class StabilityError(ValueError):
@@ -236,7 +237,7 @@ class TangentModes:
     precondition : {"auto", "lu", "amg", "gmg"}
         How ``K_0^-1`` is applied (:class:`voxel.stiffness.Preconditioner`): ``auto`` takes the
         backend's own (``backend.preconditioner(model)``: HMPS's is the voxel multigrid on 3D
-        models at least 20 % solid, :func:`hmps.solver.judge_precondition`) where it has one,
+        models at least half solid, :func:`hmps.solver.judge_precondition`) where it has one,
         else AMG for 3D models.
     """
 

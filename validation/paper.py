@@ -218,7 +218,7 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
                                    "the run judged every design on its loading path; none at the target carried the load"))
         fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
         stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
-        small_row = min(stable, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
+        small_row = rf.smallest_stable(stable)
         smallest = None if small_row is None else int(small_row["design_solid"])
         res.data[key] = {"load_factor": alpha, "best_step": None, "designs_at_target": len(run.targets), "stable_at_target": 0,
                          "best_failure_ratio": max(fails) / alpha if fails else None, "stable_designs": len(stable),
@@ -235,8 +235,7 @@ def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str)
                      "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor, "hmps_failure": cert.hmps_failure_factor,
                      "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "certificate_s": sum(cert.seconds.values())} | times
     if run.second_from is not None:  # the first start missed: say how near it came
-        first = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True" and int(r["step"]) < run.second_from]
-        row = min(first, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
+        row = rf.smallest_stable(rf.read_history(run.run / "history.csv"), run.second_from - 1)
         res.data[key] |= {"second_from": run.second_from, "first_stop": run.first_stop, "target_volume": run.n_target / run.n_design,
                           "first_smallest_stable_volume": None if row is None else int(row["design_solid"]) / run.n_design,
                           "first_smallest_stable_step": None if row is None else int(row["step"])}
