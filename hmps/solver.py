@@ -417,6 +417,21 @@ class HMPSBackend:
         self._precond = (model, pc)
         return pc
 
+    def tangent_multigrid(self, model: VoxelModel) -> VoxelMultigrid | None:
+        """The Newton-Krylov solve's voxel multigrid of ``model`` when its solves take one
+        (``precondition`` "gmg", or "auto" where :func:`auto_precondition` picks it), else None.
+
+        The stability judgement binds its fine level to the tangent of each state it
+        eigen-solves or rate-solves there (:class:`optimize.stability.TangentModes`); each
+        Newton solve binds its own Hessian again first, so sharing it changes no solve."""
+        kind = self.params.precondition
+        if kind == "auto":
+            kind = auto_precondition(model)
+        if kind != "gmg":
+            return None
+        pc = self._solve_preconditioner(model)
+        return pc if isinstance(pc, VoxelMultigrid) else None
+
     def _solve_preconditioner(self, model: VoxelModel) -> Preconditioner | AdaptedPreconditioner | VoxelMultigrid:
         """The Newton-Krylov solve's preconditioner (``params.precondition``).
 

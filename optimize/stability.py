@@ -59,7 +59,7 @@ import threadpoolctl
 
 from voxel.model import VoxelModel
 from voxel.response import Response
-from voxel.stiffness import Preconditioner, hex8_stiffness
+from voxel.stiffness import THIN, Preconditioner, hex8_stiffness, stiffness_free
 
 log = logging.getLogger(__name__)
 
@@ -105,8 +105,26 @@ SNAP = 2.5
 #: 6.8 s with the ramp (0.5, 1.0).  The eigenvalues are computed at the top only.
 RAMP = (0.5, 0.8, 1.0)
 #: Relative residual of the conjugate-gradient solve for a tangent rate (:meth:`TangentModes.rate`):
-#: the HUMP and SNAP tests need the rate to a few per cent; 1e-5 gives it to ~1e-5.
-RATE_TOL = 1e-5
+#: the HUMP and SNAP tests need the rate to a few per cent.  The rate is a quadratic functional
+#: of the solve (``q . K_t^-1 q``), whose error from CG started at zero is the square of the
+#: energy-norm error: measured on a full-block design at fill 0.36 at 5 000x and 10 000x, 1e-3
+#: gives it to 1.5e-7 (K_0's AMG) and 1.5e-6 (the tangent multigrid) of its 1e-5 value, in 16
+#: against 26 iterations (benchmarks/RESULTS.md, tenth session).
+RATE_TOL = 1e-3
+#: Relative residual of the linear probe's CG (:meth:`TangentModes.linear_response`): its
+#: load point is the reference stiffness of SOFT (5 %) and it extrapolates the first ramp
+#: solve's start (which Newton then corrects).  Measured on the same design (K_0's AMG): 1e-5
+#: gives the load point to 2e-11 of 1e-8's, 1e-3 to 1.4e-7 (26 and 16 iterations against 43).
+LINEAR_TOL = 1e-3
+#: The judgement's solves are preconditioned by the backend's Newton multigrid bound to each
+#: state's tangent where the backend's static solves take one (:class:`TangentModes`,
+#: ``precondition="auto"``), not by ``K_0^-1``: a V-cycle that smooths the operator itself
+#: suits the eigensolve far better.  Measured on a full-block design at fill 0.36 at 10 000x
+#: from the same random start: LOBPCG 54 iterations, 9.9 s, against K_0's AMG 135 iterations,
+#: 58 s (eigenvalues 0.072488 and 0.072475); the rates tie (41 iterations, 6.7 s, against 16,
+#: 7.1 s) and K_0's AMG hierarchy (14-18 s a design) is not built.  3D models only (more than
+#: :data:`voxel.stiffness.THIN` voxels in every direction): plates keep ``K_0``'s sparse LU.
+TANGENT_MULTIGRID = True
 #: Load fraction of the linear probe (the reference stiffness of :data:`SOFT` and the
 #: extrapolation of the first ramp step): a linear solve, so any small value gives the same.
 PROBE = 0.02
@@ -234,28 +252,45 @@ class TangentModes:
         The design.
     backend : Backend
         ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
-    precondition : {"auto", "lu", "amg", "gmg"}
-        How ``K_0^-1`` is applied (:class:`voxel.stiffness.Preconditioner`): ``auto`` takes the
-        backend's own (``backend.preconditioner(model)``: HMPS's is the voxel multigrid on 3D
-        models at least half solid, :func:`hmps.solver.judge_precondition`) where it has one,
-        else AMG for 3D models.
+    precondition : {"auto", "lu", "amg", "gmg", "tangent"}
+        How the eigenvalue, rate and linear solves are preconditioned.  ``tangent``: one V-cycle
+        of the backend's own Newton multigrid (``backend.tangent_multigrid(model)``) with its
+        fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
+        ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`voxel.stiffness.Preconditioner`).
+        ``auto``: ``tangent`` on 3D models where the backend's static solves take the
+        multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its
+        Newton solves) where it has one, else AMG for 3D models.
     """
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
-        if precondition not in ("auto", "lu", "amg", "gmg"):
-            raise ValueError(f"precondition must be 'auto', 'lu', 'amg' or 'gmg', got {precondition!r}")
+        if precondition not in ("auto", "lu", "amg", "gmg", "tangent"):
+            raise ValueError(f"precondition must be 'auto', 'lu', 'amg', 'gmg' or 'tangent', got {precondition!r}")
         self.model = model
         self.backend = backend
-        # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
-        # Newton-Krylov: one factorisation per design serves both)
-        if precondition == "auto" and hasattr(backend, "preconditioner"):
-            self.pc = backend.preconditioner(model)
+        # the backend's Newton multigrid, bound to the tangent of each state solved at
+        # (TANGENT_MULTIGRID): where the backend's solves take one
+        mg = None
+        if precondition in ("auto", "tangent") and hasattr(backend, "tangent_operator") and hasattr(backend, "tangent_multigrid"):
+            mg = backend.tangent_multigrid(model) if (precondition == "tangent" or (TANGENT_MULTIGRID and min(model.shape) > THIN)) else None
+        if precondition == "tangent" and mg is None:
+            raise ValueError(f"precondition 'tangent' needs a backend whose static solves take the voxel multigrid on {model.name}")
+        self._mg = mg
+        if mg is not None:
+            self.pc = None
+            self.precondition = "tangent"
+            self.dofs = mg.dofs
+            self.K0 = stiffness_free(model, self.dofs)
         else:
-            self.pc = Preconditioner(model, precondition)
-        self.precondition = self.pc.kind
-        self.dofs = self.pc.dofs
+            # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
+            # Newton-Krylov: one factorisation per design serves both)
+            if precondition == "auto" and hasattr(backend, "preconditioner"):
+                self.pc = backend.preconditioner(model)
+            else:
+                self.pc = Preconditioner(model, "auto" if precondition == "tangent" else precondition)
+            self.precondition = self.pc.kind
+            self.dofs = self.pc.dofs
+            self.K0 = self.pc.K0
         self.Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
-        self.K0 = self.pc.K0
         self.n = self.dofs.n_free
         # LOBPCG's tolerance is absolute: the pencil is divided by the mean diagonal of K_0 so
         # that EIG_TOL is relative (unscaled, the residuals of ~1e2 N/m never met it)
@@ -263,14 +298,20 @@ class TangentModes:
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
         self.K0s = self.K0 / self.scale
-        sc, pc = self.scale, self.pc
-        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * pc.solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1
+        sc = self.scale
+        solve = mg.solve if mg is not None else self.pc.solve
+        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1 or K_t^-1 sc
 
     def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
-        """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`."""
+        """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`.
+
+        With the tangent multigrid (:attr:`precondition` ``"tangent"``) its fine level is bound
+        to this tangent: the preconditioner (:meth:`_precondition`) is of the last operator made."""
         m, dofs, sc = self.model, self.dofs, self.scale
         if hasattr(self.backend, "tangent_operator"):
             mv = self.backend.tangent_operator(m, u_grid, self.entries)
+            if self._mg is not None:
+                self._mg.bind(mv)
             return sla.LinearOperator((self.n, self.n), matvec=lambda x: mv(np.ravel(x)) / sc, dtype=np.float64)
         if hasattr(self.backend, "system"):
             sys_ = self.backend.system(m)
@@ -279,7 +320,8 @@ class TangentModes:
         raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
 
     def _precondition(self) -> sla.LinearOperator:
-        """``K_0^-1`` (scaled as the pencil): a sparse LU, or one AMG V-cycle (:data:`voxel.stiffness.THIN`)."""
+        """The solves' preconditioner, scaled as the pencil: ``K_0^-1`` (a sparse LU, or one AMG
+        or multigrid V-cycle), or one V-cycle of the multigrid bound to the last :meth:`_operator`."""
         return self._M
 
     def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES) -> tuple[np.ndarray, np.ndarray]:
@@ -327,9 +369,9 @@ class TangentModes:
         A = self._operator(np.zeros(self.model.node_shape + (3,)))
         b = self.dofs.from_grid(self.model.loads) * (load_factor / self.scale)
         with _blas_limit():
-            x, info = sla.cg(A, b, M=self._precondition(), rtol=1e-8, maxiter=500)
+            x, info = sla.cg(A, b, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
         if info != 0:
-            log.warning("the linear probe's CG stopped after %d iterations without reaching 1e-8", info)
+            log.warning("the linear probe's CG stopped after %d iterations without reaching %g", info, LINEAR_TOL)
         return self.dofs.to_grid(self.model, x)
 
     def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+import math
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from fem_reference import TotalLagrangianBackend, imperfect_model, limit_load
 from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
-from optimize import runfolder as rf
+from optimize import runfolder as rf, stability
 from optimize.driver import design_hash, run_in_folder
 from optimize.stability import RAMP, TangentModes, hidden_snap, hmps_snap_factor, judge_path, min_jacobian, min_stretch
 from voxel import io
@@ -346,18 +347,68 @@ def test_the_amg_and_multigrid_preconditioners_give_the_lu_answers_in_3d() -> No
     r = hb.solve(model, load_factor=5000.0)
     lu = TangentModes(model, hb, precondition="lu")
     mu_lu, rate_lu, lin_lu = lu.lowest(r.u)[0][0], lu.rate(r.u), lu.linear_response(100.0)
-    for tm, kind in ((TangentModes(model, hb), "gmg"), (TangentModes(model, hb, precondition="amg"), "amg")):
+    cases = ((TangentModes(model, hb), "tangent"), (TangentModes(model, hb, precondition="gmg"), "gmg"), (TangentModes(model, hb, precondition="amg"), "amg"))
+    for tm, kind in cases:
         assert tm.precondition == kind and lu.precondition == "lu"
         mu = tm.lowest(r.u)[0][0]
         # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes the eigenvalue to
         # ~EIG_TOL^2 relative (Rayleigh quotient); 1e-4 leaves room for the iteration paths
         assert mu > 0 and mu == pytest.approx(mu_lu, rel=1e-4), kind
-        # CG to RATE_TOL = 1e-5 on either: the rates agree to that
+        # CG to RATE_TOL = 1e-3 on either: the rate is q . K_t^-1 q, whose error is the square
+        # of the energy-norm error (measured 1.5e-6 at most on the full block), so 1e-4
         assert tm.rate(r.u) == pytest.approx(rate_lu, rel=1e-4), kind
-        # the linear response, CG to 1e-8 on either preconditioner
-        assert np.allclose(tm.linear_response(100.0), lin_lu, rtol=0.0, atol=1e-7 * float(np.abs(lin_lu).max())), kind
+        # the linear response, CG to LINEAR_TOL = 1e-3 on either: its field to ~1e-3 of its peak
+        # (the load point, a quadratic functional again, far better; the field starts Newton)
+        assert np.allclose(tm.linear_response(100.0), lin_lu, rtol=0.0, atol=3e-3 * float(np.abs(lin_lu).max())), kind
     with pytest.raises(ValueError, match="precondition"):
         TangentModes(model, hb, precondition="ilu")
+
+
+COLUMN = """
+[model]
+problem = "box"
+shape = [5, 30, 5]
+l0 = 1e-3
+name = "column"
+
+[[model.support]]
+voxels = [[0, 5], [0, 1], [0, 5]]
+fixed_solid = true
+
+[[model.load]]
+face = "+y"
+force = [0.0, -1.0, 0.0]
+spread = "even"
+"""
+
+
+def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The judgement's solves on a 3D design run on the Newton multigrid bound to each state's
+    tangent (TANGENT_MULTIGRID).  On a column compressed past its Euler load, where the tangent
+    is indefinite, it gives the LU's eigenvalues and rates, and the judgement's failure load is
+    the one with K_0's multigrid, and Euler's."""
+    model = load_text(COLUMN, "<column>").build_model()  # 5 x 30 x 5 voxels, 3 240 free DOFs: Newton's multigrid
+    hb = HMPSBackend()
+    for alpha in (30000.0, 45000.0):  # just below the bifurcation (mu ~0.02) and past it (mu ~ -0.44)
+        r = hb.solve(model, load_factor=alpha)
+        tm, lu = TangentModes(model, hb), TangentModes(model, hb, precondition="lu")
+        assert tm.precondition == "tangent"
+        mu, mu_lu = tm.lowest(r.u)[0][0], lu.lowest(r.u)[0][0]
+        assert (mu > 0) == (mu_lu > 0) == (alpha < 30500.0)
+        # as above: LOBPCG to EIG_TOL fixes the eigenvalue to ~1e-6 relative; the rate to ~1e-6
+        assert mu == pytest.approx(mu_lu, rel=1e-4, abs=1e-6) and tm.rate(r.u) == pytest.approx(lu.rate(r.u), rel=1e-4)
+    v = judge_path(hb, model, 40000.0)
+    monkeypatch.setattr(stability, "TANGENT_MULTIGRID", False)
+    v0 = judge_path(HMPSBackend(), model, 40000.0)
+    assert not v.stable and v.kind == "bifurcation" and v0.kind == "bifurcation"
+    # both narrowed to FAILURE_TOL and put at the eigenvalue's zero, from the same rungs
+    assert v.failure_factor == pytest.approx(v0.failure_factor, rel=1e-4)
+    # Euler, clamped-free: pi^2 E I / (4 L^2), a = 5 mm, the free length L = 29 mm above the
+    # clamped voxel layer: 32 090 N.  Timoshenko's shear (P / (k G A) = 0.02) lowers it ~2 %; the
+    # clamp's effective length is uncertain by about half a voxel (+-3.5 % in L^2): 8 %
+    a, L = 5e-3, 29e-3
+    euler = math.pi**2 * model.material.E * a**4 / 12.0 / (4.0 * L**2)
+    assert v.failure_factor == pytest.approx(euler, rel=0.08)
 
 
 def test_the_second_start_carries_what_the_first_could_not(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
