@@ -294,8 +294,10 @@ JUDGE_GMG_MIN_FILL_3D = 0.5
 
 
 def judge_precondition(model: VoxelModel) -> str:
-    """The ``K_0^-1`` of the stability judgement's rate, linear and eigenvalue solves (and
-    the arc length's): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
+    """The ``K_0^-1`` of the arc length's solves, and of the stability judgement's rate, linear
+    and eigenvalue solves where they do not take the Newton multigrid bound to the tangent
+    (:data:`optimize.stability.TANGENT_MULTIGRID`: 3D designs under :data:`GMG_MIN_FILL_3D`
+    solid, plates, or with that switch off): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
     solid, else :class:`voxel.stiffness.Preconditioner`'s ``auto`` (LU on plate-like models,
     AMG in 3D).  The multigrid keeps the coarse grids' stiffness where the design is dense and
     loses thin members where it is not (as in :func:`auto_precondition`, at another crossover:

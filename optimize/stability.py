@@ -116,6 +116,14 @@ RATE_TOL = 1e-3
 #: solve's start (which Newton then corrects).  Measured on the same design (K_0's AMG): 1e-5
 #: gives the load point to 2e-11 of 1e-8's, 1e-3 to 1.4e-7 (26 and 16 iterations against 43).
 LINEAR_TOL = 1e-3
+#: Each rate solve of a judgement starts from the rate solution ``K_t^-1 q`` at the last stable
+#: point of its path (the linear probe's at the first), not from zero: the states along a ramp
+#: are close, so CG starts near the answer.  Measured on the full-block design at fill 0.36
+#: (K_0's AMG, 1e-3): 7 iterations against 16, the rate 5e-6 from the 1e-5 value.  From a
+#: start the rate's error is linear in the residual, |r| |x| / (q . x), not quadratic: 1e-3
+#: divided by the cosine between the load and the response, ~1e-3-1e-2 even where the response
+#: turns away from the load, which the HUMP and SNAP tests (a few per cent) allow.
+RATE_WARM = True
 #: The judgement's solves are preconditioned by the backend's Newton multigrid bound to each
 #: state's tangent where the backend's static solves take one (:class:`TangentModes`,
 #: ``precondition="auto"``), not by ``K_0^-1``: a V-cycle that smooths the operator itself
@@ -156,7 +164,8 @@ def _blas_limit() -> Any:
 
 #: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
 #: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why;
-#: with HMPS the voxel multigrid on 3D designs at least half solid, :func:`hmps.solver.judge_precondition`).
+#: with HMPS on 3D designs its Newton multigrid bound to the state's tangent where its solves take
+#: one, :data:`TANGENT_MULTIGRID`, else :func:`hmps.solver.judge_precondition`).
 
 
 class StabilityError(ValueError):
@@ -298,6 +307,8 @@ class TangentModes:
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
         self.K0s = self.K0 / self.scale
+        #: The last rate (or linear probe) solve's ``K_t^-1 q`` on the free DOFs [m/N], or None.
+        self.rate_vector: np.ndarray | None = None
         sc = self.scale
         solve = mg.solve if mg is not None else self.pc.solve
         self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1 or K_t^-1 sc
@@ -372,24 +383,30 @@ class TangentModes:
             x, info = sla.cg(A, b, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
         if info != 0:
             log.warning("the linear probe's CG stopped after %d iterations without reaching %g", info, LINEAR_TOL)
+        self.rate_vector = x / load_factor if load_factor != 0 else None  # the rate's K^-1 q at zero
         return self.dofs.to_grid(self.model, x)
 
-    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None) -> float:
+    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None, start: np.ndarray | None = None) -> float:
         """Tangent rate of the load-point displacement at a state, ``d(load point)/d(load factor)`` [m].
 
         ``q_ref . K_t^-1 q / sum |q_ref|`` with ``q`` the model's loads and ``q_ref`` those of
         ``reference`` (default: the model; the perfect model when this one is imperfect): one
-        conjugate-gradient solve on the tangent, preconditioned by ``K_0^-1`` (full beam:
-        0.4-0.7 s, a third of a warm static solve).  NaN if CG does not converge (a tangent
-        nearly singular or indefinite): the callers treat that as a suspect step.
+        conjugate-gradient solve on the tangent, preconditioned as :attr:`precondition` says,
+        from ``start`` (a free-DOF ``K_t^-1 q`` of a nearby state, :attr:`rate_vector`; see
+        :data:`RATE_WARM`) or from zero.  The solution is kept as :attr:`rate_vector`.  NaN if CG
+        does not converge (a tangent nearly singular or indefinite): the callers treat that as a
+        suspect step.
         """
         A = self._operator(u_grid)
         b = self.dofs.from_grid(self.model.loads) / self.scale
+        x0 = start if (start is not None and start.shape == b.shape and np.all(np.isfinite(start))) else None
         with _blas_limit():
-            x, info = sla.cg(A, b, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
+            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
         if info != 0 or not np.all(np.isfinite(x)):
             log.info("the tangent rate's CG did not converge (info %d)", info)
+            self.rate_vector = None
             return math.nan
+        self.rate_vector = x
         return load_point(reference or self.model, self.dofs.to_grid(self.model, x))
 
     def mode_field(self, vector: np.ndarray) -> np.ndarray:
@@ -608,6 +625,7 @@ def judge_path(
     u_lin = modes.linear_response(probe)
     curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, load_point(model, u_lin))]
     rates = [curve[1][1] / probe] * 2  # tangent rate of each curve point (linear below the probe)
+    starts = [modes.rate_vector] * 2  # ... and its K_t^-1 q, the next rate solve's start (RATE_WARM)
     n_rates = 0
     first = _start(model, u_lin * (ramp[0] / PROBE), ramp[0] * alpha)
     states: list[Response] = []
@@ -678,7 +696,7 @@ def judge_path(
         """:func:`hidden_snap` of the step from the last stable state to ``r``; and ``r``'s rate."""
         nonlocal n_rates
         n_rates += 1
-        rate = modes.rate(r.u)
+        rate = modes.rate(r.u, start=starts[-1] if RATE_WARM else None)
         (a1, d1), s1 = curve[-1], rates[-1]
         d = load_point(model, r)
         log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, (d - d1) / (a - a1) / max(s1, rate))
@@ -718,6 +736,7 @@ def judge_path(
             break
         curve.append((a, load_point(model, r)))
         rates.append(rate)
+        starts.append(modes.rate_vector)
         states.append(r)
         pending.pop(0)
     if not kind:
@@ -749,6 +768,7 @@ def judge_path(
             hi, kind = lo, "bifurcation"
             curve.pop()
             rates.pop()
+            starts.pop()
             states.pop()
             if not states:
                 if lo == probe:
@@ -776,6 +796,7 @@ def judge_path(
             lo = trial
             curve.append((trial, load_point(model, r)))
             rates.append(rate)
+            starts.append(modes.rate_vector)
             states.append(r)
     mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
     if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:

@@ -26,7 +26,9 @@ def test_pad_rule_on_the_quarter_beam(tmp_path: Path) -> None:
     # the number the rule rests on, measured again independently of the rule's bookkeeping
     model = load_text(model_text("clamped_beam", 0.25, c.width), "<pad>").build_model()
     st, det, conv = pad_stretch(model, c.load)
-    assert conv and det > 0 and st >= MIN_STRETCH and st == pytest.approx(c.stretch, rel=1e-9)
+    # from rest here, along the rule's PAD_RAMP there: the same equilibrium, each to Newton's
+    # residual tolerance (measured 1.6e-6 apart)
+    assert conv and det > 0 and st >= MIN_STRETCH and st == pytest.approx(c.stretch, rel=1e-5)
     # the choice is kept: a resumed study reuses it without designing again
     again = choose_pad("clamped_beam", 0.25, tmp_path / "pad")
     assert again == c
@@ -39,7 +41,7 @@ def test_pad_rule_widens_the_pad_where_the_point_load_crushes(tmp_path: Path) ->
     c = choose_pad("clamped_beam", 0.25, tmp_path / "pad", load=5000.0, judge=False)
     assert c.width > 0 and c.small_failure is None
     refused, chosen = c.tried[:-1], c.tried[-1]
-    assert refused and all(t["stretch"] < MIN_STRETCH or t["jacobian"] <= 0 for t in refused)
+    assert refused and all(not t["converged"] or t["stretch"] < MIN_STRETCH or t["jacobian"] <= 0 for t in refused)
     assert chosen["width"] == c.width and chosen["stretch"] >= MIN_STRETCH
     m = load_text(model_text("clamped_beam", 0.25, c.width), "<pad>").build_model()
     region = pad_region(m)

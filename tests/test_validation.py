@@ -189,3 +189,24 @@ def test_hmps_validate_merge_joins_a_report_made_elsewhere(tmp_path: Path) -> No
     assert bad.returncode == 2 and bad.stderr.startswith("error: --merge:") and "Traceback" not in bad.stderr
     both = subprocess.run([sys.executable, "-m", "validation.cli", "paper", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert both.returncode == 2 and "runs no study" in both.stderr
+
+
+def test_the_full_block_case1_scale_runs_the_paper_study_alone(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """``--scale full-3d-case1`` runs only the paper study (the other studies have no case at
+    that scale), and its block part runs Case 1 only, saying so."""
+    from validation import paper, report
+    from validation.checks import StudyResult, info
+
+    seen: list[tuple[str, str]] = []
+
+    def fake(name: str):  # noqa: ANN202
+        def study(scale: str, out: Path, resume: bool) -> StudyResult:
+            seen.append((name, scale))
+            return StudyResult(name, [info(name, "x", 1.0, 1.0, "y")], [], {}, 1.0)
+        return study
+
+    monkeypatch.setattr(report, "STUDIES", {n: (fake(n),) for n in ("cantilever", "topology", "snapthrough", "paper")})
+    out = report.run_studies(["all"], "full-3d-case1", tmp_path)
+    assert seen == [("paper", "full-3d-case1")] and [r.scale for r in out] == ["full-3d-case1"]
+    assert paper.SCALES["full-3d-case1"]["block"] == 1.0 and paper.SCALES["full-3d-case1"]["block_cases"] == ("case1",)
+    assert "block_cases" not in paper.SCALES["full-3d"]  # the full scale keeps both cases

@@ -109,8 +109,28 @@ def pad_region(model: VoxelModel, layers: int = PAD_LAYERS) -> np.ndarray:
     return scipy.ndimage.binary_dilation(touched, iterations=layers) if layers else touched
 
 
-def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None) -> tuple[float, float, bool]:
+#: The load path of the pad rule's solid-model solve (:func:`choose_pad`): Newton-Krylov from
+#: each rung's state to the next, no FIRE.  From rest, a width whose material fails sends Newton
+#: off the convex region and HMPS to FIRE, which on the full block (265 080 voxels at 30 000x,
+#: the 4 x 4 pad) had not finished after 3.5 min of one thread at nice 19 beside another job;
+#: along the ramp such a width stops at the rung where Newton gives up (non-convex: the
+#: material under the pad past its St Venant-Kirchhoff limit), and a sound one converges at
+#: every rung to the same equilibrium as from rest.
+PAD_RAMP = (0.25, 0.5, 0.75, 1.0)
+
+
+def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None, ramp: tuple[float, ...] | None = None) -> tuple[float, float, bool]:
     """Smallest principal stretch around the load pad of ``model`` at ``load_factor``.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    load_factor : float
+    backend : HMPSBackend, optional
+    ramp : tuple of float, optional
+        Load fractions, increasing, ending with 1 (e.g. :data:`PAD_RAMP`): Newton-Krylov without
+        its FIRE fallback along them, each from the last state; the first that does not converge
+        ends the path (the state returned is its last converged one).  None: one solve from rest.
 
     Returns
     -------
@@ -119,13 +139,26 @@ def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None) -> t
     jacobian : float
         The smallest corner ``det F`` there (<= 0: inverted, the stretch means nothing).
     converged : bool
-        Whether the static solve (HMPS Newton-Krylov, from rest) converged.
+        Whether the static solve (HMPS Newton-Krylov) converged (along the ramp: at every rung).
     """
     from hmps import HMPSBackend
 
-    r = (backend or HMPSBackend()).solve(model, load_factor=load_factor)
+    hb = backend or HMPSBackend()
+    if ramp is None:
+        r = hb.solve(model, load_factor=load_factor)
+        converged = bool(r.converged)
+    else:
+        r, converged = None, True
+        for f in ramp:
+            nxt = hb.solve(model, load_factor=f * load_factor, initial=r, relaxation="newton", fallback=False)
+            if not nxt.converged:
+                log.info("pad rule: Newton-Krylov did not converge at %.6g x (%s): the path ends there", f * load_factor, nxt.info.get("criterion"))
+                converged = False
+                r = r if r is not None else nxt
+                break
+            r = nxt
     region = pad_region(model)
-    return min_stretch(model, r.u, region), min_jacobian(model, r.u, region), bool(r.converged)
+    return min_stretch(model, r.u, region), min_jacobian(model, r.u, region), converged
 
 
 def small_design(problem: str, scale: float, width: int, folder: Path, resume: bool = True) -> VoxelModel:
@@ -187,7 +220,7 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
     For each width, narrowest first: the small design (:func:`small_design`, in
     ``folder/small-pad{w}``), its judged failure (:func:`failure_load`), and the smallest
     principal stretch around the pad of the *solid* model at ``ratio`` x that failure
-    (:func:`pad_stretch`); the first width at or above ``min_stretch_`` (and with no inverted
+    (:func:`pad_stretch`, along :data:`PAD_RAMP`); the first width at or above ``min_stretch_`` (and with no inverted
     corner) is chosen.  With ``load`` (and ``judge = False``) the stretch is measured at that
     load factor and no small design is made on the way (the 3D cases are the paper's own load
     factors).
@@ -223,7 +256,7 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
             v = failure_load(design, failure_guess(problem, scale))
             failure, kind = v.failure_factor, v.kind
         at = float(load) if load is not None else ratio * failure
-        s, det, conv = pad_stretch(base, at)
+        s, det, conv = pad_stretch(base, at, ramp=PAD_RAMP)
         rec = {"width": w, "small_failure": failure, "kind": kind, "load": at, "stretch": s, "jacobian": det, "converged": conv}
         tried.append(rec)
         log.info("pad %d: small design fails at %s (%s); solid model at %.6g x: smallest stretch %.3f, det F %.3f", w, failure, kind, at, s, det)

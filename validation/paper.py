@@ -14,7 +14,7 @@
    load-to-support corridors: the first start's smallest carrying design is an info row); the
    literal 18 000x / 30 000x as info rows.
 4. **Fig. 7**: the Case 1 design under Case 2's load (the paper: it snaps).
-5. **3D** (``full-3d``, ``half-3d``): the corner block designed from the full domain at the paper's
+5. **3D** (``full-3d``, ``half-3d``; ``full-3d-case1``: the full block's Case 1 alone): the corner block designed from the full domain at the paper's
    10 000x (Case 1) and 30 000x (Case 2), times ``scale^2`` on a smaller block
    (:func:`block_load_scale`: the same stress), through the pad the same rule picks for Case 2;
    the small-deformation design's failure load; the Case 1 design's failure load against the
@@ -66,6 +66,9 @@ SCALES: dict[str, dict[str, Any]] = {
     "full-3d": {"beam": None, "block": 1.0, "block_steps": 50},
     # the 3D block at half scale (48 x 15 x 48): what one session's 2 cores may run
     "half-3d": {"beam": None, "block": 0.5, "block_steps": 50},
+    # the full block's Case 1 alone: what one 3-hour session's 2 cores run at full scale (its run
+    # 60-80 min, the study's certificates after it); Case 2 takes ~1.7x Case 1 at half scale
+    "full-3d-case1": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case1",)},
 }
 
 
@@ -290,7 +293,10 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
     res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, f * PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
     done: dict[str, tuple[VoxelModel, float]] = {}
-    for case in ("case1", "case2"):
+    cases = cfg.get("block_cases", ("case1", "case2"))
+    if "case2" not in cases:
+        res.data["block_case2"] = {"not_run": "this scale runs Case 1 only (scale full-3d runs both)"}
+    for case in cases:
         alpha = f * PAPER[f"block_{case}"]
         run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume, stop_when=from_full_budget(cfg["block_steps"]))
         label = f"{alpha:.0f}x" + (f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else "")

@@ -22,7 +22,8 @@ from .topology import topology_study
 #: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
 #: the same at ``full-2d`` and ``full``).
 THREE_D = ("topology", "paper")
-#: ... and the only one ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) has.
+#: ... and the only one ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) and
+#: ``full-3d-case1`` (the full block's Case 1 alone) have.
 HALF_3D = ("paper",)
 #: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
 STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
@@ -37,7 +38,7 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     """Run the named studies (``all`` = every one) at ``scale``, figures into ``out`` (``resume``: reuse their CA-IESO run folders)."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(STUDIES) if "all" in names else names
-    if scale in ("full-3d", "half-3d"):
+    if scale in ("full-3d", "half-3d", "full-3d-case1"):
         has = THREE_D if scale == "full-3d" else HALF_3D
         skipped = [n for n in chosen if n not in has]
         if skipped:
