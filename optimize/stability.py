@@ -267,8 +267,9 @@ class TangentModes:
         fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
         ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`voxel.stiffness.Preconditioner`).
         ``auto``: ``tangent`` on 3D models where the backend's static solves take the
-        multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its
-        Newton solves) where it has one, else AMG for 3D models.
+        multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else
+        the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its Newton
+        solves) where it has one, else AMG for 3D models.
     """
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
@@ -295,7 +296,7 @@ class TangentModes:
             if precondition == "auto" and hasattr(backend, "preconditioner"):
                 self.pc = backend.preconditioner(model)
             else:
-                self.pc = Preconditioner(model, "auto" if precondition == "tangent" else precondition)
+                self.pc = Preconditioner(model, precondition)
             self.precondition = self.pc.kind
             self.dofs = self.pc.dofs
             self.K0 = self.pc.K0

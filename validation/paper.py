@@ -61,14 +61,16 @@ SCALES: dict[str, dict[str, Any]] = {
     # smoke: the CI budget.  Case 1's first stable design at the target comes at step ~20 and
     # its best by step 38 (docs/optimize.md); Case 2's: see benchmarks/RESULTS.md
     "smoke": {"beam": 0.25, "steps": {"case1": 40, "case2": 40}, "ladder": (0.25, 0.35, 0.5, 0.75), "uniform": False, "block": None},
-    "full": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": 1.0, "block_steps": 50},
+    "full": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": 1.0, "block_steps": 50, "figure_tag": "_full"},
     "full-2d": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": None},
-    "full-3d": {"beam": None, "block": 1.0, "block_steps": 50},
+    # figure_tag: the block figures' file-name suffix, so that another scale's figures merged into
+    # the same report folder do not overwrite these
+    "full-3d": {"beam": None, "block": 1.0, "block_steps": 50, "figure_tag": "_full"},
     # the 3D block at half scale (48 x 15 x 48): what one session's 2 cores may run
     "half-3d": {"beam": None, "block": 0.5, "block_steps": 50},
     # the full block's Case 1 alone: what one 3-hour session's 2 cores run at full scale (its run
     # 60-80 min, the study's certificates after it); Case 2 takes ~1.7x Case 1 at half scale
-    "full-3d-case1": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case1",)},
+    "full-3d-case1": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case1",), "figure_tag": "_full"},
 }
 
 
@@ -293,6 +295,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
     res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, f * PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
     done: dict[str, tuple[VoxelModel, float]] = {}
+    tag = cfg.get("figure_tag", "")
     cases = cfg.get("block_cases", ("case1", "case2"))
     if "case2" not in cases:
         res.data["block_case2"] = {"not_run": "this scale runs Case 1 only (scale full-3d runs both)"}
@@ -312,10 +315,10 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
             else:
                 solid = None
             if solid is not None:
-                res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}.png", solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}").name)
+                res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}{tag}.png", solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}").name)
                 done[f"{case}" + ("" if run.best is not None else " (smallest stable)")] = (run.model.with_solid(solid), alpha)
         if out is not None and case == "case1":
-            res.figures.append(_strip3d(run, Path(out) / "paper_fig10_block_evolution_case1.png", f"Fig. 10: {where}, case 1 at {alpha:.0f}x").name)
+            res.figures.append(_strip3d(run, Path(out) / f"paper_fig10_block_evolution_case1{tag}.png", f"Fig. 10: {where}, case 1 at {alpha:.0f}x").name)
         if case == "case1" and run.best is not None:  # Fig. 12: where the Case 1 design fails
             d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
             t = time.perf_counter()
@@ -324,7 +327,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
             res.checks.append(info(res.name, f"{where} case 1 design: judged failure / its design load (the paper's Fig. 12: 36 700x / 10 000x = 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / PAPER["block_case1"],
                                    "the paper: 3D designs carry far more than their design load"))
     if out is not None and done:
-        res.figures.append(_deformed3d(done, Path(out) / "paper_fig11_block_deformed.png").name)
+        res.figures.append(_deformed3d(done, Path(out) / f"paper_fig11_block_deformed{tag}.png").name)
 
 
 # -- figures ------------------------------------------------------------------------------------
