@@ -419,6 +419,11 @@ class HMPSBackend:
         self._precond = (model, pc)
         return pc
 
+    def _solve_kind(self, model: VoxelModel) -> str:
+        """The Newton-Krylov solve's preconditioner kind for ``model`` (``auto`` resolved)."""
+        kind = self.params.precondition
+        return auto_precondition(model) if kind == "auto" else kind
+
     def tangent_multigrid(self, model: VoxelModel) -> VoxelMultigrid | None:
         """The Newton-Krylov solve's voxel multigrid of ``model`` when its solves take one
         (``precondition`` "gmg", or "auto" where :func:`auto_precondition` picks it), else None.
@@ -426,10 +431,7 @@ class HMPSBackend:
         The stability judgement binds its fine level to the tangent of each state it
         eigen-solves or rate-solves there (:class:`optimize.stability.TangentModes`); each
         Newton solve binds its own Hessian again first, so sharing it changes no solve."""
-        kind = self.params.precondition
-        if kind == "auto":
-            kind = auto_precondition(model)
-        if kind != "gmg":
+        if self._solve_kind(model) != "gmg":
             return None
         pc = self._solve_preconditioner(model)
         return pc if isinstance(pc, VoxelMultigrid) else None
@@ -444,9 +446,7 @@ class HMPSBackend:
         adapted when the designs differ in at most :data:`REUSE_FRACTION` of the solid
         voxels, else a fresh one (which the backend then holds).
         """
-        kind = self.params.precondition
-        if kind == "auto":
-            kind = auto_precondition(model)
+        kind = self._solve_kind(model)
         if kind == "gmg":
             held_mg = self._multigrid
             if held_mg is not None and held_mg[0] is model:

@@ -693,22 +693,22 @@ def judge_path(
             return "bifurcation"
         return ""
 
-    def step_test(a: float, r: Response) -> tuple[str, float]:
-        """:func:`hidden_snap` of the step from the last stable state to ``r``; and ``r``'s rate."""
+    def step_test(a: float, r: Response) -> tuple[str, float, np.ndarray | None]:
+        """:func:`hidden_snap` of the step from the last stable state to ``r``; ``r``'s rate and its ``K_t^-1 q``."""
         nonlocal n_rates
         n_rates += 1
         rate = modes.rate(r.u, start=starts[-1] if RATE_WARM else None)
         (a1, d1), s1 = curve[-1], rates[-1]
         d = load_point(model, r)
         log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, (d - d1) / (a - a1) / max(s1, rate))
-        return hidden_snap(a1, d1, s1, a, d, rate, rel_tol), rate
+        return hidden_snap(a1, d1, s1, a, d, rate, rel_tol), rate, modes.rate_vector
 
     # the ramp: a failure is a snap between two ramp points (a jump, or a step that hides a
     # limit however it is halved) or a negative eigenvalue at the end
     kind = ""
     failed_at = 0.0
     pending = list(loads)
-    rate = math.nan
+    rate, start = math.nan, None
     while pending:
         a = pending[0]
         r = solve(a, states[-1] if states else first)
@@ -721,7 +721,7 @@ def judge_path(
             # stable state ahead; halved down to the failure tolerance, then a limit
             kind, how = ("", "refine") if (a - curve[-1][0]) / curve[-1][0] > rel_tol else ("limit", "")
         elif not kind:
-            how, rate = step_test(a, r)
+            how, rate, start = step_test(a, r)
             if how and a not in eig and lowest(a, r) < 0.0:
                 # a suspect step that ends past a bifurcation: no refinement, the bracket is
                 # narrowed by the eigenvalue
@@ -737,7 +737,7 @@ def judge_path(
             break
         curve.append((a, load_point(model, r)))
         rates.append(rate)
-        starts.append(modes.rate_vector)
+        starts.append(start)
         states.append(r)
         pending.pop(0)
     if not kind:
@@ -789,7 +789,7 @@ def judge_path(
         if how == "non-convex":
             how = "limit"  # the bracket only narrows: a trial off the stable path is a failed end
         if not how:
-            hidden, rate = step_test(trial, r)
+            hidden, rate, start = step_test(trial, r)
             how = "limit" if hidden else ""  # a step that may hide a limit counts as failed (the bracket only narrows)
         if how:
             hi, kind = trial, how
@@ -797,7 +797,7 @@ def judge_path(
             lo = trial
             curve.append((trial, load_point(model, r)))
             rates.append(rate)
-            starts.append(modes.rate_vector)
+            starts.append(start)
             states.append(r)
     mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
     if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
