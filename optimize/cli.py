@@ -2,7 +2,7 @@
 
 Subcommands:
 
-* ``run [CONFIG] [-o DIR] [--backend NAME] [--load-factor A] [--steps N] [--from D.npz] [--force]``:
+* ``run [CONFIG] [-o DIR] [--backend NAME] [--load-factor A] [--steps N] [--from START] [--force]``:
   a CA-IESO run into a run folder, one line per step and a progress bar;
 * ``resume DIR``: continue a run from its checkpoint;
 * ``certify RUN_DIR|DESIGN.npz [CONFIG] [--load-factor A] [-o DIR] [--arc-length]``: the certificate of a
@@ -126,7 +126,18 @@ def cmd_show(args: argparse.Namespace) -> int:
     if est is not None and not est.fits and not args.ignore_size:
         print(f"size: {est.line()}: too large for this machine, so the model is not built (--ignore-size builds it)")
         return 0
-    print(format_summary(_model(cfg, args.design), cfg))
+    model = _model(cfg, args.design)
+    start = None
+    if args.design is None:  # the run's start, read and checked as a run reads it
+        start = cfg.read_start(model)
+        if start is not None:
+            model = model.with_solid(start.solid)
+    print(format_summary(model, cfg))
+    if start is not None:
+        print(f"start: {start.line(model)}")
+        n_target = math.ceil(cfg.optimizer.volume_ratio * model.design_count - 1e-9)
+        if model.design_solid_count <= n_target:
+            print(f"start: no more design voxels than the target ({model.design_solid_count} <= {n_target}): IESO removes nothing, only the CA steps change it")
     if est is not None:
         print(f"size: {est.line()}" + (" (a judged run)" if judged else ""))
     return 0
@@ -139,6 +150,9 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise ConfigError(f"{out}: the output must end in .vtu or .stl")
     cfg = _load_config(args.config)
     model = _model(cfg, args.design)
+    start = cfg.read_start(model) if args.design is None else None  # the run's start ([optimizer] initial), as show applies it
+    if start is not None:
+        model = model.with_solid(start.solid)
     if suffix == ".vtu":
         io.write_vtu(out, model, solid_only=args.solid_only)
     else:
@@ -270,8 +284,18 @@ def _estimate_steps(cfg: Config) -> int:
     return ieso + o.steps + 1
 
 
+def _initial_value(value: str, problem: str) -> str:
+    """``--from``'s value as an ``[optimizer] initial`` (a file relative to the working folder)."""
+    from voxel.initial import StartError, parse_value
+
+    try:
+        return parse_value(value, problem, Path.cwd())
+    except StartError as exc:
+        raise ConfigError(f"--from: {str(exc).removeprefix('initial: ')}") from None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    from .driver import CAIESO, judged_run
+    from .driver import CAIESO, judged_run, start_solid
 
     cfg = _load_config(args.config)
     solver = cfg.solver
@@ -284,16 +308,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     optimizer = cfg.optimizer if args.steps is None else dataclasses.replace(cfg.optimizer, steps=args.steps)
     if args.steps is not None and args.steps < 0:
         raise ConfigError(f"--steps must be >= 0, got {args.steps}")
+    if args.from_design is not None:  # --from overrides [optimizer] initial (a path relative to the working folder)
+        optimizer = dataclasses.replace(optimizer, initial=_initial_value(args.from_design, cfg.model.problem))
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
     _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     model = cfg.build_model()
-    initial = io.load_design(args.from_design, model).solid if args.from_design else None
+    initial, line = start_solid(cfg, model)  # read and checked before any analysis
     backend = backend_from_config(cfg)
     out = Path(args.output) if args.output else Path("runs") / (Path(args.config).stem if args.config else "demo")
     with runfolder.locked(out):
         runfolder.prepare(out, args.force)
-        opt = CAIESO(cfg, backend, out, initial_solid=initial)
+        opt = CAIESO(cfg, backend, out, initial_solid=initial, start_line=line)
         opt.start(sys.argv)
+        if line:
+            print(f"start: {line}", flush=True)
         print(f"CA-IESO on {model.name} with {backend.name} at load factor {_g(cfg.solver.load_factor)}: "
               f"target {opt.n_target} of {opt.n_design} design voxels; run folder {out}", flush=True)
         return _run(opt, _estimate_steps(cfg))
@@ -377,7 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--backend", help="hmps, fem-linear or fem-tl (default: [solver] backend)")
     run.add_argument("--load-factor", type=float, help="multiplier of the loads (default: [solver] load_factor)")
     run.add_argument("--steps", type=int, help="CA-IESO steps after the target (default: [optimizer] steps)")
-    run.add_argument("--from", dest="from_design", help="start from a saved design (.npz), e.g. a small-deformation solution")
+    run.add_argument("--from", dest="from_design", metavar="START",
+                     help="start from a design file (.npz, .vtu), an .stl solid or a named shape (overrides [optimizer] initial), e.g. a small-deformation best.npz")
     run.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
     run.add_argument("--ignore-size", action="store_true", help="run even if the memory estimate exceeds what is available")
     run.set_defaults(func=cmd_run)

@@ -133,13 +133,13 @@ class StepRecord:
 #: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
 #: long the run goes on.  Everything else (the model, the material, the backend, the load
 #: factor, the optimiser's targets, rates and filter) defines the run and is checked.
-RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start and certify"
+RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify and initial (read only when a run starts)"
 
 
 def fixed_settings(config: Config) -> dict[str, str]:
     """The settings a resume may not change, per table, as text (see :data:`RESUMABLE`)."""
     opt = dataclasses.asdict(config.optimizer)
-    for k in ("steps", "stop_on_repeat", "certify", "second_start"):
+    for k in ("steps", "stop_on_repeat", "certify", "second_start", "initial"):
         opt.pop(k, None)
     if config.model.problem == "box":  # its canonical text: the STL path absolute, whatever folder the config sits in
         from voxel import box
@@ -185,13 +185,20 @@ class CAIESO:
     run_dir : path
         The run folder (see :mod:`optimize.runfolder`).
     initial_solid : ndarray of bool, optional
-        Start from this design instead of the full domain (a two-stage run, ``--from``).
+        Start from this design instead of the full domain (a two-stage run); None: the
+        configuration's ``[optimizer] initial``, which the caller reads (:func:`start_solid`;
+        ``run_in_folder`` and ``hmps-topopt run`` do), else the full domain.
+    start_line : str, optional
+        What the start is, for the report (:meth:`voxel.initial.Start.line`).
     on_step : callable, optional
         ``on_step(record)`` after every step (the CLI prints a line).
     """
 
-    def __init__(self, config: Config, backend: Backend, run_dir: Path, initial_solid: np.ndarray | None = None, on_step: Callable[[StepRecord], None] | None = None) -> None:
+    def __init__(self, config: Config, backend: Backend, run_dir: Path, initial_solid: np.ndarray | None = None, on_step: Callable[[StepRecord], None] | None = None,
+                 start_line: str = "") -> None:
         self.config = config
+        self.start_line = start_line or ("" if initial_solid is None else "a given design")
+        self._given = None if initial_solid is None else np.asarray(initial_solid, dtype=bool)
         self.opt = config.optimizer
         self.backend = backend
         self.run = Path(run_dir)
@@ -315,6 +322,10 @@ class CAIESO:
         io.atomic_write_text(self.run / "config.resolved.toml", dumps(self.config))
         info = rf.meta(command) | {"target_design_voxels": self.n_target, "design_voxels": self.n_design, "backend": self.backend.name}
         io.atomic_write_text(self.run / "meta.json", json.dumps(info, indent=1))
+        if self.start_line:  # method 2: the start beside the result (report.md)
+            io.save_design(self.run / "initial.npz", self.model, source=self.start_line)
+            np.save(self.run / "initial_solid.npy", self._given)  # what a resumed study compares (_same_run)
+            pictures.design_png(self.run / "initial.png", self.solid, None, f"start: {self.start_line}"[:110])
         self.checkpoint()  # step 0: a run whose first analysis fails can be resumed too
 
     # -- the loop ---------------------------------------------------------------------------
@@ -687,14 +698,16 @@ class CAIESO:
 
 
 def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True, resume: bool = False,
-                  stop_when: Callable[[CAIESO], str] | None = None) -> CAIESO:
+                  stop_when: Callable[[CAIESO], str] | None = None, start_line: str = "") -> CAIESO:
     """Run CA-IESO to the end in a fresh run folder with the backend ``config`` asks for.
 
     ``force`` clears a non-empty folder (studies and benchmarks rerun into the same place).
     ``resume``: a folder holding a checkpoint of the same resolved configuration (and, for a
     two-stage run, the same initial design) continues from it instead (a finished run is
     only reloaded); anything else is rerun as without it.  ``stop_when``: see
-    :meth:`CAIESO.run_to_end`.
+    :meth:`CAIESO.run_to_end`.  Without ``initial_solid`` the run starts where the
+    configuration's ``[optimizer] initial`` says (:func:`start_solid`); ``start_line`` names a
+    given ``initial_solid`` in the report.
 
     The folder's lock (:func:`optimize.runfolder.locked`) is held throughout, as by
     ``hmps-topopt run`` / ``resume``: a second process on the same folder gets
@@ -710,19 +723,36 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
     from .registry import backend_from_config
 
     folder = Path(folder)
+    line = start_line
+    if initial_solid is None:
+        initial_solid, line = start_solid(config)
     with rf.locked(folder):
         if resume and _same_run(config, folder, initial_solid):
-            opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
+            opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid, start_line=line)
             opt.restore()
             opt.run_to_end(stop_when)
             return opt
         rf.prepare(folder, force)
-        opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid)
+        opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid, start_line=line)
         opt.start(command or ["optimize.driver.run_in_folder"])
-        if initial_solid is not None:
-            np.save(folder / "initial_solid.npy", np.asarray(initial_solid, dtype=bool))
         opt.run_to_end(stop_when)
         return opt
+
+
+def start_solid(config: Config, model: VoxelModel | None = None) -> tuple[np.ndarray | None, str]:
+    """The configuration's start (``[optimizer] initial``) read and checked, and its line for the
+    report; ``(None, "")`` for the full domain.
+
+    Raises
+    ------
+    ConfigError
+        A start that cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
+    """
+    model = config.build_model() if model is None else model
+    start = config.read_start(model)
+    if start is None:
+        return None, ""
+    return start.solid, start.line(model)
 
 
 def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:
@@ -747,7 +777,19 @@ def _settings(text: str | Path) -> list[str]:
     # ... and a configuration written before [optimizer] second_start existed reads as its
     # default: the runs differ only after the first start ends with no best, which a resume
     # then goes on from (docs/optimize.md)
-    return [line for line in text.splitlines() if not line.lstrip().startswith("#") and line.replace(" ", "") != 'second_start="corridor"']
+    # (and [optimizer] initial, written since issue 24, reads as its default "full" when absent)
+    return [line for line in text.splitlines() if not line.lstrip().startswith("#") and line.replace(" ", "") not in ('second_start="corridor"', 'initial="full"')]
+
+
+def _start_of(folder: Path) -> str:
+    """The start a run folder records (``initial.npz``'s source), "" for a run from the full domain."""
+    path = folder / "initial.npz"
+    if not path.exists():
+        return ""
+    try:
+        return str(io.load_design(path).meta.get("source", "a given design"))
+    except ValueError:
+        return "a given design (initial.npz unreadable)"
 
 
 def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
@@ -767,6 +809,9 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         "![compliance history](history.png)",
         "",
     ]
+    start = _start_of(run.run)
+    if start:
+        lines += [f"- start (`[optimizer] initial`, method 2): {start} (`initial.npz`, `initial.png`)", ""]
     if run.second_from is not None:
         lines += [f"- second start: the search from the first start ended at step {run.second_from} ({run.first_stop}) with no design at the target "
                   "carrying the load; the run went on from the load-to-support corridors (`[optimizer] second_start`, docs/optimize.md), "
@@ -778,7 +823,8 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
                   f"({100 * run.times['analysis'] / tot:.0f} % of the run)", ""]
     if run.best is not None:
         what = " (the lowest C among the designs at the target that carry the design load)" if run.judging else ""
-        lines += [f"## Best design: step {run.best['step']}, C = {run.best['compliance']:.6g} J{what}", "", "![best design](best.png)", "", "Files: `best.npz`, `best.stl`.", ""]
+        pic = ["| start | best design |", "|---|---|", "| ![start](initial.png) | ![best design](best.png) |"] if start else ["![best design](best.png)"]
+        lines += [f"## Best design: step {run.best['step']}, C = {run.best['compliance']:.6g} J{what}", "", *pic, "", "Files: `best.npz`, `best.stl`.", ""]
         cert = run.certificate
         if cert is not None:
             lines += ["## Certificate of the best design", ""] + cert.lines() + ["File: `certificate.json`.", ""]

@@ -14,6 +14,7 @@ import pytest
 
 from validation.cantilever import large_deflection_study, linear_study
 from validation.elastica import MATTIASSON, elastica
+from validation.initial_shapes import STARTS, folder_of, initial_shapes_study
 from validation.paper import paper_study
 from validation.snapthrough import hmps_snap_factor, snapthrough_study
 from validation.topology import topology_study
@@ -85,6 +86,37 @@ def test_snap_factor_finds_a_gradually_approached_limit() -> None:
     r = hmps_snap_factor(model, start=0.1, max_factor=10.0, backend=_GradualLimit())
     assert r.bracket is not None and r.bracket[0] <= 1.0 <= r.bracket[1]  # the closed-form limit lambda = 1 is bracketed
     assert (r.bracket[1] - r.bracket[0]) / r.bracket[0] <= 0.01 and r.factor == pytest.approx(1.0, rel=0.01)  # bisected to 1 %
+
+
+def test_initial_shapes_study(tmp_path: Path) -> None:
+    """Method 2 at smoke scale (issue 24): each of the four starts is where its run began, the
+    pad holds at the paper's largest load, and every certified best design carries its load by
+    the certificate's HMPS path (an imperfect model, apart from the run's judgement)."""
+    from voxel import io
+    from voxel.config import load
+    from voxel.shapes import BLOCK_SHAPES
+
+    res = initial_shapes_study("smoke", tmp_path)
+    assert _check(res, "pad rule: smallest principal stretch").passed  # measured 0.98 at 2 400x
+    (alpha,) = res.data["loads"]["loads"]
+    small = res.data["small"]
+    # the small-design rule: the largest load is the small design's judged failure, to 3 digits
+    assert alpha == pytest.approx(small["failure"], rel=5e-3)
+    base = tmp_path / "initial-shapes"
+    for start in STARTS:
+        run = folder_of(base, start, alpha)
+        saved = io.load_design(run / "initial.npz")
+        if start != "small":  # the named shape, rebuilt from the run's own configuration
+            m = load(run / "config.resolved.toml").build_model()
+            assert np.array_equal(saved.solid, BLOCK_SHAPES[start](m)), start
+        data = res.data[f"{start}@{alpha:.0f}"]
+        if data.get("margin_hmps") is not None:
+            assert data["margin_hmps"] >= 1.0, (start, data)
+    # the small design fails just below this load (the rule's margin 1.02 asks 2 % more), so its
+    # run must change it: the form it ends with is not the start
+    if res.data[f"small@{alpha:.0f}"].get("iou_with_start") is not None:
+        assert res.data[f"small@{alpha:.0f}"]["iou_with_start"] < 1.0
+    assert {f"initial_shapes_{alpha:.0f}x_smoke.png", "initial_shapes_starts_smoke.png"} <= set(res.figures)
 
 
 def test_paper_study(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1] [--keep] [--resume] -o DIR``,
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1] [--keep] [--resume] -o DIR``,
 ``hmps-validate --merge SRC [SRC ...] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
@@ -14,7 +14,7 @@ import logging
 import sys
 from pathlib import Path
 
-STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper")
+STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper", "initial-shapes")
 
 
 def build_parser() -> argparse.ArgumentParser:

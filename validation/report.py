@@ -15,22 +15,27 @@ from voxel import io
 
 from .cantilever import large_deflection_study, linear_study
 from .checks import StudyResult
+from .initial_shapes import initial_shapes_study
 from .paper import paper_study
 from .snapthrough import snapthrough_study
 from .topology import topology_study
 
 #: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
 #: the same at ``full-2d`` and ``full``).
-THREE_D = ("topology", "paper")
-#: ... and the only one ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) and
-#: ``full-3d-case1`` (the full block's Case 1 alone) have.
-HALF_3D = ("paper",)
+THREE_D = ("topology", "paper", "initial-shapes")
+#: ... and the only ones ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) has;
+#: ``full-3d-case1`` (the full block's Case 1 alone) has the paper study only.
+HALF_3D = ("paper", "initial-shapes")
+#: The scales each study has not (a plane study, or one part of the 3D block): skipped there.
+NOT_AT = {"initial-shapes": ("full-2d", "full-3d-case1")}
 #: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
 STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
     "cantilever": [lambda scale, out, resume: linear_study(scale), lambda scale, out, resume: large_deflection_study(scale, out)],
     "topology": [topology_study],
     "snapthrough": [lambda scale, out, resume: snapthrough_study(scale, out)],
     "paper": [paper_study],
+    # method 2 (issue 24): its scales are smoke, half-3d and full-3d (at full: the largest load at full scale)
+    "initial-shapes": [lambda scale, out, resume: initial_shapes_study("full-3d" if scale == "full" else scale, out, resume)],
 }
 
 
@@ -38,8 +43,12 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     """Run the named studies (``all`` = every one) at ``scale``, figures into ``out`` (``resume``: reuse their CA-IESO run folders)."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(STUDIES) if "all" in names else names
+    skipped = [n for n in chosen if scale in NOT_AT.get(n, ())]
+    if skipped:
+        progress(f"scale {scale}: skipping {', '.join(skipped)} (no case at this scale)")
+    chosen = [n for n in chosen if scale not in NOT_AT.get(n, ())]
     if scale in ("full-3d", "half-3d", "full-3d-case1"):
-        has = THREE_D if scale == "full-3d" else HALF_3D
+        has = THREE_D if scale == "full-3d" else (HALF_3D if scale == "half-3d" else ("paper",))
         skipped = [n for n in chosen if n not in has]
         if skipped:
             progress(f"scale {scale}: skipping {', '.join(skipped)} (no case at this scale; run them at full-2d or full-3d)")

@@ -536,6 +536,15 @@ def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
     return rows
 
 
+def frame_origin(p: BoxParams) -> np.ndarray:
+    """Where the model's node (0, 0, 0) lies in the frame the box is written in [m], (3,): its
+    ``origin``, else the STL domain's lowest corner, else zero (``[optimizer] initial`` reads an
+    STL start in this frame)."""
+    if p.origin is not None:
+        return np.array(p.origin, dtype=np.float64)
+    return np.zeros(3) if p.shape is not None else _stl_origin(p)
+
+
 def _stl_origin(p: BoxParams) -> np.ndarray:
     from .stl import read_stl
 

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from .model import Material, VoxelModel
-from . import box
+from . import box, initial
 from .problems import PROBLEMS, build_model
 from .spec import allowed, build, param, spec_of, toml_value
 
@@ -124,6 +124,11 @@ class OptimizerConfig:
         "from a second start: 'corridor' (the target volume in straight bands from the load to the supports, optimize.rules.corridor_start) or 'none'",
         choices=("corridor", "none"))
     certify: bool = param(True, bool, "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and limit: certificate.json)")
+    initial: str = param(
+        "full", str, "where the run starts (method 2): 'full' (the whole design domain), a design file (.npz as the tool saves it, .vtu as it "
+        "exports it), an .stl solid in metres in the model's frame (voxelised: centres inside), or a named pre-cut shape of the problem "
+        "(corner_block: 'shell', 'legs', 'frustum'; docs/conventions.md); a relative path is read from the config's folder; "
+        "--from overrides it; read and checked before any analysis, only when a run starts")
 
 
 @dataclass(frozen=True)
@@ -161,6 +166,21 @@ class Config:
             return build_model(self.model.problem, self.model.params, self.material.to_material())
         except ValueError as exc:
             raise ConfigError(f"{self.source}: [model] {exc}") from None
+
+    def read_start(self, model: VoxelModel) -> "initial.Start | None":
+        """The run's start (``[optimizer] initial``) read and checked against ``model``; None for
+        the full domain.
+
+        Raises
+        ------
+        ConfigError
+            The start cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
+        """
+        origin = box.frame_origin(self.model.params) if self.model.problem == "box" else None
+        try:
+            return initial.read_start(self.optimizer.initial, model, self.model.problem, origin)
+        except initial.StartError as exc:
+            raise ConfigError(f"{self.source}: [optimizer] {exc}") from None
 
     def model_shape(self) -> tuple[int, int, int]:
         """The voxel box of the model, without building it (for the size guard)."""
@@ -220,6 +240,11 @@ def _parse(data: dict[str, Any], source: str) -> Config:
     solver = _build_section(source, "solver", SolverConfig, solver_t, nested=("hmps", "fem"))
     solver = dataclasses.replace(solver, hmps=hmps, fem=fem)
     optimizer = _build_section(source, "optimizer", OptimizerConfig, _table(source, "optimizer", data.get("optimizer", {})))
+    try:
+        start = initial.parse_value(optimizer.initial, problem, Path(source).parent if source[:1] != "<" else Path("."))
+    except initial.StartError as exc:
+        raise ConfigError(f"{source}: [optimizer] {exc}") from None
+    optimizer = dataclasses.replace(optimizer, initial=start)
     return Config(ModelConfig(problem, params), material, solver, optimizer, source)
 
 

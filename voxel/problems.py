@@ -20,12 +20,13 @@ node on the symmetry plane) but keeps the 2-voxel support blocks and, for the be
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 
 from .model import DESIGN, FIXED_SOLID, STEEL, Material, VoxelModel, voxels_touching
+from .shapes import BLOCK_SHAPES
 from .spec import param
 
 #: Width of the clamped support blocks and columns in voxels, as in the paper (2 x 60 x 2
@@ -371,11 +372,13 @@ class Problem:
     factory: Callable[..., VoxelModel]
     params: type
     shape: Callable[[Any], tuple[int, int, int]]
+    #: named pre-cut initial shapes (``[optimizer] initial = NAME``, :mod:`voxel.shapes`): model -> solid (nx, ny, nz)
+    shapes: dict[str, Callable[[VoxelModel], np.ndarray]] = field(default_factory=dict)
 
 
 PROBLEMS: dict[str, Problem] = {
     "clamped_beam": Problem("clamped_beam", clamped_beam, ClampedBeamParams, _beam_shape),
-    "corner_block": Problem("corner_block", corner_block, CornerBlockParams, _block_shape),
+    "corner_block": Problem("corner_block", corner_block, CornerBlockParams, _block_shape, BLOCK_SHAPES),
     "cantilever": Problem("cantilever", cantilever, CantileverParams, lambda p: (2 + p.nx, p.ny, p.nz)),
     "arch": Problem("arch", arch, ArchParams, lambda p: (p.span + 2 * SUPPORT_VOXELS, p.rise + p.thickness, 1)),
 }
