@@ -313,7 +313,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
     _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     model = cfg.build_model()
-    initial, line = start_solid(cfg, model)  # read and checked before any analysis
+    try:
+        initial, line = start_solid(cfg, model)  # read and checked before any analysis
+    except ConfigError as exc:
+        if args.from_design is None:
+            raise
+        raise ConfigError(f"--from {args.from_design}: {str(exc).split('[optimizer] initial: ', 1)[-1]}") from None
     backend = backend_from_config(cfg)
     out = Path(args.output) if args.output else Path("runs") / (Path(args.config).stem if args.config else "demo")
     with runfolder.locked(out):

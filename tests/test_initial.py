@@ -84,6 +84,14 @@ def test_another_grid_is_refused_by_every_reader(tmp_path: Path) -> None:
     io.write_vtu(tmp_path / "l0.vtu", coarse)
     with pytest.raises(StartError, match="another grid: voxel edge 0.002 m"):
         read_start(str(tmp_path / "l0.vtu"), m, "corner_block")
+    # a full export of a smaller box with the same voxel edge: its cells lie on the model's grid
+    small_box = load_text('[model]\nproblem = "box"\nshape = [10, 3, 3]\nl0 = 1e-3\n[[model.support]]\nvoxels = [[0, 1], [0, 3], [0, 3]]\n'
+                          '[[model.load]]\nface = "+x"\nforce = [0.0, -1.0, 0.0]\n').build_model()
+    big_box = load_text('[model]\nproblem = "box"\nshape = [12, 3, 3]\nl0 = 1e-3\n[[model.support]]\nvoxels = [[0, 1], [0, 3], [0, 3]]\n'
+                        '[[model.load]]\nface = "+x"\nforce = [0.0, -1.0, 0.0]\n').build_model()
+    io.write_vtu(tmp_path / "box10.vtu", small_box)
+    with pytest.raises(StartError, match="another grid: a 10 x 3 x 3-voxel box"):
+        read_start(str(tmp_path / "box10.vtu"), big_box, "box")
     (tmp_path / "junk.vtu").write_text("not xml")
     with pytest.raises(StartError, match="not a VTU file"):
         read_start(str(tmp_path / "junk.vtu"), m, "corner_block")
@@ -117,6 +125,20 @@ def test_a_support_on_design_voxels_cut_off_is_named(tmp_path: Path) -> None:
     check_start(m, solid, "t")
     solid[10] = False
     with pytest.raises(StartError, match=r"a support is cut off: no solid voxel touches the supported nodes of voxels x 10\.\.11"):
+        check_start(m, solid, "t")
+
+
+def test_a_support_is_seen_beside_a_plane_constraint() -> None:
+    """A plane box fixes z on every node: that constraint does not hide a clamp cut off."""
+    text = ('[model]\nproblem = "box"\nshape = [12, 3, 1]\nl0 = 1e-3\n'
+            '[[model.support]]\nvoxels = [[0, 12], [0, 3], [0, 1]]\nfix = "z"\n'
+            '[[model.support]]\nvoxels = [[0, 1], [0, 3], [0, 1]]\n'
+            '[[model.support]]\nvoxels = [[11, 12], [0, 3], [0, 1]]\n'
+            '[[model.load]]\nvoxels = [[5, 7], [2, 3], [0, 1]]\nforce = [0.0, -1.0, 0.0]\npad = false\n')
+    m = load_text(text).build_model()
+    solid = np.ones(m.shape, dtype=bool)
+    solid[10:] = False
+    with pytest.raises(StartError, match=r"a support is cut off: .* x 10\.\.11"):
         check_start(m, solid, "t")
 
 
@@ -191,5 +213,5 @@ def test_show_lists_the_start_and_run_refuses_a_bad_one(tmp_path: Path) -> None:
     io.save_design(tmp_path / "other.npz", block(0.25).build_model())
     p = cli("run", "c.toml", "--from", "other.npz", "-o", "r", cwd=tmp_path)
     assert p.returncode == 2 and p.stdout == "" and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert p.stderr.startswith("error: c.toml: [optimizer] initial: another grid:") and "Traceback" not in p.stderr
+    assert p.stderr.startswith("error: --from other.npz: another grid:") and "Traceback" not in p.stderr
     assert not (tmp_path / "r" / "history.csv").exists()  # refused before any analysis

@@ -109,13 +109,17 @@ def test_initial_shapes_study(tmp_path: Path) -> None:
         if start != "small":  # the named shape, rebuilt from the run's own configuration
             m = load(run / "config.resolved.toml").build_model()
             assert np.array_equal(saved.solid, BLOCK_SHAPES[start](m)), start
-        data = res.data[f"{start}@{alpha:.0f}"]
-        if data.get("margin_hmps") is not None:
-            assert data["margin_hmps"] >= 1.0, (start, data)
-    # the small design fails just below this load (the rule's margin 1.02 asks 2 % more), so its
-    # run must change it: the form it ends with is not the start
-    if res.data[f"small@{alpha:.0f}"].get("iou_with_start") is not None:
-        assert res.data[f"small@{alpha:.0f}"]["iou_with_start"] < 1.0
+    certified = [s_ for s_ in STARTS if res.data[f"{s_}@{alpha:.0f}"].get("margin_hmps") is not None]
+    assert len(certified) >= 2, certified  # at least 2 of the 4 starts reach a carrying design in the smoke budget (measured here)
+    for start in certified:
+        assert res.data[f"{start}@{alpha:.0f}"]["margin_hmps"] >= 1.0, start
+    # the small design fails just below this load (the rule's margin 1.02 asks 2 % more): the run's
+    # first judgement (step 0, the small design itself) finds it failing where the study's own
+    # failure search put it (measured 0.15 % apart at half scale; the two bisections stop at 1 %)
+    from optimize.runfolder import read_history
+
+    first = read_history(folder_of(base, "small", alpha) / "history.csv")[0]
+    assert first["stable"] == "False" and float(first["failure_load_factor"]) == pytest.approx(small["failure"], rel=0.02)
     assert {f"initial_shapes_{alpha:.0f}x_smoke.png", "initial_shapes_starts_smoke.png"} <= set(res.figures)
 
 

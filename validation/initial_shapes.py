@@ -86,9 +86,9 @@ def run_one(scale: float, width: int, alpha: float, steps: int, start: str, fold
     """One run of the study into ``folder`` (reused with ``resume`` when it holds the same run):
     what :func:`initial_shapes_study` runs, and what a script may run ahead of it, side by side."""
     cfg = load_text(start_config(scale, width, alpha, steps, start, rate), f"<initial-shapes {start} {alpha:g}x>")
-    given = small.solid if start == "small" else None
-    if start == "small" and given is None:
+    if start == "small" and small is None:
         raise ValueError("the small-design start needs the small design")
+    given = small.solid if start == "small" else None
     return run_in_folder(cfg, Path(folder), given, ["hmps-validate", "initial-shapes"], resume=resume, stop_when=from_full_budget(steps),
                          start_line=f"the small-deformation design ({small.design_solid_count} design voxels)" if start == "small" else "")
 

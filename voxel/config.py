@@ -176,7 +176,8 @@ class Config:
         ConfigError
             The start cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
         """
-        origin = box.frame_origin(self.model.params) if self.model.problem == "box" else None
+        stl = initial.is_file(self.optimizer.initial) and self.optimizer.initial.lower().endswith(".stl")
+        origin = box.frame_origin(self.model.params) if self.model.problem == "box" and stl else None  # reads a box's STL domain: only for an STL start
         try:
             return initial.read_start(self.optimizer.initial, model, self.model.problem, origin)
         except initial.StartError as exc:

@@ -195,13 +195,19 @@ def check_start(model: VoxelModel, solid: np.ndarray, what: str = "the start") -
     if cut.any():
         a, b, c = np.argwhere(cut)[0]
         raise StartError(f"initial: {what}: the load pad is cut off: {int(cut.sum())} loaded nodes have no solid voxel, the first at node ({a}, {b}, {c})")
-    supported = voxels_touching(np.any(model.fixed, axis=-1)) & (model.kind != FIXED_VOID)
-    groups, n = scipy.ndimage.label(supported, structure=scipy.ndimage.generate_binary_structure(3, 1))
-    for g in range(1, n + 1):
-        if not np.any(solid[groups == g]):
-            lo, hi = np.argwhere(groups == g).min(axis=0), np.argwhere(groups == g).max(axis=0)
-            box = ", ".join(f"{AXES[a]} {lo[a]}..{hi[a]}" for a in range(3))
-            raise StartError(f"initial: {what}: a support is cut off: no solid voxel touches the supported nodes of voxels {box}")
+    domain_nodes = _node_has_solid(model.kind != FIXED_VOID)
+    face = scipy.ndimage.generate_binary_structure(3, 1)
+    for comp in range(3):
+        fixed = model.fixed[..., comp] & domain_nodes
+        if not fixed.any() or np.all(fixed[domain_nodes]):
+            continue  # a component fixed on every node (a plane model's z) is a constraint, not a support
+        supported = voxels_touching(fixed) & (model.kind != FIXED_VOID)
+        groups, n = scipy.ndimage.label(supported, structure=face)
+        for g in range(1, n + 1):
+            if not np.any(solid[groups == g]):
+                lo, hi = np.argwhere(groups == g).min(axis=0), np.argwhere(groups == g).max(axis=0)
+                box = ", ".join(f"{AXES[a]} {lo[a]}..{hi[a]}" for a in range(3))
+                raise StartError(f"initial: {what}: a support is cut off: no solid voxel touches the supported nodes of voxels {box}")
     from .model import mirror_field
 
     for name in model.symmetry:
@@ -251,6 +257,11 @@ def _read_vtu(path: Path, model: VoxelModel) -> np.ndarray:
     data = mesh.cell_data.get("solid")
     if data is not None:
         keep = np.asarray(data[k]).ravel() > 0
+    # a full export holds every voxel and node of its box: one of another box is another grid
+    # (a --solid-only export of a design that fills a smaller box exactly reads the same: refused too)
+    span = np.rint(np.ptp(mesh.points, axis=0) / model.l0).astype(np.int64)
+    if len(cells) == int(np.prod(span)) and len(mesh.points) == int(np.prod(span + 1)) and tuple(span) != model.shape:
+        raise StartError(f"initial: {path}: another grid: a {' x '.join(map(str, span))}-voxel box, the model's is {' x '.join(map(str, model.shape))}")
     solid = np.zeros(model.shape, dtype=bool)
     solid[tuple(ijk[keep].T)] = True
     return solid

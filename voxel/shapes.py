@@ -11,7 +11,9 @@ would sketch for a load at the top-face centre carried to four corner columns (d
 * ``legs``: four straight round struts from under the pad to the inner foot of each column,
   diameter ``ceil(ny / 3)`` voxels (a tetrapod: the load goes down the legs in compression).
 * ``frustum``: a solid square pyramid frustum, its top the pad widened by one voxel each side,
-  its base the whole bottom face.
+  its half-width growing linearly to ``n / 2`` at the floor (voxel centres inside: on the full
+  block the bottom layer's outer ring stays void, as the slope ``(n/2 - a) / ny > 1`` puts the
+  lowest centres just inside it; it still meets the columns).
 
 Every shape is a union with the model's fixed-solid voxels (the columns and the pad), so it keeps
 every support and the load pad, and it is symmetric about both mirror planes (and the diagonal):
