@@ -85,6 +85,14 @@ def _model(cfg: Config, design: str | None) -> VoxelModel:
     return model
 
 
+def _start_model(cfg: Config, design: str | None):  # noqa: ANN202
+    """``show``'s and ``export``'s model: ``--design`` applied, else the run's start
+    (``[optimizer] initial``, read and checked as a run reads it); and that start (None)."""
+    model = _model(cfg, design)
+    start = cfg.read_start(model) if design is None else None
+    return (model if start is None else model.with_solid(start.solid)), start
+
+
 def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
     """The text that ``hmps-topopt show`` prints."""
     s = model.summary()
@@ -126,12 +134,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     if est is not None and not est.fits and not args.ignore_size:
         print(f"size: {est.line()}: too large for this machine, so the model is not built (--ignore-size builds it)")
         return 0
-    model = _model(cfg, args.design)
-    start = None
-    if args.design is None:  # the run's start, read and checked as a run reads it
-        start = cfg.read_start(model)
-        if start is not None:
-            model = model.with_solid(start.solid)
+    model, start = _start_model(cfg, args.design)
     print(format_summary(model, cfg))
     if start is not None:
         print(f"start: {start.line(model)}")
@@ -149,10 +152,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     if suffix not in (".vtu", ".stl"):
         raise ConfigError(f"{out}: the output must end in .vtu or .stl")
     cfg = _load_config(args.config)
-    model = _model(cfg, args.design)
-    start = cfg.read_start(model) if args.design is None else None  # the run's start ([optimizer] initial), as show applies it
-    if start is not None:
-        model = model.with_solid(start.solid)
+    model, _ = _start_model(cfg, args.design)
     if suffix == ".vtu":
         io.write_vtu(out, model, solid_only=args.solid_only)
     else:
@@ -313,12 +313,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
     _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     model = cfg.build_model()
-    try:
-        initial, line = start_solid(cfg, model)  # read and checked before any analysis
-    except ConfigError as exc:
-        if args.from_design is None:
-            raise
-        raise ConfigError(f"--from {args.from_design}: {str(exc).split('[optimizer] initial: ', 1)[-1]}") from None
+    initial, line = start_solid(cfg, model, f"--from {args.from_design}" if args.from_design else "")  # read and checked before any analysis
     backend = backend_from_config(cfg)
     out = Path(args.output) if args.output else Path("runs") / (Path(args.config).stem if args.config else "demo")
     with runfolder.locked(out):

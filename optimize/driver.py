@@ -739,9 +739,9 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
         return opt
 
 
-def start_solid(config: Config, model: VoxelModel | None = None) -> tuple[np.ndarray | None, str]:
+def start_solid(config: Config, model: VoxelModel | None = None, label: str = "") -> tuple[np.ndarray | None, str]:
     """The configuration's start (``[optimizer] initial``) read and checked, and its line for the
-    report; ``(None, "")`` for the full domain.
+    report; ``(None, "")`` for the full domain (``label``: see :meth:`voxel.config.Config.read_start`).
 
     Raises
     ------
@@ -749,7 +749,7 @@ def start_solid(config: Config, model: VoxelModel | None = None) -> tuple[np.nda
         A start that cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
     """
     model = config.build_model() if model is None else model
-    start = config.read_start(model)
+    start = config.read_start(model, label)
     if start is None:
         return None, ""
     return start.solid, start.line(model)

@@ -52,6 +52,7 @@ from voxel.model import DESIGN, VoxelModel
 from .cases import CA_RUN, MIN_STRETCH, RATE, VOLUME, choose_pad, failure_load, model_text, small_design_of
 from .checks import StudyResult, at_least, info
 from .paper import _certified, block_load_scale, from_full_budget
+from .topology import design_iou
 
 log = logging.getLogger(__name__)
 
@@ -61,9 +62,10 @@ STARTS = ("small", "shell", "legs", "frustum")
 MODELS = STARTS[1:]
 #: The paper's load factors of method 2 (of 25 N on the full block).
 PAPER_LOADS = (10000.0, 30000.0, 60000.0)
-#: Per scale: the block's scale, the CA-IESO budget after the target, the paper's loads run.
 #: The ``"small"`` load rule's fractions of the small design's failure load: the paper's loads over its largest.
 SMALL_RULE = tuple(a / PAPER_LOADS[-1] for a in PAPER_LOADS)
+#: Per scale: the block's scale, the CA-IESO budget after the target, the load rule, which of the
+#: paper's loads are run (indices into PAPER_LOADS), and the CA-IESO rate where not the paper's.
 SCALES: dict[str, dict[str, Any]] = {
     # CI: 18 x 6 x 18, the largest load, lambda = lambda_CA = 0.2 (10 IESO steps from the
     # frustum where the paper's 0.05 takes 41) and 2 CA-IESO steps (< 2 min)
@@ -125,7 +127,7 @@ def small_failure(small: VoxelModel, guess: float, path: Path, resume: bool = Tr
     t = time.perf_counter()
     v = failure_load(small, guess)
     out = {"design": key, "failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t,
-           "design_voxels": int(np.count_nonzero(small.solid & (small.kind == DESIGN)))}
+           "design_voxels": small.design_solid_count}
     io.atomic_write_text(path, json.dumps(out, indent=1))
     return out
 
@@ -135,10 +137,8 @@ def folder_of(base: Path, start: str, alpha: float) -> Path:
 
 
 def iou(a: np.ndarray, b: np.ndarray, design: np.ndarray) -> float:
-    """Intersection over union of two designs' solid design voxels."""
-    a, b = a & design, b & design
-    union = int(np.count_nonzero(a | b))
-    return int(np.count_nonzero(a & b)) / union if union else 1.0
+    """Intersection over union of two designs' solid design voxels (:func:`validation.topology.design_iou`)."""
+    return design_iou(a & design, b & design)[0]
 
 
 def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
@@ -167,10 +167,12 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
             runs[(start, alpha)] = run_one(s, pad.width, alpha, st["steps"], start, folder_of(base, start, alpha), small, resume=resume, rate=st["rate"])
     res.data["runs"] = {}
     starts = {start: (small.solid if start == "small" else io.load_design(folder_of(base, start, st["loads"][0]) / "initial.npz").solid) for start in STARTS}
+    bests: dict[float, dict[str, np.ndarray]] = {}
+    min_pre: dict[float, float] = {}  # per load: the smallest IoU among the models' best designs
     for alpha in st["loads"]:
         label = f"{alpha:.0f}x" + (f" (the paper's {alpha / f:.0f}x x {s:g}^2)" if f != 1.0 and st["rule"] == "paper" else
                                    f" ({alpha / sf['failure']:.3g} of the small design's failure)" if st["rule"] != "paper" else "")
-        best: dict[str, np.ndarray] = {}
+        best = bests[alpha] = {}
         for start in STARTS:
             run = runs[(start, alpha)]
             key = f"{start}@{alpha:.0f}"
@@ -188,19 +190,18 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
                                    res.data[f"small@{alpha:.0f}"]["iou_with_start"], 1.0, "1 = unchanged"))
         pre = [n for n in MODELS if n in best]
         if len(pre) >= 2:
-            pairs = [iou(best[a], best[b], design) for i, a in enumerate(pre) for b in pre[i + 1:]]
+            min_pre[alpha] = min(matrix[names.index(a)][names.index(b)] for i, a in enumerate(pre) for b in pre[i + 1:])
             res.checks.append(info(res.name, f"{label}: smallest IoU among the best designs from models 1-3 ({', '.join(pre)}) (the paper: similar forms at each load)",
-                                   min(pairs), 1.0, "1 = the same design"))
+                                   min_pre[alpha], 1.0, "1 = the same design"))
         if out is not None:
             res.figures.append(side_by_side(Path(out) / f"initial_shapes_{alpha:.0f}x{_tag(scale)}.png", starts, best, runs, alpha, f"{where}, {label}").name)
     top = max(st["loads"])
-    top_best = {n: io.load_design(runs[(n, top)].run / "best.npz").solid for n in STARTS if runs[(n, top)].best is not None}
+    top_best = bests[top]
     pre = [n for n in MODELS if n in top_best]
     if len(pre) >= 2:
-        pairs = [iou(top_best[a], top_best[b], design) for i, a in enumerate(pre) for b in pre[i + 1:]]
         floor = _self_agreement([runs[(n, top)] for n in pre], design)
-        res.data["top_agreement"] = {"min_iou": min(pairs), "self_floor": floor}
-        res.checks.append(at_least(res.name, f"largest load {top:.0f}x: the designs from models 1-3 agree: smallest pairwise IoU", min(pairs), floor,
+        res.data["top_agreement"] = {"min_iou": min_pre[top], "self_floor": floor}
+        res.checks.append(at_least(res.name, f"largest load {top:.0f}x: the designs from models 1-3 agree: smallest pairwise IoU", min_pre[top], floor,
                                    "the tolerance: a run's own spread, the median IoU of its best with its other carrying designs at the target (lowest of the three runs)"))
         if "small" in top_best:
             res.checks.append(info(res.name, f"largest load {top:.0f}x: IoU of the small-design start's best with each model's (smallest) (the paper: the 60 000x forms agree with the small design's)",

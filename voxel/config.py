@@ -167,21 +167,22 @@ class Config:
         except ValueError as exc:
             raise ConfigError(f"{self.source}: [model] {exc}") from None
 
-    def read_start(self, model: VoxelModel) -> "initial.Start | None":
+    def read_start(self, model: VoxelModel, label: str = "") -> "initial.Start | None":
         """The run's start (``[optimizer] initial``) read and checked against ``model``; None for
-        the full domain.
+        the full domain.  ``label``: what an error names as the start's origin (``--from D``),
+        instead of this file's ``[optimizer] initial``.
 
         Raises
         ------
         ConfigError
             The start cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
         """
-        stl = initial.is_file(self.optimizer.initial) and self.optimizer.initial.lower().endswith(".stl")
+        stl = self.optimizer.initial.lower().endswith(".stl")
         origin = box.frame_origin(self.model.params) if self.model.problem == "box" and stl else None  # reads a box's STL domain: only for an STL start
         try:
             return initial.read_start(self.optimizer.initial, model, self.model.problem, origin)
         except initial.StartError as exc:
-            raise ConfigError(f"{self.source}: [optimizer] {exc}") from None
+            raise ConfigError(f"{label}: {str(exc).removeprefix('initial: ')}" if label else f"{self.source}: [optimizer] {exc}") from None
 
     def model_shape(self) -> tuple[int, int, int]:
         """The voxel box of the model, without building it (for the size guard)."""

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import scipy.ndimage
 
-from .model import DESIGN, FIXED_SOLID, FIXED_VOID, AXES, VoxelModel, voxels_touching
+from .model import DESIGN, FIXED_SOLID, FIXED_VOID, AXES, VoxelModel, mirror_field, node_counts, voxels_touching
 
 log = logging.getLogger(__name__)
 
@@ -174,11 +174,12 @@ def check_start(model: VoxelModel, solid: np.ndarray, what: str = "the start") -
 
     In this order: another grid; nothing solid (no design voxel solid); a fixed-solid voxel left
     void; a loaded node with no solid voxel (the load pad cut); a support with no solid voxel (a
-    support cut off: each face-connected group of voxels touching supported nodes is one support);
+    support cut off: per component, each face-connected group of voxels touching nodes supported in
+    it is one support, and a component supported on every node is a constraint, not a support);
     a start whose mirror images differ about a plane the model claims; a load pad that no solid
     path joins to a support (:func:`voxel.topology.parts`).
     """
-    from .topology import parts
+    from .topology import FACE, parts
 
     if solid.shape != model.shape:
         raise StartError(f"initial: {what}: another grid: {solid.shape[0]} x {solid.shape[1]} x {solid.shape[2]} voxels, the model's is {' x '.join(map(str, model.shape))}")
@@ -196,20 +197,17 @@ def check_start(model: VoxelModel, solid: np.ndarray, what: str = "the start") -
         a, b, c = np.argwhere(cut)[0]
         raise StartError(f"initial: {what}: the load pad is cut off: {int(cut.sum())} loaded nodes have no solid voxel, the first at node ({a}, {b}, {c})")
     domain_nodes = _node_has_solid(model.kind != FIXED_VOID)
-    face = scipy.ndimage.generate_binary_structure(3, 1)
     for comp in range(3):
         fixed = model.fixed[..., comp] & domain_nodes
         if not fixed.any() or np.all(fixed[domain_nodes]):
             continue  # a component fixed on every node (a plane model's z) is a constraint, not a support
         supported = voxels_touching(fixed) & (model.kind != FIXED_VOID)
-        groups, n = scipy.ndimage.label(supported, structure=face)
+        groups, n = scipy.ndimage.label(supported, structure=FACE)
         for g in range(1, n + 1):
             if not np.any(solid[groups == g]):
                 lo, hi = np.argwhere(groups == g).min(axis=0), np.argwhere(groups == g).max(axis=0)
                 box = ", ".join(f"{AXES[a]} {lo[a]}..{hi[a]}" for a in range(3))
                 raise StartError(f"initial: {what}: a support is cut off: no solid voxel touches the supported nodes of voxels {box}")
-    from .model import mirror_field
-
     for name in model.symmetry:
         if not np.array_equal(solid, mirror_field(solid, AXES.index(name), vector=False)):
             raise StartError(f"initial: {what}: not symmetric about the {name} mid-plane, which the model claims (symmetry {', '.join(model.symmetry)}): mirror the start, or use a model without that symmetry")
@@ -222,8 +220,6 @@ def check_start(model: VoxelModel, solid: np.ndarray, what: str = "the start") -
 
 def _node_has_solid(solid: np.ndarray) -> np.ndarray:
     """Nodes with at least one solid voxel, bool (nx+1, ny+1, nz+1)."""
-    from .model import node_counts
-
     return node_counts(solid) > 0
 
 
