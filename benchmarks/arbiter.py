@@ -1,0 +1,237 @@
+"""Each backend's compliance and IESO sensitivity against the refined-FEM arbiter (issue 25).
+
+Run by hand, not in CI:
+
+    python benchmarks/arbiter.py CASE [CASE ...] [--ks 1 2 4] [--eart 0.1 0.15 0.2] [--json OUT.json]
+
+Cases: ``cantilever`` (20 x 4 x 4 beyond a 2-voxel clamp), ``quarter-beam`` (the clamped beam at
+scale 0.25), ``block-half`` (the corner block at half scale, the full domain), ``block-half-mid``
+(the same at 30 % volume: the fem-linear IESO design, V_r 0.3, lambda 0.05, r_b 3, made here).
+
+For each case the arbiter (:func:`validation.arbiter.arbiter`: the same voxel geometry with
+``k^3`` hexahedra per voxel, extrapolated) gives the compliance and the per-voxel energies, and
+each candidate is measured against it:
+
+* ``fem-linear``: hexahedra at h = l0 (the arbiter's k = 1, when ``--ks`` starts at 1);
+* ``hmps``: the HMPS energy's voxel shares (what the optimiser uses today), at each ``--eart``;
+* ``hmps-hex8``: the same HMPS displacements, the energy of each voxel from its own 8 particles
+  (``1/2 u_e^T K_e u_e``, the trilinear element on the particles' displacements);
+
+and prints the compliance ratio, the ratio of the filtered, symmetrised sensitivities (what
+IESO ranks, r_b 3) over the solid design voxels (median and IQR, overall and by layer of the
+height axis: a ratio that is the same everywhere does not change the ranking, so the IQR over
+the median and the range of the layers' medians over the median are what moves designs) and
+their rank correlation with the arbiter's (Spearman), and the overlap of the first IESO removal
+set (5 %) with the arbiter's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import spearmanr
+
+from _common import machine
+from fem_reference.assembly import element_stiffness
+from fem_reference.linear import element_energies
+from hmps import HMPSBackend
+from optimize import rules
+from optimize.driver import run_in_folder
+from validation.arbiter import Arbiter, arbiter
+from validation.topology import ieso_config
+from voxel import io
+from voxel.model import DESIGN, FIXED_SOLID, VoxelModel, node_counts
+from voxel.problems import cantilever
+from voxel.config import load_text
+
+#: The IESO filter radius of every study (voxels) and the first removal's share (the paper's lambda).
+R_B, RATE = 3.0, 0.05
+
+
+def case_model(name: str, work: Path) -> VoxelModel:
+    """The model of a case (``block-half-mid`` runs its fem-linear IESO into ``work``)."""
+    if name == "cantilever":
+        return cantilever()
+    if name == "quarter-beam":
+        return load_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n', "<quarter beam>").build_model()
+    if name in ("block-half", "block-half-mid"):
+        cfg = ieso_config("corner_block", 0.5, 0.3, RATE, 0, "fem-linear")
+        m = cfg.build_model()
+        if name == "block-half":
+            return m
+        run = run_in_folder(cfg, work / "block-half-mid", resume=True)
+        return m.with_solid(io.load_design(run.run / "best.npz").solid | (m.kind == FIXED_SOLID))
+    raise SystemExit(f"unknown case {name!r}; known: cantilever, quarter-beam, block-half, block-half-mid")
+
+
+def height_axis(m: VoxelModel) -> int:
+    """The axis the load acts along (the layers of the table)."""
+    return int(np.argmax(np.abs(m.loads.reshape(-1, 3)).sum(axis=0)))
+
+
+def compare(m: VoxelModel, energy: np.ndarray, ref: np.ndarray) -> dict:
+    """How one candidate's element energies rank against the arbiter's (module docstring)."""
+    live = m.solid & (m.kind == DESIGN)
+    a = rules.sensitivity(energy, R_B, m.symmetry)
+    b = rules.sensitivity(ref, R_B, m.symmetry)
+    ratio = a[live] / b[live]
+    ax = height_axis(m)
+    layers = {}
+    for j in range(m.shape[ax]):
+        sel = np.take(live, j, axis=ax)
+        if sel.any():
+            r = np.take(a, j, axis=ax)[sel] / np.take(b, j, axis=ax)[sel]
+            layers[j] = [float(np.median(r)), float(np.percentile(r, 25)), float(np.percentile(r, 75))]
+    orbits = rules.orbit_labels(m.shape, m.symmetry)
+    n_rm = max(1, int(RATE * live.sum()))
+    gone = [live & ~rules.remove_lowest(s, m.solid, m.kind, n_rm, orbits)[0] for s in (a, b)]
+    jac = np.count_nonzero(gone[0] & gone[1]) / max(1, np.count_nonzero(gone[0] | gone[1]))
+    med = [v[0] for v in layers.values()]
+    return {"median": float(np.median(ratio)), "spread": float((np.percentile(ratio, 75) - np.percentile(ratio, 25)) / np.median(ratio)),
+            "layer_tilt": float((max(med) - min(med)) / np.median(ratio)), "iqr": [float(np.percentile(ratio, 25)), float(np.percentile(ratio, 75))],
+            "spearman": float(spearmanr(a[live], b[live]).statistic), "first_removal_jaccard": float(jac), "layers": layers, "axis": ax}
+
+
+#: Half-width of the window round a voxel in which its removal's energy change is computed
+#: [voxels]: removing a voxel changes the bonds, volumes and A_i of particles within r_e + 1
+#: (3.1 l0 at r_e = 2.1), whose energies read neighbours r_e further: 6 > 5.2 keeps every
+#: changed particle's whole neighbourhood inside the window (the window's own edge is the same
+#: with and without the voxel, so its truncated particles cancel in the difference).
+WINDOW = 6
+
+
+def hmps_removal_energies(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) -> np.ndarray:
+    """Each solid design voxel's frozen-displacement removal energy on the HMPS energy,
+    ``(U + U_art)(u; solid) - (U + U_art)(u; solid minus the voxel)`` [J], shape (nx, ny, nz).
+
+    For a linear problem this is ``1/2 u^T dK u``, the exact first-order term of the compliance
+    change of removing the voxel (divided by 2): the volumes, bonds, ``A_i`` and vanished particles
+    of the removal all counted.  Computed in a window of :data:`WINDOW` voxels round each voxel,
+    once per mirror orbit (the field is symmetric)."""
+    out = np.zeros(m.shape)
+    orbits = rules.orbit_labels(m.shape, m.symmetry)
+    live = m.solid & (m.kind == DESIGN)
+    reps = np.unique(orbits[live])
+    flat_orbits = orbits.ravel()
+    done = {}
+    for rep in reps:
+        e = np.unravel_index(int(rep), m.shape)
+        lo = [max(0, int(c) - WINDOW) for c in e]
+        hi = [min(n, int(c) + WINDOW + 1) for c, n in zip(e, m.shape)]
+        sub = m.solid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        uw = u[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1]
+        local = tuple(int(c) - a for c, a in zip(e, lo))
+        without = sub.copy()
+        without[local] = False
+        vals = []
+        for s in (sub, without):
+            if not s.any():
+                vals.append(0.0)
+                continue
+            wm = _window_model(s, m)
+            en = backend.energies(wm, uw)
+            vals.append(en["U"] + en["U_art"])
+        done[int(rep)] = vals[0] - vals[1]
+    members = np.flatnonzero(live.ravel())
+    vals = np.array([done[int(flat_orbits[i])] for i in members])
+    out.ravel()[members] = vals
+    return out
+
+
+def _window_model(solid: np.ndarray, m: VoxelModel) -> VoxelModel:
+    """A model of a window's solid for an energy evaluation: one held node and one unit load
+    (both required of a model, neither read by the energy)."""
+    active = node_counts(solid) > 0
+    i = tuple(int(v) for v in np.argwhere(active)[0])
+    fixed = np.zeros(active.shape + (3,), dtype=bool)
+    fixed[i] = True
+    loads = np.zeros(active.shape + (3,))
+    loads[i + (0,)] = 1.0
+    return VoxelModel(solid=solid, kind=np.zeros(solid.shape, dtype=np.int8), l0=m.l0, material=m.material, fixed=fixed, loads=loads)
+
+
+def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
+    """:func:`validation.arbiter.arbiter`, saved to ``path`` and read back from it for the same model
+    (its solid, supports and loads hashed): the block's k = 4 takes minutes."""
+    key = hashlib.sha1(m.solid.tobytes() + m.fixed.tobytes() + m.loads.tobytes() + np.float64(m.l0).tobytes()).hexdigest()
+    if path.exists():
+        z = np.load(path, allow_pickle=False)
+        if str(z["key"]) == key:
+            meta = json.loads(str(z["meta"]))
+            return Arbiter(ks=tuple(meta["ks"]), compliance={int(k): v for k, v in meta["compliance"].items()},
+                           energy={int(k): z[f"energy{k}"] for k in meta["ks"]}, rate=meta["rate"], compliance_inf=meta["compliance_inf"],
+                           energy_inf=z["energy_inf"], extrapolated=meta["extrapolated"], seconds={int(k): v for k, v in meta["seconds"].items()},
+                           dofs={int(k): v for k, v in meta["dofs"].items()})
+    a = arbiter(m, ks)
+    np.savez(path, key=key, meta=json.dumps(a.as_dict()), energy_inf=a.energy_inf, **{f"energy{k}": a.energy[k] for k in a.ks})
+    return a
+
+
+def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, removal: bool = False) -> dict:
+    m = case_model(name, work)
+    t = time.perf_counter()
+    arb = cached_arbiter(m, ks, work / f"arbiter-{name}-k{'-'.join(map(str, ks))}.npz")
+    out = {"case": name, "shape": list(m.shape), "solid": int(m.solid_count), "arbiter": arb.as_dict(), "candidates": {}}
+    print(f"\n## {name} ({m.shape[0]} x {m.shape[1]} x {m.shape[2]}, {m.solid_count} solid): arbiter C = {arb.compliance_inf:.6g} J "
+          f"(rate {arb.rate:.2f}, extrapolated {arb.extrapolated}; by k: " + ", ".join(f"{k}: {c:.6g}" for k, c in arb.compliance.items())
+          + f"; {time.perf_counter() - t:.0f} s)", flush=True)
+    cands = {"fem-linear": (arb.compliance[ks[0]], arb.energy[ks[0]])} if ks[0] == 1 else {}
+    Ke = element_stiffness(m.material.E, m.material.nu, m.l0)
+    for e in earts:
+        t = time.perf_counter()
+        r = HMPSBackend(E_art_ratio=e, tol=1e-8).solve(m)
+        cands[f"hmps E_art {e:g}"] = (r.compliance, r.element_energy)
+        cands[f"hmps-hex8 E_art {e:g}"] = (r.compliance, element_energies(m, r.u, Ke))
+        if removal:
+            t = time.perf_counter()
+            cands[f"hmps-removal E_art {e:g}"] = (r.compliance, hmps_removal_energies(m, r.u, HMPSBackend(E_art_ratio=e)))
+            log.info("hmps removal energies, E_art %g: %.1f s", e, time.perf_counter() - t)
+        log.info("hmps E_art %g: %.1f s", e, time.perf_counter() - t)
+    print("| candidate | C / arbiter | sensitivity / arbiter: median (IQR) | IQR / median | layer medians: range / median | Spearman | first removal Jaccard |")
+    print("|---|---|---|---|---|---|---|")
+    for label, (C, energy) in cands.items():
+        c = compare(m, energy, arb.energy_inf)
+        c["compliance_ratio"] = C / arb.compliance_inf
+        out["candidates"][label] = c
+        print(f"| {label} | {c['compliance_ratio']:.4f} | {c['median']:.4f} ({c['iqr'][0]:.3f}-{c['iqr'][1]:.3f}) | {c['spread']:.4f} | {c['layer_tilt']:.4f} | {c['spearman']:.4f} | {c['first_removal_jaccard']:.3f} |")
+    ax = "xyz"[next(iter(out["candidates"].values()))["axis"]]
+    print(f"\nby layer ({ax}), median sensitivity ratio:")
+    labels = list(out["candidates"])
+    print("| " + ax + " | " + " | ".join(labels) + " |")
+    print("|---" * (len(labels) + 1) + "|")
+    for j in next(iter(out["candidates"].values()))["layers"]:
+        print(f"| {j} | " + " | ".join(f"{out['candidates'][lb]['layers'][j][0]:.4f}" for lb in labels) + " |")
+    return out
+
+
+log = logging.getLogger("benchmarks.arbiter")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("cases", nargs="+")
+    p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--eart", type=float, nargs="+", default=[0.1])
+    p.add_argument("--json", type=Path)
+    p.add_argument("--removal", action="store_true", help="also the HMPS frozen-displacement removal energies (slow: two lattices per orbit)")
+    p.add_argument("--work", type=Path, help="where block-half-mid's IESO run goes (default: a temporary folder)")
+    a = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    work = a.work or Path(tempfile.mkdtemp(prefix="arbiter-"))
+    res = {"machine": machine(), "cases": [run_case(c, tuple(a.ks), a.eart, work, a.removal) for c in a.cases]}
+    import resource
+    res["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux: KiB
+    print(f"\npeak memory {res['peak_rss_gib']:.2f} GiB")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
