@@ -49,9 +49,18 @@ def test_topology_study(tmp_path: Path) -> None:
     # a finding, reported as a failing check: at 10 % on the 18 x 6 x 18 block the converged
     # HMPS design is 10.2 % less stiff by FEM than the FEM design (one-voxel members); the
     # designs are deterministic, so 0.01 only leaves room for round-off in the energies
-    failed = [c for c in res.failed if c.quantity != "corner_block (scale 0.2): FEM compliance of the hmps design / of the fem design"]
+    findings = ("corner_block (scale 0.2): FEM compliance of the hmps design / of the fem design",
+                "corner_block (scale 0.2): self-consistency: HMPS compliance of the hmps design / of the fem-linear design")
+    failed = [c for c in res.failed if c.quantity not in findings]
     assert not failed, [c.record() for c in failed]
     assert _check(res, "corner_block (scale 0.2): FEM compliance").rel_diff == pytest.approx(0.102, abs=0.01)
+    # issue 25's self-consistency finding at this scale: HMPS itself rates its design 10.3 % less
+    # stiff than the fem-linear design (measured 1.103), and so does the arbiter (1.121): the
+    # sensitivity, not the yardstick, leads HMPS astray on one-voxel members
+    assert _check(res, "self-consistency").ours == pytest.approx(1.103, abs=0.01)
+    assert _check(res, "arbiter (refined FEM").ours == pytest.approx(1.121, abs=0.01)
+    # hexahedra at h = l0 are far too stiff on one-voxel members (0.68 of the arbiter's compliance)
+    assert _check(res, "fem-linear's own compliance").ours < 0.75
     assert res.data["clamped_beam"]["iou"] >= 0.85  # the quarter beam: measured 0.92
     assert (tmp_path / "topology_clamped_beam.png").exists()
 

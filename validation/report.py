@@ -25,7 +25,7 @@ from .topology import topology_study
 THREE_D = ("topology", "paper", "initial-shapes")
 #: ... and the only ones ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) has;
 #: ``full-3d-case1`` (the full block's Case 1 alone) has the paper study only.
-HALF_3D = ("paper", "initial-shapes")
+HALF_3D = ("topology", "paper", "initial-shapes")
 #: The scales each study has not (a plane study, or one part of the 3D block): skipped there.
 NOT_AT = {"initial-shapes": ("full-2d", "full-3d-case1")}
 #: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
@@ -148,7 +148,7 @@ def write_report(results: list[StudyResult], scale: str, out: Path, wall: float 
     for r in results:
         lines += [f"## {r.name} ({r.scale or scale} scale, {r.date or when}, {r.seconds:.0f} s)", "", "| quantity | ours | reference | rel. diff | tolerance | result | why |", "|---|---|---|---|---|---|---|"]
         for c in r.checks:
-            tol = "-" if c.tolerance is None else (f"{c.tolerance:g}" if c.kind == "rel" else f">= {c.tolerance:g}")
+            tol = "-" if c.tolerance is None else (f"{c.tolerance:g}" if c.kind == "rel" else f"{'<=' if c.kind == 'max' else '>='} {c.tolerance:g}")
             verdict = "info" if c.passed is None else ("pass" if c.passed else "**FAIL**")
             lines.append(f"| {c.quantity} | {_fmt(c.ours)} | {_fmt(c.reference)} | {c.rel_diff:+.2%} | {tol} | {verdict} | {c.why} |")
         lines.append("")

@@ -3,7 +3,11 @@
 The paper's Fig. 3 (clamped beam) and Fig. 9 (corner block) claim HMPS and voxel FEM give
 "almost the same form".  Here: the intersection over union of the two final designs (over
 design voxels), each design's compliance evaluated by ``fem-linear`` (the common yardstick),
-and the two designs side by side.
+and the two designs side by side.  In 3D also (issue 25): each design's compliance by HMPS (the
+*self-consistency* check: HMPS-driven IESO should not end in a design HMPS itself rates worse
+than the fem-linear design, by more than 1 %) and by the arbiter, refined FEM of the same voxels
+(:mod:`validation.arbiter`: which design is stiffer in the converged physics, and which backend's
+own compliance is closer to it).
 """
 
 from __future__ import annotations
@@ -16,11 +20,13 @@ import numpy as np
 
 from fem_reference import LinearFEMBackend
 from optimize.driver import run_in_folder
+from optimize.registry import backend_from_config
 from optimize.pictures import THIN
 from voxel import DESIGN, io
 from voxel.config import Config, load_text
 
-from .checks import StudyResult, at_least, info, rel
+from .arbiter import arbiter
+from .checks import StudyResult, at_least, at_most, info, rel
 
 #: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings.
 CASES = {
@@ -35,11 +41,20 @@ CASES = {
     "full": [("clamped_beam", 1.0, 0.2, 0.05, 0), ("corner_block", 1.0, 0.05, 0.05, 20)],
 }
 CASES["full-2d"] = CASES["full"][:1]  # the full-size beam only: the 3D block takes hours on 2 cores
+# the half block (48 x 15 x 48) with the full block's settings: ~5 min for both runs (issue 25's
+# half-scale self-consistency and arbiter rows)
+CASES["half-3d"] = [("corner_block", 0.5, 0.05, 0.05, 20)]
 CASES["full-3d"] = CASES["full"][1:]  # the full-size 3D block only (full = full-2d + full-3d)
 #: IoU the paper's "almost the same form" must reach (the issue's tolerances): 0.85 at full
 #: scale; at smoke scale a design has a few hundred voxels, so one member shifted by a voxel
 #: moves the IoU by several per cent: 0.7.
-IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85}
+IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85, "half-3d": 0.85}
+#: The self-consistency tolerance of issue 25: the HMPS design's HMPS compliance at most 1 % above
+#: the fem-linear design's.
+SELF_TOL = 0.01
+#: The arbiter's refinements of a design: k = 2, 3, 4 (the rate from the three; k = 1 is the
+#: fem-linear compliance the study already has).
+ARBITER_KS = (2, 3, 4)
 
 
 def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "") -> Config:
@@ -95,10 +110,30 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
         if min(model.shape) > THIN:  # a 3D design: the top view says more than the voxels
             res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid along y)", iou_top, 1.0,
                                    "how far the form agrees where thin members are shifted by a voxel or two"))
+            _fidelity(res, problem, s, model, designs, c, ieso_config(problem, s, vol, rate, steps, "hmps"))
         if out is not None:
-            res.figures.append(_side_by_side(designs, model, Path(out) / f"topology_{problem}.png", iou))
+            res.figures.append(_side_by_side(designs, model, Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png", iou))  # the half block's beside the full one's
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _fidelity(res: StudyResult, problem: str, s: float, model, designs: dict, fem_c: dict[str, float], hmps_cfg: Config) -> None:  # noqa: ANN001
+    """Issue 25's rows of a 3D case: the designs by HMPS (self-consistency) and by the arbiter."""
+    hm = backend_from_config(hmps_cfg, "hmps")
+    hc = {k: hm.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
+    arb = {k: arbiter(model.with_solid(d.solid), ARBITER_KS) for k, d in designs.items()}
+    ac = {k: a.compliance_inf for k, a in arb.items()}
+    res.data[problem] |= {"hmps_compliance": hc, "arbiter_compliance": ac, "arbiter": {k: a.as_dict() for k, a in arb.items()}}
+    where = f"{problem} (scale {s:g})"
+    res.checks += [
+        at_most(res.name, f"{where}: self-consistency: HMPS compliance of the hmps design / of the fem-linear design", hc["hmps"] / hc["fem-linear"], 1.0 + SELF_TOL,
+                "issue 25: HMPS-driven IESO should end in a design HMPS itself rates no worse than the fem-linear design (1 %)"),
+        info(res.name, f"{where}: arbiter (refined FEM, k = {', '.join(map(str, ARBITER_KS))}) compliance of the hmps design / of the fem-linear design",
+             ac["hmps"] / ac["fem-linear"], 1.0, "< 1: the hmps design is the stiffer in the converged physics"),
+        info(res.name, f"{where}: hmps's own compliance of its design / the arbiter's", hc["hmps"] / ac["hmps"], 1.0, "how close HMPS is to the converged physics on its design"),
+        info(res.name, f"{where}: fem-linear's own compliance of its design / the arbiter's", fem_c["fem-linear"] / ac["fem-linear"], 1.0,
+             "how close hexahedra at h = l0 are to the converged physics on their design"),
+    ]
 
 
 def _side_by_side(designs: dict, model, path: Path, iou: float) -> str:  # noqa: ANN001
