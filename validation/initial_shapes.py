@@ -30,8 +30,9 @@ run is certified by HMPS and FEM-TL (the run's own certificate).
   start against its own best: how far the run moved), pictures of the starts and the results side
   by side, a table of compliances, margins and run times, and the paper's statements as info rows.
 
-Scales: ``smoke`` (CI: a 18 x 6 x 18 block, two loads, a few steps), ``half-3d`` (the committed
-study, 48 x 15 x 48), ``full-3d`` (the largest load at full scale).
+Scales: ``smoke`` (CI: a 18 x 6 x 18 block, the largest load, a few steps), ``half-3d`` (the committed
+study, 48 x 15 x 48), ``full-3d`` (the largest load at full scale, each run stopped after 1 h of
+steps, the issue's bound on a full-scale run: what a run has not reached by then is reported so).
 """
 
 from __future__ import annotations
@@ -65,14 +66,33 @@ PAPER_LOADS = (10000.0, 30000.0, 60000.0)
 #: The ``"small"`` load rule's fractions of the small design's failure load: the paper's loads over its largest.
 SMALL_RULE = tuple(a / PAPER_LOADS[-1] for a in PAPER_LOADS)
 #: Per scale: the block's scale, the CA-IESO budget after the target, the load rule, which of the
-#: paper's loads are run (indices into PAPER_LOADS), and the CA-IESO rate where not the paper's.
+#: paper's loads are run (indices into PAPER_LOADS), the CA-IESO rate where not the paper's, and a
+#: run's time budget where it has one (``budget_s``: its steps' summed time; the run stops after the
+#: step that spends it, and its best so far, if any, is certified).
 SCALES: dict[str, dict[str, Any]] = {
     # CI: 18 x 6 x 18, the largest load, lambda = lambda_CA = 0.2 (10 IESO steps from the
     # frustum where the paper's 0.05 takes 41) and 2 CA-IESO steps (< 2 min)
     "smoke": {"block": 0.2, "steps": 2, "loads": "small", "which": (2,), "rate": 0.2},
     "half-3d": {"block": 0.5, "steps": 50, "loads": "small", "which": (0, 1, 2)},
-    "full-3d": {"block": 1.0, "steps": 50, "loads": "small", "which": (2,)},
+    # full scale: issue 24 asks for its largest-load row "when one run takes <= 1 h", so each run
+    # has 1 h (3 600 s) of steps; what a run does not reach in it is reported as such
+    "full-3d": {"block": 1.0, "steps": 50, "loads": "small", "which": (2,), "budget_s": 3600.0},
 }
+
+
+def within(budget_s: float | None, stop: Any) -> Any:
+    """``stop`` (a ``stop_when`` of :meth:`optimize.driver.CAIESO.run_to_end`), and also an end
+    once the run's steps have taken ``budget_s`` seconds in all (resumed steps included: the
+    checkpoint keeps the times)."""
+    if budget_s is None:
+        return stop
+
+    def both(opt: CAIESO) -> str:
+        spent = sum(opt.times.values())
+        if spent >= budget_s:
+            return f"the run's time budget spent: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} s)"
+        return stop(opt)
+    return both
 
 
 def start_config(scale: float, width: int, alpha: float, steps: int, start: str, rate: float = RATE["corner_block"]) -> str:
@@ -84,14 +104,15 @@ def start_config(scale: float, width: int, alpha: float, steps: int, start: str,
 
 
 def run_one(scale: float, width: int, alpha: float, steps: int, start: str, folder: Path, small: VoxelModel | None, resume: bool = True,
-            rate: float = RATE["corner_block"]) -> CAIESO:
+            rate: float = RATE["corner_block"], budget_s: float | None = None) -> CAIESO:
     """One run of the study into ``folder`` (reused with ``resume`` when it holds the same run):
-    what :func:`initial_shapes_study` runs, and what a script may run ahead of it, side by side."""
+    what :func:`initial_shapes_study` runs, and what a script may run ahead of it, side by side.
+    ``budget_s``: the run's time budget [s] (:func:`within`)."""
     cfg = load_text(start_config(scale, width, alpha, steps, start, rate), f"<initial-shapes {start} {alpha:g}x>")
     if start == "small" and small is None:
         raise ValueError("the small-design start needs the small design")
     given = small.solid if start == "small" else None
-    return run_in_folder(cfg, Path(folder), given, ["hmps-validate", "initial-shapes"], resume=resume, stop_when=from_full_budget(steps),
+    return run_in_folder(cfg, Path(folder), given, ["hmps-validate", "initial-shapes"], resume=resume, stop_when=within(budget_s, from_full_budget(steps)),
                          start_line=f"the small-deformation design ({small.design_solid_count} design voxels)" if start == "small" else "")
 
 
@@ -108,7 +129,8 @@ def setup(scale: str, base: Path, resume: bool = True) -> dict[str, Any]:
         loads = paper
     else:
         loads = [float(f"{failure['failure'] * SMALL_RULE[k]:.3g}") for k in cfg["which"]]  # 3 digits: a resumed study's loads, whatever the float noise
-    return {"scale": s, "load_scale": f, "loads": loads, "paper_loads": paper, "rule": cfg["loads"], "pad": pad, "small": small, "small_failure": failure, "steps": cfg["steps"], "rate": cfg.get("rate", RATE["corner_block"])}
+    return {"scale": s, "load_scale": f, "loads": loads, "paper_loads": paper, "rule": cfg["loads"], "pad": pad, "small": small, "small_failure": failure, "steps": cfg["steps"], "rate": cfg.get("rate", RATE["corner_block"]),
+            "budget_s": cfg.get("budget_s")}
 
 
 def small_failure(small: VoxelModel, guess: float, path: Path, resume: bool = True) -> dict[str, Any]:
@@ -164,7 +186,8 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
     runs: dict[tuple[str, float], CAIESO] = {}
     for alpha in st["loads"]:
         for start in STARTS:
-            runs[(start, alpha)] = run_one(s, pad.width, alpha, st["steps"], start, folder_of(base, start, alpha), small, resume=resume, rate=st["rate"])
+            runs[(start, alpha)] = run_one(s, pad.width, alpha, st["steps"], start, folder_of(base, start, alpha), small, resume=resume, rate=st["rate"],
+                                         budget_s=st["budget_s"])
     res.data["runs"] = {}
     starts = {start: (small.solid if start == "small" else io.load_design(folder_of(base, start, st["loads"][0]) / "initial.npz").solid) for start in STARTS}
     bests: dict[float, dict[str, np.ndarray]] = {}
@@ -177,6 +200,10 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
             run = runs[(start, alpha)]
             key = f"{start}@{alpha:.0f}"
             _certified(res, f"{where} from {start} at {label}", run, alpha, key)
+            if st["budget_s"] is not None and run.stop_reason.startswith("the run's time budget"):
+                res.data[key]["stop"] = run.stop_reason
+                res.checks.append(info(res.name, f"{where} from {start} at {label}: stopped at its time budget, step {run.step} ({run.stop_reason})",
+                                       sum(run.times.values()), st["budget_s"], "issue 24: the full-scale row where one run takes <= 1 h"))
             res.data[key]["start_design_voxels"] = int(np.count_nonzero(starts[start] & design))
             if run.best is not None:
                 best[start] = io.load_design(run.run / "best.npz").solid
