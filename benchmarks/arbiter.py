@@ -16,6 +16,10 @@ each candidate is measured against it:
 * ``hmps``: the HMPS energy's voxel shares (what the optimiser uses today), at each ``--eart``;
 * ``hmps-hex8``: the same HMPS displacements, the energy of each voxel from its own 8 particles
   (``1/2 u_e^T K_e u_e``, the trilinear element on the particles' displacements);
+* ``hmps+art``: the voxel shares of the particles' whole energy, ``V_i W_i + U_art,i`` (today's
+  shares leave the oscillation-suppression energy out);
+* ``hmps-removal`` (``--removal``): the exact frozen-displacement removal energy on the HMPS
+  energy (:func:`hmps_removal_energies`);
 
 and prints the compliance ratio, the ratio of the filtered, symmetrised sensitivities (what
 IESO ranks, r_b 3) over the solid design voxels (median and IQR, overall and by layer of the
@@ -47,7 +51,7 @@ from optimize.driver import run_in_folder
 from validation.arbiter import Arbiter, arbiter
 from validation.topology import ieso_config
 from voxel import io
-from voxel.model import DESIGN, FIXED_SOLID, VoxelModel, node_counts
+from voxel.model import CORNERS, DESIGN, FIXED_SOLID, VoxelModel, node_counts
 from voxel.problems import cantilever
 from voxel.config import load_text
 
@@ -145,6 +149,22 @@ def hmps_removal_energies(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) ->
     return out
 
 
+def hmps_full_shares(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) -> np.ndarray:
+    """Each voxel's share of its 8 particles' whole HMPS energy, ``V_i W_i + U_art,i`` (today's
+    sensitivity shares ``V_i W_i`` only) [J], shape (nx, ny, nz)."""
+    lat = backend.lattice(m)
+    arr = backend._arrays(lat, 0.0)
+    arr.set_particle_u(lat, lat.node_field_to_particles(u))
+    backend.stress(lat, arr, True)
+    per = (lat.volume * arr.W + arr.Uart) / lat.node_field_to_particles(m.solid_per_node).astype(np.float64)
+    nodes = lat.particles_to_node_field(per)
+    nx, ny, nz = m.shape
+    out = np.zeros(m.shape)
+    for dx, dy, dz in CORNERS:
+        out += nodes[dx: dx + nx, dy: dy + ny, dz: dz + nz]
+    return out * m.solid
+
+
 def _window_model(solid: np.ndarray, m: VoxelModel) -> VoxelModel:
     """A model of a window's solid for an energy evaluation: one held node and one unit load
     (both required of a model, neither read by the energy)."""
@@ -189,6 +209,7 @@ def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, rem
         r = HMPSBackend(E_art_ratio=e, tol=1e-8).solve(m)
         cands[f"hmps E_art {e:g}"] = (r.compliance, r.element_energy)
         cands[f"hmps-hex8 E_art {e:g}"] = (r.compliance, element_energies(m, r.u, Ke))
+        cands[f"hmps+art E_art {e:g}"] = (r.compliance, hmps_full_shares(m, r.u, HMPSBackend(E_art_ratio=e)))
         if removal:
             t = time.perf_counter()
             cands[f"hmps-removal E_art {e:g}"] = (r.compliance, hmps_removal_energies(m, r.u, HMPSBackend(E_art_ratio=e)))
