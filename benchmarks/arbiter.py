@@ -12,7 +12,7 @@ For each case the arbiter (:func:`validation.arbiter.arbiter`: the same voxel ge
 ``k^3`` hexahedra per voxel, extrapolated) gives the compliance and the per-voxel energies, and
 each candidate is measured against it:
 
-* ``fem-linear``: hexahedra at h = l0 (the arbiter's k = 1, when ``--ks`` starts at 1);
+* ``fem-linear``: hexahedra at h = l0 on the model's own nodal loads;
 * ``hmps``: the HMPS energy's voxel shares (what the optimiser uses today), at each ``--eart``;
 * ``hmps-hex8``: the same HMPS displacements, the energy of each voxel from its own 8 particles
   (``1/2 u_e^T K_e u_e``, the trilinear element on the particles' displacements);
@@ -43,6 +43,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from _common import machine
+from fem_reference import LinearFEMBackend
 from fem_reference.assembly import element_stiffness
 from fem_reference.linear import element_energies
 from hmps import HMPSBackend
@@ -177,10 +178,15 @@ def _window_model(solid: np.ndarray, m: VoxelModel) -> VoxelModel:
     return VoxelModel(solid=solid, kind=np.zeros(solid.shape, dtype=np.int8), l0=m.l0, material=m.material, fixed=fixed, loads=loads)
 
 
+#: Bumped when the arbiter's rules change (2: the k = 1 level on the tributary loads too).
+CACHE_VERSION = 2
+
+
 def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
     """:func:`validation.arbiter.arbiter`, saved to ``path`` and read back from it for the same model
     (its solid, supports and loads hashed): the block's k = 4 takes minutes."""
-    key = hashlib.sha1(m.solid.tobytes() + m.fixed.tobytes() + m.loads.tobytes() + np.float64(m.l0).tobytes()).hexdigest()
+    meta = f"{m.shape} {m.l0!r} {m.material.E!r} {m.material.nu!r} {ks} {CACHE_VERSION}".encode()
+    key = hashlib.sha1(meta + m.solid.tobytes() + m.fixed.tobytes() + m.loads.tobytes()).hexdigest()
     if path.exists():
         z = np.load(path, allow_pickle=False)
         if str(z["key"]) == key:
@@ -202,11 +208,13 @@ def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, rem
     print(f"\n## {name} ({m.shape[0]} x {m.shape[1]} x {m.shape[2]}, {m.solid_count} solid): arbiter C = {arb.compliance_inf:.6g} J "
           f"(rate {arb.rate:.2f}, extrapolated {arb.extrapolated}; by k: " + ", ".join(f"{k}: {c:.6g}" for k, c in arb.compliance.items())
           + f"; {time.perf_counter() - t:.0f} s)", flush=True)
-    cands = {"fem-linear": (arb.compliance[ks[0]], arb.energy[ks[0]])} if ks[0] == 1 else {}
+    fem = LinearFEMBackend(cg_rtol=1e-10).solve(m)  # h = l0 on the model's own nodal loads (the arbiter's k = 1 takes their tributary pressures)
+    cands = {"fem-linear": (fem.compliance, fem.element_energy)}
     Ke = element_stiffness(m.material.E, m.material.nu, m.l0)
     for e in earts:
         t = time.perf_counter()
         r = HMPSBackend(E_art_ratio=e, tol=1e-8).solve(m)
+        log.info("hmps E_art %g: %.1f s", e, time.perf_counter() - t)
         cands[f"hmps E_art {e:g}"] = (r.compliance, r.element_energy)
         cands[f"hmps-hex8 E_art {e:g}"] = (r.compliance, element_energies(m, r.u, Ke))
         cands[f"hmps+art E_art {e:g}"] = (r.compliance, hmps_full_shares(m, r.u, HMPSBackend(E_art_ratio=e)))
@@ -214,7 +222,6 @@ def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, rem
             t = time.perf_counter()
             cands[f"hmps-removal E_art {e:g}"] = (r.compliance, hmps_removal_energies(m, r.u, HMPSBackend(E_art_ratio=e)))
             log.info("hmps removal energies, E_art %g: %.1f s", e, time.perf_counter() - t)
-        log.info("hmps E_art %g: %.1f s", e, time.perf_counter() - t)
     print("| candidate | C / arbiter | sensitivity / arbiter: median (IQR) | IQR / median | layer medians: range / median | Spearman | first removal Jaccard |")
     print("|---|---|---|---|---|---|---|")
     for label, (C, energy) in cands.items():

@@ -88,3 +88,17 @@ def test_refine_model_is_a_valid_model_with_the_same_symmetry():
     assert r.shape == (36, 12, 36) and r.symmetry == m.symmetry and r.l0 == m.l0 / 2
     with pytest.raises(ValueError, match="k must be an integer"):
         refine_model(m, 0)
+
+
+def test_every_level_solves_the_same_loads():
+    """k = 1 takes the tributary pressures too: a pad is unchanged, the cantilever's equal tip-node
+    loads are not (a corner node's pressure is 4x an interior one's, spread 3/8 : 1/8 along each
+    edge by the hats), the total and the mirror symmetry are kept."""
+    pad = corner_block(scale=0.2, load_width=4)
+    np.testing.assert_allclose(refine_model(pad, 1).loads, pad.loads, rtol=0, atol=1e-14 * np.abs(pad.loads).max())
+    c = cantilever()
+    one = refine_model(c, 1).loads
+    assert not np.allclose(one, c.loads) and one[..., 1].sum() == pytest.approx(c.loads[..., 1].sum(), rel=1e-14)
+    tip = one[-1, :, :, 1]
+    np.testing.assert_allclose(tip, tip[::-1, ::-1], rtol=1e-14)
+    assert np.count_nonzero(one) == np.count_nonzero(c.loads)  # on the tip face only

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 #: The observed rates that the extrapolation accepts.  Trilinear hexahedra converge in energy at
 #: ``h^2`` on smooth problems; the re-entrant edges of voxel geometry and the clamped faces' edges
-#: slow it (measured on the 20 x 4 x 4 cantilever: 1.70).  Outside 0.5-3 the three levels are not
+#: slow it (measured on the 20 x 4 x 4 cantilever: 1.70 at h = 2, 1, 0.5 mm; 1.79-1.81 at k = 1-4).  Outside 0.5-3 the three levels are not
 #: in the asymptotic range (or the differences are round-off) and the finest level is reported
 #: unextrapolated.
 RATE_RANGE = (0.5, 3.0)
@@ -183,12 +183,16 @@ def refine_model(model: VoxelModel, k: int) -> VoxelModel:
     Returns
     -------
     VoxelModel
-        Shape ``(k nx, k ny, k nz)``, the same material and symmetry planes.
+        Shape ``(k nx, k ny, k nz)``, the same material and symmetry planes.  At ``k = 1`` the
+        model itself with its loads as their tributary pressures' consistent loads, so that
+        every level solves the same problem (a pressure pad is unchanged; equal nodal loads on a
+        face, a line load or a point load are not: compare a backend's own model with the
+        arbiter knowing that its loads are the nodal ones).
     """
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k!r}")
-    if k == 1:
-        return model
+    if k == 1:  # the same voxels, the loads as the tributary pressures' consistent loads (a pad: unchanged)
+        return model.replace(loads=refine_loads(model, 1), name=f"{model.name} (tributary loads)")
     rep = lambda a: np.repeat(np.repeat(np.repeat(a, k, 0), k, 1), k, 2)  # noqa: E731
     return VoxelModel(solid=rep(model.solid), kind=rep(model.kind), l0=model.l0 / k, material=model.material,
                       fixed=refine_supports(model.fixed, k), loads=refine_loads(model, k), symmetry=model.symmetry,
@@ -287,6 +291,8 @@ def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float =
     for k in ks:
         t = time.perf_counter()
         r = backend.solve(refine_model(model, k))
+        if not r.converged:
+            raise RuntimeError(f"arbiter {model.name}: the k = {k} solve did not converge (CG rtol {cg_rtol:g}); its level cannot be extrapolated")
         C[k], E[k] = r.compliance, coarsen_energies(r.element_energy, k)
         secs[k], dofs[k] = time.perf_counter() - t, int(r.info.get("dofs", 0))
         log.info("arbiter %s: k = %d, %d DOFs, C = %.10g J (%.1f s)", model.name, k, dofs[k], C[k], secs[k])

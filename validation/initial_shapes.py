@@ -202,7 +202,7 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
             _certified(res, f"{where} from {start} at {label}", run, alpha, key)
             if st["budget_s"] is not None and run.stop_reason.startswith("the run's time budget"):
                 res.data[key]["stop"] = run.stop_reason
-                if run.certificate is None:  # the hour ended first: what it reached is measured, no verdict on the method
+                if run.best is None:  # the hour ended first: what it reached is measured, no verdict on the method
                     i = next(j for j in range(len(res.checks) - 1, -1, -1) if res.checks[j].quantity.endswith("a design at the target that carries the load"))
                     c = res.checks[i]
                     res.checks[i] = info(res.name, c.quantity + " within its time budget", c.ours, c.reference,
