@@ -80,6 +80,15 @@ SCALES: dict[str, dict[str, Any]] = {
 }
 
 
+#: The stop reason :func:`within` gives a run, as its start (the study and its pictures tell such a run by it).
+BUDGET_STOP = "the run's time budget spent"
+
+
+def budget_stopped(run: CAIESO) -> bool:
+    """Whether :func:`within` ended ``run``."""
+    return run.stop_reason.startswith(BUDGET_STOP)
+
+
 def within(budget_s: float | None, stop: Any) -> Any:
     """``stop`` (a ``stop_when`` of :meth:`optimize.driver.CAIESO.run_to_end`), and also an end
     once the run's steps have taken ``budget_s`` seconds in all (resumed steps included: the
@@ -90,7 +99,7 @@ def within(budget_s: float | None, stop: Any) -> Any:
     def both(opt: CAIESO) -> str:
         spent = sum(opt.times.values())
         if spent >= budget_s:
-            return f"the run's time budget spent: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} s)"
+            return f"{BUDGET_STOP}: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} s)"
         return stop(opt)
     return both
 
@@ -199,14 +208,11 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
         for start in STARTS:
             run = runs[(start, alpha)]
             key = f"{start}@{alpha:.0f}"
-            _certified(res, f"{where} from {start} at {label}", run, alpha, key)
-            if st["budget_s"] is not None and run.stop_reason.startswith("the run's time budget"):
+            cut = st["budget_s"] is not None and budget_stopped(run)
+            _certified(res, f"{where} from {start} at {label}", run, alpha, key,  # the hour ended first: what it reached is measured, no verdict on the method
+                       cut_short="the run stopped at its 1-h budget before a design at the target carried the load: a measurement of the cost, not a verdict" if cut else "")
+            if cut:
                 res.data[key]["stop"] = run.stop_reason
-                if run.best is None:  # the hour ended first: what it reached is measured, no verdict on the method
-                    i = next(j for j in range(len(res.checks) - 1, -1, -1) if res.checks[j].quantity.endswith("a design at the target that carries the load"))
-                    c = res.checks[i]
-                    res.checks[i] = info(res.name, c.quantity + " within its time budget", c.ours, c.reference,
-                                         "the run stopped at its 1-h budget before a design at the target carried the load: a measurement of the cost, not a verdict")
                 res.checks.append(info(res.name, f"{where} from {start} at {label}: stopped at its time budget, step {run.step} ({run.stop_reason})",
                                        sum(run.times.values()), st["budget_s"], "issue 24: the full-scale row where one run takes <= 1 h"))
             res.data[key]["start_design_voxels"] = int(np.count_nonzero(starts[start] & design))
@@ -313,7 +319,7 @@ def side_by_side(path: Path, starts: dict[str, np.ndarray], best: dict[str, np.n
                 ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
         axes[0][k].set_title(f"start: {name}", fontsize=8)
         what = f"best: step {run.best['step']}, C {run.best['compliance']:.4g} J" if run.best is not None else (
-            f"the 1-h budget ended at step {run.step}: none at the target yet" if run.stop_reason.startswith("the run's time budget") else "no design at the target carries it")
+            f"the 1-h budget ended at step {run.step}: none at the target yet" if budget_stopped(run) else "no design at the target carries it")
         if run.certificate is not None:
             what += f"\nmargin {run.certificate.margin:.3g}"
         axes[2][k].set_title(what, fontsize=7)

@@ -214,13 +214,19 @@ def _small_run() -> str:
     return SMALL.format(volume=VOLUME["clamped_beam"])
 
 
-def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str) -> None:
-    """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS and by FEM."""
+def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str, cut_short: str = "") -> None:
+    """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS and by FEM.
+
+    ``cut_short``: why the run was stopped before its budget of steps (a study's time budget); a
+    run so stopped with no best design gets an info row with that reason instead of a failing check."""
     cert = run.certificate
     times = {"run_s": sum(run.times.values()), "judgement_s": run.times["analysis"], "steps": run.step}
     if cert is None:
-        res.checks.append(at_least(res.name, f"{what}: a design at the target that carries the load", 0.0, 1.0,
-                                   "the run judged every design on its loading path; none at the target carried the load"))
+        if cut_short and run.best is None:
+            res.checks.append(info(res.name, f"{what}: a design at the target that carries the load within its time budget", 0.0, 1.0, cut_short))
+        else:
+            res.checks.append(at_least(res.name, f"{what}: a design at the target that carries the load", 0.0, 1.0,
+                                       "the run judged every design on its loading path; none at the target carried the load"))
         fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
         stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
         small_row = rf.smallest_stable(stable)
