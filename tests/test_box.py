@@ -178,7 +178,7 @@ def test_l_bracket_designs_by_hmps_and_fem_agree(tmp_path: Path) -> None:
     assert abs(ratio - 1) <= 0.05, ratio
 
 
-@pytest.mark.parametrize("name", ["bridge", "stl_column", "cantilever", "arch"])
+@pytest.mark.parametrize("name", ["bridge", "stl_column", "cantilever", "arch", "mbb"])
 @pytest.mark.parametrize("backend", ["hmps", "fem-linear"])
 def test_every_small_example_runs_with_both_backends(tmp_path: Path, name: str, backend: str) -> None:
     out = tmp_path / "run"
@@ -233,3 +233,43 @@ def test_a_point_far_outside_is_a_one_line_error() -> None:
     text = BASE.format(sym="[]", extra="", sup="[[0, 1], [0, 4], [0, 2]]", load="[[10, 10], [0, 4], [0, 2]]").replace("nodes = [[10, 10], [0, 4], [0, 2]]", "point = [1e308, 0, 0]")
     with pytest.raises(ConfigError, match=r"\[\[model.load\]\] #1: point x = 1e\+308 m is outside the domain"):
         load_text(text).build_model()
+
+
+MBB = EXAMPLES / "mbb.toml"
+
+
+def test_supports_take_nodes_points_and_faces() -> None:
+    # issue 26: the MBB half-beam's symmetry plane is one face entry, its roller one line of nodes
+    m = load(MBB).build_model()
+    nx, ny, nz = m.shape
+    held = m.fixed
+    assert held[0, :, :, 0].all() and held[..., 0].sum() == (ny + 1) * (nz + 1)  # the -x face, x only
+    assert held[..., 1].sum() == nz + 1 and held[nx, 0, :, 1].all()  # the roller: the node line x = 60, y = 0
+    assert held[..., 2].all()  # plane model: -z and +z faces, every node
+    # a node support differs from a voxel support: the corner voxel as a region holds its 8 nodes
+    as_voxels = MBB.read_text().replace("nodes = [[60, 60], [0, 0], [0, 1]]", "voxels = [[59, 60], [0, 1], [0, 1]]")
+    assert load_text(as_voxels).build_model().fixed[..., 1].sum() == 8
+    # a point support: the nearest node (one node; z still held by the faces)
+    point = MBB.read_text().replace("nodes = [[60, 60], [0, 0], [0, 1]]", "point = [0.0601, 0.0, 0.0]")
+    f = load_text(point).build_model().fixed[..., 1]
+    assert f.sum() == 1 and f[nx, 0, 0]
+    # fixed_solid on a node region: the solid voxels touching its nodes
+    solid = MBB.read_text().replace('fix = "y"', 'fix = "y"\nfixed_solid = true')
+    assert load_text(solid).build_model().kind[nx - 1, 0, 0] == 1  # FIXED_SOLID
+
+
+def test_node_supports_have_one_line_errors() -> None:
+    text = MBB.read_text()
+    cases = [
+        (text.replace("nodes = [[60, 60], [0, 0], [0, 1]]", "point = [0.07, 0.0, 0.0]"), r"\[\[model.support\]\] #2: point x = 0.07 m is outside the domain"),
+        (text.replace("nodes = [[60, 60], [0, 0], [0, 1]]", "nodes = [[60, 61], [0, 0], [0, 1]]"), r"\[\[model.support\]\] #2: nodes\[x\] = \[60, 61\] is outside"),
+        # a face whose every node is void: the -x column of voxels made passive void
+        (text + "[[model.void]]\nvoxels = [[0, 1], [0, 20], [0, 1]]\n", r"\[\[model.support\]\] #1: face -x has no node of a solid voxel"),
+        # a roller on void nodes: the corner voxel void
+        (text + "[[model.void]]\nvoxels = [[59, 60], [0, 1], [0, 1]]\n", r"\[\[model.support\]\] #2: 2 of its 2 nodes belong to no solid voxel"),
+        (text.replace('face = "-x"\nfix = "x"', 'face = "x"\nfix = "x"'), r"\[\[model.support\]\] #1: face must be one of"),
+        (text.replace('face = "-x"\nfix = "x"', 'face = "-x"\nnodes = [[0, 0], [0, 20], [0, 1]]\nfix = "x"'), r"#1: give exactly one region key"),
+    ]
+    for bad, match in cases:
+        with pytest.raises(ConfigError, match=match):
+            load_text(bad).build_model()

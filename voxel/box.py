@@ -27,9 +27,12 @@ with lists of tables for what the built-in problems hard-code::
     [[model.solid]]              # passive: always material (passive = false: starts solid)
 
 A region is exactly one of ``voxels`` (index ranges), ``box`` (model coordinates [m]: the
-voxels whose centres lie inside; for loads, the nodes inside), for loads also ``nodes``
-(inclusive node index ranges), ``face`` (``"-x"``, ``"+y"``...: every node of that face of
-the box) or ``point`` ([m]: the nearest node).  ``spread = "tent"`` weights the nodes of each
+voxels whose centres lie inside; for loads, the nodes inside), and for loads and supports also
+``nodes`` (inclusive node index ranges), ``face`` (``"-x"``, ``"+y"``...: every node of that
+face of the box) or ``point`` ([m]: the nearest node).  A support on a voxel region holds every
+node of its voxels, on a node region its nodes (a roller on one line of nodes, a symmetry plane
+``face = "-x"`` with ``fix = "x"``); on a face, those of its nodes that belong to a solid voxel
+(:func:`support_nodes`).  ``spread = "tent"`` weights the nodes of each
 axis the region spans 1/2, 1, ..., 1, 1/2 (the consistent nodal loads of a pressure spread
 evenly over the region; the built-ins' tent and pads), ``"even"`` gives every node the same
 share.  Every error names the table and entry (``[[model.load]] #2``).
@@ -56,7 +59,9 @@ log = logging.getLogger(__name__)
 MODEL_KEYS = ("problem", "shape", "domain", "origin", "l0", "symmetry", "initial", "name", "support", "load", "void", "solid")
 REGION_KEYS = ("voxels", "box")
 NODE_REGION_KEYS = ("voxels", "box", "nodes", "face", "point")
-SUPPORT_KEYS = REGION_KEYS + ("fix", "fixed_solid")
+SUPPORT_KEYS = NODE_REGION_KEYS + ("fix", "fixed_solid")
+#: Region kinds that name nodes, not voxels (a support on them holds those nodes only).
+NODE_KINDS = ("nodes", "face", "point")
 LOAD_KEYS = NODE_REGION_KEYS + ("force", "spread", "pad")
 PASSIVE_KEYS = REGION_KEYS + ("passive",)
 #: The largest box a config may state before the size guard looks at it (voxels per side):
@@ -229,7 +234,7 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         fix = t.get("fix", "xyz")
         if not isinstance(fix, str) or not fix or any(c not in "xyz" for c in fix) or len(set(fix)) != len(fix):
             raise BoxError(f"{where}: fix must name clamped components, e.g. \"xyz\" or \"y\", got {fix!r}")
-        supports.append(Support(_region(where, t, REGION_KEYS), "".join(sorted(fix)), _bool(where, "fixed_solid", t.get("fixed_solid", False))))
+        supports.append(Support(_region(where, t, NODE_REGION_KEYS), "".join(sorted(fix)), _bool(where, "fixed_solid", t.get("fixed_solid", False))))
     if not supports:
         raise BoxError("[model]: no [[model.support]]: a model needs supports")
     loads = []
@@ -453,12 +458,12 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
     fixed = np.zeros(nshape + (3,), dtype=bool)
     sup_fields = []
     fixed_solid = np.zeros(shape, dtype=bool)
+    solid_nodes = node_counts(solid) > 0
     for i, s in enumerate(p.supports, 1):
         where = f"[[model.support]] #{i}"
-        m = _voxel_mask(where, s.region, shape, l0, origin)
+        nodes, m = support_nodes(where, s, shape, l0, origin, solid_nodes)
         if not (m & solid).any():
             raise BoxError(f"{where}: its region touches no solid voxel")
-        nodes = node_counts(m) > 0  # every node of the region's voxels
         f = np.zeros(nshape + (3,), dtype=bool)
         for comp in s.fix:
             f[..., AXES.index(comp)] = nodes
@@ -469,7 +474,6 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
     kind[fixed_solid] = FIXED_SOLID
     loads = np.zeros(nshape + (3,))
     load_fields = []
-    solid_nodes = node_counts(solid) > 0
     for i, ld in enumerate(p.loads, 1):
         where = f"[[model.load]] #{i}"
         w = _node_weights(where, ld.region, shape, l0, origin, ld.spread)
@@ -502,6 +506,36 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
     return model
 
 
+def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float, origin: np.ndarray, solid_nodes: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The nodes a support holds (bool, shape (nx+1, ny+1, nz+1)) and the voxels it touches (bool,
+    shape (nx, ny, nz): those ``fixed_solid`` makes fixed solid).
+
+    A voxel region (``voxels``, ``box``) holds every node of its voxels.  A node region holds its
+    nodes: ``nodes`` and ``point`` exactly those, each of which must belong to a solid voxel (as for
+    a load: a support there would hold nothing); ``face`` the face's nodes that belong to a solid
+    voxel (a face of the box may cross voids or, on an STL domain, lie partly outside it), of which
+    there must be one.  ``solid_nodes`` None skips the checks (``show``'s rows).
+
+    Raises
+    ------
+    BoxError
+        A region outside the domain, a node region on void nodes, a face with no solid node.
+    """
+    if s.region.kind not in NODE_KINDS:
+        m = _voxel_mask(where, s.region, shape, l0, origin)
+        return node_counts(m) > 0, m
+    nodes = _node_weights(where, s.region, shape, l0, origin, "even") > 0
+    if solid_nodes is not None:
+        if s.region.kind == "face":
+            nodes &= solid_nodes
+            if not nodes.any():
+                raise BoxError(f"{where}: face {s.region.value} has no node of a solid voxel")
+        elif (nodes & ~solid_nodes).any():
+            n_off = int((nodes & ~solid_nodes).sum())
+            raise BoxError(f"{where}: {n_off} of its {int(nodes.sum())} nodes belong to no solid voxel (a support there holds nothing)")
+    return nodes, voxels_touching(nodes)
+
+
 def _region_text(r: Region) -> str:
     if r.kind in ("voxels", "nodes"):
         return f"{r.kind} " + " ".join(f"{AXES[a]} {lo}..{hi - 1 if r.kind == 'voxels' else hi}" for a, (lo, hi) in enumerate(r.value))
@@ -520,9 +554,12 @@ def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
     rep = domain_report(p)
     if rep:
         rows.append(("domain", rep))
+    solid_nodes = node_counts(model.solid) > 0
     for i, s in enumerate(p.supports, 1):
-        m = _voxel_mask("", s.region, shape, p.l0, origin)
-        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {int((node_counts(m) > 0).sum())} nodes" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
+        nodes, m = support_nodes("", s, shape, p.l0, origin, None)
+        if s.region.kind == "face":
+            nodes = nodes & solid_nodes
+        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {int(nodes.sum())} nodes" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
     for i, ld in enumerate(p.loads, 1):
         w = _node_weights("", ld.region, shape, p.l0, origin, ld.spread)
         f = ", ".join(f"{v:g}" for v in ld.force)
