@@ -117,10 +117,8 @@ def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
     ]
     if cfg is not None:
         rows.append(("solver", f"{cfg.solver.backend} at load factor {_g(cfg.solver.load_factor)}"))
-        if cfg.model.problem == "box":
-            from voxel import box
-
-            rows += box.describe(cfg.model.params, model)
+        if cfg.problem.describer is not None:
+            rows += cfg.problem.describer(cfg.model.params, model)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 

@@ -141,10 +141,8 @@ def fixed_settings(config: Config) -> dict[str, str]:
     opt = dataclasses.asdict(config.optimizer)
     for k in ("steps", "stop_on_repeat", "certify", "second_start", "initial"):
         opt.pop(k, None)
-    if config.model.problem == "box":  # its canonical text: the STL path absolute, whatever folder the config sits in
-        from voxel import box
-
-        model = "\n".join(box.dumps(config.model.params))
+    if config.problem.dumper is not None:  # its canonical text (a box: the STL path absolute, whatever folder the config sits in)
+        model = "\n".join(config.problem.dumper(config.model.params))
     else:
         model = repr((config.model.problem, config.model.params))
     return {

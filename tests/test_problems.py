@@ -167,7 +167,7 @@ def test_scale_too_small_is_a_clear_error() -> None:
         clamped_beam(load_edge="left")
 
 
-@pytest.mark.parametrize("name", list(PROBLEMS))
+@pytest.mark.parametrize("name", [n for n, p in PROBLEMS.items() if p.factory is not None])
 def test_param_classes_match_factory_signatures(name: str) -> None:
     entry = PROBLEMS[name]
     sig = inspect.signature(entry.factory)
@@ -175,3 +175,33 @@ def test_param_classes_match_factory_signatures(name: str) -> None:
     factory = {k: p.default for k, p in sig.parameters.items() if k != "material"}
     assert fields == factory
     assert build_model(name).n_voxels == entry.factory().n_voxels
+
+
+def test_a_problem_type_is_added_in_one_place() -> None:
+    # issue 26: config, show and the run folder's identity reach a problem only through its
+    # registry entry; a new problem with its own hooks (here a beam whose one key is a depth)
+    # parses, builds, shows and writes back without touching voxel/config.py
+    from voxel.config import dumps, load_text
+    from voxel.problems import Problem, register
+
+    @dataclasses.dataclass(frozen=True)
+    class Deep:
+        depth: int
+
+    def parser(table: dict, base: str) -> Deep:
+        if set(table) != {"depth"} or not isinstance(table["depth"], int) or table["depth"] < 2:
+            raise ValueError("[model]: depth must be an integer >= 2")
+        return Deep(table["depth"])
+
+    register(Problem("deep", None, Deep, lambda p: (22, p.depth, 4), parser=parser, dumper=lambda p: ["[model]", 'problem = "deep"', f"depth = {p.depth}"],
+                     builder=lambda p, mat: cantilever(ny=p.depth, material=mat), describer=lambda p, m: [("depth", str(p.depth))]))
+    try:
+        cfg = load_text('[model]\nproblem = "deep"\ndepth = 6\n')
+        assert cfg.build_model().shape == (22, 6, 4) == cfg.model_shape()
+        assert load_text(dumps(cfg)).model.params == Deep(6)  # round trip through config.resolved.toml
+        with pytest.raises(ValueError, match=r"<string>: \[model\]: depth must be an integer >= 2"):
+            load_text('[model]\nproblem = "deep"\ndepth = 1\n')
+        with pytest.raises(ValueError, match="already registered"):
+            register(Problem("box", None, Deep, lambda p: (1, 1, 1)))
+    finally:
+        del PROBLEMS["deep"]  # the registry as it was

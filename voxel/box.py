@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from .model import AXES, DESIGN, FIXED_SOLID, FIXED_VOID, Material, VoxelModel, mirror_field, node_counts, voxels_touching
-from .problems import pad_weights
+from .problems import Problem, pad_weights, register
 from .spec import toml_value
 
 log = logging.getLogger(__name__)
@@ -611,5 +611,17 @@ def _check_held(model: VoxelModel) -> None:
         n = int(free.sum())
         raise BoxError(f"[model]: the supports leave rigid-body freedom: {n} solid voxels (e.g. voxel ({x}, {y}, {z})) form parts that can move; add or extend a [[model.support]] (fix more components)")
 
+
+def _build(p: BoxParams, material: Material) -> VoxelModel:
+    return build(p, material)
+
+
+#: Its section of docs/config.md (the keys and checks are in docs/problems.md).
+REFERENCE = ("A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,\n"
+             "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys\n"
+             "and checks are in [problems.md](problems.md).")
+
+register(Problem("box", None, BoxParams, domain_shape, parser=lambda table, base: parse(table, base), dumper=dumps, builder=_build,
+                 describer=describe, origin=frame_origin, reference=REFERENCE))
 
 __all__ = ["BoxError", "BoxParams", "build", "describe", "domain_report", "domain_shape", "dumps", "parse"]

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from .model import Material, VoxelModel
-from . import box, initial
-from .problems import PROBLEMS, build_model
-from .spec import allowed, build, param, spec_of, toml_value
+from . import initial
+from .problems import PROBLEMS, Problem
+from .spec import allowed, build, known_keys, param, spec_of, table_lines, toml_value
 
 
 class ConfigError(ValueError):
@@ -157,15 +157,15 @@ class Config:
         ConfigError
             If the parameters are valid one by one but not together (e.g. a scale too small).
         """
-        if self.model.problem == "box":
-            try:
-                return box.build(self.model.params, self.material.to_material())
-            except ValueError as exc:  # BoxError, and an unreadable STL
-                raise ConfigError(f"{self.source}: {exc}") from None
         try:
-            return build_model(self.model.problem, self.model.params, self.material.to_material())
-        except ValueError as exc:
-            raise ConfigError(f"{self.source}: [model] {exc}") from None
+            return self.problem.build(self.model.params, self.material.to_material())
+        except ValueError as exc:  # the message names the table (and entry: BoxError, an unreadable STL)
+            raise ConfigError(f"{self.source}: {exc}") from None
+
+    @property
+    def problem(self) -> Problem:
+        """The registered problem of ``[model] problem``."""
+        return PROBLEMS[self.model.problem]
 
     def read_start(self, model: VoxelModel, label: str = "") -> "initial.Start | None":
         """The run's start (``[optimizer] initial``) read and checked against ``model``; None for
@@ -178,7 +178,7 @@ class Config:
             The start cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
         """
         stl = self.optimizer.initial.lower().endswith(".stl")
-        origin = box.frame_origin(self.model.params) if self.model.problem == "box" and stl else None  # reads a box's STL domain: only for an STL start
+        origin = self.problem.origin(self.model.params) if self.problem.origin is not None and stl else None  # may read an STL domain: only for an STL start
         try:
             return initial.read_start(self.optimizer.initial, model, self.model.problem, origin)
         except initial.StartError as exc:
@@ -187,11 +187,14 @@ class Config:
     def model_shape(self) -> tuple[int, int, int]:
         """The voxel box of the model, without building it (for the size guard)."""
         try:
-            if self.model.problem == "box":
-                return box.domain_shape(self.model.params)
-            return PROBLEMS[self.model.problem].shape(self.model.params)
+            return self.problem.box_shape(self.model.params)
         except ValueError as exc:
-            raise ConfigError(f"{self.source}: [model] {exc}") from None
+            raise ConfigError(f"{self.source}: {exc}") from None
+
+    def model_lines(self) -> list[str]:
+        """The ``[model]`` table as TOML lines (``config.resolved.toml``; a problem's canonical
+        text, e.g. a box's STL path made absolute)."""
+        return self.problem.dump(self.model.params)
 
 
 def _table(source: str, name: str, value: Any) -> dict[str, Any]:
@@ -205,14 +208,15 @@ def _build_section(source: str, section: str, cls: type, table: dict[str, Any], 
     try:
         return build(cls, values)
     except KeyError as exc:
-        known = [f.name for f in dataclasses.fields(cls) if "spec" in f.metadata] + [f"[{section}.{n}]" for n in nested]
+        known = known_keys(cls) + [f"[{section}.{n}]" for n in nested]
         raise ConfigError(f"{source}: [{section}] unknown key {exc.args[0]!r}; known keys: {', '.join(known)}") from None
     except ValueError as exc:
         raise ConfigError(f"{source}: [{section}] {exc}") from None
 
 
-#: Every value of ``[model] problem``: the registered problems and the user's own box.
-PROBLEM_NAMES = (*PROBLEMS, "box")
+def problem_names() -> tuple[str, ...]:
+    """Every value of ``[model] problem``: the registered problems (the built-ins and the box)."""
+    return tuple(PROBLEMS)
 
 
 def _parse(data: dict[str, Any], source: str) -> Config:
@@ -221,20 +225,17 @@ def _parse(data: dict[str, Any], source: str) -> Config:
         if key not in known_tables:
             raise ConfigError(f"{source}: unknown table or key {key!r}; known tables: {', '.join(f'[{t}]' for t in known_tables)}")
     if "model" not in data:
-        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, PROBLEM_NAMES))})")
+        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, problem_names()))})")
     model_t = dict(_table(source, "model", data["model"]))
     problem = model_t.pop("problem", None)
     if problem is None:
-        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, PROBLEM_NAMES))}")
-    if problem not in PROBLEM_NAMES:
-        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, PROBLEM_NAMES))}, got {problem!r}")
-    if problem == "box":
-        try:
-            params = box.parse(model_t, base=str(Path(source).parent) if source != "<string>" else ".")
-        except box.BoxError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
-    else:
-        params = _build_section(source, "model", PROBLEMS[problem].params, model_t)
+        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, problem_names()))}")
+    if problem not in problem_names():
+        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, problem_names()))}, got {problem!r}")
+    try:
+        params = PROBLEMS[problem].parse(model_t, str(Path(source).parent) if source != "<string>" else ".")
+    except ValueError as exc:  # the message names the key (or the table and entry)
+        raise ConfigError(f"{source}: {exc}") from None
     material = _build_section(source, "material", MaterialConfig, _table(source, "material", data.get("material", {})))
     solver_t = _table(source, "solver", data.get("solver", {}))
     hmps = _build_section(source, "solver.hmps", HMPSConfig, _table(source, "solver.hmps", solver_t.get("hmps", {})))
@@ -289,32 +290,15 @@ def load_demo() -> Config:
 
 
 # -- writing ----------------------------------------------------------------------------
-def _section_lines(name: str, obj: Any, extra: dict[str, Any] | None = None) -> list[str]:
-    lines = [f"[{name}]"]
-    for k, v in (extra or {}).items():
-        lines.append(f"{k} = {toml_value(v)}")
-    for f in dataclasses.fields(obj):
-        if "spec" not in f.metadata:
-            continue
-        v = getattr(obj, f.name)
-        if v is None:
-            continue
-        lines.append(f"{f.name} = {toml_value(v)}")
-    return lines + [""]
-
-
 def dumps(cfg: Config) -> str:
     """Write a configuration as TOML text (absent optional keys stay absent)."""
     out = [f"# resolved from {cfg.source}", ""]
-    if cfg.model.problem == "box":
-        out += box.dumps(cfg.model.params) + [""]
-    else:
-        out += _section_lines("model", cfg.model.params, {"problem": cfg.model.problem})
-    out += _section_lines("material", cfg.material)
-    out += _section_lines("solver", cfg.solver)
-    out += _section_lines("solver.hmps", cfg.solver.hmps)
-    out += _section_lines("solver.fem", cfg.solver.fem)
-    out += _section_lines("optimizer", cfg.optimizer)
+    out += cfg.model_lines()
+    out += table_lines("material", cfg.material)
+    out += table_lines("solver", cfg.solver)
+    out += table_lines("solver.hmps", cfg.solver.hmps)
+    out += table_lines("solver.fem", cfg.solver.fem)
+    out += table_lines("optimizer", cfg.optimizer)
     return "\n".join(out)
 
 
@@ -344,13 +328,10 @@ def reference_markdown() -> str:
         out.append("")
 
     for name, prob in PROBLEMS.items():
-        table(f"[model] problem = \"{name}\"", prob.params, (prob.factory.__doc__ or "").strip().splitlines()[0])
-    out.extend([
-        '## `[model] problem = "box"`', "",
-        "A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,",
-        "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys",
-        "and checks are in [problems.md](problems.md).", "",
-    ])
+        if prob.reference:
+            out.extend([f'## `[model] problem = "{name}"`', "", prob.reference, ""])
+        else:
+            table(f"[model] problem = \"{name}\"", prob.params, ((prob.factory.__doc__ if prob.factory else "") or "").strip().splitlines()[0])
     table("[material]", MaterialConfig)
     table("[solver]", SolverConfig)
     table("[solver.hmps]", HMPSConfig, "Absent keys take the value of `preset`.")

@@ -153,3 +153,24 @@ def toml_value(v: Any) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def table_lines(name: str, obj: Any, extra: dict[str, Any] | None = None) -> list[str]:
+    """A dataclass of specs as a TOML table: ``[name]``, the ``extra`` keys first, then each field
+    that is not None (absent optional keys stay absent), and a blank line."""
+    lines = [f"[{name}]"]
+    for k, v in (extra or {}).items():
+        lines.append(f"{k} = {toml_value(v)}")
+    for f in dataclasses.fields(obj):
+        if "spec" not in f.metadata:
+            continue
+        v = getattr(obj, f.name)
+        if v is None:
+            continue
+        lines.append(f"{f.name} = {toml_value(v)}")
+    return lines + [""]
+
+
+def known_keys(cls: type) -> list[str]:
+    """The keys a dataclass of specs reads."""
+    return [f.name for f in dataclasses.fields(cls) if "spec" in f.metadata]
