@@ -71,7 +71,13 @@ def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: 
 
 
 def history_png(path: Path, rows: list[dict[str, str]], best_step: int | None) -> Path:
-    """Compliance and volume ratio against the step, designs at the target marked."""
+    """Compliance and volume ratio against the step, designs at the target marked (as a PNG)."""
+    return save_png(history_figure(rows, best_step), path)
+
+
+def history_figure(rows: list[dict[str, str]], best_step: int | None) -> "plt.Figure":
+    """The figure of :func:`history_png` (``rows``: ``history.csv``'s, as
+    :func:`optimize.runfolder.read_history` reads them); the caller shows, saves or closes it."""
     step = np.array([int(r["step"]) for r in rows])
     C = np.array([float(r["compliance_J"]) for r in rows])
     vol = np.array([float(r["volume_ratio"]) for r in rows])
@@ -93,4 +99,4 @@ def history_png(path: Path, rows: list[dict[str, str]], best_step: int | None) -
     ax2.set_ylabel("volume ratio (design voxels)", color="tab:green")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    return save_png(fig, path)
+    return fig

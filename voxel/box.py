@@ -612,6 +612,121 @@ def _check_held(model: VoxelModel) -> None:
         raise BoxError(f"[model]: the supports leave rigid-body freedom: {n} solid voxels (e.g. voxel ({x}, {y}, {z})) form parts that can move; add or extend a [[model.support]] (fix more components)")
 
 
+# -- the same problem from Python ----------------------------------------------------------------
+@dataclass(frozen=True)
+class Box:
+    """A box problem written in Python: the ``[model] problem = "box"`` table, entry by entry.
+
+    Immutable: each method returns a new :class:`Box` with one more entry, so a base problem
+    can be shared and varied.  The keys are the TOML's (docs/problems.md), and so are the
+    checks: :meth:`params` and :meth:`build` run :func:`parse` and :func:`build`, and their
+    errors name the call (``Box.support() #2: point x = 0.07 m is outside the domain``).
+
+    Parameters
+    ----------
+    shape : (nx, ny, nz), optional
+        Voxels per axis; or ``domain``, an STL file (then ``origin`` [m]).
+    l0 : float
+        Voxel edge [m].
+    symmetry : tuple of str
+        Mirror planes claimed (``"x"``, ``"y"``, ``"z"``: the box's mid-planes; checked).
+    initial : {"solid", "void"}
+        How the design voxels start.
+    name : str
+        The model's name in reports.
+
+    Examples
+    --------
+    >>> mbb = (Box(shape=(60, 20, 1), name="MBB half-beam")
+    ...        .support(face="-x", fix="x")
+    ...        .support(nodes=[[60, 60], [0, 0], [0, 1]], fix="y")
+    ...        .support(voxels=[[0, 60], [0, 20], [0, 1]], fix="z")
+    ...        .load(nodes=[[0, 0], [20, 20], [0, 1]], force=(0.0, -1.0, 0.0)))
+    >>> mbb.build().shape
+    (60, 20, 1)
+    """
+
+    shape: tuple[int, int, int] | None = None
+    domain: str | None = None
+    origin: tuple[float, float, float] | None = None
+    l0: float = 1e-3
+    symmetry: tuple[str, ...] = ()
+    initial: str = "solid"
+    name: str = "box"
+    entries: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+
+    def _with(self, key: str, values: dict[str, Any]) -> "Box":
+        return dataclasses.replace(self, entries=self.entries + ((key, tuple(values.items())),))
+
+    def support(self, *, fix: str = "xyz", fixed_solid: bool = False, **region: Any) -> "Box":
+        """A support: ``fix`` components held on one region (``voxels``, ``box``, ``nodes``,
+        ``face`` or ``point``, as ``[[model.support]]``)."""
+        return self._with("support", region | {"fix": fix, "fixed_solid": fixed_solid})
+
+    def load(self, *, force: tuple[float, float, float], spread: str = "tent", pad: bool = True, **region: Any) -> "Box":
+        """A load: ``force`` [N] in total at load factor 1 on one region (as ``[[model.load]]``)."""
+        return self._with("load", region | {"force": list(force), "spread": spread, "pad": pad})
+
+    def void(self, *, passive: bool = True, **region: Any) -> "Box":
+        """A region that is never material (``passive = False``: starts void), as ``[[model.void]]``."""
+        return self._with("void", region | {"passive": passive})
+
+    def solid(self, *, passive: bool = True, **region: Any) -> "Box":
+        """A region that is always material (``passive = False``: starts solid), as ``[[model.solid]]``."""
+        return self._with("solid", region | {"passive": passive})
+
+    def table(self) -> dict[str, Any]:
+        """The ``[model]`` table this box is, as TOML would read it (``problem`` included)."""
+        t: dict[str, Any] = {"problem": "box", "l0": self.l0, "symmetry": list(self.symmetry), "initial": self.initial, "name": self.name}
+        for key in ("shape", "domain", "origin"):
+            v = getattr(self, key)
+            if v is not None:
+                t[key] = list(v) if isinstance(v, (tuple, list)) else v
+        for key, values in self.entries:
+            t.setdefault(key, []).append({k: (list(v) if isinstance(v, tuple) else v) for k, v in values})
+        return t
+
+    def params(self, base: str = ".") -> BoxParams:
+        """The validated parameters (``base``: the folder a relative ``domain`` is read from).
+
+        Raises
+        ------
+        BoxError
+            Naming the call at fault.
+        """
+        table = self.table()
+        table.pop("problem")
+        try:
+            return parse(table, base)
+        except BoxError as exc:
+            raise BoxError(_api_where(str(exc))) from None
+
+    def build(self, material: Material | None = None) -> VoxelModel:
+        """The :class:`VoxelModel` (``material`` default: the paper's steel), after every check.
+
+        Raises
+        ------
+        BoxError
+            Naming the call at fault.
+        """
+        from .model import STEEL
+
+        try:
+            return build(self.params(), STEEL if material is None else material)
+        except BoxError as exc:
+            raise BoxError(_api_where(str(exc))) from None
+
+
+def _api_where(msg: str) -> str:
+    """A box error as the Python calls name it: ``[[model.load]] #2`` -> ``Box.load() #2``,
+    ``[model]`` -> ``Box(...)``."""
+    import re
+
+    msg = re.sub(r"\[\[model\.(\w+)\]\] #(\d+)", r"Box.\1() #\2", msg)
+    msg = re.sub(r"\[\[model\.(\w+)\]\]", r"Box.\1()", msg)
+    return msg.replace("[model]:", "Box(...):")
+
+
 def _build(p: BoxParams, material: Material) -> VoxelModel:
     return build(p, material)
 
@@ -624,4 +739,4 @@ REFERENCE = ("A user's own voxel problem: a domain (`shape` or an STL `domain`),
 register(Problem("box", None, BoxParams, domain_shape, parser=lambda table, base: parse(table, base), dumper=dumps, builder=_build,
                  describer=describe, origin=frame_origin, reference=REFERENCE))
 
-__all__ = ["BoxError", "BoxParams", "build", "describe", "domain_report", "domain_shape", "dumps", "parse"]
+__all__ = ["Box", "BoxError", "BoxParams", "build", "describe", "domain_report", "domain_shape", "dumps", "parse"]

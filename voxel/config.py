@@ -251,6 +251,35 @@ def _parse(data: dict[str, Any], source: str) -> Config:
     return Config(ModelConfig(problem, params), material, solver, optimizer, source)
 
 
+def from_tables(model: Any, material: dict[str, Any] | None = None, solver: dict[str, Any] | None = None, optimizer: dict[str, Any] | None = None,
+                source: str = "<python>") -> Config:
+    """A configuration from Python: the tables a TOML file would hold, as dicts.
+
+    Parameters
+    ----------
+    model : voxel.box.Box or dict
+        A :class:`~voxel.box.Box`, or the ``[model]`` table (``{"problem": "corner_block",
+        "scale": 0.5}``).
+    material, solver, optimizer : dict, optional
+        ``[material]``, ``[solver]`` (``"hmps"`` and ``"fem"`` as nested dicts) and
+        ``[optimizer]``; absent keys take their defaults (docs/config.md).
+    source : str
+        What errors name as the configuration's origin.
+
+    Raises
+    ------
+    ConfigError
+        Naming the table and key at fault, as for a file (``<python>: [optimizer]
+        volume_ratio: ...``).
+    """
+    table = model.table() if hasattr(model, "table") else model
+    data: dict[str, Any] = {"model": dict(table)}
+    for key, value in (("material", material), ("solver", solver), ("optimizer", optimizer)):
+        if value is not None:
+            data[key] = value
+    return _parse(data, source)
+
+
 def load_text(text: str, source: str = "<string>") -> Config:
     """Parse configuration text; ``source`` names it in error messages."""
     try:
