@@ -397,6 +397,56 @@ class HMPSBackend:
         self._omega: dict[int, float] = {}  # id(lattice) -> omega_max, for the cached lattice
         self._precond: tuple[VoxelModel, Preconditioner] | None = None
         self._multigrid: tuple[VoxelModel, VoxelMultigrid] | None = None
+        # restored by restore_held_state (a resumed run): the multigrid's lambda_max and the design it
+        # was estimated on, and the design whose K_0^-1 was held (rebuilt when first needed)
+        self._held_lmax: tuple[float, VoxelModel] | None = None
+        self._held_pc: tuple[VoxelModel, str] | None = None
+
+    # -- what carries from one design to the next ------------------------------------------
+    def held_state(self) -> dict[str, np.ndarray]:
+        """What this backend carries from one design to the next, as arrays: a resumed run
+        restores it (:meth:`restore_held_state`) and so solves every later design as an
+        uninterrupted run does, to the bit.
+
+        ``mg_lmax`` (1,) and ``mg_lmax_source`` (nx, ny, nz) bool: the Newton multigrid's
+        ``lambda_max`` estimate and the design it was estimated on (a close design reuses it,
+        :meth:`_solve_preconditioner`); ``pc_solid`` (nx, ny, nz) bool and ``pc_kind`` (str): the
+        design whose ``K_0^-1`` is held (a close design is preconditioned by it).  Empty before
+        the first solve.
+        """
+        out: dict[str, np.ndarray] = {}
+        lmax = self._lmax_held()
+        if lmax is not None:
+            out["mg_lmax"], out["mg_lmax_source"] = np.array([lmax[0]]), lmax[1].solid.copy()
+        if self._precond is not None:
+            out["pc_solid"], out["pc_kind"] = self._precond[0].solid.copy(), np.array(self._precond[1].kind)
+        elif self._held_pc is not None:
+            out["pc_solid"], out["pc_kind"] = self._held_pc[0].solid.copy(), np.array(self._held_pc[1])
+        return out
+
+    def restore_held_state(self, model: VoxelModel, state: dict[str, np.ndarray]) -> None:
+        """Take over :meth:`held_state` of a backend that solved designs of ``model`` (the run's
+        model: its grid, supports and loads; the state names its designs by their solids)."""
+        if "mg_lmax" in state and "mg_lmax_source" in state:
+            self._held_lmax = (float(state["mg_lmax"][0]), model.with_solid(state["mg_lmax_source"].astype(bool)))
+        if "pc_solid" in state and "pc_kind" in state:
+            self._held_pc = (model.with_solid(state["pc_solid"].astype(bool)), str(state["pc_kind"]))
+
+    def _lmax_held(self) -> tuple[float, VoxelModel] | None:
+        """The multigrid's ``lambda_max`` estimate in hand and the design it was estimated on."""
+        if self._multigrid is not None:
+            mg = self._multigrid[1]
+            v, src = mg.fine_lmax, mg.lmax_source
+            return None if v is None or src is None else (v, src)
+        return self._held_lmax
+
+    def _held_preconditioner(self) -> tuple[VoxelModel, Preconditioner] | None:
+        """The held ``K_0^-1`` (a restored one built now, on its own design)."""
+        if self._precond is None and self._held_pc is not None:
+            m0, kind = self._held_pc
+            self._held_pc = None
+            self._precond = (m0, Preconditioner(m0, kind))
+        return self._precond
 
     # -- lattice ------------------------------------------------------------------------
     def lattice(self, model: VoxelModel) -> Lattice:
@@ -413,8 +463,9 @@ class HMPSBackend:
         """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`voxel.stiffness.Preconditioner`;
         cached for the last model seen): what the stability judgement's eigenvalue and rate
         solves and the arc length precondition with."""
-        if self._precond is not None and self._precond[0] is model:
-            return self._precond[1]
+        held = self._held_preconditioner()
+        if held is not None and held[0] is model:
+            return held[1]
         pc = Preconditioner(model, judge_precondition(model))
         self._precond = (model, pc)
         return pc
@@ -454,12 +505,13 @@ class HMPSBackend:
             # the held estimate serves a design close to the one it was *estimated* on, not to
             # the last one: along a run each step is close to the one before, but lambda_max
             # grows as holes appear (full beam K_0: 2.86 solid, 3.27 at fill 0.84, 3.63 at 0.69)
-            src = None if held_mg is None else held_mg[1].lmax_source
-            reuse = src is not None and _close_designs(src, model)
-            mg = VoxelMultigrid(model, dofs_of(model), lmax=held_mg[1].fine_lmax if reuse else None, lmax_source=src if reuse else None)
+            lmax = self._lmax_held()
+            reuse = lmax is not None and _close_designs(lmax[1], model)
+            mg = VoxelMultigrid(model, dofs_of(model), lmax=lmax[0] if reuse else None, lmax_source=lmax[1] if reuse else None)
             self._multigrid = (model, mg)
+            self._held_lmax = None
             return mg
-        held = self._precond
+        held = self._held_preconditioner()
         if held is not None and held[1].kind == kind:
             if held[0] is model:
                 return held[1]

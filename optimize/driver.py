@@ -133,6 +133,9 @@ class StepRecord:
 #: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
 #: long the run goes on.  Everything else (the model, the material, the backend, the load
 #: factor, the optimiser's targets, rates and filter) defines the run and is checked.
+#: Checkpoint arrays of the backend's held state (:meth:`hmps.HMPSBackend.held_state`): a resumed
+#: run solves as an uninterrupted one, to the bit.
+HELD_PREFIX = "backend_"
 RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify and initial (read only when a run starts)"
 
 
@@ -261,9 +264,11 @@ class CAIESO:
 
     def checkpoint(self) -> None:
         """Save everything needed to continue (atomically)."""
+        held = self.backend.held_state() if hasattr(self.backend, "held_state") else {}  # what the backend carries to the next design
         rf.save_checkpoint(self.run / rf.CHECKPOINT, self._state(), self.response,
                            {"solid": self.solid, "prev_filtered": self.prev_filtered, "protected": self.protected, "prev_mode": self.prev_mode,
-                            "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds})
+                            "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds}
+                           | {f"{HELD_PREFIX}{k}": v for k, v in held.items()})
 
     def restore(self) -> None:
         """Continue from the run folder's checkpoint (history rows after it are dropped)."""
@@ -312,6 +317,9 @@ class CAIESO:
         self.solid = arrays["solid"].astype(bool)
         self.prev_filtered = arrays.get("prev_filtered")
         self.response = response
+        held = {k[len(HELD_PREFIX):]: v for k, v in arrays.items() if k.startswith(HELD_PREFIX)}
+        if held and hasattr(self.backend, "restore_held_state"):
+            self.backend.restore_held_state(self.model, held)
         rf.truncate_history(self.run / "history.csv", int(state["history_rows"]))
         log.info("resumed %s at step %d", self.run, self.step)
 

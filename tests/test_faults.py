@@ -66,16 +66,21 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp / "run"
 
 
+#: history.csv columns that are wall times (every other column must be the same to the bit)
+TIMES = ("analysis_s", "update_s", "output_s", "judge_s")
+
+
 def _same_run(a: Path, b: Path) -> None:
-    """Two runs made the same designs with the same compliances."""
+    """Two runs made the same designs with the same numbers, to the bit (issue 26): a resumed
+    backend takes over the state the uninterrupted one carried (the multigrid's lambda_max and
+    the design it was estimated on, the held K_0^-1), and pyamg's estimate is seeded; before,
+    the compliances differed at 7.6e-7 after a resume and 3e-9 between two 3D runs."""
     da, db = _designs(a), _designs(b)
     assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
     ra, rb = runfolder.read_history(a / "history.csv"), runfolder.read_history(b / "history.csv")
     assert [r["step"] for r in ra] == [r["step"] for r in rb]
-    # the same designs solved to the same residual (1e-4): a resumed backend starts without the
-    # multigrid's lambda_max estimate it held, so its Newton takes another path to that
-    # residual (measured 7.6e-7 on the first step after a resume); 1e-5 leaves 10x
-    np.testing.assert_allclose([float(r["compliance_J"]) for r in ra], [float(r["compliance_J"]) for r in rb], rtol=1e-5)
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMES and not (k == "note" and "s)" in v)} for r in rows]  # noqa: E731
+    assert strip(ra) == strip(rb)
 
 
 # -- 1. solver failures ------------------------------------------------------------------------
@@ -212,6 +217,30 @@ def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run
     assert state["_source"] == runfolder.CHECKPOINT and not state["finished"] and not (run / "best.npz").exists()
     assert main(["resume", str(run)]) == 0
     _same_run(run, reference)
+
+
+#: A 3D run whose Newton solves take K_0's AMG (what the full block's thin designs take, below
+#: hmps.solver.GMG_MIN_FILL_3D), at a load where Newton iterates: the corner block at scale 0.2
+#: (18 x 6 x 18 voxels), 3 000x, ~10 s
+SMALL_3D = (SMALL.replace('problem = "clamped_beam"\nscale = 0.15', 'problem = "corner_block"\nscale = 0.2').replace("volume_ratio = 0.5", "volume_ratio = 0.4")
+            .replace("steps = 6", "steps = 3").replace('backend = "hmps"', 'backend = "hmps"\nload_factor = 3000.0') + '[solver.hmps]\nprecondition = "amg"\n')
+
+
+def test_a_3d_run_is_the_same_twice_and_after_sigterm_and_resume(tmp_path: Path) -> None:
+    # issue 26: two processes (each its own numpy global random state) and a SIGTERM'ed run
+    # resumed in a third give the same history, to the bit
+    cfg = _config(tmp_path, SMALL_3D, "small3d.toml")
+    whole = tmp_path / "whole"
+    proc = _start(cfg, whole)
+    assert proc.wait(timeout=300) == 0, proc.communicate()
+    cut = tmp_path / "cut"
+    proc = _start(cfg, cut)
+    _wait_rows(cut, 12, proc, timeout=300)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
+    res = subprocess.run([sys.executable, "-m", "optimize.cli", "resume", str(cut)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    _same_run(whole, cut)
 
 
 def test_the_second_signal_raises_at_once_and_the_handlers_are_restored() -> None:

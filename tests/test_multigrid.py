@@ -168,3 +168,28 @@ def test_a_reused_lambda_max_is_estimated_again_once_the_designs_drift_from_its_
         assert r.converged
         kinds.append(r.info["precondition"])
     assert kinds == ["gmg", "gmg (reused lambda_max)", "gmg", "gmg (reused lambda_max)"], kinds
+
+
+def test_the_amg_hierarchy_does_not_depend_on_the_global_random_state() -> None:
+    # issue 26: pyamg estimates its smoother's spectral radius from np.random.rand; seeded in
+    # voxel.stiffness.amg_hierarchy (3e-9 between two identical 3D runs before), and the global
+    # generator left as it was found
+    from voxel.problems import corner_block
+    from voxel.stiffness import amg_hierarchy, dofs_of, rigid_body_modes, stiffness_free
+
+    m = corner_block(scale=0.2)
+    dofs = dofs_of(m)
+    K, modes = stiffness_free(m, dofs), rigid_body_modes(m, dofs)
+    hierarchies = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        hierarchies.append(amg_hierarchy(K, modes))
+        np.random.seed(seed)
+        expected = np.random.rand()
+        np.random.seed(seed)
+        amg_hierarchy(K, modes)
+        assert np.random.rand() == expected  # the global state untouched
+    a, b = hierarchies
+    assert len(a.levels) == len(b.levels) > 1
+    for la, lb in zip(a.levels[:-1], b.levels[:-1]):
+        assert (la.P != lb.P).nnz == 0

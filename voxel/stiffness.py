@@ -108,13 +108,26 @@ def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     return np.ascontiguousarray(B[:, keep])
 
 
+#: The seed of pyamg's spectral-radius estimate in :func:`amg_hierarchy` (any fixed value).
+AMG_SEED = 0
+
+
 def amg_hierarchy(K: scipy.sparse.csr_matrix, modes: np.ndarray | None):  # noqa: ANN201
     """pyamg smoothed aggregation for an SPD elasticity matrix ``K`` with near-null space ``modes``
     (the rigid-body modes): the hierarchy behind :func:`solve_linear`'s AMG-CG and the
     stability judgement's preconditioner."""
     import pyamg
 
-    return pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+    # pyamg estimates the prolongation smoother's spectral radius from np.random.rand (its
+    # docs: "for precise reproducibility, set numpy.random.seed"); seeded here and the global
+    # generator's state put back, so that the hierarchy (and every solve it preconditions) is
+    # the same in every run (issue 26: 3e-9 between two identical 3D runs before)
+    state = np.random.get_state()
+    np.random.seed(AMG_SEED)
+    try:
+        return pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+    finally:
+        np.random.set_state(state)
 
 
 
