@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -1103,4 +1104,6 @@ def _progress_bar(p: HMPSParams):  # noqa: ANN202
         return None
     from tqdm import tqdm
 
-    return tqdm(unit="step", desc="HMPS", leave=False)  # no total: the step count is not known ahead
+    # no total: the step count is not known ahead; only on a terminal (in a log a bar is text
+    # that an error line after it would share: issue 26)
+    return tqdm(unit="step", desc="HMPS", leave=False, disable=not sys.stderr.isatty())

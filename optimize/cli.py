@@ -20,6 +20,7 @@ the full trace instead.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import math
@@ -27,6 +28,7 @@ import signal
 import sys
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Iterator
 
 from voxel import io
 from voxel.config import Config, ConfigError, load, load_demo
@@ -462,29 +464,55 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    with console():
+        try:
+            return args.func(args)
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return 128 + signal.SIGINT
+        except Exception as exc:  # noqa: BLE001  (the user-facing ones get one line; the rest are bugs: a traceback)
+            known = exit_status(exc)
+            if known is None or args.traceback:
+                raise
+            print(f"error: {known[1]}", file=sys.stderr)
+            return known[0]
 
-    def fail(exc: BaseException, status: int, text: str | None = None) -> int:
-        if args.traceback:
-            raise exc
-        msg = " ".join((text if text is not None else str(exc)).split())  # one line, whatever the exception text holds
-        print(f"error: {msg}", file=sys.stderr)
-        return status
 
-    try:
-        return args.func(args)
-    except RunFailure as exc:
-        return fail(exc, EXIT_SOLVER_FAILURE)
-    except RunIOError as exc:
-        return fail(exc, EXIT_IO_ERROR)
-    except solver_failure_types() as exc:  # analyze, certify: before ValueError (FEMError is one)
-        return fail(exc, EXIT_SOLVER_FAILURE, f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}")
-    except MemoryError as exc:
-        return fail(exc, EXIT_SOLVER_FAILURE, f"out of memory; {remedy(exc)}")
-    except (ConfigError, BackendError, RunFolderError, ValueError, OSError) as exc:
-        return fail(exc, EXIT_USER_ERROR)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 128 + signal.SIGINT
+def exit_status(exc: BaseException, io_status: int = EXIT_USER_ERROR) -> tuple[int, str] | None:
+    """The exit status and the one-line ``error:`` text of an exception a command ends with,
+    shared by ``hmps-topopt`` and ``hmps-validate``; None for an unexpected one (a bug: its
+    traceback is shown).
+
+    2 a usage or input error; 5 a solver failure (a run's :class:`~optimize.faults.RunFailure`,
+    or an analysis without a result), or out of memory; 6 a run's file that could not be
+    written; ``io_status`` an ``OSError`` elsewhere (``hmps-topopt``: a file the user named, 2;
+    ``hmps-validate``: a study's own files, 6)."""
+    if isinstance(exc, RunFailure):
+        status, text = EXIT_SOLVER_FAILURE, str(exc)
+    elif isinstance(exc, RunIOError):
+        status, text = EXIT_IO_ERROR, str(exc)
+    elif isinstance(exc, solver_failure_types()):  # before ValueError (FEMError is one)
+        status, text = EXIT_SOLVER_FAILURE, f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}"
+    elif isinstance(exc, MemoryError):
+        status, text = EXIT_SOLVER_FAILURE, f"out of memory; {remedy(exc)}"
+    elif isinstance(exc, (ConfigError, BackendError, RunFolderError, ValueError)):
+        status, text = EXIT_USER_ERROR, str(exc)
+    elif isinstance(exc, OSError):
+        status, text = io_status, str(exc)
+    else:
+        return None
+    return status, " ".join(text.split())  # one line, whatever the exception text holds
+
+
+@contextlib.contextmanager
+def console() -> Iterator[None]:
+    """While active, log records reach the console through ``tqdm.write``, so that a warning never
+    shares a progress bar's line (bars close, and clear their line, before a command's ``error:``
+    line; off a terminal there are no bars at all)."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    with logging_redirect_tqdm():
+        yield
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -80,6 +80,41 @@ class RunFailure(RuntimeError):
         super().__init__(f"step {step}: the analysis failed ({type(cause).__name__}: {text}); {remedy(cause)}. {then}")
 
 
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM under :class:`RaiseOnSignal` (a ``BaseException``, as
+    ``KeyboardInterrupt``: no ``except Exception`` of a study swallows it)."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+
+class RaiseOnSignal:
+    """While active, SIGINT and SIGTERM raise :class:`Interrupted` at once (``hmps-validate``: its
+    studies run many runs, each writing atomically, so the folders hold their last checkpoints
+    and ``--resume`` goes on from them).  The previous handlers are restored on exit."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # noqa: ARG002
+        raise Interrupted(signum)
+
+    def __enter__(self) -> "RaiseOnSignal":
+        for s in self.SIGNALS:
+            try:
+                self._old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
 class StopOnSignal:
     """While active, SIGINT and SIGTERM ask ``target.stop_requested`` to stop after the current
     analysis; a second one raises :class:`KeyboardInterrupt` at once.

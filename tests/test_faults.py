@@ -404,3 +404,75 @@ def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(t
     assert main(["resume", str(run)]) == 0
     assert (run / runfolder.DAMAGED_NAME).exists()
     runfolder._read_checkpoint(run / runfolder.PREVIOUS)  # reads back
+
+
+# -- 5. clean output and the same exit statuses in hmps-validate (issue 26) ---------------------
+def _rendered(raw: str) -> list[str]:
+    """What a terminal shows of ``raw``: per line, the text after its last carriage return
+    (tqdm clears its line with spaces and a return)."""
+    return [ln.rsplit("\r", 1)[-1].rstrip() for ln in raw.replace("\r\n", "\n").split("\n")]
+
+
+def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    cfg = _config(tmp_path, DIVERGING)
+    # off a terminal (a log): no bar at all, so nothing shares the error's line
+    res = subprocess.run([sys.executable, "-m", "optimize.cli", "analyze", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 5 and "HMPS:" not in res.stderr and res.stderr.splitlines()[-1].startswith("error: the analysis failed")
+    # on a terminal: the bar is drawn, then cleared before the error line
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a 120-column terminal (tqdm draws nothing at width 0)
+    proc = subprocess.Popen([sys.executable, "-m", "optimize.cli", "analyze", str(cfg)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=slave)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # the child closed its end
+            break
+        if not data:
+            break
+        chunks.append(data)
+    assert proc.wait(timeout=120) == 5
+    os.close(master)
+    raw = b"".join(chunks).decode(errors="replace")
+    assert "HMPS:" in raw  # the bar was shown
+    shown = [ln for ln in _rendered(raw) if ln]
+    assert shown[-1].startswith("error: the analysis failed") and not any("HMPS:" in ln and "error:" in ln for ln in shown), shown
+
+
+def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    from hmps import HMPSDivergence
+    from validation import cli as vcli
+    from validation import report
+
+    def raising(exc: BaseException):  # noqa: ANN202
+        def study(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            raise exc
+        return study
+
+    out = str(tmp_path / "rep")
+    for exc, status, text in [
+        (HMPSDivergence("HMPS diverged at step 3"), 5, "error: the analysis failed (HMPSDivergence: HMPS diverged at step 3); lower [solver.hmps] courant"),
+        (OSError(errno.ENOSPC, "No space left on device"), 6, "error: [Errno 28] No space left on device"),
+        (runfolder.RunFolderError("run folder in use"), 2, "error: run folder in use"),
+    ]:
+        monkeypatch.setattr(report, "main_report", raising(exc))
+        assert vcli.main(["cantilever", "-o", out]) == status
+        assert _one_error_line(capsys.readouterr().err).startswith(text)
+
+    def signalled(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        os.kill(os.getpid(), signal.SIGTERM)  # a real signal, into the study
+        time.sleep(10)
+        raise AssertionError("the signal did not stop the study")
+
+    monkeypatch.setattr(report, "main_report", signalled)
+    old = signal.getsignal(signal.SIGTERM)
+    assert vcli.main(["topology", "--scale", "half-3d", "-o", out]) == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert f"stopped by SIGTERM" in err and f"continue with: hmps-validate topology --scale half-3d -o {out} --resume" in err
+    assert signal.getsignal(signal.SIGTERM) is old  # handlers restored

@@ -2,7 +2,10 @@
 ``hmps-validate --merge SRC [SRC ...] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
-``DIR/results.json``; exits 1 if any check fails, 2 on a usage error.  ``--merge`` runs
+``DIR/results.json``.  Exit statuses as ``hmps-topopt``'s: 0 every check passes, 1 a check
+fails, 2 a usage or input error, 5 a solver failure, 6 a file that could not be written or
+read, 128 + N stopped by signal N (130 SIGINT, 143 SIGTERM: the run folders hold their last
+checkpoints; ``--resume`` goes on from them).  ``--merge`` runs
 nothing: it merges the studies of reports written elsewhere into ``DIR``'s.  The smoke scale
 runs in minutes; the full scale is the paper's models and takes hours on 2 cores.
 """
@@ -63,13 +66,27 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             print(f"error: --keep: {out / 'results.json'} is not a results file of hmps-validate ({exc})", file=sys.stderr)
             return 2
-    from optimize.runfolder import RunFolderError
+    from optimize.cli import console, exit_status
+    from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal
 
-    try:
-        return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume)
-    except RunFolderError as exc:  # a run folder of the study in use by another process
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    with console(), RaiseOnSignal():
+        try:
+            return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume)
+        except Interrupted as exc:
+            again = " ".join(["hmps-validate", *(argv if argv is not None else sys.argv[1:])])
+            again += "" if args.resume else " --resume"
+            print(f"stopped by {exc}; every file is written atomically, so the run folders under {out} hold their last checkpoints; "
+                  f"continue with: {again}", file=sys.stderr)
+            return 128 + exc.signum
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return 130
+        except Exception as exc:  # noqa: BLE001  (a user-facing one gets one line, exit 2 / 5 / 6; the rest are bugs: a traceback)
+            known = exit_status(exc, io_status=EXIT_IO_ERROR)
+            if known is None or args.verbose >= 2:
+                raise
+            print(f"error: {known[1]}", file=sys.stderr)
+            return known[0]
 
 
 if __name__ == "__main__":  # pragma: no cover
