@@ -53,7 +53,7 @@ from arbiter import case_model, cached_arbiter, compare
 from fem_reference.assembly import assemble_free, element_stiffness
 from hmps import HMPSBackend
 from voxel.model import CORNERS, VoxelModel
-from voxel.stiffness import amg_hierarchy, dofs_of, rigid_body_modes
+from numerics.stiffness import amg_hierarchy, dofs_of, rigid_body_modes
 
 log = logging.getLogger("benchmarks.hmps_surface")
 

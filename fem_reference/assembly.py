@@ -27,7 +27,7 @@ from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
 from skfem.models.elasticity import linear_elasticity
 
 from voxel.model import CORNERS, VoxelModel
-from voxel.stiffness import Dofs, amg_hierarchy, dofs_of, rigid_body_modes  # noqa: F401  (re-exported: the FEM's numbering is the shared one)
+from numerics.stiffness import Dofs, amg_hierarchy, dofs_of, rigid_body_modes  # noqa: F401  (re-exported: the FEM's numbering is the shared one)
 from voxel.topology import parts
 
 log = logging.getLogger(__name__)
@@ -175,7 +175,7 @@ def solve_linear(
     t = time.perf_counter()
     info: dict = {}
     if method == "gmg":
-        from .solvers import MultigridSolver  # noqa: PLC0415  (voxel.multigrid is heavy to import)
+        from .solvers import MultigridSolver  # noqa: PLC0415  (numerics.multigrid is heavy to import)
 
         if model is None or dofs is None:
             raise ValueError("solve_linear(method='gmg') needs the model and its dofs")

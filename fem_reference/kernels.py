@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from voxel.model import CORNERS
+from numerics.corners import shape_gradients
 
 #: Gauss abscissae of the 2-point rule on [0, 1]: 1/2 -+ 1/(2 sqrt 3).
 GAUSS_01 = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
@@ -35,24 +35,7 @@ def reference_gradients(l0: float) -> tuple[np.ndarray, float]:
         Quadrature weight times Jacobian, ``l0^3 / 8`` [m^3] for every point.
     """
     pts = np.array([(x, y, z) for x in GAUSS_01 for y in GAUSS_01 for z in GAUSS_01])
-    return _shape_gradients(pts, l0), l0**3 / 8.0
-
-
-def _shape_gradients(pts: np.ndarray, l0: float) -> np.ndarray:
-    """Gradients [1/m] of the 8 trilinear shape functions (VTK corner order) at the points
-    ``pts`` of the unit cube (shape (m, 3)), for a cube of edge ``l0``: shape (m, 8, 3)."""
-    dN = np.zeros((len(pts), 8, 3))
-    for g, s in enumerate(pts):
-        for a, c in enumerate(CORNERS):
-            f = np.where(c == 1, s, 1.0 - s)  # 1D factors
-            df = np.where(c == 1, 1.0, -1.0)
-            for d in range(3):
-                prod = df[d]
-                for e in range(3):
-                    if e != d:
-                        prod *= f[e]
-                dN[g, a, d] = prod / l0
-    return dN
+    return shape_gradients(pts, l0), l0**3 / 8.0
 
 
 @njit(cache=True)
@@ -151,52 +134,6 @@ def csr_positions(corner_points, free_index, indptr, indices):  # noqa: ANN001
                         hi = mid
                 pos[e, kk, ll] = lo
     return pos
-
-
-def corner_gradients(l0: float) -> np.ndarray:
-    """Trilinear shape-function gradients of a cube of edge ``l0`` at its 8 corners.
-
-    Returns
-    -------
-    dN : ndarray, shape (8, 8, 3)
-        ``dN[c, a]`` = gradient [1/m] of the shape function of corner ``a`` at corner ``c``
-        (both VTK order): ``I + sum_a u_a (x) dN[c, a]`` is the exact Jacobian of the voxel's
-        trilinear map there, the one :func:`optimize.stability.min_jacobian` tests.
-    """
-    return _shape_gradients(CORNERS.astype(np.float64), l0)
-
-
-@njit(parallel=True, cache=True)
-def min_jacobians(ue, dNc):  # noqa: ANN001, ANN201
-    """Smallest ``det F`` over each element's 8 corners.
-
-    Parameters
-    ----------
-    ue : float64 (Ne, 8, 3)
-        Corner displacements [m].
-    dNc : float64 (8, 8, 3)
-        :func:`corner_gradients`.
-
-    Returns
-    -------
-    float64 (Ne,)
-        1 undeformed; ``<= 0``: the element is inverted at a corner.
-    """
-    Ne = ue.shape[0]
-    out = np.empty(Ne)
-    for e in prange(Ne):
-        worst = np.inf
-        for g in range(8):
-            F = np.eye(3)
-            for a in range(8):
-                for i in range(3):
-                    for J in range(3):
-                        F[i, J] += ue[e, a, i] * dNc[g, a, J]
-            d = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]) - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
-                 + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
-            worst = min(worst, d)
-        out[e] = worst
-    return out
 
 
 @njit(parallel=True, cache=True, fastmath={"contract", "reassoc", "nsz", "arcp"})

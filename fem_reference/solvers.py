@@ -2,7 +2,7 @@
 
 The sparse LU's fill grows like ``n^(4/3)`` on a solid 3D grid even in nested-dissection
 order (:func:`fem_reference.assembly.nested_dissection`), while CG preconditioned by one
-V-cycle of the voxel grid's geometric multigrid (:class:`voxel.multigrid.VoxelMultigrid`:
+V-cycle of the voxel grid's geometric multigrid (:class:`numerics.multigrid.VoxelMultigrid`:
 Jacobi on the fine level around the very matrix being solved, Galerkin hex8 coarse levels
 of the voxels) needs the same 15-17 iterations from 24 k to 836 k DOFs.  Measured on the solid
 corner block, linear, 2026-12-15 (2 cores, shared; ``benchmarks/fem.py --solvers``, table in
@@ -26,8 +26,8 @@ import numpy as np
 import scipy.sparse
 
 from voxel.model import VoxelModel
-from voxel.multigrid import VoxelMultigrid
-from voxel.stiffness import Dofs
+from numerics.multigrid import VoxelMultigrid
+from numerics.stiffness import Dofs
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ class MultigridSolver:
     ----------
     model : VoxelModel
     dofs : Dofs
-        The FEM's free-DOF numbering (:func:`voxel.stiffness.dofs_of`).
+        The FEM's free-DOF numbering (:func:`numerics.stiffness.dofs_of`).
 
     Attributes
     ----------

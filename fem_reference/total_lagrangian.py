@@ -6,7 +6,7 @@ that converged in at most 4 iterations; each increment converges to a relative r
 ``||f_int - lambda f|| / ||lambda f|| <= newton_tol`` (1e-8).
 
 A guard keeps the Newton among admissible states (issue 13): a Newton step that would
-invert a voxel (``det F <= 0`` at a corner, :func:`fem_reference.kernels.min_jacobians`) is
+invert a voxel (``det F <= 0`` at a corner, :func:`numerics.corners.min_jacobians`) is
 halved, up to :data:`INVERSION_HALVINGS` times, and the increment is given up (cut) if it
 still does.  St Venant-Kirchhoff is no material there (it softens in compression down to a
 stretch of 1/sqrt(3) and stiffens again inverted), so an "equilibrium" reached through such
@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 
+from numerics.corners import corner_gradients, min_jacobians
 from voxel.model import VoxelModel
 from voxel.response import Response
 
@@ -88,7 +89,7 @@ class TLSystem:
     dN: np.ndarray
     w: float
     f_ref: np.ndarray
-    #: Shape-function gradients at the corners (:func:`fem_reference.kernels.corner_gradients`).
+    #: Shape-function gradients at the corners (:func:`numerics.corners.corner_gradients`).
     dN_corner: np.ndarray
     #: The free DOFs' nested-dissection order for the sparse LU on 3D models (None: SuperLU's
     #: own ordering, kept on plate-like models, where nothing is to change).
@@ -109,7 +110,7 @@ class TLSystem:
         if not np.any(f_ref):
             raise FEMError("the loads act only on supported components: nothing to solve")
         order = nested_dissection(model, dofs) if min(model.shape) > THIN_VOXELS else None
-        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, KN.corner_gradients(model.l0), order)
+        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, corner_gradients(model.l0), order)
 
     def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
         """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
@@ -125,7 +126,7 @@ class TLSystem:
 
     def min_jacobian(self, u_free: np.ndarray) -> float:
         """Smallest ``det F`` at the corners of the elements (``<= 0``: a voxel is inverted)."""
-        return float(KN.min_jacobians(self.element_displacements(u_free), self.dN_corner).min())
+        return float(min_jacobians(self.element_displacements(u_free), self.dN_corner).min())
 
     def evaluate(self, u_free: np.ndarray, want_K: bool = True) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:
         """Internal force (free DOFs) [N], the tangent (CSR, free DOFs) and element energies [J]."""

@@ -25,7 +25,6 @@ import logging
 import math
 import sys
 import time
-import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
@@ -36,8 +35,9 @@ import scipy.sparse.linalg as sla
 
 from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
-from voxel.multigrid import COARSEST_DOFS, VoxelMultigrid
-from voxel.stiffness import THIN, AdaptedPreconditioner, Preconditioner, dofs_of
+from numerics.multigrid import COARSEST_DOFS, VoxelMultigrid
+from numerics.eigen import lowest_eigenpairs, start_block
+from numerics.stiffness import THIN, AdaptedPreconditioner, Preconditioner, dofs_of
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 
 #: A Newton-Krylov solve of a design that differs from the one whose ``K_0^-1`` the backend
 #: holds in at most this fraction of its solid voxels reuses that preconditioner
-#: (:class:`voxel.stiffness.AdaptedPreconditioner`) instead of factorising its own: the
+#: (:class:`numerics.stiffness.AdaptedPreconditioner`) instead of factorising its own: the
 #: optimiser's steps change 1-5 % of the voxels, and a fresh LU of the full beam costs 2.7 s,
 #: ~70 of its CG iterations (benchmarks/RESULTS.md).
 REUSE_FRACTION = 0.1
@@ -96,9 +96,9 @@ class HMPSParams:
         ``residual``).
     precondition : {"auto", "gmg", "lu", "amg"}
         The Newton-Krylov solve's preconditioner: a geometric multigrid V-cycle on the voxel
-        grid around HMPS's own Hessian (:class:`voxel.multigrid.VoxelMultigrid`), or ``K_0^-1``
+        grid around HMPS's own Hessian (:class:`numerics.multigrid.VoxelMultigrid`), or ``K_0^-1``
         of the small-strain hex8 stiffness by sparse LU or AMG
-        (:class:`voxel.stiffness.Preconditioner`).  ``auto``: :func:`auto_precondition` (the
+        (:class:`numerics.stiffness.Preconditioner`).  ``auto``: :func:`auto_precondition` (the
         multigrid, except the LU on plate-like designs under :data:`GMG_MIN_FILL` solid and on
         small models).
     nu_mps : float
@@ -268,9 +268,9 @@ def auto_precondition(model: VoxelModel) -> str:
 
     *[decision]*, by measurement (2026-12-15, 2 threads, Newton to 1e-4 at 1x along an IESO
     sequence of 8 % removals, ``benchmarks/hmps_solvers.py --sequence``, RESULTS.md): the
-    multigrid, except on plate-like models (at most :data:`voxel.stiffness.THIN` voxels thick)
+    multigrid, except on plate-like models (at most :data:`numerics.stiffness.THIN` voxels thick)
     less than :data:`GMG_MIN_FILL` solid and on models of at most
-    :data:`voxel.multigrid.COARSEST_DOFS` free DOFs, where ``K_0``'s sparse LU is cheaper.
+    :data:`numerics.multigrid.COARSEST_DOFS` free DOFs, where ``K_0``'s sparse LU is cheaper.
     Full beam, multigrid / LU: 0.55 / 3.05 s solid, 0.92 / 1.49 s at fill 0.69, 1.73 / 2.61 s
     at 0.53, 1.55 / 1.01 s at 0.45, 0.81 / 1.78 s at 0.37, 1.18 / 0.57 s at 0.30; half corner
     block, multigrid / AMG: 0.40 / 6.36 s solid, 0.76 / 2.54 s at 0.29.  A 3D model less than
@@ -299,7 +299,7 @@ def judge_precondition(model: VoxelModel) -> str:
     and eigenvalue solves where they do not take the Newton multigrid bound to the tangent
     (:data:`optimize.stability.TANGENT_MULTIGRID`: 3D designs under :data:`GMG_MIN_FILL_3D`
     solid, plates, or with that switch off): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
-    solid, else :class:`voxel.stiffness.Preconditioner`'s ``auto`` (LU on plate-like models,
+    solid, else :class:`numerics.stiffness.Preconditioner`'s ``auto`` (LU on plate-like models,
     AMG in 3D).  The multigrid keeps the coarse grids' stiffness where the design is dense and
     loses thin members where it is not (as in :func:`auto_precondition`, at another crossover:
     these solves are on ``K_0``, preconditioned CG and LOBPCG, not Newton's)."""
@@ -461,7 +461,7 @@ class HMPSBackend:
         return lat
 
     def preconditioner(self, model: VoxelModel) -> Preconditioner:
-        """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`voxel.stiffness.Preconditioner`;
+        """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`numerics.stiffness.Preconditioner`;
         cached for the last model seen): what the stability judgement's eigenvalue and rate
         solves and the arc length precondition with."""
         held = self._held_preconditioner()
@@ -846,15 +846,14 @@ class HMPSBackend:
                 B = pc.K0 / scale
                 n = pc.n
                 rng = np.random.default_rng(0)
-                start_vec = [rng.standard_normal((n, 1))]
+                prev: list[np.ndarray | None] = [None]
 
                 def lowest() -> tuple[float, np.ndarray]:
                     A = sla.LinearOperator((n, n), matvec=lambda v: hessian(np.ravel(v)) / scale, dtype=np.float64)
                     M = sla.LinearOperator((n, n), matvec=lambda r: scale * pc.solve(np.ravel(r)), dtype=np.float64)
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        vals, vecs = sla.lobpcg(A, start_vec[0], B=B, M=M, largest=False, tol=1e-4, maxiter=300)
-                    start_vec[0] = vecs + 0.1 * rng.standard_normal(vecs.shape) * float(np.abs(vecs).max())  # keep antisymmetric modes reachable
+                    # from the last point's mode with a seeded random part (antisymmetric modes stay reachable)
+                    vals, vecs = lowest_eigenpairs(A, B, start_block(n, 1, rng, prev[0], mix=0.1), M, tol=1e-4, maxiter=300)
+                    prev[0] = vecs
                     return float(vals[0]), vecs[:, 0]
 
             x0 = view.gather(np.ascontiguousarray(lat.node_field_to_particles(first.u).T))

@@ -64,7 +64,7 @@ def _load_config(path: str | None) -> Config:
 def _size(cfg: Config, backend: str, judged: bool = False):  # noqa: ANN202
     """The memory and time estimate of ``cfg``'s model (before building it); None for a
     backend without one (a registered third-party backend)."""
-    from voxel.sizing import PER_VOXEL, estimate
+    from numerics.sizing import PER_VOXEL, estimate
 
     return estimate(cfg.model_shape(), backend, judged=judged) if backend in PER_VOXEL else None
 

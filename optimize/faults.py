@@ -89,20 +89,19 @@ class Interrupted(BaseException):
         super().__init__(signal.Signals(signum).name)
 
 
-class RaiseOnSignal:
-    """While active, SIGINT and SIGTERM raise :class:`Interrupted` at once (``hmps-validate``: its
-    studies run many runs, each writing atomically, so the folders hold their last checkpoints
-    and ``--resume`` goes on from them).  The previous handlers are restored on exit."""
+class _SignalHandlers:
+    """SIGINT and SIGTERM routed to :meth:`_handle` while active; the previous handlers are
+    restored on exit (outside the main thread the handlers are left alone)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self._old: dict[int, Any] = {}
 
-    def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # noqa: ARG002
-        raise Interrupted(signum)
+    def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
 
-    def __enter__(self) -> "RaiseOnSignal":
+    def __enter__(self):  # noqa: ANN204
         for s in self.SIGNALS:
             try:
                 self._old[s] = signal.signal(s, self._handle)
@@ -115,7 +114,16 @@ class RaiseOnSignal:
             signal.signal(s, h)
 
 
-class StopOnSignal:
+class RaiseOnSignal(_SignalHandlers):
+    """While active, SIGINT and SIGTERM raise :class:`Interrupted` at once (``hmps-validate``: its
+    studies run many runs, each writing atomically, so the folders hold their last checkpoints
+    and ``--resume`` goes on from them).  The previous handlers are restored on exit."""
+
+    def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # noqa: ARG002
+        raise Interrupted(signum)
+
+
+class StopOnSignal(_SignalHandlers):
     """While active, SIGINT and SIGTERM ask ``target.stop_requested`` to stop after the current
     analysis; a second one raises :class:`KeyboardInterrupt` at once.
 
@@ -123,12 +131,10 @@ class StopOnSignal:
     previous handlers are restored on exit; :attr:`signum` is the first signal received.
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
     def __init__(self, target: Any) -> None:
+        super().__init__()
         self.target = target
         self.signum: int | None = None
-        self._old: dict[int, Any] = {}
 
     def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # noqa: ARG002
         if self.signum is not None:
@@ -137,17 +143,6 @@ class StopOnSignal:
         self.target.stop_requested = signal.Signals(signum).name
         log.warning("%s received: the run stops after the current analysis (send it again to stop at once)", signal.Signals(signum).name)
 
-    def __enter__(self) -> "StopOnSignal":
-        for s in self.SIGNALS:
-            try:
-                self._old[s] = signal.signal(s, self._handle)
-            except ValueError:  # not the main thread: leave the handlers alone
-                pass
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
 
 
 __all__ = ["EXIT_IO_ERROR", "EXIT_SOLVER_FAILURE", "RunFailure", "StopOnSignal", "remedy", "resumable", "solver_failure_types"]

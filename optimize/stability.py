@@ -34,7 +34,7 @@ The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's ta
 state (HMPS: the exact Hessian of its energy, the linearised force pass; fem-tl: its
 assembled tangent), ``K_0`` the linear hex8 stiffness of the same voxels, which is also the
 LOBPCG preconditioner (``K_0^-1``, one sparse LU or AMG hierarchy per design, shared with
-HMPS's Newton-Krylov solves: :class:`voxel.stiffness.Preconditioner`).  ``mu = 1`` is the linear FEM
+HMPS's Newton-Krylov solves: :class:`numerics.stiffness.Preconditioner`).  ``mu = 1`` is the linear FEM
 stiffness, ``mu = 0`` a singular tangent.  For HMPS the lowest values at small loads are
 ~0.09 (E_art = 0.1 E): the particle modes that only the oscillation-suppression term
 stiffens, which do not change with the load; a buckling mode falls through them towards
@@ -48,9 +48,7 @@ import contextlib
 import logging
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -59,7 +57,9 @@ import threadpoolctl
 
 from voxel.model import VoxelModel
 from voxel.response import Response
-from voxel.stiffness import THIN, Preconditioner, hex8_stiffness, stiffness_free
+from numerics.corners import min_jacobian, min_stretch  # noqa: F401  (re-exported: the judgement's inversion and stretch tests)
+from numerics.eigen import lowest_eigenpairs, start_block
+from numerics.stiffness import THIN, Preconditioner, hex8_stiffness, stiffness_free
 
 log = logging.getLogger(__name__)
 
@@ -131,7 +131,7 @@ RATE_WARM = True
 #: from the same random start: LOBPCG 54 iterations, 9.9 s, against K_0's AMG 135 iterations,
 #: 58 s (eigenvalues 0.072488 and 0.072475); the rates tie (41 iterations, 6.7 s, against 16,
 #: 7.1 s) and K_0's AMG hierarchy (14-18 s a design) is not built.  3D models only (more than
-#: :data:`voxel.stiffness.THIN` voxels in every direction): plates keep ``K_0``'s sparse LU.
+#: :data:`numerics.stiffness.THIN` voxels in every direction): plates keep ``K_0``'s sparse LU.
 TANGENT_MULTIGRID = True
 #: Load fraction of the linear probe (the reference stiffness of :data:`SOFT` and the
 #: extrapolation of the first ramp step): a linear solve, so any small value gives the same.
@@ -162,7 +162,7 @@ def _blas_limit() -> Any:
     return threadpoolctl.threadpool_limits(limits=1, user_api="blas") if ONE_BLAS_THREAD else contextlib.nullcontext()
 
 
-#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`voxel.stiffness.Preconditioner`
+#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`numerics.stiffness.Preconditioner`
 #: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why;
 #: with HMPS on 3D designs its Newton multigrid bound to the state's tangent where its solves take
 #: one, :data:`TANGENT_MULTIGRID`, else :func:`hmps.solver.judge_precondition`).
@@ -178,72 +178,6 @@ def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
     or a node-grid displacement field)."""
     u = getattr(r, "u", r)  # a response (or any object with .u), or the field itself
     return float((model.loads * u).sum() / np.abs(model.loads).sum())
-
-
-def _corner_gradients(model: VoxelModel, u: np.ndarray, voxels: np.ndarray) -> Iterator[np.ndarray]:
-    """The exact Jacobian ``F`` of each voxel's trilinear map at each of its 8 corners, one
-    corner at a time: arrays of shape (n, 3, 3) over the voxels of the mask ``voxels``."""
-    nx, ny, nz = model.shape
-    g = u / model.l0
-    dx = g[1:, :, :] - g[:-1, :, :]  # (nx, ny+1, nz+1, 3): along the x edges
-    dy = g[:, 1:, :] - g[:, :-1, :]
-    dz = g[:, :, 1:] - g[:, :, :-1]
-    eye = np.eye(3)
-    for cx in (0, 1):
-        for cy in (0, 1):
-            for cz in (0, 1):
-                F = np.empty((nx, ny, nz, 3, 3))
-                F[..., :, 0] = eye[0] + dx[:, cy : cy + ny, cz : cz + nz]
-                F[..., :, 1] = eye[1] + dy[cx : cx + nx, :, cz : cz + nz]
-                F[..., :, 2] = eye[2] + dz[cx : cx + nx, cy : cy + ny, :]
-                yield F[voxels]
-
-
-def min_jacobian(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = None) -> float:
-    """Smallest ``det F`` at the corners of the solid voxels (of ``voxels``, default all) for a
-    node-grid displacement ``u``.
-
-    ``F`` is the exact Jacobian of each voxel's trilinear map at its 8 corners: its columns are
-    the unit vectors plus the displacement differences along the voxel's edges from that
-    corner over ``l0``.  ``<= 0``: a voxel is inverted, and the state is no admissible
-    equilibrium however small its residual (St Venant-Kirchhoff loses stability in compression
-    at a stretch of 1/sqrt(3) and, inverted, stiffens again: a point load drives it there).
-
-    Parameters
-    ----------
-    model : VoxelModel
-    u : ndarray, shape (nx+1, ny+1, nz+1, 3)
-        [m]
-    voxels : ndarray of bool, shape (nx, ny, nz), optional
-        Where to look (intersected with the solid voxels).
-
-    Returns
-    -------
-    float
-        1 for no deformation; +inf for a model with no solid voxel (looked at).
-    """
-    mask = model.solid if voxels is None else model.solid & voxels
-    if not mask.any():
-        return math.inf
-    return min(float(np.linalg.det(F).min()) for F in _corner_gradients(model, u, mask))
-
-
-def min_stretch(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = None) -> float:
-    """Smallest principal stretch (``sqrt`` of the smallest eigenvalue of ``C = F^T F``) at the
-    corners of the solid voxels of ``voxels`` (default: every solid voxel) for a node-grid
-    displacement ``u``, with ``F`` the corner Jacobians of :func:`min_jacobian`.
-
-    St Venant-Kirchhoff's uniaxial compressive stress peaks at a stretch of 1/sqrt(3) = 0.577
-    and falls beyond it (the material softens, then inverts): a stretch well above it (the
-    load-pad rule asks 0.8, docs/conventions.md) is material still on its stiffening side.
-    An inverted corner has a positive stretch too; read it with :func:`min_jacobian`.
-    Parameters as :func:`min_jacobian`'s; returns 1 for no deformation or a rigid motion, +inf
-    if no solid voxel is looked at.
-    """
-    mask = model.solid if voxels is None else model.solid & voxels
-    if not mask.any():
-        return math.inf
-    return min(float(np.sqrt(max(np.linalg.eigvalsh(np.einsum("nki,nkj->nij", F, F)).min(), 0.0))) for F in _corner_gradients(model, u, mask))
 
 
 def _start(model: VoxelModel, u: np.ndarray, load_factor: float) -> Response:
@@ -265,7 +199,7 @@ class TangentModes:
         How the eigenvalue, rate and linear solves are preconditioned.  ``tangent``: one V-cycle
         of the backend's own Newton multigrid (``backend.tangent_multigrid(model)``) with its
         fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
-        ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`voxel.stiffness.Preconditioner`).
+        ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`numerics.stiffness.Preconditioner`).
         ``auto``: ``tangent`` on 3D models where the backend's static solves take the
         multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else
         the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its Newton
@@ -357,20 +291,9 @@ class TangentModes:
         """
         A = self._operator(u_grid)
         k = min(k, max(1, self.n // 4))
-        rng = np.random.default_rng(0)  # seeded: deterministic results
-        X = rng.standard_normal((self.n, k))
-        X /= np.linalg.norm(X, axis=0)
-        if start is not None and start.shape[0] == self.n:
-            S = start.reshape(self.n, -1)
-            for j in range(min(k, S.shape[1])):
-                norm = float(np.linalg.norm(S[:, j]))
-                if norm > 0:
-                    X[:, j] = S[:, j] / norm + 0.5 * X[:, j]
-        with warnings.catch_warnings(), _blas_limit():
-            warnings.simplefilter("ignore")  # lobpcg warns when it stops at maxiter; the result is still the best found
-            vals, vecs = sla.lobpcg(A, X, B=self.K0s, M=self._precondition(), largest=False, tol=EIG_TOL, maxiter=EIG_MAXITER)
-        order = np.argsort(vals)
-        return np.asarray(vals)[order], np.asarray(vecs)[:, order]
+        X = start_block(self.n, k, np.random.default_rng(0), start)  # seeded: deterministic results
+        with _blas_limit():
+            return lowest_eigenpairs(A, self.K0s, X, self._precondition(), EIG_TOL, EIG_MAXITER)
 
     def linear_response(self, load_factor: float) -> np.ndarray:
         """The backend's linear response to ``load_factor`` x the loads, a node-grid field [m].

@@ -354,7 +354,7 @@ def test_an_oversized_model_is_refused_with_an_estimate(tmp_path: Path, capsys: 
     assert "size: hmps on 16 965 120 000 voxels" in capsys.readouterr().out
     assert time.perf_counter() - t0 < 10  # nothing was built
     # a machine with 50 MiB: the demo is refused, and --ignore-size runs it
-    from voxel import sizing
+    from numerics import sizing
 
     monkeypatch.setattr(sizing, "available_memory", lambda: 50.0 * 2**20)
     assert main(["analyze"]) == 2
@@ -365,7 +365,7 @@ def test_an_oversized_model_is_refused_with_an_estimate(tmp_path: Path, capsys: 
 def test_the_estimate_brackets_a_measured_peak() -> None:
     # the sizing constants came from the corner block at 10 000x; the demo beam (1 380 voxels) is
     # far from them, so only the order holds: the fixed part dominates, within 2x of 210 MiB
-    from voxel.sizing import BASE_BYTES, estimate
+    from numerics.sizing import BASE_BYTES, estimate
 
     small = estimate((46, 15, 2), "hmps", available=None)
     assert BASE_BYTES < small.memory < 2 * BASE_BYTES and small.fits

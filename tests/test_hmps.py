@@ -132,7 +132,7 @@ def test_force_is_the_gradient_of_the_energy(rng: np.random.Generator, E_art_rat
 
 @pytest.mark.parametrize("E_art_ratio", [0.0, 0.1])
 def test_exact_tangent_is_the_derivative_of_the_force(rng: np.random.Generator, E_art_ratio: float) -> None:
-    from voxel.stiffness import dofs_of
+    from numerics.stiffness import dofs_of
 
     m = irregular_model(rng)
     b = HMPSBackend(E_art_ratio=E_art_ratio)

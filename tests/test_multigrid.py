@@ -1,4 +1,4 @@
-"""The geometric multigrid on the voxel grid (:mod:`voxel.multigrid`) and the HMPS Newton-Krylov solve it preconditions."""
+"""The geometric multigrid on the voxel grid (:mod:`numerics.multigrid`) and the HMPS Newton-Krylov solve it preconditions."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from hmps import HMPSBackend
-from voxel import multigrid
-from voxel.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix, _stored_stencil
+from numerics import multigrid
+from numerics.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix, _stored_stencil
 from voxel.problems import clamped_beam, corner_block
-from voxel.stiffness import dofs_of, stiffness_free
+from numerics.stiffness import dofs_of, stiffness_free
 
 from .conftest import model_from_solid
 
@@ -172,10 +172,10 @@ def test_a_reused_lambda_max_is_estimated_again_once_the_designs_drift_from_its_
 
 def test_the_amg_hierarchy_does_not_depend_on_the_global_random_state() -> None:
     # issue 26: pyamg estimates its smoother's spectral radius from np.random.rand; seeded in
-    # voxel.stiffness.amg_hierarchy (3e-9 between two identical 3D runs before), and the global
+    # numerics.stiffness.amg_hierarchy (3e-9 between two identical 3D runs before), and the global
     # generator left as it was found
     from voxel.problems import corner_block
-    from voxel.stiffness import amg_hierarchy, dofs_of, rigid_body_modes, stiffness_free
+    from numerics.stiffness import amg_hierarchy, dofs_of, rigid_body_modes, stiffness_free
 
     m = corner_block(scale=0.2)
     dofs = dofs_of(m)

@@ -135,7 +135,7 @@ def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None, ramp
     Returns
     -------
     stretch : float
-        :func:`optimize.stability.min_stretch` over :func:`pad_region`.
+        :func:`numerics.corners.min_stretch` over :func:`pad_region`.
     jacobian : float
         The smallest corner ``det F`` there (<= 0: inverted, the stretch means nothing).
     converged : bool

@@ -22,8 +22,8 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from . import topology
-from .model import CORNERS, VoxelModel
+from voxel import topology
+from voxel.model import CORNERS, VoxelModel
 
 log = logging.getLogger(__name__)
 
@@ -240,7 +240,7 @@ class Preconditioner:
     kind : {"auto", "lu", "amg", "gmg"}
         ``auto``: AMG for models thicker than :data:`THIN` voxels in every direction with more
         than :data:`AMG_MIN_DOFS` free DOFs, a sparse LU otherwise; ``gmg``: one V-cycle of the
-        voxel multigrid (:class:`voxel.multigrid.VoxelMultigrid`) on ``K_0``.
+        voxel multigrid (:class:`numerics.multigrid.VoxelMultigrid`) on ``K_0``.
 
     Attributes
     ----------

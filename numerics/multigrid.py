@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from .model import CORNERS, VoxelModel
+from voxel.model import CORNERS, VoxelModel
 from .stiffness import OFFSETS, Dofs, hex8_diagonal, hex8_stiffness, stiffness_free
 
 log = logging.getLogger(__name__)
@@ -326,7 +326,7 @@ class VoxelMultigrid:
     ----------
     model : VoxelModel
     dofs : Dofs
-        The free-DOF numbering of the vectors :meth:`solve` takes (:func:`voxel.stiffness.dofs_of`).
+        The free-DOF numbering of the vectors :meth:`solve` takes (:func:`numerics.stiffness.dofs_of`).
     operator : callable, optional
         The fine level's ``v -> K v`` on the free DOFs, shape (n,) -> (n,) [N/m]; it may be set
         or replaced later (:meth:`bind`); :meth:`solve` needs one.

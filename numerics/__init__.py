@@ -1,0 +1,17 @@
+"""Numerics both backends share, on the voxel grid: the layer between the model and the solvers.
+
+``voxel`` (the model, problems, configuration, readers and writers) <- ``numerics`` <- ``hmps``
+and ``fem_reference`` (which never import each other) <- ``optimize`` <- ``validation``.
+
+* :mod:`numerics.stiffness`: the small-strain hexahedral stiffness ``K_0`` of a design, its DOF
+  numbering, rigid-body modes, and its inverse as a preconditioner (sparse LU, pyamg's smoothed
+  aggregation, seeded; the voxel multigrid);
+* :mod:`numerics.multigrid`: the geometric multigrid on the voxel grid (Chebyshev smoothing,
+  Galerkin coarse grids; numba kernels);
+* :mod:`numerics.eigen`: the lowest eigenpairs of a pencil by LOBPCG from a seeded start (the
+  stability judgement's tangent modes, the HMPS arc length's bifurcation test);
+* :mod:`numerics.corners`: the exact Jacobians of the voxels' trilinear maps at their corners
+  (inversion and stretch tests of both backends; numba);
+* :mod:`numerics.sizing`: the memory and time an analysis of a voxel box needs, before it is
+  built (the size guard).
+"""
