@@ -30,3 +30,30 @@ def test_ci_runs_the_readme_test_command() -> None:
     ).stdout.strip()
     assert out == _quick_start_commands()[1]
     assert "README.md" in (ROOT / ".ci" / "run").read_text()
+
+
+#: Each package and the packages it may import (the README's layout: each layer imports only
+#: those before it; hmps and fem_reference never import each other).
+LAYERS = {
+    "voxel": set(),
+    "numerics": {"voxel"},
+    "hmps": {"voxel", "numerics"},
+    "fem_reference": {"voxel", "numerics"},
+    "optimize": {"voxel", "numerics", "hmps", "fem_reference"},
+    "validation": {"voxel", "numerics", "hmps", "fem_reference", "optimize"},
+}
+
+
+def test_each_layer_imports_only_the_layers_before_it() -> None:
+    import ast
+
+    bad = []
+    for pkg, allowed in LAYERS.items():
+        for path in sorted((ROOT / pkg).glob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else []
+                for name in names:
+                    top = name.split(".")[0]
+                    if top in LAYERS and top != pkg and top not in allowed:
+                        bad.append(f"{path.relative_to(ROOT)} imports {name}")
+    assert not bad, bad
