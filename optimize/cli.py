@@ -128,6 +128,8 @@ def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
 def cmd_show(args: argparse.Namespace) -> int:
     from .driver import judged_run
 
+    if args.config is not None and _is_sweep_file(args.config):
+        return _show_sweep(args)
     cfg = _load_config(args.config)
     judged = judged_run(cfg)
     est = _size(cfg, cfg.solver.backend, judged)
@@ -144,6 +146,76 @@ def cmd_show(args: argparse.Namespace) -> int:
     if est is not None:
         print(f"size: {est.line()}" + (" (a judged run)" if judged else ""))
     return 0
+
+
+def _is_sweep_file(path: str) -> bool:
+    import tomllib
+
+    from .sweep import is_sweep
+
+    try:
+        return is_sweep(tomllib.loads(Path(path).read_text(encoding="utf-8")))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False  # load() says what is wrong with it
+
+
+def _show_sweep(args: argparse.Namespace) -> int:
+    from .driver import judged_run
+    from .sweep import load_sweep
+
+    sw = load_sweep(args.config)
+    print(f"sweep {sw.source}: {len(sw.points)} points over {', '.join(sw.axes)}")
+    for p in sw.points:
+        print(f"  {p.name}: " + ", ".join(f"{k} = {v!r}" for k, v in p.values.items()))
+    biggest = max(sw.points, key=lambda p: math.prod(p.config.model_shape()))
+    est = _size(biggest.config, biggest.config.solver.backend, judged_run(biggest.config))
+    if est is not None:
+        print(f"largest point {biggest.name}: {est.line()}" + (" (a judged run)" if judged_run(biggest.config) else ""))
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .faults import Interrupted, RaiseOnSignal
+    from .sweep import check_shared_folder, load_sweep, local_client, run_sweep
+
+    sw = load_sweep(args.sweep)  # every point validated before anything runs
+    if args.workers is not None and args.scheduler is not None:
+        raise ConfigError("give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    again = " ".join(["hmps-topopt", "sweep", *sys.argv[2:]]) if sys.argv[1:2] == ["sweep"] else f"hmps-topopt sweep {args.sweep} -o {out}"
+    client = None
+    with RaiseOnSignal():
+        try:
+            if args.workers is not None or args.scheduler is not None:
+                try:
+                    import distributed  # noqa: F401
+                except ImportError:
+                    raise ConfigError("--workers / --scheduler need Dask: pip install 'hmps-topopt[dask]' (dask, distributed)") from None
+                if args.verbose < 1:  # distributed logs every worker's start and stop at INFO
+                    logging.getLogger("distributed").setLevel(logging.WARNING)
+                if args.scheduler is not None:
+                    from distributed import Client
+
+                    client = Client(args.scheduler, timeout=30)
+                else:
+                    client = local_client(args.workers, args.threads)
+                check_shared_folder(client, out)
+            rows = run_sweep(sw, out, client, progress=lambda s: print(s, flush=True))
+        except Interrupted as exc:
+            print(f"stopped by {exc}; every point's folder holds its last checkpoint; continue with: {again}", file=sys.stderr)
+            return 128 + exc.signum
+        finally:
+            if client is not None:
+                cluster = getattr(client, "cluster", None)
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+    failed = [r for r in rows if r["status"] == "failed"]
+    print(f"wrote {out / 'summary.csv'} and {out / 'summary.md'}: {len(rows) - len(failed)} done, {len(failed)} failed")
+    return 0 if not failed else 1
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -425,8 +497,16 @@ def build_parser() -> argparse.ArgumentParser:
     cer.add_argument("--ignore-size", action="store_true", help="certify even if the memory estimate exceeds what is available")
     cer.set_defaults(func=cmd_certify)
 
-    show = sub.add_parser("show", help="print the model summary of a configuration")
-    show.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
+    swp = sub.add_parser("sweep", help="run a grid of configurations, one run folder per point (serially, or on Dask workers)")
+    swp.add_argument("sweep", help="the sweep file (TOML: base, [grid] or [[point]]; docs/sweeps.md)")
+    swp.add_argument("-o", "--output", required=True, help="the sweep folder (points/NAME run folders, summary.csv, summary.md)")
+    swp.add_argument("--workers", type=int, help="run the points on a local Dask cluster of N worker processes")
+    swp.add_argument("--threads", type=int, help="numba threads per worker (default: cores / workers)")
+    swp.add_argument("--scheduler", help="run the points on an existing Dask cluster (its scheduler's address)")
+    swp.set_defaults(func=cmd_sweep)
+
+    show = sub.add_parser("show", help="print the model summary of a configuration (or the points of a sweep file)")
+    show.add_argument("config", nargs="?", help="TOML configuration or sweep file (default: the built-in demo)")
     show.add_argument("--design", help="a saved design (.npz) to apply to the model")
     show.add_argument("--ignore-size", action="store_true", help="build the model even if it will not fit in memory")
     show.set_defaults(func=cmd_show)

@@ -251,6 +251,18 @@ def _parse(data: dict[str, Any], source: str) -> Config:
     return Config(ModelConfig(problem, params), material, solver, optimizer, source)
 
 
+def from_data(data: dict[str, Any], source: str = "<data>") -> Config:
+    """A configuration from parsed TOML (``{"model": {...}, "solver": {...}}``): what :func:`load_text`
+    builds after reading; ``source`` names it in errors and is the folder relative paths are read from.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`load`.
+    """
+    return _parse(data, source)
+
+
 def from_tables(model: Any, material: dict[str, Any] | None = None, solver: dict[str, Any] | None = None, optimizer: dict[str, Any] | None = None,
                 source: str = "<python>") -> Config:
     """A configuration from Python: the tables a TOML file would hold, as dicts.

@@ -1,0 +1,457 @@
+"""Sweeps: a grid of configurations, one run folder per point, run serially or on Dask.
+
+A sweep file (TOML) names a base configuration and the points::
+
+    base = "clamped_beam_finite.toml"        # a path (relative to the sweep file), or inline:
+    # [base.model] problem = "clamped_beam" ... (the tables of a configuration)
+
+    [grid]                                    # every combination of these values ...
+    "solver.load_factor" = [1000.0, 1500.0]
+    "model.scale" = [0.25, 0.5]
+
+    # ... or an explicit list instead of [grid]:
+    # [[point]]
+    # "solver.load_factor" = 1000.0
+    # "model.scale" = 0.25
+
+Each point is the base with its dotted keys set, validated as a configuration before anything
+runs (an unknown key, an empty grid, a value the configuration refuses: one line naming the
+point and the key).  Its run folder is ``DIR/points/NAME``, ``NAME`` derived from its values
+(:func:`point_name`: the same file gives the same names).  ``DIR/summary.csv`` and
+``summary.md`` have a row per point (its values, status, best C, certified margin, volume,
+steps, wall time, the error line of a failed point) and are rewritten as points finish, so the
+state of a sweep can be read from its folder at any moment; ``DIR/sweep_*.png`` plot best C
+against the numeric axes.
+
+Running the same sweep again skips finished points and resumes unfinished ones from their
+checkpoints (:func:`optimize.driver.run_in_folder` with ``resume``); a point that fails is
+recorded (``DIR/points/NAME/failed.json``) and the others go on.  Points are independent runs:
+:func:`run_sweep` runs them in this process one after another, or through a Dask
+``distributed`` client (``--workers N``: a ``LocalCluster``; ``--scheduler ADDRESS``: an existing
+cluster), whose scheduler hands the point of a worker that died to another worker, which
+resumes it from its checkpoint.  docs/sweeps.md.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import hashlib
+import itertools
+import json
+import logging
+import math
+import os
+import re
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from voxel.config import Config, ConfigError, dumps, from_data
+
+from . import runfolder
+
+log = logging.getLogger(__name__)
+
+#: Tables a dotted key of a sweep may start with (those of a configuration).
+TABLES = ("model", "material", "solver", "optimizer")
+#: A point's folder name keeps its readable part up to this length (the rest goes into the hash).
+NAME_MAX = 80
+#: Marker of a point whose run raised (its error line, exit status and time).
+FAILED = "failed.json"
+#: The summary's columns after the axes.
+COLUMNS = ("point", "status", "best_C_J", "margin", "volume", "steps", "wall_s", "error")
+
+
+class SweepError(ConfigError):
+    """A sweep file that cannot be run: the message names the file, the point and the key."""
+
+
+@dataclass(frozen=True)
+class Point:
+    """One point of a sweep: its dotted values, its validated configuration and folder name."""
+
+    values: dict[str, Any]
+    config: Config
+    name: str
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed, validated sweep: its points in order, and the axes (dotted keys) they vary."""
+
+    source: str
+    axes: tuple[str, ...]
+    points: tuple[Point, ...] = field(default_factory=tuple)
+
+
+def is_sweep(data: dict[str, Any]) -> bool:
+    """Whether parsed TOML is a sweep file (it has ``base`` and ``grid`` or ``point``)."""
+    return "base" in data and ("grid" in data or "point" in data)
+
+
+def _set(data: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = data
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise KeyError(dotted)
+    node[keys[-1]] = value
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.12g}"
+    if isinstance(v, str):
+        return Path(v).stem if ("/" in v or "." in v) else v
+    return str(v)
+
+
+def point_name(values: dict[str, Any]) -> str:
+    """A point's folder name: ``key=value`` pairs (the last part of each dotted key), safe for a
+    file name, and a hash of the exact values (so two points never share a folder and the same
+    values always give the same name)."""
+    readable = "_".join(f"{k.split('.')[-1]}={_fmt(v)}" for k, v in values.items())
+    readable = re.sub(r"[^A-Za-z0-9=._+-]", "-", readable)[:NAME_MAX]
+    digest = hashlib.sha1(json.dumps(values, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{readable}-{digest}" if readable else digest
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file: every point's configuration is built before anything runs.
+
+    Raises
+    ------
+    SweepError
+        An unreadable file, no base, an empty grid, an unknown key, a value a configuration
+        refuses (naming the point).
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SweepError(f"{path}: no such sweep file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepError(f"{path}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(f"{path}: not valid TOML: {exc}") from None
+    return parse_sweep(data, str(path))
+
+
+def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
+    """:func:`load_sweep` of parsed TOML (``source`` names it, and relative paths are read from its folder)."""
+    unknown = [k for k in data if k not in ("base", "grid", "point")]
+    if unknown:
+        raise SweepError(f"{source}: unknown key {unknown[0]!r}; a sweep file has base, [grid] or [[point]]")
+    if "base" not in data:
+        raise SweepError(f"{source}: missing base = \"CONFIG.toml\" (or [base.model] ... tables)")
+    if ("grid" in data) == ("point" in data):
+        raise SweepError(f"{source}: give exactly one of [grid] (every combination) or [[point]] (a list)")
+    folder = Path(source).parent
+    base = data["base"]
+    if isinstance(base, str):
+        base_path = Path(base) if Path(base).is_absolute() else folder / base
+        try:
+            base_data = tomllib.loads(base_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise SweepError(f"{source}: base: no such configuration file {base_path}") from None
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise SweepError(f"{source}: base: {base_path}: {exc}") from None
+        base_source = str(base_path)
+    elif isinstance(base, dict):
+        base_data, base_source = base, source
+    else:
+        raise SweepError(f"{source}: base must be a configuration file name or tables, got {base!r}")
+    if "grid" in data:
+        grid = data["grid"]
+        if not isinstance(grid, dict) or not grid:
+            raise SweepError(f"{source}: [grid] is empty: give at least one \"table.key\" = [values]")
+        for k, v in grid.items():
+            if not isinstance(v, list) or not v:
+                raise SweepError(f"{source}: [grid] {k!r} must be a non-empty list of values, got {v!r}")
+        axes = tuple(grid)
+        combos = [dict(zip(axes, vals)) for vals in itertools.product(*(grid[a] for a in axes))]
+    else:
+        pts = data["point"]
+        if not isinstance(pts, list) or not pts or not all(isinstance(p, dict) and p for p in pts):
+            raise SweepError(f"{source}: [[point]] must be a list of tables of \"table.key\" = value")
+        axes = tuple(dict.fromkeys(k for p in pts for k in p))
+        combos = [dict(p) for p in pts]
+    for a in axes:
+        if a.split(".")[0] not in TABLES or "." not in a:
+            raise SweepError(f"{source}: {a!r} is not a dotted key of a configuration table ({', '.join(t + '.KEY' for t in TABLES)})")
+    points, names = [], set()
+    for i, values in enumerate(combos, 1):
+        d = copy.deepcopy(base_data)
+        label = ", ".join(f"{k} = {v!r}" for k, v in values.items())
+        try:
+            for k, v in values.items():
+                _set(d, k, v)
+        except KeyError as exc:
+            raise SweepError(f"{source}: point #{i} ({label}): {exc.args[0]!r} is not a key of a table") from None
+        try:
+            cfg = from_data(d, base_source)
+            cfg.model_shape()  # a model that cannot be built at all (e.g. a scale too small) fails here, before anything runs
+        except ConfigError as exc:
+            raise SweepError(f"{source}: point #{i} ({label}): {str(exc).removeprefix(base_source + ': ')}") from None
+        name = point_name(values)
+        if name in names:
+            raise SweepError(f"{source}: point #{i} ({label}) repeats an earlier point")
+        names.add(name)
+        points.append(Point(values, cfg, name))
+    return Sweep(source, axes, tuple(points))
+
+
+# -- running one point ---------------------------------------------------------------------------
+def run_point(config_text: str, folder: str) -> dict[str, Any]:
+    """Run (or resume, or only read back) one point in ``folder``; never raises for the run's own
+    failures, which it records in ``folder/failed.json`` and returns.  Picklable arguments and
+    result: what a Dask worker is given."""
+    from voxel.config import load_text
+
+    from .cli import exit_status
+    from .driver import run_in_folder
+
+    folder_p = Path(folder)
+    folder_p.mkdir(parents=True, exist_ok=True)
+    (folder_p / FAILED).unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    try:
+        cfg = load_text(config_text, str(folder_p / "point.toml"))
+        run_in_folder(cfg, folder_p, command=["hmps-topopt", "sweep"], resume=True)
+        return {"status": "done", "seconds": time.perf_counter() - t0}
+    except Exception as exc:  # noqa: BLE001  (a point's failure is recorded; the sweep goes on)
+        known = exit_status(exc)
+        status, text = known if known is not None else (1, f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+        record = {"status": "failed", "exit_status": status, "error": text, "seconds": time.perf_counter() - t0}
+        (folder_p / FAILED).write_text(json.dumps(record))
+        log.warning("%s failed: %s", folder_p.name, text)
+        return record
+
+
+# -- the summary ------------------------------------------------------------------------------
+def point_row(sweep: Sweep, p: Point, out: Path) -> dict[str, Any]:
+    """A point's row of the summary, read from its folder (status done / failed / running / pending)."""
+    folder = out / "points" / p.name
+    row: dict[str, Any] = {a: p.values.get(a, "") for a in sweep.axes} | {c: "" for c in COLUMNS}
+    row["point"] = p.name
+    if (folder / FAILED).exists():
+        rec = json.loads((folder / FAILED).read_text())
+        row |= {"status": "failed", "error": rec.get("error", "")}
+        return row
+    if not (folder / runfolder.CHECKPOINT).exists():
+        row["status"] = "pending"
+        return row
+    try:
+        state, _, _ = runfolder.load_checkpoint(folder / runfolder.CHECKPOINT)
+    except (OSError, ValueError, KeyError) as exc:
+        row |= {"status": "failed", "error": f"unreadable checkpoint: {exc}"}
+        return row
+    hist = runfolder.read_history(folder / "history.csv") if (folder / "history.csv").exists() else []
+    row["steps"] = len(hist)
+    row["wall_s"] = round(sum(float(state.get("times", {}).get(k, 0.0)) for k in ("analysis", "update", "output")), 1)
+    row["status"] = "done" if state.get("finished") else ("running" if _locked(folder) else "pending")
+    best = state.get("best")
+    if best is not None:
+        row["best_C_J"] = float(best["compliance"])
+        at = [r for r in hist if int(r["step"]) == int(best["step"])]
+        if at:
+            row["volume"] = float(at[0]["volume_ratio"])
+    elif state.get("finished"):
+        row["error"] = str(state.get("stop_reason", ""))
+    cert = folder / "certificate.json"
+    if cert.exists():
+        try:
+            row["margin"] = float(json.loads(cert.read_text())["margin"])
+        except (ValueError, KeyError, TypeError):
+            pass
+    return row
+
+
+def _locked(folder: Path) -> bool:
+    """Whether another process holds the folder's lock (a point being run now)."""
+    try:
+        with runfolder.locked(folder):
+            return False
+    except runfolder.RunFolderError:
+        return True
+
+
+def write_summary(sweep: Sweep, out: Path) -> list[dict[str, Any]]:
+    """Write ``summary.csv``, ``summary.md`` and the plots from the points' folders; the rows."""
+    rows = [point_row(sweep, p, out) for p in sweep.points]
+    cols = list(sweep.axes) + list(COLUMNS)
+    from voxel import io
+
+    with io.atomic_path(out / "summary.csv") as tmp:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols)
+            w.writeheader()
+            w.writerows(rows)
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "failed", "running", "pending")}
+    lines = [f"# Sweep {sweep.source}", "", ", ".join(f"{n} {s}" for s, n in counts.items()), "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        lines.append("| " + " | ".join(_cell(r[c]) for c in cols) + " |")
+    plots = _plots(sweep, rows, out)
+    lines += [""] + [f"![{p.name}]({p.name})" for p in plots]
+    with io.atomic_path(out / "summary.md") as tmp:
+        Path(tmp).write_text("\n".join(lines) + "\n")
+    return rows
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v).replace("|", "/")
+
+
+def _numeric(sweep: Sweep) -> list[str]:
+    return [a for a in sweep.axes if all(isinstance(p.values.get(a), (int, float)) and not isinstance(p.values.get(a), bool) for p in sweep.points)
+            and len({p.values.get(a) for p in sweep.points}) > 1]
+
+
+def _plots(sweep: Sweep, rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """Best C against each numeric axis (one line per value of the others), and for each pair of
+    numeric axes their plane coloured by best C; none until a point is done."""
+    done = [r for r in rows if isinstance(r["best_C_J"], float)]
+    axes = _numeric(sweep)
+    if not done or not axes:
+        return []
+    from .pictures import plt, save_png
+
+    paths = []
+    for a in axes:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        others = [b for b in sweep.axes if b != a]
+        groups: dict[tuple, list] = {}
+        for r in done:
+            groups.setdefault(tuple(r[b] for b in others), []).append(r)
+        for key, rs in groups.items():
+            rs.sort(key=lambda r: r[a])
+            ax.plot([r[a] for r in rs], [r["best_C_J"] for r in rs], "o-", label=", ".join(f"{b.split('.')[-1]} {_cell(v)}" for b, v in zip(others, key)) or None)
+        ax.set_xlabel(a)
+        ax.set_ylabel("best C [J]")
+        ax.set_yscale("log")
+        if others:
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(save_png(fig, out / f"sweep_{a.split('.')[-1]}.png"))
+    for a, b in itertools.combinations(axes, 2):
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        sc = ax.scatter([r[a] for r in done], [r[b] for r in done], c=np.log10([r["best_C_J"] for r in done]), s=60, cmap="viridis")
+        failed = [r for r in rows if r["status"] == "failed"]
+        if failed:
+            ax.scatter([r[a] for r in failed], [r[b] for r in failed], marker="x", color="red", label="failed")
+            ax.legend(fontsize=7)
+        fig.colorbar(sc, label="log10 best C [J]")
+        ax.set_xlabel(a)
+        ax.set_ylabel(b)
+        fig.tight_layout()
+        paths.append(save_png(fig, out / f"sweep_{a.split('.')[-1]}_{b.split('.')[-1]}.png"))
+    return paths
+
+
+# -- running a sweep --------------------------------------------------------------------------
+def pending(sweep: Sweep, out: Path) -> list[Point]:
+    """The points a run of the sweep still has to run or resume (not finished, or failed)."""
+    todo = []
+    for p in sweep.points:
+        folder = out / "points" / p.name
+        try:
+            state, _, _ = runfolder.load_checkpoint(folder / runfolder.CHECKPOINT)
+            finished = bool(state.get("finished")) and not (folder / FAILED).exists()
+        except (OSError, ValueError, KeyError, runfolder.RunFolderError):
+            finished = False
+        if not finished:
+            todo.append(p)
+    return todo
+
+
+def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """Run the unfinished points of ``sweep`` into ``out`` (serially, or on ``client``: a Dask
+    ``distributed.Client``); the summary is rewritten after each point.  Returns its rows."""
+    out = Path(out)
+    (out / "points").mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda s: None)
+    todo = pending(sweep, out)
+    say(f"sweep {sweep.source}: {len(sweep.points)} points, {len(sweep.points) - len(todo)} finished, {len(todo)} to run")
+    write_summary(sweep, out)
+    jobs = [(p, dumps(p.config), str(out / "points" / p.name)) for p in todo]
+    if client is None:
+        for p, text, folder in jobs:
+            say(f"point {p.name}: running")
+            res = run_point(text, folder)
+            say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
+            write_summary(sweep, out)
+    else:
+        from distributed import as_completed
+
+        futures = {client.submit(run_point, text, folder, key=f"point-{p.name}", pure=False, retries=2): p for p, text, folder in jobs}
+        for fut in as_completed(futures):
+            p = futures[fut]
+            try:
+                res = fut.result()
+            except Exception as exc:  # noqa: BLE001  (a worker lost beyond its retries: recorded, the others go on)
+                res = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "seconds": math.nan}
+                (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
+                (out / "points" / p.name / FAILED).write_text(json.dumps(res))
+            say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
+            write_summary(sweep, out)
+    return write_summary(sweep, out)
+
+
+def worker_threads(workers: int, cores: int | None = None) -> int:
+    """Numba threads per worker so that workers x threads = cores (at least 1)."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, cores // max(1, workers))
+
+
+def local_client(workers: int, threads: int | None = None) -> Any:
+    """A Dask ``Client`` on a ``LocalCluster`` of ``workers`` processes of one task each, their
+    numba (and BLAS) threads set to ``threads`` (default: cores / workers)."""
+    from distributed import Client, LocalCluster
+
+    t = threads or worker_threads(workers)
+    env = {"NUMBA_NUM_THREADS": str(t), "OMP_NUM_THREADS": str(t), "OPENBLAS_NUM_THREADS": str(t), "MKL_NUM_THREADS": str(t)}
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=env, dashboard_address=None)
+    return Client(cluster)
+
+
+def check_shared_folder(client: Any, out: Path) -> None:
+    """Each worker must see ``out`` (a shared file system): a token written here is read there.
+
+    Raises
+    ------
+    SweepError
+        Naming the workers that cannot see it.
+    """
+    token = out / f".sweep-token-{os.getpid()}"
+    secret = hashlib.sha1(f"{time.time()} {os.getpid()}".encode()).hexdigest()
+    token.write_text(secret)
+    try:
+        seen = client.run(_read_token, str(token))
+    finally:
+        token.unlink(missing_ok=True)
+    blind = [w for w, v in seen.items() if v != secret]
+    if blind:
+        raise SweepError(f"{out}: the workers {', '.join(blind)} cannot see this folder; the run folders must be on a file system every worker shares")
+
+
+def _read_token(path: str) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return ""
+
+
+__all__ = ["Point", "Sweep", "SweepError", "check_shared_folder", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
+           "run_point", "run_sweep", "worker_threads", "write_summary"]

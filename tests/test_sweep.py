@@ -1,0 +1,140 @@
+"""Sweeps (issue 27): the sweep file's checks, serial and Dask runs that agree to the bit, failures
+isolated, a finished sweep not rerun, a killed worker's point resumed elsewhere."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from optimize import sweep as sw
+from optimize.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The quarter beam (scale 0.25, 46 x 15 x 2 voxels), small deformation: ~1-2 s a point
+BASE = """[model]
+problem = "clamped_beam"
+scale = 0.25
+[solver]
+backend = "hmps"
+[optimizer]
+volume_ratio = 0.5
+removal_rate = 0.05
+steps = 2
+stop_on_repeat = false
+stability = "off"
+"""
+GRID = """base = "base.toml"
+[grid]
+"optimizer.volume_ratio" = [0.4, 0.5]
+"optimizer.removal_rate" = [0.04, 0.06]
+"""
+
+
+def _files(tmp: Path, grid: str = GRID, base: str = BASE) -> Path:
+    (tmp / "base.toml").write_text(base)
+    (tmp / "sweep.toml").write_text(grid)
+    return tmp / "sweep.toml"
+
+
+def _numbers(rows: list[dict]) -> list[tuple]:
+    return [(r["point"], r["status"], r["best_C_J"], r["volume"], r["steps"]) for r in rows]
+
+
+def test_bad_sweep_files_are_one_line_errors(tmp_path: Path) -> None:
+    cases = [
+        ('base = "base.toml"\n[grid]\n', r"\[grid\] is empty"),
+        ('base = "base.toml"\n[grid]\n"optimizer.volume_ratio" = []\n', r"must be a non-empty list"),
+        ('base = "base.toml"\n[grid]\n"optimizer.volum_ratio" = [0.4]\n', r"point #1 \(optimizer.volum_ratio = 0.4\): \[optimizer\] unknown key 'volum_ratio'"),
+        ('base = "base.toml"\n[grid]\n"optimizer.volume_ratio" = [0.4, 1.5]\n', r"point #2 \(optimizer.volume_ratio = 1.5\): \[optimizer\] volume_ratio: must be a number in \(0, 1\]"),
+        ('base = "base.toml"\n[grid]\n"model.scale" = [0.25, 0.001]\n', r"point #2 \(model.scale = 0.001\): \[model\]"),
+        ('base = "base.toml"\n[grid]\n"scale" = [0.25]\n', r"'scale' is not a dotted key of a configuration table"),
+        ('base = "nowhere.toml"\n[grid]\n"model.scale" = [0.25]\n', r"base: no such configuration file"),
+        ('[grid]\n"model.scale" = [0.25]\n', r"missing base"),
+        ('base = "base.toml"\n[grid]\n"model.scale" = [0.25]\n[[point]]\n"model.scale" = 0.25\n', r"exactly one of \[grid\]"),
+        ('base = "base.toml"\ngrids = 1\n', r"unknown key 'grids'"),
+    ]
+    for text, match in cases:
+        with pytest.raises(sw.SweepError, match=match):
+            sw.load_sweep(_files(tmp_path, text))
+    # and through the CLI: one error line, status 2, nothing run
+    assert main(["sweep", str(_files(tmp_path, cases[3][0])), "-o", str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "out" / "points").exists() or not any((tmp_path / "out" / "points").iterdir())
+
+
+def test_a_sweep_on_two_dask_workers_equals_the_serial_one_and_is_not_rerun(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path = _files(tmp_path)
+    names = [p.name for p in sw.load_sweep(path).points]
+    assert names == [p.name for p in sw.load_sweep(path).points] and len(set(names)) == 4  # stable, distinct
+    assert main(["sweep", str(path), "-o", str(tmp_path / "serial")]) == 0
+    assert main(["sweep", str(path), "-o", str(tmp_path / "dask"), "--workers", "2", "--threads", "1"]) == 0
+    serial = sw.write_summary(sw.load_sweep(path), tmp_path / "serial")
+    dask = sw.write_summary(sw.load_sweep(path), tmp_path / "dask")
+    assert _numbers(serial) == _numbers(dask) and all(r["status"] == "done" for r in serial)  # C to the bit
+    for n in names:
+        a = (tmp_path / "serial" / "points" / n / "best.npz").read_bytes()
+        assert a == (tmp_path / "dask" / "points" / n / "best.npz").read_bytes() or _same_design(tmp_path, n)
+    # rerunning the finished sweep does no analysis: every history stays as it was
+    stamps = {n: (tmp_path / "serial" / "points" / n / "history.csv").stat().st_mtime_ns for n in names}
+    capsys.readouterr()
+    assert main(["sweep", str(path), "-o", str(tmp_path / "serial")]) == 0
+    assert "4 finished, 0 to run" in capsys.readouterr().out
+    assert stamps == {n: (tmp_path / "serial" / "points" / n / "history.csv").stat().st_mtime_ns for n in names}
+    assert "| done |" in (tmp_path / "serial" / "summary.md").read_text() and (tmp_path / "serial" / "sweep_volume_ratio_removal_rate.png").exists()
+
+
+def _same_design(tmp: Path, name: str) -> bool:
+    from voxel import io
+
+    return bool((io.load_design(tmp / "serial" / "points" / name / "best.npz").solid == io.load_design(tmp / "dask" / "points" / name / "best.npz").solid).all())
+
+
+def test_a_failing_point_is_recorded_and_the_others_go_on(tmp_path: Path) -> None:
+    # kinetic damping at Courant 2 diverges (tests/test_faults.py): a solver failure at run time
+    grid = 'base = "base.toml"\n[[point]]\n"solver.hmps.courant" = 2.0\n"solver.hmps.relaxation" = "kinetic"\n[[point]]\n"optimizer.volume_ratio" = 0.5\n'
+    path = _files(tmp_path, grid)
+    assert main(["sweep", str(path), "-o", str(tmp_path / "out")]) == 1
+    rows = {r["status"]: r for r in sw.write_summary(sw.load_sweep(path), tmp_path / "out")}
+    assert set(rows) == {"failed", "done"} and "diverged" in rows["failed"]["error"]
+
+
+def test_a_killed_worker_has_its_point_resumed_elsewhere(tmp_path: Path) -> None:
+    # one point long enough to kill its worker in the middle; the scheduler gives it to the other
+    # worker, which resumes it from the checkpoint: the result equals an uninterrupted run, bit for bit
+    from distributed import Client, LocalCluster
+
+    base = BASE.replace("steps = 2", "steps = 16")
+    path = _files(tmp_path, 'base = "base.toml"\n[[point]]\n"optimizer.removal_rate" = 0.03\n', base)
+    sweep = sw.load_sweep(path)
+    assert main(["sweep", str(path), "-o", str(tmp_path / "whole")]) == 0
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, env={"NUMBA_NUM_THREADS": "1"})
+    client = Client(cluster)
+    try:
+        out = tmp_path / "killed"
+        point = sweep.points[0]
+        fut = client.submit(sw.run_point, sw.dumps(point.config), str(out / "points" / point.name), pure=False, retries=2)
+        hist = out / "points" / point.name / "history.csv"
+        t0 = time.monotonic()
+        while not (hist.exists() and len(hist.read_text().splitlines()) > 6):
+            assert time.monotonic() - t0 < 120 and not fut.done()
+            time.sleep(0.05)
+        who = client.who_has(fut)[fut.key] or ()
+        pids = client.run(os.getpid)
+        running = [w for w, st in client.processing().items() if fut.key in st]
+        assert running, (who, pids)
+        os.kill(pids[running[0]], signal.SIGKILL)
+        assert fut.result(timeout=300)["status"] == "done"
+    finally:
+        client.close()
+        cluster.close()
+    a = sw.point_row(sweep, sweep.points[0], tmp_path / "whole")
+    b = sw.point_row(sweep, sweep.points[0], out)
+    assert (a["best_C_J"], a["steps"], a["volume"]) == (b["best_C_J"], b["steps"], b["volume"])
+    import csv
+
+    ha = [{k: v for k, v in r.items() if not k.endswith("_s")} for r in csv.DictReader(open(tmp_path / "whole" / "points" / point.name / "history.csv"))]
+    hb = [{k: v for k, v in r.items() if not k.endswith("_s")} for r in csv.DictReader(open(hist))]
+    assert ha == hb
