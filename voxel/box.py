@@ -103,8 +103,9 @@ class Passive:
 
 
 @dataclass(frozen=True)
-class BoxParams:
-    """The parsed ``[model]`` table of ``problem = "box"`` (validated by :func:`parse`)."""
+class _Domain:
+    """The keys of a box's ``[model]`` table that are not entries (shared by :class:`BoxParams`
+    and the Python builder :class:`Box`)."""
 
     shape: tuple[int, int, int] | None = None
     domain: str | None = None
@@ -113,6 +114,12 @@ class BoxParams:
     symmetry: tuple[str, ...] = ()
     initial: str = "solid"
     name: str = "box"
+
+
+@dataclass(frozen=True)
+class BoxParams(_Domain):
+    """The parsed ``[model]`` table of ``problem = "box"`` (validated by :func:`parse`)."""
+
     supports: tuple[Support, ...] = field(default_factory=tuple)
     loads: tuple[Load, ...] = field(default_factory=tuple)
     voids: tuple[Passive, ...] = field(default_factory=tuple)
@@ -614,7 +621,7 @@ def _check_held(model: VoxelModel) -> None:
 
 # -- the same problem from Python ----------------------------------------------------------------
 @dataclass(frozen=True)
-class Box:
+class Box(_Domain):
     """A box problem written in Python: the ``[model] problem = "box"`` table, entry by entry.
 
     Immutable: each method returns a new :class:`Box` with one more entry, so a base problem
@@ -646,13 +653,6 @@ class Box:
     (60, 20, 1)
     """
 
-    shape: tuple[int, int, int] | None = None
-    domain: str | None = None
-    origin: tuple[float, float, float] | None = None
-    l0: float = 1e-3
-    symmetry: tuple[str, ...] = ()
-    initial: str = "solid"
-    name: str = "box"
     entries: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
     def _with(self, key: str, values: dict[str, Any]) -> "Box":
