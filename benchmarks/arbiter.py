@@ -32,7 +32,6 @@ set (5 %) with the arbiter's.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import tempfile
@@ -49,7 +48,7 @@ from fem_reference.linear import element_energies
 from hmps import HMPSBackend
 from optimize import rules
 from optimize.driver import run_in_folder
-from validation.arbiter import Arbiter, arbiter
+from validation.arbiter import cached_arbiter
 from validation.topology import ieso_config
 from voxel import io
 from voxel.model import CORNERS, DESIGN, FIXED_SOLID, VoxelModel, node_counts
@@ -176,28 +175,6 @@ def _window_model(solid: np.ndarray, m: VoxelModel) -> VoxelModel:
     loads = np.zeros(active.shape + (3,))
     loads[i + (0,)] = 1.0
     return VoxelModel(solid=solid, kind=np.zeros(solid.shape, dtype=np.int8), l0=m.l0, material=m.material, fixed=fixed, loads=loads)
-
-
-#: Bumped when the arbiter's rules change (2: the k = 1 level on the tributary loads too).
-CACHE_VERSION = 2
-
-
-def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
-    """:func:`validation.arbiter.arbiter`, saved to ``path`` and read back from it for the same model
-    (its solid, supports and loads hashed): the block's k = 4 takes minutes."""
-    meta = f"{m.shape} {m.l0!r} {m.material.E!r} {m.material.nu!r} {ks} {CACHE_VERSION}".encode()
-    key = hashlib.sha1(meta + m.solid.tobytes() + m.fixed.tobytes() + m.loads.tobytes()).hexdigest()
-    if path.exists():
-        z = np.load(path, allow_pickle=False)
-        if str(z["key"]) == key:
-            meta = json.loads(str(z["meta"]))
-            return Arbiter(ks=tuple(meta["ks"]), compliance={int(k): v for k, v in meta["compliance"].items()},
-                           energy={int(k): z[f"energy{k}"] for k in meta["ks"]}, rate=meta["rate"], compliance_inf=meta["compliance_inf"],
-                           energy_inf=z["energy_inf"], extrapolated=meta["extrapolated"], seconds={int(k): v for k, v in meta["seconds"].items()},
-                           dofs={int(k): v for k, v in meta["dofs"].items()})
-    a = arbiter(m, ks)
-    np.savez(path, key=key, meta=json.dumps(a.as_dict()), energy_inf=a.energy_inf, **{f"energy{k}": a.energy[k] for k in a.ks})
-    return a
 
 
 def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, removal: bool = False) -> dict:

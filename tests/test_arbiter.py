@@ -102,3 +102,20 @@ def test_every_level_solves_the_same_loads():
     tip = one[-1, :, :, 1]
     np.testing.assert_allclose(tip, tip[::-1, ::-1], rtol=1e-14)
     assert np.count_nonzero(one) == np.count_nonzero(c.loads)  # on the tip face only
+
+
+def test_a_cached_arbiter_is_read_back_and_refused_for_another_model(tmp_path, monkeypatch):
+    # a full-scale design's levels take many minutes: the study keeps them in its run folder
+    import validation.arbiter as va
+
+    m = cantilever()
+    path = tmp_path / "arbiter.npz"
+    a = va.cached_arbiter(m, (1, 2), path)
+    monkeypatch.setattr(va, "arbiter", lambda *args, **kw: (_ for _ in ()).throw(AssertionError("solved again")))
+    b = va.cached_arbiter(m, (1, 2), path)  # read back: no solve
+    assert b.compliance == a.compliance and np.array_equal(b.energy_inf, a.energy_inf)
+    solid = m.solid.copy()
+    solid[10, 0, :] = False  # a row of voxels gone (symmetric about z): another design
+    other = m.with_solid(solid)
+    with pytest.raises(AssertionError, match="solved again"):
+        va.cached_arbiter(other, (1, 2), path)

@@ -27,9 +27,12 @@ problem allows (:data:`RATE_RANGE`).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -264,6 +267,30 @@ class Arbiter:
         return {"ks": list(self.ks), "compliance": {str(k): v for k, v in self.compliance.items()}, "rate": self.rate,
                 "compliance_inf": self.compliance_inf, "extrapolated": self.extrapolated,
                 "seconds": {str(k): v for k, v in self.seconds.items()}, "dofs": {str(k): v for k, v in self.dofs.items()}}
+
+
+#: Bumped when the arbiter's rules change (2: the k = 1 level on the tributary loads too).
+CACHE_VERSION = 2
+
+
+def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
+    """:func:`arbiter`, saved to ``path`` and read back from it for the same model (its shape,
+    material, solid, supports and loads hashed, with ``ks`` and :data:`CACHE_VERSION`): a
+    full-scale design's levels take many minutes, so a study resumed (or one whose arbiter was
+    computed ahead, beside it) does not solve them again."""
+    meta = f"{m.shape} {m.l0!r} {m.material.E!r} {m.material.nu!r} {ks} {CACHE_VERSION}".encode()
+    key = hashlib.sha1(meta + m.solid.tobytes() + m.fixed.tobytes() + m.loads.tobytes()).hexdigest()
+    if path.exists():
+        z = np.load(path, allow_pickle=False)
+        if str(z["key"]) == key:
+            meta = json.loads(str(z["meta"]))
+            return Arbiter(ks=tuple(meta["ks"]), compliance={int(k): v for k, v in meta["compliance"].items()},
+                           energy={int(k): z[f"energy{k}"] for k in meta["ks"]}, rate=meta["rate"], compliance_inf=meta["compliance_inf"],
+                           energy_inf=z["energy_inf"], extrapolated=meta["extrapolated"], seconds={int(k): v for k, v in meta["seconds"].items()},
+                           dofs={int(k): v for k, v in meta["dofs"].items()})
+    a = arbiter(m, ks)
+    np.savez(path, key=key, meta=json.dumps(a.as_dict()), energy_inf=a.energy_inf, **{f"energy{k}": a.energy[k] for k in a.ks})
+    return a
 
 
 def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float = 1e-10) -> Arbiter:

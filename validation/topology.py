@@ -25,7 +25,7 @@ from optimize.pictures import THIN
 from voxel import DESIGN, io
 from voxel.config import Config, load_text
 
-from .arbiter import arbiter
+from .arbiter import cached_arbiter
 from .checks import StudyResult, at_least, at_most, info, rel
 
 #: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings.
@@ -52,9 +52,12 @@ IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85, "half-3
 #: The self-consistency tolerance of issue 25: the HMPS design's HMPS compliance at most 1 % above
 #: the fem-linear design's.
 SELF_TOL = 0.01
-#: The arbiter's refinements of a design: k = 2, 3, 4 (the rate from the three; k = 1 is the
-#: fem-linear compliance the study already has).
-ARBITER_KS = (2, 3, 4)
+#: The arbiter's refinements of a design, per scale (the rate from the three): k = 2, 3, 4 at
+#: half scale and below; 1, 2, 3 at full scale, where a level costs ~k^3 x the whole box (the
+#: multigrid works on the box's grid, not the design's voxels): on the full block's 5 % design
+#: k = 2 took 216 s (407 k DOFs, 2026-12-17), so k = 4 would take ~25 min a design.
+ARBITER_KS = {"full-3d": (1, 2, 3), "full": (1, 2, 3)}
+ARBITER_KS_DEFAULT = (2, 3, 4)
 
 
 def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "") -> Config:
@@ -110,25 +113,28 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
         if min(model.shape) > THIN:  # a 3D design: the top view says more than the voxels
             res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid along y)", iou_top, 1.0,
                                    "how far the form agrees where thin members are shifted by a voxel or two"))
-            _fidelity(res, problem, s, model, designs, c, ieso_config(problem, s, vol, rate, steps, "hmps"))
+            _fidelity(res, problem, s, model, designs, c, ieso_config(problem, s, vol, rate, steps, "hmps"), ARBITER_KS.get(scale, ARBITER_KS_DEFAULT),
+                      {b: r / "arbiter.npz" for b, r in runs.items()})
         if out is not None:
             res.figures.append(_side_by_side(designs, model, Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png", iou))  # the half block's beside the full one's
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _fidelity(res: StudyResult, problem: str, s: float, model, designs: dict, fem_c: dict[str, float], hmps_cfg: Config) -> None:  # noqa: ANN001
-    """Issue 25's rows of a 3D case: the designs by HMPS (self-consistency) and by the arbiter."""
+def _fidelity(res: StudyResult, problem: str, s: float, model, designs: dict, fem_c: dict[str, float], hmps_cfg: Config, ks: tuple[int, ...],  # noqa: ANN001
+              caches: dict[str, Path]) -> None:
+    """Issue 25's rows of a 3D case: the designs by HMPS (self-consistency) and by the arbiter
+    (levels ``ks``, each design's kept in ``caches[backend]``, :func:`validation.arbiter.cached_arbiter`)."""
     hm = backend_from_config(hmps_cfg, "hmps")
     hc = {k: hm.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
-    arb = {k: arbiter(model.with_solid(d.solid), ARBITER_KS) for k, d in designs.items()}
+    arb = {k: cached_arbiter(model.with_solid(d.solid), ks, caches[k]) for k, d in designs.items()}
     ac = {k: a.compliance_inf for k, a in arb.items()}
     res.data[problem] |= {"hmps_compliance": hc, "arbiter_compliance": ac, "arbiter": {k: a.as_dict() for k, a in arb.items()}}
     where = f"{problem} (scale {s:g})"
     res.checks += [
         at_most(res.name, f"{where}: self-consistency: HMPS compliance of the hmps design / of the fem-linear design", hc["hmps"] / hc["fem-linear"], 1.0 + SELF_TOL,
                 "issue 25: HMPS-driven IESO should end in a design HMPS itself rates no worse than the fem-linear design (1 %)"),
-        info(res.name, f"{where}: arbiter (refined FEM, k = {', '.join(map(str, ARBITER_KS))}) compliance of the hmps design / of the fem-linear design",
+        info(res.name, f"{where}: arbiter (refined FEM, k = {', '.join(map(str, ks))}) compliance of the hmps design / of the fem-linear design",
              ac["hmps"] / ac["fem-linear"], 1.0, "< 1: the hmps design is the stiffer in the converged physics"),
         info(res.name, f"{where}: hmps's own compliance of its design / the arbiter's", hc["hmps"] / ac["hmps"], 1.0, "how close HMPS is to the converged physics on its design"),
         info(res.name, f"{where}: fem-linear's own compliance of its design / the arbiter's", fem_c["fem-linear"] / ac["fem-linear"], 1.0,
