@@ -176,7 +176,7 @@ def _show_sweep(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from .faults import Interrupted, RaiseOnSignal
-    from .sweep import check_shared_folder, load_sweep, local_client, run_sweep
+    from .sweep import check_shared_folder, connect, disconnect, load_sweep, run_sweep
 
     sw = load_sweep(args.sweep)  # every point validated before anything runs
     if args.workers is not None and args.scheduler is not None:
@@ -190,18 +190,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     with RaiseOnSignal():
         try:
             if args.workers is not None or args.scheduler is not None:
-                try:
-                    import distributed  # noqa: F401
-                except ImportError:
-                    raise ConfigError("--workers / --scheduler need Dask: pip install 'hmps-topopt[dask]' (dask, distributed)") from None
-                if args.verbose < 1:  # distributed logs every worker's start and stop at INFO
-                    logging.getLogger("distributed").setLevel(logging.WARNING)
-                if args.scheduler is not None:
-                    from distributed import Client
-
-                    client = Client(args.scheduler, timeout=30)
-                else:
-                    client = local_client(args.workers, args.threads)
+                client = connect(args.workers, args.threads, args.scheduler, quiet=args.verbose < 1)
                 check_shared_folder(client, out)
             rows = run_sweep(sw, out, client, progress=lambda s: print(s, flush=True))
         except Interrupted as exc:
@@ -209,10 +198,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             return 128 + exc.signum
         finally:
             if client is not None:
-                cluster = getattr(client, "cluster", None)
-                client.close()
-                if cluster is not None:
-                    cluster.close()
+                disconnect(client)
     failed = [r for r in rows if r["status"] == "failed"]
     print(f"wrote {out / 'summary.csv'} and {out / 'summary.md'}: {len(rows) - len(failed)} done, {len(failed)} failed")
     return 0 if not failed else 1

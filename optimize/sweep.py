@@ -426,6 +426,35 @@ def local_client(workers: int, threads: int | None = None) -> Any:
     return Client(cluster)
 
 
+def connect(workers: int | None, threads: int | None, scheduler: str | None, quiet: bool = True) -> Any:
+    """A Dask client: a :func:`local_client` of ``workers``, or one of the cluster at ``scheduler``.
+
+    Raises
+    ------
+    ConfigError
+        Dask is not installed.
+    """
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise ConfigError("--workers / --scheduler need Dask: pip install 'hmps-topopt[dask]' (dask, distributed)") from None
+    if quiet:  # distributed logs every worker's start and stop at INFO
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+    if scheduler is not None:
+        from distributed import Client
+
+        return Client(scheduler, timeout=30)
+    return local_client(int(workers or 1), threads)
+
+
+def disconnect(client: Any) -> None:
+    """Close a client of :func:`connect` (and its local cluster, if it started one)."""
+    cluster = getattr(client, "cluster", None)
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
 def check_shared_folder(client: Any, out: Path) -> None:
     """Each worker must see ``out`` (a shared file system): a token written here is read there.
 
@@ -453,5 +482,5 @@ def _read_token(path: str) -> str:
         return ""
 
 
-__all__ = ["Point", "Sweep", "SweepError", "check_shared_folder", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
+__all__ = ["Point", "Sweep", "SweepError", "check_shared_folder", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
            "run_point", "run_sweep", "worker_threads", "write_summary"]

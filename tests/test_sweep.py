@@ -138,3 +138,25 @@ def test_a_killed_worker_has_its_point_resumed_elsewhere(tmp_path: Path) -> None
     ha = [{k: v for k, v in r.items() if not k.endswith("_s")} for r in csv.DictReader(open(tmp_path / "whole" / "points" / point.name / "history.csv"))]
     hb = [{k: v for k, v in r.items() if not k.endswith("_s")} for r in csv.DictReader(open(hist))]
     assert ha == hb
+
+
+def test_hmps_validate_runs_a_studys_plan_on_dask_and_gives_the_serial_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    # issue 27, item 4: the topology study's two runs (here the quarter beam alone: its 3D block
+    # is the same code and minutes longer) run ahead on two workers, then the study reads them back
+    import json
+
+    from validation import cli as vcli
+    from validation import topology
+
+    monkeypatch.setitem(topology.CASES, "smoke", [c for c in topology.CASES["smoke"] if c[0] == "clamped_beam"])
+    assert len(topology.plan("smoke", tmp_path / "serial")) == 2
+    vcli.main(["topology", "-o", str(tmp_path / "serial")])
+    capsys.readouterr()
+    vcli.main(["topology", "-o", str(tmp_path / "dask"), "--workers", "2", "--threads", "1"])
+    out = capsys.readouterr().out
+    assert "2 runs on the Dask cluster" in out and out.count(": done") == 2  # the plan ran on the workers
+
+    def checks(d: Path) -> list:
+        return [(c["quantity"], c["ours"], c["passed"]) for s in json.loads((d / "results.json").read_text())["studies"] for c in s["checks"]]
+
+    assert checks(tmp_path / "serial") == checks(tmp_path / "dask") and checks(tmp_path / "serial")

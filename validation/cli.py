@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the CA-IESO runs of an interrupted report from their checkpoints in DIR (same configurations only)")
     p.add_argument("--merge", nargs="+", metavar="SRC", default=None,
                    help="run nothing: merge the studies of SRC/results.json (and their figures) into DIR's report, replacing those of the same name and scale")
+    p.add_argument("--workers", type=int, help="run the studies' independent CA-IESO runs on a local Dask cluster of N workers first (docs/sweeps.md)")
+    p.add_argument("--threads", type=int, help="numba threads per worker (default: cores / workers)")
+    p.add_argument("--scheduler", help="run them on an existing Dask cluster (its scheduler's address)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p
 
@@ -69,9 +72,26 @@ def main(argv: list[str] | None = None) -> int:
     from optimize.cli import console, exit_status
     from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal
 
+    if args.workers is not None and args.scheduler is not None:
+        print("error: give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    client = None
     with console(), RaiseOnSignal():
         try:
-            return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume)
+            executor = None
+            if args.workers is not None or args.scheduler is not None:
+                from optimize.sweep import check_shared_folder, connect
+
+                out.mkdir(parents=True, exist_ok=True)
+                client = connect(args.workers, args.threads, args.scheduler, quiet=args.verbose < 1)
+                check_shared_folder(client, out)
+                from .executor import Executor
+
+                executor = Executor(client, progress=lambda s: print(s, flush=True))
+            return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume, executor=executor)
         except Interrupted as exc:
             again = " ".join(["hmps-validate", *(argv if argv is not None else sys.argv[1:])])
             again += "" if args.resume else " --resume"
@@ -87,6 +107,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             print(f"error: {known[1]}", file=sys.stderr)
             return known[0]
+        finally:
+            if client is not None:
+                from optimize.sweep import disconnect
+
+                disconnect(client)
 
 
 if __name__ == "__main__":  # pragma: no cover

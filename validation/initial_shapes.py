@@ -117,12 +117,32 @@ def run_one(scale: float, width: int, alpha: float, steps: int, start: str, fold
     """One run of the study into ``folder`` (reused with ``resume`` when it holds the same run):
     what :func:`initial_shapes_study` runs, and what a script may run ahead of it, side by side.
     ``budget_s``: the run's time budget [s] (:func:`within`)."""
+    j = job_of(scale, width, alpha, steps, start, folder, small, rate, budget_s)
+    return run_in_folder(j.config, Path(folder), j.initial, list(j.command), resume=resume, stop_when=j.stop_when, start_line=j.start_line)
+
+
+def job_of(scale: float, width: int, alpha: float, steps: int, start: str, folder: Path, small: VoxelModel | None, rate: float = RATE["corner_block"],
+           budget_s: float | None = None):  # noqa: ANN201
+    """The :class:`validation.executor.RunJob` of :func:`run_one` (its configuration, start and budget)."""
+    from .executor import RunJob
+
     cfg = load_text(start_config(scale, width, alpha, steps, start, rate), f"<initial-shapes {start} {alpha:g}x>")
     if start == "small" and small is None:
         raise ValueError("the small-design start needs the small design")
     given = small.solid if start == "small" else None
-    return run_in_folder(cfg, Path(folder), given, ["hmps-validate", "initial-shapes"], resume=resume, stop_when=within(budget_s, from_full_budget(steps)),
-                         start_line=f"the small-deformation design ({small.design_solid_count} design voxels)" if start == "small" else "")
+    line = f"the small-deformation design ({small.design_solid_count} design voxels)" if start == "small" else ""
+    return RunJob(cfg, Path(folder), ("hmps-validate", "initial-shapes"), given, within(budget_s, from_full_budget(steps)), line, label=f"{start} {alpha:g}x")
+
+
+def plan(scale: str = "smoke", out: Path | None = None) -> list:
+    """The study's runs at ``scale`` after its set-up (the pad and the small design, run here:
+    every start needs them), independent of one another (:mod:`validation.executor`)."""
+    if out is None:
+        return []
+    base = Path(out) / "initial-shapes"
+    st = setup(scale, base, True)
+    return [job_of(st["scale"], st["pad"].width, alpha, st["steps"], start, folder_of(base, start, alpha), st["small"], st["rate"], st["budget_s"])
+            for alpha in st["loads"] for start in STARTS]
 
 
 def setup(scale: str, base: Path, resume: bool = True) -> dict[str, Any]:

@@ -16,8 +16,10 @@ from voxel import io
 from .cantilever import large_deflection_study, linear_study
 from .checks import StudyResult
 from .initial_shapes import initial_shapes_study
+from .initial_shapes import plan as initial_shapes_plan
 from .paper import paper_study
 from .snapthrough import snapthrough_study
+from .topology import plan as topology_plan
 from .topology import topology_study
 
 #: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
@@ -39,8 +41,18 @@ STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
 }
 
 
-def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = lambda s: None, resume: bool = False) -> list[StudyResult]:
-    """Run the named studies (``all`` = every one) at ``scale``, figures into ``out`` (``resume``: reuse their CA-IESO run folders)."""
+#: Studies whose CA-IESO runs are independent of one another, as ``plan(scale, out) -> [RunJob]``
+#: (:mod:`validation.executor`): with an executor they are run ahead, then the study reads them back.
+PLANS: dict[str, Callable[[str, Path], list]] = {
+    "topology": topology_plan,
+    "initial-shapes": lambda scale, out: initial_shapes_plan("full-3d" if scale == "full" else scale, out),
+}
+
+
+def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = lambda s: None, resume: bool = False,
+                executor: Any = None) -> list[StudyResult]:
+    """Run the named studies (``all`` = every one) at ``scale``, figures into ``out`` (``resume``: reuse their CA-IESO run folders;
+    ``executor``: a :class:`validation.executor.Executor` that runs a study's plan ahead of it, the study then resuming)."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(STUDIES) if "all" in names else names
     skipped = [n for n in chosen if scale in NOT_AT.get(n, ())]
@@ -57,7 +69,10 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     for name in chosen:
         for study in STUDIES[name]:
             progress(f"running {name} ...")
-            r = study(scale, out, resume)
+            ahead = executor is not None and name in PLANS
+            if ahead:
+                executor.run(PLANS[name](scale, out))
+            r = study(scale, out, resume or ahead)
             r.scale, r.date = scale, _now()
             results.append(r)
             progress(f"  {r.name}: {len(r.checks)} checks, {len(r.failed)} failed, {r.seconds:.0f} s")
@@ -185,16 +200,18 @@ def _label(results: list[StudyResult], scale: str) -> str:
     return " + ".join(sorted(scales)) if len(scales) > 1 else scale
 
 
-def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, previous: list[StudyResult] | None = None, resume: bool = False) -> int:
+def main_report(names: list[str], scale: str, out: Path, progress: Callable[[str], None] = print, previous: list[StudyResult] | None = None, resume: bool = False,
+                executor: Any = None) -> int:
     """Run, write, and return the exit status (1 if a check failed).
 
     ``previous``: studies to merge into (those rerun are replaced; :func:`load_results` of
     ``out/results.json`` for ``--keep``), so one study can be redone, or the 3D studies
     added to a full-2d report.
     ``resume``: CA-IESO runs continue from (or reuse) checkpoints of the same runs in ``out``.
+    ``executor``: see :func:`run_studies`.
     """
     t = time.perf_counter()
-    results = run_studies(names, scale, out, progress, resume)
+    results = run_studies(names, scale, out, progress, resume, executor)
     if previous is not None:
         results = merge(previous, results)
     return _write_and_status(results, _label(results, scale), out, time.perf_counter() - t, progress)

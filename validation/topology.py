@@ -75,6 +75,18 @@ def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int,
     return folder
 
 
+def plan(scale: str = "smoke", out: Path | None = None) -> list:
+    """The study's runs at ``scale``, independent of one another (:mod:`validation.executor`):
+    each case with both backends, into the folders :func:`topology_study` uses."""
+    from .executor import RunJob
+
+    if out is None:
+        return []
+    base = Path(out) / "topology"
+    return [RunJob(ieso_config(problem, s, vol, rate, steps, b), base / f"{problem}-{b}", ("hmps-validate", "topology"), label=f"{problem} {b}")
+            for problem, s, vol, rate, steps in CASES[scale] for b in ("hmps", "fem-linear")]
+
+
 def design_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """Intersection over union of two voxel masks (nx, ny, nz), and of their views from above.
 
