@@ -293,6 +293,11 @@ def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
     return a
 
 
+#: Below this solid fraction of its box a design's levels are solved by AMG-CG directly (see
+#: :func:`arbiter`; the Newton multigrid's own crossover, ``hmps.solver.GMG_MIN_FILL_3D``, is 0.2 too).
+AMG_BELOW_FILL = 0.2
+
+
 def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float = 1e-10) -> Arbiter:
     """Solve ``model`` refined ``k`` times for each ``k`` and extrapolate (module docstring).
 
@@ -310,7 +315,11 @@ def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float =
     Arbiter
     """
     ks = tuple(sorted(int(k) for k in ks))
-    backend = LinearFEMBackend(cg_rtol=cg_rtol)
+    # a thin 3D design: AMG-CG at once (the voxel multigrid works on the whole box and gave up
+    # after its 300 iterations on the full block's 5 % designs: 9 of the 11 min of a k = 3 level,
+    # 2026-12-17, before the AMG that then converged); a denser one: the backend's choice
+    thin = model.solid_count < AMG_BELOW_FILL * model.n_voxels
+    backend = LinearFEMBackend(cg_rtol=cg_rtol, linear_solver="amg" if thin and min(model.shape) > 2 else "auto")
     C: dict[int, float] = {}
     E: dict[int, np.ndarray] = {}
     secs: dict[int, float] = {}
