@@ -19,8 +19,8 @@ runs (an unknown key, an empty grid, a value the configuration refuses: one line
 point and the key).  Its run folder is ``DIR/points/NAME``, ``NAME`` derived from its values
 (:func:`point_name`: the same file gives the same names).  ``DIR/summary.csv`` and
 ``summary.md`` have a row per point (its values, status, best C, certified margin, volume,
-steps, wall time, the error line of a failed point) and are rewritten as points finish, so the
-state of a sweep can be read from its folder at any moment; ``DIR/sweep_*.png`` plot best C
+steps, wall time, the error line of a failed point) and are rewritten as points start and
+finish, so the state of a sweep can be read from its folder at any moment; ``DIR/sweep_*.png`` plot best C
 against the numeric axes.
 
 Running the same sweep again skips finished points and resumes unfinished ones from their
@@ -238,8 +238,11 @@ def run_point(config_text: str, folder: str) -> dict[str, Any]:
 
 
 # -- the summary ------------------------------------------------------------------------------
-def point_row(sweep: Sweep, p: Point, out: Path) -> dict[str, Any]:
-    """A point's row of the summary, read from its folder (status done / failed / running / pending)."""
+def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """A point's row of the summary, read from its folder: status done / failed / running (its
+    name in ``running``: what the sweep has handed out and not got back) / pending.  The folder's
+    lock is not probed: a probe would hold it for a moment, and a worker starting the point then
+    would find its folder in use."""
     folder = out / "points" / p.name
     row: dict[str, Any] = {a: p.values.get(a, "") for a in sweep.axes} | {c: "" for c in COLUMNS}
     row["point"] = p.name
@@ -248,7 +251,7 @@ def point_row(sweep: Sweep, p: Point, out: Path) -> dict[str, Any]:
         row |= {"status": "failed", "error": rec.get("error", "")}
         return row
     if not (folder / runfolder.CHECKPOINT).exists():
-        row["status"] = "pending"
+        row["status"] = "running" if p.name in running else "pending"
         return row
     try:
         state, _, _ = runfolder.load_checkpoint(folder / runfolder.CHECKPOINT)
@@ -258,7 +261,7 @@ def point_row(sweep: Sweep, p: Point, out: Path) -> dict[str, Any]:
     hist = runfolder.read_history(folder / "history.csv") if (folder / "history.csv").exists() else []
     row["steps"] = len(hist)
     row["wall_s"] = round(sum(float(state.get("times", {}).get(k, 0.0)) for k in ("analysis", "update", "output")), 1)
-    row["status"] = "done" if state.get("finished") else ("running" if _locked(folder) else "pending")
+    row["status"] = "done" if state.get("finished") else ("running" if p.name in running else "pending")
     best = state.get("best")
     if best is not None:
         row["best_C_J"] = float(best["compliance"])
@@ -276,18 +279,10 @@ def point_row(sweep: Sweep, p: Point, out: Path) -> dict[str, Any]:
     return row
 
 
-def _locked(folder: Path) -> bool:
-    """Whether another process holds the folder's lock (a point being run now)."""
-    try:
-        with runfolder.locked(folder):
-            return False
-    except runfolder.RunFolderError:
-        return True
-
-
-def write_summary(sweep: Sweep, out: Path) -> list[dict[str, Any]]:
-    """Write ``summary.csv``, ``summary.md`` and the plots from the points' folders; the rows."""
-    rows = [point_row(sweep, p, out) for p in sweep.points]
+def write_summary(sweep: Sweep, out: Path, running: frozenset[str] = frozenset()) -> list[dict[str, Any]]:
+    """Write ``summary.csv``, ``summary.md`` and the plots from the points' folders (``running``:
+    the points being run now); the rows."""
+    rows = [point_row(sweep, p, out, running) for p in sweep.points]
     cols = list(sweep.axes) + list(COLUMNS)
     from voxel import io
 
@@ -389,6 +384,7 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
     if client is None:
         for p, text, folder in jobs:
             say(f"point {p.name}: running")
+            write_summary(sweep, out, frozenset({p.name}))
             res = run_point(text, folder)
             say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
             write_summary(sweep, out)
@@ -396,8 +392,10 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
         from distributed import as_completed
 
         futures = {client.submit(run_point, text, folder, key=f"point-{p.name}", pure=False, retries=2): p for p, text, folder in jobs}
+        left = set(futures)
         for fut in as_completed(futures):
             p = futures[fut]
+            left.discard(fut)
             try:
                 res = fut.result()
             except Exception as exc:  # noqa: BLE001  (a worker lost beyond its retries: recorded, the others go on)
@@ -405,7 +403,8 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
                 (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
                 (out / "points" / p.name / FAILED).write_text(json.dumps(res))
             say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
-            write_summary(sweep, out)
+            busy = {k for keys in client.processing().values() for k in keys}  # the tasks the workers hold now
+            write_summary(sweep, out, frozenset(futures[f].name for f in left if f.key in busy))
     return write_summary(sweep, out)
 
 
