@@ -179,10 +179,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import check_shared_folder, connect, disconnect, load_sweep, run_sweep
 
     sw = load_sweep(args.sweep)  # every point validated before anything runs
-    if args.workers is not None and args.scheduler is not None:
-        raise ConfigError("give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both")
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     again = " ".join(["hmps-topopt", "sweep", *sys.argv[2:]]) if sys.argv[1:2] == ["sweep"] else f"hmps-topopt sweep {args.sweep} -o {out}"

@@ -130,12 +130,12 @@ class StepRecord:
         }
 
 
-#: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
-#: long the run goes on.  Everything else (the model, the material, the backend, the load
-#: factor, the optimiser's targets, rates and filter) defines the run and is checked.
 #: Checkpoint arrays of the backend's held state (:meth:`hmps.HMPSBackend.held_state`): a resumed
 #: run solves as an uninterrupted one, to the bit.
 HELD_PREFIX = "backend_"
+#: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
+#: long the run goes on.  Everything else (the model, the material, the backend, the load
+#: factor, the optimiser's targets, rates and filter) defines the run and is checked.
 RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify and initial (read only when a run starts)"
 
 

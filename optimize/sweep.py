@@ -48,7 +48,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -380,32 +380,48 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
     todo = pending(sweep, out)
     say(f"sweep {sweep.source}: {len(sweep.points)} points, {len(sweep.points) - len(todo)} finished, {len(todo)} to run")
     write_summary(sweep, out)
-    jobs = [(p, dumps(p.config), str(out / "points" / p.name)) for p in todo]
+    jobs = {f"point-{p.name}": (p, dumps(p.config), str(out / "points" / p.name)) for p in todo}
+
+    def done(p: Point, res: dict[str, Any]) -> None:
+        say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
+
     if client is None:
-        for p, text, folder in jobs:
+        for p, text, folder in jobs.values():
             say(f"point {p.name}: running")
             write_summary(sweep, out, frozenset({p.name}))
-            res = run_point(text, folder)
-            say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
+            done(p, run_point(text, folder))
             write_summary(sweep, out)
     else:
-        from distributed import as_completed
-
-        futures = {client.submit(run_point, text, folder, key=f"point-{p.name}", pure=False, retries=2): p for p, text, folder in jobs}
-        left = set(futures)
-        for fut in as_completed(futures):
-            p = futures[fut]
-            left.discard(fut)
-            try:
-                res = fut.result()
-            except Exception as exc:  # noqa: BLE001  (a worker lost beyond its retries: recorded, the others go on)
+        left = set(jobs)
+        for key, res, exc in completed(client, run_point, {k: (text, folder) for k, (_, text, folder) in jobs.items()}):
+            p = jobs[key][0]
+            left.discard(key)
+            if exc is not None:  # a worker lost beyond its retries: recorded, the others go on
                 res = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "seconds": math.nan}
                 (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
                 (out / "points" / p.name / FAILED).write_text(json.dumps(res))
-            say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
-            busy = {k for keys in client.processing().values() for k in keys}  # the tasks the workers hold now
-            write_summary(sweep, out, frozenset(futures[f].name for f in left if f.key in busy))
+            done(p, res)
+            write_summary(sweep, out, frozenset(jobs[k][0].name for k in left & busy_keys(client)))
     return write_summary(sweep, out)
+
+
+def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple]) -> Iterator[tuple[str, Any, BaseException | None]]:
+    """``fn(*args)`` for each ``key: args`` of ``calls`` as one task on ``client`` (retried twice
+    if its worker dies); yields ``(key, result, None)`` or ``(key, None, error)`` as they finish.
+    What a sweep's points and a study's plan both run through."""
+    from distributed import as_completed
+
+    futures = {client.submit(fn, *args, key=key, pure=False, retries=2): key for key, args in calls.items()}
+    for fut in as_completed(futures):
+        try:
+            yield futures[fut], fut.result(), None
+        except Exception as exc:  # noqa: BLE001  (the caller records or raises it)
+            yield futures[fut], None, exc
+
+
+def busy_keys(client: Any) -> set[str]:
+    """The keys of the tasks the workers hold now."""
+    return {k for keys in client.processing().values() for k in keys}
 
 
 def worker_threads(workers: int, cores: int | None = None) -> int:
@@ -431,8 +447,12 @@ def connect(workers: int | None, threads: int | None, scheduler: str | None, qui
     Raises
     ------
     ConfigError
-        Dask is not installed.
+        Both ``workers`` and ``scheduler``, ``workers`` < 1, or Dask not installed.
     """
+    if workers is not None and scheduler is not None:
+        raise ConfigError("give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
     try:
         import distributed  # noqa: F401
     except ImportError:
@@ -481,5 +501,5 @@ def _read_token(path: str) -> str:
         return ""
 
 
-__all__ = ["Point", "Sweep", "SweepError", "check_shared_folder", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
+__all__ = ["Point", "Sweep", "SweepError", "busy_keys", "check_shared_folder", "completed", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
            "run_point", "run_sweep", "worker_threads", "write_summary"]

@@ -72,12 +72,6 @@ def main(argv: list[str] | None = None) -> int:
     from optimize.cli import console, exit_status
     from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal
 
-    if args.workers is not None and args.scheduler is not None:
-        print("error: give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both", file=sys.stderr)
-        return 2
-    if args.workers is not None and args.workers < 1:
-        print(f"error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
-        return 2
     client = None
     with console(), RaiseOnSignal():
         try:

@@ -10,7 +10,6 @@ report as a serial run, to the bit (a resumed or reloaded run is the uninterrupt
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -18,8 +17,6 @@ from typing import Any, Callable
 import numpy as np
 
 from voxel.config import Config
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -63,18 +60,13 @@ class Executor:
             for j in jobs:
                 run_job(j)
             return
-        from distributed import as_completed
+        from optimize.sweep import completed
 
         self.say(f"  {len(jobs)} runs on the Dask cluster")
-        futures = {self.client.submit(run_job, j, key=f"run-{Path(j.folder).name}-{abs(hash(str(j.folder)))}", pure=False, retries=2): j for j in jobs}
+        labels = {f"run-{j.folder}": j.label or Path(j.folder).name for j in jobs}
         first: BaseException | None = None
-        for fut in as_completed(futures):
-            j = futures[fut]
-            try:
-                fut.result()
-                self.say(f"  run {j.label or Path(j.folder).name}: done")
-            except Exception as exc:  # noqa: BLE001  (reported after the others end)
-                self.say(f"  run {j.label or Path(j.folder).name}: failed ({type(exc).__name__}: {exc})")
-                first = first or exc
+        for key, _, exc in completed(self.client, run_job, {f"run-{j.folder}": (j,) for j in jobs}):
+            self.say(f"  run {labels[key]}: " + ("done" if exc is None else f"failed ({type(exc).__name__}: {exc})"))
+            first = first or exc  # reported after the others end
         if first is not None:
             raise first

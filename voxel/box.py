@@ -513,7 +513,8 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
     return model
 
 
-def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float, origin: np.ndarray, solid_nodes: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float, origin: np.ndarray, solid_nodes: np.ndarray,
+                  check: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The nodes a support holds (bool, shape (nx+1, ny+1, nz+1)) and the voxels it touches (bool,
     shape (nx, ny, nz): those ``fixed_solid`` makes fixed solid).
 
@@ -521,7 +522,8 @@ def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float
     nodes: ``nodes`` and ``point`` exactly those, each of which must belong to a solid voxel (as for
     a load: a support there would hold nothing); ``face`` the face's nodes that belong to a solid
     voxel (a face of the box may cross voids or, on an STL domain, lie partly outside it), of which
-    there must be one.  ``solid_nodes`` None skips the checks (``show``'s rows).
+    there must be one.  ``solid_nodes``: the nodes of solid voxels, bool (nx+1, ny+1, nz+1);
+    ``check`` False skips the errors (``show``'s rows of a model with a design applied).
 
     Raises
     ------
@@ -532,14 +534,13 @@ def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float
         m = _voxel_mask(where, s.region, shape, l0, origin)
         return node_counts(m) > 0, m
     nodes = _node_weights(where, s.region, shape, l0, origin, "even") > 0
-    if solid_nodes is not None:
-        if s.region.kind == "face":
-            nodes &= solid_nodes
-            if not nodes.any():
-                raise BoxError(f"{where}: face {s.region.value} has no node of a solid voxel")
-        elif (nodes & ~solid_nodes).any():
-            n_off = int((nodes & ~solid_nodes).sum())
-            raise BoxError(f"{where}: {n_off} of its {int(nodes.sum())} nodes belong to no solid voxel (a support there holds nothing)")
+    if s.region.kind == "face":
+        nodes &= solid_nodes
+        if check and not nodes.any():
+            raise BoxError(f"{where}: face {s.region.value} has no node of a solid voxel")
+    elif check and (nodes & ~solid_nodes).any():
+        n_off = int((nodes & ~solid_nodes).sum())
+        raise BoxError(f"{where}: {n_off} of its {int(nodes.sum())} nodes belong to no solid voxel (a support there holds nothing)")
     return nodes, voxels_touching(nodes)
 
 
@@ -563,9 +564,7 @@ def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
         rows.append(("domain", rep))
     solid_nodes = node_counts(model.solid) > 0
     for i, s in enumerate(p.supports, 1):
-        nodes, m = support_nodes("", s, shape, p.l0, origin, None)
-        if s.region.kind == "face":
-            nodes = nodes & solid_nodes
+        nodes, m = support_nodes("", s, shape, p.l0, origin, solid_nodes, check=False)
         rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {int(nodes.sum())} nodes" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
     for i, ld in enumerate(p.loads, 1):
         w = _node_weights("", ld.region, shape, p.l0, origin, ld.spread)
@@ -727,16 +726,12 @@ def _api_where(msg: str) -> str:
     return msg.replace("[model]:", "Box(...):")
 
 
-def _build(p: BoxParams, material: Material) -> VoxelModel:
-    return build(p, material)
-
-
 #: Its section of docs/config.md (the keys and checks are in docs/problems.md).
 REFERENCE = ("A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,\n"
              "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys\n"
              "and checks are in [problems.md](problems.md).")
 
-register(Problem("box", None, BoxParams, domain_shape, parser=lambda table, base: parse(table, base), dumper=dumps, builder=_build,
+register(Problem("box", None, BoxParams, domain_shape, parser=parse, dumper=dumps, builder=build,
                  describer=describe, origin=frame_origin, reference=REFERENCE))
 
 __all__ = ["Box", "BoxError", "BoxParams", "build", "describe", "domain_report", "domain_shape", "dumps", "parse"]

@@ -289,7 +289,7 @@ def from_tables(model: Any, material: dict[str, Any] | None = None, solver: dict
     for key, value in (("material", material), ("solver", solver), ("optimizer", optimizer)):
         if value is not None:
             data[key] = value
-    return _parse(data, source)
+    return from_data(data, source)
 
 
 def load_text(text: str, source: str = "<string>") -> Config:

@@ -462,11 +462,11 @@ class Problem:
 
     def box_shape(self, params: Any) -> tuple[int, int, int]:
         """:attr:`shape` of ``params``; its errors name the table, as :meth:`build`'s do."""
-        if self.parser is not None:
-            return self.shape(params)
         try:
             return self.shape(params)
         except ValueError as exc:
+            if self.parser is not None:  # a hooked problem's message names its table already
+                raise
             raise ValueError(f"[model] {exc}") from None
 
 
