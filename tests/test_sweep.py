@@ -160,3 +160,92 @@ def test_hmps_validate_runs_a_studys_plan_on_dask_and_gives_the_serial_report(tm
         return [(c["quantity"], c["ours"], c["passed"]) for s in json.loads((d / "results.json").read_text())["studies"] for c in s["checks"]]
 
     assert checks(tmp_path / "serial") == checks(tmp_path / "dask") and checks(tmp_path / "serial")
+
+
+
+def _write_number(path: str, value: float) -> None:
+    """A :class:`validation.executor.CallJob`'s function for the tests: writes ``value`` to ``path``."""
+    Path(path).write_text(repr(value))
+
+
+def _two_waves(out: Path) -> list:
+    """A plan in two waves: ``a`` and ``b`` at once, then ``c`` (from them) once both exist."""
+    from validation.executor import CallJob
+
+    jobs = [CallJob(_write_number, (str(out / k), v), out / k, label=k) for k, v in (("a", 1.0), ("b", 2.0)) if not (out / k).exists()]
+    if not jobs and not (out / "c").exists():
+        jobs = [CallJob(_write_number, (str(out / "c"), float((out / "a").read_text()) + float((out / "b").read_text())), out / "c", label="c")]
+    return jobs
+
+
+def test_an_executor_runs_a_plan_in_waves_serially_and_on_dask(tmp_path: Path) -> None:
+    from validation.executor import Executor
+
+    said: list[str] = []
+    (tmp_path / "serial").mkdir()
+    assert Executor(progress=said.append).run_plan(lambda: _two_waves(tmp_path / "serial")) == 2
+    assert (tmp_path / "serial" / "c").read_text() == "3.0" and said == ["  wave 1: a, b", "  wave 2: c"]
+    client = sw.connect(2, 1, None)
+    try:
+        (tmp_path / "dask").mkdir()
+        said.clear()
+        assert Executor(client, progress=said.append).run_plan(lambda: _two_waves(tmp_path / "dask")) == 2
+        assert (tmp_path / "dask" / "c").read_text() == "3.0" and said.count("  2 runs on the Dask cluster") == 1
+    finally:
+        sw.disconnect(client)
+    # a plan that gives a job again after it ran would never end: refused
+    from validation.executor import CallJob
+
+    with pytest.raises(RuntimeError, match="again after it ran"):
+        Executor().run_plan(lambda: [CallJob(_write_number, (str(tmp_path / "x"), 0.0), tmp_path / "never", label="x")])
+
+
+def test_the_paper_studys_first_wave_is_its_independent_runs(tmp_path: Path) -> None:
+    # nothing has run: the pad rule needs its first width's small design before it can say more,
+    # and the bottom-loaded design needs nothing; the cases wait for the pad (planning runs nothing)
+    from validation import paper
+    from validation.executor import RunJob
+
+    jobs = paper.plan("smoke", tmp_path)
+    assert all(isinstance(j, RunJob) for j in jobs) and [j.folder.relative_to(tmp_path).as_posix() for j in jobs] == ["paper/beam-small-bottom", "paper/pad/small-pad0"]
+    assert not (tmp_path / "paper" / "pad" / "small-pad0").exists() and paper.plan("smoke", None) == []
+
+
+def _report_numbers(d: Path) -> list:
+    """A report's checks (quantity, ours, verdict) without the run-time rows (times differ between runs)."""
+    import json
+
+    return [(c["quantity"], c["ours"], c["passed"]) for s in json.loads((d / "results.json").read_text())["studies"] for c in s["checks"] if "run time" not in c["quantity"]]
+
+
+@pytest.mark.slow
+def test_the_paper_study_runs_in_waves_on_dask_and_gives_the_serial_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    # issue 27, item 4: the paper study's runs depend on earlier ones (the cases' load on the
+    # small design's failure, the small design on the pad rule), so its plan comes in waves:
+    # [the bottom design, the first pad width's small design], then [Case 1, Case 2, the
+    # protocol section], then nothing.  The smoke scale cut down: 1 CA step a start, one ladder
+    # rung (the runs find no design at the target in 1 step: the report's verdicts are the serial
+    # one's all the same, which is what is compared).  Slow: ~5 min on the 2-core VM (each
+    # study's runs judge failing designs, bisected to their failure)
+    from validation import cli as vcli
+    from validation import paper
+    from validation.executor import Executor, finished
+
+    tiny = dict(paper.SCALES["smoke"], steps={"case1": 1, "case2": 1}, ladder=(0.25,))
+    monkeypatch.setitem(paper.SCALES, "smoke", tiny)
+    # the waves, in this process
+    waves = []
+
+    def plan() -> list:
+        jobs = paper.plan("smoke", tmp_path / "waves")
+        waves.append(sorted(j.label for j in jobs if not hasattr(j, "folder") or not finished(j)))
+        return jobs
+
+    assert Executor().run_plan(plan) == 2
+    assert [len(w) for w in waves] == [2, 3, 0] and "the protocol section (a)-(e)" in waves[1] and any("case2" in x for x in waves[1])
+    vcli.main(["paper", "-o", str(tmp_path / "serial")])
+    capsys.readouterr()
+    vcli.main(["paper", "-o", str(tmp_path / "dask"), "--workers", "2", "--threads", "1"])
+    out = capsys.readouterr().out
+    assert "wave 2:" in out and "wave 3:" not in out and out.count(": done") == 5  # every run of the plan went to the workers
+    assert _report_numbers(tmp_path / "serial") == _report_numbers(tmp_path / "dask") and _report_numbers(tmp_path / "serial")

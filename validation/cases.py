@@ -161,11 +161,30 @@ def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None, ramp
     return min_stretch(model, r.u, region), min_jacobian(model, r.u, region), converged
 
 
-def small_design(problem: str, scale: float, width: int, folder: Path, resume: bool = True) -> VoxelModel:
-    """The small-deformation design (HMPS IESO at load factor 1, the paper's volume) of a case
-    model with pad ``width``, run in ``folder`` (reused when it holds the same finished run)."""
+def small_design_job(problem: str, scale: float, width: int, folder: Path):  # noqa: ANN201
+    """The :class:`validation.executor.RunJob` of :func:`small_design` (the same run, into ``folder``)."""
+    from .executor import RunJob
+
     text = model_text(problem, scale, width) + SMALL.format(volume=VOLUME[problem])
-    run = run_in_folder(load_text(text, f"<small design {problem} {scale:g} pad {width}>"), Path(folder), resume=resume)
+    return RunJob(load_text(text, f"<small design {problem} {scale:g} pad {width}>"), Path(folder), ("optimize.driver.run_in_folder",),
+                  label=f"small design {problem} {scale:g} pad {width}")
+
+
+def small_design(problem: str, scale: float, width: int, folder: Path, resume: bool = True, ahead: bool = False) -> VoxelModel:
+    """The small-deformation design (HMPS IESO at load factor 1, the paper's volume) of a case
+    model with pad ``width``, run in ``folder`` (reused when it holds the same finished run).
+
+    ``ahead``: a study's plan asks (:mod:`validation.executor`): a run not finished in
+    ``folder`` is not run here but raised as :class:`validation.executor.PendingRun`, for the
+    plan's wave.
+    """
+    job = small_design_job(problem, scale, width, folder)
+    if ahead:
+        from .executor import PendingRun, finished
+
+        if not finished(job):
+            raise PendingRun(job)
+    run = run_in_folder(job.config, job.folder, command=list(job.command), resume=resume or ahead)
     return run.model.with_solid(io.load_design(run.run / "best.npz").solid)
 
 
@@ -213,7 +232,7 @@ class PadChoice:
 
 
 def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, widths: tuple[int, ...] = WIDTHS,
-               min_stretch_: float = MIN_STRETCH, resume: bool = True, load: float | None = None, judge: bool = True) -> PadChoice:
+               min_stretch_: float = MIN_STRETCH, resume: bool = True, load: float | None = None, judge: bool = True, ahead: bool = False) -> PadChoice:
     """The load-pad rule: the narrowest pad whose material stays sound at ``ratio`` x the small
     design's failure (that design made with the same pad), or at a given ``load``.
 
@@ -227,13 +246,19 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
 
     The choice is written to ``folder/choice.json``; with ``resume`` a choice there made by the
     same rule (problem, scale, ratio or load, widths, floor) is reused as it is, so that a
-    resumed study gives its runs the very load factors they were started with.
+    resumed study gives its runs the very load factors they were started with.  ``ahead``
+    (implies ``resume``): a study's plan asks; a small design not run yet is raised as
+    :class:`validation.executor.PendingRun` instead of run (:func:`small_design`); the widths
+    before it are measured again when the plan asks next (their runs are only reloaded).
 
     Raises
     ------
     RuntimeError
         No width in ``widths`` meets the rule.
+    validation.executor.PendingRun
+        With ``ahead``: the small design of the next width to measure has not run.
     """
+    resume = resume or ahead
     path = Path(folder) / "choice.json"
     key = {"problem": problem, "scale": float(scale), "ratio": None if load is not None else float(ratio), "load": load, "widths": list(widths), "min_stretch": float(min_stretch_)}
     if resume and path.exists():
@@ -252,7 +277,7 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
             continue
         failure, kind = None, "not judged"
         if judge or load is None:
-            design = small_design(problem, scale, w, Path(folder) / f"small-pad{w}", resume=resume)
+            design = small_design(problem, scale, w, Path(folder) / f"small-pad{w}", resume=resume, ahead=ahead)
             v = failure_load(design, failure_guess(problem, scale))
             failure, kind = v.failure_factor, v.kind
         at = float(load) if load is not None else ratio * failure
@@ -267,7 +292,7 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
     raise RuntimeError(f"{problem} at scale {scale:g}: no pad in {widths} keeps the smallest stretch >= {min_stretch_} at " + (f"{load:g}x" if load is not None else f"{ratio:.3f}x the small design's failure"))
 
 
-def small_design_of(choice: PadChoice, folder: Path) -> VoxelModel:
-    """The small design the rule chose (reloaded from ``folder/small-pad{w}``)."""
-    return small_design(choice.problem, choice.scale, choice.width, Path(folder) / f"small-pad{choice.width}", resume=True)
+def small_design_of(choice: PadChoice, folder: Path, ahead: bool = False) -> VoxelModel:
+    """The small design the rule chose (reloaded from ``folder/small-pad{w}``; ``ahead``: see :func:`small_design`)."""
+    return small_design(choice.problem, choice.scale, choice.width, Path(folder) / f"small-pad{choice.width}", resume=True, ahead=ahead)
 

@@ -23,6 +23,23 @@
 The bottom-loaded small design (FORMULATION §6's default edge) is a tension V that does not snap
 (measured: no HMPS snap up to 30 000x, no FEM limit point) and is reported alongside: the paper's
 design snaps, so its members are in compression, as the top-loaded arch's are.
+
+**On an executor** (``hmps-validate paper --workers N``; :mod:`validation.executor`): the study's
+runs depend on earlier ones, so :func:`plan` gives them in waves, each wave what the finished
+folders allow now; the study then runs with ``resume`` and only reads them back (the serial
+report, to the bit).  The dependencies: the beam's cases need the pad rule's choice (its small
+designs are runs, one width after another) and the chosen small design's failure ``F``; Fig. 7
+and the figures need the cases; the block's cases need only the block's pad (no run: the 3D
+pad is measured at the paper's load).  So:
+
+1. the bottom-loaded small design; the beam's first pad width's small design; the block's
+   small design and both block cases (its pad measured in the planning process);
+2. (while the pad rule refuses a width) the next width's small design;
+3. the beam's Case 1 and Case 2 runs and the protocol section (a :class:`CallJob`: it needs
+   only the small design and ``F``, and is the study's longest part after the runs).
+
+The judged failure loads, certificates of Fig. 7, the snap-through comparisons and the figures
+stay in the study (seconds to minutes each, after the waves).
 """
 
 from __future__ import annotations
@@ -44,8 +61,10 @@ from voxel.config import load_text
 from voxel.model import VoxelModel
 
 from . import protocol
-from .cases import CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, SMALL, VOLUME, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_of
+from .cases import (CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, SMALL, VOLUME, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_job,
+                    small_design_of)
 from .checks import StudyResult, at_least, at_most, info
+from .executor import CallJob, PendingRun, RunJob
 from .snapthrough import compare
 
 log = logging.getLogger(__name__)
@@ -74,8 +93,77 @@ SCALES: dict[str, dict[str, Any]] = {
 }
 
 
-def _run(text: str, folder: Path, initial: np.ndarray | None = None, resume: bool = False, stop_when: Any = None) -> CAIESO:
-    return run_in_folder(load_text(text, f"<paper {folder.name}>"), folder, initial, ["hmps-validate", "paper"], resume=resume, stop_when=stop_when)
+#: The command a run folder of the study records.
+COMMAND = ("hmps-validate", "paper")
+
+
+def _job(text: str, folder: Path, initial: np.ndarray | None = None, stop_when: Any = None, label: str = "") -> RunJob:
+    """One run of the study as the plan and the study both make it."""
+    return RunJob(load_text(text, f"<paper {folder.name}>"), folder, COMMAND, initial, stop_when, label=label or folder.name)
+
+
+def _run(job: RunJob, resume: bool = False) -> CAIESO:
+    return run_in_folder(job.config, job.folder, job.initial, list(job.command), resume=resume, stop_when=job.stop_when)
+
+
+def _bottom_job(s: float, base: Path) -> RunJob:
+    """The bottom-loaded small design's run (the tension V)."""
+    return _job(model_text("clamped_beam", s, 0, edge="bottom") + _small_run(), base / "beam-small-bottom", label="beam small design, bottom load")
+
+
+def _beam_case_job(cfg: dict[str, Any], base: Path, case: str, width: int, alpha: float, small: VoxelModel) -> RunJob:
+    """A beam case's run: CA-IESO from the small design at ``alpha`` (load factor)."""
+    return _job(case_text("clamped_beam", cfg["beam"], width, alpha, cfg["steps"][case]), base / f"beam-{case}", initial=small.solid, label=f"beam {case} at {alpha:.5g}x")
+
+
+def _block_case_job(cfg: dict[str, Any], base: Path, case: str, width: int) -> tuple[RunJob, float]:
+    """A block case's run (IESO from the full domain, then CA-IESO, the from-full budget) and its load factor."""
+    alpha = block_load_scale(cfg["block"]) * PAPER[f"block_{case}"]
+    job = _job(case_text("corner_block", cfg["block"], width, alpha, cfg["block_steps"]), base / f"block-{case}", stop_when=from_full_budget(cfg["block_steps"]),
+               label=f"block {case} at {alpha:.0f}x")
+    return job, alpha
+
+
+def _block_pad(cfg: dict[str, Any], base: Path, resume: bool):  # noqa: ANN202
+    """The block's pad, for Case 2's load (the 3D cases are the paper's own factors at full scale:
+    the solid block with a 4 x 4 pad carries 10 000x at a stretch of 0.94, docs/fem.md)."""
+    f = block_load_scale(cfg["block"])
+    return choose_pad("corner_block", cfg["block"], base / "block-pad", load=f * PAPER["block_case2"], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
+
+
+def plan(scale: str = "smoke", out: Path | None = None) -> list:
+    """The study's next wave of runs at ``scale`` (:mod:`validation.executor`, waves): what can
+    run now, given what is finished under ``out/paper`` (the module docstring lists the waves).
+
+    Returns
+    -------
+    list of RunJob and CallJob
+        The runs the finished folders allow (finished ones included: the executor skips them);
+        the protocol section while ``protocol.json`` does not hold it.  Empty without ``out``.
+    """
+    if out is None:
+        return []
+    cfg = SCALES[scale]
+    base = Path(out) / "paper"
+    jobs: list = []
+    if cfg.get("beam") is not None:
+        s = cfg["beam"]
+        jobs.append(_bottom_job(s, base))
+        try:
+            pad = choose_pad("clamped_beam", s, base / "pad", ratio=CASE2, ahead=True)
+        except PendingRun as p:  # the rule needs this small design next
+            jobs.append(p.job)
+        else:
+            small = small_design_of(pad, base / "pad", ahead=True)
+            F = pad.small_failure
+            jobs += [_beam_case_job(cfg, base, case, pad.width, ratio * F, small) for case, ratio in (("case1", CASE1), ("case2", CASE2))]
+            if _saved_protocol(small, s, cfg, F, base / "protocol.json") is None:
+                jobs.append(CallJob(_protocol, (small, s, cfg, F, base / "protocol.json", True), base / "protocol.json", label="the protocol section (a)-(e)"))
+    if cfg.get("block") is not None:
+        pad = _block_pad(cfg, base, True)
+        jobs.append(small_design_job("corner_block", cfg["block"], pad.width, base / "block-pad" / f"small-pad{pad.width}"))
+        jobs += [_block_case_job(cfg, base, case, pad.width)[0] for case in cfg.get("block_cases", ("case1", "case2"))]
+    return jobs
 
 
 def from_full_budget(steps: int) -> Any:
@@ -131,7 +219,7 @@ def _beam(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, r
     F = pad.small_failure
     res.checks.append(info(res.name, f"{where} small design: judged failure load factor ({pad.small_failure_kind}) vs the paper's snap", F, PAPER["beam_small_snap"], "the paper's Fig. 5; where the factor of 3 comes from: the protocol rows below"))
     # the bottom-loaded design, a tension V: does it snap in the paper's range?
-    bottom = _run(model_text("clamped_beam", s, 0, edge="bottom") + _small_run(), base / "beam-small-bottom", resume=resume)
+    bottom = _run(_bottom_job(s, base), resume=resume)
     mb = bottom.model.with_solid(io.load_design(bottom.run / "best.npz").solid)
     res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0 * s, max_factor=PAPER["beam_case2"])
     # the top-loaded small design: HMPS snap (imperfect) against the FEM limit of the branch taken
@@ -154,7 +242,7 @@ def _beam(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, r
     runs = {}
     for case, ratio in (("case1", CASE1), ("case2", CASE2)):
         alpha = ratio * F
-        run = _run(case_text("clamped_beam", s, pad.width, alpha, cfg["steps"][case]), base / f"beam-{case}", initial=small.solid, resume=resume)
+        run = _run(_beam_case_job(cfg, base, case, pad.width, alpha, small), resume=resume)
         runs[case] = (run, alpha)
         _certified(res, f"{where} {case} ({ratio:.3f}x = {alpha:.5g}x), CA-IESO {cfg['steps'][case]} steps", run, alpha, f"beam_{case}")
         if run.best is not None:
@@ -190,16 +278,11 @@ def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: 
     solves are the study's longest part after the CA-IESO runs)."""
     import json
 
-    from optimize.driver import design_hash
-
-    key = {"design": design_hash(small.solid), "scale": s, "ladder": list(cfg["ladder"]), "uniform": cfg["uniform"], "judged": F}
-    if resume and path.exists():
-        try:
-            saved = json.loads(path.read_text())
-            if saved.get("key") == key:
-                return saved["account"]
-        except (OSError, ValueError):
-            log.warning("%s: unreadable; the protocol section runs again", path)
+    if resume:
+        saved = _saved_protocol(small, s, cfg, F, path)
+        if saved is not None:
+            return saved
+    key = _protocol_key(small, s, cfg, F)
     t = time.perf_counter()
     acc = protocol.account(small, s, fractions=cfg["ladder"], uniform=cfg["uniform"], judged=F)
     acc["seconds"] = time.perf_counter() - t
@@ -207,6 +290,27 @@ def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: 
 
     io.atomic_write_text(path, json.dumps({"key": key, "account": _strict(acc)}, indent=1))
     return acc
+
+
+def _protocol_key(small: VoxelModel, s: float, cfg: dict[str, Any], F: float) -> dict[str, Any]:
+    """What a saved protocol section was computed from (the design, scale, ladder, (e), ``F``)."""
+    from optimize.driver import design_hash
+
+    return {"design": design_hash(small.solid), "scale": s, "ladder": list(cfg["ladder"]), "uniform": cfg["uniform"], "judged": F}
+
+
+def _saved_protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path) -> dict[str, Any] | None:
+    """The protocol section kept in ``path`` for this design and settings, or None."""
+    import json
+
+    if not path.exists():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        log.warning("%s: unreadable; the protocol section runs again", path)
+        return None
+    return saved["account"] if saved.get("key") == _protocol_key(small, s, cfg, F) else None
 
 
 def _small_run() -> str:
@@ -288,9 +392,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     s = cfg["block"]
     f = block_load_scale(s)
     t = time.perf_counter()
-    # the pad for Case 2's load (the 3D cases are the paper's own factors at full scale: the
-    # solid block with a 4 x 4 pad carries 10 000x at a stretch of 0.94, docs/fem.md)
-    pad = choose_pad("corner_block", s, base / "block-pad", load=f * PAPER["block_case2"], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
+    pad = _block_pad(cfg, base, resume)
     res.data["block_pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t, "load_scale": f}
     where = f"corner block (scale {s:g}, pad {pad.width})"
     res.checks.append(at_least(res.name, f"3D pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of the solid block at Case 2's {f * PAPER['block_case2']:.0f}x", pad.stretch, MIN_STRETCH,
@@ -306,8 +408,8 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     if "case2" not in cases:
         res.data["block_case2"] = {"not_run": "this scale runs Case 1 only (scale full-3d runs both)"}
     for case in cases:
-        alpha = f * PAPER[f"block_{case}"]
-        run = _run(case_text("corner_block", s, pad.width, alpha, cfg["block_steps"]), base / f"block-{case}", resume=resume, stop_when=from_full_budget(cfg["block_steps"]))
+        job, alpha = _block_case_job(cfg, base, case, pad.width)
+        run = _run(job, resume=resume)
         label = f"{alpha:.0f}x" + (f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else "")
         _certified(res, f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
         if out is not None:

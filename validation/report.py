@@ -18,6 +18,7 @@ from .checks import StudyResult
 from .initial_shapes import initial_shapes_study
 from .initial_shapes import plan as initial_shapes_plan
 from .paper import paper_study
+from .paper import plan as paper_plan
 from .snapthrough import snapthrough_study
 from .topology import plan as topology_plan
 from .topology import topology_study
@@ -41,11 +42,13 @@ STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
 }
 
 
-#: Studies whose CA-IESO runs are independent of one another, as ``plan(scale, out) -> [RunJob]``
-#: (:mod:`validation.executor`): with an executor they are run ahead, then the study reads them back.
+#: Studies with CA-IESO runs to farm out, as ``plan(scale, out) -> [job]`` (:mod:`validation.executor`):
+#: with an executor the plan is run ahead in waves (asked again after each until it gives nothing
+#: unfinished: the paper study's runs depend on earlier ones), then the study reads them back.
 PLANS: dict[str, Callable[[str, Path], list]] = {
     "topology": topology_plan,
     "initial-shapes": lambda scale, out: initial_shapes_plan("full-3d" if scale == "full" else scale, out),
+    "paper": paper_plan,
 }
 
 
@@ -71,7 +74,7 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
             progress(f"running {name} ...")
             ahead = executor is not None and name in PLANS
             if ahead:
-                executor.run(PLANS[name](scale, out))
+                executor.run_plan(lambda: PLANS[name](scale, out))
             r = study(scale, out, resume or ahead)
             r.scale, r.date = scale, _now()
             results.append(r)
