@@ -24,6 +24,20 @@ rule's whole state there), to be read beside a first-start sweep.
 
 Resumable: the records already in ``OUT/sweep.jsonl`` are skipped, a run folder with a
 checkpoint of the same run is resumed.  ``OUT/sweep.md`` is the table (rewritten after each case).
+
+**The same sweep through** ``hmps-topopt sweep`` (issue 27): ``--write-sweep FILE --pads DIRS``
+writes the sweep file of the two-start table (``benchmarks/stability_sweep.toml``): one
+``[[point]]`` per case, the case's configuration (:func:`validation.cases.case_text`, ``steps``
+= the budget per start, the two-start rule being the driver's default), its pad and load factor
+``ratio x F`` (``F`` the small design's judged failure, read from the pad rule's
+``choice.json`` in ``DIRS``; the product is computed as this script's own loop computes it,
+so the load is the same double), and the small design as ``optimizer.initial`` (copied beside
+the sweep file).  ``--from-sweep DIR`` prints the table of the sweep folder ``DIR`` (its
+points' run folders: history, checkpoint, certificate), in the layout of ``--combine``::
+
+    python benchmarks/stability_sweep.py --write-sweep benchmarks/stability_sweep.toml --pads runs/bench-sweep,runs/bench-sweep-b
+    hmps-topopt sweep benchmarks/stability_sweep.toml -o runs/stability-sweep --workers 2
+    python benchmarks/stability_sweep.py --from-sweep runs/stability-sweep [--sweep-file benchmarks/stability_sweep.toml]
 """
 
 from __future__ import annotations
@@ -166,6 +180,177 @@ def combine(first: list[Path], second: list[Path], budget: int) -> str:
     return "\n".join(lines)
 
 
+#: The expected run time of each case, s (the two-start table of benchmarks/RESULTS.md, one
+#: thread): the sweep file lists the cases longest first, so that the workers of a Dask sweep,
+#: which take the points in the file's order, end together (longest-processing-time-first).
+TABLE_RUN_S = {(0.25, 1.2): 108, (0.25, 1.394): 68, (0.25, 1.6): 327, (0.25, 2.0): 290, (0.3, 1.2): 179, (0.3, 1.394): 451, (0.3, 1.6): 383,
+               (0.3, 2.0): 366, (0.35, 1.2): 246, (0.35, 1.394): 528, (0.35, 1.6): 614, (0.35, 2.0): 612, (0.4, 1.2): 212, (0.4, 1.394): 566,
+               (0.4, 1.6): 729, (0.4, 2.0): 615}
+
+
+def write_sweep(path: Path, pads: list[Path], scales: list[float], ratios: list[float], budget: int, rule: str = "stability") -> list[dict]:
+    """Write the sweep file of the two-start sweep (``hmps-topopt sweep``) and copy the small designs beside it.
+
+    Parameters
+    ----------
+    path : Path
+        The sweep file to write; the small designs go to ``path.with_suffix('')/small-S.npz``.
+    pads : list of Path
+        Folders holding ``pad-S/choice.json`` (the pad rule's choice: the pad and the small
+        design's failure load factor ``F``) and ``pad-S/small-padW/best.npz`` for each scale ``S``.
+    scales, ratios : list of float
+        The cases: every scale with every ratio (load factor ``ratio x F``, dimensionless: a
+        multiple of the problem's 15 N reference load).
+    budget : int
+        CA-IESO steps per start (``[optimizer] steps``).
+
+    Returns
+    -------
+    list of dict
+        The points written: scale, pad, F, ratio, load.
+    """
+    import shutil
+
+    starts = path.with_suffix("")
+    starts.mkdir(parents=True, exist_ok=True)
+    points = []
+    for scale in scales:
+        found = [d / f"pad-{scale:g}" for d in pads if (d / f"pad-{scale:g}" / "choice.json").exists()]
+        if not found:
+            raise SystemExit(f"no pad-{scale:g}/choice.json in {', '.join(map(str, pads))}")
+        choice = json.loads((found[0] / "choice.json").read_text())["choice"]
+        width, failure = int(choice["width"]), float(choice["small_failure"])
+        design = starts / f"small-{scale:g}.npz"
+        shutil.copyfile(found[0] / f"small-pad{width}" / "best.npz", design)
+        for ratio in ratios:
+            points.append({"scale": scale, "pad": width, "small_failure": failure, "ratio": ratio, "load": ratio * failure,  # as main()'s alpha
+                           "initial": f"{starts.name}/{design.name}", "source": str(found[0])})
+    points.sort(key=lambda q: -TABLE_RUN_S.get((q["scale"], q["ratio"]), 0))
+    # the configuration of every case but its model's scale and pad, its load and its start
+    base = load_text(case_text("clamped_beam", 0.25, 0, 1.0, budget, rule))
+    lines = ["# The stability sweep with the two-start rule (benchmarks/RESULTS.md), as a sweep file of",
+             "# hmps-topopt sweep; written by: python benchmarks/stability_sweep.py --write-sweep " + str(path) + " --pads " + ",".join(map(str, pads)),
+             "#",
+             "# Each case: the top-loaded clamped beam at `scale`, its load pad (`load_width`, the pad rule's",
+             "# choice at Case 2's 2.324x), CA-IESO with the stability rule (lambda = lambda_CA = 0.01) from",
+             f"# the small design (optimizer.initial, copied from the pad folders) for {budget} steps per start (the",
+             "# second start from the corridors where the first ends with no design at the target carrying",
+             "# its load: the driver's default), judged, the best certified.  The load factor is",
+             "# ratio x F, F the small design's judged failure (choice.json), the product in double",
+             "# precision as stability_sweep.py computes it:",
+             "#"]
+    for q in sorted(points, key=lambda q: (q["scale"], q["ratio"])):
+        lines.append(f"#   scale {q['scale']:g}, pad {q['pad']}: {q['ratio']:g} x {q['small_failure']!r} = {q['load']!r}")
+    lines += ["#", "# The points are listed longest first (the run times of the committed table), so that two", "# workers end together.", "",
+              "[base.model]", 'problem = "clamped_beam"', 'load_edge = "top"', "", "[base.solver]", f'backend = "{base.solver.backend}"', "",
+              "[base.optimizer]", f"volume_ratio = {base.optimizer.volume_ratio!r}", f"removal_rate = {base.optimizer.removal_rate!r}",
+              f"ca_rate = {base.optimizer.ca_rate!r}", f"filter_radius = {base.optimizer.filter_radius!r}", f"steps = {budget}", "stop_on_repeat = false",
+              f'update_rule = "{rule}"', 'second_start = "corridor"', ""]
+    for q in points:
+        lines += ["[[point]]", f'"model.scale" = {q["scale"]!r}', f'"model.load_width" = {q["pad"]}', f'"solver.load_factor" = {q["load"]!r}',
+                  f'"optimizer.initial" = "{q["initial"]}"', ""]
+    path.write_text("\n".join(lines))
+    return points
+
+
+def case_of(values: dict, starts: dict[float, float]) -> tuple[float, float]:
+    """A sweep point's (scale, ratio): the ratio is its load over the small design's failure at its scale, rounded to 4 digits."""
+    scale = float(values["model.scale"])
+    return scale, round(float(values["solver.load_factor"]) / starts[scale], 4)
+
+
+def from_sweep(out: Path, sweep_file: Path, budget: int | None = None) -> tuple[str, list[dict]]:
+    """The two-start table of a finished (or partial) ``hmps-topopt sweep`` of :func:`write_sweep`'s file.
+
+    Each point's run folder gives: the first start's best over steps ``0..budget`` (from
+    ``history.csv``; or its smallest stable design where none at the target was stable), where
+    the second start began (``checkpoint.npz``'s ``second_from``), the run's best and its
+    certificate (``certificate.json``: margins by HMPS and FEM-TL), and the run's own time
+    (``checkpoint.npz``'s times summed: analysis, update, output, s) with the judging share.
+
+    Parameters
+    ----------
+    out : Path
+        The sweep folder (``-o`` of ``hmps-topopt sweep``).
+    sweep_file : Path
+        The sweep file it ran (its points, in order; the small designs' failure loads are read
+        from its header comment lines ``scale S, pad W: R x F = L``).
+    budget : int, optional
+        Steps per start (default: the points' ``[optimizer] steps``).
+
+    Returns
+    -------
+    text : str
+        The markdown table (rows by scale, then ratio) and the certified count.
+    records : list of dict
+        One per point: scale, ratio, status, best_step, best_C, margins, second_from, wall_s.
+    """
+    from optimize import runfolder as rf
+    from optimize.sweep import load_sweep
+
+    sw = load_sweep(sweep_file)
+    failure = {}
+    for line in sweep_file.read_text().splitlines():
+        if line.startswith("#   scale "):
+            head, rest = line[len("#   scale "):].split(":", 1)
+            failure[float(head.split(",")[0])] = (int(head.split("pad")[1]), float(rest.split("x")[1].split("=")[0]))
+    recs = []
+    for p in sw.points:
+        folder = out / "points" / p.name
+        scale = float(p.values["model.scale"])
+        pad, f = failure[scale]
+        load = float(p.values["solver.load_factor"])
+        b = budget or p.config.optimizer.steps
+        rec = {"scale": scale, "pad": pad, "small_failure": f, "ratio": round(load / f, 4), "load": load, "point": p.name, "status": "pending"}
+        recs.append(rec)
+        if (folder / "failed.json").exists():
+            rec |= {"status": "failed", "error": json.loads((folder / "failed.json").read_text()).get("error", "")}
+            continue
+        if not (folder / rf.CHECKPOINT).exists():
+            continue
+        state, _, _ = rf.load_checkpoint(folder / rf.CHECKPOINT)
+        times = state.get("times", {})
+        run_s = sum(float(times.get(k, 0.0)) for k in ("analysis", "update", "output"))
+        hist = rf.read_history(folder / "history.csv")
+        second = state.get("second_from")
+        rec |= {"status": "done" if state.get("finished") else "running or stopped", "steps": len(hist), "second_from": second, "wall_s": run_s,
+                "judging_share": float(times.get("analysis", 0.0)) / max(run_s, 1e-9)}
+        n_design = json.loads((folder / "meta.json").read_text())["design_voxels"]
+        if second is None or not state.get("finished"):
+            rec["smallest_first"] = smallest_stable(folder, b, n_design)
+        else:
+            rec["smallest_first"] = smallest_stable(folder, second - 1, n_design)
+        best = state.get("best")
+        if best is not None:
+            rec |= {"best_step": int(best["step"]), "best_C": float(best["compliance"])}
+        cert = folder / "certificate.json"
+        if cert.exists() and state.get("finished"):
+            c = json.loads(cert.read_text())
+            rec |= {"margin_hmps": float(c["margin_hmps"]), "margin_fem": float(c["margin_fem"]), "holds": bool(c["margin_hmps"] >= 1.0 and c["margin_fem"] >= 1.0)}
+    lines = [f"| scale | pad | small design fails at | ratio | load | first start, {budget or 'budget'} steps | second start (corridors) | "
+             "the rule: best C [J] (step), margins HMPS / FEM | run [s] (judging share) |", "|---|---|---|---|---|---|---|---|---|"]
+    held = 0
+    for r in sorted(recs, key=lambda r: (r["scale"], r["ratio"])):
+        head = f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | "
+        if r["status"] != "done":
+            lines.append(head + f"{r['status']} | | | |" if r["status"] != "failed" else head + f"failed: {r['error']} | | | |")
+            continue
+        cell = "**miss**" if r.get("best_step") is None else (("" if r.get("holds") else "**miss** ") + f"{r['best_C']:.4g} ({r['best_step']}), {r['margin_hmps']:.3f} / {r['margin_fem']:.3f}")
+        held += bool(r.get("holds"))
+        if r["second_from"] is None:
+            first, second = cell, "not needed"
+        else:
+            near = r["smallest_first"]
+            v = near["smallest_stable_volume"]
+            first = "miss" + (f": smallest stable {v:.3f} (step {near['smallest_stable_step']})" if v else "")
+            second = f"from step {r['second_from']}: " + ("holds" if r.get("holds") else "miss")
+        lines.append(head + f"{first} | {second} | {cell} | {r['wall_s']:.0f} ({r['judging_share']:.2f}) |")
+    done = sum(r["status"] == "done" for r in recs)
+    lines += ["", f"Certified (margin >= 1 by HMPS and FEM-TL, volume at the target): {held} of {len(recs)}"
+              + (f" ({done} of {len(recs)} points done)" if done < len(recs) else "") + f" within {budget or 'the budget'} steps per start"]
+    return "\n".join(lines), recs
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scales", default="0.25,0.3,0.35,0.4")
@@ -177,8 +362,25 @@ def main() -> int:
     p.add_argument("--start", default="small", choices=("small", "corridor"), help="the start of each run (corridor: the second start alone)")
     p.add_argument("--combine", nargs=2, metavar=("FIRST", "SECOND"), help="print the two-start table from first-start sweep folders and "
                    "--start corridor sweep folders (comma-separated lists) at the first budget, and exit")
+    p.add_argument("--write-sweep", type=Path, metavar="FILE", help="write the sweep file of the two-start sweep (hmps-topopt sweep) at --budgets' "
+                   "first budget per start, its loads from the pad folders --pads, and exit")
+    p.add_argument("--pads", default="runs/bench-sweep,runs/bench-sweep-b", help="folders with pad-S/choice.json (comma-separated; --write-sweep)")
+    p.add_argument("--from-sweep", type=Path, metavar="DIR", help="print the two-start table of the sweep folder DIR (hmps-topopt sweep -o DIR), and exit")
+    p.add_argument("--sweep-file", type=Path, default=Path(__file__).with_name("stability_sweep.toml"), help="the sweep file DIR ran (--from-sweep)")
+    p.add_argument("--json", type=Path, help="also write --from-sweep's records as JSON")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args()
+    if args.write_sweep:
+        pts = write_sweep(args.write_sweep, [Path(x) for x in args.pads.split(",")], [float(x) for x in args.scales.split(",")],
+                          [float(x) for x in args.ratios.split(",")], int(args.budgets.split(",")[0]), args.rule)
+        print(f"{args.write_sweep}: {len(pts)} points")
+        return 0
+    if args.from_sweep:
+        text, recs = from_sweep(args.from_sweep, args.sweep_file, int(args.budgets.split(",")[0]))
+        print(text)
+        if args.json:
+            args.json.write_text(json.dumps(recs, indent=1))
+        return 0
     if args.combine:
         print(combine([Path(x) for x in args.combine[0].split(",")], [Path(x) for x in args.combine[1].split(",")], int(args.budgets.split(",")[0])))
         return 0
