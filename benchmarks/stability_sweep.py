@@ -327,6 +327,8 @@ def from_sweep(out: Path, sweep_file: Path, budget: int | None = None) -> tuple[
         if cert.exists() and state.get("finished"):
             c = json.loads(cert.read_text())
             rec |= {"margin_hmps": float(c["margin_hmps"]), "margin_fem": float(c["margin_fem"]), "holds": bool(c["margin_hmps"] >= 1.0 and c["margin_fem"] >= 1.0)}
+        elif best is not None and state.get("finished"):  # the steps are done, the certificate not yet
+            rec["status"] = "certifying"
     lines = [f"| scale | pad | small design fails at | ratio | load | first start, {budget or 'budget'} steps | second start (corridors) | "
              "the rule: best C [J] (step), margins HMPS / FEM | run [s] (judging share) |", "|---|---|---|---|---|---|---|---|---|"]
     held = 0
@@ -351,6 +353,43 @@ def from_sweep(out: Path, sweep_file: Path, budget: int | None = None) -> tuple[
     return "\n".join(lines), recs
 
 
+def against(recs: list[dict], first: list[Path], second: list[Path], budget: int) -> str:
+    """Each case of :func:`from_sweep`'s ``recs`` beside the committed two-start table's source
+    records (``first``: the first-start sweep folders read at ``budget``; ``second``: the
+    ``--start corridor`` folders, steps renumbered from ``budget + 1``): best C [J] and its step,
+    both margins, and whether they are the same numbers (the same doubles)."""
+    def records(dirs: list[Path]) -> dict:
+        out = {}
+        for d in dirs:
+            for line in (d / "sweep.jsonl").read_text().splitlines():
+                if line.strip():
+                    r = json.loads(line)
+                    out[(r["scale"], r["ratio"])] = r
+        return out
+
+    a, b = records(first), records(second)
+    lines = ["| scale | ratio | committed: best C [J] (step), margins HMPS / FEM | sweep: best C [J] (step), margins | same C | same step | C: sweep / committed - 1 |",
+             "|---|---|---|---|---|---|---|"]
+    same = 0
+    for r in sorted(recs, key=lambda r: (r["scale"], r["ratio"])):
+        key = (r["scale"], r["ratio"])
+        o = next(o for o in a[key]["outcomes"] if o["budget"] == budget)
+        if not o["holds"] and key in b:
+            o = dict(b[key]["outcomes"][-1])
+            o["best_step"] = None if o["best_step"] is None else o["best_step"] + budget + 1
+        old = "-" if o.get("best_step") is None else f"{o['best_C']!r} ({o['best_step']}), {o['margin_hmps']:.4f} / {o['margin_fem']:.4f}"
+        if r["status"] != "done" or r.get("best_step") is None:
+            lines.append(f"| {r['scale']:g} | {r['ratio']:g} | {old} | {r['status']} | | | |")
+            continue
+        new = f"{r['best_C']!r} ({r['best_step']}), {r['margin_hmps']:.4f} / {r['margin_fem']:.4f}"
+        c_same, s_same = o.get("best_C") == r["best_C"], o.get("best_step") == r["best_step"]
+        same += c_same and s_same
+        ratio = f"{r['best_C'] / o['best_C'] - 1.0:+.1e}" if o.get("best_C") else "-"
+        lines.append(f"| {r['scale']:g} | {r['ratio']:g} | {old} | {new} | {'yes' if c_same else 'no'} | {'yes' if s_same else 'no'} | {ratio} |")
+    lines += ["", f"The same best C (to the bit) and step: {same} of {sum(r['status'] == 'done' for r in recs)} finished cases"]
+    return "\n".join(lines)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scales", default="0.25,0.3,0.35,0.4")
@@ -368,6 +407,8 @@ def main() -> int:
     p.add_argument("--from-sweep", type=Path, metavar="DIR", help="print the two-start table of the sweep folder DIR (hmps-topopt sweep -o DIR), and exit")
     p.add_argument("--sweep-file", type=Path, default=Path(__file__).with_name("stability_sweep.toml"), help="the sweep file DIR ran (--from-sweep)")
     p.add_argument("--json", type=Path, help="also write --from-sweep's records as JSON")
+    p.add_argument("--against", nargs=2, metavar=("FIRST", "SECOND"), help="with --from-sweep: compare each case with the committed table's "
+                   "first-start and --start corridor sweep folders (comma-separated lists, as --combine)")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args()
     if args.write_sweep:
@@ -378,6 +419,8 @@ def main() -> int:
     if args.from_sweep:
         text, recs = from_sweep(args.from_sweep, args.sweep_file, int(args.budgets.split(",")[0]))
         print(text)
+        if args.against:
+            print("\n" + against(recs, [Path(x) for x in args.against[0].split(",")], [Path(x) for x in args.against[1].split(",")], int(args.budgets.split(",")[0])))
         if args.json:
             args.json.write_text(json.dumps(recs, indent=1))
         return 0
