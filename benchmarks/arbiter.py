@@ -19,7 +19,9 @@ each candidate is measured against it:
 * ``hmps+art``: the voxel shares of the particles' whole energy, ``V_i W_i + U_art,i`` (today's
   shares leave the oscillation-suppression energy out);
 * ``hmps-removal`` (``--removal``): the exact frozen-displacement removal energy on the HMPS
-  energy (:func:`hmps_removal_energies`);
+  energy (:func:`hmps.removal.removal_energies`, the ``sensitivity = "removal"`` option; until
+  2026-12-17 this benchmark recomputed it by two lattices per mirror orbit in a window, 5 min on
+  the half block, which the kernel reproduces to 4e-15);
 
 and prints the compliance ratio, the ratio of the filtered, symmetrised sensitivities (what
 IESO ranks, r_b 3) over the solid design voxels (median and IQR, overall and by layer of the
@@ -46,12 +48,13 @@ from fem_reference import LinearFEMBackend
 from fem_reference.assembly import element_stiffness
 from fem_reference.linear import element_energies
 from hmps import HMPSBackend
+from hmps.removal import removal_energies
 from optimize import rules
 from optimize.driver import run_in_folder
 from validation.arbiter import cached_arbiter
 from validation.topology import ieso_config
 from voxel import io
-from voxel.model import CORNERS, DESIGN, FIXED_SOLID, VoxelModel, node_counts
+from voxel.model import CORNERS, DESIGN, FIXED_SOLID, VoxelModel
 from voxel.problems import cantilever
 from voxel.config import load_text
 
@@ -103,52 +106,6 @@ def compare(m: VoxelModel, energy: np.ndarray, ref: np.ndarray) -> dict:
             "spearman": float(spearmanr(a[live], b[live]).statistic), "first_removal_jaccard": float(jac), "layers": layers, "axis": ax}
 
 
-#: Half-width of the window round a voxel in which its removal's energy change is computed
-#: [voxels]: removing a voxel changes the bonds, volumes and A_i of particles within r_e + 1
-#: (3.1 l0 at r_e = 2.1), whose energies read neighbours r_e further: 6 > 5.2 keeps every
-#: changed particle's whole neighbourhood inside the window (the window's own edge is the same
-#: with and without the voxel, so its truncated particles cancel in the difference).
-WINDOW = 6
-
-
-def hmps_removal_energies(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) -> np.ndarray:
-    """Each solid design voxel's frozen-displacement removal energy on the HMPS energy,
-    ``(U + U_art)(u; solid) - (U + U_art)(u; solid minus the voxel)`` [J], shape (nx, ny, nz).
-
-    For a linear problem this is ``1/2 u^T dK u``, the exact first-order term of the compliance
-    change of removing the voxel (divided by 2): the volumes, bonds, ``A_i`` and vanished particles
-    of the removal all counted.  Computed in a window of :data:`WINDOW` voxels round each voxel,
-    once per mirror orbit (the field is symmetric)."""
-    out = np.zeros(m.shape)
-    orbits = rules.orbit_labels(m.shape, m.symmetry)
-    live = m.solid & (m.kind == DESIGN)
-    reps = np.unique(orbits[live])
-    flat_orbits = orbits.ravel()
-    done = {}
-    for rep in reps:
-        e = np.unravel_index(int(rep), m.shape)
-        lo = [max(0, int(c) - WINDOW) for c in e]
-        hi = [min(n, int(c) + WINDOW + 1) for c, n in zip(e, m.shape)]
-        sub = m.solid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        uw = u[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1]
-        local = tuple(int(c) - a for c, a in zip(e, lo))
-        without = sub.copy()
-        without[local] = False
-        vals = []
-        for s in (sub, without):
-            if not s.any():
-                vals.append(0.0)
-                continue
-            wm = _window_model(s, m)
-            en = backend.energies(wm, uw)
-            vals.append(en["U"] + en["U_art"])
-        done[int(rep)] = vals[0] - vals[1]
-    members = np.flatnonzero(live.ravel())
-    vals = np.array([done[int(flat_orbits[i])] for i in members])
-    out.ravel()[members] = vals
-    return out
-
-
 def hmps_full_shares(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) -> np.ndarray:
     """Each voxel's share of its 8 particles' whole HMPS energy, ``V_i W_i + U_art,i`` (today's
     sensitivity shares ``V_i W_i`` only) [J], shape (nx, ny, nz)."""
@@ -163,18 +120,6 @@ def hmps_full_shares(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) -> np.n
     for dx, dy, dz in CORNERS:
         out += nodes[dx: dx + nx, dy: dy + ny, dz: dz + nz]
     return out * m.solid
-
-
-def _window_model(solid: np.ndarray, m: VoxelModel) -> VoxelModel:
-    """A model of a window's solid for an energy evaluation: one held node and one unit load
-    (both required of a model, neither read by the energy)."""
-    active = node_counts(solid) > 0
-    i = tuple(int(v) for v in np.argwhere(active)[0])
-    fixed = np.zeros(active.shape + (3,), dtype=bool)
-    fixed[i] = True
-    loads = np.zeros(active.shape + (3,))
-    loads[i + (0,)] = 1.0
-    return VoxelModel(solid=solid, kind=np.zeros(solid.shape, dtype=np.int8), l0=m.l0, material=m.material, fixed=fixed, loads=loads)
 
 
 def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, removal: bool = False) -> dict:
@@ -197,7 +142,8 @@ def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, rem
         cands[f"hmps+art E_art {e:g}"] = (r.compliance, hmps_full_shares(m, r.u, HMPSBackend(E_art_ratio=e)))
         if removal:
             t = time.perf_counter()
-            cands[f"hmps-removal E_art {e:g}"] = (r.compliance, hmps_removal_energies(m, r.u, HMPSBackend(E_art_ratio=e)))
+            hb = HMPSBackend(E_art_ratio=e)
+            cands[f"hmps-removal E_art {e:g}"] = (r.compliance, removal_energies(m, r.u, c_art=hb._c_art(hb.lattice(m))))
             log.info("hmps removal energies, E_art %g: %.1f s", e, time.perf_counter() - t)
     print("| candidate | C / arbiter | sensitivity / arbiter: median (IQR) | IQR / median | layer medians: range / median | Spearman | first removal Jaccard |")
     print("|---|---|---|---|---|---|---|")
@@ -225,7 +171,7 @@ def main() -> None:
     p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--eart", type=float, nargs="+", default=[0.1])
     p.add_argument("--json", type=Path)
-    p.add_argument("--removal", action="store_true", help="also the HMPS frozen-displacement removal energies (slow: two lattices per orbit)")
+    p.add_argument("--removal", action="store_true", help="also the HMPS frozen-displacement removal energies")
     p.add_argument("--work", type=Path, help="where block-half-mid's IESO run goes (default: a temporary folder)")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")

@@ -133,6 +133,10 @@ class HMPSParams:
         numba threads for this solve (None: numba's default); restored afterwards.
     progress : bool
         Show a tqdm bar (the CLI turns it on; off in library use).
+    sensitivity : {"shares", "removal"}
+        What the optimiser ranks voxels by (:meth:`HMPSBackend.design_energies`): each voxel's
+        share of its 8 particles' ``V_i W_i`` (the paper's element energy), or its exact
+        frozen-displacement removal energy on the HMPS energy (:mod:`hmps.removal`, issue 25).
     """
 
     r_e: float = 2.1
@@ -161,9 +165,10 @@ class HMPSParams:
     divergence_ratio: float = 1e6
     threads: int | None = None
     progress: bool = False
+    sensitivity: str = "shares"
 
     def __post_init__(self) -> None:
-        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic", "newton"), "precondition": ("auto", "gmg", "lu", "amg"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper")}
+        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic", "newton"), "precondition": ("auto", "gmg", "lu", "amg"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper"), "sensitivity": ("shares", "removal")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"HMPSParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -623,6 +628,25 @@ class HMPSBackend:
         arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes))
         self.stress(lat, arr, True)
         return {"U": float(lat.volume @ arr.W), "U_art": float(arr.Uart.sum()), "W": lat.particles_to_node_field(arr.W)}
+
+    def design_energies(self, model: VoxelModel, response: Response) -> np.ndarray:
+        """The per-voxel values IESO ranks ``model``'s voxels by [J], shape (nx, ny, nz).
+
+        ``sensitivity = "shares"``: ``response.element_energy`` (each voxel's share of its
+        particles' ``V_i W_i``); ``"removal"``: :func:`hmps.removal.removal_energies` at
+        ``response.u``, ``U_art`` included (half the first-order compliance change of removing
+        the voxel, for loads that do not depend on the design).  Called once per design by
+        the optimiser (not by every solve of a judgement: a removal pass is ~1 s per 35 000
+        voxels on one thread).
+        """
+        if self.params.sensitivity == "shares":
+            return response.element_energy
+        from .removal import removal_energies
+
+        p = self.params
+        with _numba_threads(p.threads):
+            lat = self.lattice(model)
+            return removal_energies(model, response.u, p.r_e, p.weight, p.volume, self._c_art(lat))
 
     def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.

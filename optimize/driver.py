@@ -386,11 +386,20 @@ class CAIESO:
         """The analysis of one design: the equilibrium whose energies drive the update, and
         the path verdict (None when the run is not judged)."""
         if not self.judging:
-            return self.backend.solve(m, load_factor=self.load_factor, initial=self.response), None
+            return self._ranked(m, self.backend.solve(m, load_factor=self.load_factor, initial=self.response)), None
         v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin)
         if v.mode is not None:
             self.prev_mode = v.mode_grid
-        return v.response, v
+        return self._ranked(m, v.response), v
+
+    def _ranked(self, m: VoxelModel, r):  # noqa: ANN001, ANN202
+        """``r`` with the element values the backend ranks voxels by (its ``design_energies``,
+        where it has one: HMPS's removal energies; otherwise the response's own)."""
+        ranked = getattr(self.backend, "design_energies", None)
+        if ranked is None:
+            return r
+        e = ranked(m, r)
+        return r if e is r.element_energy else dataclasses.replace(r, element_energy=e)
 
     def advance(self) -> StepRecord:
         """One step: analyse, record, update, checkpoint."""

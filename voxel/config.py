@@ -72,6 +72,7 @@ class HMPSConfig:
     tol: float | None = param(None, float, "relative residual tolerance", gt=0.0, lt=1.0)
     check_every: int | None = param(None, int, "steps between convergence checks (paper 100)", ge=1)
     max_steps: int | None = param(None, int, "step cap (paper 10 000)", ge=1)
+    sensitivity: str | None = param(None, str, "what IESO ranks voxels by: each voxel's share of its particles' energy, or its exact removal energy on the HMPS energy", choices=("shares", "removal"))
 
 
 @dataclass(frozen=True)

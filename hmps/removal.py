@@ -1,0 +1,263 @@
+"""The removal energy of each voxel on the HMPS energy: the sensitivity IESO actually needs.
+
+For a design ``S`` in equilibrium under loads that do not depend on it, the compliance change
+of removing voxel ``e`` is, to first order, ``2 [Pi(u; S) - Pi(u; S - e)]`` at the *frozen*
+displacement ``u`` (``Pi = U + U_art``, the HMPS energy, FORMULATION.md §2): the energy the
+structure loses with the voxel.  Today's default sensitivity (:class:`hmps.solver.HMPSBackend`
+``sensitivity="shares"``) is each voxel's share of its 8 particles' ``V_i W_i``, which is not
+that: removing a voxel also takes bonds from particles up to 2 l0 away (their one-sided
+least-squares fits change: their ``A_i`` and ``H_i``) and changes its corners' volumes, and at a
+surface those terms dominate (issue 25: HMPS-driven IESO ends, at full scale, in a design HMPS
+itself rates 9.2 % less stiff than the fem-linear design).
+
+What changes when ``e`` goes (:mod:`hmps.lattice`'s rules, counted exactly):
+
+* the volumes ``V_i = (solid voxels at i)/8 l0^3`` of its 8 corners (``"nodal"``; a particle
+  whose only voxel it was vanishes, with its energy, under either volume rule);
+* a bond ``(i, i + d)`` exists while each of its sample points ``i + t d`` (t = 1/4, 1/2, 3/4)
+  lies in the closure of a solid voxel and both ends are particles; a sample point in the
+  closure of ``e`` loses its support when ``e`` was its only solid voxel there.  Such a point is
+  at most ``3/4 x 2 = 1.5 l0`` from ``i`` per axis, so the particles whose bonds can change have
+  node indices ``e_a - 1 ... e_a + 2`` on every axis (64 nodes); a bond to a vanished particle
+  also loses its ``t = 3/4`` support (every voxel containing that point contains the far end),
+  so no wider window is needed;
+* every changed particle's energy ``V_i W(H_i) + V_i c/2 sum_j w_ij |u_j - u_i - H_i r0_ij|^2`` is
+  recomputed with its new bonds (new ``A_i``, new ``H_i``); nothing else in ``Pi`` reads them.
+
+The difference is taken between two evaluations by the same code (no fast-math), so a
+particle that does not change contributes exactly zero.  Cost: on the solid half block
+(47 x 15 x 47, 33 135 voxels) ~1 s on one thread, ~100 000 times less than the windowed
+re-evaluation of ``benchmarks/arbiter.py`` (which this is tested against, to round-off).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from voxel.model import DESIGN, VoxelModel
+
+from .lattice import BOND_SAMPLES, _closure_offsets, stencil, weight
+
+#: The most closure voxels of one sample point (a point at a node: 8).
+MAX_CLOSURE = 8
+
+
+def _sample_table(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per stencil offset and sample: the sample point times 4 (integers), its closure voxels.
+
+    Returns
+    -------
+    p4 : int64 (K, S, 3)
+        ``4 t d`` (exact: t is a multiple of 1/4).
+    nclos : int64 (K, S)
+        Number of closure voxels of the point.
+    clos : int64 (K, S, MAX_CLOSURE, 3)
+        Their offsets relative to the particle's node.
+    """
+    K, S = len(offsets), len(BOND_SAMPLES)
+    p4 = np.zeros((K, S, 3), dtype=np.int64)
+    nclos = np.zeros((K, S), dtype=np.int64)
+    clos = np.zeros((K, S, MAX_CLOSURE, 3), dtype=np.int64)
+    for k, d in enumerate(offsets):
+        for s, t in enumerate(BOND_SAMPLES):
+            p4[k, s] = np.rint(4.0 * t * d).astype(np.int64)
+            cs = _closure_offsets(t * d.astype(np.float64))
+            nclos[k, s] = len(cs)
+            clos[k, s, : len(cs)] = cs
+    return p4, nclos, clos
+
+
+@njit(cache=True)
+def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art):  # noqa: ANN001, ANN202
+    """``V W(H) + U_art`` of the particle at padded node ``(n0, n1, n2)`` with voxel ``e`` removed
+    (``e0 < 0``: nothing removed) [J]; 0 where the node is no particle.
+
+    ``solid`` and ``u`` are padded by :data:`PAD` voxels / nodes on every side (so every index is in range)."""
+    # solid voxels at the node (its volume) and whether it is a particle
+    nv = 0
+    for a in range(2):
+        for b in range(2):
+            for c in range(2):
+                x, y, z = n0 - a, n1 - b, n2 - c
+                if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
+                    nv += 1
+    if nv == 0:
+        return 0.0
+    V = nv / 8.0 * l0**3 if vol_mode == 0 else l0**3
+    K = offsets.shape[0]
+    S = nclos.shape[1]
+    A = np.zeros(6)  # xx yy zz xy xz yz
+    B = np.zeros(9)
+    bond = np.zeros(K, dtype=np.bool_)
+    for k in range(K):
+        if wk[k] == 0.0:
+            continue
+        j0, j1, j2 = n0 + offsets[k, 0], n1 + offsets[k, 1], n2 + offsets[k, 2]
+        # the far end must be a particle
+        act = False
+        for a in range(2):
+            for b in range(2):
+                for c in range(2):
+                    x, y, z = j0 - a, j1 - b, j2 - c
+                    if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
+                        act = True
+        if not act:
+            continue
+        ok = True
+        for s in range(S):
+            hit = False
+            for q in range(nclos[k, s]):
+                x, y, z = n0 + clos[k, s, q, 0], n1 + clos[k, s, q, 1], n2 + clos[k, s, q, 2]
+                if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
+                    hit = True
+                    break
+            if not hit:
+                ok = False
+                break
+        if not ok:
+            continue
+        bond[k] = True
+        w = wk[k]
+        x0, x1, x2 = r0[k, 0], r0[k, 1], r0[k, 2]
+        A[0] += w * x0 * x0
+        A[1] += w * x1 * x1
+        A[2] += w * x2 * x2
+        A[3] += w * x0 * x1
+        A[4] += w * x0 * x2
+        A[5] += w * x1 * x2
+        for r in range(3):
+            du = w * (u[j0, j1, j2, r] - u[n0, n1, n2, r])
+            B[3 * r] += du * x0
+            B[3 * r + 1] += du * x1
+            B[3 * r + 2] += du * x2
+    # A^-1 by cofactors (A is symmetric positive definite on a voxel lattice: lattice.py)
+    a00, a11, a22, a01, a02, a12 = A[0], A[1], A[2], A[3], A[4], A[5]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    inv = np.array([c00, c01, c02, c01, c11, c12, c02, c12, c22]) / det
+    H = np.zeros(9)
+    for r in range(3):
+        for c in range(3):
+            H[3 * r + c] = B[3 * r] * inv[c] + B[3 * r + 1] * inv[3 + c] + B[3 * r + 2] * inv[6 + c]
+    # Green strain and the SVK energy density (kernels._green_svk, written out)
+    E = np.zeros(9)
+    for r in range(3):
+        for c in range(3):
+            v = 0.5 * (H[3 * r + c] + H[3 * c + r])
+            for q in range(3):
+                v += 0.5 * H[3 * q + r] * H[3 * q + c]
+            E[3 * r + c] = v
+    tr = E[0] + E[4] + E[8]
+    EE = 0.0
+    for q in range(9):
+        EE += E[q] * E[q]
+    W = mu * EE + 0.5 * lam * tr * tr
+    res = 0.0
+    if c_art > 0.0:
+        for k in range(K):
+            if not bond[k]:
+                continue
+            j0, j1, j2 = n0 + offsets[k, 0], n1 + offsets[k, 1], n2 + offsets[k, 2]
+            x0, x1, x2 = r0[k, 0], r0[k, 1], r0[k, 2]
+            for r in range(3):
+                q = u[j0, j1, j2, r] - u[n0, n1, n2, r] - (H[3 * r] * x0 + H[3 * r + 1] * x1 + H[3 * r + 2] * x2)
+                res += wk[k] * q * q
+    return V * W + 0.5 * c_art * V * res
+
+
+@njit(cache=True)
+def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, p4, nclos, clos):  # noqa: ANN001, ANN202
+    """Whether removing voxel ``e`` changes the particle at node ``n`` (its volume, or a bond's support)."""
+    if e0 <= n0 <= e0 + 1 and e1 <= n1 <= e1 + 1 and e2 <= n2 <= e2 + 1:
+        return True
+    K = offsets.shape[0]
+    S = nclos.shape[1]
+    for k in range(K):
+        for s in range(S):
+            # the sample point, times 4, inside the closure of e (times 4)?
+            q0 = 4 * n0 + p4[k, s, 0]
+            q1 = 4 * n1 + p4[k, s, 1]
+            q2 = 4 * n2 + p4[k, s, 2]
+            if not (4 * e0 <= q0 <= 4 * e0 + 4 and 4 * e1 <= q1 <= 4 * e1 + 4 and 4 * e2 <= q2 <= 4 * e2 + 4):
+                continue
+            others = False
+            for q in range(nclos[k, s]):
+                x, y, z = n0 + clos[k, s, q, 0], n1 + clos[k, s, q, 1], n2 + clos[k, s, q, 2]
+                if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
+                    others = True
+                    break
+            if not others:
+                return True  # this sample point (if its bond was there) loses its only support
+    return False
+
+
+@njit(parallel=True, cache=True)
+def _removal_pass(voxels, solid, u, offsets, wk, r0, p4, nclos, clos, vol_mode, l0, lam, mu, c_art, out):  # noqa: ANN001
+    """``out[v] = Pi(u; S) - Pi(u; S - e_v)`` for each padded voxel index ``voxels[v]`` [J]."""
+    for v in prange(voxels.shape[0]):
+        e0, e1, e2 = voxels[v, 0], voxels[v, 1], voxels[v, 2]
+        d = 0.0
+        for a in range(-1, 3):
+            for b in range(-1, 3):
+                for c in range(-1, 3):
+                    n0, n1, n2 = e0 + a, e1 + b, e2 + c
+                    if not _changes(n0, n1, n2, e0, e1, e2, solid, offsets, p4, nclos, clos):
+                        continue
+                    with_e = _particle_energy(n0, n1, n2, -1, -1, -1, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
+                    without = _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
+                    d += with_e - without
+        out[v] = d
+
+
+#: Padding of the solid and displacement arrays [voxels / nodes]: a changed particle is at most
+#: 1 node below its voxel, its bonds reach 2 further and the far end's voxels 1 more: 4.
+PAD = 4
+#: The largest influence radius the fixed window and padding serve [l0] (bonds of at most 2 l0 per axis).
+MAX_RE = 3.0
+
+
+def removal_energies(model: VoxelModel, u: np.ndarray, r_e: float = 2.1, weight_kind: str = "mps", volume: str = "nodal",
+                     c_art: float = 0.0, design_only: bool = True) -> np.ndarray:
+    """Each solid voxel's frozen-displacement removal energy on the HMPS energy [J], shape (nx, ny, nz).
+
+    ``Pi(u; S) - Pi(u; S without the voxel)`` with ``Pi = sum_i V_i W_i + U_art`` (module
+    docstring); zero at void voxels (and at non-design ones when ``design_only``).
+
+    Parameters
+    ----------
+    model : VoxelModel
+        The design ``S`` (its solid) and its material and ``l0``.
+    u : ndarray, shape (nx+1, ny+1, nz+1, 3)
+        The displacement [m] (values at inactive nodes are not read).
+    r_e, weight_kind, volume : float, str, str
+        The lattice's settings (:func:`hmps.lattice.build_lattice`); ``r_e < 3`` l0.
+    c_art : float
+        ``c = d E_art / S`` of :class:`hmps.solver.HMPSBackend` [Pa/m^2] (0: no oscillation suppression).
+    design_only : bool
+        Compute design voxels only (what IESO ranks).
+    """
+    if not 1.5 <= r_e < MAX_RE:
+        raise ValueError(f"removal_energies needs 1.5 <= r_e < {MAX_RE:g} l0, got {r_e!r}")
+    offsets = stencil(r_e)
+    lengths = np.sqrt((offsets**2).sum(axis=1).astype(np.float64))
+    wk = weight(lengths, r_e, weight_kind)
+    r0 = offsets.astype(np.float64) * model.l0
+    p4, nclos, clos = _sample_table(offsets)
+    solid = np.pad(model.solid, PAD, constant_values=False)
+    active = model.active_nodes
+    up = np.pad(np.where(active[..., None], u, 0.0), ((PAD, PAD), (PAD, PAD), (PAD, PAD), (0, 0)))
+    pick = model.solid & (model.kind == DESIGN) if design_only else model.solid
+    vox = np.argwhere(pick).astype(np.int64) + PAD
+    out = np.zeros(len(vox))
+    mat = model.material
+    _removal_pass(vox, solid, np.ascontiguousarray(up), offsets, wk, r0, p4, nclos, clos, 0 if volume == "nodal" else 1, float(model.l0),
+                  float(mat.lam), float(mat.mu), float(c_art), out)
+    res = np.zeros(model.shape)
+    res[tuple((vox - PAD).T)] = out
+    return res
