@@ -225,8 +225,9 @@ def test_the_paper_study_runs_in_waves_on_dask_and_gives_the_serial_report(tmp_p
     # [the bottom design, the first pad width's small design], then [Case 1, Case 2, the
     # protocol section], then nothing.  The smoke scale cut down: 1 CA step a start, one ladder
     # rung (the runs find no design at the target in 1 step: the report's verdicts are the serial
-    # one's all the same, which is what is compared).  Slow: minutes (three passes of the study;
-    # its runs judge failing designs, bisected to their failure; the snap-through comparisons)
+    # one's all the same, which is what is compared).  Slow: 4.6 min on the 2-core VM beside
+    # another session's jobs (three passes of the study; measured 2026-12-17: the serial study
+    # 123 s, on 2 workers 63 s of which the waves 37 s)
     from validation import cli as vcli
     from validation import paper
     from validation.executor import Executor, finished
