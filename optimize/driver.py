@@ -330,7 +330,7 @@ class CAIESO:
         io.atomic_write_text(self.run / "meta.json", json.dumps(info, indent=1))
         if self.start_line:  # method 2: the start beside the result (report.md)
             io.save_design(self.run / "initial.npz", self.model, source=self.start_line)
-            np.save(self.run / "initial_solid.npy", self._given)  # what a resumed study compares (_same_run)
+            np.save(self.run / "initial_solid.npy", self._given)  # what a resumed study compares (same_run)
             pictures.design_png(self.run / "initial.png", self.solid, None, f"start: {self.start_line}"[:110])
         self.checkpoint()  # step 0: a run whose first analysis fails can be resumed too
 
@@ -742,7 +742,7 @@ def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None
     if initial_solid is None:
         initial_solid, line = start_solid(config)
     with rf.locked(folder):
-        if resume and _same_run(config, folder, initial_solid):
+        if resume and same_run(config, folder, initial_solid):
             opt = CAIESO(config, backend_from_config(config), folder, initial_solid=initial_solid, start_line=line)
             opt.restore()
             opt.run_to_end(stop_when)
@@ -770,7 +770,7 @@ def start_solid(config: Config, model: VoxelModel | None = None, label: str = ""
     return start.solid, start.line(model)
 
 
-def _same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:
+def same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> bool:
     """The folder holds a checkpoint of this configuration and initial design."""
     try:
         if not (folder / rf.CHECKPOINT).exists() or _settings(folder / "config.resolved.toml") != _settings(dumps(config)):

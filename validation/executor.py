@@ -85,12 +85,12 @@ def finished(job: RunJob) -> bool:
     """Whether ``job``'s folder holds a finished run of the same configuration and start (what
     :func:`optimize.driver.run_in_folder` with ``resume`` would only reload)."""
     from optimize import runfolder as rf
-    from optimize.driver import _same_run, start_solid  # the driver's own test of "the same run"
+    from optimize.driver import same_run, start_solid  # the driver's own test of "the same run"
 
     folder = Path(job.folder)
     try:
         start = job.initial if job.initial is not None else start_solid(job.config)[0]
-        if not _same_run(job.config, folder, start):
+        if not same_run(job.config, folder, start):
             return False
         state, _, _ = rf.load_checkpoint(folder / rf.CHECKPOINT)
     except (OSError, ValueError, KeyError, rf.RunFolderError):
