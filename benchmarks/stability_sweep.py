@@ -132,21 +132,24 @@ def first_start_time(folder: Path, budget: int) -> tuple[float, float]:
     return judging + sum(float(r["update_s"] or 0.0) + float(r["output_s"] or 0.0) for r in rows), judging
 
 
+def _records(dirs: list[Path]) -> dict:
+    """The ``sweep.jsonl`` records of the folders ``dirs`` by (scale, ratio), each with its folder (``dir``)."""
+    out = {}
+    for d in dirs:
+        for line in (d / "sweep.jsonl").read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                out[(r["scale"], r["ratio"])] = r | {"dir": d}
+    return out
+
+
 def combine(first: list[Path], second: list[Path], budget: int) -> str:
     """The two-start rule's table from a first-start sweep (read at ``budget``) and a
     ``--start corridor`` sweep (the second start alone, which the driver's second start equals
     design for design: docs/optimize.md): a case holds at the first start's ``budget`` or, where
     it missed, by the second start's run."""
-    def records(dirs: list[Path]) -> dict:
-        out = {}
-        for d in dirs:
-            for line in (d / "sweep.jsonl").read_text().splitlines():
-                if line.strip():
-                    r = json.loads(line)
-                    out[(r["scale"], r["ratio"])] = r | {"dir": d}
-        return out
 
-    a, b = records(first), records(second)
+    a, b = _records(first), _records(second)
     lines = ["| scale | pad | small design fails at | ratio | load | first start, " + f"{budget} steps | second start (corridors), {budget} steps | "
              "the rule: best C [J] (step), margins HMPS / FEM | run [s] (judging share) |", "|---|---|---|---|---|---|---|---|---|"]
     held = 0
@@ -358,16 +361,8 @@ def against(recs: list[dict], first: list[Path], second: list[Path], budget: int
     records (``first``: the first-start sweep folders read at ``budget``; ``second``: the
     ``--start corridor`` folders, steps renumbered from ``budget + 1``): best C [J] and its step,
     both margins, and whether they are the same numbers (the same doubles)."""
-    def records(dirs: list[Path]) -> dict:
-        out = {}
-        for d in dirs:
-            for line in (d / "sweep.jsonl").read_text().splitlines():
-                if line.strip():
-                    r = json.loads(line)
-                    out[(r["scale"], r["ratio"])] = r
-        return out
 
-    a, b = records(first), records(second)
+    a, b = _records(first), _records(second)
     lines = ["| scale | ratio | committed: best C [J] (step), margins HMPS / FEM | sweep: best C [J] (step), margins | same C | same step | C: sweep / committed - 1 |",
              "|---|---|---|---|---|---|---|"]
     same = 0

@@ -68,6 +68,17 @@ def _sample_table(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return p4, nclos, clos
 
 
+@njit(inline="always")
+def _has_support(n0, n1, n2, k, s, e0, e1, e2, solid, nclos, clos):  # noqa: ANN001, ANN202
+    """Whether sample point ``s`` of offset ``k`` from node ``n`` lies in the closure of a solid
+    voxel other than ``e``."""
+    for q in range(nclos[k, s]):
+        x, y, z = n0 + clos[k, s, q, 0], n1 + clos[k, s, q, 1], n2 + clos[k, s, q, 2]
+        if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
+            return True
+    return False
+
+
 @njit(cache=True)
 def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art):  # noqa: ANN001, ANN202
     """``V W(H) + U_art`` of the particle at padded node ``(n0, n1, n2)`` with voxel ``e`` removed
@@ -106,13 +117,7 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
             continue
         ok = True
         for s in range(S):
-            hit = False
-            for q in range(nclos[k, s]):
-                x, y, z = n0 + clos[k, s, q, 0], n1 + clos[k, s, q, 1], n2 + clos[k, s, q, 2]
-                if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
-                    hit = True
-                    break
-            if not hit:
+            if not _has_support(n0, n1, n2, k, s, e0, e1, e2, solid, nclos, clos):
                 ok = False
                 break
         if not ok:
@@ -186,13 +191,7 @@ def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, p4, nclos, clos):  # noqa: 
             q2 = 4 * n2 + p4[k, s, 2]
             if not (4 * e0 <= q0 <= 4 * e0 + 4 and 4 * e1 <= q1 <= 4 * e1 + 4 and 4 * e2 <= q2 <= 4 * e2 + 4):
                 continue
-            others = False
-            for q in range(nclos[k, s]):
-                x, y, z = n0 + clos[k, s, q, 0], n1 + clos[k, s, q, 1], n2 + clos[k, s, q, 2]
-                if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
-                    others = True
-                    break
-            if not others:
+            if not _has_support(n0, n1, n2, k, s, e0, e1, e2, solid, nclos, clos):
                 return True  # this sample point (if its bond was there) loses its only support
     return False
 
