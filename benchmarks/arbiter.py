@@ -19,7 +19,7 @@ each candidate is measured against it:
 * ``hmps+art``: the voxel shares of the particles' whole energy, ``V_i W_i + U_art,i`` (today's
   shares leave the oscillation-suppression energy out);
 * ``hmps-removal`` (``--removal``): the exact frozen-displacement removal energy on the HMPS
-  energy (:func:`hmps.removal.removal_energies`, the ``sensitivity = "removal"`` option; until
+  energy (:func:`hmps.removal.removal_energies` through the ``sensitivity = "removal"`` option; until
   2026-12-17 this benchmark recomputed it by two lattices per mirror orbit in a window, 5 min on
   the half block, which the kernel reproduces to 4e-15);
 
@@ -48,7 +48,6 @@ from fem_reference import LinearFEMBackend
 from fem_reference.assembly import element_stiffness
 from fem_reference.linear import element_energies
 from hmps import HMPSBackend
-from hmps.removal import removal_energies
 from optimize import rules
 from optimize.driver import run_in_folder
 from validation.arbiter import cached_arbiter
@@ -142,8 +141,7 @@ def run_case(name: str, ks: tuple[int, ...], earts: list[float], work: Path, rem
         cands[f"hmps+art E_art {e:g}"] = (r.compliance, hmps_full_shares(m, r.u, HMPSBackend(E_art_ratio=e)))
         if removal:
             t = time.perf_counter()
-            hb = HMPSBackend(E_art_ratio=e)
-            cands[f"hmps-removal E_art {e:g}"] = (r.compliance, removal_energies(m, r.u, c_art=hb._c_art(hb.lattice(m))))
+            cands[f"hmps-removal E_art {e:g}"] = (r.compliance, HMPSBackend(E_art_ratio=e, sensitivity="removal").design_energies(m, r))
             log.info("hmps removal energies, E_art %g: %.1f s", e, time.perf_counter() - t)
     print("| candidate | C / arbiter | sensitivity / arbiter: median (IQR) | IQR / median | layer medians: range / median | Spearman | first removal Jaccard |")
     print("|---|---|---|---|---|---|---|")

@@ -25,9 +25,11 @@ What changes when ``e`` goes (:mod:`hmps.lattice`'s rules, counted exactly):
   recomputed with its new bonds (new ``A_i``, new ``H_i``); nothing else in ``Pi`` reads them.
 
 The difference is taken between two evaluations by the same code (no fast-math), so a
-particle that does not change contributes exactly zero.  Cost: on the solid half block
-(47 x 15 x 47, 33 135 voxels) ~1 s on one thread, ~100 000 times less than the windowed
-re-evaluation of ``benchmarks/arbiter.py`` (which this is tested against, to round-off).
+particle that does not change contributes exactly zero; each particle's energy in the design as
+it is is computed once, by the same function.  Cost: on the solid half block (48 x 15 x 48,
+34 560 voxels) ~1 s on one thread, ~250 times less than the windowed re-evaluation (two lattices
+per voxel) ``benchmarks/arbiter.py`` used before; tested against the backend's own energy of the
+design rebuilt without each voxel (``tests/test_removal.py``).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from numba import njit, prange
 
 from voxel.model import DESIGN, VoxelModel
 
-from .lattice import BOND_SAMPLES, _closure_offsets, stencil, weight
+from .lattice import BOND_SAMPLES, Lattice, _closure_offsets
 
 #: The most closure voxels of one sample point (a point at a node: 8).
 MAX_CLOSURE = 8
@@ -79,13 +81,9 @@ def _has_support(n0, n1, n2, k, s, e0, e1, e2, solid, nclos, clos):  # noqa: ANN
     return False
 
 
-@njit(cache=True)
-def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art):  # noqa: ANN001, ANN202
-    """``V W(H) + U_art`` of the particle at padded node ``(n0, n1, n2)`` with voxel ``e`` removed
-    (``e0 < 0``: nothing removed) [J]; 0 where the node is no particle.
-
-    ``solid`` and ``u`` are padded by :data:`PAD` voxels / nodes on every side (so every index is in range)."""
-    # solid voxels at the node (its volume) and whether it is a particle
+@njit(inline="always")
+def _voxels_at(n0, n1, n2, e0, e1, e2, solid):  # noqa: ANN001, ANN202
+    """The number of solid voxels other than ``e`` that have node ``n`` as a corner."""
     nv = 0
     for a in range(2):
         for b in range(2):
@@ -93,6 +91,16 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
                 x, y, z = n0 - a, n1 - b, n2 - c
                 if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
                     nv += 1
+    return nv
+
+
+@njit(cache=True)
+def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art):  # noqa: ANN001, ANN202
+    """``V W(H) + U_art`` of the particle at padded node ``(n0, n1, n2)`` with voxel ``e`` removed
+    (``e0 < 0``: nothing removed) [J]; 0 where the node is no particle.
+
+    ``solid`` and ``u`` are padded by :data:`PAD` voxels / nodes on every side (so every index is in range)."""
+    nv = _voxels_at(n0, n1, n2, e0, e1, e2, solid)  # its volume, and whether it is a particle
     if nv == 0:
         return 0.0
     V = nv / 8.0 * l0**3 if vol_mode == 0 else l0**3
@@ -105,15 +113,7 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
         if wk[k] == 0.0:
             continue
         j0, j1, j2 = n0 + offsets[k, 0], n1 + offsets[k, 1], n2 + offsets[k, 2]
-        # the far end must be a particle
-        act = False
-        for a in range(2):
-            for b in range(2):
-                for c in range(2):
-                    x, y, z = j0 - a, j1 - b, j2 - c
-                    if solid[x, y, z] and not (x == e0 and y == e1 and z == e2):
-                        act = True
-        if not act:
+        if _voxels_at(j0, j1, j2, e0, e1, e2, solid) == 0:  # the far end must be a particle
             continue
         ok = True
         for s in range(S):
@@ -177,13 +177,15 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
 
 
 @njit(cache=True)
-def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, p4, nclos, clos):  # noqa: ANN001, ANN202
+def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, wk, p4, nclos, clos):  # noqa: ANN001, ANN202
     """Whether removing voxel ``e`` changes the particle at node ``n`` (its volume, or a bond's support)."""
     if e0 <= n0 <= e0 + 1 and e1 <= n1 <= e1 + 1 and e2 <= n2 <= e2 + 1:
         return True
     K = offsets.shape[0]
     S = nclos.shape[1]
     for k in range(K):
+        if wk[k] == 0.0:  # a padding offset of the lattice's stencil: never a bond
+            continue
         for s in range(S):
             # the sample point, times 4, inside the closure of e (times 4)?
             q0 = 4 * n0 + p4[k, s, 0]
@@ -197,8 +199,17 @@ def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, p4, nclos, clos):  # noqa: 
 
 
 @njit(parallel=True, cache=True)
-def _removal_pass(voxels, solid, u, offsets, wk, r0, p4, nclos, clos, vol_mode, l0, lam, mu, c_art, out):  # noqa: ANN001
-    """``out[v] = Pi(u; S) - Pi(u; S - e_v)`` for each padded voxel index ``voxels[v]`` [J]."""
+def _energy_pass(nodes, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art, out):  # noqa: ANN001
+    """``out[n] = `` each particle's energy in the design as it is [J], at the padded nodes ``nodes``."""
+    for i in prange(nodes.shape[0]):
+        n0, n1, n2 = nodes[i, 0], nodes[i, 1], nodes[i, 2]
+        out[n0, n1, n2] = _particle_energy(n0, n1, n2, -1, -1, -1, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
+
+
+@njit(parallel=True, cache=True)
+def _removal_pass(voxels, solid, u, energy, offsets, wk, r0, p4, nclos, clos, vol_mode, l0, lam, mu, c_art, out):  # noqa: ANN001
+    """``out[v] = Pi(u; S) - Pi(u; S - e_v)`` for each padded voxel index ``voxels[v]`` [J]
+    (``energy``: :func:`_energy_pass`'s, on the padded node grid)."""
     for v in prange(voxels.shape[0]):
         e0, e1, e2 = voxels[v, 0], voxels[v, 1], voxels[v, 2]
         d = 0.0
@@ -206,11 +217,9 @@ def _removal_pass(voxels, solid, u, offsets, wk, r0, p4, nclos, clos, vol_mode, 
             for b in range(-1, 3):
                 for c in range(-1, 3):
                     n0, n1, n2 = e0 + a, e1 + b, e2 + c
-                    if not _changes(n0, n1, n2, e0, e1, e2, solid, offsets, p4, nclos, clos):
+                    if not _changes(n0, n1, n2, e0, e1, e2, solid, offsets, wk, p4, nclos, clos):
                         continue
-                    with_e = _particle_energy(n0, n1, n2, -1, -1, -1, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
-                    without = _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
-                    d += with_e - without
+                    d += energy[n0, n1, n2] - _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
         out[v] = d
 
 
@@ -221,8 +230,7 @@ PAD = 4
 MAX_RE = 3.0
 
 
-def removal_energies(model: VoxelModel, u: np.ndarray, r_e: float = 2.1, weight_kind: str = "mps", volume: str = "nodal",
-                     c_art: float = 0.0, design_only: bool = True) -> np.ndarray:
+def removal_energies(lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: float = 0.0, design_only: bool = True) -> np.ndarray:
     """Each solid voxel's frozen-displacement removal energy on the HMPS energy [J], shape (nx, ny, nz).
 
     ``Pi(u; S) - Pi(u; S without the voxel)`` with ``Pi = sum_i V_i W_i + U_art`` (module
@@ -230,33 +238,35 @@ def removal_energies(model: VoxelModel, u: np.ndarray, r_e: float = 2.1, weight_
 
     Parameters
     ----------
-    model : VoxelModel
-        The design ``S`` (its solid) and its material and ``l0``.
+    lat : Lattice
+        The design's lattice (:meth:`hmps.solver.HMPSBackend.lattice`): its model ``S`` and its
+        stencil, weights and bond vectors; ``r_e < 3`` l0.
     u : ndarray, shape (nx+1, ny+1, nz+1, 3)
         The displacement [m] (values at inactive nodes are not read).
-    r_e, weight_kind, volume : float, str, str
-        The lattice's settings (:func:`hmps.lattice.build_lattice`); ``r_e < 3`` l0.
+    volume : {"nodal", "uniform"}
+        The lattice's particle volumes (:func:`hmps.lattice.build_lattice`).
     c_art : float
         ``c = d E_art / S`` of :class:`hmps.solver.HMPSBackend` [Pa/m^2] (0: no oscillation suppression).
     design_only : bool
         Compute design voxels only (what IESO ranks).
     """
-    if not 1.5 <= r_e < MAX_RE:
-        raise ValueError(f"removal_energies needs 1.5 <= r_e < {MAX_RE:g} l0, got {r_e!r}")
-    offsets = stencil(r_e)
-    lengths = np.sqrt((offsets**2).sum(axis=1).astype(np.float64))
-    wk = weight(lengths, r_e, weight_kind)
-    r0 = offsets.astype(np.float64) * model.l0
+    if not lat.r_e < MAX_RE:
+        raise ValueError(f"removal_energies needs r_e < {MAX_RE:g} l0, got {lat.r_e!r}")
+    model = lat.model
+    offsets, wk, r0 = lat.offsets, lat.wk, lat.r0
     p4, nclos, clos = _sample_table(offsets)
     solid = np.pad(model.solid, PAD, constant_values=False)
-    active = model.active_nodes
-    up = np.pad(np.where(active[..., None], u, 0.0), ((PAD, PAD), (PAD, PAD), (PAD, PAD), (0, 0)))
+    up = np.pad(np.where(model.active_nodes[..., None], u, 0.0), ((PAD, PAD), (PAD, PAD), (PAD, PAD), (0, 0)))
+    up = np.ascontiguousarray(up)
+    vol_mode = 0 if volume == "nodal" else 1
+    mat = model.material
+    args = (float(model.l0), float(mat.lam), float(mat.mu), float(c_art))
+    energy = np.zeros(up.shape[:3])
+    _energy_pass(lat.node + PAD, solid, up, offsets, wk, r0, nclos, clos, vol_mode, *args, energy)
     pick = model.solid & (model.kind == DESIGN) if design_only else model.solid
     vox = np.argwhere(pick).astype(np.int64) + PAD
     out = np.zeros(len(vox))
-    mat = model.material
-    _removal_pass(vox, solid, np.ascontiguousarray(up), offsets, wk, r0, p4, nclos, clos, 0 if volume == "nodal" else 1, float(model.l0),
-                  float(mat.lam), float(mat.mu), float(c_art), out)
+    _removal_pass(vox, solid, up, energy, offsets, wk, r0, p4, nclos, clos, vol_mode, *args, out)
     res = np.zeros(model.shape)
     res[tuple((vox - PAD).T)] = out
     return res

@@ -643,10 +643,9 @@ class HMPSBackend:
             return response.element_energy
         from .removal import removal_energies
 
-        p = self.params
-        with _numba_threads(p.threads):
+        with _numba_threads(self.params.threads):
             lat = self.lattice(model)
-            return removal_energies(model, response.u, p.r_e, p.weight, p.volume, self._c_art(lat))
+            return removal_energies(lat, response.u, self.params.volume, self._c_art(lat))
 
     def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
