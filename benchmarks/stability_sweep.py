@@ -143,6 +143,17 @@ def _records(dirs: list[Path]) -> dict:
     return out
 
 
+def _miss_cell(near: dict) -> str:
+    """A first start that missed: its smallest stable design (:func:`smallest_stable`), where it has one."""
+    v = near["smallest_stable_volume"]
+    return "miss" + (f": smallest stable {v:.3f} (step {near['smallest_stable_step']})" if v else "")
+
+
+def _best_cell(best: dict, holds: bool) -> str:
+    """The rule's best: C [J] (step), margins HMPS / FEM, marked where it does not hold."""
+    return ("" if holds else "**miss** ") + f"{best['best_C']:.4g} ({best['best_step']}), {best['margin_hmps']:.3f} / {best['margin_fem']:.3f}"
+
+
 def combine(first: list[Path], second: list[Path], budget: int) -> str:
     """The two-start rule's table from a first-start sweep (read at ``budget``) and a
     ``--start corridor`` sweep (the second start alone, which the driver's second start equals
@@ -163,8 +174,7 @@ def combine(first: list[Path], second: list[Path], budget: int) -> str:
         else:
             n_design = json.loads((folder / "meta.json").read_text())["design_voxels"]
             near = smallest_stable(folder, budget, n_design)  # from the history: older records lack it
-            v = near["smallest_stable_volume"]
-            first = "miss" + (f": smallest stable {v:.3f} (step {near['smallest_stable_step']})" if v else "")
+            first = _miss_cell(near)
             c = b.get(key)
             if c is None:
                 second, best, t, j = "not run", None, t1, j1
@@ -177,7 +187,7 @@ def combine(first: list[Path], second: list[Path], budget: int) -> str:
             cell = "**miss**"
         else:
             held += bool(best["holds"])
-            cell = ("" if best["holds"] else "**miss** ") + f"{best['best_C']:.4g} ({best['best_step']}), {best['margin_hmps']:.3f} / {best['margin_fem']:.3f}"
+            cell = _best_cell(best, bool(best["holds"]))
         lines.append(f"| {r['scale']:g} | {r['pad']} | {r['small_failure']:.5g}x | {r['ratio']:g} | {r['load']:.5g}x | {first} | {second} | {cell} | {t:.0f} ({j / max(t, 1e-9):.2f}) |")
     lines += ["", f"Certified (margin >= 1 by HMPS and FEM-TL, volume at the target): {held} of {len(a)} within {budget} steps per start"]
     return "\n".join(lines)
@@ -340,14 +350,13 @@ def from_sweep(out: Path, sweep_file: Path, budget: int | None = None) -> tuple[
         if r["status"] != "done":
             lines.append(head + f"{r['status']} | | | |" if r["status"] != "failed" else head + f"failed: {r['error']} | | | |")
             continue
-        cell = "**miss**" if r.get("best_step") is None else (("" if r.get("holds") else "**miss** ") + f"{r['best_C']:.4g} ({r['best_step']}), {r['margin_hmps']:.3f} / {r['margin_fem']:.3f}")
+        cell = "**miss**" if r.get("best_step") is None else _best_cell(r, bool(r.get("holds")))
         held += bool(r.get("holds"))
         if r["second_from"] is None:
             first, second = cell, "not needed"
         else:
             near = r["smallest_first"]
-            v = near["smallest_stable_volume"]
-            first = "miss" + (f": smallest stable {v:.3f} (step {near['smallest_stable_step']})" if v else "")
+            first = _miss_cell(near)
             second = f"from step {r['second_from']}: " + ("holds" if r.get("holds") else "miss")
         lines.append(head + f"{first} | {second} | {cell} | {r['wall_s']:.0f} ({r['judging_share']:.2f}) |")
     done = sum(r["status"] == "done" for r in recs)
