@@ -68,7 +68,7 @@ def case_model(name: str, work: Path) -> VoxelModel:
     if name == "quarter-beam":
         return load_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n', "<quarter beam>").build_model()
     if name in ("block-half", "block-half-mid"):
-        cfg = ieso_config("corner_block", 0.5, 0.3, RATE, 0, "fem-linear")
+        cfg = ieso_config("corner_block", 0.5, 0.3, RATE, 0, "fem-linear", extra="")  # the paper's settings (the arbiter table's mid-run design)
         m = cfg.build_model()
         if name == "block-half":
             return m

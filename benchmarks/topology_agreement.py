@@ -41,7 +41,7 @@ _, _, VOLUME, RATE, STEPS = CASES["full-3d"][0]
 
 def _config(problem: str, scale: float, backend: str = "hmps", solver_tables: str = "", volume: float = VOLUME) -> Config:
     """The topology study's settings for ``problem`` at ``scale``."""
-    return ieso_config(problem, scale, volume, RATE, STEPS, backend, solver_tables)
+    return ieso_config(problem, scale, volume, RATE, STEPS, backend, solver_tables, extra="")  # the paper's settings, as its committed table
 
 
 def sensitivity(problem: str, scale: float, design: str | None) -> None:

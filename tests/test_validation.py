@@ -46,22 +46,20 @@ def test_cantilever_studies() -> None:
 
 def test_topology_study(tmp_path: Path) -> None:
     res = topology_study("smoke", tmp_path)
-    # a finding, reported as a failing check: at 10 % on the 18 x 6 x 18 block the converged
-    # HMPS design is 10.2 % less stiff by FEM than the FEM design (one-voxel members); the
-    # designs are deterministic, so 0.01 only leaves room for round-off in the energies
-    findings = ("corner_block (scale 0.2): FEM compliance of the hmps design / of the fem design",
-                "corner_block (scale 0.2): self-consistency: HMPS compliance of the hmps design / of the fem-linear design")
-    failed = [c for c in res.failed if c.quantity not in findings]
-    assert not failed, [c.record() for c in failed]
-    assert _check(res, "corner_block (scale 0.2): FEM compliance").rel_diff == pytest.approx(0.102, abs=0.01)
-    # issue 25's self-consistency finding at this scale: HMPS itself rates its design 10.3 % less
-    # stiff than the fem-linear design (measured 1.103), and so does the arbiter (1.121): the
-    # sensitivity, not the yardstick, leads HMPS astray on one-voxel members
-    assert _check(res, "self-consistency").ours == pytest.approx(1.103, abs=0.01)
-    assert _check(res, "arbiter (refined FEM").ours == pytest.approx(1.121, abs=0.01)
-    # hexahedra at h = l0 are far too stiff on one-voxel members (0.68 of the arbiter's compliance)
+    # with the study's history average (EXTRA_OPTIMIZER, issue 25) every check passes on the
+    # 18 x 6 x 18 block, where with the paper's settings alone the HMPS design was 10.2 % less
+    # stiff by FEM and 10.3 % by HMPS itself (one-voxel members)
+    assert not res.failed, [c.record() for c in res.failed]
+    # the designs are deterministic, so 0.01 only leaves room for round-off in the energies:
+    # measured 2026-12-17, FEM compliance of the HMPS design -1.9 % of the fem-linear design's,
+    # self-consistency 0.977 (the 1 % check passes with room), arbiter 0.994 (the HMPS design
+    # the stiffer in the converged physics too, so FEM and HMPS agree with the refined FEM)
+    assert _check(res, "corner_block (scale 0.2): FEM compliance").rel_diff == pytest.approx(-0.019, abs=0.01)
+    assert _check(res, "self-consistency").ours == pytest.approx(0.977, abs=0.01)
+    assert _check(res, "arbiter (refined FEM").ours == pytest.approx(0.994, abs=0.01)
+    # hexahedra at h = l0 are far too stiff on one-voxel members (0.70 of the arbiter's compliance)
     assert _check(res, "fem-linear's own compliance").ours < 0.75
-    assert res.data["clamped_beam"]["iou"] >= 0.85  # the quarter beam: measured 0.92
+    assert res.data["clamped_beam"]["iou"] >= 0.85  # the quarter beam: measured 0.969
     assert (tmp_path / "topology_clamped_beam.png").exists()
 
 

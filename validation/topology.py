@@ -28,7 +28,8 @@ from voxel.config import Config, load_text
 from .arbiter import cached_arbiter
 from .checks import StudyResult, at_least, at_most, info, rel
 
-#: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings.
+#: Per scale: (problem, model scale, V_r, lambda, CA-IESO steps) - the paper's settings (and
+#: :data:`EXTRA_OPTIMIZER`).
 CASES = {
     # at scale 0.2 (18 x 6 x 18 voxels) the thinnest frame from the load pad to the four columns
     # needs ~6 % of the domain (measured: every removal below 6.1 % would cut the load off), so
@@ -60,11 +61,27 @@ ARBITER_KS = {"full-3d": (1, 2, 3), "full": (1, 2, 3)}
 ARBITER_KS_DEFAULT = (2, 3, 4)
 
 
-def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "") -> Config:
-    """The paper's IESO settings for one case (``solver_tables``: more TOML after ``[solver]``, e.g. ``[solver.hmps]``)."""
+#: Settings beyond the paper's, per problem, for both backends alike (issue 25, 2026-12-17): the
+#: corner block runs with BESO's history average of the sensitivity, unjudged.  Without the
+#: average the HMPS path is fragile in 3D: the filter radius 3.1 instead of 3.0 moved HMPS's full-
+#: scale design by +16.9 % (fem-linear's by 0.6 %), and HMPS-driven IESO ended 9.2 % (full) and
+#: 10.3 % (smoke) above the fem-linear design by HMPS's own measure; with it, like for like, 1.012
+#: (full), 0.979 (half), 0.977 (smoke) (benchmarks/RESULTS.md "The HMPS designs at full scale").
+#: Unjudged (``stability = "off"``) because fem-linear cannot be judged and the comparison is of
+#: two sensitivities under a small-deformation load: the study's judged HMPS runs without the
+#: average were stable at every one of their 79 (half) and 80 (full) steps.  The beam keeps the
+#: paper's settings: in 2D the backends agree without the average (IoU 0.995).
+EXTRA_OPTIMIZER = {"corner_block": 'history_average = true\nstability = "off"\n'}
+
+
+def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "", extra: str | None = None) -> Config:
+    """The study's IESO settings for one case: the paper's, plus ``extra`` (more ``[optimizer]``
+    TOML; default :data:`EXTRA_OPTIMIZER` of the problem, ``""`` for the paper's alone)
+    (``solver_tables``: more TOML after ``[solver]``, e.g. ``[solver.hmps]``)."""
+    extra = EXTRA_OPTIMIZER.get(problem, "") if extra is None else extra
     return load_text(
         f'[model]\nproblem = "{problem}"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n{solver_tables}'
-        f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n",
+        f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n{extra}",
         f"<topology {problem} {backend}>",
     )
 
