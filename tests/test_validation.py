@@ -40,6 +40,13 @@ def test_cantilever_studies() -> None:
     assert lin.data["fem_extrapolated_ratio"] == pytest.approx(0.987, abs=0.003)  # the prototype's converged FEM
     # a finding, reported as a failing check: at E_art = 0.1 E, HMPS is 5 % softer than the converged FEM
     assert _check(lin, "converged FEM").rel_diff == pytest.approx(0.052, abs=0.005)
+    # ... and a discretisation error: refined to 0.5 and 0.25 mm, HMPS converges at first order
+    # (measured 1.00) to within 0.5 % of the converged FEM (measured -0.2 %; 0.5 % is twice the
+    # gap between the FEM's own extrapolations from 2-0.5 mm and from 1-0.25 mm, 0.1 %, plus
+    # room for Richardson on a first-order sequence); at 0.25 mm it is within the goal's 2 %
+    assert _check(lin, "HMPS extrapolated tip / converged FEM").passed
+    assert lin.data["hmps_rate"] == pytest.approx(1.0, abs=0.15)
+    assert _check(lin, "l0 = 0.25 mm").passed
     large = large_deflection_study("smoke")
     assert not large.failed
 

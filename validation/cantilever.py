@@ -2,7 +2,8 @@
 
 Geometry: a 20 x 4 x 4 mm (linear) or 40 x 4 x 4 mm (large deflection) steel cantilever
 beyond a 2 mm clamped block, the tip load spread over the tip face.  HMPS runs on 1 mm voxels
-(its design resolution); the FEM on 1 mm and finer hexahedra, to show mesh convergence.
+(its design resolution) and, in the linear study, refined to 0.5 and 0.25 mm (its own
+convergence, issue 25); the FEM on 1 mm and finer hexahedra, to show mesh convergence.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ SCALES = {
 }
 SCALES["full-2d"] = SCALES["full"]
 L_LIN, L_LARGE, B, CLAMP = 20e-3, 40e-3, 4e-3, 2e-3
+#: HMPS voxel sizes of the linear study [m]: the design resolution and two refinements (the
+#: 80 x 16 x 16 beam solves in ~1 s)
+HMPS_H = (1e-3, 0.5e-3, 0.25e-3)
 
 
 def timoshenko_tip(L: float, b: float, h: float, P: float, E: float, nu: float) -> float:
@@ -53,8 +57,13 @@ def linear_study(scale: str = "smoke") -> StudyResult:
     t0 = time.perf_counter()
     res = StudyResult("cantilever-linear")
     tim = timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu)
-    m = _beam(L_LIN, 1e-3)
-    hm = tip(m, HMPSBackend(tol=1e-7).solve(m).u) / tim
+    # HMPS on the design resolution (1 mm) and refined (issue 25): the same beam at l0 = 0.5 and
+    # 0.25 mm, to tell a discretisation error from a bias of the method
+    hmr = {}
+    for h in HMPS_H:
+        mh = _beam(L_LIN, h)
+        hmr[h] = tip(mh, HMPSBackend(tol=1e-7).solve(mh).u) / tim
+    hm = hmr[1e-3]
     fem = {}
     for h in SCALES[scale]["linear_h"]:
         mh = _beam(L_LIN, h)
@@ -63,7 +72,13 @@ def linear_study(scale: str = "smoke") -> StudyResult:
     r = [fem[h] for h in hs]
     rate = float(np.log2((r[-2] - r[-3]) / (r[-1] - r[-2])))
     converged = r[-1] + (r[-1] - r[-2]) / (2.0 ** rate - 1.0)  # Richardson with the observed rate
-    res.data = {"timoshenko_m": tim, "hmps_ratio": hm, "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()}, "fem_rate": rate, "fem_extrapolated_ratio": converged}
+    # HMPS's observed rate from its own three levels (not from the FEM limit), and Richardson
+    # with it; where the differences change sign there is no rate and the finest level stands
+    r1, r2, r3 = (hmr[h] for h in HMPS_H)
+    hrate2 = float(np.log2((r1 - r2) / (r2 - r3))) if (r1 - r2) * (r2 - r3) > 0 else float("nan")
+    h_extra = r3 if np.isnan(hrate2) else r3 - (r2 - r3) / (2.0 ** hrate2 - 1.0)
+    res.data = {"timoshenko_m": tim, "hmps_ratio": hm, "hmps_refined_ratio": {f"{h * 1e3:g} mm": v for h, v in hmr.items()}, "hmps_rate": hrate2,
+                "hmps_extrapolated_ratio": h_extra, "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()}, "fem_rate": rate, "fem_extrapolated_ratio": converged}
     study = res.name
     res.checks += [
         rel(study, "HMPS tip / Timoshenko (20 x 4 x 4 voxels)", hm, 1.0, 0.05, "the issue's acceptance band; beam theory ignores the clamp block's 3D effects"),
@@ -71,6 +86,13 @@ def linear_study(scale: str = "smoke") -> StudyResult:
         rel(study, "FEM (h = 1 mm) tip / Timoshenko", fem[1e-3], 0.95, 0.02 / 0.95, "hex8 with full integration is slightly stiff: the band 0.93-0.97"),
         at_least(study, "FEM observed convergence rate", rate, 1.5, "h^2 asymptotically; the clamped-edge singularity and 1-2 elements per mm slow it (measured 1.70)"),
         info(study, "FEM extrapolated tip / Timoshenko", converged, 0.987, "the prototype's converged value of the same geometry"),
+        info(study, "HMPS tip / converged FEM, l0 = 0.5 mm (40 x 8 x 8 voxels)", hmr[0.5e-3], converged, "the same beam, HMPS refined"),
+        rel(study, "HMPS tip / converged FEM, l0 = 0.25 mm (80 x 16 x 16 voxels)", hmr[0.25e-3], converged, 0.02,
+            "the goal's 2 %, met where the beam is 16 voxels deep (HMPS's error is first order in l0)"),
+        at_least(study, "HMPS observed convergence rate (l0 = 1, 0.5, 0.25 mm)", hrate2, 0.8,
+                 "first order measured (1.00 on 2026-12-17); 0.8 leaves room for a pre-asymptotic level"),
+        rel(study, "HMPS extrapolated tip / converged FEM", h_extra, converged, 0.005,
+            "HMPS converges to the FEM's limit: the 1 mm error is the method's discretisation error, not a bias"),
     ]
     res.seconds = time.perf_counter() - t0
     return res
