@@ -42,7 +42,7 @@ from voxel.model import DESIGN, VoxelModel
 from voxel.response import Response
 from voxel.topology import parts
 
-from . import pictures, rules
+from . import pictures, rules, stops
 from . import runfolder as rf
 from .faults import RunFailure, solver_failure_types
 from .stability import judge_path
@@ -136,13 +136,14 @@ HELD_PREFIX = "backend_"
 #: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
 #: long the run goes on.  Everything else (the model, the material, the backend, the load
 #: factor, the optimiser's targets, rates and filter) defines the run and is checked.
-RESUMABLE = "[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify and initial (read only when a run starts)"
+RESUMABLE = ("[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify, stop_unreached, time_budget_s "
+             "and initial (read only when a run starts)")
 
 
 def fixed_settings(config: Config) -> dict[str, str]:
     """The settings a resume may not change, per table, as text (see :data:`RESUMABLE`)."""
     opt = dataclasses.asdict(config.optimizer)
-    for k in ("steps", "stop_on_repeat", "certify", "second_start", "initial"):
+    for k in ("steps", "stop_on_repeat", "certify", "second_start", "initial", "stop_unreached", "time_budget_s"):
         opt.pop(k, None)
     if config.problem.dumper is not None:  # its canonical text (a box: the STL path absolute, whatever folder the config sits in)
         model = "\n".join(config.problem.dumper(config.model.params))
@@ -346,7 +347,10 @@ class CAIESO:
         :attr:`stop_requested`; then the folder holds that step's checkpoint and no report).
 
         ``stop_when(run)``: asked after each step; a non-empty answer ends the run there, as
-        its stop reason (e.g. a benchmark's shorter budget that a stable design already met)."""
+        its stop reason (e.g. a benchmark's shorter budget that a stable design already met),
+        after the configuration's own ends (``[optimizer] time_budget_s``, ``stop_unreached``:
+        :func:`optimize.stops.from_config`)."""
+        stop_when = stops.from_config(self.opt, stop_when)
         while True:
             while not self.finished:
                 self.advance()
@@ -793,7 +797,12 @@ def _settings(text: str | Path) -> list[str]:
     # default: the runs differ only after the first start ends with no best, which a resume
     # then goes on from (docs/optimize.md)
     # (and [optimizer] initial, written since issue 24, reads as its default "full" when absent)
-    return [line for line in text.splitlines() if not line.lstrip().startswith("#") and line.replace(" ", "") not in ('second_start="corridor"', 'initial="full"')]
+    # (and [optimizer] stop_unreached and time_budget_s, since 2026-12-17, as their defaults)
+    return [line for line in text.splitlines() if not line.lstrip().startswith("#") and line.replace(" ", "") not in _NEW_DEFAULTS]
+
+
+#: Lines of keys added since run folders were first written, at their defaults (:func:`_settings`).
+_NEW_DEFAULTS = ('second_start="corridor"', 'initial="full"', "stop_unreached=false", "time_budget_s=0.0")
 
 
 def _start_of(folder: Path) -> str:

@@ -59,7 +59,7 @@ def test_from_full_budget_stops_a_run_that_never_reaches_the_target() -> None:
     import math
     from types import SimpleNamespace
 
-    from validation.paper import from_full_budget
+    from optimize.stops import from_full_budget
 
     n = 33560
     run = SimpleNamespace(reached_target=False, n_design=n, n_target=math.ceil(0.05 * n), opt=SimpleNamespace(removal_rate=0.05, removal_mode="relative"), step=0)

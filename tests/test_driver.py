@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,8 @@ import pytest
 
 from optimize import backend_from_config, rules
 from optimize import runfolder as rf
-from optimize.driver import CAIESO, run_in_folder
+from optimize import stops
+from optimize.driver import CAIESO, run_in_folder, same_run
 from voxel import io
 from voxel.config import load_text
 from voxel.topology import parts
@@ -167,6 +169,43 @@ def test_stop_when_ends_a_run_with_its_reason(tmp_path: Path) -> None:
     assert len((tmp_path / "r" / "history.csv").read_text().splitlines()) == 1 + 3 and (tmp_path / "r" / "report.md").exists()
     again = run_in_folder(config(steps=50), tmp_path / "r", None, ["test"], resume=True)  # the checkpoint says finished
     assert again.step == 3 and again.stop_reason == "enough"
+
+
+def test_config_time_budget_ends_a_run_as_the_studies_budget_did(tmp_path: Path) -> None:
+    # [optimizer] time_budget_s: a budget smaller than one step ends the run after its first
+    # step, with the reason the initial-shape study's budget gives (optimize.stops.within)
+    cfg = load_text(CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "time_budget_s = 1e-6\n", "test.toml")
+    run = run_in_folder(cfg, tmp_path / "r", None, ["test"])
+    assert run.finished and run.step == 1 and stops.budget_stopped(run)
+    # resumed, the finished run is only reloaded (as with stop_when)
+    again = run_in_folder(cfg, tmp_path / "r", None, ["test"], resume=True)
+    assert again.step == 1 and stops.budget_stopped(again) and again.times == run.times
+    # without the budget the same configuration goes on past it (the budget was the end)
+    free = run_in_folder(config(steps=50), tmp_path / "free", None, ["test"])
+    assert free.step > 1 and not stops.budget_stopped(free)
+    # an old folder's resolved config (written before the keys existed) is the same run as one
+    # with the keys at their defaults
+    plain = config(steps=2)
+    old = run_in_folder(plain, tmp_path / "old", None, ["test"])
+    text = (old.run / "config.resolved.toml").read_text()
+    (old.run / "config.resolved.toml").write_text("\n".join(l for l in text.splitlines() if not l.startswith(("stop_unreached", "time_budget_s"))) + "\n")
+    assert same_run(plain, old.run, None)
+
+
+def test_config_stop_unreached_is_the_paper_studys_deadline() -> None:
+    from types import SimpleNamespace
+
+    n = 33560
+    opt = load_text(CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "stop_unreached = true\n", "t.toml").optimizer
+    opt = dataclasses.replace(opt, volume_ratio=0.05, removal_rate=0.05)  # the block's paper settings
+    stop = stops.from_config(opt)
+    run = SimpleNamespace(reached_target=False, n_design=n, n_target=math.ceil(0.05 * n), opt=opt, step=0, times={"analysis": 0.0})
+    k = math.ceil(math.log(0.05) / math.log(0.95))  # plain IESO at lambda 0.05 to 5 %: 59 steps
+    run.step = k + 49
+    assert stop(run) == ""
+    run.step = k + 50
+    assert stop(run) == stops.from_full_budget(50)(run) and "not reached" in stop(run)
+    assert stops.from_config(dataclasses.replace(opt, stop_unreached=False)) is None  # neither key: no rule
 
 
 def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:

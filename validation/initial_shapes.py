@@ -46,13 +46,14 @@ from typing import Any
 import numpy as np
 
 from optimize.driver import CAIESO, design_hash, run_in_folder
+from optimize.stops import budget_stopped, from_full_budget, within
 from voxel import io
 from voxel.config import load_text
 from voxel.model import DESIGN, VoxelModel
 
 from .cases import CA_RUN, MIN_STRETCH, RATE, VOLUME, choose_pad, failure_load, model_text, small_design_of
 from .checks import StudyResult, at_least, info
-from .paper import _certified, block_load_scale, from_full_budget
+from .paper import _certified, block_load_scale
 from .topology import design_iou
 
 log = logging.getLogger(__name__)
@@ -78,30 +79,6 @@ SCALES: dict[str, dict[str, Any]] = {
     # has 1 h (3 600 s) of steps; what a run does not reach in it is reported as such
     "full-3d": {"block": 1.0, "steps": 50, "loads": "small", "which": (2,), "budget_s": 3600.0},
 }
-
-
-#: The stop reason :func:`within` gives a run, as its start (the study and its pictures tell such a run by it).
-BUDGET_STOP = "the run's time budget spent"
-
-
-def budget_stopped(run: CAIESO) -> bool:
-    """Whether :func:`within` ended ``run``."""
-    return run.stop_reason.startswith(BUDGET_STOP)
-
-
-def within(budget_s: float | None, stop: Any) -> Any:
-    """``stop`` (a ``stop_when`` of :meth:`optimize.driver.CAIESO.run_to_end`), and also an end
-    once the run's steps have taken ``budget_s`` seconds in all (resumed steps included: the
-    checkpoint keeps the times)."""
-    if budget_s is None:
-        return stop
-
-    def both(opt: CAIESO) -> str:
-        spent = sum(opt.times.values())
-        if spent >= budget_s:
-            return f"{BUDGET_STOP}: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} s)"
-        return stop(opt)
-    return both
 
 
 def start_config(scale: float, width: int, alpha: float, steps: int, start: str, rate: float = RATE["corner_block"]) -> str:

@@ -55,7 +55,7 @@ import numpy as np
 
 from optimize import runfolder as rf
 from optimize.driver import CAIESO, run_in_folder
-from optimize.rules import removal_count
+from optimize.stops import from_full_budget
 from voxel import io
 from voxel.config import load_text
 from voxel.model import VoxelModel
@@ -164,29 +164,6 @@ def plan(scale: str = "smoke", out: Path | None = None) -> list:
         jobs.append(small_design_job("corner_block", cfg["block"], pad.width, base / "block-pad" / f"small-pad{pad.width}"))
         jobs += [_block_case_job(cfg, base, case, pad.width)[0] for case in cfg.get("block_cases", ("case1", "case2"))]
     return jobs
-
-
-def from_full_budget(steps: int) -> Any:
-    """A ``stop_when`` for a run from the full domain: end it if the target is not reached by the
-    step at which plain IESO reaches it plus the CA-IESO budget ``steps`` (the stability rule
-    grows designs that fail, and at a load no design at the target carries it would otherwise
-    go on to the driver's 2 000-step guard).  Once the target is reached the budget counts as
-    usual."""
-    plain: dict[str, int] = {}
-
-    def stop(opt: CAIESO) -> str:
-        if opt.reached_target:
-            return ""
-        if "k" not in plain:
-            n, k = opt.n_design, 0
-            while n > opt.n_target:
-                n -= max(1, removal_count(n, opt.n_target, opt.opt.removal_rate, opt.opt.removal_mode, opt.n_design))
-                k += 1
-            plain["k"] = k
-        if opt.step >= plain["k"] + steps:
-            return f"the target not reached in {opt.step} steps (plain IESO reaches it in {plain['k']}, then the {steps}-step CA-IESO budget)"
-        return ""
-    return stop
 
 
 def paper_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:

@@ -125,6 +125,12 @@ class OptimizerConfig:
         "from a second start: 'corridor' (the target volume in straight bands from the load to the supports, optimize.rules.corridor_start) or 'none'",
         choices=("corridor", "none"))
     certify: bool = param(True, bool, "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and limit: certificate.json)")
+    stop_unreached: bool = param(
+        False, bool, "end a run that has not reached the target by the step at which plain IESO would reach it plus the CA-IESO budget `steps` "
+        "(a judged run from the full domain whose growth keeps it above the target; optimize.stops.from_full_budget)")
+    time_budget_s: float = param(
+        0.0, float, "end the run after the step that brings its steps' summed time [s] to this budget, resumed steps included; its best so far "
+        "is reported and certified (0: no budget; a budget makes the run depend on the machine's speed)", ge=0.0)
     initial: str = param(
         "full", str, "where the run starts (method 2): 'full' (the whole design domain), a design file (.npz as the tool saves it, .vtu as it "
         "exports it), an .stl solid in metres in the model's frame (voxelised: centres inside), or a named pre-cut shape of the problem "
