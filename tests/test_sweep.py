@@ -250,3 +250,30 @@ def test_the_paper_study_runs_in_waves_on_dask_and_gives_the_serial_report(tmp_p
     out = capsys.readouterr().out
     assert "wave 2:" in out and "wave 3:" not in out and out.count(": done") == 5  # every run of the plan went to the workers
     assert _report_numbers(tmp_path / "serial") == _report_numbers(tmp_path / "dask") and _report_numbers(tmp_path / "serial")
+
+
+@pytest.mark.slow
+def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: Path) -> None:
+    # issue 27, item 4: the initial-shape study's grid (starts x loads) written as a sweep file
+    # (benchmarks/initial_shapes_sweep.py: the study's configuration as the base, its by-code
+    # ends as [optimizer] stop_unreached / time_budget_s, the small design as a file) runs the
+    # study's runs: every point's history equals the study's run of the same start and load.
+    # Slow: the smoke study and the sweep, 75 s each on the 2-core VM (2026-12-17, loaded)
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import initial_shapes_sweep as iss
+    from validation.initial_shapes import folder_of, initial_shapes_study
+
+    initial_shapes_study("smoke", tmp_path / "study")
+    points = iss.write_sweep(tmp_path / "ish.toml", "smoke", tmp_path / "study")
+    assert len(points) == 4 and {q["start"] for q in points} == {"small", "shell", "legs", "frustum"}
+    assert main(["sweep", str(tmp_path / "ish.toml"), "-o", str(tmp_path / "sweep")]) == 0
+    sweep = sw.load_sweep(tmp_path / "ish.toml")
+    for p, q in zip(sweep.points, points):
+        mine = (tmp_path / "sweep" / "points" / p.name / "history.csv").read_text().splitlines()
+        theirs = (folder_of(tmp_path / "study" / "initial-shapes", q["start"], q["load"]) / "history.csv").read_text().splitlines()
+        cols = lambda rows: [r.split(",")[:8] for r in rows]  # noqa: E731 (step .. strain energy: not the times)
+        assert cols(mine) == cols(theirs), q["start"]
+    table = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", tmp_path / "study")
+    assert "designs differ" not in table and table.count(f"| {points[0]['load']:.0f}x |") == 4  # a row per start
