@@ -28,7 +28,7 @@ from optimize import runfolder as rf
 from optimize import sweep as sw
 from optimize.driver import run_in_folder, same_run, start_solid
 from validation.checks import StudyResult
-from validation.initial_shapes import STARTS, SCALES, folder_of, job_of, setup, table
+from validation.initial_shapes import SCALES, SMALL_RULE, STARTS, folder_of, job_of, setup, table
 from validation.paper import _certified
 from voxel import DESIGN, io
 from voxel.config import dumps, load_text
@@ -62,7 +62,7 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
     small = side / "small.npz"
     shutil.copyfile(base_dir / "block-pad" / f"small-pad{st['pad'].width}" / "best.npz", small)
     # the base: the study's configuration of its first pre-cut run, without the load and the start
-    first = job_of(st["scale"], st["pad"].width, st["loads"][0], st["steps"], STARTS[1], base_dir / "unused", st["small"], st["rate"], st["budget_s"])
+    first = job_of(st["scale"], st["pad"].width, st["loads"][0], st["steps"], STARTS[1], base_dir / "not-run", st["small"], st["rate"], st["budget_s"])  # only its config is used
     text = dumps(first.config)
     lines = [ln for ln in text.splitlines() if not ln.replace(" ", "").startswith(("initial=", "load_factor=", "stop_unreached=", "time_budget_s="))]
     out = []
@@ -80,7 +80,7 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
             f"# written by: python benchmarks/initial_shapes_sweep.py --write-sweep {path} --scale {scale} --study {study}",
             "#",
             f"# The corner block at scale {st['scale']:g}, pad {st['pad'].width} x {st['pad'].width}; loads = the small design's judged failure",
-            f"# ({st['small_failure']['failure']!r}) x (1/6, 1/2, 1) to 3 digits, as the study; four starts: the small design",
+            f"# ({st['small_failure']['failure']!r}) x ({', '.join(f'{SMALL_RULE[k]:.3g}' for k in SCALES[scale]['which'])}) to 3 digits, as the study; four starts: the small design",
             "# (copied beside this file) and the pre-cut models.  The study's by-code ends are the base's",
             "# [optimizer] stop_unreached and time_budget_s.  The points are listed longest first (the",
             "# study's runs' step times), so that the workers end together.", "",
