@@ -31,7 +31,7 @@ from fem_reference import LinearFEMBackend
 from hmps import HMPSBackend
 from optimize.driver import run_in_folder
 from validation.arbiter import cached_arbiter
-from validation.topology import design_iou
+from validation.topology import CASES, design_iou, ieso_config
 from voxel import DESIGN, io
 from voxel.config import load_text
 
@@ -51,11 +51,10 @@ def run_config(spec: str, scale: float):  # noqa: ANN201
             hmps = f'[solver.hmps]\nsensitivity = "{o.split("=", 1)[1]}"\n'
         else:
             raise SystemExit(f"{spec}: unknown option {o!r} (rb=R, avg, sensitivity=S)")
-    full = scale >= 0.5  # the study's half and full block; below it its smoke case
-    text = (f'[model]\nproblem = "corner_block"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n{hmps}'
-            f"[optimizer]\nvolume_ratio = {0.05 if full else 0.1}\nremoval_rate = 0.05\nca_rate = 0.05\nfilter_radius = {rb}\n"
-            f'history_average = {"true" if avg else "false"}\nsteps = {20 if full else 0}\nstability = "off"\n')
-    return load_text(text, f"<topology_paths {spec}>")
+    # the study's half and full block from scale 0.5 up; below it its smoke case (CASES)
+    _, _, volume, rate, steps = next(c for c in CASES["half-3d" if scale >= 0.5 else "smoke"] if c[0] == "corner_block")
+    extra = f'history_average = {"true" if avg else "false"}\nstability = "off"\n'
+    return ieso_config("corner_block", scale, volume, rate, steps, backend, hmps, extra=extra, filter_radius=rb)
 
 
 def main() -> None:

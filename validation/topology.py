@@ -74,14 +74,16 @@ ARBITER_KS_DEFAULT = (2, 3, 4)
 EXTRA_OPTIMIZER = {"corner_block": 'history_average = true\nstability = "off"\n'}
 
 
-def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "", extra: str | None = None) -> Config:
+def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "", extra: str | None = None,
+                filter_radius: float = 3.0) -> Config:
     """The study's IESO settings for one case: the paper's, plus ``extra`` (more ``[optimizer]``
     TOML; default :data:`EXTRA_OPTIMIZER` of the problem, ``""`` for the paper's alone)
-    (``solver_tables``: more TOML after ``[solver]``, e.g. ``[solver.hmps]``)."""
+    (``solver_tables``: more TOML after ``[solver]``, e.g. ``[solver.hmps]``; ``filter_radius``:
+    r_b [l0], the paper's 3 unless a benchmark perturbs it)."""
     extra = EXTRA_OPTIMIZER.get(problem, "") if extra is None else extra
     return load_text(
         f'[model]\nproblem = "{problem}"\nscale = {scale}\n[solver]\nbackend = "{backend}"\n{solver_tables}'
-        f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = 3.0\nsteps = {steps}\n{extra}",
+        f"[optimizer]\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = {filter_radius!r}\nsteps = {steps}\n{extra}",
         f"<topology {problem} {backend}>",
     )
 
