@@ -13,12 +13,16 @@ the ends the study gives its runs by code are the base's ``[optimizer] stop_unre
 ``time_budget_s`` (``optimize.stops``).  ``--from-sweep`` prints the study's table from the
 sweep's point folders (no analysis: each finished run is reloaded), and ``--against DIR`` also
 compares each point with the study's own run in ``DIR/initial-shapes``: the best step and C, to
-the bit where the runs are the same.
+the bit where the runs are the same.  Run folders do not outlive a session's machine, so
+``--against-report docs/validation/results.json`` compares each point with the committed
+report's data of the study instead (the same start and load: steps, best step, C, designs at
+the target, the margins), and the small design's hash with the report's.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import shutil
 import sys
@@ -26,7 +30,7 @@ from pathlib import Path
 
 from optimize import runfolder as rf
 from optimize import sweep as sw
-from optimize.driver import run_in_folder, same_run, start_solid
+from optimize.driver import design_hash, run_in_folder, same_run, start_solid
 from validation.checks import StudyResult
 from validation.initial_shapes import SCALES, SMALL_RULE, STARTS, folder_of, job_of, setup, table
 from validation.paper import _certified
@@ -114,9 +118,10 @@ def _reload(folder: Path):  # noqa: ANN202
     return run if run.finished else None
 
 
-def from_sweep(out: Path, sweep_file: Path, against: Path | None = None) -> str:
+def from_sweep(out: Path, sweep_file: Path, against: Path | None = None, report: Path | None = None) -> str:
     """The study's Markdown table from a sweep folder (and, with ``against``, each point beside
-    the study's own run of the same start and load)."""
+    the study's own run of the same start and load; with ``report``, beside the committed
+    report's data of that run, :func:`against_report`)."""
     sweep = sw.load_sweep(sweep_file)
     res = StudyResult("initial-shapes")
     loads: list[float] = []
@@ -144,7 +149,59 @@ def from_sweep(out: Path, sweep_file: Path, against: Path | None = None) -> str:
                              f"designs {'identical' if same else 'differ'}")
             else:
                 lines.append(f"- {start} at {alpha:.0f}x: the study's run {theirs} has no best design (sweep: {run.best and run.best['step']})")
+    if report is not None:
+        small = next((Path(out) / "points" / p.name / "initial.npz" for p in sweep.points
+                      if str(p.values["optimizer.initial"]).endswith(".npz")), None)
+        lines += against_report(res.data, Path(report), small)
     return "\n".join(table(res.data, loads) + ([""] + lines if lines else []))
+
+
+#: The per-run columns compared with the committed report: (data key, relative tolerance or
+#: None for equality).  C is compared to 1e-6 relative: the half-scale sweep's C matched the
+#: study's runs to 5e-9 (the code and thread counts changed since those runs), so 1e-6 says
+#: "the same design's compliance" without asking for the same bits.
+REPORT_COLUMNS: tuple[tuple[str, float | None], ...] = (
+    ("steps", None), ("best_step", None), ("compliance", 1e-6), ("designs_at_target", None),
+    ("stable_at_target", None), ("margin_hmps", None), ("margin_fem", None))
+
+
+def against_report(data: dict, report: Path, small: Path | None = None) -> list[str]:
+    """Each run of ``data`` beside the committed report's run of the same start and load.
+
+    Parameters
+    ----------
+    data : dict
+        The study's data as :func:`from_sweep` gathers it (keys ``start@load``).
+    report : Path
+        A report's ``results.json`` (``hmps-validate``); its ``initial-shapes`` study holding
+        the same keys is the one compared with.
+    small : Path or None
+        The small design the sweep started from; its hash is compared with the report's.
+
+    Returns
+    -------
+    list of str
+        Markdown lines: one per run, each column that differs named with both values.
+    """
+    studies = [s for s in json.loads(Path(report).read_text())["studies"] if s["name"] == "initial-shapes"]
+    keys = [k for k in data if "@" in k and not k.startswith("iou@")]
+    theirs = next((s for s in studies if all(k in s["data"] for k in keys)), None)
+    if theirs is None:
+        return [f"- {report}: no initial-shapes study with the runs {', '.join(keys)}"]
+    td = theirs["data"]
+    lines = [f"- against the report {report} (its study of {theirs.get('date', '?')}, scale {theirs.get('scale', '?')}):"]
+    if small is not None and small.exists():
+        h = design_hash(io.load_design(small).solid)
+        lines.append(f"  - small design {h}: {'the same as' if h == td['small']['design'] else 'differs from'} the report's {td['small']['design']}")
+    for k in keys:
+        diffs = []
+        for col, rtol in REPORT_COLUMNS:
+            a, b = data[k].get(col), td[k].get(col)
+            same = a == b if (rtol is None or a is None or b is None) else abs(a - b) <= rtol * abs(b)
+            if not same:
+                diffs.append(f"{col} {a!r} (report {b!r})")
+        lines.append(f"  - {k}: " + ("the same " + ", ".join(c for c, _ in REPORT_COLUMNS) if not diffs else "; ".join(diffs)))
+    return lines
 
 
 def _study_best(folder: Path) -> str:
@@ -161,6 +218,7 @@ def main() -> int:
     p.add_argument("--from-sweep", type=Path, help="a sweep folder of the written file: print the study's table")
     p.add_argument("--sweep", type=Path, help="the sweep file --from-sweep reads")
     p.add_argument("--against", type=Path, help="the study's output folder to compare each point with")
+    p.add_argument("--against-report", type=Path, help="a report's results.json: compare each point with its study's data")
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.write_sweep:
@@ -171,7 +229,7 @@ def main() -> int:
     if args.from_sweep:
         if args.sweep is None:
             raise SystemExit("--from-sweep needs --sweep FILE")
-        print(from_sweep(args.from_sweep, args.sweep, args.against))
+        print(from_sweep(args.from_sweep, args.sweep, args.against, args.against_report))
     return 0
 
 

@@ -52,6 +52,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from voxel import initial
 from voxel.config import Config, ConfigError, dumps, from_data
 
 from . import runfolder
@@ -202,12 +203,29 @@ def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
             cfg.model_shape()  # a model that cannot be built at all (e.g. a scale too small) fails here, before anything runs
         except ConfigError as exc:
             raise SweepError(f"{source}: point #{i} ({label}): {str(exc).removeprefix(base_source + ': ')}") from None
+        _check_start_file(source, i, label, cfg.optimizer.initial, values, base_source)
         name = point_name(values)
         if name in names:
             raise SweepError(f"{source}: point #{i} ({label}) repeats an earlier point")
         names.add(name)
         points.append(Point(values, cfg, name))
     return Sweep(source, axes, tuple(points))
+
+
+def _check_start_file(source: str, i: int, label: str, start: str, values: dict[str, Any], base_source: str) -> None:
+    """A point's start file that does not exist fails the sweep before anything runs, saying
+    where it was looked for: a relative ``optimizer.initial`` is read from the *base*
+    configuration's folder (as in the base file itself), which a user may take for the sweep
+    file's; a file of that name beside the sweep file is named as the likely intent."""
+    if not initial.is_file(start) or Path(start).exists():
+        return
+    given = values.get("optimizer.initial")
+    hint = ""
+    if isinstance(given, str) and not Path(given).is_absolute() and base_source != source:
+        beside = Path(source).parent / given
+        hint = (f"; a relative path is read from the base configuration's folder {Path(base_source).parent}"
+                + (f" (there is a {beside}: give it relative to that folder, or absolute)" if beside.exists() else ""))
+    raise SweepError(f"{source}: point #{i} ({label}): [optimizer] initial: no such file {start}{hint}")
 
 
 # -- running one point ---------------------------------------------------------------------------

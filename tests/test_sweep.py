@@ -65,6 +65,20 @@ def test_bad_sweep_files_are_one_line_errors(tmp_path: Path) -> None:
     assert not (tmp_path / "out" / "points").exists() or not any((tmp_path / "out" / "points").iterdir())
 
 
+def test_a_missing_start_file_fails_the_sweep_before_anything_runs_and_says_where_it_looked(tmp_path: Path) -> None:
+    # a point's relative optimizer.initial is read from the base configuration's folder, not
+    # the sweep file's (docs/sweeps.md): a start file put beside the sweep file is named
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "base.toml").write_text(BASE)
+    (tmp_path / "start.npz").write_bytes(b"")  # beside the sweep file, where a user may think it is read from
+    (tmp_path / "sweep.toml").write_text('base = "sub/base.toml"\n[[point]]\n"optimizer.initial" = "start.npz"\n')
+    with pytest.raises(sw.SweepError, match=r"point #1 .*no such file .*sub.start\.npz; a relative path is read from the base configuration's folder .*there is a .*start\.npz"):
+        sw.load_sweep(tmp_path / "sweep.toml")
+    assert main(["sweep", str(tmp_path / "sweep.toml"), "-o", str(tmp_path / "out")]) == 2 and not (tmp_path / "out" / "points").exists()
+    (tmp_path / "sub" / "start.npz").write_bytes(b"")  # now where it is read from: the sweep file loads (the file is read when the point runs)
+    assert sw.load_sweep(tmp_path / "sweep.toml").points[0].config.optimizer.initial == str((tmp_path / "sub" / "start.npz").resolve())
+
+
 def test_a_sweep_on_two_dask_workers_equals_the_serial_one_and_is_not_rerun(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     path = _files(tmp_path)
     names = [p.name for p in sw.load_sweep(path).points]
@@ -265,7 +279,7 @@ def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: 
     import initial_shapes_sweep as iss
     from validation.initial_shapes import folder_of, initial_shapes_study
 
-    initial_shapes_study("smoke", tmp_path / "study")
+    study = initial_shapes_study("smoke", tmp_path / "study")
     points = iss.write_sweep(tmp_path / "ish.toml", "smoke", tmp_path / "study")
     assert len(points) == 4 and {q["start"] for q in points} == {"small", "shell", "legs", "frustum"}
     assert main(["sweep", str(tmp_path / "ish.toml"), "-o", str(tmp_path / "sweep")]) == 0
@@ -277,3 +291,19 @@ def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: 
         assert cols(mine) == cols(theirs), q["start"]
     table = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", tmp_path / "study")
     assert "designs differ" not in table and table.count(f"| {points[0]['load']:.0f}x |") == 4  # a row per start
+    # --against-report: the same comparison against a report's data (run folders do not outlive
+    # a session's machine): the study's own data as the "committed report" gives every run the
+    # same, and a C moved by 1e-5 relative (above the 1e-6 it allows) is named
+    import json
+
+    rec = {"name": "initial-shapes", "scale": "smoke", "date": "now", "data": study.data}
+    (tmp_path / "results.json").write_text(json.dumps({"studies": [rec]}, default=str))
+    lines = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", report=tmp_path / "results.json").splitlines()
+    runs = [ln for ln in lines if ln.startswith("  - ") and "@" in ln]
+    assert len(runs) == 4 and all(": the same steps" in ln for ln in runs), runs
+    assert any("small design" in ln and "the same as" in ln for ln in lines)
+    key = next(k for k in study.data if "@" in k and study.data[k].get("compliance"))
+    study.data[key]["compliance"] *= 1 + 1e-5
+    (tmp_path / "results.json").write_text(json.dumps({"studies": [rec]}, default=str))
+    lines = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", report=tmp_path / "results.json").splitlines()
+    assert [ln for ln in lines if ln.startswith(f"  - {key}:")][0].count("compliance") == 1
