@@ -78,7 +78,7 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
     # a point's path is read from its base configuration's folder (the side folder), not the sweep file's
     points = [{"start": start, "load": alpha, "initial": "small.npz" if start == "small" else start,
                "study_folder": str(folder_of(base_dir, start, alpha))} for alpha in st["loads"] for start in STARTS]
-    # longest first (the study's own runs' step times, where it has them), so that workers end together
+    # longest first (the study's own runs' step and certificate times, where it has them), so that workers end together
     points.sort(key=lambda q: -_run_seconds(Path(q["study_folder"])))
     head = ["# The initial-shape study (method 2, validation.initial_shapes) at scale " + scale + " as a sweep of hmps-topopt sweep;",
             f"# written by: python benchmarks/initial_shapes_sweep.py --write-sweep {path} --scale {scale} --study {study}",
@@ -87,7 +87,7 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
             f"# ({st['small_failure']['failure']!r}) x ({', '.join(f'{SMALL_RULE[k]:.3g}' for k in SCALES[scale]['which'])}) to 3 digits, as the study; four starts: the small design",
             "# (copied beside this file) and the pre-cut models.  The study's by-code ends are the base's",
             "# [optimizer] stop_unreached and time_budget_s.  The points are listed longest first (the",
-            "# study's runs' step times), so that the workers end together.", "",
+            "# study's runs' step and certificate times), so that the workers end together.", "",
             f'base = "{side.name}/base.toml"', ""]
     body = []
     for q in points:
@@ -97,11 +97,17 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
 
 
 def _run_seconds(folder: Path) -> float:
-    """A run folder's summed step times [s] (``history.csv``: analysis, update, output); 0 without one."""
+    """A run folder's summed step times [s] (``history.csv``: analysis, update, output) and its
+    certificate's (``certificate.json``); 0 without them.  The certificate counts: at full scale
+    the small design's took 2 608 s after its 3 635 s of steps, the longest point by far."""
     path = folder / "history.csv"
-    if not path.exists():
-        return 0.0
-    return sum(float(r["analysis_s"]) + float(r["update_s"]) + float(r["output_s"]) for r in rf.read_history(path))
+    steps = sum(float(r["analysis_s"]) + float(r["update_s"]) + float(r["output_s"]) for r in rf.read_history(path)) if path.exists() else 0.0
+    cert = folder / "certificate.json"
+    try:
+        seconds = json.loads(cert.read_text()).get("seconds", {}) if cert.exists() else {}
+    except (OSError, ValueError):
+        seconds = {}
+    return steps + sum(float(v) for v in seconds.values())
 
 
 def _reload(folder: Path):  # noqa: ANN202
