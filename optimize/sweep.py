@@ -279,7 +279,7 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
     hist = runfolder.read_history(folder / "history.csv") if (folder / "history.csv").exists() else []
     row["steps"] = len(hist)
     row["wall_s"] = round(sum(float(state.get("times", {}).get(k, 0.0)) for k in ("analysis", "update", "output")), 1)
-    row["status"] = "done" if state.get("finished") else ("running" if p.name in running else "pending")
+    row["status"] = "done" if _finished(folder, state) else ("running" if p.name in running else "pending")
     best = state.get("best")
     if best is not None:
         row["best_C_J"] = float(best["compliance"])
@@ -373,6 +373,15 @@ def _plots(sweep: Sweep, rows: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
+def _finished(folder: Path, state: dict[str, Any]) -> bool:
+    """A point is done when its run's last steps are in the checkpoint *and* its report is
+    written: the report comes after the best design's certificate (at full scale the block's
+    took 45 min after the steps), and a sweep stopped in between has a checkpoint that says
+    finished and no certificate; running the sweep again resumes such a point, which reloads
+    the run and certifies it (2026-12-18: it was counted done and never certified)."""
+    return bool(state.get("finished")) and (folder / "report.md").exists()
+
+
 # -- running a sweep --------------------------------------------------------------------------
 def pending(sweep: Sweep, out: Path) -> list[Point]:
     """The points a run of the sweep still has to run or resume (not finished, or failed)."""
@@ -381,7 +390,7 @@ def pending(sweep: Sweep, out: Path) -> list[Point]:
         folder = out / "points" / p.name
         try:
             state, _, _ = runfolder.load_checkpoint(folder / runfolder.CHECKPOINT)
-            finished = bool(state.get("finished")) and not (folder / FAILED).exists()
+            finished = _finished(folder, state) and not (folder / FAILED).exists()
         except (OSError, ValueError, KeyError, runfolder.RunFolderError):
             finished = False
         if not finished:
@@ -426,15 +435,45 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
 def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple]) -> Iterator[tuple[str, Any, BaseException | None]]:
     """``fn(*args)`` for each ``key: args`` of ``calls`` as one task on ``client`` (retried twice
     if its worker dies); yields ``(key, result, None)`` or ``(key, None, error)`` as they finish.
-    What a sweep's points and a study's plan both run through."""
+    What a sweep's points and a study's plan both run through.
+
+    On a local cluster of :func:`local_client` the tasks are handed out in the order of
+    ``calls``, one per worker thread, the next when one finishes: Dask assigns a group of at
+    most twice as many tasks as threads to workers at once, round-robin (they are not
+    "root-ish"), so a short point could wait behind a long one on a busy worker while another
+    worker took a later point (the full-scale initial-shape sweep, 2026-12-18: the frustum queued
+    behind the small design's 45-min certificate).  On an existing cluster (``--scheduler``)
+    every task is submitted at once: its scheduler, and an adaptive cluster's scaling, see them all.
+    """
     from distributed import as_completed
 
-    futures = {client.submit(fn, *args, key=key, pure=False, retries=2): key for key, args in calls.items()}
-    for fut in as_completed(futures):
+    limit = in_flight(client)
+    queue = list(calls.items())
+    submit = lambda key, args: client.submit(fn, *args, key=key, pure=False, retries=2)  # noqa: E731
+    first, queue = (queue, []) if limit is None else (queue[:limit], queue[limit:])
+    futures = {submit(key, args): key for key, args in first}
+    running = as_completed(list(futures))
+    for fut in running:
+        if queue:
+            key, args = queue.pop(0)
+            nxt = submit(key, args)
+            futures[nxt] = key
+            running.add(nxt)
         try:
             yield futures[fut], fut.result(), None
         except Exception as exc:  # noqa: BLE001  (the caller records or raises it)
             yield futures[fut], None, exc
+
+
+def in_flight(client: Any) -> int | None:
+    """How many tasks :func:`completed` keeps handed out at once: the worker threads of a local
+    cluster this process started (:func:`local_client`), None (all at once) for any other."""
+    from distributed import LocalCluster
+
+    if not isinstance(getattr(client, "cluster", None), LocalCluster):
+        return None
+    cluster = client.cluster
+    return max(1, sum(client.nthreads().values()), len(getattr(cluster, "worker_spec", {})))  # the spec: workers still starting count
 
 
 def busy_keys(client: Any) -> set[str]:

@@ -3,6 +3,7 @@ isolated, a finished sweep not rerun, a killed worker's point resumed elsewhere.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -98,6 +99,54 @@ def test_a_sweep_on_two_dask_workers_equals_the_serial_one_and_is_not_rerun(tmp_
     assert "4 finished, 0 to run" in capsys.readouterr().out
     assert stamps == {n: (tmp_path / "serial" / "points" / n / "history.csv").stat().st_mtime_ns for n in names}
     assert "| done |" in (tmp_path / "serial" / "summary.md").read_text() and (tmp_path / "serial" / "sweep_volume_ratio_removal_rate.png").exists()
+
+
+def test_a_point_stopped_during_its_certificate_is_certified_when_the_sweep_runs_again(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # a sweep stopped after a point's last step and before its certificate and report (at full
+    # scale the block's certificate takes 45 min) left a checkpoint that says finished: the
+    # point was counted done and never certified (2026-12-18).  Done now means the report is
+    # written; running the sweep again reloads the run (no step is redone) and certifies it.
+    base = BASE.replace('stability = "off"\n', "").replace("[solver]\n", "[solver]\nload_factor = 1000.0\n").replace("volume_ratio = 0.5", "volume_ratio = 0.9")
+    path = _files(tmp_path, 'base = "base.toml"\n[[point]]\n"solver.load_factor" = 1000.0\n', base)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "-o", str(out)]) == 0
+    (folder,) = list((out / "points").iterdir())
+    cert = json.loads((folder / "certificate.json").read_text())
+    history = (folder / "history.csv").read_text()
+    (folder / "certificate.json").unlink()  # as the stop left it: the steps finished, no certificate, no report
+    (folder / "report.md").unlink()
+    sweep = sw.load_sweep(path)
+    assert [p.name for p in sw.pending(sweep, out)] == [folder.name] and sw.point_row(sweep, sweep.points[0], out)["status"] == "pending"
+    capsys.readouterr()
+    assert main(["sweep", str(path), "-o", str(out)]) == 0
+    assert "0 finished, 1 to run" in capsys.readouterr().out
+    again = json.loads((folder / "certificate.json").read_text())
+    assert again["margin"] == cert["margin"] and again["design"] == cert["design"]  # the same design certified again, the same search
+    assert (folder / "history.csv").read_text() == history and (folder / "report.md").exists()  # no step redone
+    assert sw.point_row(sweep, sweep.points[0], out)["status"] == "done" and not sw.pending(sweep, out)
+
+
+def test_a_local_cluster_takes_the_points_in_the_sweep_files_order() -> None:
+    # Dask assigns a small group of tasks to its workers at once, round-robin: with the sweep
+    # file's points a (long), b, c, d (short) on 2 workers it queued c behind a and ran d first
+    # (the full-scale initial-shape sweep, 2026-12-18).  On a local cluster completed() hands out
+    # one task per worker thread in the file's order: c starts when b ends, before d and long
+    # before a ends.  Times are wall clock in one process tree; the margins are 0.5-2 s.
+    def nap(seconds: float) -> tuple[float, float]:
+        import time as t
+
+        t0 = t.time()
+        t.sleep(seconds)
+        return t0, t.time()
+
+    client = sw.local_client(2, 1)
+    try:
+        assert sw.in_flight(client) == 2
+        got = {k: r for k, r, e in sw.completed(client, nap, {"a": (3.0,), "b": (0.5,), "c": (0.5,), "d": (0.5,)})}
+    finally:
+        sw.disconnect(client)
+    assert sorted(got, key=lambda k: got[k][0]) == ["a", "b", "c", "d"]  # started in the file's order
+    assert got["c"][0] < got["a"][1] - 1.0 and got["c"][0] >= got["b"][1] - 0.1  # c took b's worker, not a queue behind a
 
 
 def _same_design(tmp: Path, name: str) -> bool:
@@ -294,8 +343,6 @@ def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: 
     # --against-report: the same comparison against a report's data (run folders do not outlive
     # a session's machine): the study's own data as the "committed report" gives every run the
     # same, and a C moved by 1e-5 relative (above the 1e-6 it allows) is named
-    import json
-
     rec = {"name": "initial-shapes", "scale": "smoke", "date": "now", "data": study.data}
     (tmp_path / "results.json").write_text(json.dumps({"studies": [rec]}, default=str))
     lines = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", report=tmp_path / "results.json").splitlines()
