@@ -419,20 +419,26 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
             done(p, run_point(text, folder))
             write_summary(sweep, out)
     else:
-        left = set(jobs)
-        for key, res, exc in completed(client, run_point, {k: (text, folder) for k, (_, text, folder) in jobs.items()}):
+        out_now: frozenset[str] = frozenset()
+
+        def handed(keys: set[str]) -> None:  # the summary says which points are out, from the start
+            nonlocal out_now
+            out_now = frozenset(jobs[k][0].name for k in keys)
+            write_summary(sweep, out, out_now)
+
+        for key, res, exc in completed(client, run_point, {k: (text, folder) for k, (_, text, folder) in jobs.items()}, handed):
             p = jobs[key][0]
-            left.discard(key)
             if exc is not None:  # a worker lost beyond its retries: recorded, the others go on
                 res = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "seconds": math.nan}
                 (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
                 (out / "points" / p.name / FAILED).write_text(json.dumps(res))
             done(p, res)
-            write_summary(sweep, out, frozenset(jobs[k][0].name for k in left & busy_keys(client)))
+            write_summary(sweep, out, out_now)
     return write_summary(sweep, out)
 
 
-def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple]) -> Iterator[tuple[str, Any, BaseException | None]]:
+def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple],
+              handed_out: Callable[[set[str]], None] | None = None) -> Iterator[tuple[str, Any, BaseException | None]]:
     """``fn(*args)`` for each ``key: args`` of ``calls`` as one task on ``client`` (retried twice
     if its worker dies); yields ``(key, result, None)`` or ``(key, None, error)`` as they finish.
     What a sweep's points and a study's plan both run through.
@@ -444,6 +450,7 @@ def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple]) -> I
     worker took a later point (the full-scale initial-shape sweep, 2026-12-18: the frustum queued
     behind the small design's 45-min certificate).  On an existing cluster (``--scheduler``)
     every task is submitted at once: its scheduler, and an adaptive cluster's scaling, see them all.
+    ``handed_out`` is called with the keys handed out and not yet finished, whenever they change.
     """
     from distributed import as_completed
 
@@ -452,13 +459,19 @@ def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple]) -> I
     submit = lambda key, args: client.submit(fn, *args, key=key, pure=False, retries=2)  # noqa: E731
     first, queue = (queue, []) if limit is None else (queue[:limit], queue[limit:])
     futures = {submit(key, args): key for key, args in first}
+    out = set(futures.values())
+    tell = handed_out or (lambda keys: None)
+    tell(set(out))
     running = as_completed(list(futures))
     for fut in running:
+        out.discard(futures[fut])
         if queue:
             key, args = queue.pop(0)
             nxt = submit(key, args)
             futures[nxt] = key
             running.add(nxt)
+            out.add(key)
+        tell(set(out))
         try:
             yield futures[fut], fut.result(), None
         except Exception as exc:  # noqa: BLE001  (the caller records or raises it)
@@ -474,11 +487,6 @@ def in_flight(client: Any) -> int | None:
         return None
     cluster = client.cluster
     return max(1, sum(client.nthreads().values()), len(getattr(cluster, "worker_spec", {})))  # the spec: workers still starting count
-
-
-def busy_keys(client: Any) -> set[str]:
-    """The keys of the tasks the workers hold now."""
-    return {k for keys in client.processing().values() for k in keys}
 
 
 def worker_threads(workers: int, cores: int | None = None) -> int:
@@ -558,5 +566,5 @@ def _read_token(path: str) -> str:
         return ""
 
 
-__all__ = ["Point", "Sweep", "SweepError", "busy_keys", "check_shared_folder", "completed", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
+__all__ = ["Point", "Sweep", "SweepError", "check_shared_folder", "completed", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
            "run_point", "run_sweep", "worker_threads", "write_summary"]

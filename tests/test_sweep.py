@@ -142,9 +142,11 @@ def test_a_local_cluster_takes_the_points_in_the_sweep_files_order() -> None:
     client = sw.local_client(2, 1)
     try:
         assert sw.in_flight(client) == 2
-        got = {k: r for k, r, e in sw.completed(client, nap, {"a": (3.0,), "b": (0.5,), "c": (0.5,), "d": (0.5,)})}
+        seen: list[set[str]] = []  # what the summary is told is out, as it changes
+        got = {k: r for k, r, e in sw.completed(client, nap, {"a": (3.0,), "b": (0.5,), "c": (0.5,), "d": (0.5,)}, seen.append)}
     finally:
         sw.disconnect(client)
+    assert seen[0] == {"a", "b"} and max(map(len, seen)) == 2 and seen[-1] == set() and {"a", "c"} in seen
     assert sorted(got, key=lambda k: got[k][0]) == ["a", "b", "c", "d"]  # started in the file's order
     assert got["c"][0] < got["a"][1] - 1.0 and got["c"][0] >= got["b"][1] - 0.1  # c took b's worker, not a queue behind a
 
