@@ -147,7 +147,10 @@ def test_a_local_cluster_takes_the_points_in_the_sweep_files_order() -> None:
     finally:
         sw.disconnect(client)
     assert seen[0] == {"a", "b"} and max(map(len, seen)) == 2 and seen[-1] == set() and {"a", "c"} in seen
-    assert sorted(got, key=lambda k: got[k][0]) == ["a", "b", "c", "d"]  # started in the file's order
+    # a and b are handed out together, one per worker: which of the two starts first is a race of
+    # milliseconds (CI, stop 37: b 'before' a), so the order asserted is {a, b}, then c, then d.
+    start = {k: got[k][0] for k in got}
+    assert max(start["a"], start["b"]) < start["c"] < start["d"]  # started in the file's order
     assert got["c"][0] < got["a"][1] - 1.0 and got["c"][0] >= got["b"][1] - 0.1  # c took b's worker, not a queue behind a
 
 
