@@ -30,6 +30,7 @@ from pathlib import Path
 
 from optimize import runfolder as rf
 from optimize import sweep as sw
+from optimize.certify import Certificate
 from optimize.driver import design_hash, run_in_folder, same_run, start_solid
 from validation.checks import StudyResult
 from validation.initial_shapes import SCALES, SMALL_RULE, STARTS, folder_of, job_of, setup, table
@@ -104,8 +105,8 @@ def _run_seconds(folder: Path) -> float:
     steps = sum(float(r["analysis_s"]) + float(r["update_s"]) + float(r["output_s"]) for r in rf.read_history(path)) if path.exists() else 0.0
     cert = folder / "certificate.json"
     try:
-        seconds = json.loads(cert.read_text()).get("seconds", {}) if cert.exists() else {}
-    except (OSError, ValueError):
+        seconds = Certificate.load(cert).seconds if cert.exists() else {}
+    except (OSError, ValueError, TypeError):  # unreadable, not JSON, or not a certificate's fields
         seconds = {}
     return steps + sum(float(v) for v in seconds.values())
 
