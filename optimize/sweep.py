@@ -290,9 +290,11 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
         row["error"] = str(state.get("stop_reason", ""))
     cert = folder / "certificate.json"
     if cert.exists():
+        from .certify import Certificate  # here: the summary of a sweep without certificates needs no solver
+
         try:
-            row["margin"] = float(json.loads(cert.read_text())["margin"])
-        except (ValueError, KeyError, TypeError):
+            row["margin"] = float(Certificate.load(cert).margin)
+        except (OSError, ValueError, TypeError):  # unreadable, not JSON, or not a certificate's fields
             pass
     return row
 

@@ -123,7 +123,8 @@ def test_a_point_stopped_during_its_certificate_is_certified_when_the_sweep_runs
     again = json.loads((folder / "certificate.json").read_text())
     assert again["margin"] == cert["margin"] and again["design"] == cert["design"]  # the same design certified again, the same search
     assert (folder / "history.csv").read_text() == history and (folder / "report.md").exists()  # no step redone
-    assert sw.point_row(sweep, sweep.points[0], out)["status"] == "done" and not sw.pending(sweep, out)
+    row = sw.point_row(sweep, sweep.points[0], out)
+    assert row["status"] == "done" and row["margin"] == cert["margin"] and not sw.pending(sweep, out)  # the summary's margin is the certificate's
 
 
 def test_a_local_cluster_takes_the_points_in_the_sweep_files_order() -> None:
