@@ -423,7 +423,9 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
     else:
         out_now: frozenset[str] = frozenset()
 
-        def handed(keys: set[str]) -> None:  # the summary says which points are out, from the start
+        def handed(keys: set[str]) -> None:
+            # the summary is rewritten whenever the points out change: from the start, and as
+            # each point finishes (its folder is written by then: it shows as done)
             nonlocal out_now
             out_now = frozenset(jobs[k][0].name for k in keys)
             write_summary(sweep, out, out_now)
@@ -434,8 +436,8 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
                 res = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "seconds": math.nan}
                 (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
                 (out / "points" / p.name / FAILED).write_text(json.dumps(res))
+                write_summary(sweep, out, out_now)  # the failure is recorded after the hand-out's rewrite
             done(p, res)
-            write_summary(sweep, out, out_now)
     return write_summary(sweep, out)
 
 
