@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 import numba
-import threadpoolctl
 import numpy as np
 import scipy.sparse.linalg as sla
 
@@ -38,6 +37,7 @@ from voxel.response import Response
 from numerics.multigrid import COARSEST_DOFS, VoxelMultigrid
 from numerics.eigen import lowest_eigenpairs, start_block
 from numerics.stiffness import THIN, AdaptedPreconditioner, Preconditioner, dofs_of
+from numerics.threads import one_blas_thread
 
 from . import kernels as K
 from .lattice import Lattice, build_lattice
@@ -229,7 +229,7 @@ def _numba_threads(n: int | None) -> Iterator[None]:
     the 2-core VM (2026-12-15), the full beam's multigrid Newton solve at 1x: 1.60 s with
     OpenBLAS's 2 threads, 0.74 s with one (a 65 k-entry dot 1 ms against 30 us).
     """
-    with threadpoolctl.threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         if n is None:
             yield
             return

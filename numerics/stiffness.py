@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
+from numba import njit, prange
 
 from voxel import topology
 from voxel.model import CORNERS, VoxelModel
@@ -220,6 +221,72 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
     del rows, cols, vals
     K.sort_indices()
     return K
+
+
+@njit(parallel=True, cache=True)
+def _hex8_apply(solid: np.ndarray, Ke: np.ndarray, corners: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:  # pragma: no cover - numba
+    """``y = K_0 x`` on the node grid, node by node (a gather: no write conflicts between threads)."""
+    nx, ny, nz = solid.shape
+    for i in prange(nx + 1):
+        for j in range(ny + 1):
+            for k in range(nz + 1):
+                a0 = a1 = a2 = 0.0
+                for c in range(8):  # the voxel whose corner c this node is
+                    vi, vj, vk = i - corners[c, 0], j - corners[c, 1], k - corners[c, 2]
+                    if vi < 0 or vj < 0 or vk < 0 or vi >= nx or vj >= ny or vk >= nz or not solid[vi, vj, vk]:
+                        continue
+                    for d in range(8):
+                        ii, jj, kk = vi + corners[d, 0], vj + corners[d, 1], vk + corners[d, 2]
+                        for q in range(3):
+                            xv = x[ii, jj, kk, q]
+                            a0 += Ke[3 * c, 3 * d + q] * xv
+                            a1 += Ke[3 * c + 1, 3 * d + q] * xv
+                            a2 += Ke[3 * c + 2, 3 * d + q] * xv
+                y[i, j, k, 0] = a0
+                y[i, j, k, 1] = a1
+                y[i, j, k, 2] = a2
+
+
+class StiffnessOperator:
+    """``K_0`` of a design on its free DOFs as a product, never assembled: what
+    :func:`stiffness_free` gives, at no set-up cost (the assembly of the full corner block at
+    fill 0.95 took 7-10 s, the judgement's largest set-up part; measured 2026-12-23,
+    benchmarks/RESULTS.md, issue 39) and no matrix held (~60 million entries there).
+
+    Parameters
+    ----------
+    model : VoxelModel
+    dofs : Dofs
+        Its numbering (:func:`dofs_of`).
+
+    Attributes
+    ----------
+    shape : (int, int)
+        ``(n_free, n_free)``.
+    """
+
+    def __init__(self, model: VoxelModel, dofs: Dofs) -> None:
+        self.model, self.dofs = model, dofs
+        self.Ke = np.ascontiguousarray(hex8_stiffness(model.material.E, model.material.nu, model.l0))
+        self.shape = (dofs.n_free, dofs.n_free)
+        self.dtype = np.dtype(np.float64)
+        self._solid = np.ascontiguousarray(model.solid)
+        self._corners = np.ascontiguousarray(CORNERS, dtype=np.int64)
+
+    def diagonal(self) -> np.ndarray:
+        """The diagonal on the free DOFs, (n,) [N/m] (:func:`hex8_diagonal`)."""
+        return hex8_diagonal(self.model, self.dofs)
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        """``K_0 x`` for a free-DOF vector ``x``, (n,) -> (n,) [N]."""
+        g = np.ascontiguousarray(self.dofs.to_grid(self.model, np.ravel(x)))
+        y = np.empty_like(g)
+        _hex8_apply(self._solid, self.Ke, self._corners, g, y)
+        return self.dofs.from_grid(y)
+
+    def operator(self, scale: float = 1.0) -> scipy.sparse.linalg.LinearOperator:
+        """``K_0 / scale`` as a :class:`scipy.sparse.linalg.LinearOperator`."""
+        return scipy.sparse.linalg.LinearOperator(self.shape, matvec=lambda x: self.matvec(x) / scale, dtype=np.float64)
 
 
 def hex8_diagonal(model: VoxelModel, dofs: Dofs) -> np.ndarray:

@@ -45,7 +45,7 @@ from voxel.topology import parts
 from . import pictures, rules, stops
 from . import runfolder as rf
 from .faults import RunFailure, solver_failure_types
-from .stability import judge_path
+from .stability import ParentPath, judge_path
 
 log = logging.getLogger(__name__)
 
@@ -133,17 +133,19 @@ class StepRecord:
 #: Checkpoint arrays of the backend's held state (:meth:`hmps.HMPSBackend.held_state`): a resumed
 #: run solves as an uninterrupted one, to the bit.
 HELD_PREFIX = "backend_"
+#: The checkpoint arrays of the last judgement's path (what it lends the next design's, judgement = "fast").
+PATH_PREFIX = "path_"
 #: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
 #: long the run goes on.  Everything else (the model, the material, the backend, the load
 #: factor, the optimiser's targets, rates and filter) defines the run and is checked.
-RESUMABLE = ("[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify, stop_unreached, time_budget_s "
+RESUMABLE = ("[solver.hmps], [solver.fem], and [optimizer] steps, stop_on_repeat, second_start, certify, stop_unreached, time_budget_s, judgement "
              "and initial (read only when a run starts)")
 
 
 def fixed_settings(config: Config) -> dict[str, str]:
     """The settings a resume may not change, per table, as text (see :data:`RESUMABLE`)."""
     opt = dataclasses.asdict(config.optimizer)
-    for k in ("steps", "stop_on_repeat", "certify", "second_start", "initial", "stop_unreached", "time_budget_s"):
+    for k in ("steps", "stop_on_repeat", "certify", "second_start", "initial", "stop_unreached", "time_budget_s", "judgement"):
         opt.pop(k, None)
     if config.problem.dumper is not None:  # its canonical text (a box: the STL path absolute, whatever folder the config sits in)
         model = "\n".join(config.problem.dumper(config.model.params))
@@ -245,6 +247,7 @@ class CAIESO:
         self.eta = 0.0  # weight of the buckling mode's energy in the sensitivity (stability rule)
         self.protected: np.ndarray | None = None  # voxels the last CA step added (kept through the next removal)
         self.prev_mode: np.ndarray | None = None  # the last judged lowest tangent mode (node grid), the next eigensolve's start
+        self.prev_path: ParentPath | None = None  # what the last judgement lends the next (judgement = "fast")
         self._mu_floor: float | None = None  # measured on the start's first judged design
         self.tabu: np.ndarray | None = None  # voxels whose removal made a stable design unstable (stability rule)
         self.stable_solid: np.ndarray | None = None  # the last stable design analysed, and its sensitivity
@@ -269,7 +272,8 @@ class CAIESO:
         rf.save_checkpoint(self.run / rf.CHECKPOINT, self._state(), self.response,
                            {"solid": self.solid, "prev_filtered": self.prev_filtered, "protected": self.protected, "prev_mode": self.prev_mode,
                             "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds}
-                           | {f"{HELD_PREFIX}{k}": v for k, v in held.items()})
+                           | {f"{HELD_PREFIX}{k}": v for k, v in held.items()}
+                           | ({} if self.prev_path is None else {f"{PATH_PREFIX}{k}": v for k, v in self.prev_path.arrays().items()}))
 
     def restore(self) -> None:
         """Continue from the run folder's checkpoint (history rows after it are dropped)."""
@@ -318,6 +322,8 @@ class CAIESO:
         self.solid = arrays["solid"].astype(bool)
         self.prev_filtered = arrays.get("prev_filtered")
         self.response = response
+        path = {k[len(PATH_PREFIX):]: v for k, v in arrays.items() if k.startswith(PATH_PREFIX)}
+        self.prev_path = ParentPath.from_arrays(path) if path else None
         held = {k[len(HELD_PREFIX):]: v for k, v in arrays.items() if k.startswith(HELD_PREFIX)}
         if held and hasattr(self.backend, "restore_held_state"):
             self.backend.restore_held_state(self.model, held)
@@ -391,9 +397,11 @@ class CAIESO:
         the path verdict (None when the run is not judged)."""
         if not self.judging:
             return self._ranked(m, self.backend.solve(m, load_factor=self.load_factor, initial=self.response)), None
-        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin)
+        parent = self.prev_path if self.opt.judgement == "fast" else None
+        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin, parent=parent)
         if v.mode is not None:
             self.prev_mode = v.mode_grid
+        self.prev_path = v.path
         return self._ranked(m, v.response), v
 
     def _ranked(self, m: VoxelModel, r):  # noqa: ANN001, ANN202

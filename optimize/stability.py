@@ -21,6 +21,13 @@ Two questions, two tools:
 * :func:`hmps_snap_factor` (certificates and validation): ramp an (imperfect) model in
   10 % steps until it snaps and bisect to 1 % (FORMULATION §5).
 
+The *fast* judgement of a run (issue 39, ``judge_path(..., parent=...)``): a design whose
+parent (the design judged before it, at the same load) was stable on a straight path is
+loaded at its design load alone, from the parent's state there, and kept stable if its own
+path is straight to :data:`STRAIGHT` and the tangent at the margin positive definite (the
+*short ramp*, :data:`SHORT_RAMP`); anything else, and every design whose parent lends
+nothing, is judged by the full ramp from zero (docs/optimize.md, "The fast judgement").
+
 A limit point followed closely by a stable branch (a *mild* snap: the full beam's 1.6x
 design, limit at 0.98 of its load, a stable branch 1.0 mm further) is what a coarse ramp
 steps over: the step lands on the upper branch, whose tangent is positive definite, and its
@@ -53,13 +60,13 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse.linalg as sla
-import threadpoolctl
 
 from voxel.model import VoxelModel
 from voxel.response import Response
 from numerics.corners import min_jacobian, min_stretch  # noqa: F401  (re-exported: the judgement's inversion and stretch tests)
 from numerics.eigen import lowest_eigenpairs, start_block
-from numerics.stiffness import THIN, Preconditioner, hex8_stiffness, stiffness_free
+from numerics.stiffness import THIN, Preconditioner, StiffnessOperator, hex8_stiffness
+from numerics.threads import one_blas_thread
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +153,60 @@ MODES = 1
 #: eigenvalue are what is used: 1e-3 gives it to ~1e-5 absolute, above) and the iteration cap.
 EIG_TOL = 1e-3
 EIG_MAXITER = 200
+#: The fast judgement (issue 39): each ramp point's static solve starts from the *parent*
+#: design's equilibrium at the same load (the design judged before, which differs by 1-2 % of
+#: its voxels), not from the ramp point below.  Newton then starts next to the answer, as the
+#: unjudged analysis of a run does (~2 % of a judgement's cost at full scale).  Every test of
+#: the full judgement is made on the state so reached, against the ramp point below, as
+#: before; the state is kept only if all pass with room to spare (:data:`SMOOTH`,
+#: :data:`BRANCH`), else the point is solved again from the ramp point below and judged
+#: exactly as the full judgement judges it (a *fallback*).  The rate and linear solves start
+#: from the parent's vectors too.  A parent that was not stable, or whose path was not
+#: smooth, lends nothing: its child is judged in full.  Off by default: measured along the
+#: half block's Case 1 run (2 500x, benchmarks/RESULTS.md, issue 39), Newton from the parent's
+#: state took *more* iterations than from the ramp point below on the curved paths where it
+#: applies (fill 0.05-0.13: 11-19 Newton / 137-221 CG iterations a judgement against 10-12 /
+#: 107-140), the removed voxels' neighbourhood relaxing locally where the point below is a
+#: smooth load increment; the short ramp (:data:`SHORT_RAMP`) takes the straight paths.
+PARENT_START = False
+#: The short ramp on a straight path (:data:`STRAIGHT`); off: every design the whole ramp.
+SHORT_RAMP = True
+#: A parent-started ramp step is kept only if its secant (load-point displacement over load
+#: factor) is at most this many times the larger end rate, below the full judgement's
+#: :data:`HUMP` (1.1), where a step is halved.  On a monotone path the secant lies between
+#: the end rates (ratio <= 1; measured on softening paths 0.90-0.99); a linear path gives 1 to
+#: the rates' accuracy (RATE_TOL), so 1.0 itself would be a knife edge: 2 % above it is solver
+#: noise, not a hump.  A step above it is judged from the ramp point below, in full.
+SMOOTH = 1.02
+#: ... and only if the whole field moved as the tangent says: the trapezoid of the two end
+#: rate vectors (``K_t^-1 q`` at each end: the path's derivative on a smooth path) predicts
+#: the step's displacement to this fraction of its norm.  A solve that landed on another
+#: branch moved by a jump that no tangent explains; a smooth step's trapezoid error is of
+#: the order of the step squared times the path's third derivative over twelve (measured on
+#: the runs: benchmarks/RESULTS.md, issue 39).
+BRANCH = 0.1
+#: The short ramp (issue 39): a design whose parent's path was *straight* (the state at the
+#: design load and the tangent rate vectors at the probe and there agreeing to this fraction,
+#: :func:`straightness`) is first loaded at the design load itself (from the parent's state
+#: there), and its state at the margin extrapolated along the tangent; it is kept stable only
+#: if its own path is as straight, every test of the full judgement passes at the design load,
+#: no voxel of the margin's state is inverted and the lowest eigenvalue there is at least
+#: :data:`SHORT_MU`; else the full ramp judges it from zero.  Why the
+#: ramp's rungs may then be skipped: on a path straight to 1 % (a) no snap or hidden snap can
+#: lie between the probe and the design load (the full judgement's tests fire at a secant 10 %
+#: above the end rates, HUMP, or a jump of 10 % of the displacement, REMOTE: a path within 1 %
+#: of its tangent at both ends and of the straight line has neither); (b) the tangent is
+#: affine in the load to the same order (the stresses are linear in it), and the lowest
+#: eigenvalue of an affine pencil is a concave function of the load, positive at the probe
+#: (the linear CG converged on a design held by its supports) and at the top: so positive on
+#: the whole path, no bifurcation before the top.  Measured: the half block's Case 1 designs
+#: at 2 500x deviate 1e-4 from straight (benchmarks/RESULTS.md, issue 39).
+STRAIGHT = 0.01
+#: ... and only if the lowest tangent eigenvalue at the margin is at least this: a design whose
+#: eigenvalue there is within the eigensolve's accuracy of zero (EIG_TOL: ~1e-5) or near it is
+#: judged on the full ramp, whose verdict then decides (the designs far from failure sit at the
+#: E_art floor, 0.07-0.09).
+SHORT_MU = 1e-3
 
 
 #: The linear solves with the tangent (the linear response, the rates) and the eigensolves run
@@ -159,7 +220,7 @@ ONE_BLAS_THREAD = True
 
 def _blas_limit() -> Any:
     """One BLAS thread for the block (:data:`ONE_BLAS_THREAD`), or no limit."""
-    return threadpoolctl.threadpool_limits(limits=1, user_api="blas") if ONE_BLAS_THREAD else contextlib.nullcontext()
+    return one_blas_thread() if ONE_BLAS_THREAD else contextlib.nullcontext()
 
 
 #: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`numerics.stiffness.Preconditioner`
@@ -180,9 +241,11 @@ def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
     return float((model.loads * u).sum() / np.abs(model.loads).sum())
 
 
-def _start(model: VoxelModel, u: np.ndarray, load_factor: float) -> Response:
-    """A displacement field as a warm start for a backend's solve at ``load_factor``."""
-    return Response(u=u, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=load_factor, converged=True, active=model.active_nodes)
+def _start(model: VoxelModel, u: np.ndarray, load_factor: float, active: np.ndarray | None = None) -> Response:
+    """A displacement field as a warm start for a backend's solve at ``load_factor`` (``active``:
+    the nodes where it is known, by default ``model``'s; a backend fills the others)."""
+    return Response(u=u, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=load_factor, converged=True,
+                    active=model.active_nodes if active is None else active)
 
 
 # -- the tangent and its lowest eigenvalues ---------------------------------------------------
@@ -223,7 +286,7 @@ class TangentModes:
             self.pc = None
             self.precondition = "tangent"
             self.dofs = mg.dofs
-            self.K0 = stiffness_free(model, self.dofs)
+            self.K0 = StiffnessOperator(model, self.dofs)  # a product, not assembled: nothing else needs its entries here
         else:
             # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
             # Newton-Krylov: one factorisation per design serves both)
@@ -241,9 +304,11 @@ class TangentModes:
         self.scale = float(self.K0.diagonal().mean())
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
-        self.K0s = self.K0 / self.scale
+        self.K0s = self.K0.operator(self.scale) if isinstance(self.K0, StiffnessOperator) else self.K0 / self.scale
         #: The last rate (or linear probe) solve's ``K_t^-1 q`` on the free DOFs [m/N], or None.
         self.rate_vector: np.ndarray | None = None
+        #: Tangent products made so far (the linear, rate and eigenvalue solves' work).
+        self.products = 0
         sc = self.scale
         solve = mg.solve if mg is not None else self.pc.solve
         self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1 or K_t^-1 sc
@@ -258,12 +323,31 @@ class TangentModes:
             mv = self.backend.tangent_operator(m, u_grid, self.entries)
             if self._mg is not None:
                 self._mg.bind(mv)
-            return sla.LinearOperator((self.n, self.n), matvec=lambda x: mv(np.ravel(x)) / sc, dtype=np.float64)
-        if hasattr(self.backend, "system"):
+        elif hasattr(self.backend, "system"):
             sys_ = self.backend.system(m)
             _, K, _ = sys_.evaluate(dofs.from_grid(np.asarray(u_grid)))
-            return sla.aslinearoperator(K / sc)
-        raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
+            mv = K.dot
+        else:
+            raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
+
+        def product(x: np.ndarray) -> np.ndarray:
+            self.products += 1
+            return mv(np.ravel(x)) / sc
+
+        return sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
+
+    @staticmethod
+    def _closest(A: sla.LinearOperator, b: np.ndarray, starts: list[np.ndarray | None]) -> np.ndarray | None:
+        """Of the usable ``starts`` of a CG solve of ``A x = b`` (and zero), the one of least
+        residual (one product each where there are two or more): a parent design's ``K^-1 q``
+        is the better start along a nonlinear ramp, the ramp point below's on a linear one
+        (measured, the box cantilever at 1x: the parent's alone cost 5x the rate solves)."""
+        ok = [x for x in starts if x is not None and x.shape == b.shape and np.all(np.isfinite(x))]
+        if len(ok) <= 1:
+            return ok[0] if ok else None
+        res = [float(np.linalg.norm(b - A.matvec(x))) for x in ok]
+        best = min(range(len(ok)), key=res.__getitem__)
+        return ok[best] if res[best] < float(np.linalg.norm(b)) else None
 
     def _precondition(self) -> sla.LinearOperator:
         """The solves' preconditioner, scaled as the pencil: ``K_0^-1`` (a sparse LU, or one AMG
@@ -295,16 +379,19 @@ class TangentModes:
         with _blas_limit():
             return lowest_eigenpairs(A, self.K0s, X, self._precondition(), EIG_TOL, EIG_MAXITER)
 
-    def linear_response(self, load_factor: float) -> np.ndarray:
+    def linear_response(self, load_factor: float, start: np.ndarray | None = None) -> np.ndarray:
         """The backend's linear response to ``load_factor`` x the loads, a node-grid field [m].
 
         Conjugate gradients on the tangent at zero displacement, preconditioned by ``K_0^-1``
-        (HMPS: ~20 iterations, each one force pass and one triangular solve; fem-tl: 1).
+        (HMPS: ~20 iterations, each one force pass and one triangular solve; fem-tl: 1), from
+        ``start`` (a free-DOF ``K^-1 q`` per unit load factor: a parent design's,
+        :data:`PARENT_START`) or from zero.
         """
         A = self._operator(np.zeros(self.model.node_shape + (3,)))
         b = self.dofs.from_grid(self.model.loads) * (load_factor / self.scale)
         with _blas_limit():
-            x, info = sla.cg(A, b, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
+            x0 = self._closest(A, b, [None if start is None else start * load_factor])
+            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
         if info != 0:
             log.warning("the linear probe's CG stopped after %d iterations without reaching %g", info, LINEAR_TOL)
         self.rate_vector = x / load_factor if load_factor != 0 else None  # the rate's K^-1 q at zero
@@ -323,8 +410,8 @@ class TangentModes:
         """
         A = self._operator(u_grid)
         b = self.dofs.from_grid(self.model.loads) / self.scale
-        x0 = start if (start is not None and start.shape == b.shape and np.all(np.isfinite(start))) else None
         with _blas_limit():
+            x0 = self._closest(A, b, start if isinstance(start, (list, tuple)) else [start])
             x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
         if info != 0 or not np.all(np.isfinite(x)):
             log.info("the tangent rate's CG did not converge (info %d)", info)
@@ -363,6 +450,49 @@ def ramp_solver(backend: Any) -> dict[str, Any]:
     if hasattr(backend, "preconditioner") and getattr(p, "convergence", None) == "residual":
         return {"relaxation": "newton"}
     return {}
+
+
+@dataclass
+class ParentPath:
+    """What a stable judgement lends the next design's (:data:`SHORT_RAMP`, :data:`PARENT_START`).
+
+    Attributes
+    ----------
+    design_load : float
+        The load factor ``alpha`` it was judged at.
+    states : dict of float to ndarray, shape (nx+1, ny+1, nz+1, 3)
+        The equilibrium [m] at each ramp load factor (design load and margin included).
+    rates : dict of float to ndarray, shape (nx+1, ny+1, nz+1, 3)
+        ``K_t^-1 q`` [m] (per unit load factor) at each of those states.
+    linear : ndarray, shape (nx+1, ny+1, nz+1, 3)
+        ``K^-1 q`` at zero displacement [m] (the linear probe's, per unit load factor).
+    active : ndarray of bool, shape (nx+1, ny+1, nz+1)
+        The parent design's active nodes (a warm start fills the others from their neighbours).
+    straight : bool
+        Its path from the probe to the design load was straight to :data:`STRAIGHT`
+        (:func:`straightness`): its child tries the short ramp.
+    """
+
+    design_load: float
+    states: dict[float, np.ndarray]
+    rates: dict[float, np.ndarray]
+    linear: np.ndarray
+    active: np.ndarray
+    straight: bool = False
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The path as named arrays (a run's checkpoint keeps it: a resumed run judges its next
+        design as the uninterrupted run does)."""
+        loads = sorted(self.states)
+        return {"loads": np.array([self.design_load] + loads), "states": np.stack([self.states[a] for a in loads]),
+                "rates": np.stack([self.rates[a] for a in loads]), "linear": self.linear, "active": self.active, "straight": np.array(self.straight)}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> "ParentPath":
+        """The inverse of :meth:`arrays`."""
+        loads = [float(x) for x in a["loads"][1:]]
+        return cls(float(a["loads"][0]), dict(zip(loads, a["states"])), dict(zip(loads, a["rates"])), a["linear"], a["active"].astype(bool),
+                   bool(a["straight"]) if "straight" in a else False)
 
 
 @dataclass
@@ -416,6 +546,17 @@ class PathVerdict:
     seconds: float = 0.0
     required_margin: float = 1.0
     rate_solves: int = 0
+    #: What the judgement lends the next design's (None: it was not stable, or not smooth).
+    path: ParentPath | None = field(default=None, repr=False)
+    #: Ramp points kept from a start at the parent's state (the short ramp's: 1), and the
+    #: fallbacks to the full judgement because a test did not pass with room to spare.
+    parent_points: int = 0
+    fallbacks: int = 0
+    #: Seconds [s] and work by part: "setup", "linear", "static", "rates", "eigen" (seconds);
+    #: "newton" (Newton iterations), "krylov" (their CG iterations), "products" (tangent
+    #: products of the linear, rate and eigenvalue solves); "short" (1: the short ramp gave
+    #: the verdict); "straightness" (of the path to the design load, where it lends).
+    cost: dict[str, float] = field(default_factory=dict)
 
     @property
     def mode_grid(self) -> np.ndarray | None:
@@ -487,6 +628,18 @@ def hidden_snap(a1: float, d1: float, s1: float, a2: float, d2: float, s2: float
     return "limit" if not (math.isfinite(s1) and math.isfinite(s2)) or secant > SNAP * max(s1, s2) else ""
 
 
+def straightness(u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray, a2: float) -> float:
+    """How far a path step is from straight: the larger of ``|v2 - v1| / |v1|`` (the tangent rate
+    vectors ``K_t^-1 q`` at its ends, free DOFs [m]) and ``|u2 - u1 - (a2 - a1) v1| / |u2 - u1|``
+    (the step's displacement against the tangent at its start).  0 on a linear path; a quadratic
+    path, which the trapezoid of :data:`BRANCH` cannot see, shows in the first term."""
+    du = u2 - u1
+    n1, nd = float(np.linalg.norm(v1)), float(np.linalg.norm(du))
+    if n1 == 0.0 or nd == 0.0:
+        return math.inf
+    return max(float(np.linalg.norm(v2 - v1)) / n1, float(np.linalg.norm(du - (a2 - a1) * v1)) / nd)
+
+
 def judge_path(
     backend: Any,
     model: VoxelModel,
@@ -496,6 +649,7 @@ def judge_path(
     start_mode: np.ndarray | None = None,
     margin: float = 1.0,
     newton: bool = True,
+    parent: ParentPath | None = None,
 ) -> PathVerdict:
     """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
 
@@ -532,6 +686,13 @@ def judge_path(
     newton : bool
         HMPS: ramp with Newton-Krylov (:func:`ramp_solver`; default) or, False, with the
         backend's own relaxation (FIRE: the judgement of the first sessions, for comparison).
+    parent : ParentPath, optional
+        The path of the design judged before (:attr:`PathVerdict.path`; ignored at another
+        load): where it was straight, this design is first judged by the short ramp
+        (:data:`SHORT_RAMP`), else (with :data:`PARENT_START`) each ramp point is solved from
+        its state at the same load first; any test that does not pass with room to spare
+        falls back to the full judgement.  None: the full judgement, every point from the one
+        below.
 
     Returns
     -------
@@ -544,9 +705,27 @@ def judge_path(
     loads = [f * alpha for f in ramp] + ([margin * alpha] if margin > 1.0 else [])
     top = loads[-1]  # where the eigenvalue test is made
     t0 = time.perf_counter()
-    modes = TangentModes(model, backend)
+    cost = dict.fromkeys(("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0)
+
+    @contextlib.contextmanager
+    def timed(part: str) -> Any:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            cost[part] += time.perf_counter() - t
+
+    with timed("setup"):
+        modes = TangentModes(model, backend)
+    # the parent's path, where it is of the same load (PARENT_START); dropped at the first fallback
+    lend = parent if ((PARENT_START or SHORT_RAMP) and parent is not None and parent.design_load == alpha and parent.linear.shape == model.node_shape + (3,)) else None
+    parent_points = fallbacks = 0
+    refined = False  # a ramp step was halved: the path lends nothing (not smooth)
+    max_ratio = 0.0  # the largest secant / larger end rate of the ramp steps kept (a smooth path: <= SMOOTH)
+    short = False  # the verdict came from the short ramp (STRAIGHT)
     probe = PROBE * alpha
-    u_lin = modes.linear_response(probe)
+    with timed("linear"):
+        u_lin = modes.linear_response(probe, start=None if lend is None else modes.dofs.from_grid(lend.linear))
     curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, load_point(model, u_lin))]
     rates = [curve[1][1] / probe] * 2  # tangent rate of each curve point (linear below the probe)
     starts = [modes.rate_vector] * 2  # ... and its K_t^-1 q, the next rate solve's start (RATE_WARM)
@@ -571,10 +750,14 @@ def judge_path(
         nonlocal n_solves
         n_solves += 1
         try:
-            return backend.solve(model, load_factor=a, initial=initial, **extra)
+            with timed("static"):
+                r = backend.solve(model, load_factor=a, initial=initial, **extra)
         except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
             log.info("the solve at %.6g x diverged: %s", a, exc)
             return None
+        cost["newton"] += r.info.get("newton_iterations", 0) if r.info else 0
+        cost["krylov"] += r.info.get("krylov_iterations", 0) if r.info else 0
+        return r
 
     def lowest(a: float, r: Response) -> float:
         nonlocal n_eig, hint
@@ -586,7 +769,8 @@ def judge_path(
         # session): started from the 1 250x state's particle mode, the 1 905x state gave 0.0793
         # where its lowest is -0.0178, and the judgement put the bifurcation at 1 928x, not 1 848x
         start = min(eig.values(), key=lambda e: e[0])[1] if eig else hint
-        vals, vecs = modes.lowest(r.u, start)
+        with timed("eigen"):
+            vals, vecs = modes.lowest(r.u, start)
         if not np.all(np.isfinite(vals)):
             raise StabilityError(f"{model.name}: the tangent's eigenvalues at {a:g}x are not finite")
         hint = vecs
@@ -596,8 +780,22 @@ def judge_path(
     def verdict(stable: bool, kind: str, failure: float | None, bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
         mu, vecs = eig.get(a, (None, None))
         mode = None if vecs is None else vecs[:, 0]
-        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin, n_rates)
-        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %.1f s)", model.name, alpha, v.summary(), n_solves, n_rates, n_eig, v.seconds)
+        cost["products"] = modes.products
+        lent = None
+        if stable and max_ratio <= SMOOTH and not refined and all(starts[k] is not None for k in range(1, len(starts))):
+            at = {c[0]: k for k, c in enumerate(curve)}
+            grid = lambda x: modes.dofs.to_grid(model, x)  # noqa: E731
+            kept = [b for b in loads if b in at]
+            k = at[alpha]
+            dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(states[k - 2].u), starts[k], alpha)
+            cost["straightness"] = dev
+            lent = ParentPath(alpha, {b: states[at[b] - 2].u for b in kept}, {b: grid(starts[at[b]]) for b in kept}, grid(starts[1]), model.active_nodes,
+                              straight=dev <= STRAIGHT)
+        cost["short"] = float(short)
+        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin, n_rates,
+                        path=lent, parent_points=parent_points, fallbacks=fallbacks, cost=cost)
+        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d ramp points from the parent's, %.1f s)",
+                 model.name, alpha, v.summary(), n_solves, n_rates, n_eig, parent_points, len(loads), v.seconds)
         return v
 
     def judged(a: float, r: Response, at_end: bool) -> str:
@@ -618,13 +816,44 @@ def judge_path(
 
     def step_test(a: float, r: Response) -> tuple[str, float, np.ndarray | None]:
         """:func:`hidden_snap` of the step from the last stable state to ``r``; ``r``'s rate and its ``K_t^-1 q``."""
-        nonlocal n_rates
+        nonlocal n_rates, max_ratio
         n_rates += 1
-        rate = modes.rate(r.u, start=starts[-1] if RATE_WARM else None)
+        with timed("rates"):
+            rate = modes.rate(r.u, start=starts[-1] if RATE_WARM else None)
         (a1, d1), s1 = curve[-1], rates[-1]
         d = load_point(model, r)
-        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, (d - d1) / (a - a1) / max(s1, rate))
-        return hidden_snap(a1, d1, s1, a, d, rate, rel_tol), rate, modes.rate_vector
+        ratio = (d - d1) / (a - a1) / max(s1, rate) if math.isfinite(rate) else math.inf
+        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, ratio)
+        how = hidden_snap(a1, d1, s1, a, d, rate, rel_tol)
+        if not how:
+            max_ratio = max(max_ratio, ratio)
+        return how, rate, modes.rate_vector
+
+    def lent_step(a: float, r: Response | None) -> tuple[float, np.ndarray] | None:
+        """The state ``r`` at ``a``, solved from the parent's state there: its rate and
+        ``K_t^-1 q`` if every test of the full judgement passes with room to spare (a smooth
+        step, :data:`SMOOTH`; the field moved as the end tangents say, :data:`BRANCH`), else None."""
+        nonlocal n_rates, max_ratio
+        if r is None or judged(a, r, a == top):
+            return None
+        n_rates += 1
+        with timed("rates"):
+            rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[a]), starts[-1]])
+        vec = modes.rate_vector
+        (a1, d1), s1 = curve[-1], rates[-1]
+        if vec is None or not math.isfinite(rate) or starts[-1] is None:
+            return None
+        ratio = (load_point(model, r) - d1) / (a - a1) / max(s1, rate)
+        du = modes.dofs.from_grid(r.u) - modes.dofs.from_grid(states[-1].u if states else u_lin)
+        defect = float(np.linalg.norm(du - 0.5 * (a - a1) * (starts[-1] + vec)) / max(float(np.linalg.norm(du)), 1e-300))
+        log.debug("step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, trapezoid defect %.3g", a1, a, ratio, defect)
+        if not (ratio <= SMOOTH and defect <= BRANCH):
+            log.info("%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to keep: secant / larger end rate %.3g (at most %g), "
+                     "trapezoid defect %.3g (at most %g)", model.name, a1, a, ratio, SMOOTH, defect, BRANCH)
+            return None
+        max_ratio = max(max_ratio, ratio)
+        cost["defect"] = max(cost.get("defect", 0.0), defect)
+        return rate, vec
 
     # the ramp: a failure is a snap between two ramp points (a jump, or a step that hides a
     # limit however it is halved) or a negative eigenvalue at the end
@@ -632,8 +861,64 @@ def judge_path(
     failed_at = 0.0
     pending = list(loads)
     rate, start = math.nan, None
+    if SHORT_RAMP and lend is not None and lend.straight and alpha in lend.states and top in lend.states:
+        # the short ramp: the design load, from the parent's state there; kept only if the path
+        # to it is straight and the state at the margin (its straight extrapolation) is stable
+        ok = False
+        r = solve(alpha, _start(model, lend.states[alpha], alpha, lend.active))
+        if r is not None and not judged(alpha, r, alpha == top):
+            n_rates += 1
+            with timed("rates"):
+                rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[alpha]), starts[-1]])
+            vec = modes.rate_vector
+            if vec is not None and math.isfinite(rate):
+                dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(r.u), vec, alpha)
+                ok = dev <= STRAIGHT and not snapped(curve, alpha, load_point(model, r))
+                if not ok:
+                    log.info("%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp", model.name, alpha, dev, STRAIGHT)
+        if ok:
+            points = [(alpha, r, rate, vec)]
+            if top > alpha:
+                # the margin's state, extrapolated along the tangent: on a path straight to
+                # STRAIGHT its error is below STRAIGHT x (top - alpha)^2 / 2 alpha of the
+                # displacement (2e-6 at 1.02x), far under what moves the eigenvalue's sign; a
+                # lowest eigenvalue there under SHORT_MU is judged on the full ramp all the same
+                u_top = r.u + (top - alpha) * modes.dofs.to_grid(model, vec)
+                at_top = _start(model, u_top, top)
+                ok = min_jacobian(model, u_top) > 0.0 and lowest(top, at_top) >= SHORT_MU
+                points.append((top, at_top, rate, vec))
+            elif eig[alpha][0] < SHORT_MU:
+                ok = False
+        if ok:
+            short = True
+            parent_points = 1
+            for a, st, rt, vc in points:
+                curve.append((a, load_point(model, st)))
+                rates.append(rt)
+                starts.append(vc)
+                states.append(st)
+            return verdict(True, "stable", None, None, points[0][1], top)
+        fallbacks += 1
+        lend = None  # the full ramp from zero, as the full judgement
+        eig.clear()
     while pending:
         a = pending[0]
+        if PARENT_START and lend is not None and a in lend.states and not lend.straight:
+            r = solve(a, _start(model, lend.states[a], a, lend.active))
+            kept = lent_step(a, r)
+            if kept is not None:
+                parent_points += 1
+                curve.append((a, load_point(model, r)))
+                rates.append(kept[0])
+                starts.append(kept[1])
+                states.append(r)
+                pending.pop(0)
+                continue
+            # a test did not pass with room to spare: from here on, the full judgement
+            log.info("%s at %.6g x: the state from the parent's did not pass every test with room to spare; solved again from %.6g x", model.name, a, curve[-1][0])
+            fallbacks += 1
+            lend = None
+            eig.pop(a, None)  # that state is another one
         r = solve(a, states[-1] if states else first)
         # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
         # humps of its own, and refining them would be wasted
@@ -652,6 +937,7 @@ def judge_path(
             if how != "refine":
                 kind = how
         if how == "refine":  # halve the step; the state at a is solved again from the midpoint
+            refined = True
             pending.insert(0, 0.5 * (curve[-1][0] + a))
             eig.pop(a, None)  # that state is another one
             continue

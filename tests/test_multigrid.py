@@ -193,3 +193,33 @@ def test_the_amg_hierarchy_does_not_depend_on_the_global_random_state() -> None:
     assert len(a.levels) == len(b.levels) > 1
     for la, lb in zip(a.levels[:-1], b.levels[:-1]):
         assert (la.P != lb.P).nnz == 0
+
+
+def test_the_stiffness_operator_is_the_assembled_stiffness(rng: np.random.Generator) -> None:
+    """``StiffnessOperator`` (K_0 as a product, the judgement's pencil) against the assembly it
+    replaces, on a random mirror-symmetric design of the corner block at quarter scale: the same
+    products to round-off (sums of 24 x 8 terms in another order: ~1e-15 of the largest)."""
+    from numerics.stiffness import StiffnessOperator
+
+    m = corner_block(scale=0.25, load_width=2)
+    s = rng.random(m.shape) < 0.6
+    s = s & s[::-1] & s[:, :, ::-1] & s[::-1, :, ::-1]
+    m = m.with_solid(s | (m.kind != 0))
+    d = dofs_of(m)
+    K, op = stiffness_free(m, d), StiffnessOperator(m, d)
+    for _ in range(3):
+        x = rng.standard_normal(d.n_free)
+        assert np.abs(op.matvec(x) - K @ x).max() <= 1e-12 * np.abs(K @ x).max()
+    assert op.diagonal() == pytest.approx(K.diagonal(), rel=1e-14)  # the same entries, summed in another order
+    assert op.operator(2.0).matvec(x) == pytest.approx((K @ x) / 2.0, rel=1e-12, abs=1e-12 * np.abs(K @ x).max())
+
+
+def test_one_blas_thread_holds_blas_to_one_thread_and_restores_it() -> None:
+    import threadpoolctl
+
+    from numerics.threads import one_blas_thread
+
+    before = [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+    with one_blas_thread():
+        assert all(i["num_threads"] == 1 for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas")
+    assert [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"] == before

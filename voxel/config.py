@@ -119,6 +119,11 @@ class OptimizerConfig:
     stability_margin: float = param(
         1.02, float, "a judged design is stable only if it is stable up to this multiple of the design load "
         "(1.02 covers the 0.6-0.9 % that a 1e-4 imperfection takes off the certified designs' failure loads)", ge=1.0, le=10.0)
+    judgement: str = param(
+        "fast", str, "how a judged run judges each design: 'fast' (a design whose parent, the design judged before, was stable on a straight path "
+        "is loaded at its design load from the parent's state and kept if its own path is straight to 1 % and stable at the margin, else judged "
+        "in full: optimize.stability.SHORT_RAMP, docs/optimize.md) or 'full' (every design on the whole ramp from zero, nothing inherited)",
+        choices=("fast", "full"))
     stability_weight: float = param(1.0, float, "rise of the buckling-mode weight eta per unstable analysis (it decays on stable ones)", ge=0.0)
     second_start: str = param(
         "corridor", str, "stability rule: when the run ends with no design at the target that carries the load, run the same budget again "
