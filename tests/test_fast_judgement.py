@@ -193,3 +193,26 @@ def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every
         assert not full.stable and full.kind == "limit"
         assert not fast.stable and same(fast, full), (fast.summary(), full.summary())
         assert fast.failure_factor == pytest.approx(1812.5, rel=0.03)  # the HMPS limit (tests/test_stability), to its 2 % bracket
+
+
+def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path: Path) -> None:
+    """The parent's path is in the checkpoint: a box run stopped after step 5 (its next design
+    judged by the short ramp from that path) and resumed has the uninterrupted run's history,
+    to the bit of its printed compliances."""
+    from optimize import runfolder as rf
+
+    cfg = load_text(BOX, "box.toml")
+    whole = driver.run_in_folder(cfg, tmp_path / "whole")
+
+    def stop_after_5(run: driver.CAIESO) -> str:
+        if run.step == 6:
+            run.stop_requested = "test"
+        return ""
+
+    driver.run_in_folder(cfg, tmp_path / "cut", stop_when=stop_after_5)
+    assert len(rf.read_history(tmp_path / "cut" / "history.csv")) == 6
+    driver.run_in_folder(cfg, tmp_path / "cut", resume=True)
+    a, b = rf.read_history(tmp_path / "whole" / "history.csv"), rf.read_history(tmp_path / "cut" / "history.csv")
+    assert len(a) == len(b) == whole.step
+    assert [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in a] == [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in b]
+    assert b[6]["judge_solves"] == "1"  # the first step after the resume took the short ramp, from the checkpoint's path
