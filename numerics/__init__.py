@@ -3,7 +3,8 @@
 ``voxel`` (the model, problems, configuration, readers and writers) <- ``numerics`` <- ``hmps``
 and ``fem_reference`` (which never import each other) <- ``optimize`` <- ``validation``.
 
-* :mod:`numerics.stiffness`: the small-strain hexahedral stiffness ``K_0`` of a design, its DOF
+* :mod:`numerics.stiffness`: the small-strain hexahedral stiffness ``K_0`` of a design (assembled,
+  or as a product: ``StiffnessOperator``), its DOF
   numbering, rigid-body modes, and its inverse as a preconditioner (sparse LU, pyamg's smoothed
   aggregation, seeded; the voxel multigrid);
 * :mod:`numerics.multigrid`: the geometric multigrid on the voxel grid (Chebyshev smoothing,
@@ -13,5 +14,6 @@ and ``fem_reference`` (which never import each other) <- ``optimize`` <- ``valid
 * :mod:`numerics.corners`: the exact Jacobians of the voxels' trilinear maps at their corners
   (inversion and stretch tests of both backends; numba);
 * :mod:`numerics.sizing`: the memory and time an analysis of a voxel box needs, before it is
-  built (the size guard).
+  built (the size guard);
+* :mod:`numerics.threads`: one BLAS thread for a block of code, through a controller made once.
 """
