@@ -338,10 +338,11 @@ class TangentModes:
 
     @staticmethod
     def _closest(A: sla.LinearOperator, b: np.ndarray, starts: list[np.ndarray | None]) -> np.ndarray | None:
-        """Of the usable ``starts`` of a CG solve of ``A x = b`` (and zero), the one of least
-        residual (one product each where there are two or more): a parent design's ``K^-1 q``
-        is the better start along a nonlinear ramp, the ramp point below's on a linear one
-        (measured, the box cantilever at 1x: the parent's alone cost 5x the rate solves)."""
+        """The start of a CG solve of ``A x = b``: a single usable one as it is (None: from
+        zero); of two or more, the one of least residual (one product each), or zero if none
+        beats it.  A parent design's ``K^-1 q`` is the better start along a nonlinear ramp, the
+        ramp point below's on a linear one (measured, the box cantilever at 1x: the parent's
+        alone cost 5x the rate solves)."""
         ok = [x for x in starts if x is not None and x.shape == b.shape and np.all(np.isfinite(x))]
         if len(ok) <= 1:
             return ok[0] if ok else None
@@ -461,7 +462,8 @@ class ParentPath:
     design_load : float
         The load factor ``alpha`` it was judged at.
     states : dict of float to ndarray, shape (nx+1, ny+1, nz+1, 3)
-        The equilibrium [m] at each ramp load factor (design load and margin included).
+        The equilibrium [m] at the design load; with :data:`PARENT_START`, at each ramp load
+        factor (design load and margin included).
     rates : dict of float to ndarray, shape (nx+1, ny+1, nz+1, 3)
         ``K_t^-1 q`` [m] (per unit load factor) at each of those states.
     linear : ndarray, shape (nx+1, ny+1, nz+1, 3)
@@ -717,7 +719,7 @@ def judge_path(
 
     with timed("setup"):
         modes = TangentModes(model, backend)
-    # the parent's path, where it is of the same load (PARENT_START); dropped at the first fallback
+    # the parent's path, where it is of the same load (SHORT_RAMP, PARENT_START); dropped at the first fallback
     lend = parent if ((PARENT_START or SHORT_RAMP) and parent is not None and parent.design_load == alpha and parent.linear.shape == model.node_shape + (3,)) else None
     parent_points = fallbacks = 0
     refined = False  # a ramp step was halved: the path lends nothing (not smooth)
@@ -785,7 +787,10 @@ def judge_path(
         if stable and max_ratio <= SMOOTH and not refined and all(starts[k] is not None for k in range(1, len(starts))):
             at = {c[0]: k for k, c in enumerate(curve)}
             grid = lambda x: modes.dofs.to_grid(model, x)  # noqa: E731
-            kept = [b for b in loads if b in at]
+            # what the next judgement can use: the state and rate at every ramp point for the
+            # parent's starts, else at the design load alone (the short ramp's start): the run's
+            # checkpoint keeps it, 2 node-grid fields a point (6.7 MB each on the full block)
+            kept = [b for b in loads if b in at] if PARENT_START else [alpha]
             k = at[alpha]
             dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(states[k - 2].u), starts[k], alpha)
             cost["straightness"] = dev
@@ -861,7 +866,7 @@ def judge_path(
     failed_at = 0.0
     pending = list(loads)
     rate, start = math.nan, None
-    if SHORT_RAMP and lend is not None and lend.straight and alpha in lend.states and top in lend.states:
+    if SHORT_RAMP and lend is not None and lend.straight and alpha in lend.states:
         # the short ramp: the design load, from the parent's state there; kept only if the path
         # to it is straight and the state at the margin (its straight extrapolation) is stable
         ok = False
