@@ -77,7 +77,8 @@ def split(run: Path, fills: list[float]) -> int:
         for how in ("full", "fast"):
             bb = backend_from_config(cfg)  # a fresh backend each: no set-up cached from another judgement
             bb.solve(parent_m, load_factor=alpha, initial=pv.response)  # the run's backend has solved the parent
-            out[how] = stability.judge_path(bb, m, alpha, start_mode=pv.mode_grid, margin=margin, parent=pv.path if how == "fast" else None)
+            out[how] = stability.judge_path(bb, m, alpha, start_mode=pv.mode_grid, margin=margin, parent=pv.path if how == "fast" else None,
+                                            predict=how == "fast")
         bb = backend_from_config(cfg)
         bb.solve(parent_m, load_factor=alpha, initial=pv.response)
         t = time.perf_counter()
@@ -118,7 +119,8 @@ def ties(run: Path, steps: list[int]) -> int:
         pv = stability.judge_path(b, parent_m, alpha, margin=margin)
         out = {}
         for how in ("full", "fast"):
-            v = stability.judge_path(b, m, alpha, start_mode=pv.mode_grid, margin=margin, parent=pv.path if how == "fast" else None)
+            v = stability.judge_path(b, m, alpha, start_mode=pv.mode_grid, margin=margin, parent=pv.path if how == "fast" else None,
+                                            predict=how == "fast")
             e = b.design_energies(m, v.response)
             out[how] = (v, e, rules.sensitivity(e, opt.filter_radius, m.symmetry))
         (vf, ef, af), (vg, eg, ag) = out["fast"], out["full"]
@@ -188,7 +190,7 @@ def main() -> int:
         v = full_judge(backend, model, alpha, start_mode=start_mode, margin=margin, parent=parent, **kw)
         row = {"step": step[0], "fill": model.design_solid_count / max(model.design_count, 1), "solid": int(model.solid_count), "fast" if parent is not None or args.judgement != "full" else "full": record(v)}
         if args.judgement == "shadow":
-            w = full_judge(backend, model, alpha, start_mode=start_mode, margin=margin, parent=None, **kw)
+            w = full_judge(backend, model, alpha, start_mode=start_mode, margin=margin, parent=None, **(kw | {"predict": False}))
             row["full"] = record(w)
             same = v.stable == w.stable and (v.stable or abs(v.failure_factor - w.failure_factor) <= stability.FAILURE_TOL * w.failure_factor)
             row["same"] = bool(same)

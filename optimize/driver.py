@@ -398,7 +398,8 @@ class CAIESO:
         if not self.judging:
             return self._ranked(m, self.backend.solve(m, load_factor=self.load_factor, initial=self.response)), None
         parent = self.prev_path if self.opt.judgement == "fast" else None
-        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin, parent=parent)
+        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin, parent=parent,
+                       predict=self.opt.judgement == "fast")
         if v.mode is not None:
             self.prev_mode = v.mode_grid
         self.prev_path = v.path

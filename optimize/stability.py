@@ -207,6 +207,13 @@ STRAIGHT = 0.01
 #: judged on the full ramp, whose verdict then decides (the designs far from failure sit at the
 #: E_art floor, 0.07-0.09).
 SHORT_MU = 1e-3
+#: The fast judgement starts each rung's Newton solve (and each narrowing trial's) from the
+#: tangent predictor ``u_k + (a - a_k) K_t^-1 q`` of the stable state below, whose rate vector
+#: the hidden-snap test has just solved for (free), instead of from ``u_k`` itself; a
+#: predictor that inverts a voxel falls back to ``u_k``.  Only the start changes: every state
+#: is still a converged equilibrium judged by the same tests.  Measured on the runs
+#: (benchmarks/RESULTS.md, issue 39).
+PREDICTOR = True
 
 
 #: The linear solves with the tangent (the linear response, the rates) and the eigensolves run
@@ -652,6 +659,7 @@ def judge_path(
     margin: float = 1.0,
     newton: bool = True,
     parent: ParentPath | None = None,
+    predict: bool = False,
 ) -> PathVerdict:
     """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
 
@@ -695,6 +703,9 @@ def judge_path(
         its state at the same load first; any test that does not pass with room to spare
         falls back to the full judgement.  None: the full judgement, every point from the one
         below.
+    predict : bool
+        Start each static solve above the first rung from the tangent predictor of the
+        stable state below (:data:`PREDICTOR`; the fast judgement), not from that state.
 
     Returns
     -------
@@ -760,6 +771,14 @@ def judge_path(
         cost["newton"] += r.info.get("newton_iterations", 0) if r.info else 0
         cost["krylov"] += r.info.get("krylov_iterations", 0) if r.info else 0
         return r
+
+    def from_below(a: float) -> Response:
+        """The start of a solve at ``a`` above the last stable state: that state, or (``predict``)
+        its tangent predictor, where the rate vector is known and no voxel of it is inverted."""
+        if not (predict and PREDICTOR and starts[-1] is not None and a > curve[-1][0]):
+            return states[-1]
+        u = states[-1].u + (a - curve[-1][0]) * modes.dofs.to_grid(model, starts[-1])
+        return _start(model, u, a) if min_jacobian(model, u) > 0.0 else states[-1]
 
     def lowest(a: float, r: Response) -> float:
         nonlocal n_eig, hint
@@ -924,7 +943,7 @@ def judge_path(
             fallbacks += 1
             lend = None
             eig.pop(a, None)  # that state is another one
-        r = solve(a, states[-1] if states else first)
+        r = solve(a, from_below(a) if states else first)
         # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
         # humps of its own, and refining them would be wasted
         kind = judged(a, r, a == top)
@@ -998,7 +1017,7 @@ def judge_path(
             trial = lo + min(0.9, max(0.1, t)) * (hi - lo)  # regula falsi, kept inside the bracket
         else:
             trial = math.sqrt(lo * hi)
-        r = solve(trial, states[-1])
+        r = solve(trial, from_below(trial))
         how = judged(trial, r, True)
         if how == "non-convex":
             how = "limit"  # the bracket only narrows: a trial off the stable path is a failed end
@@ -1075,6 +1094,7 @@ def hmps_snap_factor(
     curve: list[tuple[float, float]] = [(0.0, 0.0)]
     rates: list[float] = [math.nan]
     states: list[Response | None] = [None]
+    vectors: list[np.ndarray | None] = [None]  # K_t^-1 q of each stable state (its tangent predictor, PREDICTOR)
     solves = 0
     jump = 0.0
     # the tangent rates of the hidden-snap test, where the backend has a tangent
@@ -1105,8 +1125,15 @@ def hmps_snap_factor(
     def solve(a: float) -> Response | None:
         nonlocal solves
         solves += 1
+        initial = states[-1]
+        if PREDICTOR and vectors[-1] is not None and a > curve[-1][0]:
+            # the tangent predictor of the last stable state: Newton's first step from it
+            # (the load increment times K_t^-1 q), known from its rate; the same equilibrium
+            u = initial.u + (a - curve[-1][0]) * tangent.dofs.to_grid(model, vectors[-1])
+            if not voxels or min_jacobian(model, u) > 0.0:
+                initial = _start(model, u, a)
         try:
-            return hb.solve(model, load_factor=a, initial=states[-1], **extra)
+            return hb.solve(model, load_factor=a, initial=initial, **extra)
         except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
             log.info("the solve at %.6g x diverged: %s", a, exc)
             return None
@@ -1115,6 +1142,7 @@ def hmps_snap_factor(
         curve.append((a, load_point(ref, r)))
         rates.append(rate)
         states.append(r)
+        vectors.append(None if tangent is None or len(curve) < 3 else tangent.rate_vector)  # is_snap's rate was of r (the probe has none)
 
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
     r = solve(0.01 * start)

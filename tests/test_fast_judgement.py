@@ -50,8 +50,9 @@ def test_the_fast_judgement_gives_the_full_verdict_on_every_design_of_a_quarter_
 
     straight: list[bool] = []
 
-    def both(backend, m, alpha, start_mode=None, margin=1.0, parent=None):  # noqa: ANN001, ANN202
-        fast = judge(backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent)
+    def both(backend, m, alpha, start_mode=None, margin=1.0, parent=None, predict=False):  # noqa: ANN001, ANN202
+        assert predict  # the run's judgement is the fast one (the default)
+        fast = judge(backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent, predict=predict)
         full = judge(backend, m, alpha, start_mode=start_mode, margin=margin)
         pairs.append((fast, full, parent is not None))
         straight.append(parent is not None and parent.straight)
@@ -112,8 +113,9 @@ def test_the_short_ramp_judges_a_run_far_from_failure_as_the_full_ramp_does(tmp_
     judge = stability.judge_path
     pairs = []
 
-    def both(backend, m, alpha, start_mode=None, margin=1.0, parent=None):  # noqa: ANN001, ANN202
-        fast = judge(backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent)
+    def both(backend, m, alpha, start_mode=None, margin=1.0, parent=None, predict=False):  # noqa: ANN001, ANN202
+        assert predict  # the run's judgement is the fast one (the default)
+        fast = judge(backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent, predict=predict)
         pairs.append((fast, judge(backend, m, alpha, start_mode=start_mode, margin=margin)))
         return fast
 
@@ -137,7 +139,7 @@ def test_the_short_ramp_falls_back_when_the_path_is_not_straight(monkeypatch: py
     assert full.stable and full.path is not None
     assert full.cost["straightness"] > stability.STRAIGHT  # the arch's path is curved: a straight one would not test the fallback
     parent = dataclasses.replace(full.path, straight=True)
-    fast = judge_path(hb, m, 1450.0, margin=1.02, parent=parent)
+    fast = judge_path(hb, m, 1450.0, margin=1.02, parent=parent, predict=True)
     assert fast.fallbacks == 1 and fast.cost["short"] == 0.0 and fast.solves == full.solves + 1  # the short ramp's solve at the design load was spent
     assert same(fast, full) and fast.response.compliance == pytest.approx(full.response.compliance, rel=1e-4)
 
@@ -151,11 +153,11 @@ def test_a_parent_state_that_fails_a_test_is_solved_again_from_the_point_below(m
     m = arch(span=40, rise=6, thickness=2)
     hb = HMPSBackend()
     full = judge_path(hb, m, 1450.0, margin=1.02)
-    fast = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path)
+    fast = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path, predict=True)
     assert fast.parent_points == len(stability.RAMP) + 1 and fast.fallbacks == 0  # every ramp point and the margin from the parent
     assert same(fast, full) and fast.response.compliance == pytest.approx(full.response.compliance, rel=1e-4)
     monkeypatch.setattr(stability, "BRANCH", 0.0)
-    forced = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path)
+    forced = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path, predict=True)
     assert forced.fallbacks == 1 and forced.parent_points == 0
     assert forced.solves == full.solves + 1 and same(forced, full)
     assert forced.response.compliance == pytest.approx(full.response.compliance, rel=1e-4)
@@ -181,7 +183,7 @@ def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every
     assert low.stable and low.path is not None and low.path.straight  # a column's prebuckling path is straight
     for alpha in (40000.0, 90000.0):
         full = judge_path(hb, column, alpha, margin=1.02)
-        fast = judge_path(hb, column, alpha, margin=1.02, parent=scaled(low.path, alpha / 15000.0))
+        fast = judge_path(hb, column, alpha, margin=1.02, parent=scaled(low.path, alpha / 15000.0), predict=True)
         assert not full.stable and full.kind == "bifurcation"
         assert fast.fallbacks == 1 and not fast.stable and same(fast, full), (fast.summary(), full.summary())
     a = arch(span=40, rise=6, thickness=2)  # HMPS limit 1 812x
@@ -189,7 +191,7 @@ def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every
     assert low.stable and low.path is not None
     full = judge_path(hb, a, 2000.0, margin=1.02)
     for parent in (scaled(low.path, 2000.0 / 900.0), dataclasses.replace(scaled(low.path, 2000.0 / 900.0), straight=True)):
-        fast = judge_path(hb, a, 2000.0, margin=1.02, parent=parent)
+        fast = judge_path(hb, a, 2000.0, margin=1.02, parent=parent, predict=True)
         assert not full.stable and full.kind == "limit"
         assert not fast.stable and same(fast, full), (fast.summary(), full.summary())
         assert fast.failure_factor == pytest.approx(1812.5, rel=0.03)  # the HMPS limit (tests/test_stability), to its 2 % bracket
@@ -216,3 +218,52 @@ def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path
     assert len(a) == len(b) == whole.step
     assert [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in a] == [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in b]
     assert b[6]["judge_solves"] == "1"  # the first step after the resume took the short ramp, from the checkpoint's path
+
+
+def test_the_tangent_predictor_moves_only_the_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The full ramp's solves started from the tangent predictor (the fast judgement's) against
+    from the state below (the full judgement's), on the arch's curved path below its limit and
+    past it: the same verdict and equilibrium, and Newton's first step saved at each rung above
+    the first (the predictor is that step: Newton's first step from the state below is the load
+    increment times ``K_t^-1 q``; measured at 1 450x: 11 against 14 Newton iterations in 4 solves).
+    Off (PREDICTOR = False), the solves are the full ones."""
+    m = arch(span=40, rise=6, thickness=2)
+    hb = HMPSBackend()
+    full = {}
+    for alpha in (1450.0, 2000.0):  # 0.8x and 1.1x the HMPS limit (1 812x, tests/test_stability)
+        full[alpha] = g = judge_path(hb, m, alpha, margin=1.02)
+        fast = judge_path(hb, m, alpha, margin=1.02, predict=True)
+        print(f"{alpha:g}x: Newton iterations {fast.cost['newton']:.0f} from the predictor, {g.cost['newton']:.0f} from the state below; {fast.solves} solves")
+        assert same(fast, g), (fast.summary(), g.summary())
+        if g.stable:
+            assert fast.solves == g.solves  # the same rungs
+            assert fast.response.compliance == pytest.approx(g.response.compliance, rel=1e-4)  # both solves to 1e-5 relative residual
+            assert fast.cost["newton"] <= g.cost["newton"] - (fast.solves - 1)
+    monkeypatch.setattr(stability, "PREDICTOR", False)
+    off = judge_path(hb, m, 1450.0, margin=1.02, predict=True)
+    assert off.solves == full[1450.0].solves and off.cost["newton"] == full[1450.0].cost["newton"]
+
+
+def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The certificate's HMPS ramp (hmps_snap_factor) from the tangent predictor: the arch's
+    limit in the same bracket, one Newton iteration saved at every ramp step after the first
+    (measured 73 against 87 iterations for its 15 solves)."""
+    m = arch(span=40, rise=6, thickness=2)
+    out = {}
+    for on in (False, True):
+        monkeypatch.setattr(stability, "PREDICTOR", on)
+        hb = HMPSBackend(tol=1e-5, max_steps=200_000)
+        its: list[int] = []
+        solve = hb.solve
+
+        def counted(*a, _solve=solve, _its=its, **k):  # noqa: ANN002, ANN003, ANN202
+            r = _solve(*a, **k)
+            _its.append(r.info.get("newton_iterations", 0))
+            return r
+
+        monkeypatch.setattr(hb, "solve", counted)
+        out[on] = (stability.hmps_snap_factor(m, 900.0, 4000.0, backend=hb), its)
+    (off, n_off), (on, n_on) = out[False], out[True]
+    assert on.bracket == pytest.approx(off.bracket, rel=1e-9) and on.solves == off.solves  # the same ramp and bisection
+    assert on.factor == pytest.approx(1812.5, rel=0.01)  # the HMPS limit (tests/test_stability), to its 1 % bracket
+    assert sum(n_on) <= sum(n_off) - (len(n_on) - 3)  # about one a solve (the probe and the first rung have no predictor)

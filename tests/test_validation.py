@@ -241,9 +241,10 @@ def test_hmps_validate_merge_joins_a_report_made_elsewhere(tmp_path: Path) -> No
     assert both.returncode == 2 and "runs no study" in both.stderr
 
 
-def test_the_full_block_case1_scale_runs_the_paper_study_alone(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """``--scale full-3d-case1`` runs only the paper study (the other studies have no case at
-    that scale), and its block part runs Case 1 only, saying so."""
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_the_full_block_one_case_scales_run_the_paper_study_alone(case: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """``--scale full-3d-case1`` / ``full-3d-case2`` run only the paper study (the other
+    studies have no case at that scale), and its block part runs that case only."""
     from validation import paper, report
     from validation.checks import StudyResult, info
 
@@ -256,7 +257,8 @@ def test_the_full_block_case1_scale_runs_the_paper_study_alone(monkeypatch: pyte
         return study
 
     monkeypatch.setattr(report, "STUDIES", {n: (fake(n),) for n in ("cantilever", "topology", "snapthrough", "paper")})
-    out = report.run_studies(["all"], "full-3d-case1", tmp_path)
-    assert seen == [("paper", "full-3d-case1")] and [r.scale for r in out] == ["full-3d-case1"]
-    assert paper.SCALES["full-3d-case1"]["block"] == 1.0 and paper.SCALES["full-3d-case1"]["block_cases"] == ("case1",)
+    scale = f"full-3d-{case}"
+    out = report.run_studies(["all"], scale, tmp_path)
+    assert seen == [("paper", scale)] and [r.scale for r in out] == [scale]
+    assert paper.SCALES[scale]["block"] == 1.0 and paper.SCALES[scale]["block_cases"] == (case,)
     assert "block_cases" not in paper.SCALES["full-3d"]  # the full scale keeps both cases

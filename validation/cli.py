@@ -1,4 +1,4 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1] [--keep] [--resume] -o DIR``,
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1|full-3d-case2] [--keep] [--resume] -o DIR``,
 ``hmps-validate --merge SRC [SRC ...] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
@@ -24,9 +24,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-validate``."""
     p = argparse.ArgumentParser(prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper.")
     p.add_argument("studies", nargs="*", default=["all"], help=f"one or more of {', '.join(STUDIES)} (default: all)")
-    p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d", "half-3d", "full-3d-case1"), default="smoke",
+    p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d", "half-3d", "full-3d-case1", "full-3d-case2"), default="smoke",
                    help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block), full-3d (the 3D corner block only), "
-                        "half-3d (the 3D block at half scale), full-3d-case1 (the paper study's full-scale block, Case 1 only)")
+                        "half-3d (the 3D block at half scale), full-3d-case1 / full-3d-case2 (the paper study's full-scale block, Case 1 / Case 2 only)")
     p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
     p.add_argument("--keep", action="store_true",
                    help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")

@@ -14,7 +14,7 @@
    load-to-support corridors: the first start's smallest carrying design is an info row); the
    literal 18 000x / 30 000x as info rows.
 4. **Fig. 7**: the Case 1 design under Case 2's load (the paper: it snaps).
-5. **3D** (``full-3d``, ``half-3d``; ``full-3d-case1``: the full block's Case 1 alone): the corner block designed from the full domain at the paper's
+5. **3D** (``full-3d``, ``half-3d``; ``full-3d-case1`` / ``full-3d-case2``: the full block's Case 1 / Case 2 alone): the corner block designed from the full domain at the paper's
    10 000x (Case 1) and 30 000x (Case 2), times ``scale^2`` on a smaller block
    (:func:`block_load_scale`: the same stress), through the pad the same rule picks for Case 2;
    the small-deformation design's failure load; the Case 1 design's failure load against the
@@ -90,6 +90,8 @@ SCALES: dict[str, dict[str, Any]] = {
     # the full block's Case 1 alone: what one 3-hour session's 2 cores run at full scale (its run
     # 60-80 min, the study's certificates after it); Case 2 takes ~1.7x Case 1 at half scale
     "full-3d-case1": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case1",), "figure_tag": "_full"},
+    # ... and its Case 2 alone (30 000x: the first start to its stop, then the second start)
+    "full-3d-case2": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case2",), "figure_tag": "_full"},
 }
 
 
@@ -382,8 +384,9 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
     done: dict[str, tuple[VoxelModel, float]] = {}
     tag = cfg.get("figure_tag", "")
     cases = cfg.get("block_cases", ("case1", "case2"))
-    if "case2" not in cases:
-        res.data["block_case2"] = {"not_run": "this scale runs Case 1 only (scale full-3d runs both)"}
+    for case in ("case1", "case2"):
+        if case not in cases:
+            res.data[f"block_{case}"] = {"not_run": f"this scale runs {' and '.join(c.replace('case', 'Case ') for c in cases)} only (scale full-3d runs both)"}
     for case in cases:
         job, alpha = _block_case_job(cfg, base, case, pad.width)
         run = _run(job, resume=resume)
@@ -412,7 +415,9 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
             res.checks.append(info(res.name, f"{where} case 1 design: judged failure / its design load (the paper's Fig. 12: 36 700x / 10 000x = 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / PAPER["block_case1"],
                                    "the paper: 3D designs carry far more than their design load"))
     if out is not None and done:
-        res.figures.append(_deformed3d(done, Path(out) / f"paper_fig11_block_deformed{tag}.png").name)
+        # a scale with Case 2 alone names its picture apart (the Case 1 scale's is in the same report)
+        part = "" if "case1" in cases else "_" + "_".join(cases)
+        res.figures.append(_deformed3d(done, Path(out) / f"paper_fig11_block_deformed{part}{tag}.png").name)
 
 
 # -- figures ------------------------------------------------------------------------------------
