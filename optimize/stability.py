@@ -207,13 +207,20 @@ STRAIGHT = 0.01
 #: judged on the full ramp, whose verdict then decides (the designs far from failure sit at the
 #: E_art floor, 0.07-0.09).
 SHORT_MU = 1e-3
-#: The fast judgement starts each rung's Newton solve (and each narrowing trial's) from the
-#: tangent predictor ``u_k + (a - a_k) K_t^-1 q`` of the stable state below, whose rate vector
-#: the hidden-snap test has just solved for (free), instead of from ``u_k`` itself; a
-#: predictor that inverts a voxel falls back to ``u_k``.  Only the start changes: every state
-#: is still a converged equilibrium judged by the same tests.  Measured on the runs
-#: (benchmarks/RESULTS.md, issue 39).
-PREDICTOR = True
+#: Start each rung's Newton solve of the fast judgement (and each narrowing trial's, and each
+#: step of the certificate's snap ramp) from the tangent predictor ``u_k + (a - a_k) K_t^-1 q``
+#: of the stable state below, whose rate vector the hidden-snap test has just solved for,
+#: instead of from ``u_k`` itself (a predictor that inverts a voxel falls back to ``u_k``).  It
+#: saves Newton's first step (the full block's 5 % design: 10 against 14 Newton iterations,
+#: the judgement 17.9 s against 21.6 s), but it is **off**: it changes verdicts on the unsafe
+#: side near failure.  Measured along the half block's Case 2 run (7 500x, shadow run,
+#: benchmarks/RESULTS.md, issue 39), 3 of 76 designs: Newton from the state below meets
+#: negative curvature on its way to a rung near a bifurcation (the full judgement then calls a
+#: limit), Newton from the predictor does not, and the design is then judged by the
+#: eigenvalue at the top alone, which LOBPCG (one mode, started from the previous design's)
+#: can miss: a design that bifurcates at 7 407x was called stable.  The non-convexity met
+#: from the state below is one of the full judgement's nets, and a shortcut may not remove it.
+PREDICTOR = False
 
 
 #: The linear solves with the tangent (the linear response, the rates) and the eigensolves run

@@ -220,15 +220,17 @@ def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path
     assert b[6]["judge_solves"] == "1"  # the first step after the resume took the short ramp, from the checkpoint's path
 
 
-def test_the_tangent_predictor_moves_only_the_start(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_tangent_predictor_option_moves_only_the_start_on_the_arch(monkeypatch: pytest.MonkeyPatch) -> None:
     """The full ramp's solves started from the tangent predictor (the fast judgement's) against
     from the state below (the full judgement's), on the arch's curved path below its limit and
     past it: the same verdict and equilibrium, and Newton's first step saved at each rung above
     the first (the predictor is that step: Newton's first step from the state below is the load
     increment times ``K_t^-1 q``; measured at 1 450x: 11 against 14 Newton iterations in 4 solves).
-    Off (PREDICTOR = False), the solves are the full ones."""
+    Off (PREDICTOR = False, the default: it changes verdicts near failure, see its docstring),
+    the solves are the full ones."""
     m = arch(span=40, rise=6, thickness=2)
     hb = HMPSBackend()
+    monkeypatch.setattr(stability, "PREDICTOR", True)
     full = {}
     for alpha in (1450.0, 2000.0):  # 0.8x and 1.1x the HMPS limit (1 812x, tests/test_stability)
         full[alpha] = g = judge_path(hb, m, alpha, margin=1.02)
