@@ -214,7 +214,7 @@ SHORT_MU = 1e-3
 #: saves Newton's first step (the full block's 5 % design: 10 against 14 Newton iterations,
 #: the judgement 17.9 s against 21.6 s), but it is **off**: it changes verdicts on the unsafe
 #: side near failure.  Measured along the half block's Case 2 run (7 500x, shadow run,
-#: benchmarks/RESULTS.md, issue 39), 3 of 76 designs: Newton from the state below meets
+#: benchmarks/RESULTS.md, issue 39), 3 of 79 designs: Newton from the state below meets
 #: negative curvature on its way to a rung near a bifurcation (the full judgement then calls a
 #: limit), Newton from the predictor does not, and the design is then judged by the
 #: eigenvalue at the top alone, which LOBPCG (one mode, started from the previous design's)
