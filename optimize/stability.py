@@ -262,6 +262,14 @@ def _start(model: VoxelModel, u: np.ndarray, load_factor: float, active: np.ndar
                     active=model.active_nodes if active is None else active)
 
 
+def _predicted(model: VoxelModel, dofs: Any, u: np.ndarray, below: float, load_factor: float, vector: np.ndarray) -> Response | None:
+    """The tangent predictor ``u + (load_factor - below) K_t^-1 q`` of the state ``u`` at ``below``
+    (``vector``: its free-DOF ``K_t^-1 q`` in the numbering ``dofs``) as a warm start at
+    ``load_factor`` (:data:`PREDICTOR`), or None if it inverts a voxel."""
+    w = u + (load_factor - below) * dofs.to_grid(model, vector)
+    return _start(model, w, load_factor) if min_jacobian(model, w) > 0.0 else None
+
+
 # -- the tangent and its lowest eigenvalues ---------------------------------------------------
 class TangentModes:
     """Lowest eigenpairs of ``(K_t, K_0)`` of one design, for any backend with a tangent.
@@ -784,8 +792,7 @@ def judge_path(
         its tangent predictor, where the rate vector is known and no voxel of it is inverted."""
         if not (predict and PREDICTOR and starts[-1] is not None and a > curve[-1][0]):
             return states[-1]
-        u = states[-1].u + (a - curve[-1][0]) * modes.dofs.to_grid(model, starts[-1])
-        return _start(model, u, a) if min_jacobian(model, u) > 0.0 else states[-1]
+        return _predicted(model, modes.dofs, states[-1].u, curve[-1][0], a, starts[-1]) or states[-1]
 
     def lowest(a: float, r: Response) -> float:
         nonlocal n_eig, hint
@@ -1134,11 +1141,9 @@ def hmps_snap_factor(
         solves += 1
         initial = states[-1]
         if PREDICTOR and vectors[-1] is not None and a > curve[-1][0]:
-            # the tangent predictor of the last stable state: Newton's first step from it
-            # (the load increment times K_t^-1 q), known from its rate; the same equilibrium
-            u = initial.u + (a - curve[-1][0]) * tangent.dofs.to_grid(model, vectors[-1])
-            if not voxels or min_jacobian(model, u) > 0.0:
-                initial = _start(model, u, a)
+            # the tangent predictor of the last stable state: Newton's first step from it (the
+            # load increment times K_t^-1 q), known from its rate (only a voxel model has one)
+            initial = _predicted(model, tangent.dofs, initial.u, curve[-1][0], a, vectors[-1]) or initial
         try:
             return hb.solve(model, load_factor=a, initial=initial, **extra)
         except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near

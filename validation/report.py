@@ -17,6 +17,7 @@ from .cantilever import large_deflection_study, linear_study
 from .checks import StudyResult
 from .initial_shapes import initial_shapes_study
 from .initial_shapes import plan as initial_shapes_plan
+from .paper import SCALES as PAPER_SCALES
 from .paper import paper_study
 from .paper import plan as paper_plan
 from .snapthrough import snapthrough_study
@@ -27,10 +28,12 @@ from .topology import topology_study
 #: the same at ``full-2d`` and ``full``).
 THREE_D = ("topology", "paper", "initial-shapes")
 #: ... and the only ones ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) has;
-#: ``full-3d-case1`` / ``full-3d-case2`` (the full block's Case 1 / Case 2 alone) have the paper study only.
+#: the scales of one block case alone (``full-3d-case1`` / ``full-3d-case2``) have the paper study only.
 HALF_3D = ("topology", "paper", "initial-shapes")
+#: The paper study's scales that run some of the block's cases alone (its ``block_cases``).
+ONE_CASE = tuple(k for k, c in PAPER_SCALES.items() if "block_cases" in c)
 #: The scales each study has not (a plane study, or one part of the 3D block): skipped there.
-NOT_AT = {"initial-shapes": ("full-2d", "full-3d-case1", "full-3d-case2")}
+NOT_AT = {"initial-shapes": ("full-2d",) + ONE_CASE}
 #: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
 STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
     "cantilever": [lambda scale, out, resume: linear_study(scale), lambda scale, out, resume: large_deflection_study(scale, out)],
@@ -62,7 +65,7 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
     if skipped:
         progress(f"scale {scale}: skipping {', '.join(skipped)} (no case at this scale)")
     chosen = [n for n in chosen if scale not in NOT_AT.get(n, ())]
-    if scale in ("full-3d", "half-3d", "full-3d-case1", "full-3d-case2"):
+    if scale in ("full-3d", "half-3d") + ONE_CASE:
         has = THREE_D if scale == "full-3d" else (HALF_3D if scale == "half-3d" else ("paper",))
         skipped = [n for n in chosen if n not in has]
         if skipped:
