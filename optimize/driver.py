@@ -77,17 +77,6 @@ def judged_run(config: Config) -> bool:
 #: removal made unstable had 5.6e-5 to 0.011 against the zero-load 0.089).
 NEAR_CRITICAL = 0.5
 
-#: The judged lowest mode of a design is the next design's eigensolve start, whatever it is (on);
-#: off: only a mode below NEAR_CRITICAL x the zero-load eigenvalue (a structural mode) is, and
-#: after an E_art floor mode the next eigensolve starts from a seeded random vector.  Far from
-#: failure the floor mode is an E_art particle mode, local and so an eigenvector of the next
-#: design's tangent too, and one-mode LOBPCG started from it can stay there while a structural
-#: mode below it is negative (benchmarks/eigen_start.py; benchmarks/RESULTS.md, issue 39: along
-#: the half block's Case 2 run 3 of 135 designs reported stable fail within the margin when
-#: judged from a random start).  A random start costs 4-9x the eigensolve on the full block.
-#: On, as before, until the change is measured on the committed runs.
-FLOOR_START = True
-
 #: ... and such a design's buckling-mode weight decays by this factor per stable analysis
 #: (0.5 when it is far from critical), so compliance regains the lead slowly.
 NEAR_CRITICAL_DECAY = 0.9
@@ -412,9 +401,9 @@ class CAIESO:
         v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin, parent=parent,
                        predict=self.opt.judgement == "fast")
         if v.mode is not None:
-            # FLOOR_START off: an E_art floor mode is not the next design's start (LOBPCG from it can miss a lower mode)
-            floor = not FLOOR_START and v.lowest_eigenvalue is not None and v.lowest_eigenvalue >= NEAR_CRITICAL * self.mu_floor(v)
-            self.prev_mode = None if floor else v.mode_grid
+            # the next design's eigensolve start: in the reference pencil (stability.EIG_PENCIL)
+            # the lowest mode is structural, and close to the next design's
+            self.prev_mode = v.mode_grid
         self.prev_path = v.path
         return self._ranked(m, v.response), v
 
@@ -532,10 +521,10 @@ class CAIESO:
         return e + self.eta * phi * n
 
     def mu_floor(self, v) -> float:  # noqa: ANN001
-        """The lowest tangent eigenvalue at zero load of the first judged design (computed once):
-        HMPS ~0.09 (its E_art-stiffened particle modes), FEM 1."""
+        """The lowest eigenvalue of ``(K_t, K_0)`` at zero load of the first judged design
+        (computed once): HMPS ~0.09 (its E_art-stiffened particle modes), FEM 1."""
         if self._mu_floor is None:
-            vals, _ = v.modes.lowest(np.zeros(v.modes.model.node_shape + (3,)))
+            vals, _ = v.modes.lowest(np.zeros(v.modes.model.node_shape + (3,)), pencil="K0")
             self._mu_floor = float(vals[0])
             log.info("lowest tangent eigenvalue at zero load: %.4g", self._mu_floor)
         return self._mu_floor

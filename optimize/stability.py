@@ -204,8 +204,9 @@ BRANCH = 0.1
 STRAIGHT = 0.01
 #: ... and only if the lowest tangent eigenvalue at the margin is at least this: a design whose
 #: eigenvalue there is within the eigensolve's accuracy of zero (EIG_TOL: ~1e-5) or near it is
-#: judged on the full ramp, whose verdict then decides (the designs far from failure sit at the
-#: E_art floor, 0.07-0.09).
+#: judged on the full ramp, whose verdict then decides (the designs far from failure: 0.07-0.09 in
+#: the pencil of earlier releases, the E_art floor; their structural modes' 0.3-0.9 now,
+#: EIG_PENCIL).
 SHORT_MU = 1e-3
 #: Start each rung's Newton solve of the fast judgement (and each narrowing trial's, and each
 #: step of the certificate's snap ramp) from the tangent predictor ``u_k + (a - a_k) K_t^-1 q``
@@ -221,6 +222,25 @@ SHORT_MU = 1e-3
 #: can miss: a design that bifurcates at 7 407x was called stable.  The non-convexity met
 #: from the state below is one of the full judgement's nets, and a shortcut may not remove it.
 PREDICTOR = False
+
+
+#: The pencil of the eigenvalue test: ``"reference"``, ``(K_t, K_ref)`` with ``K_ref`` the
+#: backend's own tangent at zero displacement (HMPS: its linear stiffness with E_art; FEM-TL:
+#: ``K_0``), or ``"K0"``, ``(K_t, K_0)`` (earlier releases).  Both have the same number of negative
+#: eigenvalues (Sylvester's law of inertia: ``K_ref`` and ``K_0`` are positive definite), so a
+#: verdict's sign is the same; what differs is where LOBPCG lands.  In ``(K_t, K_0)`` HMPS has a
+#: dense cluster of E_art particle modes at ~0.08 (the "floor": E_art's share of their K_0
+#: energy), local and so eigenvectors of every nearby design's tangent too: one-mode LOBPCG
+#: started from one of them (the previous design's lowest, far from failure), or from a random
+#: vector, can stop in that cluster while a structural mode lies below it, even a negative one
+#: (benchmarks/eigen_start.py: 0.0805 reported against -0.0239; the full block's Case 1 design at
+#: the target: 0.0746 reported, 0.0351 found).  In ``(K_t, K_ref)`` the particle modes sit at ~1
+#: (K_t and K_ref share their E_art stiffness) and every start found the structural mode
+#: (benchmarks/RESULTS.md, issue 39).  The values reported stay in the K_0 scale: each mode's
+#: ``x^T K_t x / x^T K_0 x`` (the Ritz value times ``x^T K_ref x / x^T K_0 x``, no extra product).
+#: The price: one more tangent product per LOBPCG iteration (on the full block 1.5 s against
+#: 1.9 s far from failure, the reference pencil from the parent's mode needing 7 iterations).
+EIG_PENCIL = "reference"
 
 
 #: The linear solves with the tangent (the linear response, the rates) and the eigensolves run
@@ -327,6 +347,7 @@ class TangentModes:
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
         self.K0s = self.K0.operator(self.scale) if isinstance(self.K0, StiffnessOperator) else self.K0 / self.scale
+        self._ref: sla.LinearOperator | None = None  # K_ref / scale (EIG_PENCIL), made at the first eigensolve
         #: The last rate (or linear probe) solve's ``K_t^-1 q`` on the free DOFs [m/N], or None.
         self.rate_vector: np.ndarray | None = None
         #: Tangent products made so far (the linear, rate and eigenvalue solves' work).
@@ -377,8 +398,26 @@ class TangentModes:
         or multigrid V-cycle), or one V-cycle of the multigrid bound to the last :meth:`_operator`."""
         return self._M
 
-    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES) -> tuple[np.ndarray, np.ndarray]:
-        """The ``k`` lowest eigenvalues of ``(K_t(u), K_0)`` at a state and their modes.
+    def reference(self) -> sla.LinearOperator:
+        """``K_ref / scale`` on the free DOFs: the backend's tangent at zero displacement (HMPS: a
+        tangent product at zero, counted in :attr:`products`), ``K_0`` where the backend has no
+        tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
+        if self._ref is None:
+            if hasattr(self.backend, "tangent_operator"):
+                mv0 = self.backend.tangent_operator(self.model, np.zeros(self.model.node_shape + (3,)), self.entries)
+                sc = self.scale
+
+                def product(x: np.ndarray) -> np.ndarray:
+                    self.products += 1
+                    return mv0(np.ravel(x)) / sc
+
+                self._ref = sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
+            else:
+                self._ref = self.K0s if isinstance(self.K0s, sla.LinearOperator) else sla.aslinearoperator(self.K0s)
+        return self._ref
+
+    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES, pencil: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` lowest eigenvalues of the tangent at a state, in the ``K_0`` scale, and their modes.
 
         Parameters
         ----------
@@ -388,19 +427,37 @@ class TangentModes:
             Starting vectors (earlier modes).  Each is mixed with a seeded random vector of
             half its norm: a start that is exactly symmetric would keep the iteration out
             of the antisymmetric modes a symmetric structure buckles in.
+        pencil : {"reference", "K0"}, optional
+            LOBPCG's pencil, ``(K_t, K_ref)`` or ``(K_t, K_0)`` (default :data:`EIG_PENCIL`):
+            the same signs; only ``"K0"`` finds the E_art floor (the driver's zero-load value).
 
         Returns
         -------
         values : ndarray, shape (k,)
-            Ascending, dimensionless (1 = the linear FEM stiffness).
+            Each mode's ``x^T K_t x / x^T K_0 x``, ascending, dimensionless (1 = the linear FEM
+            stiffness): with ``"K0"`` the pencil's eigenvalues; with ``"reference"`` its modes'
+            ``K_0`` Rayleigh quotients (upper bounds of ``(K_t, K_0)``'s lowest, the same signs).
         vectors : ndarray, shape (n_free, k)
-            ``K_0``-orthonormal modes on the free DOFs of :attr:`dofs`.
+            The modes on the free DOFs of :attr:`dofs`, each of unit ``K_0`` norm
+            (``K_0``-orthonormal with ``"K0"``).
         """
+        pencil = EIG_PENCIL if pencil is None else pencil
+        if pencil not in ("reference", "K0"):
+            raise ValueError(f"pencil must be 'reference' or 'K0', got {pencil!r}")
         A = self._operator(u_grid)
         k = min(k, max(1, self.n // 4))
         X = start_block(self.n, k, np.random.default_rng(0), start)  # seeded: deterministic results
         with _blas_limit():
-            return lowest_eigenpairs(A, self.K0s, X, self._precondition(), EIG_TOL, EIG_MAXITER)
+            if pencil == "K0":
+                return lowest_eigenpairs(A, self.K0s, X, self._precondition(), EIG_TOL, EIG_MAXITER)
+            B = self.reference()
+            vals, vecs = lowest_eigenpairs(A, B, X, self._precondition(), EIG_TOL, EIG_MAXITER)
+            # Ritz values are B-Rayleigh quotients and the vectors B-normalised, so x^T K_t x =
+            # vals and the K_0 quotient is vals / x^T K_0 x (a K_0 product, no tangent one)
+            k0 = np.array([float(x @ (self.K0s @ x)) for x in vecs.T])
+            mu = np.asarray(vals) / k0
+            order = np.argsort(mu)
+            return mu[order], (vecs / np.sqrt(k0))[:, order]
 
     def linear_response(self, load_factor: float, start: np.ndarray | None = None) -> np.ndarray:
         """The backend's linear response to ``load_factor`` x the loads, a node-grid field [m].

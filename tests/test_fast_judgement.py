@@ -271,35 +271,3 @@ def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(monkeypatch: pytes
     assert sum(n_on) <= sum(n_off) - (len(n_on) - 3)  # about one a solve (the probe and the first rung have no predictor)
 
 
-def test_floor_start_off_passes_no_floor_mode_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """driver.FLOOR_START off: after a design whose lowest mode is at the E_art floor (the box at
-    1x: every design, lowest ~0.08 against the zero-load floor's ~0.09) the next eigensolve gets
-    no start mode (a seeded random start), and the verdicts are those of the run with it on."""
-    seen: list[bool] = []
-    judge = stability.judge_path
-
-    def spy(backend, m, alpha, start_mode=None, **kw):  # noqa: ANN001, ANN003, ANN202
-        seen.append(start_mode is not None)
-        return judge(backend, m, alpha, start_mode=start_mode, **kw)
-
-    monkeypatch.setattr(driver, "judge_path", spy)
-    on = driver.run_in_folder(load_text(BOX, "box.toml"), tmp_path / "on")
-    assert seen[0] is False and all(seen[1:])  # on: every design after the first starts from the last mode
-    seen.clear()
-    monkeypatch.setattr(driver, "FLOOR_START", False)
-    off = driver.run_in_folder(load_text(BOX, "box.toml"), tmp_path / "off")
-    assert not any(seen)  # off: the box's modes are all floor modes, so no design gets one
-    from optimize import runfolder as rf
-    a, b = rf.read_history(tmp_path / "on" / "history.csv"), rf.read_history(tmp_path / "off" / "history.csv")
-    assert [r["stable"] for r in a] == [r["stable"] for r in b] and on.step == off.step
-    diffs: list[float] = []
-    for r, s in zip(a, b):  # the same designs (the rule ranks by the states, which do not depend on the start)
-        assert r["design_solid"] == s["design_solid"]
-        mu_on, mu_off = float(r["lowest_eigenvalue"]), float(s["lowest_eigenvalue"])
-        diffs.append(abs(mu_off - mu_on))
-        # the floor is a cluster of nearly equal E_art particle modes: LOBPCG to its residual
-        # tolerance (EIG_TOL) stops at some Ritz value inside it, from either start (measured
-        # here up to 1.8e-4 apart, both ways); the cluster is ~1e-3 wide (0.0805-0.0808 on the
-        # half block, benchmarks/RESULTS.md)
-        assert abs(mu_off - mu_on) <= 1e-3
-    print(f"lowest eigenvalues, FLOOR_START on and off: at most {max(diffs):.2g} apart")

@@ -144,9 +144,16 @@ def test_a_stable_design_is_reported_stable(small_design) -> None:  # noqa: ANN0
     v = judge_path(HMPSBackend(), model, alpha)
     assert v.stable and v.failure_factor is None and v.margin is None and v.kind == "stable"
     assert v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1  # the coarse ramp (no step halved), one eigensolve
-    # the lowest eigenvalue at 0.8 of the bifurcation: positive, below the zero-load HMPS floor (~0.09)
-    assert 0.0 < v.lowest_eigenvalue < 0.09
+    # the lowest eigenvalue at 0.8 of the bifurcation is the buckling mode's (the reference
+    # pencil, stability.EIG_PENCIL; measured 0.1405, above the E_art floor's ~0.08); with the one
+    # at 0.9 (0.0604), extrapolated linearly in the load, it vanishes at the FEM-TL bifurcation of
+    # the perfect path within 5 % (measured 0.975 of it: HMPS bifurcates 2-3 % lower, as the
+    # certificates below find)
     assert "stable at" in v.summary()
+    w = judge_path(HMPSBackend(), model, 0.9 * perfect.bifurcation_load_factor)
+    mu8, mu9 = v.lowest_eigenvalue, w.lowest_eigenvalue
+    assert w.stable and 0.0 < mu9 < mu8
+    assert 0.9 + 0.1 * mu9 / (mu8 - mu9) == pytest.approx(1.0, rel=0.05)
 
 
 def test_certificate_of_a_failing_and_of_a_carrying_design(small_design, tmp_path: Path) -> None:  # noqa: ANN001
@@ -347,13 +354,17 @@ def test_the_amg_and_multigrid_preconditioners_give_the_lu_answers_in_3d() -> No
     r = hb.solve(model, load_factor=5000.0)
     lu = TangentModes(model, hb, precondition="lu")
     mu_lu, rate_lu, lin_lu = lu.lowest(r.u)[0][0], lu.rate(r.u), lu.linear_response(100.0)
+    k0_lu = lu.lowest(r.u, pencil="K0")[0][0]
     cases = ((TangentModes(model, hb), "tangent"), (TangentModes(model, hb, precondition="gmg"), "gmg"), (TangentModes(model, hb, precondition="amg"), "amg"))
     for tm, kind in cases:
         assert tm.precondition == kind and lu.precondition == "lu"
+        # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes a pencil's eigenvalue
+        # to ~EIG_TOL^2 relative (Rayleigh quotient); 1e-4 leaves room for the iteration paths
+        assert tm.lowest(r.u, pencil="K0")[0][0] == pytest.approx(k0_lu, rel=1e-4), kind
+        # the judgement's value, the K_0 quotient of the reference pencil's mode, is fixed to
+        # first order in the mode's error only, ~EIG_TOL / gap (measured 2.2e-3 apart): 1e-2
         mu = tm.lowest(r.u)[0][0]
-        # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes the eigenvalue to
-        # ~EIG_TOL^2 relative (Rayleigh quotient); 1e-4 leaves room for the iteration paths
-        assert mu > 0 and mu == pytest.approx(mu_lu, rel=1e-4), kind
+        assert mu > 0 and mu == pytest.approx(mu_lu, rel=1e-2), kind
         # CG to RATE_TOL = 1e-3 on either: the rate is q . K_t^-1 q, whose error is the square
         # of the energy-norm error (measured 1.5e-6 at most on the full block), so 1e-4
         assert tm.rate(r.u) == pytest.approx(rate_lu, rel=1e-4), kind
@@ -409,6 +420,30 @@ def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(monkeypat
     a, L = 5e-3, 29e-3
     euler = math.pi**2 * model.material.E * a**4 / 12.0 / (4.0 * L**2)
     assert v.failure_factor == pytest.approx(euler, rel=0.08)
+
+
+def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_a_floor_start() -> None:
+    """The reference pencil (stability.EIG_PENCIL): on the column near and past its Euler load the
+    lowest tangent eigenvalue is a structural mode below the E_art floor (~0.075); started from a
+    floor mode (what the previous design lends far from failure), the eigenvalue test reports that
+    structural mode and not the floor, with the sign and value of (K_t, K_0)'s lowest."""
+    model = load_text(COLUMN, "<column>").build_model()
+    hb = HMPSBackend()
+    tm = TangentModes(model, hb)
+    floor_vals, floor_modes = tm.lowest(np.zeros(model.node_shape + (3,)), k=3, pencil="K0")
+    assert floor_vals[0] == pytest.approx(0.075, abs=0.01)  # the floor: E_art particle modes (measured 0.0746)
+    for alpha in (30000.0, 32000.0):  # below Euler's load (mu ~ 0.020) and just past it (mu ~ -0.041)
+        r = hb.solve(model, load_factor=alpha)
+        truth = tm.lowest(r.u, None, pencil="K0")[0][0]  # (K_t, K_0) from a random start: this column's cluster does not hold it
+        trapped = tm.lowest(r.u, floor_modes[:, 0], pencil="K0")[0][0]
+        found = tm.lowest(r.u, floor_modes[:, 0])[0][0]
+        print(f"{alpha:g}x: (K_t, K_0) from random {truth:.5f}, from the floor mode {trapped:.5f}; reference pencil from the floor mode {found:.5f}")
+        assert truth < 0.5 * floor_vals[0] and (truth > 0) == (alpha < 30500.0)
+        # the reference pencil's mode has the K_0 Rayleigh quotient reported: an upper bound of
+        # (K_t, K_0)'s lowest (to LOBPCG's EIG_TOL), measured 0.2-0.3 % above it here; 2 % allows
+        # the modes of the two pencils to differ as they do past the bifurcation (1.2 % at 45 000x)
+        assert (found > 0) == (truth > 0)
+        assert truth - 1e-4 <= found <= truth + 0.02 * abs(truth) + 1e-4
 
 
 def test_the_second_start_carries_what_the_first_could_not(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
