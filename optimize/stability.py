@@ -205,7 +205,7 @@ STRAIGHT = 0.01
 #: ... and only if the lowest tangent eigenvalue at the margin is at least this: a design whose
 #: eigenvalue there is within the eigensolve's accuracy of zero (EIG_TOL: ~1e-5) or near it is
 #: judged on the full ramp, whose verdict then decides (the designs far from failure: 0.07-0.09 in
-#: the pencil of earlier releases, the E_art floor; their structural modes' 0.3-0.9 now,
+#: the pencil of earlier releases, the E_art floor; their structural modes' 0.27-0.63 now,
 #: EIG_PENCIL).
 SHORT_MU = 1e-3
 #: Start each rung's Newton solve of the fast judgement (and each narrowing trial's, and each
