@@ -126,8 +126,9 @@ def follow_path(
     max_factor : float
         Stop (kind "none") once ``lambda`` exceeds it.
     lowest : callable, optional
-        ``lowest() -> (mu, phi)``, the lowest eigenvalue of ``(K_t, K_0)`` about the state of
-        the last ``residual`` call and its mode (n,): bifurcations are flagged only with it.
+        ``lowest() -> (mu, phi)``, the lowest eigenvalue of ``(K_t, K_ref)`` (or ``(K_t, K_0)``:
+        the same sign) about the state of the last ``residual`` call and its mode (n,):
+        bifurcations are flagged only with it.
     max_points : int
         Most path points.
 

@@ -832,7 +832,8 @@ class HMPSBackend:
         max_factor : float
             Give up (kind "none") above this load factor.
         bifurcations : bool
-            Track the lowest eigenvalue of ``(K_t, K_0)`` at every point (one LOBPCG each) and
+            Track the lowest eigenvalue of ``(K_t, K_ref)`` (``K_ref`` the Hessian at zero
+            displacement: the judgement's pencil) at every point (one LOBPCG each) and
             report where it turns negative while the load still rises: the bifurcation a
             perfectly symmetric model passes on its symmetric branch.
         step : float
@@ -866,7 +867,14 @@ class HMPSBackend:
             lowest = None
             if bifurcations:
                 scale = float(pc.K0.diagonal().mean())  # LOBPCG's tolerance is absolute: a pencil of order 1
-                B = pc.K0 / scale
+                # the reference pencil (K_t, K_ref), K_ref the Hessian at zero displacement, as the
+                # judgement's (optimize.stability.EIG_PENCIL): in (K_t, K_0) the E_art particle
+                # modes form a cluster at ~0.08 that can hide a structural mode below it; the
+                # signs, and so the bifurcation, are the same in both (Sylvester)
+                arr0 = self._arrays(lat, 0.0)
+                self.stress(lat, arr0, False)  # H at zero displacement
+                view0 = self._free_view(lat, arr0, pc)
+                B = sla.LinearOperator((pc.n, pc.n), matvec=lambda v: view0.hessian(np.ravel(v)) / scale, dtype=np.float64)
                 n = pc.n
                 rng = np.random.default_rng(0)
                 prev: list[np.ndarray | None] = [None]

@@ -92,7 +92,7 @@ def test_hmps_arc_length_finds_the_arch_limit_and_the_quarter_design_bifurcation
     model, perfect = small_design
     bif = b.limit_point(model, 500.0, 3000.0)
     # the perfect symmetric model passes its bifurcation on the symmetric branch: flagged, at
-    # the FEM's within 5 % (measured 958.5x against 986x, the judgement's 959.7x)
+    # the FEM's within 5 % (measured 960.1x against 986x, the judgement's 959.7x)
     assert bif.kind == "bifurcation" and bif.load_factor == pytest.approx(perfect.bifurcation_load_factor, rel=0.05)
 
 
