@@ -14,7 +14,8 @@ fill 0.057, which bifurcates near 7 400x), solves its path to the margin's 7 650
 0.8, 1.0, 1.02 of the design load, each from the tangent predictor of the one below: the
 state the shadow run's fast judgement reached), and computes the lowest eigenvalues there in
 both pencils: from a random start (four modes), then from each of the higher ``(K_t, K_0)``
-modes found (the second a structural mode, the others floor modes), with one mode, and in ``(K_t, K_0)`` also with a random second column.
+modes found (the second a structural mode, the others floor modes), with one mode, and in
+``(K_t, K_0)`` also with a random second column.
 
     python benchmarks/eigen_start.py [DESIGN.npz]
 """

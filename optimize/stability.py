@@ -292,7 +292,8 @@ def _predicted(model: VoxelModel, dofs: Any, u: np.ndarray, below: float, load_f
 
 # -- the tangent and its lowest eigenvalues ---------------------------------------------------
 class TangentModes:
-    """Lowest eigenpairs of ``(K_t, K_0)`` of one design, for any backend with a tangent.
+    """Lowest eigenpairs of the tangent ``K_t`` of one design (in the pencil :data:`EIG_PENCIL`,
+    the values in the ``K_0`` scale), for any backend with a tangent.
 
     Parameters
     ----------
@@ -347,7 +348,7 @@ class TangentModes:
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
         self.K0s = self.K0.operator(self.scale) if isinstance(self.K0, StiffnessOperator) else self.K0 / self.scale
-        self._ref: sla.LinearOperator | None = None  # K_ref / scale (EIG_PENCIL), made at the first eigensolve
+        self._ref: Any = None  # K_ref / scale (EIG_PENCIL), made at the first eigensolve
         #: The last rate (or linear probe) solve's ``K_t^-1 q`` on the free DOFs [m/N], or None.
         self.rate_vector: np.ndarray | None = None
         #: Tangent products made so far (the linear, rate and eigenvalue solves' work).
@@ -398,10 +399,10 @@ class TangentModes:
         or multigrid V-cycle), or one V-cycle of the multigrid bound to the last :meth:`_operator`."""
         return self._M
 
-    def reference(self) -> sla.LinearOperator:
+    def reference(self) -> Any:
         """``K_ref / scale`` on the free DOFs: the backend's tangent at zero displacement (HMPS: a
-        tangent product at zero, counted in :attr:`products`), ``K_0`` where the backend has no
-        tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
+        LinearOperator, a tangent product at zero counted in :attr:`products`), :attr:`K0s`
+        where the backend has no tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
         if self._ref is None:
             if hasattr(self.backend, "tangent_operator"):
                 mv0 = self.backend.tangent_operator(self.model, np.zeros(self.model.node_shape + (3,)), self.entries)
@@ -413,7 +414,7 @@ class TangentModes:
 
                 self._ref = sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
             else:
-                self._ref = self.K0s if isinstance(self.K0s, sla.LinearOperator) else sla.aslinearoperator(self.K0s)
+                self._ref = self.K0s
         return self._ref
 
     def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES, pencil: str | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -269,5 +269,3 @@ def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(monkeypatch: pytes
     assert on.bracket == pytest.approx(off.bracket, rel=1e-9) and on.solves == off.solves  # the same ramp and bisection
     assert on.factor == pytest.approx(1812.5, rel=0.01)  # the HMPS limit (tests/test_stability), to its 1 % bracket
     assert sum(n_on) <= sum(n_off) - (len(n_on) - 3)  # about one a solve (the probe and the first rung have no predictor)
-
-
