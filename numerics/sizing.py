@@ -23,8 +23,9 @@ shared machine); the memory is what the guard acts on.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
+
+from voxel.untrusted import available_memory  # where the file readers bound what a file may declare
 
 #: bytes per voxel and the fixed part [bytes], seconds per voxel, per backend (table above).
 PER_VOXEL = {"hmps": 1.33 * 1024, "fem-linear": 5.07 * 1024, "fem-tl": 16.9 * 1024}
@@ -56,21 +57,6 @@ class Estimate:
         have = f", {_bytes(self.available)} available" if self.available is not None else ""
         n = f"{self.voxels:,}".replace(",", " ")
         return f"{self.backend} on {n} voxels needs about {_bytes(self.memory)} of memory{have}; roughly {_seconds(self.seconds)} per analysis"
-
-
-def available_memory() -> float | None:
-    """``MemAvailable`` of ``/proc/meminfo`` [bytes], else the free physical pages, else None."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return float(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def estimate(shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0) -> Estimate:

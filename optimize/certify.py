@@ -26,7 +26,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -76,8 +76,25 @@ class Certificate:
 
     @classmethod
     def load(cls, path: Path) -> "Certificate":
-        """Read a ``certificate.json`` written by :func:`certify`."""
-        data = json.loads(Path(path).read_text())
+        """Read a ``certificate.json`` written by :func:`certify`.
+
+        Raises
+        ------
+        voxel.untrusted.FileRefused
+            Not a regular file, not JSON, or not a certificate's fields and types (a
+            ``ValueError``, naming the file and the field).
+        """
+        from voxel import untrusted
+
+        data = untrusted.json_object(path, "certificate")
+        known = {f.name: f for f in fields(cls)}
+        unknown = [k for k in data if k not in known]
+        untrusted.require(not unknown, path, f"not a certificate: unknown field {unknown[0]!r}" if unknown else "")
+        for name, f in known.items():
+            required = f.default is MISSING and f.default_factory is MISSING
+            untrusted.require(name in data or not required, path, f"not a certificate: no {name!r}")
+            if name in data:
+                untrusted.require(_FIELD_TYPES[name](data[name]), path, f"not a certificate: {name!r} is {data[name]!r:.60}, not {f.type}")
         return cls(**data)
 
     def lines(self) -> list[str]:
@@ -201,6 +218,31 @@ def certify(
         io.atomic_write_text(out / "certificate.json", json.dumps(_jsonable(asdict(cert)), indent=1, allow_nan=False))
         _plot(cert, out / "certificate.png")
     return cert
+
+
+def _num(v: Any) -> bool:  # noqa: ANN401
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _opt(test: Any) -> Any:  # noqa: ANN401
+    return lambda v: v is None or test(v)
+
+
+def _curve(v: Any) -> bool:  # noqa: ANN401
+    return isinstance(v, list) and all(isinstance(p, list) and all(_num(x) for x in p) for p in v)
+
+
+#: The type test of each :class:`Certificate` field as ``certificate.json`` holds it (strict JSON).
+_FIELD_TYPES: dict[str, Any] = {
+    "design": lambda v: isinstance(v, str), "load_factor": _num, "max_ratio": _num, "hmps_judgement": lambda v: isinstance(v, str),
+    "hmps_stable": lambda v: isinstance(v, bool), "hmps_failure_factor": _opt(_num), "hmps_snap_factor": _opt(_num),
+    "hmps_snap_bracket": _opt(lambda v: isinstance(v, list) and all(_num(x) for x in v)), "imperfection": _num,
+    "fem_bifurcation_factor": _opt(_num), "fem_limit_factor": _opt(_num), "fem_linear_compliance_J": _num, "hmps_compliance_J": _opt(_num),
+    "margin_hmps": _num, "margin_fem": _num, "margin": _num, "carries": lambda v: isinstance(v, bool), "verdict": lambda v: isinstance(v, str),
+    "seconds": lambda v: isinstance(v, dict) and all(isinstance(k, str) and _num(x) for k, x in v.items()),
+    "curves": lambda v: isinstance(v, dict) and all(isinstance(k, str) and _curve(x) for k, x in v.items()),
+    "hmps_arc_length": _opt(lambda v: isinstance(v, str)), "hmps_arc_length_factor": _opt(_num),
+}
 
 
 def _jsonable(x: Any) -> Any:

@@ -14,7 +14,8 @@ Subcommands:
 
 Without CONFIG the built-in demo is used.  A user mistake (missing file, bad config, bad
 design file) prints one line ``error: ...`` on stderr and exits 2; ``--traceback`` shows
-the full trace instead.
+the full trace instead.  Every file is read through :mod:`voxel.untrusted` (docs/files.md,
+"Files from strangers"); ``--force`` empties only a run or sweep folder that holds nothing else.
 """
 
 from __future__ import annotations
@@ -149,13 +150,14 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def _is_sweep_file(path: str) -> bool:
-    import tomllib
+    from voxel.config import MAX_CONFIG_BYTES
+    from voxel.untrusted import FileRefused, read_toml
 
     from .sweep import is_sweep
 
     try:
-        return is_sweep(tomllib.loads(Path(path).read_text(encoding="utf-8")))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return is_sweep(read_toml(path, "configuration file", MAX_CONFIG_BYTES))
+    except FileRefused:
         return False  # load() says what is wrong with it
 
 
@@ -170,7 +172,8 @@ def _show_sweep(args: argparse.Namespace) -> int:
     biggest = max(sw.points, key=lambda p: math.prod(p.config.model_shape()))
     est = _size(biggest.config, biggest.config.solver.backend, judged_run(biggest.config))
     if est is not None:
-        print(f"largest point {biggest.name}: {est.line()}" + (" (a judged run)" if judged_run(biggest.config) else ""))
+        print(f"largest point {biggest.name}: {est.line()}" + (" (a judged run)" if judged_run(biggest.config) else "")
+              + ("" if est.fits else ": too large for this machine (hmps-topopt sweep refuses it; --ignore-size runs it anyway)"))
     return 0
 
 
@@ -179,6 +182,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import check_shared_folder, connect, disconnect, load_sweep, run_sweep
 
     sw = load_sweep(args.sweep)  # every point validated before anything runs
+    if not args.ignore_size:
+        _guard_points(sw)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     again = " ".join(["hmps-topopt", "sweep", *sys.argv[2:]]) if sys.argv[1:2] == ["sweep"] else f"hmps-topopt sweep {args.sweep} -o {out}"
@@ -200,12 +205,27 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if not failed else 1
 
 
+def _guard_points(sw) -> None:  # noqa: ANN001
+    """Refuse a sweep any of whose points will not fit in this machine's memory (every point's
+    estimate, before the first runs), naming them."""
+    from .driver import judged_run
+
+    big = [(p, e) for p in sw.points if (e := _size(p.config, p.config.solver.backend, judged_run(p.config))) is not None and not e.fits]
+    if big:
+        p, e = max(big, key=lambda pe: pe[1].memory)
+        raise ConfigError(f"{sw.source}: {len(big)} of its {len(sw.points)} points will not fit in this machine's memory, the largest {p.name}: {e.line()}; "
+                          "lower their [model] scale, or pass --ignore-size (workers with more memory elsewhere)")
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.output)
     suffix = out.suffix.lower()
     if suffix not in (".vtu", ".stl"):
         raise ConfigError(f"{out}: the output must end in .vtu or .stl")
     cfg = _load_config(args.config)
+    # building the model and its mesh holds a few node and voxel arrays: the lightest analysis's
+    # estimate (HMPS) bounds it, so a model no command could analyse is not built to be written
+    _guard(cfg, "hmps", args.ignore_size)
     model, _ = _start_model(cfg, args.design)
     if suffix == ".vtu":
         io.write_vtu(out, model, solid_only=args.solid_only)
@@ -370,6 +390,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     initial, line = start_solid(cfg, model, f"--from {args.from_design}" if args.from_design else "")  # read and checked before any analysis
     backend = backend_from_config(cfg)
     out = Path(args.output) if args.output else Path("runs") / (Path(args.config).stem if args.config else "demo")
+    runfolder.check_output(out, args.force)  # before the lock file: a folder that is refused is left exactly as it was
     with runfolder.locked(out):
         runfolder.prepare(out, args.force)
         opt = CAIESO(cfg, backend, out, initial_solid=initial, start_line=line)
@@ -461,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--steps", type=int, help="CA-IESO steps after the target (default: [optimizer] steps)")
     run.add_argument("--from", dest="from_design", metavar="START",
                      help="start from a design file (.npz, .vtu), an .stl solid or a named shape (overrides [optimizer] initial), e.g. a small-deformation best.npz")
-    run.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
+    run.add_argument("--force", action="store_true", help="empty a run folder (or sweep folder) first; any other folder is refused")
     run.add_argument("--ignore-size", action="store_true", help="run even if the memory estimate exceeds what is available")
     run.set_defaults(func=cmd_run)
 
@@ -485,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--workers", type=int, help="run the points on a local Dask cluster of N worker processes")
     swp.add_argument("--threads", type=int, help="numba threads per worker (default: cores / workers)")
     swp.add_argument("--scheduler", help="run the points on an existing Dask cluster (its scheduler's address)")
+    swp.add_argument("--ignore-size", action="store_true", help="run points whose memory estimate exceeds what this machine has (workers elsewhere)")
     swp.set_defaults(func=cmd_sweep)
 
     show = sub.add_parser("show", help="print the model summary of a configuration (or the points of a sweep file)")
@@ -499,6 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--design", help="a saved design (.npz) to apply to the model")
     exp.add_argument("--solid-only", action="store_true", help="VTU: write only the solid voxels")
     exp.add_argument("--stl-unit", choices=("m", "mm"), default="m", help="STL length unit (default m)")
+    exp.add_argument("--ignore-size", action="store_true", help="build the model even if the memory estimate exceeds what is available")
     exp.set_defaults(func=cmd_export)
 
     ana = sub.add_parser("analyze", help="solve the model once and print compliance, displacement, steps")

@@ -35,8 +35,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from voxel import io
-from voxel.config import Config, dumps
+from voxel import io, untrusted
+from voxel.config import MAX_CONFIG_BYTES, Config, dumps
 from voxel.backend import Backend
 from voxel.model import DESIGN, VoxelModel
 from voxel.response import Response
@@ -793,8 +793,8 @@ def same_run(config: Config, folder: Path, initial_solid: np.ndarray | None) -> 
         saved = folder / "initial_solid.npy"
         if initial_solid is None:
             return not saved.exists()
-        return saved.exists() and np.array_equal(np.load(saved), np.asarray(initial_solid, dtype=bool))
-    except OSError:
+        return saved.exists() and np.array_equal(untrusted.read_npy(saved, "run's start", untrusted.Member("b", ndim=3)), np.asarray(initial_solid, dtype=bool))
+    except (OSError, untrusted.FileRefused):
         return False
 
 
@@ -803,7 +803,7 @@ def _settings(text: str | Path) -> list[str]:
     it was read from (``# resolved from SOURCE``; a study that resumed a run started by another
     script under another source name wiped it, 2026-12-16)."""
     if isinstance(text, Path):
-        text = text.read_text()
+        text = untrusted.read_text(text, "resolved configuration", MAX_CONFIG_BYTES)
     # ... and a configuration written before [optimizer] second_start existed reads as its
     # default: the runs differ only after the first start ends with no best, which a resume
     # then goes on from (docs/optimize.md)

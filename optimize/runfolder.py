@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import math
+import re
 import datetime
 import hashlib
 import json
@@ -50,7 +52,7 @@ try:
 except ImportError:  # pragma: no cover - not on Linux / macOS
     fcntl = None  # type: ignore[assignment]
 
-from voxel import io
+from voxel import io, untrusted
 from voxel.model import VoxelModel
 from voxel.response import Response
 
@@ -69,9 +71,10 @@ PREVIOUS = "checkpoint.prev.npz"
 LOCK = ".lock"
 #: Where a damaged checkpoint is set aside when a resume falls back to :data:`PREVIOUS`.
 DAMAGED_NAME = "checkpoint.damaged.npz"
-#: What reading a damaged ``.npz`` raises: a truncated zip (BadZipFile, EOFError), a flipped
-#: bit (BadZipFile "Bad CRC-32", zlib.error, or our checksum's ValueError), a member or key
-#: gone (KeyError), garbage JSON (ValueError), an unreadable file (OSError).
+#: What reading a damaged or wrong checkpoint raises: :class:`voxel.untrusted.FileRefused` (a
+#: ValueError) for what the reader and the schema refuse (a truncated zip, a flipped bit, a
+#: member gone, garbage JSON, a state that is not a run state), our checksum's ValueError, and
+#: the rest as a last net.
 DAMAGED = (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile, zlib.error)
 
 
@@ -79,14 +82,80 @@ class RunFolderError(ValueError):
     """A run folder that cannot be used as asked (not empty, no checkpoint, in use...)."""
 
 
-def prepare(path: Path, force: bool) -> Path:
-    """Create the run folder; refuse a non-empty one unless ``force`` (then clear it, sparing the lock)."""
+#: What a run writes in its folder (the module text), by name: ``--force`` clears a folder only
+#: if it is a run's (it holds one of :data:`RUN_MARKERS`, or only the empty sub-folders a run
+#: makes first) and holds nothing else; the sub-folders' files are checked by :data:`RUN_FILES`.
+RUN_MARKERS = ("config.resolved.toml", CHECKPOINT, PREVIOUS)
+RUN_ENTRIES = frozenset(RUN_MARKERS + (
+    "meta.json", "history.csv", "history.csv.tmp", "designs", "fields", "snapshots", DAMAGED_NAME, LOCK, "best.npz", "best.stl", "best.png",
+    "history.png", "report.md", "initial.npz", "initial_solid.npy", "initial.png", "certificate.json", "certificate.png", "failed.json"))
+RUN_FILES = {"designs": re.compile(r"step_\d{4,}\.npz"), "fields": re.compile(r"step_\d{4,}\.vtu|series\.pvd"), "snapshots": re.compile(r"step_\d{4,}\.png")}
+#: ... or a sweep's (``hmps-topopt sweep -o``): its summary and its points' run folders.
+SWEEP_MARKERS = ("summary.csv", "points")
+SWEEP_ENTRIES = re.compile(r"points|summary\.csv|summary\.md|sweep_[A-Za-z0-9_.+-]*\.png|\.sweep-token-\d+")
+#: The temporary files of an atomic write (:func:`voxel.io.atomic_path`), left by a crash.
+_TEMPORARY = re.compile(r"\..+\.tmp")
+
+
+def _foreign(path: Path) -> tuple[str, list[str]]:
+    """What kind of folder ``path`` is (``"run"``, ``"sweep"`` or ``""``) and the entries in it that
+    such a folder does not hold (all of them for ``""``)."""
+    entries = sorted(e.name for e in path.iterdir())
+    names = set(entries)
+    skeleton = names <= {"designs", "fields", "snapshots", LOCK} and all((path / n).is_dir() and not any((path / n).iterdir()) for n in names - {LOCK})
+    if skeleton or names & set(RUN_MARKERS):
+        foreign = [n for n in entries if n not in RUN_ENTRIES and not _TEMPORARY.fullmatch(n)]
+        for sub, pattern in RUN_FILES.items():
+            folder = path / sub
+            if folder.is_dir() and not folder.is_symlink():
+                foreign += [f"{sub}/{e.name}" for e in sorted(folder.iterdir()) if not (pattern.fullmatch(e.name) or _TEMPORARY.fullmatch(e.name)) or e.is_dir()]
+        return "run", foreign
+    if all(m in names for m in SWEEP_MARKERS) and (path / "points").is_dir():
+        foreign = [n for n in entries if not (SWEEP_ENTRIES.fullmatch(n) or _TEMPORARY.fullmatch(n))]
+        foreign += [f"points/{e.name}" for e in sorted((path / "points").iterdir()) if not e.is_dir() or e.is_symlink()]
+        return "sweep", foreign
+    return "", [n for n in entries if n != LOCK]
+
+
+def check_output(path: Path, force: bool) -> list[Path]:
+    """What :func:`prepare` would delete in ``path`` (nothing is touched): its entries but the lock.
+
+    Raises
+    ------
+    RunFolderError
+        As :func:`prepare`.
+    """
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RunFolderError(f"{path}: not a folder; give -o a folder for the run")
     entries = [e for e in path.iterdir() if e.name != LOCK] if path.exists() else []
     if entries:
         if not force:
             raise RunFolderError(f"{path}: the run folder is not empty; use --force to overwrite it or resume it with 'hmps-topopt resume {path}'")
-        for e in entries:
+        kind, foreign = _foreign(path)
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        if not kind:
+            raise RunFolderError(f"{path}: not a run folder or a sweep folder (it holds {shown}), so --force does not empty it; choose another folder for the run")
+        if foreign:
+            raise RunFolderError(f"{path}: a {kind} folder that also holds {shown}, which a {kind} does not write; --force does not delete them: move them, "
+                                 "or choose another folder for the run")
+    return entries
+
+
+def prepare(path: Path, force: bool) -> Path:
+    """Create the run folder; refuse a non-empty one unless ``force``, and then clear it only if it
+    is a run folder or a sweep folder holding nothing else (the lock spared; the rule is in
+    docs/files.md).
+
+    Raises
+    ------
+    RunFolderError
+        Not a folder; a non-empty folder without ``force``; with it, a folder that is neither a
+        run's nor a sweep's (naming what is there), or one holding files such a folder does not
+        hold.
+    """
+    path = Path(path)
+    for e in check_output(path, force):
             if e.is_dir() and not e.is_symlink():
                 shutil.rmtree(e)
             else:
@@ -139,9 +208,7 @@ def design_of_step(folder: Path, step: int, model: VoxelModel) -> np.ndarray:
     f = Path(folder) / "designs" / f"step_{step:04d}.npz"
     if f.exists():
         return io.load_design(f).solid
-    import meshio
-
-    mesh = meshio.read(Path(folder) / "fields" / f"step_{step:04d}.vtu")
+    mesh = untrusted.read_meshio(Path(folder) / "fields" / f"step_{step:04d}.vtu", "vtu", "field file of a run")
     hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
     idx = np.floor(mesh.points[hexes].mean(axis=1) / model.l0 + 1e-9).astype(int)  # cell centres in voxel units
     solid = np.zeros(model.shape, dtype=bool)
@@ -156,31 +223,80 @@ def smallest_stable(rows: list[dict[str, str]], last_step: int | None = None) ->
     return min(stable, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
 
 
+#: The history columns that hold numbers (or nothing): a row with text there is damage.
+_NUMERIC_FIELDS = ("solid", "design_solid", "volume_ratio", "compliance_J", "strain_energy_J", "analysis_s", "update_s", "output_s",
+                   "failure_load_factor", "state_load_factor", "lowest_eigenvalue", "judge_solves", "judge_s")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def read_history(path: Path) -> list[dict[str, str]]:
-    """The rows of ``history.csv``; a damaged file gives the rows before the damage (logged)."""
+    """The rows of ``history.csv``; a damaged file gives the rows before the damage (logged).
+
+    Raises
+    ------
+    voxel.untrusted.FileRefused
+        Not a regular file, larger than :data:`voxel.untrusted.MAX_TEXT_BYTES`, or a header
+        that is not a run's (a column the tool does not write).
+    """
+    path = Path(path)
     if not path.exists():
         return []
+    text = untrusted.read_bytes(path, "run history", untrusted.MAX_TEXT_BYTES).decode("utf-8", errors="replace")
     rows: list[dict[str, str]] = []
-    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
-        try:
-            for row in csv.DictReader(fh):
-                if None in row or any(v is None for v in row.values()):  # a cut or garbled line
-                    raise csv.Error(f"row {len(rows) + 1} is incomplete or has extra fields")
-                rows.append(row)
-        except csv.Error as exc:
-            log.warning("%s is damaged after row %d (%s); the rows after it are dropped", path, len(rows), exc)
+    reader = csv.DictReader(text.splitlines())
+    try:
+        header = reader.fieldnames or []
+    except csv.Error as exc:
+        raise untrusted.FileRefused(path, f"not a run history: its header does not parse ({exc})") from None
+    unknown = [f for f in header if f not in HISTORY_FIELDS]
+    untrusted.require(not unknown and "step" in header, path,
+                      f"not a run history: {'columns ' + ', '.join(map(repr, unknown[:3])) + ' are not ' if unknown else 'no step column in '}its header")
+    try:
+        for row in reader:
+            if None in row or any(v is None for v in row.values()):  # a cut or garbled line
+                raise csv.Error(f"row {len(rows) + 1} is incomplete or has extra fields")
+            if not row["step"].isdigit():
+                raise csv.Error(f"row {len(rows) + 1} has the step {row['step'][:20]!r}, not a step number")
+            bad = next((k for k in _NUMERIC_FIELDS if row.get(k) and not _is_number(row[k])), None)
+            if bad is not None:
+                raise csv.Error(f"row {len(rows) + 1} has {bad} = {row[bad][:20]!r}, not a number")
+            rows.append(row)
+    except csv.Error as exc:
+        log.warning("%s is damaged after row %d (%s); the rows after it are dropped", path, len(rows), exc)
     return rows
 
 
 def truncate_history(path: Path, n_rows: int) -> None:
-    """Keep the header and the first ``n_rows`` rows (rows after the checkpoint are dropped)."""
-    rows = read_history(path)[:n_rows]
+    """Keep the header and the rows of steps ``0 .. n_rows - 1`` (rows of the steps after the
+    checkpoint are dropped: those steps are done again).
+
+    Raises
+    ------
+    RunFolderError
+        ``n_rows`` negative: no row of a step the checkpoint accounts for is ever dropped.
+    """
+    if n_rows < 0:
+        raise RunFolderError(f"{path}: a checkpoint cannot account for {n_rows} history rows")
+    rows = read_history(path)
+    if len(rows) < n_rows:
+        log.warning("%s holds %d rows where the checkpoint accounts for %d: the rows of steps %d-%d are missing (kept as they are)",
+                    path, len(rows), n_rows, len(rows), n_rows - 1)
     tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
+            w.writeheader()
+            w.writerows(rows[:n_rows])
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _digest(payload: dict[str, np.ndarray]) -> str:
@@ -229,24 +345,111 @@ def _keep_previous(path: Path) -> None:
     os.replace(link, path.with_name(PREVIOUS))
 
 
+#: What a checkpoint's members must be before any is read (:func:`voxel.untrusted.read_npz`):
+#: the JSON state, the design, its checksum; every other member a plain numeric or text array,
+#: whose shapes :func:`check_state` then checks against the design's grid.
+_MEMBERS = {"state": untrusted.Member("U", ndim=0), "a_solid": untrusted.Member("biuf", ndim=3)}
+_OPTIONAL = {"sha256": untrusted.Member("U", ndim=0)}
+_OTHER = untrusted.Member("biufU", finite=False)
+#: The file names a checkpoint's state may hold: the designs at the target and the VTU series,
+#: relative to the run folder (a state naming ``../x`` is refused: nothing outside is read).
+_DESIGN_FILE = re.compile(r"designs/step_\d{4,}\.npz")
+_FIELD_FILE = re.compile(r"step_\d{4,}\.vtu")
+
+
+def _is_int(v: Any) -> bool:  # noqa: ANN401
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:  # noqa: ANN401
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None:  # noqa: ANN401, C901
+    """Refuse a checkpoint whose state or arrays are not what :func:`save_checkpoint` writes.
+
+    The checksum catches damage; this catches a well-formed but wrong state (fields missing or
+    of the wrong type, an impossible step or history count, file names outside the run folder,
+    arrays of another grid).
+
+    Raises
+    ------
+    voxel.untrusted.FileRefused
+        Naming the first field at fault (a ``ValueError``: a resume falls back to the previous
+        generation, as for damage).
+    """
+    def need(ok: bool, what: str) -> None:
+        untrusted.require(ok, path, f"its state is not a run state: {what}")
+
+    need(isinstance(state, dict), f"a {type(state).__name__}, not an object")
+    for key, test, kind in (("step", _is_int, "an integer"), ("reached_target", lambda v: isinstance(v, bool), "true or false"),
+                            ("steps_after_target", _is_int, "an integer"), ("finished", lambda v: isinstance(v, bool), "true or false"),
+                            ("stop_reason", lambda v: isinstance(v, str), "a string"), ("history_rows", _is_int, "an integer"),
+                            ("targets", lambda v: isinstance(v, list), "a list"), ("pvd", lambda v: isinstance(v, list), "a list"),
+                            ("times", lambda v: isinstance(v, dict), "an object")):
+        need(key in state, f"no {key!r}")
+        need(test(state[key]), f"{key!r} must be {kind}, got {state[key]!r:.60}")
+    step = state["step"]
+    need(step >= 0 and state["steps_after_target"] >= 0, f"step {step}, steps after the target {state['steps_after_target']}")
+    # the driver writes one history row per step before its checkpoint: any other count would
+    # make a resume keep rows of steps it will redo, or drop rows of steps it will not
+    need(state["history_rows"] == step, f"history_rows {state['history_rows']} is not its step {step}")
+    for t in state["targets"]:
+        need(isinstance(t, dict) and _is_int(t.get("step")) and 0 <= t["step"] < step and isinstance(t.get("hash"), str)
+             and _is_num(t.get("compliance")) and isinstance(t.get("file"), str) and _DESIGN_FILE.fullmatch(t["file"]) is not None,
+             f"a design at the target {t!r:.80}")
+    best = state.get("best")
+    need(best is None or (isinstance(best, dict) and _is_int(best.get("step")) and _is_num(best.get("compliance"))), f"best {best!r:.80}")
+    for e in state["pvd"]:
+        need(isinstance(e, (list, tuple)) and len(e) == 2 and _is_num(e[0]) and isinstance(e[1], str) and _FIELD_FILE.fullmatch(e[1]) is not None,
+             f"a field series entry {e!r:.80}")
+    need(all(isinstance(k, str) and _is_num(v) for k, v in state["times"].items()), f"times {state['times']!r:.80}")
+    for key, test, kind in (("eta", _is_num, "a number"), ("failed_removals", lambda v: _is_int(v) and v >= 0, "a count"),
+                            ("trial", lambda v: isinstance(v, bool), "true or false"), ("first_stop", lambda v: isinstance(v, str), "a string"),
+                            ("mu_floor", lambda v: v is None or _is_num(v), "a number"), ("min_stable", lambda v: v is None or (_is_int(v) and v >= 0), "a count"),
+                            ("second_from", lambda v: v is None or (_is_int(v) and 0 <= v <= step), "a step"),
+                            ("fixed_config", lambda v: v is None or isinstance(v, dict), "an object")):
+        if key in state:
+            need(test(state[key]), f"{key!r} must be {kind}, got {state[key]!r:.60}")
+    grid = arrays["solid"].shape
+    nodes = tuple(n + 1 for n in grid)
+    shapes = {"solid": grid, "protected": grid, "tabu": grid, "stable_solid": grid, "tried_adds": grid, "prev_filtered": grid, "stable_alpha": grid,
+              "prev_mode": nodes + (3,), "path_linear": nodes + (3,), "path_active": nodes, "backend_mg_lmax_source": grid, "backend_pc_solid": grid}
+    for key, shape in shapes.items():
+        if key in arrays:
+            need(arrays[key].shape == shape, f"its {key!r} has shape {arrays[key].shape}, the design's grid needs {shape}")
+            if key in ("solid", "protected", "tabu", "stable_solid", "tried_adds", "path_active", "backend_mg_lmax_source", "backend_pc_solid"):
+                untrusted.mask(arrays[key], path, key)
+    if "path_states" in arrays:
+        k = len(arrays.get("path_loads", ())) - 1
+        for key in ("path_states", "path_rates"):
+            need(key in arrays and arrays[key].shape == (k,) + nodes + (3,), f"its {key!r} is not {k} node fields of the design's grid")
+
+
 def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[str, np.ndarray]]:
-    with np.load(path, allow_pickle=False) as data:
-        members = {k: np.array(data[k]) for k in data.files}
+    members = untrusted.read_npz(path, "checkpoint", _MEMBERS, optional=_OPTIONAL, other=_OTHER)
     stored = members.pop("sha256", None)
     if stored is not None and str(stored) != _digest(members):
         raise ValueError("its checksum does not match its contents")
-    state = json.loads(str(members["state"]))
-    if not isinstance(state, dict) or "step" not in state:
-        raise ValueError("its state is not a run state")
+    state = untrusted.loads_json(str(members["state"]), path, "checkpoint's state")
     arrays = {k[2:]: v for k, v in members.items() if k.startswith("a_")}
-    if "solid" not in arrays:
-        raise KeyError("solid")
+    check_state(state, arrays, path)
+    arrays["solid"] = untrusted.mask(arrays["solid"], path, "solid")
     response = None
     if "r_u" in members:
+        nodes = tuple(n + 1 for n in arrays["solid"].shape)
+        untrusted.require(members["r_u"].shape == nodes + (3,) and members["r_e"].shape == arrays["solid"].shape if "r_e" in members else False, path,
+                          "its state is not a run state: the last response is not of the design's grid")
+        untrusted.require(members.get("r_scalars", np.zeros(0)).shape == (4,), path, "its state is not a run state: the last response's scalars")
+        untrusted.require(bool(np.isfinite(members["r_u"]).all()), path, "its state is not a run state: the last response's displacements are not finite")
         c, u_, lf, conv = members["r_scalars"]
+        active = members.get("r_active")
+        if active is not None:
+            untrusted.require(active.shape == nodes, path, "its state is not a run state: the last response's active nodes")
+            active = untrusted.mask(active, path, "r_active")
         response = Response(
             u=members["r_u"], element_energy=members["r_e"], compliance=float(c), strain_energy=float(u_),
-            load_factor=float(lf), converged=bool(conv), info={"restored": True}, active=members.get("r_active"),
+            load_factor=float(lf), converged=bool(conv), info={"restored": True}, active=active,
         )
     return state, response, arrays
 
@@ -272,9 +475,8 @@ def load_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[s
             continue
         try:
             state, response, arrays = _read_checkpoint(p)
-        except DAMAGED as exc:
-            problems.append(f"{p.name} is damaged ({type(exc).__name__}: {exc})")
-            log.warning("%s: %s", path.parent, problems[-1])
+        except DAMAGED as exc:  # said once: in the warning of a fallback, or in the error if none reads
+            problems.append(f"{p.name} is damaged ({type(exc).__name__}: {str(exc).removeprefix(f'{p}: ')})")
             continue
         if p is prev:
             log.warning("%s: %s; resuming from %s (step %s)", path.parent, problems[0], PREVIOUS, state["step"])

@@ -45,15 +45,14 @@ import math
 import os
 import re
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from voxel import initial
-from voxel.config import Config, ConfigError, dumps, from_data
+from voxel import initial, untrusted
+from voxel.config import MAX_CONFIG_BYTES, Config, ConfigError, dumps, from_data
 
 from . import runfolder
 
@@ -63,6 +62,11 @@ log = logging.getLogger(__name__)
 TABLES = ("model", "material", "solver", "optimizer")
 #: A point's folder name keeps its readable part up to this length (the rest goes into the hash).
 NAME_MAX = 80
+#: The most points a sweep may have.  Each point is validated (its configuration built) before
+#: anything runs, at ~1 ms and a few kB a point, and each is a CA-IESO run of minutes to hours:
+#: 1 000 points is weeks of a machine's time.  A grid above it is refused from its list lengths
+#: alone, before one combination is made.
+MAX_POINTS = 1000
 #: Marker of a point whose run raised (its error line, exit status and time).
 FAILED = "failed.json"
 #: The summary's columns after the axes.
@@ -137,13 +141,9 @@ def load_sweep(path: str | Path) -> Sweep:
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SweepError(f"{path}: no such sweep file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{path}: not valid TOML: {exc}") from None
+        data = untrusted.read_toml(path, "sweep file", MAX_CONFIG_BYTES)
+    except untrusted.FileRefused as exc:
+        raise SweepError(str(exc)) from None
     return parse_sweep(data, str(path))
 
 
@@ -160,12 +160,12 @@ def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
     base = data["base"]
     if isinstance(base, str):
         base_path = Path(base) if Path(base).is_absolute() else folder / base
+        if not base_path.exists():
+            raise SweepError(f"{source}: base: no such configuration file {base_path}")
         try:
-            base_data = tomllib.loads(base_path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise SweepError(f"{source}: base: no such configuration file {base_path}") from None
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-            raise SweepError(f"{source}: base: {base_path}: {exc}") from None
+            base_data = untrusted.read_toml(base_path, "configuration file", MAX_CONFIG_BYTES)
+        except untrusted.FileRefused as exc:
+            raise SweepError(f"{source}: base: {exc}") from None
         base_source = str(base_path)
     elif isinstance(base, dict):
         base_data, base_source = base, source
@@ -179,11 +179,17 @@ def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
             if not isinstance(v, list) or not v:
                 raise SweepError(f"{source}: [grid] {k!r} must be a non-empty list of values, got {v!r}")
         axes = tuple(grid)
+        count = math.prod(len(grid[a]) for a in axes)
+        if count > MAX_POINTS:
+            sizes = " x ".join(str(len(grid[a])) for a in axes)
+            raise SweepError(f"{source}: [grid] makes {count} points ({sizes}), more than the {MAX_POINTS} a sweep may have; split it into several sweep files")
         combos = [dict(zip(axes, vals)) for vals in itertools.product(*(grid[a] for a in axes))]
     else:
         pts = data["point"]
         if not isinstance(pts, list) or not pts or not all(isinstance(p, dict) and p for p in pts):
             raise SweepError(f"{source}: [[point]] must be a list of tables of \"table.key\" = value")
+        if len(pts) > MAX_POINTS:
+            raise SweepError(f"{source}: {len(pts)} [[point]] tables, more than the {MAX_POINTS} a sweep may have; split it into several sweep files")
         axes = tuple(dict.fromkeys(k for p in pts for k in p))
         combos = [dict(p) for p in pts]
     for a in axes:
@@ -217,7 +223,13 @@ def _check_start_file(source: str, i: int, label: str, start: str, values: dict[
     where it was looked for: a relative ``optimizer.initial`` is read from the *base*
     configuration's folder (as in the base file itself), which a user may take for the sweep
     file's; a file of that name beside the sweep file is named as the likely intent."""
-    if not initial.is_file(start) or Path(start).exists():
+    if not initial.is_file(start):
+        return
+    if Path(start).exists():
+        try:  # a device, a FIFO or a folder under a start's name is refused now, not in a worker hours later
+            untrusted.regular_file(start, "start file", untrusted.MAX_BINARY_BYTES)
+        except untrusted.FileRefused as exc:
+            raise SweepError(f"{source}: point #{i} ({label}): [optimizer] initial: {exc}") from None
         return
     given = values.get("optimizer.initial")
     hint = ""
@@ -265,8 +277,13 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
     row: dict[str, Any] = {a: p.values.get(a, "") for a in sweep.axes} | {c: "" for c in COLUMNS}
     row["point"] = p.name
     if (folder / FAILED).exists():
-        rec = json.loads((folder / FAILED).read_text())
-        row |= {"status": "failed", "error": rec.get("error", "")}
+        try:
+            rec = untrusted.json_object(folder / FAILED, "point's failure record", 2**20)
+            error = rec.get("error", "")
+            error = error if isinstance(error, str) else json.dumps(error)[:200]
+        except untrusted.FileRefused as exc:  # the point failed all the same: say so, and why its record is no use
+            error = f"unreadable failure record: {exc}"
+        row |= {"status": "failed", "error": error}
         return row
     if not (folder / runfolder.CHECKPOINT).exists():
         row["status"] = "running" if p.name in running else "pending"
@@ -276,7 +293,11 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
     except (OSError, ValueError, KeyError) as exc:
         row |= {"status": "failed", "error": f"unreadable checkpoint: {exc}"}
         return row
-    hist = runfolder.read_history(folder / "history.csv") if (folder / "history.csv").exists() else []
+    try:
+        hist = runfolder.read_history(folder / "history.csv")
+    except untrusted.FileRefused as exc:
+        row |= {"status": "failed", "error": f"unreadable history: {exc}"}
+        return row
     row["steps"] = len(hist)
     row["wall_s"] = round(sum(float(state.get("times", {}).get(k, 0.0)) for k in ("analysis", "update", "output")), 1)
     row["status"] = "done" if _finished(folder, state) else ("running" if p.name in running else "pending")

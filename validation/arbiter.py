@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from fem_reference import LinearFEMBackend
+from voxel import untrusted
 from voxel.model import VoxelModel
 
 log = logging.getLogger(__name__)
@@ -280,14 +281,22 @@ def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
     computed ahead, beside it) does not solve them again."""
     meta = f"{m.shape} {m.l0!r} {m.material.E!r} {m.material.nu!r} {ks} {CACHE_VERSION}".encode()
     key = hashlib.sha1(meta + m.solid.tobytes() + m.fixed.tobytes() + m.loads.tobytes()).hexdigest()
+    z = None
     if path.exists():
-        z = np.load(path, allow_pickle=False)
-        if str(z["key"]) == key:
-            meta = json.loads(str(z["meta"]))
+        try:
+            z = untrusted.read_npz(path, "cache of the arbiter", {"key": untrusted.Member("U", ndim=0), "meta": untrusted.Member("U", ndim=0)},
+                                   other=untrusted.Member("f", finite=False))
+        except untrusted.FileRefused as exc:
+            log.warning("%s; its levels are solved again", exc)
+    if z is not None and str(z["key"]) == key:
+        try:
+            meta = untrusted.loads_json(str(z["meta"]), path, "cache of the arbiter", allow_nan=True)
             return Arbiter(ks=tuple(meta["ks"]), compliance={int(k): v for k, v in meta["compliance"].items()},
                            energy={int(k): z[f"energy{k}"] for k in meta["ks"]}, rate=meta["rate"], compliance_inf=meta["compliance_inf"],
                            energy_inf=z["energy_inf"], extrapolated=meta["extrapolated"], seconds={int(k): v for k, v in meta["seconds"].items()},
                            dofs={int(k): v for k, v in meta["dofs"].items()})
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a cache of the right key but not of this layout
+            log.warning("%s: not a cache of the arbiter (%s); its levels are solved again", path, exc)
     a = arbiter(m, ks)
     np.savez(path, key=key, meta=json.dumps(a.as_dict()), energy_inf=a.energy_inf, **{f"energy{k}": a.energy[k] for k in a.ks})
     return a

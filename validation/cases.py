@@ -33,6 +33,7 @@ import scipy.ndimage
 
 from optimize.driver import run_in_folder
 from optimize.stability import PathVerdict, judge_path, min_jacobian, min_stretch
+from voxel import untrusted
 from voxel import io
 from voxel.config import load_text
 from voxel.model import VoxelModel, voxels_touching
@@ -263,7 +264,7 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
     key = {"problem": problem, "scale": float(scale), "ratio": None if load is not None else float(ratio), "load": load, "widths": list(widths), "min_stretch": float(min_stretch_)}
     if resume and path.exists():
         try:
-            saved = json.loads(path.read_text())
+            saved = untrusted.json_object(path, "pad choice")
             if {"load": None} | saved.get("rule", {}) == key:
                 return PadChoice(**saved["choice"])
         except (OSError, ValueError, TypeError, KeyError):

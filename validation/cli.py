@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             previous = load_results(out / "results.json")
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
-            print(f"error: --keep: {out / 'results.json'} is not a results file of hmps-validate ({exc})", file=sys.stderr)
+            print(f"error: --keep: {exc}", file=sys.stderr)
             return 2
     from optimize.cli import console, exit_status
     from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal

@@ -47,6 +47,7 @@ import numpy as np
 
 from optimize.driver import CAIESO, design_hash, run_in_folder
 from optimize.stops import budget_stopped, from_full_budget, within
+from voxel import untrusted
 from voxel import io
 from voxel.config import load_text
 from voxel.model import DESIGN, VoxelModel
@@ -147,7 +148,7 @@ def small_failure(small: VoxelModel, guess: float, path: Path, resume: bool = Tr
     key = design_hash(small.solid)
     if resume and path.exists():
         try:
-            saved = json.loads(path.read_text())
+            saved = untrusted.json_object(path, "study cache")
             if saved.get("design") == key:
                 return saved
         except (OSError, ValueError):

@@ -56,6 +56,7 @@ import numpy as np
 from optimize import runfolder as rf
 from optimize.driver import CAIESO, run_in_folder
 from optimize.stops import from_full_budget
+from voxel import untrusted
 from voxel import io
 from voxel.config import load_text
 from voxel.model import VoxelModel
@@ -285,11 +286,11 @@ def _saved_protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, 
     if not path.exists():
         return None
     try:
-        saved = json.loads(path.read_text())
+        saved = untrusted.json_object(path, "study cache")
     except (OSError, ValueError):
         log.warning("%s: unreadable; the protocol section runs again", path)
         return None
-    return saved["account"] if saved.get("key") == _protocol_key(small, s, cfg, F) else None
+    return saved.get("account") if saved.get("key") == _protocol_key(small, s, cfg, F) else None
 
 
 def _small_run() -> str:

@@ -7,11 +7,12 @@ import json
 import math
 import os
 import platform
+import re
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-from voxel import io
+from voxel import io, untrusted
 
 from .cantilever import large_deflection_study, linear_study
 from .checks import StudyResult
@@ -93,11 +94,58 @@ def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
 
+#: A figure a report names: a plain file name in the report's folder (no folder part, no leading
+#: dot), an image.  A results file naming ``../../x`` is refused: a merge copies figures by name.
+FIGURE_NAME = re.compile(r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*\.(png|svg|pdf|jpg)")
+
+
+def _num_or_null(v: Any) -> bool:  # noqa: ANN401
+    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+
+
+def check_results(payload: Any, path: Path) -> None:  # noqa: ANN401
+    """Refuse a ``results.json`` that is not what :func:`write_report` writes: its studies' names,
+    scales, dates, seconds, figures (each a :data:`FIGURE_NAME`), checks (their fields and types),
+    data and text lines.
+
+    Raises
+    ------
+    voxel.untrusted.FileRefused
+        Naming the first study and field at fault.
+    """
+    need = lambda ok, what: untrusted.require(ok, path, f"not a results file of hmps-validate: {what}")  # noqa: E731
+    need(isinstance(payload, dict), f"its top level is a {type(payload).__name__}")
+    studies = payload.get("studies", [])
+    need(isinstance(studies, list), "'studies' is not a list")
+    for i, r in enumerate(studies, 1):
+        need(isinstance(r, dict) and isinstance(r.get("name"), str), f"study #{i} has no name")
+        where = f"study {r['name']!r:.40}"
+        for key, test in (("scale", lambda v: isinstance(v, str)), ("date", lambda v: isinstance(v, str)), ("seconds", _num_or_null),
+                          ("figures", lambda v: isinstance(v, list)), ("checks", lambda v: isinstance(v, list)), ("data", lambda v: isinstance(v, dict)),
+                          ("text", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v))):
+            need(key not in r or test(r[key]), f"{where}: {key!r} is of the wrong type")
+        need("checks" in r, f"{where}: no 'checks'")
+        for f in r.get("figures", []):
+            need(isinstance(f, str) and FIGURE_NAME.fullmatch(f) is not None, f"{where}: the figure {f!r:.60} is not a file name in the report's folder")
+        for c in r["checks"]:
+            need(isinstance(c, dict) and all(isinstance(c.get(k), str) for k in ("study", "quantity", "kind", "why"))
+                 and all(_num_or_null(c.get(k)) for k in ("ours", "reference", "tolerance")) and c["kind"] in ("rel", "min", "max", "info"),
+                 f"{where}: a check {c!r:.80}")
+
+
 def load_results(path: Path) -> list[StudyResult]:
-    """The studies of a ``results.json`` (empty if there is none)."""
+    """The studies of a ``results.json`` (empty if there is none), its schema checked first
+    (:func:`check_results`).
+
+    Raises
+    ------
+    voxel.untrusted.FileRefused
+        Not a regular file, not JSON, nested too deep, or not a results file.
+    """
     if not Path(path).exists():
         return []
-    payload = json.loads(Path(path).read_text())
+    payload = untrusted.read_json(path, "results file of hmps-validate")
+    check_results(payload, Path(path))
     studies = [StudyResult.from_record(r) for r in payload.get("studies", [])]
     for r in studies:  # reports written before studies carried their own scale and date
         r.scale = r.scale or payload.get("scale", "")
@@ -133,16 +181,23 @@ def merge_folders(sources: list[Path], out: Path, progress: Callable[[str], None
     for src in (Path(x) for x in sources):
         if not (src / "results.json").exists():
             raise ValueError(f"{src}: no results.json to merge (run hmps-validate -o {src} first)")
-        new = load_results(src / "results.json")
+        new = load_results(src / "results.json")  # every figure name a plain file name (FIGURE_NAME)
         for r in new:
             for name in r.figures:
                 if not (src / name).exists():
                     raise ValueError(f"{src}: the figure {name} of study {r.name} ({r.scale}) is missing")
+                # a figure that is a link (or a link's target) outside the source folder is not copied:
+                # a merge reads only what is in the folders it was handed
+                inside = (src / name).resolve().parent == src.resolve()
+                untrusted.require(inside and (src / name).is_file(), src / name, f"the figure of study {r.name} is not a file in {src}")
         out.mkdir(parents=True, exist_ok=True)
         for r in new:
             for name in r.figures:
-                if (src / name).resolve() != (out / name).resolve():
-                    shutil.copyfile(src / name, out / name)
+                target = out / name
+                if target.is_symlink():  # never write through a link in the report's folder
+                    target.unlink()
+                if (src / name).resolve() != target.resolve():
+                    shutil.copyfile(src / name, target)
             progress(f"merged {r.name} ({r.scale} scale, {r.date}) from {src}")
         results = merge(results, new)
     return _write_and_status(results, _label(results, results[0].scale if results else ""), out, None, progress)

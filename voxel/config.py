@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -31,6 +30,11 @@ from .model import Material, VoxelModel
 from . import initial
 from .problems import PROBLEMS, Problem
 from .spec import allowed, build, known_keys, param, spec_of, table_lines, toml_value
+
+
+#: Largest configuration (and sweep) file read [bytes]: the tool's own are 1-4 kB; a sweep file
+#: listing 1 000 points is ~100 kB.  1 MiB refuses a device or a stray binary before parsing it.
+MAX_CONFIG_BYTES = 2**20
 
 
 class ConfigError(ValueError):
@@ -306,10 +310,12 @@ def from_tables(model: Any, material: dict[str, Any] | None = None, solver: dict
 
 def load_text(text: str, source: str = "<string>") -> Config:
     """Parse configuration text; ``source`` names it in error messages."""
+    from .untrusted import FileRefused, loads_toml
+
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        data = loads_toml(text, source, "configuration file")
+    except FileRefused as exc:
+        raise ConfigError(str(exc)) from None
     return _parse(data, source)
 
 
@@ -322,13 +328,13 @@ def load(path: str | Path) -> Config:
         If the file is missing or unreadable, not TOML, or any table or key is unknown,
         of the wrong type or out of range.
     """
+    from .untrusted import FileRefused, read_text
+
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such configuration file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read: {exc}") from None
+        text = read_text(path, "configuration file", MAX_CONFIG_BYTES)
+    except FileRefused as exc:
+        raise ConfigError(str(exc)) from None
     return load_text(text, str(path))
 
 

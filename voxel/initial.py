@@ -23,6 +23,7 @@ with a note.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,7 +104,9 @@ def parse_value(value: Any, problem: str, base: str | Path = ".") -> str:
     if value == FULL:
         return value
     if is_file(value):
-        return str((Path(base) / value).resolve()) if not Path(value).is_absolute() else value
+        # absolute, normalised, links not followed: a link keeps its own name (and suffix), and
+        # the reader judges what it points to
+        return os.path.abspath(Path(base) / value) if not Path(value).is_absolute() else value
     names = shape_names(problem)
     if value in names:
         return value
@@ -226,16 +229,17 @@ def _node_has_solid(solid: np.ndarray) -> np.ndarray:
 def _read_vtu(path: Path, model: VoxelModel) -> np.ndarray:
     """The solid of a ``.vtu`` the tool wrote: every cell of a ``--solid-only`` file, else the
     cells whose ``solid`` is 1, placed by their centres on the model's grid."""
-    import meshio
+    from .untrusted import FileRefused, read_meshio
 
-    with open(path, "rb") as fh:
-        head = fh.read(512)
-    if b"<VTKFile" not in head:  # meshio prints and exits (SystemExit) on a file that is not XML
-        raise StartError(f"initial: {path}: not a VTU file (no <VTKFile> element at its start)")
+    # what a VTU of this model can hold, decompressed: the tool's own (export, fields/) hold
+    # every cell's 8 int64 node indices and ~10 more cell and node arrays of at most 3 float64
+    # (~220 kB for the 46 x 15 x 2 demo beam's solid); 4x that for any other writer's layout
+    cells, nodes = int(np.prod(model.shape)), int(np.prod(np.array(model.shape) + 1))
+    bound = 4 * (cells * (8 * 8 + 1 + 8 + 10 * 24) + nodes * 10 * 24)
     try:
-        mesh = meshio.read(path, file_format="vtu")
-    except (Exception, SystemExit) as exc:  # meshio raises ReadError, KeyError/ValueError on damaged XML, SystemExit on bad XML
-        raise StartError(f"initial: {path}: not a readable VTU file ({type(exc).__name__}: {exc})") from None
+        mesh = read_meshio(path, "vtu", "VTU file", max_expanded=bound)
+    except FileRefused as exc:
+        raise StartError(f"initial: {exc}") from None
     hexes = [(k, b.data) for k, b in enumerate(mesh.cells) if b.type == "hexahedron"]
     if not hexes:
         raise StartError(f"initial: {path}: no hexahedron cells (not a voxel model the tool wrote)")

@@ -11,8 +11,6 @@ import json
 import logging
 import os
 import tempfile
-import zipfile
-import zlib
 import xml.sax.saxutils as saxutils
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -163,8 +161,13 @@ def read_pvd(path: str | Path) -> list[tuple[float, str]]:
     """Read the ``(time, file)`` entries of a ``.pvd`` collection."""
     import xml.etree.ElementTree as ET
 
-    root = ET.parse(path).getroot()
-    return [(float(d.get("timestep")), d.get("file")) for d in root.iter("DataSet")]
+    from . import untrusted as u
+
+    try:
+        root = ET.fromstring(u.read_bytes(path, "ParaView collection", u.MAX_TEXT_BYTES))
+        return [(float(d.get("timestep")), str(d.get("file"))) for d in root.iter("DataSet")]
+    except (ET.ParseError, TypeError, ValueError) as exc:
+        raise u.FileRefused(path, f"not a ParaView collection ({exc})") from None
 
 
 # -- STL ----------------------------------------------------------------------------------
@@ -361,9 +364,14 @@ def write_stl(path: str | Path, model: VoxelModel, unit: float = 1.0) -> Path:
 
 
 def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a binary STL: ``(normals (T, 3), vertices (T, 3, 3))`` as float64."""
-    data = Path(path).read_bytes()
+    """Read a binary STL as :func:`write_stl` writes it: ``(normals (T, 3), vertices (T, 3, 3))``
+    as float64 (any STL, ASCII too, as a design domain: :func:`voxel.stl.read_stl`)."""
+    from . import untrusted as u
+
+    data = u.read_bytes(path, "binary STL file")
+    u.require(len(data) >= 84, path, "not a binary STL file: shorter than its 84-byte header")
     count = int(np.frombuffer(data[80:84], dtype="<u4")[0])
+    u.require(len(data) == 84 + 50 * count, path, f"not a binary STL file: {len(data)} bytes for the {count} triangles its header declares")
     rec = np.frombuffer(data[84:], dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")], count=count)
     return rec["n"].astype(np.float64), rec["v"].astype(np.float64)
 
@@ -413,18 +421,23 @@ def load_design(path: str | Path, model: VoxelModel | None = None) -> Design:
     ValueError
         If the file is not a design or does not fit ``model``.
     """
+    from . import untrusted as u
+
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            solid = np.array(data["solid"], dtype=bool)
-            l0 = float(data["l0"])
-            meta = json.loads(str(data["meta"]))
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such design file") from None
-    except (KeyError, OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated or damaged too
-        raise ValueError(f"{path}: not a design file, or a damaged one ({type(exc).__name__}: {exc})") from None
-    if solid.ndim != 3 or not isinstance(meta, dict):
-        raise ValueError(f"{path}: not a design file (solid of shape {solid.shape})")
+    # with a model, a design larger than its grid is refused from the file's header, unread
+    voxels = None if model is None else int(np.prod(model.shape))
+    other = "" if model is None else f"a design grid that does not match the model's {model.shape}"
+    members = u.read_npz(path, "design file", {"solid": u.Member("biuf", ndim=3, max_items=voxels, too_many=other), "l0": u.Member("iuf", max_items=1),
+                                               "meta": u.Member("U", ndim=0, max_items=1)},
+                         optional={"kind": u.Member("iu", ndim=3, max_items=voxels, too_many=other)})
+    solid = u.mask(members["solid"], path, "solid")
+    l0 = u.scalar(members["l0"], path, "l0")
+    u.require(l0 > 0.0, path, f"not a design file: voxel size l0 = {l0} m")
+    u.require(solid.size > 0, path, f"not a design file: an empty grid {solid.shape}")
+    meta = u.loads_json(u.text(members["meta"], path, "meta"), path, "design file's meta")
+    u.require(isinstance(meta, dict), path, "not a design file: its meta is not a JSON object")
+    if "kind" in members:
+        u.require(members["kind"].shape == solid.shape, path, f"not a design file: kind of shape {members['kind'].shape}, solid {solid.shape}")
     if model is not None:
         if solid.shape != model.shape:
             raise ValueError(f"{path}: design grid {solid.shape} does not match the model's {model.shape}")

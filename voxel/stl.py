@@ -40,15 +40,9 @@ def read_stl(path: str | Path) -> np.ndarray:
     ValueError
         A missing, unreadable or empty file, or one with no triangles.
     """
-    import meshio
+    from .untrusted import read_meshio
 
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{path}: no such STL file")
-    try:
-        mesh = meshio.read(path, file_format="stl")
-    except (Exception, SystemExit) as exc:  # meshio raises many types for a bad file, and exits on some ASCII ones  # noqa: BLE001
-        raise ValueError(f"{path}: not a readable STL file ({type(exc).__name__}: {exc})") from None
+    mesh = read_meshio(path, "stl", "STL file")  # quiet: meshio warns of an overflow on every ASCII STL
     cells = [c.data for c in mesh.cells if c.type == "triangle"]
     if not cells or not sum(len(c) for c in cells):
         raise ValueError(f"{path}: the STL file has no triangles")
