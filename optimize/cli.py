@@ -80,11 +80,19 @@ def _guard(cfg: Config, backend: str, ignore: bool, judged: bool = False) -> Non
         raise ConfigError(f"{cfg.source}: the model is too large for this machine: {est.line()}; lower [model] scale, or pass --ignore-size to try anyway")
 
 
+def _with_design(model: VoxelModel, solid, design) -> VoxelModel:  # noqa: ANN001
+    """``model`` with a design file's solid; a solid the model refuses is an error naming the file."""
+    try:
+        return model.with_solid(solid)
+    except ValueError as exc:
+        raise ConfigError(f"{design}: not a design of this model: {exc}") from None
+
+
 def _model(cfg: Config, design: str | None) -> VoxelModel:
     model = cfg.build_model()
     if design is not None:
         d = io.load_design(design, model)
-        model = model.with_solid(d.solid)
+        model = _with_design(model, d.solid, design)
     return model
 
 
@@ -445,8 +453,14 @@ def cmd_certify(args: argparse.Namespace) -> int:
     _guard(cfg, "fem-tl", args.ignore_size)  # the certificate's largest piece: the FEM path on the design's box
     model = cfg.build_model()
     d = io.load_design(design_path, model)
-    model = model.with_solid(d.solid)
+    model = _with_design(model, d.solid, design_path)
     saved = d.meta.get("load_factor")
+    if args.load_factor is None and saved is not None:
+        # the load factors the tool meets are 1 to 3e4; below 1e-30 or above 1e30 a saved value is
+        # damage (1e-300 divided by zero in the certificate's first step)
+        if isinstance(saved, bool) or not isinstance(saved, (int, float)) or not 1e-30 <= saved <= 1e30:
+            raise ConfigError(f"{design_path}: its load_factor {saved!r:.40} is not a load factor (a number between 1e-30 and 1e30); "
+                              "give one with --load-factor")
     alpha = args.load_factor if args.load_factor is not None else float(saved if isinstance(saved, (int, float)) else cfg.solver.load_factor)
     if not alpha > 0:
         raise ConfigError(f"--load-factor must be > 0, got {alpha:g}")

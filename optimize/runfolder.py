@@ -32,6 +32,7 @@ import math
 import re
 import datetime
 import hashlib
+import io as pyio
 import json
 import logging
 import os
@@ -102,7 +103,8 @@ def _foreign(path: Path) -> tuple[str, list[str]]:
     such a folder does not hold (all of them for ``""``)."""
     entries = sorted(e.name for e in path.iterdir())
     names = set(entries)
-    skeleton = names <= {"designs", "fields", "snapshots", LOCK} and all((path / n).is_dir() and not any((path / n).iterdir()) for n in names - {LOCK})
+    skeleton = names <= {"designs", "fields", "snapshots", LOCK} and all((path / n).is_dir() and not (path / n).is_symlink() and not any((path / n).iterdir())
+                                                                          for n in names - {LOCK})
     if skeleton or names & set(RUN_MARKERS):
         foreign = [n for n in entries if n not in RUN_ENTRIES and not _TEMPORARY.fullmatch(n)]
         for sub, pattern in RUN_FILES.items():
@@ -110,9 +112,14 @@ def _foreign(path: Path) -> tuple[str, list[str]]:
             if folder.is_dir() and not folder.is_symlink():
                 foreign += [f"{sub}/{e.name}" for e in sorted(folder.iterdir()) if not (pattern.fullmatch(e.name) or _TEMPORARY.fullmatch(e.name)) or e.is_dir()]
         return "run", foreign
-    if all(m in names for m in SWEEP_MARKERS) and (path / "points").is_dir():
-        foreign = [n for n in entries if not (SWEEP_ENTRIES.fullmatch(n) or _TEMPORARY.fullmatch(n))]
-        foreign += [f"points/{e.name}" for e in sorted((path / "points").iterdir()) if not e.is_dir() or e.is_symlink()]
+    if all(m in names for m in SWEEP_MARKERS) and (path / "points").is_dir() and not (path / "points").is_symlink():
+        foreign = [n for n in entries if not (SWEEP_ENTRIES.fullmatch(n) or _TEMPORARY.fullmatch(n) or n == LOCK)]
+        for e in sorted((path / "points").iterdir()):
+            if not e.is_dir() or e.is_symlink():
+                foreign.append(f"points/{e.name}")
+            elif any(e.iterdir()):  # each point's folder is a run folder holding nothing else
+                kind, inner = _foreign(e)
+                foreign += [f"points/{e.name}"] if kind != "run" else [f"points/{e.name}/{n}" for n in inner]
         return "sweep", foreign
     return "", [n for n in entries if n != LOCK]
 
@@ -250,7 +257,7 @@ def read_history(path: Path) -> list[dict[str, str]]:
         return []
     text = untrusted.read_bytes(path, "run history", untrusted.MAX_TEXT_BYTES).decode("utf-8", errors="replace")
     rows: list[dict[str, str]] = []
-    reader = csv.DictReader(text.splitlines())
+    reader = csv.DictReader(pyio.StringIO(text, newline=""))  # as the file was written: a quoted note may hold a newline
     try:
         header = reader.fieldnames or []
     except csv.Error as exc:
@@ -262,7 +269,7 @@ def read_history(path: Path) -> list[dict[str, str]]:
         for row in reader:
             if None in row or any(v is None for v in row.values()):  # a cut or garbled line
                 raise csv.Error(f"row {len(rows) + 1} is incomplete or has extra fields")
-            if not row["step"].isdigit():
+            if not (row["step"].isascii() and row["step"].isdigit()):
                 raise csv.Error(f"row {len(rows) + 1} has the step {row['step'][:20]!r}, not a step number")
             bad = next((k for k in _NUMERIC_FIELDS if row.get(k) and not _is_number(row[k])), None)
             if bad is not None:
@@ -288,15 +295,11 @@ def truncate_history(path: Path, n_rows: int) -> None:
     if len(rows) < n_rows:
         log.warning("%s holds %d rows where the checkpoint accounts for %d: the rows of steps %d-%d are missing (kept as they are)",
                     path, len(rows), n_rows, len(rows), n_rows - 1)
-    tmp = path.with_suffix(".csv.tmp")
-    try:
+    with io.atomic_path(path) as tmp:  # a fresh temporary file (never one a link points to), renamed onto the history
         with open(tmp, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
             w.writeheader()
             w.writerows(rows[:n_rows])
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _digest(payload: dict[str, np.ndarray]) -> str:
@@ -365,6 +368,10 @@ def _is_num(v: Any) -> bool:  # noqa: ANN401
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _is_float(v: Any) -> bool:  # noqa: ANN401  (a design's compliance: NaN where its analysis failed)
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None:  # noqa: ANN401, C901
     """Refuse a checkpoint whose state or arrays are not what :func:`save_checkpoint` writes.
 
@@ -396,14 +403,18 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
     need(state["history_rows"] == step, f"history_rows {state['history_rows']} is not its step {step}")
     for t in state["targets"]:
         need(isinstance(t, dict) and _is_int(t.get("step")) and 0 <= t["step"] < step and isinstance(t.get("hash"), str)
-             and _is_num(t.get("compliance")) and isinstance(t.get("file"), str) and _DESIGN_FILE.fullmatch(t["file"]) is not None,
+             and _is_float(t.get("compliance")) and isinstance(t.get("converged"), bool) and isinstance(t.get("file"), str)
+             and _DESIGN_FILE.fullmatch(t["file"]) is not None
+             and (t.get("stable") is None or isinstance(t["stable"], bool)) and (t.get("failure_load_factor") is None or _is_float(t["failure_load_factor"])),
              f"a design at the target {t!r:.80}")
-    best = state.get("best")
+    need("best" in state, "no 'best'")
+    best = state["best"]
     need(best is None or (isinstance(best, dict) and _is_int(best.get("step")) and _is_num(best.get("compliance"))), f"best {best!r:.80}")
     for e in state["pvd"]:
         need(isinstance(e, (list, tuple)) and len(e) == 2 and _is_num(e[0]) and isinstance(e[1], str) and _FIELD_FILE.fullmatch(e[1]) is not None,
              f"a field series entry {e!r:.80}")
-    need(all(isinstance(k, str) and _is_num(v) for k, v in state["times"].items()), f"times {state['times']!r:.80}")
+    need(all(isinstance(k, str) and _is_num(v) for k, v in state["times"].items()) and all(k in state["times"] for k in ("analysis", "update", "output")),
+         f"times {state['times']!r:.80}")
     for key, test, kind in (("eta", _is_num, "a number"), ("failed_removals", lambda v: _is_int(v) and v >= 0, "a count"),
                             ("trial", lambda v: isinstance(v, bool), "true or false"), ("first_stop", lambda v: isinstance(v, str), "a string"),
                             ("mu_floor", lambda v: v is None or _is_num(v), "a number"), ("min_stable", lambda v: v is None or (_is_int(v) and v >= 0), "a count"),
@@ -420,10 +431,20 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
             need(arrays[key].shape == shape, f"its {key!r} has shape {arrays[key].shape}, the design's grid needs {shape}")
             if key in ("solid", "protected", "tabu", "stable_solid", "tried_adds", "path_active", "backend_mg_lmax_source", "backend_pc_solid"):
                 untrusted.mask(arrays[key], path, key)
-    if "path_states" in arrays:
-        k = len(arrays.get("path_loads", ())) - 1
+            else:
+                need(arrays[key].dtype.kind == "f", f"its {key!r} is {arrays[key].dtype}, not floats")
+    path_keys = [k for k in arrays if k.startswith("path_")]
+    if path_keys:  # the parent path: all of it or none (stability.ParentPath.arrays)
+        for key in ("path_loads", "path_states", "path_rates", "path_linear", "path_active"):
+            need(key in arrays, f"its parent path has no {key!r}")
+        need(arrays["path_loads"].ndim == 1 and arrays["path_loads"].dtype.kind == "f" and len(arrays["path_loads"]) >= 1, "its 'path_loads'")
+        k = len(arrays["path_loads"]) - 1
         for key in ("path_states", "path_rates"):
-            need(key in arrays and arrays[key].shape == (k,) + nodes + (3,), f"its {key!r} is not {k} node fields of the design's grid")
+            need(arrays[key].shape == (k,) + nodes + (3,) and arrays[key].dtype.kind == "f", f"its {key!r} is not {k} node fields of the design's grid")
+    if "backend_pc_solid" in arrays or "backend_pc_kind" in arrays:
+        need("backend_pc_solid" in arrays and arrays.get("backend_pc_kind", np.zeros(0)).dtype.kind == "U", "its held preconditioner's design")
+    if "backend_mg_lmax" in arrays or "backend_mg_lmax_source" in arrays:
+        need("backend_mg_lmax_source" in arrays and arrays.get("backend_mg_lmax", np.zeros(0)).shape == (1,), "its held multigrid estimate")
 
 
 def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[str, np.ndarray]]:
@@ -431,7 +452,7 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[
     stored = members.pop("sha256", None)
     if stored is not None and str(stored) != _digest(members):
         raise ValueError("its checksum does not match its contents")
-    state = untrusted.loads_json(str(members["state"]), path, "checkpoint's state")
+    state = untrusted.loads_json(str(members["state"]), path, "checkpoint's state", allow_nan=True)  # json.dumps writes a NaN compliance as NaN
     arrays = {k[2:]: v for k, v in members.items() if k.startswith("a_")}
     check_state(state, arrays, path)
     arrays["solid"] = untrusted.mask(arrays["solid"], path, "solid")
@@ -500,7 +521,15 @@ def locked(run: Path) -> Iterator[None]:
         log.warning("%s: no flock on this platform; the run folder is not locked", run)
         yield
         return
-    fh = open(run / LOCK, "a+")
+    links = sorted(n for n in RUN_ENTRIES if (run / n).is_symlink())
+    if links:  # a run writes into these: through a link it would write outside its folder
+        raise RunFolderError(f"{run}: {', '.join(links)} {'is a link' if len(links) == 1 else 'are links'}; a run folder's own files and folders "
+                             "may not be links (a run would write through them, outside its folder)")
+    try:
+        fd = os.open(run / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as exc:
+        raise RunFolderError(f"{run}: cannot open its lock file {LOCK} ({exc.strerror})") from None
+    fh = os.fdopen(fd, "r+")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

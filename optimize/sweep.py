@@ -406,6 +406,25 @@ def _finished(folder: Path, state: dict[str, Any]) -> bool:
 
 
 # -- running a sweep --------------------------------------------------------------------------
+def check_folder(sweep: Sweep, out: Path) -> None:
+    """Refuse a sweep folder whose ``points`` folder, or a point's folder in it, is a link (or not
+    a folder): a run would write through it, outside the folder named.
+
+    Raises
+    ------
+    SweepError
+        Naming the first such entry.
+    """
+    points = Path(out) / "points"
+    if points.is_symlink() or (points.exists() and not points.is_dir()):
+        raise SweepError(f"{points}: a link or a file, not the sweep's own folder of points; remove it, or choose another sweep folder")
+    for p in sweep.points:
+        f = points / p.name
+        if f.is_symlink() or (f.exists() and not f.is_dir()):
+            raise SweepError(f"{f}: a link or a file, not the point's own run folder; remove it, or choose another sweep folder")
+
+
+
 def pending(sweep: Sweep, out: Path) -> list[Point]:
     """The points a run of the sweep still has to run or resume (not finished, or failed)."""
     todo = []
@@ -425,6 +444,7 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
     """Run the unfinished points of ``sweep`` into ``out`` (serially, or on ``client``: a Dask
     ``distributed.Client``); the summary is rewritten after each point.  Returns its rows."""
     out = Path(out)
+    check_folder(sweep, out)
     (out / "points").mkdir(parents=True, exist_ok=True)
     say = progress or (lambda s: None)
     todo = pending(sweep, out)
@@ -574,7 +594,9 @@ def check_shared_folder(client: Any, out: Path) -> None:
     """
     token = out / f".sweep-token-{os.getpid()}"
     secret = hashlib.sha1(f"{time.time()} {os.getpid()}".encode()).hexdigest()
-    token.write_text(secret)
+    fd = os.open(token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)  # a new file: never one a link points to
+    with os.fdopen(fd, "w") as fh:
+        fh.write(secret)
     try:
         seen = client.run(_read_token, str(token))
     finally:
@@ -591,5 +613,5 @@ def _read_token(path: str) -> str:
         return ""
 
 
-__all__ = ["Point", "Sweep", "SweepError", "check_shared_folder", "completed", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
+__all__ = ["Point", "Sweep", "SweepError", "check_folder", "check_shared_folder", "completed", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
            "run_point", "run_sweep", "worker_threads", "write_summary"]

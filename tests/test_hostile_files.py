@@ -173,10 +173,20 @@ def demo_vtu(path: Path, edit: Callable[[meshio.Mesh], None] | None = None) -> P
     return path
 
 
-def vtu_bomb(path: Path, expanded: int) -> Path:
-    """A VTU whose one compressed array holds ``expanded`` bytes of zeros (a few hundred kB on disk)."""
+def sparse_vtu(path: Path, size: int) -> Path:
+    """A sparse file of ``size`` bytes that starts as a VTU (no disk space taken)."""
+    with open(path, "wb") as fh:
+        fh.write(b'<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid">')
+        fh.truncate(size)
+    return path
+
+
+def vtu_bomb(path: Path, expanded: int, declared: int | None = None) -> Path:
+    """A VTU whose one compressed array holds ``expanded`` bytes of zeros (a few hundred kB on
+    disk), its block header declaring ``declared`` bytes (default: the truth)."""
     comp = zlib.compress(bytes(expanded), 9)
-    header = np.array([1, expanded, expanded, len(comp)], dtype="<u8").tobytes()
+    d = expanded if declared is None else declared
+    header = np.array([1, d, d, len(comp)], dtype="<u8").tobytes()
     b64 = (base64.b64encode(header) + base64.b64encode(comp)).decode()
     path.write_text(
         '<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64" '
@@ -201,6 +211,9 @@ CONFIGS: dict[str, Callable[[Path], str]] = {
     "binary": lambda c: ((c / "b.toml").write_bytes(b"\x00\xff\xfe" * 100), "b.toml")[1],
     "deep-array": lambda c: ((c / "n.toml").write_text("a = " + "[" * 100000 + "]" * 100000 + "\n"), "n.toml")[1],
     "deep-inline-table": lambda c: ((c / "t.toml").write_text("a = " + "{b = " * 3000 + "1" + "}" * 3000 + "\n"), "t.toml")[1],
+    "l0-301-digits": lambda c: ((c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nl0 = ' + "9" * 301 + "\n"), "c.toml")[1],
+    "l0-1e308": lambda c: ((c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nl0 = 1e308\n'), "c.toml")[1],
+    "integer-of-5000-digits": lambda c: ((c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nscale = ' + "1" * 5000 + "\n"), "c.toml")[1],
     "box-domain-stl-is-a-device": lambda c: (os.symlink("/dev/zero", c / "z.stl"),
                                             (c / "box.toml").write_text('[model]\nproblem = "box"\ndomain = "z.stl"\n[[model.support]]\nface = "-x"\n'
                                                                         '[[model.load]]\nface = "+x"\nforce = [0, -1, 0]\n'), "box.toml")[2],
@@ -236,7 +249,25 @@ DESIGNS: dict[str, tuple[Callable[[Path], Path], str]] = {
     "truncated": (lambda c: (c / "d.npz").write_bytes(design(c / "full.npz", DEMO.solid).read_bytes()[:300]) and c / "d.npz", "d.npz"),
     "garbage": (lambda c: ((c / "d.npz").write_bytes(os.urandom(4096)), c / "d.npz")[1], "not a zip archive"),
     "link-to-dev-zero": (lambda c: (os.symlink("/dev/zero", c / "d.npz"), c / "d.npz")[1], "a device"),
+    "solid-all-false": (lambda c: design(c / "d.npz", np.zeros(DEMO.shape, dtype=bool)), "d.npz"),
+    "kind-7": (lambda c: npz(c / "d.npz", solid=DEMO.solid, kind=np.full(DEMO.shape, 7, dtype=np.int8), l0=1e-3, meta=np.array("{}")), "kind"),
+    "bzip2-member": (lambda c: bz2_npz(c / "d.npz"), "method 12"),
+    "meta-load-factor-1e400": (lambda c: design(c / "d.npz", DEMO.solid, meta='{"load_factor": 1e400}'), "not finite"),
+    "meta-load-factor-400-digits": (lambda c: design(c / "d.npz", DEMO.solid, meta='{"load_factor": ' + "9" * 400 + "}"), "beyond"),
+    "meta-unterminated-escapes": (lambda c: design(c / "d.npz", DEMO.solid, meta='"' + '\\"' * 20000), "not valid JSON"),
 }
+
+
+def bz2_npz(path: Path) -> Path:
+    """A design whose members are bzip2-compressed (zip method 12): zipfile decompresses such a
+    member a whole block at a time, so a small file could expand without bound."""
+    buf = pyio.BytesIO()
+    np.save(buf, DEMO.solid)
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_BZIP2) as zf:
+        zf.writestr("solid.npy", buf.getvalue())
+        zf.writestr("l0.npy", l0_member())
+        zf.writestr("meta.npy", meta_member())
+    return path
 
 
 @pytest.mark.parametrize("name", DESIGNS)
@@ -253,6 +284,8 @@ STARTS: dict[str, tuple[Callable[[Path], Path], str]] = {
     "vtu-not-xml": (lambda c: ((c / "s.vtu").write_text("<VTKFile type='UnstructuredGrid'>\x00\x01 garbage"), c / "s.vtu")[1], "s.vtu"),
     "vtu-truncated": (lambda c: ((c / "s.vtu").write_bytes(demo_vtu(c / "full.vtu").read_bytes()[:2000]), c / "s.vtu")[1], "s.vtu"),
     "vtu-bomb": (lambda c: vtu_bomb(c / "s.vtu", 100_000_000), "expand to"),
+    "vtu-block-that-lies": (lambda c: vtu_bomb(c / "s.vtu", 100_000_000, declared=24), "does not expand to the 24 bytes"),
+    "vtu-sparse-4-GiB": (lambda c: sparse_vtu(c / "s.vtu", 4 * 2**30), "larger than any"),
     "vtu-link-to-dev-zero": (lambda c: (os.symlink("/dev/zero", c / "s.vtu"), c / "s.vtu")[1], "a device"),
     "stl-coordinates-1e200": (lambda c: ((c / "s.stl").write_text(ASCII_CUBE.replace("0.01", "1e200")), c / "s.stl")[1], "s.stl"),
     "stl-garbage": (lambda c: ((c / "s.stl").write_bytes(os.urandom(3000)), c / "s.stl")[1], "s.stl"),
@@ -341,6 +374,10 @@ STATES: dict[str, Callable[[dict[str, Any]], None]] = {
     "target-file-outside": lambda s: s["targets"].append({"step": 0, "hash": "x", "compliance": 1.0, "converged": True, "file": "../../victim.txt"}),
     "pvd-entry-outside": lambda s: s.__setitem__("pvd", [[0, "../victim.txt"]]),
     "times-not-numbers": lambda s: s.__setitem__("times", {"analysis": "slow"}),
+    "times-empty": lambda s: s.__setitem__("times", {}),
+    "no-best": lambda s: s.pop("best"),
+    "target-without-converged": lambda s: [t.pop("converged") for t in s["targets"]] or s["targets"].append(
+        {"step": 0, "hash": "x", "compliance": 1.0, "file": "designs/step_0000.npz"}),
 }
 
 
@@ -403,6 +440,60 @@ def test_force_empties_only_a_run_or_sweep_folder(case: Path, finished_run: Path
     assert sorted(p.name for p in sweep.iterdir()) == ["designs", "fields", "snapshots"]
 
 
+def test_links_in_a_run_or_sweep_folder_are_never_written_through(case: Path, finished_run: Path) -> None:
+    """A run folder's lock, history or sub-folders, or a sweep's points, that are links to
+    elsewhere are refused: a run would write through them, outside its folder."""
+    (case / "t1").mkdir()
+    os.symlink(case.parent / "victim.txt", case / "t1" / ".lock")
+    refused(case, ["run", "-o", "t1", "--steps", "0"], ".lock is a link")
+    run = case / "run"
+    shutil.copytree(finished_run, run)
+    _craft(run, runfolder.CHECKPOINT, lambda s: s.update(finished=False))
+    shutil.rmtree(run / "fields")
+    os.symlink(case.parent / "victim", run / "fields")
+    refused(case, ["resume", "run"], "fields is a link")
+    (run / "fields").unlink()
+    (run / "fields").mkdir()
+    os.symlink(case.parent / "victim.txt", run / "history.csv.tmp")
+    refused(case, ["resume", "run"], "history.csv.tmp is a link")
+    (run / "history.csv.tmp").unlink()
+    run_text = (run / "history.csv").read_text()
+    runfolder.truncate_history(run / "history.csv", 3)  # the rewrite writes a fresh temporary file, whatever lies beside it
+    assert (run / "history.csv").read_text().splitlines() == run_text.splitlines()[:4] and not (run / "history.csv").is_symlink()
+    (case / "s.toml").write_text('[base.model]\nproblem = "clamped_beam"\nscale = 0.1\n[[point]]\n"solver.load_factor" = 1.0\n')
+    name = sw.load_sweep(case / "s.toml").points[0].name
+    (case / "sw" / "points").mkdir(parents=True)
+    os.symlink(case.parent / "victim", case / "sw" / "points" / name)
+    refused(case, ["sweep", "s.toml", "-o", "sw"], name, "a link")
+
+
+def test_force_on_a_sweep_folder_checks_each_point(case: Path, finished_run: Path) -> None:
+    sweep = case / "sweep"
+    (sweep / "points" / "thesis").mkdir(parents=True)
+    (sweep / "points" / "thesis" / "thesis.pdf").write_bytes(b"%PDF")
+    (sweep / "summary.csv").write_text("point\n")
+    refused(case, ["run", "-o", "sweep", "--force", "--steps", "0"], "points/thesis")
+    assert (sweep / "points" / "thesis" / "thesis.pdf").exists()
+    shutil.rmtree(sweep / "points" / "thesis")
+    shutil.copytree(finished_run, sweep / "points" / "p-1")  # a point's run folder, as a sweep leaves it (with its lock)
+    before = len(list(case.parent.rglob("*")))
+    runfolder.check_output(sweep, force=True)  # accepted: nothing foreign
+    assert len(list(case.parent.rglob("*"))) == before
+
+
+def test_certify_refuses_a_design_whose_load_factor_is_not_one(case: Path) -> None:
+    design(case / "d.npz", DEMO.solid, meta='{"load_factor": 1e-300}')
+    refused(case, ["certify", "d.npz"], "d.npz", "is not a load factor")
+
+
+def test_a_history_row_with_another_step_ends_the_history(case: Path, finished_run: Path) -> None:
+    text = (finished_run / "history.csv").read_text().splitlines()
+    fields = text[2].split(",")
+    fields[0] = "\u00b2"  # a superscript two: isdigit() is True for it, int() refuses it
+    (case / "history.csv").write_text("\n".join(text[:2] + [",".join(fields)] + text[3:]) + "\n")
+    assert len(runfolder.read_history(case / "history.csv")) == 1  # the rows before the damage
+
+
 def test_output_that_is_a_file_is_refused(case: Path) -> None:
     (case / "out").write_text("a file")
     refused(case, ["run", "-o", "out", "--force", "--steps", "0"], "not a folder")
@@ -440,6 +531,15 @@ def test_a_nested_or_malformed_results_file_is_refused(case: Path) -> None:
     refused(case, ["cantilever", "--keep", "-o", "out"], "nests deeper", entry="hmps-validate")
     _results(case / "bad", [], studies=[{"name": "x", "checks": [{"ours": "1"}]}])
     refused(case, ["--merge", "bad", "-o", "out2"], "a check", entry="hmps-validate")
+    check = {"study": "x", "quantity": "q", "ours": 1.0, "reference": 1.0, "tolerance": 0.1, "kind": "rel", "why": "w"}
+    for name, study, word in (("no-ours", {"name": "x", "checks": [{k: v for k, v in check.items() if k != "ours"}]}, "a check"),
+                              ("seconds-null", {"name": "x", "seconds": None, "checks": []}, "'seconds'"),
+                              ("tolerance-null", {"name": "x", "checks": [check | {"tolerance": None}]}, "a check")):
+        _results(case / name, [], studies=[study])
+        refused(case, ["--merge", name, "-o", "out2"], f"{name}/results.json", word, entry="hmps-validate")
+    (case / "scale-list").mkdir()
+    (case / "scale-list" / "results.json").write_text('{"scale": ["a"], "studies": []}')
+    refused(case, ["--merge", "scale-list", "-o", "out2"], "'scale'", entry="hmps-validate")
     refused(case, ["--merge", "bad", "-o", "out"], "out/results.json", "nests deeper", entry="hmps-validate")  # the report merged into is read as warily
 
 

@@ -264,7 +264,7 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
     key = {"problem": problem, "scale": float(scale), "ratio": None if load is not None else float(ratio), "load": load, "widths": list(widths), "min_stretch": float(min_stretch_)}
     if resume and path.exists():
         try:
-            saved = untrusted.json_object(path, "pad choice")
+            saved = untrusted.json_object(path, "pad choice", allow_nan=True)
             if {"load": None} | saved.get("rule", {}) == key:
                 return PadChoice(**saved["choice"])
         except (OSError, ValueError, TypeError, KeyError):

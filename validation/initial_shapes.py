@@ -148,7 +148,7 @@ def small_failure(small: VoxelModel, guess: float, path: Path, resume: bool = Tr
     key = design_hash(small.solid)
     if resume and path.exists():
         try:
-            saved = untrusted.json_object(path, "study cache")
+            saved = untrusted.json_object(path, "study cache", allow_nan=True)
             if saved.get("design") == key:
                 return saved
         except (OSError, ValueError):

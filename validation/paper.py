@@ -286,7 +286,7 @@ def _saved_protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, 
     if not path.exists():
         return None
     try:
-        saved = untrusted.json_object(path, "study cache")
+        saved = untrusted.json_object(path, "study cache", allow_nan=True)
     except (OSError, ValueError):
         log.warning("%s: unreadable; the protocol section runs again", path)
         return None

@@ -115,12 +115,14 @@ def check_results(payload: Any, path: Path) -> None:  # noqa: ANN401
     """
     need = lambda ok, what: untrusted.require(ok, path, f"not a results file of hmps-validate: {what}")  # noqa: E731
     need(isinstance(payload, dict), f"its top level is a {type(payload).__name__}")
+    for key in ("scale", "date"):
+        need(isinstance(payload.get(key, ""), str), f"its {key!r} is not a string")
     studies = payload.get("studies", [])
     need(isinstance(studies, list), "'studies' is not a list")
     for i, r in enumerate(studies, 1):
         need(isinstance(r, dict) and isinstance(r.get("name"), str), f"study #{i} has no name")
         where = f"study {r['name']!r:.40}"
-        for key, test in (("scale", lambda v: isinstance(v, str)), ("date", lambda v: isinstance(v, str)), ("seconds", _num_or_null),
+        for key, test in (("scale", lambda v: isinstance(v, str)), ("date", lambda v: isinstance(v, str)), ("seconds", lambda v: _num_or_null(v) and v is not None),
                           ("figures", lambda v: isinstance(v, list)), ("checks", lambda v: isinstance(v, list)), ("data", lambda v: isinstance(v, dict)),
                           ("text", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v))):
             need(key not in r or test(r[key]), f"{where}: {key!r} is of the wrong type")
@@ -129,7 +131,8 @@ def check_results(payload: Any, path: Path) -> None:  # noqa: ANN401
             need(isinstance(f, str) and FIGURE_NAME.fullmatch(f) is not None, f"{where}: the figure {f!r:.60} is not a file name in the report's folder")
         for c in r["checks"]:
             need(isinstance(c, dict) and all(isinstance(c.get(k), str) for k in ("study", "quantity", "kind", "why"))
-                 and all(_num_or_null(c.get(k)) for k in ("ours", "reference", "tolerance")) and c["kind"] in ("rel", "min", "max", "info"),
+                 and all(k in c and _num_or_null(c[k]) for k in ("ours", "reference", "tolerance")) and c["kind"] in ("rel", "min", "max", "info")
+                 and (c["kind"] == "info" or c["tolerance"] is not None),  # a verdict needs its tolerance
                  f"{where}: a check {c!r:.80}")
 
 

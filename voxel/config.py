@@ -370,6 +370,8 @@ def reference_markdown() -> str:
         "`voxel/problems.py`; `tests/test_config.py` fails when this file is out of date.",
         "Every table is optional except `[model]`, which needs `problem`. Unknown tables or",
         "keys, wrong types and out-of-range values are errors that name the file and key.",
+        "Every number must also be at most 1e30 in magnitude, and every count at most 1e15: a",
+        "value beyond them could only overflow in the first analysis.",
         "",
     ]
 

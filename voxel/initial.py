@@ -274,8 +274,8 @@ def _read_stl(path: Path, model: VoxelModel, origin: np.ndarray) -> np.ndarray:
     try:
         tri = read_stl(path)
         inside, _ = voxelize(tri, model.shape, model.l0, origin)
-    except (OSError, ValueError) as exc:
-        raise StartError(f"initial: {path}: {exc}") from None
+    except (OSError, ValueError) as exc:  # the readers' messages name the file already
+        raise StartError(f"initial: {exc}" if str(exc).startswith(str(path)) else f"initial: {path}: {exc}") from None
     if not inside.any():
         lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
         raise StartError(f"initial: {path}: nothing solid: no voxel centre of the model lies inside the mesh "

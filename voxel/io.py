@@ -438,6 +438,7 @@ def load_design(path: str | Path, model: VoxelModel | None = None) -> Design:
     u.require(isinstance(meta, dict), path, "not a design file: its meta is not a JSON object")
     if "kind" in members:
         u.require(members["kind"].shape == solid.shape, path, f"not a design file: kind of shape {members['kind'].shape}, solid {solid.shape}")
+        u.require(bool(np.isin(members["kind"], (0, 1, 2)).all()), path, "not a design file: its kind holds codes other than 0, 1, 2 (design, fixed solid, fixed void)")
     if model is not None:
         if solid.shape != model.shape:
             raise ValueError(f"{path}: design grid {solid.shape} does not match the model's {model.shape}")

@@ -13,6 +13,13 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+#: No number of a configuration (SI units) is beyond this magnitude: the largest the tool uses
+#: are a modulus of 2.1e11 Pa and load factors of 3e4.  A value such as 1e308 would only
+#: overflow in the first analysis.
+MAX_MAGNITUDE = 1e30
+#: ... and no count beyond this (steps, voxels, iterations).
+MAX_INT = 10**15
+
 
 @dataclass(frozen=True)
 class Spec:
@@ -107,12 +114,15 @@ def check_value(spec: Spec, value: Any) -> Any:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"must be {want}, got {value!r}")
     if spec.type is int:
-        if isinstance(value, float):
-            raise ValueError(f"must be {want}, got {value!r}")
+        if isinstance(value, float) or abs(value) > MAX_INT:
+            raise ValueError(f"must be {want}, got {value!r:.40}")
     else:
-        value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(f"must be {want}, got {value!r}")
+        try:
+            value = float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            raise ValueError(f"must be {want}, got an integer of {len(str(abs(given)))} digits") from None
+        if not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
+            raise ValueError(f"must be {want} (and at most {MAX_MAGNITUDE:g} in magnitude), got {value!r}")
     below = (spec.gt is not None and not value > spec.gt) or (spec.ge is not None and not value >= spec.ge)
     above = (spec.lt is not None and not value < spec.lt) or (spec.le is not None and not value <= spec.le)
     if below or above:

@@ -57,6 +57,9 @@ MAX_DEPTH = 64
 #: the content declares: a checkpoint of a 2e6-voxel model with its parent path holds ~16 node
 #: fields of 2.1e6 x 3 float64 (~0.8 GB); 8 GiB leaves room and refuses what no model needs.
 MAX_BINARY_BYTES = 8 * 2**30
+#: Largest STL file read [bytes]: 50 bytes a triangle in binary, so 2e7 triangles, far more than
+#: any voxel model's domain needs (a 1 mm sphere of 0.2 m radius: ~1e6 triangles).
+MAX_STL_BYTES = 2**30
 #: Slack between a zip member's size and the size its ``.npy`` header declares [bytes]: the
 #: header itself (a multiple of 64 bytes, at most 64 KiB for numpy's own limit on it).
 NPY_HEADER_SLACK = 2**16
@@ -168,6 +171,8 @@ def loads_toml(text: str, source: str | Path, kind: str = "TOML file") -> dict[s
         raise FileRefused(source, f"not valid TOML: {exc}") from None
     except RecursionError:  # tomllib recurses on nested arrays and inline tables
         raise FileRefused(source, f"not a {kind}: its tables or arrays nest deeper than Python can parse") from None
+    except ValueError as exc:  # int() of an integer beyond Python's 4 300-digit limit
+        raise FileRefused(source, f"not a {kind}: {' '.join(str(exc).split())[:120]}") from None
     require(depth(data) <= MAX_DEPTH, source, f"not a {kind}: its tables or arrays nest deeper than {MAX_DEPTH} levels")
     return data
 
@@ -190,34 +195,48 @@ def loads_json(text: str, source: str | Path, kind: str = "JSON file", allow_nan
     FileRefused
         Not valid JSON, a NaN or infinity, or nested deeper than :data:`MAX_DEPTH`.
     """
-    # the depth first, from the brackets alone: json's C parser recurses once per level and
-    # raises RecursionError past ~1 000, after allocating the whole document
-    level = deepest = 0
-    for m in re.finditer(r'"(?:[^"\\]|\\.)*"|[\[\]{}]', text):
-        t = m.group()
-        if t in "[{":
-            level += 1
-            deepest = max(deepest, level)
-            if deepest > MAX_DEPTH:
-                raise FileRefused(source, f"not a {kind}: it nests deeper than {MAX_DEPTH} levels")
-        elif t in "]}":
-            level -= 1
     try:
-        return json.loads(text) if allow_nan else json.loads(text, parse_constant=_no_constant)
-    except RecursionError:
+        data = json.loads(text) if allow_nan else json.loads(text, parse_constant=_no_constant)
+    except RecursionError:  # json's C scanner recurses once per level and raises this past ~1 000
         raise FileRefused(source, f"not a {kind}: it nests deeper than Python can parse") from None
-    except ValueError as exc:  # JSONDecodeError is one
-        raise FileRefused(source, f"not a {kind}: not valid JSON ({exc})") from None
+    except ValueError as exc:  # JSONDecodeError is one; so is int() past 4 300 digits
+        raise FileRefused(source, f"not a {kind}: not valid JSON ({' '.join(str(exc).split())[:120]})") from None
+    require(depth(data) <= MAX_DEPTH, source, f"not a {kind}: it nests deeper than {MAX_DEPTH} levels")
+    if not allow_nan:
+        bad = _first_unfit_number(data)
+        require(bad is None, source, f"not a {kind}: it holds the number {bad!s:.40}, which is not finite or beyond {MAX_NUMBER:g}")
+    return data
 
 
-def read_json(path: str | Path, kind: str = "JSON file", max_bytes: int = MAX_TEXT_BYTES) -> Any:  # noqa: ANN401
+#: The largest magnitude of a number in a JSON file the tool reads: its own hold load factors,
+#: energies and seconds (at most ~1e12); 1e400 parses as infinity, a 400-digit integer overflows.
+MAX_NUMBER = 1e100
+
+
+def _first_unfit_number(obj: Any) -> Any:  # noqa: ANN401
+    """The first number in ``obj`` that is not finite or beyond :data:`MAX_NUMBER`; None if none."""
+    stack = [obj]
+    while stack:
+        o = stack.pop()
+        if isinstance(o, dict):
+            stack.extend(o.values())
+        elif isinstance(o, list):
+            stack.extend(o)
+        elif isinstance(o, float) and not (math.isfinite(o) and abs(o) <= MAX_NUMBER):
+            return o
+        elif isinstance(o, int) and not isinstance(o, bool) and abs(o) > MAX_NUMBER:
+            return o
+    return None
+
+
+def read_json(path: str | Path, kind: str = "JSON file", max_bytes: int = MAX_TEXT_BYTES, allow_nan: bool = False) -> Any:  # noqa: ANN401
     """A JSON file: :func:`read_text` then :func:`loads_json`."""
-    return loads_json(read_text(path, kind, max_bytes), path, kind)
+    return loads_json(read_text(path, kind, max_bytes), path, kind, allow_nan)
 
 
-def json_object(path: str | Path, kind: str, max_bytes: int = MAX_TEXT_BYTES) -> dict[str, Any]:
+def json_object(path: str | Path, kind: str, max_bytes: int = MAX_TEXT_BYTES, allow_nan: bool = False) -> dict[str, Any]:
     """A JSON file whose top level is an object."""
-    data = read_json(path, kind, max_bytes)
+    data = read_json(path, kind, max_bytes, allow_nan)
     require(isinstance(data, dict), path, f"not a {kind}: its top level is a {type(data).__name__}, not an object")
     return data
 
@@ -345,6 +364,11 @@ def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optiona
     out: dict[str, np.ndarray] = {}
     with zf:
         infos = [i for i in zf.infolist() if not i.is_dir()]
+        for info in infos:
+            # numpy writes stored or deflated members, and zipfile bounds a deflated member's read by
+            # what is asked; a bzip2 member is decompressed a whole block at a time, unbounded
+            require(info.compress_type in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED), path,
+                    f"not a {kind}: member {info.filename!r} is compressed by method {info.compress_type}; only stored or deflated members are read")
         names: dict[str, zipfile.ZipInfo] = {}
         for info in infos:
             require(info.filename.endswith(".npy"), path, f"not a {kind}: member {info.filename!r} is not a numpy array")
@@ -369,7 +393,7 @@ def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optiona
                 raise FileRefused(path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})") from None
             spec = specs[key]
             require(not dtype.hasobject and dtype.fields is None and dtype.subdtype is None, path,
-                    f"member {key!r} has a {'structured' if dtype.fields else 'object'} dtype {dtype}; only plain numbers and text are read")
+                    f"member {key!r} has a {'structured' if dtype.fields else ('sub-array' if dtype.subdtype else 'object')} dtype {dtype}; only plain numbers and text are read")
             require(dtype.kind in spec.kinds, path, f"member {key!r} is {dtype}, expected {_kinds(spec.kinds)}")
             require(all(isinstance(n, int) and n >= 0 for n in shape), path, f"member {key!r} has an impossible shape {shape}")
             require(spec.ndim is None or len(shape) == spec.ndim, path, f"member {key!r} has {len(shape)} dimensions {shape}, expected {spec.ndim}")
@@ -487,15 +511,21 @@ def quiet() -> Iterator[None]:
 _VTU_TYPES = {"Float32": 4, "Float64": 8, "Int8": 1, "Int16": 2, "Int32": 4, "Int64": 8, "UInt8": 1, "UInt16": 2, "UInt32": 4, "UInt64": 8}
 
 
-def vtu_declared_bytes(raw: bytes, path: str | Path) -> int:
+def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -> int:
     """The bytes the compressed arrays of a VTU file decompress to, from their block headers
     (VTK's ``[n_blocks, block_size, last_block_size, compressed sizes...]``); 0 for a file
     without a compressor (its arrays are no larger than the file).
 
+    With ``bound``, the declared total must be at most ``bound``, and then every block is
+    decompressed here, each to at most its declared size: meshio decompresses blocks without a
+    bound, so a block that would expand past what its header says (a lie of 1 000 : 1 fits in
+    a few MB) is refused before meshio reads it.
+
     Raises
     ------
     FileRefused
-        Not VTK XML, or headers that cannot be read.
+        Not VTK XML, headers that cannot be read, a total above ``bound``, a block that expands
+        past its declared size or does not decompress.
     """
     import xml.etree.ElementTree as ET
 
@@ -547,10 +577,52 @@ def vtu_declared_bytes(raw: bytes, path: str | Path) -> int:
                 head = _b64(appended[offset : offset + 4 * item])
         else:
             raise FileRefused(path, f"not a VTU file: a DataArray of format {fmt!r}")
-        require(len(head) == 3 * item, path, f"damaged: the compressed array {da.get('Name', '?')!r} has no block header")
+        name = da.get("Name", "?")
+        require(len(head) == 3 * item, path, f"damaged: the compressed array {name!r} has no block header")
         n_blocks, block, last = (int(v) for v in np.frombuffer(head, dt, count=3))
         total += block * n_blocks if last == 0 else block * max(n_blocks - 1, 0) + last
+        if bound is None:
+            continue
+        require(total <= bound, path, f"its compressed arrays expand to {_bytes(total)} or more, more than it can hold ({_bytes(bound)})")
+        require(n_blocks <= len(raw), path, f"damaged: the compressed array {name!r} declares {n_blocks} blocks")
+        n_head = (3 + n_blocks) * item
+        if fmt == "binary":
+            chars = 4 * math.ceil(n_head / 3)
+            sizes = np.frombuffer(_b64(b64[:chars])[:n_head], dt)[3:] if len(b64) >= chars else np.zeros(0, dt)
+            data = _b64(b64[chars : chars + 4 * math.ceil(int(sizes.sum()) / 3)]) if len(sizes) == n_blocks else b""
+        elif raw_appended:
+            sizes = np.frombuffer(appended[offset : offset + n_head], dt)[3:] if offset + n_head <= len(appended) else np.zeros(0, dt)
+            data = appended[offset + n_head : offset + n_head + int(sizes.sum())]
+        else:
+            chars = 4 * math.ceil(n_head / 3)
+            sizes = np.frombuffer(_b64(appended[offset : offset + chars])[:n_head], dt)[3:]
+            data = _b64(appended[offset + chars : offset + chars + 4 * math.ceil(int(sizes.sum()) / 3)]) if len(sizes) == n_blocks else b""
+        require(len(sizes) == n_blocks and len(data) >= int(sizes.sum()), path, f"damaged: the compressed array {name!r} is shorter than its header says")
+        at = 0
+        for k, size in enumerate(int(x) for x in sizes):
+            expect = block if (k < n_blocks - 1 or last == 0) else last
+            _bounded_decompress(data[at : at + size], expect, root.get("compressor", ""), path, name)
+            at += size
     return total
+
+
+def _bounded_decompress(comp: bytes, expect: int, compressor: str, path: str | Path, name: str) -> None:
+    """Decompress one VTU block to at most ``expect`` bytes; refuse it if it holds more."""
+    import lzma
+
+    try:
+        if compressor == "vtkLZMADataCompressor":
+            d = lzma.LZMADecompressor()
+            out = d.decompress(comp, max_length=expect)
+            more = not d.eof
+        else:
+            require(compressor == "vtkZLibDataCompressor", path, f"not a VTU file the tool reads: compressor {compressor!r}")
+            z = zlib.decompressobj()
+            out = z.decompress(comp, expect)
+            more = bool(z.unconsumed_tail) or not z.eof
+    except (zlib.error, lzma.LZMAError, ValueError) as exc:
+        raise FileRefused(path, f"damaged: a block of the array {name!r} does not decompress ({exc})") from None
+    require(not more and len(out) == expect, path, f"damaged: a block of the array {name!r} does not expand to the {expect} bytes its header declares")
 
 
 def _b64(chunk: bytes) -> bytes:
@@ -584,13 +656,16 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     import meshio
 
     path = Path(path)
-    regular_file(path, kind, MAX_BINARY_BYTES)
+    # a file holds its arrays once, base64 (4/3) at most, and some XML: what the arrays may
+    # expand to bounds the file too (a sparse 4 GiB file is refused unread); an STL of 2e7
+    # triangles is 1 GB
+    limit = MAX_STL_BYTES if file_format == "stl" else (MAX_BINARY_BYTES if max_expanded is None else 2 * max_expanded + 2**20)
+    regular_file(path, kind, limit)
     if file_format == "vtu":
-        raw = read_bytes(path, kind)
+        raw = read_bytes(path, kind, limit)
         require(b"<VTKFile" in raw[:4096], path, f"not a VTU file (no <VTKFile> element at its start), so not a {kind}")
         bound = memory_budget() if max_expanded is None else max_expanded
-        expanded = vtu_declared_bytes(raw, path)
-        require(expanded <= bound, path, f"its compressed arrays expand to {_bytes(expanded)}, more than a {kind} of this model can hold ({_bytes(bound)})")
+        vtu_declared_bytes(raw, path, bound)
     try:
         with quiet():
             mesh = meshio.read(path, file_format=file_format)
