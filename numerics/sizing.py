@@ -35,6 +35,14 @@ SECONDS_PER_VOXEL = {"hmps": 42e-6, "fem-linear": 77e-6, "fem-tl": 260e-6}
 #: solve), time x5 (measured 4-6 solves per judged design on the half block's 10 000x run).
 JUDGED_MEMORY = 1.5
 JUDGED_TIME = 5.0
+#: A run's mean step against :func:`estimate`'s seconds per analysis: a run's analyses start
+#: from the design before and shrink with the volume.  Measured on the 2-core VM, 2026-12-23
+#: (benchmarks/RESULTS.md): the full block's judged Case 1 run, 1 854 s for 110 steps against
+#: 55.7 s an analysis (0.30); the half block's, ~350 s for 110 steps against 7.3 s (0.44).
+RUN_STEP_FRACTION = 0.4
+#: ... and a judged step whose design fails near its load narrows the failure with 8-14 solves:
+#: the full block's Case 2 at the target, 159 s a step against its run's 20-50 s.
+FAILING_STEP_FACTOR = 10.0
 
 
 @dataclass(frozen=True)
@@ -56,7 +64,7 @@ class Estimate:
         """One line for ``show`` and the refusal."""
         have = f", {_bytes(self.available)} available" if self.available is not None else ""
         n = f"{self.voxels:,}".replace(",", " ")
-        return f"{self.backend} on {n} voxels needs about {_bytes(self.memory)} of memory{have}; roughly {_seconds(self.seconds)} per analysis"
+        return f"{self.backend} on {n} voxels needs about {_bytes(self.memory)} of memory{have}; roughly {duration_text(self.seconds)} per analysis"
 
 
 def estimate(shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0) -> Estimate:
@@ -88,7 +96,7 @@ def _bytes(b: float) -> str:
     return f"{b / 1024:.3g} KiB"
 
 
-def _seconds(s: float) -> str:
+def duration_text(s: float) -> str:
     if s < 1:
         return "under a second"
     if s < 120:
@@ -98,4 +106,4 @@ def _seconds(s: float) -> str:
     return f"{s / 3600:.1f} h"
 
 
-__all__ = ["Estimate", "available_memory", "estimate"]
+__all__ = ["FAILING_STEP_FACTOR", "RUN_STEP_FRACTION", "Estimate", "available_memory", "duration_text", "estimate"]

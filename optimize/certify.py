@@ -97,6 +97,10 @@ class Certificate:
                 untrusted.require(_FIELD_TYPES[name](data[name]), path, f"not a certificate: {name!r} is {data[name]!r:.60}, not {f.type}")
         return cls(**data)
 
+    def _m(self, margin: float) -> str:
+        """A margin as printed: at the search's cap it is a lower bound (nothing failed below it)."""
+        return f">= {margin:.3f} (search capped)" if margin >= self.max_ratio else f"{margin:.3f}"
+
     def lines(self) -> list[str]:
         """The certificate as markdown lines (the run report's section)."""
         a = self.load_factor
@@ -116,7 +120,7 @@ class Certificate:
             f"| FEM-TL limit load of the branch taken | {f(self.fem_limit_factor)} |",
             f"| FEM-linear compliance at the design load | {self.fem_linear_compliance_J:.6g} J |",
             "| HMPS compliance at the design load | " + ("-" if self.hmps_compliance_J is None else f"{self.hmps_compliance_J:.6g} J") + " |",
-            f"| margin (lowest failure / design load; HMPS, FEM) | {self.margin:.3f} ({self.margin_hmps:.3f}, {self.margin_fem:.3f}) |",
+            f"| margin (lowest failure / design load; HMPS, FEM) | {self._m(self.margin)} ({self._m(self.margin_hmps)}, {self._m(self.margin_fem)}) |",
             f"| seconds (HMPS judgement, HMPS ramp, FEM) | {self.seconds.get('judgement', 0):.1f}, {self.seconds.get('hmps_ramp', 0):.1f}, {self.seconds.get('fem', 0):.1f} |",
             "", "![load-displacement](certificate.png)", "",
         ]

@@ -37,7 +37,7 @@ from voxel.model import KIND_NAMES, VoxelModel
 
 from . import runfolder
 from .faults import EXIT_IO_ERROR, EXIT_SOLVER_FAILURE, RunFailure, StopOnSignal, remedy, solver_failure_types
-from .registry import BackendError, backend_from_config
+from .registry import BACKENDS, BackendError, backend_from_config
 from .runfolder import RunFolderError
 
 log = logging.getLogger(__name__)
@@ -154,6 +154,11 @@ def cmd_show(args: argparse.Namespace) -> int:
             print(f"start: no more design voxels than the target ({model.design_solid_count} <= {n_target}): IESO removes nothing, only the CA steps change it")
     if est is not None:
         print(f"size: {est.line()}" + (" (a judged run)" if judged else ""))
+        from numerics.sizing import FAILING_STEP_FACTOR, RUN_STEP_FRACTION, duration_text
+
+        steps = _estimate_steps(cfg)
+        print(f"run: about {steps} steps (IESO to the target, then {cfg.optimizer.steps} CA-IESO steps), roughly {duration_text(steps * RUN_STEP_FRACTION * est.seconds)}"
+              + (f"; a design that fails near the load costs up to {FAILING_STEP_FACTOR:g}x a step to judge" if judged else ""))
     return 0
 
 
@@ -259,11 +264,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     r = backend.solve(model, load_factor=alpha)
     info = r.info
     if "krylov_iterations" in info:  # hmps, Newton-Krylov
-        work = f"{info['newton_iterations']} Newton iterations, {info['krylov_iterations']} CG, {info['force_evaluations']} force passes" + (" (then FIRE)" if info.get("fallback") else "")
-        how = f"{info.get('criterion')}, residual {info.get('residual', float('nan')):.2e}" + (", UNSTABLE equilibrium" if info.get("unstable") else "")
+        work = (f"{info['newton_iterations']} Newton iterations, {info['krylov_iterations']} CG, {info['force_evaluations']} force passes"
+                " (a force pass: one sweep over the particles, a force evaluation or a Hessian product)" + (" (then FIRE)" if info.get("fallback") else ""))
+        how = _criterion(info) + (", UNSTABLE equilibrium" if info.get("unstable") else "")
     elif "steps" in info:  # hmps
         work = f"{info['steps']} steps ({info.get('resets', 0)} resets)"
-        how = f"{info.get('criterion')}, residual {info.get('residual', float('nan')):.2e}"
+        how = _criterion(info)
     elif "newton_iterations" in info:  # fem-tl
         work = f"{info['newton_iterations']} Newton iterations in {info['increments']} increment(s)"
         how = f"residual {info.get('residual', float('nan')):.2e}"
@@ -274,7 +280,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         how = info.get("solver", "-")
     rows = [
         ("compliance C", f"{r.compliance:.6e} J"),
-        ("strain energy U", f"{r.strain_energy:.6e} J"),
+        ("strain energy U", f"{r.strain_energy:.6e} J" + (" (elastic; without HMPS's artificial energy U_art)" if "U_art" in info else "")),
+        *([("HMPS U_art", f"{info['U_art']:.6e} J (the artificial energy; in the linear range C = 2 (U + U_art))")] if "U_art" in info else []),
         ("max displacement", f"{r.max_displacement * 1e3:.6g} mm"),
         ("steps", work),
         ("converged", f"{r.converged} ({how})"),
@@ -288,6 +295,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if not r.converged:
         print(f"error: {name} did not converge ({how}); {_unconverged_hint(name, info)}", file=sys.stderr)
     return 0 if r.converged else 1
+
+
+def _criterion(info: dict) -> str:
+    """HMPS's stopping criterion and residual, once each ("residual 6.43e-05", "max_steps, residual ...")."""
+    crit, res = info.get("criterion"), f"residual {info.get('residual', float('nan')):.2e}"
+    return res if crit == "residual" else f"{crit}, {res}"
 
 
 def _unconverged_hint(name: str, info: dict) -> str:
@@ -488,10 +501,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    run = sub.add_parser("run", help="run CA-IESO topology optimisation into a run folder")
+    run = sub.add_parser("run", help="run CA-IESO topology optimisation into a run folder",
+                         epilog="Each step prints one line: the step, its phase (ieso, target, ca-ieso), the design volume, the compliance C, "
+                                "whether the analysis converged, the solver's work (HMPS: force passes, each one sweep over the particles, "
+                                "a force evaluation or a Hessian product; FEM-TL: Newton iterations; a judged run: its static solves) "
+                                "and the seconds.")
     run.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
     run.add_argument("-o", "--output", help="run folder (default: runs/<config name>)")
-    run.add_argument("--backend", help="hmps, fem-linear or fem-tl (default: [solver] backend)")
+    run.add_argument("--backend", metavar="NAME", help=f"the backend: {', '.join(BACKENDS)} (default: [solver] backend)")
     run.add_argument("--load-factor", type=float, help="multiplier of the loads (default: [solver] load_factor)")
     run.add_argument("--steps", type=int, help="CA-IESO steps after the target (default: [optimizer] steps)")
     run.add_argument("--from", dest="from_design", metavar="START",
@@ -541,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     ana = sub.add_parser("analyze", help="solve the model once and print compliance, displacement, steps")
     ana.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
     ana.add_argument("--load-factor", type=float, help="multiplier of the loads (default: [solver] load_factor)")
-    ana.add_argument("--backend", help="hmps, fem-linear or fem-tl (default: [solver] backend)")
+    ana.add_argument("--backend", metavar="NAME", help=f"the backend: {', '.join(BACKENDS)} (default: [solver] backend)")
     ana.add_argument("--design", help="a saved design (.npz) to apply to the model")
     ana.add_argument("-o", "--output", help="write the solved fields as VTU")
     ana.add_argument("--ignore-size", action="store_true", help="analyse even if the memory estimate exceeds what is available")

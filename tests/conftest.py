@@ -60,7 +60,7 @@ def kill_and_resume(run_args: list[str], folder: str, after: int, cwd: Path, tim
             break
         time.sleep(0.01)
     victim.send_signal(signal.SIGKILL)
-    victim.wait(timeout=30)
+    victim.wait(timeout=300)
     resumed = cli("resume", folder, cwd=cwd)
     resumed.communicate(timeout=2 * timeout)
     return resumed

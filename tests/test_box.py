@@ -88,6 +88,8 @@ def test_show_prints_the_resolved_supports_and_loads_and_export_writes_them(tmp_
     assert main(["show", str(EXAMPLES / "l_bracket.toml")]) == 0
     out = capsys.readouterr().out
     assert "support #1          voxels x 0..15 y 39..39 z 0..1: fixes xyz on 102 nodes" in out
+    # the support rows count the nodes the summary's "clamped components" counts: those of solid voxels
+    assert "support #2          voxels x 0..39 y 0..39 z 0..1: fixes z on 3 315 nodes (of 5 043 in its region" in out and "z 3 315" in out
     assert "load #1             nodes x 40..40 y 12..16 z 0..2: (0, -1, 0) N on 15 nodes, tent, padded" in out
     assert "void #1" in out and "1152 voxels, passive" in out
     vtu = tmp_path / "l.vtu"

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
 
 
 def test_show_clamped_beam() -> None:
@@ -120,3 +120,18 @@ def test_analyze_flags_a_non_converged_solve(tmp_path: Path, cap: str) -> None:
     cfg.write_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n[solver.hmps]\n' + cap + '\n')
     p = run("analyze", str(cfg))
     assert p.returncode == 1 and "converged         False" in p.stdout
+
+
+def test_analyze_reports_the_energy_balance_of_a_linear_hmps_solve() -> None:
+    """The demo at 1x is in HMPS's linear range (strains ~1e-7): there the compliance is twice the
+    stored energy, U + U_art (Clapeyron), which ``analyze`` prints as its two parts."""
+    p = run("analyze")
+    assert p.returncode == 0, p.stderr
+    labels = {"C": "compliance C", "U": "strain energy U", "A": "HMPS U_art"}
+    # each row: "<label>  <value> J ..."
+    vals = {k: float(line[len(label):].split()[0]) for line in p.stdout.splitlines() for k, label in labels.items() if line.startswith(label)}
+    # tolerance 1e-4: the relation is exact for a quadratic energy at equilibrium; Newton's
+    # residual tolerance (1e-4) perturbs it to second order, and the geometric nonlinearity at
+    # strains of 1e-7 by ~1e-7 (measured: 5e-6)
+    assert vals["C"] == pytest.approx(2.0 * (vals["U"] + vals["A"]), rel=1e-4)
+    assert "(elastic; without HMPS's artificial energy U_art)" in p.stdout and "residual, residual" not in p.stdout

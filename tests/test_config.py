@@ -112,3 +112,23 @@ def test_dumps_round_trips() -> None:
 def test_docs_config_reference_is_up_to_date() -> None:
     doc = (ROOT / "docs" / "config.md").read_text(encoding="utf-8")
     assert doc == config.reference_markdown(), "regenerate with: python -m voxel.config > docs/config.md"
+
+
+def test_the_hmps_settings_table_lists_exactly_the_configuration_keys() -> None:
+    """docs/hmps.md's "Settings and decisions" table names each [solver.hmps] key once, and no
+    other (it listed an internal FIRE constant the configuration refuses)."""
+    import dataclasses
+    import re
+
+    text = (ROOT / "docs" / "hmps.md").read_text(encoding="utf-8")
+    table = text.split("## Settings and decisions", 1)[1].split("\n\n", 2)[1]
+    documented = [m.group(1) for m in re.finditer(r"^\| `([a-zA-Z_]+)` \|", table, re.M)]
+    keys = [f.name for f in dataclasses.fields(config.HMPSConfig)]
+    assert sorted(documented) == sorted(keys)
+
+
+def test_the_demo_file_is_the_built_in_demo() -> None:
+    """``examples/demo.toml`` (a file to copy) holds the settings of the built-in demo that
+    ``hmps-topopt run`` runs without a configuration."""
+    settings = lambda text: [line for line in text.splitlines() if line and not line.startswith("#")]  # noqa: E731
+    assert settings(dumps(load(ROOT / "examples" / "demo.toml"))) == settings(dumps(load_demo()))

@@ -156,10 +156,10 @@ def test_cli_refuses_a_non_empty_run_folder(tmp_path: Path) -> None:
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "x").write_text("x")
     p = cli("run", "-o", "busy", cwd=tmp_path)
-    _, err = p.communicate(timeout=120)
+    _, err = p.communicate(timeout=600)
     assert p.returncode == 2 and "not empty; use --force" in err and len(err.strip().splitlines()) == 1
     p = cli("resume", "nowhere", cwd=tmp_path)
-    _, err = p.communicate(timeout=120)
+    _, err = p.communicate(timeout=600)
     assert p.returncode == 2 and "error:" in err
 
 
@@ -255,6 +255,6 @@ def test_run_in_folder_refuses_a_folder_another_process_runs(tmp_path: Path) -> 
         assert not (folder / "history.csv").exists()
     finally:
         holder.kill()
-        holder.wait(timeout=30)
+        holder.wait(timeout=300)
     run = run_in_folder(config(steps=1), folder, None, ["test"], resume=True)
     assert run.finished and (folder / "history.csv").exists()

@@ -197,7 +197,7 @@ def _start(cfg: Path, run: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "optimize.cli", "run", str(cfg), "-o", str(run)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
-def _wait_rows(run: Path, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+def _wait_rows(run: Path, n: int, proc: subprocess.Popen, timeout: float = 600.0) -> None:  # minutes: a busy machine (a 68-min suite beside two jobs took > 60 s)
     t0 = time.monotonic()
     while len(runfolder.read_history(run / "history.csv")) < n:
         assert proc.poll() is None, proc.communicate()
@@ -210,7 +210,7 @@ def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run
     proc = _start(_config(tmp_path), run)
     _wait_rows(run, 3, proc)
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=600)
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "stopped by SIGTERM" in err and f"hmps-topopt resume {run}" in err and "Traceback" not in err
     state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
@@ -235,9 +235,9 @@ def test_a_3d_run_is_the_same_twice_and_after_sigterm_and_resume(tmp_path: Path)
     assert proc.wait(timeout=300) == 0, proc.communicate()
     cut = tmp_path / "cut"
     proc = _start(cfg, cut)
-    _wait_rows(cut, 12, proc, timeout=300)
+    _wait_rows(cut, 12, proc, timeout=900)
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
+    assert proc.wait(timeout=600) == 128 + signal.SIGTERM
     res = subprocess.run([sys.executable, "-m", "optimize.cli", "resume", str(cut)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     _same_run(whole, cut)
@@ -273,7 +273,7 @@ def test_a_second_signal_stops_at_once_without_a_damaged_file(tmp_path: Path) ->
     proc.send_signal(signal.SIGINT)
     time.sleep(0.2)  # two signals sent at once may arrive as one
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=600)
     assert proc.returncode == 128 + signal.SIGINT, err
     assert "stopped at once by SIGINT" in err and "Traceback" not in err and "hmps-topopt resume" in err
     state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)  # reads back, checksum and all
@@ -336,7 +336,7 @@ def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(tmp_path
         assert sorted(p.name for p in run.iterdir()) == files
     # a process that takes the lock and dies without releasing it
     code = f"import os; from optimize import runfolder\nwith runfolder.locked({str(run)!r}):\n    os.kill(os.getpid(), 9)"
-    subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=60)
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=600)
     with runfolder.locked(run):
         pass
 
@@ -421,7 +421,7 @@ def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
 
     cfg = _config(tmp_path, DIVERGING)
     # off a terminal (a log): no bar at all, so nothing shares the error's line
-    res = subprocess.run([sys.executable, "-m", "optimize.cli", "analyze", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-m", "optimize.cli", "analyze", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 5 and "HMPS:" not in res.stderr and res.stderr.splitlines()[-1].startswith("error: the analysis failed")
     # on a terminal: the bar is drawn, then cleared before the error line
     master, slave = pty.openpty()
@@ -437,7 +437,7 @@ def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
         if not data:
             break
         chunks.append(data)
-    assert proc.wait(timeout=120) == 5
+    assert proc.wait(timeout=600) == 5
     os.close(master)
     raw = b"".join(chunks).decode(errors="replace")
     assert "HMPS:" in raw  # the bar was shown

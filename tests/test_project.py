@@ -18,8 +18,9 @@ def _quick_start_commands() -> list[str]:
 def test_quick_start_is_exactly_two_commands() -> None:
     cmds = _quick_start_commands()
     assert len(cmds) == 2, cmds
-    assert cmds[0] == "python3 -m pip install . && hmps-topopt run"
-    assert cmds[1] == 'python3 -m pip install ".[test]" && python3 -m pytest -m "not slow"'
+    venv = "python3 -m venv .venv && . .venv/bin/activate && "  # Debian's system Python refuses pip install outside a venv
+    assert cmds[0] == venv + "python3 -m pip install . && hmps-topopt run"
+    assert cmds[1] == venv + 'python3 -m pip install ".[test]" && python3 -m pytest -m "not slow"'
 
 
 def test_ci_runs_the_readme_test_command() -> None:

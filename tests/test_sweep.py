@@ -360,3 +360,11 @@ def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: 
     (tmp_path / "results.json").write_text(json.dumps({"studies": [rec]}, default=str))
     lines = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", report=tmp_path / "results.json").splitlines()
     assert [ln for ln in lines if ln.startswith(f"  - {key}:")][0].count("compliance") == 1
+
+
+def test_the_example_sweep_file_reads() -> None:
+    """``examples/sweep.toml`` (the README's and docs/sweeps.md's sweep) is a valid sweep of four
+    demo points; running it (4 x ~15 s) is left to the user."""
+    s = sw.load_sweep(Path(__file__).resolve().parents[1] / "examples" / "sweep.toml")
+    assert len(s.points) == 4 and s.axes == ("optimizer.volume_ratio", "optimizer.filter_radius")
+    assert {p.config.model.problem for p in s.points} == {"clamped_beam"}

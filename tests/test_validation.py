@@ -188,7 +188,7 @@ def test_hmps_validate_writes_report_and_json(tmp_path: Path) -> None:
     assert "**FAIL**" in report and "cantilever_large.png" in report and (out / "cantilever_large.png").exists()
     for c in checks:  # every check of the JSON is a row of the report, with the same number
         assert c["quantity"] in report and f"{c['ours']:.6g}" in report
-    bad = subprocess.run([sys.executable, "-m", "validation.cli", "nonsense"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    bad = subprocess.run([sys.executable, "-m", "validation.cli", "nonsense"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and bad.stderr.startswith("error: unknown study")
 
 
@@ -213,7 +213,7 @@ def test_report_round_trip_and_keep_merge(tmp_path: Path) -> None:
 
 def test_hmps_validate_keep_refuses_a_foreign_results_file(tmp_path: Path) -> None:
     (tmp_path / "results.json").write_text('{"studies": [{"checks": []}]}')
-    p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "--keep", "-o", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "--keep", "-o", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 2 and "not a results file" in p.stderr and "Traceback" not in p.stderr
 
 
@@ -230,14 +230,14 @@ def test_hmps_validate_merge_joins_a_report_made_elsewhere(tmp_path: Path) -> No
     new3d = StudyResult("paper", [at_least("paper", "margin", 0.9, 1.0, "y")], ["fig.png"], {}, 7.0, "half-3d", "d2")
     write_report([new3d], "half-3d", scratch, 7.0)
     (scratch / "fig.png").write_bytes(b"png")
-    p = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    p = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 1, p.stderr  # the merged report has a failing check (0.9 < 1): exit 1, as a run
     merged = load_results(committed / "results.json")
     assert [(r.scale, r.date) for r in merged] == [("full-2d", "d1"), ("half-3d", "d2")]
     assert (committed / "fig.png").read_bytes() == b"png"
-    bad = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(tmp_path / "none"), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    bad = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(tmp_path / "none"), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and bad.stderr.startswith("error: --merge:") and "Traceback" not in bad.stderr
-    both = subprocess.run([sys.executable, "-m", "validation.cli", "paper", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    both = subprocess.run([sys.executable, "-m", "validation.cli", "paper", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert both.returncode == 2 and "runs no study" in both.stderr
 
 

@@ -22,11 +22,19 @@ STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper", "initial-sha
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hmps-validate``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version("hmps-topopt")
+    except PackageNotFoundError:  # running from a checkout that is not installed
+        ver = "unknown"
     p = argparse.ArgumentParser(prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper.")
+    p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
     p.add_argument("studies", nargs="*", default=["all"], help=f"one or more of {', '.join(STUDIES)} (default: all)")
     p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d", "half-3d", "full-3d-case1", "full-3d-case2"), default="smoke",
                    help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block), full-3d (the 3D corner block only), "
-                        "half-3d (the 3D block at half scale), full-3d-case1 / full-3d-case2 (the paper study's full-scale block, Case 1 / Case 2 only)")
+                        "half-3d (the 3D block at half scale), full-3d-case1 / full-3d-case2 (the paper study's full-scale block, Case 1 / Case 2 only); "
+                        "default: smoke")
     p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
     p.add_argument("--keep", action="store_true",
                    help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")
@@ -37,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="run the studies' independent CA-IESO runs on a local Dask cluster of N workers first (docs/sweeps.md)")
     p.add_argument("--threads", type=int, help="numba threads per worker (default: cores / workers)")
     p.add_argument("--scheduler", help="run them on an existing Dask cluster (its scheduler's address)")
-    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+    p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
     return p
 
 
@@ -97,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             return 130
         except Exception as exc:  # noqa: BLE001  (a user-facing one gets one line, exit 2 / 5 / 6; the rest are bugs: a traceback)
             known = exit_status(exc, io_status=EXIT_IO_ERROR)
-            if known is None or args.verbose >= 2:
+            if known is None or args.traceback or args.verbose >= 2:
                 raise
             print(f"error: {known[1]}", file=sys.stderr)
             return known[0]

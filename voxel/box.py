@@ -554,6 +554,10 @@ def _region_text(r: Region) -> str:
     return "point (" + ", ".join(f"{1e3 * v:g}" for v in r.value) + ") mm"
 
 
+def _count(n: int) -> str:
+    return f"{n:,}".replace(",", " ")
+
+
 def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
     """``show``'s rows for the resolved supports, loads and passive regions of a box problem."""
     shape = model.shape
@@ -565,7 +569,10 @@ def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
     solid_nodes = node_counts(model.solid) > 0
     for i, s in enumerate(p.supports, 1):
         nodes, m = support_nodes("", s, shape, p.l0, origin, solid_nodes, check=False)
-        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {int(nodes.sum())} nodes" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
+        # the nodes counted as the summary's "clamped components" counts them: those of solid voxels
+        held, region = int((nodes & solid_nodes).sum()), int(nodes.sum())
+        where = f"{_count(held)} nodes" + (f" (of {_count(region)} in its region; the rest touch no solid voxel)" if held != region else "")
+        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {where}" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
     for i, ld in enumerate(p.loads, 1):
         w = _node_weights("", ld.region, shape, p.l0, origin, ld.spread)
         f = ", ".join(f"{v:g}" for v in ld.force)
