@@ -1044,8 +1044,11 @@ class HMPSBackend:
             return info
         if out.converged:
             if out.negative_curvature and not out.unstable:
-                log.warning("HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down the energy to this equilibrium: "
-                            "it may lie on another branch than the one the start was on (a snap-through); judge the load path to know", out.negative_curvature)
+                # a user's analysis is warned; the stability judgement (fallback off) judges the path
+                # itself, and meeting negative curvature on its ramps is what it looks for
+                (log.warning if fallback else log.info)(
+                    "HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down the energy to this equilibrium: "
+                    "it may lie on another branch than the one the start was on (a snap-through); judge the load path to know", out.negative_curvature)
             if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
                 log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
             return info
