@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from voxel.untrusted import available_memory  # where the file readers bound what a file may declare
+from voxel.untrusted import available_memory, bytes_text  # where the file readers bound what a file may declare
 
 #: bytes per voxel and the fixed part [bytes], seconds per voxel, per backend (table above).
 PER_VOXEL = {"hmps": 1.33 * 1024, "fem-linear": 5.07 * 1024, "fem-tl": 16.9 * 1024}
@@ -62,9 +62,9 @@ class Estimate:
 
     def line(self) -> str:
         """One line for ``show`` and the refusal."""
-        have = f", {_bytes(self.available)} available" if self.available is not None else ""
+        have = f", {bytes_text(self.available)} available" if self.available is not None else ""
         n = f"{self.voxels:,}".replace(",", " ")
-        return f"{self.backend} on {n} voxels needs about {_bytes(self.memory)} of memory{have}; roughly {duration_text(self.seconds)} per analysis"
+        return f"{self.backend} on {n} voxels needs about {bytes_text(self.memory)} of memory{have}; roughly {duration_text(self.seconds)} per analysis"
 
 
 def estimate(shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0) -> Estimate:
@@ -89,14 +89,8 @@ def estimate(shape: tuple[int, int, int], backend: str, judged: bool = False, av
     return Estimate(n, backend, mem, sec, available_memory() if available == -1.0 else available)
 
 
-def _bytes(b: float) -> str:
-    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
-        if b >= size:
-            return f"{b / size:.3g} {unit}"
-    return f"{b / 1024:.3g} KiB"
-
-
 def duration_text(s: float) -> str:
+    """A duration in seconds for a message: "under a second", "56 s", "30 min", "1.7 h"."""
     if s < 1:
         return "under a second"
     if s < 120:

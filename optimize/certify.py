@@ -225,7 +225,9 @@ def certify(
 
 
 def _num(v: Any) -> bool:  # noqa: ANN401
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    from voxel.untrusted import is_number
+
+    return is_number(v)
 
 
 def _opt(test: Any) -> Any:  # noqa: ANN401

@@ -469,10 +469,13 @@ def cmd_certify(args: argparse.Namespace) -> int:
     model = _with_design(model, d.solid, design_path)
     saved = d.meta.get("load_factor")
     if args.load_factor is None and saved is not None:
-        # the load factors the tool meets are 1 to 3e4; below 1e-30 or above 1e30 a saved value is
-        # damage (1e-300 divided by zero in the certificate's first step)
-        if isinstance(saved, bool) or not isinstance(saved, (int, float)) or not 1e-30 <= saved <= 1e30:
-            raise ConfigError(f"{design_path}: its load_factor {saved!r:.40} is not a load factor (a number between 1e-30 and 1e30); "
+        from voxel.spec import MAX_MAGNITUDE
+        from voxel.untrusted import is_number
+
+        # the load factors the tool meets are 1 to 3e4; below 1e-30 or beyond a configuration's
+        # bound a saved value is damage (1e-300 divided by zero in the certificate's first step)
+        if not (is_number(saved) and 1e-30 <= saved <= MAX_MAGNITUDE):
+            raise ConfigError(f"{design_path}: its load_factor {saved!r:.40} is not a load factor (a number between 1e-30 and {MAX_MAGNITUDE:g}); "
                               "give one with --load-factor")
     alpha = args.load_factor if args.load_factor is not None else float(saved if isinstance(saved, (int, float)) else cfg.solver.load_factor)
     if not alpha > 0:

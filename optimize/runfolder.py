@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import math
 import re
 import datetime
 import hashlib
@@ -360,16 +359,11 @@ _DESIGN_FILE = re.compile(r"designs/step_\d{4,}\.npz")
 _FIELD_FILE = re.compile(r"step_\d{4,}\.vtu")
 
 
-def _is_int(v: Any) -> bool:  # noqa: ANN401
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:  # noqa: ANN401
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+_is_int, _is_num = untrusted.is_int, untrusted.is_number
 
 
 def _is_float(v: Any) -> bool:  # noqa: ANN401  (a design's compliance: NaN where its analysis failed)
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    return untrusted.is_number(v, finite=False)
 
 
 def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None:  # noqa: ANN401, C901
@@ -454,12 +448,11 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[
         raise ValueError("its checksum does not match its contents")
     state = untrusted.loads_json(str(members["state"]), path, "checkpoint's state", allow_nan=True)  # json.dumps writes a NaN compliance as NaN
     arrays = {k[2:]: v for k, v in members.items() if k.startswith("a_")}
-    check_state(state, arrays, path)
-    arrays["solid"] = untrusted.mask(arrays["solid"], path, "solid")
+    check_state(state, arrays, path)  # the design's and the other masks' values too: the driver takes them as bool
     response = None
     if "r_u" in members:
         nodes = tuple(n + 1 for n in arrays["solid"].shape)
-        untrusted.require(members["r_u"].shape == nodes + (3,) and members["r_e"].shape == arrays["solid"].shape if "r_e" in members else False, path,
+        untrusted.require("r_e" in members and members["r_u"].shape == nodes + (3,) and members["r_e"].shape == arrays["solid"].shape, path,
                           "its state is not a run state: the last response is not of the design's grid")
         untrusted.require(members.get("r_scalars", np.zeros(0)).shape == (4,), path, "its state is not a run state: the last response's scalars")
         untrusted.require(bool(np.isfinite(members["r_u"]).all()), path, "its state is not a run state: the last response's displacements are not finite")

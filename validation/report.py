@@ -100,7 +100,7 @@ FIGURE_NAME = re.compile(r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*\.(png|svg|pdf|jpg)")
 
 
 def _num_or_null(v: Any) -> bool:  # noqa: ANN401
-    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+    return v is None or untrusted.is_number(v, finite=False)
 
 
 def check_results(payload: Any, path: Path) -> None:  # noqa: ANN401

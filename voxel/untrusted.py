@@ -10,8 +10,9 @@ A file handed to the tool (a configuration, a sweep file, an STL domain, a desig
   before any data, refuses object and structured dtypes and a declared size above the memory
   at hand, and bounds what is decompressed by what is declared (a zip member is never read
   past its declared size);
-* for a ``.vtu``, adds up the decompressed sizes its compressed blocks declare before meshio
-  decompresses anything;
+* for a ``.vtu``, adds up the decompressed sizes its compressed blocks declare, and
+  decompresses each block itself to at most its declared size, before meshio (which bounds
+  nothing) reads the file;
 * parses text with depth limits (TOML and JSON nesting, :data:`MAX_DEPTH`), and refuses NaN and
   infinity in JSON;
 * raises one :class:`FileRefused` (a ``ValueError``: the command line prints one ``error:``
@@ -45,6 +46,8 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from .spec import MAX_MAGNITUDE
+
 #: Largest text file read (configurations, sweep files, JSON, CSV) [bytes].  The committed
 #: validation report's ``results.json`` is 134 kB and a 1 000-step ``history.csv`` ~300 kB; a
 #: configuration is a few kB.  64 MiB is 200 times the largest and still reads in a second.
@@ -60,9 +63,9 @@ MAX_BINARY_BYTES = 8 * 2**30
 #: Largest STL file read [bytes]: 50 bytes a triangle in binary, so 2e7 triangles, far more than
 #: any voxel model's domain needs (a 1 mm sphere of 0.2 m radius: ~1e6 triangles).
 MAX_STL_BYTES = 2**30
-#: Slack between a zip member's size and the size its ``.npy`` header declares [bytes]: the
-#: header itself (a multiple of 64 bytes, at most 64 KiB for numpy's own limit on it).
-NPY_HEADER_SLACK = 2**16
+#: Largest ``.npy`` header read [bytes] (numpy's ``max_header_size``): the tool's own are 128
+#: bytes; numpy refuses above 10 000 by default, 64 KiB still parses in microseconds.
+NPY_MAX_HEADER = 2**16
 
 
 class FileRefused(ValueError):
@@ -79,11 +82,22 @@ def require(ok: bool, path: str | Path, what: str) -> None:
         raise FileRefused(path, what)
 
 
-def _bytes(n: float) -> str:
-    for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+def bytes_text(n: float) -> str:
+    """A size in bytes for a message: "3.89 MiB" (binary units; also the size guard's)."""
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
         if n >= size:
             return f"{n / size:.3g} {unit}"
-    return f"{int(n)} bytes"
+    return f"{n / 1024:.3g} KiB"
+
+
+def is_int(v: Any) -> bool:  # noqa: ANN401
+    """A JSON integer (not a boolean)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v: Any, finite: bool = True) -> bool:  # noqa: ANN401
+    """A JSON number (not a boolean); finite unless ``finite`` is False."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and (not finite or math.isfinite(v))
 
 
 def regular_file(path: str | Path, kind: str, max_bytes: int) -> os.stat_result:
@@ -117,7 +131,7 @@ def regular_file(path: str | Path, kind: str, max_bytes: int) -> os.stat_result:
         what = "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket or other special file")
         raise FileRefused(path, f"{what}, not a regular file: not read as a {kind}")
     if st.st_size > max_bytes:
-        raise FileRefused(path, f"{_bytes(st.st_size)}, larger than any {kind} the tool reads ({_bytes(max_bytes)})")
+        raise FileRefused(path, f"{bytes_text(st.st_size)}, larger than any {kind} the tool reads ({bytes_text(max_bytes)})")
     return st
 
 
@@ -143,9 +157,10 @@ def read_text(path: str | Path, kind: str, max_bytes: int = MAX_TEXT_BYTES) -> s
         raise FileRefused(path, f"not a UTF-8 text file, so not a {kind} (byte {exc.start} is 0x{data[exc.start]:02x})") from None
 
 
-def depth(obj: Any) -> int:  # noqa: ANN401
-    """Nesting depth of dicts and lists in ``obj`` (0 for a scalar), without recursion."""
-    deepest, stack = 0, [(obj, 1)]
+def _walk(obj: Any) -> tuple[int, Any]:  # noqa: ANN401
+    """The nesting depth of dicts and lists in ``obj`` (0 for a scalar) and its first number that
+    is not finite or beyond :data:`MAX_NUMBER` (None if none): one pass, without recursion."""
+    deepest, bad, stack = 0, None, [(obj, 1)]
     while stack:
         o, d = stack.pop()
         if isinstance(o, dict):
@@ -154,7 +169,14 @@ def depth(obj: Any) -> int:  # noqa: ANN401
         elif isinstance(o, (list, tuple)):
             deepest = max(deepest, d)
             stack.extend((v, d + 1) for v in o)
-    return deepest
+        elif bad is None and is_number(o, finite=False) and not (abs(o) <= MAX_NUMBER):  # NaN fails it too; no float() of a huge int
+            bad = o
+    return deepest, bad
+
+
+def depth(obj: Any) -> int:  # noqa: ANN401
+    """Nesting depth of dicts and lists in ``obj`` (0 for a scalar), without recursion."""
+    return _walk(obj)[0]
 
 
 def loads_toml(text: str, source: str | Path, kind: str = "TOML file") -> dict[str, Any]:
@@ -201,32 +223,15 @@ def loads_json(text: str, source: str | Path, kind: str = "JSON file", allow_nan
         raise FileRefused(source, f"not a {kind}: it nests deeper than Python can parse") from None
     except ValueError as exc:  # JSONDecodeError is one; so is int() past 4 300 digits
         raise FileRefused(source, f"not a {kind}: not valid JSON ({' '.join(str(exc).split())[:120]})") from None
-    require(depth(data) <= MAX_DEPTH, source, f"not a {kind}: it nests deeper than {MAX_DEPTH} levels")
-    if not allow_nan:
-        bad = _first_unfit_number(data)
-        require(bad is None, source, f"not a {kind}: it holds the number {bad!s:.40}, which is not finite or beyond {MAX_NUMBER:g}")
+    deepest, bad = _walk(data)
+    require(deepest <= MAX_DEPTH, source, f"not a {kind}: it nests deeper than {MAX_DEPTH} levels")
+    require(allow_nan or bad is None, source, f"not a {kind}: it holds the number {bad!s:.40}, which is not finite or beyond {MAX_NUMBER:g}")
     return data
 
 
 #: The largest magnitude of a number in a JSON file the tool reads: its own hold load factors,
 #: energies and seconds (at most ~1e12); 1e400 parses as infinity, a 400-digit integer overflows.
 MAX_NUMBER = 1e100
-
-
-def _first_unfit_number(obj: Any) -> Any:  # noqa: ANN401
-    """The first number in ``obj`` that is not finite or beyond :data:`MAX_NUMBER`; None if none."""
-    stack = [obj]
-    while stack:
-        o = stack.pop()
-        if isinstance(o, dict):
-            stack.extend(o.values())
-        elif isinstance(o, list):
-            stack.extend(o)
-        elif isinstance(o, float) and not (math.isfinite(o) and abs(o) <= MAX_NUMBER):
-            return o
-        elif isinstance(o, int) and not isinstance(o, bool) and abs(o) > MAX_NUMBER:
-            return o
-    return None
 
 
 def read_json(path: str | Path, kind: str = "JSON file", max_bytes: int = MAX_TEXT_BYTES, allow_nan: bool = False) -> Any:  # noqa: ANN401
@@ -314,12 +319,37 @@ def _npy_header(fh: Any, name: str, path: Path) -> tuple[tuple[int, ...], bool, 
     try:
         version = fmt.read_magic(fh)
         if version == (1, 0):
-            return fmt.read_array_header_1_0(fh, max_header_size=NPY_HEADER_SLACK)
+            return fmt.read_array_header_1_0(fh, max_header_size=NPY_MAX_HEADER)
         if version == (2, 0):
-            return fmt.read_array_header_2_0(fh, max_header_size=NPY_HEADER_SLACK)
+            return fmt.read_array_header_2_0(fh, max_header_size=NPY_MAX_HEADER)
     except (ValueError, EOFError, OSError, SyntaxError, TypeError, zipfile.BadZipFile, zlib.error) as exc:
         raise FileRefused(path, f"member {name!r} is not a numpy array ({type(exc).__name__}: {exc})") from None
     raise FileRefused(path, f"member {name!r} has a numpy format version {version} the tool does not read")
+
+
+def _admit(path: Path, what: str, spec: Member, shape: tuple[int, ...], dtype: np.dtype) -> int:
+    """Check a ``.npy`` header (``what``: "member 'solid'") against ``spec``; the bytes it declares."""
+    require(not dtype.hasobject and dtype.fields is None and dtype.subdtype is None, path,
+            f"{what} has a {'structured' if dtype.fields else ('sub-array' if dtype.subdtype else 'object')} dtype {dtype}; only plain numbers and text are read")
+    require(dtype.kind in spec.kinds, path, f"{what} is {dtype}, expected {_kinds(spec.kinds)}")
+    require(all(isinstance(n, int) and n >= 0 for n in shape), path, f"{what} has an impossible shape {shape}")
+    require(spec.ndim is None or len(shape) == spec.ndim, path, f"{what} has {len(shape)} dimensions {shape}, expected {spec.ndim}")
+    require(spec.shape is None or tuple(shape) == tuple(spec.shape), path, f"{what} has shape {tuple(shape)}, expected {tuple(spec.shape or ())}")
+    items = math.prod(shape)
+    require(spec.max_items is None or items <= spec.max_items, path,
+            f"{what} of shape {tuple(shape)} holds {items} elements, more than the {spec.max_items} it can have" + (f": {spec.too_many}" if spec.too_many else ""))
+    return items * dtype.itemsize
+
+
+def _read_checked(fh: Any, path: Path, what: str, spec: Member) -> np.ndarray:  # noqa: ANN401
+    """The array at ``fh`` (its header admitted already), finite where ``spec`` says so."""
+    try:
+        a = np.lib.format.read_array(fh, allow_pickle=False, max_header_size=NPY_MAX_HEADER)
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, RuntimeError) as exc:
+        raise FileRefused(path, f"damaged: {what} does not read ({type(exc).__name__}: {exc})") from None
+    if spec.finite and a.dtype.kind == "f":
+        require(bool(np.isfinite(a).all()), path, f"{what} holds NaN or infinite values")
+    return a
 
 
 def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optional: Mapping[str, Member] | None = None,
@@ -383,40 +413,22 @@ def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optiona
             require(spec is not None, path, f"not a {kind}: an unknown member {key!r}")
             specs[key] = spec  # type: ignore[assignment]
         declared = 0
-        headers = {}
         for key, info in names.items():
             try:
                 with zf.open(info) as fh:
-                    shape, fortran, dtype = _npy_header(fh, key, path)
+                    shape, _, dtype = _npy_header(fh, key, path)
                     offset = fh.tell()
             except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
                 raise FileRefused(path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})") from None
-            spec = specs[key]
-            require(not dtype.hasobject and dtype.fields is None and dtype.subdtype is None, path,
-                    f"member {key!r} has a {'structured' if dtype.fields else ('sub-array' if dtype.subdtype else 'object')} dtype {dtype}; only plain numbers and text are read")
-            require(dtype.kind in spec.kinds, path, f"member {key!r} is {dtype}, expected {_kinds(spec.kinds)}")
-            require(all(isinstance(n, int) and n >= 0 for n in shape), path, f"member {key!r} has an impossible shape {shape}")
-            require(spec.ndim is None or len(shape) == spec.ndim, path, f"member {key!r} has {len(shape)} dimensions {shape}, expected {spec.ndim}")
-            require(spec.shape is None or tuple(shape) == tuple(spec.shape), path, f"member {key!r} has shape {tuple(shape)}, expected {tuple(spec.shape or ())}")
-            items = math.prod(shape)
-            require(spec.max_items is None or items <= spec.max_items, path,
-                    f"member {key!r} of shape {tuple(shape)} holds {items} elements, more than the {spec.max_items} it can have" + (f": {spec.too_many}" if spec.too_many else ""))
-            size = items * dtype.itemsize
+            size = _admit(path, f"member {key!r}", specs[key], shape, dtype)
             declared += size
-            require(declared <= budget, path, f"its arrays declare {_bytes(declared)} or more, above the {_bytes(budget)} the tool may take for one file now")
+            require(declared <= budget, path, f"its arrays declare {bytes_text(declared)} or more, above the {bytes_text(budget)} the tool may take for one file now")
             # a member is never decompressed past the size in its zip entry: that size must be
             # the header plus the data the header declares, so a bomb cannot hide behind a small header
             require(info.file_size == offset + size, path, f"damaged: member {key!r} stores {info.file_size - offset} bytes of data where its header declares {size}")
-            headers[key] = (shape, fortran, dtype)
         for key, info in names.items():
-            try:
-                with zf.open(info) as fh:
-                    a = np.lib.format.read_array(fh, allow_pickle=False, max_header_size=NPY_HEADER_SLACK)
-            except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, RuntimeError) as exc:
-                raise FileRefused(path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})") from None
-            if specs[key].finite and a.dtype.kind == "f":
-                require(bool(np.isfinite(a).all()), path, f"member {key!r} holds NaN or infinite values")
-            out[key] = a
+            with zf.open(info) as fh:
+                out[key] = _read_checked(fh, path, f"member {key!r}", specs[key])
     return out
 
 
@@ -434,19 +446,11 @@ def read_npy(path: str | Path, kind: str, spec: Member, budget: int | None = Non
     budget = memory_budget() if budget is None else budget
     with open(path, "rb") as fh:
         shape, _, dtype = _npy_header(fh, "array", path)
-        require(not dtype.hasobject and dtype.fields is None and dtype.subdtype is None and dtype.kind in spec.kinds, path, f"not a {kind}: an array of {dtype}, expected {_kinds(spec.kinds)}")
-        require(spec.ndim is None or len(shape) == spec.ndim, path, f"not a {kind}: {len(shape)} dimensions {shape}, expected {spec.ndim}")
-        size = math.prod(shape) * dtype.itemsize
-        require(size <= budget, path, f"not a {kind}: it declares {_bytes(size)}, above the {_bytes(budget)} the tool may take for one file now")
+        size = _admit(path, f"the {kind}", spec, shape, dtype)
+        require(size <= budget, path, f"the {kind} declares {bytes_text(size)}, above the {bytes_text(budget)} the tool may take for one file now")
         require(st.st_size == fh.tell() + size, path, f"damaged: it stores {st.st_size - fh.tell()} bytes of data where its header declares {size}")
         fh.seek(0)
-        try:
-            a = np.lib.format.read_array(fh, allow_pickle=False, max_header_size=NPY_HEADER_SLACK)
-        except (ValueError, OSError, EOFError) as exc:
-            raise FileRefused(path, f"damaged: it does not read ({type(exc).__name__}: {exc})") from None
-    if spec.finite and a.dtype.kind == "f":
-        require(bool(np.isfinite(a).all()), path, f"not a {kind}: it holds NaN or infinite values")
-    return a
+        return _read_checked(fh, path, f"the {kind}", spec)
 
 
 def _kinds(kinds: str) -> str:
@@ -562,41 +566,39 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
         fmt = da.get("format", "ascii")
         if fmt == "ascii":
             continue
-        if fmt == "binary":
-            b64 = (da.text or "").strip().encode()
-            head = _b64(b64[: 4 * item])  # 3 items of `item` bytes: 4 * item base64 characters
-        elif fmt == "appended":
+        if fmt == "binary":  # the array's own base64 text
+            stream, raw_stream = (da.text or "").strip().encode(), False
+        elif fmt == "appended":  # the appended data from the array's offset on, raw or base64
             try:
                 offset = int(da.get("offset", "0"))
             except ValueError:
                 raise FileRefused(path, f"not a VTU file: a DataArray offset {da.get('offset')!r}") from None
             require(appended is not None and 0 <= offset <= len(appended), path, "not a VTU file: a DataArray points past its appended data")
-            if raw_appended:
-                head = appended[offset : offset + 3 * item]
-            else:
-                head = _b64(appended[offset : offset + 4 * item])
+            stream, raw_stream = appended[offset:], raw_appended
         else:
             raise FileRefused(path, f"not a VTU file: a DataArray of format {fmt!r}")
+
+        def decoded(start: int, n: int) -> bytes:
+            """``n`` bytes of the stream from byte ``start`` of its header (base64: the header and the
+            blocks are encoded apart, as VTK and meshio write them; ``start`` is 0 or the header's end)."""
+            if raw_stream:
+                return stream[start : start + n]
+            begin = 0 if start == 0 else 4 * math.ceil(start / 3)  # the header's base64 length
+            return _b64(stream[begin : begin + 4 * math.ceil(n / 3)])[:n]
+
         name = da.get("Name", "?")
+        head = decoded(0, 3 * item)
         require(len(head) == 3 * item, path, f"damaged: the compressed array {name!r} has no block header")
         n_blocks, block, last = (int(v) for v in np.frombuffer(head, dt, count=3))
         total += block * n_blocks if last == 0 else block * max(n_blocks - 1, 0) + last
         if bound is None:
             continue
-        require(total <= bound, path, f"its compressed arrays expand to {_bytes(total)} or more, more than it can hold ({_bytes(bound)})")
+        require(total <= bound, path, f"its compressed arrays expand to {bytes_text(total)} or more, more than it can hold ({bytes_text(bound)})")
         require(n_blocks <= len(raw), path, f"damaged: the compressed array {name!r} declares {n_blocks} blocks")
         n_head = (3 + n_blocks) * item
-        if fmt == "binary":
-            chars = 4 * math.ceil(n_head / 3)
-            sizes = np.frombuffer(_b64(b64[:chars])[:n_head], dt)[3:] if len(b64) >= chars else np.zeros(0, dt)
-            data = _b64(b64[chars : chars + 4 * math.ceil(int(sizes.sum()) / 3)]) if len(sizes) == n_blocks else b""
-        elif raw_appended:
-            sizes = np.frombuffer(appended[offset : offset + n_head], dt)[3:] if offset + n_head <= len(appended) else np.zeros(0, dt)
-            data = appended[offset + n_head : offset + n_head + int(sizes.sum())]
-        else:
-            chars = 4 * math.ceil(n_head / 3)
-            sizes = np.frombuffer(_b64(appended[offset : offset + chars])[:n_head], dt)[3:]
-            data = _b64(appended[offset + chars : offset + chars + 4 * math.ceil(int(sizes.sum()) / 3)]) if len(sizes) == n_blocks else b""
+        header = decoded(0, n_head)
+        sizes = np.frombuffer(header, dt)[3:] if len(header) == n_head else np.zeros(0, dt)
+        data = decoded(n_head, int(sizes.sum())) if len(sizes) == n_blocks else b""
         require(len(sizes) == n_blocks and len(data) >= int(sizes.sum()), path, f"damaged: the compressed array {name!r} is shorter than its header says")
         at = 0
         for k, size in enumerate(int(x) for x in sizes):
@@ -660,8 +662,9 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     # expand to bounds the file too (a sparse 4 GiB file is refused unread); an STL of 2e7
     # triangles is 1 GB
     limit = MAX_STL_BYTES if file_format == "stl" else (MAX_BINARY_BYTES if max_expanded is None else 2 * max_expanded + 2**20)
-    regular_file(path, kind, limit)
-    if file_format == "vtu":
+    if file_format != "vtu":
+        regular_file(path, kind, limit)
+    else:
         raw = read_bytes(path, kind, limit)
         require(b"<VTKFile" in raw[:4096], path, f"not a VTU file (no <VTKFile> element at its start), so not a {kind}")
         bound = memory_budget() if max_expanded is None else max_expanded
@@ -677,7 +680,7 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     require(points.ndim == 2 and points.shape[1] in (2, 3) and points.dtype.kind in "iuf", path, f"not a readable {kind}: points of shape {points.shape}")
     with np.errstate(all="ignore"):
         require(bool(np.isfinite(points).all()), path, f"the {kind} has non-finite coordinates (NaN or infinite)")
-        require(not points.size or float(np.abs(points).max()) < 1e30, path, f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model")
+        require(not points.size or float(np.abs(points).max()) <= MAX_MAGNITUDE, path, f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model")
     for block in mesh.cells:
         c = np.asarray(block.data)
         if c.size:
@@ -686,5 +689,5 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     return mesh
 
 
-__all__ = ["FileRefused", "MAX_BINARY_BYTES", "available_memory", "MAX_DEPTH", "MAX_TEXT_BYTES", "Member", "depth", "json_object", "loads_json", "loads_toml", "mask", "memory_budget",
+__all__ = ["FileRefused", "MAX_BINARY_BYTES", "available_memory", "bytes_text", "is_int", "is_number", "MAX_DEPTH", "MAX_TEXT_BYTES", "Member", "depth", "json_object", "loads_json", "loads_toml", "mask", "memory_budget",
            "quiet", "read_bytes", "read_json", "read_meshio", "read_npy", "read_npz", "read_text", "read_toml", "regular_file", "require", "scalar", "text", "vtu_declared_bytes"]
