@@ -680,7 +680,7 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     require(points.ndim == 2 and points.shape[1] in (2, 3) and points.dtype.kind in "iuf", path, f"not a readable {kind}: points of shape {points.shape}")
     with np.errstate(all="ignore"):
         require(bool(np.isfinite(points).all()), path, f"the {kind} has non-finite coordinates (NaN or infinite)")
-        require(not points.size or float(np.abs(points).max()) <= MAX_MAGNITUDE, path, f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model")
+        require(not points.size or float(np.abs(points).max()) < MAX_MAGNITUDE, path, f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model")
     for block in mesh.cells:
         c = np.asarray(block.data)
         if c.size:
