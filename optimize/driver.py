@@ -557,7 +557,18 @@ class CAIESO:
         if halvings and n_rm > 0:
             n_rm = min(max(n_rm >> halvings, int(rules.smallest_removable_orbit(base, kind, self.orbits)) or 1), n_now - self.n_target)
         solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=keep)
-        return self._clean(solid, alpha, removed, base)
+        out, note = self._clean(solid, alpha, removed, base)
+        refused = keep
+        while removed and np.array_equal(out, base):
+            # every one of the lowest-ranked voxels is a bridge that carries a load (a thin 3D
+            # cantilever near its target, whose averaged sensitivities keep ranking the same
+            # bridges lowest): spare them this step and take the next-lowest instead of ending
+            # the run with no change (the run used to stop there, above its target)
+            refused = _union(refused, base & ~solid)
+            solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=refused)
+            out, note = self._clean(solid, alpha, removed, base)
+            note += "; the lowest-ranked voxels are all load bridges: the next-lowest removed"
+        return out, note
 
     def _stability_update(self, alpha: np.ndarray, at_target: bool, stable: bool, n_add: int) -> tuple[np.ndarray, str]:
         """The stability rule's update (docs/optimize.md, "Finite deformation").
