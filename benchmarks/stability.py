@@ -44,6 +44,7 @@ load_factor = {alpha}
 [solver.hmps]
 relaxation = "{relax}"
 [optimizer]
+preset = "paper"
 volume_ratio = 0.2
 removal_rate = {rate}
 ca_rate = {rate}

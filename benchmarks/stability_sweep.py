@@ -256,8 +256,9 @@ def write_sweep(path: Path, pads: list[Path], scales: list[float], ratios: list[
         lines.append(f"#   scale {q['scale']:g}, pad {q['pad']}: {q['ratio']:g} x {q['small_failure']!r} = {q['load']!r}")
     lines += ["#", "# The points are listed longest first (the run times of the committed table), so that two", "# workers end together.", "",
               "[base.model]", 'problem = "clamped_beam"', 'load_edge = "top"', "", "[base.solver]", f'backend = "{base.solver.backend}"', "",
-              "[base.optimizer]", f"volume_ratio = {base.optimizer.volume_ratio!r}", f"removal_rate = {base.optimizer.removal_rate!r}",
-              f"ca_rate = {base.optimizer.ca_rate!r}", f"filter_radius = {base.optimizer.filter_radius!r}", f"steps = {budget}", "stop_on_repeat = false",
+              "[base.optimizer]", f'preset = "{base.optimizer.preset}"', f"volume_ratio = {base.optimizer.volume_ratio!r}", f"removal_rate = {base.optimizer.removal_rate!r}",
+              f"ca_rate = {base.optimizer.ca_rate!r}", f"filter_radius = {base.optimizer.filter_radius!r}",
+              f"history_average = {str(base.optimizer.history_average).lower()}", f"steps = {budget}", "stop_on_repeat = false",
               f'update_rule = "{rule}"', 'second_start = "corridor"', ""]
     for q in points:
         lines += ["[[point]]", f'"model.scale" = {q["scale"]!r}', f'"model.load_width" = {q["pad"]}', f'"solver.load_factor" = {q["load"]!r}',

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Iterator
 
 from voxel import io
-from voxel.config import Config, ConfigError, load, load_demo
+from voxel.config import Config, ConfigError, load, load_demo, optimizer_preset
 from voxel.model import KIND_NAMES, VoxelModel
 
 from . import runfolder
@@ -128,6 +128,11 @@ def format_summary(model: VoxelModel, cfg: Config | None = None) -> str:
     ]
     if cfg is not None:
         rows.append(("solver", f"{cfg.solver.backend} at load factor {_g(cfg.solver.load_factor)}"))
+        o = cfg.optimizer
+        preset = optimizer_preset(o.preset, model.shape)
+        rows.append(("optimizer", f"V_r = {_g(o.volume_ratio)}, lambda = {_g(o.removal_rate)}, lambda_CA = {_g(o.ca_rate)}, r_b = {_g(o.filter_radius)}, "
+                                  f"history average {'on' if o.history_average else 'off'} (preset {o.preset!r}"
+                                  + (f": {preset!r} for a {'3D' if preset == '3d' else 'plane'} model)" if o.preset == "auto" else ")")))
         if cfg.problem.describer is not None:
             rows += cfg.problem.describer(cfg.model.params, model)
     width = max(len(k) for k, _ in rows)

@@ -847,7 +847,7 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         "",
         f"- backend `{run.backend.name}` at load factor {cfg.solver.load_factor:g}; V_r = {cfg.optimizer.volume_ratio:g} "
         f"({run.n_target} of {run.n_design} design voxels), lambda = {cfg.optimizer.removal_rate:g}, lambda_CA = {cfg.optimizer.ca_rate:g}, "
-        f"r_b = {cfg.optimizer.filter_radius:g}, CA-IESO steps = {cfg.optimizer.steps}",
+        f"r_b = {cfg.optimizer.filter_radius:g}{' with the history average' if cfg.optimizer.history_average else ''}, CA-IESO steps = {cfg.optimizer.steps}",
         f"- {run.step} analyses; stopped: {run.stop_reason or 'not finished'}",
         f"- time: analysis {run.times['analysis']:.1f} s ({100 * run.times['analysis'] / tot:.0f} %), update {run.times['update']:.1f} s "
         f"({100 * run.times['update'] / tot:.0f} %), output {run.times['output']:.1f} s ({100 * run.times['output'] / tot:.0f} %)",

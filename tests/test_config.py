@@ -132,3 +132,44 @@ def test_the_demo_file_is_the_built_in_demo() -> None:
     ``hmps-topopt run`` runs without a configuration."""
     settings = lambda text: [line for line in text.splitlines() if line and not line.startswith("#")]  # noqa: E731
     assert settings(dumps(load(ROOT / "examples" / "demo.toml"))) == settings(dumps(load_demo()))
+
+
+BLOCK = '[model]\nproblem = "corner_block"\nscale = 0.25\n'
+
+
+@pytest.mark.parametrize(
+    "text, rb, avg",
+    [
+        (BLOCK, 2.0, True),  # a 3D model: the "3d" preset (voxel.config.OPTIMIZER_PRESETS)
+        (BEAM, 3.0, False),  # a plane model (2 voxels thick): the paper's
+        (BLOCK + '[optimizer]\npreset = "paper"\n', 3.0, False),
+        (BEAM + '[optimizer]\npreset = "3d"\n', 2.0, True),
+        (BLOCK + '[optimizer]\npreset = "paper"\nhistory_average = true\n', 3.0, True),  # a key given beats its preset
+        (BLOCK + "[optimizer]\nfilter_radius = 3.1\n", 3.1, True),
+    ],
+)
+def test_optimizer_preset_fills_the_absent_keys(text: str, rb: float, avg: bool) -> None:
+    opt = load_text(text).optimizer
+    assert (opt.filter_radius, opt.history_average) == (rb, avg)
+    again = load_text(dumps(load_text(text))).optimizer  # the resolved file runs the same
+    assert again == opt
+
+
+def test_every_committed_paper_study_keeps_the_papers_settings() -> None:
+    # the paper's r_b = 3 and no history average (FORMULATION §4) in every configuration that
+    # reproduces the paper, so that the 3D defaults move no committed number; the topology
+    # study's corner block adds the average for both backends on purpose (EXTRA_OPTIMIZER)
+    from validation import cases, topology
+
+    configs = {f"examples/{n}.toml": load(ROOT / "examples" / f"{n}.toml")
+               for n in ("clamped_beam", "clamped_beam_finite", "clamped_beam_pad_finite", "clamped_beam_pad_top", "clamped_beam_top", "corner_block", "demo")}
+    configs |= {f"examples/tutorial/{p.name}": load(p) for p in (ROOT / "examples" / "tutorial").glob("*.toml")}
+    configs["demo"] = load_demo()
+    for problem in ("clamped_beam", "corner_block"):
+        configs[f"cases {problem}"] = load_text(cases.case_text(problem, 0.5, 4, 1000.0, 2))
+        configs[f"topology {problem}"] = topology.ieso_config(problem, 0.5, 0.2, 0.05, 0, "hmps", extra="")
+    assert len(configs) >= 12
+    for name, cfg in configs.items():
+        assert (cfg.optimizer.preset, cfg.optimizer.filter_radius, cfg.optimizer.history_average) == ("paper", 3.0, False), name
+    block = topology.ieso_config("corner_block", 0.5, 0.05, 0.05, 20, "hmps").optimizer
+    assert (block.filter_radius, block.history_average) == (3.0, True)

@@ -64,6 +64,7 @@ SMALL = """[solver]
 backend = "hmps"
 load_factor = 1.0
 [optimizer]
+preset = "paper"
 volume_ratio = {volume}
 removal_rate = 0.05
 ca_rate = 0.05
@@ -80,6 +81,7 @@ CA_RUN = """[solver]
 backend = "hmps"
 load_factor = {alpha!r}
 [optimizer]
+preset = "paper"
 volume_ratio = {volume}
 removal_rate = {rate}
 ca_rate = {rate}

@@ -102,16 +102,52 @@ class SolverConfig:
     fem: FEMConfig = field(default_factory=FEMConfig)
 
 
+#: ``[optimizer] preset``: the keys on which the tool's defaults differ from the paper's, and their
+#: values in each preset (an absent key takes its preset's value; docs/config.md, "Defaults that
+#: differ from the paper").  ``"3d"`` is BESO's history average with the filter radius 2
+#: (benchmarks/RESULTS.md, "Safe defaults for 3D"): on the 3D cases measured, HMPS-driven IESO
+#: with the paper's r_b = 3 and no average ended up to 3.9 % above the fem-linear design by the
+#: refined-FEM arbiter (the quarter block; the 24 x 8 x 8 cantilever 3.5 %, the full block 7.8 %),
+#: and with these, like for like, within 1.5 % by HMPS and 3 % by the arbiter on each.
+OPTIMIZER_PRESETS = {
+    "3d": {"filter_radius": 2.0, "history_average": True},
+    "paper": {"filter_radius": 3.0, "history_average": False},
+}
+#: A model at most this many voxels thick along an axis is a plane model, whose ``preset = "auto"``
+#: is the paper's (the paper's beam is 2 voxels thick; optimize.pictures.THIN draws such a model
+#: as one 2D image): in 2D the backends agree with the paper's settings (the full beam's designs
+#: IoU 0.995), and the 3D settings made the MBB example's fem-linear design 4.4 % less stiff.
+PLANE_VOXELS = 3
+
+
+def optimizer_preset(name: str, shape: tuple[int, int, int]) -> str:
+    """The preset that ``[optimizer] preset = name`` means for a model of voxel box ``shape``:
+    ``"auto"`` is ``"3d"`` for a 3D model (every side more than :data:`PLANE_VOXELS` voxels) and
+    ``"paper"`` for a plane one; the others are themselves."""
+    if name != "auto":
+        return name
+    return "3d" if min(shape) > PLANE_VOXELS else "paper"
+
+
 @dataclass(frozen=True)
 class OptimizerConfig:
-    """Table ``[optimizer]``: CA-IESO settings (FORMULATION.md §4)."""
+    """Table ``[optimizer]``: CA-IESO settings (FORMULATION.md §4).
 
+    An absent ``filter_radius`` or ``history_average`` takes the value of ``preset``
+    (:data:`OPTIMIZER_PRESETS`, resolved when the file is read): ``"auto"`` (the default:
+    ``"3d"`` for a 3D model, ``"paper"`` for a plane one), ``"3d"`` (r_b = 2, history average
+    on: the measured safe settings for 3D) or ``"paper"`` (r_b = 3, no average: the paper's).
+    """
+
+    preset: str = param("auto", str, "base settings that an absent filter_radius and history_average take: '3d' (filter_radius 2, history_average on: "
+                        "measured safe in 3D), 'paper' (filter_radius 3, history_average off: the paper's), or 'auto' ('3d' for a 3D model, 'paper' "
+                        "for a plane one, at most 3 voxels thick); see 'Defaults that differ from the paper'", choices=("auto", *OPTIMIZER_PRESETS))
     volume_ratio: float = param(0.2, float, "target volume V_r as a fraction of the design voxels", gt=0.0, le=1.0)
     removal_rate: float = param(0.05, float, "IESO removal ratio lambda per step", gt=0.0, lt=1.0)
     removal_mode: str = param("relative", str, "lambda times the current solid count, or times the initial design count", choices=("relative", "absolute"))
     ca_rate: float = param(0.01, float, "CA addition ratio lambda_CA (times the target count N_L)", ge=0.0, lt=1.0)
-    filter_radius: float = param(3.0, float, "sensitivity filter radius r_b in units of l0", ge=1.0)
-    history_average: bool = param(False, bool, "average each sensitivity with the previous step's (BESO)")
+    filter_radius: float = param(None, float, "sensitivity filter radius r_b in units of l0", ge=1.0)
+    history_average: bool = param(None, bool, "average each sensitivity with the previous step's (BESO)")
     steps: int = param(0, int, "CA-IESO steps after the target is first reached (0: IESO only)", ge=0)
     stop_on_repeat: bool = param(True, bool, "stop when a design at the target repeats")
     stability: str = param(
@@ -260,6 +296,12 @@ def _parse(data: dict[str, Any], source: str) -> Config:
     solver = dataclasses.replace(solver, hmps=hmps, fem=fem)
     optimizer = _build_section(source, "optimizer", OptimizerConfig, _table(source, "optimizer", data.get("optimizer", {})))
     try:
+        shape = PROBLEMS[problem].box_shape(params)
+    except ValueError:  # a model that cannot be built: build_model says why; the preset cannot matter
+        shape = (1, 1, 1)
+    preset = OPTIMIZER_PRESETS[optimizer_preset(optimizer.preset, shape)]
+    optimizer = dataclasses.replace(optimizer, **{k: v for k, v in preset.items() if getattr(optimizer, k) is None})
+    try:
         start = initial.parse_value(optimizer.initial, problem, Path(source).parent if source[:1] != "<" else Path("."))
     except initial.StartError as exc:
         raise ConfigError(f"{source}: [optimizer] {exc}") from None
@@ -361,6 +403,48 @@ def dumps(cfg: Config) -> str:
     return "\n".join(out)
 
 
+#: The section of docs/config.md on the optimiser's presets: which defaults differ from the paper,
+#: and the measurements that chose them (benchmarks/RESULTS.md, "Safe defaults for 3D").
+DEFAULTS_NOTE = """## Defaults that differ from the paper
+
+`[optimizer] preset` (default `"auto"`) fills an absent `filter_radius` and `history_average`:
+for a 3D model (every side more than 3 voxels) the `"3d"` preset, **r_b = 2 with BESO's history
+average** (each filtered sensitivity averaged with the previous step's); for a plane model (the
+paper's beam is 2 voxels thick) the paper's, **r_b = 3 without it**. `preset = "paper"` gives the
+paper's settings to any model, `preset = "3d"` the 3D ones; a key written in the file beats its
+preset. Every configuration that reproduces the paper (`examples/clamped_beam*.toml`,
+`corner_block.toml`, `demo.toml`, `examples/tutorial/`, the validation studies) says
+`preset = "paper"`. `hmps-topopt show` prints what a file resolves to.
+
+Why: with the paper's settings, IESO driven by HMPS's sensitivities can end in a 3D design that
+HMPS itself, and the refined-FEM arbiter (docs/fem.md), rate less stiff than the design IESO
+driven by fem-linear finds from the same start. Measured (benchmarks/RESULTS.md, "Safe defaults
+for 3D"), small-deformation IESO with each backend, like for like (the HMPS-driven design over
+the fem-linear-driven design of the same settings, by HMPS's own compliance / by the arbiter;
+the goal: within 1.5 % / 3 %):
+
+| 3D case | paper's settings | history average, r_b 3 | history average, r_b 2 (`"3d"`) |
+|---|---|---|---|
+| a 24 x 8 x 8 cantilever, 30 % volume, z symmetry (`benchmarks/box_cantilever.toml`) | 1.031 / 1.035 | 1.045 / 1.028 | **1.006 / 1.014** |
+| the STL column (`examples/box/stl_column.toml`, whose file sets r_b 2) | 1.011 / 1.007 (r_b 2) | | **0.995 / 0.986** |
+| the corner block at scale 0.25 (V_r 0.05, 20 CA-IESO steps) | 0.999 / **1.039** | 0.999 / 1.023 | **0.955 / 0.957** |
+| the corner block at half scale | HALF_PAPER | 0.979 / 0.984 | **0.994 / 0.989** |
+| the corner block at full scale | **1.092 / 1.078** | 1.012 / 1.005 | FULL_3D |
+
+The designs with r_b 2 are also the stiffer ones, by the arbiter 4-5 % below r_b 3's on the
+cantilever, 15-19 % on the quarter block and 3-4 % on the half block. The box cantilever example
+(`examples/box/cantilever.toml`, 22 x 4 x 4 voxels beyond a clamp block, 60 %) is no measure of
+either: every setting's path cuts it near the root, where the clamp block's strain-free voxels
+pull the filtered sensitivities down, and single steps raise its compliance 2-6 fold (HMPS-driven
+over fem-linear-driven: 9.8 / 13.5 with the paper's settings, 0.37 / 0.32 with the 3D ones).
+
+In 2D the paper's settings are kept: there the backends agree (the paper's beam at full scale:
+IoU 0.995), and on the plane box examples the average moved designs the wrong way (the L-bracket's
+HMPS design 1.249 / 1.256 of the fem-linear design's with it, 1.029 / 1.085 without; the MBB
+beam's fem-linear design 4.4 % less stiff by its own measure).
+"""
+
+
 def reference_markdown() -> str:
     """The reference of every table and key, as Markdown (the source of ``docs/config.md``)."""
     out = [
@@ -384,7 +468,7 @@ def reference_markdown() -> str:
             if "spec" not in f.metadata:
                 continue
             s = spec_of(f)
-            default = "(preset / backend)" if f.default is None else f"`{toml_value(f.default)}`"
+            default = ("(preset)" if cls is OptimizerConfig else "(preset / backend)") if f.default is None else f"`{toml_value(f.default)}`"
             out.append(f"| `{f.name}` | {default} | {allowed(s)} | {s.unit or '-'} | {s.doc} |")
         out.append("")
 
@@ -397,7 +481,8 @@ def reference_markdown() -> str:
     table("[solver]", SolverConfig)
     table("[solver.hmps]", HMPSConfig, "Absent keys take the value of `preset`.")
     table("[solver.fem]", FEMConfig, "Absent keys take the backend's default.")
-    table("[optimizer]", OptimizerConfig)
+    table("[optimizer]", OptimizerConfig, "Absent `filter_radius` and `history_average` take the value of `preset` (below).")
+    out.extend(DEFAULTS_NOTE.splitlines())
     return "\n".join(out)
 
 
