@@ -135,12 +135,12 @@ def test_a_removal_that_cuts_the_load_off_is_refused(tmp_path: Path) -> None:
 
 def test_a_step_whose_lowest_voxels_are_all_bridges_removes_the_next_lowest(tmp_path: Path) -> None:
     # the box cantilever (22 x 4 x 4, tip face loaded, 60 %) with the history average and
-    # lambda 0.02: from 22 % above the target on, the two lowest-ranked voxels of each step are
+    # lambda 0.02 (r_b 3, the paper's): from 22 % above the target on, the two lowest-ranked voxels of each step are
     # load bridges; the run used to stop there, "no design change is possible", at 0.612 of the
     # design volume (measured 2026-12-24, fem-linear and hmps alike).  It must reach the target:
     # the target count, 183 of 304, within one symmetry orbit (2 voxels, z symmetry)
     text = (Path(__file__).resolve().parent.parent / "examples" / "box" / "cantilever.toml").read_text()
-    cfg = load_text(text.replace("[optimizer]", '[solver]\nbackend = "fem-linear"\n[optimizer]\nhistory_average = true\nremoval_rate = 0.02\n'
+    cfg = load_text(text.replace("[optimizer]", '[solver]\nbackend = "fem-linear"\n[optimizer]\npreset = "paper"\nhistory_average = true\nremoval_rate = 0.02\n'
                                                 'stability = "off"\ncertify = false'), "cantilever.toml")
     opt = run_in_folder(cfg, tmp_path / "r", None, ["test"])
     assert opt.stop_reason == "IESO reached the target", opt.stop_reason
