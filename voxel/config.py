@@ -106,9 +106,9 @@ class SolverConfig:
 #: values in each preset (an absent key takes its preset's value; docs/config.md, "Defaults that
 #: differ from the paper").  ``"3d"`` is BESO's history average with the filter radius 2
 #: (benchmarks/RESULTS.md, "Safe defaults for 3D"): on the 3D cases measured, HMPS-driven IESO
-#: with the paper's r_b = 3 and no average ended up to 3.9 % above the fem-linear design by the
-#: refined-FEM arbiter (the quarter block; the 24 x 8 x 8 cantilever 3.5 %, the full block 7.8 %),
-#: and with these, like for like, within 1.5 % by HMPS and 3 % by the arbiter on each.
+#: with the paper's r_b = 3 and no average ended up to 7.8 % above the fem-linear design by the
+#: refined-FEM arbiter (the full block; the quarter block 3.9 %, the 24 x 8 x 8 cantilever 3.5 %),
+#: and with these, like for like, within 0.7 % by HMPS and 1.5 % by the arbiter on each.
 OPTIMIZER_PRESETS = {
     "3d": {"filter_radius": 2.0, "history_average": True},
     "paper": {"filter_radius": 3.0, "history_average": False},
@@ -116,7 +116,7 @@ OPTIMIZER_PRESETS = {
 #: A model at most this many voxels thick along an axis is a plane model, whose ``preset = "auto"``
 #: is the paper's (the paper's beam is 2 voxels thick; optimize.pictures.THIN draws such a model
 #: as one 2D image): in 2D the backends agree with the paper's settings (the full beam's designs
-#: IoU 0.995), and the 3D settings made the MBB example's fem-linear design 4.4 % less stiff.
+#: IoU 0.995), and the 3D settings made the MBB example's fem-linear design 4.8 % less stiff.
 PLANE_VOXELS = 3
 
 
@@ -428,11 +428,15 @@ the goal: within 1.5 % / 3 %):
 | a 24 x 8 x 8 cantilever, 30 % volume, z symmetry (`benchmarks/box_cantilever.toml`) | 1.031 / 1.035 | 1.045 / 1.028 | **1.006 / 1.014** |
 | the STL column (`examples/box/stl_column.toml`, whose file sets r_b 2) | 1.011 / 1.007 (r_b 2) | | **0.995 / 0.986** |
 | the corner block at scale 0.25 (V_r 0.05, 20 CA-IESO steps) | 0.999 / **1.039** | 0.999 / 1.023 | **0.955 / 0.957** |
-| the corner block at half scale | HALF_PAPER | 0.979 / 0.984 | **0.994 / 0.989** |
-| the corner block at full scale | **1.092 / 1.078** | 1.012 / 1.005 | FULL_3D |
+| the corner block at half scale | 0.993 / 0.993 | 0.979 / 0.984 | **0.994 / 0.989** |
+| the corner block at full scale | **1.092 / 1.078** | 1.012 / 1.005 | **0.997 / 0.996** |
 
-The designs with r_b 2 are also the stiffer ones, by the arbiter 4-5 % below r_b 3's on the
-cantilever, 15-19 % on the quarter block and 3-4 % on the half block. The box cantilever example
+With r_b 2 the designs are also stiffer, by the arbiter 4-5 % below the paper's-settings
+fem-linear design on the cantilever, 15-19 % on the quarter block and 2-3 % on the half block,
+and at full scale as stiff as with r_b 3 and the average (the HMPS-driven design 0.1 % stiffer,
+the fem-linear-driven one 0.8 % less stiff); there the two backends' designs share fewer voxels
+(IoU 0.391, top view 0.730, against 0.779 with r_b 3): the same stiffness by another layout of
+thinner members. The box cantilever example
 (`examples/box/cantilever.toml`, 22 x 4 x 4 voxels beyond a clamp block, 60 %) is no measure of
 either: every setting's path cuts it near the root, where the clamp block's strain-free voxels
 pull the filtered sensitivities down, and single steps raise its compliance 2-6 fold (HMPS-driven
@@ -441,7 +445,7 @@ over fem-linear-driven: 9.8 / 13.5 with the paper's settings, 0.37 / 0.32 with t
 In 2D the paper's settings are kept: there the backends agree (the paper's beam at full scale:
 IoU 0.995), and on the plane box examples the average moved designs the wrong way (the L-bracket's
 HMPS design 1.249 / 1.256 of the fem-linear design's with it, 1.029 / 1.085 without; the MBB
-beam's fem-linear design 4.4 % less stiff by its own measure).
+beam's fem-linear design 4.8 % less stiff by fem-linear's own measure).
 """
 
 
