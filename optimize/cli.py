@@ -33,6 +33,7 @@ from typing import Iterator
 
 from voxel import io
 from voxel.config import Config, ConfigError, load, load_demo, optimizer_preset
+from voxel.inp import STEPS, write_inp
 from voxel.model import KIND_NAMES, VoxelModel
 
 from . import runfolder
@@ -238,13 +239,20 @@ def _guard_points(sw) -> None:  # noqa: ANN001
 def cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.output)
     suffix = out.suffix.lower()
-    if suffix not in (".vtu", ".stl"):
-        raise ConfigError(f"{out}: the output must end in .vtu or .stl")
+    if suffix not in (".vtu", ".stl", ".inp"):
+        raise ConfigError(f"{out}: the output must end in .vtu, .stl or .inp")
     cfg = _load_config(args.config)
     # building the model and its mesh holds a few node and voxel arrays: the lightest analysis's
     # estimate (HMPS) bounds it, so a model no command could analyse is not built to be written
     _guard(cfg, "hmps", args.ignore_size)
     model, _ = _start_model(cfg, args.design)
+    if suffix == ".inp":
+        alpha = args.load_factor if args.load_factor is not None else cfg.solver.load_factor
+        if not alpha > 0:
+            raise ConfigError(f"--load-factor must be > 0, got {_g(alpha)}")
+        write_inp(out, model, alpha, args.step, args.config or "the built-in demo")
+        print(f"wrote {out}: {model.n_active_nodes} nodes, {model.solid_count} C3D8, {args.step} step at load factor {_g(alpha)} (units m, N, Pa)")
+        return 0
     if suffix == ".vtu":
         io.write_vtu(out, model, solid_only=args.solid_only)
     else:
@@ -554,9 +562,12 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--ignore-size", action="store_true", help="build the model even if it will not fit in memory")
     show.set_defaults(func=cmd_show)
 
-    exp = sub.add_parser("export", help="write the model as VTU (ParaView) or its solid surface as STL")
+    exp = sub.add_parser("export", help="write the model as VTU (ParaView), its solid surface as STL, or a CalculiX / Abaqus input deck (.inp)")
     exp.add_argument("config", nargs="?", help="TOML configuration (default: the built-in demo)")
-    exp.add_argument("-o", "--output", required=True, help="output file, .vtu or .stl")
+    exp.add_argument("-o", "--output", required=True, help="output file: .vtu, .stl or .inp (the format by the suffix)")
+    exp.add_argument("--step", choices=STEPS, default="linear",
+                     help=".inp: the analysis step, linear (*STATIC), nlgeom (finite deformation, St Venant-Kirchhoff) or buckle (*BUCKLE); default linear")
+    exp.add_argument("--load-factor", type=float, help=".inp: multiplier of the loads (default: [solver] load_factor)")
     exp.add_argument("--design", help="a saved design (.npz) to apply to the model")
     exp.add_argument("--solid-only", action="store_true", help="VTU: write only the solid voxels")
     exp.add_argument("--stl-unit", choices=("m", "mm"), default="m", help="STL length unit (default m)")

@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 from voxel import io, untrusted
 
+from .calculix import calculix_study
 from .cantilever import large_deflection_study, linear_study
 from .checks import StudyResult
 from .initial_shapes import initial_shapes_study
@@ -34,7 +35,7 @@ HALF_3D = ("topology", "paper", "initial-shapes")
 #: The paper study's scales that run some of the block's cases alone (its ``block_cases``).
 ONE_CASE = tuple(k for k, c in PAPER_SCALES.items() if "block_cases" in c)
 #: The scales each study has not (a plane study, or one part of the 3D block): skipped there.
-NOT_AT = {"initial-shapes": ("full-2d",) + ONE_CASE}
+NOT_AT = {"initial-shapes": ("full-2d",) + ONE_CASE, "calculix": ("full-2d", "full-3d", "half-3d") + ONE_CASE}
 #: Each study as ``f(scale, out, resume)``; only the CA-IESO studies have run folders to resume.
 STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
     "cantilever": [lambda scale, out, resume: linear_study(scale), lambda scale, out, resume: large_deflection_study(scale, out)],
@@ -43,6 +44,8 @@ STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
     "paper": [paper_study],
     # method 2 (issue 24): its scales are smoke, half-3d and full-3d (at full: the largest load at full scale)
     "initial-shapes": [lambda scale, out, resume: initial_shapes_study("full-3d" if scale == "full" else scale, out, resume)],
+    # the FEM reference against CalculiX on the exported decks (its scales: smoke and full)
+    "calculix": [lambda scale, out, resume: calculix_study(scale, out)],
 }
 
 

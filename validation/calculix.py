@@ -1,0 +1,148 @@
+"""The FEM reference against CalculiX, on the decks ``hmps-topopt export`` writes.
+
+Where ``ccx`` (CalculiX, Debian package ``calculix-ccx``) is on the PATH, each case's model is
+written as a deck (:mod:`voxel.inp`), run by ``ccx``, and its compliance ``C = f . u`` and
+displacement field compared with ``fem-linear`` (the linear step) or ``fem-tl`` (the ``NLGEOM``
+step; CalculiX's elastic material under NLGEOM is St Venant-Kirchhoff, as fem-tl's).  Both are
+8-node hexahedra with full integration on the same voxels, so they should agree to the digits
+CalculiX prints.  Where ``ccx`` is absent the study says so in one information row and checks
+nothing.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fem_reference import LinearFEMBackend, TotalLagrangianBackend
+from voxel.config import load_text
+from voxel.inp import write_inp
+from voxel.model import VoxelModel
+from voxel.problems import STEEL, build_model
+
+from .checks import StudyResult, at_most, info
+
+#: ``.dat`` prints 7 significant digits (``0.1234567E-03``): each displacement is rounded to at
+#: most 5e-7 of its magnitude, so C and the field's largest difference (over the largest
+#: displacement) carry up to ~5e-7 from the printing alone.  The solvers' own errors are far
+#: smaller (the linear pair agrees to 3e-8 in C, fem-tl's Newton residual 1e-8 relative), so the
+#: tolerance is twice the printing's bound.
+TOL = 1e-6
+#: ccx's wall-clock limit per deck [s]: the full block's 10 000x deck takes minutes.
+CCX_TIMEOUT_S = 3600.0
+
+
+def _cantilever_lf(a: float) -> float:
+    """Load factor of the 20 x 4 x 4 mm cantilever (1 N tip load) at P L^2 / EI = ``a``."""
+    ei = STEEL.E * (4e-3) ** 4 / 12.0  # [N m^2]: E b h^3 / 12, b = h = 4 mm
+    return a * ei / 0.02**2  # free length 20 mm
+
+
+def _holes(model: VoxelModel) -> VoxelModel:
+    """The solid model with square holes: every design voxel in 2 x 2 windows on a 4-voxel
+    pitch through the thickness removed, away from the supports and loads (a design with
+    holes, deterministic)."""
+    solid = model.solid.copy()
+    nx, ny, _ = model.shape
+    for i in range(4, nx - 4, 4):
+        for j in range(2, ny - 3, 4):
+            solid[i : i + 2, j : j + 2, :] = False
+    keep = model.kind != 0  # fixed solid stays
+    return model.with_solid(solid | (keep & model.solid))
+
+
+def cases(scale: str) -> list[tuple[str, VoxelModel, float, str]]:
+    """The study's cases: (name, model, load factor, step) with step ``linear`` or ``nlgeom``."""
+    s = {"smoke": 0.25, "full": 1.0}[scale]
+    cant = build_model("cantilever")
+    beam = load_text(f'[model]\nproblem = "clamped_beam"\nscale = {s}\n').build_model()
+    block = load_text(f'[model]\nproblem = "corner_block"\nscale = {0.2 if scale == "smoke" else 1.0}\nload_width = 4\n').build_model()
+    holes = _holes(beam)
+    return [
+        ("cantilever, linear", cant, 1.0, "linear"),
+        ("cantilever at PL^2/EI = 1", cant, _cantilever_lf(1.0), "nlgeom"),
+        ("cantilever at PL^2/EI = 4", cant, _cantilever_lf(4.0), "nlgeom"),
+        (f"solid clamped beam (scale {s:g}), 1x", beam, 1.0, "linear"),
+        (f"solid clamped beam (scale {s:g}), 18 000x", beam, 18000.0, "nlgeom"),
+        (f"clamped beam with holes (scale {s:g}), 1x", holes, 1.0, "linear"),
+        (f"clamped beam with holes (scale {s:g}), 6 000x", holes, 6000.0, "nlgeom"),
+        (f"corner block, 4 x 4 pad (scale {0.2 if scale == 'smoke' else 1:g}), 1x", block, 1.0, "linear"),
+        (f"corner block, 4 x 4 pad (scale {0.2 if scale == 'smoke' else 1:g}), 10 000x", block, 10000.0, "nlgeom"),
+    ]
+
+
+def read_dat_displacements(path: Path, model: VoxelModel) -> np.ndarray:
+    """The last displacement block of a ``.dat`` written by a deck of :mod:`voxel.inp`, on the
+    model's node grid [m], shape (nx+1, ny+1, nz+1, 3) (inactive nodes 0).
+
+    Raises
+    ------
+    ValueError
+        If the file holds no displacement block.
+    """
+    lines = Path(path).read_text().splitlines()
+    starts = [i for i, ln in enumerate(lines) if ln.strip().startswith("displacements (vx,vy,vz)")]
+    if not starts:
+        raise ValueError(f"{path}: no displacements in CalculiX's output")
+    i, rows = starts[-1] + 2, []
+    while i < len(lines) and lines[i].strip():
+        rows.append([float(t) for t in lines[i].split()])
+        i += 1
+    a = np.array(rows)
+    active = np.flatnonzero(model.active_nodes.reshape(-1))
+    u = np.zeros((model.n_nodes, 3))
+    u[active[a[:, 0].astype(np.int64) - 1]] = a[:, 1:]
+    return u.reshape(*model.node_shape, 3)
+
+
+def run_ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name: str = "deck") -> tuple[np.ndarray, float]:
+    """Write the deck into ``folder``, run ``ccx`` on it; the displacement field [m] (as
+    :func:`read_dat_displacements`) and ccx's wall seconds.
+
+    Raises
+    ------
+    RuntimeError
+        ``ccx`` failed or printed no displacements.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    write_inp(folder / f"{name}.inp", model, load_factor, step)
+    t = time.perf_counter()
+    p = subprocess.run(["ccx", "-i", name], cwd=folder, capture_output=True, text=True, timeout=CCX_TIMEOUT_S)
+    seconds = time.perf_counter() - t
+    if p.returncode != 0 or "*ERROR" in p.stdout:
+        tail = " ".join((p.stdout + p.stderr).split()[-30:])
+        raise RuntimeError(f"ccx failed on {folder / name}.inp (exit {p.returncode}): {tail}")
+    return read_dat_displacements(folder / f"{name}.dat", model), seconds
+
+
+def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
+    """Each case by CalculiX and by the project's FEM (module docstring)."""
+    t0 = time.perf_counter()
+    res = StudyResult("calculix")
+    if shutil.which("ccx") is None:
+        res.checks.append(info(res.name, "ccx (CalculiX) on the PATH", 0.0, 1.0, "not installed: nothing compared (Debian: apt install calculix-ccx)"))
+        res.seconds = time.perf_counter() - t0
+        return res
+    base = Path(out) / "calculix" if out is not None else Path(tempfile.mkdtemp(prefix="calculix-"))
+    backends = {"linear": LinearFEMBackend(), "nlgeom": TotalLagrangianBackend()}
+    rows = []
+    for k, (name, model, alpha, step) in enumerate(cases("full" if scale.startswith("full") else "smoke")):
+        u_ccx, seconds = run_ccx(model, alpha, step, base, f"case{k}")
+        r = backends[step].solve(model, load_factor=alpha)
+        f = model.external_force(alpha)
+        c_ccx = float((f * u_ccx).sum())
+        field = float(np.abs(u_ccx - r.u).max() / np.abs(r.u).max())
+        ours = "fem-linear" if step == "linear" else "fem-tl"
+        rows.append({"case": name, "step": step, "C_ccx": c_ccx, "C": r.compliance, "field": field, "ccx_s": seconds, "converged": r.converged})
+        res.checks += [
+            at_most(res.name, f"{name}: |C by ccx / C by {ours} - 1|", abs(c_ccx / r.compliance - 1.0), TOL, "twice the 5e-7 rounding of ccx's 7 printed digits"),
+            at_most(res.name, f"{name}: largest |u by ccx - u by {ours}| / largest |u|", field, TOL, "the same"),
+        ]
+    res.data["cases"] = rows
+    res.seconds = time.perf_counter() - t0
+    return res
