@@ -106,12 +106,17 @@ def test_without_ccx_the_study_says_so_in_one_row(monkeypatch: pytest.MonkeyPatc
 
 @pytest.mark.skipif(shutil.which("ccx") is None, reason="CalculiX (ccx) is not installed")
 def test_calculix_agrees_with_the_fem_reference(tmp_path: Path) -> None:
-    # nine decks (cantilever linear and at PL^2/EI = 1, 4; the quarter beam solid and with
+    # nine decks and a *BUCKLE one (cantilever linear and at PL^2/EI = 1, 4; the quarter beam solid and with
     # holes, 1x and finite; the padded 0.2 block at 1x and 10 000x): C and the field to 1e-6
     # (validation.calculix.TOL: twice the rounding of ccx's 7 printed digits; measured
     # 2026-12-24: at most 3.3e-7)
     from validation.calculix import calculix_study
 
     res = calculix_study("smoke", tmp_path)
-    assert len(res.checks) == 18 and not res.failed, [c.record() for c in res.failed]
-    assert max(c.ours for c in res.checks) > 1e-9  # a real comparison: the printing's rounding shows
+    assert len(res.checks) == 19 and not res.failed, [c.record() for c in res.failed]
+    assert max(c.ours for c in res.checks if c.kind != "info") > 1e-9  # a real comparison: the printing's rounding shows
+    # *BUCKLE on the quarter beam's small design: 1 026x against the judged bifurcation at 960x
+    # (measured 2026-12-24: linear buckling ignores the pre-buckling deformation, +7 %); 20 %
+    # would still catch a deck whose loads or stiffness were wrong (orders of magnitude)
+    b = res.data["buckle"]
+    assert b["judged_kind"] == "bifurcation" and b["ccx_factor"] == pytest.approx(b["judged_failure"], rel=0.2)

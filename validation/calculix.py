@@ -120,6 +120,72 @@ def run_ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name
     return read_dat_displacements(folder / f"{name}.dat", model), seconds
 
 
+def _picture(model: VoxelModel, u_ccx: np.ndarray, u: np.ndarray, path: Path, title: str) -> str:
+    """The deformed mid-plane (z = 0 nodes, true scale) coloured by |u|, by ccx and by the FEM."""
+    from optimize.pictures import plt, save_png  # matplotlib (Agg) only when a figure is drawn
+
+    x = model.node_coordinates()[:, :, 0]
+    act = model.active_nodes[:, :, 0]
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
+    for ax, (label, v) in zip(axes, (("CalculiX (ccx, C3D8, NLGEOM)", u_ccx), ("hmps-topopt fem-tl", u))):
+        w = v[:, :, 0]
+        mag = np.linalg.norm(w, axis=-1)
+        sc = ax.scatter((x[..., 0] + w[..., 0])[act] * 1e3, (x[..., 1] + w[..., 1])[act] * 1e3, c=mag[act] * 1e3, s=2, cmap="viridis")
+        ax.set_aspect("equal")
+        ax.set_title(label, fontsize=9)
+        ax.set_ylabel("y [mm]")
+        fig.colorbar(sc, ax=ax, label="|u| [mm]")
+    axes[-1].set_xlabel("x [mm]")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save_png(fig, path).name
+
+
+def read_buckling_factors(path: Path) -> list[float]:
+    """The buckling factors of a ``*BUCKLE`` step's ``.dat``, lowest first.
+
+    Raises
+    ------
+    ValueError
+        If the file holds none.
+    """
+    lines = Path(path).read_text().splitlines()
+    try:
+        i = next(k for k, ln in enumerate(lines) if "B U C K L I N G" in ln)
+    except StopIteration:
+        raise ValueError(f"{path}: no buckling factors in CalculiX's output") from None
+    out = []
+    for ln in lines[i + 1 :]:
+        parts = ln.split()
+        if len(parts) == 2 and parts[0].isdigit():
+            out.append(float(parts[1]))
+        elif out and not ln.strip():
+            break
+    if not out:
+        raise ValueError(f"{path}: no buckling factors in CalculiX's output")
+    return out
+
+
+def _buckle(res: StudyResult, scale: str, base: Path) -> None:
+    """Information: ccx's linear buckling factor of the beam's small design (top load, the
+    paper study's) against the judgement's first failure on its loading path (HMPS)."""
+    from .cases import failure_guess, failure_load, small_design
+
+    s = 0.25 if scale == "smoke" else 1.0
+    small = small_design("clamped_beam", s, 0, base / "small")
+    folder = base / "buckle"
+    folder.mkdir(parents=True, exist_ok=True)
+    write_inp(folder / "buckle.inp", small, 1.0, "buckle")
+    p = subprocess.run(["ccx", "-i", "buckle"], cwd=folder, capture_output=True, text=True, timeout=CCX_TIMEOUT_S)
+    if p.returncode != 0:
+        raise RuntimeError(f"ccx failed on {folder / 'buckle.inp'} (exit {p.returncode})")
+    factor = read_buckling_factors(folder / "buckle.dat")[0]
+    judged = failure_load(small, failure_guess("clamped_beam", s))
+    res.data["buckle"] = {"ccx_factor": factor, "judged_failure": judged.failure_factor, "judged_kind": judged.kind}
+    res.checks.append(info(res.name, f"clamped beam's small design (scale {s:g}, top load): ccx *BUCKLE's first factor / the judged first failure ({judged.kind})",
+                           factor, float(judged.failure_factor), "linear buckling is not the loading path: information only"))
+
+
 def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
     """Each case by CalculiX and by the project's FEM (module docstring)."""
     t0 = time.perf_counter()
@@ -139,10 +205,13 @@ def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult
         field = float(np.abs(u_ccx - r.u).max() / np.abs(r.u).max())
         ours = "fem-linear" if step == "linear" else "fem-tl"
         rows.append({"case": name, "step": step, "C_ccx": c_ccx, "C": r.compliance, "field": field, "ccx_s": seconds, "converged": r.converged})
+        if out is not None and "with holes" in name and step == "nlgeom":
+            res.figures.append(_picture(model, u_ccx, r.u, Path(out) / "calculix_beam_holes.png", f"{name}: C {c_ccx:.6g} J by ccx, {r.compliance:.6g} J by {ours}"))
         res.checks += [
             at_most(res.name, f"{name}: |C by ccx / C by {ours} - 1|", abs(c_ccx / r.compliance - 1.0), TOL, "twice the 5e-7 rounding of ccx's 7 printed digits"),
             at_most(res.name, f"{name}: largest |u by ccx - u by {ours}| / largest |u|", field, TOL, "the same"),
         ]
     res.data["cases"] = rows
+    _buckle(res, "full" if scale.startswith("full") else "smoke", base)
     res.seconds = time.perf_counter() - t0
     return res

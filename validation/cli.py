@@ -1,4 +1,4 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1|full-3d-case2] [--keep] [--resume] -o DIR``,
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes|calculix] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1|full-3d-case2] [--keep] [--resume] -o DIR``,
 ``hmps-validate --merge SRC [SRC ...] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
@@ -17,7 +17,7 @@ import logging
 import sys
 from pathlib import Path
 
-STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper", "initial-shapes")
+STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper", "initial-shapes", "calculix")
 
 
 def build_parser() -> argparse.ArgumentParser:
