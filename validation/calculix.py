@@ -43,36 +43,33 @@ def _cantilever_lf(a: float) -> float:
     return a * ei / 0.02**2  # free length 20 mm
 
 
-def _holes(model: VoxelModel) -> VoxelModel:
-    """The solid model with square holes: every design voxel in 2 x 2 windows on a 4-voxel
-    pitch through the thickness removed, away from the supports and loads (a design with
-    holes, deterministic)."""
-    solid = model.solid.copy()
-    nx, ny, _ = model.shape
-    for i in range(4, nx - 4, 4):
-        for j in range(2, ny - 3, 4):
-            solid[i : i + 2, j : j + 2, :] = False
-    keep = model.kind != 0  # fixed solid stays
-    return model.with_solid(solid | (keep & model.solid))
+#: The load factor of the finite-deformation case of the beam's small design (a design with holes:
+#: HMPS IESO to 20 %, top load, the paper study's), per scale: half its judged failure (quarter
+#: 960x, full 4 337x), far enough below the bifurcation that both solvers follow the one branch.
+HOLES_LOAD = {"smoke": 480.0, "full": 2170.0}
 
 
-def cases(scale: str) -> list[tuple[str, VoxelModel, float, str]]:
-    """The study's cases: (name, model, load factor, step) with step ``linear`` or ``nlgeom``."""
+def cases(scale: str, base: Path) -> list[tuple[str, VoxelModel, float, str]]:
+    """The study's cases: (name, model, load factor, step) with step ``linear`` or ``nlgeom``
+    (the beam's small design is run, or reused, in ``base / "small"``)."""
+    from .cases import small_design
+
     s = {"smoke": 0.25, "full": 1.0}[scale]
+    b = 0.2 if scale == "smoke" else 1.0
     cant = build_model("cantilever")
     beam = load_text(f'[model]\nproblem = "clamped_beam"\nscale = {s}\n').build_model()
-    block = load_text(f'[model]\nproblem = "corner_block"\nscale = {0.2 if scale == "smoke" else 1.0}\nload_width = 4\n').build_model()
-    holes = _holes(beam)
+    block = load_text(f'[model]\nproblem = "corner_block"\nscale = {b}\nload_width = 4\n').build_model()
+    holes = small_design("clamped_beam", s, 0, base / "small")
     return [
         ("cantilever, linear", cant, 1.0, "linear"),
         ("cantilever at PL^2/EI = 1", cant, _cantilever_lf(1.0), "nlgeom"),
         ("cantilever at PL^2/EI = 4", cant, _cantilever_lf(4.0), "nlgeom"),
         (f"solid clamped beam (scale {s:g}), 1x", beam, 1.0, "linear"),
         (f"solid clamped beam (scale {s:g}), 18 000x", beam, 18000.0, "nlgeom"),
-        (f"clamped beam with holes (scale {s:g}), 1x", holes, 1.0, "linear"),
-        (f"clamped beam with holes (scale {s:g}), 6 000x", holes, 6000.0, "nlgeom"),
-        (f"corner block, 4 x 4 pad (scale {0.2 if scale == 'smoke' else 1:g}), 1x", block, 1.0, "linear"),
-        (f"corner block, 4 x 4 pad (scale {0.2 if scale == 'smoke' else 1:g}), 10 000x", block, 10000.0, "nlgeom"),
+        (f"the beam's small design, top load (scale {s:g}), 1x", holes, 1.0, "linear"),
+        (f"the beam's small design, top load (scale {s:g}), {HOLES_LOAD[scale]:g}x", holes, HOLES_LOAD[scale], "nlgeom"),
+        (f"corner block, 4 x 4 pad (scale {b:g}), 1x", block, 1.0, "linear"),
+        (f"corner block, 4 x 4 pad (scale {b:g}), 10 000x", block, 10000.0, "nlgeom"),
     ]
 
 
@@ -197,7 +194,7 @@ def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult
     base = Path(out) / "calculix" if out is not None else Path(tempfile.mkdtemp(prefix="calculix-"))
     backends = {"linear": LinearFEMBackend(), "nlgeom": TotalLagrangianBackend()}
     rows = []
-    for k, (name, model, alpha, step) in enumerate(cases("full" if scale.startswith("full") else "smoke")):
+    for k, (name, model, alpha, step) in enumerate(cases("full" if scale.startswith("full") else "smoke", base)):
         u_ccx, seconds = run_ccx(model, alpha, step, base, f"case{k}")
         r = backends[step].solve(model, load_factor=alpha)
         f = model.external_force(alpha)
@@ -205,8 +202,8 @@ def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult
         field = float(np.abs(u_ccx - r.u).max() / np.abs(r.u).max())
         ours = "fem-linear" if step == "linear" else "fem-tl"
         rows.append({"case": name, "step": step, "C_ccx": c_ccx, "C": r.compliance, "field": field, "ccx_s": seconds, "converged": r.converged})
-        if out is not None and "with holes" in name and step == "nlgeom":
-            res.figures.append(_picture(model, u_ccx, r.u, Path(out) / "calculix_beam_holes.png", f"{name}: C {c_ccx:.6g} J by ccx, {r.compliance:.6g} J by {ours}"))
+        if out is not None and "small design" in name and step == "nlgeom":
+            res.figures.append(_picture(model, u_ccx, r.u, Path(out) / "calculix_beam_design.png", f"{name}: C {c_ccx:.6g} J by ccx, {r.compliance:.6g} J by {ours}"))
         res.checks += [
             at_most(res.name, f"{name}: |C by ccx / C by {ours} - 1|", abs(c_ccx / r.compliance - 1.0), TOL, "twice the 5e-7 rounding of ccx's 7 printed digits"),
             at_most(res.name, f"{name}: largest |u by ccx - u by {ours}| / largest |u|", field, TOL, "the same"),
