@@ -67,7 +67,7 @@ def test_export_vtu_and_stl(tmp_path: Path) -> None:
 
 
 def test_export_bad_extension_and_bad_design(tmp_path: Path) -> None:
-    assert "must end in .vtu or .stl" in _one_line_error(run("export", "-o", str(tmp_path / "x.obj")))
+    assert "must end in .vtu, .stl or .inp" in _one_line_error(run("export", "-o", str(tmp_path / "x.obj")))
     bad = tmp_path / "d.npz"
     bad.write_bytes(b"junk")
     assert "not a design file" in _one_line_error(run("show", "--design", str(bad)))
