@@ -55,7 +55,10 @@ def cases(scale: str, base: Path) -> list[tuple[str, VoxelModel, float, str]]:
     from .cases import small_design
 
     s = {"smoke": 0.25, "full": 1.0}[scale]
-    b = 0.2 if scale == "smoke" else 1.0
+    # the block at half scale in the full study: ccx's SPOOLES factorisation of the full block
+    # (835 977 DOFs) had not finished after 17 min and 14.3 GB for the linear step alone
+    # (2026-12-24), and the NLGEOM step needs one a Newton iteration
+    b = 0.2 if scale == "smoke" else 0.5
     cant = build_model("cantilever")
     beam = load_text(f'[model]\nproblem = "clamped_beam"\nscale = {s}\n').build_model()
     block = load_text(f'[model]\nproblem = "corner_block"\nscale = {b}\nload_width = 4\n').build_model()
