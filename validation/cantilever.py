@@ -81,7 +81,7 @@ def linear_study(scale: str = "smoke") -> StudyResult:
                 "hmps_extrapolated_ratio": h_extra, "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()}, "fem_rate": rate, "fem_extrapolated_ratio": converged}
     study = res.name
     res.checks += [
-        rel(study, "HMPS tip / Timoshenko (20 x 4 x 4 voxels)", hm, 1.0, 0.05, "the issue's acceptance band; beam theory ignores the clamp block's 3D effects"),
+        rel(study, "HMPS tip / Timoshenko (20 x 4 x 4 voxels)", hm, 1.0, 0.05, "the 5 % acceptance band; beam theory ignores the clamp block's 3D effects"),
         rel(study, "HMPS tip / converged FEM", hm, converged, 0.02, "the goal: 2 % of the converged FEM of the same voxel geometry"),
         rel(study, "FEM (h = 1 mm) tip / Timoshenko", fem[1e-3], 0.95, 0.02 / 0.95, "hex8 with full integration is slightly stiff: the band 0.93-0.97"),
         at_least(study, "FEM observed convergence rate", rate, 1.5, "h^2 asymptotically; the clamped-edge singularity and 1-2 elements per mm slow it (measured 1.70)"),
@@ -120,8 +120,8 @@ def large_deflection_study(scale: str = "smoke", out: Path | None = None) -> Stu
     for row in rows:
         a = row["alpha"]
         res.checks += [
-            rel(study, f"HMPS w/L at PL^2/EI = {a:g}", row["hmps"], row["elastica"], 0.05, "the issue's band for large deflection (1 mm voxels, E_art 0.1 E)"),
-            rel(study, f"FEM-TL w/L at PL^2/EI = {a:g} (h = {cfg['tl_h'] * 1e3:g} mm)", row["fem"], row["elastica"], 0.05, "the issue's band; hex8 locking stiffens it at h = 1 mm"),
+            rel(study, f"HMPS w/L at PL^2/EI = {a:g}", row["hmps"], row["elastica"], 0.05, "the 5 % band for large deflection (1 mm voxels, E_art 0.1 E)"),
+            rel(study, f"FEM-TL w/L at PL^2/EI = {a:g} (h = {cfg['tl_h'] * 1e3:g} mm)", row["fem"], row["elastica"], 0.05, "the 5 % band; hex8 locking stiffens it at h = 1 mm"),
             rel(study, f"elastica (shooting) w/L at {a:g}", row["elastica"], row["published"], 5e-4, "Mattiasson (1981), 5 digits: 5e-4 covers the rounding of the smallest value"),
         ]
     res.data = {"rows": rows}

@@ -212,7 +212,7 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
             if cut:
                 res.data[key]["stop"] = run.stop_reason
                 res.checks.append(info(res.name, f"{where} from {start} at {label}: stopped at its time budget, step {run.step} ({run.stop_reason})",
-                                       sum(run.times.values()), st["budget_s"], "issue 24: the full-scale row where one run takes <= 1 h"))
+                                       sum(run.times.values()), st["budget_s"], "the full-scale row, where one run takes <= 1 h"))
             res.data[key]["start_design_voxels"] = int(np.count_nonzero(starts[start] & design))
             if run.best is not None:
                 best[start] = io.load_design(run.run / "best.npz").solid

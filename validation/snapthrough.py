@@ -71,7 +71,7 @@ def compare(model: VoxelModel, name: str, res: StudyResult, out: Path | None, st
         found = "HMPS snaps" if snap.factor is not None else "FEM has a limit point"
         res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load ({found}, the other not){what}", snap.factor or 0.0, fem.limit_load_factor or max_factor, 0.05, "one method finds a snap the other does not"))
     else:
-        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load{what}", snap.factor, fem.limit_load_factor, 0.05, "the issue's 5 %: HMPS bisected to 1 % against Crisfield arc-length"))
+        res.checks.append(rel(res.name, f"{name}: HMPS snap-through / FEM limit load{what}", snap.factor, fem.limit_load_factor, 0.05, "5 %: HMPS bisected to 1 % against Crisfield arc-length"))
     if imp.amplitude == 0.0 and snap.factor is not None:
         # the perfect model's limit point by HMPS arc length (hmps.arclength), beside the ramp
         from hmps import HMPSBackend
@@ -81,7 +81,7 @@ def compare(model: VoxelModel, name: str, res: StudyResult, out: Path | None, st
         if arc.kind == "limit":
             res.checks.append(rel(res.name, f"{name}: HMPS arc-length limit / HMPS ramp snap", arc.load_factor, snap.factor, 0.005, "the ramp's 1 % bracket (its midpoint within 0.5 %) against the peak read to 0.1 %"))
             if fem.limit_load_factor is not None:
-                res.checks.append(rel(res.name, f"{name}: HMPS arc-length limit / FEM limit load", arc.load_factor, fem.limit_load_factor, 0.05, "the issue's 5 %, as for the ramp"))
+                res.checks.append(rel(res.name, f"{name}: HMPS arc-length limit / FEM limit load", arc.load_factor, fem.limit_load_factor, 0.05, "5 %, as for the ramp"))
         else:
             res.checks.append(rel(res.name, f"{name}: HMPS arc length found no limit point ({arc.kind}) where the ramp snaps", 0.0, snap.factor, 0.005, "both methods must see the same limit"))
     if out is not None:

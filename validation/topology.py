@@ -174,7 +174,7 @@ def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool =
             (info if three_d else at_least)(res.name, f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs", iou, IOU_MIN[scale],
                                             "the paper: 'almost the same form'; see IOU_MIN" + ("; in 3D the check is the resolution row's" if three_d else "")),
             rel(res.name, f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design", c["hmps"], c["fem-linear"], 0.05,
-                "the issue's 5 %: a design HMPS chose should be as stiff, by the common yardstick"),
+                "5 %: a design HMPS chose should be as stiff, by the common yardstick"),
         ]
         if three_d:  # a 3D design: the top view says more than the voxels
             res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid along y)", iou_top, 1.0,
@@ -225,7 +225,7 @@ def _fidelity(res: StudyResult, problem: str, s: float, model, designs: dict, fe
     where = f"{problem} (scale {s:g})"
     res.checks += [
         at_most(res.name, f"{where}: self-consistency: HMPS compliance of the hmps design / of the fem-linear design", hc["hmps"] / hc["fem-linear"], 1.0 + SELF_TOL,
-                "issue 25: HMPS-driven IESO should end in a design HMPS itself rates no worse than the fem-linear design (1 %)"),
+                "HMPS-driven IESO should end in a design HMPS itself rates no worse than the fem-linear design (1 %)"),
         info(res.name, f"{where}: arbiter (refined FEM, k = {', '.join(map(str, ks))}) compliance of the hmps design / of the fem-linear design",
              ac["hmps"] / ac["fem-linear"], 1.0, "< 1: the hmps design is the stiffer in the converged physics"),
         info(res.name, f"{where}: hmps's own compliance of its design / the arbiter's", hc["hmps"] / ac["hmps"], 1.0, "how close HMPS is to the converged physics on its design"),
