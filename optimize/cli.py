@@ -248,9 +248,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     model, _ = _start_model(cfg, args.design)
     if suffix == ".inp":
         alpha = args.load_factor if args.load_factor is not None else cfg.solver.load_factor
-        if not alpha > 0:
-            raise ConfigError(f"--load-factor must be > 0, got {_g(alpha)}")
-        write_inp(out, model, alpha, args.step, args.config or "the built-in demo")
+        write_inp(out, model, alpha, args.step, args.config or "the built-in demo")  # a bad load factor: InpError, one error line
         print(f"wrote {out}: {model.n_active_nodes} nodes, {model.solid_count} C3D8, {args.step} step at load factor {_g(alpha)} (units m, N, Pa)")
         return 0
     if suffix == ".vtu":

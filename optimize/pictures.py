@@ -11,9 +11,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from voxel import io  # noqa: E402
+from voxel.config import PLANE_VOXELS  # noqa: E402
 
-#: A model this thin along an axis is drawn as one 2D image (the paper's 184 x 60 x 2 beam).
-THIN = 3
+#: A model this thin along an axis is drawn as one 2D image (the paper's 184 x 60 x 2 beam): a
+#: plane model, as ``[optimizer] preset = "auto"`` calls it.
+THIN = PLANE_VOXELS
 
 
 def save_png(fig: "plt.Figure", path: Path) -> Path:

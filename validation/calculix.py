@@ -109,15 +109,20 @@ def run_ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name
     RuntimeError
         ``ccx`` failed or printed no displacements.
     """
+    seconds = _ccx(model, load_factor, step, folder, name)
+    return read_dat_displacements(folder / f"{name}.dat", model), seconds
+
+
+def _ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name: str) -> float:
+    """Write ``folder / name.inp`` and run ``ccx`` on it; its wall seconds (RuntimeError if it fails)."""
     folder.mkdir(parents=True, exist_ok=True)
     write_inp(folder / f"{name}.inp", model, load_factor, step)
     t = time.perf_counter()
     p = subprocess.run(["ccx", "-i", name], cwd=folder, capture_output=True, text=True, timeout=CCX_TIMEOUT_S)
-    seconds = time.perf_counter() - t
     if p.returncode != 0 or "*ERROR" in p.stdout:
         tail = " ".join((p.stdout + p.stderr).split()[-30:])
         raise RuntimeError(f"ccx failed on {folder / name}.inp (exit {p.returncode}): {tail}")
-    return read_dat_displacements(folder / f"{name}.dat", model), seconds
+    return time.perf_counter() - t
 
 
 def _picture(model: VoxelModel, u_ccx: np.ndarray, u: np.ndarray, path: Path, title: str) -> str:
@@ -174,11 +179,7 @@ def _buckle(res: StudyResult, scale: str, base: Path) -> None:
     s = 0.25 if scale == "smoke" else 1.0
     small = small_design("clamped_beam", s, 0, base / "small")
     folder = base / "buckle"
-    folder.mkdir(parents=True, exist_ok=True)
-    write_inp(folder / "buckle.inp", small, 1.0, "buckle")
-    p = subprocess.run(["ccx", "-i", "buckle"], cwd=folder, capture_output=True, text=True, timeout=CCX_TIMEOUT_S)
-    if p.returncode != 0:
-        raise RuntimeError(f"ccx failed on {folder / 'buckle.inp'} (exit {p.returncode})")
+    _ccx(small, 1.0, "buckle", folder, "buckle")
     factor = read_buckling_factors(folder / "buckle.dat")[0]
     judged = failure_load(small, failure_guess("clamped_beam", s))
     res.data["buckle"] = {"ccx_factor": factor, "judged_failure": judged.failure_factor, "judged_kind": judged.kind}

@@ -118,16 +118,17 @@ def plan(scale: str = "smoke", out: Path | None = None) -> list:
     base = Path(out) / "topology"
     jobs = []
     for problem, s, vol, rate, steps in CASES[scale]:
+        three_d = is_3d(problem, s)
         for b in ("hmps", "fem-linear"):
             jobs.append(RunJob(ieso_config(problem, s, vol, rate, steps, b), base / f"{problem}-{b}", ("hmps-validate", "topology"), label=f"{problem} {b}"))
-            if is_3d(problem, s):
+            if three_d:
                 jobs += [RunJob(perturbed_config(problem, s, vol, rate, steps, b, name), base / f"{problem}-{b}-{name}", ("hmps-validate", "topology"),
                                 label=f"{problem} {b} {name}") for name in PERTURBATIONS]
     return jobs
 
 
 def is_3d(problem: str, scale: float) -> bool:
-    """Whether the case's model is 3D (every side more than :data:`optimize.pictures.THIN` voxels)."""
+    """Whether the case's model is 3D (every side more than :data:`optimize.pictures.THIN` voxels), from its shape alone."""
     return min(load_text(f'[model]\nproblem = "{problem}"\nscale = {scale}\n').model_shape()) > THIN
 
 
@@ -196,12 +197,13 @@ def _resolution(res: StudyResult, problem: str, s: float, vol: float, rate: floa
     for b, d in designs.items():
         for name in PERTURBATIONS:
             folder = base / f"{problem}-{b}-{name}"
-            run_in_folder(perturbed_config(problem, s, vol, rate, steps, b, name), folder, command=["hmps-validate", "topology"], resume=True)
+            cfg = perturbed_config(problem, s, vol, rate, steps, b, name)
+            run = run_in_folder(cfg, folder, command=["hmps-validate", "topology"], resume=True)
             if not (folder / "best.npz").exists():
                 res.checks.append(at_least(res.name, f"{problem} (scale {s:g}): {b} {name}: runs that reached the target", 0, 1, "no design at the target"))
                 continue
             other = io.load_design(folder / "best.npz")
-            perturbed = perturbed_config(problem, s, vol, rate, steps, b, name).build_model()
+            perturbed = run.model
             both = (model.kind == DESIGN) & (perturbed.kind == DESIGN)
             own[f"{b} {name}"] = design_iou(d.solid & both, other.solid & both)[0]
             res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the {b} design with {b}'s under {name} ({PERTURBATION_TEXT[name]})", own[f"{b} {name}"], 1.0,

@@ -295,12 +295,16 @@ def _parse(data: dict[str, Any], source: str) -> Config:
     solver = _build_section(source, "solver", SolverConfig, solver_t, nested=("hmps", "fem"))
     solver = dataclasses.replace(solver, hmps=hmps, fem=fem)
     optimizer = _build_section(source, "optimizer", OptimizerConfig, _table(source, "optimizer", data.get("optimizer", {})))
-    try:
-        shape = PROBLEMS[problem].box_shape(params)
-    except ValueError:  # a model that cannot be built: build_model says why; the preset cannot matter
+    absent = [k for k in OPTIMIZER_PRESETS["paper"] if getattr(optimizer, k) is None]
+    if absent:  # the model's shape only when "auto" must choose (a box's STL domain is read for it)
         shape = (1, 1, 1)
-    preset = OPTIMIZER_PRESETS[optimizer_preset(optimizer.preset, shape)]
-    optimizer = dataclasses.replace(optimizer, **{k: v for k, v in preset.items() if getattr(optimizer, k) is None})
+        if optimizer.preset == "auto":
+            try:
+                shape = PROBLEMS[problem].box_shape(params)
+            except ValueError:  # a model that cannot be built: build_model says why; the preset cannot matter
+                pass
+        preset = OPTIMIZER_PRESETS[optimizer_preset(optimizer.preset, shape)]
+        optimizer = dataclasses.replace(optimizer, **{k: preset[k] for k in absent})
     try:
         start = initial.parse_value(optimizer.initial, problem, Path(source).parent if source[:1] != "<" else Path("."))
     except initial.StartError as exc:

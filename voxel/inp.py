@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import atomic_write_text
 from .model import VoxelModel
 
 log = logging.getLogger(__name__)
@@ -179,8 +180,6 @@ def write_inp(path: str | Path, model: VoxelModel, load_factor: float = 1.0, ste
     Path
         ``path``.
     """
-    from .io import atomic_write_text
-
     path = Path(path)
     atomic_write_text(path, deck(model, load_factor, step, source))
     return path
