@@ -629,6 +629,12 @@ class HMPSBackend:
         self.stress(lat, arr, True)
         return {"U": float(lat.volume @ arr.W), "U_art": float(arr.Uart.sum()), "W": lat.particles_to_node_field(arr.W)}
 
+    def ramp_options(self) -> dict[str, Any]:
+        """Keyword arguments of a judgement's ramp solves: Newton-Krylov where the solves stop
+        on the residual (the equilibria are the same as FIRE's at a fraction of the cost,
+        :func:`optimize.stability.ramp_solver`), otherwise none."""
+        return {"relaxation": "newton"} if self.params.convergence == "residual" else {}
+
     def design_energies(self, model: VoxelModel, response: Response) -> np.ndarray:
         """The per-voxel values IESO ranks ``model``'s voxels by [J], shape (nx, ny, nz).
 

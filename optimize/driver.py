@@ -37,7 +37,8 @@ import numpy as np
 
 from voxel import io, untrusted
 from voxel.config import MAX_CONFIG_BYTES, Config, dumps
-from voxel.backend import Backend
+from hmps import HMPSBackend
+from voxel.backend import Backend, DesignRanking, HeldState
 from voxel.model import DESIGN, VoxelModel
 from voxel.response import Response
 from voxel.topology import parts
@@ -268,7 +269,7 @@ class CAIESO:
 
     def checkpoint(self) -> None:
         """Save everything needed to continue (atomically)."""
-        held = self.backend.held_state() if hasattr(self.backend, "held_state") else {}  # what the backend carries to the next design
+        held = self.backend.held_state() if isinstance(self.backend, HeldState) else {}  # what the backend carries to the next design
         rf.save_checkpoint(self.run / rf.CHECKPOINT, self._state(), self.response,
                            {"solid": self.solid, "prev_filtered": self.prev_filtered, "protected": self.protected, "prev_mode": self.prev_mode,
                             "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds}
@@ -325,7 +326,7 @@ class CAIESO:
         path = {k[len(PATH_PREFIX):]: v for k, v in arrays.items() if k.startswith(PATH_PREFIX)}
         self.prev_path = ParentPath.from_arrays(path) if path else None
         held = {k[len(HELD_PREFIX):]: v for k, v in arrays.items() if k.startswith(HELD_PREFIX)}
-        if held and hasattr(self.backend, "restore_held_state"):
+        if held and isinstance(self.backend, HeldState):
             self.backend.restore_held_state(self.model, held)
         rf.truncate_history(self.run / "history.csv", int(state["history_rows"]))
         log.info("resumed %s at step %d", self.run, self.step)
@@ -410,10 +411,9 @@ class CAIESO:
     def _ranked(self, m: VoxelModel, r):  # noqa: ANN001, ANN202
         """``r`` with the element values the backend ranks voxels by (its ``design_energies``,
         where it has one: HMPS's removal energies; otherwise the response's own)."""
-        ranked = getattr(self.backend, "design_energies", None)
-        if ranked is None:
+        if not isinstance(self.backend, DesignRanking):
             return r
-        e = ranked(m, r)
+        e = self.backend.design_energies(m, r)
         return r if e is r.element_energy else dataclasses.replace(r, element_energy=e)
 
     def advance(self) -> StepRecord:
@@ -729,7 +729,7 @@ class CAIESO:
             old = None
         if old is not None and old.design == name and old.load_factor == self.load_factor:
             return old
-        hb = self.backend if self.backend.name == "hmps" else None
+        hb = self.backend if isinstance(self.backend, HMPSBackend) else None
         try:
             return certify(best, self.load_factor, name=name, out=self.run, hmps=hb)
         except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError) as exc:

@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse.linalg as sla
 
+from voxel.backend import AssembledTangent, RampOptions, SharedPreconditioner, TangentProducts
 from voxel.model import VoxelModel
 from voxel.response import Response
 from numerics.corners import min_jacobian, min_stretch  # noqa: F401  (re-exported: the judgement's inversion and stretch tests)
@@ -320,7 +321,7 @@ class TangentModes:
         # the backend's Newton multigrid, bound to the tangent of each state solved at
         # (TANGENT_MULTIGRID): where the backend's solves take one
         mg = None
-        if precondition in ("auto", "tangent") and hasattr(backend, "tangent_operator") and hasattr(backend, "tangent_multigrid"):
+        if precondition in ("auto", "tangent") and isinstance(backend, TangentProducts):
             mg = backend.tangent_multigrid(model) if (precondition == "tangent" or (TANGENT_MULTIGRID and min(model.shape) > THIN)) else None
         if precondition == "tangent" and mg is None:
             raise ValueError(f"precondition 'tangent' needs a backend whose static solves take the voxel multigrid on {model.name}")
@@ -333,7 +334,7 @@ class TangentModes:
         else:
             # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
             # Newton-Krylov: one factorisation per design serves both)
-            if precondition == "auto" and hasattr(backend, "preconditioner"):
+            if precondition == "auto" and isinstance(backend, SharedPreconditioner):
                 self.pc = backend.preconditioner(model)
             else:
                 self.pc = Preconditioner(model, precondition)
@@ -363,11 +364,11 @@ class TangentModes:
         With the tangent multigrid (:attr:`precondition` ``"tangent"``) its fine level is bound
         to this tangent: the preconditioner (:meth:`_precondition`) is of the last operator made."""
         m, dofs, sc = self.model, self.dofs, self.scale
-        if hasattr(self.backend, "tangent_operator"):
+        if isinstance(self.backend, TangentProducts):
             mv = self.backend.tangent_operator(m, u_grid, self.entries)
             if self._mg is not None:
                 self._mg.bind(mv)
-        elif hasattr(self.backend, "system"):
+        elif isinstance(self.backend, AssembledTangent):
             sys_ = self.backend.system(m)
             _, K, _ = sys_.evaluate(dofs.from_grid(np.asarray(u_grid)))
             mv = K.dot
@@ -404,7 +405,7 @@ class TangentModes:
         LinearOperator, a tangent product at zero counted in :attr:`products`), :attr:`K0s`
         where the backend has no tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
         if self._ref is None:
-            if hasattr(self.backend, "tangent_operator"):
+            if isinstance(self.backend, TangentProducts):
                 mv0 = self.backend.tangent_operator(self.model, np.zeros(self.model.node_shape + (3,)), self.entries)
                 sc = self.scale
 
@@ -521,16 +522,14 @@ class TangentModes:
 def ramp_solver(backend: Any) -> dict[str, Any]:
     """Keyword arguments of the judgement's and the snap ramp's static solves.
 
-    HMPS (a backend with a ``preconditioner``, stopping on the residual): Newton-Krylov,
-    whatever relaxation the run analyses with.  The equilibria are the backend's own, so the
-    verdicts are those of its FIRE (the arch's bracket identical, tests/test_newton.py), at a
-    fraction of the cost (the padded full beam's 112-step 1.6x run: 16.1 min against 43.5 min,
-    benchmarks/RESULTS.md).  Other backends: nothing.
+    A backend that declares them (:class:`voxel.backend.RampOptions`: HMPS stopping on the
+    residual asks for Newton-Krylov, whatever relaxation the run analyses with; the
+    equilibria are the backend's own, so the verdicts are those of its FIRE, the arch's
+    bracket identical, tests/test_newton.py, at a fraction of the cost: the padded full
+    beam's 112-step 1.6x run took 16.1 min against 43.5 min, benchmarks/RESULTS.md).  Other
+    backends: nothing.
     """
-    p = getattr(backend, "params", None)
-    if hasattr(backend, "preconditioner") and getattr(p, "convergence", None) == "residual":
-        return {"relaxation": "newton"}
-    return {}
+    return backend.ramp_options() if isinstance(backend, RampOptions) else {}
 
 
 @dataclass
@@ -1170,8 +1169,8 @@ def hmps_snap_factor(
     solves = 0
     jump = 0.0
     # the tangent rates of the hidden-snap test, where the backend has a tangent
-    tangent = TangentModes(model, hb) if hasattr(hb, "tangent_operator") or hasattr(hb, "system") else None
-    voxels = hasattr(model, "solid")  # a stand-in model (tests) has no voxels to invert
+    tangent = TangentModes(model, hb) if isinstance(hb, (TangentProducts, AssembledTangent)) else None
+    voxels = isinstance(model, VoxelModel)  # a stand-in model (tests) has no voxels to invert
     rate = math.nan
 
     def is_snap(a: float, r: Response | None) -> bool:

@@ -52,3 +52,33 @@ def test_non_backend_class_is_rejected(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_registry_names_the_three_backends() -> None:
     assert list(registry.BACKENDS) == ["hmps", "fem-linear", "fem-tl"]
+
+
+def test_each_backend_declares_the_capabilities_its_docs_promise() -> None:
+    # voxel/backend.py's table: what the judgement, the ranking and the checkpoints may use
+    # of each backend; a capability lost (a method renamed) or gained silently changes which
+    # solver a judgement takes, so each backend's set is pinned here.
+    from voxel import backend as vb
+
+    caps = (vb.TangentProducts, vb.AssembledTangent, vb.SharedPreconditioner, vb.HeldState, vb.DesignRanking, vb.RampOptions)
+    declared = {name: {c.__name__ for c in caps if isinstance(get_backend(name), c)} for name in ("hmps", "fem-linear", "fem-tl")}
+    assert declared == {
+        "hmps": {"TangentProducts", "SharedPreconditioner", "HeldState", "DesignRanking", "RampOptions"},
+        "fem-linear": set(),
+        "fem-tl": {"AssembledTangent"},
+    }
+    assert not any(isinstance(_Fake(), c) for c in caps)  # the bare protocol declares none
+
+
+def test_no_library_code_probes_an_object_with_hasattr() -> None:
+    # capabilities are declared (voxel/backend.py) and tested with isinstance
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    probes = [f"{path.relative_to(root)}:{node.lineno}"
+              for pkg in ("voxel", "numerics", "hmps", "fem_reference", "optimize", "validation")
+              for path in sorted((root / pkg).glob("*.py"))
+              for node in ast.walk(ast.parse(path.read_text()))
+              if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "hasattr"]
+    assert not probes, probes

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -346,7 +347,7 @@ def from_tables(model: Any, material: dict[str, Any] | None = None, solver: dict
         Naming the table and key at fault, as for a file (``<python>: [optimizer]
         volume_ratio: ...``).
     """
-    table = model.table() if hasattr(model, "table") else model
+    table = model if isinstance(model, Mapping) else model.table()  # a dict, or a Box
     data: dict[str, Any] = {"model": dict(table)}
     for key, value in (("material", material), ("solver", solver), ("optimizer", optimizer)):
         if value is not None:
