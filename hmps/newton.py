@@ -12,7 +12,7 @@ finds it in a number of iterations that does not grow with the model:
   voxel grid whose fine level smooths this very Hessian (:class:`numerics.multigrid.VoxelMultigrid`,
   7-9 CG products per solve on the solid clamped beam at scale 0.5, 1 and 2), or ``K_0^-1``
   of the small-strain hexahedral stiffness of the same solid voxels
-  (:class:`numerics.stiffness.Preconditioner`: a sparse LU, or an AMG V-cycle), spectrally
+  (:class:`numerics.precondition.Preconditioner`: a sparse LU, or an AMG V-cycle), spectrally
   equivalent to the HMPS tangent at small strain (the pencil's lowest eigenvalue is the
   oscillation-suppression modes' ~0.09, its highest a few; 17-18 products per solve at every
   beam scale).  The preconditioner changes the iteration count, never the equilibrium:

@@ -36,7 +36,8 @@ from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
 from numerics.multigrid import COARSEST_DOFS, VoxelMultigrid
 from numerics.eigen import lowest_eigenpairs, start_block
-from numerics.stiffness import THIN, AdaptedPreconditioner, Preconditioner, dofs_of
+from numerics.precondition import THIN, AdaptedPreconditioner, Preconditioner
+from numerics.stiffness import dofs_of
 from numerics.threads import one_blas_thread
 
 from . import kernels as K
@@ -48,7 +49,7 @@ log = logging.getLogger(__name__)
 
 #: A Newton-Krylov solve of a design that differs from the one whose ``K_0^-1`` the backend
 #: holds in at most this fraction of its solid voxels reuses that preconditioner
-#: (:class:`numerics.stiffness.AdaptedPreconditioner`) instead of factorising its own: the
+#: (:class:`numerics.precondition.AdaptedPreconditioner`) instead of factorising its own: the
 #: optimiser's steps change 1-5 % of the voxels, and a fresh LU of the full beam costs 2.7 s,
 #: ~70 of its CG iterations (benchmarks/RESULTS.md).
 REUSE_FRACTION = 0.1
@@ -98,7 +99,7 @@ class HMPSParams:
         The Newton-Krylov solve's preconditioner: a geometric multigrid V-cycle on the voxel
         grid around HMPS's own Hessian (:class:`numerics.multigrid.VoxelMultigrid`), or ``K_0^-1``
         of the small-strain hex8 stiffness by sparse LU or AMG
-        (:class:`numerics.stiffness.Preconditioner`).  ``auto``: :func:`auto_precondition` (the
+        (:class:`numerics.precondition.Preconditioner`).  ``auto``: :func:`auto_precondition` (the
         multigrid, except the LU on plate-like designs under :data:`GMG_MIN_FILL` solid and on
         small models).
     nu_mps : float
@@ -273,7 +274,7 @@ def auto_precondition(model: VoxelModel) -> str:
 
     *[decision]*, by measurement (2026-12-15, 2 threads, Newton to 1e-4 at 1x along an IESO
     sequence of 8 % removals, ``benchmarks/hmps_solvers.py --sequence``, RESULTS.md): the
-    multigrid, except on plate-like models (at most :data:`numerics.stiffness.THIN` voxels thick)
+    multigrid, except on plate-like models (at most :data:`numerics.precondition.THIN` voxels thick)
     less than :data:`GMG_MIN_FILL` solid and on models of at most
     :data:`numerics.multigrid.COARSEST_DOFS` free DOFs, where ``K_0``'s sparse LU is cheaper.
     Full beam, multigrid / LU: 0.55 / 3.05 s solid, 0.92 / 1.49 s at fill 0.69, 1.73 / 2.61 s
@@ -304,7 +305,7 @@ def judge_precondition(model: VoxelModel) -> str:
     and eigenvalue solves where they do not take the Newton multigrid bound to the tangent
     (:data:`optimize.stability.TANGENT_MULTIGRID`: 3D designs under :data:`GMG_MIN_FILL_3D`
     solid, plates, or with that switch off): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
-    solid, else :class:`numerics.stiffness.Preconditioner`'s ``auto`` (LU on plate-like models,
+    solid, else :class:`numerics.precondition.Preconditioner`'s ``auto`` (LU on plate-like models,
     AMG in 3D).  The multigrid keeps the coarse grids' stiffness where the design is dense and
     loses thin members where it is not (as in :func:`auto_precondition`, at another crossover:
     these solves are on ``K_0``, preconditioned CG and LOBPCG, not Newton's)."""
@@ -466,7 +467,7 @@ class HMPSBackend:
         return lat
 
     def preconditioner(self, model: VoxelModel) -> Preconditioner:
-        """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`numerics.stiffness.Preconditioner`;
+        """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`numerics.precondition.Preconditioner`;
         cached for the last model seen): what the stability judgement's eigenvalue and rate
         solves and the arc length precondition with."""
         held = self._held_preconditioner()

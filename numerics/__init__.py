@@ -4,11 +4,12 @@
 and ``fem_reference`` (which never import each other) <- ``optimize`` <- ``validation``.
 
 * :mod:`numerics.stiffness`: the small-strain hexahedral stiffness ``K_0`` of a design (assembled,
-  or as a product: ``StiffnessOperator``), its DOF
-  numbering, rigid-body modes, and its inverse as a preconditioner (sparse LU, pyamg's smoothed
-  aggregation, seeded; the voxel multigrid);
+  or as a product: ``StiffnessOperator``), its DOF numbering, rigid-body modes and pyamg's
+  smoothed-aggregation hierarchy (seeded);
 * :mod:`numerics.multigrid`: the geometric multigrid on the voxel grid (Chebyshev smoothing,
   Galerkin coarse grids; numba kernels);
+* :mod:`numerics.precondition`: ``K_0^-1`` as a preconditioner, chosen by the model's shape
+  and size (sparse LU, one AMG V-cycle, one multigrid V-cycle), and reused across designs;
 * :mod:`numerics.eigen`: the lowest eigenpairs of a pencil by LOBPCG from a seeded start (the
   stability judgement's tangent modes, the HMPS arc length's bifurcation test);
 * :mod:`numerics.corners`: the exact Jacobians of the voxels' trilinear maps at their corners

@@ -3,11 +3,11 @@
 The DOF numbering of a model's active nodes (:class:`Dofs`, the FEM reference's), the linear
 hexahedron stiffness of a cubic voxel in closed form (:func:`hex8_stiffness`, 2 x 2 x 2 Gauss;
 the FEM reference computes the same matrix with scikit-fem and a test holds them equal), its
-assembly on the free DOFs (:func:`stiffness_free`, numpy) and its inverse as a preconditioner
-(:class:`Preconditioner`: a sparse LU, or one smoothed-aggregation AMG V-cycle with the
-rigid-body modes).  HMPS's Newton-Krylov solve (:mod:`hmps.newton`) and the stability
-judgement's eigenvalue and rate solves precondition with it: ``hmps`` and ``fem_reference``
-never import each other, so the piece lives here.  pyamg is imported only where AMG is used.
+assembly on the free DOFs (:func:`stiffness_free`, numpy), as a product (:class:`StiffnessOperator`, numba), and the
+smoothed-aggregation AMG hierarchy with the rigid-body modes (:func:`amg_hierarchy`).  Its
+inverse as a preconditioner is :mod:`numerics.precondition`'s.  ``hmps`` and
+``fem_reference`` never import each other, so the piece lives here.  pyamg is imported only
+where AMG is used.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import functools
 import itertools
 import logging
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,16 +32,6 @@ OFFSETS = np.array(list(itertools.product((-1, 0, 1), repeat=3)), dtype=np.int64
 #: Gauss abscissae of the 2-point rule on [0, 1]: 1/2 -+ 1/(2 sqrt 3) (exact for the
 #: bilinear-in-each-direction integrands of a trilinear hexahedron's stiffness).
 GAUSS_01 = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
-#: A sparse LU for models at most this many voxels thick in some direction (plate-like: little
-#: fill), else one AMG V-cycle when the model has more than :data:`AMG_MIN_DOFS` free DOFs.
-#: Measured (one thread, 2026-12-15): full beam small design (184 x 60 x 2, 14 628 DOFs) at
-#: 4 000x, LU 0.2 s + LOBPCG 59 iterations 2.4 s, AMG 197 iterations 10.3 s; solid corner
-#: block at scale 0.3 (28 x 9 x 28, 24 150 DOFs) at 10 000x, LU 7.6 s + LOBPCG 111 iterations
-#: 21.6 s, AMG setup 2.8 s + 113 iterations 10.0 s (3D fill makes each LU solve dearer than a
-#: V-cycle; the iteration counts are the same), and SuperLU did not finish the half block
-#: (113 520 DOFs) in 220 s.
-THIN = 4
-AMG_MIN_DOFS = 5_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,113 +285,3 @@ def hex8_diagonal(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
     per_node = np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).reshape(model.node_shape + (3,)).astype(np.float64)
     return Ke[0, 0] * dofs.from_grid(per_node)
-
-
-class Preconditioner:
-    """``K_0^-1`` of a design: the inverse of its small-strain stiffness on the free DOFs.
-
-    Parameters
-    ----------
-    model : VoxelModel
-    kind : {"auto", "lu", "amg", "gmg"}
-        ``auto``: AMG for models thicker than :data:`THIN` voxels in every direction with more
-        than :data:`AMG_MIN_DOFS` free DOFs, a sparse LU otherwise; ``gmg``: one V-cycle of the
-        voxel multigrid (:class:`numerics.multigrid.VoxelMultigrid`) on ``K_0``.
-
-    Attributes
-    ----------
-    dofs : Dofs
-    K0 : scipy.sparse.csr_matrix, shape (n, n)
-        The stiffness [N/m].
-    kind : str
-        ``"lu"``, ``"amg"`` or ``"gmg"`` (resolved).
-    setup_s : float
-        Assembly and factorisation / hierarchy time [s].
-
-    Raises
-    ------
-    ValueError
-        If the stiffness is singular (a mechanism: a part the supports do not hold).
-    """
-
-    def __init__(self, model: VoxelModel, kind: str = "auto") -> None:
-        if kind not in ("auto", "lu", "amg", "gmg"):
-            raise ValueError(f"the preconditioner must be 'auto', 'lu', 'amg' or 'gmg', got {kind!r}")
-        t0 = time.perf_counter()
-        self.model = model
-        self.dofs = dofs_of(model)
-        self.n = self.dofs.n_free
-        self.K0 = stiffness_free(model, self.dofs)
-        if kind == "auto":
-            kind = "amg" if min(model.shape) > THIN and self.n > AMG_MIN_DOFS else "lu"
-        self.kind = kind
-        if kind == "lu":
-            try:
-                self._lu = scipy.sparse.linalg.splu(self.K0.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-            except RuntimeError as exc:
-                raise ValueError(f"{model.name}: the small-strain stiffness is singular ({exc}): a part the supports do not hold") from None
-            self._apply = self._lu.solve
-        elif kind == "gmg":
-            from .multigrid import VoxelMultigrid  # it builds on this module
-
-            K0 = self.K0
-            self._mg = VoxelMultigrid(model, self.dofs, operator=lambda v: K0 @ v)
-            self._apply = self._mg.solve
-        else:
-            # on K0 itself, not a scaled copy: a V-cycle is scale-invariant (its smoothers and the
-            # theta = 0 strength), and the copy was 0.8 GB of the full block's 4.3 GB peak
-            cycle = amg_hierarchy(self.K0, rigid_body_modes(model, self.dofs)).aspreconditioner(cycle="V")
-            self._apply = lambda x: cycle @ x
-        self.setup_s = time.perf_counter() - t0
-        log.debug("%s: K0^-1 by %s, %d DOFs, %.2f s", model.name, kind, self.n, self.setup_s)
-
-    def solve(self, r: np.ndarray) -> np.ndarray:
-        """``K_0^-1 r`` (exact for ``lu``, one V-cycle for ``amg``), ``r`` of shape (n,) [N] -> [m]."""
-        return self._apply(np.ascontiguousarray(r, dtype=np.float64))
-
-    def operator(self) -> scipy.sparse.linalg.LinearOperator:
-        """:meth:`solve` as a scipy LinearOperator."""
-        return scipy.sparse.linalg.LinearOperator((self.n, self.n), matvec=lambda x: self.solve(np.ravel(x)), dtype=np.float64)
-
-
-class AdaptedPreconditioner:
-    """Another design's ``K_0^-1`` applied to this one: a preconditioner reused across designs.
-
-    A design change of a few per cent of the voxels changes ``K_0`` little, so the factorisation
-    (or AMG hierarchy) of the design before it is a good preconditioner still, and costs
-    nothing to set up.  Free DOFs of both designs are mapped onto ``base``'s numbering; DOFs
-    only this design has are scaled by the inverse diagonal of its ``K_0`` (the hex8 diagonal
-    entry times the solid voxels at the node); DOFs only ``base`` has get zero.
-
-    Parameters
-    ----------
-    base : Preconditioner
-    model : VoxelModel
-        This design (same voxel grid as ``base.model``).
-    """
-
-    def __init__(self, base: Preconditioner, model: VoxelModel) -> None:
-        if base.model.shape != model.shape:
-            raise ValueError(f"a preconditioner of grid {base.model.shape} cannot serve a model of grid {model.shape}")
-        t0 = time.perf_counter()
-        self.base = base
-        self.model = model
-        self.dofs = dofs_of(model)
-        self.n = self.dofs.n_free
-        self.kind = base.kind + " (reused)"
-        flat = np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,))
-        in_base = np.full(model.n_nodes * 3, -1, dtype=np.int64)
-        in_base[base.dofs.from_grid(flat)] = np.arange(base.n)
-        self._to_base = in_base[self.dofs.from_grid(flat)]  # (n,) index in base, -1 if absent there
-        self._mapped = self._to_base >= 0
-        self._inv_diag = 1.0 / hex8_diagonal(model, self.dofs)
-        self.setup_s = time.perf_counter() - t0
-
-    def solve(self, r: np.ndarray) -> np.ndarray:
-        """Approximately ``K_0^-1 r`` for this design, ``r`` of shape (n,) [N] -> [m]."""
-        y = np.zeros(self.base.n)
-        y[self._to_base[self._mapped]] = r[self._mapped]
-        z = self.base.solve(y)
-        out = r * self._inv_diag
-        out[self._mapped] = z[self._to_base[self._mapped]]
-        return out

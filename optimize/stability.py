@@ -41,7 +41,7 @@ The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's ta
 state (HMPS: the exact Hessian of its energy, the linearised force pass; fem-tl: its
 assembled tangent), ``K_0`` the linear hex8 stiffness of the same voxels, which is also the
 LOBPCG preconditioner (``K_0^-1``, one sparse LU or AMG hierarchy per design, shared with
-HMPS's Newton-Krylov solves: :class:`numerics.stiffness.Preconditioner`).  ``mu = 1`` is the linear FEM
+HMPS's Newton-Krylov solves: :class:`numerics.precondition.Preconditioner`).  ``mu = 1`` is the linear FEM
 stiffness, ``mu = 0`` a singular tangent.  For HMPS the lowest values at small loads are
 ~0.09 (E_art = 0.1 E): the particle modes that only the oscillation-suppression term
 stiffens, which do not change with the load; a buckling mode falls through them towards
@@ -66,7 +66,8 @@ from voxel.model import VoxelModel
 from voxel.response import Response
 from numerics.corners import min_jacobian, min_stretch  # noqa: F401  (re-exported: the judgement's inversion and stretch tests)
 from numerics.eigen import lowest_eigenpairs, start_block
-from numerics.stiffness import THIN, Preconditioner, StiffnessOperator, hex8_stiffness
+from numerics.precondition import THIN, Preconditioner
+from numerics.stiffness import StiffnessOperator, hex8_stiffness
 from numerics.threads import one_blas_thread
 
 log = logging.getLogger(__name__)
@@ -139,7 +140,7 @@ RATE_WARM = True
 #: from the same random start: LOBPCG 54 iterations, 9.9 s, against K_0's AMG 135 iterations,
 #: 58 s (eigenvalues 0.072488 and 0.072475); the rates tie (41 iterations, 6.7 s, against 16,
 #: 7.1 s) and K_0's AMG hierarchy (14-18 s a design) is not built.  3D models only (more than
-#: :data:`numerics.stiffness.THIN` voxels in every direction): plates keep ``K_0``'s sparse LU.
+#: :data:`numerics.precondition.THIN` voxels in every direction): plates keep ``K_0``'s sparse LU.
 TANGENT_MULTIGRID = True
 #: Load fraction of the linear probe (the reference stiffness of :data:`SOFT` and the
 #: extrapolation of the first ramp step): a linear solve, so any small value gives the same.
@@ -258,7 +259,7 @@ def _blas_limit() -> Any:
     return one_blas_thread() if ONE_BLAS_THREAD else contextlib.nullcontext()
 
 
-#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`numerics.stiffness.Preconditioner`
+#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`numerics.precondition.Preconditioner`
 #: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why;
 #: with HMPS on 3D designs its Newton multigrid bound to the state's tangent where its solves take
 #: one, :data:`TANGENT_MULTIGRID`, else :func:`hmps.solver.judge_precondition`).
@@ -306,7 +307,7 @@ class TangentModes:
         How the eigenvalue, rate and linear solves are preconditioned.  ``tangent``: one V-cycle
         of the backend's own Newton multigrid (``backend.tangent_multigrid(model)``) with its
         fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
-        ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`numerics.stiffness.Preconditioner`).
+        ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`numerics.precondition.Preconditioner`).
         ``auto``: ``tangent`` on 3D models where the backend's static solves take the
         multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else
         the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its Newton

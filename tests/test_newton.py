@@ -13,7 +13,8 @@ from hmps.newton import MAX_NEGATIVE, newton_krylov
 from optimize.stability import judge_path, load_point
 from voxel import STEEL
 from voxel.problems import arch, cantilever, clamped_beam
-from numerics.stiffness import Preconditioner, dofs_of, hex8_diagonal, hex8_stiffness, stiffness_free
+from numerics.precondition import Preconditioner
+from numerics.stiffness import dofs_of, hex8_diagonal, hex8_stiffness, stiffness_free
 
 from .conftest import model_from_solid
 

@@ -98,7 +98,7 @@ class SharedPreconditioner(Protocol):
     judgement's linear solves may share."""
 
     def preconditioner(self, model: VoxelModel) -> Any:
-        """The backend's ``K_0^-1`` of ``model`` (a :class:`numerics.stiffness.Preconditioner`)."""
+        """The backend's ``K_0^-1`` of ``model`` (a :class:`numerics.precondition.Preconditioner`)."""
         ...
 
 
