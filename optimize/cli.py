@@ -37,18 +37,12 @@ from voxel.inp import STEPS, write_inp
 from voxel.model import KIND_NAMES, VoxelModel
 
 from . import runfolder
-from .faults import EXIT_IO_ERROR, EXIT_SOLVER_FAILURE, RunFailure, StopOnSignal, remedy, solver_failure_types
+from .faults import (EXIT_IO_ERROR, EXIT_NO_STABLE_DESIGN, EXIT_NOT_CERTIFIED, EXIT_SOLVER_FAILURE,  # noqa: F401  (the exit
+                     EXIT_USER_ERROR, RunFailure, RunIOError, StopOnSignal, exit_status, remedy, solver_failure_types)  # statuses, re-exported)
 from .registry import BACKENDS, BackendError, backend_from_config
 from .runfolder import RunFolderError
 
 log = logging.getLogger(__name__)
-
-EXIT_USER_ERROR = 2
-#: ``run``/``resume``: the run judged every design and none at the target carries the design load.
-EXIT_NO_STABLE_DESIGN = 3
-#: ``run``/``resume``/``certify``: the certificate says the design fails before its design load.
-EXIT_NOT_CERTIFIED = 4
-
 
 def _n(k: int) -> str:
     """Integer with a space as the thousands separator: 22 080."""
@@ -335,10 +329,6 @@ def _step_line(rec) -> str:  # noqa: ANN001
     )
 
 
-class RunIOError(RuntimeError):
-    """A file of a run could not be written or read (a full disk, a permission)."""
-
-
 def _run(opt, estimate: int) -> int:  # noqa: ANN001
     """Step ``opt`` to its end under the signal handlers; the exit status."""
     from tqdm import tqdm
@@ -609,32 +599,6 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             print(f"error: {known[1]}", file=sys.stderr)
             return known[0]
-
-
-def exit_status(exc: BaseException, io_status: int = EXIT_USER_ERROR) -> tuple[int, str] | None:
-    """The exit status and the one-line ``error:`` text of an exception a command ends with,
-    shared by ``hmps-topopt`` and ``hmps-validate``; None for an unexpected one (a bug: its
-    traceback is shown).
-
-    2 a usage or input error; 5 a solver failure (a run's :class:`~optimize.faults.RunFailure`,
-    or an analysis without a result), or out of memory; 6 a run's file that could not be
-    written; ``io_status`` an ``OSError`` elsewhere (``hmps-topopt``: a file the user named, 2;
-    ``hmps-validate``: a study's own files, 6)."""
-    if isinstance(exc, RunFailure):
-        status, text = EXIT_SOLVER_FAILURE, str(exc)
-    elif isinstance(exc, RunIOError):
-        status, text = EXIT_IO_ERROR, str(exc)
-    elif isinstance(exc, solver_failure_types()):  # before ValueError (FEMError is one)
-        status, text = EXIT_SOLVER_FAILURE, f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}"
-    elif isinstance(exc, MemoryError):
-        status, text = EXIT_SOLVER_FAILURE, f"out of memory; {remedy(exc)}"
-    elif isinstance(exc, (ConfigError, BackendError, RunFolderError, ValueError)):
-        status, text = EXIT_USER_ERROR, str(exc)
-    elif isinstance(exc, OSError):
-        status, text = io_status, str(exc)
-    else:
-        return None
-    return status, " ".join(text.split())  # one line, whatever the exception text holds
 
 
 @contextlib.contextmanager

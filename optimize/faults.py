@@ -1,4 +1,5 @@
-"""Faults during an analysis or a run: what counts as a solver failure, its remedy, and signals.
+"""Faults during an analysis or a run: what counts as a solver failure, its remedy, signals,
+and the exit status a command ends with (:func:`exit_status`, the one table of them).
 
 A *solver failure* is an analysis that ends without a result: HMPS's explicit dynamics blew
 up (:class:`hmps.HMPSDivergence`), the FEM system is singular (:class:`fem_reference.FEMError`),
@@ -24,10 +25,26 @@ from typing import Any
 
 import numpy as np
 
+from voxel.config import ConfigError
+from .registry import BackendError
+from .runfolder import RunFolderError
+
 log = logging.getLogger(__name__)
 
+#: A usage or input error: a bad option, configuration, design file or run folder.
+EXIT_USER_ERROR = 2
+#: ``run``/``resume``: the run judged every design and none at the target carries the design load.
+EXIT_NO_STABLE_DESIGN = 3
+#: ``run``/``resume``/``certify``: the certificate says the design fails before its design load.
+EXIT_NOT_CERTIFIED = 4
+#: An analysis without a result (:func:`solver_failure_types`), or out of memory.
 EXIT_SOLVER_FAILURE = 5
+#: A run's file that could not be written or read.
 EXIT_IO_ERROR = 6
+
+
+class RunIOError(RuntimeError):
+    """A file of a run could not be written or read (a full disk, a permission)."""
 
 
 def solver_failure_types() -> tuple[type[BaseException], ...]:
@@ -144,5 +161,31 @@ class StopOnSignal(_SignalHandlers):
         log.warning("%s received: the run stops after the current analysis (send it again to stop at once)", signal.Signals(signum).name)
 
 
+def exit_status(exc: BaseException, io_status: int = EXIT_USER_ERROR) -> tuple[int, str] | None:
+    """The exit status and the one-line ``error:`` text of an exception a command ends with,
+    shared by ``hmps-topopt`` and ``hmps-validate``; None for an unexpected one (a bug: its
+    traceback is shown).
 
-__all__ = ["EXIT_IO_ERROR", "EXIT_SOLVER_FAILURE", "RunFailure", "StopOnSignal", "remedy", "resumable", "solver_failure_types"]
+    2 a usage or input error; 5 a solver failure (a run's :class:`~optimize.faults.RunFailure`,
+    or an analysis without a result), or out of memory; 6 a run's file that could not be
+    written; ``io_status`` an ``OSError`` elsewhere (``hmps-topopt``: a file the user named, 2;
+    ``hmps-validate``: a study's own files, 6)."""
+    if isinstance(exc, RunFailure):
+        status, text = EXIT_SOLVER_FAILURE, str(exc)
+    elif isinstance(exc, RunIOError):
+        status, text = EXIT_IO_ERROR, str(exc)
+    elif isinstance(exc, solver_failure_types()):  # before ValueError (FEMError is one)
+        status, text = EXIT_SOLVER_FAILURE, f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}"
+    elif isinstance(exc, MemoryError):
+        status, text = EXIT_SOLVER_FAILURE, f"out of memory; {remedy(exc)}"
+    elif isinstance(exc, (ConfigError, BackendError, RunFolderError, ValueError)):
+        status, text = EXIT_USER_ERROR, str(exc)
+    elif isinstance(exc, OSError):
+        status, text = io_status, str(exc)
+    else:
+        return None
+    return status, " ".join(text.split())  # one line, whatever the exception text holds
+
+
+__all__ = ["EXIT_IO_ERROR", "EXIT_NOT_CERTIFIED", "EXIT_NO_STABLE_DESIGN", "EXIT_SOLVER_FAILURE", "EXIT_USER_ERROR",
+           "RunFailure", "RunIOError", "StopOnSignal", "exit_status", "remedy", "resumable", "solver_failure_types"]

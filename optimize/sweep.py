@@ -247,7 +247,7 @@ def run_point(config_text: str, folder: str) -> dict[str, Any]:
     result: what a Dask worker is given."""
     from voxel.config import load_text
 
-    from .cli import exit_status
+    from .faults import exit_status
     from .driver import run_in_folder
 
     folder_p = Path(folder)

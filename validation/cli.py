@@ -78,8 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             print(f"error: --keep: {exc}", file=sys.stderr)
             return 2
-    from optimize.cli import console, exit_status
-    from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal
+    from optimize.cli import console
+    from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal, exit_status
 
     client = None
     with console(), RaiseOnSignal():
