@@ -40,7 +40,7 @@ HERE = Path(__file__).parent
 
 def main() -> int:
     design = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "eigen_start" / "half_block_case2_step56.npz"
-    alpha = 7500.0  # the run's load factor: Case 2's 30 000x x 0.5^2 (validation.paper.block_load_scale)
+    alpha = 7500.0  # the run's load factor: Case 2's 30 000x x 0.5^2 (validation.cases.block_load_scale)
     cfg = load_text(case_text("corner_block", 0.5, 4, alpha, 50), "<half block, case 2>")
     model = cfg.build_model()
     m = model.with_solid(io.load_design(design, model).solid)

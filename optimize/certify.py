@@ -22,7 +22,6 @@ as "none up to" that load, and the margin as at least ``max_ratio``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import time
@@ -219,7 +218,7 @@ def certify(
     log.info("%s", text)
     if out is not None:
         out = Path(out)
-        io.atomic_write_text(out / "certificate.json", json.dumps(_jsonable(asdict(cert)), indent=1, allow_nan=False))
+        io.atomic_write_json(out / "certificate.json", asdict(cert))
         _plot(cert, out / "certificate.png")
     return cert
 
@@ -249,19 +248,6 @@ _FIELD_TYPES: dict[str, Any] = {
     "curves": lambda v: isinstance(v, dict) and all(isinstance(k, str) and _curve(x) for k, x in v.items()),
     "hmps_arc_length": _opt(lambda v: isinstance(v, str)), "hmps_arc_length_factor": _opt(_num),
 }
-
-
-def _jsonable(x: Any) -> Any:
-    """Strict JSON: non-finite floats as null."""
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def _plot(cert: Certificate, path: Path) -> Path:

@@ -39,7 +39,7 @@ from voxel.model import KIND_NAMES, VoxelModel
 from . import runfolder
 from .faults import (EXIT_IO_ERROR, EXIT_NO_STABLE_DESIGN, EXIT_NOT_CERTIFIED, EXIT_SOLVER_FAILURE,  # noqa: F401  (the exit
                      EXIT_USER_ERROR, RunFailure, RunIOError, StopOnSignal, exit_status, remedy, solver_failure_types)  # statuses, re-exported)
-from .registry import BACKENDS, BackendError, backend_from_config
+from .registry import BACKENDS, backend_from_config
 from .runfolder import RunFolderError
 
 log = logging.getLogger(__name__)

@@ -9,14 +9,29 @@ paper study's block from the full domain, the initial-shape study's one-hour ful
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable, Protocol
 
 from .rules import removal_count
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .driver import CAIESO
 
-Stop = Callable[["CAIESO"], str]
+class RunProgress(Protocol):
+    """What a stop rule reads of a run (:class:`optimize.driver.CAIESO` has it)."""
+
+    #: The next step's number (steps done so far).
+    step: int
+    #: Seconds the finished steps took, by phase ("analysis", "update", "output"; resumed
+    #: steps included).
+    times: dict[str, float]
+    #: Whether the design has reached the target volume.
+    reached_target: bool
+    #: Design voxels of the start, and at the target volume.
+    n_design: int
+    n_target: int
+    #: The run's ``[optimizer]`` table (its removal rate and mode).
+    opt: Any
+
+
+Stop = Callable[[RunProgress], str]
 
 #: The stop reason :func:`within` gives a run, as its start (studies and pictures tell such a run by it).
 BUDGET_STOP = "the run's time budget spent"
@@ -30,7 +45,7 @@ def from_full_budget(steps: int) -> Stop:
     usual."""
     plain: dict[str, int] = {}
 
-    def stop(opt: CAIESO) -> str:
+    def stop(opt: RunProgress) -> str:
         if opt.reached_target:
             return ""
         if "k" not in plain:
@@ -52,7 +67,7 @@ def within(budget_s: float | None, stop: Stop | None = None) -> Stop | None:
     if not budget_s:
         return stop
 
-    def both(opt: CAIESO) -> str:
+    def both(opt: RunProgress) -> str:
         spent = sum(opt.times.values())
         if spent >= budget_s:
             return f"{BUDGET_STOP}: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} s)"
@@ -72,7 +87,7 @@ def from_config(opt: Any, stop_when: Stop | None = None) -> Stop | None:
     rules = [s for s in (from_full_budget(opt.steps) if opt.stop_unreached else None, stop_when) if s is not None]
     inner: Stop | None = None
     if rules:
-        def inner(run: CAIESO) -> str:
+        def inner(run: RunProgress) -> str:
             for s in rules:
                 reason = s(run)
                 if reason:

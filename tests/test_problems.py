@@ -10,7 +10,8 @@ import pytest
 
 from voxel import DESIGN, FIXED_SOLID, STEEL
 from voxel.model import AXES, mirror_field
-from voxel.problems import PROBLEMS, build_model, cantilever, clamped_beam, corner_block
+from voxel.problems import cantilever, clamped_beam, corner_block
+from voxel.registry import PROBLEMS, build_model
 
 
 def _loaded(m):
@@ -182,7 +183,7 @@ def test_a_problem_type_is_added_in_one_place() -> None:
     # registry entry; a new problem with its own hooks (here a beam whose one key is a depth)
     # parses, builds, shows and writes back without touching voxel/config.py
     from voxel.config import dumps, load_text
-    from voxel.problems import Problem, register
+    from voxel.registry import Problem, register
 
     @dataclasses.dataclass(frozen=True)
     class Deep:

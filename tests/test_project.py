@@ -58,3 +58,56 @@ def test_each_layer_imports_only_the_layers_before_it() -> None:
                     if top in LAYERS and top != pkg and top not in allowed:
                         bad.append(f"{path.relative_to(ROOT)} imports {name}")
     assert not bad, bad
+
+
+def _module_imports() -> dict[str, set[str]]:
+    """Each module of the packages and the modules of the packages it imports anywhere in its
+    file (at the top, inside a function, or for type checking only)."""
+    import ast
+
+    files = {f"{pkg}.{path.stem}": path for pkg in LAYERS for path in sorted((ROOT / pkg).glob("*.py")) if path.stem != "__init__"}
+    graph: dict[str, set[str]] = {}
+    for mod, path in files.items():
+        pkg = mod.split(".")[0]
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or "" if node.level == 0 else ".".join(filter(None, (pkg, node.module)))
+                deps.add(base)
+                deps.update(f"{base}.{a.name}" for a in node.names)  # from . import box
+            elif isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+        graph[mod] = {d for d in deps if d in files and d != mod}
+    return graph
+
+
+def test_no_module_imports_one_that_imports_it_back() -> None:
+    # an import circle between files, even through a lazy or a type-checking import, is a knot
+    # a reader must untie to know what a file owns: each strongly connected set of more than
+    # one module is reported (Tarjan's algorithm)
+    graph = _module_imports()
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    circles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = stack[stack.index(v):]
+            del stack[stack.index(v):]
+            if len(part) > 1:
+                circles.append(sorted(part))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert not circles, circles
+    assert len(graph) > 60  # the walk saw the packages' files (a typo in LAYERS would pass vacuously)

@@ -23,7 +23,8 @@ from fem_reference import LinearFEMBackend, TotalLagrangianBackend
 from voxel.config import load_text
 from voxel.inp import write_inp
 from voxel.model import VoxelModel
-from voxel.problems import STEEL, build_model
+from voxel.model import STEEL
+from voxel.registry import build_model
 
 from .checks import StudyResult, at_most, info
 

@@ -299,3 +299,15 @@ def small_design_of(choice: PadChoice, folder: Path, ahead: bool = False) -> Vox
     """The small design the rule chose (reloaded from ``folder/small-pad{w}``; ``ahead``: see :func:`small_design`)."""
     return small_design(choice.problem, choice.scale, choice.width, Path(folder) / f"small-pad{choice.width}", resume=True, ahead=ahead)
 
+
+def block_load_scale(scale: float) -> float:
+    """The factor on the paper's 3D load factors at model ``scale``: ``scale^2``.
+
+    ``scale`` shrinks the block at a fixed voxel size l0 and the same 25 N, so the paper's
+    10 000x on a half-size block would be 4x its nominal stress (load over area, ~ L^2) and 4x
+    its buckling load (P_cr ~ E I / L^2 ~ L^2): the cases keep the paper's stress and its ratio
+    to buckling at ``scale^2`` times its factors (half scale: 2 500x and 7 500x).  Measured
+    at half scale with the literal factors (benchmarks/RESULTS.md): the small design fails at
+    2 253x, so 10 000x there is 4.4x its failure and 30 000x 13x.
+    """
+    return float(scale) ** 2

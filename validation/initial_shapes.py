@@ -7,7 +7,7 @@ run is certified by HMPS and FEM-TL (the run's own certificate).
 
 * **Loads**: the pad is the one the paper-reproduction rule picks for the paper's largest load,
   60 000x times ``scale^2`` on a smaller block (the same stress,
-  :func:`validation.paper.block_load_scale`; :func:`validation.cases.choose_pad`: the narrowest pad
+  :func:`validation.cases.block_load_scale`; :func:`validation.cases.choose_pad`: the narrowest pad
   whose material stays sound, smallest principal stretch >= 0.8 on the solid block).  The small
   design is made with that pad and judged (its failure load ``F_s``).  The runs' loads then follow
   the scale's ``loads`` rule:
@@ -52,9 +52,8 @@ from voxel import io
 from voxel.config import load_text
 from voxel.model import DESIGN, VoxelModel
 
-from .cases import CA_RUN, MIN_STRETCH, RATE, VOLUME, choose_pad, failure_load, model_text, small_design_of
-from .checks import StudyResult, at_least, info
-from .paper import _certified, block_load_scale
+from .cases import CA_RUN, MIN_STRETCH, RATE, VOLUME, block_load_scale, choose_pad, failure_load, model_text, small_design_of
+from .checks import StudyResult, at_least, certified_run, info
 from .topology import design_iou
 
 log = logging.getLogger(__name__)
@@ -207,7 +206,7 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
             run = runs[(start, alpha)]
             key = f"{start}@{alpha:.0f}"
             cut = st["budget_s"] is not None and budget_stopped(run)
-            _certified(res, f"{where} from {start} at {label}", run, alpha, key,  # the hour ended first: what it reached is measured, no verdict on the method
+            certified_run(res, f"{where} from {start} at {label}", run, alpha, key,  # the hour ended first: what it reached is measured, no verdict on the method
                        cut_short="the run stopped at its 1-h budget before a design at the target carried the load: a measurement of the cost, not a verdict" if cut else "")
             if cut:
                 res.data[key]["stop"] = run.stop_reason

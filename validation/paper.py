@@ -62,9 +62,9 @@ from voxel.config import load_text
 from voxel.model import VoxelModel
 
 from . import protocol
-from .cases import (CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, SMALL, VOLUME, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_job,
+from .cases import (CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, SMALL, VOLUME, block_load_scale, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_job,
                     small_design_of)
-from .checks import StudyResult, at_least, at_most, info
+from .checks import StudyResult, at_least, at_most, certified_run, info
 from .executor import CallJob, PendingRun, RunJob
 from .snapthrough import compare
 
@@ -224,7 +224,7 @@ def _beam(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, r
         alpha = ratio * F
         run = _run(_beam_case_job(cfg, base, case, pad.width, alpha, small), resume=resume)
         runs[case] = (run, alpha)
-        _certified(res, f"{where} {case} ({ratio:.3f}x = {alpha:.5g}x), CA-IESO {cfg['steps'][case]} steps", run, alpha, f"beam_{case}")
+        certified_run(res, f"{where} {case} ({ratio:.3f}x = {alpha:.5g}x), CA-IESO {cfg['steps'][case]} steps", run, alpha, f"beam_{case}")
         if run.best is not None:
             d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
             st, det, _ = pad_stretch(d, alpha)
@@ -256,7 +256,6 @@ def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: 
     """:func:`validation.protocol.account` of the small design, kept in ``path`` (with ``resume`` a
     record there of the same design, ladder and (e) is reused: the paper protocol's 10 000-step
     solves are the study's longest part after the CA-IESO runs)."""
-    import json
 
     if resume:
         saved = _saved_protocol(small, s, cfg, F, path)
@@ -266,9 +265,7 @@ def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: 
     t = time.perf_counter()
     acc = protocol.account(small, s, fractions=cfg["ladder"], uniform=cfg["uniform"], judged=F)
     acc["seconds"] = time.perf_counter() - t
-    from .report import _strict
-
-    io.atomic_write_text(path, json.dumps({"key": key, "account": _strict(acc)}, indent=1))
+    io.atomic_write_json(path, {"key": key, "account": acc})
     return acc
 
 
@@ -281,7 +278,6 @@ def _protocol_key(small: VoxelModel, s: float, cfg: dict[str, Any], F: float) ->
 
 def _saved_protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path) -> dict[str, Any] | None:
     """The protocol section kept in ``path`` for this design and settings, or None."""
-    import json
 
     if not path.exists():
         return None
@@ -298,76 +294,7 @@ def _small_run() -> str:
     return SMALL.format(volume=VOLUME["clamped_beam"])
 
 
-def _certified(res: StudyResult, what: str, run: CAIESO, alpha: float, key: str, cut_short: str = "") -> None:
-    """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS and by FEM.
-
-    ``cut_short``: why the run was stopped before its budget of steps (a study's time budget); a
-    run so stopped with no best design gets an info row with that reason instead of a failing check."""
-    cert = run.certificate
-    times = {"run_s": sum(run.times.values()), "judgement_s": run.times["analysis"], "steps": run.step}
-    if cert is None:
-        if cut_short and run.best is None:
-            res.checks.append(info(res.name, f"{what}: a design at the target that carries the load within its time budget", 0.0, 1.0, cut_short))
-        else:
-            res.checks.append(at_least(res.name, f"{what}: a design at the target that carries the load", 0.0, 1.0,
-                                       "the run judged every design on its loading path; none at the target carried the load"))
-        fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
-        stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
-        small_row = rf.smallest_stable(stable)
-        smallest = None if small_row is None else int(small_row["design_solid"])
-        res.data[key] = {"load_factor": alpha, "best_step": None, "designs_at_target": len(run.targets), "stable_at_target": 0,
-                         "best_failure_ratio": max(fails) / alpha if fails else None, "stable_designs": len(stable),
-                         "first_stable_step": int(stable[0]["step"]) if stable else None,
-                         "smallest_stable_volume": None if smallest is None else smallest / run.n_design, "smallest_stable_step": None if small_row is None else int(small_row["step"]),
-                         "target_volume": run.n_target / run.n_design} | times
-        if stable:
-            res.checks.append(info(res.name, f"{what}: smallest stable design's volume (step {res.data[key]['smallest_stable_step']}; the target {run.n_target / run.n_design:.3f})",
-                                   smallest / run.n_design, run.n_target / run.n_design, "the rule grows a failing design until it carries the load, then removes; the budget ended above the target"))
-        _run_time(res, what, run)
-        return
-    res.data[key] = {"load_factor": alpha, "best_step": run.best["step"], "compliance": run.best["compliance"], "designs_at_target": len(run.targets),
-                     "stable_at_target": sum(1 for t in run.targets if t.get("stable")), "certificate": cert.verdict, "margin": cert.margin,
-                     "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "hmps_snap": cert.hmps_snap_factor, "hmps_failure": cert.hmps_failure_factor,
-                     "fem_bifurcation": cert.fem_bifurcation_factor, "fem_limit": cert.fem_limit_factor, "certificate_s": sum(cert.seconds.values())} | times
-    if run.second_from is not None:  # the first start missed: say how near it came
-        row = rf.smallest_stable(rf.read_history(run.run / "history.csv"), run.second_from - 1)
-        res.data[key] |= {"second_from": run.second_from, "first_stop": run.first_stop, "target_volume": run.n_target / run.n_design,
-                          "first_smallest_stable_volume": None if row is None else int(row["design_solid"]) / run.n_design,
-                          "first_smallest_stable_step": None if row is None else int(row["step"])}
-        if row is not None:
-            res.checks.append(info(res.name, f"{what}: first start (steps 0-{run.second_from - 1}), no design at the target carried it; its smallest stable design's volume (step {row['step']}); "
-                                   f"the best is the second start's (load-to-support corridors, from step {run.second_from})",
-                                   int(row["design_solid"]) / run.n_design, run.n_target / run.n_design, "docs/optimize.md, the second start"))
-    # a margin equal to the search's top is a lower bound: no failure was found below it
-    def bound(m: float) -> str:
-        return f"; none up to {cert.max_ratio:g}x the load: a lower bound" if abs(m - cert.max_ratio) < 1e-9 else ""
-    res.checks.append(at_least(res.name, f"{what}: certified margin by HMPS (snap, imperfect model; bifurcation, perfect model{bound(cert.margin_hmps)})", cert.margin_hmps, 1.0,
-                               "the paper: a design evolved at a load does not snap at it (Fig. 6, 11)"))
-    res.checks.append(at_least(res.name, f"{what}: certified margin by FEM-TL (bifurcation, limit of the branch taken{bound(cert.margin_fem)})", cert.margin_fem, 1.0,
-                               "the independent check of the same design"))
-    _run_time(res, what, run)
-
-
-def _run_time(res: StudyResult, what: str, run: CAIESO) -> None:
-    """The info row of a run's time and its judging share (issue 23: each committed run's)."""
-    total = sum(run.times.values())
-    res.checks.append(info(res.name, f"{what}: run time [s] (judging share {run.times['analysis'] / max(total, 1e-9):.2f}), {run.step} analyses", total, total, "benchmarks/RESULTS.md"))
-
-
 # -- the block ---------------------------------------------------------------------------------
-def block_load_scale(scale: float) -> float:
-    """The factor on the paper's 3D load factors at model ``scale``: ``scale^2``.
-
-    ``scale`` shrinks the block at a fixed voxel size l0 and the same 25 N, so the paper's
-    10 000x on a half-size block would be 4x its nominal stress (load over area, ~ L^2) and 4x
-    its buckling load (P_cr ~ E I / L^2 ~ L^2): the cases keep the paper's stress and its ratio
-    to buckling at ``scale^2`` times its factors (half scale: 2 500x and 7 500x).  Measured
-    at half scale with the literal factors (benchmarks/RESULTS.md): the small design fails at
-    2 253x, so 10 000x there is 4.4x its failure and 30 000x 13x.
-    """
-    return float(scale) ** 2
-
-
 def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
     s = cfg["block"]
     f = block_load_scale(s)
@@ -392,7 +319,7 @@ def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, 
         job, alpha = _block_case_job(cfg, base, case, pad.width)
         run = _run(job, resume=resume)
         label = f"{alpha:.0f}x" + (f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else "")
-        _certified(res, f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
+        certified_run(res, f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
         if out is not None:
             from optimize.pictures import design_png
 

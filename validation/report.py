@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import datetime
-import json
-import math
 import os
 import platform
 import re
@@ -243,21 +241,8 @@ def write_report(results: list[StudyResult], scale: str, out: Path, wall: float 
     payload = {"scale": scale, "date": when, "machine": machine, "wall_s": wall,
                "studies": [{"name": r.name, "scale": r.scale, "date": r.date, "seconds": r.seconds, "figures": r.figures, "checks": [c.record() for c in r.checks], "data": r.data, "text": r.text} for r in results]}
     js = out / "results.json"
-    io.atomic_write_text(js, json.dumps(_strict(payload), indent=1, allow_nan=False))
+    io.atomic_write_json(js, payload)
     return md, js
-
-
-def _strict(o: Any) -> Any:  # noqa: ANN401
-    """JSON-ready: arrays as lists, NaN and infinity as null (strict JSON has neither)."""
-    if hasattr(o, "tolist"):
-        o = o.tolist()
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _strict(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_strict(v) for v in o]
-    return o
 
 
 def _label(results: list[StudyResult], scale: str) -> str:

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from .model import AXES, DESIGN, FIXED_SOLID, FIXED_VOID, Material, VoxelModel, mirror_field, node_counts, voxels_touching
-from .problems import Problem, pad_weights, register
+from .problems import pad_weights
 from .spec import toml_value
 
 log = logging.getLogger(__name__)
@@ -737,8 +737,5 @@ def _api_where(msg: str) -> str:
 REFERENCE = ("A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,\n"
              "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys\n"
              "and checks are in [problems.md](problems.md).")
-
-register(Problem("box", None, BoxParams, domain_shape, parser=parse, dumper=dumps, builder=build,
-                 describer=describe, origin=frame_origin, reference=REFERENCE))
 
 __all__ = ["Box", "BoxError", "BoxParams", "build", "describe", "domain_report", "domain_shape", "dumps", "parse"]

@@ -84,7 +84,7 @@ def is_file(value: str) -> bool:
 
 def shape_names(problem: str) -> tuple[str, ...]:
     """The named pre-cut shapes of a problem (none for the box and most problems)."""
-    from .problems import PROBLEMS
+    from .registry import PROBLEMS
 
     entry = PROBLEMS.get(problem)
     return tuple(entry.shapes) if entry is not None else ()
@@ -158,7 +158,7 @@ def read_start(value: str, model: VoxelModel, problem: str, origin: np.ndarray |
             solid, kind = _read_stl(path, model, np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)), "stl"
         where = str(path)
     else:
-        from .problems import PROBLEMS
+        from .registry import PROBLEMS
 
         shapes = PROBLEMS[problem].shapes if problem in PROBLEMS else {}
         if value not in shapes:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import tempfile
 import xml.sax.saxutils as saxutils
@@ -51,6 +52,25 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` atomically (UTF-8)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+
+
+def jsonable(obj: Any) -> Any:  # noqa: ANN401
+    """``obj`` as strict JSON holds it: numpy arrays and scalars as Python lists and numbers,
+    tuples as lists, NaN and infinity as null (strict JSON has neither)."""
+    if isinstance(obj, (np.ndarray, np.generic)):
+        obj = obj.tolist()
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    return obj
+
+
+def atomic_write_json(path: str | Path, obj: Any, indent: int = 1) -> None:  # noqa: ANN401
+    """Write ``obj`` to ``path`` atomically as strict JSON (:func:`jsonable`)."""
+    atomic_write_text(path, json.dumps(jsonable(obj), indent=indent, allow_nan=False))
 
 
 # -- VTU ----------------------------------------------------------------------------------
