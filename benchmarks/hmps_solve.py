@@ -21,7 +21,7 @@ from hmps import HMPSBackend
 from optimize import rules
 from voxel.problems import clamped_beam, corner_block
 
-REFERENCE = {1.0: 3.38358e-6, 18000.0: 979.359}  # FORMULATION §7, HMPS at residual 1e-8
+REFERENCE = {1.0: 3.38358e-6, 18000.0: 979.359}  # docs/formulation.md §7, HMPS at residual 1e-8
 
 
 def remove_lowest(model, energy: np.ndarray, fraction: float):  # noqa: ANN001, ANN201

@@ -120,7 +120,7 @@ class LinearHMPS:
 
     ``U = sum_i V_i (mu eps:eps + lam/2 tr(eps)^2) + sum_i c V_i sum_k w_k |du_k - H1_i r0_k|^2 / 2``,
     ``eps = sym H_i``, ``H_i = sum_k du_k (x) g_ik``, ``H1_i`` today's gradient (``U_art``'s), ``c = 3
-    E_art / S`` (FORMULATION.md §2, linearised)."""
+    E_art / S`` (docs/formulation.md §2, linearised)."""
 
     def __init__(self, lat, g: np.ndarray, E_art_ratio: float) -> None:  # noqa: ANN001
         self.lat = lat

@@ -1,4 +1,5 @@
-"""Voxel FEM reference (FORMULATION.md §3): linear and Total-Lagrangian hexahedra, arc-length."""
+"""Voxel FEM reference (docs/formulation.md §3): linear and Total-Lagrangian hexahedra,
+arc-length."""
 
 from .arclength import ArcLengthResult, Imperfection, buckled_limit_load, imperfect_model, limit_load
 from .assembly import FEMError

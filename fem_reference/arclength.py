@@ -1,4 +1,4 @@
-"""Limit loads by arc-length continuation of the Total-Lagrangian FEM (FORMULATION.md §3).
+"""Limit loads by arc-length continuation of the Total-Lagrangian FEM (docs/formulation.md §3).
 
 Crisfield's cylindrical arc-length method: each step moves a distance ``dl`` along the
 equilibrium path measured in displacement only, ``||Delta u|| = dl``.

@@ -1,4 +1,4 @@
-"""Linear (small-strain) voxel FEM, the ``fem-linear`` backend (FORMULATION.md §3).
+"""Linear (small-strain) voxel FEM, the ``fem-linear`` backend (docs/formulation.md §3).
 
 Trilinear hexahedra (scikit-fem ``ElementVector(ElementHex1)``, full 2 x 2 x 2 Gauss), one
 per solid voxel, the element matrix computed once and replicated

@@ -1,4 +1,5 @@
-"""Total-Lagrangian voxel FEM with St Venant-Kirchhoff, the ``fem-tl`` backend (FORMULATION.md §3).
+"""Total-Lagrangian voxel FEM with St Venant-Kirchhoff, the ``fem-tl`` backend
+(docs/formulation.md §3).
 
 Newton-Raphson with load increments: start with ``increments`` equal steps, halve an
 increment that diverges (up to ``max_cuts`` times), grow the next one by 1.5x after one

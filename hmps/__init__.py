@@ -1,5 +1,5 @@
-"""HMPS particle solver (FORMULATION.md §2): the lattice of particles on the voxel corners and its
-numba kernels; static equilibrium by Newton-Krylov on the HMPS energy, preconditioned by the
+"""HMPS particle solver (docs/formulation.md §2): the lattice of particles on the voxel corners and
+its numba kernels; static equilibrium by Newton-Krylov on the HMPS energy, preconditioned by the
 voxel multigrid or ``K_0^-1`` (the default, :mod:`hmps.newton`), or by the paper's kinetic
 damping / FIRE relaxation; arc-length path following to limit points and bifurcations
 (:mod:`hmps.arclength`).  Shares the voxel numerics with the FEM reference (:mod:`numerics`),

@@ -1,4 +1,4 @@
-"""numba kernels of HMPS (FORMULATION.md §2), on the padded node grid of :mod:`hmps.lattice`.
+"""numba kernels of HMPS (docs/formulation.md §2), on the padded node grid of :mod:`hmps.lattice`.
 
 Physics
 -------

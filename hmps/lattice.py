@@ -1,6 +1,6 @@
 """The HMPS lattice of a voxel model: particles, bonds, weights, volumes, A_i^{-1}.
 
-Particles sit on the active nodes (FORMULATION.md §2).  Because every particle is a node of
+Particles sit on the active nodes (docs/formulation.md §2).  Because every particle is a node of
 the regular grid, a neighbour is a fixed *offset* on that grid: the lattice stores, per
 particle, a bit mask over a stencil of offsets instead of a neighbour list.  Node arrays
 live on a *padded* grid (the node grid with ``R = floor(r_e / l0)`` extra layers on every

@@ -2,7 +2,7 @@
 
 For a design ``S`` in equilibrium under loads that do not depend on it, the compliance change
 of removing voxel ``e`` is, to first order, ``2 [Pi(u; S) - Pi(u; S - e)]`` at the *frozen*
-displacement ``u`` (``Pi = U + U_art``, the HMPS energy, FORMULATION.md §2): the energy the
+displacement ``u`` (``Pi = U + U_art``, the HMPS energy, docs/formulation.md §2): the energy the
 structure loses with the voxel.  Today's default sensitivity (:class:`hmps.solver.HMPSBackend`
 ``sensitivity="shares"``) is each voxel's share of its 8 particles' ``V_i W_i``, which is not
 that: removing a voxel also takes bonds from particles up to 2 l0 away (their one-sided

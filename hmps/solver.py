@@ -1,7 +1,7 @@
 """Static equilibrium of HMPS: Newton-Krylov on its energy, or explicit dynamics relaxed with FIRE or kinetic damping.
 
 ``HMPSBackend(params).solve(model, load_factor, initial)`` implements the ``Backend``
-protocol (FORMULATION.md §2):
+protocol (docs/formulation.md §2):
 
 * symplectic Euler (eq. 25-27), ``dt = courant l0 / sqrt((lam + 2 mu)/rho)``;
 * relaxation *[decision: Newton-Krylov default, since 2026-12-15]*: Newton-Krylov on the

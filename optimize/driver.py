@@ -1,4 +1,4 @@
-"""The CA-IESO loop (FORMULATION.md §4), over any :class:`voxel.backend.Backend`.
+"""The CA-IESO loop (docs/formulation.md §4), over any :class:`voxel.backend.Backend`.
 
 One *step* is one analysis followed by one design update:
 

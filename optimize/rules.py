@@ -1,4 +1,4 @@
-"""The CA-IESO update rules as pure functions over voxel arrays (FORMULATION.md §4).
+"""The CA-IESO update rules as pure functions over voxel arrays (docs/formulation.md §4).
 
 Each rule takes and returns plain arrays; the driver (:mod:`optimize.driver`) strings them
 together.  Ties are broken deterministically: a stable sort by value, then by voxel index.

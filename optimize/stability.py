@@ -19,7 +19,7 @@ Two questions, two tools:
   ``rel_tol`` (2 %), by linear interpolation of the lowest eigenvalue where both ends have
   one (it is nearly linear in the load through a bifurcation), by bisection otherwise.
 * :func:`hmps_snap_factor` (certificates and validation): ramp an (imperfect) model in
-  10 % steps until it snaps and bisect to 1 % (FORMULATION §5).
+  10 % steps until it snaps and bisect to 1 % (docs/formulation.md §5).
 
 The *fast* judgement of a run (issue 39, ``judge_path(..., parent=...)``): a design whose
 parent (the design judged before it, at the same load) was stable on a straight path is

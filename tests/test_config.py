@@ -156,8 +156,8 @@ def test_optimizer_preset_fills_the_absent_keys(text: str, rb: float, avg: bool)
 
 
 def test_every_committed_paper_study_keeps_the_papers_settings() -> None:
-    # the paper's r_b = 3 and no history average (FORMULATION §4) in every configuration that
-    # reproduces the paper, so that the 3D defaults move no committed number; the topology
+    # the paper's r_b = 3 and no history average (docs/formulation.md §4) in every configuration
+    # that reproduces the paper, so that the 3D defaults move no committed number; the topology
     # study's corner block adds the average for both backends on purpose (EXTRA_OPTIMIZER)
     from validation import cases, topology
 

@@ -26,7 +26,7 @@ def irregular_model(rng: np.random.Generator) -> VoxelModel:
 
 # -- lattice ---------------------------------------------------------------------------
 def test_stencil_and_full_neighbourhood_constants() -> None:
-    # 6 at l0, 12 at sqrt2 l0, 8 at sqrt3 l0, 6 at 2 l0 for r_e = 2.1 (FORMULATION §2)
+    # 6 at l0, 12 at sqrt2 l0, 8 at sqrt3 l0, 6 at 2 l0 for r_e = 2.1 (docs/formulation.md §2)
     lengths = np.sqrt((stencil(2.1) ** 2).sum(1))
     assert [int(np.sum(np.isclose(lengths, r))) for r in (1, np.sqrt(2), np.sqrt(3), 2)] == [6, 12, 8, 6]
     lat = build_lattice(model_from_solid(np.ones((5, 5, 5), bool), L0))
@@ -366,7 +366,8 @@ def test_viscosity_damps_and_keeps_the_equilibrium() -> None:
 
 @pytest.mark.parametrize("alpha, reference", [(1.0, 3.38358e-6), (18000.0, 979.359)])
 def test_full_clamped_beam_matches_the_reference_compliance(alpha: float, reference: float) -> None:
-    # FORMULATION §7: an independent HMPS prototype (nodal volumes, E_art 0.1 E, residual 1e-8).
+    # docs/formulation.md §7: an independent HMPS prototype (nodal volumes, E_art 0.1 E,
+    # residual 1e-8).
     # At the default residual 1e-4 the compliance is within 0.1 % (measured +0.09 / -0.10 %);
     # the target band is 0.5 %.  And the 700-step budget of the issue.
     r = HMPSBackend().solve(clamped_beam(), load_factor=alpha)

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-#: Mattiasson (1981), tip dead load, inextensible: PL^2/EI -> (w/L, u/L) (FORMULATION §7).
+#: Mattiasson (1981), tip dead load, inextensible: PL^2/EI -> (w/L, u/L) (docs/formulation.md §7).
 MATTIASSON = {0.5: (0.16214, 0.01592), 1.0: (0.30172, 0.05643), 2.0: (0.49346, 0.16064), 3.0: (0.60325, 0.25442), 5.0: (0.71379, 0.38763)}
 
 

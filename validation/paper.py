@@ -20,7 +20,8 @@
    the small-deformation design's failure load; the Case 1 design's failure load against the
    paper's 36 700x / 10 000x = 3.67 (Fig. 12).
 
-The bottom-loaded small design (FORMULATION §6's default edge) is a tension V that does not snap
+The bottom-loaded small design (docs/formulation.md §6's default edge) is a tension V that does
+not snap
 (measured: no HMPS snap up to 30 000x, no FEM limit point) and is reported alongside: the paper's
 design snaps, so its members are in compression, as the top-loaded arch's are.
 

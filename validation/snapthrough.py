@@ -1,4 +1,5 @@
-"""Snap-through loads: HMPS load ramping (FORMULATION §5) against the FEM arc-length limit point.
+"""Snap-through loads: HMPS load ramping (docs/formulation.md §5) against the FEM arc-length
+limit point.
 
 The ramp itself (:func:`optimize.stability.hmps_snap_factor`) lives in :mod:`optimize.stability`,
 where the optimiser's certificates use it too.  HMPS has no arc-length control: the load factor is ramped, each solve warm-started from the

@@ -56,7 +56,7 @@ class MaterialConfig:
 
 @dataclass(frozen=True)
 class HMPSConfig:
-    """Table ``[solver.hmps]``: HMPS particle-solver settings (FORMULATION.md §2).
+    """Table ``[solver.hmps]``: HMPS particle-solver settings (docs/formulation.md §2).
 
     An absent key takes the value of the chosen ``preset``: ``"default"`` (FIRE, no
     viscosity, residual test 1e-4) or ``"paper"`` (kinetic damping, nu_MPS = 0.02 m^2/s,
@@ -81,7 +81,8 @@ class HMPSConfig:
 
 @dataclass(frozen=True)
 class FEMConfig:
-    """Table ``[solver.fem]``: voxel FEM reference settings (FORMULATION.md §3); absent = backend default."""
+    """Table ``[solver.fem]``: voxel FEM reference settings (docs/formulation.md §3); absent =
+    backend default."""
 
     linear_solver: str | None = param(None, str, "sparse direct, AMG- or geometric-multigrid-preconditioned CG, or by size and dimension (docs/fem.md)", choices=("auto", "direct", "amg", "gmg"))
     direct_max_dofs: int | None = param(None, int, "largest plate-like system solved directly when linear_solver = 'auto'", ge=1)
@@ -131,7 +132,7 @@ def optimizer_preset(name: str, shape: tuple[int, int, int]) -> str:
 
 @dataclass(frozen=True)
 class OptimizerConfig:
-    """Table ``[optimizer]``: CA-IESO settings (FORMULATION.md §4).
+    """Table ``[optimizer]``: CA-IESO settings (docs/formulation.md §4).
 
     An absent ``filter_radius`` or ``history_average`` takes the value of ``preset``
     (:data:`OPTIMIZER_PRESETS`, resolved when the file is read): ``"auto"`` (the default:
@@ -155,7 +156,7 @@ class OptimizerConfig:
         "auto: on with a finite-deformation backend (hmps, fem-tl) and steps > 0", choices=("auto", "on", "off"))
     update_rule: str = param(
         "stability", str, "update of a judged run: 'stability' (energies at the last stable state plus eta x the buckling mode's strain energy, "
-        "growth while unstable, added voxels kept through one removal) or 'paper' (FORMULATION §4 on the judged states)", choices=("stability", "paper"))
+        "growth while unstable, added voxels kept through one removal) or 'paper' (docs/formulation.md §4 on the judged states)", choices=("stability", "paper"))
     stability_margin: float = param(
         1.02, float, "a judged design is stable only if it is stable up to this multiple of the design load "
         "(1.02 covers the 0.6-0.9 % that a 1e-4 imperfection takes off the certified designs' failure loads)", ge=1.0, le=10.0)

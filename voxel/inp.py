@@ -12,7 +12,7 @@ one node set per supported component with its ``*BOUNDARY``, the loaded nodes wi
     is St Venant-Kirchhoff in CalculiX as in ``fem-tl`` and HMPS;
 ``"buckle"``
     ``*BUCKLE``: linear buckling factors of the load (information only: the workbench judges
-    the loading path, FORMULATION §5, and linear buckling is not that path).
+    the loading path, docs/formulation.md §5, and linear buckling is not that path).
 
 Units are SI throughout (m, N, Pa, kg/m^3), named in the deck's heading.  CalculiX reads only
 the first 20 characters of a number and says nothing of the rest, so every number is written in

@@ -1,6 +1,6 @@
 """The paper's models and a cantilever, as :class:`~voxel.model.VoxelModel` factories.
 
-Each factory states its decisions where the paper is silent (FORMULATION.md §6):
+Each factory states its decisions where the paper is silent (docs/formulation.md §6):
 
 * the clamped beam's point load sits on node column ``x = nx/2`` of the chosen edge and is
   spread over the three through-thickness nodes with weights 1/4, 1/2, 1/4;
