@@ -23,6 +23,8 @@ HISTORY = {ROOT / "CHANGELOG.md"}
 #: The old, external formulation file's name (spelt in two parts, so that this file does not
 #: contain it).
 EXTERNAL = re.compile("FORMUL" + "ATION")
+#: The house's longest line.
+MAX_LINE = 100
 
 SECTION_REF = re.compile(r"§\s?(\d+(?:\.\d+)*)")
 HEADING = re.compile(r"^#{2,6}\s+(\d+(?:\.\d+)*)\.?\s", re.M)
@@ -30,12 +32,24 @@ EQUATION = re.compile(r"^\*\*\((\d+)\.(\d+)\)\*\*(.*)$", re.M)
 DOTTED = re.compile(r"(?:%s)(?:\.[A-Za-z_]\w*)+" % "|".join(PACKAGES))
 
 
+def _skipped(folder: str) -> bool:
+    return folder.startswith(".") or folder in SKIP_DIRS or folder.endswith(".egg-info")
+
+
 def _sources() -> list[Path]:
+    """The repository's .py, .md and .toml files, build outputs and the history left out."""
     out = []
     for folder, dirs, files in os.walk(ROOT):
-        dirs[:] = [d for d in dirs if not d.startswith(".") and d not in SKIP_DIRS and not d.endswith(".egg-info")]
+        dirs[:] = [d for d in dirs if not _skipped(d)]
         out += [Path(folder) / f for f in files if f.endswith(SUFFIXES)]
     return sorted(p for p in out if p not in HISTORY)
+
+
+def _lines(path: Path) -> list[tuple[str, str]]:
+    """``(path:line, text)`` of every line of a file."""
+    text = path.read_text(encoding="utf-8", errors="replace")
+    where = path.relative_to(ROOT)
+    return [(f"{where}:{i}", line) for i, line in enumerate(text.splitlines(), 1)]
 
 
 def sections(text: str) -> set[str]:
@@ -81,20 +95,16 @@ def test_the_formulation_has_the_seven_sections_the_code_cites() -> None:
 
 def test_every_section_reference_resolves() -> None:
     known = sections(DOC.read_text(encoding="utf-8"))
-    bad = []
-    for path in _sources():
-        for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-            bad += [f"{path.relative_to(ROOT)}:{i}: §{ref}" for ref in unresolved_references(line, known)]
-    assert not bad, "section references that docs/formulation.md does not have:\n" + "\n".join(bad)
+    bad = [f"{where}: §{ref}" for path in _sources() for where, line in _lines(path)
+           for ref in unresolved_references(line, known)]
+    assert not bad, "section references docs/formulation.md does not have:\n" + "\n".join(bad)
 
 
 def test_no_reference_points_at_the_external_file() -> None:
-    bad = []
-    for path in _sources():
-        for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-            if EXTERNAL.search(line):
-                bad.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()}")
-    assert not bad, "references to the formulation outside the repository (cite docs/formulation.md):\n" + "\n".join(bad)
+    bad = [f"{where}: {line.strip()}" for path in _sources() for where, line in _lines(path)
+           if EXTERNAL.search(line)]
+    why = "references outside the repository (cite docs/formulation.md):\n"
+    assert not bad, why + "\n".join(bad)
 
 
 def test_every_function_the_formulation_names_imports() -> None:
@@ -122,12 +132,19 @@ def test_every_equation_is_numbered_in_order_and_names_its_function() -> None:
     assert not bad, bad
 
 
+def test_the_formulation_keeps_to_100_characters_a_line() -> None:
+    long = [where for where, line in _lines(DOC) if len(line) > MAX_LINE]
+    assert not long, f"lines over {MAX_LINE} characters: {long}"
+
+
 def test_the_checks_can_fail() -> None:
     # the helpers above reject what they must: a section the text lacks, a name that is not there
     known = sections("## 2. HMPS\n\n### 2.3 Weights\n")
     assert known == {"2", "2.3"}
     sign = "\u00a7"  # escaped, so that this file's own scan does not see these references
-    assert unresolved_references(f"see {sign}2, {sign}2.3 and {sign}2.4; {sign}9", known) == ["2.4", "9"]
+    text = f"see {sign}2, {sign}2.3 and {sign}2.4; {sign}9"
+    assert unresolved_references(text, known) == ["2.4", "9"]
     assert resolves("hmps.kernels.stress_pass") and resolves("hmps.solver.HMPSBackend.solve")
     assert not resolves("hmps.kernels.no_such_pass") and not resolves("hmps.no_such_module.f")
-    assert dotted_names("`hmps.kernels.stress_pass` `r_e = 2.1` `docs/hmps.md` `hmps`") == ["hmps.kernels.stress_pass"]
+    names = dotted_names("`hmps.kernels.stress_pass` `r_e = 2.1` `docs/hmps.md` `hmps`")
+    assert names == ["hmps.kernels.stress_pass"]
