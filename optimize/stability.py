@@ -69,42 +69,14 @@ from numerics.eigen import lowest_eigenpairs, start_block
 from numerics.stiffness import THIN, Preconditioner, StiffnessOperator, hex8_stiffness
 from numerics.threads import one_blas_thread
 
+# the failure criteria and their constants, re-exported: callers import them from here
+from .criteria import (  # noqa: F401
+    HUMP, JUMP, REMOTE, SNAP, SOFT, bifurcated, hidden_snap, inverted, load_point, non_convex,
+    snapped,
+)
+
 log = logging.getLogger(__name__)
 
-#: A load-point displacement increment this many times the extrapolated one is a snap: the
-#: stable branch near a limit softens by a factor of a few at most within one ramp step of
-#: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
-JUMP = 5.0
-#: ... and a snap lands on a remote branch: the jump must also exceed this fraction of the
-#: load-point displacement.  A kink of the path (a stable bifurcation: the quarter-size
-#: clamped-beam design's branch is ~5x softer) moves it ~5 % in a 1 % load step; a snap
-#: moves it further (measured: arches 2.2x and 3.1x itself, the top-loaded beam design 27x,
-#: the 3D block design 0.12 onto a plateau; ``SnapResult.jump`` reports each).
-REMOTE = 0.1
-#: ... or a step whose secant stiffness (load factor over load-point displacement) is below
-#: this fraction of the initial one (the linear probe's) is a snap: the structure has lost its
-#: stiffness, at a limit point or onto a plateau.  Measured (secant / initial): the 3D 10 000x
-#: corner-block design softens gradually (0.18 and 0.17 on the ramp steps to 14 421x and
-#: 15 863x), so the steps across its limit never reached 5x the extrapolated increment (the
-#: ramp of the jump test alone crept on to 42 mm at 19 700x); the stable states below 0.05
-#: (arches 0.026-0.047, block 0.028-0.041) all lie within 1 % of the snap load and move under
-#: REMOTE; the quarter-size clamped-beam design's stable post-bifurcation branch is 0.18.
-SOFT = 0.05
-#: A ramp step whose secant (load-point displacement over load factor) exceeds this many times
-#: the tangent rate at both of its ends hides something (see :func:`hidden_snap`): it is halved.
-#: On a smooth path the secant equals the rate somewhere inside (the mean-value theorem), so a
-#: secant above the rate at both ends needs a rate that peaks inside the step: a near-limit or a
-#: limit stepped over.  Measured (HMPS, full beam): smooth steps 0.90-0.99 (the small design to
-#: 4 080x; the 1.6x design up to 0.9 of its load, one step spanning a near-limit included);
-#: steps across the 1.6x design's limit at 0.98 of its load, landing on a stable branch 1.0 mm
-#: further: 1.23 (0.5-1.0 of the load), 1.83 (0.8-1.0), 2.02, 3.21 as they are halved.
-HUMP = 1.1
-#: ... and a step no wider than the failure tolerance whose secant still exceeds this many
-#: times the larger end rate is a snap: a jump of the path, not a steep stretch.  Measured on
-#: the same design in 1 % steps: across its limit (6 725x, a 1.04 mm jump) 7x, so >= 3.5 for
-#: any 2 % step across it; across its near-limit at 6 040x (the lowest tangent eigenvalue down
-#: to 0.003 and back up, the path continuous) 1.6 at most (1 % and 0.15 % steps).
-SNAP = 2.5
 #: The path judgement's ramp, as fractions of the design load: three static solves.  A failure
 #: is narrowed afterwards and a step that hides one is halved (HUMP), so the ramp is coarse; its
 #: 0.8 point keeps the last step short, where a limit close under the design load hides best
@@ -267,13 +239,6 @@ def _blas_limit() -> Any:
 class StabilityError(ValueError):
     """A judgement that cannot be made: the design is a mechanism, or a solve at a load in the
     linear range failed."""
-
-
-def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
-    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m] (``r``: a response
-    or a node-grid displacement field)."""
-    u = getattr(r, "u", r)  # a response (or any object with .u), or the field itself
-    return float((model.loads * u).sum() / np.abs(model.loads).sum())
 
 
 def _start(model: VoxelModel, u: np.ndarray, load_factor: float, active: np.ndarray | None = None) -> Response:
@@ -668,57 +633,505 @@ class PathVerdict:
         return f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design load{short})"
 
 
-def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
-    """Whether the load-point displacement ``d`` at load factor ``a`` left the path ``curve``.
+def straightness(u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray,
+                 a2: float) -> float:
+    """How far a path step is from straight (docs/optimize.md, "The fast judgement", point 2).
 
-    ``curve`` holds (load factor, displacement) of stable states, ``(0, 0)`` first, then the
-    linear probe: a jump beyond :data:`JUMP` times the extrapolated increment, or a secant
-    stiffness below :data:`SOFT` of the probe's, by more than :data:`REMOTE` of the
-    displacement, is a snap.
-    """
-    if not math.isfinite(d):
-        return True
-    (a1, d1), (a0, d0) = curve[-1], curve[-2]
-    predicted = (d1 - d0) / (a1 - a0) * (a - a1)
-    initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else 0.0  # no reference stiffness: the soft test is off
-    jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
-    soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
-    return bool((jumped or soft) and d - d1 > REMOTE * abs(d1))
-
-
-def hidden_snap(a1: float, d1: float, s1: float, a2: float, d2: float, s2: float, rel_tol: float) -> str:
-    """Whether the path between two stable states may cross a limit that load control stepped over.
-
-    ``(a, d, s)``: load factor, load-point displacement [m] and tangent rate
-    (:meth:`TangentModes.rate`) at each end.  A snap onto a stable branch close beyond it leaves
-    both end states stable and a jump too small for :func:`snapped`; but the secant of the step
-    then exceeds the tangent rate at both ends, which on a smooth path it cannot by much.
-
-    Returns
-    -------
-    str
-        ``""``: the step is smooth; ``"refine"``: its secant exceeds :data:`HUMP` x both end
-        rates (or a rate is not known) and the step is wider than ``rel_tol``: halve it;
-        ``"limit"``: a step no wider than ``rel_tol`` whose secant exceeds :data:`SNAP` x both.
-    """
-    secant = (d2 - d1) / (a2 - a1)
-    if math.isfinite(s1) and math.isfinite(s2) and secant <= HUMP * max(s1, s2):
-        return ""
-    if (a2 - a1) / a1 > rel_tol:
-        return "refine"
-    return "limit" if not (math.isfinite(s1) and math.isfinite(s2)) or secant > SNAP * max(s1, s2) else ""
-
-
-def straightness(u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray, a2: float) -> float:
-    """How far a path step is from straight: the larger of ``|v2 - v1| / |v1|`` (the tangent rate
-    vectors ``K_t^-1 q`` at its ends, free DOFs [m]) and ``|u2 - u1 - (a2 - a1) v1| / |u2 - u1|``
-    (the step's displacement against the tangent at its start).  0 on a linear path; a quadratic
-    path, which the trapezoid of :data:`BRANCH` cannot see, shows in the first term."""
+    The larger of ``|v2 - v1| / |v1|`` (the tangent rate vectors ``K_t^-1 q`` at its ends,
+    free DOFs [m]) and ``|u2 - u1 - (a2 - a1) v1| / |u2 - u1|`` (the step's displacement
+    against the tangent at its start).  0 on a linear path; a quadratic path, which the
+    trapezoid of :data:`BRANCH` cannot see, shows in the first term."""
     du = u2 - u1
     n1, nd = float(np.linalg.norm(v1)), float(np.linalg.norm(du))
     if n1 == 0.0 or nd == 0.0:
         return math.inf
     return max(float(np.linalg.norm(v2 - v1)) / n1, float(np.linalg.norm(du - (a2 - a1) * v1)) / nd)
+
+
+# -- the rungs of a loading path ----------------------------------------------------------------
+@dataclass
+class Rung:
+    """One load level a path has reached stably: what the judgement and the snap ramp keep of it.
+
+    Attributes
+    ----------
+    load : float
+        The load factor.
+    displacement : float
+        The load-point displacement there [m] (:func:`load_point`).
+    rate : float
+        The tangent rate of the load-point displacement, ``d(load point)/d(load factor)`` [m]
+        (:meth:`TangentModes.rate`; NaN where not known).
+    start : ndarray, shape (n_free,), or None
+        Its ``K_t^-1 q`` [m] (per unit load factor): the next rate solve's start
+        (:data:`RATE_WARM`) and the tangent predictor (:data:`PREDICTOR`).
+    state : Response or None
+        The equilibrium; None for the bottom rungs that no static solve reached (zero load,
+        and the linear probe until the narrowing solves at it).
+    """
+
+    load: float
+    displacement: float
+    rate: float
+    start: np.ndarray | None
+    state: Response | None = None
+
+
+def curve_of(rungs: list[Rung]) -> list[tuple[float, float]]:
+    """(load factor, load-point displacement [m]) of each rung: the path :func:`snapped` reads."""
+    return [(g.load, g.displacement) for g in rungs]
+
+
+def _ramp_extra(backend: Any, newton: bool) -> dict[str, Any]:
+    """Keyword arguments of the judgement's static solves.
+
+    HMPS: Newton-Krylov without its FIRE fallback: a solve that meets negative curvature
+    repeatedly has left the stable path (:func:`non_convex`), and FIRE's relaxation to a
+    remote or inverted state costs 10-40x a Newton solve only to be judged failed.  With
+    ``newton`` False, the FIRE judgement, whatever the backend's own relaxation."""
+    extra = ramp_solver(backend)
+    if extra and not newton:
+        extra = {"relaxation": "fire"}
+    elif extra:
+        extra["fallback"] = False
+    return extra
+
+
+class _Judgement:
+    """One design's judgement while it runs: the design, its tangent, one list of rungs, the
+    eigenvalues computed and the counters; its methods are the steps the ramp and the narrowing
+    share (docs/optimize.md, "Finite deformation: every design judged on its loading path").
+
+    Set up as the docs' point 1 says: the linear response to the probe load (conjugate
+    gradients on the tangent at rest, from the parent's ``K^-1 q`` where it lends one) gives
+    the two bottom rungs, zero and the probe, whose rate is the linear one.
+    """
+
+    def __init__(self, backend: Any, model: VoxelModel, alpha: float, rel_tol: float,
+                 loads: list[float], margin: float, newton: bool, predict: bool, first: float,
+                 parent: ParentPath | None, start_mode: np.ndarray | None) -> None:
+        self.t0 = time.perf_counter()
+        self.backend, self.model, self.alpha, self.rel_tol = backend, model, alpha, rel_tol
+        self.loads, self.top, self.margin, self.predict = loads, loads[-1], margin, predict
+        self.cost = dict.fromkeys(
+            ("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0)
+        with self.timed("setup"):
+            self.modes = modes = TangentModes(model, backend)
+        # the parent's path, where it is of the same load (SHORT_RAMP, PARENT_START); dropped
+        # at the first fallback
+        same = (parent is not None and parent.design_load == alpha
+                and parent.linear.shape == model.node_shape + (3,))
+        self.lend = parent if (PARENT_START or SHORT_RAMP) and same else None
+        self.solves = self.eigensolves = self.rate_solves = 0
+        self.parent_points = self.fallbacks = 0
+        self.refined = False  # a ramp step was halved: the path lends nothing (not smooth)
+        # the largest secant / larger end rate of the ramp steps kept (a smooth path: <= SMOOTH)
+        self.max_ratio = 0.0
+        self.short = False  # the verdict came from the short ramp (STRAIGHT)
+        self.probe = probe = PROBE * alpha
+        with self.timed("linear"):
+            lin = None if self.lend is None else modes.dofs.from_grid(self.lend.linear)
+            self.u_lin = modes.linear_response(probe, start=lin)
+        d = load_point(model, self.u_lin)
+        vec = modes.rate_vector  # the next rate solve's start (RATE_WARM)
+        self.rungs = [Rung(0.0, 0.0, d / probe, vec), Rung(probe, d, d / probe, vec)]
+        #: the first ramp point's start: the linear response, scaled
+        self.first = _start(model, self.u_lin * (first / PROBE), first * alpha)
+        #: load factor -> (lowest eigenvalue, its vectors)
+        self.eig: dict[float, tuple[float, np.ndarray]] = {}
+        #: the eigensolves' start while none was computed (the caller's mode), then the last
+        self.hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
+        self.extra = _ramp_extra(backend, newton)
+
+    @contextlib.contextmanager
+    def timed(self, part: str) -> Any:
+        """Add the block's seconds to :attr:`cost` ``[part]``."""
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.cost[part] += time.perf_counter() - t
+
+    @property
+    def last(self) -> Rung:
+        """The highest rung reached."""
+        return self.rungs[-1]
+
+    def solve(self, a: float, initial: Response) -> Response | None:
+        """A static solve; None if the backend blew up (a divergence is a failure to converge)."""
+        self.solves += 1
+        try:
+            with self.timed("static"):
+                r = self.backend.solve(self.model, load_factor=a, initial=initial, **self.extra)
+        except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
+            log.info("the solve at %.6g x diverged: %s", a, exc)
+            return None
+        self.cost["newton"] += r.info.get("newton_iterations", 0) if r.info else 0
+        self.cost["krylov"] += r.info.get("krylov_iterations", 0) if r.info else 0
+        return r
+
+    def from_below(self, a: float) -> Response:
+        """The start of a solve at ``a`` above the last stable state: that state, or (``predict``)
+        its tangent predictor, where the rate vector is known and no voxel of it is inverted."""
+        last = self.last
+        if not (self.predict and PREDICTOR and last.start is not None and a > last.load):
+            return last.state
+        return _predicted(self.model, self.modes.dofs, last.state.u, last.load, a,
+                          last.start) or last.state
+
+    def lowest(self, a: float, r: Response) -> float:
+        """The lowest tangent eigenvalue at the state ``r`` at ``a`` (kept in :attr:`eig`)."""
+        self.eigensolves += 1
+        # start from the most critical mode met so far in this judgement, not the last one: a
+        # state below the bifurcation has the E_art particle modes (~0.08) lowest, and LOBPCG
+        # started from one of them stays in that cluster while the buckling mode has fallen
+        # below it.  Measured on the half block's small design (benchmarks/RESULTS.md): started
+        # from the 1 250x state's particle mode, the 1 905x state gave 0.0793 where its lowest
+        # is -0.0178, and the judgement put the bifurcation at 1 928x, not 1 848x
+        start = min(self.eig.values(), key=lambda e: e[0])[1] if self.eig else self.hint
+        with self.timed("eigen"):
+            vals, vecs = self.modes.lowest(r.u, start)
+        if not np.all(np.isfinite(vals)):
+            raise StabilityError(f"{self.model.name}: the tangent's eigenvalues at {a:g}x are not "
+                                 "finite")
+        self.hint = vecs
+        self.eig[a] = (float(vals[0]), vecs)
+        return float(vals[0])
+
+    def judged(self, a: float, r: Response | None, at_end: bool) -> str:
+        """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed: the
+        failure criteria of docs/optimize.md's points 1-4, in this order."""
+        if non_convex(r):
+            return "non-convex"
+        if r is None or not r.converged:
+            return "no-convergence"
+        if inverted(self.model, r.u):
+            return "inversion"
+        if snapped(curve_of(self.rungs), a, load_point(self.model, r)):
+            return "limit"
+        # Newton's last CG met negative curvature: the state is unstable; the eigenvalue says
+        # by how much (and steers the narrowing), wherever on the ramp it is
+        if (at_end or r.info.get("unstable")) and bifurcated(self.lowest(a, r)):
+            return "bifurcation"
+        return ""
+
+    def step_test(self, a: float, r: Response) -> tuple[str, float, np.ndarray | None]:
+        """:func:`hidden_snap` of the step from the last stable state to ``r``; ``r``'s rate and
+        its ``K_t^-1 q`` (docs/optimize.md, the judgement's point 2)."""
+        self.rate_solves += 1
+        with self.timed("rates"):
+            rate = self.modes.rate(r.u, start=self.last.start if RATE_WARM else None)
+        a1, d1, s1 = self.last.load, self.last.displacement, self.last.rate
+        d = load_point(self.model, r)
+        ratio = (d - d1) / (a - a1) / max(s1, rate) if math.isfinite(rate) else math.inf
+        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, ratio)
+        how = hidden_snap(a1, d1, s1, a, d, rate, self.rel_tol)
+        if not how:
+            self.max_ratio = max(self.max_ratio, ratio)
+        return how, rate, self.modes.rate_vector
+
+    def lent_step(self, a: float, r: Response | None) -> tuple[float, np.ndarray] | None:
+        """The state ``r`` at ``a``, solved from the parent's state there: its rate and
+        ``K_t^-1 q`` if every test of the full judgement passes with room to spare (a smooth
+        step, :data:`SMOOTH`; the field moved as the end tangents say, :data:`BRANCH`), else
+        None (:data:`PARENT_START`)."""
+        if r is None or self.judged(a, r, a == self.top):
+            return None
+        modes, last = self.modes, self.last
+        self.rate_solves += 1
+        with self.timed("rates"):
+            rate = modes.rate(r.u, start=[modes.dofs.from_grid(self.lend.rates[a]), last.start])
+        vec = modes.rate_vector
+        a1, d1, s1 = last.load, last.displacement, last.rate
+        if vec is None or not math.isfinite(rate) or last.start is None:
+            return None
+        ratio = (load_point(self.model, r) - d1) / (a - a1) / max(s1, rate)
+        below = last.state.u if last.state is not None else self.u_lin
+        du = modes.dofs.from_grid(r.u) - modes.dofs.from_grid(below)
+        trapezoid = du - 0.5 * (a - a1) * (last.start + vec)
+        defect = float(np.linalg.norm(trapezoid) / max(float(np.linalg.norm(du)), 1e-300))
+        log.debug("step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, "
+                  "trapezoid defect %.3g", a1, a, ratio, defect)
+        if not (ratio <= SMOOTH and defect <= BRANCH):
+            log.info("%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to "
+                     "keep: secant / larger end rate %.3g (at most %g), trapezoid defect %.3g "
+                     "(at most %g)", self.model.name, a1, a, ratio, SMOOTH, defect, BRANCH)
+            return None
+        self.max_ratio = max(self.max_ratio, ratio)
+        self.cost["defect"] = max(self.cost.get("defect", 0.0), defect)
+        return rate, vec
+
+    def lends(self) -> ParentPath | None:
+        """What a stable judgement lends the next design's, if its path was smooth (no step
+        halved, every ratio at most :data:`SMOOTH`, every rate vector known), else None."""
+        rungs, modes, alpha = self.rungs, self.modes, self.alpha
+        if not (self.max_ratio <= SMOOTH and not self.refined
+                and all(g.start is not None for g in rungs[1:])):
+            return None
+        at = {g.load: k for k, g in enumerate(rungs)}
+        grid = lambda x: modes.dofs.to_grid(self.model, x)  # noqa: E731
+        # what the next judgement can use: the state and rate at every ramp point for the
+        # parent's starts, else at the design load alone (the short ramp's start): the run's
+        # checkpoint keeps it, 2 node-grid fields a point (6.7 MB each on the full block)
+        kept = [b for b in self.loads if b in at] if PARENT_START else [alpha]
+        k = at[alpha]
+        dev = straightness(modes.dofs.from_grid(self.u_lin), rungs[1].start, self.probe,
+                           modes.dofs.from_grid(rungs[k].state.u), rungs[k].start, alpha)
+        self.cost["straightness"] = dev
+        return ParentPath(alpha, {b: rungs[at[b]].state.u for b in kept},
+                          {b: grid(rungs[at[b]].start) for b in kept}, grid(rungs[1].start),
+                          self.model.active_nodes, straight=dev <= STRAIGHT)
+
+    def verdict(self, stable: bool, kind: str, failure: float | None,
+                bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
+        """The verdict, with the eigenvalue and mode at ``a`` (the state ``r``'s load)."""
+        mu, vecs = self.eig.get(a, (None, None))
+        mode = None if vecs is None else vecs[:, 0]
+        self.cost["products"] = self.modes.products
+        lent = self.lends() if stable else None
+        self.cost["short"] = float(self.short)
+        v = PathVerdict(stable, self.alpha, failure, bracket, kind, mu, r, mode, self.modes,
+                        curve_of(self.rungs)[1:], self.solves, self.eigensolves,
+                        time.perf_counter() - self.t0, self.margin, self.rate_solves, path=lent,
+                        parent_points=self.parent_points, fallbacks=self.fallbacks,
+                        cost=self.cost)
+        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d "
+                 "ramp points from the parent's, %.1f s)", self.model.name, self.alpha,
+                 v.summary(), self.solves, self.rate_solves, self.eigensolves,
+                 self.parent_points, len(self.loads), v.seconds)
+        return v
+
+    def probe_state(self) -> None:
+        """The static solve at the probe load (from the linear response) onto the probe rung:
+        the lowest stable state the narrowing can fall back to."""
+        model, probe = self.model, self.probe
+        r = self.solve(probe, _start(model, self.u_lin, probe))
+        if r is None or not r.converged:
+            raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) "
+                                 "did not converge")
+        self.last.displacement = load_point(model, r)
+        self.last.state = r
+
+
+# -- the short ramp (docs/optimize.md, "The fast judgement") --------------------------------------
+def _short_ramp(j: _Judgement) -> PathVerdict | None:
+    """The short ramp: the design load from the parent's state there; its verdict if the path to
+    it is straight and the state at the margin (its straight extrapolation) is stable, else None
+    after counting the fallback (the full ramp from zero follows, as the full judgement).
+
+    docs/optimize.md, "The fast judgement", points 1-3 (:data:`SHORT_RAMP`, :data:`STRAIGHT`,
+    :data:`SHORT_MU`)."""
+    model, modes, alpha, lend = j.model, j.modes, j.alpha, j.lend
+    ok = False
+    r = j.solve(alpha, _start(model, lend.states[alpha], alpha, lend.active))
+    if r is not None and not j.judged(alpha, r, alpha == j.top):
+        j.rate_solves += 1
+        with j.timed("rates"):
+            rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[alpha]), j.last.start])
+        vec = modes.rate_vector
+        if vec is not None and math.isfinite(rate):
+            dev = straightness(modes.dofs.from_grid(j.u_lin), j.rungs[1].start, j.probe,
+                               modes.dofs.from_grid(r.u), vec, alpha)
+            ok = dev <= STRAIGHT and not snapped(curve_of(j.rungs), alpha, load_point(model, r))
+            if not ok:
+                log.info("%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp",
+                         model.name, alpha, dev, STRAIGHT)
+    if ok:
+        ok, points = _short_top(j, Rung(alpha, load_point(model, r), rate, vec, r))
+    if ok:
+        j.short = True
+        j.parent_points = 1
+        j.rungs.extend(points)
+        return j.verdict(True, "stable", None, None, points[0].state, j.top)
+    j.fallbacks += 1
+    j.lend = None  # the full ramp from zero, as the full judgement
+    j.eig.clear()
+    return None
+
+
+def _short_top(j: _Judgement, design: Rung) -> tuple[bool, list[Rung]]:
+    """The short ramp's test at the top: the rung at the design load, and at the margin its
+    state extrapolated along the tangent, not inverted and with its lowest eigenvalue at least
+    :data:`SHORT_MU` (at the design load itself where it is the top)."""
+    alpha, top = j.alpha, j.top
+    if top > alpha:
+        # the margin's state, extrapolated along the tangent: on a path straight to STRAIGHT its
+        # error is below STRAIGHT x (top - alpha)^2 / 2 alpha of the displacement (2e-6 at
+        # 1.02x), far under what moves the eigenvalue's sign; a lowest eigenvalue there under
+        # SHORT_MU is judged on the full ramp all the same
+        u_top = design.state.u + (top - alpha) * j.modes.dofs.to_grid(j.model, design.start)
+        at_top = _start(j.model, u_top, top)
+        ok = not inverted(j.model, u_top) and j.lowest(top, at_top) >= SHORT_MU
+        margin = Rung(top, load_point(j.model, at_top), design.rate, design.start, at_top)
+        return ok, [design, margin]
+    return j.eig[alpha][0] >= SHORT_MU, [design]
+
+
+# -- the ramp (docs/optimize.md, the judgement's points 1-4) --------------------------------------
+def _ramp(j: _Judgement) -> tuple[str, float]:
+    """Load the design up the ramp (the design load's fractions, then the margin), each rung
+    solved from the stable one below, and judge each state by the failure criteria.
+
+    docs/optimize.md, the judgement's points 1-4: a failure is a non-convex solve that halving
+    cannot make convex, an inverted voxel, a snap between two rungs (a jump, or a step that
+    hides a limit however it is halved: :func:`hidden_snap`) or a negative eigenvalue at the
+    top, or at a rung whose Newton solve met negative curvature, or at the end of a suspect
+    step (past a bifurcation the bracket is narrowed by the eigenvalue, not by halving).
+
+    Returns
+    -------
+    kind : str
+        ``""`` if every rung is stable, else how the first failed one failed.
+    failed_at : float
+        The failed rung's load factor (0 if none failed).
+    """
+    pending = list(j.loads)
+    while pending:
+        a = pending[0]
+        lend = j.lend
+        if PARENT_START and lend is not None and a in lend.states and not lend.straight:
+            if _rung_from_parent(j, a):
+                pending.pop(0)
+                continue
+        r = j.solve(a, j.from_below(a) if j.last.state is not None else j.first)
+        kind, how, rate, start = _judge_rung(j, a, r)
+        if how == "refine":  # halve the step; the state at a is solved again from the midpoint
+            j.refined = True
+            pending.insert(0, 0.5 * (j.last.load + a))
+            j.eig.pop(a, None)  # that state is another one
+            continue
+        if kind:
+            return kind, a
+        j.rungs.append(Rung(a, load_point(j.model, r), rate, start, r))
+        pending.pop(0)
+    return "", 0.0
+
+
+def _judge_rung(j: _Judgement, a: float, r: Response | None
+                ) -> tuple[str, str, float, np.ndarray | None]:
+    """The failure criteria on the ramp's state ``r`` at ``a``: how it failed (``""``: stable),
+    ``"refine"`` where the step must be halved, and the state's rate and ``K_t^-1 q``."""
+    # at the top the eigenvalue first: past a bifurcation the symmetric branch may have humps of
+    # its own, and refining them would be wasted
+    kind = j.judged(a, r, a == j.top)
+    how, rate, start = "", math.nan, None
+    if kind == "non-convex":
+        # Newton from the last stable state met negative curvature: a step too long, or no
+        # stable state ahead; halved down to the failure tolerance, then a limit
+        wide = (a - j.last.load) / j.last.load > j.rel_tol
+        kind, how = ("", "refine") if wide else ("limit", "")
+    elif not kind:
+        how, rate, start = j.step_test(a, r)
+        if how and a not in j.eig and bifurcated(j.lowest(a, r)):
+            # a suspect step that ends past a bifurcation: no refinement, the bracket is
+            # narrowed by the eigenvalue
+            how = "bifurcation"
+        if how != "refine":
+            kind = how
+    return kind, how, rate, start
+
+
+def _rung_from_parent(j: _Judgement, a: float) -> bool:
+    """The rung at ``a`` solved from the parent's state there (:data:`PARENT_START`): pushed if
+    every test passes with room to spare (True), else the fallback counted (False; from here on
+    the full judgement)."""
+    r = j.solve(a, _start(j.model, j.lend.states[a], a, j.lend.active))
+    kept = j.lent_step(a, r)
+    if kept is not None:
+        j.parent_points += 1
+        j.rungs.append(Rung(a, load_point(j.model, r), kept[0], kept[1], r))
+        return True
+    log.info("%s at %.6g x: the state from the parent's did not pass every test with room to "
+             "spare; solved again from %.6g x", j.model.name, a, j.last.load)
+    j.fallbacks += 1
+    j.lend = None
+    j.eig.pop(a, None)  # that state is another one
+    return False
+
+
+# -- the narrowing of the bracket (docs/optimize.md, the judgement's point 5) ---------------------
+def _narrow(j: _Judgement, kind: str, failed_at: float) -> PathVerdict:
+    """Narrow the failure to ``rel_tol`` between the last stable rung ``lo`` (its state starts
+    every trial) and the first failed load ``hi``, and give the failed verdict.
+
+    docs/optimize.md, the judgement's point 5: linear interpolation of the eigenvalue where both
+    ends have one (it is nearly linear in the load through a bifurcation), bisection otherwise;
+    the stable end's eigenvalue is always checked, and a rung found past a bifurcation is
+    stepped back from.  A failure before the first ramp point is narrowed from the probe."""
+    if j.last.state is None:  # failed before the first ramp point: narrow down from the probe
+        j.probe_state()
+    lo, hi = j.last.load, failed_at
+    while True:
+        narrow = (hi - lo) / lo <= j.rel_tol
+        mu_hi = j.eig.get(hi, (None,))[0]
+        # the stable end's eigenvalue where it steers the narrowing, and always at the end: a
+        # rung judged by the snap and rate tests alone may lie past a bifurcation
+        if lo in j.eig:
+            mu_lo = j.eig[lo][0]
+        else:
+            mu_lo = j.lowest(lo, j.last.state) if mu_hi is not None or narrow else None
+        if mu_lo is not None and bifurcated(mu_lo):
+            # the rung below was judged by the snap test alone and is past a bifurcation too:
+            # it becomes the failed end, the rung below it the stable one
+            hi, kind = lo, "bifurcation"
+            lo = _step_back(j, lo)
+            continue
+        if narrow:
+            break
+        trial = _trial_load(lo, hi, mu_lo, mu_hi)
+        how, rung = _try(j, trial)
+        if how:
+            hi, kind = trial, how
+        else:
+            lo = trial
+            j.rungs.append(rung)
+    return j.verdict(False, kind, _failure_load(j.eig, lo, hi), (lo, hi), j.last.state, lo)
+
+
+def _step_back(j: _Judgement, lo: float) -> float:
+    """Pop the rung at ``lo`` (found past a bifurcation); the new stable end's load (the probe's
+    static solve where no solved rung is left)."""
+    j.rungs.pop()
+    if j.last.state is None:
+        if lo == j.probe:
+            raise StabilityError(f"{j.model.name}: the tangent is not positive definite at "
+                                 f"{j.probe:g}x (the linear range): a mechanism")
+        j.probe_state()
+    return j.last.load
+
+
+def _trial_load(lo: float, hi: float, mu_lo: float | None, mu_hi: float | None) -> float:
+    """The next trial inside ``(lo, hi)``: the eigenvalue's zero where the ends' eigenvalues
+    bracket one (regula falsi, kept inside 10-90 % of the bracket), else the geometric mean."""
+    if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
+        t = mu_lo / (mu_lo - mu_hi)
+        return lo + min(0.9, max(0.1, t)) * (hi - lo)
+    return math.sqrt(lo * hi)
+
+
+def _try(j: _Judgement, trial: float) -> tuple[str, Rung | None]:
+    """A narrowing trial from the stable end: how it failed and None, or ``""`` and its rung.
+    The bracket only narrows: a trial off the stable path, or a step that may hide a limit,
+    counts as a failed end (a limit)."""
+    r = j.solve(trial, j.from_below(trial))
+    how = j.judged(trial, r, True)
+    if how == "non-convex":
+        how = "limit"
+    if how:
+        return how, None
+    hidden, rate, start = j.step_test(trial, r)
+    if hidden:
+        return "limit", None
+    return "", Rung(trial, load_point(j.model, r), rate, start, r)
+
+
+def _failure_load(eig: dict[float, tuple[float, np.ndarray]], lo: float, hi: float) -> float:
+    """The failure load in the bracket ``[lo, hi]``: the eigenvalue's zero, linear between the
+    ends, where both have one of opposite signs; else the midpoint."""
+    mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
+    if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
+        return lo + mu_lo / (mu_lo - mu_hi) * (hi - lo)
+    return 0.5 * (lo + hi)
 
 
 def judge_path(
@@ -735,16 +1148,12 @@ def judge_path(
 ) -> PathVerdict:
     """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
 
-    The ramp: the linear response (:meth:`TangentModes.linear_response`, the reference
-    stiffness of the snap test), then one static solve at each ``ramp`` fraction of ``alpha``,
-    the first started from the linear response, each next one from the last; the lowest
-    tangent eigenvalue at the design load.  Every state is checked for inverted voxels
-    (:func:`min_jacobian`) and a snap (:func:`snapped`), every step for a snap it may hide
-    (:func:`hidden_snap`: a suspect step has its end's eigenvalue computed, then is halved).
-    A ramp point below the design load gets no eigenvalue otherwise; when the narrowing finds
-    it negative (the design bifurcated below it) it becomes the failed end and the rung below
-    it (down to a solve at the probe load) the stable one.  A solve that diverges counts as
-    not converged.
+    docs/optimize.md, "Finite deformation: every design judged on its loading path": the short
+    ramp where the parent's path was straight ("The fast judgement"), else the ramp from the
+    linear response up the ``ramp`` fractions of ``alpha`` (and the margin), each rung from the
+    one below, every state judged by the failure criteria (:mod:`optimize.criteria`), and a
+    failure narrowed between the last stable and the first failed load.  A solve that diverges
+    counts as not converged.
 
     Parameters
     ----------
@@ -783,332 +1192,24 @@ def judge_path(
     -------
     PathVerdict
     """
-    if not (len(ramp) >= 1 and ramp[-1] == 1.0 and all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))):
-        raise ValueError(f"the stability ramp must be increasing fractions in (0, 1] ending with 1, got {ramp!r}")
+    increasing = all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))
+    if not (len(ramp) >= 1 and ramp[-1] == 1.0 and increasing):
+        raise ValueError("the stability ramp must be increasing fractions in (0, 1] ending with 1, "
+                         f"got {ramp!r}")
     if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 1.0):
         raise ValueError(f"the required stability margin must be a number >= 1, got {margin!r}")
     loads = [f * alpha for f in ramp] + ([margin * alpha] if margin > 1.0 else [])
-    top = loads[-1]  # where the eigenvalue test is made
-    t0 = time.perf_counter()
-    cost = dict.fromkeys(("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0)
-
-    @contextlib.contextmanager
-    def timed(part: str) -> Any:
-        t = time.perf_counter()
-        try:
-            yield
-        finally:
-            cost[part] += time.perf_counter() - t
-
-    with timed("setup"):
-        modes = TangentModes(model, backend)
-    # the parent's path, where it is of the same load (SHORT_RAMP, PARENT_START); dropped at the first fallback
-    lend = parent if ((PARENT_START or SHORT_RAMP) and parent is not None and parent.design_load == alpha and parent.linear.shape == model.node_shape + (3,)) else None
-    parent_points = fallbacks = 0
-    refined = False  # a ramp step was halved: the path lends nothing (not smooth)
-    max_ratio = 0.0  # the largest secant / larger end rate of the ramp steps kept (a smooth path: <= SMOOTH)
-    short = False  # the verdict came from the short ramp (STRAIGHT)
-    probe = PROBE * alpha
-    with timed("linear"):
-        u_lin = modes.linear_response(probe, start=None if lend is None else modes.dofs.from_grid(lend.linear))
-    curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, load_point(model, u_lin))]
-    rates = [curve[1][1] / probe] * 2  # tangent rate of each curve point (linear below the probe)
-    starts = [modes.rate_vector] * 2  # ... and its K_t^-1 q, the next rate solve's start (RATE_WARM)
-    n_rates = 0
-    first = _start(model, u_lin * (ramp[0] / PROBE), ramp[0] * alpha)
-    states: list[Response] = []
-    n_solves = n_eig = 0
-    eig: dict[float, tuple[float, np.ndarray]] = {}  # load factor -> (lowest eigenvalue, its vectors)
-    hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
-
-    # HMPS: Newton-Krylov without its FIRE fallback: a solve that meets negative curvature
-    # repeatedly has left the stable path (see "non-convex" below), and FIRE's relaxation to a
-    # remote or inverted state costs 10-40x a Newton solve only to be judged failed
-    extra = ramp_solver(backend)
-    if extra and not newton:  # the FIRE judgement, whatever the backend's own relaxation
-        extra = {"relaxation": "fire"}
-    elif extra:
-        extra["fallback"] = False
-
-    def solve(a: float, initial: Response) -> Response | None:
-        """A static solve; None if the backend blew up (a divergence is a failure to converge)."""
-        nonlocal n_solves
-        n_solves += 1
-        try:
-            with timed("static"):
-                r = backend.solve(model, load_factor=a, initial=initial, **extra)
-        except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
-            log.info("the solve at %.6g x diverged: %s", a, exc)
-            return None
-        cost["newton"] += r.info.get("newton_iterations", 0) if r.info else 0
-        cost["krylov"] += r.info.get("krylov_iterations", 0) if r.info else 0
-        return r
-
-    def from_below(a: float) -> Response:
-        """The start of a solve at ``a`` above the last stable state: that state, or (``predict``)
-        its tangent predictor, where the rate vector is known and no voxel of it is inverted."""
-        if not (predict and PREDICTOR and starts[-1] is not None and a > curve[-1][0]):
-            return states[-1]
-        return _predicted(model, modes.dofs, states[-1].u, curve[-1][0], a, starts[-1]) or states[-1]
-
-    def lowest(a: float, r: Response) -> float:
-        nonlocal n_eig, hint
-        n_eig += 1
-        # start from the most critical mode met so far in this judgement, not the last one: a
-        # state below the bifurcation has the E_art particle modes (~0.08) lowest, and LOBPCG
-        # started from one of them stays in that cluster while the buckling mode has fallen
-        # below it.  Measured on the half block's small design (benchmarks/RESULTS.md, ninth
-        # session): started from the 1 250x state's particle mode, the 1 905x state gave 0.0793
-        # where its lowest is -0.0178, and the judgement put the bifurcation at 1 928x, not 1 848x
-        start = min(eig.values(), key=lambda e: e[0])[1] if eig else hint
-        with timed("eigen"):
-            vals, vecs = modes.lowest(r.u, start)
-        if not np.all(np.isfinite(vals)):
-            raise StabilityError(f"{model.name}: the tangent's eigenvalues at {a:g}x are not finite")
-        hint = vecs
-        eig[a] = (float(vals[0]), vecs)
-        return float(vals[0])
-
-    def verdict(stable: bool, kind: str, failure: float | None, bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
-        mu, vecs = eig.get(a, (None, None))
-        mode = None if vecs is None else vecs[:, 0]
-        cost["products"] = modes.products
-        lent = None
-        if stable and max_ratio <= SMOOTH and not refined and all(starts[k] is not None for k in range(1, len(starts))):
-            at = {c[0]: k for k, c in enumerate(curve)}
-            grid = lambda x: modes.dofs.to_grid(model, x)  # noqa: E731
-            # what the next judgement can use: the state and rate at every ramp point for the
-            # parent's starts, else at the design load alone (the short ramp's start): the run's
-            # checkpoint keeps it, 2 node-grid fields a point (6.7 MB each on the full block)
-            kept = [b for b in loads if b in at] if PARENT_START else [alpha]
-            k = at[alpha]
-            dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(states[k - 2].u), starts[k], alpha)
-            cost["straightness"] = dev
-            lent = ParentPath(alpha, {b: states[at[b] - 2].u for b in kept}, {b: grid(starts[at[b]]) for b in kept}, grid(starts[1]), model.active_nodes,
-                              straight=dev <= STRAIGHT)
-        cost["short"] = float(short)
-        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin, n_rates,
-                        path=lent, parent_points=parent_points, fallbacks=fallbacks, cost=cost)
-        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d ramp points from the parent's, %.1f s)",
-                 model.name, alpha, v.summary(), n_solves, n_rates, n_eig, parent_points, len(loads), v.seconds)
-        return v
-
-    def judged(a: float, r: Response, at_end: bool) -> str:
-        """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed."""
-        if r is not None and not r.converged and r.info.get("criterion") == "negative-curvature":
-            return "non-convex"
-        if r is None or not r.converged:
-            return "no-convergence"
-        if min_jacobian(model, r.u) <= 0.0:
-            return "inversion"
-        if snapped(curve, a, load_point(model, r)):
-            return "limit"
-        # Newton's last CG met negative curvature: the state is unstable; the eigenvalue says
-        # by how much (and steers the narrowing), wherever on the ramp it is
-        if (at_end or r.info.get("unstable")) and lowest(a, r) < 0.0:
-            return "bifurcation"
-        return ""
-
-    def step_test(a: float, r: Response) -> tuple[str, float, np.ndarray | None]:
-        """:func:`hidden_snap` of the step from the last stable state to ``r``; ``r``'s rate and its ``K_t^-1 q``."""
-        nonlocal n_rates, max_ratio
-        n_rates += 1
-        with timed("rates"):
-            rate = modes.rate(r.u, start=starts[-1] if RATE_WARM else None)
-        (a1, d1), s1 = curve[-1], rates[-1]
-        d = load_point(model, r)
-        ratio = (d - d1) / (a - a1) / max(s1, rate) if math.isfinite(rate) else math.inf
-        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, ratio)
-        how = hidden_snap(a1, d1, s1, a, d, rate, rel_tol)
-        if not how:
-            max_ratio = max(max_ratio, ratio)
-        return how, rate, modes.rate_vector
-
-    def lent_step(a: float, r: Response | None) -> tuple[float, np.ndarray] | None:
-        """The state ``r`` at ``a``, solved from the parent's state there: its rate and
-        ``K_t^-1 q`` if every test of the full judgement passes with room to spare (a smooth
-        step, :data:`SMOOTH`; the field moved as the end tangents say, :data:`BRANCH`), else None."""
-        nonlocal n_rates, max_ratio
-        if r is None or judged(a, r, a == top):
-            return None
-        n_rates += 1
-        with timed("rates"):
-            rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[a]), starts[-1]])
-        vec = modes.rate_vector
-        (a1, d1), s1 = curve[-1], rates[-1]
-        if vec is None or not math.isfinite(rate) or starts[-1] is None:
-            return None
-        ratio = (load_point(model, r) - d1) / (a - a1) / max(s1, rate)
-        du = modes.dofs.from_grid(r.u) - modes.dofs.from_grid(states[-1].u if states else u_lin)
-        defect = float(np.linalg.norm(du - 0.5 * (a - a1) * (starts[-1] + vec)) / max(float(np.linalg.norm(du)), 1e-300))
-        log.debug("step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, trapezoid defect %.3g", a1, a, ratio, defect)
-        if not (ratio <= SMOOTH and defect <= BRANCH):
-            log.info("%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to keep: secant / larger end rate %.3g (at most %g), "
-                     "trapezoid defect %.3g (at most %g)", model.name, a1, a, ratio, SMOOTH, defect, BRANCH)
-            return None
-        max_ratio = max(max_ratio, ratio)
-        cost["defect"] = max(cost.get("defect", 0.0), defect)
-        return rate, vec
-
-    # the ramp: a failure is a snap between two ramp points (a jump, or a step that hides a
-    # limit however it is halved) or a negative eigenvalue at the end
-    kind = ""
-    failed_at = 0.0
-    pending = list(loads)
-    rate, start = math.nan, None
-    if SHORT_RAMP and lend is not None and lend.straight and alpha in lend.states:
-        # the short ramp: the design load, from the parent's state there; kept only if the path
-        # to it is straight and the state at the margin (its straight extrapolation) is stable
-        ok = False
-        r = solve(alpha, _start(model, lend.states[alpha], alpha, lend.active))
-        if r is not None and not judged(alpha, r, alpha == top):
-            n_rates += 1
-            with timed("rates"):
-                rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[alpha]), starts[-1]])
-            vec = modes.rate_vector
-            if vec is not None and math.isfinite(rate):
-                dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(r.u), vec, alpha)
-                ok = dev <= STRAIGHT and not snapped(curve, alpha, load_point(model, r))
-                if not ok:
-                    log.info("%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp", model.name, alpha, dev, STRAIGHT)
-        if ok:
-            points = [(alpha, r, rate, vec)]
-            if top > alpha:
-                # the margin's state, extrapolated along the tangent: on a path straight to
-                # STRAIGHT its error is below STRAIGHT x (top - alpha)^2 / 2 alpha of the
-                # displacement (2e-6 at 1.02x), far under what moves the eigenvalue's sign; a
-                # lowest eigenvalue there under SHORT_MU is judged on the full ramp all the same
-                u_top = r.u + (top - alpha) * modes.dofs.to_grid(model, vec)
-                at_top = _start(model, u_top, top)
-                ok = min_jacobian(model, u_top) > 0.0 and lowest(top, at_top) >= SHORT_MU
-                points.append((top, at_top, rate, vec))
-            elif eig[alpha][0] < SHORT_MU:
-                ok = False
-        if ok:
-            short = True
-            parent_points = 1
-            for a, st, rt, vc in points:
-                curve.append((a, load_point(model, st)))
-                rates.append(rt)
-                starts.append(vc)
-                states.append(st)
-            return verdict(True, "stable", None, None, points[0][1], top)
-        fallbacks += 1
-        lend = None  # the full ramp from zero, as the full judgement
-        eig.clear()
-    while pending:
-        a = pending[0]
-        if PARENT_START and lend is not None and a in lend.states and not lend.straight:
-            r = solve(a, _start(model, lend.states[a], a, lend.active))
-            kept = lent_step(a, r)
-            if kept is not None:
-                parent_points += 1
-                curve.append((a, load_point(model, r)))
-                rates.append(kept[0])
-                starts.append(kept[1])
-                states.append(r)
-                pending.pop(0)
-                continue
-            # a test did not pass with room to spare: from here on, the full judgement
-            log.info("%s at %.6g x: the state from the parent's did not pass every test with room to spare; solved again from %.6g x", model.name, a, curve[-1][0])
-            fallbacks += 1
-            lend = None
-            eig.pop(a, None)  # that state is another one
-        r = solve(a, from_below(a) if states else first)
-        # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
-        # humps of its own, and refining them would be wasted
-        kind = judged(a, r, a == top)
-        how = ""
-        if kind == "non-convex":
-            # Newton from the last stable state met negative curvature: a step too long, or no
-            # stable state ahead; halved down to the failure tolerance, then a limit
-            kind, how = ("", "refine") if (a - curve[-1][0]) / curve[-1][0] > rel_tol else ("limit", "")
-        elif not kind:
-            how, rate, start = step_test(a, r)
-            if how and a not in eig and lowest(a, r) < 0.0:
-                # a suspect step that ends past a bifurcation: no refinement, the bracket is
-                # narrowed by the eigenvalue
-                how = "bifurcation"
-            if how != "refine":
-                kind = how
-        if how == "refine":  # halve the step; the state at a is solved again from the midpoint
-            refined = True
-            pending.insert(0, 0.5 * (curve[-1][0] + a))
-            eig.pop(a, None)  # that state is another one
-            continue
-        if kind:
-            failed_at = a
-            break
-        curve.append((a, load_point(model, r)))
-        rates.append(rate)
-        starts.append(start)
-        states.append(r)
-        pending.pop(0)
-    if not kind:
-        at_design = states[[c[0] for c in curve[2:]].index(alpha)]  # the state at alpha (the last is at margin x alpha)
-        return verdict(True, "stable", None, None, at_design, top)
-
-    def probe_state() -> Response:
-        """The static solve at the probe load (from the linear response): the lowest rung."""
-        r = solve(probe, _start(model, u_lin, probe))
-        if r is None or not r.converged:
-            raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) did not converge")
-        curve[-1] = (probe, load_point(model, r))
-        return r
-
-    if not states:  # failed before the first ramp point: narrow down from the probe
-        states.append(probe_state())
-
-    # narrow the bracket [lo, hi]: lo stable (its state warm-starts every trial), hi failed
-    lo, hi = curve[-1][0], failed_at
-    while True:
-        narrow = (hi - lo) / lo <= rel_tol
-        mu_hi = eig.get(hi, (None,))[0]
-        # the stable end's eigenvalue where it steers the narrowing, and always at the end: a
-        # rung judged by the snap and rate tests alone may lie past a bifurcation
-        mu_lo = eig[lo][0] if lo in eig else (lowest(lo, states[-1]) if mu_hi is not None or narrow else None)
-        if mu_lo is not None and mu_lo < 0.0:
-            # the ramp point below was judged by the snap test alone and is past a bifurcation
-            # too: it becomes the failed end, the rung below it the stable one
-            hi, kind = lo, "bifurcation"
-            curve.pop()
-            rates.pop()
-            starts.pop()
-            states.pop()
-            if not states:
-                if lo == probe:
-                    raise StabilityError(f"{model.name}: the tangent is not positive definite at {probe:g}x (the linear range): a mechanism")
-                states.append(probe_state())
-            lo = curve[-1][0]
-            continue
-        if narrow:
-            break
-        if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
-            t = mu_lo / (mu_lo - mu_hi)
-            trial = lo + min(0.9, max(0.1, t)) * (hi - lo)  # regula falsi, kept inside the bracket
-        else:
-            trial = math.sqrt(lo * hi)
-        r = solve(trial, from_below(trial))
-        how = judged(trial, r, True)
-        if how == "non-convex":
-            how = "limit"  # the bracket only narrows: a trial off the stable path is a failed end
-        if not how:
-            hidden, rate, start = step_test(trial, r)
-            how = "limit" if hidden else ""  # a step that may hide a limit counts as failed (the bracket only narrows)
-        if how:
-            hi, kind = trial, how
-        else:
-            lo = trial
-            curve.append((trial, load_point(model, r)))
-            rates.append(rate)
-            starts.append(start)
-            states.append(r)
-    mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
-    if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
-        failure = lo + mu_lo / (mu_lo - mu_hi) * (hi - lo)  # the eigenvalue's zero, linear between the ends
-    else:
-        failure = 0.5 * (lo + hi)
-    return verdict(False, kind, failure, (lo, hi), states[-1], lo)
+    j = _Judgement(backend, model, alpha, rel_tol, loads, margin, newton, predict, ramp[0], parent,
+                   start_mode)
+    if SHORT_RAMP and j.lend is not None and j.lend.straight and alpha in j.lend.states:
+        v = _short_ramp(j)
+        if v is not None:
+            return v
+    kind, failed_at = _ramp(j)
+    if not kind:  # the state at alpha (the last is at margin x alpha)
+        at_design = next(g.state for g in j.rungs[2:] if g.load == alpha)
+        return j.verdict(True, "stable", None, None, at_design, j.top)
+    return _narrow(j, kind, failed_at)
 
 
 # -- snap-through factor by a fine ramp (certificates, validation) -------------------------------
@@ -1118,9 +1219,94 @@ class SnapResult:
 
     factor: float | None  # midpoint of the final bracket, None if no snap up to max_factor
     bracket: tuple[float, float] | None
-    curve: list[tuple[float, float]] = field(default_factory=list)  # (load factor, load-point displacement) of stable states
+    # (load factor, load-point displacement) of stable states
+    curve: list[tuple[float, float]] = field(default_factory=list)
     solves: int = 0
-    jump: float | None = None  # load-point displacement jump of the confirming solve / that of the last stable state (inf: no convergence)
+    # load-point displacement jump of the confirming solve / that of the last stable state
+    # (inf: no convergence)
+    jump: float | None = None
+
+
+class _SnapRamp:
+    """The snap ramp of :func:`hmps_snap_factor` while it runs: its rungs (the stable states,
+    zero first), the solves spent, the last jump and the last tangent rate."""
+
+    def __init__(self, model: VoxelModel, backend: Any, reference: VoxelModel,
+                 rel_tol: float) -> None:
+        self.model, self.backend, self.ref, self.rel_tol = model, backend, reference, rel_tol
+        self.rungs = [Rung(0.0, 0.0, math.nan, None, None)]
+        self.solves = 0
+        self.jump = 0.0
+        # the tangent rates of the hidden-snap test, where the backend has a tangent
+        has_tangent = isinstance(backend, (TangentProducts, AssembledTangent))
+        self.tangent = TangentModes(model, backend) if has_tangent else None
+        # a stand-in model (tests) has no voxels to invert
+        self.voxels = isinstance(model, VoxelModel)
+        self.rate = math.nan
+        # HMPS: Newton-Krylov, FIRE where it meets negative curvature
+        self.extra = ramp_solver(backend)
+
+    @property
+    def last(self) -> Rung:
+        """The highest stable rung."""
+        return self.rungs[-1]
+
+    def is_snap(self, a: float, r: Response | None) -> bool:
+        """Whether the state ``r`` at ``a`` snapped from the last stable one: no convergence, a
+        jump (:func:`snapped`), an inverted voxel (:func:`inverted`) or, where the backend has a
+        tangent, a step that may hide a limit (:func:`hidden_snap`; the rate kept as
+        :attr:`rate`)."""
+        if r is None or not r.converged:
+            self.jump = float("inf")
+            return True
+        d = load_point(self.ref, r)
+        d1 = self.last.displacement
+        self.jump = (d - d1) / max(abs(d1), 1e-30)
+        log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d,
+                  self.jump)
+        if snapped(curve_of(self.rungs), a, d) or (self.voxels and inverted(self.model, r.u)):
+            return True
+        if self.tangent is None or len(self.rungs) < 2:
+            return False
+        self.rate = self.tangent.rate(r.u, reference=self.ref)
+        # a step that may hide a limit is bracketed like a snap; the confirming step, no wider
+        # than rel_tol, is a snap only if it still jumps (SNAP)
+        return bool(hidden_snap(self.last.load, d1, self.last.rate, a, d, self.rate, self.rel_tol))
+
+    def solve(self, a: float) -> Response | None:
+        """A static solve at ``a`` from the last stable state; None if it diverged."""
+        self.solves += 1
+        last = self.last
+        initial = last.state
+        if PREDICTOR and last.start is not None and a > last.load:
+            # the tangent predictor of the last stable state: Newton's first step from it (the
+            # load increment times K_t^-1 q), known from its rate (only a voxel model has one)
+            initial = _predicted(self.model, self.tangent.dofs, initial.u, last.load, a,
+                                 last.start) or initial
+        try:
+            return self.backend.solve(self.model, load_factor=a, initial=initial, **self.extra)
+        except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
+            log.info("the solve at %.6g x diverged: %s", a, exc)
+            return None
+
+    def stable(self, a: float, r: Response, rate: float) -> None:
+        """Push the stable state ``r`` at ``a`` with its tangent rate (and its ``K_t^-1 q``: the
+        one of :meth:`is_snap`'s rate, which was of ``r``; the probe has none)."""
+        has_rate = self.tangent is not None and len(self.rungs) >= 2
+        vector = self.tangent.rate_vector if has_rate else None
+        self.rungs.append(Rung(a, load_point(self.ref, r), rate, vector, r))
+
+    def bisect(self, lo: float, hi: float) -> tuple[float, float]:
+        """Bisect the bracket ``[lo, hi]`` (``lo`` the last stable rung) to :attr:`rel_tol`."""
+        while (hi - lo) / lo > self.rel_tol:
+            mid = math.sqrt(lo * hi)
+            r = self.solve(mid)
+            if self.is_snap(mid, r):
+                hi = mid
+            else:
+                lo = mid
+                self.stable(mid, r, self.rate)
+        return lo, hi
 
 
 def hmps_snap_factor(
@@ -1161,88 +1347,33 @@ def hmps_snap_factor(
 
         backend = HMPSBackend(tol=1e-5, max_steps=200_000)
     ref = model if reference is None else reference
-    hb = backend
-    curve: list[tuple[float, float]] = [(0.0, 0.0)]
-    rates: list[float] = [math.nan]
-    states: list[Response | None] = [None]
-    vectors: list[np.ndarray | None] = [None]  # K_t^-1 q of each stable state (its tangent predictor, PREDICTOR)
-    solves = 0
-    jump = 0.0
-    # the tangent rates of the hidden-snap test, where the backend has a tangent
-    tangent = TangentModes(model, hb) if isinstance(hb, (TangentProducts, AssembledTangent)) else None
-    voxels = isinstance(model, VoxelModel)  # a stand-in model (tests) has no voxels to invert
-    rate = math.nan
-
-    def is_snap(a: float, r: Response | None) -> bool:
-        nonlocal jump, rate
-        if r is None or not r.converged:
-            jump = float("inf")
-            return True
-        d = load_point(ref, r)
-        d1 = curve[-1][1]
-        jump = (d - d1) / max(abs(d1), 1e-30)
-        log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
-        if snapped(curve, a, d) or (voxels and min_jacobian(model, r.u) <= 0.0):  # a jump, or a voxel turned inside out
-            return True
-        if tangent is None or len(curve) < 2:
-            return False
-        rate = tangent.rate(r.u, reference=ref)
-        # a step that may hide a limit is bracketed like a snap; the confirming step, no wider
-        # than rel_tol, is a snap only if it still jumps (SNAP)
-        return bool(hidden_snap(curve[-1][0], d1, rates[-1], a, d, rate, rel_tol))
-
-    extra = ramp_solver(hb)  # HMPS: Newton-Krylov, FIRE where it meets negative curvature
-
-    def solve(a: float) -> Response | None:
-        nonlocal solves
-        solves += 1
-        initial = states[-1]
-        if PREDICTOR and vectors[-1] is not None and a > curve[-1][0]:
-            # the tangent predictor of the last stable state: Newton's first step from it (the
-            # load increment times K_t^-1 q), known from its rate (only a voxel model has one)
-            initial = _predicted(model, tangent.dofs, initial.u, curve[-1][0], a, vectors[-1]) or initial
-        try:
-            return hb.solve(model, load_factor=a, initial=initial, **extra)
-        except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
-            log.info("the solve at %.6g x diverged: %s", a, exc)
-            return None
-
-    def stable(a: float, r: Response, rate: float) -> None:
-        curve.append((a, load_point(ref, r)))
-        rates.append(rate)
-        states.append(r)
-        vectors.append(None if tangent is None or len(curve) < 3 else tangent.rate_vector)  # is_snap's rate was of r (the probe has none)
-
+    ramp = _SnapRamp(model, backend, ref, rel_tol)
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
-    r = solve(0.01 * start)
+    r = ramp.solve(0.01 * start)
     if r is None or not r.converged:
-        raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) did not converge")
-    stable(0.01 * start, r, load_point(ref, r) / (0.01 * start))  # linear: the rate is the secant
+        raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) "
+                             "did not converge")
+    # linear: the rate is the secant
+    ramp.stable(0.01 * start, r, load_point(ref, r) / (0.01 * start))
     a = start
     while a <= max_factor:
-        r = solve(a)
-        if not is_snap(a, r):
-            stable(a, r, rate)
+        r = ramp.solve(a)
+        if not ramp.is_snap(a, r):
+            ramp.stable(a, r, ramp.rate)
             if a >= max_factor:
                 break
-            a = min(a * growth, max_factor)  # the last step lands on max_factor: "no snap up to" it holds
+            # the last step lands on max_factor: "no snap up to" it holds
+            a = min(a * growth, max_factor)
             continue
-        lo, hi = curve[-1][0], a
-        while (hi - lo) / lo > rel_tol:
-            mid = math.sqrt(lo * hi)
-            r = solve(mid)
-            if is_snap(mid, r):
-                hi = mid
-            else:
-                lo = mid
-                stable(mid, r, rate)
+        lo, hi = ramp.bisect(ramp.last.load, a)
         # confirm from the state 1 % below: a ramp step across a kink of the path (a stable
         # bifurcation) can look like a jump that a small step does not repeat
-        r = solve(hi)
-        if is_snap(hi, r):
-            return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
-        stable(hi, r, rate)
+        r = ramp.solve(hi)
+        if ramp.is_snap(hi, r):
+            return SnapResult(0.5 * (lo + hi), (lo, hi), curve_of(ramp.rungs)[1:], ramp.solves,
+                              ramp.jump)
+        ramp.stable(hi, r, ramp.rate)
         if hi >= max_factor:
             break
         a = min(hi * growth, max_factor)
-    return SnapResult(None, None, curve[1:], solves)
+    return SnapResult(None, None, curve_of(ramp.rungs)[1:], ramp.solves)
