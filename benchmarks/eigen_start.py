@@ -1,12 +1,12 @@
 """LOBPCG started from an E_art floor mode misses a negative tangent eigenvalue in ``(K_t, K_0)``,
 and finds it in the reference pencil ``(K_t, K_ref)`` (issue 39).
 
-The judgement's eigenvalue test (:meth:`optimize.stability.TangentModes.lowest`, one mode)
+The judgement's eigenvalue test (:meth:`optimize.tangent.TangentModes.lowest`, one mode)
 starts from the previous design's mode mixed with half a random vector.  In the pencil
 ``(K_t, K_0)`` of earlier releases, far from failure that mode is one of the E_art particle
 modes at the floor (mu ~ 0.08), and LOBPCG converges in that cluster and can report it while a
 structural mode of the design lies below it, even a negative one.  In the reference pencil
-(``stability.EIG_PENCIL``: ``K_ref`` the backend's tangent at zero displacement) the particle
+(``optimize.tangent.EIG_PENCIL``: ``K_ref`` the backend's tangent at zero displacement) the particle
 modes sit at ~1 and the structural mode is the lowest, whatever the start.
 
 This script loads a design of the half block's Case 2 run at 7 500x (``eigen_start/``: step 56,

@@ -28,7 +28,7 @@ import numpy as np
 
 from _common import machine
 from hmps import HMPSBackend
-from optimize import stability
+from optimize import stability, tangent
 from validation.cases import model_text, small_design
 from voxel import io
 from voxel.config import load_text
@@ -51,11 +51,11 @@ def main() -> int:
     p.add_argument("--from-scale", type=float, default=0.5)
     p.add_argument("--out", default="runs/bench-judge")
     p.add_argument("--newton-pc", choices=("auto", "gmg", "amg", "lu"), default="auto", help="the static solves' preconditioner (HMPSBackend precondition)")
-    p.add_argument("--one-blas", choices=("on", "off"), default="on", help="one BLAS thread in the linear solves and eigensolves (stability.ONE_BLAS_THREAD)")
+    p.add_argument("--one-blas", choices=("on", "off"), default="on", help="one BLAS thread in the linear solves and eigensolves (optimize.tangent.ONE_BLAS_THREAD)")
     p.add_argument("--run", default=None, help="a run folder: judge the designs of --steps of it")
     p.add_argument("--steps", default="0")
     args = p.parse_args()
-    stability.ONE_BLAS_THREAD = args.one_blas == "on"
+    tangent.ONE_BLAS_THREAD = args.one_blas == "on"
     model = load_text(model_text(args.problem, args.scale, args.load_width), "<judge>").build_model()
     if args.run:
         from optimize import runfolder as rf

@@ -1,6 +1,6 @@
 """The lowest eigenpairs of a symmetric pencil ``(A, B)`` by LOBPCG, from a seeded start.
 
-Shared by the stability judgement (:meth:`optimize.stability.TangentModes.lowest`: ``(K_t,
+Shared by the stability judgement (:meth:`optimize.tangent.TangentModes.lowest`: ``(K_t,
 K_0)`` of a design at a state) and the HMPS arc length's bifurcation test
 (:meth:`hmps.HMPSBackend.limit_point`), so that both start, stop and sort alike.
 """

@@ -89,7 +89,7 @@ def hidden_snap(a1: float, d1: float, s1: float, a2: float, d2: float, s2: float
 
     docs/optimize.md, the judgement's point 2, "a snap that the step hides".  ``(a, d, s)``:
     load factor, load-point displacement [m] and tangent rate
-    (:meth:`optimize.stability.TangentModes.rate`) at each end.  A snap onto a stable branch
+    (:meth:`optimize.tangent.TangentModes.rate`) at each end.  A snap onto a stable branch
     close beyond it leaves both end states stable and a jump too small for :func:`snapped`; but
     the secant of the step then exceeds the tangent rate at both ends, which on a smooth path
     it cannot by much.
@@ -119,7 +119,7 @@ def inverted(model: VoxelModel, u: np.ndarray) -> bool:
 
 def bifurcated(lowest_eigenvalue: float) -> bool:
     """Whether a state past a bifurcation: the lowest eigenvalue of its tangent stiffness (in
-    the pencil of :meth:`optimize.stability.TangentModes.lowest`) is negative (docs/optimize.md,
+    the pencil of :meth:`optimize.tangent.TangentModes.lowest`) is negative (docs/optimize.md,
     the judgement's point 4)."""
     return lowest_eigenvalue < 0.0
 

@@ -11,7 +11,7 @@ import pytest
 from fem_reference import TotalLagrangianBackend, imperfect_model, limit_load
 from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
 from hmps import HMPSBackend
-from optimize import runfolder as rf, stability
+from optimize import runfolder as rf, tangent
 from optimize.driver import design_hash, run_in_folder
 from optimize.stability import RAMP, TangentModes, hidden_snap, hmps_snap_factor, judge_path, min_jacobian, min_stretch
 from voxel import io
@@ -145,7 +145,7 @@ def test_a_stable_design_is_reported_stable(small_design) -> None:  # noqa: ANN0
     assert v.stable and v.failure_factor is None and v.margin is None and v.kind == "stable"
     assert v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1  # the coarse ramp (no step halved), one eigensolve
     # the lowest eigenvalue at 0.8 of the bifurcation is the buckling mode's (the reference
-    # pencil, stability.EIG_PENCIL; measured 0.1405, above the E_art floor's ~0.08); with the one
+    # pencil, tangent.EIG_PENCIL; measured 0.1405, above the E_art floor's ~0.08); with the one
     # at 0.9 (0.0604), extrapolated linearly in the load, it vanishes at the FEM-TL bifurcation of
     # the perfect path within 5 % (measured 0.975 of it: HMPS bifurcates 2-3 % lower, as the
     # certificates below find)
@@ -409,7 +409,7 @@ def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(monkeypat
         # as above: LOBPCG to EIG_TOL fixes the eigenvalue to ~1e-6 relative; the rate to ~1e-6
         assert mu == pytest.approx(mu_lu, rel=1e-4, abs=1e-6) and tm.rate(r.u) == pytest.approx(lu.rate(r.u), rel=1e-4)
     v = judge_path(hb, model, 40000.0)
-    monkeypatch.setattr(stability, "TANGENT_MULTIGRID", False)
+    monkeypatch.setattr(tangent, "TANGENT_MULTIGRID", False)
     v0 = judge_path(HMPSBackend(), model, 40000.0)
     assert not v.stable and v.kind == "bifurcation" and v0.kind == "bifurcation"
     # both narrowed to FAILURE_TOL and put at the eigenvalue's zero, from the same rungs
@@ -423,7 +423,7 @@ def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(monkeypat
 
 
 def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_a_floor_start() -> None:
-    """The reference pencil (stability.EIG_PENCIL): on the column near and past its Euler load the
+    """The reference pencil (tangent.EIG_PENCIL): on the column near and past its Euler load the
     lowest tangent eigenvalue is a structural mode below the E_art floor (~0.075); started from a
     floor mode (what the previous design lends far from failure), the eigenvalue test reports that
     structural mode and not the floor, with the sign and value of (K_t, K_0)'s lowest."""
