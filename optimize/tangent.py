@@ -102,10 +102,11 @@ def _blas_limit() -> Any:
     return one_blas_thread() if ONE_BLAS_THREAD else contextlib.nullcontext()
 
 
-#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`numerics.stiffness.Preconditioner`
-#: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why;
-#: with HMPS on 3D designs its Newton multigrid bound to the state's tangent where its solves take
-#: one, :data:`TANGENT_MULTIGRID`, else :func:`hmps.solver.judge_precondition`).
+#: The preconditioner of the eigenvalue solves (``K_0^-1``) is
+#: :class:`numerics.stiffness.Preconditioner` (a sparse LU for plate-like models, AMG for 3D
+#: ones: its THIN and AMG_MIN_DOFS say where and why; with HMPS on 3D designs its Newton
+#: multigrid bound to the state's tangent where its solves take one, :data:`TANGENT_MULTIGRID`,
+#: else :func:`hmps.solver.judge_precondition`).
 
 
 class TangentModes:
@@ -131,22 +132,26 @@ class TangentModes:
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
         if precondition not in ("auto", "lu", "amg", "gmg", "tangent"):
-            raise ValueError(f"precondition must be 'auto', 'lu', 'amg', 'gmg' or 'tangent', got {precondition!r}")
+            raise ValueError("precondition must be 'auto', 'lu', 'amg', 'gmg' or 'tangent', "
+                             f"got {precondition!r}")
         self.model = model
         self.backend = backend
         # the backend's Newton multigrid, bound to the tangent of each state solved at
         # (TANGENT_MULTIGRID): where the backend's solves take one
         mg = None
         if precondition in ("auto", "tangent") and isinstance(backend, TangentProducts):
-            mg = backend.tangent_multigrid(model) if (precondition == "tangent" or (TANGENT_MULTIGRID and min(model.shape) > THIN)) else None
+            wanted = precondition == "tangent" or (TANGENT_MULTIGRID and min(model.shape) > THIN)
+            mg = backend.tangent_multigrid(model) if wanted else None
         if precondition == "tangent" and mg is None:
-            raise ValueError(f"precondition 'tangent' needs a backend whose static solves take the voxel multigrid on {model.name}")
+            raise ValueError("precondition 'tangent' needs a backend whose static solves take the "
+                             f"voxel multigrid on {model.name}")
         self._mg = mg
         if mg is not None:
             self.pc = None
             self.precondition = "tangent"
             self.dofs = mg.dofs
-            self.K0 = StiffnessOperator(model, self.dofs)  # a product, not assembled: nothing else needs its entries here
+            # a product, not assembled: nothing else needs its entries here
+            self.K0 = StiffnessOperator(model, self.dofs)
         else:
             # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
             # Newton-Krylov: one factorisation per design serves both)
@@ -163,8 +168,12 @@ class TangentModes:
         # that EIG_TOL is relative (unscaled, the residuals of ~1e2 N/m never met it)
         self.scale = float(self.K0.diagonal().mean())
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
-        self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
-        self.K0s = self.K0.operator(self.scale) if isinstance(self.K0, StiffnessOperator) else self.K0 / self.scale
+        self.entries = self.dofs.from_grid(
+            np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
+        if isinstance(self.K0, StiffnessOperator):
+            self.K0s = self.K0.operator(self.scale)
+        else:
+            self.K0s = self.K0 / self.scale
         self._ref: Any = None  # K_ref / scale (EIG_PENCIL), made at the first eigensolve
         #: The last rate (or linear probe) solve's ``K_t^-1 q`` on the free DOFs [m/N], or None.
         self.rate_vector: np.ndarray | None = None
@@ -172,10 +181,13 @@ class TangentModes:
         self.products = 0
         sc = self.scale
         solve = mg.solve if mg is not None else self.pc.solve
-        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1 or K_t^-1 sc
+        # ~ K0s^-1 or K_t^-1 sc
+        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)),
+                                     dtype=np.float64)
 
     def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
-        """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`.
+        """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by
+        :attr:`scale`.
 
         With the tangent multigrid (:attr:`precondition` ``"tangent"``) its fine level is bound
         to this tangent: the preconditioner (:meth:`_precondition`) is of the last operator made."""
@@ -189,7 +201,8 @@ class TangentModes:
             _, K, _ = sys_.evaluate(dofs.from_grid(np.asarray(u_grid)))
             mv = K.dot
         else:
-            raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
+            name = getattr(self.backend, "name", self.backend)
+            raise TypeError(f"backend {name!r} has no tangent stiffness")
 
         def product(x: np.ndarray) -> np.ndarray:
             self.products += 1
@@ -198,7 +211,8 @@ class TangentModes:
         return sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
 
     @staticmethod
-    def _closest(A: sla.LinearOperator, b: np.ndarray, starts: list[np.ndarray | None]) -> np.ndarray | None:
+    def _closest(A: sla.LinearOperator, b: np.ndarray,
+                 starts: list[np.ndarray | None]) -> np.ndarray | None:
         """The start of a CG solve of ``A x = b``: a single usable one as it is (None: from
         zero); of two or more, the one of least residual (one product each), or zero if none
         beats it.  A parent design's ``K^-1 q`` is the better start along a nonlinear ramp, the
@@ -213,7 +227,8 @@ class TangentModes:
 
     def _precondition(self) -> sla.LinearOperator:
         """The solves' preconditioner, scaled as the pencil: ``K_0^-1`` (a sparse LU, or one AMG
-        or multigrid V-cycle), or one V-cycle of the multigrid bound to the last :meth:`_operator`."""
+        or multigrid V-cycle), or one V-cycle of the multigrid bound to the last
+        :meth:`_operator`."""
         return self._M
 
     def reference(self) -> Any:
@@ -222,7 +237,8 @@ class TangentModes:
         where the backend has no tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
         if self._ref is None:
             if isinstance(self.backend, TangentProducts):
-                mv0 = self.backend.tangent_operator(self.model, np.zeros(self.model.node_shape + (3,)), self.entries)
+                rest = np.zeros(self.model.node_shape + (3,))
+                mv0 = self.backend.tangent_operator(self.model, rest, self.entries)
                 sc = self.scale
 
                 def product(x: np.ndarray) -> np.ndarray:
@@ -234,8 +250,10 @@ class TangentModes:
                 self._ref = self.K0s
         return self._ref
 
-    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES, pencil: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The ``k`` lowest eigenvalues of the tangent at a state, in the ``K_0`` scale, and their modes.
+    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES,
+               pencil: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` lowest eigenvalues of the tangent at a state, in the ``K_0`` scale, and
+        their modes.
 
         Parameters
         ----------
@@ -291,26 +309,31 @@ class TangentModes:
             x0 = self._closest(A, b, [None if start is None else start * load_factor])
             x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
         if info != 0:
-            log.warning("the linear probe's CG stopped after %d iterations without reaching %g", info, LINEAR_TOL)
-        self.rate_vector = x / load_factor if load_factor != 0 else None  # the rate's K^-1 q at zero
+            log.warning("the linear probe's CG stopped after %d iterations without reaching %g",
+                        info, LINEAR_TOL)
+        # the rate's K^-1 q at zero
+        self.rate_vector = x / load_factor if load_factor != 0 else None
         return self.dofs.to_grid(self.model, x)
 
-    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None, start: np.ndarray | None = None) -> float:
-        """Tangent rate of the load-point displacement at a state, ``d(load point)/d(load factor)`` [m].
+    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None,
+             start: np.ndarray | None = None) -> float:
+        """Tangent rate of the load-point displacement at a state, ``d(load point)/d(load
+        factor)`` [m].
 
         ``q_ref . K_t^-1 q / sum |q_ref|`` with ``q`` the model's loads and ``q_ref`` those of
         ``reference`` (default: the model; the perfect model when this one is imperfect): one
         conjugate-gradient solve on the tangent, preconditioned as :attr:`precondition` says,
         from ``start`` (a free-DOF ``K_t^-1 q`` of a nearby state, :attr:`rate_vector`; see
-        :data:`optimize.stability.RATE_WARM`) or from zero.  The solution is kept as :attr:`rate_vector`.  NaN if CG
-        does not converge (a tangent nearly singular or indefinite): the callers treat that as a
-        suspect step.
+        :data:`optimize.stability.RATE_WARM`) or from zero.  The solution is kept as
+        :attr:`rate_vector`.  NaN if CG does not converge (a tangent nearly singular or
+        indefinite): the callers treat that as a suspect step.
         """
         A = self._operator(u_grid)
         b = self.dofs.from_grid(self.model.loads) / self.scale
         with _blas_limit():
             x0 = self._closest(A, b, start if isinstance(start, (list, tuple)) else [start])
-            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
+            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL,
+                             maxiter=EIG_MAXITER * 5)
         if info != 0 or not np.all(np.isfinite(x)):
             log.info("the tangent rate's CG did not converge (info %d)", info)
             self.rate_vector = None
