@@ -303,7 +303,7 @@ JUDGE_GMG_MIN_FILL_3D = 0.5
 def judge_precondition(model: VoxelModel) -> str:
     """The ``K_0^-1`` of the arc length's solves, and of the stability judgement's rate, linear
     and eigenvalue solves where they do not take the Newton multigrid bound to the tangent
-    (:data:`optimize.stability.TANGENT_MULTIGRID`: 3D designs under :data:`GMG_MIN_FILL_3D`
+    (:data:`optimize.tangent.TANGENT_MULTIGRID`: 3D designs under :data:`GMG_MIN_FILL_3D`
     solid, plates, or with that switch off): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
     solid, else :class:`numerics.precondition.Preconditioner`'s ``auto`` (LU on plate-like models,
     AMG in 3D).  The multigrid keeps the coarse grids' stiffness where the design is dense and
@@ -875,7 +875,7 @@ class HMPSBackend:
             if bifurcations:
                 scale = float(pc.K0.diagonal().mean())  # LOBPCG's tolerance is absolute: a pencil of order 1
                 # the reference pencil (K_t, K_ref), K_ref the Hessian at zero displacement, as the
-                # judgement's (optimize.stability.EIG_PENCIL): in (K_t, K_0) the E_art particle
+                # judgement's (optimize.tangent.EIG_PENCIL): in (K_t, K_0) the E_art particle
                 # modes form a cluster at ~0.08 that can hide a structural mode below it; the
                 # signs, and so the bifurcation, are the same in both (Sylvester)
                 arr0 = self._arrays(lat, 0.0)

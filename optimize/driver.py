@@ -402,7 +402,7 @@ class CAIESO:
         v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin, parent=parent,
                        predict=self.opt.judgement == "fast")
         if v.mode is not None:
-            # the next design's eigensolve start: in the reference pencil (stability.EIG_PENCIL)
+            # the next design's eigensolve start: in the reference pencil (optimize.tangent.EIG_PENCIL)
             # the lowest mode is structural, and close to the next design's
             self.prev_mode = v.mode_grid
         self.prev_path = v.path

@@ -1,52 +1,51 @@
-"""Is a design stable on its loading path?  Load ramps, tangent eigenvalues, snap-through factors.
+"""Is a design stable on its loading path?  The judgement of a design, and its snap-through factor.
 
-Two questions, two tools:
+The methods of docs/optimize.md, "Finite deformation: every design judged on its loading path",
+in the order a judgement (:func:`judge_path`, in every finite-deformation CA-IESO analysis)
+runs them:
 
-* :func:`judge_path` (in every finite-deformation CA-IESO analysis): load the design from
-  its undeformed state to the design load ``alpha`` along a coarse ramp, each solve
-  warm-started from the previous *on the same design*, and ask at the design load whether
-  the equilibrium reached is stable.  A limit point crossed on the way shows as a jump of
-  the load point onto a remote branch (:func:`snapped`); a bifurcation shows as a negative
-  eigenvalue of the tangent stiffness at the state reached (a perfectly symmetric model
-  relaxed symmetrically stays on its symmetric branch past a bifurcation, under HMPS
-  relaxation as under Newton, so that state is an unstable equilibrium: the tangent tells).
-  A state with an inverted voxel (:func:`min_jacobian`) is no equilibrium at all: a failure.
-  With HMPS's Newton-Krylov solve, a solve from the last stable state that keeps meeting
-  negative curvature (:data:`hmps.newton.MAX_NEGATIVE`) is *non-convex*: the step is halved,
-  and one no wider than the failure tolerance that is still non-convex is a limit (no stable
-  state within 2 % ahead on the path; where FIRE relaxes on to an inverted or remote state).
-  A failure is bracketed between the last stable and the first failed load and narrowed to
-  ``rel_tol`` (2 %), by linear interpolation of the lowest eigenvalue where both ends have
-  one (it is nearly linear in the load through a bifurcation), by bisection otherwise.
-* :func:`hmps_snap_factor` (certificates and validation): ramp an (imperfect) model in
-  10 % steps until it snaps and bisect to 1 % (docs/formulation.md §5).
+* **The set-up** (:class:`_Judgement`; the docs' point 1): the design's tangent
+  (:class:`optimize.tangent.TangentModes`) and its linear response to the probe load
+  (:data:`PROBE`), which gives the path's two bottom rungs.  The path is one list of
+  :class:`Rung` (load factor, load-point displacement, tangent rate, ``K_t^-1 q``, state):
+  pushing or popping a rung is one operation.
+* **The short ramp** (:func:`_short_ramp`; "The fast judgement", points 1-3): a design whose
+  parent (the design judged before it, at the same load) was stable on a path straight to
+  :data:`STRAIGHT` is loaded at its design load alone, from the parent's state there, and kept
+  stable if its own path is as straight and the tangent at the margin positive definite
+  (:data:`SHORT_RAMP`, :data:`SHORT_MU`); anything else falls back to the ramp from zero.
+* **The ramp** (:func:`_ramp`; points 1-4): static solves at :data:`RAMP` of the design load
+  (and at the required margin), each from the stable rung below, every state judged by **the
+  failure criteria** of :mod:`optimize.criteria` (a non-convex Newton solve, no convergence,
+  an inverted voxel, a snap, a negative tangent eigenvalue, :meth:`_Judgement.judged`) and
+  every step by the hidden-snap test of its tangent rates (:meth:`_Judgement.step_test`): a
+  suspect step has its end's eigenvalue computed (past a bifurcation the eigenvalue narrows
+  the failure), else it is halved until it is smooth or the failure tolerance wide.
+* **The narrowing of the bracket** (:func:`_narrow`; point 5): between the last stable and the
+  first failed load, to ``rel_tol`` (:data:`FAILURE_TOL`, 2 %), by linear interpolation of the
+  lowest eigenvalue where both ends have one (it is nearly linear in the load through a
+  bifurcation), by bisection otherwise; the stable end's eigenvalue is always checked and a
+  rung found past a bifurcation is stepped back from (:func:`_step_back`).
 
-The *fast* judgement of a run (issue 39, ``judge_path(..., parent=...)``): a design whose
-parent (the design judged before it, at the same load) was stable on a straight path is
-loaded at its design load alone, from the parent's state there, and kept stable if its own
-path is straight to :data:`STRAIGHT` and the tangent at the margin positive definite (the
-*short ramp*, :data:`SHORT_RAMP`); anything else, and every design whose parent lends
-nothing, is judged by the full ramp from zero (docs/optimize.md, "The fast judgement").
-
-A limit point followed closely by a stable branch (a *mild* snap: the full beam's 1.6x
-design, limit at 0.98 of its load, a stable branch 1.0 mm further) is what a coarse ramp
+Why the tests are these: a limit point crossed on the way shows as a jump of the load point
+onto a remote branch (:func:`snapped`); a bifurcation as a negative eigenvalue of the tangent
+at the state reached (a perfectly symmetric model relaxed symmetrically stays on its symmetric
+branch past a bifurcation, under HMPS relaxation as under Newton, so that state is an unstable
+equilibrium: the tangent tells); a state with an inverted voxel (:func:`min_jacobian`) is no
+equilibrium at all.  With HMPS's Newton-Krylov solve, a solve from the last stable state that
+keeps meeting negative curvature (:data:`hmps.newton.MAX_NEGATIVE`) is *non-convex*: the step
+is halved, and one no wider than the failure tolerance that is still non-convex is a limit (no
+stable state within 2 % ahead on the path; where FIRE relaxes on to an inverted or remote
+state).  A limit point followed closely by a stable branch (a *mild* snap: the full beam's
+1.6x design, limit at 0.98 of its load, a stable branch 1.0 mm further) is what a coarse ramp
 steps over: the step lands on the upper branch, whose tangent is positive definite, and its
-jump is under :data:`JUMP`.  Every ramp step is therefore also checked against the tangent
-rates of the load-point displacement at its ends (:func:`hidden_snap`: on a smooth path the
-secant lies between them, near enough); a step whose secant exceeds both is halved until it
-is smooth or narrower than the failure tolerance.  Path following to limit points (arc
-length on the HMPS energy) would make this exact; it is the next issue's.
+jump is under :data:`JUMP`; the tangent rates at the step's ends tell (:func:`hidden_snap`: on
+a smooth path the secant lies between them, near enough).  Path following to limit points (arc
+length on the HMPS energy) would make this exact.
 
-The eigenvalues are those of the pencil ``(K_t, K_0)``: ``K_t`` the backend's tangent at the
-state (HMPS: the exact Hessian of its energy, the linearised force pass; fem-tl: its
-assembled tangent), ``K_0`` the linear hex8 stiffness of the same voxels, which is also the
-LOBPCG preconditioner (``K_0^-1``, one sparse LU or AMG hierarchy per design, shared with
-HMPS's Newton-Krylov solves: :class:`numerics.precondition.Preconditioner`).  ``mu = 1`` is the linear FEM
-stiffness, ``mu = 0`` a singular tangent.  For HMPS the lowest values at small loads are
-~0.09 (E_art = 0.1 E): the particle modes that only the oscillation-suppression term
-stiffens, which do not change with the load; a buckling mode falls through them towards
-zero (measured on the quarter-size beam design: 0.089 from 200x to 800x, then 0.045 at
-900x, 0.0076 at 950x, -0.016 at 980x).
+:func:`hmps_snap_factor` (certificates and validation; :class:`_SnapRamp`) ramps an
+(imperfect) model in 10 % steps until it snaps and bisects to 1 % (docs/formulation.md §5), over the
+same rungs and criteria.
 """
 
 from __future__ import annotations
@@ -59,53 +58,23 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.sparse.linalg as sla
 
-from voxel.backend import AssembledTangent, RampOptions, SharedPreconditioner, TangentProducts
+from voxel.backend import AssembledTangent, RampOptions, TangentProducts
 from voxel.model import VoxelModel
 from voxel.response import Response
 from numerics.corners import min_jacobian, min_stretch  # noqa: F401  (re-exported: the judgement's inversion and stretch tests)
-from numerics.eigen import lowest_eigenpairs, start_block
-from numerics.precondition import THIN, Preconditioner
-from numerics.stiffness import StiffnessOperator, hex8_stiffness
-from numerics.threads import one_blas_thread
+
+# the failure criteria and their constants, re-exported: callers import them from here
+from .criteria import (  # noqa: F401
+    HUMP, JUMP, REMOTE, SNAP, SOFT, bifurcated, hidden_snap, inverted, load_point, non_convex,
+    snapped,
+)
+# the tangent's eigenvalues, rates and linear response (its tolerances re-exported: callers read
+# them from here; its switches TANGENT_MULTIGRID, EIG_PENCIL and ONE_BLAS_THREAD are set there)
+from .tangent import EIG_MAXITER, EIG_TOL, TangentModes  # noqa: F401
 
 log = logging.getLogger(__name__)
 
-#: A load-point displacement increment this many times the extrapolated one is a snap: the
-#: stable branch near a limit softens by a factor of a few at most within one ramp step of
-#: 10 %, while a snap multiplies the displacement by far more (measured on the arch: 8-20x).
-JUMP = 5.0
-#: ... and a snap lands on a remote branch: the jump must also exceed this fraction of the
-#: load-point displacement.  A kink of the path (a stable bifurcation: the quarter-size
-#: clamped-beam design's branch is ~5x softer) moves it ~5 % in a 1 % load step; a snap
-#: moves it further (measured: arches 2.2x and 3.1x itself, the top-loaded beam design 27x,
-#: the 3D block design 0.12 onto a plateau; ``SnapResult.jump`` reports each).
-REMOTE = 0.1
-#: ... or a step whose secant stiffness (load factor over load-point displacement) is below
-#: this fraction of the initial one (the linear probe's) is a snap: the structure has lost its
-#: stiffness, at a limit point or onto a plateau.  Measured (secant / initial): the 3D 10 000x
-#: corner-block design softens gradually (0.18 and 0.17 on the ramp steps to 14 421x and
-#: 15 863x), so the steps across its limit never reached 5x the extrapolated increment (the
-#: ramp of the jump test alone crept on to 42 mm at 19 700x); the stable states below 0.05
-#: (arches 0.026-0.047, block 0.028-0.041) all lie within 1 % of the snap load and move under
-#: REMOTE; the quarter-size clamped-beam design's stable post-bifurcation branch is 0.18.
-SOFT = 0.05
-#: A ramp step whose secant (load-point displacement over load factor) exceeds this many times
-#: the tangent rate at both of its ends hides something (see :func:`hidden_snap`): it is halved.
-#: On a smooth path the secant equals the rate somewhere inside (the mean-value theorem), so a
-#: secant above the rate at both ends needs a rate that peaks inside the step: a near-limit or a
-#: limit stepped over.  Measured (HMPS, full beam): smooth steps 0.90-0.99 (the small design to
-#: 4 080x; the 1.6x design up to 0.9 of its load, one step spanning a near-limit included);
-#: steps across the 1.6x design's limit at 0.98 of its load, landing on a stable branch 1.0 mm
-#: further: 1.23 (0.5-1.0 of the load), 1.83 (0.8-1.0), 2.02, 3.21 as they are halved.
-HUMP = 1.1
-#: ... and a step no wider than the failure tolerance whose secant still exceeds this many
-#: times the larger end rate is a snap: a jump of the path, not a steep stretch.  Measured on
-#: the same design in 1 % steps: across its limit (6 725x, a 1.04 mm jump) 7x, so >= 3.5 for
-#: any 2 % step across it; across its near-limit at 6 040x (the lowest tangent eigenvalue down
-#: to 0.003 and back up, the path continuous) 1.6 at most (1 % and 0.15 % steps).
-SNAP = 2.5
 #: The path judgement's ramp, as fractions of the design load: three static solves.  A failure
 #: is narrowed afterwards and a step that hides one is halved (HUMP), so the ramp is coarse; its
 #: 0.8 point keeps the last step short, where a limit close under the design load hides best
@@ -113,18 +82,6 @@ SNAP = 2.5
 #: rate: measured on the full beam's small design, a stable judgement at 4 000x 8.1 s against
 #: 6.8 s with the ramp (0.5, 1.0).  The eigenvalues are computed at the top only.
 RAMP = (0.5, 0.8, 1.0)
-#: Relative residual of the conjugate-gradient solve for a tangent rate (:meth:`TangentModes.rate`):
-#: the HUMP and SNAP tests need the rate to a few per cent.  The rate is a quadratic functional
-#: of the solve (``q . K_t^-1 q``), whose error from CG started at zero is the square of the
-#: energy-norm error: measured on a full-block design at fill 0.36 at 5 000x and 10 000x, 1e-3
-#: gives it to 1.5e-7 (K_0's AMG) and 1.5e-6 (the tangent multigrid) of its 1e-5 value, in 16
-#: against 26 iterations (benchmarks/RESULTS.md, tenth session).
-RATE_TOL = 1e-3
-#: Relative residual of the linear probe's CG (:meth:`TangentModes.linear_response`): its
-#: load point is the reference stiffness of SOFT (5 %) and it extrapolates the first ramp
-#: solve's start (which Newton then corrects).  Measured on the same design (K_0's AMG): 1e-5
-#: gives the load point to 2e-11 of 1e-8's, 1e-3 to 1.4e-7 (26 and 16 iterations against 43).
-LINEAR_TOL = 1e-3
 #: Each rate solve of a judgement starts from the rate solution ``K_t^-1 q`` at the last stable
 #: point of its path (the linear probe's at the first), not from zero: the states along a ramp
 #: are close, so CG starts near the answer.  Measured on the full-block design at fill 0.36
@@ -133,28 +90,11 @@ LINEAR_TOL = 1e-3
 #: divided by the cosine between the load and the response, ~1e-3-1e-2 even where the response
 #: turns away from the load, which the HUMP and SNAP tests (a few per cent) allow.
 RATE_WARM = True
-#: The judgement's solves are preconditioned by the backend's Newton multigrid bound to each
-#: state's tangent where the backend's static solves take one (:class:`TangentModes`,
-#: ``precondition="auto"``), not by ``K_0^-1``: a V-cycle that smooths the operator itself
-#: suits the eigensolve far better.  Measured on a full-block design at fill 0.36 at 10 000x
-#: from the same random start: LOBPCG 54 iterations, 9.9 s, against K_0's AMG 135 iterations,
-#: 58 s (eigenvalues 0.072488 and 0.072475); the rates tie (41 iterations, 6.7 s, against 16,
-#: 7.1 s) and K_0's AMG hierarchy (14-18 s a design) is not built.  3D models only (more than
-#: :data:`numerics.precondition.THIN` voxels in every direction): plates keep ``K_0``'s sparse LU.
-TANGENT_MULTIGRID = True
 #: Load fraction of the linear probe (the reference stiffness of :data:`SOFT` and the
 #: extrapolation of the first ramp step): a linear solve, so any small value gives the same.
 PROBE = 0.02
 #: Relative width to which a failure load factor is narrowed (the issue's ~2 %).
 FAILURE_TOL = 0.02
-#: Eigenpairs computed together.  One: measured on the full beam's small design at 4000x
-#: (14 628 DOFs), a block of 1 met EIG_TOL in 59 LOBPCG iterations (0.86 s, lowest eigenvalue
-#: 0.054001 against 0.053995 converged), blocks of 2 and 3 in 98 and 91 (1.8 s, 2.2 s).
-MODES = 1
-#: LOBPCG relative residual tolerance (the sign and the first three digits of the lowest
-#: eigenvalue are what is used: 1e-3 gives it to ~1e-5 absolute, above) and the iteration cap.
-EIG_TOL = 1e-3
-EIG_MAXITER = 200
 #: The fast judgement (issue 39): each ramp point's static solve starts from the *parent*
 #: design's equilibrium at the same load (the design judged before, which differs by 1-2 % of
 #: its voxels), not from the ramp point below.  Newton then starts next to the answer, as the
@@ -226,55 +166,13 @@ SHORT_MU = 1e-3
 PREDICTOR = False
 
 
-#: The pencil of the eigenvalue test: ``"reference"``, ``(K_t, K_ref)`` with ``K_ref`` the
-#: backend's own tangent at zero displacement (HMPS: its linear stiffness with E_art; FEM-TL:
-#: ``K_0``), or ``"K0"``, ``(K_t, K_0)`` (earlier releases).  Both have the same number of negative
-#: eigenvalues (Sylvester's law of inertia: ``K_ref`` and ``K_0`` are positive definite), so a
-#: verdict's sign is the same; what differs is where LOBPCG lands.  In ``(K_t, K_0)`` HMPS has a
-#: dense cluster of E_art particle modes at ~0.08 (the "floor": E_art's share of their K_0
-#: energy), local and so eigenvectors of every nearby design's tangent too: one-mode LOBPCG
-#: started from one of them (the previous design's lowest, far from failure), or from a random
-#: vector, can stop in that cluster while a structural mode lies below it, even a negative one
-#: (benchmarks/eigen_start.py: 0.0805 reported against -0.0239; the full block's Case 1 design at
-#: the target: 0.0746 reported, 0.0351 found).  In ``(K_t, K_ref)`` the particle modes sit at ~1
-#: (K_t and K_ref share their E_art stiffness) and every start found the structural mode
-#: (benchmarks/RESULTS.md, issue 39).  The values reported stay in the K_0 scale: each mode's
-#: ``x^T K_t x / x^T K_0 x`` (the Ritz value times ``x^T K_ref x / x^T K_0 x``, no extra product).
-#: The price: one more tangent product per LOBPCG iteration (on the full block 1.5 s against
-#: 1.9 s far from failure, the reference pencil from the parent's mode needing 7 iterations).
-EIG_PENCIL = "reference"
 
 
-#: The linear solves with the tangent (the linear response, the rates) and the eigensolves run
-#: with one BLAS thread: their numpy dots and norms otherwise spin OpenBLAS threads against
-#: numba's kernels on the same cores (docs/hmps.md: a 65 k-entry dot 1 ms against 30 us on the
-#: 2-core VM).  Measured on the full block's 5.7 % design at 10 000x, quiet, 2 threads
-#: (benchmarks/RESULTS.md, eighth session): the judgement 37.3 s against 45.1 s (rates 5.9 /
-#: 8.1 s, eigensolve 5.6 / 8.0 s, linear response 3.3 / 4.6 s).
-ONE_BLAS_THREAD = True
-
-
-def _blas_limit() -> Any:
-    """One BLAS thread for the block (:data:`ONE_BLAS_THREAD`), or no limit."""
-    return one_blas_thread() if ONE_BLAS_THREAD else contextlib.nullcontext()
-
-
-#: The preconditioner of the eigenvalue solves (``K_0^-1``) is :class:`numerics.precondition.Preconditioner`
-#: (a sparse LU for plate-like models, AMG for 3D ones: its THIN and AMG_MIN_DOFS say where and why;
-#: with HMPS on 3D designs its Newton multigrid bound to the state's tangent where its solves take
-#: one, :data:`TANGENT_MULTIGRID`, else :func:`hmps.solver.judge_precondition`).
 
 
 class StabilityError(ValueError):
     """A judgement that cannot be made: the design is a mechanism, or a solve at a load in the
     linear range failed."""
-
-
-def load_point(model: VoxelModel, r: Response | np.ndarray) -> float:
-    """Load-weighted displacement along the loads, ``q . u / sum |q|`` [m] (``r``: a response
-    or a node-grid displacement field)."""
-    u = getattr(r, "u", r)  # a response (or any object with .u), or the field itself
-    return float((model.loads * u).sum() / np.abs(model.loads).sum())
 
 
 def _start(model: VoxelModel, u: np.ndarray, load_factor: float, active: np.ndarray | None = None) -> Response:
@@ -292,231 +190,6 @@ def _predicted(model: VoxelModel, dofs: Any, u: np.ndarray, below: float, load_f
     return _start(model, w, load_factor) if min_jacobian(model, w) > 0.0 else None
 
 
-# -- the tangent and its lowest eigenvalues ---------------------------------------------------
-class TangentModes:
-    """Lowest eigenpairs of the tangent ``K_t`` of one design (in the pencil :data:`EIG_PENCIL`,
-    the values in the ``K_0`` scale), for any backend with a tangent.
-
-    Parameters
-    ----------
-    model : VoxelModel
-        The design.
-    backend : Backend
-        ``hmps`` (``tangent_operator``) or ``fem-tl`` (``system(model).evaluate``).
-    precondition : {"auto", "lu", "amg", "gmg", "tangent"}
-        How the eigenvalue, rate and linear solves are preconditioned.  ``tangent``: one V-cycle
-        of the backend's own Newton multigrid (``backend.tangent_multigrid(model)``) with its
-        fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
-        ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`numerics.precondition.Preconditioner`).
-        ``auto``: ``tangent`` on 3D models where the backend's static solves take the
-        multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else
-        the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its Newton
-        solves) where it has one, else AMG for 3D models.
-    """
-
-    def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
-        if precondition not in ("auto", "lu", "amg", "gmg", "tangent"):
-            raise ValueError(f"precondition must be 'auto', 'lu', 'amg', 'gmg' or 'tangent', got {precondition!r}")
-        self.model = model
-        self.backend = backend
-        # the backend's Newton multigrid, bound to the tangent of each state solved at
-        # (TANGENT_MULTIGRID): where the backend's solves take one
-        mg = None
-        if precondition in ("auto", "tangent") and isinstance(backend, TangentProducts):
-            mg = backend.tangent_multigrid(model) if (precondition == "tangent" or (TANGENT_MULTIGRID and min(model.shape) > THIN)) else None
-        if precondition == "tangent" and mg is None:
-            raise ValueError(f"precondition 'tangent' needs a backend whose static solves take the voxel multigrid on {model.name}")
-        self._mg = mg
-        if mg is not None:
-            self.pc = None
-            self.precondition = "tangent"
-            self.dofs = mg.dofs
-            self.K0 = StiffnessOperator(model, self.dofs)  # a product, not assembled: nothing else needs its entries here
-        else:
-            # K_0 and its inverse: the backend's own when it keeps one for its solves (HMPS's
-            # Newton-Krylov: one factorisation per design serves both)
-            if precondition == "auto" and isinstance(backend, SharedPreconditioner):
-                self.pc = backend.preconditioner(model)
-            else:
-                self.pc = Preconditioner(model, precondition)
-            self.precondition = self.pc.kind
-            self.dofs = self.pc.dofs
-            self.K0 = self.pc.K0
-        self.Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
-        self.n = self.dofs.n_free
-        # LOBPCG's tolerance is absolute: the pencil is divided by the mean diagonal of K_0 so
-        # that EIG_TOL is relative (unscaled, the residuals of ~1e2 N/m never met it)
-        self.scale = float(self.K0.diagonal().mean())
-        # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
-        self.entries = self.dofs.from_grid(np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
-        self.K0s = self.K0.operator(self.scale) if isinstance(self.K0, StiffnessOperator) else self.K0 / self.scale
-        self._ref: Any = None  # K_ref / scale (EIG_PENCIL), made at the first eigensolve
-        #: The last rate (or linear probe) solve's ``K_t^-1 q`` on the free DOFs [m/N], or None.
-        self.rate_vector: np.ndarray | None = None
-        #: Tangent products made so far (the linear, rate and eigenvalue solves' work).
-        self.products = 0
-        sc = self.scale
-        solve = mg.solve if mg is not None else self.pc.solve
-        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)), dtype=np.float64)  # ~ K0s^-1 or K_t^-1 sc
-
-    def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
-        """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by :attr:`scale`.
-
-        With the tangent multigrid (:attr:`precondition` ``"tangent"``) its fine level is bound
-        to this tangent: the preconditioner (:meth:`_precondition`) is of the last operator made."""
-        m, dofs, sc = self.model, self.dofs, self.scale
-        if isinstance(self.backend, TangentProducts):
-            mv = self.backend.tangent_operator(m, u_grid, self.entries)
-            if self._mg is not None:
-                self._mg.bind(mv)
-        elif isinstance(self.backend, AssembledTangent):
-            sys_ = self.backend.system(m)
-            _, K, _ = sys_.evaluate(dofs.from_grid(np.asarray(u_grid)))
-            mv = K.dot
-        else:
-            raise TypeError(f"backend {getattr(self.backend, 'name', self.backend)!r} has no tangent stiffness")
-
-        def product(x: np.ndarray) -> np.ndarray:
-            self.products += 1
-            return mv(np.ravel(x)) / sc
-
-        return sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
-
-    @staticmethod
-    def _closest(A: sla.LinearOperator, b: np.ndarray, starts: list[np.ndarray | None]) -> np.ndarray | None:
-        """The start of a CG solve of ``A x = b``: a single usable one as it is (None: from
-        zero); of two or more, the one of least residual (one product each), or zero if none
-        beats it.  A parent design's ``K^-1 q`` is the better start along a nonlinear ramp, the
-        ramp point below's on a linear one (measured, the box cantilever at 1x: the parent's
-        alone cost 5x the rate solves)."""
-        ok = [x for x in starts if x is not None and x.shape == b.shape and np.all(np.isfinite(x))]
-        if len(ok) <= 1:
-            return ok[0] if ok else None
-        res = [float(np.linalg.norm(b - A.matvec(x))) for x in ok]
-        best = min(range(len(ok)), key=res.__getitem__)
-        return ok[best] if res[best] < float(np.linalg.norm(b)) else None
-
-    def _precondition(self) -> sla.LinearOperator:
-        """The solves' preconditioner, scaled as the pencil: ``K_0^-1`` (a sparse LU, or one AMG
-        or multigrid V-cycle), or one V-cycle of the multigrid bound to the last :meth:`_operator`."""
-        return self._M
-
-    def reference(self) -> Any:
-        """``K_ref / scale`` on the free DOFs: the backend's tangent at zero displacement (HMPS: a
-        LinearOperator, a tangent product at zero counted in :attr:`products`), :attr:`K0s`
-        where the backend has no tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
-        if self._ref is None:
-            if isinstance(self.backend, TangentProducts):
-                mv0 = self.backend.tangent_operator(self.model, np.zeros(self.model.node_shape + (3,)), self.entries)
-                sc = self.scale
-
-                def product(x: np.ndarray) -> np.ndarray:
-                    self.products += 1
-                    return mv0(np.ravel(x)) / sc
-
-                self._ref = sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
-            else:
-                self._ref = self.K0s
-        return self._ref
-
-    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES, pencil: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The ``k`` lowest eigenvalues of the tangent at a state, in the ``K_0`` scale, and their modes.
-
-        Parameters
-        ----------
-        u_grid : ndarray, shape (nx+1, ny+1, nz+1, 3)
-            The state [m].
-        start : ndarray, shape (n_free,) or (n_free, j), optional
-            Starting vectors (earlier modes).  Each is mixed with a seeded random vector of
-            half its norm: a start that is exactly symmetric would keep the iteration out
-            of the antisymmetric modes a symmetric structure buckles in.
-        pencil : {"reference", "K0"}, optional
-            LOBPCG's pencil, ``(K_t, K_ref)`` or ``(K_t, K_0)`` (default :data:`EIG_PENCIL`):
-            the same signs; only ``"K0"`` finds the E_art floor (the driver's zero-load value).
-
-        Returns
-        -------
-        values : ndarray, shape (k,)
-            Each mode's ``x^T K_t x / x^T K_0 x``, ascending, dimensionless (1 = the linear FEM
-            stiffness): with ``"K0"`` the pencil's eigenvalues; with ``"reference"`` its modes'
-            ``K_0`` Rayleigh quotients (upper bounds of ``(K_t, K_0)``'s lowest, the same signs).
-        vectors : ndarray, shape (n_free, k)
-            The modes on the free DOFs of :attr:`dofs`, each of unit ``K_0`` norm
-            (``K_0``-orthonormal with ``"K0"``).
-        """
-        pencil = EIG_PENCIL if pencil is None else pencil
-        if pencil not in ("reference", "K0"):
-            raise ValueError(f"pencil must be 'reference' or 'K0', got {pencil!r}")
-        A = self._operator(u_grid)
-        k = min(k, max(1, self.n // 4))
-        X = start_block(self.n, k, np.random.default_rng(0), start)  # seeded: deterministic results
-        with _blas_limit():
-            if pencil == "K0":
-                return lowest_eigenpairs(A, self.K0s, X, self._precondition(), EIG_TOL, EIG_MAXITER)
-            B = self.reference()
-            vals, vecs = lowest_eigenpairs(A, B, X, self._precondition(), EIG_TOL, EIG_MAXITER)
-            # Ritz values are B-Rayleigh quotients and the vectors B-normalised, so x^T K_t x =
-            # vals and the K_0 quotient is vals / x^T K_0 x (a K_0 product, no tangent one)
-            k0 = np.array([float(x @ (self.K0s @ x)) for x in vecs.T])
-            mu = np.asarray(vals) / k0
-            order = np.argsort(mu)
-            return mu[order], (vecs / np.sqrt(k0))[:, order]
-
-    def linear_response(self, load_factor: float, start: np.ndarray | None = None) -> np.ndarray:
-        """The backend's linear response to ``load_factor`` x the loads, a node-grid field [m].
-
-        Conjugate gradients on the tangent at zero displacement, preconditioned by ``K_0^-1``
-        (HMPS: ~20 iterations, each one force pass and one triangular solve; fem-tl: 1), from
-        ``start`` (a free-DOF ``K^-1 q`` per unit load factor: a parent design's,
-        :data:`PARENT_START`) or from zero.
-        """
-        A = self._operator(np.zeros(self.model.node_shape + (3,)))
-        b = self.dofs.from_grid(self.model.loads) * (load_factor / self.scale)
-        with _blas_limit():
-            x0 = self._closest(A, b, [None if start is None else start * load_factor])
-            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
-        if info != 0:
-            log.warning("the linear probe's CG stopped after %d iterations without reaching %g", info, LINEAR_TOL)
-        self.rate_vector = x / load_factor if load_factor != 0 else None  # the rate's K^-1 q at zero
-        return self.dofs.to_grid(self.model, x)
-
-    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None, start: np.ndarray | None = None) -> float:
-        """Tangent rate of the load-point displacement at a state, ``d(load point)/d(load factor)`` [m].
-
-        ``q_ref . K_t^-1 q / sum |q_ref|`` with ``q`` the model's loads and ``q_ref`` those of
-        ``reference`` (default: the model; the perfect model when this one is imperfect): one
-        conjugate-gradient solve on the tangent, preconditioned as :attr:`precondition` says,
-        from ``start`` (a free-DOF ``K_t^-1 q`` of a nearby state, :attr:`rate_vector`; see
-        :data:`RATE_WARM`) or from zero.  The solution is kept as :attr:`rate_vector`.  NaN if CG
-        does not converge (a tangent nearly singular or indefinite): the callers treat that as a
-        suspect step.
-        """
-        A = self._operator(u_grid)
-        b = self.dofs.from_grid(self.model.loads) / self.scale
-        with _blas_limit():
-            x0 = self._closest(A, b, start if isinstance(start, (list, tuple)) else [start])
-            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5)
-        if info != 0 or not np.all(np.isfinite(x)):
-            log.info("the tangent rate's CG did not converge (info %d)", info)
-            self.rate_vector = None
-            return math.nan
-        self.rate_vector = x
-        return load_point(reference or self.model, self.dofs.to_grid(self.model, x))
-
-    def mode_field(self, vector: np.ndarray) -> np.ndarray:
-        """A free-DOF mode as a node-grid field (nx+1, ny+1, nz+1, 3), unit largest component."""
-        g = self.dofs.to_grid(self.model, vector)
-        peak = float(np.abs(g).max())
-        return g / peak if peak > 0 else g
-
-    def mode_energy(self, vector: np.ndarray) -> np.ndarray:
-        """Linear strain energy ``1/2 phi_e^T K_e phi_e`` of a mode per voxel, (nx, ny, nz),
-        normalised to sum 1 over the design: where the mode bends the structure."""
-        from fem_reference.linear import element_energies
-
-        e = element_energies(self.model, self.dofs.to_grid(self.model, vector), self.Ke)
-        total = float(e.sum())
-        return e / total if total > 0 else e
 
 
 # -- the path judgement ------------------------------------------------------------------------
@@ -669,57 +342,505 @@ class PathVerdict:
         return f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design load{short})"
 
 
-def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
-    """Whether the load-point displacement ``d`` at load factor ``a`` left the path ``curve``.
+def straightness(u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray,
+                 a2: float) -> float:
+    """How far a path step is from straight (docs/optimize.md, "The fast judgement", point 2).
 
-    ``curve`` holds (load factor, displacement) of stable states, ``(0, 0)`` first, then the
-    linear probe: a jump beyond :data:`JUMP` times the extrapolated increment, or a secant
-    stiffness below :data:`SOFT` of the probe's, by more than :data:`REMOTE` of the
-    displacement, is a snap.
-    """
-    if not math.isfinite(d):
-        return True
-    (a1, d1), (a0, d0) = curve[-1], curve[-2]
-    predicted = (d1 - d0) / (a1 - a0) * (a - a1)
-    initial = curve[1][0] / curve[1][1] if len(curve) > 1 and curve[1][1] > 0 else 0.0  # no reference stiffness: the soft test is off
-    jumped = d - d1 > JUMP * max(predicted, 1e-12 * abs(d1) + 1e-30)
-    soft = d > d1 and (a - a1) < SOFT * initial * (d - d1)
-    return bool((jumped or soft) and d - d1 > REMOTE * abs(d1))
-
-
-def hidden_snap(a1: float, d1: float, s1: float, a2: float, d2: float, s2: float, rel_tol: float) -> str:
-    """Whether the path between two stable states may cross a limit that load control stepped over.
-
-    ``(a, d, s)``: load factor, load-point displacement [m] and tangent rate
-    (:meth:`TangentModes.rate`) at each end.  A snap onto a stable branch close beyond it leaves
-    both end states stable and a jump too small for :func:`snapped`; but the secant of the step
-    then exceeds the tangent rate at both ends, which on a smooth path it cannot by much.
-
-    Returns
-    -------
-    str
-        ``""``: the step is smooth; ``"refine"``: its secant exceeds :data:`HUMP` x both end
-        rates (or a rate is not known) and the step is wider than ``rel_tol``: halve it;
-        ``"limit"``: a step no wider than ``rel_tol`` whose secant exceeds :data:`SNAP` x both.
-    """
-    secant = (d2 - d1) / (a2 - a1)
-    if math.isfinite(s1) and math.isfinite(s2) and secant <= HUMP * max(s1, s2):
-        return ""
-    if (a2 - a1) / a1 > rel_tol:
-        return "refine"
-    return "limit" if not (math.isfinite(s1) and math.isfinite(s2)) or secant > SNAP * max(s1, s2) else ""
-
-
-def straightness(u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray, a2: float) -> float:
-    """How far a path step is from straight: the larger of ``|v2 - v1| / |v1|`` (the tangent rate
-    vectors ``K_t^-1 q`` at its ends, free DOFs [m]) and ``|u2 - u1 - (a2 - a1) v1| / |u2 - u1|``
-    (the step's displacement against the tangent at its start).  0 on a linear path; a quadratic
-    path, which the trapezoid of :data:`BRANCH` cannot see, shows in the first term."""
+    The larger of ``|v2 - v1| / |v1|`` (the tangent rate vectors ``K_t^-1 q`` at its ends,
+    free DOFs [m]) and ``|u2 - u1 - (a2 - a1) v1| / |u2 - u1|`` (the step's displacement
+    against the tangent at its start).  0 on a linear path; a quadratic path, which the
+    trapezoid of :data:`BRANCH` cannot see, shows in the first term."""
     du = u2 - u1
     n1, nd = float(np.linalg.norm(v1)), float(np.linalg.norm(du))
     if n1 == 0.0 or nd == 0.0:
         return math.inf
     return max(float(np.linalg.norm(v2 - v1)) / n1, float(np.linalg.norm(du - (a2 - a1) * v1)) / nd)
+
+
+# -- the rungs of a loading path ----------------------------------------------------------------
+@dataclass
+class Rung:
+    """One load level a path has reached stably: what the judgement and the snap ramp keep of it.
+
+    Attributes
+    ----------
+    load : float
+        The load factor.
+    displacement : float
+        The load-point displacement there [m] (:func:`load_point`).
+    rate : float
+        The tangent rate of the load-point displacement, ``d(load point)/d(load factor)`` [m]
+        (:meth:`TangentModes.rate`; NaN where not known).
+    start : ndarray, shape (n_free,), or None
+        Its ``K_t^-1 q`` [m] (per unit load factor): the next rate solve's start
+        (:data:`RATE_WARM`) and the tangent predictor (:data:`PREDICTOR`).
+    state : Response or None
+        The equilibrium; None for the bottom rungs that no static solve reached (zero load,
+        and the linear probe until the narrowing solves at it).
+    """
+
+    load: float
+    displacement: float
+    rate: float
+    start: np.ndarray | None
+    state: Response | None = None
+
+
+def curve_of(rungs: list[Rung]) -> list[tuple[float, float]]:
+    """(load factor, load-point displacement [m]) of each rung: the path :func:`snapped` reads."""
+    return [(g.load, g.displacement) for g in rungs]
+
+
+def _ramp_extra(backend: Any, newton: bool) -> dict[str, Any]:
+    """Keyword arguments of the judgement's static solves.
+
+    HMPS: Newton-Krylov without its FIRE fallback: a solve that meets negative curvature
+    repeatedly has left the stable path (:func:`non_convex`), and FIRE's relaxation to a
+    remote or inverted state costs 10-40x a Newton solve only to be judged failed.  With
+    ``newton`` False, the FIRE judgement, whatever the backend's own relaxation."""
+    extra = ramp_solver(backend)
+    if extra and not newton:
+        extra = {"relaxation": "fire"}
+    elif extra:
+        extra["fallback"] = False
+    return extra
+
+
+class _Judgement:
+    """One design's judgement while it runs: the design, its tangent, one list of rungs, the
+    eigenvalues computed and the counters; its methods are the steps the ramp and the narrowing
+    share (docs/optimize.md, "Finite deformation: every design judged on its loading path").
+
+    Set up as the docs' point 1 says: the linear response to the probe load (conjugate
+    gradients on the tangent at rest, from the parent's ``K^-1 q`` where it lends one) gives
+    the two bottom rungs, zero and the probe, whose rate is the linear one.
+    """
+
+    def __init__(self, backend: Any, model: VoxelModel, alpha: float, rel_tol: float,
+                 loads: list[float], margin: float, newton: bool, predict: bool, first: float,
+                 parent: ParentPath | None, start_mode: np.ndarray | None) -> None:
+        self.t0 = time.perf_counter()
+        self.backend, self.model, self.alpha, self.rel_tol = backend, model, alpha, rel_tol
+        self.loads, self.top, self.margin, self.predict = loads, loads[-1], margin, predict
+        self.cost = dict.fromkeys(
+            ("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0)
+        with self.timed("setup"):
+            self.modes = modes = TangentModes(model, backend)
+        # the parent's path, where it is of the same load (SHORT_RAMP, PARENT_START); dropped
+        # at the first fallback
+        same = (parent is not None and parent.design_load == alpha
+                and parent.linear.shape == model.node_shape + (3,))
+        self.lend = parent if (PARENT_START or SHORT_RAMP) and same else None
+        self.solves = self.eigensolves = self.rate_solves = 0
+        self.parent_points = self.fallbacks = 0
+        self.refined = False  # a ramp step was halved: the path lends nothing (not smooth)
+        # the largest secant / larger end rate of the ramp steps kept (a smooth path: <= SMOOTH)
+        self.max_ratio = 0.0
+        self.short = False  # the verdict came from the short ramp (STRAIGHT)
+        self.probe = probe = PROBE * alpha
+        with self.timed("linear"):
+            lin = None if self.lend is None else modes.dofs.from_grid(self.lend.linear)
+            self.u_lin = modes.linear_response(probe, start=lin)
+        d = load_point(model, self.u_lin)
+        vec = modes.rate_vector  # the next rate solve's start (RATE_WARM)
+        self.rungs = [Rung(0.0, 0.0, d / probe, vec), Rung(probe, d, d / probe, vec)]
+        #: the first ramp point's start: the linear response, scaled
+        self.first = _start(model, self.u_lin * (first / PROBE), first * alpha)
+        #: load factor -> (lowest eigenvalue, its vectors)
+        self.eig: dict[float, tuple[float, np.ndarray]] = {}
+        #: the eigensolves' start while none was computed (the caller's mode), then the last
+        self.hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
+        self.extra = _ramp_extra(backend, newton)
+
+    @contextlib.contextmanager
+    def timed(self, part: str) -> Any:
+        """Add the block's seconds to :attr:`cost` ``[part]``."""
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.cost[part] += time.perf_counter() - t
+
+    @property
+    def last(self) -> Rung:
+        """The highest rung reached."""
+        return self.rungs[-1]
+
+    def solve(self, a: float, initial: Response) -> Response | None:
+        """A static solve; None if the backend blew up (a divergence is a failure to converge)."""
+        self.solves += 1
+        try:
+            with self.timed("static"):
+                r = self.backend.solve(self.model, load_factor=a, initial=initial, **self.extra)
+        except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
+            log.info("the solve at %.6g x diverged: %s", a, exc)
+            return None
+        self.cost["newton"] += r.info.get("newton_iterations", 0) if r.info else 0
+        self.cost["krylov"] += r.info.get("krylov_iterations", 0) if r.info else 0
+        return r
+
+    def from_below(self, a: float) -> Response:
+        """The start of a solve at ``a`` above the last stable state: that state, or (``predict``)
+        its tangent predictor, where the rate vector is known and no voxel of it is inverted."""
+        last = self.last
+        if not (self.predict and PREDICTOR and last.start is not None and a > last.load):
+            return last.state
+        return _predicted(self.model, self.modes.dofs, last.state.u, last.load, a,
+                          last.start) or last.state
+
+    def lowest(self, a: float, r: Response) -> float:
+        """The lowest tangent eigenvalue at the state ``r`` at ``a`` (kept in :attr:`eig`)."""
+        self.eigensolves += 1
+        # start from the most critical mode met so far in this judgement, not the last one: a
+        # state below the bifurcation has the E_art particle modes (~0.08) lowest, and LOBPCG
+        # started from one of them stays in that cluster while the buckling mode has fallen
+        # below it.  Measured on the half block's small design (benchmarks/RESULTS.md): started
+        # from the 1 250x state's particle mode, the 1 905x state gave 0.0793 where its lowest
+        # is -0.0178, and the judgement put the bifurcation at 1 928x, not 1 848x
+        start = min(self.eig.values(), key=lambda e: e[0])[1] if self.eig else self.hint
+        with self.timed("eigen"):
+            vals, vecs = self.modes.lowest(r.u, start)
+        if not np.all(np.isfinite(vals)):
+            raise StabilityError(f"{self.model.name}: the tangent's eigenvalues at {a:g}x are not "
+                                 "finite")
+        self.hint = vecs
+        self.eig[a] = (float(vals[0]), vecs)
+        return float(vals[0])
+
+    def judged(self, a: float, r: Response | None, at_end: bool) -> str:
+        """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed: the
+        failure criteria of docs/optimize.md's points 1-4, in this order."""
+        if non_convex(r):
+            return "non-convex"
+        if r is None or not r.converged:
+            return "no-convergence"
+        if inverted(self.model, r.u):
+            return "inversion"
+        if snapped(curve_of(self.rungs), a, load_point(self.model, r)):
+            return "limit"
+        # Newton's last CG met negative curvature: the state is unstable; the eigenvalue says
+        # by how much (and steers the narrowing), wherever on the ramp it is
+        if (at_end or r.info.get("unstable")) and bifurcated(self.lowest(a, r)):
+            return "bifurcation"
+        return ""
+
+    def step_test(self, a: float, r: Response) -> tuple[str, float, np.ndarray | None]:
+        """:func:`hidden_snap` of the step from the last stable state to ``r``; ``r``'s rate and
+        its ``K_t^-1 q`` (docs/optimize.md, the judgement's point 2)."""
+        self.rate_solves += 1
+        with self.timed("rates"):
+            rate = self.modes.rate(r.u, start=self.last.start if RATE_WARM else None)
+        a1, d1, s1 = self.last.load, self.last.displacement, self.last.rate
+        d = load_point(self.model, r)
+        ratio = (d - d1) / (a - a1) / max(s1, rate) if math.isfinite(rate) else math.inf
+        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, ratio)
+        how = hidden_snap(a1, d1, s1, a, d, rate, self.rel_tol)
+        if not how:
+            self.max_ratio = max(self.max_ratio, ratio)
+        return how, rate, self.modes.rate_vector
+
+    def lent_step(self, a: float, r: Response | None) -> tuple[float, np.ndarray] | None:
+        """The state ``r`` at ``a``, solved from the parent's state there: its rate and
+        ``K_t^-1 q`` if every test of the full judgement passes with room to spare (a smooth
+        step, :data:`SMOOTH`; the field moved as the end tangents say, :data:`BRANCH`), else
+        None (:data:`PARENT_START`)."""
+        if r is None or self.judged(a, r, a == self.top):
+            return None
+        modes, last = self.modes, self.last
+        self.rate_solves += 1
+        with self.timed("rates"):
+            rate = modes.rate(r.u, start=[modes.dofs.from_grid(self.lend.rates[a]), last.start])
+        vec = modes.rate_vector
+        a1, d1, s1 = last.load, last.displacement, last.rate
+        if vec is None or not math.isfinite(rate) or last.start is None:
+            return None
+        ratio = (load_point(self.model, r) - d1) / (a - a1) / max(s1, rate)
+        below = last.state.u if last.state is not None else self.u_lin
+        du = modes.dofs.from_grid(r.u) - modes.dofs.from_grid(below)
+        trapezoid = du - 0.5 * (a - a1) * (last.start + vec)
+        defect = float(np.linalg.norm(trapezoid) / max(float(np.linalg.norm(du)), 1e-300))
+        log.debug("step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, "
+                  "trapezoid defect %.3g", a1, a, ratio, defect)
+        if not (ratio <= SMOOTH and defect <= BRANCH):
+            log.info("%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to "
+                     "keep: secant / larger end rate %.3g (at most %g), trapezoid defect %.3g "
+                     "(at most %g)", self.model.name, a1, a, ratio, SMOOTH, defect, BRANCH)
+            return None
+        self.max_ratio = max(self.max_ratio, ratio)
+        self.cost["defect"] = max(self.cost.get("defect", 0.0), defect)
+        return rate, vec
+
+    def lends(self) -> ParentPath | None:
+        """What a stable judgement lends the next design's, if its path was smooth (no step
+        halved, every ratio at most :data:`SMOOTH`, every rate vector known), else None."""
+        rungs, modes, alpha = self.rungs, self.modes, self.alpha
+        if not (self.max_ratio <= SMOOTH and not self.refined
+                and all(g.start is not None for g in rungs[1:])):
+            return None
+        at = {g.load: k for k, g in enumerate(rungs)}
+        grid = lambda x: modes.dofs.to_grid(self.model, x)  # noqa: E731
+        # what the next judgement can use: the state and rate at every ramp point for the
+        # parent's starts, else at the design load alone (the short ramp's start): the run's
+        # checkpoint keeps it, 2 node-grid fields a point (6.7 MB each on the full block)
+        kept = [b for b in self.loads if b in at] if PARENT_START else [alpha]
+        k = at[alpha]
+        dev = straightness(modes.dofs.from_grid(self.u_lin), rungs[1].start, self.probe,
+                           modes.dofs.from_grid(rungs[k].state.u), rungs[k].start, alpha)
+        self.cost["straightness"] = dev
+        return ParentPath(alpha, {b: rungs[at[b]].state.u for b in kept},
+                          {b: grid(rungs[at[b]].start) for b in kept}, grid(rungs[1].start),
+                          self.model.active_nodes, straight=dev <= STRAIGHT)
+
+    def verdict(self, stable: bool, kind: str, failure: float | None,
+                bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
+        """The verdict, with the eigenvalue and mode at ``a`` (the state ``r``'s load)."""
+        mu, vecs = self.eig.get(a, (None, None))
+        mode = None if vecs is None else vecs[:, 0]
+        self.cost["products"] = self.modes.products
+        lent = self.lends() if stable else None
+        self.cost["short"] = float(self.short)
+        v = PathVerdict(stable, self.alpha, failure, bracket, kind, mu, r, mode, self.modes,
+                        curve_of(self.rungs)[1:], self.solves, self.eigensolves,
+                        time.perf_counter() - self.t0, self.margin, self.rate_solves, path=lent,
+                        parent_points=self.parent_points, fallbacks=self.fallbacks,
+                        cost=self.cost)
+        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d "
+                 "ramp points from the parent's, %.1f s)", self.model.name, self.alpha,
+                 v.summary(), self.solves, self.rate_solves, self.eigensolves,
+                 self.parent_points, len(self.loads), v.seconds)
+        return v
+
+    def probe_state(self) -> None:
+        """The static solve at the probe load (from the linear response) onto the probe rung:
+        the lowest stable state the narrowing can fall back to."""
+        model, probe = self.model, self.probe
+        r = self.solve(probe, _start(model, self.u_lin, probe))
+        if r is None or not r.converged:
+            raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) "
+                                 "did not converge")
+        self.last.displacement = load_point(model, r)
+        self.last.state = r
+
+
+# -- the short ramp (docs/optimize.md, "The fast judgement") --------------------------------------
+def _short_ramp(j: _Judgement) -> PathVerdict | None:
+    """The short ramp: the design load from the parent's state there; its verdict if the path to
+    it is straight and the state at the margin (its straight extrapolation) is stable, else None
+    after counting the fallback (the full ramp from zero follows, as the full judgement).
+
+    docs/optimize.md, "The fast judgement", points 1-3 (:data:`SHORT_RAMP`, :data:`STRAIGHT`,
+    :data:`SHORT_MU`)."""
+    model, modes, alpha, lend = j.model, j.modes, j.alpha, j.lend
+    ok = False
+    r = j.solve(alpha, _start(model, lend.states[alpha], alpha, lend.active))
+    if r is not None and not j.judged(alpha, r, alpha == j.top):
+        j.rate_solves += 1
+        with j.timed("rates"):
+            rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[alpha]), j.last.start])
+        vec = modes.rate_vector
+        if vec is not None and math.isfinite(rate):
+            dev = straightness(modes.dofs.from_grid(j.u_lin), j.rungs[1].start, j.probe,
+                               modes.dofs.from_grid(r.u), vec, alpha)
+            ok = dev <= STRAIGHT and not snapped(curve_of(j.rungs), alpha, load_point(model, r))
+            if not ok:
+                log.info("%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp",
+                         model.name, alpha, dev, STRAIGHT)
+    if ok:
+        ok, points = _short_top(j, Rung(alpha, load_point(model, r), rate, vec, r))
+    if ok:
+        j.short = True
+        j.parent_points = 1
+        j.rungs.extend(points)
+        return j.verdict(True, "stable", None, None, points[0].state, j.top)
+    j.fallbacks += 1
+    j.lend = None  # the full ramp from zero, as the full judgement
+    j.eig.clear()
+    return None
+
+
+def _short_top(j: _Judgement, design: Rung) -> tuple[bool, list[Rung]]:
+    """The short ramp's test at the top: the rung at the design load, and at the margin its
+    state extrapolated along the tangent, not inverted and with its lowest eigenvalue at least
+    :data:`SHORT_MU` (at the design load itself where it is the top)."""
+    alpha, top = j.alpha, j.top
+    if top > alpha:
+        # the margin's state, extrapolated along the tangent: on a path straight to STRAIGHT its
+        # error is below STRAIGHT x (top - alpha)^2 / 2 alpha of the displacement (2e-6 at
+        # 1.02x), far under what moves the eigenvalue's sign; a lowest eigenvalue there under
+        # SHORT_MU is judged on the full ramp all the same
+        u_top = design.state.u + (top - alpha) * j.modes.dofs.to_grid(j.model, design.start)
+        at_top = _start(j.model, u_top, top)
+        ok = not inverted(j.model, u_top) and j.lowest(top, at_top) >= SHORT_MU
+        margin = Rung(top, load_point(j.model, at_top), design.rate, design.start, at_top)
+        return ok, [design, margin]
+    return j.eig[alpha][0] >= SHORT_MU, [design]
+
+
+# -- the ramp (docs/optimize.md, the judgement's points 1-4) --------------------------------------
+def _ramp(j: _Judgement) -> tuple[str, float]:
+    """Load the design up the ramp (the design load's fractions, then the margin), each rung
+    solved from the stable one below, and judge each state by the failure criteria.
+
+    docs/optimize.md, the judgement's points 1-4: a failure is a non-convex solve that halving
+    cannot make convex, an inverted voxel, a snap between two rungs (a jump, or a step that
+    hides a limit however it is halved: :func:`hidden_snap`) or a negative eigenvalue at the
+    top, or at a rung whose Newton solve met negative curvature, or at the end of a suspect
+    step (past a bifurcation the bracket is narrowed by the eigenvalue, not by halving).
+
+    Returns
+    -------
+    kind : str
+        ``""`` if every rung is stable, else how the first failed one failed.
+    failed_at : float
+        The failed rung's load factor (0 if none failed).
+    """
+    pending = list(j.loads)
+    while pending:
+        a = pending[0]
+        lend = j.lend
+        if PARENT_START and lend is not None and a in lend.states and not lend.straight:
+            if _rung_from_parent(j, a):
+                pending.pop(0)
+                continue
+        r = j.solve(a, j.from_below(a) if j.last.state is not None else j.first)
+        kind, how, rate, start = _judge_rung(j, a, r)
+        if how == "refine":  # halve the step; the state at a is solved again from the midpoint
+            j.refined = True
+            pending.insert(0, 0.5 * (j.last.load + a))
+            j.eig.pop(a, None)  # that state is another one
+            continue
+        if kind:
+            return kind, a
+        j.rungs.append(Rung(a, load_point(j.model, r), rate, start, r))
+        pending.pop(0)
+    return "", 0.0
+
+
+def _judge_rung(j: _Judgement, a: float, r: Response | None
+                ) -> tuple[str, str, float, np.ndarray | None]:
+    """The failure criteria on the ramp's state ``r`` at ``a``: how it failed (``""``: stable),
+    ``"refine"`` where the step must be halved, and the state's rate and ``K_t^-1 q``."""
+    # at the top the eigenvalue first: past a bifurcation the symmetric branch may have humps of
+    # its own, and refining them would be wasted
+    kind = j.judged(a, r, a == j.top)
+    how, rate, start = "", math.nan, None
+    if kind == "non-convex":
+        # Newton from the last stable state met negative curvature: a step too long, or no
+        # stable state ahead; halved down to the failure tolerance, then a limit
+        wide = (a - j.last.load) / j.last.load > j.rel_tol
+        kind, how = ("", "refine") if wide else ("limit", "")
+    elif not kind:
+        how, rate, start = j.step_test(a, r)
+        if how and a not in j.eig and bifurcated(j.lowest(a, r)):
+            # a suspect step that ends past a bifurcation: no refinement, the bracket is
+            # narrowed by the eigenvalue
+            how = "bifurcation"
+        if how != "refine":
+            kind = how
+    return kind, how, rate, start
+
+
+def _rung_from_parent(j: _Judgement, a: float) -> bool:
+    """The rung at ``a`` solved from the parent's state there (:data:`PARENT_START`): pushed if
+    every test passes with room to spare (True), else the fallback counted (False; from here on
+    the full judgement)."""
+    r = j.solve(a, _start(j.model, j.lend.states[a], a, j.lend.active))
+    kept = j.lent_step(a, r)
+    if kept is not None:
+        j.parent_points += 1
+        j.rungs.append(Rung(a, load_point(j.model, r), kept[0], kept[1], r))
+        return True
+    log.info("%s at %.6g x: the state from the parent's did not pass every test with room to "
+             "spare; solved again from %.6g x", j.model.name, a, j.last.load)
+    j.fallbacks += 1
+    j.lend = None
+    j.eig.pop(a, None)  # that state is another one
+    return False
+
+
+# -- the narrowing of the bracket (docs/optimize.md, the judgement's point 5) ---------------------
+def _narrow(j: _Judgement, kind: str, failed_at: float) -> PathVerdict:
+    """Narrow the failure to ``rel_tol`` between the last stable rung ``lo`` (its state starts
+    every trial) and the first failed load ``hi``, and give the failed verdict.
+
+    docs/optimize.md, the judgement's point 5: linear interpolation of the eigenvalue where both
+    ends have one (it is nearly linear in the load through a bifurcation), bisection otherwise;
+    the stable end's eigenvalue is always checked, and a rung found past a bifurcation is
+    stepped back from.  A failure before the first ramp point is narrowed from the probe."""
+    if j.last.state is None:  # failed before the first ramp point: narrow down from the probe
+        j.probe_state()
+    lo, hi = j.last.load, failed_at
+    while True:
+        narrow = (hi - lo) / lo <= j.rel_tol
+        mu_hi = j.eig.get(hi, (None,))[0]
+        # the stable end's eigenvalue where it steers the narrowing, and always at the end: a
+        # rung judged by the snap and rate tests alone may lie past a bifurcation
+        if lo in j.eig:
+            mu_lo = j.eig[lo][0]
+        else:
+            mu_lo = j.lowest(lo, j.last.state) if mu_hi is not None or narrow else None
+        if mu_lo is not None and bifurcated(mu_lo):
+            # the rung below was judged by the snap test alone and is past a bifurcation too:
+            # it becomes the failed end, the rung below it the stable one
+            hi, kind = lo, "bifurcation"
+            lo = _step_back(j, lo)
+            continue
+        if narrow:
+            break
+        trial = _trial_load(lo, hi, mu_lo, mu_hi)
+        how, rung = _try(j, trial)
+        if how:
+            hi, kind = trial, how
+        else:
+            lo = trial
+            j.rungs.append(rung)
+    return j.verdict(False, kind, _failure_load(j.eig, lo, hi), (lo, hi), j.last.state, lo)
+
+
+def _step_back(j: _Judgement, lo: float) -> float:
+    """Pop the rung at ``lo`` (found past a bifurcation); the new stable end's load (the probe's
+    static solve where no solved rung is left)."""
+    j.rungs.pop()
+    if j.last.state is None:
+        if lo == j.probe:
+            raise StabilityError(f"{j.model.name}: the tangent is not positive definite at "
+                                 f"{j.probe:g}x (the linear range): a mechanism")
+        j.probe_state()
+    return j.last.load
+
+
+def _trial_load(lo: float, hi: float, mu_lo: float | None, mu_hi: float | None) -> float:
+    """The next trial inside ``(lo, hi)``: the eigenvalue's zero where the ends' eigenvalues
+    bracket one (regula falsi, kept inside 10-90 % of the bracket), else the geometric mean."""
+    if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
+        t = mu_lo / (mu_lo - mu_hi)
+        return lo + min(0.9, max(0.1, t)) * (hi - lo)
+    return math.sqrt(lo * hi)
+
+
+def _try(j: _Judgement, trial: float) -> tuple[str, Rung | None]:
+    """A narrowing trial from the stable end: how it failed and None, or ``""`` and its rung.
+    The bracket only narrows: a trial off the stable path, or a step that may hide a limit,
+    counts as a failed end (a limit)."""
+    r = j.solve(trial, j.from_below(trial))
+    how = j.judged(trial, r, True)
+    if how == "non-convex":
+        how = "limit"
+    if how:
+        return how, None
+    hidden, rate, start = j.step_test(trial, r)
+    if hidden:
+        return "limit", None
+    return "", Rung(trial, load_point(j.model, r), rate, start, r)
+
+
+def _failure_load(eig: dict[float, tuple[float, np.ndarray]], lo: float, hi: float) -> float:
+    """The failure load in the bracket ``[lo, hi]``: the eigenvalue's zero, linear between the
+    ends, where both have one of opposite signs; else the midpoint."""
+    mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
+    if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
+        return lo + mu_lo / (mu_lo - mu_hi) * (hi - lo)
+    return 0.5 * (lo + hi)
 
 
 def judge_path(
@@ -736,16 +857,12 @@ def judge_path(
 ) -> PathVerdict:
     """Load ``model`` from zero to ``alpha`` and tell whether it carries it (see the module text).
 
-    The ramp: the linear response (:meth:`TangentModes.linear_response`, the reference
-    stiffness of the snap test), then one static solve at each ``ramp`` fraction of ``alpha``,
-    the first started from the linear response, each next one from the last; the lowest
-    tangent eigenvalue at the design load.  Every state is checked for inverted voxels
-    (:func:`min_jacobian`) and a snap (:func:`snapped`), every step for a snap it may hide
-    (:func:`hidden_snap`: a suspect step has its end's eigenvalue computed, then is halved).
-    A ramp point below the design load gets no eigenvalue otherwise; when the narrowing finds
-    it negative (the design bifurcated below it) it becomes the failed end and the rung below
-    it (down to a solve at the probe load) the stable one.  A solve that diverges counts as
-    not converged.
+    docs/optimize.md, "Finite deformation: every design judged on its loading path": the short
+    ramp where the parent's path was straight ("The fast judgement"), else the ramp from the
+    linear response up the ``ramp`` fractions of ``alpha`` (and the margin), each rung from the
+    one below, every state judged by the failure criteria (:mod:`optimize.criteria`), and a
+    failure narrowed between the last stable and the first failed load.  A solve that diverges
+    counts as not converged.
 
     Parameters
     ----------
@@ -784,332 +901,24 @@ def judge_path(
     -------
     PathVerdict
     """
-    if not (len(ramp) >= 1 and ramp[-1] == 1.0 and all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))):
-        raise ValueError(f"the stability ramp must be increasing fractions in (0, 1] ending with 1, got {ramp!r}")
+    increasing = all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))
+    if not (len(ramp) >= 1 and ramp[-1] == 1.0 and increasing):
+        raise ValueError("the stability ramp must be increasing fractions in (0, 1] ending with 1, "
+                         f"got {ramp!r}")
     if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 1.0):
         raise ValueError(f"the required stability margin must be a number >= 1, got {margin!r}")
     loads = [f * alpha for f in ramp] + ([margin * alpha] if margin > 1.0 else [])
-    top = loads[-1]  # where the eigenvalue test is made
-    t0 = time.perf_counter()
-    cost = dict.fromkeys(("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0)
-
-    @contextlib.contextmanager
-    def timed(part: str) -> Any:
-        t = time.perf_counter()
-        try:
-            yield
-        finally:
-            cost[part] += time.perf_counter() - t
-
-    with timed("setup"):
-        modes = TangentModes(model, backend)
-    # the parent's path, where it is of the same load (SHORT_RAMP, PARENT_START); dropped at the first fallback
-    lend = parent if ((PARENT_START or SHORT_RAMP) and parent is not None and parent.design_load == alpha and parent.linear.shape == model.node_shape + (3,)) else None
-    parent_points = fallbacks = 0
-    refined = False  # a ramp step was halved: the path lends nothing (not smooth)
-    max_ratio = 0.0  # the largest secant / larger end rate of the ramp steps kept (a smooth path: <= SMOOTH)
-    short = False  # the verdict came from the short ramp (STRAIGHT)
-    probe = PROBE * alpha
-    with timed("linear"):
-        u_lin = modes.linear_response(probe, start=None if lend is None else modes.dofs.from_grid(lend.linear))
-    curve: list[tuple[float, float]] = [(0.0, 0.0), (probe, load_point(model, u_lin))]
-    rates = [curve[1][1] / probe] * 2  # tangent rate of each curve point (linear below the probe)
-    starts = [modes.rate_vector] * 2  # ... and its K_t^-1 q, the next rate solve's start (RATE_WARM)
-    n_rates = 0
-    first = _start(model, u_lin * (ramp[0] / PROBE), ramp[0] * alpha)
-    states: list[Response] = []
-    n_solves = n_eig = 0
-    eig: dict[float, tuple[float, np.ndarray]] = {}  # load factor -> (lowest eigenvalue, its vectors)
-    hint = None if start_mode is None else modes.dofs.from_grid(start_mode)
-
-    # HMPS: Newton-Krylov without its FIRE fallback: a solve that meets negative curvature
-    # repeatedly has left the stable path (see "non-convex" below), and FIRE's relaxation to a
-    # remote or inverted state costs 10-40x a Newton solve only to be judged failed
-    extra = ramp_solver(backend)
-    if extra and not newton:  # the FIRE judgement, whatever the backend's own relaxation
-        extra = {"relaxation": "fire"}
-    elif extra:
-        extra["fallback"] = False
-
-    def solve(a: float, initial: Response) -> Response | None:
-        """A static solve; None if the backend blew up (a divergence is a failure to converge)."""
-        nonlocal n_solves
-        n_solves += 1
-        try:
-            with timed("static"):
-                r = backend.solve(model, load_factor=a, initial=initial, **extra)
-        except (RuntimeError, FloatingPointError) as exc:  # HMPSDivergence is a RuntimeError
-            log.info("the solve at %.6g x diverged: %s", a, exc)
-            return None
-        cost["newton"] += r.info.get("newton_iterations", 0) if r.info else 0
-        cost["krylov"] += r.info.get("krylov_iterations", 0) if r.info else 0
-        return r
-
-    def from_below(a: float) -> Response:
-        """The start of a solve at ``a`` above the last stable state: that state, or (``predict``)
-        its tangent predictor, where the rate vector is known and no voxel of it is inverted."""
-        if not (predict and PREDICTOR and starts[-1] is not None and a > curve[-1][0]):
-            return states[-1]
-        return _predicted(model, modes.dofs, states[-1].u, curve[-1][0], a, starts[-1]) or states[-1]
-
-    def lowest(a: float, r: Response) -> float:
-        nonlocal n_eig, hint
-        n_eig += 1
-        # start from the most critical mode met so far in this judgement, not the last one: a
-        # state below the bifurcation has the E_art particle modes (~0.08) lowest, and LOBPCG
-        # started from one of them stays in that cluster while the buckling mode has fallen
-        # below it.  Measured on the half block's small design (benchmarks/RESULTS.md, ninth
-        # session): started from the 1 250x state's particle mode, the 1 905x state gave 0.0793
-        # where its lowest is -0.0178, and the judgement put the bifurcation at 1 928x, not 1 848x
-        start = min(eig.values(), key=lambda e: e[0])[1] if eig else hint
-        with timed("eigen"):
-            vals, vecs = modes.lowest(r.u, start)
-        if not np.all(np.isfinite(vals)):
-            raise StabilityError(f"{model.name}: the tangent's eigenvalues at {a:g}x are not finite")
-        hint = vecs
-        eig[a] = (float(vals[0]), vecs)
-        return float(vals[0])
-
-    def verdict(stable: bool, kind: str, failure: float | None, bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
-        mu, vecs = eig.get(a, (None, None))
-        mode = None if vecs is None else vecs[:, 0]
-        cost["products"] = modes.products
-        lent = None
-        if stable and max_ratio <= SMOOTH and not refined and all(starts[k] is not None for k in range(1, len(starts))):
-            at = {c[0]: k for k, c in enumerate(curve)}
-            grid = lambda x: modes.dofs.to_grid(model, x)  # noqa: E731
-            # what the next judgement can use: the state and rate at every ramp point for the
-            # parent's starts, else at the design load alone (the short ramp's start): the run's
-            # checkpoint keeps it, 2 node-grid fields a point (6.7 MB each on the full block)
-            kept = [b for b in loads if b in at] if PARENT_START else [alpha]
-            k = at[alpha]
-            dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(states[k - 2].u), starts[k], alpha)
-            cost["straightness"] = dev
-            lent = ParentPath(alpha, {b: states[at[b] - 2].u for b in kept}, {b: grid(starts[at[b]]) for b in kept}, grid(starts[1]), model.active_nodes,
-                              straight=dev <= STRAIGHT)
-        cost["short"] = float(short)
-        v = PathVerdict(stable, alpha, failure, bracket, kind, mu, r, mode, modes, curve[1:], n_solves, n_eig, time.perf_counter() - t0, margin, n_rates,
-                        path=lent, parent_points=parent_points, fallbacks=fallbacks, cost=cost)
-        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d ramp points from the parent's, %.1f s)",
-                 model.name, alpha, v.summary(), n_solves, n_rates, n_eig, parent_points, len(loads), v.seconds)
-        return v
-
-    def judged(a: float, r: Response, at_end: bool) -> str:
-        """'' if the state ``r`` at ``a`` is stable on the path so far, else how it failed."""
-        if r is not None and not r.converged and r.info.get("criterion") == "negative-curvature":
-            return "non-convex"
-        if r is None or not r.converged:
-            return "no-convergence"
-        if min_jacobian(model, r.u) <= 0.0:
-            return "inversion"
-        if snapped(curve, a, load_point(model, r)):
-            return "limit"
-        # Newton's last CG met negative curvature: the state is unstable; the eigenvalue says
-        # by how much (and steers the narrowing), wherever on the ramp it is
-        if (at_end or r.info.get("unstable")) and lowest(a, r) < 0.0:
-            return "bifurcation"
-        return ""
-
-    def step_test(a: float, r: Response) -> tuple[str, float, np.ndarray | None]:
-        """:func:`hidden_snap` of the step from the last stable state to ``r``; ``r``'s rate and its ``K_t^-1 q``."""
-        nonlocal n_rates, max_ratio
-        n_rates += 1
-        with timed("rates"):
-            rate = modes.rate(r.u, start=starts[-1] if RATE_WARM else None)
-        (a1, d1), s1 = curve[-1], rates[-1]
-        d = load_point(model, r)
-        ratio = (d - d1) / (a - a1) / max(s1, rate) if math.isfinite(rate) else math.inf
-        log.debug("step %.6g -> %.6g x: secant / larger end rate %.3g", a1, a, ratio)
-        how = hidden_snap(a1, d1, s1, a, d, rate, rel_tol)
-        if not how:
-            max_ratio = max(max_ratio, ratio)
-        return how, rate, modes.rate_vector
-
-    def lent_step(a: float, r: Response | None) -> tuple[float, np.ndarray] | None:
-        """The state ``r`` at ``a``, solved from the parent's state there: its rate and
-        ``K_t^-1 q`` if every test of the full judgement passes with room to spare (a smooth
-        step, :data:`SMOOTH`; the field moved as the end tangents say, :data:`BRANCH`), else None."""
-        nonlocal n_rates, max_ratio
-        if r is None or judged(a, r, a == top):
-            return None
-        n_rates += 1
-        with timed("rates"):
-            rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[a]), starts[-1]])
-        vec = modes.rate_vector
-        (a1, d1), s1 = curve[-1], rates[-1]
-        if vec is None or not math.isfinite(rate) or starts[-1] is None:
-            return None
-        ratio = (load_point(model, r) - d1) / (a - a1) / max(s1, rate)
-        du = modes.dofs.from_grid(r.u) - modes.dofs.from_grid(states[-1].u if states else u_lin)
-        defect = float(np.linalg.norm(du - 0.5 * (a - a1) * (starts[-1] + vec)) / max(float(np.linalg.norm(du)), 1e-300))
-        log.debug("step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, trapezoid defect %.3g", a1, a, ratio, defect)
-        if not (ratio <= SMOOTH and defect <= BRANCH):
-            log.info("%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to keep: secant / larger end rate %.3g (at most %g), "
-                     "trapezoid defect %.3g (at most %g)", model.name, a1, a, ratio, SMOOTH, defect, BRANCH)
-            return None
-        max_ratio = max(max_ratio, ratio)
-        cost["defect"] = max(cost.get("defect", 0.0), defect)
-        return rate, vec
-
-    # the ramp: a failure is a snap between two ramp points (a jump, or a step that hides a
-    # limit however it is halved) or a negative eigenvalue at the end
-    kind = ""
-    failed_at = 0.0
-    pending = list(loads)
-    rate, start = math.nan, None
-    if SHORT_RAMP and lend is not None and lend.straight and alpha in lend.states:
-        # the short ramp: the design load, from the parent's state there; kept only if the path
-        # to it is straight and the state at the margin (its straight extrapolation) is stable
-        ok = False
-        r = solve(alpha, _start(model, lend.states[alpha], alpha, lend.active))
-        if r is not None and not judged(alpha, r, alpha == top):
-            n_rates += 1
-            with timed("rates"):
-                rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[alpha]), starts[-1]])
-            vec = modes.rate_vector
-            if vec is not None and math.isfinite(rate):
-                dev = straightness(modes.dofs.from_grid(u_lin), starts[1], probe, modes.dofs.from_grid(r.u), vec, alpha)
-                ok = dev <= STRAIGHT and not snapped(curve, alpha, load_point(model, r))
-                if not ok:
-                    log.info("%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp", model.name, alpha, dev, STRAIGHT)
-        if ok:
-            points = [(alpha, r, rate, vec)]
-            if top > alpha:
-                # the margin's state, extrapolated along the tangent: on a path straight to
-                # STRAIGHT its error is below STRAIGHT x (top - alpha)^2 / 2 alpha of the
-                # displacement (2e-6 at 1.02x), far under what moves the eigenvalue's sign; a
-                # lowest eigenvalue there under SHORT_MU is judged on the full ramp all the same
-                u_top = r.u + (top - alpha) * modes.dofs.to_grid(model, vec)
-                at_top = _start(model, u_top, top)
-                ok = min_jacobian(model, u_top) > 0.0 and lowest(top, at_top) >= SHORT_MU
-                points.append((top, at_top, rate, vec))
-            elif eig[alpha][0] < SHORT_MU:
-                ok = False
-        if ok:
-            short = True
-            parent_points = 1
-            for a, st, rt, vc in points:
-                curve.append((a, load_point(model, st)))
-                rates.append(rt)
-                starts.append(vc)
-                states.append(st)
-            return verdict(True, "stable", None, None, points[0][1], top)
-        fallbacks += 1
-        lend = None  # the full ramp from zero, as the full judgement
-        eig.clear()
-    while pending:
-        a = pending[0]
-        if PARENT_START and lend is not None and a in lend.states and not lend.straight:
-            r = solve(a, _start(model, lend.states[a], a, lend.active))
-            kept = lent_step(a, r)
-            if kept is not None:
-                parent_points += 1
-                curve.append((a, load_point(model, r)))
-                rates.append(kept[0])
-                starts.append(kept[1])
-                states.append(r)
-                pending.pop(0)
-                continue
-            # a test did not pass with room to spare: from here on, the full judgement
-            log.info("%s at %.6g x: the state from the parent's did not pass every test with room to spare; solved again from %.6g x", model.name, a, curve[-1][0])
-            fallbacks += 1
-            lend = None
-            eig.pop(a, None)  # that state is another one
-        r = solve(a, from_below(a) if states else first)
-        # at the top the eigenvalue first: past a bifurcation the symmetric branch may have
-        # humps of its own, and refining them would be wasted
-        kind = judged(a, r, a == top)
-        how = ""
-        if kind == "non-convex":
-            # Newton from the last stable state met negative curvature: a step too long, or no
-            # stable state ahead; halved down to the failure tolerance, then a limit
-            kind, how = ("", "refine") if (a - curve[-1][0]) / curve[-1][0] > rel_tol else ("limit", "")
-        elif not kind:
-            how, rate, start = step_test(a, r)
-            if how and a not in eig and lowest(a, r) < 0.0:
-                # a suspect step that ends past a bifurcation: no refinement, the bracket is
-                # narrowed by the eigenvalue
-                how = "bifurcation"
-            if how != "refine":
-                kind = how
-        if how == "refine":  # halve the step; the state at a is solved again from the midpoint
-            refined = True
-            pending.insert(0, 0.5 * (curve[-1][0] + a))
-            eig.pop(a, None)  # that state is another one
-            continue
-        if kind:
-            failed_at = a
-            break
-        curve.append((a, load_point(model, r)))
-        rates.append(rate)
-        starts.append(start)
-        states.append(r)
-        pending.pop(0)
-    if not kind:
-        at_design = states[[c[0] for c in curve[2:]].index(alpha)]  # the state at alpha (the last is at margin x alpha)
-        return verdict(True, "stable", None, None, at_design, top)
-
-    def probe_state() -> Response:
-        """The static solve at the probe load (from the linear response): the lowest rung."""
-        r = solve(probe, _start(model, u_lin, probe))
-        if r is None or not r.converged:
-            raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) did not converge")
-        curve[-1] = (probe, load_point(model, r))
-        return r
-
-    if not states:  # failed before the first ramp point: narrow down from the probe
-        states.append(probe_state())
-
-    # narrow the bracket [lo, hi]: lo stable (its state warm-starts every trial), hi failed
-    lo, hi = curve[-1][0], failed_at
-    while True:
-        narrow = (hi - lo) / lo <= rel_tol
-        mu_hi = eig.get(hi, (None,))[0]
-        # the stable end's eigenvalue where it steers the narrowing, and always at the end: a
-        # rung judged by the snap and rate tests alone may lie past a bifurcation
-        mu_lo = eig[lo][0] if lo in eig else (lowest(lo, states[-1]) if mu_hi is not None or narrow else None)
-        if mu_lo is not None and mu_lo < 0.0:
-            # the ramp point below was judged by the snap test alone and is past a bifurcation
-            # too: it becomes the failed end, the rung below it the stable one
-            hi, kind = lo, "bifurcation"
-            curve.pop()
-            rates.pop()
-            starts.pop()
-            states.pop()
-            if not states:
-                if lo == probe:
-                    raise StabilityError(f"{model.name}: the tangent is not positive definite at {probe:g}x (the linear range): a mechanism")
-                states.append(probe_state())
-            lo = curve[-1][0]
-            continue
-        if narrow:
-            break
-        if mu_hi is not None and mu_lo is not None and mu_lo > 0 > mu_hi:
-            t = mu_lo / (mu_lo - mu_hi)
-            trial = lo + min(0.9, max(0.1, t)) * (hi - lo)  # regula falsi, kept inside the bracket
-        else:
-            trial = math.sqrt(lo * hi)
-        r = solve(trial, from_below(trial))
-        how = judged(trial, r, True)
-        if how == "non-convex":
-            how = "limit"  # the bracket only narrows: a trial off the stable path is a failed end
-        if not how:
-            hidden, rate, start = step_test(trial, r)
-            how = "limit" if hidden else ""  # a step that may hide a limit counts as failed (the bracket only narrows)
-        if how:
-            hi, kind = trial, how
-        else:
-            lo = trial
-            curve.append((trial, load_point(model, r)))
-            rates.append(rate)
-            starts.append(start)
-            states.append(r)
-    mu_lo, mu_hi = eig.get(lo, (None,))[0], eig.get(hi, (None,))[0]
-    if mu_lo is not None and mu_hi is not None and mu_lo > 0 > mu_hi:
-        failure = lo + mu_lo / (mu_lo - mu_hi) * (hi - lo)  # the eigenvalue's zero, linear between the ends
-    else:
-        failure = 0.5 * (lo + hi)
-    return verdict(False, kind, failure, (lo, hi), states[-1], lo)
+    j = _Judgement(backend, model, alpha, rel_tol, loads, margin, newton, predict, ramp[0], parent,
+                   start_mode)
+    if SHORT_RAMP and j.lend is not None and j.lend.straight and alpha in j.lend.states:
+        v = _short_ramp(j)
+        if v is not None:
+            return v
+    kind, failed_at = _ramp(j)
+    if not kind:  # the state at alpha (the last is at margin x alpha)
+        at_design = next(g.state for g in j.rungs[2:] if g.load == alpha)
+        return j.verdict(True, "stable", None, None, at_design, j.top)
+    return _narrow(j, kind, failed_at)
 
 
 # -- snap-through factor by a fine ramp (certificates, validation) -------------------------------
@@ -1119,9 +928,94 @@ class SnapResult:
 
     factor: float | None  # midpoint of the final bracket, None if no snap up to max_factor
     bracket: tuple[float, float] | None
-    curve: list[tuple[float, float]] = field(default_factory=list)  # (load factor, load-point displacement) of stable states
+    # (load factor, load-point displacement) of stable states
+    curve: list[tuple[float, float]] = field(default_factory=list)
     solves: int = 0
-    jump: float | None = None  # load-point displacement jump of the confirming solve / that of the last stable state (inf: no convergence)
+    # load-point displacement jump of the confirming solve / that of the last stable state
+    # (inf: no convergence)
+    jump: float | None = None
+
+
+class _SnapRamp:
+    """The snap ramp of :func:`hmps_snap_factor` while it runs: its rungs (the stable states,
+    zero first), the solves spent, the last jump and the last tangent rate."""
+
+    def __init__(self, model: VoxelModel, backend: Any, reference: VoxelModel,
+                 rel_tol: float) -> None:
+        self.model, self.backend, self.ref, self.rel_tol = model, backend, reference, rel_tol
+        self.rungs = [Rung(0.0, 0.0, math.nan, None, None)]
+        self.solves = 0
+        self.jump = 0.0
+        # the tangent rates of the hidden-snap test, where the backend has a tangent
+        has_tangent = isinstance(backend, (TangentProducts, AssembledTangent))
+        self.tangent = TangentModes(model, backend) if has_tangent else None
+        # a stand-in model (tests) has no voxels to invert
+        self.voxels = isinstance(model, VoxelModel)
+        self.rate = math.nan
+        # HMPS: Newton-Krylov, FIRE where it meets negative curvature
+        self.extra = ramp_solver(backend)
+
+    @property
+    def last(self) -> Rung:
+        """The highest stable rung."""
+        return self.rungs[-1]
+
+    def is_snap(self, a: float, r: Response | None) -> bool:
+        """Whether the state ``r`` at ``a`` snapped from the last stable one: no convergence, a
+        jump (:func:`snapped`), an inverted voxel (:func:`inverted`) or, where the backend has a
+        tangent, a step that may hide a limit (:func:`hidden_snap`; the rate kept as
+        :attr:`rate`)."""
+        if r is None or not r.converged:
+            self.jump = float("inf")
+            return True
+        d = load_point(self.ref, r)
+        d1 = self.last.displacement
+        self.jump = (d - d1) / max(abs(d1), 1e-30)
+        log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d,
+                  self.jump)
+        if snapped(curve_of(self.rungs), a, d) or (self.voxels and inverted(self.model, r.u)):
+            return True
+        if self.tangent is None or len(self.rungs) < 2:
+            return False
+        self.rate = self.tangent.rate(r.u, reference=self.ref)
+        # a step that may hide a limit is bracketed like a snap; the confirming step, no wider
+        # than rel_tol, is a snap only if it still jumps (SNAP)
+        return bool(hidden_snap(self.last.load, d1, self.last.rate, a, d, self.rate, self.rel_tol))
+
+    def solve(self, a: float) -> Response | None:
+        """A static solve at ``a`` from the last stable state; None if it diverged."""
+        self.solves += 1
+        last = self.last
+        initial = last.state
+        if PREDICTOR and last.start is not None and a > last.load:
+            # the tangent predictor of the last stable state: Newton's first step from it (the
+            # load increment times K_t^-1 q), known from its rate (only a voxel model has one)
+            initial = _predicted(self.model, self.tangent.dofs, initial.u, last.load, a,
+                                 last.start) or initial
+        try:
+            return self.backend.solve(self.model, load_factor=a, initial=initial, **self.extra)
+        except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
+            log.info("the solve at %.6g x diverged: %s", a, exc)
+            return None
+
+    def stable(self, a: float, r: Response, rate: float) -> None:
+        """Push the stable state ``r`` at ``a`` with its tangent rate (and its ``K_t^-1 q``: the
+        one of :meth:`is_snap`'s rate, which was of ``r``; the probe has none)."""
+        has_rate = self.tangent is not None and len(self.rungs) >= 2
+        vector = self.tangent.rate_vector if has_rate else None
+        self.rungs.append(Rung(a, load_point(self.ref, r), rate, vector, r))
+
+    def bisect(self, lo: float, hi: float) -> tuple[float, float]:
+        """Bisect the bracket ``[lo, hi]`` (``lo`` the last stable rung) to :attr:`rel_tol`."""
+        while (hi - lo) / lo > self.rel_tol:
+            mid = math.sqrt(lo * hi)
+            r = self.solve(mid)
+            if self.is_snap(mid, r):
+                hi = mid
+            else:
+                lo = mid
+                self.stable(mid, r, self.rate)
+        return lo, hi
 
 
 def hmps_snap_factor(
@@ -1162,88 +1056,33 @@ def hmps_snap_factor(
 
         backend = HMPSBackend(tol=1e-5, max_steps=200_000)
     ref = model if reference is None else reference
-    hb = backend
-    curve: list[tuple[float, float]] = [(0.0, 0.0)]
-    rates: list[float] = [math.nan]
-    states: list[Response | None] = [None]
-    vectors: list[np.ndarray | None] = [None]  # K_t^-1 q of each stable state (its tangent predictor, PREDICTOR)
-    solves = 0
-    jump = 0.0
-    # the tangent rates of the hidden-snap test, where the backend has a tangent
-    tangent = TangentModes(model, hb) if isinstance(hb, (TangentProducts, AssembledTangent)) else None
-    voxels = isinstance(model, VoxelModel)  # a stand-in model (tests) has no voxels to invert
-    rate = math.nan
-
-    def is_snap(a: float, r: Response | None) -> bool:
-        nonlocal jump, rate
-        if r is None or not r.converged:
-            jump = float("inf")
-            return True
-        d = load_point(ref, r)
-        d1 = curve[-1][1]
-        jump = (d - d1) / max(abs(d1), 1e-30)
-        log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, jump)
-        if snapped(curve, a, d) or (voxels and min_jacobian(model, r.u) <= 0.0):  # a jump, or a voxel turned inside out
-            return True
-        if tangent is None or len(curve) < 2:
-            return False
-        rate = tangent.rate(r.u, reference=ref)
-        # a step that may hide a limit is bracketed like a snap; the confirming step, no wider
-        # than rel_tol, is a snap only if it still jumps (SNAP)
-        return bool(hidden_snap(curve[-1][0], d1, rates[-1], a, d, rate, rel_tol))
-
-    extra = ramp_solver(hb)  # HMPS: Newton-Krylov, FIRE where it meets negative curvature
-
-    def solve(a: float) -> Response | None:
-        nonlocal solves
-        solves += 1
-        initial = states[-1]
-        if PREDICTOR and vectors[-1] is not None and a > curve[-1][0]:
-            # the tangent predictor of the last stable state: Newton's first step from it (the
-            # load increment times K_t^-1 q), known from its rate (only a voxel model has one)
-            initial = _predicted(model, tangent.dofs, initial.u, curve[-1][0], a, vectors[-1]) or initial
-        try:
-            return hb.solve(model, load_factor=a, initial=initial, **extra)
-        except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
-            log.info("the solve at %.6g x diverged: %s", a, exc)
-            return None
-
-    def stable(a: float, r: Response, rate: float) -> None:
-        curve.append((a, load_point(ref, r)))
-        rates.append(rate)
-        states.append(r)
-        vectors.append(None if tangent is None or len(curve) < 3 else tangent.rate_vector)  # is_snap's rate was of r (the probe has none)
-
+    ramp = _SnapRamp(model, backend, ref, rel_tol)
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
-    r = solve(0.01 * start)
+    r = ramp.solve(0.01 * start)
     if r is None or not r.converged:
-        raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) did not converge")
-    stable(0.01 * start, r, load_point(ref, r) / (0.01 * start))  # linear: the rate is the secant
+        raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) "
+                             "did not converge")
+    # linear: the rate is the secant
+    ramp.stable(0.01 * start, r, load_point(ref, r) / (0.01 * start))
     a = start
     while a <= max_factor:
-        r = solve(a)
-        if not is_snap(a, r):
-            stable(a, r, rate)
+        r = ramp.solve(a)
+        if not ramp.is_snap(a, r):
+            ramp.stable(a, r, ramp.rate)
             if a >= max_factor:
                 break
-            a = min(a * growth, max_factor)  # the last step lands on max_factor: "no snap up to" it holds
+            # the last step lands on max_factor: "no snap up to" it holds
+            a = min(a * growth, max_factor)
             continue
-        lo, hi = curve[-1][0], a
-        while (hi - lo) / lo > rel_tol:
-            mid = math.sqrt(lo * hi)
-            r = solve(mid)
-            if is_snap(mid, r):
-                hi = mid
-            else:
-                lo = mid
-                stable(mid, r, rate)
+        lo, hi = ramp.bisect(ramp.last.load, a)
         # confirm from the state 1 % below: a ramp step across a kink of the path (a stable
         # bifurcation) can look like a jump that a small step does not repeat
-        r = solve(hi)
-        if is_snap(hi, r):
-            return SnapResult(0.5 * (lo + hi), (lo, hi), curve[1:], solves, jump)
-        stable(hi, r, rate)
+        r = ramp.solve(hi)
+        if ramp.is_snap(hi, r):
+            return SnapResult(0.5 * (lo + hi), (lo, hi), curve_of(ramp.rungs)[1:], ramp.solves,
+                              ramp.jump)
+        ramp.stable(hi, r, ramp.rate)
         if hi >= max_factor:
             break
         a = min(hi * growth, max_factor)
-    return SnapResult(None, None, curve[1:], solves)
+    return SnapResult(None, None, curve_of(ramp.rungs)[1:], ramp.solves)
