@@ -1,7 +1,8 @@
 """Limit loads by arc-length continuation of the Total-Lagrangian FEM (FORMULATION.md §3).
 
-Crisfield's cylindrical arc-length method: each step moves a distance ``dl`` along the
-equilibrium path measured in displacement only, ``||Delta u|| = dl``.
+Crisfield's cylindrical arc-length method (:class:`numerics.continuation.Cylinder`, followed by
+:func:`numerics.continuation.follow`): each step moves a distance ``dl`` along the equilibrium
+path measured in displacement only, ``||Delta u|| = dl``.
 
 * predictor: ``Delta lambda = s dl / ||K^-1 q||`` with the sign ``s`` of
   ``Delta u_prev . K^-1 q`` (Feng's rule, which follows the path through limit points);
@@ -37,27 +38,21 @@ from typing import Callable
 
 import numpy as np
 
+from numerics.continuation import (
+    ArcLengthControl,
+    Cylinder,
+    PathPoint,
+    SingularTangent,
+    Trace,
+    follow,
+    parabola_peak,
+)
 from voxel.model import VoxelModel
 
 from .assembly import FEMError, det_sign, lu_factor, negative_pivots
 from .total_lagrangian import TLSystem
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class PathPoint:
-    """One converged point of the equilibrium path."""
-
-    step: int
-    load_factor: float
-    load_point_displacement: float  # q . u / sum |q| [m], along the load
-    iterations: int
-    det_sign: int
-    arc_length: float
-    negative_eigenvalues: int | None
-    loaded_u: np.ndarray = field(repr=False)  # (n_loaded, 3) displacement of the loaded nodes [m]
-    u: np.ndarray | None = field(default=None, repr=False)  # free-DOF displacement, with keep_states
 
 
 @dataclass
@@ -125,6 +120,172 @@ class ArcLengthResult:
         return path
 
 
+class _TLPath:
+    """The Total-Lagrangian equilibrium ``f_int(u) - lambda q = 0`` as the path follower sees it.
+
+    A converged point's tangent is the last corrector's (one Newton update, residual < tol,
+    before the point): it serves the next predictor and the stability check.
+
+    Parameters
+    ----------
+    model : VoxelModel
+    reference : VoxelModel or None
+        The model whose loads define the load-point displacement (default ``model``).
+    keep_states : bool
+        Keep each point's free-DOF displacement in ``PathPoint.u``.
+    """
+
+    def __init__(self, model: VoxelModel, reference: VoxelModel | None, keep_states: bool) -> None:
+        self.sys = TLSystem.build(model)
+        self.model = model
+        self.q = self.sys.f_ref
+        ref = model if reference is None else reference
+        self.q0 = self.sys.dofs.from_grid(ref.loads)
+        self.qabs = float(np.abs(ref.loads).sum())
+        self.loaded = np.argwhere(model.loaded_nodes)
+        self.load_norm = float(np.linalg.norm(self.q))
+        self.keep = keep_states
+        self.luc = None
+
+    def load_point(self, uv: np.ndarray) -> float:
+        """``q0 . u / sum |q0|`` [m], the displacement along the reference loads."""
+        return float(self.q0 @ uv) / self.qabs
+
+    def loaded_u(self, uv: np.ndarray) -> np.ndarray:
+        """(n_loaded, 3) displacement of the loaded nodes [m]."""
+        grid = self.sys.dofs.to_grid(self.model, uv)
+        return grid[self.loaded[:, 0], self.loaded[:, 1], self.loaded[:, 2]].copy()
+
+    def linearise(self, u: np.ndarray) -> None:
+        """Factor the tangent at ``u`` [m], the start of the path."""
+        _, self.K, _ = self.sys.evaluate(u)
+        self.lu = lu_factor(self.K, self.sys.order)
+        self.ut = self.lu.solve(self.q)
+
+    def point(
+        self, step: int, lam: float, u: np.ndarray, its: int = 0, dl: float = 0.0
+    ) -> PathPoint:
+        """The path point at ``u`` [m], load factor ``lam``, with the current tangent's inertia."""
+        keep = u.copy() if self.keep else None
+        return PathPoint(
+            step,
+            lam,
+            self.load_point(u),
+            its,
+            det_sign(self.lu),
+            dl,
+            negative_pivots(self.lu),
+            self.loaded_u(u),
+            keep,
+        )
+
+    def tangent(self, x: np.ndarray, lam: float) -> np.ndarray:
+        """``K^-1 q`` [m] at the last point (a step begins: no corrector tangent yet)."""
+        self.luc = None
+        return self.ut
+
+    def residual(self, x: np.ndarray, lam: float) -> np.ndarray:
+        """``f_int(x) - lam q`` [N]; keeps the tangent at ``x``."""
+        fint, self.Kc, _ = self.sys.evaluate(x)
+        return fint - lam * self.q
+
+    def corrections(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(-K^-1 r, K^-1 q)`` [m] by LU of the last residual's tangent."""
+        try:
+            self.luc, self.Kluc = lu_factor(self.Kc, self.sys.order), self.Kc
+        except FEMError as exc:
+            raise SingularTangent(str(exc)) from exc
+        return self.luc.solve(-r), self.luc.solve(self.q)
+
+    def record(
+        self, x: np.ndarray, lam: float, iterations: int, step: float, path: list[PathPoint]
+    ) -> PathPoint:
+        """The converged point; its tangent (the corrector's last) becomes the current one."""
+        if self.luc is None:  # converged before any correction: factor the tangent here
+            _, self.Kluc, _ = self.sys.evaluate(x)
+            self.luc = lu_factor(self.Kluc, self.sys.order)
+        self.lu_prev, self.K_prev, self.K = self.lu, self.K, self.Kluc  # K: the matrix lu factors
+        self.lu = self.luc
+        self.ut = self.lu.solve(self.q)
+        return self.point(path[-1].step + 1, lam, x, iterations, step)
+
+
+class _Watch:
+    """The stop test :func:`limit_load` builds from its arguments (a :data:`Stop`).
+
+    Asked once after every converged point, it also tracks what the path shows: the first load
+    maximum (``limit_step``) and the first bifurcation on the rising path (``bifurcation``,
+    ``mode``).  A new negative tangent eigenvalue on a rising path is a crossing; the next point
+    tells a bifurcation (the load rises on) from a limit point (it falls).
+    """
+
+    def __init__(
+        self,
+        tl: _TLPath,
+        bifurcation: float | None,
+        steps_after_limit: int,
+        stop_load_factor: float | None,
+        stop_displacement: float | None,
+        stop: Callable[[PathPoint], bool] | None,
+        stop_at_bifurcation: bool,
+    ) -> None:
+        self.tl = tl
+        self.bifurcation = bifurcation
+        self.mode: np.ndarray | None = None
+        self.pending: tuple[float, np.ndarray] | None = None
+        self.limit_step: int | None = None
+        self.after = steps_after_limit
+        self.load_factor = stop_load_factor
+        self.displacement = stop_displacement
+        self.stop = stop
+        self.at_bifurcation = stop_at_bifurcation
+
+    def __call__(self, path: list[PathPoint]) -> str | None:
+        """Why the path ends at its last point, or None."""
+        prev, cur = path[-2], path[-1]
+        if self.pending is not None:
+            if cur.load_factor > prev.load_factor:
+                self.bifurcation, self.mode = self.pending
+                log.info("bifurcation at load factor %.6g", self.bifurcation)
+                if self.at_bifurcation:
+                    return "bifurcation"
+            self.pending = None
+        elif (
+            self.bifurcation is None
+            and self.limit_step is None
+            and cur.load_factor > prev.load_factor
+            and _more_negative(prev, cur)
+        ):
+            self.pending = self._crossing(prev, cur)
+        lf = [p.load_factor for p in path[-3:]]
+        if self.limit_step is None and len(lf) >= 3 and lf[-1] < lf[-2] and lf[-2] >= lf[-3]:
+            self.limit_step = len(path) - 2
+        if self.limit_step is not None and cur.step - self.limit_step >= self.after:
+            return "past the limit"
+        if self.load_factor is not None and cur.load_factor >= self.load_factor:
+            return "load factor"
+        if self.displacement is not None and abs(cur.load_point_displacement) >= self.displacement:
+            return "displacement"
+        if self.stop is not None and self.stop(cur):
+            return "stop"
+        return None
+
+    def _crossing(self, prev: PathPoint, cur: PathPoint) -> tuple[float, np.ndarray]:
+        """The load factor where the lowest eigenvalue crosses zero (linear) and its mode."""
+        tl = self.tl
+        (e0, _), (e1, v1) = _lowest_eigenpair(tl.K_prev, tl.lu_prev), _lowest_eigenpair(tl.K, tl.lu)
+        t = e0 / (e0 - e1) if e0 > 0 > e1 else 1.0
+        log.info(
+            "a tangent eigenvalue crossed zero between load factors %.6g and %.6g"
+            " (lowest eigenvalue %.3g -> %.3g)",
+            prev.load_factor,
+            cur.load_factor,
+            e0,
+            e1,
+        )
+        return prev.load_factor + t * (cur.load_factor - prev.load_factor), v1
+
+
 def limit_load(
     model: VoxelModel,
     first_load_factor: float | None = None,
@@ -178,172 +339,78 @@ def limit_load(
         ``branch.prefix`` and its first step goes ``branch.arc_length`` along ``branch.direction``
         from the bifurcation point (see :func:`switch_branch`).
     """
-    sys_ = TLSystem.build(model)
-    q = sys_.f_ref
-    ref = model if reference is None else reference
-    q0 = sys_.dofs.from_grid(ref.loads)
-    qabs = float(np.abs(ref.loads).sum())
-    loaded = np.argwhere(model.loaded_nodes)
-    qnorm = float(np.linalg.norm(q))
-    qnorm0 = float(np.linalg.norm(q0))
-    n = sys_.dofs.n_free
-    u = np.zeros(n) if branch is None else branch.u.copy()
-    lam = 0.0 if branch is None else branch.load_factor
-
-    def load_point(uv: np.ndarray) -> float:
-        return float(q0 @ uv) / qabs
-
-    def loaded_u(uv: np.ndarray) -> np.ndarray:
-        grid = sys_.dofs.to_grid(model, uv)
-        return grid[loaded[:, 0], loaded[:, 1], loaded[:, 2]].copy()
-
-    _, K, _ = sys_.evaluate(u)
-    lu = lu_factor(K, sys_.order)
-    ut = lu.solve(q)
-    bif_lf: float | None = None
-    mode: np.ndarray | None = None
-    pending: tuple[float, np.ndarray] | None = None  # a crossing, until the next point tells limit from bifurcation
-    if first_load_factor is None:
-        first_load_factor = 0.005 * max(model.shape) * model.l0 / max(load_point(ut), 1e-300)
-    dl = abs(first_load_factor) * float(np.linalg.norm(ut))
-    path = [PathPoint(0, 0.0, 0.0, 0, det_sign(lu), 0.0, negative_pivots(lu), loaded_u(u))]
-    du_prev: np.ndarray | None = None
-    first_direction: np.ndarray | None = None
-    alignment: float | None = None
-    if branch is not None:  # the fundamental path, then the bifurcation point itself
-        path = list(branch.prefix) + [PathPoint(branch.prefix[-1].step + 1, lam, load_point(u), 0, det_sign(lu), 0.0, negative_pivots(lu), loaded_u(u), u.copy() if keep_states else None)]
-        dl = branch.arc_length
-        first_direction = branch.direction
-        bif_lf = branch.load_factor
-    converged_all = True
-    limit_step = None
-    cuts = 0
-    step = path[-1].step if branch is not None else 0
-    max_steps += step
-    while step < max_steps:
-        # predictor at the last converged point (K, lu, ut belong to it)
-        if first_direction is not None and du_prev is None:  # branch switch: along the mode, load fixed
-            dlam = 0.0
-            Du = dl * first_direction
-        else:
-            s = 1.0 if du_prev is None else math.copysign(1.0, float(du_prev @ ut))
-            dlam = s * dl / float(np.linalg.norm(ut))
-            Du = dlam * ut
-        ok = False
-        its = 0
-        luc = None
-        for its in range(1, max_iterations + 1):
-            fint, Kc, _ = sys_.evaluate(u + Du)
-            R = fint - (lam + dlam) * q
-            r = float(np.linalg.norm(R)) / (max(abs(lam + dlam), 1e-300) * qnorm)
-            if not math.isfinite(r):
-                break
-            if r <= tol:
-                ok = True
-                break
-            try:
-                luc, Kluc = lu_factor(Kc, sys_.order), Kc
-            except FEMError:
-                break
-            dur = luc.solve(-R)
-            dut = luc.solve(q)
-            a = float(dut @ dut)
-            b = 2.0 * float(dut @ (Du + dur))
-            c = float((Du + dur) @ (Du + dur)) - dl * dl
-            disc = b * b - 4.0 * a * c
-            if disc < 0.0:
-                break
-            roots = ((-b + math.sqrt(disc)) / (2 * a), (-b - math.sqrt(disc)) / (2 * a))
-            cand = [Du + dur + d * dut for d in roots]
-            k = int(np.argmax([float(cv @ Du) for cv in cand]))  # the smaller angle with the old increment
-            Du = cand[k]
-            dlam += roots[k]
-        if ok and du_prev is not None and float(Du @ du_prev) < 0.0:
-            ok = False  # converged back onto the traced path: cut and retry
-            log.info("arc-length step %d converged backwards along the path", step + 1)
-        if not ok:
-            cuts += 1
-            dl *= 0.5
-            log.info("arc-length step %d did not converge; arc length halved to %.3g", step + 1, dl)
-            if cuts > max_cuts:
-                converged_all = False
-                log.warning("arc-length stopped at step %d: no convergence after %d cuts", step + 1, max_cuts)
-                break
-            continue
-        cuts = 0
-        if first_direction is not None and du_prev is None:
-            alignment = abs(float(first_direction @ Du)) / float(np.linalg.norm(Du))
-        u = u + Du
-        lam += dlam
-        du_prev = Du
-        step += 1
-        if luc is None:  # converged before any correction: factor the tangent here
-            _, Kluc, _ = sys_.evaluate(u)
-            luc = lu_factor(Kluc, sys_.order)
-        # the last corrector's tangent, one update (residual < tol) before this point, serves
-        # the next predictor and the stability check
-        lu_prev, K_prev, K = lu, K, Kluc  # K: the matrix lu factors
-        lu = luc
-        ut = lu.solve(q)
-        path.append(PathPoint(step, lam, load_point(u), its, det_sign(lu), dl, negative_pivots(lu), loaded_u(u), u.copy() if keep_states else None))
-        prev, cur = path[-2], path[-1]
-        if pending is not None:
-            # a crossing at a limit point is followed by a falling load; past a bifurcation the
-            # fundamental path rises on
-            if cur.load_factor > prev.load_factor:
-                bif_lf, mode = pending
-                log.info("bifurcation at load factor %.6g", bif_lf)
-                if stop_at_bifurcation:
-                    break
-            pending = None
-        elif bif_lf is None and limit_step is None and cur.load_factor > prev.load_factor and _more_negative(prev, cur):
-            (e0, _), (e1, v1) = _lowest_eigenpair(K_prev, lu_prev), _lowest_eigenpair(K, lu)
-            t = e0 / (e0 - e1) if e0 > 0 > e1 else 1.0
-            pending = (prev.load_factor + t * (cur.load_factor - prev.load_factor), v1)
-            log.info("a tangent eigenvalue crossed zero between load factors %.6g and %.6g (lowest eigenvalue %.3g -> %.3g)", prev.load_factor, cur.load_factor, e0, e1)
-        dl *= min(2.0, max(0.5, math.sqrt(desired_iterations / max(its, 1))))
-        lf = [p.load_factor for p in path]
-        if limit_step is None and len(lf) >= 3 and lf[-1] < lf[-2] and lf[-2] >= lf[-3]:
-            limit_step = len(lf) - 2
-        if limit_step is not None and step - limit_step >= steps_after_limit:
-            break
-        if stop_load_factor is not None and lam >= stop_load_factor:
-            break
-        if stop_displacement is not None and abs(load_point(u)) >= stop_displacement:
-            break
-        if stop is not None and stop(path[-1]):
-            break
-    limit = None
-    if limit_step is not None:
-        limit = _parabolic_max(path, limit_step)
-    lost = next((i for i, p in enumerate(path) if p.det_sign < 0 or (p.negative_eigenvalues or 0) > 0), None)
-    # the first point past a limit point (det < 0) can itself be the highest sampled point: only a
-    # loss of definiteness *before* it, with the load still rising, is a bifurcation (or a
-    # crossing confirmed by a rising next point)
-    bif = bif_lf is not None or (lost is not None and limit_step is not None and lost < limit_step)
-    ratio = float(np.linalg.norm(q - q0)) / qnorm0
-    result = ArcLengthResult(path, limit, limit_step, lost, bif, converged_all, bif_lf, mode, ratio, alignment)
+    tl = _TLPath(model, reference, keep_states)
+    path, u, lam, dl = _start(tl, branch, first_load_factor)
+    constraint = Cylinder(None if branch is None else branch.direction)
+    watch = _Watch(
+        tl,
+        None if branch is None else branch.load_factor,
+        steps_after_limit,
+        stop_load_factor,
+        stop_displacement,
+        stop,
+        stop_at_bifurcation,
+    )
+    control = ArcLengthControl(
+        tol, max_iterations, desired_iterations, len(path) + max_steps, max_cuts=max_cuts
+    )
+    trace = follow(tl, constraint, path, u, lam, dl, watch, control)
+    result = _result(tl, trace, watch, constraint.alignment)
     if csv_path is not None:
         result.write_csv(csv_path)
     return result
 
 
+def _start(
+    tl: _TLPath, branch: BranchStart | None, first_load_factor: float | None
+) -> tuple[list[PathPoint], np.ndarray, float, float]:
+    """The path's start: its points, the state [m] and load factor there, the first arc length [m].
+
+    At the unloaded state, or (with ``branch``) the fundamental path then the bifurcation point.
+    """
+    u = np.zeros(tl.sys.dofs.n_free) if branch is None else branch.u.copy()
+    lam = 0.0 if branch is None else branch.load_factor
+    tl.linearise(u)
+    if first_load_factor is None:  # the 0.5 % of the box limit_load's docstring promises
+        shape, l0 = tl.model.shape, tl.model.l0
+        first_load_factor = 0.005 * max(shape) * l0 / max(tl.load_point(tl.ut), 1e-300)
+    dl = abs(first_load_factor) * float(np.linalg.norm(tl.ut))
+    if branch is None:
+        lu = tl.lu
+        return (
+            [PathPoint(0, 0.0, 0.0, 0, det_sign(lu), 0.0, negative_pivots(lu), tl.loaded_u(u))],
+            u,
+            lam,
+            dl,
+        )
+    prefix = list(branch.prefix)
+    return prefix + [tl.point(prefix[-1].step + 1, lam, u)], u, lam, branch.arc_length
+
+
+def _result(tl: _TLPath, trace: Trace, watch: _Watch, alignment: float | None) -> ArcLengthResult:
+    """What the traced path shows."""
+    path, k = trace.path, watch.limit_step
+    limit = None if k is None else _parabolic_max(path, k)
+    lost = next(
+        (i for i, p in enumerate(path) if p.det_sign < 0 or (p.negative_eigenvalues or 0) > 0), None
+    )
+    # the first point past a limit point (det < 0) can itself be the highest sampled point: only a
+    # loss of definiteness *before* it, with the load still rising, is a bifurcation (or a
+    # crossing confirmed by a rising next point)
+    bif = watch.bifurcation is not None or (lost is not None and k is not None and lost < k)
+    ratio = float(np.linalg.norm(tl.q - tl.q0)) / float(np.linalg.norm(tl.q0))
+    converged = trace.reason != "failed"
+    return ArcLengthResult(
+        path, limit, k, lost, bif, converged, watch.bifurcation, watch.mode, ratio, alignment
+    )
+
+
 def _parabolic_max(path: list[PathPoint], k: int) -> float:
     """Load maximum of the parabola through points k-1, k, k+1 against the path length."""
     s = np.cumsum([0.0] + [p.arc_length for p in path[1:]])
-    x = s[k - 1 : k + 2]
     y = np.array([path[i].load_factor for i in range(k - 1, k + 2)])
-    if not np.all(np.diff(x) > 0.0):
-        # two points at the same path length (a zero-length step, e.g. where a bifurcated
-        # branch's prefix meets its first step): no parabola through them; the sampled peak
-        # (a certificate crashed on this, stability sweep 2026-12-16, beam 0.35 at 1.394x)
-        return float(y.max())
-    A = np.vstack([x**2, x, np.ones(3)]).T
-    a, b, c = np.linalg.solve(A, y)
-    if a >= 0:
-        return float(y.max())
-    xm = -b / (2 * a)
-    return float(max(y.max(), a * xm * xm + b * xm + c))
+    return parabola_peak(s[k - 1 : k + 2], y)
+
 
 
 def _more_negative(prev: PathPoint, cur: PathPoint) -> bool:

@@ -1,7 +1,9 @@
 """Path following on the HMPS energy: arc length through limit points, bifurcations flagged.
 
 The equilibrium path ``f_int(u) + lambda q = 0`` (``q`` the model's loads, ``lambda`` the load
-factor) is followed by a predictor-corrector arc-length method (Riks-Wempner, normal plane):
+factor) is followed by the shared predictor-corrector arc-length method
+(:func:`numerics.continuation.follow`) with the Riks-Wempner normal-plane constraint
+(:class:`numerics.continuation.NormalPlane`):
 
 * **predictor**: the tangent ``t = K_t^-1 q`` at the last point, step ``(du, dlambda) =
   (t, 1) dl / |t|`` (the displacement part has length ``dl``), its sign kept so that the path
@@ -26,13 +28,16 @@ factor) is followed by a predictor-corrector arc-length method (Riks-Wempner, no
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 import scipy.sparse.linalg as sla
+
+from numerics.continuation import ArcLengthControl, NormalPlane, PathPoint, follow
+
+__all__ = ["LimitPointResult", "PathPoint", "follow_path"]
 
 log = logging.getLogger(__name__)
 
@@ -54,17 +59,9 @@ ORTHOGONAL = 1e-4
 #: Relative load-factor bracket to which a limit point's peak is resolved (the issue's 0.5 %
 #: agreement with ramp bisection leaves room for this and the bisection's own 1 %).
 PEAK_TOL = 1e-3
-
-
-@dataclass
-class PathPoint:
-    """One converged point of the path."""
-
-    load_factor: float
-    x: np.ndarray  # (n,) free DOFs [m]
-    s: float  # arc length from the start [m]
-    lowest: float | None = None  # lowest eigenvalue of (K_t, K_0), where computed
-    overlap: float | None = None  # |phi . q| / (|phi| |q|) of its mode
+#: The path gives up when a halved step falls below this fraction of the first one (twenty
+#: halvings): the corrector fails even on a step a millionth as long.
+MIN_STEP = 1e-6
 
 
 @dataclass
@@ -136,107 +133,146 @@ def follow_path(
     -------
     LimitPointResult
     """
-    n = q.size
-    qn = float(np.linalg.norm(q))
-    krylov = 0
-    corr_total = 0
+    energy = _Energy(residual, hessian, precondition, q, lowest)
+    energy.residual(x0, lambda0)
+    start = PathPoint(load_factor=lambda0, u=x0.copy(), s=0.0)
+    start.lowest, start.overlap = energy.eig()
+    t = energy.solve(q)
+    stop = _Critical(max_factor)
+    control = ArcLengthControl(
+        CORRECTOR_TOL,
+        MAX_CORRECTOR,
+        TARGET_ITERATIONS,
+        max_points,
+        min_step=MIN_STEP * dl,
+        refine_peak=PEAK_TOL,
+    )
+    trace = follow(
+        energy, NormalPlane(t / np.linalg.norm(t)), [start], start.u, lambda0, dl, stop, control
+    )
+    pts, its = trace.path, trace.corrector_iterations
+    if trace.reason == "bifurcation":
+        crit, bracket = stop.bifurcation
+        return LimitPointResult("bifurcation", crit, bracket, pts, its, energy.krylov)
+    if trace.reason == "limit":
+        peak = trace.peak
+        return LimitPointResult("limit", peak, (pts[-2].load_factor, peak), pts, its, energy.krylov)
+    return LimitPointResult("none", None, None, pts, its, energy.krylov)
 
-    def solve(rhs: np.ndarray) -> np.ndarray:
-        nonlocal krylov
+
+class _Critical:
+    """The stop test of :func:`follow_path`: a bifurcation, or ``lambda`` above ``max_factor``.
+
+    Parameters
+    ----------
+    max_factor : float
+        The load factor [-] above which the path ends without a critical point.
+    """
+
+    def __init__(self, max_factor: float) -> None:
+        self.max_factor = max_factor
+        #: ``(load factor, bracket)`` of the bifurcation found.
+        self.bifurcation: tuple[float, tuple[float, float]] | None = None
+
+    def __call__(self, path: list[PathPoint]) -> str | None:
+        """Why the path ends at its last point, or None (a peak is the path follower's to find)."""
+        p0, p = path[-2], path[-1]
+        # a bifurcation: the lowest eigenvalue turns negative with a mode orthogonal to the
+        # loads (a fold's own mode is the load's; there lambda peaks and the search finds it)
+        mu = p.lowest
+        if (
+            mu is not None
+            and p0.lowest is not None
+            and p0.lowest > 0.0 > mu
+            and p.overlap < ORTHOGONAL
+        ):
+            lam0, lam1 = p0.load_factor, p.load_factor
+            self.bifurcation = (lam0 + p0.lowest / (p0.lowest - mu) * (lam1 - lam0), (lam0, lam1))
+            return "bifurcation"
+        if not p.load_factor < p0.load_factor and p.load_factor > self.max_factor:
+            return "max factor"
+        return None
+
+
+class _Energy:
+    """The HMPS equilibrium as :func:`numerics.continuation.follow` sees it: MINRES solves.
+
+    Parameters are those of :func:`follow_path`.
+    """
+
+    def __init__(
+        self,
+        residual: Callable[[np.ndarray, float], np.ndarray],
+        hessian: Callable[[np.ndarray], np.ndarray],
+        precondition: Callable[[np.ndarray], np.ndarray],
+        q: np.ndarray,
+        lowest: Callable[[], tuple[float, np.ndarray]] | None,
+    ) -> None:
+        self.residual = residual
+        self.hessian = hessian
+        self.precondition = precondition
+        self.q = q
+        self.lowest = lowest
+        self.load_norm = float(np.linalg.norm(q))
+        #: Krylov iterations (Hessian products) of all solves so far.
+        self.krylov = 0
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """``K_t^-1 rhs`` by preconditioned MINRES about the last ``residual`` state."""
+        n = self.q.size
         count = [0]
 
         def mv(v: np.ndarray) -> np.ndarray:
             count[0] += 1
-            return hessian(np.ravel(v))
+            return self.hessian(np.ravel(v))
 
         A = sla.LinearOperator((n, n), matvec=mv, dtype=np.float64)
-        M = sla.LinearOperator((n, n), matvec=lambda r: precondition(np.ravel(r)), dtype=np.float64)
+        M = sla.LinearOperator(
+            (n, n), matvec=lambda r: self.precondition(np.ravel(r)), dtype=np.float64
+        )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             x, _ = sla.minres(A, rhs, M=M, rtol=KRYLOV_TOL, maxiter=2000)
-        krylov += count[0]
+        self.krylov += count[0]
         return x
 
-    def eig() -> tuple[float | None, float | None]:
-        if lowest is None:
+    def eig(self) -> tuple[float | None, float | None]:
+        """The lowest eigenvalue about the last ``residual`` state and its mode's overlap with q."""
+        if self.lowest is None:
             return None, None
-        mu, phi = lowest()
-        return mu, abs(float(phi @ q)) / max(float(np.linalg.norm(phi)) * qn, 1e-300)
+        mu, phi = self.lowest()
+        return mu, abs(float(phi @ self.q)) / max(
+            float(np.linalg.norm(phi)) * self.load_norm, 1e-300
+        )
 
-    residual(x0, lambda0)
-    pts = [PathPoint(lambda0, x0.copy(), 0.0, *eig())]
-    t = solve(q)
-    prev_dir = t / np.linalg.norm(t)
-    step = dl
-    refining = False
-    while len(pts) < max_points:
-        p0 = pts[-1]
-        residual(p0.x, p0.load_factor)  # linearise about the last point
-        t = solve(q)
-        tn = float(np.linalg.norm(t))
-        sign = 1.0 if float(t @ prev_dir) >= 0.0 else -1.0
-        dx_p = sign * step * t / tn
-        dlam_p = sign * step / tn
-        x = p0.x + dx_p
-        lam = p0.load_factor + dlam_p
-        ok = False
-        for it in range(1, MAX_CORRECTOR + 1):
-            R = residual(x, lam)
-            res = float(np.linalg.norm(R)) / max(abs(lam) * qn, 1e-300)
-            if not np.all(np.isfinite(R)):
-                break
-            if res <= CORRECTOR_TOL:
-                ok = True
-                break
-            a = solve(R)  # R(x + d, lam + dl) ~ R - K d + dl q = 0
-            b = solve(q)
-            # the correction stays in the hyperplane normal to the predictor's displacement
-            dlam = -float(dx_p @ a) / float(dx_p @ b)
-            x = x + a + dlam * b
-            lam = lam + dlam
-        corr_total += it
-        if not ok:
-            step *= 0.5
-            log.debug("arc length: corrector failed at lambda %.6g, step halved to %.3g", lam, step)
-            if step < 1e-6 * dl:
-                break
-            continue
-        mu, overlap = eig()
-        s = p0.s + float(np.linalg.norm(x - p0.x))
-        pts.append(PathPoint(lam, x.copy(), s, mu, overlap))
-        prev_dir = (x - p0.x) / max(float(np.linalg.norm(x - p0.x)), 1e-300)
-        log.debug("arc length: lambda %.6g, s %.4g, %d corrector iterations, mu %s", lam, s, it, mu)
-        # a bifurcation: the lowest eigenvalue turns negative with a mode orthogonal to the
-        # loads (a fold's own mode is the load's; there lambda peaks and the search below finds it)
-        if mu is not None and p0.lowest is not None and p0.lowest > 0.0 > mu and overlap < ORTHOGONAL:
-            crit = p0.load_factor + p0.lowest / (p0.lowest - mu) * (lam - p0.load_factor)
-            return LimitPointResult("bifurcation", crit, (p0.load_factor, lam), pts, corr_total, krylov)
-        if lam < p0.load_factor:  # past the peak of lambda: a limit point
-            if len(pts) >= 3 and (pts[-2].load_factor - lam) <= PEAK_TOL * pts[-2].load_factor and refining:
-                peak = max(_peak(pts[-3:]), pts[-2].load_factor)
-                return LimitPointResult("limit", peak, (pts[-2].load_factor, peak), pts, corr_total, krylov)
-            # back to the point before the peak, with shorter steps
-            pts.pop()
-            if len(pts) >= 2:
-                prev_dir = (pts[-1].x - pts[-2].x) / max(float(np.linalg.norm(pts[-1].x - pts[-2].x)), 1e-300)
-            step *= 0.25
-            refining = True
-            continue
-        if lam > max_factor:
-            return LimitPointResult("none", None, None, pts, corr_total, krylov)
-        if not refining:
-            step *= min(2.0, math.sqrt(TARGET_ITERATIONS / max(it, 1)))
-    return LimitPointResult("none", None, None, pts, corr_total, krylov)
+    def tangent(self, x: np.ndarray, lam: float) -> np.ndarray:
+        """``K_t^-1 q`` linearised about the last point ``(x, lam)``."""
+        self.residual(x, lam)
+        return self.solve(self.q)
 
+    def corrections(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(K_t^-1 r, K_t^-1 q)``: ``R(x + d, lam + dl) ~ R - K_t d + dl q = 0``."""
+        return self.solve(r), self.solve(self.q)
 
-def _peak(three: list[PathPoint]) -> float:
-    """The vertex of the parabola through three points of ``(s, lambda)`` (the largest lambda if degenerate)."""
-    s = np.array([p.s for p in three])
-    lam = np.array([p.load_factor for p in three])
-    try:
-        c2, c1, c0 = np.polyfit(s - s[0], lam, 2)
-    except (np.linalg.LinAlgError, ValueError):
-        return float(lam.max())
-    if not c2 < 0.0:
-        return float(lam.max())
-    return float(c0 - c1 * c1 / (4.0 * c2))
+    def record(
+        self, x: np.ndarray, lam: float, iterations: int, step: float, path: list[PathPoint]
+    ) -> PathPoint:
+        """The converged point, with the lowest eigenvalue there."""
+        mu, overlap = self.eig()
+        s = path[-1].s + float(np.linalg.norm(x - path[-1].u))
+        log.debug(
+            "arc length: lambda %.6g, s %.4g, %d corrector iterations, mu %s",
+            lam,
+            s,
+            iterations,
+            mu,
+        )
+        return PathPoint(
+            load_factor=lam,
+            iterations=iterations,
+            arc_length=step,
+            u=x.copy(),
+            s=s,
+            lowest=mu,
+            overlap=overlap,
+        )

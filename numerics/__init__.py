@@ -11,6 +11,9 @@ and ``fem_reference`` (which never import each other) <- ``optimize`` <- ``valid
   Galerkin coarse grids; numba kernels);
 * :mod:`numerics.eigen`: the lowest eigenpairs of a pencil by LOBPCG from a seeded start (the
   stability judgement's tangent modes, the HMPS arc length's bifurcation test);
+* :mod:`numerics.continuation`: arc-length path following through limit points (one predictor,
+  corrector, step control and peak fit; the backends pass their residual, linear solves and
+  stop test; the HMPS and the Total-Lagrangian FEM limit loads);
 * :mod:`numerics.corners`: the exact Jacobians of the voxels' trilinear maps at their corners
   (inversion and stretch tests of both backends; numba);
 * :mod:`numerics.sizing`: the memory and time an analysis of a voxel box needs, before it is
