@@ -46,8 +46,8 @@ CUT = 0.5
 #: A passed peak is searched back with steps a quarter as long (two halvings at once: the
 #: bracket closes in few steps and the parabola's three points end up close around the peak).
 REFINE = 0.25
-#: Smallest normalising length [m]: guards a division by the length of a zero step (a
-#: corrector that did not move) without changing any nonzero length.
+#: Smallest normaliser (a length [m], a force [N]): guards a division by the length of a zero
+#: step or by a zero load, and changes no normaliser of any physical size.
 TINY = 1e-300
 
 
