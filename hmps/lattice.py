@@ -232,6 +232,64 @@ def _chunks(gflat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ci.astype(np.int64), cl.astype(np.int64)
 
 
+def _bond_grid(model: VoxelModel, true_offsets: np.ndarray, K: int, R: int) -> np.ndarray:
+    """Which bonds exist, on the node grid: (nx+1, ny+1, nz+1, K) bool, one stencil offset at
+    a time (vectorised over nodes); a bond joins two active nodes and runs through solid
+    voxels at every :data:`BOND_SAMPLES` point (docs/formulation.md §2); the padding offsets
+    ``k >= len(true_offsets)`` have none."""
+    nshape = model.node_shape
+    active = model.active_nodes
+    sp = R + 1  # solid padded by R+1 voxels: every candidate voxel index is in range
+    solid_p = np.pad(model.solid, sp, constant_values=False)
+    active_p = np.pad(active, R, constant_values=False)
+    nx1, ny1, nz1 = nshape
+    bonded_grid = np.zeros(nshape + (K,), dtype=bool)
+    for k, d in enumerate(true_offsets):
+        ok = active & active_p[R + d[0] : R + d[0] + nx1, R + d[1] : R + d[1] + ny1, R + d[2] : R + d[2] + nz1]
+        for t in BOND_SAMPLES:
+            hit = np.zeros(nshape, dtype=bool)
+            for c in _closure_offsets(t * d.astype(np.float64)):
+                a, b, e = sp + c[0], sp + c[1], sp + c[2]
+                hit |= solid_p[a : a + nx1, b : b + ny1, e : e + nz1]
+            ok &= hit
+        bonded_grid[..., k] = ok
+    return bonded_grid
+
+
+def _moment_inverse(A: np.ndarray, screen: np.ndarray, node: np.ndarray) -> np.ndarray:
+    """``A_i^-1`` of every particle as (9, N) structure-of-arrays, after the conditioning test.
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, 3, 3)
+        The moment matrices [m^2].
+    screen : ndarray, shape (N,)
+        ``det A / (tr A)^3`` from :func:`hmps.kernels.lattice_moments` (small for a nearly
+        singular ``A_i``: the screen before the exact eigenvalues).
+    node : ndarray, shape (N, 3)
+        Each particle's node (for the error).
+
+    Raises
+    ------
+    LatticeError
+        If some ``A_i`` has eigenvalue ratio at most :data:`A_CONDITION_LIMIT`.
+    """
+    # exact eigenvalues only where the bound det/tr^3 <= ratio does not already clear the limit
+    # (SCREEN: regular particles sit at 0.02-0.04, and det's round-off is ~1e-15 of tr^3)
+    doubt = np.flatnonzero(screen <= SCREEN)
+    if doubt.size:
+        eig = np.linalg.eigvalsh(A[doubt])
+        bad = eig[:, 0] <= A_CONDITION_LIMIT * eig[:, 2]
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            i = int(doubt[j])
+            raise LatticeError(
+                f"particle at node {tuple(int(v) for v in node[i])} has an ill-conditioned moment matrix A_i "
+                f"(eigenvalue ratio {eig[j, 0] / eig[j, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its neighbours are (nearly) coplanar"
+            )
+    return np.ascontiguousarray(np.linalg.inv(A).reshape(-1, 9).T)
+
+
 def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps", volume: str = "nodal") -> Lattice:
     """Build the particle lattice of ``model``.
 
@@ -272,23 +330,8 @@ def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps",
     gshape = tuple(n + 2 * R for n in nshape)
     strides = _strides_longest_fastest(gshape)
 
-    # Bond table on the node grid, one stencil offset at a time (vectorised over nodes).
     active = model.active_nodes
-    sp = R + 1  # solid padded by R+1 voxels: every candidate voxel index is in range
-    solid_p = np.pad(model.solid, sp, constant_values=False)
-    active_p = np.pad(active, R, constant_values=False)
-    nx1, ny1, nz1 = nshape
-    bonded_grid = np.zeros(nshape + (K,), dtype=bool)
-    for k, d in enumerate(true_offsets):
-        ok = active & active_p[R + d[0] : R + d[0] + nx1, R + d[1] : R + d[1] + ny1, R + d[2] : R + d[2] + nz1]
-        for t in BOND_SAMPLES:
-            hit = np.zeros(nshape, dtype=bool)
-            for c in _closure_offsets(t * d.astype(np.float64)):
-                a, b, e = sp + c[0], sp + c[1], sp + c[2]
-                hit |= solid_p[a : a + nx1, b : b + ny1, e : e + nz1]
-            ok &= hit
-        bonded_grid[..., k] = ok
-
+    bonded_grid = _bond_grid(model, true_offsets, K, R)
     node = np.argwhere(active).astype(np.int64)
     gflat = ((node + R) * strides).sum(axis=1)
     order = np.argsort(gflat, kind="stable")
@@ -303,21 +346,7 @@ def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps",
     A9 = np.empty((len(node), 9))
     screen = np.empty(len(node))
     lattice_moments(np.ascontiguousarray(bonded), wk, r0, A9, mask, screen)
-    A = A9.reshape(-1, 3, 3)
-    # exact eigenvalues only where the bound det/tr^3 <= ratio does not already clear the limit
-    # (SCREEN: regular particles sit at 0.02-0.04, and det's round-off is ~1e-15 of tr^3)
-    doubt = np.flatnonzero(screen <= SCREEN)
-    if doubt.size:
-        eig = np.linalg.eigvalsh(A[doubt])
-        bad = eig[:, 0] <= A_CONDITION_LIMIT * eig[:, 2]
-        if bad.any():
-            j = int(np.flatnonzero(bad)[0])
-            i = int(doubt[j])
-            raise LatticeError(
-                f"particle at node {tuple(int(v) for v in node[i])} has an ill-conditioned moment matrix A_i "
-                f"(eigenvalue ratio {eig[j, 0] / eig[j, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its neighbours are (nearly) coplanar"
-            )
-    Ainv = np.ascontiguousarray(np.linalg.inv(A).reshape(-1, 9).T)
+    Ainv = _moment_inverse(A9.reshape(-1, 3, 3), screen, node)
     bf = bonded.astype(np.float64)
     M = np.ascontiguousarray((bf * wk) @ r0).T.copy()
 

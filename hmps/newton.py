@@ -192,16 +192,8 @@ def newton_krylov(
         if krylov + n_force + 1 >= budget:
             capped = True
             break
-        if it > 0:  # Eisenstat-Walker, safeguarded, and never tighter than needed
-            if lin is not None:  # choice 1: how well the last linear model predicted the residual
-                eta_new = abs(res - lin) / res_prev
-                if eta_new > LINEAR and eta**PHI > 0.1:
-                    eta_new = max(eta_new, eta**PHI)
-            else:  # choice 2 (the last step was cut or met negative curvature)
-                eta_new = GAMMA * (res / res_prev) ** 2
-                if GAMMA * eta**2 > 0.1:
-                    eta_new = max(eta_new, GAMMA * eta**2)
-            eta = min(ETA_MAX, max(eta_new, FLOOR * tol / res))
+        if it > 0:
+            eta = _forcing_term(eta, res, res_prev, lin, tol)
         d, k, neg, lin_res = _pcg(hessian, precondition, f, eta, int(min(MAX_KRYLOV, budget - krylov - n_force - 1)))
         krylov += k
         unstable = neg
@@ -211,12 +203,7 @@ def newton_krylov(
             d = precondition(f)
             slope = -float(f @ d)
             lin_res = math.nan  # the CG's linear residual is not this step's
-        t = 1.0
-        while True:
-            f_new, e_new = evaluate(x + t * d)
-            if e_new <= energy + ARMIJO * t * slope + ENERGY_NOISE * abs(energy) or t <= MIN_STEP:
-                break
-            t *= 0.5
+        t, f_new, e_new = _line_search(evaluate, x, d, energy, slope)
         x = x + t * d
         f, energy = f_new, e_new
         lin = lin_res / fnorm if (t == 1.0 and not neg and math.isfinite(lin_res)) else None
@@ -232,6 +219,46 @@ def newton_krylov(
     if unstable and converged:
         log.info("the Newton solve met negative curvature in its last step: the equilibrium is unstable (past a limit or bifurcation)")
     return NewtonResult(x, res, converged, it, krylov, n_force, n_neg, unstable and converged, capped=capped and not converged, initial_residual=res0)
+
+
+def _forcing_term(eta: float, res: float, res_prev: float, lin: float | None, tol: float) -> float:
+    """The next Newton step's CG tolerance (Eisenstat & Walker 1996), safeguarded, and never
+    tighter than the solve needs (:data:`FLOOR` x ``tol`` / ``res``).
+
+    Parameters
+    ----------
+    eta : float
+        The last step's forcing term.
+    res, res_prev : float
+        The relative residual now and before the last step.
+    lin : float or None
+        The last step's linear-model residual ``|f + K d| / |f_ext|``; None where that step
+        was cut or met negative curvature (then choice 2, from the residual's decrease).
+    tol : float
+        The solve's relative residual.
+    """
+    if lin is not None:  # choice 1: how well the last linear model predicted the residual
+        eta_new = abs(res - lin) / res_prev
+        if eta_new > LINEAR and eta**PHI > 0.1:
+            eta_new = max(eta_new, eta**PHI)
+    else:  # choice 2 (the last step was cut or met negative curvature)
+        eta_new = GAMMA * (res / res_prev) ** 2
+        if GAMMA * eta**2 > 0.1:
+            eta_new = max(eta_new, GAMMA * eta**2)
+    return min(ETA_MAX, max(eta_new, FLOOR * tol / res))
+
+
+def _line_search(evaluate: Callable[[np.ndarray], tuple[np.ndarray, float]], x: np.ndarray, d: np.ndarray, energy: float,
+                 slope: float) -> tuple[float, np.ndarray, float]:
+    """Backtracking on the energy along ``d`` from ``x``: the first ``t`` of 1, 1/2, 1/4, ...
+    that meets Armijo's decrease (:data:`ARMIJO`, within :data:`ENERGY_NOISE` of round-off),
+    or :data:`MIN_STEP`; returns ``t`` and the force and energy at ``x + t d``."""
+    t = 1.0
+    while True:
+        f_new, e_new = evaluate(x + t * d)
+        if e_new <= energy + ARMIJO * t * slope + ENERGY_NOISE * abs(energy) or t <= MIN_STEP:
+            return t, f_new, e_new
+        t *= 0.5
 
 
 def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float, max_iter: int = MAX_KRYLOV) -> tuple[np.ndarray, int, bool, float]:
