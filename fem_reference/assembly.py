@@ -217,7 +217,8 @@ def nested_dissection(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     is ordered the same way, and the plane (the separator) comes last; a node's DOFs stay
     together.  On the voxel grid this is the classical ordering for 3D meshes: the corner
     block at scale 0.3 (24 150 DOFs) factors in 2.14 s with 20.7 M factor entries against
-    4.70 s and 30.3 M for SuperLU's own ``MMD_AT_PLUS_A`` (2026-12-15, 2 cores, shared).
+    4.70 s and 30.3 M for SuperLU's own ``MMD_AT_PLUS_A`` (2 cores, shared;
+    benchmarks/RESULTS.md, "The FEM reference at 3D scale: first measurements").
 
     Returns
     -------

@@ -39,16 +39,16 @@ THIN_VOXELS = 4
 #: Historical ``auto`` threshold for thicker (3D) boxes, kept for ``linear_solver = "amg"``
 #: users' ``direct_max_dofs``: at 31 % volume of the corner block (just above 300 000 DOFs)
 #: AMG-CG took 74 s, and SuperLU just below it was still factoring after 6 min at 6.5 GB.
-#: Since issue 13 ``auto`` solves every 3D box by geometric-multigrid CG (docs/fem.md).
+#: ``auto`` solves every 3D box by geometric-multigrid CG (docs/fem.md).
 DIRECT_MAX_DOFS_3D = 50_000
 
 
 def auto_solver(model: VoxelModel, n_free: int, direct_max_dofs: int) -> str:
     """What ``linear_solver = "auto"`` resolves to: ``"direct"``, ``"amg"`` or ``"gmg"``.
 
-    A plate-like box (at most :data:`THIN_VOXELS` thick) is solved as before issue 13: sparse
-    direct up to ``direct_max_dofs`` free DOFs (its fill grows like ``n log n``; the full
-    clamped beam's 66 k DOFs factor in ~1 s), AMG-CG above.  A 3D box by geometric-multigrid
+    A plate-like box (at most :data:`THIN_VOXELS` thick) is solved by sparse direct up to
+    ``direct_max_dofs`` free DOFs (its fill grows like ``n log n``; the full clamped beam's 66 k
+    DOFs factor in ~1 s), AMG-CG above.  A 3D box by geometric-multigrid
     CG at every size: on the solid corner block it beat the nested-dissection LU 4x at 24 k
     DOFs and AMG-CG 7x on the full 836 k (table in docs/fem.md).
     """

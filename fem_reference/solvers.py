@@ -5,9 +5,9 @@ order (:func:`fem_reference.assembly.nested_dissection`), while CG preconditione
 V-cycle of the voxel grid's geometric multigrid (:class:`numerics.multigrid.VoxelMultigrid`:
 Jacobi on the fine level around the very matrix being solved, Galerkin hex8 coarse levels
 of the voxels) needs the same 15-17 iterations from 24 k to 836 k DOFs.  Measured on the solid
-corner block, linear, 2026-12-15 (2 cores, shared; ``benchmarks/fem.py --solvers``, table in
-``docs/fem.md``): scale 0.3 (24 150 DOFs) ND-LU 2.1 s / GMG-CG 0.5 s; the full block
-(835 977 DOFs) AMG-CG 75 s / GMG-CG ~10 s.
+corner block, linear (2 cores, shared; ``benchmarks/fem.py --solvers``, table in
+``docs/fem.md``; benchmarks/RESULTS.md, "Measurements cited by the code"): scale 0.3 (24 150
+DOFs) ND-LU 2.1 s / GMG-CG 0.5 s; the full block (835 977 DOFs) AMG-CG 75 s / GMG-CG ~10 s.
 
 The multigrid's hierarchy is the model's (built once); the fine operator is bound to each
 matrix solved, so one hierarchy serves every Newton tangent of a design.  CG stops at

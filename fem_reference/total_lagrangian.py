@@ -6,7 +6,7 @@ increment that diverges (up to ``max_cuts`` times), grow the next one by 1.5x af
 that converged in at most 4 iterations; each increment converges to a relative residual
 ``||f_int - lambda f|| / ||lambda f|| <= newton_tol`` (1e-8).
 
-A guard keeps the Newton among admissible states (issue 13): a Newton step that would
+A guard keeps the Newton among admissible states: a Newton step that would
 invert a voxel (``det F <= 0`` at a corner, :func:`numerics.corners.min_jacobians`) is
 halved, up to :data:`INVERSION_HALVINGS` times, and the increment is given up (cut) if it
 still does.  St Venant-Kirchhoff is no material there (it softens in compression down to a
@@ -165,7 +165,7 @@ class TotalLagrangianBackend:
         Halvings of an increment before giving up (``converged=False``).
     linear_solver, direct_max_dofs, cg_rtol
         As :class:`fem_reference.linear.LinearFEMBackend` (``auto``: the sparse LU on
-        plate-like boxes, as before issue 13; GMG-CG in 3D).  An iterative solve (``gmg``,
+        plate-like boxes; GMG-CG in 3D).  An iterative solve (``gmg``,
         ``amg``) runs to ``max(cg_rtol, min(FORCING_MAX, r))`` for a Newton residual ``r`` and
         falls back to the LU for a tangent on which CG meets negative curvature or stalls
         (past a limit or bifurcation point).

@@ -35,7 +35,8 @@ finds it in a number of iterations that does not grow with the model:
 Measured on the full clamped beam's 1.6x padded design (14 628 DOFs) at 6 965x from the linear
 response, 2 threads: 5-6 Newton iterations, ~30 CG iterations (exact Hessian products, 0.84 of
 a force pass each), 7 force passes, 0.65-0.77 s with the set-up, against FIRE's 2 316 steps
-and 3.0 s (benchmarks/RESULTS.md, "third session").
+and 3.0 s (benchmarks/RESULTS.md, "The judgement on HMPS Newton-Krylov" and "Measurements
+cited by the code").
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ log = logging.getLogger(__name__)
 #: Largest inner (CG) relative tolerance, Eisenstat-Walker's eta_max.  Their 0.9 wastes Newton
 #: steps; loose early steps also throw the iterates where the energy is not convex (SVK under
 #: the block's load pad), and Newton then gives up to FIRE.  Measured with the multigrid
-#: (2026-12-15, CG products / force passes; "FIRE": gave up at negative curvature):
+#: (benchmarks/RESULTS.md, "Measurements cited by the code"; CG products / force passes; "FIRE":
+#: gave up at negative curvature):
 #:
 #: ====================  =========  =========  =========  =========
 #: case                  0.5        0.2        0.1        0.05
@@ -73,8 +75,9 @@ GAMMA = 0.9
 #: Eisenstat-Walker choice 1, ``eta_k = ||f_k| - |f_{k-1} + K d_{k-1}|| / |f_{k-1}|``, is
 #: safeguarded by ``eta_{k-1}^PHI`` (their golden-ratio exponent).  Choice 1 sees when the
 #: linear model is exact (a small load): the next solve then goes straight to the tolerance.
-#: Measured with the multigrid preconditioner (2026-12-15): the full block at 1x, 13 CG
-#: iterations in 4 Newton steps with choice 2, 9 in 2 with choice 1.
+#: Measured with the multigrid preconditioner (benchmarks/RESULTS.md, "Measurements cited by the
+#: code"): the full block at 1x, 13 CG iterations in 4 Newton steps with choice 2, 9 in 2 with
+#: choice 1.
 PHI = 0.5 * (1.0 + math.sqrt(5.0))
 #: ... except where the linear model predicted the residual to this fraction of the last one:
 #: the problem is linear there (a small load; measured ~1e-6 at 1x, 0.26 at the full beam's

@@ -49,27 +49,29 @@ CHEB_RATIO = 30.0
 #: Chebyshev amplifies what lies above its interval).
 LMAX_SAFETY = 1.1
 #: Lanczos steps for the fine level's ``lambda_max`` (each one a Hessian product).  Measured on
-#: ``K_0`` of the full beam (2026-12-15), 8 steps against 80: 2.81 / 2.86 solid, 3.16 / 3.27 and
-#: 3.47 / 3.63 at fill 0.84 and 0.69, within LMAX_SAFETY; 8 power iterations had given 2.75
-#: and 2.86 at those fills, below the spectrum by more than the safety factor, and the CG took
-#: 119 and 500+ iterations there instead of 92 and 323.
+#: ``K_0`` of the full beam, 8 steps against 80 (benchmarks/RESULTS.md, "Measurements cited by
+#: the code"): 2.81 / 2.86 solid, 3.16 / 3.27 and 3.47 / 3.63 at fill 0.84 and 0.69, within
+#: LMAX_SAFETY; 8 power iterations had given 2.75 and 2.86 at those fills, below the spectrum by
+#: more than the safety factor, and the CG took 119 and 500+ iterations there instead of 92
+#: and 323.
 LANCZOS_STEPS = 8
 #: ... and for a coarse level's (stencil products: cheap).
 COARSE_LANCZOS = 20
 #: Chebyshev degree of each smoothing.  Each degree costs two fine operator products per
-#: V-cycle; measured on the full beam at 18 000x (2026-12-15, 2 threads, 3 runs each): degree 1,
-#: 32 CG iterations, 0.59-0.62 s; degree 2, 26 iterations, 0.63-0.87 s; the full block at 1x:
-#: 19 iterations, 3.3 s against 12, 3.6-4.1 s.
+#: V-cycle; measured on the full beam at 18 000x (2 threads, 3 runs each; benchmarks/RESULTS.md,
+#: "Measurements cited by the code"): degree 1, 32 CG iterations, 0.59-0.62 s; degree 2, 26
+#: iterations, 0.63-0.87 s; the full block at 1x: 19 iterations, 3.3 s against 12, 3.6-4.1 s.
 DEGREE = 1
 #: Chebyshev degree on the first coarse level and on the deeper ones.  Their stencil products
 #: are cheap (the full block's first coarse level, 110 k DOFs: 6-8 ms against 30 ms for a fine
 #: Hessian product; the deeper levels 8x less each), and strong coarse smoothing is what keeps
 #: the V-cycle's quality on the plate-like beam, whose coarse voxels grow flat (2^L x 2^L x 1).
-#: Measured at 1x (2026-12-15, 2 threads), CG iterations per solve for the clamped beam at scale
-#: 0.5 / 1 / 2 with one degree on every coarse level: 1, 10 / 16 / 28; 2, 8 / 10 / 17; 4,
-#: 7 / 8 / 11; 6, 7 / 8 / 9; with (3, 6): 7 / 8 / 10.  Wall time, fastest of 2-4 runs: full
-#: beam at 18 000x, 6: 0.51 s (16 CG), (3, 6): 0.51 s (20), 1: 0.57 s (32); full block at 1x
-#: and 10 000x, 6: 3.31 / 4.80 s, (2, 6): 3.09 / 4.31 s, (3, 6): 2.98 / 4.49 s.
+#: Measured at 1x (2 threads; benchmarks/RESULTS.md, "Measurements cited by the code"), CG
+#: iterations per solve for the clamped beam at scale 0.5 / 1 / 2 with one degree on every
+#: coarse level: 1, 10 / 16 / 28; 2, 8 / 10 / 17; 4, 7 / 8 / 11; 6, 7 / 8 / 9; with (3, 6):
+#: 7 / 8 / 10.  Wall time, fastest of 2-4 runs: full beam at 18 000x, 6: 0.51 s (16 CG), (3, 6):
+#: 0.51 s (20), 1: 0.57 s (32); full block at 1x and 10 000x, 6: 3.31 / 4.80 s, (2, 6):
+#: 3.09 / 4.31 s, (3, 6): 2.98 / 4.49 s.
 COARSE_DEGREE = (3, 6)
 #: Storage of the smoothed coarse levels' stencils (products accumulate in float64).  Their
 #: apply streams 243 coefficients per node and is memory-bound on these machines (~4 GB/s a

@@ -25,12 +25,12 @@ log = logging.getLogger(__name__)
 
 #: A sparse LU for models at most this many voxels thick in some direction (plate-like: little
 #: fill), else one AMG V-cycle when the model has more than :data:`AMG_MIN_DOFS` free DOFs.
-#: Measured (one thread, 2026-12-15): full beam small design (184 x 60 x 2, 14 628 DOFs) at
-#: 4 000x, LU 0.2 s + LOBPCG 59 iterations 2.4 s, AMG 197 iterations 10.3 s; solid corner
-#: block at scale 0.3 (28 x 9 x 28, 24 150 DOFs) at 10 000x, LU 7.6 s + LOBPCG 111 iterations
-#: 21.6 s, AMG setup 2.8 s + 113 iterations 10.0 s (3D fill makes each LU solve dearer than a
-#: V-cycle; the iteration counts are the same), and SuperLU did not finish the half block
-#: (113 520 DOFs) in 220 s.
+#: Measured (one thread; benchmarks/RESULTS.md, "Measurements cited by the code"): full beam
+#: small design (184 x 60 x 2, 14 628 DOFs) at 4 000x, LU 0.2 s + LOBPCG 59 iterations 2.4 s,
+#: AMG 197 iterations 10.3 s; solid corner block at scale 0.3 (28 x 9 x 28, 24 150 DOFs) at
+#: 10 000x, LU 7.6 s + LOBPCG 111 iterations 21.6 s, AMG setup 2.8 s + 113 iterations 10.0 s (3D
+#: fill makes each LU solve dearer than a V-cycle; the iteration counts are the same), and
+#: SuperLU did not finish the half block (113 520 DOFs) in 220 s.
 THIN = 4
 AMG_MIN_DOFS = 5_000
 

@@ -3,8 +3,9 @@
 The estimate is linear in the voxels of the box (every voxel solid: the first analysis of a
 run is the full domain) with a fixed part for the interpreter, numpy, scipy and numba.  The
 constants were measured as the peak resident memory and the wall time of ``hmps-topopt
-analyze`` on the corner block with a 4 x 4 load pad at 10 000x (2026-12-15, 2-core VM, a
-CA-IESO run beside it), at half scale (34 560 voxels) and full scale (265 080 voxels):
+analyze`` on the corner block with a 4 x 4 load pad at 10 000x (2-core VM, a CA-IESO run
+beside it; benchmarks/RESULTS.md, "The FEM reference at 3D scale: the load pad"), at half
+scale (34 560 voxels) and full scale (265 080 voxels):
 
 =============  =================  =================  ====================
 backend        half block         full block         per voxel (slope)
@@ -36,9 +37,11 @@ SECONDS_PER_VOXEL = {"hmps": 42e-6, "fem-linear": 77e-6, "fem-tl": 260e-6}
 JUDGED_MEMORY = 1.5
 JUDGED_TIME = 5.0
 #: A run's mean step against :func:`estimate`'s seconds per analysis: a run's analyses start
-#: from the design before and shrink with the volume.  Measured on the 2-core VM, 2026-12-23
-#: (benchmarks/RESULTS.md): the full block's judged Case 1 run, 1 854 s for 110 steps against
-#: 55.7 s an analysis (0.30); the half block's, ~350 s for 110 steps against 7.3 s (0.44).
+#: from the design before and shrink with the volume.  Measured on the 2-core VM
+#: (benchmarks/RESULTS.md, "The full block's Case 1 run in the reference pencil"; the half
+#: block's: "Measurements cited by the code"): the full block's judged Case 1 run, 1 854 s for
+#: 110 steps against 55.7 s an analysis (0.30); the half block's, ~350 s for 110 steps against
+#: 7.3 s (0.44).
 RUN_STEP_FRACTION = 0.4
 #: ... and a judged step whose design fails near its load narrows the failure with 8-14 solves:
 #: the full block's Case 2 at the target, 159 s a step against its run's 20-50 s.

@@ -111,7 +111,7 @@ def amg_hierarchy(K: scipy.sparse.csr_matrix, modes: np.ndarray | None):  # noqa
     # pyamg estimates the prolongation smoother's spectral radius from np.random.rand (its
     # docs: "for precise reproducibility, set numpy.random.seed"); seeded here and the global
     # generator's state put back, so that the hierarchy (and every solve it preconditions) is
-    # the same in every run (issue 26: 3e-9 between two identical 3D runs before)
+    # the same in every run (unseeded, two identical 3D runs differed by 3e-9)
     state = np.random.get_state()
     np.random.seed(AMG_SEED)
     try:
@@ -239,8 +239,8 @@ def _hex8_apply(solid: np.ndarray, Ke: np.ndarray, corners: np.ndarray, x: np.nd
 class StiffnessOperator:
     """``K_0`` of a design on its free DOFs as a product, never assembled: what
     :func:`stiffness_free` gives, at no set-up cost (the assembly of the full corner block at
-    fill 0.95 took 7-10 s, the judgement's largest set-up part; measured 2026-12-23,
-    benchmarks/RESULTS.md, issue 39) and no matrix held (~60 million entries there).
+    fill 0.95 took 7-10 s, the judgement's largest set-up part; benchmarks/RESULTS.md,
+    "Judged 3D runs faster: the short ramp") and no matrix held (~60 million entries there).
 
     Parameters
     ----------

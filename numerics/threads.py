@@ -4,9 +4,10 @@ The solvers alternate numba's parallel kernels with numpy vector products; OpenB
 threads then spin against numba's on the same cores (docs/hmps.md), so the HMPS solves, the
 tangent products and the judgement's linear solves hold OpenBLAS to one thread.
 ``threadpoolctl.threadpool_limits`` finds the loaded BLAS libraries anew at every call by
-reading ``/proc/self/maps``: measured on the 2-core VM (2026-12-23), 0.97 ms a call against
-17 us for the limit of a controller made once, and a judgement of the 24 x 8 x 8 box
-cantilever at 1x made 88 such calls (0.14 of its 0.26 s).  The controller is made at the
+reading ``/proc/self/maps``: measured on the 2-core VM, 0.97 ms a call against 17 us for the
+limit of a controller made once, and a judgement of the 24 x 8 x 8 box cantilever at 1x made
+88 such calls (0.14 of its 0.26 s; benchmarks/RESULTS.md, "Judged 3D runs faster: the short
+ramp").  The controller is made at the
 first call, when numpy's and scipy's OpenBLAS are loaded (every caller imports scipy first);
 a BLAS library loaded later is not limited (a matter of speed, not of results).
 """

@@ -95,7 +95,7 @@ RATE_WARM = True
 PROBE = 0.02
 #: Relative width to which a failure load factor is narrowed (the issue's ~2 %).
 FAILURE_TOL = 0.02
-#: The fast judgement (issue 39): each ramp point's static solve starts from the *parent*
+#: The fast judgement: each ramp point's static solve starts from the *parent*
 #: design's equilibrium at the same load (the design judged before, which differs by 1-2 % of
 #: its voxels), not from the ramp point below.  Newton then starts next to the answer, as the
 #: unjudged analysis of a run does (~2 % of a judgement's cost at full scale).  Every test of
@@ -105,11 +105,12 @@ FAILURE_TOL = 0.02
 #: exactly as the full judgement judges it (a *fallback*).  The rate and linear solves start
 #: from the parent's vectors too.  A parent that was not stable, or whose path was not
 #: smooth, lends nothing: its child is judged in full.  Off by default: measured along the
-#: half block's Case 1 run (2 500x, benchmarks/RESULTS.md, issue 39), Newton from the parent's
-#: state took *more* iterations than from the ramp point below on the curved paths where it
-#: applies (fill 0.05-0.13: 11-19 Newton / 137-221 CG iterations a judgement against 10-12 /
-#: 107-140), the removed voxels' neighbourhood relaxing locally where the point below is a
-#: smooth load increment; the short ramp (:data:`SHORT_RAMP`) takes the straight paths.
+#: half block's Case 1 run (2 500x; benchmarks/RESULTS.md, "Judged 3D runs faster: the short
+#: ramp"), Newton from the parent's state took *more* iterations than from the ramp point below
+#: on the curved paths where it applies (fill 0.05-0.13: 11-19 Newton / 137-221 CG iterations a
+#: judgement against 10-12 / 107-140), the removed voxels' neighbourhood relaxing locally where
+#: the point below is a smooth load increment; the short ramp (:data:`SHORT_RAMP`) takes the
+#: straight paths.
 PARENT_START = False
 #: The short ramp on a straight path (:data:`STRAIGHT`); off: every design the whole ramp.
 SHORT_RAMP = True
@@ -125,9 +126,9 @@ SMOOTH = 1.02
 #: the step's displacement to this fraction of its norm.  A solve that landed on another
 #: branch moved by a jump that no tangent explains; a smooth step's trapezoid error is of
 #: the order of the step squared times the path's third derivative over twelve (measured on
-#: the runs: benchmarks/RESULTS.md, issue 39).
+#: the runs: benchmarks/RESULTS.md, "Measurements cited by the code").
 BRANCH = 0.1
-#: The short ramp (issue 39): a design whose parent's path was *straight* (the state at the
+#: The short ramp: a design whose parent's path was *straight* (the state at the
 #: design load and the tangent rate vectors at the probe and there agreeing to this fraction,
 #: :func:`straightness`) is first loaded at the design load itself (from the parent's state
 #: there), and its state at the margin extrapolated along the tangent; it is kept stable only
@@ -142,7 +143,8 @@ BRANCH = 0.1
 #: eigenvalue of an affine pencil is a concave function of the load, positive at the probe
 #: (the linear CG converged on a design held by its supports) and at the top: so positive on
 #: the whole path, no bifurcation before the top.  Measured: the half block's Case 1 designs
-#: at 2 500x deviate 1e-4 from straight (benchmarks/RESULTS.md, issue 39).
+#: at 2 500x deviate 1e-4 from straight (benchmarks/RESULTS.md, "Measurements cited by the
+#: code").
 STRAIGHT = 0.01
 #: ... and only if the lowest tangent eigenvalue at the margin is at least this: a design whose
 #: eigenvalue there is within the eigensolve's accuracy of zero (EIG_TOL: ~1e-5) or near it is
@@ -157,7 +159,8 @@ SHORT_MU = 1e-3
 #: saves Newton's first step (the full block's 5 % design: 10 against 14 Newton iterations,
 #: the judgement 17.9 s against 21.6 s), but it is **off**: it changes verdicts on the unsafe
 #: side near failure.  Measured along the half block's Case 2 run (7 500x, shadow run,
-#: benchmarks/RESULTS.md, issue 39), 3 of 79 designs: Newton from the state below meets
+#: benchmarks/RESULTS.md, "The predictor changes verdicts near failure"), 3 of 79 designs:
+#: Newton from the state below meets
 #: negative curvature on its way to a rung near a bifurcation (the full judgement then calls a
 #: limit), Newton from the predictor does not, and the design is then judged by the
 #: eigenvalue at the top alone, which LOBPCG (one mode, started from the previous design's)
@@ -885,7 +888,7 @@ def judge_path(
         and ``margin x alpha`` is reported failed, with its failure factor above ``alpha``.
     newton : bool
         HMPS: ramp with Newton-Krylov (:func:`ramp_solver`; default) or, False, with the
-        backend's own relaxation (FIRE: the judgement of the first sessions, for comparison).
+        backend's own relaxation (FIRE, the judgement's first relaxation, for comparison).
     parent : ParentPath, optional
         The path of the design judged before (:attr:`PathVerdict.path`; ignored at another
         load): where it was straight, this design is first judged by the short ramp

@@ -401,7 +401,8 @@ def _finished(folder: Path, state: dict[str, Any]) -> bool:
     written: the report comes after the best design's certificate (at full scale the block's
     took 45 min after the steps), and a sweep stopped in between has a checkpoint that says
     finished and no certificate; running the sweep again resumes such a point, which reloads
-    the run and certifies it (2026-12-18: it was counted done and never certified)."""
+    the run and certifies it (a checkpoint alone would count it done, never certified:
+    benchmarks/RESULTS.md, "The full-scale initial-shape study")."""
     return bool(state.get("finished")) and (folder / "report.md").exists()
 
 
@@ -492,8 +493,9 @@ def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple],
     ``calls``, one per worker thread, the next when one finishes: Dask assigns a group of at
     most twice as many tasks as threads to workers at once, round-robin (they are not
     "root-ish"), so a short point could wait behind a long one on a busy worker while another
-    worker took a later point (the full-scale initial-shape sweep, 2026-12-18: the frustum queued
-    behind the small design's 45-min certificate).  On an existing cluster (``--scheduler``)
+    worker took a later point (the full-scale initial-shape sweep's frustum queued behind the
+    small design's 45-min certificate: benchmarks/RESULTS.md, "The full-scale initial-shape
+    study").  On an existing cluster (``--scheduler``)
     every task is submitted at once: its scheduler, and an adaptive cluster's scaling, see them all.
     ``handed_out`` is called with the keys handed out and not yet finished, whenever they change.
     """

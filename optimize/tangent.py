@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 #: of the solve (``q . K_t^-1 q``), whose error from CG started at zero is the square of the
 #: energy-norm error: measured on a full-block design at fill 0.36 at 5 000x and 10 000x, 1e-3
 #: gives it to 1.5e-7 (K_0's AMG) and 1.5e-6 (the tangent multigrid) of its 1e-5 value, in 16
-#: against 26 iterations (benchmarks/RESULTS.md, tenth session).
+#: against 26 iterations (benchmarks/RESULTS.md, "The judgement on the Newton multigrid").
 RATE_TOL = 1e-3
 #: Relative residual of the linear probe's CG (:meth:`TangentModes.linear_response`): its
 #: load point is the reference stiffness of SOFT (5 %) and it extrapolates the first ramp
@@ -82,8 +82,9 @@ EIG_MAXITER = 200
 #: (benchmarks/eigen_start.py: 0.0805 reported against -0.0239; the full block's Case 1 design at
 #: the target: 0.0746 reported, 0.0351 found).  In ``(K_t, K_ref)`` the particle modes sit at ~1
 #: (K_t and K_ref share their E_art stiffness) and every start found the structural mode
-#: (benchmarks/RESULTS.md, issue 39).  The values reported stay in the K_0 scale: each mode's
-#: ``x^T K_t x / x^T K_0 x`` (the Ritz value times ``x^T K_ref x / x^T K_0 x``, no extra product).
+#: (benchmarks/RESULTS.md, "The eigenvalue test in the reference pencil").  The values reported
+#: stay in the K_0 scale: each mode's ``x^T K_t x / x^T K_0 x`` (the Ritz value times
+#: ``x^T K_ref x / x^T K_0 x``, no extra product).
 #: The price: one more tangent product per LOBPCG iteration (on the full block 1.5 s against
 #: 1.9 s far from failure, the reference pencil from the parent's mode needing 7 iterations).
 EIG_PENCIL = "reference"
@@ -93,8 +94,9 @@ EIG_PENCIL = "reference"
 #: with one BLAS thread: their numpy dots and norms otherwise spin OpenBLAS threads against
 #: numba's kernels on the same cores (docs/hmps.md: a 65 k-entry dot 1 ms against 30 us on the
 #: 2-core VM).  Measured on the full block's 5.7 % design at 10 000x, quiet, 2 threads
-#: (benchmarks/RESULTS.md, eighth session): the judgement 37.3 s against 45.1 s (rates 5.9 /
-#: 8.1 s, eigensolve 5.6 / 8.0 s, linear response 3.3 / 4.6 s).
+#: (benchmarks/RESULTS.md, "The judgement of a thin 3D design made 1.9x faster"): the judgement
+#: 37.3 s against 45.1 s (rates 5.9 / 8.1 s, eigensolve 5.6 / 8.0 s, linear response 3.3 /
+#: 4.6 s).
 ONE_BLAS_THREAD = True
 
 

@@ -1,4 +1,4 @@
-"""The arbiter of issue 25: refined voxel FEM of the same voxel geometry, and its extrapolation.
+"""The arbiter: refined voxel FEM of the same voxel geometry, and its extrapolation.
 
 Each voxel of a model is split into ``k x k x k`` sub-cubes of edge ``h = l0 / k`` and the refined
 model is solved by the linear FEM reference (:class:`fem_reference.LinearFEMBackend`, trilinear
@@ -326,7 +326,8 @@ def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float =
     ks = tuple(sorted(int(k) for k in ks))
     # a thin 3D design: AMG-CG at once (the voxel multigrid works on the whole box and gave up
     # after its 300 iterations on the full block's 5 % designs: 9 of the 11 min of a k = 3 level,
-    # 2026-12-17, before the AMG that then converged); a denser one: the backend's choice
+    # before the AMG that then converged; benchmarks/RESULTS.md, "The designs at full scale");
+    # a denser one: the backend's choice
     thin = model.solid_count < AMG_BELOW_FILL * model.n_voxels
     backend = LinearFEMBackend(cg_rtol=cg_rtol, linear_solver="amg" if thin and min(model.shape) > 2 else "auto")
     C: dict[int, float] = {}

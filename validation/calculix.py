@@ -58,7 +58,8 @@ def cases(scale: str, base: Path) -> list[tuple[str, VoxelModel, float, str]]:
     s = {"smoke": 0.25, "full": 1.0}[scale]
     # the block at half scale in the full study: ccx's SPOOLES factorisation of the full block
     # (835 977 DOFs) had not finished after 17 min and 14.3 GB for the linear step alone
-    # (2026-12-24), and the NLGEOM step needs one a Newton iteration
+    # (benchmarks/RESULTS.md, "The FEM reference against CalculiX"), and the NLGEOM step needs
+    # one a Newton iteration
     b = 0.2 if scale == "smoke" else 0.5
     cant = build_model("cantilever")
     beam = load_text(f'[model]\nproblem = "clamped_beam"\nscale = {s}\n').build_model()

@@ -3,7 +3,7 @@
 Geometry: a 20 x 4 x 4 mm (linear) or 40 x 4 x 4 mm (large deflection) steel cantilever
 beyond a 2 mm clamped block, the tip load spread over the tip face.  HMPS runs on 1 mm voxels
 (its design resolution) and, in the linear study, refined to 0.5 and 0.25 mm (its own
-convergence, issue 25); the FEM on 1 mm and finer hexahedra, to show mesh convergence.
+convergence); the FEM on 1 mm and finer hexahedra, to show mesh convergence.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def linear_study(scale: str = "smoke") -> StudyResult:
     t0 = time.perf_counter()
     res = StudyResult("cantilever-linear")
     tim = timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu)
-    # HMPS on the design resolution (1 mm) and refined (issue 25): the same beam at l0 = 0.5 and
+    # HMPS on the design resolution (1 mm) and refined: the same beam at l0 = 0.5 and
     # 0.25 mm, to tell a discretisation error from a bias of the method
     hmr = {}
     for h in HMPS_H:

@@ -5,7 +5,7 @@ A study gives its runs as a *plan* (:data:`validation.report.PLANS`: ``plan(scal
 ``--scheduler ADDRESS`` hands the plan to an :class:`Executor` first (one task per run, as a
 sweep's points: docs/sweeps.md), then runs the study with ``resume``, which finds every run
 finished and only reads it back: the same report as a serial run, to the bit (a resumed or
-reloaded run is the uninterrupted one, issue 26).
+reloaded run is the uninterrupted one).
 
 **Waves.**  A plan is called again after its jobs have run (:meth:`Executor.run_plan`), and
 gives the jobs that can go *now*, given what is finished in the folders: a study whose later

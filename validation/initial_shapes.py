@@ -1,4 +1,4 @@
-"""The paper's method 2: finite-deformation CA-IESO from given initial shapes (issue 24, Fig. 13-17).
+"""The paper's method 2: finite-deformation CA-IESO from given initial shapes (Fig. 13-17).
 
 For each of four starts of the corner block (the small-deformation design, and the pre-cut models
 1-3 of :mod:`voxel.shapes`: ``shell``, ``legs``, ``frustum``) and each of three load factors, one
@@ -75,7 +75,7 @@ SCALES: dict[str, dict[str, Any]] = {
     # frustum where the paper's 0.05 takes 41) and 2 CA-IESO steps (< 2 min)
     "smoke": {"block": 0.2, "steps": 2, "loads": "small", "which": (2,), "rate": 0.2},
     "half-3d": {"block": 0.5, "steps": 50, "loads": "small", "which": (0, 1, 2)},
-    # full scale: issue 24 asks for its largest-load row "when one run takes <= 1 h", so each run
+    # full scale: the largest-load row is wanted only "when one run takes <= 1 h", so each run
     # has 1 h (3 600 s) of steps; what a run does not reach in it is reported as such
     "full-3d": {"block": 1.0, "steps": 50, "loads": "small", "which": (2,), "budget_s": 3600.0},
 }

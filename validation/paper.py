@@ -1,4 +1,4 @@
-"""The paper's finite-deformation story, side by side with ours (issue 23).
+"""The paper's finite-deformation story, side by side with ours.
 
 1. **The load pad** (:func:`validation.cases.choose_pad`): the narrowest pad whose material
    stays sound (smallest principal stretch >= 0.8) at Case 2's load; every beam model below
@@ -87,9 +87,9 @@ SCALES: dict[str, dict[str, Any]] = {
     # figure_tag: the block figures' file-name suffix, so that another scale's figures merged into
     # the same report folder do not overwrite these
     "full-3d": {"beam": None, "block": 1.0, "block_steps": 50, "figure_tag": "_full"},
-    # the 3D block at half scale (48 x 15 x 48): what one session's 2 cores may run
+    # the 3D block at half scale (48 x 15 x 48): sized for 2 cores
     "half-3d": {"beam": None, "block": 0.5, "block_steps": 50},
-    # the full block's Case 1 alone: what one 3-hour session's 2 cores run at full scale (its run
+    # the full block's Case 1 alone: what 2 cores run in 3 hours at full scale (its run
     # 60-80 min, the study's certificates after it); Case 2 takes ~1.7x Case 1 at half scale
     "full-3d-case1": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case1",), "figure_tag": "_full"},
     # ... and its Case 2 alone (30 000x: the first start to its stop, then the second start)

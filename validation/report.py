@@ -27,7 +27,7 @@ from .topology import topology_study
 #: Studies with 3D content: the only ones ``full-3d`` runs (the cantilever and the arches are
 #: the same at ``full-2d`` and ``full``).
 THREE_D = ("topology", "paper", "initial-shapes")
-#: ... and the only ones ``half-3d`` (the 3D block at half scale, what a session's 2 cores run) has;
+#: ... and the only ones ``half-3d`` (the 3D block at half scale, sized for 2 cores) has;
 #: the scales of one block case alone (``full-3d-case1`` / ``full-3d-case2``) have the paper study only.
 HALF_3D = ("topology", "paper", "initial-shapes")
 #: The paper study's scales that run some of the block's cases alone (its ``block_cases``).
@@ -40,7 +40,7 @@ STUDIES: dict[str, list[Callable[[str, Path, bool], StudyResult]]] = {
     "topology": [topology_study],
     "snapthrough": [lambda scale, out, resume: snapthrough_study(scale, out)],
     "paper": [paper_study],
-    # method 2 (issue 24): its scales are smoke, half-3d and full-3d (at full: the largest load at full scale)
+    # method 2: its scales are smoke, half-3d and full-3d (at full: the largest load at full scale)
     "initial-shapes": [lambda scale, out, resume: initial_shapes_study("full-3d" if scale == "full" else scale, out, resume)],
     # the FEM reference against CalculiX on the exported decks (its scales: smoke and full)
     "calculix": [lambda scale, out, resume: calculix_study(scale, out)],

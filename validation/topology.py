@@ -3,7 +3,7 @@
 The paper's Fig. 3 (clamped beam) and Fig. 9 (corner block) claim HMPS and voxel FEM give
 "almost the same form".  Here: the intersection over union of the two final designs (over
 design voxels), each design's compliance evaluated by ``fem-linear`` (the common yardstick),
-and the two designs side by side.  In 3D also (issue 25): each design's compliance by HMPS (the
+and the two designs side by side.  In 3D also: each design's compliance by HMPS (the
 *self-consistency* check: HMPS-driven IESO should not end in a design HMPS itself rates worse
 than the fem-linear design, by more than 1 %) and by the arbiter, refined FEM of the same voxels
 (:mod:`validation.arbiter`: which design is stiffer in the converged physics, and which backend's
@@ -48,7 +48,7 @@ CASES = {
     "full": [("clamped_beam", 1.0, 0.2, 0.05, 0), ("corner_block", 1.0, 0.05, 0.05, 20)],
 }
 CASES["full-2d"] = CASES["full"][:1]  # the full-size beam only: the 3D block takes hours on 2 cores
-# the half block (48 x 15 x 48) with the full block's settings: ~5 min for both runs (issue 25's
+# the half block (48 x 15 x 48) with the full block's settings: ~5 min for both runs (the
 # half-scale self-consistency and arbiter rows)
 CASES["half-3d"] = [("corner_block", 0.5, 0.05, 0.05, 20)]
 CASES["full-3d"] = CASES["full"][1:]  # the full-size 3D block only (full = full-2d + full-3d)
@@ -56,18 +56,20 @@ CASES["full-3d"] = CASES["full"][1:]  # the full-size 3D block only (full = full
 #: scale; at smoke scale a design has a few hundred voxels, so one member shifted by a voxel
 #: moves the IoU by several per cent: 0.7.
 IOU_MIN = {"smoke": 0.7, "full": 0.85, "full-2d": 0.85, "full-3d": 0.85, "half-3d": 0.85}
-#: The self-consistency tolerance of issue 25: the HMPS design's HMPS compliance at most 1 % above
+#: The self-consistency tolerance: the HMPS design's HMPS compliance at most 1 % above
 #: the fem-linear design's.
 SELF_TOL = 0.01
 #: The arbiter's refinements of a design, per scale (the rate from the three): k = 2, 3, 4 at
 #: half scale and below; 1, 2, 3 at full scale, where a level costs ~k^3 x the whole box (the
 #: multigrid works on the box's grid, not the design's voxels): on the full block's 5 % design
-#: k = 2 took 216 s (407 k DOFs, 2026-12-17), so k = 4 would take ~25 min a design.
+#: k = 2 took 216 s (407 k DOFs; benchmarks/RESULTS.md, "Measurements cited by the code"), so
+#: k = 4 would take ~25 min a design.
 ARBITER_KS = {"full-3d": (1, 2, 3), "full": (1, 2, 3)}
 ARBITER_KS_DEFAULT = (2, 3, 4)
 
 
-#: Settings beyond the paper's, per problem, for both backends alike (issue 25, 2026-12-17): the
+#: Settings beyond the paper's, per problem, for both backends alike (benchmarks/RESULTS.md,
+#: "The HMPS designs at full scale: the removal energy" and "The designs at full scale"): the
 #: corner block runs with BESO's history average of the sensitivity, unjudged.  Without the
 #: average the HMPS path is fragile in 3D: the filter radius 3.1 instead of 3.0 moved HMPS's full-
 #: scale design by +16.9 % (fem-linear's by 0.6 %), and HMPS-driven IESO ended 9.2 % (full) and
@@ -217,7 +219,7 @@ def _resolution(res: StudyResult, problem: str, s: float, vol: float, rate: floa
 
 def _fidelity(res: StudyResult, problem: str, s: float, model, designs: dict, fem_c: dict[str, float], hmps_cfg: Config, ks: tuple[int, ...],  # noqa: ANN001
               caches: dict[str, Path]) -> None:
-    """Issue 25's rows of a 3D case: the designs by HMPS (self-consistency) and by the arbiter
+    """The fidelity rows of a 3D case: the designs by HMPS (self-consistency) and by the arbiter
     (levels ``ks``, each design's kept in ``caches[backend]``, :func:`validation.arbiter.cached_arbiter`)."""
     hm = backend_from_config(hmps_cfg, "hmps")
     hc = {k: hm.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}

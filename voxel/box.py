@@ -1,4 +1,4 @@
-"""A user's own voxel problem: ``[model] problem = "box"`` (issue 15, docs/problems.md).
+"""A user's own voxel problem: ``[model] problem = "box"`` (docs/problems.md).
 
 A rectangular voxel domain (``shape``, or the voxels inside a closed STL mesh: ``domain``),
 with lists of tables for what the built-in problems hard-code::
@@ -414,7 +414,7 @@ def _first_asymmetric(fields: list[np.ndarray], axes: tuple[str, ...], vector: b
 
 
 def build(p: BoxParams, material: Material) -> VoxelModel:
-    """The :class:`VoxelModel` of a box problem, after every check of issue 15.
+    """The :class:`VoxelModel` of a box problem, after every check of its parameters.
 
     Raises
     ------

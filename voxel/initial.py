@@ -1,4 +1,4 @@
-"""Where a CA-IESO run starts: ``[optimizer] initial`` (issue 24, the paper's method 2).
+"""Where a CA-IESO run starts: ``[optimizer] initial`` (the paper's method 2).
 
 The value is one of
 

@@ -1,4 +1,4 @@
-"""Named pre-cut initial shapes (issue 24, the paper's method 2, Fig. 13 models 1-3).
+"""Named pre-cut initial shapes (the paper's method 2, Fig. 13 models 1-3).
 
 The paper starts finite-deformation CA-IESO from three pre-cut models of the corner block whose
 pictures are not in its text.  These are **our** three, each from one geometric rule an engineer
