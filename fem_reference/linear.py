@@ -48,9 +48,9 @@ def auto_solver(model: VoxelModel, n_free: int, direct_max_dofs: int) -> str:
 
     A plate-like box (at most :data:`THIN_VOXELS` thick) is solved by sparse direct up to
     ``direct_max_dofs`` free DOFs (its fill grows like ``n log n``; the full clamped beam's 66 k
-    DOFs factor in ~1 s), AMG-CG above.  A 3D box by geometric-multigrid
-    CG at every size: on the solid corner block it beat the nested-dissection LU 4x at 24 k
-    DOFs and AMG-CG 7x on the full 836 k (table in docs/fem.md).
+    DOFs factor in ~1 s), AMG-CG above.  A 3D box by geometric-multigrid CG at every size: on
+    the solid corner block it beat the nested-dissection LU 4x at 24 k DOFs and AMG-CG 7x on the
+    full 836 k (table in docs/fem.md).
     """
     if min(model.shape) <= THIN_VOXELS:
         return "direct" if n_free <= direct_max_dofs else "amg"

@@ -1,4 +1,4 @@
-"""The Python API (issue 26, item 3): ``examples/api.py`` end to end, and the builder's errors."""
+"""The Python API: ``examples/api.py`` end to end, and the builder's errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The refined-FEM arbiter (issue 25): refinement of supports and loads, the rate, the cantilever."""
+"""The refined-FEM arbiter: refinement of supports and loads, the rate, the cantilever."""
 
 from __future__ import annotations
 

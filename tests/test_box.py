@@ -1,4 +1,4 @@
-"""Users' own problems (issue 15): ``problem = "box"``, its checks, STL domains, the examples."""
+"""Users' own problems: ``problem = "box"``, its checks, STL domains, the examples."""
 
 from __future__ import annotations
 
@@ -241,7 +241,7 @@ MBB = EXAMPLES / "mbb.toml"
 
 
 def test_supports_take_nodes_points_and_faces() -> None:
-    # issue 26: the MBB half-beam's symmetry plane is one face entry, its roller one line of nodes
+    # the MBB half-beam's symmetry plane is one face entry, its roller one line of nodes
     m = load(MBB).build_model()
     nx, ny, nz = m.shape
     held = m.fixed

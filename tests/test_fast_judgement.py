@@ -1,4 +1,4 @@
-"""The fast judgement (issue 39): the short ramp and the parent's starts give the full judgement's verdicts.
+"""The fast judgement: the short ramp and the parent's starts give the full judgement's verdicts.
 
 Each shortcut (optimize.stability.SHORT_RAMP, PARENT_START) is checked three ways: on the
 designs of judged runs, design by design against the full judgement (the truth it must

@@ -1,4 +1,4 @@
-"""Faults during runs (issue 14): solver failures, damaged files, signals, full disks, locks, size.
+"""Faults during runs: solver failures, damaged files, signals, full disks, locks, size.
 
 Every test injects the fault into a real run of a small configuration (the clamped beam at
 scale 0.15, 28 x 9 x 2 voxels, IESO to 50 % and 6 CA steps: 21 analyses, ~5 s) and checks
@@ -71,7 +71,7 @@ TIMES = ("analysis_s", "update_s", "output_s", "judge_s")
 
 
 def _same_run(a: Path, b: Path) -> None:
-    """Two runs made the same designs with the same numbers, to the bit (issue 26): a resumed
+    """Two runs made the same designs with the same numbers, to the bit: a resumed
     backend takes over the state the uninterrupted one carried (the multigrid's lambda_max and
     the design it was estimated on, the held K_0^-1), and pyamg's estimate is seeded; before,
     the compliances differed at 7.6e-7 after a resume and 3e-9 between two 3D runs."""
@@ -227,7 +227,7 @@ SMALL_3D = (SMALL.replace('problem = "clamped_beam"\nscale = 0.15', 'problem = "
 
 
 def test_a_3d_run_is_the_same_twice_and_after_sigterm_and_resume(tmp_path: Path) -> None:
-    # issue 26: two processes (each its own numpy global random state) and a SIGTERM'ed run
+    # two processes (each its own numpy global random state) and a SIGTERM'ed run
     # resumed in a third give the same history, to the bit
     cfg = _config(tmp_path, SMALL_3D, "small3d.toml")
     whole = tmp_path / "whole"
@@ -406,7 +406,7 @@ def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(t
     runfolder._read_checkpoint(run / runfolder.PREVIOUS)  # reads back
 
 
-# -- 5. clean output and the same exit statuses in hmps-validate (issue 26) ---------------------
+# -- 5. clean output and the same exit statuses in hmps-validate ---------------------------------
 def _rendered(raw: str) -> list[str]:
     """What a terminal shows of ``raw``: per line, the text after its last carriage return
     (tqdm clears its line with spaces and a return)."""

@@ -1,4 +1,4 @@
-"""Initial designs (issue 24): ``[optimizer] initial``, its readers and checks, the pre-cut shapes."""
+"""Initial designs: ``[optimizer] initial``, its readers and checks, the pre-cut shapes."""
 
 from __future__ import annotations
 

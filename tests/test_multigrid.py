@@ -171,9 +171,9 @@ def test_a_reused_lambda_max_is_estimated_again_once_the_designs_drift_from_its_
 
 
 def test_the_amg_hierarchy_does_not_depend_on_the_global_random_state() -> None:
-    # issue 26: pyamg estimates its smoother's spectral radius from np.random.rand; seeded in
-    # numerics.stiffness.amg_hierarchy (3e-9 between two identical 3D runs before), and the global
-    # generator left as it was found
+    # pyamg estimates its smoother's spectral radius from np.random.rand; seeded in
+    # numerics.stiffness.amg_hierarchy (unseeded, two identical 3D runs differed by 3e-9), and
+    # the global generator left as it was found
     from voxel.problems import corner_block
     from numerics.stiffness import amg_hierarchy, dofs_of, rigid_body_modes, stiffness_free
 

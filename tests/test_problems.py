@@ -179,7 +179,7 @@ def test_param_classes_match_factory_signatures(name: str) -> None:
 
 
 def test_a_problem_type_is_added_in_one_place() -> None:
-    # issue 26: config, show and the run folder's identity reach a problem only through its
+    # config, show and the run folder's identity reach a problem only through its
     # registry entry; a new problem with its own hooks (here a beam whose one key is a depth)
     # parses, builds, shows and writes back without touching voxel/config.py
     from voxel.config import dumps, load_text

@@ -479,7 +479,8 @@ def test_each_eigensolve_of_a_judgement_starts_from_its_most_critical_mode(small
     """A narrowing's eigensolves start from the lowest mode met so far, not the last: started
     from an E_art particle mode of a state below the bifurcation, LOBPCG stays in that cluster
     (measured on the half block's small design: 0.0793 where the lowest is -0.0178, and a
-    bifurcation judged 4.5 % high; benchmarks/RESULTS.md, ninth session)."""
+    bifurcation judged 4.5 % high; benchmarks/RESULTS.md, "The half-block small design's
+    failure: 1 928x or 1 846x?")."""
     model, _ = small_design
     seen: list[tuple[np.ndarray | None, float, np.ndarray]] = []
     orig = TangentModes.lowest

@@ -1,4 +1,4 @@
-"""Sweeps (issue 27): the sweep file's checks, serial and Dask runs that agree to the bit, failures
+"""Sweeps: the sweep file's checks, serial and Dask runs that agree to the bit, failures
 isolated, a finished sweep not rerun, a killed worker's point resumed elsewhere."""
 
 from __future__ import annotations
@@ -210,7 +210,7 @@ def test_a_killed_worker_has_its_point_resumed_elsewhere(tmp_path: Path) -> None
 
 
 def test_hmps_validate_runs_a_studys_plan_on_dask_and_gives_the_serial_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
-    # issue 27, item 4: the topology study's two runs (here the quarter beam alone: its 3D block
+    # the topology study's two runs (here the quarter beam alone: its 3D block
     # is the same code and minutes longer) run ahead on two workers, then the study reads them back
     import json
 
@@ -289,7 +289,7 @@ def _report_numbers(d: Path) -> list:
 
 @pytest.mark.slow
 def test_the_paper_study_runs_in_waves_on_dask_and_gives_the_serial_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
-    # issue 27, item 4: the paper study's runs depend on earlier ones (the cases' load on the
+    # the paper study's runs depend on earlier ones (the cases' load on the
     # small design's failure, the small design on the pad rule), so its plan comes in waves:
     # [the bottom design, the first pad width's small design], then [Case 1, Case 2, the
     # protocol section], then nothing.  The smoke scale cut down: 1 CA step a start, one ladder
@@ -323,7 +323,7 @@ def test_the_paper_study_runs_in_waves_on_dask_and_gives_the_serial_report(tmp_p
 
 @pytest.mark.slow
 def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: Path) -> None:
-    # issue 27, item 4: the initial-shape study's grid (starts x loads) written as a sweep file
+    # the initial-shape study's grid (starts x loads) written as a sweep file
     # (benchmarks/initial_shapes_sweep.py: the study's configuration as the base, its by-code
     # ends as [optimizer] stop_unreached / time_budget_s, the small design as a file) runs the
     # study's runs: every point's history equals the study's run of the same start and load.

@@ -1,4 +1,4 @@
-"""Property-based tests of the CA-IESO update (issue 14): any energies, any sequence of steps.
+"""Property-based tests of the CA-IESO update: any energies, any sequence of steps.
 
 The driver's whole update (IESO removal, the clean-up that keeps loads attached and drops
 unheld parts, CA addition at the target; the stability rule with random verdicts) is run on

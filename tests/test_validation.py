@@ -53,7 +53,7 @@ def test_cantilever_studies() -> None:
 
 def test_topology_study(tmp_path: Path) -> None:
     res = topology_study("smoke", tmp_path)
-    # with the study's history average (EXTRA_OPTIMIZER, issue 25) every check passes on the
+    # with the study's history average (EXTRA_OPTIMIZER) every check passes on the
     # 18 x 6 x 18 block, where with the paper's settings alone the HMPS design was 10.2 % less
     # stiff by FEM and 10.3 % by HMPS itself (one-voxel members)
     # the one failing check is the form against the method's own resolution: on the smoke block
@@ -114,7 +114,7 @@ def test_snap_factor_finds_a_gradually_approached_limit() -> None:
 
 
 def test_initial_shapes_study(tmp_path: Path) -> None:
-    """Method 2 at smoke scale (issue 24): each of the four starts is where its run began, the
+    """Method 2 at smoke scale: each of the four starts is where its run began, the
     pad holds at the paper's largest load, and every certified best design carries its load by
     the certificate's HMPS path (an imperfect model, apart from the run's judgement)."""
     from voxel import io
@@ -149,7 +149,7 @@ def test_initial_shapes_study(tmp_path: Path) -> None:
 
 
 def test_paper_study(tmp_path: Path) -> None:
-    """The paper's story at quarter scale (issue 23): the pad rule, Case 1 and Case 2 certified,
+    """The paper's story at quarter scale: the pad rule, Case 1 and Case 2 certified,
     Fig. 7, and the protocol section (a)-(d) on the small design."""
     res = paper_study("smoke", tmp_path)
     # the pad rule: the material under the load stays sound at Case 2's load (measured 0.866)
@@ -167,8 +167,8 @@ def test_paper_study(tmp_path: Path) -> None:
     assert res.data["beam_case1"]["stable_at_target"] >= 1
     # Case 2 (2.324x): the first start's 40 steps grow the design until it carries 2.324x (first
     # stable at step 29, 23 % above the target's volume) and do not come down to the target
-    # (benchmarks/RESULTS.md, issue 23); the second start, from the load-to-support corridors,
-    # carries it at the target: certified by HMPS and by FEM-TL
+    # (benchmarks/RESULTS.md, "The second start: 16 of 16 certified"); the second start, from
+    # the load-to-support corridors, carries it at the target: certified by HMPS and by FEM-TL
     c2 = res.data["beam_case2"]
     assert c2["second_from"] is not None and c2["best_step"] >= c2["second_from"]
     assert c2["first_smallest_stable_volume"] > c2["target_volume"]

@@ -68,13 +68,13 @@ ARBITER_KS = {"full-3d": (1, 2, 3), "full": (1, 2, 3)}
 ARBITER_KS_DEFAULT = (2, 3, 4)
 
 
-#: Settings beyond the paper's, per problem, for both backends alike (benchmarks/RESULTS.md,
-#: "The HMPS designs at full scale: the removal energy" and "The designs at full scale"): the
+#: Settings beyond the paper's, per problem, for both backends alike: the
 #: corner block runs with BESO's history average of the sensitivity, unjudged.  Without the
 #: average the HMPS path is fragile in 3D: the filter radius 3.1 instead of 3.0 moved HMPS's full-
 #: scale design by +16.9 % (fem-linear's by 0.6 %), and HMPS-driven IESO ended 9.2 % (full) and
 #: 10.3 % (smoke) above the fem-linear design by HMPS's own measure; with it, like for like, 1.012
-#: (full), 0.979 (half), 0.977 (smoke) (benchmarks/RESULTS.md "The HMPS designs at full scale").
+#: (full), 0.979 (half), 0.977 (smoke) (benchmarks/RESULTS.md, "The HMPS designs at full
+#: scale: the removal energy" and "The topology study with the history average").
 #: Unjudged (``stability = "off"``) because fem-linear cannot be judged and the comparison is of
 #: two sensitivities under a small-deformation load: the study's judged HMPS runs without the
 #: average were stable at every one of their 79 (half) and 80 (full) steps.  The beam keeps the
