@@ -109,7 +109,7 @@ def hmps_full_shares(m: VoxelModel, u: np.ndarray, backend: HMPSBackend) -> np.n
     """Each voxel's share of its 8 particles' whole HMPS energy, ``V_i W_i + U_art,i`` (today's
     sensitivity shares ``V_i W_i`` only) [J], shape (nx, ny, nz)."""
     lat = backend.lattice(m)
-    arr = backend._arrays(lat, 0.0)
+    arr = backend.state(lat, 0.0)
     arr.set_particle_u(lat, lat.node_field_to_particles(u))
     backend.stress(lat, arr, True)
     per = (lat.volume * arr.W + arr.Uart) / lat.node_field_to_particles(m.solid_per_node).astype(np.float64)

@@ -7,6 +7,7 @@ never imports it."""
 
 from .arclength import LimitPointResult, PathPoint
 from .lattice import Lattice, LatticeError, build_lattice, stencil
-from .solver import HMPSBackend, HMPSDivergence, HMPSParams
+from .params import HMPSDivergence, HMPSParams
+from .solver import HMPSBackend
 
 __all__ = ["HMPSBackend", "HMPSDivergence", "HMPSParams", "Lattice", "LatticeError", "LimitPointResult", "PathPoint", "build_lattice", "stencil"]

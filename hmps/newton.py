@@ -44,9 +44,16 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
+
+from numerics.multigrid import VoxelMultigrid
+from numerics.precondition import AdaptedPreconditioner, Preconditioner
+
+from .lattice import Lattice
+from .params import HMPSDivergence, HMPSParams
+from .state import State, forces, free_view
 
 log = logging.getLogger(__name__)
 
@@ -295,3 +302,84 @@ def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.nd
         p = z + (rz_new / rz) * p
         rz = rz_new
     return x, max_iter, False, rnorm
+
+
+# -- HMPS's static solve ----------------------------------------------------------------------
+def solve_state(lat: Lattice, arr: State, p: HMPSParams, c: float, pc: Preconditioner | AdaptedPreconditioner | VoxelMultigrid,
+                fire: Callable[[State, int], dict[str, Any]], callback: Callable | None, fallback: bool = True) -> dict[str, Any]:
+    """HMPS's static solve of ``arr`` by :func:`newton_krylov` to the residual ``p.tol``, from
+    ``arr.u``, and what it did (the ``info`` of the response).
+
+    Parameters
+    ----------
+    lat : Lattice
+    arr : State
+        The solve's state, solved in place.
+    p : HMPSParams
+    c : float
+        The oscillation-suppression stiffness (:func:`hmps.state.c_art`).
+    pc : Preconditioner, AdaptedPreconditioner or VoxelMultigrid
+        The CG's preconditioner (a multigrid is bound to this state's Hessian here).
+    fire : callable
+        ``fire(arr, max_steps) -> info``: FIRE from ``arr.u`` (:func:`hmps.relaxation.explicit`),
+        where Newton gives up (negative curvature with ``fallback``, or no convergence).
+    callback : callable, optional
+        ``callback(iteration, residual, compliance)`` after every Newton iteration.
+    fallback : bool
+        As :meth:`hmps.solver.HMPSBackend.solve`'s.
+    """
+    fnorm = float(np.linalg.norm(arr.fext))
+    view = free_view(lat, arr, pc, c)
+    if isinstance(pc, VoxelMultigrid):
+        pc.bind(view.hessian)  # the fine level smooths HMPS's own tangent
+    fext = view.gather(arr.fext)
+    vol = lat.volume
+
+    def force(x: np.ndarray) -> tuple[np.ndarray, float]:
+        view.set_u(x)
+        forces(lat, arr, c, want_art=True)  # the energy of the line search needs U_art
+        return view.gather(arr.f), float(vol @ arr.W) + float(arr.Uart.sum()) - float(fext @ x)
+
+    def report(it: int, res: float, x: np.ndarray) -> None:
+        if callback is not None:
+            callback(it, res, float(fext @ x))
+
+    x0 = view.gather(np.ascontiguousarray(arr.particle_u(lat).T))
+    try:
+        # the Hessian products are about the state of the last force evaluation
+        out = newton_krylov(force, view.hessian, pc.solve, x0, fnorm, p.tol, report, max_passes=p.max_steps)
+    except FloatingPointError as exc:
+        raise HMPSDivergence(f"HMPS Newton-Krylov diverged: {exc}") from None
+    view.set_u(out.x)
+    info = {
+        "steps": out.force_evaluations, "resets": 0, "residual": out.residual, "criterion": "residual" if out.converged else "max_iterations",
+        "converged": out.converged, "dt": None, "dt_max": None, "newton_iterations": out.iterations, "krylov_iterations": out.krylov,
+        "force_evaluations": out.force_evaluations, "negative_curvature": out.negative_curvature, "unstable": out.unstable,
+        "precondition": pc.kind, "precondition_s": pc.setup_s, "fallback": "", "initial_residual": out.initial_residual,
+    }
+    if out.capped:  # the user's work cap: no FIRE after it
+        info["criterion"] = "max_steps"
+        log.warning("HMPS Newton-Krylov stopped at max_steps = %d force passes and Hessian products (residual %.3g); the result is flagged converged=False", p.max_steps, out.residual)
+        return info
+    if out.converged:
+        if out.negative_curvature and not out.unstable:
+            # a user's analysis is warned; the stability judgement (fallback off) judges the path
+            # itself, and meeting negative curvature on its ramps is what it looks for
+            (log.warning if fallback else log.info)(
+                "HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down the energy to this equilibrium: "
+                "it may lie on another branch than the one the start was on (a snap-through); judge the load path to know", out.negative_curvature)
+        if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
+            log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
+        return info
+    if out.gave_up and not fallback:
+        info["criterion"] = "negative-curvature"
+        return info
+    # not convex here (or no convergence): FIRE from the same start, as the explicit solve would
+    log.info("HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start", "met negative curvature" if out.gave_up else "did not converge", out.iterations, out.residual)
+    view.set_u(x0)
+    arr.v[:] = 0.0
+    used = out.force_evaluations + out.krylov
+    fire_info = fire(arr, p.max_steps - used)  # what is left of the cap
+    return info | {"steps": out.force_evaluations + fire_info["steps"], "resets": fire_info["resets"], "residual": fire_info["residual"], "criterion": fire_info["criterion"],
+                   "converged": fire_info["converged"], "dt": fire_info["dt"], "dt_max": fire_info["dt_max"], "force_evaluations": out.force_evaluations + fire_info["steps"],
+                   "unstable": False, "fallback": "fire"}

@@ -109,7 +109,7 @@ def _blas_limit() -> Any:
 #: :class:`numerics.precondition.Preconditioner` (a sparse LU for plate-like models, AMG for 3D
 #: ones: its THIN and AMG_MIN_DOFS say where and why; with HMPS on 3D designs its Newton
 #: multigrid bound to the state's tangent where its solves take one, :data:`TANGENT_MULTIGRID`,
-#: else :func:`hmps.solver.judge_precondition`).
+#: else :func:`hmps.preconditioning.judge_precondition`).
 
 
 class TangentModes:
@@ -128,7 +128,7 @@ class TangentModes:
         fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
         ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`numerics.precondition.Preconditioner`).
         ``auto``: ``tangent`` on 3D models where the backend's static solves take the
-        multigrid (HMPS on designs at least :data:`hmps.solver.GMG_MIN_FILL_3D` solid), else
+        multigrid (HMPS on designs at least :data:`hmps.preconditioning.GMG_MIN_FILL_3D` solid), else
         the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its Newton
         solves) where it has one, else AMG for 3D models.
     """

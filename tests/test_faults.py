@@ -220,7 +220,7 @@ def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run
 
 
 #: A 3D run whose Newton solves take K_0's AMG (what the full block's thin designs take, below
-#: hmps.solver.GMG_MIN_FILL_3D), at a load where Newton iterates: the corner block at scale 0.2
+#: hmps.preconditioning.GMG_MIN_FILL_3D), at a load where Newton iterates: the corner block at scale 0.2
 #: (18 x 6 x 18 voxels), 3 000x, ~10 s
 SMALL_3D = (SMALL.replace('problem = "clamped_beam"\nscale = 0.15', 'problem = "corner_block"\nscale = 0.2').replace("volume_ratio = 0.5", "volume_ratio = 0.4")
             .replace("steps = 6", "steps = 3").replace('backend = "hmps"', 'backend = "hmps"\nload_factor = 3000.0') + '[solver.hmps]\nprecondition = "amg"\n')

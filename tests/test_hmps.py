@@ -321,17 +321,17 @@ def test_paper_convergence_rule() -> None:
 
 def test_hard_cap_is_never_a_silent_success(caplog: pytest.LogCaptureFixture) -> None:
     m = clamped_beam(scale=0.25)
-    with caplog.at_level(logging.WARNING, logger="hmps.solver"):
+    with caplog.at_level(logging.WARNING, logger="hmps"):
         r = HMPSBackend(max_steps=50, relaxation="fire").solve(m)
     assert not r.converged and r.info["steps"] == 50 and r.info["criterion"] == "max_steps"
     assert "did not converge in 50 steps" in caplog.text
     # Newton-Krylov counts force passes and Hessian products: 3 leave room for one step of
     # one CG product (a converged solve needs 3 force passes and ~8 products here)
-    with caplog.at_level(logging.WARNING, logger="hmps.solver"):
+    with caplog.at_level(logging.WARNING, logger="hmps"):
         r = HMPSBackend(max_steps=3).solve(m)
     assert r.info["relaxation"] == "newton" and not r.converged and r.info["criterion"] == "max_steps"
     assert r.info["krylov_iterations"] == 1 and r.info["fallback"] == "" and "stopped at max_steps = 3" in caplog.text
-    with caplog.at_level(logging.WARNING, logger="hmps.solver"):
+    with caplog.at_level(logging.WARNING, logger="hmps"):
         r = HMPSBackend(HMPSParams.paper(max_steps=300, paper_change_tol=1e-12)).solve(m)
     assert not r.converged and r.info["steps"] == 300
 

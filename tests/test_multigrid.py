@@ -123,7 +123,7 @@ def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_
 
 
 def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.random.Generator) -> None:
-    from hmps.solver import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
+    from hmps.preconditioning import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
     from voxel.problems import cantilever
 
     beam = clamped_beam(scale=0.5)

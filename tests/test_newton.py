@@ -109,12 +109,12 @@ def test_negative_curvature_beyond_the_arch_limit_is_reported(caplog: pytest.Log
     # just above the limit no equilibrium is near: Newton's CG meets negative curvature on the
     # way, the descent goes on to the snapped branch, and the solve says it passed there
     # (the stability judgement's solves, fallback off, read the count themselves: logged, not warned)
-    with caplog.at_level(logging.INFO, logger="hmps.solver"):
+    with caplog.at_level(logging.INFO, logger="hmps"):
         past = b.solve(m, load_factor=1900.0, initial=pre, fallback=False)
     assert past.info["negative_curvature"] >= 1 and "met negative curvature on its way" in caplog.text
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "negative curvature on its way" in r.getMessage()]
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="hmps.solver"):  # a user's own analysis is warned
+    with caplog.at_level(logging.WARNING, logger="hmps"):  # a user's own analysis is warned
         b.solve(m, load_factor=1900.0, initial=pre)
     assert "met negative curvature on its way" in caplog.text
     # the state it ends in is FIRE's snapped one: the crown 4.6x further, the same equilibrium

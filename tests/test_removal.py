@@ -25,7 +25,7 @@ def test_removal_energy_is_the_energy_the_design_loses(rng: np.random.Generator,
     b = HMPSBackend(E_art_ratio=E_art_ratio, volume=volume)
     u = rng.normal(size=m.node_shape + (3,)) * 2e-3 * L0 * m.active_nodes[..., None]
     lat = b.lattice(m)
-    got = removal_energies(lat, u, volume=volume, c_art=b._c_art(lat))
+    got = removal_energies(lat, u, volume=volume, c_art=b.c_art(lat))
 
     def energy(s: np.ndarray) -> float:
         e = b.energies(model_from_solid(s, L0), u)

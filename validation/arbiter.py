@@ -303,7 +303,7 @@ def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
 
 
 #: Below this solid fraction of its box a design's levels are solved by AMG-CG directly (see
-#: :func:`arbiter`; the Newton multigrid's own crossover, ``hmps.solver.GMG_MIN_FILL_3D``, is 0.2 too).
+#: :func:`arbiter`; the Newton multigrid's own crossover, ``hmps.preconditioning.GMG_MIN_FILL_3D``, is 0.2 too).
 AMG_BELOW_FILL = 0.2
 
 
