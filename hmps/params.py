@@ -85,7 +85,7 @@ class HMPSParams:
     sensitivity : {"shares", "removal"}
         What the optimiser ranks voxels by (:meth:`hmps.solver.HMPSBackend.design_energies`): each voxel's
         share of its 8 particles' ``V_i W_i`` (the paper's element energy), or its exact
-        frozen-displacement removal energy on the HMPS energy (:mod:`hmps.removal`, issue 25).
+        frozen-displacement removal energy on the HMPS energy (:mod:`hmps.removal`).
     """
 
     r_e: float = 2.1
@@ -175,8 +175,9 @@ def numba_threads(n: int | None) -> Iterator[None]:
 
     The solvers alternate numba's parallel kernels with numpy vector products (CG's dots and
     norms); OpenBLAS's own threads then spin against numba's on the same cores.  Measured on
-    the 2-core VM (2026-12-15), the full beam's multigrid Newton solve at 1x: 1.60 s with
-    OpenBLAS's 2 threads, 0.74 s with one (a 65 k-entry dot 1 ms against 30 us).
+    the full beam's multigrid Newton solve at 1x: 1.60 s with OpenBLAS's 2 threads, 0.74 s with
+    one (a 65 k-entry dot 1 ms against 30 us; benchmarks/RESULTS.md, "Measurements cited by
+    the code").
     """
     with one_blas_thread():
         if n is None:

@@ -28,8 +28,8 @@ REUSE_FRACTION = 0.1
 #: and 0.45, the multigrid at 0.37 and everywhere above 0.5).
 GMG_MIN_FILL = 0.35
 #: ... and on a 3D model: the multigrid while at least this fraction is solid, ``K_0``'s AMG
-#: below.  Measured in the stability judgement (2026-12-17, quiet, 2 threads, the static solves
-#: of one judgement, multigrid / AMG; the AMG of ``K_0`` is built for the judgement's eigenvalue
+#: below.  Measured in the stability judgement (2 threads, the static solves of one judgement,
+#: multigrid / AMG; the AMG of ``K_0`` is built for the judgement's eigenvalue
 #: and rate solves anyway): half block along the 2 500x Case 1 run, 1.41 / 2.96 s at fill 0.60,
 #: 0.97 / 1.81 s at 0.31, 1.28 / 0.96 s at 0.15, 1.10 / 0.74 s at 0.08; full block at 0.057,
 #: 23.3 / 5.0 s (the judgement 42.4 / 23.6 s): the multigrid's coarse grids lose thin members.
@@ -38,16 +38,17 @@ GMG_MIN_FILL_3D = 0.2
 def auto_precondition(model: VoxelModel) -> str:
     """The Newton-Krylov preconditioner ``precondition = "auto"`` picks for ``model``.
 
-    *[decision]*, by measurement (2026-12-15, 2 threads, Newton to 1e-4 at 1x along an IESO
-    sequence of 8 % removals, ``benchmarks/hmps_solvers.py --sequence``, RESULTS.md): the
+    *[decision]*, by measurement (2 threads, Newton to 1e-4 at 1x along an IESO sequence of
+    8 % removals, ``benchmarks/hmps_solvers.py --sequence``, benchmarks/RESULTS.md, "HMPS
+    Newton-Krylov with a geometric multigrid"): the
     multigrid, except on plate-like models (at most :data:`numerics.precondition.THIN` voxels thick)
     less than :data:`GMG_MIN_FILL` solid and on models of at most
     :data:`numerics.multigrid.COARSEST_DOFS` free DOFs, where ``K_0``'s sparse LU is cheaper.
     Full beam, multigrid / LU: 0.55 / 3.05 s solid, 0.92 / 1.49 s at fill 0.69, 1.73 / 2.61 s
     at 0.53, 1.55 / 1.01 s at 0.45, 0.81 / 1.78 s at 0.37, 1.18 / 0.57 s at 0.30; half corner
     block, multigrid / AMG: 0.40 / 6.36 s solid, 0.76 / 2.54 s at 0.29.  A 3D model less than
-    :data:`GMG_MIN_FILL_3D` solid takes ``K_0``'s AMG (2026-12-17: the full block's 5.7 %
-    design, its static solves 4.5x faster, measured there).
+    :data:`GMG_MIN_FILL_3D` solid takes ``K_0``'s AMG (the full block's 5.7 % design: its
+    static solves 4.5x faster).
     """
     n_free = 3 * model.n_active_nodes - int(np.count_nonzero(model.effective_fixed))
     if n_free <= COARSEST_DOFS:
@@ -62,7 +63,8 @@ def auto_precondition(model: VoxelModel) -> str:
 #: AMG.  Measured, one judgement at 10 000x of the half-block Case 1 run's designs refined to
 #: the full block, 2 threads beside one 1-thread job, multigrid / AMG: 134 / 318 s solid,
 #: 119 / 194 s at fill 0.60, 126 / 125 s at 0.37, 137 / 112 s at 0.22 (at half scale the
-#: multigrid still wins at 0.22: 7.1 / 10.5 s; benchmarks/RESULTS.md, ninth session).
+#: multigrid still wins at 0.22: 7.1 / 10.5 s; benchmarks/RESULTS.md, "Measurements cited by
+#: the code").
 JUDGE_GMG_MIN_FILL_3D = 0.5
 
 
