@@ -6,7 +6,12 @@ State is the displacement ``u = x - X`` (not the position), so the displacement 
 ``H_i = (sum_j w_ij (u_j - u_i) (x) r0_ij) A_i^{-1}`` keeps full precision at small strains
 and ``F_i = I + H_i`` is the least-squares deformation gradient (eq. 6-11, exact for affine
 motion).  St Venant-Kirchhoff *[paper]*: ``E = (H + H^T + H^T H)/2``,
-``S = 2 mu E + lam tr(E) I``, ``Pi = F S``, ``W = mu E:E + lam/2 (tr E)^2``.
+``S = 2 mu E + lam tr(E) I``, ``Pi = F S``, ``W = mu E:E + lam/2 (tr E)^2``.  These, and
+Kondo's ``U_art`` below, are defined once, in :mod:`hmps.energy`, which the passes call:
+:func:`stress_pass` evaluates the energy, and the force (:func:`stress_pass` then
+:func:`force_pass`) and the Hessian product (:func:`tangent_pass` then :func:`force_pass`)
+are its derivatives written by hand, tested against central differences of it
+(``tests/test_hmps_energy.py``).
 
 The elastic force (eq. 20, the exact gradient of ``U = sum V_i W_i``) and Kondo's
 oscillation suppression (``U_art = sum_i V_i c/2 sum_j w_ij |r_ij - F_i r0_ij|^2``,
@@ -39,12 +44,34 @@ addresses; each chunk's accumulators are allocated inside the loop body so LLVM 
 alias nothing (a shared scratch array was 1.5x slower and did not scale to 2 threads).
 Reductions are per-chunk partial sums added in a fixed order: results are bit-identical
 for any number of threads.
+
+Arguments
+---------
+The passes take the lattice's arrays as one :class:`LatticeRecord` and a solve's work arrays
+as one :class:`StateRecord` (named tuples: numba passes them as their arrays), plus their
+scalars, and unpack them before the parallel loop.  Measured against the positional
+arguments they replace (``benchmarks/hmps_step_against.py``): see :class:`LatticeRecord`.
 """
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import numpy as np
 from numba import njit, prange
+
+from .energy import (
+    art_bond,
+    art_energy,
+    displacement_gradient,
+    first_piola,
+    first_piola_rate,
+    fit_residual,
+    green_strain,
+    green_strain_rate,
+    svk_energy,
+    svk_stress,
+)
 
 #: fast-math flags without 'nnan'/'ninf': a NaN must survive to be detected.
 FASTMATH = {"contract", "reassoc", "nsz", "arcp"}
@@ -59,6 +86,64 @@ GROUP = 8
 
 #: Columns of the per-chunk reductions written by :func:`force_pass`.
 N_RED = 5
+
+
+class LatticeRecord(NamedTuple):
+    """What the passes read of a :class:`hmps.lattice.Lattice` (its attributes of these names).
+
+    A numba argument like any other: numba passes a tuple of arrays as its arrays, and the
+    passes unpack it before their parallel loop, whose code is then that of positional arrays
+    (measured: ``benchmarks/hmps_step_against.py``).
+    """
+
+    chunk_i: np.ndarray  #: uint64 (C,) first particle of each chunk
+    chunk_len: np.ndarray  #: int64 (C,) its number of particles (<= CHUNK)
+    chunk_g: np.ndarray  #: uint64 (C,) its first padded-grid index
+    mask: np.ndarray  #: uint64 (N, nw) bond bits over the stencil
+    off: np.ndarray  #: uint64 (K,) flat stencil offsets (two's complement for negative ones)
+    r0: np.ndarray  #: float64 (K, 3) reference bond vectors [m]
+    wk: np.ndarray  #: float64 (K,) weight of each offset
+    Ainv: np.ndarray  #: float64 (9, N) ``A_i^{-1}`` row-major [1/m^2]
+    volume: np.ndarray  #: float64 (N,) ``V_i`` [m^3]
+    M: np.ndarray  #: float64 (3, N) ``sum_j w_ij r0_ij`` [m]
+
+
+class StateRecord(NamedTuple):
+    """The work arrays of one solve the passes read and write (``hmps.solver._Arrays``'s names).
+
+    For a Hessian product the same record holds the *linearised* state: ``u`` the direction,
+    ``H`` the state's gradient, ``Q`` and ``DE`` their rates (:func:`tangent_pass`).
+    """
+
+    u: np.ndarray  #: float64 (3, G) displacements on the padded grid [m]
+    v: np.ndarray  #: float64 (3, G) velocities on the padded grid [m/s]
+    Q: np.ndarray  #: float64 (9, G) ``V Pi A^{-1} - c V H`` at the particles [N/m]
+    H: np.ndarray  #: float64 (9, N) displacement gradient row-major, of the last pass 1
+    vol_g: np.ndarray  #: float64 (G,) ``V`` on the padded grid (0 off the particles) [m^3]
+    W: np.ndarray  #: float64 (N,) SVK energy density [J/m^3]
+    DE: np.ndarray  #: float64 (3, N) ``c (V_i D_i + E_i)``, the artificial force not in Q [N]
+    Uart: np.ndarray  #: float64 (N,) ``U_art`` per particle [J]
+    f: np.ndarray  #: float64 (3, N) force on free components [N]
+    red: np.ndarray  #: float64 (C, N_RED) per-chunk reductions (:func:`force_pass`)
+    fext: np.ndarray  #: float64 (3, N) external force on free components [N]
+    free: np.ndarray  #: float64 (3, N) 1 for free components, 0 for supported ones
+    minv: np.ndarray  #: float64 (N,) ``1 / m_i`` [1/kg]
+
+
+def lattice_record(lat: Any) -> LatticeRecord:
+    """The :class:`LatticeRecord` of a :class:`hmps.lattice.Lattice` (its arrays, not copies)."""
+    return LatticeRecord(
+        lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv,
+        lat.volume, lat.M,
+    )
+
+
+def state_record(arr: Any) -> StateRecord:
+    """The :class:`StateRecord` of an object with arrays of its field names (``_Arrays``)."""
+    return StateRecord(
+        arr.u, arr.v, arr.Q, arr.H, arr.vol_g, arr.W, arr.DE, arr.Uart, arr.f, arr.red, arr.fext,
+        arr.free, arr.minv,
+    )
 
 
 @njit(inline="always", fastmath=FASTMATH)
@@ -98,25 +183,6 @@ def _bond_force(a, k, o, tt, mk, wk, r0, Q):  # noqa: ANN001, ANN202
 
 
 @njit(inline="always", fastmath=FASTMATH)
-def _green_svk(h00, h01, h02, h10, h11, h12, h20, h21, h22, lam, mu):  # noqa: ANN001, ANN202
-    """Green strain ``E = (H + H^T + H^T H)/2`` (6 components), ``tr E`` and SVK ``S = 2 mu E + lam tr(E) I``."""
-    e00 = h00 + 0.5 * (h00 * h00 + h10 * h10 + h20 * h20)
-    e11 = h11 + 0.5 * (h01 * h01 + h11 * h11 + h21 * h21)
-    e22 = h22 + 0.5 * (h02 * h02 + h12 * h12 + h22 * h22)
-    e01 = 0.5 * (h01 + h10 + h00 * h01 + h10 * h11 + h20 * h21)
-    e02 = 0.5 * (h02 + h20 + h00 * h02 + h10 * h12 + h20 * h22)
-    e12 = 0.5 * (h12 + h21 + h01 * h02 + h11 * h12 + h21 * h22)
-    tr = e00 + e11 + e22
-    s00 = 2.0 * mu * e00 + lam * tr
-    s11 = 2.0 * mu * e11 + lam * tr
-    s22 = 2.0 * mu * e22 + lam * tr
-    s01 = 2.0 * mu * e01
-    s02 = 2.0 * mu * e02
-    s12 = 2.0 * mu * e12
-    return e00, e11, e22, e01, e02, e12, tr, s00, s11, s22, s01, s02, s12
-
-
-@njit(inline="always", fastmath=FASTMATH)
 def _store_q(Q, DE, g, i, acc, tt, v, c_art, P, A, H):  # noqa: ANN001, ANN202
     """Write ``Q = V Pi A^{-1} - c V H`` (row-major 9-tuples) and ``DE = c (V D + E)`` of one particle."""
     cv = c_art * v
@@ -138,6 +204,21 @@ def _store_q(Q, DE, g, i, acc, tt, v, c_art, P, A, H):  # noqa: ANN001, ANN202
 def _load9(A, i):  # noqa: ANN001, ANN202
     """The 9 rows of column ``i`` of a (9, N) array (a row-major 3 x 3 matrix per particle)."""
     return A[0, i], A[1, i], A[2, i], A[3, i], A[4, i], A[5, i], A[6, i], A[7, i], A[8, i]
+
+
+@njit(inline="always")
+def _store9(A, i, x):  # noqa: ANN001, ANN202
+    """Write the 9-tuple ``x`` into column ``i`` of a (9, N) array (explicit stores: a loop here
+    would make the caller's particle loop non-innermost and scalar)."""
+    A[0, i] = x[0]
+    A[1, i] = x[1]
+    A[2, i] = x[2]
+    A[3, i] = x[3]
+    A[4, i] = x[4]
+    A[5, i] = x[5]
+    A[6, i] = x[6]
+    A[7, i] = x[7]
+    A[8, i] = x[8]
 
 
 @njit(inline="always", fastmath=FASTMATH)
@@ -197,46 +278,25 @@ def _accumulate(i0, L, g0, mask, off, r0, wk, u, vol_g):  # noqa: ANN001, ANN202
 
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
-def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_art, Q, W, DE, Uart, want_art, Hout):  # noqa: ANN001
-    """Pass 1: ``Q`` on the grid, the SVK energy density ``W`` (and ``U_art``) per particle.
+def stress_pass(lat, st, lam, mu, c_art, want_art):  # noqa: ANN001
+    """Pass 1 on ``st.u``: ``Q`` on the grid, the energy density ``W`` (and ``U_art``) per particle.
 
     Parameters
     ----------
-    ci, cl, cg : uint64 / int64 / uint64 (C,)
-        First particle, length and first grid index of each chunk.
-    mask : uint64 (N, nw)
-        Bond bits over the stencil.
-    off : uint64 (K,)
-        Flat stencil offsets (two's complement for negative ones).
-    r0 : float64 (K, 3)
-        Reference bond vectors [m].
-    wk : float64 (K,)
-        Weight of each offset.
-    Ainv : float64 (9, N)
-        ``A_i^{-1}`` row-major [1/m^2].
-    vol : float64 (N,)
-        ``V_i`` [m^3].
-    vol_g : float64 (G,)
-        ``V`` on the padded grid (0 off the particles) [m^3].
-    u : float64 (3, G)
-        Displacements on the padded grid [m].
+    lat : LatticeRecord
+    st : StateRecord
+        Reads ``u``, ``vol_g``; writes ``Q``, ``W``, ``DE``, ``H`` (what :func:`tangent_pass`
+        linearises about) and, when ``want_art``, ``Uart``.
     lam, mu : float
         Lamé constants [Pa].
     c_art : float
         ``d E_art / S`` [Pa/m^2].
-    Q : float64 (9, G)
-        Out: ``V Pi A^{-1} - c V H`` [N/m] at the particles.
-    W : float64 (N,)
-        Out: energy density [J/m^3].
-    DE : float64 (3, N)
-        Out: ``c (V_i D_i + E_i)``, the artificial force's part not in ``Q`` [N].
-    Uart : float64 (N,)
-        Out when ``want_art``: ``V_i c/2 sum_j w |u_j - u_i - H_i r0|^2`` [J].
     want_art : bool
         Also compute ``Uart`` (a second bond loop: energy reports only).
-    Hout : float64 (9, N)
-        Out: the displacement gradient ``H`` row-major (what :func:`tangent_pass` linearises about).
     """
+    ci, cl, cg = lat.chunk_i, lat.chunk_len, lat.chunk_g
+    mask, off, r0, wk, Ainv, vol = lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume
+    u, vol_g, Q, W, DE, Uart, Hout = st.u, st.vol_g, st.Q, st.W, st.DE, st.Uart, st.H
     nc = ci.shape[0]
     K = off.shape[0]
     for c in prange(nc):
@@ -248,60 +308,15 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
             tt = np.uint64(t)
             i = i0 + tt
             g = g0 + tt
-            b00 = acc[0, tt]
-            b01 = acc[1, tt]
-            b02 = acc[2, tt]
-            b10 = acc[3, tt]
-            b11 = acc[4, tt]
-            b12 = acc[5, tt]
-            b20 = acc[6, tt]
-            b21 = acc[7, tt]
-            b22 = acc[8, tt]
-            a0, a1, a2, a3, a4, a5, a6, a7, a8 = _load9(Ainv, i)
-            # H = B A^{-1}
-            h00 = b00 * a0 + b01 * a3 + b02 * a6
-            h01 = b00 * a1 + b01 * a4 + b02 * a7
-            h02 = b00 * a2 + b01 * a5 + b02 * a8
-            h10 = b10 * a0 + b11 * a3 + b12 * a6
-            h11 = b10 * a1 + b11 * a4 + b12 * a7
-            h12 = b10 * a2 + b11 * a5 + b12 * a8
-            h20 = b20 * a0 + b21 * a3 + b22 * a6
-            h21 = b20 * a1 + b21 * a4 + b22 * a7
-            h22 = b20 * a2 + b21 * a5 + b22 * a8
-            # E = (H + H^T + H^T H) / 2, S = 2 mu E + lam tr(E) I
-            e00, e11, e22, e01, e02, e12, tr, s00, s11, s22, s01, s02, s12 = _green_svk(h00, h01, h02, h10, h11, h12, h20, h21, h22, lam, mu)
-            W[i] = mu * (e00 * e00 + e11 * e11 + e22 * e22 + 2.0 * (e01 * e01 + e02 * e02 + e12 * e12)) + 0.5 * lam * tr * tr
-            # Pi = F S, F = I + H
-            p00 = (1.0 + h00) * s00 + h01 * s01 + h02 * s02
-            p01 = (1.0 + h00) * s01 + h01 * s11 + h02 * s12
-            p02 = (1.0 + h00) * s02 + h01 * s12 + h02 * s22
-            p10 = h10 * s00 + (1.0 + h11) * s01 + h12 * s02
-            p11 = h10 * s01 + (1.0 + h11) * s11 + h12 * s12
-            p12 = h10 * s02 + (1.0 + h11) * s12 + h12 * s22
-            p20 = h20 * s00 + h21 * s01 + (1.0 + h22) * s02
-            p21 = h20 * s01 + h21 * s11 + (1.0 + h22) * s12
-            p22 = h20 * s02 + h21 * s12 + (1.0 + h22) * s22
-            # Q = V Pi A^{-1} - c V H
-            _store_q(Q, DE, g, i, acc, tt, vol[i], c_art, (p00, p01, p02, p10, p11, p12, p20, p21, p22), (a0, a1, a2, a3, a4, a5, a6, a7, a8), (h00, h01, h02, h10, h11, h12, h20, h21, h22))
-            Hout[0, i] = h00
-            Hout[1, i] = h01
-            Hout[2, i] = h02
-            Hout[3, i] = h10
-            Hout[4, i] = h11
-            Hout[5, i] = h12
-            Hout[6, i] = h20
-            Hout[7, i] = h21
-            Hout[8, i] = h22
-            # keep H for the U_art loop
-            acc[0, tt] = h00
-            acc[1, tt] = h01
-            acc[2, tt] = h02
-            acc[3, tt] = h10
-            acc[4, tt] = h11
-            acc[5, tt] = h12
-            acc[6, tt] = h20
-            acc[7, tt] = h21
-            acc[8, tt] = h22
+            b = _load9(acc, tt)  # B before A^{-1}: with 'reassoc' LLVM's sums follow the load order
+            a = _load9(Ainv, i)
+            h = displacement_gradient(b, a)
+            e = green_strain(h)
+            s = svk_stress(e, lam, mu)
+            W[i] = svk_energy(e, lam, mu)
+            _store_q(Q, DE, g, i, acc, tt, vol[i], c_art, first_piola(h, s), a, h)
+            _store9(Hout, i, h)
+            _store9(acc, tt, h)  # keep H for the U_art loop
         if want_art:
             res = np.zeros(L)
             for k in range(K):
@@ -315,17 +330,17 @@ def stress_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, u, lam, mu, c_a
                 for t in range(L):
                     tt = np.uint64(t)
                     w = wkk * np.float64((mask[i0 + tt, kw] >> sh) & np.uint64(1))
-                    q0 = u[0, o + tt] - u[0, g0 + tt] - (acc[0, tt] * x0 + acc[1, tt] * x1 + acc[2, tt] * x2)
-                    q1 = u[1, o + tt] - u[1, g0 + tt] - (acc[3, tt] * x0 + acc[4, tt] * x1 + acc[5, tt] * x2)
-                    q2 = u[2, o + tt] - u[2, g0 + tt] - (acc[6, tt] * x0 + acc[7, tt] * x1 + acc[8, tt] * x2)
-                    res[tt] += w * (q0 * q0 + q1 * q1 + q2 * q2)
+                    du0 = u[0, o + tt] - u[0, g0 + tt]
+                    du1 = u[1, o + tt] - u[1, g0 + tt]
+                    du2 = u[2, o + tt] - u[2, g0 + tt]
+                    res[tt] += art_bond(w, fit_residual(du0, du1, du2, _load9(acc, tt), x0, x1, x2))
             for t in range(L):
                 tt = np.uint64(t)
-                Uart[i0 + tt] = 0.5 * c_art * vol[i0 + tt] * res[tt]
+                Uart[i0 + tt] = art_energy(c_art, vol[i0 + tt], res[tt])
 
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
-def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu, c_art, dQ, dDE):  # noqa: ANN001
+def tangent_pass(lat, lin, lam, mu, c_art):  # noqa: ANN001
     """Pass 1 linearised: ``dQ = dQ/du . v`` and ``dDE`` for a direction ``v``, about the state whose ``H`` is ``Hu``.
 
     ``H`` is linear in ``u``, so ``dH = H(v)`` (the same bond sums on ``v``); with ``F = I + H``,
@@ -336,17 +351,17 @@ def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu
 
     Parameters
     ----------
-    v : float64 (3, G)
-        The direction on the padded grid [m].
-    Hu : float64 (9, N)
-        ``H`` of the state (written by :func:`stress_pass`).
-    dQ : float64 (9, G)
-        Out [N/m].
-    dDE : float64 (3, N)
-        Out [N].
-
-    Other parameters are :func:`stress_pass`'s.
+    lat : LatticeRecord
+    lin : StateRecord
+        The linearised state: reads the direction ``v`` as ``u`` [m], ``Hu`` as ``H`` (written
+        by :func:`stress_pass`) and ``vol_g``; writes ``dQ`` as ``Q`` [N/m] and ``dDE`` as
+        ``DE`` [N]; nothing else.
+    lam, mu, c_art : float
+        :func:`stress_pass`'s.
     """
+    ci, cl, cg = lat.chunk_i, lat.chunk_len, lat.chunk_g
+    mask, off, r0, wk, Ainv, vol = lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume
+    v, Hu, vol_g, dQ, dDE = lin.u, lin.H, lin.vol_g, lin.Q, lin.DE
     nc = ci.shape[0]
     for c in prange(nc):
         i0 = ci[c]
@@ -357,72 +372,30 @@ def tangent_pass(ci, cl, cg, mask, off, r0, wk, Ainv, vol, vol_g, v, Hu, lam, mu
             tt = np.uint64(t)
             i = i0 + tt
             g = g0 + tt
-            a0, a1, a2, a3, a4, a5, a6, a7, a8 = _load9(Ainv, i)
-            # dH = B(v) A^{-1}
-            d00 = acc[0, tt] * a0 + acc[1, tt] * a3 + acc[2, tt] * a6
-            d01 = acc[0, tt] * a1 + acc[1, tt] * a4 + acc[2, tt] * a7
-            d02 = acc[0, tt] * a2 + acc[1, tt] * a5 + acc[2, tt] * a8
-            d10 = acc[3, tt] * a0 + acc[4, tt] * a3 + acc[5, tt] * a6
-            d11 = acc[3, tt] * a1 + acc[4, tt] * a4 + acc[5, tt] * a7
-            d12 = acc[3, tt] * a2 + acc[4, tt] * a5 + acc[5, tt] * a8
-            d20 = acc[6, tt] * a0 + acc[7, tt] * a3 + acc[8, tt] * a6
-            d21 = acc[6, tt] * a1 + acc[7, tt] * a4 + acc[8, tt] * a7
-            d22 = acc[6, tt] * a2 + acc[7, tt] * a5 + acc[8, tt] * a8
-            h00, h01, h02, h10, h11, h12, h20, h21, h22 = _load9(Hu, i)
-            # S at the state
-            e00, e11, e22, e01, e02, e12, tr, s00, s11, s22, s01, s02, s12 = _green_svk(h00, h01, h02, h10, h11, h12, h20, h21, h22, lam, mu)
-            # dE = (dH + dH^T + dH^T H + H^T dH) / 2
-            f00 = d00 + (h00 * d00 + h10 * d10 + h20 * d20)
-            f11 = d11 + (h01 * d01 + h11 * d11 + h21 * d21)
-            f22 = d22 + (h02 * d02 + h12 * d12 + h22 * d22)
-            f01 = 0.5 * (d01 + d10 + d00 * h01 + d10 * h11 + d20 * h21 + h00 * d01 + h10 * d11 + h20 * d21)
-            f02 = 0.5 * (d02 + d20 + d00 * h02 + d10 * h12 + d20 * h22 + h00 * d02 + h10 * d12 + h20 * d22)
-            f12 = 0.5 * (d12 + d21 + d01 * h02 + d11 * h12 + d21 * h22 + h01 * d02 + h11 * d12 + h21 * d22)
-            dtr = f00 + f11 + f22
-            t00 = 2.0 * mu * f00 + lam * dtr
-            t11 = 2.0 * mu * f11 + lam * dtr
-            t22 = 2.0 * mu * f22 + lam * dtr
-            t01 = 2.0 * mu * f01
-            t02 = 2.0 * mu * f02
-            t12 = 2.0 * mu * f12
-            # dPi = dH S + F dS
-            p00 = d00 * s00 + d01 * s01 + d02 * s02 + (1.0 + h00) * t00 + h01 * t01 + h02 * t02
-            p01 = d00 * s01 + d01 * s11 + d02 * s12 + (1.0 + h00) * t01 + h01 * t11 + h02 * t12
-            p02 = d00 * s02 + d01 * s12 + d02 * s22 + (1.0 + h00) * t02 + h01 * t12 + h02 * t22
-            p10 = d10 * s00 + d11 * s01 + d12 * s02 + h10 * t00 + (1.0 + h11) * t01 + h12 * t02
-            p11 = d10 * s01 + d11 * s11 + d12 * s12 + h10 * t01 + (1.0 + h11) * t11 + h12 * t12
-            p12 = d10 * s02 + d11 * s12 + d12 * s22 + h10 * t02 + (1.0 + h11) * t12 + h12 * t22
-            p20 = d20 * s00 + d21 * s01 + d22 * s02 + h20 * t00 + h21 * t01 + (1.0 + h22) * t02
-            p21 = d20 * s01 + d21 * s11 + d22 * s12 + h20 * t01 + h21 * t11 + (1.0 + h22) * t12
-            p22 = d20 * s02 + d21 * s12 + d22 * s22 + h20 * t02 + h21 * t12 + (1.0 + h22) * t22
-            _store_q(dQ, dDE, g, i, acc, tt, vol[i], c_art, (p00, p01, p02, p10, p11, p12, p20, p21, p22), (a0, a1, a2, a3, a4, a5, a6, a7, a8), (d00, d01, d02, d10, d11, d12, d20, d21, d22))
+            a = _load9(Ainv, i)
+            d = displacement_gradient(_load9(acc, tt), a)  # dH = B(v) A^{-1}
+            h = _load9(Hu, i)
+            s = svk_stress(green_strain(h), lam, mu)  # S at the state
+            ds = svk_stress(green_strain_rate(h, d), lam, mu)
+            _store_q(dQ, dDE, g, i, acc, tt, vol[i], c_art, first_piola_rate(h, s, d, ds), a, d)
 
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
-def force_pass(ci, cl, cg, mask, off, r0, wk, M, Q, DE, v, fext, free, minv, f, red):  # noqa: ANN001
+def force_pass(lat, st):  # noqa: ANN001
     """Pass 2: the force on every particle and the step's reductions.
 
     Parameters
     ----------
-    M : float64 (3, N)
-        ``sum_j w_ij r0_ij`` per particle [m].
-    Q : float64 (9, G)
-        From :func:`stress_pass`.
-    DE : float64 (3, N)
-        From :func:`stress_pass`.
-    v : float64 (3, G)
-        Velocity on the padded grid [m/s].
-    fext : float64 (3, N)
-        External force on free components at the solved load [N].
-    free : float64 (3, N)
-        1 for free components, 0 for supported ones.
-    minv : float64 (N,)
-        ``1 / m_i`` [1/kg].
-    f : float64 (3, N)
-        Out: elastic + artificial + external force on free components [N].
-    red : float64 (C, N_RED)
-        Out per chunk, columns 0-3: ``f.v``, ``sum m |v|^2``, ``sum |f|^2 / m``, ``sum |f|^2``.
+    lat : LatticeRecord
+    st : StateRecord
+        Reads ``Q`` and ``DE`` (from :func:`stress_pass`), the velocity ``v``, ``fext`` (on free
+        components, at the solved load), ``free``, ``minv``; writes ``f``, the elastic +
+        artificial + external force on free components [N], and ``red``'s columns 0-3 per
+        chunk: ``f.v``, ``sum m |v|^2``, ``sum |f|^2 / m``, ``sum |f|^2``.
     """
+    ci, cl, cg = lat.chunk_i, lat.chunk_len, lat.chunk_g
+    mask, off, r0, wk, M = lat.mask, lat.off, lat.r0, lat.wk, lat.M
+    Q, DE, v, fext, free, minv, f, red = st.Q, st.DE, st.v, st.fext, st.free, st.minv, st.f, st.red
     nc = ci.shape[0]
     K = off.shape[0]
     for c in prange(nc):
@@ -480,13 +453,15 @@ def force_pass(ci, cl, cg, mask, off, r0, wk, M, Q, DE, v, fext, free, minv, f, 
 
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
-def viscous_pass(ci, cl, cg, mask, off, wk, v, visc, free, minv, f, red):  # noqa: ANN001
-    """Add the MPS viscous force ``m_i visc sum_j w_ij (v_j - v_i)`` (eq. 21) to ``f``.
+def viscous_pass(lat, st, visc):  # noqa: ANN001
+    """Add the MPS viscous force ``m_i visc sum_j w_ij (v_j - v_i)`` (eq. 21) to ``st.f``.
 
     Kept out of :func:`force_pass` (measured: the branch there, even when not taken, cost
-    the main loop its vectorisation, 3.2 ms against 1.4 ms).  ``red[:, 4]`` receives
-    ``f_visc . v`` per chunk.
+    the main loop its vectorisation, 3.2 ms against 1.4 ms).  ``st.red[:, 4]`` receives
+    ``f_visc . v`` per chunk; ``visc`` [1/s].
     """
+    ci, cl, cg, mask, off, wk = lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.wk
+    v, free, minv, f, red = st.v, st.free, st.minv, st.f, st.red
     nc = ci.shape[0]
     K = off.shape[0]
     for c in prange(nc):

@@ -24,6 +24,10 @@ What changes when ``e`` goes (:mod:`hmps.lattice`'s rules, counted exactly):
 * every changed particle's energy ``V_i W(H_i) + V_i c/2 sum_j w_ij |u_j - u_i - H_i r0_ij|^2`` is
   recomputed with its new bonds (new ``A_i``, new ``H_i``); nothing else in ``Pi`` reads them.
 
+The energy is :mod:`hmps.energy`'s, the functions the backend's passes call (``H`` from the
+bond sums and ``A_i^{-1}``, the Green strain, ``W``, the fit residuals of ``U_art``); this
+module finds only the bonds, ``A_i`` and the volumes of a design with or without a voxel.
+
 The difference is taken between two evaluations by the same code (no fast-math), so a
 particle that does not change contributes exactly zero; each particle's energy in the design as
 it is is computed once, by the same function.  Cost: on the solid half block (48 x 15 x 48,
@@ -39,6 +43,14 @@ from numba import njit, prange
 
 from voxel.model import DESIGN, VoxelModel
 
+from .energy import (
+    art_bond,
+    art_energy,
+    displacement_gradient,
+    fit_residual,
+    green_strain,
+    svk_energy,
+)
 from .lattice import BOND_SAMPLES, Lattice, _closure_offsets
 
 #: The most closure voxels of one sample point (a point at a node: 8).
@@ -97,7 +109,7 @@ def _voxels_at(n0, n1, n2, e0, e1, e2, solid):  # noqa: ANN001, ANN202
 @njit(cache=True)
 def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art):  # noqa: ANN001, ANN202
     """``V W(H) + U_art`` of the particle at padded node ``(n0, n1, n2)`` with voxel ``e`` removed
-    (``e0 < 0``: nothing removed) [J]; 0 where the node is no particle.
+    (``e0 < 0``: nothing removed) [J]; 0 where the node is no particle (:mod:`hmps.energy`).
 
     ``solid`` and ``u`` are padded by :data:`PAD` voxels / nodes on every side (so every index is in range)."""
     nv = _voxels_at(n0, n1, n2, e0, e1, e2, solid)  # its volume, and whether it is a particle
@@ -145,35 +157,24 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    inv = np.array([c00, c01, c02, c01, c11, c12, c02, c12, c22]) / det
-    H = np.zeros(9)
-    for r in range(3):
-        for c in range(3):
-            H[3 * r + c] = B[3 * r] * inv[c] + B[3 * r + 1] * inv[3 + c] + B[3 * r + 2] * inv[6 + c]
-    # Green strain and the SVK energy density (kernels._green_svk, written out)
-    E = np.zeros(9)
-    for r in range(3):
-        for c in range(3):
-            v = 0.5 * (H[3 * r + c] + H[3 * c + r])
-            for q in range(3):
-                v += 0.5 * H[3 * q + r] * H[3 * q + c]
-            E[3 * r + c] = v
-    tr = E[0] + E[4] + E[8]
-    EE = 0.0
-    for q in range(9):
-        EE += E[q] * E[q]
-    W = mu * EE + 0.5 * lam * tr * tr
+    inv = (
+        c00 / det, c01 / det, c02 / det,
+        c01 / det, c11 / det, c12 / det,
+        c02 / det, c12 / det, c22 / det,
+    )
+    h = displacement_gradient((B[0], B[1], B[2], B[3], B[4], B[5], B[6], B[7], B[8]), inv)
+    W = svk_energy(green_strain(h), lam, mu)
     res = 0.0
     if c_art > 0.0:
         for k in range(K):
             if not bond[k]:
                 continue
             j0, j1, j2 = n0 + offsets[k, 0], n1 + offsets[k, 1], n2 + offsets[k, 2]
-            x0, x1, x2 = r0[k, 0], r0[k, 1], r0[k, 2]
-            for r in range(3):
-                q = u[j0, j1, j2, r] - u[n0, n1, n2, r] - (H[3 * r] * x0 + H[3 * r + 1] * x1 + H[3 * r + 2] * x2)
-                res += wk[k] * q * q
-    return V * W + 0.5 * c_art * V * res
+            du0 = u[j0, j1, j2, 0] - u[n0, n1, n2, 0]
+            du1 = u[j0, j1, j2, 1] - u[n0, n1, n2, 1]
+            du2 = u[j0, j1, j2, 2] - u[n0, n1, n2, 2]
+            res += art_bond(wk[k], fit_residual(du0, du1, du2, h, r0[k, 0], r0[k, 1], r0[k, 2]))
+    return V * W + art_energy(c_art, V, res)
 
 
 @njit(cache=True)
@@ -230,6 +231,40 @@ PAD = 4
 MAX_RE = 3.0
 
 
+def _inputs(lat: Lattice, u: np.ndarray, volume: str, c_art: float) -> tuple:
+    """The padded solid and displacement arrays, the sample table and the scalars of the passes."""
+    if not lat.r_e < MAX_RE:
+        raise ValueError(f"removal_energies needs r_e < {MAX_RE:g} l0, got {lat.r_e!r}")
+    model = lat.model
+    solid = np.pad(model.solid, PAD, constant_values=False)
+    up = np.where(model.active_nodes[..., None], u, 0.0)
+    up = np.ascontiguousarray(np.pad(up, ((PAD, PAD), (PAD, PAD), (PAD, PAD), (0, 0))))
+    vol_mode = 0 if volume == "nodal" else 1
+    mat = model.material
+    scalars = (vol_mode, float(model.l0), float(mat.lam), float(mat.mu), float(c_art))
+    return solid, up, _sample_table(lat.offsets), scalars
+
+
+def particle_energies(
+    lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: float = 0.0
+) -> np.ndarray:
+    """Each particle's ``V_i W_i + U_art,i`` [J] on the node grid, zero off the particles.
+
+    Evaluated from the design alone (each particle's bonds, ``A_i`` and ``H_i`` found anew, no
+    fast-math) through :mod:`hmps.energy`: the energy the removal energies are differences of,
+    and what the backend's passes are tested against.  Parameters as :func:`removal_energies`.
+
+    Returns
+    -------
+    ndarray, shape (nx+1, ny+1, nz+1)
+    """
+    solid, up, (_, nclos, clos), scalars = _inputs(lat, u, volume, c_art)
+    energy = np.zeros(up.shape[:3])
+    offsets, wk, r0 = lat.offsets, lat.wk, lat.r0
+    _energy_pass(lat.node + PAD, solid, up, offsets, wk, r0, nclos, clos, *scalars, energy)
+    return energy[PAD:-PAD, PAD:-PAD, PAD:-PAD].copy()
+
+
 def removal_energies(lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: float = 0.0, design_only: bool = True) -> np.ndarray:
     """Each solid voxel's frozen-displacement removal energy on the HMPS energy [J], shape (nx, ny, nz).
 
@@ -250,23 +285,15 @@ def removal_energies(lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: 
     design_only : bool
         Compute design voxels only (what IESO ranks).
     """
-    if not lat.r_e < MAX_RE:
-        raise ValueError(f"removal_energies needs r_e < {MAX_RE:g} l0, got {lat.r_e!r}")
+    solid, up, (p4, nclos, clos), scalars = _inputs(lat, u, volume, c_art)
     model = lat.model
     offsets, wk, r0 = lat.offsets, lat.wk, lat.r0
-    p4, nclos, clos = _sample_table(offsets)
-    solid = np.pad(model.solid, PAD, constant_values=False)
-    up = np.pad(np.where(model.active_nodes[..., None], u, 0.0), ((PAD, PAD), (PAD, PAD), (PAD, PAD), (0, 0)))
-    up = np.ascontiguousarray(up)
-    vol_mode = 0 if volume == "nodal" else 1
-    mat = model.material
-    args = (float(model.l0), float(mat.lam), float(mat.mu), float(c_art))
     energy = np.zeros(up.shape[:3])
-    _energy_pass(lat.node + PAD, solid, up, offsets, wk, r0, nclos, clos, vol_mode, *args, energy)
+    _energy_pass(lat.node + PAD, solid, up, offsets, wk, r0, nclos, clos, *scalars, energy)
     pick = model.solid & (model.kind == DESIGN) if design_only else model.solid
     vox = np.argwhere(pick).astype(np.int64) + PAD
     out = np.zeros(len(vox))
-    _removal_pass(vox, solid, up, energy, offsets, wk, r0, p4, nclos, clos, vol_mode, *args, out)
+    _removal_pass(vox, solid, up, energy, offsets, wk, r0, p4, nclos, clos, *scalars, out)
     res = np.zeros(model.shape)
     res[tuple((vox - PAD).T)] = out
     return res

@@ -377,8 +377,14 @@ class _FreeView:
         """
         lat, arr, mat = self.lat, self.arr, self.lat.model.material
         K.put(self.v.reshape(-1), self._gpos, np.ascontiguousarray(v, dtype=np.float64))
-        K.tangent_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, self.v, arr.H, mat.lam, mat.mu, self.backend._c_art(lat), self.dQ, self.dDE)
-        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, self.dQ, self.dDE, self.still, self.no_load, arr.free, arr.minv, self.f, self.red)
+        rec = K.lattice_record(lat)
+        # the linearised state: the direction as u, the state's H, the rates into dQ and dDE
+        lin = K.state_record(arr)._replace(
+            u=self.v, v=self.still, Q=self.dQ, DE=self.dDE, f=self.f, red=self.red,
+            fext=self.no_load,
+        )
+        K.tangent_pass(rec, lin, mat.lam, mat.mu, self.backend._c_art(lat))
+        K.force_pass(rec, lin)
         out = np.empty(self.pidx.size)
         K.take_negated(self.f.reshape(-1), self.pidx, out)
         return out
@@ -589,14 +595,16 @@ class HMPSBackend:
     def stress(self, lat: Lattice, arr: _Arrays, want_art: bool) -> None:
         """Pass 1 on the current ``arr.u``."""
         mat = lat.model.material
-        K.stress_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, arr.u, mat.lam, mat.mu, self._c_art(lat), arr.Q, arr.W, arr.DE, arr.Uart, want_art, arr.H)
+        rec, st = K.lattice_record(lat), K.state_record(arr)
+        K.stress_pass(rec, st, mat.lam, mat.mu, self._c_art(lat), want_art)
 
     def forces(self, lat: Lattice, arr: _Arrays, visc: float = 0.0, want_art: bool = False) -> np.ndarray:
         """Passes 1 and 2 on the current ``arr.u``; returns the per-block reductions."""
         self.stress(lat, arr, want_art)
-        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, arr.Q, arr.DE, arr.v, arr.fext, arr.free, arr.minv, arr.f, arr.red)
+        rec, st = K.lattice_record(lat), K.state_record(arr)
+        K.force_pass(rec, st)
         if visc > 0.0:
-            K.viscous_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.wk, arr.v, visc, arr.free, arr.minv, arr.f, arr.red)
+            K.viscous_pass(rec, st, visc)
         return arr.red.sum(axis=0)
 
     # -- public helpers for tests and tools ---------------------------------------------
