@@ -92,8 +92,14 @@ class LatticeRecord(NamedTuple):
     """What the passes read of a :class:`hmps.lattice.Lattice` (its attributes of these names).
 
     A numba argument like any other: numba passes a tuple of arrays as its arrays, and the
-    passes unpack it before their parallel loop, whose code is then that of positional arrays
-    (measured: ``benchmarks/hmps_step_against.py``).
+    passes unpack it before their parallel loop, whose machine code is then that of the
+    positional arrays it replaced (compared 2026-12-24: the loops of :func:`force_pass`
+    identical but for stack offsets, those of :func:`stress_pass` and :func:`tangent_pass` but
+    for register names and the order of a few instructions).  Its price is in the dispatch,
+    2-4 us a call for both records (13 -> 16 us for pass 1 on a 6 x 2 x 2 cantilever), 0.1 %
+    of a full-beam step; ``benchmarks/hmps_step_against.py`` times the step and the tangent
+    product against the positional code (on the shared 2-core VM: 0.93-0.98 of its median
+    throughput, the same code against itself 0.95-1.02: noise).
     """
 
     chunk_i: np.ndarray  #: uint64 (C,) first particle of each chunk
