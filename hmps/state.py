@@ -85,16 +85,17 @@ def stress(lat: Lattice, st: State, c: float, want_art: bool) -> None:
     """Pass 1 on the current ``st.u``: ``H``, ``Q``, ``W``, ``DE`` (and ``U_art`` per particle
     where ``want_art``); ``c`` from :func:`c_art`."""
     mat = lat.model.material
-    K.stress_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, st.vol_g, st.u, mat.lam, mat.mu, c, st.Q, st.W, st.DE, st.Uart, want_art, st.H)
+    K.stress_pass(K.lattice_record(lat), K.state_record(st), mat.lam, mat.mu, c, want_art)
 
 
 def forces(lat: Lattice, st: State, c: float, visc: float = 0.0, want_art: bool = False) -> np.ndarray:
     """Passes 1 and 2 on the current ``st.u`` (and the MPS viscous force where ``visc > 0``);
     returns the per-block reductions summed, (N_RED,)."""
     stress(lat, st, c, want_art)
-    K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, st.Q, st.DE, st.v, st.fext, st.free, st.minv, st.f, st.red)
+    rec, sr = K.lattice_record(lat), K.state_record(st)
+    K.force_pass(rec, sr)
     if visc > 0.0:
-        K.viscous_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.wk, st.v, visc, st.free, st.minv, st.f, st.red)
+        K.viscous_pass(rec, sr, visc)
     return st.red.sum(axis=0)
 
 
@@ -156,8 +157,14 @@ class FreeView:
         """
         lat, arr, mat = self.lat, self.arr, self.lat.model.material
         K.put(self.v.reshape(-1), self._gpos, np.ascontiguousarray(v, dtype=np.float64))
-        K.tangent_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv, lat.volume, arr.vol_g, self.v, arr.H, mat.lam, mat.mu, self.c, self.dQ, self.dDE)
-        K.force_pass(lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.M, self.dQ, self.dDE, self.still, self.no_load, arr.free, arr.minv, self.f, self.red)
+        rec = K.lattice_record(lat)
+        # the linearised state: the direction as u, the state's H, the rates into dQ and dDE
+        lin = K.state_record(arr)._replace(
+            u=self.v, v=self.still, Q=self.dQ, DE=self.dDE, f=self.f, red=self.red,
+            fext=self.no_load,
+        )
+        K.tangent_pass(rec, lin, mat.lam, mat.mu, self.c)
+        K.force_pass(rec, lin)
         out = np.empty(self.pidx.size)
         K.take_negated(self.f.reshape(-1), self.pidx, out)
         return out
