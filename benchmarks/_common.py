@@ -5,10 +5,10 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import sys
 import platform
+import sys
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -41,21 +41,25 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import machine
 from scipy.stats import spearmanr
 
-from _common import machine
+from voxel import io
+from voxel.config import load_text
+from voxel.model import CORNERS, DESIGN, FIXED_SOLID, VoxelModel
+from voxel.problems import cantilever
+
+from hmps import HMPSBackend
+
 from fem_reference import LinearFEMBackend
 from fem_reference.assembly import element_stiffness
 from fem_reference.linear import element_energies
-from hmps import HMPSBackend
+
 from optimize import rules
 from optimize.driver import run_in_folder
+
 from validation.arbiter import cached_arbiter
 from validation.topology import ieso_config
-from voxel import io
-from voxel.model import CORNERS, DESIGN, FIXED_SOLID, VoxelModel
-from voxel.problems import cantilever
-from voxel.config import load_text
 
 #: The IESO filter radius of every study (voxels) and the first removal's share (the paper's lambda).
 R_B, RATE = 3.0, 0.05

@@ -20,9 +20,11 @@ import time
 from pathlib import Path
 
 from _common import machine
-from optimize.driver import run_in_folder
+
 from voxel import io
 from voxel.config import load
+
+from optimize.driver import run_in_folder
 
 
 def run(cfg, out: Path, initial=None) -> dict:  # noqa: ANN001

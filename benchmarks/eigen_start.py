@@ -26,14 +26,17 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
 from _common import machine
-from numerics.eigen import lowest_eigenpairs, start_block
-from optimize import stability
-from optimize.registry import backend_from_config
-from validation.cases import case_text
+
 from voxel import io
 from voxel.config import load_text
+
+from numerics.eigen import lowest_eigenpairs, start_block
+
+from optimize import stability
+from optimize.registry import backend_from_config
+
+from validation.cases import case_text
 
 HERE = Path(__file__).parent
 

@@ -21,8 +21,10 @@ import sys
 import time
 
 from _common import emit
-from fem_reference import LinearFEMBackend, TotalLagrangianBackend
+
 from voxel.problems import clamped_beam, corner_block
+
+from fem_reference import LinearFEMBackend, TotalLagrangianBackend
 
 
 def beam() -> list[dict]:
@@ -98,7 +100,7 @@ def tl3d(half_direct: bool) -> list[dict]:
         r = TotalLagrangianBackend(linear_solver=method).solve(m, 10000.0)
         i = r.info
         rows.append({
-            "case": f"corner_block({s:g}{', pad %d' % w if w else ', tent'}) fem-tl x10000", "method": method, "dofs": i["dofs"], "seconds": time.perf_counter() - t,
+            "case": f"corner_block({s:g}{f', pad {w}' if w else ', tent'}) fem-tl x10000", "method": method, "dofs": i["dofs"], "seconds": time.perf_counter() - t,
             "converged": r.converged, "reached": i["reached_load_factor"], "increments": i["increments"], "newton_iterations": i["newton_iterations"], "cuts": i["cuts"],
             "cg_iterations": i["cg_iterations"], "lu_solves": i["lu_solves"], "compliance": r.compliance, "min_jacobian": i["min_jacobian"],
         })

@@ -13,10 +13,13 @@ import argparse
 import sys
 
 from _common import machine
-from hmps import HMPSBackend
+
 from voxel import STEEL
-from validation.cantilever import timoshenko_tip, tip
 from voxel.problems import cantilever
+
+from hmps import HMPSBackend
+
+from validation.cantilever import timoshenko_tip, tip
 
 
 def ratio(depth: int, e_art: float, aspect: int = 5) -> float:

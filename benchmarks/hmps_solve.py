@@ -15,11 +15,13 @@ import sys
 import time
 
 import numpy as np
-
 from _common import emit
-from hmps import HMPSBackend
-from optimize import rules
+
 from voxel.problems import clamped_beam, corner_block
+
+from hmps import HMPSBackend
+
+from optimize import rules
 
 REFERENCE = {1.0: 3.38358e-6, 18000.0: 979.359}  # docs/formulation.md §7, HMPS at residual 1e-8
 

@@ -34,8 +34,10 @@ import sys
 import time
 
 from _common import emit
-from hmps import HMPSBackend
+
 from voxel.problems import clamped_beam, corner_block
+
+from hmps import HMPSBackend
 
 
 def run(case: str, model, alpha: float, solver: str, tol: float, threads: int, precondition: str = "gmg") -> dict:  # noqa: ANN001
@@ -110,7 +112,7 @@ def sequence_cases(threads: int, quiet: bool, steps: int = 10) -> list[dict]:
             fill = float(m.solid.mean())
             recs = {pc: run(f"{name} fill {fill:.3f}", m, 1.0, "newton", 1e-4, threads, pc) for pc in ("gmg", other)}
             recs["fire"] = run(f"{name} fill {fill:.3f}", m, 1.0, "fire", 1e-4, threads)
-            for pc, rec in recs.items():
+            for rec in recs.values():
                 rows.append(rec | {"fill": fill})
             if not quiet:
                 print(f"{name} fill {fill:.3f}: gmg {recs['gmg']['seconds']:.2f} s ({recs['gmg']['krylov_iterations']} CG), "

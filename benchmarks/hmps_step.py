@@ -14,11 +14,12 @@ import sys
 
 import numba
 import numpy as np
-
 from _common import emit, timed
+
+from voxel.problems import clamped_beam, corner_block
+
 from hmps import HMPSBackend
 from hmps import kernels as K
-from voxel.problems import clamped_beam, corner_block
 
 CASES = {"beam": ("clamped_beam()", clamped_beam), "block": ("corner_block()", corner_block)}
 

@@ -25,8 +25,8 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -40,9 +40,10 @@ INNER = 5
 
 def _kernels(case: str) -> tuple[int, dict[str, Callable[[], None]]]:
     """The case's particle count and its step and tangent product, ready to call."""
+    from voxel.problems import clamped_beam, corner_block
+
     from hmps import HMPSBackend
     from hmps import kernels as K
-    from voxel.problems import clamped_beam, corner_block
 
     model = {"beam": clamped_beam, "block": corner_block}[case]()
     backend = HMPSBackend()

@@ -47,13 +47,16 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
-
 from _common import machine
-from arbiter import case_model, cached_arbiter, compare
-from fem_reference.assembly import assemble_free, element_stiffness
-from hmps import HMPSBackend
+from arbiter import cached_arbiter, case_model, compare
+
 from voxel.model import CORNERS, VoxelModel
+
 from numerics.stiffness import amg_hierarchy, dofs_of, rigid_body_modes
+
+from hmps import HMPSBackend
+
+from fem_reference.assembly import assemble_free, element_stiffness
 
 log = logging.getLogger("benchmarks.hmps_surface")
 

@@ -28,15 +28,17 @@ import shutil
 import sys
 from pathlib import Path
 
+from voxel import DESIGN, io
+from voxel.config import dumps, load_text
+
 from optimize import runfolder as rf
 from optimize import sweep as sw
 from optimize.certify import Certificate
 from optimize.driver import design_hash, run_in_folder, same_run, start_solid
+
 from validation.checks import StudyResult
 from validation.initial_shapes import SCALES, SMALL_RULE, STARTS, folder_of, job_of, setup, table
 from validation.paper import _certified
-from voxel import DESIGN, io
-from voxel.config import dumps, load_text
 
 log = logging.getLogger("initial_shapes_sweep")
 

@@ -34,12 +34,15 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-
 from _common import machine
-from optimize import driver, runfolder as rf, stability
-from validation.cases import case_text, small_design
+
 from voxel import io
 from voxel.config import load_text
+
+from optimize import driver, stability
+from optimize import runfolder as rf
+
+from validation.cases import case_text, small_design
 
 PARTS = ("setup", "linear", "static", "rates", "eigen")
 WORK = ("newton", "krylov", "products")
@@ -57,8 +60,9 @@ def split(run: Path, fills: list[float]) -> int:
     fast (its parent, the step before, judged first to lend its path) and unjudged (one solve
     from the parent's state at the design load, as a run with stability = "off" analyses),
     each timed by its parts, in one process."""
-    from optimize.registry import backend_from_config
     from voxel.config import load
+
+    from optimize.registry import backend_from_config
 
     cfg = load(run / "config.resolved.toml")
     model = cfg.build_model()
@@ -100,9 +104,10 @@ def ties(run: Path, steps: list[int]) -> int:
     design judged in full and fast (its parent, the step before, judged first), the IESO removal
     each verdict's state ranks (the run's filter and rate), and how many voxels the two removals
     differ by."""
+    from voxel.config import load
+
     from optimize import rules
     from optimize.registry import backend_from_config
-    from voxel.config import load
 
     cfg = load(run / "config.resolved.toml")
     model = cfg.build_model()

@@ -25,13 +25,16 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-
 from _common import machine
-from hmps import HMPSBackend
-from optimize import stability, tangent
-from validation.cases import model_text, small_design
+
 from voxel import io
 from voxel.config import load_text
+
+from hmps import HMPSBackend
+
+from optimize import stability, tangent
+
+from validation.cases import model_text, small_design
 
 
 def refine(solid: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
@@ -58,8 +61,9 @@ def main() -> int:
     tangent.ONE_BLAS_THREAD = args.one_blas == "on"
     model = load_text(model_text(args.problem, args.scale, args.load_width), "<judge>").build_model()
     if args.run:
-        from optimize import runfolder as rf
         from voxel.config import load as load_config
+
+        from optimize import runfolder as rf
 
         run_model = load_config(Path(args.run) / "config.resolved.toml").build_model()
         for step in (int(k) for k in args.steps.split(",")):

@@ -101,8 +101,9 @@ def run_data(case: str, spec: str) -> tuple[dict, str]:
 
 def _run(case: str, spec: str, folder: Path) -> float:
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-    from optimize.driver import run_in_folder
     from voxel.config import from_data
+
+    from optimize.driver import run_in_folder
 
     data, source = run_data(case, spec)
     t = time.perf_counter()
@@ -130,12 +131,15 @@ def main() -> None:
             seconds[spec] = fut.result()
             log.info("%s %s: %.0f s", a.case, spec, seconds[spec])
 
-    from fem_reference import LinearFEMBackend
-    from hmps import HMPSBackend
-    from validation.arbiter import cached_arbiter
-    from validation.topology import design_iou
     from voxel import DESIGN, io
     from voxel.config import from_data
+
+    from hmps import HMPSBackend
+
+    from fem_reference import LinearFEMBackend
+
+    from validation.arbiter import cached_arbiter
+    from validation.topology import design_iou
 
     m = from_data(*run_data(a.case, a.runs[0])).build_model()
     design = m.kind == DESIGN

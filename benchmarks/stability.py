@@ -26,11 +26,14 @@ import time
 from pathlib import Path
 
 from _common import machine
-from hmps import HMPSBackend
-from optimize.driver import run_in_folder
-from optimize.stability import judge_path
+
 from voxel import io
 from voxel.config import load_text
+
+from hmps import HMPSBackend
+
+from optimize.driver import run_in_folder
+from optimize.stability import judge_path
 
 BEAM = """
 [model]

@@ -50,14 +50,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from _common import machine
-from optimize.certify import certify
-from optimize import rules
-from optimize.driver import run_in_folder
-from validation.cases import CASE2, case_text, choose_pad, small_design_of
+
 from voxel import io
 from voxel.config import load_text
+
+from optimize import rules
+from optimize.certify import certify
+from optimize.driver import run_in_folder
+
+from validation.cases import CASE2, case_text, choose_pad, small_design_of
 
 
 def stop_after(short: int):  # noqa: ANN201

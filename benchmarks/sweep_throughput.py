@@ -79,8 +79,9 @@ def main() -> None:
         t = time.perf_counter()
         for pt in sw.points:  # every point finished: a task only reads its folder back
             (a.out / "dask" / "points" / pt.name / "failed.json").unlink(missing_ok=True)
-        from optimize.sweep import run_point
         from voxel.config import dumps
+
+        from optimize.sweep import run_point
 
         futs = [client.submit(run_point, dumps(pt.config), str(a.out / "dask" / "points" / pt.name), pure=False) for pt in sw.points]
         client.gather(futs)

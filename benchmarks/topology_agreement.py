@@ -25,15 +25,18 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
-from fem_reference import LinearFEMBackend
-from optimize import driver, rules
-from optimize import runfolder as rf
-from optimize.registry import backend_from_config
 from voxel import io
-from validation.topology import CASES, design_iou, ieso_config
 from voxel.config import Config
 from voxel.model import DESIGN
 from voxel.response import Response
+
+from fem_reference import LinearFEMBackend
+
+from optimize import driver, rules
+from optimize import runfolder as rf
+from optimize.registry import backend_from_config
+
+from validation.topology import CASES, design_iou, ieso_config
 
 #: The full-scale corner-block case of the topology study: (V_r, rate, CA-IESO steps).
 _, _, VOLUME, RATE, STEPS = CASES["full-3d"][0]

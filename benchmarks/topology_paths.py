@@ -27,13 +27,18 @@ import time
 from pathlib import Path
 
 from _common import machine
-from fem_reference import LinearFEMBackend
-from hmps import HMPSBackend
-from optimize.driver import run_in_folder
-from validation.arbiter import cached_arbiter
-from validation.topology import CASES, design_iou, ieso_config
+
 from voxel import DESIGN, io
 from voxel.config import load_text
+
+from hmps import HMPSBackend
+
+from fem_reference import LinearFEMBackend
+
+from optimize.driver import run_in_folder
+
+from validation.arbiter import cached_arbiter
+from validation.topology import CASES, design_iou, ieso_config
 
 log = logging.getLogger("topology_paths")
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from optimize import api
 from voxel.box import Box
 from voxel.config import from_tables
+
+from optimize import api
 
 
 def mbb(nx: int = 40, ny: int = 12) -> Box:

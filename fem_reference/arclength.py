@@ -32,11 +32,13 @@ from __future__ import annotations
 import csv
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
+
+from voxel.model import VoxelModel
 
 from numerics.continuation import (
     ArcLengthControl,
@@ -47,7 +49,6 @@ from numerics.continuation import (
     follow,
     parabola_peak,
 )
-from voxel.model import VoxelModel
 
 from .assembly import FEMError, det_sign, lu_factor, negative_pivots
 from .total_lagrangian import TLSystem
@@ -293,7 +294,7 @@ def limit_load(
     steps_after_limit: int = 5,
     stop_load_factor: float | None = None,
     stop_displacement: float | None = None,
-    stop: "Callable[[PathPoint], bool] | None" = None,
+    stop: Callable[[PathPoint], bool] | None = None,
     tol: float = 1e-8,
     max_iterations: int = 15,
     desired_iterations: int = 5,
@@ -302,7 +303,7 @@ def limit_load(
     keep_states: bool = False,
     stop_at_bifurcation: bool = False,
     reference: VoxelModel | None = None,
-    branch: "BranchStart | None" = None,
+    branch: BranchStart | None = None,
 ) -> ArcLengthResult:
     """Trace the equilibrium path of ``model`` under ``lambda x loads`` past its first limit point.
 

@@ -27,8 +27,9 @@ from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
 from skfem.models.elasticity import linear_elasticity
 
 from voxel.model import CORNERS, VoxelModel
-from numerics.stiffness import Dofs, amg_hierarchy, dofs_of, rigid_body_modes  # noqa: F401  (re-exported: the FEM's numbering is the shared one)
 from voxel.topology import parts
+
+from numerics.stiffness import Dofs, amg_hierarchy, dofs_of, rigid_body_modes  # noqa: F401  (re-exported: the FEM's numbering is the shared one)
 
 log = logging.getLogger(__name__)
 

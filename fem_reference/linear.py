@@ -17,7 +17,16 @@ import numpy as np
 from voxel.model import VoxelModel
 from voxel.response import Response
 
-from .assembly import FEMError, assemble_free, check_supported, dofs_of, element_stiffness, nested_dissection, rigid_body_modes, solve_linear
+from .assembly import (
+    FEMError,
+    assemble_free,
+    check_supported,
+    dofs_of,
+    element_stiffness,
+    nested_dissection,
+    rigid_body_modes,
+    solve_linear,
+)
 
 log = logging.getLogger(__name__)
 

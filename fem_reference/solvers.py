@@ -20,12 +20,13 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse
 
 from voxel.model import VoxelModel
+
 from numerics.multigrid import VoxelMultigrid
 from numerics.stiffness import Dofs
 

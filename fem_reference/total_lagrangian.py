@@ -37,12 +37,23 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 
-from numerics.corners import corner_gradients, min_jacobians
 from voxel.model import VoxelModel
 from voxel.response import Response
 
+from numerics.corners import corner_gradients, min_jacobians
+
 from . import kernels as KN
-from .assembly import FEMError, Dofs, check_supported, dofs_of, lu_factor, nested_dissection, pattern_free, rigid_body_modes, solve_linear
+from .assembly import (
+    Dofs,
+    FEMError,
+    check_supported,
+    dofs_of,
+    lu_factor,
+    nested_dissection,
+    pattern_free,
+    rigid_body_modes,
+    solve_linear,
+)
 from .linear import SOLVERS, THIN_VOXELS, auto_solver
 from .solvers import MultigridSolver
 
@@ -98,7 +109,7 @@ class TLSystem:
     _mg: MultigridSolver | None = None
 
     @classmethod
-    def build(cls, model: VoxelModel) -> "TLSystem":
+    def build(cls, model: VoxelModel) -> TLSystem:
         """Precompute the system of ``model`` (checks that the supports hold every part)."""
         check_supported(model)
         dofs = dofs_of(model)

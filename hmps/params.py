@@ -6,8 +6,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any
 
 import numba
 
@@ -148,13 +149,13 @@ class HMPSParams:
             raise ValueError(f"HMPSParams.threads must be None or an integer >= 1, got {self.threads!r}")
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "HMPSParams":
+    def paper(cls, **overrides: Any) -> HMPSParams:
         """The paper's settings: kinetic damping, nu_MPS = 0.02 m^2/s, its stopping rule, 10 000-step cap."""
         base = dict(relaxation="kinetic", nu_mps=0.02, convergence="paper", max_steps=10_000)
         return cls(**(base | overrides))
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "HMPSParams":
+    def preset(cls, name: str, **overrides: Any) -> HMPSParams:
         """``"default"`` or ``"paper"``, with overrides."""
         if name == "default":
             return cls(**overrides)
@@ -163,7 +164,7 @@ class HMPSParams:
         raise ValueError(f"unknown HMPS preset {name!r}; known: 'default', 'paper'")
 
     @classmethod
-    def from_config(cls, cfg: Any, **overrides: Any) -> "HMPSParams":
+    def from_config(cls, cfg: Any, **overrides: Any) -> HMPSParams:
         """From a :class:`voxel.config.HMPSConfig` (absent keys take the preset's values)."""
         given = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "preset" and getattr(cfg, f.name) is not None}
         return cls.preset(cfg.preset, **(given | overrides))

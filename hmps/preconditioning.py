@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from voxel.model import VoxelModel
+
 from numerics.multigrid import COARSEST_DOFS, VoxelMultigrid
 from numerics.precondition import THIN, AdaptedPreconditioner, Preconditioner
 from numerics.stiffness import dofs_of

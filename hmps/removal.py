@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from voxel.model import DESIGN, VoxelModel
+from voxel.model import DESIGN
 
 from .energy import (
     art_bond,

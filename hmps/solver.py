@@ -24,13 +24,15 @@ import dataclasses
 import logging
 import math
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.sparse.linalg as sla
 
 from voxel.model import VoxelModel
 from voxel.response import Response
+
 from numerics.eigen import lowest_eigenpairs, start_block
 from numerics.multigrid import VoxelMultigrid
 from numerics.precondition import Preconditioner
@@ -41,7 +43,18 @@ from .newton import solve_state
 from .params import HMPSDivergence, HMPSParams, numba_threads
 from .preconditioning import Preconditioners, auto_precondition
 from .relaxation import explicit, omega_max, time_step
-from .state import FreeView, State, c_art, forces, free_view, new_state, particle_index, response, stress, warm_start
+from .state import (
+    FreeView,
+    State,
+    c_art,
+    forces,
+    free_view,
+    new_state,
+    particle_index,
+    response,
+    stress,
+    warm_start,
+)
 
 log = logging.getLogger(__name__)
 

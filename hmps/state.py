@@ -17,6 +17,7 @@ import numpy as np
 
 from voxel.model import CORNERS
 from voxel.response import Response
+
 from numerics.precondition import AdaptedPreconditioner, Preconditioner
 
 from . import kernels as K

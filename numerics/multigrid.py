@@ -29,8 +29,8 @@ import functools
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numba
 import numpy as np
@@ -38,6 +38,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from voxel.model import CORNERS, VoxelModel
+
 from .stiffness import OFFSETS, Dofs, hex8_diagonal, hex8_stiffness, stiffness_free
 
 log = logging.getLogger(__name__)
@@ -101,7 +102,7 @@ class _Level:
     types: np.ndarray | None = None  # (n_nodes,) int64: the node's solid-neighbour bits (0-255), -1 next to a partly solid coarse voxel
 
 
-def _stored_stencil(lev: "_Level") -> np.ndarray:
+def _stored_stencil(lev: _Level) -> np.ndarray:
     """The (n_nodes, 27, 3, 3) stencil a coarse level applies (its typed table expanded)."""
     return lev.table[lev.index] if lev.table is not None else lev.stencil  # type: ignore[index, return-value]
 

@@ -18,6 +18,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from voxel.model import VoxelModel
+
 from .multigrid import VoxelMultigrid
 from .stiffness import amg_hierarchy, dofs_of, hex8_diagonal, rigid_body_modes, stiffness_free
 

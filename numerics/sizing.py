@@ -26,7 +26,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from voxel.untrusted import available_memory, bytes_text  # where the file readers bound what a file may declare
+from voxel.untrusted import (  # where the file readers bound what a file may declare
+    available_memory,
+    bytes_text,
+)
 
 #: bytes per voxel and the fixed part [bytes], seconds per voxel, per backend (table above).
 PER_VOXEL = {"hmps": 1.33 * 1024, "fem-linear": 5.07 * 1024, "fem-tl": 16.9 * 1024}

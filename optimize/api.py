@@ -62,7 +62,7 @@ class RunResult:
     history: list[dict[str, str]]
 
     @classmethod
-    def read(cls, folder: str | Path) -> "RunResult":
+    def read(cls, folder: str | Path) -> RunResult:
         """Read a run folder (finished or not).
 
         Raises

@@ -74,7 +74,7 @@ class Certificate:
     hmps_arc_length_factor: float | None = None
 
     @classmethod
-    def load(cls, path: Path) -> "Certificate":
+    def load(cls, path: Path) -> Certificate:
         """Read a ``certificate.json`` written by :func:`certify`.
 
         Raises
@@ -155,8 +155,9 @@ def certify(
     -------
     Certificate
     """
-    from fem_reference import LinearFEMBackend, buckled_limit_load, imperfect_model
     from hmps import HMPSBackend
+
+    from fem_reference import LinearFEMBackend, buckled_limit_load, imperfect_model
 
     if not (isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0):
         raise ValueError(f"the load factor must be a finite number > 0, got {load_factor!r}")

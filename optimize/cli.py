@@ -27,9 +27,9 @@ import logging
 import math
 import signal
 import sys
+from collections.abc import Iterator
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Iterator
 
 from voxel import io
 from voxel.config import Config, ConfigError, load, load_demo, optimizer_preset
@@ -37,8 +37,19 @@ from voxel.inp import STEPS, write_inp
 from voxel.model import KIND_NAMES, VoxelModel
 
 from . import runfolder
-from .faults import (EXIT_IO_ERROR, EXIT_NO_STABLE_DESIGN, EXIT_NOT_CERTIFIED, EXIT_SOLVER_FAILURE,  # noqa: F401  (the exit
-                     EXIT_USER_ERROR, RunFailure, RunIOError, StopOnSignal, exit_status, remedy, solver_failure_types)  # statuses, re-exported)
+from .faults import (  # noqa: F401  (the exit
+    EXIT_IO_ERROR,
+    EXIT_NO_STABLE_DESIGN,
+    EXIT_NOT_CERTIFIED,
+    EXIT_SOLVER_FAILURE,
+    EXIT_USER_ERROR,  # statuses, re-exported)
+    RunFailure,
+    RunIOError,
+    StopOnSignal,
+    exit_status,
+    remedy,
+    solver_failure_types,
+)
 from .registry import BACKENDS, backend_from_config
 from .runfolder import RunFolderError
 

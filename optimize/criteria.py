@@ -17,9 +17,10 @@ import math
 
 import numpy as np
 
-from numerics.corners import min_jacobian
 from voxel.model import VoxelModel
 from voxel.response import Response
+
+from numerics.corners import min_jacobian
 
 #: A load-point displacement increment this many times the extrapolated one is a snap: the
 #: stable branch near a limit softens by a factor of a few at most within one ramp step of

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from voxel.config import ConfigError
+
 from .registry import BackendError
 from .runfolder import RunFolderError
 
@@ -49,8 +50,9 @@ class RunIOError(RuntimeError):
 
 def solver_failure_types() -> tuple[type[BaseException], ...]:
     """The exception classes that mean "this analysis has no result" (imported lazily)."""
-    from fem_reference import FEMError
     from hmps import HMPSDivergence
+
+    from fem_reference import FEMError
 
     return (HMPSDivergence, FEMError, np.linalg.LinAlgError, ArithmeticError)
 
@@ -65,8 +67,9 @@ def resumable(exc: BaseException) -> bool:
 
 def remedy(exc: BaseException) -> str:
     """What a user can change after the solver failure ``exc``, one sentence."""
-    from fem_reference import FEMError
     from hmps import HMPSDivergence
+
+    from fem_reference import FEMError
 
     if isinstance(exc, HMPSDivergence):
         text = str(exc)

@@ -18,7 +18,7 @@ from voxel.config import PLANE_VOXELS  # noqa: E402
 THIN = PLANE_VOXELS
 
 
-def save_png(fig: "plt.Figure", path: Path) -> Path:
+def save_png(fig: plt.Figure, path: Path) -> Path:
     """Write ``fig`` to ``path`` as a 110-dpi PNG, atomically (folders created), and close it."""
     with io.atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
@@ -77,7 +77,7 @@ def history_png(path: Path, rows: list[dict[str, str]], best_step: int | None) -
     return save_png(history_figure(rows, best_step), path)
 
 
-def history_figure(rows: list[dict[str, str]], best_step: int | None) -> "plt.Figure":
+def history_figure(rows: list[dict[str, str]], best_step: int | None) -> plt.Figure:
     """The figure of :func:`history_png` (``rows``: ``history.csv``'s, as
     :func:`optimize.runfolder.read_history` reads them); the caller shows, saves or closes it."""
     step = np.array([int(r["step"]) for r in rows])

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import re
 import datetime
 import hashlib
 import io as pyio
@@ -36,14 +35,16 @@ import json
 import logging
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
 import zipfile
 import zlib
+from collections.abc import Iterator
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 

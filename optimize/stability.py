@@ -62,13 +62,24 @@ import numpy as np
 from voxel.backend import AssembledTangent, RampOptions, TangentProducts
 from voxel.model import VoxelModel
 from voxel.response import Response
+
 from numerics.corners import min_jacobian, min_stretch  # noqa: F401  (re-exported: the judgement's inversion and stretch tests)
 
 # the failure criteria and their constants, re-exported: callers import them from here
 from .criteria import (  # noqa: F401
-    HUMP, JUMP, REMOTE, SNAP, SOFT, bifurcated, hidden_snap, inverted, load_point, non_convex,
+    HUMP,
+    JUMP,
+    REMOTE,
+    SNAP,
+    SOFT,
+    bifurcated,
+    hidden_snap,
+    inverted,
+    load_point,
+    non_convex,
     snapped,
 )
+
 # the tangent's eigenvalues, rates and linear response (its tolerances re-exported: callers read
 # them from here; its switches TANGENT_MULTIGRID, EIG_PENCIL and ONE_BLAS_THREAD are set there)
 from .tangent import EIG_MAXITER, EIG_TOL, TangentModes  # noqa: F401
@@ -246,7 +257,7 @@ class ParentPath:
                 "rates": np.stack([self.rates[a] for a in loads]), "linear": self.linear, "active": self.active, "straight": np.array(self.straight)}
 
     @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> "ParentPath":
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> ParentPath:
         """The inverse of :meth:`arrays`."""
         loads = [float(x) for x in a["loads"][1:]]
         return cls(float(a["loads"][0]), dict(zip(loads, a["states"])), dict(zip(loads, a["rates"])), a["linear"], a["active"].astype(bool),

@@ -9,7 +9,8 @@ paper study's block from the full domain, the initial-shape study's one-hour ful
 
 from __future__ import annotations
 
-from typing import Any, Callable, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 from .rules import removal_count
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import dataclasses
 import hashlib
 import itertools
 import json
@@ -45,9 +44,10 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -247,8 +247,8 @@ def run_point(config_text: str, folder: str) -> dict[str, Any]:
     result: what a Dask worker is given."""
     from voxel.config import load_text
 
-    from .faults import exit_status
     from .driver import run_in_folder
+    from .faults import exit_status
 
     folder_p = Path(folder)
     folder_p.mkdir(parents=True, exist_ok=True)
@@ -311,7 +311,9 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
         row["error"] = str(state.get("stop_reason", ""))
     cert = folder / "certificate.json"
     if cert.exists():
-        from .certify import Certificate  # here: the summary of a sweep without certificates needs no solver
+        from .certify import (
+            Certificate,  # here: the summary of a sweep without certificates needs no solver
+        )
 
         try:
             row["margin"] = float(Certificate.load(cert).margin)

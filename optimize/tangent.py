@@ -30,12 +30,13 @@ from typing import Any
 import numpy as np
 import scipy.sparse.linalg as sla
 
+from voxel.backend import AssembledTangent, SharedPreconditioner, TangentProducts
+from voxel.model import VoxelModel
+
 from numerics.eigen import lowest_eigenpairs, start_block
 from numerics.precondition import THIN, Preconditioner
 from numerics.stiffness import StiffnessOperator, hex8_stiffness
 from numerics.threads import one_blas_thread
-from voxel.backend import AssembledTangent, SharedPreconditioner, TangentProducts
-from voxel.model import VoxelModel
 
 from .criteria import load_point
 

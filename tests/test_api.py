@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from optimize import api
 from voxel.box import Box, BoxError
 from voxel.config import ConfigError, from_tables, load
+
+from optimize import api
 
 ROOT = Path(__file__).resolve().parents[1]
 

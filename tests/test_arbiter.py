@@ -5,10 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from validation.arbiter import _quarter_weights, arbiter, coarsen_energies, observed_rate, refine_loads, refine_model, refine_supports
-from validation.cantilever import B, L_LIN, timoshenko_tip
 from voxel import STEEL
 from voxel.problems import cantilever, corner_block, pad_weights
+
+from validation.arbiter import (
+    _quarter_weights,
+    arbiter,
+    coarsen_energies,
+    observed_rate,
+    refine_loads,
+    refine_model,
+    refine_supports,
+)
+from validation.cantilever import L_LIN, B, timoshenko_tip
 
 
 def test_supports_refine_as_the_builder_at_half_the_voxel():

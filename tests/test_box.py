@@ -8,12 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fem_reference import LinearFEMBackend
-from optimize.cli import main
 from voxel import DESIGN, io
 from voxel.config import ConfigError, dumps, load, load_text
 from voxel.problems import arch, cantilever, clamped_beam, corner_block
-from voxel.stl import mesh_volume, read_stl, voxelize, write_stl
+from voxel.stl import read_stl, voxelize, write_stl
+
+from fem_reference import LinearFEMBackend
+
+from optimize.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples" / "box"

@@ -6,9 +6,19 @@ from pathlib import Path
 
 import pytest
 
-from optimize.stability import min_stretch
-from validation.cases import CASE1, CASE2, MIN_STRETCH, choose_pad, model_text, pad_region, pad_stretch
 from voxel.config import load_text
+
+from optimize.stability import min_stretch
+
+from validation.cases import (
+    CASE1,
+    CASE2,
+    MIN_STRETCH,
+    choose_pad,
+    model_text,
+    pad_region,
+    pad_stretch,
+)
 
 
 def test_the_cases_are_the_papers_ratios() -> None:
@@ -79,9 +89,11 @@ def test_a_3d_runs_designs_read_back_from_its_vtu_fields(tmp_path: Path) -> None
     files are written at the target; the field of every step)."""
     import numpy as np
 
-    from optimize.driver import run_in_folder
-    from validation.paper import _solid_of_step
     from voxel import io
+
+    from optimize.driver import run_in_folder
+
+    from validation.paper import _solid_of_step
 
     text = model_text("corner_block", 0.2, 4) + '[solver]\nbackend = "fem-linear"\nload_factor = 1.0\n[optimizer]\nvolume_ratio = 0.3\nremoval_rate = 0.2\nca_rate = 0.05\nsteps = 2\nstop_on_repeat = false\n'
     run = run_in_folder(load_text(text, "<t>"), tmp_path / "run", None, ["test"])

@@ -9,16 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optimize import backend_from_config, rules
-from optimize import runfolder as rf
-from optimize import stops
-from optimize.driver import CAIESO, run_in_folder, same_run
 from voxel import DESIGN, io
 from voxel.config import load_text
 from voxel.topology import parts
 
-from .conftest import cli, kill_and_resume
+from optimize import backend_from_config, rules, stops
+from optimize import runfolder as rf
+from optimize.driver import CAIESO, run_in_folder, same_run
 
+from .conftest import cli, kill_and_resume
 
 #: The demo beam with CA-IESO steps after the target, so runs go through every phase.
 CFG = """

@@ -9,17 +9,17 @@ Euler's load, an arch past its limit), which must still fail, where the full jud
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import pytest
 
-from hmps import HMPSBackend
-from optimize import driver, stability
-from optimize.stability import ParentPath, judge_path
-from voxel import io
 from voxel.config import load_text
 from voxel.problems import arch
+
+from hmps import HMPSBackend
+
+from optimize import driver, stability
+from optimize.stability import ParentPath, judge_path
 
 from .test_stability import COLUMN, LARGE, small_design, small_failure  # noqa: F401  (fixtures)
 

@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optimize import runfolder
-from optimize.cli import main
 from voxel import io
 from voxel.model import FIXED_SOLID
+
+from optimize import runfolder
+from optimize.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = """[model]
@@ -447,6 +448,7 @@ def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
 
 def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     from hmps import HMPSDivergence
+
     from validation import cli as vcli
     from validation import report
 
@@ -474,5 +476,5 @@ def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(tmp_path: Path, mo
     old = signal.getsignal(signal.SIGTERM)
     assert vcli.main(["topology", "--scale", "half-3d", "-o", out]) == 128 + signal.SIGTERM
     err = capsys.readouterr().err
-    assert f"stopped by SIGTERM" in err and f"continue with: hmps-validate topology --scale half-3d -o {out} --resume" in err
+    assert "stopped by SIGTERM" in err and f"continue with: hmps-validate topology --scale half-3d -o {out} --resume" in err
     assert signal.getsignal(signal.SIGTERM) is old  # handlers restored

@@ -10,20 +10,36 @@ import scipy.sparse.linalg
 from skfem import Basis, ElementHex1, ElementVector, asm
 from skfem.models.elasticity import linear_elasticity
 
-from fem_reference import FEMError, LinearFEMBackend, TotalLagrangianBackend, buckled_limit_load, limit_load
-from fem_reference.assembly import assemble_free, dofs_of, element_stiffness, lu_factor, negative_pivots, nested_dissection
-from fem_reference.linear import auto_solver
-from fem_reference.kernels import reference_gradients, tl_elements
-from fem_reference.mesh import voxel_mesh
-from fem_reference.total_lagrangian import TLSystem, weak_form_residual, weak_form_tangent
-from optimize import get_backend
-from optimize.stability import min_jacobian
 from voxel import DESIGN, STEEL, VoxelModel
 from voxel.model import mirror_field
 from voxel.problems import cantilever, clamped_beam, corner_block
 
-from .conftest import model_from_solid
+from fem_reference import (
+    FEMError,
+    LinearFEMBackend,
+    TotalLagrangianBackend,
+    buckled_limit_load,
+    limit_load,
+)
+from fem_reference.assembly import (
+    assemble_free,
+    dofs_of,
+    element_stiffness,
+    lu_factor,
+    negative_pivots,
+    nested_dissection,
+)
+from fem_reference.kernels import reference_gradients, tl_elements
+from fem_reference.linear import auto_solver
+from fem_reference.mesh import voxel_mesh
+from fem_reference.total_lagrangian import TLSystem, weak_form_residual, weak_form_tangent
+
+from optimize import get_backend
+from optimize.stability import min_jacobian
+
 from validation.cantilever import timoshenko_tip, tip
+
+from .conftest import model_from_solid
 
 L0 = 1e-3
 

@@ -29,7 +29,7 @@ MAX_LINE = 100
 SECTION_REF = re.compile(r"§\s?(\d+(?:\.\d+)*)")
 HEADING = re.compile(r"^#{2,6}\s+(\d+(?:\.\d+)*)\.?\s", re.M)
 EQUATION = re.compile(r"^\*\*\((\d+)\.(\d+)\)\*\*(.*)$", re.M)
-DOTTED = re.compile(r"(?:%s)(?:\.[A-Za-z_]\w*)+" % "|".join(PACKAGES))
+DOTTED = re.compile(r"(?:{})(?:\.[A-Za-z_]\w*)+".format("|".join(PACKAGES)))
 
 
 def _skipped(folder: str) -> bool:

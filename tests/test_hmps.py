@@ -7,11 +7,14 @@ import logging
 import numpy as np
 import pytest
 
-from hmps import HMPSBackend, HMPSDivergence, HMPSParams, LatticeError, build_lattice, stencil
-from optimize import get_backend
-from validation.cantilever import timoshenko_tip, tip
 from voxel import DESIGN, FIXED_SOLID, STEEL, VoxelModel
 from voxel.problems import cantilever, clamped_beam
+
+from hmps import HMPSBackend, HMPSDivergence, HMPSParams, LatticeError, build_lattice, stencil
+
+from optimize import get_backend
+
+from validation.cantilever import timoshenko_tip, tip
 
 from .conftest import model_from_solid
 

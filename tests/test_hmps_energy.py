@@ -13,10 +13,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from voxel import VoxelModel
+
+from numerics.stiffness import dofs_of
+
 from hmps import HMPSBackend
 from hmps.removal import particle_energies
-from numerics.stiffness import dofs_of
-from voxel import VoxelModel
 
 from .conftest import model_from_solid
 

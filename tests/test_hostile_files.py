@@ -32,8 +32,9 @@ import subprocess
 import sys
 import zipfile
 import zlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import meshio
 import numpy as np
@@ -41,10 +42,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from voxel import io
+from voxel.config import load_demo
+
 from optimize import runfolder
 from optimize import sweep as sw
-from voxel import io, untrusted
-from voxel.config import load_demo
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = load_demo().build_model()  # the built-in demo beam, 46 x 15 x 2: what `show` and `run` use without a config
@@ -86,6 +88,7 @@ def case(tmp_path: Path) -> Path:
 def cli(argv: list[str], cwd: Path, entry: str = "hmps-topopt") -> tuple[int, str, str]:
     """Run a command in this process: (exit status, stdout, stderr)."""
     from optimize.cli import main as topopt
+
     from validation.cli import main as validate
 
     out, err = pyio.StringIO(), pyio.StringIO()
@@ -571,11 +574,13 @@ def test_size_cases_are_refused_under_a_memory_cap(case: Path, name: str) -> Non
 
 # -- damaged copies of valid files, every reader -------------------------------------------------
 def _readers(tmp: Path, finished: Path) -> dict[str, tuple[bytes, Callable[[Path], Any]]]:
-    from optimize.certify import Certificate
-    from validation.report import load_results
     from voxel import initial
     from voxel.config import load
     from voxel.stl import read_stl
+
+    from optimize.certify import Certificate
+
+    from validation.report import load_results
 
     d = io.save_design(tmp / "d.npz", DEMO, step=1)
     v = demo_vtu(tmp / "v.vtu")

@@ -10,14 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optimize import rules
-from optimize.driver import _settings
 from voxel import io
 from voxel.config import ConfigError, dumps, load, load_text
 from voxel.initial import StartError, check_start, read_start
 from voxel.model import DESIGN, FIXED_SOLID, mirror_field
 from voxel.shapes import BLOCK_SHAPES
 from voxel.topology import parts
+
+from optimize import rules
+from optimize.driver import _settings
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = '[model]\nproblem = "corner_block"\nscale = {scale}\nload_width = {width}\n'

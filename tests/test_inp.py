@@ -10,7 +10,7 @@ import meshio
 import numpy as np
 import pytest
 
-from voxel.config import load, load_text
+from voxel.config import load
 from voxel.inp import NUMBER_WIDTH, InpError, deck, number, write_inp
 
 from .conftest import cli

@@ -7,11 +7,13 @@ import pytest
 import scipy.sparse
 import scipy.sparse.linalg
 
-from hmps import HMPSBackend
+from voxel.problems import clamped_beam, corner_block
+
 from numerics import multigrid
 from numerics.multigrid import VoxelMultigrid, _coarse_fixed, _stencil_matrix, _stored_stencil
-from voxel.problems import clamped_beam, corner_block
 from numerics.stiffness import dofs_of, stiffness_free
+
+from hmps import HMPSBackend
 
 from .conftest import model_from_solid
 
@@ -123,8 +125,9 @@ def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_
 
 
 def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.random.Generator) -> None:
-    from hmps.preconditioning import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
     from voxel.problems import cantilever
+
+    from hmps.preconditioning import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
 
     beam = clamped_beam(scale=0.5)
     assert auto_precondition(beam) == "gmg"  # solid plate-like: 0.55 s against the LU's 3.05 s (full beam)
@@ -175,6 +178,7 @@ def test_the_amg_hierarchy_does_not_depend_on_the_global_random_state() -> None:
     # numerics.stiffness.amg_hierarchy (unseeded, two identical 3D runs differed by 3e-9), and
     # the global generator left as it was found
     from voxel.problems import corner_block
+
     from numerics.stiffness import amg_hierarchy, dofs_of, rigid_body_modes, stiffness_free
 
     m = corner_block(scale=0.2)

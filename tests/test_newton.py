@@ -7,14 +7,18 @@ import logging
 import numpy as np
 import pytest
 
-from fem_reference.assembly import assemble_free, element_stiffness
-from hmps import HMPSBackend
-from hmps.newton import MAX_NEGATIVE, newton_krylov
-from optimize.stability import judge_path, load_point
 from voxel import STEEL
 from voxel.problems import arch, cantilever, clamped_beam
+
 from numerics.precondition import Preconditioner
 from numerics.stiffness import dofs_of, hex8_diagonal, hex8_stiffness, stiffness_free
+
+from hmps import HMPSBackend
+from hmps.newton import MAX_NEGATIVE, newton_krylov
+
+from fem_reference.assembly import assemble_free, element_stiffness
+
+from optimize.stability import judge_path, load_point
 
 from .conftest import model_from_solid
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import pytest
 
+from voxel import Backend, Response
+
 import optimize.registry as registry
 from optimize import BackendError, get_backend
-from voxel import Backend, Response
 
 
 class _Fake:

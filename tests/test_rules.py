@@ -9,11 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from optimize import rules
 from voxel import DESIGN, FIXED_SOLID
 from voxel.model import AXES, mirror_field
 from voxel.problems import clamped_beam, corner_block
 from voxel.topology import parts
+
+from optimize import rules
 
 
 def brute_force_filter(alpha: np.ndarray, r_b: float) -> np.ndarray:

@@ -2,22 +2,34 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from fem_reference import TotalLagrangianBackend, imperfect_model, limit_load
-from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
-from hmps import HMPSBackend
-from optimize import runfolder as rf, tangent
-from optimize.driver import design_hash, run_in_folder
-from optimize.stability import RAMP, TangentModes, hidden_snap, hmps_snap_factor, judge_path, min_jacobian, min_stretch
 from voxel import io
 from voxel.config import load_text
 from voxel.model import mirror_field
 from voxel.problems import arch, cantilever
+
+from hmps import HMPSBackend
+
+from fem_reference import TotalLagrangianBackend, imperfect_model, limit_load
+from fem_reference.assembly import assemble_free, dofs_of, element_stiffness
+
+from optimize import runfolder as rf
+from optimize import tangent
+from optimize.driver import design_hash, run_in_folder
+from optimize.stability import (
+    RAMP,
+    TangentModes,
+    hidden_snap,
+    hmps_snap_factor,
+    judge_path,
+    min_jacobian,
+    min_stretch,
+)
 
 from .conftest import cli, kill_and_resume
 

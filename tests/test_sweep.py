@@ -332,6 +332,7 @@ def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: 
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import initial_shapes_sweep as iss
+
     from validation.initial_shapes import folder_of, initial_shapes_study
 
     study = initial_shapes_study("smoke", tmp_path / "study")

@@ -16,13 +16,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from optimize import rules
-from optimize.driver import CAIESO
 from voxel import DESIGN, FIXED_SOLID
 from voxel.config import load_text
 from voxel.model import AXES, mirror_field
 from voxel.response import Response
 from voxel.topology import parts
+
+from optimize import rules
+from optimize.driver import CAIESO
 
 CASES = {
     # 3D, two mirror planes of a square plan; the load pad on the top face

@@ -37,9 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from fem_reference import LinearFEMBackend
 from voxel import untrusted
 from voxel.model import VoxelModel
+
+from fem_reference import LinearFEMBackend
 
 log = logging.getLogger(__name__)
 

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_reference import LinearFEMBackend, TotalLagrangianBackend
 from voxel.config import load_text
 from voxel.inp import write_inp
-from voxel.model import VoxelModel
-from voxel.model import STEEL
+from voxel.model import STEEL, VoxelModel
 from voxel.registry import build_model
+
+from fem_reference import LinearFEMBackend, TotalLagrangianBackend
 
 from .checks import StudyResult, at_most, info
 

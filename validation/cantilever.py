@@ -13,10 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_reference import LinearFEMBackend, TotalLagrangianBackend
-from hmps import HMPSBackend
 from voxel import STEEL
 from voxel.problems import cantilever
+
+from hmps import HMPSBackend
+
+from fem_reference import LinearFEMBackend, TotalLagrangianBackend
 
 from .checks import StudyResult, at_least, info, rel
 from .elastica import MATTIASSON, elastica

@@ -31,12 +31,12 @@ from typing import Any
 import numpy as np
 import scipy.ndimage
 
-from optimize.driver import run_in_folder
-from optimize.stability import PathVerdict, judge_path, min_jacobian, min_stretch
-from voxel import untrusted
-from voxel import io
+from voxel import io, untrusted
 from voxel.config import load_text
 from voxel.model import VoxelModel, voxels_touching
+
+from optimize.driver import run_in_folder
+from optimize.stability import PathVerdict, judge_path, min_jacobian, min_stretch
 
 log = logging.getLogger(__name__)
 

@@ -93,7 +93,7 @@ class StudyResult:
     text: list[str] = field(default_factory=list)  # markdown lines the report prints after the checks (tables)
 
     @classmethod
-    def from_record(cls, rec: dict[str, Any]) -> "StudyResult":
+    def from_record(cls, rec: dict[str, Any]) -> StudyResult:
         """Rebuild a study from its ``results.json`` entry."""
         keys = ("study", "quantity", "ours", "reference", "tolerance", "kind", "why")
         nan = lambda v: math.nan if v is None else v  # noqa: E731 (results.json writes NaN as null)

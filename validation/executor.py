@@ -28,9 +28,10 @@ gives it in the wave (:func:`validation.cases.small_design` with ``ahead``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

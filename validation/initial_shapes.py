@@ -45,14 +45,24 @@ from typing import Any
 
 import numpy as np
 
-from optimize.driver import CAIESO, design_hash, run_in_folder
-from optimize.stops import budget_stopped, from_full_budget, within
-from voxel import untrusted
-from voxel import io
+from voxel import io, untrusted
 from voxel.config import load_text
 from voxel.model import DESIGN, VoxelModel
 
-from .cases import CA_RUN, MIN_STRETCH, RATE, VOLUME, block_load_scale, choose_pad, failure_load, model_text, small_design_of
+from optimize.driver import CAIESO, design_hash, run_in_folder
+from optimize.stops import budget_stopped, from_full_budget, within
+
+from .cases import (
+    CA_RUN,
+    MIN_STRETCH,
+    RATE,
+    VOLUME,
+    block_load_scale,
+    choose_pad,
+    failure_load,
+    model_text,
+    small_design_of,
+)
 from .checks import StudyResult, at_least, certified_run, info
 from .topology import design_iou
 

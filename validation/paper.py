@@ -54,17 +54,33 @@ from typing import Any
 
 import numpy as np
 
-from optimize import runfolder as rf
-from optimize.driver import CAIESO, run_in_folder
-from optimize.stops import from_full_budget
-from voxel import untrusted
-from voxel import io
+from voxel import io, untrusted
 from voxel.config import load_text
 from voxel.model import VoxelModel
 
+from optimize import runfolder as rf
+from optimize.driver import CAIESO, run_in_folder
+from optimize.stops import from_full_budget
+
 from . import protocol
-from .cases import (CASE1, CASE2, PAPER_CASE1, PAPER_CASE2, PAPER_SMALL_SNAP, MIN_STRETCH, SMALL, VOLUME, block_load_scale, case_text, choose_pad, failure_load, model_text, pad_stretch, small_design_job,
-                    small_design_of)
+from .cases import (
+    CASE1,
+    CASE2,
+    MIN_STRETCH,
+    PAPER_CASE1,
+    PAPER_CASE2,
+    PAPER_SMALL_SNAP,
+    SMALL,
+    VOLUME,
+    block_load_scale,
+    case_text,
+    choose_pad,
+    failure_load,
+    model_text,
+    pad_stretch,
+    small_design_job,
+    small_design_of,
+)
 from .checks import StudyResult, at_least, at_most, certified_run, info
 from .executor import CallJob, PendingRun, RunJob
 from .snapthrough import compare
@@ -375,6 +391,7 @@ def _deformed(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
     from matplotlib.collections import PolyCollection
 
     from hmps import HMPSBackend
+
     from optimize.pictures import plt, save_png
 
     fig, axes = plt.subplots(len(runs), 2, figsize=(10, 2.2 * len(runs)), squeeze=False)
@@ -426,6 +443,7 @@ def _deformed3d(designs: dict[str, tuple[VoxelModel, float]], path: Path) -> Pat
     """Each 3D design and its HMPS equilibrium at its load (the paper's Fig. 11): the voxel
     centres seen from the front, undeformed and displaced at true scale, coloured by depth."""
     from hmps import HMPSBackend
+
     from optimize.pictures import plt, save_png
 
     fig, axes = plt.subplots(len(designs), 2, figsize=(9, 3.6 * len(designs)), squeeze=False)

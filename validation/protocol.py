@@ -26,8 +26,9 @@ import logging
 import time
 from typing import Any
 
-from optimize.stability import judge_path, load_point, min_jacobian, snapped
 from voxel.model import VoxelModel
+
+from optimize.stability import judge_path, load_point, min_jacobian, snapped
 
 from .cases import PAPER_SMALL_SNAP
 
@@ -174,7 +175,7 @@ def table(acc: dict[str, Any]) -> list[str]:
     lines = [f"| way of analysing the small design | fails at | / paper's {ref:.5g}x |", "|---|---|---|"]
     for k, s in acc["summary"].items():
         f = s["failure"]
-        lines.append(f"| {k} | {'none up to %.5gx' % (2 * acc['ladder'][-1]) if f is None else '%.5gx' % f} | {'-' if f is None else '%.3f' % s['over_paper']}{' (near)' if s['near'] else ''} |")
+        lines.append(f"| {k} | {'none up to ' + format(2 * acc['ladder'][-1], '.5g') + 'x' if f is None else format(f, '.5g') + 'x'} | {'-' if f is None else format(s['over_paper'], '.3f')}{' (near)' if s['near'] else ''} |")
     cols = [("(a)", acc["a_paper"])] + ([("(e)", acc["e_paper_uniform"])] if "e_paper_uniform" in acc else [])
     lines += ["", "The paper's protocol on the ladder (each load at once, from rest; *jump*: the load point jumped against the rungs below):", "",
               "| load factor | " + " | ".join(f"{c} converged | steps | load point [mm] | min det F" for c, _ in cols) + " |",

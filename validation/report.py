@@ -7,8 +7,9 @@ import os
 import platform
 import re
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from voxel import io, untrusted
 
@@ -79,7 +80,7 @@ def run_studies(names: list[str], scale: str, out: Path, progress: Callable[[str
             progress(f"running {name} ...")
             ahead = executor is not None and name in PLANS
             if ahead:
-                executor.run_plan(lambda: PLANS[name](scale, out))
+                executor.run_plan(lambda name=name: PLANS[name](scale, out))
             r = study(scale, out, resume or ahead)
             r.scale, r.date = scale, _now()
             results.append(r)

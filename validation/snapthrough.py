@@ -23,15 +23,16 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from fem_reference import buckled_limit_load, imperfect_model
-from optimize.stability import JUMP, REMOTE, SOFT, SnapResult, hmps_snap_factor, load_point  # noqa: F401 (re-exported)
 from voxel.model import VoxelModel
 from voxel.problems import arch
+
+from fem_reference import buckled_limit_load, imperfect_model
+
+from optimize.stability import JUMP, REMOTE, SOFT, SnapResult, hmps_snap_factor, load_point  # noqa: F401 (re-exported)
 
 from .checks import StudyResult, info, rel
 

@@ -24,12 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_reference import LinearFEMBackend
-from optimize.driver import run_in_folder
-from optimize.registry import backend_from_config
-from optimize.pictures import THIN
 from voxel import DESIGN, io
 from voxel.config import Config, load_text
+
+from fem_reference import LinearFEMBackend
+
+from optimize.driver import run_in_folder
+from optimize.pictures import THIN
+from optimize.registry import backend_from_config
 
 from .arbiter import cached_arbiter
 from .checks import StudyResult, at_least, at_most, info, rel

@@ -49,7 +49,17 @@ from typing import Any
 
 import numpy as np
 
-from .model import AXES, DESIGN, FIXED_SOLID, FIXED_VOID, Material, VoxelModel, mirror_field, node_counts, voxels_touching
+from .model import (
+    AXES,
+    DESIGN,
+    FIXED_SOLID,
+    FIXED_VOID,
+    Material,
+    VoxelModel,
+    mirror_field,
+    node_counts,
+    voxels_touching,
+)
 from .problems import pad_weights
 from .spec import toml_value
 
@@ -661,23 +671,23 @@ class Box(_Domain):
 
     entries: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
-    def _with(self, key: str, values: dict[str, Any]) -> "Box":
+    def _with(self, key: str, values: dict[str, Any]) -> Box:
         return dataclasses.replace(self, entries=self.entries + ((key, tuple(values.items())),))
 
-    def support(self, *, fix: str = "xyz", fixed_solid: bool = False, **region: Any) -> "Box":
+    def support(self, *, fix: str = "xyz", fixed_solid: bool = False, **region: Any) -> Box:
         """A support: ``fix`` components held on one region (``voxels``, ``box``, ``nodes``,
         ``face`` or ``point``, as ``[[model.support]]``)."""
         return self._with("support", region | {"fix": fix, "fixed_solid": fixed_solid})
 
-    def load(self, *, force: tuple[float, float, float], spread: str = "tent", pad: bool = True, **region: Any) -> "Box":
+    def load(self, *, force: tuple[float, float, float], spread: str = "tent", pad: bool = True, **region: Any) -> Box:
         """A load: ``force`` [N] in total at load factor 1 on one region (as ``[[model.load]]``)."""
         return self._with("load", region | {"force": list(force), "spread": spread, "pad": pad})
 
-    def void(self, *, passive: bool = True, **region: Any) -> "Box":
+    def void(self, *, passive: bool = True, **region: Any) -> Box:
         """A region that is never material (``passive = False``: starts void), as ``[[model.void]]``."""
         return self._with("void", region | {"passive": passive})
 
-    def solid(self, *, passive: bool = True, **region: Any) -> "Box":
+    def solid(self, *, passive: bool = True, **region: Any) -> Box:
         """A region that is always material (``passive = False``: starts solid), as ``[[model.solid]]``."""
         return self._with("solid", region | {"passive": passive})
 

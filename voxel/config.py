@@ -27,11 +27,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .model import Material, VoxelModel
 from . import initial
+from .model import Material, VoxelModel
 from .registry import PROBLEMS, Problem
 from .spec import allowed, build, known_keys, param, spec_of, table_lines, toml_value
-
 
 #: Largest configuration (and sweep) file read [bytes]: the tool's own are 1-4 kB; a sweep file
 #: listing 1 000 points is ~100 kB.  1 MiB refuses a device or a stray binary before parsing it.
@@ -221,7 +220,7 @@ class Config:
         """The registered problem of ``[model] problem``."""
         return PROBLEMS[self.model.problem]
 
-    def read_start(self, model: VoxelModel, label: str = "") -> "initial.Start | None":
+    def read_start(self, model: VoxelModel, label: str = "") -> initial.Start | None:
         """The run's start (``[optimizer] initial``) read and checked against ``model``; None for
         the full domain.  ``label``: what an error names as the start's origin (``--from D``),
         instead of this file's ``[optimizer] initial``.

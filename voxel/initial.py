@@ -31,7 +31,16 @@ from typing import Any
 import numpy as np
 import scipy.ndimage
 
-from .model import DESIGN, FIXED_SOLID, FIXED_VOID, AXES, VoxelModel, mirror_field, node_counts, voxels_touching
+from .model import (
+    AXES,
+    DESIGN,
+    FIXED_SOLID,
+    FIXED_VOID,
+    VoxelModel,
+    mirror_field,
+    node_counts,
+    voxels_touching,
+)
 
 log = logging.getLogger(__name__)
 

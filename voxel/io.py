@@ -13,9 +13,10 @@ import math
 import os
 import tempfile
 import xml.sax.saxutils as saxutils
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import meshio
 import numpy as np

@@ -298,11 +298,11 @@ class VoxelModel:
             raise ValueError(f"loads are not symmetric about the {axis_name} mid-plane, but symmetry lists {axis_name!r}")
 
     # -- copies -----------------------------------------------------------------------
-    def with_solid(self, solid: np.ndarray) -> "VoxelModel":
+    def with_solid(self, solid: np.ndarray) -> VoxelModel:
         """Return a validated copy with another solid mask (shape (nx, ny, nz), bool)."""
         return dataclasses.replace(self, solid=solid)
 
-    def replace(self, **changes: Any) -> "VoxelModel":
+    def replace(self, **changes: Any) -> VoxelModel:
         """Return a validated copy with the given fields changed."""
         return dataclasses.replace(self, **changes)
 

@@ -9,8 +9,9 @@ keyword parameters each); the user's own box is :mod:`voxel.box`'s hooks.  :mod:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +19,8 @@ from . import box
 from . import problems as pm
 from .model import STEEL, Material, VoxelModel
 from .shapes import BLOCK_SHAPES
-from .spec import build as build_params, known_keys, table_lines
+from .spec import build as build_params
+from .spec import known_keys, table_lines
 
 
 @dataclass(frozen=True)

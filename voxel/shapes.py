@@ -24,7 +24,7 @@ rules are written in the model's own voxel counts, so a shape is the same sketch
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -40,9 +40,10 @@ import tomllib
 import warnings
 import zipfile
 import zlib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -578,7 +579,7 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
         else:
             raise FileRefused(path, f"not a VTU file: a DataArray of format {fmt!r}")
 
-        def decoded(start: int, n: int) -> bytes:
+        def decoded(start: int, n: int, stream: bytes = stream, raw_stream: bool = raw_stream) -> bytes:
             """``n`` bytes of the stream from byte ``start`` of its header (base64: the header and the
             blocks are encoded apart, as VTK and meshio write them; ``start`` is 0 or the header's end)."""
             if raw_stream:
