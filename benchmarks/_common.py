@@ -24,7 +24,12 @@ def machine() -> dict:
                     break
     except OSError:
         pass
-    return {"date": datetime.date.today().isoformat(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
+    return {
+        "date": datetime.date.today().isoformat(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+    }
 
 
 def timed(fn: Callable[[], object], repeats: int, inner: int = 1) -> dict:
@@ -45,7 +50,8 @@ def timed(fn: Callable[[], object], repeats: int, inner: int = 1) -> dict:
 
 
 def emit(rows: list[dict], as_json: bool) -> None:
-    """Finish a benchmark: the records as JSON (with the machine), or the machine line after a table."""
+    """Finish a benchmark: the records as JSON (with the machine), or the machine line after a
+    table."""
     if as_json:
         json.dump({"machine": machine(), "results": rows}, sys.stdout, indent=1)
         print()

@@ -5,7 +5,8 @@
 2. ``--finite``: CA-IESO from the hmps small-deformation design at 18 000x, lambda =
    lambda_CA = 0.01, 112 steps, with ``hmps``.
 
-    python benchmarks/caieso.py [--finite] [--out runs/bench] [--backends fem-linear,hmps,hmps:newton]
+    python benchmarks/caieso.py [--finite] [--out runs/bench] [--backends
+    fem-linear,hmps,hmps:newton]
 
 ``hmps:RELAXATION`` runs the HMPS backend with that ``[solver.hmps] relaxation``.
 """
@@ -31,7 +32,16 @@ def run(cfg, out: Path, initial=None) -> dict:  # noqa: ANN001
     t = time.perf_counter()
     opt = run_in_folder(cfg, out, initial, sys.argv)
     wall = time.perf_counter() - t
-    return {"run": str(out), "backend": cfg.solver.backend, "load_factor": cfg.solver.load_factor, "steps": opt.step, "wall_s": wall, "times": opt.times, "best": opt.best, "stop": opt.stop_reason}
+    return {
+        "run": str(out),
+        "backend": cfg.solver.backend,
+        "load_factor": cfg.solver.load_factor,
+        "steps": opt.step,
+        "wall_s": wall,
+        "times": opt.times,
+        "best": opt.best,
+        "stop": opt.stop_reason,
+    }
 
 
 def main() -> int:
@@ -46,16 +56,26 @@ def main() -> int:
         backend, _, relax = spec.partition(":")
         solver = dataclasses.replace(base.solver, backend=backend)
         if relax:
-            solver = dataclasses.replace(solver, hmps=dataclasses.replace(solver.hmps, relaxation=relax))
+            solver = dataclasses.replace(
+                solver, hmps=dataclasses.replace(solver.hmps, relaxation=relax)
+            )
         cfg = dataclasses.replace(base, solver=solver)
         print(f"small deformation, {spec}", flush=True)
-        results.append(run(cfg, Path(args.out) / f"small-{spec.replace(':', '-')}") | {"spec": spec})
+        results.append(
+            run(cfg, Path(args.out) / f"small-{spec.replace(':', '-')}") | {"spec": spec}
+        )
         print(json.dumps(results[-1]), flush=True)
     if args.finite:
         start = io.load_design(Path(args.out) / "small-hmps" / "best.npz").solid
         # the paper ran 112 steps whatever repeated: stop_on_repeat off
-        opt = dataclasses.replace(base.optimizer, removal_rate=0.01, ca_rate=0.01, steps=112, stop_on_repeat=False)
-        cfg = dataclasses.replace(base, solver=dataclasses.replace(base.solver, backend="hmps", load_factor=18000.0), optimizer=opt)
+        opt = dataclasses.replace(
+            base.optimizer, removal_rate=0.01, ca_rate=0.01, steps=112, stop_on_repeat=False
+        )
+        cfg = dataclasses.replace(
+            base,
+            solver=dataclasses.replace(base.solver, backend="hmps", load_factor=18000.0),
+            optimizer=opt,
+        )
         print("finite deformation 18 000x, hmps, 112 CA-IESO steps", flush=True)
         results.append(run(cfg, Path(args.out) / "finite-hmps", initial=start))
         print(json.dumps(results[-1]), flush=True)

@@ -1,4 +1,5 @@
-"""How much two one-thread processes slow each other on this machine (issue 27's throughput ceiling).
+"""How much two one-thread processes slow each other on this machine (issue 27's throughput
+ceiling).
 
 Run by hand, on a quiet machine (nothing else running):
 
@@ -61,8 +62,22 @@ print(time.perf_counter() - t0)
 
 def _run(kind: str, copies: int) -> list[float]:
     """Seconds of ``copies`` processes of ``kind`` started together (each its own timing)."""
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
-    procs = [subprocess.Popen([sys.executable, "-c", KERNEL, kind, str(WORK[kind])], stdout=subprocess.PIPE, text=True, env=env) for _ in range(copies)]
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        OPENBLAS_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
+        NUMBA_NUM_THREADS="1",
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", KERNEL, kind, str(WORK[kind])],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for _ in range(copies)
+    ]
     return [float(p.communicate()[0]) for p in procs]
 
 
@@ -79,9 +94,17 @@ def main() -> None:
         for _ in range(args.repeat):  # interleaved, so that a drift of the host's load hits both
             alone += _run(kind, 1)
             paired += _run(kind, 2)
-        a, b = min(alone), sorted(paired)[len(paired) // 2]  # the lone run's best; the pairs' median
+        a, b = (
+            min(alone),
+            sorted(paired)[len(paired) // 2],
+        )  # the lone run's best; the pairs' median
         speed = a / b
-        out["kernels"][kind] = {"alone_s": alone, "paired_s": paired, "speed": speed, "ceiling": 2 * speed}
+        out["kernels"][kind] = {
+            "alone_s": alone,
+            "paired_s": paired,
+            "speed": speed,
+            "ceiling": 2 * speed,
+        }
         print(f"| {kind} | {a:.2f} | {b:.2f} | {speed:.3f} | {2 * speed:.2f}x |")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

@@ -42,8 +42,13 @@ HERE = Path(__file__).parent
 
 
 def main() -> int:
-    design = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "eigen_start" / "half_block_case2_step56.npz"
-    alpha = 7500.0  # the run's load factor: Case 2's 30 000x x 0.5^2 (validation.cases.block_load_scale)
+    design = (
+        Path(sys.argv[1])
+        if len(sys.argv) > 1
+        else HERE / "eigen_start" / "half_block_case2_step56.npz"
+    )
+    # the run's load factor: Case 2's 30 000x x 0.5^2 (validation.cases.block_load_scale)
+    alpha = 7500.0
     cfg = load_text(case_text("corner_block", 0.5, 4, alpha, 50), "<half block, case 2>")
     model = cfg.build_model()
     m = model.with_solid(io.load_design(design, model).solid)
@@ -51,9 +56,17 @@ def main() -> int:
     extra = stability.ramp_solver(b)
     extra["fallback"] = False
     modes = stability.TangentModes(m, b)
-    print(f"# {machine()}: {design.name}, fill {m.design_solid_count / m.design_count:.4f}, at {1.02 * alpha:g}x")
+    print(
+        f"# {machine()}: {design.name}, fill {m.design_solid_count / m.design_count:.4f}, at "
+        f"{1.02 * alpha:g}x"
+    )
     u_lin = modes.linear_response(stability.PROBE * alpha)
-    r = b.solve(m, load_factor=0.5 * alpha, initial=stability._start(m, u_lin * (0.5 / stability.PROBE), 0.5 * alpha), **extra)
+    r = b.solve(
+        m,
+        load_factor=0.5 * alpha,
+        initial=stability._start(m, u_lin * (0.5 / stability.PROBE), 0.5 * alpha),
+        **extra,
+    )
     below = 0.5 * alpha
     for f in (0.8, 1.0, 1.02):
         a = f * alpha
@@ -68,7 +81,10 @@ def main() -> int:
     print(f"(K_t, K_0): four modes from a random start: {np.round(vals, 5)}")
     n0 = modes.products
     ref, _ = modes.lowest(r.u, None)
-    print(f"(K_t, K_ref): one mode from a random start: {ref[0]:.5f} ({modes.products - n0} tangent products)")
+    print(
+        f"(K_t, K_ref): one mode from a random start: {ref[0]:.5f} ({modes.products - n0} tangent "
+        "products)"
+    )
     A = modes._operator(r.u)
     missed = {"K0": 0, "reference": 0}
     for j in range(1, 4):
@@ -77,13 +93,26 @@ def main() -> int:
         n1 = modes.products
         alt, _ = modes.lowest(r.u, vecs[:, j], k=1, pencil="reference")
         n2 = modes.products
-        X = np.column_stack([start_block(modes.n, 1, np.random.default_rng(0), vecs[:, j]), np.random.default_rng(1).standard_normal(modes.n)])
-        two, _ = lowest_eigenpairs(A, modes.K0s, X, modes._precondition(), stability.EIG_TOL, stability.EIG_MAXITER)
-        print(f"started from the higher mode at {vals[j]:.5f}: (K_t, K_0) one mode {one[0]:.5f} ({n1 - n0} products), with a random second column "
-              f"{np.round(two, 5)}; (K_t, K_ref) {alt[0]:.5f} ({n2 - n1} products)")
+        X = np.column_stack(
+            [
+                start_block(modes.n, 1, np.random.default_rng(0), vecs[:, j]),
+                np.random.default_rng(1).standard_normal(modes.n),
+            ]
+        )
+        two, _ = lowest_eigenpairs(
+            A, modes.K0s, X, modes._precondition(), stability.EIG_TOL, stability.EIG_MAXITER
+        )
+        print(
+            f"started from the higher mode at {vals[j]:.5f}: (K_t, K_0) one mode {one[0]:.5f} "
+            f"({n1 - n0} products), with a random second column "
+            f"{np.round(two, 5)}; (K_t, K_ref) {alt[0]:.5f} ({n2 - n1} products)"
+        )
         missed["K0"] += int(one[0] > 0.0 > vals[0])
         missed["reference"] += int(alt[0] > 0.0 > vals[0])
-    print(f"higher-mode starts that miss the negative eigenvalue {vals[0]:.5f}: (K_t, K_0) {missed['K0']} of 3, (K_t, K_ref) {missed['reference']} of 3")
+    print(
+        f"higher-mode starts that miss the negative eigenvalue {vals[0]:.5f}: (K_t, K_0) "
+        f"{missed['K0']} of 3, (K_t, K_ref) {missed['reference']} of 3"
+    )
     return 0
 
 

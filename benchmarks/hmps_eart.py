@@ -26,7 +26,9 @@ def ratio(depth: int, e_art: float, aspect: int = 5) -> float:
     m = cantilever(aspect * depth, depth, depth)
     r = HMPSBackend(E_art_ratio=e_art, tol=1e-7).solve(m)
     l0 = m.l0
-    return tip(m, r.u) / timoshenko_tip(aspect * depth * l0, depth * l0, depth * l0, 1.0, STEEL.E, STEEL.nu)
+    return tip(m, r.u) / timoshenko_tip(
+        aspect * depth * l0, depth * l0, depth * l0, 1.0, STEEL.E, STEEL.nu
+    )
 
 
 def main() -> int:
@@ -41,7 +43,10 @@ def main() -> int:
     for ea in ratios:
         vals = [ratio(d, ea) for d in depths]
         err = sum(abs(v - 1.0) for v in vals) / len(vals)
-        print(f"| {ea:g} | " + " | ".join(f"{v:.3f}" for v in vals) + f" | {100 * err:.1f} % |", flush=True)
+        print(
+            f"| {ea:g} | " + " | ".join(f"{v:.3f}" for v in vals) + f" | {100 * err:.1f} % |",
+            flush=True,
+        )
     print(machine())
     return 0
 

@@ -31,19 +31,29 @@ def remove_lowest(model, energy: np.ndarray, fraction: float):  # noqa: ANN001, 
     removal by the optimiser's own rules (whole orbits, ties by voxel index)."""
     orbits = rules.orbit_labels(model.shape, model.symmetry)
     values = rules.symmetrize(energy, model.symmetry)
-    solid, _ = rules.remove_lowest(values, model.solid, model.kind, int(round(fraction * model.design_count)), orbits)
+    solid, _ = rules.remove_lowest(
+        values, model.solid, model.kind, int(round(fraction * model.design_count)), orbits
+    )
     return model.with_solid(solid)
 
 
 def solve(backend, model, alpha, initial=None) -> dict:  # noqa: ANN001
     t = time.perf_counter()
     r = backend.solve(model, load_factor=alpha, initial=initial)
-    return {"steps": r.info["steps"], "seconds": time.perf_counter() - t, "compliance": r.compliance, "converged": r.converged, "response": r}
+    return {
+        "steps": r.info["steps"],
+        "seconds": time.perf_counter() - t,
+        "compliance": r.compliance,
+        "converged": r.converged,
+        "response": r,
+    }
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--block", action="store_true", help="also solve the full corner block (280k particles)")
+    p.add_argument(
+        "--block", action="store_true", help="also solve the full corner block (280k particles)"
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     backend = HMPSBackend()
@@ -76,19 +86,35 @@ def main() -> int:
         if not args.json:
             r = rows[-1]
             print(
-                f"beam x{alpha:g}: cold {r['cold_steps']} steps {r['cold_seconds']:.2f} s, C = {r['compliance']:.6g} J "
-                f"({100 * r['rel_diff']:+.3f} % vs {r['reference']:.6g}); after removing {r['removed_voxels']} voxels: "
-                f"cold {r['reduced_cold_steps']} steps {r['reduced_cold_seconds']:.2f} s, warm {r['reduced_warm_steps']} steps "
-                f"{r['reduced_warm_seconds']:.2f} s = {100 * r['warm_over_cold']:.0f} % of cold (C {100 * r['warm_vs_cold_compliance']:+.4f} %)",
+                f"beam x{alpha:g}: cold {r['cold_steps']} steps {r['cold_seconds']:.2f} s, C = "
+                f"{r['compliance']:.6g} J "
+                f"({100 * r['rel_diff']:+.3f} % vs {r['reference']:.6g}); after removing "
+                f"{r['removed_voxels']} voxels: "
+                f"cold {r['reduced_cold_steps']} steps {r['reduced_cold_seconds']:.2f} s, warm "
+                f"{r['reduced_warm_steps']} steps "
+                f"{r['reduced_warm_seconds']:.2f} s = {100 * r['warm_over_cold']:.0f} % of cold "
+                f"(C {100 * r['warm_vs_cold_compliance']:+.4f} %)",
                 flush=True,
             )
     if args.block:
         block = corner_block()
         b = HMPSBackend()
         res = solve(b, block, 1.0)
-        rows.append({"case": "corner_block()", "load_factor": 1.0, "cold_steps": res["steps"], "cold_seconds": res["seconds"], "compliance": res["compliance"], "converged": res["converged"]})
+        rows.append(
+            {
+                "case": "corner_block()",
+                "load_factor": 1.0,
+                "cold_steps": res["steps"],
+                "cold_seconds": res["seconds"],
+                "compliance": res["compliance"],
+                "converged": res["converged"],
+            }
+        )
         if not args.json:
-            print(f"corner block x1: {res['steps']} steps, {res['seconds']:.1f} s, C = {res['compliance']:.6g} J, converged {res['converged']}")
+            print(
+                f"corner block x1: {res['steps']} steps, {res['seconds']:.1f} s, C = "
+                f"{res['compliance']:.6g} J, converged {res['converged']}"
+            )
     for r in rows:
         r.pop("response", None)
     emit(rows, args.json)

@@ -23,7 +23,8 @@ fastest (the VM's noise is +-20 % run to run; the ratios are of the same round's
   along an IESO sequence (8 % removals by energy, 1x): the full beam (LU) and the half block
   (AMG), the measurement behind ``precondition = "auto"``.
 
-    python benchmarks/hmps_solvers.py [--block] [--sizes] [--reference] [--warm] [--sequence] [--lu] [--repeat k] [--threads 2] [--json]
+    python benchmarks/hmps_solvers.py [--block] [--sizes] [--reference] [--warm] [--sequence] [--lu]
+    [--repeat k] [--threads 2] [--json]
 """
 
 from __future__ import annotations
@@ -40,17 +41,32 @@ from voxel.problems import clamped_beam, corner_block
 from hmps import HMPSBackend
 
 
-def run(case: str, model, alpha: float, solver: str, tol: float, threads: int, precondition: str = "gmg") -> dict:  # noqa: ANN001
-    b = HMPSBackend(relaxation=solver, tol=tol, threads=threads, precondition=precondition)  # a fresh backend: nothing cached
+def run(
+    case: str, model, alpha: float, solver: str, tol: float, threads: int, precondition: str = "gmg"
+) -> dict:  # noqa: ANN001
+    b = HMPSBackend(
+        relaxation=solver, tol=tol, threads=threads, precondition=precondition
+    )  # a fresh backend: nothing cached
     t = time.perf_counter()
     r = b.solve(model, load_factor=alpha)
     s = time.perf_counter() - t
     i = r.info
     return {
-        "case": case, "load_factor": alpha, "solver": solver, "precondition": i.get("precondition", "") if solver == "newton" else "", "tol": tol, "seconds": s,
-        "iterations": i.get("newton_iterations", i["steps"]), "force_evaluations": i.get("force_evaluations", i["steps"]),
-        "krylov_iterations": i.get("krylov_iterations"), "compliance": r.compliance, "converged": r.converged,
-        "residual": i["residual"], "setup_s": i.get("precondition_s"), "fallback": i.get("fallback", ""), "threads": threads,
+        "case": case,
+        "load_factor": alpha,
+        "solver": solver,
+        "precondition": i.get("precondition", "") if solver == "newton" else "",
+        "tol": tol,
+        "seconds": s,
+        "iterations": i.get("newton_iterations", i["steps"]),
+        "force_evaluations": i.get("force_evaluations", i["steps"]),
+        "krylov_iterations": i.get("krylov_iterations"),
+        "compliance": r.compliance,
+        "converged": r.converged,
+        "residual": i["residual"],
+        "setup_s": i.get("precondition_s"),
+        "fallback": i.get("fallback", ""),
+        "threads": threads,
     }
 
 
@@ -74,18 +90,34 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
             # a solve whose residual falls geometrically needs ln(tol/r0)/ln(tol) of a cold
             # solve's iterations from a start at residual r0 (cold starts at 1): the floor of
             # warm/cold without any set-up
-            rec = cold | {"case": "clamped_beam() - 5 %", "warm_seconds": tw, "warm_over_cold": tw / cold["seconds"],
-                          "warm_compliance": warm.compliance, "warm_force_evaluations": warm.info.get("force_evaluations", warm.info["steps"]),
-                          "warm_krylov_iterations": warm.info.get("krylov_iterations"), "warm_initial_residual": r0,
-                          "iteration_floor": math.log(1e-4 / r0) / math.log(1e-4) if r0 > 0 else math.nan}
+            rec = cold | {
+                "case": "clamped_beam() - 5 %",
+                "warm_seconds": tw,
+                "warm_over_cold": tw / cold["seconds"],
+                "warm_compliance": warm.compliance,
+                "warm_force_evaluations": warm.info.get("force_evaluations", warm.info["steps"]),
+                "warm_krylov_iterations": warm.info.get("krylov_iterations"),
+                "warm_initial_residual": r0,
+                "iteration_floor": math.log(1e-4 / r0) / math.log(1e-4) if r0 > 0 else math.nan,
+            }
             if solver == "fire":
                 fire_cold = cold["seconds"]
             else:
                 rec["warm_over_cold_fire"] = tw / fire_cold
             rows.append(rec)
             if not quiet:
-                extra = f", initial residual {r0:.2e} (iteration floor {rec['iteration_floor']:.2f}), {tw / fire_cold:.2f} of a cold FIRE solve" if solver == "newton" else ""
-                print(f"5 % removed x{alpha:g} {solver}: cold {cold['seconds']:.2f} s, warm {tw:.2f} s = {tw / cold['seconds']:.2f} of cold (C {warm.compliance / cold['compliance'] - 1:+.1e}){extra}", flush=True)
+                extra = (
+                    f", initial residual {r0:.2e} (iteration floor {rec['iteration_floor']:.2f}), "
+                    f"{tw / fire_cold:.2f} of a cold FIRE solve"
+                    if solver == "newton"
+                    else ""
+                )
+                print(
+                    f"5 % removed x{alpha:g} {solver}: cold {cold['seconds']:.2f} s, warm "
+                    f"{tw:.2f} s = {tw / cold['seconds']:.2f} of cold (C "
+                    f"{warm.compliance / cold['compliance'] - 1:+.1e}){extra}",
+                    flush=True,
+                )
     loads = [1800.0 * k for k in range(1, 11)]
     fire_cold = run("clamped_beam()", beam, 18000.0, "fire", 1e-4, threads)["seconds"]
     for solver in ("fire", "newton"):
@@ -93,10 +125,23 @@ def warm_cases(threads: int, quiet: bool) -> list[dict]:
         t = time.perf_counter()
         path = b.solve_path(beam, loads)
         tp = time.perf_counter() - t
-        rows.append({"case": "clamped_beam() path 0-18000x, 10 increments", "load_factor": 18000.0, "solver": solver, "seconds": tp,
-                     "over_two_cold_fire": tp / (2 * fire_cold), "compliance": path[-1].compliance, "converged": all(r.converged for r in path)})
+        rows.append(
+            {
+                "case": "clamped_beam() path 0-18000x, 10 increments",
+                "load_factor": 18000.0,
+                "solver": solver,
+                "seconds": tp,
+                "over_two_cold_fire": tp / (2 * fire_cold),
+                "compliance": path[-1].compliance,
+                "converged": all(r.converged for r in path),
+            }
+        )
         if not quiet:
-            print(f"load path, 10 increments, {solver}: {tp:.2f} s = {tp / (2 * fire_cold):.2f} x two cold FIRE solves ({fire_cold:.2f} s each)", flush=True)
+            print(
+                f"load path, 10 increments, {solver}: {tp:.2f} s = {tp / (2 * fire_cold):.2f} x "
+                f"two cold FIRE solves ({fire_cold:.2f} s each)",
+                flush=True,
+            )
     return rows
 
 
@@ -106,37 +151,74 @@ def sequence_cases(threads: int, quiet: bool, steps: int = 10) -> list[dict]:
     from hmps_solve import remove_lowest
 
     rows = []
-    for name, model, other in (("clamped_beam()", clamped_beam(), "lu"), ("corner_block(scale=0.5)", corner_block(scale=0.5), "amg")):
+    for name, model, other in (
+        ("clamped_beam()", clamped_beam(), "lu"),
+        ("corner_block(scale=0.5)", corner_block(scale=0.5), "amg"),
+    ):
         m = model
         for _ in range(steps):
             fill = float(m.solid.mean())
-            recs = {pc: run(f"{name} fill {fill:.3f}", m, 1.0, "newton", 1e-4, threads, pc) for pc in ("gmg", other)}
+            recs = {
+                pc: run(f"{name} fill {fill:.3f}", m, 1.0, "newton", 1e-4, threads, pc)
+                for pc in ("gmg", other)
+            }
             recs["fire"] = run(f"{name} fill {fill:.3f}", m, 1.0, "fire", 1e-4, threads)
             for rec in recs.values():
                 rows.append(rec | {"fill": fill})
             if not quiet:
-                print(f"{name} fill {fill:.3f}: gmg {recs['gmg']['seconds']:.2f} s ({recs['gmg']['krylov_iterations']} CG), "
-                      f"{other} {recs[other]['seconds']:.2f} s ({recs[other]['krylov_iterations']} CG), FIRE {recs['fire']['seconds']:.2f} s ({recs['fire']['iterations']} steps)", flush=True)
-            energy = HMPSBackend(relaxation="newton", threads=threads).solve(m, load_factor=1.0).element_energy
+                print(
+                    f"{name} fill {fill:.3f}: gmg {recs['gmg']['seconds']:.2f} s "
+                    f"({recs['gmg']['krylov_iterations']} CG), "
+                    f"{other} {recs[other]['seconds']:.2f} s ({recs[other]['krylov_iterations']} "
+                    f"CG), FIRE {recs['fire']['seconds']:.2f} s ({recs['fire']['iterations']} "
+                    "steps)",
+                    flush=True,
+                )
+            energy = (
+                HMPSBackend(relaxation="newton", threads=threads)
+                .solve(m, load_factor=1.0)
+                .element_energy
+            )
             m = remove_lowest(m, energy, 0.08)
     return rows
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--block", action="store_true", help="also the full corner block (280k particles)")
+    p.add_argument(
+        "--block", action="store_true", help="also the full corner block (280k particles)"
+    )
     p.add_argument("--sizes", action="store_true", help="the clamped beam at scale 0.5, 1, 2 (1x)")
     p.add_argument("--reference", action="store_true", help="the beam cases at residual 1e-8 too")
-    p.add_argument("--warm", action="store_true", help="warm re-solves after a 5 % removal and the 10-increment load path")
-    p.add_argument("--sequence", action="store_true", help="Newton's preconditioners along an IESO sequence of 8 %% removals (beam: gmg / lu, half block: gmg / amg)")
-    p.add_argument("--lu", action="store_true", help="also Newton with K_0^-1 by sparse LU / AMG (the preconditioner before the multigrid)")
-    p.add_argument("--repeat", type=int, default=1, help="rounds per case; each solver's fastest is kept")
+    p.add_argument(
+        "--warm",
+        action="store_true",
+        help="warm re-solves after a 5 % removal and the 10-increment load path",
+    )
+    p.add_argument(
+        "--sequence",
+        action="store_true",
+        help=(
+            "Newton's preconditioners along an IESO sequence of 8 %% removals (beam: gmg / lu, "
+            "half block: gmg / amg)"
+        ),
+    )
+    p.add_argument(
+        "--lu",
+        action="store_true",
+        help="also Newton with K_0^-1 by sparse LU / AMG (the preconditioner before the multigrid)",
+    )
+    p.add_argument(
+        "--repeat", type=int, default=1, help="rounds per case; each solver's fastest is kept"
+    )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     for solver in ("fire", "newton"):  # compile outside the timings
         HMPSBackend(relaxation=solver, threads=args.threads).solve(clamped_beam(scale=0.25))
-    HMPSBackend(relaxation="newton", threads=args.threads, precondition="gmg").solve(clamped_beam(scale=0.5))
+    HMPSBackend(relaxation="newton", threads=args.threads, precondition="gmg").solve(
+        clamped_beam(scale=0.5)
+    )
     cases = [("clamped_beam()", clamped_beam(), a) for a in (1.0, 18000.0)]
     if args.block:
         block = corner_block()
@@ -149,7 +231,9 @@ def main() -> int:
         best: dict[tuple[str, str], dict] = {}
         for _ in range(max(1, args.repeat)):
             for solver, pc in solvers:
-                kind = pc if pc != "auto-k0" else ("lu" if min(model.shape) <= 4 else "amg")  # Preconditioner's own rule
+                kind = (
+                    pc if pc != "auto-k0" else ("lu" if min(model.shape) <= 4 else "amg")
+                )  # Preconditioner's own rule
                 rec = run(case, model, alpha, solver, 1e-4, args.threads, kind)
                 if (solver, pc) not in best or rec["seconds"] < best[(solver, pc)]["seconds"]:
                     best[(solver, pc)] = rec
@@ -158,14 +242,24 @@ def main() -> int:
             rec = best[key] | {"fire_over_this": fire["seconds"] / best[key]["seconds"]}
             rows.append(rec)
             if not args.json:
-                print(f"{case} x{alpha:g} {rec['solver']} {rec['precondition']}: {rec['seconds']:.2f} s (FIRE / this {rec['fire_over_this']:.2f}), {rec['iterations']} iterations, "
-                      f"{rec['krylov_iterations']} CG, {rec['force_evaluations']} force passes, C = {rec['compliance']:.8g} J", flush=True)
+                print(
+                    f"{case} x{alpha:g} {rec['solver']} {rec['precondition']}: "
+                    f"{rec['seconds']:.2f} s (FIRE / this {rec['fire_over_this']:.2f}), "
+                    f"{rec['iterations']} iterations, "
+                    f"{rec['krylov_iterations']} CG, {rec['force_evaluations']} force passes, C = "
+                    f"{rec['compliance']:.8g} J",
+                    flush=True,
+                )
         if args.reference and case.startswith("clamped_beam()"):
             for solver in ("fire", "newton"):
                 rec = run(case, model, alpha, solver, 1e-8, args.threads)
                 rows.append(rec)
                 if not args.json:
-                    print(f"  {solver} at 1e-8: C = {rec['compliance']:.10g} J ({rec['seconds']:.1f} s)", flush=True)
+                    print(
+                        f"  {solver} at 1e-8: C = {rec['compliance']:.10g} J "
+                        f"({rec['seconds']:.1f} s)",
+                        flush=True,
+                    )
     if args.warm:
         rows += warm_cases(args.threads, args.json)
     if args.sequence:

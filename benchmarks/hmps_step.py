@@ -31,13 +31,26 @@ def bench(case: str, threads: int, viscosity: bool, repeats: int) -> dict:
     lat = backend.lattice(model)
     arr = backend.state(lat, 1.0)
     rng = np.random.default_rng(0)
-    arr.set_particle_u(lat, rng.standard_normal((lat.n_particles, 3)) * 1e-6 * model.l0)  # a strained state
+    arr.set_particle_u(
+        lat, rng.standard_normal((lat.n_particles, 3)) * 1e-6 * model.l0
+    )  # a strained state
     visc = 0.02 * 2 * 3 / (lat.lam_mps * lat.n0) if viscosity else 0.0
     dt = backend.time_step(model)
 
     def step() -> None:
         backend.forces(lat, arr, visc)
-        K.integrate(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.f, arr.minv, arr.u, arr.v, 1e-3 * dt, 0.9, 0.0)
+        K.integrate(
+            lat.chunk_i,
+            lat.chunk_len,
+            lat.chunk_g,
+            arr.f,
+            arr.minv,
+            arr.u,
+            arr.v,
+            1e-3 * dt,
+            0.9,
+            0.0,
+        )
 
     numba.set_num_threads(threads)
     t = timed(step, repeats=repeats, inner=5)
@@ -58,7 +71,9 @@ def main() -> int:
     p.add_argument("--json", action="store_true", help="print JSON records instead of a table")
     p.add_argument("--cases", default="beam,block")
     p.add_argument("--repeats", type=int, default=40)
-    p.add_argument("--viscosity", action="store_true", help="also time the step with the MPS viscosity")
+    p.add_argument(
+        "--viscosity", action="store_true", help="also time the step with the MPS viscosity"
+    )
     args = p.parse_args()
     rows = []
     for case in args.cases.split(","):
@@ -68,8 +83,10 @@ def main() -> int:
                 if not args.json:
                     r = rows[-1]
                     print(
-                        f"{r['case']:<16} {r['particles']:>7} particles  {threads} thread(s)  visc={visc!s:<5} "
-                        f"{r['particle_steps_per_s'] / 1e6:6.1f} M/s (p10)  {r['particle_steps_per_s_median'] / 1e6:6.1f} M/s (median)",
+                        f"{r['case']:<16} {r['particles']:>7} particles  {threads} thread(s)  "
+                        f"visc={visc!s:<5} "
+                        f"{r['particle_steps_per_s'] / 1e6:6.1f} M/s (p10)  "
+                        f"{r['particle_steps_per_s_median'] / 1e6:6.1f} M/s (median)",
                         flush=True,
                     )
     emit(rows, args.json)

@@ -99,7 +99,9 @@ def gradient_weights(lat, kind: str, blend: float = 0.0) -> tuple[np.ndarray, di
     np.add.at(A, i, w[:, None, None] * d[:, :, None] * d[:, None, :])
     info = {}
     if kind == "blend":
-        full = np.einsum("k,ka,kb->ab", lat.wk, lat.offsets.astype(float), lat.offsets.astype(float))
+        full = np.einsum(
+            "k,ka,kb->ab", lat.wk, lat.offsets.astype(float), lat.offsets.astype(float)
+        )
         A = A + blend * (full - A)
     Ainv = np.linalg.inv(A)
     g = np.einsum("nab,nb->na", Ainv[i], w[:, None] * d)
@@ -114,15 +116,26 @@ def gradient_weights(lat, kind: str, blend: float = 0.0) -> tuple[np.ndarray, di
         g2 = np.einsum("nab,nb->na", Minv[i][:, :3, :], w[:, None] * p)
         use = ok[i]
         g[use] = g2[use]
-        info = {"lsq2_particles": int(ok.sum()), "lsq1_fallback": int((~ok).sum()), "changed": int((np.abs(g2 - np.einsum("nab,nb->na", Ainv[i], w[:, None] * d)).max(axis=1)[use] > 1e-12).sum())}
+        info = {
+            "lsq2_particles": int(ok.sum()),
+            "lsq1_fallback": int((~ok).sum()),
+            "changed": int(
+                (
+                    np.abs(g2 - np.einsum("nab,nb->na", Ainv[i], w[:, None] * d)).max(axis=1)[use]
+                    > 1e-12
+                ).sum()
+            ),
+        }
     return g / lat.model.l0, info
 
 
 class LinearHMPS:
     """The linearised HMPS energy with per-bond gradient weights, matrix-free.
 
-    ``U = sum_i V_i (mu eps:eps + lam/2 tr(eps)^2) + sum_i c V_i sum_k w_k |du_k - H1_i r0_k|^2 / 2``,
-    ``eps = sym H_i``, ``H_i = sum_k du_k (x) g_ik``, ``H1_i`` today's gradient (``U_art``'s), ``c = 3
+    ``U = sum_i V_i (mu eps:eps + lam/2 tr(eps)^2) + sum_i c V_i sum_k w_k |du_k - H1_i r0_k|^2 /
+    2``,
+    ``eps = sym H_i``, ``H_i = sum_k du_k (x) g_ik``, ``H1_i`` today's gradient (``U_art``'s), ``c =
+    3
     E_art / S`` (docs/formulation.md §2, linearised)."""
 
     def __init__(self, lat, g: np.ndarray, E_art_ratio: float) -> None:  # noqa: ANN001
@@ -135,8 +148,13 @@ class LinearHMPS:
         rows = np.arange(3 * nb)
         bi = np.repeat(self.i, 3) * 3 + np.tile(np.arange(3), nb)
         bj = np.repeat(self.j, 3) * 3 + np.tile(np.arange(3), nb)
-        self.Dop = scipy.sparse.csr_matrix((np.r_[np.ones(3 * nb), -np.ones(3 * nb)], (np.r_[rows, rows], np.r_[bj, bi])), shape=(3 * nb, 3 * N))
-        self.gather = scipy.sparse.csr_matrix((np.ones(nb), (self.i, np.arange(nb))), shape=(N, nb))  # per-bond sums onto particles
+        self.Dop = scipy.sparse.csr_matrix(
+            (np.r_[np.ones(3 * nb), -np.ones(3 * nb)], (np.r_[rows, rows], np.r_[bj, bi])),
+            shape=(3 * nb, 3 * N),
+        )
+        self.gather = scipy.sparse.csr_matrix(
+            (np.ones(nb), (self.i, np.arange(nb))), shape=(N, nb)
+        )  # per-bond sums onto particles
         self.g = g
         self.g1 = gradient_weights(lat, "lsq1")[0]
         mat = lat.model.material
@@ -235,8 +253,17 @@ def solve(m: VoxelModel, op: LinearHMPS) -> tuple[float, np.ndarray, dict]:
     nx, ny, nz = m.shape
     share = np.zeros(m.shape)
     for dx, dy, dz in CORNERS:
-        share += nodes[dx: dx + nx, dy: dy + ny, dz: dz + nz]
-    return C, share * m.solid, {"cg_iterations": its[0], "cg_residual": rel, "solve_s": time.perf_counter() - t, "U": float(pe.sum())}
+        share += nodes[dx : dx + nx, dy : dy + ny, dz : dz + nz]
+    return (
+        C,
+        share * m.solid,
+        {
+            "cg_iterations": its[0],
+            "cg_residual": rel,
+            "solve_s": time.perf_counter() - t,
+            "U": float(pe.sum()),
+        },
+    )
 
 
 def check_against_backend(m: VoxelModel, lat, op: LinearHMPS, E_art: float, seed: int = 0) -> float:  # noqa: ANN001
@@ -250,7 +277,9 @@ def check_against_backend(m: VoxelModel, lat, op: LinearHMPS, E_art: float, seed
     ref = mv(v)
     full = np.zeros(m.node_shape + (3,)).reshape(-1)
     full[entries] = v
-    vp = full.reshape(m.node_shape + (3,))[lat.node[:, 0], lat.node[:, 1], lat.node[:, 2]].reshape(-1)
+    vp = full.reshape(m.node_shape + (3,))[lat.node[:, 0], lat.node[:, 1], lat.node[:, 2]].reshape(
+        -1
+    )
     mine = op.matvec(vp).reshape(-1, 3)
     back = np.zeros(m.node_shape + (3,))
     back[lat.node[:, 0], lat.node[:, 1], lat.node[:, 2]] = mine
@@ -270,10 +299,23 @@ def min_condition(lat) -> float:  # noqa: ANN001
 
 def run_case(name: str, earts: list[float], blends: list[float], work: Path) -> dict:
     m = case_model(name, work)
-    arb = cached_arbiter(m, (1, 2, 3, 4) if name != "quarter-beam" else (1, 2, 4), work / f"arbiter-{name}-k{'-'.join(map(str, (1, 2, 3, 4)))}.npz")
+    arb = cached_arbiter(
+        m,
+        (1, 2, 3, 4) if name != "quarter-beam" else (1, 2, 4),
+        work / f"arbiter-{name}-k{'-'.join(map(str, (1, 2, 3, 4)))}.npz",
+    )
     lat = HMPSBackend().lattice(m)
-    out = {"case": name, "arbiter_C": arb.compliance_inf, "min_A_ratio": min_condition(lat), "candidates": {}}
-    print(f"\n## {name} ({m.shape}): arbiter C = {arb.compliance_inf:.6g} J; smallest A_i eigenvalue ratio {out['min_A_ratio']:.3g} (guard 1e-8)", flush=True)
+    out = {
+        "case": name,
+        "arbiter_C": arb.compliance_inf,
+        "min_A_ratio": min_condition(lat),
+        "candidates": {},
+    }
+    print(
+        f"\n## {name} ({m.shape}): arbiter C = {arb.compliance_inf:.6g} J; smallest A_i "
+        f"eigenvalue ratio {out['min_A_ratio']:.3g} (guard 1e-8)",
+        flush=True,
+    )
     kinds = [("lsq1", 0.0), ("lsq2", 0.0)] + [("blend", b) for b in blends]
     rows = {}
     for e in earts:
@@ -282,18 +324,34 @@ def run_case(name: str, earts: list[float], blends: list[float], work: Path) -> 
             op = LinearHMPS(lat, g, e)
             if kind == "lsq1":
                 out[f"tangent_check E_art {e:g}"] = check_against_backend(m, lat, op, e)
-                log.info("lsq1 against the backend's tangent: %.2e", out[f"tangent_check E_art {e:g}"])
+                log.info(
+                    "lsq1 against the backend's tangent: %.2e", out[f"tangent_check E_art {e:g}"]
+                )
             C, share, sinfo = solve(m, op)
             label = f"{kind}{f' {b:g}' if kind == 'blend' else ''} E_art {e:g}"
             c = compare(m, share, arb.energy_inf)
             c |= {"compliance_ratio": C / arb.compliance_inf, "C": C} | info | sinfo
             rows[label] = c
-            log.info("%s: C/arb %.4f (%d CG, %.1f s) %s", label, c["compliance_ratio"], sinfo["cg_iterations"], sinfo["solve_s"], info)
+            log.info(
+                "%s: C/arb %.4f (%d CG, %.1f s) %s",
+                label,
+                c["compliance_ratio"],
+                sinfo["cg_iterations"],
+                sinfo["solve_s"],
+                info,
+            )
     out["candidates"] = rows
-    print("| candidate | C / arbiter | sensitivity / arbiter: median (IQR) | IQR / median | layer medians: range / median | Spearman | first removal Jaccard |")
+    print(
+        "| candidate | C / arbiter | sensitivity / arbiter: median (IQR) | IQR / median | layer "
+        "medians: range / median | Spearman | first removal Jaccard |"
+    )
     print("|---|---|---|---|---|---|---|")
     for label, c in rows.items():
-        print(f"| {label} | {c['compliance_ratio']:.4f} | {c['median']:.4f} ({c['iqr'][0]:.3f}-{c['iqr'][1]:.3f}) | {c['spread']:.4f} | {c['layer_tilt']:.4f} | {c['spearman']:.4f} | {c['first_removal_jaccard']:.3f} |")
+        print(
+            f"| {label} | {c['compliance_ratio']:.4f} | {c['median']:.4f} "
+            f"({c['iqr'][0]:.3f}-{c['iqr'][1]:.3f}) | {c['spread']:.4f} | {c['layer_tilt']:.4f} | "
+            f"{c['spearman']:.4f} | {c['first_removal_jaccard']:.3f} |"
+        )
     return out
 
 

@@ -1,8 +1,10 @@
 """The initial-shape study (method 2) as a sweep of ``hmps-topopt sweep`` (issue 27, run by hand).
 
-    python benchmarks/initial_shapes_sweep.py --write-sweep benchmarks/initial_shapes_half.toml --scale half-3d --study DIR
+    python benchmarks/initial_shapes_sweep.py --write-sweep benchmarks/initial_shapes_half.toml
+    --scale half-3d --study DIR
     hmps-topopt sweep benchmarks/initial_shapes_half.toml -o SWEEP --workers 2
-    python benchmarks/initial_shapes_sweep.py --from-sweep SWEEP --sweep benchmarks/initial_shapes_half.toml [--against DIR]
+    python benchmarks/initial_shapes_sweep.py --from-sweep SWEEP --sweep
+    benchmarks/initial_shapes_half.toml [--against DIR]
 
 ``--write-sweep`` takes the study's set-up at ``--scale`` (``validation.initial_shapes.setup``:
 the load pad, the small-deformation design and its judged failure, from ``DIR/initial-shapes``
@@ -44,7 +46,8 @@ log = logging.getLogger("initial_shapes_sweep")
 
 
 def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
-    """Write the sweep file of the study's grid at ``scale`` and its base and small design beside it.
+    """Write the sweep file of the study's grid at ``scale`` and its base and small design beside
+    it.
 
     Parameters
     ----------
@@ -69,32 +72,74 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
     small = side / "small.npz"
     shutil.copyfile(base_dir / "block-pad" / f"small-pad{st['pad'].width}" / "best.npz", small)
     # the base: the study's configuration of its first pre-cut run, without the load and the start
-    first = job_of(st["scale"], st["pad"].width, st["loads"][0], st["steps"], STARTS[1], base_dir / "not-run", st["small"], st["rate"], st["budget_s"])  # only its config is used
+    first = job_of(
+        st["scale"],
+        st["pad"].width,
+        st["loads"][0],
+        st["steps"],
+        STARTS[1],
+        base_dir / "not-run",
+        st["small"],
+        st["rate"],
+        st["budget_s"],
+    )  # only its config is used
     text = dumps(first.config)
-    lines = [ln for ln in text.splitlines() if not ln.replace(" ", "").startswith(("initial=", "load_factor=", "stop_unreached=", "time_budget_s="))]
+    lines = [
+        ln
+        for ln in text.splitlines()
+        if not ln.replace(" ", "").startswith(
+            ("initial=", "load_factor=", "stop_unreached=", "time_budget_s=")
+        )
+    ]
     out = []
     for ln in lines:
         out.append(ln)
         if ln.strip() == "[optimizer]":
             out += ["stop_unreached = true", f"time_budget_s = {float(st['budget_s'] or 0.0)!r}"]
     (side / "base.toml").write_text("\n".join(out) + "\n")
-    # a point's path is read from its base configuration's folder (the side folder), not the sweep file's
-    points = [{"start": start, "load": alpha, "initial": "small.npz" if start == "small" else start,
-               "study_folder": str(folder_of(base_dir, start, alpha))} for alpha in st["loads"] for start in STARTS]
-    # longest first (the study's own runs' step and certificate times, where it has them), so that workers end together
+    # a point's path is read from its base configuration's folder (the side folder), not the sweep
+    # file's
+    points = [
+        {
+            "start": start,
+            "load": alpha,
+            "initial": "small.npz" if start == "small" else start,
+            "study_folder": str(folder_of(base_dir, start, alpha)),
+        }
+        for alpha in st["loads"]
+        for start in STARTS
+    ]
+    # longest first (the study's own runs' step and certificate times, where it has them), so that
+    # workers end together
     points.sort(key=lambda q: -_run_seconds(Path(q["study_folder"])))
-    head = ["# The initial-shape study (method 2, validation.initial_shapes) at scale " + scale + " as a sweep of hmps-topopt sweep;",
-            f"# written by: python benchmarks/initial_shapes_sweep.py --write-sweep {path} --scale {scale} --study {study}",
-            "#",
-            f"# The corner block at scale {st['scale']:g}, pad {st['pad'].width} x {st['pad'].width}; loads = the small design's judged failure",
-            f"# ({st['small_failure']['failure']!r}) x ({', '.join(f'{SMALL_RULE[k]:.3g}' for k in SCALES[scale]['which'])}) to 3 digits, as the study; four starts: the small design",
-            "# (copied beside this file) and the pre-cut models.  The study's by-code ends are the base's",
-            "# [optimizer] stop_unreached and time_budget_s.  The points are listed longest first (the",
-            "# study's runs' step and certificate times), so that the workers end together.", "",
-            f'base = "{side.name}/base.toml"', ""]
+    head = [
+        "# The initial-shape study (method 2, validation.initial_shapes) at scale "
+        + scale
+        + " as a sweep of hmps-topopt sweep;",
+        f"# written by: python benchmarks/initial_shapes_sweep.py --write-sweep {path} --scale "
+        f"{scale} --study {study}",
+        "#",
+        f"# The corner block at scale {st['scale']:g}, pad {st['pad'].width} x {st['pad'].width}; "
+        "loads = the small design's judged failure",
+        f"# ({st['small_failure']['failure']!r}) x "
+        f"({', '.join(f'{SMALL_RULE[k]:.3g}' for k in SCALES[scale]['which'])}) to 3 digits, as "
+        "the study; four starts: the small design",
+        "# (copied beside this file) and the pre-cut models.  The study's by-code ends are the "
+        "base's",
+        "# [optimizer] stop_unreached and time_budget_s.  The points are listed longest first (the",
+        "# study's runs' step and certificate times), so that the workers end together.",
+        "",
+        f'base = "{side.name}/base.toml"',
+        "",
+    ]
     body = []
     for q in points:
-        body += ["[[point]]", f'"solver.load_factor" = {q["load"]!r}', f'"optimizer.initial" = "{q["initial"]}"', ""]
+        body += [
+            "[[point]]",
+            f'"solver.load_factor" = {q["load"]!r}',
+            f'"optimizer.initial" = "{q["initial"]}"',
+            "",
+        ]
     path.write_text("\n".join(head + body))
     return points
 
@@ -104,7 +149,14 @@ def _run_seconds(folder: Path) -> float:
     certificate's (``certificate.json``); 0 without them.  The certificate counts: at full scale
     the small design's took 2 608 s after its 3 635 s of steps, the longest point by far."""
     path = folder / "history.csv"
-    steps = sum(float(r["analysis_s"]) + float(r["update_s"]) + float(r["output_s"]) for r in rf.read_history(path)) if path.exists() else 0.0
+    steps = (
+        sum(
+            float(r["analysis_s"]) + float(r["update_s"]) + float(r["output_s"])
+            for r in rf.read_history(path)
+        )
+        if path.exists()
+        else 0.0
+    )
     cert = folder / "certificate.json"
     try:
         seconds = Certificate.load(cert).seconds if cert.exists() else {}
@@ -123,11 +175,15 @@ def _reload(folder: Path):  # noqa: ANN202
     initial, _ = start_solid(cfg)
     if not same_run(cfg, folder, initial):
         return None
-    run = run_in_folder(cfg, folder, initial, ["initial_shapes_sweep"], resume=True)  # finished: reloaded, its certificate read back
+    run = run_in_folder(
+        cfg, folder, initial, ["initial_shapes_sweep"], resume=True
+    )  # finished: reloaded, its certificate read back
     return run if run.finished else None
 
 
-def from_sweep(out: Path, sweep_file: Path, against: Path | None = None, report: Path | None = None) -> str:
+def from_sweep(
+    out: Path, sweep_file: Path, against: Path | None = None, report: Path | None = None
+) -> str:
     """The study's Markdown table from a sweep folder (and, with ``against``, each point beside
     the study's own run of the same start and load; with ``report``, beside the committed
     report's data of that run, :func:`against_report`)."""
@@ -148,19 +204,36 @@ def from_sweep(out: Path, sweep_file: Path, against: Path | None = None, report:
         key = f"{start}@{alpha:.0f}"
         _certified(res, f"{start} at {alpha:.0f}x", run, alpha, key)
         if (folder / "initial.npz").exists():  # the start as the run read it (the study's column)
-            res.data[key]["start_design_voxels"] = int((io.load_design(folder / "initial.npz").solid & (run.model.kind == DESIGN)).sum())
+            res.data[key]["start_design_voxels"] = int(
+                (io.load_design(folder / "initial.npz").solid & (run.model.kind == DESIGN)).sum()
+            )
         if against is not None:
             theirs = folder_of(Path(against) / "initial-shapes", start, alpha)
             if (theirs / "best.npz").exists() and run.best is not None:
-                same = (io.load_design(theirs / "best.npz").solid == io.load_design(folder / "best.npz").solid).all()
+                same = (
+                    io.load_design(theirs / "best.npz").solid
+                    == io.load_design(folder / "best.npz").solid
+                ).all()
                 ckpt = _study_best(theirs)
-                lines.append(f"- {start} at {alpha:.0f}x: sweep best step {run.best['step']}, C {run.best['compliance']!r}; study's {ckpt}; "
-                             f"designs {'identical' if same else 'differ'}")
+                lines.append(
+                    f"- {start} at {alpha:.0f}x: sweep best step {run.best['step']}, C "
+                    f"{run.best['compliance']!r}; study's {ckpt}; "
+                    f"designs {'identical' if same else 'differ'}"
+                )
             else:
-                lines.append(f"- {start} at {alpha:.0f}x: the study's run {theirs} has no best design (sweep: {run.best and run.best['step']})")
+                lines.append(
+                    f"- {start} at {alpha:.0f}x: the study's run {theirs} has no best design "
+                    f"(sweep: {run.best and run.best['step']})"
+                )
     if report is not None:
-        small = next((Path(out) / "points" / p.name / "initial.npz" for p in sweep.points
-                      if str(p.values["optimizer.initial"]).endswith(".npz")), None)
+        small = next(
+            (
+                Path(out) / "points" / p.name / "initial.npz"
+                for p in sweep.points
+                if str(p.values["optimizer.initial"]).endswith(".npz")
+            ),
+            None,
+        )
         lines += against_report(res.data, Path(report), small)
     return "\n".join(table(res.data, loads) + ([""] + lines if lines else []))
 
@@ -170,8 +243,14 @@ def from_sweep(out: Path, sweep_file: Path, against: Path | None = None, report:
 #: study's runs to 5e-9 (the code and thread counts changed since those runs), so 1e-6 says
 #: "the same design's compliance" without asking for the same bits.
 REPORT_COLUMNS: tuple[tuple[str, float | None], ...] = (
-    ("steps", None), ("best_step", None), ("compliance", 1e-6), ("designs_at_target", None),
-    ("stable_at_target", None), ("margin_hmps", None), ("margin_fem", None))
+    ("steps", None),
+    ("best_step", None),
+    ("compliance", 1e-6),
+    ("designs_at_target", None),
+    ("stable_at_target", None),
+    ("margin_hmps", None),
+    ("margin_fem", None),
+)
 
 
 def against_report(data: dict, report: Path, small: Path | None = None) -> list[str]:
@@ -192,24 +271,42 @@ def against_report(data: dict, report: Path, small: Path | None = None) -> list[
     list of str
         Markdown lines: one per run, each column that differs named with both values.
     """
-    studies = [s for s in json.loads(Path(report).read_text())["studies"] if s["name"] == "initial-shapes"]
+    studies = [
+        s for s in json.loads(Path(report).read_text())["studies"] if s["name"] == "initial-shapes"
+    ]
     keys = [k for k in data if "@" in k and not k.startswith("iou@")]
     theirs = next((s for s in studies if all(k in s["data"] for k in keys)), None)
     if theirs is None:
         return [f"- {report}: no initial-shapes study with the runs {', '.join(keys)}"]
     td = theirs["data"]
-    lines = [f"- against the report {report} (its study of {theirs.get('date', '?')}, scale {theirs.get('scale', '?')}):"]
+    lines = [
+        f"- against the report {report} (its study of {theirs.get('date', '?')}, scale "
+        f"{theirs.get('scale', '?')}):"
+    ]
     if small is not None and small.exists():
         h = design_hash(io.load_design(small).solid)
-        lines.append(f"  - small design {h}: {'the same as' if h == td['small']['design'] else 'differs from'} the report's {td['small']['design']}")
+        lines.append(
+            f"  - small design {h}: "
+            f"{'the same as' if h == td['small']['design'] else 'differs from'} the report's "
+            f"{td['small']['design']}"
+        )
     for k in keys:
         diffs = []
         for col, rtol in REPORT_COLUMNS:
             a, b = data[k].get(col), td[k].get(col)
-            same = a == b if (rtol is None or a is None or b is None) else abs(a - b) <= rtol * abs(b)
+            same = (
+                a == b if (rtol is None or a is None or b is None) else abs(a - b) <= rtol * abs(b)
+            )
             if not same:
                 diffs.append(f"{col} {a!r} (report {b!r})")
-        lines.append(f"  - {k}: " + ("the same " + ", ".join(c for c, _ in REPORT_COLUMNS) if not diffs else "; ".join(diffs)))
+        lines.append(
+            f"  - {k}: "
+            + (
+                "the same " + ", ".join(c for c, _ in REPORT_COLUMNS)
+                if not diffs
+                else "; ".join(diffs)
+            )
+        )
     return lines
 
 
@@ -223,11 +320,25 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--write-sweep", type=Path, help="write the study's grid as this sweep file")
     p.add_argument("--scale", choices=sorted(SCALES), default="half-3d")
-    p.add_argument("--study", type=Path, help="the study's output folder (its set-up; with --against, its runs)")
-    p.add_argument("--from-sweep", type=Path, help="a sweep folder of the written file: print the study's table")
+    p.add_argument(
+        "--study",
+        type=Path,
+        help="the study's output folder (its set-up; with --against, its runs)",
+    )
+    p.add_argument(
+        "--from-sweep",
+        type=Path,
+        help="a sweep folder of the written file: print the study's table",
+    )
     p.add_argument("--sweep", type=Path, help="the sweep file --from-sweep reads")
-    p.add_argument("--against", type=Path, help="the study's output folder to compare each point with")
-    p.add_argument("--against-report", type=Path, help="a report's results.json: compare each point with its study's data")
+    p.add_argument(
+        "--against", type=Path, help="the study's output folder to compare each point with"
+    )
+    p.add_argument(
+        "--against-report",
+        type=Path,
+        help="a report's results.json: compare each point with its study's data",
+    )
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.write_sweep:

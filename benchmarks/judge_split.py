@@ -1,4 +1,5 @@
-"""One path judgement of a design, timed by its parts (issue 23: a full-block design at 10 000x <= 30 s).
+"""One path judgement of a design, timed by its parts (issue 23: a full-block design at 10 000x <=
+30 s).
 
 The design: a design file (``--design``, a ``best.npz`` of any scale of the same problem: a
 coarser one is refined voxel by voxel, each voxel becoming 2 x 2 x 2 at half scale), or the
@@ -7,7 +8,8 @@ the tangent set-up (``TangentModes``: the lattice and the K_0 preconditioner), t
 response, the static solves, the tangent rates, the eigenvalue solves.
 
     python benchmarks/judge_split.py [--problem corner_block] [--scale 1.0] [--load-width 4]
-        [--load-factor 10000] [--design runs/.../best.npz] [--from-scale 0.5] [--out runs/bench-judge]
+        [--load-factor 10000] [--design runs/.../best.npz] [--from-scale 0.5] [--out
+        runs/bench-judge]
         [--newton-pc auto|gmg|amg|lu] [--one-blas on|off] [--run DIR --steps 0,20,59]
 
 ``--run DIR --steps ...``: the designs of those steps of a run folder instead (refined as
@@ -40,7 +42,10 @@ from validation.cases import model_text, small_design
 def refine(solid: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     """A coarse design on a finer grid of ``shape``: each fine voxel takes the coarse voxel
     its centre falls in (nearest, mirror-symmetric when both grids are)."""
-    idx = [np.minimum(((np.arange(n) + 0.5) * c / n).astype(int), c - 1) for n, c in zip(shape, solid.shape)]
+    idx = [
+        np.minimum(((np.arange(n) + 0.5) * c / n).astype(int), c - 1)
+        for n, c in zip(shape, solid.shape)
+    ]
     return solid[np.ix_(*idx)]
 
 
@@ -53,13 +58,28 @@ def main() -> int:
     p.add_argument("--design", default=None)
     p.add_argument("--from-scale", type=float, default=0.5)
     p.add_argument("--out", default="runs/bench-judge")
-    p.add_argument("--newton-pc", choices=("auto", "gmg", "amg", "lu"), default="auto", help="the static solves' preconditioner (HMPSBackend precondition)")
-    p.add_argument("--one-blas", choices=("on", "off"), default="on", help="one BLAS thread in the linear solves and eigensolves (optimize.tangent.ONE_BLAS_THREAD)")
+    p.add_argument(
+        "--newton-pc",
+        choices=("auto", "gmg", "amg", "lu"),
+        default="auto",
+        help="the static solves' preconditioner (HMPSBackend precondition)",
+    )
+    p.add_argument(
+        "--one-blas",
+        choices=("on", "off"),
+        default="on",
+        help=(
+            "one BLAS thread in the linear solves and eigensolves "
+            "(optimize.tangent.ONE_BLAS_THREAD)"
+        ),
+    )
     p.add_argument("--run", default=None, help="a run folder: judge the designs of --steps of it")
     p.add_argument("--steps", default="0")
     args = p.parse_args()
     tangent.ONE_BLAS_THREAD = args.one_blas == "on"
-    model = load_text(model_text(args.problem, args.scale, args.load_width), "<judge>").build_model()
+    model = load_text(
+        model_text(args.problem, args.scale, args.load_width), "<judge>"
+    ).build_model()
     if args.run:
         from voxel.config import load as load_config
 
@@ -73,7 +93,12 @@ def main() -> int:
     if args.design:
         solid = io.load_design(Path(args.design)).solid
     else:
-        solid = small_design(args.problem, args.from_scale, args.load_width, Path(args.out) / f"small-{args.from_scale:g}").solid
+        solid = small_design(
+            args.problem,
+            args.from_scale,
+            args.load_width,
+            Path(args.out) / f"small-{args.from_scale:g}",
+        ).solid
     print(json.dumps(judge_one(args, model, solid), indent=1))
     return 0
 
@@ -82,7 +107,9 @@ def judge_one(args: argparse.Namespace, model, solid: np.ndarray) -> dict:  # no
     """One timed judgement of ``solid`` (refined to ``model``'s grid if coarser)."""
     if solid.shape != model.shape:
         solid = refine(solid, model.shape)
-        for axis in model.symmetry:  # a centre that falls on a coarse voxel boundary rounds one way: mirror it
+        for axis in (
+            model.symmetry
+        ):  # a centre that falls on a coarse voxel boundary rounds one way: mirror it
             solid = solid | np.flip(solid, axis="xyz".index(axis))
     solid = (solid | (model.kind == 1)) & (model.kind != 2)  # fixed solid kept, fixed void cleared
     m = model.with_solid(solid)
@@ -97,6 +124,7 @@ def judge_one(args: argparse.Namespace, model, solid: np.ndarray) -> dict:  # no
             finally:
                 spent[name] += time.perf_counter() - t
                 counts[name] += 1
+
         return wrapped
 
     TM = stability.TangentModes
@@ -110,10 +138,27 @@ def judge_one(args: argparse.Namespace, model, solid: np.ndarray) -> dict:  # no
     t = time.perf_counter()
     v = stability.judge_path(b, m, args.load_factor)
     total = time.perf_counter() - t
-    rec = {"machine": machine(), "model": m.name, "voxels": int(m.solid_count), "volume": float(m.design_solid_count / max(int(np.count_nonzero(m.kind == 0)), 1)),
-           "load_factor": args.load_factor, "newton_pc": args.newton_pc, "one_blas": args.one_blas, "verdict": v.summary(), "lowest_eigenvalue": v.lowest_eigenvalue, "total_s": total, "parts_s": dict(spent), "calls": dict(counts),
-           "other_s": total - sum(spent.values())}
-    stability.TangentModes.__init__, stability.TangentModes.linear_response, stability.TangentModes.rate, stability.TangentModes.lowest = init, lin, rate, low
+    rec = {
+        "machine": machine(),
+        "model": m.name,
+        "voxels": int(m.solid_count),
+        "volume": float(m.design_solid_count / max(int(np.count_nonzero(m.kind == 0)), 1)),
+        "load_factor": args.load_factor,
+        "newton_pc": args.newton_pc,
+        "one_blas": args.one_blas,
+        "verdict": v.summary(),
+        "lowest_eigenvalue": v.lowest_eigenvalue,
+        "total_s": total,
+        "parts_s": dict(spent),
+        "calls": dict(counts),
+        "other_s": total - sum(spent.values()),
+    }
+    (
+        stability.TangentModes.__init__,
+        stability.TangentModes.linear_response,
+        stability.TangentModes.rate,
+        stability.TangentModes.lowest,
+    ) = init, lin, rate, low
     return rec
 
 

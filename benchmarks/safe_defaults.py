@@ -1,4 +1,5 @@
-"""Which optimiser defaults make an HMPS-driven 3D IESO as good as the fem-linear one? (run by hand, not in CI)
+"""Which optimiser defaults make an HMPS-driven 3D IESO as good as the fem-linear one? (run by hand,
+not in CI)
 
     python benchmarks/safe_defaults.py OUT --case cantilever24 --runs fem-linear hmps hmps:avg \\
         hmps:avg:rb=2 fem-linear:avg [--arbiter] [--jobs 2]
@@ -21,7 +22,8 @@ and the corner block); each run is that case's small-deformation IESO (load fact
 Every best design is then analysed by HMPS (default settings) and by fem-linear, and compared with
 the first fem-linear run's design: both compliances as ratios (HMPS's own measure is the issue's
 "self-consistency"), and the IoU; ``--arbiter`` adds the refined-FEM compliance
-(:func:`validation.arbiter.cached_arbiter`, k = 2, 3, 4 unless ``--ks``). A table is printed and written to
+(:func:`validation.arbiter.cached_arbiter`, k = 2, 3, 4 unless ``--ks``). A table is printed and
+written to
 ``OUT/<case>/safe_defaults.json``.
 """
 
@@ -50,16 +52,27 @@ CASES = {
     "box_cantilever": ROOT / "examples" / "box" / "cantilever.toml",
     "stl_column": ROOT / "examples" / "box" / "stl_column.toml",
     # the box cantilever with its tip face on a load pad (the loaded face's voxels fixed solid)
-    "box_cantilever_pad": (ROOT / "examples" / "box" / "cantilever.toml").read_text().replace('spread = "even"', 'spread = "even"\npad = true'),
+    "box_cantilever_pad": (ROOT / "examples" / "box" / "cantilever.toml")
+    .read_text()
+    .replace('spread = "even"', 'spread = "even"\npad = true'),
     # plane box examples: what the 3D defaults do in 2D
     "mbb": ROOT / "examples" / "box" / "mbb.toml",
     "bridge": ROOT / "examples" / "box" / "bridge.toml",
     "l_bracket": ROOT / "examples" / "box" / "l_bracket.toml",
     # the corner block at half and quarter scale with the topology study's settings (V_r 0.05,
     # lambda = lambda_CA = 0.05, r_b 3, 20 CA steps)
-    "block_half": '[model]\nproblem = "corner_block"\nscale = 0.5\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nsteps = 20\n',
-    "block_full": '[model]\nproblem = "corner_block"\nscale = 1.0\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nsteps = 20\n',
-    "block_quarter": '[model]\nproblem = "corner_block"\nscale = 0.25\n[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nsteps = 20\n',
+    "block_half": (
+        '[model]\nproblem = "corner_block"\nscale = 0.5\n'
+        "[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nsteps = 20\n"
+    ),
+    "block_full": (
+        '[model]\nproblem = "corner_block"\nscale = 1.0\n'
+        "[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nsteps = 20\n"
+    ),
+    "block_quarter": (
+        '[model]\nproblem = "corner_block"\nscale = 0.25\n'
+        "[optimizer]\nvolume_ratio = 0.05\nremoval_rate = 0.05\nca_rate = 0.05\nsteps = 20\n"
+    ),
 }
 
 
@@ -81,7 +94,12 @@ def run_data(case: str, spec: str) -> tuple[dict, str]:
     opt = data.setdefault("optimizer", {})
     opt.update(stability="off", certify=False)
     opt.setdefault("preset", "paper")
-    keys = {"rb": ("filter_radius", float), "rate": ("removal_rate", float), "ca": ("ca_rate", float), "steps": ("steps", int)}
+    keys = {
+        "rb": ("filter_radius", float),
+        "rate": ("removal_rate", float),
+        "ca": ("ca_rate", float),
+        "steps": ("steps", int),
+    }
     for o in opts:
         if o == "avg":
             opt["history_average"] = True
@@ -95,7 +113,10 @@ def run_data(case: str, spec: str) -> tuple[dict, str]:
             name, cast = keys[o.split("=")[0]]
             opt[name] = cast(o.split("=", 1)[1])
         else:
-            raise SystemExit(f"{spec}: unknown option {o!r} (avg, noavg, 3d, judged, rb=R, rate=L, ca=L, steps=N)")
+            raise SystemExit(
+                f"{spec}: unknown option {o!r} (avg, noavg, 3d, judged, rb=R, rate=L, ca=L, "
+                "steps=N)"
+            )
     return data, source
 
 
@@ -107,7 +128,9 @@ def _run(case: str, spec: str, folder: Path) -> float:
 
     data, source = run_data(case, spec)
     t = time.perf_counter()
-    run_in_folder(from_data(data, source), folder, command=["safe_defaults.py", case, spec], resume=True)
+    run_in_folder(
+        from_data(data, source), folder, command=["safe_defaults.py", case, spec], resume=True
+    )
     return time.perf_counter() - t
 
 
@@ -115,10 +138,19 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out", type=Path)
     p.add_argument("--case", choices=sorted(CASES), required=True)
-    p.add_argument("--runs", nargs="+", default=["fem-linear", "hmps", "hmps:avg", "fem-linear:avg"])
-    p.add_argument("--arbiter", action="store_true", help="also each design's arbiter (k = 2, 3, 4)")
-    p.add_argument("--ks", type=int, nargs="+", default=[2, 3, 4],
-                   help="the arbiter's refinements (the full block: 1 2 3, validation.topology.ARBITER_KS)")
+    p.add_argument(
+        "--runs", nargs="+", default=["fem-linear", "hmps", "hmps:avg", "fem-linear:avg"]
+    )
+    p.add_argument(
+        "--arbiter", action="store_true", help="also each design's arbiter (k = 2, 3, 4)"
+    )
+    p.add_argument(
+        "--ks",
+        type=int,
+        nargs="+",
+        default=[2, 3, 4],
+        help="the arbiter's refinements (the full block: 1 2 3, validation.topology.ARBITER_KS)",
+    )
     p.add_argument("--jobs", type=int, default=1, help="runs at once (each one thread)")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -148,15 +180,22 @@ def main() -> None:
     rows = {}
     for spec, folder in folders.items():
         d = m.with_solid(io.load_design(folder / "best.npz").solid)
-        row = {"hmps_C": hb.solve(d).compliance, "fem_C": fb.solve(d).compliance, "seconds": seconds[spec],
-               "volume": float((d.solid & design).sum() / design.sum())}
+        row = {
+            "hmps_C": hb.solve(d).compliance,
+            "fem_C": fb.solve(d).compliance,
+            "seconds": seconds[spec],
+            "volume": float((d.solid & design).sum() / design.sum()),
+        }
         if a.arbiter:
             row["arbiter_C"] = cached_arbiter(d, tuple(a.ks), folder / "arbiter.npz").compliance_inf
         rows[spec] = (d, row)
     ref_d, ref = rows[ref_spec]
     keys = ["hmps_C", "fem_C"] + (["arbiter_C"] if a.arbiter else [])
     print(f"\n{a.case}: ratios to the {ref_spec} design\n")
-    print(f"| run | {' | '.join(k + ' [J] (ratio)' for k in keys)} | like for like: {', '.join(keys)} | IoU (top view) | volume | run [s] |")
+    print(
+        f"| run | {' | '.join(k + ' [J] (ratio)' for k in keys)} | like for like: "
+        f"{', '.join(keys)} | IoU (top view) | volume | run [s] |"
+    )
     print("|---|" + "---|" * (len(keys) + 4))
     out = {}
     for spec, (d, row) in rows.items():
@@ -167,9 +206,16 @@ def main() -> None:
         like = ", ".join(f"{row[k] / twin[1][k]:.4f}" for k in keys) if twin is not None else "-"
         if twin is not None:
             row["like_for_like"] = {k: row[k] / twin[1][k] for k in keys}
-        print(f"| {spec} | {cells} | {like} | {row['iou']:.3f} ({row['iou_top']:.3f}) | {row['volume']:.4f} | {row['seconds']:.0f} |")
+        print(
+            f"| {spec} | {cells} | {like} | {row['iou']:.3f} ({row['iou_top']:.3f}) | "
+            f"{row['volume']:.4f} | {row['seconds']:.0f} |"
+        )
         out[spec] = row
-    (base / "safe_defaults.json").write_text(json.dumps({"machine": machine(), "case": a.case, "reference": ref_spec, "runs": out}, indent=1))
+    (base / "safe_defaults.json").write_text(
+        json.dumps(
+            {"machine": machine(), "case": a.case, "reference": ref_spec, "runs": out}, indent=1
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Finite-deformation CA-IESO with the path judgement: what the judgement costs, and whether it works.
+"""Finite-deformation CA-IESO with the path judgement: what the judgement costs, and whether it
+works.
 
 1. the top-loaded clamped beam's small-deformation design (HMPS IESO, V_r 0.2, lambda 0.05),
    reused from ``OUT/small`` when there;
@@ -10,7 +11,8 @@
    ``--steps`` steps, the stability rule), timed with the judgement's share, certificate
    included.
 
-    python benchmarks/stability.py [--scale 0.25] [--ratios 1.4,1.6] [--steps 60] [--cost] [--out runs/bench-stability]
+    python benchmarks/stability.py [--scale 0.25] [--ratios 1.4,1.6] [--steps 60] [--cost] [--out
+    runs/bench-stability]
         [--relaxation newton|fire] [--base LOAD_FACTOR]
 
 ``--base`` takes the small design's failure load as given (an earlier run's) instead of judging
@@ -62,15 +64,34 @@ def main() -> int:
     p.add_argument("--scale", type=float, default=0.25)
     p.add_argument("--ratios", default="1.4,1.6")
     p.add_argument("--steps", type=int, default=60)
-    p.add_argument("--load-width", type=int, default=0, help="mid-span load pad width in voxels (0: the point load)")
+    p.add_argument(
+        "--load-width",
+        type=int,
+        default=0,
+        help="mid-span load pad width in voxels (0: the point load)",
+    )
     p.add_argument("--cost", action="store_true")
-    p.add_argument("--relaxation", default="fire", choices=("fire", "newton"), help="HMPS relaxation of the run (its judgements ramp with Newton-Krylov either way)")
-    p.add_argument("--base", type=float, default=None, help="the small design's failure load factor, if known")
+    p.add_argument(
+        "--relaxation",
+        default="fire",
+        choices=("fire", "newton"),
+        help="HMPS relaxation of the run (its judgements ramp with Newton-Krylov either way)",
+    )
+    p.add_argument(
+        "--base", type=float, default=None, help="the small design's failure load factor, if known"
+    )
     p.add_argument("--out", default="runs/bench-stability")
     args = p.parse_args()
     out = Path(args.out)
-    small_dir = out / (f"small-{args.scale:g}" + (f"-pad{args.load_width}" if args.load_width else ""))
-    cfg = load_text(BEAM.format(scale=args.scale, width=args.load_width, alpha=1.0, rate=0.05, steps=0, relax="fire"), "small")
+    small_dir = out / (
+        f"small-{args.scale:g}" + (f"-pad{args.load_width}" if args.load_width else "")
+    )
+    cfg = load_text(
+        BEAM.format(
+            scale=args.scale, width=args.load_width, alpha=1.0, rate=0.05, steps=0, relax="fire"
+        ),
+        "small",
+    )
     if not (small_dir / "best.npz").exists():
         run_in_folder(cfg, small_dir)
     model = cfg.build_model()
@@ -79,11 +100,20 @@ def main() -> int:
     hb = HMPSBackend(relaxation=args.relaxation)
     t = time.perf_counter()
     if args.base is None:
-        v = judge_path(hb, m, 4500.0 * args.scale ** 1.1 * 1.5)  # ~1.5x the failure (full 4 289x, quarter 960x): a short bracket
+        v = judge_path(
+            hb, m, 4500.0 * args.scale**1.1 * 1.5
+        )  # ~1.5x the failure (full 4 289x, quarter 960x): a short bracket
         base, kind = v.failure_factor, v.kind
     else:
         base, kind = args.base, "given"
-    result: dict = {"machine": machine(), "scale": args.scale, "relaxation": args.relaxation, "small_design_failure": base, "kind": kind, "judge_s": time.perf_counter() - t}
+    result: dict = {
+        "machine": machine(),
+        "scale": args.scale,
+        "relaxation": args.relaxation,
+        "small_design_failure": base,
+        "kind": kind,
+        "judge_s": time.perf_counter() - t,
+    }
     print(f"small design fails at {base:.6g}x ({kind})", flush=True)
     if args.cost:
         cost = []
@@ -108,14 +138,51 @@ def main() -> int:
     runs = []
     for ratio in (float(x) for x in args.ratios.split(",") if x):
         alpha = ratio * base
-        c = load_text(BEAM.format(scale=args.scale, width=args.load_width, alpha=alpha, rate=0.01, steps=args.steps, relax=args.relaxation), f"ratio {ratio}")
+        c = load_text(
+            BEAM.format(
+                scale=args.scale,
+                width=args.load_width,
+                alpha=alpha,
+                rate=0.01,
+                steps=args.steps,
+                relax=args.relaxation,
+            ),
+            f"ratio {ratio}",
+        )
         t = time.perf_counter()
-        opt = run_in_folder(c, out / (f"ca-{args.scale:g}-{ratio:g}" + (f"-pad{args.load_width}" if args.load_width else "") + ("-newton" if args.relaxation == "newton" else "")), design, sys.argv)
+        opt = run_in_folder(
+            c,
+            out
+            / (
+                f"ca-{args.scale:g}-{ratio:g}"
+                + (f"-pad{args.load_width}" if args.load_width else "")
+                + ("-newton" if args.relaxation == "newton" else "")
+            ),
+            design,
+            sys.argv,
+        )
         wall = time.perf_counter() - t
         cert = opt.certificate
-        rec = {"ratio": ratio, "load_factor": alpha, "analyses": opt.step, "wall_s": wall, "times": opt.times,
-               "judgement_share": opt.times["analysis"] / wall, "best": opt.best, "stable_at_target": sum(1 for x in opt.targets if x.get("stable")),
-               "designs_at_target": len(opt.targets), "certificate": None if cert is None else {"margin": cert.margin, "margin_hmps": cert.margin_hmps, "margin_fem": cert.margin_fem, "verdict": cert.verdict, "seconds": cert.seconds}}
+        rec = {
+            "ratio": ratio,
+            "load_factor": alpha,
+            "analyses": opt.step,
+            "wall_s": wall,
+            "times": opt.times,
+            "judgement_share": opt.times["analysis"] / wall,
+            "best": opt.best,
+            "stable_at_target": sum(1 for x in opt.targets if x.get("stable")),
+            "designs_at_target": len(opt.targets),
+            "certificate": None
+            if cert is None
+            else {
+                "margin": cert.margin,
+                "margin_hmps": cert.margin_hmps,
+                "margin_fem": cert.margin_fem,
+                "verdict": cert.verdict,
+                "seconds": cert.seconds,
+            },
+        }
         runs.append(rec)
         print(json.dumps(rec), flush=True)
     result["runs"] = runs

@@ -2,7 +2,8 @@
 
 Run by hand, not in CI, on a quiet machine:
 
-    python benchmarks/sweep_throughput.py OUT [--points 8] [--steps 112] [--workers 2] [--json R.json]
+    python benchmarks/sweep_throughput.py OUT [--points 8] [--steps 112] [--workers 2] [--json
+    R.json]
 
 The sweep: ``--points`` quarter-beam finite-deformation points (the clamped beam at scale 0.25,
 judged, ``[optimizer] steps`` CA-IESO steps after the target), load factors spread over
@@ -47,7 +48,9 @@ def sweep_file(folder: Path, points: int, steps: int) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "base.toml").write_text(BASE.format(steps=steps))
     loads = [round(1000.0 + 300.0 * i / max(1, points - 1), 1) for i in range(points)]
-    (folder / "sweep.toml").write_text('base = "base.toml"\n[grid]\n"solver.load_factor" = [' + ", ".join(map(str, loads)) + "]\n")
+    (folder / "sweep.toml").write_text(
+        'base = "base.toml"\n[grid]\n"solver.load_factor" = [' + ", ".join(map(str, loads)) + "]\n"
+    )
     return folder / "sweep.toml"
 
 
@@ -60,12 +63,20 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     a = p.parse_args()
     cores = os.cpu_count() or 1
-    os.environ["NUMBA_NUM_THREADS"] = str(cores)  # the serial baseline uses every core (set before numba loads)
+    os.environ["NUMBA_NUM_THREADS"] = str(
+        cores
+    )  # the serial baseline uses every core (set before numba loads)
     from optimize.sweep import load_sweep, local_client, run_sweep
 
     path = sweep_file(a.out, a.points, a.steps)
     sw = load_sweep(path)
-    res = {"machine": machine(), "points": a.points, "steps": a.steps, "workers": a.workers, "threads_per_worker": max(1, cores // a.workers)}
+    res = {
+        "machine": machine(),
+        "points": a.points,
+        "steps": a.steps,
+        "workers": a.workers,
+        "threads_per_worker": max(1, cores // a.workers),
+    }
     for d in ("serial", "dask"):
         shutil.rmtree(a.out / d, ignore_errors=True)
     t = time.perf_counter()
@@ -83,7 +94,12 @@ def main() -> None:
 
         from optimize.sweep import run_point
 
-        futs = [client.submit(run_point, dumps(pt.config), str(a.out / "dask" / "points" / pt.name), pure=False) for pt in sw.points]
+        futs = [
+            client.submit(
+                run_point, dumps(pt.config), str(a.out / "dask" / "points" / pt.name), pure=False
+            )
+            for pt in sw.points
+        ]
         client.gather(futs)
         res["dask_reread_per_point_s"] = (time.perf_counter() - t) / len(sw.points)
     finally:
@@ -94,7 +110,9 @@ def main() -> None:
         run_point(dumps(pt.config), str(a.out / "serial" / "points" / pt.name))
     res["serial_reread_per_point_s"] = (time.perf_counter() - t) / len(sw.points)
     res["throughput_ratio"] = res["serial_s"] / res["dask_s"]
-    res["same_results"] = [(r["point"], r["best_C_J"]) for r in rows_s] == [(r["point"], r["best_C_J"]) for r in rows_d]
+    res["same_results"] = [(r["point"], r["best_C_J"]) for r in rows_s] == [
+        (r["point"], r["best_C_J"]) for r in rows_d
+    ]
     print(json.dumps(res, indent=1))
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))

@@ -57,9 +57,13 @@ def run_config(spec: str, scale: float):  # noqa: ANN201
         else:
             raise SystemExit(f"{spec}: unknown option {o!r} (rb=R, avg, sensitivity=S)")
     # the study's half and full block from scale 0.5 up; below it its smoke case (CASES)
-    _, _, volume, rate, steps = next(c for c in CASES["half-3d" if scale >= 0.5 else "smoke"] if c[0] == "corner_block")
+    _, _, volume, rate, steps = next(
+        c for c in CASES["half-3d" if scale >= 0.5 else "smoke"] if c[0] == "corner_block"
+    )
     extra = f'history_average = {"true" if avg else "false"}\nstability = "off"\n'
-    return ieso_config("corner_block", scale, volume, rate, steps, backend, hmps, extra=extra, filter_radius=rb)
+    return ieso_config(
+        "corner_block", scale, volume, rate, steps, backend, hmps, extra=extra, filter_radius=rb
+    )
 
 
 def main() -> None:
@@ -67,14 +71,18 @@ def main() -> None:
     p.add_argument("out", type=Path)
     p.add_argument("--scale", type=float, default=1.0)
     p.add_argument("--runs", nargs="+", default=["fem-linear", "hmps"])
-    p.add_argument("--arbiter", action="store_true", help="also each design's arbiter (k = 1, 2, 3)")
+    p.add_argument(
+        "--arbiter", action="store_true", help="also each design's arbiter (k = 1, 2, 3)"
+    )
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     folders = {}
     for spec in a.runs:
         folder = a.out / spec.replace(":", "_").replace("=", "")
         t = time.perf_counter()
-        run_in_folder(run_config(spec, a.scale), folder, command=["topology_paths.py", spec], resume=True)
+        run_in_folder(
+            run_config(spec, a.scale), folder, command=["topology_paths.py", spec], resume=True
+        )
         log.info("%s: %.0f s", spec, time.perf_counter() - t)
         folders[spec] = folder
     m = load_text(f'[model]\nproblem = "corner_block"\nscale = {a.scale}\n').build_model()
@@ -90,12 +98,17 @@ def main() -> None:
         row["iou"], row["iou_top"] = design_iou(d.solid & design, ref[0].solid & design)
         rows[spec] = row
     keys = ["hmps_C", "fem_C"] + (["arbiter_C"] if a.arbiter else [])
-    print(f"\n| run | {' | '.join(k + ' [J] (/ first)' for k in keys)} | IoU with the first (top view) |")
+    print(
+        f"\n| run | {' | '.join(k + ' [J] (/ first)' for k in keys)} | IoU with the first (top "
+        "view) |"
+    )
     print("|---|" + "---|" * (len(keys) + 1))
     for spec, row in rows.items():
         cells = " | ".join(f"{row[k]:.5g} ({row[k] / ref[1][k]:.4f})" for k in keys)
         print(f"| {spec} | {cells} | {row['iou']:.3f} ({row['iou_top']:.3f}) |")
-    (a.out / "topology_paths.json").write_text(json.dumps({"machine": machine(), "scale": a.scale, "runs": rows}, indent=1))
+    (a.out / "topology_paths.json").write_text(
+        json.dumps({"machine": machine(), "scale": a.scale, "runs": rows}, indent=1)
+    )
 
 
 if __name__ == "__main__":

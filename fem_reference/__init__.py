@@ -12,4 +12,13 @@ from .assembly import FEMError
 from .linear import LinearFEMBackend
 from .total_lagrangian import TotalLagrangianBackend
 
-__all__ = ["ArcLengthResult", "FEMError", "Imperfection", "LinearFEMBackend", "TotalLagrangianBackend", "buckled_limit_load", "imperfect_model", "limit_load"]
+__all__ = [
+    "ArcLengthResult",
+    "FEMError",
+    "Imperfection",
+    "LinearFEMBackend",
+    "TotalLagrangianBackend",
+    "buckled_limit_load",
+    "imperfect_model",
+    "limit_load",
+]

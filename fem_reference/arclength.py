@@ -113,11 +113,32 @@ class ArcLengthResult:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "w", newline="") as fh:
-            fh.write(f"# limit_load_factor={self.limit_load_factor}, bifurcation_before_limit={self.bifurcation_before_limit}\n")
+            fh.write(
+                f"# limit_load_factor={self.limit_load_factor}, "
+                f"bifurcation_before_limit={self.bifurcation_before_limit}\n"
+            )
             w = csv.writer(fh)
-            w.writerow(["step", "load_factor", "load_point_displacement_m", "iterations", "det_sign", "arc_length_m"])
+            w.writerow(
+                [
+                    "step",
+                    "load_factor",
+                    "load_point_displacement_m",
+                    "iterations",
+                    "det_sign",
+                    "arc_length_m",
+                ]
+            )
             for p in self.path:
-                w.writerow([p.step, f"{p.load_factor:.10g}", f"{p.load_point_displacement:.10g}", p.iterations, p.det_sign, f"{p.arc_length:.6g}"])
+                w.writerow(
+                    [
+                        p.step,
+                        f"{p.load_factor:.10g}",
+                        f"{p.load_point_displacement:.10g}",
+                        p.iterations,
+                        p.det_sign,
+                        f"{p.arc_length:.6g}",
+                    ]
+                )
         return path
 
 
@@ -413,7 +434,6 @@ def _parabolic_max(path: list[PathPoint], k: int) -> float:
     return parabola_peak(s[k - 1 : k + 2], y)
 
 
-
 def _more_negative(prev: PathPoint, cur: PathPoint) -> bool:
     """The tangent gained a negative eigenvalue between two path points."""
     if prev.negative_eigenvalues is not None and cur.negative_eigenvalues is not None:
@@ -422,7 +442,8 @@ def _more_negative(prev: PathPoint, cur: PathPoint) -> bool:
 
 
 def _lowest_eigenpair(K, lu) -> tuple[float, np.ndarray]:  # noqa: ANN001
-    """The eigenvalue of ``K`` nearest zero and its unit eigenvector, by shift-invert Lanczos on the LU factors."""
+    """The eigenvalue of ``K`` nearest zero and its unit eigenvector, by shift-invert Lanczos on the
+    LU factors."""
     import scipy.sparse.linalg as sla
 
     n = K.shape[0]
@@ -434,7 +455,8 @@ def _lowest_eigenpair(K, lu) -> tuple[float, np.ndarray]:  # noqa: ANN001
 
 
 def _signed(mode: np.ndarray) -> np.ndarray:
-    """``mode`` with the sign that makes its largest component positive (an eigenvector's sign is arbitrary)."""
+    """``mode`` with the sign that makes its largest component positive (an eigenvector's sign is
+    arbitrary)."""
     return mode * math.copysign(1.0, float(mode[np.argmax(np.abs(mode))]))
 
 
@@ -449,13 +471,20 @@ IMPERFECTION = 1e-4
 class Imperfection:
     """A model made imperfect in its first buckling mode, and the perfect path that found it."""
 
-    model: VoxelModel  # the perfect model with the mode load added (the model itself if it does not bifurcate)
+    # the perfect model with the mode load added (the model itself if it does not bifurcate)
+    model: VoxelModel
     perfect: ArcLengthResult  # traced to the first bifurcation (or its whole path)
     amplitude: float  # ||p|| / ||q||, 0 when no bifurcation was found
 
 
-def imperfect_model(model: VoxelModel, amplitude: float = IMPERFECTION, perfect: ArcLengthResult | None = None, **kwargs) -> Imperfection:  # noqa: ANN003
-    """Trace the perfect path to its first bifurcation and add a load ``amplitude ||q|| phi`` in its mode.
+def imperfect_model(
+    model: VoxelModel,
+    amplitude: float = IMPERFECTION,
+    perfect: ArcLengthResult | None = None,
+    **kwargs,
+) -> Imperfection:  # noqa: ANN003
+    """Trace the perfect path to its first bifurcation and add a load ``amplitude ||q|| phi`` in its
+    mode.
 
     The buckling mode ``phi`` (sign: its largest component positive) becomes a load scaled with
     the load factor like the design load: an imperfection both backends can solve, so HMPS and
@@ -472,9 +501,17 @@ def imperfect_model(model: VoxelModel, amplitude: float = IMPERFECTION, perfect:
     phi = _signed(perfect.mode)
     sys_ = TLSystem.build(model)
     p = amplitude * float(np.linalg.norm(sys_.f_ref)) * phi
-    log.info("a %.1e imperfection in the buckling mode (bifurcation at %.6g)", amplitude, perfect.bifurcation_load_factor)
+    log.info(
+        "a %.1e imperfection in the buckling mode (bifurcation at %.6g)",
+        amplitude,
+        perfect.bifurcation_load_factor,
+    )
     # the mode load breaks the mirror symmetry the model may declare
-    return Imperfection(model.replace(loads=model.loads + sys_.dofs.to_grid(model, p), symmetry=()), perfect, amplitude)
+    return Imperfection(
+        model.replace(loads=model.loads + sys_.dofs.to_grid(model, p), symmetry=()),
+        perfect,
+        amplitude,
+    )
 
 
 @dataclass
@@ -504,17 +541,27 @@ def switch_branch(perfect: ArcLengthResult) -> BranchStart:
     """
     if perfect.bifurcation_load_factor is None or perfect.mode is None:
         raise ValueError("the path has no bifurcation to switch at")
-    k = max(i for i, p in enumerate(perfect.path) if p.load_factor <= perfect.bifurcation_load_factor)
+    k = max(
+        i for i, p in enumerate(perfect.path) if p.load_factor <= perfect.bifurcation_load_factor
+    )
     a, b = perfect.path[k], perfect.path[k + 1]
     if a.u is None or b.u is None:
         raise ValueError("switch_branch needs the path's states: trace it with keep_states=True")
     t = (perfect.bifurcation_load_factor - a.load_factor) / (b.load_factor - a.load_factor)
     u = a.u + t * (b.u - a.u)
     phi = _signed(perfect.mode)
-    return BranchStart(u, perfect.bifurcation_load_factor, phi, 0.25 * float(np.linalg.norm(b.u - a.u)), perfect.path[: k + 1])
+    return BranchStart(
+        u,
+        perfect.bifurcation_load_factor,
+        phi,
+        0.25 * float(np.linalg.norm(b.u - a.u)),
+        perfect.path[: k + 1],
+    )
 
 
-def buckled_limit_load(model: VoxelModel, perfect: ArcLengthResult | None = None, **kwargs) -> ArcLengthResult:  # noqa: ANN003
+def buckled_limit_load(
+    model: VoxelModel, perfect: ArcLengthResult | None = None, **kwargs
+) -> ArcLengthResult:  # noqa: ANN003
     """The first limit load of the path a real structure takes.
 
     Traces the perfect path to its first bifurcation (or takes ``perfect``, traced with
@@ -541,7 +588,11 @@ def buckled_limit_load(model: VoxelModel, perfect: ArcLengthResult | None = None
         # a multiple eigenvalue (the corner block's square symmetry gives pairs): the mode the
         # eigensolver returned need not point along a branch; the imperfect structure's path
         # finds its own way
-        log.info("branch switch fell back onto the fundamental path (alignment %s); tracing the imperfect structure", res.branch_alignment)
+        log.info(
+            "branch switch fell back onto the fundamental path (alignment %s); tracing the "
+            "imperfect structure",
+            res.branch_alignment,
+        )
         imp = imperfect_model(model, perfect=perfect)
         res = limit_load(imp.model, reference=model, keep_states=keep, **kwargs)
         res.bifurcation_load_factor = perfect.bifurcation_load_factor

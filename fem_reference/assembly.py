@@ -85,9 +85,12 @@ def check_supported(model: VoxelModel) -> None:
             vox = tuple(int(i) for i in np.argwhere(found.labels == part)[0])
             size = int(np.count_nonzero(found.labels == part))
             raise FEMError(
-                f"the solid has a part the supports do not hold ({free_modes} rigid-body motion(s) free): "
-                f"the face-connected part with voxel {vox} ({size} voxels); a mechanism or a floating part "
-                f"makes the stiffness singular (parts joined only along an edge or at a node are hinges)"
+                f"the solid has a part the supports do not hold ({free_modes} rigid-body "
+                "motion(s) free): "
+                f"the face-connected part with voxel {vox} ({size} voxels); a mechanism or a "
+                "floating part "
+                "makes the stiffness singular (parts joined only along an edge or at a node are "
+                "hinges)"
             )
 
 
@@ -126,7 +129,14 @@ def assemble_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray) -> scipy.sparse
     flat_off = OFFSETS @ strides
     order = np.argsort(flat_off, kind="stable")  # increasing column order
     indptr, indices, data = csr_from_blocks(
-        blocks.reshape(27, -1, 3, 3), linked.reshape(27, -1), order, flat_off, dofs.grid_nodes, dofs.point_of, dofs.free_index, dofs.n_free
+        blocks.reshape(27, -1, 3, 3),
+        linked.reshape(27, -1),
+        order,
+        flat_off,
+        dofs.grid_nodes,
+        dofs.point_of,
+        dofs.free_index,
+        dofs.n_free,
     )
     K = scipy.sparse.csr_matrix((data, indices, indptr), shape=(dofs.n_free, dofs.n_free))
     K.has_sorted_indices = True
@@ -134,7 +144,8 @@ def assemble_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray) -> scipy.sparse
 
 
 def pattern_free(model: VoxelModel, dofs: Dofs) -> scipy.sparse.csr_matrix:
-    """The sparsity pattern of the condensed stiffness (data = 0), for assembling other matrices into."""
+    """The sparsity pattern of the condensed stiffness (data = 0), for assembling other matrices
+    into."""
     K = assemble_free(model, dofs, np.ones((24, 24)))
     K.data[:] = 0.0
     return K
@@ -184,7 +195,13 @@ def solve_linear(
         if info["cg_status"] == "converged":
             info["solve_s"] = time.perf_counter() - t
         else:
-            log.warning("GMG-CG stopped (%s, relative residual %.2e after %d iterations); solving by AMG-CG", info["cg_status"], info["cg_residual"], info["cg_iterations"])
+            log.warning(
+                "GMG-CG stopped (%s, relative residual %.2e after %d iterations); solving by "
+                "AMG-CG",
+                info["cg_status"],
+                info["cg_residual"],
+                info["cg_iterations"],
+            )
             use_direct = False
             method = "amg"
             if modes is None:
@@ -198,9 +215,19 @@ def solve_linear(
         res: list[float] = []
         x = ml.solve(f, tol=cg_rtol, accel="cg", maxiter=2000, residuals=res)
         rel = float(np.linalg.norm(f - K @ x) / np.linalg.norm(f))
-        info = {"solver": "amg-cg", "cg_iterations": len(res) - 1, "cg_residual": rel, "solve_s": time.perf_counter() - t}
+        info = {
+            "solver": "amg-cg",
+            "cg_iterations": len(res) - 1,
+            "cg_residual": rel,
+            "solve_s": time.perf_counter() - t,
+        }
         if not rel <= 10 * cg_rtol:
-            log.warning("AMG-CG stopped at relative residual %.2e (asked %.1e) after %d iterations", rel, cg_rtol, len(res) - 1)
+            log.warning(
+                "AMG-CG stopped at relative residual %.2e (asked %.1e) after %d iterations",
+                rel,
+                cg_rtol,
+                len(res) - 1,
+            )
     if not np.isfinite(x).all():
         raise FEMError("the linear solve produced NaN or inf: the stiffness matrix is singular")
     return x, info
@@ -226,7 +253,9 @@ def nested_dissection(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     ndarray of int64, shape (n_free,)
         ``order[k]`` = the free DOF placed at position ``k``.
     """
-    ijk = np.array(np.unravel_index(dofs.grid_nodes, model.node_shape), dtype=np.int64).T  # (points, 3)
+    ijk = np.array(
+        np.unravel_index(dofs.grid_nodes, model.node_shape), dtype=np.int64
+    ).T  # (points, 3)
     out: list[np.ndarray] = []
     # iterative: a box comes out as [left..., right..., separator]; the work stack holds boxes
     # to split and, as ("sep", idx), separators to emit once both halves are out
@@ -244,7 +273,11 @@ def nested_dissection(model: VoxelModel, dofs: Dofs) -> np.ndarray:
             continue
         mid = lo[a] + (hi[a] - lo[a]) // 2
         left, sep, right = idx[c[:, a] < mid], idx[c[:, a] == mid], idx[c[:, a] > mid]
-        work += [("sep", sep), ("box", right), ("box", left)]  # popped: left, right, then the separator
+        work += [
+            ("sep", sep),
+            ("box", right),
+            ("box", left),
+        ]  # popped: left, right, then the separator
     points = np.concatenate(out)
     dof = (3 * points[:, None] + np.arange(3)).ravel()
     keep = dofs.free_index[dof] >= 0
@@ -286,17 +319,22 @@ def lu_factor(K: scipy.sparse.csr_matrix, order: np.ndarray | None = None):  # n
     A = K.tocsr()[order][:, order].tocsc() if order is not None else K.tocsc()
     spec = "NATURAL" if order is not None else "MMD_AT_PLUS_A"
     try:
-        lu = scipy.sparse.linalg.splu(A, permc_spec=spec, diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        lu = scipy.sparse.linalg.splu(
+            A, permc_spec=spec, diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
     except RuntimeError:
         try:
             lu = scipy.sparse.linalg.splu(A, permc_spec=spec)
         except RuntimeError as exc:
-            raise FEMError(f"the stiffness matrix is singular ({exc}): a mechanism or an unsupported part") from None
+            raise FEMError(
+                f"the stiffness matrix is singular ({exc}): a mechanism or an unsupported part"
+            ) from None
     return PermutedLU(lu, order) if order is not None else lu
 
 
 def negative_pivots(lu) -> int | None:  # noqa: ANN001
-    """Number of negative eigenvalues of ``K`` (Sylvester) when SuperLU kept a symmetric permutation, else None."""
+    """Number of negative eigenvalues of ``K`` (Sylvester) when SuperLU kept a symmetric
+    permutation, else None."""
     if np.array_equal(lu.perm_r, lu.perm_c):
         return int(np.count_nonzero(lu.U.diagonal() < 0))
     return None

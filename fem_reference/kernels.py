@@ -4,9 +4,11 @@ Every element is the same cube, so the reference shape-function gradients at the
 Gauss points are constants (:func:`reference_gradients`); the element loop evaluates St
 Venant-Kirchhoff (the law of HMPS) at each Gauss point:
 
-    H = sum_a u_a (x) dN_a,  F = I + H,  E = (H + H^T + H^T H)/2,  S = lam tr(E) I + 2 mu E,  P = F S,
+    H = sum_a u_a (x) dN_a,  F = I + H,  E = (H + H^T + H^T H)/2,  S = lam tr(E) I + 2 mu E,  P = F
+    S,
     f_a = sum_g w P dN_a,
-    K_ab,ik = sum_g w [ lam v_ai v_bk + mu ((F F^T)_ik dN_a.dN_b + v_bi v_ak) + delta_ik dN_a.S dN_b ]
+    K_ab,ik = sum_g w [ lam v_ai v_bk + mu ((F F^T)_ik dN_a.dN_b + v_bi v_ak) + delta_ik dN_a.S dN_b
+    ]
 
 with ``v_a = F dN_a``: the first three terms are the material tangent ``dE : C : dE`` of SVK
 written out, the last the geometric (initial-stress) tangent.
@@ -110,7 +112,8 @@ def csr_from_blocks(blocks, linked, order, flat_off, grid_nodes, point_of, free_
 
 @njit(parallel=True, cache=True)
 def csr_positions(corner_points, free_index, indptr, indices):  # noqa: ANN001
-    """Position in the CSR data of every element-matrix entry, int64 (Ne, 24, 24); -1 for supported DOFs."""
+    """Position in the CSR data of every element-matrix entry, int64 (Ne, 24, 24); -1 for supported
+    DOFs."""
     Ne = corner_points.shape[0]
     pos = np.full((Ne, 24, 24), -1, dtype=np.int64)
     for e in prange(Ne):
@@ -175,7 +178,8 @@ def tl_elements(ue, dN, w, lam, mu, fe, Ke, We, want_K):  # noqa: ANN001
                     for J in range(3):
                         H[i, J] += ue[e, a, i] * dN[g, a, J]
             F = H + np.eye(3)
-            # from H, not F^T F - I: no cancellation at small strain (a 1e-9 strain keeps full precision)
+            # from H, not F^T F - I: no cancellation at small strain (a 1e-9 strain keeps full
+            # precision)
             E = 0.5 * (H + H.T + H.T @ H)
             tr = E[0, 0] + E[1, 1] + E[2, 2]
             S = 2.0 * mu * E
@@ -185,22 +189,36 @@ def tl_elements(ue, dN, w, lam, mu, fe, Ke, We, want_K):  # noqa: ANN001
             P = F @ S
             for a in range(8):
                 for i in range(3):
-                    fe[e, a, i] += w * (P[i, 0] * dN[g, a, 0] + P[i, 1] * dN[g, a, 1] + P[i, 2] * dN[g, a, 2])
+                    fe[e, a, i] += w * (
+                        P[i, 0] * dN[g, a, 0] + P[i, 1] * dN[g, a, 1] + P[i, 2] * dN[g, a, 2]
+                    )
             if want_K:
                 V = np.empty((8, 3))  # v_a = F dN_a
                 SD = np.empty((8, 3))  # S dN_a
                 for a in range(8):
                     for i in range(3):
-                        V[a, i] = F[i, 0] * dN[g, a, 0] + F[i, 1] * dN[g, a, 1] + F[i, 2] * dN[g, a, 2]
-                        SD[a, i] = S[i, 0] * dN[g, a, 0] + S[i, 1] * dN[g, a, 1] + S[i, 2] * dN[g, a, 2]
+                        V[a, i] = (
+                            F[i, 0] * dN[g, a, 0] + F[i, 1] * dN[g, a, 1] + F[i, 2] * dN[g, a, 2]
+                        )
+                        SD[a, i] = (
+                            S[i, 0] * dN[g, a, 0] + S[i, 1] * dN[g, a, 1] + S[i, 2] * dN[g, a, 2]
+                        )
                 FFt = F @ F.T
                 for a in range(8):
                     for b in range(8):
-                        dd = dN[g, a, 0] * dN[g, b, 0] + dN[g, a, 1] * dN[g, b, 1] + dN[g, a, 2] * dN[g, b, 2]
-                        geo = dN[g, a, 0] * SD[b, 0] + dN[g, a, 1] * SD[b, 1] + dN[g, a, 2] * SD[b, 2]
+                        dd = (
+                            dN[g, a, 0] * dN[g, b, 0]
+                            + dN[g, a, 1] * dN[g, b, 1]
+                            + dN[g, a, 2] * dN[g, b, 2]
+                        )
+                        geo = (
+                            dN[g, a, 0] * SD[b, 0] + dN[g, a, 1] * SD[b, 1] + dN[g, a, 2] * SD[b, 2]
+                        )
                         for i in range(3):
                             for k in range(3):
-                                val = lam * V[a, i] * V[b, k] + mu * (FFt[i, k] * dd + V[b, i] * V[a, k])
+                                val = lam * V[a, i] * V[b, k] + mu * (
+                                    FFt[i, k] * dd + V[b, i] * V[a, k]
+                                )
                                 if i == k:
                                     val += geo
                                 Ke[e, 3 * a + i, 3 * b + k] += w * val
@@ -209,7 +227,8 @@ def tl_elements(ue, dN, w, lam, mu, fe, Ke, We, want_K):  # noqa: ANN001
 
 @njit(cache=True)
 def scatter_matrix(pos, Ke, data):  # noqa: ANN001
-    """``data[pos] += Ke`` over every free entry (serial: the positions collide between elements)."""
+    """``data[pos] += Ke`` over every free entry (serial: the positions collide between
+    elements)."""
     data[:] = 0.0
     Ne = pos.shape[0]
     for e in range(Ne):

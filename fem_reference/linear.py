@@ -85,14 +85,25 @@ class LinearFEMBackend:
 
     name = "fem-linear"
 
-    def __init__(self, linear_solver: str = "auto", direct_max_dofs: int = 300_000, cg_rtol: float = 1e-8, **ignored: Any) -> None:
+    def __init__(
+        self,
+        linear_solver: str = "auto",
+        direct_max_dofs: int = 300_000,
+        cg_rtol: float = 1e-8,
+        **ignored: Any,
+    ) -> None:
         if linear_solver not in SOLVERS:
-            raise ValueError(f"linear_solver must be one of {', '.join(map(repr, SOLVERS))}, got {linear_solver!r}")
+            raise ValueError(
+                f"linear_solver must be one of {', '.join(map(repr, SOLVERS))}, got "
+                f"{linear_solver!r}"
+            )
         self.linear_solver = linear_solver
         self.direct_max_dofs = int(direct_max_dofs)
         self.cg_rtol = float(cg_rtol)
 
-    def solve(self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None) -> Response:
+    def solve(
+        self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
+    ) -> Response:
         """Solve ``K u = load_factor f``; ``initial`` is accepted for the protocol and not needed.
 
         Raises
@@ -110,17 +121,46 @@ class LinearFEMBackend:
         f = dofs.from_grid(model.external_force(load_factor))
         if not np.any(f):
             raise FEMError("the loads act only on supported components: nothing to solve")
-        method = auto_solver(model, dofs.n_free, self.direct_max_dofs) if self.linear_solver == "auto" else self.linear_solver
-        modes = rigid_body_modes(model, dofs) if method == "amg" else None  # (GMG computes them only if it falls back to AMG)
-        order = nested_dissection(model, dofs) if method == "direct" and min(model.shape) > THIN_VOXELS else None
-        x, info = solve_linear(K, f, method, modes, self.direct_max_dofs, self.cg_rtol, model=model, dofs=dofs, order=order)
+        method = (
+            auto_solver(model, dofs.n_free, self.direct_max_dofs)
+            if self.linear_solver == "auto"
+            else self.linear_solver
+        )
+        modes = (
+            rigid_body_modes(model, dofs) if method == "amg" else None
+        )  # (GMG computes them only if it falls back to AMG)
+        order = (
+            nested_dissection(model, dofs)
+            if method == "direct" and min(model.shape) > THIN_VOXELS
+            else None
+        )
+        x, info = solve_linear(
+            K,
+            f,
+            method,
+            modes,
+            self.direct_max_dofs,
+            self.cg_rtol,
+            model=model,
+            dofs=dofs,
+            order=order,
+        )
         u = dofs.to_grid(model, x)
         Ue = element_energies(model, u, Ke)
         C = float(f @ x)
         converged = info["solver"] == "direct" or info["cg_residual"] <= 10 * self.cg_rtol
         if not converged:
-            log.warning("fem-linear: AMG-CG did not reach rtol %.1e; the result is flagged converged=False", self.cg_rtol)
-        info |= {"dofs": dofs.n_free, "elements": model.solid_count, "nnz": int(K.nnz), "assemble_s": t_asm, "wall_s": time.perf_counter() - t0}
+            log.warning(
+                "fem-linear: AMG-CG did not reach rtol %.1e; the result is flagged converged=False",
+                self.cg_rtol,
+            )
+        info |= {
+            "dofs": dofs.n_free,
+            "elements": model.solid_count,
+            "nnz": int(K.nnz),
+            "assemble_s": t_asm,
+            "wall_s": time.perf_counter() - t0,
+        }
         return Response(
             u=u,
             element_energy=Ue,

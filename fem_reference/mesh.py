@@ -1,4 +1,5 @@
-"""A scikit-fem hexahedral mesh of a voxel model's solid voxels, mapped to the node grid by coordinates.
+"""A scikit-fem hexahedral mesh of a voxel model's solid voxels, mapped to the node grid by
+coordinates.
 
 Hard kill: one 8-node hexahedron per *solid* voxel, no void elements, no orphan nodes.  The
 local node order scikit-fem expects is read off a one-cube ``MeshHex.init_tensor`` mesh by
@@ -27,7 +28,8 @@ def skfem_corner_order() -> np.ndarray:
 
 
 def vtk_to_skfem() -> np.ndarray:
-    """Permutation ``perm`` with ``skfem local k = CORNERS[perm[k]]`` (VTK order of :data:`voxel.CORNERS`)."""
+    """Permutation ``perm`` with ``skfem local k = CORNERS[perm[k]]`` (VTK order of
+    :data:`voxel.CORNERS`)."""
     sk = skfem_corner_order()
     return np.array([int(np.flatnonzero((CORNERS == c).all(axis=1))[0]) for c in sk])
 
@@ -90,5 +92,7 @@ def voxel_mesh(model: VoxelModel) -> VoxelMesh:
     assert np.array_equal(node, grid_nodes), "mesh points do not sit on the active grid nodes"
     assert np.array_equal(voxel, voxels), "elements do not sit on the solid voxels"
     local = np.rint(mesh.p[:, mesh.t] / model.l0).astype(np.int64) - vidx[:, None, :]  # (3, 8, Ne)
-    assert np.array_equal(local.transpose(2, 1, 0), np.broadcast_to(skfem_corner_order(), (len(voxels), 8, 3))), "element node order"
+    assert np.array_equal(
+        local.transpose(2, 1, 0), np.broadcast_to(skfem_corner_order(), (len(voxels), 8, 3))
+    ), "element node order"
     return VoxelMesh(mesh=mesh, node=node, voxel=voxel, corner_nodes=corners_vtk)

@@ -120,7 +120,9 @@ class MultigridSolver:
         self.mg = VoxelMultigrid(model, dofs)
         self.setup_s = self.mg.setup_s
 
-    def solve(self, K: scipy.sparse.csr_matrix, b: np.ndarray, rtol: float, max_iter: int = MAX_CG) -> tuple[np.ndarray, dict]:
+    def solve(
+        self, K: scipy.sparse.csr_matrix, b: np.ndarray, rtol: float, max_iter: int = MAX_CG
+    ) -> tuple[np.ndarray, dict]:
         """``K x = b`` by PCG; ``info``: solver, cg_iterations, cg_status, cg_residual, solve_s.
 
         The caller checks ``info["cg_status"] == "converged"``; anything else is no solution.
@@ -129,10 +131,18 @@ class MultigridSolver:
         self.mg.bind(lambda v: K @ v)
         x, its, status = pcg(lambda v: K @ v, self.mg.solve, b, rtol, max_iter)
         rel = float(np.linalg.norm(b - K @ x) / max(np.linalg.norm(b), 1e-300))
-        if status == "converged" and not rel <= 10 * rtol:  # the recurrence drifted from the true residual
+        if (
+            status == "converged" and not rel <= 10 * rtol
+        ):  # the recurrence drifted from the true residual
             status = "max_iter"
         self.setup_s = self.mg.setup_s
-        return x, {"solver": "gmg-cg", "cg_iterations": its, "cg_status": status, "cg_residual": rel, "solve_s": time.perf_counter() - t}
+        return x, {
+            "solver": "gmg-cg",
+            "cg_iterations": its,
+            "cg_status": status,
+            "cg_residual": rel,
+            "solve_s": time.perf_counter() - t,
+        }
 
 
 __all__ = ["MAX_CG", "MultigridSolver", "pcg"]

@@ -116,13 +116,27 @@ class TLSystem:
         voxels = np.flatnonzero(model.solid.ravel())
         corner_points = dofs.point_of[model.voxel_nodes()[voxels]]
         pattern = pattern_free(model, dofs)
-        pos = KN.csr_positions(corner_points, dofs.free_index, pattern.indptr.astype(np.int64), pattern.indices)
+        pos = KN.csr_positions(
+            corner_points, dofs.free_index, pattern.indptr.astype(np.int64), pattern.indices
+        )
         dN, w = KN.reference_gradients(model.l0)
         f_ref = dofs.from_grid(model.loads)
         if not np.any(f_ref):
             raise FEMError("the loads act only on supported components: nothing to solve")
         order = nested_dissection(model, dofs) if min(model.shape) > THIN_VOXELS else None
-        return cls(model, dofs, corner_points, voxels, pattern, pos, dN, w, f_ref, corner_gradients(model.l0), order)
+        return cls(
+            model,
+            dofs,
+            corner_points,
+            voxels,
+            pattern,
+            pos,
+            dN,
+            w,
+            f_ref,
+            corner_gradients(model.l0),
+            order,
+        )
 
     def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
         """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
@@ -140,7 +154,9 @@ class TLSystem:
         """Smallest ``det F`` at the corners of the elements (``<= 0``: a voxel is inverted)."""
         return float(min_jacobians(self.element_displacements(u_free), self.dN_corner).min())
 
-    def evaluate(self, u_free: np.ndarray, want_K: bool = True) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:
+    def evaluate(
+        self, u_free: np.ndarray, want_K: bool = True
+    ) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:
         """Internal force (free DOFs) [N], the tangent (CSR, free DOFs) and element energies [J]."""
         mat = self.model.material
         ue = self.element_displacements(u_free)
@@ -155,13 +171,16 @@ class TLSystem:
         if want_K:
             data = np.empty_like(self.pattern.data)
             KN.scatter_matrix(self.pos, Ke, data)
-            K = scipy.sparse.csr_matrix((data, self.pattern.indices, self.pattern.indptr), shape=self.pattern.shape)
+            K = scipy.sparse.csr_matrix(
+                (data, self.pattern.indices, self.pattern.indptr), shape=self.pattern.shape
+            )
             K.has_sorted_indices = True
         return fint, K, We
 
 
 class TotalLagrangianBackend:
-    """Finite-deformation voxel FEM as a :class:`voxel.backend.Backend` (registry name ``"fem-tl"``).
+    """Finite-deformation voxel FEM as a :class:`voxel.backend.Backend` (registry name
+    ``"fem-tl"``).
 
     Parameters
     ----------
@@ -197,7 +216,10 @@ class TotalLagrangianBackend:
         if not 0 < newton_tol < 1:
             raise ValueError(f"newton_tol must lie in (0, 1), got {newton_tol!r}")
         if linear_solver not in SOLVERS:
-            raise ValueError(f"linear_solver must be one of {', '.join(map(repr, SOLVERS))}, got {linear_solver!r}")
+            raise ValueError(
+                f"linear_solver must be one of {', '.join(map(repr, SOLVERS))}, got "
+                f"{linear_solver!r}"
+            )
         self.newton_tol = float(newton_tol)
         self.max_newton_iterations = int(max_newton_iterations)
         self.increments = int(increments)
@@ -213,20 +235,37 @@ class TotalLagrangianBackend:
             self._last = (model, TLSystem.build(model))
         return self._last[1]
 
-    def _linear_solve(self, sys_: TLSystem, K: scipy.sparse.csr_matrix, rhs: np.ndarray, rtol: float, tm: dict[str, Any]) -> np.ndarray:
+    def _linear_solve(
+        self,
+        sys_: TLSystem,
+        K: scipy.sparse.csr_matrix,
+        rhs: np.ndarray,
+        rtol: float,
+        tm: dict[str, Any],
+    ) -> np.ndarray:
         """One Newton step's ``K x = rhs``; an iterative solve to ``rtol`` falls back to the LU
         where CG meets negative curvature or does not converge.  Counts go into ``tm``."""
         t = time.perf_counter()
-        method = auto_solver(sys_.model, sys_.dofs.n_free, self.direct_max_dofs) if self.linear_solver == "auto" else self.linear_solver
+        method = (
+            auto_solver(sys_.model, sys_.dofs.n_free, self.direct_max_dofs)
+            if self.linear_solver == "auto"
+            else self.linear_solver
+        )
         x = None
         if method == "gmg":
             x, info = sys_.multigrid().solve(K, rhs, rtol)
             tm["cg_iterations"] += info["cg_iterations"]
             if info["cg_status"] != "converged":
-                log.debug("fem-tl: GMG-CG %s after %d iterations; solving by LU", info["cg_status"], info["cg_iterations"])
+                log.debug(
+                    "fem-tl: GMG-CG %s after %d iterations; solving by LU",
+                    info["cg_status"],
+                    info["cg_iterations"],
+                )
                 x = None
         elif method == "amg":
-            x, info = solve_linear(K, rhs, "amg", rigid_body_modes(sys_.model, sys_.dofs), cg_rtol=rtol)
+            x, info = solve_linear(
+                K, rhs, "amg", rigid_body_modes(sys_.model, sys_.dofs), cg_rtol=rtol
+            )
             tm["cg_iterations"] += info["cg_iterations"]
             if not info["cg_residual"] <= 10 * rtol:
                 x = None
@@ -236,7 +275,9 @@ class TotalLagrangianBackend:
         tm["solve_s"] += time.perf_counter() - t
         return x
 
-    def newton(self, sys_: TLSystem, u: np.ndarray, lam: float) -> tuple[np.ndarray, bool, list[float], dict]:
+    def newton(
+        self, sys_: TLSystem, u: np.ndarray, lam: float
+    ) -> tuple[np.ndarray, bool, list[float], dict]:
         """Newton-Raphson at load factor ``lam`` from ``u`` (free DOFs).
 
         Returns
@@ -247,7 +288,13 @@ class TotalLagrangianBackend:
         f = lam * sys_.f_ref
         fnorm = float(np.linalg.norm(f))
         res: list[float] = []
-        tm: dict[str, Any] = {"assemble_s": 0.0, "solve_s": 0.0, "inverted": False, "cg_iterations": 0, "lu_solves": 0}
+        tm: dict[str, Any] = {
+            "assemble_s": 0.0,
+            "solve_s": 0.0,
+            "inverted": False,
+            "cg_iterations": 0,
+            "lu_solves": 0,
+        }
         if sys_.min_jacobian(u) <= 0.0:
             tm["inverted"] = True  # a warm start from an inverted state
             return u, False, res, tm
@@ -276,12 +323,18 @@ class TotalLagrangianBackend:
                 du *= 0.5
             else:
                 tm["inverted"] = True
-                log.debug("fem-tl: every Newton step to load factor %.6g down to 1/%d inverts a voxel", lam, 2**INVERSION_HALVINGS)
+                log.debug(
+                    "fem-tl: every Newton step to load factor %.6g down to 1/%d inverts a voxel",
+                    lam,
+                    2**INVERSION_HALVINGS,
+                )
                 break
             u = u + du
         return u, False, res, tm
 
-    def solve(self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None) -> Response:
+    def solve(
+        self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
+    ) -> Response:
         """Equilibrium at ``load_factor`` by incremental Newton-Raphson.
 
         ``initial`` warm-starts from a previous equilibrium: its displacement (nodes present
@@ -289,7 +342,9 @@ class TotalLagrangianBackend:
         factor, from which the increments continue to ``load_factor``.
         """
         t0 = time.perf_counter()
-        if not (isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0):
+        if not (
+            isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0
+        ):
             raise ValueError(f"load_factor must be a finite number > 0, got {load_factor!r}")
         sys_ = self.system(model)
         u = np.zeros(sys_.dofs.n_free)
@@ -334,18 +389,34 @@ class TotalLagrangianBackend:
                     continue
                 step *= 0.5
                 why = "inverts a voxel" if inverted_last else "diverged"
-                log.info("fem-tl: increment to %.6g %s (residuals %s); cut to %.6g", target, why, ", ".join(f"{r:.2e}" for r in res), step)
+                log.info(
+                    "fem-tl: increment to %.6g %s (residuals %s); cut to %.6g",
+                    target,
+                    why,
+                    ", ".join(f"{r:.2e}" for r in res),
+                    step,
+                )
                 if cuts > self.max_cuts or step <= 0:
                     converged = False
-                    reason = f"increment to load factor {target:.6g} did not converge after {self.max_cuts} cuts"
+                    reason = (
+                        f"increment to load factor {target:.6g} did not converge after "
+                        f"{self.max_cuts} cuts"
+                    )
                     if inverted_last:
                         reason += (
-                            f" (its Newton steps invert voxels: at load factor {target:.6g} the load is too concentrated for the voxel model, "
-                            "whose St Venant-Kirchhoff voxels collapse in compression; spread it over a larger pad, e.g. the model's load_width)"
+                            f" (its Newton steps invert voxels: at load factor {target:.6g} the "
+                            "load is too concentrated for the voxel model, "
+                            "whose St Venant-Kirchhoff voxels collapse in compression; spread it "
+                            "over a larger pad, e.g. the model's load_width)"
                         )
                     break
         if not converged:
-            log.warning("fem-tl did not converge: %s; the result at load factor %.6g is flagged converged=False", reason, lam)
+            log.warning(
+                "fem-tl did not converge: %s; the result at load factor %.6g is flagged "
+                "converged=False",
+                reason,
+                lam,
+            )
         fint, _, We = sys_.evaluate(u, want_K=False)
         Ue = np.zeros(model.n_voxels)
         Ue[sys_.voxels] = We
@@ -384,9 +455,16 @@ class TotalLagrangianBackend:
 def _warm_start(sys_: TLSystem, initial: Response) -> np.ndarray:
     model = sys_.model
     if initial.u.shape != model.node_shape + (3,):
-        raise ValueError(f"initial response is on node grid {initial.u.shape[:3]}, the model's is {model.node_shape}")
+        raise ValueError(
+            f"initial response is on node grid {initial.u.shape[:3]}, the model's is "
+            f"{model.node_shape}"
+        )
     u = initial.u.reshape(-1, 3)[sys_.dofs.grid_nodes].copy()
-    known = initial.active.reshape(-1)[sys_.dofs.grid_nodes] if initial.active is not None else np.ones(len(u), bool)
+    known = (
+        initial.active.reshape(-1)[sys_.dofs.grid_nodes]
+        if initial.active is not None
+        else np.ones(len(u), bool)
+    )
     if not known.all():  # new nodes: mean of the known corners of their elements
         cp = sys_.corner_points
         k = known[cp]  # (Ne, 8)
@@ -429,7 +507,8 @@ def weak_form_residual(lam: float, mu: float):  # noqa: ANN201
 
 
 def weak_form_tangent(lam: float, mu: float):  # noqa: ANN201
-    """scikit-fem ``BilinearForm`` of the consistent SVK tangent: ``int (grad du S + F dS) : grad v dV``."""
+    """scikit-fem ``BilinearForm`` of the consistent SVK tangent: ``int (grad du S + F dS) : grad v
+    dV``."""
     from skfem import BilinearForm
     from skfem.helpers import ddot, eye, grad, mul, trace, transpose
 

@@ -10,4 +10,14 @@ from .lattice import Lattice, LatticeError, build_lattice, stencil
 from .params import HMPSDivergence, HMPSParams
 from .solver import HMPSBackend
 
-__all__ = ["HMPSBackend", "HMPSDivergence", "HMPSParams", "Lattice", "LatticeError", "LimitPointResult", "PathPoint", "build_lattice", "stencil"]
+__all__ = [
+    "HMPSBackend",
+    "HMPSDivergence",
+    "HMPSParams",
+    "Lattice",
+    "LatticeError",
+    "LimitPointResult",
+    "PathPoint",
+    "build_lattice",
+    "stencil",
+]

@@ -102,7 +102,8 @@ def follow_path(
     lowest: Callable[[], tuple[float, np.ndarray]] | None = None,
     max_points: int = 200,
 ) -> LimitPointResult:
-    """Follow the path from the equilibrium ``(x0, lambda0)`` to its first limit point or bifurcation.
+    """Follow the path from the equilibrium ``(x0, lambda0)`` to its first limit point or
+    bifurcation.
 
     Parameters
     ----------

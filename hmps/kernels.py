@@ -139,16 +139,36 @@ class StateRecord(NamedTuple):
 def lattice_record(lat: Any) -> LatticeRecord:
     """The :class:`LatticeRecord` of a :class:`hmps.lattice.Lattice` (its arrays, not copies)."""
     return LatticeRecord(
-        lat.chunk_i, lat.chunk_len, lat.chunk_g, lat.mask, lat.off, lat.r0, lat.wk, lat.Ainv,
-        lat.volume, lat.M,
+        lat.chunk_i,
+        lat.chunk_len,
+        lat.chunk_g,
+        lat.mask,
+        lat.off,
+        lat.r0,
+        lat.wk,
+        lat.Ainv,
+        lat.volume,
+        lat.M,
     )
 
 
 def state_record(arr: Any) -> StateRecord:
-    """The :class:`StateRecord` of an object with arrays of its field names (:class:`hmps.state.State`)."""
+    """The :class:`StateRecord` of an object with arrays of its field names
+    (:class:`hmps.state.State`)."""
     return StateRecord(
-        arr.u, arr.v, arr.Q, arr.H, arr.vol_g, arr.W, arr.DE, arr.Uart, arr.f, arr.red, arr.fext,
-        arr.free, arr.minv,
+        arr.u,
+        arr.v,
+        arr.Q,
+        arr.H,
+        arr.vol_g,
+        arr.W,
+        arr.DE,
+        arr.Uart,
+        arr.f,
+        arr.red,
+        arr.fext,
+        arr.free,
+        arr.minv,
     )
 
 
@@ -165,11 +185,21 @@ def _bond_stress(a, k, o, tt, mk, wk, r0, u, vol_g, u0, u1, u2):  # noqa: ANN001
     x2 = r0[k, 2]
     vj = vol_g[j]
     return (
-        a[0] + d0 * x0, a[1] + d0 * x1, a[2] + d0 * x2,
-        a[3] + d1 * x0, a[4] + d1 * x1, a[5] + d1 * x2,
-        a[6] + d2 * x0, a[7] + d2 * x1, a[8] + d2 * x2,
-        a[9] + d0, a[10] + d1, a[11] + d2,
-        a[12] + vj * d0, a[13] + vj * d1, a[14] + vj * d2,
+        a[0] + d0 * x0,
+        a[1] + d0 * x1,
+        a[2] + d0 * x2,
+        a[3] + d1 * x0,
+        a[4] + d1 * x1,
+        a[5] + d1 * x2,
+        a[6] + d2 * x0,
+        a[7] + d2 * x1,
+        a[8] + d2 * x2,
+        a[9] + d0,
+        a[10] + d1,
+        a[11] + d2,
+        a[12] + vj * d0,
+        a[13] + vj * d1,
+        a[14] + vj * d2,
     )
 
 
@@ -190,7 +220,8 @@ def _bond_force(a, k, o, tt, mk, wk, r0, Q):  # noqa: ANN001, ANN202
 
 @njit(inline="always", fastmath=FASTMATH)
 def _store_q(Q, DE, g, i, acc, tt, v, c_art, P, A, H):  # noqa: ANN001, ANN202
-    """Write ``Q = V Pi A^{-1} - c V H`` (row-major 9-tuples) and ``DE = c (V D + E)`` of one particle."""
+    """Write ``Q = V Pi A^{-1} - c V H`` (row-major 9-tuples) and ``DE = c (V D + E)`` of one
+    particle."""
     cv = c_art * v
     DE[0, i] = cv * acc[9, tt] + c_art * acc[12, tt]
     DE[1, i] = cv * acc[10, tt] + c_art * acc[13, tt]
@@ -229,7 +260,8 @@ def _store9(A, i, x):  # noqa: ANN001, ANN202
 
 @njit(inline="always", fastmath=FASTMATH)
 def _accumulate(i0, L, g0, mask, off, r0, wk, u, vol_g):  # noqa: ANN001, ANN202
-    """The bond sums of one chunk: ``B``, ``D``, ``E`` of :func:`_bond_stress` per particle, (15, L).
+    """The bond sums of one chunk: ``B``, ``D``, ``E`` of :func:`_bond_stress` per particle, (15,
+    L).
 
     Allocated here, inside the caller's chunk loop, so that LLVM knows it aliases nothing.
     """
@@ -253,8 +285,21 @@ def _accumulate(i0, L, g0, mask, off, r0, wk, u, vol_g):  # noqa: ANN001, ANN202
             u1 = u[1, g]
             u2 = u[2, g]
             a = (
-                acc[0, tt], acc[1, tt], acc[2, tt], acc[3, tt], acc[4, tt], acc[5, tt], acc[6, tt], acc[7, tt],
-                acc[8, tt], acc[9, tt], acc[10, tt], acc[11, tt], acc[12, tt], acc[13, tt], acc[14, tt],
+                acc[0, tt],
+                acc[1, tt],
+                acc[2, tt],
+                acc[3, tt],
+                acc[4, tt],
+                acc[5, tt],
+                acc[6, tt],
+                acc[7, tt],
+                acc[8, tt],
+                acc[9, tt],
+                acc[10, tt],
+                acc[11, tt],
+                acc[12, tt],
+                acc[13, tt],
+                acc[14, tt],
             )
             a = _bond_stress(a, kb, o0, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
             a = _bond_stress(a, kb + 1, o1, tt, mk, wk, r0, u, vol_g, u0, u1, u2)
@@ -347,7 +392,8 @@ def stress_pass(lat, st, lam, mu, c_art, want_art):  # noqa: ANN001
 
 @njit(parallel=True, cache=True, fastmath=FASTMATH)
 def tangent_pass(lat, lin, lam, mu, c_art):  # noqa: ANN001
-    """Pass 1 linearised: ``dQ = dQ/du . v`` and ``dDE`` for a direction ``v``, about the state whose ``H`` is ``Hu``.
+    """Pass 1 linearised: ``dQ = dQ/du . v`` and ``dDE`` for a direction ``v``, about the state
+    whose ``H`` is ``Hu``.
 
     ``H`` is linear in ``u``, so ``dH = H(v)`` (the same bond sums on ``v``); with ``F = I + H``,
     ``dE = (dF^T F + F^T dF)/2``, ``dS = 2 mu dE + lam tr(dE) I``, ``dPi = dF S + F dS`` and
@@ -437,9 +483,15 @@ def force_pass(lat, st):  # noqa: ANN001
             m0 = M[0, i]
             m1 = M[1, i]
             m2 = M[2, i]
-            f0 = (acc[0, tt] + Q[0, g] * m0 + Q[1, g] * m1 + Q[2, g] * m2 + DE[0, i] + fext[0, i]) * free[0, i]
-            f1 = (acc[1, tt] + Q[3, g] * m0 + Q[4, g] * m1 + Q[5, g] * m2 + DE[1, i] + fext[1, i]) * free[1, i]
-            f2 = (acc[2, tt] + Q[6, g] * m0 + Q[7, g] * m1 + Q[8, g] * m2 + DE[2, i] + fext[2, i]) * free[2, i]
+            f0 = (
+                acc[0, tt] + Q[0, g] * m0 + Q[1, g] * m1 + Q[2, g] * m2 + DE[0, i] + fext[0, i]
+            ) * free[0, i]
+            f1 = (
+                acc[1, tt] + Q[3, g] * m0 + Q[4, g] * m1 + Q[5, g] * m2 + DE[1, i] + fext[1, i]
+            ) * free[1, i]
+            f2 = (
+                acc[2, tt] + Q[6, g] * m0 + Q[7, g] * m1 + Q[8, g] * m2 + DE[2, i] + fext[2, i]
+            ) * free[2, i]
             f[0, i] = f0
             f[1, i] = f1
             f[2, i] = f2
@@ -537,7 +589,8 @@ def integrate(ci, cl, cg, f, minv, u, v, dt, keep, mix):  # noqa: ANN001
 
 @njit(parallel=True, cache=True)
 def undo_and_stop(ci, cl, cg, u, v, dt):  # noqa: ANN001
-    """Kinetic-damping reset: undo the last position update (``u -= dt v``) and stop every particle."""
+    """Kinetic-damping reset: undo the last position update (``u -= dt v``) and stop every
+    particle."""
     nc = ci.shape[0]
     for c in prange(nc):
         g0 = cg[c]
@@ -586,6 +639,10 @@ def lattice_moments(bonded, wk, r0, A, mask, screen):  # noqa: ANN001
                 mask[i, k >> 6] |= np.uint64(1) << np.uint64(k & 63)
         for p in range(9):
             A[i, p] = a[p]
-        det = a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6]) + a[2] * (a[3] * a[7] - a[4] * a[6])
+        det = (
+            a[0] * (a[4] * a[8] - a[5] * a[7])
+            - a[1] * (a[3] * a[8] - a[5] * a[6])
+            + a[2] * (a[3] * a[7] - a[4] * a[6])
+        )
         tr = a[0] + a[4] + a[8]
         screen[i] = det / (tr * tr * tr) if tr > 0.0 else 0.0

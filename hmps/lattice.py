@@ -50,7 +50,8 @@ class LatticeError(ValueError):
 
 
 def stencil(r_e: float) -> np.ndarray:
-    """Integer offsets ``d`` with ``0 < |d| <= r_e`` (units of l0), sorted by length then lexicographically.
+    """Integer offsets ``d`` with ``0 < |d| <= r_e`` (units of l0), sorted by length then
+    lexicographically.
 
     Returns
     -------
@@ -58,7 +59,11 @@ def stencil(r_e: float) -> np.ndarray:
         32 offsets for r_e = 2.1: 6 at 1, 12 at sqrt 2, 8 at sqrt 3, 6 at 2.
     """
     R = int(math.floor(r_e + 1e-12))
-    offs = [d for d in itertools.product(range(-R, R + 1), repeat=3) if 0 < sum(c * c for c in d) <= r_e * r_e + 1e-9]
+    offs = [
+        d
+        for d in itertools.product(range(-R, R + 1), repeat=3)
+        if 0 < sum(c * c for c in d) <= r_e * r_e + 1e-9
+    ]
     offs.sort(key=lambda d: (sum(c * c for c in d), d))
     return np.array(offs, dtype=np.int64).reshape(-1, 3)
 
@@ -76,7 +81,8 @@ def weight(r: np.ndarray, r_e: float, kind: str) -> np.ndarray:
 
 
 def _closure_offsets(p: np.ndarray) -> list[tuple[int, int, int]]:
-    """Voxel offsets (relative to a node) whose closed voxel contains the point ``p`` (node units)."""
+    """Voxel offsets (relative to a node) whose closed voxel contains the point ``p`` (node
+    units)."""
     per_axis = []
     for c in p:
         if abs(c - round(c)) < 1e-12:
@@ -175,13 +181,15 @@ class Lattice:
         return int(np.prod(self.grid_shape))
 
     def bonded(self) -> np.ndarray:
-        """Bond table, bool, shape (N, K): ``bonded[i, k]`` iff ``i`` bonds with ``i + offsets[k]``."""
+        """Bond table, bool, shape (N, K): ``bonded[i, k]`` iff ``i`` bonds with ``i +
+        offsets[k]``."""
         K = len(self.wk)
         k = np.arange(K)
         return ((self.mask[:, k >> 6] >> (k & 63).astype(np.uint64)) & np.uint64(1)).astype(bool)
 
     def to_grid(self, values: np.ndarray) -> np.ndarray:
-        """Scatter per-particle values, shape (N,) or (N, c), onto the padded grid: (G,) or (c, G)."""
+        """Scatter per-particle values, shape (N,) or (N, c), onto the padded grid: (G,) or (c,
+        G)."""
         g = self.gidx.astype(np.int64)
         if values.ndim == 1:
             out = np.zeros(self.n_grid, dtype=values.dtype)
@@ -245,7 +253,12 @@ def _bond_grid(model: VoxelModel, true_offsets: np.ndarray, K: int, R: int) -> n
     nx1, ny1, nz1 = nshape
     bonded_grid = np.zeros(nshape + (K,), dtype=bool)
     for k, d in enumerate(true_offsets):
-        ok = active & active_p[R + d[0] : R + d[0] + nx1, R + d[1] : R + d[1] + ny1, R + d[2] : R + d[2] + nz1]
+        ok = (
+            active
+            & active_p[
+                R + d[0] : R + d[0] + nx1, R + d[1] : R + d[1] + ny1, R + d[2] : R + d[2] + nz1
+            ]
+        )
         for t in BOND_SAMPLES:
             hit = np.zeros(nshape, dtype=bool)
             for c in _closure_offsets(t * d.astype(np.float64)):
@@ -284,13 +297,17 @@ def _moment_inverse(A: np.ndarray, screen: np.ndarray, node: np.ndarray) -> np.n
             j = int(np.flatnonzero(bad)[0])
             i = int(doubt[j])
             raise LatticeError(
-                f"particle at node {tuple(int(v) for v in node[i])} has an ill-conditioned moment matrix A_i "
-                f"(eigenvalue ratio {eig[j, 0] / eig[j, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its neighbours are (nearly) coplanar"
+                f"particle at node {tuple(int(v) for v in node[i])} has an ill-conditioned moment "
+                "matrix A_i "
+                f"(eigenvalue ratio {eig[j, 0] / eig[j, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its "
+                "neighbours are (nearly) coplanar"
             )
     return np.ascontiguousarray(np.linalg.inv(A).reshape(-1, 9).T)
 
 
-def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps", volume: str = "nodal") -> Lattice:
+def build_lattice(
+    model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps", volume: str = "nodal"
+) -> Lattice:
     """Build the particle lattice of ``model``.
 
     Parameters
@@ -310,7 +327,9 @@ def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps",
         For ``r_e < 1.5``, an unknown option, or an ill-conditioned ``A_i``.
     """
     if not (isinstance(r_e, (int, float)) and math.isfinite(r_e)) or r_e < MIN_RE:
-        raise LatticeError(f"r_e must be >= {MIN_RE} l0 (fewer neighbours make HMPS unstable), got {r_e!r}")
+        raise LatticeError(
+            f"r_e must be >= {MIN_RE} l0 (fewer neighbours make HMPS unstable), got {r_e!r}"
+        )
     if volume not in ("nodal", "uniform"):
         raise LatticeError(f"volume must be 'nodal' or 'uniform', got {volume!r}")
     from .kernels import GROUP, lattice_moments
@@ -351,16 +370,42 @@ def build_lattice(model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps",
     M = np.ascontiguousarray((bf * wk) @ r0).T.copy()
 
     if volume == "nodal":
-        vol = model.solid_per_node[node[:, 0], node[:, 1], node[:, 2]].astype(np.float64) / 8.0 * l0**3
+        vol = (
+            model.solid_per_node[node[:, 0], node[:, 1], node[:, 2]].astype(np.float64)
+            / 8.0
+            * l0**3
+        )
     else:
         vol = np.full(len(node), l0**3)
     n_i = bf @ wk
     S = float((wk * (r0**2).sum(axis=1)).sum())  # dummies have w = 0
     lam_mps = S / float(wk.sum())
     n_bonds = int(bonded.sum()) // 2
-    log.debug("lattice: %d particles, %d bonds, %d stencil offsets, padded grid %s", len(node), n_bonds, K, gshape)
+    log.debug(
+        "lattice: %d particles, %d bonds, %d stencil offsets, padded grid %s",
+        len(node),
+        n_bonds,
+        K,
+        gshape,
+    )
     chunk_g = gidx[chunk_i]
-    for arr in (offsets, off, r0, wk, node, gidx, chunk_i, chunk_len, chunk_g, mask, Ainv, M, vol, n_i, strides):
+    for arr in (
+        offsets,
+        off,
+        r0,
+        wk,
+        node,
+        gidx,
+        chunk_i,
+        chunk_len,
+        chunk_g,
+        mask,
+        Ainv,
+        M,
+        vol,
+        n_i,
+        strides,
+    ):
         arr.setflags(write=False)
     return Lattice(
         model=model,

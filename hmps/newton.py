@@ -205,7 +205,9 @@ def newton_krylov(
             break
         if it > 0:
             eta = _forcing_term(eta, res, res_prev, lin, tol)
-        d, k, neg, lin_res = _pcg(hessian, precondition, f, eta, int(min(MAX_KRYLOV, budget - krylov - n_force - 1)))
+        d, k, neg, lin_res = _pcg(
+            hessian, precondition, f, eta, int(min(MAX_KRYLOV, budget - krylov - n_force - 1))
+        )
         krylov += k
         unstable = neg
         n_neg += int(neg)
@@ -220,16 +222,42 @@ def newton_krylov(
         lin = lin_res / fnorm if (t == 1.0 and not neg and math.isfinite(lin_res)) else None
         res_prev, res = res, float(np.linalg.norm(f)) / fnorm
         it += 1
-        log.debug("Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e", it, k, eta, ", negative curvature" if neg else "", t, res)
+        log.debug(
+            "Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e",
+            it,
+            k,
+            eta,
+            ", negative curvature" if neg else "",
+            t,
+            res,
+        )
         if callback is not None:
             callback(it, res, x)
         if n_neg >= MAX_NEGATIVE and res > tol:
-            log.debug("Newton gives up after %d negative-curvature steps (residual %.3e)", n_neg, res)
-            return NewtonResult(x, res, False, it, krylov, n_force, n_neg, False, True, initial_residual=res0)
+            log.debug(
+                "Newton gives up after %d negative-curvature steps (residual %.3e)", n_neg, res
+            )
+            return NewtonResult(
+                x, res, False, it, krylov, n_force, n_neg, False, True, initial_residual=res0
+            )
     converged = res <= tol
     if unstable and converged:
-        log.info("the Newton solve met negative curvature in its last step: the equilibrium is unstable (past a limit or bifurcation)")
-    return NewtonResult(x, res, converged, it, krylov, n_force, n_neg, unstable and converged, capped=capped and not converged, initial_residual=res0)
+        log.info(
+            "the Newton solve met negative curvature in its last step: the equilibrium is "
+            "unstable (past a limit or bifurcation)"
+        )
+    return NewtonResult(
+        x,
+        res,
+        converged,
+        it,
+        krylov,
+        n_force,
+        n_neg,
+        unstable and converged,
+        capped=capped and not converged,
+        initial_residual=res0,
+    )
 
 
 def _forcing_term(eta: float, res: float, res_prev: float, lin: float | None, tol: float) -> float:
@@ -259,8 +287,13 @@ def _forcing_term(eta: float, res: float, res_prev: float, lin: float | None, to
     return min(ETA_MAX, max(eta_new, FLOOR * tol / res))
 
 
-def _line_search(evaluate: Callable[[np.ndarray], tuple[np.ndarray, float]], x: np.ndarray, d: np.ndarray, energy: float,
-                 slope: float) -> tuple[float, np.ndarray, float]:
+def _line_search(
+    evaluate: Callable[[np.ndarray], tuple[np.ndarray, float]],
+    x: np.ndarray,
+    d: np.ndarray,
+    energy: float,
+    slope: float,
+) -> tuple[float, np.ndarray, float]:
     """Backtracking on the energy along ``d`` from ``x``: the first ``t`` of 1, 1/2, 1/4, ...
     that meets Armijo's decrease (:data:`ARMIJO`, within :data:`ENERGY_NOISE` of round-off),
     or :data:`MIN_STEP`; returns ``t`` and the force and energy at ``x + t d``."""
@@ -272,7 +305,13 @@ def _line_search(evaluate: Callable[[np.ndarray], tuple[np.ndarray, float]], x: 
         t *= 0.5
 
 
-def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.ndarray], np.ndarray], b: np.ndarray, rtol: float, max_iter: int = MAX_KRYLOV) -> tuple[np.ndarray, int, bool, float]:
+def _pcg(
+    hess: Callable[[np.ndarray], np.ndarray],
+    precondition: Callable[[np.ndarray], np.ndarray],
+    b: np.ndarray,
+    rtol: float,
+    max_iter: int = MAX_KRYLOV,
+) -> tuple[np.ndarray, int, bool, float]:
     """Preconditioned CG on ``K d = b`` to ``|r| <= rtol |b|`` in at most ``max_iter`` (>= 1)
     products, stopped at negative curvature.
 
@@ -306,8 +345,16 @@ def _pcg(hess: Callable[[np.ndarray], np.ndarray], precondition: Callable[[np.nd
 
 
 # -- HMPS's static solve ----------------------------------------------------------------------
-def solve_state(lat: Lattice, arr: State, p: HMPSParams, c: float, pc: Preconditioner | AdaptedPreconditioner | VoxelMultigrid,
-                fire: Callable[[State, int], dict[str, Any]], callback: Callable | None, fallback: bool = True) -> dict[str, Any]:
+def solve_state(
+    lat: Lattice,
+    arr: State,
+    p: HMPSParams,
+    c: float,
+    pc: Preconditioner | AdaptedPreconditioner | VoxelMultigrid,
+    fire: Callable[[State, int], dict[str, Any]],
+    callback: Callable | None,
+    fallback: bool = True,
+) -> dict[str, Any]:
     """HMPS's static solve of ``arr`` by :func:`newton_krylov` to the residual ``p.tol``, from
     ``arr.u``, and what it did (the ``info`` of the response).
 
@@ -348,39 +395,81 @@ def solve_state(lat: Lattice, arr: State, p: HMPSParams, c: float, pc: Precondit
     x0 = view.gather(np.ascontiguousarray(arr.particle_u(lat).T))
     try:
         # the Hessian products are about the state of the last force evaluation
-        out = newton_krylov(force, view.hessian, pc.solve, x0, fnorm, p.tol, report, max_passes=p.max_steps)
+        out = newton_krylov(
+            force, view.hessian, pc.solve, x0, fnorm, p.tol, report, max_passes=p.max_steps
+        )
     except FloatingPointError as exc:
         raise HMPSDivergence(f"HMPS Newton-Krylov diverged: {exc}") from None
     view.set_u(out.x)
     info = {
-        "steps": out.force_evaluations, "resets": 0, "residual": out.residual, "criterion": "residual" if out.converged else "max_iterations",
-        "converged": out.converged, "dt": None, "dt_max": None, "newton_iterations": out.iterations, "krylov_iterations": out.krylov,
-        "force_evaluations": out.force_evaluations, "negative_curvature": out.negative_curvature, "unstable": out.unstable,
-        "precondition": pc.kind, "precondition_s": pc.setup_s, "fallback": "", "initial_residual": out.initial_residual,
+        "steps": out.force_evaluations,
+        "resets": 0,
+        "residual": out.residual,
+        "criterion": "residual" if out.converged else "max_iterations",
+        "converged": out.converged,
+        "dt": None,
+        "dt_max": None,
+        "newton_iterations": out.iterations,
+        "krylov_iterations": out.krylov,
+        "force_evaluations": out.force_evaluations,
+        "negative_curvature": out.negative_curvature,
+        "unstable": out.unstable,
+        "precondition": pc.kind,
+        "precondition_s": pc.setup_s,
+        "fallback": "",
+        "initial_residual": out.initial_residual,
     }
     if out.capped:  # the user's work cap: no FIRE after it
         info["criterion"] = "max_steps"
-        log.warning("HMPS Newton-Krylov stopped at max_steps = %d force passes and Hessian products (residual %.3g); the result is flagged converged=False", p.max_steps, out.residual)
+        log.warning(
+            "HMPS Newton-Krylov stopped at max_steps = %d force passes and Hessian products "
+            "(residual %.3g); the result is flagged converged=False",
+            p.max_steps,
+            out.residual,
+        )
         return info
     if out.converged:
         if out.negative_curvature and not out.unstable:
             # a user's analysis is warned; the stability judgement (fallback off) judges the path
             # itself, and meeting negative curvature on its ramps is what it looks for
             (log.warning if fallback else log.info)(
-                "HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down the energy to this equilibrium: "
-                "it may lie on another branch than the one the start was on (a snap-through); judge the load path to know", out.negative_curvature)
-        if out.unstable and fallback:  # the stability judgement (fallback off) reads the flag itself
-            log.warning("HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature in its last step: past a limit or bifurcation)")
+                "HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down "
+                "the energy to this equilibrium: "
+                "it may lie on another branch than the one the start was on (a snap-through); "
+                "judge the load path to know",
+                out.negative_curvature,
+            )
+        if (
+            out.unstable and fallback
+        ):  # the stability judgement (fallback off) reads the flag itself
+            log.warning(
+                "HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature "
+                "in its last step: past a limit or bifurcation)"
+            )
         return info
     if out.gave_up and not fallback:
         info["criterion"] = "negative-curvature"
         return info
     # not convex here (or no convergence): FIRE from the same start, as the explicit solve would
-    log.info("HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start", "met negative curvature" if out.gave_up else "did not converge", out.iterations, out.residual)
+    log.info(
+        "HMPS Newton-Krylov %s after %d iterations (residual %.3g): FIRE from the start",
+        "met negative curvature" if out.gave_up else "did not converge",
+        out.iterations,
+        out.residual,
+    )
     view.set_u(x0)
     arr.v[:] = 0.0
     used = out.force_evaluations + out.krylov
     fire_info = fire(arr, p.max_steps - used)  # what is left of the cap
-    return info | {"steps": out.force_evaluations + fire_info["steps"], "resets": fire_info["resets"], "residual": fire_info["residual"], "criterion": fire_info["criterion"],
-                   "converged": fire_info["converged"], "dt": fire_info["dt"], "dt_max": fire_info["dt_max"], "force_evaluations": out.force_evaluations + fire_info["steps"],
-                   "unstable": False, "fallback": "fire"}
+    return info | {
+        "steps": out.force_evaluations + fire_info["steps"],
+        "resets": fire_info["resets"],
+        "residual": fire_info["residual"],
+        "criterion": fire_info["criterion"],
+        "converged": fire_info["converged"],
+        "dt": fire_info["dt"],
+        "dt_max": fire_info["dt_max"],
+        "force_evaluations": out.force_evaluations + fire_info["steps"],
+        "unstable": False,
+        "fallback": "fire",
+    }

@@ -48,7 +48,8 @@ class HMPSParams:
         The Newton-Krylov solve's preconditioner: a geometric multigrid V-cycle on the voxel
         grid around HMPS's own Hessian (:class:`numerics.multigrid.VoxelMultigrid`), or ``K_0^-1``
         of the small-strain hex8 stiffness by sparse LU or AMG
-        (:class:`numerics.precondition.Preconditioner`).  ``auto``: :func:`hmps.preconditioning.auto_precondition`
+        (:class:`numerics.precondition.Preconditioner`).  ``auto``:
+        :func:`hmps.preconditioning.auto_precondition`
         (the multigrid, except the LU on plate-like designs under
         :data:`hmps.preconditioning.GMG_MIN_FILL` solid and on small models).
     nu_mps : float
@@ -84,7 +85,8 @@ class HMPSParams:
     progress : bool
         Show a tqdm bar (the CLI turns it on; off in library use).
     sensitivity : {"shares", "removal"}
-        What the optimiser ranks voxels by (:meth:`hmps.solver.HMPSBackend.design_energies`): each voxel's
+        What the optimiser ranks voxels by (:meth:`hmps.solver.HMPSBackend.design_energies`): each
+        voxel's
         share of its 8 particles' ``V_i W_i`` (the paper's element energy), or its exact
         frozen-displacement removal energy on the HMPS energy (:mod:`hmps.removal`).
     """
@@ -118,11 +120,28 @@ class HMPSParams:
     sensitivity: str = "shares"
 
     def __post_init__(self) -> None:
-        choices = {"weight": ("mps", "quadratic"), "relaxation": ("fire", "kinetic", "newton"), "precondition": ("auto", "gmg", "lu", "amg"), "volume": ("nodal", "uniform"), "convergence": ("residual", "paper"), "sensitivity": ("shares", "removal")}
+        choices = {
+            "weight": ("mps", "quadratic"),
+            "relaxation": ("fire", "kinetic", "newton"),
+            "precondition": ("auto", "gmg", "lu", "amg"),
+            "volume": ("nodal", "uniform"),
+            "convergence": ("residual", "paper"),
+            "sensitivity": ("shares", "removal"),
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
-                raise ValueError(f"HMPSParams.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        positive = ("courant", "tol", "fire_f_inc", "fire_stability_fraction", "divergence_ratio", "paper_change_tol", "paper_balance_tol")
+                raise ValueError(
+                    f"HMPSParams.{name} must be one of {allowed}, got {getattr(self, name)!r}"
+                )
+        positive = (
+            "courant",
+            "tol",
+            "fire_f_inc",
+            "fire_stability_fraction",
+            "divergence_ratio",
+            "paper_change_tol",
+            "paper_balance_tol",
+        )
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -131,26 +150,53 @@ class HMPSParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"HMPSParams.{name} must be a finite number >= 0, got {v!r}")
-        if self.fire_dt_max is not None and not (isinstance(self.fire_dt_max, (int, float)) and 0 < self.fire_dt_max < 10):
-            raise ValueError(f"HMPSParams.fire_dt_max must be None or a number in (0, 10) (units of dt), got {self.fire_dt_max!r}")
+        if self.fire_dt_max is not None and not (
+            isinstance(self.fire_dt_max, (int, float)) and 0 < self.fire_dt_max < 10
+        ):
+            raise ValueError(
+                "HMPSParams.fire_dt_max must be None or a number in (0, 10) (units of dt), got "
+                f"{self.fire_dt_max!r}"
+            )
         if self.fire_stability_fraction >= 1.0:
-            raise ValueError(f"HMPSParams.fire_stability_fraction must be < 1, got {self.fire_stability_fraction!r}")
-        for name in ("check_every", "max_steps", "fire_n_min", "paper_switch_step", "power_iterations"):
+            raise ValueError(
+                "HMPSParams.fire_stability_fraction must be < 1, got "
+                f"{self.fire_stability_fraction!r}"
+            )
+        for name in (
+            "check_every",
+            "max_steps",
+            "fire_n_min",
+            "paper_switch_step",
+            "power_iterations",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"HMPSParams.{name} must be an integer >= 1, got {v!r}")
-        if not 0 < self.fire_f_dec < 1 or not 0 < self.fire_f_alpha <= 1 or not 0 <= self.fire_alpha_start < 1:
-            raise ValueError("HMPSParams FIRE constants need 0 < f_dec < 1, 0 < f_alpha <= 1, 0 <= alpha_start < 1")
+        if (
+            not 0 < self.fire_f_dec < 1
+            or not 0 < self.fire_f_alpha <= 1
+            or not 0 <= self.fire_alpha_start < 1
+        ):
+            raise ValueError(
+                "HMPSParams FIRE constants need 0 < f_dec < 1, 0 < f_alpha <= 1, 0 <= alpha_start "
+                "< 1"
+            )
         if self.relaxation == "newton" and self.convergence != "residual":
-            raise ValueError("HMPSParams: the Newton-Krylov relaxation stops on the residual; convergence must be 'residual'")
+            raise ValueError(
+                "HMPSParams: the Newton-Krylov relaxation stops on the residual; convergence must "
+                "be 'residual'"
+            )
         if self.r_e < 1.5:
             raise ValueError(f"HMPSParams.r_e must be >= 1.5 (units of l0), got {self.r_e!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
-            raise ValueError(f"HMPSParams.threads must be None or an integer >= 1, got {self.threads!r}")
+            raise ValueError(
+                f"HMPSParams.threads must be None or an integer >= 1, got {self.threads!r}"
+            )
 
     @classmethod
     def paper(cls, **overrides: Any) -> HMPSParams:
-        """The paper's settings: kinetic damping, nu_MPS = 0.02 m^2/s, its stopping rule, 10 000-step cap."""
+        """The paper's settings: kinetic damping, nu_MPS = 0.02 m^2/s, its stopping rule, 10
+        000-step cap."""
         base = dict(relaxation="kinetic", nu_mps=0.02, convergence="paper", max_steps=10_000)
         return cls(**(base | overrides))
 
@@ -166,7 +212,11 @@ class HMPSParams:
     @classmethod
     def from_config(cls, cfg: Any, **overrides: Any) -> HMPSParams:
         """From a :class:`voxel.config.HMPSConfig` (absent keys take the preset's values)."""
-        given = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "preset" and getattr(cfg, f.name) is not None}
+        given = {
+            f.name: getattr(cfg, f.name)
+            for f in dataclasses.fields(cfg)
+            if f.name != "preset" and getattr(cfg, f.name) is not None
+        }
         return cls.preset(cfg.preset, **(given | overrides))
 
 
@@ -190,4 +240,3 @@ def numba_threads(n: int | None) -> Iterator[None]:
             yield
         finally:
             numba.set_num_threads(old)
-

@@ -36,6 +36,7 @@ GMG_MIN_FILL = 0.35
 #: 23.3 / 5.0 s (the judgement 42.4 / 23.6 s): the multigrid's coarse grids lose thin members.
 GMG_MIN_FILL_3D = 0.2
 
+
 def auto_precondition(model: VoxelModel) -> str:
     """The Newton-Krylov preconditioner ``precondition = "auto"`` picks for ``model``.
 
@@ -73,7 +74,8 @@ def judge_precondition(model: VoxelModel) -> str:
     """The ``K_0^-1`` of the arc length's solves, and of the stability judgement's rate, linear
     and eigenvalue solves where they do not take the Newton multigrid bound to the tangent
     (:data:`optimize.tangent.TANGENT_MULTIGRID`: 3D designs under :data:`GMG_MIN_FILL_3D`
-    solid, plates, or with that switch off): the voxel multigrid on 3D models at least :data:`JUDGE_GMG_MIN_FILL_3D`
+    solid, plates, or with that switch off): the voxel multigrid on 3D models at least
+    :data:`JUDGE_GMG_MIN_FILL_3D`
     solid, else :class:`numerics.precondition.Preconditioner`'s ``auto`` (LU on plate-like models,
     AMG in 3D).  The multigrid keeps the coarse grids' stiffness where the design is dense and
     loses thin members where it is not (as in :func:`auto_precondition`, at another crossover:
@@ -118,18 +120,30 @@ class Preconditioners:
         if lmax is not None:
             out["mg_lmax"], out["mg_lmax_source"] = np.array([lmax[0]]), lmax[1].solid.copy()
         if self._precond is not None:
-            out["pc_solid"], out["pc_kind"] = self._precond[0].solid.copy(), np.array(self._precond[1].kind)
+            out["pc_solid"], out["pc_kind"] = (
+                self._precond[0].solid.copy(),
+                np.array(self._precond[1].kind),
+            )
         elif self._held_pc is not None:
-            out["pc_solid"], out["pc_kind"] = self._held_pc[0].solid.copy(), np.array(self._held_pc[1])
+            out["pc_solid"], out["pc_kind"] = (
+                self._held_pc[0].solid.copy(),
+                np.array(self._held_pc[1]),
+            )
         return out
 
     def restore(self, model: VoxelModel, state: dict[str, np.ndarray]) -> None:
         """Take over :meth:`held_state` of a backend that solved designs of ``model`` (the run's
         model: its grid, supports and loads; the state names its designs by their solids)."""
         if "mg_lmax" in state and "mg_lmax_source" in state:
-            self._held_lmax = (float(state["mg_lmax"][0]), model.with_solid(state["mg_lmax_source"].astype(bool)))
+            self._held_lmax = (
+                float(state["mg_lmax"][0]),
+                model.with_solid(state["mg_lmax_source"].astype(bool)),
+            )
         if "pc_solid" in state and "pc_kind" in state:
-            self._held_pc = (model.with_solid(state["pc_solid"].astype(bool)), str(state["pc_kind"]))
+            self._held_pc = (
+                model.with_solid(state["pc_solid"].astype(bool)),
+                str(state["pc_kind"]),
+            )
 
     def _lmax_held(self) -> tuple[float, VoxelModel] | None:
         """The multigrid's ``lambda_max`` estimate in hand and the design it was estimated on."""
@@ -158,7 +172,9 @@ class Preconditioners:
         self._precond = (model, pc)
         return pc
 
-    def for_solve(self, model: VoxelModel, kind: str) -> Preconditioner | AdaptedPreconditioner | VoxelMultigrid:
+    def for_solve(
+        self, model: VoxelModel, kind: str
+    ) -> Preconditioner | AdaptedPreconditioner | VoxelMultigrid:
         """The Newton-Krylov solve's preconditioner of ``kind`` (``"auto"`` resolved already).
 
         The multigrid is this design's own (its set-up is 0.05 s on the full beam, 0.3 s on the
@@ -177,7 +193,12 @@ class Preconditioners:
             # grows as holes appear (full beam K_0: 2.86 solid, 3.27 at fill 0.84, 3.63 at 0.69)
             lmax = self._lmax_held()
             reuse = lmax is not None and close_designs(lmax[1], model)
-            mg = VoxelMultigrid(model, dofs_of(model), lmax=lmax[0] if reuse else None, lmax_source=lmax[1] if reuse else None)
+            mg = VoxelMultigrid(
+                model,
+                dofs_of(model),
+                lmax=lmax[0] if reuse else None,
+                lmax_source=lmax[1] if reuse else None,
+            )
             self._multigrid = (model, mg)
             self._held_lmax = None
             return mg

@@ -33,9 +33,18 @@ from .state import State, forces, new_state, stress
 log = logging.getLogger(__name__)
 
 
-def explicit(lat: Lattice, arr: State, p: HMPSParams, c: float, omega: Callable[[], float], callback: Callable | None, relaxation: str,
-             max_steps: int | None = None) -> dict[str, Any]:
-    """FIRE or kinetic damping from ``arr.u`` (at rest), at most ``max_steps`` (``p.max_steps``) steps.
+def explicit(
+    lat: Lattice,
+    arr: State,
+    p: HMPSParams,
+    c: float,
+    omega: Callable[[], float],
+    callback: Callable | None,
+    relaxation: str,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """FIRE or kinetic damping from ``arr.u`` (at rest), at most ``max_steps`` (``p.max_steps``)
+    steps.
 
     Parameters
     ----------
@@ -64,10 +73,16 @@ def explicit(lat: Lattice, arr: State, p: HMPSParams, c: float, omega: Callable[
     """
     cap = p.max_steps if max_steps is None else max(1, int(max_steps))
     dt_md = time_step(lat.model, p)
-    visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
+    visc = (
+        p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)
+    )  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
     fnorm = float(np.linalg.norm(arr.fext))
     if relaxation == "fire":
-        dt_max = p.fire_dt_max * dt_md if p.fire_dt_max is not None else p.fire_stability_fraction * 2.0 / omega()
+        dt_max = (
+            p.fire_dt_max * dt_md
+            if p.fire_dt_max is not None
+            else p.fire_stability_fraction * 2.0 / omega()
+        )
     else:
         dt_max = dt_md
     steps = _Steps(p, relaxation, dt_max)
@@ -107,10 +122,22 @@ def explicit(lat: Lattice, arr: State, p: HMPSParams, c: float, omega: Callable[
             bar.close()
     if not converged:
         log.warning(
-            "HMPS did not converge in %d steps (residual %.3g, criterion %s); the result is flagged converged=False",
-            step, residual, p.convergence,
+            "HMPS did not converge in %d steps (residual %.3g, criterion %s); the result is "
+            "flagged converged=False",
+            step,
+            residual,
+            p.convergence,
         )
-    return {"steps": step, "resets": steps.resets, "residual": residual, "criterion": criterion, "converged": converged, "dt": dt_md, "dt_max": dt_max}
+    return {
+        "steps": step,
+        "resets": steps.resets,
+        "residual": residual,
+        "criterion": criterion,
+        "converged": converged,
+        "dt": dt_md,
+        "dt_max": dt_max,
+    }
+
 
 class _Steps:
     """The symplectic Euler steps of an explicit relaxation and its damping: FIRE's velocity
@@ -125,7 +152,9 @@ class _Steps:
         self.resets = 0
         self.ke_prev = 0.0
 
-    def advance(self, lat: Lattice, arr: State, step: int, fv: float, mvv: float, ffm: float) -> None:
+    def advance(
+        self, lat: Lattice, arr: State, step: int, fv: float, mvv: float, ffm: float
+    ) -> None:
         """One step from the forces just computed (``fv = f . v``, ``mvv = m v . v``,
         ``ffm = f . f / m``: the force pass's reductions)."""
         p = self.p
@@ -144,9 +173,31 @@ class _Steps:
                 self.alpha = p.fire_alpha_start
                 self.n_pos = 0
                 self.resets += 1
-            K.integrate(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.f, arr.minv, arr.u, arr.v, self.dt, keep, mix)
+            K.integrate(
+                lat.chunk_i,
+                lat.chunk_len,
+                lat.chunk_g,
+                arr.f,
+                arr.minv,
+                arr.u,
+                arr.v,
+                self.dt,
+                keep,
+                mix,
+            )
         else:
-            ke = K.integrate(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.f, arr.minv, arr.u, arr.v, self.dt, 1.0, 0.0)
+            ke = K.integrate(
+                lat.chunk_i,
+                lat.chunk_len,
+                lat.chunk_g,
+                arr.f,
+                arr.minv,
+                arr.u,
+                arr.v,
+                self.dt,
+                1.0,
+                0.0,
+            )
             if ke < self.ke_prev:
                 K.undo_and_stop(lat.chunk_i, lat.chunk_len, lat.chunk_g, arr.u, arr.v, self.dt)
                 self.resets += 1
@@ -155,23 +206,32 @@ class _Steps:
                 self.ke_prev = ke
 
 
-def _check_divergence(p: HMPSParams, step: int, residual: float, mvv: float, res0: float | None) -> float:
+def _check_divergence(
+    p: HMPSParams, step: int, residual: float, mvv: float, res0: float | None
+) -> float:
     """Raise :class:`HMPSDivergence` on non-finite forces or a residual ``p.divergence_ratio``
     times above ``res0`` (``max(1, the first residual)``); returns ``res0``."""
     if not math.isfinite(residual) or not math.isfinite(mvv):
-        raise HMPSDivergence(f"HMPS diverged at step {step}: the forces are not finite; lower courant (now {p.courant:g})")
+        raise HMPSDivergence(
+            f"HMPS diverged at step {step}: the forces are not finite; lower courant (now "
+            f"{p.courant:g})"
+        )
     if res0 is None:
         return max(1.0, residual)
     if residual > p.divergence_ratio * res0:
         raise HMPSDivergence(
-            f"HMPS diverged at step {step}: residual {residual:.3g} exceeds {p.divergence_ratio:g} x its start; "
+            f"HMPS diverged at step {step}: residual {residual:.3g} exceeds "
+            f"{p.divergence_ratio:g} x its start; "
             f"lower courant (now {p.courant:g}) or E_art_ratio"
         )
     return res0
 
 
-def paper_check(lat: Lattice, arr: State, p: HMPSParams, c: float, c_hist: list[float], C: float, step: int) -> tuple[bool, str]:
-    """The paper's rule at a check step: compliance change <= 0.1 % and |C - 2V|/C <= 10 %; change only after 2000 steps."""
+def paper_check(
+    lat: Lattice, arr: State, p: HMPSParams, c: float, c_hist: list[float], C: float, step: int
+) -> tuple[bool, str]:
+    """The paper's rule at a check step: compliance change <= 0.1 % and |C - 2V|/C <= 10 %; change
+    only after 2000 steps."""
     c_hist.append(C)
     if len(c_hist) < 2 or C == 0.0:
         return False, ""
@@ -209,8 +269,11 @@ def omega_max(lat: Lattice, p: HMPSParams, c: float) -> float:
         y = Ky
     omega = math.sqrt(max(lam, 0.0))
     if not omega > 0.0:
-        raise HMPSDivergence("the stiffness estimate of the lattice is not positive; the model is a mechanism")
+        raise HMPSDivergence(
+            "the stiffness estimate of the lattice is not positive; the model is a mechanism"
+        )
     return omega
+
 
 def time_step(model: VoxelModel, p: HMPSParams) -> float:
     """``dt = courant l0 / c_p`` [s] (eq. 27)."""

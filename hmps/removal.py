@@ -107,11 +107,14 @@ def _voxels_at(n0, n1, n2, e0, e1, e2, solid):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True)
-def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art):  # noqa: ANN001, ANN202
+def _particle_energy(
+    n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art
+):  # noqa: ANN001, ANN202
     """``V W(H) + U_art`` of the particle at padded node ``(n0, n1, n2)`` with voxel ``e`` removed
     (``e0 < 0``: nothing removed) [J]; 0 where the node is no particle (:mod:`hmps.energy`).
 
-    ``solid`` and ``u`` are padded by :data:`PAD` voxels / nodes on every side (so every index is in range)."""
+    ``solid`` and ``u`` are padded by :data:`PAD` voxels / nodes on every side (so every index is in
+    range)."""
     nv = _voxels_at(n0, n1, n2, e0, e1, e2, solid)  # its volume, and whether it is a particle
     if nv == 0:
         return 0.0
@@ -158,9 +161,15 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
     inv = (
-        c00 / det, c01 / det, c02 / det,
-        c01 / det, c11 / det, c12 / det,
-        c02 / det, c12 / det, c22 / det,
+        c00 / det,
+        c01 / det,
+        c02 / det,
+        c01 / det,
+        c11 / det,
+        c12 / det,
+        c02 / det,
+        c12 / det,
+        c22 / det,
     )
     h = displacement_gradient((B[0], B[1], B[2], B[3], B[4], B[5], B[6], B[7], B[8]), inv)
     W = svk_energy(green_strain(h), lam, mu)
@@ -179,7 +188,8 @@ def _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, c
 
 @njit(cache=True)
 def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, wk, p4, nclos, clos):  # noqa: ANN001, ANN202
-    """Whether removing voxel ``e`` changes the particle at node ``n`` (its volume, or a bond's support)."""
+    """Whether removing voxel ``e`` changes the particle at node ``n`` (its volume, or a bond's
+    support)."""
     if e0 <= n0 <= e0 + 1 and e1 <= n1 <= e1 + 1 and e2 <= n2 <= e2 + 1:
         return True
     K = offsets.shape[0]
@@ -192,7 +202,11 @@ def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, wk, p4, nclos, clos):  # no
             q0 = 4 * n0 + p4[k, s, 0]
             q1 = 4 * n1 + p4[k, s, 1]
             q2 = 4 * n2 + p4[k, s, 2]
-            if not (4 * e0 <= q0 <= 4 * e0 + 4 and 4 * e1 <= q1 <= 4 * e1 + 4 and 4 * e2 <= q2 <= 4 * e2 + 4):
+            if not (
+                4 * e0 <= q0 <= 4 * e0 + 4
+                and 4 * e1 <= q1 <= 4 * e1 + 4
+                and 4 * e2 <= q2 <= 4 * e2 + 4
+            ):
                 continue
             if not _has_support(n0, n1, n2, k, s, e0, e1, e2, solid, nclos, clos):
                 return True  # this sample point (if its bond was there) loses its only support
@@ -201,14 +215,36 @@ def _changes(n0, n1, n2, e0, e1, e2, solid, offsets, wk, p4, nclos, clos):  # no
 
 @njit(parallel=True, cache=True)
 def _energy_pass(nodes, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art, out):  # noqa: ANN001
-    """``out[n] = `` each particle's energy in the design as it is [J], at the padded nodes ``nodes``."""
+    """``out[n] = `` each particle's energy in the design as it is [J], at the padded nodes
+    ``nodes``."""
     for i in prange(nodes.shape[0]):
         n0, n1, n2 = nodes[i, 0], nodes[i, 1], nodes[i, 2]
-        out[n0, n1, n2] = _particle_energy(n0, n1, n2, -1, -1, -1, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
+        out[n0, n1, n2] = _particle_energy(
+            n0,
+            n1,
+            n2,
+            -1,
+            -1,
+            -1,
+            solid,
+            u,
+            offsets,
+            wk,
+            r0,
+            nclos,
+            clos,
+            vol_mode,
+            l0,
+            lam,
+            mu,
+            c_art,
+        )
 
 
 @njit(parallel=True, cache=True)
-def _removal_pass(voxels, solid, u, energy, offsets, wk, r0, p4, nclos, clos, vol_mode, l0, lam, mu, c_art, out):  # noqa: ANN001
+def _removal_pass(
+    voxels, solid, u, energy, offsets, wk, r0, p4, nclos, clos, vol_mode, l0, lam, mu, c_art, out
+):  # noqa: ANN001
     """``out[v] = Pi(u; S) - Pi(u; S - e_v)`` for each padded voxel index ``voxels[v]`` [J]
     (``energy``: :func:`_energy_pass`'s, on the padded node grid)."""
     for v in prange(voxels.shape[0]):
@@ -220,14 +256,34 @@ def _removal_pass(voxels, solid, u, energy, offsets, wk, r0, p4, nclos, clos, vo
                     n0, n1, n2 = e0 + a, e1 + b, e2 + c
                     if not _changes(n0, n1, n2, e0, e1, e2, solid, offsets, wk, p4, nclos, clos):
                         continue
-                    d += energy[n0, n1, n2] - _particle_energy(n0, n1, n2, e0, e1, e2, solid, u, offsets, wk, r0, nclos, clos, vol_mode, l0, lam, mu, c_art)
+                    d += energy[n0, n1, n2] - _particle_energy(
+                        n0,
+                        n1,
+                        n2,
+                        e0,
+                        e1,
+                        e2,
+                        solid,
+                        u,
+                        offsets,
+                        wk,
+                        r0,
+                        nclos,
+                        clos,
+                        vol_mode,
+                        l0,
+                        lam,
+                        mu,
+                        c_art,
+                    )
         out[v] = d
 
 
 #: Padding of the solid and displacement arrays [voxels / nodes]: a changed particle is at most
 #: 1 node below its voxel, its bonds reach 2 further and the far end's voxels 1 more: 4.
 PAD = 4
-#: The largest influence radius the fixed window and padding serve [l0] (bonds of at most 2 l0 per axis).
+#: The largest influence radius the fixed window and padding serve [l0] (bonds of at most 2 l0 per
+#: axis).
 MAX_RE = 3.0
 
 
@@ -265,8 +321,11 @@ def particle_energies(
     return energy[PAD:-PAD, PAD:-PAD, PAD:-PAD].copy()
 
 
-def removal_energies(lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: float = 0.0, design_only: bool = True) -> np.ndarray:
-    """Each solid voxel's frozen-displacement removal energy on the HMPS energy [J], shape (nx, ny, nz).
+def removal_energies(
+    lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: float = 0.0, design_only: bool = True
+) -> np.ndarray:
+    """Each solid voxel's frozen-displacement removal energy on the HMPS energy [J], shape (nx, ny,
+    nz).
 
     ``Pi(u; S) - Pi(u; S without the voxel)`` with ``Pi = sum_i V_i W_i + U_art`` (module
     docstring); zero at void voxels (and at non-design ones when ``design_only``).
@@ -281,7 +340,8 @@ def removal_energies(lat: Lattice, u: np.ndarray, volume: str = "nodal", c_art: 
     volume : {"nodal", "uniform"}
         The lattice's particle volumes (:func:`hmps.lattice.build_lattice`).
     c_art : float
-        ``c = d E_art / S`` of :class:`hmps.solver.HMPSBackend` [Pa/m^2] (0: no oscillation suppression).
+        ``c = d E_art / S`` of :class:`hmps.solver.HMPSBackend` [Pa/m^2] (0: no oscillation
+        suppression).
     design_only : bool
         Compute design voxels only (what IESO ranks).
     """

@@ -78,7 +78,6 @@ class HMPSBackend:
         self._omega: dict[int, float] = {}  # id(lattice) -> omega_max, for the cached lattice
         self._pcs = Preconditioners()  # the last design's K_0^-1 and multigrid
 
-
     # -- what carries from one design to the next ------------------------------------------
     def held_state(self) -> dict[str, np.ndarray]:
         """What this backend carries from one design to the next, as arrays
@@ -104,7 +103,8 @@ class HMPSBackend:
         return lat
 
     def preconditioner(self, model: VoxelModel) -> Preconditioner:
-        """``K_0^-1`` of ``model`` (LU or AMG by size, :class:`numerics.precondition.Preconditioner`;
+        """``K_0^-1`` of ``model`` (LU or AMG by size,
+        :class:`numerics.precondition.Preconditioner`;
         cached for the last model seen): what the stability judgement's eigenvalue and rate
         solves and the arc length precondition with."""
         return self._pcs.for_judgement(model)
@@ -125,7 +125,6 @@ class HMPSBackend:
             return None
         pc = self._pcs.for_solve(model, "gmg")
         return pc if isinstance(pc, VoxelMultigrid) else None
-
 
     # -- the state of a solve and its passes -------------------------------------------------
     def omega_max(self, lat: Lattice) -> float:
@@ -152,7 +151,9 @@ class HMPSBackend:
         """Pass 1 on the current ``arr.u`` (:func:`hmps.state.stress`)."""
         stress(lat, arr, self.c_art(lat), want_art)
 
-    def forces(self, lat: Lattice, arr: State, visc: float = 0.0, want_art: bool = False) -> np.ndarray:
+    def forces(
+        self, lat: Lattice, arr: State, visc: float = 0.0, want_art: bool = False
+    ) -> np.ndarray:
         """Passes 1 and 2 on the current ``arr.u``; returns the per-block reductions summed."""
         return forces(lat, arr, self.c_art(lat), visc, want_art)
 
@@ -179,12 +180,17 @@ class HMPSBackend:
         return lat.particles_to_node_field(arr.f.T)
 
     def energies(self, model: VoxelModel, u_nodes: np.ndarray) -> dict[str, Any]:
-        """``U``, ``U_art`` [J] and the per-particle energy density ``W`` (node grid) of a displacement field."""
+        """``U``, ``U_art`` [J] and the per-particle energy density ``W`` (node grid) of a
+        displacement field."""
         lat = self.lattice(model)
         arr = self.state(lat, 0.0)
         arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes))
         self.stress(lat, arr, True)
-        return {"U": float(lat.volume @ arr.W), "U_art": float(arr.Uart.sum()), "W": lat.particles_to_node_field(arr.W)}
+        return {
+            "U": float(lat.volume @ arr.W),
+            "U_art": float(arr.Uart.sum()),
+            "W": lat.particles_to_node_field(arr.W),
+        }
 
     def ramp_options(self) -> dict[str, Any]:
         """Keyword arguments of a judgement's ramp solves: Newton-Krylov where the solves stop
@@ -210,10 +216,13 @@ class HMPSBackend:
             lat = self.lattice(model)
             return removal_energies(lat, response.u, self.params.volume, self.c_art(lat))
 
-    def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    def tangent_operator(
+        self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray
+    ) -> Callable[[np.ndarray], np.ndarray]:
         """Products with the tangent stiffness (Hessian of ``U + U_art``) at a displacement field.
 
-        Exact (:meth:`hmps.state.FreeView.hessian`: the linearised pass 1 and the force pass, 0.84 of a
+        Exact (:meth:`hmps.state.FreeView.hessian`: the linearised pass 1 and the force pass, 0.84
+        of a
         force pass each); 1e-10 from central differences of the force and symmetric to
         round-off (tested).
 
@@ -252,7 +261,8 @@ class HMPSBackend:
         return matvec
 
     def deformation_gradient(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
-        """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a reference)."""
+        """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a
+        reference)."""
         lat = self.lattice(model)
         up = lat.node_field_to_particles(u_nodes)
         ug = lat.to_grid(up).T  # (G, 3)
@@ -359,14 +369,20 @@ class HMPSBackend:
         """
         factors = [float(a) for a in load_factors]
         if not factors or not all(math.isfinite(a) for a in factors):
-            raise ValueError(f"a load path needs one or more finite load factors, got {load_factors!r}")
+            raise ValueError(
+                f"a load path needs one or more finite load factors, got {load_factors!r}"
+            )
         out: list[Response] = []
         start = initial
         for k, a in enumerate(factors):
             r = self.solve(model, load_factor=a, initial=start, relaxation=relaxation)
             out.append(r)
             if not r.converged and stop_on_failure:
-                log.warning("load path of %s: the solve at %gx did not converge; the path stops there", model.name, a)
+                log.warning(
+                    "load path of %s: the solve at %gx did not converge; the path stops there",
+                    model.name,
+                    a,
+                )
                 break
             if k + 1 < len(factors):
                 nxt = factors[k + 1]
@@ -377,10 +393,25 @@ class HMPSBackend:
                     u = r.u * (nxt / a)  # the first increment: proportional
                 else:
                     u = r.u
-                start = Response(u=u, element_energy=r.element_energy, compliance=r.compliance, strain_energy=r.strain_energy, load_factor=nxt, converged=True, active=r.active)
+                start = Response(
+                    u=u,
+                    element_energy=r.element_energy,
+                    compliance=r.compliance,
+                    strain_energy=r.strain_energy,
+                    load_factor=nxt,
+                    converged=True,
+                    active=r.active,
+                )
         return out
 
-    def limit_point(self, model: VoxelModel, start: float, max_factor: float, bifurcations: bool = True, step: float = 0.1) -> LimitPointResult:
+    def limit_point(
+        self,
+        model: VoxelModel,
+        start: float,
+        max_factor: float,
+        bifurcations: bool = True,
+        step: float = 0.1,
+    ) -> LimitPointResult:
         """The first limit point (or, with ``bifurcations``, bifurcation) on the equilibrium path.
 
         Arc-length path following on the HMPS energy (:func:`hmps.arclength.follow_path`) from
@@ -407,19 +438,36 @@ class HMPSBackend:
         LimitPointResult
             ``points[k].x`` are free-DOF vectors of :meth:`preconditioner`'s numbering.
         """
-        if not (isinstance(start, (int, float)) and isinstance(max_factor, (int, float)) and 0.0 < start < max_factor and math.isfinite(max_factor)):
-            raise ValueError(f"limit_point needs 0 < start < max_factor (finite load factors), got {start!r}, {max_factor!r}")
+        if not (
+            isinstance(start, (int, float))
+            and isinstance(max_factor, (int, float))
+            and 0.0 < start < max_factor
+            and math.isfinite(max_factor)
+        ):
+            raise ValueError(
+                f"limit_point needs 0 < start < max_factor (finite load factors), got {start!r}, "
+                f"{max_factor!r}"
+            )
         if not np.any(model.loads[~model.effective_fixed] != 0.0):
-            raise ValueError(f"{model.name}: no load on a free component: there is no path to follow")
+            raise ValueError(
+                f"{model.name}: no load on a free component: there is no path to follow"
+            )
         first = self.solve(model, load_factor=start, relaxation="newton")
         if not first.converged:
-            raise HMPSDivergence(f"{model.name}: the static solve at {start:g}x (the start of the path) did not converge")
+            raise HMPSDivergence(
+                f"{model.name}: the static solve at {start:g}x (the start of the path) did not "
+                "converge"
+            )
         with numba_threads(self.params.threads):
             lat = self.lattice(model)
-            arr = self.state(lat, 0.0)  # no external force in the kernels: R = f_int + lambda q below
+            arr = self.state(
+                lat, 0.0
+            )  # no external force in the kernels: R = f_int + lambda q below
             pc = self.preconditioner(model)
             view = free_view(lat, arr, pc, self.c_art(lat))
-            q = view.gather(np.ascontiguousarray(lat.node_field_to_particles(model.loads).T) * arr.free)
+            q = view.gather(
+                np.ascontiguousarray(lat.node_field_to_particles(model.loads).T) * arr.free
+            )
             hessian = view.hessian
 
             def residual(x: np.ndarray, lam: float) -> np.ndarray:
@@ -429,7 +477,9 @@ class HMPSBackend:
 
             lowest = None
             if bifurcations:
-                scale = float(pc.K0.diagonal().mean())  # LOBPCG's tolerance is absolute: a pencil of order 1
+                scale = float(
+                    pc.K0.diagonal().mean()
+                )  # LOBPCG's tolerance is absolute: a pencil of order 1
                 # the reference pencil (K_t, K_ref), K_ref the Hessian at zero displacement, as the
                 # judgement's (optimize.tangent.EIG_PENCIL): in (K_t, K_0) the E_art particle
                 # modes form a cluster at ~0.08 that can hide a structural mode below it; the
@@ -437,16 +487,27 @@ class HMPSBackend:
                 arr0 = self.state(lat, 0.0)
                 self.stress(lat, arr0, False)  # H at zero displacement
                 view0 = free_view(lat, arr0, pc, self.c_art(lat))
-                B = sla.LinearOperator((pc.n, pc.n), matvec=lambda v: view0.hessian(np.ravel(v)) / scale, dtype=np.float64)
+                B = sla.LinearOperator(
+                    (pc.n, pc.n),
+                    matvec=lambda v: view0.hessian(np.ravel(v)) / scale,
+                    dtype=np.float64,
+                )
                 n = pc.n
                 rng = np.random.default_rng(0)
                 prev: list[np.ndarray | None] = [None]
 
                 def lowest() -> tuple[float, np.ndarray]:
-                    A = sla.LinearOperator((n, n), matvec=lambda v: hessian(np.ravel(v)) / scale, dtype=np.float64)
-                    M = sla.LinearOperator((n, n), matvec=lambda r: scale * pc.solve(np.ravel(r)), dtype=np.float64)
-                    # from the last point's mode with a seeded random part (antisymmetric modes stay reachable)
-                    vals, vecs = lowest_eigenpairs(A, B, start_block(n, 1, rng, prev[0], mix=0.1), M, tol=1e-4, maxiter=300)
+                    A = sla.LinearOperator(
+                        (n, n), matvec=lambda v: hessian(np.ravel(v)) / scale, dtype=np.float64
+                    )
+                    M = sla.LinearOperator(
+                        (n, n), matvec=lambda r: scale * pc.solve(np.ravel(r)), dtype=np.float64
+                    )
+                    # from the last point's mode with a seeded random part (antisymmetric modes stay
+                    # reachable)
+                    vals, vecs = lowest_eigenpairs(
+                        A, B, start_block(n, 1, rng, prev[0], mix=0.1), M, tol=1e-4, maxiter=300
+                    )
                     prev[0] = vecs
                     return float(vals[0]), vecs[:, 0]
 
@@ -456,7 +517,9 @@ class HMPSBackend:
             dl = step * start * float(np.linalg.norm(t0))
             return follow_path(residual, hessian, pc.solve, q, x0, start, dl, max_factor, lowest)
 
-    def _relax(self, lat: Lattice, arr: State, callback: Callable | None, fallback: bool, relaxation: str) -> dict[str, Any]:
+    def _relax(
+        self, lat: Lattice, arr: State, callback: Callable | None, fallback: bool, relaxation: str
+    ) -> dict[str, Any]:
         """Relax ``arr`` by ``relaxation``; its info (:func:`hmps.newton.solve_state`,
         :func:`hmps.relaxation.explicit`)."""
         p, c = self.params, self.c_art(lat)
@@ -468,8 +531,22 @@ class HMPSBackend:
             raise ValueError("the model has no load on a free component at this load factor")
         if relaxation == "newton":
             if self.params.convergence != "residual":
-                raise ValueError("HMPS: the Newton-Krylov relaxation stops on the residual; convergence must be 'residual'")
-            return solve_state(lat, arr, p, c, self._pcs.for_solve(lat.model, self._solve_kind(lat.model)), fire, callback, fallback)
+                raise ValueError(
+                    "HMPS: the Newton-Krylov relaxation stops on the residual; convergence must "
+                    "be 'residual'"
+                )
+            return solve_state(
+                lat,
+                arr,
+                p,
+                c,
+                self._pcs.for_solve(lat.model, self._solve_kind(lat.model)),
+                fire,
+                callback,
+                fallback,
+            )
         if relaxation not in ("fire", "kinetic"):
-            raise ValueError(f"HMPS relaxation must be 'fire', 'kinetic' or 'newton', got {relaxation!r}")
+            raise ValueError(
+                f"HMPS relaxation must be 'fire', 'kinetic' or 'newton', got {relaxation!r}"
+            )
         return fire(arr, None, relaxation)

@@ -89,7 +89,9 @@ def stress(lat: Lattice, st: State, c: float, want_art: bool) -> None:
     K.stress_pass(K.lattice_record(lat), K.state_record(st), mat.lam, mat.mu, c, want_art)
 
 
-def forces(lat: Lattice, st: State, c: float, visc: float = 0.0, want_art: bool = False) -> np.ndarray:
+def forces(
+    lat: Lattice, st: State, c: float, visc: float = 0.0, want_art: bool = False
+) -> np.ndarray:
     """Passes 1 and 2 on the current ``st.u`` (and the MPS viscous force where ``visc > 0``);
     returns the per-block reductions summed, (N_RED,)."""
     stress(lat, st, c, want_art)
@@ -132,7 +134,9 @@ class FreeView:
         self.red = np.zeros_like(st.red)
         self._full = np.zeros(3 * N)  # a vector on all particle components, zero off ``pidx``
         comp, part = np.divmod(pidx, N)
-        self._gpos = comp * G + self.gidx[part]  # where each chosen entry sits in the padded (3, G) grid
+        self._gpos = (
+            comp * G + self.gidx[part]
+        )  # where each chosen entry sits in the padded (3, G) grid
 
     def gather(self, a: np.ndarray) -> np.ndarray:
         """The chosen entries of a (3, N) particle array, (n,) (a copy)."""
@@ -161,7 +165,12 @@ class FreeView:
         rec = K.lattice_record(lat)
         # the linearised state: the direction as u, the state's H, the rates into dQ and dDE
         lin = K.state_record(arr)._replace(
-            u=self.v, v=self.still, Q=self.dQ, DE=self.dDE, f=self.f, red=self.red,
+            u=self.v,
+            v=self.still,
+            Q=self.dQ,
+            DE=self.dDE,
+            f=self.f,
+            red=self.red,
             fext=self.no_load,
         )
         K.tangent_pass(rec, lin, mat.lam, mat.mu, self.c)
@@ -171,17 +180,29 @@ class FreeView:
         return out
 
 
-def free_view(lat: Lattice, st: State, pc: Preconditioner | AdaptedPreconditioner, c: float) -> FreeView:
+def free_view(
+    lat: Lattice, st: State, pc: Preconditioner | AdaptedPreconditioner, c: float
+) -> FreeView:
     """The free DOFs of ``pc.dofs`` (the K_0 numbering) as a view of a solve's particle arrays."""
     m = lat.model
-    return FreeView(lat, st, particle_index(lat, pc.dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))), c)
+    return FreeView(
+        lat,
+        st,
+        particle_index(
+            lat, pc.dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
+        ),
+        c,
+    )
 
 
 def warm_start(lat: Lattice, st: State, initial: Response) -> None:
     """Start ``st`` from ``initial``'s displacement: particles present in both designs take it,
     new particles the mean of their bonded neighbours that were present."""
     if initial.u.shape != lat.model.node_shape + (3,):
-        raise ValueError(f"initial response is on node grid {initial.u.shape[:3]}, the model's is {lat.model.node_shape}")
+        raise ValueError(
+            f"initial response is on node grid {initial.u.shape[:3]}, the model's is "
+            f"{lat.model.node_shape}"
+        )
     free = st.free.T
     up = lat.node_field_to_particles(initial.u) * free
     if initial.active is not None:
@@ -193,8 +214,11 @@ def warm_start(lat: Lattice, st: State, initial: Response) -> None:
     st.set_particle_u(lat, up)
 
 
-def fill_new_particles(lat: Lattice, up: np.ndarray, known: np.ndarray, sweeps: int = 4) -> np.ndarray:
-    """Give particles absent from the previous design the mean displacement of their known bonded neighbours."""
+def fill_new_particles(
+    lat: Lattice, up: np.ndarray, known: np.ndarray, sweeps: int = 4
+) -> np.ndarray:
+    """Give particles absent from the previous design the mean displacement of their known bonded
+    neighbours."""
     up = up.copy()
     known = known.copy()
     bonded = lat.bonded()
@@ -222,7 +246,9 @@ def neighbour_table(lat: Lattice) -> np.ndarray:
     return where[(g[:, None] + lat.off.astype(np.int64)[None, :]) % lat.n_grid]
 
 
-def response(lat: Lattice, st: State, load_factor: float, result: dict[str, Any], wall: float) -> Response:
+def response(
+    lat: Lattice, st: State, load_factor: float, result: dict[str, Any], wall: float
+) -> Response:
     """The :class:`Response` of a solve's final state (after a pass 1 with ``U_art``):
     node-grid displacements, each voxel's share of its particles' ``V_i W_i``, compliance
     ``f_ext . u``, and ``result`` with the energies and the lattice's size in ``info``."""
@@ -239,5 +265,20 @@ def response(lat: Lattice, st: State, load_factor: float, result: dict[str, Any]
     for dx, dy, dz in CORNERS:
         Ue += share_nodes[dx : dx + nx, dy : dy + ny, dz : dz + nz]
     Ue *= m.solid
-    info = result | {"U": U, "U_art": U_art, "wall_s": wall, "particles": lat.n_particles, "bonds": lat.n_bonds}
-    return Response(u=u_nodes, element_energy=Ue, compliance=C, strain_energy=U, load_factor=load_factor, converged=result["converged"], info=info, active=m.active_nodes)
+    info = result | {
+        "U": U,
+        "U_art": U_art,
+        "wall_s": wall,
+        "particles": lat.n_particles,
+        "bonds": lat.n_bonds,
+    }
+    return Response(
+        u=u_nodes,
+        element_energy=Ue,
+        compliance=C,
+        strain_energy=U,
+        load_factor=load_factor,
+        converged=result["converged"],
+        info=info,
+        active=m.active_nodes,
+    )

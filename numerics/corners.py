@@ -87,8 +87,11 @@ def _corner_min(ue, dNc, stretch):  # noqa: ANN001, ANN202
             if stretch:
                 v = math.sqrt(max(np.linalg.eigvalsh(F.T @ F)[0], 0.0))
             else:
-                v = (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]) - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
-                     + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+                v = (
+                    F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
+                    - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
+                    + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0])
+                )
             worst = min(worst, v)
         out[e] = worst
     return out
@@ -108,7 +111,12 @@ def element_displacements(model: VoxelModel, u: np.ndarray, voxels: np.ndarray) 
     """The corner displacements (VTK order) of the voxels of the mask ``voxels`` from a
     node-grid field ``u`` (nx+1, ny+1, nz+1, 3): shape (n, 8, 3) [m], C order of the voxels."""
     idx = np.argwhere(voxels)
-    return np.ascontiguousarray(np.stack([u[idx[:, 0] + c[0], idx[:, 1] + c[1], idx[:, 2] + c[2]] for c in CORNERS], axis=1), dtype=np.float64)
+    return np.ascontiguousarray(
+        np.stack(
+            [u[idx[:, 0] + c[0], idx[:, 1] + c[1], idx[:, 2] + c[2]] for c in CORNERS], axis=1
+        ),
+        dtype=np.float64,
+    )
 
 
 def min_jacobian(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = None) -> float:
@@ -135,7 +143,9 @@ def min_jacobian(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = N
     mask = model.solid if voxels is None else model.solid & voxels
     if not mask.any():
         return math.inf
-    return float(min_jacobians(element_displacements(model, u, mask), corner_gradients(model.l0)).min())
+    return float(
+        min_jacobians(element_displacements(model, u, mask), corner_gradients(model.l0)).min()
+    )
 
 
 def min_stretch(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = None) -> float:
@@ -153,7 +163,17 @@ def min_stretch(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = No
     mask = model.solid if voxels is None else model.solid & voxels
     if not mask.any():
         return math.inf
-    return float(min_stretches(element_displacements(model, u, mask), corner_gradients(model.l0)).min())
+    return float(
+        min_stretches(element_displacements(model, u, mask), corner_gradients(model.l0)).min()
+    )
 
 
-__all__ = ["corner_gradients", "element_displacements", "min_jacobian", "min_jacobians", "min_stretch", "min_stretches", "shape_gradients"]
+__all__ = [
+    "corner_gradients",
+    "element_displacements",
+    "min_jacobian",
+    "min_jacobians",
+    "min_stretch",
+    "min_stretches",
+    "shape_gradients",
+]

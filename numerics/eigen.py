@@ -14,7 +14,9 @@ import numpy as np
 import scipy.sparse.linalg as sla
 
 
-def start_block(n: int, k: int, rng: np.random.Generator, start: np.ndarray | None = None, mix: float = 0.5) -> np.ndarray:
+def start_block(
+    n: int, k: int, rng: np.random.Generator, start: np.ndarray | None = None, mix: float = 0.5
+) -> np.ndarray:
     """LOBPCG's starting block, shape (n, k): unit random columns from ``rng``; where ``start``
     gives a column (shape (n,) or (n, j), earlier modes), that column normalised plus ``mix`` x
     the random one, so that a start that is exactly symmetric does not keep the iteration out
@@ -30,7 +32,9 @@ def start_block(n: int, k: int, rng: np.random.Generator, start: np.ndarray | No
     return X
 
 
-def lowest_eigenpairs(A: Any, B: Any, X: np.ndarray, M: Any = None, tol: float = 1e-3, maxiter: int = 200) -> tuple[np.ndarray, np.ndarray]:
+def lowest_eigenpairs(
+    A: Any, B: Any, X: np.ndarray, M: Any = None, tol: float = 1e-3, maxiter: int = 200
+) -> tuple[np.ndarray, np.ndarray]:
     """The ``X.shape[1]`` lowest eigenpairs of ``A v = mu B v`` (LOBPCG, ``M`` its preconditioner).
 
     Parameters
@@ -53,7 +57,9 @@ def lowest_eigenpairs(A: Any, B: Any, X: np.ndarray, M: Any = None, tol: float =
         ``B``-orthonormal, in the order of ``values``.
     """
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # lobpcg warns when it stops at maxiter; the result is still the best found
+        warnings.simplefilter(
+            "ignore"
+        )  # lobpcg warns when it stops at maxiter; the result is still the best found
         vals, vecs = sla.lobpcg(A, X, B=B, M=M, largest=False, tol=tol, maxiter=maxiter)
     order = np.argsort(vals)
     return np.asarray(vals)[order], np.asarray(vecs)[:, order]

@@ -92,14 +92,22 @@ class _Level:
     nshape: tuple[int, int, int]  # nodes
     factors: tuple[int, int, int]  # coarsening from the level above (1 or 2 per axis)
     mask: np.ndarray  # (n_nodes, 3) 1.0 on free active DOFs, 0.0 elsewhere
-    stencil: np.ndarray | None  # (n_nodes, 27, 3, 3) [N/m] as assembled; None on the fine level and once typed
+    stencil: (
+        np.ndarray | None
+    )  # (n_nodes, 27, 3, 3) [N/m] as assembled; None on the fine level and once typed
     dinv: np.ndarray  # inverse diagonal, (n_nodes, 3) (fine level: (n_free,))
     lmax: float = math.nan
     prolong: tuple = ()  # _transfer tables: this level's field onto the next finer level's grid
     restrict: tuple = ()  # _transfer tables: the next finer level's field onto this level's grid
-    table: np.ndarray | None = None  # (n_types, 27, 3, 3) STENCIL_DTYPE: the distinct stencils the cycle applies
+    table: np.ndarray | None = (
+        None  # (n_types, 27, 3, 3) STENCIL_DTYPE: the distinct stencils the cycle applies
+    )
     index: np.ndarray | None = None  # (n_nodes,) int64: each node's row of ``table``
-    types: np.ndarray | None = None  # (n_nodes,) int64: the node's solid-neighbour bits (0-255), -1 next to a partly solid coarse voxel
+    types: np.ndarray | None = (
+        # (n_nodes,) int64: the node's solid-neighbour bits (0-255), -1 next to a partly solid
+        # coarse voxel
+        None
+    )
 
 
 def _stored_stencil(lev: _Level) -> np.ndarray:
@@ -114,7 +122,9 @@ def _trilinear_weights(F: tuple[int, int, int]) -> np.ndarray:
     """
     f = np.array(list(np.ndindex(*F)), dtype=np.float64)  # (nloc, 3)
     xi = (f[:, None, :] + CORNERS[None, :, :]) / np.asarray(F, dtype=np.float64)  # (nloc, 8, 3)
-    w = np.where(CORNERS[None, None, :, :] == 1, xi[:, :, None, :], 1.0 - xi[:, :, None, :])  # (nloc, 8, 8, 3)
+    w = np.where(
+        CORNERS[None, None, :, :] == 1, xi[:, :, None, :], 1.0 - xi[:, :, None, :]
+    )  # (nloc, 8, 8, 3)
     return w.prod(axis=-1)
 
 
@@ -130,7 +140,9 @@ def _galerkin_basis(F: tuple[int, int, int], E: float, nu: float, l0: float) -> 
     return out
 
 
-def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, nu: float, l0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]:
+def coarse_element_matrices(
+    rho: np.ndarray, F: tuple[int, int, int], E: float, nu: float, l0: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]:
     """Galerkin matrices of the coarse voxels of ``F`` fine voxels per axis: one shared by
     every fully solid coarse voxel, one for each of the others.
 
@@ -159,7 +171,11 @@ def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, 
     cshape = tuple(-(-s // f) for s, f in zip(rho.shape, F))
     padded = np.zeros(tuple(c * f for c, f in zip(cshape, F)))
     padded[: rho.shape[0], : rho.shape[1], : rho.shape[2]] = rho
-    R = padded.reshape(cshape[0], F[0], cshape[1], F[1], cshape[2], F[2]).transpose(0, 2, 4, 1, 3, 5).reshape(-1, F[0] * F[1] * F[2])
+    R = (
+        padded.reshape(cshape[0], F[0], cshape[1], F[1], cshape[2], F[2])
+        .transpose(0, 2, 4, 1, 3, 5)
+        .reshape(-1, F[0] * F[1] * F[2])
+    )
     which = np.flatnonzero(R.sum(axis=1) > 0.0)
     rows = R[which]
     partial = np.flatnonzero(rows.min(axis=1) < 1.0)
@@ -171,7 +187,16 @@ def coarse_element_matrices(rho: np.ndarray, F: tuple[int, int, int], E: float, 
 
 
 @numba.njit(cache=True, parallel=True)
-def _assemble_stencil(Kc: np.ndarray, pattern: np.ndarray, which: np.ndarray, slab_start: np.ndarray, vshape: tuple, nshape: tuple, corners: np.ndarray, S: np.ndarray) -> None:  # pragma: no cover - numba
+def _assemble_stencil(
+    Kc: np.ndarray,
+    pattern: np.ndarray,
+    which: np.ndarray,
+    slab_start: np.ndarray,
+    vshape: tuple,
+    nshape: tuple,
+    corners: np.ndarray,
+    S: np.ndarray,
+) -> None:  # pragma: no cover - numba
     """Add element matrices ``Kc[pattern[e]]`` into the node stencil ``S`` (n_nodes, 27, 3, 3).
 
     ``which`` is sorted, so the elements of voxel slab ``i`` (first index) are
@@ -191,15 +216,22 @@ def _assemble_stencil(Kc: np.ndarray, pattern: np.ndarray, which: np.ndarray, sl
                 for a in range(8):
                     na = ((i + corners[a, 0]) * NY + (j + corners[a, 1])) * NZ + (k + corners[a, 2])
                     for b in range(8):
-                        off = (corners[b, 0] - corners[a, 0] + 1) * 9 + (corners[b, 1] - corners[a, 1] + 1) * 3 + (corners[b, 2] - corners[a, 2] + 1)
+                        off = (
+                            (corners[b, 0] - corners[a, 0] + 1) * 9
+                            + (corners[b, 1] - corners[a, 1] + 1) * 3
+                            + (corners[b, 2] - corners[a, 2] + 1)
+                        )
                         for p in range(3):
                             for q in range(3):
                                 S[na, off, p, q] += Kc[ke, 3 * a + p, 3 * b + q]
 
 
 @numba.njit(cache=True, parallel=True)
-def _stencil_apply(T: np.ndarray, index: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple, y: np.ndarray) -> None:  # pragma: no cover - numba
-    """``y = mask * (S x)`` on a node grid, node ``n``'s stencil ``T[index[n]]``; ``x``, ``y`` and ``mask`` of shape (n_nodes, 3)."""
+def _stencil_apply(
+    T: np.ndarray, index: np.ndarray, x: np.ndarray, mask: np.ndarray, nshape: tuple, y: np.ndarray
+) -> None:  # pragma: no cover - numba
+    """``y = mask * (S x)`` on a node grid, node ``n``'s stencil ``T[index[n]]``; ``x``, ``y`` and
+    ``mask`` of shape (n_nodes, 3)."""
     NX, NY, NZ = nshape
     for i in numba.prange(NX):
         i_lo, i_hi = max(i - 1, 0), min(i + 1, NX - 1)
@@ -229,7 +261,15 @@ def _stencil_apply(T: np.ndarray, index: np.ndarray, x: np.ndarray, mask: np.nda
 
 
 @numba.njit(cache=True, parallel=True)
-def _chebyshev_step(x: np.ndarray, r: np.ndarray, d: np.ndarray, Ad: np.ndarray, dinv: np.ndarray, c1: float, c2: float) -> None:  # pragma: no cover - numba
+def _chebyshev_step(
+    x: np.ndarray,
+    r: np.ndarray,
+    d: np.ndarray,
+    Ad: np.ndarray,
+    dinv: np.ndarray,
+    c1: float,
+    c2: float,
+) -> None:  # pragma: no cover - numba
     """One Chebyshev step in place, on flat arrays: ``x += d; r -= A d; d = c1 d + c2 D^-1 r``
     (five numpy passes and their temporaries in one: 0.21 of 1.46 s in 50 V-cycles on the full
     beam was numpy's vector arithmetic)."""
@@ -241,7 +281,18 @@ def _chebyshev_step(x: np.ndarray, r: np.ndarray, d: np.ndarray, Ad: np.ndarray,
 
 
 @numba.njit(cache=True, parallel=True)
-def _transfer(src: np.ndarray, src_shape: tuple, ix: np.ndarray, wx: np.ndarray, iy: np.ndarray, wy: np.ndarray, iz: np.ndarray, wz: np.ndarray, mask: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - numba
+def _transfer(
+    src: np.ndarray,
+    src_shape: tuple,
+    ix: np.ndarray,
+    wx: np.ndarray,
+    iy: np.ndarray,
+    wy: np.ndarray,
+    iz: np.ndarray,
+    wz: np.ndarray,
+    mask: np.ndarray,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - numba
     """A separable grid transfer: ``out[I, J, K] = mask * sum w_x w_y w_z src[ix, iy, iz]``.
 
     ``ix[I]`` / ``wx[I]`` (one row per output index along x, shape (n_out, width)) are the
@@ -274,7 +325,9 @@ def _transfer(src: np.ndarray, src_shape: tuple, ix: np.ndarray, wx: np.ndarray,
                 out[n, 2] = mask[n, 2] * s2
 
 
-def _axis_tables(n_fine: int, n_coarse: int, factor: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+def _axis_tables(
+    n_fine: int, n_coarse: int, factor: int
+) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """Trilinear interpolation along one axis of node grids, as :func:`_transfer` tables.
 
     Returns ``(prolong, restrict)``: ``prolong`` (index, weight) arrays of shape (n_fine, 2)
@@ -303,7 +356,9 @@ def _axis_tables(n_fine: int, n_coarse: int, factor: int) -> tuple[tuple[np.ndar
     return table(P, 2), table(P.T, 3)
 
 
-def _coarse_fixed(fixed: np.ndarray, F: tuple[int, int, int], cn: tuple[int, int, int]) -> np.ndarray:
+def _coarse_fixed(
+    fixed: np.ndarray, F: tuple[int, int, int], cn: tuple[int, int, int]
+) -> np.ndarray:
     """Coarse node components held where a held fine node lies in their support.
 
     ``fixed`` (fine nodes..., 3) bool; along an axis coarsened by 2, coarse node ``I`` holds
@@ -329,7 +384,8 @@ class VoxelMultigrid:
     ----------
     model : VoxelModel
     dofs : Dofs
-        The free-DOF numbering of the vectors :meth:`solve` takes (:func:`numerics.stiffness.dofs_of`).
+        The free-DOF numbering of the vectors :meth:`solve` takes
+        (:func:`numerics.stiffness.dofs_of`).
     operator : callable, optional
         The fine level's ``v -> K v`` on the free DOFs, shape (n,) -> (n,) [N/m]; it may be set
         or replaced later (:meth:`bind`); :meth:`solve` needs one.
@@ -356,7 +412,16 @@ class VoxelMultigrid:
         Free DOFs per level, fine first.
     """
 
-    def __init__(self, model: VoxelModel, dofs: Dofs, operator: Callable[[np.ndarray], np.ndarray] | None = None, degree: int | None = None, lmax: float | None = None, lmax_source: VoxelModel | None = None, coarsest: int = COARSEST_DOFS) -> None:
+    def __init__(
+        self,
+        model: VoxelModel,
+        dofs: Dofs,
+        operator: Callable[[np.ndarray], np.ndarray] | None = None,
+        degree: int | None = None,
+        lmax: float | None = None,
+        lmax_source: VoxelModel | None = None,
+        coarsest: int = COARSEST_DOFS,
+    ) -> None:
         t0 = time.perf_counter()
         self.model = model
         self.dofs = dofs
@@ -370,7 +435,14 @@ class VoxelMultigrid:
         diag0 = hex8_diagonal(model, dofs)  # the fine level's Jacobi scaling
         mask0 = np.zeros((model.n_nodes, 3))
         mask0.reshape(-1)[self._free_flat] = 1.0
-        fine = _Level(model.node_shape, (1, 1, 1), mask0, None, 1.0 / diag0, math.nan if lmax is None else float(lmax))
+        fine = _Level(
+            model.node_shape,
+            (1, 1, 1),
+            mask0,
+            None,
+            1.0 / diag0,
+            math.nan if lmax is None else float(lmax),
+        )
         self.levels: list[_Level] = [fine]
         # only the supports: void nodes carry nothing into the element-local Galerkin product,
         # and holding them (as a first version did) spread holds over every coarse node near a
@@ -411,10 +483,17 @@ class VoxelMultigrid:
         for lev in self.levels[1:-1]:
             lev.table, lev.index = _typed_stencil(lev.stencil, lev.types)
             lev.stencil = None
-            lev.lmax = LMAX_SAFETY * self._lambda_max(lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS)
+            lev.lmax = LMAX_SAFETY * self._lambda_max(
+                lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS
+            )
         self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
         self.setup_s = time.perf_counter() - t0
-        log.debug("%s: geometric multigrid, levels %s free DOFs, set-up %.2f s", model.name, self.sizes, self.setup_s)
+        log.debug(
+            "%s: geometric multigrid, levels %s free DOFs, set-up %.2f s",
+            model.name,
+            self.sizes,
+            self.setup_s,
+        )
 
     # -- set-up -------------------------------------------------------------------------------
     def bind(self, operator: Callable[[np.ndarray], np.ndarray]) -> None:
@@ -424,7 +503,8 @@ class VoxelMultigrid:
 
     @property
     def fine_lmax(self) -> float | None:
-        """The fine level's ``lambda_max`` of ``D^-1 K`` in use (safety factor included), or None before the first solve."""
+        """The fine level's ``lambda_max`` of ``D^-1 K`` in use (safety factor included), or None
+        before the first solve."""
         v = self.levels[0].lmax
         return v if math.isfinite(v) else None
 
@@ -436,14 +516,27 @@ class VoxelMultigrid:
         else:
             K = _stencil_matrix(lev.stencil, lev.nshape)[free][:, free]
             free_map = free
-        self._lu = scipy.sparse.linalg.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self._lu = scipy.sparse.linalg.splu(
+            K.tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
         self._lu_free = free_map
 
-    def _lambda_max(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, mask: np.ndarray | None, steps: int) -> float:
+    def _lambda_max(
+        self,
+        op: Callable[[np.ndarray], np.ndarray],
+        dinv: np.ndarray,
+        mask: np.ndarray | None,
+        steps: int,
+    ) -> float:
         """The largest eigenvalue of ``D^-1 A`` by ``steps`` Lanczos steps on the similar
         ``D^-1/2 A D^-1/2`` (the largest Ritz value: from below, and far closer than as many
         power iterations on designs with holes, whose spectrum's top is crowded)."""
-        rng = np.random.default_rng(7)  # fixed seed: the estimate (and so the solve) is reproducible
+        rng = np.random.default_rng(
+            7
+        )  # fixed seed: the estimate (and so the solve) is reproducible
         s = np.sqrt(dinv)
         q = rng.standard_normal(dinv.shape) * (1.0 if mask is None else mask)
         q /= np.linalg.norm(q)
@@ -479,7 +572,15 @@ class VoxelMultigrid:
         lev = self.levels[k]
         return lambda v: self._apply(lev, v)
 
-    def _chebyshev(self, op: Callable[[np.ndarray], np.ndarray], dinv: np.ndarray, b: np.ndarray, x: np.ndarray | None, lmax: float, degree: int) -> np.ndarray:
+    def _chebyshev(
+        self,
+        op: Callable[[np.ndarray], np.ndarray],
+        dinv: np.ndarray,
+        b: np.ndarray,
+        x: np.ndarray | None,
+        lmax: float,
+        degree: int,
+    ) -> np.ndarray:
         """Chebyshev smoothing of ``A x = b`` on ``[lmax / CHEB_RATIO, lmax]`` of ``D^-1 A``,
         from ``x`` (updated in place) or from zero; the vector updates in one fused kernel."""
         lmin = lmax / CHEB_RATIO
@@ -547,7 +648,12 @@ class VoxelMultigrid:
         return self._cycle(0, r)
 
 
-def _node_types(pattern: np.ndarray, which: np.ndarray, cshape: tuple[int, int, int], nshape: tuple[int, int, int]) -> np.ndarray:
+def _node_types(
+    pattern: np.ndarray,
+    which: np.ndarray,
+    cshape: tuple[int, int, int],
+    nshape: tuple[int, int, int],
+) -> np.ndarray:
     """Each coarse node's stencil type: which of its 8 coarse voxels are fully solid (bit ``k``
     for the voxel at corner offset ``CORNERS[k]`` below the node), or -1 next to a partly solid
     one.  Nodes of one type share their stencil: it is the sum of the same solid voxel
@@ -594,10 +700,16 @@ def _stencil_matrix(S: np.ndarray, nshape: tuple[int, int, int]) -> scipy.sparse
         i = idx[src].ravel()
         j = idx[dst].ravel()
         blk = S[i, o]  # (m, 3, 3)
-        r = np.broadcast_to(3 * i[:, None, None] + np.arange(3)[None, :, None], blk.shape)  # row component p
-        c = np.broadcast_to(3 * j[:, None, None] + np.arange(3)[None, None, :], blk.shape)  # column component q
+        r = np.broadcast_to(
+            3 * i[:, None, None] + np.arange(3)[None, :, None], blk.shape
+        )  # row component p
+        c = np.broadcast_to(
+            3 * j[:, None, None] + np.arange(3)[None, None, :], blk.shape
+        )  # column component q
         keep = blk != 0.0
         rows.append(r[keep])
         cols.append(c[keep])
         vals.append(blk[keep])
-    return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nn, 3 * nn))
+    return scipy.sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * nn, 3 * nn)
+    )

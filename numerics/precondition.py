@@ -65,7 +65,9 @@ class Preconditioner:
 
     def __init__(self, model: VoxelModel, kind: str = "auto") -> None:
         if kind not in ("auto", "lu", "amg", "gmg"):
-            raise ValueError(f"the preconditioner must be 'auto', 'lu', 'amg' or 'gmg', got {kind!r}")
+            raise ValueError(
+                f"the preconditioner must be 'auto', 'lu', 'amg' or 'gmg', got {kind!r}"
+            )
         t0 = time.perf_counter()
         self.model = model
         self.dofs = dofs_of(model)
@@ -76,9 +78,17 @@ class Preconditioner:
         self.kind = kind
         if kind == "lu":
             try:
-                self._lu = scipy.sparse.linalg.splu(self.K0.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+                self._lu = scipy.sparse.linalg.splu(
+                    self.K0.tocsc(),
+                    permc_spec="MMD_AT_PLUS_A",
+                    diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True},
+                )
             except RuntimeError as exc:
-                raise ValueError(f"{model.name}: the small-strain stiffness is singular ({exc}): a part the supports do not hold") from None
+                raise ValueError(
+                    f"{model.name}: the small-strain stiffness is singular ({exc}): a part the "
+                    "supports do not hold"
+                ) from None
             self._apply = self._lu.solve
         elif kind == "gmg":
             K0 = self.K0
@@ -87,18 +97,23 @@ class Preconditioner:
         else:
             # on K0 itself, not a scaled copy: a V-cycle is scale-invariant (its smoothers and the
             # theta = 0 strength), and the copy was 0.8 GB of the full block's 4.3 GB peak
-            cycle = amg_hierarchy(self.K0, rigid_body_modes(model, self.dofs)).aspreconditioner(cycle="V")
+            cycle = amg_hierarchy(self.K0, rigid_body_modes(model, self.dofs)).aspreconditioner(
+                cycle="V"
+            )
             self._apply = lambda x: cycle @ x
         self.setup_s = time.perf_counter() - t0
         log.debug("%s: K0^-1 by %s, %d DOFs, %.2f s", model.name, kind, self.n, self.setup_s)
 
     def solve(self, r: np.ndarray) -> np.ndarray:
-        """``K_0^-1 r`` (exact for ``lu``, one V-cycle for ``amg``), ``r`` of shape (n,) [N] -> [m]."""
+        """``K_0^-1 r`` (exact for ``lu``, one V-cycle for ``amg``), ``r`` of shape (n,) [N] ->
+        [m]."""
         return self._apply(np.ascontiguousarray(r, dtype=np.float64))
 
     def operator(self) -> scipy.sparse.linalg.LinearOperator:
         """:meth:`solve` as a scipy LinearOperator."""
-        return scipy.sparse.linalg.LinearOperator((self.n, self.n), matvec=lambda x: self.solve(np.ravel(x)), dtype=np.float64)
+        return scipy.sparse.linalg.LinearOperator(
+            (self.n, self.n), matvec=lambda x: self.solve(np.ravel(x)), dtype=np.float64
+        )
 
 
 class AdaptedPreconditioner:
@@ -119,7 +134,10 @@ class AdaptedPreconditioner:
 
     def __init__(self, base: Preconditioner, model: VoxelModel) -> None:
         if base.model.shape != model.shape:
-            raise ValueError(f"a preconditioner of grid {base.model.shape} cannot serve a model of grid {model.shape}")
+            raise ValueError(
+                f"a preconditioner of grid {base.model.shape} cannot serve a model of grid "
+                f"{model.shape}"
+            )
         t0 = time.perf_counter()
         self.base = base
         self.model = model

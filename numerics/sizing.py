@@ -70,10 +70,15 @@ class Estimate:
         """One line for ``show`` and the refusal."""
         have = f", {bytes_text(self.available)} available" if self.available is not None else ""
         n = f"{self.voxels:,}".replace(",", " ")
-        return f"{self.backend} on {n} voxels needs about {bytes_text(self.memory)} of memory{have}; roughly {duration_text(self.seconds)} per analysis"
+        return (
+            f"{self.backend} on {n} voxels needs about {bytes_text(self.memory)} of memory{have}; "
+            f"roughly {duration_text(self.seconds)} per analysis"
+        )
 
 
-def estimate(shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0) -> Estimate:
+def estimate(
+    shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0
+) -> Estimate:
     """The estimate for a box of ``shape`` voxels analysed by ``backend``.
 
     Parameters
@@ -106,4 +111,11 @@ def duration_text(s: float) -> str:
     return f"{s / 3600:.1f} h"
 
 
-__all__ = ["FAILING_STEP_FACTOR", "RUN_STEP_FRACTION", "Estimate", "available_memory", "duration_text", "estimate"]
+__all__ = [
+    "FAILING_STEP_FACTOR",
+    "RUN_STEP_FRACTION",
+    "Estimate",
+    "available_memory",
+    "duration_text",
+    "estimate",
+]

@@ -3,7 +3,8 @@
 The DOF numbering of a model's active nodes (:class:`Dofs`, the FEM reference's), the linear
 hexahedron stiffness of a cubic voxel in closed form (:func:`hex8_stiffness`, 2 x 2 x 2 Gauss;
 the FEM reference computes the same matrix with scikit-fem and a test holds them equal), its
-assembly on the free DOFs (:func:`stiffness_free`, numpy), as a product (:class:`StiffnessOperator`, numba), and the
+assembly on the free DOFs (:func:`stiffness_free`, numpy), as a product (:class:`StiffnessOperator`,
+numba), and the
 smoothed-aggregation AMG hierarchy with the rigid-body modes (:func:`amg_hierarchy`).  Its
 inverse as a preconditioner is :mod:`numerics.precondition`'s.  ``hmps`` and
 ``fem_reference`` never import each other, so the piece lives here.  pyamg is imported only
@@ -89,9 +90,9 @@ def dofs_of(model: VoxelModel) -> Dofs:
     return Dofs(grid_nodes=grid_nodes, point_of=point_of, free=free, free_index=free_index)
 
 
-
 def rigid_body_modes(model: VoxelModel, dofs: Dofs) -> np.ndarray:
-    """The six rigid-body modes at the free DOFs (columns that vanish are dropped), (n_free, <=6)."""
+    """The six rigid-body modes at the free DOFs (columns that vanish are dropped), (n_free,
+    <=6)."""
     X = model.node_coordinates().reshape(-1, 3)[dofs.grid_nodes]
     B = topology.rigid_body_modes((X - X.mean(axis=0)) / model.l0).reshape(-1, 6)[dofs.free]
     keep = np.linalg.norm(B, axis=0) > 0
@@ -115,11 +116,11 @@ def amg_hierarchy(K: scipy.sparse.csr_matrix, modes: np.ndarray | None):  # noqa
     state = np.random.get_state()
     np.random.seed(AMG_SEED)
     try:
-        return pyamg.smoothed_aggregation_solver(K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0}))
+        return pyamg.smoothed_aggregation_solver(
+            K, B=modes, symmetry="symmetric", strength=("symmetric", {"theta": 0.0})
+        )
     finally:
         np.random.set_state(state)
-
-
 
 
 @functools.lru_cache(maxsize=16)
@@ -149,7 +150,9 @@ def hex8_stiffness(E: float, nu: float, l0: float) -> np.ndarray:
     return K
 
 
-def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) -> scipy.sparse.csr_matrix:
+def stiffness_free(
+    model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None
+) -> scipy.sparse.csr_matrix:
     """The assembled small-strain stiffness of the solid voxels on the free DOFs, CSR [N/m].
 
     Assembled offset by offset (the 27 node-pair offsets; one (n_nodes, 3, 3) block array at a
@@ -173,7 +176,9 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
     comp = np.arange(3)
     n = dofs.n_free
     if n >= 2**31:
-        raise ValueError(f"{model.name}: {n} free DOFs exceed the 32-bit index range of the assembly")
+        raise ValueError(
+            f"{model.name}: {n} free DOFs exceed the 32-bit index range of the assembly"
+        )
     free_index = dofs.free_index.astype(np.int32)
     point_of = dofs.point_of
     parts = []  # per offset: (rows, cols, values), int32 / int32 / float64, filled in place below
@@ -196,7 +201,13 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
         r = free_index[3 * point_of[i][:, None] + comp]  # (m, 3)
         c = free_index[3 * point_of[j][:, None] + comp]
         keep = (r[:, :, None] >= 0) & (c[:, None, :] >= 0)  # (m, 3, 3)
-        parts.append((np.broadcast_to(r[:, :, None], keep.shape)[keep], np.broadcast_to(c[:, None, :], keep.shape)[keep], block.reshape(-1, 3, 3)[i][keep]))
+        parts.append(
+            (
+                np.broadcast_to(r[:, :, None], keep.shape)[keep],
+                np.broadcast_to(c[:, None, :], keep.shape)[keep],
+                block.reshape(-1, 3, 3)[i][keep],
+            )
+        )
         total += parts[-1][0].size
     rows = np.empty(total, dtype=np.int32)
     cols = np.empty(total, dtype=np.int32)
@@ -206,15 +217,20 @@ def stiffness_free(model: VoxelModel, dofs: Dofs, Ke: np.ndarray | None = None) 
         pr, pc, pv = parts.pop(0)
         rows[at : at + pr.size], cols[at : at + pr.size], vals[at : at + pr.size] = pr, pc, pv
         at += pr.size
-    K = scipy.sparse.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()  # entries are unique: no sums
+    K = scipy.sparse.coo_matrix(
+        (vals, (rows, cols)), shape=(n, n)
+    ).tocsr()  # entries are unique: no sums
     del rows, cols, vals
     K.sort_indices()
     return K
 
 
 @njit(parallel=True, cache=True)
-def _hex8_apply(solid: np.ndarray, Ke: np.ndarray, corners: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:  # pragma: no cover - numba
-    """``y = K_0 x`` on the node grid, node by node (a gather: no write conflicts between threads)."""
+def _hex8_apply(
+    solid: np.ndarray, Ke: np.ndarray, corners: np.ndarray, x: np.ndarray, y: np.ndarray
+) -> None:  # pragma: no cover - numba
+    """``y = K_0 x`` on the node grid, node by node (a gather: no write conflicts between
+    threads)."""
     nx, ny, nz = solid.shape
     for i in prange(nx + 1):
         for j in range(ny + 1):
@@ -222,7 +238,15 @@ def _hex8_apply(solid: np.ndarray, Ke: np.ndarray, corners: np.ndarray, x: np.nd
                 a0 = a1 = a2 = 0.0
                 for c in range(8):  # the voxel whose corner c this node is
                     vi, vj, vk = i - corners[c, 0], j - corners[c, 1], k - corners[c, 2]
-                    if vi < 0 or vj < 0 or vk < 0 or vi >= nx or vj >= ny or vk >= nz or not solid[vi, vj, vk]:
+                    if (
+                        vi < 0
+                        or vj < 0
+                        or vk < 0
+                        or vi >= nx
+                        or vj >= ny
+                        or vk >= nz
+                        or not solid[vi, vj, vk]
+                    ):
                         continue
                     for d in range(8):
                         ii, jj, kk = vi + corners[d, 0], vj + corners[d, 1], vk + corners[d, 2]
@@ -256,7 +280,9 @@ class StiffnessOperator:
 
     def __init__(self, model: VoxelModel, dofs: Dofs) -> None:
         self.model, self.dofs = model, dofs
-        self.Ke = np.ascontiguousarray(hex8_stiffness(model.material.E, model.material.nu, model.l0))
+        self.Ke = np.ascontiguousarray(
+            hex8_stiffness(model.material.E, model.material.nu, model.l0)
+        )
         self.shape = (dofs.n_free, dofs.n_free)
         self.dtype = np.dtype(np.float64)
         self._solid = np.ascontiguousarray(model.solid)
@@ -275,7 +301,9 @@ class StiffnessOperator:
 
     def operator(self, scale: float = 1.0) -> scipy.sparse.linalg.LinearOperator:
         """``K_0 / scale`` as a :class:`scipy.sparse.linalg.LinearOperator`."""
-        return scipy.sparse.linalg.LinearOperator(self.shape, matvec=lambda x: self.matvec(x) / scale, dtype=np.float64)
+        return scipy.sparse.linalg.LinearOperator(
+            self.shape, matvec=lambda x: self.matvec(x) / scale, dtype=np.float64
+        )
 
 
 def hex8_diagonal(model: VoxelModel, dofs: Dofs) -> np.ndarray:
@@ -283,5 +311,9 @@ def hex8_diagonal(model: VoxelModel, dofs: Dofs) -> np.ndarray:
     diagonal entry (the same for every corner and component of a cubic voxel) times the solid
     voxels at the node."""
     Ke = hex8_stiffness(model.material.E, model.material.nu, model.l0)
-    per_node = np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1).reshape(model.node_shape + (3,)).astype(np.float64)
+    per_node = (
+        np.repeat(model.solid_per_node.reshape(-1, 1), 3, axis=1)
+        .reshape(model.node_shape + (3,))
+        .astype(np.float64)
+    )
     return Ke[0, 0] * dofs.from_grid(per_node)

@@ -75,9 +75,15 @@ class RunResult:
             raise runfolder.RunFolderError(f"{folder}: not a run folder (no config.resolved.toml)")
         state, _, _ = runfolder.load_checkpoint(folder / runfolder.CHECKPOINT)
         best = state.get("best")
-        return cls(folder=folder, config=load(folder / "config.resolved.toml"), finished=bool(state.get("finished")), stop_reason=str(state.get("stop_reason", "")),
-                   best_step=None if best is None else int(best["step"]), best_compliance=None if best is None else float(best["compliance"]),
-                   history=runfolder.read_history(folder / "history.csv"))
+        return cls(
+            folder=folder,
+            config=load(folder / "config.resolved.toml"),
+            finished=bool(state.get("finished")),
+            stop_reason=str(state.get("stop_reason", "")),
+            best_step=None if best is None else int(best["step"]),
+            best_compliance=None if best is None else float(best["compliance"]),
+            history=runfolder.read_history(folder / "history.csv"),
+        )
 
     def best_design(self) -> VoxelModel:
         """The model with the best design's solid (``best.npz``).
@@ -90,16 +96,25 @@ class RunResult:
         model = self.config.build_model()
         path = self.folder / "best.npz"
         if not path.exists():
-            raise FileNotFoundError(f"{self.folder}: no best.npz ({self.stop_reason or 'the run has not reached the target'})")
+            raise FileNotFoundError(
+                f"{self.folder}: no best.npz "
+                f"({self.stop_reason or 'the run has not reached the target'})"
+            )
         return model.with_solid(io.load_design(path, model).solid)
 
 
-def _with(config: Config, backend: str | None, load_factor: float | None, steps: int | None) -> Config:
+def _with(
+    config: Config, backend: str | None, load_factor: float | None, steps: int | None
+) -> Config:
     from .registry import BACKENDS
 
     if backend is not None and backend not in BACKENDS:
-        raise ConfigError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
-    solver = config.solver if backend is None else dataclasses.replace(config.solver, backend=backend)
+        raise ConfigError(
+            f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}"
+        )
+    solver = (
+        config.solver if backend is None else dataclasses.replace(config.solver, backend=backend)
+    )
     if load_factor is not None:
         if not (isinstance(load_factor, (int, float)) and load_factor > 0):
             raise ConfigError(f"load_factor must be a number > 0, got {load_factor!r}")
@@ -112,7 +127,12 @@ def _with(config: Config, backend: str | None, load_factor: float | None, steps:
     return dataclasses.replace(config, solver=solver, optimizer=optimizer)
 
 
-def analyse(config: Config, backend: str | None = None, model: VoxelModel | None = None, load_factor: float | None = None) -> Any:
+def analyse(
+    config: Config,
+    backend: str | None = None,
+    model: VoxelModel | None = None,
+    load_factor: float | None = None,
+) -> Any:
     """One static analysis of ``model`` (default: the configuration's) with ``backend``
     (default: the configuration's), at ``load_factor`` (default: the configuration's).
 
@@ -132,7 +152,14 @@ def analyse(config: Config, backend: str | None = None, model: VoxelModel | None
     return backend_from_config(cfg).solve(m, cfg.solver.load_factor)
 
 
-def run(config: Config, folder: str | Path, backend: str | None = None, load_factor: float | None = None, steps: int | None = None, resume: bool = False) -> RunResult:
+def run(
+    config: Config,
+    folder: str | Path,
+    backend: str | None = None,
+    load_factor: float | None = None,
+    steps: int | None = None,
+    resume: bool = False,
+) -> RunResult:
     """CA-IESO into ``folder``, to the end (what ``hmps-topopt run`` does, without printing).
 
     Parameters
@@ -182,7 +209,14 @@ def certify(result: RunResult, load_factor: float | None = None, arc_length: boo
 
     cfg = _with(result.config, None, load_factor, None)
     design = result.best_design()
-    return _certify(design, cfg.solver.load_factor, name=f"best design (step {result.best_step})", out=result.folder, hmps=backend_from_config(cfg, "hmps"), arc_length=arc_length)
+    return _certify(
+        design,
+        cfg.solver.load_factor,
+        name=f"best design (step {result.best_step})",
+        out=result.folder,
+        hmps=backend_from_config(cfg, "hmps"),
+        arc_length=arc_length,
+    )
 
 
 def history_figure(result: RunResult) -> Any:

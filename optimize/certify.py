@@ -55,7 +55,9 @@ class Certificate:
     max_ratio: float
     hmps_judgement: str
     hmps_stable: bool
-    hmps_failure_factor: float | None  # the perfect model's (tangent eigenvalues), up to max_ratio x alpha
+    hmps_failure_factor: (
+        float | None
+    )  # the perfect model's (tangent eigenvalues), up to max_ratio x alpha
     hmps_snap_factor: float | None
     hmps_snap_bracket: list[float] | None
     imperfection: float
@@ -70,7 +72,9 @@ class Certificate:
     verdict: str
     seconds: dict[str, float] = field(default_factory=dict)
     curves: dict[str, list[list[float]]] = field(default_factory=dict)
-    hmps_arc_length: str | None = None  # kind of the perfect model's first critical point by arc length (if asked)
+    hmps_arc_length: str | None = (
+        None  # kind of the perfect model's first critical point by arc length (if asked)
+    )
     hmps_arc_length_factor: float | None = None
 
     @classmethod
@@ -88,16 +92,23 @@ class Certificate:
         data = untrusted.json_object(path, "certificate")
         known = {f.name: f for f in fields(cls)}
         unknown = [k for k in data if k not in known]
-        untrusted.require(not unknown, path, f"not a certificate: unknown field {unknown[0]!r}" if unknown else "")
+        untrusted.require(
+            not unknown, path, f"not a certificate: unknown field {unknown[0]!r}" if unknown else ""
+        )
         for name, f in known.items():
             required = f.default is MISSING and f.default_factory is MISSING
             untrusted.require(name in data or not required, path, f"not a certificate: no {name!r}")
             if name in data:
-                untrusted.require(_FIELD_TYPES[name](data[name]), path, f"not a certificate: {name!r} is {data[name]!r:.60}, not {f.type}")
+                untrusted.require(
+                    _FIELD_TYPES[name](data[name]),
+                    path,
+                    f"not a certificate: {name!r} is {data[name]!r:.60}, not {f.type}",
+                )
         return cls(**data)
 
     def _m(self, margin: float) -> str:
-        """A margin as printed: at the search's cap it is a lower bound (nothing failed below it)."""
+        """A margin as printed: at the search's cap it is a lower bound (nothing failed below
+        it)."""
         return f">= {margin:.3f} (search capped)" if margin >= self.max_ratio else f"{margin:.3f}"
 
     def lines(self) -> list[str]:
@@ -105,30 +116,61 @@ class Certificate:
         a = self.load_factor
 
         def f(x: float | None) -> str:
-            return f"none up to {self.max_ratio * a:.6g}x" if x is None else f"{x:.6g}x ({x / a:.3f} of the design load)"
+            return (
+                f"none up to {self.max_ratio * a:.6g}x"
+                if x is None
+                else f"{x:.6g}x ({x / a:.3f} of the design load)"
+            )
 
         return [
-            f"**{self.verdict}**", "",
-            "| quantity | value |", "|---|---|",
+            f"**{self.verdict}**",
+            "",
+            "| quantity | value |",
+            "|---|---|",
             f"| design load factor | {a:g} |",
-            f"| HMPS path judgement at the design load (perfect model, tangent eigenvalues) | {self.hmps_judgement} |",
-            f"| HMPS perfect model's failure (the same judgement up to {self.max_ratio:g}x the load) | {f(self.hmps_failure_factor)} |",
-            f"| HMPS snap-through (imperfect model, {self.imperfection:.0e} of the load in the FEM mode, 1 %) | {f(self.hmps_snap_factor)} |",
-            *([f"| HMPS arc length on the perfect path (first {self.hmps_arc_length or 'critical point'}) | {f(self.hmps_arc_length_factor)} |"] if self.hmps_arc_length is not None else []),
+            "| HMPS path judgement at the design load (perfect model, tangent eigenvalues) | "
+            f"{self.hmps_judgement} |",
+            f"| HMPS perfect model's failure (the same judgement up to {self.max_ratio:g}x the "
+            f"load) | {f(self.hmps_failure_factor)} |",
+            f"| HMPS snap-through (imperfect model, {self.imperfection:.0e} of the load in the "
+            f"FEM mode, 1 %) | {f(self.hmps_snap_factor)} |",
+            *(
+                [
+                    "| HMPS arc length on the perfect path (first "
+                    f"{self.hmps_arc_length or 'critical point'}) | "
+                    f"{f(self.hmps_arc_length_factor)} |"
+                ]
+                if self.hmps_arc_length is not None
+                else []
+            ),
             f"| FEM-TL bifurcation on the perfect path | {f(self.fem_bifurcation_factor)} |",
             f"| FEM-TL limit load of the branch taken | {f(self.fem_limit_factor)} |",
             f"| FEM-linear compliance at the design load | {self.fem_linear_compliance_J:.6g} J |",
-            "| HMPS compliance at the design load | " + ("-" if self.hmps_compliance_J is None else f"{self.hmps_compliance_J:.6g} J") + " |",
-            f"| margin (lowest failure / design load; HMPS, FEM) | {self._m(self.margin)} ({self._m(self.margin_hmps)}, {self._m(self.margin_fem)}) |",
-            f"| seconds (HMPS judgement, HMPS ramp, FEM) | {self.seconds.get('judgement', 0):.1f}, {self.seconds.get('hmps_ramp', 0):.1f}, {self.seconds.get('fem', 0):.1f} |",
-            "", "![load-displacement](certificate.png)", "",
+            "| HMPS compliance at the design load | "
+            + ("-" if self.hmps_compliance_J is None else f"{self.hmps_compliance_J:.6g} J")
+            + " |",
+            f"| margin (lowest failure / design load; HMPS, FEM) | {self._m(self.margin)} "
+            f"({self._m(self.margin_hmps)}, {self._m(self.margin_fem)}) |",
+            "| seconds (HMPS judgement, HMPS ramp, FEM) | "
+            f"{self.seconds.get('judgement', 0):.1f}, {self.seconds.get('hmps_ramp', 0):.1f}, "
+            f"{self.seconds.get('fem', 0):.1f} |",
+            "",
+            "![load-displacement](certificate.png)",
+            "",
         ]
 
 
 def certify(
-    model: VoxelModel, load_factor: float, name: str = "design", out: Path | None = None, max_ratio: float = MAX_RATIO, hmps: Any = None, arc_length: bool = False
+    model: VoxelModel,
+    load_factor: float,
+    name: str = "design",
+    out: Path | None = None,
+    max_ratio: float = MAX_RATIO,
+    hmps: Any = None,
+    arc_length: bool = False,
 ) -> Certificate:
-    """Certify ``model`` (a design) at ``load_factor``; write ``certificate.json`` and ``.png`` into ``out``.
+    """Certify ``model`` (a design) at ``load_factor``; write ``certificate.json`` and ``.png`` into
+    ``out``.
 
     Parameters
     ----------
@@ -159,7 +201,9 @@ def certify(
 
     from fem_reference import LinearFEMBackend, buckled_limit_load, imperfect_model
 
-    if not (isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0):
+    if not (
+        isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0
+    ):
         raise ValueError(f"the load factor must be a finite number > 0, got {load_factor!r}")
     a = float(load_factor)
     top = max_ratio * a
@@ -181,8 +225,17 @@ def certify(
     lin = LinearFEMBackend().solve(model, a)
     secs["fem"] = time.perf_counter() - t
     t = time.perf_counter()
-    ramp_backend = HMPSBackend(dataclasses.replace(hb.params, tol=min(hb.params.tol, 1e-5), max_steps=max(hb.params.max_steps, 200_000), progress=False))
-    snap = hmps_snap_factor(imp.model, start=START_FRACTION * a, max_factor=top, reference=model, backend=ramp_backend)
+    ramp_backend = HMPSBackend(
+        dataclasses.replace(
+            hb.params,
+            tol=min(hb.params.tol, 1e-5),
+            max_steps=max(hb.params.max_steps, 200_000),
+            progress=False,
+        )
+    )
+    snap = hmps_snap_factor(
+        imp.model, start=START_FRACTION * a, max_factor=top, reference=model, backend=ramp_backend
+    )
     secs["hmps_ramp"] = time.perf_counter() - t
     arc = None
     if arc_length:
@@ -192,29 +245,66 @@ def certify(
     bif = imp.perfect.bifurcation_load_factor if imp.perfect.bifurcation_before_limit else None
     if bif is not None and bif > top:
         bif = None
-    lim = fem.limit_load_factor if fem.limit_load_factor is not None and fem.limit_load_factor <= top else None
+    lim = (
+        fem.limit_load_factor
+        if fem.limit_load_factor is not None and fem.limit_load_factor <= top
+        else None
+    )
     arc_factor = None if arc is None or arc.kind == "none" else arc.load_factor
-    hmps_fail = [x for x in (snap.factor, verdict.failure_factor, beyond.failure_factor, arc_factor) if x is not None and x <= top]
+    hmps_fail = [
+        x
+        for x in (snap.factor, verdict.failure_factor, beyond.failure_factor, arc_factor)
+        if x is not None and x <= top
+    ]
     m_h = min(hmps_fail + [top]) / a
-    # an FEM trace that ended (step cap, no convergence) before the top certifies only what it reached
+    # an FEM trace that ended (step cap, no convergence) before the top certifies only what it
+    # reached
     reach = max([p.load_factor for p in imp.perfect.path] + [p.load_factor for p in fem.path])
     m_f = min(x for x in (bif, lim, min(top, reach)) if x is not None) / a
     if reach < top and bif is None and lim is None:
-        log.warning("the FEM path ended at %.6g x, below the search's top %.6g x: its margin is what it reached", reach, top)
+        log.warning(
+            "the FEM path ended at %.6g x, below the search's top %.6g x: its margin is what it "
+            "reached",
+            reach,
+            top,
+        )
     margin = min(m_h, m_f)
     carries = margin >= 1.0
     if carries:
-        text = f"{name} carries its design load {a:g}x: lowest failure at {margin:.3f} of it" + (" (none found up to the search's top)" if margin >= max_ratio else "")
+        text = f"{name} carries its design load {a:g}x: lowest failure at {margin:.3f} of it" + (
+            " (none found up to the search's top)" if margin >= max_ratio else ""
+        )
     else:
-        text = f"{name} FAILS before its design load {a:g}x: at {margin:.3f} of it (HMPS {m_h:.3f}, FEM {m_f:.3f})"
+        text = (
+            f"{name} FAILS before its design load {a:g}x: at {margin:.3f} of it (HMPS {m_h:.3f}, "
+            f"FEM {m_f:.3f})"
+        )
     cert = Certificate(
-        design=name, load_factor=a, max_ratio=max_ratio, hmps_judgement=verdict.summary(), hmps_stable=verdict.stable,
-        hmps_failure_factor=beyond.failure_factor, hmps_snap_factor=snap.factor, hmps_snap_bracket=list(snap.bracket) if snap.bracket else None,
-        imperfection=imp.amplitude, fem_bifurcation_factor=bif, fem_limit_factor=lim, fem_linear_compliance_J=lin.compliance,
-        hmps_compliance_J=verdict.response.compliance if verdict.stable else None, margin_hmps=m_h, margin_fem=m_f, margin=margin,
-        carries=carries, verdict=text, seconds=secs,
-        curves={"hmps": [list(p) for p in snap.curve], "fem": [[p.load_factor, p.load_point_displacement] for p in fem.path]},
-        hmps_arc_length=None if arc is None else arc.kind, hmps_arc_length_factor=arc_factor,
+        design=name,
+        load_factor=a,
+        max_ratio=max_ratio,
+        hmps_judgement=verdict.summary(),
+        hmps_stable=verdict.stable,
+        hmps_failure_factor=beyond.failure_factor,
+        hmps_snap_factor=snap.factor,
+        hmps_snap_bracket=list(snap.bracket) if snap.bracket else None,
+        imperfection=imp.amplitude,
+        fem_bifurcation_factor=bif,
+        fem_limit_factor=lim,
+        fem_linear_compliance_J=lin.compliance,
+        hmps_compliance_J=verdict.response.compliance if verdict.stable else None,
+        margin_hmps=m_h,
+        margin_fem=m_f,
+        margin=margin,
+        carries=carries,
+        verdict=text,
+        seconds=secs,
+        curves={
+            "hmps": [list(p) for p in snap.curve],
+            "fem": [[p.load_factor, p.load_point_displacement] for p in fem.path],
+        },
+        hmps_arc_length=None if arc is None else arc.kind,
+        hmps_arc_length_factor=arc_factor,
     )
     log.info("%s", text)
     if out is not None:
@@ -240,14 +330,32 @@ def _curve(v: Any) -> bool:  # noqa: ANN401
 
 #: The type test of each :class:`Certificate` field as ``certificate.json`` holds it (strict JSON).
 _FIELD_TYPES: dict[str, Any] = {
-    "design": lambda v: isinstance(v, str), "load_factor": _num, "max_ratio": _num, "hmps_judgement": lambda v: isinstance(v, str),
-    "hmps_stable": lambda v: isinstance(v, bool), "hmps_failure_factor": _opt(_num), "hmps_snap_factor": _opt(_num),
-    "hmps_snap_bracket": _opt(lambda v: isinstance(v, list) and all(_num(x) for x in v)), "imperfection": _num,
-    "fem_bifurcation_factor": _opt(_num), "fem_limit_factor": _opt(_num), "fem_linear_compliance_J": _num, "hmps_compliance_J": _opt(_num),
-    "margin_hmps": _num, "margin_fem": _num, "margin": _num, "carries": lambda v: isinstance(v, bool), "verdict": lambda v: isinstance(v, str),
-    "seconds": lambda v: isinstance(v, dict) and all(isinstance(k, str) and _num(x) for k, x in v.items()),
-    "curves": lambda v: isinstance(v, dict) and all(isinstance(k, str) and _curve(x) for k, x in v.items()),
-    "hmps_arc_length": _opt(lambda v: isinstance(v, str)), "hmps_arc_length_factor": _opt(_num),
+    "design": lambda v: isinstance(v, str),
+    "load_factor": _num,
+    "max_ratio": _num,
+    "hmps_judgement": lambda v: isinstance(v, str),
+    "hmps_stable": lambda v: isinstance(v, bool),
+    "hmps_failure_factor": _opt(_num),
+    "hmps_snap_factor": _opt(_num),
+    "hmps_snap_bracket": _opt(lambda v: isinstance(v, list) and all(_num(x) for x in v)),
+    "imperfection": _num,
+    "fem_bifurcation_factor": _opt(_num),
+    "fem_limit_factor": _opt(_num),
+    "fem_linear_compliance_J": _num,
+    "hmps_compliance_J": _opt(_num),
+    "margin_hmps": _num,
+    "margin_fem": _num,
+    "margin": _num,
+    "carries": lambda v: isinstance(v, bool),
+    "verdict": lambda v: isinstance(v, str),
+    "seconds": lambda v: (
+        isinstance(v, dict) and all(isinstance(k, str) and _num(x) for k, x in v.items())
+    ),
+    "curves": lambda v: (
+        isinstance(v, dict) and all(isinstance(k, str) and _curve(x) for k, x in v.items())
+    ),
+    "hmps_arc_length": _opt(lambda v: isinstance(v, str)),
+    "hmps_arc_length_factor": _opt(_num),
 }
 
 
@@ -262,7 +370,11 @@ def _plot(cert: Certificate, path: Path) -> Path:
     if len(hm):
         ax.plot(1e3 * hm[:, 1], hm[:, 0], "o", ms=4, label="HMPS, load ramp (imperfect model)")
     ax.axhline(cert.load_factor, color="k", lw=1, label=f"design load {cert.load_factor:.4g}")
-    for val, style, what in ((cert.hmps_snap_factor, "--", "HMPS snap"), (cert.fem_bifurcation_factor, ":", "FEM bifurcation"), (cert.fem_limit_factor, "-.", "FEM limit")):
+    for val, style, what in (
+        (cert.hmps_snap_factor, "--", "HMPS snap"),
+        (cert.fem_bifurcation_factor, ":", "FEM bifurcation"),
+        (cert.fem_limit_factor, "-.", "FEM limit"),
+    ):
         if val is not None:
             ax.axhline(val, ls=style, lw=1, color="tab:red", label=f"{what} {val:.4g}")
     ax.set_xlabel("load-point displacement [mm]")

@@ -84,8 +84,9 @@ def snapped(curve: list[tuple[float, float]], a: float, d: float) -> bool:
     return bool((jumped or soft) and d - d1 > REMOTE * abs(d1))
 
 
-def hidden_snap(a1: float, d1: float, s1: float, a2: float, d2: float, s2: float,
-                rel_tol: float) -> str:
+def hidden_snap(
+    a1: float, d1: float, s1: float, a2: float, d2: float, s2: float, rel_tol: float
+) -> str:
     """Whether the path between two stable states may cross a limit that load control stepped over.
 
     docs/optimize.md, the judgement's point 2, "a snap that the step hides".  ``(a, d, s)``:

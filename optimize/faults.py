@@ -75,9 +75,12 @@ def remedy(exc: BaseException) -> str:
         text = str(exc)
         if "mechanism" in text:
             return "the design is a mechanism: check the supports and loads of the model"
-        return "lower [solver.hmps] courant, or use relaxation = \"newton\" (the default) or \"fire\""
+        return 'lower [solver.hmps] courant, or use relaxation = "newton" (the default) or "fire"'
     if isinstance(exc, FEMError):
-        return "the FEM system is singular: a part the supports do not hold, or a load on supported nodes only; check [model]"
+        return (
+            "the FEM system is singular: a part the supports do not hold, or a load on supported "
+            "nodes only; check [model]"
+        )
     if isinstance(exc, MemoryError):
         return "the analysis ran out of memory: lower [model] scale or use the hmps backend"
     return "try the other backend (--backend hmps / fem-tl) or a smaller load factor"
@@ -92,12 +95,21 @@ class RunFailure(RuntimeError):
         self.run = run
         text = " ".join(str(cause).split())
         if resumable(cause):
-            then = (f"The run folder keeps its checkpoint before step {step}: change the setting in {run}/config.resolved.toml "
-                    f"and continue with 'hmps-topopt resume {run}'")
+            then = (
+                f"The run folder keeps its checkpoint before step {step}: change the setting in "
+                f"{run}/config.resolved.toml "
+                f"and continue with 'hmps-topopt resume {run}'"
+            )
         else:
-            then = (f"That is no setting a resume may change (docs/optimize.md, 'Faults during a run'): fix the configuration and "
-                    f"start a new run (hmps-topopt run CONFIG -o {run} --force)")
-        super().__init__(f"step {step}: the analysis failed ({type(cause).__name__}: {text}); {remedy(cause)}. {then}")
+            then = (
+                "That is no setting a resume may change (docs/optimize.md, 'Faults during a "
+                "run'): fix the configuration and "
+                f"start a new run (hmps-topopt run CONFIG -o {run} --force)"
+            )
+        super().__init__(
+            f"step {step}: the analysis failed ({type(cause).__name__}: {text}); {remedy(cause)}. "
+            f"{then}"
+        )
 
 
 class Interrupted(BaseException):
@@ -118,7 +130,9 @@ class _SignalHandlers:
     def __init__(self) -> None:
         self._old: dict[int, Any] = {}
 
-    def _handle(self, signum: int, frame: types.FrameType | None) -> None:  # pragma: no cover - overridden
+    def _handle(
+        self, signum: int, frame: types.FrameType | None
+    ) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 
     def __enter__(self):  # noqa: ANN204
@@ -161,7 +175,10 @@ class StopOnSignal(_SignalHandlers):
             raise KeyboardInterrupt(signal.Signals(signum).name)
         self.signum = signum
         self.target.stop_requested = signal.Signals(signum).name
-        log.warning("%s received: the run stops after the current analysis (send it again to stop at once)", signal.Signals(signum).name)
+        log.warning(
+            "%s received: the run stops after the current analysis (send it again to stop at once)",
+            signal.Signals(signum).name,
+        )
 
 
 def exit_status(exc: BaseException, io_status: int = EXIT_USER_ERROR) -> tuple[int, str] | None:
@@ -178,7 +195,10 @@ def exit_status(exc: BaseException, io_status: int = EXIT_USER_ERROR) -> tuple[i
     elif isinstance(exc, RunIOError):
         status, text = EXIT_IO_ERROR, str(exc)
     elif isinstance(exc, solver_failure_types()):  # before ValueError (FEMError is one)
-        status, text = EXIT_SOLVER_FAILURE, f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}"
+        status, text = (
+            EXIT_SOLVER_FAILURE,
+            f"the analysis failed ({type(exc).__name__}: {exc}); {remedy(exc)}",
+        )
     elif isinstance(exc, MemoryError):
         status, text = EXIT_SOLVER_FAILURE, f"out of memory; {remedy(exc)}"
     elif isinstance(exc, (ConfigError, BackendError, RunFolderError, ValueError)):
@@ -190,5 +210,17 @@ def exit_status(exc: BaseException, io_status: int = EXIT_USER_ERROR) -> tuple[i
     return status, " ".join(text.split())  # one line, whatever the exception text holds
 
 
-__all__ = ["EXIT_IO_ERROR", "EXIT_NOT_CERTIFIED", "EXIT_NO_STABLE_DESIGN", "EXIT_SOLVER_FAILURE", "EXIT_USER_ERROR",
-           "RunFailure", "RunIOError", "StopOnSignal", "exit_status", "remedy", "resumable", "solver_failure_types"]
+__all__ = [
+    "EXIT_IO_ERROR",
+    "EXIT_NOT_CERTIFIED",
+    "EXIT_NO_STABLE_DESIGN",
+    "EXIT_SOLVER_FAILURE",
+    "EXIT_USER_ERROR",
+    "RunFailure",
+    "RunIOError",
+    "StopOnSignal",
+    "exit_status",
+    "remedy",
+    "resumable",
+    "solver_failure_types",
+]

@@ -52,7 +52,14 @@ def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: 
         occ = solid.any(axis=along)
         img = np.full(occ.shape, np.nan)
         if not thin:  # depth from the high end of the axis
-            ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.imshow(
+                depth_image(solid, along).T,
+                origin="lower",
+                cmap="Greys_r",
+                vmin=0.0,
+                vmax=1.0,
+                interpolation="nearest",
+            )
         elif energy is not None:
             e = np.where(solid, energy, 0.0).sum(axis=along) / np.maximum(solid.sum(axis=along), 1)
             pos = e[occ]
@@ -61,7 +68,9 @@ def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: 
             ax.imshow(img.T, origin="lower", cmap="viridis", interpolation="nearest")
         else:  # one value: pin the range, or imshow maps it to the colormap's white end
             img[occ] = 1.0
-            ax.imshow(img.T, origin="lower", cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.imshow(
+                img.T, origin="lower", cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest"
+            )
         rest = [a for a in range(3) if a != along]  # the image's horizontal and vertical axes
         ax.set_title(f"along {'xyz'[along]}", fontsize=9)
         ax.set_xlabel("xyz"[rest[0]])

@@ -46,10 +46,15 @@ def get_backend(name: str, **params: Any) -> Backend:
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
-        raise BackendError(f"backend {name!r} is not available: cannot import {module_name!r} ({exc})") from None
+        raise BackendError(
+            f"backend {name!r} is not available: cannot import {module_name!r} ({exc})"
+        ) from None
     cls = getattr(module, class_name, None)
     if cls is None:
-        raise BackendError(f"backend {name!r} is not built yet: {module_name}.{class_name} does not exist in this version")
+        raise BackendError(
+            f"backend {name!r} is not built yet: {module_name}.{class_name} does not exist in "
+            "this version"
+        )
     backend = cls(**params)
     if not isinstance(backend, Backend):
         raise BackendError(f"{module_name}.{class_name} does not implement the Backend protocol")

@@ -58,9 +58,26 @@ from voxel.model import VoxelModel
 from voxel.response import Response
 
 HISTORY_FIELDS = [
-    "step", "phase", "at_target", "solid", "design_solid", "volume_ratio", "compliance_J", "strain_energy_J",
-    "converged", "solver_work", "analysis_s", "update_s", "output_s",
-    "stable", "failure_load_factor", "state_load_factor", "lowest_eigenvalue", "judge_solves", "judge_s", "note",
+    "step",
+    "phase",
+    "at_target",
+    "solid",
+    "design_solid",
+    "volume_ratio",
+    "compliance_J",
+    "strain_energy_J",
+    "converged",
+    "solver_work",
+    "analysis_s",
+    "update_s",
+    "output_s",
+    "stable",
+    "failure_load_factor",
+    "state_load_factor",
+    "lowest_eigenvalue",
+    "judge_solves",
+    "judge_s",
+    "note",
 ]
 
 
@@ -87,13 +104,40 @@ class RunFolderError(ValueError):
 #: if it is a run's (it holds one of :data:`RUN_MARKERS`, or only the empty sub-folders a run
 #: makes first) and holds nothing else; the sub-folders' files are checked by :data:`RUN_FILES`.
 RUN_MARKERS = ("config.resolved.toml", CHECKPOINT, PREVIOUS)
-RUN_ENTRIES = frozenset(RUN_MARKERS + (
-    "meta.json", "history.csv", "history.csv.tmp", "designs", "fields", "snapshots", DAMAGED_NAME, LOCK, "best.npz", "best.stl", "best.png",
-    "history.png", "report.md", "initial.npz", "initial_solid.npy", "initial.png", "certificate.json", "certificate.png", "failed.json"))
-RUN_FILES = {"designs": re.compile(r"step_\d{4,}\.npz"), "fields": re.compile(r"step_\d{4,}\.vtu|series\.pvd"), "snapshots": re.compile(r"step_\d{4,}\.png")}
+RUN_ENTRIES = frozenset(
+    RUN_MARKERS
+    + (
+        "meta.json",
+        "history.csv",
+        "history.csv.tmp",
+        "designs",
+        "fields",
+        "snapshots",
+        DAMAGED_NAME,
+        LOCK,
+        "best.npz",
+        "best.stl",
+        "best.png",
+        "history.png",
+        "report.md",
+        "initial.npz",
+        "initial_solid.npy",
+        "initial.png",
+        "certificate.json",
+        "certificate.png",
+        "failed.json",
+    )
+)
+RUN_FILES = {
+    "designs": re.compile(r"step_\d{4,}\.npz"),
+    "fields": re.compile(r"step_\d{4,}\.vtu|series\.pvd"),
+    "snapshots": re.compile(r"step_\d{4,}\.png"),
+}
 #: ... or a sweep's (``hmps-topopt sweep -o``): its summary and its points' run folders.
 SWEEP_MARKERS = ("summary.csv", "points")
-SWEEP_ENTRIES = re.compile(r"points|summary\.csv|summary\.md|sweep_[A-Za-z0-9_.+-]*\.png|\.sweep-token-\d+")
+SWEEP_ENTRIES = re.compile(
+    r"points|summary\.csv|summary\.md|sweep_[A-Za-z0-9_.+-]*\.png|\.sweep-token-\d+"
+)
 #: The temporary files of an atomic write (:func:`voxel.io.atomic_path`), left by a crash.
 _TEMPORARY = re.compile(r"\..+\.tmp")
 
@@ -103,23 +147,41 @@ def _foreign(path: Path) -> tuple[str, list[str]]:
     such a folder does not hold (all of them for ``""``)."""
     entries = sorted(e.name for e in path.iterdir())
     names = set(entries)
-    skeleton = names <= {"designs", "fields", "snapshots", LOCK} and all((path / n).is_dir() and not (path / n).is_symlink() and not any((path / n).iterdir())
-                                                                          for n in names - {LOCK})
+    skeleton = names <= {"designs", "fields", "snapshots", LOCK} and all(
+        (path / n).is_dir() and not (path / n).is_symlink() and not any((path / n).iterdir())
+        for n in names - {LOCK}
+    )
     if skeleton or names & set(RUN_MARKERS):
         foreign = [n for n in entries if n not in RUN_ENTRIES and not _TEMPORARY.fullmatch(n)]
         for sub, pattern in RUN_FILES.items():
             folder = path / sub
             if folder.is_dir() and not folder.is_symlink():
-                foreign += [f"{sub}/{e.name}" for e in sorted(folder.iterdir()) if not (pattern.fullmatch(e.name) or _TEMPORARY.fullmatch(e.name)) or e.is_dir()]
+                foreign += [
+                    f"{sub}/{e.name}"
+                    for e in sorted(folder.iterdir())
+                    if not (pattern.fullmatch(e.name) or _TEMPORARY.fullmatch(e.name)) or e.is_dir()
+                ]
         return "run", foreign
-    if all(m in names for m in SWEEP_MARKERS) and (path / "points").is_dir() and not (path / "points").is_symlink():
-        foreign = [n for n in entries if not (SWEEP_ENTRIES.fullmatch(n) or _TEMPORARY.fullmatch(n) or n == LOCK)]
+    if (
+        all(m in names for m in SWEEP_MARKERS)
+        and (path / "points").is_dir()
+        and not (path / "points").is_symlink()
+    ):
+        foreign = [
+            n
+            for n in entries
+            if not (SWEEP_ENTRIES.fullmatch(n) or _TEMPORARY.fullmatch(n) or n == LOCK)
+        ]
         for e in sorted((path / "points").iterdir()):
             if not e.is_dir() or e.is_symlink():
                 foreign.append(f"points/{e.name}")
             elif any(e.iterdir()):  # each point's folder is a run folder holding nothing else
                 kind, inner = _foreign(e)
-                foreign += [f"points/{e.name}"] if kind != "run" else [f"points/{e.name}/{n}" for n in inner]
+                foreign += (
+                    [f"points/{e.name}"]
+                    if kind != "run"
+                    else [f"points/{e.name}/{n}" for n in inner]
+                )
         return "sweep", foreign
     return "", [n for n in entries if n != LOCK]
 
@@ -138,14 +200,25 @@ def check_output(path: Path, force: bool) -> list[Path]:
     entries = [e for e in path.iterdir() if e.name != LOCK] if path.exists() else []
     if entries:
         if not force:
-            raise RunFolderError(f"{path}: the run folder is not empty; use --force to overwrite it or resume it with 'hmps-topopt resume {path}'")
+            raise RunFolderError(
+                f"{path}: the run folder is not empty; use --force to overwrite it or resume it "
+                f"with 'hmps-topopt resume {path}'"
+            )
         kind, foreign = _foreign(path)
-        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        shown = ", ".join(foreign[:5]) + (
+            f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+        )
         if not kind:
-            raise RunFolderError(f"{path}: not a run folder or a sweep folder (it holds {shown}), so --force does not empty it; choose another folder for the run")
+            raise RunFolderError(
+                f"{path}: not a run folder or a sweep folder (it holds {shown}), so --force does "
+                "not empty it; choose another folder for the run"
+            )
         if foreign:
-            raise RunFolderError(f"{path}: a {kind} folder that also holds {shown}, which a {kind} does not write; --force does not delete them: move them, "
-                                 "or choose another folder for the run")
+            raise RunFolderError(
+                f"{path}: a {kind} folder that also holds {shown}, which a {kind} does not write; "
+                "--force does not delete them: move them, "
+                "or choose another folder for the run"
+            )
     return entries
 
 
@@ -163,10 +236,10 @@ def prepare(path: Path, force: bool) -> Path:
     """
     path = Path(path)
     for e in check_output(path, force):
-            if e.is_dir() and not e.is_symlink():
-                shutil.rmtree(e)
-            else:
-                e.unlink()
+        if e.is_dir() and not e.is_symlink():
+            shutil.rmtree(e)
+        else:
+            e.unlink()
     for sub in ("designs", "fields", "snapshots"):
         (path / sub).mkdir(parents=True, exist_ok=True)
     return path
@@ -174,6 +247,7 @@ def prepare(path: Path, force: bool) -> Path:
 
 def meta(command: list[str]) -> dict[str, Any]:
     """Versions, git revision, machine and start time."""
+
     def ver(name: str) -> str:
         try:
             return version(name)
@@ -181,16 +255,32 @@ def meta(command: list[str]) -> dict[str, Any]:
             return "not installed"
 
     try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip() or "unknown"
+        rev = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                cwd=Path(__file__).parent,
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         rev = "unknown"
     return {
         "started": datetime.datetime.now().isoformat(timespec="seconds"),
         "command": command,
         "git_revision": rev,
-        "versions": {n: ver(n) for n in ("hmps-topopt", "numpy", "scipy", "numba", "scikit-fem", "meshio", "pyamg")},
+        "versions": {
+            n: ver(n)
+            for n in ("hmps-topopt", "numpy", "scipy", "numba", "scikit-fem", "meshio", "pyamg")
+        },
         "python": sys.version.split()[0],
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+        },
     }
 
 
@@ -215,24 +305,47 @@ def design_of_step(folder: Path, step: int, model: VoxelModel) -> np.ndarray:
     f = Path(folder) / "designs" / f"step_{step:04d}.npz"
     if f.exists():
         return io.load_design(f).solid
-    mesh = untrusted.read_meshio(Path(folder) / "fields" / f"step_{step:04d}.vtu", "vtu", "field file of a run")
+    mesh = untrusted.read_meshio(
+        Path(folder) / "fields" / f"step_{step:04d}.vtu", "vtu", "field file of a run"
+    )
     hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
-    idx = np.floor(mesh.points[hexes].mean(axis=1) / model.l0 + 1e-9).astype(int)  # cell centres in voxel units
+    idx = np.floor(mesh.points[hexes].mean(axis=1) / model.l0 + 1e-9).astype(
+        int
+    )  # cell centres in voxel units
     solid = np.zeros(model.shape, dtype=bool)
     solid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     return solid
 
 
-def smallest_stable(rows: list[dict[str, str]], last_step: int | None = None) -> dict[str, str] | None:
+def smallest_stable(
+    rows: list[dict[str, str]], last_step: int | None = None
+) -> dict[str, str] | None:
     """The history row of the smallest design judged stable (fewest design voxels, then the
     earliest step) among steps ``0..last_step`` (all if None), or None if none is stable."""
-    stable = [r for r in rows if r.get("stable") == "True" and (last_step is None or int(r["step"]) <= last_step)]
+    stable = [
+        r
+        for r in rows
+        if r.get("stable") == "True" and (last_step is None or int(r["step"]) <= last_step)
+    ]
     return min(stable, key=lambda r: (int(r["design_solid"]), int(r["step"])), default=None)
 
 
 #: The history columns that hold numbers (or nothing): a row with text there is damage.
-_NUMERIC_FIELDS = ("solid", "design_solid", "volume_ratio", "compliance_J", "strain_energy_J", "analysis_s", "update_s", "output_s",
-                   "failure_load_factor", "state_load_factor", "lowest_eigenvalue", "judge_solves", "judge_s")
+_NUMERIC_FIELDS = (
+    "solid",
+    "design_solid",
+    "volume_ratio",
+    "compliance_J",
+    "strain_energy_J",
+    "analysis_s",
+    "update_s",
+    "output_s",
+    "failure_load_factor",
+    "state_load_factor",
+    "lowest_eigenvalue",
+    "judge_solves",
+    "judge_s",
+)
 
 
 def _is_number(text: str) -> bool:
@@ -255,28 +368,44 @@ def read_history(path: Path) -> list[dict[str, str]]:
     path = Path(path)
     if not path.exists():
         return []
-    text = untrusted.read_bytes(path, "run history", untrusted.MAX_TEXT_BYTES).decode("utf-8", errors="replace")
+    text = untrusted.read_bytes(path, "run history", untrusted.MAX_TEXT_BYTES).decode(
+        "utf-8", errors="replace"
+    )
     rows: list[dict[str, str]] = []
-    reader = csv.DictReader(pyio.StringIO(text, newline=""))  # as the file was written: a quoted note may hold a newline
+    reader = csv.DictReader(
+        pyio.StringIO(text, newline="")
+    )  # as the file was written: a quoted note may hold a newline
     try:
         header = reader.fieldnames or []
     except csv.Error as exc:
-        raise untrusted.FileRefused(path, f"not a run history: its header does not parse ({exc})") from None
+        raise untrusted.FileRefused(
+            path, f"not a run history: its header does not parse ({exc})"
+        ) from None
     unknown = [f for f in header if f not in HISTORY_FIELDS]
-    untrusted.require(not unknown and "step" in header, path,
-                      f"not a run history: {'columns ' + ', '.join(map(repr, unknown[:3])) + ' are not ' if unknown else 'no step column in '}its header")
+    what = (
+        "columns " + ", ".join(map(repr, unknown[:3])) + " are not "
+        if unknown
+        else "no step column in "
+    )
+    untrusted.require(
+        not unknown and "step" in header, path, f"not a run history: {what}its header"
+    )
     try:
         for row in reader:
             if None in row or any(v is None for v in row.values()):  # a cut or garbled line
                 raise csv.Error(f"row {len(rows) + 1} is incomplete or has extra fields")
             if not (row["step"].isascii() and row["step"].isdigit()):
-                raise csv.Error(f"row {len(rows) + 1} has the step {row['step'][:20]!r}, not a step number")
+                raise csv.Error(
+                    f"row {len(rows) + 1} has the step {row['step'][:20]!r}, not a step number"
+                )
             bad = next((k for k in _NUMERIC_FIELDS if row.get(k) and not _is_number(row[k])), None)
             if bad is not None:
                 raise csv.Error(f"row {len(rows) + 1} has {bad} = {row[bad][:20]!r}, not a number")
             rows.append(row)
     except csv.Error as exc:
-        log.warning("%s is damaged after row %d (%s); the rows after it are dropped", path, len(rows), exc)
+        log.warning(
+            "%s is damaged after row %d (%s); the rows after it are dropped", path, len(rows), exc
+        )
     return rows
 
 
@@ -293,9 +422,18 @@ def truncate_history(path: Path, n_rows: int) -> None:
         raise RunFolderError(f"{path}: a checkpoint cannot account for {n_rows} history rows")
     rows = read_history(path)
     if len(rows) < n_rows:
-        log.warning("%s holds %d rows where the checkpoint accounts for %d: the rows of steps %d-%d are missing (kept as they are)",
-                    path, len(rows), n_rows, len(rows), n_rows - 1)
-    with io.atomic_path(path) as tmp:  # a fresh temporary file (never one a link points to), renamed onto the history
+        log.warning(
+            "%s holds %d rows where the checkpoint accounts for %d: the rows of steps %d-%d are "
+            "missing (kept as they are)",
+            path,
+            len(rows),
+            n_rows,
+            len(rows),
+            n_rows - 1,
+        )
+    with io.atomic_path(
+        path
+    ) as tmp:  # a fresh temporary file (never one a link points to), renamed onto the history
         with open(tmp, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
             w.writeheader()
@@ -312,7 +450,9 @@ def _digest(payload: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def save_checkpoint(path: Path, state: dict[str, Any], response: Response | None, arrays: dict[str, np.ndarray]) -> None:
+def save_checkpoint(
+    path: Path, state: dict[str, Any], response: Response | None, arrays: dict[str, np.ndarray]
+) -> None:
     """Write ``checkpoint.npz`` atomically: JSON state, arrays, the last response (the warm
     start) and their SHA-256; the checkpoint it replaces becomes :data:`PREVIOUS`."""
     path = Path(path)
@@ -322,7 +462,14 @@ def save_checkpoint(path: Path, state: dict[str, Any], response: Response | None
         payload |= {
             "r_u": response.u,
             "r_e": response.element_energy,
-            "r_scalars": np.array([response.compliance, response.strain_energy, response.load_factor, float(response.converged)]),
+            "r_scalars": np.array(
+                [
+                    response.compliance,
+                    response.strain_energy,
+                    response.load_factor,
+                    float(response.converged),
+                ]
+            ),
         }
         if response.active is not None:
             payload["r_active"] = response.active
@@ -380,66 +527,149 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
         Naming the first field at fault (a ``ValueError``: a resume falls back to the previous
         generation, as for damage).
     """
+
     def need(ok: bool, what: str) -> None:
         untrusted.require(ok, path, f"its state is not a run state: {what}")
 
     need(isinstance(state, dict), f"a {type(state).__name__}, not an object")
-    for key, test, kind in (("step", _is_int, "an integer"), ("reached_target", lambda v: isinstance(v, bool), "true or false"),
-                            ("steps_after_target", _is_int, "an integer"), ("finished", lambda v: isinstance(v, bool), "true or false"),
-                            ("stop_reason", lambda v: isinstance(v, str), "a string"), ("history_rows", _is_int, "an integer"),
-                            ("targets", lambda v: isinstance(v, list), "a list"), ("pvd", lambda v: isinstance(v, list), "a list"),
-                            ("times", lambda v: isinstance(v, dict), "an object")):
+    for key, test, kind in (
+        ("step", _is_int, "an integer"),
+        ("reached_target", lambda v: isinstance(v, bool), "true or false"),
+        ("steps_after_target", _is_int, "an integer"),
+        ("finished", lambda v: isinstance(v, bool), "true or false"),
+        ("stop_reason", lambda v: isinstance(v, str), "a string"),
+        ("history_rows", _is_int, "an integer"),
+        ("targets", lambda v: isinstance(v, list), "a list"),
+        ("pvd", lambda v: isinstance(v, list), "a list"),
+        ("times", lambda v: isinstance(v, dict), "an object"),
+    ):
         need(key in state, f"no {key!r}")
         need(test(state[key]), f"{key!r} must be {kind}, got {state[key]!r:.60}")
     step = state["step"]
-    need(step >= 0 and state["steps_after_target"] >= 0, f"step {step}, steps after the target {state['steps_after_target']}")
+    need(
+        step >= 0 and state["steps_after_target"] >= 0,
+        f"step {step}, steps after the target {state['steps_after_target']}",
+    )
     # the driver writes one history row per step before its checkpoint: any other count would
     # make a resume keep rows of steps it will redo, or drop rows of steps it will not
-    need(state["history_rows"] == step, f"history_rows {state['history_rows']} is not its step {step}")
+    need(
+        state["history_rows"] == step,
+        f"history_rows {state['history_rows']} is not its step {step}",
+    )
     for t in state["targets"]:
-        need(isinstance(t, dict) and _is_int(t.get("step")) and 0 <= t["step"] < step and isinstance(t.get("hash"), str)
-             and _is_float(t.get("compliance")) and isinstance(t.get("converged"), bool) and isinstance(t.get("file"), str)
-             and _DESIGN_FILE.fullmatch(t["file"]) is not None
-             and (t.get("stable") is None or isinstance(t["stable"], bool)) and (t.get("failure_load_factor") is None or _is_float(t["failure_load_factor"])),
-             f"a design at the target {t!r:.80}")
+        need(
+            isinstance(t, dict)
+            and _is_int(t.get("step"))
+            and 0 <= t["step"] < step
+            and isinstance(t.get("hash"), str)
+            and _is_float(t.get("compliance"))
+            and isinstance(t.get("converged"), bool)
+            and isinstance(t.get("file"), str)
+            and _DESIGN_FILE.fullmatch(t["file"]) is not None
+            and (t.get("stable") is None or isinstance(t["stable"], bool))
+            and (t.get("failure_load_factor") is None or _is_float(t["failure_load_factor"])),
+            f"a design at the target {t!r:.80}",
+        )
     need("best" in state, "no 'best'")
     best = state["best"]
-    need(best is None or (isinstance(best, dict) and _is_int(best.get("step")) and _is_num(best.get("compliance"))), f"best {best!r:.80}")
+    need(
+        best is None
+        or (
+            isinstance(best, dict) and _is_int(best.get("step")) and _is_num(best.get("compliance"))
+        ),
+        f"best {best!r:.80}",
+    )
     for e in state["pvd"]:
-        need(isinstance(e, (list, tuple)) and len(e) == 2 and _is_num(e[0]) and isinstance(e[1], str) and _FIELD_FILE.fullmatch(e[1]) is not None,
-             f"a field series entry {e!r:.80}")
-    need(all(isinstance(k, str) and _is_num(v) for k, v in state["times"].items()) and all(k in state["times"] for k in ("analysis", "update", "output")),
-         f"times {state['times']!r:.80}")
-    for key, test, kind in (("eta", _is_num, "a number"), ("failed_removals", lambda v: _is_int(v) and v >= 0, "a count"),
-                            ("trial", lambda v: isinstance(v, bool), "true or false"), ("first_stop", lambda v: isinstance(v, str), "a string"),
-                            ("mu_floor", lambda v: v is None or _is_num(v), "a number"), ("min_stable", lambda v: v is None or (_is_int(v) and v >= 0), "a count"),
-                            ("second_from", lambda v: v is None or (_is_int(v) and 0 <= v <= step), "a step"),
-                            ("fixed_config", lambda v: v is None or isinstance(v, dict), "an object")):
+        need(
+            isinstance(e, (list, tuple))
+            and len(e) == 2
+            and _is_num(e[0])
+            and isinstance(e[1], str)
+            and _FIELD_FILE.fullmatch(e[1]) is not None,
+            f"a field series entry {e!r:.80}",
+        )
+    need(
+        all(isinstance(k, str) and _is_num(v) for k, v in state["times"].items())
+        and all(k in state["times"] for k in ("analysis", "update", "output")),
+        f"times {state['times']!r:.80}",
+    )
+    for key, test, kind in (
+        ("eta", _is_num, "a number"),
+        ("failed_removals", lambda v: _is_int(v) and v >= 0, "a count"),
+        ("trial", lambda v: isinstance(v, bool), "true or false"),
+        ("first_stop", lambda v: isinstance(v, str), "a string"),
+        ("mu_floor", lambda v: v is None or _is_num(v), "a number"),
+        ("min_stable", lambda v: v is None or (_is_int(v) and v >= 0), "a count"),
+        ("second_from", lambda v: v is None or (_is_int(v) and 0 <= v <= step), "a step"),
+        ("fixed_config", lambda v: v is None or isinstance(v, dict), "an object"),
+    ):
         if key in state:
             need(test(state[key]), f"{key!r} must be {kind}, got {state[key]!r:.60}")
     grid = arrays["solid"].shape
     nodes = tuple(n + 1 for n in grid)
-    shapes = {"solid": grid, "protected": grid, "tabu": grid, "stable_solid": grid, "tried_adds": grid, "prev_filtered": grid, "stable_alpha": grid,
-              "prev_mode": nodes + (3,), "path_linear": nodes + (3,), "path_active": nodes, "backend_mg_lmax_source": grid, "backend_pc_solid": grid}
+    shapes = {
+        "solid": grid,
+        "protected": grid,
+        "tabu": grid,
+        "stable_solid": grid,
+        "tried_adds": grid,
+        "prev_filtered": grid,
+        "stable_alpha": grid,
+        "prev_mode": nodes + (3,),
+        "path_linear": nodes + (3,),
+        "path_active": nodes,
+        "backend_mg_lmax_source": grid,
+        "backend_pc_solid": grid,
+    }
     for key, shape in shapes.items():
         if key in arrays:
-            need(arrays[key].shape == shape, f"its {key!r} has shape {arrays[key].shape}, the design's grid needs {shape}")
-            if key in ("solid", "protected", "tabu", "stable_solid", "tried_adds", "path_active", "backend_mg_lmax_source", "backend_pc_solid"):
+            need(
+                arrays[key].shape == shape,
+                f"its {key!r} has shape {arrays[key].shape}, the design's grid needs {shape}",
+            )
+            if key in (
+                "solid",
+                "protected",
+                "tabu",
+                "stable_solid",
+                "tried_adds",
+                "path_active",
+                "backend_mg_lmax_source",
+                "backend_pc_solid",
+            ):
                 untrusted.mask(arrays[key], path, key)
             else:
-                need(arrays[key].dtype.kind == "f", f"its {key!r} is {arrays[key].dtype}, not floats")
+                need(
+                    arrays[key].dtype.kind == "f", f"its {key!r} is {arrays[key].dtype}, not floats"
+                )
     path_keys = [k for k in arrays if k.startswith("path_")]
     if path_keys:  # the parent path: all of it or none (stability.ParentPath.arrays)
         for key in ("path_loads", "path_states", "path_rates", "path_linear", "path_active"):
             need(key in arrays, f"its parent path has no {key!r}")
-        need(arrays["path_loads"].ndim == 1 and arrays["path_loads"].dtype.kind == "f" and len(arrays["path_loads"]) >= 1, "its 'path_loads'")
+        need(
+            arrays["path_loads"].ndim == 1
+            and arrays["path_loads"].dtype.kind == "f"
+            and len(arrays["path_loads"]) >= 1,
+            "its 'path_loads'",
+        )
         k = len(arrays["path_loads"]) - 1
         for key in ("path_states", "path_rates"):
-            need(arrays[key].shape == (k,) + nodes + (3,) and arrays[key].dtype.kind == "f", f"its {key!r} is not {k} node fields of the design's grid")
+            need(
+                arrays[key].shape == (k,) + nodes + (3,) and arrays[key].dtype.kind == "f",
+                f"its {key!r} is not {k} node fields of the design's grid",
+            )
     if "backend_pc_solid" in arrays or "backend_pc_kind" in arrays:
-        need("backend_pc_solid" in arrays and arrays.get("backend_pc_kind", np.zeros(0)).dtype.kind == "U", "its held preconditioner's design")
+        need(
+            "backend_pc_solid" in arrays
+            and arrays.get("backend_pc_kind", np.zeros(0)).dtype.kind == "U",
+            "its held preconditioner's design",
+        )
     if "backend_mg_lmax" in arrays or "backend_mg_lmax_source" in arrays:
-        need("backend_mg_lmax_source" in arrays and arrays.get("backend_mg_lmax", np.zeros(0)).shape == (1,), "its held multigrid estimate")
+        need(
+            "backend_mg_lmax_source" in arrays
+            and arrays.get("backend_mg_lmax", np.zeros(0)).shape == (1,),
+            "its held multigrid estimate",
+        )
 
 
 def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[str, np.ndarray]]:
@@ -447,24 +677,51 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[
     stored = members.pop("sha256", None)
     if stored is not None and str(stored) != _digest(members):
         raise ValueError("its checksum does not match its contents")
-    state = untrusted.loads_json(str(members["state"]), path, "checkpoint's state", allow_nan=True)  # json.dumps writes a NaN compliance as NaN
+    state = untrusted.loads_json(
+        str(members["state"]), path, "checkpoint's state", allow_nan=True
+    )  # json.dumps writes a NaN compliance as NaN
     arrays = {k[2:]: v for k, v in members.items() if k.startswith("a_")}
-    check_state(state, arrays, path)  # the design's and the other masks' values too: the driver takes them as bool
+    check_state(
+        state, arrays, path
+    )  # the design's and the other masks' values too: the driver takes them as bool
     response = None
     if "r_u" in members:
         nodes = tuple(n + 1 for n in arrays["solid"].shape)
-        untrusted.require("r_e" in members and members["r_u"].shape == nodes + (3,) and members["r_e"].shape == arrays["solid"].shape, path,
-                          "its state is not a run state: the last response is not of the design's grid")
-        untrusted.require(members.get("r_scalars", np.zeros(0)).shape == (4,), path, "its state is not a run state: the last response's scalars")
-        untrusted.require(bool(np.isfinite(members["r_u"]).all()), path, "its state is not a run state: the last response's displacements are not finite")
+        untrusted.require(
+            "r_e" in members
+            and members["r_u"].shape == nodes + (3,)
+            and members["r_e"].shape == arrays["solid"].shape,
+            path,
+            "its state is not a run state: the last response is not of the design's grid",
+        )
+        untrusted.require(
+            members.get("r_scalars", np.zeros(0)).shape == (4,),
+            path,
+            "its state is not a run state: the last response's scalars",
+        )
+        untrusted.require(
+            bool(np.isfinite(members["r_u"]).all()),
+            path,
+            "its state is not a run state: the last response's displacements are not finite",
+        )
         c, u_, lf, conv = members["r_scalars"]
         active = members.get("r_active")
         if active is not None:
-            untrusted.require(active.shape == nodes, path, "its state is not a run state: the last response's active nodes")
+            untrusted.require(
+                active.shape == nodes,
+                path,
+                "its state is not a run state: the last response's active nodes",
+            )
             active = untrusted.mask(active, path, "r_active")
         response = Response(
-            u=members["r_u"], element_energy=members["r_e"], compliance=float(c), strain_energy=float(u_),
-            load_factor=float(lf), converged=bool(conv), info={"restored": True}, active=active,
+            u=members["r_u"],
+            element_energy=members["r_e"],
+            compliance=float(c),
+            strain_energy=float(u_),
+            load_factor=float(lf),
+            converged=bool(conv),
+            info={"restored": True},
+            active=active,
         )
     return state, response, arrays
 
@@ -490,14 +747,27 @@ def load_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[s
             continue
         try:
             state, response, arrays = _read_checkpoint(p)
-        except DAMAGED as exc:  # said once: in the warning of a fallback, or in the error if none reads
-            problems.append(f"{p.name} is damaged ({type(exc).__name__}: {str(exc).removeprefix(f'{p}: ')})")
+        except (
+            DAMAGED
+        ) as exc:  # said once: in the warning of a fallback, or in the error if none reads
+            problems.append(
+                f"{p.name} is damaged ({type(exc).__name__}: {str(exc).removeprefix(f'{p}: ')})"
+            )
             continue
         if p is prev:
-            log.warning("%s: %s; resuming from %s (step %s)", path.parent, problems[0], PREVIOUS, state["step"])
+            log.warning(
+                "%s: %s; resuming from %s (step %s)",
+                path.parent,
+                problems[0],
+                PREVIOUS,
+                state["step"],
+            )
         state["_source"] = p.name
         return state, response, arrays
-    raise RunFolderError(f"{path.parent}: {'; '.join(problems)}: no good checkpoint is left, so the run cannot be resumed; start it again (hmps-topopt run CONFIG -o {path.parent} --force)")
+    raise RunFolderError(
+        f"{path.parent}: {'; '.join(problems)}: no good checkpoint is left, so the run cannot be "
+        f"resumed; start it again (hmps-topopt run CONFIG -o {path.parent} --force)"
+    )
 
 
 @contextlib.contextmanager
@@ -517,8 +787,11 @@ def locked(run: Path) -> Iterator[None]:
         return
     links = sorted(n for n in RUN_ENTRIES if (run / n).is_symlink())
     if links:  # a run writes into these: through a link it would write outside its folder
-        raise RunFolderError(f"{run}: {', '.join(links)} {'is a link' if len(links) == 1 else 'are links'}; a run folder's own files and folders "
-                             "may not be links (a run would write through them, outside its folder)")
+        raise RunFolderError(
+            f"{run}: {', '.join(links)} {'is a link' if len(links) == 1 else 'are links'}; a run "
+            "folder's own files and folders "
+            "may not be links (a run would write through them, outside its folder)"
+        )
     try:
         fd = os.open(run / LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
     except OSError as exc:
@@ -530,18 +803,25 @@ def locked(run: Path) -> Iterator[None]:
         fh.seek(0)
         who = fh.read().strip() or "another process"
         fh.close()
-        raise RunFolderError(f"{run}: the run folder is in use ({who}); wait for that run to end or stop it (a crashed run leaves no lock)") from None
+        raise RunFolderError(
+            f"{run}: the run folder is in use ({who}); wait for that run to end or stop it (a "
+            "crashed run leaves no lock)"
+        ) from None
     try:
         fh.seek(0)
         fh.truncate()
-        fh.write(f"pid {os.getpid()}, since {datetime.datetime.now().isoformat(timespec='seconds')}\n")
+        fh.write(
+            f"pid {os.getpid()}, since {datetime.datetime.now().isoformat(timespec='seconds')}\n"
+        )
         fh.flush()
         yield
     finally:
         fh.close()  # releases the flock
 
 
-def save_fields(run: Path, step: int, model: VoxelModel, response: Response, series: io.PVDSeries) -> None:
+def save_fields(
+    run: Path, step: int, model: VoxelModel, response: Response, series: io.PVDSeries
+) -> None:
     """``fields/step_NNNN.vtu`` (solid voxels) and its entry in ``fields/series.pvd``."""
     vtu = run / "fields" / f"step_{step:04d}.vtu"
     io.write_vtu(vtu, model, response, solid_only=True)

@@ -180,30 +180,40 @@ SHORT_MU = 1e-3
 PREDICTOR = False
 
 
-
-
-
-
 class StabilityError(ValueError):
     """A judgement that cannot be made: the design is a mechanism, or a solve at a load in the
     linear range failed."""
 
 
-def _start(model: VoxelModel, u: np.ndarray, load_factor: float, active: np.ndarray | None = None) -> Response:
+def _start(
+    model: VoxelModel, u: np.ndarray, load_factor: float, active: np.ndarray | None = None
+) -> Response:
     """A displacement field as a warm start for a backend's solve at ``load_factor`` (``active``:
     the nodes where it is known, by default ``model``'s; a backend fills the others)."""
-    return Response(u=u, element_energy=np.zeros(model.shape), compliance=0.0, strain_energy=0.0, load_factor=load_factor, converged=True,
-                    active=model.active_nodes if active is None else active)
+    return Response(
+        u=u,
+        element_energy=np.zeros(model.shape),
+        compliance=0.0,
+        strain_energy=0.0,
+        load_factor=load_factor,
+        converged=True,
+        active=model.active_nodes if active is None else active,
+    )
 
 
-def _predicted(model: VoxelModel, dofs: Any, u: np.ndarray, below: float, load_factor: float, vector: np.ndarray) -> Response | None:
+def _predicted(
+    model: VoxelModel,
+    dofs: Any,
+    u: np.ndarray,
+    below: float,
+    load_factor: float,
+    vector: np.ndarray,
+) -> Response | None:
     """The tangent predictor ``u + (load_factor - below) K_t^-1 q`` of the state ``u`` at ``below``
     (``vector``: its free-DOF ``K_t^-1 q`` in the numbering ``dofs``) as a warm start at
     ``load_factor`` (:data:`PREDICTOR`), or None if it inverts a voxel."""
     w = u + (load_factor - below) * dofs.to_grid(model, vector)
     return _start(model, w, load_factor) if min_jacobian(model, w) > 0.0 else None
-
-
 
 
 # -- the path judgement ------------------------------------------------------------------------
@@ -253,15 +263,27 @@ class ParentPath:
         """The path as named arrays (a run's checkpoint keeps it: a resumed run judges its next
         design as the uninterrupted run does)."""
         loads = sorted(self.states)
-        return {"loads": np.array([self.design_load] + loads), "states": np.stack([self.states[a] for a in loads]),
-                "rates": np.stack([self.rates[a] for a in loads]), "linear": self.linear, "active": self.active, "straight": np.array(self.straight)}
+        return {
+            "loads": np.array([self.design_load] + loads),
+            "states": np.stack([self.states[a] for a in loads]),
+            "rates": np.stack([self.rates[a] for a in loads]),
+            "linear": self.linear,
+            "active": self.active,
+            "straight": np.array(self.straight),
+        }
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> ParentPath:
         """The inverse of :meth:`arrays`."""
         loads = [float(x) for x in a["loads"][1:]]
-        return cls(float(a["loads"][0]), dict(zip(loads, a["states"])), dict(zip(loads, a["rates"])), a["linear"], a["active"].astype(bool),
-                   bool(a["straight"]) if "straight" in a else False)
+        return cls(
+            float(a["loads"][0]),
+            dict(zip(loads, a["states"])),
+            dict(zip(loads, a["rates"])),
+            a["linear"],
+            a["active"].astype(bool),
+            bool(a["straight"]) if "straight" in a else False,
+        )
 
 
 @dataclass
@@ -335,29 +357,41 @@ class PathVerdict:
         return self.modes.mode_field(self.mode)
 
     def mode_energy(self) -> np.ndarray | None:
-        """The strain energy of :attr:`mode` per voxel, (nx, ny, nz), sum 1 (see :meth:`TangentModes.mode_energy`)."""
+        """The strain energy of :attr:`mode` per voxel, (nx, ny, nz), sum 1 (see
+        :meth:`TangentModes.mode_energy`)."""
         if self.mode is None or self.modes is None:
             return None
         return self.modes.mode_energy(self.mode)
 
     @property
     def margin(self) -> float | None:
-        """``failure_factor / design_load`` (below 1: fails before the design load); None if stable."""
+        """``failure_factor / design_load`` (below 1: fails before the design load); None if
+        stable."""
         return None if self.failure_factor is None else self.failure_factor / self.design_load
 
     def summary(self) -> str:
         """One line for logs and history notes."""
         m = self.required_margin
         if self.stable:
-            mu = "" if self.lowest_eigenvalue is None else f", lowest tangent eigenvalue {self.lowest_eigenvalue:.3g}"
+            mu = (
+                ""
+                if self.lowest_eigenvalue is None
+                else f", lowest tangent eigenvalue {self.lowest_eigenvalue:.3g}"
+            )
             upto = f" and up to {m:g}x it" if m > 1.0 else ""
             return f"stable at {self.design_load:g}x{upto}{mu}"
-        short = f": carries the load, short of the required margin {m:g}" if self.margin >= 1.0 else ""
-        return f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design load{short})"
+        short = (
+            f": carries the load, short of the required margin {m:g}" if self.margin >= 1.0 else ""
+        )
+        return (
+            f"fails at {self.failure_factor:.5g}x ({self.kind}, {self.margin:.3f} of the design "
+            f"load{short})"
+        )
 
 
-def straightness(u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray,
-                 a2: float) -> float:
+def straightness(
+    u1: np.ndarray, v1: np.ndarray, a1: float, u2: np.ndarray, v2: np.ndarray, a2: float
+) -> float:
     """How far a path step is from straight (docs/optimize.md, "The fast judgement", point 2).
 
     The larger of ``|v2 - v1| / |v1|`` (the tangent rate vectors ``K_t^-1 q`` at its ends,
@@ -430,20 +464,35 @@ class _Judgement:
     the two bottom rungs, zero and the probe, whose rate is the linear one.
     """
 
-    def __init__(self, backend: Any, model: VoxelModel, alpha: float, rel_tol: float,
-                 loads: list[float], margin: float, newton: bool, predict: bool, first: float,
-                 parent: ParentPath | None, start_mode: np.ndarray | None) -> None:
+    def __init__(
+        self,
+        backend: Any,
+        model: VoxelModel,
+        alpha: float,
+        rel_tol: float,
+        loads: list[float],
+        margin: float,
+        newton: bool,
+        predict: bool,
+        first: float,
+        parent: ParentPath | None,
+        start_mode: np.ndarray | None,
+    ) -> None:
         self.t0 = time.perf_counter()
         self.backend, self.model, self.alpha, self.rel_tol = backend, model, alpha, rel_tol
         self.loads, self.top, self.margin, self.predict = loads, loads[-1], margin, predict
         self.cost = dict.fromkeys(
-            ("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0)
+            ("setup", "linear", "static", "rates", "eigen", "newton", "krylov", "products"), 0.0
+        )
         with self.timed("setup"):
             self.modes = modes = TangentModes(model, backend)
         # the parent's path, where it is of the same load (SHORT_RAMP, PARENT_START); dropped
         # at the first fallback
-        same = (parent is not None and parent.design_load == alpha
-                and parent.linear.shape == model.node_shape + (3,))
+        same = (
+            parent is not None
+            and parent.design_load == alpha
+            and parent.linear.shape == model.node_shape + (3,)
+        )
         self.lend = parent if (PARENT_START or SHORT_RAMP) and same else None
         self.solves = self.eigensolves = self.rate_solves = 0
         self.parent_points = self.fallbacks = 0
@@ -499,8 +548,10 @@ class _Judgement:
         last = self.last
         if not (self.predict and PREDICTOR and last.start is not None and a > last.load):
             return last.state
-        return _predicted(self.model, self.modes.dofs, last.state.u, last.load, a,
-                          last.start) or last.state
+        return (
+            _predicted(self.model, self.modes.dofs, last.state.u, last.load, a, last.start)
+            or last.state
+        )
 
     def lowest(self, a: float, r: Response) -> float:
         """The lowest tangent eigenvalue at the state ``r`` at ``a`` (kept in :attr:`eig`)."""
@@ -515,8 +566,9 @@ class _Judgement:
         with self.timed("eigen"):
             vals, vecs = self.modes.lowest(r.u, start)
         if not np.all(np.isfinite(vals)):
-            raise StabilityError(f"{self.model.name}: the tangent's eigenvalues at {a:g}x are not "
-                                 "finite")
+            raise StabilityError(
+                f"{self.model.name}: the tangent's eigenvalues at {a:g}x are not finite"
+            )
         self.hint = vecs
         self.eig[a] = (float(vals[0]), vecs)
         return float(vals[0])
@@ -573,12 +625,27 @@ class _Judgement:
         du = modes.dofs.from_grid(r.u) - modes.dofs.from_grid(below)
         trapezoid = du - 0.5 * (a - a1) * (last.start + vec)
         defect = float(np.linalg.norm(trapezoid) / max(float(np.linalg.norm(du)), 1e-300))
-        log.debug("step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, "
-                  "trapezoid defect %.3g", a1, a, ratio, defect)
+        log.debug(
+            "step %.6g -> %.6g x from the parent's state: secant / larger end rate %.3g, "
+            "trapezoid defect %.3g",
+            a1,
+            a,
+            ratio,
+            defect,
+        )
         if not (ratio <= SMOOTH and defect <= BRANCH):
-            log.info("%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to "
-                     "keep: secant / larger end rate %.3g (at most %g), trapezoid defect %.3g "
-                     "(at most %g)", self.model.name, a1, a, ratio, SMOOTH, defect, BRANCH)
+            log.info(
+                "%s: the step %.6g -> %.6g x from the parent's state is not smooth enough to "
+                "keep: secant / larger end rate %.3g (at most %g), trapezoid defect %.3g "
+                "(at most %g)",
+                self.model.name,
+                a1,
+                a,
+                ratio,
+                SMOOTH,
+                defect,
+                BRANCH,
+            )
             return None
         self.max_ratio = max(self.max_ratio, ratio)
         self.cost["defect"] = max(self.cost.get("defect", 0.0), defect)
@@ -588,8 +655,11 @@ class _Judgement:
         """What a stable judgement lends the next design's, if its path was smooth (no step
         halved, every ratio at most :data:`SMOOTH`, every rate vector known), else None."""
         rungs, modes, alpha = self.rungs, self.modes, self.alpha
-        if not (self.max_ratio <= SMOOTH and not self.refined
-                and all(g.start is not None for g in rungs[1:])):
+        if not (
+            self.max_ratio <= SMOOTH
+            and not self.refined
+            and all(g.start is not None for g in rungs[1:])
+        ):
             return None
         at = {g.load: k for k, g in enumerate(rungs)}
         grid = lambda x: modes.dofs.to_grid(self.model, x)  # noqa: E731
@@ -598,30 +668,73 @@ class _Judgement:
         # checkpoint keeps it, 2 node-grid fields a point (6.7 MB each on the full block)
         kept = [b for b in self.loads if b in at] if PARENT_START else [alpha]
         k = at[alpha]
-        dev = straightness(modes.dofs.from_grid(self.u_lin), rungs[1].start, self.probe,
-                           modes.dofs.from_grid(rungs[k].state.u), rungs[k].start, alpha)
+        dev = straightness(
+            modes.dofs.from_grid(self.u_lin),
+            rungs[1].start,
+            self.probe,
+            modes.dofs.from_grid(rungs[k].state.u),
+            rungs[k].start,
+            alpha,
+        )
         self.cost["straightness"] = dev
-        return ParentPath(alpha, {b: rungs[at[b]].state.u for b in kept},
-                          {b: grid(rungs[at[b]].start) for b in kept}, grid(rungs[1].start),
-                          self.model.active_nodes, straight=dev <= STRAIGHT)
+        return ParentPath(
+            alpha,
+            {b: rungs[at[b]].state.u for b in kept},
+            {b: grid(rungs[at[b]].start) for b in kept},
+            grid(rungs[1].start),
+            self.model.active_nodes,
+            straight=dev <= STRAIGHT,
+        )
 
-    def verdict(self, stable: bool, kind: str, failure: float | None,
-                bracket: tuple[float, float] | None, r: Response, a: float) -> PathVerdict:
+    def verdict(
+        self,
+        stable: bool,
+        kind: str,
+        failure: float | None,
+        bracket: tuple[float, float] | None,
+        r: Response,
+        a: float,
+    ) -> PathVerdict:
         """The verdict, with the eigenvalue and mode at ``a`` (the state ``r``'s load)."""
         mu, vecs = self.eig.get(a, (None, None))
         mode = None if vecs is None else vecs[:, 0]
         self.cost["products"] = self.modes.products
         lent = self.lends() if stable else None
         self.cost["short"] = float(self.short)
-        v = PathVerdict(stable, self.alpha, failure, bracket, kind, mu, r, mode, self.modes,
-                        curve_of(self.rungs)[1:], self.solves, self.eigensolves,
-                        time.perf_counter() - self.t0, self.margin, self.rate_solves, path=lent,
-                        parent_points=self.parent_points, fallbacks=self.fallbacks,
-                        cost=self.cost)
-        log.info("path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d "
-                 "ramp points from the parent's, %.1f s)", self.model.name, self.alpha,
-                 v.summary(), self.solves, self.rate_solves, self.eigensolves,
-                 self.parent_points, len(self.loads), v.seconds)
+        v = PathVerdict(
+            stable,
+            self.alpha,
+            failure,
+            bracket,
+            kind,
+            mu,
+            r,
+            mode,
+            self.modes,
+            curve_of(self.rungs)[1:],
+            self.solves,
+            self.eigensolves,
+            time.perf_counter() - self.t0,
+            self.margin,
+            self.rate_solves,
+            path=lent,
+            parent_points=self.parent_points,
+            fallbacks=self.fallbacks,
+            cost=self.cost,
+        )
+        log.info(
+            "path judgement of %s at %gx: %s (%d solves, %d rates, %d eigensolves, %d of %d "
+            "ramp points from the parent's, %.1f s)",
+            self.model.name,
+            self.alpha,
+            v.summary(),
+            self.solves,
+            self.rate_solves,
+            self.eigensolves,
+            self.parent_points,
+            len(self.loads),
+            v.seconds,
+        )
         return v
 
     def probe_state(self) -> None:
@@ -630,8 +743,9 @@ class _Judgement:
         model, probe = self.model, self.probe
         r = self.solve(probe, _start(model, self.u_lin, probe))
         if r is None or not r.converged:
-            raise StabilityError(f"{model.name}: the static solve at {probe:g}x (the linear range) "
-                                 "did not converge")
+            raise StabilityError(
+                f"{model.name}: the static solve at {probe:g}x (the linear range) did not converge"
+            )
         self.last.displacement = load_point(model, r)
         self.last.state = r
 
@@ -653,12 +767,23 @@ def _short_ramp(j: _Judgement) -> PathVerdict | None:
             rate = modes.rate(r.u, start=[modes.dofs.from_grid(lend.rates[alpha]), j.last.start])
         vec = modes.rate_vector
         if vec is not None and math.isfinite(rate):
-            dev = straightness(modes.dofs.from_grid(j.u_lin), j.rungs[1].start, j.probe,
-                               modes.dofs.from_grid(r.u), vec, alpha)
+            dev = straightness(
+                modes.dofs.from_grid(j.u_lin),
+                j.rungs[1].start,
+                j.probe,
+                modes.dofs.from_grid(r.u),
+                vec,
+                alpha,
+            )
             ok = dev <= STRAIGHT and not snapped(curve_of(j.rungs), alpha, load_point(model, r))
             if not ok:
-                log.info("%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp",
-                         model.name, alpha, dev, STRAIGHT)
+                log.info(
+                    "%s: the path to %.6g x is not straight (%.3g, at most %g): the full ramp",
+                    model.name,
+                    alpha,
+                    dev,
+                    STRAIGHT,
+                )
     if ok:
         ok, points = _short_top(j, Rung(alpha, load_point(model, r), rate, vec, r))
     if ok:
@@ -730,8 +855,9 @@ def _ramp(j: _Judgement) -> tuple[str, float]:
     return "", 0.0
 
 
-def _judge_rung(j: _Judgement, a: float, r: Response | None
-                ) -> tuple[str, str, float, np.ndarray | None]:
+def _judge_rung(
+    j: _Judgement, a: float, r: Response | None
+) -> tuple[str, str, float, np.ndarray | None]:
     """The failure criteria on the ramp's state ``r`` at ``a``: how it failed (``""``: stable),
     ``"refine"`` where the step must be halved, and the state's rate and ``K_t^-1 q``."""
     # at the top the eigenvalue first: past a bifurcation the symmetric branch may have humps of
@@ -764,8 +890,13 @@ def _rung_from_parent(j: _Judgement, a: float) -> bool:
         j.parent_points += 1
         j.rungs.append(Rung(a, load_point(j.model, r), kept[0], kept[1], r))
         return True
-    log.info("%s at %.6g x: the state from the parent's did not pass every test with room to "
-             "spare; solved again from %.6g x", j.model.name, a, j.last.load)
+    log.info(
+        "%s at %.6g x: the state from the parent's did not pass every test with room to "
+        "spare; solved again from %.6g x",
+        j.model.name,
+        a,
+        j.last.load,
+    )
     j.fallbacks += 1
     j.lend = None
     j.eig.pop(a, None)  # that state is another one
@@ -817,8 +948,10 @@ def _step_back(j: _Judgement, lo: float) -> float:
     j.rungs.pop()
     if j.last.state is None:
         if lo == j.probe:
-            raise StabilityError(f"{j.model.name}: the tangent is not positive definite at "
-                                 f"{j.probe:g}x (the linear range): a mechanism")
+            raise StabilityError(
+                f"{j.model.name}: the tangent is not positive definite at "
+                f"{j.probe:g}x (the linear range): a mechanism"
+            )
         j.probe_state()
     return j.last.load
 
@@ -917,13 +1050,15 @@ def judge_path(
     """
     increasing = all(x < y for x, y in zip((0.0,) + tuple(ramp), ramp))
     if not (len(ramp) >= 1 and ramp[-1] == 1.0 and increasing):
-        raise ValueError("the stability ramp must be increasing fractions in (0, 1] ending with 1, "
-                         f"got {ramp!r}")
+        raise ValueError(
+            f"the stability ramp must be increasing fractions in (0, 1] ending with 1, got {ramp!r}"
+        )
     if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 1.0):
         raise ValueError(f"the required stability margin must be a number >= 1, got {margin!r}")
     loads = [f * alpha for f in ramp] + ([margin * alpha] if margin > 1.0 else [])
-    j = _Judgement(backend, model, alpha, rel_tol, loads, margin, newton, predict, ramp[0], parent,
-                   start_mode)
+    j = _Judgement(
+        backend, model, alpha, rel_tol, loads, margin, newton, predict, ramp[0], parent, start_mode
+    )
     if SHORT_RAMP and j.lend is not None and j.lend.straight and alpha in j.lend.states:
         v = _short_ramp(j)
         if v is not None:
@@ -954,8 +1089,9 @@ class _SnapRamp:
     """The snap ramp of :func:`hmps_snap_factor` while it runs: its rungs (the stable states,
     zero first), the solves spent, the last jump and the last tangent rate."""
 
-    def __init__(self, model: VoxelModel, backend: Any, reference: VoxelModel,
-                 rel_tol: float) -> None:
+    def __init__(
+        self, model: VoxelModel, backend: Any, reference: VoxelModel, rel_tol: float
+    ) -> None:
         self.model, self.backend, self.ref, self.rel_tol = model, backend, reference, rel_tol
         self.rungs = [Rung(0.0, 0.0, math.nan, None, None)]
         self.solves = 0
@@ -985,8 +1121,9 @@ class _SnapRamp:
         d = load_point(self.ref, r)
         d1 = self.last.displacement
         self.jump = (d - d1) / max(abs(d1), 1e-30)
-        log.debug("load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d,
-                  self.jump)
+        log.debug(
+            "load %.6g: displacement %.6g (jump %.3g of the last stable one)", a, d, self.jump
+        )
         if snapped(curve_of(self.rungs), a, d) or (self.voxels and inverted(self.model, r.u)):
             return True
         if self.tangent is None or len(self.rungs) < 2:
@@ -1004,8 +1141,10 @@ class _SnapRamp:
         if PREDICTOR and last.start is not None and a > last.load:
             # the tangent predictor of the last stable state: Newton's first step from it (the
             # load increment times K_t^-1 q), known from its rate (only a voxel model has one)
-            initial = _predicted(self.model, self.tangent.dofs, initial.u, last.load, a,
-                                 last.start) or initial
+            initial = (
+                _predicted(self.model, self.tangent.dofs, initial.u, last.load, a, last.start)
+                or initial
+            )
         try:
             return self.backend.solve(self.model, load_factor=a, initial=initial, **self.extra)
         except (RuntimeError, FloatingPointError) as exc:  # a divergence: no equilibrium near
@@ -1041,7 +1180,8 @@ def hmps_snap_factor(
     backend: Any = None,
     reference: VoxelModel | None = None,
 ) -> SnapResult:
-    """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to ``rel_tol``.
+    """Ramp the load by ``growth`` from ``start`` until a snap, then bisect the bracket to
+    ``rel_tol``.
 
     A snap is a jump (:func:`snapped`), an inverted voxel (:func:`min_jacobian`) or, where the
     backend has a tangent, a step that may hide a limit (:func:`hidden_snap`): it is bracketed
@@ -1074,8 +1214,9 @@ def hmps_snap_factor(
     # a probe in the linear range gives the first slope, so even the first ramp load is judged
     r = ramp.solve(0.01 * start)
     if r is None or not r.converged:
-        raise StabilityError(f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) "
-                             "did not converge")
+        raise StabilityError(
+            f"the solve at {0.01 * start:g}x (the linear probe of the snap ramp) did not converge"
+        )
     # linear: the rate is the secant
     ramp.stable(0.01 * start, r, load_point(ref, r) / (0.01 * start))
     a = start
@@ -1093,8 +1234,9 @@ def hmps_snap_factor(
         # bifurcation) can look like a jump that a small step does not repeat
         r = ramp.solve(hi)
         if ramp.is_snap(hi, r):
-            return SnapResult(0.5 * (lo + hi), (lo, hi), curve_of(ramp.rungs)[1:], ramp.solves,
-                              ramp.jump)
+            return SnapResult(
+                0.5 * (lo + hi), (lo, hi), curve_of(ramp.rungs)[1:], ramp.solves, ramp.jump
+            )
         ramp.stable(hi, r, ramp.rate)
         if hi >= max_factor:
             break

@@ -34,7 +34,8 @@ class RunProgress(Protocol):
 
 Stop = Callable[[RunProgress], str]
 
-#: The stop reason :func:`within` gives a run, as its start (studies and pictures tell such a run by it).
+#: The stop reason :func:`within` gives a run, as its start (studies and pictures tell such a run by
+#: it).
 BUDGET_STOP = "the run's time budget spent"
 
 
@@ -52,12 +53,21 @@ def from_full_budget(steps: int) -> Stop:
         if "k" not in plain:
             n, k = opt.n_design, 0
             while n > opt.n_target:
-                n -= max(1, removal_count(n, opt.n_target, opt.opt.removal_rate, opt.opt.removal_mode, opt.n_design))
+                n -= max(
+                    1,
+                    removal_count(
+                        n, opt.n_target, opt.opt.removal_rate, opt.opt.removal_mode, opt.n_design
+                    ),
+                )
                 k += 1
             plain["k"] = k
         if opt.step >= plain["k"] + steps:
-            return f"the target not reached in {opt.step} steps (plain IESO reaches it in {plain['k']}, then the {steps}-step CA-IESO budget)"
+            return (
+                f"the target not reached in {opt.step} steps (plain IESO reaches it in "
+                f"{plain['k']}, then the {steps}-step CA-IESO budget)"
+            )
         return ""
+
     return stop
 
 
@@ -71,8 +81,12 @@ def within(budget_s: float | None, stop: Stop | None = None) -> Stop | None:
     def both(opt: RunProgress) -> str:
         spent = sum(opt.times.values())
         if spent >= budget_s:
-            return f"{BUDGET_STOP}: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} s)"
+            return (
+                f"{BUDGET_STOP}: {spent:.0f} s of steps by step {opt.step} (budget {budget_s:.0f} "
+                "s)"
+            )
         return stop(opt) if stop is not None else ""
+
     return both
 
 
@@ -85,13 +99,19 @@ def from_config(opt: Any, stop_when: Stop | None = None) -> Stop | None:
     """The run's ``stop_when``: ``stop_when`` (a caller's), after the configuration's own ends
     (``opt``: its ``[optimizer]`` table; the time budget first, then the deadline to reach the
     target), as the initial-shape study composed them by code."""
-    rules = [s for s in (from_full_budget(opt.steps) if opt.stop_unreached else None, stop_when) if s is not None]
+    rules = [
+        s
+        for s in (from_full_budget(opt.steps) if opt.stop_unreached else None, stop_when)
+        if s is not None
+    ]
     inner: Stop | None = None
     if rules:
+
         def inner(run: RunProgress) -> str:
             for s in rules:
                 reason = s(run)
                 if reason:
                     return reason
             return ""
+
     return within(opt.time_budget_s, inner)

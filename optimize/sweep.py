@@ -20,7 +20,8 @@ point and the key).  Its run folder is ``DIR/points/NAME``, ``NAME`` derived fro
 (:func:`point_name`: the same file gives the same names).  ``DIR/summary.csv`` and
 ``summary.md`` have a row per point (its values, status, best C, certified margin, volume,
 steps, wall time, the error line of a failed point) and are rewritten as points start and
-finish, so the state of a sweep can be read from its folder at any moment; ``DIR/sweep_*.png`` plot best C
+finish, so the state of a sweep can be read from its folder at any moment; ``DIR/sweep_*.png`` plot
+best C
 against the numeric axes.
 
 Running the same sweep again skips finished points and resumes unfinished ones from their
@@ -148,14 +149,19 @@ def load_sweep(path: str | Path) -> Sweep:
 
 
 def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
-    """:func:`load_sweep` of parsed TOML (``source`` names it, and relative paths are read from its folder)."""
+    """:func:`load_sweep` of parsed TOML (``source`` names it, and relative paths are read from its
+    folder)."""
     unknown = [k for k in data if k not in ("base", "grid", "point")]
     if unknown:
-        raise SweepError(f"{source}: unknown key {unknown[0]!r}; a sweep file has base, [grid] or [[point]]")
+        raise SweepError(
+            f"{source}: unknown key {unknown[0]!r}; a sweep file has base, [grid] or [[point]]"
+        )
     if "base" not in data:
-        raise SweepError(f"{source}: missing base = \"CONFIG.toml\" (or [base.model] ... tables)")
+        raise SweepError(f'{source}: missing base = "CONFIG.toml" (or [base.model] ... tables)')
     if ("grid" in data) == ("point" in data):
-        raise SweepError(f"{source}: give exactly one of [grid] (every combination) or [[point]] (a list)")
+        raise SweepError(
+            f"{source}: give exactly one of [grid] (every combination) or [[point]] (a list)"
+        )
     folder = Path(source).parent
     base = data["base"]
     if isinstance(base, str):
@@ -170,31 +176,44 @@ def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
     elif isinstance(base, dict):
         base_data, base_source = base, source
     else:
-        raise SweepError(f"{source}: base must be a configuration file name or tables, got {base!r}")
+        raise SweepError(
+            f"{source}: base must be a configuration file name or tables, got {base!r}"
+        )
     if "grid" in data:
         grid = data["grid"]
         if not isinstance(grid, dict) or not grid:
-            raise SweepError(f"{source}: [grid] is empty: give at least one \"table.key\" = [values]")
+            raise SweepError(f'{source}: [grid] is empty: give at least one "table.key" = [values]')
         for k, v in grid.items():
             if not isinstance(v, list) or not v:
-                raise SweepError(f"{source}: [grid] {k!r} must be a non-empty list of values, got {v!r}")
+                raise SweepError(
+                    f"{source}: [grid] {k!r} must be a non-empty list of values, got {v!r}"
+                )
         axes = tuple(grid)
         count = math.prod(len(grid[a]) for a in axes)
         if count > MAX_POINTS:
             sizes = " x ".join(str(len(grid[a])) for a in axes)
-            raise SweepError(f"{source}: [grid] makes {count} points ({sizes}), more than the {MAX_POINTS} a sweep may have; split it into several sweep files")
+            raise SweepError(
+                f"{source}: [grid] makes {count} points ({sizes}), more than the {MAX_POINTS} a "
+                "sweep may have; split it into several sweep files"
+            )
         combos = [dict(zip(axes, vals)) for vals in itertools.product(*(grid[a] for a in axes))]
     else:
         pts = data["point"]
         if not isinstance(pts, list) or not pts or not all(isinstance(p, dict) and p for p in pts):
-            raise SweepError(f"{source}: [[point]] must be a list of tables of \"table.key\" = value")
+            raise SweepError(f'{source}: [[point]] must be a list of tables of "table.key" = value')
         if len(pts) > MAX_POINTS:
-            raise SweepError(f"{source}: {len(pts)} [[point]] tables, more than the {MAX_POINTS} a sweep may have; split it into several sweep files")
+            raise SweepError(
+                f"{source}: {len(pts)} [[point]] tables, more than the {MAX_POINTS} a sweep may "
+                "have; split it into several sweep files"
+            )
         axes = tuple(dict.fromkeys(k for p in pts for k in p))
         combos = [dict(p) for p in pts]
     for a in axes:
         if a.split(".")[0] not in TABLES or "." not in a:
-            raise SweepError(f"{source}: {a!r} is not a dotted key of a configuration table ({', '.join(t + '.KEY' for t in TABLES)})")
+            raise SweepError(
+                f"{source}: {a!r} is not a dotted key of a configuration table "
+                f"({', '.join(t + '.KEY' for t in TABLES)})"
+            )
     points, names = [], set()
     for i, values in enumerate(combos, 1):
         d = copy.deepcopy(base_data)
@@ -203,12 +222,18 @@ def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
             for k, v in values.items():
                 _set(d, k, v)
         except KeyError as exc:
-            raise SweepError(f"{source}: point #{i} ({label}): {exc.args[0]!r} is not a key of a table") from None
+            raise SweepError(
+                f"{source}: point #{i} ({label}): {exc.args[0]!r} is not a key of a table"
+            ) from None
         try:
             cfg = from_data(d, base_source)
-            cfg.model_shape()  # a model that cannot be built at all (e.g. a scale too small) fails here, before anything runs
+            # a model that cannot be built at all (e.g. a scale too small) fails here, before
+            # anything runs
+            cfg.model_shape()
         except ConfigError as exc:
-            raise SweepError(f"{source}: point #{i} ({label}): {str(exc).removeprefix(base_source + ': ')}") from None
+            raise SweepError(
+                f"{source}: point #{i} ({label}): {str(exc).removeprefix(base_source + ': ')}"
+            ) from None
         _check_start_file(source, i, label, cfg.optimizer.initial, values, base_source)
         name = point_name(values)
         if name in names:
@@ -218,7 +243,9 @@ def parse_sweep(data: dict[str, Any], source: str) -> Sweep:
     return Sweep(source, axes, tuple(points))
 
 
-def _check_start_file(source: str, i: int, label: str, start: str, values: dict[str, Any], base_source: str) -> None:
+def _check_start_file(
+    source: str, i: int, label: str, start: str, values: dict[str, Any], base_source: str
+) -> None:
     """A point's start file that does not exist fails the sweep before anything runs, saying
     where it was looked for: a relative ``optimizer.initial`` is read from the *base*
     configuration's folder (as in the base file itself), which a user may take for the sweep
@@ -226,18 +253,31 @@ def _check_start_file(source: str, i: int, label: str, start: str, values: dict[
     if not initial.is_file(start):
         return
     if Path(start).exists():
-        try:  # a device, a FIFO or a folder under a start's name is refused now, not in a worker hours later
+        # a device, a FIFO or a folder under a start's name is refused now, not in a worker hours
+        # later
+        try:
             untrusted.regular_file(start, "start file", untrusted.MAX_BINARY_BYTES)
         except untrusted.FileRefused as exc:
-            raise SweepError(f"{source}: point #{i} ({label}): [optimizer] initial: {exc}") from None
+            raise SweepError(
+                f"{source}: point #{i} ({label}): [optimizer] initial: {exc}"
+            ) from None
         return
     given = values.get("optimizer.initial")
     hint = ""
     if isinstance(given, str) and not Path(given).is_absolute() and base_source != source:
         beside = Path(source).parent / given
-        hint = (f"; a relative path is read from the base configuration's folder {Path(base_source).parent}"
-                + (f" (there is a {beside}: give it relative to that folder, or absolute)" if beside.exists() else ""))
-    raise SweepError(f"{source}: point #{i} ({label}): [optimizer] initial: no such file {start}{hint}")
+        hint = (
+            "; a relative path is read from the base configuration's folder "
+            f"{Path(base_source).parent}"
+            + (
+                f" (there is a {beside}: give it relative to that folder, or absolute)"
+                if beside.exists()
+                else ""
+            )
+        )
+    raise SweepError(
+        f"{source}: point #{i} ({label}): [optimizer] initial: no such file {start}{hint}"
+    )
 
 
 # -- running one point ---------------------------------------------------------------------------
@@ -260,15 +300,26 @@ def run_point(config_text: str, folder: str) -> dict[str, Any]:
         return {"status": "done", "seconds": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001  (a point's failure is recorded; the sweep goes on)
         known = exit_status(exc)
-        status, text = known if known is not None else (1, f"{type(exc).__name__}: {' '.join(str(exc).split())}")
-        record = {"status": "failed", "exit_status": status, "error": text, "seconds": time.perf_counter() - t0}
+        status, text = (
+            known
+            if known is not None
+            else (1, f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+        )
+        record = {
+            "status": "failed",
+            "exit_status": status,
+            "error": text,
+            "seconds": time.perf_counter() - t0,
+        }
         (folder_p / FAILED).write_text(json.dumps(record))
         log.warning("%s failed: %s", folder_p.name, text)
         return record
 
 
 # -- the summary ------------------------------------------------------------------------------
-def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = frozenset()) -> dict[str, Any]:
+def point_row(
+    sweep: Sweep, p: Point, out: Path, running: frozenset[str] = frozenset()
+) -> dict[str, Any]:
     """A point's row of the summary, read from its folder: status done / failed / running (its
     name in ``running``: what the sweep has handed out and not got back) / pending.  The folder's
     lock is not probed: a probe would hold it for a moment, and a worker starting the point then
@@ -281,7 +332,9 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
             rec = untrusted.json_object(folder / FAILED, "point's failure record", 2**20)
             error = rec.get("error", "")
             error = error if isinstance(error, str) else json.dumps(error)[:200]
-        except untrusted.FileRefused as exc:  # the point failed all the same: say so, and why its record is no use
+        except (
+            untrusted.FileRefused
+        ) as exc:  # the point failed all the same: say so, and why its record is no use
             error = f"unreadable failure record: {exc}"
         row |= {"status": "failed", "error": error}
         return row
@@ -299,8 +352,12 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
         row |= {"status": "failed", "error": f"unreadable history: {exc}"}
         return row
     row["steps"] = len(hist)
-    row["wall_s"] = round(sum(float(state.get("times", {}).get(k, 0.0)) for k in ("analysis", "update", "output")), 1)
-    row["status"] = "done" if _finished(folder, state) else ("running" if p.name in running else "pending")
+    row["wall_s"] = round(
+        sum(float(state.get("times", {}).get(k, 0.0)) for k in ("analysis", "update", "output")), 1
+    )
+    row["status"] = (
+        "done" if _finished(folder, state) else ("running" if p.name in running else "pending")
+    )
     best = state.get("best")
     if best is not None:
         row["best_C_J"] = float(best["compliance"])
@@ -317,12 +374,18 @@ def point_row(sweep: Sweep, p: Point, out: Path, running: frozenset[str] = froze
 
         try:
             row["margin"] = float(Certificate.load(cert).margin)
-        except (OSError, ValueError, TypeError):  # unreadable, not JSON, or not a certificate's fields
+        except (
+            OSError,
+            ValueError,
+            TypeError,
+        ):  # unreadable, not JSON, or not a certificate's fields
             pass
     return row
 
 
-def write_summary(sweep: Sweep, out: Path, running: frozenset[str] = frozenset()) -> list[dict[str, Any]]:
+def write_summary(
+    sweep: Sweep, out: Path, running: frozenset[str] = frozenset()
+) -> list[dict[str, Any]]:
     """Write ``summary.csv``, ``summary.md`` and the plots from the points' folders (``running``:
     the points being run now); the rows."""
     rows = [point_row(sweep, p, out, running) for p in sweep.points]
@@ -334,9 +397,17 @@ def write_summary(sweep: Sweep, out: Path, running: frozenset[str] = frozenset()
             w = csv.DictWriter(fh, fieldnames=cols)
             w.writeheader()
             w.writerows(rows)
-    counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "failed", "running", "pending")}
-    lines = [f"# Sweep {sweep.source}", "", ", ".join(f"{n} {s}" for s, n in counts.items()), "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    counts = {
+        s: sum(r["status"] == s for r in rows) for s in ("done", "failed", "running", "pending")
+    }
+    lines = [
+        f"# Sweep {sweep.source}",
+        "",
+        ", ".join(f"{n} {s}" for s, n in counts.items()),
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
     for r in rows:
         lines.append("| " + " | ".join(_cell(r[c]) for c in cols) + " |")
     plots = _plots(sweep, rows, out)
@@ -353,8 +424,15 @@ def _cell(v: Any) -> str:
 
 
 def _numeric(sweep: Sweep) -> list[str]:
-    return [a for a in sweep.axes if all(isinstance(p.values.get(a), (int, float)) and not isinstance(p.values.get(a), bool) for p in sweep.points)
-            and len({p.values.get(a) for p in sweep.points}) > 1]
+    return [
+        a
+        for a in sweep.axes
+        if all(
+            isinstance(p.values.get(a), (int, float)) and not isinstance(p.values.get(a), bool)
+            for p in sweep.points
+        )
+        and len({p.values.get(a) for p in sweep.points}) > 1
+    ]
 
 
 def _plots(sweep: Sweep, rows: list[dict[str, Any]], out: Path) -> list[Path]:
@@ -375,7 +453,13 @@ def _plots(sweep: Sweep, rows: list[dict[str, Any]], out: Path) -> list[Path]:
             groups.setdefault(tuple(r[b] for b in others), []).append(r)
         for key, rs in groups.items():
             rs.sort(key=lambda r: r[a])
-            ax.plot([r[a] for r in rs], [r["best_C_J"] for r in rs], "o-", label=", ".join(f"{b.split('.')[-1]} {_cell(v)}" for b, v in zip(others, key)) or None)
+            ax.plot(
+                [r[a] for r in rs],
+                [r["best_C_J"] for r in rs],
+                "o-",
+                label=", ".join(f"{b.split('.')[-1]} {_cell(v)}" for b, v in zip(others, key))
+                or None,
+            )
         ax.set_xlabel(a)
         ax.set_ylabel("best C [J]")
         ax.set_yscale("log")
@@ -385,10 +469,22 @@ def _plots(sweep: Sweep, rows: list[dict[str, Any]], out: Path) -> list[Path]:
         paths.append(save_png(fig, out / f"sweep_{a.split('.')[-1]}.png"))
     for a, b in itertools.combinations(axes, 2):
         fig, ax = plt.subplots(figsize=(6, 4.5))
-        sc = ax.scatter([r[a] for r in done], [r[b] for r in done], c=np.log10([r["best_C_J"] for r in done]), s=60, cmap="viridis")
+        sc = ax.scatter(
+            [r[a] for r in done],
+            [r[b] for r in done],
+            c=np.log10([r["best_C_J"] for r in done]),
+            s=60,
+            cmap="viridis",
+        )
         failed = [r for r in rows if r["status"] == "failed"]
         if failed:
-            ax.scatter([r[a] for r in failed], [r[b] for r in failed], marker="x", color="red", label="failed")
+            ax.scatter(
+                [r[a] for r in failed],
+                [r[b] for r in failed],
+                marker="x",
+                color="red",
+                label="failed",
+            )
             ax.legend(fontsize=7)
         fig.colorbar(sc, label="log10 best C [J]")
         ax.set_xlabel(a)
@@ -420,12 +516,17 @@ def check_folder(sweep: Sweep, out: Path) -> None:
     """
     points = Path(out) / "points"
     if points.is_symlink() or (points.exists() and not points.is_dir()):
-        raise SweepError(f"{points}: a link or a file, not the sweep's own folder of points; remove it, or choose another sweep folder")
+        raise SweepError(
+            f"{points}: a link or a file, not the sweep's own folder of points; remove it, or "
+            "choose another sweep folder"
+        )
     for p in sweep.points:
         f = points / p.name
         if f.is_symlink() or (f.exists() and not f.is_dir()):
-            raise SweepError(f"{f}: a link or a file, not the point's own run folder; remove it, or choose another sweep folder")
-
+            raise SweepError(
+                f"{f}: a link or a file, not the point's own run folder; remove it, or choose "
+                "another sweep folder"
+            )
 
 
 def pending(sweep: Sweep, out: Path) -> list[Point]:
@@ -443,7 +544,9 @@ def pending(sweep: Sweep, out: Path) -> list[Point]:
     return todo
 
 
-def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+def run_sweep(
+    sweep: Sweep, out: Path, client: Any = None, progress: Callable[[str], None] | None = None
+) -> list[dict[str, Any]]:
     """Run the unfinished points of ``sweep`` into ``out`` (serially, or on ``client``: a Dask
     ``distributed.Client``); the summary is rewritten after each point.  Returns its rows."""
     out = Path(out)
@@ -451,12 +554,19 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
     (out / "points").mkdir(parents=True, exist_ok=True)
     say = progress or (lambda s: None)
     todo = pending(sweep, out)
-    say(f"sweep {sweep.source}: {len(sweep.points)} points, {len(sweep.points) - len(todo)} finished, {len(todo)} to run")
+    say(
+        f"sweep {sweep.source}: {len(sweep.points)} points, {len(sweep.points) - len(todo)} "
+        f"finished, {len(todo)} to run"
+    )
     write_summary(sweep, out)
     jobs = {f"point-{p.name}": (p, dumps(p.config), str(out / "points" / p.name)) for p in todo}
 
     def done(p: Point, res: dict[str, Any]) -> None:
-        say(f"point {p.name}: {res['status']}" + (f" ({res['error']})" if res["status"] == "failed" else "") + f", {res['seconds']:.1f} s")
+        say(
+            f"point {p.name}: {res['status']}"
+            + (f" ({res['error']})" if res["status"] == "failed" else "")
+            + f", {res['seconds']:.1f} s"
+        )
 
     if client is None:
         for p, text, folder in jobs.values():
@@ -474,19 +584,31 @@ def run_sweep(sweep: Sweep, out: Path, client: Any = None, progress: Callable[[s
             out_now = frozenset(jobs[k][0].name for k in keys)
             write_summary(sweep, out, out_now)
 
-        for key, res, exc in completed(client, run_point, {k: (text, folder) for k, (_, text, folder) in jobs.items()}, handed):
+        for key, res, exc in completed(
+            client, run_point, {k: (text, folder) for k, (_, text, folder) in jobs.items()}, handed
+        ):
             p = jobs[key][0]
             if exc is not None:  # a worker lost beyond its retries: recorded, the others go on
-                res = {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "seconds": math.nan}
+                res = {
+                    "status": "failed",
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "seconds": math.nan,
+                }
                 (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
                 (out / "points" / p.name / FAILED).write_text(json.dumps(res))
-                write_summary(sweep, out, out_now)  # the failure is recorded after the hand-out's rewrite
+                write_summary(
+                    sweep, out, out_now
+                )  # the failure is recorded after the hand-out's rewrite
             done(p, res)
     return write_summary(sweep, out)
 
 
-def completed(client: Any, fn: Callable[..., Any], calls: dict[str, tuple],
-              handed_out: Callable[[set[str]], None] | None = None) -> Iterator[tuple[str, Any, BaseException | None]]:
+def completed(
+    client: Any,
+    fn: Callable[..., Any],
+    calls: dict[str, tuple],
+    handed_out: Callable[[set[str]], None] | None = None,
+) -> Iterator[tuple[str, Any, BaseException | None]]:
     """``fn(*args)`` for each ``key: args`` of ``calls`` as one task on ``client`` (retried twice
     if its worker dies); yields ``(key, result, None)`` or ``(key, None, error)`` as they finish.
     What a sweep's points and a study's plan both run through.
@@ -535,7 +657,9 @@ def in_flight(client: Any) -> int | None:
     if not isinstance(getattr(client, "cluster", None), LocalCluster):
         return None
     cluster = client.cluster
-    return max(1, sum(client.nthreads().values()), len(getattr(cluster, "worker_spec", {})))  # the spec: workers still starting count
+    return max(
+        1, sum(client.nthreads().values()), len(getattr(cluster, "worker_spec", {}))
+    )  # the spec: workers still starting count
 
 
 def worker_threads(workers: int, cores: int | None = None) -> int:
@@ -550,12 +674,21 @@ def local_client(workers: int, threads: int | None = None) -> Any:
     from distributed import Client, LocalCluster
 
     t = threads or worker_threads(workers)
-    env = {"NUMBA_NUM_THREADS": str(t), "OMP_NUM_THREADS": str(t), "OPENBLAS_NUM_THREADS": str(t), "MKL_NUM_THREADS": str(t)}
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=env, dashboard_address=None)
+    env = {
+        "NUMBA_NUM_THREADS": str(t),
+        "OMP_NUM_THREADS": str(t),
+        "OPENBLAS_NUM_THREADS": str(t),
+        "MKL_NUM_THREADS": str(t),
+    }
+    cluster = LocalCluster(
+        n_workers=workers, threads_per_worker=1, processes=True, env=env, dashboard_address=None
+    )
     return Client(cluster)
 
 
-def connect(workers: int | None, threads: int | None, scheduler: str | None, quiet: bool = True) -> Any:
+def connect(
+    workers: int | None, threads: int | None, scheduler: str | None, quiet: bool = True
+) -> Any:
     """A Dask client: a :func:`local_client` of ``workers``, or one of the cluster at ``scheduler``.
 
     Raises
@@ -564,13 +697,17 @@ def connect(workers: int | None, threads: int | None, scheduler: str | None, qui
         Both ``workers`` and ``scheduler``, ``workers`` < 1, or Dask not installed.
     """
     if workers is not None and scheduler is not None:
-        raise ConfigError("give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both")
+        raise ConfigError(
+            "give --workers N (a local cluster) or --scheduler ADDRESS (an existing one), not both"
+        )
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     try:
         import distributed  # noqa: F401
     except ImportError:
-        raise ConfigError("--workers / --scheduler need Dask: pip install 'hmps-topopt[dask]' (dask, distributed)") from None
+        raise ConfigError(
+            "--workers / --scheduler need Dask: pip install 'hmps-topopt[dask]' (dask, distributed)"
+        ) from None
     if quiet:  # distributed logs every worker's start and stop at INFO
         logging.getLogger("distributed").setLevel(logging.WARNING)
     if scheduler is not None:
@@ -598,7 +735,9 @@ def check_shared_folder(client: Any, out: Path) -> None:
     """
     token = out / f".sweep-token-{os.getpid()}"
     secret = hashlib.sha1(f"{time.time()} {os.getpid()}".encode()).hexdigest()
-    fd = os.open(token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)  # a new file: never one a link points to
+    fd = os.open(
+        token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644
+    )  # a new file: never one a link points to
     with os.fdopen(fd, "w") as fh:
         fh.write(secret)
     try:
@@ -607,7 +746,10 @@ def check_shared_folder(client: Any, out: Path) -> None:
         token.unlink(missing_ok=True)
     blind = [w for w, v in seen.items() if v != secret]
     if blind:
-        raise SweepError(f"{out}: the workers {', '.join(blind)} cannot see this folder; the run folders must be on a file system every worker shares")
+        raise SweepError(
+            f"{out}: the workers {', '.join(blind)} cannot see this folder; the run folders must "
+            "be on a file system every worker shares"
+        )
 
 
 def _read_token(path: str) -> str:
@@ -617,5 +759,23 @@ def _read_token(path: str) -> str:
         return ""
 
 
-__all__ = ["Point", "Sweep", "SweepError", "check_folder", "check_shared_folder", "completed", "connect", "disconnect", "is_sweep", "load_sweep", "local_client", "parse_sweep", "pending", "point_name",
-           "run_point", "run_sweep", "worker_threads", "write_summary"]
+__all__ = [
+    "Point",
+    "Sweep",
+    "SweepError",
+    "check_folder",
+    "check_shared_folder",
+    "completed",
+    "connect",
+    "disconnect",
+    "is_sweep",
+    "load_sweep",
+    "local_client",
+    "parse_sweep",
+    "pending",
+    "point_name",
+    "run_point",
+    "run_sweep",
+    "worker_threads",
+    "write_summary",
+]

@@ -129,15 +129,18 @@ class TangentModes:
         fine level bound to the tangent of the state solved at (:data:`TANGENT_MULTIGRID`);
         ``lu`` / ``amg`` / ``gmg``: ``K_0^-1`` (:class:`numerics.precondition.Preconditioner`).
         ``auto``: ``tangent`` on 3D models where the backend's static solves take the
-        multigrid (HMPS on designs at least :data:`hmps.preconditioning.GMG_MIN_FILL_3D` solid), else
+        multigrid (HMPS on designs at least :data:`hmps.preconditioning.GMG_MIN_FILL_3D` solid),
+        else
         the backend's ``K_0^-1`` (``backend.preconditioner(model)``, shared with its Newton
         solves) where it has one, else AMG for 3D models.
     """
 
     def __init__(self, model: VoxelModel, backend: Any, precondition: str = "auto") -> None:
         if precondition not in ("auto", "lu", "amg", "gmg", "tangent"):
-            raise ValueError("precondition must be 'auto', 'lu', 'amg', 'gmg' or 'tangent', "
-                             f"got {precondition!r}")
+            raise ValueError(
+                "precondition must be 'auto', 'lu', 'amg', 'gmg' or 'tangent', "
+                f"got {precondition!r}"
+            )
         self.model = model
         self.backend = backend
         # the backend's Newton multigrid, bound to the tangent of each state solved at
@@ -147,8 +150,10 @@ class TangentModes:
             wanted = precondition == "tangent" or (TANGENT_MULTIGRID and min(model.shape) > THIN)
             mg = backend.tangent_multigrid(model) if wanted else None
         if precondition == "tangent" and mg is None:
-            raise ValueError("precondition 'tangent' needs a backend whose static solves take the "
-                             f"voxel multigrid on {model.name}")
+            raise ValueError(
+                "precondition 'tangent' needs a backend whose static solves take the "
+                f"voxel multigrid on {model.name}"
+            )
         self._mg = mg
         if mg is not None:
             self.pc = None
@@ -173,7 +178,8 @@ class TangentModes:
         self.scale = float(self.K0.diagonal().mean())
         # flat node-grid-field index of each free DOF (what a backend's tangent operator takes)
         self.entries = self.dofs.from_grid(
-            np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,)))
+            np.arange(model.n_nodes * 3).reshape(model.node_shape + (3,))
+        )
         if isinstance(self.K0, StiffnessOperator):
             self.K0s = self.K0.operator(self.scale)
         else:
@@ -186,8 +192,9 @@ class TangentModes:
         sc = self.scale
         solve = mg.solve if mg is not None else self.pc.solve
         # ~ K0s^-1 or K_t^-1 sc
-        self._M = sla.LinearOperator((self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)),
-                                     dtype=np.float64)
+        self._M = sla.LinearOperator(
+            (self.n, self.n), matvec=lambda x: sc * solve(np.ravel(x)), dtype=np.float64
+        )
 
     def _operator(self, u_grid: np.ndarray) -> sla.LinearOperator:
         """``K_t`` at the node-grid displacement ``u_grid``, on the free DOFs, divided by
@@ -215,8 +222,9 @@ class TangentModes:
         return sla.LinearOperator((self.n, self.n), matvec=product, dtype=np.float64)
 
     @staticmethod
-    def _closest(A: sla.LinearOperator, b: np.ndarray,
-                 starts: list[np.ndarray | None]) -> np.ndarray | None:
+    def _closest(
+        A: sla.LinearOperator, b: np.ndarray, starts: list[np.ndarray | None]
+    ) -> np.ndarray | None:
         """The start of a CG solve of ``A x = b``: a single usable one as it is (None: from
         zero); of two or more, the one of least residual (one product each), or zero if none
         beats it.  A parent design's ``K^-1 q`` is the better start along a nonlinear ramp, the
@@ -254,8 +262,13 @@ class TangentModes:
                 self._ref = self.K0s
         return self._ref
 
-    def lowest(self, u_grid: np.ndarray, start: np.ndarray | None = None, k: int = MODES,
-               pencil: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def lowest(
+        self,
+        u_grid: np.ndarray,
+        start: np.ndarray | None = None,
+        k: int = MODES,
+        pencil: str | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` lowest eigenvalues of the tangent at a state, in the ``K_0`` scale, and
         their modes.
 
@@ -313,14 +326,21 @@ class TangentModes:
             x0 = self._closest(A, b, [None if start is None else start * load_factor])
             x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=LINEAR_TOL, maxiter=500)
         if info != 0:
-            log.warning("the linear probe's CG stopped after %d iterations without reaching %g",
-                        info, LINEAR_TOL)
+            log.warning(
+                "the linear probe's CG stopped after %d iterations without reaching %g",
+                info,
+                LINEAR_TOL,
+            )
         # the rate's K^-1 q at zero
         self.rate_vector = x / load_factor if load_factor != 0 else None
         return self.dofs.to_grid(self.model, x)
 
-    def rate(self, u_grid: np.ndarray, reference: VoxelModel | None = None,
-             start: np.ndarray | None = None) -> float:
+    def rate(
+        self,
+        u_grid: np.ndarray,
+        reference: VoxelModel | None = None,
+        start: np.ndarray | None = None,
+    ) -> float:
         """Tangent rate of the load-point displacement at a state, ``d(load point)/d(load
         factor)`` [m].
 
@@ -336,8 +356,9 @@ class TangentModes:
         b = self.dofs.from_grid(self.model.loads) / self.scale
         with _blas_limit():
             x0 = self._closest(A, b, start if isinstance(start, (list, tuple)) else [start])
-            x, info = sla.cg(A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL,
-                             maxiter=EIG_MAXITER * 5)
+            x, info = sla.cg(
+                A, b, x0=x0, M=self._precondition(), rtol=RATE_TOL, maxiter=EIG_MAXITER * 5
+            )
         if info != 0 or not np.all(np.isfinite(x)):
             log.info("the tangent rate's CG did not converge (info %d)", info)
             self.rate_vector = None

@@ -45,11 +45,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def cli(*args: str, cwd: Path) -> subprocess.Popen:
     """``hmps-topopt ARGS`` in a subprocess (the checkout's code), output captured."""
-    return subprocess.Popen([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=os.environ | {"PYTHONPATH": str(ROOT)})
+    return subprocess.Popen(
+        [sys.executable, "-m", "optimize.cli", *args],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ | {"PYTHONPATH": str(ROOT)},
+    )
 
 
-def kill_and_resume(run_args: list[str], folder: str, after: int, cwd: Path, timeout: float = 300) -> subprocess.Popen:
+def kill_and_resume(
+    run_args: list[str], folder: str, after: int, cwd: Path, timeout: float = 300
+) -> subprocess.Popen:
     """Start ``hmps-topopt run ARGS -o folder``, SIGKILL it once ``after`` history rows are
     written, then ``resume`` it to the end; returns the finished resume process."""
     victim = cli("run", *run_args, "-o", folder, cwd=cwd)

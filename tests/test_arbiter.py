@@ -21,7 +21,8 @@ from validation.cantilever import L_LIN, B, timoshenko_tip
 
 
 def test_supports_refine_as_the_builder_at_half_the_voxel():
-    """The cantilever's clamped block refined twice is the builder's clamp at l0/2, node for node."""
+    """The cantilever's clamped block refined twice is the builder's clamp at l0/2, node for
+    node."""
     fine = refine_supports(cantilever().fixed, 2)
     assert np.array_equal(fine, cantilever(nx=40, ny=8, nz=8, l0=0.5e-3, clamp_voxels=4).fixed)
 
@@ -33,17 +34,21 @@ def test_a_held_node_stays_a_node_and_a_line_a_line():
     fine = refine_supports(fixed, 4)
     assert np.argwhere(fine[..., 0]).tolist() == [[0, 0, 0]]
     line = np.argwhere(fine[..., 1])
-    assert len(line) == 1 + 9 and set(map(tuple, line[:, [0, 2]])) <= {(0, 0), (8, 0)}  # the node and the 9 fine nodes of the line
+    assert len(line) == 1 + 9 and set(map(tuple, line[:, [0, 2]])) <= {
+        (0, 0),
+        (8, 0),
+    }  # the node and the 9 fine nodes of the line
 
 
 @pytest.mark.parametrize("k", [2, 3, 4])
 def test_a_pressure_pad_stays_the_same_pressure(k):
-    """The block's 4 x 4 pad (weights 1/2, 1, ..., 1/2) refined k times is a uniform pressure over the
+    """The block's 4 x 4 pad (weights 1/2, 1, ..., 1/2) refined k times is a uniform pressure over
+    the
     same area: the 4k x 4k fine pad's weights, to round-off (1e-14 of the largest nodal load)."""
     m = corner_block(scale=0.2, load_width=4)
     top = refine_loads(m, k)[:, -1, :, 1]
     rows, cols = np.nonzero(top)
-    pad = top[rows.min(): rows.max() + 1, cols.min(): cols.max() + 1]
+    pad = top[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
     expected = np.outer(pad_weights(4 * k), pad_weights(4 * k)) * m.loads[..., 1].sum()
     assert pad.shape == expected.shape
     np.testing.assert_allclose(pad, expected, rtol=0, atol=1e-14 * np.abs(expected).max())
@@ -59,14 +64,20 @@ def test_a_point_load_becomes_a_pressure_on_its_patch():
     P = m.loads[..., 1].sum()
     assert fine.sum() == pytest.approx(P, rel=1e-14)
     rows, cols = np.nonzero(top)
-    np.testing.assert_allclose(top[rows.min(): rows.max() + 1, cols.min(): cols.max() + 1], np.outer(pad_weights(2), pad_weights(2)) * P, rtol=1e-14)
+    np.testing.assert_allclose(
+        top[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1],
+        np.outer(pad_weights(2), pad_weights(2)) * P,
+        rtol=1e-14,
+    )
 
 
 def test_quarter_weights_integrate_the_hats():
     for k in (1, 2, 3, 4, 5):
         w = _quarter_weights(k)
         assert w.sum() == pytest.approx(k / 2.0)  # the half edge's length in fine units
-        assert np.all(w[-(-k // 2) + 1:] == 0.0) and np.all(w[: -(-k // 2) + 1] > 0.0)  # nothing past the half (odd k: its cut interval's far node)
+        assert np.all(w[-(-k // 2) + 1 :] == 0.0) and np.all(
+            w[: -(-k // 2) + 1] > 0.0
+        )  # nothing past the half (odd k: its cut interval's far node)
 
 
 def test_observed_rate_recovers_a_known_rate():
@@ -77,18 +88,26 @@ def test_observed_rate_recovers_a_known_rate():
 
 
 def test_cantilever_arbiter_is_the_converged_fem():
-    """The 20 x 4 x 4 cantilever's arbiter (k = 1, 2, 4, extrapolated) against the prototype's converged
-    FEM of the same geometry, 0.987 of Timoshenko (the cantilever study's value, built by the problem
-    at each h with its own tip loads): the arbiter's tip loads are the tributary pressures, which move the
+    """The 20 x 4 x 4 cantilever's arbiter (k = 1, 2, 4, extrapolated) against the prototype's
+    converged
+    FEM of the same geometry, 0.987 of Timoshenko (the cantilever study's value, built by the
+    problem
+    at each h with its own tip loads): the arbiter's tip loads are the tributary pressures, which
+    move the
     compliance by < 0.1 % at the tip; 0.003 is the tolerance of the study's own test."""
     m = cantilever()
     a = arbiter(m, (1, 2, 4))
     assert a.extrapolated and 1.5 < a.rate < 2.0  # hex8 with a clamped edge: 1.79 measured
-    assert a.compliance_inf / timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu) == pytest.approx(0.987, abs=0.003)
+    assert a.compliance_inf / timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu) == pytest.approx(
+        0.987, abs=0.003
+    )
     # per-voxel energies: the sums over sub-elements add up to the strain energy, C / 2, at every k
     for k in a.ks:
         assert a.energy[k].sum() == pytest.approx(a.compliance[k] / 2.0, rel=1e-6)  # CG at 1e-10
-    assert coarsen_energies(np.ones((4, 6, 2)), 2).tolist() == [[[8.0], [8.0], [8.0]], [[8.0], [8.0], [8.0]]]
+    assert coarsen_energies(np.ones((4, 6, 2)), 2).tolist() == [
+        [[8.0], [8.0], [8.0]],
+        [[8.0], [8.0], [8.0]],
+    ]
 
 
 def test_refine_model_is_a_valid_model_with_the_same_symmetry():
@@ -104,10 +123,14 @@ def test_every_level_solves_the_same_loads():
     loads are not (a corner node's pressure is 4x an interior one's, spread 3/8 : 1/8 along each
     edge by the hats), the total and the mirror symmetry are kept."""
     pad = corner_block(scale=0.2, load_width=4)
-    np.testing.assert_allclose(refine_model(pad, 1).loads, pad.loads, rtol=0, atol=1e-14 * np.abs(pad.loads).max())
+    np.testing.assert_allclose(
+        refine_model(pad, 1).loads, pad.loads, rtol=0, atol=1e-14 * np.abs(pad.loads).max()
+    )
     c = cantilever()
     one = refine_model(c, 1).loads
-    assert not np.allclose(one, c.loads) and one[..., 1].sum() == pytest.approx(c.loads[..., 1].sum(), rel=1e-14)
+    assert not np.allclose(one, c.loads) and one[..., 1].sum() == pytest.approx(
+        c.loads[..., 1].sum(), rel=1e-14
+    )
     tip = one[-1, :, :, 1]
     np.testing.assert_allclose(tip, tip[::-1, ::-1], rtol=1e-14)
     assert np.count_nonzero(one) == np.count_nonzero(c.loads)  # on the tip face only
@@ -120,7 +143,9 @@ def test_a_cached_arbiter_is_read_back_and_refused_for_another_model(tmp_path, m
     m = cantilever()
     path = tmp_path / "arbiter.npz"
     a = va.cached_arbiter(m, (1, 2), path)
-    monkeypatch.setattr(va, "arbiter", lambda *args, **kw: (_ for _ in ()).throw(AssertionError("solved again")))
+    monkeypatch.setattr(
+        va, "arbiter", lambda *args, **kw: (_ for _ in ()).throw(AssertionError("solved again"))
+    )
     b = va.cached_arbiter(m, (1, 2), path)  # read back: no solve
     assert b.compliance == a.compliance and np.array_equal(b.energy_inf, a.energy_inf)
     solid = m.solid.copy()

@@ -13,7 +13,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "optimize.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "optimize.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_show_clamped_beam() -> None:
@@ -26,9 +32,15 @@ def test_show_clamped_beam() -> None:
 
 def test_show_corner_block_and_demo() -> None:
     p = run("show", "examples/corner_block.toml")
-    assert p.returncode == 0 and "94 x 30 x 94 = 265 080" in p.stdout and "(0, -25, 0) N" in p.stdout
+    assert (
+        p.returncode == 0 and "94 x 30 x 94 = 265 080" in p.stdout and "(0, -25, 0) N" in p.stdout
+    )
     demo = run("show")
-    assert demo.returncode == 0 and "46 x 15 x 2 = 1 380" in demo.stdout and "<built-in demo>" in demo.stdout
+    assert (
+        demo.returncode == 0
+        and "46 x 15 x 2 = 1 380" in demo.stdout
+        and "<built-in demo>" in demo.stdout
+    )
 
 
 def _one_line_error(p: subprocess.CompletedProcess) -> str:
@@ -63,11 +75,15 @@ def test_export_vtu_and_stl(tmp_path: Path) -> None:
     assert run("export", "examples/cantilever.toml", "-o", str(vtu)).returncode == 0
     assert meshio.read(vtu).cells_dict["hexahedron"].shape == (352, 8)
     p = run("export", "-o", str(stl), "--stl-unit", "mm")
-    assert p.returncode == 0 and stl.stat().st_size == 84 + 50 * int.from_bytes(stl.read_bytes()[80:84], "little")
+    assert p.returncode == 0 and stl.stat().st_size == 84 + 50 * int.from_bytes(
+        stl.read_bytes()[80:84], "little"
+    )
 
 
 def test_export_bad_extension_and_bad_design(tmp_path: Path) -> None:
-    assert "must end in .vtu, .stl or .inp" in _one_line_error(run("export", "-o", str(tmp_path / "x.obj")))
+    assert "must end in .vtu, .stl or .inp" in _one_line_error(
+        run("export", "-o", str(tmp_path / "x.obj"))
+    )
     bad = tmp_path / "d.npz"
     bad.write_bytes(b"junk")
     assert "not a design file" in _one_line_error(run("show", "--design", str(bad)))
@@ -95,7 +111,14 @@ def test_analyze_prints_results_and_writes_vtu(tmp_path: Path) -> None:
     out = tmp_path / "demo.vtu"
     p = run("analyze", "--load-factor", "2", "-o", str(out))
     assert p.returncode == 0, p.stderr
-    for label in ("compliance C", "strain energy U", "max displacement", "steps", "converged", "seconds"):
+    for label in (
+        "compliance C",
+        "strain energy U",
+        "max displacement",
+        "steps",
+        "converged",
+        "seconds",
+    ):
         assert label in p.stdout
     assert "converged         True" in p.stdout
     mesh = meshio.read(out)
@@ -114,10 +137,10 @@ def test_analyze_user_errors(tmp_path: Path) -> None:
     assert "unknown backend 'ansys'" in _one_line_error(run("analyze", "--backend", "ansys"))
 
 
-@pytest.mark.parametrize("cap", ['max_steps = 3', 'relaxation = "fire"\nmax_steps = 20'])
+@pytest.mark.parametrize("cap", ["max_steps = 3", 'relaxation = "fire"\nmax_steps = 20'])
 def test_analyze_flags_a_non_converged_solve(tmp_path: Path, cap: str) -> None:
     cfg = tmp_path / "cap.toml"
-    cfg.write_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n[solver.hmps]\n' + cap + '\n')
+    cfg.write_text('[model]\nproblem = "clamped_beam"\nscale = 0.25\n[solver.hmps]\n' + cap + "\n")
     p = run("analyze", str(cfg))
     assert p.returncode == 1 and "converged         False" in p.stdout
 
@@ -129,9 +152,17 @@ def test_analyze_reports_the_energy_balance_of_a_linear_hmps_solve() -> None:
     assert p.returncode == 0, p.stderr
     labels = {"C": "compliance C", "U": "strain energy U", "A": "HMPS U_art"}
     # each row: "<label>  <value> J ..."
-    vals = {k: float(line[len(label):].split()[0]) for line in p.stdout.splitlines() for k, label in labels.items() if line.startswith(label)}
+    vals = {
+        k: float(line[len(label) :].split()[0])
+        for line in p.stdout.splitlines()
+        for k, label in labels.items()
+        if line.startswith(label)
+    }
     # tolerance 1e-4: the relation is exact for a quadratic energy at equilibrium; Newton's
     # residual tolerance (1e-4) perturbs it to second order, and the geometric nonlinearity at
     # strains of 1e-7 by ~1e-7 (measured: 5e-6)
     assert vals["C"] == pytest.approx(2.0 * (vals["U"] + vals["A"]), rel=1e-4)
-    assert "(elastic; without HMPS's artificial energy U_art)" in p.stdout and "residual, residual" not in p.stdout
+    assert (
+        "(elastic; without HMPS's artificial energy U_art)" in p.stdout
+        and "residual, residual" not in p.stdout
+    )

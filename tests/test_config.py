@@ -38,7 +38,14 @@ MALFORMED = [
     ('[modle]\nproblem = "clamped_beam"\n', ["unknown table or key 'modle'", "[model]"]),
     ("[material]\nE = 1e9\n", ["missing table [model]"]),
     ("[model]\nscale = 1.0\n", ["[model] missing key 'problem'", "'clamped_beam'"]),
-    ('[model]\nproblem = "bridge"\n', ["[model] problem", "one of 'clamped_beam', 'corner_block', 'cantilever', 'arch'", "'bridge'"]),
+    (
+        '[model]\nproblem = "bridge"\n',
+        [
+            "[model] problem",
+            "one of 'clamped_beam', 'corner_block', 'cantilever', 'arch'",
+            "'bridge'",
+        ],
+    ),
     (BEAM + "nx = 20\n", ["[model] unknown key 'nx'", "scale, load_edge, P, l0"]),
     (BEAM + "[material]\nE = -1\n", ["[material] E", "a number in (0, inf)", "got -1"]),
     (BEAM + "[material]\nnu = 0.5\n", ["[material] nu", "(-1, 0.5)"]),
@@ -47,10 +54,16 @@ MALFORMED = [
     (BEAM + 'load_edge = "left"\n', ["[model] load_edge", "one of 'bottom', 'top'"]),
     (CANT + "nx = 2.5\n", ["[model] nx", "an integer in [1, inf)", "2.5"]),
     (CANT + "nx = 0\n", ["[model] nx", "an integer in [1, inf)"]),
-    (BEAM + '[solver]\nbackend = "ansys"\n', ["[solver] backend", "one of 'hmps', 'fem-linear', 'fem-tl'"]),
+    (
+        BEAM + '[solver]\nbackend = "ansys"\n',
+        ["[solver] backend", "one of 'hmps', 'fem-linear', 'fem-tl'"],
+    ),
     (BEAM + "[solver]\nload_factor = -3\n", ["[solver] load_factor", "(0, inf)"]),
     (BEAM + "[solver.hmps]\nr_e = 1.2\n", ["[solver.hmps] r_e", "[1.5, inf)"]),
-    (BEAM + '[solver.hmps]\nrelaxation = "verlet"\n', ["[solver.hmps] relaxation", "one of 'fire', 'kinetic'"]),
+    (
+        BEAM + '[solver.hmps]\nrelaxation = "verlet"\n',
+        ["[solver.hmps] relaxation", "one of 'fire', 'kinetic'"],
+    ),
     (BEAM + "[solver.hmps]\ncourant = 3.0\n", ["[solver.hmps] courant", "(0, 2]"]),
     (BEAM + "[solver.fem]\nnewton_tol = 0\n", ["[solver.fem] newton_tol", "(0, 1)"]),
     (BEAM + "[solver]\nthreads = 2\n", ["[solver] unknown key 'threads'", "[solver.hmps]"]),
@@ -66,7 +79,9 @@ MALFORMED = [
 
 
 @pytest.mark.parametrize("text, fragments", MALFORMED)
-def test_malformed_config_names_file_key_and_range(tmp_path: Path, text: str, fragments: list[str]) -> None:
+def test_malformed_config_names_file_key_and_range(
+    tmp_path: Path, text: str, fragments: list[str]
+) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(text)
     with pytest.raises(ConfigError) as info:
@@ -82,7 +97,9 @@ def test_valid_values_but_impossible_model_is_a_config_error(tmp_path: Path) -> 
     path = tmp_path / "tiny.toml"
     path.write_text(BEAM + "scale = 0.01\n")
     cfg = load(path)  # every value is in range ...
-    with pytest.raises(ConfigError, match=r"tiny\.toml: \[model\] scale=0.01 gives nx=2 voxels; at least 8"):
+    with pytest.raises(
+        ConfigError, match=r"tiny\.toml: \[model\] scale=0.01 gives nx=2 voxels; at least 8"
+    ):
         cfg.build_model()  # ... but together they give no beam
 
 
@@ -99,7 +116,8 @@ def test_int_is_accepted_where_a_float_is_wanted() -> None:
 
 def test_dumps_round_trips() -> None:
     text = (
-        CANT + "nx = 12\nny = 3\n[material]\nnu = 0.25\n[solver]\nbackend = 'fem-tl'\nload_factor = 2.5\n"
+        CANT + "nx = 12\nny = 3\n[material]\nnu = 0.25\n"
+        "[solver]\nbackend = 'fem-tl'\nload_factor = 2.5\n"
         "[solver.hmps]\npreset = 'paper'\ntol = 1e-6\n[solver.fem]\nincrements = 4\n"
         "[optimizer]\nvolume_ratio = 0.3\nhistory_average = true\nsteps = 7\n"
     )
@@ -111,7 +129,9 @@ def test_dumps_round_trips() -> None:
 
 def test_docs_config_reference_is_up_to_date() -> None:
     doc = (ROOT / "docs" / "config.md").read_text(encoding="utf-8")
-    assert doc == config.reference_markdown(), "regenerate with: python -m voxel.config > docs/config.md"
+    assert doc == config.reference_markdown(), (
+        "regenerate with: python -m voxel.config > docs/config.md"
+    )
 
 
 def test_the_hmps_settings_table_lists_exactly_the_configuration_keys() -> None:
@@ -130,7 +150,9 @@ def test_the_hmps_settings_table_lists_exactly_the_configuration_keys() -> None:
 def test_the_demo_file_is_the_built_in_demo() -> None:
     """``examples/demo.toml`` (a file to copy) holds the settings of the built-in demo that
     ``hmps-topopt run`` runs without a configuration."""
-    settings = lambda text: [line for line in text.splitlines() if line and not line.startswith("#")]  # noqa: E731
+    settings = lambda text: [
+        line for line in text.splitlines() if line and not line.startswith("#")
+    ]  # noqa: E731
     assert settings(dumps(load(ROOT / "examples" / "demo.toml"))) == settings(dumps(load_demo()))
 
 
@@ -144,7 +166,11 @@ BLOCK = '[model]\nproblem = "corner_block"\nscale = 0.25\n'
         (BEAM, 3.0, False),  # a plane model (2 voxels thick): the paper's
         (BLOCK + '[optimizer]\npreset = "paper"\n', 3.0, False),
         (BEAM + '[optimizer]\npreset = "3d"\n', 2.0, True),
-        (BLOCK + '[optimizer]\npreset = "paper"\nhistory_average = true\n', 3.0, True),  # a key given beats its preset
+        (
+            BLOCK + '[optimizer]\npreset = "paper"\nhistory_average = true\n',
+            3.0,
+            True,
+        ),  # a key given beats its preset
         (BLOCK + "[optimizer]\nfilter_radius = 3.1\n", 3.1, True),
     ],
 )
@@ -161,15 +187,34 @@ def test_every_committed_paper_study_keeps_the_papers_settings() -> None:
     # study's corner block adds the average for both backends on purpose (EXTRA_OPTIMIZER)
     from validation import cases, topology
 
-    configs = {f"examples/{n}.toml": load(ROOT / "examples" / f"{n}.toml")
-               for n in ("clamped_beam", "clamped_beam_finite", "clamped_beam_pad_finite", "clamped_beam_pad_top", "clamped_beam_top", "corner_block", "demo")}
-    configs |= {f"examples/tutorial/{p.name}": load(p) for p in (ROOT / "examples" / "tutorial").glob("*.toml")}
+    configs = {
+        f"examples/{n}.toml": load(ROOT / "examples" / f"{n}.toml")
+        for n in (
+            "clamped_beam",
+            "clamped_beam_finite",
+            "clamped_beam_pad_finite",
+            "clamped_beam_pad_top",
+            "clamped_beam_top",
+            "corner_block",
+            "demo",
+        )
+    }
+    configs |= {
+        f"examples/tutorial/{p.name}": load(p)
+        for p in (ROOT / "examples" / "tutorial").glob("*.toml")
+    }
     configs["demo"] = load_demo()
     for problem in ("clamped_beam", "corner_block"):
         configs[f"cases {problem}"] = load_text(cases.case_text(problem, 0.5, 4, 1000.0, 2))
-        configs[f"topology {problem}"] = topology.ieso_config(problem, 0.5, 0.2, 0.05, 0, "hmps", extra="")
+        configs[f"topology {problem}"] = topology.ieso_config(
+            problem, 0.5, 0.2, 0.05, 0, "hmps", extra=""
+        )
     assert len(configs) >= 12
     for name, cfg in configs.items():
-        assert (cfg.optimizer.preset, cfg.optimizer.filter_radius, cfg.optimizer.history_average) == ("paper", 3.0, False), name
+        assert (
+            cfg.optimizer.preset,
+            cfg.optimizer.filter_radius,
+            cfg.optimizer.history_average,
+        ) == ("paper", 3.0, False), name
     block = topology.ieso_config("corner_block", 0.5, 0.05, 0.05, 20, "hmps").optimizer
     assert (block.filter_radius, block.history_average) == (3.0, True)

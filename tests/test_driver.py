@@ -62,9 +62,21 @@ def test_a_run_goes_through_every_phase_and_writes_its_folder(tmp_path: Path) ->
     tgt = [r for r in rows if r["phase"] == "target"]
     n_target = opt.n_target
     assert all(int(r["design_solid"]) - n_target in (0, 1) for r in tgt)  # x-mirror orbits of 2
-    assert opt.best["compliance"] == min(float(r["compliance_J"]) for r in tgt if r["converged"] == "True")
+    assert opt.best["compliance"] == min(
+        float(r["compliance_J"]) for r in tgt if r["converged"] == "True"
+    )
     run = tmp_path / "run"
-    for name in ("config.resolved.toml", "meta.json", "checkpoint.npz", "best.npz", "best.stl", "best.png", "history.png", "report.md", "fields/series.pvd"):
+    for name in (
+        "config.resolved.toml",
+        "meta.json",
+        "checkpoint.npz",
+        "best.npz",
+        "best.stl",
+        "best.png",
+        "history.png",
+        "report.md",
+        "fields/series.pvd",
+    ):
         assert (run / name).exists(), name
     assert len(io.read_pvd(run / "fields" / "series.pvd")) == len(rows)
     assert len(designs(run)) == len(tgt)
@@ -81,12 +93,16 @@ def test_two_runs_are_identical(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("backend, kill_after", [("fem-linear", 3), ("fem-linear", 9), ("hmps", 7)])
-def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, backend: str, kill_after: int) -> None:
+def test_kill_and_resume_equals_an_uninterrupted_run(
+    tmp_path: Path, backend: str, kill_after: int
+) -> None:
     cfg = tmp_path / "beam.toml"
     cfg.write_text(CFG.format(backend=backend, alpha=1.0, steps=4))
     full = cli("run", str(cfg), "-o", "full", cwd=tmp_path)
     assert full.wait(timeout=300) == 0, full.stderr.read()
-    resumed = kill_and_resume([str(cfg)], "killed", kill_after, tmp_path)  # SIGKILL once k steps are in the history
+    resumed = kill_and_resume(
+        [str(cfg)], "killed", kill_after, tmp_path
+    )  # SIGKILL once k steps are in the history
     assert resumed.returncode == 0, resumed.stderr.read()
     a = rf.read_history(tmp_path / "full" / "history.csv")
     b = rf.read_history(tmp_path / "killed" / "history.csv")
@@ -95,7 +111,9 @@ def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path: Path, backend: st
         assert float(rb["compliance_J"]) == pytest.approx(float(ra["compliance_J"]), rel=1e-12)
         assert ra["design_solid"] == rb["design_solid"] and ra["phase"] == rb["phase"]
     da, db = designs(tmp_path / "full"), designs(tmp_path / "killed")
-    assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)  # bit-identical designs
+    assert da.keys() == db.keys() and all(
+        np.array_equal(da[k], db[k]) for k in da
+    )  # bit-identical designs
     assert len(io.read_pvd(tmp_path / "killed" / "fields" / "series.pvd")) == len(a)
 
 
@@ -103,7 +121,9 @@ def test_hmps_and_fem_find_the_same_coarse_beam(tmp_path: Path) -> None:
     runs = {}
     for backend in ("fem-linear", "hmps"):
         cfg = config(backend, steps=0)
-        cfg = dataclasses.replace(cfg, optimizer=dataclasses.replace(cfg.optimizer, volume_ratio=0.2, removal_rate=0.05))
+        cfg = dataclasses.replace(
+            cfg, optimizer=dataclasses.replace(cfg.optimizer, volume_ratio=0.2, removal_rate=0.05)
+        )
         runs[backend] = run_in_process(tmp_path / backend, cfg)
     best = {k: io.load_design(v.run / "best.npz").solid for k, v in runs.items()}
     a, b = best["fem-linear"], best["hmps"]
@@ -134,13 +154,23 @@ def test_a_removal_that_cuts_the_load_off_is_refused(tmp_path: Path) -> None:
 
 def test_a_step_whose_lowest_voxels_are_all_bridges_removes_the_next_lowest(tmp_path: Path) -> None:
     # the box cantilever (22 x 4 x 4, tip face loaded, 60 %) with the history average and
-    # lambda 0.02 (r_b 3, the paper's): from 22 % above the target on, the two lowest-ranked voxels of each step are
+    # lambda 0.02 (r_b 3, the paper's): from 22 % above the target on, the two lowest-ranked voxels
+    # of each step are
     # load bridges; the run used to stop there, "no design change is possible", at 0.612 of the
     # design volume (measured 2026-12-24, fem-linear and hmps alike).  It must reach the target:
     # the target count, 183 of 304, within one symmetry orbit (2 voxels, z symmetry)
-    text = (Path(__file__).resolve().parent.parent / "examples" / "box" / "cantilever.toml").read_text()
-    cfg = load_text(text.replace("[optimizer]", '[solver]\nbackend = "fem-linear"\n[optimizer]\npreset = "paper"\nhistory_average = true\nremoval_rate = 0.02\n'
-                                                'stability = "off"\ncertify = false'), "cantilever.toml")
+    text = (
+        Path(__file__).resolve().parent.parent / "examples" / "box" / "cantilever.toml"
+    ).read_text()
+    cfg = load_text(
+        text.replace(
+            "[optimizer]",
+            '[solver]\nbackend = "fem-linear"\n[optimizer]\npreset = "paper"\nhistory_average = '
+            "true\nremoval_rate = 0.02\n"
+            'stability = "off"\ncertify = false',
+        ),
+        "cantilever.toml",
+    )
     opt = run_in_folder(cfg, tmp_path / "r", None, ["test"])
     assert opt.stop_reason == "IESO reached the target", opt.stop_reason
     design = opt.model.kind == DESIGN
@@ -150,7 +180,12 @@ def test_a_step_whose_lowest_voxels_are_all_bridges_removes_the_next_lowest(tmp_
 
 def test_non_converged_analyses_are_flagged_and_never_best(tmp_path: Path) -> None:
     cfg = config("hmps", steps=0)
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, hmps=dataclasses.replace(cfg.solver.hmps, max_steps=5)))
+    cfg = dataclasses.replace(
+        cfg,
+        solver=dataclasses.replace(
+            cfg.solver, hmps=dataclasses.replace(cfg.solver.hmps, max_steps=5)
+        ),
+    )
     opt = run_in_process(tmp_path / "nc", cfg)
     rows = rf.read_history(tmp_path / "nc" / "history.csv")
     assert all(r["converged"] == "False" for r in rows) and "did not converge" in rows[0]["note"]
@@ -163,7 +198,9 @@ def test_two_stage_run_from_a_saved_design(tmp_path: Path) -> None:
     start = io.load_design(first.run / "best.npz").solid
     second = run_in_process(tmp_path / "large", config(alpha=2000.0, steps=2), initial=start)
     rows = rf.read_history(second.run / "history.csv")
-    assert rows[0]["phase"] == "target" and int(rows[0]["design_solid"]) == int(start.sum() - (second.model.kind != 0)[start].sum())
+    assert rows[0]["phase"] == "target" and int(rows[0]["design_solid"]) == int(
+        start.sum() - (second.model.kind != 0)[start].sum()
+    )
     assert rows[1]["phase"] == "ca-ieso" and "CA added" in rows[0]["note"]
 
 
@@ -172,24 +209,40 @@ def test_cli_refuses_a_non_empty_run_folder(tmp_path: Path) -> None:
     (tmp_path / "busy" / "x").write_text("x")
     p = cli("run", "-o", "busy", cwd=tmp_path)
     _, err = p.communicate(timeout=600)
-    assert p.returncode == 2 and "not empty; use --force" in err and len(err.strip().splitlines()) == 1
+    assert (
+        p.returncode == 2 and "not empty; use --force" in err and len(err.strip().splitlines()) == 1
+    )
     p = cli("resume", "nowhere", cwd=tmp_path)
     _, err = p.communicate(timeout=600)
     assert p.returncode == 2 and "error:" in err
 
 
 def test_stop_when_ends_a_run_with_its_reason(tmp_path: Path) -> None:
-    run = run_in_folder(config(steps=50), tmp_path / "r", None, ["test"], stop_when=lambda opt: "enough" if opt.step >= 3 else "")
+    run = run_in_folder(
+        config(steps=50),
+        tmp_path / "r",
+        None,
+        ["test"],
+        stop_when=lambda opt: "enough" if opt.step >= 3 else "",
+    )
     assert run.finished and run.stop_reason == "enough" and run.step == 3
-    assert len((tmp_path / "r" / "history.csv").read_text().splitlines()) == 1 + 3 and (tmp_path / "r" / "report.md").exists()
-    again = run_in_folder(config(steps=50), tmp_path / "r", None, ["test"], resume=True)  # the checkpoint says finished
+    assert (
+        len((tmp_path / "r" / "history.csv").read_text().splitlines()) == 1 + 3
+        and (tmp_path / "r" / "report.md").exists()
+    )
+    again = run_in_folder(
+        config(steps=50), tmp_path / "r", None, ["test"], resume=True
+    )  # the checkpoint says finished
     assert again.step == 3 and again.stop_reason == "enough"
 
 
 def test_config_time_budget_ends_a_run_as_the_studies_budget_did(tmp_path: Path) -> None:
     # [optimizer] time_budget_s: a budget smaller than one step ends the run after its first
     # step, with the reason the initial-shape study's budget gives (optimize.stops.within)
-    cfg = load_text(CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "time_budget_s = 1e-6\n", "test.toml")
+    cfg = load_text(
+        CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "time_budget_s = 1e-6\n",
+        "test.toml",
+    )
     run = run_in_folder(cfg, tmp_path / "r", None, ["test"])
     assert run.finished and run.step == 1 and stops.budget_stopped(run)
     # resumed, the finished run is only reloaded (as with stop_when)
@@ -203,7 +256,12 @@ def test_config_time_budget_ends_a_run_as_the_studies_budget_did(tmp_path: Path)
     plain = config(steps=2)
     old = run_in_folder(plain, tmp_path / "old", None, ["test"])
     text = (old.run / "config.resolved.toml").read_text()
-    (old.run / "config.resolved.toml").write_text("\n".join(l for l in text.splitlines() if not l.startswith(("stop_unreached", "time_budget_s"))) + "\n")
+    (old.run / "config.resolved.toml").write_text(
+        "\n".join(
+            l for l in text.splitlines() if not l.startswith(("stop_unreached", "time_budget_s"))
+        )
+        + "\n"
+    )
     assert same_run(plain, old.run, None)
 
 
@@ -211,16 +269,29 @@ def test_config_stop_unreached_is_the_paper_studys_deadline() -> None:
     from types import SimpleNamespace
 
     n = 33560
-    opt = load_text(CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "stop_unreached = true\n", "t.toml").optimizer
-    opt = dataclasses.replace(opt, volume_ratio=0.05, removal_rate=0.05)  # the block's paper settings
+    opt = load_text(
+        CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "stop_unreached = true\n", "t.toml"
+    ).optimizer
+    opt = dataclasses.replace(
+        opt, volume_ratio=0.05, removal_rate=0.05
+    )  # the block's paper settings
     stop = stops.from_config(opt)
-    run = SimpleNamespace(reached_target=False, n_design=n, n_target=math.ceil(0.05 * n), opt=opt, step=0, times={"analysis": 0.0})
+    run = SimpleNamespace(
+        reached_target=False,
+        n_design=n,
+        n_target=math.ceil(0.05 * n),
+        opt=opt,
+        step=0,
+        times={"analysis": 0.0},
+    )
     k = math.ceil(math.log(0.05) / math.log(0.95))  # plain IESO at lambda 0.05 to 5 %: 59 steps
     run.step = k + 49
     assert stop(run) == ""
     run.step = k + 50
     assert stop(run) == stops.from_full_budget(50)(run) and "not reached" in stop(run)
-    assert stops.from_config(dataclasses.replace(opt, stop_unreached=False)) is None  # neither key: no rule
+    assert (
+        stops.from_config(dataclasses.replace(opt, stop_unreached=False)) is None
+    )  # neither key: no rule
 
 
 def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
@@ -229,7 +300,9 @@ def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
     large = run_in_process(tmp_path / "large", config(alpha=2000.0, steps=2), initial=start)
     history = (large.run / "history.csv").read_text()
     # the same configuration and initial design: reloaded from the checkpoint, nothing recomputed
-    again = run_in_folder(config(alpha=2000.0, steps=2), tmp_path / "large", start, ["test"], resume=True)
+    again = run_in_folder(
+        config(alpha=2000.0, steps=2), tmp_path / "large", start, ["test"], resume=True
+    )
     assert again.best == large.best and (large.run / "history.csv").read_text() == history
     assert again.times == large.times  # no analysis ran
     # the same configuration read from another source (another file name, a study's text): the
@@ -238,9 +311,13 @@ def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:
     same = run_in_folder(renamed, tmp_path / "large", start, ["test"], resume=True)
     assert same.times == large.times and (large.run / "history.csv").read_text() == history
     # another initial design, or another configuration: a fresh run
-    other = run_in_folder(config(alpha=2000.0, steps=2), tmp_path / "large", None, ["test"], resume=True)
+    other = run_in_folder(
+        config(alpha=2000.0, steps=2), tmp_path / "large", None, ["test"], resume=True
+    )
     assert other.times["analysis"] > 0 and not (tmp_path / "large" / "initial_solid.npy").exists()
-    changed = run_in_folder(config(alpha=1000.0, steps=2), tmp_path / "large", None, ["test"], resume=True)
+    changed = run_in_folder(
+        config(alpha=1000.0, steps=2), tmp_path / "large", None, ["test"], resume=True
+    )
     assert changed.config.solver.load_factor == 1000.0 and changed.best is not None
 
 
@@ -256,13 +333,22 @@ def test_run_in_folder_refuses_a_folder_another_process_runs(tmp_path: Path) -> 
     root = Path(__file__).resolve().parents[1]
 
     folder = tmp_path / "r"
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import sys, time
         from optimize.runfolder import locked
         with locked({str(folder)!r}):
             print("held", flush=True)
             time.sleep(60)
-        """)], cwd=root, stdout=subprocess.PIPE, text=True)
+        """),
+        ],
+        cwd=root,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(RunFolderError, match="in use"):

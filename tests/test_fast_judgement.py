@@ -27,24 +27,39 @@ from .test_stability import COLUMN, LARGE, small_design, small_failure  # noqa: 
 def scaled(path: ParentPath, factor: float) -> ParentPath:
     """A parent's path moved to ``factor`` x its load, its states scaled with it (the straight
     extrapolation: what a parent judged at the new load would lend, on a straight path)."""
-    return dataclasses.replace(path, design_load=path.design_load * factor, states={a * factor: u * factor for a, u in path.states.items()},
-                               rates={a * factor: v for a, v in path.rates.items()})
+    return dataclasses.replace(
+        path,
+        design_load=path.design_load * factor,
+        states={a * factor: u * factor for a, u in path.states.items()},
+        rates={a * factor: v for a, v in path.rates.items()},
+    )
 
 
 def same(fast: stability.PathVerdict, full: stability.PathVerdict) -> bool:
     """The same verdict: both stable, or both failing at the same load to the judgement's 2 %."""
     if fast.stable != full.stable:
         return False
-    return fast.stable or abs(fast.failure_factor - full.failure_factor) <= stability.FAILURE_TOL * full.failure_factor
+    return (
+        fast.stable
+        or abs(fast.failure_factor - full.failure_factor)
+        <= stability.FAILURE_TOL * full.failure_factor
+    )
 
 
 @pytest.mark.parametrize("ratio", [1.394, 2.324])
-def test_the_fast_judgement_gives_the_full_verdict_on_every_design_of_a_quarter_beam_run(small_design, small_failure, ratio: float, tmp_path: Path,  # noqa: ANN001, F811
-                                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_fast_judgement_gives_the_full_verdict_on_every_design_of_a_quarter_beam_run(
+    small_design,
+    small_failure,
+    ratio: float,
+    tmp_path: Path,  # noqa: ANN001, F811
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """Case 1 (1.394x the small design's failure) and Case 2 (2.324x): each design of the run,
     judged fast (what drives the run) and in full beside it."""
     model, _ = small_design
-    cfg = load_text(LARGE.format(alpha=ratio * small_failure, steps=10, certify="false"), "large.toml")
+    cfg = load_text(
+        LARGE.format(alpha=ratio * small_failure, steps=10, certify="false"), "large.toml"
+    )
     judge = stability.judge_path
     pairs = []
 
@@ -52,7 +67,9 @@ def test_the_fast_judgement_gives_the_full_verdict_on_every_design_of_a_quarter_
 
     def both(backend, m, alpha, start_mode=None, margin=1.0, parent=None, predict=False):  # noqa: ANN001, ANN202
         assert predict  # the run's judgement is the fast one (the default)
-        fast = judge(backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent, predict=predict)
+        fast = judge(
+            backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent, predict=predict
+        )
         full = judge(backend, m, alpha, start_mode=start_mode, margin=margin)
         pairs.append((fast, full, parent is not None))
         straight.append(parent is not None and parent.straight)
@@ -60,21 +77,31 @@ def test_the_fast_judgement_gives_the_full_verdict_on_every_design_of_a_quarter_
 
     monkeypatch.setattr(driver, "judge_path", both)
     driver.run_in_folder(cfg, tmp_path / "run", initial_solid=model.solid)
-    print(f"{len(pairs)} designs, {sum(f.stable for f, _, _ in pairs)} stable; short ramps {sum(f.cost['short'] for f, _, _ in pairs):.0f}, "
-          f"fallbacks {sum(f.fallbacks for f, _, _ in pairs)}; judging fast {sum(f.seconds for f, _, _ in pairs):.1f} s, full {sum(g.seconds for _, g, _ in pairs):.1f} s")
+    print(
+        f"{len(pairs)} designs, {sum(f.stable for f, _, _ in pairs)} stable; short ramps "
+        f"{sum(f.cost['short'] for f, _, _ in pairs):.0f}, "
+        f"fallbacks {sum(f.fallbacks for f, _, _ in pairs)}; judging fast "
+        f"{sum(f.seconds for f, _, _ in pairs):.1f} s, full "
+        f"{sum(g.seconds for _, g, _ in pairs):.1f} s"
+    )
     assert len(pairs) >= 11
     diff = [(k, f.summary(), g.summary()) for k, (f, g, _) in enumerate(pairs) if not same(f, g)]
     assert not diff, diff
     # the short ramp is taken only after a straight parent; the quarter beam's designs near
     # their failure are not straight (measured: 2-30 % against STRAIGHT's 1 %), so here the
     # fast judgement must be the full one (the box below takes the short ramp)
-    assert all(lent and parent_straight for (f, _, lent), parent_straight in zip(pairs, straight) if f.cost["short"])
+    assert all(
+        lent and parent_straight
+        for (f, _, lent), parent_straight in zip(pairs, straight)
+        if f.cost["short"]
+    )
     for f, g, _ in pairs:
         if f.stable:
             # the same equilibrium at the design load: the solves' tolerance (1e-5 relative
             # residual) fixes the compliance to ~1e-5
             assert f.response.compliance == pytest.approx(g.response.compliance, rel=1e-4)
-            # ... and the same lowest eigenvalue to LOBPCG's 1e-3 residual (~1e-5 absolute, stability.EIG_TOL)
+            # ... and the same lowest eigenvalue to LOBPCG's 1e-3 residual (~1e-5 absolute,
+            # stability.EIG_TOL)
             assert f.lowest_eigenvalue == pytest.approx(g.lowest_eigenvalue, abs=1e-4)
 
 
@@ -106,7 +133,9 @@ certify = false
 """
 
 
-def test_the_short_ramp_judges_a_run_far_from_failure_as_the_full_ramp_does(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_short_ramp_judges_a_run_far_from_failure_as_the_full_ramp_does(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Every design of the box cantilever's run at 1x, judged fast and in full: the same verdict,
     compliance and eigenvalue; and the short ramp judged all but the first (its paths are
     straight to ~1e-4, measured)."""
@@ -115,7 +144,9 @@ def test_the_short_ramp_judges_a_run_far_from_failure_as_the_full_ramp_does(tmp_
 
     def both(backend, m, alpha, start_mode=None, margin=1.0, parent=None, predict=False):  # noqa: ANN001, ANN202
         assert predict  # the run's judgement is the fast one (the default)
-        fast = judge(backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent, predict=predict)
+        fast = judge(
+            backend, m, alpha, start_mode=start_mode, margin=margin, parent=parent, predict=predict
+        )
         pairs.append((fast, judge(backend, m, alpha, start_mode=start_mode, margin=margin)))
         return fast
 
@@ -124,27 +155,45 @@ def test_the_short_ramp_judges_a_run_far_from_failure_as_the_full_ramp_does(tmp_
     assert len(pairs) >= 12
     for k, (f, g) in enumerate(pairs):
         assert f.stable and g.stable, k
-        assert f.response.compliance == pytest.approx(g.response.compliance, rel=1e-4)  # both solves to 1e-5 relative residual
-        assert f.lowest_eigenvalue == pytest.approx(g.lowest_eigenvalue, abs=1e-4)  # LOBPCG to EIG_TOL: ~1e-5
-    assert pairs[0][0].cost["short"] == 0.0 and all(f.cost["short"] == 1.0 and f.solves == 1 for f, _ in pairs[1:])
+        assert f.response.compliance == pytest.approx(
+            g.response.compliance, rel=1e-4
+        )  # both solves to 1e-5 relative residual
+        assert f.lowest_eigenvalue == pytest.approx(
+            g.lowest_eigenvalue, abs=1e-4
+        )  # LOBPCG to EIG_TOL: ~1e-5
+    assert pairs[0][0].cost["short"] == 0.0 and all(
+        f.cost["short"] == 1.0 and f.solves == 1 for f, _ in pairs[1:]
+    )
 
 
-def test_the_short_ramp_falls_back_when_the_path_is_not_straight(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_short_ramp_falls_back_when_the_path_is_not_straight(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """A parent that says 'straight' for a design whose path is not (the arch at 0.8 of its
     limit softens by far more than 1 %): the short ramp is tried, its straightness test fails
     once, and the full ramp gives the full judgement's verdict."""
     m = arch(span=40, rise=6, thickness=2)
     hb = HMPSBackend()
-    full = judge_path(hb, m, 1450.0, margin=1.02)  # the HMPS arch limit is 1 812x (tests/test_stability)
+    full = judge_path(
+        hb, m, 1450.0, margin=1.02
+    )  # the HMPS arch limit is 1 812x (tests/test_stability)
     assert full.stable and full.path is not None
-    assert full.cost["straightness"] > stability.STRAIGHT  # the arch's path is curved: a straight one would not test the fallback
+    assert (
+        full.cost["straightness"] > stability.STRAIGHT
+    )  # the arch's path is curved: a straight one would not test the fallback
     parent = dataclasses.replace(full.path, straight=True)
     fast = judge_path(hb, m, 1450.0, margin=1.02, parent=parent, predict=True)
-    assert fast.fallbacks == 1 and fast.cost["short"] == 0.0 and fast.solves == full.solves + 1  # the short ramp's solve at the design load was spent
-    assert same(fast, full) and fast.response.compliance == pytest.approx(full.response.compliance, rel=1e-4)
+    assert (
+        fast.fallbacks == 1 and fast.cost["short"] == 0.0 and fast.solves == full.solves + 1
+    )  # the short ramp's solve at the design load was spent
+    assert same(fast, full) and fast.response.compliance == pytest.approx(
+        full.response.compliance, rel=1e-4
+    )
 
 
-def test_a_parent_state_that_fails_a_test_is_solved_again_from_the_point_below(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_parent_state_that_fails_a_test_is_solved_again_from_the_point_below(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The parent's starts on a curved path (the arch; PARENT_START, off by default, on here):
     kept where every test passes with room to spare; forced to fail (BRANCH = 0: no trapezoid
     is that exact), the point is solved again from the one below, once, and the rest of the
@@ -154,8 +203,12 @@ def test_a_parent_state_that_fails_a_test_is_solved_again_from_the_point_below(m
     hb = HMPSBackend()
     full = judge_path(hb, m, 1450.0, margin=1.02)
     fast = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path, predict=True)
-    assert fast.parent_points == len(stability.RAMP) + 1 and fast.fallbacks == 0  # every ramp point and the margin from the parent
-    assert same(fast, full) and fast.response.compliance == pytest.approx(full.response.compliance, rel=1e-4)
+    assert (
+        fast.parent_points == len(stability.RAMP) + 1 and fast.fallbacks == 0
+    )  # every ramp point and the margin from the parent
+    assert same(fast, full) and fast.response.compliance == pytest.approx(
+        full.response.compliance, rel=1e-4
+    )
     monkeypatch.setattr(stability, "BRANCH", 0.0)
     forced = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path, predict=True)
     assert forced.fallbacks == 1 and forced.parent_points == 0
@@ -171,30 +224,46 @@ def test_a_parent_of_another_load_lends_nothing() -> None:
     assert w.parent_points == 0 and w.fallbacks == 0 and w.cost["short"] == 0.0
 
 
-def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every_shortcut_on(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every_shortcut_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """Designs that fail on their path, each given the most tempting parent: the straight path
     of the same design judged stable at a lower load, moved to the design load.  The short ramp
     (and, for the arch, the parent's starts of the full ramp too) must still find the failure,
     where the full judgement finds it."""
     monkeypatch.setattr(stability, "PARENT_START", True)
-    column = load_text(COLUMN, "<column>").build_model()  # Euler ~32 090 N, judged 30 647x (tests/test_stability)
+    column = load_text(
+        COLUMN, "<column>"
+    ).build_model()  # Euler ~32 090 N, judged 30 647x (tests/test_stability)
     hb = HMPSBackend()
     low = judge_path(hb, column, 15000.0, margin=1.02)
-    assert low.stable and low.path is not None and low.path.straight  # a column's prebuckling path is straight
+    assert (
+        low.stable and low.path is not None and low.path.straight
+    )  # a column's prebuckling path is straight
     for alpha in (40000.0, 90000.0):
         full = judge_path(hb, column, alpha, margin=1.02)
-        fast = judge_path(hb, column, alpha, margin=1.02, parent=scaled(low.path, alpha / 15000.0), predict=True)
+        fast = judge_path(
+            hb, column, alpha, margin=1.02, parent=scaled(low.path, alpha / 15000.0), predict=True
+        )
         assert not full.stable and full.kind == "bifurcation"
-        assert fast.fallbacks == 1 and not fast.stable and same(fast, full), (fast.summary(), full.summary())
+        assert fast.fallbacks == 1 and not fast.stable and same(fast, full), (
+            fast.summary(),
+            full.summary(),
+        )
     a = arch(span=40, rise=6, thickness=2)  # HMPS limit 1 812x
     low = judge_path(hb, a, 900.0, margin=1.02)
     assert low.stable and low.path is not None
     full = judge_path(hb, a, 2000.0, margin=1.02)
-    for parent in (scaled(low.path, 2000.0 / 900.0), dataclasses.replace(scaled(low.path, 2000.0 / 900.0), straight=True)):
+    for parent in (
+        scaled(low.path, 2000.0 / 900.0),
+        dataclasses.replace(scaled(low.path, 2000.0 / 900.0), straight=True),
+    ):
         fast = judge_path(hb, a, 2000.0, margin=1.02, parent=parent, predict=True)
         assert not full.stable and full.kind == "limit"
         assert not fast.stable and same(fast, full), (fast.summary(), full.summary())
-        assert fast.failure_factor == pytest.approx(1812.5, rel=0.03)  # the HMPS limit (tests/test_stability), to its 2 % bracket
+        assert fast.failure_factor == pytest.approx(
+            1812.5, rel=0.03
+        )  # the HMPS limit (tests/test_stability), to its 2 % bracket
 
 
 def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path: Path) -> None:
@@ -214,13 +283,22 @@ def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path
     driver.run_in_folder(cfg, tmp_path / "cut", stop_when=stop_after_5)
     assert len(rf.read_history(tmp_path / "cut" / "history.csv")) == 6
     driver.run_in_folder(cfg, tmp_path / "cut", resume=True)
-    a, b = rf.read_history(tmp_path / "whole" / "history.csv"), rf.read_history(tmp_path / "cut" / "history.csv")
+    a, b = (
+        rf.read_history(tmp_path / "whole" / "history.csv"),
+        rf.read_history(tmp_path / "cut" / "history.csv"),
+    )
     assert len(a) == len(b) == whole.step
-    assert [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in a] == [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in b]
-    assert b[6]["judge_solves"] == "1"  # the first step after the resume took the short ramp, from the checkpoint's path
+    assert [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in a] == [
+        (r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in b
+    ]
+    assert (
+        b[6]["judge_solves"] == "1"
+    )  # the first step after the resume took the short ramp, from the checkpoint's path
 
 
-def test_the_tangent_predictor_option_moves_only_the_start_on_the_arch(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_tangent_predictor_option_moves_only_the_start_on_the_arch(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The full ramp's solves started from the tangent predictor (the fast judgement's) against
     from the state below (the full judgement's), on the arch's curved path below its limit and
     past it: the same verdict and equilibrium, and Newton's first step saved at each rung above
@@ -235,18 +313,25 @@ def test_the_tangent_predictor_option_moves_only_the_start_on_the_arch(monkeypat
     for alpha in (1450.0, 2000.0):  # 0.8x and 1.1x the HMPS limit (1 812x, tests/test_stability)
         full[alpha] = g = judge_path(hb, m, alpha, margin=1.02)
         fast = judge_path(hb, m, alpha, margin=1.02, predict=True)
-        print(f"{alpha:g}x: Newton iterations {fast.cost['newton']:.0f} from the predictor, {g.cost['newton']:.0f} from the state below; {fast.solves} solves")
+        print(
+            f"{alpha:g}x: Newton iterations {fast.cost['newton']:.0f} from the predictor, "
+            f"{g.cost['newton']:.0f} from the state below; {fast.solves} solves"
+        )
         assert same(fast, g), (fast.summary(), g.summary())
         if g.stable:
             assert fast.solves == g.solves  # the same rungs
-            assert fast.response.compliance == pytest.approx(g.response.compliance, rel=1e-4)  # both solves to 1e-5 relative residual
+            assert fast.response.compliance == pytest.approx(
+                g.response.compliance, rel=1e-4
+            )  # both solves to 1e-5 relative residual
             assert fast.cost["newton"] <= g.cost["newton"] - (fast.solves - 1)
     monkeypatch.setattr(stability, "PREDICTOR", False)
     off = judge_path(hb, m, 1450.0, margin=1.02, predict=True)
     assert off.solves == full[1450.0].solves and off.cost["newton"] == full[1450.0].cost["newton"]
 
 
-def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The certificate's HMPS ramp (hmps_snap_factor) from the tangent predictor: the arch's
     limit in the same bracket, one Newton iteration saved at every ramp step after the first
     (measured 73 against 87 iterations for its 15 solves)."""
@@ -266,6 +351,12 @@ def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(monkeypatch: pytes
         monkeypatch.setattr(hb, "solve", counted)
         out[on] = (stability.hmps_snap_factor(m, 900.0, 4000.0, backend=hb), its)
     (off, n_off), (on, n_on) = out[False], out[True]
-    assert on.bracket == pytest.approx(off.bracket, rel=1e-9) and on.solves == off.solves  # the same ramp and bisection
-    assert on.factor == pytest.approx(1812.5, rel=0.01)  # the HMPS limit (tests/test_stability), to its 1 % bracket
-    assert sum(n_on) <= sum(n_off) - (len(n_on) - 3)  # about one a solve (the probe and the first rung have no predictor)
+    assert (
+        on.bracket == pytest.approx(off.bracket, rel=1e-9) and on.solves == off.solves
+    )  # the same ramp and bisection
+    assert on.factor == pytest.approx(
+        1812.5, rel=0.01
+    )  # the HMPS limit (tests/test_stability), to its 1 % bracket
+    assert sum(n_on) <= sum(n_off) - (
+        len(n_on) - 3
+    )  # about one a solve (the probe and the first rung have no predictor)

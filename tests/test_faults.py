@@ -80,12 +80,17 @@ def _same_run(a: Path, b: Path) -> None:
     assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
     ra, rb = runfolder.read_history(a / "history.csv"), runfolder.read_history(b / "history.csv")
     assert [r["step"] for r in ra] == [r["step"] for r in rb]
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in TIMES and not (k == "note" and "s)" in v)} for r in rows]  # noqa: E731
+    strip = lambda rows: [
+        {k: v for k, v in r.items() if k not in TIMES and not (k == "note" and "s)" in v)}
+        for r in rows
+    ]  # noqa: E731
     assert strip(ra) == strip(rb)
 
 
 # -- 1. solver failures ------------------------------------------------------------------------
-def test_a_divergence_is_one_error_line_and_the_run_resumes_after_a_change(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_a_divergence_is_one_error_line_and_the_run_resumes_after_a_change(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     cfg = _config(tmp_path, DIVERGING)
     assert main(["analyze", str(cfg)]) == 5
     line = _one_error_line(capsys.readouterr().err)
@@ -101,15 +106,21 @@ def test_a_divergence_is_one_error_line_and_the_run_resumes_after_a_change(tmp_p
     assert state["step"] == 0
     # a setting a resume may not change is refused; the one the error named is accepted
     text = (run / "config.resolved.toml").read_text()
-    (run / "config.resolved.toml").write_text(text.replace("volume_ratio = 0.5", "volume_ratio = 0.4"))
+    (run / "config.resolved.toml").write_text(
+        text.replace("volume_ratio = 0.5", "volume_ratio = 0.4")
+    )
     assert main(["resume", str(run)]) == 2
     assert "[optimizer]" in _one_error_line(capsys.readouterr().err)
     (run / "config.resolved.toml").write_text(text.replace("courant = 2.0", "courant = 0.5"))
     assert main(["resume", str(run)]) == 0
-    assert (run / "best.npz").exists() and runfolder.read_history(run / "history.csv")[0]["phase"] == "ieso"
+    assert (run / "best.npz").exists() and runfolder.read_history(run / "history.csv")[0][
+        "phase"
+    ] == "ieso"
 
 
-def test_a_singular_fem_system_is_a_solver_failure(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_a_singular_fem_system_is_a_solver_failure(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     # a design that is one floating voxel away from its supports: FEM refuses it by name
     cfg = _config(tmp_path, SMALL.replace('backend = "hmps"', 'backend = "fem-linear"'))
     model_solid = np.zeros((28, 9, 2), bool)
@@ -134,9 +145,13 @@ def _damage(path: Path, how: str) -> None:
 
 
 @pytest.mark.parametrize("how", ["truncated", "bit-flipped"])
-def test_a_damaged_checkpoint_falls_back_one_generation(tmp_path: Path, reference: Path, how: str, capsys: pytest.CaptureFixture) -> None:
+def test_a_damaged_checkpoint_falls_back_one_generation(
+    tmp_path: Path, reference: Path, how: str, capsys: pytest.CaptureFixture
+) -> None:
     run = tmp_path / "run"
-    assert main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0  # IESO only: 21 -> 14 analyses
+    assert (
+        main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0
+    )  # IESO only: 21 -> 14 analyses
     capsys.readouterr()
     last, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
     prev, _, _ = runfolder._read_checkpoint(run / runfolder.PREVIOUS)
@@ -151,7 +166,9 @@ def test_a_damaged_checkpoint_falls_back_one_generation(tmp_path: Path, referenc
     assert "damaged" in line and "no good checkpoint" in line
 
 
-def test_resuming_from_the_previous_checkpoint_ends_like_an_uninterrupted_run(tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture) -> None:
+def test_resuming_from_the_previous_checkpoint_ends_like_an_uninterrupted_run(
+    tmp_path: Path, reference: Path, capsys: pytest.CaptureFixture
+) -> None:
     run = tmp_path / "run"
     assert main(["run", str(_config(tmp_path)), "-o", str(run)]) == 0
     # as if killed while writing the last checkpoint: the current one damaged, the run not finished
@@ -165,7 +182,9 @@ def test_resuming_from_the_previous_checkpoint_ends_like_an_uninterrupted_run(tm
     _same_run(run, reference)
 
 
-def test_damaged_designs_and_configs_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_damaged_designs_and_configs_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     cfg = _config(tmp_path)
     good = tmp_path / "d.npz"
     from voxel.config import load
@@ -195,10 +214,19 @@ def test_damaged_designs_and_configs_are_one_line(tmp_path: Path, capsys: pytest
 # -- 3. signals --------------------------------------------------------------------------------
 def _start(cfg: Path, run: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "optimize.cli", "run", str(cfg), "-o", str(run)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    return subprocess.Popen(
+        [sys.executable, "-m", "optimize.cli", "run", str(cfg), "-o", str(run)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
 
 
-def _wait_rows(run: Path, n: int, proc: subprocess.Popen, timeout: float = 600.0) -> None:  # minutes: a busy machine (a 68-min suite beside two jobs took > 60 s)
+def _wait_rows(
+    run: Path, n: int, proc: subprocess.Popen, timeout: float = 600.0
+) -> None:  # minutes: a busy machine (a 68-min suite beside two jobs took > 60 s)
     t0 = time.monotonic()
     while len(runfolder.read_history(run / "history.csv")) < n:
         assert proc.poll() is None, proc.communicate()
@@ -206,25 +234,41 @@ def _wait_rows(run: Path, n: int, proc: subprocess.Popen, timeout: float = 600.0
         time.sleep(0.02)
 
 
-def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run(tmp_path: Path, reference: Path) -> None:
+def test_sigterm_stops_after_the_analysis_and_resume_equals_an_uninterrupted_run(
+    tmp_path: Path, reference: Path
+) -> None:
     run = tmp_path / "run"
     proc = _start(_config(tmp_path), run)
     _wait_rows(run, 3, proc)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 128 + signal.SIGTERM, err
-    assert "stopped by SIGTERM" in err and f"hmps-topopt resume {run}" in err and "Traceback" not in err
+    assert (
+        "stopped by SIGTERM" in err
+        and f"hmps-topopt resume {run}" in err
+        and "Traceback" not in err
+    )
     state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
-    assert state["_source"] == runfolder.CHECKPOINT and not state["finished"] and not (run / "best.npz").exists()
+    assert (
+        state["_source"] == runfolder.CHECKPOINT
+        and not state["finished"]
+        and not (run / "best.npz").exists()
+    )
     assert main(["resume", str(run)]) == 0
     _same_run(run, reference)
 
 
 #: A 3D run whose Newton solves take K_0's AMG (what the full block's thin designs take, below
-#: hmps.preconditioning.GMG_MIN_FILL_3D), at a load where Newton iterates: the corner block at scale 0.2
+#: hmps.preconditioning.GMG_MIN_FILL_3D), at a load where Newton iterates: the corner block at scale
+#: 0.2
 #: (18 x 6 x 18 voxels), 3 000x, ~10 s
-SMALL_3D = (SMALL.replace('problem = "clamped_beam"\nscale = 0.15', 'problem = "corner_block"\nscale = 0.2').replace("volume_ratio = 0.5", "volume_ratio = 0.4")
-            .replace("steps = 6", "steps = 3").replace('backend = "hmps"', 'backend = "hmps"\nload_factor = 3000.0') + '[solver.hmps]\nprecondition = "amg"\n')
+SMALL_3D = (
+    SMALL.replace('problem = "clamped_beam"\nscale = 0.15', 'problem = "corner_block"\nscale = 0.2')
+    .replace("volume_ratio = 0.5", "volume_ratio = 0.4")
+    .replace("steps = 6", "steps = 3")
+    .replace('backend = "hmps"', 'backend = "hmps"\nload_factor = 3000.0')
+    + '[solver.hmps]\nprecondition = "amg"\n'
+)
 
 
 def test_a_3d_run_is_the_same_twice_and_after_sigterm_and_resume(tmp_path: Path) -> None:
@@ -239,7 +283,13 @@ def test_a_3d_run_is_the_same_twice_and_after_sigterm_and_resume(tmp_path: Path)
     _wait_rows(cut, 12, proc, timeout=900)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=600) == 128 + signal.SIGTERM
-    res = subprocess.run([sys.executable, "-m", "optimize.cli", "resume", str(cut)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "optimize.cli", "resume", str(cut)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr
     _same_run(whole, cut)
 
@@ -263,7 +313,10 @@ def test_the_second_signal_raises_at_once_and_the_handlers_are_restored() -> Non
 
 #: The same run with analyses of ~1 s (kinetic damping to 1e-8 on the 92 x 30 x 2 beam): long
 #: enough that a second signal 0.2 s after the first lands inside an analysis
-SLOW = SMALL.replace("scale = 0.15", "scale = 0.5") + '[solver.hmps]\nrelaxation = "kinetic"\ntol = 1e-8\nmax_steps = 200000\n'
+SLOW = (
+    SMALL.replace("scale = 0.15", "scale = 0.5")
+    + '[solver.hmps]\nrelaxation = "kinetic"\ntol = 1e-8\nmax_steps = 200000\n'
+)
 
 
 def test_a_second_signal_stops_at_once_without_a_damaged_file(tmp_path: Path) -> None:
@@ -276,16 +329,30 @@ def test_a_second_signal_stops_at_once_without_a_damaged_file(tmp_path: Path) ->
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 128 + signal.SIGINT, err
-    assert "stopped at once by SIGINT" in err and "Traceback" not in err and "hmps-topopt resume" in err
-    state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)  # reads back, checksum and all
+    assert (
+        "stopped at once by SIGINT" in err
+        and "Traceback" not in err
+        and "hmps-topopt resume" in err
+    )
+    state, _, _ = runfolder.load_checkpoint(
+        run / runfolder.CHECKPOINT
+    )  # reads back, checksum and all
     assert state["_source"] == runfolder.CHECKPOINT
-    assert not list(run.glob(".*.tmp")) and not list(run.glob("*/.*.tmp"))  # no half-written file left
+    assert not list(run.glob(".*.tmp")) and not list(
+        run.glob("*/.*.tmp")
+    )  # no half-written file left
     # (resuming is the SIGTERM test's; this run's slow analyses would take a minute)
 
 
 # -- 4. full disk ------------------------------------------------------------------------------
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES])
-def test_a_failed_write_is_one_error_line_and_leaves_the_files_before_it(tmp_path: Path, reference: Path, code: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+def test_a_failed_write_is_one_error_line_and_leaves_the_files_before_it(
+    tmp_path: Path,
+    reference: Path,
+    code: int,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture,
+) -> None:
     run = tmp_path / "run"
     real = np.savez
     calls = {"n": 0}
@@ -324,7 +391,9 @@ def test_a_failed_write_is_one_error_line_and_leaves_the_files_before_it(tmp_pat
 
 
 # -- 5. one run per folder ---------------------------------------------------------------------
-def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     run = tmp_path / "run"
     assert main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0
     capsys.readouterr()
@@ -332,19 +401,28 @@ def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(tmp_path
     with runfolder.locked(run):
         assert main(["resume", str(run)]) == 2
         assert "in use" in _one_error_line(capsys.readouterr().err)
-        assert main(["run", str(_config(tmp_path)), "-o", str(run), "--force"]) == 2  # refused before clearing it
+        assert (
+            main(["run", str(_config(tmp_path)), "-o", str(run), "--force"]) == 2
+        )  # refused before clearing it
         assert "in use" in _one_error_line(capsys.readouterr().err)
         assert sorted(p.name for p in run.iterdir()) == files
     # a process that takes the lock and dies without releasing it
-    code = f"import os; from optimize import runfolder\nwith runfolder.locked({str(run)!r}):\n    os.kill(os.getpid(), 9)"
+    code = (
+        f"import os; from optimize import runfolder\nwith runfolder.locked({str(run)!r}):\n    "
+        "os.kill(os.getpid(), 9)"
+    )
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=600)
     with runfolder.locked(run):
         pass
 
 
 # -- 6. size guard -----------------------------------------------------------------------------
-def test_an_oversized_model_is_refused_with_an_estimate(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
-    huge = _config(tmp_path, '[model]\nproblem = "corner_block"\nscale = 40\n', "huge.toml")  # 1.7e10 voxels
+def test_an_oversized_model_is_refused_with_an_estimate(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    huge = _config(
+        tmp_path, '[model]\nproblem = "corner_block"\nscale = 40\n', "huge.toml"
+    )  # 1.7e10 voxels
     t0 = time.perf_counter()
     assert main(["analyze", str(huge)]) == 2
     line = _one_error_line(capsys.readouterr().err)
@@ -374,7 +452,9 @@ def test_the_estimate_brackets_a_measured_peak() -> None:
     assert not big.fits and 4.0 * 2**30 < big.memory < 5.0 * 2**30  # measured peak 4.46 GiB
 
 
-def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(tmp_path: Path, reference: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(
+    tmp_path: Path, reference: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
     from optimize import driver
 
     # a signal during the step that ends the run: the run still writes its report and exits 0
@@ -393,13 +473,26 @@ def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(t
     monkeypatch.undo()
     # steps across 0 under stability = "auto" would switch judging on: refused
     hm = tmp_path / "hm"
-    assert main(["run", str(_config(tmp_path, SMALL.replace('stability = "off"\n', ""), "auto.toml")), "-o", str(hm), "--steps", "0"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                str(_config(tmp_path, SMALL.replace('stability = "off"\n', ""), "auto.toml")),
+                "-o",
+                str(hm),
+                "--steps",
+                "0",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     text = (hm / "config.resolved.toml").read_text()
     (hm / "config.resolved.toml").write_text(text.replace("steps = 0", "steps = 3"))
     assert main(["resume", str(hm)]) == 2
     assert "judged" in _one_error_line(capsys.readouterr().err)
-    # a resume from the previous checkpoint sets the damaged one aside: the next save keeps a good previous one
+    # a resume from the previous checkpoint sets the damaged one aside: the next save keeps a good
+    # previous one
     _damage(run / runfolder.CHECKPOINT, "bit-flipped")
     (run / "best.npz").unlink()
     assert main(["resume", str(run)]) == 0
@@ -422,12 +515,29 @@ def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
 
     cfg = _config(tmp_path, DIVERGING)
     # off a terminal (a log): no bar at all, so nothing shares the error's line
-    res = subprocess.run([sys.executable, "-m", "optimize.cli", "analyze", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 5 and "HMPS:" not in res.stderr and res.stderr.splitlines()[-1].startswith("error: the analysis failed")
+    res = subprocess.run(
+        [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert (
+        res.returncode == 5
+        and "HMPS:" not in res.stderr
+        and res.stderr.splitlines()[-1].startswith("error: the analysis failed")
+    )
     # on a terminal: the bar is drawn, then cleared before the error line
     master, slave = pty.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a 120-column terminal (tqdm draws nothing at width 0)
-    proc = subprocess.Popen([sys.executable, "-m", "optimize.cli", "analyze", str(cfg)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=slave)
+    fcntl.ioctl(
+        slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0)
+    )  # a 120-column terminal (tqdm draws nothing at width 0)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=slave,
+    )
     os.close(slave)
     chunks = []
     while True:
@@ -443,10 +553,14 @@ def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
     raw = b"".join(chunks).decode(errors="replace")
     assert "HMPS:" in raw  # the bar was shown
     shown = [ln for ln in _rendered(raw) if ln]
-    assert shown[-1].startswith("error: the analysis failed") and not any("HMPS:" in ln and "error:" in ln for ln in shown), shown
+    assert shown[-1].startswith("error: the analysis failed") and not any(
+        "HMPS:" in ln and "error:" in ln for ln in shown
+    ), shown
 
 
-def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
     from hmps import HMPSDivergence
 
     from validation import cli as vcli
@@ -455,12 +569,22 @@ def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(tmp_path: Path, mo
     def raising(exc: BaseException):  # noqa: ANN202
         def study(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
             raise exc
+
         return study
 
     out = str(tmp_path / "rep")
     for exc, status, text in [
-        (HMPSDivergence("HMPS diverged at step 3"), 5, "error: the analysis failed (HMPSDivergence: HMPS diverged at step 3); lower [solver.hmps] courant"),
-        (OSError(errno.ENOSPC, "No space left on device"), 6, "error: [Errno 28] No space left on device"),
+        (
+            HMPSDivergence("HMPS diverged at step 3"),
+            5,
+            "error: the analysis failed (HMPSDivergence: HMPS diverged at step 3); lower "
+            "[solver.hmps] courant",
+        ),
+        (
+            OSError(errno.ENOSPC, "No space left on device"),
+            6,
+            "error: [Errno 28] No space left on device",
+        ),
         (runfolder.RunFolderError("run folder in use"), 2, "error: run folder in use"),
     ]:
         monkeypatch.setattr(report, "main_report", raising(exc))
@@ -476,5 +600,8 @@ def test_hmps_validate_takes_the_exit_statuses_of_hmps_topopt(tmp_path: Path, mo
     old = signal.getsignal(signal.SIGTERM)
     assert vcli.main(["topology", "--scale", "half-3d", "-o", out]) == 128 + signal.SIGTERM
     err = capsys.readouterr().err
-    assert "stopped by SIGTERM" in err and f"continue with: hmps-validate topology --scale half-3d -o {out} --resume" in err
+    assert (
+        "stopped by SIGTERM" in err
+        and f"continue with: hmps-validate topology --scale half-3d -o {out} --resume" in err
+    )
     assert signal.getsignal(signal.SIGTERM) is old  # handlers restored

@@ -62,7 +62,9 @@ def skfem_dof_permutation(basis: Basis) -> np.ndarray:
 def test_mesh_is_the_solid_voxels_by_coordinates(rng: np.random.Generator) -> None:
     m = irregular_cantilever(rng)
     vm = voxel_mesh(m)
-    assert vm.n_elements == m.solid_count and vm.n_points == m.n_active_nodes  # hard kill, no orphans
+    assert (
+        vm.n_elements == m.solid_count and vm.n_points == m.n_active_nodes
+    )  # hard kill, no orphans
     vol = Basis(vm.mesh, ElementHex1(), intorder=3).dx.sum()
     assert vol == pytest.approx(m.solid_count * L0**3, rel=1e-12)  # positive Jacobians, right cubes
 
@@ -107,7 +109,14 @@ def test_linear_patch_test_uniform_stretch() -> None:
     sigma = 1e8  # Pa
     r = LinearFEMBackend().solve(m)
     X = m.node_coordinates()
-    exact = np.stack([sigma / STEEL.E * X[..., 0], -STEEL.nu * sigma / STEEL.E * X[..., 1], -STEEL.nu * sigma / STEEL.E * X[..., 2]], -1)
+    exact = np.stack(
+        [
+            sigma / STEEL.E * X[..., 0],
+            -STEEL.nu * sigma / STEEL.E * X[..., 1],
+            -STEEL.nu * sigma / STEEL.E * X[..., 2],
+        ],
+        -1,
+    )
     np.testing.assert_allclose(r.u, exact, rtol=0, atol=1e-12 * np.abs(exact).max())
     # uniform stress: every element stores sigma^2 / (2E) l0^3
     np.testing.assert_allclose(r.element_energy, sigma**2 / (2 * STEEL.E) * L0**3, rtol=1e-10)
@@ -122,19 +131,30 @@ def test_amg_cg_matches_the_direct_solve() -> None:
     np.testing.assert_allclose(a.u, d.u, atol=1e-8 * np.abs(d.u).max())
 
 
-def test_nested_dissection_factors_solve_and_count_like_superlus_own_ordering(rng: np.random.Generator) -> None:
+def test_nested_dissection_factors_solve_and_count_like_superlus_own_ordering(
+    rng: np.random.Generator,
+) -> None:
     # a 3D model with holes, supported at x = 0 (model_from_solid): the geometric order is a
     # permutation of the free DOFs, its factors solve K x = f as SuperLU's MMD ones do (to
     # round-off: 1e-10 leaves the conditioning of a 1 000-DOF stiffness, ~1e5, a wide margin)
     # and keep the inertia of a shifted, indefinite K (Sylvester: the count of eigenvalues below
     # the shift, which the arc length and bifurcation tests read)
     solid = np.ones((8, 6, 6), bool)
-    solid[rng.integers(2, 7, 4), rng.integers(1, 5, 4), rng.integers(1, 5, 4)] = False  # interior holes: no mechanism
+    solid[rng.integers(2, 7, 4), rng.integers(1, 5, 4), rng.integers(1, 5, 4)] = (
+        False  # interior holes: no mechanism
+    )
     fixed = np.zeros((9, 7, 7, 3), bool)
     fixed[0] = True  # clamped at x = 0
     loads = np.zeros((9, 7, 7, 3))
     loads[8, :, :, 1] = -1.0
-    m = VoxelModel(solid=solid, kind=np.full(solid.shape, DESIGN, np.int8), l0=L0, material=STEEL, fixed=fixed, loads=loads)
+    m = VoxelModel(
+        solid=solid,
+        kind=np.full(solid.shape, DESIGN, np.int8),
+        l0=L0,
+        material=STEEL,
+        fixed=fixed,
+        loads=loads,
+    )
     d = dofs_of(m)
     K = assemble_free(m, d, element_stiffness(m.material.E, m.material.nu, m.l0))
     order = nested_dissection(m, d)
@@ -155,7 +175,9 @@ def test_gmg_cg_agrees_with_superlu_on_small_3d_models(rng: np.random.Generator)
     # at most cond(K) x 1e-13 ~ 1e-9 and in practice (measured 5e-15 solid) far less: 1e-10
     # of the largest displacement is the bar
     solid = corner_block(scale=0.2)
-    holed = solid.replace(symmetry=()).with_solid(solid.solid & ~((rng.random(solid.shape) < 0.15) & (solid.kind == DESIGN)))
+    holed = solid.replace(symmetry=()).with_solid(
+        solid.solid & ~((rng.random(solid.shape) < 0.15) & (solid.kind == DESIGN))
+    )
     for m in (solid, holed):
         assert auto_solver(m, dofs_of(m).n_free, 300_000) == "gmg"
         d = LinearFEMBackend(linear_solver="direct").solve(m)
@@ -169,7 +191,9 @@ def test_gmg_cg_agrees_with_superlu_on_small_3d_models(rng: np.random.Generator)
     d = TotalLagrangianBackend(linear_solver="direct", newton_tol=1e-12).solve(m, 10000.0)
     g = TotalLagrangianBackend(newton_tol=1e-12, cg_rtol=1e-13).solve(m, 10000.0)
     assert d.converged and g.converged and g.info["lu_solves"] == 0 and g.info["cg_iterations"] > 0
-    assert g.info["newton_iterations"] <= d.info["newton_iterations"] + 1  # the forcing keeps Newton's rate
+    assert (
+        g.info["newton_iterations"] <= d.info["newton_iterations"] + 1
+    )  # the forcing keeps Newton's rate
     assert np.abs(g.u - d.u).max() < 1e-10 * np.abs(d.u).max()
 
 
@@ -187,7 +211,12 @@ def test_tl_refuses_inverted_states_under_a_crushing_load_pad() -> None:
     assert min_jacobian(m, r.u) > 0.0
     # the same load on a 4 x 4 pad (0.074 E) is carried at once, every voxel far from inverting
     p = TotalLagrangianBackend().solve(corner_block(scale=0.2, load_width=4), 10000.0)
-    assert p.converged and p.info["increments"] == 1 and p.info["newton_iterations"] <= 6 and p.info["min_jacobian"] > 0.85
+    assert (
+        p.converged
+        and p.info["increments"] == 1
+        and p.info["newton_iterations"] <= 6
+        and p.info["min_jacobian"] > 0.85
+    )
 
 
 def test_inertia_counts_the_negative_eigenvalues_of_the_arch_past_its_limit() -> None:
@@ -237,7 +266,10 @@ def test_floating_and_hinged_parts_are_named() -> None:
     m = cantilever(6, 2, 2).replace(symmetry=())  # voxels x = 0..7: clamp 0-1, pad 7
     solid = m.solid.copy()
     solid[4, :, :] = False  # a cut: the tip with its load pad floats
-    with pytest.raises(FEMError, match=r"part the supports do not hold \(6 rigid-body motion\(s\) free\).*voxel \(5, 0, 0\)"):
+    with pytest.raises(
+        FEMError,
+        match=r"part the supports do not hold \(6 rigid-body motion\(s\) free\).*voxel \(5, 0, 0\)",
+    ):
         LinearFEMBackend().solve(m.with_solid(solid))
     # the tip joined to the root only along an edge: voxels (4, 0, z) and (5, 1, z) share the
     # edge x = 5, y = 1; a hinge, so the tip part is not held either
@@ -276,14 +308,18 @@ def test_kernel_equals_the_scikit_fem_weak_form(rng: np.random.Generator) -> Non
     u_sk[perm] = full
     disp = basis.interpolate(u_sk)
     r_ref = asm(weak_form_residual(STEEL.lam, STEEL.mu), basis, disp=disp)[perm][sys_.dofs.free]
-    K_ref = asm(weak_form_tangent(STEEL.lam, STEEL.mu), basis, disp=disp)[perm][:, perm][sys_.dofs.free][:, sys_.dofs.free]
+    K_ref = asm(weak_form_tangent(STEEL.lam, STEEL.mu), basis, disp=disp)[perm][:, perm][
+        sys_.dofs.free
+    ][:, sys_.dofs.free]
     fint, K, _ = sys_.evaluate(u)
     assert np.abs(fint - r_ref).max() <= 1e-10 * np.abs(r_ref).max()
     assert abs(K - K_ref).max() <= 1e-10 * abs(K_ref).max()
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()  # SVK: a potential, a symmetric tangent
 
 
-def test_tl_tangent_is_the_derivative_of_the_force_on_the_3d_block(rng: np.random.Generator) -> None:
+def test_tl_tangent_is_the_derivative_of_the_force_on_the_3d_block(
+    rng: np.random.Generator,
+) -> None:
     # the consistent tangent against central differences of the internal force, on the 3D
     # corner block (scale 0.2) at a state of ~5 % strains: the FD error is O(h^2) ~ 1e-9 of
     # K v at h = 1e-5 of the state, far under the 1e-6 asked
@@ -308,10 +344,14 @@ def test_tl_uniaxial_stretch_matches_svk_at_20_percent() -> None:
     Pxx = lam_x * STEEL.E * Exx  # first Piola-Kirchhoff = F_xx S_xx, S_xx = E E_xx
     m = _symmetric_block()
     m = m.replace(loads=_face_traction_loads(m, 0, Pxx))  # dead load = P_xx x reference area
-    r = TotalLagrangianBackend(increments=4, newton_tol=1e-13).solve(m)  # the closed form is exact: so is the test
+    r = TotalLagrangianBackend(increments=4, newton_tol=1e-13).solve(
+        m
+    )  # the closed form is exact: so is the test
     X = m.node_coordinates()
     lam_y = np.sqrt(1.0 + 2.0 * Eyy)
-    exact = np.stack([(lam_x - 1) * X[..., 0], (lam_y - 1) * X[..., 1], (lam_y - 1) * X[..., 2]], -1)
+    exact = np.stack(
+        [(lam_x - 1) * X[..., 0], (lam_y - 1) * X[..., 1], (lam_y - 1) * X[..., 2]], -1
+    )
     assert r.converged
     np.testing.assert_allclose(r.u, exact, rtol=0, atol=1e-11 * np.abs(exact).max())
     W = STEEL.mu * (Exx**2 + 2 * Eyy**2) + 0.5 * STEEL.lam * (Exx + 2 * Eyy) ** 2
@@ -353,7 +393,9 @@ def test_tl_warm_start_and_failure_is_not_silent(caplog: pytest.LogCaptureFixtur
     assert again.converged and again.info["newton_iterations"] <= 1
     assert again.compliance == pytest.approx(r.compliance, rel=1e-10)
     with caplog.at_level(logging.WARNING, logger="fem_reference.total_lagrangian"):
-        bad = TotalLagrangianBackend(max_newton_iterations=1, max_cuts=0).solve(m, load_factor=5 * big)
+        bad = TotalLagrangianBackend(max_newton_iterations=1, max_cuts=0).solve(
+            m, load_factor=5 * big
+        )
     assert not bad.converged and "did not converge" in caplog.text and "reason" in bad.info
 
 
@@ -370,7 +412,9 @@ def test_full_clamped_beam_tl_reference() -> None:
     assert r.converged and r.info["increments"] == 1 and r.info["newton_iterations"] == 5
     assert r.compliance == pytest.approx(923.363, rel=1e-6)
     assert r.max_displacement == pytest.approx(3.420e-3, abs=5e-7)
-    np.testing.assert_allclose(r.info["residuals"], [1, 1.67, 0.28, 1.7e-2, 7.4e-5, 1.4e-9], rtol=0.05)
+    np.testing.assert_allclose(
+        r.info["residuals"], [1, 1.67, 0.28, 1.7e-2, 7.4e-5, 1.4e-9], rtol=0.05
+    )
 
 
 @pytest.mark.slow
@@ -398,7 +442,13 @@ def _column(n_len: int, depth: int, imperfection: float) -> tuple[VoxelModel, fl
 
 def test_euler_column_reaches_its_plateau(tmp_path) -> None:  # noqa: ANN001
     m, L, _ = _column(60, 6, 1e-3)
-    res = limit_load(m, first_load_factor=0.2, max_steps=40, stop=lambda p: -p.loaded_u[:, 1].mean() / L >= 0.1, csv_path=tmp_path / "column.csv")
+    res = limit_load(
+        m,
+        first_load_factor=0.2,
+        max_steps=40,
+        stop=lambda p: -p.loaded_u[:, 1].mean() / L >= 0.1,
+        csv_path=tmp_path / "column.csv",
+    )
     lateral = np.array([-p.loaded_u[:, 1].mean() / L for p in res.path])
     lf = res.arrays()["load_factor"]
     assert res.converged and lateral[-1] >= 0.1
@@ -408,7 +458,10 @@ def test_euler_column_reaches_its_plateau(tmp_path) -> None:  # noqa: ANN001
     assert abs(plateau - 1.0) < 0.05, plateau
     assert np.all(np.diff(lf) > 0)  # an imperfect column: no limit point on the way
     text = (tmp_path / "column.csv").read_text().splitlines()
-    assert text[1].startswith("step,load_factor,load_point_displacement_m") and len(text) == len(res.path) + 2
+    assert (
+        text[1].startswith("step,load_factor,load_point_displacement_m")
+        and len(text) == len(res.path) + 2
+    )
 
 
 def _arch(rise: int) -> VoxelModel:
@@ -457,7 +510,9 @@ def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None
     assert perfect.path[-3].negative_eigenvalues == 0 and perfect.path[-2].negative_eigenvalues == 1
     assert perfect.path[-1].load_factor > hi
     # the interpolated crossing lies between the last definite and the first indefinite point
-    assert perfect.bifurcation_load_factor is not None and lo <= perfect.bifurcation_load_factor <= hi
+    assert (
+        perfect.bifurcation_load_factor is not None and lo <= perfect.bifurcation_load_factor <= hi
+    )
     # the mode the Lanczos solve returns is the antisymmetric one (mirror symmetry of the arch)
     mode = TLSystem.build(m).dofs.to_grid(m, perfect.mode)
     assert _mirror_norm(mode, 1.0) < 1e-6
@@ -467,7 +522,10 @@ def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None
     # (measured: 2492 at 2486.5): its first maximum is within 1 % of the bifurcation load,
     # the tolerance covering the linear interpolation of the crossing and the parabola fit
     assert ratio == pytest.approx(1.0, abs=0.01), ratio
-    assert buckled.limit_load_factor < 0.99 * limit_load(m, max_steps=60, steps_after_limit=2).limit_load_factor  # below the symmetric limit (2576)
+    assert (
+        buckled.limit_load_factor
+        < 0.99 * limit_load(m, max_steps=60, steps_after_limit=2).limit_load_factor
+    )  # below the symmetric limit (2576)
     # on the branch the displacement has an antisymmetric part: the path left the symmetric one
     u = TLSystem.build(m).dofs.to_grid(m, buckled.path[-1].u)
     # (measured: 0.333 on the branch, 4.6e-15 at the last fundamental point; the symmetric

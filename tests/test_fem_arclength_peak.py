@@ -9,7 +9,10 @@ from fem_reference.arclength import PathPoint, _parabolic_max
 
 
 def _path(lfs: list[float], arcs: list[float]) -> list[PathPoint]:
-    return [PathPoint(i, lf, 0.0, 1, 1, a, None, np.zeros((1, 3))) for i, (lf, a) in enumerate(zip(lfs, arcs))]
+    return [
+        PathPoint(i, lf, 0.0, 1, 1, a, None, np.zeros((1, 3)))
+        for i, (lf, a) in enumerate(zip(lfs, arcs))
+    ]
 
 
 def test_parabolic_peak_of_a_sampled_parabola() -> None:

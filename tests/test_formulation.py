@@ -95,14 +95,22 @@ def test_the_formulation_has_the_seven_sections_the_code_cites() -> None:
 
 def test_every_section_reference_resolves() -> None:
     known = sections(DOC.read_text(encoding="utf-8"))
-    bad = [f"{where}: §{ref}" for path in _sources() for where, line in _lines(path)
-           for ref in unresolved_references(line, known)]
+    bad = [
+        f"{where}: §{ref}"
+        for path in _sources()
+        for where, line in _lines(path)
+        for ref in unresolved_references(line, known)
+    ]
     assert not bad, "section references docs/formulation.md does not have:\n" + "\n".join(bad)
 
 
 def test_no_reference_points_at_the_external_file() -> None:
-    bad = [f"{where}: {line.strip()}" for path in _sources() for where, line in _lines(path)
-           if EXTERNAL.search(line)]
+    bad = [
+        f"{where}: {line.strip()}"
+        for path in _sources()
+        for where, line in _lines(path)
+        if EXTERNAL.search(line)
+    ]
     why = "references outside the repository (cite docs/formulation.md):\n"
     assert not bad, why + "\n".join(bad)
 

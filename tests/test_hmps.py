@@ -31,7 +31,12 @@ def irregular_model(rng: np.random.Generator) -> VoxelModel:
 def test_stencil_and_full_neighbourhood_constants() -> None:
     # 6 at l0, 12 at sqrt2 l0, 8 at sqrt3 l0, 6 at 2 l0 for r_e = 2.1 (docs/formulation.md §2)
     lengths = np.sqrt((stencil(2.1) ** 2).sum(1))
-    assert [int(np.sum(np.isclose(lengths, r))) for r in (1, np.sqrt(2), np.sqrt(3), 2)] == [6, 12, 8, 6]
+    assert [int(np.sum(np.isclose(lengths, r))) for r in (1, np.sqrt(2), np.sqrt(3), 2)] == [
+        6,
+        12,
+        8,
+        6,
+    ]
     lat = build_lattice(model_from_solid(np.ones((5, 5, 5), bool), L0))
     i = int(np.flatnonzero((lat.node == [2, 2, 2]).all(1))[0])  # a node with all 32 neighbours
     assert lat.bonded()[i].sum() == 32
@@ -103,7 +108,9 @@ def test_uniform_volume_switch() -> None:
     lat = build_lattice(cantilever(3, 1, 1), volume="uniform")
     np.testing.assert_array_equal(lat.volume, L0**3)
     lat = build_lattice(cantilever(3, 1, 1))
-    assert lat.volume.sum() == pytest.approx(5 * L0**3, rel=1e-14)  # nodal shares add up to the solid volume
+    assert lat.volume.sum() == pytest.approx(
+        5 * L0**3, rel=1e-14
+    )  # nodal shares add up to the solid volume
 
 
 # -- exact gradient, invariants ------------------------------------------------------------
@@ -111,7 +118,9 @@ def test_uniform_volume_switch() -> None:
 def test_force_is_the_gradient_of_the_energy(rng: np.random.Generator, E_art_ratio: float) -> None:
     m = irregular_model(rng)
     b = HMPSBackend(E_art_ratio=E_art_ratio)
-    u = rng.normal(size=m.node_shape + (3,)) * 2e-3 * L0 * m.active_nodes[..., None]  # strains ~ 1e-3
+    u = (
+        rng.normal(size=m.node_shape + (3,)) * 2e-3 * L0 * m.active_nodes[..., None]
+    )  # strains ~ 1e-3
     f = b.internal_force(m, u)
 
     def energy(uu: np.ndarray) -> float:
@@ -130,17 +139,32 @@ def test_force_is_the_gradient_of_the_energy(rng: np.random.Generator, E_art_rat
             up[a, bb, c, comp] += h
             um[a, bb, c, comp] -= h
             fd = -(energy(up) - energy(um)) / (2 * h)
-            assert abs(fd - f[a, bb, c, comp]) <= 1e-6 * fscale, (a, bb, c, comp, fd, f[a, bb, c, comp])
+            assert abs(fd - f[a, bb, c, comp]) <= 1e-6 * fscale, (
+                a,
+                bb,
+                c,
+                comp,
+                fd,
+                f[a, bb, c, comp],
+            )
 
 
 @pytest.mark.parametrize("E_art_ratio", [0.0, 0.1])
-def test_exact_tangent_is_the_derivative_of_the_force(rng: np.random.Generator, E_art_ratio: float) -> None:
+def test_exact_tangent_is_the_derivative_of_the_force(
+    rng: np.random.Generator, E_art_ratio: float
+) -> None:
     from numerics.stiffness import dofs_of
 
     m = irregular_model(rng)
     b = HMPSBackend(E_art_ratio=E_art_ratio)
     # strains ~ 5e-2: the geometric and the material nonlinearity both matter
-    u = rng.normal(size=m.node_shape + (3,)) * 5e-2 * L0 * m.active_nodes[..., None] * ~m.effective_fixed  # an admissible state
+    u = (
+        rng.normal(size=m.node_shape + (3,))
+        * 5e-2
+        * L0
+        * m.active_nodes[..., None]
+        * ~m.effective_fixed
+    )  # an admissible state
     dofs = dofs_of(m)
     entries = dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
     Kt = b.tangent_operator(m, u, entries)
@@ -151,7 +175,10 @@ def test_exact_tangent_is_the_derivative_of_the_force(rng: np.random.Generator, 
     # h |v| = 1e-6 l0; round-off ~ 1e-16 |f| / (h |K v|) ~ 1e-9: 1e-6 is the bound
     h = 1e-6
     vg = dofs.to_grid(m, v)
-    fd = -(dofs.from_grid(b.internal_force(m, u + h * vg)) - dofs.from_grid(b.internal_force(m, u - h * vg))) / (2 * h)
+    fd = -(
+        dofs.from_grid(b.internal_force(m, u + h * vg))
+        - dofs.from_grid(b.internal_force(m, u - h * vg))
+    ) / (2 * h)
     assert np.linalg.norm(Kv - fd) <= 1e-6 * np.linalg.norm(fd)
     # the Hessian of an energy is symmetric: exact products are, to round-off
     assert float(w @ Kv) == pytest.approx(float(v @ Kt(w)), rel=1e-12)
@@ -159,7 +186,9 @@ def test_exact_tangent_is_the_derivative_of_the_force(rng: np.random.Generator, 
 
 def test_internal_forces_conserve_linear_and_angular_momentum(rng: np.random.Generator) -> None:
     m = irregular_model(rng)
-    u = rng.normal(size=m.node_shape + (3,)) * 0.05 * L0 * m.active_nodes[..., None]  # large, 5 % strains
+    u = (
+        rng.normal(size=m.node_shape + (3,)) * 0.05 * L0 * m.active_nodes[..., None]
+    )  # large, 5 % strains
     f = HMPSBackend().internal_force(m, u)[m.active_nodes]
     x = (m.node_coordinates() + u)[m.active_nodes]
     scale = np.abs(f).sum()
@@ -183,7 +212,9 @@ def test_rigid_rotation_is_strain_free(rng: np.random.Generator) -> None:
     u = ((X - c) @ R.T + c - X) * m.active_nodes[..., None]
     b = HMPSBackend()
     F = b.deformation_gradient(m, u)[m.active_nodes]
-    np.testing.assert_allclose(np.einsum("nji,njk->nik", F, F), np.broadcast_to(np.eye(3), F.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        np.einsum("nji,njk->nik", F, F), np.broadcast_to(np.eye(3), F.shape), atol=1e-12
+    )
     e = b.energies(m, u)
     # energy scale of a unit strain: E l0^3 = 210 J per voxel; round-off leaves ~1e-28 J
     assert abs(e["U"]) <= 1e-20 and abs(e["U_art"]) <= 1e-20
@@ -271,7 +302,17 @@ def test_response_fields_and_element_energy() -> None:
     # Clapeyron: at linear equilibrium C = 2 (U + U_art), to the residual's accuracy
     assert r.compliance == pytest.approx(2 * (r.info["U"] + r.info["U_art"]), rel=1e-3)
     assert r.compliance == pytest.approx(float((m.loads * r.u).sum()), rel=1e-12)
-    for key in ("steps", "resets", "residual", "criterion", "U", "U_art", "wall_s", "particles", "bonds"):
+    for key in (
+        "steps",
+        "resets",
+        "residual",
+        "criterion",
+        "U",
+        "U_art",
+        "wall_s",
+        "particles",
+        "bonds",
+    ):
         assert key in r.info
 
 
@@ -332,8 +373,14 @@ def test_hard_cap_is_never_a_silent_success(caplog: pytest.LogCaptureFixture) ->
     # one CG product (a converged solve needs 3 force passes and ~8 products here)
     with caplog.at_level(logging.WARNING, logger="hmps"):
         r = HMPSBackend(max_steps=3).solve(m)
-    assert r.info["relaxation"] == "newton" and not r.converged and r.info["criterion"] == "max_steps"
-    assert r.info["krylov_iterations"] == 1 and r.info["fallback"] == "" and "stopped at max_steps = 3" in caplog.text
+    assert (
+        r.info["relaxation"] == "newton" and not r.converged and r.info["criterion"] == "max_steps"
+    )
+    assert (
+        r.info["krylov_iterations"] == 1
+        and r.info["fallback"] == ""
+        and "stopped at max_steps = 3" in caplog.text
+    )
     with caplog.at_level(logging.WARNING, logger="hmps"):
         r = HMPSBackend(HMPSParams.paper(max_steps=300, paper_change_tol=1e-12)).solve(m)
     assert not r.converged and r.info["steps"] == 300
@@ -354,10 +401,20 @@ def test_registry_and_config() -> None:
 
     b = get_backend("hmps", tol=1e-5)
     assert isinstance(b, HMPSBackend) and b.params.tol == 1e-5
-    cfg = load_text('[model]\nproblem = "cantilever"\n[solver.hmps]\npreset = "paper"\ncourant = 0.4\n')
+    cfg = load_text(
+        '[model]\nproblem = "cantilever"\n[solver.hmps]\npreset = "paper"\ncourant = 0.4\n'
+    )
     p = HMPSParams.from_config(cfg.solver.hmps)
-    assert p.relaxation == "kinetic" and p.nu_mps == 0.02 and p.courant == 0.4 and p.convergence == "paper"
-    assert HMPSParams.from_config(load_text('[model]\nproblem = "cantilever"\n').solver.hmps) == HMPSParams()
+    assert (
+        p.relaxation == "kinetic"
+        and p.nu_mps == 0.02
+        and p.courant == 0.4
+        and p.convergence == "paper"
+    )
+    assert (
+        HMPSParams.from_config(load_text('[model]\nproblem = "cantilever"\n').solver.hmps)
+        == HMPSParams()
+    )
 
 
 def test_viscosity_damps_and_keeps_the_equilibrium() -> None:

@@ -49,7 +49,9 @@ from optimize import runfolder
 from optimize import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO = load_demo().build_model()  # the built-in demo beam, 46 x 15 x 2: what `show` and `run` use without a config
+DEMO = (
+    load_demo().build_model()
+)  # the built-in demo beam, 46 x 15 x 2: what `show` and `run` use without a config
 
 
 # -- the harness -------------------------------------------------------------------------------
@@ -145,7 +147,13 @@ def npy_header(shape: tuple[int, ...], dtype: str = "|b1") -> bytes:
     """A ``.npy`` header (version 1.0) declaring ``shape`` of ``dtype``."""
     head = repr({"descr": dtype, "fortran_order": False, "shape": shape}).encode()
     pad = 64 - (10 + len(head) + 1) % 64
-    return b"\x93NUMPY\x01\x00" + (len(head) + pad + 1).to_bytes(2, "little") + head + b" " * pad + b"\n"
+    return (
+        b"\x93NUMPY\x01\x00"
+        + (len(head) + pad + 1).to_bytes(2, "little")
+        + head
+        + b" " * pad
+        + b"\n"
+    )
 
 
 def crafted_npz(path: Path, members: dict[str, bytes], compress: bool = True) -> Path:
@@ -192,16 +200,29 @@ def vtu_bomb(path: Path, expanded: int, declared: int | None = None) -> Path:
     header = np.array([1, d, d, len(comp)], dtype="<u8").tobytes()
     b64 = (base64.b64encode(header) + base64.b64encode(comp)).decode()
     path.write_text(
-        '<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64" '
-        'compressor="vtkZLibDataCompressor"><UnstructuredGrid><Piece NumberOfPoints="8" NumberOfCells="1"><Points>'
-        f'<DataArray type="Float64" NumberOfComponents="3" format="binary">{b64}</DataArray></Points>'
-        "</Piece></UnstructuredGrid></VTKFile>\n")
+        '<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
+        'byte_order="LittleEndian" header_type="UInt64" '
+        'compressor="vtkZLibDataCompressor"><UnstructuredGrid><Piece NumberOfPoints="8" '
+        'NumberOfCells="1"><Points>'
+        '<DataArray type="Float64" NumberOfComponents="3" '
+        f'format="binary">{b64}</DataArray></Points>'
+        "</Piece></UnstructuredGrid></VTKFile>\n"
+    )
     return path
 
 
-ASCII_CUBE = "solid c\n" + "".join(
-    f"facet normal 0 0 0\nouter loop\n{''.join(f'vertex {x} {y} {z}' + chr(10) for x, y, z in tri)}endloop\nendfacet\n"
-    for tri in [((0, 0, 0), (0.01, 0, 0), (0, 0.01, 0)), ((0, 0, 0), (0, 0.01, 0), (0, 0, 0.001))]) + "endsolid c\n"
+ASCII_CUBE = (
+    "solid c\n"
+    + "".join(
+        "facet normal 0 0 0\nouter "
+        f"loop\n{''.join(f'vertex {x} {y} {z}' + chr(10) for x, y, z in tri)}endloop\nendfacet\n"
+        for tri in [
+            ((0, 0, 0), (0.01, 0, 0), (0, 0.01, 0)),
+            ((0, 0, 0), (0, 0.01, 0), (0, 0, 0.001)),
+        ]
+    )
+    + "endsolid c\n"
+)
 
 
 CONFIGS: dict[str, Callable[[Path], str]] = {
@@ -212,14 +233,36 @@ CONFIGS: dict[str, Callable[[Path], str]] = {
     "folder": lambda c: ((c / "d.toml").mkdir(), "d.toml")[1],
     "huge": lambda c: (sparse(c / "h.toml", 2**21), "h.toml")[1],
     "binary": lambda c: ((c / "b.toml").write_bytes(b"\x00\xff\xfe" * 100), "b.toml")[1],
-    "deep-array": lambda c: ((c / "n.toml").write_text("a = " + "[" * 100000 + "]" * 100000 + "\n"), "n.toml")[1],
-    "deep-inline-table": lambda c: ((c / "t.toml").write_text("a = " + "{b = " * 3000 + "1" + "}" * 3000 + "\n"), "t.toml")[1],
-    "l0-301-digits": lambda c: ((c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nl0 = ' + "9" * 301 + "\n"), "c.toml")[1],
-    "l0-1e308": lambda c: ((c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nl0 = 1e308\n'), "c.toml")[1],
-    "integer-of-5000-digits": lambda c: ((c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nscale = ' + "1" * 5000 + "\n"), "c.toml")[1],
-    "box-domain-stl-is-a-device": lambda c: (os.symlink("/dev/zero", c / "z.stl"),
-                                            (c / "box.toml").write_text('[model]\nproblem = "box"\ndomain = "z.stl"\n[[model.support]]\nface = "-x"\n'
-                                                                        '[[model.load]]\nface = "+x"\nforce = [0, -1, 0]\n'), "box.toml")[2],
+    "deep-array": lambda c: (
+        (c / "n.toml").write_text("a = " + "[" * 100000 + "]" * 100000 + "\n"),
+        "n.toml",
+    )[1],
+    "deep-inline-table": lambda c: (
+        (c / "t.toml").write_text("a = " + "{b = " * 3000 + "1" + "}" * 3000 + "\n"),
+        "t.toml",
+    )[1],
+    "l0-301-digits": lambda c: (
+        (c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nl0 = ' + "9" * 301 + "\n"),
+        "c.toml",
+    )[1],
+    "l0-1e308": lambda c: (
+        (c / "c.toml").write_text('[model]\nproblem = "clamped_beam"\nl0 = 1e308\n'),
+        "c.toml",
+    )[1],
+    "integer-of-5000-digits": lambda c: (
+        (c / "c.toml").write_text(
+            '[model]\nproblem = "clamped_beam"\nscale = ' + "1" * 5000 + "\n"
+        ),
+        "c.toml",
+    )[1],
+    "box-domain-stl-is-a-device": lambda c: (
+        os.symlink("/dev/zero", c / "z.stl"),
+        (c / "box.toml").write_text(
+            '[model]\nproblem = "box"\ndomain = "z.stl"\n[[model.support]]\nface = "-x"\n'
+            '[[model.load]]\nface = "+x"\nforce = [0, -1, 0]\n'
+        ),
+        "box.toml",
+    )[2],
 }
 
 
@@ -232,7 +275,10 @@ def test_a_hostile_configuration_is_refused_in_one_line(case: Path, name: str) -
 
 DESIGNS: dict[str, tuple[Callable[[Path], Path], str]] = {
     "npy-as-npz": (lambda c: npy(c / "d.npz", DEMO.solid), "a single numpy array"),
-    "structured-solid": (lambda c: design(c / "d.npz", np.zeros(DEMO.shape, dtype=[("a", "<i4"), ("b", "<f8")])), "structured dtype"),
+    "structured-solid": (
+        lambda c: design(c / "d.npz", np.zeros(DEMO.shape, dtype=[("a", "<i4"), ("b", "<f8")])),
+        "structured dtype",
+    ),
     "l0-vector": (lambda c: design(c / "d.npz", DEMO.solid, l0=np.array([1e-3, 2e-3])), "'l0'"),
     "l0-nan": (lambda c: design(c / "d.npz", DEMO.solid, l0=np.nan), "'l0'"),
     "solid-nan": (lambda c: design(c / "d.npz", np.full(DEMO.shape, np.nan)), "NaN"),
@@ -241,23 +287,86 @@ DESIGNS: dict[str, tuple[Callable[[Path], Path], str]] = {
     "solid-0.3": (lambda c: design(c / "d.npz", np.full(DEMO.shape, 0.3)), "holds 0.3"),
     "solid-strings": (lambda c: design(c / "d.npz", np.full(DEMO.shape, "x")), "'solid'"),
     "solid-2d": (lambda c: design(c / "d.npz", DEMO.solid[:, :, 0]), "dimensions"),
-    "header-1e11-bytes": (lambda c: crafted_npz(c / "d.npz", {"solid.npy": npy_header((100000, 1000, 1000)) + bytes(16), "l0.npy": l0_member(),
-                                                               "meta.npy": meta_member()}), "'solid'"),
-    "bomb-behind-a-small-header": (lambda c: crafted_npz(c / "d.npz", {"solid.npy": npy_header(DEMO.shape) + bytes(50_000_000), "l0.npy": l0_member(),
-                                                                        "meta.npy": meta_member()}), "damaged"),
-    "deep-meta": (lambda c: design(c / "d.npz", DEMO.solid, meta="[" * 100000 + "]" * 100000), "nests deeper"),
-    "meta-not-json": (lambda c: design(c / "d.npz", DEMO.solid, meta="{not json"), "not valid JSON"),
-    "object-member": (lambda c: crafted_npz(c / "d.npz", {"solid.npy": npy_header(DEMO.shape, "|O") + bytes(8), "l0.npy": l0_member(), "meta.npy": meta_member()}),
-                      "object dtype"),
-    "truncated": (lambda c: (c / "d.npz").write_bytes(design(c / "full.npz", DEMO.solid).read_bytes()[:300]) and c / "d.npz", "d.npz"),
-    "garbage": (lambda c: ((c / "d.npz").write_bytes(os.urandom(4096)), c / "d.npz")[1], "not a zip archive"),
-    "link-to-dev-zero": (lambda c: (os.symlink("/dev/zero", c / "d.npz"), c / "d.npz")[1], "a device"),
+    "header-1e11-bytes": (
+        lambda c: crafted_npz(
+            c / "d.npz",
+            {
+                "solid.npy": npy_header((100000, 1000, 1000)) + bytes(16),
+                "l0.npy": l0_member(),
+                "meta.npy": meta_member(),
+            },
+        ),
+        "'solid'",
+    ),
+    "bomb-behind-a-small-header": (
+        lambda c: crafted_npz(
+            c / "d.npz",
+            {
+                "solid.npy": npy_header(DEMO.shape) + bytes(50_000_000),
+                "l0.npy": l0_member(),
+                "meta.npy": meta_member(),
+            },
+        ),
+        "damaged",
+    ),
+    "deep-meta": (
+        lambda c: design(c / "d.npz", DEMO.solid, meta="[" * 100000 + "]" * 100000),
+        "nests deeper",
+    ),
+    "meta-not-json": (
+        lambda c: design(c / "d.npz", DEMO.solid, meta="{not json"),
+        "not valid JSON",
+    ),
+    "object-member": (
+        lambda c: crafted_npz(
+            c / "d.npz",
+            {
+                "solid.npy": npy_header(DEMO.shape, "|O") + bytes(8),
+                "l0.npy": l0_member(),
+                "meta.npy": meta_member(),
+            },
+        ),
+        "object dtype",
+    ),
+    "truncated": (
+        lambda c: (
+            (c / "d.npz").write_bytes(design(c / "full.npz", DEMO.solid).read_bytes()[:300])
+            and c / "d.npz"
+        ),
+        "d.npz",
+    ),
+    "garbage": (
+        lambda c: ((c / "d.npz").write_bytes(os.urandom(4096)), c / "d.npz")[1],
+        "not a zip archive",
+    ),
+    "link-to-dev-zero": (
+        lambda c: (os.symlink("/dev/zero", c / "d.npz"), c / "d.npz")[1],
+        "a device",
+    ),
     "solid-all-false": (lambda c: design(c / "d.npz", np.zeros(DEMO.shape, dtype=bool)), "d.npz"),
-    "kind-7": (lambda c: npz(c / "d.npz", solid=DEMO.solid, kind=np.full(DEMO.shape, 7, dtype=np.int8), l0=1e-3, meta=np.array("{}")), "kind"),
+    "kind-7": (
+        lambda c: npz(
+            c / "d.npz",
+            solid=DEMO.solid,
+            kind=np.full(DEMO.shape, 7, dtype=np.int8),
+            l0=1e-3,
+            meta=np.array("{}"),
+        ),
+        "kind",
+    ),
     "bzip2-member": (lambda c: bz2_npz(c / "d.npz"), "method 12"),
-    "meta-load-factor-1e400": (lambda c: design(c / "d.npz", DEMO.solid, meta='{"load_factor": 1e400}'), "not finite"),
-    "meta-load-factor-400-digits": (lambda c: design(c / "d.npz", DEMO.solid, meta='{"load_factor": ' + "9" * 400 + "}"), "beyond"),
-    "meta-unterminated-escapes": (lambda c: design(c / "d.npz", DEMO.solid, meta='"' + '\\"' * 20000), "not valid JSON"),
+    "meta-load-factor-1e400": (
+        lambda c: design(c / "d.npz", DEMO.solid, meta='{"load_factor": 1e400}'),
+        "not finite",
+    ),
+    "meta-load-factor-400-digits": (
+        lambda c: design(c / "d.npz", DEMO.solid, meta='{"load_factor": ' + "9" * 400 + "}"),
+        "beyond",
+    ),
+    "meta-unterminated-escapes": (
+        lambda c: design(c / "d.npz", DEMO.solid, meta='"' + '\\"' * 20000),
+        "not valid JSON",
+    ),
 }
 
 
@@ -277,22 +386,63 @@ def bz2_npz(path: Path) -> Path:
 def test_a_hostile_design_is_refused_in_one_line(case: Path, name: str) -> None:
     build, word = DESIGNS[name]
     path = build(case)
-    for argv in (["show", "--design", str(path)], ["analyze", "--design", str(path)], ["run", "--from", str(path), "-o", "out"], ["certify", str(path)]):
+    for argv in (
+        ["show", "--design", str(path)],
+        ["analyze", "--design", str(path)],
+        ["run", "--from", str(path), "-o", "out"],
+        ["certify", str(path)],
+    ):
         refused(case, argv, str(path), word)
 
 
 STARTS: dict[str, tuple[Callable[[Path], Path], str]] = {
-    "vtu-cells-past-points": (lambda c: demo_vtu(c / "s.vtu", lambda m: m.cells[0].data.__setitem__((0, 0), 10**6)), "outside its"),
-    "vtu-point-at-inf": (lambda c: demo_vtu(c / "s.vtu", lambda m: m.points.__setitem__((0, 0), np.inf)), "non-finite"),
-    "vtu-not-xml": (lambda c: ((c / "s.vtu").write_text("<VTKFile type='UnstructuredGrid'>\x00\x01 garbage"), c / "s.vtu")[1], "s.vtu"),
-    "vtu-truncated": (lambda c: ((c / "s.vtu").write_bytes(demo_vtu(c / "full.vtu").read_bytes()[:2000]), c / "s.vtu")[1], "s.vtu"),
+    "vtu-cells-past-points": (
+        lambda c: demo_vtu(c / "s.vtu", lambda m: m.cells[0].data.__setitem__((0, 0), 10**6)),
+        "outside its",
+    ),
+    "vtu-point-at-inf": (
+        lambda c: demo_vtu(c / "s.vtu", lambda m: m.points.__setitem__((0, 0), np.inf)),
+        "non-finite",
+    ),
+    "vtu-not-xml": (
+        lambda c: (
+            (c / "s.vtu").write_text("<VTKFile type='UnstructuredGrid'>\x00\x01 garbage"),
+            c / "s.vtu",
+        )[1],
+        "s.vtu",
+    ),
+    "vtu-truncated": (
+        lambda c: (
+            (c / "s.vtu").write_bytes(demo_vtu(c / "full.vtu").read_bytes()[:2000]),
+            c / "s.vtu",
+        )[1],
+        "s.vtu",
+    ),
     "vtu-bomb": (lambda c: vtu_bomb(c / "s.vtu", 100_000_000), "expand to"),
-    "vtu-block-that-lies": (lambda c: vtu_bomb(c / "s.vtu", 100_000_000, declared=24), "does not expand to the 24 bytes"),
+    "vtu-block-that-lies": (
+        lambda c: vtu_bomb(c / "s.vtu", 100_000_000, declared=24),
+        "does not expand to the 24 bytes",
+    ),
     "vtu-sparse-4-GiB": (lambda c: sparse_vtu(c / "s.vtu", 4 * 2**30), "larger than any"),
-    "vtu-link-to-dev-zero": (lambda c: (os.symlink("/dev/zero", c / "s.vtu"), c / "s.vtu")[1], "a device"),
-    "stl-coordinates-1e200": (lambda c: ((c / "s.stl").write_text(ASCII_CUBE.replace("0.01", "1e200")), c / "s.stl")[1], "s.stl"),
-    "stl-garbage": (lambda c: ((c / "s.stl").write_bytes(os.urandom(3000)), c / "s.stl")[1], "s.stl"),
-    "stl-claims-1e9-triangles": (lambda c: ((c / "s.stl").write_bytes(b"x" * 80 + (10**9).to_bytes(4, "little") + bytes(100)), c / "s.stl")[1], "s.stl"),
+    "vtu-link-to-dev-zero": (
+        lambda c: (os.symlink("/dev/zero", c / "s.vtu"), c / "s.vtu")[1],
+        "a device",
+    ),
+    "stl-coordinates-1e200": (
+        lambda c: ((c / "s.stl").write_text(ASCII_CUBE.replace("0.01", "1e200")), c / "s.stl")[1],
+        "s.stl",
+    ),
+    "stl-garbage": (
+        lambda c: ((c / "s.stl").write_bytes(os.urandom(3000)), c / "s.stl")[1],
+        "s.stl",
+    ),
+    "stl-claims-1e9-triangles": (
+        lambda c: (
+            (c / "s.stl").write_bytes(b"x" * 80 + (10**9).to_bytes(4, "little") + bytes(100)),
+            c / "s.stl",
+        )[1],
+        "s.stl",
+    ),
     "stl-fifo": (lambda c: (os.mkfifo(c / "s.stl"), c / "s.stl")[1], "a FIFO"),
 }
 
@@ -311,20 +461,30 @@ def test_an_ascii_stl_reads_without_a_warning(case: Path, capsys: pytest.Capture
 
     (case / "c.stl").write_text(ASCII_CUBE)
     tri = read_stl(case / "c.stl")
-    assert tri.shape == (2, 3, 3) and tri.max() == pytest.approx(0.01)  # the file's own coordinates, back exactly
+    assert tri.shape == (2, 3, 3) and tri.max() == pytest.approx(
+        0.01
+    )  # the file's own coordinates, back exactly
     assert capsys.readouterr() == ("", "")
 
 
 # -- size guards ---------------------------------------------------------------------------------
 def test_a_sweep_of_a_million_points_is_refused_from_its_list_lengths(case: Path) -> None:
-    (case / "s.toml").write_text('[base.model]\nproblem = "clamped_beam"\n[grid]\n"solver.load_factor" = [' + ", ".join(str(i + 1) for i in range(1000))
-                                 + ']\n"optimizer.volume_ratio" = [' + ", ".join(f"0.{i:03d}1" for i in range(1000)) + "]\n")
+    (case / "s.toml").write_text(
+        '[base.model]\nproblem = "clamped_beam"\n[grid]\n"solver.load_factor" = ['
+        + ", ".join(str(i + 1) for i in range(1000))
+        + ']\n"optimizer.volume_ratio" = ['
+        + ", ".join(f"0.{i:03d}1" for i in range(1000))
+        + "]\n"
+    )
     for argv in (["show", "s.toml"], ["sweep", "s.toml", "-o", "out"]):
         refused(case, argv, "1000000 points (1000 x 1000)", f"the {sw.MAX_POINTS}")
 
 
 def test_a_sweep_point_too_large_for_the_machine_is_refused_before_any_runs(case: Path) -> None:
-    (case / "s.toml").write_text('[base.model]\nproblem = "clamped_beam"\n[[point]]\n"model.scale" = 0.1\n[[point]]\n"model.scale" = 2000.0\n')
+    (case / "s.toml").write_text(
+        '[base.model]\nproblem = "clamped_beam"\n[[point]]\n"model.scale" = '
+        '0.1\n[[point]]\n"model.scale" = 2000.0\n'
+    )
     refused(case, ["sweep", "s.toml", "-o", "out"], "1 of its 2 points will not fit", "scale=2000")
     assert not (case / "out" / "points").exists()  # nothing ran, not even the small point
 
@@ -337,27 +497,47 @@ def test_export_of_a_model_too_large_is_refused(case: Path) -> None:
 def test_a_sweep_base_that_is_a_device_is_refused(case: Path) -> None:
     (case / "s.toml").write_text('base = "/dev/zero"\n[[point]]\n"model.scale" = 0.1\n')
     refused(case, ["sweep", "s.toml", "-o", "out"], "/dev/zero", "a device")
-    os.symlink("/dev/zero", case / "z.npz")  # a point's start: refused when the sweep is read, not in a worker later
-    (case / "s.toml").write_text('[base.model]\nproblem = "clamped_beam"\n[[point]]\n"model.scale" = 0.1\n"optimizer.initial" = "z.npz"\n')
+    os.symlink(
+        "/dev/zero", case / "z.npz"
+    )  # a point's start: refused when the sweep is read, not in a worker later
+    (case / "s.toml").write_text(
+        '[base.model]\nproblem = "clamped_beam"\n[[point]]\n"model.scale" = '
+        '0.1\n"optimizer.initial" = "z.npz"\n'
+    )
     refused(case, ["sweep", "s.toml", "-o", "out"], "point #1", "z.npz", "a device")
 
 
 def test_a_failed_record_that_is_a_list_reads_as_a_failure(case: Path) -> None:
-    sweep = sw.parse_sweep({"base": {"model": {"problem": "clamped_beam", "scale": 0.1}}, "point": [{"solver.load_factor": 2.0}]}, str(case / "s.toml"))
+    sweep = sw.parse_sweep(
+        {
+            "base": {"model": {"problem": "clamped_beam", "scale": 0.1}},
+            "point": [{"solver.load_factor": 2.0}],
+        },
+        str(case / "s.toml"),
+    )
     p = sweep.points[0]
     (case / "points" / p.name).mkdir(parents=True)
     (case / "points" / p.name / sw.FAILED).write_text("[1, 2]")
     row = sw.point_row(sweep, p, case)
-    assert row["status"] == "failed" and "unreadable failure record" in row["error"] and "not an object" in row["error"]
+    assert (
+        row["status"] == "failed"
+        and "unreadable failure record" in row["error"]
+        and "not an object" in row["error"]
+    )
 
 
-# -- checkpoints, history, --force ------------------------------------------------------------------
+# -- checkpoints, history, --force
+# ------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A finished run folder of the cantilever example (fem-linear, 1 CA step: ~5 s)."""
     folder = tmp_path_factory.mktemp("run") / "run"
-    rc, out, err = cli(["run", str(ROOT / "examples" / "cantilever.toml"), "-o", str(folder), "--steps", "1"], ROOT)
-    assert rc in (0, 1) and (folder / runfolder.PREVIOUS).exists(), err  # 1: no design at the target within 1 step; the run is finished all the same
+    rc, out, err = cli(
+        ["run", str(ROOT / "examples" / "cantilever.toml"), "-o", str(folder), "--steps", "1"], ROOT
+    )
+    assert rc in (0, 1) and (folder / runfolder.PREVIOUS).exists(), (
+        err
+    )  # 1: no design at the target within 1 step; the run is finished all the same
     return folder
 
 
@@ -374,18 +554,26 @@ STATES: dict[str, Callable[[dict[str, Any]], None]] = {
     "step-a-string": lambda s: s.__setitem__("step", "12"),
     "history-rows-impossible": lambda s: s.__setitem__("history_rows", s["step"] - 1),
     "targets-not-a-list": lambda s: s.__setitem__("targets", {"a": 1}),
-    "target-file-outside": lambda s: s["targets"].append({"step": 0, "hash": "x", "compliance": 1.0, "converged": True, "file": "../../victim.txt"}),
+    "target-file-outside": lambda s: s["targets"].append(
+        {"step": 0, "hash": "x", "compliance": 1.0, "converged": True, "file": "../../victim.txt"}
+    ),
     "pvd-entry-outside": lambda s: s.__setitem__("pvd", [[0, "../victim.txt"]]),
     "times-not-numbers": lambda s: s.__setitem__("times", {"analysis": "slow"}),
     "times-empty": lambda s: s.__setitem__("times", {}),
     "no-best": lambda s: s.pop("best"),
-    "target-without-converged": lambda s: [t.pop("converged") for t in s["targets"]] or s["targets"].append(
-        {"step": 0, "hash": "x", "compliance": 1.0, "file": "designs/step_0000.npz"}),
+    "target-without-converged": lambda s: (
+        [t.pop("converged") for t in s["targets"]]
+        or s["targets"].append(
+            {"step": 0, "hash": "x", "compliance": 1.0, "file": "designs/step_0000.npz"}
+        )
+    ),
 }
 
 
 @pytest.mark.parametrize("name", STATES)
-def test_a_crafted_checkpoint_falls_back_to_the_previous_one(case: Path, finished_run: Path, name: str) -> None:
+def test_a_crafted_checkpoint_falls_back_to_the_previous_one(
+    case: Path, finished_run: Path, name: str
+) -> None:
     """A checkpoint with a valid checksum but a wrong state is passed over for the previous
     generation, as damage is; with both crafted, resume refuses in one line, and no history
     row is dropped or rewritten."""
@@ -395,9 +583,15 @@ def test_a_crafted_checkpoint_falls_back_to_the_previous_one(case: Path, finishe
     accounted = runfolder._read_checkpoint(run / runfolder.PREVIOUS)[0]["history_rows"]
     _craft(run, runfolder.CHECKPOINT, STATES[name])
     rc, out, err = cli(["resume", "run"], case)
-    assert rc in (0, 1) and "resuming from checkpoint.prev.npz" in err and "Traceback" not in err, err
-    # the previous checkpoint is one step back: the header and the rows it accounts for are kept byte for byte
-    assert history.decode().splitlines()[: accounted + 1] == (run / "history.csv").read_text().splitlines()[: accounted + 1]
+    assert rc in (0, 1) and "resuming from checkpoint.prev.npz" in err and "Traceback" not in err, (
+        err
+    )
+    # the previous checkpoint is one step back: the header and the rows it accounts for are kept
+    # byte for byte
+    assert (
+        history.decode().splitlines()[: accounted + 1]
+        == (run / "history.csv").read_text().splitlines()[: accounted + 1]
+    )
     shutil.rmtree(run)
     shutil.copytree(finished_run, run)
     _craft(run, runfolder.CHECKPOINT, STATES[name])
@@ -406,11 +600,15 @@ def test_a_crafted_checkpoint_falls_back_to_the_previous_one(case: Path, finishe
     assert (run / "history.csv").read_bytes() == history
 
 
-def test_a_history_with_foreign_columns_is_refused_and_leaves_no_temporary(case: Path, finished_run: Path) -> None:
+def test_a_history_with_foreign_columns_is_refused_and_leaves_no_temporary(
+    case: Path, finished_run: Path
+) -> None:
     run = case / "run"
     shutil.copytree(finished_run, run)
     text = (run / "history.csv").read_text().splitlines()
-    (run / "history.csv").write_text("\n".join([text[0] + ",evil"] + [t + ",1" for t in text[1:]]) + "\n")
+    (run / "history.csv").write_text(
+        "\n".join([text[0] + ",evil"] + [t + ",1" for t in text[1:]]) + "\n"
+    )
     _craft(run, runfolder.CHECKPOINT, lambda s: s.update(finished=False))  # a resume that goes on
     refused(case, ["resume", "run"], "history.csv", "'evil'")
     assert not list(run.glob("*.tmp"))
@@ -421,8 +619,17 @@ def test_force_empties_only_a_run_or_sweep_folder(case: Path, finished_run: Path
     (thesis / "figures").mkdir(parents=True)
     (thesis / "thesis.pdf").write_bytes(b"%PDF years of work")
     (thesis / "figures" / "a.png").write_bytes(b"png")
-    line = refused(case, ["run", "-o", "thesis", "--force", "--steps", "0"], "not a run folder or a sweep folder", "thesis.pdf")
-    assert "figures" in line and (thesis / "thesis.pdf").read_bytes() == b"%PDF years of work" and (thesis / "figures" / "a.png").exists()
+    line = refused(
+        case,
+        ["run", "-o", "thesis", "--force", "--steps", "0"],
+        "not a run folder or a sweep folder",
+        "thesis.pdf",
+    )
+    assert (
+        "figures" in line
+        and (thesis / "thesis.pdf").read_bytes() == b"%PDF years of work"
+        and (thesis / "figures" / "a.png").exists()
+    )
     # a run folder with a file the run did not write: refused too, naming it
     run = case / "run"
     shutil.copytree(finished_run, run)
@@ -434,7 +641,11 @@ def test_force_empties_only_a_run_or_sweep_folder(case: Path, finished_run: Path
     (run / "notes.txt").unlink()
     (run / "designs" / "keep.npz").unlink()
     runfolder.prepare(run, force=True)
-    assert sorted(p.name for p in run.iterdir() if p.name != runfolder.LOCK) == ["designs", "fields", "snapshots"]  # the lock is spared
+    assert sorted(p.name for p in run.iterdir() if p.name != runfolder.LOCK) == [
+        "designs",
+        "fields",
+        "snapshots",
+    ]  # the lock is spared
     sweep = case / "sweep"
     (sweep / "points" / "a-1234").mkdir(parents=True)
     (sweep / "summary.csv").write_text("point\n")
@@ -443,7 +654,9 @@ def test_force_empties_only_a_run_or_sweep_folder(case: Path, finished_run: Path
     assert sorted(p.name for p in sweep.iterdir()) == ["designs", "fields", "snapshots"]
 
 
-def test_links_in_a_run_or_sweep_folder_are_never_written_through(case: Path, finished_run: Path) -> None:
+def test_links_in_a_run_or_sweep_folder_are_never_written_through(
+    case: Path, finished_run: Path
+) -> None:
     """A run folder's lock, history or sub-folders, or a sweep's points, that are links to
     elsewhere are refused: a run would write through them, outside its folder."""
     (case / "t1").mkdir()
@@ -461,9 +674,16 @@ def test_links_in_a_run_or_sweep_folder_are_never_written_through(case: Path, fi
     refused(case, ["resume", "run"], "history.csv.tmp is a link")
     (run / "history.csv.tmp").unlink()
     run_text = (run / "history.csv").read_text()
-    runfolder.truncate_history(run / "history.csv", 3)  # the rewrite writes a fresh temporary file, whatever lies beside it
-    assert (run / "history.csv").read_text().splitlines() == run_text.splitlines()[:4] and not (run / "history.csv").is_symlink()
-    (case / "s.toml").write_text('[base.model]\nproblem = "clamped_beam"\nscale = 0.1\n[[point]]\n"solver.load_factor" = 1.0\n')
+    runfolder.truncate_history(
+        run / "history.csv", 3
+    )  # the rewrite writes a fresh temporary file, whatever lies beside it
+    assert (run / "history.csv").read_text().splitlines() == run_text.splitlines()[:4] and not (
+        run / "history.csv"
+    ).is_symlink()
+    (case / "s.toml").write_text(
+        '[base.model]\nproblem = "clamped_beam"\nscale = 0.1\n[[point]]\n"solver.load_factor" = '
+        "1.0\n"
+    )
     name = sw.load_sweep(case / "s.toml").points[0].name
     (case / "sw" / "points").mkdir(parents=True)
     os.symlink(case.parent / "victim", case / "sw" / "points" / name)
@@ -478,7 +698,9 @@ def test_force_on_a_sweep_folder_checks_each_point(case: Path, finished_run: Pat
     refused(case, ["run", "-o", "sweep", "--force", "--steps", "0"], "points/thesis")
     assert (sweep / "points" / "thesis" / "thesis.pdf").exists()
     shutil.rmtree(sweep / "points" / "thesis")
-    shutil.copytree(finished_run, sweep / "points" / "p-1")  # a point's run folder, as a sweep leaves it (with its lock)
+    shutil.copytree(
+        finished_run, sweep / "points" / "p-1"
+    )  # a point's run folder, as a sweep leaves it (with its lock)
     before = len(list(case.parent.rglob("*")))
     runfolder.check_output(sweep, force=True)  # accepted: nothing foreign
     assert len(list(case.parent.rglob("*"))) == before
@@ -505,9 +727,34 @@ def test_output_that_is_a_file_is_refused(case: Path) -> None:
 # -- reports ------------------------------------------------------------------------------------
 def _results(folder: Path, figures: list[str], studies: Any = None) -> Path:  # noqa: ANN401
     folder.mkdir(parents=True, exist_ok=True)
-    payload = {"scale": "smoke", "date": "2026-12-23", "studies": studies if studies is not None else [
-        {"name": "cantilever", "scale": "smoke", "date": "2026-12-23", "seconds": 1.0, "figures": figures, "data": {}, "text": [],
-         "checks": [{"study": "cantilever", "quantity": "tip", "ours": 1.0, "reference": 1.0, "tolerance": 0.01, "kind": "rel", "why": "closed form"}]}]}
+    payload = {
+        "scale": "smoke",
+        "date": "2026-12-23",
+        "studies": studies
+        if studies is not None
+        else [
+            {
+                "name": "cantilever",
+                "scale": "smoke",
+                "date": "2026-12-23",
+                "seconds": 1.0,
+                "figures": figures,
+                "data": {},
+                "text": [],
+                "checks": [
+                    {
+                        "study": "cantilever",
+                        "quantity": "tip",
+                        "ours": 1.0,
+                        "reference": 1.0,
+                        "tolerance": 0.01,
+                        "kind": "rel",
+                        "why": "closed form",
+                    }
+                ],
+            }
+        ],
+    }
     (folder / "results.json").write_text(json.dumps(payload))
     return folder
 
@@ -515,13 +762,21 @@ def _results(folder: Path, figures: list[str], studies: Any = None) -> Path:  # 
 def test_a_merge_never_writes_outside_its_folder(case: Path) -> None:
     src = _results(case / "src", ["../../victim.txt"])
     (case / "victim.txt").write_text("the attacker's")
-    refused(case, ["--merge", "src", "-o", "out"], "../../victim.txt", "not a file name in the report's folder", entry="hmps-validate")
+    refused(
+        case,
+        ["--merge", "src", "-o", "out"],
+        "../../victim.txt",
+        "not a file name in the report's folder",
+        entry="hmps-validate",
+    )
     assert (case.parent / "victim.txt").read_text() == "keep me\n"
     # a figure that is a link to a file outside the source folder is not copied either
     shutil.rmtree(src)
     _results(src, ["fig.png"])
     os.symlink(case.parent / "victim" / "figures" / "fig1.png", src / "fig.png")
-    refused(case, ["--merge", "src", "-o", "out"], "fig.png", "not a file in", entry="hmps-validate")
+    refused(
+        case, ["--merge", "src", "-o", "out"], "fig.png", "not a file in", entry="hmps-validate"
+    )
     assert not (case / "out" / "fig.png").exists()
 
 
@@ -534,16 +789,42 @@ def test_a_nested_or_malformed_results_file_is_refused(case: Path) -> None:
     refused(case, ["cantilever", "--keep", "-o", "out"], "nests deeper", entry="hmps-validate")
     _results(case / "bad", [], studies=[{"name": "x", "checks": [{"ours": "1"}]}])
     refused(case, ["--merge", "bad", "-o", "out2"], "a check", entry="hmps-validate")
-    check = {"study": "x", "quantity": "q", "ours": 1.0, "reference": 1.0, "tolerance": 0.1, "kind": "rel", "why": "w"}
-    for name, study, word in (("no-ours", {"name": "x", "checks": [{k: v for k, v in check.items() if k != "ours"}]}, "a check"),
-                              ("seconds-null", {"name": "x", "seconds": None, "checks": []}, "'seconds'"),
-                              ("tolerance-null", {"name": "x", "checks": [check | {"tolerance": None}]}, "a check")):
+    check = {
+        "study": "x",
+        "quantity": "q",
+        "ours": 1.0,
+        "reference": 1.0,
+        "tolerance": 0.1,
+        "kind": "rel",
+        "why": "w",
+    }
+    for name, study, word in (
+        (
+            "no-ours",
+            {"name": "x", "checks": [{k: v for k, v in check.items() if k != "ours"}]},
+            "a check",
+        ),
+        ("seconds-null", {"name": "x", "seconds": None, "checks": []}, "'seconds'"),
+        ("tolerance-null", {"name": "x", "checks": [check | {"tolerance": None}]}, "a check"),
+    ):
         _results(case / name, [], studies=[study])
-        refused(case, ["--merge", name, "-o", "out2"], f"{name}/results.json", word, entry="hmps-validate")
+        refused(
+            case,
+            ["--merge", name, "-o", "out2"],
+            f"{name}/results.json",
+            word,
+            entry="hmps-validate",
+        )
     (case / "scale-list").mkdir()
     (case / "scale-list" / "results.json").write_text('{"scale": ["a"], "studies": []}')
     refused(case, ["--merge", "scale-list", "-o", "out2"], "'scale'", entry="hmps-validate")
-    refused(case, ["--merge", "bad", "-o", "out"], "out/results.json", "nests deeper", entry="hmps-validate")  # the report merged into is read as warily
+    refused(
+        case,
+        ["--merge", "bad", "-o", "out"],
+        "out/results.json",
+        "nests deeper",
+        entry="hmps-validate",
+    )  # the report merged into is read as warily
 
 
 # -- under a memory cap ---------------------------------------------------------------------------
@@ -559,14 +840,25 @@ def _capped(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
     def limit() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (CAP, CAP))
 
-    return subprocess.run([sys.executable, "-m", "optimize.cli", *argv], cwd=cwd, capture_output=True, text=True, timeout=300, preexec_fn=limit,
-                          env=os.environ | {"PYTHONPATH": str(ROOT)})
+    return subprocess.run(
+        [sys.executable, "-m", "optimize.cli", *argv],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit,
+        env=os.environ | {"PYTHONPATH": str(ROOT)},
+    )
 
 
 @pytest.mark.parametrize("name", ["header-1e11-bytes", "bomb-behind-a-small-header"])
 def test_size_cases_are_refused_under_a_memory_cap(case: Path, name: str) -> None:
     path = DESIGNS[name][0](case)
-    for argv in (["show", "--design", str(path)], ["show", "/dev/zero"], ["run", "--from", str(vtu_bomb(case / "b.vtu", 100_000_000)), "-o", "out"]):
+    for argv in (
+        ["show", "--design", str(path)],
+        ["show", "/dev/zero"],
+        ["run", "--from", str(vtu_bomb(case / "b.vtu", 100_000_000)), "-o", "out"],
+    ):
         p = _capped(argv, case)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), p.stderr
@@ -586,9 +878,26 @@ def _readers(tmp: Path, finished: Path) -> dict[str, tuple[bytes, Callable[[Path
     v = demo_vtu(tmp / "v.vtu")
     s = io.write_stl(tmp / "s.stl", DEMO)
     r = _results(tmp / "r", ["f.png"]) / "results.json"
-    cert = {"design": "x", "load_factor": 1.0, "max_ratio": 2.0, "hmps_judgement": "", "hmps_stable": True, "hmps_failure_factor": None, "hmps_snap_factor": None,
-            "hmps_snap_bracket": None, "imperfection": 1e-3, "fem_bifurcation_factor": None, "fem_limit_factor": None, "fem_linear_compliance_J": 1.0,
-            "hmps_compliance_J": 1.0, "margin_hmps": 2.0, "margin_fem": 2.0, "margin": 2.0, "carries": True, "verdict": "ok"}
+    cert = {
+        "design": "x",
+        "load_factor": 1.0,
+        "max_ratio": 2.0,
+        "hmps_judgement": "",
+        "hmps_stable": True,
+        "hmps_failure_factor": None,
+        "hmps_snap_factor": None,
+        "hmps_snap_bracket": None,
+        "imperfection": 1e-3,
+        "fem_bifurcation_factor": None,
+        "fem_limit_factor": None,
+        "fem_linear_compliance_J": 1.0,
+        "hmps_compliance_J": 1.0,
+        "margin_hmps": 2.0,
+        "margin_fem": 2.0,
+        "margin": 2.0,
+        "carries": True,
+        "verdict": "ok",
+    }
     return {
         "config": ((ROOT / "examples" / "cantilever.toml").read_bytes(), load),
         "design": (d.read_bytes(), lambda p: io.load_design(p, DEMO)),
@@ -601,9 +910,15 @@ def _readers(tmp: Path, finished: Path) -> dict[str, tuple[bytes, Callable[[Path
     }
 
 
-@settings(max_examples=int(os.environ.get("HOSTILE_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=int(os.environ.get("HOSTILE_EXAMPLES", "60")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(data=st.data())
-def test_damaged_copies_of_valid_files_are_read_or_refused(tmp_path: Path, finished_run: Path, data: st.DataObject) -> None:
+def test_damaged_copies_of_valid_files_are_read_or_refused(
+    tmp_path: Path, finished_run: Path, data: st.DataObject
+) -> None:
     """Flipped, cut, spliced and repeated bytes of each valid file: every reader either reads it
     or raises a ValueError that names the file (the command line's one-line exit 2)."""
     readers = _readers(tmp_path, finished_run)
@@ -621,7 +936,16 @@ def test_damaged_copies_of_valid_files_are_read_or_refused(tmp_path: Path, finis
             b[i:i] = data.draw(st.binary(min_size=1, max_size=64))
         elif b:
             b[i:i] = b[i : i + 64] * data.draw(st.integers(2, 50))
-    suffix = {"config": "toml", "design": "npz", "vtu start": "vtu", "stl": "stl", "checkpoint": "npz", "history": "csv", "results": "json", "certificate": "json"}[kind]
+    suffix = {
+        "config": "toml",
+        "design": "npz",
+        "vtu start": "vtu",
+        "stl": "stl",
+        "checkpoint": "npz",
+        "history": "csv",
+        "results": "json",
+        "certificate": "json",
+    }[kind]
     path = tmp_path / f"damaged.{suffix}"
     path.write_bytes(bytes(b))
     try:

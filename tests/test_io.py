@@ -22,7 +22,9 @@ from .conftest import model_from_solid
 def _fake_response(m, rng: np.random.Generator) -> Response:
     u = rng.normal(size=m.node_shape + (3,)) * 1e-6 * m.active_nodes[..., None]
     e = rng.random(m.shape) * m.solid
-    return Response(u=u, element_energy=e, compliance=1.5, strain_energy=0.75, load_factor=1.0, converged=True)
+    return Response(
+        u=u, element_energy=e, compliance=1.5, strain_energy=0.75, load_factor=1.0, converged=True
+    )
 
 
 @pytest.mark.parametrize("solid_only", [False, True])
@@ -46,10 +48,14 @@ def test_vtu_round_trip(tmp_path: Path, rng: np.random.Generator, solid_only: bo
     np.testing.assert_array_equal(keep_nodes[hexes], m.voxel_nodes()[keep_cells])
     np.testing.assert_array_equal(back.point_data["displacement"], r.u.reshape(-1, 3)[keep_nodes])
     np.testing.assert_array_equal(back.point_data["load"], m.loads.reshape(-1, 3)[keep_nodes])
-    np.testing.assert_array_equal(back.point_data["fixed"], m.effective_fixed.reshape(-1, 3)[keep_nodes])
+    np.testing.assert_array_equal(
+        back.point_data["fixed"], m.effective_fixed.reshape(-1, 3)[keep_nodes]
+    )
     np.testing.assert_array_equal(back.cell_data["solid"][0], m.solid.ravel()[keep_cells])
     np.testing.assert_array_equal(back.cell_data["kind"][0], m.kind.ravel()[keep_cells])
-    np.testing.assert_array_equal(back.cell_data["element_energy"][0], r.element_energy.ravel()[keep_cells])
+    np.testing.assert_array_equal(
+        back.cell_data["element_energy"][0], r.element_energy.ravel()[keep_cells]
+    )
 
 
 def test_vtu_cells_have_positive_volume(tmp_path: Path) -> None:
@@ -88,7 +94,9 @@ def _check_surface(m, path: Path) -> None:
     assert set(dire.values()) == {1}
     # stored normals are unit and agree with the winding
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    np.testing.assert_allclose(normals, cross / np.linalg.norm(cross, axis=1, keepdims=True), atol=1e-5)
+    np.testing.assert_allclose(
+        normals, cross / np.linalg.norm(cross, axis=1, keepdims=True), atol=1e-5
+    )
     # outward: a point just outside each triangle's centroid is not in a solid voxel, one just
     # inside is (0.25 l0 steps stay inside the neighbouring voxel)
     centroid = tris.mean(axis=1) / m.l0
@@ -102,18 +110,32 @@ def _check_surface(m, path: Path) -> None:
     # offset x (star area <= 12 l0^2) / 3 = 4 offset l0^3.  float32 coordinates: ~1e-6 relative.
     vol = np.einsum("ij,ij->i", tris[:, 0], np.cross(tris[:, 1], tris[:, 2])).sum() / 6.0
     grid = tris / m.l0
-    moved = np.unique(np.round(grid.reshape(-1, 3), 5)[np.abs(grid.reshape(-1, 3) - np.round(grid.reshape(-1, 3))).max(axis=1) > 1e-4], axis=0)
+    moved = np.unique(
+        np.round(grid.reshape(-1, 3), 5)[
+            np.abs(grid.reshape(-1, 3) - np.round(grid.reshape(-1, 3))).max(axis=1) > 1e-4
+        ],
+        axis=0,
+    )
     bound = 4.0 * io.NONMANIFOLD_OFFSET * len(moved) + 1e-5 * m.solid_count
     assert abs(vol / m.l0**3 - m.solid_count) <= bound
 
 
-@pytest.mark.parametrize("make", [lambda: cantilever(6, 3, 2), lambda: clamped_beam(scale=0.25), lambda: corner_block(scale=0.2)])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: cantilever(6, 3, 2),
+        lambda: clamped_beam(scale=0.25),
+        lambda: corner_block(scale=0.2),
+    ],
+)
 def test_stl_of_problems_is_closed_and_exact(tmp_path: Path, make) -> None:
     m = make()
     _check_surface(m, tmp_path / "s.stl")
     _, tris = io.read_stl(tmp_path / "s.stl")
     vol = np.einsum("ij,ij->i", tris[:, 0], np.cross(tris[:, 1], tris[:, 2])).sum() / 6.0
-    assert vol == pytest.approx(m.solid_count * m.l0**3, rel=1e-6)  # manifold: no offsets, float32 only
+    assert vol == pytest.approx(
+        m.solid_count * m.l0**3, rel=1e-6
+    )  # manifold: no offsets, float32 only
 
 
 def test_stl_separates_voxels_touching_along_an_edge_or_a_corner(tmp_path: Path) -> None:
@@ -193,6 +215,20 @@ def test_response_rejects_nan() -> None:
     u = np.zeros(m.node_shape + (3,))
     u[1, 1, 1, 1] = np.nan
     with pytest.raises(ValueError, match="u contains NaN"):
-        Response(u=u, element_energy=np.zeros(m.shape), compliance=0.0, strain_energy=0.0, load_factor=1.0, converged=False)
+        Response(
+            u=u,
+            element_energy=np.zeros(m.shape),
+            compliance=0.0,
+            strain_energy=0.0,
+            load_factor=1.0,
+            converged=False,
+        )
     with pytest.raises(ValueError, match="compliance is not finite"):
-        Response(u=np.zeros_like(u), element_energy=np.zeros(m.shape), compliance=np.inf, strain_energy=0.0, load_factor=1.0, converged=False)
+        Response(
+            u=np.zeros_like(u),
+            element_energy=np.zeros(m.shape),
+            compliance=np.inf,
+            strain_energy=0.0,
+            load_factor=1.0,
+            converged=False,
+        )

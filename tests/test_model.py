@@ -74,20 +74,30 @@ def test_counts_and_resultant_helpers() -> None:
     assert m.design_count == np.count_nonzero(m.kind == DESIGN)
     assert m.design_solid_count == m.design_count  # all solid at the start
     np.testing.assert_allclose(m.load_resultant, [0.0, -3.0, 0.0], atol=1e-15)
-    np.testing.assert_allclose(m.external_force(2.0).reshape(-1, 3).sum(0), [0.0, -6.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(
+        m.external_force(2.0).reshape(-1, 3).sum(0), [0.0, -6.0, 0.0], atol=1e-15
+    )
 
 
 def test_material_lame_constants_closed_form() -> None:
     # steel: mu = 210/2.6 GPa, lam = 210*0.3/(1.3*0.4) GPa
     assert STEEL.mu == pytest.approx(80.769230769e9, rel=1e-10)
     assert STEEL.lam == pytest.approx(121.153846154e9, rel=1e-10)
-    assert STEEL.wave_speed == pytest.approx(np.sqrt((STEEL.lam + 2 * STEEL.mu) / 7850.0), rel=1e-14)
+    assert STEEL.wave_speed == pytest.approx(
+        np.sqrt((STEEL.lam + 2 * STEEL.mu) / 7850.0), rel=1e-14
+    )
 
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"E": 0.0}, "material.E"), ({"E": -1.0}, "material.E"), ({"nu": 0.5}, "material.nu"),
-     ({"nu": -1.0}, "material.nu"), ({"rho": 0.0}, "material.rho"), ({"E": float("nan")}, "material.E")],
+    [
+        ({"E": 0.0}, "material.E"),
+        ({"E": -1.0}, "material.E"),
+        ({"nu": 0.5}, "material.nu"),
+        ({"nu": -1.0}, "material.nu"),
+        ({"rho": 0.0}, "material.rho"),
+        ({"E": float("nan")}, "material.E"),
+    ],
 )
 def test_material_rejects_bad_constants(kwargs: dict, field: str) -> None:
     base = {"E": 1e9, "nu": 0.3, "rho": 1000.0} | kwargs

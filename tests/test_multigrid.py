@@ -1,4 +1,5 @@
-"""The geometric multigrid on the voxel grid (:mod:`numerics.multigrid`) and the HMPS Newton-Krylov solve it preconditions."""
+"""The geometric multigrid on the voxel grid (:mod:`numerics.multigrid`) and the HMPS Newton-Krylov
+solve it preconditions."""
 
 from __future__ import annotations
 
@@ -35,7 +36,9 @@ def _interpolation_1d(n_fine_voxels: int, factor: int) -> scipy.sparse.csr_matri
     return P.tocsr()
 
 
-def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # a design with holes, odd and thin axes: the element-local Galerkin product must equal the
     # assembled P^T K_0 P on the coarse level's free DOFs (round-off apart)
     solid = rng.random((9, 7, 3)) < 0.75
@@ -48,7 +51,11 @@ def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.
     lev = mg.levels[1]
     assert lev.factors == (2, 2, 1)  # the 3-voxel axis is not coarsened
     K = stiffness_free(m, d)
-    Pn = scipy.sparse.kron(scipy.sparse.kron(_interpolation_1d(9, 2), _interpolation_1d(7, 2)), _interpolation_1d(3, 1), format="csr")
+    Pn = scipy.sparse.kron(
+        scipy.sparse.kron(_interpolation_1d(9, 2), _interpolation_1d(7, 2)),
+        _interpolation_1d(3, 1),
+        format="csr",
+    )
     P = scipy.sparse.kron(Pn, scipy.sparse.identity(3), format="csr")
     fine_free = (3 * d.grid_nodes[:, None] + np.arange(3)).ravel()[d.free]
     coarse_free = np.flatnonzero(lev.mask.reshape(-1) > 0)
@@ -62,7 +69,9 @@ def test_the_coarse_level_is_the_galerkin_product_of_the_fine_stiffness(rng: np.
     assert np.all(np.abs(stored - full) <= 2.0**-24 * np.abs(full) + 1e-14 * np.abs(full).max())
 
 
-def test_nodes_of_one_type_share_the_stencil_they_would_assemble(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nodes_of_one_type_share_the_stencil_they_would_assemble(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     # a solid block with a one-voxel hole: on the first coarse level the nodes away from the
     # hole's coarse voxel share a handful of stencils, each equal to what they assemble
     solid = np.ones((12, 10, 8), bool)
@@ -74,12 +83,16 @@ def test_nodes_of_one_type_share_the_stencil_they_would_assemble(monkeypatch: py
     monkeypatch.setattr(multigrid, "_typed_stencil", lambda S, types: (S, np.arange(len(types))))
     assembled = _stored_stencil(VoxelMultigrid(m, d, coarsest=10).levels[1])
     own = int((typed.types < 0).sum())
-    assert own == 8 and len(typed.table) - own <= 27  # the hole's coarse voxel's 8 nodes; 27 boundary classes at most
+    assert (
+        own == 8 and len(typed.table) - own <= 27
+    )  # the hole's coarse voxel's 8 nodes; 27 boundary classes at most
     # the same sums of the same solid voxel matrix, in another order: round-off apart
     assert np.abs(_stored_stencil(typed) - assembled).max() < 1e-13 * np.abs(assembled).max()
 
 
-def test_coarse_supports_hold_every_node_whose_support_holds_a_fine_one(rng: np.random.Generator) -> None:
+def test_coarse_supports_hold_every_node_whose_support_holds_a_fine_one(
+    rng: np.random.Generator,
+) -> None:
     for shape, F in (((9, 7, 3), (2, 2, 1)), ((8, 5, 6), (2, 2, 2))):
         fixed = rng.random(shape + (3,)) < 0.05
         cn = tuple((s - 1 + f - 1) // f + 1 for s, f in zip(shape, F))
@@ -93,8 +106,12 @@ def test_coarse_supports_hold_every_node_whose_support_holds_a_fine_one(rng: np.
         np.testing.assert_array_equal(_coarse_fixed(fixed, F, cn), ref)
 
 
-@pytest.mark.parametrize("model", [clamped_beam(scale=0.5), corner_block(scale=0.3)], ids=["beam", "block"])
-def test_the_v_cycle_is_a_symmetric_positive_preconditioner_that_cg_needs_few_steps_with(model, rng: np.random.Generator) -> None:  # noqa: ANN001
+@pytest.mark.parametrize(
+    "model", [clamped_beam(scale=0.5), corner_block(scale=0.3)], ids=["beam", "block"]
+)
+def test_the_v_cycle_is_a_symmetric_positive_preconditioner_that_cg_needs_few_steps_with(
+    model, rng: np.random.Generator
+) -> None:  # noqa: ANN001
     d = dofs_of(model)
     K = stiffness_free(model, d)
     mg = VoxelMultigrid(model, d, operator=lambda v: K @ v)
@@ -104,7 +121,9 @@ def test_the_v_cycle_is_a_symmetric_positive_preconditioner_that_cg_needs_few_st
     assert x @ mg.solve(x) > 0.0
     its = []
     M = scipy.sparse.linalg.LinearOperator(K.shape, matvec=mg.solve)
-    u, info = scipy.sparse.linalg.cg(K, y, M=M, rtol=1e-8, maxiter=200, callback=lambda _: its.append(1))
+    u, info = scipy.sparse.linalg.cg(
+        K, y, M=M, rtol=1e-8, maxiter=200, callback=lambda _: its.append(1)
+    )
     ref = scipy.sparse.linalg.spsolve(K.tocsc(), y)
     assert info == 0 and np.linalg.norm(u - ref) < 1e-6 * np.linalg.norm(ref)
     # measured 2026-12-15: 19 (beam, 16 k DOFs) and 23 (block, 24 k DOFs) iterations to 1e-8
@@ -113,28 +132,40 @@ def test_the_v_cycle_is_a_symmetric_positive_preconditioner_that_cg_needs_few_st
     assert len(its) <= 30
 
 
-def test_newton_with_the_multigrid_reaches_the_lu_preconditioned_equilibrium_on_any_thread_count() -> None:
+def test_newton_with_the_multigrid_reaches_the_lu_equilibrium_on_any_thread_count() -> None:
     # the preconditioner changes the iteration count, never the equilibrium
     m = clamped_beam(scale=0.25)
-    g1 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=1).solve(m, load_factor=900.0)
-    g2 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=2).solve(m, load_factor=900.0)
+    g1 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=1).solve(
+        m, load_factor=900.0
+    )
+    g2 = HMPSBackend(relaxation="newton", precondition="gmg", tol=1e-9, threads=2).solve(
+        m, load_factor=900.0
+    )
     lu = HMPSBackend(relaxation="newton", precondition="lu", tol=1e-9).solve(m, load_factor=900.0)
     assert g1.info["precondition"] == "gmg" and lu.info["precondition"] == "lu"
-    np.testing.assert_array_equal(g1.u, g2.u)  # per-node sums, a seeded Lanczos estimate, one BLAS thread
+    np.testing.assert_array_equal(
+        g1.u, g2.u
+    )  # per-node sums, a seeded Lanczos estimate, one BLAS thread
     assert g1.converged and g1.compliance == pytest.approx(lu.compliance, rel=1e-7)  # both at 1e-9
 
 
-def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.random.Generator) -> None:
+def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(
+    rng: np.random.Generator,
+) -> None:
     from voxel.problems import cantilever
 
     from hmps.preconditioning import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
 
     beam = clamped_beam(scale=0.5)
-    assert auto_precondition(beam) == "gmg"  # solid plate-like: 0.55 s against the LU's 3.05 s (full beam)
+    assert (
+        auto_precondition(beam) == "gmg"
+    )  # solid plate-like: 0.55 s against the LU's 3.05 s (full beam)
     from voxel.model import DESIGN
 
     i = np.arange(beam.shape[0])
-    gone = (np.minimum(i, i[::-1]) % 4 != 0)[:, None, None]  # mirror-symmetric in x, as the model is
+    gone = (np.minimum(i, i[::-1]) % 4 != 0)[
+        :, None, None
+    ]  # mirror-symmetric in x, as the model is
     thin = beam.with_solid(beam.solid & ~(gone & (beam.kind == DESIGN)))  # 3 of 4 design slabs gone
     assert thin.solid_count < GMG_MIN_FILL * thin.n_voxels and auto_precondition(thin) == "lu"
     block = corner_block(scale=0.3)
@@ -142,11 +173,24 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(rng: np.
     # a thin 3D design (vertical rods on a 5-voxel grid, the corner columns) takes K_0's AMG:
     # measured in the judgement, full block at 5.7 %: static solves 5.0 s against the
     # multigrid's 23.3 s
-    j = np.minimum(np.arange(block.shape[0]), np.arange(block.shape[0])[::-1]) % 5 == 0  # mirror-symmetric, as the model is
+    j = (
+        np.minimum(np.arange(block.shape[0]), np.arange(block.shape[0])[::-1]) % 5 == 0
+    )  # mirror-symmetric, as the model is
     rods = j[:, None, None] & j[None, None, :]
     sparse3d = block.with_solid(block.solid & (rods | (block.kind != DESIGN)))
-    assert sparse3d.solid_count < GMG_MIN_FILL_3D * sparse3d.n_voxels and auto_precondition(sparse3d) == "amg"
-    assert auto_precondition(beam.with_solid(beam.solid & ~((np.minimum(i, i[::-1]) % 2 == 0)[:, None, None] & (beam.kind == DESIGN)))) == "gmg"  # half gone
+    assert (
+        sparse3d.solid_count < GMG_MIN_FILL_3D * sparse3d.n_voxels
+        and auto_precondition(sparse3d) == "amg"
+    )
+    assert (
+        auto_precondition(
+            beam.with_solid(
+                beam.solid
+                & ~((np.minimum(i, i[::-1]) % 2 == 0)[:, None, None] & (beam.kind == DESIGN))
+            )
+        )
+        == "gmg"
+    )  # half gone
     assert auto_precondition(cantilever()) == "lu"  # <= 3 000 free DOFs: no hierarchy to build
 
 
@@ -160,7 +204,9 @@ def test_a_reused_lambda_max_is_estimated_again_once_the_designs_drift_from_its_
     nx = m.shape[0]
     left = np.argwhere((m.kind == DESIGN) & m.solid & (np.arange(nx)[:, None, None] < nx // 2))
     centre = np.array([nx / 4.0, m.shape[1] / 2.0, 0.0])
-    left = left[np.argsort(np.linalg.norm((left - centre)[:, :2], axis=1), kind="stable")]  # a hole growing at quarter span
+    left = left[
+        np.argsort(np.linalg.norm((left - centre)[:, :2], axis=1), kind="stable")
+    ]  # a hole growing at quarter span
     step = int(0.03 * m.solid_count)  # 3 % per side, 6 % a step
     kinds, solid = [], m.solid.copy()
     for k in range(4):
@@ -214,8 +260,12 @@ def test_the_stiffness_operator_is_the_assembled_stiffness(rng: np.random.Genera
     for _ in range(3):
         x = rng.standard_normal(d.n_free)
         assert np.abs(op.matvec(x) - K @ x).max() <= 1e-12 * np.abs(K @ x).max()
-    assert op.diagonal() == pytest.approx(K.diagonal(), rel=1e-14)  # the same entries, summed in another order
-    assert op.operator(2.0).matvec(x) == pytest.approx((K @ x) / 2.0, rel=1e-12, abs=1e-12 * np.abs(K @ x).max())
+    assert op.diagonal() == pytest.approx(
+        K.diagonal(), rel=1e-14
+    )  # the same entries, summed in another order
+    assert op.operator(2.0).matvec(x) == pytest.approx(
+        (K @ x) / 2.0, rel=1e-12, abs=1e-12 * np.abs(K @ x).max()
+    )
 
 
 def test_one_blas_thread_holds_blas_to_one_thread_and_restores_it() -> None:
@@ -225,5 +275,11 @@ def test_one_blas_thread_holds_blas_to_one_thread_and_restores_it() -> None:
 
     before = [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
     with one_blas_thread():
-        assert all(i["num_threads"] == 1 for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas")
-    assert [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"] == before
+        assert all(
+            i["num_threads"] == 1
+            for i in threadpoolctl.threadpool_info()
+            if i["user_api"] == "blas"
+        )
+    assert [
+        i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"
+    ] == before

@@ -1,4 +1,5 @@
-"""HMPS Newton-Krylov (``relaxation = "newton"``) and the shared small-strain stiffness it is preconditioned by."""
+"""HMPS Newton-Krylov (``relaxation = "newton"``) and the shared small-strain stiffness it is
+preconditioned by."""
 
 from __future__ import annotations
 
@@ -75,8 +76,15 @@ def test_newton_reaches_fires_equilibrium_on_the_large_deflection_cantilever() -
     # a cold solve to a 0.5 rad tip rotation in one load step is Newton's hardest case (the
     # energy line search cuts the first steps): measured 20 Newton iterations and 583 force
     # passes against FIRE's 4 065 steps (0.14); 0.2 leaves room for round-off in the CG counts
-    assert newton.info["newton_iterations"] <= 25 and newton.info["force_evaluations"] < 0.2 * fire.info["steps"]
-    assert newton.info["negative_curvature"] == 0 and not newton.info["unstable"] and newton.info["fallback"] == ""
+    assert (
+        newton.info["newton_iterations"] <= 25
+        and newton.info["force_evaluations"] < 0.2 * fire.info["steps"]
+    )
+    assert (
+        newton.info["negative_curvature"] == 0
+        and not newton.info["unstable"]
+        and newton.info["fallback"] == ""
+    )
 
 
 def test_newton_on_the_quarter_beam_equals_fire_and_ignores_the_thread_count() -> None:
@@ -105,18 +113,27 @@ def test_warm_newton_after_a_design_change_reaches_the_cold_equilibrium() -> Non
     assert warm.compliance == pytest.approx(cold.compliance, rel=1e-4)
 
 
-def test_negative_curvature_beyond_the_arch_limit_is_reported(caplog: pytest.LogCaptureFixture) -> None:
+def test_negative_curvature_beyond_the_arch_limit_is_reported(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     m = arch(span=40, rise=6, thickness=2)
     b = HMPSBackend(relaxation="newton")
     pre = b.solve(m, load_factor=1700.0)  # below the HMPS limit (1 824x)
     assert pre.converged and pre.info["negative_curvature"] == 0
     # just above the limit no equilibrium is near: Newton's CG meets negative curvature on the
     # way, the descent goes on to the snapped branch, and the solve says it passed there
-    # (the stability judgement's solves, fallback off, read the count themselves: logged, not warned)
+    # (the stability judgement's solves, fallback off, read the count themselves: logged, not
+    # warned)
     with caplog.at_level(logging.INFO, logger="hmps"):
         past = b.solve(m, load_factor=1900.0, initial=pre, fallback=False)
-    assert past.info["negative_curvature"] >= 1 and "met negative curvature on its way" in caplog.text
-    assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "negative curvature on its way" in r.getMessage()]
+    assert (
+        past.info["negative_curvature"] >= 1 and "met negative curvature on its way" in caplog.text
+    )
+    assert not [
+        r
+        for r in caplog.records
+        if r.levelno >= logging.WARNING and "negative curvature on its way" in r.getMessage()
+    ]
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="hmps"):  # a user's own analysis is warned
         b.solve(m, load_factor=1900.0, initial=pre)
@@ -137,8 +154,14 @@ def test_newton_gives_up_where_the_energy_is_nowhere_convex() -> None:
     def force(x: np.ndarray) -> tuple[np.ndarray, float]:
         return x + f_ext, float(-0.5 * x @ x - f_ext @ x)
 
-    out = newton_krylov(force, lambda v: -v, lambda r: r, np.zeros(3), float(np.linalg.norm(f_ext)), 1e-8)
-    assert out.gave_up and not out.converged and out.negative_curvature == MAX_NEGATIVE == out.iterations
+    out = newton_krylov(
+        force, lambda v: -v, lambda r: r, np.zeros(3), float(np.linalg.norm(f_ext)), 1e-8
+    )
+    assert (
+        out.gave_up
+        and not out.converged
+        and out.negative_curvature == MAX_NEGATIVE == out.iterations
+    )
 
 
 def test_the_judgement_with_newton_finds_the_same_arch_limit_as_with_fire() -> None:
@@ -166,13 +189,18 @@ def test_the_load_path_reproduces_cold_solves() -> None:
         assert r.compliance == pytest.approx(cold.compliance, rel=1e-7)
     # the predictor pays: each increment after the first needs fewer Newton iterations than a
     # cold solve at its load
-    assert all(r.info["newton_iterations"] < n for r, n in zip(path[1:], cold_iterations[1:])), ([r.info["newton_iterations"] for r in path], cold_iterations)
+    assert all(r.info["newton_iterations"] < n for r, n in zip(path[1:], cold_iterations[1:])), (
+        [r.info["newton_iterations"] for r in path],
+        cold_iterations,
+    )
     with pytest.raises(ValueError, match="load path"):
         b.solve_path(m, [])
 
 
 @pytest.mark.parametrize("precondition", ["lu", "gmg"])
-def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium(precondition: str) -> None:
+def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium(
+    precondition: str,
+) -> None:
     # lu: the design before's K_0 factors; gmg: its lambda_max estimate
     m = clamped_beam(scale=0.25)
     b = HMPSBackend(relaxation="newton", tol=1e-8, precondition=precondition)
@@ -183,7 +211,9 @@ def test_a_reused_preconditioner_changes_the_iterations_not_the_equilibrium(prec
     changed = m.with_solid(solid)
     warm = b.solve(changed, load_factor=900.0, initial=base)  # 16 of 1 300 voxels changed: reused
     assert "reused" in warm.info["precondition"]
-    fresh = HMPSBackend(relaxation="newton", tol=1e-8, precondition=precondition).solve(changed, load_factor=900.0)
+    fresh = HMPSBackend(relaxation="newton", tol=1e-8, precondition=precondition).solve(
+        changed, load_factor=900.0
+    )
     assert "reused" not in fresh.info["precondition"]
     assert warm.converged and warm.compliance == pytest.approx(fresh.compliance, rel=1e-7)
 
@@ -203,7 +233,17 @@ def test_arc_length_finds_the_closed_form_limit_of_a_softening_spring() -> None:
         return (1.0 - state["x"] ** 2) * v
 
     x0 = 0.2 - 0.2**3 / 3.0  # lam at x = 0.2
-    r = follow_path(residual, hessian, lambda z: z, np.array([1.0]), np.array([0.2]), x0, 0.05, 10.0, lowest=lambda: (1.0 - state["x"] ** 2, np.array([1.0])))
+    r = follow_path(
+        residual,
+        hessian,
+        lambda z: z,
+        np.array([1.0]),
+        np.array([0.2]),
+        x0,
+        0.05,
+        10.0,
+        lowest=lambda: (1.0 - state["x"] ** 2, np.array([1.0])),
+    )
     # the peak is read off the path to PEAK_TOL = 1e-3 (the parabola through the last three
     # points makes it far closer: measured 2e-7)
     assert r.kind == "limit" and r.load_factor == pytest.approx(2.0 / 3.0, rel=1e-3)

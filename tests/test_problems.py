@@ -46,7 +46,9 @@ def test_clamped_beam_top_edge_and_scaling() -> None:
     assert (m.kind[91:93, 59, :] == FIXED_SOLID).all()
     q = clamped_beam(scale=0.25)
     assert q.shape == (46, 15, 2)  # 2 round(92/4) = 46, round(60/4) = 15, thickness kept
-    assert (q.kind[:2] == FIXED_SOLID).all() and (q.kind[2, :, :] == DESIGN).all()  # 2-voxel blocks kept
+    assert (q.kind[:2] == FIXED_SOLID).all() and (
+        q.kind[2, :, :] == DESIGN
+    ).all()  # 2-voxel blocks kept
     assert _loaded(q) == [(23, 0, 0), (23, 0, 1), (23, 0, 2)]
     np.testing.assert_allclose(q.load_resultant, [0.0, -15.0, 0.0], atol=1e-14)
 
@@ -61,9 +63,16 @@ def test_clamped_beam_load_pad() -> None:
     lines = sorted({i for i, _, _ in _loaded(pad)})
     assert lines == list(range(88, 97)) and {j for _, j, _ in _loaded(pad)} == {60}
     np.testing.assert_allclose(pad.loads[88, 60, :, 1].sum(), -15.0 / 16, rtol=1e-14)
-    np.testing.assert_allclose(pad.loads[92, 60, :, 1], -15.0 / 8 * np.array([0.25, 0.5, 0.25]), rtol=1e-14)
-    # the voxels touching a loaded node are fixed solid: 87..96 of the top row (the point load: 91, 92)
-    assert np.all(pad.kind[87:97, 59] == FIXED_SOLID) and pad.kind[86, 59, 0] == DESIGN and pad.kind[97, 59, 0] == DESIGN
+    np.testing.assert_allclose(
+        pad.loads[92, 60, :, 1], -15.0 / 8 * np.array([0.25, 0.5, 0.25]), rtol=1e-14
+    )
+    # the voxels touching a loaded node are fixed solid: 87..96 of the top row (the point load: 91,
+    # 92)
+    assert (
+        np.all(pad.kind[87:97, 59] == FIXED_SOLID)
+        and pad.kind[86, 59, 0] == DESIGN
+        and pad.kind[97, 59, 0] == DESIGN
+    )
     assert np.all(pad.kind[91:93, 59] == FIXED_SOLID) and point.kind[90, 59, 0] == DESIGN
     # mirror-symmetric, like every problem
     np.testing.assert_allclose(mirror_field(pad.loads, 0, vector=True), pad.loads, atol=1e-15)
@@ -84,12 +93,18 @@ def test_corner_block_load_pad() -> None:
     # nodes 11..17 in x and z on the top face; the consistent nodal loads of a uniform
     # pressure 25 N / 36 voxel faces: an inner node carries a full face (25/36 N), an edge
     # node half, a corner node a quarter
-    assert {(i, j, k) for i, j, k in _loaded(pad)} == {(i, 9, k) for i in range(11, 18) for k in range(11, 18)}
+    assert {(i, j, k) for i, j, k in _loaded(pad)} == {
+        (i, 9, k) for i in range(11, 18) for k in range(11, 18)
+    }
     np.testing.assert_allclose(-pad.loads[14, 9, 14, 1], 25.0 / 36, rtol=1e-14)
     np.testing.assert_allclose(-pad.loads[11, 9, 14, 1], 25.0 / 72, rtol=1e-14)
     np.testing.assert_allclose(-pad.loads[17, 9, 17, 1], 25.0 / 144, rtol=1e-14)
     # the voxels touching a loaded node are fixed solid: 10..17 in x and z of the top layer
-    assert np.all(pad.kind[10:18, 8, 10:18] == FIXED_SOLID) and pad.kind[9, 8, 14] == DESIGN and pad.kind[14, 7, 14] == DESIGN
+    assert (
+        np.all(pad.kind[10:18, 8, 10:18] == FIXED_SOLID)
+        and pad.kind[9, 8, 14] == DESIGN
+        and pad.kind[14, 7, 14] == DESIGN
+    )
     for ax in (0, 2):
         np.testing.assert_allclose(mirror_field(pad.loads, ax, vector=True), pad.loads, atol=1e-15)
     for bad in (3, 26):  # odd; wider than the 24 voxels between the columns
@@ -136,7 +151,16 @@ def test_cantilever() -> None:
     assert (m.kind[2:21] == DESIGN).all()
 
 
-@pytest.mark.parametrize("make", [clamped_beam, corner_block, cantilever, lambda: clamped_beam(0.5, "top"), lambda: corner_block(0.3)])
+@pytest.mark.parametrize(
+    "make",
+    [
+        clamped_beam,
+        corner_block,
+        cantilever,
+        lambda: clamped_beam(0.5, "top"),
+        lambda: corner_block(0.3),
+    ],
+)
 def test_every_problem_is_symmetric_about_its_planes(make) -> None:
     m = make()
     for name in m.symmetry:
@@ -194,12 +218,24 @@ def test_a_problem_type_is_added_in_one_place() -> None:
             raise ValueError("[model]: depth must be an integer >= 2")
         return Deep(table["depth"])
 
-    register(Problem("deep", None, Deep, lambda p: (22, p.depth, 4), parser=parser, dumper=lambda p: ["[model]", 'problem = "deep"', f"depth = {p.depth}"],
-                     builder=lambda p, mat: cantilever(ny=p.depth, material=mat), describer=lambda p, m: [("depth", str(p.depth))]))
+    register(
+        Problem(
+            "deep",
+            None,
+            Deep,
+            lambda p: (22, p.depth, 4),
+            parser=parser,
+            dumper=lambda p: ["[model]", 'problem = "deep"', f"depth = {p.depth}"],
+            builder=lambda p, mat: cantilever(ny=p.depth, material=mat),
+            describer=lambda p, m: [("depth", str(p.depth))],
+        )
+    )
     try:
         cfg = load_text('[model]\nproblem = "deep"\ndepth = 6\n')
         assert cfg.build_model().shape == (22, 6, 4) == cfg.model_shape()
-        assert load_text(dumps(cfg)).model.params == Deep(6)  # round trip through config.resolved.toml
+        assert load_text(dumps(cfg)).model.params == Deep(
+            6
+        )  # round trip through config.resolved.toml
         with pytest.raises(ValueError, match=r"<string>: \[model\]: depth must be an integer >= 2"):
             load_text('[model]\nproblem = "deep"\ndepth = 1\n')
         with pytest.raises(ValueError, match="already registered"):

@@ -12,13 +12,18 @@ ROOT = Path(__file__).resolve().parents[1]
 def _quick_start_commands() -> list[str]:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     section = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
-    return [line for block in re.findall(r"```sh\n(.*?)```", section, re.S) for line in block.strip().splitlines()]
+    return [
+        line
+        for block in re.findall(r"```sh\n(.*?)```", section, re.S)
+        for line in block.strip().splitlines()
+    ]
 
 
 def test_quick_start_is_exactly_two_commands() -> None:
     cmds = _quick_start_commands()
     assert len(cmds) == 2, cmds
-    venv = "python3 -m venv .venv && . .venv/bin/activate && "  # Debian's system Python refuses pip install outside a venv
+    # Debian's system Python refuses pip install outside a venv
+    venv = "python3 -m venv .venv && . .venv/bin/activate && "
     assert cmds[0] == venv + "python3 -m pip install . && hmps-topopt run"
     assert cmds[1] == venv + 'python3 -m pip install ".[test]" && python3 -m pytest -m "not slow"'
 
@@ -26,8 +31,16 @@ def test_quick_start_is_exactly_two_commands() -> None:
 def test_ci_runs_the_readme_test_command() -> None:
     # .ci/run extracts the command between the markers; run that extraction here.
     out = subprocess.run(
-        ["bash", "-c", "sed -n '/<!-- test-command -->/,/<!-- \\/test-command -->/p' README.md | grep -v -e '<!--' -e '```'"],
-        cwd=ROOT, capture_output=True, text=True, check=True,
+        [
+            "bash",
+            "-c",
+            "sed -n '/<!-- test-command -->/,/<!-- \\/test-command -->/p' README.md | grep -v -e "
+            "'<!--' -e '```'",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout.strip()
     assert out == _quick_start_commands()[1]
     assert "README.md" in (ROOT / ".ci" / "run").read_text()
@@ -52,7 +65,13 @@ def test_each_layer_imports_only_the_layers_before_it() -> None:
     for pkg, allowed in LAYERS.items():
         for path in sorted((ROOT / pkg).glob("*.py")):
             for node in ast.walk(ast.parse(path.read_text())):
-                names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else []
+                names = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else [node.module or ""]
+                    if isinstance(node, ast.ImportFrom) and node.level == 0
+                    else []
+                )
                 for name in names:
                     top = name.split(".")[0]
                     if top in LAYERS and top != pkg and top not in allowed:
@@ -65,14 +84,23 @@ def _module_imports() -> dict[str, set[str]]:
     file (at the top, inside a function, or for type checking only)."""
     import ast
 
-    files = {f"{pkg}.{path.stem}": path for pkg in LAYERS for path in sorted((ROOT / pkg).glob("*.py")) if path.stem != "__init__"}
+    files = {
+        f"{pkg}.{path.stem}": path
+        for pkg in LAYERS
+        for path in sorted((ROOT / pkg).glob("*.py"))
+        if path.stem != "__init__"
+    }
     graph: dict[str, set[str]] = {}
     for mod, path in files.items():
         pkg = mod.split(".")[0]
         deps: set[str] = set()
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom):
-                base = node.module or "" if node.level == 0 else ".".join(filter(None, (pkg, node.module)))
+                base = (
+                    node.module or ""
+                    if node.level == 0
+                    else ".".join(filter(None, (pkg, node.module)))
+                )
                 deps.add(base)
                 deps.update(f"{base}.{a.name}" for a in node.names)  # from . import box
             elif isinstance(node, ast.Import):
@@ -101,8 +129,8 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
             elif w in stack:
                 low[v] = min(low[v], index[w])
         if low[v] == index[v]:
-            part = stack[stack.index(v):]
-            del stack[stack.index(v):]
+            part = stack[stack.index(v) :]
+            del stack[stack.index(v) :]
             if len(part) > 1:
                 circles.append(sorted(part))
 
@@ -110,4 +138,6 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
         if v not in index:
             visit(v)
     assert not circles, circles
-    assert len(graph) > 60  # the walk saw the packages' files (a typo in LAYERS would pass vacuously)
+    assert (
+        len(graph) > 60
+    )  # the walk saw the packages' files (a typo in LAYERS would pass vacuously)

@@ -23,19 +23,25 @@ class _Fake:
 
 
 def test_unknown_backend_lists_known_ones() -> None:
-    with pytest.raises(BackendError, match=r"unknown backend 'ansys'; known backends: hmps, fem-linear, fem-tl"):
+    with pytest.raises(
+        BackendError, match=r"unknown backend 'ansys'; known backends: hmps, fem-linear, fem-tl"
+    ):
         get_backend("ansys")
 
 
 def test_backend_whose_class_is_missing_is_not_built_yet(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(registry.BACKENDS, "future", ("voxel", "NoSuchBackend"))
-    with pytest.raises(BackendError, match=r"backend 'future' is not built yet: voxel.NoSuchBackend"):
+    with pytest.raises(
+        BackendError, match=r"backend 'future' is not built yet: voxel.NoSuchBackend"
+    ):
         get_backend("future")
 
 
 def test_backend_whose_module_is_missing_is_not_available(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(registry.BACKENDS, "gone", ("no_such_module_xyz", "X"))
-    with pytest.raises(BackendError, match=r"backend 'gone' is not available: cannot import 'no_such_module_xyz'"):
+    with pytest.raises(
+        BackendError, match=r"backend 'gone' is not available: cannot import 'no_such_module_xyz'"
+    ):
         get_backend("gone")
 
 
@@ -61,10 +67,26 @@ def test_each_backend_declares_the_capabilities_its_docs_promise() -> None:
     # solver a judgement takes, so each backend's set is pinned here.
     from voxel import backend as vb
 
-    caps = (vb.TangentProducts, vb.AssembledTangent, vb.SharedPreconditioner, vb.HeldState, vb.DesignRanking, vb.RampOptions)
-    declared = {name: {c.__name__ for c in caps if isinstance(get_backend(name), c)} for name in ("hmps", "fem-linear", "fem-tl")}
+    caps = (
+        vb.TangentProducts,
+        vb.AssembledTangent,
+        vb.SharedPreconditioner,
+        vb.HeldState,
+        vb.DesignRanking,
+        vb.RampOptions,
+    )
+    declared = {
+        name: {c.__name__ for c in caps if isinstance(get_backend(name), c)}
+        for name in ("hmps", "fem-linear", "fem-tl")
+    }
     assert declared == {
-        "hmps": {"TangentProducts", "SharedPreconditioner", "HeldState", "DesignRanking", "RampOptions"},
+        "hmps": {
+            "TangentProducts",
+            "SharedPreconditioner",
+            "HeldState",
+            "DesignRanking",
+            "RampOptions",
+        },
         "fem-linear": set(),
         "fem-tl": {"AssembledTangent"},
     }
@@ -77,9 +99,13 @@ def test_no_library_code_probes_an_object_with_hasattr() -> None:
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    probes = [f"{path.relative_to(root)}:{node.lineno}"
-              for pkg in ("voxel", "numerics", "hmps", "fem_reference", "optimize", "validation")
-              for path in sorted((root / pkg).glob("*.py"))
-              for node in ast.walk(ast.parse(path.read_text()))
-              if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "hasattr"]
+    probes = [
+        f"{path.relative_to(root)}:{node.lineno}"
+        for pkg in ("voxel", "numerics", "hmps", "fem_reference", "optimize", "validation")
+        for path in sorted((root / pkg).glob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Name)
+        and node.func.id == "hasattr"
+    ]
     assert not probes, probes

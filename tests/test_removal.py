@@ -14,7 +14,9 @@ L0 = 1e-3
 
 
 @pytest.mark.parametrize(("E_art_ratio", "volume"), [(0.1, "nodal"), (0.0, "uniform")])
-def test_removal_energy_is_the_energy_the_design_loses(rng: np.random.Generator, E_art_ratio: float, volume: str) -> None:
+def test_removal_energy_is_the_energy_the_design_loses(
+    rng: np.random.Generator, E_art_ratio: float, volume: str
+) -> None:
     """Each voxel's value equals ``(U + U_art)(u; S) - (U + U_art)(u; S - e)``, both energies by
     the backend itself (its lattice rebuilt without the voxel: bonds, A_i, volumes, vanished
     particles).  An irregular 6 x 4 x 3 design with holes and one-voxel members, a random
@@ -67,7 +69,9 @@ def test_removal_energy_predicts_the_compliance_change() -> None:
     for c in cells:
         s = m.solid.copy()
         s[c] = False
-        true.append(truth.solve(m.with_solid(s), load_factor=1e-3, initial=r).compliance - r.compliance)
+        true.append(
+            truth.solve(m.with_solid(s), load_factor=1e-3, initial=r).compliance - r.compliance
+        )
     rho_removal = spearmanr([e[c] for c in cells], true).statistic
     rho_shares = spearmanr([r.element_energy[c] for c in cells], true).statistic
     # measured 2026-12-17: removal 0.95, shares 0.82 (every voxel of a 3 x 3 bar is at a surface,

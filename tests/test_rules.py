@@ -34,11 +34,17 @@ def brute_force_filter(alpha: np.ndarray, r_b: float) -> np.ndarray:
 @pytest.mark.parametrize("r_b", [1.0, 1.5, 2.0, 3.0])
 def test_filter_equals_the_double_loop(rng: np.random.Generator, r_b: float) -> None:
     alpha = rng.random((5, 4, 3)) * (rng.random((5, 4, 3)) < 0.7)
-    np.testing.assert_allclose(rules.filter_sensitivity(alpha, r_b), brute_force_filter(alpha, r_b), rtol=1e-13)
-    assert np.array_equal(rules.filter_sensitivity(alpha, 1.0), alpha)  # r_b = 1: only the voxel itself
+    np.testing.assert_allclose(
+        rules.filter_sensitivity(alpha, r_b), brute_force_filter(alpha, r_b), rtol=1e-13
+    )
+    assert np.array_equal(
+        rules.filter_sensitivity(alpha, 1.0), alpha
+    )  # r_b = 1: only the voxel itself
 
 
-def _symmetric(rng: np.random.Generator, shape: tuple[int, int, int], axes: tuple[str, ...]) -> np.ndarray:
+def _symmetric(
+    rng: np.random.Generator, shape: tuple[int, int, int], axes: tuple[str, ...]
+) -> np.ndarray:
     return rules.symmetrize(rng.random(shape), axes)
 
 
@@ -46,8 +52,12 @@ def _is_symmetric(a: np.ndarray, axes: tuple[str, ...]) -> bool:
     return all(np.array_equal(mirror_field(a, AXES.index(n), False), a) for n in axes)
 
 
-@pytest.mark.parametrize("make", [lambda: clamped_beam(scale=0.25), lambda: corner_block(scale=0.2)])
-def test_every_rule_keeps_a_symmetric_design_exactly_symmetric(rng: np.random.Generator, make) -> None:  # noqa: ANN001
+@pytest.mark.parametrize(
+    "make", [lambda: clamped_beam(scale=0.25), lambda: corner_block(scale=0.2)]
+)
+def test_every_rule_keeps_a_symmetric_design_exactly_symmetric(
+    rng: np.random.Generator, make
+) -> None:  # noqa: ANN001
     m = make()
     axes = m.symmetry
     orbits = rules.orbit_labels(m.shape, axes)
@@ -72,7 +82,9 @@ def test_removal_count_and_exact_landing(rng: np.random.Generator) -> None:
     assert rules.removal_count(1000, 200, 0.05, "relative", 2000) == 50
     assert rules.removal_count(1000, 200, 0.05, "absolute", 2000) == 100
     assert rules.removal_count(230, 200, 0.05, "relative", 2000) == 12  # ceil(11.5)
-    assert rules.removal_count(210, 200, 0.05, "relative", 2000) == 10  # only what the target allows
+    assert (
+        rules.removal_count(210, 200, 0.05, "relative", 2000) == 10
+    )  # only what the target allows
     assert rules.removal_count(200, 200, 0.05, "relative", 2000) == 0
     # no symmetry: every orbit is one voxel, removal lands exactly
     m = clamped_beam(scale=0.25).replace(symmetry=())
@@ -83,11 +95,16 @@ def test_removal_count_and_exact_landing(rng: np.random.Generator) -> None:
     # exactly the 37 lowest design values went
     design = (m.kind == DESIGN).ravel()
     lowest = np.argsort(np.where(design, alpha.ravel(), np.inf), kind="stable")[:37]
-    assert not solid.ravel()[lowest].any() and solid.ravel()[~np.isin(np.arange(m.n_voxels), lowest)].all()
+    assert (
+        not solid.ravel()[lowest].any()
+        and solid.ravel()[~np.isin(np.arange(m.n_voxels), lowest)].all()
+    )
     # x-mirror orbits of 2: an odd request lands one short (never below the target)
     sym = clamped_beam(scale=0.25)
     orbits2 = rules.orbit_labels(sym.shape, sym.symmetry)
-    _, removed2 = rules.remove_lowest(rules.symmetrize(alpha, ("x",)), sym.solid, sym.kind, 37, orbits2)
+    _, removed2 = rules.remove_lowest(
+        rules.symmetrize(alpha, ("x",)), sym.solid, sym.kind, 37, orbits2
+    )
     assert removed2 == 36
     assert rules.smallest_removable_orbit(sym.solid, sym.kind, orbits2) == 2
 
@@ -121,12 +138,15 @@ def test_connectivity_finds_the_unheld_parts() -> None:
     m = clamped_beam(scale=0.25)
     solid = m.solid.copy()
     solid[6:8, :, :] = False
-    solid[m.shape[0] - 8 : m.shape[0] - 6, :, :] = False  # two cuts: the middle, with the load pad, floats
+    solid[m.shape[0] - 8 : m.shape[0] - 6, :, :] = (
+        False  # two cuts: the middle, with the load pad, floats
+    )
     found = parts(m, solid)
     held = found.held_voxels()
     assert found.n_parts == 3 and held[:6].all() and held[-6:].all() and not held[8:-8].any()
     assert not rules.loads_held(held, m.kind, rules.loaded_voxels(m.loads))
-    # z is fixed on every node of the plane beam, yet the floating middle is not held (x, y, rot z free)
+    # z is fixed on every node of the plane beam, yet the floating middle is not held (x, y, rot z
+    # free)
     assert found.free_modes[found.labels[20, 5, 0]] == 3
 
 
@@ -150,19 +170,27 @@ def test_the_corridor_start_joins_the_load_to_the_supports() -> None:
     most the target, and holding the load."""
     beam = clamped_beam(scale=0.25, load_edge="top")
     n = int(np.ceil(0.2 * beam.design_count))
-    s = rules.corridor_start(beam.kind, beam.loads, beam.fixed, n, rules.orbit_labels(beam.shape, beam.symmetry))
+    s = rules.corridor_start(
+        beam.kind, beam.loads, beam.fixed, n, rules.orbit_labels(beam.shape, beam.symmetry)
+    )
     design = s & (beam.kind == DESIGN)
     assert n - 4 < design.sum() <= n  # whole orbits of 4 (x and z mirrors)
     # the top three rows of the design domain are full, nothing below the fourth row
     assert design[:, -3:, :][beam.kind[:, -3:, :] == DESIGN].all() and not design[:, :-4, :].any()
-    assert rules.loads_held(parts(beam, s).held_voxels(), beam.kind, rules.loaded_voxels(beam.loads))
+    assert rules.loads_held(
+        parts(beam, s).held_voxels(), beam.kind, rules.loaded_voxels(beam.loads)
+    )
     block = corner_block(scale=0.25)
     n = int(np.ceil(0.05 * block.design_count))
-    s = rules.corridor_start(block.kind, block.loads, block.fixed, n, rules.orbit_labels(block.shape, block.symmetry))
+    s = rules.corridor_start(
+        block.kind, block.loads, block.fixed, n, rules.orbit_labels(block.shape, block.symmetry)
+    )
     assert n - 4 < (s & (block.kind == DESIGN)).sum() <= n
     for axis in (0, 2):  # the block's mirror planes
         assert np.array_equal(s, mirror_field(s, axis, vector=False))
-    assert rules.loads_held(parts(block, s).held_voxels(), block.kind, rules.loaded_voxels(block.loads))
+    assert rules.loads_held(
+        parts(block, s).held_voxels(), block.kind, rules.loaded_voxels(block.loads)
+    )
     # bands, not a blob: the voxels sit near the top (the pad and the column tops are at the top)
     ys = np.nonzero(s & (block.kind == DESIGN))[1]
     assert ys.min() >= block.shape[1] - 4

@@ -53,11 +53,14 @@ steps = 0
 
 @pytest.fixture(scope="module")
 def small_design(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
-    """The quarter beam's small-deformation design (IESO, HMPS, 2.7 s) and the FEM bifurcation of its perfect path."""
+    """The quarter beam's small-deformation design (IESO, HMPS, 2.7 s) and the FEM bifurcation of
+    its perfect path."""
     folder = tmp_path_factory.mktemp("small")
     run = run_in_folder(load_text(SMALL, "small.toml"), folder / "run")
     model = run.model.with_solid(io.load_design(folder / "run" / "best.npz").solid)
-    perfect = limit_load(model, stop_at_bifurcation=True, keep_states=True, max_steps=120, steps_after_limit=4)
+    perfect = limit_load(
+        model, stop_at_bifurcation=True, keep_states=True, max_steps=120, steps_after_limit=4
+    )
     return model, perfect
 
 
@@ -87,11 +90,18 @@ def test_the_hmps_tangent_is_symmetric_and_close_to_the_fem_stiffness(small_desi
     # and softer than the hex8 stiffness of the same voxels, as calibrated (docs/hmps.md: E_art
     # 0.1 E, the cantilever 5 % softer); on this design's response the energy ratio is 0.88
     x = modes.dofs.from_grid(u)
-    K0 = assemble_free(model, dofs_of(model), element_stiffness(model.material.E, model.material.nu, model.l0)) / modes.scale
+    K0 = (
+        assemble_free(
+            model, dofs_of(model), element_stiffness(model.material.E, model.material.nu, model.l0)
+        )
+        / modes.scale
+    )
     assert 0.8 < float(x @ A.matvec(x)) / float(x @ (K0 @ x)) < 1.0
 
 
-def test_hmps_arc_length_finds_the_arch_limit_and_the_quarter_design_bifurcation(arch_limit, small_design) -> None:  # noqa: ANN001
+def test_hmps_arc_length_finds_the_arch_limit_and_the_quarter_design_bifurcation(
+    arch_limit, small_design
+) -> None:  # noqa: ANN001
     m, fem_limit = arch_limit
     b = HMPSBackend()
     lp = b.limit_point(m, 900.0, 4000.0)
@@ -105,7 +115,9 @@ def test_hmps_arc_length_finds_the_arch_limit_and_the_quarter_design_bifurcation
     bif = b.limit_point(model, 500.0, 3000.0)
     # the perfect symmetric model passes its bifurcation on the symmetric branch: flagged, at
     # the FEM's within 5 % (measured 960.1x against 986x, the judgement's 959.7x)
-    assert bif.kind == "bifurcation" and bif.load_factor == pytest.approx(perfect.bifurcation_load_factor, rel=0.05)
+    assert bif.kind == "bifurcation" and bif.load_factor == pytest.approx(
+        perfect.bifurcation_load_factor, rel=0.05
+    )
 
 
 def test_judgement_finds_the_arch_limit(arch_limit) -> None:  # noqa: ANN001
@@ -124,10 +136,14 @@ def test_judgement_finds_the_arch_limit(arch_limit) -> None:  # noqa: ANN001
 
 
 @pytest.mark.parametrize("newton", [False, True])
-def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design, newton: bool) -> None:  # noqa: ANN001
+def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(
+    small_design, newton: bool
+) -> None:  # noqa: ANN001
     model, perfect = small_design
     fem_bif = perfect.bifurcation_load_factor
-    assert perfect.bifurcation_before_limit and fem_bif == pytest.approx(986.0, rel=0.01)  # docs/validation: 986x
+    assert perfect.bifurcation_before_limit and fem_bif == pytest.approx(
+        986.0, rel=0.01
+    )  # docs/validation: 986x
     alpha = 1.4 * fem_bif
     tl = judge_path(TotalLagrangianBackend(), model, alpha)
     # a symmetric model under Newton stays on its symmetric branch: the tangent's lowest
@@ -137,12 +153,16 @@ def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(small_design
     # HMPS: the same bifurcation, 2.7 % lower (the softer particle model: the snap study's
     # mode-imperfect HMPS snap is 956x, -3.0 %); 5 % is the HMPS-vs-FEM goal of the validation
     assert hm.kind == "bifurcation" and hm.failure_factor == pytest.approx(fem_bif, rel=0.05)
-    assert hm.lowest_eigenvalue is not None and hm.lowest_eigenvalue > 0  # the state it returns (the last stable one) is stable
+    assert (
+        hm.lowest_eigenvalue is not None and hm.lowest_eigenvalue > 0
+    )  # the state it returns (the last stable one) is stable
     assert hm.response.load_factor < hm.failure_factor
     # at 3x its failure load the ramp point 0.5x is itself past the bifurcation (the snap test
     # alone passes it): the judgement steps back below it and finds the same failure
     far = judge_path(HMPSBackend(), model, 3.0 * fem_bif, newton=newton)
-    assert far.kind == "bifurcation" and far.failure_factor == pytest.approx(hm.failure_factor, rel=0.02)
+    assert far.kind == "bifurcation" and far.failure_factor == pytest.approx(
+        hm.failure_factor, rel=0.02
+    )
     assert far.lowest_eigenvalue > 0 and far.response.load_factor < far.failure_factor
     # the mode is antisymmetric about the mid-span plane (a sway), as the FEM buckling mode
     phi = hm.mode_grid
@@ -155,7 +175,9 @@ def test_a_stable_design_is_reported_stable(small_design) -> None:  # noqa: ANN0
     alpha = 0.8 * perfect.bifurcation_load_factor
     v = judge_path(HMPSBackend(), model, alpha)
     assert v.stable and v.failure_factor is None and v.margin is None and v.kind == "stable"
-    assert v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1  # the coarse ramp (no step halved), one eigensolve
+    assert (
+        v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1
+    )  # the coarse ramp (no step halved), one eigensolve
     # the lowest eigenvalue at 0.8 of the bifurcation is the buckling mode's (the reference
     # pencil, tangent.EIG_PENCIL; measured 0.1405, above the E_art floor's ~0.08); with the one
     # at 0.9 (0.0604), extrapolated linearly in the load, it vanishes at the FEM-TL bifurcation of
@@ -179,15 +201,26 @@ def test_certificate_of_a_failing_and_of_a_carrying_design(small_design, tmp_pat
     # every failure number lies near the bifurcation, 1/1.4 = 0.714 of the load (HMPS 2-3 % lower)
     assert not bad.carries and bad.margin == pytest.approx(1 / 1.4, rel=0.05)
     assert bad.fem_bifurcation_factor == pytest.approx(fem_bif, rel=1e-6)
-    assert bad.hmps_snap_factor is not None and bad.hmps_snap_factor == pytest.approx(fem_bif, rel=0.05)
+    assert bad.hmps_snap_factor is not None and bad.hmps_snap_factor == pytest.approx(
+        fem_bif, rel=0.05
+    )
     data = json.loads((tmp_path / "bad" / "certificate.json").read_text())
-    assert data["carries"] is False and data["margin"] == pytest.approx(bad.margin) and (tmp_path / "bad" / "certificate.png").exists()
-    good = certify(model, 0.8 * fem_bif, name="small", out=tmp_path / "good", max_ratio=1.5, arc_length=True)
-    # loaded at 0.8 of its bifurcation the same design carries it with the margin 1/0.8 = 1.25 (HMPS lower)
+    assert (
+        data["carries"] is False
+        and data["margin"] == pytest.approx(bad.margin)
+        and (tmp_path / "bad" / "certificate.png").exists()
+    )
+    good = certify(
+        model, 0.8 * fem_bif, name="small", out=tmp_path / "good", max_ratio=1.5, arc_length=True
+    )
+    # loaded at 0.8 of its bifurcation the same design carries it with the margin 1/0.8 = 1.25 (HMPS
+    # lower)
     assert good.carries and good.margin == pytest.approx(1.25, rel=0.05)
     assert "carries" in good.verdict
     # the arc length flags the perfect model's bifurcation, at the FEM's within 5 %
-    assert good.hmps_arc_length == "bifurcation" and good.hmps_arc_length_factor == pytest.approx(fem_bif, rel=0.05)
+    assert good.hmps_arc_length == "bifurcation" and good.hmps_arc_length_factor == pytest.approx(
+        fem_bif, rel=0.05
+    )
     assert "HMPS arc length" in "\n".join(good.lines())
 
 
@@ -204,8 +237,11 @@ def test_the_fem_mode_imperfection_and_the_hmps_mode_agree(small_design) -> None
 
 
 #: The quarter beam's finite-deformation stage, as a config file for the CLI.
-LARGE = SMALL.replace("load_factor = 1.0", "load_factor = {alpha}").replace("removal_rate = 0.05", "removal_rate = 0.01\nca_rate = 0.01").replace(
-    "steps = 0", "steps = {steps}\nstop_on_repeat = false\ncertify = {certify}")
+LARGE = (
+    SMALL.replace("load_factor = 1.0", "load_factor = {alpha}")
+    .replace("removal_rate = 0.05", "removal_rate = 0.01\nca_rate = 0.01")
+    .replace("steps = 0", "steps = {steps}\nstop_on_repeat = false\ncertify = {certify}")
+)
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +251,9 @@ def small_failure(small_design) -> float:  # noqa: ANN001
     return judge_path(HMPSBackend(), model, 1.5 * perfect.bifurcation_load_factor).failure_factor
 
 
-def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
+def test_judged_run_keeps_evolving_and_resumes_identically(
+    small_design, small_failure, tmp_path: Path
+) -> None:  # noqa: ANN001
     """CA-IESO at 1.39x the small design's failure load (the paper's 18 000 / 12 910): stable
     designs at the target, no period-2 trap, and a SIGKILL mid-run changes nothing."""
     model, _ = small_design
@@ -226,20 +264,32 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     out, err = full.communicate(timeout=600)
     assert full.returncode == 0, err
     rows = rf.read_history(tmp_path / "full" / "history.csv")
-    # the start design fails where the judgement at another load put it (both narrowed to 2 %, measured 0.01 % apart)
-    assert rows[0]["stable"] == "False" and float(rows[0]["failure_load_factor"]) == pytest.approx(small_failure, rel=0.02)
+    # the start design fails where the judgement at another load put it (both narrowed to 2 %,
+    # measured 0.01 % apart)
+    assert rows[0]["stable"] == "False" and float(rows[0]["failure_load_factor"]) == pytest.approx(
+        small_failure, rel=0.02
+    )
     target = [r for r in rows if r["phase"] == "target"]
     stable = [r for r in target if r["stable"] == "True"]
     assert len(stable) >= 2  # measured: stable designs at the target from step 20 (margin 1.02)
     # every stable design reached its design load; every failed one says where it failed, below it
     alpha = 1.394 * small_failure
-    assert all(float(r["state_load_factor"]) == pytest.approx(alpha, rel=1e-5) for r in stable)  # written to 6 digits
-    assert all(float(r["failure_load_factor"]) < 1.02 * alpha for r in rows if r["stable"] == "False")  # the required margin 1.02
+    assert all(
+        float(r["state_load_factor"]) == pytest.approx(alpha, rel=1e-5) for r in stable
+    )  # written to 6 digits
+    assert all(
+        float(r["failure_load_factor"]) < 1.02 * alpha for r in rows if r["stable"] == "False"
+    )  # the required margin 1.02
     # the best is the lowest C among the stable designs at the target, never a failed one
     best = io.load_design(tmp_path / "full" / "best.npz")
-    assert best.meta["stable"] is True and best.meta["compliance"] == min(float(r["compliance_J"]) for r in stable)
+    assert best.meta["stable"] is True and best.meta["compliance"] == min(
+        float(r["compliance_J"]) for r in stable
+    )
     # no period-2 trap: the designs at the target keep changing (the paper's rule alternated two)
-    hashes = [design_hash(io.load_design(p).solid) for p in sorted((tmp_path / "full" / "designs").glob("*.npz"))]
+    hashes = [
+        design_hash(io.load_design(p).solid)
+        for p in sorted((tmp_path / "full" / "designs").glob("*.npz"))
+    ]
     assert len(set(hashes)) >= 4 and len(set(hashes[-6:])) >= 3, hashes
     assert "carry" in (tmp_path / "full" / "report.md").read_text()
     # kill mid-run (in the trial-and-undo part) and resume: identical history and designs
@@ -247,10 +297,15 @@ def test_judged_run_keeps_evolving_and_resumes_identically(small_design, small_f
     assert resumed.returncode == 0, resumed.stderr.read()
     hist = tmp_path / "killed" / "history.csv"
     b = rf.read_history(hist)
-    assert [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in rows] == [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in b]
+    assert [
+        (r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in rows
+    ] == [(r["step"], r["stable"], r["failure_load_factor"], r["design_solid"]) for r in b]
     for ra, rb in zip(rows, b):
         assert float(rb["compliance_J"]) == pytest.approx(float(ra["compliance_J"]), rel=1e-12)
-    assert hashes == [design_hash(io.load_design(p).solid) for p in sorted((tmp_path / "killed" / "designs").glob("*.npz"))]
+    assert hashes == [
+        design_hash(io.load_design(p).solid)
+        for p in sorted((tmp_path / "killed" / "designs").glob("*.npz"))
+    ]
 
 
 def test_a_run_with_no_stable_design_says_so(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
@@ -259,20 +314,35 @@ def test_a_run_with_no_stable_design_says_so(small_design, small_failure, tmp_pa
     model, _ = small_design
     io.save_design(tmp_path / "small.npz", model, load_factor=1.4 * small_failure)
     cfg = tmp_path / "hopeless.toml"
-    cfg.write_text(LARGE.format(alpha=4.0 * small_failure, steps=2, certify="true").replace("certify = true", 'certify = true\nsecond_start = "none"'))
+    cfg.write_text(
+        LARGE.format(alpha=4.0 * small_failure, steps=2, certify="true").replace(
+            "certify = true", 'certify = true\nsecond_start = "none"'
+        )
+    )
     # at 4x its failure load three analyses cannot make the design stable: exit 3, no best,
     # and the budget of 2 CA-IESO steps holds although the growing design is above the target
     # (no second start: test_the_second_start_carries_what_the_first_could_not has it)
-    assert main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")]) == EXIT_NO_STABLE_DESIGN
+    assert (
+        main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")])
+        == EXIT_NO_STABLE_DESIGN
+    )
     assert not (tmp_path / "run" / "best.npz").exists()
     assert len(rf.read_history(tmp_path / "run" / "history.csv")) == 3
-    assert "No design at the target carries the design load" in (tmp_path / "run" / "report.md").read_text()
+    assert (
+        "No design at the target carries the design load"
+        in (tmp_path / "run" / "report.md").read_text()
+    )
     # certifying the small design at 1.4x its failure load (the load in its file): exit 4
-    assert main(["certify", str(tmp_path / "small.npz"), str(cfg), "-o", str(tmp_path / "cert")]) == EXIT_NOT_CERTIFIED
+    assert (
+        main(["certify", str(tmp_path / "small.npz"), str(cfg), "-o", str(tmp_path / "cert")])
+        == EXIT_NOT_CERTIFIED
+    )
     import json
 
     data = json.loads((tmp_path / "cert" / "certificate.json").read_text())
-    assert data["load_factor"] == pytest.approx(1.4 * small_failure) and data["margin"] == pytest.approx(1 / 1.4, rel=0.05)
+    assert data["load_factor"] == pytest.approx(1.4 * small_failure) and data[
+        "margin"
+    ] == pytest.approx(1 / 1.4, rel=0.05)
     # a user mistake: one line, exit 2
     assert main(["certify", str(tmp_path / "run")]) == 2
 
@@ -307,9 +377,13 @@ def test_judgement_finds_the_point_load_collapse_where_fem_does() -> None:
     point load collapse.  HMPS particles pass through that collapse (they invert and stiffen
     again; the path then snaps at 6 725x, 1.0 mm onto a stable branch, which a coarse ramp
     steps over); the judgement must find the failure where FEM does."""
-    cfg = load_text('[model]\nproblem = "clamped_beam"\nscale = 1.0\nload_edge = "top"\n', "full.toml")
+    cfg = load_text(
+        '[model]\nproblem = "clamped_beam"\nscale = 1.0\nload_edge = "top"\n', "full.toml"
+    )
     model = cfg.build_model()
-    model = model.with_solid(io.load_design(Path(__file__).parent / "data" / "full_beam_1.6x_step55.npz", model).solid)
+    model = model.with_solid(
+        io.load_design(Path(__file__).parent / "data" / "full_beam_1.6x_step55.npz", model).solid
+    )
     alpha = 6862.936972259757  # 1.6 x the small design's HMPS bifurcation (4 289.3x)
     fem_limit = 6181.384137139423  # certificate.json of that run: FEM-TL arc-length limit
     v = judge_path(HMPSBackend(), model, alpha, margin=1.02)
@@ -333,8 +407,12 @@ def test_min_jacobian_of_known_fields() -> None:
     # a uniaxial compression to stretch 0.4 in one voxel column, and then through zero
     for s, sign in ((0.4, 1), (-0.2, -1)):
         u = np.zeros(m.node_shape + (3,))
-        u[2, ..., 0] = (s - 1.0) * m.l0  # node plane 2 moved: voxel column 1 at stretch s, column 2 at 2 - s
-        assert np.sign(min_jacobian(m, u)) == sign and min_jacobian(m, u) == pytest.approx(s, rel=1e-12)
+        u[2, ..., 0] = (
+            s - 1.0
+        ) * m.l0  # node plane 2 moved: voxel column 1 at stretch s, column 2 at 2 - s
+        assert np.sign(min_jacobian(m, u)) == sign and min_jacobian(m, u) == pytest.approx(
+            s, rel=1e-12
+        )
 
 
 def test_min_stretch_of_known_fields() -> None:
@@ -352,7 +430,9 @@ def test_min_stretch_of_known_fields() -> None:
     u[2, ..., 0] = -0.6 * m.l0
     far = np.zeros(m.shape, dtype=bool)
     far[0] = True
-    assert min_stretch(m, u) == pytest.approx(0.4, rel=1e-12) and min_stretch(m, u, far) == pytest.approx(1.0, abs=1e-12)
+    assert min_stretch(m, u) == pytest.approx(0.4, rel=1e-12) and min_stretch(
+        m, u, far
+    ) == pytest.approx(1.0, abs=1e-12)
     assert min_jacobian(m, u, far) == pytest.approx(1.0, abs=1e-12)
 
 
@@ -361,13 +441,19 @@ def test_the_amg_and_multigrid_preconditioners_give_the_lu_answers_in_3d() -> No
     fill does not scale): the preconditioner changes the iterations, never the answer."""
     from voxel.problems import corner_block
 
-    model = corner_block(scale=0.2)  # 18 x 6 x 18 voxels, 7 000+ free DOFs, solid: the multigrid by default
+    model = corner_block(
+        scale=0.2
+    )  # 18 x 6 x 18 voxels, 7 000+ free DOFs, solid: the multigrid by default
     hb = HMPSBackend()
     r = hb.solve(model, load_factor=5000.0)
     lu = TangentModes(model, hb, precondition="lu")
     mu_lu, rate_lu, lin_lu = lu.lowest(r.u)[0][0], lu.rate(r.u), lu.linear_response(100.0)
     k0_lu = lu.lowest(r.u, pencil="K0")[0][0]
-    cases = ((TangentModes(model, hb), "tangent"), (TangentModes(model, hb, precondition="gmg"), "gmg"), (TangentModes(model, hb, precondition="amg"), "amg"))
+    cases = (
+        (TangentModes(model, hb), "tangent"),
+        (TangentModes(model, hb, precondition="gmg"), "gmg"),
+        (TangentModes(model, hb, precondition="amg"), "amg"),
+    )
     for tm, kind in cases:
         assert tm.precondition == kind and lu.precondition == "lu"
         # LOBPCG stops at a relative residual of EIG_TOL = 1e-3, which fixes a pencil's eigenvalue
@@ -382,7 +468,9 @@ def test_the_amg_and_multigrid_preconditioners_give_the_lu_answers_in_3d() -> No
         assert tm.rate(r.u) == pytest.approx(rate_lu, rel=1e-4), kind
         # the linear response, CG to LINEAR_TOL = 1e-3 on either: its field to ~1e-3 of its peak
         # (the load point, a quadratic functional again, far better; the field starts Newton)
-        assert np.allclose(tm.linear_response(100.0), lin_lu, rtol=0.0, atol=3e-3 * float(np.abs(lin_lu).max())), kind
+        assert np.allclose(
+            tm.linear_response(100.0), lin_lu, rtol=0.0, atol=3e-3 * float(np.abs(lin_lu).max())
+        ), kind
     with pytest.raises(ValueError, match="precondition"):
         TangentModes(model, hb, precondition="ilu")
 
@@ -405,21 +493,30 @@ spread = "even"
 """
 
 
-def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The judgement's solves on a 3D design run on the Newton multigrid bound to each state's
     tangent (TANGENT_MULTIGRID).  On a column compressed past its Euler load, where the tangent
     is indefinite, it gives the LU's eigenvalues and rates, and the judgement's failure load is
     the one with K_0's multigrid, and Euler's."""
-    model = load_text(COLUMN, "<column>").build_model()  # 5 x 30 x 5 voxels, 3 240 free DOFs: Newton's multigrid
+    model = load_text(
+        COLUMN, "<column>"
+    ).build_model()  # 5 x 30 x 5 voxels, 3 240 free DOFs: Newton's multigrid
     hb = HMPSBackend()
-    for alpha in (30000.0, 45000.0):  # just below the bifurcation (mu ~0.02) and past it (mu ~ -0.44)
+    for alpha in (
+        30000.0,
+        45000.0,
+    ):  # just below the bifurcation (mu ~0.02) and past it (mu ~ -0.44)
         r = hb.solve(model, load_factor=alpha)
         tm, lu = TangentModes(model, hb), TangentModes(model, hb, precondition="lu")
         assert tm.precondition == "tangent"
         mu, mu_lu = tm.lowest(r.u)[0][0], lu.lowest(r.u)[0][0]
         assert (mu > 0) == (mu_lu > 0) == (alpha < 30500.0)
         # as above: LOBPCG to EIG_TOL fixes the eigenvalue to ~1e-6 relative; the rate to ~1e-6
-        assert mu == pytest.approx(mu_lu, rel=1e-4, abs=1e-6) and tm.rate(r.u) == pytest.approx(lu.rate(r.u), rel=1e-4)
+        assert mu == pytest.approx(mu_lu, rel=1e-4, abs=1e-6) and tm.rate(r.u) == pytest.approx(
+            lu.rate(r.u), rel=1e-4
+        )
     v = judge_path(hb, model, 40000.0)
     monkeypatch.setattr(tangent, "TANGENT_MULTIGRID", False)
     v0 = judge_path(HMPSBackend(), model, 40000.0)
@@ -434,7 +531,9 @@ def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(monkeypat
     assert v.failure_factor == pytest.approx(euler, rel=0.08)
 
 
-def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_a_floor_start() -> None:
+def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_a_floor_start() -> (
+    None
+):
     """The reference pencil (tangent.EIG_PENCIL): on the column near and past its Euler load the
     lowest tangent eigenvalue is a structural mode below the E_art floor (~0.075); started from a
     floor mode (what the previous design lends far from failure), the eigenvalue test reports that
@@ -443,13 +542,23 @@ def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_
     hb = HMPSBackend()
     tm = TangentModes(model, hb)
     floor_vals, floor_modes = tm.lowest(np.zeros(model.node_shape + (3,)), k=3, pencil="K0")
-    assert floor_vals[0] == pytest.approx(0.075, abs=0.01)  # the floor: E_art particle modes (measured 0.0746)
-    for alpha in (30000.0, 32000.0):  # below Euler's load (mu ~ 0.020) and just past it (mu ~ -0.041)
+    assert floor_vals[0] == pytest.approx(
+        0.075, abs=0.01
+    )  # the floor: E_art particle modes (measured 0.0746)
+    for alpha in (
+        30000.0,
+        32000.0,
+    ):  # below Euler's load (mu ~ 0.020) and just past it (mu ~ -0.041)
         r = hb.solve(model, load_factor=alpha)
-        truth = tm.lowest(r.u, None, pencil="K0")[0][0]  # (K_t, K_0) from a random start: this column's cluster does not hold it
+        truth = tm.lowest(r.u, None, pencil="K0")[0][
+            0
+        ]  # (K_t, K_0) from a random start: this column's cluster does not hold it
         trapped = tm.lowest(r.u, floor_modes[:, 0], pencil="K0")[0][0]
         found = tm.lowest(r.u, floor_modes[:, 0])[0][0]
-        print(f"{alpha:g}x: (K_t, K_0) from random {truth:.5f}, from the floor mode {trapped:.5f}; reference pencil from the floor mode {found:.5f}")
+        print(
+            f"{alpha:g}x: (K_t, K_0) from random {truth:.5f}, from the floor mode {trapped:.5f}; "
+            f"reference pencil from the floor mode {found:.5f}"
+        )
         assert truth < 0.5 * floor_vals[0] and (truth > 0) == (alpha < 30500.0)
         # the reference pencil's mode has the K_0 Rayleigh quotient reported: an upper bound of
         # (K_t, K_0)'s lowest (to LOBPCG's EIG_TOL), measured 0.2-0.3 % above it here; 2 % allows
@@ -458,7 +567,9 @@ def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_
         assert truth - 1e-4 <= found <= truth + 0.02 * abs(truth) + 1e-4
 
 
-def test_the_second_start_carries_what_the_first_could_not(small_design, small_failure, tmp_path: Path) -> None:  # noqa: ANN001
+def test_the_second_start_carries_what_the_first_could_not(
+    small_design, small_failure, tmp_path: Path
+) -> None:  # noqa: ANN001
     """At 2x the small design's failure load the rule's arches do not come down to the target
     (benchmarks/RESULTS.md: 0.213 volume after 224 steps); a run whose first start ends with no
     design at the target carrying the load goes on from the load-to-support corridors, and its
@@ -470,13 +581,20 @@ def test_the_second_start_carries_what_the_first_could_not(small_design, small_f
     io.save_design(tmp_path / "small.npz", model)
     cfg = tmp_path / "second.toml"
     cfg.write_text(LARGE.format(alpha=alpha, steps=2, certify="true"))
-    assert main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")]) == 0
+    assert (
+        main(["run", str(cfg), "--from", str(tmp_path / "small.npz"), "-o", str(tmp_path / "run")])
+        == 0
+    )
     rows = rf.read_history(tmp_path / "run" / "history.csv")
     # the first start: three analyses, all failing (2x is past what two growth steps reach);
     # the second: the corridor design at the target (252 of 1 256 design voxels: 0.2006 <= V_r)
     # and its two CA-IESO steps
     assert [r["stable"] for r in rows[:3]] == ["False"] * 3 and len(rows) == 6
-    assert rows[3]["phase"] == "target" and rows[3]["stable"] == "True" and int(rows[3]["design_solid"]) == 252
+    assert (
+        rows[3]["phase"] == "target"
+        and rows[3]["stable"] == "True"
+        and int(rows[3]["design_solid"]) == 252
+    )
     report = (tmp_path / "run" / "report.md").read_text()
     assert "second start" in report and "step 3" in report
     import json
@@ -487,7 +605,9 @@ def test_the_second_start_carries_what_the_first_could_not(small_design, small_f
     assert cert["margin_hmps"] >= 1.0 and cert["margin_fem"] >= 1.0, cert
 
 
-def test_each_eigensolve_of_a_judgement_starts_from_its_most_critical_mode(small_design, small_failure, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+def test_each_eigensolve_of_a_judgement_starts_from_its_most_critical_mode(
+    small_design, small_failure, monkeypatch: pytest.MonkeyPatch
+) -> None:  # noqa: ANN001
     """A narrowing's eigensolves start from the lowest mode met so far, not the last: started
     from an E_art particle mode of a state below the bifurcation, LOBPCG stays in that cluster
     (measured on the half block's small design: 0.0793 where the lowest is -0.0178, and a
@@ -499,7 +619,13 @@ def test_each_eigensolve_of_a_judgement_starts_from_its_most_critical_mode(small
 
     def lowest(self, u, start=None, k=1):  # noqa: ANN001, ANN202
         vals, vecs = orig(self, u, start, k)
-        seen.append((None if start is None else np.array(start, copy=True), float(vals[0]), vecs[:, 0].copy()))
+        seen.append(
+            (
+                None if start is None else np.array(start, copy=True),
+                float(vals[0]),
+                vecs[:, 0].copy(),
+            )
+        )
         return vals, vecs
 
     monkeypatch.setattr(TangentModes, "lowest", lowest)

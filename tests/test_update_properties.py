@@ -34,7 +34,10 @@ CASES = {
 
 
 def _driver(case: str, ratio: float, rate: float, ca: float, rule: str, tmp: str) -> CAIESO:
-    text = CASES[case] + f"[optimizer]\nvolume_ratio = {ratio}\nremoval_rate = {rate}\nca_rate = {ca}\nfilter_radius = 1.5\nsteps = 50\nupdate_rule = \"{rule}\"\n"
+    text = CASES[case] + (
+        f"[optimizer]\nvolume_ratio = {ratio}\nremoval_rate = {rate}\nca_rate = "
+        f'{ca}\nfilter_radius = 1.5\nsteps = 50\nupdate_rule = "{rule}"\n'
+    )
     opt = CAIESO(load_text(text), backend=None, run_dir=tmp)  # type: ignore[arg-type]  # the update needs no solver
     opt.judging = opt.stability_rule = rule == "stability"
     return opt
@@ -44,16 +47,27 @@ def _check(opt: CAIESO, before: np.ndarray, after: np.ndarray, note: str) -> Non
     m = opt.model
     for axis in m.symmetry:
         ax = AXES.index(axis)
-        assert np.array_equal(mirror_field(after, ax, False), after), f"not symmetric about {axis}: {note}"
-    assert after[m.kind == FIXED_SOLID].all() and not after[(m.kind != DESIGN) & (m.kind != FIXED_SOLID)].any()
+        assert np.array_equal(mirror_field(after, ax, False), after), (
+            f"not symmetric about {axis}: {note}"
+        )
+    assert (
+        after[m.kind == FIXED_SOLID].all()
+        and not after[(m.kind != DESIGN) & (m.kind != FIXED_SOLID)].any()
+    )
     held = parts(m, after).held_voxels()
     assert rules.loads_held(held, m.kind, opt.loaded), note
     assert not (after & ~held).any(), f"unheld solid voxels left: {note}"
     design = m.kind == DESIGN
     gone = int(np.count_nonzero(before & ~after & design))
     new = int(np.count_nonzero(after & ~before & design))
-    nums = {k: sum(int(x) for x in re.findall(pat, note)) for k, pat in (
-        ("removed", r"IESO removed (\d+)"), ("islands", r"removed (\d+) voxels no support holds"), ("added", r"CA added (\d+)"))}
+    nums = {
+        k: sum(int(x) for x in re.findall(pat, note))
+        for k, pat in (
+            ("removed", r"IESO removed (\d+)"),
+            ("islands", r"removed (\d+) voxels no support holds"),
+            ("added", r"CA added (\d+)"),
+        )
+    }
     if "back to the last stable design" in note:
         return  # counted from the stable design, not from ``before``
     assert new == nums["added"], note
@@ -69,26 +83,48 @@ def _check(opt: CAIESO, before: np.ndarray, after: np.ndarray, note: str) -> Non
     ca=st.floats(0.0, 0.2),
     rule=st.sampled_from(["paper", "stability"]),
 )
-def test_every_update_keeps_the_design_admissible(tmp_path_factory, seed: int, case: str, ratio: float, rate: float, ca: float, rule: str) -> None:  # noqa: ANN001
+def test_every_update_keeps_the_design_admissible(
+    tmp_path_factory, seed: int, case: str, ratio: float, rate: float, ca: float, rule: str
+) -> None:  # noqa: ANN001
     rng = np.random.default_rng(seed)
     opt = _driver(case, ratio, rate, ca, rule, str(tmp_path_factory.mktemp("upd")))
     m = opt.model
     for _ in range(40):
-        energy = np.where(opt.solid, rng.random(m.shape) ** 3, 0.0)  # skewed: many near-ties and a few high
-        r = Response(u=np.zeros(m.node_shape + (3,)), element_energy=energy, compliance=1.0, strain_energy=0.5, load_factor=1.0, converged=True)
+        energy = np.where(
+            opt.solid, rng.random(m.shape) ** 3, 0.0
+        )  # skewed: many near-ties and a few high
+        r = Response(
+            u=np.zeros(m.node_shape + (3,)),
+            element_energy=energy,
+            compliance=1.0,
+            strain_energy=0.5,
+            load_factor=1.0,
+            converged=True,
+        )
         at_target = opt.at_target(opt.solid)
         if at_target:
             opt.reached_target = True
         # a random verdict, and a random buckling-mode energy for the stability rule's weight
         phi = np.where(opt.solid, rng.random(m.shape), 0.0)
-        v = SimpleNamespace(stable=bool(rng.random() < 0.7), lowest_eigenvalue=None, mode_energy=lambda phi=phi: phi) if opt.stability_rule else None
+        v = (
+            SimpleNamespace(
+                stable=bool(rng.random() < 0.7),
+                lowest_eigenvalue=None,
+                mode_energy=lambda phi=phi: phi,
+            )
+            if opt.stability_rule
+            else None
+        )
         before = opt.solid.copy()
         opt.exhausted = ""
         after, note = opt._update(r, at_target, v)
         _check(opt, before, after, note)
         if not at_target and not opt.stability_rule:
             # IESO never goes below the target count
-            assert int(np.count_nonzero(after & (m.kind == DESIGN))) >= opt.n_target or "no support holds" in note
+            assert (
+                int(np.count_nonzero(after & (m.kind == DESIGN))) >= opt.n_target
+                or "no support holds" in note
+            )
         if opt.exhausted:
             break
         opt.solid = after

@@ -37,8 +37,11 @@ def _check(result, fragment: str):  # noqa: ANN001, ANN202
 def test_cantilever_studies() -> None:
     lin = linear_study("smoke")
     assert _check(lin, "HMPS tip / Timoshenko").passed
-    assert lin.data["fem_extrapolated_ratio"] == pytest.approx(0.987, abs=0.003)  # the prototype's converged FEM
-    # a finding, reported as a failing check: at E_art = 0.1 E, HMPS is 5 % softer than the converged FEM
+    assert lin.data["fem_extrapolated_ratio"] == pytest.approx(
+        0.987, abs=0.003
+    )  # the prototype's converged FEM
+    # a finding, reported as a failing check: at E_art = 0.1 E, HMPS is 5 % softer than the
+    # converged FEM
     assert _check(lin, "converged FEM").rel_diff == pytest.approx(0.052, abs=0.005)
     # ... and a discretisation error: refined to 0.5 and 0.25 mm, HMPS converges at first order
     # (measured 1.00) to within 0.5 % of the converged FEM (measured -0.2 %; 0.5 % is twice the
@@ -62,17 +65,29 @@ def test_topology_study(tmp_path: Path) -> None:
     # 4 x 4 pad, 0.776; measured 2026-12-24; the four: 0.840, 0.776, 0.878, 0.813).  0.02 is two
     # voxels' worth of IoU on ~250-voxel designs: room for round-off to flip a tie, not for a
     # different design
-    assert [c.quantity for c in res.failed] == [_check(res, "own-perturbation").quantity], [c.record() for c in res.failed]
+    assert [c.quantity for c in res.failed] == [_check(res, "own-perturbation").quantity], [
+        c.record() for c in res.failed
+    ]
     own = _check(res, "own-perturbation")
-    assert own.ours == pytest.approx(0.736, abs=0.02) and own.reference == pytest.approx(0.776, abs=0.02)
+    assert own.ours == pytest.approx(0.736, abs=0.02) and own.reference == pytest.approx(
+        0.776, abs=0.02
+    )
     assert "hmps pad4" in own.quantity
-    paper_row = next(c for c in res.checks if c.quantity == "corner_block (scale 0.2): IoU of the hmps and fem-linear designs")
-    assert paper_row.kind == "info" and paper_row.reference == 0.7  # the fixed threshold, kept as information
+    paper_row = next(
+        c
+        for c in res.checks
+        if c.quantity == "corner_block (scale 0.2): IoU of the hmps and fem-linear designs"
+    )
+    assert (
+        paper_row.kind == "info" and paper_row.reference == 0.7
+    )  # the fixed threshold, kept as information
     # the designs are deterministic, so 0.01 only leaves room for round-off in the energies:
     # measured 2026-12-17, FEM compliance of the HMPS design -1.9 % of the fem-linear design's,
     # self-consistency 0.977 (the 1 % check passes with room), arbiter 0.994 (the HMPS design
     # the stiffer in the converged physics too, so FEM and HMPS agree with the refined FEM)
-    assert _check(res, "corner_block (scale 0.2): FEM compliance").rel_diff == pytest.approx(-0.019, abs=0.01)
+    assert _check(res, "corner_block (scale 0.2): FEM compliance").rel_diff == pytest.approx(
+        -0.019, abs=0.01
+    )
     assert _check(res, "self-consistency").ours == pytest.approx(0.977, abs=0.01)
     assert _check(res, "arbiter (refined FEM").ours == pytest.approx(0.994, abs=0.01)
     # hexahedra at h = l0 are far too stiff on one-voxel members (0.70 of the arbiter's compliance)
@@ -107,10 +122,16 @@ class _GradualLimit:
 
 
 def test_snap_factor_finds_a_gradually_approached_limit() -> None:
-    model = SimpleNamespace(loads=np.array([[0.0, -1.0, 0.0]]))  # one node, unit load: load-point displacement = d
+    model = SimpleNamespace(
+        loads=np.array([[0.0, -1.0, 0.0]])
+    )  # one node, unit load: load-point displacement = d
     r = hmps_snap_factor(model, start=0.1, max_factor=10.0, backend=_GradualLimit())
-    assert r.bracket is not None and r.bracket[0] <= 1.0 <= r.bracket[1]  # the closed-form limit lambda = 1 is bracketed
-    assert (r.bracket[1] - r.bracket[0]) / r.bracket[0] <= 0.01 and r.factor == pytest.approx(1.0, rel=0.01)  # bisected to 1 %
+    assert (
+        r.bracket is not None and r.bracket[0] <= 1.0 <= r.bracket[1]
+    )  # the closed-form limit lambda = 1 is bracketed
+    assert (r.bracket[1] - r.bracket[0]) / r.bracket[0] <= 0.01 and r.factor == pytest.approx(
+        1.0, rel=0.01
+    )  # bisected to 1 %
 
 
 def test_initial_shapes_study(tmp_path: Path) -> None:
@@ -134,8 +155,12 @@ def test_initial_shapes_study(tmp_path: Path) -> None:
         if start != "small":  # the named shape, rebuilt from the run's own configuration
             m = load(run / "config.resolved.toml").build_model()
             assert np.array_equal(saved.solid, BLOCK_SHAPES[start](m)), start
-    certified = [s_ for s_ in STARTS if res.data[f"{s_}@{alpha:.0f}"].get("margin_hmps") is not None]
-    assert len(certified) >= 2, certified  # at least 2 of the 4 starts reach a carrying design in the smoke budget (measured here)
+    certified = [
+        s_ for s_ in STARTS if res.data[f"{s_}@{alpha:.0f}"].get("margin_hmps") is not None
+    ]
+    assert len(certified) >= 2, (
+        certified
+    )  # at least 2 of the 4 starts reach a carrying design in the smoke budget (measured here)
     for start in certified:
         assert res.data[f"{start}@{alpha:.0f}"]["margin_hmps"] >= 1.0, start
     # the small design fails just below this load (the rule's margin 1.02 asks 2 % more): the run's
@@ -144,8 +169,12 @@ def test_initial_shapes_study(tmp_path: Path) -> None:
     from optimize.runfolder import read_history
 
     first = read_history(folder_of(base, "small", alpha) / "history.csv")[0]
-    assert first["stable"] == "False" and float(first["failure_load_factor"]) == pytest.approx(small["failure"], rel=0.02)
-    assert {f"initial_shapes_{alpha:.0f}x_smoke.png", "initial_shapes_starts_smoke.png"} <= set(res.figures)
+    assert first["stable"] == "False" and float(first["failure_load_factor"]) == pytest.approx(
+        small["failure"], rel=0.02
+    )
+    assert {f"initial_shapes_{alpha:.0f}x_smoke.png", "initial_shapes_starts_smoke.png"} <= set(
+        res.figures
+    )
 
 
 def test_paper_study(tmp_path: Path) -> None:
@@ -158,7 +187,10 @@ def test_paper_study(tmp_path: Path) -> None:
     # HMPS against FEM on the top-loaded small design: a verdict
     assert _check(res, "top_load: HMPS snap-through / FEM limit").passed
     # the bottom-loaded design is a tension V: neither method finds a snap
-    assert res.data["beam_small_bottom"]["hmps_snap"] is None and res.data["beam_small_bottom"]["fem_limit"] is None
+    assert (
+        res.data["beam_small_bottom"]["hmps_snap"] is None
+        and res.data["beam_small_bottom"]["fem_limit"] is None
+    )
     # Case 1 (1.394x): a design at the target that carries the load, by HMPS and by the FEM-TL
     # arc-length (measured: margins 1.035 / 1.049 by step 45 of 112; 40 steps here)
     for what in ("certified margin by HMPS", "certified margin by FEM-TL"):
@@ -182,7 +214,11 @@ def test_paper_study(tmp_path: Path) -> None:
     # FEM throughout the validation: the particle model is softer), and the paper's protocol,
     # the load at once from rest, lands on the symmetric branch's limit, not on the bifurcation
     acc = res.data["protocol"]
-    sym, judged, paper = acc["b_symmetric"]["load_factor"], acc["c_judged"]["failure"], acc["a_paper"]["snap"]
+    sym, judged, paper = (
+        acc["b_symmetric"]["load_factor"],
+        acc["c_judged"]["failure"],
+        acc["a_paper"]["snap"],
+    )
     assert sym == pytest.approx(acc["d_fem"]["symmetric_limit"], rel=0.05)  # measured -4.0 %
     assert judged == pytest.approx(acc["d_fem"]["bifurcation"], rel=0.05)  # measured -2.3 %
     assert paper == pytest.approx(sym, rel=0.05) and paper > 1.5 * judged
@@ -191,15 +227,31 @@ def test_paper_study(tmp_path: Path) -> None:
 
 def test_hmps_validate_writes_report_and_json(tmp_path: Path) -> None:
     out = tmp_path / "rep"
-    p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "-o", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    p = subprocess.run(
+        [sys.executable, "-m", "validation.cli", "cantilever", "-o", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == 1  # the HMPS-vs-converged-FEM goal fails (a finding): exit 1
     data = json.loads((out / "results.json").read_text())
     checks = [c for s in data["studies"] for c in s["checks"]]
     report = (out / "report.md").read_text()
-    assert "**FAIL**" in report and "cantilever_large.png" in report and (out / "cantilever_large.png").exists()
+    assert (
+        "**FAIL**" in report
+        and "cantilever_large.png" in report
+        and (out / "cantilever_large.png").exists()
+    )
     for c in checks:  # every check of the JSON is a row of the report, with the same number
         assert c["quantity"] in report and f"{c['ours']:.6g}" in report
-    bad = subprocess.run([sys.executable, "-m", "validation.cli", "nonsense"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    bad = subprocess.run(
+        [sys.executable, "-m", "validation.cli", "nonsense"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert bad.returncode == 2 and bad.stderr.startswith("error: unknown study")
 
 
@@ -207,24 +259,54 @@ def test_report_round_trip_and_keep_merge(tmp_path: Path) -> None:
     from validation.checks import StudyResult, info, rel
     from validation.report import load_results, merge, write_report
 
-    a = StudyResult("topology", [rel("topology", "IoU", 0.9, 1.0, 0.2, "x")], ["a.png"], {"k": 1.5}, 3.0, "full-2d", "2026-12-14T00:00:00")
-    b = StudyResult("topology", [info("topology", "C", 2.0, 1.0, "y")], [], {}, 4.0, "full-3d", "2026-12-14T01:00:00")
+    a = StudyResult(
+        "topology",
+        [rel("topology", "IoU", 0.9, 1.0, 0.2, "x")],
+        ["a.png"],
+        {"k": 1.5},
+        3.0,
+        "full-2d",
+        "2026-12-14T00:00:00",
+    )
+    b = StudyResult(
+        "topology",
+        [info("topology", "C", 2.0, 1.0, "y")],
+        [],
+        {},
+        4.0,
+        "full-3d",
+        "2026-12-14T01:00:00",
+    )
     write_report([a], "full-2d", tmp_path, 3.0)
     old = load_results(tmp_path / "results.json")
-    assert old[0].checks == a.checks and old[0].data == a.data and (old[0].scale, old[0].date) == (a.scale, a.date)
+    assert (
+        old[0].checks == a.checks
+        and old[0].data == a.data
+        and (old[0].scale, old[0].date) == (a.scale, a.date)
+    )
     # the 3D study is added (another scale), a rerun of the 2D one replaces it in place
-    a2 = StudyResult("topology", [rel("topology", "IoU", 0.95, 1.0, 0.2, "x")], [], {}, 5.0, "full-2d", "later")
+    a2 = StudyResult(
+        "topology", [rel("topology", "IoU", 0.95, 1.0, 0.2, "x")], [], {}, 5.0, "full-2d", "later"
+    )
     merged = merge(old, [b, a2])
     assert [(r.scale, r.date) for r in merged] == [("full-2d", "later"), ("full-3d", b.date)]
     md, _ = write_report(merged, "full", tmp_path, 9.0)
     text = md.read_text()
-    assert "## topology (full-2d scale, later, 5 s)" in text and "## topology (full-3d scale" in text
+    assert (
+        "## topology (full-2d scale, later, 5 s)" in text and "## topology (full-3d scale" in text
+    )
     assert "**1 of 1 checks pass**" in text  # the info row has no verdict
 
 
 def test_hmps_validate_keep_refuses_a_foreign_results_file(tmp_path: Path) -> None:
     (tmp_path / "results.json").write_text('{"studies": [{"checks": []}]}')
-    p = subprocess.run([sys.executable, "-m", "validation.cli", "cantilever", "--keep", "-o", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    p = subprocess.run(
+        [sys.executable, "-m", "validation.cli", "cantilever", "--keep", "-o", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 2 and "not a results file" in p.stderr and "Traceback" not in p.stderr
 
 
@@ -238,22 +320,67 @@ def test_hmps_validate_merge_joins_a_report_made_elsewhere(tmp_path: Path) -> No
     old2d = StudyResult("paper", [info("paper", "C", 1.0, 1.0, "x")], [], {}, 3.0, "full-2d", "d1")
     old3d = StudyResult("paper", [info("paper", "C3", 1.0, 1.0, "x")], [], {}, 3.0, "half-3d", "d1")
     write_report([old2d, old3d], "full-2d", committed, 0.0)
-    new3d = StudyResult("paper", [at_least("paper", "margin", 0.9, 1.0, "y")], ["fig.png"], {}, 7.0, "half-3d", "d2")
+    new3d = StudyResult(
+        "paper", [at_least("paper", "margin", 0.9, 1.0, "y")], ["fig.png"], {}, 7.0, "half-3d", "d2"
+    )
     write_report([new3d], "half-3d", scratch, 7.0)
     (scratch / "fig.png").write_bytes(b"png")
-    p = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 1, p.stderr  # the merged report has a failing check (0.9 < 1): exit 1, as a run
+    p = subprocess.run(
+        [sys.executable, "-m", "validation.cli", "--merge", str(scratch), "-o", str(committed)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 1, (
+        p.stderr
+    )  # the merged report has a failing check (0.9 < 1): exit 1, as a run
     merged = load_results(committed / "results.json")
     assert [(r.scale, r.date) for r in merged] == [("full-2d", "d1"), ("half-3d", "d2")]
     assert (committed / "fig.png").read_bytes() == b"png"
-    bad = subprocess.run([sys.executable, "-m", "validation.cli", "--merge", str(tmp_path / "none"), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert bad.returncode == 2 and bad.stderr.startswith("error: --merge:") and "Traceback" not in bad.stderr
-    both = subprocess.run([sys.executable, "-m", "validation.cli", "paper", "--merge", str(scratch), "-o", str(committed)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "validation.cli",
+            "--merge",
+            str(tmp_path / "none"),
+            "-o",
+            str(committed),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert (
+        bad.returncode == 2
+        and bad.stderr.startswith("error: --merge:")
+        and "Traceback" not in bad.stderr
+    )
+    both = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "validation.cli",
+            "paper",
+            "--merge",
+            str(scratch),
+            "-o",
+            str(committed),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert both.returncode == 2 and "runs no study" in both.stderr
 
 
 @pytest.mark.parametrize("case", ["case1", "case2"])
-def test_the_full_block_one_case_scales_run_the_paper_study_alone(case: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+def test_the_full_block_one_case_scales_run_the_paper_study_alone(
+    case: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     """``--scale full-3d-case1`` / ``full-3d-case2`` run only the paper study (the other
     studies have no case at that scale), and its block part runs that case only."""
     from validation import paper, report
@@ -265,9 +392,14 @@ def test_the_full_block_one_case_scales_run_the_paper_study_alone(case: str, mon
         def study(scale: str, out: Path, resume: bool) -> StudyResult:
             seen.append((name, scale))
             return StudyResult(name, [info(name, "x", 1.0, 1.0, "y")], [], {}, 1.0)
+
         return study
 
-    monkeypatch.setattr(report, "STUDIES", {n: (fake(n),) for n in ("cantilever", "topology", "snapthrough", "paper")})
+    monkeypatch.setattr(
+        report,
+        "STUDIES",
+        {n: (fake(n),) for n in ("cantilever", "topology", "snapthrough", "paper")},
+    )
     scale = f"full-3d-{case}"
     out = report.run_studies(["all"], scale, tmp_path)
     assert seen == [("paper", scale)] and [r.scale for r in out] == [scale]

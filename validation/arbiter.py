@@ -46,7 +46,8 @@ log = logging.getLogger(__name__)
 
 #: The observed rates that the extrapolation accepts.  Trilinear hexahedra converge in energy at
 #: ``h^2`` on smooth problems; the re-entrant edges of voxel geometry and the clamped faces' edges
-#: slow it (measured on the 20 x 4 x 4 cantilever: 1.70 at h = 2, 1, 0.5 mm; 1.79-1.81 at k = 1-4).  Outside 0.5-3 the three levels are not
+#: slow it (measured on the 20 x 4 x 4 cantilever: 1.70 at h = 2, 1, 0.5 mm; 1.79-1.81 at k = 1-4).
+#: Outside 0.5-3 the three levels are not
 #: in the asymptotic range (or the differences are round-off) and the finest level is reported
 #: unextrapolated.
 RATE_RANGE = (0.5, 3.0)
@@ -156,7 +157,10 @@ def refine_loads(model: VoxelModel, k: int) -> np.ndarray:
                                 corners.append(tuple(q))
                         cand.append((a, b, c, tuple(idx), all(loaded[q] for q in corners)))
         if not cand:
-            raise ValueError(f"the load on node {n} acts inside the solid (no boundary face round it): it has no surface to act on")
+            raise ValueError(
+                f"the load on node {n} acts inside the solid (no boundary face round it): it has "
+                "no surface to act on"
+            )
         chosen = [x for x in cand if x[4]]
         if not chosen:
             main = int(np.argmax(np.abs(load)))
@@ -172,7 +176,9 @@ def refine_loads(model: VoxelModel, k: int) -> np.ndarray:
             sel = [None, None, None]
             sel[a] = np.array([k * n[a]])
             sel[b], sel[c] = jb, jc
-            fine[np.ix_(sel[0], sel[1], sel[2])] += np.expand_dims(wgt, a)[..., None] * t  # wgt is symmetric: b, c in either order
+            fine[np.ix_(sel[0], sel[1], sel[2])] += (
+                np.expand_dims(wgt, a)[..., None] * t
+            )  # wgt is symmetric: b, c in either order
     return fine
 
 
@@ -196,12 +202,21 @@ def refine_model(model: VoxelModel, k: int) -> VoxelModel:
     """
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k!r}")
-    if k == 1:  # the same voxels, the loads as the tributary pressures' consistent loads (a pad: unchanged)
+    if (
+        k == 1
+    ):  # the same voxels, the loads as the tributary pressures' consistent loads (a pad: unchanged)
         return model.replace(loads=refine_loads(model, 1), name=f"{model.name} (tributary loads)")
     rep = lambda a: np.repeat(np.repeat(np.repeat(a, k, 0), k, 1), k, 2)  # noqa: E731
-    return VoxelModel(solid=rep(model.solid), kind=rep(model.kind), l0=model.l0 / k, material=model.material,
-                      fixed=refine_supports(model.fixed, k), loads=refine_loads(model, k), symmetry=model.symmetry,
-                      name=f"{model.name} refined x{k}")
+    return VoxelModel(
+        solid=rep(model.solid),
+        kind=rep(model.kind),
+        l0=model.l0 / k,
+        material=model.material,
+        fixed=refine_supports(model.fixed, k),
+        loads=refine_loads(model, k),
+        symmetry=model.symmetry,
+        name=f"{model.name} refined x{k}",
+    )
 
 
 def coarsen_energies(fine: np.ndarray, k: int) -> np.ndarray:
@@ -266,9 +281,15 @@ class Arbiter:
 
     def as_dict(self) -> dict[str, Any]:
         """The scalars (for results.json)."""
-        return {"ks": list(self.ks), "compliance": {str(k): v for k, v in self.compliance.items()}, "rate": self.rate,
-                "compliance_inf": self.compliance_inf, "extrapolated": self.extrapolated,
-                "seconds": {str(k): v for k, v in self.seconds.items()}, "dofs": {str(k): v for k, v in self.dofs.items()}}
+        return {
+            "ks": list(self.ks),
+            "compliance": {str(k): v for k, v in self.compliance.items()},
+            "rate": self.rate,
+            "compliance_inf": self.compliance_inf,
+            "extrapolated": self.extrapolated,
+            "seconds": {str(k): v for k, v in self.seconds.items()},
+            "dofs": {str(k): v for k, v in self.dofs.items()},
+        }
 
 
 #: Bumped when the arbiter's rules change (2: the k = 1 level on the tributary loads too).
@@ -285,26 +306,53 @@ def cached_arbiter(m: VoxelModel, ks: tuple[int, ...], path: Path) -> Arbiter:
     z = None
     if path.exists():
         try:
-            z = untrusted.read_npz(path, "cache of the arbiter", {"key": untrusted.Member("U", ndim=0), "meta": untrusted.Member("U", ndim=0)},
-                                   other=untrusted.Member("f", finite=False))
+            z = untrusted.read_npz(
+                path,
+                "cache of the arbiter",
+                {"key": untrusted.Member("U", ndim=0), "meta": untrusted.Member("U", ndim=0)},
+                other=untrusted.Member("f", finite=False),
+            )
         except untrusted.FileRefused as exc:
             log.warning("%s; its levels are solved again", exc)
     if z is not None and str(z["key"]) == key:
         try:
-            meta = untrusted.loads_json(str(z["meta"]), path, "cache of the arbiter", allow_nan=True)
-            return Arbiter(ks=tuple(meta["ks"]), compliance={int(k): v for k, v in meta["compliance"].items()},
-                           energy={int(k): z[f"energy{k}"] for k in meta["ks"]}, rate=meta["rate"], compliance_inf=meta["compliance_inf"],
-                           energy_inf=z["energy_inf"], extrapolated=meta["extrapolated"], seconds={int(k): v for k, v in meta["seconds"].items()},
-                           dofs={int(k): v for k, v in meta["dofs"].items()})
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a cache of the right key but not of this layout
-            log.warning("%s: not a cache of the arbiter (%s); its levels are solved again", path, exc)
+            meta = untrusted.loads_json(
+                str(z["meta"]), path, "cache of the arbiter", allow_nan=True
+            )
+            return Arbiter(
+                ks=tuple(meta["ks"]),
+                compliance={int(k): v for k, v in meta["compliance"].items()},
+                energy={int(k): z[f"energy{k}"] for k in meta["ks"]},
+                rate=meta["rate"],
+                compliance_inf=meta["compliance_inf"],
+                energy_inf=z["energy_inf"],
+                extrapolated=meta["extrapolated"],
+                seconds={int(k): v for k, v in meta["seconds"].items()},
+                dofs={int(k): v for k, v in meta["dofs"].items()},
+            )
+        except (
+            KeyError,
+            TypeError,
+            ValueError,
+            AttributeError,
+        ) as exc:  # a cache of the right key but not of this layout
+            log.warning(
+                "%s: not a cache of the arbiter (%s); its levels are solved again", path, exc
+            )
     a = arbiter(m, ks)
-    np.savez(path, key=key, meta=json.dumps(a.as_dict()), energy_inf=a.energy_inf, **{f"energy{k}": a.energy[k] for k in a.ks})
+    np.savez(
+        path,
+        key=key,
+        meta=json.dumps(a.as_dict()),
+        energy_inf=a.energy_inf,
+        **{f"energy{k}": a.energy[k] for k in a.ks},
+    )
     return a
 
 
 #: Below this solid fraction of its box a design's levels are solved by AMG-CG directly (see
-#: :func:`arbiter`; the Newton multigrid's own crossover, ``hmps.preconditioning.GMG_MIN_FILL_3D``, is 0.2 too).
+#: :func:`arbiter`; the Newton multigrid's own crossover, ``hmps.preconditioning.GMG_MIN_FILL_3D``,
+#: is 0.2 too).
 AMG_BELOW_FILL = 0.2
 
 
@@ -330,7 +378,9 @@ def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float =
     # before the AMG that then converged; benchmarks/RESULTS.md, "The designs at full scale");
     # a denser one: the backend's choice
     thin = model.solid_count < AMG_BELOW_FILL * model.n_voxels
-    backend = LinearFEMBackend(cg_rtol=cg_rtol, linear_solver="amg" if thin and min(model.shape) > 2 else "auto")
+    backend = LinearFEMBackend(
+        cg_rtol=cg_rtol, linear_solver="amg" if thin and min(model.shape) > 2 else "auto"
+    )
     C: dict[int, float] = {}
     E: dict[int, np.ndarray] = {}
     secs: dict[int, float] = {}
@@ -339,10 +389,20 @@ def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float =
         t = time.perf_counter()
         r = backend.solve(refine_model(model, k))
         if not r.converged:
-            raise RuntimeError(f"arbiter {model.name}: the k = {k} solve did not converge (CG rtol {cg_rtol:g}); its level cannot be extrapolated")
+            raise RuntimeError(
+                f"arbiter {model.name}: the k = {k} solve did not converge (CG rtol {cg_rtol:g}); "
+                "its level cannot be extrapolated"
+            )
         C[k], E[k] = r.compliance, coarsen_energies(r.element_energy, k)
         secs[k], dofs[k] = time.perf_counter() - t, int(r.info.get("dofs", 0))
-        log.info("arbiter %s: k = %d, %d DOFs, C = %.10g J (%.1f s)", model.name, k, dofs[k], C[k], secs[k])
+        log.info(
+            "arbiter %s: k = %d, %d DOFs, C = %.10g J (%.1f s)",
+            model.name,
+            k,
+            dofs[k],
+            C[k],
+            secs[k],
+        )
     rate = float("nan")
     if len(ks) >= 3:
         h = np.array([model.l0 / k for k in ks[-3:]])
@@ -356,5 +416,21 @@ def arbiter(model: VoxelModel, ks: tuple[int, ...] = (1, 2, 4), cg_rtol: float =
     else:
         C_inf, E_inf = C[ks[-1]], E[ks[-1]]
         if len(ks) >= 3:
-            log.warning("arbiter %s: observed rate %.3g outside %s: the finest level is reported, not extrapolated", model.name, rate, RATE_RANGE)
-    return Arbiter(ks=ks, compliance=C, energy=E, rate=rate, compliance_inf=float(C_inf), energy_inf=E_inf, extrapolated=bool(ok), seconds=secs, dofs=dofs)
+            log.warning(
+                "arbiter %s: observed rate %.3g outside %s: the finest level is reported, not "
+                "extrapolated",
+                model.name,
+                rate,
+                RATE_RANGE,
+            )
+    return Arbiter(
+        ks=ks,
+        compliance=C,
+        energy=E,
+        rate=rate,
+        compliance_inf=float(C_inf),
+        energy_inf=E_inf,
+        extrapolated=bool(ok),
+        seconds=secs,
+        dofs=dofs,
+    )

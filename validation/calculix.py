@@ -63,7 +63,9 @@ def cases(scale: str, base: Path) -> list[tuple[str, VoxelModel, float, str]]:
     b = 0.2 if scale == "smoke" else 0.5
     cant = build_model("cantilever")
     beam = load_text(f'[model]\nproblem = "clamped_beam"\nscale = {s}\n').build_model()
-    block = load_text(f'[model]\nproblem = "corner_block"\nscale = {b}\nload_width = 4\n').build_model()
+    block = load_text(
+        f'[model]\nproblem = "corner_block"\nscale = {b}\nload_width = 4\n'
+    ).build_model()
     holes = small_design("clamped_beam", s, 0, base / "small")
     return [
         ("cantilever, linear", cant, 1.0, "linear"),
@@ -72,7 +74,12 @@ def cases(scale: str, base: Path) -> list[tuple[str, VoxelModel, float, str]]:
         (f"solid clamped beam (scale {s:g}), 1x", beam, 1.0, "linear"),
         (f"solid clamped beam (scale {s:g}), 18 000x", beam, 18000.0, "nlgeom"),
         (f"the beam's small design, top load (scale {s:g}), 1x", holes, 1.0, "linear"),
-        (f"the beam's small design, top load (scale {s:g}), {HOLES_LOAD[scale]:g}x", holes, HOLES_LOAD[scale], "nlgeom"),
+        (
+            f"the beam's small design, top load (scale {s:g}), {HOLES_LOAD[scale]:g}x",
+            holes,
+            HOLES_LOAD[scale],
+            "nlgeom",
+        ),
         (f"corner block, 4 x 4 pad (scale {b:g}), 1x", block, 1.0, "linear"),
         (f"corner block, 4 x 4 pad (scale {b:g}), 10 000x", block, 10000.0, "nlgeom"),
     ]
@@ -102,7 +109,9 @@ def read_dat_displacements(path: Path, model: VoxelModel) -> np.ndarray:
     return u.reshape(*model.node_shape, 3)
 
 
-def run_ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name: str = "deck") -> tuple[np.ndarray, float]:
+def run_ccx(
+    model: VoxelModel, load_factor: float, step: str, folder: Path, name: str = "deck"
+) -> tuple[np.ndarray, float]:
     """Write the deck into ``folder``, run ``ccx`` on it; the displacement field [m] (as
     :func:`read_dat_displacements`) and ccx's wall seconds.
 
@@ -116,11 +125,14 @@ def run_ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name
 
 
 def _ccx(model: VoxelModel, load_factor: float, step: str, folder: Path, name: str) -> float:
-    """Write ``folder / name.inp`` and run ``ccx`` on it; its wall seconds (RuntimeError if it fails)."""
+    """Write ``folder / name.inp`` and run ``ccx`` on it; its wall seconds (RuntimeError if it
+    fails)."""
     folder.mkdir(parents=True, exist_ok=True)
     write_inp(folder / f"{name}.inp", model, load_factor, step)
     t = time.perf_counter()
-    p = subprocess.run(["ccx", "-i", name], cwd=folder, capture_output=True, text=True, timeout=CCX_TIMEOUT_S)
+    p = subprocess.run(
+        ["ccx", "-i", name], cwd=folder, capture_output=True, text=True, timeout=CCX_TIMEOUT_S
+    )
     if p.returncode != 0 or "*ERROR" in p.stdout:
         tail = " ".join((p.stdout + p.stderr).split()[-30:])
         raise RuntimeError(f"ccx failed on {folder / name}.inp (exit {p.returncode}): {tail}")
@@ -134,10 +146,18 @@ def _picture(model: VoxelModel, u_ccx: np.ndarray, u: np.ndarray, path: Path, ti
     x = model.node_coordinates()[:, :, 0]
     act = model.active_nodes[:, :, 0]
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
-    for ax, (label, v) in zip(axes, (("CalculiX (ccx, C3D8, NLGEOM)", u_ccx), ("hmps-topopt fem-tl", u))):
+    for ax, (label, v) in zip(
+        axes, (("CalculiX (ccx, C3D8, NLGEOM)", u_ccx), ("hmps-topopt fem-tl", u))
+    ):
         w = v[:, :, 0]
         mag = np.linalg.norm(w, axis=-1)
-        sc = ax.scatter((x[..., 0] + w[..., 0])[act] * 1e3, (x[..., 1] + w[..., 1])[act] * 1e3, c=mag[act] * 1e3, s=2, cmap="viridis")
+        sc = ax.scatter(
+            (x[..., 0] + w[..., 0])[act] * 1e3,
+            (x[..., 1] + w[..., 1])[act] * 1e3,
+            c=mag[act] * 1e3,
+            s=2,
+            cmap="viridis",
+        )
         ax.set_aspect("equal")
         ax.set_title(label, fontsize=9)
         ax.set_ylabel("y [mm]")
@@ -184,9 +204,21 @@ def _buckle(res: StudyResult, scale: str, base: Path) -> None:
     _ccx(small, 1.0, "buckle", folder, "buckle")
     factor = read_buckling_factors(folder / "buckle.dat")[0]
     judged = failure_load(small, failure_guess("clamped_beam", s))
-    res.data["buckle"] = {"ccx_factor": factor, "judged_failure": judged.failure_factor, "judged_kind": judged.kind}
-    res.checks.append(info(res.name, f"clamped beam's small design (scale {s:g}, top load): ccx *BUCKLE's first factor / the judged first failure ({judged.kind})",
-                           factor, float(judged.failure_factor), "linear buckling is not the loading path: information only"))
+    res.data["buckle"] = {
+        "ccx_factor": factor,
+        "judged_failure": judged.failure_factor,
+        "judged_kind": judged.kind,
+    }
+    res.checks.append(
+        info(
+            res.name,
+            f"clamped beam's small design (scale {s:g}, top load): ccx *BUCKLE's first factor / "
+            f"the judged first failure ({judged.kind})",
+            factor,
+            float(judged.failure_factor),
+            "linear buckling is not the loading path: information only",
+        )
+    )
 
 
 def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
@@ -194,25 +226,65 @@ def calculix_study(scale: str = "smoke", out: Path | None = None) -> StudyResult
     t0 = time.perf_counter()
     res = StudyResult("calculix")
     if shutil.which("ccx") is None:
-        res.checks.append(info(res.name, "ccx (CalculiX) on the PATH", 0.0, 1.0, "not installed: nothing compared (Debian: apt install calculix-ccx)"))
+        res.checks.append(
+            info(
+                res.name,
+                "ccx (CalculiX) on the PATH",
+                0.0,
+                1.0,
+                "not installed: nothing compared (Debian: apt install calculix-ccx)",
+            )
+        )
         res.seconds = time.perf_counter() - t0
         return res
     base = Path(out) / "calculix" if out is not None else Path(tempfile.mkdtemp(prefix="calculix-"))
     backends = {"linear": LinearFEMBackend(), "nlgeom": TotalLagrangianBackend()}
     rows = []
-    for k, (name, model, alpha, step) in enumerate(cases("full" if scale.startswith("full") else "smoke", base)):
+    for k, (name, model, alpha, step) in enumerate(
+        cases("full" if scale.startswith("full") else "smoke", base)
+    ):
         u_ccx, seconds = run_ccx(model, alpha, step, base, f"case{k}")
         r = backends[step].solve(model, load_factor=alpha)
         f = model.external_force(alpha)
         c_ccx = float((f * u_ccx).sum())
         field = float(np.abs(u_ccx - r.u).max() / np.abs(r.u).max())
         ours = "fem-linear" if step == "linear" else "fem-tl"
-        rows.append({"case": name, "step": step, "C_ccx": c_ccx, "C": r.compliance, "field": field, "ccx_s": seconds, "converged": r.converged})
+        rows.append(
+            {
+                "case": name,
+                "step": step,
+                "C_ccx": c_ccx,
+                "C": r.compliance,
+                "field": field,
+                "ccx_s": seconds,
+                "converged": r.converged,
+            }
+        )
         if out is not None and "small design" in name and step == "nlgeom":
-            res.figures.append(_picture(model, u_ccx, r.u, Path(out) / "calculix_beam_design.png", f"{name}: C {c_ccx:.6g} J by ccx, {r.compliance:.6g} J by {ours}"))
+            res.figures.append(
+                _picture(
+                    model,
+                    u_ccx,
+                    r.u,
+                    Path(out) / "calculix_beam_design.png",
+                    f"{name}: C {c_ccx:.6g} J by ccx, {r.compliance:.6g} J by {ours}",
+                )
+            )
         res.checks += [
-            at_most(res.name, f"{name}: |C by ccx / C by {ours} - 1|", abs(c_ccx / r.compliance - 1.0), TOL, "twice the 5e-7 rounding of ccx's 7 printed digits"),
-            at_most(res.name, f"{name}: largest |u by ccx - u by {ours}| / largest |u|", field, TOL, "the same"),
+            at_most(
+                res.name,
+                f"{name}: |C by ccx / C by {ours} - 1|",
+                abs(c_ccx / r.compliance - 1.0),
+                TOL,
+                "twice the 5e-7 rounding of ccx's 7 printed digits",
+            ),
+            at_most(
+                res.name,
+                f"{name}: largest |u by ccx - u by {ours}| / largest |u|",
+                field,
+                TOL,
+                "the same",
+            ),
         ]
     res.data["cases"] = rows
     _buckle(res, "full" if scale.startswith("full") else "smoke", base)

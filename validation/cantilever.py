@@ -27,7 +27,11 @@ from .elastica import MATTIASSON, elastica
 #: FEM element size of the large-deflection study.
 SCALES = {
     "smoke": {"linear_h": (2e-3, 1e-3, 0.5e-3), "alphas": (1.0,), "tl_h": 1e-3},
-    "full": {"linear_h": (2e-3, 1e-3, 0.5e-3, 0.25e-3), "alphas": (0.5, 1.0, 2.0, 3.0, 5.0), "tl_h": 0.5e-3},
+    "full": {
+        "linear_h": (2e-3, 1e-3, 0.5e-3, 0.25e-3),
+        "alphas": (0.5, 1.0, 2.0, 3.0, 5.0),
+        "tl_h": 0.5e-3,
+    },
 }
 SCALES["full-2d"] = SCALES["full"]
 L_LIN, L_LARGE, B, CLAMP = 20e-3, 40e-3, 4e-3, 2e-3
@@ -37,7 +41,8 @@ HMPS_H = (1e-3, 0.5e-3, 0.25e-3)
 
 
 def timoshenko_tip(L: float, b: float, h: float, P: float, E: float, nu: float) -> float:
-    """Tip deflection with shear: ``P L^3/(3 E I) + P L/(kappa G A)``, Cowper's kappa = 10(1+nu)/(12+11nu)."""
+    """Tip deflection with shear: ``P L^3/(3 E I) + P L/(kappa G A)``, Cowper's kappa =
+    10(1+nu)/(12+11nu)."""
     I = b * h**3 / 12.0
     G = E / (2.0 * (1.0 + nu))
     kappa = 10.0 * (1.0 + nu) / (12.0 + 11.0 * nu)
@@ -55,7 +60,8 @@ def tip(m, u: np.ndarray) -> float:  # noqa: ANN001
 
 
 def linear_study(scale: str = "smoke") -> StudyResult:
-    """Linear tip deflection: HMPS, FEM at several element sizes (and their extrapolation), Timoshenko."""
+    """Linear tip deflection: HMPS, FEM at several element sizes (and their extrapolation),
+    Timoshenko."""
     t0 = time.perf_counter()
     res = StudyResult("cantilever-linear")
     tim = timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu)
@@ -73,35 +79,103 @@ def linear_study(scale: str = "smoke") -> StudyResult:
     hs = sorted(fem, reverse=True)
     r = [fem[h] for h in hs]
     rate = float(np.log2((r[-2] - r[-3]) / (r[-1] - r[-2])))
-    converged = r[-1] + (r[-1] - r[-2]) / (2.0 ** rate - 1.0)  # Richardson with the observed rate
+    converged = r[-1] + (r[-1] - r[-2]) / (2.0**rate - 1.0)  # Richardson with the observed rate
     # HMPS's observed rate from its own three levels (not from the FEM limit), and Richardson
     # with it; where the differences change sign there is no rate and the finest level stands
     r1, r2, r3 = (hmr[h] for h in HMPS_H)
     hrate2 = float(np.log2((r1 - r2) / (r2 - r3))) if (r1 - r2) * (r2 - r3) > 0 else float("nan")
-    h_extra = r3 if np.isnan(hrate2) else r3 - (r2 - r3) / (2.0 ** hrate2 - 1.0)
-    res.data = {"timoshenko_m": tim, "hmps_ratio": hm, "hmps_refined_ratio": {f"{h * 1e3:g} mm": v for h, v in hmr.items()}, "hmps_rate": hrate2,
-                "hmps_extrapolated_ratio": h_extra, "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()}, "fem_rate": rate, "fem_extrapolated_ratio": converged}
+    h_extra = r3 if np.isnan(hrate2) else r3 - (r2 - r3) / (2.0**hrate2 - 1.0)
+    res.data = {
+        "timoshenko_m": tim,
+        "hmps_ratio": hm,
+        "hmps_refined_ratio": {f"{h * 1e3:g} mm": v for h, v in hmr.items()},
+        "hmps_rate": hrate2,
+        "hmps_extrapolated_ratio": h_extra,
+        "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()},
+        "fem_rate": rate,
+        "fem_extrapolated_ratio": converged,
+    }
     study = res.name
     res.checks += [
-        rel(study, "HMPS tip / Timoshenko (20 x 4 x 4 voxels)", hm, 1.0, 0.05, "the 5 % acceptance band; beam theory ignores the clamp block's 3D effects"),
-        rel(study, "HMPS tip / converged FEM", hm, converged, 0.02, "the goal: 2 % of the converged FEM of the same voxel geometry"),
-        rel(study, "FEM (h = 1 mm) tip / Timoshenko", fem[1e-3], 0.95, 0.02 / 0.95, "hex8 with full integration is slightly stiff: the band 0.93-0.97"),
-        at_least(study, "FEM observed convergence rate", rate, 1.5, "h^2 asymptotically; the clamped-edge singularity and 1-2 elements per mm slow it (measured 1.70)"),
-        info(study, "FEM extrapolated tip / Timoshenko", converged, 0.987, "the prototype's converged value of the same geometry"),
-        info(study, "HMPS tip / converged FEM, l0 = 0.5 mm (40 x 8 x 8 voxels)", hmr[0.5e-3], converged, "the same beam, HMPS refined"),
-        rel(study, "HMPS tip / converged FEM, l0 = 0.25 mm (80 x 16 x 16 voxels)", hmr[0.25e-3], converged, 0.02,
-            "the goal's 2 %, met where the beam is 16 voxels deep (HMPS's error is first order in l0)"),
-        at_least(study, "HMPS observed convergence rate (l0 = 1, 0.5, 0.25 mm)", hrate2, 0.8,
-                 "first order measured (1.00 on 2026-12-17); 0.8 leaves room for a pre-asymptotic level"),
-        rel(study, "HMPS extrapolated tip / converged FEM", h_extra, converged, 0.005,
-            "HMPS converges to the FEM's limit: the 1 mm error is the method's discretisation error, not a bias"),
+        rel(
+            study,
+            "HMPS tip / Timoshenko (20 x 4 x 4 voxels)",
+            hm,
+            1.0,
+            0.05,
+            "the 5 % acceptance band; beam theory ignores the clamp block's 3D effects",
+        ),
+        rel(
+            study,
+            "HMPS tip / converged FEM",
+            hm,
+            converged,
+            0.02,
+            "the goal: 2 % of the converged FEM of the same voxel geometry",
+        ),
+        rel(
+            study,
+            "FEM (h = 1 mm) tip / Timoshenko",
+            fem[1e-3],
+            0.95,
+            0.02 / 0.95,
+            "hex8 with full integration is slightly stiff: the band 0.93-0.97",
+        ),
+        at_least(
+            study,
+            "FEM observed convergence rate",
+            rate,
+            1.5,
+            "h^2 asymptotically; the clamped-edge singularity and 1-2 elements per mm slow it "
+            "(measured 1.70)",
+        ),
+        info(
+            study,
+            "FEM extrapolated tip / Timoshenko",
+            converged,
+            0.987,
+            "the prototype's converged value of the same geometry",
+        ),
+        info(
+            study,
+            "HMPS tip / converged FEM, l0 = 0.5 mm (40 x 8 x 8 voxels)",
+            hmr[0.5e-3],
+            converged,
+            "the same beam, HMPS refined",
+        ),
+        rel(
+            study,
+            "HMPS tip / converged FEM, l0 = 0.25 mm (80 x 16 x 16 voxels)",
+            hmr[0.25e-3],
+            converged,
+            0.02,
+            "the goal's 2 %, met where the beam is 16 voxels deep (HMPS's error is first order in "
+            "l0)",
+        ),
+        at_least(
+            study,
+            "HMPS observed convergence rate (l0 = 1, 0.5, 0.25 mm)",
+            hrate2,
+            0.8,
+            "first order measured (1.00 on 2026-12-17); 0.8 leaves room for a pre-asymptotic level",
+        ),
+        rel(
+            study,
+            "HMPS extrapolated tip / converged FEM",
+            h_extra,
+            converged,
+            0.005,
+            "HMPS converges to the FEM's limit: the 1 mm error is the method's discretisation "
+            "error, not a bias",
+        ),
     ]
     res.seconds = time.perf_counter() - t0
     return res
 
 
 def large_deflection_study(scale: str = "smoke", out: Path | None = None) -> StudyResult:
-    """Large deflection at PL^2/EI = alpha: HMPS and FEM-TL against the elastica; a load-deflection plot."""
+    """Large deflection at PL^2/EI = alpha: HMPS and FEM-TL against the elastica; a load-deflection
+    plot."""
     t0 = time.perf_counter()
     res = StudyResult("cantilever-large")
     cfg = SCALES[scale]
@@ -117,14 +191,43 @@ def large_deflection_study(scale: str = "smoke", out: Path | None = None) -> Stu
         rf = fb.solve(m_f, load_factor=lf, initial=prev_f)
         prev_h, prev_f = rh, rf
         ref = elastica(a).w
-        rows.append({"alpha": a, "elastica": ref, "hmps": tip(m_h, rh.u) / L_LARGE, "fem": tip(m_f, rf.u) / L_LARGE, "published": MATTIASSON.get(a, (np.nan,))[0]})
+        rows.append(
+            {
+                "alpha": a,
+                "elastica": ref,
+                "hmps": tip(m_h, rh.u) / L_LARGE,
+                "fem": tip(m_f, rf.u) / L_LARGE,
+                "published": MATTIASSON.get(a, (np.nan,))[0],
+            }
+        )
     study = res.name
     for row in rows:
         a = row["alpha"]
         res.checks += [
-            rel(study, f"HMPS w/L at PL^2/EI = {a:g}", row["hmps"], row["elastica"], 0.05, "the 5 % band for large deflection (1 mm voxels, E_art 0.1 E)"),
-            rel(study, f"FEM-TL w/L at PL^2/EI = {a:g} (h = {cfg['tl_h'] * 1e3:g} mm)", row["fem"], row["elastica"], 0.05, "the 5 % band; hex8 locking stiffens it at h = 1 mm"),
-            rel(study, f"elastica (shooting) w/L at {a:g}", row["elastica"], row["published"], 5e-4, "Mattiasson (1981), 5 digits: 5e-4 covers the rounding of the smallest value"),
+            rel(
+                study,
+                f"HMPS w/L at PL^2/EI = {a:g}",
+                row["hmps"],
+                row["elastica"],
+                0.05,
+                "the 5 % band for large deflection (1 mm voxels, E_art 0.1 E)",
+            ),
+            rel(
+                study,
+                f"FEM-TL w/L at PL^2/EI = {a:g} (h = {cfg['tl_h'] * 1e3:g} mm)",
+                row["fem"],
+                row["elastica"],
+                0.05,
+                "the 5 % band; hex8 locking stiffens it at h = 1 mm",
+            ),
+            rel(
+                study,
+                f"elastica (shooting) w/L at {a:g}",
+                row["elastica"],
+                row["published"],
+                5e-4,
+                "Mattiasson (1981), 5 digits: 5e-4 covers the rounding of the smallest value",
+            ),
         ]
     res.data = {"rows": rows}
     if out is not None:

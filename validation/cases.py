@@ -94,9 +94,13 @@ update_rule = "{rule}"
 RATE = {"clamped_beam": 0.01, "corner_block": 0.05}
 
 
-def case_text(problem: str, scale: float, width: int, alpha: float, steps: int, rule: str = "stability") -> str:
+def case_text(
+    problem: str, scale: float, width: int, alpha: float, steps: int, rule: str = "stability"
+) -> str:
     """The configuration of a finite-deformation CA-IESO run of a case at load factor ``alpha``."""
-    return model_text(problem, scale, width) + CA_RUN.format(alpha=float(alpha), volume=VOLUME[problem], rate=RATE[problem], steps=steps, rule=rule)
+    return model_text(problem, scale, width) + CA_RUN.format(
+        alpha=float(alpha), volume=VOLUME[problem], rate=RATE[problem], steps=steps, rule=rule
+    )
 
 
 def model_text(problem: str, scale: float, width: int, edge: str = "top") -> str:
@@ -107,7 +111,8 @@ def model_text(problem: str, scale: float, width: int, edge: str = "top") -> str
 
 
 def pad_region(model: VoxelModel, layers: int = PAD_LAYERS) -> np.ndarray:
-    """The voxels that touch a loaded node and ``layers`` voxel layers around them, bool (nx, ny, nz)."""
+    """The voxels that touch a loaded node and ``layers`` voxel layers around them, bool (nx, ny,
+    nz)."""
     touched = voxels_touching(np.any(model.loads != 0.0, axis=-1))
     return scipy.ndimage.binary_dilation(touched, iterations=layers) if layers else touched
 
@@ -122,7 +127,12 @@ def pad_region(model: VoxelModel, layers: int = PAD_LAYERS) -> np.ndarray:
 PAD_RAMP = (0.25, 0.5, 0.75, 1.0)
 
 
-def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None, ramp: tuple[float, ...] | None = None) -> tuple[float, float, bool]:
+def pad_stretch(
+    model: VoxelModel,
+    load_factor: float,
+    backend: Any = None,
+    ramp: tuple[float, ...] | None = None,
+) -> tuple[float, float, bool]:
     """Smallest principal stretch around the load pad of ``model`` at ``load_factor``.
 
     Parameters
@@ -153,9 +163,15 @@ def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None, ramp
     else:
         r, converged = None, True
         for f in ramp:
-            nxt = hb.solve(model, load_factor=f * load_factor, initial=r, relaxation="newton", fallback=False)
+            nxt = hb.solve(
+                model, load_factor=f * load_factor, initial=r, relaxation="newton", fallback=False
+            )
             if not nxt.converged:
-                log.info("pad rule: Newton-Krylov did not converge at %.6g x (%s): the path ends there", f * load_factor, nxt.info.get("criterion"))
+                log.info(
+                    "pad rule: Newton-Krylov did not converge at %.6g x (%s): the path ends there",
+                    f * load_factor,
+                    nxt.info.get("criterion"),
+                )
                 converged = False
                 r = r if r is not None else nxt
                 break
@@ -165,15 +181,22 @@ def pad_stretch(model: VoxelModel, load_factor: float, backend: Any = None, ramp
 
 
 def small_design_job(problem: str, scale: float, width: int, folder: Path):  # noqa: ANN201
-    """The :class:`validation.executor.RunJob` of :func:`small_design` (the same run, into ``folder``)."""
+    """The :class:`validation.executor.RunJob` of :func:`small_design` (the same run, into
+    ``folder``)."""
     from .executor import RunJob
 
     text = model_text(problem, scale, width) + SMALL.format(volume=VOLUME[problem])
-    return RunJob(load_text(text, f"<small design {problem} {scale:g} pad {width}>"), Path(folder), ("optimize.driver.run_in_folder",),
-                  label=f"small design {problem} {scale:g} pad {width}")
+    return RunJob(
+        load_text(text, f"<small design {problem} {scale:g} pad {width}>"),
+        Path(folder),
+        ("optimize.driver.run_in_folder",),
+        label=f"small design {problem} {scale:g} pad {width}",
+    )
 
 
-def small_design(problem: str, scale: float, width: int, folder: Path, resume: bool = True, ahead: bool = False) -> VoxelModel:
+def small_design(
+    problem: str, scale: float, width: int, folder: Path, resume: bool = True, ahead: bool = False
+) -> VoxelModel:
     """The small-deformation design (HMPS IESO at load factor 1, the paper's volume) of a case
     model with pad ``width``, run in ``folder`` (reused when it holds the same finished run).
 
@@ -210,7 +233,7 @@ def failure_guess(problem: str, scale: float) -> float:
     """A load factor ~1.5x above the small design's failure, from the measured ones (beam:
     quarter 960x, full 4 289x, i.e. ~ scale^1.1; block: an arbitrary 20 000x, doubled as needed)."""
     if problem == "clamped_beam":
-        return 1.5 * 4300.0 * scale ** 1.1
+        return 1.5 * 4300.0 * scale**1.1
     return 20000.0
 
 
@@ -234,15 +257,26 @@ class PadChoice:
         return asdict(self)
 
 
-def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, widths: tuple[int, ...] = WIDTHS,
-               min_stretch_: float = MIN_STRETCH, resume: bool = True, load: float | None = None, judge: bool = True, ahead: bool = False) -> PadChoice:
+def choose_pad(
+    problem: str,
+    scale: float,
+    folder: Path,
+    ratio: float = CASE2,
+    widths: tuple[int, ...] = WIDTHS,
+    min_stretch_: float = MIN_STRETCH,
+    resume: bool = True,
+    load: float | None = None,
+    judge: bool = True,
+    ahead: bool = False,
+) -> PadChoice:
     """The load-pad rule: the narrowest pad whose material stays sound at ``ratio`` x the small
     design's failure (that design made with the same pad), or at a given ``load``.
 
     For each width, narrowest first: the small design (:func:`small_design`, in
     ``folder/small-pad{w}``), its judged failure (:func:`failure_load`), and the smallest
     principal stretch around the pad of the *solid* model at ``ratio`` x that failure
-    (:func:`pad_stretch`, along :data:`PAD_RAMP`); the first width at or above ``min_stretch_`` (and with no inverted
+    (:func:`pad_stretch`, along :data:`PAD_RAMP`); the first width at or above ``min_stretch_`` (and
+    with no inverted
     corner) is chosen.  With ``load`` (and ``judge = False``) the stretch is measured at that
     load factor and no small design is made on the way (the 3D cases are the paper's own load
     factors).
@@ -263,7 +297,14 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
     """
     resume = resume or ahead
     path = Path(folder) / "choice.json"
-    key = {"problem": problem, "scale": float(scale), "ratio": None if load is not None else float(ratio), "load": load, "widths": list(widths), "min_stretch": float(min_stretch_)}
+    key = {
+        "problem": problem,
+        "scale": float(scale),
+        "ratio": None if load is not None else float(ratio),
+        "load": load,
+        "widths": list(widths),
+        "min_stretch": float(min_stretch_),
+    }
     if resume and path.exists():
         try:
             saved = untrusted.json_object(path, "pad choice", allow_nan=True)
@@ -280,24 +321,68 @@ def choose_pad(problem: str, scale: float, folder: Path, ratio: float = CASE2, w
             continue
         failure, kind = None, "not judged"
         if judge or load is None:
-            design = small_design(problem, scale, w, Path(folder) / f"small-pad{w}", resume=resume, ahead=ahead)
+            design = small_design(
+                problem, scale, w, Path(folder) / f"small-pad{w}", resume=resume, ahead=ahead
+            )
             v = failure_load(design, failure_guess(problem, scale))
             failure, kind = v.failure_factor, v.kind
         at = float(load) if load is not None else ratio * failure
         s, det, conv = pad_stretch(base, at, ramp=PAD_RAMP)
-        rec = {"width": w, "small_failure": failure, "kind": kind, "load": at, "stretch": s, "jacobian": det, "converged": conv}
+        rec = {
+            "width": w,
+            "small_failure": failure,
+            "kind": kind,
+            "load": at,
+            "stretch": s,
+            "jacobian": det,
+            "converged": conv,
+        }
         tried.append(rec)
-        log.info("pad %d: small design fails at %s (%s); solid model at %.6g x: smallest stretch %.3f, det F %.3f", w, failure, kind, at, s, det)
+        log.info(
+            "pad %d: small design fails at %s (%s); solid model at %.6g x: smallest stretch %.3f, "
+            "det F %.3f",
+            w,
+            failure,
+            kind,
+            at,
+            s,
+            det,
+        )
         if conv and det > 0 and s >= min_stretch_:
-            choice = PadChoice(problem, scale, None if load is not None else ratio, w, failure, kind, at, s, det, tried)
-            io.atomic_write_text(path, json.dumps({"rule": key, "choice": choice.as_dict()}, indent=1))
+            choice = PadChoice(
+                problem,
+                scale,
+                None if load is not None else ratio,
+                w,
+                failure,
+                kind,
+                at,
+                s,
+                det,
+                tried,
+            )
+            io.atomic_write_text(
+                path, json.dumps({"rule": key, "choice": choice.as_dict()}, indent=1)
+            )
             return choice
-    raise RuntimeError(f"{problem} at scale {scale:g}: no pad in {widths} keeps the smallest stretch >= {min_stretch_} at " + (f"{load:g}x" if load is not None else f"{ratio:.3f}x the small design's failure"))
+    raise RuntimeError(
+        f"{problem} at scale {scale:g}: no pad in {widths} keeps the smallest stretch >= "
+        f"{min_stretch_} at "
+        + (f"{load:g}x" if load is not None else f"{ratio:.3f}x the small design's failure")
+    )
 
 
 def small_design_of(choice: PadChoice, folder: Path, ahead: bool = False) -> VoxelModel:
-    """The small design the rule chose (reloaded from ``folder/small-pad{w}``; ``ahead``: see :func:`small_design`)."""
-    return small_design(choice.problem, choice.scale, choice.width, Path(folder) / f"small-pad{choice.width}", resume=True, ahead=ahead)
+    """The small design the rule chose (reloaded from ``folder/small-pad{w}``; ``ahead``: see
+    :func:`small_design`)."""
+    return small_design(
+        choice.problem,
+        choice.scale,
+        choice.width,
+        Path(folder) / f"small-pad{choice.width}",
+        resume=True,
+        ahead=ahead,
+    )
 
 
 def block_load_scale(scale: float) -> float:

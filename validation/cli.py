@@ -1,4 +1,5 @@
-"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes|calculix] [--scale smoke|full|full-2d|full-3d|half-3d|full-3d-case1|full-3d-case2] [--keep] [--resume] -o DIR``,
+"""``hmps-validate [all|cantilever|topology|snapthrough|paper|initial-shapes|calculix] [--scale
+smoke|full|full-2d|full-3d|half-3d|full-3d-case1|full-3d-case2] [--keep] [--resume] -o DIR``,
 ``hmps-validate --merge SRC [SRC ...] -o DIR``.
 
 Runs the studies, writes ``DIR/report.md`` (tables of checks and figures) and
@@ -28,24 +29,83 @@ def build_parser() -> argparse.ArgumentParser:
         ver = version("hmps-topopt")
     except PackageNotFoundError:  # running from a checkout that is not installed
         ver = "unknown"
-    p = argparse.ArgumentParser(prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper.")
+    p = argparse.ArgumentParser(
+        prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper."
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
-    p.add_argument("studies", nargs="*", default=["all"], help=f"one or more of {', '.join(STUDIES)} (default: all)")
-    p.add_argument("--scale", choices=("smoke", "full", "full-2d", "full-3d", "half-3d", "full-3d-case1", "full-3d-case2"), default="smoke",
-                   help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D corner block), full-3d (the 3D corner block only), "
-                        "half-3d (the 3D block at half scale), full-3d-case1 / full-3d-case2 (the paper study's full-scale block, Case 1 / Case 2 only); "
-                        "default: smoke")
-    p.add_argument("-o", "--output", default="validation-report", help="report folder (default: validation-report)")
-    p.add_argument("--keep", action="store_true",
-                   help="keep the other studies of DIR/results.json and replace only those rerun (e.g. add full-3d to a full-2d report)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the CA-IESO runs of an interrupted report from their checkpoints in DIR (same configurations only)")
-    p.add_argument("--merge", nargs="+", metavar="SRC", default=None,
-                   help="run nothing: merge the studies of SRC/results.json (and their figures) into DIR's report, replacing those of the same name and scale")
-    p.add_argument("--workers", type=int, help="run the studies' independent CA-IESO runs on a local Dask cluster of N workers first (docs/sweeps.md)")
-    p.add_argument("--threads", type=int, help="numba threads per worker (default: cores / workers)")
-    p.add_argument("--scheduler", help="run them on an existing Dask cluster (its scheduler's address)")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+    p.add_argument(
+        "studies",
+        nargs="*",
+        default=["all"],
+        help=f"one or more of {', '.join(STUDIES)} (default: all)",
+    )
+    p.add_argument(
+        "--scale",
+        choices=(
+            "smoke",
+            "full",
+            "full-2d",
+            "full-3d",
+            "half-3d",
+            "full-3d-case1",
+            "full-3d-case2",
+        ),
+        default="smoke",
+        help="smoke (minutes), full (the paper's models, hours), full-2d (full without the 3D "
+        "corner block), full-3d (the 3D corner block only), "
+        "half-3d (the 3D block at half scale), full-3d-case1 / full-3d-case2 (the paper study's "
+        "full-scale block, Case 1 / Case 2 only); "
+        "default: smoke",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        default="validation-report",
+        help="report folder (default: validation-report)",
+    )
+    p.add_argument(
+        "--keep",
+        action="store_true",
+        help=(
+            "keep the other studies of DIR/results.json and replace only those rerun (e.g. add "
+            "full-3d to a full-2d report)"
+        ),
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help=(
+            "continue the CA-IESO runs of an interrupted report from their checkpoints in DIR "
+            "(same configurations only)"
+        ),
+    )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="SRC",
+        default=None,
+        help=(
+            "run nothing: merge the studies of SRC/results.json (and their figures) into DIR's "
+            "report, replacing those of the same name and scale"
+        ),
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        help=(
+            "run the studies' independent CA-IESO runs on a local Dask cluster of N workers first "
+            "(docs/sweeps.md)"
+        ),
+    )
+    p.add_argument(
+        "--threads", type=int, help="numba threads per worker (default: cores / workers)"
+    )
+    p.add_argument(
+        "--scheduler", help="run them on an existing Dask cluster (its scheduler's address)"
+    )
+    p.add_argument(
+        "-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)"
+    )
     p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
     return p
 
@@ -58,16 +118,24 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"error: unknown study {bad[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     from .report import load_results, main_report, merge_folders
 
     out = Path(args.output)
     if args.merge is not None:
         if args.studies != ["all"] or args.keep or args.resume:
-            print("error: --merge runs no study: give it only source folders and -o DIR", file=sys.stderr)
+            print(
+                "error: --merge runs no study: give it only source folders and -o DIR",
+                file=sys.stderr,
+            )
             return 2
         try:
-            return merge_folders([Path(x) for x in args.merge], out, progress=lambda s: print(s, flush=True))
+            return merge_folders(
+                [Path(x) for x in args.merge], out, progress=lambda s: print(s, flush=True)
+            )
         except (ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
             print(f"error: --merge: {exc}", file=sys.stderr)
             return 2
@@ -94,12 +162,24 @@ def main(argv: list[str] | None = None) -> int:
                 from .executor import Executor
 
                 executor = Executor(client, progress=lambda s: print(s, flush=True))
-            return main_report(args.studies, args.scale, out, progress=lambda s: print(s, flush=True), previous=previous, resume=args.resume, executor=executor)
+            return main_report(
+                args.studies,
+                args.scale,
+                out,
+                progress=lambda s: print(s, flush=True),
+                previous=previous,
+                resume=args.resume,
+                executor=executor,
+            )
         except Interrupted as exc:
             again = " ".join(["hmps-validate", *(argv if argv is not None else sys.argv[1:])])
             again += "" if args.resume else " --resume"
-            print(f"stopped by {exc}; every file is written atomically, so the run folders under {out} hold their last checkpoints; "
-                  f"continue with: {again}", file=sys.stderr)
+            print(
+                f"stopped by {exc}; every file is written atomically, so the run folders under "
+                f"{out} hold their last checkpoints; "
+                f"continue with: {again}",
+                file=sys.stderr,
+            )
             return 128 + exc.signum
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)

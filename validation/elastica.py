@@ -19,7 +19,13 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 #: Mattiasson (1981), tip dead load, inextensible: PL^2/EI -> (w/L, u/L) (docs/formulation.md §7).
-MATTIASSON = {0.5: (0.16214, 0.01592), 1.0: (0.30172, 0.05643), 2.0: (0.49346, 0.16064), 3.0: (0.60325, 0.25442), 5.0: (0.71379, 0.38763)}
+MATTIASSON = {
+    0.5: (0.16214, 0.01592),
+    1.0: (0.30172, 0.05643),
+    2.0: (0.49346, 0.16064),
+    3.0: (0.60325, 0.25442),
+    5.0: (0.71379, 0.38763),
+}
 
 
 @dataclass(frozen=True)
@@ -39,7 +45,9 @@ def _shoot(alpha: float, kappa0: float) -> tuple[float, float, float, float]:
         th, k, x, y = z
         return [k, -alpha * np.cos(th), np.cos(th), np.sin(th)]
 
-    sol = solve_ivp(rhs, (0.0, 1.0), [0.0, kappa0, 0.0, 0.0], rtol=1e-12, atol=1e-14, method="DOP853")
+    sol = solve_ivp(
+        rhs, (0.0, 1.0), [0.0, kappa0, 0.0, 0.0], rtol=1e-12, atol=1e-14, method="DOP853"
+    )
     th, k, x, y = sol.y[:, -1]
     return k, th, x, y
 

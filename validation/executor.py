@@ -40,7 +40,8 @@ from voxel.config import Config
 
 @dataclass(frozen=True)
 class RunJob:
-    """One run of a study: what :func:`optimize.driver.run_in_folder` is given (always with ``resume``)."""
+    """One run of a study: what :func:`optimize.driver.run_in_folder` is given (always with
+    ``resume``)."""
 
     config: Config
     folder: Path
@@ -107,7 +108,15 @@ def run_job(job: RunJob | CallJob) -> str:
         return str(job.path)
     from optimize.driver import run_in_folder
 
-    run_in_folder(job.config, Path(job.folder), job.initial, list(job.command), resume=True, stop_when=job.stop_when, start_line=job.start_line)
+    run_in_folder(
+        job.config,
+        Path(job.folder),
+        job.initial,
+        list(job.command),
+        resume=True,
+        stop_when=job.stop_when,
+        start_line=job.start_line,
+    )
     return str(job.folder)
 
 
@@ -137,7 +146,10 @@ class Executor:
         labels = {j.key: j.label or Path(getattr(j, "folder", None) or j.path).name for j in jobs}
         first: BaseException | None = None
         for key, _, exc in completed(self.client, run_job, {j.key: (j,) for j in jobs}):
-            self.say(f"  run {labels[key]}: " + ("done" if exc is None else f"failed ({type(exc).__name__}: {exc})"))
+            self.say(
+                f"  run {labels[key]}: "
+                + ("done" if exc is None else f"failed ({type(exc).__name__}: {exc})")
+            )
             first = first or exc  # reported after the others end
         if first is not None:
             raise first
@@ -161,8 +173,16 @@ class Executor:
                 return waves
             again = [j.key for j in jobs if j.key in done]
             if again:
-                raise RuntimeError(f"the plan gives {again[0]} again after it ran: a job that does not finish, or a result file its plan does not find")
+                raise RuntimeError(
+                    f"the plan gives {again[0]} again after it ran: a job that does not finish, "
+                    "or a result file its plan does not find"
+                )
             waves += 1
-            self.say(f"  wave {waves}: " + ", ".join(j.label or Path(getattr(j, "folder", None) or j.path).name for j in jobs))
+            self.say(
+                f"  wave {waves}: "
+                + ", ".join(
+                    j.label or Path(getattr(j, "folder", None) or j.path).name for j in jobs
+                )
+            )
             self.run(jobs)
             done |= {j.key for j in jobs}

@@ -18,7 +18,8 @@ run is certified by HMPS and FEM-TL (the run's own certificate).
     its small design the form does not change below 60 000x, so 60 000x is where its small design
     stops carrying its load as it is; ``F_s`` is where ours does.  The half-scale study takes this
     rule: at the paper's loads no start reaches the target (measured: at 15 000x on the half block,
-    8.1 ``F_s``, the legs start's judged failure rose from 3 683x to 7 177x while the rule grew it from
+    8.1 ``F_s``, the legs start's judged failure rose from 3 683x to 7 177x while the rule grew it
+    from
     7.5 % to 11.2 % of the design voxels in 15 steps of ~55 s, which puts the first carrying design
     near 20 %, four times the target, and each such run at its 109-step budget, ~1.7 h:
     benchmarks/RESULTS.md).
@@ -30,7 +31,8 @@ run is certified by HMPS and FEM-TL (the run's own certificate).
   start against its own best: how far the run moved), pictures of the starts and the results side
   by side, a table of compliances, margins and run times, and the paper's statements as info rows.
 
-Scales: ``smoke`` (CI: a 18 x 6 x 18 block, the largest load, a few steps), ``half-3d`` (the committed
+Scales: ``smoke`` (CI: a 18 x 6 x 18 block, the largest load, a few steps), ``half-3d`` (the
+committed
 study, 48 x 15 x 48), ``full-3d`` (the largest load at full scale, each run stopped after 1 h of
 steps, the issue's bound on a full-scale run: what a run has not reached by then is reported so).
 """
@@ -40,6 +42,7 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +77,8 @@ STARTS = ("small", "shell", "legs", "frustum")
 MODELS = STARTS[1:]
 #: The paper's load factors of method 2 (of 25 N on the full block).
 PAPER_LOADS = (10000.0, 30000.0, 60000.0)
-#: The ``"small"`` load rule's fractions of the small design's failure load: the paper's loads over its largest.
+#: The ``"small"`` load rule's fractions of the small design's failure load: the paper's loads over
+#: its largest.
 SMALL_RULE = tuple(a / PAPER_LOADS[-1] for a in PAPER_LOADS)
 #: Per scale: the block's scale, the CA-IESO budget after the target, the load rule, which of the
 #: paper's loads are run (indices into PAPER_LOADS), the CA-IESO rate where not the paper's, and a
@@ -91,34 +95,86 @@ SCALES: dict[str, dict[str, Any]] = {
 }
 
 
-def start_config(scale: float, width: int, alpha: float, steps: int, start: str, rate: float = RATE["corner_block"]) -> str:
+def start_config(
+    scale: float,
+    width: int,
+    alpha: float,
+    steps: int,
+    start: str,
+    rate: float = RATE["corner_block"],
+) -> str:
     """The configuration text of one run: the paper study's block case (CA-IESO ``rate``), no
     second start, and ``[optimizer] initial`` for a pre-cut model (the small design is given as
     an array)."""
-    text = model_text("corner_block", scale, width) + CA_RUN.format(alpha=float(alpha), volume=VOLUME["corner_block"], rate=rate, steps=steps, rule="stability")
+    text = model_text("corner_block", scale, width) + CA_RUN.format(
+        alpha=float(alpha), volume=VOLUME["corner_block"], rate=rate, steps=steps, rule="stability"
+    )
     return text + 'second_start = "none"\n' + (f'initial = "{start}"\n' if start != "small" else "")
 
 
-def run_one(scale: float, width: int, alpha: float, steps: int, start: str, folder: Path, small: VoxelModel | None, resume: bool = True,
-            rate: float = RATE["corner_block"], budget_s: float | None = None) -> CAIESO:
+def run_one(
+    scale: float,
+    width: int,
+    alpha: float,
+    steps: int,
+    start: str,
+    folder: Path,
+    small: VoxelModel | None,
+    resume: bool = True,
+    rate: float = RATE["corner_block"],
+    budget_s: float | None = None,
+) -> CAIESO:
     """One run of the study into ``folder`` (reused with ``resume`` when it holds the same run):
     what :func:`initial_shapes_study` runs, and what a script may run ahead of it, side by side.
     ``budget_s``: the run's time budget [s] (:func:`within`)."""
     j = job_of(scale, width, alpha, steps, start, folder, small, rate, budget_s)
-    return run_in_folder(j.config, Path(folder), j.initial, list(j.command), resume=resume, stop_when=j.stop_when, start_line=j.start_line)
+    return run_in_folder(
+        j.config,
+        Path(folder),
+        j.initial,
+        list(j.command),
+        resume=resume,
+        stop_when=j.stop_when,
+        start_line=j.start_line,
+    )
 
 
-def job_of(scale: float, width: int, alpha: float, steps: int, start: str, folder: Path, small: VoxelModel | None, rate: float = RATE["corner_block"],
-           budget_s: float | None = None):  # noqa: ANN201
-    """The :class:`validation.executor.RunJob` of :func:`run_one` (its configuration, start and budget)."""
+def job_of(
+    scale: float,
+    width: int,
+    alpha: float,
+    steps: int,
+    start: str,
+    folder: Path,
+    small: VoxelModel | None,
+    rate: float = RATE["corner_block"],
+    budget_s: float | None = None,
+):  # noqa: ANN201
+    """The :class:`validation.executor.RunJob` of :func:`run_one` (its configuration, start and
+    budget)."""
     from .executor import RunJob
 
-    cfg = load_text(start_config(scale, width, alpha, steps, start, rate), f"<initial-shapes {start} {alpha:g}x>")
+    cfg = load_text(
+        start_config(scale, width, alpha, steps, start, rate),
+        f"<initial-shapes {start} {alpha:g}x>",
+    )
     if start == "small" and small is None:
         raise ValueError("the small-design start needs the small design")
     given = small.solid if start == "small" else None
-    line = f"the small-deformation design ({small.design_solid_count} design voxels)" if start == "small" else ""
-    return RunJob(cfg, Path(folder), ("hmps-validate", "initial-shapes"), given, within(budget_s, from_full_budget(steps)), line, label=f"{start} {alpha:g}x")
+    line = (
+        f"the small-deformation design ({small.design_solid_count} design voxels)"
+        if start == "small"
+        else ""
+    )
+    return RunJob(
+        cfg,
+        Path(folder),
+        ("hmps-validate", "initial-shapes"),
+        given,
+        within(budget_s, from_full_budget(steps)),
+        line,
+        label=f"{start} {alpha:g}x",
+    )
 
 
 def plan(scale: str = "smoke", out: Path | None = None) -> list:
@@ -128,8 +184,21 @@ def plan(scale: str = "smoke", out: Path | None = None) -> list:
         return []
     base = Path(out) / "initial-shapes"
     st = setup(scale, base, True)
-    return [job_of(st["scale"], st["pad"].width, alpha, st["steps"], start, folder_of(base, start, alpha), st["small"], st["rate"], st["budget_s"])
-            for alpha in st["loads"] for start in STARTS]
+    return [
+        job_of(
+            st["scale"],
+            st["pad"].width,
+            alpha,
+            st["steps"],
+            start,
+            folder_of(base, start, alpha),
+            st["small"],
+            st["rate"],
+            st["budget_s"],
+        )
+        for alpha in st["loads"]
+        for start in STARTS
+    ]
 
 
 def setup(scale: str, base: Path, resume: bool = True) -> dict[str, Any]:
@@ -138,18 +207,43 @@ def setup(scale: str, base: Path, resume: bool = True) -> dict[str, Any]:
     s = cfg["block"]
     f = block_load_scale(s)
     paper = [f * PAPER_LOADS[k] for k in cfg["which"]]
-    pad = choose_pad("corner_block", s, base / "block-pad", load=f * PAPER_LOADS[-1], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
+    pad = choose_pad(
+        "corner_block",
+        s,
+        base / "block-pad",
+        load=f * PAPER_LOADS[-1],
+        widths=(4, 6, 8, 10, 12),
+        resume=resume,
+        judge=False,
+    )
     small = small_design_of(pad, base / "block-pad")
-    failure = small_failure(small, f * PAPER_LOADS[0], base / "block-pad" / "small-failure.json", resume)
+    failure = small_failure(
+        small, f * PAPER_LOADS[0], base / "block-pad" / "small-failure.json", resume
+    )
     if cfg["loads"] == "paper":
         loads = paper
     else:
-        loads = [float(f"{failure['failure'] * SMALL_RULE[k]:.3g}") for k in cfg["which"]]  # 3 digits: a resumed study's loads, whatever the float noise
-    return {"scale": s, "load_scale": f, "loads": loads, "paper_loads": paper, "rule": cfg["loads"], "pad": pad, "small": small, "small_failure": failure, "steps": cfg["steps"], "rate": cfg.get("rate", RATE["corner_block"]),
-            "budget_s": cfg.get("budget_s")}
+        loads = [
+            float(f"{failure['failure'] * SMALL_RULE[k]:.3g}") for k in cfg["which"]
+        ]  # 3 digits: a resumed study's loads, whatever the float noise
+    return {
+        "scale": s,
+        "load_scale": f,
+        "loads": loads,
+        "paper_loads": paper,
+        "rule": cfg["loads"],
+        "pad": pad,
+        "small": small,
+        "small_failure": failure,
+        "steps": cfg["steps"],
+        "rate": cfg.get("rate", RATE["corner_block"]),
+        "budget_s": cfg.get("budget_s"),
+    }
 
 
-def small_failure(small: VoxelModel, guess: float, path: Path, resume: bool = True) -> dict[str, Any]:
+def small_failure(
+    small: VoxelModel, guess: float, path: Path, resume: bool = True
+) -> dict[str, Any]:
     """The small design's judged failure load (:func:`validation.cases.failure_load`), saved to
     ``path`` and, with ``resume``, read back from it for the same design."""
     import json
@@ -164,8 +258,13 @@ def small_failure(small: VoxelModel, guess: float, path: Path, resume: bool = Tr
             log.warning("%s: unreadable; the small design is judged again", path)
     t = time.perf_counter()
     v = failure_load(small, guess)
-    out = {"design": key, "failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t,
-           "design_voxels": small.design_solid_count}
+    out = {
+        "design": key,
+        "failure": v.failure_factor,
+        "kind": v.kind,
+        "seconds": time.perf_counter() - t,
+        "design_voxels": small.design_solid_count,
+    }
     io.atomic_write_text(path, json.dumps(out, indent=1))
     return out
 
@@ -175,53 +274,126 @@ def folder_of(base: Path, start: str, alpha: float) -> Path:
 
 
 def iou(a: np.ndarray, b: np.ndarray, design: np.ndarray) -> float:
-    """Intersection over union of two designs' solid design voxels (:func:`validation.topology.design_iou`)."""
+    """Intersection over union of two designs' solid design voxels
+    (:func:`validation.topology.design_iou`)."""
     return design_iou(a & design, b & design)[0]
 
 
-def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
-    """Method 2 at ``scale`` (module docstring); ``resume``: reuse the run folders under ``out/initial-shapes``."""
+def initial_shapes_study(
+    scale: str = "smoke", out: Path | None = None, resume: bool = False
+) -> StudyResult:
+    """Method 2 at ``scale`` (module docstring); ``resume``: reuse the run folders under
+    ``out/initial-shapes``."""
     t0 = time.perf_counter()
     res = StudyResult("initial-shapes")
-    base = Path(out) / "initial-shapes" if out is not None else Path(tempfile.mkdtemp(prefix="initial-shapes-"))
+    base = (
+        Path(out) / "initial-shapes"
+        if out is not None
+        else Path(tempfile.mkdtemp(prefix="initial-shapes-"))
+    )
     st = setup(scale, base, resume)
     s, pad, small, f = st["scale"], st["pad"], st["small"], st["load_scale"]
     where = f"corner block (scale {s:g}, pad {pad.width})"
     res.data["pad"] = pad.as_dict() | {"load_scale": f}
-    res.checks.append(at_least(res.name, f"pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of the solid block at the paper's largest load, {pad.load:.0f}x",
-                               pad.stretch, MIN_STRETCH, "the paper-reproduction rule, at this study's largest load"))
+    res.checks.append(
+        at_least(
+            res.name,
+            f"pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of "
+            f"the solid block at the paper's largest load, {pad.load:.0f}x",
+            pad.stretch,
+            MIN_STRETCH,
+            "the paper-reproduction rule, at this study's largest load",
+        )
+    )
     sf = st["small_failure"]
     res.data["small"] = sf
     res.data["loads"] = {"rule": st["rule"], "loads": st["loads"], "paper_loads": st["paper_loads"]}
-    rule = ("the paper's loads" if st["rule"] == "paper" else
-            "the small design's failure x (1/6, 1/2, 1): the paper's loads as fractions of its largest, where its small design's form stops holding")
-    res.checks.append(info(res.name, f"{where} small-deformation design (the small-design start): judged failure load factor ({sf['kind']}); the runs' loads ({rule}): "
-                           + ", ".join(f"{a:.0f}x" for a in st["loads"]) + "; the paper's at this scale: " + ", ".join(f"{a:.0f}x" for a in st["paper_loads"]),
-                           sf["failure"], st["paper_loads"][-1], "beside the paper's largest load at this scale"))
+    rule = (
+        "the paper's loads"
+        if st["rule"] == "paper"
+        else (
+            "the small design's failure x (1/6, 1/2, 1): the paper's loads as fractions of its "
+            "largest, where its small design's form stops holding"
+        )
+    )
+    res.checks.append(
+        info(
+            res.name,
+            f"{where} small-deformation design (the small-design start): judged failure load "
+            f"factor ({sf['kind']}); the runs' loads ({rule}): "
+            + ", ".join(f"{a:.0f}x" for a in st["loads"])
+            + "; the paper's at this scale: "
+            + ", ".join(f"{a:.0f}x" for a in st["paper_loads"]),
+            sf["failure"],
+            st["paper_loads"][-1],
+            "beside the paper's largest load at this scale",
+        )
+    )
     design = small.kind == DESIGN
     runs: dict[tuple[str, float], CAIESO] = {}
     for alpha in st["loads"]:
         for start in STARTS:
-            runs[(start, alpha)] = run_one(s, pad.width, alpha, st["steps"], start, folder_of(base, start, alpha), small, resume=resume, rate=st["rate"],
-                                         budget_s=st["budget_s"])
+            runs[(start, alpha)] = run_one(
+                s,
+                pad.width,
+                alpha,
+                st["steps"],
+                start,
+                folder_of(base, start, alpha),
+                small,
+                resume=resume,
+                rate=st["rate"],
+                budget_s=st["budget_s"],
+            )
     res.data["runs"] = {}
-    starts = {start: (small.solid if start == "small" else io.load_design(folder_of(base, start, st["loads"][0]) / "initial.npz").solid) for start in STARTS}
+    starts = {
+        start: (
+            small.solid
+            if start == "small"
+            else io.load_design(folder_of(base, start, st["loads"][0]) / "initial.npz").solid
+        )
+        for start in STARTS
+    }
     bests: dict[float, dict[str, np.ndarray]] = {}
     min_pre: dict[float, float] = {}  # per load: the smallest IoU among the models' best designs
     for alpha in st["loads"]:
-        label = f"{alpha:.0f}x" + (f" (the paper's {alpha / f:.0f}x x {s:g}^2)" if f != 1.0 and st["rule"] == "paper" else
-                                   f" ({alpha / sf['failure']:.3g} of the small design's failure)" if st["rule"] != "paper" else "")
+        label = f"{alpha:.0f}x" + (
+            f" (the paper's {alpha / f:.0f}x x {s:g}^2)"
+            if f != 1.0 and st["rule"] == "paper"
+            else f" ({alpha / sf['failure']:.3g} of the small design's failure)"
+            if st["rule"] != "paper"
+            else ""
+        )
         best = bests[alpha] = {}
         for start in STARTS:
             run = runs[(start, alpha)]
             key = f"{start}@{alpha:.0f}"
             cut = st["budget_s"] is not None and budget_stopped(run)
-            certified_run(res, f"{where} from {start} at {label}", run, alpha, key,  # the hour ended first: what it reached is measured, no verdict on the method
-                       cut_short="the run stopped at its 1-h budget before a design at the target carried the load: a measurement of the cost, not a verdict" if cut else "")
+            certified_run(
+                res,
+                f"{where} from {start} at {label}",
+                run,
+                alpha,
+                key,  # the hour ended first: what it reached is measured, no verdict on the method
+                cut_short=(
+                    "the run stopped at its 1-h budget before a design at the target carried the "
+                    "load: a measurement of the cost, not a verdict"
+                )
+                if cut
+                else "",
+            )
             if cut:
                 res.data[key]["stop"] = run.stop_reason
-                res.checks.append(info(res.name, f"{where} from {start} at {label}: stopped at its time budget, step {run.step} ({run.stop_reason})",
-                                       sum(run.times.values()), st["budget_s"], "the full-scale row, where one run takes <= 1 h"))
+                res.checks.append(
+                    info(
+                        res.name,
+                        f"{where} from {start} at {label}: stopped at its time budget, step "
+                        f"{run.step} ({run.stop_reason})",
+                        sum(run.times.values()),
+                        st["budget_s"],
+                        "the full-scale row, where one run takes <= 1 h",
+                    )
+                )
             res.data[key]["start_design_voxels"] = int(np.count_nonzero(starts[start] & design))
             if run.best is not None:
                 best[start] = io.load_design(run.run / "best.npz").solid
@@ -231,28 +403,81 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
         matrix = [[iou(best[a], best[b], design) for b in names] for a in names]
         res.data[f"iou@{alpha:.0f}"] = {"starts": names, "matrix": matrix}
         if "small" in best:
-            res.checks.append(info(res.name, f"{label}: IoU of the small-design start's best with the small design (the paper: from the small design the form does not change below 60 000x)",
-                                   res.data[f"small@{alpha:.0f}"]["iou_with_start"], 1.0, "1 = unchanged"))
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{label}: IoU of the small-design start's best with the small design (the "
+                    "paper: from the small design the form does not change below 60 000x)",
+                    res.data[f"small@{alpha:.0f}"]["iou_with_start"],
+                    1.0,
+                    "1 = unchanged",
+                )
+            )
         pre = [n for n in MODELS if n in best]
         if len(pre) >= 2:
-            min_pre[alpha] = min(matrix[names.index(a)][names.index(b)] for i, a in enumerate(pre) for b in pre[i + 1:])
-            res.checks.append(info(res.name, f"{label}: smallest IoU among the best designs from models 1-3 ({', '.join(pre)}) (the paper: similar forms at each load)",
-                                   min_pre[alpha], 1.0, "1 = the same design"))
+            min_pre[alpha] = min(
+                matrix[names.index(a)][names.index(b)]
+                for i, a in enumerate(pre)
+                for b in pre[i + 1 :]
+            )
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{label}: smallest IoU among the best designs from models 1-3 "
+                    f"({', '.join(pre)}) (the paper: similar forms at each load)",
+                    min_pre[alpha],
+                    1.0,
+                    "1 = the same design",
+                )
+            )
         if out is not None:
-            res.figures.append(side_by_side(Path(out) / f"initial_shapes_{alpha:.0f}x{_tag(scale)}.png", starts, best, runs, alpha, f"{where}, {label}").name)
+            res.figures.append(
+                side_by_side(
+                    Path(out) / f"initial_shapes_{alpha:.0f}x{_tag(scale)}.png",
+                    starts,
+                    best,
+                    runs,
+                    alpha,
+                    f"{where}, {label}",
+                ).name
+            )
     top = max(st["loads"])
     top_best = bests[top]
     pre = [n for n in MODELS if n in top_best]
     if len(pre) >= 2:
         floor = _self_agreement([runs[(n, top)] for n in pre], design)
         res.data["top_agreement"] = {"min_iou": min_pre[top], "self_floor": floor}
-        res.checks.append(at_least(res.name, f"largest load {top:.0f}x: the designs from models 1-3 agree: smallest pairwise IoU", min_pre[top], floor,
-                                   "the tolerance: a run's own spread, the median IoU of its best with its other carrying designs at the target (lowest of the three runs)"))
+        res.checks.append(
+            at_least(
+                res.name,
+                f"largest load {top:.0f}x: the designs from models 1-3 agree: smallest pairwise "
+                "IoU",
+                min_pre[top],
+                floor,
+                "the tolerance: a run's own spread, the median IoU of its best with its other "
+                "carrying designs at the target (lowest of the three runs)",
+            )
+        )
         if "small" in top_best:
-            res.checks.append(info(res.name, f"largest load {top:.0f}x: IoU of the small-design start's best with each model's (smallest) (the paper: the 60 000x forms agree with the small design's)",
-                                   min(iou(top_best["small"], top_best[n], design) for n in pre), 1.0, "1 = the same design"))
+            res.checks.append(
+                info(
+                    res.name,
+                    f"largest load {top:.0f}x: IoU of the small-design start's best with each "
+                    "model's (smallest) (the paper: the 60 000x forms agree with the small "
+                    "design's)",
+                    min(iou(top_best["small"], top_best[n], design) for n in pre),
+                    1.0,
+                    "1 = the same design",
+                )
+            )
     if out is not None:
-        res.figures.append(starts_png(Path(out) / f"initial_shapes_starts{_tag(scale)}.png", starts, f"the four starts, {where}").name)
+        res.figures.append(
+            starts_png(
+                Path(out) / f"initial_shapes_starts{_tag(scale)}.png",
+                starts,
+                f"the four starts, {where}",
+            ).name
+        )
     res.text += [f"### Method 2 runs ({where})", ""] + table(res.data, st["loads"]) + [""]
     res.seconds = time.perf_counter() - t0
     return res
@@ -261,22 +486,41 @@ def initial_shapes_study(scale: str = "smoke", out: Path | None = None, resume: 
 def table(data: dict[str, Any], loads: list[float]) -> list[str]:
     """The study's Markdown table: per load and start, the best design's compliance, margins, and
     the run's steps, time and judging share; then each load's IoU matrix."""
+
     def num(x: Any, fmt: str) -> str:
         return "-" if x is None else format(x, fmt)
 
-    rows = ["| load | start | start voxels | best step | C [J] | margin HMPS | margin FEM-TL | steps | run [s] | judging | certificate [s] |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| load | start | start voxels | best step | C [J] | margin HMPS | margin FEM-TL | steps "
+        "| run [s] | judging | certificate [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for alpha in loads:
         for start in STARTS:
             d = data.get(f"{start}@{alpha:.0f}", {})
             share = d["judgement_s"] / d["run_s"] if d.get("run_s") else None
-            rows.append(f"| {alpha:.0f}x | {start} | {d.get('start_design_voxels', '-')} | {num(d.get('best_step'), 'd')} | {num(d.get('compliance'), '.4g')} | "
-                        f"{num(d.get('margin_hmps'), '.3f')} | {num(d.get('margin_fem'), '.3f')} | {d.get('steps', '-')} | {num(d.get('run_s'), '.0f')} | {num(share, '.0%')} | {num(d.get('certificate_s'), '.0f')} |")
+            rows.append(
+                f"| {alpha:.0f}x | {start} | {d.get('start_design_voxels', '-')} | "
+                f"{num(d.get('best_step'), 'd')} | {num(d.get('compliance'), '.4g')} | "
+                f"{num(d.get('margin_hmps'), '.3f')} | {num(d.get('margin_fem'), '.3f')} | "
+                f"{d.get('steps', '-')} | {num(d.get('run_s'), '.0f')} | {num(share, '.0%')} | "
+                f"{num(d.get('certificate_s'), '.0f')} |"
+            )
     for alpha in loads:
         m = data.get(f"iou@{alpha:.0f}")
         if not m or not m["starts"]:
             continue
-        rows += ["", f"IoU of the best designs at {alpha:.0f}x (design voxels):", "", "| | " + " | ".join(m["starts"]) + " |", "|---" * (len(m["starts"]) + 1) + "|"]
-        rows += [f"| {a} | " + " | ".join(f"{v:.2f}" for v in row) + " |" for a, row in zip(m["starts"], m["matrix"])]
+        rows += [
+            "",
+            f"IoU of the best designs at {alpha:.0f}x (design voxels):",
+            "",
+            "| | " + " | ".join(m["starts"]) + " |",
+            "|---" * (len(m["starts"]) + 1) + "|",
+        ]
+        rows += [
+            f"| {a} | " + " | ".join(f"{v:.2f}" for v in row) + " |"
+            for a, row in zip(m["starts"], m["matrix"])
+        ]
     return rows
 
 
@@ -290,7 +534,11 @@ def _self_agreement(runs: list[CAIESO], design: np.ndarray) -> float:
     out = []
     for run in runs:
         b = io.load_design(run.run / "best.npz").solid
-        vals = [iou(b, io.load_design(run.run / t["file"]).solid, design) for t in run.targets if t.get("stable") and t["step"] != run.best["step"]]
+        vals = [
+            iou(b, io.load_design(run.run / t["file"]).solid, design)
+            for t in run.targets
+            if t.get("stable") and t["step"] != run.best["step"]
+        ]
         if vals:
             out.append(float(np.median(vals)))
     return min(out) if out else 1.0
@@ -304,7 +552,14 @@ def starts_png(path: Path, starts: dict[str, np.ndarray], title: str) -> Path:
     for k, (name, solid) in enumerate(starts.items()):
         for row, along in ((0, 2), (1, 1)):
             ax = axes[row][k]
-            ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.imshow(
+                depth_image(solid, along).T,
+                origin="lower",
+                cmap="Greys_r",
+                vmin=0.0,
+                vmax=1.0,
+                interpolation="nearest",
+            )
             ax.set_axis_off()
         axes[0][k].set_title(name, fontsize=8)
     fig.suptitle(title + " (top: front view; bottom: from above; nearer voxels darker)", fontsize=9)
@@ -312,40 +567,77 @@ def starts_png(path: Path, starts: dict[str, np.ndarray], title: str) -> Path:
     return save_png(fig, path)
 
 
-def side_by_side(path: Path, starts: dict[str, np.ndarray], best: dict[str, np.ndarray], runs: dict[tuple[str, float], CAIESO], alpha: float, title: str) -> Path:
+def side_by_side(
+    path: Path,
+    starts: dict[str, np.ndarray],
+    best: dict[str, np.ndarray],
+    runs: dict[tuple[str, float], CAIESO],
+    alpha: float,
+    title: str,
+) -> Path:
     """Per start: the start and its best design at ``alpha`` (front view and from above)."""
     from optimize.pictures import depth_image, plt, save_png
 
     fig, axes = plt.subplots(4, len(starts), figsize=(2.6 * len(starts), 8.0), squeeze=False)
     for k, name in enumerate(starts):
         run = runs[(name, alpha)]
-        for row, (solid, along) in enumerate(((starts[name], 2), (starts[name], 1), (best.get(name), 2), (best.get(name), 1))):
+        for row, (solid, along) in enumerate(
+            ((starts[name], 2), (starts[name], 1), (best.get(name), 2), (best.get(name), 1))
+        ):
             ax = axes[row][k]
             ax.set_axis_off()
             if solid is not None:
-                ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+                ax.imshow(
+                    depth_image(solid, along).T,
+                    origin="lower",
+                    cmap="Greys_r",
+                    vmin=0.0,
+                    vmax=1.0,
+                    interpolation="nearest",
+                )
         axes[0][k].set_title(f"start: {name}", fontsize=8)
-        what = f"best: step {run.best['step']}, C {run.best['compliance']:.4g} J" if run.best is not None else (
-            f"the 1-h budget ended at step {run.step}: none at the target yet" if budget_stopped(run) else "no design at the target carries it")
+        what = (
+            f"best: step {run.best['step']}, C {run.best['compliance']:.4g} J"
+            if run.best is not None
+            else (
+                f"the 1-h budget ended at step {run.step}: none at the target yet"
+                if budget_stopped(run)
+                else "no design at the target carries it"
+            )
+        )
         if run.certificate is not None:
             what += f"\nmargin {run.certificate.margin:.3g}"
         axes[2][k].set_title(what, fontsize=7)
-    fig.suptitle(title + " (rows: start front, start from above, best front, best from above)", fontsize=9)
+    fig.suptitle(
+        title + " (rows: start front, start from above, best front, best from above)", fontsize=9
+    )
     fig.tight_layout()
     return save_png(fig, path)
 
 
 def shapes_png(path: Path, scale: float = 1.0, width: int = 6) -> Path:
-    """The corner block's three pre-cut models at ``scale`` with a ``width`` pad (docs/conventions.md's picture)."""
+    """The corner block's three pre-cut models at ``scale`` with a ``width`` pad
+    (docs/conventions.md's picture)."""
     from voxel.shapes import BLOCK_SHAPES
 
-    m = load_text(f'[model]\nproblem = "corner_block"\nscale = {scale:g}\nload_width = {width}\n', "<pre-cut shapes>").build_model()
+    m = load_text(
+        f'[model]\nproblem = "corner_block"\nscale = {scale:g}\nload_width = {width}\n',
+        "<pre-cut shapes>",
+    ).build_model()
     design = m.kind == DESIGN
-    starts = {f"{name} ({100.0 * np.count_nonzero(f(m) & design) / np.count_nonzero(design):.1f} % of the design voxels)": f(m) for name, f in BLOCK_SHAPES.items()}
+
+    def share(f: Callable[[VoxelModel], np.ndarray]) -> float:  # per cent of the design voxels
+        return 100.0 * np.count_nonzero(f(m) & design) / np.count_nonzero(design)
+
+    starts = {
+        f"{name} ({share(f):.1f} % of the design voxels)": f(m) for name, f in BLOCK_SHAPES.items()
+    }
     return starts_png(Path(path), starts, f"the pre-cut models 1-3 of {m.name}")
 
 
-if __name__ == "__main__":  # python -m validation.initial_shapes PNG: docs/conventions.md's picture of the shapes
+if (
+    __name__ == "__main__"
+):  # python -m validation.initial_shapes PNG: docs/conventions.md's picture of the shapes
     import sys
 
     print(shapes_png(Path(sys.argv[1] if len(sys.argv) > 1 else "precut_shapes.png")))

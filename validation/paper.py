@@ -14,7 +14,8 @@
    load-to-support corridors: the first start's smallest carrying design is an info row); the
    literal 18 000x / 30 000x as info rows.
 4. **Fig. 7**: the Case 1 design under Case 2's load (the paper: it snaps).
-5. **3D** (``full-3d``, ``half-3d``; ``full-3d-case1`` / ``full-3d-case2``: the full block's Case 1 / Case 2 alone): the corner block designed from the full domain at the paper's
+5. **3D** (``full-3d``, ``half-3d``; ``full-3d-case1`` / ``full-3d-case2``: the full block's Case 1
+/ Case 2 alone): the corner block designed from the full domain at the paper's
    10 000x (Case 1) and 30 000x (Case 2), times ``scale^2`` on a smaller block
    (:func:`block_load_scale`: the same stress), through the pad the same rule picks for Case 2;
    the small-deformation design's failure load; the Case 1 design's failure load against the
@@ -89,17 +90,43 @@ log = logging.getLogger(__name__)
 
 #: The paper's numbers: the small beam design's snap (Fig. 5), the beam's cases, and the 3D
 #: Case 1 design's snap (Fig. 12) at 10 000x / 30 000x of 25 N.
-PAPER = {"beam_small_snap": PAPER_SMALL_SNAP, "beam_case1": PAPER_CASE1, "beam_case2": PAPER_CASE2,
-         "block_case1": 10000.0, "block_case2": 30000.0, "block_case1_snap": 36700.0}
+PAPER = {
+    "beam_small_snap": PAPER_SMALL_SNAP,
+    "beam_case1": PAPER_CASE1,
+    "beam_case2": PAPER_CASE2,
+    "block_case1": 10000.0,
+    "block_case2": 30000.0,
+    "block_case1_snap": 36700.0,
+}
 #: Per scale: the beam's scale and CA-IESO budget per case, the protocol's ladder (fractions of
 #: the paper's 12 910x, see :data:`validation.protocol.LADDER`) and whether (e) runs; the
 #: block's scale and CA-IESO budget.
 SCALES: dict[str, dict[str, Any]] = {
     # smoke: the CI budget.  Case 1's first stable design at the target comes at step ~20 and
     # its best by step 38 (docs/optimize.md); Case 2's: see benchmarks/RESULTS.md
-    "smoke": {"beam": 0.25, "steps": {"case1": 40, "case2": 40}, "ladder": (0.25, 0.35, 0.5, 0.75), "uniform": False, "block": None},
-    "full": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": 1.0, "block_steps": 50, "figure_tag": "_full"},
-    "full-2d": {"beam": 1.0, "steps": {"case1": 112, "case2": 112}, "ladder": protocol.LADDER, "uniform": True, "block": None},
+    "smoke": {
+        "beam": 0.25,
+        "steps": {"case1": 40, "case2": 40},
+        "ladder": (0.25, 0.35, 0.5, 0.75),
+        "uniform": False,
+        "block": None,
+    },
+    "full": {
+        "beam": 1.0,
+        "steps": {"case1": 112, "case2": 112},
+        "ladder": protocol.LADDER,
+        "uniform": True,
+        "block": 1.0,
+        "block_steps": 50,
+        "figure_tag": "_full",
+    },
+    "full-2d": {
+        "beam": 1.0,
+        "steps": {"case1": 112, "case2": 112},
+        "ladder": protocol.LADDER,
+        "uniform": True,
+        "block": None,
+    },
     # figure_tag: the block figures' file-name suffix, so that another scale's figures merged into
     # the same report folder do not overwrite these
     "full-3d": {"beam": None, "block": 1.0, "block_steps": 50, "figure_tag": "_full"},
@@ -107,9 +134,21 @@ SCALES: dict[str, dict[str, Any]] = {
     "half-3d": {"beam": None, "block": 0.5, "block_steps": 50},
     # the full block's Case 1 alone: what 2 cores run in 3 hours at full scale (its run
     # 60-80 min, the study's certificates after it); Case 2 takes ~1.7x Case 1 at half scale
-    "full-3d-case1": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case1",), "figure_tag": "_full"},
+    "full-3d-case1": {
+        "beam": None,
+        "block": 1.0,
+        "block_steps": 50,
+        "block_cases": ("case1",),
+        "figure_tag": "_full",
+    },
     # ... and its Case 2 alone (30 000x: the first start to its stop, then the second start)
-    "full-3d-case2": {"beam": None, "block": 1.0, "block_steps": 50, "block_cases": ("case2",), "figure_tag": "_full"},
+    "full-3d-case2": {
+        "beam": None,
+        "block": 1.0,
+        "block_steps": 50,
+        "block_cases": ("case2",),
+        "figure_tag": "_full",
+    },
 }
 
 
@@ -117,30 +156,66 @@ SCALES: dict[str, dict[str, Any]] = {
 COMMAND = ("hmps-validate", "paper")
 
 
-def _job(text: str, folder: Path, initial: np.ndarray | None = None, stop_when: Any = None, label: str = "") -> RunJob:
+def _job(
+    text: str,
+    folder: Path,
+    initial: np.ndarray | None = None,
+    stop_when: Any = None,
+    label: str = "",
+) -> RunJob:
     """One run of the study as the plan and the study both make it."""
-    return RunJob(load_text(text, f"<paper {folder.name}>"), folder, COMMAND, initial, stop_when, label=label or folder.name)
+    return RunJob(
+        load_text(text, f"<paper {folder.name}>"),
+        folder,
+        COMMAND,
+        initial,
+        stop_when,
+        label=label or folder.name,
+    )
 
 
 def _run(job: RunJob, resume: bool = False) -> CAIESO:
-    return run_in_folder(job.config, job.folder, job.initial, list(job.command), resume=resume, stop_when=job.stop_when)
+    return run_in_folder(
+        job.config,
+        job.folder,
+        job.initial,
+        list(job.command),
+        resume=resume,
+        stop_when=job.stop_when,
+    )
 
 
 def _bottom_job(s: float, base: Path) -> RunJob:
     """The bottom-loaded small design's run (the tension V)."""
-    return _job(model_text("clamped_beam", s, 0, edge="bottom") + _small_run(), base / "beam-small-bottom", label="beam small design, bottom load")
+    return _job(
+        model_text("clamped_beam", s, 0, edge="bottom") + _small_run(),
+        base / "beam-small-bottom",
+        label="beam small design, bottom load",
+    )
 
 
-def _beam_case_job(cfg: dict[str, Any], base: Path, case: str, width: int, alpha: float, small: VoxelModel) -> RunJob:
+def _beam_case_job(
+    cfg: dict[str, Any], base: Path, case: str, width: int, alpha: float, small: VoxelModel
+) -> RunJob:
     """A beam case's run: CA-IESO from the small design at ``alpha`` (load factor)."""
-    return _job(case_text("clamped_beam", cfg["beam"], width, alpha, cfg["steps"][case]), base / f"beam-{case}", initial=small.solid, label=f"beam {case} at {alpha:.5g}x")
+    return _job(
+        case_text("clamped_beam", cfg["beam"], width, alpha, cfg["steps"][case]),
+        base / f"beam-{case}",
+        initial=small.solid,
+        label=f"beam {case} at {alpha:.5g}x",
+    )
 
 
 def _block_case_job(cfg: dict[str, Any], base: Path, case: str, width: int) -> tuple[RunJob, float]:
-    """A block case's run (IESO from the full domain, then CA-IESO, the from-full budget) and its load factor."""
+    """A block case's run (IESO from the full domain, then CA-IESO, the from-full budget) and its
+    load factor."""
     alpha = block_load_scale(cfg["block"]) * PAPER[f"block_{case}"]
-    job = _job(case_text("corner_block", cfg["block"], width, alpha, cfg["block_steps"]), base / f"block-{case}", stop_when=from_full_budget(cfg["block_steps"]),
-               label=f"block {case} at {alpha:.0f}x")
+    job = _job(
+        case_text("corner_block", cfg["block"], width, alpha, cfg["block_steps"]),
+        base / f"block-{case}",
+        stop_when=from_full_budget(cfg["block_steps"]),
+        label=f"block {case} at {alpha:.0f}x",
+    )
     return job, alpha
 
 
@@ -148,7 +223,15 @@ def _block_pad(cfg: dict[str, Any], base: Path, resume: bool):  # noqa: ANN202
     """The block's pad, for Case 2's load (the 3D cases are the paper's own factors at full scale:
     the solid block with a 4 x 4 pad carries 10 000x at a stretch of 0.94, docs/fem.md)."""
     f = block_load_scale(cfg["block"])
-    return choose_pad("corner_block", cfg["block"], base / "block-pad", load=f * PAPER["block_case2"], widths=(4, 6, 8, 10, 12), resume=resume, judge=False)
+    return choose_pad(
+        "corner_block",
+        cfg["block"],
+        base / "block-pad",
+        load=f * PAPER["block_case2"],
+        widths=(4, 6, 8, 10, 12),
+        resume=resume,
+        judge=False,
+    )
 
 
 def plan(scale: str = "smoke", out: Path | None = None) -> list:
@@ -176,13 +259,33 @@ def plan(scale: str = "smoke", out: Path | None = None) -> list:
         else:
             small = small_design_of(pad, base / "pad", ahead=True)
             F = pad.small_failure
-            jobs += [_beam_case_job(cfg, base, case, pad.width, ratio * F, small) for case, ratio in (("case1", CASE1), ("case2", CASE2))]
+            jobs += [
+                _beam_case_job(cfg, base, case, pad.width, ratio * F, small)
+                for case, ratio in (("case1", CASE1), ("case2", CASE2))
+            ]
             if _saved_protocol(small, s, cfg, F, base / "protocol.json") is None:
-                jobs.append(CallJob(_protocol, (small, s, cfg, F, base / "protocol.json", True), base / "protocol.json", label="the protocol section (a)-(e)"))
+                jobs.append(
+                    CallJob(
+                        _protocol,
+                        (small, s, cfg, F, base / "protocol.json", True),
+                        base / "protocol.json",
+                        label="the protocol section (a)-(e)",
+                    )
+                )
     if cfg.get("block") is not None:
         pad = _block_pad(cfg, base, True)
-        jobs.append(small_design_job("corner_block", cfg["block"], pad.width, base / "block-pad" / f"small-pad{pad.width}"))
-        jobs += [_block_case_job(cfg, base, case, pad.width)[0] for case in cfg.get("block_cases", ("case1", "case2"))]
+        jobs.append(
+            small_design_job(
+                "corner_block",
+                cfg["block"],
+                pad.width,
+                base / "block-pad" / f"small-pad{pad.width}",
+            )
+        )
+        jobs += [
+            _block_case_job(cfg, base, case, pad.width)[0]
+            for case in cfg.get("block_cases", ("case1", "case2"))
+        ]
     return jobs
 
 
@@ -202,51 +305,132 @@ def paper_study(scale: str = "smoke", out: Path | None = None, resume: bool = Fa
 
 
 # -- the beam ---------------------------------------------------------------------------------
-def _beam(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
+def _beam(
+    cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool
+) -> None:
     s = cfg["beam"]
     t = time.perf_counter()
     pad = choose_pad("clamped_beam", s, base / "pad", ratio=CASE2, resume=resume)
     res.data["pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t}
     where = f"beam (scale {s:g}, top load, pad {pad.width})"
-    res.checks.append(at_least(res.name, f"pad rule: smallest principal stretch around the load pad ({pad.width} voxels) of the solid beam at Case 2's {pad.load:.5g}x",
-                               pad.stretch, MIN_STRETCH, "the material under the load stays on its stiffening side (SVK peaks at 1/sqrt 3 = 0.577); docs/conventions.md"))
+    res.checks.append(
+        at_least(
+            res.name,
+            f"pad rule: smallest principal stretch around the load pad ({pad.width} voxels) of "
+            f"the solid beam at Case 2's {pad.load:.5g}x",
+            pad.stretch,
+            MIN_STRETCH,
+            "the material under the load stays on its stiffening side (SVK peaks at 1/sqrt 3 = "
+            "0.577); docs/conventions.md",
+        )
+    )
     for tr in pad.tried[:-1]:
-        res.checks.append(info(res.name, f"pad rule: pad {tr['width']} refused: smallest stretch at {tr['load']:.5g}x (det F {tr['jacobian']:.3f})", tr["stretch"], MIN_STRETCH, "below the rule's floor"))
+        res.checks.append(
+            info(
+                res.name,
+                f"pad rule: pad {tr['width']} refused: smallest stretch at {tr['load']:.5g}x (det "
+                f"F {tr['jacobian']:.3f})",
+                tr["stretch"],
+                MIN_STRETCH,
+                "below the rule's floor",
+            )
+        )
     small = small_design_of(pad, base / "pad")
     F = pad.small_failure
-    res.checks.append(info(res.name, f"{where} small design: judged failure load factor ({pad.small_failure_kind}) vs the paper's snap", F, PAPER["beam_small_snap"], "the paper's Fig. 5; where the factor of 3 comes from: the protocol rows below"))
+    res.checks.append(
+        info(
+            res.name,
+            f"{where} small design: judged failure load factor ({pad.small_failure_kind}) vs the "
+            "paper's snap",
+            F,
+            PAPER["beam_small_snap"],
+            "the paper's Fig. 5; where the factor of 3 comes from: the protocol rows below",
+        )
+    )
     # the bottom-loaded design, a tension V: does it snap in the paper's range?
     bottom = _run(_bottom_job(s, base), resume=resume)
     mb = bottom.model.with_solid(io.load_design(bottom.run / "best.npz").solid)
-    res.data["beam_small_bottom"] = compare(mb, "beam_small_design_bottom_load", res, out, start=1000.0 * s, max_factor=PAPER["beam_case2"])
+    res.data["beam_small_bottom"] = compare(
+        mb,
+        "beam_small_design_bottom_load",
+        res,
+        out,
+        start=1000.0 * s,
+        max_factor=PAPER["beam_case2"],
+    )
     # the top-loaded small design: HMPS snap (imperfect) against the FEM limit of the branch taken
-    res.data["beam_small"] = compare(small, "beam_small_design_top_load", res, out, start=0.25 * F, max_factor=3.0 * F)
+    res.data["beam_small"] = compare(
+        small, "beam_small_design_top_load", res, out, start=0.25 * F, max_factor=3.0 * F
+    )
     # where the paper's 12 910x comes from
     acc = _protocol(small, s, cfg, F, base / "protocol.json", resume)
     res.data["protocol"] = acc
-    res.text += [f"### Where the paper's 12 910x comes from ({where}, the small design)", ""] + protocol.table(acc) + [""]
+    res.text += (
+        [f"### Where the paper's 12 910x comes from ({where}, the small design)", ""]
+        + protocol.table(acc)
+        + [""]
+    )
     for k, v in acc["summary"].items():
         if v["failure"] is not None:
-            res.checks.append(info(res.name, f"protocol {k}: failure load factor vs the paper's 12 910x" + ("" if s == 1.0 else f" x {s:g}^1.1"), v["failure"], acc["paper_scaled"],
-                                   "near: within 10 %" if v["near"] else "the paper's own protocol and volumes land nearest; docs/validation/README.md"))
+            res.checks.append(
+                info(
+                    res.name,
+                    f"protocol {k}: failure load factor vs the paper's 12 910x"
+                    + ("" if s == 1.0 else f" x {s:g}^1.1"),
+                    v["failure"],
+                    acc["paper_scaled"],
+                    "near: within 10 %"
+                    if v["near"]
+                    else (
+                        "the paper's own protocol and volumes land nearest; "
+                        "docs/validation/README.md"
+                    ),
+                )
+            )
     # the literal factors: what the pad's material does at the paper's own loads
     for key, lit in (("case1", PAPER["beam_case1"]), ("case2", PAPER["beam_case2"])):
         if s == 1.0:
-            st, det, _ = pad_stretch(load_text(model_text("clamped_beam", s, pad.width), "<pad>").build_model(), lit)
-            res.checks.append(info(res.name, f"literal {key} {lit:.0f}x = {lit / F:.3f}x our small design's failure (the paper's {lit / PAPER_SMALL_SNAP:.3f}x): smallest stretch around the pad of the solid beam (det F {det:.3f})",
-                                   st, MIN_STRETCH, "the literal factor on our model: the ratio is what carries over"))
+            st, det, _ = pad_stretch(
+                load_text(model_text("clamped_beam", s, pad.width), "<pad>").build_model(), lit
+            )
+            res.checks.append(
+                info(
+                    res.name,
+                    f"literal {key} {lit:.0f}x = {lit / F:.3f}x our small design's failure (the "
+                    f"paper's {lit / PAPER_SMALL_SNAP:.3f}x): smallest stretch around the pad of "
+                    f"the solid beam (det F {det:.3f})",
+                    st,
+                    MIN_STRETCH,
+                    "the literal factor on our model: the ratio is what carries over",
+                )
+            )
     # Case 1 and Case 2: CA-IESO from the small design, judged, certified
     runs = {}
     for case, ratio in (("case1", CASE1), ("case2", CASE2)):
         alpha = ratio * F
         run = _run(_beam_case_job(cfg, base, case, pad.width, alpha, small), resume=resume)
         runs[case] = (run, alpha)
-        certified_run(res, f"{where} {case} ({ratio:.3f}x = {alpha:.5g}x), CA-IESO {cfg['steps'][case]} steps", run, alpha, f"beam_{case}")
+        certified_run(
+            res,
+            f"{where} {case} ({ratio:.3f}x = {alpha:.5g}x), CA-IESO {cfg['steps'][case]} steps",
+            run,
+            alpha,
+            f"beam_{case}",
+        )
         if run.best is not None:
             d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
             st, det, _ = pad_stretch(d, alpha)
             res.data[f"beam_{case}"] |= {"pad_stretch": st, "pad_det_F": det}
-            res.checks.append(info(res.name, f"{case} best design at its load: smallest stretch around the pad (det F {det:.3f})", st, MIN_STRETCH, "the pad rule measured on the solid beam; here on the design"))
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{case} best design at its load: smallest stretch around the pad (det F "
+                    f"{det:.3f})",
+                    st,
+                    MIN_STRETCH,
+                    "the pad rule measured on the solid beam; here on the design",
+                )
+            )
     # Fig. 7: the Case 1 design under Case 2's load (the paper: it snaps)
     r1, a1 = runs["case1"]
     a2 = runs["case2"][1]
@@ -254,22 +438,53 @@ def _beam(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, r
         from optimize.certify import certify
 
         d1 = r1.model.with_solid(io.load_design(r1.run / "best.npz").solid)
-        c = certify(d1, a2, name="case 1 design at case 2's load", out=base / "beam-case1-at-case2", max_ratio=1.0)
-        res.data["fig7"] = {"load_factor": a2, "margin": c.margin, "margin_hmps": c.margin_hmps, "margin_fem": c.margin_fem, "case1_margin_x_alpha": (r1.certificate.margin * a1) if r1.certificate else None}
-        res.checks.append(at_most(res.name, f"Fig. 7: the case 1 design under case 2's {a2:.5g}x: certified failure / that load (the paper: it snaps)", c.margin, 1.0,
-                                  "a design evolved at 1.394x fails before 2.324x: the two loads need two designs"))
+        c = certify(
+            d1,
+            a2,
+            name="case 1 design at case 2's load",
+            out=base / "beam-case1-at-case2",
+            max_ratio=1.0,
+        )
+        res.data["fig7"] = {
+            "load_factor": a2,
+            "margin": c.margin,
+            "margin_hmps": c.margin_hmps,
+            "margin_fem": c.margin_fem,
+            "case1_margin_x_alpha": (r1.certificate.margin * a1) if r1.certificate else None,
+        }
+        res.checks.append(
+            at_most(
+                res.name,
+                f"Fig. 7: the case 1 design under case 2's {a2:.5g}x: certified failure / that "
+                "load (the paper: it snaps)",
+                c.margin,
+                1.0,
+                "a design evolved at 1.394x fails before 2.324x: the two loads need two designs",
+            )
+        )
         if out is not None:
-            shutil.copyfile(base / "beam-case1-at-case2" / "certificate.png", Path(out) / "paper_fig7_case1_at_case2.png")
+            shutil.copyfile(
+                base / "beam-case1-at-case2" / "certificate.png",
+                Path(out) / "paper_fig7_case1_at_case2.png",
+            )
             res.figures.append("paper_fig7_case1_at_case2.png")
     if out is not None:
         if r1.targets:
-            res.figures.append(_strip(r1, Path(out) / "paper_fig4_evolution_case1.png", f"Fig. 4: evolution along case 1 ({a1:.5g}x)").name)
+            res.figures.append(
+                _strip(
+                    r1,
+                    Path(out) / "paper_fig4_evolution_case1.png",
+                    f"Fig. 4: evolution along case 1 ({a1:.5g}x)",
+                ).name
+            )
         done = {k: v for k, v in runs.items() if v[0].best is not None}
         if done:
             res.figures.append(_deformed(done, Path(out) / "paper_fig6_designs_deformed.png").name)
 
 
-def _protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path, resume: bool) -> dict[str, Any]:
+def _protocol(
+    small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path, resume: bool
+) -> dict[str, Any]:
     """:func:`validation.protocol.account` of the small design, kept in ``path`` (with ``resume`` a
     record there of the same design, ladder and (e) is reused: the paper protocol's 10 000-step
     solves are the study's longest part after the CA-IESO runs)."""
@@ -290,10 +505,18 @@ def _protocol_key(small: VoxelModel, s: float, cfg: dict[str, Any], F: float) ->
     """What a saved protocol section was computed from (the design, scale, ladder, (e), ``F``)."""
     from optimize.driver import design_hash
 
-    return {"design": design_hash(small.solid), "scale": s, "ladder": list(cfg["ladder"]), "uniform": cfg["uniform"], "judged": F}
+    return {
+        "design": design_hash(small.solid),
+        "scale": s,
+        "ladder": list(cfg["ladder"]),
+        "uniform": cfg["uniform"],
+        "judged": F,
+    }
 
 
-def _saved_protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path) -> dict[str, Any] | None:
+def _saved_protocol(
+    small: VoxelModel, s: float, cfg: dict[str, Any], F: float, path: Path
+) -> dict[str, Any] | None:
     """The protocol section kept in ``path`` for this design and settings, or None."""
 
     if not path.exists():
@@ -307,62 +530,137 @@ def _saved_protocol(small: VoxelModel, s: float, cfg: dict[str, Any], F: float, 
 
 
 def _small_run() -> str:
-    """The small-deformation stage's run tables (HMPS IESO at 1x, the paper's V_r 0.2, lambda 0.05)."""
+    """The small-deformation stage's run tables (HMPS IESO at 1x, the paper's V_r 0.2, lambda
+    0.05)."""
     return SMALL.format(volume=VOLUME["clamped_beam"])
 
 
 # -- the block ---------------------------------------------------------------------------------
-def _block(cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool) -> None:
+def _block(
+    cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool
+) -> None:
     s = cfg["block"]
     f = block_load_scale(s)
     t = time.perf_counter()
     pad = _block_pad(cfg, base, resume)
     res.data["block_pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t, "load_scale": f}
     where = f"corner block (scale {s:g}, pad {pad.width})"
-    res.checks.append(at_least(res.name, f"3D pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of the solid block at Case 2's {f * PAPER['block_case2']:.0f}x", pad.stretch, MIN_STRETCH,
-                               "the same rule as the beam's, at the paper's largest 3D load"))
+    res.checks.append(
+        at_least(
+            res.name,
+            f"3D pad rule: smallest principal stretch around the {pad.width} x {pad.width} pad of "
+            f"the solid block at Case 2's {f * PAPER['block_case2']:.0f}x",
+            pad.stretch,
+            MIN_STRETCH,
+            "the same rule as the beam's, at the paper's largest 3D load",
+        )
+    )
     small = small_design_of(pad, base / "block-pad")
     t = time.perf_counter()
     v = failure_load(small, f * PAPER["block_case1"])
-    res.data["block_small"] = {"failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
-    res.checks.append(info(res.name, f"{where} small-deformation design: judged failure load factor ({v.kind})", v.failure_factor, f * PAPER["block_case1"], "the paper gives none; beside its Case 1 load"))
+    res.data["block_small"] = {
+        "failure": v.failure_factor,
+        "kind": v.kind,
+        "seconds": time.perf_counter() - t,
+    }
+    res.checks.append(
+        info(
+            res.name,
+            f"{where} small-deformation design: judged failure load factor ({v.kind})",
+            v.failure_factor,
+            f * PAPER["block_case1"],
+            "the paper gives none; beside its Case 1 load",
+        )
+    )
     done: dict[str, tuple[VoxelModel, float]] = {}
     tag = cfg.get("figure_tag", "")
     cases = cfg.get("block_cases", ("case1", "case2"))
     for case in ("case1", "case2"):
         if case not in cases:
-            res.data[f"block_{case}"] = {"not_run": f"this scale runs {' and '.join(c.replace('case', 'Case ') for c in cases)} only (scale full-3d runs both)"}
+            runs = " and ".join(c.replace("case", "Case ") for c in cases)
+            res.data[f"block_{case}"] = {
+                "not_run": f"this scale runs {runs} only (scale full-3d runs both)"
+            }
     for case in cases:
         job, alpha = _block_case_job(cfg, base, case, pad.width)
         run = _run(job, resume=resume)
-        label = f"{alpha:.0f}x" + (f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else "")
-        certified_run(res, f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO steps)", run, alpha, f"block_{case}")
+        label = f"{alpha:.0f}x" + (
+            f" (the paper's {PAPER[f'block_{case}']:.0f}x x {s:g}^2)" if f != 1.0 else ""
+        )
+        certified_run(
+            res,
+            f"{where} {case} at {label} (IESO from the full domain, {cfg['block_steps']} CA-IESO "
+            "steps)",
+            run,
+            alpha,
+            f"block_{case}",
+        )
         if out is not None:
             from optimize.pictures import design_png
 
             if run.best is not None:
-                solid, what_ = io.load_design(run.run / "best.npz").solid, f"C = {run.best['compliance']:.4g} J"
-            elif res.data[f"block_{case}"].get("smallest_stable_step") is not None:  # no design at the target carries it: the smallest that does
+                solid, what_ = (
+                    io.load_design(run.run / "best.npz").solid,
+                    f"C = {run.best['compliance']:.4g} J",
+                )
+            elif (
+                res.data[f"block_{case}"].get("smallest_stable_step") is not None
+            ):  # no design at the target carries it: the smallest that does
                 k = res.data[f"block_{case}"]["smallest_stable_step"]
-                solid, what_ = _solid_of_step(run, k), f"no design at the target carries it; the smallest that does (step {k}, V {res.data[f'block_{case}']['smallest_stable_volume']:.4f})"
+                solid, what_ = (
+                    _solid_of_step(run, k),
+                    f"no design at the target carries it; the smallest that does (step {k}, V "
+                    f"{res.data[f'block_{case}']['smallest_stable_volume']:.4f})",
+                )
             else:
                 solid = None
             if solid is not None:
-                res.figures.append(design_png(Path(out) / f"paper_fig11_block_{case}{tag}.png", solid, None, f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}").name)
-                done[f"{case}" + ("" if run.best is not None else " (smallest stable)")] = (run.model.with_solid(solid), alpha)
+                res.figures.append(
+                    design_png(
+                        Path(out) / f"paper_fig11_block_{case}{tag}.png",
+                        solid,
+                        None,
+                        f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}",
+                    ).name
+                )
+                done[f"{case}" + ("" if run.best is not None else " (smallest stable)")] = (
+                    run.model.with_solid(solid),
+                    alpha,
+                )
         if out is not None and case == "case1":
-            res.figures.append(_strip3d(run, Path(out) / f"paper_fig10_block_evolution_case1{tag}.png", f"Fig. 10: {where}, case 1 at {alpha:.0f}x").name)
+            res.figures.append(
+                _strip3d(
+                    run,
+                    Path(out) / f"paper_fig10_block_evolution_case1{tag}.png",
+                    f"Fig. 10: {where}, case 1 at {alpha:.0f}x",
+                ).name
+            )
         if case == "case1" and run.best is not None:  # Fig. 12: where the Case 1 design fails
             d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
             t = time.perf_counter()
             f1 = failure_load(d, 2.0 * alpha)
-            res.data["block_case1"] |= {"failure": f1.failure_factor, "failure_kind": f1.kind, "failure_s": time.perf_counter() - t}
-            res.checks.append(info(res.name, f"{where} case 1 design: judged failure / its design load (the paper's Fig. 12: 36 700x / 10 000x = 3.67)", f1.failure_factor / alpha, PAPER["block_case1_snap"] / PAPER["block_case1"],
-                                   "the paper: 3D designs carry far more than their design load"))
+            res.data["block_case1"] |= {
+                "failure": f1.failure_factor,
+                "failure_kind": f1.kind,
+                "failure_s": time.perf_counter() - t,
+            }
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{where} case 1 design: judged failure / its design load (the paper's Fig. "
+                    "12: 36 700x / 10 000x = 3.67)",
+                    f1.failure_factor / alpha,
+                    PAPER["block_case1_snap"] / PAPER["block_case1"],
+                    "the paper: 3D designs carry far more than their design load",
+                )
+            )
     if out is not None and done:
-        # a scale with Case 2 alone names its picture apart (the Case 1 scale's is in the same report)
+        # a scale with Case 2 alone names its picture apart (the Case 1 scale's is in the same
+        # report)
         part = "" if "case1" in cases else "_" + "_".join(cases)
-        res.figures.append(_deformed3d(done, Path(out) / f"paper_fig11_block_deformed{part}{tag}.png").name)
+        res.figures.append(
+            _deformed3d(done, Path(out) / f"paper_fig11_block_deformed{part}{tag}.png").name
+        )
 
 
 # -- figures ------------------------------------------------------------------------------------
@@ -371,15 +669,29 @@ def _strip(run: CAIESO, path: Path, title: str, n: int = 5) -> Path:
     from optimize.pictures import plt, save_png
 
     targets = run.targets
-    pick = sorted({targets[round(k * (len(targets) - 1) / max(n - 2, 1))]["step"] for k in range(n - 1)} | ({run.best["step"]} if run.best else set()))
+    pick = sorted(
+        {targets[round(k * (len(targets) - 1) / max(n - 2, 1))]["step"] for k in range(n - 1)}
+        | ({run.best["step"]} if run.best else set())
+    )
     by_step = {t["step"]: t for t in targets}
     fig, axes = plt.subplots(1, len(pick), figsize=(2.6 * len(pick), 1.4), squeeze=False)
     for ax, step in zip(axes[0], pick):
         t = by_step[step]
         solid = io.load_design(run.run / t["file"]).solid
-        ax.imshow(np.where(solid.any(axis=2), 1.0, np.nan).T, origin="lower", cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest")
+        ax.imshow(
+            np.where(solid.any(axis=2), 1.0, np.nan).T,
+            origin="lower",
+            cmap="Greys",
+            vmin=0.0,
+            vmax=1.0,
+            interpolation="nearest",
+        )
         mark = " best" if run.best and step == run.best["step"] else ""
-        ax.set_title(f"step {step}{mark}, " + ("stable" if t.get("stable") else f"fails {t.get('failure_load_factor') or 0:.4g}x"), fontsize=7)
+        ax.set_title(
+            f"step {step}{mark}, "
+            + ("stable" if t.get("stable") else f"fails {t.get('failure_load_factor') or 0:.4g}x"),
+            fontsize=7,
+        )
         ax.set_axis_off()
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
@@ -398,8 +710,13 @@ def _deformed(runs: dict[str, tuple[CAIESO, float]], path: Path) -> Path:
     for row, (case, (run, alpha)) in zip(axes, runs.items()):
         m = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
         r = HMPSBackend().solve(m, load_factor=alpha)
-        for ax, scale_u, label in ((row[0], 0.0, "design"), (row[1], 1.0, f"deformed at {alpha:.5g}x (true scale)")):
-            ax.add_collection(PolyCollection(_quads(m, r.u * scale_u), facecolor="0.35", edgecolor="none"))
+        for ax, scale_u, label in (
+            (row[0], 0.0, "design"),
+            (row[1], 1.0, f"deformed at {alpha:.5g}x (true scale)"),
+        ):
+            ax.add_collection(
+                PolyCollection(_quads(m, r.u * scale_u), facecolor="0.35", edgecolor="none")
+            )
             ax.autoscale_view()
             ax.set_aspect("equal")
             ax.set_axis_off()
@@ -421,7 +738,10 @@ def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:
 
     rows = rf.read_history(run.run / "history.csv")
     first = next((int(r["step"]) for r in rows if r["at_target"] == "True"), int(rows[-1]["step"]))
-    pick = sorted({round(k * first / max(n - 2, 1)) for k in range(n - 1)} | ({int(run.best["step"])} if run.best else set()))
+    pick = sorted(
+        {round(k * first / max(n - 2, 1)) for k in range(n - 1)}
+        | ({int(run.best["step"])} if run.best else set())
+    )
     by = {int(r["step"]): r for r in rows}
     fig, axes = plt.subplots(2, len(pick), figsize=(2.3 * len(pick), 4.4), squeeze=False)
     for k, step in enumerate(pick):
@@ -429,11 +749,24 @@ def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:
         r = by[step]
         for row, along in ((0, 2), (1, 1)):
             ax = axes[row][k]
-            ax.imshow(depth_image(solid, along).T, origin="lower", cmap="Greys_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.imshow(
+                depth_image(solid, along).T,
+                origin="lower",
+                cmap="Greys_r",
+                vmin=0.0,
+                vmax=1.0,
+                interpolation="nearest",
+            )
             ax.set_axis_off()
         mark = " best" if run.best and step == run.best["step"] else ""
-        state = "stable" if r.get("stable") == "True" else f"fails {float(r.get('failure_load_factor') or 0):.5g}x"
-        axes[0][k].set_title(f"step {step}{mark}, V {float(r['volume_ratio']):.3f}\n{state}", fontsize=7)
+        state = (
+            "stable"
+            if r.get("stable") == "True"
+            else f"fails {float(r.get('failure_load_factor') or 0):.5g}x"
+        )
+        axes[0][k].set_title(
+            f"step {step}{mark}, V {float(r['volume_ratio']):.3f}\n{state}", fontsize=7
+        )
     fig.suptitle(title + " (top row: front view; bottom: from above)", fontsize=9)
     fig.tight_layout()
     return save_png(fig, path)
@@ -451,14 +784,27 @@ def _deformed3d(designs: dict[str, tuple[VoxelModel, float]], path: Path) -> Pat
         r = HMPSBackend().solve(m, load_factor=alpha)
         ix, iy, iz = np.nonzero(m.solid)
         corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
-        u = np.mean([r.u[ix + a, iy + b, iz + c] for a, b, c in corners], axis=0)  # each voxel's mean corner displacement [m]
+        u = np.mean(
+            [r.u[ix + a, iy + b, iz + c] for a, b, c in corners], axis=0
+        )  # each voxel's mean corner displacement [m]
         centre = (np.stack([ix, iy, iz], axis=1) + 0.5) * m.l0
         sag = -float(u[:, 1].min()) * 1e3
-        for ax, scale_u, label in ((row[0], 0.0, "design"), (row[1], 1.0, f"deformed at {alpha:.5g}x (true scale; largest sag {sag:.2f} mm)")):
+        for ax, scale_u, label in (
+            (row[0], 0.0, "design"),
+            (row[1], 1.0, f"deformed at {alpha:.5g}x (true scale; largest sag {sag:.2f} mm)"),
+        ):
             x = 1e3 * (centre + scale_u * u)
             order = np.argsort(-x[:, 2])  # far voxels first, near ones drawn over them
             # a marker of about one voxel (1 mm is ~7 points on these axes)
-            pts = ax.scatter(x[order, 0], x[order, 1], c=x[order, 2], cmap="viridis", s=14.0, marker="s", linewidths=0)
+            pts = ax.scatter(
+                x[order, 0],
+                x[order, 1],
+                c=x[order, 2],
+                cmap="viridis",
+                s=14.0,
+                marker="s",
+                linewidths=0,
+            )
             fig.colorbar(pts, ax=ax, shrink=0.7, label="z [mm] (depth)")
             ax.set_aspect("equal")
             ax.set_xlabel("x [mm]")
@@ -469,8 +815,18 @@ def _deformed3d(designs: dict[str, tuple[VoxelModel, float]], path: Path) -> Pat
 
 
 def _quads(model: VoxelModel, u: np.ndarray) -> np.ndarray:
-    """The solid voxels of a plane model's front face (z = 0) as quads of displaced nodes [mm], (n, 4, 2)."""
+    """The solid voxels of a plane model's front face (z = 0) as quads of displaced nodes [mm], (n,
+    4, 2)."""
     ix, iy = np.nonzero(model.solid[:, :, 0])
-    x = np.stack(np.meshgrid(np.arange(model.shape[0] + 1), np.arange(model.shape[1] + 1), indexing="ij"), axis=-1) * model.l0 + u[:, :, 0, :2]
+    x = (
+        np.stack(
+            np.meshgrid(
+                np.arange(model.shape[0] + 1), np.arange(model.shape[1] + 1), indexing="ij"
+            ),
+            axis=-1,
+        )
+        * model.l0
+        + u[:, :, 0, :2]
+    )
     corners = [(0, 0), (1, 0), (1, 1), (0, 1)]
     return 1e3 * np.stack([x[ix + a, iy + b] for a, b in corners], axis=1)

@@ -47,10 +47,12 @@ REFINE = 0.025
 
 def ladder(scale: float, fractions: tuple[float, ...] = LADDER) -> list[float]:
     """The load factors of the ladder at ``scale``."""
-    return [f * PAPER_SMALL_SNAP * scale ** 1.1 for f in fractions]
+    return [f * PAPER_SMALL_SNAP * scale**1.1 for f in fractions]
 
 
-def paper_ladder(model: VoxelModel, loads: list[float], volume: str = "nodal", refine: float = REFINE) -> dict[str, Any]:
+def paper_ladder(
+    model: VoxelModel, loads: list[float], volume: str = "nodal", refine: float = REFINE
+) -> dict[str, Any]:
     """(a) / (e): the paper's protocol at each load factor of ``loads``, the load at once.
 
     The first rung that jumps (:func:`optimize.stability.snapped` against the good rungs below
@@ -75,9 +77,27 @@ def paper_ladder(model: VoxelModel, loads: list[float], volume: str = "nodal", r
         r = b.solve(model, load_factor=a)
         d = load_point(model, r)
         jumped = len(good) >= 2 and snapped(good, a, d)
-        rec = {"load_factor": a, "converged": bool(r.converged), "steps": int(r.info.get("steps", -1)), "load_point_m": d, "compliance_J": r.compliance,
-               "min_det_F": min_jacobian(model, r.u), "criterion": str(r.info.get("criterion", "")), "jump": bool(jumped), "seconds": time.perf_counter() - t}
-        log.info("paper protocol (%s volumes) at %.6g x: converged %s after %s steps, load point %.4g mm%s", volume, a, r.converged, rec["steps"], 1e3 * d, " (jump)" if jumped else "")
+        rec = {
+            "load_factor": a,
+            "converged": bool(r.converged),
+            "steps": int(r.info.get("steps", -1)),
+            "load_point_m": d,
+            "compliance_J": r.compliance,
+            "min_det_F": min_jacobian(model, r.u),
+            "criterion": str(r.info.get("criterion", "")),
+            "jump": bool(jumped),
+            "seconds": time.perf_counter() - t,
+        }
+        log.info(
+            "paper protocol (%s volumes) at %.6g x: converged %s after %s steps, load point %.4g "
+            "mm%s",
+            volume,
+            a,
+            r.converged,
+            rec["steps"],
+            1e3 * d,
+            " (jump)" if jumped else "",
+        )
         return rec, jumped or not r.converged
 
     bracket = None
@@ -88,7 +108,7 @@ def paper_ladder(model: VoxelModel, loads: list[float], volume: str = "nodal", r
             bracket = (curve[-1][0], a)
             break
         curve.append((a, rec["load_point_m"]))
-    for a in loads[len(rungs):]:  # the rest of the ladder, for the table (no verdict)
+    for a in loads[len(rungs) :]:  # the rest of the ladder, for the table (no verdict)
         rungs.append(at(a, [])[0])
     refined: list[dict[str, Any]] = []
     while bracket is not None and bracket[1] - bracket[0] > refine * bracket[0]:
@@ -104,14 +124,22 @@ def paper_ladder(model: VoxelModel, loads: list[float], volume: str = "nodal", r
     return {"volume": volume, "rungs": rungs, "refined": refined, "snap": snap, "bracket": bracket}
 
 
-def symmetric_limit(model: VoxelModel, start: float, top: float, volume: str = "nodal") -> dict[str, Any]:
+def symmetric_limit(
+    model: VoxelModel, start: float, top: float, volume: str = "nodal"
+) -> dict[str, Any]:
     """(b) / (e): the HMPS arc-length path of the perfect model to its first limit point, no
     bifurcation tracked; ``kind`` "none" if it rises to ``top``."""
     from hmps import HMPSBackend, HMPSParams
 
     t = time.perf_counter()
     res = HMPSBackend(HMPSParams(volume=volume)).limit_point(model, start, top, bifurcations=False)
-    return {"volume": volume, "kind": res.kind, "load_factor": res.load_factor if res.kind != "none" else None, "points": len(res.points), "seconds": time.perf_counter() - t}
+    return {
+        "volume": volume,
+        "kind": res.kind,
+        "load_factor": res.load_factor if res.kind != "none" else None,
+        "points": len(res.points),
+        "seconds": time.perf_counter() - t,
+    }
 
 
 def fem_paths(model: VoxelModel, top: float) -> dict[str, Any]:
@@ -125,11 +153,22 @@ def fem_paths(model: VoxelModel, top: float) -> dict[str, Any]:
     sym = limit_load(model, **stop)
     imp = imperfect_model(model, **stop)
     br = buckled_limit_load(model, perfect=imp.perfect, **stop)
-    return {"bifurcation": sym.bifurcation_load_factor, "symmetric_limit": sym.limit_load_factor, "branch_limit": br.limit_load_factor,
-            "symmetric_reach": max(p.load_factor for p in sym.path), "seconds": time.perf_counter() - t}
+    return {
+        "bifurcation": sym.bifurcation_load_factor,
+        "symmetric_limit": sym.limit_load_factor,
+        "branch_limit": br.limit_load_factor,
+        "symmetric_reach": max(p.load_factor for p in sym.path),
+        "seconds": time.perf_counter() - t,
+    }
 
 
-def account(model: VoxelModel, scale: float, fractions: tuple[float, ...] = LADDER, uniform: bool = True, judged: float | None = None) -> dict[str, Any]:
+def account(
+    model: VoxelModel,
+    scale: float,
+    fractions: tuple[float, ...] = LADDER,
+    uniform: bool = True,
+    judged: float | None = None,
+) -> dict[str, Any]:
     """(a)-(e) on the small design ``model`` at ``scale``; ``summary``: each way's failure load
     factor and its ratio to the paper's 12 910x (scaled by ``scale^1.1``).
 
@@ -139,14 +178,19 @@ def account(model: VoxelModel, scale: float, fractions: tuple[float, ...] = LADD
     from hmps import HMPSBackend
 
     loads = ladder(scale, fractions)
-    ref = PAPER_SMALL_SNAP * scale ** 1.1
+    ref = PAPER_SMALL_SNAP * scale**1.1
     top = loads[-1]
     out: dict[str, Any] = {"scale": scale, "ladder": loads, "paper_scaled": ref}
     out["a_paper"] = paper_ladder(model, loads)
     t = time.perf_counter()
     if judged is None:
         v = judge_path(HMPSBackend(), model, top)
-        out["c_judged"] = {"stable": v.stable, "failure": v.failure_factor, "kind": v.kind, "seconds": time.perf_counter() - t}
+        out["c_judged"] = {
+            "stable": v.stable,
+            "failure": v.failure_factor,
+            "kind": v.kind,
+            "seconds": time.perf_counter() - t,
+        }
     else:
         out["c_judged"] = {"stable": False, "failure": judged, "kind": "given", "seconds": 0.0}
     start = 0.25 * (out["c_judged"]["failure"] or top)
@@ -165,21 +209,42 @@ def account(model: VoxelModel, scale: float, fractions: tuple[float, ...] = LADD
         out["e_symmetric_uniform"] = symmetric_limit(model, start, 2.0 * top, volume="uniform")
         ways["(e) paper protocol, uniform volumes"] = out["e_paper_uniform"]["snap"]
         ways["(e) symmetric branch, uniform volumes"] = out["e_symmetric_uniform"]["load_factor"]
-    out["summary"] = {k: {"failure": x, "over_paper": None if x is None else x / ref, "near": x is not None and abs(x / ref - 1.0) <= NEAR} for k, x in ways.items()}
+    out["summary"] = {
+        k: {
+            "failure": x,
+            "over_paper": None if x is None else x / ref,
+            "near": x is not None and abs(x / ref - 1.0) <= NEAR,
+        }
+        for k, x in ways.items()
+    }
     return out
 
 
 def table(acc: dict[str, Any]) -> list[str]:
     """Markdown lines: the summary, then the paper protocol's ladder ((a), and (e) where run)."""
     ref = acc["paper_scaled"]
-    lines = [f"| way of analysing the small design | fails at | / paper's {ref:.5g}x |", "|---|---|---|"]
+    lines = [
+        f"| way of analysing the small design | fails at | / paper's {ref:.5g}x |",
+        "|---|---|---|",
+    ]
     for k, s in acc["summary"].items():
         f = s["failure"]
-        lines.append(f"| {k} | {'none up to ' + format(2 * acc['ladder'][-1], '.5g') + 'x' if f is None else format(f, '.5g') + 'x'} | {'-' if f is None else format(s['over_paper'], '.3f')}{' (near)' if s['near'] else ''} |")
-    cols = [("(a)", acc["a_paper"])] + ([("(e)", acc["e_paper_uniform"])] if "e_paper_uniform" in acc else [])
-    lines += ["", "The paper's protocol on the ladder (each load at once, from rest; *jump*: the load point jumped against the rungs below):", "",
-              "| load factor | " + " | ".join(f"{c} converged | steps | load point [mm] | min det F" for c, _ in cols) + " |",
-              "|---|" + "---|---|---|---|" * len(cols)]
+        fails = f"none up to {2 * acc['ladder'][-1]:.5g}x" if f is None else f"{f:.5g}x"
+        over = "-" if f is None else f"{s['over_paper']:.3f}"
+        lines.append(f"| {k} | {fails} | {over}{' (near)' if s['near'] else ''} |")
+    cols = [("(a)", acc["a_paper"])] + (
+        [("(e)", acc["e_paper_uniform"])] if "e_paper_uniform" in acc else []
+    )
+    lines += [
+        "",
+        "The paper's protocol on the ladder (each load at once, from rest; *jump*: the load point "
+        "jumped against the rungs below):",
+        "",
+        "| load factor | "
+        + " | ".join(f"{c} converged | steps | load point [mm] | min det F" for c, _ in cols)
+        + " |",
+        "|---|" + "---|---|---|---|" * len(cols),
+    ]
     rows = {}
     for _, part in cols:
         for x in part["rungs"] + part["refined"]:
@@ -188,6 +253,13 @@ def table(acc: dict[str, Any]) -> list[str]:
         cells = []
         for _, part in cols:
             x = next((y for y in part["rungs"] + part["refined"] if y["load_factor"] == a), None)
-            cells.append("- | - | - | -" if x is None else f"{x['converged']}{' (jump)' if x['jump'] else ''} | {x['steps']} | {1e3 * x['load_point_m']:.4g} | {x['min_det_F']:.3f}")
+            cells.append(
+                "- | - | - | -"
+                if x is None
+                else (
+                    f"{x['converged']}{' (jump)' if x['jump'] else ''} | {x['steps']} | "
+                    f"{1e3 * x['load_point_m']:.4g} | {x['min_det_F']:.3f}"
+                )
+            )
         lines.append(f"| {a:.5g} | " + " | ".join(cells) + " |")
     return lines

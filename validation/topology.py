@@ -11,7 +11,8 @@ own compliance is closer to it).
 
 The 3D form check is measured against the method's own resolution: each backend is run twice more
 under changes that should not matter (:data:`PERTURBATIONS`: the filter radius 3.1 for 3.0, and a
-load pad one voxel wider on each side than the tent), and the IoU of HMPS's design with fem-linear's must be at
+load pad one voxel wider on each side than the tent), and the IoU of HMPS's design with fem-linear's
+must be at
 least the smallest IoU of a backend's design with its own perturbed design.  The paper's fixed
 0.85 stays in the report as information.
 """
@@ -86,13 +87,24 @@ EXTRA_OPTIMIZER = {"corner_block": 'history_average = true\nstability = "off"\n'
 #: filter radius r_b [l0])): r_b 3.1 for 3.0 (a 3 % change of the filter, which moved the full
 #: block's averaged designs by 0.5-0.7 % in compliance, benchmarks/RESULTS.md "How steady the
 #: averaged paths are"), and the load spread one voxel further on each side: a 4 x 4-voxel pad
-#: (5 x 5 top nodes) for the tent, which is the 2 x 2 pad (3 x 3 nodes; voxel.problems.corner_block).
+#: (5 x 5 top nodes) for the tent, which is the 2 x 2 pad (3 x 3 nodes;
+#: voxel.problems.corner_block).
 PERTURBATIONS = {"rb3.1": ("", 3.1), "pad4": ("load_width = 4\n", 3.0)}
 PERTURBATION_TEXT = {"rb3.1": "filter radius 3.1 for 3.0", "pad4": "a 4 x 4 load pad for the tent"}
 
 
-def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, solver_tables: str = "", extra: str | None = None,
-                filter_radius: float = 3.0, model_extra: str = "") -> Config:
+def ieso_config(
+    problem: str,
+    scale: float,
+    volume: float,
+    rate: float,
+    steps: int,
+    backend: str,
+    solver_tables: str = "",
+    extra: str | None = None,
+    filter_radius: float = 3.0,
+    model_extra: str = "",
+) -> Config:
     """The study's IESO settings for one case: the paper's, plus ``extra`` (more ``[optimizer]``
     TOML; default :data:`EXTRA_OPTIMIZER` of the problem, ``""`` for the paper's alone)
     (``solver_tables``: more TOML after ``[solver]``, e.g. ``[solver.hmps]``; ``filter_radius``:
@@ -100,15 +112,32 @@ def ieso_config(problem: str, scale: float, volume: float, rate: float, steps: i
     TOML, e.g. a load pad)."""
     extra = EXTRA_OPTIMIZER.get(problem, "") if extra is None else extra
     return load_text(
-        f'[model]\nproblem = "{problem}"\nscale = {scale}\n{model_extra}[solver]\nbackend = "{backend}"\n{solver_tables}'
-        f"[optimizer]\npreset = \"paper\"\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate = {rate}\nfilter_radius = {filter_radius!r}\nsteps = {steps}\n{extra}",
+        f'[model]\nproblem = "{problem}"\nscale = {scale}\n{model_extra}[solver]\nbackend = '
+        f'"{backend}"\n{solver_tables}'
+        f'[optimizer]\npreset = "paper"\nvolume_ratio = {volume}\nremoval_rate = {rate}\nca_rate '
+        f"= {rate}\nfilter_radius = {filter_radius!r}\nsteps = {steps}\n{extra}",
         f"<topology {problem} {backend}>",
     )
 
 
-def run_ieso(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, folder: Path, resume: bool = False) -> Path:
-    """One run of the paper's settings; returns its run folder (``resume``: continue a checkpoint of the same run)."""
-    run_in_folder(ieso_config(problem, scale, volume, rate, steps, backend), folder, command=["hmps-validate", "topology"], resume=resume)
+def run_ieso(
+    problem: str,
+    scale: float,
+    volume: float,
+    rate: float,
+    steps: int,
+    backend: str,
+    folder: Path,
+    resume: bool = False,
+) -> Path:
+    """One run of the paper's settings; returns its run folder (``resume``: continue a checkpoint of
+    the same run)."""
+    run_in_folder(
+        ieso_config(problem, scale, volume, rate, steps, backend),
+        folder,
+        command=["hmps-validate", "topology"],
+        resume=resume,
+    )
     return folder
 
 
@@ -124,22 +153,41 @@ def plan(scale: str = "smoke", out: Path | None = None) -> list:
     for problem, s, vol, rate, steps in CASES[scale]:
         three_d = is_3d(problem, s)
         for b in ("hmps", "fem-linear"):
-            jobs.append(RunJob(ieso_config(problem, s, vol, rate, steps, b), base / f"{problem}-{b}", ("hmps-validate", "topology"), label=f"{problem} {b}"))
+            jobs.append(
+                RunJob(
+                    ieso_config(problem, s, vol, rate, steps, b),
+                    base / f"{problem}-{b}",
+                    ("hmps-validate", "topology"),
+                    label=f"{problem} {b}",
+                )
+            )
             if three_d:
-                jobs += [RunJob(perturbed_config(problem, s, vol, rate, steps, b, name), base / f"{problem}-{b}-{name}", ("hmps-validate", "topology"),
-                                label=f"{problem} {b} {name}") for name in PERTURBATIONS]
+                jobs += [
+                    RunJob(
+                        perturbed_config(problem, s, vol, rate, steps, b, name),
+                        base / f"{problem}-{b}-{name}",
+                        ("hmps-validate", "topology"),
+                        label=f"{problem} {b} {name}",
+                    )
+                    for name in PERTURBATIONS
+                ]
     return jobs
 
 
 def is_3d(problem: str, scale: float) -> bool:
-    """Whether the case's model is 3D (every side more than :data:`optimize.pictures.THIN` voxels), from its shape alone."""
+    """Whether the case's model is 3D (every side more than :data:`optimize.pictures.THIN` voxels),
+    from its shape alone."""
     return min(load_text(f'[model]\nproblem = "{problem}"\nscale = {scale}\n').model_shape()) > THIN
 
 
-def perturbed_config(problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, name: str) -> Config:
+def perturbed_config(
+    problem: str, scale: float, volume: float, rate: float, steps: int, backend: str, name: str
+) -> Config:
     """:func:`ieso_config` of a case under the perturbation ``name`` of :data:`PERTURBATIONS`."""
     model_extra, rb = PERTURBATIONS[name]
-    return ieso_config(problem, scale, volume, rate, steps, backend, filter_radius=rb, model_extra=model_extra)
+    return ieso_config(
+        problem, scale, volume, rate, steps, backend, filter_radius=rb, model_extra=model_extra
+    )
 
 
 def design_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -153,47 +201,115 @@ def design_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return float((a & b).sum() / (a | b).sum()), float((pa & pb).sum() / (pa | pb).sum())
 
 
-def topology_study(scale: str = "smoke", out: Path | None = None, resume: bool = False) -> StudyResult:
-    """Run the cases of ``scale`` with both backends and compare the designs (``resume``: reuse run folders of the same runs)."""
+def topology_study(
+    scale: str = "smoke", out: Path | None = None, resume: bool = False
+) -> StudyResult:
+    """Run the cases of ``scale`` with both backends and compare the designs (``resume``: reuse run
+    folders of the same runs)."""
     t0 = time.perf_counter()
     res = StudyResult("topology")
     base = Path(out) / "topology" if out is not None else Path(tempfile.mkdtemp(prefix="topology-"))
     for problem, s, vol, rate, steps in CASES[scale]:
-        runs = {b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}", resume) for b in ("hmps", "fem-linear")}
+        runs = {
+            b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}", resume)
+            for b in ("hmps", "fem-linear")
+        }
         missing = [b for b, r in runs.items() if not (r / "best.npz").exists()]
         if missing:
-            res.checks.append(at_least(res.name, f"{problem} (scale {s:g}): runs that reached the target", 2 - len(missing), 2, f"no converged design at the target with {', '.join(missing)}"))
+            res.checks.append(
+                at_least(
+                    res.name,
+                    f"{problem} (scale {s:g}): runs that reached the target",
+                    2 - len(missing),
+                    2,
+                    f"no converged design at the target with {', '.join(missing)}",
+                )
+            )
             continue
         designs = {b: io.load_design(r / "best.npz") for b, r in runs.items()}
         cfg = load_text(f'[model]\nproblem = "{problem}"\nscale = {s}\n')
         model = cfg.build_model()
         design = model.kind == DESIGN
-        iou, iou_top = design_iou(designs["hmps"].solid & design, designs["fem-linear"].solid & design)
+        iou, iou_top = design_iou(
+            designs["hmps"].solid & design, designs["fem-linear"].solid & design
+        )
         fem = LinearFEMBackend()
         c = {k: fem.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
-        res.data[problem] = {"scale": s, "iou": iou, "iou_top_view": iou_top, "fem_compliance": c, "runs": {k: str(v) for k, v in runs.items()}}
+        res.data[problem] = {
+            "scale": s,
+            "iou": iou,
+            "iou_top_view": iou_top,
+            "fem_compliance": c,
+            "runs": {k: str(v) for k, v in runs.items()},
+        }
         three_d = min(model.shape) > THIN
         if three_d:  # the form against the method's own resolution; the paper's 0.85 as information
             _resolution(res, problem, s, vol, rate, steps, base, model, designs, iou)
         res.checks += [
-            (info if three_d else at_least)(res.name, f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs", iou, IOU_MIN[scale],
-                                            "the paper: 'almost the same form'; see IOU_MIN" + ("; in 3D the check is the resolution row's" if three_d else "")),
-            rel(res.name, f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design", c["hmps"], c["fem-linear"], 0.05,
-                "5 %: a design HMPS chose should be as stiff, by the common yardstick"),
+            (info if three_d else at_least)(
+                res.name,
+                f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs",
+                iou,
+                IOU_MIN[scale],
+                "the paper: 'almost the same form'; see IOU_MIN"
+                + ("; in 3D the check is the resolution row's" if three_d else ""),
+            ),
+            rel(
+                res.name,
+                f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design",
+                c["hmps"],
+                c["fem-linear"],
+                0.05,
+                "5 %: a design HMPS chose should be as stiff, by the common yardstick",
+            ),
         ]
         if three_d:  # a 3D design: the top view says more than the voxels
-            res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid along y)", iou_top, 1.0,
-                                   "how far the form agrees where thin members are shifted by a voxel or two"))
-            _fidelity(res, problem, s, model, designs, c, ieso_config(problem, s, vol, rate, steps, "hmps"), ARBITER_KS.get(scale, ARBITER_KS_DEFAULT),
-                      {b: r / "arbiter.npz" for b, r in runs.items()})
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid "
+                    "along y)",
+                    iou_top,
+                    1.0,
+                    "how far the form agrees where thin members are shifted by a voxel or two",
+                )
+            )
+            _fidelity(
+                res,
+                problem,
+                s,
+                model,
+                designs,
+                c,
+                ieso_config(problem, s, vol, rate, steps, "hmps"),
+                ARBITER_KS.get(scale, ARBITER_KS_DEFAULT),
+                {b: r / "arbiter.npz" for b, r in runs.items()},
+            )
         if out is not None:
-            res.figures.append(_side_by_side(designs, model, Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png", iou))  # the half block's beside the full one's
+            res.figures.append(
+                _side_by_side(
+                    designs,
+                    model,
+                    Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png",
+                    iou,
+                )
+            )  # the half block's beside the full one's
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _resolution(res: StudyResult, problem: str, s: float, vol: float, rate: float, steps: int, base: Path, model, designs: dict,  # noqa: ANN001
-                iou: float) -> None:
+def _resolution(
+    res: StudyResult,
+    problem: str,
+    s: float,
+    vol: float,
+    rate: float,
+    steps: int,
+    base: Path,
+    model,
+    designs: dict,  # noqa: ANN001
+    iou: float,
+) -> None:
     """The 3D form check: each backend's design against its own design under each of
     :data:`PERTURBATIONS` (run into ``base``, reused when there), and the hmps / fem-linear IoU
     against the smallest of those IoUs (over the design voxels of both models)."""
@@ -204,39 +320,102 @@ def _resolution(res: StudyResult, problem: str, s: float, vol: float, rate: floa
             cfg = perturbed_config(problem, s, vol, rate, steps, b, name)
             run = run_in_folder(cfg, folder, command=["hmps-validate", "topology"], resume=True)
             if not (folder / "best.npz").exists():
-                res.checks.append(at_least(res.name, f"{problem} (scale {s:g}): {b} {name}: runs that reached the target", 0, 1, "no design at the target"))
+                res.checks.append(
+                    at_least(
+                        res.name,
+                        f"{problem} (scale {s:g}): {b} {name}: runs that reached the target",
+                        0,
+                        1,
+                        "no design at the target",
+                    )
+                )
                 continue
             other = io.load_design(folder / "best.npz")
             perturbed = run.model
             both = (model.kind == DESIGN) & (perturbed.kind == DESIGN)
             own[f"{b} {name}"] = design_iou(d.solid & both, other.solid & both)[0]
-            res.checks.append(info(res.name, f"{problem} (scale {s:g}): IoU of the {b} design with {b}'s under {name} ({PERTURBATION_TEXT[name]})", own[f"{b} {name}"], 1.0,
-                                   "a change that should not matter: the method's own resolution"))
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{problem} (scale {s:g}): IoU of the {b} design with {b}'s under {name} "
+                    f"({PERTURBATION_TEXT[name]})",
+                    own[f"{b} {name}"],
+                    1.0,
+                    "a change that should not matter: the method's own resolution",
+                )
+            )
     res.data[problem]["resolution_iou"] = own
     if own:
         worst = min(own, key=own.get)
-        res.checks.append(at_least(res.name, f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs, against the smallest own-perturbation IoU ({worst})", iou,
-                                   own[worst], "hmps and fem-linear no further apart than one backend under a change that should not matter"))
+        res.checks.append(
+            at_least(
+                res.name,
+                f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs, against the "
+                f"smallest own-perturbation IoU ({worst})",
+                iou,
+                own[worst],
+                "hmps and fem-linear no further apart than one backend under a change that should "
+                "not matter",
+            )
+        )
 
 
-def _fidelity(res: StudyResult, problem: str, s: float, model, designs: dict, fem_c: dict[str, float], hmps_cfg: Config, ks: tuple[int, ...],  # noqa: ANN001
-              caches: dict[str, Path]) -> None:
+def _fidelity(
+    res: StudyResult,
+    problem: str,
+    s: float,
+    model,
+    designs: dict,
+    fem_c: dict[str, float],
+    hmps_cfg: Config,
+    ks: tuple[int, ...],  # noqa: ANN001
+    caches: dict[str, Path],
+) -> None:
     """The fidelity rows of a 3D case: the designs by HMPS (self-consistency) and by the arbiter
-    (levels ``ks``, each design's kept in ``caches[backend]``, :func:`validation.arbiter.cached_arbiter`)."""
+    (levels ``ks``, each design's kept in ``caches[backend]``,
+    :func:`validation.arbiter.cached_arbiter`)."""
     hm = backend_from_config(hmps_cfg, "hmps")
     hc = {k: hm.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
     arb = {k: cached_arbiter(model.with_solid(d.solid), ks, caches[k]) for k, d in designs.items()}
     ac = {k: a.compliance_inf for k, a in arb.items()}
-    res.data[problem] |= {"hmps_compliance": hc, "arbiter_compliance": ac, "arbiter": {k: a.as_dict() for k, a in arb.items()}}
+    res.data[problem] |= {
+        "hmps_compliance": hc,
+        "arbiter_compliance": ac,
+        "arbiter": {k: a.as_dict() for k, a in arb.items()},
+    }
     where = f"{problem} (scale {s:g})"
     res.checks += [
-        at_most(res.name, f"{where}: self-consistency: HMPS compliance of the hmps design / of the fem-linear design", hc["hmps"] / hc["fem-linear"], 1.0 + SELF_TOL,
-                "HMPS-driven IESO should end in a design HMPS itself rates no worse than the fem-linear design (1 %)"),
-        info(res.name, f"{where}: arbiter (refined FEM, k = {', '.join(map(str, ks))}) compliance of the hmps design / of the fem-linear design",
-             ac["hmps"] / ac["fem-linear"], 1.0, "< 1: the hmps design is the stiffer in the converged physics"),
-        info(res.name, f"{where}: hmps's own compliance of its design / the arbiter's", hc["hmps"] / ac["hmps"], 1.0, "how close HMPS is to the converged physics on its design"),
-        info(res.name, f"{where}: fem-linear's own compliance of its design / the arbiter's", fem_c["fem-linear"] / ac["fem-linear"], 1.0,
-             "how close hexahedra at h = l0 are to the converged physics on their design"),
+        at_most(
+            res.name,
+            f"{where}: self-consistency: HMPS compliance of the hmps design / of the fem-linear "
+            "design",
+            hc["hmps"] / hc["fem-linear"],
+            1.0 + SELF_TOL,
+            "HMPS-driven IESO should end in a design HMPS itself rates no worse than the "
+            "fem-linear design (1 %)",
+        ),
+        info(
+            res.name,
+            f"{where}: arbiter (refined FEM, k = {', '.join(map(str, ks))}) compliance of the "
+            "hmps design / of the fem-linear design",
+            ac["hmps"] / ac["fem-linear"],
+            1.0,
+            "< 1: the hmps design is the stiffer in the converged physics",
+        ),
+        info(
+            res.name,
+            f"{where}: hmps's own compliance of its design / the arbiter's",
+            hc["hmps"] / ac["hmps"],
+            1.0,
+            "how close HMPS is to the converged physics on its design",
+        ),
+        info(
+            res.name,
+            f"{where}: fem-linear's own compliance of its design / the arbiter's",
+            fem_c["fem-linear"] / ac["fem-linear"],
+            1.0,
+            "how close hexahedra at h = l0 are to the converged physics on their design",
+        ),
     ]
 
 

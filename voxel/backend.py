@@ -46,7 +46,9 @@ class Backend(Protocol):
 
     name: str
 
-    def solve(self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None) -> Response:
+    def solve(
+        self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
+    ) -> Response:
         """Solve for static equilibrium under ``load_factor`` times the model's loads.
 
         Parameters
@@ -71,7 +73,9 @@ class Backend(Protocol):
 class TangentProducts(Protocol):
     """A backend whose tangent stiffness ``K_t(u)`` is a matrix-free product."""
 
-    def tangent_operator(self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    def tangent_operator(
+        self, model: VoxelModel, u_nodes: np.ndarray, entries: np.ndarray
+    ) -> Callable[[np.ndarray], np.ndarray]:
         """``v -> K_t(u) v`` on the DOFs ``entries`` (flat indices into the (n_nodes, 3) grid
         field) at the node-grid displacement ``u_nodes`` [m]; products in N/m x m = N."""
         ...
@@ -98,7 +102,8 @@ class SharedPreconditioner(Protocol):
     judgement's linear solves may share."""
 
     def preconditioner(self, model: VoxelModel) -> Any:
-        """The backend's ``K_0^-1`` of ``model`` (a :class:`numerics.precondition.Preconditioner`)."""
+        """The backend's ``K_0^-1`` of ``model`` (a
+        :class:`numerics.precondition.Preconditioner`)."""
         ...
 
 

@@ -66,7 +66,20 @@ from .spec import toml_value
 log = logging.getLogger(__name__)
 
 #: Keys of each table (anything else is an error that lists them).
-MODEL_KEYS = ("problem", "shape", "domain", "origin", "l0", "symmetry", "initial", "name", "support", "load", "void", "solid")
+MODEL_KEYS = (
+    "problem",
+    "shape",
+    "domain",
+    "origin",
+    "l0",
+    "symmetry",
+    "initial",
+    "name",
+    "support",
+    "load",
+    "void",
+    "solid",
+)
 REGION_KEYS = ("voxels", "box")
 NODE_REGION_KEYS = ("voxels", "box", "nodes", "face", "point")
 SUPPORT_KEYS = NODE_REGION_KEYS + ("fix", "fixed_solid")
@@ -139,7 +152,11 @@ class BoxParams(_Domain):
 
 # -- parsing ---------------------------------------------------------------------------------
 def _num_list(where: str, key: str, v: Any, n: int, kind: type = float) -> tuple:
-    if not isinstance(v, (list, tuple)) or len(v) != n or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+    if (
+        not isinstance(v, (list, tuple))
+        or len(v) != n
+        or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)
+    ):
         raise BoxError(f"{where}: {key} must be a list of {n} numbers, got {v!r}")
     if kind is int and any(not float(x).is_integer() for x in v):
         raise BoxError(f"{where}: {key} must be integers, got {v!r}")
@@ -162,7 +179,10 @@ def _ranges(where: str, key: str, v: Any, kind: type) -> tuple[tuple, tuple, tup
 def _region(where: str, t: dict, allowed: tuple[str, ...]) -> Region:
     given = [k for k in allowed if k in t]
     if len(given) != 1:
-        raise BoxError(f"{where}: give exactly one region key of {', '.join(allowed)}; got {', '.join(given) or 'none'}")
+        raise BoxError(
+            f"{where}: give exactly one region key of {', '.join(allowed)}; got "
+            f"{', '.join(given) or 'none'}"
+        )
     k = given[0]
     v = t[k]
     if k == "voxels" or k == "nodes":
@@ -210,15 +230,21 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
     """
     table = _check_keys("[model]", dict(table, problem="box"), MODEL_KEYS)
     if ("shape" in table) == ("domain" in table):
-        raise BoxError("[model]: give exactly one of shape = [nx, ny, nz] (voxels) or domain = \"part.stl\"")
+        raise BoxError(
+            '[model]: give exactly one of shape = [nx, ny, nz] (voxels) or domain = "part.stl"'
+        )
     kw: dict[str, Any] = {"base": base}
     if "shape" in table:
         shape = _num_list("[model]", "shape", table["shape"], 3, int)
         if any(s < 1 or s > MAX_SIDE for s in shape):
-            raise BoxError(f"[model]: shape must be 1 to {MAX_SIDE} voxels per side, got {list(shape)}")
+            raise BoxError(
+                f"[model]: shape must be 1 to {MAX_SIDE} voxels per side, got {list(shape)}"
+            )
         kw["shape"] = shape
         if "origin" in table:
-            raise BoxError("[model]: origin goes with domain (an STL file); a shape box starts at 0")
+            raise BoxError(
+                "[model]: origin goes with domain (an STL file); a shape box starts at 0"
+            )
     else:
         if not isinstance(table["domain"], str) or not table["domain"].lower().endswith(".stl"):
             raise BoxError(f"[model]: domain must name an .stl file, got {table['domain']!r}")
@@ -227,18 +253,25 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
             kw["origin"] = _num_list("[model]", "origin", table["origin"], 3)
     if "l0" in table:
         l0 = table["l0"]
-        if isinstance(l0, bool) or not isinstance(l0, (int, float)) or not (math.isfinite(l0) and l0 > 0):
+        if (
+            isinstance(l0, bool)
+            or not isinstance(l0, (int, float))
+            or not (math.isfinite(l0) and l0 > 0)
+        ):
             raise BoxError(f"[model]: l0 must be a number > 0 [m], got {l0!r}")
         kw["l0"] = float(l0)
     sym = table.get("symmetry", [])
     if isinstance(sym, str):
         sym = [sym]
     if not isinstance(sym, list) or any(s not in AXES for s in sym) or len(set(sym)) != len(sym):
-        raise BoxError(f"[model]: symmetry must be a list of distinct axes from \"x\", \"y\", \"z\", got {table.get('symmetry')!r}")
+        raise BoxError(
+            '[model]: symmetry must be a list of distinct axes from "x", "y", "z", got '
+            f"{table.get('symmetry')!r}"
+        )
     kw["symmetry"] = tuple(sym)
     initial = table.get("initial", "solid")
     if initial not in ("solid", "void"):
-        raise BoxError(f"[model]: initial must be \"solid\" or \"void\", got {initial!r}")
+        raise BoxError(f'[model]: initial must be "solid" or "void", got {initial!r}')
     kw["initial"] = initial
     if "name" in table:
         if not isinstance(table["name"], str):
@@ -249,9 +282,22 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         where = f"[[model.support]] #{i}"
         t = _check_keys(where, t, SUPPORT_KEYS)
         fix = t.get("fix", "xyz")
-        if not isinstance(fix, str) or not fix or any(c not in "xyz" for c in fix) or len(set(fix)) != len(fix):
-            raise BoxError(f"{where}: fix must name clamped components, e.g. \"xyz\" or \"y\", got {fix!r}")
-        supports.append(Support(_region(where, t, NODE_REGION_KEYS), "".join(sorted(fix)), _bool(where, "fixed_solid", t.get("fixed_solid", False))))
+        if (
+            not isinstance(fix, str)
+            or not fix
+            or any(c not in "xyz" for c in fix)
+            or len(set(fix)) != len(fix)
+        ):
+            raise BoxError(
+                f'{where}: fix must name clamped components, e.g. "xyz" or "y", got {fix!r}'
+            )
+        supports.append(
+            Support(
+                _region(where, t, NODE_REGION_KEYS),
+                "".join(sorted(fix)),
+                _bool(where, "fixed_solid", t.get("fixed_solid", False)),
+            )
+        )
     if not supports:
         raise BoxError("[model]: no [[model.support]]: a model needs supports")
     loads = []
@@ -265,8 +311,15 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
             raise BoxError(f"{where}: force is zero")
         spread = t.get("spread", "tent")
         if spread not in ("tent", "even"):
-            raise BoxError(f"{where}: spread must be \"tent\" or \"even\", got {spread!r}")
-        loads.append(Load(_region(where, t, NODE_REGION_KEYS), force, spread, _bool(where, "pad", t.get("pad", True))))
+            raise BoxError(f'{where}: spread must be "tent" or "even", got {spread!r}')
+        loads.append(
+            Load(
+                _region(where, t, NODE_REGION_KEYS),
+                force,
+                spread,
+                _bool(where, "pad", t.get("pad", True)),
+            )
+        )
     if not loads:
         raise BoxError("[model]: no [[model.load]]: a model needs a load")
     passive = {}
@@ -275,34 +328,71 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         for i, t in enumerate(_entries(table, key), 1):
             where = f"[[model.{key}]] #{i}"
             t = _check_keys(where, t, PASSIVE_KEYS)
-            out.append(Passive(_region(where, t, REGION_KEYS), _bool(where, "passive", t.get("passive", True))))
+            out.append(
+                Passive(
+                    _region(where, t, REGION_KEYS), _bool(where, "passive", t.get("passive", True))
+                )
+            )
         passive[key] = tuple(out)
-    return BoxParams(supports=tuple(supports), loads=tuple(loads), voids=passive["void"], solids=passive["solid"], **kw)
+    return BoxParams(
+        supports=tuple(supports),
+        loads=tuple(loads),
+        voids=passive["void"],
+        solids=passive["solid"],
+        **kw,
+    )
 
 
 # -- to TOML (config.resolved.toml) ------------------------------------------------------------
 def dumps(p: BoxParams) -> list[str]:
-    """The ``[model]`` table and its arrays of tables, as TOML lines (read back by :func:`parse`)."""
+    """The ``[model]`` table and its arrays of tables, as TOML lines (read back by
+    :func:`parse`)."""
     lines = ["[model]", 'problem = "box"']
     if p.shape is not None:
         lines.append(f"shape = {toml_value(list(p.shape))}")
     else:
-        lines.append(f"domain = {toml_value(str(_stl_path(p).resolve()))}")  # absolute: the resolved copy lives in the run folder
+        lines.append(
+            f"domain = {toml_value(str(_stl_path(p).resolve()))}"
+        )  # absolute: the resolved copy lives in the run folder
         if p.origin is not None:
             lines.append(f"origin = {toml_value(list(p.origin))}")
-    lines += [f"l0 = {p.l0!r}", f"symmetry = {toml_value(list(p.symmetry))}", f"initial = {toml_value(p.initial)}", f"name = {toml_value(p.name)}", ""]
+    lines += [
+        f"l0 = {p.l0!r}",
+        f"symmetry = {toml_value(list(p.symmetry))}",
+        f"initial = {toml_value(p.initial)}",
+        f"name = {toml_value(p.name)}",
+        "",
+    ]
 
     def region(r: Region) -> str:
         v = [list(x) for x in r.value] if r.kind in ("voxels", "box", "nodes") else r.value
         return f"{r.kind} = {toml_value(v)}"
 
     for s in p.supports:
-        lines += ["[[model.support]]", region(s.region), f"fix = {toml_value(s.fix)}", f"fixed_solid = {toml_value(s.fixed_solid)}", ""]
+        lines += [
+            "[[model.support]]",
+            region(s.region),
+            f"fix = {toml_value(s.fix)}",
+            f"fixed_solid = {toml_value(s.fixed_solid)}",
+            "",
+        ]
     for ld in p.loads:
-        lines += ["[[model.load]]", region(ld.region), f"force = {toml_value(list(ld.force))}", f"spread = {toml_value(ld.spread)}", f"pad = {toml_value(ld.pad)}", ""]
+        lines += [
+            "[[model.load]]",
+            region(ld.region),
+            f"force = {toml_value(list(ld.force))}",
+            f"spread = {toml_value(ld.spread)}",
+            f"pad = {toml_value(ld.pad)}",
+            "",
+        ]
     for key, entries in (("void", p.voids), ("solid", p.solids)):
         for e in entries:
-            lines += [f"[[model.{key}]]", region(e.region), f"passive = {toml_value(e.passive)}", ""]
+            lines += [
+                f"[[model.{key}]]",
+                region(e.region),
+                f"passive = {toml_value(e.passive)}",
+                "",
+            ]
     return lines
 
 
@@ -319,7 +409,10 @@ def domain_shape(p: BoxParams) -> tuple[int, int, int]:
     # 1e-6 voxel: an STL stores float32 coordinates (7 digits), so a 12 mm side reads 12.0000001 mm
     shape = tuple(int(max(1, math.ceil((hi[a] - origin[a]) / p.l0 - 1e-6))) for a in range(3))
     if any(s > MAX_SIDE for s in shape):
-        raise BoxError(f"[model]: domain {p.domain} at l0 = {p.l0} m is {list(shape)} voxels: check l0 (in metres) and the STL's unit")
+        raise BoxError(
+            f"[model]: domain {p.domain} at l0 = {p.l0} m is {list(shape)} voxels: check l0 (in "
+            "metres) and the STL's unit"
+        )
     return shape  # type: ignore[return-value]
 
 
@@ -341,32 +434,54 @@ def _check_voxel_ranges(where: str, r: Region, shape: tuple[int, int, int]) -> N
     """A ``voxels`` region: half-open ranges inside the domain, none empty."""
     for a, (lo, hi) in enumerate(r.value):
         if lo < 0 or hi > shape[a] or lo == hi:
-            raise BoxError(f"{where}: voxels[{AXES[a]}] = [{lo}, {hi}] is {'empty' if lo == hi else 'outside'} the domain's 0..{shape[a]} (half-open voxel ranges)")
+            raise BoxError(
+                f"{where}: voxels[{AXES[a]}] = [{lo}, {hi}] is "
+                f"{'empty' if lo == hi else 'outside'} the domain's 0..{shape[a]} (half-open "
+                "voxel ranges)"
+            )
 
 
-def _box_index(where: str, r: Region, counts: tuple[int, ...], l0: float, start: np.ndarray, what: str, origin: np.ndarray, shape: tuple[int, int, int]) -> list[np.ndarray]:
+def _box_index(
+    where: str,
+    r: Region,
+    counts: tuple[int, ...],
+    l0: float,
+    start: np.ndarray,
+    what: str,
+    origin: np.ndarray,
+    shape: tuple[int, int, int],
+) -> list[np.ndarray]:
     """A ``box`` region: per axis, the indices of the points ``start + l0 i`` (voxel centres or
     nodes, ``counts`` of them) inside it; an axis with none is an error."""
     idx = [_axis_index(lo, hi, counts[a], l0, start[a]) for a, (lo, hi) in enumerate(r.value)]
     for a, ix in enumerate(idx):
         if not len(ix):
             lo, hi = r.value[a]
-            raise BoxError(f"{where}: box[{AXES[a]}] = [{lo:g}, {hi:g}] m holds no {what} of the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
+            raise BoxError(
+                f"{where}: box[{AXES[a]}] = [{lo:g}, {hi:g}] m holds no {what} of the domain "
+                f"({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)"
+            )
     return idx
 
 
-def _voxel_mask(where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray) -> np.ndarray:
+def _voxel_mask(
+    where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray
+) -> np.ndarray:
     mask = np.zeros(shape, dtype=bool)
     if r.kind == "voxels":
         _check_voxel_ranges(where, r, shape)
         (x0, x1), (y0, y1), (z0, z1) = r.value
         mask[x0:x1, y0:y1, z0:z1] = True
         return mask
-    mask[np.ix_(*_box_index(where, r, shape, l0, origin + 0.5 * l0, "voxel centre", origin, shape))] = True
+    mask[
+        np.ix_(*_box_index(where, r, shape, l0, origin + 0.5 * l0, "voxel centre", origin, shape))
+    ] = True
     return mask
 
 
-def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray, spread: str) -> np.ndarray:
+def _node_weights(
+    where: str, r: Region, shape: tuple[int, int, int], l0: float, origin: np.ndarray, spread: str
+) -> np.ndarray:
     """Per-node weights (sum 1) of a load region, shape (nx+1, ny+1, nz+1)."""
     nshape = tuple(s + 1 for s in shape)
     if r.kind == "voxels":  # the nodes of those voxels
@@ -375,7 +490,10 @@ def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float,
     elif r.kind == "nodes":
         for a, (lo, hi) in enumerate(r.value):
             if lo < 0 or hi > shape[a]:
-                raise BoxError(f"{where}: nodes[{AXES[a]}] = [{lo}, {hi}] is outside the domain's nodes 0..{shape[a]} (inclusive node ranges)")
+                raise BoxError(
+                    f"{where}: nodes[{AXES[a]}] = [{lo}, {hi}] is outside the domain's nodes "
+                    f"0..{shape[a]} (inclusive node ranges)"
+                )
         idx = [np.arange(lo, hi + 1) for lo, hi in r.value]
     elif r.kind == "box":
         idx = _box_index(where, r, nshape, l0, origin, "node", origin, shape)
@@ -387,15 +505,22 @@ def _node_weights(where: str, r: Region, shape: tuple[int, int, int], l0: float,
         idx = []
         for a in range(3):
             d = float(r.value[a]) - float(origin[a])
-            i = int(round(d / l0)) if abs(d) < 10 * MAX_SIDE * l0 else -1  # far outside: no overflow
+            i = (
+                int(round(d / l0)) if abs(d) < 10 * MAX_SIDE * l0 else -1
+            )  # far outside: no overflow
             if not 0 <= i <= shape[a]:
-                raise BoxError(f"{where}: point {AXES[a]} = {r.value[a]:g} m is outside the domain ({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)")
+                raise BoxError(
+                    f"{where}: point {AXES[a]} = {r.value[a]:g} m is outside the domain "
+                    f"({origin[a]:g} to {origin[a] + shape[a] * l0:g} m)"
+                )
             idx.append(np.array([i]))
     out = np.zeros(nshape)
     if spread == "even":
         out[np.ix_(*idx)] = 1.0 / math.prod(len(ix) for ix in idx)
         return out
-    per_axis = [pad_weights(len(ix) - 1) if len(ix) > 1 else np.ones(1) for ix in idx]  # the built-ins' pad weights
+    per_axis = [
+        pad_weights(len(ix) - 1) if len(ix) > 1 else np.ones(1) for ix in idx
+    ]  # the built-ins' pad weights
     out[np.ix_(*idx)] = np.einsum("i,j,k->ijk", *per_axis)
     return out
 
@@ -406,7 +531,9 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.allclose(a, b, rtol=0.0, atol=1e-12 * scale))
 
 
-def _first_asymmetric(fields: list[np.ndarray], axes: tuple[str, ...], vector: bool) -> tuple[int, str] | None:
+def _first_asymmetric(
+    fields: list[np.ndarray], axes: tuple[str, ...], vector: bool
+) -> tuple[int, str] | None:
     """The first entry whose mirror image no entry (itself included) reproduces, and the axis
     (None: the entries are symmetric as a whole)."""
     if not fields:
@@ -450,9 +577,14 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
         except ValueError as exc:
             raise BoxError(f"[model]: domain {p.domain}: {exc}") from None
         if not inside.any():
-            raise BoxError(f"[model]: domain {p.domain} has no voxel centre inside it at l0 = {l0} m")
+            raise BoxError(
+                f"[model]: domain {p.domain} has no voxel centre inside it at l0 = {l0} m"
+            )
         vol_vox = float(inside.sum()) * l0**3
-        stl_note = f"{int(inside.sum())} voxels inside {p.domain} (volume {vol_vox:.4g} m^3, the mesh's {vol_mesh:.4g} m^3: {100 * (vol_vox / vol_mesh - 1):+.2f} %)"
+        stl_note = (
+            f"{int(inside.sum())} voxels inside {p.domain} (volume {vol_vox:.4g} m^3, the mesh's "
+            f"{vol_mesh:.4g} m^3: {100 * (vol_vox / vol_mesh - 1):+.2f} %)"
+        )
         log.info("%s: %s", p.name, stl_note)
     kind = np.where(inside, DESIGN, FIXED_VOID).astype(np.int8)
     solid = inside.copy() if p.initial == "solid" else np.zeros(shape, dtype=bool)
@@ -498,33 +630,68 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
         if not (on & solid_nodes).any():
             raise BoxError(f"{where}: it loads no node of a solid voxel")
         if (on & ~solid_nodes).any():
-            raise BoxError(f"{where}: {int((on & ~solid_nodes).sum())} of its {int(on.sum())} nodes belong to no solid voxel (a load there acts on nothing)")
+            raise BoxError(
+                f"{where}: {int((on & ~solid_nodes).sum())} of its {int(on.sum())} nodes belong "
+                "to no solid voxel (a load there acts on nothing)"
+            )
         f = w[..., None] * np.asarray(ld.force)
         loads += f
         load_fields.append(f)
         if ld.pad:
             kind[voxels_touching(on) & solid] = FIXED_SOLID
     # symmetry: the first entry that breaks it, by category
-    for what, fields, vec in (("support", sup_fields, False), ("load", load_fields, True), ("void", [m.astype(np.int8) for m in masks["void"]], False), ("solid", [m.astype(np.int8) for m in masks["solid"]], False)):
+    for what, fields, vec in (
+        ("support", sup_fields, False),
+        ("load", load_fields, True),
+        ("void", [m.astype(np.int8) for m in masks["void"]], False),
+        ("solid", [m.astype(np.int8) for m in masks["solid"]], False),
+    ):
         bad = _first_asymmetric(fields, p.symmetry, vec)
         if bad is not None:
             i, ax = bad
-            raise BoxError(f"[[model.{what}]] #{i + 1}: not mirror-symmetric about the {ax} mid-plane, and no other entry mirrors it, but symmetry lists {ax!r}")
+            raise BoxError(
+                f"[[model.{what}]] #{i + 1}: not mirror-symmetric about the {ax} mid-plane, and "
+                f"no other entry mirrors it, but symmetry lists {ax!r}"
+            )
     for ax_name in p.symmetry:
         ax = AXES.index(ax_name)
         if not np.array_equal(mirror_field(inside, ax, False), inside):
-            hint = " (its voxel box is rounded up from the mesh's lowest corner: an origin that centres the part may restore it)" if p.domain else ""
-            raise BoxError(f"[model]: the domain {p.domain or ''} is not mirror-symmetric about the {ax_name} mid-plane, but symmetry lists {ax_name!r}{hint}")
+            hint = (
+                " (its voxel box is rounded up from the mesh's lowest corner: an origin that "
+                "centres the part may restore it)"
+                if p.domain
+                else ""
+            )
+            raise BoxError(
+                f"[model]: the domain {p.domain or ''} is not mirror-symmetric about the "
+                f"{ax_name} mid-plane, but symmetry lists {ax_name!r}{hint}"
+            )
     try:
-        model = VoxelModel(solid=solid, kind=kind, l0=l0, material=material, fixed=fixed, loads=loads, symmetry=p.symmetry, name=p.name)
+        model = VoxelModel(
+            solid=solid,
+            kind=kind,
+            l0=l0,
+            material=material,
+            fixed=fixed,
+            loads=loads,
+            symmetry=p.symmetry,
+            name=p.name,
+        )
     except ValueError as exc:
         raise BoxError(f"[model]: {exc}") from None
     _check_held(model)
     return model
 
 
-def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float, origin: np.ndarray, solid_nodes: np.ndarray,
-                  check: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def support_nodes(
+    where: str,
+    s: Support,
+    shape: tuple[int, int, int],
+    l0: float,
+    origin: np.ndarray,
+    solid_nodes: np.ndarray,
+    check: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """The nodes a support holds (bool, shape (nx+1, ny+1, nz+1)) and the voxels it touches (bool,
     shape (nx, ny, nz): those ``fixed_solid`` makes fixed solid).
 
@@ -550,15 +717,23 @@ def support_nodes(where: str, s: Support, shape: tuple[int, int, int], l0: float
             raise BoxError(f"{where}: face {s.region.value} has no node of a solid voxel")
     elif check and (nodes & ~solid_nodes).any():
         n_off = int((nodes & ~solid_nodes).sum())
-        raise BoxError(f"{where}: {n_off} of its {int(nodes.sum())} nodes belong to no solid voxel (a support there holds nothing)")
+        raise BoxError(
+            f"{where}: {n_off} of its {int(nodes.sum())} nodes belong to no solid voxel (a "
+            "support there holds nothing)"
+        )
     return nodes, voxels_touching(nodes)
 
 
 def _region_text(r: Region) -> str:
     if r.kind in ("voxels", "nodes"):
-        return f"{r.kind} " + " ".join(f"{AXES[a]} {lo}..{hi - 1 if r.kind == 'voxels' else hi}" for a, (lo, hi) in enumerate(r.value))
+        return f"{r.kind} " + " ".join(
+            f"{AXES[a]} {lo}..{hi - 1 if r.kind == 'voxels' else hi}"
+            for a, (lo, hi) in enumerate(r.value)
+        )
     if r.kind == "box":
-        return "box " + " ".join(f"{AXES[a]} {1e3 * lo:g}..{1e3 * hi:g} mm" for a, (lo, hi) in enumerate(r.value))
+        return "box " + " ".join(
+            f"{AXES[a]} {1e3 * lo:g}..{1e3 * hi:g} mm" for a, (lo, hi) in enumerate(r.value)
+        )
     if r.kind == "face":
         return f"face {r.value}"
     return "point (" + ", ".join(f"{1e3 * v:g}" for v in r.value) + ") mm"
@@ -571,7 +746,11 @@ def _count(n: int) -> str:
 def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
     """``show``'s rows for the resolved supports, loads and passive regions of a box problem."""
     shape = model.shape
-    origin = np.zeros(3) if p.shape is not None else (np.array(p.origin) if p.origin is not None else _stl_origin(p))
+    origin = (
+        np.zeros(3)
+        if p.shape is not None
+        else (np.array(p.origin) if p.origin is not None else _stl_origin(p))
+    )
     rows = []
     rep = domain_report(p)
     if rep:
@@ -581,16 +760,38 @@ def describe(p: BoxParams, model: VoxelModel) -> list[tuple[str, str]]:
         nodes, m = support_nodes("", s, shape, p.l0, origin, solid_nodes, check=False)
         # the nodes counted as the summary's "clamped components" counts them: those of solid voxels
         held, region = int((nodes & solid_nodes).sum()), int(nodes.sum())
-        where = f"{_count(held)} nodes" + (f" (of {_count(region)} in its region; the rest touch no solid voxel)" if held != region else "")
-        rows.append((f"support #{i}", f"{_region_text(s.region)}: fixes {s.fix} on {where}" + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else "")))
+        where = f"{_count(held)} nodes" + (
+            f" (of {_count(region)} in its region; the rest touch no solid voxel)"
+            if held != region
+            else ""
+        )
+        rows.append(
+            (
+                f"support #{i}",
+                f"{_region_text(s.region)}: fixes {s.fix} on {where}"
+                + (f", {int((m & model.solid).sum())} voxels fixed solid" if s.fixed_solid else ""),
+            )
+        )
     for i, ld in enumerate(p.loads, 1):
         w = _node_weights("", ld.region, shape, p.l0, origin, ld.spread)
         f = ", ".join(f"{v:g}" for v in ld.force)
-        rows.append((f"load #{i}", f"{_region_text(ld.region)}: ({f}) N on {int((w > 0).sum())} nodes, {ld.spread}" + (", padded" if ld.pad else "")))
+        rows.append(
+            (
+                f"load #{i}",
+                f"{_region_text(ld.region)}: ({f}) N on {int((w > 0).sum())} nodes, {ld.spread}"
+                + (", padded" if ld.pad else ""),
+            )
+        )
     for key, entries in (("void", p.voids), ("solid", p.solids)):
         for i, e in enumerate(entries, 1):
             m = _voxel_mask("", e.region, shape, p.l0, origin)
-            rows.append((f"{key} #{i}", f"{_region_text(e.region)}: {int(m.sum())} voxels, {'passive' if e.passive else 'initial ' + key + ', designable'}"))
+            rows.append(
+                (
+                    f"{key} #{i}",
+                    f"{_region_text(e.region)}: {int(m.sum())} voxels, "
+                    f"{'passive' if e.passive else 'initial ' + key + ', designable'}",
+                )
+            )
     if len(rows) > 24:  # the arch's 44 column tables: the first and a count
         rows = rows[:20] + [("...", f"{len(rows) - 20} more entries")]
     return rows
@@ -612,7 +813,8 @@ def _stl_origin(p: BoxParams) -> np.ndarray:
 
 
 def domain_report(p: BoxParams) -> str:
-    """For an STL domain: its voxel count and the volume error against the mesh ("" for a shape box)."""
+    """For an STL domain: its voxel count and the volume error against the mesh ("" for a shape
+    box)."""
     if p.shape is not None:
         return ""
     from .stl import read_stl, voxelize
@@ -621,7 +823,10 @@ def domain_report(p: BoxParams) -> str:
     origin = np.array(p.origin) if p.origin is not None else tri.reshape(-1, 3).min(axis=0)
     inside, vol_mesh = voxelize(tri, domain_shape(p), p.l0, origin)
     vol_vox = float(inside.sum()) * p.l0**3
-    return f"{int(inside.sum())} voxels inside {p.domain}: {vol_vox:.4g} m^3 against the mesh's {vol_mesh:.4g} m^3 ({100 * (vol_vox / vol_mesh - 1):+.2f} %)"
+    return (
+        f"{int(inside.sum())} voxels inside {p.domain}: {vol_vox:.4g} m^3 against the mesh's "
+        f"{vol_mesh:.4g} m^3 ({100 * (vol_vox / vol_mesh - 1):+.2f} %)"
+    )
 
 
 def _check_held(model: VoxelModel) -> None:
@@ -632,7 +837,11 @@ def _check_held(model: VoxelModel) -> None:
     if free.any():
         x, y, z = (int(v) for v in np.argwhere(free)[0])
         n = int(free.sum())
-        raise BoxError(f"[model]: the supports leave rigid-body freedom: {n} solid voxels (e.g. voxel ({x}, {y}, {z})) form parts that can move; add or extend a [[model.support]] (fix more components)")
+        raise BoxError(
+            f"[model]: the supports leave rigid-body freedom: {n} solid voxels (e.g. voxel ({x}, "
+            f"{y}, {z})) form parts that can move; add or extend a [[model.support]] (fix more "
+            "components)"
+        )
 
 
 # -- the same problem from Python ----------------------------------------------------------------
@@ -679,27 +888,44 @@ class Box(_Domain):
         ``face`` or ``point``, as ``[[model.support]]``)."""
         return self._with("support", region | {"fix": fix, "fixed_solid": fixed_solid})
 
-    def load(self, *, force: tuple[float, float, float], spread: str = "tent", pad: bool = True, **region: Any) -> Box:
+    def load(
+        self,
+        *,
+        force: tuple[float, float, float],
+        spread: str = "tent",
+        pad: bool = True,
+        **region: Any,
+    ) -> Box:
         """A load: ``force`` [N] in total at load factor 1 on one region (as ``[[model.load]]``)."""
         return self._with("load", region | {"force": list(force), "spread": spread, "pad": pad})
 
     def void(self, *, passive: bool = True, **region: Any) -> Box:
-        """A region that is never material (``passive = False``: starts void), as ``[[model.void]]``."""
+        """A region that is never material (``passive = False``: starts void), as
+        ``[[model.void]]``."""
         return self._with("void", region | {"passive": passive})
 
     def solid(self, *, passive: bool = True, **region: Any) -> Box:
-        """A region that is always material (``passive = False``: starts solid), as ``[[model.solid]]``."""
+        """A region that is always material (``passive = False``: starts solid), as
+        ``[[model.solid]]``."""
         return self._with("solid", region | {"passive": passive})
 
     def table(self) -> dict[str, Any]:
         """The ``[model]`` table this box is, as TOML would read it (``problem`` included)."""
-        t: dict[str, Any] = {"problem": "box", "l0": self.l0, "symmetry": list(self.symmetry), "initial": self.initial, "name": self.name}
+        t: dict[str, Any] = {
+            "problem": "box",
+            "l0": self.l0,
+            "symmetry": list(self.symmetry),
+            "initial": self.initial,
+            "name": self.name,
+        }
         for key in ("shape", "domain", "origin"):
             v = getattr(self, key)
             if v is not None:
                 t[key] = list(v) if isinstance(v, (tuple, list)) else v
         for key, values in self.entries:
-            t.setdefault(key, []).append({k: (list(v) if isinstance(v, tuple) else v) for k, v in values})
+            t.setdefault(key, []).append(
+                {k: (list(v) if isinstance(v, tuple) else v) for k, v in values}
+            )
         return t
 
     def params(self, base: str = ".") -> BoxParams:
@@ -744,8 +970,20 @@ def _api_where(msg: str) -> str:
 
 
 #: Its section of docs/config.md (the keys and checks are in docs/problems.md).
-REFERENCE = ("A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,\n"
-             "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys\n"
-             "and checks are in [problems.md](problems.md).")
+REFERENCE = (
+    "A user's own voxel problem: a domain (`shape` or an STL `domain`), `[[model.support]]`,\n"
+    "`[[model.load]]`, `[[model.void]]` and `[[model.solid]]` tables, `symmetry`. Its keys\n"
+    "and checks are in [problems.md](problems.md)."
+)
 
-__all__ = ["Box", "BoxError", "BoxParams", "build", "describe", "domain_report", "domain_shape", "dumps", "parse"]
+__all__ = [
+    "Box",
+    "BoxError",
+    "BoxParams",
+    "build",
+    "describe",
+    "domain_report",
+    "domain_shape",
+    "dumps",
+    "parse",
+]

@@ -63,20 +63,58 @@ class HMPSConfig:
     the paper's convergence rule).
     """
 
-    preset: str = param("default", str, "base settings the other keys override", choices=("default", "paper"))
-    r_e: float | None = param(None, float, "influence radius r_e in units of l0 (paper 2.1)", ge=1.5)
-    weight: str | None = param(None, str, "weight w(r): MPS r_e/r - 1, or (r_e/r)^2 - 1", choices=("mps", "quadratic"))
-    E_art_ratio: float | None = param(None, float, "oscillation-suppression stiffness E_art / E", ge=0.0)
-    relaxation: str | None = param(None, str, "static relaxation: Newton-Krylov on the HMPS energy (the default preset), FIRE, or the paper's kinetic damping (the paper preset)", choices=("fire", "kinetic", "newton"))
-    precondition: str | None = param(None, str, "Newton-Krylov preconditioner: geometric multigrid on the voxel grid, K_0's sparse LU or AMG, or by size", choices=("auto", "gmg", "lu", "amg"))
+    preset: str = param(
+        "default", str, "base settings the other keys override", choices=("default", "paper")
+    )
+    r_e: float | None = param(
+        None, float, "influence radius r_e in units of l0 (paper 2.1)", ge=1.5
+    )
+    weight: str | None = param(
+        None, str, "weight w(r): MPS r_e/r - 1, or (r_e/r)^2 - 1", choices=("mps", "quadratic")
+    )
+    E_art_ratio: float | None = param(
+        None, float, "oscillation-suppression stiffness E_art / E", ge=0.0
+    )
+    relaxation: str | None = param(
+        None,
+        str,
+        "static relaxation: Newton-Krylov on the HMPS energy (the default preset), FIRE, or the "
+        "paper's kinetic damping (the paper preset)",
+        choices=("fire", "kinetic", "newton"),
+    )
+    precondition: str | None = param(
+        None,
+        str,
+        "Newton-Krylov preconditioner: geometric multigrid on the voxel grid, K_0's sparse LU or "
+        "AMG, or by size",
+        choices=("auto", "gmg", "lu", "amg"),
+    )
     nu_mps: float | None = param(None, float, "MPS viscosity nu_MPS", "m^2/s", ge=0.0)
-    courant: float | None = param(None, float, "time step dt = courant l0 / c_p (paper 0.5)", gt=0.0, le=2.0)
-    volume: str | None = param(None, str, "particle volume: nodal share of solid voxels, or uniform l0^3 (paper)", choices=("nodal", "uniform"))
-    convergence: str | None = param(None, str, "stopping rule: relative residual, or the paper's compliance rule", choices=("residual", "paper"))
+    courant: float | None = param(
+        None, float, "time step dt = courant l0 / c_p (paper 0.5)", gt=0.0, le=2.0
+    )
+    volume: str | None = param(
+        None,
+        str,
+        "particle volume: nodal share of solid voxels, or uniform l0^3 (paper)",
+        choices=("nodal", "uniform"),
+    )
+    convergence: str | None = param(
+        None,
+        str,
+        "stopping rule: relative residual, or the paper's compliance rule",
+        choices=("residual", "paper"),
+    )
     tol: float | None = param(None, float, "relative residual tolerance", gt=0.0, lt=1.0)
     check_every: int | None = param(None, int, "steps between convergence checks (paper 100)", ge=1)
     max_steps: int | None = param(None, int, "step cap (paper 10 000)", ge=1)
-    sensitivity: str | None = param(None, str, "what IESO ranks voxels by: each voxel's share of its particles' energy, or its exact removal energy on the HMPS energy", choices=("shares", "removal"))
+    sensitivity: str | None = param(
+        None,
+        str,
+        "what IESO ranks voxels by: each voxel's share of its particles' energy, or its exact "
+        "removal energy on the HMPS energy",
+        choices=("shares", "removal"),
+    )
 
 
 @dataclass(frozen=True)
@@ -84,11 +122,29 @@ class FEMConfig:
     """Table ``[solver.fem]``: voxel FEM reference settings (docs/formulation.md §3); absent =
     backend default."""
 
-    linear_solver: str | None = param(None, str, "sparse direct, AMG- or geometric-multigrid-preconditioned CG, or by size and dimension (docs/fem.md)", choices=("auto", "direct", "amg", "gmg"))
-    direct_max_dofs: int | None = param(None, int, "largest plate-like system solved directly when linear_solver = 'auto'", ge=1)
-    cg_rtol: float | None = param(None, float, "relative residual of the CG solves (fem-tl: the floor of its Newton forcing)", gt=0.0, lt=1.0)
-    newton_tol: float | None = param(None, float, "relative residual of Newton-Raphson (Total Lagrangian)", gt=0.0, lt=1.0)
-    max_newton_iterations: int | None = param(None, int, "Newton iterations per increment before it is cut", ge=1)
+    linear_solver: str | None = param(
+        None,
+        str,
+        "sparse direct, AMG- or geometric-multigrid-preconditioned CG, or by size and dimension "
+        "(docs/fem.md)",
+        choices=("auto", "direct", "amg", "gmg"),
+    )
+    direct_max_dofs: int | None = param(
+        None, int, "largest plate-like system solved directly when linear_solver = 'auto'", ge=1
+    )
+    cg_rtol: float | None = param(
+        None,
+        float,
+        "relative residual of the CG solves (fem-tl: the floor of its Newton forcing)",
+        gt=0.0,
+        lt=1.0,
+    )
+    newton_tol: float | None = param(
+        None, float, "relative residual of Newton-Raphson (Total Lagrangian)", gt=0.0, lt=1.0
+    )
+    max_newton_iterations: int | None = param(
+        None, int, "Newton iterations per increment before it is cut", ge=1
+    )
     increments: int | None = param(None, int, "initial number of load increments", ge=1)
     max_cuts: int | None = param(None, int, "increment halvings before giving up", ge=0)
 
@@ -140,48 +196,125 @@ class OptimizerConfig:
     on: the measured safe settings for 3D) or ``"paper"`` (r_b = 3, no average: the paper's).
     """
 
-    preset: str = param("auto", str, "base settings that an absent filter_radius and history_average take: '3d' (filter_radius 2, history_average on: "
-                        "measured safe in 3D), 'paper' (filter_radius 3, history_average off: the paper's), or 'auto' ('3d' for a 3D model, 'paper' "
-                        "for a plane one, at most 3 voxels thick); see 'Defaults that differ from the paper'", choices=("auto", *OPTIMIZER_PRESETS))
-    volume_ratio: float = param(0.2, float, "target volume V_r as a fraction of the design voxels", gt=0.0, le=1.0)
+    preset: str = param(
+        "auto",
+        str,
+        "base settings that an absent filter_radius and history_average take: '3d' (filter_radius "
+        "2, history_average on: "
+        "measured safe in 3D), 'paper' (filter_radius 3, history_average off: the paper's), or "
+        "'auto' ('3d' for a 3D model, 'paper' "
+        "for a plane one, at most 3 voxels thick); see 'Defaults that differ from the paper'",
+        choices=("auto", *OPTIMIZER_PRESETS),
+    )
+    volume_ratio: float = param(
+        0.2, float, "target volume V_r as a fraction of the design voxels", gt=0.0, le=1.0
+    )
     removal_rate: float = param(0.05, float, "IESO removal ratio lambda per step", gt=0.0, lt=1.0)
-    removal_mode: str = param("relative", str, "lambda times the current solid count, or times the initial design count", choices=("relative", "absolute"))
-    ca_rate: float = param(0.01, float, "CA addition ratio lambda_CA (times the target count N_L)", ge=0.0, lt=1.0)
-    filter_radius: float = param(None, float, "sensitivity filter radius r_b in units of l0", ge=1.0)
-    history_average: bool = param(None, bool, "average each sensitivity with the previous step's (BESO)")
-    steps: int = param(0, int, "CA-IESO steps after the target is first reached (0: IESO only)", ge=0)
+    removal_mode: str = param(
+        "relative",
+        str,
+        "lambda times the current solid count, or times the initial design count",
+        choices=("relative", "absolute"),
+    )
+    ca_rate: float = param(
+        0.01, float, "CA addition ratio lambda_CA (times the target count N_L)", ge=0.0, lt=1.0
+    )
+    filter_radius: float = param(
+        None, float, "sensitivity filter radius r_b in units of l0", ge=1.0
+    )
+    history_average: bool = param(
+        None, bool, "average each sensitivity with the previous step's (BESO)"
+    )
+    steps: int = param(
+        0, int, "CA-IESO steps after the target is first reached (0: IESO only)", ge=0
+    )
     stop_on_repeat: bool = param(True, bool, "stop when a design at the target repeats")
     stability: str = param(
-        "auto", str, "judge every analysis on its loading path from zero (a snap or a bifurcation before the design load fails the design); "
-        "auto: on with a finite-deformation backend (hmps, fem-tl) and steps > 0", choices=("auto", "on", "off"))
+        "auto",
+        str,
+        "judge every analysis on its loading path from zero (a snap or a bifurcation before the "
+        "design load fails the design); "
+        "auto: on with a finite-deformation backend (hmps, fem-tl) and steps > 0",
+        choices=("auto", "on", "off"),
+    )
     update_rule: str = param(
-        "stability", str, "update of a judged run: 'stability' (energies at the last stable state plus eta x the buckling mode's strain energy, "
-        "growth while unstable, added voxels kept through one removal) or 'paper' (docs/formulation.md §4 on the judged states)", choices=("stability", "paper"))
+        "stability",
+        str,
+        "update of a judged run: 'stability' (energies at the last stable state plus eta x the "
+        "buckling mode's strain energy, "
+        "growth while unstable, added voxels kept through one removal) or 'paper' "
+        "(docs/formulation.md §4 on the judged states)",
+        choices=("stability", "paper"),
+    )
     stability_margin: float = param(
-        1.02, float, "a judged design is stable only if it is stable up to this multiple of the design load "
-        "(1.02 covers the 0.6-0.9 % that a 1e-4 imperfection takes off the certified designs' failure loads)", ge=1.0, le=10.0)
+        1.02,
+        float,
+        "a judged design is stable only if it is stable up to this multiple of the design load "
+        "(1.02 covers the 0.6-0.9 % that a 1e-4 imperfection takes off the certified designs' "
+        "failure loads)",
+        ge=1.0,
+        le=10.0,
+    )
     judgement: str = param(
-        "fast", str, "how a judged run judges each design: 'fast' (a design whose parent, the design judged before, was stable on a straight path "
-        "is loaded at its design load from the parent's state and kept if its own path is straight to 1 % and stable at the margin, else judged "
-        "in full: optimize.stability.SHORT_RAMP, docs/optimize.md) or 'full' (every design on the whole ramp from zero, nothing inherited)",
-        choices=("fast", "full"))
-    stability_weight: float = param(1.0, float, "rise of the buckling-mode weight eta per unstable analysis (it decays on stable ones)", ge=0.0)
+        "fast",
+        str,
+        "how a judged run judges each design: 'fast' (a design whose parent, the design judged "
+        "before, was stable on a straight path "
+        "is loaded at its design load from the parent's state and kept if its own path is "
+        "straight to 1 % and stable at the margin, else judged "
+        "in full: optimize.stability.SHORT_RAMP, docs/optimize.md) or 'full' (every design on the "
+        "whole ramp from zero, nothing inherited)",
+        choices=("fast", "full"),
+    )
+    stability_weight: float = param(
+        1.0,
+        float,
+        "rise of the buckling-mode weight eta per unstable analysis (it decays on stable ones)",
+        ge=0.0,
+    )
     second_start: str = param(
-        "corridor", str, "stability rule: when the run ends with no design at the target that carries the load, run the same budget again "
-        "from a second start: 'corridor' (the target volume in straight bands from the load to the supports, optimize.rules.corridor_start) or 'none'",
-        choices=("corridor", "none"))
-    certify: bool = param(True, bool, "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and limit: certificate.json)")
+        "corridor",
+        str,
+        "stability rule: when the run ends with no design at the target that carries the load, "
+        "run the same budget again "
+        "from a second start: 'corridor' (the target volume in straight bands from the load to "
+        "the supports, optimize.rules.corridor_start) or 'none'",
+        choices=("corridor", "none"),
+    )
+    certify: bool = param(
+        True,
+        bool,
+        "certify the best design of a judged run at its end (HMPS snap, FEM bifurcation and "
+        "limit: certificate.json)",
+    )
     stop_unreached: bool = param(
-        False, bool, "end a run that has not reached the target by the step at which plain IESO would reach it plus the CA-IESO budget `steps` "
-        "(a judged run from the full domain whose growth keeps it above the target; optimize.stops.from_full_budget)")
+        False,
+        bool,
+        "end a run that has not reached the target by the step at which plain IESO would reach it "
+        "plus the CA-IESO budget `steps` "
+        "(a judged run from the full domain whose growth keeps it above the target; "
+        "optimize.stops.from_full_budget)",
+    )
     time_budget_s: float = param(
-        0.0, float, "end the run after the step that brings its steps' summed time [s] to this budget, resumed steps included; its best so far "
-        "is reported and certified (0: no budget; a budget makes the run depend on the machine's speed)", ge=0.0)
+        0.0,
+        float,
+        "end the run after the step that brings its steps' summed time [s] to this budget, "
+        "resumed steps included; its best so far "
+        "is reported and certified (0: no budget; a budget makes the run depend on the machine's "
+        "speed)",
+        ge=0.0,
+    )
     initial: str = param(
-        "full", str, "where the run starts (method 2): 'full' (the whole design domain), a design file (.npz as the tool saves it, .vtu as it "
-        "exports it), an .stl solid in metres in the model's frame (voxelised: centres inside), or a named pre-cut shape of the problem "
-        "(corner_block: 'shell', 'legs', 'frustum'; docs/conventions.md); a relative path is read from the config's folder; "
-        "--from overrides it; read and checked before any analysis, only when a run starts")
+        "full",
+        str,
+        "where the run starts (method 2): 'full' (the whole design domain), a design file (.npz "
+        "as the tool saves it, .vtu as it "
+        "exports it), an .stl solid in metres in the model's frame (voxelised: centres inside), "
+        "or a named pre-cut shape of the problem "
+        "(corner_block: 'shell', 'legs', 'frustum'; docs/conventions.md); a relative path is read "
+        "from the config's folder; "
+        "--from overrides it; read and checked before any analysis, only when a run starts",
+    )
 
 
 @dataclass(frozen=True)
@@ -212,7 +345,9 @@ class Config:
         """
         try:
             return self.problem.build(self.model.params, self.material.to_material())
-        except ValueError as exc:  # the message names the table (and entry: BoxError, an unreadable STL)
+        except (
+            ValueError
+        ) as exc:  # the message names the table (and entry: BoxError, an unreadable STL)
             raise ConfigError(f"{self.source}: {exc}") from None
 
     @property
@@ -231,11 +366,19 @@ class Config:
             The start cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
         """
         stl = self.optimizer.initial.lower().endswith(".stl")
-        origin = self.problem.origin(self.model.params) if self.problem.origin is not None and stl else None  # may read an STL domain: only for an STL start
+        origin = (
+            self.problem.origin(self.model.params)
+            if self.problem.origin is not None and stl
+            else None
+        )  # may read an STL domain: only for an STL start
         try:
             return initial.read_start(self.optimizer.initial, model, self.model.problem, origin)
         except initial.StartError as exc:
-            raise ConfigError(f"{label}: {str(exc).removeprefix('initial: ')}" if label else f"{self.source}: [optimizer] {exc}") from None
+            raise ConfigError(
+                f"{label}: {str(exc).removeprefix('initial: ')}"
+                if label
+                else f"{self.source}: [optimizer] {exc}"
+            ) from None
 
     def model_shape(self) -> tuple[int, int, int]:
         """The voxel box of the model, without building it (for the size guard)."""
@@ -256,13 +399,17 @@ def _table(source: str, name: str, value: Any) -> dict[str, Any]:
     return value
 
 
-def _build_section(source: str, section: str, cls: type, table: dict[str, Any], nested: tuple[str, ...] = ()) -> Any:
+def _build_section(
+    source: str, section: str, cls: type, table: dict[str, Any], nested: tuple[str, ...] = ()
+) -> Any:
     values = {k: v for k, v in table.items() if k not in nested}
     try:
         return build(cls, values)
     except KeyError as exc:
         known = known_keys(cls) + [f"[{section}.{n}]" for n in nested]
-        raise ConfigError(f"{source}: [{section}] unknown key {exc.args[0]!r}; known keys: {', '.join(known)}") from None
+        raise ConfigError(
+            f"{source}: [{section}] unknown key {exc.args[0]!r}; known keys: {', '.join(known)}"
+        ) from None
     except ValueError as exc:
         raise ConfigError(f"{source}: [{section}] {exc}") from None
 
@@ -276,38 +423,64 @@ def _parse(data: dict[str, Any], source: str) -> Config:
     known_tables = ("model", "material", "solver", "optimizer")
     for key in data:
         if key not in known_tables:
-            raise ConfigError(f"{source}: unknown table or key {key!r}; known tables: {', '.join(f'[{t}]' for t in known_tables)}")
+            raise ConfigError(
+                f"{source}: unknown table or key {key!r}; known tables: "
+                f"{', '.join(f'[{t}]' for t in known_tables)}"
+            )
     if "model" not in data:
-        raise ConfigError(f"{source}: missing table [model] (with problem = one of {', '.join(map(repr, problem_names()))})")
+        raise ConfigError(
+            f"{source}: missing table [model] (with problem = one of "
+            f"{', '.join(map(repr, problem_names()))})"
+        )
     model_t = dict(_table(source, "model", data["model"]))
     problem = model_t.pop("problem", None)
     if problem is None:
-        raise ConfigError(f"{source}: [model] missing key 'problem'; allowed: one of {', '.join(map(repr, problem_names()))}")
+        raise ConfigError(
+            f"{source}: [model] missing key 'problem'; allowed: one of "
+            f"{', '.join(map(repr, problem_names()))}"
+        )
     if problem not in problem_names():
-        raise ConfigError(f"{source}: [model] problem: must be one of {', '.join(map(repr, problem_names()))}, got {problem!r}")
+        raise ConfigError(
+            f"{source}: [model] problem: must be one of {', '.join(map(repr, problem_names()))}, "
+            f"got {problem!r}"
+        )
     try:
-        params = PROBLEMS[problem].parse(model_t, str(Path(source).parent) if source != "<string>" else ".")
+        params = PROBLEMS[problem].parse(
+            model_t, str(Path(source).parent) if source != "<string>" else "."
+        )
     except ValueError as exc:  # the message names the key (or the table and entry)
         raise ConfigError(f"{source}: {exc}") from None
-    material = _build_section(source, "material", MaterialConfig, _table(source, "material", data.get("material", {})))
+    material = _build_section(
+        source, "material", MaterialConfig, _table(source, "material", data.get("material", {}))
+    )
     solver_t = _table(source, "solver", data.get("solver", {}))
-    hmps = _build_section(source, "solver.hmps", HMPSConfig, _table(source, "solver.hmps", solver_t.get("hmps", {})))
-    fem = _build_section(source, "solver.fem", FEMConfig, _table(source, "solver.fem", solver_t.get("fem", {})))
+    hmps = _build_section(
+        source, "solver.hmps", HMPSConfig, _table(source, "solver.hmps", solver_t.get("hmps", {}))
+    )
+    fem = _build_section(
+        source, "solver.fem", FEMConfig, _table(source, "solver.fem", solver_t.get("fem", {}))
+    )
     solver = _build_section(source, "solver", SolverConfig, solver_t, nested=("hmps", "fem"))
     solver = dataclasses.replace(solver, hmps=hmps, fem=fem)
-    optimizer = _build_section(source, "optimizer", OptimizerConfig, _table(source, "optimizer", data.get("optimizer", {})))
+    optimizer = _build_section(
+        source, "optimizer", OptimizerConfig, _table(source, "optimizer", data.get("optimizer", {}))
+    )
     absent = [k for k in OPTIMIZER_PRESETS["paper"] if getattr(optimizer, k) is None]
     if absent:  # the model's shape only when "auto" must choose (a box's STL domain is read for it)
         shape = (1, 1, 1)
         if optimizer.preset == "auto":
             try:
                 shape = PROBLEMS[problem].box_shape(params)
-            except ValueError:  # a model that cannot be built: build_model says why; the preset cannot matter
+            except (
+                ValueError
+            ):  # a model that cannot be built: build_model says why; the preset cannot matter
                 pass
         preset = OPTIMIZER_PRESETS[optimizer_preset(optimizer.preset, shape)]
         optimizer = dataclasses.replace(optimizer, **{k: preset[k] for k in absent})
     try:
-        start = initial.parse_value(optimizer.initial, problem, Path(source).parent if source[:1] != "<" else Path("."))
+        start = initial.parse_value(
+            optimizer.initial, problem, Path(source).parent if source[:1] != "<" else Path(".")
+        )
     except initial.StartError as exc:
         raise ConfigError(f"{source}: [optimizer] {exc}") from None
     optimizer = dataclasses.replace(optimizer, initial=start)
@@ -315,8 +488,10 @@ def _parse(data: dict[str, Any], source: str) -> Config:
 
 
 def from_data(data: dict[str, Any], source: str = "<data>") -> Config:
-    """A configuration from parsed TOML (``{"model": {...}, "solver": {...}}``): what :func:`load_text`
-    builds after reading; ``source`` names it in errors and is the folder relative paths are read from.
+    """A configuration from parsed TOML (``{"model": {...}, "solver": {...}}``): what
+    :func:`load_text`
+    builds after reading; ``source`` names it in errors and is the folder relative paths are read
+    from.
 
     Raises
     ------
@@ -326,8 +501,13 @@ def from_data(data: dict[str, Any], source: str = "<data>") -> Config:
     return _parse(data, source)
 
 
-def from_tables(model: Any, material: dict[str, Any] | None = None, solver: dict[str, Any] | None = None, optimizer: dict[str, Any] | None = None,
-                source: str = "<python>") -> Config:
+def from_tables(
+    model: Any,
+    material: dict[str, Any] | None = None,
+    solver: dict[str, Any] | None = None,
+    optimizer: dict[str, Any] | None = None,
+    source: str = "<python>",
+) -> Config:
     """A configuration from Python: the tables a TOML file would hold, as dicts.
 
     Parameters
@@ -428,13 +608,16 @@ for 3D"), small-deformation IESO with each backend, like for like (the HMPS-driv
 the fem-linear-driven design of the same settings, by HMPS's own compliance / by the arbiter;
 the goal: within 1.5 % / 3 %):
 
-| 3D case | paper's settings | history average, r_b 3 | history average, r_b 2 (`"3d"`) |
+| 3D case | paper's settings | average, r_b 3 | average, r_b 2 (`"3d"`) |
 |---|---|---|---|
-| a 24 x 8 x 8 cantilever, 30 % volume, z symmetry (`benchmarks/box_cantilever.toml`) | 1.031 / 1.035 | 1.045 / 1.028 | **1.006 / 1.014** |
-| the STL column (`examples/box/stl_column.toml`, whose file sets r_b 2) | 1.011 / 1.007 (r_b 2) | | **0.995 / 0.986** |
-| the corner block at scale 0.25 (V_r 0.05, 20 CA-IESO steps) | 0.999 / **1.039** | 0.999 / 1.023 | **0.955 / 0.957** |
+| 24 x 8 x 8 cantilever, 30 %, z symmetry (a) | 1.031 / 1.035 | 1.045 / 1.028 | **1.006 / 1.014** |
+| the STL column (b) | 1.011 / 1.007 (r_b 2) | | **0.995 / 0.986** |
+| the corner block at scale 0.25 | 0.999 / **1.039** | 0.999 / 1.023 | **0.955 / 0.957** |
 | the corner block at half scale | 0.993 / 0.993 | 0.979 / 0.984 | **0.994 / 0.989** |
 | the corner block at full scale | **1.092 / 1.078** | 1.012 / 1.005 | **0.997 / 0.996** |
+
+(a) `benchmarks/box_cantilever.toml`; (b) `examples/box/stl_column.toml`, whose file sets r_b 2.
+The block's runs: V_r 0.05, 20 CA-IESO steps.
 
 With r_b 2 the designs are also stiffer, by the arbiter 4-5 % below the paper's-settings
 fem-linear design on the cantilever, 15-19 % on the quarter block and 2-3 % on the half block,
@@ -477,7 +660,11 @@ def reference_markdown() -> str:
             if "spec" not in f.metadata:
                 continue
             s = spec_of(f)
-            default = ("(preset)" if cls is OptimizerConfig else "(preset / backend)") if f.default is None else f"`{toml_value(f.default)}`"
+            default = (
+                ("(preset)" if cls is OptimizerConfig else "(preset / backend)")
+                if f.default is None
+                else f"`{toml_value(f.default)}`"
+            )
             out.append(f"| `{f.name}` | {default} | {allowed(s)} | {s.unit or '-'} | {s.doc} |")
         out.append("")
 
@@ -485,12 +672,20 @@ def reference_markdown() -> str:
         if prob.reference:
             out.extend([f'## `[model] problem = "{name}"`', "", prob.reference, ""])
         else:
-            table(f"[model] problem = \"{name}\"", prob.params, ((prob.factory.__doc__ if prob.factory else "") or "").strip().splitlines()[0])
+            table(
+                f'[model] problem = "{name}"',
+                prob.params,
+                ((prob.factory.__doc__ if prob.factory else "") or "").strip().splitlines()[0],
+            )
     table("[material]", MaterialConfig)
     table("[solver]", SolverConfig)
     table("[solver.hmps]", HMPSConfig, "Absent keys take the value of `preset`.")
     table("[solver.fem]", FEMConfig, "Absent keys take the backend's default.")
-    table("[optimizer]", OptimizerConfig, "Absent `filter_radius` and `history_average` take the value of `preset` (below).")
+    table(
+        "[optimizer]",
+        OptimizerConfig,
+        "Absent `filter_radius` and `history_average` take the value of `preset` (below).",
+    )
     out.extend(DEFAULTS_NOTE.splitlines())
     return "\n".join(out)
 

@@ -82,7 +82,10 @@ class Start:
         """One line for ``show`` and the run's report."""
         design = int(np.count_nonzero(self.solid & (model.kind == DESIGN)))
         what = {"file": "design file", "stl": "STL solid", "shape": "pre-cut shape"}[self.kind]
-        text = f"{what} {self.source}: {design} of {model.design_count} design voxels solid ({100.0 * design / max(model.design_count, 1):.1f} %)"
+        text = (
+            f"{what} {self.source}: {design} of {model.design_count} design voxels solid "
+            f"({100.0 * design / max(model.design_count, 1):.1f} %)"
+        )
         return text + "".join(f"; {n}" for n in self.notes)
 
 
@@ -122,11 +125,17 @@ def parse_value(value: Any, problem: str, base: str | Path = ".") -> str:
     allowed = ['"full"', "a .npz / .vtu / .stl file"] + [f'"{n}"' for n in names]
     suffix = Path(value).suffix
     hint = f" (a file must end in {', '.join(SUFFIXES)}, not {suffix!r})" if suffix else ""
-    raise StartError(f"initial: {value!r} is not a start of problem {problem!r}{hint}; allowed: {', '.join(allowed)}")
+    raise StartError(
+        f"initial: {value!r} is not a start of problem {problem!r}{hint}; allowed: "
+        f"{', '.join(allowed)}"
+    )
 
 
-def read_start(value: str, model: VoxelModel, problem: str, origin: np.ndarray | None = None) -> Start | None:
-    """Read the start ``value`` for ``model`` and check it (:func:`check_start`); None for ``"full"``.
+def read_start(
+    value: str, model: VoxelModel, problem: str, origin: np.ndarray | None = None
+) -> Start | None:
+    """Read the start ``value`` for ``model`` and check it (:func:`check_start`); None for
+    ``"full"``.
 
     Parameters
     ----------
@@ -164,14 +173,24 @@ def read_start(value: str, model: VoxelModel, problem: str, origin: np.ndarray |
         elif suffix == ".vtu":
             solid, kind = _read_vtu(path, model), "file"
         else:
-            solid, kind = _read_stl(path, model, np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)), "stl"
+            solid, kind = (
+                _read_stl(
+                    path,
+                    model,
+                    np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64),
+                ),
+                "stl",
+            )
         where = str(path)
     else:
         from .registry import PROBLEMS
 
         shapes = PROBLEMS[problem].shapes if problem in PROBLEMS else {}
         if value not in shapes:
-            raise StartError(f"initial: {value!r} is not a shape of problem {problem!r}; its shapes: {', '.join(shapes) or 'none'}")
+            raise StartError(
+                f"initial: {value!r} is not a shape of problem {problem!r}; its shapes: "
+                f"{', '.join(shapes) or 'none'}"
+            )
         solid, kind, where = shapes[value](model), "shape", value
     outside = solid & (model.kind == FIXED_VOID)
     if outside.any():
@@ -194,40 +213,62 @@ def check_start(model: VoxelModel, solid: np.ndarray, what: str = "the start") -
     from .topology import FACE, parts
 
     if solid.shape != model.shape:
-        raise StartError(f"initial: {what}: another grid: {solid.shape[0]} x {solid.shape[1]} x {solid.shape[2]} voxels, the model's is {' x '.join(map(str, model.shape))}")
+        raise StartError(
+            f"initial: {what}: another grid: {solid.shape[0]} x {solid.shape[1]} x "
+            f"{solid.shape[2]} voxels, the model's is {' x '.join(map(str, model.shape))}"
+        )
     if not np.any(solid & (model.kind == DESIGN)):
-        raise StartError(f"initial: {what}: nothing solid: no design voxel of the model is solid in it")
+        raise StartError(
+            f"initial: {what}: nothing solid: no design voxel of the model is solid in it"
+        )
     missing = (model.kind == FIXED_SOLID) & ~solid
     if missing.any():
         i, j, k = np.argwhere(missing)[0]
-        raise StartError(f"initial: {what}: {int(missing.sum())} fixed-solid voxels (supports, the load pad) are void in it, the first at voxel ({i}, {j}, {k}); "
-                         "a start keeps every fixed-solid voxel")
+        raise StartError(
+            f"initial: {what}: {int(missing.sum())} fixed-solid voxels (supports, the load pad) "
+            f"are void in it, the first at voxel ({i}, {j}, {k}); "
+            "a start keeps every fixed-solid voxel"
+        )
     loaded = np.any(model.loads != 0.0, axis=-1)
     node_solid = _node_has_solid(solid)
     cut = loaded & ~node_solid
     if cut.any():
         a, b, c = np.argwhere(cut)[0]
-        raise StartError(f"initial: {what}: the load pad is cut off: {int(cut.sum())} loaded nodes have no solid voxel, the first at node ({a}, {b}, {c})")
+        raise StartError(
+            f"initial: {what}: the load pad is cut off: {int(cut.sum())} loaded nodes have no "
+            f"solid voxel, the first at node ({a}, {b}, {c})"
+        )
     domain_nodes = _node_has_solid(model.kind != FIXED_VOID)
     for comp in range(3):
         fixed = model.fixed[..., comp] & domain_nodes
         if not fixed.any() or np.all(fixed[domain_nodes]):
-            continue  # a component fixed on every node (a plane model's z) is a constraint, not a support
+            # a component fixed on every node (a plane model's z) is a constraint, not a support
+            continue
         supported = voxels_touching(fixed) & (model.kind != FIXED_VOID)
         groups, n = scipy.ndimage.label(supported, structure=FACE)
         for g in range(1, n + 1):
             if not np.any(solid[groups == g]):
                 lo, hi = np.argwhere(groups == g).min(axis=0), np.argwhere(groups == g).max(axis=0)
                 box = ", ".join(f"{AXES[a]} {lo[a]}..{hi[a]}" for a in range(3))
-                raise StartError(f"initial: {what}: a support is cut off: no solid voxel touches the supported nodes of voxels {box}")
+                raise StartError(
+                    f"initial: {what}: a support is cut off: no solid voxel touches the supported "
+                    f"nodes of voxels {box}"
+                )
     for name in model.symmetry:
         if not np.array_equal(solid, mirror_field(solid, AXES.index(name), vector=False)):
-            raise StartError(f"initial: {what}: not symmetric about the {name} mid-plane, which the model claims (symmetry {', '.join(model.symmetry)}): mirror the start, or use a model without that symmetry")
+            raise StartError(
+                f"initial: {what}: not symmetric about the {name} mid-plane, which the model "
+                f"claims (symmetry {', '.join(model.symmetry)}): mirror the start, or use a model "
+                "without that symmetry"
+            )
     p = parts(model, solid)
     pads = voxels_touching(loaded) & solid
     held = p.held_voxels()
     if not np.any(pads & held):
-        raise StartError(f"initial: {what}: the load pad is cut off from the supports: no solid path of face-connected voxels joins the loaded voxels to a support")
+        raise StartError(
+            f"initial: {what}: the load pad is cut off from the supports: no solid path of "
+            "face-connected voxels joins the loaded voxels to a support"
+        )
 
 
 def _node_has_solid(solid: np.ndarray) -> np.ndarray:
@@ -256,21 +297,39 @@ def _read_vtu(path: Path, model: VoxelModel) -> np.ndarray:
     centres = mesh.points[cells].mean(axis=1)
     edge = float(np.abs(mesh.points[cells[0, 1]] - mesh.points[cells[0, 0]]).max())
     if not np.isclose(edge, model.l0, rtol=1e-6):
-        raise StartError(f"initial: {path}: another grid: voxel edge {edge:.6g} m, the model's is {model.l0:.6g} m")
+        raise StartError(
+            f"initial: {path}: another grid: voxel edge {edge:.6g} m, the model's is "
+            f"{model.l0:.6g} m"
+        )
     idx = centres / model.l0 - 0.5
     ijk = np.rint(idx).astype(np.int64)
-    if np.abs(idx - ijk).max() > GRID_TOL or ijk.min() < 0 or np.any(ijk.max(axis=0) >= np.array(model.shape)):
+    if (
+        np.abs(idx - ijk).max() > GRID_TOL
+        or ijk.min() < 0
+        or np.any(ijk.max(axis=0) >= np.array(model.shape))
+    ):
         span = " x ".join(str(int(v)) for v in np.rint(np.ptp(mesh.points, axis=0) / model.l0))
-        raise StartError(f"initial: {path}: another grid: its cells ({span} voxels) do not lie on the model's {' x '.join(map(str, model.shape))} voxels")
+        raise StartError(
+            f"initial: {path}: another grid: its cells ({span} voxels) do not lie on the model's "
+            f"{' x '.join(map(str, model.shape))} voxels"
+        )
     keep = np.ones(len(cells), dtype=bool)
     data = mesh.cell_data.get("solid")
     if data is not None:
         keep = np.asarray(data[k]).ravel() > 0
     # a full export holds every voxel and node of its box: one of another box is another grid
-    # (a --solid-only export of a design that fills a smaller box exactly reads the same: refused too)
+    # (a --solid-only export of a design that fills a smaller box exactly reads the same: refused
+    # too)
     span = np.rint(np.ptp(mesh.points, axis=0) / model.l0).astype(np.int64)
-    if len(cells) == int(np.prod(span)) and len(mesh.points) == int(np.prod(span + 1)) and tuple(span) != model.shape:
-        raise StartError(f"initial: {path}: another grid: a {' x '.join(map(str, span))}-voxel box, the model's is {' x '.join(map(str, model.shape))}")
+    if (
+        len(cells) == int(np.prod(span))
+        and len(mesh.points) == int(np.prod(span + 1))
+        and tuple(span) != model.shape
+    ):
+        raise StartError(
+            f"initial: {path}: another grid: a {' x '.join(map(str, span))}-voxel box, the "
+            f"model's is {' x '.join(map(str, model.shape))}"
+        )
     solid = np.zeros(model.shape, dtype=bool)
     solid[tuple(ijk[keep].T)] = True
     return solid
@@ -284,10 +343,16 @@ def _read_stl(path: Path, model: VoxelModel, origin: np.ndarray) -> np.ndarray:
         tri = read_stl(path)
         inside, _ = voxelize(tri, model.shape, model.l0, origin)
     except (OSError, ValueError) as exc:  # the readers' messages name the file already
-        raise StartError(f"initial: {exc}" if str(exc).startswith(str(path)) else f"initial: {path}: {exc}") from None
+        raise StartError(
+            f"initial: {exc}" if str(exc).startswith(str(path)) else f"initial: {path}: {exc}"
+        ) from None
     if not inside.any():
         lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
-        raise StartError(f"initial: {path}: nothing solid: no voxel centre of the model lies inside the mesh "
-                         f"(its bounds {np.round(lo * 1e3, 3).tolist()} .. {np.round(hi * 1e3, 3).tolist()} mm; the model spans 0 .. "
-                         f"{[round(n * model.l0 * 1e3, 3) for n in model.shape]} mm: the STL must be in metres, in the model's frame)")
+        raise StartError(
+            f"initial: {path}: nothing solid: no voxel centre of the model lies inside the mesh "
+            f"(its bounds {np.round(lo * 1e3, 3).tolist()} .. {np.round(hi * 1e3, 3).tolist()} "
+            "mm; the model spans 0 .. "
+            f"{[round(n * model.l0 * 1e3, 3) for n in model.shape]} mm: the STL must be in "
+            "metres, in the model's frame)"
+        )
     return inside

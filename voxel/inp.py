@@ -77,10 +77,14 @@ def number(x: float) -> str:
 
 
 def _lines(ids: np.ndarray) -> list[str]:
-    return [", ".join(str(int(i)) for i in ids[k : k + PER_LINE]) for k in range(0, len(ids), PER_LINE)]
+    return [
+        ", ".join(str(int(i)) for i in ids[k : k + PER_LINE]) for k in range(0, len(ids), PER_LINE)
+    ]
 
 
-def deck(model: VoxelModel, load_factor: float = 1.0, step: str = "linear", source: str = "") -> str:
+def deck(
+    model: VoxelModel, load_factor: float = 1.0, step: str = "linear", source: str = ""
+) -> str:
     """The ``.inp`` text of ``model`` at ``load_factor`` with one ``step`` (module docstring).
 
     Parameters
@@ -120,12 +124,21 @@ def deck(model: VoxelModel, load_factor: float = 1.0, step: str = "linear", sour
     force = model.external_force(load_factor).reshape(-1, 3)
     lost = (force != 0.0).any(axis=1) & ~active
     if lost.any():  # the backends leave them out too: a load on no solid voxel acts on nothing
-        log.warning("%d loaded nodes touch no solid voxel and are left out of the deck, as every backend leaves them out", int(lost.sum()))
+        log.warning(
+            "%d loaded nodes touch no solid voxel and are left out of the deck, as every backend "
+            "leaves them out",
+            int(lost.sum()),
+        )
     m = model.material
     nx, ny, nz = model.shape
-    about = (f"{model.name or 'voxel model'}{f' from {source}' if source else ''}: {nx} x {ny} x {nz} voxels of {number(model.l0)} m, "
-             f"{int(solid.sum())} C3D8, load factor {number(load_factor)}, {step} step; units m, N, Pa, kg/m^3 (written by hmps-topopt export). "
-             "Symmetry planes of the model are the optimiser's mirror orbits, not boundary conditions: this is the whole model.")
+    about = (
+        f"{model.name or 'voxel model'}{f' from {source}' if source else ''}: {nx} x {ny} x {nz} "
+        f"voxels of {number(model.l0)} m, "
+        f"{int(solid.sum())} C3D8, load factor {number(load_factor)}, {step} step; units m, N, "
+        "Pa, kg/m^3 (written by hmps-topopt export). "
+        "Symmetry planes of the model are the optimiser's mirror orbits, not boundary conditions: "
+        "this is the whole model."
+    )
     out = ["*HEADING", f"{model.name or 'voxel model'}: units m, N, Pa"[:LINE_WIDTH]]
     out += ["** " + ln for ln in textwrap.wrap(about, LINE_WIDTH - 3)]
     out.append("*NODE, NSET=NALL")
@@ -155,7 +168,11 @@ def deck(model: VoxelModel, load_factor: float = 1.0, step: str = "linear", sour
     if boundary:
         out += ["*BOUNDARY", *boundary]
     if step == "nlgeom":
-        out += [f"*STEP, NLGEOM, INC={NLGEOM_MAX_INCREMENTS}", "*STATIC", ", ".join(number(v) for v in NLGEOM_INCREMENTS)]
+        out += [
+            f"*STEP, NLGEOM, INC={NLGEOM_MAX_INCREMENTS}",
+            "*STATIC",
+            ", ".join(number(v) for v in NLGEOM_INCREMENTS),
+        ]
     elif step == "buckle":
         out += ["*STEP", "*BUCKLE", f"{BUCKLE_MODES}"]
     else:
@@ -163,7 +180,11 @@ def deck(model: VoxelModel, load_factor: float = 1.0, step: str = "linear", sour
     if len(loaded):
         out.append("*CLOAD")
         for n in loaded:
-            out += [f"{number_of[n]}, {c + 1}, {number(force[n, c])}" for c in range(3) if force[n, c] != 0.0]
+            out += [
+                f"{number_of[n]}, {c + 1}, {number(force[n, c])}"
+                for c in range(3)
+                if force[n, c] != 0.0
+            ]
     if step != "buckle":
         out += ["*NODE PRINT, NSET=NALL", "U"]
         if boundary:
@@ -172,7 +193,13 @@ def deck(model: VoxelModel, load_factor: float = 1.0, step: str = "linear", sour
     return "\n".join(out)
 
 
-def write_inp(path: str | Path, model: VoxelModel, load_factor: float = 1.0, step: str = "linear", source: str = "") -> Path:
+def write_inp(
+    path: str | Path,
+    model: VoxelModel,
+    load_factor: float = 1.0,
+    step: str = "linear",
+    source: str = "",
+) -> Path:
     """Write :func:`deck` to ``path`` (atomically: a partial deck never has the name).
 
     Returns

@@ -75,7 +75,9 @@ def atomic_write_json(path: str | Path, obj: Any, indent: int = 1) -> None:  # n
 
 
 # -- VTU ----------------------------------------------------------------------------------
-def model_mesh(model: VoxelModel, response: Response | None = None, solid_only: bool = False) -> meshio.Mesh:
+def model_mesh(
+    model: VoxelModel, response: Response | None = None, solid_only: bool = False
+) -> meshio.Mesh:
     """A meshio hexahedron mesh of the voxel box with model and solve fields.
 
     Parameters
@@ -110,7 +112,10 @@ def model_mesh(model: VoxelModel, response: Response | None = None, solid_only: 
     }
     if response is not None:
         if response.u.shape != model.node_shape + (3,):
-            raise ValueError(f"response.u has shape {response.u.shape}, the model's node grid is {model.node_shape}")
+            raise ValueError(
+                f"response.u has shape {response.u.shape}, the model's node grid is "
+                f"{model.node_shape}"
+            )
         point_data["displacement"] = response.u.reshape(-1, 3)
         cell_data["element_energy"] = response.element_energy.ravel()
     else:
@@ -132,7 +137,9 @@ def model_mesh(model: VoxelModel, response: Response | None = None, solid_only: 
     )
 
 
-def write_vtu(path: str | Path, model: VoxelModel, response: Response | None = None, solid_only: bool = False) -> Path:
+def write_vtu(
+    path: str | Path, model: VoxelModel, response: Response | None = None, solid_only: bool = False
+) -> Path:
     """Write :func:`model_mesh` as a VTU file (zlib-compressed binary) and return its path."""
     path = Path(path)
     mesh = model_mesh(model, response, solid_only)
@@ -173,7 +180,9 @@ class PVDSeries:
             "  <Collection>",
         ]
         for t, f in self.entries:
-            lines.append(f'    <DataSet timestep="{t:.17g}" group="" part="0" file={saxutils.quoteattr(f)}/>')
+            lines.append(
+                f'    <DataSet timestep="{t:.17g}" group="" part="0" file={saxutils.quoteattr(f)}/>'
+            )
         lines += ["  </Collection>", "</VTKFile>", ""]
         atomic_write_text(self.path, "\n".join(lines))
 
@@ -270,7 +279,9 @@ def surface_triangles(model: VoxelModel, offset: float = NONMANIFOLD_OFFSET) -> 
         return np.zeros((0, 3, 3))
     corners = _face_corners(owner, axis, sign)  # (F, 4, 3) grid units
     centre = owner.astype(np.float64) + 0.5  # owner voxel centres, grid units
-    node = np.ravel_multi_index((corners[..., 0], corners[..., 1], corners[..., 2]), model.node_shape)  # (F, 4)
+    node = np.ravel_multi_index(
+        (corners[..., 0], corners[..., 1], corners[..., 2]), model.node_shape
+    )  # (F, 4)
     # Face sides k -> k+1, grouped by undirected grid edge.
     e1 = np.roll(node, -1, axis=1)
     lo, hi = np.minimum(node, e1).ravel(), np.maximum(node, e1).ravel()
@@ -282,7 +293,9 @@ def surface_triangles(model: VoxelModel, offset: float = NONMANIFOLD_OFFSET) -> 
     starts = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
     counts = np.diff(np.r_[starts, len(lo)])
     # Around an edge the 4 voxels alternate solid/void an even number of times: 2 or 4 faces.
-    assert np.all((counts == 2) | (counts == 4)), "a voxel surface edge is not shared by 2 or 4 faces"
+    assert np.all((counts == 2) | (counts == 4)), (
+        "a voxel surface edge is not shared by 2 or 4 faces"
+    )
     two, four = starts[counts == 2], starts[counts == 4]
     # Pairs of sides that meet: the 2 faces of a manifold edge; at a 4-face edge the two
     # faces of each solid voxel (consecutive after the sort by owner).
@@ -293,7 +306,9 @@ def surface_triangles(model: VoxelModel, offset: float = NONMANIFOLD_OFFSET) -> 
     inc = lambda f, k: f * 4 + (k % 4)  # noqa: E731
     same = node[fa, sa] == node[fb, sb]  # the other face may run the side the other way
     rows = np.concatenate([inc(fa, sa), inc(fa, sa + 1)])
-    cols = np.concatenate([np.where(same, inc(fb, sb), inc(fb, sb + 1)), np.where(same, inc(fb, sb + 1), inc(fb, sb))])
+    cols = np.concatenate(
+        [np.where(same, inc(fb, sb), inc(fb, sb + 1)), np.where(same, inc(fb, sb + 1), inc(fb, sb))]
+    )
     graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(4 * F, 4 * F))
     n_vert, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
     vert_node = np.empty(n_vert, dtype=np.int64)
@@ -345,8 +360,11 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return np.divide(v, norm, out=np.zeros_like(v), where=norm > 1e-12)
 
 
-def _tri_face_normal(axis: np.ndarray, sign: np.ndarray, plain: np.ndarray, fan: np.ndarray, mid: np.ndarray) -> np.ndarray:
-    """Outward normal of the face each triangle of :func:`surface_triangles` came from, in its order."""
+def _tri_face_normal(
+    axis: np.ndarray, sign: np.ndarray, plain: np.ndarray, fan: np.ndarray, mid: np.ndarray
+) -> np.ndarray:
+    """Outward normal of the face each triangle of :func:`surface_triangles` came from, in its
+    order."""
     face_n = np.zeros((len(axis), 3))
     face_n[np.arange(len(axis)), axis] = sign
     parts = [face_n[plain], face_n[plain]]
@@ -375,7 +393,9 @@ def write_stl(path: str | Path, model: VoxelModel, unit: float = 1.0) -> Path:
     rec = np.zeros(len(tris), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
     rec["n"] = n
     rec["v"] = tris
-    header = f"hmps-topopt STL {model.name} solid={model.solid_count} unit={unit:g} m".encode()[:80].ljust(80, b" ")
+    header = f"hmps-topopt STL {model.name} solid={model.solid_count} unit={unit:g} m".encode()[
+        :80
+    ].ljust(80, b" ")
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(header)
@@ -392,8 +412,14 @@ def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     data = u.read_bytes(path, "binary STL file")
     u.require(len(data) >= 84, path, "not a binary STL file: shorter than its 84-byte header")
     count = int(np.frombuffer(data[80:84], dtype="<u4")[0])
-    u.require(len(data) == 84 + 50 * count, path, f"not a binary STL file: {len(data)} bytes for the {count} triangles its header declares")
-    rec = np.frombuffer(data[84:], dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")], count=count)
+    u.require(
+        len(data) == 84 + 50 * count,
+        path,
+        f"not a binary STL file: {len(data)} bytes for the {count} triangles its header declares",
+    )
+    rec = np.frombuffer(
+        data[84:], dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")], count=count
+    )
     return rec["n"].astype(np.float64), rec["v"].astype(np.float64)
 
 
@@ -424,7 +450,13 @@ def save_design(path: str | Path, model: VoxelModel, **meta: Any) -> Path:
     payload = json.dumps(meta, sort_keys=True)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, solid=model.solid, kind=model.kind, l0=np.float64(model.l0), meta=np.array(payload))
+            np.savez_compressed(
+                fh,
+                solid=model.solid,
+                kind=model.kind,
+                l0=np.float64(model.l0),
+                meta=np.array(payload),
+            )
     return Path(path)
 
 
@@ -448,9 +480,16 @@ def load_design(path: str | Path, model: VoxelModel | None = None) -> Design:
     # with a model, a design larger than its grid is refused from the file's header, unread
     voxels = None if model is None else int(np.prod(model.shape))
     other = "" if model is None else f"a design grid that does not match the model's {model.shape}"
-    members = u.read_npz(path, "design file", {"solid": u.Member("biuf", ndim=3, max_items=voxels, too_many=other), "l0": u.Member("iuf", max_items=1),
-                                               "meta": u.Member("U", ndim=0, max_items=1)},
-                         optional={"kind": u.Member("iu", ndim=3, max_items=voxels, too_many=other)})
+    members = u.read_npz(
+        path,
+        "design file",
+        {
+            "solid": u.Member("biuf", ndim=3, max_items=voxels, too_many=other),
+            "l0": u.Member("iuf", max_items=1),
+            "meta": u.Member("U", ndim=0, max_items=1),
+        },
+        optional={"kind": u.Member("iu", ndim=3, max_items=voxels, too_many=other)},
+    )
     solid = u.mask(members["solid"], path, "solid")
     l0 = u.scalar(members["l0"], path, "l0")
     u.require(l0 > 0.0, path, f"not a design file: voxel size l0 = {l0} m")
@@ -458,11 +497,24 @@ def load_design(path: str | Path, model: VoxelModel | None = None) -> Design:
     meta = u.loads_json(u.text(members["meta"], path, "meta"), path, "design file's meta")
     u.require(isinstance(meta, dict), path, "not a design file: its meta is not a JSON object")
     if "kind" in members:
-        u.require(members["kind"].shape == solid.shape, path, f"not a design file: kind of shape {members['kind'].shape}, solid {solid.shape}")
-        u.require(bool(np.isin(members["kind"], (0, 1, 2)).all()), path, "not a design file: its kind holds codes other than 0, 1, 2 (design, fixed solid, fixed void)")
+        u.require(
+            members["kind"].shape == solid.shape,
+            path,
+            f"not a design file: kind of shape {members['kind'].shape}, solid {solid.shape}",
+        )
+        u.require(
+            bool(np.isin(members["kind"], (0, 1, 2)).all()),
+            path,
+            "not a design file: its kind holds codes other than 0, 1, 2 (design, fixed solid, "
+            "fixed void)",
+        )
     if model is not None:
         if solid.shape != model.shape:
-            raise ValueError(f"{path}: design grid {solid.shape} does not match the model's {model.shape}")
+            raise ValueError(
+                f"{path}: design grid {solid.shape} does not match the model's {model.shape}"
+            )
         if not np.isclose(l0, model.l0, rtol=1e-12):
-            raise ValueError(f"{path}: design voxel size {l0} m does not match the model's {model.l0} m")
+            raise ValueError(
+                f"{path}: design voxel size {l0} m does not match the model's {model.l0} m"
+            )
     return Design(solid=solid, l0=l0, meta=meta)

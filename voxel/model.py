@@ -73,7 +73,9 @@ class Material:
     def __post_init__(self) -> None:
         for name in ("E", "nu", "rho"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            if isinstance(value, bool) or not isinstance(
+                value, (int, float, np.floating, np.integer)
+            ):
                 raise ValueError(f"material.{name} must be a real number, got {value!r}")
             if not math.isfinite(value):
                 raise ValueError(f"material.{name} must be finite, got {value!r}")
@@ -228,7 +230,9 @@ class VoxelModel:
             shape = getattr(self.solid, "shape", None)
             raise ValueError(f"solid must be a 3D numpy array (nx, ny, nz), got shape {shape}")
         if min(self.solid.shape) < 1:
-            raise ValueError(f"solid must have at least one voxel per axis, got shape {self.solid.shape}")
+            raise ValueError(
+                f"solid must have at least one voxel per axis, got shape {self.solid.shape}"
+            )
         vshape = self.solid.shape
         nshape = tuple(n + 1 for n in vshape)
         _check_array("solid", self.solid, vshape, np.bool_)
@@ -245,7 +249,9 @@ class VoxelModel:
         bad_kind = ~np.isin(self.kind, (DESIGN, FIXED_SOLID, FIXED_VOID))
         if bad_kind.any():
             idx = tuple(int(i) for i in np.argwhere(bad_kind)[0])
-            raise ValueError(f"kind has value {int(self.kind[idx])} at voxel {idx}; allowed 0, 1, 2")
+            raise ValueError(
+                f"kind has value {int(self.kind[idx])} at voxel {idx}; allowed 0, 1, 2"
+            )
         if not np.isfinite(self.loads).all():
             idx = tuple(int(i) for i in np.argwhere(~np.isfinite(self.loads))[0])
             raise ValueError(f"loads must be finite, got {self.loads[idx]} at node/component {idx}")
@@ -262,11 +268,15 @@ class VoxelModel:
         fs_void = (self.kind == FIXED_SOLID) & ~self.solid
         if fs_void.any():
             idx = tuple(int(i) for i in np.argwhere(fs_void)[0])
-            raise ValueError(f"solid is False at fixed-solid voxel {idx} ({int(fs_void.sum())} such voxels)")
+            raise ValueError(
+                f"solid is False at fixed-solid voxel {idx} ({int(fs_void.sum())} such voxels)"
+            )
         fv_solid = (self.kind == FIXED_VOID) & self.solid
         if fv_solid.any():
             idx = tuple(int(i) for i in np.argwhere(fv_solid)[0])
-            raise ValueError(f"solid is True at fixed-void voxel {idx} ({int(fv_solid.sum())} such voxels)")
+            raise ValueError(
+                f"solid is True at fixed-void voxel {idx} ({int(fv_solid.sum())} such voxels)"
+            )
         if not self.solid.any():
             raise ValueError("solid has no solid voxel")
         active = self.active_nodes
@@ -291,11 +301,19 @@ class VoxelModel:
         )
         for name, arr, vec in checks:
             if not np.array_equal(mirror_field(arr, ax, vec), arr):
-                raise ValueError(f"{name} is not symmetric about the {axis_name} mid-plane, but symmetry lists {axis_name!r}")
+                raise ValueError(
+                    f"{name} is not symmetric about the {axis_name} mid-plane, but symmetry lists "
+                    f"{axis_name!r}"
+                )
         scale = float(np.abs(self.loads).max())
         # Loads built from exact weights mirror to round-off: 1e-12 of the largest nodal force.
-        if not np.allclose(mirror_field(self.loads, ax, True), self.loads, rtol=0.0, atol=1e-12 * scale):
-            raise ValueError(f"loads are not symmetric about the {axis_name} mid-plane, but symmetry lists {axis_name!r}")
+        if not np.allclose(
+            mirror_field(self.loads, ax, True), self.loads, rtol=0.0, atol=1e-12 * scale
+        ):
+            raise ValueError(
+                f"loads are not symmetric about the {axis_name} mid-plane, but symmetry lists "
+                f"{axis_name!r}"
+            )
 
     # -- copies -----------------------------------------------------------------------
     def with_solid(self, solid: np.ndarray) -> VoxelModel:
@@ -377,14 +395,18 @@ class VoxelModel:
         """Reference coordinates of every grid node [m], shape (nx+1, ny+1, nz+1, 3)."""
 
         def build() -> np.ndarray:
-            grids = np.meshgrid(*(np.arange(n, dtype=np.float64) for n in self.node_shape), indexing="ij")
+            grids = np.meshgrid(
+                *(np.arange(n, dtype=np.float64) for n in self.node_shape), indexing="ij"
+            )
             return np.stack(grids, axis=-1) * self.l0
 
         return self._cached("node_coordinates", build)
 
     def voxel_centres(self) -> np.ndarray:
         """Reference coordinates of every voxel centre [m], shape (nx, ny, nz, 3)."""
-        grids = np.meshgrid(*(np.arange(n, dtype=np.float64) + 0.5 for n in self.shape), indexing="ij")
+        grids = np.meshgrid(
+            *(np.arange(n, dtype=np.float64) + 0.5 for n in self.shape), indexing="ij"
+        )
         return np.stack(grids, axis=-1) * self.l0
 
     # -- index maps -------------------------------------------------------------------

@@ -45,7 +45,13 @@ class ClampedBeamParams:
     load_edge: str = param("bottom", str, "edge of the mid-span load", choices=("bottom", "top"))
     P: float = param(15.0, float, "total downward (-y) point load at load factor 1", "N", gt=0.0)
     l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
-    load_width: int = param(0, int, "width of the mid-span load pad (even; 0 = the paper's point load on one node line)", "voxels", ge=0)
+    load_width: int = param(
+        0,
+        int,
+        "width of the mid-span load pad (even; 0 = the paper's point load on one node line)",
+        "voxels",
+        ge=0,
+    )
 
 
 @dataclass(frozen=True)
@@ -53,10 +59,23 @@ class CornerBlockParams:
     """Parameters of :func:`corner_block` (config table ``[model]``, problem ``"corner_block"``)."""
 
     scale: float = param(1.0, float, "domain scale; 1 = the paper's 94 x 30 x 94 voxels", gt=0.0)
-    P: float = param(25.0, float, "total downward (-y) load at the top-face centre at load factor 1", "N", gt=0.0)
+    P: float = param(
+        25.0, float, "total downward (-y) load at the top-face centre at load factor 1", "N", gt=0.0
+    )
     l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
-    load_spread: str = param("tent", str, "3 x 3 nodes with (1/4,1/2,1/4)^2 weights, or the single centre node", choices=("tent", "node"))
-    load_width: int = param(0, int, "side of a square load pad at the top-face centre (even; 0 = load_spread)", "voxels", ge=0)
+    load_spread: str = param(
+        "tent",
+        str,
+        "3 x 3 nodes with (1/4,1/2,1/4)^2 weights, or the single centre node",
+        choices=("tent", "node"),
+    )
+    load_width: int = param(
+        0,
+        int,
+        "side of a square load pad at the top-face centre (even; 0 = load_spread)",
+        "voxels",
+        ge=0,
+    )
 
 
 @dataclass(frozen=True)
@@ -68,7 +87,9 @@ class CantileverParams:
     nz: int = param(4, int, "width in voxels (along z)", ge=1)
     l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
     P: float = param(1.0, float, "total tip load in -y at load factor 1", "N", gt=0.0)
-    clamp_voxels: int = param(2, int, "length of the clamped block in voxels (all its nodes clamped)", ge=1)
+    clamp_voxels: int = param(
+        2, int, "length of the clamped block in voxels (all its nodes clamped)", ge=1
+    )
 
 
 def _scaled(n_full: int, scale: float, name: str, minimum: int, even: bool) -> int:
@@ -171,10 +192,25 @@ def clamped_beam(
     else:
         free_span = nx - 2 * SUPPORT_VOXELS
         if load_width % 2 or load_width > free_span:
-            raise ValueError(f"load_width must be even and at most the free span ({free_span} voxels), got {load_width}")
+            raise ValueError(
+                f"load_width must be even and at most the free span ({free_span} voxels), got "
+                f"{load_width}"
+            )
         h = load_width // 2
-        loads[nx // 2 - h : nx // 2 + h + 1, iy, :, 1] = -P * np.outer(pad_weights(load_width), TENT_WEIGHTS)
-    return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("x",), f"clamped_beam(scale={scale:g}, {load_edge}" + (f", pad {load_width})" if load_width else ")"))
+        loads[nx // 2 - h : nx // 2 + h + 1, iy, :, 1] = -P * np.outer(
+            pad_weights(load_width), TENT_WEIGHTS
+        )
+    return _assemble(
+        shape,
+        fixed_solid,
+        fixed,
+        loads,
+        l0,
+        material,
+        ("x",),
+        f"clamped_beam(scale={scale:g}, {load_edge}"
+        + (f", pad {load_width})" if load_width else ")"),
+    )
 
 
 def corner_block(
@@ -231,7 +267,10 @@ def corner_block(
     if load_width:
         span = n - 2 * SUPPORT_VOXELS
         if load_width % 2 or load_width > span:
-            raise ValueError(f"load_width must be even and at most the span between the columns ({span} voxels), got {load_width}")
+            raise ValueError(
+                f"load_width must be even and at most the span between the columns ({span} "
+                f"voxels), got {load_width}"
+            )
         h = load_width // 2
         along = pad_weights(load_width)
         loads[c - h : c + h + 1, ny, c - h : c + h + 1, 1] = -P * np.outer(along, along)
@@ -284,7 +323,9 @@ def cantilever(
     fixed[: clamp_voxels + 1] = True
     loads = np.zeros((total + 1, ny + 1, nz + 1, 3))
     loads[total, :, :, 1] = -P / ((ny + 1) * (nz + 1))
-    return _assemble(shape, fixed_solid, fixed, loads, l0, material, ("z",), f"cantilever({nx}x{ny}x{nz})")
+    return _assemble(
+        shape, fixed_solid, fixed, loads, l0, material, ("z",), f"cantilever({nx}x{ny}x{nz})"
+    )
 
 
 @dataclass(frozen=True)
@@ -295,10 +336,19 @@ class ArchParams:
     rise: int = param(6, int, "rise of the parabolic centreline in voxels", ge=1)
     thickness: int = param(2, int, "thickness of the arch in voxels", ge=1)
     l0: float = param(1e-3, float, "voxel edge", "m", gt=0.0)
-    P: float = param(1.0, float, "total downward (-y) load at the crown at load factor 1", "N", gt=0.0)
+    P: float = param(
+        1.0, float, "total downward (-y) load at the crown at load factor 1", "N", gt=0.0
+    )
 
 
-def arch(span: int = 40, rise: int = 6, thickness: int = 2, l0: float = 1e-3, P: float = 1.0, material: Material = STEEL) -> VoxelModel:
+def arch(
+    span: int = 40,
+    rise: int = 6,
+    thickness: int = 2,
+    l0: float = 1e-3,
+    P: float = 1.0,
+    material: Material = STEEL,
+) -> VoxelModel:
     """A shallow parabolic arch clamped at both ends, a plane model (one voxel deep, z fixed).
 
     A snap-through benchmark: with rise 6 and thickness 2 voxels over a span of 40 the crown
@@ -348,11 +398,24 @@ def arch(span: int = 40, rise: int = 6, thickness: int = 2, l0: float = 1e-3, P:
     loads[c, ytop, :, 1] = -0.5 * P
     kind = np.full(shape, DESIGN, dtype=np.int8)
     kind[fixed_solid | (voxels_touching(np.any(loads != 0.0, axis=-1)) & solid)] = FIXED_SOLID
-    return VoxelModel(solid=solid, kind=kind, l0=l0, material=material, fixed=fixed, loads=loads, symmetry=("x",), name=f"arch({span}, rise {rise}, t {thickness})")
+    return VoxelModel(
+        solid=solid,
+        kind=kind,
+        l0=l0,
+        material=material,
+        fixed=fixed,
+        loads=loads,
+        symmetry=("x",),
+        name=f"arch({span}, rise {rise}, t {thickness})",
+    )
 
 
 def beam_shape(p: ClampedBeamParams) -> tuple[int, int, int]:
-    return (_scaled(184, p.scale, "nx", 2 * SUPPORT_VOXELS + 4, even=True), _scaled(60, p.scale, "ny", 2, even=False), BEAM_THICKNESS)
+    return (
+        _scaled(184, p.scale, "nx", 2 * SUPPORT_VOXELS + 4, even=True),
+        _scaled(60, p.scale, "ny", 2, even=False),
+        BEAM_THICKNESS,
+    )
 
 
 def block_shape(p: CornerBlockParams) -> tuple[int, int, int]:

@@ -92,12 +92,16 @@ class Problem:
         try:
             return build_params(self.params, table)
         except KeyError as exc:
-            raise ValueError(f"[model] unknown key {exc.args[0]!r}; known keys: {', '.join(known_keys(self.params))}") from None
+            raise ValueError(
+                f"[model] unknown key {exc.args[0]!r}; known keys: "
+                f"{', '.join(known_keys(self.params))}"
+            ) from None
         except ValueError as exc:
             raise ValueError(f"[model] {exc}") from None
 
     def dump(self, params: Any) -> list[str]:
-        """The ``[model]`` table of ``params`` as TOML lines (a blank line last), read back by :meth:`parse`."""
+        """The ``[model]`` table of ``params`` as TOML lines (a blank line last), read back by
+        :meth:`parse`."""
         if self.dumper is not None:
             return self.dumper(params) + [""]
         return table_lines("model", params, {"problem": self.name})
@@ -112,7 +116,10 @@ class Problem:
             naming the table.
         """
         if not isinstance(params, self.params):
-            raise TypeError(f"params for {self.name!r} must be {self.params.__name__}, got {type(params).__name__}")
+            raise TypeError(
+                f"params for {self.name!r} must be {self.params.__name__}, got "
+                f"{type(params).__name__}"
+            )
         if self.builder is not None:
             return self.builder(params, material)
         assert self.factory is not None
@@ -134,11 +141,30 @@ class Problem:
 #: Every problem ``[model] problem = NAME`` may name: the built-ins and the user's box.
 PROBLEMS: dict[str, Problem] = {
     "clamped_beam": Problem("clamped_beam", pm.clamped_beam, pm.ClampedBeamParams, pm.beam_shape),
-    "corner_block": Problem("corner_block", pm.corner_block, pm.CornerBlockParams, pm.block_shape, BLOCK_SHAPES),
-    "cantilever": Problem("cantilever", pm.cantilever, pm.CantileverParams, lambda p: (2 + p.nx, p.ny, p.nz)),
-    "arch": Problem("arch", pm.arch, pm.ArchParams, lambda p: (p.span + 2 * pm.SUPPORT_VOXELS, p.rise + p.thickness, 1)),
-    "box": Problem("box", None, box.BoxParams, box.domain_shape, parser=box.parse, dumper=box.dumps, builder=box.build,
-                   describer=box.describe, origin=box.frame_origin, reference=box.REFERENCE),
+    "corner_block": Problem(
+        "corner_block", pm.corner_block, pm.CornerBlockParams, pm.block_shape, BLOCK_SHAPES
+    ),
+    "cantilever": Problem(
+        "cantilever", pm.cantilever, pm.CantileverParams, lambda p: (2 + p.nx, p.ny, p.nz)
+    ),
+    "arch": Problem(
+        "arch",
+        pm.arch,
+        pm.ArchParams,
+        lambda p: (p.span + 2 * pm.SUPPORT_VOXELS, p.rise + p.thickness, 1),
+    ),
+    "box": Problem(
+        "box",
+        None,
+        box.BoxParams,
+        box.domain_shape,
+        parser=box.parse,
+        dumper=box.dumps,
+        builder=box.build,
+        describer=box.describe,
+        origin=box.frame_origin,
+        reference=box.REFERENCE,
+    ),
 }
 
 

@@ -55,7 +55,9 @@ class Response:
         if u.ndim != 4 or u.shape[-1] != 3:
             raise ValueError(f"u must have shape (nx+1, ny+1, nz+1, 3), got {u.shape}")
         if e.shape != tuple(n - 1 for n in u.shape[:3]):
-            raise ValueError(f"element_energy must have shape {tuple(n - 1 for n in u.shape[:3])}, got {e.shape}")
+            raise ValueError(
+                f"element_energy must have shape {tuple(n - 1 for n in u.shape[:3])}, got {e.shape}"
+            )
         if not np.isfinite(u).all():
             raise ValueError("u contains NaN or inf")
         if not np.isfinite(e).all():

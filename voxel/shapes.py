@@ -30,7 +30,8 @@ import numpy as np
 
 from .model import FIXED_SOLID, VoxelModel
 
-#: the support columns' side in voxels (voxel.problems.SUPPORT_VOXELS; not imported: problems imports us)
+#: the support columns' side in voxels (voxel.problems.SUPPORT_VOXELS; not imported: problems
+#: imports us)
 COLUMN = 2
 
 
@@ -59,31 +60,53 @@ def block_shell(model: VoxelModel) -> np.ndarray:
     R = (0.5 * n - COLUMN) * math.sqrt(2.0)  # the columns' inner corners
     r = np.hypot(dx, dz)
     ys = ny * (1.0 - (r / R) ** 2)
-    slope = 2.0 * ny * r / R**2  # |grad y_s|: a vertical half-thickness t/2 sqrt(1 + slope^2) is t/2 normal to the dome
-    t = max(2, math.ceil(ny / 6.0))  # 2: one voxel leaves the crown and the springings hinged on edges on a small block (scale 0.2)
-    return _with_fixed(model, (np.abs(y - ys) <= 0.5 * t * np.sqrt(1.0 + slope**2)) & (ys > -0.5 * t))
+    slope = (
+        2.0 * ny * r / R**2
+    )  # |grad y_s|: a vertical half-thickness t/2 sqrt(1 + slope^2) is t/2 normal to the dome
+    t = max(
+        2,
+        math.ceil(ny / 6.0),
+        # 2: one voxel leaves the crown and the springings hinged on edges on a small block
+        # (scale 0.2)
+    )
+    return _with_fixed(
+        model, (np.abs(y - ys) <= 0.5 * t * np.sqrt(1.0 + slope**2)) & (ys > -0.5 * t)
+    )
 
 
 def block_legs(model: VoxelModel) -> np.ndarray:
-    """Four struts from under the pad to the columns' inner feet (module docstring), bool (nx, ny, nz)."""
+    """Four struts from under the pad to the columns' inner feet (module docstring), bool (nx, ny,
+    nz)."""
     dx, y, dz, n, ny = _frame(model)
     d = math.ceil(ny / 3.0)
-    top = np.array([0.0, ny - 0.5 * d, 0.0])  # (|dx|, y, |dz|): on the axis, the strut's radius under the top face
-    foot = np.array([0.5 * n - COLUMN, 0.5 * d, 0.5 * n - COLUMN])  # beside the inner corner of a column's foot
+    top = np.array(
+        [0.0, ny - 0.5 * d, 0.0]
+    )  # (|dx|, y, |dz|): on the axis, the strut's radius under the top face
+    foot = np.array(
+        [0.5 * n - COLUMN, 0.5 * d, 0.5 * n - COLUMN]
+    )  # beside the inner corner of a column's foot
     p = np.stack([dx, y, dz], axis=-1)
     ab = foot - top
     s = np.clip((p - top) @ ab / float(ab @ ab), 0.0, 1.0)
-    dist = np.linalg.norm(p - (top + s[..., None] * ab), axis=-1)  # |dx|, |dz| fold the four legs onto one
+    dist = np.linalg.norm(
+        p - (top + s[..., None] * ab), axis=-1
+    )  # |dx|, |dz| fold the four legs onto one
     return _with_fixed(model, dist <= 0.5 * d)
 
 
 def block_frustum(model: VoxelModel) -> np.ndarray:
-    """The solid pyramid frustum from the pad to the whole base (module docstring), bool (nx, ny, nz)."""
+    """The solid pyramid frustum from the pad to the whole base (module docstring), bool (nx, ny,
+    nz)."""
     dx, y, dz, n, ny = _frame(model)
     a = _pad_half(model) + 1.0
     half = a + (0.5 * n - a) * (1.0 - y / ny)
     return _with_fixed(model, (dx <= half) & (dz <= half))
 
 
-#: The corner block's named shapes (``[optimizer] initial = "shell"`` ...), in the paper's order of models 1-3.
-BLOCK_SHAPES: dict[str, Callable[[VoxelModel], np.ndarray]] = {"shell": block_shell, "legs": block_legs, "frustum": block_frustum}
+#: The corner block's named shapes (``[optimizer] initial = "shell"`` ...), in the paper's order of
+#: models 1-3.
+BLOCK_SHAPES: dict[str, Callable[[VoxelModel], np.ndarray]] = {
+    "shell": block_shell,
+    "legs": block_legs,
+    "frustum": block_frustum,
+}

@@ -92,7 +92,8 @@ def allowed(spec: Spec) -> str:
 
 
 def check_value(spec: Spec, value: Any) -> Any:
-    """Validate ``value`` against ``spec`` and return it coerced (int -> float where a float is wanted).
+    """Validate ``value`` against ``spec`` and return it coerced (int -> float where a float is
+    wanted).
 
     Raises
     ------
@@ -120,11 +121,19 @@ def check_value(spec: Spec, value: Any) -> Any:
         try:
             value = float(value)
         except OverflowError:  # an integer of hundreds of digits
-            raise ValueError(f"must be {want}, got an integer of {len(str(abs(given)))} digits") from None
+            raise ValueError(
+                f"must be {want}, got an integer of {len(str(abs(given)))} digits"
+            ) from None
         if not math.isfinite(value) or abs(value) > MAX_MAGNITUDE:
-            raise ValueError(f"must be {want} (and at most {MAX_MAGNITUDE:g} in magnitude), got {value!r}")
-    below = (spec.gt is not None and not value > spec.gt) or (spec.ge is not None and not value >= spec.ge)
-    above = (spec.lt is not None and not value < spec.lt) or (spec.le is not None and not value <= spec.le)
+            raise ValueError(
+                f"must be {want} (and at most {MAX_MAGNITUDE:g} in magnitude), got {value!r}"
+            )
+    below = (spec.gt is not None and not value > spec.gt) or (
+        spec.ge is not None and not value >= spec.ge
+    )
+    above = (spec.lt is not None and not value < spec.lt) or (
+        spec.le is not None and not value <= spec.le
+    )
     if below or above:
         raise ValueError(f"must be {want}, got {given!r}")
     return value

@@ -42,7 +42,9 @@ def read_stl(path: str | Path) -> np.ndarray:
     """
     from .untrusted import read_meshio
 
-    mesh = read_meshio(path, "stl", "STL file")  # quiet: meshio warns of an overflow on every ASCII STL
+    mesh = read_meshio(
+        path, "stl", "STL file"
+    )  # quiet: meshio warns of an overflow on every ASCII STL
     cells = [c.data for c in mesh.cells if c.type == "triangle"]
     if not cells or not sum(len(c) for c in cells):
         raise ValueError(f"{path}: the STL file has no triangles")
@@ -57,7 +59,9 @@ def mesh_volume(tri: np.ndarray) -> float:
     return float(abs(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
 
 
-def voxelize(tri: np.ndarray, shape: tuple[int, int, int], l0: float, origin: np.ndarray) -> tuple[np.ndarray, float]:
+def voxelize(
+    tri: np.ndarray, shape: tuple[int, int, int], l0: float, origin: np.ndarray
+) -> tuple[np.ndarray, float]:
     """Voxels of the box ``shape`` at ``origin`` (edge ``l0``) whose centres lie inside the mesh.
 
     Returns
@@ -94,7 +98,10 @@ def voxelize(tri: np.ndarray, shape: tuple[int, int, int], l0: float, origin: np
             crossings[(ix0[t] + i) * ny + iy0[t] + j].append(float(zz))
     odd = sum(len(zs) % 2 for zs in crossings)
     if odd:
-        raise ValueError(f"the mesh is not closed: {odd} of the {nx * ny} voxel-centre columns cross its surface an odd number of times (a hole, or a face missing)")
+        raise ValueError(
+            f"the mesh is not closed: {odd} of the {nx * ny} voxel-centre columns cross its "
+            "surface an odd number of times (a hole, or a face missing)"
+        )
     inside = np.zeros(shape, dtype=bool)
     for k, zs in enumerate(crossings):
         if zs:
@@ -108,7 +115,9 @@ def write_stl(path: str | Path, tri: np.ndarray) -> None:
     import meshio
 
     pts, inv = np.unique(tri.reshape(-1, 3), axis=0, return_inverse=True)
-    meshio.write(path, meshio.Mesh(pts, [("triangle", inv.reshape(-1, 3))]), file_format="stl", binary=True)
+    meshio.write(
+        path, meshio.Mesh(pts, [("triangle", inv.reshape(-1, 3))]), file_format="stl", binary=True
+    )
 
 
 __all__ = ["mesh_volume", "read_stl", "voxelize", "write_stl"]

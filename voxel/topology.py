@@ -106,6 +106,7 @@ def parts(model: VoxelModel, solid: np.ndarray | None = None) -> Parts:
     free = np.zeros(n + 1, dtype=np.int64)
     for part in range(1, n + 1):
         ev = np.linalg.eigvalsh(G[part])
-        # R^T R of unit-scaled modes: a held part has eigenvalues >= ~1; 1e-9 of the largest is round-off
+        # R^T R of unit-scaled modes: a held part has eigenvalues >= ~1; 1e-9 of the largest is
+        # round-off
         free[part] = int(np.sum(ev <= 1e-9 * max(ev[-1], 1.0)))
     return Parts(labels=labels.astype(np.int32), free_modes=free)

@@ -98,7 +98,9 @@ def is_int(v: Any) -> bool:  # noqa: ANN401
 
 def is_number(v: Any, finite: bool = True) -> bool:  # noqa: ANN401
     """A JSON number (not a boolean); finite unless ``finite`` is False."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and (not finite or math.isfinite(v))
+    return (
+        isinstance(v, (int, float)) and not isinstance(v, bool) and (not finite or math.isfinite(v))
+    )
 
 
 def regular_file(path: str | Path, kind: str, max_bytes: int) -> os.stat_result:
@@ -129,10 +131,18 @@ def regular_file(path: str | Path, kind: str, max_bytes: int) -> os.stat_result:
     if stat.S_ISDIR(st.st_mode):
         raise FileRefused(path, f"a folder, not a {kind}")
     if not stat.S_ISREG(st.st_mode):
-        what = "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket or other special file")
+        what = (
+            "a device"
+            if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+            else ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket or other special file")
+        )
         raise FileRefused(path, f"{what}, not a regular file: not read as a {kind}")
     if st.st_size > max_bytes:
-        raise FileRefused(path, f"{bytes_text(st.st_size)}, larger than any {kind} the tool reads ({bytes_text(max_bytes)})")
+        raise FileRefused(
+            path,
+            f"{bytes_text(st.st_size)}, larger than any {kind} the tool reads "
+            f"({bytes_text(max_bytes)})",
+        )
     return st
 
 
@@ -141,11 +151,16 @@ def read_bytes(path: str | Path, kind: str, max_bytes: int = MAX_BINARY_BYTES) -
     st = regular_file(path, kind, max_bytes)
     try:
         with open(path, "rb") as fh:
-            # one byte more than the stat said (read(n) allocates n): a file that grew since is still bounded
+            # one byte more than the stat said (read(n) allocates n): a file that grew since is
+            # still bounded
             data = fh.read(min(st.st_size, max_bytes) + 1)
     except OSError as exc:
         raise FileRefused(path, f"cannot read the {kind}: {exc.strerror or exc}") from None
-    require(len(data) <= min(st.st_size, max_bytes), path, f"it grew while being read: not read as a {kind}")
+    require(
+        len(data) <= min(st.st_size, max_bytes),
+        path,
+        f"it grew while being read: not read as a {kind}",
+    )
     return data
 
 
@@ -155,7 +170,10 @@ def read_text(path: str | Path, kind: str, max_bytes: int = MAX_TEXT_BYTES) -> s
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise FileRefused(path, f"not a UTF-8 text file, so not a {kind} (byte {exc.start} is 0x{data[exc.start]:02x})") from None
+        raise FileRefused(
+            path,
+            f"not a UTF-8 text file, so not a {kind} (byte {exc.start} is 0x{data[exc.start]:02x})",
+        ) from None
 
 
 def _walk(obj: Any) -> tuple[int, Any]:  # noqa: ANN401
@@ -170,7 +188,9 @@ def _walk(obj: Any) -> tuple[int, Any]:  # noqa: ANN401
         elif isinstance(o, (list, tuple)):
             deepest = max(deepest, d)
             stack.extend((v, d + 1) for v in o)
-        elif bad is None and is_number(o, finite=False) and not (abs(o) <= MAX_NUMBER):  # NaN fails it too; no float() of a huge int
+        elif (
+            bad is None and is_number(o, finite=False) and not (abs(o) <= MAX_NUMBER)
+        ):  # NaN fails it too; no float() of a huge int
             bad = o
     return deepest, bad
 
@@ -193,14 +213,22 @@ def loads_toml(text: str, source: str | Path, kind: str = "TOML file") -> dict[s
     except tomllib.TOMLDecodeError as exc:
         raise FileRefused(source, f"not valid TOML: {exc}") from None
     except RecursionError:  # tomllib recurses on nested arrays and inline tables
-        raise FileRefused(source, f"not a {kind}: its tables or arrays nest deeper than Python can parse") from None
+        raise FileRefused(
+            source, f"not a {kind}: its tables or arrays nest deeper than Python can parse"
+        ) from None
     except ValueError as exc:  # int() of an integer beyond Python's 4 300-digit limit
         raise FileRefused(source, f"not a {kind}: {' '.join(str(exc).split())[:120]}") from None
-    require(depth(data) <= MAX_DEPTH, source, f"not a {kind}: its tables or arrays nest deeper than {MAX_DEPTH} levels")
+    require(
+        depth(data) <= MAX_DEPTH,
+        source,
+        f"not a {kind}: its tables or arrays nest deeper than {MAX_DEPTH} levels",
+    )
     return data
 
 
-def read_toml(path: str | Path, kind: str = "TOML file", max_bytes: int = MAX_TEXT_BYTES) -> dict[str, Any]:
+def read_toml(
+    path: str | Path, kind: str = "TOML file", max_bytes: int = MAX_TEXT_BYTES
+) -> dict[str, Any]:
     """A TOML file: :func:`read_text` then :func:`loads_toml`."""
     return loads_toml(read_text(path, kind, max_bytes), path, kind)
 
@@ -209,7 +237,9 @@ def _no_constant(name: str) -> None:
     raise ValueError(f"{name} is not a JSON number")
 
 
-def loads_json(text: str, source: str | Path, kind: str = "JSON file", allow_nan: bool = False) -> Any:  # noqa: ANN401
+def loads_json(
+    text: str, source: str | Path, kind: str = "JSON file", allow_nan: bool = False
+) -> Any:  # noqa: ANN401
     """Parse strict JSON (no NaN or infinity, unless ``allow_nan``: the tool's own caches of
     numbers that may be NaN) with a depth limit; ``source`` names it.
 
@@ -223,10 +253,17 @@ def loads_json(text: str, source: str | Path, kind: str = "JSON file", allow_nan
     except RecursionError:  # json's C scanner recurses once per level and raises this past ~1 000
         raise FileRefused(source, f"not a {kind}: it nests deeper than Python can parse") from None
     except ValueError as exc:  # JSONDecodeError is one; so is int() past 4 300 digits
-        raise FileRefused(source, f"not a {kind}: not valid JSON ({' '.join(str(exc).split())[:120]})") from None
+        raise FileRefused(
+            source, f"not a {kind}: not valid JSON ({' '.join(str(exc).split())[:120]})"
+        ) from None
     deepest, bad = _walk(data)
     require(deepest <= MAX_DEPTH, source, f"not a {kind}: it nests deeper than {MAX_DEPTH} levels")
-    require(allow_nan or bad is None, source, f"not a {kind}: it holds the number {bad!s:.40}, which is not finite or beyond {MAX_NUMBER:g}")
+    require(
+        allow_nan or bad is None,
+        source,
+        f"not a {kind}: it holds the number {bad!s:.40}, which is not finite or beyond "
+        f"{MAX_NUMBER:g}",
+    )
     return data
 
 
@@ -235,15 +272,26 @@ def loads_json(text: str, source: str | Path, kind: str = "JSON file", allow_nan
 MAX_NUMBER = 1e100
 
 
-def read_json(path: str | Path, kind: str = "JSON file", max_bytes: int = MAX_TEXT_BYTES, allow_nan: bool = False) -> Any:  # noqa: ANN401
+def read_json(
+    path: str | Path,
+    kind: str = "JSON file",
+    max_bytes: int = MAX_TEXT_BYTES,
+    allow_nan: bool = False,
+) -> Any:  # noqa: ANN401
     """A JSON file: :func:`read_text` then :func:`loads_json`."""
     return loads_json(read_text(path, kind, max_bytes), path, kind, allow_nan)
 
 
-def json_object(path: str | Path, kind: str, max_bytes: int = MAX_TEXT_BYTES, allow_nan: bool = False) -> dict[str, Any]:
+def json_object(
+    path: str | Path, kind: str, max_bytes: int = MAX_TEXT_BYTES, allow_nan: bool = False
+) -> dict[str, Any]:
     """A JSON file whose top level is an object."""
     data = read_json(path, kind, max_bytes, allow_nan)
-    require(isinstance(data, dict), path, f"not a {kind}: its top level is a {type(data).__name__}, not an object")
+    require(
+        isinstance(data, dict),
+        path,
+        f"not a {kind}: its top level is a {type(data).__name__}, not an object",
+    )
     return data
 
 
@@ -310,7 +358,9 @@ def memory_budget() -> int:
         used = 0
         with contextlib.suppress(OSError, ValueError, IndexError):
             with open("/proc/self/status") as fh:
-                used = next(int(line.split()[1]) * 1024 for line in fh if line.startswith("VmSize:"))
+                used = next(
+                    int(line.split()[1]) * 1024 for line in fh if line.startswith("VmSize:")
+                )
         budget = min(budget, max(int(0.5 * (soft - used)), 0))
     return budget
 
@@ -323,22 +373,56 @@ def _npy_header(fh: Any, name: str, path: Path) -> tuple[tuple[int, ...], bool, 
             return fmt.read_array_header_1_0(fh, max_header_size=NPY_MAX_HEADER)
         if version == (2, 0):
             return fmt.read_array_header_2_0(fh, max_header_size=NPY_MAX_HEADER)
-    except (ValueError, EOFError, OSError, SyntaxError, TypeError, zipfile.BadZipFile, zlib.error) as exc:
-        raise FileRefused(path, f"member {name!r} is not a numpy array ({type(exc).__name__}: {exc})") from None
-    raise FileRefused(path, f"member {name!r} has a numpy format version {version} the tool does not read")
+    except (
+        ValueError,
+        EOFError,
+        OSError,
+        SyntaxError,
+        TypeError,
+        zipfile.BadZipFile,
+        zlib.error,
+    ) as exc:
+        raise FileRefused(
+            path, f"member {name!r} is not a numpy array ({type(exc).__name__}: {exc})"
+        ) from None
+    raise FileRefused(
+        path, f"member {name!r} has a numpy format version {version} the tool does not read"
+    )
 
 
 def _admit(path: Path, what: str, spec: Member, shape: tuple[int, ...], dtype: np.dtype) -> int:
-    """Check a ``.npy`` header (``what``: "member 'solid'") against ``spec``; the bytes it declares."""
-    require(not dtype.hasobject and dtype.fields is None and dtype.subdtype is None, path,
-            f"{what} has a {'structured' if dtype.fields else ('sub-array' if dtype.subdtype else 'object')} dtype {dtype}; only plain numbers and text are read")
+    """Check a ``.npy`` header (``what``: "member 'solid'") against ``spec``; the bytes it
+    declares."""
+    require(
+        not dtype.hasobject and dtype.fields is None and dtype.subdtype is None,
+        path,
+        f"{what} has a "
+        f"{'structured' if dtype.fields else ('sub-array' if dtype.subdtype else 'object')} dtype "
+        f"{dtype}; only plain numbers and text are read",
+    )
     require(dtype.kind in spec.kinds, path, f"{what} is {dtype}, expected {_kinds(spec.kinds)}")
-    require(all(isinstance(n, int) and n >= 0 for n in shape), path, f"{what} has an impossible shape {shape}")
-    require(spec.ndim is None or len(shape) == spec.ndim, path, f"{what} has {len(shape)} dimensions {shape}, expected {spec.ndim}")
-    require(spec.shape is None or tuple(shape) == tuple(spec.shape), path, f"{what} has shape {tuple(shape)}, expected {tuple(spec.shape or ())}")
+    require(
+        all(isinstance(n, int) and n >= 0 for n in shape),
+        path,
+        f"{what} has an impossible shape {shape}",
+    )
+    require(
+        spec.ndim is None or len(shape) == spec.ndim,
+        path,
+        f"{what} has {len(shape)} dimensions {shape}, expected {spec.ndim}",
+    )
+    require(
+        spec.shape is None or tuple(shape) == tuple(spec.shape),
+        path,
+        f"{what} has shape {tuple(shape)}, expected {tuple(spec.shape or ())}",
+    )
     items = math.prod(shape)
-    require(spec.max_items is None or items <= spec.max_items, path,
-            f"{what} of shape {tuple(shape)} holds {items} elements, more than the {spec.max_items} it can have" + (f": {spec.too_many}" if spec.too_many else ""))
+    require(
+        spec.max_items is None or items <= spec.max_items,
+        path,
+        f"{what} of shape {tuple(shape)} holds {items} elements, more than the {spec.max_items} "
+        "it can have" + (f": {spec.too_many}" if spec.too_many else ""),
+    )
     return items * dtype.itemsize
 
 
@@ -347,14 +431,22 @@ def _read_checked(fh: Any, path: Path, what: str, spec: Member) -> np.ndarray:  
     try:
         a = np.lib.format.read_array(fh, allow_pickle=False, max_header_size=NPY_MAX_HEADER)
     except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, RuntimeError) as exc:
-        raise FileRefused(path, f"damaged: {what} does not read ({type(exc).__name__}: {exc})") from None
+        raise FileRefused(
+            path, f"damaged: {what} does not read ({type(exc).__name__}: {exc})"
+        ) from None
     if spec.finite and a.dtype.kind == "f":
         require(bool(np.isfinite(a).all()), path, f"{what} holds NaN or infinite values")
     return a
 
 
-def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optional: Mapping[str, Member] | None = None,
-             other: Member | None = None, budget: int | None = None) -> dict[str, np.ndarray]:
+def read_npz(
+    path: str | Path,
+    kind: str,
+    members: Mapping[str, Member],
+    optional: Mapping[str, Member] | None = None,
+    other: Member | None = None,
+    budget: int | None = None,
+) -> dict[str, np.ndarray]:
     """The arrays of an ``.npz``, each checked against its :class:`Member` before its data is read.
 
     Parameters
@@ -390,19 +482,32 @@ def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optiona
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
-        what = "a single numpy array (.npy), not an archive of named arrays" if _is_npy(path) else f"not a zip archive ({exc})"
+        what = (
+            "a single numpy array (.npy), not an archive of named arrays"
+            if _is_npy(path)
+            else f"not a zip archive ({exc})"
+        )
         raise FileRefused(path, f"not a {kind}: {what}") from None
     out: dict[str, np.ndarray] = {}
     with zf:
         infos = [i for i in zf.infolist() if not i.is_dir()]
         for info in infos:
-            # numpy writes stored or deflated members, and zipfile bounds a deflated member's read by
+            # numpy writes stored or deflated members, and zipfile bounds a deflated member's read
+            # by
             # what is asked; a bzip2 member is decompressed a whole block at a time, unbounded
-            require(info.compress_type in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED), path,
-                    f"not a {kind}: member {info.filename!r} is compressed by method {info.compress_type}; only stored or deflated members are read")
+            require(
+                info.compress_type in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED),
+                path,
+                f"not a {kind}: member {info.filename!r} is compressed by method "
+                f"{info.compress_type}; only stored or deflated members are read",
+            )
         names: dict[str, zipfile.ZipInfo] = {}
         for info in infos:
-            require(info.filename.endswith(".npy"), path, f"not a {kind}: member {info.filename!r} is not a numpy array")
+            require(
+                info.filename.endswith(".npy"),
+                path,
+                f"not a {kind}: member {info.filename!r} is not a numpy array",
+            )
             key = info.filename[:-4]
             require(key not in names, path, f"not a {kind}: member {key!r} appears twice")
             names[key] = info
@@ -419,14 +524,34 @@ def read_npz(path: str | Path, kind: str, members: Mapping[str, Member], optiona
                 with zf.open(info) as fh:
                     shape, _, dtype = _npy_header(fh, key, path)
                     offset = fh.tell()
-            except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
-                raise FileRefused(path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})") from None
+            except (
+                zipfile.BadZipFile,
+                zlib.error,
+                OSError,
+                EOFError,
+                RuntimeError,
+                NotImplementedError,
+            ) as exc:
+                raise FileRefused(
+                    path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})"
+                ) from None
             size = _admit(path, f"member {key!r}", specs[key], shape, dtype)
             declared += size
-            require(declared <= budget, path, f"its arrays declare {bytes_text(declared)} or more, above the {bytes_text(budget)} the tool may take for one file now")
+            require(
+                declared <= budget,
+                path,
+                f"its arrays declare {bytes_text(declared)} or more, above the "
+                f"{bytes_text(budget)} the tool may take for one file now",
+            )
             # a member is never decompressed past the size in its zip entry: that size must be
-            # the header plus the data the header declares, so a bomb cannot hide behind a small header
-            require(info.file_size == offset + size, path, f"damaged: member {key!r} stores {info.file_size - offset} bytes of data where its header declares {size}")
+            # the header plus the data the header declares, so a bomb cannot hide behind a small
+            # header
+            require(
+                info.file_size == offset + size,
+                path,
+                f"damaged: member {key!r} stores {info.file_size - offset} bytes of data where "
+                f"its header declares {size}",
+            )
         for key, info in names.items():
             with zf.open(info) as fh:
                 out[key] = _read_checked(fh, path, f"member {key!r}", specs[key])
@@ -448,8 +573,18 @@ def read_npy(path: str | Path, kind: str, spec: Member, budget: int | None = Non
     with open(path, "rb") as fh:
         shape, _, dtype = _npy_header(fh, "array", path)
         size = _admit(path, f"the {kind}", spec, shape, dtype)
-        require(size <= budget, path, f"the {kind} declares {bytes_text(size)}, above the {bytes_text(budget)} the tool may take for one file now")
-        require(st.st_size == fh.tell() + size, path, f"damaged: it stores {st.st_size - fh.tell()} bytes of data where its header declares {size}")
+        require(
+            size <= budget,
+            path,
+            f"the {kind} declares {bytes_text(size)}, above the {bytes_text(budget)} the tool may "
+            "take for one file now",
+        )
+        require(
+            st.st_size == fh.tell() + size,
+            path,
+            f"damaged: it stores {st.st_size - fh.tell()} bytes of data where its header declares "
+            f"{size}",
+        )
         fh.seek(0)
         return _read_checked(fh, path, f"the {kind}", spec)
 
@@ -469,7 +604,11 @@ def _is_npy(path: Path) -> bool:
 
 def scalar(a: np.ndarray, path: str | Path, name: str) -> float:
     """A finite float from a 0-d (or one-element) numeric member."""
-    require(a.dtype.kind in "biuf" and a.size == 1 and a.ndim <= 1, path, f"member {name!r} must be one number, got {a.dtype} of shape {a.shape}")
+    require(
+        a.dtype.kind in "biuf" and a.size == 1 and a.ndim <= 1,
+        path,
+        f"member {name!r} must be one number, got {a.dtype} of shape {a.shape}",
+    )
     v = float(a.reshape(()))
     require(math.isfinite(v), path, f"member {name!r} is not finite ({v})")
     return v
@@ -477,7 +616,11 @@ def scalar(a: np.ndarray, path: str | Path, name: str) -> float:
 
 def text(a: np.ndarray, path: str | Path, name: str) -> str:
     """The string of a 0-d text member."""
-    require(a.dtype.kind == "U" and a.ndim == 0, path, f"member {name!r} must be one string, got {a.dtype} of shape {a.shape}")
+    require(
+        a.dtype.kind == "U" and a.ndim == 0,
+        path,
+        f"member {name!r} must be one string, got {a.dtype} of shape {a.shape}",
+    )
     return str(a)
 
 
@@ -491,11 +634,17 @@ def mask(a: np.ndarray, path: str | Path, name: str) -> np.ndarray:
     """
     if a.dtype.kind == "b":
         return np.array(a, dtype=bool)
-    require(a.dtype.kind in "iuf", path, f"member {name!r} must be boolean (or 0 / 1), got {a.dtype}")
+    require(
+        a.dtype.kind in "iuf", path, f"member {name!r} must be boolean (or 0 / 1), got {a.dtype}"
+    )
     bad = ~((a == 0) | (a == 1))
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise FileRefused(path, f"member {name!r} must be boolean (or 0 / 1); it holds {a[where].item()!r} at {where} ({int(bad.sum())} such values)")
+        raise FileRefused(
+            path,
+            f"member {name!r} must be boolean (or 0 / 1); it holds {a[where].item()!r} at {where} "
+            f"({int(bad.sum())} such values)",
+        )
     return a.astype(bool)
 
 
@@ -505,7 +654,12 @@ def quiet() -> Iterator[None]:
     """Silence what a reader library prints or warns (meshio): warnings, stdout, stderr, numpy's
     floating-point warnings, and its ``sys.exit`` on a file it cannot parse (made an error)."""
     sink = _io.StringIO()
-    with warnings.catch_warnings(), np.errstate(all="ignore"), contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+    with (
+        warnings.catch_warnings(),
+        np.errstate(all="ignore"),
+        contextlib.redirect_stdout(sink),
+        contextlib.redirect_stderr(sink),
+    ):
         warnings.simplefilter("ignore")
         try:
             yield
@@ -513,7 +667,18 @@ def quiet() -> Iterator[None]:
             raise RuntimeError(f"the reader gave up ({sink.getvalue().strip() or exc})") from None
 
 
-_VTU_TYPES = {"Float32": 4, "Float64": 8, "Int8": 1, "Int16": 2, "Int32": 4, "Int64": 8, "UInt8": 1, "UInt16": 2, "UInt32": 4, "UInt64": 8}
+_VTU_TYPES = {
+    "Float32": 4,
+    "Float64": 8,
+    "Int8": 1,
+    "Int16": 2,
+    "Int32": 4,
+    "Int64": 8,
+    "UInt8": 1,
+    "UInt16": 2,
+    "UInt32": 4,
+    "UInt64": 8,
+}
 
 
 def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -> int:
@@ -539,7 +704,11 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
     if start >= 0:
         open_end = raw.find(b">", start)
         stop = raw.find(b"</AppendedData>", open_end)
-        require(open_end > 0 and stop > 0, path, "not a VTU file: its AppendedData section is not closed")
+        require(
+            open_end > 0 and stop > 0,
+            path,
+            "not a VTU file: its AppendedData section is not closed",
+        )
         head_xml, appended, tail = raw[: open_end + 1], raw[open_end + 1 : stop], raw[stop:]
         xml_text = head_xml + tail
         encoding = re.search(rb'encoding="([^"]*)"', raw[start:open_end])
@@ -554,11 +723,17 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
         root = ET.fromstring(xml_text)
     except ET.ParseError as exc:
         raise FileRefused(path, f"not a VTU file: not well-formed XML ({exc})") from None
-    require(root.tag == "VTKFile", path, f"not a VTU file: its root element is <{root.tag}>, not <VTKFile>")
+    require(
+        root.tag == "VTKFile",
+        path,
+        f"not a VTU file: its root element is <{root.tag}>, not <VTKFile>",
+    )
     if root.get("compressor") is None:
         return 0
     header_type = root.get("header_type", "UInt32")
-    require(header_type in ("UInt32", "UInt64"), path, f"not a VTU file: header_type {header_type!r}")
+    require(
+        header_type in ("UInt32", "UInt64"), path, f"not a VTU file: header_type {header_type!r}"
+    )
     item = _VTU_TYPES[header_type]
     order = "<" if root.get("byte_order", "LittleEndian") == "LittleEndian" else ">"
     dt = np.dtype(f"{order}u{item}")
@@ -573,15 +748,25 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
             try:
                 offset = int(da.get("offset", "0"))
             except ValueError:
-                raise FileRefused(path, f"not a VTU file: a DataArray offset {da.get('offset')!r}") from None
-            require(appended is not None and 0 <= offset <= len(appended), path, "not a VTU file: a DataArray points past its appended data")
+                raise FileRefused(
+                    path, f"not a VTU file: a DataArray offset {da.get('offset')!r}"
+                ) from None
+            require(
+                appended is not None and 0 <= offset <= len(appended),
+                path,
+                "not a VTU file: a DataArray points past its appended data",
+            )
             stream, raw_stream = appended[offset:], raw_appended
         else:
             raise FileRefused(path, f"not a VTU file: a DataArray of format {fmt!r}")
 
-        def decoded(start: int, n: int, stream: bytes = stream, raw_stream: bool = raw_stream) -> bytes:
-            """``n`` bytes of the stream from byte ``start`` of its header (base64: the header and the
-            blocks are encoded apart, as VTK and meshio write them; ``start`` is 0 or the header's end)."""
+        def decoded(
+            start: int, n: int, stream: bytes = stream, raw_stream: bool = raw_stream
+        ) -> bytes:
+            """``n`` bytes of the stream from byte ``start`` of its header (base64: the header and
+            the
+            blocks are encoded apart, as VTK and meshio write them; ``start`` is 0 or the header's
+            end)."""
             if raw_stream:
                 return stream[start : start + n]
             begin = 0 if start == 0 else 4 * math.ceil(start / 3)  # the header's base64 length
@@ -589,27 +774,48 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
 
         name = da.get("Name", "?")
         head = decoded(0, 3 * item)
-        require(len(head) == 3 * item, path, f"damaged: the compressed array {name!r} has no block header")
+        require(
+            len(head) == 3 * item,
+            path,
+            f"damaged: the compressed array {name!r} has no block header",
+        )
         n_blocks, block, last = (int(v) for v in np.frombuffer(head, dt, count=3))
         total += block * n_blocks if last == 0 else block * max(n_blocks - 1, 0) + last
         if bound is None:
             continue
-        require(total <= bound, path, f"its compressed arrays expand to {bytes_text(total)} or more, more than it can hold ({bytes_text(bound)})")
-        require(n_blocks <= len(raw), path, f"damaged: the compressed array {name!r} declares {n_blocks} blocks")
+        require(
+            total <= bound,
+            path,
+            f"its compressed arrays expand to {bytes_text(total)} or more, more than it can hold "
+            f"({bytes_text(bound)})",
+        )
+        require(
+            n_blocks <= len(raw),
+            path,
+            f"damaged: the compressed array {name!r} declares {n_blocks} blocks",
+        )
         n_head = (3 + n_blocks) * item
         header = decoded(0, n_head)
         sizes = np.frombuffer(header, dt)[3:] if len(header) == n_head else np.zeros(0, dt)
         data = decoded(n_head, int(sizes.sum())) if len(sizes) == n_blocks else b""
-        require(len(sizes) == n_blocks and len(data) >= int(sizes.sum()), path, f"damaged: the compressed array {name!r} is shorter than its header says")
+        require(
+            len(sizes) == n_blocks and len(data) >= int(sizes.sum()),
+            path,
+            f"damaged: the compressed array {name!r} is shorter than its header says",
+        )
         at = 0
         for k, size in enumerate(int(x) for x in sizes):
             expect = block if (k < n_blocks - 1 or last == 0) else last
-            _bounded_decompress(data[at : at + size], expect, root.get("compressor", ""), path, name)
+            _bounded_decompress(
+                data[at : at + size], expect, root.get("compressor", ""), path, name
+            )
             at += size
     return total
 
 
-def _bounded_decompress(comp: bytes, expect: int, compressor: str, path: str | Path, name: str) -> None:
+def _bounded_decompress(
+    comp: bytes, expect: int, compressor: str, path: str | Path, name: str
+) -> None:
     """Decompress one VTU block to at most ``expect`` bytes; refuse it if it holds more."""
     import lzma
 
@@ -619,13 +825,24 @@ def _bounded_decompress(comp: bytes, expect: int, compressor: str, path: str | P
             out = d.decompress(comp, max_length=expect)
             more = not d.eof
         else:
-            require(compressor == "vtkZLibDataCompressor", path, f"not a VTU file the tool reads: compressor {compressor!r}")
+            require(
+                compressor == "vtkZLibDataCompressor",
+                path,
+                f"not a VTU file the tool reads: compressor {compressor!r}",
+            )
             z = zlib.decompressobj()
             out = z.decompress(comp, expect)
             more = bool(z.unconsumed_tail) or not z.eof
     except (zlib.error, lzma.LZMAError, ValueError) as exc:
-        raise FileRefused(path, f"damaged: a block of the array {name!r} does not decompress ({exc})") from None
-    require(not more and len(out) == expect, path, f"damaged: a block of the array {name!r} does not expand to the {expect} bytes its header declares")
+        raise FileRefused(
+            path, f"damaged: a block of the array {name!r} does not decompress ({exc})"
+        ) from None
+    require(
+        not more and len(out) == expect,
+        path,
+        f"damaged: a block of the array {name!r} does not expand to the {expect} bytes its header "
+        "declares",
+    )
 
 
 def _b64(chunk: bytes) -> bytes:
@@ -635,7 +852,9 @@ def _b64(chunk: bytes) -> bytes:
         return b""
 
 
-def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int | None = None) -> Any:  # noqa: ANN401
+def read_meshio(
+    path: str | Path, file_format: str, kind: str, max_expanded: int | None = None
+) -> Any:  # noqa: ANN401
     """A meshio mesh of a regular file, read quietly (:func:`quiet`), its points finite and its
     cells' node indices inside its points.
 
@@ -662,12 +881,20 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     # a file holds its arrays once, base64 (4/3) at most, and some XML: what the arrays may
     # expand to bounds the file too (a sparse 4 GiB file is refused unread); an STL of 2e7
     # triangles is 1 GB
-    limit = MAX_STL_BYTES if file_format == "stl" else (MAX_BINARY_BYTES if max_expanded is None else 2 * max_expanded + 2**20)
+    limit = (
+        MAX_STL_BYTES
+        if file_format == "stl"
+        else (MAX_BINARY_BYTES if max_expanded is None else 2 * max_expanded + 2**20)
+    )
     if file_format != "vtu":
         regular_file(path, kind, limit)
     else:
         raw = read_bytes(path, kind, limit)
-        require(b"<VTKFile" in raw[:4096], path, f"not a VTU file (no <VTKFile> element at its start), so not a {kind}")
+        require(
+            b"<VTKFile" in raw[:4096],
+            path,
+            f"not a VTU file (no <VTKFile> element at its start), so not a {kind}",
+        )
         bound = memory_budget() if max_expanded is None else max_expanded
         vtu_declared_bytes(raw, path, bound)
     try:
@@ -676,19 +903,66 @@ def read_meshio(path: str | Path, file_format: str, kind: str, max_expanded: int
     except MemoryError:
         raise FileRefused(path, f"not a readable {kind}: reading it ran out of memory") from None
     except Exception as exc:  # noqa: BLE001  (meshio raises ReadError, KeyError, ValueError, IndexError, AssertionError... on a bad file)
-        raise FileRefused(path, f"not a readable {kind} ({type(exc).__name__}: {' '.join(str(exc).split()) or 'no detail'})") from None
+        raise FileRefused(
+            path,
+            f"not a readable {kind} ({type(exc).__name__}: "
+            f"{' '.join(str(exc).split()) or 'no detail'})",
+        ) from None
     points = np.asarray(mesh.points)
-    require(points.ndim == 2 and points.shape[1] in (2, 3) and points.dtype.kind in "iuf", path, f"not a readable {kind}: points of shape {points.shape}")
+    require(
+        points.ndim == 2 and points.shape[1] in (2, 3) and points.dtype.kind in "iuf",
+        path,
+        f"not a readable {kind}: points of shape {points.shape}",
+    )
     with np.errstate(all="ignore"):
-        require(bool(np.isfinite(points).all()), path, f"the {kind} has non-finite coordinates (NaN or infinite)")
-        require(not points.size or float(np.abs(points).max()) < MAX_MAGNITUDE, path, f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model")
+        require(
+            bool(np.isfinite(points).all()),
+            path,
+            f"the {kind} has non-finite coordinates (NaN or infinite)",
+        )
+        require(
+            not points.size or float(np.abs(points).max()) < MAX_MAGNITUDE,
+            path,
+            f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model",
+        )
     for block in mesh.cells:
         c = np.asarray(block.data)
         if c.size:
-            require(c.dtype.kind in "iu" and int(c.min()) >= 0 and int(c.max()) < len(points), path,
-                    f"damaged: its {block.type} cells refer to nodes outside its {len(points)} points")
+            require(
+                c.dtype.kind in "iu" and int(c.min()) >= 0 and int(c.max()) < len(points),
+                path,
+                f"damaged: its {block.type} cells refer to nodes outside its {len(points)} points",
+            )
     return mesh
 
 
-__all__ = ["FileRefused", "MAX_BINARY_BYTES", "available_memory", "bytes_text", "is_int", "is_number", "MAX_DEPTH", "MAX_TEXT_BYTES", "Member", "depth", "json_object", "loads_json", "loads_toml", "mask", "memory_budget",
-           "quiet", "read_bytes", "read_json", "read_meshio", "read_npy", "read_npz", "read_text", "read_toml", "regular_file", "require", "scalar", "text", "vtu_declared_bytes"]
+__all__ = [
+    "FileRefused",
+    "MAX_BINARY_BYTES",
+    "available_memory",
+    "bytes_text",
+    "is_int",
+    "is_number",
+    "MAX_DEPTH",
+    "MAX_TEXT_BYTES",
+    "Member",
+    "depth",
+    "json_object",
+    "loads_json",
+    "loads_toml",
+    "mask",
+    "memory_budget",
+    "quiet",
+    "read_bytes",
+    "read_json",
+    "read_meshio",
+    "read_npy",
+    "read_npz",
+    "read_text",
+    "read_toml",
+    "regular_file",
+    "require",
+    "scalar",
+    "text",
+    "vtu_declared_bytes",
+]
