@@ -48,7 +48,9 @@ def filter_sensitivity(alpha: np.ndarray, r_b: float) -> np.ndarray:
     """
     w = cone_kernel(r_b)
     num = scipy.ndimage.correlate(alpha, w, mode="constant", cval=0.0)
-    den = scipy.ndimage.correlate(np.ones_like(alpha), w, mode="constant", cval=0.0)  # kernel sum inside the domain
+    den = scipy.ndimage.correlate(
+        np.ones_like(alpha), w, mode="constant", cval=0.0
+    )  # kernel sum inside the domain
     return num / den
 
 
@@ -63,7 +65,8 @@ def symmetrize(values: np.ndarray, axes: tuple[str, ...]) -> np.ndarray:
 
 def sensitivity(energy: np.ndarray, filter_radius: float, axes: tuple[str, ...]) -> np.ndarray:
     """The IESO sensitivity of each voxel: its element energy [J] filtered with radius ``r_b``
-    (:func:`filter_sensitivity`) and averaged over the mirror orbits (:func:`symmetrize`), (nx, ny, nz)."""
+    (:func:`filter_sensitivity`) and averaged over the mirror orbits (:func:`symmetrize`), (nx, ny,
+    nz)."""
     return symmetrize(filter_sensitivity(energy, filter_radius), axes)
 
 
@@ -76,7 +79,9 @@ def orbit_labels(shape: tuple[int, int, int], axes: tuple[str, ...]) -> np.ndarr
     return out
 
 
-def orbits_in_order(values: np.ndarray, mask: np.ndarray, orbits: np.ndarray, descending: bool) -> tuple[np.ndarray, np.ndarray]:
+def orbits_in_order(
+    values: np.ndarray, mask: np.ndarray, orbits: np.ndarray, descending: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Orbits wholly inside ``mask``, sorted by value (then orbit name), and their sizes.
 
     Returns
@@ -97,7 +102,8 @@ def orbits_in_order(values: np.ndarray, mask: np.ndarray, orbits: np.ndarray, de
 
 
 def _select(names: np.ndarray, sizes: np.ndarray, count: int) -> tuple[np.ndarray, int]:
-    """Take orbits in order while they fit in ``count`` voxels (skipping one that would overshoot)."""
+    """Take orbits in order while they fit in ``count`` voxels (skipping one that would
+    overshoot)."""
     taken = []
     total = 0
     for name, size in zip(names, sizes):
@@ -120,7 +126,14 @@ def removal_count(n_current: int, n_target: int, rate: float, mode: str, n_desig
     return max(0, min(math.ceil(rate * base), n_current - n_target))
 
 
-def remove_lowest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+def remove_lowest(
+    values: np.ndarray,
+    solid: np.ndarray,
+    kind: np.ndarray,
+    count: int,
+    orbits: np.ndarray,
+    keep: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
     """Remove up to ``count`` solid design voxels of lowest ``values``, whole orbits at a time.
 
     ``keep`` (bool, (nx, ny, nz)): voxels that may not be removed this time (the ones the
@@ -144,7 +157,9 @@ def remove_lowest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count
 def smallest_removable_orbit(solid: np.ndarray, kind: np.ndarray, orbits: np.ndarray) -> int:
     """Size of the smallest orbit of solid design voxels (0 if none): the design is at the
     target once fewer than this many voxels are left above it."""
-    _, sizes = orbits_in_order(np.zeros(solid.shape), solid & (kind == DESIGN), orbits, descending=False)
+    _, sizes = orbits_in_order(
+        np.zeros(solid.shape), solid & (kind == DESIGN), orbits, descending=False
+    )
     return int(sizes.min()) if len(sizes) else 0
 
 
@@ -155,7 +170,14 @@ def ca_candidates(solid: np.ndarray, kind: np.ndarray) -> np.ndarray:
     return grown & ~solid & (kind == DESIGN)
 
 
-def add_highest(values: np.ndarray, solid: np.ndarray, kind: np.ndarray, count: int, orbits: np.ndarray, exclude: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+def add_highest(
+    values: np.ndarray,
+    solid: np.ndarray,
+    kind: np.ndarray,
+    count: int,
+    orbits: np.ndarray,
+    exclude: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
     """Add up to ``count`` CA candidates of highest ``values``, whole orbits at a time
     (``exclude``: voxels that may not be added this time)."""
     cand = ca_candidates(solid, kind) if exclude is None else ca_candidates(solid, kind) & ~exclude
@@ -180,14 +202,18 @@ def loaded_voxels(loads: np.ndarray) -> np.ndarray:
 
 # -- the corridor start (the stability rule's second start) ---------------------------------------
 def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance of each of ``points`` (N, 3) to the segment from ``a`` to ``b`` (3,), the same units."""
+    """Distance of each of ``points`` (N, 3) to the segment from ``a`` to ``b`` (3,), the same
+    units."""
     ab = b - a
     t = np.clip((points - a) @ ab / max(float(ab @ ab), 1e-300), 0.0, 1.0)
     return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
 
 
-def corridor_start(kind: np.ndarray, loads: np.ndarray, fixed: np.ndarray, n_target: int, orbits: np.ndarray) -> np.ndarray:
-    """The design of ``n_target`` design voxels nearest the straight corridors from the load to the supports.
+def corridor_start(
+    kind: np.ndarray, loads: np.ndarray, fixed: np.ndarray, n_target: int, orbits: np.ndarray
+) -> np.ndarray:
+    """The design of ``n_target`` design voxels nearest the straight corridors from the load to the
+    supports.
 
     The corridors are the segments from the centre of the loaded voxels to the nearest voxel
     of each *anchor*: each fixed-solid part that touches a supported node (the clamps of the
@@ -231,6 +257,8 @@ def corridor_start(kind: np.ndarray, loads: np.ndarray, fixed: np.ndarray, n_tar
         pts = centres[part.ravel()]
         near = pts[np.argmin(np.linalg.norm(pts - load_centre, axis=1))]
         dist = np.minimum(dist, _segment_distance(centres, load_centre, near))
-    names, sizes = orbits_in_order(dist.reshape(kind.shape), kind == DESIGN, orbits, descending=False)
+    names, sizes = orbits_in_order(
+        dist.reshape(kind.shape), kind == DESIGN, orbits, descending=False
+    )
     take, _ = _select(names, sizes, n_target)
     return fixed_solid | np.isin(orbits, take)
