@@ -77,9 +77,8 @@ def case_model(name: str, work: Path) -> VoxelModel:
             '[model]\nproblem = "clamped_beam"\nscale = 0.25\n', "<quarter beam>"
         ).build_model()
     if name in ("block-half", "block-half-mid"):
-        cfg = ieso_config(
-            "corner_block", 0.5, 0.3, RATE, 0, "fem-linear", extra=""
-        )  # the paper's settings (the arbiter table's mid-run design)
+        # the paper's settings (the arbiter table's mid-run design)
+        cfg = ieso_config("corner_block", 0.5, 0.3, RATE, 0, "fem-linear", extra="")
         m = cfg.build_model()
         if name == "block-half":
             return m
@@ -168,9 +167,8 @@ def run_case(
         + f"; {time.perf_counter() - t:.0f} s)",
         flush=True,
     )
-    fem = LinearFEMBackend(cg_rtol=1e-10).solve(
-        m
-    )  # h = l0 on the model's own nodal loads (the arbiter's k = 1 takes their tributary pressures)
+    # h = l0 on the model's own nodal loads (the arbiter's k = 1 takes their tributary pressures)
+    fem = LinearFEMBackend(cg_rtol=1e-10).solve(m)
     cands = {"fem-linear": (fem.compliance, fem.element_energy)}
     Ke = element_stiffness(m.material.E, m.material.nu, m.l0)
     for e in earts:

@@ -94,10 +94,11 @@ def main() -> None:
         for _ in range(args.repeat):  # interleaved, so that a drift of the host's load hits both
             alone += _run(kind, 1)
             paired += _run(kind, 2)
+        # the lone run's best; the pairs' median
         a, b = (
             min(alone),
             sorted(paired)[len(paired) // 2],
-        )  # the lone run's best; the pairs' median
+        )
         speed = a / b
         out["kernels"][kind] = {
             "alone_s": alone,

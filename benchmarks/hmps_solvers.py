@@ -44,9 +44,8 @@ from hmps import HMPSBackend
 def run(
     case: str, model, alpha: float, solver: str, tol: float, threads: int, precondition: str = "gmg"
 ) -> dict:  # noqa: ANN001
-    b = HMPSBackend(
-        relaxation=solver, tol=tol, threads=threads, precondition=precondition
-    )  # a fresh backend: nothing cached
+    # a fresh backend: nothing cached
+    b = HMPSBackend(relaxation=solver, tol=tol, threads=threads, precondition=precondition)
     t = time.perf_counter()
     r = b.solve(model, load_factor=alpha)
     s = time.perf_counter() - t
@@ -231,9 +230,8 @@ def main() -> int:
         best: dict[tuple[str, str], dict] = {}
         for _ in range(max(1, args.repeat)):
             for solver, pc in solvers:
-                kind = (
-                    pc if pc != "auto-k0" else ("lu" if min(model.shape) <= 4 else "amg")
-                )  # Preconditioner's own rule
+                # Preconditioner's own rule
+                kind = pc if pc != "auto-k0" else ("lu" if min(model.shape) <= 4 else "amg")
                 rec = run(case, model, alpha, solver, 1e-4, args.threads, kind)
                 if (solver, pc) not in best or rec["seconds"] < best[(solver, pc)]["seconds"]:
                     best[(solver, pc)] = rec

@@ -31,9 +31,8 @@ def bench(case: str, threads: int, viscosity: bool, repeats: int) -> dict:
     lat = backend.lattice(model)
     arr = backend.state(lat, 1.0)
     rng = np.random.default_rng(0)
-    arr.set_particle_u(
-        lat, rng.standard_normal((lat.n_particles, 3)) * 1e-6 * model.l0
-    )  # a strained state
+    # a strained state
+    arr.set_particle_u(lat, rng.standard_normal((lat.n_particles, 3)) * 1e-6 * model.l0)
     visc = 0.02 * 2 * 3 / (lat.lam_mps * lat.n0) if viscosity else 0.0
     dt = backend.time_step(model)
 

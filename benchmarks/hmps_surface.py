@@ -152,9 +152,8 @@ class LinearHMPS:
             (np.r_[np.ones(3 * nb), -np.ones(3 * nb)], (np.r_[rows, rows], np.r_[bj, bi])),
             shape=(3 * nb, 3 * N),
         )
-        self.gather = scipy.sparse.csr_matrix(
-            (np.ones(nb), (self.i, np.arange(nb))), shape=(N, nb)
-        )  # per-bond sums onto particles
+        # per-bond sums onto particles
+        self.gather = scipy.sparse.csr_matrix((np.ones(nb), (self.i, np.arange(nb))), shape=(N, nb))
         self.g = g
         self.g1 = gradient_weights(lat, "lsq1")[0]
         mat = lat.model.material

@@ -72,6 +72,7 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
     small = side / "small.npz"
     shutil.copyfile(base_dir / "block-pad" / f"small-pad{st['pad'].width}" / "best.npz", small)
     # the base: the study's configuration of its first pre-cut run, without the load and the start
+    # only its config is used
     first = job_of(
         st["scale"],
         st["pad"].width,
@@ -82,7 +83,7 @@ def write_sweep(path: Path, scale: str, study: Path) -> list[dict]:
         st["small"],
         st["rate"],
         st["budget_s"],
-    )  # only its config is used
+    )
     text = dumps(first.config)
     lines = [
         ln
@@ -175,9 +176,8 @@ def _reload(folder: Path):  # noqa: ANN202
     initial, _ = start_solid(cfg)
     if not same_run(cfg, folder, initial):
         return None
-    run = run_in_folder(
-        cfg, folder, initial, ["initial_shapes_sweep"], resume=True
-    )  # finished: reloaded, its certificate read back
+    # finished: reloaded, its certificate read back
+    run = run_in_folder(cfg, folder, initial, ["initial_shapes_sweep"], resume=True)
     return run if run.finished else None
 
 

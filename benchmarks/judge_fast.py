@@ -104,12 +104,10 @@ def split(run: Path, fills: list[float]) -> int:
         pv = stability.judge_path(backend_from_config(cfg), parent_m, alpha, margin=margin)
         out = {}
         for how in ("full", "fast"):
-            bb = backend_from_config(
-                cfg
-            )  # a fresh backend each: no set-up cached from another judgement
-            bb.solve(
-                parent_m, load_factor=alpha, initial=pv.response
-            )  # the run's backend has solved the parent
+            # a fresh backend each: no set-up cached from another judgement
+            bb = backend_from_config(cfg)
+            # the run's backend has solved the parent
+            bb.solve(parent_m, load_factor=alpha, initial=pv.response)
             out[how] = stability.judge_path(
                 bb,
                 m,

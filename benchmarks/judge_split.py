@@ -107,9 +107,8 @@ def judge_one(args: argparse.Namespace, model, solid: np.ndarray) -> dict:  # no
     """One timed judgement of ``solid`` (refined to ``model``'s grid if coarser)."""
     if solid.shape != model.shape:
         solid = refine(solid, model.shape)
-        for axis in (
-            model.symmetry
-        ):  # a centre that falls on a coarse voxel boundary rounds one way: mirror it
+        # a centre that falls on a coarse voxel boundary rounds one way: mirror it
+        for axis in model.symmetry:
             solid = solid | np.flip(solid, axis="xyz".index(axis))
     solid = (solid | (model.kind == 1)) & (model.kind != 2)  # fixed solid kept, fixed void cleared
     m = model.with_solid(solid)

@@ -100,9 +100,8 @@ def main() -> int:
     hb = HMPSBackend(relaxation=args.relaxation)
     t = time.perf_counter()
     if args.base is None:
-        v = judge_path(
-            hb, m, 4500.0 * args.scale**1.1 * 1.5
-        )  # ~1.5x the failure (full 4 289x, quarter 960x): a short bracket
+        # ~1.5x the failure (full 4 289x, quarter 960x): a short bracket
+        v = judge_path(hb, m, 4500.0 * args.scale**1.1 * 1.5)
         base, kind = v.failure_factor, v.kind
     else:
         base, kind = args.base, "given"

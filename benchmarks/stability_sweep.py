@@ -261,9 +261,8 @@ def combine(first: list[Path], second: list[Path], budget: int) -> str:
             )
         else:
             n_design = json.loads((folder / "meta.json").read_text())["design_voxels"]
-            near = smallest_stable(
-                folder, budget, n_design
-            )  # from the history: older records lack it
+            # from the history: older records lack it
+            near = smallest_stable(folder, budget, n_design)
             first = _miss_cell(near)
             c = b.get(key)
             if c is None:
@@ -536,9 +535,8 @@ def from_sweep(out: Path, sweep_file: Path, budget: int | None = None) -> tuple[
                 "margin_fem": float(c["margin_fem"]),
                 "holds": bool(c["margin_hmps"] >= 1.0 and c["margin_fem"] >= 1.0),
             }
-        elif best is not None and state.get(
-            "finished"
-        ):  # the steps are done, the certificate not yet
+        # the steps are done, the certificate not yet
+        elif best is not None and state.get("finished"):
             rec["status"] = "certifying"
     lines = [
         "| scale | pad | small design fails at | ratio | load | first start, "
@@ -753,9 +751,10 @@ def main() -> int:
             start, tail = small.solid, ""
             if args.start == "corridor":
                 text, tail = text + 'second_start = "none"\n', "-corridor"
+                # the driver's
                 n_target = int(
                     np.ceil(load_text(text).optimizer.volume_ratio * small.design_count - 1e-9)
-                )  # the driver's
+                )
                 start = rules.corridor_start(
                     small.kind,
                     small.loads,
@@ -776,9 +775,8 @@ def main() -> int:
             run_s = sum(run.times.values())
             outcomes = []
             for b in budgets:
-                if (
-                    outcomes and outcomes[-1]["holds"]
-                ):  # the run stopped at the first budget that holds
+                # the run stopped at the first budget that holds
+                if outcomes and outcomes[-1]["holds"]:
                     outcomes.append(dict(outcomes[-1], budget=b, not_needed=True))
                 else:
                     outcomes.append(outcome(run, b, alpha, run.run))

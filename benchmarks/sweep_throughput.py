@@ -63,9 +63,8 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     a = p.parse_args()
     cores = os.cpu_count() or 1
-    os.environ["NUMBA_NUM_THREADS"] = str(
-        cores
-    )  # the serial baseline uses every core (set before numba loads)
+    # the serial baseline uses every core (set before numba loads)
+    os.environ["NUMBA_NUM_THREADS"] = str(cores)
     from optimize.sweep import load_sweep, local_client, run_sweep
 
     path = sweep_file(a.out, a.points, a.steps)

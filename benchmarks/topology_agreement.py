@@ -52,9 +52,8 @@ def _config(
     volume: float = VOLUME,
 ) -> Config:
     """The topology study's settings for ``problem`` at ``scale``."""
-    return ieso_config(
-        problem, scale, volume, RATE, STEPS, backend, solver_tables, extra=""
-    )  # the paper's settings, as its committed table
+    # the paper's settings, as its committed table
+    return ieso_config(problem, scale, volume, RATE, STEPS, backend, solver_tables, extra="")
 
 
 def sensitivity(problem: str, scale: float, design: str | None) -> None:

@@ -20,6 +20,7 @@ from optimize import api
 
 def mbb(nx: int = 40, ny: int = 12) -> Box:
     """The MBB half-beam, ``nx`` x ``ny`` voxels of 1 mm, one thick (a plane model)."""
+    # 1 N at the top of the symmetry plane
     return (
         Box(shape=(nx, ny, 1), l0=1e-3, name="MBB half-beam")
         .support(face="-x", fix="x")  # the symmetry plane
@@ -27,7 +28,7 @@ def mbb(nx: int = 40, ny: int = 12) -> Box:
         .support(face="-z", fix="z")
         .support(face="+z", fix="z")  # plane model
         .load(nodes=[[0, 0], [ny, ny], [0, 1]], force=(0.0, -1.0, 0.0))
-    )  # 1 N at the top of the symmetry plane
+    )
 
 
 def main(out: Path) -> int:

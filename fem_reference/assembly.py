@@ -273,11 +273,12 @@ def nested_dissection(model: VoxelModel, dofs: Dofs) -> np.ndarray:
             continue
         mid = lo[a] + (hi[a] - lo[a]) // 2
         left, sep, right = idx[c[:, a] < mid], idx[c[:, a] == mid], idx[c[:, a] > mid]
+        # popped: left, right, then the separator
         work += [
             ("sep", sep),
             ("box", right),
             ("box", left),
-        ]  # popped: left, right, then the separator
+        ]
     points = np.concatenate(out)
     dof = (3 * points[:, None] + np.arange(3)).ravel()
     keep = dofs.free_index[dof] >= 0

@@ -126,9 +126,8 @@ class LinearFEMBackend:
             if self.linear_solver == "auto"
             else self.linear_solver
         )
-        modes = (
-            rigid_body_modes(model, dofs) if method == "amg" else None
-        )  # (GMG computes them only if it falls back to AMG)
+        # (GMG computes them only if it falls back to AMG)
+        modes = rigid_body_modes(model, dofs) if method == "amg" else None
         order = (
             nested_dissection(model, dofs)
             if method == "direct" and min(model.shape) > THIN_VOXELS

@@ -131,9 +131,8 @@ class MultigridSolver:
         self.mg.bind(lambda v: K @ v)
         x, its, status = pcg(lambda v: K @ v, self.mg.solve, b, rtol, max_iter)
         rel = float(np.linalg.norm(b - K @ x) / max(np.linalg.norm(b), 1e-300))
-        if (
-            status == "converged" and not rel <= 10 * rtol
-        ):  # the recurrence drifted from the true residual
+        # the recurrence drifted from the true residual
+        if status == "converged" and not rel <= 10 * rtol:
             status = "max_iter"
         self.setup_s = self.mg.setup_s
         return x, {

@@ -305,6 +305,34 @@ def _moment_inverse(A: np.ndarray, screen: np.ndarray, node: np.ndarray) -> np.n
     return np.ascontiguousarray(np.linalg.inv(A).reshape(-1, 9).T)
 
 
+def _padded_stencil(
+    true_offsets: np.ndarray, r_e: float, weight_kind: str, group: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The stencil offsets (K, 3) int64 and their weights (K,), padded to a multiple of the
+    kernels' unrolled ``group`` with zero offsets of zero weight."""
+    n_true = len(true_offsets)
+    lengths = np.sqrt((true_offsets**2).sum(axis=1).astype(np.float64))
+    K = -(-n_true // group) * group
+    offsets = np.zeros((K, 3), dtype=np.int64)
+    offsets[:n_true] = true_offsets
+    wk = np.zeros(K)
+    wk[:n_true] = weight(lengths, r_e, weight_kind)
+    return offsets, wk
+
+
+def _volumes(model: VoxelModel, node: np.ndarray, volume: str) -> np.ndarray:
+    """Particle volumes [m^3] of the nodes ``node`` (N, 3): ``"nodal"``, the solid voxels at the
+    node / 8 x l0^3; ``"uniform"``, l0^3."""
+    l0 = model.l0
+    if volume == "nodal":
+        return (
+            model.solid_per_node[node[:, 0], node[:, 1], node[:, 2]].astype(np.float64)
+            / 8.0
+            * l0**3
+        )
+    return np.full(len(node), l0**3)
+
+
 def build_lattice(
     model: VoxelModel, r_e: float = 2.1, weight_kind: str = "mps", volume: str = "nodal"
 ) -> Lattice:
@@ -337,13 +365,8 @@ def build_lattice(
     l0 = model.l0
     true_offsets = stencil(r_e)
     n_true = len(true_offsets)
-    lengths = np.sqrt((true_offsets**2).sum(axis=1).astype(np.float64))
-    # pad to a multiple of the kernels' unrolled group with zero offsets of zero weight
-    K = -(-n_true // GROUP) * GROUP
-    offsets = np.zeros((K, 3), dtype=np.int64)
-    offsets[:n_true] = true_offsets
-    wk = np.zeros(K)
-    wk[:n_true] = weight(lengths, r_e, weight_kind)
+    offsets, wk = _padded_stencil(true_offsets, r_e, weight_kind, GROUP)
+    K = len(wk)
     R = int(math.floor(r_e + 1e-12))
     nshape = model.node_shape
     gshape = tuple(n + 2 * R for n in nshape)
@@ -369,43 +392,16 @@ def build_lattice(
     bf = bonded.astype(np.float64)
     M = np.ascontiguousarray((bf * wk) @ r0).T.copy()
 
-    if volume == "nodal":
-        vol = (
-            model.solid_per_node[node[:, 0], node[:, 1], node[:, 2]].astype(np.float64)
-            / 8.0
-            * l0**3
-        )
-    else:
-        vol = np.full(len(node), l0**3)
+    vol = _volumes(model, node, volume)
     n_i = bf @ wk
     S = float((wk * (r0**2).sum(axis=1)).sum())  # dummies have w = 0
     lam_mps = S / float(wk.sum())
     n_bonds = int(bonded.sum()) // 2
-    log.debug(
-        "lattice: %d particles, %d bonds, %d stencil offsets, padded grid %s",
-        len(node),
-        n_bonds,
-        K,
-        gshape,
-    )
+    what = (len(node), n_bonds, K, gshape)
+    log.debug("lattice: %d particles, %d bonds, %d stencil offsets, padded grid %s", *what)
     chunk_g = gidx[chunk_i]
-    for arr in (
-        offsets,
-        off,
-        r0,
-        wk,
-        node,
-        gidx,
-        chunk_i,
-        chunk_len,
-        chunk_g,
-        mask,
-        Ainv,
-        M,
-        vol,
-        n_i,
-        strides,
-    ):
+    frozen = (offsets, off, r0, wk, node, gidx, chunk_i, chunk_len, chunk_g, mask, Ainv, M)
+    for arr in frozen + (vol, n_i, strides):
         arr.setflags(write=False)
     return Lattice(
         model=model,

@@ -177,16 +177,7 @@ def newton_krylov(
     FloatingPointError
         If the force or the energy is not finite.
     """
-    n_force = 0
-
-    def evaluate(x: np.ndarray) -> tuple[np.ndarray, float]:
-        nonlocal n_force
-        n_force += 1
-        f, energy = force(x)
-        if not (math.isfinite(energy) and np.all(np.isfinite(f))):
-            raise FloatingPointError("the HMPS force or energy is not finite")
-        return f, energy
-
+    evaluate = _Counted(force)
     x = np.array(x0, dtype=np.float64)
     f, energy = evaluate(x)
     res = float(np.linalg.norm(f)) / fnorm
@@ -200,36 +191,25 @@ def newton_krylov(
     capped = False
     while res > tol and it < MAX_NEWTON:
         # a step costs its CG products and at least one force pass: stop before the budget is gone
-        if krylov + n_force + 1 >= budget:
+        if krylov + evaluate.n + 1 >= budget:
             capped = True
             break
         if it > 0:
             eta = _forcing_term(eta, res, res_prev, lin, tol)
-        d, k, neg, lin_res = _pcg(
-            hessian, precondition, f, eta, int(min(MAX_KRYLOV, budget - krylov - n_force - 1))
-        )
+        cap = int(min(MAX_KRYLOV, budget - krylov - evaluate.n - 1))
+        d, k, neg, lin_res, slope = _direction(hessian, precondition, f, eta, cap)
         krylov += k
         unstable = neg
         n_neg += int(neg)
-        slope = -float(f @ d)  # dPi/dt along d at t = 0
-        if not slope < 0.0:  # not a descent direction (round-off of the products): steepest descent
-            d = precondition(f)
-            slope = -float(f @ d)
-            lin_res = math.nan  # the CG's linear residual is not this step's
         t, f_new, e_new = _line_search(evaluate, x, d, energy, slope)
         x = x + t * d
         f, energy = f_new, e_new
         lin = lin_res / fnorm if (t == 1.0 and not neg and math.isfinite(lin_res)) else None
         res_prev, res = res, float(np.linalg.norm(f)) / fnorm
         it += 1
+        curv = ", negative curvature" if neg else ""
         log.debug(
-            "Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e",
-            it,
-            k,
-            eta,
-            ", negative curvature" if neg else "",
-            t,
-            res,
+            "Newton %d: CG %d (eta %.2g%s), step %.3g, residual %.3e", it, k, eta, curv, t, res
         )
         if callback is not None:
             callback(it, res, x)
@@ -238,7 +218,7 @@ def newton_krylov(
                 "Newton gives up after %d negative-curvature steps (residual %.3e)", n_neg, res
             )
             return NewtonResult(
-                x, res, False, it, krylov, n_force, n_neg, False, True, initial_residual=res0
+                x, res, False, it, krylov, evaluate.n, n_neg, False, True, initial_residual=res0
             )
     converged = res <= tol
     if unstable and converged:
@@ -246,17 +226,9 @@ def newton_krylov(
             "the Newton solve met negative curvature in its last step: the equilibrium is "
             "unstable (past a limit or bifurcation)"
         )
+    flags = {"capped": capped and not converged, "initial_residual": res0}
     return NewtonResult(
-        x,
-        res,
-        converged,
-        it,
-        krylov,
-        n_force,
-        n_neg,
-        unstable and converged,
-        capped=capped and not converged,
-        initial_residual=res0,
+        x, res, converged, it, krylov, evaluate.n, n_neg, unstable and converged, **flags
     )
 
 
@@ -285,6 +257,40 @@ def _forcing_term(eta: float, res: float, res_prev: float, lin: float | None, to
         if GAMMA * eta**2 > 0.1:
             eta_new = max(eta_new, GAMMA * eta**2)
     return min(ETA_MAX, max(eta_new, FLOOR * tol / res))
+
+
+class _Counted:
+    """``force`` that counts its calls (:attr:`n`) and refuses a non-finite result."""
+
+    def __init__(self, force: Callable[[np.ndarray], tuple[np.ndarray, float]]) -> None:
+        self.force, self.n = force, 0
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, float]:
+        self.n += 1
+        f, energy = self.force(x)
+        if not (math.isfinite(energy) and np.all(np.isfinite(f))):
+            raise FloatingPointError("the HMPS force or energy is not finite")
+        return f, energy
+
+
+def _direction(
+    hessian: Callable[[np.ndarray], np.ndarray],
+    precondition: Callable[[np.ndarray], np.ndarray],
+    f: np.ndarray,
+    eta: float,
+    max_iter: int,
+) -> tuple[np.ndarray, int, bool, float, float]:
+    """The Newton step's direction: CG on ``K_t d = f`` to ``eta`` (:func:`_pcg`), or the
+    preconditioned steepest descent where CG's is no descent direction (round-off of the
+    products); returns ``d``, the CG products, whether CG met negative curvature, its linear
+    residual (NaN for the descent) and the slope ``dPi/dt`` along ``d`` at ``t = 0``."""
+    d, k, neg, lin_res = _pcg(hessian, precondition, f, eta, max_iter)
+    slope = -float(f @ d)
+    if not slope < 0.0:
+        d = precondition(f)
+        slope = -float(f @ d)
+        lin_res = math.nan  # the CG's linear residual is not this step's
+    return d, k, neg, lin_res, slope
 
 
 def _line_search(
@@ -401,24 +407,7 @@ def solve_state(
     except FloatingPointError as exc:
         raise HMPSDivergence(f"HMPS Newton-Krylov diverged: {exc}") from None
     view.set_u(out.x)
-    info = {
-        "steps": out.force_evaluations,
-        "resets": 0,
-        "residual": out.residual,
-        "criterion": "residual" if out.converged else "max_iterations",
-        "converged": out.converged,
-        "dt": None,
-        "dt_max": None,
-        "newton_iterations": out.iterations,
-        "krylov_iterations": out.krylov,
-        "force_evaluations": out.force_evaluations,
-        "negative_curvature": out.negative_curvature,
-        "unstable": out.unstable,
-        "precondition": pc.kind,
-        "precondition_s": pc.setup_s,
-        "fallback": "",
-        "initial_residual": out.initial_residual,
-    }
+    info = _info(out, pc)
     if out.capped:  # the user's work cap: no FIRE after it
         info["criterion"] = "max_steps"
         log.warning(
@@ -429,23 +418,7 @@ def solve_state(
         )
         return info
     if out.converged:
-        if out.negative_curvature and not out.unstable:
-            # a user's analysis is warned; the stability judgement (fallback off) judges the path
-            # itself, and meeting negative curvature on its ramps is what it looks for
-            (log.warning if fallback else log.info)(
-                "HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down "
-                "the energy to this equilibrium: "
-                "it may lie on another branch than the one the start was on (a snap-through); "
-                "judge the load path to know",
-                out.negative_curvature,
-            )
-        if (
-            out.unstable and fallback
-        ):  # the stability judgement (fallback off) reads the flag itself
-            log.warning(
-                "HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature "
-                "in its last step: past a limit or bifurcation)"
-            )
+        _warn_converged(out, fallback)
         return info
     if out.gave_up and not fallback:
         info["criterion"] = "negative-curvature"
@@ -473,3 +446,46 @@ def solve_state(
         "unstable": False,
         "fallback": "fire",
     }
+
+
+def _info(
+    out: NewtonResult, pc: Preconditioner | AdaptedPreconditioner | VoxelMultigrid
+) -> dict[str, Any]:
+    """The response's ``info`` of a Newton-Krylov solve (before any FIRE fallback)."""
+    return {
+        "steps": out.force_evaluations,
+        "resets": 0,
+        "residual": out.residual,
+        "criterion": "residual" if out.converged else "max_iterations",
+        "converged": out.converged,
+        "dt": None,
+        "dt_max": None,
+        "newton_iterations": out.iterations,
+        "krylov_iterations": out.krylov,
+        "force_evaluations": out.force_evaluations,
+        "negative_curvature": out.negative_curvature,
+        "unstable": out.unstable,
+        "precondition": pc.kind,
+        "precondition_s": pc.setup_s,
+        "fallback": "",
+        "initial_residual": out.initial_residual,
+    }
+
+
+def _warn_converged(out: NewtonResult, fallback: bool) -> None:
+    """Say what a converged solve met on its way: negative curvature (a user's analysis is
+    warned; the stability judgement, ``fallback`` off, judges the path itself and reads the
+    flags), or an unstable end state."""
+    if out.negative_curvature and not out.unstable:
+        (log.warning if fallback else log.info)(
+            "HMPS Newton-Krylov met negative curvature on its way (%d steps) and went on down "
+            "the energy to this equilibrium: "
+            "it may lie on another branch than the one the start was on (a snap-through); "
+            "judge the load path to know",
+            out.negative_curvature,
+        )
+    if out.unstable and fallback:
+        log.warning(
+            "HMPS Newton-Krylov: the equilibrium at this load is unstable (negative curvature "
+            "in its last step: past a limit or bifurcation)"
+        )

@@ -73,9 +73,8 @@ def explicit(
     """
     cap = p.max_steps if max_steps is None else max(1, int(max_steps))
     dt_md = time_step(lat.model, p)
-    visc = (
-        p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)
-    )  # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
+    # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
+    visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)
     fnorm = float(np.linalg.norm(arr.fext))
     if relaxation == "fire":
         dt_max = (

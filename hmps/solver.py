@@ -460,9 +460,8 @@ class HMPSBackend:
             )
         with numba_threads(self.params.threads):
             lat = self.lattice(model)
-            arr = self.state(
-                lat, 0.0
-            )  # no external force in the kernels: R = f_int + lambda q below
+            # no external force in the kernels: R = f_int + lambda q below
+            arr = self.state(lat, 0.0)
             pc = self.preconditioner(model)
             view = free_view(lat, arr, pc, self.c_art(lat))
             q = view.gather(
@@ -477,9 +476,8 @@ class HMPSBackend:
 
             lowest = None
             if bifurcations:
-                scale = float(
-                    pc.K0.diagonal().mean()
-                )  # LOBPCG's tolerance is absolute: a pencil of order 1
+                # LOBPCG's tolerance is absolute: a pencil of order 1
+                scale = float(pc.K0.diagonal().mean())
                 # the reference pencil (K_t, K_ref), K_ref the Hessian at zero displacement, as the
                 # judgement's (optimize.tangent.EIG_PENCIL): in (K_t, K_0) the E_art particle
                 # modes form a cluster at ~0.08 that can hide a structural mode below it; the

@@ -134,9 +134,8 @@ class FreeView:
         self.red = np.zeros_like(st.red)
         self._full = np.zeros(3 * N)  # a vector on all particle components, zero off ``pidx``
         comp, part = np.divmod(pidx, N)
-        self._gpos = (
-            comp * G + self.gidx[part]
-        )  # where each chosen entry sits in the padded (3, G) grid
+        # where each chosen entry sits in the padded (3, G) grid
+        self._gpos = comp * G + self.gidx[part]
 
     def gather(self, a: np.ndarray) -> np.ndarray:
         """The chosen entries of a (3, N) particle array, (n,) (a copy)."""

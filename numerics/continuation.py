@@ -256,9 +256,8 @@ class Cylinder:
             return False
         roots = ((-qb + math.sqrt(disc)) / (2 * qa), (-qb - math.sqrt(disc)) / (2 * qa))
         cand = [du + a + d * b for d in roots]
-        k = int(
-            np.argmax([float(cv @ du) for cv in cand])
-        )  # the smaller angle with the old increment
+        # the smaller angle with the old increment
+        k = int(np.argmax([float(cv @ du) for cv in cand]))
         self.du = cand[k]
         self.dlam += roots[k]
         return True

@@ -57,9 +57,8 @@ def lowest_eigenpairs(
         ``B``-orthonormal, in the order of ``values``.
     """
     with warnings.catch_warnings():
-        warnings.simplefilter(
-            "ignore"
-        )  # lobpcg warns when it stops at maxiter; the result is still the best found
+        # lobpcg warns when it stops at maxiter; the result is still the best found
+        warnings.simplefilter("ignore")
         vals, vecs = sla.lobpcg(A, X, B=B, M=M, largest=False, tol=tol, maxiter=maxiter)
     order = np.argsort(vals)
     return np.asarray(vals)[order], np.asarray(vecs)[:, order]

@@ -92,9 +92,8 @@ class _Level:
     nshape: tuple[int, int, int]  # nodes
     factors: tuple[int, int, int]  # coarsening from the level above (1 or 2 per axis)
     mask: np.ndarray  # (n_nodes, 3) 1.0 on free active DOFs, 0.0 elsewhere
-    stencil: (
-        np.ndarray | None
-    )  # (n_nodes, 27, 3, 3) [N/m] as assembled; None on the fine level and once typed
+    # (n_nodes, 27, 3, 3) [N/m] as assembled; None on the fine level and once typed
+    stencil: np.ndarray | None
     dinv: np.ndarray  # inverse diagonal, (n_nodes, 3) (fine level: (n_free,))
     lmax: float = math.nan
     prolong: tuple = ()  # _transfer tables: this level's field onto the next finer level's grid
@@ -122,9 +121,8 @@ def _trilinear_weights(F: tuple[int, int, int]) -> np.ndarray:
     """
     f = np.array(list(np.ndindex(*F)), dtype=np.float64)  # (nloc, 3)
     xi = (f[:, None, :] + CORNERS[None, :, :]) / np.asarray(F, dtype=np.float64)  # (nloc, 8, 3)
-    w = np.where(
-        CORNERS[None, None, :, :] == 1, xi[:, :, None, :], 1.0 - xi[:, :, None, :]
-    )  # (nloc, 8, 8, 3)
+    # (nloc, 8, 8, 3)
+    w = np.where(CORNERS[None, None, :, :] == 1, xi[:, :, None, :], 1.0 - xi[:, :, None, :])
     return w.prod(axis=-1)
 
 
@@ -534,9 +532,8 @@ class VoxelMultigrid:
         """The largest eigenvalue of ``D^-1 A`` by ``steps`` Lanczos steps on the similar
         ``D^-1/2 A D^-1/2`` (the largest Ritz value: from below, and far closer than as many
         power iterations on designs with holes, whose spectrum's top is crowded)."""
-        rng = np.random.default_rng(
-            7
-        )  # fixed seed: the estimate (and so the solve) is reproducible
+        # fixed seed: the estimate (and so the solve) is reproducible
+        rng = np.random.default_rng(7)
         s = np.sqrt(dinv)
         q = rng.standard_normal(dinv.shape) * (1.0 if mask is None else mask)
         q /= np.linalg.norm(q)
@@ -700,12 +697,10 @@ def _stencil_matrix(S: np.ndarray, nshape: tuple[int, int, int]) -> scipy.sparse
         i = idx[src].ravel()
         j = idx[dst].ravel()
         blk = S[i, o]  # (m, 3, 3)
-        r = np.broadcast_to(
-            3 * i[:, None, None] + np.arange(3)[None, :, None], blk.shape
-        )  # row component p
-        c = np.broadcast_to(
-            3 * j[:, None, None] + np.arange(3)[None, None, :], blk.shape
-        )  # column component q
+        # row component p
+        r = np.broadcast_to(3 * i[:, None, None] + np.arange(3)[None, :, None], blk.shape)
+        # column component q
+        c = np.broadcast_to(3 * j[:, None, None] + np.arange(3)[None, None, :], blk.shape)
         keep = blk != 0.0
         rows.append(r[keep])
         cols.append(c[keep])

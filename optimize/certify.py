@@ -55,9 +55,8 @@ class Certificate:
     max_ratio: float
     hmps_judgement: str
     hmps_stable: bool
-    hmps_failure_factor: (
-        float | None
-    )  # the perfect model's (tangent eigenvalues), up to max_ratio x alpha
+    # the perfect model's (tangent eigenvalues), up to max_ratio x alpha
+    hmps_failure_factor: float | None
     hmps_snap_factor: float | None
     hmps_snap_bracket: list[float] | None
     imperfection: float

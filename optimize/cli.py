@@ -315,9 +315,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     model, _ = _start_model(cfg, args.design)
     if suffix == ".inp":
         alpha = args.load_factor if args.load_factor is not None else cfg.solver.load_factor
-        write_inp(
-            out, model, alpha, args.step, args.config or "the built-in demo"
-        )  # a bad load factor: InpError, one error line
+        # a bad load factor: InpError, one error line
+        write_inp(out, model, alpha, args.step, args.config or "the built-in demo")
         print(
             f"wrote {out}: {model.n_active_nodes} nodes, {model.solid_count} C3D8, {args.step} "
             f"step at load factor {_g(alpha)} (units m, N, Pa)"
@@ -552,27 +551,26 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     if args.steps is not None and args.steps < 0:
         raise ConfigError(f"--steps must be >= 0, got {args.steps}")
-    if (
-        args.from_design is not None
-    ):  # --from overrides [optimizer] initial (a path relative to the working folder)
+    # --from overrides [optimizer] initial (a path relative to the working folder)
+    if args.from_design is not None:
         optimizer = dataclasses.replace(
             optimizer, initial=_initial_value(args.from_design, cfg.model.problem)
         )
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
     _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
     model = cfg.build_model()
+    # read and checked before any analysis
     initial, line = start_solid(
         cfg, model, f"--from {args.from_design}" if args.from_design else ""
-    )  # read and checked before any analysis
+    )
     backend = backend_from_config(cfg)
     out = (
         Path(args.output)
         if args.output
         else Path("runs") / (Path(args.config).stem if args.config else "demo")
     )
-    runfolder.check_output(
-        out, args.force
-    )  # before the lock file: a folder that is refused is left exactly as it was
+    # before the lock file: a folder that is refused is left exactly as it was
+    runfolder.check_output(out, args.force)
     with runfolder.locked(out):
         runfolder.prepare(out, args.force)
         opt = CAIESO(cfg, backend, out, initial_solid=initial, start_line=line)
@@ -634,9 +632,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
         if out == target.with_suffix("") and out.exists() and not out.is_dir():
             raise ConfigError(f"{out} exists and is not a folder; use -o")
     cfg = _load_config(str(cfg_path) if cfg_path is not None else None)
-    _guard(
-        cfg, "fem-tl", args.ignore_size
-    )  # the certificate's largest piece: the FEM path on the design's box
+    # the certificate's largest piece: the FEM path on the design's box
+    _guard(cfg, "fem-tl", args.ignore_size)
     model = cfg.build_model()
     d = io.load_design(design_path, model)
     model = _with_design(model, d.solid, design_path)

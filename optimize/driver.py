@@ -178,9 +178,8 @@ def fixed_settings(config: Config) -> dict[str, str]:
         "judgement",
     ):
         opt.pop(k, None)
-    if (
-        config.problem.dumper is not None
-    ):  # its canonical text (a box: the STL path absolute, whatever folder the config sits in)
+    # its canonical text (a box: the STL path absolute, whatever folder the config sits in)
+    if config.problem.dumper is not None:
         model = "\n".join(config.problem.dumper(config.model.params))
     else:
         model = repr((config.model.problem, config.model.params))
@@ -264,11 +263,12 @@ class CAIESO:
         self.step = 0
         self.targets: list[dict[str, Any]] = []
         self.best: dict[str, Any] | None = None
+        # a judged run's analysis is its judgement
         self.times = {
             "analysis": 0.0,
             "update": 0.0,
             "output": 0.0,
-        }  # a judged run's analysis is its judgement
+        }
         self._start_search(m.solid.copy())
         self.second_from: int | None = (
             None  # the step at which the second start began (stability rule), None before
@@ -347,9 +347,8 @@ class CAIESO:
 
     def checkpoint(self) -> None:
         """Save everything needed to continue (atomically)."""
-        held = (
-            self.backend.held_state() if isinstance(self.backend, HeldState) else {}
-        )  # what the backend carries to the next design
+        # what the backend carries to the next design
+        held = self.backend.held_state() if isinstance(self.backend, HeldState) else {}
         rf.save_checkpoint(
             self.run / rf.CHECKPOINT,
             self._state(),
@@ -447,9 +446,8 @@ class CAIESO:
         io.atomic_write_text(self.run / "meta.json", json.dumps(info, indent=1))
         if self.start_line:  # method 2: the start beside the result (report.md)
             io.save_design(self.run / "initial.npz", self.model, source=self.start_line)
-            np.save(
-                self.run / "initial_solid.npy", self._given
-            )  # what a resumed study compares (same_run)
+            # what a resumed study compares (same_run)
+            np.save(self.run / "initial_solid.npy", self._given)
             pictures.design_png(
                 self.run / "initial.png", self.solid, None, f"start: {self.start_line}"[:110]
             )
@@ -482,9 +480,8 @@ class CAIESO:
                 if reason:
                     self.finished, self.stop_reason = True, reason
                     self.checkpoint()
-                if (
-                    self.stop_requested and not self.finished
-                ):  # a step that ended the run still gets its report
+                # a step that ended the run still gets its report
+                if self.stop_requested and not self.finished:
                     log.info(
                         "%s: stopped after step %d (%s)",
                         self.run,
@@ -527,9 +524,8 @@ class CAIESO:
             self.step,
         )
         self.first_stop, self.second_from = self.stop_reason, self.step
-        self._start_search(
-            start
-        )  # a fresh run from the corridors: the step count and the designs go on
+        # a fresh run from the corridors: the step count and the designs go on
+        self._start_search(start)
         self.checkpoint()
         return True
 

@@ -48,9 +48,8 @@ def filter_sensitivity(alpha: np.ndarray, r_b: float) -> np.ndarray:
     """
     w = cone_kernel(r_b)
     num = scipy.ndimage.correlate(alpha, w, mode="constant", cval=0.0)
-    den = scipy.ndimage.correlate(
-        np.ones_like(alpha), w, mode="constant", cval=0.0
-    )  # kernel sum inside the domain
+    # kernel sum inside the domain
+    den = scipy.ndimage.correlate(np.ones_like(alpha), w, mode="constant", cval=0.0)
     return num / den
 
 

@@ -309,9 +309,8 @@ def design_of_step(folder: Path, step: int, model: VoxelModel) -> np.ndarray:
         Path(folder) / "fields" / f"step_{step:04d}.vtu", "vtu", "field file of a run"
     )
     hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
-    idx = np.floor(mesh.points[hexes].mean(axis=1) / model.l0 + 1e-9).astype(
-        int
-    )  # cell centres in voxel units
+    # cell centres in voxel units
+    idx = np.floor(mesh.points[hexes].mean(axis=1) / model.l0 + 1e-9).astype(int)
     solid = np.zeros(model.shape, dtype=bool)
     solid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     return solid
@@ -372,9 +371,8 @@ def read_history(path: Path) -> list[dict[str, str]]:
         "utf-8", errors="replace"
     )
     rows: list[dict[str, str]] = []
-    reader = csv.DictReader(
-        pyio.StringIO(text, newline="")
-    )  # as the file was written: a quoted note may hold a newline
+    # as the file was written: a quoted note may hold a newline
+    reader = csv.DictReader(pyio.StringIO(text, newline=""))
     try:
         header = reader.fieldnames or []
     except csv.Error as exc:
@@ -677,13 +675,11 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[
     stored = members.pop("sha256", None)
     if stored is not None and str(stored) != _digest(members):
         raise ValueError("its checksum does not match its contents")
-    state = untrusted.loads_json(
-        str(members["state"]), path, "checkpoint's state", allow_nan=True
-    )  # json.dumps writes a NaN compliance as NaN
+    # json.dumps writes a NaN compliance as NaN
+    state = untrusted.loads_json(str(members["state"]), path, "checkpoint's state", allow_nan=True)
     arrays = {k[2:]: v for k, v in members.items() if k.startswith("a_")}
-    check_state(
-        state, arrays, path
-    )  # the design's and the other masks' values too: the driver takes them as bool
+    # the design's and the other masks' values too: the driver takes them as bool
+    check_state(state, arrays, path)
     response = None
     if "r_u" in members:
         nodes = tuple(n + 1 for n in arrays["solid"].shape)

@@ -596,9 +596,8 @@ def run_sweep(
                 }
                 (out / "points" / p.name).mkdir(parents=True, exist_ok=True)
                 (out / "points" / p.name / FAILED).write_text(json.dumps(res))
-                write_summary(
-                    sweep, out, out_now
-                )  # the failure is recorded after the hand-out's rewrite
+                # the failure is recorded after the hand-out's rewrite
+                write_summary(sweep, out, out_now)
             done(p, res)
     return write_summary(sweep, out)
 
@@ -657,9 +656,8 @@ def in_flight(client: Any) -> int | None:
     if not isinstance(getattr(client, "cluster", None), LocalCluster):
         return None
     cluster = client.cluster
-    return max(
-        1, sum(client.nthreads().values()), len(getattr(cluster, "worker_spec", {}))
-    )  # the spec: workers still starting count
+    # the spec: workers still starting count
+    return max(1, sum(client.nthreads().values()), len(getattr(cluster, "worker_spec", {})))
 
 
 def worker_threads(workers: int, cores: int | None = None) -> int:
@@ -735,9 +733,8 @@ def check_shared_folder(client: Any, out: Path) -> None:
     """
     token = out / f".sweep-token-{os.getpid()}"
     secret = hashlib.sha1(f"{time.time()} {os.getpid()}".encode()).hexdigest()
-    fd = os.open(
-        token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644
-    )  # a new file: never one a link points to
+    # a new file: never one a link points to
+    fd = os.open(token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     with os.fdopen(fd, "w") as fh:
         fh.write(secret)
     try:

@@ -34,10 +34,11 @@ def test_a_held_node_stays_a_node_and_a_line_a_line():
     fine = refine_supports(fixed, 4)
     assert np.argwhere(fine[..., 0]).tolist() == [[0, 0, 0]]
     line = np.argwhere(fine[..., 1])
+    # the node and the 9 fine nodes of the line
     assert len(line) == 1 + 9 and set(map(tuple, line[:, [0, 2]])) <= {
         (0, 0),
         (8, 0),
-    }  # the node and the 9 fine nodes of the line
+    }
 
 
 @pytest.mark.parametrize("k", [2, 3, 4])
@@ -75,9 +76,8 @@ def test_quarter_weights_integrate_the_hats():
     for k in (1, 2, 3, 4, 5):
         w = _quarter_weights(k)
         assert w.sum() == pytest.approx(k / 2.0)  # the half edge's length in fine units
-        assert np.all(w[-(-k // 2) + 1 :] == 0.0) and np.all(
-            w[: -(-k // 2) + 1] > 0.0
-        )  # nothing past the half (odd k: its cut interval's far node)
+        # nothing past the half (odd k: its cut interval's far node)
+        assert np.all(w[-(-k // 2) + 1 :] == 0.0) and np.all(w[: -(-k // 2) + 1] > 0.0)
 
 
 def test_observed_rate_recovers_a_known_rate():

@@ -33,9 +33,8 @@ EXAMPLES = ROOT / "examples" / "box"
 def test_each_builtin_problem_has_an_identical_box_twin(name: str, builtin) -> None:  # noqa: ANN001
     m, ref = load(EXAMPLES / f"{name}.toml").build_model(), builtin()
     for key in ("solid", "kind", "fixed", "loads"):
-        assert np.array_equal(getattr(m, key), getattr(ref, key)), (
-            key
-        )  # bit for bit: the same weights, the same order of operations
+        # bit for bit: the same weights, the same order of operations
+        assert np.array_equal(getattr(m, key), getattr(ref, key)), key
     assert m.symmetry == ref.symmetry and m.l0 == ref.l0 and m.shape == ref.shape
 
 
@@ -226,11 +225,12 @@ def test_stl_voxelisation_of_a_cube_and_a_sphere(tmp_path: Path) -> None:
     write_stl(path, _box_mesh(np.zeros(3), np.array([6e-3, 5e-3, 4e-3])))
     tri = read_stl(path)
     inside, vol = voxelize(tri, (8, 7, 6), l0, np.array([-1e-3, -1e-3, -1e-3]))
+    # float32 STL
     assert (
         inside.sum() == 120
         and inside[1:7, 1:6, 1:5].all()
         and vol == pytest.approx(120e-9, rel=1e-6)
-    )  # float32 STL
+    )
     # a sphere of radius k l0: counting voxels by their centres errs by at most half a voxel layer
     # over the surface, |dV| <= A l0 / 2, i.e. a relative error <= 3 / (2 k) (docs/problems.md)
     for k in (4.0, 8.0, 12.5):
@@ -371,9 +371,8 @@ def test_review_findings_overlapping_loads_stl_rounding_and_bad_meshes(tmp_path:
         "solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 "
         "0\nendloop\nendfacet\nendsolid s\n"
     )
-    write_stl(
-        tmp_path / "open.stl", _box_mesh(np.zeros(3), np.full(3, 4e-3))[2:]
-    )  # the bottom face missing
+    # the bottom face missing
+    write_stl(tmp_path / "open.stl", _box_mesh(np.zeros(3), np.full(3, 4e-3))[2:])
     for name, what in (("two.stl", "not a readable STL"), ("open.stl", "not closed")):
         bad = (
             cfg.replace("cube.stl", name)
@@ -404,12 +403,10 @@ def test_supports_take_nodes_points_and_faces() -> None:
     m = load(MBB).build_model()
     nx, ny, nz = m.shape
     held = m.fixed
-    assert held[0, :, :, 0].all() and held[..., 0].sum() == (ny + 1) * (
-        nz + 1
-    )  # the -x face, x only
-    assert (
-        held[..., 1].sum() == nz + 1 and held[nx, 0, :, 1].all()
-    )  # the roller: the node line x = 60, y = 0
+    # the -x face, x only
+    assert held[0, :, :, 0].all() and held[..., 0].sum() == (ny + 1) * (nz + 1)
+    # the roller: the node line x = 60, y = 0
+    assert held[..., 1].sum() == nz + 1 and held[nx, 0, :, 1].all()
     assert held[..., 2].all()  # plane model: -z and +z faces, every node
     # a node support differs from a voxel support: the corner voxel as a region holds its 8 nodes
     as_voxels = MBB.read_text().replace(

@@ -33,9 +33,8 @@ def test_pad_rule_on_the_quarter_beam(tmp_path: Path) -> None:
     a bifurcation: tests/test_stability.py), and at Case 2's 2.324x of that the point load's
     voxels keep a smallest stretch of 0.866 (measured): the paper's point load is kept."""
     c = choose_pad("clamped_beam", 0.25, tmp_path / "pad")
-    assert c.width == 0 and c.small_failure == pytest.approx(
-        960.0, rel=0.02
-    )  # the judgement's 2 % bracket
+    # the judgement's 2 % bracket
+    assert c.width == 0 and c.small_failure == pytest.approx(960.0, rel=0.02)
     assert c.load == pytest.approx(CASE2 * c.small_failure, rel=1e-12)
     # the number the rule rests on, measured again independently of the rule's bookkeeping
     model = load_text(model_text("clamped_beam", 0.25, c.width), "<pad>").build_model()
@@ -61,9 +60,8 @@ def test_pad_rule_widens_the_pad_where_the_point_load_crushes(tmp_path: Path) ->
     assert chosen["width"] == c.width and chosen["stretch"] >= MIN_STRETCH
     m = load_text(model_text("clamped_beam", 0.25, c.width), "<pad>").build_model()
     region = pad_region(m)
-    assert (
-        region.sum() > 0 and not region[0].any()
-    )  # around the mid-span pad, away from the supports
+    # around the mid-span pad, away from the supports
+    assert region.sum() > 0 and not region[0].any()
     from hmps import HMPSBackend
 
     r = HMPSBackend().solve(m, load_factor=5000.0)
@@ -118,7 +116,6 @@ def test_a_3d_runs_designs_read_back_from_its_vtu_fields(tmp_path: Path) -> None
     assert at_target, "the run reaches the target (0.3 at 20 % per step: step 6)"
     for step in at_target:
         design = io.load_design(run.run / "designs" / f"step_{step:04d}.npz").solid
-        (run.run / "designs" / f"step_{step:04d}.npz").rename(
-            tmp_path / "moved.npz"
-        )  # force the VTU path
+        # force the VTU path
+        (run.run / "designs" / f"step_{step:04d}.npz").rename(tmp_path / "moved.npz")
         assert np.array_equal(_solid_of_step(run, step), design)

@@ -100,9 +100,8 @@ def test_kill_and_resume_equals_an_uninterrupted_run(
     cfg.write_text(CFG.format(backend=backend, alpha=1.0, steps=4))
     full = cli("run", str(cfg), "-o", "full", cwd=tmp_path)
     assert full.wait(timeout=300) == 0, full.stderr.read()
-    resumed = kill_and_resume(
-        [str(cfg)], "killed", kill_after, tmp_path
-    )  # SIGKILL once k steps are in the history
+    # SIGKILL once k steps are in the history
+    resumed = kill_and_resume([str(cfg)], "killed", kill_after, tmp_path)
     assert resumed.returncode == 0, resumed.stderr.read()
     a = rf.read_history(tmp_path / "full" / "history.csv")
     b = rf.read_history(tmp_path / "killed" / "history.csv")
@@ -111,9 +110,8 @@ def test_kill_and_resume_equals_an_uninterrupted_run(
         assert float(rb["compliance_J"]) == pytest.approx(float(ra["compliance_J"]), rel=1e-12)
         assert ra["design_solid"] == rb["design_solid"] and ra["phase"] == rb["phase"]
     da, db = designs(tmp_path / "full"), designs(tmp_path / "killed")
-    assert da.keys() == db.keys() and all(
-        np.array_equal(da[k], db[k]) for k in da
-    )  # bit-identical designs
+    # bit-identical designs
+    assert da.keys() == db.keys() and all(np.array_equal(da[k], db[k]) for k in da)
     assert len(io.read_pvd(tmp_path / "killed" / "fields" / "series.pvd")) == len(a)
 
 
@@ -230,9 +228,8 @@ def test_stop_when_ends_a_run_with_its_reason(tmp_path: Path) -> None:
         len((tmp_path / "r" / "history.csv").read_text().splitlines()) == 1 + 3
         and (tmp_path / "r" / "report.md").exists()
     )
-    again = run_in_folder(
-        config(steps=50), tmp_path / "r", None, ["test"], resume=True
-    )  # the checkpoint says finished
+    # the checkpoint says finished
+    again = run_in_folder(config(steps=50), tmp_path / "r", None, ["test"], resume=True)
     assert again.step == 3 and again.stop_reason == "enough"
 
 
@@ -272,9 +269,8 @@ def test_config_stop_unreached_is_the_paper_studys_deadline() -> None:
     opt = load_text(
         CFG.format(backend="fem-linear", alpha=1.0, steps=50) + "stop_unreached = true\n", "t.toml"
     ).optimizer
-    opt = dataclasses.replace(
-        opt, volume_ratio=0.05, removal_rate=0.05
-    )  # the block's paper settings
+    # the block's paper settings
+    opt = dataclasses.replace(opt, volume_ratio=0.05, removal_rate=0.05)
     stop = stops.from_config(opt)
     run = SimpleNamespace(
         reached_target=False,
@@ -289,9 +285,8 @@ def test_config_stop_unreached_is_the_paper_studys_deadline() -> None:
     assert stop(run) == ""
     run.step = k + 50
     assert stop(run) == stops.from_full_budget(50)(run) and "not reached" in stop(run)
-    assert (
-        stops.from_config(dataclasses.replace(opt, stop_unreached=False)) is None
-    )  # neither key: no rule
+    # neither key: no rule
+    assert stops.from_config(dataclasses.replace(opt, stop_unreached=False)) is None
 
 
 def test_resume_reuses_only_the_same_run(tmp_path: Path) -> None:

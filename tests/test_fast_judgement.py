@@ -155,12 +155,10 @@ def test_the_short_ramp_judges_a_run_far_from_failure_as_the_full_ramp_does(
     assert len(pairs) >= 12
     for k, (f, g) in enumerate(pairs):
         assert f.stable and g.stable, k
-        assert f.response.compliance == pytest.approx(
-            g.response.compliance, rel=1e-4
-        )  # both solves to 1e-5 relative residual
-        assert f.lowest_eigenvalue == pytest.approx(
-            g.lowest_eigenvalue, abs=1e-4
-        )  # LOBPCG to EIG_TOL: ~1e-5
+        # both solves to 1e-5 relative residual
+        assert f.response.compliance == pytest.approx(g.response.compliance, rel=1e-4)
+        # LOBPCG to EIG_TOL: ~1e-5
+        assert f.lowest_eigenvalue == pytest.approx(g.lowest_eigenvalue, abs=1e-4)
     assert pairs[0][0].cost["short"] == 0.0 and all(
         f.cost["short"] == 1.0 and f.solves == 1 for f, _ in pairs[1:]
     )
@@ -174,18 +172,15 @@ def test_the_short_ramp_falls_back_when_the_path_is_not_straight(
     once, and the full ramp gives the full judgement's verdict."""
     m = arch(span=40, rise=6, thickness=2)
     hb = HMPSBackend()
-    full = judge_path(
-        hb, m, 1450.0, margin=1.02
-    )  # the HMPS arch limit is 1 812x (tests/test_stability)
+    # the HMPS arch limit is 1 812x (tests/test_stability)
+    full = judge_path(hb, m, 1450.0, margin=1.02)
     assert full.stable and full.path is not None
-    assert (
-        full.cost["straightness"] > stability.STRAIGHT
-    )  # the arch's path is curved: a straight one would not test the fallback
+    # the arch's path is curved: a straight one would not test the fallback
+    assert full.cost["straightness"] > stability.STRAIGHT
     parent = dataclasses.replace(full.path, straight=True)
     fast = judge_path(hb, m, 1450.0, margin=1.02, parent=parent, predict=True)
-    assert (
-        fast.fallbacks == 1 and fast.cost["short"] == 0.0 and fast.solves == full.solves + 1
-    )  # the short ramp's solve at the design load was spent
+    # the short ramp's solve at the design load was spent
+    assert fast.fallbacks == 1 and fast.cost["short"] == 0.0 and fast.solves == full.solves + 1
     assert same(fast, full) and fast.response.compliance == pytest.approx(
         full.response.compliance, rel=1e-4
     )
@@ -203,9 +198,8 @@ def test_a_parent_state_that_fails_a_test_is_solved_again_from_the_point_below(
     hb = HMPSBackend()
     full = judge_path(hb, m, 1450.0, margin=1.02)
     fast = judge_path(hb, m, 1450.0, margin=1.02, parent=full.path, predict=True)
-    assert (
-        fast.parent_points == len(stability.RAMP) + 1 and fast.fallbacks == 0
-    )  # every ramp point and the margin from the parent
+    # every ramp point and the margin from the parent
+    assert fast.parent_points == len(stability.RAMP) + 1 and fast.fallbacks == 0
     assert same(fast, full) and fast.response.compliance == pytest.approx(
         full.response.compliance, rel=1e-4
     )
@@ -237,9 +231,8 @@ def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every
     ).build_model()  # Euler ~32 090 N, judged 30 647x (tests/test_stability)
     hb = HMPSBackend()
     low = judge_path(hb, column, 15000.0, margin=1.02)
-    assert (
-        low.stable and low.path is not None and low.path.straight
-    )  # a column's prebuckling path is straight
+    # a column's prebuckling path is straight
+    assert low.stable and low.path is not None and low.path.straight
     for alpha in (40000.0, 90000.0):
         full = judge_path(hb, column, alpha, margin=1.02)
         fast = judge_path(
@@ -261,9 +254,8 @@ def test_the_column_past_euler_and_the_arch_past_its_limit_still_fail_with_every
         fast = judge_path(hb, a, 2000.0, margin=1.02, parent=parent, predict=True)
         assert not full.stable and full.kind == "limit"
         assert not fast.stable and same(fast, full), (fast.summary(), full.summary())
-        assert fast.failure_factor == pytest.approx(
-            1812.5, rel=0.03
-        )  # the HMPS limit (tests/test_stability), to its 2 % bracket
+        # the HMPS limit (tests/test_stability), to its 2 % bracket
+        assert fast.failure_factor == pytest.approx(1812.5, rel=0.03)
 
 
 def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path: Path) -> None:
@@ -291,9 +283,8 @@ def test_a_fast_judged_run_stopped_and_resumed_is_the_uninterrupted_run(tmp_path
     assert [(r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in a] == [
         (r["design_solid"], r["compliance_J"], r["stable"], r["judge_solves"]) for r in b
     ]
-    assert (
-        b[6]["judge_solves"] == "1"
-    )  # the first step after the resume took the short ramp, from the checkpoint's path
+    # the first step after the resume took the short ramp, from the checkpoint's path
+    assert b[6]["judge_solves"] == "1"
 
 
 def test_the_tangent_predictor_option_moves_only_the_start_on_the_arch(
@@ -320,9 +311,8 @@ def test_the_tangent_predictor_option_moves_only_the_start_on_the_arch(
         assert same(fast, g), (fast.summary(), g.summary())
         if g.stable:
             assert fast.solves == g.solves  # the same rungs
-            assert fast.response.compliance == pytest.approx(
-                g.response.compliance, rel=1e-4
-            )  # both solves to 1e-5 relative residual
+            # both solves to 1e-5 relative residual
+            assert fast.response.compliance == pytest.approx(g.response.compliance, rel=1e-4)
             assert fast.cost["newton"] <= g.cost["newton"] - (fast.solves - 1)
     monkeypatch.setattr(stability, "PREDICTOR", False)
     off = judge_path(hb, m, 1450.0, margin=1.02, predict=True)
@@ -351,12 +341,9 @@ def test_the_snap_ramp_with_the_predictor_finds_the_same_snap(
         monkeypatch.setattr(hb, "solve", counted)
         out[on] = (stability.hmps_snap_factor(m, 900.0, 4000.0, backend=hb), its)
     (off, n_off), (on, n_on) = out[False], out[True]
-    assert (
-        on.bracket == pytest.approx(off.bracket, rel=1e-9) and on.solves == off.solves
-    )  # the same ramp and bisection
-    assert on.factor == pytest.approx(
-        1812.5, rel=0.01
-    )  # the HMPS limit (tests/test_stability), to its 1 % bracket
-    assert sum(n_on) <= sum(n_off) - (
-        len(n_on) - 3
-    )  # about one a solve (the probe and the first rung have no predictor)
+    # the same ramp and bisection
+    assert on.bracket == pytest.approx(off.bracket, rel=1e-9) and on.solves == off.solves
+    # the HMPS limit (tests/test_stability), to its 1 % bracket
+    assert on.factor == pytest.approx(1812.5, rel=0.01)
+    # about one a solve (the probe and the first rung have no predictor)
+    assert sum(n_on) <= sum(n_off) - (len(n_on) - 3)

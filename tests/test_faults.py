@@ -149,9 +149,8 @@ def test_a_damaged_checkpoint_falls_back_one_generation(
     tmp_path: Path, reference: Path, how: str, capsys: pytest.CaptureFixture
 ) -> None:
     run = tmp_path / "run"
-    assert (
-        main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0
-    )  # IESO only: 21 -> 14 analyses
+    # IESO only: 21 -> 14 analyses
+    assert main(["run", str(_config(tmp_path)), "-o", str(run), "--steps", "0"]) == 0
     capsys.readouterr()
     last, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
     prev, _, _ = runfolder._read_checkpoint(run / runfolder.PREVIOUS)
@@ -334,13 +333,11 @@ def test_a_second_signal_stops_at_once_without_a_damaged_file(tmp_path: Path) ->
         and "Traceback" not in err
         and "hmps-topopt resume" in err
     )
-    state, _, _ = runfolder.load_checkpoint(
-        run / runfolder.CHECKPOINT
-    )  # reads back, checksum and all
+    # reads back, checksum and all
+    state, _, _ = runfolder.load_checkpoint(run / runfolder.CHECKPOINT)
     assert state["_source"] == runfolder.CHECKPOINT
-    assert not list(run.glob(".*.tmp")) and not list(
-        run.glob("*/.*.tmp")
-    )  # no half-written file left
+    # no half-written file left
+    assert not list(run.glob(".*.tmp")) and not list(run.glob("*/.*.tmp"))
     # (resuming is the SIGTERM test's; this run's slow analyses would take a minute)
 
 
@@ -401,9 +398,8 @@ def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(
     with runfolder.locked(run):
         assert main(["resume", str(run)]) == 2
         assert "in use" in _one_error_line(capsys.readouterr().err)
-        assert (
-            main(["run", str(_config(tmp_path)), "-o", str(run), "--force"]) == 2
-        )  # refused before clearing it
+        # refused before clearing it
+        assert main(["run", str(_config(tmp_path)), "-o", str(run), "--force"]) == 2
         assert "in use" in _one_error_line(capsys.readouterr().err)
         assert sorted(p.name for p in run.iterdir()) == files
     # a process that takes the lock and dies without releasing it
@@ -420,9 +416,8 @@ def test_a_folder_in_use_is_refused_and_a_crashed_holder_leaves_no_lock(
 def test_an_oversized_model_is_refused_with_an_estimate(
     tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    huge = _config(
-        tmp_path, '[model]\nproblem = "corner_block"\nscale = 40\n', "huge.toml"
-    )  # 1.7e10 voxels
+    # 1.7e10 voxels
+    huge = _config(tmp_path, '[model]\nproblem = "corner_block"\nscale = 40\n', "huge.toml")
     t0 = time.perf_counter()
     assert main(["analyze", str(huge)]) == 2
     line = _one_error_line(capsys.readouterr().err)
@@ -529,9 +524,8 @@ def test_an_error_after_a_progress_bar_has_its_own_line(tmp_path: Path) -> None:
     )
     # on a terminal: the bar is drawn, then cleared before the error line
     master, slave = pty.openpty()
-    fcntl.ioctl(
-        slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0)
-    )  # a 120-column terminal (tqdm draws nothing at width 0)
+    # a 120-column terminal (tqdm draws nothing at width 0)
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
     proc = subprocess.Popen(
         [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
         cwd=ROOT,

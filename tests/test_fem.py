@@ -62,9 +62,8 @@ def skfem_dof_permutation(basis: Basis) -> np.ndarray:
 def test_mesh_is_the_solid_voxels_by_coordinates(rng: np.random.Generator) -> None:
     m = irregular_cantilever(rng)
     vm = voxel_mesh(m)
-    assert (
-        vm.n_elements == m.solid_count and vm.n_points == m.n_active_nodes
-    )  # hard kill, no orphans
+    # hard kill, no orphans
+    assert vm.n_elements == m.solid_count and vm.n_points == m.n_active_nodes
     vol = Basis(vm.mesh, ElementHex1(), intorder=3).dx.sum()
     assert vol == pytest.approx(m.solid_count * L0**3, rel=1e-12)  # positive Jacobians, right cubes
 
@@ -191,9 +190,8 @@ def test_gmg_cg_agrees_with_superlu_on_small_3d_models(rng: np.random.Generator)
     d = TotalLagrangianBackend(linear_solver="direct", newton_tol=1e-12).solve(m, 10000.0)
     g = TotalLagrangianBackend(newton_tol=1e-12, cg_rtol=1e-13).solve(m, 10000.0)
     assert d.converged and g.converged and g.info["lu_solves"] == 0 and g.info["cg_iterations"] > 0
-    assert (
-        g.info["newton_iterations"] <= d.info["newton_iterations"] + 1
-    )  # the forcing keeps Newton's rate
+    # the forcing keeps Newton's rate
+    assert g.info["newton_iterations"] <= d.info["newton_iterations"] + 1
     assert np.abs(g.u - d.u).max() < 1e-10 * np.abs(d.u).max()
 
 
@@ -344,9 +342,8 @@ def test_tl_uniaxial_stretch_matches_svk_at_20_percent() -> None:
     Pxx = lam_x * STEEL.E * Exx  # first Piola-Kirchhoff = F_xx S_xx, S_xx = E E_xx
     m = _symmetric_block()
     m = m.replace(loads=_face_traction_loads(m, 0, Pxx))  # dead load = P_xx x reference area
-    r = TotalLagrangianBackend(increments=4, newton_tol=1e-13).solve(
-        m
-    )  # the closed form is exact: so is the test
+    # the closed form is exact: so is the test
+    r = TotalLagrangianBackend(increments=4, newton_tol=1e-13).solve(m)
     X = m.node_coordinates()
     lam_y = np.sqrt(1.0 + 2.0 * Eyy)
     exact = np.stack(
@@ -522,10 +519,11 @@ def test_bifurcation_load_mode_and_imperfect_branch_of_the_deeper_arch() -> None
     # (measured: 2492 at 2486.5): its first maximum is within 1 % of the bifurcation load,
     # the tolerance covering the linear interpolation of the crossing and the parabola fit
     assert ratio == pytest.approx(1.0, abs=0.01), ratio
+    # below the symmetric limit (2576)
     assert (
         buckled.limit_load_factor
         < 0.99 * limit_load(m, max_steps=60, steps_after_limit=2).limit_load_factor
-    )  # below the symmetric limit (2576)
+    )
     # on the branch the displacement has an antisymmetric part: the path left the symmetric one
     u = TLSystem.build(m).dofs.to_grid(m, buckled.path[-1].u)
     # (measured: 0.333 on the branch, 4.6e-15 at the last fundamental point; the symmetric

@@ -108,9 +108,8 @@ def test_uniform_volume_switch() -> None:
     lat = build_lattice(cantilever(3, 1, 1), volume="uniform")
     np.testing.assert_array_equal(lat.volume, L0**3)
     lat = build_lattice(cantilever(3, 1, 1))
-    assert lat.volume.sum() == pytest.approx(
-        5 * L0**3, rel=1e-14
-    )  # nodal shares add up to the solid volume
+    # nodal shares add up to the solid volume
+    assert lat.volume.sum() == pytest.approx(5 * L0**3, rel=1e-14)
 
 
 # -- exact gradient, invariants ------------------------------------------------------------
@@ -118,9 +117,8 @@ def test_uniform_volume_switch() -> None:
 def test_force_is_the_gradient_of_the_energy(rng: np.random.Generator, E_art_ratio: float) -> None:
     m = irregular_model(rng)
     b = HMPSBackend(E_art_ratio=E_art_ratio)
-    u = (
-        rng.normal(size=m.node_shape + (3,)) * 2e-3 * L0 * m.active_nodes[..., None]
-    )  # strains ~ 1e-3
+    # strains ~ 1e-3
+    u = rng.normal(size=m.node_shape + (3,)) * 2e-3 * L0 * m.active_nodes[..., None]
     f = b.internal_force(m, u)
 
     def energy(uu: np.ndarray) -> float:
@@ -158,13 +156,14 @@ def test_exact_tangent_is_the_derivative_of_the_force(
     m = irregular_model(rng)
     b = HMPSBackend(E_art_ratio=E_art_ratio)
     # strains ~ 5e-2: the geometric and the material nonlinearity both matter
+    # an admissible state
     u = (
         rng.normal(size=m.node_shape + (3,))
         * 5e-2
         * L0
         * m.active_nodes[..., None]
         * ~m.effective_fixed
-    )  # an admissible state
+    )
     dofs = dofs_of(m)
     entries = dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
     Kt = b.tangent_operator(m, u, entries)
@@ -186,9 +185,8 @@ def test_exact_tangent_is_the_derivative_of_the_force(
 
 def test_internal_forces_conserve_linear_and_angular_momentum(rng: np.random.Generator) -> None:
     m = irregular_model(rng)
-    u = (
-        rng.normal(size=m.node_shape + (3,)) * 0.05 * L0 * m.active_nodes[..., None]
-    )  # large, 5 % strains
+    # large, 5 % strains
+    u = rng.normal(size=m.node_shape + (3,)) * 0.05 * L0 * m.active_nodes[..., None]
     f = HMPSBackend().internal_force(m, u)[m.active_nodes]
     x = (m.node_coordinates() + u)[m.active_nodes]
     scale = np.abs(f).sum()

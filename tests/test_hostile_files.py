@@ -49,9 +49,8 @@ from optimize import runfolder
 from optimize import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO = (
-    load_demo().build_model()
-)  # the built-in demo beam, 46 x 15 x 2: what `show` and `run` use without a config
+# the built-in demo beam, 46 x 15 x 2: what `show` and `run` use without a config
+DEMO = load_demo().build_model()
 
 
 # -- the harness -------------------------------------------------------------------------------
@@ -461,9 +460,8 @@ def test_an_ascii_stl_reads_without_a_warning(case: Path, capsys: pytest.Capture
 
     (case / "c.stl").write_text(ASCII_CUBE)
     tri = read_stl(case / "c.stl")
-    assert tri.shape == (2, 3, 3) and tri.max() == pytest.approx(
-        0.01
-    )  # the file's own coordinates, back exactly
+    # the file's own coordinates, back exactly
+    assert tri.shape == (2, 3, 3) and tri.max() == pytest.approx(0.01)
     assert capsys.readouterr() == ("", "")
 
 
@@ -497,9 +495,8 @@ def test_export_of_a_model_too_large_is_refused(case: Path) -> None:
 def test_a_sweep_base_that_is_a_device_is_refused(case: Path) -> None:
     (case / "s.toml").write_text('base = "/dev/zero"\n[[point]]\n"model.scale" = 0.1\n')
     refused(case, ["sweep", "s.toml", "-o", "out"], "/dev/zero", "a device")
-    os.symlink(
-        "/dev/zero", case / "z.npz"
-    )  # a point's start: refused when the sweep is read, not in a worker later
+    # a point's start: refused when the sweep is read, not in a worker later
+    os.symlink("/dev/zero", case / "z.npz")
     (case / "s.toml").write_text(
         '[base.model]\nproblem = "clamped_beam"\n[[point]]\n"model.scale" = '
         '0.1\n"optimizer.initial" = "z.npz"\n'
@@ -535,9 +532,8 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rc, out, err = cli(
         ["run", str(ROOT / "examples" / "cantilever.toml"), "-o", str(folder), "--steps", "1"], ROOT
     )
-    assert rc in (0, 1) and (folder / runfolder.PREVIOUS).exists(), (
-        err
-    )  # 1: no design at the target within 1 step; the run is finished all the same
+    # 1: no design at the target within 1 step; the run is finished all the same
+    assert rc in (0, 1) and (folder / runfolder.PREVIOUS).exists(), err
     return folder
 
 
@@ -641,11 +637,12 @@ def test_force_empties_only_a_run_or_sweep_folder(case: Path, finished_run: Path
     (run / "notes.txt").unlink()
     (run / "designs" / "keep.npz").unlink()
     runfolder.prepare(run, force=True)
+    # the lock is spared
     assert sorted(p.name for p in run.iterdir() if p.name != runfolder.LOCK) == [
         "designs",
         "fields",
         "snapshots",
-    ]  # the lock is spared
+    ]
     sweep = case / "sweep"
     (sweep / "points" / "a-1234").mkdir(parents=True)
     (sweep / "summary.csv").write_text("point\n")
@@ -674,9 +671,8 @@ def test_links_in_a_run_or_sweep_folder_are_never_written_through(
     refused(case, ["resume", "run"], "history.csv.tmp is a link")
     (run / "history.csv.tmp").unlink()
     run_text = (run / "history.csv").read_text()
-    runfolder.truncate_history(
-        run / "history.csv", 3
-    )  # the rewrite writes a fresh temporary file, whatever lies beside it
+    # the rewrite writes a fresh temporary file, whatever lies beside it
+    runfolder.truncate_history(run / "history.csv", 3)
     assert (run / "history.csv").read_text().splitlines() == run_text.splitlines()[:4] and not (
         run / "history.csv"
     ).is_symlink()
@@ -698,9 +694,8 @@ def test_force_on_a_sweep_folder_checks_each_point(case: Path, finished_run: Pat
     refused(case, ["run", "-o", "sweep", "--force", "--steps", "0"], "points/thesis")
     assert (sweep / "points" / "thesis" / "thesis.pdf").exists()
     shutil.rmtree(sweep / "points" / "thesis")
-    shutil.copytree(
-        finished_run, sweep / "points" / "p-1"
-    )  # a point's run folder, as a sweep leaves it (with its lock)
+    # a point's run folder, as a sweep leaves it (with its lock)
+    shutil.copytree(finished_run, sweep / "points" / "p-1")
     before = len(list(case.parent.rglob("*")))
     runfolder.check_output(sweep, force=True)  # accepted: nothing foreign
     assert len(list(case.parent.rglob("*"))) == before
@@ -818,13 +813,14 @@ def test_a_nested_or_malformed_results_file_is_refused(case: Path) -> None:
     (case / "scale-list").mkdir()
     (case / "scale-list" / "results.json").write_text('{"scale": ["a"], "studies": []}')
     refused(case, ["--merge", "scale-list", "-o", "out2"], "'scale'", entry="hmps-validate")
+    # the report merged into is read as warily
     refused(
         case,
         ["--merge", "bad", "-o", "out"],
         "out/results.json",
         "nests deeper",
         entry="hmps-validate",
-    )  # the report merged into is read as warily
+    )
 
 
 # -- under a memory cap ---------------------------------------------------------------------------

@@ -221,9 +221,8 @@ def test_shape_volumes_match_their_geometry() -> None:
     count = {k: int(np.count_nonzero(f(m) & design)) for k, f in BLOCK_SHAPES.items()}
     # frustum: top side 2 (3 + 1) = 8 voxels, base n, height ny; minus the columns' share inside it
     a, b = 8.0, float(n)
-    frustum = (
-        ny / 3.0 * (a * a + b * b + a * b) - 4 * 4 * ny * 0.5
-    )  # the columns cut the base corners (about half their height)
+    # the columns cut the base corners (about half their height)
+    frustum = ny / 3.0 * (a * a + b * b + a * b) - 4 * 4 * ny * 0.5
     assert count["frustum"] == pytest.approx(frustum, rel=0.02)
     # legs: four cylinders of diameter 10 from (0, 25, 0) to the column foot (45, 5, 45), folded
     # |dx|, |dz|
@@ -238,9 +237,8 @@ def test_shape_volumes_match_their_geometry() -> None:
     r2 = X**2 + Z**2
     ys = ny * (1 - r2 / R**2)
     inside = (ys > 0) & (ys < ny)
-    area = np.sum(
-        np.sqrt(1 + (2 * ny * np.sqrt(r2) / R**2) ** 2)[inside]
-    )  # the dome's area per voxel column
+    # the dome's area per voxel column
+    area = np.sum(np.sqrt(1 + (2 * ny * np.sqrt(r2) / R**2) ** 2)[inside])
     assert count["shell"] == pytest.approx(t * area, rel=0.08)
 
 

@@ -75,9 +75,8 @@ def test_meshio_reads_the_deck_back_as_the_voxel_mesh(tmp_path: Path) -> None:
     mesh = meshio.read(path, file_format="abaqus")
     active = model.active_nodes.reshape(-1)
     coords = model.node_coordinates().reshape(-1, 3)[active]
-    np.testing.assert_allclose(
-        mesh.points, coords, rtol=0, atol=1e-15
-    )  # 13 digits of mm-sized numbers
+    # 13 digits of mm-sized numbers
+    np.testing.assert_allclose(mesh.points, coords, rtol=0, atol=1e-15)
     number_of = np.full(model.n_nodes, -1)
     number_of[active] = np.arange(int(active.sum()))
     hexes = np.concatenate([c.data for c in mesh.cells if c.type == "hexahedron"])
@@ -153,9 +152,8 @@ def test_calculix_agrees_with_the_fem_reference(tmp_path: Path) -> None:
 
     res = calculix_study("smoke", tmp_path)
     assert len(res.checks) == 19 and not res.failed, [c.record() for c in res.failed]
-    assert (
-        max(c.ours for c in res.checks if c.kind != "info") > 1e-9
-    )  # a real comparison: the printing's rounding shows
+    # a real comparison: the printing's rounding shows
+    assert max(c.ours for c in res.checks if c.kind != "info") > 1e-9
     # *BUCKLE on the quarter beam's small design: 1 026x against the judged bifurcation at 960x
     # (measured 2026-12-24: linear buckling ignores the pre-buckling deformation, +7 %); 20 %
     # would still catch a deck whose loads or stiffness were wrong (orders of magnitude)

@@ -133,9 +133,8 @@ def test_stl_of_problems_is_closed_and_exact(tmp_path: Path, make) -> None:
     _check_surface(m, tmp_path / "s.stl")
     _, tris = io.read_stl(tmp_path / "s.stl")
     vol = np.einsum("ij,ij->i", tris[:, 0], np.cross(tris[:, 1], tris[:, 2])).sum() / 6.0
-    assert vol == pytest.approx(
-        m.solid_count * m.l0**3, rel=1e-6
-    )  # manifold: no offsets, float32 only
+    # manifold: no offsets, float32 only
+    assert vol == pytest.approx(m.solid_count * m.l0**3, rel=1e-6)
 
 
 def test_stl_separates_voxels_touching_along_an_edge_or_a_corner(tmp_path: Path) -> None:

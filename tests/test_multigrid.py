@@ -83,9 +83,8 @@ def test_nodes_of_one_type_share_the_stencil_they_would_assemble(
     monkeypatch.setattr(multigrid, "_typed_stencil", lambda S, types: (S, np.arange(len(types))))
     assembled = _stored_stencil(VoxelMultigrid(m, d, coarsest=10).levels[1])
     own = int((typed.types < 0).sum())
-    assert (
-        own == 8 and len(typed.table) - own <= 27
-    )  # the hole's coarse voxel's 8 nodes; 27 boundary classes at most
+    # the hole's coarse voxel's 8 nodes; 27 boundary classes at most
+    assert own == 8 and len(typed.table) - own <= 27
     # the same sums of the same solid voxel matrix, in another order: round-off apart
     assert np.abs(_stored_stencil(typed) - assembled).max() < 1e-13 * np.abs(assembled).max()
 
@@ -143,9 +142,8 @@ def test_newton_with_the_multigrid_reaches_the_lu_equilibrium_on_any_thread_coun
     )
     lu = HMPSBackend(relaxation="newton", precondition="lu", tol=1e-9).solve(m, load_factor=900.0)
     assert g1.info["precondition"] == "gmg" and lu.info["precondition"] == "lu"
-    np.testing.assert_array_equal(
-        g1.u, g2.u
-    )  # per-node sums, a seeded Lanczos estimate, one BLAS thread
+    # per-node sums, a seeded Lanczos estimate, one BLAS thread
+    np.testing.assert_array_equal(g1.u, g2.u)
     assert g1.converged and g1.compliance == pytest.approx(lu.compliance, rel=1e-7)  # both at 1e-9
 
 
@@ -157,15 +155,13 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(
     from hmps.preconditioning import GMG_MIN_FILL, GMG_MIN_FILL_3D, auto_precondition
 
     beam = clamped_beam(scale=0.5)
-    assert (
-        auto_precondition(beam) == "gmg"
-    )  # solid plate-like: 0.55 s against the LU's 3.05 s (full beam)
+    # solid plate-like: 0.55 s against the LU's 3.05 s (full beam)
+    assert auto_precondition(beam) == "gmg"
     from voxel.model import DESIGN
 
     i = np.arange(beam.shape[0])
-    gone = (np.minimum(i, i[::-1]) % 4 != 0)[
-        :, None, None
-    ]  # mirror-symmetric in x, as the model is
+    # mirror-symmetric in x, as the model is
+    gone = (np.minimum(i, i[::-1]) % 4 != 0)[:, None, None]
     thin = beam.with_solid(beam.solid & ~(gone & (beam.kind == DESIGN)))  # 3 of 4 design slabs gone
     assert thin.solid_count < GMG_MIN_FILL * thin.n_voxels and auto_precondition(thin) == "lu"
     block = corner_block(scale=0.3)
@@ -173,15 +169,15 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(
     # a thin 3D design (vertical rods on a 5-voxel grid, the corner columns) takes K_0's AMG:
     # measured in the judgement, full block at 5.7 %: static solves 5.0 s against the
     # multigrid's 23.3 s
-    j = (
-        np.minimum(np.arange(block.shape[0]), np.arange(block.shape[0])[::-1]) % 5 == 0
-    )  # mirror-symmetric, as the model is
+    # mirror-symmetric, as the model is
+    j = np.minimum(np.arange(block.shape[0]), np.arange(block.shape[0])[::-1]) % 5 == 0
     rods = j[:, None, None] & j[None, None, :]
     sparse3d = block.with_solid(block.solid & (rods | (block.kind != DESIGN)))
     assert (
         sparse3d.solid_count < GMG_MIN_FILL_3D * sparse3d.n_voxels
         and auto_precondition(sparse3d) == "amg"
     )
+    # half gone
     assert (
         auto_precondition(
             beam.with_solid(
@@ -190,7 +186,7 @@ def test_auto_picks_the_preconditioner_the_sequence_measurement_favours(
             )
         )
         == "gmg"
-    )  # half gone
+    )
     assert auto_precondition(cantilever()) == "lu"  # <= 3 000 free DOFs: no hierarchy to build
 
 
@@ -204,9 +200,8 @@ def test_a_reused_lambda_max_is_estimated_again_once_the_designs_drift_from_its_
     nx = m.shape[0]
     left = np.argwhere((m.kind == DESIGN) & m.solid & (np.arange(nx)[:, None, None] < nx // 2))
     centre = np.array([nx / 4.0, m.shape[1] / 2.0, 0.0])
-    left = left[
-        np.argsort(np.linalg.norm((left - centre)[:, :2], axis=1), kind="stable")
-    ]  # a hole growing at quarter span
+    # a hole growing at quarter span
+    left = left[np.argsort(np.linalg.norm((left - centre)[:, :2], axis=1), kind="stable")]
     step = int(0.03 * m.solid_count)  # 3 % per side, 6 % a step
     kinds, solid = [], m.solid.copy()
     for k in range(4):
@@ -260,9 +255,8 @@ def test_the_stiffness_operator_is_the_assembled_stiffness(rng: np.random.Genera
     for _ in range(3):
         x = rng.standard_normal(d.n_free)
         assert np.abs(op.matvec(x) - K @ x).max() <= 1e-12 * np.abs(K @ x).max()
-    assert op.diagonal() == pytest.approx(
-        K.diagonal(), rel=1e-14
-    )  # the same entries, summed in another order
+    # the same entries, summed in another order
+    assert op.diagonal() == pytest.approx(K.diagonal(), rel=1e-14)
     assert op.operator(2.0).matvec(x) == pytest.approx(
         (K @ x) / 2.0, rel=1e-12, abs=1e-12 * np.abs(K @ x).max()
     )

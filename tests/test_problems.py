@@ -233,9 +233,8 @@ def test_a_problem_type_is_added_in_one_place() -> None:
     try:
         cfg = load_text('[model]\nproblem = "deep"\ndepth = 6\n')
         assert cfg.build_model().shape == (22, 6, 4) == cfg.model_shape()
-        assert load_text(dumps(cfg)).model.params == Deep(
-            6
-        )  # round trip through config.resolved.toml
+        # round trip through config.resolved.toml
+        assert load_text(dumps(cfg)).model.params == Deep(6)
         with pytest.raises(ValueError, match=r"<string>: \[model\]: depth must be an integer >= 2"):
             load_text('[model]\nproblem = "deep"\ndepth = 1\n')
         with pytest.raises(ValueError, match="already registered"):

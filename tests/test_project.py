@@ -138,6 +138,5 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
         if v not in index:
             visit(v)
     assert not circles, circles
-    assert (
-        len(graph) > 60
-    )  # the walk saw the packages' files (a typo in LAYERS would pass vacuously)
+    # the walk saw the packages' files (a typo in LAYERS would pass vacuously)
+    assert len(graph) > 60

@@ -37,9 +37,8 @@ def test_filter_equals_the_double_loop(rng: np.random.Generator, r_b: float) -> 
     np.testing.assert_allclose(
         rules.filter_sensitivity(alpha, r_b), brute_force_filter(alpha, r_b), rtol=1e-13
     )
-    assert np.array_equal(
-        rules.filter_sensitivity(alpha, 1.0), alpha
-    )  # r_b = 1: only the voxel itself
+    # r_b = 1: only the voxel itself
+    assert np.array_equal(rules.filter_sensitivity(alpha, 1.0), alpha)
 
 
 def _symmetric(
@@ -82,9 +81,8 @@ def test_removal_count_and_exact_landing(rng: np.random.Generator) -> None:
     assert rules.removal_count(1000, 200, 0.05, "relative", 2000) == 50
     assert rules.removal_count(1000, 200, 0.05, "absolute", 2000) == 100
     assert rules.removal_count(230, 200, 0.05, "relative", 2000) == 12  # ceil(11.5)
-    assert (
-        rules.removal_count(210, 200, 0.05, "relative", 2000) == 10
-    )  # only what the target allows
+    # only what the target allows
+    assert rules.removal_count(210, 200, 0.05, "relative", 2000) == 10
     assert rules.removal_count(200, 200, 0.05, "relative", 2000) == 0
     # no symmetry: every orbit is one voxel, removal lands exactly
     m = clamped_beam(scale=0.25).replace(symmetry=())

@@ -141,9 +141,8 @@ def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(
 ) -> None:  # noqa: ANN001
     model, perfect = small_design
     fem_bif = perfect.bifurcation_load_factor
-    assert perfect.bifurcation_before_limit and fem_bif == pytest.approx(
-        986.0, rel=0.01
-    )  # docs/validation: 986x
+    # docs/validation: 986x
+    assert perfect.bifurcation_before_limit and fem_bif == pytest.approx(986.0, rel=0.01)
     alpha = 1.4 * fem_bif
     tl = judge_path(TotalLagrangianBackend(), model, alpha)
     # a symmetric model under Newton stays on its symmetric branch: the tangent's lowest
@@ -153,9 +152,8 @@ def test_judgement_finds_the_bifurcation_of_the_quarter_beam_design(
     # HMPS: the same bifurcation, 2.7 % lower (the softer particle model: the snap study's
     # mode-imperfect HMPS snap is 956x, -3.0 %); 5 % is the HMPS-vs-FEM goal of the validation
     assert hm.kind == "bifurcation" and hm.failure_factor == pytest.approx(fem_bif, rel=0.05)
-    assert (
-        hm.lowest_eigenvalue is not None and hm.lowest_eigenvalue > 0
-    )  # the state it returns (the last stable one) is stable
+    # the state it returns (the last stable one) is stable
+    assert hm.lowest_eigenvalue is not None and hm.lowest_eigenvalue > 0
     assert hm.response.load_factor < hm.failure_factor
     # at 3x its failure load the ramp point 0.5x is itself past the bifurcation (the snap test
     # alone passes it): the judgement steps back below it and finds the same failure
@@ -175,9 +173,8 @@ def test_a_stable_design_is_reported_stable(small_design) -> None:  # noqa: ANN0
     alpha = 0.8 * perfect.bifurcation_load_factor
     v = judge_path(HMPSBackend(), model, alpha)
     assert v.stable and v.failure_factor is None and v.margin is None and v.kind == "stable"
-    assert (
-        v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1
-    )  # the coarse ramp (no step halved), one eigensolve
+    # the coarse ramp (no step halved), one eigensolve
+    assert v.response.load_factor == alpha and v.solves == len(RAMP) and v.eigensolves == 1
     # the lowest eigenvalue at 0.8 of the bifurcation is the buckling mode's (the reference
     # pencil, tangent.EIG_PENCIL; measured 0.1405, above the E_art floor's ~0.08); with the one
     # at 0.9 (0.0604), extrapolated linearly in the load, it vanishes at the FEM-TL bifurcation of
@@ -274,12 +271,12 @@ def test_judged_run_keeps_evolving_and_resumes_identically(
     assert len(stable) >= 2  # measured: stable designs at the target from step 20 (margin 1.02)
     # every stable design reached its design load; every failed one says where it failed, below it
     alpha = 1.394 * small_failure
-    assert all(
-        float(r["state_load_factor"]) == pytest.approx(alpha, rel=1e-5) for r in stable
-    )  # written to 6 digits
+    # written to 6 digits
+    assert all(float(r["state_load_factor"]) == pytest.approx(alpha, rel=1e-5) for r in stable)
+    # the required margin 1.02
     assert all(
         float(r["failure_load_factor"]) < 1.02 * alpha for r in rows if r["stable"] == "False"
-    )  # the required margin 1.02
+    )
     # the best is the lowest C among the stable designs at the target, never a failed one
     best = io.load_design(tmp_path / "full" / "best.npz")
     assert best.meta["stable"] is True and best.meta["compliance"] == min(
@@ -441,9 +438,8 @@ def test_the_amg_and_multigrid_preconditioners_give_the_lu_answers_in_3d() -> No
     fill does not scale): the preconditioner changes the iterations, never the answer."""
     from voxel.problems import corner_block
 
-    model = corner_block(
-        scale=0.2
-    )  # 18 x 6 x 18 voxels, 7 000+ free DOFs, solid: the multigrid by default
+    # 18 x 6 x 18 voxels, 7 000+ free DOFs, solid: the multigrid by default
+    model = corner_block(scale=0.2)
     hb = HMPSBackend()
     r = hb.solve(model, load_factor=5000.0)
     lu = TangentModes(model, hb, precondition="lu")
@@ -504,10 +500,11 @@ def test_the_tangent_multigrid_gives_the_lu_answers_past_a_bifurcation(
         COLUMN, "<column>"
     ).build_model()  # 5 x 30 x 5 voxels, 3 240 free DOFs: Newton's multigrid
     hb = HMPSBackend()
+    # just below the bifurcation (mu ~0.02) and past it (mu ~ -0.44)
     for alpha in (
         30000.0,
         45000.0,
-    ):  # just below the bifurcation (mu ~0.02) and past it (mu ~ -0.44)
+    ):
         r = hb.solve(model, load_factor=alpha)
         tm, lu = TangentModes(model, hb), TangentModes(model, hb, precondition="lu")
         assert tm.precondition == "tangent"
@@ -542,17 +539,16 @@ def test_the_eigenvalue_test_finds_a_structural_mode_below_the_e_art_floor_from_
     hb = HMPSBackend()
     tm = TangentModes(model, hb)
     floor_vals, floor_modes = tm.lowest(np.zeros(model.node_shape + (3,)), k=3, pencil="K0")
-    assert floor_vals[0] == pytest.approx(
-        0.075, abs=0.01
-    )  # the floor: E_art particle modes (measured 0.0746)
+    # the floor: E_art particle modes (measured 0.0746)
+    assert floor_vals[0] == pytest.approx(0.075, abs=0.01)
+    # below Euler's load (mu ~ 0.020) and just past it (mu ~ -0.041)
     for alpha in (
         30000.0,
         32000.0,
-    ):  # below Euler's load (mu ~ 0.020) and just past it (mu ~ -0.041)
+    ):
         r = hb.solve(model, load_factor=alpha)
-        truth = tm.lowest(r.u, None, pencil="K0")[0][
-            0
-        ]  # (K_t, K_0) from a random start: this column's cluster does not hold it
+        # (K_t, K_0) from a random start: this column's cluster does not hold it
+        truth = tm.lowest(r.u, None, pencil="K0")[0][0]
         trapped = tm.lowest(r.u, floor_modes[:, 0], pencil="K0")[0][0]
         found = tm.lowest(r.u, floor_modes[:, 0])[0][0]
         print(

@@ -97,9 +97,8 @@ def test_a_missing_start_file_fails_the_sweep_before_anything_runs_and_says_wher
     # the sweep file's (docs/sweeps.md): a start file put beside the sweep file is named
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "base.toml").write_text(BASE)
-    (tmp_path / "start.npz").write_bytes(
-        b""
-    )  # beside the sweep file, where a user may think it is read from
+    # beside the sweep file, where a user may think it is read from
+    (tmp_path / "start.npz").write_bytes(b"")
     (tmp_path / "sweep.toml").write_text(
         'base = "sub/base.toml"\n[[point]]\n"optimizer.initial" = "start.npz"\n'
     )
@@ -115,9 +114,8 @@ def test_a_missing_start_file_fails_the_sweep_before_anything_runs_and_says_wher
         main(["sweep", str(tmp_path / "sweep.toml"), "-o", str(tmp_path / "out")]) == 2
         and not (tmp_path / "out" / "points").exists()
     )
-    (tmp_path / "sub" / "start.npz").write_bytes(
-        b""
-    )  # now where it is read from: the sweep file loads (the file is read when the point runs)
+    # now where it is read from: the sweep file loads (the file is read when the point runs)
+    (tmp_path / "sub" / "start.npz").write_bytes(b"")
     assert sw.load_sweep(tmp_path / "sweep.toml").points[0].config.optimizer.initial == str(
         (tmp_path / "sub" / "start.npz").resolve()
     )
@@ -128,9 +126,8 @@ def test_a_sweep_on_two_dask_workers_equals_the_serial_one_and_is_not_rerun(
 ) -> None:
     path = _files(tmp_path)
     names = [p.name for p in sw.load_sweep(path).points]
-    assert (
-        names == [p.name for p in sw.load_sweep(path).points] and len(set(names)) == 4
-    )  # stable, distinct
+    # stable, distinct
+    assert names == [p.name for p in sw.load_sweep(path).points] and len(set(names)) == 4
     assert main(["sweep", str(path), "-o", str(tmp_path / "serial")]) == 0
     assert (
         main(["sweep", str(path), "-o", str(tmp_path / "dask"), "--workers", "2", "--threads", "1"])
@@ -138,9 +135,8 @@ def test_a_sweep_on_two_dask_workers_equals_the_serial_one_and_is_not_rerun(
     )
     serial = sw.write_summary(sw.load_sweep(path), tmp_path / "serial")
     dask = sw.write_summary(sw.load_sweep(path), tmp_path / "dask")
-    assert _numbers(serial) == _numbers(dask) and all(
-        r["status"] == "done" for r in serial
-    )  # C to the bit
+    # C to the bit
+    assert _numbers(serial) == _numbers(dask) and all(r["status"] == "done" for r in serial)
     for n in names:
         a = (tmp_path / "serial" / "points" / n / "best.npz").read_bytes()
         assert a == (tmp_path / "dask" / "points" / n / "best.npz").read_bytes() or _same_design(
@@ -192,16 +188,16 @@ def test_a_point_stopped_during_its_certificate_is_certified_when_the_sweep_runs
     assert main(["sweep", str(path), "-o", str(out)]) == 0
     assert "0 finished, 1 to run" in capsys.readouterr().out
     again = json.loads((folder / "certificate.json").read_text())
-    assert (
-        again["margin"] == cert["margin"] and again["design"] == cert["design"]
-    )  # the same design certified again, the same search
+    # the same design certified again, the same search
+    assert again["margin"] == cert["margin"] and again["design"] == cert["design"]
     assert (folder / "history.csv").read_text() == history and (
         folder / "report.md"
     ).exists()  # no step redone
     row = sw.point_row(sweep, sweep.points[0], out)
+    # the summary's margin is the certificate's
     assert (
         row["status"] == "done" and row["margin"] == cert["margin"] and not sw.pending(sweep, out)
-    )  # the summary's margin is the certificate's
+    )
 
 
 def test_a_local_cluster_takes_the_points_in_the_sweep_files_order() -> None:
@@ -239,9 +235,8 @@ def test_a_local_cluster_takes_the_points_in_the_sweep_files_order() -> None:
     # milliseconds (CI, stop 37: b 'before' a), so the order asserted is {a, b}, then c, then d.
     start = {k: got[k][0] for k in got}
     assert max(start["a"], start["b"]) < start["c"] < start["d"]  # started in the file's order
-    assert (
-        got["c"][0] < got["a"][1] - 1.0 and got["c"][0] >= got["b"][1] - 0.1
-    )  # c took b's worker, not a queue behind a
+    # c took b's worker, not a queue behind a
+    assert got["c"][0] < got["a"][1] - 1.0 and got["c"][0] >= got["b"][1] - 0.1
 
 
 def _same_design(tmp: Path, name: str) -> bool:
@@ -342,9 +337,8 @@ def test_hmps_validate_runs_a_studys_plan_on_dask_and_gives_the_serial_report(
     capsys.readouterr()
     vcli.main(["topology", "-o", str(tmp_path / "dask"), "--workers", "2", "--threads", "1"])
     out = capsys.readouterr().out
-    assert (
-        "2 runs on the Dask cluster" in out and out.count(": done") == 2
-    )  # the plan ran on the workers
+    # the plan ran on the workers
+    assert "2 runs on the Dask cluster" in out and out.count(": done") == 2
 
     def checks(d: Path) -> list:
         return [
@@ -481,9 +475,8 @@ def test_the_paper_study_runs_in_waves_on_dask_and_gives_the_serial_report(
     capsys.readouterr()
     vcli.main(["paper", "-o", str(tmp_path / "dask"), "--workers", "2", "--threads", "1"])
     out = capsys.readouterr().out
-    assert (
-        "wave 2:" in out and "wave 3:" not in out and out.count(": done") == 5
-    )  # every run of the plan went to the workers
+    # every run of the plan went to the workers
+    assert "wave 2:" in out and "wave 3:" not in out and out.count(": done") == 5
     assert _report_numbers(tmp_path / "serial") == _report_numbers(
         tmp_path / "dask"
     ) and _report_numbers(tmp_path / "serial")
@@ -526,9 +519,8 @@ def test_the_initial_shape_study_as_a_sweep_gives_its_runs_to_the_bit(tmp_path: 
         cols = lambda rows: [r.split(",")[:8] for r in rows]  # noqa: E731 (step .. strain energy: not the times)
         assert cols(mine) == cols(theirs), q["start"]
     table = iss.from_sweep(tmp_path / "sweep", tmp_path / "ish.toml", tmp_path / "study")
-    assert (
-        "designs differ" not in table and table.count(f"| {points[0]['load']:.0f}x |") == 4
-    )  # a row per start
+    # a row per start
+    assert "designs differ" not in table and table.count(f"| {points[0]['load']:.0f}x |") == 4
     # --against-report: the same comparison against a report's data (run folders do not outlive
     # a session's machine): the study's own data as the "committed report" gives every run the
     # same, and a C moved by 1e-5 relative (above the 1e-6 it allows) is named

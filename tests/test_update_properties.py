@@ -90,9 +90,8 @@ def test_every_update_keeps_the_design_admissible(
     opt = _driver(case, ratio, rate, ca, rule, str(tmp_path_factory.mktemp("upd")))
     m = opt.model
     for _ in range(40):
-        energy = np.where(
-            opt.solid, rng.random(m.shape) ** 3, 0.0
-        )  # skewed: many near-ties and a few high
+        # skewed: many near-ties and a few high
+        energy = np.where(opt.solid, rng.random(m.shape) ** 3, 0.0)
         r = Response(
             u=np.zeros(m.node_shape + (3,)),
             element_energy=energy,

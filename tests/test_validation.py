@@ -37,9 +37,8 @@ def _check(result, fragment: str):  # noqa: ANN001, ANN202
 def test_cantilever_studies() -> None:
     lin = linear_study("smoke")
     assert _check(lin, "HMPS tip / Timoshenko").passed
-    assert lin.data["fem_extrapolated_ratio"] == pytest.approx(
-        0.987, abs=0.003
-    )  # the prototype's converged FEM
+    # the prototype's converged FEM
+    assert lin.data["fem_extrapolated_ratio"] == pytest.approx(0.987, abs=0.003)
     # a finding, reported as a failing check: at E_art = 0.1 E, HMPS is 5 % softer than the
     # converged FEM
     assert _check(lin, "converged FEM").rel_diff == pytest.approx(0.052, abs=0.005)
@@ -78,9 +77,8 @@ def test_topology_study(tmp_path: Path) -> None:
         for c in res.checks
         if c.quantity == "corner_block (scale 0.2): IoU of the hmps and fem-linear designs"
     )
-    assert (
-        paper_row.kind == "info" and paper_row.reference == 0.7
-    )  # the fixed threshold, kept as information
+    # the fixed threshold, kept as information
+    assert paper_row.kind == "info" and paper_row.reference == 0.7
     # the designs are deterministic, so 0.01 only leaves room for round-off in the energies:
     # measured 2026-12-17, FEM compliance of the HMPS design -1.9 % of the fem-linear design's,
     # self-consistency 0.977 (the 1 % check passes with room), arbiter 0.994 (the HMPS design
@@ -122,16 +120,15 @@ class _GradualLimit:
 
 
 def test_snap_factor_finds_a_gradually_approached_limit() -> None:
-    model = SimpleNamespace(
-        loads=np.array([[0.0, -1.0, 0.0]])
-    )  # one node, unit load: load-point displacement = d
+    # one node, unit load: load-point displacement = d
+    model = SimpleNamespace(loads=np.array([[0.0, -1.0, 0.0]]))
     r = hmps_snap_factor(model, start=0.1, max_factor=10.0, backend=_GradualLimit())
-    assert (
-        r.bracket is not None and r.bracket[0] <= 1.0 <= r.bracket[1]
-    )  # the closed-form limit lambda = 1 is bracketed
+    # the closed-form limit lambda = 1 is bracketed
+    assert r.bracket is not None and r.bracket[0] <= 1.0 <= r.bracket[1]
+    # bisected to 1 %
     assert (r.bracket[1] - r.bracket[0]) / r.bracket[0] <= 0.01 and r.factor == pytest.approx(
         1.0, rel=0.01
-    )  # bisected to 1 %
+    )
 
 
 def test_initial_shapes_study(tmp_path: Path) -> None:
@@ -158,9 +155,8 @@ def test_initial_shapes_study(tmp_path: Path) -> None:
     certified = [
         s_ for s_ in STARTS if res.data[f"{s_}@{alpha:.0f}"].get("margin_hmps") is not None
     ]
-    assert len(certified) >= 2, (
-        certified
-    )  # at least 2 of the 4 starts reach a carrying design in the smoke budget (measured here)
+    # at least 2 of the 4 starts reach a carrying design in the smoke budget (measured here)
+    assert len(certified) >= 2, certified
     for start in certified:
         assert res.data[f"{start}@{alpha:.0f}"]["margin_hmps"] >= 1.0, start
     # the small design fails just below this load (the rule's margin 1.02 asks 2 % more): the run's
@@ -332,9 +328,8 @@ def test_hmps_validate_merge_joins_a_report_made_elsewhere(tmp_path: Path) -> No
         text=True,
         timeout=600,
     )
-    assert p.returncode == 1, (
-        p.stderr
-    )  # the merged report has a failing check (0.9 < 1): exit 1, as a run
+    # the merged report has a failing check (0.9 < 1): exit 1, as a run
+    assert p.returncode == 1, p.stderr
     merged = load_results(committed / "results.json")
     assert [(r.scale, r.date) for r in merged] == [("full-2d", "d1"), ("half-3d", "d2")]
     assert (committed / "fig.png").read_bytes() == b"png"

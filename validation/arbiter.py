@@ -176,9 +176,8 @@ def refine_loads(model: VoxelModel, k: int) -> np.ndarray:
             sel = [None, None, None]
             sel[a] = np.array([k * n[a]])
             sel[b], sel[c] = jb, jc
-            fine[np.ix_(sel[0], sel[1], sel[2])] += (
-                np.expand_dims(wgt, a)[..., None] * t
-            )  # wgt is symmetric: b, c in either order
+            # wgt is symmetric: b, c in either order
+            fine[np.ix_(sel[0], sel[1], sel[2])] += np.expand_dims(wgt, a)[..., None] * t
     return fine
 
 
@@ -202,9 +201,8 @@ def refine_model(model: VoxelModel, k: int) -> VoxelModel:
     """
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k!r}")
-    if (
-        k == 1
-    ):  # the same voxels, the loads as the tributary pressures' consistent loads (a pad: unchanged)
+    # the same voxels, the loads as the tributary pressures' consistent loads (a pad: unchanged)
+    if k == 1:
         return model.replace(loads=refine_loads(model, 1), name=f"{model.name} (tributary loads)")
     rep = lambda a: np.repeat(np.repeat(np.repeat(a, k, 0), k, 1), k, 2)  # noqa: E731
     return VoxelModel(

@@ -90,9 +90,8 @@ class StudyResult:
     seconds: float = 0.0
     scale: str = ""  # the scale it ran at (set by the report runner)
     date: str = ""  # when it finished, ISO format (set by the report runner)
-    text: list[str] = field(
-        default_factory=list
-    )  # markdown lines the report prints after the checks (tables)
+    # markdown lines the report prints after the checks (tables)
+    text: list[str] = field(default_factory=list)
 
     @classmethod
     def from_record(cls, rec: dict[str, Any]) -> StudyResult:

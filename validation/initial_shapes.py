@@ -223,9 +223,8 @@ def setup(scale: str, base: Path, resume: bool = True) -> dict[str, Any]:
     if cfg["loads"] == "paper":
         loads = paper
     else:
-        loads = [
-            float(f"{failure['failure'] * SMALL_RULE[k]:.3g}") for k in cfg["which"]
-        ]  # 3 digits: a resumed study's loads, whatever the float noise
+        # 3 digits: a resumed study's loads, whatever the float noise
+        loads = [float(f"{failure['failure'] * SMALL_RULE[k]:.3g}") for k in cfg["which"]]
     return {
         "scale": s,
         "load_scale": f,
@@ -635,9 +634,8 @@ def shapes_png(path: Path, scale: float = 1.0, width: int = 6) -> Path:
     return starts_png(Path(path), starts, f"the pre-cut models 1-3 of {m.name}")
 
 
-if (
-    __name__ == "__main__"
-):  # python -m validation.initial_shapes PNG: docs/conventions.md's picture of the shapes
+# python -m validation.initial_shapes PNG: docs/conventions.md's picture of the shapes
+if __name__ == "__main__":
     import sys
 
     print(shapes_png(Path(sys.argv[1] if len(sys.argv) > 1 else "precut_shapes.png")))

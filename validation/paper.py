@@ -603,9 +603,8 @@ def _block(
                     io.load_design(run.run / "best.npz").solid,
                     f"C = {run.best['compliance']:.4g} J",
                 )
-            elif (
-                res.data[f"block_{case}"].get("smallest_stable_step") is not None
-            ):  # no design at the target carries it: the smallest that does
+            # no design at the target carries it: the smallest that does
+            elif res.data[f"block_{case}"].get("smallest_stable_step") is not None:
                 k = res.data[f"block_{case}"]["smallest_stable_step"]
                 solid, what_ = (
                     _solid_of_step(run, k),
@@ -784,9 +783,8 @@ def _deformed3d(designs: dict[str, tuple[VoxelModel, float]], path: Path) -> Pat
         r = HMPSBackend().solve(m, load_factor=alpha)
         ix, iy, iz = np.nonzero(m.solid)
         corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
-        u = np.mean(
-            [r.u[ix + a, iy + b, iz + c] for a, b, c in corners], axis=0
-        )  # each voxel's mean corner displacement [m]
+        # each voxel's mean corner displacement [m]
+        u = np.mean([r.u[ix + a, iy + b, iz + c] for a, b, c in corners], axis=0)
         centre = (np.stack([ix, iy, iz], axis=1) + 0.5) * m.l0
         sag = -float(u[:, 1].min()) * 1e3
         for ax, scale_u, label in (

@@ -231,9 +231,8 @@ def merge_folders(sources: list[Path], out: Path, progress: Callable[[str], None
     for src in (Path(x) for x in sources):
         if not (src / "results.json").exists():
             raise ValueError(f"{src}: no results.json to merge (run hmps-validate -o {src} first)")
-        new = load_results(
-            src / "results.json"
-        )  # every figure name a plain file name (FIGURE_NAME)
+        # every figure name a plain file name (FIGURE_NAME)
+        new = load_results(src / "results.json")
         for r in new:
             for name in r.figures:
                 if not (src / name).exists():

@@ -286,6 +286,7 @@ def topology_study(
                 {b: r / "arbiter.npz" for b, r in runs.items()},
             )
         if out is not None:
+            # the half block's beside the full one's
             res.figures.append(
                 _side_by_side(
                     designs,
@@ -293,7 +294,7 @@ def topology_study(
                     Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png",
                     iou,
                 )
-            )  # the half block's beside the full one's
+            )
     res.seconds = time.perf_counter() - t0
     return res
 

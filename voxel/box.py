@@ -351,9 +351,8 @@ def dumps(p: BoxParams) -> list[str]:
     if p.shape is not None:
         lines.append(f"shape = {toml_value(list(p.shape))}")
     else:
-        lines.append(
-            f"domain = {toml_value(str(_stl_path(p).resolve()))}"
-        )  # absolute: the resolved copy lives in the run folder
+        # absolute: the resolved copy lives in the run folder
+        lines.append(f"domain = {toml_value(str(_stl_path(p).resolve()))}")
         if p.origin is not None:
             lines.append(f"origin = {toml_value(list(p.origin))}")
     lines += [
@@ -505,9 +504,8 @@ def _node_weights(
         idx = []
         for a in range(3):
             d = float(r.value[a]) - float(origin[a])
-            i = (
-                int(round(d / l0)) if abs(d) < 10 * MAX_SIDE * l0 else -1
-            )  # far outside: no overflow
+            # far outside: no overflow
+            i = int(round(d / l0)) if abs(d) < 10 * MAX_SIDE * l0 else -1
             if not 0 <= i <= shape[a]:
                 raise BoxError(
                     f"{where}: point {AXES[a]} = {r.value[a]:g} m is outside the domain "
@@ -518,9 +516,8 @@ def _node_weights(
     if spread == "even":
         out[np.ix_(*idx)] = 1.0 / math.prod(len(ix) for ix in idx)
         return out
-    per_axis = [
-        pad_weights(len(ix) - 1) if len(ix) > 1 else np.ones(1) for ix in idx
-    ]  # the built-ins' pad weights
+    # the built-ins' pad weights
+    per_axis = [pad_weights(len(ix) - 1) if len(ix) > 1 else np.ones(1) for ix in idx]
     out[np.ix_(*idx)] = np.einsum("i,j,k->ijk", *per_axis)
     return out
 

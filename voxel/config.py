@@ -366,11 +366,12 @@ class Config:
             The start cannot be read or does not fit the model (:func:`voxel.initial.check_start`).
         """
         stl = self.optimizer.initial.lower().endswith(".stl")
+        # may read an STL domain: only for an STL start
         origin = (
             self.problem.origin(self.model.params)
             if self.problem.origin is not None and stl
             else None
-        )  # may read an STL domain: only for an STL start
+        )
         try:
             return initial.read_start(self.optimizer.initial, model, self.model.problem, origin)
         except initial.StartError as exc:

@@ -279,9 +279,10 @@ def surface_triangles(model: VoxelModel, offset: float = NONMANIFOLD_OFFSET) -> 
         return np.zeros((0, 3, 3))
     corners = _face_corners(owner, axis, sign)  # (F, 4, 3) grid units
     centre = owner.astype(np.float64) + 0.5  # owner voxel centres, grid units
+    # (F, 4)
     node = np.ravel_multi_index(
         (corners[..., 0], corners[..., 1], corners[..., 2]), model.node_shape
-    )  # (F, 4)
+    )
     # Face sides k -> k+1, grouped by undirected grid edge.
     e1 = np.roll(node, -1, axis=1)
     lo, hi = np.minimum(node, e1).ravel(), np.maximum(node, e1).ravel()

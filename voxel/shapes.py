@@ -60,9 +60,8 @@ def block_shell(model: VoxelModel) -> np.ndarray:
     R = (0.5 * n - COLUMN) * math.sqrt(2.0)  # the columns' inner corners
     r = np.hypot(dx, dz)
     ys = ny * (1.0 - (r / R) ** 2)
-    slope = (
-        2.0 * ny * r / R**2
-    )  # |grad y_s|: a vertical half-thickness t/2 sqrt(1 + slope^2) is t/2 normal to the dome
+    # |grad y_s|: a vertical half-thickness t/2 sqrt(1 + slope^2) is t/2 normal to the dome
+    slope = 2.0 * ny * r / R**2
     t = max(
         2,
         math.ceil(ny / 6.0),
@@ -79,18 +78,15 @@ def block_legs(model: VoxelModel) -> np.ndarray:
     nz)."""
     dx, y, dz, n, ny = _frame(model)
     d = math.ceil(ny / 3.0)
-    top = np.array(
-        [0.0, ny - 0.5 * d, 0.0]
-    )  # (|dx|, y, |dz|): on the axis, the strut's radius under the top face
-    foot = np.array(
-        [0.5 * n - COLUMN, 0.5 * d, 0.5 * n - COLUMN]
-    )  # beside the inner corner of a column's foot
+    # (|dx|, y, |dz|): on the axis, the strut's radius under the top face
+    top = np.array([0.0, ny - 0.5 * d, 0.0])
+    # beside the inner corner of a column's foot
+    foot = np.array([0.5 * n - COLUMN, 0.5 * d, 0.5 * n - COLUMN])
     p = np.stack([dx, y, dz], axis=-1)
     ab = foot - top
     s = np.clip((p - top) @ ab / float(ab @ ab), 0.0, 1.0)
-    dist = np.linalg.norm(
-        p - (top + s[..., None] * ab), axis=-1
-    )  # |dx|, |dz| fold the four legs onto one
+    # |dx|, |dz| fold the four legs onto one
+    dist = np.linalg.norm(p - (top + s[..., None] * ab), axis=-1)
     return _with_fixed(model, dist <= 0.5 * d)
 
 

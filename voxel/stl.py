@@ -42,9 +42,8 @@ def read_stl(path: str | Path) -> np.ndarray:
     """
     from .untrusted import read_meshio
 
-    mesh = read_meshio(
-        path, "stl", "STL file"
-    )  # quiet: meshio warns of an overflow on every ASCII STL
+    # quiet: meshio warns of an overflow on every ASCII STL
+    mesh = read_meshio(path, "stl", "STL file")
     cells = [c.data for c in mesh.cells if c.type == "triangle"]
     if not cells or not sum(len(c) for c in cells):
         raise ValueError(f"{path}: the STL file has no triangles")

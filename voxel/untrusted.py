@@ -188,9 +188,8 @@ def _walk(obj: Any) -> tuple[int, Any]:  # noqa: ANN401
         elif isinstance(o, (list, tuple)):
             deepest = max(deepest, d)
             stack.extend((v, d + 1) for v in o)
-        elif (
-            bad is None and is_number(o, finite=False) and not (abs(o) <= MAX_NUMBER)
-        ):  # NaN fails it too; no float() of a huge int
+        # NaN fails it too; no float() of a huge int
+        elif bad is None and is_number(o, finite=False) and not (abs(o) <= MAX_NUMBER):
             bad = o
     return deepest, bad
 
