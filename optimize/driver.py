@@ -1,6 +1,6 @@
-"""The CA-IESO loop (docs/formulation.md §4), over any :class:`voxel.backend.Backend`.
+"""The CA-IESO run in a run folder (docs/formulation.md §4), over any :class:`voxel.backend.Backend`.
 
-One *step* is one analysis followed by one design update:
+The search itself, its state and one step, is :mod:`optimize.search` (no I/O):
 
 1. analyse the current design (warm-started from the previous equilibrium); in a judged
    (finite-deformation) run, load it from zero and judge its stability instead
@@ -19,49 +19,49 @@ The run stops ``steps`` analyses after the target is first reached (0: IESO alon
 a design at the target repeats.  The best design is the converged one of lowest compliance
 among those at the target; in a judged run, among those stable at the design load (a design
 analysed beyond its limit sits on a post-snap branch and its C gives no warning).  A judged
-run updates by the stability rule (:meth:`CAIESO._stability_update`, docs/optimize.md).
+run updates by the stability rule (:func:`optimize.rules.stability_update`, docs/optimize.md).
+
+This module is the run around the step (:class:`CAIESO`): the analysis with the backend, the
+run folder, the history, the field output, the checkpoint and resume, stop requests, the
+certificate of the best design and the report.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from voxel import io, untrusted
-from voxel.config import MAX_CONFIG_BYTES, Config, dumps
 from hmps import HMPSBackend
+from voxel import io, untrusted
 from voxel.backend import Backend, DesignRanking, HeldState
-from voxel.model import DESIGN, VoxelModel
+from voxel.config import MAX_CONFIG_BYTES, Config, dumps
+from voxel.model import VoxelModel
 from voxel.response import Response
 from voxel.topology import parts
 
-from . import pictures, rules, stops
+from . import pictures, rules, search, stops
 from . import runfolder as rf
 from .faults import RunFailure, solver_failure_types
-from .stability import ParentPath, judge_path
+from .rules import MAX_FAILED_REMOVALS, NEAR_CRITICAL, NEAR_CRITICAL_DECAY
+from .search import (
+    MAX_EXTRA_STEPS,
+    MAX_IESO_STEPS,
+    PATH_PREFIX,
+    SearchState,
+    Setting,
+    StepRecord,
+    design_hash,
+    solver_work,
+)
+from .stability import judge_path
 
 log = logging.getLogger(__name__)
-
-#: A run that has not come back to the target this many steps after its CA-IESO budget stops
-#: (with lambda >= lambda_CA one removal step returns to the target; this only guards a loop).
-MAX_EXTRA_STEPS = 100
-#: A run that has not reached the target in this many steps stops (IESO at lambda = 0.01 from
-#: the full domain to V_r = 0.05 takes 299; the stability rule's growth may add some).
-MAX_IESO_STEPS = 2000
-
-
-def _union(*masks: np.ndarray | None) -> np.ndarray | None:
-    """The union of the masks that are not None (None if all are)."""
-    present = [x for x in masks if x is not None]
-    return np.logical_or.reduce(present) if present else None
 
 
 def judged_run(config: Config) -> bool:
@@ -72,70 +72,17 @@ def judged_run(config: Config) -> bool:
     return mode == "on"
 
 
-#: A stable design whose lowest tangent eigenvalue at the design load is below this fraction of
-#: the zero-load one is near-critical: its lowest mode is a buckling mode, and the stability
-#: rule keeps its weight (measured on the quarter beam at 1329x: the stable designs that one
-#: removal made unstable had 5.6e-5 to 0.011 against the zero-load 0.089).
-NEAR_CRITICAL = 0.5
-
-#: ... and such a design's buckling-mode weight decays by this factor per stable analysis
-#: (0.5 when it is far from critical), so compliance regains the lead slowly.
-NEAR_CRITICAL_DECAY = 0.9
-#: Removal trials from one stable design that may fail (each one's voxels become tabu) before
-#: the rule moves material instead: CA adds to the stable design and removal starts afresh.
-MAX_FAILED_REMOVALS = 3
-
 #: The backends that solve finite deformation (and have a tangent stiffness).
 FINITE_DEFORMATION = ("hmps", "fem-tl")
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """What one step did (also a history row)."""
-
-    step: int
-    phase: str
-    at_target: bool
-    solid: int
-    design_solid: int
-    volume_ratio: float
-    compliance: float
-    strain_energy: float
-    converged: bool
-    solver_work: str
-    analysis_s: float
-    update_s: float
-    output_s: float
-    note: str
-    stable: bool | None = None  # None: not judged (small deformation, or stability = "off")
-    failure_load_factor: float | None = None
-    state_load_factor: float | None = None  # the load factor of the analysed state (the last stable one if the design fails)
-    lowest_eigenvalue: float | None = None
-    judge_solves: int = 0
-    judge_s: float = 0.0
-
-    def row(self) -> dict[str, Any]:
-        """The history.csv row."""
-        def num(x: float | None, fmt: str) -> str:
-            return "" if x is None else format(x, fmt)
-
-        return {
-            "step": self.step, "phase": self.phase, "at_target": self.at_target, "solid": self.solid,
-            "design_solid": self.design_solid, "volume_ratio": f"{self.volume_ratio:.6f}", "compliance_J": f"{self.compliance:.17g}",
-            "strain_energy_J": f"{self.strain_energy:.17g}", "converged": self.converged, "solver_work": self.solver_work,
-            "analysis_s": f"{self.analysis_s:.3f}", "update_s": f"{self.update_s:.3f}", "output_s": f"{self.output_s:.3f}",
-            "stable": "" if self.stable is None else self.stable, "failure_load_factor": num(self.failure_load_factor, ".6g"),
-            "state_load_factor": num(self.state_load_factor, ".6g"), "lowest_eigenvalue": num(self.lowest_eigenvalue, ".4g"),
-            "judge_solves": self.judge_solves if self.stable is not None else "", "judge_s": f"{self.judge_s:.3f}" if self.stable is not None else "",
-            "note": self.note,
-        }
+#: The checkpoint's JSON keys that belong to the run folder rather than to the search's
+#: state: the history rows it has (one per step), the VTU series, the settings a resume must
+#: find unchanged (:func:`fixed_settings`).
+RUN_KEYS = ("history_rows", "pvd", "fixed_config")
 
 
 #: Checkpoint arrays of the backend's held state (:meth:`hmps.HMPSBackend.held_state`): a resumed
 #: run solves as an uninterrupted one, to the bit.
 HELD_PREFIX = "backend_"
-#: The checkpoint arrays of the last judgement's path (what it lends the next design's, judgement = "fast").
-PATH_PREFIX = "path_"
 #: What a resume may change in ``config.resolved.toml``: how each analysis is solved and how
 #: long the run goes on.  Everything else (the model, the material, the backend, the load
 #: factor, the optimiser's targets, rates and filter) defines the run and is checked.
@@ -162,24 +109,10 @@ def fixed_settings(config: Config) -> dict[str, str]:
     }
 
 
-def design_hash(solid: np.ndarray) -> str:
-    """A short fingerprint of a solid mask (repeat detection)."""
-    return hashlib.sha1(np.packbits(solid.ravel()).tobytes()).hexdigest()[:16]
-
-
-def solver_work(r: Response) -> str:
-    """A backend's effort in one word: HMPS steps or force passes, Newton iterations, or the linear solver."""
-    if "krylov_iterations" in r.info:
-        return f"{r.info['force_evaluations']} force passes"
-    if "steps" in r.info:
-        return f"{r.info['steps']} steps"
-    if "newton_iterations" in r.info:
-        return f"{r.info['newton_iterations']} newton"
-    return str(r.info.get("solver", ""))
-
-
 class CAIESO:
-    """A CA-IESO run in a run folder.
+    """A CA-IESO run in a run folder: the state (:attr:`state`, a
+    :class:`~optimize.search.SearchState`, whose fields are also attributes of the run) and
+    the step (:func:`optimize.search.step`), with the run folder around them.
 
     Parameters
     ----------
@@ -199,7 +132,11 @@ class CAIESO:
         ``on_step(record)`` after every step (the CLI prints a line).
     """
 
-    def __init__(self, config: Config, backend: Backend, run_dir: Path, initial_solid: np.ndarray | None = None, on_step: Callable[[StepRecord], None] | None = None,
+    state: SearchState  # and each of its fields as a property (_delegate, below the class)
+
+    def __init__(self, config: Config, backend: Backend, run_dir: Path,
+                 initial_solid: np.ndarray | None = None,
+                 on_step: Callable[[StepRecord], None] | None = None,
                  start_line: str = "") -> None:
         self.config = config
         self.start_line = start_line or ("" if initial_solid is None else "a given design")
@@ -220,61 +157,33 @@ class CAIESO:
         self.judging = judged_run(config)
         self.stability_rule = self.judging and self.opt.update_rule == "stability"
         self.series = io.PVDSeries(self.run / "fields" / "series.pvd")
-        # the state (checkpointed)
-        self.step = 0
-        self.targets: list[dict[str, Any]] = []
-        self.best: dict[str, Any] | None = None
-        self.times = {"analysis": 0.0, "update": 0.0, "output": 0.0}  # a judged run's analysis is its judgement
-        self._start_search(m.solid.copy())
-        self.second_from: int | None = None  # the step at which the second start began (stability rule), None before
-        self.first_stop = ""  # why the first start's search ended (the second start's reason)
+        self.state = SearchState(solid=m.solid.copy())  # checkpointed
         self.certificate = None  # the best design's certificate (finish)
         self.certificate_error = ""
         self.fixed = fixed_settings(config)  # what a resume must find unchanged (checkpointed)
         self.stop_requested: str | None = None  # set by a signal handler: stop after this step
         self.restored_from = ""  # the checkpoint file restore() read
 
-    # -- state ------------------------------------------------------------------------------
-    def _start_search(self, solid: np.ndarray) -> None:
-        """The search's state at its start from ``solid`` (a new run, or the second start):
-        everything but the step count, the designs at the target, the best and the times."""
-        self.solid = solid
-        self.reached_target = False
-        self.steps_after_target = 0
-        self.prev_filtered: np.ndarray | None = None
-        self.response: Response | None = None
-        self.finished = False
-        self.stop_reason = ""
-        self.eta = 0.0  # weight of the buckling mode's energy in the sensitivity (stability rule)
-        self.protected: np.ndarray | None = None  # voxels the last CA step added (kept through the next removal)
-        self.prev_mode: np.ndarray | None = None  # the last judged lowest tangent mode (node grid), the next eigensolve's start
-        self.prev_path: ParentPath | None = None  # what the last judgement lends the next (judgement = "fast")
-        self._mu_floor: float | None = None  # measured on the start's first judged design
-        self.tabu: np.ndarray | None = None  # voxels whose removal made a stable design unstable (stability rule)
-        self.stable_solid: np.ndarray | None = None  # the last stable design analysed, and its sensitivity
-        self.stable_alpha: np.ndarray | None = None
-        self.failed_removals = 0  # consecutive removal trials from the last stable design that failed
-        self.trial = False  # the current design is a trial change of the last stable design
-        self.tried_adds: np.ndarray | None = None  # voxels the exchanges from the last stable design added
-        self.min_stable: int | None = None  # fewest solid voxels of a stable design so far (above the target, tabu lasts until it falls)
-        self.exhausted = ""  # why the stability rule has no change left to try (ends the run)
+    @property
+    def setting(self) -> Setting:
+        """What the step reads of the run (the current :attr:`judging` and
+        :attr:`stability_rule`: a resume of an old checkpoint may turn them off)."""
+        return Setting(model=self.model, orbits=self.orbits, loaded=self.loaded,
+                       n_design=self.n_design, n_target=self.n_target,
+                       load_factor=self.load_factor, opt=self.opt, judging=self.judging,
+                       stability_rule=self.stability_rule)
 
-    def _state(self) -> dict[str, Any]:
-        return {
-            "step": self.step, "reached_target": self.reached_target, "steps_after_target": self.steps_after_target,
-            "targets": self.targets, "best": self.best, "finished": self.finished, "stop_reason": self.stop_reason,
-            "history_rows": self.step, "pvd": self.series.entries, "times": self.times, "eta": self.eta, "mu_floor": self._mu_floor, "failed_removals": self.failed_removals, "trial": self.trial,
-            "min_stable": self.min_stable, "fixed_config": self.fixed, "second_from": self.second_from, "first_stop": self.first_stop,
-        }
-
+    # -- the checkpoint -----------------------------------------------------------------------
     def checkpoint(self) -> None:
-        """Save everything needed to continue (atomically)."""
-        held = self.backend.held_state() if isinstance(self.backend, HeldState) else {}  # what the backend carries to the next design
-        rf.save_checkpoint(self.run / rf.CHECKPOINT, self._state(), self.response,
-                           {"solid": self.solid, "prev_filtered": self.prev_filtered, "protected": self.protected, "prev_mode": self.prev_mode,
-                            "tabu": self.tabu, "stable_solid": self.stable_solid, "stable_alpha": self.stable_alpha, "tried_adds": self.tried_adds}
-                           | {f"{HELD_PREFIX}{k}": v for k, v in held.items()}
-                           | ({} if self.prev_path is None else {f"{PATH_PREFIX}{k}": v for k, v in self.prev_path.arrays().items()}))
+        """Save everything needed to continue (atomically): the state's fields
+        (:func:`optimize.search.checkpoint_parts`), the run folder's :data:`RUN_KEYS` and
+        what the backend carries to the next design (:data:`HELD_PREFIX`)."""
+        doc, response, arrays = search.checkpoint_parts(self.state)
+        run = dict(zip(RUN_KEYS, (self.step, self.series.entries, self.fixed)))
+        assert not set(run) & set(doc), "a state field is named as a run folder key"
+        held = self.backend.held_state() if isinstance(self.backend, HeldState) else {}
+        arrays |= {f"{HELD_PREFIX}{k}": v for k, v in held.items()}
+        rf.save_checkpoint(self.run / rf.CHECKPOINT, doc | run, response, arrays)
 
     def restore(self) -> None:
         """Continue from the run folder's checkpoint (history rows after it are dropped)."""
@@ -285,69 +194,52 @@ class CAIESO:
             # set aside, or the next checkpoint would keep it as the previous generation
             damaged.replace(self.run / rf.DAMAGED_NAME)
         if arrays["solid"].shape != self.model.shape:
-            raise rf.RunFolderError(f"{self.run}: the checkpoint's design grid {arrays['solid'].shape} is not the configuration's {self.model.shape}")
-        fixed = state.get("fixed_config")
-        if fixed is not None:
-            changed = [k for k in self.fixed if fixed.get(k) != self.fixed[k]]
-            if changed:
-                raise rf.RunFolderError(
-                    f"{self.run}: config.resolved.toml changed {', '.join(changed)} since the run started; a resume may change only "
-                    f"{RESUMABLE}: put the rest back, or start a new run"
-                )
-        self.step = int(state["step"])
-        self.reached_target = bool(state["reached_target"])
-        self.steps_after_target = int(state["steps_after_target"])
-        self.targets = state["targets"]
-        self.best = state["best"]
-        self.finished = bool(state["finished"])
-        self.stop_reason = state["stop_reason"]
-        self.times = state["times"]
+            raise rf.RunFolderError(f"{self.run}: the checkpoint's design grid "
+                                    f"{arrays['solid'].shape} is not the configuration's "
+                                    f"{self.model.shape}")
+        self._check_fixed(state.get("fixed_config"))
         if "eta" not in state and self.judging and self.opt.stability == "auto":
             # a checkpoint written before runs were judged: finish it as it was started
-            log.warning("%s: the checkpoint predates the stability judgement; the run goes on unjudged", self.run)
+            log.warning("%s: the checkpoint predates the stability judgement; the run goes on "
+                        "unjudged", self.run)
             self.judging = self.stability_rule = False
-        self.eta = float(state.get("eta", 0.0))
-        self._mu_floor = state.get("mu_floor")
-        self.failed_removals = int(state.get("failed_removals", 0))
-        self.trial = bool(state.get("trial", False))
-        self.min_stable = state.get("min_stable")
-        self.second_from = state.get("second_from")
-        self.first_stop = state.get("first_stop", "")
-        self.protected = arrays["protected"].astype(bool) if "protected" in arrays else None
-        self.prev_mode = arrays.get("prev_mode")
-        self.tabu = arrays["tabu"].astype(bool) if "tabu" in arrays else None
-        self.stable_solid = arrays["stable_solid"].astype(bool) if "stable_solid" in arrays else None
-        self.stable_alpha = arrays.get("stable_alpha")
-        self.tried_adds = arrays["tried_adds"].astype(bool) if "tried_adds" in arrays else None
+        self.state = search.state_from_checkpoint(state, response, arrays)
         self.series.entries = [tuple(e) for e in state["pvd"]]
-        self.solid = arrays["solid"].astype(bool)
-        self.prev_filtered = arrays.get("prev_filtered")
-        self.response = response
-        path = {k[len(PATH_PREFIX):]: v for k, v in arrays.items() if k.startswith(PATH_PREFIX)}
-        self.prev_path = ParentPath.from_arrays(path) if path else None
         held = {k[len(HELD_PREFIX):]: v for k, v in arrays.items() if k.startswith(HELD_PREFIX)}
         if held and isinstance(self.backend, HeldState):
             self.backend.restore_held_state(self.model, held)
         rf.truncate_history(self.run / "history.csv", int(state["history_rows"]))
         log.info("resumed %s at step %d", self.run, self.step)
 
+    def _check_fixed(self, fixed: dict[str, str] | None) -> None:
+        """Refuse a resume whose configuration changed what defines the run (:data:`RESUMABLE`)."""
+        if fixed is None:
+            return
+        changed = [k for k in self.fixed if fixed.get(k) != self.fixed[k]]
+        if changed:
+            raise rf.RunFolderError(
+                f"{self.run}: config.resolved.toml changed {', '.join(changed)} since the run "
+                f"started; a resume may change only {RESUMABLE}: put the rest back, or start a "
+                "new run")
+
     def start(self, command: list[str]) -> None:
         """Write the configuration and metadata of a new run."""
         io.atomic_write_text(self.run / "config.resolved.toml", dumps(self.config))
-        info = rf.meta(command) | {"target_design_voxels": self.n_target, "design_voxels": self.n_design, "backend": self.backend.name}
+        info = rf.meta(command) | {"target_design_voxels": self.n_target,
+                                   "design_voxels": self.n_design, "backend": self.backend.name}
         io.atomic_write_text(self.run / "meta.json", json.dumps(info, indent=1))
         if self.start_line:  # method 2: the start beside the result (report.md)
             io.save_design(self.run / "initial.npz", self.model, source=self.start_line)
-            np.save(self.run / "initial_solid.npy", self._given)  # what a resumed study compares (same_run)
-            pictures.design_png(self.run / "initial.png", self.solid, None, f"start: {self.start_line}"[:110])
+            # what a resumed study compares (same_run)
+            np.save(self.run / "initial_solid.npy", self._given)
+            pictures.design_png(self.run / "initial.png", self.solid, None,
+                                f"start: {self.start_line}"[:110])
         self.checkpoint()  # step 0: a run whose first analysis fails can be resumed too
 
     # -- the loop ---------------------------------------------------------------------------
     def at_target(self, solid: np.ndarray) -> bool:
         """No orbit of design voxels can be removed without going below the target."""
-        above = int(np.count_nonzero(solid & (self.model.kind == DESIGN))) - self.n_target
-        smallest = rules.smallest_removable_orbit(solid, self.model.kind, self.orbits)
-        return above < max(smallest, 1)
+        return search.at_target(solid, self.setting)
 
     def run_to_end(self, stop_when: Callable[["CAIESO"], str] | None = None) -> None:
         """Step until the run stops (or, after the step in progress, a signal asks it to:
@@ -361,7 +253,8 @@ class CAIESO:
         while True:
             while not self.finished:
                 self.advance()
-                reason = stop_when(self) if stop_when is not None and not self.finished and self.second_from is None else ""
+                asked = stop_when is not None and not self.finished and self.second_from is None
+                reason = stop_when(self) if asked else ""
                 if reason:
                     self.finished, self.stop_reason = True, reason
                     self.checkpoint()
@@ -389,26 +282,42 @@ class CAIESO:
         log.info("%s: no design at the target carries %gx (%s); second start from the load-to-support corridors at step %d",
                  self.run, self.load_factor, self.stop_reason, self.step)
         self.first_stop, self.second_from = self.stop_reason, self.step
-        self._start_search(start)  # a fresh run from the corridors: the step count and the designs go on
+        # a fresh search from the corridors: the step count and the designs go on
+        self.state = search.restarted(self.state, start)
         self.checkpoint()
         return True
 
-    def analyse(self, m: VoxelModel):  # noqa: ANN201
-        """The analysis of one design: the equilibrium whose energies drive the update, and
-        the path verdict (None when the run is not judged)."""
+    def analyse(self, m: VoxelModel, state: SearchState | None = None):
+        """The analysis of one design (:data:`optimize.search.Analysis`): the equilibrium
+        whose energies drive the update (warm-started from ``state``'s, default the run's),
+        and the path verdict (None when the run is not judged)."""
+        state = self.state if state is None else state
         if not self.judging:
-            return self._ranked(m, self.backend.solve(m, load_factor=self.load_factor, initial=self.response)), None
-        parent = self.prev_path if self.opt.judgement == "fast" else None
-        v = judge_path(self.backend, m, self.load_factor, start_mode=self.prev_mode, margin=self.opt.stability_margin, parent=parent,
-                       predict=self.opt.judgement == "fast")
-        if v.mode is not None:
-            # the next design's eigensolve start: in the reference pencil (optimize.tangent.EIG_PENCIL)
-            # the lowest mode is structural, and close to the next design's
-            self.prev_mode = v.mode_grid
-        self.prev_path = v.path
+            r = self.backend.solve(m, load_factor=self.load_factor, initial=state.response)
+            return self._ranked(m, r), None
+        fast = self.opt.judgement == "fast"
+        v = judge_path(self.backend, m, self.load_factor, start_mode=state.prev_mode,
+                       margin=self.opt.stability_margin, parent=state.prev_path if fast else None,
+                       predict=fast)
         return self._ranked(m, v.response), v
 
-    def _ranked(self, m: VoxelModel, r):  # noqa: ANN001, ANN202
+    def _analysis(self, m: VoxelModel, state: SearchState):
+        """:meth:`analyse`, a solver's failure written to the history and raised as a
+        :class:`~optimize.faults.RunFailure` (the checkpoint on disk is the one before)."""
+        t0 = time.perf_counter()
+        try:
+            return self.analyse(m, state)
+        except solver_failure_types() as exc:
+            why = " ".join(str(exc).split())
+            rf.append_history(self.run / "history.csv", {
+                "step": state.step, "phase": "failed", "solid": m.solid_count,
+                "design_solid": m.design_solid_count,
+                "volume_ratio": f"{m.design_solid_count / self.n_design:.6g}", "converged": False,
+                "analysis_s": f"{time.perf_counter() - t0:.3f}",
+                "note": f"analysis FAILED: {type(exc).__name__}: {why}"})
+            raise RunFailure(state.step, exc, self.run) from exc
+
+    def _ranked(self, m: VoxelModel, r):
         """``r`` with the element values the backend ranks voxels by (its ``design_energies``,
         where it has one: HMPS's removal energies; otherwise the response's own)."""
         if not isinstance(self.backend, DesignRanking):
@@ -417,284 +326,45 @@ class CAIESO:
         return r if e is r.element_energy else dataclasses.replace(r, element_energy=e)
 
     def advance(self) -> StepRecord:
-        """One step: analyse, record, update, checkpoint."""
-        m = self.model.with_solid(self.solid)
-        t0 = time.perf_counter()
-        try:
-            r, v = self.analyse(m)
-        except solver_failure_types() as exc:
-            # the checkpoint on disk is the one before this step; the history says what happened
-            rf.append_history(self.run / "history.csv", {"step": self.step, "phase": "failed", "solid": m.solid_count, "design_solid": m.design_solid_count,
-                                                         "volume_ratio": f"{m.design_solid_count / self.n_design:.6g}", "converged": False,
-                                                         "analysis_s": f"{time.perf_counter() - t0:.3f}", "note": f"analysis FAILED: {type(exc).__name__}: {' '.join(str(exc).split())}"})
-            raise RunFailure(self.step, exc, self.run) from exc
-        t_analysis = time.perf_counter() - t0
-        at_target = self.at_target(self.solid)
-        phase = "target" if at_target else ("ieso" if not self.reached_target else "ca-ieso")
-        note = [] if r.converged else ["analysis did not converge"]
-        if v is not None:
-            note.append(v.summary())
-        t_output = 0.0
-        if at_target:
-            t = time.perf_counter()
-            self._store_target(m, r, note, v)
-            t_output += time.perf_counter() - t
+        """One step (:func:`optimize.search.step`), then its output: the design at the target,
+        the fields, the history row, the times, the checkpoint; then :attr:`on_step`."""
+        self.state, res = search.step(self.state, self._analysis, self.setting)
         t = time.perf_counter()
-        if not self.finished:
-            before = self.solid
-            self.exhausted = ""
-            self.solid, change = self._update(r, at_target, v)
-            note.append(change)
-            if self.exhausted:
-                self.finished, self.stop_reason = True, self.exhausted
-            elif np.array_equal(before, self.solid):
-                self.finished, self.stop_reason = True, "no design change is possible (every removal would cut a load off)"
-            if self.stability_rule and self.reached_target and self.steps_after_target > self.opt.steps and not self.finished:
-                # the stability rule may be above the target when the budget ends (growing, or
-                # trying removals): the budget holds, the designs at the target were judged
-                self.finished, self.stop_reason = True, f"{self.opt.steps} CA-IESO steps done (the last design above the target)"
-            if self.reached_target and self.steps_after_target > self.opt.steps + MAX_EXTRA_STEPS:
-                self.finished, self.stop_reason = True, f"no return to the target within {MAX_EXTRA_STEPS} steps"
-            if not self.reached_target and self.step >= MAX_IESO_STEPS:
-                self.finished, self.stop_reason = True, f"the target was not reached in {MAX_IESO_STEPS} steps"
-        t_update = time.perf_counter() - t
-        t = time.perf_counter()
-        rf.save_fields(self.run, self.step, m, r, self.series)
-        t_output += time.perf_counter() - t
-        rec = StepRecord(
-            step=self.step, phase=phase, at_target=at_target, solid=m.solid_count, design_solid=m.design_solid_count,
-            volume_ratio=m.design_solid_count / self.n_design, compliance=r.compliance, strain_energy=r.strain_energy,
-            converged=r.converged, solver_work=solver_work(r) if v is None else f"{v.solves} solves", analysis_s=t_analysis, update_s=t_update, output_s=t_output,
-            note="; ".join(note),
-        )
-        if v is not None:
-            rec = dataclasses.replace(rec, stable=v.stable, failure_load_factor=v.failure_factor, state_load_factor=r.load_factor,
-                                      lowest_eigenvalue=v.lowest_eigenvalue, judge_solves=v.solves, judge_s=v.seconds)
+        if res.stored is not None:
+            self._store_target(res)
+        rf.save_fields(self.run, res.record.step, res.design, res.response, self.series)
+        rec = dataclasses.replace(res.record, output_s=time.perf_counter() - t)
         rf.append_history(self.run / "history.csv", rec.row())
-        self.times["analysis"] += t_analysis
-        self.times["update"] += t_update
-        self.times["output"] += t_output
-        self.response = r
-        self.step += 1
+        spent = {"analysis": rec.analysis_s, "update": rec.update_s, "output": rec.output_s}
+        self.state.times = {k: v + spent.get(k, 0.0) for k, v in self.times.items()}
         self.checkpoint()
         if self.on_step is not None:
             self.on_step(rec)
         return rec
 
-    def _store_target(self, m: VoxelModel, r: Response, note: list[str], v=None) -> None:  # noqa: ANN001
-        h = design_hash(self.solid)
-        repeat = any(t["hash"] == h for t in self.targets)
+    def _store_target(self, res: search.StepResult) -> None:
+        """A design at the target's file and snapshot picture."""
+        m, r, v, entry = res.design, res.response, res.verdict, res.stored
+        step = entry["step"]
         judged = {} if v is None else {"stable": v.stable, "failure_load_factor": v.failure_factor}
-        path = io.save_design(self.run / "designs" / f"step_{self.step:04d}.npz", m, step=self.step, compliance=r.compliance, converged=r.converged,
-                              load_factor=self.load_factor, volume_ratio=m.design_solid_count / self.n_design, **judged)
-        title = f"step {self.step}: C = {r.compliance:.4g} J" + ("" if v is None else (" (stable)" if v.stable else f" (fails at {v.failure_factor:.4g}x)"))
-        pictures.design_png(self.run / "snapshots" / f"step_{self.step:04d}.png", m.solid, r.element_energy, title)
-        self.targets.append({"step": self.step, "hash": h, "compliance": r.compliance, "converged": r.converged, "file": str(path.relative_to(self.run))} | judged)
-        eligible = r.converged and (v is None or v.stable)
-        if eligible and (self.best is None or r.compliance < self.best["compliance"]):
-            self.best = {"step": self.step, "compliance": r.compliance}
-        first = not self.reached_target
-        self.reached_target = True
-        if repeat and self.opt.stop_on_repeat:
-            self.finished, self.stop_reason = True, f"the design of step {self.step} repeats an earlier one"
-        elif self.steps_after_target >= self.opt.steps and not (first and self.opt.steps > 0):
-            self.finished, self.stop_reason = True, f"{self.opt.steps} CA-IESO steps done" if self.opt.steps else "IESO reached the target"
-        if not eligible:
-            note.append("not eligible as best" if r.converged else "not eligible as best (not converged)")
+        io.save_design(self.run / entry["file"], m, step=step, compliance=r.compliance,
+                       converged=r.converged, load_factor=self.load_factor,
+                       volume_ratio=m.design_solid_count / self.n_design, **judged)
+        verdict = "" if v is None else (" (stable)" if v.stable else f" (fails at {v.failure_factor:.4g}x)")
+        pictures.design_png(self.run / "snapshots" / f"step_{step:04d}.png", m.solid,
+                            r.element_energy, f"step {step}: C = {r.compliance:.4g} J{verdict}")
 
-    def _energy(self, r: Response, v) -> np.ndarray:  # noqa: ANN001
-        """The element values the filter smooths: strain energies, plus (stability rule)
-        ``eta`` times the buckling mode's strain energy, each scaled to mean 1 over the solid."""
-        if not self.stability_rule or v is None:
-            return r.element_energy
-        n = max(int(np.count_nonzero(self.solid)), 1)
-        e = r.element_energy * (n / max(float(r.element_energy.sum()), 1e-300))
-        if not v.stable:
-            self.eta += self.opt.stability_weight
-        elif v.lowest_eigenvalue is None or v.lowest_eigenvalue >= NEAR_CRITICAL * self.mu_floor(v):
-            self.eta *= 0.5  # far from critical: the lowest mode is no buckling mode, let compliance lead again
-        else:
-            self.eta *= NEAR_CRITICAL_DECAY
-        phi = v.mode_energy()
-        if phi is None or self.eta == 0.0:
-            return e
-        return e + self.eta * phi * n
-
-    def mu_floor(self, v) -> float:  # noqa: ANN001
-        """The lowest eigenvalue of ``(K_t, K_0)`` at zero load of the first judged design
-        (computed once): HMPS ~0.09 (its E_art-stiffened particle modes), FEM 1."""
-        if self._mu_floor is None:
-            vals, _ = v.modes.lowest(np.zeros(v.modes.model.node_shape + (3,)), pencil="K0")
-            self._mu_floor = float(vals[0])
-            log.info("lowest tangent eigenvalue at zero load: %.4g", self._mu_floor)
-        return self._mu_floor
-
-    def _update(self, r: Response, at_target: bool, v=None) -> tuple[np.ndarray, str]:  # noqa: ANN001
-        m = self.model
-        kind = m.kind
-        alpha = rules.sensitivity(self._energy(r, v), self.opt.filter_radius, m.symmetry)
-        if self.opt.history_average and self.prev_filtered is not None:
-            alpha = 0.5 * (alpha + self.prev_filtered)
-        self.prev_filtered = alpha
-        if self.reached_target:
-            self.steps_after_target += 1
-        n_add = int(np.ceil(self.opt.ca_rate * self.n_target))
-        if self.stability_rule and v is not None:
-            return self._stability_update(alpha, at_target, v.stable, n_add)
-        if at_target:
-            solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
-            return solid, f"CA added {added}"
-        return self._remove(self.solid, alpha)
-
-    def _remove(self, base: np.ndarray, alpha: np.ndarray, keep: np.ndarray | None = None, halvings: int = 0) -> tuple[np.ndarray, str]:
-        """IESO removal from ``base`` (never below the target, ``keep`` excepted), then the clean-up.
-
-        ``halvings``: remove ``2^-halvings`` of the usual count (at least one orbit): a retry
-        after failed trials takes smaller steps."""
-        kind = self.model.kind
-        n_now = int(np.count_nonzero(base & (kind == DESIGN)))
-        n_rm = rules.removal_count(n_now, self.n_target, self.opt.removal_rate, self.opt.removal_mode, self.n_design)
-        if halvings and n_rm > 0:
-            n_rm = min(max(n_rm >> halvings, int(rules.smallest_removable_orbit(base, kind, self.orbits)) or 1), n_now - self.n_target)
-        solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=keep)
-        out, note = self._clean(solid, alpha, removed, base)
-        refused = keep
-        while removed and np.array_equal(out, base):
-            # every one of the lowest-ranked voxels is a bridge that carries a load (a thin 3D
-            # cantilever near its target, whose averaged sensitivities keep ranking the same
-            # bridges lowest): spare them this step and take the next-lowest instead of ending
-            # the run with no change (the run used to stop there, above its target)
-            refused = _union(refused, base & ~solid)
-            solid, removed = rules.remove_lowest(alpha, base, kind, n_rm, self.orbits, keep=refused)
-            out, note = self._clean(solid, alpha, removed, base)
-            note += "; the lowest-ranked voxels are all load bridges: the next-lowest removed"
-        return out, note
-
-    def _stability_update(self, alpha: np.ndarray, at_target: bool, stable: bool, n_add: int) -> tuple[np.ndarray, str]:
-        """The stability rule's update (docs/optimize.md, "Finite deformation").
-
-        * stable: this is now *the* stable design ``S`` (its sensitivity kept); at the target
-          CA adds, above it IESO removes (sparing the voxels the last CA step added); either
-          change is a *trial* of ``S``;
-        * unstable, a trial of ``S``: the change broke it: back to ``S``, the voxels the trial
-          removed become tabu (until a stable design at the target, or one smaller than any
-          before), and the next-lowest ones are
-          removed instead, half as many each retry; after :data:`MAX_FAILED_REMOVALS` failed trials in a row, an
-          exchange (CA adds to ``S``, as many of the lowest are removed) moves material;
-        * unstable before any stable design (the start design, or one CA growth has not yet
-          made stable): CA adds, nothing is removed: the design grows until it is stable.
-
-        After the first stable design the volume never rises above it: every trial is
-        checked, and only a stable one is built on.
-        """
-        kind = self.model.kind
-        if stable:
-            # the tabu and tried exchanges are forgotten when the rule has made progress: at the
-            # target, any new stable design; above it, only a stable design smaller than every
-            # one before (measured, full beam with a pad at 1.6x: forgetting them at every new
-            # stable design above the target cycled with period ~10 at 0.2016-0.2036 volume for
-            # 50 steps, the same 44-voxel removal failing at 1.010x each time)
-            n_solid = int(np.count_nonzero(self.solid))
-            changed = self.stable_solid is None or not np.array_equal(self.stable_solid, self.solid)
-            if changed and (at_target or self.min_stable is None or n_solid < self.min_stable):
-                self.tabu, self.tried_adds = None, None
-            self.min_stable = n_solid if self.min_stable is None else min(self.min_stable, n_solid)
-            self.stable_solid, self.stable_alpha = self.solid.copy(), alpha
-            self.failed_removals = 0
-            self.trial = True
-            if at_target:
-                solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
-                self.protected = solid & ~self.solid
-                return solid, f"CA added {added}"
-            solid, note = self._remove(self.solid, alpha, self._keep())
-            self.protected = None
-            if np.array_equal(solid, self.solid):  # every removal is tabu or just added
-                return self._exchange(self.solid, n_add)
-            return solid, note
-        base = self.stable_solid
-        if self.trial and base is not None:
-            culprit = base & ~self.solid
-            if culprit.any():
-                self.tabu = culprit if self.tabu is None else self.tabu | culprit
-            self.failed_removals += 1
-            if self.failed_removals < MAX_FAILED_REMOVALS:
-                solid, note = self._remove(base, self.stable_alpha, self._keep(), halvings=self.failed_removals)
-                if np.any(base & ~solid):
-                    return solid, f"back to the last stable design, {int(culprit.sum())} voxels tabu; {note}"
-            return self._exchange(base, n_add)
-        solid, added = rules.add_highest(alpha, self.solid, kind, n_add, self.orbits)
-        if added == 0:
-            self.exhausted = f"the design fails before the design load {self.load_factor:g}x and no void design voxel next to it is left to add"
-        self.protected = solid & ~self.solid
-        self.trial = False
-        return solid, f"CA added {added} (the design fails: it grows until it is stable)"
-
-    def _exchange(self, base: np.ndarray, n_add: int) -> tuple[np.ndarray, str]:
-        """Removals from the stable design ``base`` keep failing (or none is left): move
-        material instead, CA adding voxels not tried before and removing as many."""
-        kind = self.model.kind
-        self.failed_removals = 0
-        tried = self.tried_adds if self.tried_adds is not None else np.zeros_like(base)
-        grown, added = rules.add_highest(self.stable_alpha, base, kind, n_add, self.orbits, exclude=tried)
-        new = grown & ~base
-        self.tried_adds = tried | new
-        keep = _union(new, self.tabu)
-        solid, removed = rules.remove_lowest(self.stable_alpha, grown, kind, added, self.orbits, keep=keep)
-        solid, note = self._clean(solid, self.stable_alpha, removed, grown)
-        if added == 0 or removed < added or np.array_equal(solid, base):
-            self.exhausted = "every change of the last stable design that the rule tries fails (no untried exchange is left)"
-            return base.copy(), "back to the last stable design: no untried change is left"
-        return solid, f"back to the last stable design, whose removals keep failing: exchange, CA added {added}, {note}"
-
-    def _keep(self) -> np.ndarray | None:
-        """Voxels a removal must spare: the last CA step's and the tabu ones."""
-        return _union(self.tabu, self.protected)
-
-    def _clean(self, solid: np.ndarray, alpha: np.ndarray, removed: int, base: np.ndarray | None = None) -> tuple[np.ndarray, str]:
-        """Remove unheld parts; refuse removals from ``base`` (default: the current design) that
-        would cut a load off (keep those voxels)."""
-        m = self.model
-        base = self.solid if base is None else base
-        held = parts(m, solid).held_voxels()
-        note = f"IESO removed {removed}"
-        if not rules.loads_held(held, m.kind, self.loaded):
-            solid, kept = self._keep_bridges(solid, alpha, base)
-            held = parts(m, solid).held_voxels()
-            note = f"IESO removed {removed - kept}; refused {kept} removals that would disconnect a load from the supports (kept)"
-            log.warning("step %d: %d voxel removals would disconnect a load from the supports; they are kept", self.step, kept)
-        islands = solid & ~held & (m.kind == DESIGN)
-        if islands.any():
-            solid = solid & ~islands
-            note += f"; removed {int(islands.sum())} voxels no support holds"
+    # -- the update, one piece at a time (tests) ----------------------------------------------
+    def _update(self, r: Response, at_target: bool, v=None) -> tuple[np.ndarray, str]:
+        """:func:`optimize.search.update` of the run's state (changed; the design is not)."""
+        self.state, solid, note = search.update(self.state, self.setting, r, at_target, v)
         return solid, note
 
-    def _keep_bridges(self, proposed: np.ndarray, alpha: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, int]:
-        """Redo a removal orbit by orbit (lowest sensitivity first), keeping each orbit whose
-        removal would cut a load off.  The longest harmless prefix is found by bisection
-        (removing more can only cut more), so a step costs O(bridges x log n) checks."""
-        m = self.model
-        todo, _ = rules.orbits_in_order(alpha, base & ~proposed, self.orbits, descending=False)
-        current = base.copy()
-        kept = 0
-
-        def ok(k: int) -> bool:
-            trial = current & ~np.isin(self.orbits, todo[:k])
-            return rules.loads_held(parts(m, trial).held_voxels(), m.kind, self.loaded)
-
-        while len(todo):
-            lo, hi = 0, len(todo)  # the largest k with ok(k); ok(0) holds: current is connected
-            while lo < hi:
-                mid = (lo + hi + 1) // 2
-                if ok(mid):
-                    lo = mid
-                else:
-                    hi = mid - 1
-            current &= ~np.isin(self.orbits, todo[:lo])
-            if lo == len(todo):
-                break
-            kept += int(np.count_nonzero(self.orbits == todo[lo]))  # a bridge: keep it
-            todo = todo[lo + 1 :]
-        return current, kept
+    def _clean(self, solid: np.ndarray, alpha: np.ndarray, removed: int,
+               base: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+        """:func:`optimize.search.clean` of a removal from ``base`` (default: the design)."""
+        base = self.solid if base is None else base
+        return search.clean(self.setting, solid, alpha, removed, base, self.step)
 
     # -- the end ----------------------------------------------------------------------------
     def finish(self, certify: bool | None = None) -> None:
@@ -714,7 +384,7 @@ class CAIESO:
                 self.certificate = self._certify(best, step)
         write_report(self, rows)
 
-    def _certify(self, best: VoxelModel, step: int):  # noqa: ANN202
+    def _certify(self, best: VoxelModel, step: int):
         """The best design's certificate: reused from ``certificate.json`` when it is this
         design's (a resumed finished run), else computed; a failure is logged and reported,
         never lost with the report."""
@@ -736,6 +406,21 @@ class CAIESO:
             log.error("the certificate of the best design failed: %s", exc)
             self.certificate_error = str(exc)
             return None
+
+
+def _delegate(name: str) -> property:
+    """The run's attribute ``name``: its state's field."""
+    def get(self: CAIESO) -> Any:
+        return getattr(self.state, name)
+
+    def put(self: CAIESO, value: Any) -> None:
+        setattr(self.state, name, value)
+
+    return property(get, put, doc=f"The state's :attr:`~optimize.search.SearchState.{name}`.")
+
+
+for _field in dataclasses.fields(SearchState):
+    setattr(CAIESO, _field.name, _delegate(_field.name))
 
 
 def run_in_folder(config: Config, folder: Path, initial_solid: np.ndarray | None = None, command: list[str] | None = None, force: bool = True, resume: bool = False,

@@ -1,6 +1,7 @@
 """The CA-IESO update rules as pure functions over voxel arrays (docs/formulation.md §4).
 
-Each rule takes and returns plain arrays; the driver (:mod:`optimize.driver`) strings them
+Each rule takes and returns plain arrays (the stability rule: its memory, a
+:class:`StabilityMemory`, in and out); the step (:func:`optimize.search.step`) strings them
 together.  Ties are broken deterministically: a stable sort by value, then by voxel index.
 Every rule acts on whole *mirror orbits* when the model is symmetric, so a symmetric design
 stays exactly symmetric.
@@ -8,7 +9,9 @@ stays exactly symmetric.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Callable, Protocol, TypeVar
 
 import numpy as np
 import scipy.ndimage
@@ -234,3 +237,229 @@ def corridor_start(kind: np.ndarray, loads: np.ndarray, fixed: np.ndarray, n_tar
     names, sizes = orbits_in_order(dist.reshape(kind.shape), kind == DESIGN, orbits, descending=False)
     take, _ = _select(names, sizes, n_target)
     return fixed_solid | np.isin(orbits, take)
+
+
+# -- the stability rule (docs/optimize.md, "Finite deformation") ----------------------------------
+#: A stable design whose lowest tangent eigenvalue at the design load is below this fraction of
+#: the zero-load one is near-critical: its lowest mode is a buckling mode, and the stability
+#: rule keeps its weight (measured on the quarter beam at 1329x: the stable designs that one
+#: removal made unstable had 5.6e-5 to 0.011 against the zero-load 0.089).
+NEAR_CRITICAL = 0.5
+#: ... and such a design's buckling-mode weight decays by this factor per stable analysis
+#: (0.5 when it is far from critical), so compliance regains the lead slowly.
+NEAR_CRITICAL_DECAY = 0.9
+#: Removal trials from one stable design that may fail (each one's voxels become tabu) before
+#: the rule moves material instead: CA adds to the stable design and removal starts afresh.
+MAX_FAILED_REMOVALS = 3
+
+
+def union(*masks: np.ndarray | None) -> np.ndarray | None:
+    """The union of the masks that are not None (None if all are)."""
+    present = [x for x in masks if x is not None]
+    return np.logical_or.reduce(present) if present else None
+
+
+def scaled_energy(energy: np.ndarray, n_solid: int) -> np.ndarray:
+    """Element energies [J] scaled to mean 1 over the ``n_solid`` solid voxels, (nx, ny, nz)."""
+    # 1e-300: an all-zero field stays 0 instead of dividing by zero
+    return energy * (n_solid / max(float(energy.sum()), 1e-300))
+
+
+def eta_next(eta: float, stable: bool, lowest: float | None, mu_floor: float | None,
+             weight: float) -> float:
+    """The buckling mode's weight after one judged design.
+
+    Parameters
+    ----------
+    eta : float
+        The weight before (dimensionless).
+    stable : bool
+        Whether the design carries the design load.
+    lowest : float or None
+        Its lowest eigenvalue of ``(K_t, K_0)`` at the design load (None: not computed).
+    mu_floor : float or None
+        The lowest one at zero load (read only when ``stable`` and ``lowest`` is given).
+    weight : float
+        ``[optimizer] stability_weight``: what each unstable design adds.
+
+    Returns
+    -------
+    float
+        Grown by ``weight`` when unstable; else halved when far from critical (the lowest mode
+        is no buckling mode: compliance leads again), decayed by :data:`NEAR_CRITICAL_DECAY`
+        when near-critical.
+    """
+    if not stable:
+        return eta + weight
+    if lowest is None or lowest >= NEAR_CRITICAL * mu_floor:
+        return eta * 0.5  # far from critical (see the docstring)
+    return eta * NEAR_CRITICAL_DECAY
+
+
+def with_mode(energy: np.ndarray, eta: float, phi: np.ndarray | None, n_solid: int) -> np.ndarray:
+    """``energy + eta phi n_solid``: the scaled energies plus the buckling mode's strain energy
+    ``phi`` (scaled to sum 1, (nx, ny, nz)) at weight ``eta``; ``energy`` when there is none."""
+    if phi is None or eta == 0.0:
+        return energy
+    return energy + eta * phi * n_solid
+
+
+class StabilityMemory(Protocol):
+    """What the stability rule remembers between designs (:class:`optimize.search.SearchState`
+    has it; the rule returns a copy made with :func:`dataclasses.replace`)."""
+
+    stable_solid: np.ndarray | None  # the last stable design analysed ...
+    stable_alpha: np.ndarray | None  # ... and its sensitivity
+    tabu: np.ndarray | None  # voxels whose removal made a stable design unstable
+    tried_adds: np.ndarray | None  # voxels the exchanges from the last stable design added
+    protected: np.ndarray | None  # voxels the last CA step added (kept through one removal)
+    failed_removals: int  # consecutive removal trials from the last stable design that failed
+    trial: bool  # the current design is a trial change of the last stable design
+    min_stable: int | None  # fewest solid voxels of a stable design so far
+
+
+M = TypeVar("M", bound=StabilityMemory)
+#: ``remove(base, alpha, keep, halvings) -> (solid, note)``: IESO removal from ``base`` sparing
+#: ``keep``, ``2^-halvings`` of the usual count, and the clean-up (:func:`optimize.search.remove`).
+Remove = Callable[[np.ndarray, np.ndarray, "np.ndarray | None", int], tuple[np.ndarray, str]]
+#: ``clean(solid, alpha, removed, base) -> (solid, note)``: unheld parts removed, removals that
+#: would cut a load off refused (:func:`optimize.search.clean`).
+Clean = Callable[[np.ndarray, np.ndarray, int, np.ndarray], tuple[np.ndarray, str]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Moves:
+    """The design moves the stability rule makes: the grid's ``kind`` and ``orbits``, the CA
+    count ``n_add``, and the removal and clean-up with the model's connectivity."""
+
+    kind: np.ndarray
+    orbits: np.ndarray
+    n_add: int
+    remove: Remove
+    clean: Clean
+
+
+def stability_update(mem: M, solid: np.ndarray, alpha: np.ndarray, at_target: bool, stable: bool,
+                     moves: Moves, load_factor: float) -> tuple[M, np.ndarray, str, str]:
+    """The stability rule's update (docs/optimize.md, "Finite deformation").
+
+    * stable: this is now *the* stable design ``S`` (its sensitivity kept); at the target
+      CA adds, above it IESO removes (sparing the voxels the last CA step added); either
+      change is a *trial* of ``S``;
+    * unstable, a trial of ``S``: the change broke it: back to ``S``, the voxels the trial
+      removed become tabu (until a stable design at the target, or one smaller than any
+      before), and the next-lowest ones are removed instead, half as many each retry; after
+      :data:`MAX_FAILED_REMOVALS` failed trials in a row, an exchange (CA adds to ``S``, as
+      many of the lowest are removed) moves material;
+    * unstable before any stable design (the start design, or one CA growth has not yet
+      made stable): CA adds, nothing is removed: the design grows until it is stable.
+
+    After the first stable design the volume never rises above it: every trial is
+    checked, and only a stable one is built on.
+
+    Parameters
+    ----------
+    mem : StabilityMemory
+        The rule's memory before.
+    solid : ndarray of bool, shape (nx, ny, nz)
+        The design just judged.
+    alpha : ndarray, shape (nx, ny, nz)
+        Its sensitivity.
+    at_target, stable : bool
+        Whether it is at the target volume, and carries the design load.
+    moves : Moves
+        The grid and the design moves.
+    load_factor : float
+        The design load factor (for the message of a design that cannot grow).
+
+    Returns
+    -------
+    memory : StabilityMemory
+        The memory after (a copy).
+    solid : ndarray of bool
+        The next design.
+    note : str
+        What the update did (the history's note).
+    exhausted : str
+        Why the rule has no change left to try ("" while it has: a non-empty one ends the run).
+    """
+    if stable:
+        return _from_stable(mem, solid, alpha, at_target, moves)
+    base = mem.stable_solid
+    if mem.trial and base is not None:
+        return _after_failed_trial(mem, solid, moves)
+    grown, added = add_highest(alpha, solid, moves.kind, moves.n_add, moves.orbits)
+    exhausted = ""
+    if added == 0:
+        exhausted = (f"the design fails before the design load {load_factor:g}x and no void design "
+                     "voxel next to it is left to add")
+    mem = dataclasses.replace(mem, protected=grown & ~solid, trial=False)
+    note = f"CA added {added} (the design fails: it grows until it is stable)"
+    return mem, grown, note, exhausted
+
+
+def _from_stable(mem: M, solid: np.ndarray, alpha: np.ndarray, at_target: bool,
+                 moves: Moves) -> tuple[M, np.ndarray, str, str]:
+    """:func:`stability_update` of a stable design: remember it, then a trial change of it."""
+    # the tabu and tried exchanges are forgotten when the rule has made progress: at the
+    # target, any new stable design; above it, only a stable design smaller than every
+    # one before (measured, full beam with a pad at 1.6x: forgetting them at every new
+    # stable design above the target cycled with period ~10 at 0.2016-0.2036 volume for
+    # 50 steps, the same 44-voxel removal failing at 1.010x each time)
+    n_solid = int(np.count_nonzero(solid))
+    changed = mem.stable_solid is None or not np.array_equal(mem.stable_solid, solid)
+    forget = changed and (at_target or mem.min_stable is None or n_solid < mem.min_stable)
+    tabu, tried = (None, None) if forget else (mem.tabu, mem.tried_adds)
+    least = n_solid if mem.min_stable is None else min(mem.min_stable, n_solid)
+    mem = dataclasses.replace(mem, tabu=tabu, tried_adds=tried, min_stable=least,
+                              stable_solid=solid.copy(), stable_alpha=alpha, failed_removals=0,
+                              trial=True)
+    if at_target:
+        grown, added = add_highest(alpha, solid, moves.kind, moves.n_add, moves.orbits)
+        return dataclasses.replace(mem, protected=grown & ~solid), grown, f"CA added {added}", ""
+    out, note = moves.remove(solid, alpha, union(mem.tabu, mem.protected), 0)
+    mem = dataclasses.replace(mem, protected=None)
+    if np.array_equal(out, solid):  # every removal is tabu or just added
+        return exchange(mem, solid, moves)
+    return mem, out, note, ""
+
+
+def _after_failed_trial(mem: M, solid: np.ndarray, moves: Moves) -> tuple[M, np.ndarray, str, str]:
+    """:func:`stability_update` of a failed trial: back to the stable design, the trial's
+    removals tabu, and a smaller removal (or, after too many, an exchange)."""
+    base = mem.stable_solid
+    culprit = base & ~solid
+    tabu = mem.tabu
+    if culprit.any():
+        tabu = culprit if tabu is None else tabu | culprit
+    mem = dataclasses.replace(mem, tabu=tabu, failed_removals=mem.failed_removals + 1)
+    if mem.failed_removals < MAX_FAILED_REMOVALS:
+        out, note = moves.remove(base, mem.stable_alpha, union(mem.tabu, mem.protected),
+                                 mem.failed_removals)
+        if np.any(base & ~out):
+            tabu_note = f"{int(culprit.sum())} voxels tabu"
+            return mem, out, f"back to the last stable design, {tabu_note}; {note}", ""
+    return exchange(mem, base, moves)
+
+
+def exchange(mem: M, base: np.ndarray, moves: Moves) -> tuple[M, np.ndarray, str, str]:
+    """Removals from the stable design ``base`` keep failing (or none is left): move
+    material instead, CA adding voxels not tried before and removing as many.
+
+    Returns what :func:`stability_update` does; ``exhausted`` is non-empty when no untried
+    exchange is left (then the design is ``base`` again)."""
+    tried = mem.tried_adds if mem.tried_adds is not None else np.zeros_like(base)
+    alpha = mem.stable_alpha
+    grown, added = add_highest(alpha, base, moves.kind, moves.n_add, moves.orbits, exclude=tried)
+    new = grown & ~base
+    mem = dataclasses.replace(mem, failed_removals=0, tried_adds=tried | new)
+    keep = union(new, mem.tabu)
+    solid, removed = remove_lowest(alpha, grown, moves.kind, added, moves.orbits, keep=keep)
+    solid, note = moves.clean(solid, alpha, removed, grown)
+    if added == 0 or removed < added or np.array_equal(solid, base):
+        why = ("every change of the last stable design that the rule tries fails (no untried "
+               "exchange is left)")
+        return mem, base.copy(), "back to the last stable design: no untried change is left", why
+    note = ("back to the last stable design, whose removals keep failing: exchange, "
+            f"CA added {added}, {note}")
+    return mem, solid, note, ""
