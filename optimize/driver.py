@@ -1,4 +1,5 @@
-"""The CA-IESO run in a run folder (docs/formulation.md §4), over any :class:`voxel.backend.Backend`.
+"""The CA-IESO run in a run folder (docs/formulation.md §4), over any
+:class:`voxel.backend.Backend`.
 
 The search itself, its state and one step, is :mod:`optimize.search` (no I/O):
 
@@ -350,7 +351,9 @@ class CAIESO:
         io.save_design(self.run / entry["file"], m, step=step, compliance=r.compliance,
                        converged=r.converged, load_factor=self.load_factor,
                        volume_ratio=m.design_solid_count / self.n_design, **judged)
-        verdict = "" if v is None else (" (stable)" if v.stable else f" (fails at {v.failure_factor:.4g}x)")
+        verdict = ""
+        if v is not None:
+            verdict = " (stable)" if v.stable else f" (fails at {v.failure_factor:.4g}x)"
         pictures.design_png(self.run / "snapshots" / f"step_{step:04d}.png", m.solid,
                             r.element_energy, f"step {step}: C = {r.compliance:.4g} J{verdict}")
 

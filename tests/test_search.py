@@ -34,11 +34,14 @@ TIMING = ("analysis_s", "update_s", "output_s", "judge_s")
 
 def _history(folder: Path) -> list[dict[str, str]]:
     """The history rows without their timings."""
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rf.read_history(folder / "history.csv")]
+    rows = rf.read_history(folder / "history.csv")
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
 
-@pytest.mark.parametrize("name", ["plain_2d", "judged_2d", pytest.param("failing_2d", marks=pytest.mark.slow)])
-def test_a_checkpoint_of_the_old_code_resumes_as_the_uninterrupted_run(name: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", ["plain_2d", "judged_2d",
+                                  pytest.param("failing_2d", marks=pytest.mark.slow)])
+def test_a_checkpoint_of_the_old_code_resumes_as_the_uninterrupted_run(name: str,
+                                                                        tmp_path: Path) -> None:
     saved = BASE_RUNS / name
     cfg = load(saved / "config.resolved.toml")
     last = FAILING_LAST if name == "failing_2d" else None
@@ -51,7 +54,8 @@ def test_a_checkpoint_of_the_old_code_resumes_as_the_uninterrupted_run(name: str
     resumed = run_in_folder(cfg, tmp_path / "resumed", resume=True, stop_when=stop)
     assert resumed.restored_from == rf.CHECKPOINT  # resumed, not run again from the start
     assert _history(tmp_path / "resumed") == _history(tmp_path / "whole")
-    assert (resumed.step, resumed.best, resumed.stop_reason) == (whole.step, whole.best, whole.stop_reason)
+    ends = (resumed.step, resumed.best, resumed.stop_reason)
+    assert ends == (whole.step, whole.best, whole.stop_reason)
     assert resumed.targets == whole.targets and resumed.eta == whole.eta
 
 
@@ -65,7 +69,7 @@ def test_the_generated_checkpoint_has_the_old_code_s_keys(name: str) -> None:
     assert {k for k, v in arrays2.items() if v is not None} == set(arrays)
     for k, v in arrays.items():
         assert np.array_equal(arrays2[k], v) and arrays2[k].dtype.kind == v.dtype.kind, k
-    assert json.dumps({k: doc[k] for k in doc}, sort_keys=True) == json.dumps({k: state[k] for k in doc}, sort_keys=True)
+    assert json.dumps(doc, sort_keys=True) == json.dumps({k: state[k] for k in doc}, sort_keys=True)
     assert response2 is response
 
 
@@ -79,16 +83,21 @@ def _every_field_set(grid: tuple[int, int, int]) -> SearchState:
     response = Response(u=rng.random(nodes + (3,)), element_energy=rng.random(grid), compliance=1.5,
                         strain_energy=0.75, load_factor=2.0, converged=True, info={}, active=None)
     values = {
-        "solid": mask(), "step": 7, "targets": [{"step": 3, "hash": "ab", "compliance": 1.0, "converged": True,
-                                                 "file": "designs/step_0003.npz", "stable": True}],
-        "best": {"step": 3, "compliance": 1.0}, "times": {"analysis": 1.0, "update": 2.0, "output": 3.0},
+        "solid": mask(), "step": 7,
+        "targets": [{"step": 3, "hash": "ab", "compliance": 1.0, "converged": True,
+                     "file": "designs/step_0003.npz", "stable": True}],
+        "best": {"step": 3, "compliance": 1.0},
+        "times": {"analysis": 1.0, "update": 2.0, "output": 3.0},
         "second_from": 5, "first_stop": "why", "reached_target": True, "steps_after_target": 2,
-        "prev_filtered": rng.random(grid), "response": response, "finished": True, "stop_reason": "done",
-        "eta": 0.5, "protected": mask(), "prev_mode": rng.random(nodes + (3,)), "prev_path": path,
-        "mu_floor": 0.09, "tabu": mask(), "stable_solid": mask(), "stable_alpha": rng.random(grid),
-        "failed_removals": 2, "trial": True, "tried_adds": mask(), "min_stable": 11, "exhausted": "x",
+        "prev_filtered": rng.random(grid), "response": response, "finished": True,
+        "stop_reason": "done", "eta": 0.5, "protected": mask(),
+        "prev_mode": rng.random(nodes + (3,)), "prev_path": path, "mu_floor": 0.09,
+        "tabu": mask(), "stable_solid": mask(), "stable_alpha": rng.random(grid),
+        "failed_removals": 2, "trial": True, "tried_adds": mask(), "min_stable": 11,
+        "exhausted": "x",
     }
-    assert set(values) == {f.name for f in dataclasses.fields(SearchState)}  # a new field: set it here
+    # a new field: set it here
+    assert set(values) == {f.name for f in dataclasses.fields(SearchState)}
     return SearchState(**values)
 
 
@@ -105,9 +114,11 @@ def test_every_field_goes_through_the_checkpoint_file(tmp_path: Path) -> None:
         elif isinstance(a, np.ndarray):
             assert np.array_equal(a, b) and a.dtype == b.dtype, f.name
         elif isinstance(a, ParentPath):
-            assert all(np.array_equal(x, y) for x, y in zip(a.arrays().values(), b.arrays().values())), f.name
+            pairs = zip(a.arrays().values(), b.arrays().values())
+            assert all(np.array_equal(x, y) for x, y in pairs), f.name
         elif isinstance(a, Response):
-            assert np.array_equal(a.u, b.u) and (a.compliance, a.strain_energy) == (b.compliance, b.strain_energy)
+            assert np.array_equal(a.u, b.u) and np.array_equal(a.element_energy, b.element_energy)
+            assert (a.compliance, a.strain_energy) == (b.compliance, b.strain_energy)
         else:
             assert a == b and type(a) is type(b), f.name
 
@@ -134,7 +145,8 @@ def test_a_step_writes_nothing_and_leaves_its_state_alone(tmp_path: Path) -> Non
 
     opt = CAIESO(cfg, backend_from_config(cfg), folder)
     opt.restore()
-    before = dataclasses.replace(opt.state, targets=list(opt.state.targets), times=dict(opt.state.times))
+    before = dataclasses.replace(opt.state, targets=list(opt.state.targets),
+                                 times=dict(opt.state.times))
     files = sorted((p.relative_to(folder), p.stat().st_mtime_ns) for p in folder.rglob("*"))
     after, res = search.step(opt.state, opt.analyse, opt.setting)
     assert sorted((p.relative_to(folder), p.stat().st_mtime_ns) for p in folder.rglob("*")) == files
