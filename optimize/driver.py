@@ -49,8 +49,10 @@ from voxel.topology import parts
 from . import pictures, rules, search, stops
 from . import runfolder as rf
 from .faults import RunFailure, solver_failure_types
-from .rules import MAX_FAILED_REMOVALS, NEAR_CRITICAL, NEAR_CRITICAL_DECAY
-from .search import (
+# the rule's constants and the step's names that lived here before optimize.search: callers
+# import them from here too
+from .rules import MAX_FAILED_REMOVALS, NEAR_CRITICAL, NEAR_CRITICAL_DECAY  # noqa: F401
+from .search import (  # noqa: F401
     MAX_EXTRA_STEPS,
     MAX_IESO_STEPS,
     PATH_PREFIX,
