@@ -24,6 +24,9 @@ from voxel.response import Response
 #: configuration, history, the design at the target the best is read from): a plain 2D beam
 #: (fem-linear, after the target), a judged one (fem-tl, the fast judgement: its parent path)
 #: and a judged one at a load its designs fail under (tabu voxels, failed trials, eta > 0).
+#: Written by commit ecd07f7 from the configurations beside them, stopped by a stop request
+#: (``stop_requested``) after steps 16, 16 and 14; the rest of each folder (fields, pictures,
+#: the previous checkpoint, meta.json) is not read by a resume and was left out (130 kB in all).
 BASE_RUNS = Path(__file__).parent / "data" / "base_checkpoints"
 #: Where the judged failing run is cut short (its second start from the corridors begins at
 #: step 30, measured; the steps after the checkpoint's 14, failed trials, tabu voxels and
