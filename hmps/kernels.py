@@ -93,7 +93,7 @@ class LatticeRecord(NamedTuple):
 
     A numba argument like any other: numba passes a tuple of arrays as its arrays, and the
     passes unpack it before their parallel loop, whose machine code is then that of the
-    positional arrays it replaced (compared 2026-12-24: the loops of :func:`force_pass`
+    positional arrays it replaced (compared: the loops of :func:`force_pass`
     identical but for stack offsets, those of :func:`stress_pass` and :func:`tangent_pass` but
     for register names and the order of a few instructions).  Its price is in the dispatch,
     2-4 us a call for both records (13 -> 16 us for pass 1 on a 6 x 2 x 2 cantilever), 0.1 %

@@ -7,8 +7,8 @@ structure loses with the voxel.  Today's default sensitivity (:class:`hmps.solve
 ``sensitivity="shares"``) is each voxel's share of its 8 particles' ``V_i W_i``, which is not
 that: removing a voxel also takes bonds from particles up to 2 l0 away (their one-sided
 least-squares fits change: their ``A_i`` and ``H_i``) and changes its corners' volumes, and at a
-surface those terms dominate (issue 25: HMPS-driven IESO ends, at full scale, in a design HMPS
-itself rates 9.2 % less stiff than the fem-linear design).
+surface those terms dominate (with the voxel shares, HMPS-driven IESO ended, at full scale, in
+a design HMPS itself rates 9.2 % less stiff than the fem-linear design).
 
 What changes when ``e`` goes (:mod:`hmps.lattice`'s rules, counted exactly):
 
