@@ -76,14 +76,7 @@ def explicit(
     # eq. 21: f = m nu 2d/(lam n0) sum w (v_j - v_i)
     visc = p.nu_mps * 2.0 * DIM / (lat.lam_mps * lat.n0)
     fnorm = float(np.linalg.norm(arr.fext))
-    if relaxation == "fire":
-        dt_max = (
-            p.fire_dt_max * dt_md
-            if p.fire_dt_max is not None
-            else p.fire_stability_fraction * 2.0 / omega()
-        )
-    else:
-        dt_max = dt_md
+    dt_max = _largest_step(p, relaxation, dt_md, omega)
     steps = _Steps(p, relaxation, dt_max)
     res0 = None
     c_hist: list[float] = []
@@ -101,17 +94,10 @@ def explicit(
                 criterion, converged = "residual", True
                 break
             if step % p.check_every == 0:
-                C = float((arr.fext.T * arr.particle_u(lat)).sum())
-                if callback is not None:
-                    callback(step, residual, C)
-                if bar is not None:
-                    bar.update(step - bar.n)
-                    bar.set_postfix(residual=f"{residual:.2e}")
-                if p.convergence == "paper" and step > 0:
-                    done, why = paper_check(lat, arr, p, c, c_hist, C, step)
-                    if done:
-                        criterion, converged = why, True
-                        break
+                why = _check_step(lat, arr, p, c, c_hist, step, residual, callback, bar)
+                if why:
+                    criterion, converged = why, True
+                    break
             if step >= cap:
                 break
             steps.advance(lat, arr, step, fv, mvv, ffm)
@@ -127,15 +113,47 @@ def explicit(
             residual,
             p.convergence,
         )
-    return {
-        "steps": step,
-        "resets": steps.resets,
-        "residual": residual,
-        "criterion": criterion,
-        "converged": converged,
-        "dt": dt_md,
-        "dt_max": dt_max,
-    }
+    info = {"steps": step, "resets": steps.resets, "residual": residual, "criterion": criterion}
+    return info | {"converged": converged, "dt": dt_md, "dt_max": dt_max}
+
+
+def _largest_step(
+    p: HMPSParams, relaxation: str, dt_md: float, omega: Callable[[], float]
+) -> float:
+    """The relaxation's largest step [s]: FIRE's ``fire_dt_max`` x ``dt``, or
+    ``fire_stability_fraction x 2 / omega_max``; kinetic damping's ``dt``."""
+    if relaxation != "fire":
+        return dt_md
+    if p.fire_dt_max is not None:
+        return p.fire_dt_max * dt_md
+    return p.fire_stability_fraction * 2.0 / omega()
+
+
+def _check_step(
+    lat: Lattice,
+    arr: State,
+    p: HMPSParams,
+    c: float,
+    c_hist: list[float],
+    step: int,
+    residual: float,
+    callback: Callable | None,
+    bar: Any,
+) -> str:
+    """What a check step (every ``p.check_every``) does: report the compliance to
+    ``callback`` and the bar, and, under the paper's rule, test it (:func:`paper_check`);
+    returns the criterion met, or ""."""
+    C = float((arr.fext.T * arr.particle_u(lat)).sum())
+    if callback is not None:
+        callback(step, residual, C)
+    if bar is not None:
+        bar.update(step - bar.n)
+        bar.set_postfix(residual=f"{residual:.2e}")
+    if p.convergence == "paper" and step > 0:
+        done, why = paper_check(lat, arr, p, c, c_hist, C, step)
+        if done:
+            return why
+    return ""
 
 
 class _Steps:

@@ -474,46 +474,50 @@ class HMPSBackend:
                 self.forces(lat, arr)
                 return view.gather(arr.f) + lam * q
 
-            lowest = None
-            if bifurcations:
-                # LOBPCG's tolerance is absolute: a pencil of order 1
-                scale = float(pc.K0.diagonal().mean())
-                # the reference pencil (K_t, K_ref), K_ref the Hessian at zero displacement, as the
-                # judgement's (optimize.tangent.EIG_PENCIL): in (K_t, K_0) the E_art particle
-                # modes form a cluster at ~0.08 that can hide a structural mode below it; the
-                # signs, and so the bifurcation, are the same in both (Sylvester)
-                arr0 = self.state(lat, 0.0)
-                self.stress(lat, arr0, False)  # H at zero displacement
-                view0 = free_view(lat, arr0, pc, self.c_art(lat))
-                B = sla.LinearOperator(
-                    (pc.n, pc.n),
-                    matvec=lambda v: view0.hessian(np.ravel(v)) / scale,
-                    dtype=np.float64,
-                )
-                n = pc.n
-                rng = np.random.default_rng(0)
-                prev: list[np.ndarray | None] = [None]
-
-                def lowest() -> tuple[float, np.ndarray]:
-                    A = sla.LinearOperator(
-                        (n, n), matvec=lambda v: hessian(np.ravel(v)) / scale, dtype=np.float64
-                    )
-                    M = sla.LinearOperator(
-                        (n, n), matvec=lambda r: scale * pc.solve(np.ravel(r)), dtype=np.float64
-                    )
-                    # from the last point's mode with a seeded random part (antisymmetric modes stay
-                    # reachable)
-                    vals, vecs = lowest_eigenpairs(
-                        A, B, start_block(n, 1, rng, prev[0], mix=0.1), M, tol=1e-4, maxiter=300
-                    )
-                    prev[0] = vecs
-                    return float(vals[0]), vecs[:, 0]
-
+            lowest = self._lowest_mode(lat, pc, hessian) if bifurcations else None
             x0 = view.gather(np.ascontiguousarray(lat.node_field_to_particles(first.u).T))
             residual(x0, start)
             t0 = pc.solve(q)
             dl = step * start * float(np.linalg.norm(t0))
             return follow_path(residual, hessian, pc.solve, q, x0, start, dl, max_factor, lowest)
+
+    def _lowest_mode(
+        self, lat: Lattice, pc: Preconditioner, hessian: Callable[[np.ndarray], np.ndarray]
+    ) -> Callable[[], tuple[float, np.ndarray]]:
+        """``lowest() -> (mu, mode)``: the lowest eigenpair of ``(K_t, K_ref)`` at the state of
+        ``hessian`` (one LOBPCG from the last call's mode), the arc length's bifurcation test."""
+        # LOBPCG's tolerance is absolute: a pencil of order 1
+        scale = float(pc.K0.diagonal().mean())
+        # the reference pencil (K_t, K_ref), K_ref the Hessian at zero displacement, as the
+        # judgement's (optimize.tangent.EIG_PENCIL): in (K_t, K_0) the E_art particle
+        # modes form a cluster at ~0.08 that can hide a structural mode below it; the
+        # signs, and so the bifurcation, are the same in both (Sylvester)
+        arr0 = self.state(lat, 0.0)
+        self.stress(lat, arr0, False)  # H at zero displacement
+        view0 = free_view(lat, arr0, pc, self.c_art(lat))
+        B = sla.LinearOperator(
+            (pc.n, pc.n), matvec=lambda v: view0.hessian(np.ravel(v)) / scale, dtype=np.float64
+        )
+        n = pc.n
+        rng = np.random.default_rng(0)
+        prev: list[np.ndarray | None] = [None]
+
+        def lowest() -> tuple[float, np.ndarray]:
+            A = sla.LinearOperator(
+                (n, n), matvec=lambda v: hessian(np.ravel(v)) / scale, dtype=np.float64
+            )
+            M = sla.LinearOperator(
+                (n, n), matvec=lambda r: scale * pc.solve(np.ravel(r)), dtype=np.float64
+            )
+            # from the last point's mode with a seeded random part (antisymmetric modes stay
+            # reachable)
+            vals, vecs = lowest_eigenpairs(
+                A, B, start_block(n, 1, rng, prev[0], mix=0.1), M, tol=1e-4, maxiter=300
+            )
+            prev[0] = vecs
+            return float(vals[0]), vecs[:, 0]
+
+        return lowest
 
     def _relax(
         self, lat: Lattice, arr: State, callback: Callable | None, fallback: bool, relaxation: str
