@@ -674,26 +674,14 @@ def cmd_certify(args: argparse.Namespace) -> int:
     return 0 if cert.carries else EXIT_NOT_CERTIFIED
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``hmps-topopt``."""
-    try:
-        ver = version("hmps-topopt")
-    except PackageNotFoundError:  # running from a checkout that is not installed
-        ver = "unknown"
-    p = argparse.ArgumentParser(
-        prog="hmps-topopt",
-        description=(
-            "Topology optimisation under finite deformation: HMPS particles, CA-IESO, voxel FEM "
-            "reference."
-        ),
-    )
-    p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
-    p.add_argument(
-        "-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)"
-    )
-    p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+def _add_run_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``run`` sub-command: CA-IESO topology optimisation into a run folder.
 
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     run = sub.add_parser(
         "run",
         help="run CA-IESO topology optimisation into a run folder",
@@ -739,6 +727,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.set_defaults(func=cmd_run)
 
+
+def _add_resume_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``resume`` sub-command: continue a run from its checkpoint.
+
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     res = sub.add_parser("resume", help="continue a run from its checkpoint")
     res.add_argument("run_dir", help="the run folder")
     res.add_argument(
@@ -748,6 +745,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     res.set_defaults(func=cmd_resume)
 
+
+def _add_certify_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``certify`` sub-command: the certificate of a design at its design load.
+
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     cer = sub.add_parser(
         "certify",
         help=(
@@ -789,6 +795,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cer.set_defaults(func=cmd_certify)
 
+
+def _add_sweep_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``sweep`` sub-command: a grid of configurations, one run folder per point.
+
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     swp = sub.add_parser(
         "sweep",
         help=(
@@ -820,6 +835,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     swp.set_defaults(func=cmd_sweep)
 
+
+def _add_show_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``show`` sub-command: the model summary of a configuration or a sweep file.
+
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     show = sub.add_parser(
         "show", help="print the model summary of a configuration (or the points of a sweep file)"
     )
@@ -834,6 +858,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     show.set_defaults(func=cmd_show)
 
+
+def _add_export_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``export`` sub-command: the model as VTU, STL or an input deck.
+
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     exp = sub.add_parser(
         "export",
         help=(
@@ -874,6 +907,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     exp.set_defaults(func=cmd_export)
 
+
+def _add_analyze_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``analyze`` sub-command: one solve of the model and its results.
+
+    Parameters
+    ----------
+    sub
+        The sub-command parsers of ``hmps-topopt`` (from ``add_subparsers``).
+    """
     ana = sub.add_parser(
         "analyze", help="solve the model once and print compliance, displacement, steps"
     )
@@ -894,6 +936,34 @@ def build_parser() -> argparse.ArgumentParser:
         help="analyse even if the memory estimate exceeds what is available",
     )
     ana.set_defaults(func=cmd_analyze)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``hmps-topopt``."""
+    try:
+        ver = version("hmps-topopt")
+    except PackageNotFoundError:  # running from a checkout that is not installed
+        ver = "unknown"
+    p = argparse.ArgumentParser(
+        prog="hmps-topopt",
+        description=(
+            "Topology optimisation under finite deformation: HMPS particles, CA-IESO, voxel FEM "
+            "reference."
+        ),
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
+    p.add_argument(
+        "-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)"
+    )
+    p.add_argument("--traceback", action="store_true", help="show the full trace of an error")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_run_parser(sub)
+    _add_resume_parser(sub)
+    _add_certify_parser(sub)
+    _add_sweep_parser(sub)
+    _add_show_parser(sub)
+    _add_export_parser(sub)
+    _add_analyze_parser(sub)
     return p
 
 
