@@ -512,22 +512,19 @@ def _is_float(v: Any) -> bool:  # noqa: ANN401  (a design's compliance: NaN wher
     return untrusted.is_number(v, finite=False)
 
 
-def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None:  # noqa: ANN401, C901
-    """Refuse a checkpoint whose state or arrays are not what :func:`save_checkpoint` writes.
+def _need(path: Path, ok: bool, what: str) -> None:
+    """Refuse the checkpoint at ``path`` unless ``ok``, naming ``what`` is at fault."""
+    untrusted.require(ok, path, f"its state is not a run state: {what}")
 
-    The checksum catches damage; this catches a well-formed but wrong state (fields missing or
-    of the wrong type, an impossible step or history count, file names outside the run folder,
-    arrays of another grid).
 
-    Raises
-    ------
-    voxel.untrusted.FileRefused
-        Naming the first field at fault (a ``ValueError``: a resume falls back to the previous
-        generation, as for damage).
+def _check_state_counters(state: Any, path: Path) -> None:  # noqa: ANN401
+    """Refuse a state that is not an object with the fields every run state has.
+
+    Checks each field's type, then the step counts and the history rows against the step.
     """
 
     def need(ok: bool, what: str) -> None:
-        untrusted.require(ok, path, f"its state is not a run state: {what}")
+        _need(path, ok, what)
 
     need(isinstance(state, dict), f"a {type(state).__name__}, not an object")
     for key, test, kind in (
@@ -554,6 +551,15 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
         state["history_rows"] == step,
         f"history_rows {state['history_rows']} is not its step {step}",
     )
+
+
+def _check_state_records(state: dict[str, Any], path: Path) -> None:
+    """Refuse a state whose designs at the target, best, field series or times are malformed."""
+
+    def need(ok: bool, what: str) -> None:
+        _need(path, ok, what)
+
+    step = state["step"]
     for t in state["targets"]:
         need(
             isinstance(t, dict)
@@ -591,6 +597,11 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
         and all(k in state["times"] for k in ("analysis", "update", "output")),
         f"times {state['times']!r:.80}",
     )
+
+
+def _check_state_optional(state: dict[str, Any], path: Path) -> None:
+    """Refuse a state whose optional fields (those of later versions), where present, are wrong."""
+    step = state["step"]
     for key, test, kind in (
         ("eta", _is_num, "a number"),
         ("failed_removals", lambda v: _is_int(v) and v >= 0, "a count"),
@@ -602,7 +613,17 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
         ("fixed_config", lambda v: v is None or isinstance(v, dict), "an object"),
     ):
         if key in state:
-            need(test(state[key]), f"{key!r} must be {kind}, got {state[key]!r:.60}")
+            _need(path, test(state[key]), f"{key!r} must be {kind}, got {state[key]!r:.60}")
+
+
+def _check_array_shapes(arrays: dict[str, np.ndarray], path: Path) -> tuple[int, ...]:
+    """Refuse arrays not of the design's grid (cells or nodes), masks not masks, fields not floats.
+
+    Returns
+    -------
+    tuple of int
+        The node grid, ``(nx + 1, ny + 1, nz + 1)`` of the design's ``(nx, ny, nz)`` cells.
+    """
     grid = arrays["solid"].shape
     nodes = tuple(n + 1 for n in grid)
     shapes = {
@@ -621,7 +642,8 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
     }
     for key, shape in shapes.items():
         if key in arrays:
-            need(
+            _need(
+                path,
                 arrays[key].shape == shape,
                 f"its {key!r} has shape {arrays[key].shape}, the design's grid needs {shape}",
             )
@@ -637,9 +659,20 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
             ):
                 untrusted.mask(arrays[key], path, key)
             else:
-                need(
-                    arrays[key].dtype.kind == "f", f"its {key!r} is {arrays[key].dtype}, not floats"
+                _need(
+                    path,
+                    arrays[key].dtype.kind == "f",
+                    f"its {key!r} is {arrays[key].dtype}, not floats",
                 )
+    return nodes
+
+
+def _check_parent_path(arrays: dict[str, np.ndarray], nodes: tuple[int, ...], path: Path) -> None:
+    """Refuse a parent path that is not whole: its loads and ``k`` node fields of ``nodes``."""
+
+    def need(ok: bool, what: str) -> None:
+        _need(path, ok, what)
+
     path_keys = [k for k in arrays if k.startswith("path_")]
     if path_keys:  # the parent path: all of it or none (stability.ParentPath.arrays)
         for key in ("path_loads", "path_states", "path_rates", "path_linear", "path_active"):
@@ -656,18 +689,45 @@ def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None: 
                 arrays[key].shape == (k,) + nodes + (3,) and arrays[key].dtype.kind == "f",
                 f"its {key!r} is not {k} node fields of the design's grid",
             )
+
+
+def _check_held_backend(arrays: dict[str, np.ndarray], path: Path) -> None:
+    """Refuse a held preconditioner or multigrid estimate that comes without its other part."""
     if "backend_pc_solid" in arrays or "backend_pc_kind" in arrays:
-        need(
+        _need(
+            path,
             "backend_pc_solid" in arrays
             and arrays.get("backend_pc_kind", np.zeros(0)).dtype.kind == "U",
             "its held preconditioner's design",
         )
     if "backend_mg_lmax" in arrays or "backend_mg_lmax_source" in arrays:
-        need(
+        _need(
+            path,
             "backend_mg_lmax_source" in arrays
             and arrays.get("backend_mg_lmax", np.zeros(0)).shape == (1,),
             "its held multigrid estimate",
         )
+
+
+def check_state(state: Any, arrays: dict[str, np.ndarray], path: Path) -> None:  # noqa: ANN401, C901
+    """Refuse a checkpoint whose state or arrays are not what :func:`save_checkpoint` writes.
+
+    The checksum catches damage; this catches a well-formed but wrong state (fields missing or
+    of the wrong type, an impossible step or history count, file names outside the run folder,
+    arrays of another grid).
+
+    Raises
+    ------
+    voxel.untrusted.FileRefused
+        Naming the first field at fault (a ``ValueError``: a resume falls back to the previous
+        generation, as for damage).
+    """
+    _check_state_counters(state, path)
+    _check_state_records(state, path)
+    _check_state_optional(state, path)
+    nodes = _check_array_shapes(arrays, path)
+    _check_parent_path(arrays, nodes, path)
+    _check_held_backend(arrays, path)
 
 
 def _read_checkpoint(path: Path) -> tuple[dict[str, Any], Response | None, dict[str, np.ndarray]]:
