@@ -656,10 +656,12 @@ def _start_of(folder: Path) -> str:
         return "a given design (initial.npz unreadable)"
 
 
-def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
-    """report.md: the run, its designs at the target, the best one, the time split."""
+def _report_header(run: CAIESO, tot: float) -> list[str]:
+    """report.md's title and its run lines: the settings, the analyses, the time split.
+
+    ``tot`` is the run's total time in seconds (1 where none was counted).
+    """
     cfg = run.config
-    tot = sum(run.times.values()) or 1.0
     lines = [
         f"# CA-IESO run: {run.model.name}",
         "",
@@ -679,7 +681,13 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         "![compliance history](history.png)",
         "",
     ]
-    start = _start_of(run.run)
+    return lines
+
+
+def _report_notes(run: CAIESO, start: str, tot: float) -> list[str]:
+    """report.md's notes on the run's start, its second start and its stability judgement."""
+    cfg = run.config
+    lines: list[str] = []
     if start:
         lines += [
             f"- start (`[optimizer] initial`, method 2): {start} (`initial.npz`, `initial.png`)",
@@ -704,6 +712,13 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
             f"({100 * run.times['analysis'] / tot:.0f} % of the run)",
             "",
         ]
+    return lines
+
+
+def _report_best(run: CAIESO, start: str) -> list[str]:
+    """report.md's best design (its picture, files and certificate), or why there is none."""
+    cfg = run.config
+    lines: list[str] = []
     if run.best is not None:
         what = (
             " (the lowest C among the designs at the target that carry the design load)"
@@ -754,6 +769,12 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
         ]
     else:
         lines += ["## No converged design at the target yet", ""]
+    return lines
+
+
+def _report_targets(run: CAIESO) -> list[str]:
+    """report.md's table of the designs at the target (with the judgement's, if judged)."""
+    lines: list[str] = []
     if run.judging:
         lines += [
             "## Designs at the target",
@@ -780,4 +801,15 @@ def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
             lines.append(
                 f"| {t['step']} | {t['compliance']:.6g} | {t['converged']} | `{t['file']}` |"
             )
+    return lines
+
+
+def write_report(run: CAIESO, rows: list[dict[str, str]]) -> None:
+    """report.md: the run, its designs at the target, the best one, the time split."""
+    tot = sum(run.times.values()) or 1.0
+    lines = _report_header(run, tot)
+    start = _start_of(run.run)
+    lines += _report_notes(run, start, tot)
+    lines += _report_best(run, start)
+    lines += _report_targets(run)
     io.atomic_write_text(run.run / "report.md", "\n".join(lines) + "\n")
