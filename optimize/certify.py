@@ -34,7 +34,7 @@ import numpy as np
 from voxel import io
 from voxel.model import VoxelModel
 
-from .stability import hmps_snap_factor, judge_path
+from .stability import PathVerdict, SnapResult, hmps_snap_factor, judge_path
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +159,202 @@ class Certificate:
         ]
 
 
+def _hmps_judgements(
+    hb: Any,  # noqa: ANN401
+    model: VoxelModel,
+    a: float,
+    top: float,
+) -> tuple[PathVerdict, PathVerdict]:
+    """The HMPS perfect path's judgement at the design load ``a`` and at the search's ``top``.
+
+    Returns
+    -------
+    verdict, beyond : PathVerdict
+        At ``a``; at ``top`` (started from the mode at ``a``) where ``a`` is stable, else
+        ``verdict`` again.
+    """
+    verdict = judge_path(hb, model, a)
+    # where the HMPS perfect model fails above the design load: the same judgement at the top
+    beyond = judge_path(hb, model, top, start_mode=verdict.mode_grid) if verdict.stable else verdict
+    return verdict, beyond
+
+
+def _fem_paths(model: VoxelModel, a: float, top: float) -> tuple[Any, Any, Any]:
+    """The FEM part: the imperfect model, its buckled limit path and the linear solve at ``a``.
+
+    Returns
+    -------
+    imp : fem_reference.Imperfection
+        The model made imperfect in its buckling mode, with the perfect path traced.
+    fem : fem_reference.ArcLengthResult
+        The path of the branch a real structure takes, to its limit.
+    lin : Response
+        The FEM-linear solve at the design load ``a``.
+    """
+    from fem_reference import LinearFEMBackend, buckled_limit_load, imperfect_model
+
+    # the FEM perfect path to its first bifurcation (or past its limit), stopped past the top
+    # load (a crossing is confirmed by the next point, so the trace goes a little beyond)
+    stop = {"max_steps": 120, "steps_after_limit": 4, "stop_load_factor": 1.5 * top}
+    imp = imperfect_model(model, **stop)
+    fem = buckled_limit_load(model, perfect=imp.perfect, **stop)
+    lin = LinearFEMBackend().solve(model, a)
+    return imp, fem, lin
+
+
+def _hmps_ramp(
+    hb: Any,  # noqa: ANN401
+    imperfect: VoxelModel,
+    model: VoxelModel,
+    a: float,
+    top: float,
+) -> SnapResult:
+    """The HMPS snap-through factor of the ``imperfect`` model, ramped from a fraction of ``a``.
+
+    The ramp uses ``hb``'s settings with the residual tolerance at most 1e-5.
+    """
+    from hmps import HMPSBackend
+
+    ramp_backend = HMPSBackend(
+        dataclasses.replace(
+            hb.params,
+            tol=min(hb.params.tol, 1e-5),
+            max_steps=max(hb.params.max_steps, 200_000),
+            progress=False,
+        )
+    )
+    return hmps_snap_factor(
+        imperfect, start=START_FRACTION * a, max_factor=top, reference=model, backend=ramp_backend
+    )
+
+
+def _failure_factors(
+    verdict: PathVerdict,
+    beyond: PathVerdict,
+    snap: SnapResult,
+    imp: Any,  # noqa: ANN401
+    fem: Any,  # noqa: ANN401
+    arc: Any,  # noqa: ANN401
+    a: float,
+    top: float,
+) -> tuple[float | None, float | None, float | None, float, float]:
+    """The failures found up to ``top`` and the margins they give.
+
+    Returns
+    -------
+    bif, lim : float or None
+        The FEM bifurcation and limit load factors (None above ``top`` or none).
+    arc_factor : float or None
+        The HMPS arc length's critical load factor (None if not asked or none).
+    m_h, m_f : float
+        The HMPS and the FEM margins: the lowest failure factor over ``a``.
+    """
+    bif = imp.perfect.bifurcation_load_factor if imp.perfect.bifurcation_before_limit else None
+    if bif is not None and bif > top:
+        bif = None
+    lim = (
+        fem.limit_load_factor
+        if fem.limit_load_factor is not None and fem.limit_load_factor <= top
+        else None
+    )
+    arc_factor = None if arc is None or arc.kind == "none" else arc.load_factor
+    hmps_fail = [
+        x
+        for x in (snap.factor, verdict.failure_factor, beyond.failure_factor, arc_factor)
+        if x is not None and x <= top
+    ]
+    m_h = min(hmps_fail + [top]) / a
+    # an FEM trace that ended (step cap, no convergence) before the top certifies only what it
+    # reached
+    reach = max([p.load_factor for p in imp.perfect.path] + [p.load_factor for p in fem.path])
+    m_f = min(x for x in (bif, lim, min(top, reach)) if x is not None) / a
+    if reach < top and bif is None and lim is None:
+        log.warning(
+            "the FEM path ended at %.6g x, below the search's top %.6g x: its margin is what it "
+            "reached",
+            reach,
+            top,
+        )
+    return bif, lim, arc_factor, m_h, m_f
+
+
+def _verdict_text(
+    name: str, a: float, margin: float, max_ratio: float, m_h: float, m_f: float
+) -> str:
+    """The certificate's verdict in words: carries its design load ``a``, or fails before it."""
+    if margin >= 1.0:
+        return f"{name} carries its design load {a:g}x: lowest failure at {margin:.3f} of it" + (
+            " (none found up to the search's top)" if margin >= max_ratio else ""
+        )
+    return (
+        f"{name} FAILS before its design load {a:g}x: at {margin:.3f} of it (HMPS {m_h:.3f}, "
+        f"FEM {m_f:.3f})"
+    )
+
+
+def _certificate(
+    name: str,
+    a: float,
+    max_ratio: float,
+    judgements: tuple[PathVerdict, PathVerdict],
+    snap: SnapResult,
+    fem_parts: tuple[Any, Any, Any],
+    arc: Any,  # noqa: ANN401
+    secs: dict[str, float],
+) -> Certificate:
+    """The verdict: the margins of both backends' failures, and the certificate that holds them.
+
+    Parameters
+    ----------
+    name, a, max_ratio
+        As for :func:`certify` (``a`` the design load factor).
+    judgements
+        ``verdict, beyond`` of :func:`_hmps_judgements`.
+    snap
+        The HMPS ramp's snap-through (:func:`_hmps_ramp`).
+    fem_parts
+        ``imp, fem, lin`` of :func:`_fem_paths`.
+    arc
+        The HMPS arc length's critical point, or None where not asked.
+    secs
+        Seconds by part of the work.
+    """
+    verdict, beyond = judgements
+    imp, fem, lin = fem_parts
+    top = max_ratio * a
+    bif, lim, arc_factor, m_h, m_f = _failure_factors(verdict, beyond, snap, imp, fem, arc, a, top)
+    margin = min(m_h, m_f)
+    carries = margin >= 1.0
+    text = _verdict_text(name, a, margin, max_ratio, m_h, m_f)
+    return Certificate(
+        design=name,
+        load_factor=a,
+        max_ratio=max_ratio,
+        hmps_judgement=verdict.summary(),
+        hmps_stable=verdict.stable,
+        hmps_failure_factor=beyond.failure_factor,
+        hmps_snap_factor=snap.factor,
+        hmps_snap_bracket=list(snap.bracket) if snap.bracket else None,
+        imperfection=imp.amplitude,
+        fem_bifurcation_factor=bif,
+        fem_limit_factor=lim,
+        fem_linear_compliance_J=lin.compliance,
+        hmps_compliance_J=verdict.response.compliance if verdict.stable else None,
+        margin_hmps=m_h,
+        margin_fem=m_f,
+        margin=margin,
+        carries=carries,
+        verdict=text,
+        seconds=secs,
+        curves={
+            "hmps": [list(p) for p in snap.curve],
+            "fem": [[p.load_factor, p.load_point_displacement] for p in fem.path],
+        },
+        hmps_arc_length=None if arc is None else arc.kind,
+        hmps_arc_length_factor=arc_factor,
+    )
+
+
 def certify(
     model: VoxelModel,
     load_factor: float,
@@ -198,8 +394,6 @@ def certify(
     """
     from hmps import HMPSBackend
 
-    from fem_reference import LinearFEMBackend, buckled_limit_load, imperfect_model
-
     if not (
         isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0
     ):
@@ -211,101 +405,21 @@ def certify(
     secs: dict[str, float] = {}
     t = time.perf_counter()
     hb = hmps or HMPSBackend()
-    verdict = judge_path(hb, model, a)
-    # where the HMPS perfect model fails above the design load: the same judgement at the top
-    beyond = judge_path(hb, model, top, start_mode=verdict.mode_grid) if verdict.stable else verdict
+    verdict, beyond = _hmps_judgements(hb, model, a, top)
     secs["judgement"] = time.perf_counter() - t
     t = time.perf_counter()
-    # the FEM perfect path to its first bifurcation (or past its limit), stopped past the top
-    # load (a crossing is confirmed by the next point, so the trace goes a little beyond)
-    stop = {"max_steps": 120, "steps_after_limit": 4, "stop_load_factor": 1.5 * top}
-    imp = imperfect_model(model, **stop)
-    fem = buckled_limit_load(model, perfect=imp.perfect, **stop)
-    lin = LinearFEMBackend().solve(model, a)
+    imp, fem, lin = _fem_paths(model, a, top)
     secs["fem"] = time.perf_counter() - t
     t = time.perf_counter()
-    ramp_backend = HMPSBackend(
-        dataclasses.replace(
-            hb.params,
-            tol=min(hb.params.tol, 1e-5),
-            max_steps=max(hb.params.max_steps, 200_000),
-            progress=False,
-        )
-    )
-    snap = hmps_snap_factor(
-        imp.model, start=START_FRACTION * a, max_factor=top, reference=model, backend=ramp_backend
-    )
+    snap = _hmps_ramp(hb, imp.model, model, a, top)
     secs["hmps_ramp"] = time.perf_counter() - t
     arc = None
     if arc_length:
         t = time.perf_counter()
         arc = hb.limit_point(model, START_FRACTION * a, top)
         secs["hmps_arc_length"] = time.perf_counter() - t
-    bif = imp.perfect.bifurcation_load_factor if imp.perfect.bifurcation_before_limit else None
-    if bif is not None and bif > top:
-        bif = None
-    lim = (
-        fem.limit_load_factor
-        if fem.limit_load_factor is not None and fem.limit_load_factor <= top
-        else None
-    )
-    arc_factor = None if arc is None or arc.kind == "none" else arc.load_factor
-    hmps_fail = [
-        x
-        for x in (snap.factor, verdict.failure_factor, beyond.failure_factor, arc_factor)
-        if x is not None and x <= top
-    ]
-    m_h = min(hmps_fail + [top]) / a
-    # an FEM trace that ended (step cap, no convergence) before the top certifies only what it
-    # reached
-    reach = max([p.load_factor for p in imp.perfect.path] + [p.load_factor for p in fem.path])
-    m_f = min(x for x in (bif, lim, min(top, reach)) if x is not None) / a
-    if reach < top and bif is None and lim is None:
-        log.warning(
-            "the FEM path ended at %.6g x, below the search's top %.6g x: its margin is what it "
-            "reached",
-            reach,
-            top,
-        )
-    margin = min(m_h, m_f)
-    carries = margin >= 1.0
-    if carries:
-        text = f"{name} carries its design load {a:g}x: lowest failure at {margin:.3f} of it" + (
-            " (none found up to the search's top)" if margin >= max_ratio else ""
-        )
-    else:
-        text = (
-            f"{name} FAILS before its design load {a:g}x: at {margin:.3f} of it (HMPS {m_h:.3f}, "
-            f"FEM {m_f:.3f})"
-        )
-    cert = Certificate(
-        design=name,
-        load_factor=a,
-        max_ratio=max_ratio,
-        hmps_judgement=verdict.summary(),
-        hmps_stable=verdict.stable,
-        hmps_failure_factor=beyond.failure_factor,
-        hmps_snap_factor=snap.factor,
-        hmps_snap_bracket=list(snap.bracket) if snap.bracket else None,
-        imperfection=imp.amplitude,
-        fem_bifurcation_factor=bif,
-        fem_limit_factor=lim,
-        fem_linear_compliance_J=lin.compliance,
-        hmps_compliance_J=verdict.response.compliance if verdict.stable else None,
-        margin_hmps=m_h,
-        margin_fem=m_f,
-        margin=margin,
-        carries=carries,
-        verdict=text,
-        seconds=secs,
-        curves={
-            "hmps": [list(p) for p in snap.curve],
-            "fem": [[p.load_factor, p.load_point_displacement] for p in fem.path],
-        },
-        hmps_arc_length=None if arc is None else arc.kind,
-        hmps_arc_length_factor=arc_factor,
-    )
-    log.info("%s", text)
+    cert = _certificate(name, a, max_ratio, (verdict, beyond), snap, (imp, fem, lin), arc, secs)
+    log.info("%s", cert.verdict)
     if out is not None:
         out = Path(out)
         io.atomic_write_json(out / "certificate.json", asdict(cert))
