@@ -42,6 +42,34 @@ def _history(folder: Path) -> list[dict[str, str]]:
     return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
 
+#: History columns compared as numbers: the old rows were written by another process, and a
+#: solve's last bits may differ between processes (once, 1 ulp of a fem-tl compliance, under a
+#: load of 11 on 2 cores); 1e-12 is 1e4 ulp and far below what a wrong resume changes (a step
+#: changes the compliance by more than 1e-3).  Every other column (designs, phases, verdicts,
+#: notes) must be equal.
+NUMERIC = (
+    "compliance_J",
+    "strain_energy_J",
+    "failure_load_factor",
+    "state_load_factor",
+    "lowest_eigenvalue",
+)
+
+
+def _same_history(a: list[dict[str, str]], b: list[dict[str, str]]) -> None:
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b):
+        assert {k: v for k, v in ra.items() if k not in NUMERIC} == {
+            k: v for k, v in rb.items() if k not in NUMERIC
+        }
+        for k in NUMERIC:
+            if ra.get(k) or rb.get(k):
+                assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-12, abs=0.0), (
+                    ra["step"],
+                    k,
+                )
+
+
 @pytest.mark.parametrize(
     "name", ["plain_2d", "judged_2d", pytest.param("failing_2d", marks=pytest.mark.slow)]
 )
@@ -59,7 +87,7 @@ def test_a_checkpoint_of_the_old_code_resumes_as_the_uninterrupted_run(
     shutil.copytree(saved, tmp_path / "resumed")
     resumed = run_in_folder(cfg, tmp_path / "resumed", resume=True, stop_when=stop)
     assert resumed.restored_from == rf.CHECKPOINT  # resumed, not run again from the start
-    assert _history(tmp_path / "resumed") == _history(tmp_path / "whole")
+    _same_history(_history(tmp_path / "resumed"), _history(tmp_path / "whole"))
     ends = (resumed.step, resumed.best, resumed.stop_reason)
     assert ends == (whole.step, whole.best, whole.stop_reason)
     assert resumed.targets == whole.targets and resumed.eta == whole.eta
