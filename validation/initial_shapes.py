@@ -279,21 +279,9 @@ def iou(a: np.ndarray, b: np.ndarray, design: np.ndarray) -> float:
     return design_iou(a & design, b & design)[0]
 
 
-def initial_shapes_study(
-    scale: str = "smoke", out: Path | None = None, resume: bool = False
-) -> StudyResult:
-    """Method 2 at ``scale`` (module docstring); ``resume``: reuse the run folders under
-    ``out/initial-shapes``."""
-    t0 = time.perf_counter()
-    res = StudyResult("initial-shapes")
-    base = (
-        Path(out) / "initial-shapes"
-        if out is not None
-        else Path(tempfile.mkdtemp(prefix="initial-shapes-"))
-    )
-    st = setup(scale, base, resume)
-    s, pad, small, f = st["scale"], st["pad"], st["small"], st["load_scale"]
-    where = f"corner block (scale {s:g}, pad {pad.width})"
+def _setup_checks(res: StudyResult, st: dict[str, Any], where: str) -> None:
+    """Record the pad rule and the small design's failure load (``st``: :func:`setup`'s)."""
+    pad, f = st["pad"], st["load_scale"]
     res.data["pad"] = pad.as_dict() | {"load_scale": f}
     res.checks.append(
         at_least(
@@ -329,7 +317,13 @@ def initial_shapes_study(
             "beside the paper's largest load at this scale",
         )
     )
-    design = small.kind == DESIGN
+
+
+def _run_all(
+    st: dict[str, Any], base: Path, resume: bool
+) -> tuple[dict[tuple[str, float], CAIESO], dict[str, np.ndarray]]:
+    """Every (start, load) run, then each start's design (solid mask, ``(nx, ny, nz)`` bool)."""
+    s, pad, small = st["scale"], st["pad"], st["small"]
     runs: dict[tuple[str, float], CAIESO] = {}
     for alpha in st["loads"]:
         for start in STARTS:
@@ -345,7 +339,6 @@ def initial_shapes_study(
                 rate=st["rate"],
                 budget_s=st["budget_s"],
             )
-    res.data["runs"] = {}
     starts = {
         start: (
             small.solid
@@ -354,82 +347,179 @@ def initial_shapes_study(
         )
         for start in STARTS
     }
+    return runs, starts
+
+
+def _load_label(st: dict[str, Any], alpha: float) -> str:
+    """The load ``alpha`` as the report names it: beside the paper's load or the failure load."""
+    s, f, sf = st["scale"], st["load_scale"], st["small_failure"]
+    return f"{alpha:.0f}x" + (
+        f" (the paper's {alpha / f:.0f}x x {s:g}^2)"
+        if f != 1.0 and st["rule"] == "paper"
+        else f" ({alpha / sf['failure']:.3g} of the small design's failure)"
+        if st["rule"] != "paper"
+        else ""
+    )
+
+
+def _judge_starts(
+    res: StudyResult,
+    st: dict[str, Any],
+    where: str,
+    label: str,
+    alpha: float,
+    runs: dict[tuple[str, float], CAIESO],
+    starts: dict[str, np.ndarray],
+    design: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Certify each start's run at ``alpha`` (named ``label``); the best designs (solid masks,
+    ``(nx, ny, nz)`` bool) of the runs that have one, by start."""
+    best: dict[str, np.ndarray] = {}
+    for start in STARTS:
+        run = runs[(start, alpha)]
+        key = f"{start}@{alpha:.0f}"
+        cut = st["budget_s"] is not None and budget_stopped(run)
+        certified_run(
+            res,
+            f"{where} from {start} at {label}",
+            run,
+            alpha,
+            key,  # the hour ended first: what it reached is measured, no verdict on the method
+            cut_short=(
+                "the run stopped at its 1-h budget before a design at the target carried the "
+                "load: a measurement of the cost, not a verdict"
+            )
+            if cut
+            else "",
+        )
+        if cut:
+            res.data[key]["stop"] = run.stop_reason
+            res.checks.append(
+                info(
+                    res.name,
+                    f"{where} from {start} at {label}: stopped at its time budget, step "
+                    f"{run.step} ({run.stop_reason})",
+                    sum(run.times.values()),
+                    st["budget_s"],
+                    "the full-scale row, where one run takes <= 1 h",
+                )
+            )
+        res.data[key]["start_design_voxels"] = int(np.count_nonzero(starts[start] & design))
+        if run.best is not None:
+            best[start] = io.load_design(run.run / "best.npz").solid
+            res.data[key]["iou_with_start"] = iou(best[start], starts[start], design)
+        res.data["runs"][key] = str(run.run)
+    return best
+
+
+def _agreement_at(
+    res: StudyResult,
+    label: str,
+    alpha: float,
+    best: dict[str, np.ndarray],
+    design: np.ndarray,
+) -> float | None:
+    """The IoU matrix of the best designs at ``alpha`` and its checks; the smallest IoU among
+    models 1-3 (None with fewer than two of them)."""
+    names = list(best)
+    matrix = [[iou(best[a], best[b], design) for b in names] for a in names]
+    res.data[f"iou@{alpha:.0f}"] = {"starts": names, "matrix": matrix}
+    if "small" in best:
+        res.checks.append(
+            info(
+                res.name,
+                f"{label}: IoU of the small-design start's best with the small design (the "
+                "paper: from the small design the form does not change below 60 000x)",
+                res.data[f"small@{alpha:.0f}"]["iou_with_start"],
+                1.0,
+                "1 = unchanged",
+            )
+        )
+    pre = [n for n in MODELS if n in best]
+    if len(pre) < 2:
+        return None
+    smallest = min(
+        matrix[names.index(a)][names.index(b)] for i, a in enumerate(pre) for b in pre[i + 1 :]
+    )
+    res.checks.append(
+        info(
+            res.name,
+            f"{label}: smallest IoU among the best designs from models 1-3 "
+            f"({', '.join(pre)}) (the paper: similar forms at each load)",
+            smallest,
+            1.0,
+            "1 = the same design",
+        )
+    )
+    return smallest
+
+
+def _top_agreement(
+    res: StudyResult,
+    top: float,
+    top_best: dict[str, np.ndarray],
+    min_pre: dict[float, float],
+    runs: dict[tuple[str, float], CAIESO],
+    design: np.ndarray,
+) -> None:
+    """At the largest load ``top``: models 1-3 agree within a run's own spread, and the
+    small-design start's best beside theirs."""
+    pre = [n for n in MODELS if n in top_best]
+    if len(pre) < 2:
+        return
+    floor = _self_agreement([runs[(n, top)] for n in pre], design)
+    res.data["top_agreement"] = {"min_iou": min_pre[top], "self_floor": floor}
+    res.checks.append(
+        at_least(
+            res.name,
+            f"largest load {top:.0f}x: the designs from models 1-3 agree: smallest pairwise IoU",
+            min_pre[top],
+            floor,
+            "the tolerance: a run's own spread, the median IoU of its best with its other "
+            "carrying designs at the target (lowest of the three runs)",
+        )
+    )
+    if "small" in top_best:
+        res.checks.append(
+            info(
+                res.name,
+                f"largest load {top:.0f}x: IoU of the small-design start's best with each "
+                "model's (smallest) (the paper: the 60 000x forms agree with the small "
+                "design's)",
+                min(iou(top_best["small"], top_best[n], design) for n in pre),
+                1.0,
+                "1 = the same design",
+            )
+        )
+
+
+def initial_shapes_study(
+    scale: str = "smoke", out: Path | None = None, resume: bool = False
+) -> StudyResult:
+    """Method 2 at ``scale`` (module docstring); ``resume``: reuse the run folders under
+    ``out/initial-shapes``."""
+    t0 = time.perf_counter()
+    res = StudyResult("initial-shapes")
+    base = (
+        Path(out) / "initial-shapes"
+        if out is not None
+        else Path(tempfile.mkdtemp(prefix="initial-shapes-"))
+    )
+    st = setup(scale, base, resume)
+    s, pad, small = st["scale"], st["pad"], st["small"]
+    where = f"corner block (scale {s:g}, pad {pad.width})"
+    _setup_checks(res, st, where)
+    design = small.kind == DESIGN
+    runs, starts = _run_all(st, base, resume)
+    res.data["runs"] = {}
     bests: dict[float, dict[str, np.ndarray]] = {}
     min_pre: dict[float, float] = {}  # per load: the smallest IoU among the models' best designs
     for alpha in st["loads"]:
-        label = f"{alpha:.0f}x" + (
-            f" (the paper's {alpha / f:.0f}x x {s:g}^2)"
-            if f != 1.0 and st["rule"] == "paper"
-            else f" ({alpha / sf['failure']:.3g} of the small design's failure)"
-            if st["rule"] != "paper"
-            else ""
-        )
-        best = bests[alpha] = {}
-        for start in STARTS:
-            run = runs[(start, alpha)]
-            key = f"{start}@{alpha:.0f}"
-            cut = st["budget_s"] is not None and budget_stopped(run)
-            certified_run(
-                res,
-                f"{where} from {start} at {label}",
-                run,
-                alpha,
-                key,  # the hour ended first: what it reached is measured, no verdict on the method
-                cut_short=(
-                    "the run stopped at its 1-h budget before a design at the target carried the "
-                    "load: a measurement of the cost, not a verdict"
-                )
-                if cut
-                else "",
-            )
-            if cut:
-                res.data[key]["stop"] = run.stop_reason
-                res.checks.append(
-                    info(
-                        res.name,
-                        f"{where} from {start} at {label}: stopped at its time budget, step "
-                        f"{run.step} ({run.stop_reason})",
-                        sum(run.times.values()),
-                        st["budget_s"],
-                        "the full-scale row, where one run takes <= 1 h",
-                    )
-                )
-            res.data[key]["start_design_voxels"] = int(np.count_nonzero(starts[start] & design))
-            if run.best is not None:
-                best[start] = io.load_design(run.run / "best.npz").solid
-                res.data[key]["iou_with_start"] = iou(best[start], starts[start], design)
-            res.data["runs"][key] = str(run.run)
-        names = list(best)
-        matrix = [[iou(best[a], best[b], design) for b in names] for a in names]
-        res.data[f"iou@{alpha:.0f}"] = {"starts": names, "matrix": matrix}
-        if "small" in best:
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{label}: IoU of the small-design start's best with the small design (the "
-                    "paper: from the small design the form does not change below 60 000x)",
-                    res.data[f"small@{alpha:.0f}"]["iou_with_start"],
-                    1.0,
-                    "1 = unchanged",
-                )
-            )
-        pre = [n for n in MODELS if n in best]
-        if len(pre) >= 2:
-            min_pre[alpha] = min(
-                matrix[names.index(a)][names.index(b)]
-                for i, a in enumerate(pre)
-                for b in pre[i + 1 :]
-            )
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{label}: smallest IoU among the best designs from models 1-3 "
-                    f"({', '.join(pre)}) (the paper: similar forms at each load)",
-                    min_pre[alpha],
-                    1.0,
-                    "1 = the same design",
-                )
-            )
+        label = _load_label(st, alpha)
+        best = bests[alpha] = _judge_starts(res, st, where, label, alpha, runs, starts, design)
+        smallest = _agreement_at(res, label, alpha, best, design)
+        if smallest is not None:
+            min_pre[alpha] = smallest
         if out is not None:
             res.figures.append(
                 side_by_side(
@@ -442,34 +532,7 @@ def initial_shapes_study(
                 ).name
             )
     top = max(st["loads"])
-    top_best = bests[top]
-    pre = [n for n in MODELS if n in top_best]
-    if len(pre) >= 2:
-        floor = _self_agreement([runs[(n, top)] for n in pre], design)
-        res.data["top_agreement"] = {"min_iou": min_pre[top], "self_floor": floor}
-        res.checks.append(
-            at_least(
-                res.name,
-                f"largest load {top:.0f}x: the designs from models 1-3 agree: smallest pairwise "
-                "IoU",
-                min_pre[top],
-                floor,
-                "the tolerance: a run's own spread, the median IoU of its best with its other "
-                "carrying designs at the target (lowest of the three runs)",
-            )
-        )
-        if "small" in top_best:
-            res.checks.append(
-                info(
-                    res.name,
-                    f"largest load {top:.0f}x: IoU of the small-design start's best with each "
-                    "model's (smallest) (the paper: the 60 000x forms agree with the small "
-                    "design's)",
-                    min(iou(top_best["small"], top_best[n], design) for n in pre),
-                    1.0,
-                    "1 = the same design",
-                )
-            )
+    _top_agreement(res, top, bests[top], min_pre, runs, design)
     if out is not None:
         res.figures.append(
             starts_png(
