@@ -305,14 +305,13 @@ def paper_study(scale: str = "smoke", out: Path | None = None, resume: bool = Fa
 
 
 # -- the beam ---------------------------------------------------------------------------------
-def _beam(
-    cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool
-) -> None:
+def _beam_pad(cfg: dict[str, Any], base: Path, res: StudyResult, resume: bool):  # noqa: ANN202
+    """The beam's load pad for Case 2's load, with the pad rule's checks (the chosen and the
+    refused widths)."""
     s = cfg["beam"]
     t = time.perf_counter()
     pad = choose_pad("clamped_beam", s, base / "pad", ratio=CASE2, resume=resume)
     res.data["pad"] = pad.as_dict() | {"seconds": time.perf_counter() - t}
-    where = f"beam (scale {s:g}, top load, pad {pad.width})"
     res.checks.append(
         at_least(
             res.name,
@@ -335,6 +334,21 @@ def _beam(
                 "below the rule's floor",
             )
         )
+    return pad
+
+
+def _beam_small(
+    cfg: dict[str, Any],
+    base: Path,
+    res: StudyResult,
+    out: Path | None,
+    resume: bool,
+    pad,  # noqa: ANN001
+    where: str,
+) -> tuple[VoxelModel, float]:
+    """The small design and its judged failure load factor ``F``; the snap comparisons of the
+    bottom-loaded design and of the small design."""
+    s = cfg["beam"]
     small = small_design_of(pad, base / "pad")
     F = pad.small_failure
     res.checks.append(
@@ -362,7 +376,20 @@ def _beam(
     res.data["beam_small"] = compare(
         small, "beam_small_design_top_load", res, out, start=0.25 * F, max_factor=3.0 * F
     )
-    # where the paper's 12 910x comes from
+    return small, F
+
+
+def _beam_protocol(
+    cfg: dict[str, Any],
+    base: Path,
+    res: StudyResult,
+    resume: bool,
+    small: VoxelModel,
+    F: float,
+    where: str,
+) -> None:
+    """Where the paper's 12 910x comes from: the protocol section, its table and checks."""
+    s = cfg["beam"]
     acc = _protocol(small, s, cfg, F, base / "protocol.json", resume)
     res.data["protocol"] = acc
     res.text += (
@@ -387,7 +414,11 @@ def _beam(
                     ),
                 )
             )
-    # the literal factors: what the pad's material does at the paper's own loads
+
+
+def _beam_literal(res: StudyResult, s: float, pad, F: float) -> None:  # noqa: ANN001
+    """The literal factors: what the pad's material does at the paper's own loads (full scale
+    only)."""
     for key, lit in (("case1", PAPER["beam_case1"]), ("case2", PAPER["beam_case2"])):
         if s == 1.0:
             st, det, _ = pad_stretch(
@@ -404,7 +435,20 @@ def _beam(
                     "the literal factor on our model: the ratio is what carries over",
                 )
             )
-    # Case 1 and Case 2: CA-IESO from the small design, judged, certified
+
+
+def _beam_cases(
+    cfg: dict[str, Any],
+    base: Path,
+    res: StudyResult,
+    resume: bool,
+    pad,  # noqa: ANN001
+    small: VoxelModel,
+    F: float,
+    where: str,
+) -> dict[str, tuple[CAIESO, float]]:
+    """Case 1 and Case 2: CA-IESO from the small design, judged, certified; their runs and load
+    factors by case."""
     runs = {}
     for case, ratio in (("case1", CASE1), ("case2", CASE2)):
         alpha = ratio * F
@@ -431,7 +475,13 @@ def _beam(
                     "the pad rule measured on the solid beam; here on the design",
                 )
             )
-    # Fig. 7: the Case 1 design under Case 2's load (the paper: it snaps)
+    return runs
+
+
+def _beam_fig7(
+    base: Path, res: StudyResult, out: Path | None, runs: dict[str, tuple[CAIESO, float]]
+) -> None:
+    """Fig. 7: the Case 1 design under Case 2's load (the paper: it snaps)."""
     r1, a1 = runs["case1"]
     a2 = runs["case2"][1]
     if r1.best is not None:
@@ -468,18 +518,43 @@ def _beam(
                 Path(out) / "paper_fig7_case1_at_case2.png",
             )
             res.figures.append("paper_fig7_case1_at_case2.png")
+
+
+def _beam_figures(res: StudyResult, out: Path, runs: dict[str, tuple[CAIESO, float]]) -> None:
+    """Fig. 4 (the evolution along Case 1) and Fig. 6 (the designs, deformed)."""
+    r1, a1 = runs["case1"]
+    if r1.targets:
+        res.figures.append(
+            _strip(
+                r1,
+                Path(out) / "paper_fig4_evolution_case1.png",
+                f"Fig. 4: evolution along case 1 ({a1:.5g}x)",
+            ).name
+        )
+    done = {k: v for k, v in runs.items() if v[0].best is not None}
+    if done:
+        res.figures.append(_deformed(done, Path(out) / "paper_fig6_designs_deformed.png").name)
+
+
+def _beam(
+    cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool
+) -> None:
+    """The beam's part of the study: the pad, the small design, the protocol section, the
+    literal factors, Cases 1 and 2 and their figures."""
+    pad = _beam_pad(cfg, base, res, resume)
+    s = cfg["beam"]
+    where = f"beam (scale {s:g}, top load, pad {pad.width})"
+    small, F = _beam_small(cfg, base, res, out, resume, pad, where)
+    # where the paper's 12 910x comes from
+    _beam_protocol(cfg, base, res, resume, small, F, where)
+    # the literal factors: what the pad's material does at the paper's own loads
+    _beam_literal(res, s, pad, F)
+    # Case 1 and Case 2: CA-IESO from the small design, judged, certified
+    runs = _beam_cases(cfg, base, res, resume, pad, small, F, where)
+    # Fig. 7: the Case 1 design under Case 2's load (the paper: it snaps)
+    _beam_fig7(base, res, out, runs)
     if out is not None:
-        if r1.targets:
-            res.figures.append(
-                _strip(
-                    r1,
-                    Path(out) / "paper_fig4_evolution_case1.png",
-                    f"Fig. 4: evolution along case 1 ({a1:.5g}x)",
-                ).name
-            )
-        done = {k: v for k, v in runs.items() if v[0].best is not None}
-        if done:
-            res.figures.append(_deformed(done, Path(out) / "paper_fig6_designs_deformed.png").name)
+        _beam_figures(res, out, runs)
 
 
 def _protocol(
@@ -536,9 +611,9 @@ def _small_run() -> str:
 
 
 # -- the block ---------------------------------------------------------------------------------
-def _block(
-    cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool
-) -> None:
+def _block_setup(cfg: dict[str, Any], base: Path, res: StudyResult, resume: bool):  # noqa: ANN202
+    """The block's pad (with the pad rule's check) and its small design's judged failure load;
+    the pad and the report's name of the model."""
     s = cfg["block"]
     f = block_load_scale(s)
     t = time.perf_counter()
@@ -572,6 +647,84 @@ def _block(
             "the paper gives none; beside its Case 1 load",
         )
     )
+    return pad, where
+
+
+def _block_design_figure(
+    res: StudyResult,
+    out: Path,
+    run: CAIESO,
+    case: str,
+    alpha: float,
+    where: str,
+    tag: str,
+    done: dict[str, tuple[VoxelModel, float]],
+) -> None:
+    """Fig. 11's picture of ``case``'s best design (or, where no design at the target carries
+    the load, the smallest that does), added to ``done`` for the deformed picture."""
+    from optimize.pictures import design_png
+
+    if run.best is not None:
+        solid, what_ = (
+            io.load_design(run.run / "best.npz").solid,
+            f"C = {run.best['compliance']:.4g} J",
+        )
+    elif (
+        res.data[f"block_{case}"].get("smallest_stable_step") is not None
+    ):  # no design at the target carries it: the smallest that does
+        k = res.data[f"block_{case}"]["smallest_stable_step"]
+        solid, what_ = (
+            _solid_of_step(run, k),
+            f"no design at the target carries it; the smallest that does (step {k}, V "
+            f"{res.data[f'block_{case}']['smallest_stable_volume']:.4f})",
+        )
+    else:
+        solid = None
+    if solid is not None:
+        res.figures.append(
+            design_png(
+                Path(out) / f"paper_fig11_block_{case}{tag}.png",
+                solid,
+                None,
+                f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}",
+            ).name
+        )
+        done[f"{case}" + ("" if run.best is not None else " (smallest stable)")] = (
+            run.model.with_solid(solid),
+            alpha,
+        )
+
+
+def _block_case1_failure(res: StudyResult, run: CAIESO, alpha: float, where: str) -> None:
+    """Fig. 12: where the Case 1 design fails, beside its design load ``alpha``."""
+    d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
+    t = time.perf_counter()
+    f1 = failure_load(d, 2.0 * alpha)
+    res.data["block_case1"] |= {
+        "failure": f1.failure_factor,
+        "failure_kind": f1.kind,
+        "failure_s": time.perf_counter() - t,
+    }
+    res.checks.append(
+        info(
+            res.name,
+            f"{where} case 1 design: judged failure / its design load (the paper's Fig. "
+            "12: 36 700x / 10 000x = 3.67)",
+            f1.failure_factor / alpha,
+            PAPER["block_case1_snap"] / PAPER["block_case1"],
+            "the paper: 3D designs carry far more than their design load",
+        )
+    )
+
+
+def _block(
+    cfg: dict[str, Any], base: Path, res: StudyResult, out: Path | None, resume: bool
+) -> None:
+    """The corner block's part of the study: the pad, the small design's failure load, the
+    cases this scale runs (certified) and their figures."""
+    s = cfg["block"]
+    f = block_load_scale(s)
+    pad, where = _block_setup(cfg, base, res, resume)
     done: dict[str, tuple[VoxelModel, float]] = {}
     tag = cfg.get("figure_tag", "")
     cases = cfg.get("block_cases", ("case1", "case2"))
@@ -596,37 +749,7 @@ def _block(
             f"block_{case}",
         )
         if out is not None:
-            from optimize.pictures import design_png
-
-            if run.best is not None:
-                solid, what_ = (
-                    io.load_design(run.run / "best.npz").solid,
-                    f"C = {run.best['compliance']:.4g} J",
-                )
-            elif (
-                res.data[f"block_{case}"].get("smallest_stable_step") is not None
-            ):  # no design at the target carries it: the smallest that does
-                k = res.data[f"block_{case}"]["smallest_stable_step"]
-                solid, what_ = (
-                    _solid_of_step(run, k),
-                    f"no design at the target carries it; the smallest that does (step {k}, V "
-                    f"{res.data[f'block_{case}']['smallest_stable_volume']:.4f})",
-                )
-            else:
-                solid = None
-            if solid is not None:
-                res.figures.append(
-                    design_png(
-                        Path(out) / f"paper_fig11_block_{case}{tag}.png",
-                        solid,
-                        None,
-                        f"Fig. 11: {where}, {case} at {alpha:.0f}x, {what_}",
-                    ).name
-                )
-                done[f"{case}" + ("" if run.best is not None else " (smallest stable)")] = (
-                    run.model.with_solid(solid),
-                    alpha,
-                )
+            _block_design_figure(res, out, run, case, alpha, where, tag, done)
         if out is not None and case == "case1":
             res.figures.append(
                 _strip3d(
@@ -636,24 +759,7 @@ def _block(
                 ).name
             )
         if case == "case1" and run.best is not None:  # Fig. 12: where the Case 1 design fails
-            d = run.model.with_solid(io.load_design(run.run / "best.npz").solid)
-            t = time.perf_counter()
-            f1 = failure_load(d, 2.0 * alpha)
-            res.data["block_case1"] |= {
-                "failure": f1.failure_factor,
-                "failure_kind": f1.kind,
-                "failure_s": time.perf_counter() - t,
-            }
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{where} case 1 design: judged failure / its design load (the paper's Fig. "
-                    "12: 36 700x / 10 000x = 3.67)",
-                    f1.failure_factor / alpha,
-                    PAPER["block_case1_snap"] / PAPER["block_case1"],
-                    "the paper: 3D designs carry far more than their design load",
-                )
-            )
+            _block_case1_failure(res, run, alpha, where)
     if out is not None and done:
         # a scale with Case 2 alone names its picture apart (the Case 1 scale's is in the same
         # report)
