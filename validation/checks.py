@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 from optimize import runfolder as rf
 
 if TYPE_CHECKING:  # pragma: no cover
+    from optimize.certify import Certificate
     from optimize.driver import CAIESO
 
 
@@ -121,114 +122,99 @@ class StudyResult:
 
 
 # -- the checks of a finite-deformation run -----------------------------------------------------
-def certified_run(
-    res: StudyResult, what: str, run: CAIESO, alpha: float, key: str, cut_short: str = ""
+def _uncertified(
+    res: StudyResult,
+    what: str,
+    run: CAIESO,
+    alpha: float,
+    key: str,
+    cut_short: str,
+    times: dict[str, Any],
 ) -> None:
-    """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS
-    and by FEM.
-
-    ``cut_short``: why the run was stopped before its budget of steps (a study's time budget); a
-    run so stopped with no best design gets an info row with that reason instead of a failing
-    check."""
-    cert = run.certificate
-    times = {
-        "run_s": sum(run.times.values()),
-        "judgement_s": run.times["analysis"],
-        "steps": run.step,
-    }
-    if cert is None:
-        if cut_short and run.best is None:
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{what}: a design at the target that carries the load within its time budget",
-                    0.0,
-                    1.0,
-                    cut_short,
-                )
+    """The checks of a run with no certificate (no design at the target carried the load): the
+    failing row (or, with ``cut_short``, an info row), how near it came, its time."""
+    if cut_short and run.best is None:
+        res.checks.append(
+            info(
+                res.name,
+                f"{what}: a design at the target that carries the load within its time budget",
+                0.0,
+                1.0,
+                cut_short,
             )
-        else:
-            res.checks.append(
-                at_least(
-                    res.name,
-                    f"{what}: a design at the target that carries the load",
-                    0.0,
-                    1.0,
-                    "the run judged every design on its loading path; none at the target carried "
-                    "the load",
-                )
+        )
+    else:
+        res.checks.append(
+            at_least(
+                res.name,
+                f"{what}: a design at the target that carries the load",
+                0.0,
+                1.0,
+                "the run judged every design on its loading path; none at the target carried "
+                "the load",
             )
-        fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
-        stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
-        small_row = rf.smallest_stable(stable)
-        smallest = None if small_row is None else int(small_row["design_solid"])
-        res.data[key] = {
-            "load_factor": alpha,
-            "best_step": None,
-            "designs_at_target": len(run.targets),
-            "stable_at_target": 0,
-            "best_failure_ratio": max(fails) / alpha if fails else None,
-            "stable_designs": len(stable),
-            "first_stable_step": int(stable[0]["step"]) if stable else None,
-            "smallest_stable_volume": None if smallest is None else smallest / run.n_design,
-            "smallest_stable_step": None if small_row is None else int(small_row["step"]),
-            "target_volume": run.n_target / run.n_design,
-        } | times
-        if stable:
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{what}: smallest stable design's volume (step "
-                    f"{res.data[key]['smallest_stable_step']}; the target "
-                    f"{run.n_target / run.n_design:.3f})",
-                    smallest / run.n_design,
-                    run.n_target / run.n_design,
-                    "the rule grows a failing design until it carries the load, then removes; the "
-                    "budget ended above the target",
-                )
-            )
-        run_time_row(res, what, run)
-        return
+        )
+    fails = [t["failure_load_factor"] for t in run.targets if t.get("failure_load_factor")]
+    stable = [r for r in rf.read_history(run.run / "history.csv") if r.get("stable") == "True"]
+    small_row = rf.smallest_stable(stable)
+    smallest = None if small_row is None else int(small_row["design_solid"])
     res.data[key] = {
         "load_factor": alpha,
-        "best_step": run.best["step"],
-        "compliance": run.best["compliance"],
+        "best_step": None,
         "designs_at_target": len(run.targets),
-        "stable_at_target": sum(1 for t in run.targets if t.get("stable")),
-        "certificate": cert.verdict,
-        "margin": cert.margin,
-        "margin_hmps": cert.margin_hmps,
-        "margin_fem": cert.margin_fem,
-        "hmps_snap": cert.hmps_snap_factor,
-        "hmps_failure": cert.hmps_failure_factor,
-        "fem_bifurcation": cert.fem_bifurcation_factor,
-        "fem_limit": cert.fem_limit_factor,
-        "certificate_s": sum(cert.seconds.values()),
+        "stable_at_target": 0,
+        "best_failure_ratio": max(fails) / alpha if fails else None,
+        "stable_designs": len(stable),
+        "first_stable_step": int(stable[0]["step"]) if stable else None,
+        "smallest_stable_volume": None if smallest is None else smallest / run.n_design,
+        "smallest_stable_step": None if small_row is None else int(small_row["step"]),
+        "target_volume": run.n_target / run.n_design,
     } | times
-    if run.second_from is not None:  # the first start missed: say how near it came
-        row = rf.smallest_stable(rf.read_history(run.run / "history.csv"), run.second_from - 1)
-        res.data[key] |= {
-            "second_from": run.second_from,
-            "first_stop": run.first_stop,
-            "target_volume": run.n_target / run.n_design,
-            "first_smallest_stable_volume": None
-            if row is None
-            else int(row["design_solid"]) / run.n_design,
-            "first_smallest_stable_step": None if row is None else int(row["step"]),
-        }
-        if row is not None:
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{what}: first start (steps 0-{run.second_from - 1}), no design at the "
-                    f"target carried it; its smallest stable design's volume (step {row['step']}); "
-                    "the best is the second start's (load-to-support corridors, from step "
-                    f"{run.second_from})",
-                    int(row["design_solid"]) / run.n_design,
-                    run.n_target / run.n_design,
-                    "docs/optimize.md, the second start",
-                )
+    if stable:
+        res.checks.append(
+            info(
+                res.name,
+                f"{what}: smallest stable design's volume (step "
+                f"{res.data[key]['smallest_stable_step']}; the target "
+                f"{run.n_target / run.n_design:.3f})",
+                smallest / run.n_design,
+                run.n_target / run.n_design,
+                "the rule grows a failing design until it carries the load, then removes; the "
+                "budget ended above the target",
             )
+        )
+    run_time_row(res, what, run)
+
+
+def _second_start(res: StudyResult, what: str, run: CAIESO, key: str) -> None:
+    """A run whose first start missed (``run.second_from`` set): say how near it came."""
+    row = rf.smallest_stable(rf.read_history(run.run / "history.csv"), run.second_from - 1)
+    res.data[key] |= {
+        "second_from": run.second_from,
+        "first_stop": run.first_stop,
+        "target_volume": run.n_target / run.n_design,
+        "first_smallest_stable_volume": None
+        if row is None
+        else int(row["design_solid"]) / run.n_design,
+        "first_smallest_stable_step": None if row is None else int(row["step"]),
+    }
+    if row is not None:
+        res.checks.append(
+            info(
+                res.name,
+                f"{what}: first start (steps 0-{run.second_from - 1}), no design at the "
+                f"target carried it; its smallest stable design's volume (step {row['step']}); "
+                "the best is the second start's (load-to-support corridors, from step "
+                f"{run.second_from})",
+                int(row["design_solid"]) / run.n_design,
+                run.n_target / run.n_design,
+                "docs/optimize.md, the second start",
+            )
+        )
+
+
+def _margin_checks(res: StudyResult, what: str, cert: Certificate) -> None:
+    """The certificate's margins by HMPS and by FEM-TL, each at least 1."""
 
     # a margin equal to the search's top is a lower bound: no failure was found below it
     def bound(m: float) -> str:
@@ -258,6 +244,45 @@ def certified_run(
             "the independent check of the same design",
         )
     )
+
+
+def certified_run(
+    res: StudyResult, what: str, run: CAIESO, alpha: float, key: str, cut_short: str = ""
+) -> None:
+    """The checks of one finite-deformation CA-IESO run: its best design carries its load by HMPS
+    and by FEM.
+
+    ``cut_short``: why the run was stopped before its budget of steps (a study's time budget); a
+    run so stopped with no best design gets an info row with that reason instead of a failing
+    check."""
+    cert = run.certificate
+    times = {
+        "run_s": sum(run.times.values()),
+        "judgement_s": run.times["analysis"],
+        "steps": run.step,
+    }
+    if cert is None:
+        _uncertified(res, what, run, alpha, key, cut_short, times)
+        return
+    res.data[key] = {
+        "load_factor": alpha,
+        "best_step": run.best["step"],
+        "compliance": run.best["compliance"],
+        "designs_at_target": len(run.targets),
+        "stable_at_target": sum(1 for t in run.targets if t.get("stable")),
+        "certificate": cert.verdict,
+        "margin": cert.margin,
+        "margin_hmps": cert.margin_hmps,
+        "margin_fem": cert.margin_fem,
+        "hmps_snap": cert.hmps_snap_factor,
+        "hmps_failure": cert.hmps_failure_factor,
+        "fem_bifurcation": cert.fem_bifurcation_factor,
+        "fem_limit": cert.fem_limit_factor,
+        "certificate_s": sum(cert.seconds.values()),
+    } | times
+    if run.second_from is not None:  # the first start missed: say how near it came
+        _second_start(res, what, run, key)
+    _margin_checks(res, what, cert)
     run_time_row(res, what, run)
 
 
