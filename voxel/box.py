@@ -220,20 +220,13 @@ def _entries(table: dict, key: str) -> list:
     return v
 
 
-def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
-    """Validate the ``[model]`` table of a box problem (without ``problem``).
-
-    Raises
-    ------
-    BoxError
-        Naming the key, or the table and entry (``[[model.load]] #2: ...``).
-    """
-    table = _check_keys("[model]", dict(table, problem="box"), MODEL_KEYS)
+def _parse_domain(table: dict[str, Any], kw: dict[str, Any]) -> None:
+    """The domain of ``[model]`` into ``kw``: exactly one of ``shape`` (voxels) or ``domain`` (an
+    STL file, with its ``origin``)."""
     if ("shape" in table) == ("domain" in table):
         raise BoxError(
             '[model]: give exactly one of shape = [nx, ny, nz] (voxels) or domain = "part.stl"'
         )
-    kw: dict[str, Any] = {"base": base}
     if "shape" in table:
         shape = _num_list("[model]", "shape", table["shape"], 3, int)
         if any(s < 1 or s > MAX_SIDE for s in shape):
@@ -251,6 +244,11 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         kw["domain"] = table["domain"]
         if "origin" in table:
             kw["origin"] = _num_list("[model]", "origin", table["origin"], 3)
+
+
+def _parse_options(table: dict[str, Any], kw: dict[str, Any]) -> None:
+    """The scalar options of ``[model]`` into ``kw``: ``l0``, ``symmetry``, ``initial``,
+    ``name``."""
     if "l0" in table:
         l0 = table["l0"]
         if (
@@ -277,6 +275,10 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         if not isinstance(table["name"], str):
             raise BoxError(f"[model]: name must be a string, got {table['name']!r}")
         kw["name"] = table["name"]
+
+
+def _parse_supports(table: dict[str, Any]) -> list[Support]:
+    """The ``[[model.support]]`` entries (at least one)."""
     supports = []
     for i, t in enumerate(_entries(table, "support"), 1):
         where = f"[[model.support]] #{i}"
@@ -300,6 +302,11 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         )
     if not supports:
         raise BoxError("[model]: no [[model.support]]: a model needs supports")
+    return supports
+
+
+def _parse_loads(table: dict[str, Any]) -> list[Load]:
+    """The ``[[model.load]]`` entries (at least one)."""
     loads = []
     for i, t in enumerate(_entries(table, "load"), 1):
         where = f"[[model.load]] #{i}"
@@ -322,6 +329,11 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
         )
     if not loads:
         raise BoxError("[model]: no [[model.load]]: a model needs a load")
+    return loads
+
+
+def _parse_passive(table: dict[str, Any]) -> dict[str, tuple[Passive, ...]]:
+    """The ``[[model.void]]`` and ``[[model.solid]]`` entries, by key."""
     passive = {}
     for key in ("void", "solid"):
         out = []
@@ -334,6 +346,24 @@ def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
                 )
             )
         passive[key] = tuple(out)
+    return passive
+
+
+def parse(table: dict[str, Any], base: str = ".") -> BoxParams:
+    """Validate the ``[model]`` table of a box problem (without ``problem``).
+
+    Raises
+    ------
+    BoxError
+        Naming the key, or the table and entry (``[[model.load]] #2: ...``).
+    """
+    table = _check_keys("[model]", dict(table, problem="box"), MODEL_KEYS)
+    kw: dict[str, Any] = {"base": base}
+    _parse_domain(table, kw)
+    _parse_options(table, kw)
+    supports = _parse_supports(table)
+    loads = _parse_loads(table)
+    passive = _parse_passive(table)
     return BoxParams(
         supports=tuple(supports),
         loads=tuple(loads),
@@ -550,19 +580,11 @@ def _first_asymmetric(
     return None
 
 
-def build(p: BoxParams, material: Material) -> VoxelModel:
-    """The :class:`VoxelModel` of a box problem, after every check of its parameters.
-
-    Raises
-    ------
-    BoxError
-        A region outside the domain or empty, a support on no solid voxel, a load on no solid
-        node, a claimed symmetry that the supports, loads or regions break, a model whose
-        supports leave a part free to move (a mechanism).
-    """
-    shape = domain_shape(p)
-    l0 = p.l0
-    nshape = tuple(s + 1 for s in shape)
+def _domain_inside(
+    p: BoxParams, shape: tuple[int, int, int], l0: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The domain's origin ``(3,)`` [m] and its voxels ``(nx, ny, nz)`` bool: the whole box for a
+    shape, the voxels whose centres lie inside the STL mesh for a domain."""
     if p.shape is not None:
         origin = np.zeros(3) if p.origin is None else np.array(p.origin)
         inside = np.ones(shape, dtype=bool)
@@ -586,8 +608,20 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
             f"{vol_mesh:.4g} m^3: {100 * (vol_vox / vol_mesh - 1):+.2f} %)"
         )
         log.info("%s: %s", p.name, stl_note)
-    kind = np.where(inside, DESIGN, FIXED_VOID).astype(np.int8)
-    solid = inside.copy() if p.initial == "solid" else np.zeros(shape, dtype=bool)
+    return origin, inside
+
+
+def _passive_masks(
+    p: BoxParams,
+    shape: tuple[int, int, int],
+    l0: float,
+    origin: np.ndarray,
+    inside: np.ndarray,
+    kind: np.ndarray,
+    solid: np.ndarray,
+) -> dict[str, list[np.ndarray]]:
+    """The void and solid regions' voxel masks ``(nx, ny, nz)`` bool, by key; each is cut from
+    or added to ``solid`` and, where passive, fixed in ``kind`` (both in place)."""
     masks: dict[str, list[np.ndarray]] = {"void": [], "solid": []}
     for key, entries in (("void", p.voids), ("solid", p.solids)):
         for i, e in enumerate(entries, 1):
@@ -604,6 +638,21 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
                 solid |= m
                 if e.passive:
                     kind[m] = FIXED_SOLID
+    return masks
+
+
+def _support_fields(
+    p: BoxParams,
+    shape: tuple[int, int, int],
+    l0: float,
+    origin: np.ndarray,
+    solid: np.ndarray,
+    kind: np.ndarray,
+) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """The clamped components ``(nx+1, ny+1, nz+1, 3)`` bool, each support's own (int8, for the
+    symmetry check) and the nodes of solid voxels ``(nx+1, ny+1, nz+1)`` bool; a support's
+    ``fixed_solid`` voxels are fixed in ``kind`` (in place)."""
+    nshape = tuple(s + 1 for s in shape)
     fixed = np.zeros(nshape + (3,), dtype=bool)
     sup_fields = []
     fixed_solid = np.zeros(shape, dtype=bool)
@@ -621,6 +670,21 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
         if s.fixed_solid:
             fixed_solid |= m & solid
     kind[fixed_solid] = FIXED_SOLID
+    return fixed, sup_fields, solid_nodes
+
+
+def _load_fields(
+    p: BoxParams,
+    shape: tuple[int, int, int],
+    l0: float,
+    origin: np.ndarray,
+    solid: np.ndarray,
+    solid_nodes: np.ndarray,
+    kind: np.ndarray,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The nodal forces at load factor 1 ``(nx+1, ny+1, nz+1, 3)`` [N] and each load's own; a
+    padded load's voxels are fixed solid in ``kind`` (in place)."""
+    nshape = tuple(s + 1 for s in shape)
     loads = np.zeros(nshape + (3,))
     load_fields = []
     for i, ld in enumerate(p.loads, 1):
@@ -639,6 +703,17 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
         load_fields.append(f)
         if ld.pad:
             kind[voxels_touching(on) & solid] = FIXED_SOLID
+    return loads, load_fields
+
+
+def _check_symmetry(
+    p: BoxParams,
+    inside: np.ndarray,
+    sup_fields: list[np.ndarray],
+    load_fields: list[np.ndarray],
+    masks: dict[str, list[np.ndarray]],
+) -> None:
+    """Every axis that ``symmetry`` lists mirrors the supports, loads, regions and domain."""
     # symmetry: the first entry that breaks it, by category
     for what, fields, vec in (
         ("support", sup_fields, False),
@@ -666,6 +741,27 @@ def build(p: BoxParams, material: Material) -> VoxelModel:
                 f"[model]: the domain {p.domain or ''} is not mirror-symmetric about the "
                 f"{ax_name} mid-plane, but symmetry lists {ax_name!r}{hint}"
             )
+
+
+def build(p: BoxParams, material: Material) -> VoxelModel:
+    """The :class:`VoxelModel` of a box problem, after every check of its parameters.
+
+    Raises
+    ------
+    BoxError
+        A region outside the domain or empty, a support on no solid voxel, a load on no solid
+        node, a claimed symmetry that the supports, loads or regions break, a model whose
+        supports leave a part free to move (a mechanism).
+    """
+    shape = domain_shape(p)
+    l0 = p.l0
+    origin, inside = _domain_inside(p, shape, l0)
+    kind = np.where(inside, DESIGN, FIXED_VOID).astype(np.int8)
+    solid = inside.copy() if p.initial == "solid" else np.zeros(shape, dtype=bool)
+    masks = _passive_masks(p, shape, l0, origin, inside, kind, solid)
+    fixed, sup_fields, solid_nodes = _support_fields(p, shape, l0, origin, solid, kind)
+    loads, load_fields = _load_fields(p, shape, l0, origin, solid, solid_nodes, kind)
+    _check_symmetry(p, inside, sup_fields, load_fields, masks)
     try:
         model = VoxelModel(
             solid=solid,
