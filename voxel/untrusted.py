@@ -439,6 +439,109 @@ def _read_checked(fh: Any, path: Path, what: str, spec: Member) -> np.ndarray:  
     return a
 
 
+def _open_zip(path: Path, kind: str) -> zipfile.ZipFile:
+    """The ``.npz`` at ``path`` opened as a zip archive (a bare ``.npy`` is refused by name)."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        what = (
+            "a single numpy array (.npy), not an archive of named arrays"
+            if _is_npy(path)
+            else f"not a zip archive ({exc})"
+        )
+        raise FileRefused(path, f"not a {kind}: {what}") from None
+    return zf
+
+
+def _npz_names(zf: zipfile.ZipFile, path: Path, kind: str) -> dict[str, zipfile.ZipInfo]:
+    """The archive's members by array name: stored or deflated ``.npy`` files, each once."""
+    infos = [i for i in zf.infolist() if not i.is_dir()]
+    for info in infos:
+        # numpy writes stored or deflated members, and zipfile bounds a deflated member's read by
+        # what is asked; a bzip2 member is decompressed a whole block at a time, unbounded
+        require(
+            info.compress_type in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED),
+            path,
+            f"not a {kind}: member {info.filename!r} is compressed by method "
+            f"{info.compress_type}; only stored or deflated members are read",
+        )
+    names: dict[str, zipfile.ZipInfo] = {}
+    for info in infos:
+        require(
+            info.filename.endswith(".npy"),
+            path,
+            f"not a {kind}: member {info.filename!r} is not a numpy array",
+        )
+        key = info.filename[:-4]
+        require(key not in names, path, f"not a {kind}: member {key!r} appears twice")
+        names[key] = info
+    return names
+
+
+def _npz_specs(
+    names: Mapping[str, zipfile.ZipInfo],
+    members: Mapping[str, Member],
+    optional: Mapping[str, Member],
+    other: Member | None,
+    path: Path,
+    kind: str,
+) -> dict[str, Member]:
+    """Each member's :class:`Member`: the required ones all there, no unknown one."""
+    missing = [k for k in members if k not in names]
+    require(not missing, path, f"not a {kind}: no {', '.join(repr(m) for m in missing)} in it")
+    specs: dict[str, Member] = {}
+    for key in names:
+        spec = members.get(key) or optional.get(key) or other
+        require(spec is not None, path, f"not a {kind}: an unknown member {key!r}")
+        specs[key] = spec  # type: ignore[assignment]
+    return specs
+
+
+def _npz_check_sizes(
+    zf: zipfile.ZipFile,
+    names: Mapping[str, zipfile.ZipInfo],
+    specs: Mapping[str, Member],
+    budget: int,
+    path: Path,
+) -> None:
+    """Every member's header against its spec, the declared total against ``budget`` [bytes],
+    and each stored size against its header, before any data is read."""
+    declared = 0
+    for key, info in names.items():
+        try:
+            with zf.open(info) as fh:
+                shape, _, dtype = _npy_header(fh, key, path)
+                offset = fh.tell()
+        except (
+            zipfile.BadZipFile,
+            zlib.error,
+            OSError,
+            EOFError,
+            RuntimeError,
+            NotImplementedError,
+        ) as exc:
+            raise FileRefused(
+                path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})"
+            ) from None
+        size = _admit(path, f"member {key!r}", specs[key], shape, dtype)
+        declared += size
+        require(
+            declared <= budget,
+            path,
+            f"its arrays declare {bytes_text(declared)} or more, above the "
+            f"{bytes_text(budget)} the tool may take for one file now",
+        )
+        # a member is never decompressed past the size in its zip entry: that size must be
+        # the header plus the data the header declares, so a bomb cannot hide behind a small
+        # header
+        require(
+            info.file_size == offset + size,
+            path,
+            f"damaged: member {key!r} stores {info.file_size - offset} bytes of data where "
+            f"its header declares {size}",
+        )
+
+
 def read_npz(
     path: str | Path,
     kind: str,
@@ -479,79 +582,12 @@ def read_npz(
     optional = dict(optional or {})
     regular_file(path, kind, MAX_BINARY_BYTES)
     budget = memory_budget() if budget is None else budget
-    try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
-        what = (
-            "a single numpy array (.npy), not an archive of named arrays"
-            if _is_npy(path)
-            else f"not a zip archive ({exc})"
-        )
-        raise FileRefused(path, f"not a {kind}: {what}") from None
+    zf = _open_zip(path, kind)
     out: dict[str, np.ndarray] = {}
     with zf:
-        infos = [i for i in zf.infolist() if not i.is_dir()]
-        for info in infos:
-            # numpy writes stored or deflated members, and zipfile bounds a deflated member's read
-            # by
-            # what is asked; a bzip2 member is decompressed a whole block at a time, unbounded
-            require(
-                info.compress_type in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED),
-                path,
-                f"not a {kind}: member {info.filename!r} is compressed by method "
-                f"{info.compress_type}; only stored or deflated members are read",
-            )
-        names: dict[str, zipfile.ZipInfo] = {}
-        for info in infos:
-            require(
-                info.filename.endswith(".npy"),
-                path,
-                f"not a {kind}: member {info.filename!r} is not a numpy array",
-            )
-            key = info.filename[:-4]
-            require(key not in names, path, f"not a {kind}: member {key!r} appears twice")
-            names[key] = info
-        missing = [k for k in members if k not in names]
-        require(not missing, path, f"not a {kind}: no {', '.join(repr(m) for m in missing)} in it")
-        specs: dict[str, Member] = {}
-        for key in names:
-            spec = members.get(key) or optional.get(key) or other
-            require(spec is not None, path, f"not a {kind}: an unknown member {key!r}")
-            specs[key] = spec  # type: ignore[assignment]
-        declared = 0
-        for key, info in names.items():
-            try:
-                with zf.open(info) as fh:
-                    shape, _, dtype = _npy_header(fh, key, path)
-                    offset = fh.tell()
-            except (
-                zipfile.BadZipFile,
-                zlib.error,
-                OSError,
-                EOFError,
-                RuntimeError,
-                NotImplementedError,
-            ) as exc:
-                raise FileRefused(
-                    path, f"damaged: member {key!r} does not read ({type(exc).__name__}: {exc})"
-                ) from None
-            size = _admit(path, f"member {key!r}", specs[key], shape, dtype)
-            declared += size
-            require(
-                declared <= budget,
-                path,
-                f"its arrays declare {bytes_text(declared)} or more, above the "
-                f"{bytes_text(budget)} the tool may take for one file now",
-            )
-            # a member is never decompressed past the size in its zip entry: that size must be
-            # the header plus the data the header declares, so a bomb cannot hide behind a small
-            # header
-            require(
-                info.file_size == offset + size,
-                path,
-                f"damaged: member {key!r} stores {info.file_size - offset} bytes of data where "
-                f"its header declares {size}",
-            )
+        names = _npz_names(zf, path, kind)
+        specs = _npz_specs(names, members, optional, other, path, kind)
+        _npz_check_sizes(zf, names, specs, budget, path)
         for key, info in names.items():
             with zf.open(info) as fh:
                 out[key] = _read_checked(fh, path, f"member {key!r}", specs[key])
@@ -681,24 +717,9 @@ _VTU_TYPES = {
 }
 
 
-def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -> int:
-    """The bytes the compressed arrays of a VTU file decompress to, from their block headers
-    (VTK's ``[n_blocks, block_size, last_block_size, compressed sizes...]``); 0 for a file
-    without a compressor (its arrays are no larger than the file).
-
-    With ``bound``, the declared total must be at most ``bound``, and then every block is
-    decompressed here, each to at most its declared size: meshio decompresses blocks without a
-    bound, so a block that would expand past what its header says (a lie of 1 000 : 1 fits in
-    a few MB) is refused before meshio reads it.
-
-    Raises
-    ------
-    FileRefused
-        Not VTK XML, headers that cannot be read, a total above ``bound``, a block that expands
-        past its declared size or does not decompress.
-    """
-    import xml.etree.ElementTree as ET
-
+def _vtu_split(raw: bytes, path: str | Path) -> tuple[bytes, bytes | None, bool]:
+    """A VTU file's XML without its appended data, the appended data (after its ``_`` marker;
+    None without an AppendedData section) and whether that data is raw (not base64)."""
     start = raw.find(b"<AppendedData")
     appended: bytes | None = None
     if start >= 0:
@@ -719,6 +740,109 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
             appended = appended.strip()
     else:
         xml_text, raw_appended = raw, False
+    return xml_text, appended, raw_appended
+
+
+def _vtu_stream(
+    da: Any,
+    appended: bytes | None,
+    raw_appended: bool,
+    path: str | Path,  # noqa: ANN401
+) -> tuple[bytes, bool] | None:
+    """A binary DataArray's stream (from its header on) and whether it is raw; None for an ascii
+    array."""
+    fmt = da.get("format", "ascii")
+    if fmt == "ascii":
+        return None
+    if fmt == "binary":  # the array's own base64 text
+        stream, raw_stream = (da.text or "").strip().encode(), False
+    elif fmt == "appended":  # the appended data from the array's offset on, raw or base64
+        try:
+            offset = int(da.get("offset", "0"))
+        except ValueError:
+            raise FileRefused(
+                path, f"not a VTU file: a DataArray offset {da.get('offset')!r}"
+            ) from None
+        require(
+            appended is not None and 0 <= offset <= len(appended),
+            path,
+            "not a VTU file: a DataArray points past its appended data",
+        )
+        stream, raw_stream = appended[offset:], raw_appended
+    else:
+        raise FileRefused(path, f"not a VTU file: a DataArray of format {fmt!r}")
+    return stream, raw_stream
+
+
+def _vtu_decoded(stream: bytes, raw_stream: bool, start: int, n: int) -> bytes:
+    """``n`` bytes of the stream from byte ``start`` of its header (base64: the header and the
+    blocks are encoded apart, as VTK and meshio write them; ``start`` is 0 or the header's
+    end)."""
+    if raw_stream:
+        return stream[start : start + n]
+    begin = 0 if start == 0 else 4 * math.ceil(start / 3)  # the header's base64 length
+    return _b64(stream[begin : begin + 4 * math.ceil(n / 3)])[:n]
+
+
+def _vtu_check_blocks(
+    stream: bytes,
+    raw_stream: bool,
+    blocks: tuple[int, int, int],
+    item: int,
+    dt: np.dtype,
+    compressor: str,
+    n_raw: int,
+    path: str | Path,
+    name: str,
+) -> None:
+    """Decompress every block of one array (``stream``: :func:`_vtu_stream`'s; ``blocks``: its
+    header's ``n_blocks, block_size, last_block_size``), each to at most its declared size;
+    ``n_raw``: the file's bytes."""
+    n_blocks, block, last = blocks
+    require(
+        n_blocks <= n_raw,
+        path,
+        f"damaged: the compressed array {name!r} declares {n_blocks} blocks",
+    )
+    n_head = (3 + n_blocks) * item
+    header = _vtu_decoded(stream, raw_stream, 0, n_head)
+    sizes = np.frombuffer(header, dt)[3:] if len(header) == n_head else np.zeros(0, dt)
+    data = (
+        _vtu_decoded(stream, raw_stream, n_head, int(sizes.sum()))
+        if len(sizes) == n_blocks
+        else b""
+    )
+    require(
+        len(sizes) == n_blocks and len(data) >= int(sizes.sum()),
+        path,
+        f"damaged: the compressed array {name!r} is shorter than its header says",
+    )
+    at = 0
+    for k, size in enumerate(int(x) for x in sizes):
+        expect = block if (k < n_blocks - 1 or last == 0) else last
+        _bounded_decompress(data[at : at + size], expect, compressor, path, name)
+        at += size
+
+
+def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -> int:
+    """The bytes the compressed arrays of a VTU file decompress to, from their block headers
+    (VTK's ``[n_blocks, block_size, last_block_size, compressed sizes...]``); 0 for a file
+    without a compressor (its arrays are no larger than the file).
+
+    With ``bound``, the declared total must be at most ``bound``, and then every block is
+    decompressed here, each to at most its declared size: meshio decompresses blocks without a
+    bound, so a block that would expand past what its header says (a lie of 1 000 : 1 fits in
+    a few MB) is refused before meshio reads it.
+
+    Raises
+    ------
+    FileRefused
+        Not VTK XML, headers that cannot be read, a total above ``bound``, a block that expands
+        past its declared size or does not decompress.
+    """
+    import xml.etree.ElementTree as ET
+
+    xml_text, appended, raw_appended = _vtu_split(raw, path)
     try:
         root = ET.fromstring(xml_text)
     except ET.ParseError as exc:
@@ -739,41 +863,12 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
     dt = np.dtype(f"{order}u{item}")
     total = 0
     for da in root.iter("DataArray"):
-        fmt = da.get("format", "ascii")
-        if fmt == "ascii":
+        found = _vtu_stream(da, appended, raw_appended, path)
+        if found is None:
             continue
-        if fmt == "binary":  # the array's own base64 text
-            stream, raw_stream = (da.text or "").strip().encode(), False
-        elif fmt == "appended":  # the appended data from the array's offset on, raw or base64
-            try:
-                offset = int(da.get("offset", "0"))
-            except ValueError:
-                raise FileRefused(
-                    path, f"not a VTU file: a DataArray offset {da.get('offset')!r}"
-                ) from None
-            require(
-                appended is not None and 0 <= offset <= len(appended),
-                path,
-                "not a VTU file: a DataArray points past its appended data",
-            )
-            stream, raw_stream = appended[offset:], raw_appended
-        else:
-            raise FileRefused(path, f"not a VTU file: a DataArray of format {fmt!r}")
-
-        def decoded(
-            start: int, n: int, stream: bytes = stream, raw_stream: bool = raw_stream
-        ) -> bytes:
-            """``n`` bytes of the stream from byte ``start`` of its header (base64: the header and
-            the
-            blocks are encoded apart, as VTK and meshio write them; ``start`` is 0 or the header's
-            end)."""
-            if raw_stream:
-                return stream[start : start + n]
-            begin = 0 if start == 0 else 4 * math.ceil(start / 3)  # the header's base64 length
-            return _b64(stream[begin : begin + 4 * math.ceil(n / 3)])[:n]
-
+        stream, raw_stream = found
         name = da.get("Name", "?")
-        head = decoded(0, 3 * item)
+        head = _vtu_decoded(stream, raw_stream, 0, 3 * item)
         require(
             len(head) == 3 * item,
             path,
@@ -789,27 +884,17 @@ def vtu_declared_bytes(raw: bytes, path: str | Path, bound: int | None = None) -
             f"its compressed arrays expand to {bytes_text(total)} or more, more than it can hold "
             f"({bytes_text(bound)})",
         )
-        require(
-            n_blocks <= len(raw),
+        _vtu_check_blocks(
+            stream,
+            raw_stream,
+            (n_blocks, block, last),
+            item,
+            dt,
+            root.get("compressor", ""),
+            len(raw),
             path,
-            f"damaged: the compressed array {name!r} declares {n_blocks} blocks",
+            name,
         )
-        n_head = (3 + n_blocks) * item
-        header = decoded(0, n_head)
-        sizes = np.frombuffer(header, dt)[3:] if len(header) == n_head else np.zeros(0, dt)
-        data = decoded(n_head, int(sizes.sum())) if len(sizes) == n_blocks else b""
-        require(
-            len(sizes) == n_blocks and len(data) >= int(sizes.sum()),
-            path,
-            f"damaged: the compressed array {name!r} is shorter than its header says",
-        )
-        at = 0
-        for k, size in enumerate(int(x) for x in sizes):
-            expect = block if (k < n_blocks - 1 or last == 0) else last
-            _bounded_decompress(
-                data[at : at + size], expect, root.get("compressor", ""), path, name
-            )
-            at += size
     return total
 
 
