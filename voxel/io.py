@@ -251,6 +251,119 @@ def _face_corners(owner: np.ndarray, axis: np.ndarray, sign: np.ndarray) -> np.n
     return corners
 
 
+def _paired_sides(
+    node: np.ndarray, owner: np.ndarray, shape: tuple[int, int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The faces' sides grouped by grid edge (``node``: the corners' node ids ``(F, 4)``): the
+    face and slot of each sorted side ``(4 F,)``, the first sorted side of each 4-face edge
+    ``(G,)`` and the pairs of sorted sides that meet ``(P,)`` each."""
+    F = len(owner)
+    # Face sides k -> k+1, grouped by undirected grid edge.
+    e1 = np.roll(node, -1, axis=1)
+    lo, hi = np.minimum(node, e1).ravel(), np.maximum(node, e1).ravel()
+    face_of = np.repeat(np.arange(F), 4)
+    slot = np.tile(np.arange(4), F)
+    own = np.ravel_multi_index(owner.T, shape)
+    order = np.lexsort((own[face_of], hi, lo))  # within an edge, sides sorted by owner voxel
+    lo, hi, face_of, slot = lo[order], hi[order], face_of[order], slot[order]
+    starts = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
+    counts = np.diff(np.r_[starts, len(lo)])
+    # Around an edge the 4 voxels alternate solid/void an even number of times: 2 or 4 faces.
+    assert np.all((counts == 2) | (counts == 4)), (
+        "a voxel surface edge is not shared by 2 or 4 faces"
+    )
+    two, four = starts[counts == 2], starts[counts == 4]
+    # Pairs of sides that meet: the 2 faces of a manifold edge; at a 4-face edge the two
+    # faces of each solid voxel (consecutive after the sort by owner).
+    pa = np.concatenate([two, four, four + 2])
+    pb = np.concatenate([two + 1, four + 1, four + 3])
+    return face_of, slot, four, pa, pb
+
+
+def _vertex_copies(
+    node: np.ndarray,
+    corners: np.ndarray,
+    centre: np.ndarray,
+    face_of: np.ndarray,
+    slot: np.ndarray,
+    pa: np.ndarray,
+    pb: np.ndarray,
+    offset: float,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """The vertices: one per sheet at each node. Their count, each corner incidence's vertex
+    ``(4 F,)``, their positions ``(n_vert, 3)`` (grid units; a node's copies moved by ``offset``
+    towards their sheet's material) and which are copies ``(n_vert,)`` bool."""
+    F = len(node)
+    # Vertex copies: corner incidences (face, k) joined across each paired side.
+    fa, sa, fb, sb = face_of[pa], slot[pa], face_of[pb], slot[pb]
+    inc = lambda f, k: f * 4 + (k % 4)  # noqa: E731
+    same = node[fa, sa] == node[fb, sb]  # the other face may run the side the other way
+    rows = np.concatenate([inc(fa, sa), inc(fa, sa + 1)])
+    cols = np.concatenate(
+        [np.where(same, inc(fb, sb), inc(fb, sb + 1)), np.where(same, inc(fb, sb + 1), inc(fb, sb))]
+    )
+    graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(4 * F, 4 * F))
+    n_vert, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    vert_node = np.empty(n_vert, dtype=np.int64)
+    vert_node[label] = node.ravel()
+    _, inverse, copies = np.unique(vert_node, return_inverse=True, return_counts=True)
+    positions = np.zeros((n_vert, 3))
+    positions[label] = corners.reshape(-1, 3)
+    multi = copies[inverse] > 1
+    if multi.any():
+        pull = np.zeros((n_vert, 3))
+        np.add.at(pull, label, np.repeat(centre, 4, axis=0) - corners.reshape(-1, 3))
+        positions[multi] += offset * _unit(pull[multi])
+    return n_vert, label, positions, multi
+
+
+def _midpoint_copies(
+    corners: np.ndarray,
+    centre: np.ndarray,
+    face_of: np.ndarray,
+    slot: np.ndarray,
+    four: np.ndarray,
+    n_vert: int,
+    offset: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each face side's midpoint vertex ``(F, 4)`` (-1 on a manifold side) and the midpoints'
+    positions ``(2 G, 3)`` (grid units)."""
+    F = len(corners)
+    # Midpoint copies of 4-face edges: one per sheet (pair), pulled towards its voxel.
+    mid = np.full((F, 4), -1, dtype=np.int64)
+    G = len(four)
+    mid_ids = n_vert + np.arange(2 * G).reshape(G, 2)
+    for j in range(4):
+        mid[face_of[four + j], slot[four + j]] = mid_ids[:, j // 2]
+    first = np.stack([four, four + 2], axis=1).ravel()
+    f1, k1 = face_of[first], slot[first]
+    midpoint = 0.5 * (corners[f1, k1] + corners[f1, (k1 + 1) % 4])
+    mid_pos = midpoint + offset * _unit(centre[f1] - midpoint)
+    return mid, mid_pos
+
+
+def _triangulate(
+    label: np.ndarray, mid: np.ndarray, n_vert: int, G: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The triangles' vertices ``(T, 3)``, which quads are plain ``(F,)`` bool and the fanned
+    quads ``(n_fan,)``."""
+    F = len(mid)
+    # Triangles: two per plain quad; a quad with a split side is a fan from its centre.
+    quad = label.reshape(F, 4)
+    plain = np.all(mid < 0, axis=1)
+    tris = [quad[plain][:, [0, 1, 2]], quad[plain][:, [0, 2, 3]]]
+    fan = np.flatnonzero(~plain)
+    fan_centre = n_vert + 2 * G + np.arange(len(fan))
+    for k in range(4):
+        q0, q1, m = quad[fan, k], quad[fan, (k + 1) % 4], mid[fan, k]
+        whole = m < 0
+        tris.append(np.stack([fan_centre[whole], q0[whole], q1[whole]], axis=1))
+        tris.append(np.stack([fan_centre[~whole], q0[~whole], m[~whole]], axis=1))
+        tris.append(np.stack([fan_centre[~whole], m[~whole], q1[~whole]], axis=1))
+    tri = np.concatenate(tris)
+    return tri, plain, fan
+
+
 def surface_triangles(model: VoxelModel, offset: float = NONMANIFOLD_OFFSET) -> np.ndarray:
     """A closed, consistently outward-oriented triangulation of the solid region's boundary.
 
@@ -282,68 +395,13 @@ def surface_triangles(model: VoxelModel, offset: float = NONMANIFOLD_OFFSET) -> 
     node = np.ravel_multi_index(
         (corners[..., 0], corners[..., 1], corners[..., 2]), model.node_shape
     )  # (F, 4)
-    # Face sides k -> k+1, grouped by undirected grid edge.
-    e1 = np.roll(node, -1, axis=1)
-    lo, hi = np.minimum(node, e1).ravel(), np.maximum(node, e1).ravel()
-    face_of = np.repeat(np.arange(F), 4)
-    slot = np.tile(np.arange(4), F)
-    own = np.ravel_multi_index(owner.T, model.shape)
-    order = np.lexsort((own[face_of], hi, lo))  # within an edge, sides sorted by owner voxel
-    lo, hi, face_of, slot = lo[order], hi[order], face_of[order], slot[order]
-    starts = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
-    counts = np.diff(np.r_[starts, len(lo)])
-    # Around an edge the 4 voxels alternate solid/void an even number of times: 2 or 4 faces.
-    assert np.all((counts == 2) | (counts == 4)), (
-        "a voxel surface edge is not shared by 2 or 4 faces"
+    face_of, slot, four, pa, pb = _paired_sides(node, owner, model.shape)
+    n_vert, label, positions, multi = _vertex_copies(
+        node, corners, centre, face_of, slot, pa, pb, offset
     )
-    two, four = starts[counts == 2], starts[counts == 4]
-    # Pairs of sides that meet: the 2 faces of a manifold edge; at a 4-face edge the two
-    # faces of each solid voxel (consecutive after the sort by owner).
-    pa = np.concatenate([two, four, four + 2])
-    pb = np.concatenate([two + 1, four + 1, four + 3])
-    # Vertex copies: corner incidences (face, k) joined across each paired side.
-    fa, sa, fb, sb = face_of[pa], slot[pa], face_of[pb], slot[pb]
-    inc = lambda f, k: f * 4 + (k % 4)  # noqa: E731
-    same = node[fa, sa] == node[fb, sb]  # the other face may run the side the other way
-    rows = np.concatenate([inc(fa, sa), inc(fa, sa + 1)])
-    cols = np.concatenate(
-        [np.where(same, inc(fb, sb), inc(fb, sb + 1)), np.where(same, inc(fb, sb + 1), inc(fb, sb))]
-    )
-    graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(4 * F, 4 * F))
-    n_vert, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    vert_node = np.empty(n_vert, dtype=np.int64)
-    vert_node[label] = node.ravel()
-    _, inverse, copies = np.unique(vert_node, return_inverse=True, return_counts=True)
-    positions = np.zeros((n_vert, 3))
-    positions[label] = corners.reshape(-1, 3)
-    multi = copies[inverse] > 1
-    if multi.any():
-        pull = np.zeros((n_vert, 3))
-        np.add.at(pull, label, np.repeat(centre, 4, axis=0) - corners.reshape(-1, 3))
-        positions[multi] += offset * _unit(pull[multi])
-    # Midpoint copies of 4-face edges: one per sheet (pair), pulled towards its voxel.
-    mid = np.full((F, 4), -1, dtype=np.int64)
+    mid, mid_pos = _midpoint_copies(corners, centre, face_of, slot, four, n_vert, offset)
     G = len(four)
-    mid_ids = n_vert + np.arange(2 * G).reshape(G, 2)
-    for j in range(4):
-        mid[face_of[four + j], slot[four + j]] = mid_ids[:, j // 2]
-    first = np.stack([four, four + 2], axis=1).ravel()
-    f1, k1 = face_of[first], slot[first]
-    midpoint = 0.5 * (corners[f1, k1] + corners[f1, (k1 + 1) % 4])
-    mid_pos = midpoint + offset * _unit(centre[f1] - midpoint)
-    # Triangles: two per plain quad; a quad with a split side is a fan from its centre.
-    quad = label.reshape(F, 4)
-    plain = np.all(mid < 0, axis=1)
-    tris = [quad[plain][:, [0, 1, 2]], quad[plain][:, [0, 2, 3]]]
-    fan = np.flatnonzero(~plain)
-    fan_centre = n_vert + 2 * G + np.arange(len(fan))
-    for k in range(4):
-        q0, q1, m = quad[fan, k], quad[fan, (k + 1) % 4], mid[fan, k]
-        whole = m < 0
-        tris.append(np.stack([fan_centre[whole], q0[whole], q1[whole]], axis=1))
-        tris.append(np.stack([fan_centre[~whole], q0[~whole], m[~whole]], axis=1))
-        tris.append(np.stack([fan_centre[~whole], m[~whole], q1[~whole]], axis=1))
-    tri = np.concatenate(tris)
+    tri, plain, fan = _triangulate(label, mid, n_vert, G)
     positions = np.concatenate([positions, mid_pos, corners[fan].mean(axis=1)])
     if G or multi.any():
         log.debug("STL: %d split edges, %d vertex copies separated", G, int(multi.sum()))
