@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_text
-from .model import VoxelModel
+from .model import Material, VoxelModel
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,90 @@ def _lines(ids: np.ndarray) -> list[str]:
     return [
         ", ".join(str(int(i)) for i in ids[k : k + PER_LINE]) for k in range(0, len(ids), PER_LINE)
     ]
+
+
+def _heading(
+    model: VoxelModel, load_factor: float, step: str, source: str, n_solid: int
+) -> list[str]:
+    """The deck's ``*HEADING`` and its comment lines: the model, its size, units and step."""
+    nx, ny, nz = model.shape
+    about = (
+        f"{model.name or 'voxel model'}{f' from {source}' if source else ''}: {nx} x {ny} x {nz} "
+        f"voxels of {number(model.l0)} m, "
+        f"{n_solid} C3D8, load factor {number(load_factor)}, {step} step; units m, N, "
+        "Pa, kg/m^3 (written by hmps-topopt export). "
+        "Symmetry planes of the model are the optimiser's mirror orbits, not boundary conditions: "
+        "this is the whole model."
+    )
+    out = ["*HEADING", f"{model.name or 'voxel model'}: units m, N, Pa"[:LINE_WIDTH]]
+    out += ["** " + ln for ln in textwrap.wrap(about, LINE_WIDTH - 3)]
+    return out
+
+
+def _sets(
+    number_of: np.ndarray, fixed: np.ndarray, force: np.ndarray, active: np.ndarray
+) -> tuple[list[str], list[str], np.ndarray]:
+    """The node sets of the clamped components and of the loaded nodes; the ``*BOUNDARY`` lines
+    and the loaded nodes (grid node ids)."""
+    out: list[str] = []
+    boundary = []
+    for c, name in enumerate("XYZ"):
+        nodes = number_of[np.flatnonzero(fixed[:, c])]
+        if len(nodes):
+            out.append(f"*NSET, NSET=FIX_{name}")
+            out += _lines(nodes)
+            boundary.append(f"FIX_{name}, {c + 1}, {c + 1}")
+    loaded = np.flatnonzero((force != 0.0).any(axis=1) & active)
+    if len(loaded):
+        out.append("*NSET, NSET=LOADED")
+        out += _lines(number_of[loaded])
+    return out, boundary, loaded
+
+
+def _material(m: Material) -> list[str]:
+    """The material and the solid section of every element."""
+    return [
+        "*MATERIAL, NAME=VOXEL",
+        "*ELASTIC",
+        f"{number(m.E)}, {number(m.nu)}",
+        "*DENSITY",
+        number(m.rho),
+        "*SOLID SECTION, ELSET=EALL, MATERIAL=VOXEL",
+        "",
+    ]
+
+
+def _step(
+    step: str, number_of: np.ndarray, force: np.ndarray, loaded: np.ndarray, boundary: list[str]
+) -> list[str]:
+    """The boundary conditions and the analysis step with its loads and outputs."""
+    out: list[str] = []
+    if boundary:
+        out += ["*BOUNDARY", *boundary]
+    if step == "nlgeom":
+        out += [
+            f"*STEP, NLGEOM, INC={NLGEOM_MAX_INCREMENTS}",
+            "*STATIC",
+            ", ".join(number(v) for v in NLGEOM_INCREMENTS),
+        ]
+    elif step == "buckle":
+        out += ["*STEP", "*BUCKLE", f"{BUCKLE_MODES}"]
+    else:
+        out += ["*STEP", "*STATIC"]
+    if len(loaded):
+        out.append("*CLOAD")
+        for n in loaded:
+            out += [
+                f"{number_of[n]}, {c + 1}, {number(force[n, c])}"
+                for c in range(3)
+                if force[n, c] != 0.0
+            ]
+    if step != "buckle":
+        out += ["*NODE PRINT, NSET=NALL", "U"]
+        if boundary:
+            out += ["*NODE PRINT, NSET=NALL, TOTALS=ONLY", "RF"]
+    out += ["*NODE FILE", "U", "*EL FILE", "S, E", "*END STEP", ""]
+    return out
 
 
 def deck(
@@ -129,67 +213,15 @@ def deck(
             "leaves them out",
             int(lost.sum()),
         )
-    m = model.material
-    nx, ny, nz = model.shape
-    about = (
-        f"{model.name or 'voxel model'}{f' from {source}' if source else ''}: {nx} x {ny} x {nz} "
-        f"voxels of {number(model.l0)} m, "
-        f"{int(solid.sum())} C3D8, load factor {number(load_factor)}, {step} step; units m, N, "
-        "Pa, kg/m^3 (written by hmps-topopt export). "
-        "Symmetry planes of the model are the optimiser's mirror orbits, not boundary conditions: "
-        "this is the whole model."
-    )
-    out = ["*HEADING", f"{model.name or 'voxel model'}: units m, N, Pa"[:LINE_WIDTH]]
-    out += ["** " + ln for ln in textwrap.wrap(about, LINE_WIDTH - 3)]
+    out = _heading(model, load_factor, step, source, int(solid.sum()))
     out.append("*NODE, NSET=NALL")
     out += [f"{i + 1}, {number(x)}, {number(y)}, {number(z)}" for i, (x, y, z) in enumerate(coords)]
     out.append("*ELEMENT, TYPE=C3D8, ELSET=EALL")
     out += [f"{e + 1}, " + ", ".join(str(int(n)) for n in row) for e, row in enumerate(conn)]
-    boundary = []
-    for c, name in enumerate("XYZ"):
-        nodes = number_of[np.flatnonzero(fixed[:, c])]
-        if len(nodes):
-            out.append(f"*NSET, NSET=FIX_{name}")
-            out += _lines(nodes)
-            boundary.append(f"FIX_{name}, {c + 1}, {c + 1}")
-    loaded = np.flatnonzero((force != 0.0).any(axis=1) & active)
-    if len(loaded):
-        out.append("*NSET, NSET=LOADED")
-        out += _lines(number_of[loaded])
-    out += [
-        "*MATERIAL, NAME=VOXEL",
-        "*ELASTIC",
-        f"{number(m.E)}, {number(m.nu)}",
-        "*DENSITY",
-        number(m.rho),
-        "*SOLID SECTION, ELSET=EALL, MATERIAL=VOXEL",
-        "",
-    ]
-    if boundary:
-        out += ["*BOUNDARY", *boundary]
-    if step == "nlgeom":
-        out += [
-            f"*STEP, NLGEOM, INC={NLGEOM_MAX_INCREMENTS}",
-            "*STATIC",
-            ", ".join(number(v) for v in NLGEOM_INCREMENTS),
-        ]
-    elif step == "buckle":
-        out += ["*STEP", "*BUCKLE", f"{BUCKLE_MODES}"]
-    else:
-        out += ["*STEP", "*STATIC"]
-    if len(loaded):
-        out.append("*CLOAD")
-        for n in loaded:
-            out += [
-                f"{number_of[n]}, {c + 1}, {number(force[n, c])}"
-                for c in range(3)
-                if force[n, c] != 0.0
-            ]
-    if step != "buckle":
-        out += ["*NODE PRINT, NSET=NALL", "U"]
-        if boundary:
-            out += ["*NODE PRINT, NSET=NALL, TOTALS=ONLY", "RF"]
-    out += ["*NODE FILE", "U", "*EL FILE", "S, E", "*END STEP", ""]
+    sets, boundary, loaded = _sets(number_of, fixed, force, active)
+    out += sets
+    out += _material(model.material)
+    out += _step(step, number_of, force, loaded, boundary)
     return "\n".join(out)
 
 
