@@ -332,26 +332,27 @@ class TotalLagrangianBackend:
             u = u + du
         return u, False, res, tm
 
-    def solve(
-        self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
-    ) -> Response:
-        """Equilibrium at ``load_factor`` by incremental Newton-Raphson.
+    def _failure_reason(self, target: float, inverted_last: bool) -> str:
+        """Why the increment to load factor ``target`` failed after every cut."""
+        reason = (
+            f"increment to load factor {target:.6g} did not converge after {self.max_cuts} cuts"
+        )
+        if inverted_last:
+            reason += (
+                f" (its Newton steps invert voxels: at load factor {target:.6g} the "
+                "load is too concentrated for the voxel model, "
+                "whose St Venant-Kirchhoff voxels collapse in compression; spread it "
+                "over a larger pad, e.g. the model's load_width)"
+            )
+        return reason
 
-        ``initial`` warm-starts from a previous equilibrium: its displacement (nodes present
-        in both designs; new nodes take the mean of their element neighbours) at its load
-        factor, from which the increments continue to ``load_factor``.
-        """
-        t0 = time.perf_counter()
-        if not (
-            isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0
-        ):
-            raise ValueError(f"load_factor must be a finite number > 0, got {load_factor!r}")
-        sys_ = self.system(model)
-        u = np.zeros(sys_.dofs.n_free)
-        lam = 0.0
-        if initial is not None:
-            u = _warm_start(sys_, initial)
-            lam = min(float(initial.load_factor), float(load_factor))
+    def _march(
+        self, sys_: TLSystem, u: np.ndarray, lam: float, load_factor: float, warm: bool
+    ) -> tuple[np.ndarray, float, dict[str, Any]]:
+        """Increments of Newton-Raphson from ``u`` (free dofs [m]) at ``lam`` to ``load_factor``
+        (``warm``: ``u`` is a warm start), the step grown after easy increments and cut after
+        failed ones; the last equilibrium, its load factor and the march's record (counts,
+        residuals, times, ``converged`` and ``reason``)."""
         step = (load_factor - lam) / self.increments
         increments = newton_total = cuts = 0
         history: list[list[float]] = []
@@ -360,7 +361,7 @@ class TotalLagrangianBackend:
         converged = True
         reason = ""
         inverted_last = False
-        while lam < load_factor * (1 - 1e-14) or (increments == 0 and initial is not None):
+        while lam < load_factor * (1 - 1e-14) or (increments == 0 and warm):
             target = min(load_factor, lam + step) if step > 0 else load_factor
             u_try, ok, res, tm = self.newton(sys_, u, target)
             t_asm += tm["assemble_s"]
@@ -398,18 +399,47 @@ class TotalLagrangianBackend:
                 )
                 if cuts > self.max_cuts or step <= 0:
                     converged = False
-                    reason = (
-                        f"increment to load factor {target:.6g} did not converge after "
-                        f"{self.max_cuts} cuts"
-                    )
-                    if inverted_last:
-                        reason += (
-                            f" (its Newton steps invert voxels: at load factor {target:.6g} the "
-                            "load is too concentrated for the voxel model, "
-                            "whose St Venant-Kirchhoff voxels collapse in compression; spread it "
-                            "over a larger pad, e.g. the model's load_width)"
-                        )
+                    reason = self._failure_reason(target, inverted_last)
                     break
+        return (
+            u,
+            lam,
+            {
+                "increments": increments,
+                "newton_iterations": newton_total,
+                "cuts": cuts,
+                "history": history,
+                "assemble_s": t_asm,
+                "solve_s": t_sol,
+                "cg_iterations": cg_total,
+                "lu_solves": lu_total,
+                "converged": converged,
+                "reason": reason,
+            },
+        )
+
+    def solve(
+        self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
+    ) -> Response:
+        """Equilibrium at ``load_factor`` by incremental Newton-Raphson.
+
+        ``initial`` warm-starts from a previous equilibrium: its displacement (nodes present
+        in both designs; new nodes take the mean of their element neighbours) at its load
+        factor, from which the increments continue to ``load_factor``.
+        """
+        t0 = time.perf_counter()
+        if not (
+            isinstance(load_factor, (int, float)) and math.isfinite(load_factor) and load_factor > 0
+        ):
+            raise ValueError(f"load_factor must be a finite number > 0, got {load_factor!r}")
+        sys_ = self.system(model)
+        u = np.zeros(sys_.dofs.n_free)
+        lam = 0.0
+        if initial is not None:
+            u = _warm_start(sys_, initial)
+            lam = min(float(initial.load_factor), float(load_factor))
+        u, lam, rec = self._march(sys_, u, lam, load_factor, initial is not None)
+        converged, reason, history = rec["converged"], rec["reason"], rec["history"]
         if not converged:
             log.warning(
                 "fem-tl did not converge: %s; the result at load factor %.6g is flagged "
@@ -423,19 +453,19 @@ class TotalLagrangianBackend:
         u_grid = sys_.dofs.to_grid(model, u)
         C = float(load_factor * sys_.f_ref @ u)
         info: dict[str, Any] = {
-            "increments": increments,
-            "newton_iterations": newton_total,
-            "cuts": cuts,
+            "increments": rec["increments"],
+            "newton_iterations": rec["newton_iterations"],
+            "cuts": rec["cuts"],
             "residuals": history[-1] if history else [],
             "residual": history[-1][-1] if history else 0.0,
             "reached_load_factor": lam,
             "min_jacobian": sys_.min_jacobian(u),
             "dofs": sys_.dofs.n_free,
             "elements": int(len(sys_.voxels)),
-            "assemble_s": t_asm,
-            "solve_s": t_sol,
-            "cg_iterations": cg_total,
-            "lu_solves": lu_total,
+            "assemble_s": rec["assemble_s"],
+            "solve_s": rec["solve_s"],
+            "cg_iterations": rec["cg_iterations"],
+            "lu_solves": rec["lu_solves"],
             "wall_s": time.perf_counter() - t0,
         }
         if reason:
