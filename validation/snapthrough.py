@@ -31,13 +31,113 @@ import numpy as np
 from voxel.model import VoxelModel
 from voxel.problems import arch
 
-from fem_reference import buckled_limit_load, imperfect_model
+from fem_reference import ArcLengthResult, buckled_limit_load, imperfect_model
 
 from optimize.stability import JUMP, REMOTE, SOFT, SnapResult, hmps_snap_factor, load_point  # noqa: F401 (re-exported)
 
 from .checks import StudyResult, info, rel
 
 logger = logging.getLogger(__name__)
+
+
+def _agreement_check(
+    res: StudyResult,
+    name: str,
+    fem: ArcLengthResult,
+    snap: SnapResult,
+    max_factor: float,
+    what: str,
+) -> None:
+    """The check of HMPS's snap factor against FEM's limit load (``what``: how the imperfect
+    model was made, for the message): both, one or neither found."""
+    if fem.limit_load_factor is None and snap.factor is None:  # agreement: nothing snaps
+        res.checks.append(
+            info(
+                res.name,
+                f"{name}: no HMPS snap and no FEM limit point up to {max_factor:g}x{what}",
+                max_factor,
+                max_factor,
+                "both methods agree the design does not snap in the range",
+            )
+        )
+    elif fem.limit_load_factor is None or snap.factor is None:
+        found = "HMPS snaps" if snap.factor is not None else "FEM has a limit point"
+        res.checks.append(
+            rel(
+                res.name,
+                f"{name}: HMPS snap-through / FEM limit load ({found}, the other not){what}",
+                snap.factor or 0.0,
+                fem.limit_load_factor or max_factor,
+                0.05,
+                "one method finds a snap the other does not",
+            )
+        )
+    else:
+        res.checks.append(
+            rel(
+                res.name,
+                f"{name}: HMPS snap-through / FEM limit load{what}",
+                snap.factor,
+                fem.limit_load_factor,
+                0.05,
+                "5 %: HMPS bisected to 1 % against Crisfield arc-length",
+            )
+        )
+
+
+def _arc_length_checks(
+    res: StudyResult,
+    name: str,
+    model: VoxelModel,
+    fem: ArcLengthResult,
+    snap: SnapResult,
+    start: float,
+    max_factor: float,
+    data: dict,
+) -> None:
+    """The perfect model's limit point by HMPS arc length (hmps.arclength), beside the ramp's
+    snap and FEM's limit; recorded in ``data``."""
+    from hmps import HMPSBackend
+
+    arc = HMPSBackend().limit_point(model, start, min(max_factor, 2.0 * snap.factor))
+    data["hmps_arc_length"] = {
+        "kind": arc.kind,
+        "load_factor": arc.load_factor,
+        "points": len(arc.points),
+    }
+    if arc.kind == "limit":
+        res.checks.append(
+            rel(
+                res.name,
+                f"{name}: HMPS arc-length limit / HMPS ramp snap",
+                arc.load_factor,
+                snap.factor,
+                0.005,
+                "the ramp's 1 % bracket (its midpoint within 0.5 %) against the peak read to 0.1 %",
+            )
+        )
+        if fem.limit_load_factor is not None:
+            res.checks.append(
+                rel(
+                    res.name,
+                    f"{name}: HMPS arc-length limit / FEM limit load",
+                    arc.load_factor,
+                    fem.limit_load_factor,
+                    0.05,
+                    "5 %, as for the ramp",
+                )
+            )
+    else:
+        res.checks.append(
+            rel(
+                res.name,
+                f"{name}: HMPS arc length found no limit point ({arc.kind}) where the ramp snaps",
+                0.0,
+                snap.factor,
+                0.005,
+                "both methods must see the same limit",
+            )
+        )
 
 
 def compare(
@@ -86,84 +186,10 @@ def compare(
             f"branch, HMPS with {imp.amplitude:.0e} of the load in the mode)"
         )
     )
-    if fem.limit_load_factor is None and snap.factor is None:  # agreement: nothing snaps
-        res.checks.append(
-            info(
-                res.name,
-                f"{name}: no HMPS snap and no FEM limit point up to {max_factor:g}x{what}",
-                max_factor,
-                max_factor,
-                "both methods agree the design does not snap in the range",
-            )
-        )
-    elif fem.limit_load_factor is None or snap.factor is None:
-        found = "HMPS snaps" if snap.factor is not None else "FEM has a limit point"
-        res.checks.append(
-            rel(
-                res.name,
-                f"{name}: HMPS snap-through / FEM limit load ({found}, the other not){what}",
-                snap.factor or 0.0,
-                fem.limit_load_factor or max_factor,
-                0.05,
-                "one method finds a snap the other does not",
-            )
-        )
-    else:
-        res.checks.append(
-            rel(
-                res.name,
-                f"{name}: HMPS snap-through / FEM limit load{what}",
-                snap.factor,
-                fem.limit_load_factor,
-                0.05,
-                "5 %: HMPS bisected to 1 % against Crisfield arc-length",
-            )
-        )
+    _agreement_check(res, name, fem, snap, max_factor, what)
     if imp.amplitude == 0.0 and snap.factor is not None:
         # the perfect model's limit point by HMPS arc length (hmps.arclength), beside the ramp
-        from hmps import HMPSBackend
-
-        arc = HMPSBackend().limit_point(model, start, min(max_factor, 2.0 * snap.factor))
-        data["hmps_arc_length"] = {
-            "kind": arc.kind,
-            "load_factor": arc.load_factor,
-            "points": len(arc.points),
-        }
-        if arc.kind == "limit":
-            res.checks.append(
-                rel(
-                    res.name,
-                    f"{name}: HMPS arc-length limit / HMPS ramp snap",
-                    arc.load_factor,
-                    snap.factor,
-                    0.005,
-                    "the ramp's 1 % bracket (its midpoint within 0.5 %) against the peak read to "
-                    "0.1 %",
-                )
-            )
-            if fem.limit_load_factor is not None:
-                res.checks.append(
-                    rel(
-                        res.name,
-                        f"{name}: HMPS arc-length limit / FEM limit load",
-                        arc.load_factor,
-                        fem.limit_load_factor,
-                        0.05,
-                        "5 %, as for the ramp",
-                    )
-                )
-        else:
-            res.checks.append(
-                rel(
-                    res.name,
-                    f"{name}: HMPS arc length found no limit point ({arc.kind}) where the ramp "
-                    "snaps",
-                    0.0,
-                    snap.factor,
-                    0.005,
-                    "both methods must see the same limit",
-                )
-            )
+        _arc_length_checks(res, name, model, fem, snap, start, max_factor, data)
     if out is not None:
         res.figures.append(_plot(name, fem, snap, model, Path(out) / f"snap_{name}.png"))
     return data
