@@ -257,6 +257,68 @@ class PadChoice:
         return asdict(self)
 
 
+def _saved_choice(path: Path, key: dict[str, Any]) -> PadChoice | None:
+    """The choice kept in ``path`` if the same rule ``key`` made it; None otherwise (an
+    unreadable file is logged)."""
+    try:
+        saved = untrusted.json_object(path, "pad choice", allow_nan=True)
+        if {"load": None} | saved.get("rule", {}) == key:
+            return PadChoice(**saved["choice"])
+    except (OSError, ValueError, TypeError, KeyError):
+        log.warning("%s: unreadable; the pad is chosen again", path)
+    return None
+
+
+def _measure_pad(
+    problem: str,
+    scale: float,
+    w: int,
+    folder: Path,
+    ratio: float,
+    load: float | None,
+    judge: bool,
+    resume: bool,
+    ahead: bool,
+) -> dict[str, Any] | None:
+    """One width's row of the rule: the small design's judged failure (unless ``load`` is given
+    and not judged), the load ``at`` it measures and the solid model's smallest stretch and det
+    F there; None for a width the model refuses."""
+    try:
+        base = load_text(model_text(problem, scale, w), "<pad>").build_model()
+    except ValueError as exc:  # a width the model refuses (wider than the span)
+        log.info("pad %d refused by the model: %s", w, exc)
+        return None
+    failure, kind = None, "not judged"
+    if judge or load is None:
+        design = small_design(
+            problem, scale, w, Path(folder) / f"small-pad{w}", resume=resume, ahead=ahead
+        )
+        v = failure_load(design, failure_guess(problem, scale))
+        failure, kind = v.failure_factor, v.kind
+    at = float(load) if load is not None else ratio * failure
+    s, det, conv = pad_stretch(base, at, ramp=PAD_RAMP)
+    rec = {
+        "width": w,
+        "small_failure": failure,
+        "kind": kind,
+        "load": at,
+        "stretch": s,
+        "jacobian": det,
+        "converged": conv,
+    }
+    log.info(
+        "pad %d: small design fails at %s (%s); solid model at %.6g x: smallest stretch %.3f, "
+        "det F %.3f",
+        w,
+        failure,
+        kind,
+        at,
+        s,
+        det,
+    )
+    return rec
+
+
 def choose_pad(
     problem: str,
     scale: float,
@@ -276,10 +338,9 @@ def choose_pad(
     ``folder/small-pad{w}``), its judged failure (:func:`failure_load`), and the smallest
     principal stretch around the pad of the *solid* model at ``ratio`` x that failure
     (:func:`pad_stretch`, along :data:`PAD_RAMP`); the first width at or above ``min_stretch_`` (and
-    with no inverted
-    corner) is chosen.  With ``load`` (and ``judge = False``) the stretch is measured at that
-    load factor and no small design is made on the way (the 3D cases are the paper's own load
-    factors).
+    with no inverted corner) is chosen.  With ``load`` (and ``judge = False``) the stretch is
+    measured at that load factor and no small design is made on the way (the 3D cases are the
+    paper's own load factors).
 
     The choice is written to ``folder/choice.json``; with ``resume`` a choice there made by the
     same rule (problem, scale, ratio or load, widths, floor) is reused as it is, so that a
@@ -306,49 +367,18 @@ def choose_pad(
         "min_stretch": float(min_stretch_),
     }
     if resume and path.exists():
-        try:
-            saved = untrusted.json_object(path, "pad choice", allow_nan=True)
-            if {"load": None} | saved.get("rule", {}) == key:
-                return PadChoice(**saved["choice"])
-        except (OSError, ValueError, TypeError, KeyError):
-            log.warning("%s: unreadable; the pad is chosen again", path)
+        saved = _saved_choice(path, key)
+        if saved is not None:
+            return saved
     tried = []
     for w in widths:
-        try:
-            base = load_text(model_text(problem, scale, w), "<pad>").build_model()
-        except ValueError as exc:  # a width the model refuses (wider than the span)
-            log.info("pad %d refused by the model: %s", w, exc)
+        rec = _measure_pad(problem, scale, w, folder, ratio, load, judge, resume, ahead)
+        if rec is None:
             continue
-        failure, kind = None, "not judged"
-        if judge or load is None:
-            design = small_design(
-                problem, scale, w, Path(folder) / f"small-pad{w}", resume=resume, ahead=ahead
-            )
-            v = failure_load(design, failure_guess(problem, scale))
-            failure, kind = v.failure_factor, v.kind
-        at = float(load) if load is not None else ratio * failure
-        s, det, conv = pad_stretch(base, at, ramp=PAD_RAMP)
-        rec = {
-            "width": w,
-            "small_failure": failure,
-            "kind": kind,
-            "load": at,
-            "stretch": s,
-            "jacobian": det,
-            "converged": conv,
-        }
         tried.append(rec)
-        log.info(
-            "pad %d: small design fails at %s (%s); solid model at %.6g x: smallest stretch %.3f, "
-            "det F %.3f",
-            w,
-            failure,
-            kind,
-            at,
-            s,
-            det,
-        )
-        if conv and det > 0 and s >= min_stretch_:
+        failure, kind, at = rec["small_failure"], rec["kind"], rec["load"]
+        s, det = rec["stretch"], rec["jacobian"]
+        if rec["converged"] and det > 0 and s >= min_stretch_:
             choice = PadChoice(
                 problem,
                 scale,
