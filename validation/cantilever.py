@@ -20,7 +20,7 @@ from hmps import HMPSBackend
 
 from fem_reference import LinearFEMBackend, TotalLagrangianBackend
 
-from .checks import StudyResult, at_least, info, rel
+from .checks import Check, StudyResult, at_least, info, rel
 from .elastica import MATTIASSON, elastica
 
 #: Per scale: FEM element sizes of the linear study [m], and the load levels PL^2/EI and the
@@ -59,23 +59,26 @@ def tip(m, u: np.ndarray) -> float:  # noqa: ANN001
     return float(-u[m.shape[0], :, :, 1].mean())
 
 
-def linear_study(scale: str = "smoke") -> StudyResult:
-    """Linear tip deflection: HMPS, FEM at several element sizes (and their extrapolation),
-    Timoshenko."""
-    t0 = time.perf_counter()
-    res = StudyResult("cantilever-linear")
-    tim = timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu)
+def _linear_ratios(scale: str, tim: float) -> tuple[dict[float, float], dict[float, float]]:
+    """The tip deflections over Timoshenko's ``tim`` [m], by element size [m]: HMPS's and the
+    linear FEM's."""
     # HMPS on the design resolution (1 mm) and refined: the same beam at l0 = 0.5 and
     # 0.25 mm, to tell a discretisation error from a bias of the method
     hmr = {}
     for h in HMPS_H:
         mh = _beam(L_LIN, h)
         hmr[h] = tip(mh, HMPSBackend(tol=1e-7).solve(mh).u) / tim
-    hm = hmr[1e-3]
     fem = {}
     for h in SCALES[scale]["linear_h"]:
         mh = _beam(L_LIN, h)
         fem[h] = tip(mh, LinearFEMBackend().solve(mh).u) / tim
+    return hmr, fem
+
+
+def _extrapolated(
+    hmr: dict[float, float], fem: dict[float, float]
+) -> tuple[float, float, float, float]:
+    """The FEM's observed rate and Richardson limit, then HMPS's (NaN rate: no rate)."""
     hs = sorted(fem, reverse=True)
     r = [fem[h] for h in hs]
     rate = float(np.log2((r[-2] - r[-3]) / (r[-1] - r[-2])))
@@ -85,18 +88,22 @@ def linear_study(scale: str = "smoke") -> StudyResult:
     r1, r2, r3 = (hmr[h] for h in HMPS_H)
     hrate2 = float(np.log2((r1 - r2) / (r2 - r3))) if (r1 - r2) * (r2 - r3) > 0 else float("nan")
     h_extra = r3 if np.isnan(hrate2) else r3 - (r2 - r3) / (2.0**hrate2 - 1.0)
-    res.data = {
-        "timoshenko_m": tim,
-        "hmps_ratio": hm,
-        "hmps_refined_ratio": {f"{h * 1e3:g} mm": v for h, v in hmr.items()},
-        "hmps_rate": hrate2,
-        "hmps_extrapolated_ratio": h_extra,
-        "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()},
-        "fem_rate": rate,
-        "fem_extrapolated_ratio": converged,
-    }
-    study = res.name
-    res.checks += [
+    return rate, converged, hrate2, h_extra
+
+
+def _linear_checks(
+    study: str,
+    hmr: dict[float, float],
+    fem: dict[float, float],
+    rate: float,
+    converged: float,
+    hrate2: float,
+    h_extra: float,
+) -> list[Check]:
+    """The study's checks: HMPS against Timoshenko and the converged FEM, the FEM's and HMPS's
+    convergence."""
+    hm = hmr[1e-3]
+    return [
         rel(
             study,
             "HMPS tip / Timoshenko (20 x 4 x 4 voxels)",
@@ -169,6 +176,29 @@ def linear_study(scale: str = "smoke") -> StudyResult:
             "error, not a bias",
         ),
     ]
+
+
+def linear_study(scale: str = "smoke") -> StudyResult:
+    """Linear tip deflection: HMPS, FEM at several element sizes (and their extrapolation),
+    Timoshenko."""
+    t0 = time.perf_counter()
+    res = StudyResult("cantilever-linear")
+    tim = timoshenko_tip(L_LIN, B, B, 1.0, STEEL.E, STEEL.nu)
+    hmr, fem = _linear_ratios(scale, tim)
+    hm = hmr[1e-3]
+    rate, converged, hrate2, h_extra = _extrapolated(hmr, fem)
+    res.data = {
+        "timoshenko_m": tim,
+        "hmps_ratio": hm,
+        "hmps_refined_ratio": {f"{h * 1e3:g} mm": v for h, v in hmr.items()},
+        "hmps_rate": hrate2,
+        "hmps_extrapolated_ratio": h_extra,
+        "fem_ratio": {f"{h * 1e3:g} mm": v for h, v in fem.items()},
+        "fem_rate": rate,
+        "fem_extrapolated_ratio": converged,
+    }
+    study = res.name
+    res.checks += _linear_checks(study, hmr, fem, rate, converged, hrate2, h_extra)
     res.seconds = time.perf_counter() - t0
     return res
 
