@@ -201,6 +201,114 @@ def design_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return float((a & b).sum() / (a | b).sum()), float((pa & pb).sum() / (pa | pb).sum())
 
 
+def _agreement_checks(
+    res: StudyResult,
+    scale: str,
+    problem: str,
+    s: float,
+    iou: float,
+    c: dict[str, float],
+    three_d: bool,
+) -> None:
+    """The two designs' IoU and their FEM compliances against each other."""
+    res.checks += [
+        (info if three_d else at_least)(
+            res.name,
+            f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs",
+            iou,
+            IOU_MIN[scale],
+            "the paper: 'almost the same form'; see IOU_MIN"
+            + ("; in 3D the check is the resolution row's" if three_d else ""),
+        ),
+        rel(
+            res.name,
+            f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design",
+            c["hmps"],
+            c["fem-linear"],
+            0.05,
+            "5 %: a design HMPS chose should be as stiff, by the common yardstick",
+        ),
+    ]
+
+
+def _case(
+    res: StudyResult,
+    scale: str,
+    case: tuple,
+    base: Path,
+    out: Path | None,
+    resume: bool,
+) -> None:
+    """One case (``problem, scale, volume, rate, steps``) with both backends: its runs, the
+    designs' agreement, in 3D the resolution and fidelity rows, the figure."""
+    problem, s, vol, rate, steps = case
+    runs = {
+        b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}", resume)
+        for b in ("hmps", "fem-linear")
+    }
+    missing = [b for b, r in runs.items() if not (r / "best.npz").exists()]
+    if missing:
+        res.checks.append(
+            at_least(
+                res.name,
+                f"{problem} (scale {s:g}): runs that reached the target",
+                2 - len(missing),
+                2,
+                f"no converged design at the target with {', '.join(missing)}",
+            )
+        )
+        return
+    designs = {b: io.load_design(r / "best.npz") for b, r in runs.items()}
+    cfg = load_text(f'[model]\nproblem = "{problem}"\nscale = {s}\n')
+    model = cfg.build_model()
+    design = model.kind == DESIGN
+    iou, iou_top = design_iou(designs["hmps"].solid & design, designs["fem-linear"].solid & design)
+    fem = LinearFEMBackend()
+    c = {k: fem.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
+    res.data[problem] = {
+        "scale": s,
+        "iou": iou,
+        "iou_top_view": iou_top,
+        "fem_compliance": c,
+        "runs": {k: str(v) for k, v in runs.items()},
+    }
+    three_d = min(model.shape) > THIN
+    if three_d:  # the form against the method's own resolution; the paper's 0.85 as information
+        _resolution(res, problem, s, vol, rate, steps, base, model, designs, iou)
+    _agreement_checks(res, scale, problem, s, iou, c, three_d)
+    if three_d:  # a 3D design: the top view says more than the voxels
+        res.checks.append(
+            info(
+                res.name,
+                f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid "
+                "along y)",
+                iou_top,
+                1.0,
+                "how far the form agrees where thin members are shifted by a voxel or two",
+            )
+        )
+        _fidelity(
+            res,
+            problem,
+            s,
+            model,
+            designs,
+            c,
+            ieso_config(problem, s, vol, rate, steps, "hmps"),
+            ARBITER_KS.get(scale, ARBITER_KS_DEFAULT),
+            {b: r / "arbiter.npz" for b, r in runs.items()},
+        )
+    if out is not None:
+        res.figures.append(
+            _side_by_side(
+                designs,
+                model,
+                Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png",
+                iou,
+            )
+        )  # the half block's beside the full one's
+
+
 def topology_study(
     scale: str = "smoke", out: Path | None = None, resume: bool = False
 ) -> StudyResult:
@@ -209,91 +317,8 @@ def topology_study(
     t0 = time.perf_counter()
     res = StudyResult("topology")
     base = Path(out) / "topology" if out is not None else Path(tempfile.mkdtemp(prefix="topology-"))
-    for problem, s, vol, rate, steps in CASES[scale]:
-        runs = {
-            b: run_ieso(problem, s, vol, rate, steps, b, base / f"{problem}-{b}", resume)
-            for b in ("hmps", "fem-linear")
-        }
-        missing = [b for b, r in runs.items() if not (r / "best.npz").exists()]
-        if missing:
-            res.checks.append(
-                at_least(
-                    res.name,
-                    f"{problem} (scale {s:g}): runs that reached the target",
-                    2 - len(missing),
-                    2,
-                    f"no converged design at the target with {', '.join(missing)}",
-                )
-            )
-            continue
-        designs = {b: io.load_design(r / "best.npz") for b, r in runs.items()}
-        cfg = load_text(f'[model]\nproblem = "{problem}"\nscale = {s}\n')
-        model = cfg.build_model()
-        design = model.kind == DESIGN
-        iou, iou_top = design_iou(
-            designs["hmps"].solid & design, designs["fem-linear"].solid & design
-        )
-        fem = LinearFEMBackend()
-        c = {k: fem.solve(model.with_solid(d.solid)).compliance for k, d in designs.items()}
-        res.data[problem] = {
-            "scale": s,
-            "iou": iou,
-            "iou_top_view": iou_top,
-            "fem_compliance": c,
-            "runs": {k: str(v) for k, v in runs.items()},
-        }
-        three_d = min(model.shape) > THIN
-        if three_d:  # the form against the method's own resolution; the paper's 0.85 as information
-            _resolution(res, problem, s, vol, rate, steps, base, model, designs, iou)
-        res.checks += [
-            (info if three_d else at_least)(
-                res.name,
-                f"{problem} (scale {s:g}): IoU of the hmps and fem-linear designs",
-                iou,
-                IOU_MIN[scale],
-                "the paper: 'almost the same form'; see IOU_MIN"
-                + ("; in 3D the check is the resolution row's" if three_d else ""),
-            ),
-            rel(
-                res.name,
-                f"{problem} (scale {s:g}): FEM compliance of the hmps design / of the fem design",
-                c["hmps"],
-                c["fem-linear"],
-                0.05,
-                "5 %: a design HMPS chose should be as stiff, by the common yardstick",
-            ),
-        ]
-        if three_d:  # a 3D design: the top view says more than the voxels
-            res.checks.append(
-                info(
-                    res.name,
-                    f"{problem} (scale {s:g}): IoU of the two designs seen from above (any solid "
-                    "along y)",
-                    iou_top,
-                    1.0,
-                    "how far the form agrees where thin members are shifted by a voxel or two",
-                )
-            )
-            _fidelity(
-                res,
-                problem,
-                s,
-                model,
-                designs,
-                c,
-                ieso_config(problem, s, vol, rate, steps, "hmps"),
-                ARBITER_KS.get(scale, ARBITER_KS_DEFAULT),
-                {b: r / "arbiter.npz" for b, r in runs.items()},
-            )
-        if out is not None:
-            res.figures.append(
-                _side_by_side(
-                    designs,
-                    model,
-                    Path(out) / f"topology_{problem}{'_half' if scale == 'half-3d' else ''}.png",
-                    iou,
-                )
-            )  # the half block's beside the full one's
+    for case in CASES[scale]:
+        _case(res, scale, case, base, out, resume)
     res.seconds = time.perf_counter() - t0
     return res
 
