@@ -17,22 +17,16 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .checks import StudyResult
 
 STUDIES = ("all", "cantilever", "topology", "snapthrough", "paper", "initial-shapes", "calculix")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``hmps-validate``."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        ver = version("hmps-topopt")
-    except PackageNotFoundError:  # running from a checkout that is not installed
-        ver = "unknown"
-    p = argparse.ArgumentParser(
-        prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper."
-    )
-    p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """What to run and where: the studies, the scale, the report folder."""
     p.add_argument(
         "studies",
         nargs="*",
@@ -63,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
         default="validation-report",
         help="report folder (default: validation-report)",
     )
+
+
+def _add_report_arguments(p: argparse.ArgumentParser) -> None:
+    """How a report meets an earlier one: keep, resume, merge."""
     p.add_argument(
         "--keep",
         action="store_true",
@@ -89,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
             "report, replacing those of the same name and scale"
         ),
     )
+
+
+def _add_cluster_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the runs go: a local Dask cluster, its threads, or an existing cluster."""
     p.add_argument(
         "--workers",
         type=int,
@@ -103,6 +105,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scheduler", help="run them on an existing Dask cluster (its scheduler's address)"
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``hmps-validate``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version("hmps-topopt")
+    except PackageNotFoundError:  # running from a checkout that is not installed
+        ver = "unknown"
+    p = argparse.ArgumentParser(
+        prog="hmps-validate", description="Validate HMPS against FEM, theory and the paper."
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {ver}")
+    _add_run_arguments(p)
+    _add_report_arguments(p)
+    _add_cluster_arguments(p)
     p.add_argument(
         "-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)"
     )
@@ -110,44 +129,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    bad = [s for s in args.studies if s not in STUDIES]
-    if bad:
-        print(f"error: unknown study {bad[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
-        return 2
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(levelname)s %(name)s: %(message)s",
-    )
-    from .report import load_results, main_report, merge_folders
+def _merge(args: argparse.Namespace, out: Path) -> int:
+    """``--merge``: the sources' studies merged into ``out``'s report; the exit status."""
+    from .report import merge_folders
 
-    out = Path(args.output)
-    if args.merge is not None:
-        if args.studies != ["all"] or args.keep or args.resume:
-            print(
-                "error: --merge runs no study: give it only source folders and -o DIR",
-                file=sys.stderr,
-            )
-            return 2
-        try:
-            return merge_folders(
-                [Path(x) for x in args.merge], out, progress=lambda s: print(s, flush=True)
-            )
-        except (ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
-            print(f"error: --merge: {exc}", file=sys.stderr)
-            return 2
-    previous = None
-    if args.keep:  # read before hours of studies, so a bad file is a one-line error now
-        try:
-            previous = load_results(out / "results.json")
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
-            print(f"error: --keep: {exc}", file=sys.stderr)
-            return 2
+    if args.studies != ["all"] or args.keep or args.resume:
+        print(
+            "error: --merge runs no study: give it only source folders and -o DIR",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        return merge_folders(
+            [Path(x) for x in args.merge], out, progress=lambda s: print(s, flush=True)
+        )
+    except (ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
+        print(f"error: --merge: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(
+    args: argparse.Namespace,
+    argv: list[str] | None,
+    out: Path,
+    previous: list[StudyResult] | None,
+) -> int:
+    """The studies run (on a Dask cluster where asked) and reported in ``out``; the exit status
+    (an interrupted run says how to continue it)."""
     from optimize.cli import console
     from optimize.faults import EXIT_IO_ERROR, Interrupted, RaiseOnSignal, exit_status
+
+    from .report import main_report
 
     client = None
     with console(), RaiseOnSignal():
@@ -195,6 +207,33 @@ def main(argv: list[str] | None = None) -> int:
                 from optimize.sweep import disconnect
 
                 disconnect(client)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    bad = [s for s in args.studies if s not in STUDIES]
+    if bad:
+        print(f"error: unknown study {bad[0]!r}; choose from {', '.join(STUDIES)}", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    from .report import load_results
+
+    out = Path(args.output)
+    if args.merge is not None:
+        return _merge(args, out)
+    previous = None
+    if args.keep:  # read before hours of studies, so a bad file is a one-line error now
+        try:
+            previous = load_results(out / "results.json")
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            print(f"error: --keep: {exc}", file=sys.stderr)
+            return 2
+    return _run(args, argv, out, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover
