@@ -264,6 +264,38 @@ def merge_folders(sources: list[Path], out: Path, progress: Callable[[str], None
     )
 
 
+def _study_lines(r: StudyResult, scale: str, when: str) -> list[str]:
+    """One study's section of ``report.md``: its heading, its table of checks, its text and
+    figures."""
+    lines = [
+        f"## {r.name} ({r.scale or scale} scale, {r.date or when}, {r.seconds:.0f} s)",
+        "",
+        "| quantity | ours | reference | rel. diff | tolerance | result | why |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in r.checks:
+        tol = (
+            "-"
+            if c.tolerance is None
+            else (
+                f"{c.tolerance:g}"
+                if c.kind == "rel"
+                else f"{'<=' if c.kind == 'max' else '>='} {c.tolerance:g}"
+            )
+        )
+        verdict = "info" if c.passed is None else ("pass" if c.passed else "**FAIL**")
+        lines.append(
+            f"| {c.quantity} | {_fmt(c.ours)} | {_fmt(c.reference)} | {c.rel_diff:+.2%} | "
+            f"{tol} | {verdict} | {c.why} |"
+        )
+    lines.append("")
+    if r.text:
+        lines += r.text + [""]
+    for f in r.figures:
+        lines += [f"![{f}]({f})", ""]
+    return lines
+
+
 def write_report(
     results: list[StudyResult], scale: str, out: Path, wall: float | None
 ) -> tuple[Path, Path]:
@@ -296,32 +328,7 @@ def write_report(
         "",
     ]
     for r in results:
-        lines += [
-            f"## {r.name} ({r.scale or scale} scale, {r.date or when}, {r.seconds:.0f} s)",
-            "",
-            "| quantity | ours | reference | rel. diff | tolerance | result | why |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for c in r.checks:
-            tol = (
-                "-"
-                if c.tolerance is None
-                else (
-                    f"{c.tolerance:g}"
-                    if c.kind == "rel"
-                    else f"{'<=' if c.kind == 'max' else '>='} {c.tolerance:g}"
-                )
-            )
-            verdict = "info" if c.passed is None else ("pass" if c.passed else "**FAIL**")
-            lines.append(
-                f"| {c.quantity} | {_fmt(c.ours)} | {_fmt(c.reference)} | {c.rel_diff:+.2%} | "
-                f"{tol} | {verdict} | {c.why} |"
-            )
-        lines.append("")
-        if r.text:
-            lines += r.text + [""]
-        for f in r.figures:
-            lines += [f"![{f}]({f})", ""]
+        lines += _study_lines(r, scale, when)
     md = out / "report.md"
     io.atomic_write_text(md, "\n".join(lines))
     payload = {
