@@ -937,6 +937,58 @@ def _b64(chunk: bytes) -> bytes:
         return b""
 
 
+def _admit_mesh_file(path: Path, file_format: str, kind: str, max_expanded: int | None) -> None:
+    """The file's size bound and, for a VTU, its start and its arrays' declared expansion."""
+    # a file holds its arrays once, base64 (4/3) at most, and some XML: what the arrays may
+    # expand to bounds the file too (a sparse 4 GiB file is refused unread); an STL of 2e7
+    # triangles is 1 GB
+    limit = (
+        MAX_STL_BYTES
+        if file_format == "stl"
+        else (MAX_BINARY_BYTES if max_expanded is None else 2 * max_expanded + 2**20)
+    )
+    if file_format != "vtu":
+        regular_file(path, kind, limit)
+    else:
+        raw = read_bytes(path, kind, limit)
+        require(
+            b"<VTKFile" in raw[:4096],
+            path,
+            f"not a VTU file (no <VTKFile> element at its start), so not a {kind}",
+        )
+        bound = memory_budget() if max_expanded is None else max_expanded
+        vtu_declared_bytes(raw, path, bound)
+
+
+def _check_mesh(mesh: Any, path: Path, kind: str) -> None:  # noqa: ANN401
+    """The mesh's points finite and of a sane magnitude, its cells' nodes inside its points."""
+    points = np.asarray(mesh.points)
+    require(
+        points.ndim == 2 and points.shape[1] in (2, 3) and points.dtype.kind in "iuf",
+        path,
+        f"not a readable {kind}: points of shape {points.shape}",
+    )
+    with np.errstate(all="ignore"):
+        require(
+            bool(np.isfinite(points).all()),
+            path,
+            f"the {kind} has non-finite coordinates (NaN or infinite)",
+        )
+        require(
+            not points.size or float(np.abs(points).max()) < MAX_MAGNITUDE,
+            path,
+            f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model",
+        )
+    for block in mesh.cells:
+        c = np.asarray(block.data)
+        if c.size:
+            require(
+                c.dtype.kind in "iu" and int(c.min()) >= 0 and int(c.max()) < len(points),
+                path,
+                f"damaged: its {block.type} cells refer to nodes outside its {len(points)} points",
+            )
+
+
 def read_meshio(
     path: str | Path, file_format: str, kind: str, max_expanded: int | None = None
 ) -> Any:  # noqa: ANN401
@@ -963,25 +1015,7 @@ def read_meshio(
     import meshio
 
     path = Path(path)
-    # a file holds its arrays once, base64 (4/3) at most, and some XML: what the arrays may
-    # expand to bounds the file too (a sparse 4 GiB file is refused unread); an STL of 2e7
-    # triangles is 1 GB
-    limit = (
-        MAX_STL_BYTES
-        if file_format == "stl"
-        else (MAX_BINARY_BYTES if max_expanded is None else 2 * max_expanded + 2**20)
-    )
-    if file_format != "vtu":
-        regular_file(path, kind, limit)
-    else:
-        raw = read_bytes(path, kind, limit)
-        require(
-            b"<VTKFile" in raw[:4096],
-            path,
-            f"not a VTU file (no <VTKFile> element at its start), so not a {kind}",
-        )
-        bound = memory_budget() if max_expanded is None else max_expanded
-        vtu_declared_bytes(raw, path, bound)
+    _admit_mesh_file(path, file_format, kind, max_expanded)
     try:
         with quiet():
             mesh = meshio.read(path, file_format=file_format)
@@ -993,31 +1027,7 @@ def read_meshio(
             f"not a readable {kind} ({type(exc).__name__}: "
             f"{' '.join(str(exc).split()) or 'no detail'})",
         ) from None
-    points = np.asarray(mesh.points)
-    require(
-        points.ndim == 2 and points.shape[1] in (2, 3) and points.dtype.kind in "iuf",
-        path,
-        f"not a readable {kind}: points of shape {points.shape}",
-    )
-    with np.errstate(all="ignore"):
-        require(
-            bool(np.isfinite(points).all()),
-            path,
-            f"the {kind} has non-finite coordinates (NaN or infinite)",
-        )
-        require(
-            not points.size or float(np.abs(points).max()) < MAX_MAGNITUDE,
-            path,
-            f"the {kind} has coordinates of {float(np.abs(points).max()):.3g}, beyond any model",
-        )
-    for block in mesh.cells:
-        c = np.asarray(block.data)
-        if c.size:
-            require(
-                c.dtype.kind in "iu" and int(c.min()) >= 0 and int(c.max()) < len(points),
-                path,
-                f"damaged: its {block.type} cells refer to nodes outside its {len(points)} points",
-            )
+    _check_mesh(mesh, path, kind)
     return mesh
 
 
