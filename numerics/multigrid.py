@@ -428,7 +428,6 @@ class VoxelMultigrid:
         self.n = dofs.n_free
         self.degree = DEGREE if degree is None else int(degree)
         self.coarse_degree = COARSE_DEGREE
-        E, nu = model.material.E, model.material.nu
         self._free_flat = (3 * dofs.grid_nodes[:, None] + np.arange(3)).ravel()[dofs.free]
         self._n_nodes = model.n_nodes
         rho = model.solid.astype(np.float64)
@@ -444,6 +443,33 @@ class VoxelMultigrid:
             math.nan if lmax is None else float(lmax),
         )
         self.levels: list[_Level] = [fine]
+        self._coarsen(model, rho, coarsest)
+        self._operator = operator
+        self.kind = "gmg" if lmax is None else "gmg (reused lambda_max)"
+        #: The design the fine ``lambda_max`` was estimated on (this one once estimated here).
+        self.lmax_source: VoxelModel | None = lmax_source if lmax is not None else None
+        self._coarse_solver(self.levels[-1])  # from the float64 stencil
+        for lev in self.levels[1:-1]:
+            lev.table, lev.index = _typed_stencil(lev.stencil, lev.types)
+            lev.stencil = None
+            lev.lmax = LMAX_SAFETY * self._lambda_max(
+                lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS
+            )
+        self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
+        self.setup_s = time.perf_counter() - t0
+        log.debug(
+            "%s: geometric multigrid, levels %s free DOFs, set-up %.2f s",
+            model.name,
+            self.sizes,
+            self.setup_s,
+        )
+
+    def _coarsen(self, model: VoxelModel, rho: np.ndarray, coarsest: int) -> None:
+        """Append the coarse levels to :attr:`levels`: Galerkin stencils of the design's
+        element-local products (``rho``: its solid voxels as 0/1, ``(nx, ny, nz)``), halving
+        each axis at least :data:`MIN_AXIS` voxels long, until a level has at most ``coarsest``
+        free DOFs or no axis halves."""
+        E, nu = model.material.E, model.material.nu
         # only the supports: void nodes carry nothing into the element-local Galerkin product,
         # and holding them (as a first version did) spread holds over every coarse node near a
         # hole and emptied the coarse space (full beam at fill 0.73: CG 369 -> 84 without them)
@@ -475,25 +501,6 @@ class VoxelMultigrid:
             self.levels.append(lev)
             n_free = int(mask.sum())
             vshape = cshape  # type: ignore[assignment]
-        self._operator = operator
-        self.kind = "gmg" if lmax is None else "gmg (reused lambda_max)"
-        #: The design the fine ``lambda_max`` was estimated on (this one once estimated here).
-        self.lmax_source: VoxelModel | None = lmax_source if lmax is not None else None
-        self._coarse_solver(self.levels[-1])  # from the float64 stencil
-        for lev in self.levels[1:-1]:
-            lev.table, lev.index = _typed_stencil(lev.stencil, lev.types)
-            lev.stencil = None
-            lev.lmax = LMAX_SAFETY * self._lambda_max(
-                lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS
-            )
-        self.sizes = [self.n] + [int(lev.mask.sum()) for lev in self.levels[1:]]
-        self.setup_s = time.perf_counter() - t0
-        log.debug(
-            "%s: geometric multigrid, levels %s free DOFs, set-up %.2f s",
-            model.name,
-            self.sizes,
-            self.setup_s,
-        )
 
     # -- set-up -------------------------------------------------------------------------------
     def bind(self, operator: Callable[[np.ndarray], np.ndarray]) -> None:
