@@ -91,6 +91,47 @@ def _extrapolated(
     return rate, converged, hrate2, h_extra
 
 
+def _refined_checks(
+    study: str, hmr: dict[float, float], converged: float, hrate2: float, h_extra: float
+) -> list[Check]:
+    """HMPS refined (l0 = 0.5 and 0.25 mm) against the converged FEM, its rate and its
+    extrapolation."""
+    return [
+        info(
+            study,
+            "HMPS tip / converged FEM, l0 = 0.5 mm (40 x 8 x 8 voxels)",
+            hmr[0.5e-3],
+            converged,
+            "the same beam, HMPS refined",
+        ),
+        rel(
+            study,
+            "HMPS tip / converged FEM, l0 = 0.25 mm (80 x 16 x 16 voxels)",
+            hmr[0.25e-3],
+            converged,
+            0.02,
+            "the goal's 2 %, met where the beam is 16 voxels deep (HMPS's error is first order in "
+            "l0)",
+        ),
+        at_least(
+            study,
+            "HMPS observed convergence rate (l0 = 1, 0.5, 0.25 mm)",
+            hrate2,
+            0.8,
+            "first order measured (1.00 on 2026-12-17); 0.8 leaves room for a pre-asymptotic level",
+        ),
+        rel(
+            study,
+            "HMPS extrapolated tip / converged FEM",
+            h_extra,
+            converged,
+            0.005,
+            "HMPS converges to the FEM's limit: the 1 mm error is the method's discretisation "
+            "error, not a bias",
+        ),
+    ]
+
+
 def _linear_checks(
     study: str,
     hmr: dict[float, float],
@@ -101,7 +142,7 @@ def _linear_checks(
     h_extra: float,
 ) -> list[Check]:
     """The study's checks: HMPS against Timoshenko and the converged FEM, the FEM's and HMPS's
-    convergence."""
+    convergence (:func:`_refined_checks`)."""
     hm = hmr[1e-3]
     return [
         rel(
@@ -143,39 +184,7 @@ def _linear_checks(
             0.987,
             "the prototype's converged value of the same geometry",
         ),
-        info(
-            study,
-            "HMPS tip / converged FEM, l0 = 0.5 mm (40 x 8 x 8 voxels)",
-            hmr[0.5e-3],
-            converged,
-            "the same beam, HMPS refined",
-        ),
-        rel(
-            study,
-            "HMPS tip / converged FEM, l0 = 0.25 mm (80 x 16 x 16 voxels)",
-            hmr[0.25e-3],
-            converged,
-            0.02,
-            "the goal's 2 %, met where the beam is 16 voxels deep (HMPS's error is first order in "
-            "l0)",
-        ),
-        at_least(
-            study,
-            "HMPS observed convergence rate (l0 = 1, 0.5, 0.25 mm)",
-            hrate2,
-            0.8,
-            "first order measured (1.00 on 2026-12-17); 0.8 leaves room for a pre-asymptotic level",
-        ),
-        rel(
-            study,
-            "HMPS extrapolated tip / converged FEM",
-            h_extra,
-            converged,
-            0.005,
-            "HMPS converges to the FEM's limit: the 1 mm error is the method's discretisation "
-            "error, not a bias",
-        ),
-    ]
+    ] + _refined_checks(study, hmr, converged, hrate2, h_extra)
 
 
 def linear_study(scale: str = "smoke") -> StudyResult:

@@ -257,6 +257,25 @@ class PadChoice:
         return asdict(self)
 
 
+def _rule_key(
+    problem: str,
+    scale: float,
+    ratio: float,
+    load: float | None,
+    widths: tuple[int, ...],
+    min_stretch_: float,
+) -> dict[str, Any]:
+    """What makes a pad choice the same rule's (kept beside it in ``choice.json``)."""
+    return {
+        "problem": problem,
+        "scale": float(scale),
+        "ratio": None if load is not None else float(ratio),
+        "load": load,
+        "widths": list(widths),
+        "min_stretch": float(min_stretch_),
+    }
+
+
 def _saved_choice(path: Path, key: dict[str, Any]) -> PadChoice | None:
     """The choice kept in ``path`` if the same rule ``key`` made it; None otherwise (an
     unreadable file is logged)."""
@@ -358,14 +377,7 @@ def choose_pad(
     """
     resume = resume or ahead
     path = Path(folder) / "choice.json"
-    key = {
-        "problem": problem,
-        "scale": float(scale),
-        "ratio": None if load is not None else float(ratio),
-        "load": load,
-        "widths": list(widths),
-        "min_stretch": float(min_stretch_),
-    }
+    key = _rule_key(problem, scale, ratio, load, widths, min_stretch_)
     if resume and path.exists():
         saved = _saved_choice(path, key)
         if saved is not None:
