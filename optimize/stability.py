@@ -44,8 +44,8 @@ a smooth path the secant lies between them, near enough).  Path following to lim
 length on the HMPS energy) would make this exact.
 
 :func:`hmps_snap_factor` (certificates and validation; :class:`_SnapRamp`) ramps an
-(imperfect) model in 10 % steps until it snaps and bisects to 1 % (docs/formulation.md §5), over the
-same rungs and criteria.
+(imperfect) model in 10 % steps until it snaps and bisects to 1 % (docs/formulation.md §5),
+over the same rungs and criteria.
 """
 
 from __future__ import annotations
