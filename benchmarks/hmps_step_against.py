@@ -48,14 +48,16 @@ def _kernels(case: str) -> tuple[int, dict[str, Callable[[], None]]]:
     model = {"beam": clamped_beam, "block": corner_block}[case]()
     backend = HMPSBackend()
     lat = backend.lattice(model)
-    try:  # this tree's layout, or a tree before the solver's split
+    # this tree's layout, or a tree before the solver's split (an editable install of another
+    # tree would supply hmps.state to an old one, so the layout is told by the backend itself)
+    if callable(getattr(backend, "state", None)):
         from hmps.state import FreeView
 
         arr = backend.state(lat, 1.0)
 
         def view_of(pidx: np.ndarray):  # noqa: ANN202
             return FreeView(lat, arr, pidx, backend.c_art(lat))
-    except ImportError:
+    else:
         from hmps.solver import _FreeView
 
         arr = backend._arrays(lat, 1.0)
