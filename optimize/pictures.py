@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -36,6 +37,19 @@ def depth_image(solid: np.ndarray, along: int) -> np.ndarray:
     return img
 
 
+def show_depth(ax: Any, solid: np.ndarray, along: int) -> None:
+    """Draw :func:`depth_image` of ``solid`` along axis ``along`` on the matplotlib axes ``ax``
+    (grey: the nearest voxels darkest; no voxel: blank)."""
+    ax.imshow(
+        depth_image(solid, along).T,
+        origin="lower",
+        cmap="Greys_r",
+        vmin=0.0,
+        vmax=1.0,
+        interpolation="nearest",
+    )
+
+
 def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: str) -> Path:
     """A design as an image: one view for a thin (plane) model, three views for 3D.
 
@@ -52,14 +66,7 @@ def design_png(path: Path, solid: np.ndarray, energy: np.ndarray | None, title: 
         occ = solid.any(axis=along)
         img = np.full(occ.shape, np.nan)
         if not thin:  # depth from the high end of the axis
-            ax.imshow(
-                depth_image(solid, along).T,
-                origin="lower",
-                cmap="Greys_r",
-                vmin=0.0,
-                vmax=1.0,
-                interpolation="nearest",
-            )
+            show_depth(ax, solid, along)
         elif energy is not None:
             e = np.where(solid, energy, 0.0).sum(axis=along) / np.maximum(solid.sum(axis=along), 1)
             pos = e[occ]

@@ -608,20 +608,13 @@ def _self_agreement(runs: list[CAIESO], design: np.ndarray) -> float:
 
 def starts_png(path: Path, starts: dict[str, np.ndarray], title: str) -> Path:
     """The starts, each seen from the front (along z) and from above (along y)."""
-    from optimize.pictures import depth_image, plt, save_png
+    from optimize.pictures import plt, save_png, show_depth
 
     fig, axes = plt.subplots(2, len(starts), figsize=(2.6 * len(starts), 4.2), squeeze=False)
     for k, (name, solid) in enumerate(starts.items()):
         for row, along in ((0, 2), (1, 1)):
             ax = axes[row][k]
-            ax.imshow(
-                depth_image(solid, along).T,
-                origin="lower",
-                cmap="Greys_r",
-                vmin=0.0,
-                vmax=1.0,
-                interpolation="nearest",
-            )
+            show_depth(ax, solid, along)
             ax.set_axis_off()
         axes[0][k].set_title(name, fontsize=8)
     fig.suptitle(title + " (top: front view; bottom: from above; nearer voxels darker)", fontsize=9)
@@ -638,7 +631,7 @@ def side_by_side(
     title: str,
 ) -> Path:
     """Per start: the start and its best design at ``alpha`` (front view and from above)."""
-    from optimize.pictures import depth_image, plt, save_png
+    from optimize.pictures import plt, save_png, show_depth
 
     fig, axes = plt.subplots(4, len(starts), figsize=(2.6 * len(starts), 8.0), squeeze=False)
     for k, name in enumerate(starts):
@@ -649,14 +642,7 @@ def side_by_side(
             ax = axes[row][k]
             ax.set_axis_off()
             if solid is not None:
-                ax.imshow(
-                    depth_image(solid, along).T,
-                    origin="lower",
-                    cmap="Greys_r",
-                    vmin=0.0,
-                    vmax=1.0,
-                    interpolation="nearest",
-                )
+                show_depth(ax, solid, along)
         axes[0][k].set_title(f"start: {name}", fontsize=8)
         what = (
             f"best: step {run.best['step']}, C {run.best['compliance']:.4g} J"

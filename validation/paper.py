@@ -839,7 +839,7 @@ def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:
     """The 3D run's removal process (the paper's Fig. 10): designs evenly spaced from the full
     domain to the first at the target, and the best, each seen from the front (along z) and
     from above (along y), nearer voxels darker."""
-    from optimize.pictures import depth_image, plt, save_png
+    from optimize.pictures import plt, save_png, show_depth
 
     rows = rf.read_history(run.run / "history.csv")
     first = next((int(r["step"]) for r in rows if r["at_target"] == "True"), int(rows[-1]["step"]))
@@ -854,14 +854,7 @@ def _strip3d(run: CAIESO, path: Path, title: str, n: int = 6) -> Path:
         r = by[step]
         for row, along in ((0, 2), (1, 1)):
             ax = axes[row][k]
-            ax.imshow(
-                depth_image(solid, along).T,
-                origin="lower",
-                cmap="Greys_r",
-                vmin=0.0,
-                vmax=1.0,
-                interpolation="nearest",
-            )
+            show_depth(ax, solid, along)
             ax.set_axis_off()
         mark = " best" if run.best and step == run.best["step"] else ""
         state = (
