@@ -136,6 +136,18 @@ class FreeView:
         comp, part = np.divmod(pidx, N)
         # where each chosen entry sits in the padded (3, G) grid
         self._gpos = comp * G + self.gidx[part]
+        # the passes' records, made once: every array in them is filled in place, never replaced
+        self._rec = K.lattice_record(lat)
+        # the linearised state: the direction as u, the state's H, the rates into dQ and dDE
+        self._lin = K.state_record(st)._replace(
+            u=self.v,
+            v=self.still,
+            Q=self.dQ,
+            DE=self.dDE,
+            f=self.f,
+            red=self.red,
+            fext=self.no_load,
+        )
 
     def gather(self, a: np.ndarray) -> np.ndarray:
         """The chosen entries of a (3, N) particle array, (n,) (a copy)."""
@@ -159,21 +171,10 @@ class FreeView:
         the full block).  ``v`` off the chosen entries is zero: nothing else is ever written
         there.
         """
-        lat, arr, mat = self.lat, self.arr, self.lat.model.material
+        mat = self.lat.model.material
         K.put(self.v.reshape(-1), self._gpos, np.ascontiguousarray(v, dtype=np.float64))
-        rec = K.lattice_record(lat)
-        # the linearised state: the direction as u, the state's H, the rates into dQ and dDE
-        lin = K.state_record(arr)._replace(
-            u=self.v,
-            v=self.still,
-            Q=self.dQ,
-            DE=self.dDE,
-            f=self.f,
-            red=self.red,
-            fext=self.no_load,
-        )
-        K.tangent_pass(rec, lin, mat.lam, mat.mu, self.c)
-        K.force_pass(rec, lin)
+        K.tangent_pass(self._rec, self._lin, mat.lam, mat.mu, self.c)
+        K.force_pass(self._rec, self._lin)
         out = np.empty(self.pidx.size)
         K.take_negated(self.f.reshape(-1), self.pidx, out)
         return out
