@@ -6,21 +6,21 @@ the ranking and the checkpoints use more where a backend has it; each such capab
 protocol below, tested with ``isinstance`` (a backend declares a capability by implementing
 its methods):
 
-==========================  ===============================================  ===============
-capability                  what uses it                                      implemented by
-==========================  ===============================================  ===============
-:class:`TangentProducts`    the judgement's eigen- and rate solves, matrix    ``hmps``
-                            free, with the backend's Newton multigrid
-:class:`AssembledTangent`   the same solves on an assembled tangent           ``fem-tl``
-:class:`SharedPreconditioner`  one ``K_0^-1`` per design for the backend's    ``hmps``
-                            solves and the judgement's
-:class:`HeldState`          state carried from one design to the next,       ``hmps``
-                            kept in a run's checkpoint
-:class:`DesignRanking`      removal energies of the design voxels (the        ``hmps``
-                            ranking of IESO), where they differ from the
-                            response's element energies
-:class:`RampOptions`        the solver settings of a judgement's load ramp    ``hmps``
-==========================  ===============================================  ===============
+=============================  ==============================================  ==============
+capability                     what uses it                                    implemented by
+=============================  ==============================================  ==============
+:class:`TangentProducts`       the judgement's eigen- and rate solves, matrix  ``hmps``
+                               free, with the backend's Newton multigrid
+:class:`AssembledTangent`      the same solves on an assembled tangent         ``fem-tl``
+:class:`SharedPreconditioner`  one ``K_0^-1`` per design for the backend's     ``hmps``
+                               solves and the judgement's
+:class:`HeldState`             state carried from one design to the next,      ``hmps``
+                               kept in a run's checkpoint
+:class:`DesignRanking`         removal energies of the design voxels (the      ``hmps``
+                               ranking of IESO), where they differ from the
+                               response's element energies
+:class:`RampOptions`           the solver settings of a judgement's load ramp  ``hmps``
+=============================  ==============================================  ==============
 """
 
 from __future__ import annotations
