@@ -43,6 +43,10 @@ BOND_SAMPLES = (0.25, 0.5, 0.75)
 #: particles and ~0.02 at a single-voxel corner; 1e-6 is far above both the limit and det's
 #: round-off, ~1e-15 of tr^3).
 SCREEN = 1e-6
+#: Particles per block of the moment inverses (numpy's inverse and the copy into (9, N) are
+#: 144 bytes a particle: 9 MiB a block, where the 2.2 million particles of the block at twice
+#: the paper's resolution took 300 MiB at once).
+ROWS = 65_536
 
 
 class LatticeError(ValueError):
@@ -302,7 +306,10 @@ def _moment_inverse(A: np.ndarray, screen: np.ndarray, node: np.ndarray) -> np.n
                 f"(eigenvalue ratio {eig[j, 0] / eig[j, 2]:.2e} <= {A_CONDITION_LIMIT:g}); its "
                 "neighbours are (nearly) coplanar"
             )
-    return np.ascontiguousarray(np.linalg.inv(A).reshape(-1, 9).T)
+    out = np.empty((9, A.shape[0]))
+    for lo in range(0, A.shape[0], ROWS):
+        out[:, lo : lo + ROWS] = np.linalg.inv(A[lo : lo + ROWS]).reshape(-1, 9).T
+    return out
 
 
 def _padded_stencil(
@@ -373,12 +380,11 @@ def build_lattice(
     strides = _strides_longest_fastest(gshape)
 
     active = model.active_nodes
-    bonded_grid = _bond_grid(model, true_offsets, K, R)
     node = np.argwhere(active).astype(np.int64)
     gflat = ((node + R) * strides).sum(axis=1)
     order = np.argsort(gflat, kind="stable")
     node, gflat = node[order], gflat[order]
-    bonded = bonded_grid[node[:, 0], node[:, 1], node[:, 2]]  # (N, K)
+    bonded = _bond_grid(model, true_offsets, K, R)[node[:, 0], node[:, 1], node[:, 2]]  # (N, K)
     gidx = gflat.astype(np.uint64)
     chunk_i, chunk_len = _chunks(gflat)
     off = (offsets * strides).sum(axis=1).astype(np.int64).astype(np.uint64)  # wraps negatives
@@ -387,16 +393,17 @@ def build_lattice(
     r0 = offsets.astype(np.float64) * l0
     A9 = np.empty((len(node), 9))
     screen = np.empty(len(node))
-    lattice_moments(np.ascontiguousarray(bonded), wk, r0, A9, mask, screen)
+    M = np.empty((3, len(node)))
+    n_i = np.empty(len(node))
+    lattice_moments(np.ascontiguousarray(bonded), wk, r0, A9, mask, screen, M, n_i)
     Ainv = _moment_inverse(A9.reshape(-1, 3, 3), screen, node)
-    bf = bonded.astype(np.float64)
-    M = np.ascontiguousarray((bf * wk) @ r0).T.copy()
+    del A9
 
     vol = _volumes(model, node, volume)
-    n_i = bf @ wk
     S = float((wk * (r0**2).sum(axis=1)).sum())  # dummies have w = 0
     lam_mps = S / float(wk.sum())
-    n_bonds = int(bonded.sum()) // 2
+    n_bonds = int(np.count_nonzero(bonded)) // 2
+    del bonded
     what = (len(node), n_bonds, K, gshape)
     log.debug("lattice: %d particles, %d bonds, %d stencil offsets, padded grid %s", *what)
     chunk_g = gidx[chunk_i]

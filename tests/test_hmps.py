@@ -183,6 +183,55 @@ def test_exact_tangent_is_the_derivative_of_the_force(
     assert float(w @ Kv) == pytest.approx(float(v @ Kt(w)), rel=1e-12)
 
 
+def test_tangent_operators_sharing_their_work_arrays_keep_their_own_states(
+    rng: np.random.Generator,
+) -> None:
+    # the operators of one backend share one set of work arrays (hmps.state.TangentWork); each
+    # must still be the tangent of its own state, whatever was computed in between: products
+    # interleaved with another state's (and with a solve) equal those of an operator made
+    # alone on a fresh backend, exactly (the same arithmetic on the same numbers)
+    from numerics.stiffness import dofs_of
+
+    m = irregular_model(rng)
+    dofs = dofs_of(m)
+    entries = dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
+    grid = m.active_nodes[..., None] * ~m.effective_fixed
+    ua, ub = (rng.normal(size=(2,) + m.node_shape + (3,)) * 5e-2 * L0) * grid
+    v = rng.normal(size=dofs.n_free) * L0
+    b = HMPSBackend()
+    Ka, Kb = b.tangent_operator(m, ua, entries), b.tangent_operator(m, ub, entries)
+    first = Ka(v)
+    b.solve(m)  # a solve in between (its own state, the same lattice)
+    got = [Kb(v), Ka(v), Kb(v)]
+    alone_a = HMPSBackend().tangent_operator(m, ua, entries)(v)
+    alone_b = HMPSBackend().tangent_operator(m, ub, entries)(v)
+    assert np.array_equal(first, alone_a) and np.array_equal(got[1], alone_a)
+    assert np.array_equal(got[0], alone_b) and np.array_equal(got[2], alone_b)
+    assert not np.array_equal(alone_a, alone_b)
+
+
+def test_the_lattice_built_in_blocks_equals_the_lattice_built_at_once(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the moment inverses run ROWS particles at a time; blocks of 7 (uneven: a short last
+    # block) must give the whole build's arrays, bit for bit (each particle's inverse is its
+    # own LAPACK call either way)
+    import hmps.lattice as L
+
+    m = irregular_model(rng)
+    whole = build_lattice(m)
+    monkeypatch.setattr(L, "ROWS", 7)
+    blocked = build_lattice(m)
+    assert whole.n_particles > 7 * 3
+    for name in ("Ainv", "M", "n_i", "mask", "volume", "gidx"):
+        assert np.array_equal(getattr(whole, name), getattr(blocked, name)), name
+    assert (whole.n_bonds, whole.n0) == (blocked.n_bonds, blocked.n0)
+    # and the weighted sums are what they say: sum_j w_ij r0_ij, sum_j w_ij
+    bonded = whole.bonded().astype(float)
+    np.testing.assert_allclose(whole.n_i, bonded @ whole.wk, rtol=1e-15)
+    np.testing.assert_allclose(whole.M.T, (bonded * whole.wk) @ whole.r0, rtol=0, atol=1e-18)
+
+
 def test_internal_forces_conserve_linear_and_angular_momentum(rng: np.random.Generator) -> None:
     m = irregular_model(rng)
     # large, 5 % strains
