@@ -383,7 +383,9 @@ def solve_state(
         As :meth:`hmps.solver.HMPSBackend.solve`'s.
     """
     fnorm = float(np.linalg.norm(arr.fext))
-    view = free_view(lat, arr, pc, c)
+    # every force evaluation starts with a pass 1, and the velocity is zero until FIRE takes over
+    # (which does not use the view): the products may work in the state's own pass-1 arrays
+    view = free_view(lat, arr, pc, c, share=True)
     if isinstance(pc, VoxelMultigrid):
         pc.bind(view.hessian)  # the fine level smooths HMPS's own tangent
     fext = view.gather(arr.fext)

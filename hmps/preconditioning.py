@@ -161,6 +161,14 @@ class Preconditioners:
             self._precond = (m0, Preconditioner(m0, kind))
         return self._precond
 
+    def release_operators(self) -> None:
+        """Unbind the held multigrid's fine level (a solve's or a tangent's product holds that
+        state's arrays and its lattice): called when the backend moves to another design, so
+        that the last design's arrays are gone before the next one's are made.  The hierarchy
+        and its ``lambda_max`` estimate stay held; every use binds its operator first."""
+        if self._multigrid is not None:
+            self._multigrid[1].bind(None)
+
     def for_judgement(self, model: VoxelModel) -> Preconditioner:
         """``K_0^-1`` of ``model`` (:func:`judge_precondition`; held for the last model seen):
         what the stability judgement's eigenvalue and rate solves and the arc length
@@ -185,14 +193,16 @@ class Preconditioners:
         one (which is then held).
         """
         if kind == "gmg":
-            held_mg = self._multigrid
-            if held_mg is not None and held_mg[0] is model:
-                return held_mg[1]
+            if self._multigrid is not None and self._multigrid[0] is model:
+                return self._multigrid[1]
             # the held estimate serves a design close to the one it was *estimated* on, not to
             # the last one: along a run each step is close to the one before, but lambda_max
             # grows as holes appear (full beam K_0: 2.86 solid, 3.27 at fill 0.84, 3.63 at 0.69)
             lmax = self._lmax_held()
             reuse = lmax is not None and close_designs(lmax[1], model)
+            # the last design's hierarchy goes before this one is made (its coarsest LU alone is
+            # ~100 MiB on the block); its estimate stays held until this one is
+            self._held_lmax, self._multigrid = lmax, None
             mg = VoxelMultigrid(
                 model,
                 dofs_of(model),

@@ -24,6 +24,7 @@ import dataclasses
 import logging
 import math
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -44,8 +45,8 @@ from .params import HMPSDivergence, HMPSParams, numba_threads
 from .preconditioning import Preconditioners, auto_precondition
 from .relaxation import explicit, omega_max, time_step
 from .state import (
-    FreeView,
     State,
+    TangentWork,
     c_art,
     forces,
     free_view,
@@ -77,6 +78,9 @@ class HMPSBackend:
         self._last: tuple[VoxelModel, Lattice] | None = None
         self._omega: dict[int, float] = {}  # id(lattice) -> omega_max, for the cached lattice
         self._pcs = Preconditioners()  # the last design's K_0^-1 and multigrid
+        #: the tangent operators' shared arrays (:meth:`_tangent_work`): the lattice, the entries'
+        #: shape and checksum, the work
+        self._tangent: tuple[Lattice, tuple[tuple[int, ...], int], TangentWork] | None = None
 
     # -- what carries from one design to the next ------------------------------------------
     def held_state(self) -> dict[str, np.ndarray]:
@@ -97,6 +101,10 @@ class HMPSBackend:
         if self._last is not None and self._last[0] is model:
             return self._last[1]
         p = self.params
+        # the last design's arrays go first: its lattice, its tangents' work, and the solve
+        # state the multigrid's fine level is bound to
+        self._last = self._tangent = None
+        self._pcs.release_operators()
         lat = build_lattice(model, r_e=p.r_e, weight_kind=p.weight, volume=p.volume)
         self._last = (model, lat)
         self._omega.clear()
@@ -241,24 +249,35 @@ class HMPSBackend:
             ``matvec(v)``: ``v`` of shape (n,) [m], the result ``K v`` [N] on the same entries.
         """
         lat = self.lattice(model)
-        arr = self.state(lat, 0.0)
-        free = arr.free.T
-        arr.set_particle_u(lat, lat.node_field_to_particles(u_nodes) * free)
+        work = self._tangent_work(lat, entries)
+        free = work.state.free.T
         with numba_threads(self.params.threads):
-            self.stress(lat, arr, False)  # H of the state
-        try:
-            pidx = particle_index(lat, entries)
-        except ValueError:
-            pidx = None
-        if pidx is None or (arr.free.reshape(-1)[pidx] == 0).any():
-            raise ValueError("tangent_operator: an entry is not a free component of an active node")
-        view = FreeView(lat, arr, pidx, self.c_art(lat))
+            view = work.operator(lat.node_field_to_particles(u_nodes) * free)
 
         def matvec(v: np.ndarray) -> np.ndarray:
             with numba_threads(self.params.threads):
                 return view.hessian(v)
 
         return matvec
+
+    def _tangent_work(self, lat: Lattice, entries: np.ndarray) -> TangentWork:
+        """The work arrays the tangent operators of ``lat`` on ``entries`` share (kept for the
+        last lattice and numbering asked for: the judgement asks for one numbering a design)."""
+        key = (entries.shape, zlib.crc32(np.ascontiguousarray(entries, dtype=np.int64)))
+        held = self._tangent
+        if held is not None and held[0] is lat and held[1] == key:
+            return held[2]
+        self._tangent = None  # the last design's arrays go before the new ones are made
+        try:
+            pidx = particle_index(lat, entries)
+        except ValueError:
+            pidx = None
+        free = (~lat.node_field_to_particles(lat.model.effective_fixed)).T.reshape(-1)
+        if pidx is None or not free[pidx].all():
+            raise ValueError("tangent_operator: an entry is not a free component of an active node")
+        work = TangentWork(lat, pidx, self.c_art(lat))
+        self._tangent = (lat, key, work)
+        return work
 
     def deformation_gradient(self, model: VoxelModel, u_nodes: np.ndarray) -> np.ndarray:
         """``F_i`` of every particle (node grid, shape (..., 3, 3)), computed in numpy (a

@@ -10,6 +10,7 @@ DOFs as one flat vector with the exact Hessian products on it.  The kernels are
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any
 
@@ -121,18 +122,40 @@ class FreeView:
     of :meth:`hessian`.
     """
 
-    def __init__(self, lat: Lattice, st: State, pidx: np.ndarray, c: float) -> None:
+    def __init__(
+        self,
+        lat: Lattice,
+        st: State,
+        pidx: np.ndarray,
+        c: float,
+        work: State | None = None,
+        share: bool = False,
+    ) -> None:
         G, N = lat.n_grid, lat.n_particles
         self.lat, self.arr, self.pidx, self.c = lat, st, pidx, c
         self.gidx = lat.gidx.astype(np.int64)
-        self.v = np.zeros((3, G))  # the direction on the padded grid
-        self.dQ = np.zeros((9, G))
-        self.dDE = np.zeros((3, N))
-        self.still = np.zeros((3, G))  # no velocity: the force pass's power reductions are unused
-        self.no_load = np.zeros((3, N))
-        self.f = np.zeros((3, N))
-        self.red = np.zeros_like(st.red)
-        self._full = np.zeros(3 * N)  # a vector on all particle components, zero off ``pidx``
+        if work is not None:
+            # the work arrays of a state the caller holds for this view alone
+            # (:class:`TangentWork`): its u, zero off the chosen entries, is the direction, its
+            # v and fext (zero) the velocity and load
+            self.v, self.dQ, self.dDE, self.still = work.u, work.Q, work.DE, work.v
+            self.no_load, self.f, self.red = work.fext, work.f, work.red
+        else:
+            self.v = np.zeros((3, G))  # the direction on the padded grid
+            if share:
+                # ``st``'s pass-1 outputs, which only its next pass 2 reads (pass 1 remakes
+                # them first), and its velocity, zero in a static solve: 12 G + 3 N floats
+                self.dQ, self.dDE, self.still = st.Q, st.DE, st.v
+            else:
+                self.dQ = np.zeros((9, G))
+                self.dDE = np.zeros((3, N))
+                self.still = np.zeros((3, G))  # no velocity: the power sums are unused
+            self.no_load = np.zeros((3, N))
+            self.f = np.zeros((3, N))
+            self.red = np.zeros_like(st.red)
+        # a vector on all particle components, zero off ``pidx`` (made at the first set_u: the
+        # tangent operators' views never set u)
+        self._full: np.ndarray | None = None
         comp, part = np.divmod(pidx, N)
         # where each chosen entry sits in the padded (3, G) grid
         self._gpos = comp * G + self.gidx[part]
@@ -149,11 +172,21 @@ class FreeView:
             fext=self.no_load,
         )
 
+    def at_gradient(self, H: np.ndarray) -> FreeView:
+        """This view's products about another state's displacement gradient ``H`` (9, N): a
+        view that shares every work array with this one (so products of the two are made one
+        after the other, never together), its own only the linearised state's record."""
+        other = copy.copy(self)
+        other._lin = self._lin._replace(H=H)
+        return other
+
     def gather(self, a: np.ndarray) -> np.ndarray:
         """The chosen entries of a (3, N) particle array, (n,) (a copy)."""
         return a.reshape(-1)[self.pidx]
 
     def _spread(self, x: np.ndarray) -> np.ndarray:
+        if self._full is None:
+            self._full = np.zeros(3 * self.lat.n_particles)
         self._full[self.pidx] = x
         return self._full.reshape(3, -1)
 
@@ -180,10 +213,54 @@ class FreeView:
         return out
 
 
+class TangentWork:
+    """What every tangent operator of one lattice on one numbering shares: a state whose pass 1
+    gives each operator its displacement gradient, and one :class:`FreeView` whose work arrays
+    are that state's own (:meth:`FreeView.at_gradient`).
+
+    An operator then holds only its ``H`` (9 N floats, written by its pass 1), where a state
+    and a view of its own were ~75 N: the judgement keeps three at a time (the reference
+    tangent, the last eigen-solve's bound to the multigrid, the rate's), which was ~1 KiB a
+    particle of the solid block (``benchmarks/memory.py``).
+
+    Parameters
+    ----------
+    lat : Lattice
+    pidx : ndarray of int64, shape (n,)
+        The entries of the (3, N) particle arrays the operators act on
+        (:func:`particle_index`).
+    c : float
+        The oscillation-suppression stiffness (:func:`c_art`).
+    """
+
+    def __init__(self, lat: Lattice, pidx: np.ndarray, c: float) -> None:
+        self.lat, self.c = lat, c
+        self.state = new_state(lat, 0.0)
+        self.view = FreeView(lat, self.state, pidx, c, work=self.state)
+
+    def operator(self, u_particles: np.ndarray) -> FreeView:
+        """The tangent at the particle displacements ``u_particles`` (N, 3) [m] (zero on the
+        supported components): a view of its own ``H`` over the shared work arrays."""
+        st = self.state
+        st.set_particle_u(self.lat, u_particles)
+        st.H = np.empty_like(st.H)  # pass 1 writes the new operator's own H (no copy)
+        stress(self.lat, st, self.c, False)
+        st.u[:] = 0.0  # the views' direction: zero off the chosen entries
+        return self.view.at_gradient(st.H)
+
+
 def free_view(
-    lat: Lattice, st: State, pc: Preconditioner | AdaptedPreconditioner, c: float
+    lat: Lattice,
+    st: State,
+    pc: Preconditioner | AdaptedPreconditioner,
+    c: float,
+    share: bool = False,
 ) -> FreeView:
-    """The free DOFs of ``pc.dofs`` (the K_0 numbering) as a view of a solve's particle arrays."""
+    """The free DOFs of ``pc.dofs`` (the K_0 numbering) as a view of a solve's particle arrays.
+
+    ``share``: the view's products use ``st``'s ``Q``, ``DE`` and ``v`` as their work arrays
+    (:class:`FreeView`); only for a static solve, whose every force evaluation starts with a
+    pass 1 and whose velocity stays zero while it uses the view."""
     m = lat.model
     return FreeView(
         lat,
@@ -192,6 +269,7 @@ def free_view(
             lat, pc.dofs.from_grid(np.arange(m.n_nodes * 3).reshape(m.node_shape + (3,)))
         ),
         c,
+        share=share,
     )
 
 

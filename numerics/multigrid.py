@@ -501,9 +501,10 @@ class VoxelMultigrid:
             vshape = cshape  # type: ignore[assignment]
 
     # -- set-up -------------------------------------------------------------------------------
-    def bind(self, operator: Callable[[np.ndarray], np.ndarray]) -> None:
+    def bind(self, operator: Callable[[np.ndarray], np.ndarray] | None) -> None:
         """Set the fine level's operator (the ``lambda_max`` estimate is kept: the tangent of
-        another state of the same design has nearly the same one, within LMAX_SAFETY)."""
+        another state of the same design has nearly the same one, within LMAX_SAFETY); None
+        lets go of the last one (and of the arrays it holds)."""
         self._operator = operator
 
     @property
