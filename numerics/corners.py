@@ -13,6 +13,7 @@ judgement tests any backend's node-grid displacement with :func:`min_jacobian` a
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit, prange
@@ -107,10 +108,20 @@ def _corner_F(ue, dNc, e, g):  # noqa: ANN001, ANN202
     return F
 
 
-def element_displacements(model: VoxelModel, u: np.ndarray, voxels: np.ndarray) -> np.ndarray:
+#: Voxels per block of :func:`min_jacobian` and :func:`min_stretch` (their corner displacements,
+#: 192 bytes a voxel, are made a block at a time: 12 MiB, where the 2.1 million voxels of the
+#: block at twice the paper's resolution took 390 MiB, and its building as much again).
+BLOCK_VOXELS = 65_536
+
+
+def element_displacements(
+    model: VoxelModel, u: np.ndarray, voxels: np.ndarray, idx: np.ndarray | None = None
+) -> np.ndarray:
     """The corner displacements (VTK order) of the voxels of the mask ``voxels`` from a
-    node-grid field ``u`` (nx+1, ny+1, nz+1, 3): shape (n, 8, 3) [m], C order of the voxels."""
-    idx = np.argwhere(voxels)
+    node-grid field ``u`` (nx+1, ny+1, nz+1, 3): shape (n, 8, 3) [m], C order of the voxels
+    (or of the voxel indices ``idx`` (n, 3), when given, in their order)."""
+    if idx is None:
+        idx = np.argwhere(voxels)
     return np.ascontiguousarray(
         np.stack(
             [u[idx[:, 0] + c[0], idx[:, 1] + c[1], idx[:, 2] + c[2]] for c in CORNERS], axis=1
@@ -140,11 +151,27 @@ def min_jacobian(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = N
     float
         1 for no deformation; +inf for a model with no solid voxel (looked at).
     """
+    return _blocked_min(min_jacobians, model, u, voxels)
+
+
+def _blocked_min(
+    per_voxel: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    model: VoxelModel,
+    u: np.ndarray,
+    voxels: np.ndarray | None,
+) -> float:
+    """The least of ``per_voxel(corner displacements, corner gradients)`` over the solid voxels
+    of ``voxels`` (+inf if none), :data:`BLOCK_VOXELS` voxels at a time."""
     mask = model.solid if voxels is None else model.solid & voxels
-    if not mask.any():
+    idx = np.argwhere(mask)
+    if not len(idx):
         return math.inf
-    return float(
-        min_jacobians(element_displacements(model, u, mask), corner_gradients(model.l0)).min()
+    dNc = corner_gradients(model.l0)
+    return min(
+        float(
+            per_voxel(element_displacements(model, u, mask, idx[lo : lo + BLOCK_VOXELS]), dNc).min()
+        )
+        for lo in range(0, len(idx), BLOCK_VOXELS)
     )
 
 
@@ -160,12 +187,7 @@ def min_stretch(model: VoxelModel, u: np.ndarray, voxels: np.ndarray | None = No
     Parameters as :func:`min_jacobian`'s; returns 1 for no deformation or a rigid motion, +inf
     if no solid voxel is looked at.
     """
-    mask = model.solid if voxels is None else model.solid & voxels
-    if not mask.any():
-        return math.inf
-    return float(
-        min_stretches(element_displacements(model, u, mask), corner_gradients(model.l0)).min()
-    )
+    return _blocked_min(min_stretches, model, u, voxels)
 
 
 __all__ = [
