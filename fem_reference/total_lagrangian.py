@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 
-from voxel.model import VoxelModel
+from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
 
 from numerics.corners import corner_gradients, min_jacobians
@@ -50,7 +50,6 @@ from .assembly import (
     dofs_of,
     lu_factor,
     nested_dissection,
-    pattern_free,
     rigid_body_modes,
     solve_linear,
 )
@@ -72,6 +71,13 @@ FORCING_MAX = 1e-2
 class TLSystem:
     """Everything about a design that does not change during the Newton iterations.
 
+    The tangent is assembled straight into its CSR data (:func:`kernels.tl_assemble`): no
+    element matrices and no table of CSR positions are kept, and the pattern's index arrays
+    are shared by every tangent.  A tangent takes ~2.9 KiB a voxel on the refined corner block
+    (~248 entries of float64 data and int32 columns), and the peak of a fem-tl solve there
+    grows by 3.8 KiB a voxel where it grew by 16.4 with element matrices, a table of their CSR
+    positions and a spare pattern (``benchmarks/memory.py --stages tl --scales 0.5 1``).
+
     Attributes
     ----------
     model : VoxelModel
@@ -80,32 +86,39 @@ class TLSystem:
         Mesh point of each element corner (VTK order).
     voxels : ndarray of int64, shape (Ne,)
         Flat voxel index of each element.
-    pattern : scipy.sparse.csr_matrix
-        The condensed sparsity pattern.
-    pos : ndarray of int64, shape (Ne, 24, 24)
-        Position of each element-matrix entry in ``pattern.data`` (-1: supported DOF).
+    indptr : ndarray of int32 (int64 past 2**31 - 1 entries), shape (n_free + 1,)
+    indices : ndarray of int32, shape (nnz,)
+        The condensed CSR pattern (:func:`kernels.tl_pattern`, the same as
+        :func:`fem_reference.assembly.pattern_free`'s), columns sorted.
+    rank : ndarray of uint8, shape (Np, 27)
+        Where the columns of each neighbour begin in a point's rows (:func:`kernels.tl_pattern`).
+    slab_start : ndarray of int64, shape (nx + 1,)
+        The elements of voxel slab ``i`` (first voxel index ``i``) are
+        ``slab_start[i]:slab_start[i + 1]`` (:func:`kernels.tl_assemble` runs slabs of one
+        parity in parallel).
     dN : ndarray, shape (8, 8, 3)
         Reference gradients at the Gauss points [1/m].
     w : float
         Gauss weight x Jacobian [m^3].
     f_ref : ndarray, shape (n_free,)
         External force at load factor 1 on the free DOFs [N].
+    dN_corner : ndarray, shape (8, 8, 3)
+        Shape-function gradients at the corners (:func:`numerics.corners.corner_gradients`).
     """
 
     model: VoxelModel
     dofs: Dofs
     corner_points: np.ndarray
     voxels: np.ndarray
-    pattern: scipy.sparse.csr_matrix
-    pos: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    rank: np.ndarray
+    slab_start: np.ndarray
     dN: np.ndarray
     w: float
     f_ref: np.ndarray
-    #: Shape-function gradients at the corners (:func:`numerics.corners.corner_gradients`).
     dN_corner: np.ndarray
-    #: The free DOFs' nested-dissection order for the sparse LU on 3D models (None: SuperLU's
-    #: own ordering, kept on plate-like models, where nothing is to change).
-    order: np.ndarray | None = None
+    _order: np.ndarray | None = None
     _mg: MultigridSolver | None = None
 
     @classmethod
@@ -115,34 +128,55 @@ class TLSystem:
         dofs = dofs_of(model)
         voxels = np.flatnonzero(model.solid.ravel())
         corner_points = dofs.point_of[model.voxel_nodes()[voxels]]
-        pattern = pattern_free(model, dofs)
-        pos = KN.csr_positions(
-            corner_points, dofs.free_index, pattern.indptr.astype(np.int64), pattern.indices
+        indptr, indices, rank = KN.tl_pattern(
+            np.ascontiguousarray(model.solid),
+            dofs.grid_nodes,
+            dofs.point_of,
+            dofs.free_index,
+            dofs.n_free,
+        )
+        if indptr[-1] <= np.iinfo(np.int32).max:
+            indptr = indptr.astype(np.int32)  # scipy's own choice; 4 B a row saved
+        slab_start = np.searchsorted(
+            voxels // (model.shape[1] * model.shape[2]), np.arange(model.shape[0] + 1)
         )
         dN, w = KN.reference_gradients(model.l0)
         f_ref = dofs.from_grid(model.loads)
         if not np.any(f_ref):
             raise FEMError("the loads act only on supported components: nothing to solve")
-        order = nested_dissection(model, dofs) if min(model.shape) > THIN_VOXELS else None
         return cls(
             model,
             dofs,
             corner_points,
             voxels,
-            pattern,
-            pos,
+            indptr,
+            indices,
+            rank,
+            slab_start.astype(np.int64),
             dN,
             w,
             f_ref,
             corner_gradients(model.l0),
-            order,
         )
+
+    @property
+    def order(self) -> np.ndarray | None:
+        """The free DOFs' nested-dissection order for the sparse LU on 3D models (None:
+        SuperLU's own ordering, kept on plate-like models, where nothing is to change);
+        computed at the first LU, which a 3D solve by GMG-CG seldom needs."""
+        if self._order is None and min(self.model.shape) > THIN_VOXELS:
+            self._order = nested_dissection(self.model, self.dofs)
+        return self._order
 
     def element_displacements(self, u_free: np.ndarray) -> np.ndarray:
         """Corner displacements of every element, (Ne, 8, 3), from the free-DOF vector."""
+        return self._point_displacements(u_free)[self.corner_points]
+
+    def _point_displacements(self, u_free: np.ndarray) -> np.ndarray:
+        """Displacement of every mesh point, (Np, 3), 0 at the supported components [m]."""
         full = np.zeros(self.dofs.n_dofs)
         full[self.dofs.free] = u_free
-        return full.reshape(-1, 3)[self.corner_points]
+        return full.reshape(-1, 3)
 
     def multigrid(self) -> MultigridSolver:
         """The design's geometric-multigrid CG (built at the first call, then kept)."""
@@ -157,25 +191,44 @@ class TLSystem:
     def evaluate(
         self, u_free: np.ndarray, want_K: bool = True
     ) -> tuple[np.ndarray, scipy.sparse.csr_matrix | None, np.ndarray]:
-        """Internal force (free DOFs) [N], the tangent (CSR, free DOFs) and element energies [J]."""
+        """Internal force (free DOFs) [N], the tangent (CSR, free DOFs) and element energies [J].
+
+        Every tangent is a new matrix (its own data; the index arrays are the system's)."""
         mat = self.model.material
-        ue = self.element_displacements(u_free)
-        Ne = ue.shape[0]
-        fe = np.empty((Ne, 8, 3))
-        Ke = np.empty((Ne, 24, 24)) if want_K else np.empty((0, 24, 24))
-        We = np.empty(Ne)
-        KN.tl_elements(ue, self.dN, self.w, mat.lam, mat.mu, fe, Ke, We, want_K)
         fint = np.empty(self.dofs.n_free)
-        KN.scatter_vector(self.corner_points, self.dofs.free_index, fe, fint)
+        We = np.empty(len(self.voxels))
+        data = np.empty(len(self.indices) if want_K else 0)
+        KN.tl_assemble(
+            self._point_displacements(u_free),
+            self.corner_points,
+            self.slab_start,
+            _PAIR_OFFSET,
+            self.dofs.free_index,
+            self.indptr,
+            self.rank,
+            self.dN,
+            self.w,
+            mat.lam,
+            mat.mu,
+            fint,
+            data,
+            We,
+            want_K,
+        )
         K = None
         if want_K:
-            data = np.empty_like(self.pattern.data)
-            KN.scatter_matrix(self.pos, Ke, data)
-            K = scipy.sparse.csr_matrix(
-                (data, self.pattern.indices, self.pattern.indptr), shape=self.pattern.shape
-            )
+            n = self.dofs.n_free
+            K = scipy.sparse.csr_matrix((data, self.indices, self.indptr), shape=(n, n))
             K.has_sorted_indices = True
         return fint, K, We
+
+
+#: Offset index (into :data:`numerics.stiffness.OFFSETS`, ``(dx+1) 9 + (dy+1) 3 + dz+1``) from
+#: element corner ``a`` to corner ``b`` (VTK order, :data:`voxel.CORNERS`).
+_PAIR_OFFSET = np.array(
+    [[int(((d[0] + 1) * 3 + d[1] + 1) * 3 + d[2] + 1) for d in CORNERS - ca] for ca in CORNERS],
+    dtype=np.int64,
+)
 
 
 class TotalLagrangianBackend:
@@ -253,7 +306,11 @@ class TotalLagrangianBackend:
         )
         x = None
         if method == "gmg":
-            x, info = sys_.multigrid().solve(K, rhs, rtol)
+            mg = sys_.multigrid()
+            x, info = mg.solve(K, rhs, rtol)
+            # the multigrid's fine operator holds K until the next solve binds another: let go
+            # of it, so that the next Newton tangent is not assembled beside this one
+            mg.mg.bind(_no_operator)
             tm["cg_iterations"] += info["cg_iterations"]
             if info["cg_status"] != "converged":
                 log.debug(
@@ -317,6 +374,7 @@ class TotalLagrangianBackend:
                 du = self._linear_solve(sys_, K, -R, max(self.cg_rtol, min(FORCING_MAX, r)), tm)
             except FEMError:
                 break  # a singular tangent: cut the increment
+            K = None  # not held while the next one is assembled
             for _ in range(INVERSION_HALVINGS + 1):
                 if sys_.min_jacobian(u + du) > 0.0:
                     break
@@ -480,6 +538,11 @@ class TotalLagrangianBackend:
             info=info,
             active=model.active_nodes,
         )
+
+
+def _no_operator(v: np.ndarray) -> np.ndarray:
+    """The multigrid's fine operator between two Newton steps (none: each solve binds its own)."""
+    raise RuntimeError("fem-tl: no tangent is bound to the multigrid between solves")
 
 
 def _warm_start(sys_: TLSystem, initial: Response) -> np.ndarray:
