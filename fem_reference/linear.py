@@ -13,9 +13,12 @@ import time
 from typing import Any
 
 import numpy as np
+import scipy.sparse
 
 from voxel.model import VoxelModel
 from voxel.response import Response
+
+from numerics.stiffness import Dofs
 
 from .assembly import (
     FEMError,
@@ -27,6 +30,7 @@ from .assembly import (
     rigid_body_modes,
     solve_linear,
 )
+from .operator import HexStiffness, element_energies_grid
 
 log = logging.getLogger(__name__)
 
@@ -35,12 +39,13 @@ SOLVERS = ("auto", "direct", "amg", "gmg")
 
 
 def element_energies(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.ndarray:
-    """``1/2 u_e^T K_e u_e`` per voxel [J], shape (nx, ny, nz); 0 for voids."""
-    vox = np.flatnonzero(model.solid.ravel())
-    ue = u.reshape(-1, 3)[model.voxel_nodes()[vox]].reshape(len(vox), 24)
-    out = np.zeros(model.n_voxels)
-    out[vox] = 0.5 * np.einsum("ei,ei->e", ue @ Ke, ue)
-    return out.reshape(model.shape)
+    """``1/2 u_e^T K_e u_e`` per voxel [J], shape (nx, ny, nz); 0 for voids.
+
+    ``u``: a node-grid field (nx+1, ny+1, nz+1, 3) [m]; ``Ke`` (24, 24) [N/m].  A numba loop
+    over the voxels (:func:`fem_reference.operator.element_energies_grid`): no (n_voxels, 24)
+    gathers (two of them, 384 bytes a voxel, were a vectorised version's peak).
+    """
+    return element_energies_grid(model, u, Ke)
 
 
 #: A box this thin (in voxels, its smallest side) factors like a plate: the clamped beam is 2.
@@ -101,6 +106,45 @@ class LinearFEMBackend:
         self.direct_max_dofs = int(direct_max_dofs)
         self.cg_rtol = float(cg_rtol)
 
+    def _solve_gmg(
+        self, model: VoxelModel, dofs: Dofs, Ke: np.ndarray, f: np.ndarray, t0: float
+    ) -> tuple[np.ndarray, dict, scipy.sparse.csr_matrix | None, float]:
+        """GMG-CG with the matrix-free stiffness (:class:`fem_reference.operator.HexStiffness`);
+        if its CG fails, the stiffness is assembled and solved by AMG-CG.
+
+        Returns ``(x, info, K, assemble_s)``: ``K`` None unless the fallback assembled it,
+        ``assemble_s`` the operator's set-up [s] (and the fallback's assembly).
+        """
+        from .solvers import MultigridSolver  # noqa: PLC0415  (numerics.multigrid is heavy to import)
+
+        t = time.perf_counter()
+        # the hierarchy's set-up is the solve's memory peak (its coarse stencils and the
+        # coarsest LU): the operator's node map is made after it, not held through it
+        mg = MultigridSolver(model, dofs)
+        t_op = time.perf_counter()
+        op = HexStiffness(model, dofs, Ke)
+        t_setup = time.perf_counter() - t_op
+        t_asm = (t - t0) + t_setup
+        x, info = mg.solve_operator(op.matvec, f, self.cg_rtol)
+        if info["cg_status"] == "converged":
+            # the multigrid's set-up and the CG, as the assembled path counted them
+            info["solve_s"] = time.perf_counter() - t - t_setup
+            return x, info, None, t_asm
+        log.warning(
+            "GMG-CG stopped (%s, relative residual %.2e after %d iterations); solving by AMG-CG",
+            info["cg_status"],
+            info["cg_residual"],
+            info["cg_iterations"],
+        )
+        del op, mg, x
+        t = time.perf_counter()
+        K = assemble_free(model, dofs, Ke)
+        t_asm += time.perf_counter() - t
+        x, info = solve_linear(
+            K, f, "amg", rigid_body_modes(model, dofs), self.direct_max_dofs, self.cg_rtol
+        )
+        return x, info, K, t_asm
+
     def solve(
         self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
     ) -> Response:
@@ -116,8 +160,6 @@ class LinearFEMBackend:
         mat = model.material
         Ke = element_stiffness(mat.E, mat.nu, model.l0)
         dofs = dofs_of(model)
-        K = assemble_free(model, dofs, Ke)
-        t_asm = time.perf_counter() - t0
         f = dofs.from_grid(model.external_force(load_factor))
         if not np.any(f):
             raise FEMError("the loads act only on supported components: nothing to solve")
@@ -126,24 +168,21 @@ class LinearFEMBackend:
             if self.linear_solver == "auto"
             else self.linear_solver
         )
-        # (GMG computes them only if it falls back to AMG)
-        modes = rigid_body_modes(model, dofs) if method == "amg" else None
-        order = (
-            nested_dissection(model, dofs)
-            if method == "direct" and min(model.shape) > THIN_VOXELS
-            else None
-        )
-        x, info = solve_linear(
-            K,
-            f,
-            method,
-            modes,
-            self.direct_max_dofs,
-            self.cg_rtol,
-            model=model,
-            dofs=dofs,
-            order=order,
-        )
+        K = None
+        if method == "gmg":
+            x, info, K, t_asm = self._solve_gmg(model, dofs, Ke, f, t0)
+        else:
+            K = assemble_free(model, dofs, Ke)
+            t_asm = time.perf_counter() - t0
+            modes = rigid_body_modes(model, dofs) if method == "amg" else None
+            order = (
+                nested_dissection(model, dofs)
+                if method == "direct" and min(model.shape) > THIN_VOXELS
+                else None
+            )
+            x, info = solve_linear(
+                K, f, method, modes, self.direct_max_dofs, self.cg_rtol, order=order
+            )
         u = dofs.to_grid(model, x)
         Ue = element_energies(model, u, Ke)
         C = float(f @ x)
@@ -156,7 +195,9 @@ class LinearFEMBackend:
         info |= {
             "dofs": dofs.n_free,
             "elements": model.solid_count,
-            "nnz": int(K.nnz),
+            # the matrix-free GMG-CG path assembles no matrix (0: none held)
+            "nnz": int(K.nnz) if K is not None else 0,
+            "matrix_free": K is None,
             "assemble_s": t_asm,
             "wall_s": time.perf_counter() - t0,
         }

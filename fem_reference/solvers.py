@@ -127,10 +127,21 @@ class MultigridSolver:
 
         The caller checks ``info["cg_status"] == "converged"``; anything else is no solution.
         """
+        return self.solve_operator(lambda v: K @ v, b, rtol, max_iter)
+
+    def solve_operator(
+        self,
+        matvec: Callable[[np.ndarray], np.ndarray],
+        b: np.ndarray,
+        rtol: float,
+        max_iter: int = MAX_CG,
+    ) -> tuple[np.ndarray, dict]:
+        """:meth:`solve` with the matrix given as its product ``v -> K v`` on the free DOFs,
+        shape (n,) -> (n,) [N/m] (e.g. :class:`fem_reference.operator.HexStiffness`)."""
         t = time.perf_counter()
-        self.mg.bind(lambda v: K @ v)
-        x, its, status = pcg(lambda v: K @ v, self.mg.solve, b, rtol, max_iter)
-        rel = float(np.linalg.norm(b - K @ x) / max(np.linalg.norm(b), 1e-300))
+        self.mg.bind(matvec)
+        x, its, status = pcg(matvec, self.mg.solve, b, rtol, max_iter)
+        rel = float(np.linalg.norm(b - matvec(x)) / max(np.linalg.norm(b), 1e-300))
         # the recurrence drifted from the true residual
         if status == "converged" and not rel <= 10 * rtol:
             status = "max_iter"
