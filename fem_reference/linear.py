@@ -3,7 +3,11 @@
 Trilinear hexahedra (scikit-fem ``ElementVector(ElementHex1)``, full 2 x 2 x 2 Gauss), one
 per solid voxel, the element matrix computed once and replicated
 (:mod:`fem_reference.assembly`), supports by condensation, sparse direct, AMG-CG or
-geometric-multigrid CG (:mod:`fem_reference.solvers`).
+geometric-multigrid CG (:mod:`fem_reference.solvers`).  GMG-CG runs on the matrix-free
+product of that one element matrix (:class:`fem_reference.operator.HexStiffness`) and
+assembles nothing: the assembled blocks and CSR matrix took ~4.4 of the 5.0 KiB a voxel the
+solve peaked at (the refined corner block at scale 2: 10.5 GB); only the AMG-CG fallback and
+the direct and AMG solvers assemble.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 
-from voxel.model import VoxelModel
+from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
 
 from numerics.stiffness import Dofs
@@ -30,7 +34,7 @@ from .assembly import (
     rigid_body_modes,
     solve_linear,
 )
-from .operator import HexStiffness, element_energies_grid
+from .operator import HexStiffness
 
 log = logging.getLogger(__name__)
 
@@ -38,14 +42,37 @@ log = logging.getLogger(__name__)
 SOLVERS = ("auto", "direct", "amg", "gmg")
 
 
+#: Voxels per block of :func:`element_energies`, a multiple of 64 (the BLAS row tiles; a
+#: block of 999 changed 4 voxels' energies in the last bit): 2^16, whose two (block, 24)
+#: float64 arrays are 25 MB against 384 bytes a voxel in one piece (0.8 GB for the corner
+#: block at scale 2).
+ENERGY_BLOCK = 1 << 16
+
+
 def element_energies(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.ndarray:
     """``1/2 u_e^T K_e u_e`` per voxel [J], shape (nx, ny, nz); 0 for voids.
 
-    ``u``: a node-grid field (nx+1, ny+1, nz+1, 3) [m]; ``Ke`` (24, 24) [N/m].  A numba loop
-    over the voxels (:func:`fem_reference.operator.element_energies_grid`): no (n_voxels, 24)
-    gathers (two of them, 384 bytes a voxel, were a vectorised version's peak).
+    ``u``: a node-grid field (nx+1, ny+1, nz+1, 3) [m]; ``Ke`` (24, 24) [N/m].  Computed in
+    blocks of :data:`ENERGY_BLOCK` solid voxels, the result that of one vectorised piece (each
+    row's products and sums the same; measured bit for bit).
     """
-    return element_energies_grid(model, u, Ke)
+    nshape = model.node_shape
+    corner = CORNERS @ np.array([nshape[1] * nshape[2], nshape[2], 1], dtype=np.int64)  # (8,)
+    uf = u.reshape(-1, 3)
+    vox = np.flatnonzero(model.solid.ravel())
+    out = np.zeros(model.n_voxels)
+    # blocks start at multiples of ENERGY_BLOCK (a multiple of the BLAS kernels' row tiles)
+    # and the last one takes the rest (ENERGY_BLOCK to twice that): every row is computed by
+    # the same kernel as in one piece (a small last block went another way and differed from
+    # it in the last bit)
+    starts = list(range(0, max(len(vox) // ENERGY_BLOCK, 1) * ENERGY_BLOCK, ENERGY_BLOCK))
+    for b, lo in enumerate(starts):
+        v = vox[lo : starts[b + 1]] if b + 1 < len(starts) else vox[lo:]
+        i, j, k = np.unravel_index(v, model.shape)
+        nodes = ((i * nshape[1] + j) * nshape[2] + k)[:, None] + corner  # (block, 8)
+        ue = uf[nodes].reshape(len(v), 24)
+        out[v] = 0.5 * np.einsum("ei,ei->e", ue @ Ke, ue)
+    return out.reshape(model.shape)
 
 
 #: A box this thin (in voxels, its smallest side) factors like a plate: the clamped beam is 2.

@@ -12,9 +12,10 @@ a fixed order, so there are no write conflicts and the result does not depend on
 count.  It reads the free-DOF vector directly through a node -> free-DOF map (int32, 12 bytes
 a node) instead of the ~3 KB a voxel of a CSR matrix (81 entries a row).
 
-The same map gives the element energies ``1/2 u_e^T K_e u_e`` from a free-DOF vector
-(:func:`element_energies_free`) or a node-grid field (:func:`element_energies_grid`) without
-the (n_voxels, 24) gathers of a vectorised version.
+Each row is summed one term at a time in increasing column order, as scipy's CSR product
+sums a row of :func:`fem_reference.assembly.assemble_free`'s matrix (whose entries are the
+same sums of ``K_e`` blocks in the same order), so the product is that of the assembled
+matrix bit for bit and the GMG-CG iterates are those of the assembled path.
 """
 
 from __future__ import annotations
@@ -130,9 +131,18 @@ def _hex8_product(
                             x1 = x[g] if g >= 0 else 0.0
                             g = fmap[m, 2]
                             x2 = x[g] if g >= 0 else 0.0
-                            s0 += T[t, o, 0, 0] * x0 + T[t, o, 0, 1] * x1 + T[t, o, 0, 2] * x2
-                            s1 += T[t, o, 1, 0] * x0 + T[t, o, 1, 1] * x1 + T[t, o, 1, 2] * x2
-                            s2 += T[t, o, 2, 0] * x0 + T[t, o, 2, 1] * x1 + T[t, o, 2, 2] * x2
+                            # one term at a time, columns in increasing order: the sums of
+                            # scipy's CSR product of the assembled matrix, term for term
+                            # (a void coupling or a supported column adds an exact 0)
+                            s0 += T[t, o, 0, 0] * x0
+                            s0 += T[t, o, 0, 1] * x1
+                            s0 += T[t, o, 0, 2] * x2
+                            s1 += T[t, o, 1, 0] * x0
+                            s1 += T[t, o, 1, 1] * x1
+                            s1 += T[t, o, 1, 2] * x2
+                            s2 += T[t, o, 2, 0] * x0
+                            s2 += T[t, o, 2, 1] * x1
+                            s2 += T[t, o, 2, 2] * x2
                 if f0 >= 0:
                     y[f0] = s0
                 if f1 >= 0:
@@ -213,90 +223,8 @@ class HexStiffness:
         return self.matvec(x)
 
 
-@numba.njit(cache=True, parallel=True)
-def _energies_free(
-    Ke: np.ndarray, solid: np.ndarray, fmap: np.ndarray, corners: np.ndarray, x: np.ndarray
-) -> np.ndarray:  # pragma: no cover - numba
-    nx, ny, nz = solid.shape
-    NY, NZ = ny + 1, nz + 1
-    out = np.zeros((nx, ny, nz))
-    for i in numba.prange(nx):
-        ue = np.empty(24)
-        for j in range(ny):
-            for k in range(nz):
-                if not solid[i, j, k]:
-                    continue
-                for a in range(8):
-                    n = ((i + corners[a, 0]) * NY + (j + corners[a, 1])) * NZ + (k + corners[a, 2])
-                    for c in range(3):
-                        g = fmap[n, c]
-                        ue[3 * a + c] = x[g] if g >= 0 else 0.0
-                out[i, j, k] = 0.5 * _quadratic(Ke, ue)
-    return out
-
-
-@numba.njit(cache=True, parallel=True)
-def _energies_grid(
-    Ke: np.ndarray, solid: np.ndarray, corners: np.ndarray, u: np.ndarray
-) -> np.ndarray:  # pragma: no cover - numba
-    nx, ny, nz = solid.shape
-    out = np.zeros((nx, ny, nz))
-    for i in numba.prange(nx):
-        ue = np.empty(24)
-        for j in range(ny):
-            for k in range(nz):
-                if not solid[i, j, k]:
-                    continue
-                for a in range(8):
-                    for c in range(3):
-                        ue[3 * a + c] = u[
-                            i + corners[a, 0], j + corners[a, 1], k + corners[a, 2], c
-                        ]
-                out[i, j, k] = 0.5 * _quadratic(Ke, ue)
-    return out
-
-
-@numba.njit(cache=True)
-def _quadratic(Ke: np.ndarray, ue: np.ndarray) -> float:  # pragma: no cover - numba
-    """``ue^T Ke ue`` for a (24,) ``ue``."""
-    s = 0.0
-    for a in range(24):
-        r = 0.0
-        for b in range(24):
-            r += Ke[a, b] * ue[b]
-        s += ue[a] * r
-    return s
-
-
-def element_energies_free(
-    model: VoxelModel, fmap: np.ndarray, x: np.ndarray, Ke: np.ndarray
-) -> np.ndarray:
-    """``1/2 u_e^T K_e u_e`` per voxel [J] from a free-DOF vector ``x`` (n_free,) [m] and its
-    :func:`free_map`; shape (nx, ny, nz), 0 for voids."""
-    return _energies_free(
-        np.ascontiguousarray(Ke, dtype=np.float64),
-        np.ascontiguousarray(model.solid),
-        fmap,
-        np.ascontiguousarray(CORNERS, dtype=np.int64),
-        np.ascontiguousarray(x, dtype=np.float64),
-    )
-
-
-def element_energies_grid(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.ndarray:
-    """``1/2 u_e^T K_e u_e`` per voxel [J] from a node-grid field ``u`` (nx+1, ny+1, nz+1, 3)
-    [m]; shape (nx, ny, nz), 0 for voids."""
-    return _energies_grid(
-        np.ascontiguousarray(Ke, dtype=np.float64),
-        np.ascontiguousarray(model.solid),
-        np.ascontiguousarray(CORNERS, dtype=np.int64),
-        np.ascontiguousarray(np.reshape(u, model.node_shape + (3,)), dtype=np.float64),
-    )
-
-
 __all__ = [
     "HexStiffness",
-    "element_energies_free",
-    "element_energies_grid",
     "free_map",
     "hex8_product",
     "node_types",

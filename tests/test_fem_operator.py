@@ -10,9 +10,10 @@ from voxel import DESIGN, VoxelModel
 from voxel.problems import corner_block
 from voxel.topology import parts
 
-from fem_reference import LinearFEMBackend
+from fem_reference import LinearFEMBackend, linear
 from fem_reference.assembly import assemble_free, check_supported, dofs_of, element_stiffness
-from fem_reference.operator import HexStiffness, element_energies_free, element_energies_grid
+from fem_reference.linear import element_energies
+from fem_reference.operator import HexStiffness
 from fem_reference.solvers import MultigridSolver
 
 
@@ -32,7 +33,7 @@ def holed_block(seed: int = 5, fraction: float = 0.15) -> VoxelModel:
     return holed
 
 
-def test_matrix_free_product_is_the_assembled_stiffness() -> None:
+def test_matrix_free_product_is_the_assembled_stiffness(monkeypatch: pytest.MonkeyPatch) -> None:
     m = holed_block()
     Ke = element_stiffness(m.material.E, m.material.nu, m.l0)
     dofs = dofs_of(m)
@@ -41,10 +42,10 @@ def test_matrix_free_product_is_the_assembled_stiffness() -> None:
     assert op.shape == K.shape
     X = np.random.default_rng(1).standard_normal((3, dofs.n_free))
     for x in X:
+        # the same sums of the same element blocks in the same order as the CSR product: equal
+        # bit for bit (1e-12 relative is the brief's bar; any order would meet it, ~1e-15)
         y = K @ x
-        # the same sums of the same element blocks in another order: round-off of a sum of
-        # at most 27 x 3 terms of both signs, ~1e-15 relative to the largest entry (measured
-        # 6e-16); 1e-12 leaves room for any order
+        assert np.array_equal(op @ x, y)
         assert np.abs(op @ x - y).max() <= 1e-12 * np.abs(y).max()
     # each row is summed by one thread in a fixed order: any thread count, the same bits
     threads = numba.get_num_threads()
@@ -55,19 +56,17 @@ def test_matrix_free_product_is_the_assembled_stiffness() -> None:
     finally:
         numba.set_num_threads(threads)
     assert np.array_equal(y1, y2)
-    # element energies from the free-DOF vector and from the node field: 1/2 u_e Ke u_e summed
-    # over the voxels is 1/2 x K x (round-off: 1e-12 relative, as above)
-    e_free = element_energies_free(m, op.fmap, X[0], Ke)
-    e_grid = element_energies_grid(m, dofs.to_grid(m, X[0]), Ke)
-    assert np.allclose(e_free, e_grid, rtol=1e-12, atol=0.0)
-    assert np.all(e_free[~m.solid] == 0.0)
-    assert e_free.sum() == pytest.approx(0.5 * X[0] @ (K @ X[0]), rel=1e-12)
-    # against the vectorised formula u_e^T Ke u_e (the gathers of the previous version)
+    # element energies in blocks: those of the one-piece formula bit for bit, summing to
+    # 1/2 x K x (round-off of a sum of ~6 000 positive terms: 1e-12 relative)
     u = dofs.to_grid(m, X[0])
     vox = np.flatnonzero(m.solid.ravel())
     ue = u.reshape(-1, 3)[m.voxel_nodes()[vox]].reshape(len(vox), 24)
-    ref = 0.5 * np.einsum("ei,ei->e", ue @ Ke, ue)
-    assert np.allclose(e_grid.ravel()[vox], ref, rtol=1e-12, atol=0.0)
+    ref = np.zeros(m.n_voxels)
+    ref[vox] = 0.5 * np.einsum("ei,ei->e", ue @ Ke, ue)
+    monkeypatch.setattr(linear, "ENERGY_BLOCK", 1024)  # 5 blocks, the last 1 863 voxels
+    e = element_energies(m, u, Ke)
+    assert np.array_equal(e.ravel(), ref)
+    assert e.sum() == pytest.approx(0.5 * X[0] @ (K @ X[0]), rel=1e-12)
 
 
 def test_matrix_free_gmg_solve_equals_the_assembled_one(monkeypatch: pytest.MonkeyPatch) -> None:
