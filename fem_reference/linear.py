@@ -5,9 +5,10 @@ per solid voxel, the element matrix computed once and replicated
 (:mod:`fem_reference.assembly`), supports by condensation, sparse direct, AMG-CG or
 geometric-multigrid CG (:mod:`fem_reference.solvers`).  GMG-CG runs on the matrix-free
 product of that one element matrix (:class:`fem_reference.operator.HexStiffness`) and
-assembles nothing: the assembled blocks and CSR matrix took ~4.4 of the 5.0 KiB a voxel the
-solve peaked at (the refined corner block at scale 2: 10.5 GB); only the AMG-CG fallback and
-the direct and AMG solvers assemble.
+assembles nothing: the solve's peak fell from 4.99 to 0.58 KiB a voxel (the refined corner
+block at scales 0.5 / 1 / 2, ``benchmarks/memory.py --stages linear``: 10.5 GB to 1.4 GB at
+2.1 M voxels), with the same iterates; only the AMG-CG fallback and the direct and AMG
+solvers assemble.
 """
 
 from __future__ import annotations

@@ -159,7 +159,10 @@ def hex8_product(
     x: np.ndarray,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``K x`` for a free-DOF vector, ``K`` the condensed assembled stiffness [N].
+    """``K x`` for a free-DOF vector, ``K`` the condensed assembled stiffness [N]: the bits of
+    scipy's CSR product of :func:`fem_reference.assembly.assemble_free` (each row summed one
+    term at a time in increasing column order, void couplings and supported columns adding
+    exact zeros), whatever the thread count.
 
     Parameters
     ----------
@@ -185,8 +188,8 @@ def hex8_product(
 class HexStiffness:
     """The condensed stiffness ``K`` of a linear voxel model as a product, never assembled.
 
-    The same operator as :func:`fem_reference.assembly.assemble_free` (up to the summation
-    order of round-off), at 13 bytes a node instead of ~3 KB a voxel.
+    The product of :func:`fem_reference.assembly.assemble_free`'s matrix bit for bit (see
+    :func:`hex8_product`), at 13 bytes a node instead of ~3 KB a voxel.
 
     Parameters
     ----------
