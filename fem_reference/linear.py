@@ -3,7 +3,12 @@
 Trilinear hexahedra (scikit-fem ``ElementVector(ElementHex1)``, full 2 x 2 x 2 Gauss), one
 per solid voxel, the element matrix computed once and replicated
 (:mod:`fem_reference.assembly`), supports by condensation, sparse direct, AMG-CG or
-geometric-multigrid CG (:mod:`fem_reference.solvers`).
+geometric-multigrid CG (:mod:`fem_reference.solvers`).  GMG-CG runs on the matrix-free
+product of that one element matrix (:class:`fem_reference.operator.HexStiffness`) and
+assembles nothing: the solve's peak fell from 4.99 to 0.58 KiB a voxel (the refined corner
+block at scales 0.5 / 1 / 2, ``benchmarks/memory.py --stages linear``: 10.5 GB to 1.4 GB at
+2.1 M voxels), with the same iterates; only the AMG-CG fallback and the direct and AMG
+solvers assemble.
 """
 
 from __future__ import annotations
@@ -13,9 +18,12 @@ import time
 from typing import Any
 
 import numpy as np
+import scipy.sparse
 
-from voxel.model import VoxelModel
+from voxel.model import CORNERS, VoxelModel
 from voxel.response import Response
+
+from numerics.stiffness import Dofs
 
 from .assembly import (
     FEMError,
@@ -27,6 +35,7 @@ from .assembly import (
     rigid_body_modes,
     solve_linear,
 )
+from .operator import HexStiffness
 
 log = logging.getLogger(__name__)
 
@@ -34,12 +43,36 @@ log = logging.getLogger(__name__)
 SOLVERS = ("auto", "direct", "amg", "gmg")
 
 
+#: Voxels per block of :func:`element_energies`, a multiple of 64 (the BLAS row tiles; a
+#: block of 999 changed 4 voxels' energies in the last bit): 2^16, whose two (block, 24)
+#: float64 arrays are 25 MB against 384 bytes a voxel in one piece (0.8 GB for the corner
+#: block at scale 2).
+ENERGY_BLOCK = 1 << 16
+
+
 def element_energies(model: VoxelModel, u: np.ndarray, Ke: np.ndarray) -> np.ndarray:
-    """``1/2 u_e^T K_e u_e`` per voxel [J], shape (nx, ny, nz); 0 for voids."""
+    """``1/2 u_e^T K_e u_e`` per voxel [J], shape (nx, ny, nz); 0 for voids.
+
+    ``u``: a node-grid field (nx+1, ny+1, nz+1, 3) [m]; ``Ke`` (24, 24) [N/m].  Computed in
+    blocks of :data:`ENERGY_BLOCK` solid voxels, the result that of one vectorised piece (each
+    row's products and sums the same; measured bit for bit).
+    """
+    nshape = model.node_shape
+    corner = CORNERS @ np.array([nshape[1] * nshape[2], nshape[2], 1], dtype=np.int64)  # (8,)
+    uf = u.reshape(-1, 3)
     vox = np.flatnonzero(model.solid.ravel())
-    ue = u.reshape(-1, 3)[model.voxel_nodes()[vox]].reshape(len(vox), 24)
     out = np.zeros(model.n_voxels)
-    out[vox] = 0.5 * np.einsum("ei,ei->e", ue @ Ke, ue)
+    # blocks start at multiples of ENERGY_BLOCK (a multiple of the BLAS kernels' row tiles)
+    # and the last one takes the rest (ENERGY_BLOCK to twice that): every row is computed by
+    # the same kernel as in one piece (a small last block went another way and differed from
+    # it in the last bit)
+    starts = list(range(0, max(len(vox) // ENERGY_BLOCK, 1) * ENERGY_BLOCK, ENERGY_BLOCK))
+    for b, lo in enumerate(starts):
+        v = vox[lo : starts[b + 1]] if b + 1 < len(starts) else vox[lo:]
+        i, j, k = np.unravel_index(v, model.shape)
+        nodes = ((i * nshape[1] + j) * nshape[2] + k)[:, None] + corner  # (block, 8)
+        ue = uf[nodes].reshape(len(v), 24)
+        out[v] = 0.5 * np.einsum("ei,ei->e", ue @ Ke, ue)
     return out.reshape(model.shape)
 
 
@@ -101,6 +134,45 @@ class LinearFEMBackend:
         self.direct_max_dofs = int(direct_max_dofs)
         self.cg_rtol = float(cg_rtol)
 
+    def _solve_gmg(
+        self, model: VoxelModel, dofs: Dofs, Ke: np.ndarray, f: np.ndarray, t0: float
+    ) -> tuple[np.ndarray, dict, scipy.sparse.csr_matrix | None, float]:
+        """GMG-CG with the matrix-free stiffness (:class:`fem_reference.operator.HexStiffness`);
+        if its CG fails, the stiffness is assembled and solved by AMG-CG.
+
+        Returns ``(x, info, K, assemble_s)``: ``K`` None unless the fallback assembled it,
+        ``assemble_s`` the operator's set-up [s] (and the fallback's assembly).
+        """
+        from .solvers import MultigridSolver  # noqa: PLC0415  (numerics.multigrid is heavy to import)
+
+        t = time.perf_counter()
+        # the hierarchy's set-up is the solve's memory peak (its coarse stencils and the
+        # coarsest LU): the operator's node map is made after it, not held through it
+        mg = MultigridSolver(model, dofs)
+        t_op = time.perf_counter()
+        op = HexStiffness(model, dofs, Ke)
+        t_setup = time.perf_counter() - t_op
+        t_asm = (t - t0) + t_setup
+        x, info = mg.solve_operator(op.matvec, f, self.cg_rtol)
+        if info["cg_status"] == "converged":
+            # the multigrid's set-up and the CG, as the assembled path counted them
+            info["solve_s"] = time.perf_counter() - t - t_setup
+            return x, info, None, t_asm
+        log.warning(
+            "GMG-CG stopped (%s, relative residual %.2e after %d iterations); solving by AMG-CG",
+            info["cg_status"],
+            info["cg_residual"],
+            info["cg_iterations"],
+        )
+        del op, mg, x
+        t = time.perf_counter()
+        K = assemble_free(model, dofs, Ke)
+        t_asm += time.perf_counter() - t
+        x, info = solve_linear(
+            K, f, "amg", rigid_body_modes(model, dofs), self.direct_max_dofs, self.cg_rtol
+        )
+        return x, info, K, t_asm
+
     def solve(
         self, model: VoxelModel, load_factor: float = 1.0, initial: Response | None = None
     ) -> Response:
@@ -116,8 +188,6 @@ class LinearFEMBackend:
         mat = model.material
         Ke = element_stiffness(mat.E, mat.nu, model.l0)
         dofs = dofs_of(model)
-        K = assemble_free(model, dofs, Ke)
-        t_asm = time.perf_counter() - t0
         f = dofs.from_grid(model.external_force(load_factor))
         if not np.any(f):
             raise FEMError("the loads act only on supported components: nothing to solve")
@@ -126,24 +196,21 @@ class LinearFEMBackend:
             if self.linear_solver == "auto"
             else self.linear_solver
         )
-        # (GMG computes them only if it falls back to AMG)
-        modes = rigid_body_modes(model, dofs) if method == "amg" else None
-        order = (
-            nested_dissection(model, dofs)
-            if method == "direct" and min(model.shape) > THIN_VOXELS
-            else None
-        )
-        x, info = solve_linear(
-            K,
-            f,
-            method,
-            modes,
-            self.direct_max_dofs,
-            self.cg_rtol,
-            model=model,
-            dofs=dofs,
-            order=order,
-        )
+        K = None
+        if method == "gmg":
+            x, info, K, t_asm = self._solve_gmg(model, dofs, Ke, f, t0)
+        else:
+            K = assemble_free(model, dofs, Ke)
+            t_asm = time.perf_counter() - t0
+            modes = rigid_body_modes(model, dofs) if method == "amg" else None
+            order = (
+                nested_dissection(model, dofs)
+                if method == "direct" and min(model.shape) > THIN_VOXELS
+                else None
+            )
+            x, info = solve_linear(
+                K, f, method, modes, self.direct_max_dofs, self.cg_rtol, order=order
+            )
         u = dofs.to_grid(model, x)
         Ue = element_energies(model, u, Ke)
         C = float(f @ x)
@@ -156,7 +223,9 @@ class LinearFEMBackend:
         info |= {
             "dofs": dofs.n_free,
             "elements": model.solid_count,
-            "nnz": int(K.nnz),
+            # the matrix-free GMG-CG path assembles no matrix (0: none held)
+            "nnz": int(K.nnz) if K is not None else 0,
+            "matrix_free": K is None,
             "assemble_s": t_asm,
             "wall_s": time.perf_counter() - t0,
         }
