@@ -448,8 +448,9 @@ class VoxelMultigrid:
         self.lmax_source: VoxelModel | None = lmax_source if lmax is not None else None
         self._coarse_solver(self.levels[-1])  # from the float64 stencil
         for lev in self.levels[1:-1]:
-            lev.table, lev.index = _typed_stencil(lev.stencil, lev.types)
-            lev.stencil = None
+            if lev.stencil is not None:
+                lev.table, lev.index = _typed_stencil(lev.stencil, lev.types)
+                lev.stencil = None
             lev.lmax = LMAX_SAFETY * self._lambda_max(
                 lambda v, lev=lev: self._apply(lev, v), lev.dinv, lev.mask, COARSE_LANCZOS
             )
@@ -496,6 +497,13 @@ class VoxelMultigrid:
             tables = [_axis_tables(self.levels[-1].nshape[a], nshape[a], step[a]) for a in range(3)]
             lev.prolong = tuple(x for t in tables for x in t[0])
             lev.restrict = tuple(x for t in tables for x in t[1])
+            prev = self.levels[-1]
+            if prev.stencil is not None and len(self.levels) > 1:
+                # the level before is not the coarsest: its float64 stencil (1 944 bytes a node
+                # of it, 243 a fine node at the first coarse level) becomes its typed table now
+                # rather than after the whole hierarchy is built (the same table either way)
+                prev.table, prev.index = _typed_stencil(prev.stencil, prev.types)
+                prev.stencil = None
             self.levels.append(lev)
             n_free = int(mask.sum())
             vshape = cshape  # type: ignore[assignment]
