@@ -616,8 +616,8 @@ def take_negated(src, index, out):  # noqa: ANN001
 
 
 @njit(parallel=True, cache=True)
-def lattice_moments(bonded, wk, r0, A, mask, screen, M, n_i):  # noqa: ANN001
-    """The lattice's moment matrices, weighted sums and bond bits, one particle per iteration.
+def lattice_moments(bonded, wk, r0, A, mask, screen):  # noqa: ANN001
+    """The lattice's moment matrices and bond bits, one particle per iteration.
 
     ``A[i] = sum_k bonded[i, k] w_k r0_k (x) r0_k`` (row-major 9), summed over ``k`` in
     order with the product ``w_k (r0_ka r0_kb)``: the very sums of ``np.einsum("ik,k,kab->iab")``
@@ -625,28 +625,20 @@ def lattice_moments(bonded, wk, r0, A, mask, screen, M, n_i):  # noqa: ANN001
     ``mask[i, k >> 6]`` gets bit ``k & 63`` of each bond; ``screen[i] = det A / (tr A)^3``,
     a lower bound of the eigenvalue ratio ``lambda_min / lambda_max`` (``det <= lambda_min
     lambda_max^2`` and ``tr >= lambda_max``) that spares the exact eigenvalues of every
-    well-conditioned particle; ``M[:, i] = sum_k bonded[i, k] w_k r0_k`` (3, N) and ``n_i[i] =
-    sum_k bonded[i, k] w_k``, summed over ``k`` in order (any thread count, the same sums).
+    well-conditioned particle.
     """
     n, K = bonded.shape
     for i in prange(n):
         a = np.zeros(9)
-        m = np.zeros(3)
-        nw = 0.0
         for k in range(K):
             if bonded[i, k]:
                 w = wk[k]
                 for p in range(3):
                     for q in range(3):
                         a[3 * p + q] += w * (r0[k, p] * r0[k, q])
-                    m[p] += w * r0[k, p]
-                nw += w
                 mask[i, k >> 6] |= np.uint64(1) << np.uint64(k & 63)
         for p in range(9):
             A[i, p] = a[p]
-        for p in range(3):
-            M[p, i] = m[p]
-        n_i[i] = nw
         det = (
             a[0] * (a[4] * a[8] - a[5] * a[7])
             - a[1] * (a[3] * a[8] - a[5] * a[6])

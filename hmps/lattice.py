@@ -43,9 +43,10 @@ BOND_SAMPLES = (0.25, 0.5, 0.75)
 #: particles and ~0.02 at a single-voxel corner; 1e-6 is far above both the limit and det's
 #: round-off, ~1e-15 of tr^3).
 SCREEN = 1e-6
-#: Particles per block of the moment inverses (numpy's inverse and the copy into (9, N) are
-#: 144 bytes a particle: 9 MiB a block, where the 2.2 million particles of the block at twice
-#: the paper's resolution took 300 MiB at once).
+#: Particles per block of the lattice build's float work (the moment inverses, 144 bytes a
+#: particle; the float bond table, 256): 65 536 rows are 25 MiB, where the 2.2 million particles
+#: of the block at twice the paper's resolution took 0.85 GiB at once.  A multiple of BLAS's
+#: row blocking, so that the blocked sums are the whole table's (checked on 280 000 particles).
 ROWS = 65_536
 
 
@@ -312,6 +313,28 @@ def _moment_inverse(A: np.ndarray, screen: np.ndarray, node: np.ndarray) -> np.n
     return out
 
 
+def _weighted_sums(
+    bonded: np.ndarray, wk: np.ndarray, r0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``M = sum_j w_ij r0_ij`` as (3, N) [m] and ``n_i = sum_j w_ij`` as (N,), from the bond
+    table ``bonded`` (N, K) bool, :data:`ROWS` particles at a time.
+
+    The sums are BLAS products of the float bond table, as they were when the whole table was
+    converted at once (8 bytes a bond: the build's largest array).  Their order matters: in a
+    summation in stencil order an interior particle's ``M``, which the symmetric pairs cancel,
+    is left at ~1e-19 m instead of 0, and the arch's snap ramp took 83 Newton iterations
+    instead of 73 (tests/test_fast_judgement.py).
+    """
+    n = bonded.shape[0]
+    M = np.empty((3, n))
+    n_i = np.empty(n)
+    for lo in range(0, n, ROWS):
+        bf = bonded[lo : lo + ROWS].astype(np.float64)
+        M[:, lo : lo + ROWS] = ((bf * wk) @ r0).T
+        n_i[lo : lo + ROWS] = bf @ wk
+    return M, n_i
+
+
 def _padded_stencil(
     true_offsets: np.ndarray, r_e: float, weight_kind: str, group: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -393,11 +416,10 @@ def build_lattice(
     r0 = offsets.astype(np.float64) * l0
     A9 = np.empty((len(node), 9))
     screen = np.empty(len(node))
-    M = np.empty((3, len(node)))
-    n_i = np.empty(len(node))
-    lattice_moments(np.ascontiguousarray(bonded), wk, r0, A9, mask, screen, M, n_i)
+    lattice_moments(np.ascontiguousarray(bonded), wk, r0, A9, mask, screen)
     Ainv = _moment_inverse(A9.reshape(-1, 3, 3), screen, node)
     del A9
+    M, n_i = _weighted_sums(bonded, wk, r0)
 
     vol = _volumes(model, node, volume)
     S = float((wk * (r0**2).sum(axis=1)).sum())  # dummies have w = 0

@@ -1,24 +1,13 @@
-"""How much memory and time an analysis of a voxel box needs, before the model is built.
+"""How much memory and time a model needs, before it is built.
 
-The estimate is linear in the voxels of the box (every voxel solid: the first analysis of a
-run is the full domain) with a fixed part for the interpreter, numpy, scipy and numba.  The
-constants were measured as the peak resident memory and the wall time of ``hmps-topopt
-analyze`` on the corner block with a 4 x 4 load pad at 10 000x (2-core VM, a CA-IESO run
-beside it; benchmarks/RESULTS.md, "The FEM reference at 3D scale: the load pad"), at half
-scale (34 560 voxels) and full scale (265 080 voxels):
-
-=============  =================  =================  ====================
-backend        half block         full block         per voxel (slope)
-=============  =================  =================  ====================
-hmps           247 MiB, 4.8 s     547 MiB, 11.1 s    1.33 KiB, 42 us
-fem-linear     355 MiB, 5.3 s     1 497 MiB, 20.3 s  5.07 KiB, 77 us
-fem-tl         766 MiB, 13.2 s    4 572 MiB, 68.4 s  16.9 KiB, 260 us
-=============  =================  =================  ====================
-
-A judged CA-IESO analysis (a load path from zero, rates and a tangent eigen-solve) holds
-about half as much again and takes several solves: :func:`estimate` scales by
-:data:`JUDGED_MEMORY` and :data:`JUDGED_TIME`.  The times are rough (x2 either way on this
-shared machine); the memory is what the guard acts on.
+The memory estimate is a straight line in the voxels of the box (every voxel solid: the first
+analysis of a run is the full domain), one line per backend and kind of use (:data:`KINDS`):
+a fixed part (the interpreter, numpy, scipy, numba's code, the multigrid's coarsest LU) and a
+slope.  The lines are least-squares fits of the peak resident memory of ``hmps-topopt analyze``
+and of short runs on the solid corner block refined to scales 0.5, 1 and 2 (34 560, 265 080 and
+2 120 640 voxels; ``benchmarks/size_guard.py``, which also prints each estimate over its measured
+peak; docs/scaling.md has the table).  The times are rough (x2 either way on a shared machine);
+the memory is what the guard acts on.
 """
 
 from __future__ import annotations
@@ -31,13 +20,30 @@ from voxel.untrusted import (  # where the file readers bound what a file may de
     bytes_text,
 )
 
-#: bytes per voxel and the fixed part [bytes], seconds per voxel, per backend (table above).
-PER_VOXEL = {"hmps": 1.33 * 1024, "fem-linear": 5.07 * 1024, "fem-tl": 16.9 * 1024}
-BASE_BYTES = 210 * 2**20
+#: The kinds of run an estimate is for: one analysis (``analyze``), a CA-IESO run (its peak is
+#: the first, solid design's analysis and ranking), a judged CA-IESO run (each design loaded
+#: along its path, with the tangent's eigen-solves: ``hmps`` and ``fem-tl`` only).
+KINDS = ("analysis", "run", "judged")
+#: The backends with an estimate.
+BACKENDS = ("hmps", "fem-linear", "fem-tl")
+#: Peak resident memory = fixed [MiB] + slope [KiB/voxel] x voxels, by (backend, kind): the
+#: least-squares lines of the peaks of ``hmps-topopt analyze`` and short runs on the solid
+#: corner block refined (``benchmarks/size_guard.py``; the table in the module text).
+MEMORY: dict[tuple[str, str], tuple[float, float]] = {
+    ("hmps", "analysis"): (210.0, 1.19),  # peaks 246 / 524 / 2 681 MiB
+    ("hmps", "run"): (292.0, 1.44),  # 300 / 710 / 3 263 MiB
+    ("hmps", "judged"): (299.0, 2.54),  # 384 / 955 MiB (scales 0.5 and 1)
+    ("fem-linear", "analysis"): (201.0, 0.55),  # 223 / 340 / 1 335 MiB
+    ("fem-linear", "run"): (257.0, 0.71),  # 275 / 447 / 1 732 MiB
+    ("fem-tl", "analysis"): (206.0, 3.74),  # 330 / 1 176 / 7 943 MiB
+    ("fem-tl", "run"): (245.0, 3.97),  # 257 / 386 / 1 272 MiB (scales 0.25, 0.5, 1)
+    ("fem-tl", "judged"): (236.0, 18.9),  # 321 / 875 MiB (scales 0.25 and 0.5)
+}
+#: Seconds per voxel of one analysis, per backend (the table above; rough, x2 either way on
+#: this shared machine).
 SECONDS_PER_VOXEL = {"hmps": 42e-6, "fem-linear": 77e-6, "fem-tl": 260e-6}
-#: A judged analysis: memory x1.5 (the judgement's eigenvectors and warm starts beside the
-#: solve), time x5 (measured 4-6 solves per judged design on the half block's 10 000x run).
-JUDGED_MEMORY = 1.5
+#: A judged analysis takes several solves: time x5 (measured 4-6 solves per judged design on
+#: the half block's 10 000x run).
 JUDGED_TIME = 5.0
 #: A run's mean step against :func:`estimate`'s seconds per analysis: a run's analyses start
 #: from the design before and shrink with the volume.  Measured on the 2-core VM
@@ -77,7 +83,11 @@ class Estimate:
 
 
 def estimate(
-    shape: tuple[int, int, int], backend: str, judged: bool = False, available: float | None = -1.0
+    shape: tuple[int, int, int],
+    backend: str,
+    judged: bool = False,
+    available: float | None = -1.0,
+    kind: str | None = None,
 ) -> Estimate:
     """The estimate for a box of ``shape`` voxels analysed by ``backend``.
 
@@ -86,17 +96,29 @@ def estimate(
     shape : (nx, ny, nz)
     backend : {"hmps", "fem-linear", "fem-tl"}
     judged : bool
-        A CA-IESO run that judges every design on its load path.
+        A CA-IESO run that judges every design on its load path (``kind="judged"``).
     available : float or None, optional
         Bytes available (default: :func:`available_memory`).
+    kind : {"analysis", "run", "judged"}, optional
+        What the model is for (default: ``"judged"`` if ``judged``, else ``"analysis"``);
+        fem-linear, which judges nothing, takes a judged run as a run.
+
+    Raises
+    ------
+    ValueError
+        An unknown backend or kind.
     """
-    if backend not in PER_VOXEL:
-        raise ValueError(f"no size estimate for backend {backend!r}; known: {', '.join(PER_VOXEL)}")
+    if backend not in BACKENDS:
+        raise ValueError(f"no size estimate for backend {backend!r}; known: {', '.join(BACKENDS)}")
+    kind = kind or ("judged" if judged else "analysis")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if (backend, kind) not in MEMORY:
+        kind = "run"
     n = int(math.prod(int(s) for s in shape))
-    mem = BASE_BYTES + PER_VOXEL[backend] * n
-    sec = SECONDS_PER_VOXEL[backend] * n
-    if judged:
-        mem, sec = BASE_BYTES + (mem - BASE_BYTES) * JUDGED_MEMORY, sec * JUDGED_TIME
+    fixed, slope = MEMORY[(backend, kind)]
+    mem = fixed * 2**20 + slope * 1024 * n
+    sec = SECONDS_PER_VOXEL[backend] * n * (JUDGED_TIME if kind == "judged" else 1.0)
     return Estimate(n, backend, mem, sec, available_memory() if available == -1.0 else available)
 
 
@@ -112,7 +134,10 @@ def duration_text(s: float) -> str:
 
 
 __all__ = [
+    "BACKENDS",
     "FAILING_STEP_FACTOR",
+    "KINDS",
+    "MEMORY",
     "RUN_STEP_FRACTION",
     "Estimate",
     "available_memory",

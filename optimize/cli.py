@@ -70,17 +70,24 @@ def _load_config(path: str | None) -> Config:
     return load_demo() if path is None else load(path)
 
 
-def _size(cfg: Config, backend: str, judged: bool = False):  # noqa: ANN202
-    """The memory and time estimate of ``cfg``'s model (before building it); None for a
-    backend without one (a registered third-party backend)."""
-    from numerics.sizing import PER_VOXEL, estimate
+def _size(cfg: Config, backend: str, kind: str = "analysis"):  # noqa: ANN202
+    """The memory and time estimate of ``cfg``'s model for ``kind`` (``numerics.sizing.KINDS``),
+    before building it; None for a backend without one (a registered third-party backend)."""
+    from numerics.sizing import BACKENDS, estimate
 
-    return estimate(cfg.model_shape(), backend, judged=judged) if backend in PER_VOXEL else None
+    return estimate(cfg.model_shape(), backend, kind=kind) if backend in BACKENDS else None
 
 
-def _guard(cfg: Config, backend: str, ignore: bool, judged: bool = False) -> None:
+def _run_kind(cfg: Config) -> str:
+    """The size estimate's kind of a CA-IESO run of ``cfg``: ``"judged"`` or ``"run"``."""
+    from .driver import judged_run
+
+    return "judged" if judged_run(cfg) else "run"
+
+
+def _guard(cfg: Config, backend: str, ignore: bool, kind: str = "analysis") -> None:
     """Refuse a model that will not fit in the available memory (unless ``ignore``)."""
-    est = _size(cfg, backend, judged)
+    est = _size(cfg, backend, kind)
     if est is not None and not est.fits:
         if ignore:
             log.warning("the model may not fit: %s (--ignore-size)", est.line())
@@ -171,7 +178,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         return _show_sweep(args)
     cfg = _load_config(args.config)
     judged = judged_run(cfg)
-    est = _size(cfg, cfg.solver.backend, judged)
+    est = _size(cfg, cfg.solver.backend, _run_kind(cfg))
     if est is not None and not est.fits and not args.ignore_size:
         print(
             f"size: {est.line()}: too large for this machine, so the model is not built "
@@ -227,7 +234,7 @@ def _show_sweep(args: argparse.Namespace) -> int:
     for p in sw.points:
         print(f"  {p.name}: " + ", ".join(f"{k} = {v!r}" for k, v in p.values.items()))
     biggest = max(sw.points, key=lambda p: math.prod(p.config.model_shape()))
-    est = _size(biggest.config, biggest.config.solver.backend, judged_run(biggest.config))
+    est = _size(biggest.config, biggest.config.solver.backend, _run_kind(biggest.config))
     if est is not None:
         print(
             f"largest point {biggest.name}: {est.line()}"
@@ -286,12 +293,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _guard_points(sw) -> None:  # noqa: ANN001
     """Refuse a sweep any of whose points will not fit in this machine's memory (every point's
     estimate, before the first runs), naming them."""
-    from .driver import judged_run
 
     big = [
         (p, e)
         for p in sw.points
-        if (e := _size(p.config, p.config.solver.backend, judged_run(p.config))) is not None
+        if (e := _size(p.config, p.config.solver.backend, _run_kind(p.config))) is not None
         and not e.fits
     ]
     if big:
@@ -534,7 +540,7 @@ def _initial_value(value: str, problem: str) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .driver import CAIESO, judged_run, start_solid
+    from .driver import CAIESO, start_solid
 
     cfg = _load_config(args.config)
     solver = cfg.solver
@@ -557,7 +563,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             optimizer, initial=_initial_value(args.from_design, cfg.model.problem)
         )
     cfg = dataclasses.replace(cfg, solver=solver, optimizer=optimizer)
-    _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
+    _guard(cfg, cfg.solver.backend, args.ignore_size, _run_kind(cfg))
     model = cfg.build_model()
     # read and checked before any analysis
     initial, line = start_solid(
@@ -587,13 +593,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from .driver import CAIESO, judged_run
+    from .driver import CAIESO
 
     run = Path(args.run_dir)
     if not (run / "config.resolved.toml").exists():
         raise RunFolderError(f"{run}: not a run folder (no config.resolved.toml)")
     cfg = load(run / "config.resolved.toml")
-    _guard(cfg, cfg.solver.backend, args.ignore_size, judged_run(cfg))
+    _guard(cfg, cfg.solver.backend, args.ignore_size, _run_kind(cfg))
     with runfolder.locked(run):
         opt = CAIESO(cfg, backend_from_config(cfg), run)
         opt.restore()

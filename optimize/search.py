@@ -357,6 +357,8 @@ def step(
         s.solid = solid
         note.append(change)
         s.finished, s.stop_reason = _stop(s, setting, before)
+    if v is not None and v.modes is not None:
+        v.modes.release()  # the judgement's solves' machinery goes with its step (the mode stays)
     t_update = clock() - t
     rec = StepRecord(
         step=s.step,

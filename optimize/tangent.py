@@ -202,6 +202,7 @@ class TangentModes:
 
         With the tangent multigrid (:attr:`precondition` ``"tangent"``) its fine level is bound
         to this tangent: the preconditioner (:meth:`_precondition`) is of the last operator made."""
+        self._check_live()
         m, dofs, sc = self.model, self.dofs, self.scale
         if isinstance(self.backend, TangentProducts):
             mv = self.backend.tangent_operator(m, u_grid, self.entries)
@@ -247,6 +248,7 @@ class TangentModes:
         """``K_ref / scale`` on the free DOFs: the backend's tangent at zero displacement (HMPS: a
         LinearOperator, a tangent product at zero counted in :attr:`products`), :attr:`K0s`
         where the backend has no tangent operator (FEM-TL's tangent at zero is ``K_0``)."""
+        self._check_live()
         if self._ref is None:
             if isinstance(self.backend, TangentProducts):
                 rest = np.zeros(self.model.node_shape + (3,))
@@ -365,6 +367,24 @@ class TangentModes:
             return math.nan
         self.rate_vector = x
         return load_point(reference or self.model, self.dofs.to_grid(self.model, x))
+
+    def release(self) -> None:
+        """Let go of the solves' machinery (the preconditioner or multigrid, ``K_0``, the
+        reference tangent and its work arrays, the rate vector), keeping what
+        :meth:`mode_field` and :meth:`mode_energy` need (the model, the numbering, ``K_e``).
+
+        A judged run keeps each step's verdict, and a verdict its modes: without this, the
+        designs' multigrids and tangent work states stayed alive with them (four designs' at
+        once in a five-step run of the full block, 1.7 GB against 0.7 GB for one judgement).
+        Eigen-, rate and linear solves raise after it.
+        """
+        self.backend = self.pc = self._mg = self._ref = self._M = None
+        self.K0 = self.K0s = self.rate_vector = self.entries = None
+        self._released = True
+
+    def _check_live(self) -> None:
+        if getattr(self, "_released", False):
+            raise RuntimeError("TangentModes: released (its solves' machinery is gone)")
 
     def mode_field(self, vector: np.ndarray) -> np.ndarray:
         """A free-DOF mode as a node-grid field (nx+1, ny+1, nz+1, 3), unit largest component."""

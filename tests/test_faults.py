@@ -436,15 +436,42 @@ def test_an_oversized_model_is_refused_with_an_estimate(
     assert main(["analyze", "--ignore-size"]) == 0
 
 
-def test_the_estimate_brackets_a_measured_peak() -> None:
-    # the sizing constants came from the corner block at 10 000x; the demo beam (1 380 voxels) is
-    # far from them, so only the order holds: the fixed part dominates, within 2x of 210 MiB
-    from numerics.sizing import BASE_BYTES, estimate
+#: The solid corner block at half scale refined to the paper's voxel (l0 = 2 mm, 34 560 voxels,
+#: the same 25 N on a 4 mm pad) at 10 000x: the model the guard's constants were fitted on at
+#: scales 0.5, 1 and 2 (benchmarks/size_guard.py), here measured anew.
+HALF_BLOCK = """[model]
+problem = "corner_block"
+scale = 0.5
+l0 = 0.002
+load_width = 2
+[solver]
+backend = "{backend}"
+load_factor = 10000.0
+"""
 
-    small = estimate((46, 15, 2), "hmps", available=None)
-    assert BASE_BYTES < small.memory < 2 * BASE_BYTES and small.fits
-    big = estimate((94, 30, 94), "fem-tl", available=4 * 2**30)
-    assert not big.fits and 4.0 * 2**30 < big.memory < 5.0 * 2**30  # measured peak 4.46 GiB
+
+@pytest.mark.parametrize("backend", ["hmps", "fem-linear", "fem-tl"])
+def test_the_estimate_is_within_20_percent_of_a_measured_peak(tmp_path: Path, backend: str) -> None:
+    # the peak resident memory of `hmps-topopt analyze` in a child process of its own, read
+    # from wait4 (the kernel's VmHWM of that process), against the guard's estimate made before
+    # the model is built; the issue's bound on the guard is 20 % either way
+    from voxel.config import load_text
+
+    from numerics.sizing import estimate
+
+    text = HALF_BLOCK.format(backend=backend)
+    cfg = _config(tmp_path, text, "half.toml")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    _, status, usage = os.wait4(proc.pid, 0)
+    assert status == 0, proc.stderr.read().decode() if proc.stderr else ""
+    peak = usage.ru_maxrss * 1024.0  # Linux: KiB
+    est = estimate(load_text(text, str(cfg)).model_shape(), backend, available=None)
+    assert 0.8 < est.memory / peak < 1.2, (est.memory / 2**20, peak / 2**20)
 
 
 def test_review_findings_last_step_signal_judging_switch_and_damaged_set_aside(

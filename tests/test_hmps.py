@@ -213,19 +213,22 @@ def test_tangent_operators_sharing_their_work_arrays_keep_their_own_states(
 def test_the_lattice_built_in_blocks_equals_the_lattice_built_at_once(
     rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # the moment inverses run ROWS particles at a time; blocks of 7 (uneven: a short last
-    # block) must give the whole build's arrays, bit for bit (each particle's inverse is its
-    # own LAPACK call either way)
+    # the build's float work runs ROWS particles at a time; blocks of 64 (a short last block)
+    # must give the whole build's moment inverses and bonds bit for bit (each particle's inverse
+    # is its own LAPACK call), and its weighted sums to BLAS's round-off (a block's rows may take
+    # another of its kernels' paths: ~1 ulp)
     import hmps.lattice as L
 
     m = irregular_model(rng)
     whole = build_lattice(m)
-    monkeypatch.setattr(L, "ROWS", 7)
+    monkeypatch.setattr(L, "ROWS", 64)
     blocked = build_lattice(m)
-    assert whole.n_particles > 7 * 3
-    for name in ("Ainv", "M", "n_i", "mask", "volume", "gidx"):
+    assert whole.n_particles > 64
+    for name in ("Ainv", "mask", "volume", "gidx"):
         assert np.array_equal(getattr(whole, name), getattr(blocked, name)), name
-    assert (whole.n_bonds, whole.n0) == (blocked.n_bonds, blocked.n0)
+    np.testing.assert_allclose(blocked.n_i, whole.n_i, rtol=4e-16)
+    np.testing.assert_allclose(blocked.M, whole.M, rtol=0, atol=4e-19)
+    assert whole.n_bonds == blocked.n_bonds
     # and the weighted sums are what they say: sum_j w_ij r0_ij, sum_j w_ij
     bonded = whole.bonded().astype(float)
     np.testing.assert_allclose(whole.n_i, bonded @ whole.wk, rtol=1e-15)
