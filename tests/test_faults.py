@@ -461,14 +461,17 @@ def test_the_estimate_is_within_20_percent_of_a_measured_peak(tmp_path: Path, ba
 
     text = HALF_BLOCK.format(backend=backend)
     cfg = _config(tmp_path, text, "half.toml")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    _, status, usage = os.wait4(proc.pid, 0)
-    assert status == 0, proc.stderr.read().decode() if proc.stderr else ""
+    # twice: the first run on a fresh install compiles the numba kernels (~0.9 GB at its peak
+    # whatever the model, docs/scaling.md) and caches them; the second is a user's every run
+    for _ in range(2):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        _, status, usage = os.wait4(proc.pid, 0)
+        assert status == 0, proc.stderr.read().decode() if proc.stderr else ""
     peak = usage.ru_maxrss * 1024.0  # Linux: KiB
     est = estimate(load_text(text, str(cfg)).model_shape(), backend, available=None)
     assert 0.8 < est.memory / peak < 1.2, (est.memory / 2**20, peak / 2**20)

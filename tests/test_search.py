@@ -70,6 +70,15 @@ def _same_history(a: list[dict[str, str]], b: list[dict[str, str]]) -> None:
                 )
 
 
+def _same_targets(a: list[dict], b: list[dict]) -> None:
+    assert len(a) == len(b)
+    for ta, tb in zip(a, b):
+        assert {k: v for k, v in ta.items() if k != "compliance"} == {
+            k: v for k, v in tb.items() if k != "compliance"
+        }
+        assert ta["compliance"] == pytest.approx(tb["compliance"], rel=1e-12, abs=0.0)
+
+
 @pytest.mark.parametrize(
     "name", ["plain_2d", "judged_2d", pytest.param("failing_2d", marks=pytest.mark.slow)]
 )
@@ -90,7 +99,10 @@ def test_a_checkpoint_of_the_old_code_resumes_as_the_uninterrupted_run(
     _same_history(_history(tmp_path / "resumed"), _history(tmp_path / "whole"))
     ends = (resumed.step, resumed.best, resumed.stop_reason)
     assert ends == (whole.step, whole.best, whole.stop_reason)
-    assert resumed.targets == whole.targets and resumed.eta == whole.eta
+    # the targets' compliances to the history's 1e-12 (a target's C is its step's); the rest,
+    # design hashes included, exactly
+    _same_targets(resumed.targets, whole.targets)
+    assert resumed.eta == whole.eta
 
 
 @pytest.mark.parametrize("name", ["plain_2d", "judged_2d", "failing_2d"])
