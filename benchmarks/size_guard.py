@@ -64,6 +64,8 @@ def measure(backend: str, scale: float, kind: str) -> dict:
     else:
         cmd = ["hmps-topopt", "run", cfg, "-o", os.path.join(d, "run"), "--ignore-size"]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # wait4's maximum also counts the (small, ~60 MiB) parent the child was forked from, which
+    # Linux carries into the child's maximum at exec: below every peak measured here
     _, status, ru = os.wait4(p.pid, 0)
     err = p.stderr.read() if p.stderr else ""
     c = load_text(config_text(backend, scale, kind), cfg)

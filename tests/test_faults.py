@@ -461,18 +461,26 @@ def test_the_estimate_is_within_20_percent_of_a_measured_peak(tmp_path: Path, ba
 
     text = HALF_BLOCK.format(backend=backend)
     cfg = _config(tmp_path, text, "half.toml")
-    # twice: the first run on a fresh install compiles the numba kernels (~0.9 GB at its peak
-    # whatever the model, docs/scaling.md) and caches them; the second is a user's every run
+    out = tmp_path / "peak"
+    # the child's own high-water mark (VmHWM), read in the child as it ends: wait4's ru_maxrss
+    # would also count the pytest process it was forked from (~0.9 GB late in the suite),
+    # which Linux carries into the child's maximum at exec
+    code = (
+        "import sys\n"
+        "from optimize.cli import main\n"
+        f"rc = main(['analyze', {str(cfg)!r}])\n"
+        "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0]\n"
+        f"open({str(out)!r}, 'w').write(hwm.split()[1])\n"
+        "sys.exit(rc)\n"
+    )
+    # twice: the first run on a fresh install compiles the numba kernels and caches them; the
+    # second is a user's every run
     for _ in range(2):
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "optimize.cli", "analyze", str(cfg)],
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+        res = subprocess.run(
+            [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600
         )
-        _, status, usage = os.wait4(proc.pid, 0)
-        assert status == 0, proc.stderr.read().decode() if proc.stderr else ""
-    peak = usage.ru_maxrss * 1024.0  # Linux: KiB
+        assert res.returncode == 0, res.stderr[-2000:]
+    peak = float(out.read_text()) * 1024.0  # KiB
     est = estimate(load_text(text, str(cfg)).model_shape(), backend, available=None)
     assert 0.8 < est.memory / peak < 1.2, (est.memory / 2**20, peak / 2**20)
 
