@@ -28,7 +28,7 @@ KINDS = ("analysis", "run", "judged")
 BACKENDS = ("hmps", "fem-linear", "fem-tl")
 #: Peak resident memory = fixed [MiB] + slope [KiB/voxel] x voxels, by (backend, kind): the
 #: least-squares lines of the peaks of ``hmps-topopt analyze`` and short runs on the solid
-#: corner block refined (``benchmarks/size_guard.py``; the table in the module text).
+#: corner block refined (``benchmarks/size_guard.py``; docs/scaling.md has the table).
 MEMORY: dict[tuple[str, str], tuple[float, float]] = {
     ("hmps", "analysis"): (210.0, 1.19),  # peaks 246 / 524 / 2 681 MiB
     ("hmps", "run"): (292.0, 1.44),  # 300 / 710 / 3 263 MiB
@@ -39,8 +39,9 @@ MEMORY: dict[tuple[str, str], tuple[float, float]] = {
     ("fem-tl", "run"): (245.0, 3.97),  # 257 / 386 / 1 272 MiB (scales 0.25, 0.5, 1)
     ("fem-tl", "judged"): (236.0, 18.9),  # 321 / 875 MiB (scales 0.25 and 0.5)
 }
-#: Seconds per voxel of one analysis, per backend (the table above; rough, x2 either way on
-#: this shared machine).
+#: Seconds per voxel of one analysis, per backend: ``hmps-topopt analyze`` on the half and full
+#: corner block at 10 000x, before the leaner solves (benchmarks/RESULTS.md, "The FEM reference
+#: at 3D scale: the load pad"; rough, x2 either way on this shared machine).
 SECONDS_PER_VOXEL = {"hmps": 42e-6, "fem-linear": 77e-6, "fem-tl": 260e-6}
 #: A judged analysis takes several solves: time x5 (measured 4-6 solves per judged design on
 #: the half block's 10 000x run).
@@ -85,9 +86,8 @@ class Estimate:
 def estimate(
     shape: tuple[int, int, int],
     backend: str,
-    judged: bool = False,
+    kind: str = "analysis",
     available: float | None = -1.0,
-    kind: str | None = None,
 ) -> Estimate:
     """The estimate for a box of ``shape`` voxels analysed by ``backend``.
 
@@ -95,13 +95,11 @@ def estimate(
     ----------
     shape : (nx, ny, nz)
     backend : {"hmps", "fem-linear", "fem-tl"}
-    judged : bool
-        A CA-IESO run that judges every design on its load path (``kind="judged"``).
+    kind : {"analysis", "run", "judged"}
+        What the model is for (:data:`KINDS`); fem-linear, which judges nothing, takes a
+        judged run as a run.
     available : float or None, optional
         Bytes available (default: :func:`available_memory`).
-    kind : {"analysis", "run", "judged"}, optional
-        What the model is for (default: ``"judged"`` if ``judged``, else ``"analysis"``);
-        fem-linear, which judges nothing, takes a judged run as a run.
 
     Raises
     ------
@@ -110,7 +108,6 @@ def estimate(
     """
     if backend not in BACKENDS:
         raise ValueError(f"no size estimate for backend {backend!r}; known: {', '.join(BACKENDS)}")
-    kind = kind or ("judged" if judged else "analysis")
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if (backend, kind) not in MEMORY:

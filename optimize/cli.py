@@ -178,7 +178,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         return _show_sweep(args)
     cfg = _load_config(args.config)
     judged = judged_run(cfg)
-    est = _size(cfg, cfg.solver.backend, _run_kind(cfg))
+    est = _size(cfg, cfg.solver.backend, "judged" if judged else "run")
     if est is not None and not est.fits and not args.ignore_size:
         print(
             f"size: {est.line()}: too large for this machine, so the model is not built "
@@ -226,7 +226,6 @@ def _is_sweep_file(path: str) -> bool:
 
 
 def _show_sweep(args: argparse.Namespace) -> int:
-    from .driver import judged_run
     from .sweep import load_sweep
 
     sw = load_sweep(args.config)
@@ -234,11 +233,12 @@ def _show_sweep(args: argparse.Namespace) -> int:
     for p in sw.points:
         print(f"  {p.name}: " + ", ".join(f"{k} = {v!r}" for k, v in p.values.items()))
     biggest = max(sw.points, key=lambda p: math.prod(p.config.model_shape()))
-    est = _size(biggest.config, biggest.config.solver.backend, _run_kind(biggest.config))
+    kind = _run_kind(biggest.config)
+    est = _size(biggest.config, biggest.config.solver.backend, kind)
     if est is not None:
         print(
             f"largest point {biggest.name}: {est.line()}"
-            + (" (a judged run)" if judged_run(biggest.config) else "")
+            + (" (a judged run)" if kind == "judged" else "")
             + (
                 ""
                 if est.fits
@@ -293,7 +293,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _guard_points(sw) -> None:  # noqa: ANN001
     """Refuse a sweep any of whose points will not fit in this machine's memory (every point's
     estimate, before the first runs), naming them."""
-
     big = [
         (p, e)
         for p in sw.points
