@@ -38,9 +38,8 @@ from optimize import sweep as sw
 from optimize.certify import Certificate
 from optimize.driver import design_hash, run_in_folder, same_run, start_solid
 
-from validation.checks import StudyResult
+from validation.checks import StudyResult, certified_run
 from validation.initial_shapes import SCALES, SMALL_RULE, STARTS, folder_of, job_of, setup, table
-from validation.paper import _certified
 
 log = logging.getLogger("initial_shapes_sweep")
 
@@ -202,7 +201,7 @@ def from_sweep(
             lines.append(f"- {start} at {alpha:.0f}x: not finished ({folder})")
             continue
         key = f"{start}@{alpha:.0f}"
-        _certified(res, f"{start} at {alpha:.0f}x", run, alpha, key)
+        certified_run(res, f"{start} at {alpha:.0f}x", run, alpha, key)
         if (folder / "initial.npz").exists():  # the start as the run read it (the study's column)
             res.data[key]["start_design_voxels"] = int(
                 (io.load_design(folder / "initial.npz").solid & (run.model.kind == DESIGN)).sum()
